@@ -1,0 +1,15 @@
+"""Friction models with a common interface (see :mod:`niasa_jax.friction.base`)."""
+
+from .base import FrictionModel as FrictionModel
+from .dahl import Dahl as Dahl
+from .dahl import DahlParams as DahlParams
+from .dahl import DahlShape as DahlShape
+from .dahl import DahlShapeParams as DahlShapeParams
+from .dahl import DahlState as DahlState
+from .dahl import dahl_shape_step as dahl_shape_step
+from .dahl import dahl_step as dahl_step
+from .maxwell_slip import MaxwellSlip as MaxwellSlip
+from .maxwell_slip import MaxwellSlipParams as MaxwellSlipParams
+from .maxwell_slip import maxwell_slip_like_dahl as maxwell_slip_like_dahl
+from .none import NoFriction as NoFriction
+from .none import NoFrictionParams as NoFrictionParams

@@ -1,0 +1,122 @@
+r"""Dahl friction (eq. 2 of the paper), integrated exactly along each increment.
+
+$$\frac{dF_r}{dx} = \sigma \left(1 - \frac{F_r}{F_C}\operatorname{sgn}\dot x\right)^i$$
+
+For monotone motion from force $F_0$ by a distance $|\Delta x|$ in direction $s = \operatorname{sgn}\Delta x$
+the branch has a closed form.  With the normalised distance to saturation $y = 1 - sF/F_C \in [0, 2]$
+and $a = \sigma |\Delta x| / F_C$:
+
+- $i = 1$ (eqs. 20–23): $y' = y\,e^{-a}$, i.e. $F' = sF_C - (sF_C - F_0)\,e^{-a}$;
+- $i \ne 1$ (the branch ODE $dy/da = -y^i$ is separable): $y'^{\,1-i} = y^{1-i} + (i-1)\,a$, with
+  $y' = 0$ once the right side reaches 0 (possible for $i < 1$: saturation in finite distance).
+
+Because the update only needs the current force, a new branch starts automatically at every
+velocity reversal with the old branch's force as its $F_0$ (end of Section IV-C-3): composing exact
+monotone updates *is* the branch-switching rule.  Units: σ [N/m], F_C [N], x [m].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from .base import Array
+
+
+class DahlParams(NamedTuple):
+    sigma: Array  # initial contact stiffness σ [N/m], > 0
+    f_c: Array  # Coulomb level F_C [N], > 0
+
+
+class DahlShapeParams(NamedTuple):
+    sigma: Array  # initial contact stiffness σ [N/m], > 0
+    f_c: Array  # Coulomb level F_C [N], > 0
+    shape: Array  # shape factor i [-], > 0 (i = 1 is the classic Dahl model)
+
+
+class DahlState(NamedTuple):
+    force: Array  # friction force F_r [N], |F_r| <= F_C
+
+
+def dahl_step(force: Array, dx: Array, sigma: Array, f_c: Array) -> Array:
+    """Exact Dahl (i = 1) force after a straight increment ``dx`` [m] from ``force`` [N].
+
+    Written as ``F + (sF_C − F)(1 − e^{−a})`` with ``expm1`` so that sub-picometre increments are
+    not lost to cancellation; ``dx = 0`` returns ``force`` exactly (s = 0).
+    """
+    s = jnp.sign(dx)
+    a = sigma * jnp.abs(dx) / f_c
+    return force + (s * f_c - force) * (-jnp.expm1(-a))
+
+
+def dahl_shape_step(force: Array, dx: Array, sigma: Array, f_c: Array, shape: Array) -> Array:
+    """Exact Dahl force for a general shape factor ``shape`` = i (i != 1), see module docstring."""
+    s = jnp.where(dx >= 0, 1.0, -1.0).astype(jnp.result_type(force, dx))
+    a = sigma * jnp.abs(dx) / f_c
+    y = jnp.clip(1.0 - s * force / f_c, 0.0, 2.0)
+    one_minus_i = 1.0 - shape
+    # y^(1-i) is +inf at y = 0 for i > 1, which correctly keeps y' = 0 there.
+    base = jnp.power(y, one_minus_i) - one_minus_i * a
+    y_new = jnp.where(base > 0, jnp.power(jnp.where(base > 0, base, 1.0), 1.0 / one_minus_i), 0.0)
+    y_new = jnp.where(jnp.isfinite(y_new), y_new, 0.0)
+    f_new = s * f_c * (1.0 - y_new)
+    return jnp.where(dx == 0, force, f_new)
+
+
+@dataclass(frozen=True)
+class Dahl:
+    """Dahl model with shape factor i = 1 (the paper's choice), exact closed-form updates."""
+
+    name: str = "dahl"
+
+    @staticmethod
+    def params(sigma: Array, f_c: Array) -> DahlParams:
+        return DahlParams(sigma=jnp.asarray(sigma), f_c=jnp.asarray(f_c))
+
+    def init(self, params: DahlParams, force0: Array) -> DahlState:
+        return DahlState(force=jnp.clip(force0, -params.f_c, params.f_c))
+
+    def update(self, params: DahlParams, state: DahlState, dx: Array, dt: Array) -> DahlState:
+        del dt  # rate independent
+        return DahlState(force=dahl_step(state.force, dx, params.sigma, params.f_c))
+
+    def force(self, params: DahlParams, state: DahlState) -> Array:
+        return state.force
+
+    def stiffness(self, params: DahlParams, state: DahlState, direction: Array) -> Array:
+        """dF/dx = σ(1 − s F/F_C) for continued motion in direction s (eqs. 22–23)."""
+        return params.sigma * jnp.maximum(1.0 - direction * state.force / params.f_c, 0.0)
+
+    def max_stiffness(self, params: DahlParams) -> Array:
+        # Right after a reversal from saturation: σ(1 + 1) = 2σ.
+        return 2.0 * params.sigma
+
+
+@dataclass(frozen=True)
+class DahlShape:
+    """Dahl model with a general shape factor i (a parameter), exact separable-branch updates."""
+
+    name: str = "dahl_shape"
+
+    @staticmethod
+    def params(sigma: Array, f_c: Array, shape: Array) -> DahlShapeParams:
+        return DahlShapeParams(sigma=jnp.asarray(sigma), f_c=jnp.asarray(f_c), shape=jnp.asarray(shape))
+
+    def init(self, params: DahlShapeParams, force0: Array) -> DahlState:
+        return DahlState(force=jnp.clip(force0, -params.f_c, params.f_c))
+
+    def update(self, params: DahlShapeParams, state: DahlState, dx: Array, dt: Array) -> DahlState:
+        del dt
+        return DahlState(force=dahl_shape_step(state.force, dx, params.sigma, params.f_c, params.shape))
+
+    def force(self, params: DahlShapeParams, state: DahlState) -> Array:
+        return state.force
+
+    def stiffness(self, params: DahlShapeParams, state: DahlState, direction: Array) -> Array:
+        y = jnp.maximum(1.0 - direction * state.force / params.f_c, 0.0)
+        return params.sigma * jnp.power(y, params.shape)
+
+    def max_stiffness(self, params: DahlShapeParams) -> Array:
+        return params.sigma * jnp.power(2.0, params.shape)
