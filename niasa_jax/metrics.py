@@ -1,0 +1,81 @@
+r"""Settling metrics accumulated inside the scan carry (no stored traces needed).
+
+Settling time to a tolerance $\pm\epsilon$: the time after the end of the commanded profile $T$ at
+which the measured error $e = r - x_{meas}$ enters the band *for good*, i.e. stays inside until the
+end of the record.  The carry keeps, per tolerance, the last servo sample $k$ (at or after the
+profile end) with $|e_k| > \epsilon$; then $t_s = \max(0, (k+1)T_s - T)$.  A trial whose last sample
+is still outside the band has **not settled**: it is reported as such (``settled = False``,
+``settle_time = +inf``), never dropped and never averaged in as a number.
+
+Also: peak overshoot past the target in the direction of the move after the profile end, the
+number of direction reversals of the measured position during settling (through a play operator of
+two encoder counts so that quantisation does not count), and the final errors.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from .friction.base import Array
+
+
+class SettleMetrics(NamedTuple):
+    last_outside: Array  # int32[K]: last post-profile sample index with |e| > tol, -1 if none
+    peak_overshoot: Array  # max(0, s·x_meas) after the profile end [m], s = move direction
+    reversals: Array  # int32: direction changes of the play-filtered measured position after T
+    filtered: Array  # play-filtered measured position [m] (internal)
+    direction: Array  # its last direction of motion (internal)
+    last_error: Array  # e at the last sample [m]
+
+
+class SettleResult(NamedTuple):
+    settle_time: Array  # float[K]: settling time after the profile end [s], +inf if not settled
+    settled: Array  # bool[K]
+    settle_index: Array  # int32[K]: first sample index inside the band for good (n_steps if never)
+    peak_overshoot: Array  # [m]
+    reversals: Array  # int32
+    final_error: Array  # measured error at the last sample [m]
+    final_position: Array  # true position relative to target at the end [m]
+
+
+def init_metrics(tolerances: Array, x0: Array) -> SettleMetrics:
+    k = tolerances.shape[0]
+    return SettleMetrics(
+        last_outside=jnp.full((k,), -1, dtype=jnp.int32),
+        peak_overshoot=jnp.zeros_like(x0),
+        reversals=jnp.zeros((), dtype=jnp.int32),
+        filtered=x0,
+        direction=jnp.zeros_like(x0),
+        last_error=jnp.zeros_like(x0),
+    )
+
+
+def update_metrics(m: SettleMetrics, k: Array, settling: Array, error: Array, signed_measurement: Array,
+                   position: Array, measurement: Array, reversal_width: Array, tolerances: Array) -> SettleMetrics:
+    del position
+    outside = settling & (jnp.abs(error) > tolerances)
+    last_outside = jnp.where(outside, k, m.last_outside)
+    overshoot = jnp.where(settling, jnp.maximum(m.peak_overshoot, signed_measurement), m.peak_overshoot)
+    filtered = jnp.clip(m.filtered, measurement - reversal_width, measurement + reversal_width)
+    step = filtered - m.filtered
+    new_dir = jnp.where(step > 0, 1.0, jnp.where(step < 0, -1.0, m.direction)).astype(m.direction.dtype)
+    flipped = settling & (m.direction != 0) & (new_dir != m.direction)
+    return SettleMetrics(last_outside, overshoot, m.reversals + flipped.astype(jnp.int32), filtered, new_dir, error)
+
+
+def finish_metrics(m: SettleMetrics, final_position: Array, n_steps: int, dt: Array, duration: Array,
+                   k_end: Array) -> SettleResult:
+    settled = (m.last_outside < n_steps - 1) & (k_end < n_steps)
+    first_inside = jnp.maximum(m.last_outside + 1, k_end)
+    t = jnp.maximum(first_inside.astype(dt.dtype) * dt - duration, 0.0)
+    return SettleResult(
+        settle_time=jnp.where(settled, t, jnp.inf),
+        settled=settled,
+        settle_index=jnp.where(settled, first_inside, n_steps).astype(jnp.int32),
+        peak_overshoot=m.peak_overshoot,
+        reversals=m.reversals,
+        final_error=m.last_error,
+        final_position=final_position,
+    )

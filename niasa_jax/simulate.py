@@ -1,0 +1,178 @@
+r"""One move-and-settle trial: a single ``lax.scan`` over servo periods.
+
+Plant (eq. 3 plus a viscous term): $m\ddot x = u - F_r - b\dot x$, with the motor force $u$ held
+over each servo period (zero-order hold) and saturated at ±``force_limit``.  Each servo period is
+split into ``substeps`` velocity-Verlet steps; the friction state is advanced by the model's exact
+update along each substep's straight-line increment (never explicit Euler on the stiff friction ODE):
+
+    v½ = v + h/2 · (u − F(z) − b v)/m
+    x' = x + h v½
+    z' = friction.update(z, x' − x, h)
+    v' = v½ + h/2 · (u − F(z') − b v½)/m
+
+Verlet is second order, symplectic and stable for $\omega h < 2$ where $\omega = \sqrt{k_{max}/m}$ is
+the pre-rolling resonance (≈ 4.2 krad/s for 2σ = 32 N/µm on 1.8 kg); :func:`check_substeps`
+refuses $\omega h > 0.5$.  With no friction and $b = 0$ it is exact for the piecewise-constant force.
+
+**Coordinates.**  Every position is relative to the move's target (``x − x_target``): the error
+during settling is then a small number with full relative precision, which is what lets the same
+code run in float32 (NOTES.md, numerical traps).  The encoder quantises the *absolute* position to a
+grid of pitch ``q``; in target coordinates that is $q(\mathrm{round}(\xi/q + \varphi) - \varphi)$ with
+the target's grid phase $\varphi = (x_{target}/q) \bmod 1$ computed on the host in float64.
+
+At servo sample $k$ ($t_k = k T_s$): measure, compute $u_k$ (feedback + acceleration feedforward
+``ff_mass · a_ref``), update the settling metrics with $e_k = r_k - x_{meas,k}$, then integrate the
+plant to $t_{k+1}$.  Written for one trial; :mod:`niasa_jax.montecarlo` vmaps it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .control import NIASA
+from .friction import Dahl
+from .friction.base import Array
+from .metrics import SettleMetrics, finish_metrics, init_metrics, update_metrics
+from .profiles import Cycloidal
+
+
+class StageParams(NamedTuple):
+    mass: Array  # moving mass m [kg]
+    viscous: Array  # viscous coefficient b [N s/m]
+    force_limit: Array  # motor force saturation [N]
+    encoder_resolution: Array  # encoder quantum q [m]; 0 = no quantisation
+    encoder_phase: Array  # (x_target / q) mod 1 [-]
+    noise_std: Array  # measurement noise standard deviation [m] (used when SimConfig.noise)
+
+
+class TrialParams(NamedTuple):
+    """Everything numeric about one trial (a pytree of scalars; vmapped over trials)."""
+
+    stage: StageParams
+    friction: Any  # parameters of SimConfig.friction (the true plant friction)
+    controller: Any  # parameters of SimConfig.controller
+    distance: Array  # signed move distance D = x_target − x_start [m]
+    duration: Array  # move duration T [s]
+    ff_mass: Array  # mass used by the acceleration feedforward [kg]; 0 turns it off
+    friction0: Array  # initial true friction force [N]
+    integral0: Array  # initial integral term [N] (holds friction0 at rest)
+    model_force0: Array  # initial nominal-model friction force F̂0 [N] (NIASA)
+    direction0: Array  # initial branch direction of the controller's model (±1)
+    servo_period: Array  # T_s [s]
+    noise_key: Array  # uint32[2] PRNG key data for measurement noise
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Static structure of a simulation: changing any field recompiles, changing a number does not."""
+
+    friction: Any = field(default_factory=Dahl)
+    controller: Any = field(default_factory=NIASA)
+    profile: Any = field(default_factory=Cycloidal)
+    n_steps: int = 4000  # servo periods simulated (move + settling record)
+    substeps: int = 4  # plant substeps per servo period
+    noise: bool = False  # add Gaussian measurement noise before quantisation
+    unroll: int = 1  # lax.scan unroll factor (speed only; results identical)
+
+
+class PlantState(NamedTuple):
+    position: Array  # x − x_target [m]
+    velocity: Array  # [m/s]
+    friction: Any  # friction-model state
+
+
+class Carry(NamedTuple):
+    plant: PlantState
+    controller: Any
+    metrics: SettleMetrics
+
+
+class TraceStep(NamedTuple):
+    t: Array  # [s]
+    reference: Array  # commanded position relative to target [m]
+    position: Array  # true position relative to target [m]
+    measurement: Array  # encoder position relative to target [m]
+    force: Array  # motor force u [N]
+    friction_force: Array  # true friction force F_r [N]
+    velocity: Array  # [m/s]
+
+
+def measure(x: Array, stage: StageParams, noise: Array | None = None) -> Array:
+    """Encoder reading relative to the target: quantised absolute position (see module docstring)."""
+    if noise is not None:
+        x = x + noise
+    q = stage.encoder_resolution
+    q_safe = jnp.where(q > 0, q, 1.0)
+    quantised = q_safe * (jnp.round(x / q_safe + stage.encoder_phase) - stage.encoder_phase)
+    return jnp.where(q > 0, quantised, x)
+
+
+def plant_substep(friction_model: Any, fparams: Any, stage: StageParams, state: PlantState, u: Array,
+                  h: Array) -> PlantState:
+    """One velocity-Verlet substep of m ẍ = u − F_r − b ẋ with the exact friction update."""
+    m, b = stage.mass, stage.viscous
+    f0 = friction_model.force(fparams, state.friction)
+    v_half = state.velocity + 0.5 * h * (u - f0 - b * state.velocity) / m
+    x_new = state.position + h * v_half
+    z_new = friction_model.update(fparams, state.friction, x_new - state.position, h)
+    f1 = friction_model.force(fparams, z_new)
+    v_new = v_half + 0.5 * h * (u - f1 - b * v_half) / m
+    return PlantState(x_new, v_new, z_new)
+
+
+def initial_carry(config: SimConfig, p: TrialParams, tolerances: Array) -> Carry:
+    x0 = -p.distance
+    fz = config.friction.init(p.friction, p.friction0)
+    plant = PlantState(x0, jnp.zeros_like(x0), fz)
+    meas0 = measure(x0, p.stage)
+    ref0 = config.profile(jnp.zeros_like(x0), p.distance, p.duration).position
+    ctrl = config.controller.init(p.controller, ref0 - meas0, meas0, p.integral0, p.model_force0, p.direction0)
+    return Carry(plant, ctrl, init_metrics(tolerances, x0))
+
+
+def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool = False):
+    """Simulate one trial.
+
+    Args:
+        config: static structure (models, step counts).
+        p: the trial's numbers.
+        tolerances: settling bands [m], shape [K].
+        trace: also return per-servo-sample :class:`TraceStep` arrays of length ``n_steps``.
+
+    Returns:
+        ``(result, trace)`` where ``result`` is a :class:`niasa_jax.metrics.SettleResult` and
+        ``trace`` is ``None`` unless requested.
+    """
+    dt = p.servo_period
+    h = dt / config.substeps
+    k_end = jnp.ceil(p.duration / dt - 1e-9).astype(jnp.int32)  # first sample at/after profile end
+    direction = jnp.sign(p.distance)
+    reversal_width = 2.0 * jnp.where(p.stage.encoder_resolution > 0, p.stage.encoder_resolution, 1e-12)
+    key = jax.random.wrap_key_data(p.noise_key) if config.noise else None
+
+    def body(carry: Carry, k: Array):
+        t = k.astype(dt.dtype) * dt
+        ref = config.profile(t, p.distance, p.duration)
+        noise = p.stage.noise_std * jax.random.normal(jax.random.fold_in(key, k), dtype=dt.dtype) if config.noise else None
+        meas = measure(carry.plant.position, p.stage, noise)
+        u_fb, ctrl = config.controller.step(p.controller, carry.controller, ref.position, meas, dt)
+        u = jnp.clip(u_fb + p.ff_mass * ref.acceleration, -p.stage.force_limit, p.stage.force_limit)
+        metrics = update_metrics(carry.metrics, k, k >= k_end, ref.position - meas, direction * meas,
+                                 carry.plant.position, meas, reversal_width, tolerances)
+        plant = carry.plant
+        for _ in range(config.substeps):
+            plant = plant_substep(config.friction, p.friction, p.stage, plant, u, h)
+        out = None
+        if trace:
+            out = TraceStep(t, ref.position, carry.plant.position, meas, u,
+                            config.friction.force(p.friction, carry.plant.friction), carry.plant.velocity)
+        return Carry(plant, ctrl, metrics), out
+
+    carry0 = initial_carry(config, p, tolerances)
+    steps = jnp.arange(config.n_steps, dtype=jnp.int32)
+    carry, traces = jax.lax.scan(body, carry0, steps, unroll=config.unroll)
+    return finish_metrics(carry.metrics, carry.plant.position, config.n_steps, dt, p.duration, k_end), traces
