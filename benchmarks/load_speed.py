@@ -1,0 +1,115 @@
+"""Load speed of a 1,000,000-sample ROS 2 stage log: ``load_log`` vs ``mcap_ros2`` message by message.
+
+Writes the log (JointState states + commands, zstd) to a temporary directory, times
+``identification.logs.load_log`` (vectorised) and the reference path (``make_reader`` +
+``mcap_ros2.decoder.DecoderFactory`` + ``iter_decoded_messages``) in the same run, checks that both
+give identical arrays, prints a table and writes JSON.
+
+    .venv/bin/python benchmarks/load_speed.py [--samples 1000000] [--out benchmarks/results/load_speed.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from identification.logs import load_log, write_log  # noqa: E402
+from niasa_jax.io_utils import write_json_atomic  # noqa: E402
+
+
+def reference_load(path: str) -> dict[str, np.ndarray]:
+    """Decode every message with mcap_ros2 (the library's own way); arrays by topic."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    t, x, f, tc, c = [], [], [], [], []
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        for _schema, channel, message, msg in reader.iter_decoded_messages():
+            if channel.topic == "/stage/joint_states":
+                t.append(message.log_time)
+                x.append(msg.position[0])
+                f.append(msg.effort[0])
+            elif channel.topic == "/stage/joint_commands":
+                tc.append(message.log_time)
+                c.append(msg.position[0])
+    return {"t_ns": np.array(t, np.int64), "position": np.array(x), "force": np.array(f), "command": np.array(c)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=1_000_000)
+    ap.add_argument("--repeats", type=int, default=3, help="load_log timings (best is reported)")
+    ap.add_argument("--skip-reference", action="store_true", help="do not run the slow mcap_ros2 decode")
+    ap.add_argument("--out", default=os.path.join("benchmarks", "results", "load_speed.json"))
+    args = ap.parse_args(argv)
+
+    n = args.samples
+    rng = np.random.default_rng(0)
+    t = np.arange(n) / 1000.0
+    position = np.cumsum(rng.normal(scale=1e-6, size=n))
+    force = rng.normal(scale=10.0, size=n)
+    command = position + rng.normal(scale=1e-7, size=n)
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, "stage.mcap")
+        t0 = time.perf_counter()
+        write_log(path, t, position, force, command, t0_ns=1_700_000_000_000_000_000)
+        write_s = time.perf_counter() - t0
+        size = os.path.getsize(path)
+
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            log = load_log(path)
+            times.append(time.perf_counter() - t0)
+        ours = min(times)
+        assert np.array_equal(log.position, position) and np.array_equal(log.force, force)
+        assert np.array_equal(log.command, command) and np.array_equal(log.t, t)
+
+        ref_s = None
+        agree = None
+        if not args.skip_reference:
+            t0 = time.perf_counter()
+            ref = reference_load(path)
+            ref_s = time.perf_counter() - t0
+            agree = bool(
+                np.array_equal(ref["position"], log.position)
+                and np.array_equal(ref["force"], log.force)
+                and np.array_equal(ref["command"], log.command)
+                and np.array_equal(ref["t_ns"] - ref["t_ns"][0], np.rint(log.t * 1e9).astype(np.int64))
+            )
+            if not agree:
+                print("MISMATCH between load_log and mcap_ros2", file=sys.stderr)
+
+    result = {
+        "samples": n,
+        "messages": 2 * n,
+        "file_mb": size / 1e6,
+        "write_s": write_s,
+        "load_log_s": ours,
+        "load_log_all_s": times,
+        "mcap_ros2_s": ref_s,
+        "speedup": (ref_s / ours) if ref_s else None,
+        "agree": agree,
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+    }
+    print(f"{'what':<34}{'seconds':>10}")
+    print(f"{'write_log (1 msg/sample, 2 topics)':<34}{write_s:>10.3f}")
+    print(f"{'load_log (vectorised)':<34}{ours:>10.3f}")
+    if ref_s is not None:
+        print(f"{'mcap_ros2 message by message':<34}{ref_s:>10.3f}")
+        print(f"speed-up {ref_s / ours:.0f}x, arrays agree: {agree}, file {size / 1e6:.1f} MB")
+    write_json_atomic(args.out, result)
+    return 0 if agree in (None, True) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

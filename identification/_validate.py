@@ -1,0 +1,115 @@
+"""Checks on decoded stage-log signals: finiteness, time order, clocks, gaps and segments.
+
+Host-side NumPy. Every failure is a :class:`~niasa_jax.errors.NiasaError` with one line that names
+the file, topic and field, says what was found (count, first index and time) and what was expected.
+Gaps (dropped samples) are not errors: they are reported and split the log into segments.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from niasa_jax.errors import NiasaError
+
+
+def _t(t_ns: np.ndarray, i: int, t0_ns: int) -> str:
+    return f"t = {(int(t_ns[i]) - t0_ns) / 1e9:.6f} s"
+
+
+def check_increasing(path: str, topic: str, t_ns: np.ndarray) -> None:
+    """Require strictly increasing log times [ns] on one topic (no repeats, no steps backwards)."""
+    if len(t_ns) < 2:
+        return
+    d = np.diff(t_ns)
+    bad = np.flatnonzero(d <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        t0 = int(t_ns[0])
+        repeats = int(np.count_nonzero(d[bad] == 0))
+        back = bad.size - repeats
+        what = []
+        if repeats:
+            what.append(f"{repeats} repeated")
+        if back:
+            what.append(f"{back} going backwards")
+        raise NiasaError(
+            f"{path}: topic {topic}: timestamps must strictly increase but {' and '.join(what)} "
+            f"(first at message {i}, {_t(t_ns, i, t0)}); duplicate or out-of-order messages: "
+            "re-record or deduplicate the log"
+        )
+
+
+def check_finite(path: str, topic: str, field: str, values: np.ndarray, t_ns: np.ndarray, t0_ns: int) -> None:
+    """Require every value of ``field`` to be finite (no NaN, no +-inf)."""
+    bad = np.flatnonzero(~np.isfinite(values))
+    if bad.size:
+        i = int(bad[0])
+        raise NiasaError(
+            f"{path}: topic {topic} field {field}: {bad.size} non-finite value(s) (NaN or inf), "
+            f"first at sample {i} ({_t(t_ns, i, t0_ns)}, value {values[i]!r}); expected finite numbers"
+        )
+
+
+def match_times(
+    path: str,
+    ref_topic: str,
+    ref_ns: np.ndarray,
+    other_topic: str,
+    other_ns: np.ndarray,
+    tol_ns: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Match each ``other`` timestamp to the nearest ``ref`` timestamp within ``tol_ns``.
+
+    Both arrays are strictly increasing. Returns ``(ref_index, other_index)`` of matched pairs.
+    Raises when any ``other`` time matches no ``ref`` time: the two topics are then stamped by
+    different clocks (or at different instants), and aligning them would invent data.
+    """
+    if other_ns.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    j = np.searchsorted(ref_ns, other_ns)
+    lo = np.clip(j - 1, 0, len(ref_ns) - 1)
+    hi = np.clip(j, 0, len(ref_ns) - 1)
+    d_lo = np.abs(other_ns - ref_ns[lo])
+    d_hi = np.abs(other_ns - ref_ns[hi])
+    nearest = np.where(d_hi < d_lo, hi, lo)
+    dist = np.minimum(d_lo, d_hi)
+    bad = np.flatnonzero(dist > tol_ns)
+    if bad.size:
+        k = int(bad[0])
+        raise NiasaError(
+            f"{path}: topics {ref_topic} and {other_topic} are on different clocks: {bad.size} of "
+            f"{other_ns.size} {other_topic} timestamps match no {ref_topic} sample within "
+            f"{tol_ns / 1e6:.3g} ms (first: message {k}, off by {int(dist[k]) / 1e9:.6g} s); "
+            "both topics must be stamped with the sample time of the same clock"
+        )
+    return nearest.astype(np.int64), np.arange(other_ns.size, dtype=np.int64)
+
+
+def sample_period_ns(t_ns: np.ndarray) -> float:
+    """Nominal sample period [ns]: the median time step (robust to a few gaps)."""
+    return float(np.median(np.diff(t_ns)))
+
+
+def find_gaps(
+    t_ns: np.ndarray, period_ns: float, max_gap_factor: float, t0_ns: int
+) -> tuple[tuple[dict, ...], tuple[tuple[int, int], ...]]:
+    """Find steps longer than ``max_gap_factor`` periods; split the samples into segments.
+
+    Returns ``(gaps, segments)``: each gap is ``{"index": i, "time_s": t[i], "missing_samples": k}``
+    where sample ``i`` is the first after the gap and ``k = round(step / period) - 1``; segments are
+    contiguous ``[start, stop)`` index ranges. Nothing is interpolated.
+    """
+    n = len(t_ns)
+    d = np.diff(t_ns).astype(np.float64)
+    idx = np.flatnonzero(d > max_gap_factor * period_ns) + 1
+    gaps = tuple(
+        {
+            "index": int(i),
+            "time_s": (int(t_ns[i]) - t0_ns) / 1e9,
+            "missing_samples": max(int(round(d[i - 1] / period_ns)) - 1, 1),
+        }
+        for i in idx
+    )
+    bounds = [0, *[int(i) for i in idx], n]
+    segments = tuple((a, b) for a, b in zip(bounds[:-1], bounds[1:]))
+    return gaps, segments

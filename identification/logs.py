@@ -1,0 +1,913 @@
+"""MCAP stage logs -> NumPy arrays, and back.
+
+The log convention (``docs/mcap.md``): topic ``/stage/joint_states`` carries one ROS 2
+``sensor_msgs/msg/JointState`` per servo sample (``position[0]`` encoder position [m], ``effort[0]``
+motor force [N]); topic ``/stage/joint_commands`` the commanded position (``position[0]``, [m]);
+``log_time`` = ``publish_time`` = ``header.stamp`` = sample time. Protobuf ``foxglove.JointStates``
+and JSON messages with the same fields are read too; other logs are mapped with topic/field options.
+
+Reading is vectorised: the top-level records are scanned with ``struct``, each chunk is
+decompressed once (its CRC checked), the chunk's message index gives every message's offset, and
+when all messages of a topic in a chunk have the same length and identical non-numeric bytes, the
+float64 fields are gathered with NumPy from a fixed layout. Otherwise every message is decoded
+exactly, one by one. Memory is proportional to the signals, not to message objects.
+
+Host-side code only: nothing here is traced by JAX.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import mmap
+import os
+import re
+import struct
+import zlib
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from niasa_jax.errors import NiasaError
+from niasa_jax.io_utils import atomic_path
+
+from . import _cdr, _validate
+
+MAGIC = b"\x89MCAP0\r\n"
+
+DEFAULT_POSITION_TOPIC = "/stage/joint_states"
+DEFAULT_FORCE_TOPIC = "/stage/joint_states"
+DEFAULT_COMMAND_TOPIC = "/stage/joint_commands"
+
+# opcodes (MCAP spec)
+_HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _MSG_INDEX = 1, 2, 3, 4, 5, 6, 7
+_METADATA, _DATA_END = 0x0C, 0x0F
+_MSG_HEAD = 31  # opcode 1 + length 8 + channel 2 + sequence 4 + log_time 8 + publish_time 8
+
+
+@dataclasses.dataclass(frozen=True)
+class StageLog:
+    """One stage log as arrays.
+
+    Fields:
+        path: the file read.
+        t: sample times [s] since the first sample, float64, shape (n,).
+        t0_ns: absolute log time of the first sample [ns] (the log's clock, e.g. Unix epoch).
+        position: encoder position [m], float64, shape (n,).
+        force: motor force [N] (already multiplied by ``force_per_unit``), float64, shape (n,).
+        command: commanded position [m], float64, shape (n,), or None when the log has none.
+        metadata: MCAP Metadata records by name (e.g. ``"stage"``, ``"truth"``).
+        segments: contiguous ``[start, stop)`` index ranges; a gap (dropped samples) splits the log.
+        gaps: one dict per gap: ``index`` (first sample after it), ``time_s``, ``missing_samples``.
+        sample_rate_hz: nominal servo rate [Hz] (1 / median time step).
+        recovered: for a truncated file read with ``allow_truncated=True``: ``samples``,
+            ``t_start_s``, ``t_end_s``, ``complete_chunks``, ``truncated_at_byte``, ``file_size``;
+            None for a complete file.
+    """
+
+    path: str
+    t: np.ndarray
+    t0_ns: int
+    position: np.ndarray
+    force: np.ndarray
+    command: np.ndarray | None
+    metadata: dict[str, dict[str, str]]
+    segments: tuple[tuple[int, int], ...]
+    gaps: tuple[dict, ...]
+    sample_rate_hz: float
+    recovered: dict | None
+
+
+# ----------------------------------------------------------------------------------------------
+# field paths
+
+
+_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]|(\.)")
+
+
+def parse_field_path(path: str) -> tuple[str | int, ...]:
+    """``"position[0]"`` -> ``("position", 0)``; ``"header.stamp.sec"`` -> three keys."""
+    tokens: list[str | int] = []
+    pos = 0
+    for m in _TOKEN.finditer(path):
+        if m.start() != pos:
+            break
+        pos = m.end()
+        if m.group(1):
+            tokens.append(m.group(1))
+        elif m.group(2):
+            tokens.append(int(m.group(2)))
+    if pos != len(path) or not tokens or not isinstance(tokens[0], str):
+        raise NiasaError(f"field path {path!r} is malformed; expected e.g. 'position[0]' or 'data.effort[1]'")
+    return tuple(tokens)
+
+
+def _resolve(obj: Any, tokens: tuple[str | int, ...]) -> Any:
+    for tok in tokens:
+        if isinstance(tok, int):
+            obj = obj[tok]
+        elif isinstance(obj, dict):
+            obj = obj[tok]
+        else:
+            obj = getattr(obj, tok)
+    return obj
+
+
+# ----------------------------------------------------------------------------------------------
+# low-level record parsing
+
+
+class _Corrupt(Exception):
+    """Internal: a structural error inside a record (message says where)."""
+
+
+def _str(buf, pos: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from("<I", buf, pos)
+    pos += 4
+    if pos + n > len(buf):
+        raise _Corrupt(f"string of {n} bytes runs past the record")
+    return bytes(buf[pos : pos + n]).decode("utf-8", errors="replace"), pos + n
+
+
+def _map(buf, pos: int) -> tuple[dict[str, str], int]:
+    (n,) = struct.unpack_from("<I", buf, pos)
+    pos += 4
+    end = pos + n
+    out: dict[str, str] = {}
+    while pos < end:
+        k, pos = _str(buf, pos)
+        v, pos = _str(buf, pos)
+        out[k] = v
+    return out, end
+
+
+@dataclasses.dataclass
+class _Channel:
+    id: int
+    topic: str
+    message_encoding: str
+    schema_id: int
+    schema_name: str = ""
+    schema_encoding: str = ""
+    schema_data: bytes = b""
+
+
+@dataclasses.dataclass
+class _Want:
+    """What to extract from one topic: field name -> parsed path."""
+
+    topic: str
+    fields: dict[str, tuple[str | int, ...]]
+    texts: dict[str, str] = dataclasses.field(default_factory=dict)
+    times: list[np.ndarray] = dataclasses.field(default_factory=list)
+    values: dict[str, list[np.ndarray]] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass
+class _Scan:
+    path: str
+    size: int
+    channels: dict[int, _Channel]
+    schemas: dict[int, tuple[str, str, bytes]]
+    metadata: dict[str, dict[str, str]]
+    counts: dict[str, int]
+    wants: dict[str, _Want]
+    complete: bool = False
+    truncated_at: int | None = None
+    chunks: int = 0
+    fast_messages: int = 0
+    exact_messages: int = 0
+
+
+def _parse_schema(body, scan: _Scan) -> None:
+    (sid,) = struct.unpack_from("<H", body, 0)
+    name, p = _str(body, 2)
+    enc, p = _str(body, p)
+    (n,) = struct.unpack_from("<I", body, p)
+    scan.schemas[sid] = (name, enc, bytes(body[p + 4 : p + 4 + n]))
+
+
+def _parse_channel(body, scan: _Scan) -> None:
+    cid, sid = struct.unpack_from("<HH", body, 0)
+    topic, p = _str(body, 4)
+    enc, p = _str(body, p)
+    name, senc, sdata = scan.schemas.get(sid, ("", "", b""))
+    scan.channels[cid] = _Channel(cid, topic, enc, sid, name, senc, sdata)
+    scan.counts.setdefault(topic, 0)
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    if compression == "":
+        return data
+    if compression == "zstd":
+        try:
+            import zstandard
+        except ImportError as exc:  # pragma: no cover - zstandard ships with mcap's extras
+            raise NiasaError("reading zstd-compressed MCAP chunks needs the 'zstandard' package (pip install zstandard)") from exc
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "lz4":
+        try:
+            import lz4.frame
+        except ImportError as exc:  # pragma: no cover
+            raise NiasaError("reading lz4-compressed MCAP chunks needs the 'lz4' package (pip install lz4)") from exc
+        return lz4.frame.decompress(data)
+    raise NiasaError(f"unsupported MCAP chunk compression {compression!r}; expected zstd, lz4 or none")
+
+
+# ----------------------------------------------------------------------------------------------
+# message decoding
+
+
+def _message_decoder(ch: _Channel, path: str) -> Callable[[bytes], Any]:
+    """An exact per-message decoder for ``ch``: bytes -> object addressable by field paths."""
+    enc, senc = ch.message_encoding, ch.schema_encoding
+    if enc == "cdr" and ch.schema_name in (_cdr.JOINT_STATE, "sensor_msgs/JointState"):
+        return lambda data: _cdr.decode_joint_state(data).as_dict()
+    if enc == "cdr" and senc == "ros2msg":
+        from mcap.records import Schema
+        from mcap_ros2.decoder import DecoderFactory
+
+        schema = Schema(id=ch.schema_id, name=ch.schema_name, encoding=senc, data=ch.schema_data)
+        dec = DecoderFactory().decoder_for(enc, schema)
+        if dec is None:  # pragma: no cover
+            raise NiasaError(f"{path}: topic {ch.topic}: cannot decode schema {ch.schema_name!r} ({senc})")
+        return dec
+    if enc == "protobuf":
+        try:
+            import google.protobuf  # noqa: F401
+            from mcap.records import Schema
+            from mcap_protobuf.decoder import DecoderFactory as PbFactory
+        except ImportError as exc:
+            raise NiasaError(
+                f"{path}: topic {ch.topic} is protobuf-encoded; reading it needs the 'protobuf' and "
+                "'mcap-protobuf-support' packages (pip install protobuf mcap-protobuf-support)"
+            ) from exc
+        schema = Schema(id=ch.schema_id, name=ch.schema_name, encoding=senc, data=ch.schema_data)
+        try:
+            dec = PbFactory().decoder_for(enc, schema)
+        except Exception as exc:
+            raise NiasaError(f"{path}: topic {ch.topic}: protobuf schema {ch.schema_name!r} is unreadable: {exc}") from exc
+        if dec is None:
+            raise NiasaError(f"{path}: topic {ch.topic}: protobuf message without a protobuf schema ({senc!r})")
+        return dec
+    if enc == "json":
+        return lambda data: json.loads(bytes(data))
+    raise NiasaError(
+        f"{path}: topic {ch.topic}: cannot decode message encoding {enc!r} with schema "
+        f"{ch.schema_name!r} ({senc or 'no schema'}); expected cdr (ros2msg), protobuf or json"
+    )
+
+
+def _translate(ch: _Channel, tokens: tuple[str | int, ...]) -> tuple[str | int, ...]:
+    """``foxglove.JointStates`` stores joints as ``joints[i].position``: map ``position[i]`` there."""
+    if ch.schema_name == "foxglove.JointStates" and len(tokens) == 2 and tokens[0] in _cdr.ARRAY_FIELDS and isinstance(tokens[1], int):
+        return ("joints", tokens[1], tokens[0])
+    return tokens
+
+
+def _gather(buf_np: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
+    """Rows ``buf[offsets[i] : offsets[i] + width]`` as an (n, width) uint8 array (a view if regular)."""
+    n = len(offsets)
+    if n > 1:
+        step = offsets[1] - offsets[0]
+        if step >= width and np.all(np.diff(offsets) == step):
+            return np.lib.stride_tricks.as_strided(
+                buf_np[int(offsets[0]) :], shape=(n, width), strides=(int(step), 1), writeable=False
+            )
+    return buf_np[offsets[:, None] + np.arange(width)]
+
+
+def _decode_channel(scan: _Scan, ch: _Channel, want: _Want, buf: bytes, buf_np: np.ndarray, offsets: np.ndarray, where: str) -> None:
+    """Decode the messages of ``ch`` at ``offsets`` (sorted) of one decompressed chunk."""
+    n = len(offsets)
+    if n == 0:
+        return
+    if int(offsets[-1]) + _MSG_HEAD > len(buf):
+        raise _Corrupt(f"message index points past the end of {where}")
+    head = _gather(buf_np, offsets, _MSG_HEAD)
+    lengths = np.ascontiguousarray(head[:, 1:9]).view("<u8")[:, 0]
+    chans = np.ascontiguousarray(head[:, 9:11]).view("<u2")[:, 0]
+    if np.any(head[:, 0] != _MESSAGE) or np.any(chans != ch.id):
+        raise _Corrupt(f"message index of {where} does not point at messages of channel {ch.id}")
+    if np.any(offsets + 9 + lengths.astype(np.int64) > len(buf)) or np.any(lengths < 22):
+        raise _Corrupt(f"a message in {where} runs past the end of the chunk")
+    times = np.ascontiguousarray(head[:, 15:23]).view("<u8")[:, 0].astype(np.int64)
+    want.times.append(times)
+
+    fast = None
+    if ch.message_encoding == "cdr" and ch.schema_name in (_cdr.JOINT_STATE, "sensor_msgs/JointState"):
+        fast = _fast_joint_state(buf, buf_np, offsets, lengths, want)
+    if fast is not None:
+        for name, vals in fast.items():
+            want.values.setdefault(name, []).append(vals)
+        scan.fast_messages += n
+        return
+
+    # exact per-message fallback
+    decode = _message_decoder(ch, scan.path)
+    out = {name: np.empty(n, np.float64) for name in want.fields}
+    paths = {name: _translate(ch, tok) for name, tok in want.fields.items()}
+    for i in range(n):
+        o = int(offsets[i]) + _MSG_HEAD
+        data = buf[o : int(offsets[i]) + 9 + int(lengths[i])]
+        try:
+            msg = decode(data)
+        except NiasaError:
+            raise
+        except Exception as exc:
+            raise NiasaError(
+                f"{scan.path}: topic {ch.topic}: message at log time {times[i]} ns in {where} cannot be "
+                f"decoded as {ch.schema_name or ch.message_encoding} ({exc})"
+            ) from exc
+        for name, tok in paths.items():
+            try:
+                out[name][i] = float(_resolve(msg, tok))
+            except (KeyError, IndexError, AttributeError, TypeError, ValueError) as exc:
+                field = want.texts.get(name, name)
+                raise NiasaError(
+                    f"{scan.path}: topic {ch.topic}: field {field!r} is missing or not a number in the "
+                    f"message at log time {times[i]} ns ({type(exc).__name__}: {exc}); check --*-field"
+                ) from exc
+    for name, vals in out.items():
+        want.values.setdefault(name, []).append(vals)
+    scan.exact_messages += n
+
+
+def _fast_joint_state(buf: bytes, buf_np: np.ndarray, offsets: np.ndarray, lengths: np.ndarray, want: _Want) -> dict[str, np.ndarray] | None:
+    """Gather float64 fields from identically laid out CDR JointStates; None if not applicable."""
+    length = int(lengths[0])
+    if np.any(lengths != length):
+        return None
+    o0 = int(offsets[0]) + _MSG_HEAD
+    try:
+        tpl = _cdr.decode_joint_state(buf[o0 : int(offsets[0]) + 9 + length])
+    except _cdr.CdrError:
+        return None
+    cols: dict[str, int] = {}
+    for name, tok in want.fields.items():
+        if len(tok) != 2 or tok[0] not in _cdr.ARRAY_FIELDS or not isinstance(tok[1], int):
+            return None
+        offs = tpl.offsets[tok[0]]
+        if tok[1] >= len(offs):
+            return None  # the exact path raises a precise error
+        cols[name] = _MSG_HEAD + offs[tok[1]]
+    width = 9 + length
+    rows = _gather(buf_np, offsets, width)
+    # numeric byte ranges that may differ between messages: sequence, times, stamp, all float64s
+    numeric = [(11, _MSG_HEAD), (_MSG_HEAD + tpl.stamp_offset, _MSG_HEAD + tpl.stamp_offset + 8)]
+    numeric += [(_MSG_HEAD + o, _MSG_HEAD + o + 8) for f in _cdr.ARRAY_FIELDS for o in tpl.offsets[f]]
+    numeric.sort()
+    start = 0
+    for a, b in numeric:
+        if a > start and not np.array_equal(rows[:, start:a], np.broadcast_to(rows[0, start:a], (len(rows), a - start))):
+            return None
+        start = max(start, b)
+    if start < width and not np.array_equal(rows[:, start:], np.broadcast_to(rows[0, start:], (len(rows), width - start))):
+        return None
+    dtype = "<f8" if tpl.little_endian else ">f8"
+    return {name: np.ascontiguousarray(rows[:, c : c + 8]).view(dtype)[:, 0].astype(np.float64) for name, c in cols.items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# the scan
+
+
+def _walk_chunk(buf: bytes, scan: _Scan, where: str) -> dict[int, list[int]]:
+    """Walk every record of a decompressed chunk; parse schemas/channels; message offsets by channel."""
+    pos, n = 0, len(buf)
+    out: dict[int, list[int]] = {}
+    while pos < n:
+        if pos + 9 > n:
+            raise _Corrupt(f"record header cut at byte {pos} of {where}")
+        op, length = struct.unpack_from("<BQ", buf, pos)
+        end = pos + 9 + length
+        if end > n:
+            raise _Corrupt(f"record at byte {pos} of {where} claims {length} bytes, past the chunk end")
+        body = memoryview(buf)[pos + 9 : end]
+        if op == _MESSAGE:
+            (cid,) = struct.unpack_from("<H", body, 0)
+            out.setdefault(cid, []).append(pos)
+        elif op == _SCHEMA:
+            _parse_schema(body, scan)
+        elif op == _CHANNEL:
+            _parse_channel(body, scan)
+        pos = end
+    return out
+
+
+def _process_chunk(scan: _Scan, chunk_off: int, body: memoryview, index: dict[int, np.ndarray] | None, validate_crc: bool) -> None:
+    start_t, end_t, usize, crc = struct.unpack_from("<QQQI", body, 0)
+    compression, p = _str(body, 28)
+    (rlen,) = struct.unpack_from("<Q", body, p)
+    p += 8
+    where = f"the chunk at byte offset {chunk_off} (log time {start_t / 1e9:.6f}..{end_t / 1e9:.6f} s)"
+    if p + rlen > len(body):
+        raise _Corrupt(f"{where} declares {rlen} bytes of records, more than the record holds")
+    try:
+        buf = _decompress(compression, bytes(body[p : p + rlen]), usize)
+    except NiasaError:
+        raise
+    except Exception as exc:
+        raise _Corrupt(f"{where} does not decompress ({compression}: {exc})") from exc
+    if len(buf) != usize:
+        raise _Corrupt(f"{where} decompresses to {len(buf)} bytes, expected {usize}")
+    if validate_crc and crc != 0 and zlib.crc32(buf) != crc:
+        raise _Corrupt(f"{where} fails its CRC check (stored {crc:#010x}, computed {zlib.crc32(buf):#010x})")
+    buf_np = np.frombuffer(buf, dtype=np.uint8)
+
+    offsets: dict[int, np.ndarray] | None = None
+    if index is not None:
+        offsets = {cid: np.sort(arr[:, 1].astype(np.int64)) for cid, arr in index.items()}
+        allo = np.sort(np.concatenate(list(offsets.values()))) if offsets else np.zeros(0, np.int64)
+        if allo.size and (allo[-1] + 9 > len(buf) or allo[0] < 0):
+            raise _Corrupt(f"message index of {where} points past the chunk end")
+        if allo.size:
+            lens = np.ascontiguousarray(buf_np[allo[:, None] + np.arange(1, 9)]).view("<u8")[:, 0].astype(np.int64)
+            ends = allo + 9 + lens
+            # byte ranges not covered by indexed messages hold schema/channel (or unindexed) records
+            starts = np.concatenate([[0], ends])
+            stops = np.concatenate([allo, [len(buf)]])
+        else:
+            starts, stops = np.array([0]), np.array([len(buf)])
+        for a, b in zip(starts[starts != stops], stops[starts != stops]):
+            if b < a:
+                raise _Corrupt(f"overlapping messages in {where}")
+            extra = _walk_chunk(buf[int(a) : int(b)], scan, where)
+            if extra:  # a message the index does not list: do not trust the index
+                offsets = None
+                break
+    if offsets is None:
+        offsets = {cid: np.asarray(v, dtype=np.int64) for cid, v in _walk_chunk(buf, scan, where).items()}
+
+    for cid, offs in offsets.items():
+        ch = scan.channels.get(cid)
+        if ch is None:
+            raise _Corrupt(f"{where} has messages on channel {cid}, which no Channel record defines")
+        scan.counts[ch.topic] = scan.counts.get(ch.topic, 0) + len(offs)
+        want = scan.wants.get(ch.topic)
+        if want is not None:
+            _decode_channel(scan, ch, want, buf, buf_np, offs, where)
+    scan.chunks += 1
+
+
+def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True) -> _Scan:
+    """Read the file's records in order, stop at the data end or where the file is cut."""
+    try:
+        size = os.path.getsize(path)
+    except OSError as exc:
+        raise NiasaError(f"{path}: cannot read the log ({exc.strerror or exc})") from exc
+    if size == 0:
+        raise NiasaError(f"{path}: file is empty (0 bytes); expected an MCAP stage log")
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if head != MAGIC[: len(head)]:
+            raise NiasaError(f"{path}: not an MCAP file (starts with {head[:8]!r}, expected the MCAP magic {MAGIC!r})")
+        if len(head) < 8:
+            raise NiasaError(f"{path}: truncated log: only {size} bytes, no complete record; 0 samples recovered")
+        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    scan = _Scan(path=path, size=size, channels={}, schemas={}, metadata={}, counts={}, wants=wants)
+    top_messages: dict[int, list[tuple[int, bytes]]] = {}
+    pending: tuple[int, memoryview] | None = None
+    pending_index: dict[int, np.ndarray] = {}
+    view = memoryview(mm)
+
+    def flush() -> None:
+        nonlocal pending, pending_index
+        if pending is not None:
+            off, body = pending
+            try:
+                _process_chunk(scan, off, body, pending_index if pending_index else None, validate_crcs)
+            except _Corrupt as exc:
+                raise NiasaError(f"{path}: corrupted log: {exc}; the file is damaged, re-copy or re-record it") from exc
+            except (struct.error, ValueError, IndexError) as exc:
+                if isinstance(exc, NiasaError):
+                    raise
+                raise NiasaError(f"{path}: corrupted log: the chunk at byte offset {off} is malformed ({exc})") from exc
+        pending, pending_index = None, {}
+
+    try:
+        pos = 8
+        while True:
+            if pos + 9 > size:
+                scan.truncated_at = pos
+                break
+            op, length = struct.unpack_from("<BQ", view, pos)
+            end = pos + 9 + length
+            if end > size:
+                scan.truncated_at = pos
+                break
+            if op == 0 or (0x10 <= op < 0x80):
+                flush()
+                raise NiasaError(
+                    f"{path}: corrupted log: invalid record opcode {op:#04x} at byte offset {pos}; the file is damaged"
+                )
+            body = view[pos + 9 : end]
+            try:
+                if op == _MSG_INDEX and pending is not None:
+                    (cid,) = struct.unpack_from("<H", body, 0)
+                    (n,) = struct.unpack_from("<I", body, 2)
+                    if 6 + n > len(body) or n % 16:
+                        raise struct.error("bad message index length")
+                    pending_index[cid] = np.frombuffer(body, dtype="<u8", count=n // 8, offset=6).reshape(-1, 2)
+                else:
+                    flush()
+                    if op == _CHUNK:
+                        pending = (pos, body)
+                    elif op == _SCHEMA:
+                        _parse_schema(body, scan)
+                    elif op == _CHANNEL:
+                        _parse_channel(body, scan)
+                    elif op == _METADATA:
+                        name, p = _str(body, 0)
+                        scan.metadata[name], _ = _map(body, p)
+                    elif op == _MESSAGE:
+                        cid, _seq, lt = struct.unpack_from("<HIQ", body, 0)
+                        top_messages.setdefault(cid, []).append((lt, bytes(body[22:])))
+                    elif op == _DATA_END:
+                        scan.complete = True
+                        break
+                    elif op == _FOOTER:
+                        scan.complete = True
+                        break
+            except (struct.error, _Corrupt) as exc:
+                raise NiasaError(f"{path}: corrupted log: record {op:#04x} at byte offset {pos} is malformed ({exc})") from exc
+            pos = end
+        if scan.truncated_at is not None and pending is not None:
+            # the chunk is complete but its message index may be cut: walk it instead
+            pending_index = {}
+        flush()
+        for cid, msgs in top_messages.items():
+            _decode_top_level(scan, cid, msgs)
+    finally:
+        del view
+        try:
+            mm.close()
+        except BufferError:  # arrays viewing the map still alive: the GC closes it
+            pass
+    return scan
+
+
+def _decode_top_level(scan: _Scan, cid: int, msgs: list[tuple[int, bytes]]) -> None:
+    """Unchunked messages: pack them as a pseudo-chunk and decode them the same way."""
+    ch = scan.channels.get(cid)
+    if ch is None:
+        raise NiasaError(f"{scan.path}: corrupted log: messages on channel {cid}, which no Channel record defines")
+    scan.counts[ch.topic] = scan.counts.get(ch.topic, 0) + len(msgs)
+    want = scan.wants.get(ch.topic)
+    if want is None:
+        return
+    parts, offs, pos = [], [], 0
+    for lt, data in msgs:
+        rec = struct.pack("<BQHIQQ", _MESSAGE, 22 + len(data), cid, 0, lt, lt) + data
+        parts.append(rec)
+        offs.append(pos)
+        pos += len(rec)
+    buf = b"".join(parts)
+    _decode_channel(scan, ch, want, buf, np.frombuffer(buf, np.uint8), np.asarray(offs, np.int64), "the unchunked messages")
+
+
+# ----------------------------------------------------------------------------------------------
+# public API: reading
+
+
+def add_mapping_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options that map a log's topics and fields onto position, force and command.
+
+    Shared by ``niasa inspect`` and ``niasa identify``; read them back with :func:`mapping_from_args`.
+    """
+    g = parser.add_argument_group("log mapping (for logs that do not follow the stage convention)")
+    g.add_argument("--position-topic", default=DEFAULT_POSITION_TOPIC, help="topic with the encoder position (default %(default)s)")
+    g.add_argument("--position-field", default="position[0]", help="field path of the position [m] (default %(default)s)")
+    g.add_argument("--force-topic", default=DEFAULT_FORCE_TOPIC, help="topic with the motor force (default %(default)s)")
+    g.add_argument("--force-field", default="effort[0]", help="field path of the force (default %(default)s)")
+    g.add_argument("--command-topic", default=DEFAULT_COMMAND_TOPIC, help="topic with the commanded position; 'none' to ignore (default %(default)s)")
+    g.add_argument("--command-field", default="position[0]", help="field path of the commanded position [m] (default %(default)s)")
+    g.add_argument("--force-per-unit", type=float, default=1.0, help="newtons per logged force unit, e.g. N/A for a log of motor current (default 1)")
+    g.add_argument("--allow-truncated", action="store_true", help="accept the complete chunks of a truncated (unfinished) log")
+
+
+def mapping_from_args(args: argparse.Namespace) -> dict:
+    """The keyword arguments of :func:`load_log` given by :func:`add_mapping_arguments`'s options."""
+    cmd = args.command_topic
+    return {
+        "position_topic": args.position_topic,
+        "position_field": args.position_field,
+        "force_topic": args.force_topic,
+        "force_field": args.force_field,
+        "command_topic": None if cmd is None or cmd.lower() in ("", "none") else cmd,
+        "command_field": args.command_field,
+        "force_per_unit": args.force_per_unit,
+        "allow_truncated": args.allow_truncated,
+    }
+
+
+def topic_counts(path: str | os.PathLike[str], *, allow_truncated: bool = True) -> dict[str, dict]:
+    """Topics of a log with their message counts, encodings and schema names (no decoding)."""
+    scan = _scan(os.fspath(path), {})
+    return {
+        ch.topic: {"messages": scan.counts.get(ch.topic, 0), "message_encoding": ch.message_encoding, "schema": ch.schema_name, "schema_encoding": ch.schema_encoding}
+        for ch in sorted(scan.channels.values(), key=lambda c: c.topic)
+    }
+
+
+def load_log(
+    path: str | os.PathLike[str],
+    *,
+    position_topic: str = DEFAULT_POSITION_TOPIC,
+    position_field: str = "position[0]",
+    force_topic: str = DEFAULT_FORCE_TOPIC,
+    force_field: str = "effort[0]",
+    command_topic: str | None = DEFAULT_COMMAND_TOPIC,
+    command_field: str = "position[0]",
+    force_per_unit: float = 1.0,
+    allow_truncated: bool = False,
+    max_gap_factor: float = 1.5,
+) -> StageLog:
+    """Read an MCAP stage log into arrays, validating it.
+
+    Args:
+        path: the ``.mcap`` file.
+        position_topic, position_field: where the encoder position [m] is (field path such as
+            ``position[0]`` or ``data.x``).
+        force_topic, force_field: where the motor force is; multiplied by ``force_per_unit``
+            [N per logged unit] (e.g. the force constant for a log of current).
+        command_topic, command_field: where the commanded position [m] is. None skips commands; the
+            default topic may be absent (``command`` is then None), an explicitly named one may not.
+            Commands are matched to state samples by timestamp and held between commands.
+        allow_truncated: accept a truncated/unfinished file's complete chunks (``recovered`` set).
+        max_gap_factor: a time step longer than this many nominal periods is a gap.
+
+    Returns:
+        a :class:`StageLog`.
+
+    Raises:
+        NiasaError: not an MCAP file, empty, truncated (unless ``allow_truncated``), corrupted
+            (CRC), missing topic or field, undecodable schema, NaN/inf values, timestamps repeating
+            or going backwards, or topics on different clocks. Gaps are not errors.
+    """
+    path = os.fspath(path)
+    if not (max_gap_factor > 1.0):
+        raise NiasaError(f"max_gap_factor must be > 1 (got {max_gap_factor})")
+    wants: dict[str, _Want] = {}
+    spec = [("position", position_topic, position_field), ("force", force_topic, force_field)]
+    if command_topic:
+        spec.append(("command", command_topic, command_field))
+    field_text = {}
+    for name, topic, field in spec:
+        w = wants.setdefault(topic, _Want(topic, {}))
+        w.fields[name] = parse_field_path(field)
+        w.texts[name] = field
+        field_text[name] = (topic, field)
+    scan = _scan(path, wants)
+
+    def missing(topic: str) -> NiasaError:
+        have = ", ".join(f"{t} ({c} messages)" for t, c in sorted(scan.counts.items())) or "none"
+        if not scan.complete:
+            return NiasaError(
+                f"{path}: truncated or unfinished log (cut at byte {scan.truncated_at} of {scan.size}): "
+                f"0 samples of topic {topic} recovered from {scan.chunks} complete chunk(s); topics seen: {have}"
+            )
+        return NiasaError(f"{path}: topic {topic} not found; topics in the file: {have}; choose one with --position-topic/--force-topic/--command-topic")
+
+    arrays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name, topic, field in spec:
+        want = wants[topic]
+        if topic not in scan.counts or not want.times:
+            if name == "command" and command_topic == DEFAULT_COMMAND_TOPIC and topic not in scan.counts:
+                continue
+            raise missing(topic)
+        t_ns = np.concatenate(want.times)
+        arrays[name] = (t_ns, np.concatenate(want.values[name]))
+
+    t_ns, position = arrays["position"]
+    t0_ns = int(t_ns[0])
+    if not scan.complete and not allow_truncated:
+        raise NiasaError(
+            f"{path}: truncated or unfinished log (cut at byte {scan.truncated_at} of {scan.size}): "
+            f"{len(t_ns)} samples recovered from {scan.chunks} complete chunk(s), "
+            f"t = 0..{(int(t_ns[-1]) - t0_ns) / 1e9:.6f} s; pass --allow-truncated (allow_truncated=True) to use them"
+        )
+    _validate.check_increasing(path, position_topic, t_ns)
+    if len(t_ns) < 2:
+        raise NiasaError(f"{path}: topic {position_topic} has {len(t_ns)} sample(s); at least 2 are needed")
+    period = _validate.sample_period_ns(t_ns)
+    tol = max(int(0.1 * period), 0)
+
+    ft_ns, force = arrays["force"]
+    if force_topic != position_topic:
+        _validate.check_increasing(path, force_topic, ft_ns)
+        ri, fi = _validate.match_times(path, position_topic, t_ns, force_topic, ft_ns, tol)
+        keep = np.zeros(len(t_ns), bool)
+        keep[ri] = True
+        f_full = np.empty(len(t_ns))
+        f_full[ri] = force[fi]
+        t_ns, position, force = t_ns[keep], position[keep], f_full[keep]  # samples without force become gaps
+        t0_ns = int(t_ns[0])
+    force = force * float(force_per_unit)
+
+    command = None
+    if "command" in arrays:
+        ct_ns, cvals = arrays["command"]
+        if command_topic != position_topic:
+            _validate.check_increasing(path, command_topic, ct_ns)
+            ri, ci = _validate.match_times(path, position_topic, t_ns, command_topic, ct_ns, tol)
+            if ri.size == 0 or ri[0] != 0:
+                first = (int(ct_ns[0]) - t0_ns) / 1e9 if ct_ns.size else float("nan")
+                raise NiasaError(
+                    f"{path}: topic {command_topic} starts at t = {first:.6f} s, after the first state sample; "
+                    "the command before it is unknown: trim the log or pass --command-topic none"
+                )
+            # zero-order hold: each state sample takes the latest command at or before it
+            hold = np.zeros(len(t_ns), np.int64)
+            hold[ri] = ci
+            np.maximum.accumulate(hold, out=hold)
+            command = cvals[hold]
+        else:
+            command = cvals
+
+    for name, vals in (("position", position), ("force", force), ("command", command)):
+        if vals is not None:
+            topic, field = field_text[name]
+            _validate.check_finite(path, topic, field, vals, t_ns, t0_ns)
+
+    gaps, segments = _validate.find_gaps(t_ns, period, max_gap_factor, t0_ns)
+    t = (t_ns - t0_ns) / 1e9
+    recovered = None
+    if not scan.complete:
+        recovered = {
+            "samples": int(len(t_ns)), "t_start_s": 0.0, "t_end_s": float(t[-1]),
+            "complete_chunks": scan.chunks, "truncated_at_byte": scan.truncated_at, "file_size": scan.size,
+        }
+    return StageLog(
+        path=path, t=t, t0_ns=t0_ns, position=np.ascontiguousarray(position, np.float64),
+        force=np.ascontiguousarray(force, np.float64),
+        command=None if command is None else np.ascontiguousarray(command, np.float64),
+        metadata=scan.metadata, segments=segments, gaps=gaps, sample_rate_hz=1e9 / period, recovered=recovered,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# public API: writing
+
+
+def _ns(t: np.ndarray, t0_ns: int) -> np.ndarray:
+    return int(t0_ns) + np.rint(np.asarray(t, np.float64) * 1e9).astype(np.int64)
+
+
+def _protobuf_schema() -> bytes:
+    """A FileDescriptorSet for ``foxglove.JointStates`` built with descriptor_pb2 (no extra package)."""
+    try:
+        from google.protobuf import descriptor_pb2, timestamp_pb2
+    except ImportError as exc:
+        raise NiasaError("writing protobuf logs needs the 'protobuf' package (pip install protobuf)") from exc
+    F = descriptor_pb2.FieldDescriptorProto
+    fd = descriptor_pb2.FileDescriptorProto(name="foxglove/JointStates.proto", package="foxglove", syntax="proto3")
+    fd.dependency.append("google/protobuf/timestamp.proto")
+    js = fd.message_type.add(name="JointState")
+    for i, (fname, ftype) in enumerate((("name", F.TYPE_STRING), ("position", F.TYPE_DOUBLE), ("velocity", F.TYPE_DOUBLE), ("effort", F.TYPE_DOUBLE)), 1):
+        js.field.add(name=fname, number=i, type=ftype, label=F.LABEL_OPTIONAL)
+    jss = fd.message_type.add(name="JointStates")
+    jss.field.add(name="timestamp", number=1, type=F.TYPE_MESSAGE, type_name=".google.protobuf.Timestamp", label=F.LABEL_OPTIONAL)
+    jss.field.add(name="joints", number=2, type=F.TYPE_MESSAGE, type_name=".foxglove.JointState", label=F.LABEL_REPEATED)
+    fds = descriptor_pb2.FileDescriptorSet()
+    ts = fds.file.add()
+    timestamp_pb2.DESCRIPTOR.CopyToProto(ts)
+    fds.file.append(fd)
+    return fds.SerializeToString()
+
+
+def _protobuf_encoder(schema: bytes) -> Callable[[int, int, float | None, float | None], bytes]:
+    from google.protobuf import descriptor_pb2, descriptor_pool
+    from google.protobuf.message_factory import GetMessageClass
+
+    pool = descriptor_pool.DescriptorPool()
+    for fd in descriptor_pb2.FileDescriptorSet.FromString(schema).file:
+        pool.Add(fd)
+    cls = GetMessageClass(pool.FindMessageTypeByName("foxglove.JointStates"))
+
+    def enc(sec: int, nsec: int, position: float | None, effort: float | None) -> bytes:
+        m = cls()
+        m.timestamp.seconds, m.timestamp.nanos = sec, nsec
+        j = m.joints.add()
+        if position is not None:
+            j.position = position
+        if effort is not None:
+            j.effort = effort
+        return m.SerializeToString()
+
+    return enc
+
+
+_JSON_SCHEMA = json.dumps(
+    {
+        "title": "sensor_msgs/msg/JointState",
+        "type": "object",
+        "properties": {
+            "header": {"type": "object", "properties": {"stamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nanosec": {"type": "integer"}}}, "frame_id": {"type": "string"}}},
+            "name": {"type": "array", "items": {"type": "string"}},
+            "position": {"type": "array", "items": {"type": "number"}},
+            "velocity": {"type": "array", "items": {"type": "number"}},
+            "effort": {"type": "array", "items": {"type": "number"}},
+        },
+    }
+).encode()
+
+
+def write_log(
+    path: str | os.PathLike[str],
+    t: np.ndarray,
+    position: np.ndarray,
+    force: np.ndarray,
+    command: np.ndarray | None = None,
+    *,
+    metadata: dict[str, dict[str, str]] | None = None,
+    chunk_size: int = 1 << 20,
+    t0_ns: int = 0,
+    encoding: str = "ros2",
+    compression: str = "zstd",
+    position_topic: str = DEFAULT_POSITION_TOPIC,
+    command_topic: str = DEFAULT_COMMAND_TOPIC,
+) -> None:
+    """Write a stage log in the convention: one message per sample on each topic.
+
+    Args:
+        path: output ``.mcap``; written to a temporary file beside it and renamed at the end.
+        t: sample times [s] (any origin), float64, strictly increasing; log time = ``t0_ns`` +
+            round(t * 1e9) ns, also used as publish_time and header stamp.
+        position: encoder position [m]; force: motor force [N]; command: commanded position [m] or None.
+        metadata: MCAP Metadata records, e.g. ``{"stage": {...}, "truth": {...}}`` (string values).
+        chunk_size: uncompressed chunk size [bytes].
+        t0_ns: absolute time of ``t = 0`` [ns].
+        encoding: ``"ros2"`` (CDR ``sensor_msgs/msg/JointState``), ``"protobuf"``
+            (``foxglove.JointStates``) or ``"json"`` (JointState fields as JSON).
+        compression: ``"zstd"``, ``"lz4"`` or ``"none"``.
+    """
+    from mcap.writer import CompressionType, Writer
+
+    t = np.asarray(t, np.float64)
+    n = len(t)
+    position = np.asarray(position, np.float64)
+    force = np.asarray(force, np.float64)
+    if position.shape != (n,) or force.shape != (n,) or (command is not None and np.shape(command) != (n,)):
+        raise NiasaError(f"write_log: t, position, force (and command) must be 1-D of the same length (t has {n})")
+    if command is not None:
+        command = np.asarray(command, np.float64)
+    comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}.get(compression)
+    if comp is None:
+        raise NiasaError(f"write_log: compression {compression!r}; expected zstd, lz4 or none")
+    t_ns = _ns(t, t0_ns)
+    if n > 1 and np.any(np.diff(t_ns) <= 0):
+        raise NiasaError("write_log: sample times must strictly increase (after rounding to nanoseconds)")
+    sec, nsec = _cdr.stamps_from_ns(t_ns)
+
+    if encoding == "ros2":
+        s_blob, s_size = _cdr.encode_joint_states_batch(t_ns, position, force)
+        c_blob, c_size = _cdr.encode_joint_states_batch(t_ns, command, None) if command is not None else (b"", 0)
+        schema = ("sensor_msgs/msg/JointState", "ros2msg", _cdr.JOINT_STATE_MSGDEF.encode(), "cdr", "ros2")
+        state_msg = lambda i: s_blob[i * s_size : (i + 1) * s_size]  # noqa: E731
+        cmd_msg = lambda i: c_blob[i * c_size : (i + 1) * c_size]  # noqa: E731
+    elif encoding == "protobuf":
+        data = _protobuf_schema()
+        enc = _protobuf_encoder(data)
+        schema = ("foxglove.JointStates", "protobuf", data, "protobuf", "")
+        pl, fl, sl, nl = position.tolist(), force.tolist(), sec.tolist(), nsec.tolist()
+        cl = command.tolist() if command is not None else None
+        state_msg = lambda i: enc(sl[i], nl[i], pl[i], fl[i])  # noqa: E731
+        cmd_msg = lambda i: enc(sl[i], nl[i], cl[i], None)  # noqa: E731
+    elif encoding == "json":
+        schema = ("sensor_msgs/msg/JointState", "jsonschema", _JSON_SCHEMA, "json", "")
+        pl, fl, sl, nl = position.tolist(), force.tolist(), sec.tolist(), nsec.tolist()
+        cl = command.tolist() if command is not None else None
+
+        def js(i: int, p: float, e: list) -> bytes:
+            return json.dumps({"header": {"stamp": {"sec": sl[i], "nanosec": nl[i]}, "frame_id": ""}, "name": [], "position": [p], "velocity": [], "effort": e}).encode()
+
+        state_msg = lambda i: js(i, pl[i], [fl[i]])  # noqa: E731
+        cmd_msg = lambda i: js(i, cl[i], [])  # noqa: E731
+    else:
+        raise NiasaError(f"write_log: encoding {encoding!r}; expected ros2, protobuf or json")
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        w = Writer(f, chunk_size=chunk_size, compression=comp)
+        w.start(profile=schema[4], library="niasa-jax")
+        sid = w.register_schema(schema[0], schema[1], schema[2])
+        s_ch = w.register_channel(position_topic, schema[3], sid)
+        c_ch = w.register_channel(command_topic, schema[3], sid) if command is not None else None
+        tl = t_ns.tolist()
+        add = w.add_message
+        for i in range(n):
+            add(s_ch, tl[i], state_msg(i), tl[i], i)
+            if c_ch is not None:
+                add(c_ch, tl[i], cmd_msg(i), tl[i], i)
+        for name, rec in (metadata or {}).items():
+            w.add_metadata(name, {str(k): str(v) for k, v in rec.items()})
+        w.finish()
+
+
+def iter_fields(log: StageLog) -> Iterable[tuple[str, np.ndarray]]:
+    """The log's signals as ``(name, array)`` pairs (commands only when present)."""
+    yield "position", log.position
+    yield "force", log.force
+    if log.command is not None:
+        yield "command", log.command
