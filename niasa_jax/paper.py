@@ -213,18 +213,21 @@ def step(carry: Carry, p: TableI, delta: Array, h: Array, tol: Array, mass: bool
     lo, hi = jnp.zeros_like(h), jnp.ones_like(h)
     glo = jnp.where(rev, jnp.maximum(g0, 0.0), 1.0)
     ghi = jnp.where(rev, g1, -1.0)
-    side = jnp.zeros_like(h)
-    theta = 0.5 * jnp.ones_like(h)
-    for _ in range(n_root):
+    def illinois(_, c):
+        lo, hi, glo, ghi, side, _theta = c
         denom = jnp.where(ghi - glo == 0, -1.0, ghi - glo)
         theta = jnp.clip((lo * ghi - hi * glo) / denom, lo, hi)
         gm = g(theta)
         pos = gm > 0
+        # Illinois: halve the stale end's value when the same end moves twice in a row.
         ghi = jnp.where(pos & (side > 0), 0.5 * ghi, ghi)
         glo = jnp.where(~pos & (side < 0), 0.5 * glo, glo)
         lo, glo = jnp.where(pos, theta, lo), jnp.where(pos, gm, glo)
         hi, ghi = jnp.where(pos, hi, theta), jnp.where(pos, ghi, gm)
-        side = jnp.where(pos, 1.0, -1.0)
+        return lo, hi, glo, ghi, jnp.where(pos, 1.0, -1.0), theta
+
+    c = (lo, hi, glo, ghi, jnp.zeros_like(h), 0.5 * jnp.ones_like(h))
+    theta = jax.lax.fori_loop(0, n_root, illinois, c)[-1]
     theta = jnp.where(rev, theta, 1.0)
     y_r = rk4(y, br, theta * h, p, delta, mass)
     f_r, _, fh_r, _ = _frictions(y_r[0], br, p, delta)
@@ -467,8 +470,8 @@ def error_dynamics_results(
     require(all(x > 0 for x in tol_vals), "error_dynamics_results: tolerances_nm must be > 0")
     require(tau > 0, "error_dynamics_results: tau_ms must be > 0")
     require(horizon_ms is None or float(horizon_ms) > 0, "error_dynamics_results: horizon_ms must be > 0")
-    tol_m = jnp.asarray(sorted(set(tol_vals + [1.0])), float) * 1e-9
-    tol_list = [float(x) for x in np.asarray(tol_m) * 1e9]
+    tol_list = sorted(set(tol_vals + [1.0]))  # nm; 1 nm always tracked for the horizon rule
+    tol_m = jnp.asarray(tol_list, float) * 1e-9
     p = p._replace(tau_d=tau * 1e-3)
 
     horizon = float(horizon_ms) * 1e-3 if horizon_ms is not None else max(0.04, 12 * p.tau_d)
