@@ -1,0 +1,355 @@
+"""Fleet-wide Monte Carlo: per-trial parameter draws, the batch engine, summary statistics.
+
+The single-trial simulator (:func:`niasa_jax.simulate.simulate`) knows nothing of batches.  This
+module
+
+1. turns a validated configuration (:mod:`niasa_jax.config`) into a *static* :class:`Study`
+   (model kinds, step counts, distribution kinds: hashable, part of the compiled program) and a
+   *dynamic* dict of arrays (every number: changing one does not recompile);
+2. draws each trial's parameters from its own key ``fold_in(key(seed), trial_index)``, so a trial's
+   numbers depend only on (seed, index) — not on the batch, the chunk, the device or the process
+   that computes it;
+3. runs chunks of trials through one jit-compiled ``vmap(simulate)``, the trial axis sharded over
+   every local device (on a CPU host one XLA device per core, see ``niasa_jax.cli``), and pulls only
+   the per-trial metrics back to the host, so memory stays flat however many trials are asked for.
+
+Every controller in a study sees exactly the same trials (same draws), so PID and PID + NIASA are
+compared trial by trial.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import RANDOM_KEYS, resolved_ki
+from .control import NIASA, PID, NIASAParams, PIDParams
+from .errors import NiasaError
+from .friction import Dahl, DahlShape, MaxwellSlip, NoFriction, maxwell_slip_like_dahl
+from .metrics import SettleResult
+from .profiles import PROFILES
+from .simulate import SimConfig, StageParams, TrialParams, simulate
+
+CONTROLLERS = {
+    "pid": "the factory-like PID (integral gain controller.ki_N_per_m_s)",
+    "pi_tau": "the same PID with the same-tau integral gain k_I = k_P/tau_d (NIASA with sigma_hat = 0)",
+    "niasa": "the same PID with the NIASA integral gain (eq. 13/17)",
+}
+
+# Stable stream ids for each per-trial draw: adding a quantity must never renumber the others.
+_STREAM = {"mass": 0, "viscous": 1, "sigma": 2, "f_c": 3, "shape": 4, "f0_frac": 5, "mass_error": 6,
+           "lower_end": 7, "direction": 8, "noise": 9}
+_RANDOM = {  # name -> config key
+    "mass": ("stage", "mass_kg"),
+    "viscous": ("stage", "viscous_Ns_per_m"),
+    "sigma": ("friction", "sigma_N_per_m"),
+    "f_c": ("friction", "f_c_N"),
+    "shape": ("friction", "shape"),
+    "f0_frac": ("friction", "initial_force_fraction"),
+    "mass_error": ("feedforward", "mass_error"),
+}
+assert set(_RANDOM.values()) == RANDOM_KEYS
+
+
+def _dist_arrays(value: Any) -> tuple[str, list[float]]:
+    """(kind, [4 numbers]) for a number or a distribution spec (see niasa_jax.config)."""
+    if not isinstance(value, dict):
+        return "fixed", [float(value), 0.0, 0.0, 0.0]
+    k = value["dist"]
+    if k == "uniform":
+        return k, [value["low"], value["high"], 0.0, 0.0]
+    if k == "loguniform":
+        return k, [math.log(value["low"]), math.log(value["high"]), 0.0, 0.0]
+    if k == "normal":
+        return k, [value["mean"], value["std"], value.get("low", -math.inf), value.get("high", math.inf)]
+    if k == "lognormal":
+        return k, [math.log(value["median"]), value["sigma_log"], 0.0, 0.0]
+    raise AssertionError(k)
+
+
+def _draw(kind: str, prm: jax.Array, key: jax.Array) -> jax.Array:
+    if kind == "fixed":
+        return prm[0]
+    if kind in ("uniform", "loguniform"):
+        u = jax.random.uniform(key, dtype=prm.dtype)
+        v = prm[0] + (prm[1] - prm[0]) * u
+        return jnp.exp(v) if kind == "loguniform" else v
+    z = jax.random.normal(key, dtype=prm.dtype)
+    if kind == "normal":
+        return jnp.clip(prm[0] + prm[1] * z, prm[2], prm[3])
+    return jnp.exp(prm[0] + prm[1] * z)  # lognormal
+
+
+@dataclass(frozen=True)
+class Study:
+    """Static structure of a Monte Carlo study (hashable; part of the compiled program)."""
+
+    controller: str
+    friction: str
+    n_elements: int
+    profile: str
+    n_steps: int
+    substeps: int
+    noise: bool
+    unroll: int
+    precision: str
+    kinds: tuple[tuple[str, str], ...]  # (quantity, distribution kind)
+
+    def sim_config(self) -> SimConfig:
+        friction = {"dahl": Dahl(), "dahl_shape": DahlShape(), "maxwell_slip": MaxwellSlip(), "none": NoFriction()}[self.friction]
+        controller = NIASA() if self.controller == "niasa" else PID()
+        return SimConfig(friction=friction, controller=controller, profile=PROFILES[self.profile],
+                         n_steps=self.n_steps, substeps=self.substeps, noise=self.noise, unroll=self.unroll)
+
+    @property
+    def dtype(self) -> Any:
+        return jnp.float32 if self.precision == "float32" else jnp.float64
+
+
+def build_study(cfg: dict[str, Any], controller: str) -> tuple[Study, dict[str, jax.Array]]:
+    """Split a validated config into the static :class:`Study` and its dynamic numbers."""
+    if controller not in CONTROLLERS:
+        raise NiasaError(f"unknown controller '{controller}'; expected one of: {', '.join(CONTROLLERS)}")
+    sim, stage, fr, mv, ff, ctl = (cfg[k] for k in ("sim", "stage", "friction", "move", "feedforward", "controller"))
+    n_steps = int(round(sim["record_s"] * sim["servo_rate_hz"]))
+    kinds, dists = [], {}
+    for name, (section, key) in _RANDOM.items():
+        kind, prm = _dist_arrays(cfg[section][key])
+        kinds.append((name, kind))
+        dists[name] = prm
+    study = Study(controller=controller, friction=fr["model"], n_elements=int(fr["elements"]), profile=mv["profile"],
+                  n_steps=n_steps, substeps=int(sim["substeps"]), noise=float(stage["noise_std_m"]) > 0,
+                  unroll=int(sim["unroll"]), precision=sim["precision"], kinds=tuple(kinds))
+    f64 = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    numbers = {
+        "kp": ctl["kp_N_per_m"], "kd": ctl["kd_Ns_per_m"], "ki": resolved_ki(cfg), "tau_d": ctl["tau_d_s"],
+        "sigma_hat": ctl["sigma_hat_N_per_m"], "f_c_hat": ctl["f_c_hat_N"], "play_w": ctl["play_half_width_m"],
+        "distance": mv["distance_m"], "duration": mv["duration_s"], "travel": stage["travel_m"],
+        "force_limit": stage["force_limit_N"], "q": stage["encoder_resolution_m"], "noise_std": stage["noise_std_m"],
+        "servo_period": 1.0 / sim["servo_rate_hz"], "ff_on": 1.0 if ff["enabled"] else 0.0,
+    }
+    dyn = {k: jnp.asarray(v, dtype=f64) for k, v in numbers.items()}
+    dyn["dists"] = {k: jnp.asarray(v, dtype=f64) for k, v in dists.items()}
+    return study, dyn
+
+
+class TrialInfo(NamedTuple):
+    """Per-trial drawn quantities returned beside the metrics (host analysis, plots)."""
+
+    sigma: jax.Array  # [N/m]
+    f_c: jax.Array  # [N]
+    mass: jax.Array  # [kg]
+    mass_error: jax.Array  # feedforward mass error [-]
+    direction: jax.Array  # +1 up, -1 down
+    start: jax.Array  # absolute start position [m]
+
+
+def make_trial(study: Study, seed: jax.Array, index: jax.Array, dyn: dict[str, Any]) -> tuple[TrialParams, TrialInfo]:
+    """The parameters of trial ``index`` of the study with ``seed``: a pure function of both.
+
+    Draws happen in the host precision (float64 when x64 is on); the target's encoder phase is
+    computed from the absolute target position there, then every float is cast to the study's
+    precision.
+    """
+    tkey = jax.random.fold_in(jax.random.key(seed), index)
+    key = lambda name: jax.random.fold_in(tkey, _STREAM[name])  # noqa: E731
+    d = {name: _draw(kind, dyn["dists"][name], key(name)) for name, kind in study.kinds}
+    D = dyn["distance"]
+    direction = jnp.where(jax.random.bernoulli(key("direction")), 1.0, -1.0).astype(D.dtype)
+    lower = jax.random.uniform(key("lower_end"), dtype=D.dtype) * (dyn["travel"] - D)
+    start = jnp.where(direction > 0, lower, lower + D)
+    target = start + direction * D
+    q = dyn["q"]
+    phase = jnp.where(q > 0, jnp.mod(target / jnp.where(q > 0, q, 1.0), 1.0), 0.0)
+
+    sigma, f_c = d["sigma"], d["f_c"]
+    if study.friction == "dahl":
+        fparams: Any = Dahl.params(sigma, f_c)
+    elif study.friction == "dahl_shape":
+        fparams = DahlShape.params(sigma, f_c, d["shape"])
+    elif study.friction == "maxwell_slip":
+        fparams = maxwell_slip_like_dahl(sigma, f_c, study.n_elements)
+    else:
+        fparams = NoFriction.params()
+    if study.controller == "niasa":
+        cparams: Any = NIASAParams(dyn["kp"], dyn["kd"], dyn["tau_d"], dyn["sigma_hat"], dyn["f_c_hat"], dyn["play_w"])
+    elif study.controller == "pi_tau":
+        cparams = PIDParams(dyn["kp"], dyn["kp"] / dyn["tau_d"], dyn["kd"])
+    else:
+        cparams = PIDParams(dyn["kp"], dyn["ki"], dyn["kd"])
+    f0 = d["f0_frac"] * f_c
+    stage = StageParams(d["mass"], d["viscous"], dyn["force_limit"], q, phase, dyn["noise_std"])
+    p = TrialParams(
+        stage=stage, friction=fparams, controller=cparams,
+        distance=direction * D, duration=dyn["duration"],
+        ff_mass=dyn["ff_on"] * d["mass"] * (1.0 + d["mass_error"]),
+        friction0=f0, integral0=f0, model_force0=d["f0_frac"] * dyn["f_c_hat"], direction0=-direction,
+        servo_period=dyn["servo_period"], noise_key=jax.random.key_data(key("noise")),
+    )
+    dt = study.dtype
+    p = jax.tree_util.tree_map(lambda a: a.astype(dt) if jnp.issubdtype(a.dtype, jnp.floating) else a, p)
+    return p, TrialInfo(sigma, f_c, d["mass"], d["mass_error"], direction, start)
+
+
+def _chunk_impl(study: Study, seed: jax.Array, indices: jax.Array, dyn: dict[str, Any], tolerances: jax.Array):
+    config = study.sim_config()
+
+    def one(i):
+        p, info = make_trial(study, seed, i, dyn)
+        return simulate(config, p, tolerances.astype(study.dtype))[0], info
+
+    return jax.vmap(one)(indices)
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled_chunk(study: Study) -> Callable[..., Any]:
+    return jax.jit(functools.partial(_chunk_impl, study))
+
+
+def _local_mesh(devices: list[Any] | None) -> jax.sharding.Mesh:
+    devs = devices if devices is not None else jax.local_devices()
+    return jax.sharding.Mesh(np.array(devs), ("trials",))
+
+
+RESULT_FIELDS = SettleResult._fields
+INFO_FIELDS = TrialInfo._fields
+
+
+def run_trials(study: Study, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
+               chunk_size: int = 4096, devices: list[Any] | None = None,
+               on_chunk: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+    """Simulate the trials ``indices`` of ``study``; return per-trial metrics and draws as NumPy.
+
+    The trial axis of each chunk is sharded over ``devices`` (default: all local devices).  Every
+    chunk has the same padded shape, so there is one compilation; a trial's result depends only on
+    (seed, index), not on ``chunk_size`` or the device count.
+    """
+    indices = np.asarray(indices, dtype=np.int64)
+    mesh = _local_mesh(devices)
+    n_dev = mesh.devices.size
+    chunk = max(n_dev, int(math.ceil(min(chunk_size, max(len(indices), 1)) / n_dev)) * n_dev)
+    sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    fn = _compiled_chunk(study)
+    seed_arr = jax.device_put(jnp.asarray(seed, dtype=jnp.uint32), replicated)
+    dyn_r = jax.device_put(dyn, replicated)
+    tol_r = jax.device_put(jnp.asarray(tolerances_m), replicated)
+    out: dict[str, list[np.ndarray]] = {k: [] for k in RESULT_FIELDS + INFO_FIELDS}
+    for start in range(0, len(indices), chunk):
+        idx = indices[start:start + chunk]
+        n = len(idx)
+        padded = np.concatenate([idx, np.full(chunk - n, idx[-1] if n else 0, dtype=np.int64)])
+        idx_dev = jax.device_put(jnp.asarray(padded, dtype=jnp.uint32), sharded)
+        res, info = fn(seed_arr, idx_dev, dyn_r, tol_r)
+        for k, v in zip(RESULT_FIELDS + INFO_FIELDS, tuple(res) + tuple(info)):
+            out[k].append(np.asarray(v)[:n])
+        if on_chunk is not None:
+            on_chunk(n)
+    return {k: (np.concatenate(v) if v else np.zeros((0,))) for k, v in out.items()}
+
+
+def trace_trials(cfg: dict[str, Any], controller: str, seed: int, indices: list[int] | np.ndarray) -> dict[str, np.ndarray]:
+    """Full per-sample traces of a few trials (for plots): arrays of shape [len(indices), n_steps].
+
+    Positions are relative to each move's target; ``start`` and ``direction`` give the absolute
+    frame.  Memory is n_steps × 7 floats per trial: ask for a few trials, not thousands.
+    """
+    study, dyn = build_study(cfg, controller)
+    config = study.sim_config()
+    tol = jnp.asarray(np.asarray(cfg["sim"]["tolerances_nm"], dtype=float) * 1e-9, dtype=study.dtype)
+
+    @jax.jit
+    def run(idx):
+        def one(i):
+            p, info = make_trial(study, jnp.asarray(seed, jnp.uint32), i, dyn)
+            res, tr = simulate(config, p, tol, trace=True)
+            return res, tr, info, p.duration
+        return jax.vmap(one)(idx)
+
+    res, tr, info, duration = run(jnp.asarray(np.asarray(indices), dtype=jnp.uint32))
+    out = {k: np.asarray(v) for k, v in tr._asdict().items()}
+    out.update({f"result_{k}": np.asarray(v) for k, v in res._asdict().items()})
+    out.update({k: np.asarray(v) for k, v in info._asdict().items()})
+    out["duration"] = np.asarray(duration)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Summaries
+
+
+def _quantile_or_none(values: np.ndarray, q: float) -> float | None:
+    """Quantile with unsettled trials (+inf) included; None when it falls on an unsettled trial."""
+    if values.size == 0:
+        return None
+    v = np.where(np.isfinite(values), values, 1e300)
+    r = float(np.quantile(v, q))
+    return None if r > 1e299 else r
+
+
+def summarize_tolerance(settle_time_s: np.ndarray) -> dict[str, Any]:
+    """Statistics of one tolerance's settling times [s] (+inf = unsettled), reported in ms.
+
+    ``mean_ms``/``std_ms`` are over the settled trials only and are always read together with
+    ``settled_fraction``; ``median_ms``/``p95_ms`` count unsettled trials as longer than the record
+    and are ``None`` when the quantile falls on one.
+    """
+    st = np.asarray(settle_time_s, dtype=np.float64)
+    settled = np.isfinite(st)
+    n = st.size
+    ok = st[settled] * 1e3
+    return {
+        "mean_ms": float(ok.mean()) if ok.size else None,
+        "std_ms": float(ok.std(ddof=1)) if ok.size > 1 else (0.0 if ok.size == 1 else None),
+        "median_ms": (lambda x: None if x is None else x * 1e3)(_quantile_or_none(st, 0.5)),
+        "p95_ms": (lambda x: None if x is None else x * 1e3)(_quantile_or_none(st, 0.95)),
+        "settled_fraction": float(settled.mean()) if n else None,
+        "unsettled": int(n - settled.sum()),
+    }
+
+
+def tolerance_key(tol_nm: float) -> str:
+    """JSON key of a tolerance in nanometres: '3', '2.5'."""
+    return f"{float(tol_nm):g}"
+
+
+def summarize(results: dict[str, np.ndarray], tolerances_nm: list[float]) -> dict[str, Any]:
+    st = results["settle_time"]
+    out = {tolerance_key(t): summarize_tolerance(st[:, j]) for j, t in enumerate(tolerances_nm)}
+    return out
+
+
+def reduction_pct(base: dict[str, Any], new: dict[str, Any], stat: str = "mean_ms") -> dict[str, float | None]:
+    """100 (1 − new/base) per tolerance, for the given statistic; None where either is missing."""
+    out: dict[str, float | None] = {}
+    for k in base:
+        b, n = base[k].get(stat), new[k].get(stat)
+        out[k] = None if (b is None or n is None or b == 0) else 100.0 * (1.0 - n / b)
+    return out
+
+
+def run_montecarlo(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, *,
+                   progress: Callable[[int], None] | None = None, devices: list[Any] | None = None,
+                   indices: np.ndarray | None = None) -> dict[str, Any]:
+    """Run every controller on the same ``n_trials`` trials; return per-trial arrays and timing."""
+    tol_nm = [float(t) for t in cfg["sim"]["tolerances_nm"]]
+    tol_m = np.asarray(tol_nm) * 1e-9
+    idx = np.arange(n_trials) if indices is None else np.asarray(indices)
+    per: dict[str, dict[str, np.ndarray]] = {}
+    t0 = time.perf_counter()
+    n_steps = 0
+    for c in controllers:
+        study, dyn = build_study(cfg, c)
+        n_steps = study.n_steps
+        per[c] = run_trials(study, dyn, tol_m, seed, idx, chunk_size=cfg["sim"]["chunk_size"], devices=devices,
+                            on_chunk=progress)
+    seconds = time.perf_counter() - t0
+    return {"per_trial": per, "seconds": seconds, "n_steps": n_steps, "tolerances_nm": tol_nm,
+            "trial_steps_per_s": len(idx) * n_steps * len(controllers) / seconds if seconds > 0 else None}
