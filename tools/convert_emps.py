@@ -1,0 +1,84 @@
+"""Convert the EMPS benchmark's estimation set (CSV) into ``data/emps.mcap`` in the stage convention.
+
+    .venv/bin/python tools/convert_emps.py [--csv /work/shared/data/emps/EMPS_train.csv] [--out data/emps.mcap]
+
+Signals: position = ``qm`` [m], force = ``gtau * vir`` [N] with gtau = 35.15065 N/V, command = ``qg``
+[m], on the nominal 1 kHz grid (the CSV's time column deviates from ``i * 1 ms`` only by float noise;
+the largest deviation is recorded in the metadata). A metadata record ``"stage"`` carries the
+provenance, units and the published identification values (``/work/shared/data/emps/README.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from identification.logs import load_log, write_log  # noqa: E402
+
+GTAU_N_PER_V = 35.15065
+RATE_HZ = 1000.0
+DEFAULT_CSV = "/work/shared/data/emps/EMPS_train.csv"
+
+
+def convert(csv_path: str, out_path: str) -> dict[str, str]:
+    """Write the MCAP log; return the ``"stage"`` metadata record written."""
+    raw = open(csv_path, "rb").read()
+    sha = hashlib.sha256(raw).hexdigest()
+    d = np.loadtxt(csv_path, delimiter=",", skiprows=1)
+    if d.ndim != 2 or d.shape[1] != 4:
+        raise SystemExit(f"{csv_path}: expected columns t,qm,qg,vir")
+    t_csv, qm, qg, vir = d.T
+    n = len(t_csv)
+    t = np.arange(n) / RATE_HZ
+    dev = float(np.max(np.abs(t_csv - t)))
+    if dev > 1e-6:
+        raise SystemExit(f"{csv_path}: time column is not a 1 kHz grid (deviation {dev:g} s)")
+    steps = np.diff(np.unique(qm))
+    quantum = float(f"{steps[steps > 0].min():.3g}") if steps.size else 0.0  # smallest step: one count
+    stage = {
+        "name": "EMPS",
+        "description": "Electro-Mechanical Positioning System: prismatic axis, DC motor and screw, measured in closed loop",
+        "source": "Janot, Gautier, Brunot, 'Data Set and Reference Models of EMPS', Nonlinear System Identification Benchmarks 2019 (nonlinearbenchmark.org); estimation set EMPS_train.csv",
+        "source_sha256": sha,
+        "units": "position qm [m], force gtau*vir [N], command qg [m], time [s]",
+        "position": "qm, motor-side encoder position in load units",
+        "force": f"gtau * vir with gtau = {GTAU_N_PER_V} N/V (vir is the drive voltage)",
+        "command": "qg, reference position of the position loop",
+        "gtau_N_per_V": repr(GTAU_N_PER_V),
+        "vir_saturation": "vir saturates at +-10 V (force +-351.5 N); in this set |vir| <= 4.33 V",
+        "servo_rate_hz": repr(RATE_HZ),
+        "encoder_resolution_m": f"{quantum:.6g}",
+        "moving_mass_kg": "95.1089",
+        "published_M_kg": "95.1089",
+        "published_Fv_Ns_per_m": "203.5034",
+        "published_Fc_N": "20.3935",
+        "published_offset_N": "-3.1648",
+        "published_relative_force_error": "0.0408",
+        "published_model": "gtau*vir = M*qdd + Fv*qd + Fc*sign(qd) + offset (inverse dynamic model, least squares)",
+        "position_loop": "nu = kp*kv*(qg - qm) - kv*qd, kp = 160.18 1/s, kv = 243.45 V/(m/s)",
+        "time_note": f"time is the nominal i*1 ms grid; the CSV time column deviates by at most {dev:.3g} s",
+    }
+    write_log(out_path, t, qm, GTAU_N_PER_V * vir, qg, metadata={"stage": stage})
+    log = load_log(out_path)
+    assert np.array_equal(log.position, qm) and np.array_equal(log.force, GTAU_N_PER_V * vir) and np.array_equal(log.command, qg)
+    return stage
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--csv", default=DEFAULT_CSV)
+    ap.add_argument("--out", default=os.path.join("data", "emps.mcap"))
+    args = ap.parse_args(argv)
+    stage = convert(args.csv, args.out)
+    print(f"wrote {args.out} ({os.path.getsize(args.out)} bytes) from {args.csv} (sha256 {stage['source_sha256']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
