@@ -25,7 +25,7 @@ import os
 import re
 import struct
 import zlib
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -903,14 +903,6 @@ def write_log(
         for name, rec in (metadata or {}).items():
             w.add_metadata(name, {str(k): str(v) for k, v in rec.items()})
         w.finish()
-
-
-def iter_fields(log: StageLog) -> Iterable[tuple[str, np.ndarray]]:
-    """The log's signals as ``(name, array)`` pairs (commands only when present)."""
-    yield "position", log.position
-    yield "force", log.force
-    if log.command is not None:
-        yield "command", log.command
 
 
 # ----------------------------------------------------------------------------------------------

@@ -407,3 +407,20 @@ def test_reversals_ignore_quantisation():
     n, _ = logs.count_reversals(x, 3 * q)
     assert n == 6
     assert logs.encoder_quantum(x) == pytest.approx(q)
+
+
+def test_cli_log_writes_a_readable_log(tmp_path, capsys):
+    from niasa_jax.cli import main
+
+    out = tmp_path / "sim.mcap"
+    try:
+        import niasa_jax.logsim  # noqa: F401
+    except ModuleNotFoundError:
+        assert main(["log", "--out", str(out), "--moves", "1"]) == 2
+        assert "not available" in capsys.readouterr().err
+        return
+    assert main(["log", "--out", str(out), "--moves", "1", "--seed", "3", "--force-noise", "0.01"]) == 0
+    log = load_log(out)
+    assert log.command is not None and len(log.t) > 100 and log.gaps == ()
+    assert "truth" in log.metadata and "stage" in log.metadata
+    assert main(["log", "--out", str(out), "--moves", "0"]) == 2

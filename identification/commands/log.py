@@ -10,14 +10,27 @@ from __future__ import annotations
 
 import argparse
 
-# CLI option -> simulate_log keyword (only passed when given)
+# simulate_log keyword -> (CLI flag, type, help); passed only when given on the command line
 _SIM_OPTIONS = {
     "sigma": ("--sigma", float, "Dahl pre-sliding stiffness sigma [N/m]"),
     "f_c": ("--f-c", float, "Coulomb friction level F_C [N]"),
+    "shape": ("--shape", float, "Dahl shape exponent i (friction dahl_shape)"),
     "mass": ("--mass", float, "moving mass [kg]"),
-    "friction": ("--friction", str, "friction model name (e.g. dahl)"),
-    "force_noise": ("--force-noise", float, "force measurement noise, standard deviation [N]"),
+    "viscous": ("--viscous", float, "viscous friction [N s/m]"),
+    "friction": ("--friction", str, "friction model: dahl, dahl_shape, maxwell_slip or none"),
+    "controller": ("--controller", str, "controller: niasa or pid"),
+    "distance": ("--distance", float, "largest move distance [m]"),
+    "min_distance": ("--min-distance", float, "smallest move distance [m]"),
+    "duration": ("--duration", float, "move duration [s]"),
+    "dwell_s": ("--dwell", float, "dwell after each move [s]"),
     "servo_rate": ("--servo-rate", float, "servo (sample) rate [Hz]"),
+    "substeps": ("--substeps", int, "plant integration substeps per servo period"),
+    "encoder_resolution": ("--encoder-resolution", float, "encoder resolution [m]"),
+    "force_noise_std": ("--force-noise", float, "force measurement noise, standard deviation [N]"),
+    "force_offset": ("--force-offset", float, "constant offset of the logged force [N]"),
+    "travel": ("--travel", float, "stage travel [m]"),
+    "mass_error": ("--mass-error", float, "relative error of the feed-forward mass"),
+    "profile": ("--profile", str, "motion profile (e.g. cycloidal)"),
 }
 
 
