@@ -129,6 +129,7 @@ class Trace(NamedTuple):
     force: Array  # true friction force F_r [N]
     force_hat: Array  # model friction force F̂_r [N]
     s: Array  # branch direction sgn(ẋ) [-]
+    e_b: Array  # error at the current branch origin (last reversal) [m]
 
 
 # ----------------------------------------------------------------------------- branch friction
@@ -261,7 +262,7 @@ def _sample(carry: Carry, p: TableI, delta: Array, mass: bool):
     y, br = carry.y, carry.br
     f, _, fh, _ = _frictions(y[0], br, p, delta)
     edot = y[1] if mass else rhs(y, br, p, delta, mass)[0]
-    return (carry.t, y[0], edot, f, fh, br.s)
+    return (carry.t, y[0], edot, f, fh, br.s, br.e_b)
 
 
 @partial(jax.jit, static_argnames=("n_steps", "mass", "keep_trace"))

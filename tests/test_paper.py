@@ -1,0 +1,211 @@
+"""Section V error dynamics (niasa_jax.paper): closed forms, convergence order, independent references."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from niasa_jax import paper as P
+from niasa_jax import plots_paper as PP
+from niasa_jax.errors import NiasaError
+
+TAB = P.TableI()
+TOL = jnp.array([1e-9, 3e-9, 10e-9])
+
+
+def _ivp_direct(p: P.TableI, delta: float, t_eval: np.ndarray):
+    """Eq. 3 + eq. 17 + Dahl ODE with solve_ivp (DOP853, rtol 1e-12), restarted at every reversal.
+
+    Between reversals sgn(ẋ) = s is a constant, so each segment is smooth; the event ẋ = 0 ends
+    the segment and the next one starts from the same state with s -> -s (force continuous).
+    """
+    sig = p.sigma_hat * (1 + delta)
+
+    def f(t, z, s):
+        x, v, i, fr, fh = z
+        e = -x
+        u = i + p.k_p * e - p.k_d * v
+        kh = p.sigma_hat * (1 - s * fh / p.f_c)
+        return [v, (u - fr) / p.m, (kh + p.k_p) * e / p.tau_d, sig * (1 - s * fr / p.f_c) * v, kh * v]
+
+    def ev(t, z, s):
+        return s * z[1]
+
+    ev.terminal, ev.direction = True, -1
+    z = [-p.e0, 0.0, p.f0 - p.k_p * p.e0, p.f0, p.f0_hat]
+    s, t0, t_end = 1.0, 0.0, t_eval[-1] * (1 + 1e-12)
+    ts, es, fs, n_rev = [], [], [], 0
+    while True:
+        te = t_eval[t_eval >= t0]
+        sol = solve_ivp(f, (t0, t_end), z, method="DOP853", rtol=1e-12,
+                        atol=[1e-21, 1e-18, 1e-15, 1e-15, 1e-15], args=(s,), events=ev, t_eval=te)
+        ts.append(sol.t)
+        es.append(-sol.y[0])
+        fs.append(sol.y[3])
+        if sol.status != 1:
+            break
+        t0, z, s, n_rev = sol.t_events[0][0], sol.y_events[0][0], -s, n_rev + 1
+    return np.concatenate(ts), np.concatenate(es), np.concatenate(fs), n_rev
+
+
+def test_massless_delta0_is_ideal_exponential():
+    # δ = 0 and F0 = F̂0: true and model stiffness are identical, so ė = −e/τ_d exactly (eq. 14).
+    tr, mt = P.simulate(TAB, 0.0, 4000, 1e-5, TOL, mass=False)
+    t, e = np.asarray(tr.t), np.asarray(tr.e)
+    ideal = TAB.e0 * np.exp(-t / TAB.tau_d)
+    assert np.max(np.abs(e - ideal) / ideal) < 1e-10  # measured 3.7e-12 (RK4 truncation, h/τ = 2.5e-3)
+    assert int(mt.n_rev) == 0
+    # settling of the ideal exponential: τ ln(e0/tol)
+    assert P.settling_ms(t, e, 1e-9) == pytest.approx(4.0 * math.log(62.5), rel=1e-6)  # linear interpolation between samples
+
+
+def _order(values):
+    d1, d2 = abs(values[0] - values[1]), abs(values[1] - values[2])
+    return math.log2(d1 / d2)
+
+
+def test_rk4_fourth_order_smooth_massless():
+    # δ = 1: the stiffness ratio changes along the branch (a smooth nonlinear case), T = 20 ms.
+    vals = [float(P.simulate(TAB, 1.0, int(round(0.02 / h)), h, TOL, mass=False)[0].e[-1]) for h in (4e-4, 2e-4, 1e-4)]
+    assert 3.7 < _order(vals) < 4.3
+
+
+def test_rk4_fourth_order_with_mass_through_reversals():
+    # Step splitting at the located reversal keeps 4th order although the stiffness jumps there.
+    vals, revs = [], []
+    for h in (4e-5, 2e-5, 1e-5):
+        tr, mt = P.simulate(TAB, -0.5, int(round(0.03 / h)), h, TOL, mass=True)
+        vals.append(float(tr.e[-1]))
+        revs.append(int(mt.n_rev))
+    assert revs[0] == revs[1] == revs[2] > 5
+    assert 3.7 < _order(vals) < 4.3
+
+
+@pytest.mark.parametrize("delta", [-0.5, 0.0, 1.0])
+def test_third_order_model_matches_direct_and_solve_ivp(delta):
+    h, T = 1e-5, 0.03
+    n = int(round(T / h))
+    tr, mt = P.simulate(TAB, delta, n, h, TOL, mass=True)
+    _, e_direct = P.simulate_direct(TAB, delta, n, h)
+    t_eval = np.arange(301) * 1e-4
+    t_ref, e_ref, f_ref, n_rev = _ivp_direct(TAB, delta, t_eval)
+    k = np.round(t_ref / h).astype(int)
+    e3 = np.asarray(tr.e)[k]
+    # third-order branch model vs eq. 3 + eq. 17 (solve_ivp with reversal events): measured ≤ 1.5e-16 m
+    assert np.max(np.abs(e3 - e_ref)) < 1e-15
+    assert int(mt.n_rev) == n_rev
+    # the force carried on the branches equals the integrated Dahl ODE: branch switching is right
+    assert np.max(np.abs(np.asarray(tr.force)[k] - f_ref)) < 5e-9  # measured 1.2e-9 N (= 2σ × 1e-16 m)
+    # fixed-step RK4 on the Dahl ODE state (kink at ẋ = 0: low order at reversals): measured ≤ 1.6e-11 m
+    assert np.max(np.abs(np.asarray(e_direct)[k] - e_ref)) < 3e-11
+
+
+def test_branch_switch_conserves_force():
+    tr, mt = P.simulate(TAB, -0.5, 3000, 1e-5, TOL, mass=True)
+    s, f, fh, e = (np.asarray(a) for a in (tr.s, tr.force, tr.force_hat, tr.e))
+    k = np.nonzero(np.diff(s) != 0)[0]  # steps containing a reversal
+    assert len(k) == int(mt.n_rev) > 5
+    e_b = np.asarray(tr.e_b)
+    sig = TAB.sigma_hat * 0.5
+    # |ΔF| over a step is bounded by the Dahl stiffness (≤ 2σ) times the path length, which for a
+    # reversal step runs e_j -> e_b (new branch origin) -> e_{j+1}: no jump at the switch.
+    path = np.abs(e_b[k + 1] - e[k]) + np.abs(e[k + 1] - e_b[k + 1])
+    assert np.all(np.abs(f[k + 1] - f[k]) <= 2 * sig * path * (1 + 1e-9) + 1e-15)
+    assert np.all(np.abs(fh[k + 1] - fh[k]) <= 2 * TAB.sigma_hat * path * (1 + 1e-9) + 1e-15)
+    # ... while the stiffness does jump, from σ*(1 − s F/F_C) to σ*(1 + s F/F_C) (s = old direction):
+    # by 2σ*|F|/F_C: here |F| ≈ 0.1–0.2 N at every reversal, a 20–40 % stiffness jump.
+    f_at = np.array([float(P.branch_force(e_b[j + 1], e[j], f[j], s[j], sig, TAB.f_c)[0]) for j in k])
+    _, k_after = P.branch_force(e_b[k + 1], e_b[k + 1], f_at, s[k + 1], sig, TAB.f_c)
+    k_before = sig * (1 - s[k] * f_at / TAB.f_c)
+    np.testing.assert_allclose(np.asarray(k_after) + k_before, 2 * sig, rtol=1e-12)
+    assert np.all(np.abs(np.asarray(k_after) - k_before) > 0.1 * sig)
+
+
+def test_step_switches_branch_with_old_branch_force():
+    # One step across a reversal: the new branch's F_b, F̂_b are the old branches' values at e_b.
+    tr, _ = P.simulate(TAB, 0.0, 3000, 1e-5, TOL, mass=True)
+    s = np.asarray(tr.s)
+    j = int(np.nonzero(np.diff(s) != 0)[0][0])
+    # rebuild the carry at sample j by stepping the step function alone
+    c = _carry_after(j)
+    c1 = P.step(c, TAB, jnp.asarray(0.0), jnp.asarray(1e-5), TOL, True)
+    assert float(c1.br.s) == -float(c.br.s)
+    f_old, _ = P.branch_force(c1.br.e_b, c.br.e_b, c.br.f_b, c.br.s, TAB.sigma_hat, TAB.f_c)
+    fh_old, _ = P.branch_force(c1.br.e_b, c.br.e_b, c.br.fh_b, c.br.s, TAB.sigma_hat, TAB.f_c)
+    assert float(c1.br.f_b) == pytest.approx(float(f_old), abs=1e-15)
+    assert float(c1.br.fh_b) == pytest.approx(float(fh_old), abs=1e-15)
+    # the single step reproduces the scan
+    assert float(c1.y[0]) == pytest.approx(float(tr.e[j + 1]), abs=1e-20)
+
+
+def _carry_after(j: int) -> P.Carry:
+    y, br = P.initial_state(TAB, True)
+    a0 = jnp.abs(y[0])
+    mt = P.Metrics(jnp.array(0), jnp.array(0), jnp.array(0.0), a0, jnp.zeros(3), a0 > TOL, jnp.array(True))
+    c = P.Carry(y=y, br=br, t=jnp.array(0.0), metrics=mt)
+    stepper = jax.jit(lambda c: P.step(c, TAB, jnp.asarray(0.0), jnp.asarray(1e-5), TOL, True))
+    for _ in range(j):
+        c = stepper(c)
+    return c
+
+
+def test_vmap_equals_loop():
+    deltas, taus = [-0.5, 0.0, 1.0], [4e-3, 10e-3]
+    tr, mt = P.simulate_batch(TAB, deltas, taus, 1500, 1e-5, TOL, mass=True)
+    for i, d in enumerate(deltas):
+        for j, tau in enumerate(taus):
+            tr1, mt1 = P.simulate(TAB._replace(tau_d=tau), d, 1500, 1e-5, TOL, mass=True)
+            np.testing.assert_allclose(np.asarray(tr.e)[i, j], np.asarray(tr1.e), rtol=1e-13, atol=1e-20)  # 1e-11 nm: XLA fusion differs under vmap
+            assert int(mt.n_rev[i, j]) == int(mt1.n_rev)
+
+
+def test_settling_trace_and_carry_agree():
+    tr, mt = P.simulate_batch(TAB, [-0.5, 0.0], [4e-3], 6000, 1e-5, TOL, mass=True)
+    carry_ms = P.metrics_settling_ms(mt)
+    for i in range(2):
+        for k, tol in enumerate(np.asarray(TOL)):
+            ms = P.settling_ms(np.asarray(tr.t)[i, 0], np.asarray(tr.e)[i, 0], float(tol))
+            assert ms == pytest.approx(float(carry_ms[i, 0, k]), abs=1e-9)
+    # not settled within a too-short horizon -> None / NaN
+    assert P.settling_ms(np.array([0.0, 1.0]), np.array([5e-9, 4e-9]), 1e-9) is None
+    assert P.settling_ms(np.array([0.0, 1.0]), np.array([5e-10, 4e-10]), 1e-9) == 0.0
+
+
+def test_error_dynamics_results_structure_and_keys():
+    r = P.error_dynamics_results(["-0.5", "0"], 4.0, ["1", "10"], horizon_ms=20.0)
+    assert set(r) >= {"tau_ms", "massless", "with_mass"}
+    assert r["tau_ms"] == 4.0
+    assert set(r["massless"]) == {"-0.5", "0"} and set(r["massless"]["0"]) == {"1", "10"}
+    assert r["massless"]["0"]["1"] == pytest.approx(4.0 * math.log(62.5), rel=1e-6)  # linear interpolation between samples
+    assert r["with_mass"]["-0.5"]["1"] is None  # still ringing at 20 ms (settles at ~53 ms)
+    assert r["with_mass"]["-0.5"]["10"] is not None
+    with pytest.raises(NiasaError):
+        P.error_dynamics_results(["-1"], 4.0, ["1"])
+
+
+def test_massless_robust_stability_grid():
+    deltas = np.array([-0.95, -0.5, 0.0, 1.0, 4.0, 10.0])
+    r = P.massless_stability(deltas, 4e-3, horizon=0.08)
+    assert np.all(r["converged"]) and np.all(r["monotone"])
+
+
+def test_figures_written(tmp_path):
+    PP.fig3_dahl(tmp_path / "f3.png", n=400)
+    PP.fig7_massless(tmp_path / "f7.png", horizon_ms=15.0)
+    PP.fig8_with_mass(tmp_path / "f8.png", ("-0.5", "0"), horizon_ms=15.0)
+    rmap = P.ringing_map([-0.5, 0.0], [4e-3, 10e-3], horizon=0.015)
+    PP.fig_robust_map(tmp_path / "map.png", rmap)
+    for name in ("f3.png", "f7.png", "f8.png", "map.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+
+
+def test_dahl_loop_saturates_and_is_continuous():
+    x = PP.back_and_forth(400)
+    f = PP.dahl_loop(x)
+    assert np.all(np.abs(f) <= 1.0 + 1e-12)
+    assert np.max(np.abs(np.diff(f))) <= 2 * 8e6 * np.max(np.abs(np.diff(x))) + 1e-12
