@@ -1,0 +1,419 @@
+r"""Gradient-based fit of the nominal model (σ, F_C, m, b, offset) to one or many stage logs.
+
+Parameterisation (house style: positive parameters are fitted in log/softplus space, never
+clipped).  With the initial guess $p^0$ of each log and the unconstrained vector $\theta \in
+\mathbb R^5$ (starting near 0):
+
+| parameter | map |
+|---|---|
+| σ, F_C, m | $p = p^0 e^{\theta}$ |
+| b | $b = b^0 + s_b\,\theta$, $s_b = \hat F_C / \mathrm{rms}(\dot x)$ (signed: see below) |
+| offset | $u_0 = u_0^0 + \hat F_C\,\theta$ |
+
+The viscous coefficient is physically ≥ 0 but b = 0 is a legitimate value (the simulated plants
+have none), and it sits at the end of softplus space: L-BFGS then spends its iterations chasing
+θ_b → −∞ (measured: 40 iterations, θ_b reaching −16, on a 40,000-sample log) and the interval is
+meaningless.  b enters the force linearly, so it is fitted as a signed linear coefficient; a clearly
+negative b is reported as what it is, a model error.
+
+Fixed parameters (``fixed``) replace the map's output, so their gradient is exactly zero.  The
+objective is the mean squared force residual (:func:`identification.model.loss`) divided by the
+mean squared force, so its value is the squared relative force error.
+
+Optimiser: ``optax.adam`` for ``adam_steps`` steps (robust far from the optimum, e.g. σ off by ×16),
+then ``optax.lbfgs`` (zoom line search, ``optax.value_and_grad_from_state``) until the gradient
+norm falls below ``gtol`` or the relative objective change below ``ftol`` or ``max_iter``.  Several
+starts (σ spread ×4 per start around the guess) run at once; the best one per log is kept.  Logs,
+padded to one length with zero weight, are fitted in one vmapped computation (vmap over logs and
+over starts); ``pooled`` fits one parameter set to all logs together.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from niasa_jax.errors import NiasaError
+
+from .model import PARAM_NAMES, ModelParams, Prepared, Trajectory, loss, pad_stack
+
+LOG_PARAMS = ("sigma", "f_c", "mass")
+
+
+class Scale(NamedTuple):
+    """Per-log scales of the parameter map; each field shape () (or (L,) batched)."""
+
+    sigma: jax.Array  # σ⁰ [N/m]
+    f_c: jax.Array  # F_C⁰ [N]
+    mass: jax.Array  # m⁰ [kg]
+    viscous: jax.Array  # s_b [N·s/m]
+    viscous_0: jax.Array  # b⁰ [N·s/m]
+    offset: jax.Array  # u_0⁰ [N]
+    force_scale: jax.Array  # F̂_C, scale of the offset step [N]
+    loss_scale: jax.Array  # mean squared force [N²]
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    """What to fit and how long.  ``fixed`` maps parameter names to values in natural units."""
+
+    fit: tuple[str, ...] = PARAM_NAMES
+    fixed: tuple[tuple[str, float], ...] = ()
+    starts: int = 3
+    adam_steps: int = 150
+    adam_lr: float = 0.05
+    max_iter: int = 200
+    gtol: float = 1e-9
+    ftol: float = 1e-13
+    chunk: int = 25
+    verbose: bool = False
+
+    def fit_mask(self) -> np.ndarray:
+        fixed = dict(self.fixed)
+        return np.array([(n in self.fit) and (n not in fixed) for n in PARAM_NAMES])
+
+    def fixed_values(self) -> np.ndarray:
+        fixed = dict(self.fixed)
+        return np.array([float(fixed.get(n, 0.0)) for n in PARAM_NAMES])
+
+
+def validate_options(opts: FitOptions) -> None:
+    """Raise :class:`NiasaError` for unknown parameter names or impossible fixed values."""
+    for n in opts.fit:
+        if n not in PARAM_NAMES:
+            raise NiasaError(f"--fit: unknown parameter {n!r}; expected a comma-separated subset of {','.join(PARAM_NAMES)}")
+    for n, v in opts.fixed:
+        if n not in PARAM_NAMES:
+            raise NiasaError(f"fixed parameter {n!r} unknown; expected one of {', '.join(PARAM_NAMES)}")
+        if not math.isfinite(v) or (n in LOG_PARAMS and v <= 0) or (n == "viscous" and v < 0):
+            raise NiasaError(f"fixed value of {n} must be finite and {'> 0' if n in LOG_PARAMS else '>= 0' if n == 'viscous' else 'a number'}, got {v}")
+    if opts.starts < 1 or opts.max_iter < 0 or opts.adam_steps < 0:
+        raise NiasaError("--starts must be >= 1 and --max-iter >= 0")
+    if not opts.fit_mask().any():
+        raise NiasaError("nothing to fit: every parameter is fixed")
+
+
+# ----------------------------------------------------------------------------------------------
+# parameter map
+
+
+def to_params(theta: jax.Array, scale: Scale, fit_mask: jax.Array, fixed: jax.Array) -> ModelParams:
+    """θ (5,) -> :class:`ModelParams` (natural units); fixed entries take ``fixed``."""
+    free = jnp.stack([
+        scale.sigma * jnp.exp(theta[0]),
+        scale.f_c * jnp.exp(theta[1]),
+        scale.mass * jnp.exp(theta[2]),
+        scale.viscous_0 + scale.viscous * theta[3],
+        scale.offset + scale.force_scale * theta[4],
+    ])
+    p = jnp.where(fit_mask, free, fixed)
+    return ModelParams(*(p[i] for i in range(5)))
+
+
+def from_params(p: np.ndarray, scale: Scale) -> np.ndarray:
+    """Inverse of :func:`to_params` for the free map (NumPy, natural (5,) -> θ (5,))."""
+    return np.array([
+        math.log(p[0] / float(scale.sigma)), math.log(p[1] / float(scale.f_c)), math.log(p[2] / float(scale.mass)),
+        (p[3] - float(scale.viscous_0)) / float(scale.viscous),
+        (p[4] - float(scale.offset)) / float(scale.force_scale),
+    ])
+
+
+def objective(theta: jax.Array, traj: Trajectory, scale: Scale, fit_mask: jax.Array, fixed: jax.Array) -> jax.Array:
+    """Mean squared force residual / mean squared force (squared relative error) [-]."""
+    return loss(to_params(theta, scale, fit_mask, fixed), traj) / scale.loss_scale
+
+
+def pooled_objective(theta: jax.Array, trajs: Trajectory, scale: Scale, fit_mask: jax.Array, fixed: jax.Array) -> jax.Array:
+    """One parameter set over a batch of logs: Σ weighted squared residuals / Σ weights / scale."""
+    p = to_params(theta, scale, fit_mask, fixed)
+    from .model import residuals
+
+    r = jax.vmap(lambda tr: residuals(p, tr))(trajs)
+    return jnp.sum(r * r) / jnp.maximum(jnp.sum(trajs.weight), 1.0) / scale.loss_scale
+
+
+# ----------------------------------------------------------------------------------------------
+# initial guess (host side)
+
+
+def _reversal_starts(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Indices where the play-filtered position starts a new branch, and the new direction."""
+    dx = np.diff(drive)
+    idx = np.nonzero(dx)[0]
+    if idx.size < 2:
+        return np.zeros(0, np.int64), np.zeros(0)
+    s = np.sign(dx[idx])
+    change = np.nonzero(s[1:] != s[:-1])[0] + 1
+    return idx[change] + 1, s[change]  # sample index of the first increment of the new branch
+
+
+def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, dict]:
+    """Natural-unit initial guess (5,), the parameter scales, and notes on how it was obtained.
+
+    m, b, F_C, offset: least squares of the force on ``[ẍ, ẋ, sgn ẋ, 1]`` over samples in steady
+    motion (|ẋ| above 5 % of its maximum: friction saturated at ±F_C).  σ: for each reversal of the
+    drive position following a saturated branch, the displacement Δx at which the friction estimate
+    (force − mẍ − bẋ − offset) has covered half of its way to the new saturation gives
+    $\\sigma = F_C \\ln 2 / \\Delta x$ (eq. 20 with y → y/2); the median over reversals is used.
+    """
+    tr = prep.traj
+    fixed = dict(opts.fixed)
+    w = tr.weight > 0
+    v, a, f = tr.velocity, tr.acceleration, tr.force
+    vmax = np.max(np.abs(v[w])) if w.any() else 0.0
+    moving = w & (np.abs(v) > 0.05 * vmax) if vmax > 0 else w
+    if moving.sum() < 8:
+        moving = w
+    cols = {"mass": a, "viscous": v, "f_c": np.sign(v), "offset": np.ones_like(v)}
+    y = f[moving].copy()
+    use = []
+    for name, col in cols.items():
+        if name in fixed or name not in opts.fit:
+            val = fixed.get(name, {"mass": 1.0, "viscous": 0.0, "f_c": 1.0, "offset": 0.0}[name])
+            y -= val * col[moving]
+        else:
+            use.append(name)
+    est = {n: fixed.get(n) for n in cols}
+    if use:
+        X = np.stack([cols[n][moving] for n in use], axis=1)
+        coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+        est.update(dict(zip(use, coef)))
+    notes = {}
+    fc = est["f_c"] if est["f_c"] is not None else 1.0
+    if not (fc > 0):
+        notes["f_c"] = f"regression gave F_C = {fc:.3g} N; started from |force| median instead"
+        fc = float(np.median(np.abs(f[moving]))) or 1.0
+    fc = float(fixed.get("f_c", fc))
+    mass = est["mass"] if est["mass"] is not None else 1.0
+    if not (mass > 0):
+        notes["mass"] = f"regression gave m = {mass:.3g} kg; started from 1 kg"
+        mass = 1.0
+    vrms = float(np.sqrt(np.mean(v[w] ** 2))) or 1.0
+    sb = fc / vrms
+    visc = float(est["viscous"] if est["viscous"] is not None else 0.0)
+    off = float(est["offset"] if est["offset"] is not None else 0.0)
+
+    # σ from the half-way displacement after reversals from saturation
+    fr = f - mass * a - visc * v - off
+    starts, dirs = _reversal_starts(prep.drive)
+    ends = np.append(starts[1:], len(f))
+    sig = []
+    for k, s, e in zip(starts, dirs, ends):
+        if k < 1 or tr.weight[k - 1] == 0:
+            continue
+        f0 = fr[k - 1]
+        if s * f0 > -0.5 * fc:  # previous branch not saturated: skip
+            continue
+        seg = s * (fr[k:e] - f0)
+        target = 0.5 * (fc - s * f0)
+        hit = np.nonzero(seg >= target)[0]
+        if hit.size == 0:
+            continue
+        dxh = s * (prep.drive[k + hit[0]] - prep.drive[k - 1])
+        if dxh > 0:
+            sig.append(fc * math.log(2.0) / dxh)
+    if "sigma" in fixed:
+        sigma = float(fixed["sigma"])
+    elif sig:
+        sigma = float(np.median(sig))
+        notes["sigma"] = f"half-way displacement after {len(sig)} reversal(s) from saturation"
+    else:
+        sigma = fc / max(100 * prep.quantum_m, 1e-7)
+        notes["sigma"] = "no reversal from saturation with a resolved transition: guessed F_C / (100 counts)"
+    p0 = np.array([sigma, fc, mass, visc, off])
+    for i, n in enumerate(PARAM_NAMES):
+        if n in fixed:
+            p0[i] = fixed[n]
+    msf = float(np.sum(tr.weight * f * f) / max(tr.weight.sum(), 1.0)) or 1.0
+    scale = Scale(*(np.float64(x) for x in (p0[0], p0[1], p0[2], sb, p0[3], p0[4], fc, msf)))
+    return p0, scale, notes
+
+
+def start_points(n_starts: int, fit_mask: np.ndarray, seed: int = 0) -> np.ndarray:
+    """θ starts (S, 5): start 0 is the initial guess; start i moves σ by ×4^(±⌈i/2⌉) and jitters
+    the other log-space parameters by 10 % (seeded)."""
+    rng = np.random.default_rng(seed)
+    th = np.zeros((n_starts, 5))
+    for i in range(1, n_starts):
+        k = (i + 1) // 2
+        th[i, 0] = (1 if i % 2 else -1) * k * math.log(4.0)
+        th[i, 1:3] = rng.normal(0.0, 0.1, 2)
+    return th * fit_mask[None, :]
+
+
+# ----------------------------------------------------------------------------------------------
+# optimiser (jitted, vmapped)
+
+
+class OptState(NamedTuple):
+    """Per-start optimiser carry; leading axes (logs, starts) when batched."""
+
+    theta: jax.Array  # (5,) unconstrained parameters
+    adam: optax.OptState
+    lbfgs: optax.OptState
+    value: jax.Array  # objective at theta [-]
+    prev: jax.Array  # objective one L-BFGS iteration earlier [-]
+    gnorm: jax.Array  # ‖∇θ objective‖₂ [-]
+    it: jax.Array  # L-BFGS iterations done
+    done: jax.Array  # bool: converged
+
+
+def _make_steps(obj: Callable, opts: FitOptions):
+    """Adam-chunk and L-BFGS-chunk functions for one start of objective ``obj(theta, *data)``."""
+    adam = optax.adam(opts.adam_lr)
+    lbfgs = optax.lbfgs()
+
+    def init(theta, *data):
+        v = obj(theta, *data)
+        return OptState(theta, adam.init(theta), lbfgs.init(theta), v, v * 2 + 1, jnp.inf * v, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+
+    def adam_chunk(st: OptState, *data) -> OptState:
+        vg = jax.value_and_grad(obj)
+
+        def body(carry, _):
+            th, s = carry
+            v, g = vg(th, *data)
+            u, s = adam.update(g, s, th)
+            return (optax.apply_updates(th, u), s), v
+
+        (th, s), _ = jax.lax.scan(body, (st.theta, st.adam), None, length=opts.chunk)
+        v = obj(th, *data)
+        return st._replace(theta=th, adam=s, value=v, prev=v * 2 + 1)
+
+    def lbfgs_chunk(st: OptState, *data) -> OptState:
+        f = lambda th: obj(th, *data)  # noqa: E731
+        vg = optax.value_and_grad_from_state(f)
+        stop = st.it + opts.chunk
+
+        def cond(s):
+            return (~s.done) & (s.it < jnp.minimum(stop, opts.max_iter))
+
+        def body(s):
+            v, g = vg(s.theta, state=s.lbfgs)
+            u, ls = lbfgs.update(g, s.lbfgs, s.theta, value=v, grad=g, value_fn=f)
+            th = optax.apply_updates(s.theta, u)
+            gn = jnp.sqrt(jnp.sum(g * g))
+            rel = jnp.abs(s.value - v) / jnp.maximum(jnp.abs(v), 1e-300)
+            done = (gn < opts.gtol) | ((rel < opts.ftol) & (s.it > 0))
+            # keep the last accepted point when converged: v, g belong to s.theta
+            th = jnp.where(done, s.theta, th)
+            return s._replace(theta=th, lbfgs=ls, prev=s.value, value=v, gnorm=gn, it=s.it + 1, done=done)
+
+        return jax.lax.while_loop(cond, body, st)
+
+    return init, adam_chunk, lbfgs_chunk
+
+
+class FitResult(NamedTuple):
+    """Result of fitting one log (or the pooled set); host-side NumPy / Python values."""
+
+    params: np.ndarray  # natural units (5,), order PARAM_NAMES
+    theta: np.ndarray  # (5,)
+    scale: Scale
+    objective: float  # squared relative force error at the optimum [-]
+    mse: float  # mean squared force residual [N²]
+    iterations: int  # L-BFGS iterations of the best start (plus adam_steps Adam steps before)
+    gnorm: float
+    converged: bool
+    start: int  # index of the best start
+    start_objectives: np.ndarray  # (S,)
+    seconds: float
+    init: np.ndarray  # initial guess, natural units (5,)
+    notes: dict
+
+
+def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: str):
+    """Drive the jitted chunks from the host with a progress line; returns the final OptState."""
+    st = init(theta0, *data)
+    n_adam = -(-opts.adam_steps // opts.chunk) if opts.adam_steps else 0
+    t0 = time.perf_counter()
+    for k in range(n_adam):
+        st = adam_chunk(st, *data)
+        if opts.verbose:
+            print(f"\r  {label}: Adam {min((k + 1) * opts.chunk, opts.adam_steps)}/{opts.adam_steps}  "
+                  f"best rel. error {math.sqrt(float(jnp.min(st.value))):.4%}  ({time.perf_counter() - t0:.1f} s)", end="", file=sys.stderr, flush=True)
+    while True:
+        st = lbfgs_chunk(st, *data)
+        it, done = np.asarray(st.it), np.asarray(st.done)
+        if opts.verbose:
+            print(f"\r  {label}: L-BFGS {int(it.max())}/{opts.max_iter}, converged {int(done.sum())}/{done.size}, "
+                  f"best rel. error {math.sqrt(float(jnp.min(st.value))):.4%}  ({time.perf_counter() - t0:.1f} s)   ", end="", file=sys.stderr, flush=True)
+        if np.all(done | (it >= opts.max_iter)):
+            break
+    if opts.verbose:
+        print(file=sys.stderr)
+    return st
+
+
+def _compiled(obj, opts: FitOptions, batch_axes: int):
+    init, adam_chunk, lbfgs_chunk = _make_steps(obj, opts)
+    # (starts) over theta, data shared; then (logs) over everything
+    def over_starts(f):
+        return jax.vmap(f, in_axes=(0,) + (None,) * 4)
+
+    fns = [over_starts(init), over_starts(adam_chunk), over_starts(lbfgs_chunk)]
+    if batch_axes:
+        fns = [jax.vmap(f, in_axes=(0, 0, 0, None, None)) for f in fns]
+    return [jax.jit(f) for f in fns]
+
+
+def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions()) -> list[FitResult]:
+    """Fit each prepared log separately, all in one batched (vmapped over logs and starts) run."""
+    validate_options(opts)
+    mask = opts.fit_mask()
+    fixed = opts.fixed_values()
+    t0 = time.perf_counter()
+    guesses = [initial_guess(p, opts) for p in preps]
+    trajs = pad_stack([p.traj for p in preps])
+    scales = Scale(*(np.stack([np.asarray(g[1][i]) for g in guesses]) for i in range(len(Scale._fields))))
+    th0 = np.stack([start_points(opts.starts, mask) for _ in preps])
+    init, adam_chunk, lbfgs_chunk = _compiled(objective, opts, batch_axes=1)
+    data = (trajs, scales, jnp.asarray(mask), jnp.asarray(fixed))
+    st = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"{len(preps)} log(s) x {opts.starts} start(s)")
+    values = np.asarray(st.value)
+    seconds = time.perf_counter() - t0
+    out = []
+    for i, (p0, scale, notes) in enumerate(guesses):
+        out.append(_result(st, (i,), values[i], scale, mask, fixed, p0, notes, seconds, preps[i].traj))
+    return out
+
+
+def fit_pooled(preps: list[Prepared], opts: FitOptions = FitOptions()) -> FitResult:
+    """Fit one shared parameter set to all logs (initial guess from the first log's scales)."""
+    validate_options(opts)
+    mask = opts.fit_mask()
+    fixed = opts.fixed_values()
+    t0 = time.perf_counter()
+    guesses = [initial_guess(p, opts) for p in preps]
+    p0 = np.median(np.stack([g[0] for g in guesses]), axis=0)
+    sc = [g[1] for g in guesses]
+    scale = Scale(p0[0], p0[1], p0[2], np.median([s.viscous for s in sc]), p0[3], p0[4], p0[1],
+                  float(np.mean([s.loss_scale for s in sc])))
+    trajs = pad_stack([p.traj for p in preps])
+    th0 = start_points(opts.starts, mask)
+    init, adam_chunk, lbfgs_chunk = _compiled(pooled_objective, opts, batch_axes=0)
+    data = (trajs, scale, jnp.asarray(mask), jnp.asarray(fixed))
+    st = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"pooled fit of {len(preps)} logs")
+    return _result(st, (), np.asarray(st.value), scale, mask, fixed, p0, {"pooled": f"{len(preps)} logs"}, time.perf_counter() - t0, None)
+
+
+def _result(st, idx, values, scale, mask, fixed, p0, notes, seconds, traj) -> FitResult:
+    vals = np.where(np.isfinite(values), values, np.inf)
+    best = int(np.argmin(vals))
+    theta = np.asarray(st.theta[idx + (best,)])
+    sc = Scale(*(jnp.asarray(x) for x in scale))
+    params = np.asarray(jnp.stack(to_params(jnp.asarray(theta), sc, jnp.asarray(mask), jnp.asarray(fixed))))
+    obj = float(vals[best])
+    return FitResult(params=params, theta=theta, scale=scale, objective=obj, mse=obj * float(scale.loss_scale),
+                     iterations=int(np.asarray(st.it[idx + (best,)])), gnorm=float(np.asarray(st.gnorm[idx + (best,)])),
+                     converged=bool(np.asarray(st.done[idx + (best,)])), start=best, start_objectives=np.asarray(values),
+                     seconds=seconds, init=p0, notes=notes)
