@@ -458,7 +458,9 @@ def error_dynamics_results(
         horizon.
       p, dt: parameters (Table I) and RK4 step [s].
     Returns:
-      ``{"tau_ms": τ, "massless": {δ: {tol: ms or None}}, "with_mass": {...}}``.
+      ``{"tau_ms": τ, "massless": {δ: {tol: ms or None}}, "with_mass": {...}}`` (exactly these
+      keys; ``None`` = not settled within the horizon).  For Table I and τ_d = 4 ms the automatic
+      horizon is 192 ms (δ = −0.5 with mass settles to 1 nm at 52.6 ms).
     """
     try:
         d_vals = [float(d) for d in deltas]
@@ -497,7 +499,6 @@ def error_dynamics_results(
             _key(d): {_key(tl): _none(res[name][i, tol_list.index(float(tl))]) for tl in tolerances_nm}
             for i, d in enumerate(deltas)
         }
-    out["horizon_ms"] = 1e3 * horizon
     return out
 
 
