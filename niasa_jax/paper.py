@@ -108,6 +108,8 @@ class Metrics(NamedTuple):
     n_rev: Array  # number of velocity reversals (branch switches) [-]
     overshoot: Array  # largest excursion past the target, max(−sgn(e0)·e, 0) [m]
     max_abs_e: Array  # largest |e| [m]
+    max_growth: Array  # largest one-step increase of |e|, max(|e_{k+1}| − |e_k|, 0) [m]
+    e_end: Array  # e at the latest sample [m]
     t_enter: Array  # (n_tol,) time e last entered |e| <= tol, interpolated [s]
     outside: Array  # (n_tol,) bool, |e| > tol at the current sample
     finite: Array  # bool, state stayed finite
@@ -251,6 +253,8 @@ def step(carry: Carry, p: TableI, delta: Array, h: Array, tol: Array, mass: bool
         n_rev=mt.n_rev + rev,
         overshoot=jnp.maximum(mt.overshoot, -sgn0 * e1),
         max_abs_e=jnp.maximum(mt.max_abs_e, a1),
+        max_growth=jnp.maximum(mt.max_growth, a1 - a_prev),
+        e_end=e1,
         t_enter=t_enter,
         outside=a1 > tol,
         finite=mt.finite & jnp.all(jnp.isfinite(y1)),
@@ -263,6 +267,25 @@ def _sample(carry: Carry, p: TableI, delta: Array, mass: bool):
     f, _, fh, _ = _frictions(y[0], br, p, delta)
     edot = y[1] if mass else rhs(y, br, p, delta, mass)[0]
     return (carry.t, y[0], edot, f, fh, br.s, br.e_b)
+
+
+def initial_carry(p: TableI, tol: Array, mass: bool) -> Carry:
+    """Scan carry at t = 0: :func:`initial_state` plus empty metrics for tolerances ``tol`` [m]."""
+    tol = jnp.asarray(tol, float)
+    y0, br0 = initial_state(p, mass)
+    a0 = jnp.abs(y0[0])
+    mt0 = Metrics(
+        n_cross=jnp.array(0),
+        n_rev=jnp.array(0),
+        overshoot=jnp.array(0.0),
+        max_abs_e=a0,
+        max_growth=jnp.array(0.0),
+        e_end=y0[0],
+        t_enter=jnp.zeros_like(tol),
+        outside=a0 > tol,
+        finite=jnp.array(True),
+    )
+    return Carry(y=y0, br=br0, t=jnp.array(0.0), metrics=mt0)
 
 
 @partial(jax.jit, static_argnames=("n_steps", "mass", "keep_trace"))
@@ -294,18 +317,7 @@ def simulate(
     dt = jnp.asarray(dt, float)
     delta = jnp.asarray(delta, float)
     tol = jnp.asarray(tol, float)
-    y0, br0 = initial_state(p, mass)
-    a0 = jnp.abs(y0[0])
-    mt0 = Metrics(
-        n_cross=jnp.array(0),
-        n_rev=jnp.array(0),
-        overshoot=jnp.array(0.0),
-        max_abs_e=a0,
-        t_enter=jnp.zeros_like(tol),
-        outside=a0 > tol,
-        finite=jnp.array(True),
-    )
-    c0 = Carry(y=y0, br=br0, t=jnp.array(0.0), metrics=mt0)
+    c0 = initial_carry(p, tol, mass)
 
     def body(c, _):
         c1 = step(c, p, delta, dt, tol, mass)
@@ -319,6 +331,7 @@ def simulate(
     return trace, c_end.metrics
 
 
+@partial(jax.jit, static_argnames=("n_steps", "mass", "keep_trace"))
 def simulate_batch(
     p: TableI,
     deltas: Array,
@@ -507,17 +520,16 @@ def massless_stability(
 ) -> dict:
     r"""Robust stability of the massless loop over δ (Lyapunov condition $-1 < \delta < \infty$).
 
-    Converged means: finite, |e| never grew (no overshoot, max |e| = |e0|), and the final |e| is
-    below 1e-6·|e0|.  Returns NumPy arrays ``delta``, ``final_rel`` (|e(T)|/|e0|),
+    Converged means: finite, |e| never grew from one step to the next, no overshoot, and the final
+    |e| is below 1e-6·|e0|.  Metrics come from the scan carry (no traces).  Returns NumPy arrays ``delta``, ``final_rel`` (|e(T)|/|e0|),
     ``monotone`` and ``converged``.
     """
     deltas = np.asarray(deltas, float)
     n = int(math.ceil(horizon / dt))
-    tr, mt = simulate_batch(p, deltas, np.asarray([tau_d]), n, dt, jnp.array([1e-9]), False, keep_trace=True)
-    e = np.asarray(tr.e)[:, 0, :]
-    a = np.abs(e)
-    monotone = np.all(np.diff(a, axis=1) <= 0, axis=1) & np.all(np.isfinite(a), axis=1)
-    final_rel = a[:, -1] / abs(p.e0)
+    _, mt = simulate_batch(p, deltas, np.asarray([tau_d]), n, dt, jnp.array([1e-9]), False, keep_trace=False)
+    finite = np.asarray(mt.finite)[:, 0]
+    monotone = (np.asarray(mt.max_growth)[:, 0] <= 0) & finite
+    final_rel = np.where(finite, np.abs(np.asarray(mt.e_end)[:, 0]) / abs(p.e0), np.inf)
     converged = monotone & (final_rel < 1e-6) & (np.asarray(mt.overshoot)[:, 0] <= 0)
     return {"delta": deltas, "final_rel": final_rel, "monotone": monotone, "converged": converged}
 
@@ -535,14 +547,19 @@ def ringing_map(
     taus = np.asarray(taus, float)
     n = int(math.ceil(horizon / dt))
     _, mt = simulate_batch(p, deltas, taus, n, dt, jnp.array([tol_nm * 1e-9]), True, keep_trace=False)
+    return ringing_summary(mt, deltas, taus, horizon, tol_nm, p.e0)
+
+
+def ringing_summary(mt: Metrics, deltas: Array, taus: Array, horizon: float, tol_nm: float, e0: float, k_tol: int = 0) -> dict:
+    """The :func:`ringing_map` dictionary from batched carry metrics (tolerance column ``k_tol``)."""
     crossings = np.asarray(mt.n_cross)
     overshoot_nm = 1e9 * np.asarray(mt.overshoot)
-    settle = metrics_settling_ms(mt)[..., 0]
-    diverged = ~np.asarray(mt.finite) | (np.asarray(mt.max_abs_e) > 10 * abs(p.e0))
+    settle = metrics_settling_ms(mt)[..., k_tol]
+    diverged = ~np.asarray(mt.finite) | (np.asarray(mt.max_abs_e) > 10 * abs(e0))
     status = np.where(diverged, 3, np.where(np.isnan(settle), 2, np.where(crossings > 0, 1, 0)))
     return {
-        "delta": deltas,
-        "tau_ms": 1e3 * taus,
+        "delta": np.asarray(deltas, float),
+        "tau_ms": 1e3 * np.asarray(taus, float),
         "zero_crossings": crossings,
         "reversals": np.asarray(mt.n_rev),
         "overshoot_nm": overshoot_nm,

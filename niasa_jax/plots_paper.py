@@ -65,15 +65,14 @@ def fig3_dahl(path: PathLike, sigma: float = 8e6, f_c: float = 1.0, n: int = 200
     plt.close(fig)
 
 
-def _fig_error(path, deltas, tau_ms, horizon_ms, mass, dt, p, title):
-    p = p._replace(tau_d=float(tau_ms) * 1e-3)
-    n = int(np.ceil(horizon_ms * 1e-3 / dt))
-    tr, _ = paper.simulate_batch(p, jnp.asarray([float(d) for d in deltas]), jnp.asarray([p.tau_d]), n, dt, mass=mass)
-    t_ms = 1e3 * np.asarray(tr.t)[0, 0]
+def plot_error_traces(path: PathLike, t: np.ndarray, traces: dict, tau_ms: float, e0: float, title: str) -> None:
+    """Host-only plot of e(t) traces [m] against t [s], labelled by ``traces``' keys, with the ideal
+    response $e_0e^{-t/\tau_d}$ (eq. 14); axes in ms and nm."""
+    t_ms = 1e3 * np.asarray(t, float)
     fig, ax = plt.subplots(figsize=(6, 4))
-    for i, d in enumerate(deltas):
-        ax.plot(t_ms, 1e9 * np.asarray(tr.e)[i, 0], lw=1.3, label=f"δ = {d}")
-    ax.plot(t_ms, 1e9 * p.e0 * np.exp(-t_ms / float(tau_ms)), "k--", lw=1.2, label=r"ideal $e_0 e^{-t/\tau_d}$")
+    for label, e in traces.items():
+        ax.plot(t_ms, 1e9 * np.asarray(e, float), lw=1.3, label=label)
+    ax.plot(t_ms, 1e9 * e0 * np.exp(-t_ms / float(tau_ms)), "k--", lw=1.2, label=r"ideal $e_0 e^{-t/\tau_d}$")
     ax.axhline(0.0, color="0.6", lw=0.8)
     ax.set_xlabel("time t [ms]")
     ax.set_ylabel("position error e [nm]")
@@ -83,6 +82,14 @@ def _fig_error(path, deltas, tau_ms, horizon_ms, mass, dt, p, title):
     fig.tight_layout()
     savefig_atomic(fig, path, dpi=150)
     plt.close(fig)
+
+
+def _fig_error(path, deltas, tau_ms, horizon_ms, mass, dt, p, title):
+    p = p._replace(tau_d=float(tau_ms) * 1e-3)
+    n = int(np.ceil(horizon_ms * 1e-3 / dt))
+    tr, _ = paper.simulate_batch(p, jnp.asarray([float(d) for d in deltas]), jnp.asarray([p.tau_d]), n, dt, mass=mass)
+    e = np.asarray(tr.e)[:, 0]
+    plot_error_traces(path, np.asarray(tr.t)[0, 0], {f"δ = {d}": e[i] for i, d in enumerate(deltas)}, tau_ms, p.e0, title)
 
 
 def fig7_massless(

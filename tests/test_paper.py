@@ -16,6 +16,10 @@ from niasa_jax.errors import NiasaError
 
 TAB = P.TableI()
 TOL = jnp.array([1e-9, 3e-9, 10e-9])
+# Shared scan lengths: n_steps is static, so reusing a few lengths keeps compilations (and the
+# test time) down.
+N_ML = 4000  # massless runs
+N_M = 3000  # runs with mass (30 ms at h = 10 µs)
 
 
 def _ivp_direct(p: P.TableI, delta: float, t_eval: np.ndarray):
@@ -55,7 +59,7 @@ def _ivp_direct(p: P.TableI, delta: float, t_eval: np.ndarray):
 
 def test_massless_delta0_is_ideal_exponential():
     # δ = 0 and F0 = F̂0: true and model stiffness are identical, so ė = −e/τ_d exactly (eq. 14).
-    tr, mt = P.simulate(TAB, 0.0, 4000, 1e-5, TOL, mass=False)
+    tr, mt = P.simulate(TAB, 0.0, N_ML, 1e-5, TOL, mass=False)
     t, e = np.asarray(tr.t), np.asarray(tr.e)
     ideal = TAB.e0 * np.exp(-t / TAB.tau_d)
     assert np.max(np.abs(e - ideal) / ideal) < 1e-10  # measured 3.7e-12 (RK4 truncation, h/τ = 2.5e-3)
@@ -70,26 +74,28 @@ def _order(values):
 
 
 def test_rk4_fourth_order_smooth_massless():
-    # δ = 1: the stiffness ratio changes along the branch (a smooth nonlinear case), T = 20 ms.
-    vals = [float(P.simulate(TAB, 1.0, int(round(0.02 / h)), h, TOL, mass=False)[0].e[-1]) for h in (4e-4, 2e-4, 1e-4)]
+    # δ = 1: the stiffness ratio changes along the branch (a smooth nonlinear case).  Same n_steps
+    # for every h (one compilation); compare e at the common time T = 20 ms.
+    vals = [float(P.simulate(TAB, 1.0, N_ML, h, TOL, mass=False)[0].e[int(round(0.02 / h))]) for h in (4e-4, 2e-4, 1e-4)]
     assert 3.7 < _order(vals) < 4.3
 
 
 def test_rk4_fourth_order_with_mass_through_reversals():
     # Step splitting at the located reversal keeps 4th order although the stiffness jumps there.
+    # T = 30 ms: 16 reversals at δ = −0.5.
     vals, revs = [], []
     for h in (4e-5, 2e-5, 1e-5):
-        tr, mt = P.simulate(TAB, -0.5, int(round(0.03 / h)), h, TOL, mass=True)
-        vals.append(float(tr.e[-1]))
-        revs.append(int(mt.n_rev))
-    assert revs[0] == revs[1] == revs[2] > 5
+        k = int(round(0.03 / h))
+        tr, _ = P.simulate(TAB, -0.5, N_M, h, TOL, mass=True)
+        vals.append(float(tr.e[k]))
+        revs.append(int(np.sum(np.diff(np.asarray(tr.s)[: k + 1]) != 0)))
+    assert revs[0] == revs[1] == revs[2] == 16
     assert 3.7 < _order(vals) < 4.3
 
 
 @pytest.mark.parametrize("delta", [-0.5, 0.0, 1.0])
 def test_third_order_model_matches_direct_and_solve_ivp(delta):
-    h, T = 1e-5, 0.03
-    n = int(round(T / h))
+    h, n = 1e-5, N_M
     tr, mt = P.simulate(TAB, delta, n, h, TOL, mass=True)
     _, e_direct = P.simulate_direct(TAB, delta, n, h)
     t_eval = np.arange(301) * 1e-4
@@ -106,7 +112,7 @@ def test_third_order_model_matches_direct_and_solve_ivp(delta):
 
 
 def test_branch_switch_conserves_force():
-    tr, mt = P.simulate(TAB, -0.5, 3000, 1e-5, TOL, mass=True)
+    tr, mt = P.simulate(TAB, -0.5, N_M, 1e-5, TOL, mass=True)
     s, f, fh, e = (np.asarray(a) for a in (tr.s, tr.force, tr.force_hat, tr.e))
     k = np.nonzero(np.diff(s) != 0)[0]  # steps containing a reversal
     assert len(k) == int(mt.n_rev) > 5
@@ -128,12 +134,12 @@ def test_branch_switch_conserves_force():
 
 def test_step_switches_branch_with_old_branch_force():
     # One step across a reversal: the new branch's F_b, F̂_b are the old branches' values at e_b.
-    tr, _ = P.simulate(TAB, 0.0, 3000, 1e-5, TOL, mass=True)
+    tr, _ = P.simulate(TAB, 0.0, N_M, 1e-5, TOL, mass=True)
     s = np.asarray(tr.s)
     j = int(np.nonzero(np.diff(s) != 0)[0][0])
     # rebuild the carry at sample j by stepping the step function alone
     c = _carry_after(j)
-    c1 = P.step(c, TAB, jnp.asarray(0.0), jnp.asarray(1e-5), TOL, True)
+    c1 = _advance(c, 1)
     assert float(c1.br.s) == -float(c.br.s)
     f_old, _ = P.branch_force(c1.br.e_b, c.br.e_b, c.br.f_b, c.br.s, TAB.sigma_hat, TAB.f_c)
     fh_old, _ = P.branch_force(c1.br.e_b, c.br.e_b, c.br.fh_b, c.br.s, TAB.sigma_hat, TAB.f_c)
@@ -143,34 +149,46 @@ def test_step_switches_branch_with_old_branch_force():
     assert float(c1.y[0]) == pytest.approx(float(tr.e[j + 1]), abs=1e-20)
 
 
+@jax.jit
+def _advance(c: P.Carry, j) -> P.Carry:
+    return jax.lax.fori_loop(0, j, lambda _, c: P.step(c, TAB, jnp.asarray(0.0), jnp.asarray(1e-5), TOL, True), c)
+
+
 def _carry_after(j: int) -> P.Carry:
-    y, br = P.initial_state(TAB, True)
-    a0 = jnp.abs(y[0])
-    mt = P.Metrics(jnp.array(0), jnp.array(0), jnp.array(0.0), a0, jnp.zeros(3), a0 > TOL, jnp.array(True))
-    c = P.Carry(y=y, br=br, t=jnp.array(0.0), metrics=mt)
-    stepper = jax.jit(lambda c: P.step(c, TAB, jnp.asarray(0.0), jnp.asarray(1e-5), TOL, True))
-    for _ in range(j):
-        c = stepper(c)
-    return c
+    return _advance(P.initial_carry(TAB, TOL, True), j)
 
 
-def test_vmap_equals_loop():
-    deltas, taus = [-0.5, 0.0, 1.0], [4e-3, 10e-3]
-    tr, mt = P.simulate_batch(TAB, deltas, taus, 1500, 1e-5, TOL, mass=True)
-    for i, d in enumerate(deltas):
-        for j, tau in enumerate(taus):
-            tr1, mt1 = P.simulate(TAB._replace(tau_d=tau), d, 1500, 1e-5, TOL, mass=True)
+DELTAS, TAUS = [-0.5, 0.0, 1.0], [4e-3, 10e-3]
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return P.simulate_batch(TAB, DELTAS, TAUS, N_M, 1e-5, TOL, mass=True)
+
+
+def test_vmap_equals_loop(batch):
+    tr, mt = batch
+    for i, d in enumerate(DELTAS):
+        for j, tau in enumerate(TAUS):
+            tr1, mt1 = P.simulate(TAB._replace(tau_d=tau), d, N_M, 1e-5, TOL, mass=True)
             np.testing.assert_allclose(np.asarray(tr.e)[i, j], np.asarray(tr1.e), rtol=1e-13, atol=1e-20)  # 1e-11 nm: XLA fusion differs under vmap
             assert int(mt.n_rev[i, j]) == int(mt1.n_rev)
 
 
-def test_settling_trace_and_carry_agree():
-    tr, mt = P.simulate_batch(TAB, [-0.5, 0.0], [4e-3], 6000, 1e-5, TOL, mass=True)
+def test_settling_trace_and_carry_agree(batch):
+    tr, mt = batch
     carry_ms = P.metrics_settling_ms(mt)
-    for i in range(2):
-        for k, tol in enumerate(np.asarray(TOL)):
-            ms = P.settling_ms(np.asarray(tr.t)[i, 0], np.asarray(tr.e)[i, 0], float(tol))
-            assert ms == pytest.approx(float(carry_ms[i, 0, k]), abs=1e-9)
+    n_none = 0
+    for i in range(len(DELTAS)):
+        for j in range(len(TAUS)):
+            for k, tol in enumerate(np.asarray(TOL)):
+                ms = P.settling_ms(np.asarray(tr.t)[i, j], np.asarray(tr.e)[i, j], float(tol))
+                if ms is None:
+                    n_none += 1
+                    assert np.isnan(carry_ms[i, j, k])
+                else:
+                    assert ms == pytest.approx(float(carry_ms[i, j, k]), abs=1e-9)
+    assert 0 < n_none < carry_ms.size  # both settled and not-yet-settled cases in 30 ms
     # not settled within a too-short horizon -> None / NaN
     assert P.settling_ms(np.array([0.0, 1.0]), np.array([5e-9, 4e-9]), 1e-9) is None
     assert P.settling_ms(np.array([0.0, 1.0]), np.array([5e-10, 4e-10]), 1e-9) == 0.0
@@ -194,11 +212,15 @@ def test_massless_robust_stability_grid():
     assert np.all(r["converged"]) and np.all(r["monotone"])
 
 
-def test_figures_written(tmp_path):
+def test_figures_written(tmp_path, batch):
+    tr, mt = batch  # reuse the batched run (no extra compilation)
     PP.fig3_dahl(tmp_path / "f3.png", n=400)
-    PP.fig7_massless(tmp_path / "f7.png", horizon_ms=15.0)
-    PP.fig8_with_mass(tmp_path / "f8.png", ("-0.5", "0"), horizon_ms=15.0)
-    rmap = P.ringing_map([-0.5, 0.0], [4e-3, 10e-3], horizon=0.015)
+    PP.fig7_massless(tmp_path / "f7.png", ("0", "1"), horizon_ms=10.0, dt=4e-5)
+    e = np.asarray(tr.e)[:, 0]
+    PP.plot_error_traces(tmp_path / "f8.png", np.asarray(tr.t)[0, 0], {f"δ = {d}": e[i] for i, d in enumerate(DELTAS)},
+                         4.0, TAB.e0, "with mass")
+    rmap = P.ringing_summary(mt, DELTAS, TAUS, 0.03, 1.0, TAB.e0)
+    assert rmap["status"].shape == (3, 2)
     PP.fig_robust_map(tmp_path / "map.png", rmap)
     for name in ("f3.png", "f7.png", "f8.png", "map.png"):
         assert (tmp_path / name).stat().st_size > 1000
