@@ -231,3 +231,21 @@ def test_dahl_loop_saturates_and_is_continuous():
     f = PP.dahl_loop(x)
     assert np.all(np.abs(f) <= 1.0 + 1e-12)
     assert np.max(np.abs(np.diff(f))) <= 2 * 8e6 * np.max(np.abs(np.diff(x))) + 1e-12
+
+
+def test_float32_agrees_with_float64():
+    # Error coordinates keep nm-sized numbers, so float32 is usable; run it in a fresh process
+    # (this session has x64 enabled by conftest).
+    import os
+    import subprocess
+    import sys
+
+    code = ("import numpy as np; from niasa_jax import paper as P; "
+            "tr, mt = P.simulate(P.TableI(), -0.5, 3000, 1e-5, np.array([1e-9]), True); "
+            "print(tr.e.dtype, float(tr.e[-1]), int(mt.n_rev))")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_ENABLE_X64="0")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.split()
+    tr, mt = P.simulate(TAB, -0.5, N_M, 1e-5, TOL, mass=True)
+    assert out[0] == "float32"
+    assert int(out[2]) == int(mt.n_rev)
+    assert abs(float(out[1]) - float(tr.e[-1])) < 1e-13  # measured 2e-15 m (e0 = 6.25e-8 m)
