@@ -21,6 +21,7 @@ objective is the mean squared force residual (:func:`identification.model.loss`)
 mean squared force, so its value is the squared relative force error.
 
 Optimiser: ``optax.adam`` for ``adam_steps`` steps (robust far from the optimum, e.g. σ off by ×16),
+(stopped early once no start improves the objective by more than ``adam_rtol`` over a chunk),
 then ``optax.lbfgs`` (zoom line search, ``optax.value_and_grad_from_state``) until the gradient
 norm falls below ``gtol`` or the relative objective change below ``ftol`` or ``max_iter``.  Several
 starts (σ spread ×4 per start around the guess) run at once; the best one per log is kept.  Logs,
@@ -70,6 +71,7 @@ class FitOptions:
     starts: int = 3
     adam_steps: int = 150
     adam_lr: float = 0.05
+    adam_rtol: float = 1e-3
     max_iter: int = 200
     gtol: float = 1e-9
     ftol: float = 1e-13
@@ -336,11 +338,19 @@ def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: s
     st = init(theta0, *data)
     n_adam = -(-opts.adam_steps // opts.chunk) if opts.adam_steps else 0
     t0 = time.perf_counter()
+    prev = np.asarray(st.value)
     for k in range(n_adam):
         st = adam_chunk(st, *data)
+        now = np.asarray(st.value)
+        # Adam only has to bring every start into L-BFGS's basin: stop once no start improves by
+        # more than adam_rtol over a chunk
+        stalled = np.all(np.abs(prev - now) <= opts.adam_rtol * np.abs(now))
+        prev = now
         if opts.verbose:
             print(f"\r  {label}: Adam {min((k + 1) * opts.chunk, opts.adam_steps)}/{opts.adam_steps}  "
                   f"best rel. error {math.sqrt(float(jnp.min(st.value))):.4%}  ({time.perf_counter() - t0:.1f} s)", end="", file=sys.stderr, flush=True)
+        if stalled:
+            break
     while True:
         st = lbfgs_chunk(st, *data)
         it, done = np.asarray(st.it), np.asarray(st.done)
