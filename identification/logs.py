@@ -681,6 +681,18 @@ def load_log(
         arrays[name] = (t_ns, np.concatenate(want.values[name]))
 
     t_ns, position = arrays["position"]
+    if not scan.complete and len(t_ns) > 1:
+        # the lost part may hold the other topics' last messages: keep only the samples that every
+        # topic covers, so that no command is held past its end and no force is missing
+        tol_end = 0.1 * float(np.median(np.diff(t_ns)))
+        t_end = min(int(a[0][-1]) for a in arrays.values() if a[0].size) + tol_end
+        keep = t_ns <= t_end
+        for name, topic, _ in spec:
+            if topic == position_topic and name in arrays:
+                arrays[name] = (arrays[name][0][keep], arrays[name][1][keep])
+        t_ns, position = arrays["position"]
+        if not t_ns.size:
+            raise missing(position_topic)
     t0_ns = int(t_ns[0])
     if not scan.complete and not allow_truncated:
         raise NiasaError(

@@ -424,3 +424,34 @@ def test_cli_log_writes_a_readable_log(tmp_path, capsys):
     assert log.command is not None and len(log.t) > 100 and log.gaps == ()
     assert "truth" in log.metadata and "stage" in log.metadata
     assert main(["log", "--out", str(out), "--moves", "0"]) == 2
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_fuzz_flips_and_cuts_never_give_garbage(tmp_path, compression):
+    """Random single-byte flips and cuts anywhere: a NiasaError, or exactly (a prefix of) the data."""
+    t, x, f, c = _signals(200, seed=5)
+    p = tmp_path / "ok.mcap"
+    write_log(p, t, x, f, c, chunk_size=2048, compression=compression, metadata={"stage": {"name": "fuzz"}})
+    data = p.read_bytes()
+    rng = np.random.default_rng(7)
+    q = tmp_path / "bad.mcap"
+    cases = [("flip", int(i)) for i in rng.integers(0, len(data), 120)] + [("cut", int(i)) for i in rng.integers(1, len(data), 60)]
+    outcomes = {"error": 0, "prefix": 0}
+    for kind, i in cases:
+        b = bytearray(data)
+        if kind == "flip":
+            b[i] ^= 0xFF
+        else:
+            del b[i:]
+        q.write_bytes(bytes(b))
+        try:
+            log = load_log(q, allow_truncated=True)
+        except NiasaError:
+            outcomes["error"] += 1
+            continue
+        k = len(log.t)
+        assert 0 < k <= len(t), (kind, i)
+        for got, want in ((log.t, t), (log.position, x), (log.force, f), (log.command, c)):
+            assert np.array_equal(got, want[:k]), (kind, i)
+        outcomes["prefix"] += 1
+    assert outcomes["error"] > 0 and outcomes["prefix"] > 0
