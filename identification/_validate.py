@@ -66,6 +66,9 @@ def match_times(
     """
     if other_ns.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    if other_ns.shape == ref_ns.shape and np.array_equal(other_ns, ref_ns):  # the usual case
+        k = np.arange(other_ns.size, dtype=np.int64)
+        return k, k
     j = np.searchsorted(ref_ns, other_ns)
     lo = np.clip(j - 1, 0, len(ref_ns) - 1)
     hi = np.clip(j, 0, len(ref_ns) - 1)

@@ -455,3 +455,41 @@ def test_fuzz_flips_and_cuts_never_give_garbage(tmp_path, compression):
             assert np.array_equal(got, want[:k]), (kind, i)
         outcomes["prefix"] += 1
     assert outcomes["error"] > 0 and outcomes["prefix"] > 0
+
+
+def test_protobuf_optional(tmp_path, monkeypatch):
+    t, x, f, c = _signals(50)
+    p = tmp_path / "pb.mcap"
+    write_log(p, t, x, f, c, encoding="protobuf")
+    monkeypatch.setitem(__import__("sys").modules, "google.protobuf", None)
+    with pytest.raises(NiasaError, match="needs the 'protobuf'"):
+        load_log(p)
+    with pytest.raises(NiasaError, match="needs the 'protobuf'"):
+        write_log(tmp_path / "pb2.mcap", t, x, f, c, encoding="protobuf")
+
+
+def _big_endian(le: bytes) -> bytes:
+    """Byte-swap the standard single-joint layout (sec, nanosec, counts, float64s) to CDR_BE."""
+    b = bytearray(le)
+    b[1] = 0
+    for off in (4, 8, 12, 20, 24, 36, 40):
+        b[off:off + 4] = b[off:off + 4][::-1]
+    for off in (28, 44):
+        b[off:off + 8] = b[off:off + 8][::-1]
+    return bytes(b)
+
+
+def test_big_endian_cdr_fast_and_exact(tmp_path):
+    n = 300
+    rng = np.random.default_rng(2)
+    x, e = rng.normal(size=n), rng.normal(size=n)
+    t_ns = [T0 + i * 1_000_000 for i in range(n)]
+    states = [(tn, _big_endian(_state(tn, x[i], e[i])[1])) for i, tn in enumerate(t_ns)]
+    p = tmp_path / "be.mcap"
+    _raw_log(p, states)
+    ref = _reference(p)["/stage/joint_states"]
+    assert np.array_equal(ref[:, 1], x)  # mcap_ros2 agrees that the bytes are valid CDR_BE
+    log = load_log(p)
+    assert np.array_equal(log.position, x) and np.array_equal(log.force, e)
+    d = _cdr.decode_joint_state(states[0][1])
+    assert not d.little_endian and d.position == (x[0],) and d.sec == T0 // 10**9
