@@ -57,12 +57,15 @@ def match_times(
     other_topic: str,
     other_ns: np.ndarray,
     tol_ns: int,
+    max_step_ns: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Match each ``other`` timestamp to the nearest ``ref`` timestamp within ``tol_ns``.
+    """Match ``other`` timestamps to ``ref`` timestamps (both strictly increasing) within ``tol_ns``.
 
-    Both arrays are strictly increasing. Returns ``(ref_index, other_index)`` of matched pairs.
-    Raises when any ``other`` time matches no ``ref`` time: the two topics are then stamped by
-    different clocks (or at different instants), and aligning them would invent data.
+    Returns ``(ref_index, other_index)`` of the matched pairs. An ``other`` time with no ``ref``
+    sample within ``tol_ns`` is accepted only where ``ref`` has a gap (a step longer than
+    ``max_step_ns``) or outside ``ref``'s time range: the ``ref`` sample was dropped. Anywhere else
+    (or when nothing matches) the topics are stamped by different clocks, and aligning them would
+    invent data, so this raises.
     """
     if other_ns.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -76,16 +79,21 @@ def match_times(
     d_hi = np.abs(other_ns - ref_ns[hi])
     nearest = np.where(d_hi < d_lo, hi, lo)
     dist = np.minimum(d_lo, d_hi)
-    bad = np.flatnonzero(dist > tol_ns)
-    if bad.size:
-        k = int(bad[0])
+    matched = dist <= tol_ns
+    inside = (j > 0) & (j < len(ref_ns))
+    step = (ref_ns[hi] - ref_ns[lo]).astype(np.float64)
+    bad = np.flatnonzero(~matched & inside & (step <= max_step_ns))
+    if bad.size or not matched.any():
+        k = int(bad[0]) if bad.size else 0
+        n_bad = bad.size if bad.size else other_ns.size
         raise NiasaError(
-            f"{path}: topics {ref_topic} and {other_topic} are on different clocks: {bad.size} of "
+            f"{path}: topics {ref_topic} and {other_topic} are on different clocks: {n_bad} of "
             f"{other_ns.size} {other_topic} timestamps match no {ref_topic} sample within "
             f"{tol_ns / 1e6:.3g} ms (first: message {k}, off by {int(dist[k]) / 1e9:.6g} s); "
             "both topics must be stamped with the sample time of the same clock"
         )
-    return nearest.astype(np.int64), np.arange(other_ns.size, dtype=np.int64)
+    idx = np.flatnonzero(matched)
+    return nearest[idx].astype(np.int64), idx.astype(np.int64)
 
 
 def sample_period_ns(t_ns: np.ndarray) -> float:

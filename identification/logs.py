@@ -709,12 +709,15 @@ def load_log(
     ft_ns, force = arrays["force"]
     if force_topic != position_topic:
         _validate.check_increasing(path, force_topic, ft_ns)
-        ri, fi = _validate.match_times(path, position_topic, t_ns, force_topic, ft_ns, tol)
+        ri, fi = _validate.match_times(path, position_topic, t_ns, force_topic, ft_ns, tol, max_gap_factor * period)
         keep = np.zeros(len(t_ns), bool)
         keep[ri] = True
         f_full = np.empty(len(t_ns))
         f_full[ri] = force[fi]
-        t_ns, position, force = t_ns[keep], position[keep], f_full[keep]  # samples without force become gaps
+        # samples without a force become gaps (nothing is interpolated)
+        t_ns, position, force = t_ns[keep], position[keep], f_full[keep]
+        if "command" in arrays and command_topic == position_topic:
+            arrays["command"] = (arrays["command"][0][keep], arrays["command"][1][keep])
         t0_ns = int(t_ns[0])
     force = force * float(force_per_unit)
 
@@ -723,7 +726,7 @@ def load_log(
         ct_ns, cvals = arrays["command"]
         if command_topic != position_topic:
             _validate.check_increasing(path, command_topic, ct_ns)
-            ri, ci = _validate.match_times(path, position_topic, t_ns, command_topic, ct_ns, tol)
+            ri, ci = _validate.match_times(path, position_topic, t_ns, command_topic, ct_ns, tol, max_gap_factor * period)
             if ri.size == 0 or ri[0] != 0:
                 first = (int(ct_ns[0]) - t0_ns) / 1e9 if ct_ns.size else float("nan")
                 raise NiasaError(

@@ -327,7 +327,7 @@ def test_different_clocks(tmp_path):
     cmds = [(tn + 500_000, _cdr.encode_joint_state(0, 0, [0.0])) for tn in t_ns]
     p = tmp_path / "clock.mcap"
     _raw_log(p, states, cmds)
-    with pytest.raises(NiasaError, match=r"different clocks: 100 of 100 /stage/joint_commands timestamps"):
+    with pytest.raises(NiasaError, match=r"different clocks: 99 of 100 /stage/joint_commands timestamps"):
         load_log(p)
     # force on its own topic, stamped by a clock 1000 s off
     fstates = [(tn + 10**12, _cdr.encode_joint_state(0, 0, (), (), [1.0])) for tn in t_ns]
@@ -493,3 +493,20 @@ def test_big_endian_cdr_fast_and_exact(tmp_path):
     assert np.array_equal(log.position, x) and np.array_equal(log.force, e)
     d = _cdr.decode_joint_state(states[0][1])
     assert not d.little_endian and d.position == (x[0],) and d.sec == T0 // 10**9
+
+
+def test_separate_force_topic_with_drops(tmp_path):
+    """Force on its own topic, same clock; a sample dropped on either topic is a gap, not an error."""
+    n = 100
+    t_ns = [T0 + i * 1_000_000 for i in range(n)]
+    x = np.arange(n) * 1e-6
+    fv = np.arange(n) * 0.5
+    states = [(tn, _cdr.encode_joint_state(0, 0, [x[i]])) for i, tn in enumerate(t_ns) if i != 40]
+    forces = [(tn, _cdr.encode_joint_state(0, 0, (), (), [fv[i]])) for i, tn in enumerate(t_ns) if i != 70]
+    p = tmp_path / "sep.mcap"
+    _raw_log(p, states, forces, command_topic="/force")
+    log = load_log(p, force_topic="/force", position_field="position[0]", command_topic=None)
+    keep = np.ones(n, bool)
+    keep[[40, 70]] = False
+    assert np.array_equal(log.position, x[keep]) and np.array_equal(log.force, fv[keep])
+    assert [g["index"] for g in log.gaps] == [40, 69] and len(log.segments) == 3
