@@ -585,6 +585,7 @@ def add_mapping_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--command-field", default="position[0]", help="field path of the commanded position [m] (default %(default)s)")
     g.add_argument("--force-per-unit", type=float, default=1.0, help="newtons per logged force unit, e.g. N/A for a log of motor current (default 1)")
     g.add_argument("--allow-truncated", action="store_true", help="accept the complete chunks of a truncated (unfinished) log")
+    g.add_argument("--max-gap-factor", type=float, default=1.5, help="a time step longer than this many sample periods is a gap (default %(default)s)")
 
 
 def mapping_from_args(args: argparse.Namespace) -> dict:
@@ -599,6 +600,7 @@ def mapping_from_args(args: argparse.Namespace) -> dict:
         "command_field": args.command_field,
         "force_per_unit": args.force_per_unit,
         "allow_truncated": args.allow_truncated,
+        "max_gap_factor": args.max_gap_factor,
     }
 
 

@@ -13,7 +13,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", metavar="FILE.mcap", help="the MCAP stage log")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument("--hysteresis-counts", type=float, default=3.0, help="reversal hysteresis in encoder counts (default %(default)s)")
-    parser.add_argument("--max-gap-factor", type=float, default=1.5, help="a step longer than this many periods is a gap (default %(default)s)")
     add_mapping_arguments(parser)
 
 
@@ -21,7 +20,7 @@ def run(args: argparse.Namespace) -> int:
     """Load, validate and summarise the log; errors are NiasaError (one line, exit 2)."""
     from identification.logs import load_log, mapping_from_args, summarize, topic_counts
 
-    log = load_log(args.file, max_gap_factor=args.max_gap_factor, **mapping_from_args(args))
+    log = load_log(args.file, **mapping_from_args(args))
     summary = summarize(log, hysteresis_counts=args.hysteresis_counts)
     summary["topics"] = topic_counts(args.file)
     if args.json:
