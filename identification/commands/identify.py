@@ -101,7 +101,8 @@ def _fmt(entry: dict) -> str:
     return f"{v:12.5g}  [no interval]"
 
 
-def print_table(label: str, entry: dict, file=sys.stdout) -> None:
+def print_table(label: str, entry: dict, file=None) -> None:
+    file = file or sys.stdout
     fit = entry["fit"]
     print(f"\n{label}", file=file)
     print(f"  rms force error {fit['rmse_N']:.4g} N ({fit['relative_error']:.3%}), {fit['iterations']} L-BFGS iterations, "

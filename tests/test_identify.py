@@ -1,0 +1,250 @@
+"""Tests of the identifier (identification.model / fit / report, ``niasa identify``)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from identification import model as M
+from identification.fit import FitOptions, fit_logs, initial_guess, objective, to_params
+from identification.report import analyse, autocorrelation_factor, nominal_block
+from niasa_jax.logsim import simulate_log
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+EMPS_MCAP = os.path.join(ROOT, "data", "emps.mcap")
+EMPS_CSV = "/work/shared/data/emps/EMPS_train.csv"
+PUBLISHED = {"mass": 95.1089, "viscous": 203.5034, "f_c": 20.3935, "force_offset": -3.1648}
+
+
+def _sim_prep(seed, **kw):
+    d = simulate_log(20, seed, force_noise_std=0.01, **kw)
+    return M.prepare(d["t"], d["position"], d["force"], quantum_m=61e-12, sample_rate_hz=8000.0), d
+
+
+@pytest.fixture(scope="module")
+def sims():
+    """Two Dahl logs, sigma = 4 and 16 N/um, fitted together (batched) once for several tests."""
+    truths = [dict(sigma=4e6, f_c=0.62, mass=1.8, force_offset=0.05), dict(sigma=16e6, f_c=0.8, mass=1.5, force_offset=-0.02)]
+    preps = [_sim_prep(11 + i, **t)[0] for i, t in enumerate(truths)]
+    res = fit_logs(preps, FitOptions())
+    return truths, preps, res
+
+
+# ----------------------------------------------------------------------------------------------
+# model pieces against independent references
+
+
+def _numpy_dahl(x, sigma, f_c):
+    """Slow reference: Dahl i = 1 branch formula (eq. 20) sample by sample, written from the paper."""
+    f, out = 0.0, []
+    for d in np.diff(x, prepend=x[0]):
+        if d != 0:
+            s = math.copysign(1.0, d)
+            f = s * f_c - (s * f_c - f) * math.exp(-sigma * abs(d) / f_c)
+        out.append(f)
+    return np.array(out)
+
+
+def test_branch_scan_equals_sample_scan_and_numpy():
+    rng = np.random.default_rng(0)
+    # a random walk with reversals of every size, quantised to 61 pm
+    x = np.cumsum(rng.normal(0, 20e-9, 3000) * (rng.uniform(size=3000) < 0.7))
+    x = 61e-12 * np.round((x + 0.05) / 61e-12)
+    dx, branch, disp, bdx = M.branches(x)
+    sigma, f_c = 8e6, 0.62
+    a = np.asarray(M.dahl_force(jnp.asarray(dx), sigma, f_c))
+    b = np.asarray(M.dahl_force_branches(jnp.asarray(bdx), jnp.asarray(branch), jnp.asarray(disp), sigma, f_c))
+    ref = _numpy_dahl(x, sigma, f_c)
+    np.testing.assert_allclose(a, ref, atol=1e-12)
+    np.testing.assert_allclose(b, ref, atol=1e-10)
+    assert np.all(np.abs(b) <= f_c + 1e-12)
+
+
+def test_play_operator_matches_loop():
+    rng = np.random.default_rng(1)
+    x = np.cumsum(rng.normal(0, 1.0, 500))
+    h = 1.5
+    y, ref = x[0], []
+    for v in x:
+        y = min(max(y, v - h), v + h)
+        ref.append(y)
+    np.testing.assert_allclose(M.play_operator(x, h), ref, atol=1e-12)
+    # one-count chatter leaves a one-count play operator at rest
+    chatter = 0.1 + 61e-12 * np.array([0, 1, 0, 1, 1, 0, 1, 0])
+    assert np.ptp(M.play_operator(chatter, 61e-12)) == 0.0
+
+
+def test_prepare_respects_segments():
+    n = 400
+    t = np.arange(n) / 1000.0
+    x = np.sin(2 * np.pi * t)
+    x[200:] += 1.0  # a jump at the gap must not be differenced
+    prep = M.prepare(t, x, np.zeros(n), segments=((0, 200), (200, n)), sample_rate_hz=1000.0, quantum_m=1e-9)
+    w = prep.traj.weight
+    assert w[:20].sum() == 0 and w[180:220].sum() == 0 and w[60:140].all()
+    assert np.max(np.abs(prep.traj.velocity[w > 0])) < 7.0  # 2π, no spike from the jump
+
+
+def test_gradient_matches_finite_differences():
+    prep, _ = _sim_prep(3, sigma=8e6, f_c=0.62, mass=1.8)
+    opts = FitOptions()
+    _, scale, _ = initial_guess(prep, opts)
+    traj, sc = jax.tree.map(jnp.asarray, prep.traj), jax.tree.map(jnp.asarray, scale)
+    mask, fixed = jnp.asarray(opts.fit_mask()), jnp.asarray(opts.fixed_values())
+    f = jax.jit(lambda th: objective(th, traj, sc, mask, fixed))
+    th = jnp.array([0.3, -0.2, 0.1, 0.5, -0.3])
+    g = np.asarray(jax.grad(f)(th))
+    for i in range(5):
+        e = np.zeros(5)
+        e[i] = 1e-5
+        fd = (float(f(th + e)) - float(f(th - e))) / 2e-5
+        assert abs(g[i] - fd) <= 1e-5 * max(abs(fd), 1e-3), (i, g[i], fd)
+
+
+# ----------------------------------------------------------------------------------------------
+# recovery, batching, identifiability
+
+
+def test_recovers_sigma_and_fc(sims):
+    truths, preps, res = sims
+    for t, prep, r in zip(truths, preps, res):
+        p = dict(zip(M.PARAM_NAMES, r.params))
+        assert r.converged
+        assert abs(p["sigma"] / t["sigma"] - 1) < 0.05, (p["sigma"], t["sigma"])
+        assert abs(p["f_c"] / t["f_c"] - 1) < 0.02, (p["f_c"], t["f_c"])
+        assert abs(p["mass"] / t["mass"] - 1) < 0.02
+        assert abs(p["offset"] - t["force_offset"]) < 0.01
+        a = analyse(prep, r, FitOptions())["parameters"]
+        assert a["sigma"]["identified"] and a["f_c"]["identified"], a["sigma"]
+        lo, hi = a["sigma"]["ci95"]
+        assert lo < p["sigma"] < hi
+
+
+def test_batched_fit_equals_single_fits(sims):
+    _, preps, res = sims
+    (alone,) = fit_logs([preps[1]], FitOptions())
+    np.testing.assert_allclose(alone.params, res[1].params, rtol=1e-6)
+
+
+def test_fixed_parameters_stay_fixed(sims):
+    truths, preps, _ = sims
+    opts = FitOptions(fit=("sigma", "f_c", "offset"), fixed=(("mass", 1.8),), starts=1)
+    (r,) = fit_logs([preps[0]], opts)
+    p = dict(zip(M.PARAM_NAMES, r.params))
+    assert p["mass"] == 1.8 and p["viscous"] == 0.0
+    assert abs(p["sigma"] / truths[0]["sigma"] - 1) < 0.05
+    a = analyse(preps[0], r, opts)["parameters"]
+    assert a["mass"]["fixed"] and not a["mass"]["identified"]
+
+
+def test_parameter_map_positive():
+    sc = jax.tree.map(jnp.asarray, initial_guess(_tiny_prep(), FitOptions())[1])
+    p = to_params(jnp.array([-50.0, -50.0, -50.0, 0.0, 0.0]), sc, jnp.ones(5, bool), jnp.zeros(5))
+    assert float(p.sigma) > 0 and float(p.f_c) > 0 and float(p.mass) > 0
+
+
+def _tiny_prep():
+    t = np.arange(2000) / 1000.0
+    x = 1e-3 * np.sin(2 * np.pi * t)
+    f = 2.0 * np.gradient(np.gradient(x, t), t) + 0.5 * np.sign(np.cos(2 * np.pi * t))
+    return M.prepare(t, x, f, quantum_m=1e-9)
+
+
+def test_autocorrelation_factor():
+    rng = np.random.default_rng(0)
+    assert autocorrelation_factor(rng.normal(size=20000)) < 1.2
+    ar = np.convolve(rng.normal(size=20000), np.ones(20) / 20, mode="same")
+    assert 15 < autocorrelation_factor(ar) < 50  # moving average of 20: κ ≈ 20
+
+
+def _emps_log_args():
+    if os.path.exists(EMPS_MCAP):
+        return [EMPS_MCAP]
+    pytest.skip("data/emps.mcap not present")
+
+
+def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
+    from niasa_jax.cli import main
+
+    out = tmp_path / "emps.json"
+    rc = main(["identify", *_emps_log_args(), "--out", str(out), "--quiet"])
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    ps = doc["parameters"]
+    for name, ref in PUBLISHED.items():
+        assert abs(ps[name]["value"] / ref - 1) < 0.02, (name, ps[name]["value"], ref)
+        assert ps[name]["identified"], ps[name]
+    assert ps["sigma"]["identified"] is False and "reason" in ps["sigma"]
+    assert doc["nominal"]["usable"] is False and "sigma" in doc["nominal"]["reason"]
+    # schema
+    for name, unit in (("sigma", "N/m"), ("f_c", "N"), ("mass", "kg"), ("viscous", "N*s/m"), ("force_offset", "N")):
+        e = ps[name]
+        assert e["unit"] == unit and isinstance(e["identified"], bool) and set(e) >= {"value", "ci95"}
+        assert e["ci95"] is None or (len(e["ci95"]) == 2 and e["ci95"][0] <= e["value"] <= e["ci95"][1])
+    assert set(doc["fit"]) >= {"rmse_N", "relative_error", "iterations", "converged", "seconds"}
+    assert doc["log"]["samples"] == 24841 and doc["log"]["reversals"] == 7 and abs(doc["log"]["duration_s"] - 24.84) < 0.01
+    assert set(doc["nominal"]) >= {"sigma_hat_N_per_m", "f_c_hat_N", "usable", "reason"}
+    assert abs(doc["fit"]["relative_error"] - 0.0408) < 0.005
+    assert (tmp_path / "emps.png").stat().st_size > 10000
+    assert "identified" in capsys.readouterr().out
+
+
+def test_nominal_rules():
+    good = {"fit": {"converged": True}, "parameters": {"sigma": {"value": 8e6, "identified": True}, "f_c": {"value": 0.6, "identified": True}}}
+    assert nominal_block(good)["usable"]
+    bad = json.loads(json.dumps(good))
+    bad["parameters"]["sigma"]["identified"] = False
+    assert not nominal_block(bad)["usable"]
+    bad = json.loads(json.dumps(good))
+    bad["fit"]["converged"] = False
+    assert "converge" in nominal_block(bad)["reason"]
+    several = nominal_block(None, several=True)
+    assert not several["usable"] and "--pooled" in several["reason"]
+
+
+@pytest.mark.parametrize("content,needle", [(b"not an mcap file at all", ""), (None, "no such file")])
+def test_bad_logs_give_one_line_errors(tmp_path, capsys, content, needle):
+    from niasa_jax.cli import main
+
+    path = tmp_path / "bad.mcap"
+    if content is not None:
+        path.write_bytes(content)
+    rc = main(["identify", str(path), "--out", str(tmp_path / "o.json"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("niasa: error:") and "\n" not in err and needle in err
+    assert not (tmp_path / "o.json").exists()
+
+
+def test_bad_options_give_one_line_errors(tmp_path, capsys):
+    from niasa_jax.cli import main
+
+    rc = main(["identify", *_emps_log_args(), "--fit", "sigma,stiction", "--out", str(tmp_path / "o.json")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "stiction" in err and "\n" not in err
+
+
+@pytest.mark.slow
+def test_two_logs_pooled_cli(tmp_path):
+    from identification.logs import write_log
+    from niasa_jax.cli import main
+
+    paths = []
+    for i in range(2):
+        d = simulate_log(12, 40 + i, sigma=8e6, f_c=0.62, force_noise_std=0.01)
+        p = tmp_path / f"log{i}.mcap"
+        write_log(p, d["t"], d["position"], d["force"], d["command"], metadata=d["metadata"])
+        paths.append(str(p))
+    out = tmp_path / "nominal.json"
+    assert main(["identify", *paths, "--pooled", "--out", str(out), "--quiet", "--no-plot"]) == 0
+    doc = json.loads(out.read_text())
+    assert len(doc["logs"]) == 2 and "pooled" in doc
+    assert abs(doc["pooled"]["parameters"]["sigma"]["value"] / 8e6 - 1) < 0.05
+    assert doc["nominal"]["usable"] and doc["nominal"]["source"] == "pooled"
+    assert main(["identify", *paths, "--out", str(out), "--quiet", "--no-plot"]) == 0
+    assert json.loads(out.read_text())["nominal"]["usable"] is False
