@@ -36,7 +36,7 @@ DEFAULTS: dict[str, Any] = {
     "sim": {
         "servo_rate_hz": 8000.0,
         "substeps": 4,
-        "record_s": 0.5,  # simulated time per trial from the start of the move
+        "record_s": 1.0,  # simulated time per trial from the start of the move (PID needs ~0.85 s to settle to 3 nm in every trial)
         "tolerances_nm": [3, 5, 10, 20, 50, 100],
         "chunk_size": 4096,
         "unroll": 4,

@@ -42,10 +42,13 @@ class SettleResult(NamedTuple):
 
 def init_metrics(tolerances: Array, x0: Array) -> SettleMetrics:
     k = tolerances.shape[0]
+    # Integer carries are built from the trial's own input x0, not from constants, so that under
+    # shard_map they vary over the trial axis like the rest of the carry.
+    zero_i = jnp.zeros_like(x0, dtype=jnp.int32)
     return SettleMetrics(
-        last_outside=jnp.full((k,), -1, dtype=jnp.int32),
+        last_outside=zero_i - jnp.ones((k,), dtype=jnp.int32),
         peak_overshoot=jnp.zeros_like(x0),
-        reversals=jnp.zeros((), dtype=jnp.int32),
+        reversals=zero_i,
         filtered=x0,
         direction=jnp.zeros_like(x0),
         last_error=jnp.zeros_like(x0),

@@ -198,19 +198,31 @@ def make_trial(study: Study, seed: jax.Array, index: jax.Array, dyn: dict[str, A
     return p, TrialInfo(sigma, f_c, d["mass"], d["mass_error"], direction, start)
 
 
+# Trials are simulated in blocks of this many, always: every block runs the same compiled
+# vectorised code whatever the chunk size or device count, so a trial's floating-point result is
+# bitwise the same however the run is split.  (A vectorised and a scalar XLA program may round
+# differently in the last bit, and the encoder quantiser can turn such a bit into one count.)
+BLOCK = 256
+
+
 def _chunk_impl(study: Study, seed: jax.Array, indices: jax.Array, dyn: dict[str, Any], tolerances: jax.Array):
+    """Per device: the local trial indices, in blocks of :data:`BLOCK`, one ``lax.map`` step each."""
     config = study.sim_config()
 
     def one(i):
         p, info = make_trial(study, seed, i, dyn)
         return simulate(config, p, tolerances.astype(study.dtype))[0], info
 
-    return jax.vmap(one)(indices)
+    out = jax.lax.map(jax.vmap(one), indices.reshape(-1, BLOCK))
+    return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
 
 
 @functools.lru_cache(maxsize=32)
-def _compiled_chunk(study: Study) -> Callable[..., Any]:
-    return jax.jit(functools.partial(_chunk_impl, study))
+def _compiled_chunk(study: Study, mesh: jax.sharding.Mesh) -> Callable[..., Any]:
+    P = jax.sharding.PartitionSpec
+    fn = jax.shard_map(functools.partial(_chunk_impl, study), mesh=mesh,
+                       in_specs=(P(), P("trials"), P(), P()), out_specs=P("trials"))
+    return jax.jit(fn)
 
 
 def _local_mesh(devices: list[Any] | None) -> jax.sharding.Mesh:
@@ -233,11 +245,13 @@ def run_trials(study: Study, dyn: dict[str, Any], tolerances_m: np.ndarray, seed
     """
     indices = np.asarray(indices, dtype=np.int64)
     mesh = _local_mesh(devices)
-    n_dev = mesh.devices.size
-    chunk = max(n_dev, int(math.ceil(min(chunk_size, max(len(indices), 1)) / n_dev)) * n_dev)
+    # At least two blocks per device: XLA simplifies a one-trip lax.map into straight-line code
+    # whose fusion (and so last-bit rounding) differs from the looped body (measured).
+    unit = 2 * BLOCK * mesh.devices.size
+    chunk = unit * max(1, math.ceil(min(chunk_size, max(len(indices), 1)) / unit))
     sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    fn = _compiled_chunk(study)
+    fn = _compiled_chunk(study, mesh)
     seed_arr = jax.device_put(jnp.asarray(seed, dtype=jnp.uint32), replicated)
     dyn_r = jax.device_put(dyn, replicated)
     tol_r = jax.device_put(jnp.asarray(tolerances_m), replicated)
@@ -353,3 +367,10 @@ def run_montecarlo(cfg: dict[str, Any], controllers: list[str], n_trials: int, s
     seconds = time.perf_counter() - t0
     return {"per_trial": per, "seconds": seconds, "n_steps": n_steps, "tolerances_nm": tol_nm,
             "trial_steps_per_s": len(idx) * n_steps * len(controllers) / seconds if seconds > 0 else None}
+
+
+def sample_params(study: Study, dyn: dict[str, Any], seed: int, indices: np.ndarray) -> tuple[TrialParams, TrialInfo]:
+    """The batched parameters of trials ``indices`` (leading axis = trial), as NumPy arrays."""
+    fn = jax.jit(jax.vmap(lambda i: make_trial(study, jnp.asarray(seed, jnp.uint32), i, dyn)))
+    p, info = fn(jnp.asarray(np.asarray(indices), dtype=jnp.uint32))
+    return jax.tree_util.tree_map(np.asarray, p), jax.tree_util.tree_map(np.asarray, info)

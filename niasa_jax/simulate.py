@@ -8,7 +8,7 @@ update along each substep's straight-line increment (never explicit Euler on the
     v½ = v + h/2 · (u − F(z) − b v)/m
     x' = x + h v½
     z' = friction.update(z, x' − x, h)
-    v' = v½ + h/2 · (u − F(z') − b v½)/m
+    v' = v½ + h/2 · (u − F(z') − b v')/m      (implicit in v': one division)
 
 Verlet is second order, symplectic and stable for $\omega h < 2$ where $\omega = \sqrt{k_{max}/m}$ is
 the pre-rolling resonance (≈ 4.2 krad/s for 2σ = 32 N/µm on 1.8 kg); :func:`check_substeps`
@@ -120,7 +120,9 @@ def plant_substep(friction_model: Any, fparams: Any, stage: StageParams, state: 
     x_new = state.position + h * v_half
     z_new = friction_model.update(fparams, state.friction, x_new - state.position, h)
     f1 = friction_model.force(fparams, z_new)
-    v_new = v_half + 0.5 * h * (u - f1 - b * v_half) / m
+    # The viscous part of the closing half-kick is implicit in v' (trapezoidal): keeps the scheme
+    # second order with b > 0 at the cost of one division.
+    v_new = (v_half + 0.5 * h * (u - f1) / m) / (1.0 + 0.5 * h * b / m)
     return PlantState(x_new, v_new, z_new)
 
 

@@ -1,0 +1,175 @@
+"""``niasa montecarlo``: PID vs PID + NIASA over many seeded move-and-settle trials."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from ..errors import NiasaError
+
+CONTROLLER_SETS = {"pid": ["pid"], "niasa": ["niasa"], "pi_tau": ["pi_tau"], "both": ["pid", "niasa"],
+                   "all": ["pid", "pi_tau", "niasa"]}
+
+
+def _tolerances(text: str) -> list[float]:
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers in nm (e.g. 3,5,10), got {text!r}") from None
+    if not vals or any(not (v > 0 and math.isfinite(v)) for v in vals):
+        raise argparse.ArgumentTypeError(f"tolerances must be positive numbers in nm, got {text!r}")
+    return vals
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trials", type=_positive_int, default=2000, help="number of trials (default 2000)")
+    p.add_argument("--seed", type=int, default=0, help="seed; trial i draws from fold_in(key(seed), i) (default 0)")
+    p.add_argument("--controller", choices=sorted(CONTROLLER_SETS), default="both",
+                   help="pid, niasa, pi_tau, both (pid + niasa, default) or all three")
+    p.add_argument("--tolerances-nm", type=_tolerances, default=None, help="settling bands in nm, e.g. 3,5,10,20,50,100")
+    p.add_argument("--config", type=Path, default=None, help="TOML file overriding the defaults (see README)")
+    p.add_argument("--nominal", type=Path, default=None,
+                   help="nominal.json from `niasa identify`: sets the controller's sigma_hat and F_C_hat")
+    p.add_argument("--out", type=Path, default=None, help="write results JSON here (atomically)")
+    p.add_argument("--plot", type=Path, default=None, help="write the Fig. 10-style settling plot here (.png/.pdf/.svg)")
+    p.add_argument("--chunk-size", type=_positive_int, default=None, help="trials per compiled chunk (memory/speed only)")
+    p.add_argument("--precision", choices=["float64", "float32"], default=None, help="simulation precision")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or table")
+
+
+def read_nominal(path: Path) -> dict[str, float]:
+    """σ̂ and F̂_C from a nominal.json written by ``niasa identify``; refuses unusable fits."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise NiasaError(f"nominal file '{path}' not found; create it with `niasa identify LOG.mcap --out {path}`") from None
+    except json.JSONDecodeError as exc:
+        raise NiasaError(f"nominal file '{path}' is not valid JSON: {exc}") from None
+    nom = data.get("nominal") if isinstance(data, dict) else None
+    if not isinstance(nom, dict):
+        raise NiasaError(f"nominal file '{path}' has no 'nominal' block; expected the output of `niasa identify`")
+    if not nom.get("usable", False):
+        raise NiasaError(f"nominal file '{path}' is marked not usable ({nom.get('reason', 'no reason given')}); "
+                         "fix the fit or set controller.sigma_hat_N_per_m / f_c_hat_N in a --config file")
+    out = {}
+    for key in ("sigma_hat_N_per_m", "f_c_hat_N"):
+        v = nom.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and math.isfinite(v)):
+            raise NiasaError(f"nominal file '{path}': field 'nominal.{key}' must be a positive number, got {v!r}")
+        out[key] = float(v)
+    return out
+
+
+def _fmt(v: float | None, nd: int = 1) -> str:
+    return "  -  " if v is None else f"{v:.{nd}f}"
+
+
+def print_table(summary: dict[str, dict[str, dict[str, Any]]], reductions: dict[str, dict[str, float | None]], file=sys.stdout) -> None:
+    ctrls = list(summary)
+    tols = list(next(iter(summary.values())))
+    head = f"{'tol [nm]':>8} | " + " | ".join(f"{c + ' mean±std [ms] (settled)':>34}" for c in ctrls)
+    red_cols = list(reductions)
+    head += "".join(f" | {name:>14}" for name in red_cols)
+    print(head, file=file)
+    print("-" * len(head), file=file)
+    for t in tols:
+        row = f"{t:>8} | "
+        cells = []
+        for c in ctrls:
+            s = summary[c][t]
+            cells.append(f"{_fmt(s['mean_ms']):>9} ± {_fmt(s['std_ms']):<7} ({100 * (s['settled_fraction'] or 0):5.1f}%)".rjust(34))
+        row += " | ".join(cells)
+        for name in red_cols:
+            r = reductions[name][t]
+            row += f" | {('  -' if r is None else f'{r:6.1f} %'):>14}"
+        print(row, file=file)
+
+
+def run(args: argparse.Namespace) -> int:
+    from .. import config as config_mod
+    from ..io_utils import write_json_atomic
+    from ..montecarlo import reduction_pct, run_montecarlo, summarize
+    from ..progress import Progress
+
+    overrides: dict[str, Any] = {"sim": {}, "controller": {}}
+    if args.tolerances_nm is not None:
+        overrides["sim"]["tolerances_nm"] = args.tolerances_nm
+    if args.chunk_size is not None:
+        overrides["sim"]["chunk_size"] = args.chunk_size
+    if args.precision is not None:
+        overrides["sim"]["precision"] = args.precision
+    nominal = None
+    if args.nominal is not None:
+        nominal = read_nominal(args.nominal)
+        overrides["controller"].update(nominal)
+    cfg = config_mod.load_config(args.config, overrides)
+    controllers = CONTROLLER_SETS[args.controller]
+    # Fail on unwritable outputs before spending the compute.
+    for p in (args.out, args.plot):
+        if p is not None and p.parent != Path("") and p.parent.exists() and not p.parent.is_dir():
+            raise NiasaError(f"output path '{p}': '{p.parent}' is not a directory")
+
+    import jax
+
+    t_start = time.perf_counter()
+    with Progress(args.trials * len(controllers), "trials", enabled=None if not args.quiet else False) as bar:
+        res = run_montecarlo(cfg, controllers, args.trials, args.seed, progress=bar.update)
+    summary = {c: summarize(res["per_trial"][c], res["tolerances_nm"]) for c in controllers}
+    reductions: dict[str, dict[str, float | None]] = {}
+    if "pid" in controllers and "niasa" in controllers:
+        reductions["reduction_pct"] = reduction_pct(summary["pid"], summary["niasa"])
+    if "pi_tau" in controllers and "niasa" in controllers:
+        reductions["reduction_pct_vs_pi_tau"] = reduction_pct(summary["pi_tau"], summary["niasa"])
+    seconds = time.perf_counter() - t_start
+    if not args.quiet:
+        n_steps = res["n_steps"]
+        print(f"{args.trials} trials x {len(controllers)} controllers, {n_steps} servo periods each "
+              f"({cfg['sim']['record_s'] * 1e3:.0f} ms at {cfg['sim']['servo_rate_hz']:.0f} Hz), seed {args.seed}, "
+              f"{cfg['sim']['precision']}; {seconds:.1f} s, {res['trial_steps_per_s'] / 1e6:.1f} M trial-steps/s "
+              f"on {jax.local_device_count()} {jax.default_backend()} device(s)")
+        print_table(summary, {k.replace("reduction_pct", "reduction").replace("_vs_", " vs "): v for k, v in reductions.items()})
+        if any(s["settled_fraction"] < 1 for c in summary for s in summary[c].values()):
+            print("note: means and std are over settled trials; see settled fraction (unsettled = not inside the band "
+                  "at the end of the record)")
+    cfg_out = json.loads(json.dumps(cfg))
+    cfg_out["controller"]["ki_resolved_N_per_m_s"] = config_mod.resolved_ki(cfg)
+    result: dict[str, Any] = {
+        "trials": args.trials,
+        "seed": args.seed,
+        "config": cfg_out,
+        "controllers": summary,
+        **reductions,
+        "seconds": seconds,
+        "trial_steps_per_s": res["trial_steps_per_s"],
+        "devices": {"count": jax.local_device_count(), "backend": jax.default_backend()},
+        "host": platform.node(),
+    }
+    if nominal is not None:
+        result["nominal"] = {"file": str(args.nominal), **nominal}
+    if args.out is not None:
+        write_json_atomic(args.out, result)
+        if not args.quiet:
+            print(f"wrote {args.out}")
+    if args.plot is not None:
+        from ..plots import settling_figure
+
+        settling_figure(summary, str(args.plot), title=f"{args.trials} simulated 5 mm moves, seed {args.seed}")
+        if not args.quiet:
+            print(f"wrote {args.plot}")
+    return 0

@@ -1,0 +1,47 @@
+"""Matplotlib figures for Monte Carlo results (host only, Agg backend, atomic saves)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .io_utils import savefig_atomic  # noqa: E402
+
+LABELS = {"pid": "PID (factory-like)", "pi_tau": "PI(D), k_I = k_P/τ_d", "niasa": "PID + NIASA"}
+COLORS = {"pid": "tab:red", "pi_tau": "tab:orange", "niasa": "tab:blue"}
+
+
+def settling_figure(summary: dict[str, dict[str, dict[str, Any]]], path: str, title: str | None = None) -> None:
+    """The paper's Fig. 10: mean settling time (solid) ± one standard deviation (dashed) vs tolerance.
+
+    ``summary[controller][tol_key]`` holds ``mean_ms``, ``std_ms``, ``settled_fraction``.  Points
+    where not every trial settled are marked with an open circle and the settled percentage.
+    """
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for c, per_tol in summary.items():
+        tols = np.array([float(k) for k in per_tol])
+        mean = np.array([np.nan if v["mean_ms"] is None else v["mean_ms"] for v in per_tol.values()])
+        std = np.array([np.nan if v["std_ms"] is None else v["std_ms"] for v in per_tol.values()])
+        frac = np.array([v["settled_fraction"] or 0.0 for v in per_tol.values()])
+        color = COLORS.get(c)
+        ax.plot(tols, mean, "-o", color=color, label=LABELS.get(c, c), ms=4)
+        ax.plot(tols, mean + std, "--", color=color, lw=0.9)
+        ax.plot(tols, np.maximum(mean - std, 0), "--", color=color, lw=0.9)
+        for t, m, f in zip(tols, mean, frac):
+            if f < 1.0 and np.isfinite(m):
+                ax.plot([t], [m], "o", mfc="white", color=color, ms=7)
+                ax.annotate(f"{100 * f:.0f}% settled", (t, m), textcoords="offset points", xytext=(4, 6), fontsize=7, color=color)
+    ax.set_xscale("log")
+    ax.set_xlabel("settling tolerance ± [nm]")
+    ax.set_ylabel("settling time after the profile ends [ms]")
+    ax.set_title(title or "Settling time: mean (solid) ± 1 std (dashed)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    savefig_atomic(fig, path, dpi=130)
+    plt.close(fig)

@@ -1,0 +1,195 @@
+"""The batch engine: vmapped = per trial, chunk/device independence, NumPy reference, seeds."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from niasa_jax.config import load_config
+from niasa_jax.errors import NiasaError
+from niasa_jax.montecarlo import build_study, make_trial, reduction_pct, run_montecarlo, run_trials, sample_params, summarize, summarize_tolerance
+from niasa_jax.reference_numpy import simulate_numpy
+from niasa_jax.simulate import simulate
+
+FAST = {"sim": {"record_s": 0.4}}  # 3200 servo periods: enough for the 100 nm … 10 nm bands
+
+
+def small_cfg(**extra):
+    over = {"sim": dict(FAST["sim"])}
+    for k, v in extra.items():
+        over.setdefault(k, {}).update(v)
+    return load_config(overrides=over)
+
+
+TOL = np.array([3, 10, 100]) * 1e-9
+
+
+@pytest.mark.parametrize("controller", ["pid", "niasa"])
+def test_vmapped_batch_equals_per_trial_loop(controller):
+    """Trial by trial through the same engine: identical bits; a trial ignores its neighbours."""
+    cfg = small_cfg()
+    study, dyn = build_study(cfg, controller)
+    idx = np.arange(6)
+    batch = run_trials(study, dyn, TOL, 7, idx)
+    for i in idx:
+        one = run_trials(study, dyn, TOL, 7, np.array([i]))
+        for k in ("settle_index", "final_position", "peak_overshoot"):
+            np.testing.assert_array_equal(one[k][0], batch[k][i])
+
+
+@pytest.mark.parametrize("controller", ["pid", "niasa"])
+def test_vmapped_batch_equals_unbatched_simulate_without_quantisation(controller):
+    """Against the plain single-trial ``simulate`` (a scalar XLA program).
+
+    With an ideal encoder the dynamics are contracting, so the last-bit rounding differences between
+    a scalar and a vectorised program stay at rounding level.  (With a quantising encoder one such bit
+    can flip one count, and the trajectories then differ by a fraction of a count; that case is
+    covered bit for bit by the per-trial test above.)
+    """
+    cfg = small_cfg(stage={"encoder_resolution_m": 0.0})
+    study, dyn = build_study(cfg, controller)
+    idx = np.arange(6)
+    batch = run_trials(study, dyn, TOL, 7, idx)
+    config = study.sim_config()
+    one = jax.jit(lambda i: simulate(config, make_trial(study, np.uint32(7), i, dyn)[0], TOL)[0])
+    for i in idx:
+        r = one(np.uint32(i))
+        np.testing.assert_array_equal(np.asarray(r.settle_index), batch["settle_index"][i])
+        assert abs(float(r.final_position) - batch["final_position"][i]) < 1e-15
+
+
+def test_results_identical_for_any_chunk_size_and_device_count():
+    cfg = small_cfg()
+    study, dyn = build_study(cfg, "niasa")
+    idx = np.arange(10)
+    ref = run_trials(study, dyn, TOL, 3, idx, chunk_size=10)
+    for chunk in (1, 3, 4):
+        for devices in (None, jax.local_devices()[:1]):
+            got = run_trials(study, dyn, TOL, 3, idx, chunk_size=chunk, devices=devices)
+            for k in ("settle_index", "final_position", "final_error", "peak_overshoot", "reversals", "sigma"):
+                np.testing.assert_array_equal(got[k], ref[k], err_msg=f"{k} chunk={chunk}")
+    # a trial depends only on (seed, index): computing a subset gives the same numbers
+    sub = run_trials(study, dyn, TOL, 3, np.array([7, 2]), chunk_size=2)
+    np.testing.assert_array_equal(sub["final_position"], ref["final_position"][[7, 2]])
+
+
+@pytest.mark.parametrize("controller", ["pid", "niasa"])
+def test_jax_engine_matches_independent_numpy_implementation(controller):
+    """Ideal encoder: the two implementations agree to rounding level, settling samples identical."""
+    cfg = small_cfg(stage={"encoder_resolution_m": 0.0})
+    study, dyn = build_study(cfg, controller)
+    idx = np.arange(8)
+    jx = run_trials(study, dyn, TOL, 11, idx)
+    p, _ = sample_params(study, dyn, 11, idx)
+    ref = simulate_numpy(p, TOL, study.n_steps, study.substeps, controller)
+    np.testing.assert_allclose(jx["final_position"], ref["final_position"], rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(jx["settle_index"], ref["settle_index"])
+
+
+@pytest.mark.parametrize("controller", ["pid", "niasa"])
+def test_jax_engine_matches_numpy_with_quantising_encoder(controller):
+    """61 pm encoder: NumPy's and XLA's exp/sin differ in the last bit, which can flip one count, so the
+    comparison is statistical: final positions within two counts, settling samples mostly equal."""
+    cfg = small_cfg()
+    study, dyn = build_study(cfg, controller)
+    idx = np.arange(16)
+    jx = run_trials(study, dyn, TOL, 11, idx)
+    p, _ = sample_params(study, dyn, 11, idx)
+    ref = simulate_numpy(p, TOL, study.n_steps, study.substeps, controller)
+    assert np.max(np.abs(jx["final_position"] - ref["final_position"])) < 2 * 61e-12
+    same = np.mean(jx["settle_index"] == ref["settle_index"])
+    assert same >= 0.75, same
+    diff_ms = np.abs(jx["settle_index"] - ref["settle_index"]) / 8.0
+    assert np.median(diff_ms) < 1.0
+
+
+def test_same_seed_same_numbers_other_seed_other_numbers():
+    cfg = small_cfg()
+    study, dyn = build_study(cfg, "pid")
+    a = run_trials(study, dyn, TOL, 5, np.arange(4))
+    b = run_trials(study, dyn, TOL, 5, np.arange(4))
+    c = run_trials(study, dyn, TOL, 6, np.arange(4))
+    np.testing.assert_array_equal(a["final_position"], b["final_position"])
+    assert not np.array_equal(a["sigma"], c["sigma"])
+
+
+def test_default_distribution_matches_the_paper_experiment():
+    cfg = load_config()
+    study, dyn = build_study(cfg, "niasa")
+    _, info = sample_params(study, dyn, 0, np.arange(20000))
+    s = info.sigma
+    assert s.min() >= 4e6 and s.max() <= 16e6
+    assert np.median(s) == pytest.approx(8e6, rel=0.02)  # log-uniform on [4, 16] N/µm: median 8
+    assert np.mean(info.f_c) == pytest.approx(0.62, abs=0.002)
+    assert set(np.unique(info.direction)) == {-1.0, 1.0}
+    assert np.all((info.start >= 0) & (info.start <= 0.1))
+    end = info.start + info.direction * 5e-3
+    assert np.all((end >= -1e-12) & (end <= 0.1 + 1e-12))  # moves stay within the travel
+
+
+def test_niasa_cuts_settling_time_against_pid_on_the_same_trials():
+    cfg = load_config(overrides={"sim": {"record_s": 1.0}})
+    res = run_montecarlo(cfg, ["pid", "niasa"], 64, 1)
+    s = {c: summarize(res["per_trial"][c], res["tolerances_nm"]) for c in ("pid", "niasa")}
+    red = reduction_pct(s["pid"], s["niasa"])
+    for k, v in red.items():
+        assert s["niasa"][k]["settled_fraction"] == 1.0
+        assert v > 50.0, (k, v)  # measured 80-90 % with 2000 trials (README)
+
+
+def test_summary_counts_unsettled_trials_without_averaging_them():
+    st = np.array([0.010, 0.020, np.inf, 0.030])
+    s = summarize_tolerance(st)
+    assert s["mean_ms"] == pytest.approx(20.0)
+    assert s["settled_fraction"] == 0.75 and s["unsettled"] == 1
+    assert s["median_ms"] == pytest.approx(25.0)
+    assert s["p95_ms"] is None  # the 95th percentile is an unsettled trial
+    assert summarize_tolerance(np.array([np.inf, np.inf]))["mean_ms"] is None
+
+
+@pytest.mark.parametrize("override, key", [
+    ({"stage": {"mass_kg": -1.0}}, "stage.mass_kg"),
+    ({"stage": {"mass_kg": {"dist": "uniform", "low": 0.0, "high": 2.0}}}, "stage.mass_kg"),
+    ({"friction": {"sigma_N_per_m": 0.0}}, "friction.sigma_N_per_m"),
+    ({"friction": {"f_c_N": -0.5}}, "friction.f_c_N"),
+    ({"controller": {"tau_d_s": 0.0}}, "controller.tau_d_s"),
+    ({"sim": {"servo_rate_hz": -8000.0}}, "sim.servo_rate_hz"),
+    ({"sim": {"substeps": 1}}, "sim.substeps"),
+    ({"friction": {"model": "coulomb"}}, "friction.model"),
+    ({"friction": {"sigma_N_per_m": {"dist": "gamma", "k": 2}}}, "friction.sigma_N_per_m"),
+    ({"stage": {"mas_kg": 1.8}}, "stage.mas_kg"),
+])
+def test_bad_config_names_the_parameter(override, key):
+    with pytest.raises(NiasaError) as exc:
+        load_config(overrides=override)
+    assert key in str(exc.value)
+    assert "\n" not in str(exc.value)
+
+
+def test_substep_check_uses_the_pre_rolling_resonance():
+    # σ up to 16 N/µm on 1.8 kg: sqrt(2σ/m) = 4216 rad/s; at 8 kHz one substep gives ωh = 0.53 > 0.5
+    with pytest.raises(NiasaError, match="substeps >= 2"):
+        load_config(overrides={"sim": {"substeps": 1}})
+    load_config(overrides={"sim": {"substeps": 2}})
+
+
+def test_toml_config_file(tmp_path):
+    f = tmp_path / "study.toml"
+    f.write_text('[friction]\nmodel = "maxwell_slip"\nsigma_N_per_m = {dist = "uniform", low = 5e6, high = 6e6}\n'
+                 '[sim]\nrecord_s = 0.3\n')
+    cfg = load_config(f)
+    assert cfg["friction"]["model"] == "maxwell_slip" and cfg["sim"]["record_s"] == 0.3
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[friction\n")
+    with pytest.raises(NiasaError, match="bad.toml"):
+        load_config(bad)
+    json.dumps(cfg)
+
+
+@pytest.mark.parametrize("model", ["dahl_shape", "maxwell_slip", "none"])
+def test_other_friction_models_run(model):
+    cfg = small_cfg(friction={"model": model, "shape": 1.5})
+    study, dyn = build_study(cfg, "niasa")
+    r = run_trials(study, dyn, TOL, 0, np.arange(4))
+    assert np.all(np.isfinite(r["final_position"])) and np.all(np.abs(r["final_position"]) < 1e-6)
