@@ -25,7 +25,7 @@ import os
 import re
 import struct
 import zlib
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -278,11 +278,24 @@ def _gather(buf_np: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
     return buf_np[offsets[:, None] + np.arange(width)]
 
 
-def _decode_channel(scan: _Scan, ch: _Channel, want: _Want, buf: bytes, buf_np: np.ndarray, offsets: np.ndarray, where: str) -> None:
-    """Decode the messages of ``ch`` at ``offsets`` (sorted) of one decompressed chunk."""
+class _Decoded(NamedTuple):
+    times: np.ndarray  # log_time [ns], int64
+    values: dict[str, np.ndarray]  # field name -> float64
+    ends: np.ndarray  # end offset of each message record in the chunk
+    fast: bool
+
+
+def _message_ends(buf_np: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """End offset of each message record (offset + 9 + record length)."""
+    if not offsets.size:
+        return offsets
+    lens = np.ascontiguousarray(buf_np[offsets[:, None] + np.arange(1, 9)]).view("<u8")[:, 0].astype(np.int64)
+    return offsets + 9 + lens
+
+
+def _decode_channel(scan: _Scan, ch: _Channel, want: _Want, buf: bytes, buf_np: np.ndarray, offsets: np.ndarray, where: str) -> _Decoded:
+    """Decode the messages of ``ch`` at ``offsets`` (sorted, non-empty) of one decompressed chunk."""
     n = len(offsets)
-    if n == 0:
-        return
     if int(offsets[-1]) + _MSG_HEAD > len(buf):
         raise _Corrupt(f"message index points past the end of {where}")
     head = _gather(buf_np, offsets, _MSG_HEAD)
@@ -293,16 +306,13 @@ def _decode_channel(scan: _Scan, ch: _Channel, want: _Want, buf: bytes, buf_np: 
     if np.any(offsets + 9 + lengths.astype(np.int64) > len(buf)) or np.any(lengths < 22):
         raise _Corrupt(f"a message in {where} runs past the end of the chunk")
     times = np.ascontiguousarray(head[:, 15:23]).view("<u8")[:, 0].astype(np.int64)
-    want.times.append(times)
+    ends = offsets + 9 + lengths.astype(np.int64)
 
     fast = None
     if ch.message_encoding == "cdr" and ch.schema_name in (_cdr.JOINT_STATE, "sensor_msgs/JointState"):
         fast = _fast_joint_state(buf, buf_np, offsets, lengths, want)
     if fast is not None:
-        for name, vals in fast.items():
-            want.values.setdefault(name, []).append(vals)
-        scan.fast_messages += n
-        return
+        return _Decoded(times, fast, ends, True)
 
     # exact per-message fallback
     decode = _message_decoder(ch, scan.path)
@@ -329,9 +339,7 @@ def _decode_channel(scan: _Scan, ch: _Channel, want: _Want, buf: bytes, buf_np: 
                     f"{scan.path}: topic {ch.topic}: field {field!r} is missing or not a number in the "
                     f"message at log time {times[i]} ns ({type(exc).__name__}: {exc}); check --*-field"
                 ) from exc
-    for name, vals in out.items():
-        want.values.setdefault(name, []).append(vals)
-    scan.exact_messages += n
+    return _Decoded(times, out, ends, False)
 
 
 def _fast_joint_state(buf: bytes, buf_np: np.ndarray, offsets: np.ndarray, lengths: np.ndarray, want: _Want) -> dict[str, np.ndarray] | None:
@@ -353,20 +361,21 @@ def _fast_joint_state(buf: bytes, buf_np: np.ndarray, offsets: np.ndarray, lengt
             return None  # the exact path raises a precise error
         cols[name] = _MSG_HEAD + offs[tok[1]]
     width = 9 + length
-    rows = _gather(buf_np, offsets, width)
-    # numeric byte ranges that may differ between messages: sequence, times, stamp, all float64s
-    numeric = [(11, _MSG_HEAD), (_MSG_HEAD + tpl.stamp_offset, _MSG_HEAD + tpl.stamp_offset + 8)]
-    numeric += [(_MSG_HEAD + o, _MSG_HEAD + o + 8) for f in _cdr.ARRAY_FIELDS for o in tpl.offsets[f]]
-    numeric.sort()
-    start = 0
-    for a, b in numeric:
-        if a > start and not np.array_equal(rows[:, start:a], np.broadcast_to(rows[0, start:a], (len(rows), a - start))):
-            return None
-        start = max(start, b)
-    if start < width and not np.array_equal(rows[:, start:], np.broadcast_to(rows[0, start:], (len(rows), width - start))):
-        return None
+    # the message data as one contiguous (n, length - 22) copy: one pass over the bytes
+    data = np.array(_gather(buf_np, offsets, width)[:, _MSG_HEAD:], copy=True, order="C")
     dtype = "<f8" if tpl.little_endian else ">f8"
-    return {name: np.ascontiguousarray(rows[:, c : c + 8]).view(dtype)[:, 0].astype(np.float64) for name, c in cols.items()}
+    out = {name: data[:, c - _MSG_HEAD : c - _MSG_HEAD + 8].copy().view(dtype)[:, 0].astype(np.float64) for name, c in cols.items()}
+    # every byte except the numbers (stamp, float64 values) must equal the template's: then all
+    # messages share its layout (sequence lengths, strings, padding). Opcode, length and channel
+    # were checked by the caller; sequence and times are numeric.
+    numeric = [(tpl.stamp_offset, tpl.stamp_offset + 8)] + [(o, o + 8) for f in _cdr.ARRAY_FIELDS for o in tpl.offsets[f]]
+    template = data[0].copy()
+    for a, b in numeric:
+        data[:, a:b] = 0
+        template[a:b] = 0
+    if not np.array_equal(data, np.broadcast_to(template, data.shape)):
+        return None
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -416,39 +425,73 @@ def _process_chunk(scan: _Scan, chunk_off: int, body: memoryview, index: dict[in
         raise _Corrupt(f"{where} fails its CRC check (stored {crc:#010x}, computed {zlib.crc32(buf):#010x})")
     buf_np = np.frombuffer(buf, dtype=np.uint8)
 
-    offsets: dict[int, np.ndarray] | None = None
+    results = None
     if index is not None:
-        offsets = {cid: np.sort(arr[:, 1].astype(np.int64)) for cid, arr in index.items()}
-        allo = np.sort(np.concatenate(list(offsets.values()))) if offsets else np.zeros(0, np.int64)
-        if allo.size and (allo[-1] + 9 > len(buf) or allo[0] < 0):
-            raise _Corrupt(f"message index of {where} points past the chunk end")
-        if allo.size:
-            lens = np.ascontiguousarray(buf_np[allo[:, None] + np.arange(1, 9)]).view("<u8")[:, 0].astype(np.int64)
-            ends = allo + 9 + lens
-            # byte ranges not covered by indexed messages hold schema/channel (or unindexed) records
-            starts = np.concatenate([[0], ends])
-            stops = np.concatenate([allo, [len(buf)]])
-        else:
-            starts, stops = np.array([0]), np.array([len(buf)])
-        for a, b in zip(starts[starts != stops], stops[starts != stops]):
-            if b < a:
-                raise _Corrupt(f"overlapping messages in {where}")
-            extra = _walk_chunk(buf[int(a) : int(b)], scan, where)
-            if extra:  # a message the index does not list: do not trust the index
-                offsets = None
-                break
-    if offsets is None:
+        results = _decode_indexed(scan, buf, buf_np, index, where)
+    if results is None:  # no (trustworthy) message index: walk every record
         offsets = {cid: np.asarray(v, dtype=np.int64) for cid, v in _walk_chunk(buf, scan, where).items()}
+        results = []
+        for cid, offs in offsets.items():
+            ch = scan.channels.get(cid)
+            if ch is None:
+                raise _Corrupt(f"{where} has messages on channel {cid}, which no Channel record defines")
+            want = scan.wants.get(ch.topic)
+            results.append((ch, len(offs), None if want is None else _decode_channel(scan, ch, want, buf, buf_np, offs, where)))
+    for ch, count, dec in results:
+        scan.counts[ch.topic] = scan.counts.get(ch.topic, 0) + count
+        if dec is not None:
+            want = scan.wants[ch.topic]
+            want.times.append(dec.times)
+            for name, vals in dec.values.items():
+                want.values.setdefault(name, []).append(vals)
+            if dec.fast:
+                scan.fast_messages += count
+            else:
+                scan.exact_messages += count
+    scan.chunks += 1
 
+
+def _decode_indexed(scan: _Scan, buf: bytes, buf_np: np.ndarray, index: dict[int, np.ndarray], where: str):
+    """Decode a chunk using its message index; None when the index cannot be trusted.
+
+    The index is trusted only if, once every indexed message is accounted for, the bytes left over
+    hold no message record (they hold the chunk's schema and channel records).
+    """
+    offsets = {cid: np.sort(arr[:, 1].astype(np.int64)) for cid, arr in index.items() if arr.size}
+    if not offsets:
+        return None
+    first = min(int(o[0]) for o in offsets.values())
+    last = max(int(o[-1]) for o in offsets.values())
+    if first < 0 or last + _MSG_HEAD > len(buf):
+        raise _Corrupt(f"message index of {where} points past the chunk end")
+    if _walk_chunk(buf[:first], scan, where):  # schemas and channels usually open the chunk
+        return None
+    if any(cid not in scan.channels for cid in offsets):
+        return None  # a channel defined later in the chunk: the walk handles the order
+    results, ends, starts = [], [], []
     for cid, offs in offsets.items():
-        ch = scan.channels.get(cid)
-        if ch is None:
-            raise _Corrupt(f"{where} has messages on channel {cid}, which no Channel record defines")
-        scan.counts[ch.topic] = scan.counts.get(ch.topic, 0) + len(offs)
+        ch = scan.channels[cid]
         want = scan.wants.get(ch.topic)
         if want is not None:
-            _decode_channel(scan, ch, want, buf, buf_np, offs, where)
-    scan.chunks += 1
+            dec = _decode_channel(scan, ch, want, buf, buf_np, offs, where)
+            ends.append(dec.ends)
+        else:
+            dec = None
+            ends.append(_message_ends(buf_np, offs))
+        starts.append(offs)
+        results.append((ch, len(offs), dec))
+    # byte ranges not covered by indexed messages: other records, or messages the index misses
+    allo = np.concatenate(starts)
+    order = np.argsort(allo, kind="stable")
+    allo, alle = allo[order], np.concatenate(ends)[order]
+    gap_starts = alle
+    gap_stops = np.concatenate([allo[1:], [len(buf)]])
+    if np.any(gap_stops < gap_starts):
+        raise _Corrupt(f"overlapping messages in {where}")
+    for a in np.flatnonzero(gap_stops > gap_starts):
+        if _walk_chunk(buf[int(gap_starts[a]) : int(gap_stops[a])], scan, where):
+            return None  # a message the index does not list: do not trust the index
+    return results
 
 
 def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True) -> _Scan:
@@ -564,7 +607,10 @@ def _decode_top_level(scan: _Scan, cid: int, msgs: list[tuple[int, bytes]]) -> N
         offs.append(pos)
         pos += len(rec)
     buf = b"".join(parts)
-    _decode_channel(scan, ch, want, buf, np.frombuffer(buf, np.uint8), np.asarray(offs, np.int64), "the unchunked messages")
+    dec = _decode_channel(scan, ch, want, buf, np.frombuffer(buf, np.uint8), np.asarray(offs, np.int64), "the unchunked messages")
+    want.times.append(dec.times)
+    for name, vals in dec.values.items():
+        want.values.setdefault(name, []).append(vals)
 
 
 # ----------------------------------------------------------------------------------------------

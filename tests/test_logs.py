@@ -510,3 +510,24 @@ def test_separate_force_topic_with_drops(tmp_path):
     keep[[40, 70]] = False
     assert np.array_equal(log.position, x[keep]) and np.array_equal(log.force, fv[keep])
     assert [g["index"] for g in log.gaps] == [40, 69] and len(log.segments) == 3
+
+
+def test_unchunked_and_unindexed_files(tmp_path):
+    """Messages outside chunks, and chunks without message indexes, read the same."""
+    from mcap.writer import IndexType, Writer
+
+    n = 120
+    t_ns = [T0 + i * 1_000_000 for i in range(n)]
+    x = np.arange(n) * 1e-6
+    for kw in (dict(use_chunking=False), dict(index_types=IndexType.NONE, chunk_size=1024)):
+        p = tmp_path / "plain.mcap"
+        with open(p, "wb") as fh:
+            w = Writer(fh, **kw)
+            w.start()
+            sid = w.register_schema(_cdr.JOINT_STATE, "ros2msg", _cdr.JOINT_STATE_MSGDEF.encode())
+            ch = w.register_channel("/stage/joint_states", "cdr", sid)
+            for i, tn in enumerate(t_ns):
+                w.add_message(ch, tn, _state(tn, x[i], 2.0)[1], tn)
+            w.finish()
+        log = load_log(p)
+        assert np.array_equal(log.position, x) and np.all(log.force == 2.0) and log.command is None
