@@ -104,6 +104,7 @@ def parse_field_path(path: str) -> tuple[str | int, ...]:
 
 
 def _resolve(obj: Any, tokens: tuple[str | int, ...]) -> Any:
+    """Follow a parsed field path through dicts/lists (JSON) or attributes/sequences (decoded objects)."""
     for tok in tokens:
         if isinstance(tok, int):
             obj = obj[tok]
@@ -229,7 +230,10 @@ def _message_decoder(ch: _Channel, path: str) -> Callable[[bytes], Any]:
         from mcap_ros2.decoder import DecoderFactory
 
         schema = Schema(id=ch.schema_id, name=ch.schema_name, encoding=senc, data=ch.schema_data)
-        dec = DecoderFactory().decoder_for(enc, schema)
+        try:
+            dec = DecoderFactory().decoder_for(enc, schema)
+        except Exception as exc:
+            raise NiasaError(f"{path}: topic {ch.topic}: ros2msg schema {ch.schema_name!r} is unreadable: {exc}") from exc
         if dec is None:  # pragma: no cover
             raise NiasaError(f"{path}: topic {ch.topic}: cannot decode schema {ch.schema_name!r} ({senc})")
         return dec

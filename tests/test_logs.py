@@ -531,3 +531,24 @@ def test_unchunked_and_unindexed_files(tmp_path):
             w.finish()
         log = load_log(p)
         assert np.array_equal(log.position, x) and np.all(log.force == 2.0) and log.command is None
+
+
+def test_other_ros2_schema_with_field_path(tmp_path):
+    """A non-JointState ros2msg log (a current, not a force) mapped with topic/field options."""
+    from mcap_ros2.writer import Writer as Ros2Writer
+
+    msgdef = "float64 pos\nfloat64[] current\n"
+    p = tmp_path / "amps.mcap"
+    n = 50
+    with open(p, "wb") as fh:
+        w = Ros2Writer(fh)
+        schema = w.register_msgdef("acme/msg/Axis", msgdef)
+        for i in range(n):
+            w.write_message("/axis", schema, {"pos": i * 1e-6, "current": [0.1 * i, 9.0]}, log_time=T0 + i * 10**6)
+        w.finish()
+    log = load_log(p, position_topic="/axis", position_field="pos", force_topic="/axis", force_field="current[0]",
+                   command_topic=None, force_per_unit=12.0)
+    assert np.allclose(log.position, np.arange(n) * 1e-6, rtol=0, atol=0)
+    assert np.array_equal(log.force, np.array([0.1 * i for i in range(n)]) * 12.0)
+    with pytest.raises(NiasaError, match=r"field 'current\[5\]' is missing"):
+        load_log(p, position_topic="/axis", position_field="pos", force_topic="/axis", force_field="current[5]", command_topic=None)
