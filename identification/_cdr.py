@@ -16,7 +16,8 @@ gather the same field from thousands of identically laid out messages at once.
 from __future__ import annotations
 
 import struct
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 

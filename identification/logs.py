@@ -25,7 +25,8 @@ import os
 import re
 import struct
 import zlib
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import numpy as np
 

@@ -8,8 +8,7 @@ import struct
 import numpy as np
 import pytest
 
-from identification import StageLog, load_log, write_log
-from identification import _cdr, logs
+from identification import StageLog, _cdr, load_log, logs, write_log
 from niasa_jax.errors import NiasaError
 
 T0 = 1_700_000_000_123_456_789  # an epoch-like start [ns]
@@ -296,7 +295,9 @@ def test_duplicate_and_backwards_timestamps(tmp_path):
     back = [_state(tn, 0.0, 0.0) for tn in t_ns]
     back[30], back[31] = back[31], back[30]
     q = tmp_path / "back.mcap"
-    from mcap.writer import Writer  # write in the given (wrong) order, bypassing sorting
+    from mcap.writer import (
+        Writer,  # write in the given (wrong) order, bypassing sorting
+    )
 
     with open(q, "wb") as fh:
         w = Writer(fh)

@@ -28,7 +28,8 @@ DEFAULT_CSV = "/work/shared/data/emps/EMPS_train.csv"
 
 def convert(csv_path: str, out_path: str) -> dict[str, str]:
     """Write the MCAP log; return the ``"stage"`` metadata record written."""
-    raw = open(csv_path, "rb").read()
+    with open(csv_path, "rb") as fh:
+        raw = fh.read()
     sha = hashlib.sha256(raw).hexdigest()
     d = np.loadtxt(csv_path, delimiter=",", skiprows=1)
     if d.ndim != 2 or d.shape[1] != 4:

@@ -46,9 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Simulate and write; print one line with what was written."""
-    from niasa_jax.errors import NiasaError
-
     from identification.logs import write_log
+    from niasa_jax.errors import NiasaError
 
     if args.moves < 1:
         raise NiasaError(f"--moves must be >= 1 (got {args.moves})")
