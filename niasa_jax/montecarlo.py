@@ -234,39 +234,56 @@ RESULT_FIELDS = SettleResult._fields
 INFO_FIELDS = TrialInfo._fields
 
 
-def run_trials(study: Study, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
-               chunk_size: int = 4096, devices: list[Any] | None = None,
-               on_chunk: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
-    """Simulate the trials ``indices`` of ``study``; return per-trial metrics and draws as NumPy.
+def padded_chunk_size(chunk_size: int, n_trials: int, n_devices: int) -> int:
+    """The chunk actually run: a multiple of 2 × :data:`BLOCK` × devices, at most what is needed.
 
-    The trial axis of each chunk is sharded over ``devices`` (default: all local devices).  Every
-    chunk has the same padded shape, so there is one compilation; a trial's result depends only on
-    (seed, index), not on ``chunk_size`` or the device count.
+    At least two blocks per device: XLA simplifies a one-trip ``lax.map`` into straight-line code
+    whose fusion (and so last-bit rounding) differs from the looped body (measured), which would
+    break the bit-for-bit independence of the split.
+    """
+    unit = 2 * BLOCK * n_devices
+    return unit * max(1, math.ceil(min(chunk_size, max(n_trials, 1)) / unit))
+
+
+def iter_chunks(study: Study, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
+                chunk_size: int = 4096, devices: list[Any] | None = None):
+    """Yield ``(offset, results)`` per chunk of ``indices``: per-trial metrics and draws as NumPy.
+
+    ``offset`` is the position of the chunk's first trial in ``indices``.  The trial axis of each
+    chunk is sharded over ``devices`` (default: all local devices); every chunk is padded to the
+    same shape, so there is one compilation.  A trial's result depends only on (seed, index), bit
+    for bit, not on ``chunk_size`` or the device count (tested).
     """
     indices = np.asarray(indices, dtype=np.int64)
     mesh = _local_mesh(devices)
-    # At least two blocks per device: XLA simplifies a one-trip lax.map into straight-line code
-    # whose fusion (and so last-bit rounding) differs from the looped body (measured).
-    unit = 2 * BLOCK * mesh.devices.size
-    chunk = unit * max(1, math.ceil(min(chunk_size, max(len(indices), 1)) / unit))
+    chunk = padded_chunk_size(chunk_size, len(indices), mesh.devices.size)
     sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     fn = _compiled_chunk(study, mesh)
     seed_arr = jax.device_put(jnp.asarray(seed, dtype=jnp.uint32), replicated)
     dyn_r = jax.device_put(dyn, replicated)
     tol_r = jax.device_put(jnp.asarray(tolerances_m), replicated)
-    out: dict[str, list[np.ndarray]] = {k: [] for k in RESULT_FIELDS + INFO_FIELDS}
     for start in range(0, len(indices), chunk):
         idx = indices[start:start + chunk]
         n = len(idx)
-        padded = np.concatenate([idx, np.full(chunk - n, idx[-1] if n else 0, dtype=np.int64)])
+        padded = np.concatenate([idx, np.full(chunk - n, idx[-1], dtype=np.int64)])
         idx_dev = jax.device_put(jnp.asarray(padded, dtype=jnp.uint32), sharded)
         res, info = fn(seed_arr, idx_dev, dyn_r, tol_r)
-        for k, v in zip(RESULT_FIELDS + INFO_FIELDS, tuple(res) + tuple(info)):
-            out[k].append(np.asarray(v)[:n])
+        yield start, {k: np.asarray(v)[:n] for k, v in zip(RESULT_FIELDS + INFO_FIELDS, tuple(res) + tuple(info))}
+
+
+def run_trials(study: Study, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
+               chunk_size: int = 4096, devices: list[Any] | None = None,
+               on_chunk: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+    """Simulate the trials ``indices`` of ``study``; return per-trial metrics and draws as NumPy
+    arrays (leading axis = trial).  See :func:`iter_chunks`."""
+    out: dict[str, list[np.ndarray]] = {k: [] for k in RESULT_FIELDS + INFO_FIELDS}
+    for _, res in iter_chunks(study, dyn, tolerances_m, seed, indices, chunk_size, devices):
+        for k, v in res.items():
+            out[k].append(v)
         if on_chunk is not None:
-            on_chunk(n)
-    return {k: (np.concatenate(v) if v else np.zeros((0,))) for k, v in out.items()}
+            on_chunk(len(res["settled"]))
+    return {k: np.concatenate(v) for k, v in out.items()} if out["settled"] else {k: np.zeros((0,)) for k in out}
 
 
 def trace_trials(cfg: dict[str, Any], controller: str, seed: int, indices: list[int] | np.ndarray) -> dict[str, np.ndarray]:
