@@ -52,9 +52,12 @@ class Cycloidal:
     def __call__(self, t: Array, distance: Array, duration: Array) -> ProfilePoint:
         tau = jnp.clip(t / duration, 0.0, 1.0)
         moving = (t >= 0) & (t < duration)
-        remaining = self.shape(1.0 - tau)  # = 1 − p(τ), exact near the end
         s = jnp.sin(2.0 * jnp.pi * tau)
         c = jnp.cos(2.0 * jnp.pi * tau)
+        # remaining = p(1 − τ) = (θ' − sin θ')/2π with θ' = 2π(1 − τ) and sin θ' = −sin 2πτ: the
+        # sine is shared; the series keeps it exact (no cancellation) near the end of the move.
+        th = 2.0 * jnp.pi * (1.0 - tau)
+        remaining = jnp.where(th < 0.5, _theta_minus_sin(th), th + s) / (2.0 * jnp.pi)
         vel = distance / duration * (1.0 - c)
         acc = 2.0 * jnp.pi * distance / duration**2 * s
         zero = jnp.zeros_like(vel)

@@ -15,7 +15,7 @@ import numpy as np
 
 def _dahl(force: np.ndarray, dx: np.ndarray, sigma: np.ndarray, f_c: np.ndarray) -> np.ndarray:
     s = np.sign(dx)
-    return force + (s * f_c - force) * (-np.expm1(-sigma * np.abs(dx) / f_c))
+    return force + (s * f_c - force) * (1.0 - np.exp(-(sigma / f_c) * np.abs(dx)))
 
 
 def _cycloid_remaining(u: np.ndarray) -> np.ndarray:

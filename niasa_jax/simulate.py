@@ -107,22 +107,25 @@ def measure(x: Array, stage: StageParams, noise: Array | None = None) -> Array:
         x = x + noise
     q = stage.encoder_resolution
     q_safe = jnp.where(q > 0, q, 1.0)
-    quantised = q_safe * (jnp.round(x / q_safe + stage.encoder_phase) - stage.encoder_phase)
+    quantised = q_safe * (jnp.round(x * (1.0 / q_safe) + stage.encoder_phase) - stage.encoder_phase)
     return jnp.where(q > 0, quantised, x)
 
 
 def plant_substep(friction_model: Any, fparams: Any, stage: StageParams, state: PlantState, u: Array,
                   h: Array) -> PlantState:
     """One velocity-Verlet substep of m ẍ = u − F_r − b ẋ with the exact friction update."""
+    # Loop-invariant factors are grouped so that XLA hoists them out of the time loop (no division
+    # per substep).
     m, b = stage.mass, stage.viscous
+    kick = 0.5 * h / m
     f0 = friction_model.force(fparams, state.friction)
-    v_half = state.velocity + 0.5 * h * (u - f0 - b * state.velocity) / m
+    v_half = state.velocity + kick * (u - f0 - b * state.velocity)
     x_new = state.position + h * v_half
     z_new = friction_model.update(fparams, state.friction, x_new - state.position, h)
     f1 = friction_model.force(fparams, z_new)
     # The viscous part of the closing half-kick is implicit in v' (trapezoidal): keeps the scheme
-    # second order with b > 0 at the cost of one division.
-    v_new = (v_half + 0.5 * h * (u - f1) / m) / (1.0 + 0.5 * h * b / m)
+    # second order with b > 0.
+    v_new = (v_half + kick * (u - f1)) * (1.0 / (1.0 + kick * b))
     return PlantState(x_new, v_new, z_new)
 
 

@@ -69,8 +69,9 @@ class NIASA:
 
     def gain(self, params: NIASAParams, state: NIASAState) -> Array:
         """k_I = (dF̂/dx + k_P)/τ_d [N/(m s)], eq. 13, on the current branch."""
-        k_hat = params.sigma_hat * jnp.maximum(1.0 - state.direction * state.model_force / params.f_c_hat, 0.0)
-        return (k_hat + params.kp) / params.tau_d
+        inv_tau = 1.0 / params.tau_d  # loop invariant: hoisted
+        k_hat = params.sigma_hat * jnp.maximum(1.0 - state.direction * state.model_force * (1.0 / params.f_c_hat), 0.0)
+        return (k_hat + params.kp) * inv_tau
 
     def step(self, params: NIASAParams, state: NIASAState, reference: Array, measurement: Array,
              dt: Array) -> tuple[Array, NIASAState]:

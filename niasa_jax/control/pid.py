@@ -31,7 +31,7 @@ class PIDState(NamedTuple):
 
 def pd_terms(kp: Array, kd: Array, error: Array, prev_error: Array, dt: Array) -> Array:
     """k_P e + k_D (e − e_prev)/T_s [N]: the part PID and PID + NIASA share."""
-    return kp * error + kd * (error - prev_error) / dt
+    return kp * error + (kd / dt) * (error - prev_error)
 
 
 @dataclass(frozen=True)

@@ -43,12 +43,15 @@ class DahlState(NamedTuple):
 def dahl_step(force: Array, dx: Array, sigma: Array, f_c: Array) -> Array:
     """Exact Dahl (i = 1) force after a straight increment ``dx`` [m] from ``force`` [N].
 
-    Written as ``F + (sF_C − F)(1 − e^{−a})`` with ``expm1`` so that sub-picometre increments are
-    not lost to cancellation; ``dx = 0`` returns ``force`` exactly (s = 0).
+    Written as ``F + (sF_C − F)(1 − e^{−a})``: the increment is formed directly, and ``dx = 0``
+    returns ``force`` exactly (s = 0).  ``1 − exp(−a)`` rather than ``−expm1(−a)``: for tiny ``a``
+    it is off by one rounding of 1 (absolute 1e-16 F_C in float64), far below anything the force
+    resolves, and ``exp`` is twice as fast as ``expm1`` on XLA CPU (measured).  ``σ/F_C`` is
+    grouped so that XLA hoists it out of the time loop.
     """
     s = jnp.sign(dx)
-    a = sigma * jnp.abs(dx) / f_c
-    return force + (s * f_c - force) * (-jnp.expm1(-a))
+    a = (sigma / f_c) * jnp.abs(dx)
+    return force + (s * f_c - force) * (1.0 - jnp.exp(-a))
 
 
 def dahl_shape_step(force: Array, dx: Array, sigma: Array, f_c: Array, shape: Array) -> Array:
