@@ -51,6 +51,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--chunk-size", type=_positive_int, default=None, help="trials per compiled chunk (memory/speed only)")
     p.add_argument("--precision", choices=["float64", "float32"], default=None, help="simulation precision")
     p.add_argument("--quiet", action="store_true", help="no progress bar or table")
+    g = p.add_argument_group("fleet runs (docs/fleet.md)")
+    g.add_argument("--checkpoint", type=Path, default=None, metavar="DIR",
+                   help="write each finished chunk here; a rerun with the same arguments computes only the missing chunks")
+    g.add_argument("--per-trial", type=Path, default=None, metavar="DIR",
+                   help="stream every per-trial field to DIR/<controller>-<first index>.npz, one file per chunk")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="jax.distributed coordinator (process 0's address): run one process per host")
+    g.add_argument("--num-processes", type=_positive_int, default=None, help="processes in a --coordinator run")
+    g.add_argument("--process-id", type=int, default=None, help="this process's id, 0 .. num-processes-1 (0 writes the outputs)")
 
 
 def read_nominal(path: Path) -> dict[str, float]:
@@ -101,10 +110,36 @@ def print_table(summary: dict[str, dict[str, dict[str, Any]]], reductions: dict[
         print(row, file=file)
 
 
+def _distributed_setup(args: argparse.Namespace) -> tuple[int, int]:
+    """(num_processes, process_id); starts ``jax.distributed`` for a --coordinator run.
+
+    Must run before JAX touches a device.  On CPU the cross-process collectives go over gloo.
+    """
+    given = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
+    if not any(given):
+        return 1, 0
+    if not all(given):
+        raise NiasaError("--coordinator, --num-processes and --process-id go together (see docs/fleet.md)")
+    if not (0 <= args.process_id < args.num_processes):
+        raise NiasaError(f"--process-id must be in 0..{args.num_processes - 1}, got {args.process_id}")
+    if args.num_processes == 1:
+        return 1, 0
+    import jax
+
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    except Exception as exc:  # noqa: BLE001 - any failure to connect is the user's to fix
+        raise NiasaError(f"could not join the run at --coordinator {args.coordinator} as process "
+                         f"{args.process_id} of {args.num_processes}: {str(exc).splitlines()[0] if str(exc) else exc!r}") from None
+    return args.num_processes, args.process_id
+
+
 def run(args: argparse.Namespace) -> int:
     from .. import config as config_mod
     from ..io_utils import write_json_atomic
-    from ..montecarlo import reduction_pct, run_montecarlo, summarize
+    from ..montecarlo import reduction_pct
     from ..progress import Progress
 
     overrides: dict[str, Any] = {"sim": {}, "controller": {}}
@@ -125,12 +160,33 @@ def run(args: argparse.Namespace) -> int:
         if p is not None and p.parent != Path("") and p.parent.exists() and not p.parent.is_dir():
             raise NiasaError(f"output path '{p}': '{p.parent}' is not a directory")
 
+    nproc, pid = _distributed_setup(args)
     import jax
 
+    from ..fleet import gather_compact, run_compact, split_indices, summarize_compact
+
+    if args.checkpoint is not None and args.checkpoint.exists() and not args.checkpoint.is_dir():
+        raise NiasaError(f"checkpoint path '{args.checkpoint}' exists and is not a directory")
+    indices = split_indices(args.trials, nproc, pid)
+    checkpoint = args.checkpoint
+    if checkpoint is not None and nproc > 1:
+        checkpoint = checkpoint / f"process-{pid}-of-{nproc}"
     t_start = time.perf_counter()
-    with Progress(args.trials * len(controllers), "trials", enabled=None if not args.quiet else False) as bar:
-        res = run_montecarlo(cfg, controllers, args.trials, args.seed, progress=bar.update)
-    summary = {c: summarize(res["per_trial"][c], res["tolerances_nm"]) for c in controllers}
+    show = not args.quiet and pid == 0
+    with Progress(len(indices) * len(controllers), "trials", enabled=None if show else False) as bar:
+        res = run_compact(cfg, controllers, args.trials, args.seed, indices=indices, progress=bar.update,
+                          checkpoint=checkpoint, per_trial=args.per_trial,
+                          layout_extra={"num_processes": nproc, "process_id": pid})
+    compact = res["compact"]
+    if nproc > 1:
+        compact = gather_compact(compact, args.trials, nproc)
+    if args.checkpoint is not None and not args.quiet:
+        ch = res["chunks"]
+        print(f"checkpoint {checkpoint}: {ch['reused']} chunk(s) read back, {ch['computed']} computed", file=sys.stderr)
+    if pid != 0:
+        return 0
+    res["trial_steps_per_s"] = (args.trials * res["n_steps"] * len(controllers) / (time.perf_counter() - t_start))
+    summary = {c: summarize_compact(compact[c], res["tolerances_nm"]) for c in controllers}
     reductions: dict[str, dict[str, float | None]] = {}
     if "pid" in controllers and "niasa" in controllers:
         reductions["reduction_pct"] = reduction_pct(summary["pid"], summary["niasa"])
@@ -160,6 +216,12 @@ def run(args: argparse.Namespace) -> int:
         "devices": {"count": jax.local_device_count(), "backend": jax.default_backend()},
         "host": platform.node(),
     }
+    if nproc > 1:
+        result["processes"] = {"count": nproc, "devices_total": jax.device_count()}
+    if args.checkpoint is not None:
+        result["checkpoint"] = {"dir": str(args.checkpoint), **res["chunks"]}
+    if args.per_trial is not None:
+        result["per_trial"] = str(args.per_trial)
     if nominal is not None:
         result["nominal"] = {"file": str(args.nominal), **nominal}
     if args.out is not None:
