@@ -51,11 +51,15 @@ DEFAULTS: dict[str, Any] = {
         "travel_m": 0.1,
     },
     "friction": {
-        "model": "dahl",  # dahl | dahl_shape | maxwell_slip | none
+        "model": "dahl",  # dahl | dahl_shape | maxwell_slip | lugre | none
         "sigma_N_per_m": {"dist": "loguniform", "low": 4e6, "high": 16e6},
         "f_c_N": {"dist": "normal", "mean": 0.62, "std": 0.03, "low": 0.5, "high": 0.75},
         "shape": 1.0,  # Dahl shape factor i (dahl_shape only)
         "elements": 8,  # Maxwell-slip elements (maxwell_slip only)
+        # LuGre only (sigma_N_per_m is its bristle stiffness sigma0, f_c_N its Coulomb level)
+        "lugre_sigma1_Ns_per_m": 300.0,
+        "lugre_stribeck_ratio": 1.2,  # F_S / F_C
+        "lugre_stribeck_velocity_m_s": 1e-3,
         # initial friction force as a fraction of F_C: the state left by the previous move
         "initial_force_fraction": {"dist": "uniform", "low": -1.0, "high": 1.0},
     },
@@ -99,7 +103,7 @@ RANDOM_KEYS = {
     ("feedforward", "mass_error"),
 }
 
-FRICTION_MODELS = ("dahl", "dahl_shape", "maxwell_slip", "none")
+FRICTION_MODELS = ("dahl", "dahl_shape", "maxwell_slip", "lugre", "none")
 PROFILES = ("cycloidal", "poly7")
 PRECISIONS = ("float64", "float32")
 
@@ -233,6 +237,10 @@ def validate(cfg: dict[str, Any]) -> None:
     lo, hi = dist_bounds(fr["initial_force_fraction"])
     if lo < -1 or hi > 1:
         raise NiasaError(f"config key 'friction.initial_force_fraction' must stay within [-1, 1], got [{lo:g}, {hi:g}]")
+    _positive(cfg, "friction", "lugre_sigma1_Ns_per_m", allow_zero=True)
+    _positive(cfg, "friction", "lugre_stribeck_velocity_m_s")
+    if _check_number("friction.lugre_stribeck_ratio", fr["lugre_stribeck_ratio"]) < 1:
+        raise NiasaError(f"config key 'friction.lugre_stribeck_ratio' must be >= 1 (F_S >= F_C), got {fr['lugre_stribeck_ratio']!r}")
     if isinstance(fr["elements"], bool) or not isinstance(fr["elements"], int) or fr["elements"] < 1:
         raise NiasaError(f"config key 'friction.elements' must be an integer >= 1, got {fr['elements']!r}")
     d_lo, d_hi = _positive(cfg, "move", "distance_m")
@@ -262,10 +270,12 @@ def validate(cfg: dict[str, Any]) -> None:
 MAX_OMEGA_H = 0.5
 
 
-def max_friction_stiffness(model: str, sigma: float, shape: float) -> float:
+def max_friction_stiffness(model: str, sigma: float, shape: float, stribeck_ratio: float = 1.0) -> float:
     """Largest tangent stiffness the friction model shows for this σ [N/m]."""
     if model == "none":
         return 0.0
+    if model == "lugre":
+        return sigma * (1.0 + stribeck_ratio)
     if model == "maxwell_slip":
         return sigma
     return sigma * 2.0 ** (shape if model == "dahl_shape" else 1.0)
@@ -274,7 +284,7 @@ def max_friction_stiffness(model: str, sigma: float, shape: float) -> float:
 def check_substeps(cfg: dict[str, Any], sigma_hi: float, shape_hi: float, mass_lo: float, rate_lo: float) -> None:
     """Refuse a plant substep that does not resolve the pre-rolling resonance sqrt(k_max/m)."""
     sim = cfg["sim"]
-    k_max = max_friction_stiffness(cfg["friction"]["model"], sigma_hi, shape_hi)
+    k_max = max_friction_stiffness(cfg["friction"]["model"], sigma_hi, shape_hi, cfg["friction"]["lugre_stribeck_ratio"])
     omega = math.sqrt(k_max / mass_lo)
     h = 1.0 / (rate_lo * sim["substeps"])
     if omega * h > MAX_OMEGA_H:

@@ -24,11 +24,11 @@ import numpy as np
 from .control import NIASA, PID, NIASAParams, PIDParams
 from .config import auto_ki
 from .errors import NiasaError
-from .friction import Dahl, DahlShape, MaxwellSlip, NoFriction, maxwell_slip_like_dahl
+from .friction import Dahl, DahlShape, LuGre, MaxwellSlip, NoFriction, maxwell_slip_like_dahl
 from .profiles import PROFILES
 from .simulate import PlantState, StageParams, plant_substep
 
-FRICTIONS = ("dahl", "dahl_shape", "maxwell_slip", "none")
+FRICTIONS = ("dahl", "dahl_shape", "maxwell_slip", "lugre", "none")
 
 
 def move_schedule(n_moves: int, rng: np.random.Generator, *, distance: float, min_distance: float, duration: float,
@@ -90,11 +90,13 @@ def simulate_log(n_moves: int = 20, seed: int = 0, *, sigma: float = 8e6, f_c: f
     pt = PROFILES[profile](jnp.asarray(t - ts[j]), jnp.asarray(ds[j]), jnp.asarray(Ts[j]))
     ref = np.where(i >= 0, xs[j] + ds[j] + np.asarray(pt.position), x0)
     acc = np.where(i >= 0, np.asarray(pt.acceleration), 0.0)
-    fmodel = {"dahl": Dahl(), "dahl_shape": DahlShape(), "maxwell_slip": MaxwellSlip(), "none": NoFriction()}[friction]
+    fmodel = {"dahl": Dahl(), "dahl_shape": DahlShape(), "maxwell_slip": MaxwellSlip(), "lugre": LuGre(),
+              "none": NoFriction()}[friction]
     fparams = {
         "dahl": lambda: Dahl.params(sigma, f_c),
         "dahl_shape": lambda: DahlShape.params(sigma, f_c, shape),
         "maxwell_slip": lambda: maxwell_slip_like_dahl(jnp.asarray(sigma), jnp.asarray(f_c)),
+        "lugre": lambda: LuGre.params(sigma, f_c, sigma1=300.0),
         "none": lambda: NoFriction.params(),
     }[friction]()
     kp, kd, tau_d = 8e5, 850.0, 0.01
@@ -129,7 +131,7 @@ def simulate_log(n_moves: int = 20, seed: int = 0, *, sigma: float = 8e6, f_c: f
     truth = {"friction": friction, "sigma_N_per_m": sigma, "f_c_N": f_c, "shape": shape, "mass_kg": mass,
              "viscous_Ns_per_m": viscous, "force_offset_N": force_offset, "force_noise_std_N": force_noise_std,
              "controller": controller, "seed": seed, "moves": n_moves}
-    stage_md = {"name": "simulated ALS-130-like stage", "mass_kg": mass, "encoder_resolution_m": encoder_resolution,
+    stage_md = {"name": "simulated ALS-130-like stage", "moving_mass_kg": mass, "encoder_resolution_m": encoder_resolution,
                 "servo_rate_hz": servo_rate, "source": "niasa log (niasa_jax.logsim.simulate_log)"}
     return {
         "t": t, "position": np.asarray(meas), "force": np.asarray(force), "command": ref,

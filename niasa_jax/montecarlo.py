@@ -32,7 +32,7 @@ import numpy as np
 from .config import RANDOM_KEYS, resolved_ki
 from .control import NIASA, PID, NIASAParams, PIDParams
 from .errors import NiasaError
-from .friction import Dahl, DahlShape, MaxwellSlip, NoFriction, maxwell_slip_like_dahl
+from .friction import Dahl, DahlShape, LuGre, MaxwellSlip, NoFriction, maxwell_slip_like_dahl
 from .metrics import SettleResult
 from .profiles import PROFILES
 from .simulate import SimConfig, StageParams, TrialParams, simulate
@@ -103,7 +103,8 @@ class Study:
     kinds: tuple[tuple[str, str], ...]  # (quantity, distribution kind)
 
     def sim_config(self) -> SimConfig:
-        friction = {"dahl": Dahl(), "dahl_shape": DahlShape(), "maxwell_slip": MaxwellSlip(), "none": NoFriction()}[self.friction]
+        friction = {"dahl": Dahl(), "dahl_shape": DahlShape(), "maxwell_slip": MaxwellSlip(), "lugre": LuGre(),
+                    "none": NoFriction()}[self.friction]
         controller = NIASA() if self.controller == "niasa" else PID()
         return SimConfig(friction=friction, controller=controller, profile=PROFILES[self.profile],
                          n_steps=self.n_steps, substeps=self.substeps, noise=self.noise, unroll=self.unroll)
@@ -134,6 +135,8 @@ def build_study(cfg: dict[str, Any], controller: str) -> tuple[Study, dict[str, 
         "distance": mv["distance_m"], "duration": mv["duration_s"], "travel": stage["travel_m"],
         "force_limit": stage["force_limit_N"], "q": stage["encoder_resolution_m"], "noise_std": stage["noise_std_m"],
         "servo_period": 1.0 / sim["servo_rate_hz"], "ff_on": 1.0 if ff["enabled"] else 0.0,
+        "lugre_sigma1": fr["lugre_sigma1_Ns_per_m"], "lugre_ratio": fr["lugre_stribeck_ratio"],
+        "lugre_vs": fr["lugre_stribeck_velocity_m_s"],
     }
     dyn = {k: jnp.asarray(v, dtype=f64) for k, v in numbers.items()}
     dyn["dists"] = {k: jnp.asarray(v, dtype=f64) for k, v in dists.items()}
@@ -176,6 +179,8 @@ def make_trial(study: Study, seed: jax.Array, index: jax.Array, dyn: dict[str, A
         fparams = DahlShape.params(sigma, f_c, d["shape"])
     elif study.friction == "maxwell_slip":
         fparams = maxwell_slip_like_dahl(sigma, f_c, study.n_elements)
+    elif study.friction == "lugre":
+        fparams = LuGre.params(sigma, f_c, sigma1=dyn["lugre_sigma1"], stribeck_ratio=dyn["lugre_ratio"], v_s=dyn["lugre_vs"])
     else:
         fparams = NoFriction.params()
     if study.controller == "niasa":

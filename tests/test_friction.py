@@ -108,3 +108,27 @@ def test_dahl_jit_and_grad():
     fd = (float(dahl_step(0.1, 50e-9, SIGMA + eps, FC)) - float(dahl_step(0.1, 50e-9, SIGMA - eps, FC))) / (2 * eps)
     assert float(g) == pytest.approx(fd, rel=1e-6)
     _ = DahlShape()
+
+
+def test_lugre_matches_scipy_along_a_piecewise_linear_path():
+    """Exact per constant-velocity segment: compare z and F with solve_ivp of the LuGre ODE."""
+    from niasa_jax.friction import LuGre
+
+    m = LuGre()
+    p = LuGre.params(SIGMA, FC, sigma1=300.0, stribeck_ratio=1.3, v_s=1e-3)
+    # segments (dx [m], dt [s]): slow pre-sliding, fast sliding, reversal
+    segs = [(50e-9, 1e-3), (2e-6, 1e-3), (-300e-9, 2e-3), (-5e-6, 0.5e-3)]
+    z = 0.0
+    s = m.init(p, jnp.asarray(0.0))
+    for dx, dt in segs:
+        v = dx / dt
+        g = FC + (1.3 * FC - FC) * np.exp(-(v / 1e-3) ** 2)
+        sol = solve_ivp(lambda t, zz: [v - SIGMA * abs(v) / g * zz[0]], (0, dt), [z], rtol=1e-12, atol=1e-18,
+                        method="DOP853")
+        z_ref = sol.y[0, -1]
+        zdot_mean = (z_ref - z) / dt
+        f_ref = SIGMA * z_ref + 300.0 * zdot_mean
+        s = m.update(p, s, jnp.asarray(dx), jnp.asarray(dt))
+        assert float(s.z) == pytest.approx(z_ref, rel=1e-9, abs=1e-18)
+        assert float(m.force(p, s)) == pytest.approx(f_ref, rel=1e-8, abs=1e-12)
+        z = z_ref

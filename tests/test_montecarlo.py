@@ -187,7 +187,7 @@ def test_toml_config_file(tmp_path):
     json.dumps(cfg)
 
 
-@pytest.mark.parametrize("model", ["dahl_shape", "maxwell_slip", "none"])
+@pytest.mark.parametrize("model", ["dahl_shape", "maxwell_slip", "lugre", "none"])
 def test_other_friction_models_run(model):
     cfg = small_cfg(friction={"model": model, "shape": 1.5})
     study, dyn = build_study(cfg, "niasa")

@@ -8,6 +8,8 @@ from .dahl import DahlShapeParams as DahlShapeParams
 from .dahl import DahlState as DahlState
 from .dahl import dahl_shape_step as dahl_shape_step
 from .dahl import dahl_step as dahl_step
+from .lugre import LuGre as LuGre
+from .lugre import LuGreParams as LuGreParams
 from .maxwell_slip import MaxwellSlip as MaxwellSlip
 from .maxwell_slip import MaxwellSlipParams as MaxwellSlipParams
 from .maxwell_slip import maxwell_slip_like_dahl as maxwell_slip_like_dahl
