@@ -45,10 +45,10 @@ from niasa_jax.logsim import simulate_log  # noqa: E402
 TRUTH = {"sigma": 8e6, "f_c": 0.62, "mass": 1.8, "viscous": 0.0, "offset": 0.0}
 
 
-def sim_prep(n_samples: int | None = None, *, moves: int = 20, seed: int = 0, drive: str = "play", cutoff_frac: float = 0.1, **kw):
+def sim_prep(n_samples: int | None = None, *, moves: int = 20, seed: int = 0, drive: str = "smooth", cutoff_frac: float = 0.1, **kw):
     """Simulate a log and prepare it; ``n_samples`` truncates (moves are added until it is long enough)."""
     if n_samples:
-        moves = max(moves, int(n_samples / 8000 / 0.26) + 10)
+        moves = max(moves, int(n_samples / 8000 / 0.2) + 10)
     d = simulate_log(moves, seed, **kw)
     sl = slice(0, n_samples) if n_samples else slice(None)
     q = kw.get("encoder_resolution", 61e-12)
@@ -144,7 +144,7 @@ def accuracy(args) -> dict:
     out["cases"] += batch(lambda i: ["maxwell_slip plant (sigma, F_C of the Dahl-like fit)", "four 5 mm moves only"][i],
                           [{"sigma": 8e6, "f_c": 0.62, "mass": 1.8, "viscous": 0.0, "offset": 0.05}] * 2, [prep_ms, prep_big])
     # 4. Dahl drive alternatives and cutoff alternatives on the three sigma truths
-    for drive in ("play", "raw", "smooth"):
+    for drive in ("smooth", "play", "smooth_play", "raw"):
         preps = [sim_prep(moves=20, seed=10 + i, sigma=s, drive=drive, **common)[0] for i, s in enumerate(sigmas)]
         for r in batch(lambda i: f"drive={drive} sigma={sigmas[i] / 1e6:g}", truths, preps):
             out["drive"].append({"drive": drive, "case": r["case"], "sigma_error": r["sigma"]["error"], "f_c_error": r["f_c"]["error"],

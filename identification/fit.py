@@ -32,6 +32,7 @@ over starts); ``pooled`` fits one parameter set to all logs together.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import sys
 import time
@@ -364,6 +365,7 @@ def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: s
     return st
 
 
+@functools.lru_cache(maxsize=16)  # the jitted closures are reused, so repeated fits do not recompile
 def _compiled(obj, opts: FitOptions, batch_axes: int):
     init, adam_chunk, lbfgs_chunk = _make_steps(obj, opts)
     # (starts) over theta, data shared; then (logs) over everything

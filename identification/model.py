@@ -11,13 +11,15 @@ one :func:`jax.lax.scan` (eqs. 20–23: a new branch starts at every reversal of
 
 Two host-side choices (measured in ``docs/identification.md``):
 
-* **Dahl drive.** The quantised encoder chatters by one count back and forth while the stage
-  dwells; every such flip is a reversal of the Dahl model, and a train of them relaxes the model
-  force towards zero ($F \to F e^{-2a}$ per flip, $a = \sigma q/F_C$) although the real contact does
-  not move.  The model is therefore driven by the encoder position passed through a *play operator*
-  (backlash) of half-width ``play`` (default one encoder count): it moves only once the encoder has
-  moved more than ``play`` from the operator's output, which removes the chatter and delays the
-  model by at most ``play`` (a force error $\le 2\sigma\,\mathrm{play}$, 1 mN at σ = 8 N/µm).
+* **Dahl drive.**  The quantised encoder chatters by a count back and forth while the stage dwells;
+  every flip is a reversal of the Dahl model, and a train of them relaxes the model force towards
+  zero ($F \to F e^{-2a}$ per flip pair, $a = \sigma q/F_C$) although the contact does not move.
+  Three remedies were measured on simulated logs (``docs/identification.md``): the raw encoder
+  (``drive="raw"``: σ, F_C errors up to 2.4 %, 2.6 %), a play operator of one count on it
+  (``"play"``: up to 1.2 %, 1.4 %; wider play biases F_C further down) and the zero-phase low-passed
+  position used for the derivatives (``"smooth"``, the default: up to 0.75 %, 0.25 %).  The low-pass
+  removes the one-count flips (they are at the top of the spectrum) and, unlike the play operator,
+  does not delay the drive; a play operator can still be put on top (``"smooth_play"``).
 * **Velocity and acceleration.** Zero-phase Butterworth low-pass (4th order, ``filtfilt``, default
   cutoff 0.1 × sample rate: 800 Hz at 8 kHz, 100 Hz at 1 kHz like the EMPS reference
   identification) of the position within each contiguous segment, then central differences.  The
@@ -180,7 +182,7 @@ def _lowpass(x: np.ndarray, fs: float, cutoff_hz: float) -> np.ndarray:
 
 def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=None, sample_rate_hz: float | None = None,
             cutoff_hz: float | None = None, quantum_m: float | None = None, play_counts: float = 1.0,
-            edge: int | None = None, drive: str = "play") -> Prepared:
+            edge: int | None = None, drive: str = "smooth") -> Prepared:
     """Turn a log's arrays into a :class:`Trajectory` (host side, NumPy/SciPy).
 
     Args:
@@ -189,11 +191,11 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
         sample_rate_hz: nominal rate [Hz]; default 1 / median step.
         cutoff_hz: low-pass cutoff for ẋ, ẍ [Hz]; default 0.1 × rate.
         quantum_m: encoder resolution [m]; default the smallest step between distinct positions.
-        play_counts: play half-width in encoder counts (``drive="play"``).
+        play_counts: play half-width in encoder counts (``drive="play"`` or ``"smooth_play"``).
         edge: samples at each segment end with zero weight; default 2 × rate / cutoff.
-        drive: what drives the Dahl state: ``"play"`` (default), ``"raw"`` (the encoder itself) or
-            ``"smooth"`` (the low-passed position) — the alternatives are kept for the measurement
-            in ``docs/identification.md``.
+        drive: what drives the Dahl state: ``"smooth"`` (default: the low-passed position),
+            ``"play"`` (play operator on the encoder), ``"smooth_play"`` (play on the low-passed
+            position) or ``"raw"`` (the encoder itself); see ``docs/identification.md``.
     """
     t = np.asarray(t, np.float64)
     x = np.asarray(position, np.float64)
@@ -234,8 +236,10 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
         xd = x.copy()
     elif drive == "smooth":
         xd = xs
+    elif drive == "smooth_play":
+        xd = play_operator(xs, play_counts * quantum_m)
     else:
-        raise NiasaError(f"drive must be 'play', 'raw' or 'smooth', got {drive!r}")
+        raise NiasaError(f"drive must be 'play', 'raw', 'smooth' or 'smooth_play', got {drive!r}")
     traj = Trajectory(*branches(xd), velocity=v, acceleration=a, force=f.copy(), weight=w)
     return Prepared(traj=traj, t=t, position=x, drive=xd, sample_rate_hz=fs, quantum_m=float(quantum_m), cutoff_hz=fc)
 

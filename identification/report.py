@@ -38,7 +38,7 @@ from .logs import StageLog, count_reversals
 from .model import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
 
 MAX_REL_HALF_WIDTH = 0.5
-MIN_PREROLLING_REVERSALS = 3
+MIN_PREROLLING_REVERSALS = 10
 TRANSITION_WIDTHS = 3.0  # pre-rolling transition: displacement up to this many F_C/σ
 MIN_TRANSITION_SAMPLES = 5
 JSON_NAMES = {"sigma": "sigma", "f_c": "f_c", "mass": "mass", "viscous": "viscous", "offset": "force_offset"}
@@ -64,17 +64,26 @@ def autocorrelation_factor(r: np.ndarray, threshold: float = 0.05) -> float:
     return float(max(1.0, 1.0 + 2.0 * rho[1 : 1 + k].sum()))
 
 
+def counting_position(prep: Prepared, counts: float = 3.0) -> np.ndarray:
+    """The encoder position through a play operator of ``counts`` encoder counts: its reversals
+    are real reversals, not quantisation chatter or filter ripple (as in ``niasa inspect``)."""
+    from .model import play_operator
+
+    return play_operator(prep.position, counts * prep.quantum_m)
+
+
 def sigma_excitation(prep: Prepared, sigma: float, f_c: float) -> dict:
-    """How well the log excites σ: reversals of the drive position, how many of them have their
-    pre-rolling transition (0 … 3 F_C/σ) resolved by ≥ 5 moving samples, and how many are small
-    (the whole excursion to the next reversal < 3 F_C/σ)."""
+    """How well the log excites σ: reversals of the encoder position (3-count play operator), how
+    many of them have their pre-rolling transition (0 … 3 F_C/σ) resolved by ≥ 5 moving samples,
+    and how many are small (the whole excursion to the next reversal < 3 F_C/σ)."""
     width = TRANSITION_WIDTHS * f_c / sigma if sigma > 0 else math.inf
-    starts, dirs = _reversal_starts(prep.drive)
-    ends = np.append(starts[1:], prep.drive.size)
-    moving = np.concatenate([[False], np.diff(prep.drive) != 0])
+    xc = counting_position(prep)
+    starts, dirs = _reversal_starts(xc)
+    ends = np.append(starts[1:], xc.size)
+    moving = np.concatenate([[False], np.diff(xc) != 0])
     resolved = small = 0
     for k, s, e in zip(starts, dirs, ends):
-        disp = s * (prep.drive[k:e] - prep.drive[k - 1])
+        disp = s * (xc[k:e] - xc[k - 1])
         inside = disp <= width
         if np.count_nonzero(inside & moving[k:e]) >= MIN_TRANSITION_SAMPLES:
             resolved += 1
@@ -254,11 +263,14 @@ def plot_report(path: str, items: list[tuple[str, Prepared, np.ndarray]], *, max
         # friction estimate from the data: force - m a - b v - offset
         fr_meas = prep.traj.force - p[2] * prep.traj.acceleration - p[3] * prep.traj.velocity - p[4]
         ax = row[1]
-        starts, dirs = _reversal_starts(prep.drive)
-        ends = np.append(starts[1:], prep.drive.size)
+        xc = counting_position(prep)
+        starts, dirs = _reversal_starts(xc)
+        ends = np.append(starts[1:], xc.size)
         width = 6.0 * p[1] / p[0]
         cands = []
         for k, s, e in zip(starts, dirs, ends):
+            # the counting position confirms a reversal 2 x 3 counts late: start at the extreme
+            k = int(np.argmax(s * -prep.drive[max(k - 50, 1) : k + 1])) + max(k - 50, 1) if k > 1 else k
             disp = s * (prep.drive[k:e] - prep.drive[k - 1])
             sel = np.nonzero(disp <= width)[0]
             if sel.size >= 5 and w[k]:

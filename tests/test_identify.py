@@ -236,15 +236,16 @@ def test_two_logs_pooled_cli(tmp_path):
 
     paths = []
     for i in range(2):
-        d = simulate_log(12, 40 + i, sigma=8e6, f_c=0.62, force_noise_std=0.01)
+        d = simulate_log(10, 40 + i, sigma=8e6, f_c=0.62, force_noise_std=0.01)
         p = tmp_path / f"log{i}.mcap"
         write_log(p, d["t"], d["position"], d["force"], d["command"], metadata=d["metadata"])
         paths.append(str(p))
     out = tmp_path / "nominal.json"
-    assert main(["identify", *paths, "--pooled", "--out", str(out), "--quiet", "--no-plot"]) == 0
+    fast = ["--starts", "1", "--adam-steps", "50", "--quiet", "--no-plot"]
+    assert main(["identify", *paths, "--pooled", "--out", str(out), *fast]) == 0
     doc = json.loads(out.read_text())
     assert len(doc["logs"]) == 2 and "pooled" in doc
     assert abs(doc["pooled"]["parameters"]["sigma"]["value"] / 8e6 - 1) < 0.05
     assert doc["nominal"]["usable"] and doc["nominal"]["source"] == "pooled"
-    assert main(["identify", *paths, "--out", str(out), "--quiet", "--no-plot"]) == 0
+    assert main(["identify", *paths, "--out", str(out), *fast]) == 0
     assert json.loads(out.read_text())["nominal"]["usable"] is False

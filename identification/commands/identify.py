@@ -52,7 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-iter", type=int, default=200, help="L-BFGS iterations at most (default %(default)s)")
     parser.add_argument("--adam-steps", type=int, default=150, help="Adam steps before L-BFGS (default %(default)s)")
     parser.add_argument("--cutoff-hz", type=float, default=None, help="low-pass cutoff for velocity/acceleration [Hz] (default 0.1 x sample rate)")
-    parser.add_argument("--play-counts", type=float, default=1.0, help="play-operator half-width on the encoder, in counts (default %(default)s)")
+    parser.add_argument("--drive", choices=("smooth", "play", "smooth_play", "raw"), default="smooth",
+                        help="position that drives the Dahl state: low-passed (default), play operator on the encoder, both, or raw")
+    parser.add_argument("--play-counts", type=float, default=1.0, help="play-operator half-width in encoder counts for --drive play/smooth_play (default %(default)s)")
     parser.add_argument("--decimate", type=_positive_int, default=1, help="keep every k-th sample after filtering (default 1: all)")
     parser.add_argument("--quiet", action="store_true", help="no progress line")
     add_mapping_arguments(parser)
@@ -67,14 +69,14 @@ def _fixed(args) -> tuple[tuple[str, float], ...]:
     return tuple(out)
 
 
-def prepare_log(log, *, cutoff_hz=None, play_counts=1.0, decimate=1):
+def prepare_log(log, *, cutoff_hz=None, play_counts=1.0, decimate=1, drive="smooth"):
     """StageLog -> Prepared (filter at full rate, then optional decimation)."""
     from identification.logs import encoder_quantum
     from identification.model import Prepared, Trajectory, branches, prepare
 
     q = encoder_quantum(log.position, log.metadata)
     prep = prepare(log.t, log.position, log.force, segments=log.segments, sample_rate_hz=log.sample_rate_hz,
-                   cutoff_hz=cutoff_hz, quantum_m=q, play_counts=play_counts)
+                   cutoff_hz=cutoff_hz, quantum_m=q, play_counts=play_counts, drive=drive)
     if decimate > 1:
         k = int(decimate)
         drive = prep.drive[::k]
@@ -136,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         if not os.path.exists(path):
             raise NiasaError(f"{path}: no such file")
         log = load_log(path, **mapping)
-        prep = prepare_log(log, cutoff_hz=args.cutoff_hz, play_counts=args.play_counts, decimate=args.decimate)
+        prep = prepare_log(log, cutoff_hz=args.cutoff_hz, play_counts=args.play_counts, decimate=args.decimate, drive=args.drive)
         logs.append(log)
         preps.append(prep)
         infos.append({"path": path, "segments": len(log.segments), "gaps": len(log.gaps)})
@@ -181,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
             doc["pooled"] = pooled
         doc["nominal"] = nominal_block(pooled, several=True)
     doc["options"] = {"fit": list(opts.fit), "fixed": dict(opts.fixed), "starts": opts.starts, "max_iter": opts.max_iter,
-                      "adam_steps": opts.adam_steps, "cutoff_hz": args.cutoff_hz, "play_counts": args.play_counts,
+                      "adam_steps": opts.adam_steps, "cutoff_hz": args.cutoff_hz, "drive": args.drive, "play_counts": args.play_counts,
                       "decimate": args.decimate, "total_seconds": seconds}
 
     for path, e in zip(args.logs, entries):
