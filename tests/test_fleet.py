@@ -1,0 +1,180 @@
+"""Fleet runs: many processes, bounded memory, checkpoints, per-trial streaming, float32 vs float64.
+
+The reference for every exact comparison is the in-memory engine path
+(:func:`niasa_jax.montecarlo.run_montecarlo` + :func:`summarize`), which keeps every per-trial field.
+"""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from niasa_jax.cli import main as cli_main
+from niasa_jax.config import load_config
+from niasa_jax.errors import NiasaError
+from niasa_jax.fleet import (Checkpoint, load_per_trial, precision_agreement, run_compact, run_identity, split_indices,
+                             summarize_compact)
+from niasa_jax.montecarlo import RESULT_FIELDS, INFO_FIELDS, reduction_pct, run_montecarlo, summarize
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = "[sim]\nrecord_s = 0.3\n"  # 2400 servo periods: 100 nm … 10 nm bands settle, 3 nm mostly not
+
+
+def short_cfg(**sim):
+    return load_config(overrides={"sim": {"record_s": 0.3, **sim}})
+
+
+def reference_json(cfg, controllers, n, seed):
+    """What the single-process in-memory path reports: controllers and reduction_pct."""
+    res = run_montecarlo(cfg, controllers, n, seed)
+    s = {c: summarize(res["per_trial"][c], res["tolerances_nm"]) for c in controllers}
+    return json.loads(json.dumps({"controllers": s, "reduction_pct": reduction_pct(s["pid"], s["niasa"])})), res
+
+
+def cli_env(devices=1):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["JAX_PLATFORMS"] = "cpu"
+    return env
+
+
+def niasa_cmd(*args):
+    return [sys.executable, "-m", "niasa_jax.cli", "montecarlo", *map(str, args)]
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_split_indices_cover_the_trials_in_order():
+    for n, p in [(10, 3), (2, 5), (1000, 7)]:
+        parts = [split_indices(n, p, i) for i in range(p)]
+        np.testing.assert_array_equal(np.concatenate(parts), np.arange(n))
+        assert max(map(len, parts)) - min(map(len, parts)) <= 1
+    with pytest.raises(NiasaError):
+        split_indices(10, 2, 2)
+
+
+def test_two_processes_give_the_single_process_numbers(tmp_path):
+    """Two jax.distributed processes on 127.0.0.1 (gloo), one host device each; process 0 writes."""
+    cfgfile = tmp_path / "short.toml"
+    cfgfile.write_text(SHORT)
+    port = free_port()
+    out = tmp_path / "two.json"
+    procs = [subprocess.Popen(niasa_cmd("--trials", 700, "--seed", 4, "--config", cfgfile, "--quiet", "--out",
+                                        out if i == 0 else tmp_path / "not-written.json",
+                                        "--coordinator", f"127.0.0.1:{port}", "--num-processes", 2, "--process-id", i),
+                              env=cli_env(1), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+             for i in range(2)]
+    try:
+        logs = [p.communicate(timeout=120)[0].decode() for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert all(p.returncode == 0 for p in procs), logs
+    assert not (tmp_path / "not-written.json").exists()  # only process 0 writes
+    got = json.loads(out.read_text())
+    ref, _ = reference_json(short_cfg(), ["pid", "niasa"], 700, 4)
+    assert got["controllers"] == ref["controllers"]
+    assert got["reduction_pct"] == ref["reduction_pct"]
+    assert got["processes"]["count"] == 2 and got["trials"] == 700
+
+
+def test_compact_statistics_equal_summarize_on_full_arrays(tmp_path):
+    cfg = short_cfg(chunk_size=512)
+    ref, full = reference_json(cfg, ["pid", "niasa"], 1300, 2)
+    got = run_compact(cfg, ["pid", "niasa"], 1300, 2, checkpoint=tmp_path / "ck")
+    for c in ("pid", "niasa"):
+        for k in ("settle_time", "settle_index"):
+            np.testing.assert_array_equal(got["compact"][c][k], full["per_trial"][c][k])
+        assert json.loads(json.dumps(summarize_compact(got["compact"][c], got["tolerances_nm"]))) == ref["controllers"][c]
+    # read back from the checkpoint with one chunk lost: the same arrays, only that chunk computed
+    (tmp_path / "ck" / "niasa-000001.npz").unlink()
+    again = run_compact(cfg, ["pid", "niasa"], 1300, 2, checkpoint=tmp_path / "ck")
+    assert again["chunks"]["computed"] == 1 and again["chunks"]["reused"] == got["chunks"]["computed"] - 1
+    for c in ("pid", "niasa"):
+        for k in ("settle_time", "settle_index"):
+            np.testing.assert_array_equal(again["compact"][c][k], full["per_trial"][c][k])
+
+
+def test_streamed_per_trial_files_equal_the_in_memory_results(tmp_path):
+    cfg = short_cfg(chunk_size=512)
+    res = run_montecarlo(cfg, ["niasa"], 1500, 9)
+    run_compact(cfg, ["niasa"], 1500, 9, per_trial=tmp_path / "pt")
+    files = sorted((tmp_path / "pt").glob("niasa-*.npz"))
+    assert len(files) == 2 and not list((tmp_path / "pt").glob(".*"))  # 2 chunks of 1024, no temp files left
+    got = load_per_trial(tmp_path / "pt", "niasa")
+    np.testing.assert_array_equal(got["index"], np.arange(1500))
+    for k in RESULT_FIELDS + INFO_FIELDS:
+        np.testing.assert_array_equal(got[k], res["per_trial"]["niasa"][k], err_msg=k)
+
+
+def test_checkpoint_of_another_run_is_refused(tmp_path, capsys):
+    ck = tmp_path / "ck"
+    cfgfile = tmp_path / "short.toml"
+    cfgfile.write_text("[sim]\nrecord_s = 0.2\n")
+    assert cli_main(["montecarlo", "--trials", "64", "--config", str(cfgfile), "--quiet", "--checkpoint", str(ck)]) == 0
+    assert (ck / "manifest.json").exists()
+    capsys.readouterr()
+    assert cli_main(["montecarlo", "--trials", "64", "--seed", "1", "--config", str(cfgfile), "--quiet",
+                     "--checkpoint", str(ck)]) == 2
+    err = capsys.readouterr().err
+    assert "different run" in err and "seed" in err and str(ck) in err
+    cfg = load_config(cfgfile)
+    for ident in (run_identity(cfg, ["pid", "niasa"], 65, 0), run_identity(cfg, ["pid"], 64, 0),
+                  run_identity(load_config(cfgfile, {"sim": {"precision": "float32"}}), ["pid", "niasa"], 64, 0),
+                  run_identity(load_config(cfgfile, {"controller": {"kp_N_per_m": 7e5}}), ["pid", "niasa"], 64, 0)):
+        with pytest.raises(NiasaError, match="different run"):
+            Checkpoint(ck, ident, json.loads((ck / "manifest.json").read_text())["layout"])
+    # chunk_size changes no number, but it changes the layout: refused with its own message
+    with pytest.raises(NiasaError, match="chunk layout"):
+        run_compact(load_config(cfgfile, {"sim": {"chunk_size": 4096}}), ["pid", "niasa"], 64, 0, checkpoint=ck,
+                    devices=None, layout_extra={"num_processes": 1, "process_id": 1})
+
+
+def test_killed_run_resumes_from_its_checkpoint_with_the_same_numbers(tmp_path):
+    """SIGKILL after the first chunk files appear; the rerun computes only the missing chunks."""
+    cfgfile = tmp_path / "short.toml"
+    cfgfile.write_text(SHORT)
+    ck = tmp_path / "ck"
+    out = tmp_path / "resumed.json"
+    args = ("--trials", 4096, "--seed", 3, "--config", cfgfile, "--chunk-size", 512, "--checkpoint", ck, "--out", out,
+            "--quiet")
+    p = subprocess.Popen(niasa_cmd(*args), env=cli_env(1), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.time()
+        while not list(ck.glob("*.npz")) and p.poll() is None and time.time() - t0 < 120:
+            time.sleep(0.005)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)
+    finally:
+        p.kill()
+    assert p.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    done = {f.name: f.stat().st_mtime_ns for f in ck.glob("*.npz")}
+    assert 1 <= len(done) < 16, done  # 2 controllers x 8 chunks of 512
+    assert not out.exists()
+    r = subprocess.run(niasa_cmd(*args), env=cli_env(1), cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr
+    got = json.loads(out.read_text())
+    assert got["checkpoint"]["reused"] == len(done) and got["checkpoint"]["computed"] == 16 - len(done)
+    assert {f.name: f.stat().st_mtime_ns for f in ck.glob("*.npz") if f.name in done} == done  # not rewritten
+    ref, _ = reference_json(short_cfg(), ["pid", "niasa"], 4096, 3)
+    assert got["controllers"] == ref["controllers"] and got["reduction_pct"] == ref["reduction_pct"]
+
+
+def test_float32_settling_times_agree_with_float64():
+    """The float32 criterion: within one servo period (125 µs) of float64 for >= 99.9 % of trials at every
+    tolerance >= 3 nm.  1000 trials (both controllers): at most one mismatch per controller and band."""
+    cfg = load_config()
+    res = precision_agreement(cfg, ["pid", "niasa"], 1000, 0)
+    bad = {(c, t): a for c, per in res["agreement"].items() for t, a in per.items() if a["mismatches"] > 1}
+    assert not bad, bad
