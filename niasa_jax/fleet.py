@@ -278,6 +278,25 @@ def summarize_compact(compact: dict[str, np.ndarray], tolerances_nm: list[float]
 # float32 against float64
 
 
+def compare_settling(a: dict[str, np.ndarray], b: dict[str, np.ndarray], tolerances_nm: list[float],
+                     servo_period_s: float, window_samples: int = 1) -> dict[str, dict[str, Any]]:
+    """Per tolerance: the fraction of trials on which two runs' compact results agree.
+
+    A trial agrees when both settle (or both do not) and the settling samples differ by at most
+    ``window_samples`` servo periods.  Also the number of mismatches and the largest difference [ms]
+    among trials that settle in both.
+    """
+    s_a, s_b = np.isfinite(a["settle_time"]), np.isfinite(b["settle_time"])
+    d = np.abs(a["settle_index"].astype(np.int64) - b["settle_index"])
+    ok = (s_a == s_b) & (d <= window_samples)
+    both = s_a & s_b
+    out: dict[str, dict[str, Any]] = {}
+    for j, t in enumerate(tolerances_nm):
+        out[f"{t:g}"] = {"fraction": float(ok[:, j].mean()), "mismatches": int((~ok[:, j]).sum()),
+                         "max_diff_ms": float(d[both[:, j], j].max() * servo_period_s * 1e3) if both[:, j].any() else None}
+    return out
+
+
 def precision_agreement(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, *,
                         indices: np.ndarray | None = None, devices: list[Any] | None = None,
                         window_samples: int = 1) -> dict[str, Any]:
@@ -296,15 +315,6 @@ def precision_agreement(cfg: dict[str, Any], controllers: list[str], n_trials: i
         c["sim"]["precision"] = prec
         runs[prec] = run_compact(c, controllers, n_trials, seed, indices=indices, devices=devices)
     ts = 1.0 / float(cfg["sim"]["servo_rate_hz"])
-    out: dict[str, Any] = {}
-    for c in controllers:
-        a, b = runs["float64"]["compact"][c], runs["float32"]["compact"][c]
-        s64, s32 = np.isfinite(a["settle_time"]), np.isfinite(b["settle_time"])
-        d = np.abs(a["settle_index"].astype(np.int64) - b["settle_index"])
-        ok = (s64 == s32) & (d <= window_samples)
-        both = s64 & s32
-        out[c] = {}
-        for j, t in enumerate(runs["float64"]["tolerances_nm"]):
-            out[c][f"{t:g}"] = {"fraction": float(ok[:, j].mean()), "mismatches": int((~ok[:, j]).sum()),
-                                "max_diff_ms": float(d[both[:, j], j].max() * ts * 1e3) if both[:, j].any() else None}
+    out = {c: compare_settling(runs["float64"]["compact"][c], runs["float32"]["compact"][c], runs["float64"]["tolerances_nm"],
+                               ts, window_samples) for c in controllers}
     return {"float64": runs["float64"], "float32": runs["float32"], "agreement": out}

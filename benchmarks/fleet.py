@@ -1,0 +1,133 @@
+"""Fleet-scale Monte Carlo on this host: throughput float64 vs float32, their agreement, memory, wall time.
+
+Measured in one run, all on the host's CPU cores (one XLA device per core, as ``niasa`` sets up):
+
+1. trial-steps/s of the bounded-memory engine (:func:`niasa_jax.fleet.run_compact`, PID and PID +
+   NIASA) at 10,000 and 100,000 trials, float64 and float32 (compiled once beforehand), and the
+   float32/float64 ratios;
+2. trial-by-trial agreement of float32 and float64 settling times on the 10,000 trials (the
+   criterion: within one servo period for >= 99.9 % of trials at every band >= 3 nm), next to the
+   *floor* set by the model itself: float64 against float64 with the mass changed by one ulp;
+3. peak resident memory (``ru_maxrss``) of ``niasa montecarlo --trials N --controller both --quiet``
+   for a large N, and the whole-process wall time (and memory) of ``niasa montecarlo --trials 100000``.
+
+    .venv/bin/python benchmarks/fleet.py [--quick] [--large 200000] [--out benchmarks/results/fleet.json]
+
+The default run takes about 6 minutes on 2 cores; ``--quick`` about one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from niasa_jax.cli import configure_jax_host  # noqa: E402
+
+configure_jax_host()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from niasa_jax.config import load_config  # noqa: E402
+from niasa_jax.fleet import compare_settling, run_compact  # noqa: E402
+from niasa_jax.io_utils import write_json_atomic  # noqa: E402
+
+CONTROLLERS = ["pid", "niasa"]
+RSS_WRAPPER = ("import resource, subprocess, sys, time; t = time.perf_counter(); rc = subprocess.call(sys.argv[1:]); "
+               "print(rc, time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
+
+
+def timed_run(cfg, n, seed=0):
+    res = run_compact(cfg, CONTROLLERS, n, seed)
+    return res, {"trials": n, "controllers": len(CONTROLLERS), "n_steps": res["n_steps"], "seconds": res["seconds"],
+                 "trial_steps_per_s": res["trial_steps_per_s"]}
+
+
+def cli_process(args: list[str]) -> dict[str, float]:
+    """Run ``niasa montecarlo ARGS`` in a fresh process: exit code, wall time [s], peak RSS [MB]."""
+    niasa = [sys.executable, "-m", "niasa_jax.cli", "montecarlo", *args]
+    out = subprocess.run([sys.executable, "-c", RSS_WRAPPER, *niasa], capture_output=True, text=True, check=True)
+    rc, wall, kb = out.stdout.split()[-3:]
+    if int(rc) != 0:
+        raise RuntimeError(f"niasa montecarlo {' '.join(args)} failed with exit code {rc}")
+    return {"wall_s": float(wall), "peak_rss_mb": int(kb) / 1024.0}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="2,000 / 10,000 trials, large run 20,000, whole process 10,000")
+    ap.add_argument("--large", type=int, default=None, help="trials of the peak-memory run (default 200,000)")
+    ap.add_argument("--out", default=os.path.join("benchmarks", "results", "fleet.json"))
+    args = ap.parse_args(argv)
+    sizes = [2000, 10000] if args.quick else [10000, 100000]
+    large = args.large or (20000 if args.quick else 200000)
+    whole = 10000 if args.quick else 100000
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    print(f"{platform.node()}: {cores} cores, {jax.local_device_count()} XLA {jax.default_backend()} devices, jax {jax.__version__}")
+    cfgs = {p: load_config(overrides={"sim": {"precision": p}}) for p in ("float64", "float32")}
+    for c in cfgs.values():  # compile once (same padded chunk shape as every size here)
+        run_compact(c, CONTROLLERS, 4096, 0)
+
+    rows, runs = [], {}
+    for n in sizes:
+        for prec, cfg in cfgs.items():
+            res, row = timed_run(cfg, n)
+            row["precision"] = prec
+            rows.append(row)
+            runs[(prec, n)] = res
+            print(f"  {prec} {n:>7} trials: {row['seconds']:7.1f} s  {row['trial_steps_per_s'] / 1e6:6.1f} M trial-steps/s", flush=True)
+    ratio = {str(n): runs[("float32", n)]["trial_steps_per_s"] / runs[("float64", n)]["trial_steps_per_s"] for n in sizes}
+
+    # agreement on the smaller size's trials, and the model's own floor (float64, mass + 1 ulp)
+    n_agree = sizes[0]
+    tol = runs[("float64", n_agree)]["tolerances_nm"]
+    ts = 1.0 / cfgs["float64"]["sim"]["servo_rate_hz"]
+    agree = {c: compare_settling(runs[("float64", n_agree)]["compact"][c], runs[("float32", n_agree)]["compact"][c], tol, ts)
+             for c in CONTROLLERS}
+    m = cfgs["float64"]["stage"]["mass_kg"]
+    bumped = load_config(overrides={"stage": {"mass_kg": float(np.nextafter(m, 2 * m))}})
+    floor_run = run_compact(bumped, CONTROLLERS, n_agree, 0)
+    floor = {c: compare_settling(runs[("float64", n_agree)]["compact"][c], floor_run["compact"][c], tol, ts)
+             for c in CONTROLLERS}
+    passes = all(a["fraction"] >= 0.999 for per in agree.values() for a in per.values())
+
+    print(f"\nthroughput (M trial-steps/s, {len(CONTROLLERS)} controllers, {runs[('float64', sizes[0])]['n_steps']} servo periods per trial)")
+    print(f"{'trials':>8} | {'float64':>8} | {'float32':>8} | {'f32/f64':>7}")
+    for n in sizes:
+        a, b = runs[("float64", n)]["trial_steps_per_s"] / 1e6, runs[("float32", n)]["trial_steps_per_s"] / 1e6
+        print(f"{n:>8} | {a:8.1f} | {b:8.1f} | {ratio[str(n)]:7.2f}")
+    print(f"\nfloat32 vs float64 settling within one servo period ({n_agree} trials); floor = float64 vs float64 with mass + 1 ulp")
+    print(f"{'tol [nm]':>8} | " + " | ".join(f"{c + ' f32':>10} | {c + ' floor':>10}" for c in CONTROLLERS))
+    for t in agree[CONTROLLERS[0]]:
+        print(f"{t:>8} | " + " | ".join(f"{100 * agree[c][t]['fraction']:9.2f}% | {100 * floor[c][t]['fraction']:9.2f}%"
+                                      for c in CONTROLLERS))
+    print(f"criterion (>= 99.9 % at every band): {'PASS' if passes else 'FAIL'}")
+
+    print(f"\nwhole process: niasa montecarlo --trials {whole} ...", flush=True)
+    whole_run = cli_process(["--trials", str(whole), "--quiet"])
+    print(f"  {whole_run['wall_s']:.1f} s, peak RSS {whole_run['peak_rss_mb']:.0f} MB")
+    print(f"peak memory: niasa montecarlo --trials {large} --controller both --quiet ...", flush=True)
+    large_run = cli_process(["--trials", str(large), "--controller", "both", "--quiet"])
+    print(f"  {large_run['wall_s']:.1f} s, peak RSS {large_run['peak_rss_mb']:.0f} MB")
+
+    write_json_atomic(args.out, {
+        "host": platform.node(), "cores": cores, "devices": jax.local_device_count(), "jax": jax.__version__,
+        "throughput": rows, "ratio_float32_over_float64": ratio,
+        "agreement_trials": n_agree, "agreement_float32_vs_float64": agree, "agreement_floor_float64_mass_1ulp": floor,
+        "criterion": {"window_servo_periods": 1, "min_fraction": 0.999, "pass": passes},
+        "whole_process": {"trials": whole, **whole_run}, "peak_memory": {"trials": large, **large_run},
+    })
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
