@@ -77,7 +77,7 @@ def run_experiment(cfg: dict[str, Any], moves: int, seed: int, *,
     Returns ``{"summary": {ctrl: {tol: stats}}, "reduction_pct", "reduction_pct_vs_pi_tau",
     "reduction_se_pct", "per_trial", "tolerances_nm", "seconds"}``; ``stats`` are those of
     :func:`niasa_jax.montecarlo.summarize_tolerance` plus ``sem_ms`` (std/√settled, the sampling
-    error of the mean).
+    error of the mean) and ``inside_at_profile_end_fraction`` (moves already settled at T: time 0).
     """
     res = run_montecarlo(cfg, list(CONTROLLERS), moves, seed, progress=progress)
     tols = res["tolerances_nm"]
@@ -86,7 +86,9 @@ def run_experiment(cfg: dict[str, Any], moves: int, seed: int, *,
         for j, t in enumerate(tols):
             s = summary[c][tolerance_key(t)]
             n_ok = int(np.isfinite(res["per_trial"][c]["settle_time"][:, j]).sum())
+            # "already inside at T": settle time (k+1)Ts − T rounds to ~1e-18 s rather than exactly 0.
             s["sem_ms"] = None if s["std_ms"] is None or n_ok < 2 else s["std_ms"] / math.sqrt(n_ok)
+            s["inside_at_profile_end_fraction"] = float(np.mean(res["per_trial"][c]["settle_time"][:, j] < 1e-9))
     se = {tolerance_key(t): reduction_se_pct(res["per_trial"]["pid"]["settle_time"][:, j],
                                              res["per_trial"]["niasa"]["settle_time"][:, j])
           for j, t in enumerate(tols)}

@@ -225,7 +225,8 @@ def run(args: argparse.Namespace) -> int:
     steps.done()
 
     steps.start("experiment.json, Fig. 10, report.md")
-    keep = ("mean_ms", "std_ms", "sem_ms", "median_ms", "p95_ms", "settled_fraction", "unsettled")
+    keep = ("mean_ms", "std_ms", "sem_ms", "median_ms", "p95_ms", "settled_fraction", "unsettled",
+            "inside_at_profile_end_fraction")
     typical = {"index": idx, **{c: experiment.describe_move(tr, k3) for c, tr in traces.items()}}
     exp_json = {
         "moves": moves,
@@ -366,9 +367,18 @@ def render_report(opt: dict, ed: dict, rs: dict, ex: dict, cfg: dict, wall: floa
       "acceleration feedforward ±20 % off, each move ends with a small error of either sign, settling needs "
       "reversals, and the pre-rolling stiffness that NIASA's integral gain follows takes over — the paper's regime. "
       "Without feedforward, or with a perfect one, the stage creeps onto the target with saturated friction and NIASA "
-      "is worth only a few percent over the same-τ PI. The paper does not state its drive's feedforward.")
+      "is worth only a few percent over the same-τ PI (NOTES.md's single-move check). The paper does not state its "
+      "drive's feedforward, so our ±20 % is a choice.")
+    big = tols[-1]
+    a(f"- *The trend over tolerance.* Here the reduction grows with the tolerance, from {_f(red[tols[0]])} % at "
+      f"±{tols[0]} nm to {_f(red[big])} % at ±{big} nm. At ±{big} nm "
+      f"{100 * c['niasa'][big]['inside_at_profile_end_fraction']:.0f} % of the NIASA moves and "
+      f"{100 * c['pid'][big]['inside_at_profile_end_fraction']:.0f} % of the PID moves are already inside the band "
+      "when the profile ends (settling time 0), so the mean there is a ratio of small numbers set by the PID's slow "
+      f"tail (PID median {_f(c['pid'][big]['median_ms'])} ms, 95th percentile {_f(c['pid'][big]['p95_ms'])} ms). "
+      "The paper does not say at which tolerance its 80.5 % and 87.4 % fall, so only the range can be compared.")
     a(f"- *Sampling:* {ex['moves']} moves, as in the paper, leave a standard error on each mean (column ± above). "
-      "Other seeds move the reductions by about that much.")
+      "Other seeds move the reductions by about that much (docs/paper.md lists seeds 0–3).")
     a("- *No encoder noise, no motor/amplifier dynamics*, and a cycloidal profile standing in for Fig. 4's.")
     a("")
     a(f"![Fig. 10](./{FIGURES['fig10']})\n")
