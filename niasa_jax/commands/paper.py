@@ -285,6 +285,16 @@ def print_summary(ed: dict, ex: dict, tols: list[str], wall: float, out: Path, f
     print(f"\nwrote {out}/ (report.md, JSON, figures) in {wall:.1f} s", file=file)
 
 
+def _lo(d: dict) -> float | None:
+    vals = [v for v in d.values() if v is not None]
+    return min(vals) if vals else None
+
+
+def _hi(d: dict) -> float | None:
+    vals = [v for v in d.values() if v is not None]
+    return max(vals) if vals else None
+
+
 def _in_range(v: float | None, lo: float, hi: float) -> str:
     if v is None:
         return "n/a"
@@ -297,8 +307,7 @@ def render_report(opt: dict, ed: dict, rs: dict, ex: dict, cfg: dict, wall: floa
     c = ex["controllers"]
     tols = list(c["pid"])
     red = ex["reduction_pct"]
-    reds = [v for v in red.values() if v is not None]
-    lo, hi = (min(reds), max(reds)) if reds else (None, None)
+    lo, hi = _lo(red), _hi(red)
     t3 = tols[0]
     pid3, nia3 = c["pid"][t3], c["niasa"][t3]
     tm = ex["typical_move"]
@@ -339,8 +348,8 @@ def render_report(opt: dict, ed: dict, rs: dict, ex: dict, cfg: dict, wall: floa
       f"**{_f(lo)}–{_f(hi)} %** here, against **{P['reduction_pct_min']}–{P['reduction_pct_max']} %** in the paper "
       f"(lower end {_in_range(lo, P['reduction_pct_min'], P['reduction_pct_max'])}, upper end "
       f"{_in_range(hi, P['reduction_pct_min'], P['reduction_pct_max'])} the paper's range). "
-      f"The paired standard error of each reduction is {_f(min(v for v in ex['reduction_se_pct'].values() if v is not None))}"
-      f"–{_f(max(v for v in ex['reduction_se_pct'].values() if v is not None))} percentage points at {ex['moves']} moves, "
+      f"The paired standard error of each reduction is {_f(_lo(ex['reduction_se_pct']))}"
+      f"–{_f(_hi(ex['reduction_se_pct']))} percentage points at {ex['moves']} moves, "
       "so differences of a point or two are sampling noise; the paper gives no error bars on its reduction.")
     a(f"- PID settling to ±{t3} nm: mean **{_f(pid3['mean_ms'])} ms** (standard error {_f(pid3['sem_ms'])} ms, "
       f"std {_f(pid3['std_ms'])} ms, median {_f(pid3['median_ms'])} ms) against the **{P['fig5_pid_settle_3nm_ms']:.0f} ms** of "
@@ -358,8 +367,8 @@ def render_report(opt: dict, ed: dict, rs: dict, ex: dict, cfg: dict, wall: floa
       f"k_I = {ki:.3g} N/(m·s) (integral time k_P/k_I = {1e3 * kp / ki:.1f} ms). The absolute PID times, and so the "
       "reduction, scale with that choice. The same-τ PI column (k_I = k_P/τ_d = "
       f"{kp / tau_d:.3g} N/(m·s)) shows NIASA's gain against a PID whose integral is as fast as NIASA's design "
-      f"time constant: {_f(min(v for v in ex['reduction_pct_vs_pi_tau'].values() if v is not None))}–"
-      f"{_f(max(v for v in ex['reduction_pct_vs_pi_tau'].values() if v is not None))} %.")
+      f"time constant: {_f(_lo(ex['reduction_pct_vs_pi_tau']))}–"
+      f"{_f(_hi(ex['reduction_pct_vs_pi_tau']))} %.")
     a("- *The simulated friction is Dahl (i = 1) with σ and F_C drawn per move* over the measured range; the "
       "controller's model uses σ̂ = 4 N/µm, so the true stiffness is 1–4× the nominal (δ ∈ [0, 3]). Real "
       "crossed-roller bearings are not exactly Dahl and their parameters drift along the travel.")
