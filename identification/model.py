@@ -170,7 +170,10 @@ def play_operator(position: np.ndarray, half_width: float) -> np.ndarray:
 
 
 def _lowpass(x: np.ndarray, fs: float, cutoff_hz: float) -> np.ndarray:
-    import scipy.signal as ss
+    try:
+        import scipy.signal as ss
+    except ImportError as exc:  # scipy is needed by the identifier (filter design and filtfilt)
+        raise NiasaError("niasa identify needs scipy (pip install scipy)") from exc
 
     if cutoff_hz >= 0.5 * fs:
         return x.copy()

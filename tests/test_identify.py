@@ -249,3 +249,16 @@ def test_two_logs_pooled_cli(tmp_path):
     assert doc["nominal"]["usable"] and doc["nominal"]["source"] == "pooled"
     assert main(["identify", *paths, "--out", str(out), *fast]) == 0
     assert json.loads(out.read_text())["nominal"]["usable"] is False
+
+
+@pytest.mark.slow
+def test_large_moves_only_sigma_not_identified():
+    """Four 5 mm moves: few reversals with a resolved pre-rolling transition -> sigma flagged."""
+    d = simulate_log(4, 31, sigma=8e6, f_c=0.62, min_distance=5e-3, distance=5e-3, mass_error=0.0, force_noise_std=0.01)
+    prep = M.prepare(d["t"], d["position"], d["force"], quantum_m=61e-12, sample_rate_hz=8000.0)
+    opts = FitOptions(starts=1)
+    (r,) = fit_logs([prep], opts)
+    a = analyse(prep, r, opts)["parameters"]
+    assert a["sigma"]["identified"] is False and "reversal" in a["sigma"]["reason"]
+    assert a["f_c"]["identified"] and abs(a["f_c"]["value"] / 0.62 - 1) < 0.02
+    assert nominal_block({"fit": {"converged": r.converged}, "parameters": a})["usable"] is False
