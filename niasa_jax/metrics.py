@@ -72,7 +72,11 @@ def finish_metrics(m: SettleMetrics, final_position: Array, n_steps: int, dt: Ar
                    k_end: Array) -> SettleResult:
     settled = (m.last_outside < n_steps - 1) & (k_end < n_steps)
     first_inside = jnp.maximum(m.last_outside + 1, k_end)
-    t = jnp.maximum(first_inside.astype(dt.dtype) * dt - duration, 0.0)
+    # Time of the first post-profile sample after the profile end, in [0, T_s); snapped to 0 when
+    # the profile ends on a sample (0.154 s at 8 kHz) so rounding does not report 5e-18 s.
+    lead = k_end.astype(dt.dtype) * dt - duration
+    lead = jnp.where(jnp.abs(lead) < 1e-6 * dt, 0.0, jnp.maximum(lead, 0.0))
+    t = (first_inside - k_end).astype(dt.dtype) * dt + lead
     return SettleResult(
         settle_time=jnp.where(settled, t, jnp.inf),
         settled=settled,
