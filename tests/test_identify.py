@@ -208,12 +208,15 @@ def test_nominal_rules():
     assert not several["usable"] and "--pooled" in several["reason"]
 
 
-@pytest.mark.parametrize("content,needle", [(b"not an mcap file at all", ""), (None, "no such file")])
+@pytest.mark.parametrize("content,needle", [(b"not an mcap file at all", "not an MCAP file"), (None, "no such file"), ("truncated", "truncated")])
 def test_bad_logs_give_one_line_errors(tmp_path, capsys, content, needle):
     from niasa_jax.cli import main
 
     path = tmp_path / "bad.mcap"
-    if content is not None:
+    if content == "truncated":
+        with open(_emps_log_args()[0], "rb") as f:
+            path.write_bytes(f.read(100_000))
+    elif content is not None:
         path.write_bytes(content)
     rc = main(["identify", str(path), "--out", str(tmp_path / "o.json"), "--quiet"])
     err = capsys.readouterr().err.strip()
