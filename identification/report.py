@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .fit import FitOptions, FitResult, _reversal_starts
-from .logs import StageLog, count_reversals
+from .logs import count_reversals
 from .model import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
 
 MAX_REL_HALF_WIDTH = 0.5
