@@ -6,8 +6,11 @@ Measured in one run, all on the host's CPU cores (one XLA device per core, as ``
    NIASA) at 10,000 and 100,000 trials, float64 and float32 (compiled once beforehand), and the
    float32/float64 ratios;
 2. trial-by-trial agreement of float32 and float64 settling times on the 10,000 trials (the
-   criterion: within one servo period for >= 99.9 % of trials at every band >= 3 nm), next to the
-   *floor* set by the model itself: float64 against float64 with the mass changed by one ulp;
+   criterion: within one servo period for >= 99.9 % of trials at every band >= 3 nm), next to two
+   floors set by the model itself: float64 against float64 with the mass changed by one ulp, and
+   against a float64 simulation of the same trials with every parameter rounded to float32 (what
+   ``--precision float32`` feeds the simulator), plus the float32 - float64 difference of the mean
+   settling time in units of its standard error (the statistical agreement);
 3. peak resident memory (``ru_maxrss``) of ``niasa montecarlo --trials N --controller both --quiet``
    for a large N, and the whole-process wall time (and memory) of ``niasa montecarlo --trials 100000``.
 
@@ -36,7 +39,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from niasa_jax.config import load_config  # noqa: E402
-from niasa_jax.fleet import compare_settling, run_compact  # noqa: E402
+import niasa_jax.montecarlo as montecarlo  # noqa: E402
+from niasa_jax.fleet import compare_settling, run_compact, summarize_compact  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 
 CONTROLLERS = ["pid", "niasa"]
@@ -48,6 +52,40 @@ def timed_run(cfg, n, seed=0):
     res = run_compact(cfg, CONTROLLERS, n, seed)
     return res, {"trials": n, "controllers": len(CONTROLLERS), "n_steps": res["n_steps"], "seconds": res["seconds"],
                  "trial_steps_per_s": res["trial_steps_per_s"]}
+
+
+def run_with_float32_parameters(cfg, n, seed=0):
+    """float64 simulation of the trials with every float parameter rounded to float32 and back.
+
+    Diagnostic only: wraps :func:`niasa_jax.montecarlo.make_trial` for the duration of the call.
+    """
+    import jax.numpy as jnp
+
+    orig = montecarlo.make_trial
+
+    def rounded(study, seed_, index, dyn):
+        p, info = orig(study, seed_, index, dyn)
+        return jax.tree_util.tree_map(lambda a: a.astype(jnp.float32).astype(a.dtype)
+                                      if jnp.issubdtype(a.dtype, jnp.floating) else a, p), info
+
+    montecarlo.make_trial = rounded
+    montecarlo._compiled_chunk.cache_clear()
+    try:
+        return run_compact(cfg, CONTROLLERS, n, seed)
+    finally:
+        montecarlo.make_trial = orig
+        montecarlo._compiled_chunk.cache_clear()
+
+
+def mean_shift_sigmas(a, b, tol):
+    """(mean_b − mean_a) / standard error of mean_a, per band, over trials settled in both."""
+    out = {}
+    for j, t in enumerate(tol):
+        x, y = a["settle_time"][:, j].astype(float), b["settle_time"][:, j].astype(float)
+        ok = np.isfinite(x) & np.isfinite(y)
+        se = x[ok].std(ddof=1) / np.sqrt(ok.sum()) if ok.sum() > 1 else float("nan")
+        out[f"{t:g}"] = float((y[ok].mean() - x[ok].mean()) / se) if se > 0 else None
+    return out
 
 
 def cli_process(args: list[str]) -> dict[str, float]:
@@ -97,6 +135,13 @@ def main(argv: list[str] | None = None) -> int:
     floor_run = run_compact(bumped, CONTROLLERS, n_agree, 0)
     floor = {c: compare_settling(runs[("float64", n_agree)]["compact"][c], floor_run["compact"][c], tol, ts)
              for c in CONTROLLERS}
+    p32 = run_with_float32_parameters(cfgs["float64"], n_agree)
+    p32_floor = {c: compare_settling(runs[("float64", n_agree)]["compact"][c], p32["compact"][c], tol, ts)
+                 for c in CONTROLLERS}
+    shift = {c: mean_shift_sigmas(runs[("float64", n_agree)]["compact"][c], runs[("float32", n_agree)]["compact"][c], tol)
+             for c in CONTROLLERS}
+    summaries = {prec: {c: summarize_compact(runs[(prec, n_agree)]["compact"][c], tol) for c in CONTROLLERS}
+                 for prec in cfgs}
     passes = all(a["fraction"] >= 0.999 for per in agree.values() for a in per.values())
 
     print(f"\nthroughput (M trial-steps/s, {len(CONTROLLERS)} controllers, {runs[('float64', sizes[0])]['n_steps']} servo periods per trial)")
@@ -104,11 +149,14 @@ def main(argv: list[str] | None = None) -> int:
     for n in sizes:
         a, b = runs[("float64", n)]["trial_steps_per_s"] / 1e6, runs[("float32", n)]["trial_steps_per_s"] / 1e6
         print(f"{n:>8} | {a:8.1f} | {b:8.1f} | {ratio[str(n)]:7.2f}")
-    print(f"\nfloat32 vs float64 settling within one servo period ({n_agree} trials); floor = float64 vs float64 with mass + 1 ulp")
-    print(f"{'tol [nm]':>8} | " + " | ".join(f"{c + ' f32':>10} | {c + ' floor':>10}" for c in CONTROLLERS))
+    print(f"\nsettling time within one servo period of float64 ({n_agree} trials): float32 run | float64 with "
+          "mass + 1 ulp | float64 with float32-rounded parameters; mean shift float32 - float64 [standard errors]")
+    print(f"{'tol [nm]':>8} | " + " | ".join(f"{c + ' f32':>10} | {'1 ulp':>7} | {'f32 prm':>7} | {'shift':>6}"
+                                           for c in CONTROLLERS))
     for t in agree[CONTROLLERS[0]]:
-        print(f"{t:>8} | " + " | ".join(f"{100 * agree[c][t]['fraction']:9.2f}% | {100 * floor[c][t]['fraction']:9.2f}%"
-                                      for c in CONTROLLERS))
+        print(f"{t:>8} | " + " | ".join(
+            f"{100 * agree[c][t]['fraction']:9.2f}% | {100 * floor[c][t]['fraction']:6.2f}% | "
+            f"{100 * p32_floor[c][t]['fraction']:6.2f}% | {shift[c][t]:6.2f}" for c in CONTROLLERS))
     print(f"criterion (>= 99.9 % at every band): {'PASS' if passes else 'FAIL'}")
 
     print(f"\nwhole process: niasa montecarlo --trials {whole} ...", flush=True)
@@ -122,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         "host": platform.node(), "cores": cores, "devices": jax.local_device_count(), "jax": jax.__version__,
         "throughput": rows, "ratio_float32_over_float64": ratio,
         "agreement_trials": n_agree, "agreement_float32_vs_float64": agree, "agreement_floor_float64_mass_1ulp": floor,
+        "agreement_float64_with_float32_parameters": p32_floor, "mean_shift_float32_in_standard_errors": shift,
+        "summaries_agreement_trials": summaries,
         "criterion": {"window_servo_periods": 1, "min_fraction": 0.999, "pass": passes},
         "whole_process": {"trials": whole, **whole_run}, "peak_memory": {"trials": large, **large_run},
     })
