@@ -70,7 +70,7 @@ def main() -> int:
     t_np_per = None  # seconds per trial-step for NumPy, from the previous size (to size its run)
     for n in sizes:
         idx = np.arange(n)
-        run_trials(study, dyn, tol, 1, idx[: min(n, 1024)], chunk_size=cfg["sim"]["chunk_size"])  # compile
+        run_trials(study, dyn, tol, 1, idx[: min(n, cfg["sim"]["chunk_size"])], chunk_size=cfg["sim"]["chunk_size"])  # compile this chunk shape
         t0 = time.perf_counter()
         run_trials(study, dyn, tol, 1, idx, chunk_size=cfg["sim"]["chunk_size"])
         t_jax = time.perf_counter() - t0
