@@ -52,11 +52,19 @@ class Cycloidal:
     def __call__(self, t: Array, distance: Array, duration: Array) -> ProfilePoint:
         tau = jnp.clip(t / duration, 0.0, 1.0)
         moving = (t >= 0) & (t < duration)
-        s = jnp.sin(2.0 * jnp.pi * tau)
-        c = jnp.cos(2.0 * jnp.pi * tau)
         # remaining = p(1 − τ) = (θ' − sin θ')/2π with θ' = 2π(1 − τ) and sin θ' = −sin 2πτ: the
         # sine is shared; the series keeps it exact (no cancellation) near the end of the move.
         th = 2.0 * jnp.pi * (1.0 - tau)
+        if tau.dtype == jnp.float32:
+            # float32: sin 2πτ is off by up to half an ulp of its argument (2.4e-7 near 2π), which
+            # is D·4e-8 ≈ 0.2 nm of remaining distance on a 5 mm move however close to the end;
+            # in the second half take the same sine as −sin θ' (θ' small and exact).  Settling
+            # times then agree with float64 on 99.5 (PID) / 99.7 % (NIASA) of trials at 3 nm with
+            # an ideal encoder instead of 98.3 / 93.8 % (docs/fleet.md).  float64 is unchanged.
+            s = jnp.sin(jnp.where(tau < 0.5, 2.0 * jnp.pi * tau, -th))
+        else:
+            s = jnp.sin(2.0 * jnp.pi * tau)
+        c = jnp.cos(2.0 * jnp.pi * tau)
         remaining = jnp.where(th < 0.5, _theta_minus_sin(th), th + s) / (2.0 * jnp.pi)
         vel = distance / duration * (1.0 - c)
         acc = 2.0 * jnp.pi * distance / duration**2 * s
