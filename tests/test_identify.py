@@ -18,7 +18,6 @@ from niasa_jax.logsim import simulate_log
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EMPS_MCAP = os.path.join(ROOT, "data", "emps.mcap")
-EMPS_CSV = "/work/shared/data/emps/EMPS_train.csv"
 PUBLISHED = {"mass": 95.1089, "viscous": 203.5034, "f_c": 20.3935, "force_offset": -3.1648}
 
 

@@ -1,11 +1,11 @@
 """Convert the EMPS benchmark's estimation set (CSV) into ``data/emps.mcap`` in the stage convention.
 
-    .venv/bin/python tools/convert_emps.py [--csv /work/shared/data/emps/EMPS_train.csv] [--out data/emps.mcap]
+    .venv/bin/python tools/convert_emps.py [--csv ../shared/data/emps/EMPS_train.csv] [--out data/emps.mcap]
 
 Signals: position = ``qm`` [m], force = ``gtau * vir`` [N] with gtau = 35.15065 N/V, command = ``qg``
 [m], on the nominal 1 kHz grid (the CSV's time column deviates from ``i * 1 ms`` only by float noise;
 the largest deviation is recorded in the metadata). A metadata record ``"stage"`` carries the
-provenance, units and the published identification values (``/work/shared/data/emps/README.md``).
+provenance, units and the published identification values (``../shared/data/emps/README.md``).
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ from identification.logs import load_log, write_log  # noqa: E402
 
 GTAU_N_PER_V = 35.15065
 RATE_HZ = 1000.0
-DEFAULT_CSV = "/work/shared/data/emps/EMPS_train.csv"
+# the project's shared folder sits beside the repository
+DEFAULT_CSV = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared", "data", "emps", "EMPS_train.csv")
 
 
 def convert(csv_path: str, out_path: str) -> dict[str, str]:
