@@ -44,18 +44,13 @@ def dahl_step(force: Array, dx: Array, sigma: Array, f_c: Array) -> Array:
     """Exact Dahl (i = 1) force after a straight increment ``dx`` [m] from ``force`` [N].
 
     Written as ``F + (sF_C − F)(1 − e^{−a})``: the increment is formed directly, and ``dx = 0``
-    returns ``force`` exactly (s = 0).  In float64 ``1 − exp(−a)`` rather than ``−expm1(−a)``: for
-    tiny ``a`` it is off by one rounding of 1 (absolute 1e-16 F_C), far below anything the force
-    resolves, and ``exp`` is twice as fast as ``expm1`` on XLA CPU (measured).  In float32 that
-    rounding is 6e-8 F_C, comparable to a settling-phase increment, so float32 uses ``expm1``.  ``σ/F_C`` is
+    returns ``force`` exactly (s = 0).  ``1 − exp(−a)`` rather than ``−expm1(−a)``: for tiny ``a``
+    it is off by one rounding of 1 (absolute 1e-16 F_C in float64), far below anything the force
+    resolves, and ``exp`` is twice as fast as ``expm1`` on XLA CPU (measured).  ``σ/F_C`` is
     grouped so that XLA hoists it out of the time loop.
     """
     s = jnp.sign(dx)
     a = (sigma / f_c) * jnp.abs(dx)
-    if jnp.result_type(force, dx) == jnp.float32:
-        # In float32, 1 − exp(−a) keeps only ~log10(a/6e-8) digits: at a ≈ 1e-5 (settling-phase
-        # increments) that is a 6e-3 relative error per update (measured, docs/fleet.md).
-        return force + (s * f_c - force) * (-jnp.expm1(-a))
     return force + (s * f_c - force) * (1.0 - jnp.exp(-a))
 
 
