@@ -22,12 +22,10 @@ The default run takes about 6 minutes on 2 cores; ``--quick`` about one.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import subprocess
 import sys
-import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 

@@ -17,7 +17,6 @@ the number of steps), so that the whole benchmark stays within minutes; the JSON
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys

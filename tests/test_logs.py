@@ -414,17 +414,16 @@ def test_cli_log_writes_a_readable_log(tmp_path, capsys):
     from niasa_jax.cli import main
 
     out = tmp_path / "sim.mcap"
-    try:
-        import niasa_jax.logsim  # noqa: F401
-    except ModuleNotFoundError:
-        assert main(["log", "--out", str(out), "--moves", "1"]) == 2
-        assert "not available" in capsys.readouterr().err
-        return
     assert main(["log", "--out", str(out), "--moves", "1", "--seed", "3", "--force-noise", "0.01"]) == 0
     log = load_log(out)
     assert log.command is not None and len(log.t) > 100 and log.gaps == ()
     assert "truth" in log.metadata and "stage" in log.metadata
+    assert log.metadata["truth"]["sigma_N_per_m"] == "8000000.0"
+    before = out.read_bytes()
     assert main(["log", "--out", str(out), "--moves", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--moves" in err[0]
+    assert out.read_bytes() == before  # a refused run leaves the existing file alone
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])

@@ -23,17 +23,9 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
+from niasa_jax.commands.argtypes import positive_int as _positive_int
+
 PARAMS = ("sigma", "f_c", "mass", "viscous", "offset")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

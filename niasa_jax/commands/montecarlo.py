@@ -12,29 +12,11 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import NiasaError
+from .argtypes import positive_int as _positive_int
+from .argtypes import tolerances_nm as _tolerances
 
 CONTROLLER_SETS = {"pid": ["pid"], "niasa": ["niasa"], "pi_tau": ["pi_tau"], "both": ["pid", "niasa"],
                    "all": ["pid", "pi_tau", "niasa"]}
-
-
-def _tolerances(text: str) -> list[float]:
-    try:
-        vals = [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers in nm (e.g. 3,5,10), got {text!r}") from None
-    if not vals or any(not (v > 0 and math.isfinite(v)) for v in vals):
-        raise argparse.ArgumentTypeError(f"tolerances must be positive numbers in nm, got {text!r}")
-    return vals
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

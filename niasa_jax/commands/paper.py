@@ -274,7 +274,7 @@ def print_summary(ed: dict, ex: dict, tols: list[str], wall: float, out: Path, f
         print(f"{t:>8} | {_f(p['mean_ms']):>7} ± {_f(p['std_ms']):<5} | {_f(q['mean_ms']):>10} | "
               f"{_f(n['mean_ms']):>7} ± {_f(n['std_ms']):<5} | {_f(ex['reduction_pct'][t], 1, ' %'):>11} | "
               f"{_f(ex['reduction_pct_vs_pi_tau'][t], 0, ' %'):>6}", file=file)
-    print(f"paper: 80.5–87.4 % reduction over 3–100 nm; Fig. 5 PID example settles to ±3 nm 188 ms after the profile end",
+    print("paper: 80.5–87.4 % reduction over 3–100 nm; Fig. 5 PID example settles to ±3 nm 188 ms after the profile end",
           file=file)
     print(f"\nSection V, τ_d = {ed['tau_ms']:g} ms: settling [ms] massless / with mass", file=file)
     tk = list(next(iter(ed["massless"].values())))
