@@ -44,7 +44,7 @@ def main() -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from niasa_jax.config import load_config
     from niasa_jax.io_utils import write_json_atomic
-    from niasa_jax.montecarlo import build_study, run_trials, sample_params
+    from niasa_jax.montecarlo import build_study, padded_chunk_size, run_trials, sample_params
     from niasa_jax.reference_numpy import simulate_numpy
 
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else ([100, 1000, 10000] if args.quick else [100, 1000, 10000, 100000])
@@ -69,7 +69,8 @@ def main() -> int:
     t_np_per = None  # seconds per trial-step for NumPy, from the previous size (to size its run)
     for n in sizes:
         idx = np.arange(n)
-        run_trials(study, dyn, tol, 1, idx[: min(n, cfg["sim"]["chunk_size"])], chunk_size=cfg["sim"]["chunk_size"])  # compile this chunk shape
+        chunk = padded_chunk_size(cfg["sim"]["chunk_size"], n, jax.local_device_count())
+        run_trials(study, dyn, tol, 1, idx[:chunk], chunk_size=cfg["sim"]["chunk_size"])  # compile the timed chunk shape
         t0 = time.perf_counter()
         run_trials(study, dyn, tol, 1, idx, chunk_size=cfg["sim"]["chunk_size"])
         t_jax = time.perf_counter() - t0

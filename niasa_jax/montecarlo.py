@@ -245,9 +245,16 @@ def padded_chunk_size(chunk_size: int, n_trials: int, n_devices: int) -> int:
     At least two blocks per device: XLA simplifies a one-trip ``lax.map`` into straight-line code
     whose fusion (and so last-bit rounding) differs from the looped body (measured), which would
     break the bit-for-bit independence of the split.
+
+    Among those multiples (up to ``chunk_size``, rounded up to one unit) it takes the largest whose
+    padded total is within 2 % of the least padding possible (10,000 trials on 2 devices: 5 × 2048
+    rather than 3 × 4096, which pads 19 %).
     """
     unit = 2 * BLOCK * n_devices
-    return unit * max(1, math.ceil(min(chunk_size, max(n_trials, 1)) / unit))
+    n = max(n_trials, 1)
+    sizes = [unit * k for k in range(1, max(1, math.ceil(min(chunk_size, n) / unit)) + 1)]
+    best = min(c * math.ceil(n / c) for c in sizes)
+    return max(c for c in sizes if c * math.ceil(n / c) <= 1.02 * best)
 
 
 def iter_chunks(study: Study, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,

@@ -45,3 +45,32 @@ def settling_figure(summary: dict[str, dict[str, dict[str, Any]]], path: str, ti
     fig.tight_layout()
     savefig_atomic(fig, path, dpi=130)
     plt.close(fig)
+
+
+def traces_figure(traces: dict[str, dict[str, np.ndarray]], indices: list[int], tol_nm: float, path: str) -> None:
+    """Settling error e = r − x_meas [nm] after the profile end for a few traced trials, one panel each.
+
+    ``traces[controller]`` is the output of :func:`niasa_jax.montecarlo.trace_trials` for ``indices``.
+    """
+    n = len(indices)
+    fig, axes = plt.subplots(n, 1, figsize=(7.0, 1.9 * n + 0.6), sharex=True, squeeze=False)
+    for row, i in enumerate(indices):
+        ax = axes[row, 0]
+        for c, tr in traces.items():
+            t_end = float(tr["duration"][row])
+            t = (tr["t"][row] - t_end) * 1e3
+            e = (tr["reference"][row] - tr["measurement"][row]) * 1e9
+            keep = t >= -5.0
+            ax.plot(t[keep], e[keep], color=COLORS.get(c), lw=1.0, label=LABELS.get(c, c))
+        tr0 = next(iter(traces.values()))
+        ax.axhspan(-tol_nm, tol_nm, color="0.85", zorder=0)
+        ax.set_ylim(-8 * tol_nm, 8 * tol_nm)
+        ax.set_ylabel("e [nm]")
+        ax.set_title(f"trial {i}: σ = {tr0['sigma'][row] / 1e6:.1f} N/µm, feedforward mass error "
+                     f"{100 * tr0['mass_error'][row]:+.0f} %", fontsize=8)
+        ax.grid(True, alpha=0.3)
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("time after the profile end [ms]")
+    fig.tight_layout()
+    savefig_atomic(fig, path, dpi=120)
+    plt.close(fig)

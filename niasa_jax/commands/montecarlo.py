@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="nominal.json from `niasa identify`: sets the controller's sigma_hat and F_C_hat")
     p.add_argument("--out", type=Path, default=None, help="write results JSON here (atomically)")
     p.add_argument("--plot", type=Path, default=None, help="write the Fig. 10-style settling plot here (.png/.pdf/.svg)")
+    p.add_argument("--trace-plot", type=Path, default=None,
+                   help="also simulate full traces of the first --traces trials and plot their settling errors here")
+    p.add_argument("--traces", type=_positive_int, default=4, help="trials traced for --trace-plot (default 4)")
     p.add_argument("--chunk-size", type=_positive_int, default=None, help="trials per compiled chunk (memory/speed only)")
     p.add_argument("--precision", choices=["float64", "float32"], default=None, help="simulation precision")
     p.add_argument("--quiet", action="store_true", help="no progress bar or table")
@@ -138,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_mod.load_config(args.config, overrides)
     controllers = CONTROLLER_SETS[args.controller]
     # Fail on unwritable outputs before spending the compute.
-    for p in (args.out, args.plot):
+    for p in (args.out, args.plot, args.trace_plot):
         if p is not None and p.parent != Path("") and p.parent.exists() and not p.parent.is_dir():
             raise NiasaError(f"output path '{p}': '{p.parent}' is not a directory")
 
@@ -216,4 +219,13 @@ def run(args: argparse.Namespace) -> int:
         settling_figure(summary, str(args.plot), title=f"{args.trials} simulated 5 mm moves, seed {args.seed}")
         if not args.quiet:
             print(f"wrote {args.plot}")
+    if args.trace_plot is not None:
+        from ..montecarlo import trace_trials
+        from ..plots import traces_figure
+
+        idx = list(range(min(args.traces, args.trials)))
+        traces = {c: trace_trials(cfg, c, args.seed, idx) for c in controllers}
+        traces_figure(traces, idx, float(min(res["tolerances_nm"])), str(args.trace_plot))
+        if not args.quiet:
+            print(f"wrote {args.trace_plot}")
     return 0
