@@ -193,3 +193,32 @@ def test_other_friction_models_run(model):
     study, dyn = build_study(cfg, "niasa")
     r = run_trials(study, dyn, TOL, 0, np.arange(4))
     assert np.all(np.isfinite(r["final_position"])) and np.all(np.abs(r["final_position"]) < 1e-6)
+
+
+def test_cli_json_schema_plots_and_clean_errors(tmp_path, capsys):
+    from niasa_jax.cli import main
+
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[sim]\nrecord_s = 0.4\n")
+    out, plot, tr = tmp_path / "r.json", tmp_path / "fig10.png", tmp_path / "traces.png"
+    rc = main(["montecarlo", "--trials", "16", "--seed", "3", "--config", str(cfg), "--tolerances-nm", "10,100",
+               "--out", str(out), "--plot", str(plot), "--trace-plot", str(tr), "--traces", "2", "--quiet"])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    assert r["trials"] == 16 and r["seed"] == 3 and set(r["controllers"]) == {"pid", "niasa"}
+    for c in ("pid", "niasa"):
+        assert set(r["controllers"][c]) == {"10", "100"}
+        assert {"mean_ms", "std_ms", "median_ms", "p95_ms", "settled_fraction"} <= set(r["controllers"][c]["10"])
+    assert set(r["reduction_pct"]) == {"10", "100"}
+    assert r["seconds"] > 0 and r["trial_steps_per_s"] > 0 and r["config"]["sim"]["record_s"] == 0.4
+    assert plot.stat().st_size > 1000 and tr.stat().st_size > 1000
+    capsys.readouterr()
+
+    before = out.read_bytes()
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[stage]\nmass_kg = -1.8\n")
+    rc = main(["montecarlo", "--trials", "16", "--config", str(bad), "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "stage.mass_kg" in err[0] and "Traceback" not in err[0]
+    assert out.read_bytes() == before  # nothing already written is lost or half-written
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
