@@ -281,3 +281,34 @@ def test_numpy_zero_phase_lowpass_equals_scipy_filtfilt():
     y = _lowpass(x, fs, 800.0)
     assert np.max(np.abs(y - ref)[200:-200]) < 1e-13  # measured 5.6e-16 on a 4 mm signal
     assert np.max(np.abs(y - ref)) < 1e-6  # ends: another padding rule, same scale as the noise
+
+
+def test_nominal_file_round_trips_into_montecarlo(tmp_path, capsys):
+    """identify the bundled example log, then montecarlo --nominal uses its sigma_hat and F_C_hat;
+    an unusable nominal file is refused with one line, never used silently."""
+    from pathlib import Path
+
+    from niasa_jax.cli import main
+
+    example = Path(__file__).resolve().parents[1] / "data" / "example.mcap"
+    nominal = tmp_path / "nominal.json"
+    assert main(["identify", str(example), "--out", str(nominal), "--no-plot", "--quiet"]) == 0
+    nom = json.loads(nominal.read_text())["nominal"]
+    assert nom["usable"] is True
+    assert nom["sigma_hat_N_per_m"] == pytest.approx(8e6, rel=0.05)  # the log's truth (metadata "truth")
+    assert nom["f_c_hat_N"] == pytest.approx(0.62, rel=0.02)
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[sim]\nrecord_s = 0.3\n")
+    out = tmp_path / "mc.json"
+    assert main(["montecarlo", "--nominal", str(nominal), "--trials", "8", "--config", str(cfg), "--out", str(out),
+                 "--quiet"]) == 0
+    r = json.loads(out.read_text())
+    assert r["config"]["controller"]["sigma_hat_N_per_m"] == nom["sigma_hat_N_per_m"]
+    assert r["config"]["controller"]["f_c_hat_N"] == nom["f_c_hat_N"]
+    capsys.readouterr()
+
+    refused = tmp_path / "refused.json"
+    refused.write_text(json.dumps({"nominal": {"usable": False, "reason": "sigma not identified"}}))
+    assert main(["montecarlo", "--nominal", str(refused), "--trials", "8", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not usable" in err[0] and "sigma not identified" in err[0]
