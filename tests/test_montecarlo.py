@@ -222,3 +222,19 @@ def test_cli_json_schema_plots_and_clean_errors(tmp_path, capsys):
     assert rc == 2 and len(err) == 1 and "stage.mass_kg" in err[0] and "Traceback" not in err[0]
     assert out.read_bytes() == before  # nothing already written is lost or half-written
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_measurement_noise_is_seeded_per_trial_and_changes_the_result():
+    quiet = small_cfg()
+    noisy = small_cfg(stage={"noise_std_m": 0.5e-9})
+    s0, d0 = build_study(quiet, "niasa")
+    s1, d1 = build_study(noisy, "niasa")
+    assert s1.noise and not s0.noise
+    idx = np.arange(6)
+    a = run_trials(s1, d1, TOL, 4, idx)
+    b = run_trials(s1, d1, TOL, 4, idx[::-1])  # same trials in another order: same noise per trial
+    np.testing.assert_array_equal(a["final_error"], b["final_error"][::-1])
+    q = run_trials(s0, d0, TOL, 4, idx)
+    assert not np.array_equal(a["final_error"], q["final_error"])
+    # 0.5 nm noise on the measurement: the final measured error is noise-sized, not the quiet one
+    assert np.std(a["final_error"]) > 0.1e-9
