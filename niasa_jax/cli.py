@@ -43,8 +43,16 @@ def configure_jax_host(num_cpu_devices: int | None = None) -> None:
     jax.config.update("jax_enable_x64", True)
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (``niasa montecarlo: error: ... (see --help)``), exit 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+        sys.exit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="niasa", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser = OneLineParser(prog="niasa", description=__doc__.splitlines()[0] if __doc__ else None)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_) in COMMANDS.items():
         p = sub.add_parser(name, help=help_, description=help_)
