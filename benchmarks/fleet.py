@@ -39,6 +39,7 @@ import numpy as np  # noqa: E402
 from niasa_jax.config import load_config  # noqa: E402
 import niasa_jax.montecarlo as montecarlo  # noqa: E402
 from niasa_jax.fleet import compare_settling, run_compact, summarize_compact  # noqa: E402
+from niasa_jax.montecarlo import padded_chunk_size  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 
 CONTROLLERS = ["pid", "niasa"]
@@ -109,8 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     print(f"{platform.node()}: {cores} cores, {jax.local_device_count()} XLA {jax.default_backend()} devices, jax {jax.__version__}")
     cfgs = {p: load_config(overrides={"sim": {"precision": p}}) for p in ("float64", "float32")}
-    for c in cfgs.values():  # compile once (same padded chunk shape as every size here)
-        run_compact(c, CONTROLLERS, 4096, 0)
+    for c in cfgs.values():  # compile each size's padded chunk shape before timing
+        for n in sizes:
+            run_compact(c, CONTROLLERS, padded_chunk_size(c["sim"]["chunk_size"], n, jax.local_device_count()), 0)
 
     rows, runs = [], {}
     for n in sizes:
