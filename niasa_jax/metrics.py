@@ -56,8 +56,8 @@ def init_metrics(tolerances: Array, x0: Array) -> SettleMetrics:
 
 
 def update_metrics(m: SettleMetrics, k: Array, settling: Array, error: Array, signed_measurement: Array,
-                   position: Array, measurement: Array, reversal_width: Array, tolerances: Array) -> SettleMetrics:
-    del position
+                   measurement: Array, reversal_width: Array, tolerances: Array) -> SettleMetrics:
+    """Fold servo sample ``k`` into the metrics; ``settling`` is true from the profile end on."""
     outside = settling & (jnp.abs(error) > tolerances)
     last_outside = jnp.where(outside, k, m.last_outside)
     overshoot = jnp.where(settling, jnp.maximum(m.peak_overshoot, signed_measurement), m.peak_overshoot)

@@ -167,7 +167,7 @@ def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool =
         u_fb, ctrl = config.controller.step(p.controller, carry.controller, ref.position, meas, dt)
         u = jnp.clip(u_fb + p.ff_mass * ref.acceleration, -p.stage.force_limit, p.stage.force_limit)
         metrics = update_metrics(carry.metrics, k, k >= k_end, ref.position - meas, direction * meas,
-                                 carry.plant.position, meas, reversal_width, tolerances)
+                                 meas, reversal_width, tolerances)
         plant = carry.plant
         for _ in range(config.substeps):
             plant = plant_substep(config.friction, p.friction, p.stage, plant, u, h)

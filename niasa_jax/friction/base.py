@@ -23,8 +23,6 @@ from __future__ import annotations
 
 from typing import Any, Protocol
 
-import jax.numpy as jnp
-
 Array = Any  # jax.Array or a Python/NumPy scalar
 
 
@@ -40,8 +38,3 @@ class FrictionModel(Protocol):
     def stiffness(self, params: Any, state: Any, direction: Array) -> Array: ...
 
     def max_stiffness(self, params: Any) -> Array: ...
-
-
-def direction_of(dx: Array) -> Array:
-    """sgn(dx) as -1, 0 or +1 in the dtype of ``dx``."""
-    return jnp.sign(dx)
