@@ -339,6 +339,7 @@ def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: s
     st = init(theta0, *data)
     n_adam = -(-opts.adam_steps // opts.chunk) if opts.adam_steps else 0
     t0 = time.perf_counter()
+    live = opts.verbose and sys.stderr.isatty()  # redraw a progress line only on a terminal
     prev = np.asarray(st.value)
     for k in range(n_adam):
         st = adam_chunk(st, *data)
@@ -347,7 +348,7 @@ def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: s
         # more than adam_rtol over a chunk
         stalled = np.all(np.abs(prev - now) <= opts.adam_rtol * np.abs(now))
         prev = now
-        if opts.verbose:
+        if live:
             print(f"\r  {label}: Adam {min((k + 1) * opts.chunk, opts.adam_steps)}/{opts.adam_steps}  "
                   f"best rel. error {math.sqrt(float(jnp.min(st.value))):.4%}  ({time.perf_counter() - t0:.1f} s)", end="", file=sys.stderr, flush=True)
         if stalled:
@@ -355,10 +356,11 @@ def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: s
     while True:
         st = lbfgs_chunk(st, *data)
         it, done = np.asarray(st.it), np.asarray(st.done)
-        if opts.verbose:
+        finished = bool(np.all(done | (it >= opts.max_iter)))
+        if live or (opts.verbose and finished):  # a live line on a terminal, one final line in a log
             print(f"\r  {label}: L-BFGS {int(it.max())}/{opts.max_iter}, converged {int(done.sum())}/{done.size}, "
                   f"best rel. error {math.sqrt(float(jnp.min(st.value))):.4%}  ({time.perf_counter() - t0:.1f} s)   ", end="", file=sys.stderr, flush=True)
-        if np.all(done | (it >= opts.max_iter)):
+        if finished:
             break
     if opts.verbose:
         print(file=sys.stderr)
