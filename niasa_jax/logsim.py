@@ -22,13 +22,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .control import NIASA, PID, NIASAParams, PIDParams
-from .config import auto_ki
+from .config import DEFAULTS, auto_ki
 from .errors import NiasaError
-from .friction import Dahl, DahlShape, LuGre, MaxwellSlip, NoFriction, maxwell_slip_like_dahl
+from .friction import MODELS as FRICTION_MODELS
+from .friction import friction_params
 from .profiles import PROFILES
 from .simulate import PlantState, StageParams, plant_substep
 
-FRICTIONS = ("dahl", "dahl_shape", "maxwell_slip", "lugre", "none")
+FRICTIONS = tuple(FRICTION_MODELS)
 
 
 def move_schedule(n_moves: int, rng: np.random.Generator, *, distance: float, min_distance: float, duration: float,
@@ -90,18 +91,13 @@ def simulate_log(n_moves: int = 20, seed: int = 0, *, sigma: float = 8e6, f_c: f
     pt = PROFILES[profile](jnp.asarray(t - ts[j]), jnp.asarray(ds[j]), jnp.asarray(Ts[j]))
     ref = np.where(i >= 0, xs[j] + ds[j] + np.asarray(pt.position), x0)
     acc = np.where(i >= 0, np.asarray(pt.acceleration), 0.0)
-    fmodel = {"dahl": Dahl(), "dahl_shape": DahlShape(), "maxwell_slip": MaxwellSlip(), "lugre": LuGre(),
-              "none": NoFriction()}[friction]
-    fparams = {
-        "dahl": lambda: Dahl.params(sigma, f_c),
-        "dahl_shape": lambda: DahlShape.params(sigma, f_c, shape),
-        "maxwell_slip": lambda: maxwell_slip_like_dahl(jnp.asarray(sigma), jnp.asarray(f_c)),
-        "lugre": lambda: LuGre.params(sigma, f_c, sigma1=300.0),
-        "none": lambda: NoFriction.params(),
-    }[friction]()
-    kp, kd, tau_d = 8e5, 850.0, 0.01
+    fmodel = FRICTION_MODELS[friction]
+    fparams = friction_params(friction, sigma, f_c, shape=shape)
+    ctl = DEFAULTS["controller"]  # the study defaults: Table I gains, the experiment's NIASA settings
+    kp, kd, tau_d = ctl["kp_N_per_m"], ctl["kd_Ns_per_m"], ctl["tau_d_s"]
     if controller == "niasa":
-        ctrl, cparams = NIASA(), NIASAParams(*map(jnp.asarray, (kp, kd, tau_d, 4e6, 0.6, 2 * encoder_resolution)))
+        ctrl, cparams = NIASA(), NIASAParams(*map(jnp.asarray, (kp, kd, tau_d, ctl["sigma_hat_N_per_m"], ctl["f_c_hat_N"],
+                                                                2 * encoder_resolution)))
     else:
         ctrl, cparams = PID(), PIDParams(*map(jnp.asarray, (kp, auto_ki(kp, kd, mass), kd)))
     stage = StageParams(*map(jnp.asarray, (mass, viscous, 50.0, encoder_resolution, 0.0, 0.0)))

@@ -29,10 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .config import FRICTION_MODELS as FRICTION_NAMES
 from .config import RANDOM_KEYS, resolved_ki
 from .control import NIASA, PID, NIASAParams, PIDParams
 from .errors import NiasaError
-from .friction import Dahl, DahlShape, LuGre, MaxwellSlip, NoFriction, maxwell_slip_like_dahl
+from .friction import MODELS as FRICTION_MODELS
+from .friction import friction_params
 from .metrics import SettleResult
 from .profiles import PROFILES
 from .simulate import SimConfig, StageParams, TrialParams, simulate
@@ -56,6 +58,7 @@ _RANDOM = {  # name -> config key
     "mass_error": ("feedforward", "mass_error"),
 }
 assert set(_RANDOM.values()) == RANDOM_KEYS
+assert set(FRICTION_NAMES) == set(FRICTION_MODELS)
 
 
 def _dist_arrays(value: Any) -> tuple[str, list[float]]:
@@ -103,8 +106,7 @@ class Study:
     kinds: tuple[tuple[str, str], ...]  # (quantity, distribution kind)
 
     def sim_config(self) -> SimConfig:
-        friction = {"dahl": Dahl(), "dahl_shape": DahlShape(), "maxwell_slip": MaxwellSlip(), "lugre": LuGre(),
-                    "none": NoFriction()}[self.friction]
+        friction = FRICTION_MODELS[self.friction]
         controller = NIASA() if self.controller == "niasa" else PID()
         return SimConfig(friction=friction, controller=controller, profile=PROFILES[self.profile],
                          n_steps=self.n_steps, substeps=self.substeps, noise=self.noise, unroll=self.unroll)
@@ -173,16 +175,9 @@ def make_trial(study: Study, seed: jax.Array, index: jax.Array, dyn: dict[str, A
     phase = jnp.where(q > 0, jnp.mod(target / jnp.where(q > 0, q, 1.0), 1.0), 0.0)
 
     sigma, f_c = d["sigma"], d["f_c"]
-    if study.friction == "dahl":
-        fparams: Any = Dahl.params(sigma, f_c)
-    elif study.friction == "dahl_shape":
-        fparams = DahlShape.params(sigma, f_c, d["shape"])
-    elif study.friction == "maxwell_slip":
-        fparams = maxwell_slip_like_dahl(sigma, f_c, study.n_elements)
-    elif study.friction == "lugre":
-        fparams = LuGre.params(sigma, f_c, sigma1=dyn["lugre_sigma1"], stribeck_ratio=dyn["lugre_ratio"], v_s=dyn["lugre_vs"])
-    else:
-        fparams = NoFriction.params()
+    fparams = friction_params(study.friction, sigma, f_c, shape=d["shape"], n_elements=study.n_elements,
+                              lugre_sigma1=dyn["lugre_sigma1"], lugre_stribeck_ratio=dyn["lugre_ratio"],
+                              lugre_v_s=dyn["lugre_vs"])
     if study.controller == "niasa":
         cparams: Any = NIASAParams(dyn["kp"], dyn["kd"], dyn["tau_d"], dyn["sigma_hat"], dyn["f_c_hat"], dyn["play_w"])
     elif study.controller == "pi_tau":

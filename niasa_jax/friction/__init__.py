@@ -15,3 +15,5 @@ from .maxwell_slip import MaxwellSlipParams as MaxwellSlipParams
 from .maxwell_slip import maxwell_slip_like_dahl as maxwell_slip_like_dahl
 from .none import NoFriction as NoFriction
 from .none import NoFrictionParams as NoFrictionParams
+from .registry import MODELS as MODELS
+from .registry import friction_params as friction_params
