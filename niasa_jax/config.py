@@ -38,8 +38,8 @@ DEFAULTS: dict[str, Any] = {
         "substeps": 4,
         "record_s": 1.0,  # simulated time per trial from the start of the move (PID needs ~0.85 s to settle to 3 nm in every trial)
         "tolerances_nm": [3, 5, 10, 20, 50, 100],
-        "chunk_size": 4096,
-        "unroll": 4,
+        "chunk_size": 16384,
+        "unroll": 2,
         "precision": "float64",
     },
     "stage": {

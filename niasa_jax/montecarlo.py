@@ -198,22 +198,36 @@ def make_trial(study: Study, seed: jax.Array, index: jax.Array, dyn: dict[str, A
     return p, TrialInfo(sigma, f_c, d["mass"], d["mass_error"], direction, start)
 
 
-# Trials are simulated in blocks of this many, always: every block runs the same compiled
-# vectorised code whatever the chunk size or device count, so a trial's floating-point result is
-# bitwise the same however the run is split.  (A vectorised and a scalar XLA program may round
-# differently in the last bit, and the encoder quantiser can turn such a bit into one count.)
-BLOCK = 256
+# Trials are simulated in vectorised blocks of MIN_BLOCK · j trials (at most MAX_BLOCK), at least
+# two blocks per device and chunk, so every block runs the same kind of looped vectorised code
+# whatever the chunk size or device count.  A vectorised and a scalar XLA program may round
+# differently in the last bit (and the encoder quantiser can turn such a bit into one count), but
+# vectorised widths that are multiples of MIN_BLOCK give bit-identical trials (tested:
+# tests/test_montecarlo.py); wider blocks amortise the per-operation cost of the scan body, which
+# is what a 256-wide block spends most of its time on (benchmarks/fleet.py: float32 gains ~1.6x,
+# float64 ~1.2x going from 256 to 2048).
+MIN_BLOCK = 256
+MAX_BLOCK = 2048
+
+
+def block_size(per_device: int) -> int:
+    """The vectorised block width for ``per_device`` trials (a multiple of ``2 * MIN_BLOCK``):
+    the widest multiple of :data:`MIN_BLOCK`, at most :data:`MAX_BLOCK`, that splits them into
+    at least two equal blocks."""
+    if per_device % (2 * MIN_BLOCK):
+        raise ValueError(f"per-device chunk {per_device} is not a multiple of {2 * MIN_BLOCK}")
+    return max(b for b in range(MIN_BLOCK, MAX_BLOCK + 1, MIN_BLOCK) if per_device % b == 0 and per_device // b >= 2)
 
 
 def _chunk_impl(study: Study, seed: jax.Array, indices: jax.Array, dyn: dict[str, Any], tolerances: jax.Array):
-    """Per device: the local trial indices, in blocks of :data:`BLOCK`, one ``lax.map`` step each."""
+    """Per device: the local trial indices, in blocks of :func:`block_size`, one ``lax.map`` step each."""
     config = study.sim_config()
 
     def one(i):
         p, info = make_trial(study, seed, i, dyn)
         return simulate(config, p, tolerances.astype(study.dtype))[0], info
 
-    out = jax.lax.map(jax.vmap(one), indices.reshape(-1, BLOCK))
+    out = jax.lax.map(jax.vmap(one), indices.reshape(-1, block_size(indices.shape[0])))
     return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
 
 
@@ -235,17 +249,18 @@ INFO_FIELDS = TrialInfo._fields
 
 
 def padded_chunk_size(chunk_size: int, n_trials: int, n_devices: int) -> int:
-    """The chunk actually run: a multiple of 2 × :data:`BLOCK` × devices, at most what is needed.
+    """The chunk actually run: a multiple of 2 × :data:`MIN_BLOCK` × devices, at most what is needed.
 
     At least two blocks per device: XLA simplifies a one-trip ``lax.map`` into straight-line code
     whose fusion (and so last-bit rounding) differs from the looped body (measured), which would
     break the bit-for-bit independence of the split.
 
     Among those multiples (up to ``chunk_size``, rounded up to one unit) it takes the largest whose
-    padded total is within 2 % of the least padding possible (10,000 trials on 2 devices: 5 × 2048
-    rather than 3 × 4096, which pads 19 %).
+    padded total is within 2 % of the least padding possible (10,000 trials on 2 devices and
+    ``chunk_size`` 16384: one chunk of 10,240, run as 2 devices × 4 blocks of 1280, rather than one of
+    16,384, which pads 64 %).
     """
-    unit = 2 * BLOCK * n_devices
+    unit = 2 * MIN_BLOCK * n_devices
     n = max(n_trials, 1)
     sizes = [unit * k for k in range(1, max(1, math.ceil(min(chunk_size, n) / unit)) + 1)]
     best = min(c * math.ceil(n / c) for c in sizes)
@@ -253,7 +268,7 @@ def padded_chunk_size(chunk_size: int, n_trials: int, n_devices: int) -> int:
 
 
 def iter_chunks(study: Study, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
-                chunk_size: int = 4096, devices: list[Any] | None = None):
+                chunk_size: int = 16384, devices: list[Any] | None = None):
     """Yield ``(offset, results)`` per chunk of ``indices``: per-trial metrics and draws as NumPy.
 
     ``offset`` is the position of the chunk's first trial in ``indices``.  The trial axis of each
@@ -280,7 +295,7 @@ def iter_chunks(study: Study, dyn: dict[str, Any], tolerances_m: np.ndarray, see
 
 
 def run_trials(study: Study, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
-               chunk_size: int = 4096, devices: list[Any] | None = None,
+               chunk_size: int = 16384, devices: list[Any] | None = None,
                on_chunk: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
     """Simulate the trials ``indices`` of ``study``; return per-trial metrics and draws as NumPy
     arrays (leading axis = trial).  See :func:`iter_chunks`."""

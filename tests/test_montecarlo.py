@@ -74,6 +74,28 @@ def test_results_identical_for_any_chunk_size_and_device_count():
     np.testing.assert_array_equal(sub["final_position"], ref["final_position"][[7, 2]])
 
 
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_results_identical_for_any_block_width_and_unroll(precision):
+    """The chunk size picks the vectorised block width (256 … 2048 trials, montecarlo.block_size);
+    the width and the scan unroll must not change a bit of any trial.  4096 trials of the 61 pm
+    encoder study (where one flipped bit would show as a different count), 0.2 s records."""
+    from niasa_jax.montecarlo import block_size, padded_chunk_size
+
+    idx = np.arange(4096)
+    runs = {}
+    for chunk, unroll, n_dev in ((1024, 2, 2), (4096, 2, 2), (4096, 4, 1)):
+        cfg = small_cfg(sim={"record_s": 0.2, "precision": precision, "unroll": unroll})
+        study, dyn = build_study(cfg, "niasa")
+        devices = jax.local_devices()[:n_dev]
+        width = block_size(padded_chunk_size(chunk, len(idx), len(devices)) // len(devices))
+        runs[(width, unroll)] = run_trials(study, dyn, TOL, 11, idx, chunk_size=chunk, devices=devices)
+    assert sorted(w for w, _ in runs) == [256, 1024, 2048], list(runs)  # (needs the 2 host devices of conftest)
+    (ref_key, ref), *others = runs.items()
+    for key, got in others:
+        for k in ("settle_index", "final_position", "final_error", "peak_overshoot", "reversals"):
+            np.testing.assert_array_equal(got[k], ref[k], err_msg=f"{k}: block/unroll {key} vs {ref_key}")
+
+
 @pytest.mark.parametrize("controller", ["pid", "niasa"])
 def test_jax_engine_matches_independent_numpy_implementation(controller):
     """Ideal encoder: the two implementations agree to rounding level, settling samples identical."""
