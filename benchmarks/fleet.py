@@ -140,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
                  for c in CONTROLLERS}
     shift = {c: mean_shift_sigmas(runs[("float64", n_agree)]["compact"][c], runs[("float32", n_agree)]["compact"][c], tol)
              for c in CONTROLLERS}
+    p32_shift = {c: mean_shift_sigmas(runs[("float64", n_agree)]["compact"][c], p32["compact"][c], tol) for c in CONTROLLERS}
     summaries = {prec: {c: summarize_compact(runs[(prec, n_agree)]["compact"][c], tol) for c in CONTROLLERS}
                  for prec in cfgs}
     passes = all(a["fraction"] >= 0.999 for per in agree.values() for a in per.values())
@@ -150,13 +151,14 @@ def main(argv: list[str] | None = None) -> int:
         a, b = runs[("float64", n)]["trial_steps_per_s"] / 1e6, runs[("float32", n)]["trial_steps_per_s"] / 1e6
         print(f"{n:>8} | {a:8.1f} | {b:8.1f} | {ratio[str(n)]:7.2f}")
     print(f"\nsettling time within one servo period of float64 ({n_agree} trials): float32 run | float64 with "
-          "mass + 1 ulp | float64 with float32-rounded parameters; mean shift float32 - float64 [standard errors]")
-    print(f"{'tol [nm]':>8} | " + " | ".join(f"{c + ' f32':>10} | {'1 ulp':>7} | {'f32 prm':>7} | {'shift':>6}"
+          "mass + 1 ulp | float64 with float32-rounded parameters; mean shift from float64 [standard errors] of the\n"
+          "float32 run | of the float64 run with float32-rounded parameters")
+    print(f"{'tol [nm]':>8} | " + " | ".join(f"{c + ' f32':>10} | {'1 ulp':>7} | {'f32 prm':>7} | {'shift':>6} | {'prm sh':>6}"
                                            for c in CONTROLLERS))
     for t in agree[CONTROLLERS[0]]:
         print(f"{t:>8} | " + " | ".join(
             f"{100 * agree[c][t]['fraction']:9.2f}% | {100 * floor[c][t]['fraction']:6.2f}% | "
-            f"{100 * p32_floor[c][t]['fraction']:6.2f}% | {shift[c][t]:6.2f}" for c in CONTROLLERS))
+            f"{100 * p32_floor[c][t]['fraction']:6.2f}% | {shift[c][t]:6.2f} | {p32_shift[c][t]:6.2f}" for c in CONTROLLERS))
     print(f"criterion (>= 99.9 % at every band): {'PASS' if passes else 'FAIL'}")
 
     print(f"\nwhole process: niasa montecarlo --trials {whole} ...", flush=True)
@@ -171,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         "throughput": rows, "ratio_float32_over_float64": ratio,
         "agreement_trials": n_agree, "agreement_float32_vs_float64": agree, "agreement_floor_float64_mass_1ulp": floor,
         "agreement_float64_with_float32_parameters": p32_floor, "mean_shift_float32_in_standard_errors": shift,
+        "mean_shift_float64_with_float32_parameters_in_standard_errors": p32_shift,
         "summaries_agreement_trials": summaries,
         "criterion": {"window_servo_periods": 1, "min_fraction": 0.999, "pass": passes},
         "whole_process": {"trials": whole, **whole_run}, "peak_memory": {"trials": large, **large_run},

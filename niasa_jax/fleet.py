@@ -158,9 +158,14 @@ class Checkpoint:
 # Per-trial streaming
 
 
+def per_trial_path(directory: str | Path, controller: str, indices: np.ndarray) -> Path:
+    """Where :func:`write_per_trial_chunk` puts the chunk of trials ``indices``."""
+    return Path(directory) / f"{controller}-{int(indices[0]):010d}.npz"
+
+
 def write_per_trial_chunk(directory: str | Path, controller: str, indices: np.ndarray, results: dict[str, np.ndarray]) -> Path:
     """All per-trial fields of one chunk (plus ``index``) to ``{controller}-{first:010d}.npz``, atomically."""
-    path = Path(directory) / f"{controller}-{int(indices[0]):010d}.npz"
+    path = per_trial_path(directory, controller, indices)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, index=np.asarray(indices), **results)
@@ -225,7 +230,7 @@ def run_compact(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed
         Path(per_trial).mkdir(parents=True, exist_ok=True)
     K = len(tol_nm)
     compact: dict[str, dict[str, np.ndarray]] = {}
-    computed = reused = 0
+    computed = reused = computed_trials = 0
     n_steps = 0
     t0 = time.perf_counter()
     for c in controllers:
@@ -237,6 +242,8 @@ def run_compact(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed
         for j in range(n_chunks):
             lo, hi = j * chunk, min((j + 1) * chunk, n)
             got = ck.load(c, j, hi - lo) if ck is not None else None
+            if got is not None and per_trial is not None and not per_trial_path(per_trial, c, idx[lo:hi]).exists():
+                got = None  # finished, but its per-trial file is not in this --per-trial directory: recompute it
             if got is None:
                 missing.append(j)
                 continue
@@ -259,13 +266,15 @@ def run_compact(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed
                 if ck is not None:
                     ck.save(c, j, res)
                 computed += 1
+                computed_trials += hi - lo
                 if progress is not None:
                     progress(hi - lo)
                 del res
         compact[c] = arrays
     seconds = time.perf_counter() - t0
     return {"compact": compact, "seconds": seconds, "n_steps": n_steps, "tolerances_nm": tol_nm,
-            "trial_steps_per_s": n * n_steps * len(controllers) / seconds if seconds > 0 else None,
+            # the rate of the simulation itself: trials read back from a checkpoint do not count
+            "trial_steps_per_s": computed_trials * n_steps / seconds if seconds > 0 and computed_trials else None,
             "chunks": {"computed": computed, "reused": reused, "size": chunk}}
 
 

@@ -101,6 +101,8 @@ def test_compact_statistics_equal_summarize_on_full_arrays(tmp_path):
     (tmp_path / "ck" / "niasa-000001.npz").unlink()
     again = run_compact(cfg, ["pid", "niasa"], 1300, 2, checkpoint=tmp_path / "ck")
     assert again["chunks"]["computed"] == 1 and again["chunks"]["reused"] == got["chunks"]["computed"] - 1
+    # its rate counts the one computed chunk (1300 - 1024 trials), not the chunks read back
+    assert again["trial_steps_per_s"] * again["seconds"] == pytest.approx(276 * again["n_steps"], rel=1e-12)
     for c in ("pid", "niasa"):
         for k in ("settle_time", "settle_index"):
             np.testing.assert_array_equal(again["compact"][c][k], full["per_trial"][c][k])
@@ -116,6 +118,23 @@ def test_streamed_per_trial_files_equal_the_in_memory_results(tmp_path):
     np.testing.assert_array_equal(got["index"], np.arange(1500))
     for k in RESULT_FIELDS + INFO_FIELDS:
         np.testing.assert_array_equal(got[k], res["per_trial"]["niasa"][k], err_msg=k)
+
+
+def test_resume_into_a_new_per_trial_directory_recomputes_what_it_lacks(tmp_path):
+    """A chunk counts as finished only if its per-trial file is there too: a resumed run that is
+    asked to stream per-trial results recomputes (identically) the chunks whose files it lacks."""
+    cfg = short_cfg(chunk_size=512)
+    ck = tmp_path / "ck"
+    first = run_compact(cfg, ["niasa"], 1500, 9, checkpoint=ck)
+    assert first["chunks"] == {"computed": 2, "reused": 0, "size": 1024}
+    second = run_compact(cfg, ["niasa"], 1500, 9, checkpoint=ck, per_trial=tmp_path / "pt")
+    assert second["chunks"]["computed"] == 2 and second["chunks"]["reused"] == 0
+    got = load_per_trial(tmp_path / "pt", "niasa")
+    np.testing.assert_array_equal(got["index"], np.arange(1500))
+    np.testing.assert_array_equal(got["settle_index"], first["compact"]["niasa"]["settle_index"])
+    third = run_compact(cfg, ["niasa"], 1500, 9, checkpoint=ck, per_trial=tmp_path / "pt")
+    assert third["chunks"]["computed"] == 0 and third["chunks"]["reused"] == 2 and third["trial_steps_per_s"] is None
+    np.testing.assert_array_equal(third["compact"]["niasa"]["settle_time"], first["compact"]["niasa"]["settle_time"])
 
 
 def test_checkpoint_of_another_run_is_refused(tmp_path, capsys):

@@ -74,6 +74,13 @@ def _fmt(v: float | None, nd: int = 1) -> str:
     return "  -  " if v is None else f"{v:.{nd}f}"
 
 
+def rate_text(res: dict[str, Any]) -> str:
+    rate = res["trial_steps_per_s"]
+    if res["chunks"]["reused"]:
+        return "all read back from the checkpoint" if rate is None else f"{rate / 1e6:.1f} M trial-steps/s on the computed chunks"
+    return f"{rate / 1e6:.1f} M trial-steps/s"
+
+
 def print_table(summary: dict[str, dict[str, dict[str, Any]]], reductions: dict[str, dict[str, float | None]], file=sys.stdout) -> None:
     ctrls = list(summary)
     tols = list(next(iter(summary.values())))
@@ -170,7 +177,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"checkpoint {checkpoint}: {ch['reused']} chunk(s) read back, {ch['computed']} computed", file=sys.stderr)
     if pid != 0:
         return 0
-    res["trial_steps_per_s"] = (args.trials * res["n_steps"] * len(controllers) / (time.perf_counter() - t_start))
+    if not res["chunks"]["reused"]:  # (a resumed run keeps run_compact's rate of the chunks it computed)
+        res["trial_steps_per_s"] = (args.trials * res["n_steps"] * len(controllers) / (time.perf_counter() - t_start))
     summary = {c: summarize_compact(compact[c], res["tolerances_nm"]) for c in controllers}
     reductions: dict[str, dict[str, float | None]] = {}
     if "pid" in controllers and "niasa" in controllers:
@@ -182,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
         n_steps = res["n_steps"]
         print(f"{args.trials} trials x {len(controllers)} controllers, {n_steps} servo periods each "
               f"({cfg['sim']['record_s'] * 1e3:.0f} ms at {cfg['sim']['servo_rate_hz']:.0f} Hz), seed {args.seed}, "
-              f"{cfg['sim']['precision']}; {seconds:.1f} s, {res['trial_steps_per_s'] / 1e6:.1f} M trial-steps/s "
+              f"{cfg['sim']['precision']}; {seconds:.1f} s, {rate_text(res)} "
               f"on {jax.local_device_count()} {jax.default_backend()} device(s)")
         print_table(summary, {k.replace("reduction_pct", "reduction").replace("_vs_", " vs "): v for k, v in reductions.items()})
         if any(s["settled_fraction"] < 1 for c in summary for s in summary[c].values()):
