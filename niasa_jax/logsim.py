@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .control import NIASA, PID, NIASAParams, PIDParams
+from .control.play import MIN_STEP_COUNTS
 from .config import DEFAULTS, auto_ki
 from .errors import NiasaError
 from .friction import MODELS as FRICTION_MODELS
@@ -97,7 +98,8 @@ def simulate_log(n_moves: int = 20, seed: int = 0, *, sigma: float = 8e6, f_c: f
     kp, kd, tau_d = ctl["kp_N_per_m"], ctl["kd_Ns_per_m"], ctl["tau_d_s"]
     if controller == "niasa":
         ctrl, cparams = NIASA(), NIASAParams(*map(jnp.asarray, (kp, kd, tau_d, ctl["sigma_hat_N_per_m"], ctl["f_c_hat_N"],
-                                                                2 * encoder_resolution)))
+                                                                2 * encoder_resolution,
+                                                                MIN_STEP_COUNTS * encoder_resolution)))
     else:
         ctrl, cparams = PID(), PIDParams(*map(jnp.asarray, (kp, auto_ki(kp, kd, mass), kd)))
     stage = StageParams(*map(jnp.asarray, (mass, viscous, 50.0, encoder_resolution, 0.0, 0.0)))

@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from .control.play import play
 from .friction.base import Array
 
 
@@ -56,13 +57,13 @@ def init_metrics(tolerances: Array, x0: Array) -> SettleMetrics:
 
 
 def update_metrics(m: SettleMetrics, k: Array, settling: Array, error: Array, signed_measurement: Array,
-                   measurement: Array, reversal_width: Array, tolerances: Array) -> SettleMetrics:
+                   measurement: Array, reversal_width: Array, reversal_min_step: Array,
+                   tolerances: Array) -> SettleMetrics:
     """Fold servo sample ``k`` into the metrics; ``settling`` is true from the profile end on."""
     outside = settling & (jnp.abs(error) > tolerances)
     last_outside = jnp.where(outside, k, m.last_outside)
     overshoot = jnp.where(settling, jnp.maximum(m.peak_overshoot, signed_measurement), m.peak_overshoot)
-    filtered = jnp.clip(m.filtered, measurement - reversal_width, measurement + reversal_width)
-    step = filtered - m.filtered
+    filtered, step = play(m.filtered, measurement, reversal_width, reversal_min_step)
     new_dir = jnp.where(step > 0, 1.0, jnp.where(step < 0, -1.0, m.direction)).astype(m.direction.dtype)
     flipped = settling & (m.direction != 0) & (new_dir != m.direction)
     return SettleMetrics(last_outside, overshoot, m.reversals + flipped.astype(jnp.int32), filtered, new_dir, error)

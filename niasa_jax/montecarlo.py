@@ -32,6 +32,7 @@ import numpy as np
 from .config import FRICTION_MODELS as FRICTION_NAMES
 from .config import RANDOM_KEYS, resolved_ki
 from .control import NIASA, PID, NIASAParams, PIDParams
+from .control.play import MIN_STEP_COUNTS
 from .errors import NiasaError
 from .friction import MODELS as FRICTION_MODELS
 from .friction import friction_params
@@ -179,7 +180,8 @@ def make_trial(study: Study, seed: jax.Array, index: jax.Array, dyn: dict[str, A
                               lugre_sigma1=dyn["lugre_sigma1"], lugre_stribeck_ratio=dyn["lugre_ratio"],
                               lugre_v_s=dyn["lugre_vs"])
     if study.controller == "niasa":
-        cparams: Any = NIASAParams(dyn["kp"], dyn["kd"], dyn["tau_d"], dyn["sigma_hat"], dyn["f_c_hat"], dyn["play_w"])
+        cparams: Any = NIASAParams(dyn["kp"], dyn["kd"], dyn["tau_d"], dyn["sigma_hat"], dyn["f_c_hat"], dyn["play_w"],
+                                         MIN_STEP_COUNTS * dyn["q"])
     elif study.controller == "pi_tau":
         cparams = PIDParams(dyn["kp"], dyn["kp"] / dyn["tau_d"], dyn["kd"])
     else:

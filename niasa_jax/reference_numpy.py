@@ -70,6 +70,9 @@ def simulate_numpy(p: Any, tolerances: np.ndarray, n_steps: int, substeps: int, 
         if controller == "niasa":
             xf_new = np.clip(xf, y - cp.play_half_width, y + cp.play_half_width)
             dxf = xf_new - xf
+            moved = np.abs(dxf) > cp.play_min_step  # rounding-noise steps are dropped (control/play.py)
+            dxf = np.where(moved, dxf, 0.0)
+            xf_new = np.where(moved, xf_new, xf)
             s_dir = np.where(dxf > 0, 1.0, np.where(dxf < 0, -1.0, s_dir))
             F_hat = _dahl(F_hat, dxf, cp.sigma_hat, cp.f_c_hat)
             xf = xf_new

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from .control import NIASA
+from .control.play import MIN_STEP_COUNTS
 from .friction import Dahl
 from .friction.base import Array
 from .metrics import SettleMetrics, finish_metrics, init_metrics, update_metrics
@@ -157,6 +158,7 @@ def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool =
     k_end = jnp.ceil(p.duration / dt - 1e-9).astype(jnp.int32)  # first sample at/after profile end
     direction = jnp.sign(p.distance)
     reversal_width = 2.0 * jnp.where(p.stage.encoder_resolution > 0, p.stage.encoder_resolution, 1e-12)
+    reversal_min_step = MIN_STEP_COUNTS * p.stage.encoder_resolution
     key = jax.random.wrap_key_data(p.noise_key) if config.noise else None
 
     def body(carry: Carry, k: Array):
@@ -167,7 +169,7 @@ def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool =
         u_fb, ctrl = config.controller.step(p.controller, carry.controller, ref.position, meas, dt)
         u = jnp.clip(u_fb + p.ff_mass * ref.acceleration, -p.stage.force_limit, p.stage.force_limit)
         metrics = update_metrics(carry.metrics, k, k >= k_end, ref.position - meas, direction * meas,
-                                 meas, reversal_width, tolerances)
+                                 meas, reversal_width, reversal_min_step, tolerances)
         plant = carry.plant
         for _ in range(config.substeps):
             plant = plant_substep(config.friction, p.friction, p.stage, plant, u, h)

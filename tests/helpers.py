@@ -13,7 +13,7 @@ def trial_params(controller="pid", *, friction=None, mass=1.8, viscous=0.0, q=61
                  sigma_hat=4e6, f_c_hat=0.6, play=122e-12, force_limit=20.0, rate=8000.0, noise_std=0.0):
     stage = StageParams(*map(jnp.asarray, (mass, viscous, force_limit, q, phase, noise_std)))
     if controller == "niasa":
-        cp = NIASAParams(*map(jnp.asarray, (kp, kd, tau_d, sigma_hat, f_c_hat, play)))
+        cp = NIASAParams(*map(jnp.asarray, (kp, kd, tau_d, sigma_hat, f_c_hat, play, 1e-2 * q)))
     else:
         cp = PIDParams(*map(jnp.asarray, (kp, ki, kd)))
     fp = Dahl.params(8e6, 0.62) if friction is None else friction

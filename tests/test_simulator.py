@@ -169,3 +169,50 @@ def test_float32_run_close_to_float64_in_target_coordinates():
     # after the move (t > 0.2 s) positions relative to target agree to well under a nanometre
     late = np.asarray(t64.t) > 0.2
     assert np.max(np.abs(np.asarray(t32.position)[late] - np.asarray(t64.position)[late])) < 0.2e-9
+
+
+def _integer_play_directions(counts, w_counts, s0):
+    """Exact reference: the play operator on integer encoder counts (no rounding anywhere)."""
+    n_f, s, out = counts[0], s0, []
+    for n in counts:
+        new = min(max(n_f, n - w_counts), n + w_counts)
+        s = 1 if new > n_f else (-1 if new < n_f else s)
+        n_f = new
+        out.append(s)
+    return np.array(out)
+
+
+def _float_play_directions(counts, q, phase, w, min_step, dtype):
+    from niasa_jax.control.play import play
+
+    x_m = jnp.asarray(q * (np.asarray(counts, dtype=np.float64) - phase), dtype)  # quantised readings [m]
+
+    def body(carry, x):
+        x_f, s = carry
+        x_f, dx = play(x_f, x, jnp.asarray(w, dtype), jnp.asarray(min_step, dtype))
+        s = jnp.where(dx > 0, 1.0, jnp.where(dx < 0, -1.0, s)).astype(dtype)
+        return (x_f, s), s
+
+    return np.asarray(jax.lax.scan(body, (x_m[0], jnp.asarray(1.0, dtype)), x_m)[1])
+
+
+def test_play_operator_decides_exact_ties_like_integer_arithmetic():
+    """Quantised readings: a reversal of exactly 2w (w = 2 counts) is a tie that exact arithmetic
+    resolves as "no motion"; floating point used to resolve it by rounding noise, flipping the NIASA
+    branch direction.  With the 1e-2-count snap the operator equals the integer-count reference, in
+    float64 and float32 alike, on a random walk of 4000 readings near the target (|n| < 5000 counts)."""
+    from niasa_jax.control.play import MIN_STEP_COUNTS
+
+    q = 61e-12
+    rng = np.random.default_rng(4)
+    steps = rng.choice([-4, -1, 0, 1, 4], size=4000, p=[0.2, 0.2, 0.2, 0.2, 0.2])
+    counts = np.clip(np.cumsum(steps), -5000, 5000).tolist()
+    ref = _integer_play_directions(counts, 2, 1)
+    ties = 0
+    for phase in rng.uniform(0, 1, 8):
+        for dtype in (np.float64, np.float32):
+            got = _float_play_directions(counts, q, phase, 2 * q, MIN_STEP_COUNTS * q, dtype)
+            np.testing.assert_array_equal(got, ref, err_msg=f"phase {phase}, {dtype.__name__}")
+        # without the snap, rounding decides some ties: the test can tell the difference
+        ties += int((_float_play_directions(counts, q, phase, 2 * q, 0.0, np.float64) != ref).sum())
+    assert ties > 0

@@ -14,6 +14,7 @@ the measurement pushes it, it is monotone between reversals, and a toggle smalle
 not move it at all.  The model is driven by $\Delta x_f$ and the branch direction $s$ is the sign of
 the last non-zero $\Delta x_f$.  A real reversal is recognised after $2w$ of travel back (default
 $w$ = 2 encoder counts, 0.12 nm: negligible against the pre-rolling length $\hat F_C/\hat\sigma$ ≈ 150 nm).
+Steps of $x_f$ below 1e-2 counts are rounding noise and ignored (:mod:`niasa_jax.control.play`).
 
 With $\hat\sigma = 0$ the gain is $k_P/\tau_d$: NIASA degenerates to a PI(D) with $k_I = k_P/\tau_d$.
 """
@@ -28,6 +29,7 @@ import jax.numpy as jnp
 from ..friction.base import Array
 from ..friction.dahl import dahl_step
 from .pid import pd_terms
+from .play import play
 
 
 class NIASAParams(NamedTuple):
@@ -37,6 +39,7 @@ class NIASAParams(NamedTuple):
     sigma_hat: Array  # nominal initial contact stiffness σ̂ [N/m]
     f_c_hat: Array  # nominal Coulomb level F̂_C [N]
     play_half_width: Array  # half-width w of the reversal-detecting play operator [m]
+    play_min_step: Array  # play-output steps up to this are rounding noise [m] (control.play; 0 = none)
 
 
 class NIASAState(NamedTuple):
@@ -45,11 +48,6 @@ class NIASAState(NamedTuple):
     filtered_position: Array  # play-operator output x_f [m]
     direction: Array  # branch direction s (+1 / -1)
     model_force: Array  # nominal Dahl force F̂ [N]
-
-
-def play(x_f: Array, x_m: Array, half_width: Array) -> Array:
-    """Play (backlash) operator: x_f follows x_m only when it is pushed beyond ±half_width."""
-    return jnp.clip(x_f, x_m - half_width, x_m + half_width)
 
 
 @dataclass(frozen=True)
@@ -75,8 +73,7 @@ class NIASA:
 
     def step(self, params: NIASAParams, state: NIASAState, reference: Array, measurement: Array,
              dt: Array) -> tuple[Array, NIASAState]:
-        x_f = play(state.filtered_position, measurement, params.play_half_width)
-        dx = x_f - state.filtered_position
+        x_f, dx = play(state.filtered_position, measurement, params.play_half_width, params.play_min_step)
         direction = jnp.where(dx > 0, 1.0, jnp.where(dx < 0, -1.0, state.direction)).astype(state.direction.dtype)
         model_force = dahl_step(state.model_force, dx, params.sigma_hat, params.f_c_hat)
         moved = NIASAState(state.integral, state.prev_error, x_f, direction, model_force)
