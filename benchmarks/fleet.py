@@ -3,8 +3,8 @@
 Measured in one run, all on the host's CPU cores (one XLA device per core, as ``niasa`` sets up):
 
 1. trial-steps/s of the bounded-memory engine (:func:`niasa_jax.fleet.run_compact`, PID and PID +
-   NIASA) at 10,000 and 100,000 trials, float64 and float32 (compiled once beforehand), and the
-   float32/float64 ratios;
+   NIASA) at 10,000 and 100,000 trials, float64 and float32 (compiled once beforehand), the best of
+   ``--repeats`` (3) interleaved runs of each, and the float32/float64 ratios of the best;
 2. trial-by-trial agreement of float32 and float64 settling times on the 10,000 trials (the
    criterion: within one servo period for >= 99.9 % of trials at every band >= 3 nm), next to two
    floors set by the model itself: float64 against float64 with the mass changed by one ulp, and
@@ -16,7 +16,7 @@ Measured in one run, all on the host's CPU cores (one XLA device per core, as ``
 
     .venv/bin/python benchmarks/fleet.py [--quick] [--large 200000] [--out benchmarks/results/fleet.json]
 
-The default run takes about 6 minutes on 2 cores; ``--quick`` about one.
+The default run takes about 8 minutes on 2 cores; ``--quick`` about one.
 """
 
 from __future__ import annotations
@@ -102,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="2,000 / 10,000 trials, large run 20,000, whole process 10,000")
     ap.add_argument("--large", type=int, default=None, help="trials of the peak-memory run (default 200,000)")
     ap.add_argument("--out", default=os.path.join("benchmarks", "results", "fleet.json"))
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved timed repeats per size and precision (best counts)")
     args = ap.parse_args(argv)
     sizes = [2000, 10000] if args.quick else [10000, 100000]
     large = args.large or (20000 if args.quick else 200000)
@@ -114,14 +115,20 @@ def main(argv: list[str] | None = None) -> int:
         for n in sizes:
             run_compact(c, CONTROLLERS, padded_chunk_size(c["sim"]["chunk_size"], n, jax.local_device_count()), 0)
 
+    # Interleaved repeats, best of each: on a shared VM the speed of the same run jumps by up to 2x
+    # from one minute to the next, and a single float64-then-float32 pair can land on either side.
     rows, runs = [], {}
     for n in sizes:
-        for prec, cfg in cfgs.items():
-            res, row = timed_run(cfg, n)
-            row["precision"] = prec
-            rows.append(row)
-            runs[(prec, n)] = res
-            print(f"  {prec} {n:>7} trials: {row['seconds']:7.1f} s  {row['trial_steps_per_s'] / 1e6:6.1f} M trial-steps/s", flush=True)
+        for rep in range(args.repeats):
+            for prec, cfg in cfgs.items():
+                res, row = timed_run(cfg, n)
+                row.update(precision=prec, repeat=rep)
+                rows.append(row)
+                best = runs.get((prec, n))
+                if best is None or res["trial_steps_per_s"] > best["trial_steps_per_s"]:
+                    runs[(prec, n)] = res
+                print(f"  {prec} {n:>7} trials, repeat {rep + 1}/{args.repeats}: {row['seconds']:7.1f} s  "
+                      f"{row['trial_steps_per_s'] / 1e6:6.1f} M trial-steps/s", flush=True)
     ratio = {str(n): runs[("float32", n)]["trial_steps_per_s"] / runs[("float64", n)]["trial_steps_per_s"] for n in sizes}
 
     # agreement on the smaller size's trials, and the model's own floor (float64, mass + 1 ulp)
@@ -145,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
                  for prec in cfgs}
     passes = all(a["fraction"] >= 0.999 for per in agree.values() for a in per.values())
 
-    print(f"\nthroughput (M trial-steps/s, {len(CONTROLLERS)} controllers, {runs[('float64', sizes[0])]['n_steps']} servo periods per trial)")
+    print(f"\nthroughput (M trial-steps/s, best of {args.repeats}, {len(CONTROLLERS)} controllers, "
+          f"{runs[('float64', sizes[0])]['n_steps']} servo periods per trial)")
     print(f"{'trials':>8} | {'float64':>8} | {'float32':>8} | {'f32/f64':>7}")
     for n in sizes:
         a, b = runs[("float64", n)]["trial_steps_per_s"] / 1e6, runs[("float32", n)]["trial_steps_per_s"] / 1e6
@@ -170,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
 
     write_json_atomic(args.out, {
         "host": platform.node(), "cores": cores, "devices": jax.local_device_count(), "jax": jax.__version__,
-        "throughput": rows, "ratio_float32_over_float64": ratio,
+        "throughput": rows, "throughput_best_of": args.repeats, "ratio_float32_over_float64": ratio,
         "agreement_trials": n_agree, "agreement_float32_vs_float64": agree, "agreement_floor_float64_mass_1ulp": floor,
         "agreement_float64_with_float32_parameters": p32_floor, "mean_shift_float32_in_standard_errors": shift,
         "mean_shift_float64_with_float32_parameters_in_standard_errors": p32_shift,

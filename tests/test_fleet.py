@@ -191,9 +191,10 @@ def test_killed_run_resumes_from_its_checkpoint_with_the_same_numbers(tmp_path):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "not met, and not reachable by float32 arithmetic: with the 61 pm encoder the settling time moves by more than "
-    "a servo period under 1e-8 relative parameter changes (float64 fed the float32-rounded parameters agrees with "
-    "float64 on only 90 % (PID) / 80 % (NIASA) of trials at 3 nm; float32 itself 89 % / 79 %); see docs/fleet.md"))
+    "not met, and not reachable by any simulation that is not bit-identical to the float64 engine: with the 61 pm "
+    "encoder the settling time moves by more than a servo period under tiny changes (float64 with the mass changed "
+    "by one ulp agrees with float64 on 98.8 % of PID trials at 3 nm; fed the float32-rounded parameters, on 90 % "
+    "(PID) / 83 % (NIASA); float32 itself 90 % / 83 %); see docs/fleet.md and benchmarks/sensitivity.py"))
 def test_float32_settling_times_agree_with_float64():
     """The float32 criterion: within one servo period (125 µs) of float64 for >= 99.9 % of trials at every
     tolerance >= 3 nm.  1000 trials (both controllers): at most one mismatch per controller and band.
@@ -207,7 +208,7 @@ def test_float32_settling_times_agree_with_float64():
 def test_float32_agrees_with_float64_without_encoder_quantisation():
     """Regression test for the float32 profile (profiles.Cycloidal): with an ideal encoder the dynamics
     contract and float32 arithmetic is what separates the precisions.  Measured on these 1000 trials:
-    at most 7 mismatches per band (NIASA at 3 nm; PID 2); 63 for NIASA at 3 nm before the float32 profile fix.  This
+    at most 5 mismatches per band (NIASA at 3 nm; PID 2); 63 for NIASA at 3 nm before the float32 profile fix.  This
     is not the 99.9 % criterion (see the xfail above): 99 % is asserted."""
     cfg = load_config(overrides={"stage": {"encoder_resolution_m": 0.0}})
     res = precision_agreement(cfg, ["pid", "niasa"], 1000, 0)

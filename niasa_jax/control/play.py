@@ -33,6 +33,5 @@ MIN_STEP_COUNTS = 1e-2  # play-output steps up to this many encoder counts are r
 def play(x_f: Array, x_m: Array, half_width: Array, min_step: Array) -> tuple[Array, Array]:
     """One sample of the play operator: ``(new x_f, its step)``; steps <= ``min_step`` [m] are dropped."""
     pushed = jnp.clip(x_f, x_m - half_width, x_m + half_width)
-    dx = pushed - x_f
-    moved = jnp.abs(dx) > min_step
-    return jnp.where(moved, pushed, x_f), jnp.where(moved, dx, 0.0)
+    new = jnp.where(jnp.abs(pushed - x_f) > min_step, pushed, x_f)
+    return new, new - x_f
