@@ -205,6 +205,25 @@ def test_float32_settling_times_agree_with_float64():
     assert not bad, bad
 
 
+def test_float32_band_means_agree_with_float64_statistically():
+    """What float32 can be held to (the trial-by-trial criterion above is out of reach): over 10,000
+    NIASA trials with the 61 pm encoder, the float32 - float64 difference of the mean settling time is
+    within 3 paired standard errors at every band, and the settled fractions are equal.  Measured:
+    |z| <= 1.6 (3 nm: +0.09 ms, z = +1.5).  With the play operator's rounding-decided ties (min_step
+    0, the code before control/play.py) the same run gives z = +4.6 / +5.7 / +6.4 at 3 / 5 / 10 nm."""
+    cfg = load_config(overrides={"sim": {"record_s": 0.5}})  # NIASA settles every trial within it
+    res = precision_agreement(cfg, ["niasa"], 10000, 0)
+    a, b = (res[p]["compact"]["niasa"]["settle_time"].astype(float) for p in ("float64", "float32"))
+    np.testing.assert_array_equal(np.isfinite(a).mean(0), np.isfinite(b).mean(0))
+    assert np.isfinite(a).mean() > 0.999
+    z = {}
+    for j, t in enumerate(res["float64"]["tolerances_nm"]):
+        ok = np.isfinite(a[:, j]) & np.isfinite(b[:, j])
+        d = b[ok, j] - a[ok, j]
+        z[t] = d.mean() / (d.std(ddof=1) / np.sqrt(ok.sum()))
+    assert all(abs(v) < 3 for v in z.values()), z
+
+
 def test_float32_agrees_with_float64_without_encoder_quantisation():
     """Regression test for the float32 profile (profiles.Cycloidal): with an ideal encoder the dynamics
     contract and float32 arithmetic is what separates the precisions.  Measured on these 1000 trials:
