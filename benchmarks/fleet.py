@@ -53,8 +53,9 @@ def timed_run(cfg, n, seed=0):
                  "trial_steps_per_s": res["trial_steps_per_s"]}
 
 
-def run_with_float32_parameters(cfg, n, seed=0):
-    """float64 simulation of the trials with every float parameter rounded to float32 and back.
+def run_with_float32_parameters(cfg, n, seed=0, fields=None, controllers=CONTROLLERS):
+    """float64 simulation of the trials with float parameters rounded to float32 and back: all of
+    them, or only the :class:`~niasa_jax.simulate.TrialParams` fields named in ``fields``.
 
     Diagnostic only: wraps :func:`niasa_jax.montecarlo.make_trial` for the duration of the call.
     """
@@ -64,13 +65,16 @@ def run_with_float32_parameters(cfg, n, seed=0):
 
     def rounded(study, seed_, index, dyn):
         p, info = orig(study, seed_, index, dyn)
-        return jax.tree_util.tree_map(lambda a: a.astype(jnp.float32).astype(a.dtype)
-                                      if jnp.issubdtype(a.dtype, jnp.floating) else a, p), info
+        r = lambda t: jax.tree_util.tree_map(  # noqa: E731
+            lambda a: a.astype(jnp.float32).astype(a.dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, t)
+        if fields is None:
+            return r(p), info
+        return p._replace(**{f: r(getattr(p, f)) for f in fields}), info
 
     montecarlo.make_trial = rounded
     montecarlo._compiled_chunk.cache_clear()
     try:
-        return run_compact(cfg, CONTROLLERS, n, seed)
+        return run_compact(cfg, controllers, n, seed)
     finally:
         montecarlo.make_trial = orig
         montecarlo._compiled_chunk.cache_clear()
