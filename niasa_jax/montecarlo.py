@@ -3,7 +3,7 @@
 The single-trial simulator (:func:`niasa_jax.simulate.simulate`) knows nothing of batches.  This
 module
 
-1. turns a validated configuration (:mod:`niasa_jax.config`) into a *static* :class:`Study`
+1. turns a validated configuration (:mod:`niasa_jax.config`) into a *static* :class:`StaticStudy`
    (model kinds, step counts, distribution kinds: hashable, part of the compiled program) and a
    *dynamic* dict of arrays (every number: changing one does not recompile);
 2. draws each trial's parameters from its own key ``fold_in(key(seed), trial_index)``, so a trial's
@@ -92,7 +92,7 @@ def _draw(kind: str, prm: jax.Array, key: jax.Array) -> jax.Array:
 
 
 @dataclass(frozen=True)
-class Study:
+class StaticStudy:
     """Static structure of a Monte Carlo study (hashable; part of the compiled program)."""
 
     controller: str
@@ -117,8 +117,8 @@ class Study:
         return jnp.float32 if self.precision == "float32" else jnp.float64
 
 
-def build_study(cfg: dict[str, Any], controller: str) -> tuple[Study, dict[str, jax.Array]]:
-    """Split a validated config into the static :class:`Study` and its dynamic numbers."""
+def build_study(cfg: dict[str, Any], controller: str) -> tuple[StaticStudy, dict[str, jax.Array]]:
+    """Split a validated config into the static :class:`StaticStudy` and its dynamic numbers."""
     if controller not in CONTROLLERS:
         raise NiasaError(f"unknown controller '{controller}'; expected one of: {', '.join(CONTROLLERS)}")
     sim, stage, fr, mv, ff, ctl = (cfg[k] for k in ("sim", "stage", "friction", "move", "feedforward", "controller"))
@@ -128,7 +128,7 @@ def build_study(cfg: dict[str, Any], controller: str) -> tuple[Study, dict[str, 
         kind, prm = _dist_arrays(cfg[section][key])
         kinds.append((name, kind))
         dists[name] = prm
-    study = Study(controller=controller, friction=fr["model"], n_elements=int(fr["elements"]), profile=mv["profile"],
+    study = StaticStudy(controller=controller, friction=fr["model"], n_elements=int(fr["elements"]), profile=mv["profile"],
                   n_steps=n_steps, substeps=int(sim["substeps"]), noise=float(stage["noise_std_m"]) > 0,
                   unroll=int(sim["unroll"]), precision=sim["precision"], kinds=tuple(kinds))
     f64 = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
@@ -157,7 +157,7 @@ class TrialInfo(NamedTuple):
     start: jax.Array  # absolute start position [m]
 
 
-def make_trial(study: Study, seed: jax.Array, index: jax.Array, dyn: dict[str, Any]) -> tuple[TrialParams, TrialInfo]:
+def make_trial(study: StaticStudy, seed: jax.Array, index: jax.Array, dyn: dict[str, Any]) -> tuple[TrialParams, TrialInfo]:
     """The parameters of trial ``index`` of the study with ``seed``: a pure function of both.
 
     Draws happen in the host precision (float64 when x64 is on); the target's encoder phase is
@@ -221,7 +221,7 @@ def block_size(per_device: int) -> int:
     return max(b for b in range(MIN_BLOCK, MAX_BLOCK + 1, MIN_BLOCK) if per_device % b == 0 and per_device // b >= 2)
 
 
-def _chunk_impl(study: Study, seed: jax.Array, indices: jax.Array, dyn: dict[str, Any], tolerances: jax.Array):
+def _chunk_impl(study: StaticStudy, seed: jax.Array, indices: jax.Array, dyn: dict[str, Any], tolerances: jax.Array):
     """Per device: the local trial indices, in blocks of :func:`block_size`, one ``lax.map`` step each."""
     config = study.sim_config()
 
@@ -234,7 +234,7 @@ def _chunk_impl(study: Study, seed: jax.Array, indices: jax.Array, dyn: dict[str
 
 
 @functools.lru_cache(maxsize=32)
-def _compiled_chunk(study: Study, mesh: jax.sharding.Mesh) -> Callable[..., Any]:
+def _compiled_chunk(study: StaticStudy, mesh: jax.sharding.Mesh) -> Callable[..., Any]:
     P = jax.sharding.PartitionSpec
     fn = jax.shard_map(functools.partial(_chunk_impl, study), mesh=mesh,
                        in_specs=(P(), P("trials"), P(), P()), out_specs=P("trials"))
@@ -269,7 +269,7 @@ def padded_chunk_size(chunk_size: int, n_trials: int, n_devices: int) -> int:
     return max(c for c in sizes if c * math.ceil(n / c) <= 1.02 * best)
 
 
-def iter_chunks(study: Study, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
+def iter_chunks(study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
                 chunk_size: int = 16384, devices: list[Any] | None = None):
     """Yield ``(offset, results)`` per chunk of ``indices``: per-trial metrics and draws as NumPy.
 
@@ -296,7 +296,7 @@ def iter_chunks(study: Study, dyn: dict[str, Any], tolerances_m: np.ndarray, see
         yield start, {k: np.asarray(v)[:n] for k, v in zip(RESULT_FIELDS + INFO_FIELDS, tuple(res) + tuple(info))}
 
 
-def run_trials(study: Study, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
+def run_trials(study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
                chunk_size: int = 16384, devices: list[Any] | None = None,
                on_chunk: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
     """Simulate the trials ``indices`` of ``study``; return per-trial metrics and draws as NumPy
@@ -410,7 +410,7 @@ def run_montecarlo(cfg: dict[str, Any], controllers: list[str], n_trials: int, s
             "trial_steps_per_s": len(idx) * n_steps * len(controllers) / seconds if seconds > 0 else None}
 
 
-def sample_params(study: Study, dyn: dict[str, Any], seed: int, indices: np.ndarray) -> tuple[TrialParams, TrialInfo]:
+def sample_params(study: StaticStudy, dyn: dict[str, Any], seed: int, indices: np.ndarray) -> tuple[TrialParams, TrialInfo]:
     """The batched parameters of trials ``indices`` (leading axis = trial), as NumPy arrays."""
     fn = jax.jit(jax.vmap(lambda i: make_trial(study, jnp.asarray(seed, jnp.uint32), i, dyn)))
     p, info = fn(jnp.asarray(np.asarray(indices), dtype=jnp.uint32))
