@@ -8,6 +8,11 @@ from .dahl import DahlShapeParams as DahlShapeParams
 from .dahl import DahlState as DahlState
 from .dahl import dahl_shape_step as dahl_shape_step
 from .dahl import dahl_step as dahl_step
+from .dahl_position import DahlPosition as DahlPosition
+from .dahl_position import DahlPositionParams as DahlPositionParams
+from .gms import GMS as GMS
+from .gms import GMSParams as GMSParams
+from .gms import gms_params as gms_params
 from .lugre import LuGre as LuGre
 from .lugre import LuGreParams as LuGreParams
 from .maxwell_slip import MaxwellSlip as MaxwellSlip
