@@ -60,6 +60,16 @@ DEFAULTS: dict[str, Any] = {
         "lugre_sigma1_Ns_per_m": 300.0,
         "lugre_stribeck_ratio": 1.2,  # F_S / F_C
         "lugre_stribeck_velocity_m_s": 1e-3,
+        # gms only (generalized Maxwell-slip: the maxwell_slip elements with a Stribeck sliding curve)
+        "gms_stribeck_ratio": 1.3,  # F_S / F_C
+        "gms_stribeck_velocity_m_s": 1e-3,
+        "gms_attraction_N_per_s": 60.0,  # C: slipping elements follow the curve with time constant F/C
+        # dahl_position only: sigma(x), F_C(x) = mean * (1 + amplitude * smooth random profile in [-1, 1])
+        "position_sigma_amplitude": 0.3,
+        "position_f_c_amplitude": 0.1,
+        "position_wavelength_min_m": 5e-3,
+        "position_wavelength_max_m": 50e-3,
+        "position_components": 3,
         # initial friction force as a fraction of F_C: the state left by the previous move
         "initial_force_fraction": {"dist": "uniform", "low": -1.0, "high": 1.0},
     },
@@ -83,6 +93,15 @@ DEFAULTS: dict[str, Any] = {
         "f_c_hat_N": 0.6,
         "play_half_width_m": 122e-12,
     },
+    # Effects a real servo loop has (niasa_jax.servo); each off by default, as in the paper.
+    "servo": {
+        "computational_delay": False,  # the force computed at sample k is applied from sample k+1
+        "force_lsb_N": 0.0,  # DAC/force quantum; 0 = off (16 bits over +-20 N: 6.1e-4)
+        "ripple_amplitude_N": 0.0,  # force ripple A sin(2 pi x / period); 0 = off
+        "ripple_period_m": 0.03,
+        "vibration_rms_N": 0.0,  # floor vibration: band-limited disturbance force; 0 = off
+        "vibration_band_hz": [1.0, 100.0],
+    },
 }
 
 DISTRIBUTIONS = {
@@ -103,7 +122,7 @@ RANDOM_KEYS = {
     ("feedforward", "mass_error"),
 }
 
-FRICTION_MODELS = ("dahl", "dahl_shape", "maxwell_slip", "lugre", "none")
+FRICTION_MODELS = ("dahl", "dahl_shape", "maxwell_slip", "lugre", "gms", "dahl_position", "none")
 PROFILES = ("cycloidal", "poly7")
 PRECISIONS = ("float64", "float32")
 
@@ -264,27 +283,60 @@ def validate(cfg: dict[str, Any]) -> None:
     _positive(cfg, "controller", "sigma_hat_N_per_m", allow_zero=True)
     _positive(cfg, "controller", "f_c_hat_N")
     _positive(cfg, "controller", "play_half_width_m", allow_zero=True)
+    _validate_truths_and_servo(cfg)
     check_substeps(cfg, sigma_hi, shape_hi, m_lo, rate_lo)
+
+
+def _validate_truths_and_servo(cfg: dict[str, Any]) -> None:
+    """The gms_*, position_* friction keys and the [servo] section (issue 12)."""
+    fr, sv = cfg["friction"], cfg["servo"]
+    if _check_number("friction.gms_stribeck_ratio", fr["gms_stribeck_ratio"]) < 1:
+        raise NiasaError(f"config key 'friction.gms_stribeck_ratio' must be >= 1 (F_S >= F_C), got {fr['gms_stribeck_ratio']!r}")
+    _positive(cfg, "friction", "gms_stribeck_velocity_m_s")
+    _positive(cfg, "friction", "gms_attraction_N_per_s")
+    for key in ("position_sigma_amplitude", "position_f_c_amplitude"):
+        if not 0 <= _check_number(f"friction.{key}", fr[key]) < 1:
+            raise NiasaError(f"config key 'friction.{key}' must be in [0, 1) (a relative amplitude), got {fr[key]!r}")
+    lo, _ = _positive(cfg, "friction", "position_wavelength_min_m")
+    if _check_number("friction.position_wavelength_max_m", fr["position_wavelength_max_m"]) < lo:
+        raise NiasaError("config key 'friction.position_wavelength_max_m' must be >= friction.position_wavelength_min_m")
+    n = fr["position_components"]
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise NiasaError(f"config key 'friction.position_components' must be an integer >= 1, got {n!r}")
+    if not isinstance(sv["computational_delay"], bool):
+        raise NiasaError(f"config key 'servo.computational_delay' must be true or false, got {sv['computational_delay']!r}")
+    for key in ("force_lsb_N", "ripple_amplitude_N", "vibration_rms_N"):
+        _positive(cfg, "servo", key, allow_zero=True)
+    _positive(cfg, "servo", "ripple_period_m")
+    band = sv["vibration_band_hz"]
+    if (not isinstance(band, list) or len(band) != 2 or any(isinstance(b, bool) or not isinstance(b, (int, float)) for b in band)
+            or not 0 < band[0] < band[1] < 0.5 * cfg["sim"]["servo_rate_hz"]):
+        raise NiasaError(f"config key 'servo.vibration_band_hz' must be [low, high] with 0 < low < high < "
+                         f"servo_rate_hz/2, got {band!r}")
 
 
 MAX_OMEGA_H = 0.5
 
 
-def max_friction_stiffness(model: str, sigma: float, shape: float, stribeck_ratio: float = 1.0) -> float:
+def max_friction_stiffness(model: str, sigma: float, shape: float, stribeck_ratio: float = 1.0,
+                           sigma_amplitude: float = 0.0) -> float:
     """Largest tangent stiffness the friction model shows for this σ [N/m]."""
     if model == "none":
         return 0.0
     if model == "lugre":
         return sigma * (1.0 + stribeck_ratio)
-    if model == "maxwell_slip":
+    if model in ("maxwell_slip", "gms"):
         return sigma
+    if model == "dahl_position":
+        return 2.0 * sigma * (1.0 + sigma_amplitude)
     return sigma * 2.0 ** (shape if model == "dahl_shape" else 1.0)
 
 
 def check_substeps(cfg: dict[str, Any], sigma_hi: float, shape_hi: float, mass_lo: float, rate_lo: float) -> None:
     """Refuse a plant substep that does not resolve the pre-rolling resonance sqrt(k_max/m)."""
     sim = cfg["sim"]
-    k_max = max_friction_stiffness(cfg["friction"]["model"], sigma_hi, shape_hi, cfg["friction"]["lugre_stribeck_ratio"])
+    fr = cfg["friction"]
+    k_max = max_friction_stiffness(fr["model"], sigma_hi, shape_hi, fr["lugre_stribeck_ratio"], fr["position_sigma_amplitude"])
     omega = math.sqrt(k_max / mass_lo)
     h = 1.0 / (rate_lo * sim["substeps"])
     if omega * h > MAX_OMEGA_H:

@@ -38,6 +38,7 @@ from .friction import MODELS as FRICTION_MODELS
 from .friction import friction_params
 from .metrics import SettleResult
 from .profiles import PROFILES
+from .servo import ServoEffects, servo_params
 from .simulate import SimConfig, StageParams, TrialParams, simulate
 
 CONTROLLERS = {
@@ -48,7 +49,7 @@ CONTROLLERS = {
 
 # Stable stream ids for each per-trial draw: adding a quantity must never renumber the others.
 _STREAM = {"mass": 0, "viscous": 1, "sigma": 2, "f_c": 3, "shape": 4, "f0_frac": 5, "mass_error": 6,
-           "lower_end": 7, "direction": 8, "noise": 9}
+           "lower_end": 7, "direction": 8, "noise": 9, "friction_profile": 10, "vibration": 11}
 _RANDOM = {  # name -> config key
     "mass": ("stage", "mass_kg"),
     "viscous": ("stage", "viscous_Ns_per_m"),
@@ -105,12 +106,18 @@ class StaticStudy:
     unroll: int
     precision: str
     kinds: tuple[tuple[str, str], ...]  # (quantity, distribution kind)
+    position_components: int = 3  # dahl_position's profile components
+    servo: ServoEffects = ServoEffects()  # which servo effects are on (niasa_jax.servo)
+    # A grid of controller settings batched with the trials (niasa_jax.grid): global trial index
+    # g = point * trials_per_point + trial; None = one setting, the config's.
+    grid: Any = None
 
     def sim_config(self) -> SimConfig:
         friction = FRICTION_MODELS[self.friction]
         controller = NIASA() if self.controller == "niasa" else PID()
         return SimConfig(friction=friction, controller=controller, profile=PROFILES[self.profile],
-                         n_steps=self.n_steps, substeps=self.substeps, noise=self.noise, unroll=self.unroll)
+                         n_steps=self.n_steps, substeps=self.substeps, noise=self.noise, unroll=self.unroll,
+                         servo=self.servo)
 
     @property
     def dtype(self) -> Any:
@@ -128,9 +135,13 @@ def build_study(cfg: dict[str, Any], controller: str) -> tuple[StaticStudy, dict
         kind, prm = _dist_arrays(cfg[section][key])
         kinds.append((name, kind))
         dists[name] = prm
+    sv = cfg["servo"]
+    effects = ServoEffects(delay=bool(sv["computational_delay"]), quantise=sv["force_lsb_N"] > 0,
+                           ripple=sv["ripple_amplitude_N"] > 0, vibration=sv["vibration_rms_N"] > 0)
     study = StaticStudy(controller=controller, friction=fr["model"], n_elements=int(fr["elements"]), profile=mv["profile"],
                   n_steps=n_steps, substeps=int(sim["substeps"]), noise=float(stage["noise_std_m"]) > 0,
-                  unroll=int(sim["unroll"]), precision=sim["precision"], kinds=tuple(kinds))
+                  unroll=int(sim["unroll"]), precision=sim["precision"], kinds=tuple(kinds),
+                  position_components=int(fr["position_components"]), servo=effects)
     f64 = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     numbers = {
         "kp": ctl["kp_N_per_m"], "kd": ctl["kd_Ns_per_m"], "ki": resolved_ki(cfg), "tau_d": ctl["tau_d_s"],
@@ -140,6 +151,12 @@ def build_study(cfg: dict[str, Any], controller: str) -> tuple[StaticStudy, dict
         "servo_period": 1.0 / sim["servo_rate_hz"], "ff_on": 1.0 if ff["enabled"] else 0.0,
         "lugre_sigma1": fr["lugre_sigma1_Ns_per_m"], "lugre_ratio": fr["lugre_stribeck_ratio"],
         "lugre_vs": fr["lugre_stribeck_velocity_m_s"],
+        "gms_ratio": fr["gms_stribeck_ratio"], "gms_vs": fr["gms_stribeck_velocity_m_s"],
+        "gms_attraction": fr["gms_attraction_N_per_s"], "pos_sigma_amp": fr["position_sigma_amplitude"],
+        "pos_f_c_amp": fr["position_f_c_amplitude"], "pos_lambda_min": fr["position_wavelength_min_m"],
+        "pos_lambda_max": fr["position_wavelength_max_m"], "force_lsb": sv["force_lsb_N"],
+        "ripple_amp": sv["ripple_amplitude_N"], "ripple_period": sv["ripple_period_m"],
+        "vib_rms": sv["vibration_rms_N"], "vib_lo": sv["vibration_band_hz"][0], "vib_hi": sv["vibration_band_hz"][1],
     }
     dyn = {k: jnp.asarray(v, dtype=f64) for k, v in numbers.items()}
     dyn["dists"] = {k: jnp.asarray(v, dtype=f64) for k, v in dists.items()}
@@ -178,7 +195,12 @@ def make_trial(study: StaticStudy, seed: jax.Array, index: jax.Array, dyn: dict[
     sigma, f_c = d["sigma"], d["f_c"]
     fparams = friction_params(study.friction, sigma, f_c, shape=d["shape"], n_elements=study.n_elements,
                               lugre_sigma1=dyn["lugre_sigma1"], lugre_stribeck_ratio=dyn["lugre_ratio"],
-                              lugre_v_s=dyn["lugre_vs"])
+                              lugre_v_s=dyn["lugre_vs"], gms_stribeck_ratio=dyn["gms_ratio"], gms_v_s=dyn["gms_vs"],
+                              gms_attraction=dyn["gms_attraction"], position_sigma_amplitude=dyn["pos_sigma_amp"],
+                              position_f_c_amplitude=dyn["pos_f_c_amp"], position_wavelength_min=dyn["pos_lambda_min"],
+                              position_wavelength_max=dyn["pos_lambda_max"],
+                              position_components=study.position_components, key=key("friction_profile"),
+                              target=target, x0=-direction * D)
     if study.controller == "niasa":
         cparams: Any = NIASAParams(dyn["kp"], dyn["kd"], dyn["tau_d"], dyn["sigma_hat"], dyn["f_c_hat"], dyn["play_w"],
                                          MIN_STEP_COUNTS * dyn["q"])
@@ -194,6 +216,9 @@ def make_trial(study: StaticStudy, seed: jax.Array, index: jax.Array, dyn: dict[
         ff_mass=dyn["ff_on"] * d["mass"] * (1.0 + d["mass_error"]),
         friction0=f0, integral0=f0, model_force0=d["f0_frac"] * dyn["f_c_hat"], direction0=-direction,
         servo_period=dyn["servo_period"], noise_key=jax.random.key_data(key("noise")),
+        servo=servo_params(key("vibration"), force_lsb=dyn["force_lsb"], ripple_amplitude=dyn["ripple_amp"],
+                           ripple_period=dyn["ripple_period"], target=target, vibration_rms=dyn["vib_rms"],
+                           band_low_hz=dyn["vib_lo"], band_high_hz=dyn["vib_hi"]) if study.servo.any else None,
     )
     dt = study.dtype
     p = jax.tree_util.tree_map(lambda a: a.astype(dt) if jnp.issubdtype(a.dtype, jnp.floating) else a, p)
@@ -226,7 +251,7 @@ def _chunk_impl(study: StaticStudy, seed: jax.Array, indices: jax.Array, dyn: di
     config = study.sim_config()
 
     def one(i):
-        p, info = make_trial(study, seed, i, dyn)
+        p, info = make_trial(study, seed, i, dyn) if study.grid is None else study.grid.trial(study, seed, i, dyn)
         return simulate(config, p, tolerances.astype(study.dtype))[0], info
 
     out = jax.lax.map(jax.vmap(one), indices.reshape(-1, block_size(indices.shape[0])))

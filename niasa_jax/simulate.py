@@ -33,12 +33,14 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import servo as servo_mod
 from .control import NIASA
 from .control.play import MIN_STEP_COUNTS
 from .friction import Dahl
 from .friction.base import Array
 from .metrics import SettleMetrics, finish_metrics, init_metrics, update_metrics
 from .profiles import Cycloidal
+from .servo import ServoEffects
 
 
 class StageParams(NamedTuple):
@@ -65,6 +67,7 @@ class TrialParams(NamedTuple):
     direction0: Array  # initial branch direction of the controller's model (±1)
     servo_period: Array  # T_s [s]
     noise_key: Array  # uint32[2] PRNG key data for measurement noise
+    servo: Any = None  # niasa_jax.servo.ServoParams when SimConfig.servo has an effect on
 
 
 @dataclass(frozen=True)
@@ -78,6 +81,8 @@ class SimConfig:
     substeps: int = 4  # plant substeps per servo period
     noise: bool = False  # add Gaussian measurement noise before quantisation
     unroll: int = 1  # lax.scan unroll factor (speed only; results identical)
+    servo: ServoEffects = field(default_factory=ServoEffects)  # delay, DAC quantum, ripple, vibration (all off)
+    straight_through: bool = False  # encoder quantiser differentiated as the identity (niasa_jax.tune)
 
 
 class PlantState(NamedTuple):
@@ -90,6 +95,7 @@ class Carry(NamedTuple):
     plant: PlantState
     controller: Any
     metrics: SettleMetrics
+    servo: Any = None  # niasa_jax.servo.ServoState (computational delay only)
 
 
 class TraceStep(NamedTuple):
@@ -102,31 +108,41 @@ class TraceStep(NamedTuple):
     velocity: Array  # [m/s]
 
 
-def measure(x: Array, stage: StageParams, noise: Array | None = None) -> Array:
-    """Encoder reading relative to the target: quantised absolute position (see module docstring)."""
+def measure(x: Array, stage: StageParams, noise: Array | None = None, straight_through: bool = False) -> Array:
+    """Encoder reading relative to the target: quantised absolute position (see module docstring).
+
+    ``straight_through``: the same value, but differentiated as if the quantiser were the identity
+    (its true derivative is 0 almost everywhere; see :mod:`niasa_jax.tune`)."""
     if noise is not None:
         x = x + noise
     q = stage.encoder_resolution
     q_safe = jnp.where(q > 0, q, 1.0)
     quantised = q_safe * (jnp.round(x * (1.0 / q_safe) + stage.encoder_phase) - stage.encoder_phase)
+    if straight_through:
+        return x + jax.lax.stop_gradient(jnp.where(q > 0, quantised, x) - x)
     return jnp.where(q > 0, quantised, x)
 
 
 def plant_substep(friction_model: Any, fparams: Any, stage: StageParams, state: PlantState, u: Array,
-                  h: Array) -> PlantState:
-    """One velocity-Verlet substep of m ẍ = u − F_r − b ẋ with the exact friction update."""
+                  h: Array, external: Any = None, t: Array = 0.0) -> PlantState:
+    """One velocity-Verlet substep of m ẍ = u − F_r − b ẋ with the exact friction update.
+
+    ``external(x, t)``: an extra force [N] (servo ripple/vibration, :mod:`niasa_jax.servo`) taken at
+    the substep's start (x, t) and end (x', t + h); None adds nothing."""
     # Loop-invariant factors are grouped so that XLA hoists them out of the time loop (no division
     # per substep).
     m, b = stage.mass, stage.viscous
     kick = 0.5 * h / m
     f0 = friction_model.force(fparams, state.friction)
-    v_half = state.velocity + kick * (u - f0 - b * state.velocity)
+    u0 = u if external is None else u + external(state.position, t)
+    v_half = state.velocity + kick * (u0 - f0 - b * state.velocity)
     x_new = state.position + h * v_half
     z_new = friction_model.update(fparams, state.friction, x_new - state.position, h)
     f1 = friction_model.force(fparams, z_new)
+    u1 = u if external is None else u + external(x_new, t + h)
     # The viscous part of the closing half-kick is implicit in v' (trapezoidal): keeps the scheme
     # second order with b > 0.
-    v_new = (v_half + kick * (u - f1)) * (1.0 / (1.0 + kick * b))
+    v_new = (v_half + kick * (u1 - f1)) * (1.0 / (1.0 + kick * b))
     return PlantState(x_new, v_new, z_new)
 
 
@@ -137,7 +153,7 @@ def initial_carry(config: SimConfig, p: TrialParams, tolerances: Array) -> Carry
     meas0 = measure(x0, p.stage)
     ref0 = config.profile(jnp.zeros_like(x0), p.distance, p.duration).position
     ctrl = config.controller.init(p.controller, ref0 - meas0, meas0, p.integral0, p.model_force0, p.direction0)
-    return Carry(plant, ctrl, init_metrics(tolerances, x0))
+    return Carry(plant, ctrl, init_metrics(tolerances, x0), servo_mod.init(config.servo, p.servo, p.integral0))
 
 
 def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool = False):
@@ -160,24 +176,26 @@ def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool =
     reversal_width = 2.0 * jnp.where(p.stage.encoder_resolution > 0, p.stage.encoder_resolution, 1e-12)
     reversal_min_step = MIN_STEP_COUNTS * p.stage.encoder_resolution
     key = jax.random.wrap_key_data(p.noise_key) if config.noise else None
+    external = servo_mod.external_force(config.servo, p.servo)  # None when ripple and vibration are off
 
     def body(carry: Carry, k: Array):
         t = k.astype(dt.dtype) * dt
         ref = config.profile(t, p.distance, p.duration)
         noise = p.stage.noise_std * jax.random.normal(jax.random.fold_in(key, k), dtype=dt.dtype) if config.noise else None
-        meas = measure(carry.plant.position, p.stage, noise)
+        meas = measure(carry.plant.position, p.stage, noise, config.straight_through)
         u_fb, ctrl = config.controller.step(p.controller, carry.controller, ref.position, meas, dt)
         u = jnp.clip(u_fb + p.ff_mass * ref.acceleration, -p.stage.force_limit, p.stage.force_limit)
+        u, servo_state = servo_mod.command(config.servo, p.servo, carry.servo, u)  # identity when off
         metrics = update_metrics(carry.metrics, k, k >= k_end, ref.position - meas, direction * meas,
                                  meas, reversal_width, reversal_min_step, tolerances)
         plant = carry.plant
-        for _ in range(config.substeps):
-            plant = plant_substep(config.friction, p.friction, p.stage, plant, u, h)
+        for j in range(config.substeps):
+            plant = plant_substep(config.friction, p.friction, p.stage, plant, u, h, external, t + j * h)
         out = None
         if trace:
             out = TraceStep(t, ref.position, carry.plant.position, meas, u,
                             config.friction.force(p.friction, carry.plant.friction), carry.plant.velocity)
-        return Carry(plant, ctrl, metrics), out
+        return Carry(plant, ctrl, metrics, servo_state), out
 
     carry0 = initial_carry(config, p, tolerances)
     steps = jnp.arange(config.n_steps, dtype=jnp.int32)
