@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "log": ("identification.commands.log", "simulate moves and write them as an MCAP stage log"),
     "inspect": ("identification.commands.inspect", "summarise an MCAP stage log: topics, rate, gaps, ranges, reversals"),
     "identify": ("identification.commands.identify", "fit the friction model (sigma, F_C, ...) to MCAP stage logs"),
+    "robustness": ("niasa_jax.commands.robustness", "settling when friction is not Dahl: mismatch x tau_d maps per truth"),
+    "tune": ("niasa_jax.commands.tune", "tau_d, sigma_hat, F_C_hat (and gains) for the fleet by gradient, checked on a hold-out"),
     "demo": ("niasa_jax.commands.demo", "the whole pipeline on the bundled example: identify, then Monte Carlo"),
 }
 

@@ -83,6 +83,7 @@ class SimConfig:
     unroll: int = 1  # lax.scan unroll factor (speed only; results identical)
     servo: ServoEffects = field(default_factory=ServoEffects)  # delay, DAC quantum, ripple, vibration (all off)
     straight_through: bool = False  # encoder quantiser differentiated as the identity (niasa_jax.tune)
+    remat: bool = False  # recompute each step in reverse-mode AD instead of storing it (memory only)
 
 
 class PlantState(NamedTuple):
@@ -197,6 +198,8 @@ def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool =
                             config.friction.force(p.friction, carry.plant.friction), carry.plant.velocity)
         return Carry(plant, ctrl, metrics, servo_state), out
 
+    if config.remat:
+        body = jax.checkpoint(body)
     carry0 = initial_carry(config, p, tolerances)
     steps = jnp.arange(config.n_steps, dtype=jnp.int32)
     carry, traces = jax.lax.scan(body, carry0, steps, unroll=config.unroll)

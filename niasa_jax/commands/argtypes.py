@@ -26,3 +26,14 @@ def tolerances_nm(text: str) -> list[float]:
     if not vals or any(not (v > 0 and math.isfinite(v)) for v in vals):
         raise argparse.ArgumentTypeError(f"tolerances must be positive numbers in nm, got {text!r}")
     return vals
+
+
+def number_list(text: str) -> list[float]:
+    """Comma-separated finite numbers (grid axes), e.g. ``-0.5,0,1``."""
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not vals or any(not math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"expected comma-separated finite numbers, got {text!r}")
+    return vals

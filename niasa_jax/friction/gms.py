@@ -75,7 +75,7 @@ class GMS:
         # Every element at the same fraction of its level F_C α_j (the state a slide at speed
         # leaves): total force force0, all sticking.
         f = params.alpha * jnp.clip(force0, -params.f_c, params.f_c)
-        return GMSState(element_force=f, slipping=jnp.zeros(f.shape, dtype=bool))
+        return GMSState(element_force=f, slipping=jnp.zeros_like(f, dtype=bool))  # (varies like f under shard_map)
 
     def update(self, params: GMSParams, state: GMSState, dx: Array, dt: Array) -> GMSState:
         s = jnp.sign(dx)

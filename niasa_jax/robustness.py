@@ -1,0 +1,200 @@
+r"""Does NIASA hold when friction is not Dahl?  Mismatch maps over the fleet (``niasa robustness``).
+
+For each *truth* (the plant's friction model: Dahl, Dahl with i = 2, LuGre, Maxwell-slip, GMS,
+position-dependent Dahl) and each point of two maps,
+
+- **δ × τ_d**: the controller's σ̂ = (1 + δ)·σ of each trial's own truth (the paper's multiplicative
+  mismatch, eqs. 29–34, applied stage by stage), F̂_C = F_C;
+- **F̂_C error × τ_d**: F̂_C = (1 + ε)·F_C, σ̂ = σ;
+
+this runs a Monte Carlo of the fleet (``trials`` moves, σ, F_C, mass, feedforward error ... drawn
+per trial as in ``niasa montecarlo``; the same trials at every point and for every truth), all points
+of a truth batched through one compiled program (:mod:`niasa_jax.grid`).  The factory PID baseline
+does not depend on the grid: it runs once per truth on ``pid_trials`` ≥ ``trials`` of the same
+trials.  A third, one-point "map" is the paper's *deployed* controller (fixed σ̂ = 4 N/µm,
+F̂_C = 0.6 N, τ_d = 10 ms: the config's controller) on the same fleet.
+
+Statistics per point and tolerance follow ``niasa montecarlo``: ``mean_ms`` over settled trials,
+``p95_ms`` counting unsettled trials as longer than the record (None when the quantile falls on
+one), ``unsettled_fraction``, ``reduction_pct`` = 100 (1 − mean/mean_PID), and ``mean_ci95_rel``,
+the half-width of the 95 % confidence interval of the mean relative to it (1.96 s/√n/mean).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any, Callable
+
+import numpy as np
+
+from .config import deep_merge, validate
+
+# name -> config overrides of the truth (on top of the study's config)
+TRUTHS: dict[str, dict[str, Any]] = {
+    "dahl": {"friction": {"model": "dahl"}},
+    "dahl_i2": {"friction": {"model": "dahl_shape", "shape": 2.0}},
+    "lugre": {"friction": {"model": "lugre"}},
+    "maxwell_slip": {"friction": {"model": "maxwell_slip"}},
+    "gms": {"friction": {"model": "gms"}},
+    "dahl_position": {"friction": {"model": "dahl_position"}},
+}
+TRUTH_LABELS = {"dahl": "Dahl (i = 1, the model NIASA assumes)", "dahl_i2": "Dahl, shape i = 2", "lugre": "LuGre",
+                "maxwell_slip": "Maxwell-slip (8 elements)", "gms": "generalized Maxwell-slip + Stribeck",
+                "dahl_position": "Dahl with σ(x), F_C(x) along the travel"}
+DELTAS = (-0.75, -0.5, -0.25, 0.0, 0.5, 1.0, 2.0)
+F_C_ERRORS = (-0.3, -0.15, 0.0, 0.15, 0.3)
+TAUS_MS = (2.0, 4.0, 7.0, 10.0, 15.0, 25.0)
+MAPS = ("delta_tau", "f_c_error_tau")
+STATS = ("mean_ms", "p95_ms", "unsettled_fraction", "reduction_pct", "mean_ci95_rel")
+
+
+def truth_config(cfg: dict[str, Any], truth: str) -> dict[str, Any]:
+    """The study config with the plant's friction replaced by ``truth``'s (validated)."""
+    out = deep_merge(copy.deepcopy(cfg), TRUTHS[truth])
+    validate(out)
+    return out
+
+
+def grid_points(deltas, f_c_errors, taus_ms) -> tuple[list[dict[str, float]], dict[str, np.ndarray]]:
+    """The controller settings of both maps and the deployed point, and where each map's cells are
+    in that list (``index[map]`` has the map's shape [rows, τ_d])."""
+    points: list[dict[str, float]] = []
+    seen: dict[tuple[float, float, float], int] = {}
+
+    def add(delta: float, eps: float, tau_ms: float) -> int:
+        key = (delta, eps, tau_ms)
+        if key not in seen:
+            seen[key] = len(points)
+            points.append({"tau_d": tau_ms * 1e-3, "sigma_scale": 1.0 + delta, "sigma_offset": 0.0,
+                           "f_c_scale": 1.0 + eps, "f_c_offset": 0.0})
+        return seen[key]
+
+    index = {"delta_tau": np.array([[add(d, 0.0, t) for t in taus_ms] for d in deltas]),
+             "f_c_error_tau": np.array([[add(0.0, e, t) for t in taus_ms] for e in f_c_errors])}
+    points.append({})  # deployed: the config's own fixed σ̂, F̂_C, τ_d
+    index["deployed"] = np.array(len(points) - 1)
+    return points, index
+
+
+def point_stats(settle_time_s: np.ndarray, pid_mean_ms: float | None) -> dict[str, float | None]:
+    """Statistics of one point's settling times [s] (+inf = unsettled) at one tolerance."""
+    from .montecarlo import summarize_tolerance
+
+    s = summarize_tolerance(settle_time_s)
+    ok = np.isfinite(settle_time_s)
+    ci = None
+    if ok.sum() > 1 and s["mean_ms"]:
+        ci = 1.96 * s["std_ms"] / math.sqrt(ok.sum()) / s["mean_ms"]
+    red = None if (pid_mean_ms in (None, 0) or s["mean_ms"] is None) else 100.0 * (1.0 - s["mean_ms"] / pid_mean_ms)
+    return {"mean_ms": s["mean_ms"], "p95_ms": s["p95_ms"], "unsettled_fraction": 1.0 - s["settled_fraction"],
+            "reduction_pct": red, "mean_ci95_rel": ci}
+
+
+def run_truth(cfg: dict[str, Any], truth: str, *, trials: int, pid_trials: int, seed: int, deltas, f_c_errors, taus_ms,
+              progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Both maps, the deployed point and the PID baseline for one truth (JSON-ready)."""
+    from .grid import split, with_grid
+    from .montecarlo import build_study, run_trials, summarize_tolerance, tolerance_key
+
+    tcfg = truth_config(cfg, truth)
+    tol_nm = [float(t) for t in tcfg["sim"]["tolerances_nm"]]
+    tol_m = np.asarray(tol_nm) * 1e-9
+    chunk = tcfg["sim"]["chunk_size"]
+    pid = run_trials(*build_study(tcfg, "pid"), tol_m, seed, np.arange(pid_trials), chunk_size=chunk, on_chunk=progress)
+    points, index = grid_points(deltas, f_c_errors, taus_ms)
+    study, dyn = with_grid(*build_study(tcfg, "niasa"), points, trials)
+    res = run_trials(study, dyn, tol_m, seed, np.arange(len(points) * trials), chunk_size=chunk, on_chunk=progress)
+    st = split(res, len(points), trials)["settle_time"]  # [point, trial, tolerance]
+    out: dict[str, Any] = {"label": TRUTH_LABELS.get(truth, truth), "overrides": TRUTHS[truth], "pid": {}, "niasa": {}}
+    for j, t in enumerate(tol_nm):
+        key = tolerance_key(t)
+        ps = summarize_tolerance(pid["settle_time"][:, j])
+        out["pid"][key] = {"mean_ms": ps["mean_ms"], "p95_ms": ps["p95_ms"],
+                           "unsettled_fraction": 1.0 - ps["settled_fraction"], "trials": pid_trials}
+        per_point = [point_stats(st[k, :, j], ps["mean_ms"]) for k in range(len(points))]
+        entry: dict[str, Any] = {}
+        for name in MAPS:
+            idx = index[name]
+            entry[name] = {s: [[per_point[k][s] for k in row] for row in idx] for s in STATS}
+        entry["deployed"] = per_point[int(index["deployed"])]
+        out["niasa"][key] = entry
+    return out
+
+
+def _cells(res: dict[str, Any], truth: str, tol: str, name: str, stat: str) -> np.ndarray:
+    return np.array([[np.nan if v is None else v for v in row] for row in res["truths"][truth]["niasa"][tol][name][stat]],
+                    dtype=float)
+
+
+def report_markdown(res: dict[str, Any]) -> str:
+    """``report.md``: where the paper's robustness claim holds and where it breaks, with numbers."""
+    ax = res["axes"]
+    deltas, eps, taus = np.array(ax["delta"]), np.array(ax["f_c_error"]), np.array(ax["tau_d_ms"])
+    tols = list(next(iter(res["truths"].values()))["pid"])
+    i_tau10 = int(np.argmin(np.abs(taus - 10.0)))
+    i_d0, i_e0 = int(np.argmin(np.abs(deltas))), int(np.argmin(np.abs(eps)))
+    in_claim = (deltas >= -0.5) & (deltas <= 1.0)
+    L: list[str] = []
+    a = L.append
+    a("# NIASA robustness: mismatch maps over the fleet\n")
+    a(f"{res['trials']} trials per grid point, {res['pid_trials']} for the PID baseline, seed {res['seed']}; "
+      f"{res['seconds']:.0f} s. Grid: δ ∈ {ax['delta']} (σ̂ = (1 + δ)·σ of each stage's own truth), "
+      f"F̂_C error ε ∈ {ax['f_c_error']} (F̂_C = (1 + ε)·F_C), τ_d ∈ {ax['tau_d_ms']} ms. "
+      "Mean settling times are over settled trials, always read with the unsettled fraction; "
+      "reduction = 100 (1 − mean_NIASA/mean_PID), the same trials.\n")
+    a("**The paper's claims**: (i) Section V — the error converges for every δ ∈ [−0.5, 1] in similar time; "
+      "(ii) Section VI — PID + NIASA cuts the mean settling time of the factory PID by 80.5 – 87.4 % "
+      "(±3 … ±100 nm). Below, *holds* means: every trial settles and the reduction stays ≥ 50 %; "
+      "*breaks*: some trials do not settle within the record, or NIASA is slower than the PID.\n")
+    a("## At the paper's operating point (δ = 0, ε = 0, τ_d = 10 ms) and with the deployed controller\n")
+    a("| truth | " + " | ".join(f"±{t} nm: reduction (deployed)" for t in tols) + " |")
+    a("|---|" + "---|" * len(tols))
+    for truth, tr in res["truths"].items():
+        cells = []
+        for t in tols:
+            r = _cells(res, truth, t, "delta_tau", "reduction_pct")[i_d0, i_tau10]
+            dep = tr["niasa"][t]["deployed"]["reduction_pct"]
+            cells.append(f"{r:.1f} % ({'–' if dep is None else f'{dep:.1f} %'})")
+        a(f"| {tr['label']} | " + " | ".join(cells) + " |")
+    a("")
+    a("## Over the paper's mismatch range δ ∈ [−0.5, 1], τ_d = 10 ms\n")
+    a("| truth | tolerance | mean NIASA [ms] over δ (min … max) | reduction (min … max) | unsettled (max) | verdict |")
+    a("|---|---|---|---|---|---|")
+    for truth, tr in res["truths"].items():
+        for t in tols:
+            mean = _cells(res, truth, t, "delta_tau", "mean_ms")[in_claim, i_tau10]
+            red = _cells(res, truth, t, "delta_tau", "reduction_pct")[in_claim, i_tau10]
+            uns = _cells(res, truth, t, "delta_tau", "unsettled_fraction")[in_claim, i_tau10]
+            ok = bool(np.all(uns == 0) and np.all(red >= 50))
+            a(f"| {tr['label']} | ±{t} nm | {np.nanmin(mean):.1f} … {np.nanmax(mean):.1f} | "
+              f"{np.nanmin(red):.1f} … {np.nanmax(red):.1f} % | {100 * np.nanmax(uns):.1f} % | {'holds' if ok else 'breaks'} |")
+    a("")
+    a("## Where it breaks (whole grid)\n")
+    for truth, tr in res["truths"].items():
+        lines = []
+        for t in tols:
+            for name, rows, rlabel in (("delta_tau", deltas, "δ"), ("f_c_error_tau", eps, "ε")):
+                red = _cells(res, truth, t, name, "reduction_pct")
+                uns = _cells(res, truth, t, name, "unsettled_fraction")
+                bad = (uns > 0) | (red < 50) | ~np.isfinite(red)
+                if bad.any():
+                    cells = [f"{rlabel} = {rows[i]:+g}, τ_d = {taus[j]:g} ms ({'%.0f %% unsettled' % (100 * uns[i, j]) if uns[i, j] > 0 else 'reduction %.0f %%' % red[i, j]})"
+                             for i, j in zip(*np.nonzero(bad))]
+                    lines.append(f"  - ±{t} nm, {name.replace('_tau', '')} map: {len(cells)} of {bad.size} cells: "
+                                 + "; ".join(cells[:8]) + (" …" if len(cells) > 8 else ""))
+        a(f"- **{tr['label']}**: " + ("every cell settles with ≥ 50 % reduction" if not lines else ""))
+        L.extend(lines)
+    a("")
+    ci = []  # every grid cell once (the ε = 0 row of the ε map is the δ = 0 row of the δ map)
+    for truth in res["truths"]:
+        for t in tols:
+            entry = res["truths"][truth]["niasa"][t]
+            rows = entry["delta_tau"]["mean_ci95_rel"] + [r for e, r in zip(eps, entry["f_c_error_tau"]["mean_ci95_rel"]) if e != 0]
+            ci += [v for row in rows for v in row if v is not None]
+    a(f"Precision: the 95 % confidence half-width of each cell's NIASA mean is at most {100 * max(ci):.1f} % "
+      f"(median {100 * float(np.median(ci)):.1f} %) of the mean; cells beyond ±5 % are "
+      f"{sum(v > 0.05 for v in ci)} of {len(ci)} (raise --trials).\n")
+    a("Heat maps: `maps/<truth>_<tol>nm.png` (rows: the δ map and the ε map; columns: mean, p95, reduction, "
+      "unsettled fraction); overview `robustness.png`.\n")
+    return "\n".join(L) + "\n"
