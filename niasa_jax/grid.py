@@ -46,8 +46,8 @@ class ControllerGrid:
             f_c_hat = v["f_c_scale"] * info.f_c + v["f_c_offset"]
             c = p.controller
             ctrl: Any = NIASAParams(v["kp"], v["kd"], v["tau_d"], sigma_hat, f_c_hat, c.play_half_width, c.play_min_step)
-            # The model starts at the same fraction of its own F̂_C as the truth of its F_C.
-            p = p._replace(model_force0=(p.friction0 / info.f_c * f_c_hat).astype(dt))
+            # The model starts at the same fraction of its own F̂_C as make_trial's (f0_frac · F̂_C).
+            p = p._replace(model_force0=(p.model_force0 * (f_c_hat / c.f_c_hat)).astype(dt))
         elif study.controller == "pi_tau":
             ctrl = PIDParams(v["kp"], v["kp"] / v["tau_d"], v["kd"])
         else:

@@ -127,6 +127,22 @@ def _cells(res: dict[str, Any], truth: str, tol: str, name: str, stat: str) -> n
                     dtype=float)
 
 
+def _span(v: np.ndarray, fmt: str) -> str:
+    lo, hi = float(np.nanmin(v)), float(np.nanmax(v))
+    return fmt.format(lo) if fmt.format(lo) == fmt.format(hi) else f"{fmt.format(lo)}–{fmt.format(hi)}"
+
+
+def _what(red: np.ndarray, uns: np.ndarray) -> str:
+    """How a set of broken cells breaks: unsettled shares, and/or the lowest reduction."""
+    out = []
+    if np.any(uns > 0):
+        out.append(f"{_span(100 * uns[uns > 0], '{:.1f}')} % unsettled")
+    low = red[(uns == 0) & ~(red >= 50)]
+    if low.size:
+        out.append(f"reduction {_span(low, '{:.0f}')} %")
+    return "; ".join(out)
+
+
 def report_markdown(res: dict[str, Any]) -> str:
     """``report.md``: where the paper's robustness claim holds and where it breaks, with numbers."""
     ax = res["axes"]
@@ -171,30 +187,43 @@ def report_markdown(res: dict[str, Any]) -> str:
               f"{np.nanmin(red):.1f} … {np.nanmax(red):.1f} % | {100 * np.nanmax(uns):.1f} % | {'holds' if ok else 'breaks'} |")
     a("")
     a("## Where it breaks (whole grid)\n")
+    a("Per truth and tolerance, the τ_d columns with a broken cell and which mismatches break there "
+      "(unsettled: share of trials not settled within the record; otherwise the reduction below 50 %).\n")
     for truth, tr in res["truths"].items():
         lines = []
         for t in tols:
+            parts = []
             for name, rows, rlabel in (("delta_tau", deltas, "δ"), ("f_c_error_tau", eps, "ε")):
                 red = _cells(res, truth, t, name, "reduction_pct")
                 uns = _cells(res, truth, t, name, "unsettled_fraction")
-                bad = (uns > 0) | (red < 50) | ~np.isfinite(red)
-                if bad.any():
-                    cells = [f"{rlabel} = {rows[i]:+g}, τ_d = {taus[j]:g} ms ({'%.0f %% unsettled' % (100 * uns[i, j]) if uns[i, j] > 0 else 'reduction %.0f %%' % red[i, j]})"
-                             for i, j in zip(*np.nonzero(bad))]
-                    lines.append(f"  - ±{t} nm, {name.replace('_tau', '')} map: {len(cells)} of {bad.size} cells: "
-                                 + "; ".join(cells[:8]) + (" …" if len(cells) > 8 else ""))
-        a(f"- **{tr['label']}**: " + ("every cell settles with ≥ 50 % reduction" if not lines else ""))
+                bad = (uns > 0) | ~(red >= 50)
+                for j in np.nonzero(bad.any(axis=0))[0]:
+                    i = np.nonzero(bad[:, j])[0]
+                    where = (f"every {rlabel}" if len(i) == len(rows) else
+                             f"{rlabel} = {rows[i[0]]:+g}" if len(i) == 1 else f"{rlabel} ∈ {{{', '.join(f'{rows[k]:+g}' for k in i)}}}")
+                    parts.append(f"τ_d = {taus[j]:g} ms, {where} ({_what(red[i, j], uns[i, j])})")
+            lines.append(f"  - ±{t} nm: " + ("holds everywhere" if not parts else "; ".join(parts)))
+        a(f"- **{tr['label']}**")
         L.extend(lines)
     a("")
-    ci = []  # every grid cell once (the ε = 0 row of the ε map is the δ = 0 row of the δ map)
-    for truth in res["truths"]:
-        for t in tols:
+    a("Precision of the NIASA means (95 % confidence half-width relative to the mean, over the cells where "
+      "every trial settled; each grid cell once):\n")
+    a("| tolerance | median | 90th percentile | cells beyond ±5 % |")
+    a("|---|---|---|---|")
+    for t in tols:
+        ci = []
+        for truth in res["truths"]:
             entry = res["truths"][truth]["niasa"][t]
-            rows = entry["delta_tau"]["mean_ci95_rel"] + [r for e, r in zip(eps, entry["f_c_error_tau"]["mean_ci95_rel"]) if e != 0]
-            ci += [v for row in rows for v in row if v is not None]
-    a(f"Precision: the 95 % confidence half-width of each cell's NIASA mean is at most {100 * max(ci):.1f} % "
-      f"(median {100 * float(np.median(ci)):.1f} %) of the mean; cells beyond ±5 % are "
-      f"{sum(v > 0.05 for v in ci)} of {len(ci)} (raise --trials).\n")
+            for name, keep in (("delta_tau", deltas == deltas), ("f_c_error_tau", eps != 0)):
+                c = _cells(res, truth, t, name, "mean_ci95_rel")[keep]
+                u = _cells(res, truth, t, name, "unsettled_fraction")[keep]
+                ci += list(c[(u == 0) & np.isfinite(c)])
+        if ci:
+            ci_a = np.asarray(ci)
+            a(f"| ±{t} nm | {100 * np.median(ci_a):.1f} % | {100 * np.percentile(ci_a, 90):.1f} % | "
+              f"{int(np.sum(ci_a > 0.05))} of {ci_a.size} |")
+    a("\nThe means at ±50 and ±100 nm are a few milliseconds with many trials settling at once (0 ms), so a "
+      "relative precision there needs far more trials; raise --trials for them.\n")
     a("Heat maps: `maps/<truth>_<tol>nm.png` (rows: the δ map and the ε map; columns: mean, p95, reduction, "
       "unsettled fraction); overview `robustness.png`.\n")
     return "\n".join(L) + "\n"

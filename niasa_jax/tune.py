@@ -204,7 +204,8 @@ def exact_check(cfg: dict[str, Any], controller: str, settings: list[dict[str, f
                 tol_m: float, max_reversals: int) -> list[dict[str, Any]]:
     """Each setting on trials ``0 … trials−1`` of ``seed`` with the exact metric and the real
     (quantised) loop, all settings batched: mean settling time, and whether any trial rings
-    (more than ``max_reversals`` reversals after the profile) or does not settle."""
+    (more than ``max_reversals`` reversals after the profile) or does not settle.  ``penalised_ms``
+    counts an unsettled trial as settling at the end of the record (a black-box objective)."""
     from .grid import split, with_grid
     from .montecarlo import build_study, run_trials
 
@@ -212,10 +213,12 @@ def exact_check(cfg: dict[str, Any], controller: str, settings: list[dict[str, f
     res = split(run_trials(study, dyn, np.array([tol_m]), seed, np.arange(len(settings) * trials),
                            chunk_size=cfg["sim"]["chunk_size"]), len(settings), trials)
     out = []
+    rest = cfg["sim"]["record_s"] - cfg["move"]["duration_s"]
     for j in range(len(settings)):
         st, rev = res["settle_time"][j, :, 0], res["reversals"][j]
         unsettled, ringing = int(np.sum(~np.isfinite(st))), int(np.sum(rev > max_reversals))
-        out.append({"mean_ms": float(np.mean(st)) * 1e3 if not unsettled else None, "unsettled": unsettled,
+        out.append({"mean_ms": float(np.mean(st)) * 1e3 if not unsettled else None,
+                    "penalised_ms": float(np.mean(np.where(np.isfinite(st), st, rest))) * 1e3, "unsettled": unsettled,
                     "ringing": ringing, "max_reversals": int(rev.max()), "ok": unsettled == 0 and ringing == 0})
     return out
 
@@ -246,7 +249,7 @@ def descend(cfg: dict[str, Any], controller: str, names: tuple[str, ...], *, tol
             raise NiasaError(f"the surrogate or its gradient is not finite at iteration {it} "
                              f"({dict(zip(names, np.exp(np.asarray(theta)).tolist()))}); lower --lr")
         history.append({"values": dict(zip(names, np.exp(np.asarray(theta)).tolist())), "surrogate_ms": float(loss) * 1e3,
-                        "grad_log": np.asarray(g).tolist()})
+                        "grad_log": np.asarray(g).tolist(), "elapsed_s": time.perf_counter() - t0})
         if progress is not None:
             progress(1)
         if it == iterations:

@@ -1,0 +1,98 @@
+"""niasa robustness: grid points batched with the trials are the trials they claim to be; the report
+says holds/breaks from the numbers; the command writes what it promises."""
+
+import json
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from niasa_jax.config import load_config
+from niasa_jax.grid import split, with_grid
+from niasa_jax.montecarlo import build_study, make_trial, run_trials
+from niasa_jax.robustness import grid_points, report_markdown, truth_config
+from niasa_jax.toml_io import dumps
+
+SHORT = {"sim": {"record_s": 0.3, "tolerances_nm": [3, 10]}}
+TOL = np.array([3e-9, 10e-9])
+
+
+def test_grid_points_are_the_trials_with_their_own_controller():
+    cfg = load_config(overrides=SHORT)
+    base = build_study(cfg, "niasa")
+    points, index = grid_points((-0.5, 0.0, 1.0), (-0.3, 0.0), (4.0, 10.0))
+    assert len(points) == 3 * 2 + 1 * 2 + 1  # the ε = 0 row is the δ = 0 row; plus the deployed point
+    study, dyn = with_grid(*base, points, 256)
+    res = split(run_trials(study, dyn, TOL, 2, np.arange(len(points) * 256)), len(points), 256)
+    # The deployed point is the plain study, bit for bit.
+    plain = run_trials(*base, TOL, 2, np.arange(256))
+    for k in ("settle_index", "final_position", "reversals"):
+        np.testing.assert_array_equal(res[k][int(index["deployed"])], plain[k])
+    # A point's trials do not depend on the other points batched with it.
+    k = int(index["delta_tau"][0, 0])  # δ = -0.5, τ_d = 4 ms
+    alone, adyn = with_grid(*base, [points[k]], 256)
+    one = run_trials(alone, adyn, TOL, 2, np.arange(256))
+    np.testing.assert_array_equal(res["settle_index"][k], one["settle_index"])
+    # ... and that point's controller is σ̂ = (1 + δ)·σ of each trial's own truth.
+    seed = jnp.asarray(2, jnp.uint32)
+    for i in (0, 77):
+        p, info = alone.grid.trial(alone, seed, jnp.asarray(i, jnp.uint32), adyn)
+        q, _ = make_trial(base[0], seed, jnp.asarray(i, jnp.uint32), base[1])
+        assert float(p.controller.sigma_hat) == pytest.approx(0.5 * float(info.sigma), rel=1e-15)
+        assert float(p.controller.tau_d) == pytest.approx(4e-3, rel=1e-15)
+        assert float(p.controller.f_c_hat) == pytest.approx(float(info.f_c), rel=1e-15)
+        np.testing.assert_array_equal(np.asarray(p.stage.mass), np.asarray(q.stage.mass))
+
+
+def test_every_truth_builds_a_valid_study():
+    cfg = load_config()
+    for truth in ("dahl", "dahl_i2", "lugre", "maxwell_slip", "gms", "dahl_position"):
+        tcfg = truth_config(cfg, truth)
+        study, _ = build_study(tcfg, "niasa")
+        assert study.friction == tcfg["friction"]["model"]
+
+
+def _fake(red, uns):
+    """A robustness.json with one truth, one tolerance, a 2 x 2 δ map and ε map."""
+    cell = lambda v: [[v[0], v[1]], [v[2], v[3]]]  # noqa: E731
+    maps = {m: {"mean_ms": cell([20, 21, 22, 23]), "p95_ms": cell([30] * 4), "unsettled_fraction": cell(uns),
+                "reduction_pct": cell(red), "mean_ci95_rel": cell([0.04] * 4)} for m in ("delta_tau", "f_c_error_tau")}
+    return {"axes": {"delta": [-0.5, 0.0], "f_c_error": [0.0, 0.3], "tau_d_ms": [2.0, 10.0]}, "trials": 100,
+            "pid_trials": 200, "seed": 0, "seconds": 1.0,
+            "truths": {"dahl": {"label": "Dahl", "pid": {"3": {"mean_ms": 200.0}},
+                                "niasa": {"3": {**maps, "deployed": {"reduction_pct": 80.0}}}}}}
+
+
+def test_report_says_holds_and_breaks_from_the_numbers():
+    ok = report_markdown(_fake([60, 85, 70, 86], [0, 0, 0, 0]))
+    assert "| Dahl | ±3 nm | 21.0 … 23.0 | 85.0 … 86.0 % | 0.0 % | holds |" in ok
+    assert "±3 nm: holds everywhere" in ok
+    bad = report_markdown(_fake([60, 85, 70, 40], [0.5, 0, 0, 0]))
+    assert "| 40.0 … 85.0 % | 0.0 % | breaks |" in bad  # δ = 0 at τ_d = 10 ms: reduction 40 % < 50 %
+    assert "τ_d = 2 ms, δ = -0.5 (50.0 % unsettled)" in bad and "τ_d = 10 ms, δ = +0 (reduction 40 %)" in bad
+
+
+@pytest.mark.slow
+def test_robustness_cli_writes_json_report_and_maps(tmp_path):
+    study = tmp_path / "study.toml"
+    study.write_text(dumps(SHORT))
+    out = tmp_path / "r"
+    subprocess.run([sys.executable, "-m", "niasa_jax.cli", "robustness", "--out", str(out), "--config", str(study),
+                    "--truths", "dahl,gms", "--trials", "32", "--pid-trials", "64", "--deltas=-0.5,0", "--f-c-errors=0,0.3",
+                    "--tau-ms", "4,10", "--quiet"], check=True)
+    res = json.loads((out / "robustness.json").read_text())
+    assert res["axes"] == {"delta": [-0.5, 0.0], "f_c_error": [0.0, 0.3], "tau_d_ms": [4.0, 10.0], "tolerances_nm": [3.0, 10.0]}
+    for truth in ("dahl", "gms"):
+        for tol in ("3", "10"):
+            for name in ("delta_tau", "f_c_error_tau"):
+                entry = res["truths"][truth]["niasa"][tol][name]
+                assert set(entry) >= {"mean_ms", "p95_ms", "unsettled_fraction", "reduction_pct"}
+                assert np.asarray(entry["mean_ms"], dtype=float).shape == (2, 2)
+            assert (out / "maps" / f"{truth}_{tol}nm.png").stat().st_size > 10000
+    assert "## Over the paper's mismatch range" in (out / "report.md").read_text()
+    assert (out / "robustness.png").exists()
+    bad = subprocess.run([sys.executable, "-m", "niasa_jax.cli", "robustness", "--out", str(out), "--truths", "coulomb"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "--truths" in bad.stderr and bad.stderr.count("\n") == 1
