@@ -4,15 +4,16 @@ Both tune NIASA's τ_d, σ̂, F̂_C (log-parameters, from the paper's 10 ms, 4 N
 mean settling time to one tolerance over the fleet, on the same training sample (seed ``--seed``,
 ``--trials`` trials):
 
-- **gradient**: Adam on the soft last-exit surrogate, gradients by forward-mode AD through the
-  batched simulator (:func:`niasa_jax.tune.descend`); one iteration simulates the training sample
-  once (with 3 tangents);
+- **gradient**: ``niasa tune``'s descent (:func:`niasa_jax.tune.descend`): Adam on the soft
+  last-exit surrogate, gradients by forward-mode AD through the batched simulator, each step
+  checked with the exact metric (ringing/unsettled refused); one iteration simulates the training
+  sample once with 3 tangents plus one or more exact checks, all counted;
 - **CMA-ES** (the ``cma`` package, ``pip install -e '.[bench]'``): the exact mean settling time of
-  the real (quantised) loop on the training sample, an unsettled trial counted as settling at the
-  end of the record; each generation's population is simulated in one batch.
+  the real (quantised) loop on the training sample, a setting that rings or leaves a trial
+  unsettled scored as the whole record (infeasible); each generation simulated in one batch.
 
 Budget = simulated trial-steps (trials × servo periods), also wall seconds.  At checkpoints each
-method's current setting (gradient: the iterate; CMA-ES: its best-so-far) is evaluated on a
+method's best feasible setting so far (by its exact training mean) is evaluated on a
 hold-out sample of another seed (``--holdout-trials``, exact metric, quantised loop), all in one
 batch.  Prints a table, writes ``benchmarks/results/tune_vs_blackbox.json`` and the figure
 ``docs/figures/tune_vs_blackbox.png``.
@@ -140,40 +141,51 @@ def main() -> int:
     per_eval = args.trials * n_steps  # trial-steps of one simulation of the training sample
     load0 = os.getloadavg()
 
-    # 1. gradient
-    run = T.descend(cfg, "niasa", names, tol_m=tol_m, seed=args.seed, trials=args.trials, iterations=args.iterations,
-                    lr=args.lr, width=T.DEFAULT_WIDTH)
-    grad_s = run["seconds"]
-    checkpoints = sorted({0, 1, 2, 5, 10, 20, args.iterations} & set(range(args.iterations + 1)))
-    grad_pts = [{"method": "gradient", "iteration": k, "trial_steps": (k + 1) * per_eval,
-                 "seconds": run["history"][k]["elapsed_s"], "values": run["history"][k]["values"]} for k in checkpoints]
+    # 1. gradient: niasa tune's descent, feasibility checks included in its budget
+    def check(values):
+        return T.exact_check(cfg, "niasa", [{**start, **values}], args.seed, args.trials, tol_m, T.DEFAULT_MAX_REVERSALS)[0]
 
-    # 2. CMA-ES on the exact metric, same training sample, budget_factor x the gradient budget
-    budget = args.budget_factor * (args.iterations + 1) * per_eval
+    run = T.descend(cfg, "niasa", names, tol_m=tol_m, seed=args.seed, trials=args.trials, iterations=args.iterations,
+                    lr=args.lr, width=T.DEFAULT_WIDTH, check=check)
+    grad_s = run["seconds"]
+    grad_pts, best_j = [], 0
+    for k, h in enumerate(run["history"]):  # the best checked iterate so far, as niasa tune would return it
+        if h["exact"]["mean_ms"] < run["history"][best_j]["exact"]["mean_ms"]:
+            best_j = k
+        if k in {0, 1, 2, 3, 5, 7, 10, 15, 20, 30, args.iterations}:
+            grad_pts.append({"method": "gradient", "iteration": k, "trial_steps": h["trial_steps"], "seconds": h["elapsed_s"],
+                             "values": run["history"][best_j]["values"], "train_ms": run["history"][best_j]["exact"]["mean_ms"]})
+
+    # 2. CMA-ES on the exact metric, same training sample, budget_factor x the gradient budget; a
+    # setting that rings or leaves a trial unsettled scores as if no trial settled (infeasible)
+    budget = args.budget_factor * run["trial_steps"]
+    rest_ms = (cfg["sim"]["record_s"] - cfg["move"]["duration_s"]) * 1e3
     es = cma.CMAEvolutionStrategy(np.log([start[n] for n in names]).tolist(), args.sigma0,
                                   {"popsize": args.popsize, "seed": args.seed + 1, "verbose": -9})
     spent, best, best_f, cma_pts, t0 = 0, None, np.inf, [], time.perf_counter()
     while spent < budget:
         xs = es.ask()
         settings = [{**start, **dict(zip(names, np.exp(x).tolist()))} for x in xs]
-        fs = [c["penalised_ms"] for c in T.exact_check(cfg, "niasa", settings, args.seed, args.trials, tol_m, 10**9)]
+        cs = T.exact_check(cfg, "niasa", settings, args.seed, args.trials, tol_m, T.DEFAULT_MAX_REVERSALS)
+        fs = [c["mean_ms"] if c["ok"] else rest_ms for c in cs]
         es.tell(xs, fs)
         spent += len(xs) * per_eval
         k = int(np.argmin(fs))
-        if fs[k] < best_f:
+        if cs[k]["ok"] and fs[k] < best_f:
             best_f, best = fs[k], {n: settings[k][n] for n in names}
-        cma_pts.append({"method": "cma-es", "generation": len(cma_pts), "trial_steps": spent,
-                        "seconds": time.perf_counter() - t0, "values": dict(best), "train_ms": best_f})
+        if best is not None:
+            cma_pts.append({"method": "cma-es", "generation": len(cma_pts), "trial_steps": spent,
+                            "seconds": time.perf_counter() - t0, "values": dict(best), "train_ms": best_f})
     cma_s = time.perf_counter() - t0
 
     # 3. hold-out: every checkpoint's setting (and the paper's) on another seed, one batch
     h_seed = T.holdout_seed_for(args.seed, None)
     pts = grad_pts + cma_pts
     checks = T.exact_check(cfg, "niasa", [start] + [{**start, **p["values"]} for p in pts], h_seed,
-                           args.holdout_trials, tol_m, 10**9)
+                           args.holdout_trials, tol_m, T.DEFAULT_MAX_REVERSALS)
     paper = checks[0]
     for p, c in zip(pts, checks[1:]):
-        p["holdout_ms"], p["holdout_unsettled"] = c["penalised_ms"], c["unsettled"]
+        p["holdout_ms"], p["holdout_unsettled"], p["holdout_ringing"] = c["penalised_ms"], c["unsettled"], c["ringing"]
 
     # Verdict: the gradient's best hold-out mean at budget B vs CMA-ES's at 5B.
     g_best = min(p["holdout_ms"] for p in grad_pts)

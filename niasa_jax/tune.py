@@ -32,10 +32,13 @@ quantiser is the identity and the gradient is the exact derivative of the surrog
 the finite-difference test checks (1e-4 relative in float64, tests/test_tune.py).
 
 **Constraint.**  A setting that rings or goes unstable on any training stage is refused, checked
-with the exact, non-smooth metric of the same forward pass (free): every trial must settle to the
-tolerance within the record and reverse at most ``max_reversals`` times after the profile (the
-paper's settings reverse ≤ 9 times).  The optimiser keeps the iterate with the lowest exact training
-mean among those that pass; if none passes (the start included), tuning fails with an error.
+with the exact, non-smooth metric on the real (quantised) loop: every trial must settle to the
+tolerance within the record and reverse at most ``max_reversals`` times after the profile (30;
+the paper's settings reverse at most 9 times on 2000 stages — more is a sustained oscillation, often a
+quantisation limit cycle inside the band).  The optimiser stays feasible: each step's candidate
+is checked, halved up to three times if it fails, and if no halving passes the iterate stays, the
+momentum is reset and the step size halves.  The result is the checked iterate with the lowest
+exact training mean; a start that fails the check is refused with an error.
 
 **Parameters** are optimised in log space (positive, scale free) with ``optax.adam``.  τ_d, σ̂, F̂_C
 always; with ``gains`` also NIASA's k_P and k_D, and then, in a second stage with those gains, the
@@ -225,8 +228,16 @@ def exact_check(cfg: dict[str, Any], controller: str, settings: list[dict[str, f
 
 def descend(cfg: dict[str, Any], controller: str, names: tuple[str, ...], *, tol_m: float, seed: int, trials: int,
             iterations: int, lr: float, width: float, mode: str = "forward",
+            check: Callable[[dict[str, float]], dict[str, Any]] | None = None, backtracks: int = 3,
             progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Adam on log-parameters of the surrogate; every iterate's values, surrogate and gradient."""
+    """Adam on the log-parameters of the surrogate, kept feasible by ``check``.
+
+    ``check(values)`` is the exact test of a setting (:func:`exact_check`); each Adam step's
+    candidate must pass it, else the step is halved up to ``backtracks`` times; if no halving
+    passes, the iterate stays, Adam's moments are reset and the step size halves for the rest (a
+    shrinking trust region along the ringing boundary).  Returns every iterate (values, surrogate,
+    gradient, exact check, elapsed seconds) and the trial-steps simulated (gradient passes and
+    checks)."""
     import optax
 
     from .montecarlo import _local_mesh, build_study
@@ -238,26 +249,44 @@ def descend(cfg: dict[str, Any], controller: str, names: tuple[str, ...], *, tol
     idx = jax.device_put(jnp.arange(trials, dtype=jnp.uint32), sharded)
     args = (jnp.asarray(seed, jnp.uint32), dyn, jnp.asarray(tol_m), jnp.asarray(width))
     start = controller_values(cfg)
+    values = lambda th: dict(zip(names, np.exp(np.asarray(th)).tolist()))  # noqa: E731
     theta = jnp.log(jnp.asarray([start[n] for n in names], dtype=jnp.float64))
-    opt = optax.adam(lr)
-    state = opt.init(theta)
-    history = []
+    adam = optax.scale_by_adam()
+    state = adam.init(theta)
+    step = lr
+    history: list[dict[str, Any]] = []
+    evals = checks = 0
     t0 = time.perf_counter()
+    exact = check(values(theta)) if check is not None else None
+    checks += check is not None
     for it in range(iterations + 1):
         loss, g, _ = fn(theta, idx, *args)
+        evals += 1
         if not (np.isfinite(float(loss)) and np.all(np.isfinite(np.asarray(g)))):
-            raise NiasaError(f"the surrogate or its gradient is not finite at iteration {it} "
-                             f"({dict(zip(names, np.exp(np.asarray(theta)).tolist()))}); lower --lr")
-        history.append({"values": dict(zip(names, np.exp(np.asarray(theta)).tolist())), "surrogate_ms": float(loss) * 1e3,
-                        "grad_log": np.asarray(g).tolist(), "elapsed_s": time.perf_counter() - t0})
+            raise NiasaError(f"the surrogate or its gradient is not finite at iteration {it} ({values(theta)}); lower --lr")
+        history.append({"values": values(theta), "surrogate_ms": float(loss) * 1e3, "grad_log": np.asarray(g).tolist(),
+                        "exact": exact, "step": step, "elapsed_s": time.perf_counter() - t0,
+                        "trial_steps": (evals + checks) * trials * study.n_steps})  # spent so far
         if progress is not None:
             progress(1)
-        if it == iterations:
-            break
-        updates, state = opt.update(g, state)
-        theta = optax.apply_updates(theta, updates)
-    n_steps = study.n_steps
-    return {"history": history, "seconds": time.perf_counter() - t0, "trial_steps": (iterations + 1) * trials * n_steps}
+        if it == iterations or (exact is not None and not exact["ok"]):
+            break  # (an infeasible start is the caller's to refuse)
+        direction, state = adam.update(g, state)
+        for k in range(backtracks + 1 if check is not None else 1):
+            cand = jnp.asarray(theta - step * direction / 2**k, dtype=jnp.float64)  # (no weak type: no recompile)
+            if check is None:
+                break
+            c = check(values(cand))
+            checks += 1
+            if c["ok"]:
+                break
+        else:
+            state, step = adam.init(theta), step / 2  # no feasible step: stay, forget the momentum
+            continue
+        theta, exact = cand, (c if check is not None else None)
+    per = trials * study.n_steps
+    return {"history": history, "seconds": time.perf_counter() - t0, "trial_steps": (evals + checks) * per,
+            "gradient_evaluations": evals, "exact_checks": checks}
 
 
 def holdout_seed_for(seed: int, holdout_seed: int | None) -> int:
@@ -284,9 +313,10 @@ def tune(cfg: dict[str, Any], *, tolerance_nm: float, gains: bool = False, trial
     """Tune the controller of ``cfg``; return (tune.json dict, the tuned config).
 
     Stage 1: NIASA's τ_d, σ̂, F̂_C (+ k_P, k_D with ``gains``) on NIASA's surrogate; stage 2 (with
-    ``gains``): the PID's k_I on the PID's surrogate with the tuned k_P, k_D.  Then every iterate
-    is checked with the exact metric on the training sample (batched), the best passing one is
-    kept, and before/after are evaluated on ``holdout_trials`` trials of the hold-out seed.
+    ``gains``): the PID's k_I on the PID's surrogate with the tuned k_P, k_D.  Every iterate
+    passes the exact check on the training sample (:func:`descend`); the one with the lowest
+    exact training mean is kept, and before/after are evaluated on ``holdout_trials`` trials of the
+    hold-out seed, which is never the training seed.
     """
     t0 = time.perf_counter()
     h_seed = holdout_seed_for(seed, holdout_seed)
@@ -300,23 +330,24 @@ def tune(cfg: dict[str, Any], *, tolerance_nm: float, gains: bool = False, trial
     trial_steps = 0
     for controller, names in stages:
         cur = with_controller(cfg, after)
+        fixed = dict(after)
+
+        def check(values, cur=cur, controller=controller, fixed=fixed):
+            return exact_check(cur, controller, [{**fixed, **values}], seed, trials, tol_m, max_reversals)[0]
+
         run = descend(cur, controller, names, tol_m=tol_m, seed=seed, trials=trials, iterations=iterations, lr=lr,
-                      width=width, mode=mode, progress=progress)
-        settings = [{**after, **h["values"]} for h in run["history"]]
-        checks = exact_check(cur, controller, settings, seed, trials, tol_m, max_reversals)
-        for h, c in zip(run["history"], checks):
-            h["exact"] = c
-        passing = [j for j, c in enumerate(checks) if c["ok"]]
-        if not passing:
-            c0 = checks[0]
-            raise NiasaError(f"tune: every {controller} setting tried rings or leaves a training trial unsettled at "
-                             f"±{tolerance_nm:g} nm (the start: {c0['unsettled']} unsettled, {c0['ringing']} with more "
-                             f"than {max_reversals} reversals); widen sim.record_s or start from a setting that settles")
-        best = min(passing, key=lambda j: checks[j]["mean_ms"])
-        after = settings[best]
-        trial_steps += run["trial_steps"] * 2  # the surrogate passes and the exact checks
+                      width=width, mode=mode, check=check, progress=progress)
+        c0 = run["history"][0]["exact"]
+        if not c0["ok"]:
+            raise NiasaError(f"tune: the starting {controller} setting rings or leaves a training trial unsettled at "
+                             f"±{tolerance_nm:g} nm ({c0['unsettled']} unsettled, {c0['ringing']} with more than "
+                             f"{max_reversals} reversals, at most {c0['max_reversals']}); start from a setting that "
+                             "settles (--config) or raise sim.record_s / --max-reversals")
+        best = min(range(len(run["history"])), key=lambda j: run["history"][j]["exact"]["mean_ms"])
+        after = {**after, **run["history"][best]["values"]}
+        trial_steps += run["trial_steps"]
         report["stages"].append({"controller": controller, "parameters": list(names), "best_iteration": best,
-                                 "refused_iterations": [j for j, c in enumerate(checks) if not c["ok"]],
+                                 "gradient_evaluations": run["gradient_evaluations"], "exact_checks": run["exact_checks"],
                                  "seconds": run["seconds"], "history": run["history"]})
     tuned_cfg = with_controller(cfg, {k: after[k] for k in after if k in {n for _, ns in stages for n in ns}})
     controllers = ("pid", "niasa")

@@ -13,17 +13,20 @@ from .argtypes import number_list, positive_int
 from .argtypes import tolerances_nm as _tolerances
 
 TRUTH_NAMES = ("dahl", "dahl_i2", "lugre", "maxwell_slip", "gms", "dahl_position")  # = robustness.TRUTHS
-DEFAULT_TRIALS = 400
+# The five kinds; Maxwell-slip as its generalized form with a Stribeck curve (gms), the plain
+# elastoplastic one on request (--truths ...,maxwell_slip).
+DEFAULT_TRUTHS = ("dahl", "dahl_i2", "lugre", "gms", "dahl_position")
+DEFAULT_TRIALS = 600
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
                    help="output directory: robustness.json, report.md, robustness.png, maps/*.png")
-    p.add_argument("--truths", default=",".join(TRUTH_NAMES),
-                   help=f"comma-separated plant friction truths (default all: {','.join(TRUTH_NAMES)})")
+    p.add_argument("--truths", default=",".join(DEFAULT_TRUTHS),
+                   help=f"comma-separated plant friction truths out of {','.join(TRUTH_NAMES)} (default {','.join(DEFAULT_TRUTHS)})")
     p.add_argument("--trials", type=positive_int, default=DEFAULT_TRIALS,
-                   help=f"trials per grid point (default {DEFAULT_TRIALS}: the NIASA mean to about ±5 %% at 95 %%; "
-                        "report.md states the precision reached)")
+                   help=f"trials per grid point (default {DEFAULT_TRIALS}: the median cell's NIASA mean at ±3 … ±10 nm to "
+                        "±5 %% at 95 %% confidence; report.md states the precision reached)")
     p.add_argument("--pid-trials", type=positive_int, default=None,
                    help="trials of the PID baseline per truth (default max(2000, --trials))")
     p.add_argument("--seed", type=int, default=0, help="seed of the fleet draws (default 0)")

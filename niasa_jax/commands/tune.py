@@ -28,6 +28,8 @@ def _positive_float(text: str) -> float:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory: tuned.toml, tune.json")
     p.add_argument("--config", type=Path, default=None, help="TOML study file: the fleet and the starting controller")
+    p.add_argument("--nominal", type=Path, default=None,
+                   help="nominal.json from `niasa identify`: start from its sigma_hat and F_C_hat (the fleet stays the config's)")
     p.add_argument("--tolerance-nm", type=_positive_float, default=10.0, help="settling band to tune for [nm] (default 10)")
     p.add_argument("--gains", action="store_true", help="also tune k_P, k_D (NIASA) and then the baseline PID's k_I")
     p.add_argument("--trials", type=positive_int, default=512, help="training trials (default 512)")
@@ -63,7 +65,12 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < width <= 1:
         raise NiasaError(f"--surrogate-width must be in (0, 1], got {width:g}")
     T.holdout_seed_for(args.seed, args.holdout_seed)  # refuse a hold-out = training seed before any work
-    cfg = config_mod.load_config(args.config)
+    overrides = None
+    if args.nominal is not None:
+        from .montecarlo import read_nominal
+
+        overrides = {"controller": read_nominal(args.nominal)}
+    cfg = config_mod.load_config(args.config, overrides)
     stages = 2 if args.gains else 1
     with Progress(stages * (args.iterations + 1), "iterations", enabled=False if args.quiet else None) as bar:
         report, tuned = T.tune(cfg, tolerance_nm=args.tolerance_nm, gains=args.gains, trials=args.trials,
@@ -72,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
                                max_reversals=args.max_reversals or T.DEFAULT_MAX_REVERSALS, mode=args.ad,
                                progress=bar.update)
     report["config"] = str(args.config) if args.config else None
+    report["nominal"] = str(args.nominal) if args.nominal else None
     header = (f"niasa tune --tolerance-nm {args.tolerance_nm:g}{' --gains' if args.gains else ''} --seed {args.seed}: "
               f"the study config with the tuned controller\n"
               f"hold-out (seed {report['holdout']['seed']}, {report['holdout']['trials']} trials) NIASA mean at "
