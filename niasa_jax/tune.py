@@ -34,13 +34,15 @@ the finite-difference test checks (1e-4 relative in float64, tests/test_tune.py)
 **Constraint.**  A setting that rings or goes unstable on any training stage is refused, checked
 with the exact, non-smooth metric on the real (quantised) loop: every trial must settle to the
 tolerance within the record and reverse at most ``max_reversals`` times after the profile (30;
-the paper's settings reverse at most 9 times on 2000 stages — more is a sustained oscillation, often a
+the paper's settings reverse at most 9 times on 4096 stages — more is a sustained oscillation, often a
 quantisation limit cycle inside the band).  The optimiser stays feasible: each step's candidate
 is checked, halved up to three times if it fails, and if no halving passes the iterate stays, the
-momentum is reset and the step size halves.  The result is the checked iterate with the lowest
-exact training mean; a start that fails the check is refused with an error.
+momentum is reset and the step size halves (stopping below 1/64 of the first).  The result is
+the checked iterate with the lowest exact training mean; a start that fails the check is refused
+with an error.
 
-**Parameters** are optimised in log space (positive, scale free) with ``optax.adam``.  τ_d, σ̂, F̂_C
+**Parameters** are optimised in log space (positive, scale free) with Adam (``optax.scale_by_adam``
+times the step size above).  τ_d, σ̂, F̂_C
 always; with ``gains`` also NIASA's k_P and k_D, and then, in a second stage with those gains, the
 baseline PID's k_I on the PID's own settling time (so that the comparison stays fair).
 """
@@ -235,7 +237,8 @@ def descend(cfg: dict[str, Any], controller: str, names: tuple[str, ...], *, tol
     ``check(values)`` is the exact test of a setting (:func:`exact_check`); each Adam step's
     candidate must pass it, else the step is halved up to ``backtracks`` times; if no halving
     passes, the iterate stays, Adam's moments are reset and the step size halves for the rest (a
-    shrinking trust region along the ringing boundary).  Returns every iterate (values, surrogate,
+    shrinking trust region along the ringing boundary; below 1/64 of ``lr`` it stops: the descent has
+    converged onto the boundary).  Returns every iterate (values, surrogate,
     gradient, exact check, elapsed seconds) and the trial-steps simulated (gradient passes and
     checks)."""
     import optax
@@ -282,6 +285,8 @@ def descend(cfg: dict[str, Any], controller: str, names: tuple[str, ...], *, tol
                 break
         else:
             state, step = adam.init(theta), step / 2  # no feasible step: stay, forget the momentum
+            if step < lr / 64:
+                break  # the trust region has collapsed onto the ringing boundary: converged
             continue
         theta, exact = cand, (c if check is not None else None)
     per = trials * study.n_steps

@@ -27,16 +27,17 @@ def _last_exit_numpy(e, k_end, tol, dt):
 def test_soft_settle_time_is_the_exact_time_without_shoulder_samples():
     rng = np.random.default_rng(0)
     tol, w, dt = 10e-9, 0.25, 1.25e-4
+    soft = jax.jit(T.soft_settle_time)
     for _ in range(20):
         n, k_end = 400, int(rng.integers(0, 100))
         e = rng.choice([-1, 1], n) * np.where(rng.uniform(size=n) < 0.5, rng.uniform(0, 0.7, n), rng.uniform(1.01, 30, n)) * tol
         e[int(rng.integers(k_end, n)):] *= 0.1  # settled for good at some sample
-        got = float(T.soft_settle_time(jnp.asarray(e), k_end, tol, w, dt))
+        got = float(soft(jnp.asarray(e), k_end, tol, w, dt))
         assert got == pytest.approx(_last_exit_numpy(e, k_end, tol, dt), abs=1e-15)
     # A sample in the shoulder (1 - w) tol < |e| < tol counts a fraction of a sample, o = smootherstep.
     e = np.zeros(50)
     e[20] = 0.875 * tol  # u = 0.5 -> o = 0.5
-    assert float(T.soft_settle_time(jnp.asarray(e), 0, tol, w, dt)) == pytest.approx(0.5 * 21 * dt, rel=1e-12)
+    assert float(soft(jnp.asarray(e), 0, tol, w, dt)) == pytest.approx(0.5 * 21 * dt, rel=1e-12)
 
 
 def _objective_fn(controller, names, mode, trials=8):
