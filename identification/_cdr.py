@@ -194,19 +194,20 @@ def stamps_from_ns(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def encode_joint_states_batch(
-    t_ns: np.ndarray, position: np.ndarray | None, effort: np.ndarray | None
+    t_ns: np.ndarray, position: np.ndarray | None, effort: np.ndarray | None, *, name: Sequence[str] = ()
 ) -> tuple[bytes, int]:
     """Encode many single-joint ``JointState`` messages at once with NumPy.
 
-    Every message has ``frame_id=""``, an empty ``name[]``, ``position`` = ``[position[i]]`` (or
-    empty when ``position`` is None), empty ``velocity`` and ``effort = [effort[i]]`` (or empty).
+    Every message has ``frame_id=""``, ``name[]`` = ``name`` (the joint, e.g. ``("x",)``),
+    ``position`` = ``[position[i]]`` (or empty when ``position`` is None), empty ``velocity`` and
+    ``effort = [effort[i]]`` (or empty).
     Returns ``(blob, size)``: message ``i`` is ``blob[i*size:(i+1)*size]``, byte-identical to
     :func:`encode_joint_state` (the layout is fixed, so the numbers are patched into a template).
     """
     n = len(t_ns)
     pos_list = [0.0] if position is not None else []
     eff_list = [0.0] if effort is not None else []
-    template = encode_joint_state(0, 0, pos_list, (), eff_list)
+    template = encode_joint_state(0, 0, pos_list, (), eff_list, name=name)
     layout = decode_joint_state(template)
     size = len(template)
     rows = np.empty((n, size), dtype=np.uint8)

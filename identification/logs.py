@@ -46,6 +46,10 @@ _HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _MSG_INDEX = 1, 2, 3, 4, 
 _METADATA, _DATA_END = 0x0C, 0x0F
 _MSG_HEAD = 31  # opcode 1 + length 8 + channel 2 + sequence 4 + log_time 8 + publish_time 8
 
+#: Bound on a chunk's uncompressed size (see :func:`chunk_bound`), checked before decompressing.
+CHUNK_FLOOR_BYTES = 64 << 20
+CHUNK_MAX_RATIO = 100
+
 
 @dataclasses.dataclass(frozen=True)
 class StageLog:
@@ -65,6 +69,14 @@ class StageLog:
         recovered: for a truncated file read with ``allow_truncated=True``: ``samples``,
             ``t_start_s``, ``t_end_s``, ``complete_chunks``, ``truncated_at_byte``, ``file_size``;
             None for a complete file.
+        unfinished: None for a finished file; else what is missing: ``missing`` (parts among
+            ``"data section end"``, ``"DataEnd"``, ``"summary section"``, ``"footer"``,
+            ``"closing magic"``), ``file_size`` and, when the data section is complete,
+            ``summary_start`` and ``summary_records``.
+        warnings: one-line notes for the user, e.g. ``"unfinished log: ..."`` (the data section is
+            whole but the file was never finished) or ``"damaged log end: ..."`` (summary, footer
+            or closing magic inconsistent); empty for a sound file. ``niasa inspect`` and
+            ``niasa identify`` print them.
     """
 
     path: str
@@ -78,6 +90,8 @@ class StageLog:
     gaps: tuple[dict, ...]
     sample_rate_hz: float
     recovered: dict | None
+    unfinished: dict | None = None
+    warnings: tuple[str, ...] = ()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -104,14 +118,71 @@ def parse_field_path(path: str) -> tuple[str | int, ...]:
     return tuple(tokens)
 
 
-def _resolve(obj: Any, tokens: tuple[str | int, ...]) -> Any:
-    """Follow a parsed field path through dicts/lists (JSON) or attributes/sequences (decoded objects)."""
+class _Joint(NamedTuple):
+    """Field-path token: ``(_Joint(name), "position")`` is the ``position`` of the joint ``name``."""
+
+    name: str
+
+
+class _JointNotFound(LookupError):
+    """Internal: the message names other joints (``names``), or none."""
+
+    def __init__(self, names: list[str]):
+        super().__init__(names)
+        self.names = names
+
+
+def joint_path(tokens: tuple, joint: str | None, text: str) -> tuple:
+    """With ``joint``, read the JointState array fields by joint name instead of by index.
+
+    ``position[0]`` (the default paths' index) and ``position`` become ``(_Joint(joint),
+    "position")``; another index is refused (it contradicts the name); other paths are unchanged.
+    """
+    if joint is None or tokens[0] not in _cdr.ARRAY_FIELDS or len(tokens) > 2:
+        return tokens
+    if len(tokens) == 2 and tokens[1] != 0:
+        raise NiasaError(
+            f"field path {text!r} selects element {tokens[1]} while --joint {joint!r} selects the element by name; "
+            f"write {tokens[0]!r} (or drop --joint)"
+        )
+    return (_Joint(joint), tokens[0])
+
+
+def _get(obj: Any, key: str) -> Any:
+    """``obj[key]`` (dict) or ``obj.key`` (decoded object), None if absent."""
+    return obj.get(key) if isinstance(obj, dict) else getattr(obj, key, None)
+
+
+def _resolve(obj: Any, tokens: tuple) -> Any:
+    """Follow a parsed field path through dicts/lists (JSON) or attributes/sequences (decoded objects).
+
+    A protobuf field with presence (proto3 ``optional``) that is not set counts as missing.
+    """
+    if isinstance(tokens[0], _Joint):
+        name = tokens[0].name
+        joints = _get(obj, "joints")  # foxglove.JointStates: one message per joint
+        if joints is not None:
+            names = [_get(j, "name") for j in joints]
+            if name in names:
+                return _resolve(joints[names.index(name)], tokens[1:])
+        else:  # ROS JointState: parallel arrays, name[i] names position[i] ...
+            names = _get(obj, "name")
+            if names is not None and name in list(names):
+                return _resolve(obj, (tokens[1], list(names).index(name)))
+        raise _JointNotFound([] if names is None else [str(n) for n in names])
     for tok in tokens:
         if isinstance(tok, int):
             obj = obj[tok]
         elif isinstance(obj, dict):
             obj = obj[tok]
         else:
+            if hasattr(obj, "HasField"):
+                try:
+                    present = obj.HasField(tok)
+                except ValueError:  # a field without presence (repeated, plain proto3 scalar)
+                    present = True
+                if not present:
+                    raise KeyError(f"{tok} is not set")
             obj = getattr(obj, tok)
     return obj
 
@@ -180,6 +251,9 @@ class _Scan:
     chunks: int = 0
     fast_messages: int = 0
     exact_messages: int = 0
+    max_chunk_bytes: int | None = None  # None: chunk_bound(compressed size)
+    warnings: list[str] = dataclasses.field(default_factory=list)
+    unfinished: dict | None = None  # a complete data section whose summary/footer/magic are missing
 
 
 def _parse_schema(body, scan: _Scan) -> None:
@@ -199,22 +273,57 @@ def _parse_channel(body, scan: _Scan) -> None:
     scan.counts.setdefault(topic, 0)
 
 
-def _decompress(compression: str, data: bytes, size: int) -> bytes:
+def _decompress(compression: str, data, size: int) -> bytes:
+    """Decompress one chunk's records into exactly ``size`` bytes, never producing more.
+
+    Both decoders stream with a maximum output size: zstd's one-shot ``decompress`` would allocate
+    whatever the frame header claims (4 GiB from a 131 KB file), whatever ``max_output_size`` says.
+    Concatenated frames are read as one stream. Raises :class:`_Corrupt` when the data decompress
+    to fewer or more bytes than ``size``; only ``size + 1`` bytes are ever produced.
+    """
     if compression == "":
-        return data
-    if compression == "zstd":
+        out, extra = bytes(data[: size + 1]), b""
+    elif compression == "zstd":
         try:
             import zstandard
         except ImportError as exc:  # pragma: no cover - zstandard ships with mcap's extras
             raise NiasaError("reading zstd-compressed MCAP chunks needs the 'zstandard' package (pip install zstandard)") from exc
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    if compression == "lz4":
+        with zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True) as r:
+            out, extra = r.read(size), r.read(1)
+    elif compression == "lz4":
         try:
             import lz4.frame
         except ImportError as exc:  # pragma: no cover
             raise NiasaError("reading lz4-compressed MCAP chunks needs the 'lz4' package (pip install lz4)") from exc
-        return lz4.frame.decompress(data)
-    raise NiasaError(f"unsupported MCAP chunk compression {compression!r}; expected zstd, lz4 or none")
+        parts, left, rest = [], size + 1, data
+        while left > 0 and len(rest):
+            d = lz4.frame.LZ4FrameDecompressor()
+            part = d.decompress(rest, max_length=left)
+            parts.append(part)
+            left -= len(part)
+            if not d.eof:
+                break  # output bound reached, or the frame is cut (too few bytes: caught below)
+            rest = d.unused_data or b""
+        out = b"".join(parts)
+        out, extra = out[:size], out[size:]
+    else:
+        raise NiasaError(f"unsupported MCAP chunk compression {compression!r}; expected zstd, lz4 or none")
+    if extra:
+        raise _Corrupt(f"decompresses to more than the {size} bytes it declares")
+    if len(out) != size:
+        raise _Corrupt(f"decompresses to {len(out)} bytes, expected {size}")
+    return out
+
+
+def chunk_bound(compressed_bytes: int) -> int:
+    """Largest uncompressed chunk [bytes] accepted without ``max_chunk_bytes``.
+
+    ``max(CHUNK_FLOOR_BYTES, CHUNK_MAX_RATIO * compressed_bytes)``: any chunk up to 64 MiB (16x the
+    4 MiB that writers of large messages use, 64x this writer's 1 MiB), larger ones only at a ratio
+    a real log reaches (stage logs measure 3:1 to 11:1 with zstd, a stage at rest being the most
+    compressible; lz4 at most 5:1). zstd reaches ~32,000:1 on crafted input (131 KB -> 4 GiB).
+    """
+    return max(CHUNK_FLOOR_BYTES, CHUNK_MAX_RATIO * int(compressed_bytes))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -338,6 +447,12 @@ def _decode_channel(scan: _Scan, ch: _Channel, want: _Want, buf: bytes, buf_np: 
         for name, tok in paths.items():
             try:
                 out[name][i] = float(_resolve(msg, tok))
+            except _JointNotFound as exc:
+                have = ", ".join(repr(n) for n in exc.names) if exc.names else "no joints (empty or no name list)"
+                raise NiasaError(
+                    f"{scan.path}: topic {ch.topic}: joint {tok[0].name!r} not found in the message at log time "
+                    f"{times[i]} ns, which names {have}; pass one of them with --joint, or drop --joint to read by index"
+                ) from exc
             except (KeyError, IndexError, AttributeError, TypeError, ValueError) as exc:
                 field = want.texts.get(name, name)
                 raise NiasaError(
@@ -359,12 +474,18 @@ def _fast_joint_state(buf: bytes, buf_np: np.ndarray, offsets: np.ndarray, lengt
         return None
     cols: dict[str, int] = {}
     for name, tok in want.fields.items():
-        if len(tok) != 2 or tok[0] not in _cdr.ARRAY_FIELDS or not isinstance(tok[1], int):
+        if isinstance(tok[0], _Joint):  # every message has the template's name list (checked below)
+            if tok[0].name not in tpl.name:
+                return None  # the exact path raises a precise error
+            field, k = tok[1], tpl.name.index(tok[0].name)
+        elif len(tok) == 2 and tok[0] in _cdr.ARRAY_FIELDS and isinstance(tok[1], int):
+            field, k = tok
+        else:
             return None
-        offs = tpl.offsets[tok[0]]
-        if tok[1] >= len(offs):
+        offs = tpl.offsets[field]
+        if k >= len(offs):
             return None  # the exact path raises a precise error
-        cols[name] = _MSG_HEAD + offs[tok[1]]
+        cols[name] = _MSG_HEAD + offs[k]
     width = 9 + length
     # the message data as one contiguous (n, length - 22) copy: one pass over the bytes
     data = np.array(_gather(buf_np, offsets, width)[:, _MSG_HEAD:], copy=True, order="C")
@@ -395,6 +516,8 @@ def _walk_chunk(buf: bytes, scan: _Scan, where: str) -> dict[int, list[int]]:
         if pos + 9 > n:
             raise _Corrupt(f"record header cut at byte {pos} of {where}")
         op, length = struct.unpack_from("<BQ", buf, pos)
+        if op not in (_SCHEMA, _CHANNEL, _MESSAGE) and op < 0x80:
+            raise _Corrupt(f"record at byte {pos} of {where} has opcode {op:#04x}; a chunk holds schemas, channels and messages only")
         end = pos + 9 + length
         if end > n:
             raise _Corrupt(f"record at byte {pos} of {where} claims {length} bytes, past the chunk end")
@@ -418,14 +541,23 @@ def _process_chunk(scan: _Scan, chunk_off: int, body: memoryview, index: dict[in
     where = f"the chunk at byte offset {chunk_off} (log time {start_t / 1e9:.6f}..{end_t / 1e9:.6f} s)"
     if p + rlen > len(body):
         raise _Corrupt(f"{where} declares {rlen} bytes of records, more than the record holds")
+    bound = chunk_bound(rlen) if scan.max_chunk_bytes is None else scan.max_chunk_bytes
+    if usize > bound and compression != "":  # uncompressed records are in the file: nothing to allocate
+        how = (f"the larger of {CHUNK_FLOOR_BYTES >> 20} MiB and {CHUNK_MAX_RATIO} x its compressed size"
+               if scan.max_chunk_bytes is None else "max_chunk_bytes")
+        raise NiasaError(
+            f"{scan.path}: refused {where}: it declares {usize} bytes uncompressed from {rlen} compressed "
+            f"({usize / max(rlen, 1):.0f}:1), more than the bound of {bound} bytes ({how}); the file is damaged "
+            f"or hostile; if it is a genuine log, raise the bound with --max-chunk-mb {-(-usize // (1 << 20))} (max_chunk_bytes=)"
+        )
     try:
-        buf = _decompress(compression, bytes(body[p : p + rlen]), usize)
+        buf = _decompress(compression, body[p : p + rlen], usize)
     except NiasaError:
         raise
+    except _Corrupt as exc:
+        raise _Corrupt(f"{where} {exc}") from exc
     except Exception as exc:
         raise _Corrupt(f"{where} does not decompress ({compression}: {exc})") from exc
-    if len(buf) != usize:
-        raise _Corrupt(f"{where} decompresses to {len(buf)} bytes, expected {usize}")
     if validate_crc and crc != 0 and zlib.crc32(buf) != crc:
         raise _Corrupt(f"{where} fails its CRC check (stored {crc:#010x}, computed {zlib.crc32(buf):#010x})")
     buf_np = np.frombuffer(buf, dtype=np.uint8)
@@ -499,8 +631,9 @@ def _decode_indexed(scan: _Scan, buf: bytes, buf_np: np.ndarray, index: dict[int
     return results
 
 
-def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True) -> _Scan:
-    """Read the file's records in order, stop at the data end or where the file is cut."""
+def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True, max_chunk_bytes: int | None = None) -> _Scan:
+    """Read the file's records in order, stop at the data end or where the file is cut; then check
+    the data-section CRC and what follows DataEnd (summary, footer, closing magic)."""
     try:
         size = os.path.getsize(path)
     except OSError as exc:
@@ -514,7 +647,8 @@ def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True) -> _Sc
         if len(head) < 8:
             raise NiasaError(f"{path}: truncated log: only {size} bytes, no complete record; 0 samples recovered")
         mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-    scan = _Scan(path=path, size=size, channels={}, schemas={}, metadata={}, counts={}, wants=wants)
+    scan = _Scan(path=path, size=size, channels={}, schemas={}, metadata={}, counts={}, wants=wants, max_chunk_bytes=max_chunk_bytes)
+    end_at: tuple[int, bool] | None = None  # (byte where the summary section starts, DataEnd seen)
     top_messages: dict[int, list[tuple[int, bytes]]] = {}
     pending: tuple[int, memoryview] | None = None
     pending_index: dict[int, np.ndarray] = {}
@@ -574,9 +708,18 @@ def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True) -> _Sc
                         top_messages.setdefault(cid, []).append((lt, bytes(body[22:])))
                     elif op == _DATA_END:
                         scan.complete = True
+                        (stored,) = struct.unpack_from("<I", body, 0)
+                        if validate_crcs and stored and zlib.crc32(view[:pos]) != stored:
+                            raise NiasaError(
+                                f"{path}: corrupted log: the data section (bytes 0..{pos}) fails the CRC stored in "
+                                f"its DataEnd record (stored {stored:#010x}, computed {zlib.crc32(view[:pos]):#010x}); "
+                                "the file is damaged, re-copy or re-record it"
+                            )
+                        end_at = (end, True)
                         break
                     elif op == _FOOTER:
                         scan.complete = True
+                        end_at = (pos, False)
                         break
             except (struct.error, _Corrupt) as exc:
                 raise NiasaError(f"{path}: corrupted log: record {op:#04x} at byte offset {pos} is malformed ({exc})") from exc
@@ -587,6 +730,8 @@ def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True) -> _Sc
         flush()
         for cid, msgs in top_messages.items():
             _decode_top_level(scan, cid, msgs)
+        if end_at is not None:
+            _check_end(scan, view, *end_at)
     finally:
         del view
         try:
@@ -594,6 +739,92 @@ def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True) -> _Sc
         except BufferError:  # arrays viewing the map still alive: the GC closes it
             pass
     return scan
+
+
+def _and(items: list[str]) -> str:
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+_SUMMARY_OPS = frozenset((_SCHEMA, _CHANNEL, 0x08, 0x0A, 0x0B, 0x0D, 0x0E))  # + private ops >= 0x80
+_FOOTER_LEN = 9 + 20  # opcode, length, summary_start u64, summary_offset_start u64, summary_crc u32
+
+
+def _check_end(scan: _Scan, view: memoryview, start: int, data_end: bool) -> None:
+    """Check what follows the data section (it starts at byte ``start``): summary, footer, magic.
+
+    The data section is complete (DataEnd was read), so nothing here stops the log from loading: a
+    missing part sets ``scan.unfinished`` and a warning ``"unfinished log: ..."``; a part that is
+    there but inconsistent (summary CRC, footer offsets, closing magic) a warning ``"damaged log
+    end: ..."``. A finished file ends ``Footer`` + magic, with the summary records (if any) tiling
+    the bytes between DataEnd and the footer.
+    """
+    size = scan.size
+    warn = scan.warnings
+    if not data_end:
+        warn.append(f"damaged log end: no DataEnd record before the footer at byte {start}")
+    foot = size - len(MAGIC) - _FOOTER_LEN
+    finished = foot >= start and bytes(view[size - len(MAGIC) :]) == MAGIC and struct.unpack_from("<BQ", view, foot) == (_FOOTER, 20)
+
+    # walk the summary records: to the footer of a finished file, else to where the file stops
+    stop = foot if finished else size
+    pos, records, problem, cut = start, 0, None, False
+    while pos < stop:
+        if pos + 9 > stop:
+            if view[pos] == _FOOTER and not finished:
+                break  # the footer's own header is cut
+            problem, cut = f"a record header is cut at byte {pos}", True
+            break
+        op, length = struct.unpack_from("<BQ", view, pos)
+        if op == _FOOTER and not finished:
+            break
+        if op not in _SUMMARY_OPS and op < 0x80:
+            problem = f"record {op:#04x} at byte {pos} does not belong in a summary section"
+            break
+        if pos + 9 + length > stop:
+            problem, cut = f"the record {op:#04x} at byte {pos} claims {length} bytes, past byte {stop}", True
+            break
+        pos += 9 + length
+        records += 1
+
+    def unfinished(missing: list[str], what: str) -> None:
+        scan.unfinished = {"missing": missing, "file_size": size, "summary_start": start, "summary_records": records}
+        warn.append(f"unfinished log: {what} ({_and(missing)} missing); the data section is complete and was read")
+
+    if finished and (problem is not None or pos != foot):
+        warn.append(f"damaged log end: the summary section (bytes {start}..{foot}) is malformed: {problem or 'its records do not end at the footer'}")
+        return
+    if not finished:
+        if problem is not None and not cut:
+            warn.append(f"damaged log end: {problem}")
+            return
+        if cut:  # a summary record runs past the end of the file
+            return unfinished(["summary section", "footer", "closing magic"], f"the file is cut inside the summary section, at byte {size}")
+        if pos >= size:
+            if records == 0:
+                return unfinished(["summary section", "footer", "closing magic"], f"the file ends right after DataEnd, at byte {size}")
+            return unfinished(["footer", "closing magic"], f"the file ends after {records} summary records, at byte {size}")
+        # a footer record at pos, but the file does not end footer + magic
+        after = pos + _FOOTER_LEN
+        if after > size:
+            return unfinished(["footer", "closing magic"], f"the file is cut inside the footer (which starts at byte {pos}), at byte {size}")
+        tail = bytes(view[after : after + len(MAGIC)])
+        if len(tail) < len(MAGIC) and MAGIC.startswith(tail):
+            return unfinished(["closing magic"], f"the file is cut {'inside' if tail else 'before'} the closing magic, at byte {size}")
+        if tail != MAGIC:
+            warn.append(f"damaged log end: the closing magic after the footer at byte {pos} is {tail!r}, expected {MAGIC!r}")
+        else:
+            warn.append(f"damaged log end: {size - after - len(MAGIC)} bytes after the closing magic (byte {after + len(MAGIC)})")
+        foot = pos
+
+    summary_start, offsets_start, crc = struct.unpack_from("<QQI", view, foot + 9)
+    if summary_start and foot == start:
+        return unfinished(["summary section"], f"the footer points at a summary section at byte {summary_start}, but there is none")
+    if summary_start and summary_start != start:
+        warn.append(f"damaged log end: the footer points at a summary section at byte {summary_start}, but it starts at byte {start}")
+    elif offsets_start and not start <= offsets_start <= foot:
+        warn.append(f"damaged log end: the footer points at summary offsets at byte {offsets_start}, outside the summary section ({start}..{foot})")
+    elif summary_start and crc and zlib.crc32(view[summary_start : foot + 9 + 16]) != crc:
+        warn.append(f"damaged log end: the summary section (bytes {start}..{foot}) fails its CRC (stored {crc:#010x})")
 
 
 def _decode_top_level(scan: _Scan, cid: int, msgs: list[tuple[int, bytes]]) -> None:
@@ -635,7 +866,11 @@ def add_mapping_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--command-topic", default=DEFAULT_COMMAND_TOPIC, help="topic with the commanded position; 'none' to ignore (default %(default)s)")
     g.add_argument("--command-field", default="position[0]", help="field path of the commanded position [m] (default %(default)s)")
     g.add_argument("--force-per-unit", type=float, default=1.0, help="newtons per logged force unit, e.g. N/A for a log of motor current (default 1)")
+    g.add_argument("--joint", default=None, metavar="NAME",
+                   help="read the joint named NAME (JointState name list) instead of element [0] of the position/effort arrays")
     g.add_argument("--allow-truncated", action="store_true", help="accept the complete chunks of a truncated (unfinished) log")
+    g.add_argument("--max-chunk-mb", type=float, default=None, metavar="MB",
+                   help=f"largest uncompressed chunk to accept [MiB] (default: the larger of {CHUNK_FLOOR_BYTES >> 20} MiB and {CHUNK_MAX_RATIO}x the chunk's compressed size)")
     g.add_argument("--max-gap-factor", type=float, default=1.5, help="a time step longer than this many sample periods is a gap (default %(default)s)")
 
 
@@ -652,12 +887,14 @@ def mapping_from_args(args: argparse.Namespace) -> dict:
         "force_per_unit": args.force_per_unit,
         "allow_truncated": args.allow_truncated,
         "max_gap_factor": args.max_gap_factor,
+        "joint": args.joint,
+        "max_chunk_bytes": None if args.max_chunk_mb is None else int(args.max_chunk_mb * (1 << 20)),
     }
 
 
-def topic_counts(path: str | os.PathLike[str]) -> dict[str, dict]:
+def topic_counts(path: str | os.PathLike[str], *, max_chunk_bytes: int | None = None) -> dict[str, dict]:
     """Topics of a log with their message counts, encodings and schema names (no decoding)."""
-    scan = _scan(os.fspath(path), {})
+    scan = _scan(os.fspath(path), {}, max_chunk_bytes=max_chunk_bytes)
     return {
         ch.topic: {"messages": scan.counts.get(ch.topic, 0), "message_encoding": ch.message_encoding, "schema": ch.schema_name, "schema_encoding": ch.schema_encoding}
         for ch in sorted(scan.channels.values(), key=lambda c: c.topic)
@@ -676,6 +913,8 @@ def load_log(
     force_per_unit: float = 1.0,
     allow_truncated: bool = False,
     max_gap_factor: float = 1.5,
+    joint: str | None = None,
+    max_chunk_bytes: int | None = None,
 ) -> StageLog:
     """Read an MCAP stage log into arrays, validating it.
 
@@ -688,8 +927,16 @@ def load_log(
         command_topic, command_field: where the commanded position [m] is. None skips commands; the
             default topic may be absent (``command`` is then None), an explicitly named one may not.
             Commands are matched to state samples by timestamp and held between commands.
-        allow_truncated: accept a truncated/unfinished file's complete chunks (``recovered`` set).
+        allow_truncated: accept a truncated file's complete chunks (``recovered`` set). A file whose
+            data section is complete but whose summary/footer is missing loads without it, with
+            ``unfinished`` and ``warnings`` set.
         max_gap_factor: a time step longer than this many nominal periods is a gap.
+        joint: read the element of ``position``/``velocity``/``effort`` whose ``name`` entry is
+            ``joint`` (ROS JointState, foxglove.JointStates, JSON) instead of the field paths'
+            index; the paths are then written ``position`` or ``position[0]``.
+        max_chunk_bytes: largest uncompressed chunk [bytes] to decompress; None: the larger of
+            ``CHUNK_FLOOR_BYTES`` and ``CHUNK_MAX_RATIO`` x the chunk's compressed size. A larger
+            chunk is refused before anything is allocated.
 
     Returns:
         a :class:`StageLog`.
@@ -709,10 +956,12 @@ def load_log(
     field_text = {}
     for name, topic, field in spec:
         w = wants.setdefault(topic, _Want(topic, {}))
-        w.fields[name] = parse_field_path(field)
+        w.fields[name] = joint_path(parse_field_path(field), joint, field)
         w.texts[name] = field
         field_text[name] = (topic, field)
-    scan = _scan(path, wants)
+    if max_chunk_bytes is not None and not max_chunk_bytes > 0:
+        raise NiasaError(f"max_chunk_bytes (--max-chunk-mb) must be > 0 (got {max_chunk_bytes})")
+    scan = _scan(path, wants, max_chunk_bytes=max_chunk_bytes)
 
     def missing(topic: str) -> NiasaError:
         have = ", ".join(f"{t} ({c} messages)" for t, c in sorted(scan.counts.items())) or "none"
@@ -801,17 +1050,25 @@ def load_log(
 
     gaps, segments = _validate.find_gaps(t_ns, period, max_gap_factor, t0_ns)
     t = (t_ns - t0_ns) / 1e9
-    recovered = None
+    recovered, unfinished, notes = None, scan.unfinished, list(scan.warnings)
     if not scan.complete:
         recovered = {
             "samples": int(len(t_ns)), "t_start_s": 0.0, "t_end_s": float(t[-1]),
             "complete_chunks": scan.chunks, "truncated_at_byte": scan.truncated_at, "file_size": scan.size,
         }
+        missing = ["data section end", "DataEnd", "summary section", "footer", "closing magic"]
+        unfinished = {"missing": missing, "file_size": scan.size}
+        notes.append(
+            f"unfinished log: the file ends inside the data section, at byte {scan.size} (complete records up to byte "
+            f"{scan.truncated_at}; {_and(missing)} missing); {len(t_ns)} samples recovered from {scan.chunks} complete "
+            f"chunk(s), t = 0..{float(t[-1]):.6f} s"
+        )
     return StageLog(
         path=path, t=t, t0_ns=t0_ns, position=np.ascontiguousarray(position, np.float64),
         force=np.ascontiguousarray(force, np.float64),
         command=None if command is None else np.ascontiguousarray(command, np.float64),
         metadata=scan.metadata, segments=segments, gaps=gaps, sample_rate_hz=1e9 / period, recovered=recovered,
+        unfinished=unfinished, warnings=tuple(notes),
     )
 
 
@@ -824,28 +1081,38 @@ def _ns(t: np.ndarray, t0_ns: int) -> np.ndarray:
 
 
 def _protobuf_schema() -> bytes:
-    """A FileDescriptorSet for ``foxglove.JointStates`` built with descriptor_pb2 (no extra package)."""
+    """The FileDescriptorSet of Foxglove's published ``foxglove.JointStates`` (built with descriptor_pb2).
+
+    Field for field Foxglove's ``schemas/proto/foxglove/JointState.proto`` and ``JointStates.proto``
+    (foxglove-sdk, added in #939, 2026-03; package ``foxglove-schemas-protobuf`` 0.4.0): ``JointState``
+    {``string name = 1``, ``optional double position = 2``, ``velocity = 3``, ``acceleration = 4``,
+    ``effort = 5``}, ``JointStates`` {``google.protobuf.Timestamp timestamp = 1``, ``repeated
+    JointState joints = 2``}, in two files as Foxglove lays them out. ``docs/mcap.md`` says more.
+    """
     try:
         from google.protobuf import descriptor_pb2, timestamp_pb2
     except ImportError as exc:
         raise NiasaError("writing protobuf logs needs the 'protobuf' package (pip install protobuf)") from exc
     F = descriptor_pb2.FieldDescriptorProto
-    fd = descriptor_pb2.FileDescriptorProto(name="foxglove/JointStates.proto", package="foxglove", syntax="proto3")
-    fd.dependency.append("google/protobuf/timestamp.proto")
-    js = fd.message_type.add(name="JointState")
-    for i, (fname, ftype) in enumerate((("name", F.TYPE_STRING), ("position", F.TYPE_DOUBLE), ("velocity", F.TYPE_DOUBLE), ("effort", F.TYPE_DOUBLE)), 1):
-        js.field.add(name=fname, number=i, type=ftype, label=F.LABEL_OPTIONAL)
-    jss = fd.message_type.add(name="JointStates")
+    js_file = descriptor_pb2.FileDescriptorProto(name="foxglove/JointState.proto", package="foxglove", syntax="proto3")
+    js = js_file.message_type.add(name="JointState")
+    js.field.add(name="name", number=1, type=F.TYPE_STRING, label=F.LABEL_OPTIONAL)
+    for i, fname in enumerate(("position", "velocity", "acceleration", "effort")):
+        js.field.add(name=fname, number=i + 2, type=F.TYPE_DOUBLE, label=F.LABEL_OPTIONAL, oneof_index=i, proto3_optional=True)
+        js.oneof_decl.add(name="_" + fname)  # proto3 ``optional``: a synthetic oneof per field
+    jss_file = descriptor_pb2.FileDescriptorProto(name="foxglove/JointStates.proto", package="foxglove", syntax="proto3")
+    jss_file.dependency.extend(["foxglove/JointState.proto", "google/protobuf/timestamp.proto"])
+    jss = jss_file.message_type.add(name="JointStates")
     jss.field.add(name="timestamp", number=1, type=F.TYPE_MESSAGE, type_name=".google.protobuf.Timestamp", label=F.LABEL_OPTIONAL)
     jss.field.add(name="joints", number=2, type=F.TYPE_MESSAGE, type_name=".foxglove.JointState", label=F.LABEL_REPEATED)
     fds = descriptor_pb2.FileDescriptorSet()
-    ts = fds.file.add()
-    timestamp_pb2.DESCRIPTOR.CopyToProto(ts)
-    fds.file.append(fd)
+    timestamp_pb2.DESCRIPTOR.CopyToProto(fds.file.add())
+    fds.file.append(js_file)
+    fds.file.append(jss_file)
     return fds.SerializeToString()
 
 
-def _protobuf_encoder(schema: bytes) -> Callable[[int, int, float | None, float | None], bytes]:
+def _protobuf_encoder(schema: bytes, joint: str) -> Callable[[int, int, float | None, float | None], bytes]:
     from google.protobuf import descriptor_pb2, descriptor_pool
     from google.protobuf.message_factory import GetMessageClass
 
@@ -857,7 +1124,7 @@ def _protobuf_encoder(schema: bytes) -> Callable[[int, int, float | None, float 
     def enc(sec: int, nsec: int, position: float | None, effort: float | None) -> bytes:
         m = cls()
         m.timestamp.seconds, m.timestamp.nanos = sec, nsec
-        j = m.joints.add()
+        j = m.joints.add(name=joint)
         if position is not None:
             j.position = position
         if effort is not None:
@@ -896,6 +1163,7 @@ def write_log(
     compression: str = "zstd",
     position_topic: str = DEFAULT_POSITION_TOPIC,
     command_topic: str = DEFAULT_COMMAND_TOPIC,
+    joint: str | None = None,
 ) -> None:
     """Write a stage log in the convention: one message per sample on each topic.
 
@@ -910,6 +1178,10 @@ def write_log(
         encoding: ``"ros2"`` (CDR ``sensor_msgs/msg/JointState``), ``"protobuf"``
             (``foxglove.JointStates``) or ``"json"`` (JointState fields as JSON).
         compression: ``"zstd"``, ``"lz4"`` or ``"none"``.
+        joint: the joint's name in every message (``name`` of the JointState); None: the metadata's
+            ``stage.joint``, else ``"x"``.
+
+    The DataEnd record carries the data section's CRC, and every chunk its own.
     """
     from mcap.writer import CompressionType, Writer
 
@@ -928,16 +1200,20 @@ def write_log(
     if n > 1 and np.any(np.diff(t_ns) <= 0):
         raise NiasaError("write_log: sample times must strictly increase (after rounding to nanoseconds)")
     sec, nsec = _cdr.stamps_from_ns(t_ns)
+    meta_joint = (metadata or {}).get("stage", {}).get("joint")
+    if joint is not None and meta_joint is not None and str(meta_joint) != joint:
+        raise NiasaError(f"write_log: joint {joint!r} contradicts the metadata's stage.joint {meta_joint!r}; give one of them")
+    joint = joint if joint is not None else str(meta_joint) if meta_joint is not None else "x"
 
     if encoding == "ros2":
-        s_blob, s_size = _cdr.encode_joint_states_batch(t_ns, position, force)
-        c_blob, c_size = _cdr.encode_joint_states_batch(t_ns, command, None) if command is not None else (b"", 0)
+        s_blob, s_size = _cdr.encode_joint_states_batch(t_ns, position, force, name=(joint,))
+        c_blob, c_size = _cdr.encode_joint_states_batch(t_ns, command, None, name=(joint,)) if command is not None else (b"", 0)
         schema = ("sensor_msgs/msg/JointState", "ros2msg", _cdr.JOINT_STATE_MSGDEF.encode(), "cdr", "ros2")
         state_msg = lambda i: s_blob[i * s_size : (i + 1) * s_size]  # noqa: E731
         cmd_msg = lambda i: c_blob[i * c_size : (i + 1) * c_size]  # noqa: E731
     elif encoding == "protobuf":
         data = _protobuf_schema()
-        enc = _protobuf_encoder(data)
+        enc = _protobuf_encoder(data, joint)
         schema = ("foxglove.JointStates", "protobuf", data, "protobuf", "")
         pl, fl, sl, nl = position.tolist(), force.tolist(), sec.tolist(), nsec.tolist()
         cl = command.tolist() if command is not None else None
@@ -949,7 +1225,7 @@ def write_log(
         cl = command.tolist() if command is not None else None
 
         def js(i: int, p: float, e: list) -> bytes:
-            return json.dumps({"header": {"stamp": {"sec": sl[i], "nanosec": nl[i]}, "frame_id": ""}, "name": [], "position": [p], "velocity": [], "effort": e}).encode()
+            return json.dumps({"header": {"stamp": {"sec": sl[i], "nanosec": nl[i]}, "frame_id": ""}, "name": [joint], "position": [p], "velocity": [], "effort": e}).encode()
 
         state_msg = lambda i: js(i, pl[i], [fl[i]])  # noqa: E731
         cmd_msg = lambda i: js(i, cl[i], [])  # noqa: E731
@@ -957,7 +1233,7 @@ def write_log(
         raise NiasaError(f"write_log: encoding {encoding!r}; expected ros2, protobuf or json")
 
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        w = Writer(f, chunk_size=chunk_size, compression=comp)
+        w = Writer(f, chunk_size=chunk_size, compression=comp, enable_data_crcs=True)
         w.start(profile=schema[4], library="niasa-jax")
         sid = w.register_schema(schema[0], schema[1], schema[2])
         s_ch = w.register_channel(position_topic, schema[3], sid)
@@ -1051,4 +1327,6 @@ def summarize(log: StageLog, *, hysteresis_counts: float = 3.0) -> dict:
         "reversals": n_rev,
         "metadata": log.metadata,
         "recovered": log.recovered,
+        "unfinished": log.unfinished,
+        "warnings": list(log.warnings),
     }

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import struct
+import zlib
 
 import numpy as np
 import pytest
@@ -552,3 +553,340 @@ def test_other_ros2_schema_with_field_path(tmp_path):
     assert np.array_equal(log.force, np.array([0.1 * i for i in range(n)]) * 12.0)
     with pytest.raises(NiasaError, match=r"field 'current\[5\]' is missing"):
         load_log(p, position_topic="/axis", position_field="pos", force_topic="/axis", force_field="current[5]", command_topic=None)
+
+
+# ---------------------------------------------------------------------------------------------
+# unfinished files: the data section whole, the summary / footer / closing magic missing (issue 14.3)
+
+MAGIC = b"\x89MCAP0\r\n"
+
+
+def _records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of every top-level record, walked with struct from the MCAP spec."""
+    out, pos = [], 8
+    while pos + 9 <= len(data) - 8:
+        op, length = struct.unpack_from("<BQ", data, pos)
+        out.append((pos, op, length))
+        pos += 9 + length
+    return out
+
+
+def _layout(data: bytes) -> dict:
+    recs = _records(data)
+    de = next(p for p, op, _ in recs if op == 0x0F)
+    chunks = [(p, n) for p, op, n in recs if op == 6]
+    footer = next(p for p, op, _ in recs if op == 2)
+    return {"data_end": de, "summary": de + 9 + 4, "footer": footer, "last_chunk": chunks[-1], "records": recs}
+
+
+@pytest.fixture()
+def finished(tmp_path):
+    t, x, f, c = _signals(3000)
+    p = tmp_path / "finished.mcap"
+    write_log(p, t, x, f, c, metadata={"stage": {"name": "cut"}}, chunk_size=8192)
+    return p.read_bytes(), (t, x, f, c)
+
+
+def _cut_at(data: bytes, where: str) -> int:
+    lay = _layout(data)
+    return {
+        "inside the summary": (lay["summary"] + lay["footer"]) // 2,
+        "right after DataEnd": lay["summary"],
+        "at the footer": lay["footer"],
+        "inside the footer header": lay["footer"] + 4,
+        "inside the footer": lay["footer"] + 20,
+        "inside the closing magic": len(data) - 3,
+        "before the closing magic": len(data) - 8,
+    }[where]
+
+
+@pytest.mark.parametrize("where,missing", [
+    ("inside the summary", ["summary section", "footer", "closing magic"]),
+    ("right after DataEnd", ["summary section", "footer", "closing magic"]),
+    ("at the footer", ["footer", "closing magic"]),
+    ("inside the footer header", ["footer", "closing magic"]),
+    ("inside the footer", ["footer", "closing magic"]),
+    ("inside the closing magic", ["closing magic"]),
+    ("before the closing magic", ["closing magic"]),
+])
+def test_unfinished_after_data_end_loads_and_is_named(tmp_path, finished, where, missing):
+    """DataEnd complete, the rest cut: every sample loads (no --allow-truncated), the log says so."""
+    data, (t, x, f, c) = finished
+    q = tmp_path / "cut.mcap"
+    q.write_bytes(data[: _cut_at(data, where)])
+    log = load_log(q)
+    for got, want in ((log.t, t), (log.position, x), (log.force, f), (log.command, c)):
+        assert np.array_equal(got, want)
+    assert log.recovered is None and log.metadata == {"stage": {"name": "cut"}}
+    assert log.unfinished["missing"] == missing and log.unfinished["file_size"] == q.stat().st_size
+    assert len(log.warnings) == 1 and log.warnings[0].startswith("unfinished log: ")
+    assert "the data section is complete" in log.warnings[0] and "\n" not in log.warnings[0]
+    for part in missing:
+        assert part in log.warnings[0]
+
+
+def test_finished_file_has_no_warning(finished, tmp_path):
+    data, _ = finished
+    p = tmp_path / "ok.mcap"
+    p.write_bytes(data)
+    log = load_log(p)
+    assert log.unfinished is None and log.warnings == () and log.recovered is None
+
+
+def test_unfinished_before_data_end_and_inside_a_chunk(tmp_path, finished):
+    """Cut before DataEnd or inside a chunk: an error naming --allow-truncated; with it, the complete
+    chunks (all of them when only DataEnd is missing) and an "unfinished log" warning."""
+    data, (t, x, f, c) = finished
+    lay = _layout(data)
+    off, length = lay["last_chunk"]
+    for cut, complete in ((lay["data_end"], True), (off + 9 + length // 2, False)):
+        q = tmp_path / f"cut{cut}.mcap"
+        q.write_bytes(data[:cut])
+        with pytest.raises(NiasaError, match=r"truncated or unfinished log.*--allow-truncated"):
+            load_log(q)
+        log = load_log(q, allow_truncated=True)
+        n = len(log.t)
+        assert n == len(t) if complete else 0 < n < len(t)
+        assert np.array_equal(log.position, x[:n]) and np.array_equal(log.command, c[:n])
+        assert log.unfinished["missing"][:2] == ["data section end", "DataEnd"] and "footer" in log.unfinished["missing"]
+        assert log.warnings[0].startswith(f"unfinished log: the file ends inside the data section, at byte {cut} ")
+        assert f"{n} samples recovered" in log.warnings[0]
+
+
+def test_footer_pointing_at_a_removed_summary(tmp_path, finished):
+    """Summary cut out, footer kept: loads, names the missing summary section."""
+    data, (t, x, f, c) = finished
+    lay = _layout(data)
+    q = tmp_path / "nosummary.mcap"
+    q.write_bytes(data[: lay["summary"]] + data[lay["footer"]:])
+    log = load_log(q)
+    assert np.array_equal(log.position, x)
+    assert log.unfinished["missing"] == ["summary section"] and "there is none" in log.warnings[0]
+
+
+def test_damaged_summary_warns_but_loads(tmp_path, finished):
+    """A flipped byte inside a summary record: the summary CRC catches it; the data still load."""
+    data, (t, x, f, c) = finished
+    lay = _layout(data)
+    pos = next(p for p, op, _ in lay["records"] if op == 0x0B)  # Statistics: counts only
+    bad = bytearray(data)
+    bad[pos + 9 + 2] ^= 0xFF
+    q = tmp_path / "badsummary.mcap"
+    q.write_bytes(bytes(bad))
+    log = load_log(q)
+    assert np.array_equal(log.position, x) and log.unfinished is None
+    assert len(log.warnings) == 1 and log.warnings[0].startswith("damaged log end: the summary section") and "CRC" in log.warnings[0]
+
+
+def test_data_section_crc_written_and_checked(tmp_path, finished):
+    """The writer sets DataEnd's data-section CRC (mcap's own StreamReader verifies it); a flipped
+    byte outside every chunk (a metadata value, which no chunk CRC covers) is then an error, and
+    goes unseen when the CRC is not set (0)."""
+    from mcap.records import DataEnd
+    from mcap.stream_reader import StreamReader
+
+    data, _ = finished
+    p = tmp_path / "ok.mcap"
+    p.write_bytes(data)
+    with open(p, "rb") as fh:
+        ends = [r for r in StreamReader(fh, validate_crcs=True).records if isinstance(r, DataEnd)]
+    assert len(ends) == 1 and ends[0].data_section_crc == zlib.crc32(data[: _layout(data)["data_end"]])
+
+    lay = _layout(data)
+    meta = next(p for p, op, _ in lay["records"] if op == 0x0C)
+    i = data.index(b"cut", meta)  # the value of stage.name
+    bad = bytearray(data)
+    bad[i] = ord("C")
+    q = tmp_path / "bad.mcap"
+    q.write_bytes(bytes(bad))
+    with pytest.raises(NiasaError, match=r"corrupted log: the data section \(bytes 0\.\.\d+\) fails the CRC stored in its DataEnd"):
+        load_log(q)
+    de = lay["data_end"]
+    bad[de + 9 : de + 13] = b"\0\0\0\0"  # CRC not set: not checked
+    q.write_bytes(bytes(bad))
+    assert load_log(q).metadata == {"stage": {"name": "Cut"}}
+
+
+def test_cli_inspect_names_unfinished_log(tmp_path, finished, capsys):
+    import json
+
+    from niasa_jax.cli import main
+
+    data, _ = finished
+    q = tmp_path / "cut.mcap"
+    q.write_bytes(data[: _cut_at(data, "inside the summary")])
+    assert main(["inspect", str(q)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[1].startswith("warning: unfinished log: the file is cut inside the summary section")
+    assert main(["inspect", str(q), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["unfinished"]["missing"] == ["summary section", "footer", "closing magic"]
+    assert doc["warnings"][0].startswith("unfinished log: ") and doc["samples"] == 3000
+    p = tmp_path / "ok.mcap"
+    p.write_bytes(data)
+    assert main(["inspect", str(p), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["unfinished"] is None and doc["warnings"] == []
+
+
+@pytest.mark.slow
+def test_cli_identify_names_unfinished_log(tmp_path, capsys):
+    """``niasa identify`` on a simulated log cut inside its summary: fits, and says "unfinished log"."""
+    from niasa_jax.cli import main
+
+    p = tmp_path / "sim.mcap"
+    assert main(["log", "--out", str(p), "--moves", "1", "--seed", "1"]) == 0
+    data = p.read_bytes()
+    q = tmp_path / "cut.mcap"
+    q.write_bytes(data[: _cut_at(data, "inside the footer")])
+    capsys.readouterr()
+    assert main(["identify", str(q), "--out", str(tmp_path / "n.json"), "--no-plot", "--quiet",
+                 "--starts", "1", "--max-iter", "2", "--adam-steps", "2"]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: {q}: unfinished log: the file is cut inside the footer" in err
+
+
+# ---------------------------------------------------------------------------------------------
+# hostile chunks: bounded memory (issue 14.4)
+
+
+def _zstd_rle_frame(total: int, *, content_size: bool = True, fill: bytes = b"\x05") -> bytes:
+    """A zstd frame of ``total`` bytes of ``fill`` built by hand from RFC 8878: RLE blocks of
+    128 KiB (4 bytes each), so 4 GiB take 131 KB; the header declares the content size or not."""
+    block = 1 << 17
+    out = bytearray(struct.pack("<I", 0xFD2FB528))
+    out += bytes([(3 << 6) if content_size else 0, 7 << 3])  # FCS 8 bytes / none; window 128 KiB
+    if content_size:
+        out += struct.pack("<Q", total)
+    sizes = [block] * (total // block) + ([total % block] if total % block else [])
+    for i, n in enumerate(sizes):
+        out += (int(i == len(sizes) - 1) | (1 << 1) | (n << 3)).to_bytes(3, "little") + fill  # last, RLE, size
+    return bytes(out)
+
+
+def _one_chunk_file(path, compression: str, declared: int, payload: bytes) -> None:
+    """MAGIC, Header, one Chunk (declared uncompressed size, CRC 0), DataEnd, Footer, MAGIC."""
+    def s(x: str) -> bytes:
+        return struct.pack("<I", len(x)) + x.encode()
+
+    def rec(op: int, body: bytes) -> bytes:
+        return struct.pack("<BQ", op, len(body)) + body
+
+    chunk = struct.pack("<QQQI", T0, T0 + 10**9, declared, 0) + s(compression) + struct.pack("<Q", len(payload)) + payload
+    path.write_bytes(MAGIC + rec(1, s("ros2") + s("hostile")) + rec(6, chunk) + rec(0x0F, b"\0" * 4)
+                     + rec(2, b"\0" * 20) + MAGIC)
+
+
+def test_zstd_rle_frame_is_valid_zstd():
+    import zstandard
+
+    for cs in (True, False):
+        frame = _zstd_rle_frame(300_001, content_size=cs)
+        assert zstandard.ZstdDecompressor().decompressobj().decompress(frame) == b"\x05" * 300_001
+    assert zstandard.frame_content_size(_zstd_rle_frame(4 << 30)) == 4 << 30
+    assert len(_zstd_rle_frame(4 << 30)) < 132_000
+
+
+_RSS_PROBE = r"""
+import json, resource, sys
+from identification import load_log
+from niasa_jax.errors import NiasaError
+if sys.platform.startswith("linux"):  # a structural guard as well: no allocation of gigabytes can succeed
+    vm = int(open("/proc/self/statm").read().split()[0]) * resource.getpagesize()
+    resource.setrlimit(resource.RLIMIT_AS, (vm + (1 << 30), resource.RLIM_INFINITY))
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+try:
+    load_log(sys.argv[1])
+    msg = None
+except NiasaError as exc:
+    msg = str(exc)
+except MemoryError:
+    msg = "MemoryError"
+grew = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
+print(json.dumps({"error": msg, "rss_growth_kib": grew}))
+"""
+
+
+def _load_in_subprocess(path) -> dict:
+    import json
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", _RSS_PROBE, str(path)], capture_output=True, text=True, cwd=root, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("case", ["declares 4 GiB", "declares 1 MiB, header says 4 GiB", "declares 1 MiB, no content size"])
+def test_inflating_zstd_chunk_refused_with_bounded_memory(tmp_path, case):
+    """A 131 KB file whose zstd chunk inflates to 4 GiB (the issue's 8.5 GB RSS): one line, and the
+    loader's peak RSS grows by less than 64 MiB (measured in a fresh process, under an address-space
+    limit of +1 GiB so that an unbounded allocation fails instead of swapping the machine)."""
+    declared = 4 << 30 if case == "declares 4 GiB" else 1 << 20
+    p = tmp_path / "bomb.mcap"
+    _one_chunk_file(p, "zstd", declared, _zstd_rle_frame(4 << 30, content_size="no content" not in case))
+    assert p.stat().st_size < 132_000
+    res = _load_in_subprocess(p)
+    assert res["error"] is not None and "\n" not in res["error"] and res["error"] != "MemoryError"
+    if declared == 4 << 30:
+        assert "refused the chunk at byte offset" in res["error"] and "declares 4294967296 bytes uncompressed" in res["error"]
+        assert "--max-chunk-mb 4096" in res["error"]
+    else:
+        assert "decompresses to more than the 1048576 bytes it declares" in res["error"]
+    assert res["rss_growth_kib"] < 64 * 1024, res
+
+
+def test_inflating_lz4_chunk_is_bounded(tmp_path):
+    """lz4 the same way: a ~2 MB frame of 512 MiB of zeros, declared as 512 MiB (over the ratio bound)
+    or as 1 MiB (decompression stops at 1 MiB + 1 byte)."""
+    import lz4.frame
+
+    comp = lz4.frame.LZ4FrameCompressor()
+    zeros = bytes(1 << 20)
+    payload = comp.begin(source_size=512 << 20) + b"".join(comp.compress(zeros) for _ in range(512)) + comp.flush()
+    assert len(payload) < 3 << 20
+    p = tmp_path / "lz4bomb.mcap"
+    for declared, match in ((512 << 20, r"refused the chunk .* declares 536870912 bytes"),
+                            (1 << 20, r"decompresses to more than the 1048576 bytes it declares")):
+        _one_chunk_file(p, "lz4", declared, payload)
+        res = _load_in_subprocess(p)
+        assert res["error"] is not None and __import__("re").search(match, res["error"]), res
+        assert res["rss_growth_kib"] < 64 * 1024, res
+
+
+def test_chunk_bound_and_override(tmp_path):
+    """The bound lets real logs through (a stage at rest is the most compressible: ~11:1 with zstd)
+    and refuses a chunk over ``max_chunk_bytes`` before decompressing it; the CLI says how to pass it."""
+    from niasa_jax.cli import main
+
+    assert logs.chunk_bound(1000) == logs.CHUNK_FLOOR_BYTES == 64 << 20
+    assert logs.chunk_bound(10 << 20) == 1000 << 20
+    n = 20000
+    t = np.arange(n) / 1000.0
+    p = tmp_path / "still.mcap"
+    write_log(p, t, np.zeros(n), np.zeros(n), np.zeros(n), chunk_size=4 << 20)
+    lay = _layout(p.read_bytes())
+    ratios = []
+    data = p.read_bytes()
+    for off, length in [(o, n_) for o, op, n_ in lay["records"] if op == 6]:
+        usize = struct.unpack_from("<Q", data, off + 9 + 16)[0]
+        ratios.append(usize / length)
+    assert 5 < max(ratios) < logs.CHUNK_MAX_RATIO / 5
+    assert np.all(load_log(p).position == 0.0)
+    with pytest.raises(NiasaError, match=r"refused the chunk at byte offset \d+ .* more than the bound of 100000 bytes \(max_chunk_bytes\)"):
+        load_log(p, max_chunk_bytes=100_000)
+    assert main(["inspect", str(p), "--max-chunk-mb", "0.1"]) == 2
+    assert main(["inspect", str(p), "--max-chunk-mb", "8"]) == 0
+
+
+def test_chunk_with_invalid_record_opcode_fails_fast(tmp_path):
+    """A chunk of 8 MiB of zero bytes (opcode 0, length 0, repeated) is refused at its first record,
+    instead of walking a million empty records."""
+    import zstandard
+
+    p = tmp_path / "zeros.mcap"
+    _one_chunk_file(p, "zstd", 8 << 20, zstandard.ZstdCompressor().compress(bytes(8 << 20)))
+    with pytest.raises(NiasaError, match=r"corrupted log: record at byte 0 of the chunk at byte offset \d+ .* has opcode 0x00"):
+        load_log(p)

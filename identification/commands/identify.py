@@ -130,6 +130,8 @@ def run(args: argparse.Namespace) -> int:
         if not os.path.exists(path):
             raise NiasaError(f"{path}: no such file")
         log = load_log(path, **mapping)
+        for note in log.warnings:  # e.g. "unfinished log: ..." (printed even with --quiet)
+            print(f"warning: {path}: {note}", file=sys.stderr)
         prep = prepare_log(log, cutoff_hz=args.cutoff_hz, play_counts=args.play_counts, decimate=args.decimate, drive=args.drive)
         logs.append(log)
         preps.append(prep)

@@ -20,13 +20,16 @@ def run(args: argparse.Namespace) -> int:
     """Load, validate and summarise the log; errors are NiasaError (one line, exit 2)."""
     from identification.logs import load_log, mapping_from_args, summarize, topic_counts
 
-    log = load_log(args.file, **mapping_from_args(args))
+    mapping = mapping_from_args(args)
+    log = load_log(args.file, **mapping)
     summary = summarize(log, hysteresis_counts=args.hysteresis_counts)
-    summary["topics"] = topic_counts(args.file)
+    summary["topics"] = topic_counts(args.file, max_chunk_bytes=mapping["max_chunk_bytes"])
     if args.json:
         print(json.dumps(summary, indent=2, allow_nan=False))
         return 0
     print(f"{log.path}")
+    for note in log.warnings:  # "unfinished log: ..." / "damaged log end: ..."
+        print(f"warning: {note}")
     print("topics:")
     for topic, info in summary["topics"].items():
         print(f"  {topic:<28} {info['messages']:>9} messages  {info['schema']} ({info['message_encoding']})")
