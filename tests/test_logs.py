@@ -890,3 +890,196 @@ def test_chunk_with_invalid_record_opcode_fails_fast(tmp_path):
     _one_chunk_file(p, "zstd", 8 << 20, zstandard.ZstdCompressor().compress(bytes(8 << 20)))
     with pytest.raises(NiasaError, match=r"corrupted log: record at byte 0 of the chunk at byte offset \d+ .* has opcode 0x00"):
         load_log(p)
+
+
+# ---------------------------------------------------------------------------------------------
+# joint names and Foxglove's published protobuf schema (issue 14.6)
+
+
+def _messages(path) -> dict[str, list]:
+    """Raw (log_time, data) per topic through mcap's own reader."""
+    from mcap.reader import make_reader
+
+    out: dict[str, list] = {}
+    with open(path, "rb") as fh:
+        for _s, ch, m in make_reader(fh).iter_messages(log_time_order=False):
+            out.setdefault(ch.topic, []).append((m.log_time, m.data))
+    return out
+
+
+def test_protobuf_schema_is_foxglove_published(tmp_path):
+    """The schema written is Foxglove's foxglove.JointStates (foxglove-schemas-protobuf 0.4.0, the
+    compiled form of foxglove-sdk's schemas/proto/foxglove/JointState(s).proto), file for file; and
+    the official compiled classes decode our messages."""
+    from foxglove_schemas_protobuf import JointState_pb2, JointStates_pb2
+    from google.protobuf import descriptor_pb2
+    from mcap.reader import make_reader
+
+    t, x, f, c = _signals(30)
+    p = tmp_path / "pb.mcap"
+    write_log(p, t, x, f, c, encoding="protobuf")
+    with open(p, "rb") as fh:
+        (schema,) = make_reader(fh).get_summary().schemas.values()
+    assert (schema.name, schema.encoding) == ("foxglove.JointStates", "protobuf")
+    ours = {fd.name: fd for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file}
+    assert set(ours) == {"google/protobuf/timestamp.proto", "foxglove/JointState.proto", "foxglove/JointStates.proto"}
+    for module in (JointState_pb2, JointStates_pb2):
+        official = descriptor_pb2.FileDescriptorProto()
+        module.DESCRIPTOR.CopyToProto(official)
+        assert ours[official.name] == official, official.name
+
+    # pinned: what Foxglove's .proto says (foxglove-sdk commit ca8a1ced, 2026-08-17)
+    F = descriptor_pb2.FieldDescriptorProto
+    (js,) = ours["foxglove/JointState.proto"].message_type
+    assert [(fd.name, fd.number, fd.type, fd.proto3_optional) for fd in js.field] == [
+        ("name", 1, F.TYPE_STRING, False), ("position", 2, F.TYPE_DOUBLE, True), ("velocity", 3, F.TYPE_DOUBLE, True),
+        ("acceleration", 4, F.TYPE_DOUBLE, True), ("effort", 5, F.TYPE_DOUBLE, True)]
+    (jss,) = ours["foxglove/JointStates.proto"].message_type
+    assert [(fd.name, fd.number, fd.label, fd.type_name) for fd in jss.field] == [
+        ("timestamp", 1, F.LABEL_OPTIONAL, ".google.protobuf.Timestamp"), ("joints", 2, F.LABEL_REPEATED, ".foxglove.JointState")]
+
+    msgs = _messages(p)
+    for i, (lt, data) in enumerate(msgs["/stage/joint_states"]):
+        m = JointStates_pb2.JointStates.FromString(data)
+        assert m.timestamp.ToNanoseconds() == lt and [j.name for j in m.joints] == ["x"]
+        assert m.joints[0].position == x[i] and m.joints[0].effort == f[i] and not m.joints[0].HasField("velocity")
+    m = JointStates_pb2.JointStates.FromString(msgs["/stage/joint_commands"][0][1])
+    assert m.joints[0].position == c[0] and not m.joints[0].HasField("effort")
+
+
+@pytest.mark.parametrize("encoding", ["ros2", "protobuf", "json"])
+def test_official_decoders_read_every_encoding_and_the_joint_name(tmp_path, encoding):
+    """mcap_ros2 (CDR), mcap_protobuf (protobuf) and plain json read what write_log writes, with the
+    joint named from stage.joint; load_log finds it by name."""
+    import json
+
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory as PbFactory
+    from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+
+    t, x, f, c = _signals(40)
+    p = tmp_path / f"{encoding}.mcap"
+    write_log(p, t, x, f, c, encoding=encoding, metadata={"stage": {"joint": "axis1"}})
+    got: dict[str, list] = {}
+    with open(p, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[Ros2Factory(), PbFactory()])
+        for _s, ch, m in reader.iter_messages(log_time_order=True):
+            if encoding == "json":
+                d = json.loads(m.data)
+                got.setdefault(ch.topic, []).append((d["name"], d["position"][0], d["effort"][0] if d["effort"] else None))
+        if encoding != "json":
+            for _s, ch, m, msg in reader.iter_decoded_messages(log_time_order=True):
+                if encoding == "ros2":
+                    row = (list(msg.name), msg.position[0], msg.effort[0] if len(msg.effort) else None)
+                else:
+                    j = msg.joints[0]
+                    row = ([j.name for j in msg.joints], j.position, j.effort if j.HasField("effort") else None)
+                got.setdefault(ch.topic, []).append(row)
+    assert got["/stage/joint_states"] == [(["axis1"], x[i], f[i]) for i in range(40)]
+    assert got["/stage/joint_commands"] == [(["axis1"], c[i], None) for i in range(40)]
+    log = load_log(p, joint="axis1")
+    assert np.array_equal(log.position, x) and np.array_equal(log.force, f) and np.array_equal(log.command, c)
+    with pytest.raises(NiasaError, match=r"joint 'x' not found in the message at log time \d+ ns, which names 'axis1'; pass one of them with --joint"):
+        load_log(p, joint="x")
+
+
+def test_write_log_joint_name_default_and_conflict(tmp_path):
+    t, x, f, c = _signals(10)
+    p = tmp_path / "j.mcap"
+    write_log(p, t, x, f, c)
+    assert _cdr.decode_joint_state(_messages(p)["/stage/joint_states"][0][1]).name == ("x",)
+    write_log(p, t, x, f, None, joint="stage_x")
+    assert _cdr.decode_joint_state(_messages(p)["/stage/joint_states"][0][1]).name == ("stage_x",)
+    with pytest.raises(NiasaError, match=r"joint 'a' contradicts the metadata's stage.joint 'b'"):
+        write_log(p, t, x, f, c, joint="a", metadata={"stage": {"joint": "b"}})
+
+
+def test_joint_by_name_in_multi_joint_cdr(tmp_path):
+    """Two joints per JointState: by name, on the fast path (identical layout) and per message when
+    the order of the names changes inside a chunk; absent names and conflicting options are errors."""
+    n = 400
+    rng = np.random.default_rng(3)
+    px, py, fx, fy = (rng.normal(size=n) for _ in range(4))
+    t_ns = [T0 + i * 1_000_000 for i in range(n)]
+
+    def msg(i, order):
+        vals = {"x": (px[i], fx[i]), "y": (py[i], fy[i])}
+        return _cdr.encode_joint_state(0, 0, [vals[k][0] for k in order], (), [vals[k][1] for k in order], name=list(order))
+
+    p = tmp_path / "two.mcap"
+    _raw_log(p, [(tn, msg(i, "yx")) for i, tn in enumerate(t_ns)], chunk_size=4096)
+    log = load_log(p, joint="x", command_topic=None)
+    assert np.array_equal(log.position, px) and np.array_equal(log.force, fx)
+    assert np.array_equal(load_log(p, command_topic=None).position, py)  # by index: element 0 is y
+    assert np.array_equal(load_log(p, joint="x", position_field="position", force_field="effort", command_topic=None).force, fx)
+    scan = logs._scan(str(p), {"/stage/joint_states": logs._Want("/stage/joint_states", {"position": (logs._Joint("x"), "position")})})
+    assert scan.fast_messages == n
+
+    q = tmp_path / "swapped.mcap"
+    _raw_log(q, [(tn, msg(i, "yx" if i % 3 else "xy")) for i, tn in enumerate(t_ns)], chunk_size=4096)
+    log = load_log(q, joint="x", command_topic=None)
+    assert np.array_equal(log.position, px) and np.array_equal(log.force, fx)
+
+    with pytest.raises(NiasaError, match=r"joint 'z' not found in the message at log time \d+ ns, which names 'y', 'x'"):
+        load_log(p, joint="z", command_topic=None)
+    with pytest.raises(NiasaError, match=r"field path 'effort\[1\]' selects element 1 while --joint 'x' selects the element by name"):
+        load_log(p, joint="x", force_field="effort[1]", command_topic=None)
+    old = tmp_path / "unnamed.mcap"
+    _raw_log(old, [_state(tn, 0.0, 0.0) for tn in t_ns[:5]])
+    with pytest.raises(NiasaError, match=r"joint 'x' not found .* which names no joints"):
+        load_log(old, joint="x")
+
+
+def test_joint_by_name_in_foxglove_protobuf_and_json(tmp_path):
+    """foxglove.JointStates written with Foxglove's own compiled classes (mcap_protobuf's writer),
+    two joints whose order changes between messages; and the same in JSON."""
+    import json
+
+    from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+    from mcap.writer import Writer
+    from mcap_protobuf.writer import Writer as PbWriter
+
+    n = 60
+    px, fx = np.arange(n) * 1e-6, np.arange(n) * 0.5
+    p = tmp_path / "fox.mcap"
+    with open(p, "wb") as fh:
+        w = PbWriter(fh)
+        for i in range(n):
+            m = JointStates()
+            m.timestamp.FromNanoseconds(T0 + i * 10**6)
+            joints = [dict(name="x", position=px[i], effort=fx[i]), dict(name="gripper", position=-1.0, effort=9.0)]
+            for j in (joints if i % 2 else joints[::-1]):
+                m.joints.add(**j)
+            w.write_message("/stage/joint_states", m, log_time=T0 + i * 10**6, publish_time=T0 + i * 10**6)
+        w.finish()
+    log = load_log(p, joint="x")
+    assert np.array_equal(log.position, px) and np.array_equal(log.force, fx) and log.command is None
+    with pytest.raises(NiasaError, match=r"joint 'y' not found .* which names 'gripper', 'x'"):
+        load_log(p, joint="y")
+
+    q = tmp_path / "two.json.mcap"
+    with open(q, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        ch = w.register_channel("/stage/joint_states", "json", 0)
+        for i in range(n):
+            order = ["x", "gripper"] if i % 2 else ["gripper", "x"]
+            vals = {"x": (px[i], fx[i]), "gripper": (-1.0, 9.0)}
+            d = {"name": order, "position": [vals[k][0] for k in order], "effort": [vals[k][1] for k in order]}
+            w.add_message(ch, T0 + i * 10**6, json.dumps(d).encode(), T0 + i * 10**6)
+        w.finish()
+    log = load_log(q, joint="x")
+    assert np.array_equal(log.position, px) and np.array_equal(log.force, fx)
+
+
+def test_cli_joint_option(tmp_path, capsys):
+    from niasa_jax.cli import main
+
+    t, x, f, c = _signals(50)
+    p = tmp_path / "j.mcap"
+    write_log(p, t, x, f, c, joint="stage")
+    assert main(["inspect", str(p), "--joint", "stage", "--json"]) == 0
+    capsys.readouterr()
+    assert main(["inspect", str(p), "--joint", "x"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "joint 'x' not found" in err and "which names 'stage'" in err
