@@ -6,6 +6,11 @@ Writes the log (JointState states + commands, zstd) to a temporary directory, ti
 give identical arrays, prints a table and writes JSON.
 
     .venv/bin/python benchmarks/load_speed.py [--samples 1000000] [--out benchmarks/results/load_speed.json]
+    .venv/bin/python benchmarks/load_speed.py --baseline main --skip-reference   # this reader vs main's
+
+``--baseline REF`` also times the reader of git revision REF (``identification/logs.py``,
+``_cdr.py``, ``_validate.py`` extracted into a temporary package), interleaved with this one on
+the same file (best of ``--repeats`` each), and reports the ratio.
 """
 
 from __future__ import annotations
@@ -44,11 +49,29 @@ def reference_load(path: str) -> dict[str, np.ndarray]:
     return {"t_ns": np.array(t, np.int64), "position": np.array(x), "force": np.array(f), "command": np.array(c)}
 
 
+def baseline_loader(ref: str, where: str):
+    """``load_log`` of the reader at git revision ``ref``, imported from a copy under ``where``."""
+    import importlib
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    pkg = os.path.join(where, "baseline_reader")
+    os.makedirs(pkg)
+    open(os.path.join(pkg, "__init__.py"), "w").close()
+    for name in ("logs.py", "_cdr.py", "_validate.py"):
+        src = subprocess.run(["git", "-C", root, "show", f"{ref}:identification/{name}"], check=True, capture_output=True).stdout
+        with open(os.path.join(pkg, name), "wb") as fh:
+            fh.write(src)
+    sys.path.insert(0, where)
+    return importlib.import_module("baseline_reader.logs").load_log
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=1_000_000)
     ap.add_argument("--repeats", type=int, default=3, help="load_log timings (best is reported)")
     ap.add_argument("--skip-reference", action="store_true", help="do not run the slow mcap_ros2 decode")
+    ap.add_argument("--baseline", default=None, metavar="REF", help="also time the reader of git revision REF, interleaved")
     ap.add_argument("--out", default=os.path.join("benchmarks", "results", "load_speed.json"))
     args = ap.parse_args(argv)
 
@@ -65,8 +88,15 @@ def main(argv: list[str] | None = None) -> int:
         write_s = time.perf_counter() - t0
         size = os.path.getsize(path)
 
-        times = []
+        base_load = baseline_loader(args.baseline, d) if args.baseline else None
+        times, base_times = [], []
         for _ in range(args.repeats):
+            if base_load is not None:
+                t0 = time.perf_counter()
+                base_log = base_load(path)
+                base_times.append(time.perf_counter() - t0)
+                assert np.array_equal(base_log.position, position) and np.array_equal(base_log.force, force)
+                del base_log
             t0 = time.perf_counter()
             log = load_log(path)
             times.append(time.perf_counter() - t0)
@@ -96,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         "write_s": write_s,
         "load_log_s": ours,
         "load_log_all_s": times,
+        "baseline": None if not base_times else {"ref": args.baseline, "load_log_s": min(base_times), "all_s": base_times,
+                                                 "ratio_this_to_baseline": ours / min(base_times)},
         "mcap_ros2_s": ref_s,
         "speedup": (ref_s / ours) if ref_s else None,
         "agree": agree,
@@ -104,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'what':<34}{'seconds':>10}")
     print(f"{'write_log (1 msg/sample, 2 topics)':<34}{write_s:>10.3f}")
     print(f"{'load_log (vectorised)':<34}{ours:>10.3f}")
+    if base_times:
+        print(f"{'load_log at ' + args.baseline:<34}{min(base_times):>10.3f}   (this / baseline = {ours / min(base_times):.3f})")
     if ref_s is not None:
         print(f"{'mcap_ros2 message by message':<34}{ref_s:>10.3f}")
         print(f"speed-up {ref_s / ours:.0f}x, arrays agree: {agree}, file {size / 1e6:.1f} MB")

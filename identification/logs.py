@@ -2,15 +2,18 @@
 
 The log convention (``docs/mcap.md``): topic ``/stage/joint_states`` carries one ROS 2
 ``sensor_msgs/msg/JointState`` per servo sample (``position[0]`` encoder position [m], ``effort[0]``
-motor force [N]); topic ``/stage/joint_commands`` the commanded position (``position[0]``, [m]);
-``log_time`` = ``publish_time`` = ``header.stamp`` = sample time. Protobuf ``foxglove.JointStates``
-and JSON messages with the same fields are read too; other logs are mapped with topic/field options.
+motor force [N], ``name[0]`` the joint); topic ``/stage/joint_commands`` the commanded position
+(``position[0]``, [m]); ``log_time`` = ``publish_time`` = ``header.stamp`` = sample time. Protobuf
+``foxglove.JointStates`` (Foxglove's published schema) and JSON messages with the same fields are
+read too; other logs are mapped with topic/field options, and joints found by name (``joint=``).
 
 Reading is vectorised: the top-level records are scanned with ``struct``, each chunk is
-decompressed once (its CRC checked), the chunk's message index gives every message's offset, and
-when all messages of a topic in a chunk have the same length and identical non-numeric bytes, the
-float64 fields are gathered with NumPy from a fixed layout. Otherwise every message is decoded
-exactly, one by one. Memory is proportional to the signals, not to message objects.
+decompressed once (its size bounded before anything is allocated, its CRC checked), the chunk's
+message index gives every message's offset, and when all messages of a topic in a chunk have the
+same length and identical non-numeric bytes, the float64 fields are gathered with NumPy from a
+fixed layout. Otherwise every message is decoded exactly, one by one. Memory is proportional to the
+signals, not to message objects. DataEnd's data-section CRC is checked, and what follows it
+(summary, footer, closing magic) tells a finished file from an unfinished one.
 
 Host-side code only: nothing here is traced by JAX.
 """
@@ -45,6 +48,8 @@ DEFAULT_COMMAND_TOPIC = "/stage/joint_commands"
 _HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _MSG_INDEX = 1, 2, 3, 4, 5, 6, 7
 _METADATA, _DATA_END = 0x0C, 0x0F
 _MSG_HEAD = 31  # opcode 1 + length 8 + channel 2 + sequence 4 + log_time 8 + publish_time 8
+_FOOTER_LEN = 9 + 20  # opcode, length, summary_start u64, summary_offset_start u64, summary_crc u32
+_SUMMARY_OPS = frozenset((_SCHEMA, _CHANNEL, 0x08, 0x0A, 0x0B, 0x0D, 0x0E))  # + private ops >= 0x80
 
 #: Bound on a chunk's uncompressed size (see :func:`chunk_bound`), checked before decompressing.
 CHUNK_FLOOR_BYTES = 64 << 20
@@ -631,6 +636,54 @@ def _decode_indexed(scan: _Scan, buf: bytes, buf_np: np.ndarray, index: dict[int
     return results
 
 
+def _footer_offset(view: memoryview, size: int) -> int | None:
+    """Where the Footer record starts if the file ends ``Footer`` + closing magic (finished), else None."""
+    foot = size - len(MAGIC) - _FOOTER_LEN
+    if foot >= 8 and bytes(view[size - len(MAGIC) :]) == MAGIC and struct.unpack_from("<BQ", view, foot) == (_FOOTER, 20):
+        return foot
+    return None
+
+
+class _DataCrc:
+    """The data section's CRC (DataEnd's ``data_section_crc``: bytes 0 up to the DataEnd record).
+
+    For a finished file the footer says where the summary starts, hence where DataEnd is: the CRC
+    is then computed in a thread while the chunks are decoded (``zlib.crc32`` releases the GIL),
+    so checking it costs no wall time when a second core is free. Otherwise it is computed when
+    DataEnd is reached.
+    """
+
+    def __init__(self, view: memoryview, size: int):
+        self.view, self.at, self.value, self.thread = view, None, None, None
+        foot = _footer_offset(view, size)
+        if foot is None:
+            return
+        (summary_start,) = struct.unpack_from("<Q", view, foot + 9)
+        de = summary_start - 13
+        if 8 <= de and summary_start <= foot and struct.unpack_from("<BQI", view, de)[:2] == (_DATA_END, 4):
+            if struct.unpack_from("<I", view, de + 9)[0]:
+                import threading
+
+                self.at = de
+                self.thread = threading.Thread(target=self._run, daemon=True)
+                self.thread.start()
+
+    def _run(self) -> None:
+        self.value = zlib.crc32(self.view[: self.at])
+
+    def join(self) -> None:
+        if self.thread is not None:
+            self.thread.join()
+            self.thread = None
+
+    def result(self, data_end: int) -> int:
+        """CRC32 of bytes ``0..data_end``."""
+        self.join()
+        if self.at == data_end and self.value is not None:
+            return self.value
+        return zlib.crc32(self.view[:data_end])
+
+
 def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True, max_chunk_bytes: int | None = None) -> _Scan:
     """Read the file's records in order, stop at the data end or where the file is cut; then check
     the data-section CRC and what follows DataEnd (summary, footer, closing magic)."""
@@ -653,6 +706,7 @@ def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True, max_ch
     pending: tuple[int, memoryview] | None = None
     pending_index: dict[int, np.ndarray] = {}
     view = memoryview(mm)
+    data_crc = _DataCrc(view, size) if validate_crcs else None
 
     def flush() -> None:
         nonlocal pending, pending_index
@@ -709,10 +763,11 @@ def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True, max_ch
                     elif op == _DATA_END:
                         scan.complete = True
                         (stored,) = struct.unpack_from("<I", body, 0)
-                        if validate_crcs and stored and zlib.crc32(view[:pos]) != stored:
+                        computed = data_crc.result(pos) if data_crc is not None and stored else stored
+                        if computed != stored:
                             raise NiasaError(
                                 f"{path}: corrupted log: the data section (bytes 0..{pos}) fails the CRC stored in "
-                                f"its DataEnd record (stored {stored:#010x}, computed {zlib.crc32(view[:pos]):#010x}); "
+                                f"its DataEnd record (stored {stored:#010x}, computed {computed:#010x}); "
                                 "the file is damaged, re-copy or re-record it"
                             )
                         end_at = (end, True)
@@ -733,7 +788,9 @@ def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True, max_ch
         if end_at is not None:
             _check_end(scan, view, *end_at)
     finally:
-        del view
+        if data_crc is not None:
+            data_crc.join()
+        del view, data_crc
         try:
             mm.close()
         except BufferError:  # arrays viewing the map still alive: the GC closes it
@@ -743,10 +800,6 @@ def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True, max_ch
 
 def _and(items: list[str]) -> str:
     return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
-
-
-_SUMMARY_OPS = frozenset((_SCHEMA, _CHANNEL, 0x08, 0x0A, 0x0B, 0x0D, 0x0E))  # + private ops >= 0x80
-_FOOTER_LEN = 9 + 20  # opcode, length, summary_start u64, summary_offset_start u64, summary_crc u32
 
 
 def _check_end(scan: _Scan, view: memoryview, start: int, data_end: bool) -> None:
@@ -762,8 +815,8 @@ def _check_end(scan: _Scan, view: memoryview, start: int, data_end: bool) -> Non
     warn = scan.warnings
     if not data_end:
         warn.append(f"damaged log end: no DataEnd record before the footer at byte {start}")
-    foot = size - len(MAGIC) - _FOOTER_LEN
-    finished = foot >= start and bytes(view[size - len(MAGIC) :]) == MAGIC and struct.unpack_from("<BQ", view, foot) == (_FOOTER, 20)
+    foot = _footer_offset(view, size)
+    finished = foot is not None and foot >= start
 
     # walk the summary records: to the footer of a finished file, else to where the file stops
     stop = foot if finished else size

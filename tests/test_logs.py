@@ -415,8 +415,10 @@ def test_cli_log_writes_a_readable_log(tmp_path, capsys):
     from niasa_jax.cli import main
 
     out = tmp_path / "sim.mcap"
-    assert main(["log", "--out", str(out), "--moves", "1", "--seed", "3", "--force-noise", "0.01"]) == 0
-    log = load_log(out)
+    assert main(["log", "--out", str(out), "--moves", "1", "--seed", "3", "--force-noise", "0.01", "--joint", "y"]) == 0
+    with pytest.raises(NiasaError, match="which names 'y'"):
+        load_log(out, joint="x")
+    log = load_log(out, joint="y")
     assert log.command is not None and len(log.t) > 100 and log.gaps == ()
     assert "truth" in log.metadata and "stage" in log.metadata
     assert log.metadata["truth"]["sigma_N_per_m"] == "8000000.0"
@@ -699,8 +701,10 @@ def test_data_section_crc_written_and_checked(tmp_path, finished):
     bad[i] = ord("C")
     q = tmp_path / "bad.mcap"
     q.write_bytes(bytes(bad))
-    with pytest.raises(NiasaError, match=r"corrupted log: the data section \(bytes 0\.\.\d+\) fails the CRC stored in its DataEnd"):
-        load_log(q)
+    for cut in (len(bad), (lay["summary"] + lay["footer"]) // 2):  # CRC checked ahead (footer) and in line
+        q.write_bytes(bytes(bad[:cut]))
+        with pytest.raises(NiasaError, match=r"corrupted log: the data section \(bytes 0\.\.\d+\) fails the CRC stored in its DataEnd"):
+            load_log(q)
     de = lay["data_end"]
     bad[de + 9 : de + 13] = b"\0\0\0\0"  # CRC not set: not checked
     q.write_bytes(bytes(bad))

@@ -42,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for dest, (flag, typ, help_) in _SIM_OPTIONS.items():
         parser.add_argument(flag, dest=dest, type=typ, default=None, help=help_ + " (default: the simulator's)")
     parser.add_argument("--encoding", choices=("ros2", "protobuf", "json"), default="ros2", help="message encoding (default %(default)s)")
+    parser.add_argument("--joint", default=None, metavar="NAME", help="the joint's name in every message (default: the metadata's stage.joint, else x)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     options = {k: getattr(args, k) for k in _SIM_OPTIONS if getattr(args, k) is not None}
     sim = simulate_log(args.moves, args.seed, **options)
     metadata = {str(k): {str(a): str(b) for a, b in v.items()} for k, v in (sim.get("metadata") or {}).items()}
-    write_log(args.out, sim["t"], sim["position"], sim["force"], sim.get("command"), metadata=metadata, encoding=args.encoding)
+    write_log(args.out, sim["t"], sim["position"], sim["force"], sim.get("command"), metadata=metadata, encoding=args.encoding, joint=args.joint)
     n = len(sim["t"])
     print(f"wrote {args.out}: {n} samples, {float(sim['t'][-1]) - float(sim['t'][0]):.3f} s, {args.moves} moves (seed {args.seed})")
     return 0
