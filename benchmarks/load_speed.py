@@ -8,9 +8,10 @@ give identical arrays, prints a table and writes JSON.
     .venv/bin/python benchmarks/load_speed.py [--samples 1000000] [--out benchmarks/results/load_speed.json]
     .venv/bin/python benchmarks/load_speed.py --baseline main --skip-reference   # this reader vs main's
 
-``--baseline REF`` also times the reader of git revision REF (``identification/logs.py``,
-``_cdr.py``, ``_validate.py`` extracted into a temporary package), interleaved with this one on
-the same file (best of ``--repeats`` each), and reports the ratio.
+``--baseline REF`` also times the reader and writer of git revision REF (``identification/logs.py``,
+``_cdr.py``, ``_validate.py`` extracted into a temporary package): its ``load_log`` interleaved with
+this one on the same file (best of ``--repeats`` each), its ``write_log`` once on the same signals,
+and reports the ratios.
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ def baseline_loader(ref: str, where: str):
         with open(os.path.join(pkg, name), "wb") as fh:
             fh.write(src)
     sys.path.insert(0, where)
-    return importlib.import_module("baseline_reader.logs").load_log
+    return importlib.import_module("baseline_reader.logs")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,7 +89,13 @@ def main(argv: list[str] | None = None) -> int:
         write_s = time.perf_counter() - t0
         size = os.path.getsize(path)
 
-        base_load = baseline_loader(args.baseline, d) if args.baseline else None
+        base = baseline_loader(args.baseline, d) if args.baseline else None
+        base_load = None if base is None else base.load_log
+        base_write_s = None
+        if base is not None:
+            t0 = time.perf_counter()
+            base.write_log(os.path.join(d, "baseline.mcap"), t, position, force, command, t0_ns=1_700_000_000_000_000_000)
+            base_write_s = time.perf_counter() - t0
         times, base_times = [], []
         for _ in range(args.repeats):
             if base_load is not None:
@@ -127,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
         "load_log_s": ours,
         "load_log_all_s": times,
         "baseline": None if not base_times else {"ref": args.baseline, "load_log_s": min(base_times), "all_s": base_times,
-                                                 "ratio_this_to_baseline": ours / min(base_times)},
+                                                 "ratio_this_to_baseline": ours / min(base_times),
+                                                 "write_log_s": base_write_s, "write_ratio_this_to_baseline": write_s / base_write_s},
         "mcap_ros2_s": ref_s,
         "speedup": (ref_s / ours) if ref_s else None,
         "agree": agree,
@@ -137,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'write_log (1 msg/sample, 2 topics)':<34}{write_s:>10.3f}")
     print(f"{'load_log (vectorised)':<34}{ours:>10.3f}")
     if base_times:
+        print(f"{'write_log at ' + args.baseline:<34}{base_write_s:>10.3f}   (this / baseline = {write_s / base_write_s:.3f})")
         print(f"{'load_log at ' + args.baseline:<34}{min(base_times):>10.3f}   (this / baseline = {ours / min(base_times):.3f})")
     if ref_s is not None:
         print(f"{'mcap_ros2 message by message':<34}{ref_s:>10.3f}")

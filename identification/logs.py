@@ -256,7 +256,8 @@ class _Scan:
     chunks: int = 0
     fast_messages: int = 0
     exact_messages: int = 0
-    max_chunk_bytes: int | None = None  # None: chunk_bound(compressed size)
+    max_chunk_bytes: int | None = None  # None: chunk_bound(compressed size), and chunk_bound(file size) in all
+    inflated: int = 0  # uncompressed bytes declared by the compressed chunks so far
     warnings: list[str] = dataclasses.field(default_factory=list)
     unfinished: dict | None = None  # a complete data section whose summary/footer/magic are missing
 
@@ -554,6 +555,15 @@ def _process_chunk(scan: _Scan, chunk_off: int, body: memoryview, index: dict[in
             f"{scan.path}: refused {where}: it declares {usize} bytes uncompressed from {rlen} compressed "
             f"({usize / max(rlen, 1):.0f}:1), more than the bound of {bound} bytes ({how}); the file is damaged "
             f"or hostile; if it is a genuine log, raise the bound with --max-chunk-mb {-(-usize // (1 << 20))} (max_chunk_bytes=)"
+        )
+    scan.inflated += usize if compression != "" else 0
+    total = chunk_bound(scan.size)
+    if scan.max_chunk_bytes is None and scan.inflated > total:  # many chunks, each under the floor
+        raise NiasaError(
+            f"{scan.path}: refused {where}: the chunks up to it declare {scan.inflated} bytes uncompressed in a "
+            f"{scan.size}-byte file, more than the bound of {total} bytes (the larger of {CHUNK_FLOOR_BYTES >> 20} MiB "
+            f"and {CHUNK_MAX_RATIO} x the file size); the file is damaged or hostile; if it is a genuine log, pass "
+            f"--max-chunk-mb (max_chunk_bytes=) to bound each chunk instead"
         )
     try:
         buf = _decompress(compression, body[p : p + rlen], usize)
@@ -988,8 +998,9 @@ def load_log(
             ``joint`` (ROS JointState, foxglove.JointStates, JSON) instead of the field paths'
             index; the paths are then written ``position`` or ``position[0]``.
         max_chunk_bytes: largest uncompressed chunk [bytes] to decompress; None: the larger of
-            ``CHUNK_FLOOR_BYTES`` and ``CHUNK_MAX_RATIO`` x the chunk's compressed size. A larger
-            chunk is refused before anything is allocated.
+            ``CHUNK_FLOOR_BYTES`` and ``CHUNK_MAX_RATIO`` x the chunk's compressed size, and all
+            chunks together at most the larger of ``CHUNK_FLOOR_BYTES`` and ``CHUNK_MAX_RATIO`` x
+            the file size. A chunk over the bound is refused before anything is allocated.
 
     Returns:
         a :class:`StageLog`.

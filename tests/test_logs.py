@@ -85,7 +85,7 @@ def test_round_trip_bit_exact(ros2_log):
     assert log.metadata == {"stage": {"name": "test", "moving_mass_kg": "1.5"}}
     assert log.segments == ((0, len(t)),) and log.gaps == ()
     assert log.sample_rate_hz == pytest.approx(1000.0)
-    assert log.recovered is None
+    assert log.recovered is None and log.unfinished is None and log.warnings == ()
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
@@ -534,6 +534,7 @@ def test_unchunked_and_unindexed_files(tmp_path):
             w.finish()
         log = load_log(p)
         assert np.array_equal(log.position, x) and np.all(log.force == 2.0) and log.command is None
+        assert log.warnings == () and log.unfinished is None
 
 
 def test_other_ros2_schema_with_field_path(tmp_path):
@@ -633,6 +634,28 @@ def test_finished_file_has_no_warning(finished, tmp_path):
     p.write_bytes(data)
     log = load_log(p)
     assert log.unfinished is None and log.warnings == () and log.recovered is None
+
+
+def test_finished_file_without_summary(tmp_path):
+    """A summary is optional: a file that ends DataEnd, Footer (summary_start 0), magic is finished;
+    the same file cut inside its footer is not."""
+    from mcap.writer import IndexType, Writer
+
+    p = tmp_path / "nosummary.mcap"
+    with open(p, "wb") as fh:
+        w = Writer(fh, index_types=IndexType.NONE, repeat_channels=False, repeat_schemas=False,
+                   use_statistics=False, use_summary_offsets=False)
+        w.start()
+        ch = w.register_channel("/stage/joint_states", "cdr", w.register_schema(_cdr.JOINT_STATE, "ros2msg", _cdr.JOINT_STATE_MSGDEF.encode()))
+        for i in range(100):
+            w.add_message(ch, T0 + i * 10**6, _state(T0 + i * 10**6, i * 1e-6, 1.0)[1], T0 + i * 10**6)
+        w.finish()
+    data = p.read_bytes()
+    assert _layout(data)["footer"] == _layout(data)["summary"]  # nothing between DataEnd and Footer
+    log = load_log(p)
+    assert log.warnings == () and log.unfinished is None and len(log.t) == 100
+    p.write_bytes(data[:-12])
+    assert load_log(p).unfinished["missing"] == ["footer", "closing magic"]
 
 
 def test_unfinished_before_data_end_and_inside_a_chunk(tmp_path, finished):
@@ -754,15 +777,19 @@ def test_cli_identify_names_unfinished_log(tmp_path, capsys):
 # hostile chunks: bounded memory (issue 14.4)
 
 
-def _zstd_rle_frame(total: int, *, content_size: bool = True, fill: bytes = b"\x05") -> bytes:
-    """A zstd frame of ``total`` bytes of ``fill`` built by hand from RFC 8878: RLE blocks of
-    128 KiB (4 bytes each), so 4 GiB take 131 KB; the header declares the content size or not."""
+def _zstd_rle_frame(total: int, *, content_size: bool = True, fill: bytes = b"\x05", prefix: bytes = b"") -> bytes:
+    """A zstd frame of ``total`` bytes built by hand from RFC 8878: ``prefix`` in a raw block, then
+    ``fill`` in RLE blocks of 128 KiB (4 bytes each), so 4 GiB take 131 KB; the header declares the
+    content size or not."""
     block = 1 << 17
     out = bytearray(struct.pack("<I", 0xFD2FB528))
     out += bytes([(3 << 6) if content_size else 0, 7 << 3])  # FCS 8 bytes / none; window 128 KiB
     if content_size:
         out += struct.pack("<Q", total)
-    sizes = [block] * (total // block) + ([total % block] if total % block else [])
+    rest = total - len(prefix)
+    sizes = [block] * (rest // block) + ([rest % block] if rest % block else [])
+    if prefix:
+        out += (int(not sizes) | (0 << 1) | (len(prefix) << 3)).to_bytes(3, "little") + prefix  # raw block
     for i, n in enumerate(sizes):
         out += (int(i == len(sizes) - 1) | (1 << 1) | (n << 3)).to_bytes(3, "little") + fill  # last, RLE, size
     return bytes(out)
@@ -787,6 +814,8 @@ def test_zstd_rle_frame_is_valid_zstd():
     for cs in (True, False):
         frame = _zstd_rle_frame(300_001, content_size=cs)
         assert zstandard.ZstdDecompressor().decompressobj().decompress(frame) == b"\x05" * 300_001
+    frame = _zstd_rle_frame(300_001, prefix=b"head", fill=b"\0")
+    assert zstandard.ZstdDecompressor().decompressobj().decompress(frame) == b"head" + bytes(300_001 - 4)
     assert zstandard.frame_content_size(_zstd_rle_frame(4 << 30)) == 4 << 30
     assert len(_zstd_rle_frame(4 << 30)) < 132_000
 
@@ -883,6 +912,27 @@ def test_chunk_bound_and_override(tmp_path):
         load_log(p, max_chunk_bytes=100_000)
     assert main(["inspect", str(p), "--max-chunk-mb", "0.1"]) == 2
     assert main(["inspect", str(p), "--max-chunk-mb", "8"]) == 0
+
+
+def test_many_small_inflating_chunks_bounded_in_total(tmp_path):
+    """300 valid chunks of 1.5 KB, each one 48 MiB message (under the 64 MiB floor, 14 GiB in all):
+    refused once the chunks declare more than 100 x the file size in all, before decompressing."""
+    def s(x: str) -> bytes:
+        return struct.pack("<I", len(x)) + x.encode()
+
+    def rec(op: int, body: bytes) -> bytes:
+        return struct.pack("<BQ", op, len(body)) + body
+
+    big = 48 << 20
+    head = struct.pack("<BQHIQQ", 5, big - 9, 1, 0, T0, T0)  # one Message record filling the chunk
+    frame = _zstd_rle_frame(big, prefix=head, fill=b"\0")
+    chunk = rec(6, struct.pack("<QQQI", T0, T0, big, 0) + s("zstd") + struct.pack("<Q", len(frame)) + frame)
+    channel = rec(4, struct.pack("<HH", 1, 0) + s("/camera") + s("cdr") + struct.pack("<I", 0))
+    p = tmp_path / "many.mcap"
+    p.write_bytes(MAGIC + rec(1, s("") + s("")) + channel + chunk * 300 + rec(0x0F, b"\0" * 4) + rec(2, b"\0" * 20) + MAGIC)
+    size = p.stat().st_size
+    with pytest.raises(NiasaError, match=rf"refused the chunk at byte offset \d+ .*the chunks up to it declare \d+ bytes uncompressed in a {size}-byte file"):
+        logs._scan(str(p), {})
 
 
 def test_chunk_with_invalid_record_opcode_fails_fast(tmp_path):
