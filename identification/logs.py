@@ -326,8 +326,9 @@ def chunk_bound(compressed_bytes: int) -> int:
 
     ``max(CHUNK_FLOOR_BYTES, CHUNK_MAX_RATIO * compressed_bytes)``: any chunk up to 64 MiB (16x the
     4 MiB that writers of large messages use, 64x this writer's 1 MiB), larger ones only at a ratio
-    a real log reaches (stage logs measure 3:1 to 11:1 with zstd, a stage at rest being the most
-    compressible; lz4 at most 5:1). zstd reaches ~32,000:1 on crafted input (131 KB -> 4 GiB).
+    a real log reaches (``benchmarks/chunk_ratio.py``: stage logs 5:1 to 12:1 with zstd, a stage at
+    rest being the most compressible; lz4 at most 6:1). Crafted zstd reaches ~32,000:1 (131 KB ->
+    4 GiB).
     """
     return max(CHUNK_FLOOR_BYTES, CHUNK_MAX_RATIO * int(compressed_bytes))
 
