@@ -51,7 +51,7 @@ def reference_load(path: str) -> dict[str, np.ndarray]:
 
 
 def baseline_loader(ref: str, where: str):
-    """``load_log`` of the reader at git revision ``ref``, imported from a copy under ``where``."""
+    """The ``identification.logs`` module of git revision ``ref``, imported from a copy under ``where``."""
     import importlib
     import subprocess
 
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples", type=int, default=1_000_000)
     ap.add_argument("--repeats", type=int, default=3, help="load_log timings (best is reported)")
     ap.add_argument("--skip-reference", action="store_true", help="do not run the slow mcap_ros2 decode")
-    ap.add_argument("--baseline", default=None, metavar="REF", help="also time the reader of git revision REF, interleaved")
+    ap.add_argument("--baseline", default=None, metavar="REF", help="also time the reader (interleaved) and writer of git revision REF")
     ap.add_argument("--out", default=os.path.join("benchmarks", "results", "load_speed.json"))
     args = ap.parse_args(argv)
 

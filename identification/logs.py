@@ -493,20 +493,22 @@ def _fast_joint_state(buf: bytes, buf_np: np.ndarray, offsets: np.ndarray, lengt
         if k >= len(offs):
             return None  # the exact path raises a precise error
         cols[name] = _MSG_HEAD + offs[k]
-    width = 9 + length
-    # the message data as one contiguous (n, length - 22) copy: one pass over the bytes
-    data = np.array(_gather(buf_np, offsets, width)[:, _MSG_HEAD:], copy=True, order="C")
+    data = _gather(buf_np, offsets, 9 + length)[:, _MSG_HEAD:]  # (n, length - 22): a view if evenly spaced
+    if data.shape[1] % 4:
+        return None  # not a CDR JointState layout (every field ends on 4 bytes)
     dtype = "<f8" if tpl.little_endian else ">f8"
-    out = {name: data[:, c - _MSG_HEAD : c - _MSG_HEAD + 8].copy().view(dtype)[:, 0].astype(np.float64) for name, c in cols.items()}
+    out = {name: np.ascontiguousarray(data[:, c - _MSG_HEAD : c - _MSG_HEAD + 8]).view(dtype)[:, 0].astype(np.float64) for name, c in cols.items()}
     # every byte except the numbers (stamp, float64 values) must equal the template's: then all
     # messages share its layout (sequence lengths, strings, padding). Opcode, length and channel
-    # were checked by the caller; sequence and times are numeric.
-    numeric = [(tpl.stamp_offset, tpl.stamp_offset + 8)] + [(o, o + 8) for f in _cdr.ARRAY_FIELDS for o in tpl.offsets[f]]
-    template = data[0].copy()
-    for a, b in numeric:
-        data[:, a:b] = 0
-        template[a:b] = 0
-    if not np.array_equal(data, np.broadcast_to(template, data.shape)):
+    # were checked by the caller; sequence and times are numeric. Compared as 4-byte words: the
+    # numbers are 4-byte aligned in CDR, and the words that hold none are the ones compared.
+    other = np.ones(data.shape[1] // 4, bool)
+    for o in [tpl.stamp_offset] + [o for f in _cdr.ARRAY_FIELDS for o in tpl.offsets[f]]:
+        if o % 4:
+            return None
+        other[o // 4 : o // 4 + 2] = False
+    words = data.view(np.uint32)[:, other]
+    if not np.array_equal(words, np.broadcast_to(words[0], words.shape)):
         return None
     return out
 
