@@ -9,9 +9,10 @@ give identical arrays, prints a table and writes JSON.
     .venv/bin/python benchmarks/load_speed.py --baseline main --skip-reference   # this reader vs main's
 
 ``--baseline REF`` also times the reader and writer of git revision REF (``identification/logs.py``,
-``_cdr.py``, ``_validate.py`` extracted into a temporary package): its ``load_log`` interleaved with
-this one on the same file (best of ``--repeats`` each), its ``write_log`` once on the same signals,
-and reports the ratios.
+``_cdr.py``, ``_validate.py`` extracted into a temporary package): its ``write_log`` once on the
+same signals, and its ``load_log`` interleaved with this one (best of ``--repeats`` each) on this
+writer's file and on its own writer's file (before = REF's reader on REF's file; after = this
+reader on this file), and reports the ratios.
 """
 
 from __future__ import annotations
@@ -96,14 +97,15 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             base.write_log(os.path.join(d, "baseline.mcap"), t, position, force, command, t0_ns=1_700_000_000_000_000_000)
             base_write_s = time.perf_counter() - t0
-        times, base_times = [], []
+        times, base_times, base_own_times = [], [], []
         for _ in range(args.repeats):
             if base_load is not None:
-                t0 = time.perf_counter()
-                base_log = base_load(path)
-                base_times.append(time.perf_counter() - t0)
-                assert np.array_equal(base_log.position, position) and np.array_equal(base_log.force, force)
-                del base_log
+                for p, into in ((path, base_times), (os.path.join(d, "baseline.mcap"), base_own_times)):
+                    t0 = time.perf_counter()
+                    base_log = base_load(p)
+                    into.append(time.perf_counter() - t0)
+                    assert np.array_equal(base_log.position, position) and np.array_equal(base_log.force, force)
+                    del base_log
             t0 = time.perf_counter()
             log = load_log(path)
             times.append(time.perf_counter() - t0)
@@ -133,9 +135,11 @@ def main(argv: list[str] | None = None) -> int:
         "write_s": write_s,
         "load_log_s": ours,
         "load_log_all_s": times,
-        "baseline": None if not base_times else {"ref": args.baseline, "load_log_s": min(base_times), "all_s": base_times,
-                                                 "ratio_this_to_baseline": ours / min(base_times),
-                                                 "write_log_s": base_write_s, "write_ratio_this_to_baseline": write_s / base_write_s},
+        "baseline": None if not base_times else {
+            "ref": args.baseline, "write_log_s": base_write_s, "write_ratio_this_to_baseline": write_s / base_write_s,
+            "load_log_this_file_s": min(base_times), "load_log_this_file_all_s": base_times,
+            "load_log_own_file_s": min(base_own_times), "load_log_own_file_all_s": base_own_times,
+            "load_ratio_same_file": ours / min(base_times), "load_ratio_before_after": ours / min(base_own_times)},
         "mcap_ros2_s": ref_s,
         "speedup": (ref_s / ours) if ref_s else None,
         "agree": agree,
@@ -146,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'load_log (vectorised)':<34}{ours:>10.3f}")
     if base_times:
         print(f"{'write_log at ' + args.baseline:<34}{base_write_s:>10.3f}   (this / baseline = {write_s / base_write_s:.3f})")
-        print(f"{'load_log at ' + args.baseline:<34}{min(base_times):>10.3f}   (this / baseline = {ours / min(base_times):.3f})")
+        print(f"{'load_log at ' + args.baseline + ', this file':<34}{min(base_times):>10.3f}   (this / baseline = {ours / min(base_times):.3f})")
+        print(f"{'load_log at ' + args.baseline + ', its file':<34}{min(base_own_times):>10.3f}   (this / baseline = {ours / min(base_own_times):.3f})")
     if ref_s is not None:
         print(f"{'mcap_ros2 message by message':<34}{ref_s:>10.3f}")
         print(f"speed-up {ref_s / ours:.0f}x, arrays agree: {agree}, file {size / 1e6:.1f} MB")
