@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import struct
 import zlib
 
@@ -795,17 +796,28 @@ def _zstd_rle_frame(total: int, *, content_size: bool = True, fill: bytes = b"\x
     return bytes(out)
 
 
+def _mstr(x: str) -> bytes:
+    """An MCAP string: uint32 length, bytes."""
+    return struct.pack("<I", len(x)) + x.encode()
+
+
+def _rec(op: int, body: bytes) -> bytes:
+    """An MCAP record: opcode, uint64 length, body."""
+    return struct.pack("<BQ", op, len(body)) + body
+
+
+def _chunk(declared: int, compression: str, payload: bytes) -> bytes:
+    """A Chunk record (CRC 0) declaring ``declared`` uncompressed bytes."""
+    return _rec(6, struct.pack("<QQQI", T0, T0 + 10**9, declared, 0) + _mstr(compression) + struct.pack("<Q", len(payload)) + payload)
+
+
+def _file(*records: bytes) -> bytes:
+    """MAGIC, Header, the records, DataEnd, Footer (no summary), MAGIC."""
+    return MAGIC + _rec(1, _mstr("ros2") + _mstr("hostile")) + b"".join(records) + _rec(0x0F, b"\0" * 4) + _rec(2, b"\0" * 20) + MAGIC
+
+
 def _one_chunk_file(path, compression: str, declared: int, payload: bytes) -> None:
-    """MAGIC, Header, one Chunk (declared uncompressed size, CRC 0), DataEnd, Footer, MAGIC."""
-    def s(x: str) -> bytes:
-        return struct.pack("<I", len(x)) + x.encode()
-
-    def rec(op: int, body: bytes) -> bytes:
-        return struct.pack("<BQ", op, len(body)) + body
-
-    chunk = struct.pack("<QQQI", T0, T0 + 10**9, declared, 0) + s(compression) + struct.pack("<Q", len(payload)) + payload
-    path.write_bytes(MAGIC + rec(1, s("ros2") + s("hostile")) + rec(6, chunk) + rec(0x0F, b"\0" * 4)
-                     + rec(2, b"\0" * 20) + MAGIC)
+    path.write_bytes(_file(_chunk(declared, compression, payload)))
 
 
 def test_zstd_rle_frame_is_valid_zstd():
@@ -885,7 +897,7 @@ def test_inflating_lz4_chunk_is_bounded(tmp_path):
                             (1 << 20, r"decompresses to more than the 1048576 bytes it declares")):
         _one_chunk_file(p, "lz4", declared, payload)
         res = _load_in_subprocess(p)
-        assert res["error"] is not None and __import__("re").search(match, res["error"]), res
+        assert res["error"] is not None and re.search(match, res["error"]), res
         assert res["rss_growth_kib"] < 64 * 1024, res
 
 
@@ -917,19 +929,12 @@ def test_chunk_bound_and_override(tmp_path):
 def test_many_small_inflating_chunks_bounded_in_total(tmp_path):
     """300 valid chunks of 1.5 KB, each one 48 MiB message (under the 64 MiB floor, 14 GiB in all):
     refused once the chunks declare more than 100 x the file size in all, before decompressing."""
-    def s(x: str) -> bytes:
-        return struct.pack("<I", len(x)) + x.encode()
-
-    def rec(op: int, body: bytes) -> bytes:
-        return struct.pack("<BQ", op, len(body)) + body
-
     big = 48 << 20
     head = struct.pack("<BQHIQQ", 5, big - 9, 1, 0, T0, T0)  # one Message record filling the chunk
-    frame = _zstd_rle_frame(big, prefix=head, fill=b"\0")
-    chunk = rec(6, struct.pack("<QQQI", T0, T0, big, 0) + s("zstd") + struct.pack("<Q", len(frame)) + frame)
-    channel = rec(4, struct.pack("<HH", 1, 0) + s("/camera") + s("cdr") + struct.pack("<I", 0))
+    chunk = _chunk(big, "zstd", _zstd_rle_frame(big, prefix=head, fill=b"\0"))
+    channel = _rec(4, struct.pack("<HH", 1, 0) + _mstr("/camera") + _mstr("cdr") + struct.pack("<I", 0))
     p = tmp_path / "many.mcap"
-    p.write_bytes(MAGIC + rec(1, s("") + s("")) + channel + chunk * 300 + rec(0x0F, b"\0" * 4) + rec(2, b"\0" * 20) + MAGIC)
+    p.write_bytes(_file(channel, *[chunk] * 300))
     size = p.stat().st_size
     with pytest.raises(NiasaError, match=rf"refused the chunk at byte offset \d+ .*the chunks up to it declare \d+ bytes uncompressed in a {size}-byte file"):
         logs._scan(str(p), {})
