@@ -96,7 +96,24 @@ def surrogate_study(cfg, seed, trials, tol_m, n_taus=10):
         fn = T.value_and_grad_fn(T.Objective(study, T.NIASA_PARAMS, encoder=enc), mesh)
         g = np.asarray(fn(theta, idx, jnp.asarray(seed, jnp.uint32), dyn, jnp.asarray(tol_m), jnp.asarray(T.DEFAULT_WIDTH))[1])
         grads[enc] = g.tolist()
-    return {"tau_d_ms": (taus * 1e3).tolist(), "rows": table, "gradient_at_paper_point": grads}
+    # Why not straight-through: the tangent of the position, d x/d log τ_d, along the record.
+    from dataclasses import replace
+
+    tangents = {}
+    for enc in ("ideal", "straight_through"):
+        cfg_sim = replace(config, straight_through=enc == "straight_through")
+
+        def position(logtau, i, cfg_sim=cfg_sim, enc=enc):
+            p, _ = make_trial(study, jnp.asarray(seed, jnp.uint32), i, dyn)
+            p = T._set_controller(study, p, {"tau_d": jnp.exp(logtau)})
+            p = T._ideal_encoder(p) if enc == "ideal" else p
+            return simulate(cfg_sim, p, jnp.asarray([tol_m]), trace=True)[1].position
+
+        tan = jax.jit(jax.vmap(lambda i: jax.jvp(lambda l: position(l, i), (jnp.log(base["tau_d"]),), (1.0,))[1]))(
+            jnp.arange(8, dtype=jnp.uint32))
+        tangents[enc] = np.max(np.abs(np.asarray(tan)[:, -1000:]), axis=1).tolist()  # last 1000 samples, per trial
+    return {"tau_d_ms": (taus * 1e3).tolist(), "rows": table, "gradient_at_paper_point": grads,
+            "position_tangent_end_m": tangents}
 
 
 def main() -> int:
@@ -111,6 +128,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--holdout-trials", type=int, default=2000)
     ap.add_argument("--config", type=Path, default=None, help="TOML study file (default: the paper's study)")
+    ap.add_argument("--gains", action="store_true", help="tune k_P and k_D too (5 parameters)")
     ap.add_argument("--surrogate", action="store_true", help="also run the surrogate study (τ_d sweep)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/tune_vs_blackbox.json")
     ap.add_argument("--figure", type=Path, default=ROOT / "docs/figures/tune_vs_blackbox.png")
@@ -136,7 +154,7 @@ def main() -> int:
     cfg = load_config(args.config)
     tol_m = args.tolerance_nm * 1e-9
     n_steps = int(round(cfg["sim"]["record_s"] * cfg["sim"]["servo_rate_hz"]))
-    names = T.NIASA_PARAMS
+    names = T.NIASA_PARAMS + (T.GAIN_PARAMS if args.gains else ())
     start = T.controller_values(cfg)
     per_eval = args.trials * n_steps  # trial-steps of one simulation of the training sample
     load0 = os.getloadavg()
@@ -199,17 +217,19 @@ def main() -> int:
 
     print(f"±{args.tolerance_nm:g} nm, {args.trials} training trials (seed {args.seed}), hold-out {args.holdout_trials} "
           f"(seed {h_seed}); paper setting hold-out mean {paper['penalised_ms']:.2f} ms")
-    print(f"{'method':>9} | {'budget [M trial-steps]':>22} | {'seconds':>8} | {'hold-out mean [ms]':>18} | setting (τ_d ms, σ̂ N/µm, F̂_C N)")
+    print(f"{'method':>9} | {'budget [M trial-steps]':>22} | {'seconds':>8} | {'hold-out mean [ms]':>18} | setting "
+          "(τ_d ms, σ̂ N/µm, F̂_C N" + (", k_P N/µm, k_D N·s/µm)" if args.gains else ")"))
     for p in pts:
         v = p["values"]
+        gains = f", {v['kp'] / 1e6:.3f}, {v['kd'] / 1e6:.2e}" if args.gains else ""
         print(f"{p['method']:>9} | {p['trial_steps'] / 1e6:22.1f} | {p['seconds']:8.1f} | {p['holdout_ms']:18.2f} | "
-              f"{v['tau_d'] * 1e3:.2f}, {v['sigma_hat'] / 1e6:.2f}, {v['f_c_hat']:.3f}")
+              f"{v['tau_d'] * 1e3:.2f}, {v['sigma_hat'] / 1e6:.2f}, {v['f_c_hat']:.3f}{gains}")
     if verdict:
         print(f"gradient at {verdict['gradient_budget'] / 1e6:.0f} M: {verdict['gradient_holdout_ms']:.2f} ms; CMA-ES at "
               f"{verdict['cma_budget'] / 1e6:.0f} M (>= {args.budget_factor:g}x): {verdict['cma_holdout_ms']:.2f} ms -> "
               f"{'gradient at least as good' if verdict['gradient_at_least_as_good'] else 'CMA-ES better'}")
 
-    result = {"tolerance_nm": args.tolerance_nm, "trials": args.trials, "seed": args.seed, "holdout_seed": h_seed,
+    result = {"tolerance_nm": args.tolerance_nm, "parameters": list(names), "trials": args.trials, "seed": args.seed, "holdout_seed": h_seed,
               "holdout_trials": args.holdout_trials, "n_steps": n_steps, "paper_holdout_ms": paper["penalised_ms"],
               "gradient": {"iterations": args.iterations, "lr": args.lr, "seconds": grad_s},
               "cma": {"popsize": args.popsize, "sigma0": args.sigma0, "seconds": cma_s, "budget": budget,
@@ -223,6 +243,9 @@ def main() -> int:
             print(f"  {k:>24}: Spearman vs exact {r['spearman_vs_exact']:+.3f}, argmin τ_d {r['argmin_tau_ms']:.1f} ms")
         print(f"  gradient at the paper's point: ideal {sur['gradient_at_paper_point']['ideal']}, "
               f"straight-through {sur['gradient_at_paper_point']['straight_through']}")
+        for enc, v in sur["position_tangent_end_m"].items():
+            print(f"  max |dx/d log τ_d| over the last 1000 samples, trials 0-7, {enc}: "
+                  + ", ".join(f"{x:.1e}" for x in v) + " m")
     write_json_atomic(args.out, result)
 
     import matplotlib
@@ -241,7 +264,7 @@ def main() -> int:
     ax.set_xscale("log")
     ax.set_xlabel("simulation budget [million trial-steps]")
     ax.set_ylabel(f"hold-out mean settling time to ±{args.tolerance_nm:g} nm [ms]")
-    ax.set_title(f"Tuning τ_d, σ̂, F̂_C: {args.trials} training trials, {args.holdout_trials} hold-out (seed {h_seed})",
+    ax.set_title(f"Tuning τ_d, σ̂, F̂_C{', k_P, k_D' if args.gains else ''}: {args.trials} training trials, {args.holdout_trials} hold-out (seed {h_seed})",
                  fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
