@@ -22,8 +22,13 @@ def _array(cells: list[list[Any]]) -> np.ndarray:
     return np.array([[np.nan if v is None else v for v in row] for row in cells], dtype=float)
 
 
+MASK_UNSETTLED = 0.05  # cells with more unsettled trials show "✗ NN %" instead of a statistic of the rest
+
+
 def _heat(ax, values: np.ndarray, rows: list[float], taus: list[float], cmap: str, fmt: str, vmin=None, vmax=None,
           unsettled: np.ndarray | None = None, log: bool = False) -> Any:
+    masked = np.zeros(values.shape, bool) if unsettled is None else unsettled >= MASK_UNSETTLED
+    values = np.where(masked, np.nan, values)
     finite = values[np.isfinite(values) & (values > 0)]
     norm = LogNorm(vmin=finite.min(), vmax=max(finite.max(), finite.min() * 1.01)) if log and finite.size else None
     im = ax.imshow(values, origin="lower", aspect="auto", cmap=cmap, norm=norm,
@@ -34,7 +39,9 @@ def _heat(ax, values: np.ndarray, rows: list[float], taus: list[float], cmap: st
         for j in range(values.shape[1]):
             v = values[i, j]
             txt = "–" if not np.isfinite(v) else fmt.format(v)
-            if unsettled is not None and unsettled[i, j] > 0:
+            if masked[i, j]:
+                txt = f"✗{100 * unsettled[i, j]:.0f}%"
+            elif unsettled is not None and unsettled[i, j] > 0:
                 txt += "*"
             ax.text(j, i, txt, ha="center", va="center", fontsize=6, color="k")
     return im
@@ -51,14 +58,16 @@ def truth_maps(res: dict[str, Any], truth: str, tol: str, path: str) -> None:
             v = _array(entry[name][stat])
             kw = {"vmin": -100, "vmax": 100} if stat == "reduction_pct" else ({"vmin": 0, "vmax": 1} if stat == "unsettled_fraction" else {})
             fmt = "{:.0f}" if stat != "unsettled_fraction" else "{:.2f}"
-            im = _heat(axes[r, c], v, ax_[axis], ax_["tau_d_ms"], cmap, fmt, unsettled=uns, log=stat.endswith("_ms"), **kw)
+            im = _heat(axes[r, c], v, ax_[axis], ax_["tau_d_ms"], cmap, fmt,
+                       unsettled=None if stat == "unsettled_fraction" else uns, log=stat.endswith("_ms"), **kw)
             fig.colorbar(im, ax=axes[r, c], fraction=0.046)
             axes[r, c].set_title(title, fontsize=9)
             axes[r, c].set_xlabel("τ_d [ms]", fontsize=8)
             axes[r, c].set_ylabel(label, fontsize=8)
     pid = res["truths"][truth]["pid"][tol]
     fig.suptitle(f"{res['truths'][truth]['label']}, ±{tol} nm: PID + NIASA over the fleet "
-                 f"({res['trials']} trials per cell; PID mean {pid['mean_ms']:.1f} ms). * = some trials unsettled",
+                 f"({res['trials']} trials per cell; PID mean {pid['mean_ms']:.1f} ms). * = some trials unsettled, "
+                 f"✗ = {100 * MASK_UNSETTLED:.0f} % or more unsettled",
                  fontsize=10)
     fig.tight_layout()
     savefig_atomic(fig, path, dpi=110)
@@ -81,7 +90,7 @@ def overview(res: dict[str, Any], tol: str, path: str) -> None:
     for c in range(2):
         axes[-1, c].set_xlabel("τ_d [ms]", fontsize=8)
     fig.suptitle(f"Reduction of the mean settling time to ±{tol} nm vs the factory PID [%] "
-                 f"({res['trials']} trials per cell; * = some trials unsettled)", fontsize=10)
+                 f"({res['trials']} trials per cell;\n* = some trials unsettled, ✗ = {100 * MASK_UNSETTLED:.0f} % or more unsettled)", fontsize=10)
     fig.tight_layout()
     savefig_atomic(fig, path, dpi=110)
     plt.close(fig)

@@ -129,7 +129,7 @@ def _cells(res: dict[str, Any], truth: str, tol: str, name: str, stat: str) -> n
 
 def _span(v: np.ndarray, fmt: str) -> str:
     lo, hi = float(np.nanmin(v)), float(np.nanmax(v))
-    return fmt.format(lo) if fmt.format(lo) == fmt.format(hi) else f"{fmt.format(lo)}–{fmt.format(hi)}"
+    return fmt.format(lo) if fmt.format(lo) == fmt.format(hi) else f"{fmt.format(lo)} … {fmt.format(hi)}"
 
 
 def _what(red: np.ndarray, uns: np.ndarray) -> str:

@@ -302,13 +302,21 @@ def holdout_seed_for(seed: int, holdout_seed: int | None) -> int:
     return h
 
 
-def evaluate(cfg: dict[str, Any], controllers: tuple[str, ...], seed: int, trials: int) -> dict[str, Any]:
-    """``niasa montecarlo``'s statistics of ``cfg`` on trials 0 … trials−1 of ``seed``."""
+def evaluate(cfg: dict[str, Any], controllers: tuple[str, ...], seed: int, trials: int,
+             max_reversals: int = DEFAULT_MAX_REVERSALS) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``niasa montecarlo``'s statistics of ``cfg`` on trials 0 … trials−1 of ``seed`` per controller
+    (tolerance-keyed), and per controller how many of those trials reverse more than
+    ``max_reversals`` times (the ring check of the training stages, counted on these)."""
     from .montecarlo import build_study, run_trials, summarize
 
     tol_nm = [float(t) for t in cfg["sim"]["tolerances_nm"]]
-    return {c: summarize(run_trials(*build_study(cfg, c), np.asarray(tol_nm) * 1e-9, seed, np.arange(trials),
-                                    chunk_size=cfg["sim"]["chunk_size"]), tol_nm) for c in controllers}
+    stats, ringing = {}, {}
+    for c in controllers:
+        res = run_trials(*build_study(cfg, c), np.asarray(tol_nm) * 1e-9, seed, np.arange(trials),
+                         chunk_size=cfg["sim"]["chunk_size"])
+        stats[c] = summarize(res, tol_nm)
+        ringing[c] = {"trials": int(np.sum(res["reversals"] > max_reversals)), "max_reversals": int(res["reversals"].max())}
+    return stats, ringing
 
 
 def tune(cfg: dict[str, Any], *, tolerance_nm: float, gains: bool = False, trials: int = 512, iterations: int = 40,
@@ -356,14 +364,15 @@ def tune(cfg: dict[str, Any], *, tolerance_nm: float, gains: bool = False, trial
                                  "seconds": run["seconds"], "history": run["history"]})
     tuned_cfg = with_controller(cfg, {k: after[k] for k in after if k in {n for _, ns in stages for n in ns}})
     controllers = ("pid", "niasa")
-    ho_before = evaluate(cfg, controllers, h_seed, holdout_trials)
-    ho_after = evaluate(tuned_cfg, controllers, h_seed, holdout_trials)
+    ho_before, ring_before = evaluate(cfg, controllers, h_seed, holdout_trials, max_reversals)
+    ho_after, ring_after = evaluate(tuned_cfg, controllers, h_seed, holdout_trials, max_reversals)
     key = f"{float(tolerance_nm):g}"
     tuned_names = [n for _, ns in stages for n in ns]
     report.update({
         "parameters": {"before": {n: before[n] for n in tuned_names}, "after": {n: after[n] for n in tuned_names}},
         "holdout": {"seed": h_seed, "trials": holdout_trials, "tolerance_nm": tolerance_nm,
                     "before": ho_before["niasa"][key], "after": ho_after["niasa"][key],
+                    "ringing": {"before": ring_before["niasa"], "after": ring_after["niasa"]},
                     "by_controller": {"before": ho_before, "after": ho_after}},
         "training": {"seed": seed, "trials": trials, "tolerance_nm": tolerance_nm, "learning_rate": lr,
                      "surrogate": {"kind": "soft last-exit time", "width": width, "encoder": "ideal", "ad": mode},

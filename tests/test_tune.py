@@ -133,7 +133,7 @@ def test_tune_improves_training_surrogate_and_reports_a_holdout_of_another_seed(
     assert {s for s, grid in calls if grid} == {7}  # the exact checks: training trials only
     assert {s for s, grid in calls if not grid} == {8}  # the hold-out evaluations: the other seed only
     # ... and the reported hold-out numbers are those of the tuned config on seed 8.
-    again = T.evaluate(tuned, ("niasa",), 8, 64)["niasa"]["10"]
+    again = T.evaluate(tuned, ("niasa",), 8, 64)[0]["niasa"]["10"]
     assert report["holdout"]["after"] == again
     assert report["parameters"]["after"]["tau_d"] == tuned["controller"]["tau_d_s"]
 

@@ -102,6 +102,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"{t:>8} | " + " | ".join(
                 f"{('-' if c['mean_ms'] is None else format(c['mean_ms'], '.1f'))} ({100 * c['settled_fraction']:.0f}%)".rjust(w)
                 for c, w in zip(cells, (10, 12, 11, 9))))
+        r = ho["ringing"]
+        print(f"hold-out stages reversing more than {report['training']['max_reversals']} times: "
+              f"{r['before']['trials']} before, {r['after']['trials']} after (the check covers the training stages)")
         print(f"{report['trial_steps'] / 1e6:.0f} M trial-steps, {report['seconds']:.0f} s; wrote {args.out}/tuned.toml, tune.json",
               file=sys.stdout)
     return 0
