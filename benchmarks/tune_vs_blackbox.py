@@ -231,7 +231,8 @@ def main() -> int:
 
     result = {"tolerance_nm": args.tolerance_nm, "parameters": list(names), "trials": args.trials, "seed": args.seed, "holdout_seed": h_seed,
               "holdout_trials": args.holdout_trials, "n_steps": n_steps, "paper_holdout_ms": paper["penalised_ms"],
-              "gradient": {"iterations": args.iterations, "lr": args.lr, "seconds": grad_s},
+              "gradient": {"iterations": args.iterations, "lr": args.lr, "seconds": grad_s,
+                           "gradient_evaluations": run["gradient_evaluations"], "exact_checks": run["exact_checks"]},
               "cma": {"popsize": args.popsize, "sigma0": args.sigma0, "seconds": cma_s, "budget": budget,
                       "trial_steps": spent}, "points": pts, "verdict": verdict,
               "machine": {"host": platform.node(), "devices": jax.local_device_count(), "loadavg_start": load0,

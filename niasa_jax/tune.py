@@ -5,31 +5,33 @@ a fixed training sample of trials (seed ``seed``, indices ``0 … N−1``; the s
 iteration).  The exact settling time is the last exit from the band, a step function of the
 parameters (zero gradient almost everywhere), so the optimiser descends a smooth surrogate:
 
-**Surrogate: the soft last-exit time.**  With $z_k = (|e_k| - \epsilon)/w$ and the soft "outside"
-indicator $o_k = \operatorname{sigmoid}(z_k)$ for every servo sample $k \ge k_{end}$ after the
+**Surrogate: the soft last-exit time.**  With the soft "outside" indicator
+$o_k = S\big((|e_k| - (1 - w)\epsilon)/(w\epsilon)\big)$, $S$ the C² smootherstep clipped to [0, 1]
+(exactly 0 inside $(1 - w)\epsilon$, 1 outside ε), for every servo sample $k \ge k_{end}$ after the
 profile,
 
 $$\tilde t_s = T_s \sum_{k \ge k_{end}} \Big(1 - \prod_{j \ge k} (1 - o_j)\Big),$$
 
-the expected time before the last exit if each sample were outside with probability $o_k$.  With
-$o \in \{0, 1\}$ it *is* the exact settling time (minus the sub-sample lead of the profile end), and it
-is smooth in the trajectory for $w > 0$; $\log(1 - o_j) = \log\operatorname{sigmoid}(-z_j)$ and the
-product is a reversed cumulative sum in log space (no underflow).  The band width ``w`` = ``width`` · ε
-(default 0.25, chosen by measurement against the exact mean on a τ_d sweep:
-``benchmarks/tune_vs_blackbox.py --surrogate``; docs/tune.md has the table).  A time-weighted error
-$\sum t_k |e_k|$ (ITAE), the other common choice, ranks settings by how small the error gets, not by
-when it enters the band: measured in the same sweep, its minimum is at a different τ_d.
+the expected time before the last exit if sample $j$ were outside with probability $o_j$.  Without
+samples in the shoulder it *is* the exact settling time (minus the sub-sample lead of the profile
+end); it is piecewise smooth in the trajectory.  A logistic indicator, whose tails never vanish,
+fails here: the product over the thousands of samples *inside* the band after settling collapses
+and the surrogate reads the whole record.  The shoulder ``w`` = ``width`` (default 0.25) and the
+rejected time-weighted error (ITAE) were measured against the exact mean on a τ_d sweep
+(``benchmarks/tune_vs_blackbox.py --surrogate``; docs/tune.md).
 
-**What the gradient path sees.**  The encoder quantiser has derivative 0 almost everywhere: a true
-gradient would say the controller does not react to the stage at all.  The surrogate's forward pass
-is the real quantised loop, but the quantiser is differentiated as the identity (straight-through,
-:func:`niasa_jax.simulate.measure`): its reading is the position to within half a count (30 pm, 1 %
-of the 3 nm band).  The play operator that detects reversals is piecewise linear, and the branch
-direction it sets is a discrete decision; ``jax`` differentiates both exactly where they are
-differentiable (almost everywhere), which is kept: a reversal that moves by a sample changes the
-gradient only through the trajectory.  With an ideal encoder (q = 0) the straight-through
-quantiser is the identity and the gradient is the exact derivative of the surrogate, which is what
-the finite-difference test checks (1e-4 relative in float64, tests/test_tune.py).
+**What the gradient path sees.**  The encoder quantiser has derivative 0 almost everywhere (a true
+gradient would say the controller does not react to the stage at all), and the play operator that
+detects reversals is piecewise linear and sets a discrete branch direction.  The surrogate's
+simulation reads the stage with an ideal encoder (q = 0; the play operator keeps its half-width):
+every operation is then differentiable almost everywhere, ``jax`` gives the exact derivative of
+the surrogate (checked against central differences to 1e-4 relative in float64,
+tests/test_tune.py), and the tangents stay bounded.  The alternative, the quantised loop with the
+quantiser differentiated as the identity (``encoder="straight_through"``), was measured and
+rejected: after settling the stage sits on one count where the linearised loop is unstable, and
+the tangents blow up (1e20 … 1e41 m per unit log τ_d by the end of the record).  The ideal encoder
+changes the exact mean by at most 4.3 % over the τ_d sweep, with the same ranking; every decision
+(ring check, choice of iterate, hold-out) uses the exact metric on the real quantised loop.
 
 **Constraint.**  A setting that rings or goes unstable on any training stage is refused, checked
 with the exact, non-smooth metric on the real (quantised) loop: every trial must settle to the
@@ -42,9 +44,9 @@ the checked iterate with the lowest exact training mean; a start that fails the 
 with an error.
 
 **Parameters** are optimised in log space (positive, scale free) with Adam (``optax.scale_by_adam``
-times the step size above).  τ_d, σ̂, F̂_C
-always; with ``gains`` also NIASA's k_P and k_D, and then, in a second stage with those gains, the
-baseline PID's k_I on the PID's own settling time (so that the comparison stays fair).
+times the step size above).  τ_d, σ̂, F̂_C always; with ``gains`` also NIASA's k_P and k_D, and
+then, in a second stage with those gains, the baseline PID's k_I on the PID's own settling time (so
+that the comparison stays fair).
 """
 
 from __future__ import annotations
