@@ -26,21 +26,37 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def configure_jax_host(num_cpu_devices: int | None = None) -> None:
-    """Split the host CPU into one XLA device per core and enable float64.
+    """Split the host CPU into one XLA device per core, prefer 512-bit vectors, enable float64.
 
     One XLA CPU device runs an elementwise batch loop on one core (``shared/JAX-CPU-NOTES.md``), so
-    the batch engine shards trials over host devices.  The flag only works before JAX initialises;
-    an ``XLA_FLAGS`` already set by the user is respected.
+    the batch engine shards trials over host devices.  On an AVX-512 CPU XLA still emits 256-bit
+    vectors unless told otherwise; 512 gives the scan body +20 % (``benchmarks/roofline.py``) and
+    the same bits (tested).  The flags only work before JAX initialises; whatever the user already
+    set in ``XLA_FLAGS`` is respected.
     """
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         if num_cpu_devices is None:
             num_cpu_devices = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        n = num_cpu_devices
-        os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={n}").strip()
+        flags += f" --xla_force_host_platform_device_count={num_cpu_devices}"
+    if "xla_cpu_prefer_vector_width" not in flags and _cpu_has_avx512():
+        flags += " --xla_cpu_prefer_vector_width=512"
+    os.environ["XLA_FLAGS"] = flags.strip()
     import jax
 
     jax.config.update("jax_enable_x64", True)
+
+
+def _cpu_has_avx512() -> bool:
+    """Whether this (Linux) CPU has AVX-512F; False where /proc/cpuinfo cannot tell."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return " avx512f " in line + " "
+    except OSError:
+        pass
+    return False
 
 
 class OneLineParser(argparse.ArgumentParser):

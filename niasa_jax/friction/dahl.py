@@ -17,9 +17,11 @@ monotone updates *is* the branch-switching rule.  Units: σ [N/m], F_C [N], x [m
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from .base import Array
@@ -40,18 +42,51 @@ class DahlState(NamedTuple):
     force: Array  # friction force F_r [N], |F_r| <= F_C
 
 
+# e^{-a} in float64 by range reduction and a polynomial (see exp_neg).
+_LOG2E = 1.4426950408889634
+_LN2_HI = 0.693145751953125  # ln 2 split in two so that n·_LN2_HI is exact for |n| < 2^11
+_LN2_LO = 1.4286068203094173e-06
+_TAYLOR = tuple(1.0 / math.factorial(i) for i in range(13, -1, -1))  # e^r, |r| <= ln2/2: truncation 4e-18
+_A_MAX = 40.0  # beyond it 1 − e^{−a} rounds to 1 in float64 however e^{−a} is computed
+
+
+def exp_neg(a: Array) -> Array:
+    r"""$e^{-a}$ for $a \ge 0$ in float64, within 1 ulp of glibc's ``exp`` (3e6 points on [0, 40]; XLA's: 2).
+
+    XLA's float64 ``exp`` on CPU is a rational approximation with one division per element, and a
+    vectorised division is several times slower than a multiply-add: this one is
+    $e^{-a} = 2^n e^r$ with $n = \mathrm{round}(-a/\ln 2)$, $r = -a - n\ln 2$ (two-part $\ln 2$),
+    $e^r$ by its degree-13 Taylor polynomial (Horner) and $2^n$ built in the exponent bits:
+    multiply-adds only, ~20 % more float64 engine throughput (``benchmarks/roofline.py``).
+    ``a`` is clamped to 40, where $1 - e^{-a}$ is already exactly 1, which keeps $2^n$ normal.
+    Other precisions use ``jnp.exp`` (XLA's float32 ``exp`` has no division and is faster than this).
+    The gradient is $-e^{-a}$ as for ``exp`` (``n`` is piecewise constant).
+    """
+    a = jnp.asarray(a)
+    if a.dtype != jnp.float64:
+        return jnp.exp(-a)
+    x = -jnp.minimum(a, _A_MAX)
+    n = jnp.round(x * _LOG2E)
+    r = (x - n * _LN2_HI) - n * _LN2_LO
+    p = jnp.full_like(r, _TAYLOR[0])
+    for c in _TAYLOR[1:]:
+        p = p * r + c
+    two_n = jax.lax.bitcast_convert_type(jax.lax.shift_left(n.astype(jnp.int64) + 1023, jnp.int64(52)), jnp.float64)
+    return p * two_n
+
+
 def dahl_step(force: Array, dx: Array, sigma: Array, f_c: Array) -> Array:
     """Exact Dahl (i = 1) force after a straight increment ``dx`` [m] from ``force`` [N].
 
     Written as ``F + (sF_C − F)(1 − e^{−a})``: the increment is formed directly, and ``dx = 0``
     returns ``force`` exactly (s = 0).  ``1 − exp(−a)`` rather than ``−expm1(−a)``: for tiny ``a``
     it is off by one rounding of 1 (absolute 1e-16 F_C in float64), far below anything the force
-    resolves, and ``exp`` is twice as fast as ``expm1`` on XLA CPU (measured).  ``σ/F_C`` is
-    grouped so that XLA hoists it out of the time loop.
+    resolves, and ``exp`` is twice as fast as ``expm1`` on XLA CPU (measured); the exponential is
+    :func:`exp_neg`.  ``σ/F_C`` is grouped so that XLA hoists it out of the time loop.
     """
     s = jnp.sign(dx)
     a = (sigma / f_c) * jnp.abs(dx)
-    return force + (s * f_c - force) * (1.0 - jnp.exp(-a))
+    return force + (s * f_c - force) * (1.0 - exp_neg(a))
 
 
 def dahl_shape_step(force: Array, dx: Array, sigma: Array, f_c: Array, shape: Array) -> Array:
