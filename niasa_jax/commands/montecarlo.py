@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="jax.distributed coordinator (process 0's address): run one process per host")
     g.add_argument("--num-processes", type=_positive_int, default=None, help="processes in a --coordinator run")
     g.add_argument("--process-id", type=int, default=None, help="this process's id, 0 .. num-processes-1 (0 writes the outputs)")
+    g.add_argument("--collectives-interface", default=None, metavar="NAME",
+                   help="network interface the cross-process collectives use (default: the one on the route to --coordinator)")
 
 
 def read_nominal(path: Path) -> dict[str, float]:
@@ -105,7 +107,8 @@ def print_table(summary: dict[str, dict[str, dict[str, Any]]], reductions: dict[
 def _distributed_setup(args: argparse.Namespace) -> tuple[int, int]:
     """(num_processes, process_id); starts ``jax.distributed`` for a --coordinator run.
 
-    Must run before JAX touches a device.  On CPU the cross-process collectives go over gloo.
+    Must run before JAX touches a device.  On CPU the cross-process collectives go over Gloo, on the
+    network that reaches the coordinator or ``--collectives-interface`` (:mod:`niasa_jax.distributed`).
     """
     given = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
     if not any(given):
@@ -116,15 +119,9 @@ def _distributed_setup(args: argparse.Namespace) -> tuple[int, int]:
         raise NiasaError(f"--process-id must be in 0..{args.num_processes - 1}, got {args.process_id}")
     if args.num_processes == 1:
         return 1, 0
-    import jax
+    from ..distributed import initialize
 
-    jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    try:
-        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
-                                   process_id=args.process_id)
-    except Exception as exc:  # noqa: BLE001 - any failure to connect is the user's to fix
-        raise NiasaError(f"could not join the run at --coordinator {args.coordinator} as process "
-                         f"{args.process_id} of {args.num_processes}: {str(exc).splitlines()[0] if str(exc) else exc!r}") from None
+    initialize(args.coordinator, args.num_processes, args.process_id, interface=args.collectives_interface)
     return args.num_processes, args.process_id
 
 
