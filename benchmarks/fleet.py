@@ -12,7 +12,10 @@ Measured in one run, all on the host's CPU cores (one XLA device per core, as ``
    ``--precision float32`` feeds the simulator), plus the float32 - float64 difference of the mean
    settling time in units of its standard error (the statistical agreement);
 3. peak resident memory (``ru_maxrss``) of ``niasa montecarlo --trials N --controller both --quiet``
-   for a large N, and the whole-process wall time (and memory) of ``niasa montecarlo --trials 100000``.
+   for a large N, and the whole-process wall time (and memory) of ``niasa montecarlo --trials 100000``;
+4. where JAX sees a GPU: the same throughput measurement on it (float64 and float32, 100,000 and
+   1,000,000 trials, chunks of ``--gpu-chunk`` trials), printed beside the CPU numbers of this run.
+   Everything else (1-3) runs on the CPU devices whatever else the host has.
 
     .venv/bin/python benchmarks/fleet.py [--quick] [--large 200000] [--out benchmarks/results/fleet.json]
 
@@ -43,14 +46,49 @@ from niasa_jax.montecarlo import padded_chunk_size  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 
 CONTROLLERS = ["pid", "niasa"]
+GPU_SIZES = [100_000, 1_000_000]
 RSS_WRAPPER = ("import resource, subprocess, sys, time; t = time.perf_counter(); rc = subprocess.call(sys.argv[1:]); "
                "print(rc, time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
 
 
-def timed_run(cfg, n, seed=0):
-    res = run_compact(cfg, CONTROLLERS, n, seed)
+CPU = jax.local_devices(backend="cpu")
+
+
+def gpu_devices() -> list:
+    """The local GPUs, or [] where JAX has no GPU backend."""
+    try:
+        return jax.local_devices(backend="gpu")
+    except RuntimeError:
+        return []
+
+
+def timed_run(cfg, n, seed=0, devices=CPU):
+    res = run_compact(cfg, CONTROLLERS, n, seed, devices=devices)
     return res, {"trials": n, "controllers": len(CONTROLLERS), "n_steps": res["n_steps"], "seconds": res["seconds"],
-                 "trial_steps_per_s": res["trial_steps_per_s"]}
+                 "trial_steps_per_s": res["trial_steps_per_s"], "platform": devices[0].platform, "devices": len(devices)}
+
+
+def throughput(cfgs, sizes, repeats, devices=CPU, label="cpu"):
+    """Best-of-``repeats`` trial-steps/s per (precision, size) on ``devices``, float64 and float32
+    interleaved, every chunk shape compiled beforehand.  Returns (rows, best run per key)."""
+    for c in cfgs.values():
+        for n in sizes:
+            run_compact(c, CONTROLLERS, padded_chunk_size(c["sim"]["chunk_size"], n, len(devices)), 0, devices=devices)
+    # Interleaved repeats, best of each: on a shared VM the speed of the same run jumps by up to 2x
+    # from one minute to the next, and a single float64-then-float32 pair can land on either side.
+    rows, runs = [], {}
+    for n in sizes:
+        for rep in range(repeats):
+            for prec, cfg in cfgs.items():
+                res, row = timed_run(cfg, n, devices=devices)
+                row.update(precision=prec, repeat=rep)
+                rows.append(row)
+                best = runs.get((prec, n))
+                if best is None or res["trial_steps_per_s"] > best["trial_steps_per_s"]:
+                    runs[(prec, n)] = res
+                print(f"  {label} {prec} {n:>7} trials, repeat {rep + 1}/{repeats}: {row['seconds']:7.1f} s  "
+                      f"{row['trial_steps_per_s'] / 1e6:6.1f} M trial-steps/s", flush=True)
+    return rows, runs
 
 
 def run_with_float32_parameters(cfg, n, seed=0, fields=None, controllers=CONTROLLERS):
@@ -74,7 +112,7 @@ def run_with_float32_parameters(cfg, n, seed=0, fields=None, controllers=CONTROL
     montecarlo.make_trial = rounded
     montecarlo._compiled_chunk.cache_clear()
     try:
-        return run_compact(cfg, controllers, n, seed)
+        return run_compact(cfg, controllers, n, seed, devices=CPU)
     finally:
         montecarlo.make_trial = orig
         montecarlo._compiled_chunk.cache_clear()
@@ -107,33 +145,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--large", type=int, default=None, help="trials of the peak-memory run (default 200,000)")
     ap.add_argument("--out", default=os.path.join("benchmarks", "results", "fleet.json"))
     ap.add_argument("--repeats", type=int, default=3, help="interleaved timed repeats per size and precision (best counts)")
+    ap.add_argument("--gpu-chunk", type=int, default=262144, help="trials per chunk on a GPU (default 262,144)")
     args = ap.parse_args(argv)
     sizes = [2000, 10000] if args.quick else [10000, 100000]
     large = args.large or (20000 if args.quick else 200000)
     whole = 10000 if args.quick else 100000
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    print(f"{platform.node()}: {cores} cores, {jax.local_device_count()} XLA {jax.default_backend()} devices, jax {jax.__version__}")
+    print(f"{platform.node()}: {cores} cores, {len(CPU)} XLA CPU devices, {len(gpu_devices())} GPUs, jax {jax.__version__}")
     cfgs = {p: load_config(overrides={"sim": {"precision": p}}) for p in ("float64", "float32")}
-    for c in cfgs.values():  # compile each size's padded chunk shape before timing
-        for n in sizes:
-            run_compact(c, CONTROLLERS, padded_chunk_size(c["sim"]["chunk_size"], n, jax.local_device_count()), 0)
-
-    # Interleaved repeats, best of each: on a shared VM the speed of the same run jumps by up to 2x
-    # from one minute to the next, and a single float64-then-float32 pair can land on either side.
-    rows, runs = [], {}
-    for n in sizes:
-        for rep in range(args.repeats):
-            for prec, cfg in cfgs.items():
-                res, row = timed_run(cfg, n)
-                row.update(precision=prec, repeat=rep)
-                rows.append(row)
-                best = runs.get((prec, n))
-                if best is None or res["trial_steps_per_s"] > best["trial_steps_per_s"]:
-                    runs[(prec, n)] = res
-                print(f"  {prec} {n:>7} trials, repeat {rep + 1}/{args.repeats}: {row['seconds']:7.1f} s  "
-                      f"{row['trial_steps_per_s'] / 1e6:6.1f} M trial-steps/s", flush=True)
+    rows, runs = throughput(cfgs, sizes, args.repeats)
     ratio = {str(n): runs[("float32", n)]["trial_steps_per_s"] / runs[("float64", n)]["trial_steps_per_s"] for n in sizes}
+    gpus = gpu_devices()
+    gpu = None
+    if gpus:
+        gpu_cfgs = {p: load_config(overrides={"sim": {"precision": p, "chunk_size": args.gpu_chunk}}) for p in cfgs}
+        gpu_rows, gpu_runs = throughput(gpu_cfgs, GPU_SIZES, args.repeats, devices=gpus, label="gpu")
+        gpu = {"devices": [str(d) for d in gpus], "chunk_size": args.gpu_chunk, "rows": gpu_rows,
+               "best": {f"{p}/{n}": r["trial_steps_per_s"] for (p, n), r in gpu_runs.items()}}
 
     # agreement on the smaller size's trials, and the model's own floor (float64, mass + 1 ulp)
     n_agree = sizes[0]
@@ -143,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
              for c in CONTROLLERS}
     m = cfgs["float64"]["stage"]["mass_kg"]
     bumped = load_config(overrides={"stage": {"mass_kg": float(np.nextafter(m, 2 * m))}})
-    floor_run = run_compact(bumped, CONTROLLERS, n_agree, 0)
+    floor_run = run_compact(bumped, CONTROLLERS, n_agree, 0, devices=CPU)
     floor = {c: compare_settling(runs[("float64", n_agree)]["compact"][c], floor_run["compact"][c], tol, ts)
              for c in CONTROLLERS}
     p32 = run_with_float32_parameters(cfgs["float64"], n_agree)
@@ -162,6 +191,16 @@ def main(argv: list[str] | None = None) -> int:
     for n in sizes:
         a, b = runs[("float64", n)]["trial_steps_per_s"] / 1e6, runs[("float32", n)]["trial_steps_per_s"] / 1e6
         print(f"{n:>8} | {a:8.1f} | {b:8.1f} | {ratio[str(n)]:7.2f}")
+    if gpu is None:
+        print("no GPU: no GPU column (a GPU host prints float64/float32 at 100,000 and 1,000,000 trials here)")
+    else:
+        print(f"\nGPU ({gpu['devices'][0]} x {len(gpu['devices'])}, chunks of {args.gpu_chunk}) beside this run's CPU, "
+              f"M trial-steps/s, best of {args.repeats}")
+        print(f"{'trials':>8} | {'GPU f64':>8} | {'GPU f32':>8} | {'CPU f64':>8} | {'CPU f32':>8}")
+        for n in GPU_SIZES:
+            cpu_n = runs.get(("float64", n)), runs.get(("float32", n))
+            print(f"{n:>8} | {gpu['best'][f'float64/{n}'] / 1e6:8.1f} | {gpu['best'][f'float32/{n}'] / 1e6:8.1f} | " + " | ".join(
+                f"{r['trial_steps_per_s'] / 1e6:8.1f}" if r else f"{'-':>8}" for r in cpu_n))
     print(f"\nsettling time within one servo period of float64 ({n_agree} trials): float32 run | float64 with "
           "mass + 1 ulp | float64 with float32-rounded parameters; mean shift from float64 [standard errors] of the\n"
           "float32 run | of the float64 run with float32-rounded parameters")
@@ -181,8 +220,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  {large_run['wall_s']:.1f} s, peak RSS {large_run['peak_rss_mb']:.0f} MB")
 
     write_json_atomic(args.out, {
-        "host": platform.node(), "cores": cores, "devices": jax.local_device_count(), "jax": jax.__version__,
-        "throughput": rows, "throughput_best_of": args.repeats, "ratio_float32_over_float64": ratio,
+        "host": platform.node(), "cores": cores, "devices": len(CPU), "jax": jax.__version__,
+        "throughput": rows, "throughput_best_of": args.repeats, "ratio_float32_over_float64": ratio, "gpu": gpu,
         "agreement_trials": n_agree, "agreement_float32_vs_float64": agree, "agreement_floor_float64_mass_1ulp": floor,
         "agreement_float64_with_float32_parameters": p32_floor, "mean_shift_float32_in_standard_errors": shift,
         "mean_shift_float64_with_float32_parameters_in_standard_errors": p32_shift,

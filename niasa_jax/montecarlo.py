@@ -210,18 +210,22 @@ def make_trial(study: StaticStudy, seed: jax.Array, index: jax.Array, dyn: dict[
 # float64 ~1.2x going from 256 to 2048).
 MIN_BLOCK = 256
 MAX_BLOCK = 2048
+# A GPU runs a block's trials in parallel threads, not in one core's vector registers: it wants as
+# many in flight as the chunk has (up to this), not a cache-sized block.
+MAX_BLOCK_ACCELERATOR = 131072
 
 
-def block_size(per_device: int) -> int:
+def block_size(per_device: int, max_block: int = MAX_BLOCK) -> int:
     """The vectorised block width for ``per_device`` trials (a multiple of ``2 * MIN_BLOCK``):
-    the widest multiple of :data:`MIN_BLOCK`, at most :data:`MAX_BLOCK`, that splits them into
+    the widest multiple of :data:`MIN_BLOCK`, at most ``max_block``, that splits them into
     at least two equal blocks."""
     if per_device % (2 * MIN_BLOCK):
         raise ValueError(f"per-device chunk {per_device} is not a multiple of {2 * MIN_BLOCK}")
-    return max(b for b in range(MIN_BLOCK, MAX_BLOCK + 1, MIN_BLOCK) if per_device % b == 0 and per_device // b >= 2)
+    return max(b for b in range(MIN_BLOCK, max_block + 1, MIN_BLOCK) if per_device % b == 0 and per_device // b >= 2)
 
 
-def _chunk_impl(study: StaticStudy, seed: jax.Array, indices: jax.Array, dyn: dict[str, Any], tolerances: jax.Array):
+def _chunk_impl(study: StaticStudy, seed: jax.Array, indices: jax.Array, dyn: dict[str, Any], tolerances: jax.Array,
+                max_block: int = MAX_BLOCK):
     """Per device: the local trial indices, in blocks of :func:`block_size`, one ``lax.map`` step each."""
     config = study.sim_config()
 
@@ -229,14 +233,15 @@ def _chunk_impl(study: StaticStudy, seed: jax.Array, indices: jax.Array, dyn: di
         p, info = make_trial(study, seed, i, dyn)
         return simulate(config, p, tolerances.astype(study.dtype))[0], info
 
-    out = jax.lax.map(jax.vmap(one), indices.reshape(-1, block_size(indices.shape[0])))
+    out = jax.lax.map(jax.vmap(one), indices.reshape(-1, block_size(indices.shape[0], max_block)))
     return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
 
 
 @functools.lru_cache(maxsize=32)
 def _compiled_chunk(study: StaticStudy, mesh: jax.sharding.Mesh) -> Callable[..., Any]:
     P = jax.sharding.PartitionSpec
-    fn = jax.shard_map(functools.partial(_chunk_impl, study), mesh=mesh,
+    max_block = MAX_BLOCK if mesh.devices.flat[0].platform == "cpu" else MAX_BLOCK_ACCELERATOR
+    fn = jax.shard_map(functools.partial(_chunk_impl, study, max_block=max_block), mesh=mesh,
                        in_specs=(P(), P("trials"), P(), P()), out_specs=P("trials"))
     return jax.jit(fn)
 
