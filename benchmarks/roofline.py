@@ -106,11 +106,13 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * a['settle_index_identical_fraction']:.1f} %, median difference {a['median_settle_diff_ms']:.2f} ms")
 
     ops = {c: rk.count_ops(c) for c in controllers}
-    peak = {p: rk.peak_flops(np.dtype(p), cores) for p in precisions}
+    core_peak = {p: rk.peak_flops(np.dtype(p)) for p in precisions}
+    peak = {p: cores * core_peak[p] for p in precisions}
     print("\nper trial-step (counted on the kernel's code): " + "; ".join(
         f"{c}: {o['flops']} flops ({o['exp']} exp x {o['flops_per_exp']}), {o['compare']} compares, {o['select']} selects"
         for c, o in ops.items()))
-    print("measured multiply-add peak, all cores: " + ", ".join(f"{p} {peak[p] / 1e9:.0f} Gflop/s" for p in precisions))
+    print("measured multiply-add peak (one core's best x cores): " + ", ".join(
+        f"{p} {peak[p] / 1e9:.0f} Gflop/s" for p in precisions))
 
     over = {"sim": {"record_s": args.record_s}} if args.record_s else {}
     rows = {}
@@ -158,18 +160,23 @@ def main(argv: list[str] | None = None) -> int:
         r["engine_over_kernel_cpu"] = r["engine_best_cpu"] / r["kernel_best_cpu"]
         r["engine_fraction_of_peak"] = r["engine_best"] / r["roof_trial_steps_per_s"]
         r["kernel_fraction_of_peak"] = r["kernel_best"] / r["roof_trial_steps_per_s"]
+        # per CPU-second against one core's peak: steadier where other work shares the cores
+        r["engine_fraction_of_core_peak_per_cpu_s"] = r["engine_best_cpu"] * o["flops"] / core_peak[prec]
+        r["kernel_fraction_of_core_peak_per_cpu_s"] = r["kernel_best_cpu"] * o["flops"] / core_peak[prec]
 
     print(f"\n{args.trials} trials, {next(iter(rows.values()))['n_steps']} servo periods; M trial-steps/s, best of "
-          f"{args.repeats} (per CPU-second in brackets); peak = measured multiply-add peak / counted flops")
+          f"{args.repeats} (per CPU-second in brackets); peak = measured multiply-add peak / counted flops; "
+          "%peak per CPU-second against one core's peak in brackets")
     head = (f"{'precision':>9} | {'ctrl':>5} | {'engine':>15} | {'kernel':>15} | {'engine/kernel':>15} | "
-            f"{'flops':>5} | {'peak':>6} | {'engine':>6} | {'kernel':>6}")
-    print(head + "\n" + f"{'':>9} | {'':>5} | {'':>15} | {'':>15} | {'':>15} | {'/step':>5} | {'M/s':>6} | {'%peak':>6} | {'%peak':>6}")
+            f"{'flops':>5} | {'peak':>6} | {'engine':>11} | {'kernel':>11}")
+    print(head + "\n" + f"{'':>9} | {'':>5} | {'':>15} | {'':>15} | {'':>15} | {'/step':>5} | {'M/s':>6} | {'%peak':>11} | {'%peak':>11}")
     print("-" * len(head))
     for r in rows.values():
         print(f"{r['precision']:>9} | {r['controller']:>5} | {r['engine_best'] / 1e6:6.1f} ({r['engine_best_cpu'] / 1e6:6.1f}) | "
               f"{r['kernel_best'] / 1e6:6.1f} ({r['kernel_best_cpu'] / 1e6:6.1f}) | {r['engine_over_kernel']:6.2f} "
               f"({r['engine_over_kernel_cpu']:6.2f}) | {r['flops_per_trial_step']:>5} | {r['roof_trial_steps_per_s'] / 1e6:6.0f} | "
-              f"{100 * r['engine_fraction_of_peak']:5.1f}% | {100 * r['kernel_fraction_of_peak']:5.1f}%")
+              f"{100 * r['engine_fraction_of_peak']:4.0f}% ({100 * r['engine_fraction_of_core_peak_per_cpu_s']:3.0f}%) | "
+              f"{100 * r['kernel_fraction_of_peak']:4.0f}% ({100 * r['kernel_fraction_of_core_peak_per_cpu_s']:3.0f}%)")
     f32_over_f64 = {}
     if set(PRECISIONS) <= set(precisions):
         for c in controllers:
@@ -182,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         "jax": jax.__version__, "numba": rk.numba_version(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "load_average": {"before": load0, "after": load1}, "trials": args.trials, "repeats": args.repeats,
         "agreement_trials": args.agreement_trials, "agreement": agree, "ops_per_trial_step": ops,
-        "peak_flops": peak, "rows": list(rows.values()), "float32_over_float64": f32_over_f64,
+        "peak_flops": peak, "peak_flops_one_core": core_peak, "rows": list(rows.values()), "float32_over_float64": f32_over_f64,
     })
     print(f"wrote {args.out}")
     return 0

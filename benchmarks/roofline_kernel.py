@@ -601,34 +601,32 @@ def _make_fma_loop(dtype: Any, lanes: int, chains: int):
     return fma_loop
 
 
-def peak_flops(dtype: Any = np.float64, threads: int | None = None, seconds: float = 1.0, repeats: int = 3) -> float:
-    """Measured multiply-add peak [flop/s] of this machine in ``dtype`` over ``threads`` cores (an FMA
-    counts 2): independent ``a·b + c`` chains on 512-bit vectors (the widest the CPU has, see
-    :func:`_prefer_wide_vectors`), the best of ``repeats`` timings of about ``seconds`` each."""
+def peak_flops(dtype: Any = np.float64, seconds: float = 0.5, repeats: int = 5) -> float:
+    """Measured multiply-add peak of one core [flop/s] in ``dtype`` (an FMA counts 2): independent
+    ``a·b + c`` chains on 512-bit vectors (the widest the CPU has, see :func:`_prefer_wide_vectors`),
+    the best of ``repeats`` timings of about ``seconds`` each.  One thread: on a shared machine the
+    best single-core timing is the one least disturbed; the machine's peak is this times its cores."""
     import time
 
-    threads = threads or len(os.sched_getaffinity(0))
     lanes = 64 // np.dtype(dtype).itemsize
     chains = 12
     fn = _make_fma_loop(dtype, lanes, chains)
-    accs = [np.ones(lanes * chains, dtype=dtype) for _ in range(threads)]
-    fn(accs[0], 10)
+    acc = np.ones(lanes * chains, dtype=dtype)
+    fn(acc, 10)
     iters = 1000
-    while True:  # size the loop to the requested time on one thread
+    while True:  # size the loop to the requested time
         t0 = time.perf_counter()
-        fn(accs[0], iters)
+        fn(acc, iters)
         t = time.perf_counter() - t0
         if t > 0.05:
             iters = max(1, int(iters * seconds / t))
             break
         iters *= 4
     best = 0.0
-    with ThreadPoolExecutor(threads) as ex:
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            list(ex.map(lambda a: fn(a, iters), accs))
-            t = time.perf_counter() - t0
-            best = max(best, 2.0 * lanes * chains * iters * threads / t)
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(acc, iters)
+        best = max(best, 2.0 * lanes * chains * iters / (time.perf_counter() - t0))
     return best
 
 
