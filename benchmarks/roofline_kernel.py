@@ -380,7 +380,7 @@ def profile_table(n_steps: int, servo_period: float, duration: float, dtype: Any
     return rem.astype(dtype), acc.astype(dtype)
 
 
-def kernel_params(p: Any, controller: str, n_steps: int, dtype: Any) -> tuple[np.ndarray, float, float]:
+def kernel_params(p: Any, controller: str, dtype: Any) -> tuple[np.ndarray, float, float]:
     """The kernel's parameter matrix [len(PARAM_ROWS), B] from a batched TrialParams of NumPy arrays."""
     st, fr, cp = p.stage, p.friction, p.controller
     dt = np.unique(np.asarray(p.servo_period, dtype=np.float64))
@@ -439,7 +439,7 @@ def simulate_kernel(p: Any, tolerances: np.ndarray, n_steps: int, substeps: int,
 
 def prepare(p: Any, tolerances: np.ndarray, n_steps: int, controller: str, dtype: Any, lanes: int):
     """Pack parameters (padded to whole lane groups), tolerances and the profile table for the kernel."""
-    P, dt, T = kernel_params(p, controller, n_steps, dtype)
+    P, dt, T = kernel_params(p, controller, dtype)
     B = P.shape[1]
     pad = -B % lanes
     if pad:
@@ -534,10 +534,7 @@ def _counting_lib() -> dict[str, Any]:
     def exp_call():
         X.tick("exp")
 
-    def cmp(r):
-        return _CountedBool(r)
-
-    return dict(sel=sel, fmin=fmin, fmax=fmax, rint=rint, scale=scale, exp_call=exp_call, cmp=cmp)
+    return dict(sel=sel, fmin=fmin, fmax=fmax, rint=rint, scale=scale, exp_call=exp_call)
 
 
 def count_ops(controller: str, n_bands: int = 6, substeps: int = 4, dtype: Any = np.float64) -> dict[str, int]:
@@ -574,7 +571,6 @@ def count_ops(controller: str, n_bands: int = 6, substeps: int = 4, dtype: Any =
     ops = dict(_Counted.ops)
     _Counted.ops = {}
     ops["flops"] = ops.get("add", 0) + ops.get("mul", 0) + ops.get("div", 0)
-    _Counted.ops = {}
     F["exp_neg"](X(0.5))
     one = _Counted.ops
     ops["flops_per_exp"] = one.get("add", 0) + one.get("mul", 0) + one.get("div", 0)
