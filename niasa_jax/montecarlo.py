@@ -19,6 +19,7 @@ compared trial by trial.
 
 from __future__ import annotations
 
+import collections
 import functools
 import math
 import time
@@ -39,6 +40,7 @@ from .friction import friction_params
 from .metrics import SettleResult
 from .profiles import PROFILES
 from .simulate import SimConfig, StageParams, TrialParams, simulate
+from .stats import SettleStats, reduction_pct, tolerance_key  # noqa: F401  (re-exported)
 
 CONTROLLERS = {
     "pid": "the factory-like PID (integral gain controller.ki_N_per_m_s)",
@@ -269,31 +271,84 @@ def padded_chunk_size(chunk_size: int, n_trials: int, n_devices: int) -> int:
     return max(c for c in sizes if c * math.ceil(n / c) <= 1.02 * best)
 
 
+_EXECUTABLES: collections.OrderedDict[Any, Any] = collections.OrderedDict()  # (study, mesh, chunk, types) -> program
+_MAX_EXECUTABLES = 32
+
+
+class ChunkRunner:
+    """Runs chunks of exactly ``chunk`` trials of one study (a shorter last chunk is padded).
+
+    The chunk program is compiled once per (study, devices, chunk shape) and process, ahead of the
+    first chunk, and the time that takes (tracing, XLA compilation or loading it from the persistent
+    cache, see :mod:`niasa_jax.runtime`) is kept apart in :attr:`compile_seconds`, so that a rate
+    computed from the chunks' own time measures the simulation, not the compiler.
+
+    ``chunk`` must be a multiple of ``2 * MIN_BLOCK`` × devices (:func:`padded_chunk_size` gives one).
+    """
+
+    def __init__(self, study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, chunk: int,
+                 devices: list[Any] | None = None):
+        self.study = study
+        self.mesh = _local_mesh(devices)
+        unit = 2 * MIN_BLOCK * self.mesh.devices.size
+        if chunk % unit:
+            raise ValueError(f"chunk {chunk} is not a multiple of {unit} (2 x MIN_BLOCK x devices)")
+        self.chunk = int(chunk)
+        self._sharded = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec("trials"))
+        replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
+        self._args = (jax.device_put(jnp.asarray(seed, dtype=jnp.uint32), replicated),
+                      jax.device_put(dyn, replicated),
+                      jax.device_put(jnp.asarray(tolerances_m), replicated))
+        self.compile_seconds = 0.0
+        self._exe: Any = None
+
+    def _executable(self, idx_dev: jax.Array) -> Any:
+        seed_arr, dyn_r, tol_r = self._args
+        key = (self.study, self.mesh, self.chunk, jax.tree_util.tree_structure(dyn_r),
+               tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves((seed_arr, dyn_r, tol_r))))
+        exe = _EXECUTABLES.get(key)
+        if exe is None:
+            t0 = time.perf_counter()
+            exe = _compiled_chunk(self.study, self.mesh).lower(seed_arr, idx_dev, dyn_r, tol_r).compile()
+            self.compile_seconds += time.perf_counter() - t0
+            _EXECUTABLES[key] = exe
+            while len(_EXECUTABLES) > _MAX_EXECUTABLES:
+                _EXECUTABLES.popitem(last=False)
+        else:
+            _EXECUTABLES.move_to_end(key)
+        return exe
+
+    def __call__(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        """Per-trial metrics and draws (NumPy, leading axis = trial) of the trials ``idx`` (at most ``chunk``)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        n = len(idx)
+        if not 0 < n <= self.chunk:
+            raise ValueError(f"a chunk holds 1..{self.chunk} trials, got {n}")
+        padded = np.concatenate([idx, np.full(self.chunk - n, idx[-1], dtype=np.int64)])
+        idx_dev = jax.device_put(jnp.asarray(padded, dtype=jnp.uint32), self._sharded)
+        if self._exe is None:
+            self._exe = self._executable(idx_dev)
+        seed_arr, dyn_r, tol_r = self._args
+        res, info = self._exe(seed_arr, idx_dev, dyn_r, tol_r)
+        return {k: np.asarray(v)[:n] for k, v in zip(RESULT_FIELDS + INFO_FIELDS, tuple(res) + tuple(info))}
+
+
 def iter_chunks(study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
                 chunk_size: int = 16384, devices: list[Any] | None = None):
     """Yield ``(offset, results)`` per chunk of ``indices``: per-trial metrics and draws as NumPy.
 
     ``offset`` is the position of the chunk's first trial in ``indices``.  The trial axis of each
     chunk is sharded over ``devices`` (default: all local devices); every chunk is padded to the
-    same shape, so there is one compilation.  A trial's result depends only on (seed, index), bit
-    for bit, not on ``chunk_size`` or the device count (tested).
+    same shape (:func:`padded_chunk_size` of ``chunk_size`` and ``len(indices)``), so there is one
+    compilation.  A trial's result depends only on (seed, index), bit for bit, not on
+    ``chunk_size`` or the device count (tested).
     """
     indices = np.asarray(indices, dtype=np.int64)
-    mesh = _local_mesh(devices)
-    chunk = padded_chunk_size(chunk_size, len(indices), mesh.devices.size)
-    sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
-    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    fn = _compiled_chunk(study, mesh)
-    seed_arr = jax.device_put(jnp.asarray(seed, dtype=jnp.uint32), replicated)
-    dyn_r = jax.device_put(dyn, replicated)
-    tol_r = jax.device_put(jnp.asarray(tolerances_m), replicated)
+    n_dev = len(devices) if devices is not None else jax.local_device_count()
+    chunk = padded_chunk_size(chunk_size, len(indices), n_dev)
+    runner = ChunkRunner(study, dyn, tolerances_m, seed, chunk, devices)
     for start in range(0, len(indices), chunk):
-        idx = indices[start:start + chunk]
-        n = len(idx)
-        padded = np.concatenate([idx, np.full(chunk - n, idx[-1], dtype=np.int64)])
-        idx_dev = jax.device_put(jnp.asarray(padded, dtype=jnp.uint32), sharded)
-        res, info = fn(seed_arr, idx_dev, dyn_r, tol_r)
-        yield start, {k: np.asarray(v)[:n] for k, v in zip(RESULT_FIELDS + INFO_FIELDS, tuple(res) + tuple(info))}
+        yield start, runner(indices[start:start + chunk])
 
 
 def run_trials(study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
@@ -337,57 +392,23 @@ def trace_trials(cfg: dict[str, Any], controller: str, seed: int, indices: list[
 
 
 # ----------------------------------------------------------------------------------------------
-# Summaries
-
-
-def _quantile_or_none(values: np.ndarray, q: float) -> float | None:
-    """Quantile with unsettled trials (+inf) included; None when it falls on an unsettled trial."""
-    if values.size == 0:
-        return None
-    v = np.where(np.isfinite(values), values, 1e300)
-    r = float(np.quantile(v, q))
-    return None if r > 1e299 else r
+# Summaries (exact and mergeable: niasa_jax.stats)
 
 
 def summarize_tolerance(settle_time_s: np.ndarray) -> dict[str, Any]:
     """Statistics of one tolerance's settling times [s] (+inf = unsettled), reported in ms.
 
-    ``mean_ms``/``std_ms`` are over the settled trials only and are always read together with
-    ``settled_fraction``; ``median_ms``/``p95_ms`` count unsettled trials as longer than the record
-    and are ``None`` when the quantile falls on one.
+    ``mean_ms``/``std_ms`` (ddof = 1) are over the settled trials only and are always read together
+    with ``settled_fraction``; ``mean_se_ms`` = std/√settled; ``median_ms``/``p95_ms`` count
+    unsettled trials as longer than the record and are ``None`` when the quantile falls on one.
+    Computed exactly (:class:`niasa_jax.stats.SettleStats`), independent of the trials' order.
     """
-    st = np.asarray(settle_time_s, dtype=np.float64)
-    settled = np.isfinite(st)
-    n = st.size
-    ok = st[settled] * 1e3
-    return {
-        "mean_ms": float(ok.mean()) if ok.size else None,
-        "std_ms": float(ok.std(ddof=1)) if ok.size > 1 else (0.0 if ok.size == 1 else None),
-        "median_ms": (lambda x: None if x is None else x * 1e3)(_quantile_or_none(st, 0.5)),
-        "p95_ms": (lambda x: None if x is None else x * 1e3)(_quantile_or_none(st, 0.95)),
-        "settled_fraction": float(settled.mean()) if n else None,
-        "unsettled": int(n - settled.sum()),
-    }
-
-
-def tolerance_key(tol_nm: float) -> str:
-    """JSON key of a tolerance in nanometres: '3', '2.5'."""
-    return f"{float(tol_nm):g}"
+    return SettleStats.from_times(np.asarray(settle_time_s, dtype=np.float64)[:, None]).band_summary(0)
 
 
 def summarize(results: dict[str, np.ndarray], tolerances_nm: list[float]) -> dict[str, Any]:
-    st = results["settle_time"]
-    out = {tolerance_key(t): summarize_tolerance(st[:, j]) for j, t in enumerate(tolerances_nm)}
-    return out
-
-
-def reduction_pct(base: dict[str, Any], new: dict[str, Any], stat: str = "mean_ms") -> dict[str, float | None]:
-    """100 (1 − new/base) per tolerance, for the given statistic; None where either is missing."""
-    out: dict[str, float | None] = {}
-    for k in base:
-        b, n = base[k].get(stat), new[k].get(stat)
-        out[k] = None if (b is None or n is None or b == 0) else 100.0 * (1.0 - n / b)
-    return out
+    """``{tolerance key: summarize_tolerance}`` of per-trial results (``settle_time`` [N, K])."""
+    return SettleStats.from_times(results["settle_time"], tolerances_nm).summary()
 
 
 def run_montecarlo(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, *,
