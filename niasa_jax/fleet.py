@@ -1,28 +1,26 @@
-"""Running a Monte Carlo study at fleet scale: bounded memory, checkpoints, many processes.
+"""Running a Monte Carlo study at fleet scale: memory flat in N, checkpoints, many processes.
 
-:func:`niasa_jax.montecarlo.iter_chunks` yields every per-trial field of every chunk.  The summary
-statistics (:func:`niasa_jax.montecarlo.summarize`) need only the settling times, so this module keeps
-only *compact* per-trial arrays per controller:
-
-    settle_time   float[N, K]  (the study's precision; +inf = not settled) — what summarize() reads
-    settle_index  int32[N, K]  first sample inside the band for good (n_steps if never)
-
-That is 12 bytes per trial and tolerance in float64 (72 MB per million trials and controller for six
-bands), and the statistics computed from them are *exactly* those of the full arrays: the same
-values in the same trial order go into the same NumPy reductions.
+:func:`run_study` runs every controller of a study chunk by chunk — chunk ``j`` under each
+controller in turn, so that both controllers of a comparison have the same trials at hand — and
+folds each chunk into exact, mergeable statistics (:mod:`niasa_jax.stats`: a settle-index
+histogram and exact sums per band and controller, paired cross-sums per comparison).  Nothing per
+trial is kept unless asked (``keep_trials``), so a study of any size keeps kilobytes per band; the
+statistics do not depend on the chunk size, the chunk order or the number of processes.
 
 On top of that:
 
-* **checkpoints** (:class:`Checkpoint`): each finished chunk's compact arrays are written atomically
-  (temporary file + rename) under a manifest that identifies the run; a rerun of the same run
-  recomputes only the missing chunks.  A chunk holds trials ``indices[j*C:(j+1)*C]`` for the padded
-  chunk size ``C`` recorded in the manifest.
+* **checkpoints** (:class:`niasa_jax.checkpoint.Checkpoint`): a locked directory; each finished
+  chunk's compact arrays are written atomically with the run's identity and a checksum, and a rerun
+  of the same run recomputes only the chunks it cannot verify.  A chunk holds trials
+  ``indices[j*C:(j+1)*C]`` for the padded chunk size ``C`` recorded in the manifest.
 * **per-trial streaming** (:func:`write_per_trial_chunk`, :func:`load_per_trial`): every field of
   every chunk to one ``.npz`` per chunk, written atomically, so nothing per-trial has to fit in memory.
-* **many processes** (:func:`split_indices`, :func:`gather_compact`): process ``i`` of ``P`` simulates
+* **many processes** (:func:`split_indices`, :func:`gather_stats`): process ``i`` of ``P`` simulates
   a contiguous slice of the trial indices on its own local devices; since a trial's numbers depend
-  only on (seed, index), the split changes no trial, and concatenating the slices in process order
-  gives exactly the single-process arrays.
+  only on (seed, index), the split changes no trial, and the processes' statistics merge by adding.
+* **until a precision** (``until_ci``): chunks are added until every reduction's 95 % interval is
+  narrower than asked; chunks are deterministic and the statistics exact, so a study stopped at N
+  trials is the N-trial study.
 
 Host-side NumPy and file I/O only; the jitted engine is :mod:`niasa_jax.montecarlo`'s.
 """
@@ -37,13 +35,19 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .checkpoint import COMPACT_FIELDS, Checkpoint
 from .errors import NiasaError
-from .io_utils import atomic_path, write_json_atomic
-from .montecarlo import build_study, iter_chunks, padded_chunk_size, summarize
+from .io_utils import atomic_path
+from .montecarlo import ChunkRunner, build_study, padded_chunk_size, summarize
+from .stats import PairedStats, SettleStats, max_half_width, reduction_pct
 
-COMPACT_FIELDS = ("settle_time", "settle_index")
-MANIFEST = "manifest.json"
-FORMAT = "niasa-checkpoint-1"
+# name in the JSON -> (base controller, new controller): reduction of new's mean settling time against base's
+REDUCTIONS = {"reduction_pct": ("pid", "niasa"), "reduction_pct_vs_pi_tau": ("pi_tau", "niasa")}
+
+
+def ci_name(reduction: str) -> str:
+    """JSON name of a reduction's interval: reduction_pct -> reduction_ci95_pct (+ the same suffix)."""
+    return reduction.replace("reduction_pct", "reduction_ci95_pct")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -100,60 +104,6 @@ def run_identity(cfg: dict[str, Any], controllers: list[str], n_trials: int, see
             "controllers": list(controllers), "precision": cfg["sim"]["precision"]}
 
 
-class Checkpoint:
-    """A directory of finished chunks: ``manifest.json`` plus ``{controller}-{chunk:06d}.npz``.
-
-    The manifest holds the run identity (:func:`run_identity`) and the layout (padded chunk size,
-    this process's slice); opening a directory written by another run raises :class:`NiasaError`.
-    Every file is written to a temporary name and renamed, so a process killed at any moment leaves
-    only complete chunk files behind.
-    """
-
-    def __init__(self, directory: str | Path, identity: dict[str, Any], layout: dict[str, Any]):
-        self.dir = Path(directory)
-        if self.dir.exists() and not self.dir.is_dir():
-            raise NiasaError(f"checkpoint path '{self.dir}' exists and is not a directory")
-        self.dir.mkdir(parents=True, exist_ok=True)
-        want = {"format": FORMAT, "identity": identity, "layout": layout}
-        mpath = self.dir / MANIFEST
-        if mpath.exists():
-            try:
-                have = json.loads(mpath.read_text())
-            except json.JSONDecodeError as exc:
-                raise NiasaError(f"checkpoint manifest '{mpath}' is not valid JSON ({exc}); delete the directory") from None
-            if have.get("identity") != identity:
-                diff = sorted(k for k in set(identity) | set(have.get("identity", {}))
-                              if have.get("identity", {}).get(k) != identity.get(k))
-                raise NiasaError(f"checkpoint directory '{self.dir}' holds a different run (differs in: {', '.join(diff)}); "
-                                 "rerun with the arguments it was started with, or use a new --checkpoint directory")
-            if have.get("layout") != layout:
-                raise NiasaError(f"checkpoint directory '{self.dir}' was written with another chunk layout "
-                                 f"({have.get('layout')} vs {layout}); rerun with the same --chunk-size, device count and "
-                                 "process split, or use a new --checkpoint directory")
-        else:
-            write_json_atomic(mpath, want)
-
-    def path(self, controller: str, chunk: int) -> Path:
-        return self.dir / f"{controller}-{chunk:06d}.npz"
-
-    def load(self, controller: str, chunk: int, n: int) -> dict[str, np.ndarray] | None:
-        """The chunk's compact arrays, or None if it is not finished (or unreadable)."""
-        p = self.path(controller, chunk)
-        if not p.exists():
-            return None
-        try:
-            with np.load(p) as z:
-                out = {k: z[k] for k in COMPACT_FIELDS}
-        except (OSError, ValueError, KeyError):
-            return None
-        return out if all(len(v) == n for v in out.values()) else None
-
-    def save(self, controller: str, chunk: int, arrays: dict[str, np.ndarray]) -> None:
-        with atomic_path(self.path(controller, chunk)) as tmp:
-            with open(tmp, "wb") as f:
-                np.savez(f, **{k: arrays[k] for k in COMPACT_FIELDS})
-
-
 # ----------------------------------------------------------------------------------------------
 # Per-trial streaming
 
@@ -188,30 +138,46 @@ def load_per_trial(directory: str | Path, controller: str) -> dict[str, np.ndarr
 
 
 # ----------------------------------------------------------------------------------------------
-# The bounded-memory run
+# The run
 
 
-def run_compact(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, *,
-                indices: np.ndarray | None = None, progress: Callable[[int], None] | None = None,
-                devices: list[Any] | None = None, checkpoint: str | Path | None = None,
-                per_trial: str | Path | None = None, layout_extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Like :func:`niasa_jax.montecarlo.run_montecarlo`, keeping only the compact arrays.
+def _current_ci(stats: dict[str, SettleStats], pairs: dict[str, PairedStats]) -> dict[str, dict[str, list[float] | None]]:
+    summary = {c: s.summary() for c, s in stats.items()}
+    return {ci_name(name): p.reduction_ci95_pct(stats[p.base], stats[p.new], reduction_pct(summary[p.base], summary[p.new]))
+            for name, p in pairs.items()}
+
+
+def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, *,
+              indices: np.ndarray | None = None, progress: Callable[[int], None] | None = None,
+              devices: list[Any] | None = None, checkpoint: str | Path | None = None,
+              per_trial: str | Path | None = None, layout_extra: dict[str, Any] | None = None,
+              keep_trials: bool = False, until_ci: float | None = None,
+              note: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run every controller on the same trials, chunk by chunk, into exact statistics.
 
     Args:
-        cfg: validated config.
+        cfg: validated config (``Study.to_dict()``).
         controllers: controller names; all see the same trials.
         n_trials: trials in the whole run (the run's identity; ``indices`` may be a slice of it).
         seed: the run's seed.
         indices: the trials this process runs (default ``range(n_trials)``).
-        progress: called with the number of trials finished (computed or read back).
+        progress: called with the number of trials finished (computed or read back), per controller.
         devices: local devices to shard over (default all local devices).
-        checkpoint: directory for finished chunks (see :class:`Checkpoint`); None = no checkpoint.
-        per_trial: directory to stream every per-trial field of every computed chunk to.
+        checkpoint: directory for finished chunks (:class:`~niasa_jax.checkpoint.Checkpoint`), or None.
+        per_trial: directory to stream every per-trial field of every computed chunk to, or None.
         layout_extra: more layout fields for the checkpoint manifest (the process split).
+        keep_trials: also return the compact per-trial arrays (``settle_time``, ``settle_index``).
+        until_ci: stop after the first chunk at which every reduction's 95 % interval has a
+            half-width below this many percentage points (one process only).
+        note: called with one-line notes (checkpoint chunks recomputed, an output that failed).
 
     Returns:
-        ``{"compact": {controller: {"settle_time", "settle_index"}}, "seconds", "n_steps",
-        "tolerances_nm", "trial_steps_per_s", "chunks": {"computed", "reused", "size"}}``.
+        ``{"stats": {controller: SettleStats}, "paired": {reduction name: PairedStats},
+        "trials_run", "n_steps", "tolerances_nm", "seconds", "compile_seconds", "run_seconds",
+        "trial_steps_per_s", "chunks": {"computed", "reused", "size"}, "output_errors": [...],
+        "until_ci": {...} or None}`` and, with ``keep_trials``, ``"compact": {controller: arrays}``.
+        ``trial_steps_per_s`` counts the chunks computed here over ``run_seconds`` (the wall time
+        without compilation); None when every chunk was read back.
     """
     import jax
 
@@ -221,66 +187,153 @@ def run_compact(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed
     n = len(idx)
     n_dev = len(devices) if devices is not None else jax.local_device_count()
     chunk = padded_chunk_size(cfg["sim"]["chunk_size"], n, n_dev)
-    n_chunks = -(-n // chunk)
+    studies = {c: build_study(cfg, c) for c in controllers}
+    n_steps = next(iter(studies.values()))[0].n_steps
+    stats = {c: SettleStats(tol_nm, n_steps) for c in controllers}
+    pairs = {name: PairedStats(b, m, len(tol_nm)) for name, (b, m) in REDUCTIONS.items()
+             if b in controllers and m in controllers}
+    if until_ci is not None and not pairs:
+        raise NiasaError("until_ci needs a reduction to measure: run pid (or pi_tau) and niasa together")
+    say = note or (lambda msg: None)
+    errors: list[str] = []
+
+    def output_failed(option: str, path: Path, exc: OSError) -> None:
+        msg = f"{option} '{path}': {exc.strerror or exc}; the run goes on without it"
+        errors.append(msg)
+        say(msg)
+
     ck = None
     if checkpoint is not None:
         layout = {"chunk": chunk, "first": int(idx[0]) if n else 0, "count": n, **(layout_extra or {})}
-        ck = Checkpoint(checkpoint, run_identity(cfg, controllers, n_trials, seed), layout)
+        ck = Checkpoint(checkpoint, run_identity(cfg, controllers, n_trials, seed), layout, n_steps=n_steps, note=note)
     if per_trial is not None:
         Path(per_trial).mkdir(parents=True, exist_ok=True)
-    K = len(tol_nm)
-    compact: dict[str, dict[str, np.ndarray]] = {}
-    computed = reused = computed_trials = 0
-    n_steps = 0
+    runners: dict[str, ChunkRunner] = {}
+    kept: dict[str, list[dict[str, np.ndarray]]] = {c: [] for c in controllers}
+    computed = reused = computed_trials = trials_run = 0
+    reached = None
     t0 = time.perf_counter()
-    for c in controllers:
-        study, dyn = build_study(cfg, c)
-        n_steps = study.n_steps
-        arrays = {"settle_time": np.empty((n, K), dtype=np.dtype(study.dtype)),
-                  "settle_index": np.empty((n, K), dtype=np.int32)}
-        missing = []
-        for j in range(n_chunks):
-            lo, hi = j * chunk, min((j + 1) * chunk, n)
-            got = ck.load(c, j, hi - lo) if ck is not None else None
-            if got is not None and per_trial is not None and not per_trial_path(per_trial, c, idx[lo:hi]).exists():
-                got = None  # finished, but its per-trial file is not in this --per-trial directory: recompute it
-            if got is None:
-                missing.append(j)
-                continue
-            for k in COMPACT_FIELDS:
-                arrays[k][lo:hi] = got[k]
-            reused += 1
-            if progress is not None:
-                progress(hi - lo)
-        if missing:
-            # Only the last chunk can be short, so iter_chunks over the concatenated missing chunks
-            # with the same chunk size yields exactly those chunks, one by one.
-            todo = np.concatenate([idx[j * chunk:(j + 1) * chunk] for j in missing])
-            for off, res in iter_chunks(study, dyn, tol_m, seed, todo, chunk, devices):
-                j = missing[off // chunk]
-                lo, hi = j * chunk, j * chunk + len(res["settled"])
-                for k in COMPACT_FIELDS:
-                    arrays[k][lo:hi] = res[k]
-                if per_trial is not None:
-                    write_per_trial_chunk(per_trial, c, idx[lo:hi], res)
-                if ck is not None:
-                    ck.save(c, j, res)
-                computed += 1
-                computed_trials += hi - lo
+    try:
+        for lo in range(0, n, chunk):
+            j, cidx = lo // chunk, idx[lo:lo + chunk]
+            arrays: dict[str, dict[str, np.ndarray]] = {}
+            for c in controllers:
+                got = ck.load(c, j, cidx) if ck is not None else None
+                if got is not None and per_trial is not None and not per_trial_path(per_trial, c, cidx).exists():
+                    got = None  # finished, but its per-trial file is not in this --per-trial directory: recompute it
+                if got is None:
+                    if c not in runners:
+                        runners[c] = ChunkRunner(*studies[c], tol_m, seed, chunk, devices)
+                    res = runners[c](cidx)
+                    if per_trial is not None:
+                        try:
+                            write_per_trial_chunk(per_trial, c, cidx, res)
+                        except OSError as exc:
+                            output_failed("--per-trial", Path(per_trial), exc)
+                            per_trial = None
+                    if ck is not None:
+                        try:
+                            ck.save(c, j, cidx, res)
+                        except OSError as exc:
+                            output_failed("--checkpoint", ck.dir, exc)
+                            ck.close()
+                            ck = None
+                    got = {k: res[k] for k in COMPACT_FIELDS}
+                    computed += 1
+                    computed_trials += len(cidx)
+                    del res
+                else:
+                    reused += 1
+                stats[c].add(got["settle_time"], got["settle_index"])
+                arrays[c] = got
+                if keep_trials:
+                    kept[c].append(got)
                 if progress is not None:
-                    progress(hi - lo)
-                del res
-        compact[c] = arrays
+                    progress(len(cidx))
+            for p in pairs.values():
+                p.add(arrays[p.base]["settle_time"], arrays[p.new]["settle_time"])
+            trials_run = lo + len(cidx)
+            if until_ci is not None:
+                reached = max(max_half_width(ci) for ci in _current_ci(stats, pairs).values())
+                if reached < until_ci:
+                    break
+    finally:
+        if ck is not None:
+            ck.close()
     seconds = time.perf_counter() - t0
-    return {"compact": compact, "seconds": seconds, "n_steps": n_steps, "tolerances_nm": tol_nm,
-            # the rate of the simulation itself: trials read back from a checkpoint do not count
-            "trial_steps_per_s": computed_trials * n_steps / seconds if seconds > 0 and computed_trials else None,
-            "chunks": {"computed": computed, "reused": reused, "size": chunk}}
+    compile_s = sum(r.compile_seconds for r in runners.values())
+    run_s = seconds - compile_s
+    out: dict[str, Any] = {
+        "stats": stats, "paired": pairs, "trials_run": trials_run, "n_steps": n_steps, "tolerances_nm": tol_nm,
+        "seconds": seconds, "compile_seconds": compile_s, "run_seconds": run_s,
+        # the rate of the simulation itself: no compilation, no trials read back from a checkpoint
+        "trial_steps_per_s": computed_trials * n_steps / run_s if run_s > 0 and computed_trials else None,
+        "chunks": {"computed": computed, "reused": reused, "size": chunk},
+        "output_errors": errors,
+        "until_ci": None if until_ci is None else {"target_half_width_pct": float(until_ci),
+                                                    "reached": bool(reached is not None and reached < until_ci),
+                                                    "max_half_width_pct": reached},
+    }
+    if keep_trials:
+        out["compact"] = {c: {k: (np.concatenate([a[k] for a in kept[c]]) if kept[c] else
+                                  np.zeros((0, len(tol_nm)), dtype=np.float64 if k == "settle_time" else np.int32))
+                              for k in COMPACT_FIELDS} for c in controllers}
+    return out
+
+
+def run_compact(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, **kwargs: Any) -> dict[str, Any]:
+    """:func:`run_study` that also keeps the compact per-trial arrays: ``result["compact"][controller]``
+    holds ``settle_time`` float[N, K] (+inf = not settled) and ``settle_index`` int32[N, K]."""
+    return run_study(cfg, controllers, n_trials, seed, keep_trials=True, **kwargs)
 
 
 def summarize_compact(compact: dict[str, np.ndarray], tolerances_nm: list[float]) -> dict[str, Any]:
-    """:func:`niasa_jax.montecarlo.summarize` from the compact arrays (it reads only settle_time)."""
+    """:func:`niasa_jax.montecarlo.summarize` of compact arrays."""
     return summarize({"settle_time": compact["settle_time"]}, tolerances_nm)
+
+
+# ----------------------------------------------------------------------------------------------
+# Many processes
+
+
+def _allgather_bytes(data: bytes) -> list[bytes]:
+    """Every process's ``data``, in process order, on every process (``jax.distributed`` collectives)."""
+    from jax.experimental import multihost_utils
+
+    sizes = np.asarray(multihost_utils.process_allgather(np.array([len(data)], dtype=np.int64), tiled=False)).reshape(-1)
+    buf = np.zeros(int(sizes.max()), dtype=np.uint8)
+    buf[: len(data)] = np.frombuffer(data, dtype=np.uint8)
+    g = np.asarray(multihost_utils.process_allgather(buf, tiled=False))
+    return [g[i, : int(sizes[i])].tobytes() for i in range(len(sizes))]
+
+
+def gather_stats(stats: dict[str, SettleStats], pairs: dict[str, PairedStats]) -> tuple[dict[str, SettleStats], dict[str, PairedStats]]:
+    """Every process's statistics merged (by adding), on every process: a few hundred kB per
+    controller go over the network, whatever the number of trials."""
+    merged_s: dict[str, SettleStats] = {}
+    for c, s in stats.items():
+        parts = [SettleStats.from_bytes(b) for b in _allgather_bytes(s.to_bytes())]
+        merged_s[c] = parts[0]
+        for q in parts[1:]:
+            merged_s[c].merge(q)
+    merged_p: dict[str, PairedStats] = {}
+    for name, p in pairs.items():
+        parts_p = [PairedStats.from_bytes(b) for b in _allgather_bytes(p.to_bytes())]
+        merged_p[name] = parts_p[0]
+        for q in parts_p[1:]:
+            merged_p[name].merge(q)
+    return merged_s, merged_p
+
+
+def summaries(stats: dict[str, SettleStats], pairs: dict[str, PairedStats]) -> dict[str, Any]:
+    """The JSON blocks: ``controllers``, every ``reduction_pct*`` and its ``reduction_ci95_pct*``."""
+    summary = {c: s.summary() for c, s in stats.items()}
+    out: dict[str, Any] = {"controllers": summary}
+    for name, p in pairs.items():
+        red = reduction_pct(summary[p.base], summary[p.new])
+        out[name] = red
+        out[ci_name(name)] = p.reduction_ci95_pct(stats[p.base], stats[p.new], red)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------

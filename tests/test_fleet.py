@@ -101,8 +101,9 @@ def test_compact_statistics_equal_summarize_on_full_arrays(tmp_path):
     (tmp_path / "ck" / "niasa-000001.npz").unlink()
     again = run_compact(cfg, ["pid", "niasa"], 1300, 2, checkpoint=tmp_path / "ck")
     assert again["chunks"]["computed"] == 1 and again["chunks"]["reused"] == got["chunks"]["computed"] - 1
-    # its rate counts the one computed chunk (1300 - 1024 trials), not the chunks read back
-    assert again["trial_steps_per_s"] * again["seconds"] == pytest.approx(276 * again["n_steps"], rel=1e-12)
+    # its rate counts the one computed chunk (1300 - 1024 trials), not the chunks read back, over the run time
+    # without compilation
+    assert again["trial_steps_per_s"] * again["run_seconds"] == pytest.approx(276 * again["n_steps"], rel=1e-12)
     for c in ("pid", "niasa"):
         for k in ("settle_time", "settle_index"):
             np.testing.assert_array_equal(again["compact"][c][k], full["per_trial"][c][k])
