@@ -1,8 +1,10 @@
 """The ``niasa`` command.
 
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``run(args) -> int``;
-this file only dispatches.  Modules are imported lazily so that ``niasa --help`` is instant and so
-that the XLA flags below are set before JAX initialises.
+this file only dispatches.  Only the module of the command being run is imported, and JAX only once
+that command runs (:func:`niasa_jax.runtime.configure` sets the XLA flags, float64 and the
+persistent compilation cache first), so ``niasa --help``, ``niasa COMMAND --help`` and usage errors
+never import JAX.
 
 User errors (:class:`niasa_jax.errors.NiasaError`) print one line and exit with status 2.
 """
@@ -24,23 +26,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("niasa_jax.commands.demo", "the whole pipeline on the bundled example: identify, then Monte Carlo"),
 }
 
+CACHE_HELP = ("do not use the persistent JAX compilation cache (default: on, in $XDG_CACHE_HOME/niasa-jax/jax-compile; "
+              "NIASA_COMPILE_CACHE=DIR moves it, NIASA_COMPILE_CACHE=0 turns it off)")
 
-def configure_jax_host(num_cpu_devices: int | None = None) -> None:
-    """Split the host CPU into one XLA device per core and enable float64.
 
-    One XLA CPU device runs an elementwise batch loop on one core (``shared/JAX-CPU-NOTES.md``), so
-    the batch engine shards trials over host devices.  The flag only works before JAX initialises;
-    an ``XLA_FLAGS`` already set by the user is respected.
-    """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        if num_cpu_devices is None:
-            num_cpu_devices = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        n = num_cpu_devices
-        os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={n}").strip()
-    import jax
+def configure_jax_host(num_cpu_devices: int | None = None, compile_cache: bool = True) -> None:
+    """One XLA device per core, float64 and the compilation cache (:func:`niasa_jax.runtime.configure`)."""
+    from .runtime import configure
 
-    jax.config.update("jax_enable_x64", True)
+    configure(compile_cache, num_cpu_devices=num_cpu_devices)
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -51,12 +45,23 @@ class OneLineParser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _command_in(argv: list[str]) -> str | None:
+    """The subcommand named in ``argv`` (its first non-option word), if it is one."""
+    for a in argv:
+        if not a.startswith("-"):
+            return a if a in COMMANDS else None
+    return None
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; only ``command``'s module is imported to add its options (None: none is)."""
     parser = OneLineParser(prog="niasa", description=__doc__.splitlines()[0] if __doc__ else None)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_) in COMMANDS.items():
         p = sub.add_parser(name, help=help_, description=help_)
         p.set_defaults(_module=module)
+        if name != command:
+            continue
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as exc:  # a command not built yet
@@ -65,14 +70,15 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         mod.add_arguments(p)
+        p.add_argument("--no-compile-cache", action="store_true", help=CACHE_HELP)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    configure_jax_host()
-    from niasa_jax.errors import NiasaError
+    from .errors import NiasaError
 
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(_command_in(argv))
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         parser.print_help()
@@ -80,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "_missing", False):
         print(f"niasa: error: command '{args.command}' is not available in this build", file=sys.stderr)
         return 2
+    os.environ.setdefault("MPLBACKEND", "Agg")  # files only, no windows
+    configure_jax_host(compile_cache=not getattr(args, "no_compile_cache", False))
     mod = importlib.import_module(args._module)
     try:
         return int(mod.run(args) or 0)

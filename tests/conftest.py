@@ -1,12 +1,25 @@
 """Tests run in float64 (the simulator's reference precision) on the CPU, split into two XLA host
-devices so that the sharded batch path is what the tests exercise."""
+devices so that the sharded batch path is what the tests exercise.
+
+The persistent compilation cache of the ``niasa`` command (:mod:`niasa_jax.runtime`) goes to a
+directory of this test session, never to the user's cache: the tests leave no file outside their
+temporary directories, and the many ``niasa`` subprocesses of the suite share compiled programs.
+"""
 
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+_CACHE = tempfile.mkdtemp(prefix="niasa-test-compile-cache-")
+os.environ["NIASA_COMPILE_CACHE"] = _CACHE
 
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    shutil.rmtree(_CACHE, ignore_errors=True)
