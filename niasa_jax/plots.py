@@ -1,26 +1,37 @@
-"""Matplotlib figures for Monte Carlo results (host only, Agg backend, atomic saves)."""
+"""Matplotlib figures for Monte Carlo results (host only, atomic saves).
+
+The ``niasa`` command selects the Agg backend (``MPLBACKEND``); in a notebook or a script the figures
+use whatever backend is active there, and a figure asked for without a path is returned to show.
+"""
 
 from __future__ import annotations
 
 from typing import Any
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from .io_utils import savefig_atomic
 
-from .io_utils import savefig_atomic  # noqa: E402
+
+def _finish(fig: Any, path: str | None, dpi: int) -> Any:
+    """Save ``fig`` atomically to ``path`` and close it; without a path, return it."""
+    if path is None:
+        return fig
+    savefig_atomic(fig, path, dpi=dpi)
+    plt.close(fig)
+    return None
 
 LABELS = {"pid": "PID (factory-like)", "pi_tau": "PI(D), k_I = k_P/τ_d", "niasa": "PID + NIASA"}
 COLORS = {"pid": "tab:red", "pi_tau": "tab:orange", "niasa": "tab:blue"}
 
 
-def settling_figure(summary: dict[str, dict[str, dict[str, Any]]], path: str, title: str | None = None) -> None:
+def settling_figure(summary: dict[str, dict[str, dict[str, Any]]], path: str | None = None, title: str | None = None) -> Any:
     """The paper's Fig. 10: mean settling time (solid) ± one standard deviation (dashed) vs tolerance.
 
     ``summary[controller][tol_key]`` holds ``mean_ms``, ``std_ms``, ``settled_fraction``.  Points
     where not every trial settled are marked with an open circle and the settled percentage.
+    Saved to ``path`` (atomically), or returned as a matplotlib figure when ``path`` is None.
     """
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for c, per_tol in summary.items():
@@ -43,11 +54,10 @@ def settling_figure(summary: dict[str, dict[str, dict[str, Any]]], path: str, ti
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    savefig_atomic(fig, path, dpi=130)
-    plt.close(fig)
+    return _finish(fig, path, 130)
 
 
-def traces_figure(traces: dict[str, dict[str, np.ndarray]], indices: list[int], tol_nm: float, path: str) -> None:
+def traces_figure(traces: dict[str, dict[str, np.ndarray]], indices: list[int], tol_nm: float, path: str | None = None) -> Any:
     """Settling error e = r − x_meas [nm] after the profile end for a few traced trials, one panel each.
 
     ``traces[controller]`` is the output of :func:`niasa_jax.montecarlo.trace_trials` for ``indices``.
@@ -72,5 +82,4 @@ def traces_figure(traces: dict[str, dict[str, np.ndarray]], indices: list[int], 
     axes[0, 0].legend(fontsize=7, loc="upper right")
     axes[-1, 0].set_xlabel("time after the profile end [ms]")
     fig.tight_layout()
-    savefig_atomic(fig, path, dpi=120)
-    plt.close(fig)
+    return _finish(fig, path, 120)

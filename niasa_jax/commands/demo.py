@@ -28,14 +28,15 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.log.exists():
         raise NiasaError(f"example log '{args.log}' not found; pass --log FILE.mcap (a stage log, see docs/mcap.md)")
-    if args.out.exists() and not args.out.is_dir():
-        raise NiasaError(f"--out '{args.out}' exists and is not a directory")
-    args.out.mkdir(parents=True, exist_ok=True)
+    from ..outputs import check_dir
+
+    check_dir("--out", args.out)  # creatable and writable, before any fit or simulation
     nominal = args.out / "nominal.json"
     print(f"== 1/2  niasa identify {args.log} --out {nominal}")
-    rc = niasa(["identify", str(args.log), "--out", str(nominal), "--plot", str(args.out / "identification.png")])
+    cache = ["--no-compile-cache"] if getattr(args, "no_compile_cache", False) else []
+    rc = niasa(["identify", str(args.log), "--out", str(nominal), "--plot", str(args.out / "identification.png"), *cache])
     if rc:
         return rc
     print(f"\n== 2/2  niasa montecarlo --nominal {nominal} --trials {args.trials} --seed {args.seed}")
     return niasa(["montecarlo", "--nominal", str(nominal), "--trials", str(args.trials), "--seed", str(args.seed),
-                  "--out", str(args.out / "results.json"), "--plot", str(args.out / "settling.png")])
+                  "--out", str(args.out / "results.json"), "--plot", str(args.out / "settling.png"), *cache])

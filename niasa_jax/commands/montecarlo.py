@@ -5,22 +5,28 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import platform
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from ..api import CONTROLLER_SETS
 from ..errors import NiasaError
 from .argtypes import positive_int as _positive_int
+from .argtypes import positive_number as _positive_number
 from .argtypes import tolerances_nm as _tolerances
 
-CONTROLLER_SETS = {"pid": ["pid"], "niasa": ["niasa"], "pi_tau": ["pi_tau"], "both": ["pid", "niasa"],
-                   "all": ["pid", "pi_tau", "niasa"]}
+DEFAULT_TRIALS = 2000
+DEFAULT_MAX_TRIALS_UNTIL_CI = 1_000_000
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--trials", type=_positive_int, default=2000, help="number of trials (default 2000)")
+    p.add_argument("--trials", type=_positive_int, default=None,
+                   help=f"number of trials (default {DEFAULT_TRIALS}; with --until-ci the most to run, default "
+                        f"{DEFAULT_MAX_TRIALS_UNTIL_CI:,})")
+    p.add_argument("--until-ci", type=_positive_number, default=None, metavar="PCT",
+                   help="add chunks of trials until every reduction's 95 %% interval has a half-width below PCT "
+                        "percentage points (the result equals a fixed study of that many trials)")
     p.add_argument("--seed", type=int, default=0, help="seed; trial i draws from fold_in(key(seed), i) (default 0)")
     p.add_argument("--controller", choices=sorted(CONTROLLER_SETS), default="both",
                    help="pid, niasa, pi_tau, both (pid + niasa, default) or all three")
@@ -74,31 +80,36 @@ def _fmt(v: float | None, nd: int = 1) -> str:
     return "  -  " if v is None else f"{v:.{nd}f}"
 
 
-def rate_text(res: dict[str, Any]) -> str:
-    rate = res["trial_steps_per_s"]
-    if res["chunks"]["reused"]:
-        return "all read back from the checkpoint" if rate is None else f"{rate / 1e6:.1f} M trial-steps/s on the computed chunks"
-    return f"{rate / 1e6:.1f} M trial-steps/s"
+def rate_text(info: dict[str, Any]) -> str:
+    """The simulation rate in words (over the run without compilation; computed chunks only)."""
+    rate = info["trial_steps_per_s"]
+    if info["chunks"]["reused"]:
+        text = "all read back from the checkpoint" if rate is None else f"{rate / 1e6:.1f} M trial-steps/s on the computed chunks"
+    else:
+        text = f"{rate / 1e6:.1f} M trial-steps/s"
+    return f"{text} (compile {info['compile_seconds']:.1f} s, run {info['run_seconds']:.1f} s)"
 
 
-def print_table(summary: dict[str, dict[str, dict[str, Any]]], reductions: dict[str, dict[str, float | None]], file=sys.stdout) -> None:
+def print_table(summary: dict[str, dict[str, dict[str, Any]]], reductions: dict[str, dict[str, Any]], file=sys.stdout) -> None:
+    """Per band and controller mean ± standard error, std and settled fraction; each reduction with its 95 % interval."""
     ctrls = list(summary)
     tols = list(next(iter(summary.values())))
-    head = f"{'tol [nm]':>8} | " + " | ".join(f"{c + ' mean±std [ms] (settled)':>34}" for c in ctrls)
-    red_cols = list(reductions)
-    head += "".join(f" | {name:>14}" for name in red_cols)
+    red_cols = [k for k in reductions if k.startswith("reduction_pct")]
+    head = f"{'tol [nm]':>8} | " + " | ".join(f"{c + ' mean±se, std [ms] (settled)':>36}" for c in ctrls)
+    head += "".join(f" | {k.replace('reduction_pct', 'reduction').replace('_vs_', ' vs ') + ' [95% CI]':>26}" for k in red_cols)
     print(head, file=file)
     print("-" * len(head), file=file)
     for t in tols:
-        row = f"{t:>8} | "
         cells = []
         for c in ctrls:
             s = summary[c][t]
-            cells.append(f"{_fmt(s['mean_ms']):>9} ± {_fmt(s['std_ms']):<7} ({100 * (s['settled_fraction'] or 0):5.1f}%)".rjust(34))
-        row += " | ".join(cells)
-        for name in red_cols:
-            r = reductions[name][t]
-            row += f" | {('  -' if r is None else f'{r:6.1f} %'):>14}"
+            cells.append(f"{_fmt(s['mean_ms']):>7} ±{_fmt(s['mean_se_ms']):<5} {_fmt(s['std_ms']):>6} "
+                         f"({100 * (s['settled_fraction'] or 0):5.1f}%)".rjust(36))
+        row = f"{t:>8} | " + " | ".join(cells)
+        for k in red_cols:
+            r, ci = reductions[k][t], reductions.get(k.replace("reduction_pct", "reduction_ci95_pct"), {}).get(t)
+            text = "  -" if r is None else f"{r:5.1f} %" + ("" if ci is None else f" [{ci[0]:5.1f}, {ci[1]:5.1f}]")
+            row += f" | {text:>26}"
         print(row, file=file)
 
 
@@ -129,10 +140,10 @@ def _distributed_setup(args: argparse.Namespace) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> int:
+    t_cmd = time.perf_counter()
     from .. import config as config_mod
-    from ..io_utils import write_json_atomic
-    from ..montecarlo import reduction_pct
-    from ..progress import Progress
+    from ..outputs import check_dir, check_file, write_or_fallback
+    from ..study import Study
 
     overrides: dict[str, Any] = {"sim": {}, "controller": {}}
     if args.tolerances_nm is not None:
@@ -145,95 +156,82 @@ def run(args: argparse.Namespace) -> int:
     if args.nominal is not None:
         nominal = read_nominal(args.nominal)
         overrides["controller"].update(nominal)
-    cfg = config_mod.load_config(args.config, overrides)
+    study = Study.from_dict(config_mod.load_config(args.config, overrides))
     controllers = CONTROLLER_SETS[args.controller]
-    # Fail on unwritable outputs before spending the compute.
-    for p in (args.out, args.plot, args.trace_plot):
-        if p is not None and p.parent != Path("") and p.parent.exists() and not p.parent.is_dir():
-            raise NiasaError(f"output path '{p}': '{p.parent}' is not a directory")
+    trials = args.trials or (DEFAULT_MAX_TRIALS_UNTIL_CI if args.until_ci is not None else DEFAULT_TRIALS)
+    if args.until_ci is not None:
+        if "niasa" not in controllers or not ({"pid", "pi_tau"} & set(controllers)):
+            raise NiasaError("--until-ci needs a reduction to measure: use --controller both or all")
+        if args.coordinator is not None:
+            raise NiasaError("--until-ci runs in one process (it decides after every chunk); drop --coordinator")
+    # Fail on unusable outputs before spending the compute (one line naming the option and the path).
+    check_file("--out", args.out)
+    check_file("--plot", args.plot, plot=True)
+    check_file("--trace-plot", args.trace_plot, plot=True)
+    check_dir("--per-trial", args.per_trial)
+    check_dir("--checkpoint", args.checkpoint)
 
     nproc, pid = _distributed_setup(args)
-    import jax
+    from ..api import montecarlo, trace
+    from ..io_utils import write_json_atomic
 
-    from ..fleet import gather_compact, run_compact, split_indices, summarize_compact
+    def note(msg: str) -> None:
+        print(f"niasa: note: {msg}", file=sys.stderr)
 
-    if args.checkpoint is not None and args.checkpoint.exists() and not args.checkpoint.is_dir():
-        raise NiasaError(f"checkpoint path '{args.checkpoint}' exists and is not a directory")
-    indices = split_indices(args.trials, nproc, pid)
-    checkpoint = args.checkpoint
-    if checkpoint is not None and nproc > 1:
-        checkpoint = checkpoint / f"process-{pid}-of-{nproc}"
-    t_start = time.perf_counter()
-    show = not args.quiet and pid == 0
-    with Progress(len(indices) * len(controllers), "trials", enabled=None if show else False) as bar:
-        res = run_compact(cfg, controllers, args.trials, args.seed, indices=indices, progress=bar.update,
-                          checkpoint=checkpoint, per_trial=args.per_trial,
-                          layout_extra={"num_processes": nproc, "process_id": pid})
-    compact = res["compact"]
-    if nproc > 1:
-        compact = gather_compact(compact, args.trials, nproc)
+    result = montecarlo(study, trials, args.seed, controllers, until_ci=args.until_ci, keep_trials=False,
+                        checkpoint=args.checkpoint, per_trial=args.per_trial, progress=not args.quiet, note=note)
+    info = result.info
     if args.checkpoint is not None and not args.quiet:
-        ch = res["chunks"]
-        print(f"checkpoint {checkpoint}: {ch['reused']} chunk(s) read back, {ch['computed']} computed", file=sys.stderr)
+        ck = args.checkpoint / f"process-{pid}-of-{nproc}" if nproc > 1 else args.checkpoint
+        print(f"checkpoint {ck}: {info['chunks']['reused']} chunk(s) read back, {info['chunks']['computed']} computed",
+              file=sys.stderr)
     if pid != 0:
         return 0
-    if not res["chunks"]["reused"]:  # (a resumed run keeps run_compact's rate of the chunks it computed)
-        res["trial_steps_per_s"] = (args.trials * res["n_steps"] * len(controllers) / (time.perf_counter() - t_start))
-    summary = {c: summarize_compact(compact[c], res["tolerances_nm"]) for c in controllers}
-    reductions: dict[str, dict[str, float | None]] = {}
-    if "pid" in controllers and "niasa" in controllers:
-        reductions["reduction_pct"] = reduction_pct(summary["pid"], summary["niasa"])
-    if "pi_tau" in controllers and "niasa" in controllers:
-        reductions["reduction_pct_vs_pi_tau"] = reduction_pct(summary["pi_tau"], summary["niasa"])
-    seconds = time.perf_counter() - t_start
+    doc = result.to_json()
+    if nominal is not None:
+        doc["nominal"] = {"file": str(args.nominal), **nominal}
     if not args.quiet:
-        n_steps = res["n_steps"]
-        print(f"{args.trials} trials x {len(controllers)} controllers, {n_steps} servo periods each "
-              f"({cfg['sim']['record_s'] * 1e3:.0f} ms at {cfg['sim']['servo_rate_hz']:.0f} Hz), seed {args.seed}, "
-              f"{cfg['sim']['precision']}; {seconds:.1f} s, {rate_text(res)} "
+        import jax
+
+        sim = study.sim
+        print(f"{result.trials} trials x {len(controllers)} controllers, {info['n_steps']} servo periods each "
+              f"({sim.record_s * 1e3:.0f} ms at {sim.servo_rate_hz:.0f} Hz), seed {args.seed}, {sim.precision}; "
+              f"{time.perf_counter() - t_cmd:.1f} s, {rate_text(info)} "
               f"on {jax.local_device_count()} {jax.default_backend()} device(s)")
-        print_table(summary, {k.replace("reduction_pct", "reduction").replace("_vs_", " vs "): v for k, v in reductions.items()})
-        if any(s["settled_fraction"] < 1 for c in summary for s in summary[c].values()):
+        print_table(result.summary, result.reductions)
+        if any(s["settled_fraction"] < 1 for c in result.summary for s in result.summary[c].values()):
             print("note: means and std are over settled trials; see settled fraction (unsettled = not inside the band "
                   "at the end of the record)")
-    cfg_out = json.loads(json.dumps(cfg))
-    cfg_out["controller"]["ki_resolved_N_per_m_s"] = config_mod.resolved_ki(cfg)
-    result: dict[str, Any] = {
-        "trials": args.trials,
-        "seed": args.seed,
-        "config": cfg_out,
-        "controllers": summary,
-        **reductions,
-        "seconds": seconds,
-        "trial_steps_per_s": res["trial_steps_per_s"],
-        "devices": {"count": jax.local_device_count(), "backend": jax.default_backend()},
-        "host": platform.node(),
-    }
-    if nproc > 1:
-        result["processes"] = {"count": nproc, "devices_total": jax.device_count()}
-    if args.checkpoint is not None:
-        result["checkpoint"] = {"dir": str(args.checkpoint), **res["chunks"]}
-    if args.per_trial is not None:
-        result["per_trial"] = str(args.per_trial)
-    if nominal is not None:
-        result["nominal"] = {"file": str(args.nominal), **nominal}
+        if "ci_method" in doc:
+            print(f"95 % intervals: {doc['ci_method']}")
+        u = info["until_ci"]
+        if u is not None:
+            worst = u["max_half_width_pct"]
+            print(f"--until-ci {args.until_ci:g}: " + (f"reached after {result.trials} trials" if u["reached"] else
+                  f"not reached within --trials {trials} (widest half-width {worst:.2f} points)"))
+    failures = list(info["output_errors"])
     if args.out is not None:
-        write_json_atomic(args.out, result)
-        if not args.quiet:
+        doc["seconds"] = time.perf_counter() - t_cmd  # the whole command
+        msg, fallback = write_or_fallback("--out", args.out, lambda p: write_json_atomic(p, doc), "montecarlo")
+        if msg is not None:
+            failures.append(msg)
+            if fallback is None:  # nowhere to write: the result goes to stdout rather than nowhere
+                print(json.dumps(doc, indent=2, allow_nan=False))
+        elif not args.quiet:
             print(f"wrote {args.out}")
     if args.plot is not None:
-        from ..plots import settling_figure
-
-        settling_figure(summary, str(args.plot), title=f"{args.trials} simulated 5 mm moves, seed {args.seed}")
-        if not args.quiet:
+        msg, _ = write_or_fallback("--plot", args.plot, result.plot, "settling")
+        if msg is not None:
+            failures.append(msg)
+        elif not args.quiet:
             print(f"wrote {args.plot}")
     if args.trace_plot is not None:
-        from ..montecarlo import trace_trials
-        from ..plots import traces_figure
-
-        idx = list(range(min(args.traces, args.trials)))
-        traces = {c: trace_trials(cfg, c, args.seed, idx) for c in controllers}
-        traces_figure(traces, idx, float(min(res["tolerances_nm"])), str(args.trace_plot))
-        if not args.quiet:
+        traces = trace(study, range(min(args.traces, result.trials)), args.seed, controllers)
+        msg, _ = write_or_fallback("--trace-plot", args.trace_plot, traces.plot, "traces")
+        if msg is not None:
+            failures.append(msg)
+        elif not args.quiet:
             print(f"wrote {args.trace_plot}")
-    return 0
+    for msg in failures:
+        print(f"niasa: error: {msg}", file=sys.stderr)
+    return 2 if failures else 0

@@ -167,6 +167,9 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise NiasaError(f"--out: cannot create directory '{out}': {exc.strerror}") from None
+    from ..outputs import check_dir
+
+    check_dir("--out", out)  # writable, before any simulation
     t_start = time.perf_counter()
     steps = _Steps(6)
     delta_keys = [s for s, _ in opt["deltas"]]
