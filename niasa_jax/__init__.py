@@ -31,6 +31,8 @@ is cheap: the names load on first use, and JAX is imported only then.
 from __future__ import annotations
 
 import importlib
+import sys
+import types
 from typing import TYPE_CHECKING, Any
 
 # public name -> (module, attribute)
@@ -47,7 +49,6 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "LogUniform": ("niasa_jax.study", "LogUniform"),
     "Normal": ("niasa_jax.study", "Normal"),
     "LogNormal": ("niasa_jax.study", "LogNormal"),
-    "montecarlo": ("niasa_jax.api", "montecarlo"),
     "MonteCarloResult": ("niasa_jax.api", "MonteCarloResult"),
     "trace": ("niasa_jax.api", "trace"),
     "Traces": ("niasa_jax.api", "Traces"),
@@ -63,7 +64,7 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "settling_ms": ("niasa_jax.paper", "settling_ms"),
 }
 
-__all__ = list(_EXPORTS)
+__all__ = ["montecarlo", *_EXPORTS]
 
 
 def __getattr__(name: str) -> Any:
@@ -78,6 +79,31 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
+
+
+class _Package(types.ModuleType):
+    """The package's module type: ``niasa_jax.montecarlo`` is the API function, for good.
+
+    The engine module ``niasa_jax/montecarlo.py`` has the same name, and importing it binds it as
+    the package's attribute ``montecarlo``.  The attribute stays the function
+    (:func:`niasa_jax.api.montecarlo`), which also forwards attribute access to that module, so
+    ``import niasa_jax.montecarlo as mc; mc.build_study`` and ``from niasa_jax.montecarlo import X``
+    keep working.
+    """
+
+    @property
+    def montecarlo(self) -> Any:
+        from .api import MODULE_FUNCTION
+
+        return MODULE_FUNCTION
+
+    @montecarlo.setter
+    def montecarlo(self, value: Any) -> None:
+        if not (isinstance(value, types.ModuleType) and value.__name__ == __name__ + ".montecarlo"):
+            raise AttributeError("niasa_jax.montecarlo is the API function and cannot be replaced")
+
+
+sys.modules[__name__].__class__ = _Package
 
 
 if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerly

@@ -273,3 +273,34 @@ def trace(study: Study | None = None, indices: Sequence[int] = (0,), seed: int =
     with jax.enable_x64(True):
         data = {c: trace_trials(cfg, c, int(seed), list(idx)) for c in _controllers(controllers)}
     return Traces(study=study, seed=int(seed), indices=idx, data=data)
+
+
+class _ModuleFunction:
+    """A function that also stands for the module of the same name (``niasa_jax.montecarlo``).
+
+    Calling it calls the function; any other attribute is the module's (imported on first use).
+    """
+
+    def __init__(self, fn: Callable[..., Any], module: str):
+        import functools
+        import inspect
+
+        functools.update_wrapper(self, fn)
+        self.__doc__ = f"{fn.__name__}{inspect.signature(fn)}\n\n{fn.__doc__}"
+        self._module = module
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        return self.__wrapped__(*args, **kwargs)  # type: ignore[attr-defined]
+
+    def __getattr__(self, name: str) -> Any:
+        import importlib
+
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(importlib.import_module(self._module), name)
+
+    def __repr__(self) -> str:
+        return f"<function niasa_jax.montecarlo (engine module: {self._module})>"
+
+
+MODULE_FUNCTION = _ModuleFunction(montecarlo, "niasa_jax.montecarlo")

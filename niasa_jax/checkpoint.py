@@ -37,6 +37,7 @@ import json
 import os
 import socket
 import time
+import zipfile
 from pathlib import Path
 from typing import Any, Callable
 
@@ -244,7 +245,7 @@ class Checkpoint:
             with np.load(p) as z:
                 meta = json.loads(z["meta"].tobytes().decode())
                 arrays = {k: z[k] for k in COMPACT_FIELDS}
-        except (OSError, ValueError, KeyError, EOFError) as exc:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
             return None, f"unreadable ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
         want = self._meta(controller, chunk, indices)
         bad = [k for k in want if meta.get(k) != want[k]]

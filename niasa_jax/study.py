@@ -156,6 +156,11 @@ def _to_plain(value: Any) -> Any:
     return copy.deepcopy(value)
 
 
+def _plain_changes(changes: Mapping[str, Any]) -> dict[str, Any]:
+    """A dict of section changes in the config dict's form (Distribution objects as their dicts)."""
+    return {k: _to_plain(v) for k, v in changes.items()}
+
+
 class _Section:
     """Methods shared by the generated section classes."""
 
@@ -227,7 +232,7 @@ class _StudyMethods:
             if isinstance(v, cls):
                 merged[s] = v.to_dict()
             elif isinstance(v, Mapping):  # a dict of changes onto the default section
-                merged[s] = _config.deep_merge(_config.DEFAULTS[s], dict(v), s + ".")
+                merged[s] = _config.deep_merge(_config.DEFAULTS[s], _plain_changes(v), s + ".")
             else:
                 raise NiasaError(f"config key '{s}' must be a table of settings or a {cls.__name__}, got {v!r}")
         _config.validate(merged)
@@ -264,7 +269,8 @@ class _StudyMethods:
         for s, v in sections.items():
             if s not in SECTIONS:
                 raise NiasaError(f"unknown config key '{s}'; expected one of: {', '.join(sorted(SECTIONS))}")
-            out[s] = _config.deep_merge(getattr(self, s).to_dict(), dict(v), s + ".") if isinstance(v, Mapping) else v
+            out[s] = (_config.deep_merge(getattr(self, s).to_dict(), _plain_changes(v), s + ".") if isinstance(v, Mapping)
+                      else v)
         return dataclasses.replace(self, **out)  # type: ignore[type-var]
 
     def to_dict(self) -> dict[str, Any]:

@@ -3,7 +3,9 @@ devices so that the sharded batch path is what the tests exercise.
 
 The persistent compilation cache of the ``niasa`` command (:mod:`niasa_jax.runtime`) goes to a
 directory of this test session, never to the user's cache: the tests leave no file outside their
-temporary directories, and the many ``niasa`` subprocesses of the suite share compiled programs.
+temporary directories, and the test process and the many ``niasa`` subprocesses of the suite share
+compiled programs (a cached program is the same binary: results are bit-identical, tested in
+tests/test_startup.py).
 """
 
 import os
@@ -18,7 +20,10 @@ os.environ["NIASA_COMPILE_CACHE"] = _CACHE
 
 import jax  # noqa: E402
 
+from niasa_jax.runtime import configure  # noqa: E402
+
 jax.config.update("jax_enable_x64", True)
+configure(_CACHE)  # the pytest process shares the session's cache too (before its first compilation)
 
 
 def pytest_sessionfinish(session, exitstatus):
