@@ -278,7 +278,9 @@ def trace(study: Study | None = None, indices: Sequence[int] = (0,), seed: int =
 class _ModuleFunction:
     """A function that also stands for the module of the same name (``niasa_jax.montecarlo``).
 
-    Calling it calls the function; any other attribute is the module's (imported on first use).
+    Calling it calls the function; any other attribute is the module's (imported on first use), and
+    setting one sets the module's (so ``import niasa_jax.montecarlo as mc; mc.make_trial = f`` patches
+    the engine as it always did).
     """
 
     def __init__(self, fn: Callable[..., Any], module: str):
@@ -292,12 +294,24 @@ class _ModuleFunction:
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         return self.__wrapped__(*args, **kwargs)  # type: ignore[attr-defined]
 
-    def __getattr__(self, name: str) -> Any:
+    def _target(self) -> Any:
         import importlib
 
+        return importlib.import_module(self._module)
+
+    def __getattr__(self, name: str) -> Any:
         if name.startswith("__"):
             raise AttributeError(name)
-        return getattr(importlib.import_module(self._module), name)
+        return getattr(self._target(), name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name == "_module" or (name.startswith("__") and name.endswith("__")):
+            object.__setattr__(self, name, value)  # its own state (functools.update_wrapper, _module)
+        else:
+            setattr(self._target(), name, value)  # mc.make_trial = wrapper patches the module, as before
+
+    def __delattr__(self, name: str) -> None:
+        delattr(self._target(), name)
 
     def __repr__(self) -> str:
         return f"<function niasa_jax.montecarlo (engine module: {self._module})>"

@@ -271,7 +271,7 @@ def padded_chunk_size(chunk_size: int, n_trials: int, n_devices: int) -> int:
     return max(c for c in sizes if c * math.ceil(n / c) <= 1.02 * best)
 
 
-_EXECUTABLES: collections.OrderedDict[Any, Any] = collections.OrderedDict()  # (study, mesh, chunk, types) -> program
+_EXECUTABLES: collections.OrderedDict[Any, Any] = collections.OrderedDict()  # (chunk fn, chunk, types) -> program
 _MAX_EXECUTABLES = 32
 
 
@@ -304,12 +304,13 @@ class ChunkRunner:
 
     def _executable(self, idx_dev: jax.Array) -> Any:
         seed_arr, dyn_r, tol_r = self._args
-        key = (self.study, self.mesh, self.chunk, jax.tree_util.tree_structure(dyn_r),
+        fn = _compiled_chunk(self.study, self.mesh)  # a new function after _compiled_chunk.cache_clear(): retraced
+        key = (fn, self.chunk, jax.tree_util.tree_structure(dyn_r),
                tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves((seed_arr, dyn_r, tol_r))))
         exe = _EXECUTABLES.get(key)
         if exe is None:
             t0 = time.perf_counter()
-            exe = _compiled_chunk(self.study, self.mesh).lower(seed_arr, idx_dev, dyn_r, tol_r).compile()
+            exe = fn.lower(seed_arr, idx_dev, dyn_r, tol_r).compile()
             self.compile_seconds += time.perf_counter() - t0
             _EXECUTABLES[key] = exe
             while len(_EXECUTABLES) > _MAX_EXECUTABLES:

@@ -56,16 +56,19 @@ _SENTINEL = 1e300  # an unsettled trial in the quantiles (as np.quantile on +inf
 # Exact sums of float64 values
 
 
+def _dyadic_parts(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """int64 mantissas ``m`` (< 2**53), shifts ``s`` >= 0 and one exponent ``e``: ``x == m * 2**(s + e)`` exactly."""
+    m, ex = np.frexp(np.asarray(x, dtype=np.float64))
+    mant = np.ldexp(m, 53).astype(np.int64)  # exact: a float64 has 53 significant bits
+    exp = ex.astype(np.int64) - 53
+    nz = mant != 0
+    e0 = int(exp[nz].min()) if nz.any() else 0
+    return mant, np.where(nz, exp - e0, 0), e0
+
+
 def _dyadic(x: np.ndarray) -> tuple[np.ndarray, int]:
     """Python integers ``X`` (object array) and one exponent ``e`` with ``x == X * 2**e`` exactly."""
-    m, e = np.frexp(np.asarray(x, dtype=np.float64))
-    mant = np.ldexp(m, 53).astype(np.int64)  # exact: a float64 has 53 significant bits
-    exp = e.astype(np.int64) - 53
-    nz = mant != 0
-    if not nz.any():
-        return np.zeros(mant.shape, dtype=object), 0
-    e0 = int(exp[nz].min())
-    shift = np.where(nz, exp - e0, 0)
+    mant, shift, e0 = _dyadic_parts(x)
     return mant.astype(object) << shift.astype(object), e0
 
 
@@ -73,53 +76,74 @@ def _frac(total: int, e: int) -> Fraction:
     return Fraction(total << e) if e >= 0 else Fraction(total, 1 << -e)
 
 
+_LIMB = 22  # bits per limb: a limb product is < 2**44, so 2**19 of them sum exactly in int64
+_BLOCK = 1 << 19
+
+
+def _limbs(mant: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """int64[L, n] limbs of ``mant * 2**shift`` (:func:`_dyadic_parts`): X = Σ_k limbs[k] 2**(22k)."""
+    mask = (1 << _LIMB) - 1
+    top = int((shift + 53).max()) if len(mant) else 0
+    out = []
+    for k in range(max(1, -(-top // _LIMB))):
+        o = _LIMB * k - shift  # bit of the mantissa at the limb's lowest bit
+        right = np.right_shift(mant, np.clip(o, 0, 63)) & mask
+        up = np.clip(-o, 0, _LIMB)
+        left = np.left_shift(mant & np.right_shift(mask, up), up)
+        out.append(np.where(o >= 0, right, np.where(-o >= _LIMB, 0, left)))
+    return np.array(out, dtype=np.int64)
+
+
+def _combine(coeffs: np.ndarray) -> int:
+    """Σ_{p,q} coeffs[p, q] 2**(22 (p + q)) (or Σ_p coeffs[p] 2**(22 p)) as a Python integer."""
+    c = np.atleast_2d(coeffs)
+    return sum(int(c[p, q]) << (_LIMB * (p + q)) for p in range(c.shape[0]) for q in range(c.shape[1]))
+
+
+def _gathered(values: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, int]:
+    """Limbs of ``values[idx]`` (int64[L, n]) and the common exponent."""
+    mant, shift, e = _dyadic_parts(values)
+    return _limbs(mant, shift)[:, idx], e
+
+
+def _blocks(n: int):
+    return (slice(k, k + _BLOCK) for k in range(0, n, _BLOCK))
+
+
+def indexed_sums(values: np.ndarray, idx: np.ndarray) -> tuple[Fraction, Fraction]:
+    """(Σ_i v[idx_i], Σ_i v[idx_i]²) of finite float64 ``values``, exactly, in int64 limb arithmetic."""
+    idx = np.asarray(idx).ravel()
+    if idx.size == 0:
+        return Fraction(0), Fraction(0)
+    G, e = _gathered(values, idx)
+    s1 = sum(_combine(G[:, b].sum(axis=1)[None, :]) for b in _blocks(idx.size))
+    s2 = sum(_combine(G[:, b] @ G[:, b].T) for b in _blocks(idx.size))
+    return _frac(s1, e), _frac(s2, 2 * e)
+
+
 def exact_sums(x: np.ndarray) -> tuple[Fraction, Fraction]:
     """(Σx, Σx²) of finite float64 values, exactly."""
-    u, c = np.unique(np.asarray(x, dtype=np.float64), return_counts=True)
-    if u.size == 0:
-        return Fraction(0), Fraction(0)
-    X, e = _dyadic(u)
-    C = c.astype(object)
-    return _frac(int((C * X).sum()), e), _frac(int((C * X * X).sum()), 2 * e)
-
-
-_LIMB = 22  # bits per limb: a limb product is < 2**44, so 2**19 of them sum exactly in int64
-
-
-def _limbs(X: np.ndarray) -> np.ndarray:
-    """int64[L, n] limbs of non-negative Python integers: X = Σ_k limbs[k] 2**(22k)."""
-    bits = max((int(v).bit_length() for v in X), default=0)
-    mask = (1 << _LIMB) - 1
-    return np.array([((X >> (_LIMB * k)) & mask).astype(np.int64) for k in range(max(1, -(-bits // _LIMB)))])
-
-
-def _exact_dot(la: np.ndarray, ia: np.ndarray, lb: np.ndarray, ib: np.ndarray) -> int:
-    """Σ_i A[ia_i] B[ib_i] exactly, A and B given as limbs (:func:`_limbs`)."""
-    total = 0
-    block = 1 << 19
-    for p in range(la.shape[0]):
-        for q in range(lb.shape[0]):
-            s = sum(int(np.dot(la[p, ia[k:k + block]], lb[q, ib[k:k + block]])) for k in range(0, len(ia), block))
-            total += s << (_LIMB * (p + q))
-    return total
+    u, inv = np.unique(np.asarray(x, dtype=np.float64), return_inverse=True)
+    return indexed_sums(u, inv)
 
 
 def exact_cross(a: np.ndarray, b: np.ndarray) -> tuple[Fraction, Fraction, Fraction]:
     """(Σa, Σb, Σab) of paired finite float64 values, exactly.
 
-    Each side is reduced to its distinct values (a few thousand servo periods) as exact integers;
-    the products are summed over the trials in 22-bit limbs with int64 arithmetic.
+    Each side is reduced to its distinct values (a few thousand servo periods); the values are
+    split into 22-bit limbs and summed and multiplied over the trials with int64 arithmetic.
     """
     if len(a) == 0:
         return Fraction(0), Fraction(0), Fraction(0)
     ua, ia = np.unique(np.asarray(a, np.float64), return_inverse=True)
     ub, ib = np.unique(np.asarray(b, np.float64), return_inverse=True)
-    Xa, ea = _dyadic(ua)
-    Xb, eb = _dyadic(ub)
-    ca = np.bincount(ia, minlength=len(ua)).astype(object)
-    cb = np.bincount(ib, minlength=len(ub)).astype(object)
-    return (_frac(int((ca * Xa).sum()), ea), _frac(int((cb * Xb).sum()), eb),
-            _frac(_exact_dot(_limbs(Xa), ia.ravel(), _limbs(Xb), ib.ravel()), ea + eb))
+    Ga, ea = _gathered(ua, ia.ravel())
+    Gb, eb = _gathered(ub, ib.ravel())
+    n = Ga.shape[1]
+    sa = sum(_combine(Ga[:, k].sum(axis=1)[None, :]) for k in _blocks(n))
+    sb = sum(_combine(Gb[:, k].sum(axis=1)[None, :]) for k in _blocks(n))
+    sx = sum(_combine(Ga[:, k] @ Gb[:, k].T) for k in _blocks(n))
+    return _frac(sa, ea), _frac(sb, eb), _frac(sx, ea + eb)
 
 
 def _quantile(counts: np.ndarray, values: np.ndarray, q: float) -> float:
@@ -199,22 +223,31 @@ class SettleStats:
                 raise ValueError(f"settle index out of range 0..{self.n_bins - 1}")
             self.counts[j] += np.bincount(b, minlength=self.n_bins + 1)
             t, bi = st[ok, j], b[ok]
-            if t.size:
-                order = np.lexsort((t, bi))
-                t, bi = t[order], bi[order]
-                first = np.r_[True, bi[1:] != bi[:-1]]
-                last = np.r_[bi[1:] != bi[:-1], True]
-                self._set_values(j, bi[first], t[first], t[last])
+            if not t.size:
+                continue
+            v = np.full(self.n_bins, np.nan)
+            v[bi] = t
+            same = bool(np.array_equal(v[bi], t))  # every trial of a bin has the bin's time (always, here)
+            if not same:
+                v[:] = np.nan
+                np.fmin.at(v, bi, t)
+            bins = np.flatnonzero(~np.isnan(v))
+            self._set_values(j, bins, v[bins], same)
+            if same:  # the exact sums over the occupied bins' values, indexed by trial
+                where = np.zeros(self.n_bins, dtype=np.int64)
+                where[bins] = np.arange(len(bins))
+                s1, s2 = indexed_sums(v[bins], where[bi])
+            else:
                 s1, s2 = exact_sums(t)
-                self.s1[j] += s1
-                self.s2[j] += s2
+            self.s1[j] += s1
+            self.s2[j] += s2
 
-    def _set_values(self, j: int, bins: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    def _set_values(self, j: int, bins: np.ndarray, vmin: np.ndarray, uniform: bool) -> None:
         old = self.values[j, bins]
         have = ~np.isnan(old)
-        if np.any(lo != hi) or np.any(old[have] != lo[have]):
+        if not uniform or np.any(old[have] != vmin[have]):
             self.uniform = False
-        self.values[j, bins] = np.where(have, np.fmin(old, lo), lo)
+        self.values[j, bins] = np.where(have, np.fmin(old, vmin), vmin)
 
     def merge(self, other: "SettleStats") -> "SettleStats":
         """Add another accumulator of the same bands and bins (another chunk, another process) into this one."""
@@ -226,7 +259,7 @@ class SettleStats:
         for j in range(len(self.tolerances_nm)):
             have = ~np.isnan(other.values[j])
             bins = np.flatnonzero(have)
-            self._set_values(j, bins, other.values[j, bins], other.values[j, bins])
+            self._set_values(j, bins, other.values[j, bins], True)
             self.s1[j] += other.s1[j]
             self.s2[j] += other.s2[j]
         return self
