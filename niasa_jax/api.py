@@ -12,6 +12,7 @@ seed give the same JSON from the shell and from Python.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import platform
@@ -43,6 +44,20 @@ def _controllers(controllers: str | Sequence[str]) -> tuple[str, ...]:
         raise NiasaError(f"controllers must be distinct names out of {', '.join(CONTROLLERS)} "
                          f"(or one of {', '.join(CONTROLLER_SETS)}), got {controllers!r}")
     return out
+
+
+def check_until_ci(controllers: Sequence[str], until_ci: float | None, processes: int = 1) -> None:
+    """Refuse an ``until_ci`` that cannot work: not a positive number, no reduction to measure, several processes."""
+    if until_ci is None:
+        return
+    if isinstance(until_ci, bool) or not (isinstance(until_ci, (int, float)) and until_ci > 0 and math.isfinite(until_ci)):
+        raise NiasaError(f"until_ci must be a positive number of percentage points, got {until_ci!r}")
+    if "niasa" not in controllers or not ({"pid", "pi_tau"} & set(controllers)):
+        raise NiasaError("--until-ci / until_ci needs a reduction to measure: run niasa with pid or pi_tau "
+                         "(--controller both or all)")
+    if processes > 1:
+        raise NiasaError("--until-ci / until_ci runs in one process (it decides after every chunk); drop "
+                         "--coordinator, or run a fixed number of trials")
 
 
 def _is_int(v: Any) -> bool:
@@ -180,26 +195,21 @@ def montecarlo(study: Study | None = None, trials: int = 2000, seed: int = 0,
     if not _is_int(seed):
         raise NiasaError(f"seed must be an integer, got {seed!r}")
     ctrls = _controllers(controllers)
-    if until_ci is not None and not (isinstance(until_ci, (int, float)) and until_ci > 0 and math.isfinite(until_ci)):
-        raise NiasaError(f"until_ci must be a positive number of percentage points, got {until_ci!r}")
+    check_until_ci(ctrls, until_ci)
     cfg = study.to_dict()
     nproc, pid = jax.process_count(), jax.process_index()
-    if until_ci is not None and nproc > 1:
-        raise NiasaError("until_ci runs in one process (it decides after every chunk); drop --coordinator, or "
-                         "run a fixed number of trials")
+    check_until_ci(ctrls, until_ci, nproc)
     keep = trials <= KEEP_TRIALS_UP_TO if keep_trials is None else bool(keep_trials)
     indices = split_indices(trials, nproc, pid)
     ck = None if checkpoint is None else (Path(checkpoint) / f"process-{pid}-of-{nproc}" if nproc > 1 else Path(checkpoint))
+    bar = (contextlib.nullcontext() if callable(progress) else
+           Progress(len(indices) * len(ctrls), "trials", enabled=None if progress and pid == 0 else False))
     with jax.enable_x64(True):
-        if callable(progress):
-            res = run_study(cfg, list(ctrls), trials, int(seed), indices=indices, progress=progress, devices=devices,
+        with bar:
+            res = run_study(cfg, list(ctrls), trials, int(seed), indices=indices, devices=devices,
+                            progress=progress if callable(progress) else bar.update,  # type: ignore[union-attr]
                             checkpoint=ck, per_trial=per_trial, keep_trials=keep, until_ci=until_ci, note=note,
                             layout_extra={"num_processes": nproc, "process_id": pid})
-        else:
-            with Progress(len(indices) * len(ctrls), "trials", enabled=None if progress and pid == 0 else False) as bar:
-                res = run_study(cfg, list(ctrls), trials, int(seed), indices=indices, progress=bar.update,
-                                devices=devices, checkpoint=ck, per_trial=per_trial, keep_trials=keep,
-                                until_ci=until_ci, note=note, layout_extra={"num_processes": nproc, "process_id": pid})
         stats, pairs = res["stats"], res["paired"]
         compact = res.get("compact")
         if nproc > 1:

@@ -141,12 +141,6 @@ def load_per_trial(directory: str | Path, controller: str) -> dict[str, np.ndarr
 # The run
 
 
-def _current_ci(stats: dict[str, SettleStats], pairs: dict[str, PairedStats]) -> dict[str, dict[str, list[float] | None]]:
-    summary = {c: s.summary() for c, s in stats.items()}
-    return {ci_name(name): p.reduction_ci95_pct(stats[p.base], stats[p.new], reduction_pct(summary[p.base], summary[p.new]))
-            for name, p in pairs.items()}
-
-
 def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, *,
               indices: np.ndarray | None = None, progress: Callable[[int], None] | None = None,
               devices: list[Any] | None = None, checkpoint: str | Path | None = None,
@@ -193,7 +187,7 @@ def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: 
     pairs = {name: PairedStats(b, m, len(tol_nm)) for name, (b, m) in REDUCTIONS.items()
              if b in controllers and m in controllers}
     if until_ci is not None and not pairs:
-        raise NiasaError("until_ci needs a reduction to measure: run pid (or pi_tau) and niasa together")
+        raise NiasaError("until_ci needs a reduction to measure: run niasa with pid or pi_tau")
     say = note or (lambda msg: None)
     errors: list[str] = []
 
@@ -254,7 +248,8 @@ def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: 
                 p.add(arrays[p.base]["settle_time"], arrays[p.new]["settle_time"])
             trials_run = lo + len(cidx)
             if until_ci is not None:
-                reached = max(max_half_width(ci) for ci in _current_ci(stats, pairs).values())
+                blocks = summaries(stats, pairs)
+                reached = max(max_half_width(blocks[ci_name(name)]) for name in pairs)
                 if reached < until_ci:
                     break
     finally:
@@ -307,22 +302,18 @@ def _allgather_bytes(data: bytes) -> list[bytes]:
     return [g[i, : int(sizes[i])].tobytes() for i in range(len(sizes))]
 
 
+def _merged(parts: list[Any]) -> Any:
+    first = parts[0]
+    for q in parts[1:]:
+        first.merge(q)
+    return first
+
+
 def gather_stats(stats: dict[str, SettleStats], pairs: dict[str, PairedStats]) -> tuple[dict[str, SettleStats], dict[str, PairedStats]]:
     """Every process's statistics merged (by adding), on every process: a few hundred kB per
     controller go over the network, whatever the number of trials."""
-    merged_s: dict[str, SettleStats] = {}
-    for c, s in stats.items():
-        parts = [SettleStats.from_bytes(b) for b in _allgather_bytes(s.to_bytes())]
-        merged_s[c] = parts[0]
-        for q in parts[1:]:
-            merged_s[c].merge(q)
-    merged_p: dict[str, PairedStats] = {}
-    for name, p in pairs.items():
-        parts_p = [PairedStats.from_bytes(b) for b in _allgather_bytes(p.to_bytes())]
-        merged_p[name] = parts_p[0]
-        for q in parts_p[1:]:
-            merged_p[name].merge(q)
-    return merged_s, merged_p
+    return ({c: _merged([SettleStats.from_bytes(b) for b in _allgather_bytes(s.to_bytes())]) for c, s in stats.items()},
+            {k: _merged([PairedStats.from_bytes(b) for b in _allgather_bytes(p.to_bytes())]) for k, p in pairs.items()})
 
 
 def summaries(stats: dict[str, SettleStats], pairs: dict[str, PairedStats]) -> dict[str, Any]:

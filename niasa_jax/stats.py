@@ -66,12 +66,6 @@ def _dyadic_parts(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     return mant, np.where(nz, exp - e0, 0), e0
 
 
-def _dyadic(x: np.ndarray) -> tuple[np.ndarray, int]:
-    """Python integers ``X`` (object array) and one exponent ``e`` with ``x == X * 2**e`` exactly."""
-    mant, shift, e0 = _dyadic_parts(x)
-    return mant.astype(object) << shift.astype(object), e0
-
-
 def _frac(total: int, e: int) -> Fraction:
     return Fraction(total << e) if e >= 0 else Fraction(total, 1 << -e)
 

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..api import CONTROLLER_SETS
+from ..api import CONTROLLER_SETS, check_until_ci
 from ..errors import NiasaError
 from .argtypes import positive_int as _positive_int
 from .argtypes import positive_number as _positive_number
@@ -159,11 +159,7 @@ def run(args: argparse.Namespace) -> int:
     study = Study.from_dict(config_mod.load_config(args.config, overrides))
     controllers = CONTROLLER_SETS[args.controller]
     trials = args.trials or (DEFAULT_MAX_TRIALS_UNTIL_CI if args.until_ci is not None else DEFAULT_TRIALS)
-    if args.until_ci is not None:
-        if "niasa" not in controllers or not ({"pid", "pi_tau"} & set(controllers)):
-            raise NiasaError("--until-ci needs a reduction to measure: use --controller both or all")
-        if args.coordinator is not None:
-            raise NiasaError("--until-ci runs in one process (it decides after every chunk); drop --coordinator")
+    check_until_ci(controllers, args.until_ci, 2 if args.coordinator is not None else 1)
     # Fail on unusable outputs before spending the compute (one line naming the option and the path).
     check_file("--out", args.out)
     check_file("--plot", args.plot, plot=True)
