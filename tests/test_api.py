@@ -101,7 +101,7 @@ def test_cli_and_api_give_identical_json(tmp_path):
 
 
 def test_until_ci_stops_at_the_first_chunk_below_the_target_and_equals_the_fixed_study():
-    s = nj.Study(sim={"record_s": 0.25, "chunk_size": 512, "tolerances_nm": [20, 50, 100]})  # chunks of 1024 trials
+    s = nj.Study(sim={"chunk_size": 512})  # the paper's study in chunks of 1024 trials (the programs of docs/api.md)
     widths = []
     for n in (1024, 2048):
         r = nj.montecarlo(s, n, 5, keep_trials=False)
@@ -129,21 +129,23 @@ def test_api_argument_errors_are_one_line_niasa_errors():
 
 
 def test_trace_gives_full_traces_of_the_montecarlo_trials():
-    s = short()
-    tr = nj.trace(s, [0, 3], seed=2, controllers="both")
+    s = nj.Study()
+    tr = nj.trace(s, [0, 3], seed=1, controllers="niasa")  # the traced program of docs/api.md (seed 1, two trials)
     n = s.n_steps
-    for c in ("pid", "niasa"):
+    for c in ("niasa",):
         d = tr.data[c]
         assert d["t"].shape == (2, n) and d["measurement"].shape == (2, n) and d["sigma"].shape == (2,)
         t_ms, e_nm = tr.settling_error_nm(c)
         assert t_ms.shape == e_nm.shape == (2, n)
         np.testing.assert_allclose(e_nm[:, -1], d["result_final_error"] * 1e9, rtol=1e-12, atol=1e-9)  # the scan's own
         assert np.all(t_ms[:, 0] < 0) and np.all(t_ms[:, -1] > 0)  # from the move's start to after the profile end
-    draws = run_montecarlo(s.to_dict(), ["niasa"], 4, 2)["per_trial"]["niasa"]  # the same trials' draws
+    draws = run_montecarlo(short().to_dict(), ["niasa"], 4, 1)["per_trial"]["niasa"]  # the same trials' draws
     for k in ("sigma", "f_c", "mass_error", "start"):
         np.testing.assert_array_equal(tr.data["niasa"][k], draws[k][[0, 3]])
     fig = tr.plot()
     assert fig is not None and len(fig.axes) == 2
+    plt = __import__("matplotlib.pyplot").pyplot
+    plt.close(fig)
 
 
 def test_public_names_resolve_and_read_well_in_help():

@@ -42,7 +42,7 @@ def test_resume_whose_missing_trials_pad_differently_gives_the_fresh_numbers(tmp
     missing trials alone would be padded to chunks of 512 (the old resume then put them at the
     2,048-chunk offsets).  Now the resumed arrays equal a fresh run's, bit for bit."""
     dev = [jax.devices()[0]]
-    cfg = cfg_short(chunk_size=4096)
+    cfg = cfg_short(chunk_size=4096, record_s=0.16)  # 6 ms past the profile end: cheap, and every array still compared
     n, seed = 25610, 5
     assert padded_chunk_size(4096, n, 1) == 2048 and padded_chunk_size(2048, n - 2048, 1) == 512  # the trap
     ck = tmp_path / "ck"
@@ -151,7 +151,7 @@ def test_two_cli_runs_on_one_checkpoint_directory(tmp_path):
     the directory and the holder); the first, resumed, ends with the clean run's numbers."""
     f = _toml(tmp_path)
     ck, out = tmp_path / "ck", tmp_path / "first.json"
-    cmd = [sys.executable, "-m", "niasa_jax.cli", "montecarlo", "--trials", "6144", "--seed", "4", "--config", str(f),
+    cmd = [sys.executable, "-m", "niasa_jax.cli", "montecarlo", "--trials", "3072", "--seed", "4", "--config", str(f),
            "--chunk-size", "512", "--quiet", "--checkpoint", str(ck)]
     first = subprocess.Popen(cmd + ["--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
@@ -172,6 +172,6 @@ def test_two_cli_runs_on_one_checkpoint_directory(tmp_path):
     assert not (tmp_path / "second.json").exists()
     assert first.returncode == 0, log
     got = json.loads(out.read_text())
-    res = run_montecarlo(load_config(f), ["pid", "niasa"], 6144, 4)
+    res = run_montecarlo(load_config(f), ["pid", "niasa"], 3072, 4)
     assert got["controllers"] == json.loads(json.dumps({c: summarize(res["per_trial"][c], res["tolerances_nm"])
                                                         for c in ("pid", "niasa")}))

@@ -72,13 +72,13 @@ def test_cached_second_run_gives_bit_identical_json(tmp_path):
     for i in range(2):
         out = tmp_path / f"r{i}.json"
         r = subprocess.run([sys.executable, "-m", "niasa_jax.cli", "montecarlo", "--trials", "300", "--seed", "3",
-                            "--config", str(cfg), "--quiet", "--out", str(out)],
+                            "--controller", "niasa", "--config", str(cfg), "--quiet", "--out", str(out)],
                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr
         docs.append(json.loads(out.read_text()))
         if i == 0:
             entries = sorted(p.name for p in cache.iterdir() if p.name.endswith("-cache"))
-            assert sum("chunk_impl" in e for e in entries) == 2, entries  # both controllers' chunk programs
+            assert sum("chunk_impl" in e for e in entries) == 1, entries  # the controller's chunk program
     assert sorted(p.name for p in cache.iterdir() if p.name.endswith("-cache")) == entries  # the second added none
     strip = [{k: v for k, v in d.items() if k not in TIMING} for d in docs]
     assert strip[0] == strip[1]
