@@ -32,8 +32,10 @@ which needs, besides each controller's sums, the paired cross-sums over the tria
 both: their count, $\sum t_N$, $\sum t_P$ and $\sum t_N t_P$ (:class:`PairedStats`).  Pairing
 matters: PID and NIASA settling times of the same move are correlated (the same σ, F_C and
 feedforward error), and an unpaired interval would be wider.  Coverage against repeated
-independent studies: ``tests/test_stats.py`` (synthetic, known truth) and
-``benchmarks/ci_coverage.py`` (the simulator).
+independent studies: ``tests/test_stats.py`` (synthetic, known truth: 94.9 %) and
+``benchmarks/ci_coverage.py`` (the simulator, the paper's study: 93.9 % pooled over the bands for
+studies of 500 trials, whose PID tail makes the intervals a few percent too narrow; 94.7 % for
+studies of 2,000).
 """
 
 from __future__ import annotations
