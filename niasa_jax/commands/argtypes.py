@@ -28,6 +28,17 @@ def tolerances_nm(text: str) -> list[float]:
     return vals
 
 
+def positive_number(text: str) -> float:
+    """A finite number > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
 def number_list(text: str) -> list[float]:
     """Comma-separated finite numbers (grid axes), e.g. ``-0.5,0,1``."""
     try:
