@@ -18,6 +18,8 @@ Names (``__all__``):
   :class:`Normal`, :class:`LogNormal`): the typed, frozen study configuration;
 * :func:`montecarlo` → :class:`MonteCarloResult`; :func:`trace` → :class:`Traces`;
 * :func:`configure`: the process set-up the ``niasa`` command uses;
+* :func:`robustness_maps`: NIASA over the fleet when friction is not Dahl and the nominal model is
+  off (``niasa robustness``'s ``robustness.json``);
 * the paper's error dynamics (Section V): :class:`TableI`, :func:`error_dynamics` (one case, eqs.
   35–38 with the erratum), :func:`error_dynamics_batch` (over δ × τ_d),
   :func:`error_dynamics_direct` (eq. 3 + eq. 17 in physical states), :func:`error_dynamics_results`,
@@ -44,6 +46,7 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "MoveSection": ("niasa_jax.study", "MoveSection"),
     "FeedforwardSection": ("niasa_jax.study", "FeedforwardSection"),
     "ControllerSection": ("niasa_jax.study", "ControllerSection"),
+    "ServoSection": ("niasa_jax.study", "ServoSection"),
     "Distribution": ("niasa_jax.study", "Distribution"),
     "Uniform": ("niasa_jax.study", "Uniform"),
     "LogUniform": ("niasa_jax.study", "LogUniform"),
@@ -53,6 +56,7 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "trace": ("niasa_jax.api", "trace"),
     "Traces": ("niasa_jax.api", "Traces"),
     "configure": ("niasa_jax.runtime", "configure"),
+    "robustness_maps": ("niasa_jax.robustness", "maps"),
     "NiasaError": ("niasa_jax.errors", "NiasaError"),
     "TableI": ("niasa_jax.paper", "TableI"),
     "error_dynamics": ("niasa_jax.paper", "simulate"),
@@ -120,6 +124,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from .paper import simulate as error_dynamics
     from .paper import simulate_batch as error_dynamics_batch
     from .paper import simulate_direct as error_dynamics_direct
+    from .robustness import maps as robustness_maps
     from .runtime import configure as configure
     from .study import (ControllerSection, Distribution, FeedforwardSection, FrictionSection, LogNormal, LogUniform,
-                        MoveSection, Normal, SimSection, StageSection, Study, Uniform)
+                        MoveSection, Normal, ServoSection, SimSection, StageSection, Study, Uniform)

@@ -22,13 +22,11 @@ the half-width of the 95 % confidence interval of the mean relative to it (1.96 
 
 from __future__ import annotations
 
-import copy
 import math
-from typing import Any, Callable
+import time
+from typing import Any, Callable, Sequence
 
 import numpy as np
-
-from .config import deep_merge, validate
 
 # name -> config overrides of the truth (on top of the study's config)
 TRUTHS: dict[str, dict[str, Any]] = {
@@ -49,11 +47,9 @@ MAPS = ("delta_tau", "f_c_error_tau")
 STATS = ("mean_ms", "p95_ms", "unsettled_fraction", "reduction_pct", "mean_ci95_rel")
 
 
-def truth_config(cfg: dict[str, Any], truth: str) -> dict[str, Any]:
-    """The study config with the plant's friction replaced by ``truth``'s (validated)."""
-    out = deep_merge(copy.deepcopy(cfg), TRUTHS[truth])
-    validate(out)
-    return out
+def truth_study(study: Any, truth: str) -> Any:
+    """The :class:`niasa_jax.Study` with the plant's friction replaced by ``truth``'s (validated)."""
+    return study.replace(**TRUTHS[truth])
 
 
 def grid_points(deltas, f_c_errors, taus_ms) -> tuple[list[dict[str, float]], dict[str, np.ndarray]]:
@@ -91,25 +87,30 @@ def point_stats(settle_time_s: np.ndarray, pid_mean_ms: float | None) -> dict[st
             "reduction_pct": red, "mean_ci95_rel": ci}
 
 
-def run_truth(cfg: dict[str, Any], truth: str, *, trials: int, pid_trials: int, seed: int, deltas, f_c_errors, taus_ms,
+def run_truth(study: Any, truth: str, *, trials: int, pid_trials: int, seed: int, deltas, f_c_errors, taus_ms,
               progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Both maps, the deployed point and the PID baseline for one truth (JSON-ready)."""
-    from .grid import split, with_grid
-    from .montecarlo import build_study, run_trials, summarize_tolerance, tolerance_key
+    """Both maps, the deployed point and the PID baseline for one truth (JSON-ready).
 
-    tcfg = truth_config(cfg, truth)
-    tol_nm = [float(t) for t in tcfg["sim"]["tolerances_nm"]]
-    tol_m = np.asarray(tol_nm) * 1e-9
-    chunk = tcfg["sim"]["chunk_size"]
-    pid = run_trials(*build_study(tcfg, "pid"), tol_m, seed, np.arange(pid_trials), chunk_size=chunk, on_chunk=progress)
+    The baseline is :func:`niasa_jax.montecarlo` of the truth's study (``controllers="pid"``); the
+    grid runs through the same engine with :mod:`niasa_jax.grid` (the public API has no grids)."""
+    from .api import montecarlo
+    from .grid import split, with_grid
+    from .montecarlo import build_study, run_trials, tolerance_key
+
+    tstudy = truth_study(study, truth)
+    tcfg = tstudy.to_dict()
+    tol_nm = tstudy.tolerances_nm
+    pid = montecarlo(tstudy, trials=pid_trials, seed=seed, controllers="pid", keep_trials=False,
+                     progress=progress if progress is not None else False).summary["pid"]
     points, index = grid_points(deltas, f_c_errors, taus_ms)
-    study, dyn = with_grid(*build_study(tcfg, "niasa"), points, trials)
-    res = run_trials(study, dyn, tol_m, seed, np.arange(len(points) * trials), chunk_size=chunk, on_chunk=progress)
+    study_g, dyn = with_grid(*build_study(tcfg, "niasa"), points, trials)
+    res = run_trials(study_g, dyn, np.asarray(tol_nm) * 1e-9, seed, np.arange(len(points) * trials),
+                     chunk_size=tcfg["sim"]["chunk_size"], on_chunk=progress)
     st = split(res, len(points), trials)["settle_time"]  # [point, trial, tolerance]
     out: dict[str, Any] = {"label": TRUTH_LABELS.get(truth, truth), "overrides": TRUTHS[truth], "pid": {}, "niasa": {}}
     for j, t in enumerate(tol_nm):
         key = tolerance_key(t)
-        ps = summarize_tolerance(pid["settle_time"][:, j])
+        ps = pid[key]
         out["pid"][key] = {"mean_ms": ps["mean_ms"], "p95_ms": ps["p95_ms"],
                            "unsettled_fraction": 1.0 - ps["settled_fraction"], "trials": pid_trials}
         per_point = [point_stats(st[k, :, j], ps["mean_ms"]) for k in range(len(points))]
@@ -120,6 +121,63 @@ def run_truth(cfg: dict[str, Any], truth: str, *, trials: int, pid_trials: int, 
         entry["deployed"] = per_point[int(index["deployed"])]
         out["niasa"][key] = entry
     return out
+
+
+def maps(study: Any = None, truths: Sequence[str] | None = None, *, trials: int | None = None,
+         pid_trials: int | None = None, seed: int = 0, deltas: Sequence[float] = DELTAS,
+         f_c_errors: Sequence[float] = F_C_ERRORS, taus_ms: Sequence[float] = TAUS_MS,
+         progress: bool | Callable[[int], None] = False) -> dict[str, Any]:
+    """The robustness maps of ``study``'s fleet for each truth: the ``robustness.json`` document.
+
+    ``niasa robustness`` is this function plus files (JSON, :func:`report_markdown`, heat maps).
+    ``truths``: names out of :data:`TRUTHS` (default the command's five); ``trials`` per grid point
+    (default 600), ``pid_trials`` for each PID baseline (default max(2000, trials)); ``deltas``
+    (δ = σ̂/σ − 1 > −1), ``f_c_errors`` (ε = F̂_C/F_C − 1 > −1), ``taus_ms`` (τ_d > 0 [ms]) are the
+    grid axes; ``progress``: True for a bar on stderr, or a callable given each chunk's trial count.
+    Every truth's study is built (and validated) before anything runs.  Runs in float64.
+    """
+    import jax
+
+    from .commands.robustness import DEFAULT_TRIALS, DEFAULT_TRUTHS
+    from .errors import NiasaError
+    from .progress import Progress
+    from .study import Study
+
+    study = Study() if study is None else study
+    if not isinstance(study, Study):
+        raise NiasaError(f"study must be a niasa_jax.Study, got {type(study).__name__}")
+    truths = list(DEFAULT_TRUTHS if truths is None else truths)
+    bad = [t for t in truths if t not in TRUTHS]
+    if bad or not truths or len(set(truths)) != len(truths):
+        raise NiasaError(f"--truths / truths: unknown or repeated truth(s) {', '.join(bad) or ', '.join(truths) or '(none given)'}; "
+                         f"expected distinct names out of {', '.join(TRUTHS)}")
+    for name, axis, low in (("deltas", deltas, -1.0), ("f-c-errors", f_c_errors, -1.0), ("tau-ms", taus_ms, 0.0)):
+        if not len(axis) or not all(math.isfinite(v) and v > low for v in axis):
+            raise NiasaError(f"--{name} / {name.replace('-', '_')}: expected finite numbers > {low:g}, got {list(axis)}")
+    trials = DEFAULT_TRIALS if trials is None else trials
+    pid_trials = max(2000, trials) if pid_trials is None else pid_trials
+    for name, v in (("trials", trials), ("pid_trials", pid_trials)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise NiasaError(f"{name} must be a positive integer, got {v!r}")
+    deltas, f_c_errors, taus_ms = (tuple(float(v) for v in a) for a in (deltas, f_c_errors, taus_ms))
+    for truth in truths:  # fail on a bad combination before spending the compute
+        truth_study(study, truth)
+    n_points = len(grid_points(deltas, f_c_errors, taus_ms)[0])
+    total = len(truths) * (pid_trials + n_points * trials)
+    t0 = time.perf_counter()
+    bar = Progress(total, "trials", enabled=None if progress is True else False)
+    out_truths = {}
+    with jax.enable_x64(True), bar:
+        for truth in truths:
+            out_truths[truth] = run_truth(study, truth, trials=trials, pid_trials=pid_trials, seed=seed, deltas=deltas,
+                                          f_c_errors=f_c_errors, taus_ms=taus_ms,
+                                          progress=progress if callable(progress) else bar.update)
+    return {"axes": {"delta": list(deltas), "f_c_error": list(f_c_errors), "tau_d_ms": list(taus_ms),
+                     "tolerances_nm": study.tolerances_nm},
+            "trials": trials, "pid_trials": pid_trials, "seed": seed, "seconds": time.perf_counter() - t0,
+            "settings": n_points, "trial_steps": total * study.n_steps,
+            "deployed_controller": {k: study.controller.to_dict()[k] for k in ("tau_d_s", "sigma_hat_N_per_m", "f_c_hat_N")},
+            "truths": out_truths}
 
 
 def _cells(res: dict[str, Any], truth: str, tol: str, name: str, stat: str) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 A :class:`Study` is the TOML configuration of ``niasa montecarlo --config`` as frozen dataclasses,
 one per section (``study.sim``, ``study.stage``, ``study.friction``, ``study.move``,
-``study.feedforward``, ``study.controller``), validated once, where it is built, with the messages
+``study.feedforward``, ``study.controller``, ``study.servo``), validated once, where it is built, with the messages
 of :func:`niasa_jax.config.validate`::
 
     Study()                                   # the paper's experiment (Section VI)
@@ -115,12 +115,29 @@ KEY_DOCS: dict[str, str] = {
     "stage.encoder_resolution_m": "encoder quantum [m] (0: ideal encoder)",
     "stage.noise_std_m": "Gaussian measurement noise before quantisation [m]",
     "stage.travel_m": "stroke; start positions are uniform over it [m]",
-    "friction.model": "dahl | dahl_shape | maxwell_slip | lugre | none",
+    "friction.model": "dahl | dahl_shape | maxwell_slip | lugre | gms | dahl_position | none",
     "friction.sigma_N_per_m": "true initial contact stiffness sigma [N/m]",
     "friction.f_c_N": "true Coulomb level F_C [N]",
     "friction.shape": "Dahl shape factor i (dahl_shape)",
     "friction.elements": "Maxwell-slip elements (maxwell_slip)",
     "friction.initial_force_fraction": "friction left by the previous move, as a fraction of F_C",
+    "friction.lugre_sigma1_Ns_per_m": "LuGre bristle damping sigma1 [N s/m] (lugre)",
+    "friction.lugre_stribeck_ratio": "F_S / F_C of LuGre's Stribeck curve (lugre)",
+    "friction.lugre_stribeck_velocity_m_s": "LuGre Stribeck velocity [m/s] (lugre)",
+    "friction.gms_stribeck_ratio": "F_S / F_C of the generalized Maxwell-slip's Stribeck curve (gms)",
+    "friction.gms_stribeck_velocity_m_s": "Stribeck velocity of the generalized Maxwell-slip's sliding curve [m/s] (gms)",
+    "friction.gms_attraction_N_per_s": "GMS slip-law attraction C [N/s]: slipping elements follow the curve with time constant F/C",
+    "friction.position_sigma_amplitude": "relative amplitude of sigma(x) along the travel (dahl_position)",
+    "friction.position_f_c_amplitude": "relative amplitude of F_C(x) along the travel (dahl_position)",
+    "friction.position_wavelength_min_m": "shortest wavelength of the random sigma(x), F_C(x) profile [m] (dahl_position)",
+    "friction.position_wavelength_max_m": "longest wavelength of that profile [m] (dahl_position)",
+    "friction.position_components": "sinusoids in that profile (dahl_position)",
+    "servo.computational_delay": "apply the force computed at sample k from sample k+1",
+    "servo.force_lsb_N": "DAC/force quantum [N] (0: off)",
+    "servo.ripple_amplitude_N": "force ripple A sin(2 pi x / period) [N] (0: off)",
+    "servo.ripple_period_m": "period of the force ripple along the absolute position [m]",
+    "servo.vibration_rms_N": "floor vibration, band-limited disturbance force [N rms] (0: off)",
+    "servo.vibration_band_hz": "[low, high] band of the floor vibration [Hz]",
     "move.distance_m": "move length [m]",
     "move.duration_s": "profile duration [s]",
     "move.profile": "cycloidal | poly7",
@@ -216,6 +233,7 @@ FrictionSection = SECTIONS["friction"]
 MoveSection = SECTIONS["move"]
 FeedforwardSection = SECTIONS["feedforward"]
 ControllerSection = SECTIONS["controller"]
+ServoSection = SECTIONS["servo"]
 
 
 # ----------------------------------------------------------------------------------------------

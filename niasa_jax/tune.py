@@ -304,40 +304,45 @@ def holdout_seed_for(seed: int, holdout_seed: int | None) -> int:
     return h
 
 
-def evaluate(cfg: dict[str, Any], controllers: tuple[str, ...], seed: int, trials: int,
-             max_reversals: int = DEFAULT_MAX_REVERSALS) -> tuple[dict[str, Any], dict[str, Any]]:
-    """``niasa montecarlo``'s statistics of ``cfg`` on trials 0 … trials−1 of ``seed`` per controller
-    (tolerance-keyed), and per controller how many of those trials reverse more than
-    ``max_reversals`` times (the ring check of the training stages, counted on these)."""
-    from .montecarlo import build_study, run_trials, summarize
+def evaluate(study: Any, seed: int, trials: int, max_reversals: int = DEFAULT_MAX_REVERSALS,
+             progress: Callable[[int], None] | None = None) -> tuple[dict[str, Any], dict[str, dict[str, int]]]:
+    """The hold-out of a study: :func:`niasa_jax.montecarlo` of PID and PID + NIASA on trials
+    0 … trials−1 of ``seed`` (what ``niasa montecarlo --config`` computes: its ``controllers``
+    block), and per controller how many of those same trials ring (reverse more than
+    ``max_reversals`` times after the profile, the training check; reversals do not depend on the
+    tolerance), read from the run's per-trial files."""
+    import tempfile
 
-    tol_nm = [float(t) for t in cfg["sim"]["tolerances_nm"]]
-    stats, ringing = {}, {}
-    for c in controllers:
-        res = run_trials(*build_study(cfg, c), np.asarray(tol_nm) * 1e-9, seed, np.arange(trials),
-                         chunk_size=cfg["sim"]["chunk_size"])
-        stats[c] = summarize(res, tol_nm)
-        ringing[c] = {"trials": int(np.sum(res["reversals"] > max_reversals)), "max_reversals": int(res["reversals"].max())}
-    return stats, ringing
+    from .api import montecarlo
+    from .fleet import load_per_trial
+
+    controllers = ("pid", "niasa")
+    with tempfile.TemporaryDirectory(prefix="niasa-holdout-") as tmp:
+        res = montecarlo(study, trials=trials, seed=seed, controllers=controllers, keep_trials=False,
+                         per_trial=tmp, progress=progress if progress is not None else False)
+        rev = {c: load_per_trial(tmp, c)["reversals"] for c in controllers}
+    ringing = {c: {"trials": int(np.sum(r > max_reversals)), "max_reversals": int(r.max())} for c, r in rev.items()}
+    return res.summary, ringing
 
 
-def tune(cfg: dict[str, Any], *, tolerance_nm: float, gains: bool = False, trials: int = 512, iterations: int = 40,
+def tune(study: Any, *, tolerance_nm: float, gains: bool = False, trials: int = 512, iterations: int = 40,
          seed: int = 0, holdout_seed: int | None = None, holdout_trials: int = 2000, lr: float = 0.08,
          width: float = DEFAULT_WIDTH, max_reversals: int = DEFAULT_MAX_REVERSALS, mode: str = "forward",
-         progress: Callable[[int], None] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Tune the controller of ``cfg``; return (tune.json dict, the tuned config).
+         progress: Callable[[int], None] | None = None) -> tuple[dict[str, Any], Any]:
+    """Tune the controller of ``study`` (a :class:`niasa_jax.Study`); return (tune.json dict, the tuned Study).
 
     Stage 1: NIASA's τ_d, σ̂, F̂_C (+ k_P, k_D with ``gains``) on NIASA's surrogate; stage 2 (with
     ``gains``): the PID's k_I on the PID's surrogate with the tuned k_P, k_D.  Every iterate
     passes the exact check on the training sample (:func:`descend`); the one with the lowest
-    exact training mean is kept, and before/after are evaluated on ``holdout_trials`` trials of the
-    hold-out seed, which is never the training seed.
+    exact training mean is kept, and before/after are evaluated by :func:`evaluate` on
+    ``holdout_trials`` trials of the hold-out seed, which is never the training seed.
     """
     t0 = time.perf_counter()
     h_seed = holdout_seed_for(seed, holdout_seed)
     n_dev = jax.local_device_count()
     trials = n_dev * math.ceil(trials / n_dev)  # the training batch is split evenly over the devices
     tol_m = tolerance_nm * 1e-9
+    cfg = study.to_dict()
     before = controller_values(cfg)
     stages = [("niasa", NIASA_PARAMS + (GAIN_PARAMS if gains else ()))] + ([("pid", ("ki",))] if gains else [])
     after = dict(before)
@@ -364,17 +369,17 @@ def tune(cfg: dict[str, Any], *, tolerance_nm: float, gains: bool = False, trial
         report["stages"].append({"controller": controller, "parameters": list(names), "best_iteration": best,
                                  "gradient_evaluations": run["gradient_evaluations"], "exact_checks": run["exact_checks"],
                                  "seconds": run["seconds"], "history": run["history"]})
-    tuned_cfg = with_controller(cfg, {k: after[k] for k in after if k in {n for _, ns in stages for n in ns}})
-    controllers = ("pid", "niasa")
-    ho_before, ring_before = evaluate(cfg, controllers, h_seed, holdout_trials, max_reversals)
-    ho_after, ring_after = evaluate(tuned_cfg, controllers, h_seed, holdout_trials, max_reversals)
-    key = f"{float(tolerance_nm):g}"
     tuned_names = [n for _, ns in stages for n in ns]
+    tuned = study.replace(controller={CONFIG_KEYS[n]: float(after[n]) for n in tuned_names})
+    ho_before, ring_before = evaluate(study, h_seed, holdout_trials, max_reversals)
+    ho_after, ring_after = evaluate(tuned, h_seed, holdout_trials, max_reversals)
+    key = f"{float(tolerance_nm):g}"
     report.update({
         "parameters": {"before": {n: before[n] for n in tuned_names}, "after": {n: after[n] for n in tuned_names}},
         "holdout": {"seed": h_seed, "trials": holdout_trials, "tolerance_nm": tolerance_nm,
                     "before": ho_before["niasa"][key], "after": ho_after["niasa"][key],
                     "ringing": {"before": ring_before["niasa"], "after": ring_after["niasa"]},
+                    "ringing_by_controller": {"before": ring_before, "after": ring_after},
                     "by_controller": {"before": ho_before, "after": ho_after}},
         "training": {"seed": seed, "trials": trials, "tolerance_nm": tolerance_nm, "learning_rate": lr,
                      "surrogate": {"kind": "soft last-exit time", "width": width, "encoder": "ideal", "ad": mode},
@@ -383,4 +388,4 @@ def tune(cfg: dict[str, Any], *, tolerance_nm: float, gains: bool = False, trial
         "trial_steps": trial_steps,
         "seconds": time.perf_counter() - t0,
     })
-    return report, tuned_cfg
+    return report, tuned

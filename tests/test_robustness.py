@@ -12,7 +12,10 @@ import pytest
 from niasa_jax.config import load_config
 from niasa_jax.grid import split, with_grid
 from niasa_jax.montecarlo import build_study, make_trial, run_trials
-from niasa_jax.robustness import grid_points, report_markdown, truth_config
+from niasa_jax.commands.robustness import DEFAULT_TRUTHS, TRUTH_NAMES
+from niasa_jax.errors import NiasaError
+from niasa_jax.robustness import TRUTHS, grid_points, maps, report_markdown, truth_study
+from niasa_jax.study import Study
 from niasa_jax.toml_io import dumps
 
 SHORT = {"sim": {"record_s": 0.3, "tolerances_nm": [3, 10]}}
@@ -47,11 +50,45 @@ def test_grid_points_are_the_trials_with_their_own_controller():
 
 
 def test_every_truth_builds_a_valid_study():
-    cfg = load_config()
-    for truth in ("dahl", "dahl_i2", "lugre", "maxwell_slip", "gms", "dahl_position"):
-        tcfg = truth_config(cfg, truth)
-        study, _ = build_study(tcfg, "niasa")
-        assert study.friction == tcfg["friction"]["model"]
+    assert TRUTH_NAMES == tuple(TRUTHS) and set(DEFAULT_TRUTHS) <= set(TRUTHS)
+    for truth in TRUTHS:
+        tstudy = truth_study(Study(), truth)
+        study, _ = build_study(tstudy.to_dict(), "niasa")
+        assert study.friction == tstudy.friction.model
+
+
+def test_maps_refuses_bad_arguments_before_running():
+    tiny = {"trials": 1, "pid_trials": 1, "deltas": [0.0], "f_c_errors": [0.0], "taus_ms": [10.0]}  # (if it ran)
+    for kw, msg in (({"truths": ["dahl", "coulomb"]}, "coulomb"), ({"truths": ["gms", "gms"]}, "repeated"),
+                    ({"deltas": [-1.0, 0.0]}, "deltas"), ({"taus_ms": [0.0]}, "tau_ms"), ({"trials": 0}, "trials")):
+        with pytest.raises(NiasaError, match=msg):
+            maps(Study.from_dict(SHORT), **{**tiny, **kw})
+    # The study resolves Dahl's pre-rolling resonance (omega h = 0.47) but not dahl_position's stiffer one (0.53).
+    coarse = Study.from_dict({"sim": {**SHORT["sim"], "substeps": 1, "servo_rate_hz": 9000.0}})
+    with pytest.raises(NiasaError, match="sim.substeps"):
+        maps(coarse, ["dahl", "dahl_position"], **tiny)
+
+
+@pytest.mark.slow
+def test_maps_baseline_and_deployed_point_are_the_montecarlo_of_the_truth():
+    """The PID baseline is niasa_jax.montecarlo of the truth's study; the deployed cell (the study's own
+    controller) and the δ = 0, ε = 0 cell at the study's τ_d agree with montecarlo's NIASA statistics."""
+    import niasa_jax as nj
+
+    study = Study.from_dict(SHORT)
+    res = maps(study, ["lugre"], trials=96, pid_trials=128, seed=4, deltas=(0.0,), f_c_errors=(0.0,), taus_ms=(10.0,))
+    truth = study.replace(friction={"model": "lugre"})
+    pid = nj.montecarlo(truth, trials=128, seed=4, controllers="pid").summary["pid"]
+    niasa = nj.montecarlo(truth, trials=96, seed=4, controllers="niasa").summary["niasa"]
+    for tol in ("3", "10"):
+        got = res["truths"]["lugre"]
+        assert got["pid"][tol]["mean_ms"] == pid[tol]["mean_ms"] and got["pid"][tol]["p95_ms"] == pid[tol]["p95_ms"]
+        dep = got["niasa"][tol]["deployed"]
+        assert dep["mean_ms"] == pytest.approx(niasa[tol]["mean_ms"], rel=1e-12)
+        assert dep["p95_ms"] == pytest.approx(niasa[tol]["p95_ms"], rel=1e-12)
+        assert dep["unsettled_fraction"] == 1.0 - niasa[tol]["settled_fraction"]
+        assert dep["reduction_pct"] == pytest.approx(100 * (1 - niasa[tol]["mean_ms"] / pid[tol]["mean_ms"]), rel=1e-12)
+    assert res["trial_steps"] == (128 + res["settings"] * 96) * study.n_steps
 
 
 def _fake(red, uns):

@@ -127,6 +127,26 @@ def test_servo_off_changes_nothing():
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+def test_servo_and_truth_keys_are_study_fields_validated_on_replace():
+    from niasa_jax.errors import NiasaError
+    from niasa_jax.study import KEY_DOCS, ServoSection, Study
+
+    study = Study(servo={"force_lsb_N": 6.1e-4})
+    assert isinstance(study.servo, ServoSection) and study.servo.force_lsb_N == 6.1e-4
+    assert study.servo.vibration_band_hz == (1.0, 100.0) and study.to_dict()["servo"]["vibration_band_hz"] == [1.0, 100.0]
+    for section, change, key in (("servo", {"force_lsb_N": -1e-3}, "servo.force_lsb_N"),
+                                 ("servo", {"computational_delay": 1}, "servo.computational_delay"),
+                                 ("servo", {"vibration_band_hz": [100.0, 10.0]}, "servo.vibration_band_hz"),
+                                 ("friction", {"gms_stribeck_ratio": 0.5}, "friction.gms_stribeck_ratio"),
+                                 ("friction", {"position_sigma_amplitude": 1.0}, "friction.position_sigma_amplitude"),
+                                 ("servo", {"ripple_hz": 3.0}, "servo.ripple_hz")):
+        with pytest.raises(NiasaError, match=key.replace(".", r"\.")):
+            study.replace(**{section: change})
+    # every key has its description in help()
+    assert [f"{s}.{k}" for s, d in DEFAULTS.items() for k in d if f"{s}.{k}" not in KEY_DOCS] == []
+
+
+@pytest.mark.slow
 def test_servo_config_switches_effects_without_moving_other_draws():
     tol = np.array([3e-9, 10e-9])
     short = {"sim": {"record_s": 0.3}}

@@ -14,6 +14,7 @@ from niasa_jax import tune as T
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
 from niasa_jax.montecarlo import _local_mesh, build_study
+from niasa_jax.study import Study
 from niasa_jax.toml_io import dumps
 
 SHORT = {"sim": {"record_s": 0.3, "tolerances_nm": [3, 10]}}
@@ -96,53 +97,81 @@ def test_holdout_seed_is_never_the_training_seed():
         T.holdout_seed_for(4, 4)
 
 
-def test_tuned_toml_reads_back_to_the_same_config(tmp_path):
-    cfg = T.with_controller(load_config(), {"tau_d": 6.123456789e-3, "sigma_hat": 5.5e6, "ki": 7.7e7})
+def test_tuned_toml_reads_back_to_the_same_study(tmp_path):
+    """What `niasa tune` writes (dumps of the tuned Study) is read back by --config to the same Study,
+    every section included (distributions, lists, the servo section, a tuned k_I)."""
+    study = Study(friction={"model": "gms", "f_c_N": {"dist": "uniform", "low": 0.55, "high": 0.7}},
+                  servo={"computational_delay": True, "vibration_band_hz": [2.0, 80.0]})
+    tuned = study.replace(controller={"tau_d_s": 6.123456789e-3, "sigma_hat_N_per_m": 5.5e6, "ki_N_per_m_s": 7.7e7})
     path = tmp_path / "tuned.toml"
-    path.write_text(dumps(cfg, "a header\nsecond line"))
-    assert load_config(path) == cfg
+    path.write_text(dumps(tuned.to_dict(), "a header\nsecond line"))
+    assert Study.from_toml(path) == tuned
+    assert load_config(path) == tuned.to_dict()
 
 
 @pytest.mark.slow
 def test_tune_improves_training_surrogate_and_reports_a_holdout_of_another_seed(monkeypatch):
     """By construction: spy on every simulation the tuner asks for and check which seeds they use."""
-    import niasa_jax.montecarlo as mc
+    import importlib
 
-    calls = []
-    real = mc.run_trials
+    import niasa_jax.api as api
 
-    def spy(study, dyn, tol, seed, indices, **kw):
-        calls.append((int(seed), study.grid is not None))
-        return real(study, dyn, tol, seed, indices, **kw)
+    # The module itself: niasa_jax.montecarlo is also the API function, and pytest's undo through
+    # that wrapper would delete the attribute instead of restoring it.
+    mc = importlib.import_module("niasa_jax.montecarlo")
 
-    monkeypatch.setattr(mc, "run_trials", spy)
+    calls, state = [], {"holdout": False}
+    real_run, real_mc, real_eval, real_descend = mc.run_trials, api.montecarlo, T.evaluate, T.descend
+
+    def spy_run(study, dyn, tol, seed, indices, **kw):
+        calls.append(("grid" if study.grid is not None else "plain", int(seed), state["holdout"]))
+        return real_run(study, dyn, tol, seed, indices, **kw)
+
+    def spy_mc(study, trials, seed, **kw):
+        calls.append(("montecarlo", int(seed), state["holdout"]))
+        return real_mc(study, trials=trials, seed=seed, **kw)
+
+    def spy_eval(*a, **kw):
+        state["holdout"] = True
+        try:
+            return real_eval(*a, **kw)
+        finally:
+            state["holdout"] = False
+
     descents = []
-    real_descend = T.descend
 
     def spy_descend(cfg, controller, names, **kw):
         descents.append(kw["seed"])
         return real_descend(cfg, controller, names, **kw)
 
+    monkeypatch.setattr(mc, "run_trials", spy_run)
+    monkeypatch.setattr(api, "montecarlo", spy_mc)
+    monkeypatch.setattr(T, "evaluate", spy_eval)
     monkeypatch.setattr(T, "descend", spy_descend)
-    cfg = load_config(overrides=SHORT)
-    report, tuned = T.tune(cfg, tolerance_nm=10.0, trials=32, iterations=4, seed=7, holdout_trials=64)
+    study = Study.from_dict(SHORT)
+    report, tuned = T.tune(study, tolerance_nm=10.0, trials=32, iterations=4, seed=7, holdout_trials=64)
     hist = report["stages"][0]["history"]
     assert hist[-1]["surrogate_ms"] < hist[0]["surrogate_ms"]  # the tuner improves its objective ...
     assert report["holdout"]["seed"] == 8 and report["training"]["seed"] == 7
     assert descents == [7]
-    assert {s for s, grid in calls if grid} == {7}  # the exact checks: training trials only
-    assert {s for s, grid in calls if not grid} == {8}  # the hold-out evaluations: the other seed only
-    # ... and the reported hold-out numbers are those of the tuned config on seed 8.
-    again = T.evaluate(tuned, ("niasa",), 8, 64)[0]["niasa"]["10"]
+    assert {s for _, s, holdout in calls if not holdout} == {7}  # training checks: the training trials only
+    assert {s for _, s, holdout in calls if holdout} == {8}  # hold-out: the other seed only
+    assert sum(kind == "montecarlo" for kind, _, _ in calls) == 2  # before and after, the montecarlo path
+    # ... and the reported hold-out numbers are those of the tuned study on seed 8.
+    again = real_mc(tuned, trials=64, seed=8, controllers=("pid", "niasa")).summary["niasa"]["10"]
     assert report["holdout"]["after"] == again
-    assert report["parameters"]["after"]["tau_d"] == tuned["controller"]["tau_d_s"]
+    assert report["parameters"]["after"]["tau_d"] == tuned.controller.tau_d_s
+    # The hold-out ringing count is that of the same 64 trials of seed 8 (reversals > max after the profile).
+    rev = real_run(*build_study(tuned.to_dict(), "niasa"), np.array([10e-9]), 8, np.arange(64))["reversals"]
+    assert report["holdout"]["ringing"]["after"] == {"trials": int(np.sum(rev > T.DEFAULT_MAX_REVERSALS)),
+                                                    "max_reversals": int(rev.max())}
 
 
 @pytest.mark.slow
 def test_tune_refuses_when_every_setting_rings():
-    cfg = load_config(overrides={**SHORT, "controller": {"tau_d_s": 2e-3}})
+    study = Study.from_dict({**SHORT, "controller": {"tau_d_s": 2e-3}})
     with pytest.raises(NiasaError, match="rings or leaves a training trial unsettled"):
-        T.tune(cfg, tolerance_nm=10.0, trials=16, iterations=1, lr=1e-6, seed=0, holdout_trials=16)
+        T.tune(study, tolerance_nm=10.0, trials=16, iterations=1, lr=1e-6, seed=0, holdout_trials=16)
 
 
 @pytest.mark.slow

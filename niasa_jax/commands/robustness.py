@@ -1,11 +1,11 @@
 """``niasa robustness``: NIASA's settling over the fleet when friction is not Dahl and the nominal
-model is off (δ × τ_d and F̂_C error × τ_d maps per truth; see :mod:`niasa_jax.robustness`)."""
+model is off (δ × τ_d and F̂_C error × τ_d maps per truth): :func:`niasa_jax.robustness.maps` plus
+its files (robustness.json, report.md, heat maps)."""
 
 from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 from ..errors import NiasaError
@@ -38,64 +38,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
 
 
-def _check(args: argparse.Namespace) -> list[str]:
-    truths = [t.strip() for t in args.truths.split(",") if t.strip()]
-    bad = [t for t in truths if t not in TRUTH_NAMES]
-    if bad or not truths:
-        raise NiasaError(f"--truths: unknown truth(s) {', '.join(bad) or '(none given)'}; expected a comma-separated "
-                         f"subset of {', '.join(TRUTH_NAMES)}")
-    if args.deltas is not None and min(args.deltas) <= -1:
-        raise NiasaError("--deltas: every δ must be > -1 (σ̂ = (1 + δ)σ > 0)")
-    if args.f_c_errors is not None and min(args.f_c_errors) <= -1:
-        raise NiasaError("--f-c-errors: every ε must be > -1 (F̂_C = (1 + ε)F_C > 0)")
-    if args.tau_ms is not None and min(args.tau_ms) <= 0:
-        raise NiasaError("--tau-ms: every τ_d must be > 0 ms")
-    if args.out.exists() and not args.out.is_dir():
-        raise NiasaError(f"--out '{args.out}' exists and is not a directory")
-    return truths
-
-
 def run(args: argparse.Namespace) -> int:
-    from .. import config as config_mod
     from .. import robustness as R
     from ..io_utils import atomic_path, write_json_atomic
     from ..plots_robust import overview, truth_maps
-    from ..progress import Progress
+    from ..study import Study
 
-    truths = _check(args)
-    overrides = {"sim": {"tolerances_nm": args.tolerances_nm}} if args.tolerances_nm else None
-    cfg = config_mod.load_config(args.config, overrides)
-    deltas = tuple(args.deltas or R.DELTAS)
-    eps = tuple(args.f_c_errors or R.F_C_ERRORS)
-    taus = tuple(args.tau_ms or R.TAUS_MS)
-    for truth in truths:  # fail on a bad combination before spending the compute
-        R.truth_config(cfg, truth)
-    pid_trials = args.pid_trials or max(2000, args.trials)
-    n_points = len(R.grid_points(deltas, eps, taus)[0])
-    total = len(truths) * (pid_trials + n_points * args.trials)
-    t0 = time.perf_counter()
-    out_truths = {}
-    with Progress(total, "trials", enabled=False if args.quiet else None) as bar:
-        for truth in truths:
-            out_truths[truth] = R.run_truth(cfg, truth, trials=args.trials, pid_trials=pid_trials, seed=args.seed,
-                                            deltas=deltas, f_c_errors=eps, taus_ms=taus, progress=bar.update)
-    seconds = time.perf_counter() - t0
-    res = {"axes": {"delta": list(deltas), "f_c_error": list(eps), "tau_d_ms": list(taus),
-                    "tolerances_nm": [float(t) for t in cfg["sim"]["tolerances_nm"]]},
-           "trials": args.trials, "pid_trials": pid_trials, "seed": args.seed, "seconds": seconds,
-           "trial_steps": total * int(round(cfg["sim"]["record_s"] * cfg["sim"]["servo_rate_hz"])),
-           "deployed_controller": {k: cfg["controller"][k] for k in ("tau_d_s", "sigma_hat_N_per_m", "f_c_hat_N")},
-           "truths": out_truths}
+    if args.out.exists() and not args.out.is_dir():
+        raise NiasaError(f"--out '{args.out}' exists and is not a directory")
+    truths = [t.strip() for t in args.truths.split(",") if t.strip()]  # checked by R.maps
+    study = Study.from_toml(args.config) if args.config is not None else Study()
+    if args.tolerances_nm:
+        study = study.replace(sim={"tolerances_nm": args.tolerances_nm})
+    res = R.maps(study, truths, trials=args.trials, pid_trials=args.pid_trials, seed=args.seed,
+                 deltas=args.deltas or R.DELTAS, f_c_errors=args.f_c_errors or R.F_C_ERRORS,
+                 taus_ms=args.tau_ms or R.TAUS_MS, progress=not args.quiet)
     out = args.out
     write_json_atomic(out / "robustness.json", res)
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text(R.report_markdown(res), encoding="utf-8")
-    tols = list(next(iter(out_truths.values()))["pid"])
+    tols = list(next(iter(res["truths"].values()))["pid"])
     for truth in truths:
         for t in tols:
             truth_maps(res, truth, t, str(out / "maps" / f"{truth}_{t}nm.png"))
     overview(res, tols[0], str(out / "robustness.png"))
     if not args.quiet:
-        print(f"{len(truths)} truths x {n_points} settings x {args.trials} trials (+ {pid_trials} PID) in {seconds:.0f} s; "
-              f"wrote {out}/robustness.json, report.md, robustness.png, maps/", file=sys.stdout)
+        print(f"{len(truths)} truths x {res['settings']} settings x {args.trials} trials (+ {res['pid_trials']} PID) in "
+              f"{res['seconds']:.0f} s; wrote {out}/robustness.json, report.md, robustness.png, maps/", file=sys.stdout)
     return 0

@@ -53,7 +53,6 @@ def _fmt(name: str, v: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .. import config as config_mod
     from .. import tune as T
     from ..io_utils import atomic_path, write_json_atomic
     from ..progress import Progress
@@ -65,15 +64,16 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < width <= 1:
         raise NiasaError(f"--surrogate-width must be in (0, 1], got {width:g}")
     T.holdout_seed_for(args.seed, args.holdout_seed)  # refuse a hold-out = training seed before any work
-    overrides = None
+    from ..study import Study
+
+    study = Study.from_toml(args.config) if args.config is not None else Study()
     if args.nominal is not None:
         from .montecarlo import read_nominal
 
-        overrides = {"controller": read_nominal(args.nominal)}
-    cfg = config_mod.load_config(args.config, overrides)
+        study = study.replace(controller=read_nominal(args.nominal))
     stages = 2 if args.gains else 1
     with Progress(stages * (args.iterations + 1), "iterations", enabled=False if args.quiet else None) as bar:
-        report, tuned = T.tune(cfg, tolerance_nm=args.tolerance_nm, gains=args.gains, trials=args.trials,
+        report, tuned = T.tune(study, tolerance_nm=args.tolerance_nm, gains=args.gains, trials=args.trials,
                                iterations=args.iterations, seed=args.seed, holdout_seed=args.holdout_seed,
                                holdout_trials=args.holdout_trials, lr=args.lr, width=width,
                                max_reversals=args.max_reversals or T.DEFAULT_MAX_REVERSALS, mode=args.ad,
@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
               f"±{args.tolerance_nm:g} nm: {report['holdout']['before']['mean_ms']:.2f} -> "
               f"{report['holdout']['after']['mean_ms']:.2f} ms\nrun it: niasa montecarlo --config tuned.toml")
     with atomic_path(args.out / "tuned.toml") as tmp:
-        tmp.write_text(dumps(tuned, header), encoding="utf-8")
+        tmp.write_text(dumps(tuned.to_dict(), header), encoding="utf-8")
     write_json_atomic(args.out / "tune.json", report)
     if not args.quiet:
         pb, pa = report["parameters"]["before"], report["parameters"]["after"]
