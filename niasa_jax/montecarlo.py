@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import program_cache
 from .config import FRICTION_MODELS as FRICTION_NAMES
 from .config import RANDOM_KEYS, resolved_ki
 from .control import NIASA, PID, NIASAParams, PIDParams
@@ -241,11 +242,19 @@ def _chunk_impl(study: StaticStudy, seed: jax.Array, indices: jax.Array, dyn: di
 
 @functools.lru_cache(maxsize=32)
 def _compiled_chunk(study: StaticStudy, mesh: jax.sharding.Mesh) -> Callable[..., Any]:
+    """The chunk program of ``study`` on ``mesh`` (to be jitted): per-trial fields as a flat tuple
+    in the order of :data:`RESULT_FIELDS` + :data:`INFO_FIELDS` (a flat tuple can be exported,
+    :mod:`niasa_jax.program_cache`)."""
     P = jax.sharding.PartitionSpec
     max_block = MAX_BLOCK if mesh.devices.flat[0].platform == "cpu" else MAX_BLOCK_ACCELERATOR
-    fn = jax.shard_map(functools.partial(_chunk_impl, study, max_block=max_block), mesh=mesh,
-                       in_specs=(P(), P("trials"), P(), P()), out_specs=P("trials"))
-    return jax.jit(fn)
+    sharded = jax.shard_map(functools.partial(_chunk_impl, study, max_block=max_block), mesh=mesh,
+                            in_specs=(P(), P("trials"), P(), P()), out_specs=P("trials"))
+
+    def _chunk_impl_flat(seed, indices, dyn, tolerances):
+        res, info = sharded(seed, indices, dyn, tolerances)
+        return tuple(res) + tuple(info)
+
+    return _chunk_impl_flat
 
 
 def _local_mesh(devices: list[Any] | None) -> jax.sharding.Mesh:
@@ -315,7 +324,8 @@ class ChunkRunner:
         exe = _EXECUTABLES.get(key)
         if exe is None:
             t0 = time.perf_counter()
-            exe = fn.lower(seed_arr, idx_dev, dyn_r, tol_r).compile()
+            exe = program_cache.lower(fn, "_chunk_impl", (self.study, self.chunk), (seed_arr, idx_dev, dyn_r, tol_r),
+                                      self.mesh).compile()
             self.compile_seconds += time.perf_counter() - t0
             _EXECUTABLES[key] = exe
             while len(_EXECUTABLES) > _MAX_EXECUTABLES:
@@ -335,8 +345,8 @@ class ChunkRunner:
         if self._exe is None:
             self._exe = self._executable(idx_dev)
         seed_arr, dyn_r, tol_r = self._args
-        res, info = self._exe(seed_arr, idx_dev, dyn_r, tol_r)
-        return {k: np.asarray(v)[:n] for k, v in zip(RESULT_FIELDS + INFO_FIELDS, tuple(res) + tuple(info))}
+        out = self._exe(seed_arr, idx_dev, dyn_r, tol_r)
+        return {k: np.asarray(v)[:n] for k, v in zip(RESULT_FIELDS + INFO_FIELDS, out)}
 
 
 def iter_chunks(study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,

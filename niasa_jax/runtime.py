@@ -15,6 +15,10 @@ per-user directory, ``$XDG_CACHE_HOME/niasa-jax/jax-compile`` (``~/.cache/...`` 
 (or ``off``) disables it, and so does ``niasa COMMAND --no-compile-cache``.  A cache directory
 already given to JAX through ``JAX_COMPILATION_CACHE_DIR`` is used as it is.
 
+The traced programs themselves (what JAX looks the compiled program up by) are kept in the
+``niasa-programs`` sub-directory (:mod:`niasa_jax.program_cache`), so a repeated run does not
+trace and lower them again either.
+
 Several processes may share the directory: the cache is JAX's bounded LRU cache
 (``jax_compilation_cache_max_size``), which takes a file lock (the ``filelock`` package) around every
 read and write, so no process reads an entry another is still writing.

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from niasa_jax import runtime
@@ -79,7 +80,10 @@ def test_cached_second_run_gives_bit_identical_json(tmp_path):
         if i == 0:
             entries = sorted(p.name for p in cache.iterdir() if p.name.endswith("-cache"))
             assert sum("chunk_impl" in e for e in entries) == 1, entries  # the controller's chunk program
+            programs = {p.name: p.stat().st_mtime_ns for p in (cache / "niasa-programs").iterdir()}
+            assert len(programs) == 1, programs  # and its traced program (niasa_jax.program_cache)
     assert sorted(p.name for p in cache.iterdir() if p.name.endswith("-cache")) == entries  # the second added none
+    assert {p.name: p.stat().st_mtime_ns for p in (cache / "niasa-programs").iterdir()} == programs  # loaded, not rewritten
     strip = [{k: v for k, v in d.items() if k not in TIMING} for d in docs]
     assert strip[0] == strip[1]
     assert all(d["compile_seconds"] > 0 and d["run_seconds"] > 0 and d["seconds"] >= d["run_seconds"] for d in docs)
@@ -99,3 +103,56 @@ def test_an_unusable_cache_directory_is_a_warning_not_a_failure(bad):
     assert runtime.configure(bad, warn=msgs.append) is None
     assert len(msgs) == 1 and bad in msgs[0] and runtime.ENV_CACHE in msgs[0]
     runtime.configure(os.environ[runtime.ENV_CACHE])  # back to the session's cache (conftest)
+
+
+def _engine_run(cfg_overrides=None, seed=5, trials=64):
+    from niasa_jax.config import load_config
+    from niasa_jax.montecarlo import _EXECUTABLES, _compiled_chunk, build_study, run_trials
+
+    _EXECUTABLES.clear()  # every call below lowers (traces or loads) and compiles again
+    _compiled_chunk.cache_clear()
+    cfg = load_config(None, {"sim": {"record_s": 0.2, "tolerances_nm": [10]}, **(cfg_overrides or {})})
+    return run_trials(*build_study(cfg, "niasa"), np.array([10e-9]), seed, np.arange(trials), chunk_size=64)
+
+
+def test_stored_programs_give_the_traced_bits_and_survive_corruption(tmp_path, monkeypatch):
+    """The exported program (niasa_jax.program_cache) against a fresh trace of the same study, bit for
+    bit; a corrupt file is traced again and rewritten; another study gets another program."""
+    from niasa_jax import program_cache
+
+    folder = tmp_path / "programs"
+    monkeypatch.setattr(program_cache, "directory", lambda: None)
+    reference = _engine_run()  # traced, nothing stored
+    monkeypatch.setattr(program_cache, "directory", lambda: folder)
+    stored = _engine_run()  # exported, stored, run from what was stored
+    (path,) = folder.glob("*.exported")
+    loaded = _engine_run()  # loaded from the file
+    path.write_bytes(b"not a program")
+    repaired = _engine_run()
+    assert path.read_bytes() != b"not a program"  # traced again and stored again
+    for run in (stored, loaded, repaired):
+        for k in reference:
+            np.testing.assert_array_equal(run[k], reference[k], err_msg=k)
+    _engine_run({"move": {"distance_m": 2e-3}})  # a number: dynamic, the same program
+    assert len(list(folder.glob("*.exported"))) == 1
+    _engine_run({"move": {"profile": "poly7"}})  # structure: another program
+    assert len(list(folder.glob("*.exported"))) == 2
+
+
+def test_a_function_patched_from_outside_is_traced_not_loaded(monkeypatch):
+    """``montecarlo.make_trial = wrapper`` (what benchmarks/fleet.py does): the stored program would not
+    be what runs, so the engine traces."""
+    from niasa_jax import montecarlo, program_cache
+
+    assert not program_cache.patched_from_outside()
+    orig = montecarlo.make_trial
+    calls = []
+
+    def wrapper(*a):
+        calls.append(1)
+        return orig(*a)
+
+    monkeypatch.setattr(montecarlo, "make_trial", wrapper)
+    assert program_cache.patched_from_outside()
+    _engine_run()
+    assert calls  # traced through the wrapper
