@@ -4,25 +4,14 @@ mean settling time, by gradient through the batched simulator (see :mod:`niasa_j
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
 from ..errors import NiasaError
-from .argtypes import positive_int
+from .argtypes import positive_int, positive_number
 
 UNITS = {"tau_d": ("ms", 1e3), "sigma_hat": ("N/µm", 1e-6), "f_c_hat": ("N", 1.0), "kp": ("N/µm", 1e-6),
          "kd": ("N·s/µm", 1e-6), "ki": ("N/(µm·s)", 1e-6)}
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,15 +19,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, help="TOML study file: the fleet and the starting controller")
     p.add_argument("--nominal", type=Path, default=None,
                    help="nominal.json from `niasa identify`: start from its sigma_hat and F_C_hat (the fleet stays the config's)")
-    p.add_argument("--tolerance-nm", type=_positive_float, default=10.0, help="settling band to tune for [nm] (default 10)")
+    p.add_argument("--tolerance-nm", type=positive_number, default=10.0, help="settling band to tune for [nm] (default 10)")
     p.add_argument("--gains", action="store_true", help="also tune k_P, k_D (NIASA) and then the baseline PID's k_I")
     p.add_argument("--trials", type=positive_int, default=512, help="training trials (default 512)")
     p.add_argument("--iterations", type=positive_int, default=40, help="optimiser steps per stage (default 40)")
-    p.add_argument("--lr", type=_positive_float, default=0.08, help="Adam step size in log-parameters (default 0.08)")
+    p.add_argument("--lr", type=positive_number, default=0.08, help="Adam step size in log-parameters (default 0.08)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training trials (default 0)")
     p.add_argument("--holdout-seed", type=int, default=None, help="seed of the hold-out trials (default seed + 1; never = --seed)")
     p.add_argument("--holdout-trials", type=positive_int, default=2000, help="hold-out trials (default 2000)")
-    p.add_argument("--surrogate-width", type=_positive_float, default=None,
+    p.add_argument("--surrogate-width", type=positive_number, default=None,
                    help="shoulder of the soft band as a fraction of the tolerance, in (0, 1] (default 0.25)")
     p.add_argument("--max-reversals", type=positive_int, default=None,
                    help="a training trial reversing more often after the profile rings: the setting is refused (default 30)")
@@ -56,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
     from .. import tune as T
     from ..io_utils import atomic_path, write_json_atomic
     from ..progress import Progress
+    from ..study import Study
     from ..toml_io import dumps
 
     if args.out.exists() and not args.out.is_dir():
@@ -64,8 +54,6 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < width <= 1:
         raise NiasaError(f"--surrogate-width must be in (0, 1], got {width:g}")
     T.holdout_seed_for(args.seed, args.holdout_seed)  # refuse a hold-out = training seed before any work
-    from ..study import Study
-
     study = Study.from_toml(args.config) if args.config is not None else Study()
     if args.nominal is not None:
         from .montecarlo import read_nominal
