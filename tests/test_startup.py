@@ -142,7 +142,13 @@ def test_stored_programs_give_the_traced_bits_and_survive_corruption(tmp_path, m
 def test_a_function_patched_from_outside_is_traced_not_loaded(monkeypatch):
     """``montecarlo.make_trial = wrapper`` (what benchmarks/fleet.py does): the stored program would not
     be what runs, so the engine traces."""
-    from niasa_jax import montecarlo, program_cache
+    import importlib
+
+    from niasa_jax import program_cache
+
+    # The engine module itself: ``from niasa_jax import montecarlo`` is the API function, and pytest's
+    # undo through it (oldval read from its own __dict__: none) would delete make_trial from the module.
+    montecarlo = importlib.import_module("niasa_jax.montecarlo")
 
     assert not program_cache.patched_from_outside()
     orig = montecarlo.make_trial

@@ -189,7 +189,7 @@ def test_tune_cli_writes_a_config_montecarlo_takes_as_it_is(tmp_path):
                           str(rep["holdout"]["seed"]), "--controller", "niasa", "--out", str(tmp_path / "mc.json"),
                           "--quiet"], check=True)
     mc = json.loads((tmp_path / "mc.json").read_text())
-    assert mc["controllers"]["niasa"]["10"]["mean_ms"] == pytest.approx(rep["holdout"]["after"]["mean_ms"], rel=1e-6)
+    assert mc["controllers"]["niasa"] == rep["holdout"]["by_controller"]["after"]["niasa"]  # the same numbers, every band
     bad = subprocess.run(cmd + ["tune", "--out", str(out), "--seed", "3", "--holdout-seed", "3"], capture_output=True,
                          text=True)
     assert bad.returncode == 2 and "hold-out" in bad.stderr and bad.stderr.count("\n") == 1
