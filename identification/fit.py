@@ -329,13 +329,35 @@ class FitResult(NamedTuple):
     converged: bool
     start: int  # index of the best start
     start_objectives: np.ndarray  # (S,)
-    seconds: float
+    seconds: float  # the whole fit, compilation included [s]
     init: np.ndarray  # initial guess, natural units (5,)
     notes: dict
+    compile_seconds: float = 0.0  # of which compiling the jitted optimiser [s]
+
+
+_EXECUTABLES: dict = {}
+
+
+def _aot(init, adam_chunk, lbfgs_chunk, theta0, data):
+    """Compile the three jitted pieces ahead of time for these shapes (cached); returns them and
+    the compile time [s], so that the fit reports compilation and run time apart."""
+    leaves, tree = jax.tree.flatten((theta0, data))
+    key = (init, adam_chunk, lbfgs_chunk, tree, tuple((np.shape(x), np.result_type(x)) for x in leaves))
+    if key in _EXECUTABLES:
+        return _EXECUTABLES[key], 0.0
+    t0 = time.perf_counter()
+    st = jax.eval_shape(init, theta0, *data)
+    fns = (init.lower(theta0, *data).compile(), adam_chunk.lower(st, *data).compile(), lbfgs_chunk.lower(st, *data).compile())
+    if len(_EXECUTABLES) > 16:
+        _EXECUTABLES.clear()
+    _EXECUTABLES[key] = fns
+    return fns, time.perf_counter() - t0
 
 
 def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: str):
-    """Drive the jitted chunks from the host with a progress line; returns the final OptState."""
+    """Drive the compiled chunks from the host with a progress line; returns the final OptState
+    and the compile time [s]."""
+    (init, adam_chunk, lbfgs_chunk), compile_s = _aot(init, adam_chunk, lbfgs_chunk, theta0, data)
     st = init(theta0, *data)
     n_adam = -(-opts.adam_steps // opts.chunk) if opts.adam_steps else 0
     t0 = time.perf_counter()
@@ -364,7 +386,7 @@ def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: s
             break
     if opts.verbose:
         print(file=sys.stderr)
-    return st
+    return st, compile_s
 
 
 @functools.lru_cache(maxsize=16)  # the jitted closures are reused, so repeated fits do not recompile
@@ -392,12 +414,12 @@ def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions()) -> list[Fit
     th0 = np.stack([start_points(opts.starts, mask) for _ in preps])
     init, adam_chunk, lbfgs_chunk = _compiled(objective, opts, batch_axes=1)
     data = (trajs, scales, jnp.asarray(mask), jnp.asarray(fixed))
-    st = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"{len(preps)} log(s) x {opts.starts} start(s)")
+    st, compile_s = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"{len(preps)} log(s) x {opts.starts} start(s)")
     values = np.asarray(st.value)
     seconds = time.perf_counter() - t0
     out = []
     for i, (p0, scale, notes) in enumerate(guesses):
-        out.append(_result(st, (i,), values[i], scale, mask, fixed, p0, notes, seconds, preps[i].traj))
+        out.append(_result(st, (i,), values[i], scale, mask, fixed, p0, notes, seconds, compile_s))
     return out
 
 
@@ -416,11 +438,12 @@ def fit_pooled(preps: list[Prepared], opts: FitOptions = FitOptions()) -> FitRes
     th0 = start_points(opts.starts, mask)
     init, adam_chunk, lbfgs_chunk = _compiled(pooled_objective, opts, batch_axes=0)
     data = (trajs, scale, jnp.asarray(mask), jnp.asarray(fixed))
-    st = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"pooled fit of {len(preps)} logs")
-    return _result(st, (), np.asarray(st.value), scale, mask, fixed, p0, {"pooled": f"{len(preps)} logs"}, time.perf_counter() - t0, None)
+    st, compile_s = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"pooled fit of {len(preps)} logs")
+    return _result(st, (), np.asarray(st.value), scale, mask, fixed, p0, {"pooled": f"{len(preps)} logs"}, time.perf_counter() - t0,
+                   compile_s)
 
 
-def _result(st, idx, values, scale, mask, fixed, p0, notes, seconds, traj) -> FitResult:
+def _result(st, idx, values, scale, mask, fixed, p0, notes, seconds, compile_seconds) -> FitResult:
     vals = np.where(np.isfinite(values), values, np.inf)
     best = int(np.argmin(vals))
     theta = np.asarray(st.theta[idx + (best,)])
@@ -430,4 +453,4 @@ def _result(st, idx, values, scale, mask, fixed, p0, notes, seconds, traj) -> Fi
     return FitResult(params=params, theta=theta, scale=scale, objective=obj, mse=obj * float(scale.loss_scale),
                      iterations=int(np.asarray(st.it[idx + (best,)])), gnorm=float(np.asarray(st.gnorm[idx + (best,)])),
                      converged=bool(np.asarray(st.done[idx + (best,)])), start=best, start_objectives=np.asarray(values),
-                     seconds=seconds, init=p0, notes=notes)
+                     seconds=seconds, init=p0, notes=notes, compile_seconds=compile_seconds)

@@ -993,6 +993,27 @@ def encoder_quantum(position: np.ndarray, metadata: dict[str, dict[str, str]] | 
     return float(steps.min()) if steps.size else 0.0
 
 
+FORCE_TIMINGS = ("zoh", "sampled")
+
+
+def force_timing_of(metadata: dict[str, dict[str, str]] | None, override: str | None = None) -> str:
+    """How the logged force relates to what the plant got: ``override`` if given, else metadata
+    ``stage.force_timing``, else ``"zoh"`` (held from its stamp to the next sample, what a digital
+    servo does; ``"sampled"``: an instantaneous measurement, e.g. a force sensor).
+
+    Raises:
+        NiasaError: an unknown value (naming where it came from).
+    """
+    if override is not None:
+        value, where = override, "--force-timing"
+    else:
+        value, where = (metadata or {}).get("stage", {}).get("force_timing", "zoh"), "metadata stage.force_timing"
+    value = str(value).strip().lower()
+    if value not in FORCE_TIMINGS:
+        raise NiasaError(f"{where}: unknown force timing {value!r}; expected one of {', '.join(FORCE_TIMINGS)}")
+    return value
+
+
 def count_reversals(position: np.ndarray, hysteresis: float) -> tuple[int, np.ndarray]:
     """Direction changes of ``position`` [m] through a play operator of half-width ``hysteresis`` [m].
 
@@ -1050,5 +1071,6 @@ def summarize(log: StageLog, *, hysteresis_counts: float = 3.0) -> dict:
         "reversal_hysteresis_m": hysteresis_counts * q,
         "reversals": n_rev,
         "metadata": log.metadata,
+        "force_timing": (log.metadata or {}).get("stage", {}).get("force_timing"),
         "recovered": log.recovered,
     }

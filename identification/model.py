@@ -1,13 +1,28 @@
 r"""Differentiable prediction of the logged motor force from the logged trajectory.
 
-The stage obeys $m\ddot x = u - F_r - b\dot x$ (the plant of ``niasa_jax.simulate``), so the
-logged force is predicted by the inverse dynamic model
+The stage obeys $m\ddot x = u - F_r - b\dot x$ (the plant of ``niasa_jax.simulate``).  The
+acceleration is estimated by a second difference of the (low-passed) position, and a second
+difference does not see $\ddot x(t_k)$: it sees the acceleration averaged with a triangle of half-width
+$T$ around $t_k$ (exactly, for any $x(t)$):
 
-$$\hat u_k = m\,\ddot x_k + b\,\dot x_k + F_r(x_{0..k};\,\sigma, F_C) + u_0,$$
+$$\frac{x_{k+1} - 2x_k + x_{k-1}}{T^2} = \int \Lambda(t - t_k)\,\ddot x(t)\,dt,\qquad
+\Lambda(s) = \frac{(T - |s|)^+}{T^2}.$$
 
-with $F_r$ the Dahl friction force (eq. 2 of the paper, shape factor $i = 1$) driven by the measured
-position, updated exactly along each increment with :func:`niasa_jax.friction.dahl.dahl_step` in
-one :func:`jax.lax.scan` (eqs. 20–23: a new branch starts at every reversal of the data).
+So the model predicts the same triangle average of each force (``docs/identification.md``):
+
+$$Z[u]_k = m\,\hat a_k + b\,\hat v_k + N[F_r]_k + u_0 .$$
+
+* **Force timing** (metadata ``stage.force_timing``, :data:`FORCE_TIMINGS`): ``"zoh"`` — the
+  logged $u_k$ is held from $t_k$ to $t_{k+1}$, as a digital servo does, and the triangle average
+  is exactly $Z[u]_k = (u_{k-1} + u_k)/2$; ``"sampled"`` — $u_k$ is an instantaneous sample of a
+  smooth force (a force sensor), $Z = N$ below.
+* **Smooth signals** (the friction force, a sampled force): $N[F]_k = F_k + c\,(F_{k+1} - 2F_k +
+  F_{k-1})$ with $c = 1/12$, the triangle average of a signal that is cubic between samples
+  (Numerov's weights (1, 10, 1)/12).
+
+$F_r$ is the friction force (Dahl, eq. 2 of the paper, shape factor $i = 1$ by default, or any
+rate-independent model of ``niasa_jax.friction``) driven by the position, updated exactly along
+each monotone branch (eqs. 20–23: a new branch starts at every reversal of the data).
 
 Two host-side choices (measured in ``docs/identification.md``):
 
@@ -15,16 +30,15 @@ Two host-side choices (measured in ``docs/identification.md``):
   every flip is a reversal of the Dahl model, and a train of them relaxes the model force towards
   zero ($F \to F e^{-2a}$ per flip pair, $a = \sigma q/F_C$) although the contact does not move.
   Three remedies were measured on simulated logs (``docs/identification.md``): the raw encoder
-  (``drive="raw"``: σ, F_C errors up to 2.4 %, 2.6 %), a play operator of one count on it
-  (``"play"``: up to 1.2 %, 1.4 %; wider play biases F_C further down) and the zero-phase low-passed
-  position used for the derivatives (``"smooth"``, the default: up to 0.75 %, 0.25 %).  The low-pass
-  removes the one-count flips (they are at the top of the spectrum) and, unlike the play operator,
-  does not delay the drive; a play operator can still be put on top (``"smooth_play"``).
-* **Velocity and acceleration.** Zero-phase Butterworth low-pass (4th order, ``filtfilt``, default
-  cutoff 0.1 × sample rate: 800 Hz at 8 kHz, 100 Hz at 1 kHz like the EMPS reference
-  identification) of the position within each contiguous segment, then central differences.  The
-  first and last ``edge`` samples of a segment (filter transients) get zero weight, so nothing is
-  differenced across a gap.
+  (``drive="raw"``), a play operator of one count on it (``"play"``) and the zero-phase low-passed
+  position used for the derivatives (``"smooth"``, the default).  The low-pass removes the
+  one-count flips (they are at the top of the spectrum) and, unlike the play operator, does not
+  delay the drive; a play operator can still be put on top (``"smooth_play"``).
+* **Velocity and acceleration.** Zero-phase Butterworth low-pass (4th order, the exact gain of
+  ``filtfilt``, default cutoff 0.15 × sample rate) of the position within each contiguous segment,
+  then central differences $\hat v_k = (x_{k+1} - x_{k-1})/2T$, $\hat a_k = (x_{k+1} - 2x_k +
+  x_{k-1})/T^2$.  The first and last ``edge`` samples of a segment (filter transients) get zero
+  weight, so nothing is differenced across a gap.
 
 Units: σ [N/m], F_C [N], m [kg], b [N·s/m], offset $u_0$ [N], x [m], t [s].  The jitted core
 (:func:`predict_force`, :func:`residuals`, :func:`loss`) is written for one log; batches of logs are
@@ -40,9 +54,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from niasa_jax.errors import NiasaError
+from niasa_jax.friction import Dahl
 from niasa_jax.friction.dahl import dahl_step
 
+from .intervals import move_blocks
+
 Array = jax.Array
+
+FORCE_TIMINGS = ("zoh", "sampled")
+DEFAULT_CUTOFF_FRACTION = 0.15  # low-pass cutoff / sample rate (chosen by measurement, docs/identification.md)
+SMOOTH_C = 1.0 / 12.0  # N[F] = F + c ΔΔF: the triangle average of a signal cubic between samples
 
 PARAM_NAMES = ("sigma", "f_c", "mass", "viscous", "offset")
 PARAM_UNITS = {"sigma": "N/m", "f_c": "N", "mass": "kg", "viscous": "N*s/m", "offset": "N"}
@@ -63,6 +84,7 @@ class Trajectory(NamedTuple):
 
     The Dahl state is driven by ``dx``; the residual at sample k is
     ``force[k] - predict(k)``, weighted by ``weight[k]`` (0: padding, filter edges, gaps).
+    ``force`` is the triangle average Z[u] of the logged force for its timing (module docstring).
     """
 
     dx: Array  # increments of the play-filtered position [m], dx[0] = 0
@@ -71,8 +93,9 @@ class Trajectory(NamedTuple):
     branch_dx: Array  # displacement from one branch start to the next [m], shape (B,), [0] = 0
     velocity: Array  # filtered velocity ẋ [m/s]
     acceleration: Array  # filtered acceleration ẍ [m/s²]
-    force: Array  # logged motor force [N]
+    force: Array  # triangle average of the logged motor force, Z[u] [N]
     weight: Array  # residual weight, 0 or 1 [-]
+    smooth_c: Array  # shape (): c of N[F] = F + c ΔΔF, 1/12 (1/(12 k²) after decimation by k) [-]
 
 
 class Prepared(NamedTuple):
@@ -85,6 +108,10 @@ class Prepared(NamedTuple):
     sample_rate_hz: float
     quantum_m: float  # encoder resolution used for the play operator [m]
     cutoff_hz: float
+    force_timing: str = "zoh"  # FORCE_TIMINGS: how the logged force relates to what the plant got
+    raw_force: np.ndarray | None = None  # the logged force itself [N]
+    blocks: np.ndarray | None = None  # int, the move each sample belongs to (intervals.move_blocks)
+    drive_mode: str = "smooth"  # what drives the friction state (prepare's ``drive``)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -107,31 +134,53 @@ def dahl_force(dx: Array, sigma: Array, f_c: Array, force0: Array | float = 0.0)
     return out
 
 
-def dahl_force_branches(branch_dx: Array, branch: Array, disp: Array, sigma: Array, f_c: Array,
-                        force0: Array | float = 0.0) -> Array:
-    """The same forces as :func:`dahl_force`, computed branch by branch (eqs. 20–23).
+def friction_branches(model, fparams, branch_dx: Array, branch: Array, disp: Array, force0: Array | float = 0.0) -> Array:
+    """Friction force [N] at every sample of a rate-independent ``niasa_jax.friction`` model,
+    computed branch by branch (eqs. 20–23 for Dahl).
 
-    Within a monotone branch the Dahl force is closed-form in the displacement from the branch
-    start, $F = sF_C - (sF_C - F_b)e^{-\\sigma|x - x_b|/F_C}$ = ``dahl_step(F_b, x - x_b)``, and
-    each branch starts with the previous branch's force at the reversal.  So one ``lax.scan``
-    over the B branches gives the start forces $F_b$, and every sample follows elementwise.  On the
-    CPU this is ~20× faster than the per-sample scan (a 1,000,000-sample log has a few thousand
-    branches), and equal to it to rounding (tested).
+    Within a monotone branch the model's exact update is closed-form in the displacement from the
+    branch start (Dahl: $F = sF_C - (sF_C - F_b)e^{-\\sigma|x - x_b|/F_C}$), and each branch starts
+    with the state at the previous reversal.  So one ``lax.scan`` over the B branches gives the
+    start states, and every sample follows elementwise from its branch's start.  On the CPU this
+    is ~20× faster than the per-sample scan (a 1,000,000-sample log has a few thousand branches),
+    and equal to it to rounding (tested).  ``model.update`` must be exact for a whole monotone
+    displacement and ignore ``dt`` (Dahl, Dahl with shape factor, Maxwell-slip).
     """
 
-    def body(f, d):
-        f_next = dahl_step(f, d, sigma, f_c)
-        return f_next, f_next
-
-    f0 = jnp.asarray(force0, dtype=jnp.result_type(disp, sigma))
-    _, starts = jax.lax.scan(body, f0, branch_dx)  # force at the start of each branch
-    return dahl_step(starts[branch], disp, sigma, f_c)
+    starts = branch_starts(model, fparams, branch_dx, force0)
+    z = model.update(fparams, jax.tree.map(lambda a: a[branch], starts), disp, 1.0)
+    return model.force(fparams, z)
 
 
-def predict_force(params: ModelParams, traj: Trajectory) -> Array:
-    """Predicted motor force $m\\ddot x + b\\dot x + F_r + u_0$ [N], shape (n,)."""
-    fr = dahl_force_branches(traj.branch_dx, traj.branch, traj.disp, params.sigma, params.f_c)
-    return params.mass * traj.acceleration + params.viscous * traj.velocity + fr + params.offset
+def branch_starts(model, fparams, branch_dx: Array, force0: Array | float = 0.0):
+    """The friction state at each branch start (one ``lax.scan`` over the branches), shape (B, ...)."""
+
+    def body(z, d):
+        z = model.update(fparams, z, d, 1.0)
+        return z, z
+
+    f0 = jnp.asarray(force0, dtype=jnp.result_type(branch_dx, *jax.tree.leaves(fparams)))
+    _, starts = jax.lax.scan(body, model.init(fparams, f0), branch_dx)
+    return starts
+
+
+def dahl_force_branches(branch_dx: Array, branch: Array, disp: Array, sigma: Array, f_c: Array,
+                        force0: Array | float = 0.0) -> Array:
+    """The same forces as :func:`dahl_force` (Dahl, i = 1), by :func:`friction_branches`."""
+    return friction_branches(Dahl(), Dahl.params(sigma, f_c), branch_dx, branch, disp, force0)
+
+
+def smooth_average(f: Array, c: Array) -> Array:
+    """N[f]_k = f_k + c (f_{k+1} − 2 f_k + f_{k−1}): the triangle average of a smooth signal
+    (module docstring); the two end samples are returned unchanged."""
+    inner = f[1:-1] + c * (f[2:] - 2.0 * f[1:-1] + f[:-2])
+    return jnp.concatenate([f[:1], inner, f[-1:]])
+
+
+def predict_force(params: ModelParams, traj: Trajectory, friction=Dahl()) -> Array:
+    """Predicted triangle-averaged motor force $m\\hat a + b\\hat v + N[F_r] + u_0$ [N], shape (n,)."""
+    fr = friction_branches(friction, friction.params(params.sigma, params.f_c), traj.branch_dx, traj.branch, traj.disp)
+    return params.mass * traj.acceleration + params.viscous * traj.velocity + smooth_average(fr, traj.smooth_c) + params.offset
 
 
 def residuals(params: ModelParams, traj: Trajectory) -> Array:
@@ -207,21 +256,28 @@ def _lowpass(x: np.ndarray, fs: float, cutoff_hz: float) -> np.ndarray:
 
 def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=None, sample_rate_hz: float | None = None,
             cutoff_hz: float | None = None, quantum_m: float | None = None, play_counts: float = 1.0,
-            edge: int | None = None, drive: str = "smooth") -> Prepared:
+            edge: int | None = None, drive: str = "smooth", force_timing: str = "zoh",
+            command: np.ndarray | None = None) -> Prepared:
     """Turn a log's arrays into a :class:`Trajectory` (host side, NumPy/SciPy).
 
     Args:
         t, position, force: sample times [s], encoder position [m], motor force [N].
         segments: contiguous ``(start, stop)`` ranges (a gap splits the log); default one segment.
         sample_rate_hz: nominal rate [Hz]; default 1 / median step.
-        cutoff_hz: low-pass cutoff for ẋ, ẍ [Hz]; default 0.1 × rate.
+        cutoff_hz: low-pass cutoff for ẋ, ẍ [Hz]; default ``DEFAULT_CUTOFF_FRACTION`` (0.15) × rate.
         quantum_m: encoder resolution [m]; default the smallest step between distinct positions.
         play_counts: play half-width in encoder counts (``drive="play"`` or ``"smooth_play"``).
         edge: samples at each segment end with zero weight; default 2 × rate / cutoff.
         drive: what drives the Dahl state: ``"smooth"`` (default: the low-passed position),
             ``"play"`` (play operator on the encoder), ``"smooth_play"`` (play on the low-passed
             position) or ``"raw"`` (the encoder itself); see ``docs/identification.md``.
+        force_timing: ``"zoh"`` (the logged force is held until the next sample) or
+            ``"sampled"`` (an instantaneous sample of a smooth force); module docstring.
+        command: commanded position [m] (optional): where the moves start, for the intervals
+            (:func:`identification.intervals.move_blocks`); without it, from the velocity.
     """
+    if force_timing not in FORCE_TIMINGS:
+        raise NiasaError(f"force timing must be one of {', '.join(FORCE_TIMINGS)}, got {force_timing!r}")
     t = np.asarray(t, np.float64)
     x = np.asarray(position, np.float64)
     f = np.asarray(force, np.float64)
@@ -229,7 +285,7 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     if n < 8:
         raise NiasaError(f"a log needs at least 8 samples to identify from, got {n}")
     fs = float(sample_rate_hz) if sample_rate_hz else 1.0 / float(np.median(np.diff(t)))
-    fc = float(cutoff_hz) if cutoff_hz else 0.1 * fs
+    fc = float(cutoff_hz) if cutoff_hz else DEFAULT_CUTOFF_FRACTION * fs
     if not (fc > 0):
         raise NiasaError(f"--cutoff-hz must be > 0, got {cutoff_hz}")
     if quantum_m is None:
@@ -242,14 +298,20 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     v = np.zeros(n)
     a = np.zeros(n)
     w = np.zeros(n)
+    z = f.copy()
     dt = 1.0 / fs
     for s0, s1 in segments:
         seg = x[s0:s1]
-        xf = _lowpass(seg - seg[0], fs, fc) + seg[0]
-        xs[s0:s1] = xf
+        xf = _lowpass(seg - seg[0], fs, fc)
+        xs[s0:s1] = xf + seg[0]
         if s1 - s0 >= 3:
-            v[s0:s1] = np.gradient(xf, dt)
-            a[s0:s1] = np.gradient(v[s0:s1], dt)
+            v[s0 + 1:s1 - 1] = (xf[2:] - xf[:-2]) / (2.0 * dt)
+            a[s0 + 1:s1 - 1] = (xf[2:] - 2.0 * xf[1:-1] + xf[:-2]) / (dt * dt)
+            fseg = f[s0:s1]
+            if force_timing == "zoh":  # u_k held over [t_k, t_k+1): the triangle sees (u_k-1 + u_k)/2
+                z[s0 + 1:s1] = 0.5 * (fseg[1:] + fseg[:-1])
+            else:
+                z[s0 + 1:s1 - 1] = fseg[1:-1] + SMOOTH_C * (fseg[2:] - 2.0 * fseg[1:-1] + fseg[:-2])
         lo, hi = s0 + edge, s1 - edge
         if hi > lo:
             w[lo:hi] = 1.0
@@ -265,23 +327,43 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
         xd = play_operator(xs, play_counts * quantum_m)
     else:
         raise NiasaError(f"drive must be 'play', 'raw', 'smooth' or 'smooth_play', got {drive!r}")
-    traj = Trajectory(*branches(xd), velocity=v, acceleration=a, force=f.copy(), weight=w)
-    return Prepared(traj=traj, t=t, position=x, drive=xd, sample_rate_hz=fs, quantum_m=float(quantum_m), cutoff_hz=fc)
+    traj = Trajectory(*branches(xd, refine=drive == "smooth"), velocity=v, acceleration=a, force=z, weight=w,
+                      smooth_c=np.float64(SMOOTH_C))
+    blocks = move_blocks(n, w, command=None if command is None else np.asarray(command, np.float64), velocity=v,
+                         sample_rate_hz=fs)
+    return Prepared(traj=traj, t=t, position=x, drive=xd, sample_rate_hz=fs, quantum_m=float(quantum_m), cutoff_hz=fc,
+                    force_timing=force_timing, raw_force=f, blocks=blocks, drive_mode=drive)
 
 
-def branches(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Split a drive position [m] into monotone branches: ``(dx, branch, disp, branch_dx)``.
 
     Branch 0 starts at sample 0 (at ``drive[0]``, force 0); branch j ≥ 1 starts where the sign of
     the non-zero increments changes, at the extreme ``drive[k_j − 1]``.  ``disp[k] = drive[k] −
     start[branch[k]]`` and ``branch_dx[j] = start[j] − start[j − 1]``.
+
+    ``refine`` (for a smooth drive): the motion reverses between samples, so the sampled extreme
+    falls short of the true one, and every hysteresis loop of the model comes out narrower than
+    the plant's; the start is put at the vertex of the parabola through the three samples around
+    the extreme instead (measured: this removes most of a −0.015 % bias of F_C, with b +0.003 N·s/m,
+    on logs whose stage dwells in pre-rolling; ``docs/identification.md``).
     """
     xd = np.asarray(drive, np.float64)
     dx = np.concatenate([[0.0], np.diff(xd)])
     nz = np.nonzero(dx)[0]
     s = np.sign(dx[nz])
     bs = nz[1:][s[1:] != s[:-1]] if nz.size > 1 else np.zeros(0, np.int64)
-    start = np.concatenate([[xd[0]], xd[bs - 1]])
+    ext = xd[bs - 1]
+    if refine and bs.size:
+        ok = bs >= 2
+        k = np.where(ok, bs, 2)
+        y0, y1, y2 = xd[k - 2], xd[k - 1], xd[k]
+        curv = y0 - 2.0 * y1 + y2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            delta = np.where(curv != 0, 0.5 * (y0 - y2) / curv, 0.0)  # vertex offset [samples]
+        ok &= np.abs(delta) <= 0.5
+        ext = np.where(ok, y1 - 0.25 * (y0 - y2) * np.where(ok, delta, 0.0), ext)
+    start = np.concatenate([[xd[0]], ext])
     branch = np.searchsorted(bs, np.arange(xd.size), side="right").astype(np.int32)
     # displacement relative to the branch start, formed from increments so that absolute positions
     # of ~0.1 m do not cost resolution
@@ -296,9 +378,51 @@ def pad_stack(trajs: list[Trajectory]) -> Trajectory:
 
     def stack(field):
         arrs = [np.asarray(getattr(tr, field)) for tr in trajs]
+        if arrs[0].ndim == 0:  # per-log scalars
+            return np.stack(arrs)
         n = max(a.shape[0] for a in arrs)
         if field == "branch":  # padding samples stay in the log's last branch
             return np.stack([np.pad(a, (0, n - a.shape[0]), mode="edge") for a in arrs])
         return np.stack([np.pad(a, (0, n - a.shape[0])) for a in arrs])
 
     return Trajectory(*(stack(f) for f in Trajectory._fields))
+
+
+def decimate(prep: Prepared, k: int) -> Prepared:
+    """Keep every k-th sample of a prepared log (filtered at the full rate first).  A kept sample is
+    usable only if its whole k-window is (no gap or edge inside); the smooth-signal average
+    N[F_r] at spacing kT takes c = 1/(12 k²), the same correction in physical time."""
+    if k <= 1:
+        return prep
+    tr = prep.traj
+    drive = prep.drive[::k]
+    n = (tr.weight.size // k) * k
+    wk = tr.weight[:n].reshape(-1, k).min(axis=1) if n else np.zeros(0)
+    w = np.zeros(drive.size)
+    w[: wk.size] = wk
+    traj = Trajectory(*branches(drive, refine=prep.drive_mode == "smooth"), velocity=tr.velocity[::k], acceleration=tr.acceleration[::k],
+                      force=tr.force[::k], weight=w, smooth_c=np.float64(tr.smooth_c / k**2))
+    return prep._replace(traj=traj, t=prep.t[::k], position=prep.position[::k], drive=drive,
+                         sample_rate_hz=prep.sample_rate_hz / k,
+                         raw_force=None if prep.raw_force is None else prep.raw_force[::k],
+                         blocks=None if prep.blocks is None else prep.blocks[::k])
+
+
+def concatenate(preps: list[Prepared]) -> Prepared:
+    """Several prepared logs as one (for the pooled fit's curvature): the filter edges at each
+    junction have zero weight, and the jump between logs saturates the friction state, which a fit
+    of each log from F = 0 forgets at its first gross move."""
+    drive = np.concatenate([p.drive for p in preps])
+    fields = {f: np.concatenate([getattr(p.traj, f) for p in preps]) for f in ("velocity", "acceleration", "force", "weight")}
+    traj = Trajectory(*branches(drive, refine=preps[0].drive_mode == "smooth"), **fields, smooth_c=np.float64(preps[0].traj.smooth_c))
+    raw = [p.raw_force for p in preps]
+    blocks, off = [], 0
+    for p in preps:  # the logs' moves stay separate blocks
+        b = p.blocks if p.blocks is not None else np.zeros(p.position.size, np.int64)
+        blocks.append(b + off)
+        off += int(b.max(initial=0)) + 1
+    return Prepared(traj=traj, t=np.concatenate([p.t for p in preps]), position=np.concatenate([p.position for p in preps]),
+                    drive=drive, sample_rate_hz=preps[0].sample_rate_hz, quantum_m=min(p.quantum_m for p in preps),
+                    cutoff_hz=preps[0].cutoff_hz, force_timing=preps[0].force_timing,
+                    raw_force=None if any(r is None for r in raw) else np.concatenate(raw), blocks=np.concatenate(blocks),
+                    drive_mode=preps[0].drive_mode)

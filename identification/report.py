@@ -1,27 +1,24 @@
 r"""Uncertainty, identifiability, the nominal-model file and the report figure.
 
-95 % intervals come from the Gauss–Newton curvature of the force residuals $r(p)$ at the optimum:
-$J = \partial r/\partial u$ (``jax.jacfwd``: one forward pass through the Dahl scan with one tangent
-per fitted parameter), taken in the fit's coordinates $u$ — $\log p$ for σ, F_C, m and $p/s$ for the
-linear b and offset — and
-
-$$\operatorname{Cov}(u) = \kappa\,s^2\,(J^\top J)^{-1},\qquad s^2 = \frac{\sum r^2}{N - k},\qquad
-\kappa = 1 + 2\sum_{\ell \ge 1}\rho_\ell .$$
-
-κ corrects for the residuals being strongly autocorrelated (closed-loop data, filtered
-derivatives): ρ_ℓ is their autocorrelation, summed over the initial run with ρ_ℓ > 0.05, so the
-effective number of independent samples is N/κ.  The interval is formed in $u$ and mapped back
-(exponentiated for the log parameters), so it is always positive for σ, F_C and m.
+95 % intervals (:mod:`identification.intervals`) use $J = \partial r/\partial u$ of the residuals
+at the optimum (one forward-mode pass through the friction scan per fitted parameter), in the fit's
+coordinates $u$ — $\log p$ for σ, F_C, m and $p/\mathrm{ref}$ for the linear b and offset.  The
+default is the cluster-robust sandwich over the log's moves (chosen by measured coverage,
+``docs/identification.md``); the interval is formed in $u$ and mapped back (exponentiated for the
+log parameters, so always positive for σ, F_C and m).
 
 A fitted parameter is **not identified** when any of these holds:
 
-* its 95 % relative half-width exceeds 50 % (log parameters: 1.96·sd of log p; b and offset:
-  1.96·sd relative to max(|p|, reference), reference F̂_C for the offset and F̂_C/rms(ẋ) for b);
+* its 95 % relative half-width exceeds 50 % (log parameters: the half-width of log p; b and
+  offset: relative to max(|p|, reference), reference F̂_C for the offset and F̂_C/rms(ẋ) for b);
 * the curvature is numerically zero (an eigenvalue of the scaled $J^\top J$ below 1e−12 of the largest);
 * the loss is insensitive: changing the parameter by ×2 and ×½ (b, offset: ± reference) raises the
-  mean squared residual by less than its own sampling scatter $\mathrm{MSE}\sqrt{2\kappa/N}$;
+  mean squared residual by less than its own sampling scatter $\mathrm{MSE}\sqrt{2\kappa/N}$
+  (κ the residual autocorrelation factor);
 * σ only: fewer than ``MIN_PREROLLING_REVERSALS`` reversals whose pre-rolling transition
-  (displacement up to 3 F_C/σ from the reversal) is resolved by at least 5 moving samples.
+  (displacement up to 3 F_C/σ from the reversal) is resolved by at least 5 moving samples;
+* σ only: the residual-structure check (:mod:`identification.structure`) finds that the misfit
+  dominates the residual and would move σ by more than its interval and 1 %.
 """
 
 from __future__ import annotations
@@ -34,34 +31,24 @@ import jax.numpy as jnp
 import numpy as np
 
 from .fit import FitOptions, FitResult, _reversal_starts
+from .intervals import (INTERVAL_METHODS, Z975, autocorrelation_factor, bootstrap_weights, gauss_newton_cov,
+                        jackknife_cov, sandwich_cov, t_quantile_975)
 from .logs import count_reversals
 from .model import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
+from .structure import MISFIT_FRACTION, SIGMA_SHIFT_REL, features, structure_check
+
+__all__ = ["analyse", "autocorrelation_factor", "fit_block", "log_summary", "nominal_block", "plot_report"]
 
 MAX_REL_HALF_WIDTH = 0.5
 MIN_PREROLLING_REVERSALS = 10
 TRANSITION_WIDTHS = 3.0  # pre-rolling transition: displacement up to this many F_C/σ
 MIN_TRANSITION_SAMPLES = 5
+LOG_PARAMS = ("sigma", "f_c", "mass")
 JSON_NAMES = {"sigma": "sigma", "f_c": "f_c", "mass": "mass", "viscous": "viscous", "offset": "force_offset"}
 
 
 def _np_traj(prep: Prepared):
     return jax.tree.map(jnp.asarray, prep.traj)
-
-
-def autocorrelation_factor(r: np.ndarray, threshold: float = 0.05) -> float:
-    """κ = 1 + 2 Σ ρ_ℓ over the initial run of lags with ρ_ℓ > ``threshold`` (≥ 1)."""
-    r = np.asarray(r, np.float64)
-    r = r - r.mean()
-    n = r.size
-    if n < 4 or not np.any(r):
-        return 1.0
-    m = 1 << int(math.ceil(math.log2(2 * n)))
-    f = np.fft.rfft(r, m)
-    ac = np.fft.irfft(f * np.conj(f), m)[: n // 2]
-    rho = ac / ac[0]
-    below = np.nonzero(rho[1:] <= threshold)[0]
-    k = int(below[0]) if below.size else rho.size - 1
-    return float(max(1.0, 1.0 + 2.0 * rho[1 : 1 + k].sum()))
 
 
 def counting_position(prep: Prepared, counts: float = 3.0) -> np.ndarray:
@@ -93,47 +80,144 @@ def sigma_excitation(prep: Prepared, sigma: float, f_c: float) -> dict:
             "transition_width_m": float(width), "min_prerolling_reversals": MIN_PREROLLING_REVERSALS}
 
 
-def analyse(prep: Prepared, res: FitResult, opts: FitOptions) -> dict:
-    """Intervals and identifiability for one fitted log; returns a JSON-ready ``parameters`` dict
-    plus diagnostics."""
+class _Reasons:
+    """Failed identifiability checks: a short code (JSON ``failed_checks``) and a sentence each."""
+
+    def __init__(self):
+        self.codes: list[str] = []
+        self.texts: list[str] = []
+
+    def append(self, code: str, text: str) -> None:
+        self.codes.append(code)
+        self.texts.append(text)
+
+    def __bool__(self) -> bool:
+        return bool(self.codes)
+
+
+def _u_map(p_hat: np.ndarray, du: np.ndarray, idx: list[int]):
+    """Natural parameters (5,) as a function of the fit-coordinate step Δu (k,) from the optimum:
+    log parameters p̂·e^Δu, linear ones p̂ + ref·Δu."""
+    is_log = np.array([PARAM_NAMES[i] in LOG_PARAMS for i in idx])
+    sel = np.eye(5)[idx]  # (k, 5)
+
+    def p_of(delta):
+        step = jnp.where(is_log, p_hat[idx] * jnp.expm1(delta), du[idx] * delta)
+        return jnp.asarray(p_hat) + step @ sel
+
+    return p_of
+
+
+def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=residuals) -> dict:
+    """Residuals r (n,), their Jacobian J (n, k) in the fit coordinates u at ``p``, and the maps
+    (``du``: dp/du per parameter; ``ref``: the linear parameters' references; ``r_of_delta``)."""
     traj = _np_traj(prep)
-    p = np.asarray(res.params, np.float64)
-    mask = opts.fit_mask()
-    fixed_names = {n for n, _ in opts.fixed}
-    names = [n for n, m in zip(PARAM_NAMES, mask) if m]
-    idx = [PARAM_NAMES.index(n) for n in names]
     w = prep.traj.weight
     N = float(w.sum())
     vrms = float(np.sqrt(np.sum(w * prep.traj.velocity**2) / max(N, 1.0))) or 1.0
     ref = {"offset": abs(p[1]) or 1.0, "viscous": (abs(p[1]) or 1.0) / vrms}
-    # fit coordinates u: log p for the positive ones, p / ref for the linear ones
-    du = np.array([p[i] if PARAM_NAMES[i] in ("sigma", "f_c", "mass") else ref[PARAM_NAMES[i]] for i in range(5)])
+    du = np.array([p[i] if PARAM_NAMES[i] in LOG_PARAMS else ref[PARAM_NAMES[i]] for i in range(5)])
+    idx = [i for i in range(5) if mask[i]]
+    p_of = _u_map(p, du, idx)
 
-    def r_of(pv):
-        return residuals(ModelParams(*(pv[i] for i in range(5))), traj)
+    def r_of_delta(delta, tr=traj):
+        pv = p_of(delta)
+        return residual_fn(ModelParams(*(pv[i] for i in range(5))), tr)
 
-    pj = jnp.asarray(p)
-    r = np.asarray(r_of(pj))
+    zero = jnp.zeros(len(idx))
+    r = np.asarray(r_of_delta(zero))
+    J = np.asarray(jax.jacfwd(r_of_delta)(zero)) if idx else np.zeros((r.size, 0))
+    return {"r": r, "J": J, "du": du, "ref": ref, "idx": idx, "r_of_delta": r_of_delta, "p_of": p_of, "traj": traj, "N": N}
+
+
+def bootstrap_deltas(lin: dict, blocks: np.ndarray, n_rep: int = 200, seed: int = 0, iterations: int = 3) -> np.ndarray:
+    """Block-bootstrap replicates of Δu (n_rep, k): each replicate reweights the moves (drawn with
+    replacement) and refits by ``iterations`` Gauss–Newton steps from the optimum, vmapped over
+    replicates (in chunks that keep the Jacobians under ~100 MB)."""
+    W = jnp.asarray(bootstrap_weights(blocks, n_rep, seed))
+    r_of = lin["r_of_delta"]
+    k = len(lin["idx"])
+    jac = jax.jacfwd(r_of)
+
+    def refit(wb):
+        def step(delta, _):
+            r = r_of(delta)
+            J = jac(delta)
+            A = J.T @ (wb[:, None] * J)
+            g = J.T @ (wb * r)
+            return delta - jnp.linalg.solve(A + 1e-12 * jnp.trace(A) / k * jnp.eye(k), g), None
+
+        delta, _ = jax.lax.scan(step, jnp.zeros(k), None, length=iterations)
+        return delta
+
+    n = lin["r"].size
+    chunk = int(max(1, min(n_rep, 12_000_000 // max(n * k, 1))))
+    return np.asarray(jax.jit(lambda W: jax.lax.map(refit, W, batch_size=chunk))(W))
+
+
+def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str = "jackknife", n_boot: int = 200,
+            seed: int = 0, residual_fn=residuals, p_alt: np.ndarray | None = None, model_check: bool = True) -> dict:
+    """Intervals and identifiability for one fitted log; returns a JSON-ready ``parameters`` dict
+    plus diagnostics.
+
+    Args:
+        interval: one of :data:`identification.intervals.INTERVAL_METHODS`.
+        p_alt: the same parameters estimated with a second, equally valid approximation (the fit at
+            another low-pass cutoff, natural units (5,)); |difference| in the fit coordinates is
+            added (×1.96, in quadrature) to each half-width as the approximation's systematic part.
+        model_check: run the residual-structure check (:mod:`identification.structure`).
+    """
+    if interval not in INTERVAL_METHODS:
+        raise ValueError(f"interval method must be one of {', '.join(INTERVAL_METHODS)}, got {interval!r}")
+    p = np.asarray(res.params, np.float64)
+    mask = opts.fit_mask()
+    fixed_names = {n for n, _ in opts.fixed}
+    lin = linearise(prep, p, mask, residual_fn)
+    r, J, du, ref, idx, N = lin["r"], lin["J"], lin["du"], lin["ref"], lin["idx"], lin["N"]
+    w = prep.traj.weight
+    blocks = prep.blocks if prep.blocks is not None else np.zeros(r.size, np.int64)
     rss = float(np.sum(r * r))
     k = len(idx)
-    s2 = rss / max(N - k, 1.0)
     kappa = autocorrelation_factor(r[w > 0])
     out: dict[str, Any] = {}
-    diag: dict[str, Any] = {"kappa_autocorrelation": kappa, "effective_samples": N / kappa, "residual_variance_N2": s2}
-    cov = None
+    diag: dict[str, Any] = {"kappa_autocorrelation": kappa, "effective_samples": N / kappa,
+                            "residual_variance_N2": rss / max(N - k, 1.0), "interval_method": interval}
+    lo_u = hi_u = None
     if k:
-        tang = jnp.asarray(np.eye(5)[idx] * du[idx][:, None])  # (k, 5): d p / d u
-        J = np.asarray(jax.vmap(lambda t: jax.jvp(r_of, (pj,), (t,))[1])(tang)).T  # (n, k)
         JtJ = J.T @ J
-        ev = np.linalg.eigvalsh(JtJ) if k else np.zeros(0)
+        ev = np.linalg.eigvalsh(JtJ)
         diag["curvature_eigenvalues"] = ev.tolist()
-        zero_curv = ev.min() <= 1e-12 * max(ev.max(), 1e-300)
-        diag["curvature_singular"] = bool(zero_curv)
-        cov = kappa * s2 * np.linalg.pinv(JtJ, rcond=1e-12, hermitian=True)
+        diag["curvature_singular"] = bool(ev.min() <= 1e-12 * max(ev.max(), 1e-300))
+        cov, dof = sandwich_cov(J, r, blocks)
+        diag["moves"] = dof + 1
+        if interval in ("sandwich", "jackknife"):
+            if interval == "jackknife":
+                cov, dof = jackknife_cov(J, r, blocks)
+            h = t_quantile_975(dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
+            lo_u, hi_u = -h, h
+        elif interval == "gauss_newton":
+            cov, _ = gauss_newton_cov(J, r, w)
+            h = Z975 * np.sqrt(np.maximum(np.diag(cov), 0.0))
+            lo_u, hi_u = -h, h
+        else:
+            reps = bootstrap_deltas(lin, blocks, n_boot, seed)
+            diag["bootstrap_replicates"] = int(reps.shape[0])
+            lo_u, hi_u = np.percentile(reps, 2.5, axis=0), np.percentile(reps, 97.5, axis=0)
+        if p_alt is not None:
+            pa = np.asarray(p_alt, np.float64)
+            sys_u = np.array([math.log(pa[i] / p[i]) if PARAM_NAMES[i] in LOG_PARAMS else (pa[i] - p[i]) / du[i] for i in idx])
+            diag["approximation_u"] = sys_u.tolist()
+            lo_u = -np.hypot(lo_u, Z975 * sys_u)
+            hi_u = np.hypot(hi_u, Z975 * sys_u)
+    check = None
+    if model_check and k and mask[0] and mask[1]:
+        check = structure_check(J, r, blocks, features(prep, float(p[0]), float(p[1])))
+        diag["model_check"] = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in check.items()}
     mse = rss / max(N, 1.0)
     noise = mse * math.sqrt(2.0 * kappa / max(N, 1.0))
     diag["loss_noise_N2"] = noise
-    lossf = jax.jit(lambda pv: jnp.sum(r_of(pv) ** 2) / max(N, 1.0))
+    traj = lin["traj"]
+    lossf = jax.jit(lambda pv: jnp.sum(residual_fn(ModelParams(*(pv[i] for i in range(5))), traj) ** 2) / max(N, 1.0))
 
     for i, name in enumerate(PARAM_NAMES):
         entry: dict[str, Any] = {"value": float(p[i]), "unit": PARAM_UNITS[name], "ci95": None, "identified": False}
@@ -143,15 +227,16 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions) -> dict:
             out[JSON_NAMES[name]] = entry
             continue
         j = idx.index(i)
-        sd_u = float(math.sqrt(max(cov[j, j], 0.0))) if cov is not None else math.inf
-        h = 1.96 * sd_u
-        reasons = []
-        if name in ("sigma", "f_c", "mass"):
-            lo, hi = p[i] * math.exp(-h), p[i] * math.exp(h) if h < 700 else math.inf
+        a, b = float(lo_u[j]), float(hi_u[j])
+        h = 0.5 * (b - a) if math.isfinite(b - a) else math.inf
+        reasons = _Reasons()
+        if name in LOG_PARAMS:
+            lo = p[i] * math.exp(a) if a > -700 else 0.0
+            hi = p[i] * math.exp(b) if b < 700 else math.inf
             rel = h
             trials = [p[i] * 2.0, p[i] * 0.5]
         else:
-            lo, hi = p[i] - h * ref[name], p[i] + h * ref[name]
+            lo, hi = p[i] + a * ref[name], p[i] + b * ref[name]
             rel = h * ref[name] / max(abs(p[i]), ref[name])
             trials = [p[i] + ref[name], p[i] - ref[name]]
         rises = []
@@ -162,17 +247,26 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions) -> dict:
         entry["rel_half_width"] = float(rel)
         entry["loss_rise_N2"] = rises
         if not math.isfinite(rel) or rel > MAX_REL_HALF_WIDTH:
-            reasons.append(f"95% interval too wide (relative half-width {rel:.3g} > {MAX_REL_HALF_WIDTH})")
-        if diag.get("curvature_singular") and abs(sd_u) * 1.96 > 0.05:
-            reasons.append("curvature numerically zero")
+            reasons.append("interval_width", f"95% interval too wide (relative half-width {rel:.3g} > {MAX_REL_HALF_WIDTH})")
+        if diag.get("curvature_singular") and h > 0.05:
+            reasons.append("curvature", "curvature numerically zero")
         if min(rises) < noise:
-            reasons.append(f"loss insensitive: x2 / x0.5 changes the MSE by {min(rises):.3g} N^2 < noise {noise:.3g} N^2")
+            reasons.append("loss_insensitive", f"loss insensitive: x2 / x0.5 changes the MSE by {min(rises):.3g} N^2 < noise {noise:.3g} N^2")
+        if name == "sigma" and check is not None:
+            shift = float(check["shift_u"][j])
+            entry["model_error"] = {"p_value": check["p_value"], "explained_fraction": check["explained_fraction"],
+                                    "sigma_shift_rel": shift}
+            if check["explained_fraction"] > MISFIT_FRACTION and abs(shift) > max(h, SIGMA_SHIFT_REL):
+                reasons.append(
+                    "model_error", f"model error: {check['explained_fraction']:.0%} of the force residual follows the pre-rolling "
+                    f"state (residual-structure check, > {MISFIT_FRACTION:.0%}: the misfit dominates); a free curve shape would move "
+                    f"sigma by {math.expm1(shift):+.1%}, more than its interval (+-{math.expm1(h):.2%}) and {SIGMA_SHIFT_REL:.0%}")
         if name == "sigma":
             exc = sigma_excitation(prep, float(p[0]), float(p[1]))
             entry["excitation"] = exc
             if exc["prerolling_resolved"] < MIN_PREROLLING_REVERSALS:
                 reasons.append(
-                    f"only {exc['prerolling_resolved']} reversal(s) with a resolved pre-rolling transition "
+                    "prerolling_reversals", f"only {exc['prerolling_resolved']} reversal(s) with a resolved pre-rolling transition "
                     f"(0..{TRANSITION_WIDTHS:g} F_C/sigma = {exc['transition_width_m']:.3g} m, >= {MIN_TRANSITION_SAMPLES} moving samples); "
                     f"need >= {MIN_PREROLLING_REVERSALS}"
                 )
@@ -180,7 +274,8 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions) -> dict:
             entry["ci95"] = [float(lo), float(hi)]
         entry["identified"] = not reasons
         if reasons:
-            entry["reason"] = "; ".join(reasons)
+            entry["reason"] = "; ".join(reasons.texts)
+            entry["failed_checks"] = list(reasons.codes)
         out[JSON_NAMES[name]] = entry
     return {"parameters": out, "diagnostics": diag}
 
@@ -193,7 +288,9 @@ def log_summary(log_info: dict, prep: Prepared) -> dict:
         "path": log_info.get("path"), "samples": int(prep.position.size), "duration_s": float(prep.t[-1] - prep.t[0]),
         "reversals": int(n_rev), "reversal_hysteresis_m": 3.0 * q, "sample_rate_hz": prep.sample_rate_hz,
         "encoder_quantum_m": q, "cutoff_hz": prep.cutoff_hz, "segments": log_info.get("segments"),
-        "gaps": log_info.get("gaps", 0), "used_samples": int(prep.traj.weight.sum()),
+        "gaps": log_info.get("gaps", 0), "used_samples": int(prep.traj.weight.sum()), "force_timing": prep.force_timing,
+        "force_timing_source": log_info.get("force_timing_source"),
+        "moves": int(np.unique(prep.blocks[prep.traj.weight > 0]).size) if prep.blocks is not None else None,
     }
 
 
@@ -203,7 +300,8 @@ def fit_block(res: FitResult, opts: FitOptions) -> dict:
         "rmse_N": math.sqrt(res.mse), "relative_error": math.sqrt(res.objective), "iterations": res.iterations,
         "adam_steps": opts.adam_steps, "converged": res.converged, "gradient_norm": res.gnorm,
         "criterion": f"L-BFGS stops at ||grad|| < {opts.gtol:g} or relative loss change < {opts.ftol:g} (objective = MSE / mean force^2), max {opts.max_iter} iterations",
-        "seconds": res.seconds, "starts": int(len(res.start_objectives)), "best_start": res.start,
+        "seconds": res.seconds, "compile_seconds": res.compile_seconds, "run_seconds": res.seconds - res.compile_seconds,
+        "starts": int(len(res.start_objectives)), "best_start": res.start,
         "start_relative_errors": [math.sqrt(v) if math.isfinite(v) else None for v in np.asarray(res.start_objectives, float).tolist()],
         "initial_guess": {JSON_NAMES[n]: float(v) for n, v in zip(PARAM_NAMES, res.init)}, "notes": res.notes,
     }
@@ -219,16 +317,18 @@ def nominal_block(entry: dict | None, *, several: bool = False) -> dict:
         return {"sigma_hat_N_per_m": None, "f_c_hat_N": None, "usable": False,
                 "reason": "several logs were fitted separately; rerun with --pooled to get one nominal model" if several else "no fit"}
     ps = entry["parameters"]
-    reasons = []
+    reasons, failed = [], []
     if not entry["fit"]["converged"]:
         reasons.append("the fit did not converge")
+        failed.append("fit.converged")
     for n in ("sigma", "f_c"):
         if not ps[n]["identified"]:
             reasons.append(f"{n} not identified ({ps[n].get('reason', '')})")
+            failed += [f"{n}.{c}" for c in ps[n].get("failed_checks", ["identified"])]
     return {
         "sigma_hat_N_per_m": ps["sigma"]["value"], "f_c_hat_N": ps["f_c"]["value"], "usable": not reasons,
         "reason": "; ".join(reasons) if reasons else ("pooled fit: converged, sigma and f_c identified" if several else "converged, sigma and f_c identified"),
-        "source": "pooled" if several else "single log",
+        "failed_checks": failed, "source": "pooled" if several else "single log",
     }
 
 

@@ -62,7 +62,8 @@ def simulate_log(n_moves: int = 20, seed: int = 0, *, sigma: float = 8e6, f_c: f
     plus Gaussian noise of ``force_noise_std`` and a constant ``force_offset``) [N], ``command``
     [m], ``true_position`` [m], ``friction_force`` [N] and ``metadata`` (dict of dicts of strings:
     "stage" and "truth").  ``force_offset`` models a force-sensor/amplifier offset: the logged
-    force is ``u + offset``, the plant sees ``u``.
+    force is ``u + offset``, the plant sees ``u``.  The plant integrates ``u_k`` held over the servo
+    period and the log stamps it at the period's start: metadata ``stage.force_timing = "zoh"``.
     """
     if n_moves < 1:
         raise NiasaError(f"--moves must be >= 1, got {n_moves}")
@@ -130,7 +131,7 @@ def simulate_log(n_moves: int = 20, seed: int = 0, *, sigma: float = 8e6, f_c: f
              "viscous_Ns_per_m": viscous, "force_offset_N": force_offset, "force_noise_std_N": force_noise_std,
              "controller": controller, "seed": seed, "moves": n_moves}
     stage_md = {"name": "simulated ALS-130-like stage", "moving_mass_kg": mass, "encoder_resolution_m": encoder_resolution,
-                "servo_rate_hz": servo_rate, "source": "niasa log (niasa_jax.logsim.simulate_log)"}
+                "servo_rate_hz": servo_rate, "force_timing": "zoh", "source": "niasa log (niasa_jax.logsim.simulate_log)"}
     return {
         "t": t, "position": np.asarray(meas), "force": np.asarray(force), "command": ref,
         "true_position": np.asarray(xtrue), "friction_force": np.asarray(ffr),

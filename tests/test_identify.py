@@ -168,7 +168,34 @@ def _emps_log_args():
     pytest.skip("data/emps.mcap not present")
 
 
+def _published_pipeline(zoh: bool) -> np.ndarray:
+    """The EMPS reference identification re-run independently (scipy): 4th-order Butterworth
+    filtfilt at 100 Hz of position and force, central differences, decimation by 10, least squares
+    of the force on [q'', q', sign q', 1].  ``zoh``: the force first averaged over the hold seen by
+    the acceleration, (u_k-1 + u_k)/2."""
+    import scipy.signal as ss
+
+    from identification.logs import load_log
+
+    log = load_log(_emps_log_args()[0])
+    u = log.force.copy()
+    if zoh:
+        u[1:] = 0.5 * (u[1:] + u[:-1])
+    b, a = ss.butter(4, 100 / 500)
+    q = ss.filtfilt(b, a, log.position)
+    v = np.gradient(q, 1e-3)
+    acc = np.gradient(v, 1e-3)
+    z = ss.filtfilt(b, a, u)
+    sl = slice(100, -100, 10)
+    X = np.stack([acc[sl], v[sl], np.sign(v[sl]), np.ones(v[sl].size)], axis=1)
+    return np.linalg.lstsq(X, z[sl], rcond=None)[0]
+
+
 def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
+    """EMPS through the CLI.  The force is a drive command held over the 1 ms servo period (zoh,
+    the default): M, Fv, Fc within 1 % of the published least-squares pipeline re-run with the
+    hold modelled; with --force-timing sampled (the published pipeline's own assumption) within
+    1 % of the published values.  The hold moves Fv by +2 % and Fc by -1.4 %, and fits better."""
     from niasa_jax.cli import main
 
     out = tmp_path / "emps.json"
@@ -176,22 +203,32 @@ def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
     assert rc == 0
     doc = json.loads(out.read_text())
     ps = doc["parameters"]
-    for name, ref in PUBLISHED.items():
-        assert abs(ps[name]["value"] / ref - 1) < 0.02, (name, ps[name]["value"], ref)
+    ref_zoh = dict(zip(("mass", "viscous", "f_c", "force_offset"), _published_pipeline(zoh=True)))
+    for name, ref in ref_zoh.items():  # the offset is not a published target: 2 %
+        assert abs(ps[name]["value"] / ref - 1) < (0.02 if name == "force_offset" else 0.01), (name, ps[name]["value"], ref)
         assert ps[name]["identified"], ps[name]
-    assert ps["sigma"]["identified"] is False and "reason" in ps["sigma"]
+    assert doc["log"]["force_timing"] == "zoh" and doc["log"]["force_timing_source"] == "default"
+    assert ps["sigma"]["identified"] is False and "reason" in ps["sigma"] and ps["sigma"]["failed_checks"]
     assert doc["nominal"]["usable"] is False and "sigma" in doc["nominal"]["reason"]
+    assert any(c.startswith("sigma.") for c in doc["nominal"]["failed_checks"])
     # schema
     for name, unit in (("sigma", "N/m"), ("f_c", "N"), ("mass", "kg"), ("viscous", "N*s/m"), ("force_offset", "N")):
         e = ps[name]
         assert e["unit"] == unit and isinstance(e["identified"], bool) and set(e) >= {"value", "ci95"}
         assert e["ci95"] is None or (len(e["ci95"]) == 2 and e["ci95"][0] <= e["value"] <= e["ci95"][1])
-    assert set(doc["fit"]) >= {"rmse_N", "relative_error", "iterations", "converged", "seconds"}
+    assert set(doc["fit"]) >= {"rmse_N", "relative_error", "iterations", "converged", "seconds", "compile_seconds", "run_seconds"}
+    assert doc["compile_seconds"] >= 0 and doc["run_seconds"] > 0
     assert doc["log"]["samples"] == 24841 and doc["log"]["reversals"] == 7 and abs(doc["log"]["duration_s"] - 24.84) < 0.01
     assert set(doc["nominal"]) >= {"sigma_hat_N_per_m", "f_c_hat_N", "usable", "reason"}
-    assert abs(doc["fit"]["relative_error"] - 0.0408) < 0.005
+    assert doc["fit"]["relative_error"] < 0.0408  # the published model's 4.08 %: the hold fits better
     assert (tmp_path / "emps.png").stat().st_size > 10000
     assert "identified" in capsys.readouterr().out
+
+    assert main(["identify", *_emps_log_args(), "--out", str(out), "--quiet", "--no-plot", "--force-timing", "sampled"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["log"]["force_timing"] == "sampled" and doc["log"]["force_timing_source"] == "--force-timing"
+    for name, ref in PUBLISHED.items():
+        assert abs(doc["parameters"][name]["value"] / ref - 1) < (0.02 if name == "force_offset" else 0.01), (name, doc["parameters"][name]["value"], ref)
 
 
 def test_nominal_rules():
@@ -312,3 +349,159 @@ def test_nominal_file_round_trips_into_montecarlo(tmp_path, capsys):
     assert main(["montecarlo", "--nominal", str(refused), "--trials", "8", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not usable" in err[0] and "sigma not identified" in err[0]
+
+
+# ----------------------------------------------------------------------------------------------
+# force timing, branch extremes, interval and test helpers (issue 10)
+
+
+def _zoh_mass(n=4000, m=1.5, T=1 / 8000, seed=0):
+    """A free mass driven by a force held over each period, integrated in closed form."""
+    rng = np.random.default_rng(seed)
+    u = np.convolve(rng.normal(0.0, 1.0, n), np.ones(20) / 20, mode="same")
+    x, v = np.zeros(n), 0.0
+    for k in range(n - 1):
+        x[k + 1] = x[k] + v * T + u[k] * T * T / (2 * m)
+        v += u[k] * T / m
+    return np.arange(n) * T, x, u
+
+
+def test_zoh_kernel_is_exact_for_a_held_force():
+    """The second difference of a mass driven by a held force sees exactly (u_k-1 + u_k)/2: with
+    the low-pass off, m·a_hat equals the zoh force kernel to rounding; declaring the force sampled
+    leaves a half-period timing error."""
+    t, x, u = _zoh_mass()
+    m = 1.5
+    for timing, bound in (("zoh", 1e-9), ("sampled", None)):
+        prep = M.prepare(t, x, u, sample_rate_hz=8000.0, cutoff_hz=4000.0, quantum_m=1e-15, edge=2, force_timing=timing)
+        w = prep.traj.weight > 0
+        err = np.max(np.abs(m * prep.traj.acceleration[w] - prep.traj.force[w])) / np.max(np.abs(u))
+        if bound:
+            assert err < bound, err
+        else:
+            assert err > 1e-2, err
+    with pytest.raises(Exception, match="force timing"):
+        M.prepare(t, x, u, force_timing="held")
+
+
+def test_force_timing_metadata_and_override():
+    from identification.logs import force_timing_of
+    from niasa_jax.errors import NiasaError
+
+    assert force_timing_of(None) == "zoh"
+    assert force_timing_of({"stage": {"force_timing": "sampled"}}) == "sampled"
+    assert force_timing_of({"stage": {"force_timing": "sampled"}}, "zoh") == "zoh"
+    with pytest.raises(NiasaError, match="stage.force_timing"):
+        force_timing_of({"stage": {"force_timing": "late"}})
+    d = simulate_log(1, 0, min_distance=1e-6, distance=2e-6, dwell_s=0.01)
+    assert d["metadata"]["stage"]["force_timing"] == "zoh"  # niasa log writes the key
+
+
+def test_inspect_shows_force_timing(tmp_path, capsys):
+    from identification.logs import write_log
+    from niasa_jax.cli import main
+
+    d = simulate_log(1, 0, min_distance=1e-6, distance=2e-6, dwell_s=0.01)
+    path = tmp_path / "log.mcap"
+    write_log(path, d["t"], d["position"], d["force"], d["command"], metadata=d["metadata"])
+    assert main(["inspect", str(path)]) == 0
+    assert "force timing zoh (stage.force_timing)" in capsys.readouterr().out
+    assert main(["inspect", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["force_timing"] == "zoh"
+
+
+def test_branch_extremes_refined_to_the_parabola_vertex():
+    """A reversal between samples: the refined branch start is the true extreme of a parabola."""
+    t = np.arange(-5, 6) + 0.3  # the extreme at t = 0 falls between samples
+    x = 1.0 - 0.5 * t**2
+    _, branch, disp, bdx = M.branches(np.concatenate([x, x[-1:] + 0.1]), refine=True)
+    assert bdx[1] == pytest.approx(1.0 - x[0], rel=1e-12)  # start of branch 1 at the vertex x = 1
+    _, _, _, bdx_raw = M.branches(np.concatenate([x, x[-1:] + 0.1]))
+    assert bdx_raw[1] < bdx[1]  # the sampled extreme falls short
+
+
+def test_t_quantile_and_betainc_against_scipy():
+    import scipy.stats as st
+
+    from identification.intervals import t_quantile_975
+    from identification.intervals import f_sf
+
+    for dof in (3, 5, 10, 23, 100):
+        assert t_quantile_975(dof) == pytest.approx(st.t.ppf(0.975, dof), rel=1e-9)
+    for x, d1, d2 in ((0.5, 5, 19), (2.7, 6, 18), (10.0, 1, 3), (1.2, 4, 100)):
+        assert f_sf(x, d1, d2) == pytest.approx(st.f.sf(x, d1, d2), rel=1e-8)
+
+
+def test_cluster_intervals_against_exact_leave_one_out():
+    """Linear model, clustered noise: the linearised jackknife equals exact leave-one-cluster-out
+    refits; the sandwich equals its textbook formula."""
+    from identification.intervals import jackknife_cov, sandwich_cov
+
+    rng = np.random.default_rng(3)
+    G, per = 15, 40
+    blocks = np.repeat(np.arange(G), per)
+    J = rng.normal(size=(G * per, 3))
+    r = rng.normal(size=G * per) + np.repeat(rng.normal(size=G), per)
+    r -= J @ np.linalg.lstsq(J, r, rcond=None)[0]  # residuals at the optimum
+    cov, dof = jackknife_cov(J, r, blocks)
+    deltas = []
+    for g in range(G):
+        keep = blocks != g
+        deltas.append(np.linalg.lstsq(J[keep], r[keep], rcond=None)[0])
+    d = np.array(deltas)
+    d -= d.mean(axis=0)
+    np.testing.assert_allclose(cov, (G - 1) / G * d.T @ d, rtol=1e-10)
+    assert dof == G - 1
+    cs, _ = sandwich_cov(J, r, blocks)
+    Hi = np.linalg.inv(J.T @ J)
+    S = np.stack([J[blocks == g].T @ r[blocks == g] for g in range(G)])
+    np.testing.assert_allclose(cs, G / (G - 1) * Hi @ S.T @ S @ Hi, rtol=1e-10)
+
+
+def test_move_blocks_from_the_command():
+    from identification.intervals import move_blocks
+
+    n = 1000
+    cmd = np.zeros(n)
+    for k0 in range(100, 1000, 100):  # nine moves of 20 samples, then rest
+        cmd[k0:] += np.minimum(np.arange(n - k0), 20) * 1e-6
+    b = move_blocks(n, np.ones(n), command=cmd, sample_rate_hz=1000.0, min_rest_s=0.01)
+    assert b.max() == 8 and np.all(np.diff(b) >= 0)
+    assert set(np.flatnonzero(np.diff(b)) + 1) == set(range(201, 1000, 100))  # the command's first change
+    few = move_blocks(n, np.ones(n), command=np.where(np.arange(n) > 500, 1e-6, 0.0), sample_rate_hz=1000.0)
+    assert np.unique(few).size == 20  # one move: equal blocks instead
+
+
+def test_identify_api_equals_cli(tmp_path):
+    """`niasa identify` is a thin layer over identification.identify: the same JSON (timings aside)."""
+    import identification
+    from niasa_jax.cli import main
+
+    example = os.path.join(ROOT, "data", "example.mcap")
+    out = tmp_path / "n.json"
+    kw = ["--starts", "1", "--adam-steps", "50", "--no-plot", "--quiet"]
+    assert main(["identify", example, "--out", str(out), *kw]) == 0
+    cli = json.loads(out.read_text())
+    res = identification.identify(example, starts=1, adam_steps=50)
+    api = res.to_json()
+
+    def same(a, b, where=""):
+        if isinstance(a, dict):
+            assert set(a) == set(b), where
+            for k in a:
+                if "seconds" not in k:
+                    same(a[k], b[k], f"{where}.{k}")
+        elif isinstance(a, list):
+            assert len(a) == len(b), where
+            for i, (x, y) in enumerate(zip(a, b)):
+                same(x, y, f"{where}[{i}]")
+        elif isinstance(a, float) and isinstance(b, float):
+            assert a == pytest.approx(b, rel=1e-9, abs=1e-300), where
+        else:
+            assert a == b, where
+
+    same(api, cli)
+    assert res.parameters["sigma"]["unit"] == "N/m" and res.nominal["usable"]
+    res.save(tmp_path / "again.json")
+    same(json.loads((tmp_path / "again.json").read_text()), cli)
+    assert set(identification.__all__) >= {"identify", "Identification", "load_log", "write_log", "StageLog"}

@@ -43,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
         r = summary[key]
         if r is not None:
             print(f"{key.split('_')[0]:<12} {r['min']:.9g} .. {r['max']:.9g} {unit} (mean {r['mean']:.6g})")
+    ft = summary["force_timing"]
+    print(f"force timing {ft + ' (stage.force_timing)' if ft else 'zoh (default: no stage.force_timing key)'}")
     print(f"reversals    {summary['reversals']} (hysteresis {summary['reversal_hysteresis_m']:.3g} m = {args.hysteresis_counts:g} counts)")
     if summary["recovered"]:
         r = summary["recovered"]

@@ -1,0 +1,128 @@
+"""Coverage of the identifier's 95 % intervals on logs of the independent simulator.
+
+    .venv/bin/python benchmarks/identify_coverage.py [--seeds 20] [--out benchmarks/results/identify_coverage.json]
+
+For each truth setting (σ 4 / 8 / 16 N/µm with b = 2 N·s/m, each without and with 0.01 N force
+noise, and a stiff light stage σ 24 N/µm on 1.2 kg — pre-rolling resonance √(2σ/m) ≈ 1 kHz — with
+b = 0) it simulates ``--seeds`` settle-and-dwell logs with ``tests/independent_sim.py`` (24
+cycloidal moves of 1–5 mm, 0.25 s dwell, PID, 8 kHz, 61 pm encoder, 32 RK4 substeps), writes them as
+MCAP (cached in ``benchmarks/.cache``), fits each with the identifier's defaults (the same
+functions ``identification.identify`` calls: one batch per setting, the second-cutoff copies
+included) and counts, for each fitted parameter and interval method, how often the 95 % interval
+holds the truth.  Methods compared (``identification.intervals``): leave-one-move-out jackknife,
+cluster sandwich, block bootstrap (200 replicates, vmapped Gauss–Newton refits; ``--bootstrap-seeds``
+per setting), and the former Gauss–Newton × autocorrelation factor — each with and without the
+derivative filter's systematic part (the fit at 4/3 of the cutoff).  Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, ".."))
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+import identify_logs as L  # noqa: E402
+from identification.api import APPROXIMATION_CUTOFF_RATIO, prepare_log  # noqa: E402
+from identification.fit import FitOptions, fit_logs  # noqa: E402
+from identification.logs import load_log  # noqa: E402
+from identification.report import analyse  # noqa: E402
+from niasa_jax.io_utils import write_json_atomic  # noqa: E402
+
+PARAMS = ("sigma", "f_c", "mass", "viscous")
+SETTINGS = [
+    {"name": f"sigma {s:g} N/um, b 2, {'noise 0.01 N' if n else 'no noise'}", "truth": dict(sigma=s * 1e6, f_c=0.62, mass=1.8, viscous=2.0, force_noise_std=n)}
+    for s in (4, 8, 16) for n in (0.0, 0.01)
+] + [
+    {"name": f"stiff light stage sigma 24 N/um, 1.2 kg, b 0, {'noise 0.01 N' if n else 'no noise'}",
+     "truth": dict(sigma=24e6, f_c=0.55, mass=1.2, viscous=0.0, force_noise_std=n)}
+    for n in (0.0, 0.01)
+]
+METHODS = ("jackknife", "sandwich", "bootstrap", "gauss_newton")
+
+
+def specs_for(setting: dict, seeds: int) -> list[L.LogSpec]:
+    return [L.LogSpec(L.S.Truth(substeps=32, **setting["truth"]), "settle", 1000 + i) for i in range(seeds)]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--bootstrap-seeds", type=int, default=8, help="logs per setting that also get the (slow) bootstrap")
+    ap.add_argument("--settings", default=None, help="comma-separated indices of SETTINGS to run (default all)")
+    ap.add_argument("--out", default=os.path.join(HERE, "results", "identify_coverage.json"))
+    args = ap.parse_args(argv)
+    chosen = [SETTINGS[int(i)] for i in args.settings.split(",")] if args.settings else SETTINGS
+    t0 = time.perf_counter()
+    all_specs = [s for st in chosen for s in specs_for(st, args.seeds)]
+    L.make_logs(all_specs)  # one batched simulation of every missing log
+    print(f"logs ready in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    opts = FitOptions(starts=1)
+    out = {"seeds": args.seeds, "param_order": list(PARAMS), "settings": []}
+    for st in chosen:
+        ts = time.perf_counter()
+        specs = specs_for(st, args.seeds)
+        logs = [load_log(s.path()) for s in specs]
+        preps = [prepare_log(lg) for lg in logs]
+        alts = [prepare_log(lg, cutoff_hz=p.cutoff_hz * APPROXIMATION_CUTOFF_RATIO) for lg, p in zip(logs, preps)]
+        res = fit_logs(preps + alts, opts)
+        main_r, alt_r = res[: len(preps)], res[len(preps):]
+        truth = {k: st["truth"][k] for k in PARAMS}
+        counts = {f"{m}{suffix}": {k: 0 for k in PARAMS} for m in METHODS for suffix in ("", "+approx")}
+        n_method = {key: 0 for key in counts}
+        errors = {k: [] for k in PARAMS}
+        half = {key: {k: [] for k in PARAMS} for key in counts}
+        flagged = 0
+        for i, (prep, r, ra) in enumerate(zip(preps, main_r, alt_r)):
+            for m in METHODS:
+                if m == "bootstrap" and i >= args.bootstrap_seeds:
+                    continue
+                for suffix, p_alt in (("", None), ("+approx", ra.params)):
+                    a = analyse(prep, r, opts, interval=m, p_alt=p_alt, model_check=bool(m == "jackknife" and suffix))["parameters"]
+                    key = m + suffix
+                    n_method[key] += 1
+                    if key == "jackknife+approx":
+                        flagged += not a["sigma"]["identified"]
+                    for k in PARAMS:
+                        lo, hi = a[k]["ci95"]
+                        counts[key][k] += int(lo <= truth[k] <= hi)
+                        scale = abs(truth[k]) or 1.0
+                        half[key][k].append((hi - lo) / 2 / scale)
+            for k in PARAMS:
+                errors[k].append(r.params[("sigma", "f_c", "mass", "viscous").index(k)] - truth[k])
+        row = {"setting": st["name"], "truth": st["truth"], "logs": len(preps), "seconds": time.perf_counter() - ts,
+               "coverage": {key: {k: counts[key][k] / max(n_method[key], 1) for k in PARAMS} for key in counts},
+               "n": n_method, "sigma_not_identified": flagged,
+               "mean_error": {k: float(np.mean(errors[k]) / (abs(truth[k]) or 1.0)) for k in PARAMS},
+               "sd_error": {k: float(np.std(errors[k]) / (abs(truth[k]) or 1.0)) for k in PARAMS},
+               "mean_half_width": {key: {k: float(np.mean(half[key][k])) for k in PARAMS} for key in counts}}
+        out["settings"].append(row)
+        print(f"\n{st['name']}  ({len(preps)} logs, {row['seconds']:.0f} s); errors relative (b: absolute, N s/m)")
+        print(f"  {'':<24}" + "".join(f"{k:>14}" for k in PARAMS))
+        print(f"  {'mean error':<24}" + "".join(f"{row['mean_error'][k]:>+14.4%}" for k in PARAMS))
+        print(f"  {'sd error':<24}" + "".join(f"{row['sd_error'][k]:>14.4%}" for k in PARAMS))
+        for key in counts:
+            print(f"  {'cover ' + key:<24}" + "".join(f"{row['coverage'][key][k]:>14.0%}" for k in PARAMS) + f"   (n={n_method[key]})")
+        write_json_atomic(args.out, json.loads(json.dumps(out, default=float)))
+    out["total_seconds"] = time.perf_counter() - t0
+    out["cpu_count"] = os.cpu_count()
+    out["load_average"] = os.getloadavg()
+    write_json_atomic(args.out, json.loads(json.dumps(out, default=float)))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,308 @@
+r"""``identification.identify``: fit the nominal friction model to stage logs (the API the CLI uses).
+
+Example::
+
+    import identification
+
+    result = identification.identify("data/example.mcap")
+    print(result.parameters["sigma"]["value"], result.parameters["sigma"]["ci95"])  # N/m
+    result.save("nominal.json")  # what `niasa montecarlo --nominal` reads
+
+One code path for ``niasa identify`` and a script: :func:`identify` loads and prepares every log
+(force timing from the log's ``stage.force_timing`` metadata unless given), fits all of them in one
+batched computation, computes 95 % intervals and the identifiability and model-error checks, and
+returns an :class:`Identification` holding the JSON document the CLI writes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+import time
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+from niasa_jax.errors import NiasaError
+
+from .logs import StageLog, encoder_quantum, force_timing_of, load_log
+from .model import DEFAULT_CUTOFF_FRACTION, PARAM_NAMES, Prepared, concatenate, decimate, prepare
+
+__all__ = ["Identification", "identify", "DEFAULT_CUTOFF_FRACTION", "APPROXIMATION_CUTOFF_RATIO", "METHODS"]
+
+APPROXIMATION_CUTOFF_RATIO = 4.0 / 3.0  # the second fit's cutoff, for the intervals' approximation part
+METHODS = ("inverse_dynamics", "simulation_error", "both")
+ALIASES = {"fc": "f_c", "f-c": "f_c", "force_offset": "offset", "b": "viscous", "m": "mass"}
+JSON_NAMES = {"sigma": "sigma", "f_c": "f_c", "mass": "mass", "viscous": "viscous", "offset": "force_offset"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Identification:
+    """What :func:`identify` found.
+
+    Attributes:
+        document: the JSON-ready result, as ``niasa identify --out`` writes it: for one log
+            ``{"parameters", "fit", "log", "diagnostics", "nominal", "options", ...}``; for several
+            ``{"logs": [...], "pooled": {...} (if pooled), "nominal", "options", ...}``.  Every
+            parameter entry has ``value``, ``unit`` (SI: σ N/m, F_C N, m kg, b N·s/m, offset N),
+            ``ci95``, ``identified`` and, when not identified, ``reason`` and ``failed_checks``.
+        prepared: the prepared logs (host-side arrays, for plots and further analysis).
+        params: each log's fitted parameters, natural units, order ``PARAM_NAMES`` (L, 5).
+    """
+
+    document: dict
+    prepared: tuple[Prepared, ...]
+    params: np.ndarray
+
+    @property
+    def entry(self) -> dict:
+        """The block the nominal model comes from: the single log's, or the pooled fit's."""
+        d = self.document
+        return d.get("pooled") or (d["logs"][0] if "logs" in d else d)
+
+    @property
+    def parameters(self) -> dict:
+        """``{name: {"value", "unit", "ci95", "identified", ...}}`` of :attr:`entry` (JSON names:
+        sigma, f_c, mass, viscous, force_offset)."""
+        return self.entry["parameters"]
+
+    @property
+    def nominal(self) -> dict:
+        """The ``nominal`` block (``sigma_hat_N_per_m``, ``f_c_hat_N``, ``usable``, ``reason``)."""
+        return self.document["nominal"]
+
+    @property
+    def fit(self) -> dict:
+        """The fit report of :attr:`entry` (errors, iterations, convergence, seconds)."""
+        return self.entry["fit"]
+
+    def to_json(self) -> dict:
+        """The JSON document (NumPy scalars as Python numbers, non-finite floats as None)."""
+        return _clean(self.document)
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write :meth:`to_json` to ``path`` atomically (temporary file, then rename)."""
+        from niasa_jax.io_utils import write_json_atomic
+
+        write_json_atomic(path, self.to_json())
+
+    def plot(self, path: str | os.PathLike[str]) -> None:
+        """The report figure (measured vs predicted force, pre-rolling loops, residuals) to ``path``."""
+        from .report import plot_report
+
+        labels = [os.path.basename(str(e["log"].get("path") or f"log {i}")) for i, e in enumerate(self.document.get("logs", [self.document]))]
+        plot_report(str(path), list(zip(labels, self.prepared, self.params)))
+
+
+def _as_log(item, mapping: Mapping[str, Any]) -> StageLog:
+    if isinstance(item, StageLog):
+        return item
+    path = os.fspath(item)
+    if not os.path.exists(path):
+        raise NiasaError(f"{path}: no such file")
+    return load_log(path, **mapping)
+
+
+def _names(fit: Iterable[str] | str) -> tuple[str, ...]:
+    items = fit.split(",") if isinstance(fit, str) else list(fit)
+    return tuple(ALIASES.get(n.strip(), n.strip()) for n in items if n.strip())
+
+
+def prepare_log(log: StageLog, *, cutoff_hz: float | None = None, play_counts: float = 1.0, decimate_by: int = 1,
+                drive: str = "smooth", force_timing: str | None = None) -> Prepared:
+    """A :class:`StageLog` prepared for the fit: force timing from ``force_timing`` or the log's
+    metadata, low-pass at ``cutoff_hz`` [Hz] (default ``DEFAULT_CUTOFF_FRACTION`` × rate), filtered at
+    the full rate, then decimated by ``decimate_by``."""
+    q = encoder_quantum(log.position, log.metadata)
+    fc = cutoff_hz if cutoff_hz else DEFAULT_CUTOFF_FRACTION * log.sample_rate_hz
+    prep = prepare(log.t, log.position, log.force, segments=log.segments, sample_rate_hz=log.sample_rate_hz, cutoff_hz=fc,
+                   quantum_m=q, play_counts=play_counts, drive=drive, force_timing=force_timing_of(log.metadata, force_timing),
+                   command=log.command)
+    return decimate(prep, int(decimate_by))
+
+
+def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str, float] | None = None, pooled: bool = False,
+             force_timing: str | None = None, cutoff_hz: float | None = None, interval: str = "jackknife",
+             approximation: bool = True, method: str = "inverse_dynamics", starts: int = 3, max_iter: int = 200,
+             adam_steps: int = 150, drive: str = "smooth", play_counts: float = 1.0, decimate_by: int = 1,
+             model_check: bool = True, verbose: bool = False, mapping: Mapping[str, Any] | None = None) -> Identification:
+    """Fit σ [N/m], F_C [N], m [kg], b [N·s/m] and a force offset [N] to one or several stage logs.
+
+    Args:
+        logs: a path to an MCAP stage log, a :class:`identification.StageLog`, or a list of them.
+        fit: the parameters to fit (names ``sigma, f_c, mass, viscous, offset``, a list or a
+            comma-separated string); the others stay at ``fixed`` (or 1 kg / 0).
+        fixed: values of parameters held fixed, natural units, e.g. ``{"mass": 1.8}``.
+        pooled: with several logs, also fit one shared parameter set (the nominal model).
+        force_timing: ``"zoh"`` (the logged force is held until the next sample) or ``"sampled"``
+            (an instantaneous measurement); default each log's ``stage.force_timing``, else zoh.
+        cutoff_hz: low-pass cutoff for velocity and acceleration [Hz]; default 0.15 × sample rate.
+        interval: how the 95 % intervals are computed (``identification.intervals``):
+            ``"jackknife"`` (default, leave-one-move-out), ``"sandwich"``, ``"bootstrap"`` or
+            ``"gauss_newton"``.
+        approximation: also fit at 4/3 of the cutoff and add the difference to the intervals as the
+            derivative filter's systematic part (doubles the batch; measured to be needed for
+            coverage on noise-free logs, ``docs/identification.md``).
+        method: ``"inverse_dynamics"`` (default), ``"simulation_error"`` (multiple shooting from
+            the inverse-dynamics estimate, :mod:`identification.simfit`) or ``"both"`` (the
+            simulation-error estimates are reported beside the default ones, with where they
+            disagree).
+        starts, max_iter, adam_steps: optimiser settings (:class:`identification.fit.FitOptions`).
+        drive, play_counts: what drives the friction state (:func:`identification.model.prepare`).
+        decimate_by: keep every k-th sample after filtering.
+        model_check: run the residual-structure check that can mark σ not identified.
+        verbose: progress lines on stderr.
+        mapping: log-mapping keywords of :func:`identification.load_log` (topics, fields, ...).
+
+    Returns:
+        an :class:`Identification` (``.parameters``, ``.nominal``, ``.fit``, ``.save(path)``).
+
+    Raises:
+        NiasaError: a log that cannot be read, or an option out of range (one line each).
+
+    The computation runs in float64 whatever JAX's global setting (a scoped ``jax.enable_x64``):
+    nanometres on a 0.1 m stroke do not survive float32.
+    """
+    import jax
+
+    with jax.enable_x64(True):
+        return _identify(logs, fit=fit, fixed=fixed, pooled=pooled, force_timing=force_timing, cutoff_hz=cutoff_hz,
+                         interval=interval, approximation=approximation, method=method, starts=starts, max_iter=max_iter,
+                         adam_steps=adam_steps, drive=drive, play_counts=play_counts, decimate_by=decimate_by,
+                         model_check=model_check, verbose=verbose, mapping=mapping)
+
+
+def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, approximation, method, starts, max_iter,
+              adam_steps, drive, play_counts, decimate_by, model_check, verbose, mapping) -> Identification:
+    from .fit import FitOptions, fit_logs, fit_pooled, validate_options
+    from .intervals import INTERVAL_METHODS
+    from .report import analyse, fit_block, log_summary, nominal_block
+
+    t_start = time.perf_counter()
+    items = [logs] if isinstance(logs, (str, os.PathLike, StageLog)) else list(logs)
+    if not items:
+        raise NiasaError("identify: no logs given")
+    fixed_t = tuple((ALIASES.get(k, k), float(v)) for k, v in (fixed or {}).items())
+    opts = FitOptions(fit=_names(fit), fixed=fixed_t, starts=int(starts), max_iter=int(max_iter), adam_steps=int(adam_steps),
+                      verbose=verbose)
+    validate_options(opts)
+    if cutoff_hz is not None and not cutoff_hz > 0:
+        raise NiasaError(f"--cutoff-hz must be > 0, got {cutoff_hz}")
+    if not play_counts >= 0:
+        raise NiasaError(f"--play-counts must be >= 0, got {play_counts}")
+    if interval not in INTERVAL_METHODS:
+        raise NiasaError(f"--interval must be one of {', '.join(INTERVAL_METHODS)}, got {interval!r}")
+    if method not in METHODS:
+        raise NiasaError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+    if force_timing is not None:
+        force_timing_of(None, force_timing)  # validates
+
+    loaded, preps, infos = [], [], []
+    for item in items:
+        log = _as_log(item, mapping or {})
+        prep = prepare_log(log, cutoff_hz=cutoff_hz, play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
+        loaded.append(log)
+        preps.append(prep)
+        src = "--force-timing" if force_timing else ("metadata stage.force_timing" if "force_timing" in log.metadata.get("stage", {}) else "default")
+        infos.append({"path": log.path, "segments": len(log.segments), "gaps": len(log.gaps), "force_timing_source": src})
+        if verbose:
+            print(f"loaded {log.path}: {log.t.size} samples, {log.sample_rate_hz:g} Hz, {len(log.segments)} segment(s), "
+                  f"force timing {prep.force_timing} ({src})", file=sys.stderr)
+    alts = []
+    if approximation:
+        for log, prep in zip(loaded, preps):
+            fc_alt = min(prep.cutoff_hz * APPROXIMATION_CUTOFF_RATIO, 0.45 * log.sample_rate_hz)
+            alts.append(prepare_log(log, cutoff_hz=fc_alt, play_counts=play_counts, decimate_by=decimate_by, drive=drive,
+                                    force_timing=force_timing))
+
+    t_fit = time.perf_counter()
+    results = fit_logs(preps + alts, opts)  # one batch: the logs and their second-cutoff copies
+    main, alt = results[: len(preps)], results[len(preps):]
+    compile_s = results[0].compile_seconds
+    entries = []
+    for i, (prep, res, info) in enumerate(zip(preps, main, infos)):
+        a = analyse(prep, res, opts, interval=interval, p_alt=alt[i].params if alt else None, model_check=model_check)
+        entries.append({"parameters": a["parameters"], "fit": fit_block(res, opts), "log": log_summary(info, prep),
+                        "diagnostics": a["diagnostics"], "method": "inverse_dynamics"})
+    if method != "inverse_dynamics":
+        for entry, prep, res in zip(entries, preps, main):
+            sim = _simulation_entry(prep, res, opts, verbose)
+            compile_s += sim["fit"]["compile_seconds"]
+            if method == "simulation_error":
+                for name, e in sim["parameters"].items():  # keep the identifiability verdicts, replace value and interval
+                    if name in entry["parameters"] and not entry["parameters"][name].get("fixed"):
+                        entry["parameters"][name].update(value=e["value"], ci95=e["ci95"])
+                entry["method"] = "simulation_error"
+            else:  # both: where the two methods' intervals do not overlap
+                sim["disagree"] = [n for n, e in sim["parameters"].items()
+                                   if e["ci95"] and entry["parameters"][n].get("ci95") and not entry["parameters"][n].get("fixed")
+                                   and (e["ci95"][0] > entry["parameters"][n]["ci95"][1] or e["ci95"][1] < entry["parameters"][n]["ci95"][0])]
+            entry["simulation_error"] = sim
+    pooled_entry = None
+    if pooled and len(preps) > 1:
+        pres = fit_pooled(preps, opts)
+        compile_s += pres.compile_seconds
+        p_alt = fit_pooled(alts, opts).params if alts else None
+        cat = concatenate(preps)
+        a = analyse(cat, pres, opts, interval=interval, p_alt=p_alt, model_check=model_check)
+        pooled_entry = {"parameters": a["parameters"], "fit": fit_block(pres, opts),
+                        "log": {"paths": [i["path"] for i in infos], "samples": int(cat.position.size), "logs": len(preps)},
+                        "diagnostics": a["diagnostics"], "method": "inverse_dynamics"}
+    run_s = time.perf_counter() - t_fit - compile_s
+
+    if len(entries) == 1:
+        doc = dict(entries[0])
+        doc["nominal"] = nominal_block(entries[0])
+    else:
+        doc = {"logs": entries}
+        if pooled_entry is not None:
+            doc["pooled"] = pooled_entry
+        doc["nominal"] = nominal_block(pooled_entry, several=True)
+    doc["compile_seconds"] = compile_s
+    doc["run_seconds"] = run_s
+    doc["options"] = {"fit": list(opts.fit), "fixed": dict(opts.fixed), "starts": opts.starts, "max_iter": opts.max_iter,
+                      "adam_steps": opts.adam_steps, "cutoff_hz": cutoff_hz, "force_timing": force_timing, "interval": interval,
+                      "approximation": approximation, "method": method, "drive": drive, "play_counts": play_counts,
+                      "decimate": decimate_by, "total_seconds": time.perf_counter() - t_start}
+    return Identification(document=doc, prepared=tuple(preps), params=np.stack([r.params for r in main]))
+
+
+def _simulation_entry(prep: Prepared, res, opts, verbose: bool) -> dict:
+    """Simulation-error fit from the inverse-dynamics estimate; its values, intervals and where
+    the two methods disagree (intervals that do not overlap)."""
+    from .report import PARAM_UNITS
+    from .simfit import fit_simulation
+    from .simfit import intervals as sim_intervals
+
+    mask = opts.fit_mask()
+    sres = fit_simulation(prep, res.params, mask, verbose=verbose)
+    ci = sim_intervals(sres)
+    params = {}
+    for i, name in enumerate(PARAM_NAMES):
+        lohi = ci.get(name)
+        params[JSON_NAMES[name]] = {"value": float(sres.params[i]), "unit": PARAM_UNITS[name],
+                                    "ci95": [float(lohi[0]), float(lohi[1])] if lohi and all(map(math.isfinite, lohi)) else None}
+    return {"parameters": params,
+            "fit": {"rms_counts": sres.rms_counts, "iterations": sres.iterations, "converged": sres.converged, "windows": sres.windows,
+                    "window_samples": sres.window, "substeps": sres.substeps, "seconds": sres.seconds, "compile_seconds": sres.compile_seconds,
+                    "windows_misfit": int(np.sum(sres.window_rms > 1.0))}}
+
+
+def _clean(obj):
+    """JSON-safe: NumPy scalars -> Python, non-finite floats -> None."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _clean(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj

@@ -1,0 +1,197 @@
+r"""95 % intervals of fitted parameters whose residuals are correlated in time.
+
+The residuals of a closed-loop, filtered log are strongly autocorrelated (filtered derivatives, the
+controller's reaction to its own noise) and carry model-approximation error that repeats move by
+move.  Three methods, compared by their measured coverage on the independent simulator's logs
+(``benchmarks/identify_coverage.py``, ``docs/identification.md``):
+
+* ``"sandwich"`` (default): the cluster-robust ("sandwich") covariance with the log's **moves as
+  clusters**, in the fit coordinates $u$ (log p for σ, F_C, m; p/ref for b and the offset):
+
+  $$\operatorname{Cov}(u) = \frac{G}{G-1}\,H^{-1}\Big(\sum_g s_g s_g^\top\Big)H^{-1},\qquad
+  H = J^\top J,\quad s_g = J_g^\top r_g,$$
+
+  with $J = \partial r/\partial u$ and $G$ moves; the half-width is $t_{G-1,\,0.975}$ standard
+  errors.  Whatever the correlation inside a move, the per-move scores $s_g$ are nearly
+  independent (each move ends in a dwell), so no correlation length has to be guessed.
+* ``"bootstrap"``: a block bootstrap over the same moves: each replicate draws G moves with
+  replacement and refits by Gauss–Newton from the optimum (vmapped over replicates); percentile
+  interval.  Slower; it also sees the model's curvature.
+* ``"gauss_newton"`` (the former method): $\kappa s^2 H^{-1}$ with $\kappa = 1 + 2\sum\rho_\ell$ the
+  residual autocorrelation factor.  It assumes one stationary correlation, which closed-loop logs
+  do not have; its coverage is measured, not chosen.
+
+Moves are found from the commanded position (a move starts where the command starts to change
+after a rest) or, without a command, from the low-passed velocity; a log with fewer than
+``MIN_BLOCKS`` moves (EMPS: continuous motion) is cut into ``FALLBACK_BLOCKS`` equal blocks.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+INTERVAL_METHODS = ("sandwich", "jackknife", "bootstrap", "gauss_newton")
+MIN_BLOCKS = 8
+FALLBACK_BLOCKS = 20
+Z975 = 1.959963984540054
+
+
+def t_quantile_975(dof: float) -> float:
+    """Two-sided 95 % quantile of Student's t with ``dof`` degrees of freedom: the root of
+    P(|T| > t) = I_{ν/(ν+t²)}(ν/2, 1/2) = 0.05, by bisection (tested against scipy)."""
+    if not math.isfinite(dof) or dof > 1e7:
+        return Z975
+    v = float(max(dof, 1.0))
+    lo, hi = Z975, 20.0
+    while betainc(v / 2.0, 0.5, v / (v + hi * hi)) > 0.05:
+        hi *= 2.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if betainc(v / 2.0, 0.5, v / (v + mid * mid)) > 0.05:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def betainc(a: float, b: float, x: float) -> float:
+    """Regularised incomplete beta function I_x(a, b) (Lentz's continued fraction; tested
+    against scipy)."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    lbeta = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b)
+    front = math.exp(lbeta + a * math.log(x) + b * math.log1p(-x))
+    if x > (a + 1.0) / (a + b + 2.0):
+        return 1.0 - betainc(b, a, 1.0 - x)
+    tiny = 1e-300
+    f, c, d = 1.0, 1.0, 0.0
+    for i in range(400):
+        m = i // 2
+        if i == 0:
+            num = 1.0
+        elif i % 2 == 0:
+            num = m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m))
+        else:
+            num = -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))
+        d = 1.0 + num * d
+        d = 1.0 / (d if abs(d) > tiny else tiny)
+        c = 1.0 + num / (c if abs(c) > tiny else tiny)
+        f *= c * d
+        if abs(1.0 - c * d) < 1e-14:
+            break
+    return front * (f - 1.0) / a
+
+
+def f_sf(x: float, d1: float, d2: float) -> float:
+    """Survival function of the F(d1, d2) distribution at x."""
+    if x <= 0:
+        return 1.0
+    return betainc(d2 / 2.0, d1 / 2.0, d2 / (d2 + d1 * x))
+
+
+def move_blocks(n: int, weight: np.ndarray, *, command: np.ndarray | None = None, velocity: np.ndarray | None = None,
+                sample_rate_hz: float = 1.0, min_rest_s: float = 0.01) -> np.ndarray:
+    """Block index (int, shape (n,)) of every sample: one block per move and the rest after it.
+
+    A move starts where the command (or, without one, |velocity| above 5 % of its maximum) starts
+    to change after at least ``min_rest_s`` at rest; samples before the first move join it.  With
+    fewer than ``MIN_BLOCKS`` moves holding used samples, ``FALLBACK_BLOCKS`` equal blocks of used
+    samples instead.
+    """
+    moving = None
+    if command is not None and np.ptp(command) > 0:
+        moving = np.concatenate([[False], np.diff(command) != 0])
+    elif velocity is not None and np.any(velocity):
+        moving = np.abs(velocity) > 0.05 * np.max(np.abs(velocity))
+    blocks = None
+    if moving is not None and moving.any():
+        rest = max(1, int(round(min_rest_s * sample_rate_hz)))
+        idx = np.nonzero(moving)[0]
+        starts = idx[np.concatenate([[True], np.diff(idx) > rest])]
+        b = np.zeros(n, np.int64)
+        b[starts[1:]] = 1
+        blocks = np.cumsum(b)
+        if np.unique(blocks[weight > 0]).size < MIN_BLOCKS:
+            blocks = None
+    if blocks is None:
+        used = np.cumsum(weight > 0)
+        total = max(int(used[-1]), 1) if n else 1
+        blocks = np.minimum((used * FALLBACK_BLOCKS) // (total + 1), FALLBACK_BLOCKS - 1).astype(np.int64)
+    return blocks
+
+
+def block_scores(J: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    """Per-block scores $s_g = J_g^\\top r_g$, shape (G, k), over the blocks that hold residuals."""
+    _, inv = np.unique(blocks, return_inverse=True)
+    S = np.zeros((inv.max() + 1, J.shape[1]))
+    np.add.at(S, inv, J * r[:, None])
+    return S[np.any(S != 0, axis=1)]
+
+
+def sandwich_cov(J: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> tuple[np.ndarray, int]:
+    """Cluster-robust covariance of u (k, k) and its degrees of freedom G − 1 (module docstring)."""
+    H_inv = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
+    S = block_scores(J, r, blocks)
+    G = S.shape[0]
+    meat = S.T @ S * (G / max(G - 1, 1))
+    return H_inv @ meat @ H_inv, max(G - 1, 1)
+
+
+def jackknife_cov(J: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> tuple[np.ndarray, int]:
+    """Leave-one-move-out (linearised jackknife, "CR3") covariance of u and G − 1 dof:
+    $\\frac{G-1}{G}\\sum_g \\delta_g\\delta_g^\\top$, $\\delta_g = (H - H_g)^{-1}s_g$ the Gauss–Newton change
+    of u when move g is left out.  A move that carries much of the information (large $H_g$)
+    widens the interval more than in the plain sandwich, which is anti-conservative with few
+    clusters."""
+    _, inv = np.unique(blocks, return_inverse=True)
+    G0 = inv.max() + 1
+    k = J.shape[1]
+    Hg = np.zeros((G0, k, k))
+    np.add.at(Hg, inv, J[:, :, None] * J[:, None, :])
+    S = np.zeros((G0, k))
+    np.add.at(S, inv, J * r[:, None])
+    keep = np.any(S != 0, axis=1)
+    Hg, S = Hg[keep], S[keep]
+    H = Hg.sum(axis=0)
+    G = S.shape[0]
+    d = np.stack([np.linalg.lstsq(H - Hg[g], S[g], rcond=1e-12)[0] for g in range(G)]) if G else np.zeros((0, k))
+    d = d - d.mean(axis=0)
+    return (G - 1) / max(G, 1) * d.T @ d, max(G - 1, 1)
+
+
+def autocorrelation_factor(r: np.ndarray, threshold: float = 0.05) -> float:
+    """κ = 1 + 2 Σ ρ_ℓ over the initial run of lags with ρ_ℓ > ``threshold`` (≥ 1)."""
+    r = np.asarray(r, np.float64)
+    r = r - r.mean()
+    n = r.size
+    if n < 4 or not np.any(r):
+        return 1.0
+    m = 1 << int(math.ceil(math.log2(2 * n)))
+    f = np.fft.rfft(r, m)
+    ac = np.fft.irfft(f * np.conj(f), m)[: n // 2]
+    rho = ac / ac[0]
+    below = np.nonzero(rho[1:] <= threshold)[0]
+    k = int(below[0]) if below.size else rho.size - 1
+    return float(max(1.0, 1.0 + 2.0 * rho[1 : 1 + k].sum()))
+
+
+def gauss_newton_cov(J: np.ndarray, r: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, float]:
+    """κ s² (JᵀJ)⁻¹ (the former method) and κ."""
+    N = float(weight.sum())
+    k = J.shape[1]
+    s2 = float(r @ r) / max(N - k, 1.0)
+    kappa = autocorrelation_factor(r[weight > 0])
+    return kappa * s2 * np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True), kappa
+
+
+def bootstrap_weights(blocks: np.ndarray, n_rep: int, seed: int = 0) -> np.ndarray:
+    """(n_rep, n) sample weights of a block bootstrap: each replicate draws the G blocks with
+    replacement; a sample's weight is how often its block was drawn."""
+    uniq, inv = np.unique(blocks, return_inverse=True)
+    rng = np.random.default_rng(seed)
+    counts = np.stack([np.bincount(rng.integers(0, uniq.size, uniq.size), minlength=uniq.size) for _ in range(n_rep)])
+    return counts[:, inv].astype(np.float64)

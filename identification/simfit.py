@@ -1,0 +1,392 @@
+r"""Fit by simulation error (multiple shooting): the plant driven by the logged force, compared with
+the logged position over short windows whose initial states are fitted too.
+
+The inverse dynamic model (:mod:`identification.model`) differentiates a quantised position; when
+the pre-rolling resonance $\sqrt{2\sigma/m}$ approaches the band a low-pass of the encoder can keep
+(σ = 16 N/µm on 1.2 kg: 820 Hz), the acceleration estimate loses it and the fit is biased whatever
+the cutoff, and an unlogged disturbance that moves the stage correlates the regressors with the
+equation error.  Here nothing is differentiated: the simulator's own plant
+(:func:`niasa_jax.simulate.plant_substep`, velocity Verlet with the friction model's exact update,
+any model of ``niasa_jax.friction``) is driven by the logged force — held over each period for
+``force_timing="zoh"``, linearly interpolated for ``"sampled"`` — and the predicted position is
+compared with the encoder:
+
+$$\min_{\theta,\,s_1..s_J}\ \sum_j \sum_{i=0}^{W} \big(x^{enc}_{k_j+i} - x^{sim}_i(\theta, s_j)\big)^2 / q^2 ,$$
+
+over J windows of W servo periods, each starting from its own fitted state $s_j = (x_0, v_0, F_0)$
+(initialised from the low-passed position, its velocity and the inverse-dynamics friction force).
+The global parameters θ (σ, F_C, m, b, offset; σ, F_C, m in log space) and all $s_j$ are solved
+jointly by Levenberg–Marquardt: one forward-mode pass (``jax.jacfwd``, 8 tangents through the
+``lax.scan`` of each window, vmapped over windows) gives every window's Jacobian, and the 3×3
+blocks of the local states are eliminated by their Schur complement, so a step costs one solve of
+a 5×5 system.  The start is the inverse-dynamics estimate.
+
+Intervals: the cluster-robust sandwich of :mod:`identification.intervals` on the reduced
+(local-states-profiled) Jacobian, with the log's moves as clusters.  Substeps: enough for
+$\omega_{max}h \le 0.1$ at the start estimate ($\omega_{max} = \sqrt{k_{max}/m}$; Verlet's
+frequency error is $(\omega h)^2/24$), between 4 and 16.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from niasa_jax.friction import MODELS as FRICTION_MODELS
+from niasa_jax.friction import friction_params
+from niasa_jax.simulate import PlantState, StageParams, plant_substep
+
+from .intervals import sandwich_cov, t_quantile_975
+from .model import PARAM_NAMES, Prepared, friction_branches
+
+LOG_PARAMS = ("sigma", "f_c", "mass")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimFitOptions:
+    """Static choices of the simulation-error fit."""
+
+    window: int = 64  # servo periods per window
+    max_windows: int = 4000  # windows used at most (evenly spread over the log)
+    max_iter: int = 30  # Gauss–Newton iterations of the global parameters
+    local_iter: int = 20  # local-only iterations (θ fixed) before them ...
+    polish_iter: int = 5  # ... and after each global step
+    grid: int = 17  # initial-friction offsets tried per window before the local iterations
+    rtol: float = 1e-10  # stop when the cost falls by less than this (relative) ...
+    step_tol: float = 1e-7  # ... or the largest step of the global coordinates is below this
+    substeps: int | None = None  # None: from omega_max h <= 0.1
+    friction: str = "dahl"
+    prerolling_only: bool = True  # only windows that (nearly) never slide: see choose_windows
+    saturation: float = 0.97  # a sample slides when |F_r| >= saturation * F_C at the start estimate
+
+
+class Windows(NamedTuple):
+    """The log cut into J windows of W + 1 samples (arrays with leading axis J)."""
+
+    force: jax.Array  # logged force at the window's samples [N], (J, W + 1)
+    position: jax.Array  # encoder position minus ``origin`` [m], (J, W + 1)
+    x0: jax.Array  # initial position estimate minus ``origin`` [m], (J,)
+    v0: jax.Array  # initial velocity estimate [m/s], (J,)
+    f0: jax.Array  # initial friction force estimate [N], (J,)
+
+
+class SimFitResult(NamedTuple):
+    params: np.ndarray  # natural units (5,), order PARAM_NAMES
+    cost: float  # mean squared position error [counts²]
+    rms_counts: float  # its root
+    iterations: int
+    converged: bool
+    seconds: float
+    compile_seconds: float
+    windows: int
+    window: int
+    substeps: int
+    cov_u: np.ndarray  # sandwich covariance of the fitted coordinates (k, k)
+    dof: int
+    fitted: tuple[str, ...]
+    ref: dict  # linear-parameter references (viscous, offset) of the u coordinates
+    starts: np.ndarray  # first sample of each window, (J,)
+    window_rms: np.ndarray  # rms position error of each window [counts], (J,)
+
+
+def choose_windows(prep: Prepared, window: int, max_windows: int, sliding: np.ndarray | None = None,
+                   max_sliding: int = 4) -> np.ndarray:
+    """Start samples of non-overlapping windows of ``window`` periods inside the usable samples
+    (weight 1 throughout: no gap, no filter edge), at most ``max_windows``, evenly spread.  With
+    ``sliding`` (bool per sample), a window is kept only if at most ``max_sliding`` of its samples
+    slide."""
+    w = prep.traj.weight > 0
+    starts = []
+    # runs of usable samples
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], w.astype(np.int8), [0]])))
+    for a, b in zip(edges[::2], edges[1::2]):
+        starts.extend(range(a, b - window, window))
+    starts = np.asarray(starts, np.int64)
+    if sliding is not None and starts.size:
+        c = np.concatenate([[0], np.cumsum(sliding)])
+        starts = starts[(c[starts + window + 1] - c[starts]) <= max_sliding]
+    if starts.size > max_windows:
+        starts = starts[np.round(np.linspace(0, starts.size - 1, max_windows)).astype(np.int64)]
+    return starts
+
+
+def make_windows(prep: Prepared, starts: np.ndarray, window: int, p0: np.ndarray, friction: str) -> tuple[Windows, np.ndarray]:
+    """Cut the log; initial states from the low-passed position/velocity and the friction force of
+    the inverse dynamic model at ``p0``.  Returns the windows and each window's origin [m]."""
+    idx = starts[:, None] + np.arange(window + 1)[None, :]
+    origin = prep.position[starts]
+    force = prep.raw_force if prep.raw_force is not None else prep.traj.force
+    model = FRICTION_MODELS[friction]
+    fr = np.asarray(friction_branches(model, friction_params(friction, p0[0], p0[1]), jnp.asarray(prep.traj.branch_dx),
+                                      jnp.asarray(prep.traj.branch), jnp.asarray(prep.traj.disp)))
+    win = Windows(force=force[idx], position=prep.position[idx] - origin[:, None], x0=prep.drive[starts] - origin,
+                  v0=prep.traj.velocity[starts], f0=fr[starts])
+    return win, origin
+
+
+def _substeps(p0: np.ndarray, friction: str, fs: float) -> int:
+    kmax = float(FRICTION_MODELS[friction].max_stiffness(friction_params(friction, p0[0], p0[1])))
+    omega = math.sqrt(max(kmax, 0.0) / p0[2])
+    return int(min(16, max(4, math.ceil(omega / (0.1 * fs)))))
+
+
+class _Spec(NamedTuple):
+    """Static structure of one simulation-error problem (hashable: the jit cache key)."""
+
+    friction: str
+    substeps: int
+    window: int
+    sampled: bool
+
+
+def _simulate_window(spec: _Spec, p: jax.Array, s: jax.Array, force: jax.Array, dt: jax.Array) -> jax.Array:
+    """Position [m] at the W + 1 samples of one window from state s = (x0, v0, F0); p natural (5,)."""
+    model = FRICTION_MODELS[spec.friction]
+    fparams = friction_params(spec.friction, p[0], p[1])
+    stage = StageParams(p[2], p[3], jnp.inf, 0.0, 0.0, 0.0)
+    h = dt / spec.substeps
+    u = force - p[4]  # what the plant got: the logged force minus the offset
+
+    def body(st, k):
+        for i in range(spec.substeps):
+            if spec.sampled:  # a sampled smooth force: linear between samples, at the substep middle
+                frac = (i + 0.5) / spec.substeps
+                ui = u[k] + frac * (u[k + 1] - u[k])
+            else:  # zero-order hold
+                ui = u[k]
+            st = plant_substep(model, fparams, stage, st, ui, h)
+        return st, st.position
+
+    st0 = PlantState(s[0], s[1], model.init(fparams, s[2]))
+    _, xs = jax.lax.scan(body, st0, jnp.arange(spec.window))
+    return jnp.concatenate([s[:1], xs])
+
+
+class _Maps(NamedTuple):
+    """Scales of the fit coordinates (arrays, so that a new log does not recompile)."""
+
+    p0: jax.Array  # (5,) start parameters
+    du: jax.Array  # (5,) dp/du of the linear ones (viscous, offset); log ones use p0
+    is_log: jax.Array  # (5,) bool
+    mask: jax.Array  # (5,) bool, fitted
+    q: jax.Array  # position unit [m] (encoder count)
+    v_unit: jax.Array  # velocity unit [m/s]
+    dt: jax.Array  # servo period [s]
+
+
+def _params(maps: _Maps, theta: jax.Array) -> jax.Array:
+    th = jnp.where(maps.mask, theta, 0.0)
+    return jnp.where(maps.is_log, maps.p0 * jnp.exp(th), maps.p0 + maps.du * th)
+
+
+def _state(maps: _Maps, win_j: Windows, s: jax.Array, f_c: jax.Array) -> jax.Array:
+    """Initial (x0, v0, F0) of a window from its local coordinates s.  F0 = F_C tanh(z): near
+    saturation a creeping stage's position goes like log(F_C − F0), which tanh makes nearly linear
+    in z (Gauss–Newton steps in F0 itself overshoot there)."""
+    z0 = jnp.arctanh(jnp.clip(win_j.f0 / f_c, -0.999, 0.999))
+    return jnp.stack([win_j.x0 + maps.q * s[0], win_j.v0 + maps.v_unit * s[1], f_c * jnp.tanh(z0 + s[2])])
+
+
+def _residual(spec: _Spec, maps: _Maps, theta: jax.Array, s: jax.Array, win_j: Windows) -> jax.Array:
+    p = _params(maps, theta)
+    x = _simulate_window(spec, p, _state(maps, win_j, s, p[1]), win_j.force, maps.dt)
+    return (win_j.position - x) / maps.q
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled(spec: _Spec):
+    """Jitted pieces for one problem structure: per-window costs, the joint Jacobian, and a
+    local-only Levenberg–Marquardt sweep (θ fixed, one damping per window)."""
+
+    def res_j(theta, s, win_j, maps):
+        return _residual(spec, maps, theta, s, win_j)
+
+    def jac_j(theta, s, win_j, maps):
+        f = lambda ts: res_j(ts[:5], ts[5:], win_j, maps)  # noqa: E731
+        ts = jnp.concatenate([theta, s])
+        J = jax.jacfwd(f)(ts)
+        return f(ts), J[:, :5], J[:, 5:]
+
+    def local_j(theta, s, lam, win_j, maps, iterations):
+        f = lambda s_: res_j(theta, s_, win_j, maps)  # noqa: E731
+
+        def body(_, carry):
+            s_, lam_, c_ = carry
+            r, B = f(s_), jax.jacfwd(f)(s_)
+            BtB = B.T @ B
+            ds = -jnp.linalg.solve(BtB + _local_damping(BtB, lam_), B.T @ r)
+            c_new = jnp.sum(f(s_ + ds) ** 2)
+            ok = c_new < c_
+            return jnp.where(ok, s_ + ds, s_), jnp.where(ok, lam_ / 3.0, lam_ * 10.0), jnp.where(ok, c_new, c_)
+
+        return jax.lax.fori_loop(0, iterations, body, (s, lam, jnp.sum(f(s) ** 2)))
+
+    def grid_j(theta, win_j, maps, dz):
+        """Best start of a window's local state over a grid of friction offsets ``dz`` (z of
+        F0 = F_C tanh z): for each, x0 and v0 by one linear least-squares step (the position is
+        exactly linear in x0 and nearly so in v0); the grid point with the least linearised cost."""
+
+        def one(d):
+            s0 = jnp.array([0.0, 0.0, d])
+            f = lambda xv: res_j(theta, jnp.concatenate([xv, s0[2:]]), win_j, maps)  # noqa: E731
+            r, B = f(jnp.zeros(2)), jax.jacfwd(f)(jnp.zeros(2))
+            xv = -jnp.linalg.solve(B.T @ B + 1e-12 * jnp.eye(2), B.T @ r)
+            return jnp.concatenate([xv, s0[2:]]), jnp.sum((r + B @ xv) ** 2)
+
+        S, c = jax.vmap(one)(dz)
+        return S[jnp.argmin(c)]
+
+    over = functools.partial(jax.vmap, in_axes=(None, 0, 0, None))
+    grid = jax.jit(jax.vmap(grid_j, in_axes=(None, 0, None, None)))
+    costs = jax.jit(lambda theta, S, win, maps: jnp.sum(over(res_j)(theta, S, win, maps) ** 2, axis=1))
+    jac = jax.jit(over(jac_j))
+    local = jax.jit(jax.vmap(local_j, in_axes=(None, 0, 0, 0, None, None)), static_argnums=5)
+    return costs, jac, local, grid
+
+
+def _local_damping(BtB: jax.Array, lam: jax.Array) -> jax.Array:
+    """Marquardt damping λ·D of a window's 3×3 normal matrix, D = diag(BᵀB) floored at 1e-4 of
+    its largest entry, plus a ridge.  A local state the window barely sees (F0 while it slides,
+    saturated) has a tiny diagonal: unfloored, its step would be huge, ruin every trial step and
+    stall the window's other states."""
+    d = jnp.diag(BtB)
+    dmax = jnp.max(d)
+    return jnp.diag(lam * jnp.maximum(d, 1e-4 * dmax) + 1e-6 * dmax + 1e-300)
+
+
+def _schur_step(r, A, B, mask, lam_theta, lam_local):
+    """LM step (Δθ (5,), ΔS (J, 3)) of the joint problem, the local 3×3 blocks (damped by their
+    own ``lam_local`` (J,)) eliminated by their Schur complement."""
+    Bt_B = jnp.einsum("jwi,jwk->jik", B, B)
+    Ci = jnp.linalg.inv(Bt_B + jax.vmap(_local_damping)(Bt_B, lam_local))
+    At_B = jnp.einsum("jwi,jwk->jik", A, B)
+    At_A = jnp.einsum("jwi,jwk->ik", A, A)
+    At_r = jnp.einsum("jwi,jw->i", A, r)
+    Bt_r = jnp.einsum("jwi,jw->ji", B, r)
+    red = At_A - jnp.einsum("jik,jkl,jml->im", At_B, Ci, At_B)
+    g = At_r - jnp.einsum("jik,jkl,jl->i", At_B, Ci, Bt_r)
+    m = mask.astype(red.dtype)
+    red = red * m[:, None] * m[None, :] + jnp.diag(1.0 - m)
+    red = red + lam_theta * jnp.diag(jnp.diag(red))
+    dtheta = -jnp.linalg.solve(red, g * m) * m
+    dS = -jnp.einsum("jkl,jl->jk", Ci, Bt_r + jnp.einsum("jik,i->jk", At_B, dtheta))
+    return dtheta, dS
+
+
+_schur_step_jit = jax.jit(_schur_step)
+
+
+def reduced_jacobian(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """A − B (BᵀB)⁻¹ BᵀA per window: the Jacobian of θ with the local states profiled out."""
+    BtB = np.einsum("jwi,jwk->jik", B, B)
+    BtA = np.einsum("jwi,jwk->jik", B, A)
+    return A - np.einsum("jwi,jik,jkl->jwl", B, np.linalg.pinv(BtB, hermitian=True), BtA)
+
+
+def fit_simulation(prep: Prepared, p0: np.ndarray, mask: np.ndarray, opts: SimFitOptions = SimFitOptions(),
+                   verbose: bool = False) -> SimFitResult:
+    """Fit by simulation error from the start ``p0`` (natural units (5,), PARAM_NAMES order);
+    ``mask`` (5,) says which are fitted (the others stay at ``p0``)."""
+    t_start = time.perf_counter()
+    fs = prep.sample_rate_hz
+    q = prep.quantum_m if prep.quantum_m > 0 else 1e-9
+    p0 = np.asarray(p0, np.float64).copy()
+    if not p0[3] == p0[3]:
+        p0[3] = 0.0
+    S_sub = opts.substeps or _substeps(p0, opts.friction, fs)
+    sliding = None
+    if opts.prerolling_only:
+        model = FRICTION_MODELS[opts.friction]
+        fr = np.asarray(friction_branches(model, friction_params(opts.friction, p0[0], p0[1]), jnp.asarray(prep.traj.branch_dx),
+                                          jnp.asarray(prep.traj.branch), jnp.asarray(prep.traj.disp)))
+        sliding = np.abs(fr) >= opts.saturation * p0[1]
+    starts = choose_windows(prep, opts.window, opts.max_windows, sliding)
+    if starts.size < 2:
+        raise ValueError("the log is too short for a simulation-error fit (fewer than 2 windows)")
+    win_np, _ = make_windows(prep, starts, opts.window, p0, opts.friction)
+    w = prep.traj.weight
+    vrms = float(np.sqrt(np.sum(w * prep.traj.velocity**2) / max(w.sum(), 1.0))) or 1.0
+    ref = {"viscous": abs(p0[1]) / vrms or 1.0, "offset": abs(p0[1]) or 1.0}
+    du = np.array([0.0, 0.0, 0.0, ref["viscous"], ref["offset"]])
+    maps = _Maps(*(jnp.asarray(a) for a in (p0, du, np.array([n in LOG_PARAMS for n in PARAM_NAMES]), np.asarray(mask, bool),
+                                              q, q * fs, 1.0 / fs)))
+    spec = _Spec(opts.friction, int(S_sub), int(opts.window), prep.force_timing == "sampled")
+    costs_fn, jac_fn, local_fn, grid_fn = _compiled(spec)
+    win = jax.tree.map(jnp.asarray, win_np)
+    theta = jnp.zeros(5)
+    J = starts.size
+    t0 = time.perf_counter()
+    # local states first (θ at the start estimate): the best of a grid of initial friction
+    # forces, then each window its own damped Gauss–Newton
+    S = grid_fn(theta, win, maps, jnp.linspace(-1.0, 1.0, opts.grid))
+    S, _, cj = local_fn(theta, S, jnp.full(J, 1e-3), win, maps, opts.local_iter)
+    c = float(jnp.sum(cj))
+    compile_s = time.perf_counter() - t0
+    lam, it, converged = 1e-3, 0, False
+    no_local_damping = jnp.zeros(J)
+    for it in range(1, opts.max_iter + 1):
+        # variable projection: a Gauss–Newton step of θ on the Jacobian with the local states
+        # profiled out, then the local states re-solved (warm start); accepted if the profiled
+        # cost fell
+        r, A, B = jac_fn(theta, S, win, maps)
+        while True:
+            dth, _ = _schur_step_jit(r, A, B, maps.mask, lam, no_local_damping)
+            # fresh local damping: a window at its optimum rejects every step and would otherwise
+            # carry a huge damping into the next θ, where its optimum has moved
+            S_new, _, cj_new = local_fn(theta + dth, S, jnp.full(J, 1e-3), win, maps, opts.polish_iter)
+            c_new = float(jnp.sum(cj_new))
+            if math.isfinite(c_new) and c_new <= c:
+                break
+            lam *= 10.0
+            if lam > 1e12:
+                break
+        if not (math.isfinite(c_new) and c_new <= c):
+            converged = True  # no downhill step left: at the optimum to rounding
+            break
+        rel = (c - c_new) / max(c, 1e-300)
+        theta, S, cj, c = theta + dth, S_new, cj_new, c_new
+        lam = max(lam / 10.0, 1e-9)
+        if verbose:
+            print(f"  simulation-error LM {it}: rms {math.sqrt(c / (J * (opts.window + 1))):.4g} counts, lambda {lam:.1e}")
+        if rel < opts.rtol or float(jnp.max(jnp.abs(dth))) < opts.step_tol:
+            converged = True
+            break
+    r, A, B = jac_fn(theta, S, win, maps)
+    p = np.asarray(_params(maps, theta))
+    window_rms = np.sqrt(np.mean(np.asarray(r) ** 2, axis=1))
+    # sandwich covariance of the fitted coordinates, local states profiled out, moves as clusters
+    idx = [i for i in range(5) if mask[i]]
+    A_np, B_np, r_np = np.asarray(A)[:, :, idx], np.asarray(B), np.asarray(r)
+    # the u coordinates at the optimum: log p (same as θ) and p/ref (θ·du/ref = θ)
+    Jr = reduced_jacobian(A_np, B_np)
+    blocks = prep.blocks[starts] if prep.blocks is not None else np.zeros(starts.size, np.int64)
+    rows_blocks = np.repeat(blocks, opts.window + 1)
+    cov, dof = sandwich_cov(Jr.reshape(-1, len(idx)), r_np.reshape(-1), rows_blocks)
+    n = r_np.size
+    return SimFitResult(params=p, cost=c / n, rms_counts=math.sqrt(c / n), iterations=it, converged=converged,
+                        seconds=time.perf_counter() - t_start, compile_seconds=compile_s, windows=int(starts.size),
+                        window=opts.window, substeps=int(S_sub), cov_u=cov, dof=dof,
+                        fitted=tuple(PARAM_NAMES[i] for i in idx), ref=ref, starts=starts, window_rms=window_rms)
+
+
+def intervals(res: SimFitResult) -> dict[str, tuple[float, float]]:
+    """95 % intervals (natural units) of the fitted parameters: t_{G−1} sandwich half-widths in
+    the fit coordinates, mapped back."""
+    tq = t_quantile_975(res.dof)
+    out: dict[str, Any] = {}
+    for j, name in enumerate(res.fitted):
+        i = PARAM_NAMES.index(name)
+        h = tq * math.sqrt(max(res.cov_u[j, j], 0.0))
+        v = res.params[i]
+        if name in LOG_PARAMS:
+            out[name] = (v * math.exp(-h), v * math.exp(h) if h < 700 else math.inf)
+        else:
+            out[name] = (v - h * res.ref[name], v + h * res.ref[name])
+    return out
