@@ -342,7 +342,7 @@ def _aot(init, adam_chunk, lbfgs_chunk, theta0, data):
     """Compile the three jitted pieces ahead of time for these shapes (cached); returns them and
     the compile time [s], so that the fit reports compilation and run time apart."""
     leaves, tree = jax.tree.flatten((theta0, data))
-    key = (init, adam_chunk, lbfgs_chunk, tree, tuple((np.shape(x), np.result_type(x)) for x in leaves))
+    key = (init, adam_chunk, lbfgs_chunk, tree, tuple((np.shape(x), str(getattr(x, 'dtype', type(x)))) for x in leaves))
     if key in _EXECUTABLES:
         return _EXECUTABLES[key], 0.0
     t0 = time.perf_counter()

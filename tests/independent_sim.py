@@ -219,23 +219,26 @@ class MaxwellLaw:
     def __init__(self, sigma, f_c, n, batch):
         ks, fs = zip(*(maxwell_elements(s, f, n) for s, f in np.broadcast(np.atleast_1d(sigma), np.atleast_1d(f_c))))
         self.k, self.f = np.array(ks), np.array(fs)  # (B, n)
-        if batch is None:
-            self.k, self.f = self.k[0], self.f[0]
+        self.scalar = batch is None
+        if self.scalar:  # one trial: Python lists, ~5x faster than NumPy on 8 elements
+            self.k, self.f = self.k[0].tolist(), self.f[0].tolist()
 
     def init(self, batch):
-        return np.zeros_like(self.k)
+        return [0.0] * len(self.k) if self.scalar else np.zeros_like(self.k)
 
     def _z(self, z, d):
+        if self.scalar:
+            return [min(max(zj + kj * d, -fj), fj) for zj, kj, fj in zip(z, self.k, self.f)]
         return np.clip(z + self.k * np.asarray(d)[..., None], -self.f, self.f)
 
     def force(self, z, d, v=None, tau=None):
-        return self._z(z, d).sum(axis=-1)
+        return sum(self._z(z, d)) if self.scalar else self._z(z, d).sum(axis=-1)
 
     def advance(self, z, d, v, h):
         return self._z(z, d)
 
     def value(self, z):
-        return z.sum(axis=-1)
+        return sum(z) if self.scalar else z.sum(axis=-1)
 
 
 class LuGreLaw:

@@ -99,8 +99,8 @@ def _lugre_period():
 def test_maxwell_slip_elements_and_virgin_curve():
     k, f = S.maxwell_elements(8e6, 0.62, 8)
     assert k.sum() == pytest.approx(8e6) and f.sum() == pytest.approx(0.62) and np.all(np.diff(f / k) > 0)
-    law = S.MaxwellLaw(8e6, 0.62, 8, None)
-    z = law.init(None)
+    law = S.MaxwellLaw(8e6, 0.62, 8, batch=1)  # the NumPy path; the one-trial path is checked below
+    z = law.init(1)
     # virgin curve: initial slope sigma, saturation at F_C, piecewise linear in between
     assert law.force(z, 1e-12) == pytest.approx(8e6 * 1e-12)
     assert law.force(z, 1e-3) == pytest.approx(0.62)
@@ -109,6 +109,10 @@ def test_maxwell_slip_elements_and_virgin_curve():
     d = f / k
     for dd in d:
         assert law.force(zs, -2 * dd) == pytest.approx(0.62 - 2 * law.force(z, dd), rel=1e-9)
+    one = S.MaxwellLaw(8e6, 0.62, 8, None)  # Python floats for a single trial: the same law
+    z1 = one.advance(one.init(None), 1e-3, 0.0, 0.0)
+    for dd in np.concatenate([d, -d, -2 * d]):
+        assert one.force(z1, dd) == pytest.approx(float(law.force(zs, dd)[0]), rel=1e-12, abs=1e-15)
 
 
 def test_encoder_and_pid_by_hand():
