@@ -206,7 +206,8 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
         loaded.append(log)
         preps.append(prep)
         src = "--force-timing" if force_timing else ("metadata stage.force_timing" if "force_timing" in log.metadata.get("stage", {}) else "default")
-        infos.append({"path": log.path, "segments": len(log.segments), "gaps": len(log.gaps), "force_timing_source": src})
+        infos.append({"path": log.path, "segments": len(log.segments), "gaps": len(log.gaps), "force_timing_source": src,
+                      "warnings": list(log.warnings)})
         if verbose:
             print(f"loaded {log.path}: {log.t.size} samples, {log.sample_rate_hz:g} Hz, {len(log.segments)} segment(s), "
                   f"force timing {prep.force_timing} ({src})", file=sys.stderr)

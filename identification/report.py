@@ -291,6 +291,7 @@ def log_summary(log_info: dict, prep: Prepared) -> dict:
         "gaps": log_info.get("gaps", 0), "used_samples": int(prep.traj.weight.sum()), "force_timing": prep.force_timing,
         "force_timing_source": log_info.get("force_timing_source"),
         "moves": int(np.unique(prep.blocks[prep.traj.weight > 0]).size) if prep.blocks is not None else None,
+        "warnings": list(log_info.get("warnings", ())),  # e.g. "unfinished log: ..." (StageLog.warnings)
     }
 
 
