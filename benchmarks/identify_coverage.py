@@ -38,7 +38,8 @@ import identify_logs as L  # noqa: E402
 from identification.api import APPROXIMATION_CUTOFF_RATIO, prepare_log  # noqa: E402
 from identification.fit import FitOptions, fit_logs  # noqa: E402
 from identification.logs import load_log  # noqa: E402
-from identification.report import analyse  # noqa: E402
+from identification.model import PARAM_NAMES as FIT_ORDER  # noqa: E402
+from identification.report import analyse, interval_u, linearise, natural_interval  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 
 PARAMS = ("sigma", "f_c", "mass", "viscous")
@@ -86,22 +87,25 @@ def main(argv=None) -> int:
         half = {key: {k: [] for k in PARAMS} for key in counts}
         flagged = 0
         for i, (prep, r, ra) in enumerate(zip(preps, main_r, alt_r)):
+            # one linearisation per log serves every method (the costly part: a compiled Jacobian)
+            lin = linearise(prep, np.asarray(r.params), opts.fit_mask())
+            blocks = prep.blocks if prep.blocks is not None else np.zeros(lin["r"].size, np.int64)
+            flagged += not analyse(prep, r, opts, interval="jackknife", p_alt=ra.params, lin=lin)["parameters"]["sigma"]["identified"]
             for m in METHODS:
                 if m == "bootstrap" and i >= args.bootstrap_seeds:
                     continue
                 for suffix, p_alt in (("", None), ("+approx", ra.params)):
-                    a = analyse(prep, r, opts, interval=m, p_alt=p_alt, model_check=bool(m == "jackknife" and suffix))["parameters"]
+                    lo_u, hi_u, _ = interval_u(lin, blocks, np.asarray(r.params), m, p_alt=p_alt)
                     key = m + suffix
                     n_method[key] += 1
-                    if key == "jackknife+approx":
-                        flagged += not a["sigma"]["identified"]
                     for k in PARAMS:
-                        lo, hi = a[k]["ci95"]
+                        j = lin["idx"].index(FIT_ORDER.index(k))
+                        lo, hi = natural_interval(k, float(r.params[FIT_ORDER.index(k)]), float(lo_u[j]), float(hi_u[j]), lin["ref"])
                         counts[key][k] += int(lo <= truth[k] <= hi)
                         scale = abs(truth[k]) or 1.0
                         half[key][k].append((hi - lo) / 2 / scale)
             for k in PARAMS:
-                errors[k].append(r.params[("sigma", "f_c", "mass", "viscous").index(k)] - truth[k])
+                errors[k].append(r.params[FIT_ORDER.index(k)] - truth[k])
         row = {"setting": st["name"], "truth": st["truth"], "logs": len(preps), "seconds": time.perf_counter() - ts,
                "coverage": {key: {k: counts[key][k] / max(n_method[key], 1) for k in PARAMS} for key in counts},
                "n": n_method, "sigma_not_identified": flagged,

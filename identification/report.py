@@ -125,9 +125,14 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
         return residual_fn(ModelParams(*(pv[i] for i in range(5))), tr)
 
     zero = jnp.zeros(len(idx))
-    r = np.asarray(r_of_delta(zero))
-    J = np.asarray(jax.jacfwd(r_of_delta)(zero)) if idx else np.zeros((r.size, 0))
-    return {"r": r, "J": J, "du": du, "ref": ref, "idx": idx, "r_of_delta": r_of_delta, "p_of": p_of, "traj": traj, "N": N}
+    if idx:  # one compiled pass for residuals and Jacobian (eagerly, every scan would compile on its own)
+        r, J = jax.jit(lambda d: (r_of_delta(d), jax.jacfwd(r_of_delta)(d)))(zero)
+        r, J = np.asarray(r), np.asarray(J)
+    else:
+        r = np.asarray(jax.jit(r_of_delta)(zero))
+        J = np.zeros((r.size, 0))
+    return {"r": r, "J": J, "du": du, "ref": ref, "idx": idx, "r_of_delta": r_of_delta, "p_of": p_of, "traj": traj, "N": N,
+            "w": np.asarray(w)}
 
 
 def bootstrap_deltas(lin: dict, blocks: np.ndarray, n_rep: int = 200, seed: int = 0, iterations: int = 3) -> np.ndarray:
@@ -155,8 +160,51 @@ def bootstrap_deltas(lin: dict, blocks: np.ndarray, n_rep: int = 200, seed: int 
     return np.asarray(jax.jit(lambda W: jax.lax.map(refit, W, batch_size=chunk))(W))
 
 
+def interval_u(lin: dict, blocks: np.ndarray, p: np.ndarray, interval: str, *, p_alt: np.ndarray | None = None,
+               n_boot: int = 200, seed: int = 0) -> tuple[np.ndarray, np.ndarray, dict]:
+    """95 % interval of the fitted coordinates u around the optimum, ``(lo_u, hi_u, diagnostics)``.
+
+    ``lin`` is :func:`linearise`'s result at ``p``; ``interval`` one of
+    :data:`identification.intervals.INTERVAL_METHODS`; ``p_alt`` (natural units (5,)) the same
+    parameters from the fit at the second cutoff, whose difference is added (×1.96, in quadrature)
+    as the derivative filter's systematic part.  One linearisation serves every method
+    (``benchmarks/identify_coverage.py`` compares them on the same fits)."""
+    if interval not in INTERVAL_METHODS:
+        raise ValueError(f"interval method must be one of {', '.join(INTERVAL_METHODS)}, got {interval!r}")
+    r, J, du, idx = lin["r"], lin["J"], lin["du"], lin["idx"]
+    diag: dict[str, Any] = {}
+    if interval in ("sandwich", "jackknife"):
+        cov, dof = (jackknife_cov if interval == "jackknife" else sandwich_cov)(J, r, blocks)
+        h = t_quantile_975(dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
+        lo_u, hi_u = -h, h
+    elif interval == "gauss_newton":
+        cov, _ = gauss_newton_cov(J, r, lin["w"])
+        h = Z975 * np.sqrt(np.maximum(np.diag(cov), 0.0))
+        lo_u, hi_u = -h, h
+    else:
+        reps = bootstrap_deltas(lin, blocks, n_boot, seed)
+        diag["bootstrap_replicates"] = int(reps.shape[0])
+        lo_u, hi_u = np.percentile(reps, 2.5, axis=0), np.percentile(reps, 97.5, axis=0)
+    if p_alt is not None:
+        pa = np.asarray(p_alt, np.float64)
+        sys_u = np.array([math.log(pa[i] / p[i]) if PARAM_NAMES[i] in LOG_PARAMS else (pa[i] - p[i]) / du[i] for i in idx])
+        diag["approximation_u"] = sys_u.tolist()
+        lo_u = -np.hypot(lo_u, Z975 * sys_u)
+        hi_u = np.hypot(hi_u, Z975 * sys_u)
+    return np.asarray(lo_u, np.float64), np.asarray(hi_u, np.float64), diag
+
+
+def natural_interval(name: str, value: float, a: float, b: float, ref: dict) -> tuple[float, float]:
+    """The interval ``[a, b]`` of the fit coordinate u mapped back to natural units: exponentiated
+    for σ, F_C, m (so always positive), ``value + ref·u`` for b and the offset."""
+    if name in LOG_PARAMS:
+        return (value * math.exp(a) if a > -700 else 0.0), (value * math.exp(b) if b < 700 else math.inf)
+    return value + a * ref[name], value + b * ref[name]
+
+
 def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str = "jackknife", n_boot: int = 200,
-            seed: int = 0, residual_fn=residuals, p_alt: np.ndarray | None = None, model_check: bool = True) -> dict:
+            seed: int = 0, residual_fn=residuals, p_alt: np.ndarray | None = None, model_check: bool = True,
+            lin: dict | None = None) -> dict:
     """Intervals and identifiability for one fitted log; returns a JSON-ready ``parameters`` dict
     plus diagnostics.
 
@@ -166,14 +214,15 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
             another low-pass cutoff, natural units (5,)); |difference| in the fit coordinates is
             added (×1.96, in quadrature) to each half-width as the approximation's systematic part.
         model_check: run the residual-structure check (:mod:`identification.structure`).
+        lin: :func:`linearise` at ``res.params`` if already computed (it is the costly part).
     """
     if interval not in INTERVAL_METHODS:
         raise ValueError(f"interval method must be one of {', '.join(INTERVAL_METHODS)}, got {interval!r}")
     p = np.asarray(res.params, np.float64)
     mask = opts.fit_mask()
     fixed_names = {n for n, _ in opts.fixed}
-    lin = linearise(prep, p, mask, residual_fn)
-    r, J, du, ref, idx, N = lin["r"], lin["J"], lin["du"], lin["ref"], lin["idx"], lin["N"]
+    lin = lin if lin is not None else linearise(prep, p, mask, residual_fn)
+    r, J, ref, idx, N = lin["r"], lin["J"], lin["ref"], lin["idx"], lin["N"]
     w = prep.traj.weight
     blocks = prep.blocks if prep.blocks is not None else np.zeros(r.size, np.int64)
     rss = float(np.sum(r * r))
@@ -188,27 +237,9 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
         ev = np.linalg.eigvalsh(JtJ)
         diag["curvature_eigenvalues"] = ev.tolist()
         diag["curvature_singular"] = bool(ev.min() <= 1e-12 * max(ev.max(), 1e-300))
-        cov, dof = sandwich_cov(J, r, blocks)
-        diag["moves"] = dof + 1
-        if interval in ("sandwich", "jackknife"):
-            if interval == "jackknife":
-                cov, dof = jackknife_cov(J, r, blocks)
-            h = t_quantile_975(dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
-            lo_u, hi_u = -h, h
-        elif interval == "gauss_newton":
-            cov, _ = gauss_newton_cov(J, r, w)
-            h = Z975 * np.sqrt(np.maximum(np.diag(cov), 0.0))
-            lo_u, hi_u = -h, h
-        else:
-            reps = bootstrap_deltas(lin, blocks, n_boot, seed)
-            diag["bootstrap_replicates"] = int(reps.shape[0])
-            lo_u, hi_u = np.percentile(reps, 2.5, axis=0), np.percentile(reps, 97.5, axis=0)
-        if p_alt is not None:
-            pa = np.asarray(p_alt, np.float64)
-            sys_u = np.array([math.log(pa[i] / p[i]) if PARAM_NAMES[i] in LOG_PARAMS else (pa[i] - p[i]) / du[i] for i in idx])
-            diag["approximation_u"] = sys_u.tolist()
-            lo_u = -np.hypot(lo_u, Z975 * sys_u)
-            hi_u = np.hypot(hi_u, Z975 * sys_u)
+        diag["moves"] = sandwich_cov(J, r, blocks)[1] + 1
+        lo_u, hi_u, more = interval_u(lin, blocks, p, interval, p_alt=p_alt, n_boot=n_boot, seed=seed)
+        diag.update(more)
     check = None
     if model_check and k and mask[0] and mask[1]:
         check = structure_check(J, r, blocks, features(prep, float(p[0]), float(p[1])))
@@ -230,13 +261,11 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
         a, b = float(lo_u[j]), float(hi_u[j])
         h = 0.5 * (b - a) if math.isfinite(b - a) else math.inf
         reasons = _Reasons()
+        lo, hi = natural_interval(name, float(p[i]), a, b, ref)
         if name in LOG_PARAMS:
-            lo = p[i] * math.exp(a) if a > -700 else 0.0
-            hi = p[i] * math.exp(b) if b < 700 else math.inf
             rel = h
             trials = [p[i] * 2.0, p[i] * 0.5]
         else:
-            lo, hi = p[i] + a * ref[name], p[i] + b * ref[name]
             rel = h * ref[name] / max(abs(p[i]), ref[name])
             trials = [p[i] + ref[name], p[i] - ref[name]]
         rises = []

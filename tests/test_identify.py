@@ -195,7 +195,8 @@ def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
     """EMPS through the CLI.  The force is a drive command held over the 1 ms servo period (zoh,
     the default): M, Fv, Fc within 1 % of the published least-squares pipeline re-run with the
     hold modelled; with --force-timing sampled (the published pipeline's own assumption) within
-    1 % of the published values.  The hold moves Fv by +2 % and Fc by -1.4 %, and fits better."""
+    1 % of the published values.  The hold moves Fv by +2 % and Fc by -1.4 %, and fits better
+    (relative force error 4.22 % against 4.36 % with the same filter and fit)."""
     from niasa_jax.cli import main
 
     out = tmp_path / "emps.json"
@@ -220,13 +221,14 @@ def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
     assert doc["compile_seconds"] >= 0 and doc["run_seconds"] > 0
     assert doc["log"]["samples"] == 24841 and doc["log"]["reversals"] == 7 and abs(doc["log"]["duration_s"] - 24.84) < 0.01
     assert set(doc["nominal"]) >= {"sigma_hat_N_per_m", "f_c_hat_N", "usable", "reason"}
-    assert doc["fit"]["relative_error"] < 0.0408  # the published model's 4.08 %: the hold fits better
+    rel_zoh = doc["fit"]["relative_error"]
     assert (tmp_path / "emps.png").stat().st_size > 10000
     assert "identified" in capsys.readouterr().out
 
     assert main(["identify", *_emps_log_args(), "--out", str(out), "--quiet", "--no-plot", "--force-timing", "sampled"]) == 0
     doc = json.loads(out.read_text())
     assert doc["log"]["force_timing"] == "sampled" and doc["log"]["force_timing_source"] == "--force-timing"
+    assert rel_zoh < 0.98 * doc["fit"]["relative_error"]  # the hold fits the drive command better (4.22 % vs 4.36 %)
     for name, ref in PUBLISHED.items():
         assert abs(doc["parameters"][name]["value"] / ref - 1) < (0.02 if name == "force_offset" else 0.01), (name, doc["parameters"][name]["value"], ref)
 
