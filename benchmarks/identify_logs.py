@@ -26,6 +26,9 @@ sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 import independent_sim as S  # noqa: E402
 
 CACHE = os.path.join(HERE, ".cache", "independent_logs")
+#: Batches at least this large are simulated vectorised; smaller ones one trial at a time (measured:
+#: 0.4 ms per servo period for one trial on Python floats, 13-16 ms for a NumPy batch of 10-160).
+BATCH_MIN = 48
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,16 +60,19 @@ def make_logs(specs: list[LogSpec], cache: str = CACHE, verbose: bool = True) ->
     from identification.logs import write_log
 
     os.makedirs(cache, exist_ok=True)
-    missing = [s for s in specs if not os.path.exists(s.path(cache))]
+    missing = list({s.path(cache): s for s in specs if not os.path.exists(s.path(cache))}.values())  # each log once
     groups: dict[tuple, list[LogSpec]] = {}
     for s in missing:
         t = s.truth
         groups.setdefault((t.friction, t.force_timing, t.servo_rate, t.substeps, t.actuator_tau_s, t.n_elements), []).append(s)
     for key, group in groups.items():
         t0 = time.perf_counter()
-        res = S.simulate([g.truth for g in group], [g.make_schedule() for g in group], [g.seed for g in group])
-        for i, g in enumerate(group):
-            tr = S.trial(res, i) if len(group) > 1 else res
+        if len(group) >= BATCH_MIN:
+            res = S.simulate([g.truth for g in group], [g.make_schedule() for g in group], [g.seed for g in group])
+            trials = [S.trial(res, i) for i in range(len(group))]
+        else:  # the one-trial path runs on Python floats: ~30x faster per trial than a small NumPy batch
+            trials = (S.simulate(g.truth, g.make_schedule(), g.seed) for g in group)
+        for g, tr in zip(group, trials):
             meta = dict(tr["metadata"])
             meta["truth"] = {**meta["truth"], "schedule": g.schedule}
             write_log(g.path(cache), tr["t"], tr["position"], tr["force"], tr["command"], metadata=meta)

@@ -332,8 +332,13 @@ def test_nominal_file_round_trips_into_montecarlo(tmp_path, capsys):
     example = Path(__file__).resolve().parents[1] / "data" / "example.mcap"
     nominal = tmp_path / "nominal.json"
     assert main(["identify", str(example), "--out", str(nominal), "--no-plot", "--quiet"]) == 0
-    nom = json.loads(nominal.read_text())["nominal"]
+    doc = json.loads(nominal.read_text())
+    nom = doc["nominal"]
     assert nom["usable"] is True
+    lo, hi = doc["parameters"]["viscous"]["ci95"]  # the example's truth is b = 0 (issue 10: niasa demo said -0.23 [-0.275, -0.186])
+    assert lo <= 0.0 <= hi, (lo, hi)
+    lo, hi = doc["parameters"]["sigma"]["ci95"]
+    assert lo <= 8e6 <= hi, (lo, hi)
     assert nom["sigma_hat_N_per_m"] == pytest.approx(8e6, rel=0.05)  # the log's truth (metadata "truth")
     assert nom["f_c_hat_N"] == pytest.approx(0.62, rel=0.02)
     cfg = tmp_path / "short.toml"

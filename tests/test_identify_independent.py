@@ -47,6 +47,7 @@ def test_zoh_log_meets_the_targets_and_the_wrong_timing_does_not(zoh_log):
     assert wrong.fit["relative_error"] > 1.5 * res.fit["relative_error"]
 
 
+@pytest.mark.slow  # ~60 s on an idle 2-core machine (the 8-element Maxwell-slip plant at 32 RK4 substeps)
 def test_maxwell_slip_log_gets_sigma_not_identified(tmp_path):
     """A Maxwell-slip plant (not Dahl): the residual-structure check calls the misfit out and the
     nominal model refuses, naming the check."""
@@ -66,8 +67,9 @@ def test_interval_coverage_on_eight_seeds(tmp_path):
     with probability 0.6 %; the full coverage run is benchmarks/identify_coverage.py)."""
     truths = [S.Truth(sigma=8e6, f_c=0.62, mass=1.8, viscous=2.0, force_noise_std=0.01, substeps=32)] * 8
     seeds = list(range(20, 28))
-    res = S.simulate(truths, [S.settle_and_dwell(np.random.default_rng(s), n_moves=12) for s in seeds], seeds)
-    paths = [_write(tmp_path / f"c{i}.mcap", S.trial(res, i)) for i in range(8)]
+    # one trial at a time: the simulator's one-trial path (Python floats) is ~30x faster per trial than a batch of 8
+    paths = [_write(tmp_path / f"c{i}.mcap", S.simulate(t, S.settle_and_dwell(np.random.default_rng(s), n_moves=12), s))
+             for i, (t, s) in enumerate(zip(truths, seeds))]
     out = identification.identify(paths, starts=1)
     covered = {k: 0 for k in ("sigma", "f_c", "mass", "viscous")}
     t = truths[0]
