@@ -114,34 +114,46 @@ def _fmt_rel(e: dict) -> str:
     return f"{e['error']:+.2%}"
 
 
+def table_lines(r: dict) -> list[str]:
+    s, f, m, b = r["sigma"], r["f_c"], r["mass"], r["viscous"]
+    ci = b["ci95"] or [math.nan, math.nan]
+    out = [f"| {r['case']} | {_fmt_rel(s)} [{'yes' if s['covers'] else 'no'}] | {'yes' if s['identified'] else 'NO: ' + (s['reason'] or '')[:60]} | "
+           f"{_fmt_rel(f)} | {_fmt_rel(m)} | {b['value']:.3f} ({b['truth']:g}) [{ci[0]:.3f}, {ci[1]:.3f}] | {r['relative_error']:.3%} |"]
+    if "simulation_error" in r:
+        se = r["simulation_error"]
+        out.append(f"|   simulation error | {_fmt_rel(se['sigma'])} | | {_fmt_rel(se['f_c'])} | {_fmt_rel(se['mass'])} | "
+                   f"{se['viscous']['value']:.3f} | rms {se['fit']['rms_counts']:.2f} counts; disagree: {', '.join(se['disagree'] or []) or 'none'} |")
+    return out
+
+
+HEADER = ["| log | σ error [CI covers] | σ identified | F_C error | m error | b [N·s/m] (truth) [CI] | rel. force error |",
+          "|---|---|---|---|---|---|---|"]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=os.path.join(HERE, "results", "identify_accuracy.json"))
+    ap.add_argument("--cases", default=None, help="comma-separated row indices to run (default all; logsim rows follow the independent ones)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    cs = cases()
-    paths = L.make_logs([c["spec"] for c in cs])
+    todo = [(c["label"], c["spec"], c["identify"]) for c in cases()]
+    paths = L.make_logs([spec for _, spec, _ in todo])
+    jobs = []
+    for (label, spec, kw), path in zip(todo, paths):
+        t = spec.truth
+        jobs.append((label, {"sigma": t.sigma, "f_c": t.f_c, "mass": t.mass, "viscous": t.viscous,
+                             "force_offset": t.force_offset - t.disturbance}, path, kw))
+    jobs += [(label, truth, path, {}) for label, truth, path in logsim_logs(L.CACHE)]
+    if args.cases:
+        jobs = [jobs[int(i)] for i in args.cases.split(",")]
     rows = []
-    for c, path in zip(cs, paths):
-        t = c["spec"].truth
-        truth = {"sigma": t.sigma, "f_c": t.f_c, "mass": t.mass, "viscous": t.viscous, "force_offset": t.force_offset - t.disturbance}
-        rows.append(row(c["label"], truth, path, c["identify"]))
-        print(f"{rows[-1]['case']}: {rows[-1]['seconds']:.0f} s", file=sys.stderr)
-    for label, truth, path in logsim_logs(L.CACHE):
-        rows.append(row(label, truth, path, {}))
-    print("\n| log | σ error [CI covers] | σ identified | F_C error | m error | b [N·s/m] (truth) [CI] | rel. force error |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        s, f, m, b = r["sigma"], r["f_c"], r["mass"], r["viscous"]
-        ci = b["ci95"] or [math.nan, math.nan]
-        print(f"| {r['case']} | {_fmt_rel(s)} [{'yes' if s['covers'] else 'no'}] | {'yes' if s['identified'] else 'NO: ' + (s['reason'] or '')[:60]} | "
-              f"{_fmt_rel(f)} | {_fmt_rel(m)} | {b['value']:.3f} ({b['truth']:g}) [{ci[0]:.3f}, {ci[1]:.3f}] | {r['relative_error']:.3%} |")
-        if "simulation_error" in r:
-            se = r["simulation_error"]
-            print(f"|   simulation error | {_fmt_rel(se['sigma'])} | | {_fmt_rel(se['f_c'])} | {_fmt_rel(se['mass'])} | "
-                  f"{se['viscous']['value']:.3f} | rms {se['fit']['rms_counts']:.2f} counts; disagree: {', '.join(se['disagree'] or []) or 'none'} |")
-    doc = {"rows": rows, "seconds": time.perf_counter() - t0, "cpu_count": os.cpu_count(), "load_average": os.getloadavg(), "jax": jax.__version__}
-    write_json_atomic(args.out, json.loads(json.dumps(doc, default=float)))
+    for label, truth, path, kw in jobs:  # the table and the JSON grow row by row (a long run can be read as it goes)
+        rows.append(row(label, truth, path, kw))
+        print("\n".join(table_lines(rows[-1])) + f"   <- {rows[-1]['seconds']:.0f} s", file=sys.stderr, flush=True)
+        doc = {"rows": rows, "seconds": time.perf_counter() - t0, "cpu_count": os.cpu_count(), "load_average": os.getloadavg(),
+               "jax": jax.__version__}
+        write_json_atomic(args.out, json.loads(json.dumps(doc, default=float)))
+    print("\n" + "\n".join(HEADER + [line for r in rows for line in table_lines(r)]))
     print(f"\nwrote {args.out}")
     return 0
 

@@ -2,10 +2,12 @@ r"""95 % intervals of fitted parameters whose residuals are correlated in time.
 
 The residuals of a closed-loop, filtered log are strongly autocorrelated (filtered derivatives, the
 controller's reaction to its own noise) and carry model-approximation error that repeats move by
-move.  Three methods, compared by their measured coverage on the independent simulator's logs
+move.  Four methods, compared by their measured coverage on the independent simulator's logs
 (``benchmarks/identify_coverage.py``, ``docs/identification.md``):
 
-* ``"sandwich"`` (default): the cluster-robust ("sandwich") covariance with the log's **moves as
+* ``"jackknife"`` (default of :func:`identification.identify`): leave-one-move-out, linearised
+  (:func:`jackknife_cov`); wider than the sandwich when one move carries much of the information.
+* ``"sandwich"``: the cluster-robust ("sandwich") covariance with the log's **moves as
   clusters**, in the fit coordinates $u$ (log p for σ, F_C, m; p/ref for b and the offset):
 
   $$\operatorname{Cov}(u) = \frac{G}{G-1}\,H^{-1}\Big(\sum_g s_g s_g^\top\Big)H^{-1},\qquad

@@ -3,8 +3,8 @@ r"""Uncertainty, identifiability, the nominal-model file and the report figure.
 95 % intervals (:mod:`identification.intervals`) use $J = \partial r/\partial u$ of the residuals
 at the optimum (one forward-mode pass through the friction scan per fitted parameter), in the fit's
 coordinates $u$ — $\log p$ for σ, F_C, m and $p/\mathrm{ref}$ for the linear b and offset.  The
-default is the cluster-robust sandwich over the log's moves (chosen by measured coverage,
-``docs/identification.md``); the interval is formed in $u$ and mapped back (exponentiated for the
+default is the leave-one-move-out jackknife over the log's moves plus the derivative filter's
+approximation part (chosen by measured coverage, ``docs/identification.md``); the interval is formed in $u$ and mapped back (exponentiated for the
 log parameters, so always positive for σ, F_C and m).
 
 A fitted parameter is **not identified** when any of these holds:
