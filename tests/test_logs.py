@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import re
 import struct
+import zlib
 
 import numpy as np
 import pytest
@@ -84,7 +86,7 @@ def test_round_trip_bit_exact(ros2_log):
     assert log.metadata == {"stage": {"name": "test", "moving_mass_kg": "1.5"}}
     assert log.segments == ((0, len(t)),) and log.gaps == ()
     assert log.sample_rate_hz == pytest.approx(1000.0)
-    assert log.recovered is None
+    assert log.recovered is None and log.unfinished is None and log.warnings == ()
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
@@ -414,8 +416,10 @@ def test_cli_log_writes_a_readable_log(tmp_path, capsys):
     from niasa_jax.cli import main
 
     out = tmp_path / "sim.mcap"
-    assert main(["log", "--out", str(out), "--moves", "1", "--seed", "3", "--force-noise", "0.01"]) == 0
-    log = load_log(out)
+    assert main(["log", "--out", str(out), "--moves", "1", "--seed", "3", "--force-noise", "0.01", "--joint", "y"]) == 0
+    with pytest.raises(NiasaError, match="which names 'y'"):
+        load_log(out, joint="x")
+    log = load_log(out, joint="y")
     assert log.command is not None and len(log.t) > 100 and log.gaps == ()
     assert "truth" in log.metadata and "stage" in log.metadata
     assert log.metadata["truth"]["sigma_N_per_m"] == "8000000.0"
@@ -531,6 +535,7 @@ def test_unchunked_and_unindexed_files(tmp_path):
             w.finish()
         log = load_log(p)
         assert np.array_equal(log.position, x) and np.all(log.force == 2.0) and log.command is None
+        assert log.warnings == () and log.unfinished is None
 
 
 def test_other_ros2_schema_with_field_path(tmp_path):
@@ -552,3 +557,588 @@ def test_other_ros2_schema_with_field_path(tmp_path):
     assert np.array_equal(log.force, np.array([0.1 * i for i in range(n)]) * 12.0)
     with pytest.raises(NiasaError, match=r"field 'current\[5\]' is missing"):
         load_log(p, position_topic="/axis", position_field="pos", force_topic="/axis", force_field="current[5]", command_topic=None)
+
+
+# ---------------------------------------------------------------------------------------------
+# unfinished files: the data section whole, the summary / footer / closing magic missing (issue 14.3)
+
+MAGIC = b"\x89MCAP0\r\n"
+
+
+def _records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of every top-level record, walked with struct from the MCAP spec."""
+    out, pos = [], 8
+    while pos + 9 <= len(data) - 8:
+        op, length = struct.unpack_from("<BQ", data, pos)
+        out.append((pos, op, length))
+        pos += 9 + length
+    return out
+
+
+def _layout(data: bytes) -> dict:
+    recs = _records(data)
+    de = next(p for p, op, _ in recs if op == 0x0F)
+    chunks = [(p, n) for p, op, n in recs if op == 6]
+    footer = next(p for p, op, _ in recs if op == 2)
+    return {"data_end": de, "summary": de + 9 + 4, "footer": footer, "last_chunk": chunks[-1], "records": recs}
+
+
+@pytest.fixture()
+def finished(tmp_path):
+    t, x, f, c = _signals(3000)
+    p = tmp_path / "finished.mcap"
+    write_log(p, t, x, f, c, metadata={"stage": {"name": "cut"}}, chunk_size=8192)
+    return p.read_bytes(), (t, x, f, c)
+
+
+def _cut_at(data: bytes, where: str) -> int:
+    lay = _layout(data)
+    return {
+        "inside the summary": (lay["summary"] + lay["footer"]) // 2,
+        "right after DataEnd": lay["summary"],
+        "at the footer": lay["footer"],
+        "inside the footer header": lay["footer"] + 4,
+        "inside the footer": lay["footer"] + 20,
+        "inside the closing magic": len(data) - 3,
+        "before the closing magic": len(data) - 8,
+    }[where]
+
+
+@pytest.mark.parametrize("where,missing", [
+    ("inside the summary", ["summary section", "footer", "closing magic"]),
+    ("right after DataEnd", ["summary section", "footer", "closing magic"]),
+    ("at the footer", ["footer", "closing magic"]),
+    ("inside the footer header", ["footer", "closing magic"]),
+    ("inside the footer", ["footer", "closing magic"]),
+    ("inside the closing magic", ["closing magic"]),
+    ("before the closing magic", ["closing magic"]),
+])
+def test_unfinished_after_data_end_loads_and_is_named(tmp_path, finished, where, missing):
+    """DataEnd complete, the rest cut: every sample loads (no --allow-truncated), the log says so."""
+    data, (t, x, f, c) = finished
+    q = tmp_path / "cut.mcap"
+    q.write_bytes(data[: _cut_at(data, where)])
+    log = load_log(q)
+    for got, want in ((log.t, t), (log.position, x), (log.force, f), (log.command, c)):
+        assert np.array_equal(got, want)
+    assert log.recovered is None and log.metadata == {"stage": {"name": "cut"}}
+    assert log.unfinished["missing"] == missing and log.unfinished["file_size"] == q.stat().st_size
+    assert len(log.warnings) == 1 and log.warnings[0].startswith("unfinished log: ")
+    assert "the data section is complete" in log.warnings[0] and "\n" not in log.warnings[0]
+    for part in missing:
+        assert part in log.warnings[0]
+
+
+def test_finished_file_has_no_warning(finished, tmp_path):
+    data, _ = finished
+    p = tmp_path / "ok.mcap"
+    p.write_bytes(data)
+    log = load_log(p)
+    assert log.unfinished is None and log.warnings == () and log.recovered is None
+
+
+def test_finished_file_without_summary(tmp_path):
+    """A summary is optional: a file that ends DataEnd, Footer (summary_start 0), magic is finished;
+    the same file cut inside its footer is not."""
+    from mcap.writer import IndexType, Writer
+
+    p = tmp_path / "nosummary.mcap"
+    with open(p, "wb") as fh:
+        w = Writer(fh, index_types=IndexType.NONE, repeat_channels=False, repeat_schemas=False,
+                   use_statistics=False, use_summary_offsets=False)
+        w.start()
+        ch = w.register_channel("/stage/joint_states", "cdr", w.register_schema(_cdr.JOINT_STATE, "ros2msg", _cdr.JOINT_STATE_MSGDEF.encode()))
+        for i in range(100):
+            w.add_message(ch, T0 + i * 10**6, _state(T0 + i * 10**6, i * 1e-6, 1.0)[1], T0 + i * 10**6)
+        w.finish()
+    data = p.read_bytes()
+    assert _layout(data)["footer"] == _layout(data)["summary"]  # nothing between DataEnd and Footer
+    log = load_log(p)
+    assert log.warnings == () and log.unfinished is None and len(log.t) == 100
+    p.write_bytes(data[:-12])
+    assert load_log(p).unfinished["missing"] == ["footer", "closing magic"]
+
+
+def test_unfinished_before_data_end_and_inside_a_chunk(tmp_path, finished):
+    """Cut before DataEnd or inside a chunk: an error naming --allow-truncated; with it, the complete
+    chunks (all of them when only DataEnd is missing) and an "unfinished log" warning."""
+    data, (t, x, f, c) = finished
+    lay = _layout(data)
+    off, length = lay["last_chunk"]
+    for cut, complete in ((lay["data_end"], True), (off + 9 + length // 2, False)):
+        q = tmp_path / f"cut{cut}.mcap"
+        q.write_bytes(data[:cut])
+        with pytest.raises(NiasaError, match=r"truncated or unfinished log.*--allow-truncated"):
+            load_log(q)
+        log = load_log(q, allow_truncated=True)
+        n = len(log.t)
+        assert n == len(t) if complete else 0 < n < len(t)
+        assert np.array_equal(log.position, x[:n]) and np.array_equal(log.command, c[:n])
+        assert log.unfinished["missing"][:2] == ["data section end", "DataEnd"] and "footer" in log.unfinished["missing"]
+        assert log.warnings[0].startswith(f"unfinished log: the file ends inside the data section, at byte {cut} ")
+        assert f"{n} samples recovered" in log.warnings[0]
+
+
+def test_footer_pointing_at_a_removed_summary(tmp_path, finished):
+    """Summary cut out, footer kept: loads, names the missing summary section."""
+    data, (t, x, f, c) = finished
+    lay = _layout(data)
+    q = tmp_path / "nosummary.mcap"
+    q.write_bytes(data[: lay["summary"]] + data[lay["footer"]:])
+    log = load_log(q)
+    assert np.array_equal(log.position, x)
+    assert log.unfinished["missing"] == ["summary section"] and "there is none" in log.warnings[0]
+
+
+def test_damaged_summary_warns_but_loads(tmp_path, finished):
+    """A flipped byte inside a summary record: the summary CRC catches it; the data still load."""
+    data, (t, x, f, c) = finished
+    lay = _layout(data)
+    pos = next(p for p, op, _ in lay["records"] if op == 0x0B)  # Statistics: counts only
+    bad = bytearray(data)
+    bad[pos + 9 + 2] ^= 0xFF
+    q = tmp_path / "badsummary.mcap"
+    q.write_bytes(bytes(bad))
+    log = load_log(q)
+    assert np.array_equal(log.position, x) and log.unfinished is None
+    assert len(log.warnings) == 1 and log.warnings[0].startswith("damaged log end: the summary section") and "CRC" in log.warnings[0]
+
+
+def test_data_section_crc_written_and_checked(tmp_path, finished):
+    """The writer sets DataEnd's data-section CRC (mcap's own StreamReader verifies it); a flipped
+    byte outside every chunk (a metadata value, which no chunk CRC covers) is then an error, and
+    goes unseen when the CRC is not set (0)."""
+    from mcap.records import DataEnd
+    from mcap.stream_reader import StreamReader
+
+    data, _ = finished
+    p = tmp_path / "ok.mcap"
+    p.write_bytes(data)
+    with open(p, "rb") as fh:
+        ends = [r for r in StreamReader(fh, validate_crcs=True).records if isinstance(r, DataEnd)]
+    assert len(ends) == 1 and ends[0].data_section_crc == zlib.crc32(data[: _layout(data)["data_end"]])
+
+    lay = _layout(data)
+    meta = next(p for p, op, _ in lay["records"] if op == 0x0C)
+    i = data.index(b"cut", meta)  # the value of stage.name
+    bad = bytearray(data)
+    bad[i] = ord("C")
+    q = tmp_path / "bad.mcap"
+    q.write_bytes(bytes(bad))
+    for cut in (len(bad), (lay["summary"] + lay["footer"]) // 2):  # CRC checked ahead (footer) and in line
+        q.write_bytes(bytes(bad[:cut]))
+        with pytest.raises(NiasaError, match=r"corrupted log: the data section \(bytes 0\.\.\d+\) fails the CRC stored in its DataEnd"):
+            load_log(q)
+    de = lay["data_end"]
+    bad[de + 9 : de + 13] = b"\0\0\0\0"  # CRC not set: not checked
+    q.write_bytes(bytes(bad))
+    assert load_log(q).metadata == {"stage": {"name": "Cut"}}
+
+
+def test_cli_inspect_names_unfinished_log(tmp_path, finished, capsys):
+    import json
+
+    from niasa_jax.cli import main
+
+    data, _ = finished
+    q = tmp_path / "cut.mcap"
+    q.write_bytes(data[: _cut_at(data, "inside the summary")])
+    assert main(["inspect", str(q)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[1].startswith("warning: unfinished log: the file is cut inside the summary section")
+    assert main(["inspect", str(q), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["unfinished"]["missing"] == ["summary section", "footer", "closing magic"]
+    assert doc["warnings"][0].startswith("unfinished log: ") and doc["samples"] == 3000
+    p = tmp_path / "ok.mcap"
+    p.write_bytes(data)
+    assert main(["inspect", str(p), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["unfinished"] is None and doc["warnings"] == []
+
+
+@pytest.mark.slow
+def test_cli_identify_names_unfinished_log(tmp_path, capsys):
+    """``niasa identify`` on a simulated log cut inside its summary: fits, and says "unfinished log"."""
+    from niasa_jax.cli import main
+
+    p = tmp_path / "sim.mcap"
+    assert main(["log", "--out", str(p), "--moves", "1", "--seed", "1"]) == 0
+    data = p.read_bytes()
+    q = tmp_path / "cut.mcap"
+    q.write_bytes(data[: _cut_at(data, "inside the footer")])
+    capsys.readouterr()
+    assert main(["identify", str(q), "--out", str(tmp_path / "n.json"), "--no-plot", "--quiet",
+                 "--starts", "1", "--max-iter", "2", "--adam-steps", "2"]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: {q}: unfinished log: the file is cut inside the footer" in err
+
+
+# ---------------------------------------------------------------------------------------------
+# hostile chunks: bounded memory (issue 14.4)
+
+
+def _zstd_rle_frame(total: int, *, content_size: bool = True, fill: bytes = b"\x05", prefix: bytes = b"") -> bytes:
+    """A zstd frame of ``total`` bytes built by hand from RFC 8878: ``prefix`` in a raw block, then
+    ``fill`` in RLE blocks of 128 KiB (4 bytes each), so 4 GiB take 131 KB; the header declares the
+    content size or not."""
+    block = 1 << 17
+    out = bytearray(struct.pack("<I", 0xFD2FB528))
+    out += bytes([(3 << 6) if content_size else 0, 7 << 3])  # FCS 8 bytes / none; window 128 KiB
+    if content_size:
+        out += struct.pack("<Q", total)
+    rest = total - len(prefix)
+    sizes = [block] * (rest // block) + ([rest % block] if rest % block else [])
+    if prefix:
+        out += (int(not sizes) | (0 << 1) | (len(prefix) << 3)).to_bytes(3, "little") + prefix  # raw block
+    for i, n in enumerate(sizes):
+        out += (int(i == len(sizes) - 1) | (1 << 1) | (n << 3)).to_bytes(3, "little") + fill  # last, RLE, size
+    return bytes(out)
+
+
+def _mstr(x: str) -> bytes:
+    """An MCAP string: uint32 length, bytes."""
+    return struct.pack("<I", len(x)) + x.encode()
+
+
+def _rec(op: int, body: bytes) -> bytes:
+    """An MCAP record: opcode, uint64 length, body."""
+    return struct.pack("<BQ", op, len(body)) + body
+
+
+def _chunk(declared: int, compression: str, payload: bytes) -> bytes:
+    """A Chunk record (CRC 0) declaring ``declared`` uncompressed bytes."""
+    return _rec(6, struct.pack("<QQQI", T0, T0 + 10**9, declared, 0) + _mstr(compression) + struct.pack("<Q", len(payload)) + payload)
+
+
+def _file(*records: bytes) -> bytes:
+    """MAGIC, Header, the records, DataEnd, Footer (no summary), MAGIC."""
+    return MAGIC + _rec(1, _mstr("ros2") + _mstr("hostile")) + b"".join(records) + _rec(0x0F, b"\0" * 4) + _rec(2, b"\0" * 20) + MAGIC
+
+
+def _one_chunk_file(path, compression: str, declared: int, payload: bytes) -> None:
+    path.write_bytes(_file(_chunk(declared, compression, payload)))
+
+
+def test_zstd_rle_frame_is_valid_zstd():
+    import zstandard
+
+    for cs in (True, False):
+        frame = _zstd_rle_frame(300_001, content_size=cs)
+        assert zstandard.ZstdDecompressor().decompressobj().decompress(frame) == b"\x05" * 300_001
+    frame = _zstd_rle_frame(300_001, prefix=b"head", fill=b"\0")
+    assert zstandard.ZstdDecompressor().decompressobj().decompress(frame) == b"head" + bytes(300_001 - 4)
+    assert zstandard.frame_content_size(_zstd_rle_frame(4 << 30)) == 4 << 30
+    assert len(_zstd_rle_frame(4 << 30)) < 132_000
+
+
+_RSS_PROBE = r"""
+import json, resource, sys
+from identification import load_log
+from niasa_jax.errors import NiasaError
+if sys.platform.startswith("linux"):  # a structural guard as well: no allocation of gigabytes can succeed
+    vm = int(open("/proc/self/statm").read().split()[0]) * resource.getpagesize()
+    resource.setrlimit(resource.RLIMIT_AS, (vm + (1 << 30), resource.RLIM_INFINITY))
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+try:
+    load_log(sys.argv[1])
+    msg = None
+except NiasaError as exc:
+    msg = str(exc)
+except MemoryError:
+    msg = "MemoryError"
+grew = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
+print(json.dumps({"error": msg, "rss_growth_kib": grew}))
+"""
+
+
+def _load_in_subprocess(path) -> dict:
+    import json
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", _RSS_PROBE, str(path)], capture_output=True, text=True, cwd=root, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("case", ["declares 4 GiB", "declares 1 MiB, header says 4 GiB", "declares 1 MiB, no content size"])
+def test_inflating_zstd_chunk_refused_with_bounded_memory(tmp_path, case):
+    """A 131 KB file whose zstd chunk inflates to 4 GiB (the issue's 8.5 GB RSS): one line, and the
+    loader's peak RSS grows by less than 64 MiB (measured in a fresh process, under an address-space
+    limit of +1 GiB so that an unbounded allocation fails instead of swapping the machine)."""
+    declared = 4 << 30 if case == "declares 4 GiB" else 1 << 20
+    p = tmp_path / "bomb.mcap"
+    _one_chunk_file(p, "zstd", declared, _zstd_rle_frame(4 << 30, content_size="no content" not in case))
+    assert p.stat().st_size < 132_000
+    res = _load_in_subprocess(p)
+    assert res["error"] is not None and "\n" not in res["error"] and res["error"] != "MemoryError"
+    if declared == 4 << 30:
+        assert "refused the chunk at byte offset" in res["error"] and "declares 4294967296 bytes uncompressed" in res["error"]
+        assert "--max-chunk-mb 4096" in res["error"]
+    else:
+        assert "decompresses to more than the 1048576 bytes it declares" in res["error"]
+    assert res["rss_growth_kib"] < 64 * 1024, res
+
+
+def test_inflating_lz4_chunk_is_bounded(tmp_path):
+    """lz4 the same way: a ~2 MB frame of 512 MiB of zeros, declared as 512 MiB (over the ratio bound)
+    or as 1 MiB (decompression stops at 1 MiB + 1 byte)."""
+    import lz4.frame
+
+    comp = lz4.frame.LZ4FrameCompressor()
+    zeros = bytes(1 << 20)
+    payload = comp.begin(source_size=512 << 20) + b"".join(comp.compress(zeros) for _ in range(512)) + comp.flush()
+    assert len(payload) < 3 << 20
+    p = tmp_path / "lz4bomb.mcap"
+    for declared, match in ((512 << 20, r"refused the chunk .* declares 536870912 bytes"),
+                            (1 << 20, r"decompresses to more than the 1048576 bytes it declares")):
+        _one_chunk_file(p, "lz4", declared, payload)
+        res = _load_in_subprocess(p)
+        assert res["error"] is not None and re.search(match, res["error"]), res
+        assert res["rss_growth_kib"] < 64 * 1024, res
+
+
+def test_chunk_bound_and_override(tmp_path):
+    """The bound lets real logs through (a stage at rest is the most compressible: ~11:1 with zstd)
+    and refuses a chunk over ``max_chunk_bytes`` before decompressing it; the CLI says how to pass it."""
+    from niasa_jax.cli import main
+
+    assert logs.chunk_bound(1000) == logs.CHUNK_FLOOR_BYTES == 64 << 20
+    assert logs.chunk_bound(10 << 20) == 1000 << 20
+    n = 20000
+    t = np.arange(n) / 1000.0
+    p = tmp_path / "still.mcap"
+    write_log(p, t, np.zeros(n), np.zeros(n), np.zeros(n), chunk_size=4 << 20)
+    lay = _layout(p.read_bytes())
+    ratios = []
+    data = p.read_bytes()
+    for off, length in [(o, n_) for o, op, n_ in lay["records"] if op == 6]:
+        usize = struct.unpack_from("<Q", data, off + 9 + 16)[0]
+        ratios.append(usize / length)
+    assert 5 < max(ratios) < logs.CHUNK_MAX_RATIO / 5
+    assert np.all(load_log(p).position == 0.0)
+    with pytest.raises(NiasaError, match=r"refused the chunk at byte offset \d+ .* more than the bound of 100000 bytes \(max_chunk_bytes\)"):
+        load_log(p, max_chunk_bytes=100_000)
+    assert main(["inspect", str(p), "--max-chunk-mb", "0.1"]) == 2
+    assert main(["inspect", str(p), "--max-chunk-mb", "8"]) == 0
+
+
+def test_many_small_inflating_chunks_bounded_in_total(tmp_path):
+    """300 valid chunks of 1.5 KB, each one 48 MiB message (under the 64 MiB floor, 14 GiB in all):
+    refused once the chunks declare more than 100 x the file size in all, before decompressing."""
+    big = 48 << 20
+    head = struct.pack("<BQHIQQ", 5, big - 9, 1, 0, T0, T0)  # one Message record filling the chunk
+    chunk = _chunk(big, "zstd", _zstd_rle_frame(big, prefix=head, fill=b"\0"))
+    channel = _rec(4, struct.pack("<HH", 1, 0) + _mstr("/camera") + _mstr("cdr") + struct.pack("<I", 0))
+    p = tmp_path / "many.mcap"
+    p.write_bytes(_file(channel, *[chunk] * 300))
+    size = p.stat().st_size
+    with pytest.raises(NiasaError, match=rf"refused the chunk at byte offset \d+ .*the chunks up to it declare \d+ bytes uncompressed in a {size}-byte file"):
+        logs._scan(str(p), {})
+
+
+def test_chunk_with_invalid_record_opcode_fails_fast(tmp_path):
+    """A chunk of 8 MiB of zero bytes (opcode 0, length 0, repeated) is refused at its first record,
+    instead of walking a million empty records."""
+    import zstandard
+
+    p = tmp_path / "zeros.mcap"
+    _one_chunk_file(p, "zstd", 8 << 20, zstandard.ZstdCompressor().compress(bytes(8 << 20)))
+    with pytest.raises(NiasaError, match=r"corrupted log: record at byte 0 of the chunk at byte offset \d+ .* has opcode 0x00"):
+        load_log(p)
+
+
+# ---------------------------------------------------------------------------------------------
+# joint names and Foxglove's published protobuf schema (issue 14.6)
+
+
+def _messages(path) -> dict[str, list]:
+    """Raw (log_time, data) per topic through mcap's own reader."""
+    from mcap.reader import make_reader
+
+    out: dict[str, list] = {}
+    with open(path, "rb") as fh:
+        for _s, ch, m in make_reader(fh).iter_messages(log_time_order=False):
+            out.setdefault(ch.topic, []).append((m.log_time, m.data))
+    return out
+
+
+def test_protobuf_schema_is_foxglove_published(tmp_path):
+    """The schema written is Foxglove's foxglove.JointStates (foxglove-schemas-protobuf 0.4.0, the
+    compiled form of foxglove-sdk's schemas/proto/foxglove/JointState(s).proto), file for file; and
+    the official compiled classes decode our messages."""
+    from foxglove_schemas_protobuf import JointState_pb2, JointStates_pb2
+    from google.protobuf import descriptor_pb2
+    from mcap.reader import make_reader
+
+    t, x, f, c = _signals(30)
+    p = tmp_path / "pb.mcap"
+    write_log(p, t, x, f, c, encoding="protobuf")
+    with open(p, "rb") as fh:
+        (schema,) = make_reader(fh).get_summary().schemas.values()
+    assert (schema.name, schema.encoding) == ("foxglove.JointStates", "protobuf")
+    ours = {fd.name: fd for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file}
+    assert set(ours) == {"google/protobuf/timestamp.proto", "foxglove/JointState.proto", "foxglove/JointStates.proto"}
+    for module in (JointState_pb2, JointStates_pb2):
+        official = descriptor_pb2.FileDescriptorProto()
+        module.DESCRIPTOR.CopyToProto(official)
+        assert ours[official.name] == official, official.name
+
+    # pinned: what Foxglove's .proto says (foxglove-sdk commit ca8a1ced, 2026-08-17)
+    F = descriptor_pb2.FieldDescriptorProto
+    (js,) = ours["foxglove/JointState.proto"].message_type
+    assert [(fd.name, fd.number, fd.type, fd.proto3_optional) for fd in js.field] == [
+        ("name", 1, F.TYPE_STRING, False), ("position", 2, F.TYPE_DOUBLE, True), ("velocity", 3, F.TYPE_DOUBLE, True),
+        ("acceleration", 4, F.TYPE_DOUBLE, True), ("effort", 5, F.TYPE_DOUBLE, True)]
+    (jss,) = ours["foxglove/JointStates.proto"].message_type
+    assert [(fd.name, fd.number, fd.label, fd.type_name) for fd in jss.field] == [
+        ("timestamp", 1, F.LABEL_OPTIONAL, ".google.protobuf.Timestamp"), ("joints", 2, F.LABEL_REPEATED, ".foxglove.JointState")]
+
+    msgs = _messages(p)
+    for i, (lt, data) in enumerate(msgs["/stage/joint_states"]):
+        m = JointStates_pb2.JointStates.FromString(data)
+        assert m.timestamp.ToNanoseconds() == lt and [j.name for j in m.joints] == ["x"]
+        assert m.joints[0].position == x[i] and m.joints[0].effort == f[i] and not m.joints[0].HasField("velocity")
+    m = JointStates_pb2.JointStates.FromString(msgs["/stage/joint_commands"][0][1])
+    assert m.joints[0].position == c[0] and not m.joints[0].HasField("effort")
+
+
+@pytest.mark.parametrize("encoding", ["ros2", "protobuf", "json"])
+def test_official_decoders_read_every_encoding_and_the_joint_name(tmp_path, encoding):
+    """mcap_ros2 (CDR), mcap_protobuf (protobuf) and plain json read what write_log writes, with the
+    joint named from stage.joint; load_log finds it by name."""
+    import json
+
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory as PbFactory
+    from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+
+    t, x, f, c = _signals(40)
+    p = tmp_path / f"{encoding}.mcap"
+    write_log(p, t, x, f, c, encoding=encoding, metadata={"stage": {"joint": "axis1"}})
+    got: dict[str, list] = {}
+    with open(p, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[Ros2Factory(), PbFactory()])
+        for _s, ch, m in reader.iter_messages(log_time_order=True):
+            if encoding == "json":
+                d = json.loads(m.data)
+                got.setdefault(ch.topic, []).append((d["name"], d["position"][0], d["effort"][0] if d["effort"] else None))
+        if encoding != "json":
+            for _s, ch, m, msg in reader.iter_decoded_messages(log_time_order=True):
+                if encoding == "ros2":
+                    row = (list(msg.name), msg.position[0], msg.effort[0] if len(msg.effort) else None)
+                else:
+                    j = msg.joints[0]
+                    row = ([j.name for j in msg.joints], j.position, j.effort if j.HasField("effort") else None)
+                got.setdefault(ch.topic, []).append(row)
+    assert got["/stage/joint_states"] == [(["axis1"], x[i], f[i]) for i in range(40)]
+    assert got["/stage/joint_commands"] == [(["axis1"], c[i], None) for i in range(40)]
+    log = load_log(p, joint="axis1")
+    assert np.array_equal(log.position, x) and np.array_equal(log.force, f) and np.array_equal(log.command, c)
+    with pytest.raises(NiasaError, match=r"joint 'x' not found in the message at log time \d+ ns, which names 'axis1'; pass one of them with --joint"):
+        load_log(p, joint="x")
+
+
+def test_write_log_joint_name_default_and_conflict(tmp_path):
+    t, x, f, c = _signals(10)
+    p = tmp_path / "j.mcap"
+    write_log(p, t, x, f, c)
+    assert _cdr.decode_joint_state(_messages(p)["/stage/joint_states"][0][1]).name == ("x",)
+    write_log(p, t, x, f, None, joint="stage_x")
+    assert _cdr.decode_joint_state(_messages(p)["/stage/joint_states"][0][1]).name == ("stage_x",)
+    with pytest.raises(NiasaError, match=r"joint 'a' contradicts the metadata's stage.joint 'b'"):
+        write_log(p, t, x, f, c, joint="a", metadata={"stage": {"joint": "b"}})
+
+
+def test_joint_by_name_in_multi_joint_cdr(tmp_path):
+    """Two joints per JointState: by name, on the fast path (identical layout) and per message when
+    the order of the names changes inside a chunk; absent names and conflicting options are errors."""
+    n = 400
+    rng = np.random.default_rng(3)
+    px, py, fx, fy = (rng.normal(size=n) for _ in range(4))
+    t_ns = [T0 + i * 1_000_000 for i in range(n)]
+
+    def msg(i, order):
+        vals = {"x": (px[i], fx[i]), "y": (py[i], fy[i])}
+        return _cdr.encode_joint_state(0, 0, [vals[k][0] for k in order], (), [vals[k][1] for k in order], name=list(order))
+
+    p = tmp_path / "two.mcap"
+    _raw_log(p, [(tn, msg(i, "yx")) for i, tn in enumerate(t_ns)], chunk_size=4096)
+    log = load_log(p, joint="x", command_topic=None)
+    assert np.array_equal(log.position, px) and np.array_equal(log.force, fx)
+    assert np.array_equal(load_log(p, command_topic=None).position, py)  # by index: element 0 is y
+    assert np.array_equal(load_log(p, joint="x", position_field="position", force_field="effort", command_topic=None).force, fx)
+    scan = logs._scan(str(p), {"/stage/joint_states": logs._Want("/stage/joint_states", {"position": (logs._Joint("x"), "position")})})
+    assert scan.fast_messages == n
+
+    q = tmp_path / "swapped.mcap"
+    _raw_log(q, [(tn, msg(i, "yx" if i % 3 else "xy")) for i, tn in enumerate(t_ns)], chunk_size=4096)
+    log = load_log(q, joint="x", command_topic=None)
+    assert np.array_equal(log.position, px) and np.array_equal(log.force, fx)
+
+    with pytest.raises(NiasaError, match=r"joint 'z' not found in the message at log time \d+ ns, which names 'y', 'x'"):
+        load_log(p, joint="z", command_topic=None)
+    with pytest.raises(NiasaError, match=r"field path 'effort\[1\]' selects element 1 while --joint 'x' selects the element by name"):
+        load_log(p, joint="x", force_field="effort[1]", command_topic=None)
+    old = tmp_path / "unnamed.mcap"
+    _raw_log(old, [_state(tn, 0.0, 0.0) for tn in t_ns[:5]])
+    with pytest.raises(NiasaError, match=r"joint 'x' not found .* which names no joints"):
+        load_log(old, joint="x")
+
+
+def test_joint_by_name_in_foxglove_protobuf_and_json(tmp_path):
+    """foxglove.JointStates written with Foxglove's own compiled classes (mcap_protobuf's writer),
+    two joints whose order changes between messages; and the same in JSON."""
+    import json
+
+    from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+    from mcap.writer import Writer
+    from mcap_protobuf.writer import Writer as PbWriter
+
+    n = 60
+    px, fx = np.arange(n) * 1e-6, np.arange(n) * 0.5
+    p = tmp_path / "fox.mcap"
+    with open(p, "wb") as fh:
+        w = PbWriter(fh)
+        for i in range(n):
+            m = JointStates()
+            m.timestamp.FromNanoseconds(T0 + i * 10**6)
+            joints = [dict(name="x", position=px[i], effort=fx[i]), dict(name="gripper", position=-1.0, effort=9.0)]
+            for j in (joints if i % 2 else joints[::-1]):
+                m.joints.add(**j)
+            w.write_message("/stage/joint_states", m, log_time=T0 + i * 10**6, publish_time=T0 + i * 10**6)
+        w.finish()
+    log = load_log(p, joint="x")
+    assert np.array_equal(log.position, px) and np.array_equal(log.force, fx) and log.command is None
+    with pytest.raises(NiasaError, match=r"joint 'y' not found .* which names 'gripper', 'x'"):
+        load_log(p, joint="y")
+
+    q = tmp_path / "two.json.mcap"
+    with open(q, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        ch = w.register_channel("/stage/joint_states", "json", 0)
+        for i in range(n):
+            order = ["x", "gripper"] if i % 2 else ["gripper", "x"]
+            vals = {"x": (px[i], fx[i]), "gripper": (-1.0, 9.0)}
+            d = {"name": order, "position": [vals[k][0] for k in order], "effort": [vals[k][1] for k in order]}
+            w.add_message(ch, T0 + i * 10**6, json.dumps(d).encode(), T0 + i * 10**6)
+        w.finish()
+    log = load_log(q, joint="x")
+    assert np.array_equal(log.position, px) and np.array_equal(log.force, fx)
+
+
+def test_cli_joint_option(tmp_path, capsys):
+    from niasa_jax.cli import main
+
+    t, x, f, c = _signals(50)
+    p = tmp_path / "j.mcap"
+    write_log(p, t, x, f, c, joint="stage")
+    assert main(["inspect", str(p), "--joint", "stage", "--json"]) == 0
+    capsys.readouterr()
+    assert main(["inspect", str(p), "--joint", "x"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "joint 'x' not found" in err and "which names 'stage'" in err
