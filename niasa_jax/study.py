@@ -273,6 +273,20 @@ class _StudyMethods:
                       else v)
         return dataclasses.replace(self, **out)  # type: ignore[type-var]
 
+    def with_plant(self, plant: Any, spread: str = "ci", *, pooled: bool = False) -> "Study":
+        """A copy whose simulated stage is an identified plant (``niasa montecarlo --plant``).
+
+        ``plant``: a ``nominal.json`` path from ``niasa identify``, its loaded dict, a
+        :class:`niasa_jax.plant.Plant`, or a list of these (several logs: a fleet distribution over
+        their fits).  The friction model, its parameters, the mass and the viscous term replace the
+        ``friction`` and ``stage`` keys they name; ``spread="ci"`` draws them per trial from normals
+        matching the 95 % intervals, ``"none"`` takes the point values; ``pooled`` takes a multi-log
+        file's pooled fit.  See :mod:`niasa_jax.plant`.
+        """
+        from .plant import with_plant
+
+        return with_plant(self, plant, spread, pooled=pooled)
+
     def to_dict(self) -> dict[str, Any]:
         """The plain nested dict (what ``niasa montecarlo`` writes as the JSON's ``config``)."""
         return {s: getattr(self, s).to_dict() for s in SECTIONS}

@@ -34,6 +34,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, help="TOML file overriding the defaults (see README)")
     p.add_argument("--nominal", type=Path, default=None,
                    help="nominal.json from `niasa identify`: sets the controller's sigma_hat and F_C_hat")
+    p.add_argument("--plant", type=Path, nargs="+", default=None, metavar="NOMINAL.json",
+                   help="simulate the identified plant(s) of `niasa identify` output(s): friction model, mass and viscous "
+                        "term replace the study's stage; several files (or a multi-log file) define a fleet distribution")
+    p.add_argument("--plant-spread", choices=["ci", "none"], default="ci",
+                   help="ci (default): each trial draws the plant from normals matching the 95 %% intervals; none: point values")
+    p.add_argument("--pooled", action="store_true",
+                   help="with --plant: take a multi-log file's pooled fit (`identify --pooled`) instead of a fleet over its per-log fits")
     p.add_argument("--out", type=Path, default=None, help="write results JSON here (atomically)")
     p.add_argument("--plot", type=Path, default=None, help="write the Fig. 10-style settling plot here (.png/.pdf/.svg)")
     p.add_argument("--trace-plot", type=Path, default=None,
@@ -76,6 +83,23 @@ def read_nominal(path: Path) -> dict[str, float]:
             raise NiasaError(f"nominal file '{path}': field 'nominal.{key}' must be a positive number, got {v!r}")
         out[key] = float(v)
     return out
+
+
+def _with_plants(study: Any, paths: list[Path], spread: str, pooled: bool) -> tuple[Any, dict[str, Any]]:
+    """The study on the identified plant(s), and the JSON's ``plant`` block (what was simulated)."""
+    from ..plant import as_plants, fleet_overrides
+
+    plants = as_plants([str(p) for p in paths], pooled=pooled)
+    for p in plants:
+        if not p.usable:
+            print(f"niasa: warning: {p.source}: the identifier marked this fit not usable ({p.reason}); "
+                  "simulating it anyway", file=sys.stderr)
+    sections = fleet_overrides(plants, spread)
+    fleet = ("one plant" if len(plants) == 1 else
+             f"{len(plants)} per-log fits: per quantity a normal with the mean and variance of the mixture over the logs "
+             "(correlations between quantities across logs are not kept)")
+    return study.replace(**sections), {"files": [str(p) for p in paths], "spread": spread, "pooled": pooled, "fleet": fleet,
+                                       "plants": [p.to_dict() for p in plants], "simulated": sections}
 
 
 def _fmt(v: float | None, nd: int = 1) -> str:
@@ -154,6 +178,11 @@ def run(args: argparse.Namespace) -> int:
         nominal = read_nominal(args.nominal)
         overrides["controller"].update(nominal)
     study = Study.from_dict(config_mod.load_config(args.config, overrides))
+    plant_info = None
+    if args.plant is not None:
+        study, plant_info = _with_plants(study, args.plant, args.plant_spread, args.pooled)
+    elif args.pooled:
+        raise NiasaError("--pooled needs --plant")
     controllers = CONTROLLER_SETS[args.controller]
     trials = args.trials or (DEFAULT_MAX_TRIALS_UNTIL_CI if args.until_ci is not None else DEFAULT_TRIALS)
     check_until_ci(controllers, args.until_ci, 2 if args.coordinator is not None else 1)
@@ -183,6 +212,8 @@ def run(args: argparse.Namespace) -> int:
     doc = result.to_json()
     if nominal is not None:
         doc["nominal"] = {"file": str(args.nominal), **nominal}
+    if plant_info is not None:
+        doc["plant"] = plant_info
     if not args.quiet:
         import jax
 
