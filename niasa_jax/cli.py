@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "log": ("identification.commands.log", "simulate moves and write them as an MCAP stage log"),
     "inspect": ("identification.commands.inspect", "summarise an MCAP stage log: topics, rate, gaps, ranges, reversals"),
     "identify": ("identification.commands.identify", "fit the friction model (sigma, F_C, ...) to MCAP stage logs"),
+    "validate": ("identification.commands.validate", "replay a log through the identified plant (closed or open loop) and compare"),
     "demo": ("niasa_jax.commands.demo", "the whole pipeline on the bundled example: identify, then Monte Carlo"),
 }
 
