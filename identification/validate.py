@@ -66,7 +66,7 @@ DEFAULT_TOLERANCES_NM = (10.0, 20.0, 50.0, 100.0)
 
 @dataclasses.dataclass(frozen=True)
 class ControllerSpec:
-    """The controller that ran on the machine (SI units).
+    r"""The controller that ran on the machine (SI units).
 
     ``kind``: ``pid`` ($u = k_P e + k_D (e_k - e_{k-1})/T + I$, $I_k = I_{k-1} + T k_I e_k$, the
     simulator's :class:`niasa_jax.control.PID`), ``niasa`` (PID + NIASA, :class:`niasa_jax.control.NIASA`)
@@ -285,11 +285,14 @@ class Replay:
 
 
 def replay(log: Any, plant: Plant, controller: ControllerSpec | None = None, *, open_loop: bool = False,
-           substeps: int | None = None, force_timing: str | None = None) -> Replay:
+           substeps: int | None = None, force_timing: str | None = None, x0_m: float = 0.0,
+           friction0_N: float | None = None, integral0_N: float | None = None) -> Replay:
     """Simulate ``log`` (an :class:`identification.StageLog`) through ``plant``.
 
     Closed loop (``controller`` required) or ``open_loop`` (the logged force drives the plant); see the
-    module docstring for the initial state, the offset and the substeps.  Runs in float64.
+    module docstring for the initial state, the offset and the substeps.  ``x0_m`` (true start
+    relative to the first reading), ``friction0_N`` and ``integral0_N`` override the start when it
+    is known.  Runs in float64.
     """
     import jax
     import jax.numpy as jnp
@@ -307,26 +310,29 @@ def replay(log: Any, plant: Plant, controller: ControllerSpec | None = None, *, 
         raise NiasaError(f"--substeps must be >= 1, got {n_sub}")
     timing = force_timing_of(log.metadata, force_timing)
     q = float(encoder_quantum(log.position, log.metadata))
-    origin = float(log.position[0])
+    x_first = float(log.position[0])
     dt = 1.0 / log.sample_rate_hz
-    ref = (log.command - origin) if log.command is not None else np.zeros_like(log.position)
+    ref = np.asarray(log.command if log.command is not None else log.position, dtype=np.float64)
     acc = np.zeros_like(ref)
     acc[1:-1] = (ref[2:] - 2 * ref[1:-1] + ref[:-2]) / dt**2
-    f0 = float(np.clip(log.force[0] - plant.offset_N, -plant.friction.get("f_c_N", 0.0), plant.friction.get("f_c_N", 0.0)))
+    f0 = float(np.clip(log.force[0] - plant.offset_N if friction0_N is None else friction0_N,
+                       -plant.friction.get("f_c_N", 0.0), plant.friction.get("f_c_N", 0.0)))
     ctrl_spec = controller or ControllerSpec("pid", {"kp_N_per_m": 0.0, "kd_Ns_per_m": 0.0, "ki_N_per_m_s": 0.0})
     spec = _Spec(plant.model, "open_loop" if open_loop else ctrl_spec.kind, n_sub, open_loop and timing == "sampled")
     with jax.enable_x64(True):
         fparams = _friction_params(plant)
         from niasa_jax.friction import MODELS
 
-        phase = (origin / q) % 1.0 if q > 0 else 0.0
+        # in the log's coordinates (float64: 1e-7 counts at 0.1 m for 61 pm), on the grid q(n - phase)
+        # through the first reading
+        phase = (-x_first / q) % 1.0 if q > 0 else 0.0
         stage = StageParams(jnp.asarray(plant.mass_kg), jnp.asarray(plant.viscous_Ns_per_m),
                             jnp.asarray(ctrl_spec.force_limit_N), jnp.asarray(q), jnp.asarray(phase), jnp.asarray(0.0))
-        x0 = jnp.asarray(0.0)
+        x0 = jnp.asarray(x_first + float(x0_m))
         plant0 = PlantState(x0, jnp.asarray(0.0), MODELS[plant.model].init(fparams, jnp.asarray(f0)))
         obj, cparams = _controller_object(ctrl_spec.kind), _controller_params(ctrl_spec, q)
-        integral0 = float(log.force[0])
-        ctrl0 = obj.init(cparams, jnp.asarray(ref[0]), jnp.asarray(0.0), jnp.asarray(integral0),
+        integral0 = float(log.force[0] if integral0_N is None else integral0_N)
+        ctrl0 = obj.init(cparams, jnp.asarray(ref[0] - x_first), jnp.asarray(x_first), jnp.asarray(integral0),
                          jnp.asarray(f0 if ctrl_spec.kind != "niasa" else np.clip(f0, -ctrl_spec.gains["f_c_hat_N"], ctrl_spec.gains["f_c_hat_N"])),
                          jnp.asarray(1.0))
         fn = _COMPILED.get(spec)
@@ -336,7 +342,7 @@ def replay(log: Any, plant: Plant, controller: ControllerSpec | None = None, *, 
                               jnp.asarray(log.force, dtype=jnp.float64), jnp.asarray(plant.offset_N),
                               jnp.asarray(ctrl_spec.ff_mass_kg), jnp.asarray(dt))
         meas, vel, force = (np.asarray(a, dtype=np.float64) for a in (meas, vel, force))
-    return Replay(mode="open_loop" if open_loop else "closed_loop", plant=plant, position=meas + origin, velocity=vel,
+    return Replay(mode="open_loop" if open_loop else "closed_loop", plant=plant, position=meas, velocity=vel,
                   force=force, substeps=n_sub)
 
 
