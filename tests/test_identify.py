@@ -84,7 +84,7 @@ def test_prepare_respects_segments():
     t = np.arange(n) / 1000.0
     x = np.sin(2 * np.pi * t)
     x[200:] += 1.0  # a jump at the gap must not be differenced
-    prep = M.prepare(t, x, np.zeros(n), segments=((0, 200), (200, n)), sample_rate_hz=1000.0, quantum_m=1e-9)
+    prep = M.prepare(t, x, np.zeros(n), segments=((0, 200), (200, n)), sample_rate_hz=1000.0, quantum_m=1e-9, cutoff_hz=100.0)
     w = prep.traj.weight
     assert w[:20].sum() == 0 and w[180:220].sum() == 0 and w[60:140].all()
     assert np.max(np.abs(prep.traj.velocity[w > 0])) < 7.0  # 2π, no spike from the jump
