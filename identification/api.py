@@ -202,8 +202,6 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     loaded, preps, infos = [], [], []
     for item in items:
         log = _as_log(item, mapping or {})
-        for note in log.warnings:  # e.g. "unfinished log: ..." (printed even when not verbose)
-            print(f"warning: {log.path}: {note}", file=sys.stderr)
         prep = prepare_log(log, cutoff_hz=cutoff_hz, play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
         loaded.append(log)
         preps.append(prep)
