@@ -272,6 +272,16 @@ def _controller_object(kind: str):
 _COMPILED: dict[_Spec, Any] = {}
 
 
+class Start(NamedTuple):
+    """The replay's initial state where it is known (default: at rest on the first reading, see the module docstring)."""
+
+    offset_m: float = 0.0  # true position minus the first reading [m]
+    friction_N: float | None = None  # friction force (default: the first logged force minus the offset, clipped to F_C)
+    integral_N: float | None = None  # controller integral (default: the first logged force)
+    model_force_N: float | None = None  # NIASA's nominal-model force (default: the friction force)
+    direction: float = 1.0  # NIASA's initial branch direction
+
+
 @dataclasses.dataclass(frozen=True)
 class Replay:
     """A simulated log (arrays of the log's length, absolute coordinates like the log) [m, m/s, N]."""
@@ -285,14 +295,12 @@ class Replay:
 
 
 def replay(log: Any, plant: Plant, controller: ControllerSpec | None = None, *, open_loop: bool = False,
-           substeps: int | None = None, force_timing: str | None = None, x0_m: float = 0.0,
-           friction0_N: float | None = None, integral0_N: float | None = None) -> Replay:
+           substeps: int | None = None, force_timing: str | None = None, start: "Start | None" = None) -> Replay:
     """Simulate ``log`` (an :class:`identification.StageLog`) through ``plant``.
 
     Closed loop (``controller`` required) or ``open_loop`` (the logged force drives the plant); see the
-    module docstring for the initial state, the offset and the substeps.  ``x0_m`` (true start
-    relative to the first reading), ``friction0_N`` and ``integral0_N`` override the start when it
-    is known.  Runs in float64.
+    module docstring for the initial state, the offset and the substeps; ``start`` overrides the
+    initial state where it is known (a simulated log).  Runs in float64.
     """
     import jax
     import jax.numpy as jnp
@@ -315,7 +323,8 @@ def replay(log: Any, plant: Plant, controller: ControllerSpec | None = None, *, 
     ref = np.asarray(log.command if log.command is not None else log.position, dtype=np.float64)
     acc = np.zeros_like(ref)
     acc[1:-1] = (ref[2:] - 2 * ref[1:-1] + ref[:-2]) / dt**2
-    f0 = float(np.clip(log.force[0] - plant.offset_N if friction0_N is None else friction0_N,
+    st = start or Start()
+    f0 = float(np.clip(log.force[0] - plant.offset_N if st.friction_N is None else st.friction_N,
                        -plant.friction.get("f_c_N", 0.0), plant.friction.get("f_c_N", 0.0)))
     ctrl_spec = controller or ControllerSpec("pid", {"kp_N_per_m": 0.0, "kd_Ns_per_m": 0.0, "ki_N_per_m_s": 0.0})
     spec = _Spec(plant.model, "open_loop" if open_loop else ctrl_spec.kind, n_sub, open_loop and timing == "sampled")
@@ -328,13 +337,13 @@ def replay(log: Any, plant: Plant, controller: ControllerSpec | None = None, *, 
         phase = (-x_first / q) % 1.0 if q > 0 else 0.0
         stage = StageParams(jnp.asarray(plant.mass_kg), jnp.asarray(plant.viscous_Ns_per_m),
                             jnp.asarray(ctrl_spec.force_limit_N), jnp.asarray(q), jnp.asarray(phase), jnp.asarray(0.0))
-        x0 = jnp.asarray(x_first + float(x0_m))
+        x0 = jnp.asarray(x_first + float(st.offset_m))
         plant0 = PlantState(x0, jnp.asarray(0.0), MODELS[plant.model].init(fparams, jnp.asarray(f0)))
         obj, cparams = _controller_object(ctrl_spec.kind), _controller_params(ctrl_spec, q)
-        integral0 = float(log.force[0] if integral0_N is None else integral0_N)
+        integral0 = float(log.force[0] if st.integral_N is None else st.integral_N)
+        model0 = f0 if st.model_force_N is None else st.model_force_N  # NIASA clips it to its F_C_hat
         ctrl0 = obj.init(cparams, jnp.asarray(ref[0] - x_first), jnp.asarray(x_first), jnp.asarray(integral0),
-                         jnp.asarray(f0 if ctrl_spec.kind != "niasa" else np.clip(f0, -ctrl_spec.gains["f_c_hat_N"], ctrl_spec.gains["f_c_hat_N"])),
-                         jnp.asarray(1.0))
+                         jnp.asarray(model0), jnp.asarray(float(st.direction)))
         fn = _COMPILED.get(spec)
         if fn is None:
             fn = _COMPILED[spec] = jax.jit(lambda *a: _run(spec, *a))

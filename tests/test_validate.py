@@ -12,7 +12,7 @@ import pytest
 import independent_sim as S
 import niasa_jax as nj
 from identification.logs import StageLog, load_log, write_log
-from identification.validate import ControllerSpec, moves, published_plant, replay, settle_index, settling_times, validate
+from identification.validate import ControllerSpec, Start, moves, published_plant, replay, settle_index, settling_times, validate
 from niasa_jax.cli import main as cli_main
 from niasa_jax.plant import Plant
 
@@ -34,24 +34,29 @@ def independent_log(tmp_path_factory):
     return str(path), res
 
 
-def test_closed_loop_replay_with_the_true_model_equals_the_simulators_trace():
-    """The project's own trial (niasa_jax.trace, PID, no feedforward) replayed from its command: the
-    same loop and plant step, so only the start (at rest, friction from the first force) differs."""
-    study = nj.Study(feedforward={"enabled": False}, sim={"record_s": 0.4},
-                     friction={"initial_force_fraction": 0.3})
-    tr = nj.trace(study, indices=[2], seed=4, controllers="pid").data["pid"]
+@pytest.mark.parametrize("controller", ["pid", "niasa"])
+def test_closed_loop_replay_with_the_true_model_equals_the_simulators_trace(controller):
+    """The project's own trial (niasa_jax.trace, no feedforward) replayed from its command through
+    the same plant and controller, from the trial's start."""
+    study = nj.Study(feedforward={"enabled": False}, sim={"record_s": 0.4}, friction={"initial_force_fraction": 0.3})
+    tr = nj.trace(study, indices=[2], seed=4, controllers=controller).data[controller]
     q = study.stage.encoder_resolution_m
     log = StageLog(path="trace", t=tr["t"][0], t0_ns=0, position=tr["measurement"][0], force=tr["force"][0],
                    command=tr["reference"][0], metadata={"stage": {"encoder_resolution_m": str(q)}},
                    segments=((0, tr["t"].shape[1]),), gaps=(), sample_rate_hz=study.sim.servo_rate_hz, recovered=None)
     plant = Plant(source="trace", model="dahl", friction={"sigma_N_per_m": float(tr["sigma"][0]), "f_c_N": float(tr["f_c"][0])},
                   mass_kg=float(tr["mass"][0]), viscous_Ns_per_m=0.0)
-    ctrl = ControllerSpec("pid", {"kp_N_per_m": study.controller.kp_N_per_m, "kd_Ns_per_m": study.controller.kd_Ns_per_m,
-                                  "ki_N_per_m_s": study.resolved_ki_N_per_m_s}, force_limit_N=study.stage.force_limit_N)
-    # the trial's exact start (the simulator starts at -D from the target; friction and integral at F0)
+    c = study.controller
+    gains = ({"kp_N_per_m": c.kp_N_per_m, "kd_Ns_per_m": c.kd_Ns_per_m, "ki_N_per_m_s": study.resolved_ki_N_per_m_s}
+             if controller == "pid" else
+             {"kp_N_per_m": c.kp_N_per_m, "kd_Ns_per_m": c.kd_Ns_per_m, "tau_d_s": c.tau_d_s,
+              "sigma_hat_N_per_m": c.sigma_hat_N_per_m, "f_c_hat_N": c.f_c_hat_N})
+    ctrl = ControllerSpec(controller, gains, force_limit_N=study.stage.force_limit_N, play_half_width_m=c.play_half_width_m)
+    # the trial's start (make_trial: friction and integral at F0, the model at 0.3 F_C_hat, branch -direction)
     f0 = float(tr["friction_force"][0, 0])
-    x0 = float(tr["position"][0, 0] - log.position[0])
-    rep = replay(log, plant, ctrl, substeps=study.sim.substeps, x0_m=x0, friction0_N=f0, integral0_N=f0)
+    start = Start(offset_m=float(tr["position"][0, 0] - log.position[0]), friction_N=f0, integral_N=f0,
+                  model_force_N=0.3 * c.f_c_hat_N, direction=-float(tr["direction"][0]))
+    rep = replay(log, plant, ctrl, substeps=study.sim.substeps, start=start)
     # Not bit for bit: two XLA programs round differently (fused multiply-adds), and in the dwell the
     # loop turns a 1e-9 m/s difference into an encoder count flipping a few samples earlier or later.
     d = (rep.position - log.position) / q
@@ -59,11 +64,13 @@ def test_closed_loop_replay_with_the_true_model_equals_the_simulators_trace():
     assert np.linalg.norm(rep.force - log.force) / np.linalg.norm(log.force) < 1e-4
     v_true = tr["velocity"][0]
     assert np.max(np.abs(rep.velocity - v_true)) < 1e-5 * np.max(np.abs(v_true))
-    # from the default start (at rest on the first reading, friction from the first force) only the
-    # sub-count start offset separates them
-    rep = replay(log, plant, ctrl, substeps=study.sim.substeps)
-    d = (rep.position - log.position) / q
-    assert np.sqrt(np.mean(d**2)) < 2 and np.max(np.abs(d)) <= 3
+    if controller == "pid":
+        # from the default start (at rest on the first reading, friction from the first force) only
+        # the sub-count start offset separates them.  (NIASA's gain depends on its nominal model's
+        # unlogged initial force and branch: with the default start this trial is ~8 counts RMS off.)
+        rep = replay(log, plant, ctrl, substeps=study.sim.substeps)
+        d = (rep.position - log.position) / q
+        assert np.sqrt(np.mean(d**2)) < 2 and np.max(np.abs(d)) <= 3
 
 
 def test_open_loop_replay_agrees_with_an_independent_integration(independent_log):
@@ -73,8 +80,8 @@ def test_open_loop_replay_agrees_with_an_independent_integration(independent_log
     ~10 counts here, 32 give 1)."""
     path, res = independent_log
     log = load_log(path)
-    rep = replay(log, _truth_plant(), open_loop=True, substeps=32, x0_m=res["true_position"][0] - log.position[0],
-                 friction0_N=0.0)
+    rep = replay(log, _truth_plant(), open_loop=True, substeps=32,
+                 start=Start(offset_m=res["true_position"][0] - log.position[0], friction_N=0.0))
     err = (rep.position - res["position"]) / TRUTH.encoder
     assert np.max(np.abs(err)) <= 1.0 + 1e-6 and np.sqrt(np.mean(err**2)) < 0.8
     v = res["velocity"]
