@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
           f"{doc['substeps']} plant substeps per period")
     print(f"{'parameters':<24} {'position':>9} {'velocity':>9} {'force':>9} {'pos RMS':>12}")
     print(f"{'':<24} {'rel. err':>9} {'rel. err':>9} {'rel. err':>9} {'[counts]':>12}")
-    pct = lambda v: "    -" if v is None else f"{100 * v:8.3f}%"  # noqa: E731
+    pct = lambda v: "    -" if v is None else f"{100 * v:.4g}%"  # noqa: E731
     for label, e, _ in rows:
         rms = "-" if e["position_rms_counts"] is None else f"{e['position_rms_counts']:.3g}"
         print(f"{label[:24]:<24} {pct(e['position_rel']):>9} {pct(e['velocity_rel']):>9} {pct(e['force_rel']):>9} {rms:>12}")
