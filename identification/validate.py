@@ -503,7 +503,8 @@ def validate(log: Any, plant: Plant, controller: ControllerSpec | None = None, *
 
 
 def plot(path: str | os.PathLike[str], log: Any, reps: list[Replay], labels: list[str]) -> None:
-    """Simulated against logged position, velocity and force (and the position error), one colour per parameter set."""
+    """Simulated against logged position, velocity and force, a zoom of the force where the first
+    parameter set misses it most, and the position error; one colour per parameter set."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -512,31 +513,39 @@ def plot(path: str | os.PathLike[str], log: Any, reps: list[Replay], labels: lis
     from niasa_jax.io_utils import savefig_atomic
 
     dt = 1.0 / log.sample_rate_hz
-    t = log.t
-    fig, axes = plt.subplots(4, 1, figsize=(9, 8.5), sharex=True)
+    t, n = log.t, log.t.size
+    fig, axes = plt.subplots(5, 1, figsize=(9, 9.5))
     v_log = central_velocity(log.position, dt)
-    axes[0].plot(t, log.position * 1e3, color="k", lw=1.6, label="logged")
-    axes[1].plot(t, v_log * 1e3, color="k", lw=1.6)
-    axes[2].plot(t, log.force, color="k", lw=1.6)
+    for ax, y in zip(axes[:4], (log.position * 1e3, v_log * 1e3, log.force, log.force)):
+        ax.plot(t, y, color="k", lw=1.4, label="logged")
+    # zoom: a tenth of the log (at least 200 samples) where the two parameter sets' forces differ most
+    # (one set: where it misses the logged force most), the start transient excluded
+    w = int(min(n, max(200, n // 10)))
+    other = reps[1].force if len(reps) > 1 else log.force
+    miss = np.convolve(np.abs(reps[0].force - other), np.ones(max(1, w // 10)) / max(1, w // 10), mode="same")
+    miss[: n // 20] = 0.0
+    c = int(np.argmax(miss)) if reps[0].mode == "closed_loop" else n // 2
+    a, b = max(0, min(c - w // 2, n - w)), max(0, min(c - w // 2, n - w)) + w
     colors = ["tab:red", "tab:blue", "tab:green"]
-    for rep, label, c in zip(reps, labels, colors):
+    for rep, label, col in zip(reps, labels, colors):
         e = errors(log, rep)
         lab = (f"{label}: position {100 * e['position_rel']:.3g} %, RMS {e['position_rms_counts']:.3g} counts"
                + ("" if e["force_rel"] is None else f", force {100 * e['force_rel']:.3g} %"))
-        axes[0].plot(t, rep.position * 1e3, color=c, lw=0.9, ls="--", label=lab)
-        axes[1].plot(t, central_velocity(rep.position, dt) * 1e3, color=c, lw=0.9, ls="--")
+        axes[0].plot(t, rep.position * 1e3, color=col, lw=0.8, ls="--", label=lab)
+        axes[1].plot(t, central_velocity(rep.position, dt) * 1e3, color=col, lw=0.8, ls="--")
         if rep.mode == "closed_loop":
-            axes[2].plot(t, rep.force, color=c, lw=0.7, ls="--")
-        axes[3].plot(t, (rep.position - log.position) * 1e6, color=c, lw=0.8)
-    axes[0].set_ylabel("position [mm]")
-    axes[1].set_ylabel("velocity [mm/s]")
-    axes[2].set_ylabel("force [N]")
-    axes[3].set_ylabel("sim - logged [µm]")
-    axes[3].set_xlabel("time [s]")
-    axes[0].legend(fontsize=8, loc="best")
-    axes[0].set_title(f"{os.path.basename(str(log.path))}: {reps[0].mode.replace('_', ' ')} replay")
-    for ax in axes:
+            axes[2].plot(t, rep.force, color=col, lw=0.6, ls="--")
+            axes[3].plot(t[a:b], rep.force[a:b], color=col, lw=0.9)
+        axes[4].plot(t, (rep.position - log.position) * 1e6, color=col, lw=0.6)
+    axes[3].set_xlim(t[a], t[b - 1])
+    lo, hi = np.min(log.force[a:b]), np.max(log.force[a:b])
+    axes[3].set_ylim(lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo))
+    for ax, lab in zip(axes, ("position [mm]", "velocity [mm/s]", "force [N]", "force, zoom [N]", "sim - logged [µm]")):
+        ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
+    axes[4].set_xlabel("time [s]")
+    axes[0].legend(fontsize=7, loc="best")
+    axes[0].set_title(f"{os.path.basename(str(log.path))}: {reps[0].mode.replace('_', ' ')} replay")
     fig.tight_layout()
-    savefig_atomic(fig, str(path), dpi=80)
+    savefig_atomic(fig, str(path), dpi=72)
     plt.close(fig)
