@@ -217,12 +217,21 @@ def read_plants(source: str | os.PathLike[str] | Mapping[str, Any], *, pooled: b
     for src, entry in entries:
         if not isinstance(entry, Mapping):
             raise NiasaError(f"{where}: {src} must be a fitted entry (an object), got {entry!r}")
-        if "logs" not in doc and isinstance(nom.get("friction"), Mapping):
-            fields = _from_models_block(where, nom)
-        elif isinstance(entry.get("nominal"), Mapping) and isinstance(entry["nominal"].get("friction"), Mapping):
-            fields = _from_models_block(f"{where} ({src})", entry["nominal"])
+        here = where if src == name else f"{where} ({src})"
+        block = (nom if "logs" not in doc and isinstance(nom.get("friction"), Mapping) else
+                 entry["nominal"] if isinstance(entry.get("nominal"), Mapping) and isinstance(entry["nominal"].get("friction"), Mapping)
+                 else None)
+        if block is None:
+            fields = _from_fit_entry(here, entry)
         else:
-            fields = _from_fit_entry(f"{where}" if src == name else f"{where} ({src})", entry)
+            fields = _from_models_block(here, block)
+            if "offset_N" not in (block.get("stage") or {}):  # the offset of the fit (identify --models has none in its block)
+                off = (entry.get("parameters") or {}).get("force_offset") or (entry.get("parameters") or {}).get("offset")
+                if isinstance(off, Mapping):
+                    fields["offset_N"] = _number(f"{here}: field 'parameters.force_offset.value'", off.get("value"))
+                    iv = _interval(f"{here}: field 'parameters.force_offset.ci95'", off.get("ci95"))
+                    if iv is not None:
+                        fields["ci95"]["offset_N"] = iv
         plants.append(Plant(source=src, usable=usable, reason=reason, **fields))
     return plants
 

@@ -43,6 +43,9 @@ def test_the_models_block_is_used_when_present():
     assert study.friction.model == "maxwell_slip" and study.friction.elements == 6
     assert study.friction.f_c_N == 0.5  # no interval: the point value
     assert study.stage.mass_kg.mean == 1.7 and study.stage.mass_kg.std == pytest.approx(0.01 / Z95)
+    assert read_plant(_fit_doc(offset=-3.2) | {"nominal": doc["nominal"]}).offset_N == -3.2  # the fit's offset
+    doc["nominal"]["stage"]["ci95"]["viscous_Ns_per_m"] = None  # identify --models writes None for no interval
+    assert "viscous_Ns_per_m" not in read_plant(doc).ci95
 
 
 def test_the_study_draws_put_95_percent_of_the_trials_inside_the_interval():
