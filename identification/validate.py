@@ -46,11 +46,6 @@ import numpy as np
 from niasa_jax.errors import NiasaError
 from niasa_jax.plant import Plant
 
-try:  # Python >= 3.11
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover
-    import tomli as tomllib  # type: ignore[no-redef]
-
 CONTROLLER_KINDS = {
     "pid": ("kp_N_per_m", "kd_Ns_per_m", "ki_N_per_m_s"),
     "niasa": ("kp_N_per_m", "kd_Ns_per_m", "tau_d_s", "sigma_hat_N_per_m", "f_c_hat_N"),
@@ -123,14 +118,10 @@ def _nonneg(where: str, v: Any) -> float:
 
 def read_controller(path: str | os.PathLike[str]) -> ControllerSpec:
     """A :class:`ControllerSpec` from a TOML file with a ``[controller]`` table (e.g. data/emps-controller.toml)."""
+    from niasa_jax.config import read_toml
+
     where = f"controller file '{path}'"
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except FileNotFoundError:
-        raise NiasaError(f"{where} not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise NiasaError(f"{where} is not valid TOML: {exc}") from None
+    data = read_toml(path, "controller file")
     if not isinstance(data.get("controller"), dict):
         raise NiasaError(f"{where} has no [controller] table (kind = \"pid\" | \"niasa\" | \"position_velocity\" and its gains)")
     return ControllerSpec.from_mapping(data["controller"], where)

@@ -124,18 +124,23 @@ def deep_merge(base: dict[str, Any], override: dict[str, Any], where: str = "") 
     return out
 
 
+def read_toml(path: str | Path, what: str = "config file") -> dict[str, Any]:
+    """A TOML file as a dict; a missing or malformed file is a one-line NiasaError naming it."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise NiasaError(f"{what} '{path}' not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise NiasaError(f"{what} '{path}' is not valid TOML: {exc}") from None
+
+
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """The default configuration, updated from a TOML file and then from ``overrides``; validated."""
     cfg = copy.deepcopy(DEFAULTS)
     if path is not None:
         path = Path(path)
-        try:
-            with open(path, "rb") as f:
-                data = tomllib.load(f)
-        except FileNotFoundError:
-            raise NiasaError(f"config file '{path}' not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise NiasaError(f"config file '{path}' is not valid TOML: {exc}") from None
+        data = read_toml(path)
         try:
             cfg = deep_merge(cfg, data)
         except NiasaError as exc:
