@@ -296,6 +296,7 @@ def replay(log: Any, plant: Plant, controller: ControllerSpec | None = None, *, 
     import jax
     import jax.numpy as jnp
 
+    from niasa_jax.friction import MODELS
     from niasa_jax.simulate import PlantState, StageParams
 
     from .logs import encoder_quantum, force_timing_of
@@ -321,8 +322,6 @@ def replay(log: Any, plant: Plant, controller: ControllerSpec | None = None, *, 
     spec = _Spec(plant.model, "open_loop" if open_loop else ctrl_spec.kind, n_sub, open_loop and timing == "sampled")
     with jax.enable_x64(True):
         fparams = _friction_params(plant)
-        from niasa_jax.friction import MODELS
-
         # in the log's coordinates (float64: 1e-7 counts at 0.1 m for 61 pm), on the grid q(n - phase)
         # through the first reading
         phase = (-x_first / q) % 1.0 if q > 0 else 0.0
