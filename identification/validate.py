@@ -12,6 +12,9 @@ and measured position and force).  :func:`replay` does that for one log and one 
 * **open loop** (``open_loop=True``): the logged force drives the plant (held over the period for
   ``stage.force_timing = "zoh"``, linearly interpolated for ``"sampled"``).  A double integrator
   with friction drifts away in open loop: this checks the plant over short stretches, not a whole log.
+  (Measured on the independent simulator, 3 moves, 1.4 s, true plant, exact start: a ZOH log stays
+  within 1 count with 32 substeps; a ``"sampled"`` log behind a 50 µs current loop drifts to 0.45 µm
+  RMS with the linear interpolation, 1.6 µm if its samples were held.)
 
 Plant and friction are the simulator's own (:func:`niasa_jax.simulate.plant_substep`, velocity
 Verlet with the friction model's exact update, any model of :mod:`niasa_jax.friction`); the whole
