@@ -122,3 +122,12 @@ def test_plant_round_trip_identify_then_montecarlo_matches_the_true_plant(tmp_pa
         for band in ("10", "100"):
             a, b = doc["controllers"][c][band]["mean_ms"], true.summary[c][band]["mean_ms"]
             assert abs(a / b - 1) < 0.03, (c, band, a, b)
+
+
+def test_tune_takes_the_plant_like_montecarlo(tmp_path, capsys):
+    """`niasa tune --plant` reads the plant through the same reader (one-line error, exit 2, before any work)."""
+    assert cli_main(["tune", "--plant", str(tmp_path / "missing.json"), "--out", str(tmp_path / "t")]) == 2
+    err = capsys.readouterr().err
+    assert "missing.json" in err and "not found" in err and len(err.strip().splitlines()) == 1
+    assert cli_main(["tune", "--pooled", "--out", str(tmp_path / "t")]) == 2
+    assert "--pooled needs --plant" in capsys.readouterr().err

@@ -85,7 +85,7 @@ def read_nominal(path: Path) -> dict[str, float]:
     return out
 
 
-def _with_plants(study: Any, paths: list[Path], spread: str, pooled: bool) -> tuple[Any, dict[str, Any]]:
+def with_plants(study: Any, paths: list[Path], spread: str, pooled: bool) -> tuple[Any, dict[str, Any]]:
     """The study on the identified plant(s), and the JSON's ``plant`` block (what was simulated)."""
     from ..plant import as_plants, fleet_overrides
 
@@ -180,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
     study = Study.from_dict(config_mod.load_config(args.config, overrides))
     plant_info = None
     if args.plant is not None:
-        study, plant_info = _with_plants(study, args.plant, args.plant_spread, args.pooled)
+        study, plant_info = with_plants(study, args.plant, args.plant_spread, args.pooled)
     elif args.pooled:
         raise NiasaError("--pooled needs --plant")
     controllers = CONTROLLER_SETS[args.controller]

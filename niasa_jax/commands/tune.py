@@ -19,6 +19,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, help="TOML study file: the fleet and the starting controller")
     p.add_argument("--nominal", type=Path, default=None,
                    help="nominal.json from `niasa identify`: start from its sigma_hat and F_C_hat (the fleet stays the config's)")
+    p.add_argument("--plant", type=Path, nargs="+", default=None, metavar="NOMINAL.json",
+                   help="tune for the identified plant(s) of `niasa identify` output(s) as the fleet (as `niasa montecarlo --plant`)")
+    p.add_argument("--plant-spread", choices=["ci", "none"], default="ci",
+                   help="ci (default): each trial draws the plant from normals matching the 95 %% intervals; none: point values")
+    p.add_argument("--pooled", action="store_true", help="with --plant: a multi-log file's pooled fit instead of a fleet over its per-log fits")
     p.add_argument("--tolerance-nm", type=positive_number, default=10.0, help="settling band to tune for [nm] (default 10)")
     p.add_argument("--gains", action="store_true", help="also tune k_P, k_D (NIASA) and then the baseline PID's k_I")
     p.add_argument("--trials", type=positive_int, default=512, help="training trials (default 512)")
@@ -59,6 +64,13 @@ def run(args: argparse.Namespace) -> int:
         from .montecarlo import read_nominal
 
         study = study.replace(controller=read_nominal(args.nominal))
+    plant_info = None
+    if args.plant is not None:
+        from .montecarlo import with_plants
+
+        study, plant_info = with_plants(study, args.plant, args.plant_spread, args.pooled)
+    elif args.pooled:
+        raise NiasaError("--pooled needs --plant")
     stages = 2 if args.gains else 1
     with Progress(stages * (args.iterations + 1), "iterations", enabled=False if args.quiet else None) as bar:
         report, tuned = T.tune(study, tolerance_nm=args.tolerance_nm, gains=args.gains, trials=args.trials,
@@ -68,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
                                progress=bar.update)
     report["config"] = str(args.config) if args.config else None
     report["nominal"] = str(args.nominal) if args.nominal else None
+    report["plant"] = plant_info
     header = (f"niasa tune --tolerance-nm {args.tolerance_nm:g}{' --gains' if args.gains else ''} --seed {args.seed}: "
               f"the study config with the tuned controller\n"
               f"hold-out (seed {report['holdout']['seed']}, {report['holdout']['trials']} trials) NIASA mean at "
