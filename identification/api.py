@@ -127,7 +127,8 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
              force_timing: str | None = None, cutoff_hz: float | None = None, interval: str = "jackknife",
              approximation: bool = True, method: str = "inverse_dynamics", starts: int = 3, max_iter: int = 200,
              adam_steps: int = 150, drive: str = "smooth", play_counts: float = 1.0, decimate_by: int = 1,
-             model_check: bool = True, verbose: bool = False, mapping: Mapping[str, Any] | None = None) -> Identification:
+             model_check: bool = True, models: Iterable[str] | str | None = "dahl", verbose: bool = False,
+             mapping: Mapping[str, Any] | None = None) -> Identification:
     """Fit σ [N/m], F_C [N], m [kg], b [N·s/m] and a force offset [N] to one or several stage logs.
 
     Args:
@@ -153,6 +154,13 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
         drive, play_counts: what drives the friction state (:func:`identification.model.prepare`).
         decimate_by: keep every k-th sample after filtering.
         model_check: run the residual-structure check that can mark σ not identified.
+        models: friction-model candidates to compare on held-out moves (:mod:`identification.models`;
+            names ``dahl, dahl_shape, lugre, maxwell_slip``, a list or a comma-separated string):
+            adds ``models``, ``preferred_model``, ``preferred_reason``, ``heldout_split`` and the
+            nominal block's ``friction`` and ``stage``; default ``"dahl"`` (the Dahl fit scored on
+            held-out moves); ``None`` skips the held-out fits (``friction``/``stage`` still written
+            from the Dahl fit).  With several logs the comparison needs ``pooled`` (it runs on the
+            logs concatenated).
         verbose: progress lines on stderr.
         mapping: log-mapping keywords of :func:`identification.load_log` (topics, fields, ...).
 
@@ -171,13 +179,14 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
         return _identify(logs, fit=fit, fixed=fixed, pooled=pooled, force_timing=force_timing, cutoff_hz=cutoff_hz,
                          interval=interval, approximation=approximation, method=method, starts=starts, max_iter=max_iter,
                          adam_steps=adam_steps, drive=drive, play_counts=play_counts, decimate_by=decimate_by,
-                         model_check=model_check, verbose=verbose, mapping=mapping)
+                         model_check=model_check, models=models, verbose=verbose, mapping=mapping)
 
 
 def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, approximation, method, starts, max_iter,
-              adam_steps, drive, play_counts, decimate_by, model_check, verbose, mapping) -> Identification:
+              adam_steps, drive, play_counts, decimate_by, model_check, models, verbose, mapping) -> Identification:
     from .fit import FitOptions, fit_logs, fit_pooled, validate_options
     from .intervals import INTERVAL_METHODS
+    from .models import compare_models, heldout_masks, nominal_friction, parse_models
     from .report import analyse, fit_block, log_summary, nominal_block
 
     t_start = time.perf_counter()
@@ -198,6 +207,7 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
         raise NiasaError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
     if force_timing is not None:
         force_timing_of(None, force_timing)  # validates
+    model_names = parse_models(models) if models is not None else None
 
     loaded, preps, infos = [], [], []
     for item in items:
@@ -217,9 +227,13 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
             alts.append(prepare_log(log, cutoff_hz=fc_alt, play_counts=play_counts, decimate_by=decimate_by, drive=drive,
                                     force_timing=force_timing))
 
+    folds = []  # the Dahl fit on each held-out fold's fitting moves, in the same batch (identification.models)
+    if model_names is not None and "dahl" in model_names and len(preps) == 1:
+        folds = [preps[0]._replace(traj=preps[0].traj._replace(weight=preps[0].traj.weight * w)) for w in heldout_masks(preps[0])[0]]
     t_fit = time.perf_counter()
-    results = fit_logs(preps + alts, opts)  # one batch: the logs and their second-cutoff copies
-    main, alt = results[: len(preps)], results[len(preps):]
+    results = fit_logs(preps + alts + folds, opts)  # one batch: the logs, their second-cutoff copies, the Dahl folds
+    main, alt = results[: len(preps)], results[len(preps): len(preps) + len(alts)]
+    dahl_folds = results[len(preps) + len(alts):] or None
     compile_s = results[0].compile_seconds
     entries = []
     for i, (prep, res, info) in enumerate(zip(preps, main, infos)):
@@ -250,6 +264,13 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
         pooled_entry = {"parameters": a["parameters"], "fit": fit_block(pres, opts),
                         "log": {"paths": [i["path"] for i in infos], "samples": int(cat.position.size), "logs": len(preps)},
                         "diagnostics": a["diagnostics"], "method": "inverse_dynamics"}
+    selection = None
+    nominal_entry = entries[0] if len(entries) == 1 else pooled_entry
+    if model_names is not None and nominal_entry is not None:  # held-out model comparison (identification.models)
+        one = len(preps) == 1
+        selection = compare_models(preps[0] if one else concatenate(preps), (alts[0] if one else concatenate(alts)) if alts else None,
+                                   model_names, opts, interval=interval, dahl_entry=nominal_entry, dahl_folds=dahl_folds, verbose=verbose)
+        compile_s += sum(m["compile_seconds"] for m in selection["models"].values())
     run_s = time.perf_counter() - t_fit - compile_s
 
     if len(entries) == 1:
@@ -260,11 +281,14 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
         if pooled_entry is not None:
             doc["pooled"] = pooled_entry
         doc["nominal"] = nominal_block(pooled_entry, several=True)
+    if selection is not None:
+        doc.update(selection)
+    doc["nominal"] = nominal_friction(doc["nominal"], nominal_entry, selection)
     doc["compile_seconds"] = compile_s
     doc["run_seconds"] = run_s
     doc["options"] = {"fit": list(opts.fit), "fixed": dict(opts.fixed), "starts": opts.starts, "max_iter": opts.max_iter,
                       "adam_steps": opts.adam_steps, "cutoff_hz": cutoff_hz, "force_timing": force_timing, "interval": interval,
-                      "approximation": approximation, "method": method, "drive": drive, "play_counts": play_counts,
+                      "approximation": approximation, "method": method, "models": list(model_names or []), "drive": drive, "play_counts": play_counts,
                       "decimate": decimate_by, "total_seconds": time.perf_counter() - t_start}
     return Identification(document=doc, prepared=tuple(preps), params=np.stack([r.params for r in main]))
 

@@ -46,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", choices=("inverse_dynamics", "simulation_error", "both"), default="inverse_dynamics",
                         help="inverse dynamic model (default), fit by simulation error (multiple shooting) from it, or both side by side")
     parser.add_argument("--no-model-check", action="store_true", help="skip the residual-structure check (model error) on sigma")
+    parser.add_argument("--models", default="dahl", metavar="M1,M2,...",
+                        help="friction models to compare on held-out moves: a comma-separated subset of dahl,dahl_shape,lugre,maxwell_slip "
+                             "(default %(default)s); the preferred one becomes the nominal model's friction block")
     parser.add_argument("--drive", choices=("smooth", "play", "smooth_play", "raw"), default="smooth",
                         help="position that drives the Dahl state: low-passed (default), play operator on the encoder, both, or raw")
     parser.add_argument("--play-counts", type=float, default=1.0, help="play-operator half-width in encoder counts for --drive play/smooth_play (default %(default)s)")
@@ -102,12 +105,16 @@ def run(args: argparse.Namespace) -> int:
                       cutoff_hz=args.cutoff_hz, interval=args.interval, approximation=not args.no_approximation, method=args.method,
                       starts=args.starts, max_iter=args.max_iter, adam_steps=args.adam_steps, drive=args.drive,
                       play_counts=args.play_counts, decimate_by=args.decimate, model_check=not args.no_model_check,
-                      verbose=not args.quiet, mapping=mapping_from_args(args))
+                      models=args.models, verbose=not args.quiet, mapping=mapping_from_args(args))
     doc = result.document
     for e in doc.get("logs", [doc]):
         print_table(e["log"]["path"], e)
     if "pooled" in doc:
         print_table(f"pooled ({len(doc['logs'])} logs)", doc["pooled"])
+    if "models" in doc:
+        from identification.models import print_models
+
+        print_models(doc)
     nb = doc["nominal"]
     print(f"\nnominal: {'usable' if nb['usable'] else 'NOT usable'} - {nb['reason']}")
     result.save(args.out)
