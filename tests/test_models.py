@@ -214,3 +214,65 @@ def test_bad_models_option_is_one_line(tmp_path, capsys):
     assert main(["identify", example, "--models", "dahl,coulomb", "--out", str(tmp_path / "n.json"), "--no-plot", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--models" in err[0] and "coulomb" in err[0] and "maxwell_slip" in err[0]
+
+
+def test_default_identify_writes_the_friction_and_stage_blocks(tmp_path):
+    """Default ``models="dahl"``: today's fields unchanged, plus the Dahl fit scored on held-out
+    moves and the nominal block's full friction model and stage (what `montecarlo --plant` reads)."""
+    import json
+    import os
+
+    import identification
+
+    example = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "example.mcap")
+    res = identification.identify(example, starts=1, adam_steps=50)
+    doc = res.to_json()
+    ps, nom = doc["parameters"], doc["nominal"]
+    assert doc["preferred_model"] == "dahl" and list(doc["models"]) == ["dahl"]
+    m = doc["models"]["dahl"]
+    assert m["parameters"] == ps  # the identifier's own fit, not a second one
+    assert m["heldout_relative_error"] >= 0.9 * m["fit_relative_error"] and math.isfinite(m["bic"])
+    split = doc["heldout_split"]
+    assert split["folds"] == 2 and sum(split["scored_samples"]) > 0 and len(split["fold_moves"]) == 2
+    assert not set(split["fold_moves"][0]) & set(split["fold_moves"][1])
+    fr = nom["friction"]
+    assert fr["model"] == "dahl" and fr["params"] == {"sigma_N_per_m": nom["sigma_hat_N_per_m"], "f_c_N": nom["f_c_hat_N"]}
+    assert fr["ci95"]["sigma_N_per_m"] == ps["sigma"]["ci95"]
+    assert nom["stage"]["mass_kg"] == ps["mass"]["value"] and nom["stage"]["ci95"]["viscous_Ns_per_m"] == ps["viscous"]["ci95"]
+    res.save(tmp_path / "n.json")
+    assert json.loads((tmp_path / "n.json").read_text())["nominal"]["friction"]["model"] == "dahl"
+    # models=None: no held-out fits, the contract blocks still written
+    bare = identification.identify(example, starts=1, adam_steps=50, models=None).to_json()
+    assert "models" not in bare and bare["nominal"]["friction"] == fr and bare["parameters"] == ps
+
+
+TRUTHS = {
+    "dahl": dict(),
+    "dahl_shape": dict(shape=2.0),
+    "lugre": dict(friction="lugre"),
+    "maxwell_slip": dict(friction="maxwell_slip"),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("truth", list(TRUTHS))
+def test_model_choice_on_one_small_log_per_truth(truth, tmp_path):
+    """One 8-move settle-and-dwell log of the independent simulator per truth: `--models` prefers
+    the true form on held-out moves (or names it among those the data cannot separate), and the
+    nominal model is not a confident wrong sigma."""
+    import identification
+    import independent_sim as S
+    from identification.logs import write_log
+
+    tr = S.Truth(sigma=8e6, f_c=0.62, mass=1.8, substeps=32, force_noise_std=0.01, **TRUTHS[truth])
+    res = S.simulate(tr, S.settle_and_dwell(np.random.default_rng(9), n_moves=8), 9)
+    path = str(tmp_path / f"{truth}.mcap")
+    write_log(path, res["t"], res["position"], res["force"], res["command"], metadata=res["metadata"])
+    doc = identification.identify(path, starts=1, models="dahl,dahl_shape,lugre,maxwell_slip").to_json()
+    pref, tied = doc["preferred_model"], doc["model_selection"]["not_separable_from_best"]
+    assert pref == truth or (pref is None and truth in tied), (pref, doc["preferred_reason"])
+    nom = doc["nominal"]
+    ci = nom["friction"]["ci95"]["sigma_N_per_m"]
+    if nom["usable"]:  # a usable sigma is right: within 5 % and its interval not far off the truth
+        assert abs(nom["sigma_hat_N_per_m"] / tr.sigma - 1) < 0.05, nom
+        assert ci[0] / 1.02 <= tr.sigma <= ci[1] * 1.02, nom
