@@ -84,7 +84,7 @@ def test_prepare_respects_segments():
     t = np.arange(n) / 1000.0
     x = np.sin(2 * np.pi * t)
     x[200:] += 1.0  # a jump at the gap must not be differenced
-    prep = M.prepare(t, x, np.zeros(n), segments=((0, 200), (200, n)), sample_rate_hz=1000.0, quantum_m=1e-9)
+    prep = M.prepare(t, x, np.zeros(n), segments=((0, 200), (200, n)), sample_rate_hz=1000.0, quantum_m=1e-9, cutoff_hz=100.0)
     w = prep.traj.weight
     assert w[:20].sum() == 0 and w[180:220].sum() == 0 and w[60:140].all()
     assert np.max(np.abs(prep.traj.velocity[w > 0])) < 7.0  # 2π, no spike from the jump
@@ -195,7 +195,8 @@ def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
     """EMPS through the CLI.  The force is a drive command held over the 1 ms servo period (zoh,
     the default): M, Fv, Fc within 1 % of the published least-squares pipeline re-run with the
     hold modelled; with --force-timing sampled (the published pipeline's own assumption) within
-    1 % of the published values.  The hold moves Fv by +2 % and Fc by -1.4 %, and fits better."""
+    1 % of the published values.  The hold moves Fv by +2 % and Fc by -1.4 %, and fits better
+    (relative force error 4.22 % against 4.36 % with the same filter and fit)."""
     from niasa_jax.cli import main
 
     out = tmp_path / "emps.json"
@@ -220,13 +221,14 @@ def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
     assert doc["compile_seconds"] >= 0 and doc["run_seconds"] > 0
     assert doc["log"]["samples"] == 24841 and doc["log"]["reversals"] == 7 and abs(doc["log"]["duration_s"] - 24.84) < 0.01
     assert set(doc["nominal"]) >= {"sigma_hat_N_per_m", "f_c_hat_N", "usable", "reason"}
-    assert doc["fit"]["relative_error"] < 0.0408  # the published model's 4.08 %: the hold fits better
+    rel_zoh = doc["fit"]["relative_error"]
     assert (tmp_path / "emps.png").stat().st_size > 10000
     assert "identified" in capsys.readouterr().out
 
     assert main(["identify", *_emps_log_args(), "--out", str(out), "--quiet", "--no-plot", "--force-timing", "sampled"]) == 0
     doc = json.loads(out.read_text())
     assert doc["log"]["force_timing"] == "sampled" and doc["log"]["force_timing_source"] == "--force-timing"
+    assert rel_zoh < 0.98 * doc["fit"]["relative_error"]  # the hold fits the drive command better (4.22 % vs 4.36 %)
     for name, ref in PUBLISHED.items():
         assert abs(doc["parameters"][name]["value"] / ref - 1) < (0.02 if name == "force_offset" else 0.01), (name, doc["parameters"][name]["value"], ref)
 
@@ -330,8 +332,13 @@ def test_nominal_file_round_trips_into_montecarlo(tmp_path, capsys):
     example = Path(__file__).resolve().parents[1] / "data" / "example.mcap"
     nominal = tmp_path / "nominal.json"
     assert main(["identify", str(example), "--out", str(nominal), "--no-plot", "--quiet"]) == 0
-    nom = json.loads(nominal.read_text())["nominal"]
+    doc = json.loads(nominal.read_text())
+    nom = doc["nominal"]
     assert nom["usable"] is True
+    lo, hi = doc["parameters"]["viscous"]["ci95"]  # the example's truth is b = 0 (issue 10: niasa demo said -0.23 [-0.275, -0.186])
+    assert lo <= 0.0 <= hi, (lo, hi)
+    lo, hi = doc["parameters"]["sigma"]["ci95"]
+    assert lo <= 8e6 <= hi, (lo, hi)
     assert nom["sigma_hat_N_per_m"] == pytest.approx(8e6, rel=0.05)  # the log's truth (metadata "truth")
     assert nom["f_c_hat_N"] == pytest.approx(0.62, rel=0.02)
     cfg = tmp_path / "short.toml"

@@ -107,6 +107,9 @@ def run(args: argparse.Namespace) -> int:
                       play_counts=args.play_counts, decimate_by=args.decimate, model_check=not args.no_model_check,
                       models=args.models, verbose=not args.quiet, mapping=mapping_from_args(args))
     doc = result.document
+    for e in doc.get("logs", [doc]):  # e.g. "unfinished log: ..." (printed even with --quiet)
+        for note in e["log"].get("warnings", ()):
+            print(f"warning: {e['log']['path']}: {note}", file=sys.stderr)
     for e in doc.get("logs", [doc]):
         print_table(e["log"]["path"], e)
     if "pooled" in doc:
