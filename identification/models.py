@@ -55,6 +55,7 @@ the Dahl fit.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import sys
@@ -70,7 +71,7 @@ from niasa_jax.errors import NiasaError
 from niasa_jax.friction import MODELS, friction_params
 
 from .fit import FitOptions, Scale, _compiled, _run, from_params, initial_guess, start_points, to_params
-from .intervals import Z975, autocorrelation_factor, gauss_newton_cov, jackknife_cov, sandwich_cov, t_quantile_975
+from .intervals import Z975, autocorrelation_factor
 from .model import PARAM_NAMES, PARAM_UNITS, Prepared, friction_branches, pad_stack, smooth_average
 
 __all__ = ["CANDIDATES", "FOLDS", "Z_MARGIN", "compare_models", "heldout_masks", "nominal_friction", "parse_models",
@@ -101,6 +102,7 @@ class Candidate(NamedTuple):
     nests: tuple[str, ...]  # candidates that are special cases of this one
     rate_dependent: bool  # needs the per-sample scan (update uses dt)
     sigma_start: float  # factor on the Dahl half-way σ guess (Maxwell-slip: Masing's 2, module docstring of fit)
+    elements: int = MAXWELL_ELEMENTS  # Maxwell-slip element count (static)
 
 
 CANDIDATES: dict[str, Candidate] = {
@@ -158,7 +160,7 @@ def friction_model(cand: Candidate, sigma, f_c, extras):
     elif cand.name == "lugre":
         kw.update(lugre_sigma1=extras[0], lugre_stribeck_ratio=extras[1], lugre_v_s=extras[2])
     elif cand.name == "maxwell_slip":
-        kw["n_elements"] = MAXWELL_ELEMENTS
+        kw["n_elements"] = cand.elements
     return MODELS[cand.name], friction_params(cand.name, sigma, f_c, **kw)
 
 
@@ -194,7 +196,10 @@ def objective(cand: Candidate, theta, traj, sc, mask5, fixed5):
     return jnp.sum(r * r) / jnp.maximum(jnp.sum(traj.weight), 1.0) / sc.base.loss_scale
 
 
-_OBJECTIVES = {name: functools.partial(objective, cand) for name, cand in CANDIDATES.items()}  # stable, for the jit cache
+# Maxwell-slip's layout check: the same model with twice the elements (maxwell_slip_like_dahl spaces
+# them evenly over 0..4 F_C/sigma, so the first break moves from 0.5 to 0.25 F_C/sigma)
+LAYOUT_CHECK = CANDIDATES["maxwell_slip"]._replace(elements=2 * MAXWELL_ELEMENTS)
+_OBJECTIVES = {cand: functools.partial(objective, cand) for cand in (*CANDIDATES.values(), LAYOUT_CHECK)}  # stable, for the jit cache
 
 
 # ----------------------------------------------------------------------------------------------
@@ -260,7 +265,7 @@ def _fit(cand: Candidate, trajs: list, scales: list[CandScale], opts: FitOptions
     th0 = np.broadcast_to(th0, (len(trajs),) + th0.shape).copy()
     sc = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *scales)
     data = (pad_stack(trajs), sc, jnp.asarray(mask5), jnp.asarray(opts.fixed_values()))
-    init, adam_chunk, lbfgs_chunk = _compiled(_OBJECTIVES[cand.name], opts, batch_axes=1)
+    init, adam_chunk, lbfgs_chunk = _compiled(_OBJECTIVES[cand], opts, batch_axes=1)
     st, compile_s = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"model {cand.name}: {len(trajs)} fit(s)")
     vals = np.asarray(st.value)
     vals = np.where(np.isfinite(vals), vals, np.inf)
@@ -277,7 +282,8 @@ def _jnp(tree):
 def _parameters(cand: Candidate, theta, prep: Prepared, sc: CandScale, opts: FitOptions, interval: str, theta_alt) -> tuple[dict, dict]:
     """Values and 95 % intervals (the chosen interval method in the fit coordinates θ), and the
     residual statistics of the fit to the whole log."""
-    from .report import MAX_REL_HALF_WIDTH, bootstrap_deltas
+    from .report import MAX_REL_HALF_WIDTH, interval_u
+    from .structure import MISFIT_FRACTION, SIGMA_SHIFT_REL
 
     mask5 = opts.fit_mask()
     fixed5 = opts.fixed_values()
@@ -292,29 +298,21 @@ def _parameters(cand: Candidate, theta, prep: Prepared, sc: CandScale, opts: Fit
         return residuals(cand, th.at[idx].add(delta), traj, scj, m5, f5)
 
     zero = jnp.zeros(idx.size)
-    r = np.asarray(r_of_delta(zero))
-    J = np.asarray(jax.jacfwd(r_of_delta)(zero))
+    r, J = jax.jit(lambda d: (r_of_delta(d), jax.jacfwd(r_of_delta)(d)))(zero)  # one compiled pass
+    r, J = np.asarray(r), np.asarray(J)
     w = np.asarray(prep.traj.weight)
     blocks = prep.blocks if prep.blocks is not None else np.zeros(r.size, np.int64)
-    if interval == "jackknife":
-        cov, dof = jackknife_cov(J, r, blocks)
-        h = t_quantile_975(dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
-        lo, hi = -h, h
-    elif interval == "sandwich":
-        cov, dof = sandwich_cov(J, r, blocks)
-        h = t_quantile_975(dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
-        lo, hi = -h, h
-    elif interval == "gauss_newton":
-        cov, _ = gauss_newton_cov(J, r, w)
-        h = Z975 * np.sqrt(np.maximum(np.diag(cov), 0.0))
-        lo, hi = -h, h
-    else:
-        reps = bootstrap_deltas({"r_of_delta": r_of_delta, "idx": list(idx), "r": r}, blocks)
-        lo, hi = np.percentile(reps, 2.5, axis=0), np.percentile(reps, 97.5, axis=0)
-    if theta_alt is not None:
+    lin = {"r": r, "J": J, "du": None, "idx": list(idx), "w": w, "r_of_delta": r_of_delta}
+    lo, hi, _ = interval_u(lin, blocks, None, interval)  # the identifier's interval methods, in θ
+    if theta_alt is not None:  # the derivative filter's systematic part, as interval_u adds it for Dahl
         sys_u = np.asarray(theta_alt)[idx] - np.asarray(theta)[idx]
         lo, hi = -np.hypot(lo, Z975 * sys_u), np.hypot(hi, Z975 * sys_u)
     mp, ex = natural(cand, th, scj, m5, f5)
+    check = None
+    if mask5[0] and mask5[1]:
+        from .structure import features, structure_check
+
+        check = structure_check(J, r, blocks, features(prep, float(mp.sigma), float(mp.f_c)))
     values = [float(v) for v in mp] + [float(v) for v in ex]
     names = [BASE_JSON[n] for n in PARAM_NAMES] + [e.name for e in cand.extras]
     units = [PARAM_UNITS[n] for n in PARAM_NAMES] + [e.unit for e in cand.extras]
@@ -339,6 +337,20 @@ def _parameters(cand: Candidate, theta, prep: Prepared, sc: CandScale, opts: Fit
                 entry["ci95"] = ci
             entry["rel_half_width"] = rel
             entry["identified"] = bool(math.isfinite(rel) and rel <= MAX_REL_HALF_WIDTH)
+            if not entry["identified"]:
+                entry["reason"] = f"95% interval too wide (relative half-width {rel:.3g} > {MAX_REL_HALF_WIDTH})"
+                entry["failed_checks"] = ["interval_width"]
+            if j == 0 and check is not None:  # the identifier's residual-structure check, on this candidate's residuals
+                shift = float(check["shift_u"][0])
+                entry["model_error"] = {"p_value": check["p_value"], "explained_fraction": check["explained_fraction"],
+                                        "sigma_shift_rel": shift}
+                if check["explained_fraction"] > MISFIT_FRACTION and abs(shift) > max(rel, SIGMA_SHIFT_REL):
+                    entry["identified"] = False
+                    entry["reason"] = "; ".join(filter(None, [entry.get("reason"), (
+                        f"model error: {check['explained_fraction']:.0%} of the force residual follows the pre-rolling state "
+                        f"(residual-structure check, > {MISFIT_FRACTION:.0%}); a free curve shape would move sigma by "
+                        f"{math.expm1(shift):+.1%}, more than its interval (+-{math.expm1(rel):.2%}) and {SIGMA_SHIFT_REL:.0%}")]))
+                    entry["failed_checks"] = entry.get("failed_checks", []) + ["model_error"]
         out[names[j]] = entry
     N = float(w.sum())
     stats = {"rss_N2": float(r @ r), "samples": N, "kappa": autocorrelation_factor(r[w > 0]), "free_parameters": int(idx.size)}
@@ -359,6 +371,29 @@ def _heldout_sse(cand: Candidate, thetas, prep: Prepared, sc: CandScale, opts: F
         sse += np.bincount(blocks, weights=sw * r * r, minlength=nb)
         ssf += np.bincount(blocks, weights=sw * f * f, minlength=nb)
     return sse, ssf
+
+
+def _layout_check(params: dict, prep: Prepared, sc: CandScale, opts: FitOptions, theta) -> None:
+    """Maxwell-slip's element layout is an assumption (``maxwell_slip_like_dahl``), not a fitted
+    quantity, and σ (the slope before the first break) hangs on it: refit the whole log with twice
+    the elements; σ is not identified when it moves by more than its interval's half-width and 1 %
+    (measured: on a log whose elements break at 0.1…5 F_C/σ, geometric, the 8-element fit says
+    σ −18 % ± 2 %)."""
+    from .structure import SIGMA_SHIFT_REL
+
+    th, _, done, _, _ = _fit(LAYOUT_CHECK, [prep.traj], [sc], dataclasses.replace(opts, starts=1))
+    mp, _ = natural(LAYOUT_CHECK, jnp.asarray(th[0]), _jnp(sc), jnp.asarray(opts.fit_mask()), jnp.asarray(opts.fixed_values()))
+    e = params["sigma"]
+    shift = math.log(float(mp.sigma) / e["value"])
+    e["layout_check"] = {"elements": LAYOUT_CHECK.elements, "sigma": float(mp.sigma), "sigma_shift_rel": math.expm1(shift),
+                         "converged": bool(done[0])}
+    if abs(shift) > max(e.get("rel_half_width", 0.0), SIGMA_SHIFT_REL):
+        e["identified"] = False
+        e["reason"] = "; ".join(filter(None, [e.get("reason"), (
+            f"element layout: with {LAYOUT_CHECK.elements} instead of {MAXWELL_ELEMENTS} elements sigma moves by "
+            f"{math.expm1(shift):+.1%}, more than its interval (+-{math.expm1(e.get('rel_half_width', 0.0)):.2%}) and "
+            f"{SIGMA_SHIFT_REL:.0%}: the log's virgin curve is not this layout's")]))
+        e["failed_checks"] = e.get("failed_checks", []) + ["layout"]
 
 
 def fit_candidate(name: str, prep: Prepared, alt: Prepared | None, opts: FitOptions, interval: str, fit_w, score_w,
@@ -398,6 +433,8 @@ def fit_candidate(name: str, prep: Prepared, alt: Prepared | None, opts: FitOpti
     else:
         params, stats = _parameters(cand, thetas[k], prep, sc, opts, interval, thetas[k + 1] if alt is not None else None)
         converged, full_rel = bool(done[k]), math.sqrt(float(values[k]))
+    if name == "maxwell_slip" and not reuse and opts.fit_mask()[0]:
+        _layout_check(params, prep, sc, opts, thetas[k])
     sse, ssf = _heldout_sse(cand, thetas[:k], prep, sc, opts, score_w)
     return {"parameters": params, "stats": stats, "sse": sse, "ssf": ssf, "converged": converged,
             "folds_converged": [bool(d) for d in done[:k]], "fit_relative_error": full_rel,
@@ -526,7 +563,8 @@ def nominal_friction(nominal: dict, entry: dict | None, selection: dict | None =
     Without a model comparison, or when Dahl is preferred, they come from the identifier's own Dahl
     fit (``entry``) and the NIASA numbers are unchanged.  For another preferred model, the NIASA
     numbers are its virgin curve's initial stiffness and Coulomb level (``derived``), usable when its
-    fit converged and its σ and F_C intervals are within the width limit; the Dahl fit's numbers are
+    fit converged and its σ and F_C are identified (interval width; for σ also the identifier's
+    residual-structure check, :mod:`identification.structure`, on this model's residuals); the Dahl fit's numbers are
     kept under ``dahl``.  When the data cannot tell, the Dahl fit is used if Dahl is among the
     candidates the data cannot separate, else the one with the smallest held-out error.
     """
@@ -554,11 +592,11 @@ def nominal_friction(nominal: dict, entry: dict | None, selection: dict | None =
         failed.append(f"{chosen}.converged")
     for n in ("sigma", "f_c"):
         if not ps[n].get("identified"):
-            reasons.append(f"{chosen} {n} interval too wide (relative half-width {ps[n].get('rel_half_width', math.inf):.3g})")
-            failed.append(f"{chosen}.{n}.interval_width")
+            reasons.append(f"{chosen} {n} not identified ({ps[n].get('reason', '')})")
+            failed += [f"{chosen}.{n}.{c}" for c in ps[n].get("failed_checks", ["identified"])]
     out.update(sigma_hat_N_per_m=ps["sigma"]["value"], f_c_hat_N=ps["f_c"]["value"], derived=DERIVED[chosen], usable=not reasons,
-               reason="; ".join(reasons) if reasons else f"{chosen} preferred on held-out moves; converged, sigma and f_c intervals "
-               "within the width limit", failed_checks=failed, friction=friction_block(chosen, ps), stage=stage_block(ps))
+               reason="; ".join(reasons) if reasons else f"{chosen} preferred on held-out moves; converged, sigma and f_c identified "
+               "(interval width, residual-structure check)", failed_checks=failed, friction=friction_block(chosen, ps), stage=stage_block(ps))
     return out
 
 
