@@ -228,14 +228,16 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
             alts.append(prepare_log(log, cutoff_hz=fc_alt, play_counts=play_counts, decimate_by=decimate_by, drive=drive,
                                     force_timing=force_timing))
 
-    folds = []  # the Dahl fit on each held-out fold's fitting moves, in the same batch (identification.models)
+    folds = []  # the Dahl fit on each held-out fold's fitting moves (identification.models)
     if model_names is not None and "dahl" in model_names and len(preps) == 1:
         folds = [preps[0]._replace(traj=preps[0].traj._replace(weight=preps[0].traj.weight * w)) for w in heldout_masks(preps[0])[0]]
     t_fit = time.perf_counter()
-    results = fit_logs(preps + alts + folds, opts)  # one batch: the logs, their second-cutoff copies, the Dahl folds
-    main, alt = results[: len(preps)], results[len(preps): len(preps) + len(alts)]
-    dahl_folds = results[len(preps) + len(alts):] or None
-    compile_s = results[0].compile_seconds
+    results = fit_logs(preps + alts, opts)  # one batch: the logs and their second-cutoff copies
+    main, alt = results[: len(preps)], results[len(preps):]
+    # a batch of its own (the optimiser's stopping looks at the whole batch, and the main fit must not
+    # depend on it); with the second cutoff it has the main batch's shapes, so no new compilation
+    dahl_folds = fit_logs(folds, opts) if folds else None
+    compile_s = results[0].compile_seconds + (dahl_folds[0].compile_seconds if dahl_folds else 0.0)
     entries = []
     for i, (prep, res, info) in enumerate(zip(preps, main, infos)):
         a = analyse(prep, res, opts, interval=interval, p_alt=alt[i].params if alt else None, model_check=model_check)
