@@ -47,6 +47,14 @@ whole log, with one effective sample count $N_e = N/\kappa$ for all candidates (
 residual-autocorrelation factor of the candidates): the residuals of filtered derivatives are
 correlated, and N samples would overstate the evidence by κ.
 
+**Identified?**  Each candidate's parameters get ``identified`` like the Dahl fit's: the interval
+width limit, and for σ the residual-structure check of :mod:`identification.structure` on the
+candidate's own residuals and tangent.  Maxwell-slip's element layout (``maxwell_slip_like_dahl``,
+``elements`` from the config) is assumed, not fitted, and σ (its slope before the first break)
+depends on it: a refit with twice the elements that moves σ by more than its interval marks σ not
+identified (``layout``).  The nominal model taken from a preferred non-Dahl candidate is usable
+only when its σ and F_C are identified.
+
 **Intervals** of each candidate's parameters: the method of :mod:`identification.intervals` chosen
 by ``interval`` (default leave-one-move-out jackknife) on the Jacobian of the residuals in the fit
 coordinates, plus the derivative filter's systematic part (the fit at 4/3 of the cutoff) as for
@@ -338,19 +346,15 @@ def _parameters(cand: Candidate, theta, prep: Prepared, sc: CandScale, opts: Fit
             entry["rel_half_width"] = rel
             entry["identified"] = bool(math.isfinite(rel) and rel <= MAX_REL_HALF_WIDTH)
             if not entry["identified"]:
-                entry["reason"] = f"95% interval too wide (relative half-width {rel:.3g} > {MAX_REL_HALF_WIDTH})"
-                entry["failed_checks"] = ["interval_width"]
+                _fail(entry, "interval_width", f"95% interval too wide (relative half-width {rel:.3g} > {MAX_REL_HALF_WIDTH})")
             if j == 0 and check is not None:  # the identifier's residual-structure check, on this candidate's residuals
                 shift = float(check["shift_u"][0])
                 entry["model_error"] = {"p_value": check["p_value"], "explained_fraction": check["explained_fraction"],
                                         "sigma_shift_rel": shift}
                 if check["explained_fraction"] > MISFIT_FRACTION and abs(shift) > max(rel, SIGMA_SHIFT_REL):
-                    entry["identified"] = False
-                    entry["reason"] = "; ".join(filter(None, [entry.get("reason"), (
-                        f"model error: {check['explained_fraction']:.0%} of the force residual follows the pre-rolling state "
-                        f"(residual-structure check, > {MISFIT_FRACTION:.0%}); a free curve shape would move sigma by "
-                        f"{math.expm1(shift):+.1%}, more than its interval (+-{math.expm1(rel):.2%}) and {SIGMA_SHIFT_REL:.0%}")]))
-                    entry["failed_checks"] = entry.get("failed_checks", []) + ["model_error"]
+                    _fail(entry, "model_error", f"model error: {check['explained_fraction']:.0%} of the force residual follows the "
+                          f"pre-rolling state (residual-structure check, > {MISFIT_FRACTION:.0%}); a free curve shape would move sigma "
+                          f"by {math.expm1(shift):+.1%}, more than its interval (+-{math.expm1(rel):.2%}) and {SIGMA_SHIFT_REL:.0%}")
         out[names[j]] = entry
     N = float(w.sum())
     stats = {"rss_N2": float(r @ r), "samples": N, "kappa": autocorrelation_factor(r[w > 0]), "free_parameters": int(idx.size)}
@@ -373,7 +377,7 @@ def _heldout_sse(cand: Candidate, thetas, prep: Prepared, sc: CandScale, opts: F
     return sse, ssf
 
 
-def _layout_check(params: dict, prep: Prepared, sc: CandScale, opts: FitOptions, theta) -> None:
+def _layout_check(params: dict, prep: Prepared, sc: CandScale, opts: FitOptions) -> None:
     """Maxwell-slip's element layout is an assumption (``maxwell_slip_like_dahl``), not a fitted
     quantity, and σ (the slope before the first break) hangs on it: refit the whole log with twice
     the elements; σ is not identified when it moves by more than its interval's half-width and 1 %
@@ -388,12 +392,16 @@ def _layout_check(params: dict, prep: Prepared, sc: CandScale, opts: FitOptions,
     e["layout_check"] = {"elements": LAYOUT_CHECK.elements, "sigma": float(mp.sigma), "sigma_shift_rel": math.expm1(shift),
                          "converged": bool(done[0])}
     if abs(shift) > max(e.get("rel_half_width", 0.0), SIGMA_SHIFT_REL):
-        e["identified"] = False
-        e["reason"] = "; ".join(filter(None, [e.get("reason"), (
-            f"element layout: with {LAYOUT_CHECK.elements} instead of {MAXWELL_ELEMENTS} elements sigma moves by "
-            f"{math.expm1(shift):+.1%}, more than its interval (+-{math.expm1(e.get('rel_half_width', 0.0)):.2%}) and "
-            f"{SIGMA_SHIFT_REL:.0%}: the log's virgin curve is not this layout's")]))
-        e["failed_checks"] = e.get("failed_checks", []) + ["layout"]
+        _fail(e, "layout", f"element layout: with {LAYOUT_CHECK.elements} instead of {MAXWELL_ELEMENTS} elements sigma moves by "
+              f"{math.expm1(shift):+.1%}, more than its interval (+-{math.expm1(e.get('rel_half_width', 0.0)):.2%}) and "
+              f"{SIGMA_SHIFT_REL:.0%}: the log's virgin curve is not this layout's")
+
+
+def _fail(entry: dict, code: str, text: str) -> None:
+    """Mark a parameter entry not identified, adding the check's code and sentence."""
+    entry["identified"] = False
+    entry["reason"] = "; ".join(filter(None, [entry.get("reason"), text]))
+    entry["failed_checks"] = entry.get("failed_checks", []) + [code]
 
 
 def fit_candidate(name: str, prep: Prepared, alt: Prepared | None, opts: FitOptions, interval: str, fit_w, score_w,
@@ -434,7 +442,7 @@ def fit_candidate(name: str, prep: Prepared, alt: Prepared | None, opts: FitOpti
         params, stats = _parameters(cand, thetas[k], prep, sc, opts, interval, thetas[k + 1] if alt is not None else None)
         converged, full_rel = bool(done[k]), math.sqrt(float(values[k]))
     if name == "maxwell_slip" and not reuse and opts.fit_mask()[0]:
-        _layout_check(params, prep, sc, opts, thetas[k])
+        _layout_check(params, prep, sc, opts)
     sse, ssf = _heldout_sse(cand, thetas[:k], prep, sc, opts, score_w)
     return {"parameters": params, "stats": stats, "sse": sse, "ssf": ssf, "converged": converged,
             "folds_converged": [bool(d) for d in done[:k]], "fit_relative_error": full_rel,
