@@ -85,9 +85,9 @@ def main(argv=None) -> int:
             "heldout_split": d["heldout_split"], "seconds": time.perf_counter() - t0,
         })
         print(f"{name} seed {seed}: preferred {pref} ({rows[-1]['seconds']:.0f} s)", file=sys.stderr, flush=True)
-    doc = {"benchmark": "identify_models", "models": list(MODELS), "moves": args.moves, "seeds": args.seeds, "starts": args.starts, "rows": rows,
-           "load_average": os.getloadavg()}
-    write_json_atomic(args.out, doc)
+        doc = {"benchmark": "identify_models", "models": list(MODELS), "moves": args.moves, "seeds": args.seeds, "starts": args.starts,
+               "rows": rows, "load_average": os.getloadavg()}
+        write_json_atomic(args.out, doc)  # row by row: an interrupted run keeps what it measured
     print(table(rows))
     print(f"wrote {args.out}")
     return 0
