@@ -56,9 +56,10 @@ def main(argv=None) -> int:
     ap.add_argument("--moves", type=int, default=12, help="moves per log (default %(default)s)")
     ap.add_argument("--seeds", type=int, default=1, help="logs per truth (default %(default)s)")
     ap.add_argument("--starts", type=int, default=1, help="optimiser starts per fit (default %(default)s; identify's own default is 3)")
+    ap.add_argument("--truths", default=",".join(TRUTHS), help="comma-separated truths to run (default all)")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "identify_models.json"))
     args = ap.parse_args(argv)
-    specs = [(name, seed, L.LogSpec(truth, "settle", seed, args.moves)) for name, truth in TRUTHS.items() for seed in range(args.seeds)]
+    specs = [(name, seed, L.LogSpec(truth, "settle", seed, args.moves)) for name, truth in TRUTHS.items() if name in args.truths.split(",") for seed in range(args.seeds)]
     paths = L.make_logs([s for *_, s in specs])
     rows = []
     for (name, seed, spec), path in zip(specs, paths):
