@@ -191,10 +191,13 @@ class DahlLaw:
         sfc = xp.copysign(self.f_c, d)  # s F_C; d = 0 returns F exactly (e^0 = 1)
         if self.unit:
             return sfc - (sfc - F) * xp.exp(-self.r * xp.abs(d))
-        one_m_i = 1.0 - self.shape
+        # a batch may mix i = 1 (the exponential) with i != 1 (the power law); 1 - i = 0 never divides
+        one_m_i = 1.0 - np.asarray(self.shape, dtype=float)
+        unit = one_m_i == 0.0
+        safe = np.where(unit, 1.0, one_m_i)
         y = xp.maximum(1.0 - F / sfc, 1e-300)
-        base = xp.maximum(y**one_m_i - one_m_i * self.r * xp.abs(d), 0.0)
-        y_new = base ** (1.0 / one_m_i)
+        base = xp.maximum(y**safe - safe * self.r * xp.abs(d), 0.0)
+        y_new = np.where(unit, y * xp.exp(-self.r * xp.abs(d)), base ** (1.0 / safe))
         return sfc * (1.0 - y_new)
 
     def advance(self, F, d, v, h):

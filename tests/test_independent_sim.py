@@ -147,3 +147,17 @@ def test_batch_equals_single_trials():
         np.testing.assert_allclose(bi["true_position"], one["true_position"], rtol=0, atol=1e-15)
         np.testing.assert_array_equal(bi["position"], one["position"])
         np.testing.assert_allclose(bi["force"], one["force"], rtol=1e-12, atol=1e-12)
+
+
+def test_dahl_law_batch_mixing_unit_and_other_shapes_equals_each_alone():
+    """A batch with i = 1 and i = 2 trials (the power law divides by 1 - i): each trial's force is its
+    own law's, with no warning (the model-choice benchmark once got a broken i = 1 log this way)."""
+    import warnings
+
+    mixed = S.DahlLaw(np.array([8e6, 8e6, 5e6]), np.array([0.62, 0.62, 0.5]), np.array([1.0, 2.0, 0.5]), np)
+    F, d = np.array([0.1, -0.3, 0.2]), np.array([3e-8, 5e-8, -2e-8])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = mixed.force(F, d)
+    for j, (s, f, i) in enumerate(((8e6, 0.62, 1.0), (8e6, 0.62, 2.0), (5e6, 0.5, 0.5))):
+        assert got[j] == pytest.approx(S.DahlLaw(s, f, i, np).force(F[j], d[j]), rel=1e-12)
