@@ -127,7 +127,7 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
              force_timing: str | None = None, cutoff_hz: float | None = None, interval: str = "jackknife",
              approximation: bool = True, method: str = "inverse_dynamics", starts: int = 3, max_iter: int = 200,
              adam_steps: int = 150, drive: str = "smooth", play_counts: float = 1.0, decimate_by: int = 1,
-             model_check: bool = True, models: Iterable[str] | str | None = "dahl", verbose: bool = False,
+             model_check: bool = True, models: Iterable[str] | str | None = None, verbose: bool = False,
              mapping: Mapping[str, Any] | None = None) -> Identification:
     """Fit σ [N/m], F_C [N], m [kg], b [N·s/m] and a force offset [N] to one or several stage logs.
 
@@ -157,9 +157,9 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
         models: friction-model candidates to compare on held-out moves (:mod:`identification.models`;
             names ``dahl, dahl_shape, lugre, maxwell_slip``, a list or a comma-separated string):
             adds ``models``, ``preferred_model``, ``preferred_reason``, ``heldout_split`` and the
-            nominal block's ``friction`` and ``stage``; default ``"dahl"`` (the Dahl fit scored on
-            held-out moves); ``None`` skips the held-out fits (``friction``/``stage`` still written
-            from the Dahl fit).  With several logs the comparison needs ``pooled`` (it runs on the
+            nominal block's ``friction`` and ``stage``; ``"dahl"`` scores the Dahl fit alone on
+            held-out moves; default ``None``: no held-out fits (they cost two more fits, doubling
+            the time of a default identify), ``friction``/``stage`` still written from the Dahl fit.  With several logs the comparison needs ``pooled`` (it runs on the
             logs concatenated).
         verbose: progress lines on stderr.
         mapping: log-mapping keywords of :func:`identification.load_log` (topics, fields, ...).

@@ -225,15 +225,16 @@ def test_bad_models_option_is_one_line(tmp_path, capsys):
 
 
 def test_default_identify_writes_the_friction_and_stage_blocks(tmp_path):
-    """Default ``models="dahl"``: today's fields unchanged, plus the Dahl fit scored on held-out
-    moves and the nominal block's full friction model and stage (what `montecarlo --plant` reads)."""
+    """``models="dahl"``: today's fields unchanged, plus the Dahl fit scored on held-out moves and the
+    nominal block's full friction model and stage (what `montecarlo --plant` reads); the default
+    (no held-out fits) writes the same blocks."""
     import json
     import os
 
     import identification
 
     example = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "example.mcap")
-    res = identification.identify(example, starts=1, adam_steps=50)
+    res = identification.identify(example, starts=1, adam_steps=50, models="dahl")
     doc = res.to_json()
     ps, nom = doc["parameters"], doc["nominal"]
     assert doc["preferred_model"] == "dahl" and list(doc["models"]) == ["dahl"]
@@ -249,8 +250,8 @@ def test_default_identify_writes_the_friction_and_stage_blocks(tmp_path):
     assert nom["stage"]["mass_kg"] == ps["mass"]["value"] and nom["stage"]["ci95"]["viscous_Ns_per_m"] == ps["viscous"]["ci95"]
     res.save(tmp_path / "n.json")
     assert json.loads((tmp_path / "n.json").read_text())["nominal"]["friction"]["model"] == "dahl"
-    # models=None: no held-out fits, the contract blocks still written
-    bare = identification.identify(example, starts=1, adam_steps=50, models=None).to_json()
+    # the default (models=None): no held-out fits, the contract blocks still written
+    bare = identification.identify(example, starts=1, adam_steps=50).to_json()
     assert "models" not in bare and bare["nominal"]["friction"] == fr and bare["parameters"] == ps
 
 

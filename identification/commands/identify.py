@@ -46,9 +46,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", choices=("inverse_dynamics", "simulation_error", "both"), default="inverse_dynamics",
                         help="inverse dynamic model (default), fit by simulation error (multiple shooting) from it, or both side by side")
     parser.add_argument("--no-model-check", action="store_true", help="skip the residual-structure check (model error) on sigma")
-    parser.add_argument("--models", default="dahl", metavar="M1,M2,...",
+    parser.add_argument("--models", default=None, metavar="M1,M2,...",
                         help="friction models to compare on held-out moves: a comma-separated subset of dahl,dahl_shape,lugre,maxwell_slip "
-                             "(default %(default)s); the preferred one becomes the nominal model's friction block")
+                             "(default: none, the Dahl fit alone without held-out fits); the preferred one becomes the nominal "
+                             "model's friction block")
     parser.add_argument("--drive", choices=("smooth", "play", "smooth_play", "raw"), default="smooth",
                         help="position that drives the Dahl state: low-passed (default), play operator on the encoder, both, or raw")
     parser.add_argument("--play-counts", type=float, default=1.0, help="play-operator half-width in encoder counts for --drive play/smooth_play (default %(default)s)")
