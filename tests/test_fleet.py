@@ -191,6 +191,7 @@ def test_killed_run_resumes_from_its_checkpoint_with_the_same_numbers(tmp_path):
     assert got["controllers"] == ref["controllers"] and got["reduction_pct"] == ref["reduction_pct"]
 
 
+@pytest.mark.slow  # a documented, strict expected failure: 16 s of the default suite that can only ever fail
 @pytest.mark.xfail(strict=True, reason=(
     "not met, and not reachable by any simulation that is not bit-identical to the float64 engine: with the 61 pm "
     "encoder the settling time moves by more than a servo period under tiny changes (float64 with the mass changed "
