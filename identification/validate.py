@@ -164,7 +164,7 @@ class PVState(NamedTuple):
 class PositionVelocityLoop:
     r"""$u_k = k_P (r_k - x_k) - k_V (x_k - x_{k-2})/(2T)$: a P position loop around a P velocity
     loop whose velocity is the two-tap averaged difference of the measured position (the EMPS drive,
-    /work/shared/data/emps: ν = kp·kv·(qg − qm) − kv·q̇, force = gtau·ν)."""
+    ../shared/data/emps: ν = kp·kv·(qg − qm) − kv·q̇, force = gtau·ν)."""
 
     name: str = "position_velocity"
 
