@@ -232,7 +232,7 @@ def heldout_masks(prep: Prepared, folds: int = FOLDS, guard: int | None = None) 
     ids = np.unique(blocks[w])
     if ids.size < 2 * folds:
         raise NiasaError(f"--models needs at least {2 * folds} moves to hold some out, the log has {ids.size}; "
-                         "record more moves or use --models dahl")
+                         "record more moves, or leave out --models (the Dahl fit alone, without a held-out comparison)")
     fold = np.full(n, -1)
     fold_of = np.full(int(blocks.max()) + 1, -1)
     fold_of[ids] = (np.arange(ids.size) // 2) % folds  # pairs of moves: both directions in every fold
