@@ -108,13 +108,13 @@ def _load(path: Path):
         return None
 
 
-def _store(path: Path, exported) -> None:
+def _store(path: Path, data: bytes) -> None:
     from .io_utils import atomic_path
 
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp:
-            Path(tmp).write_bytes(exported.serialize())
+            Path(tmp).write_bytes(data)
         files = sorted(path.parent.glob("*.exported"), key=lambda p: p.stat().st_mtime)
         for old in files[:-MAX_FILES]:
             old.unlink(missing_ok=True)
@@ -135,9 +135,9 @@ def lower(fn: Callable[..., Any], name: str, static: Any, args: tuple[Any, ...],
     if exported is None:
         from jax import export
 
-        exported = export.export(jax.jit(fn))(*args)
-        _store(path, exported)
-        exported = export.deserialize(bytearray(exported.serialize()))  # run exactly what a later run loads
+        data = export.export(jax.jit(fn))(*args).serialize()
+        _store(path, data)
+        exported = export.deserialize(bytearray(data))  # run exactly what a later run loads
 
     def run_exported(*a):
         return exported.call(*a)
