@@ -3,6 +3,7 @@
 Each command runs in a fresh process (what a user waits for, interpreter start included):
 
 * ``niasa --help`` (no JAX, no NumPy: target < 0.3 s);
+* ``import ml_dtypes`` (CPU seconds; every JAX process pays it: 0.7.0 took 1.2 s, 0.6.0 0.02 s);
 * ``niasa montecarlo --trials 2000 --seed 1 --quiet`` (target, warm: < 3 s), cold on a new cache
   directory, then warm (the best of ``--repeats``) and, as the reference in the same run, with
   ``--no-compile-cache``; the JSON's ``compile_seconds`` / ``run_seconds`` split each;
@@ -43,6 +44,16 @@ def timed(args: list[str], env: dict[str, str], cwd: Path) -> float:
     return wall
 
 
+def import_row(module: str, repeats: int = 3) -> dict:
+    """CPU seconds to import ``module`` after NumPy in a fresh interpreter (best of ``repeats``), and its version."""
+    code = (f"import time, numpy; t = time.process_time(); import {module} as m; "
+            "print(time.process_time() - t, getattr(m, '__version__', '?'))")
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+            for _ in range(repeats)]
+    return {"command": f"import {module} {runs[0][1]}", "case": f"CPU s, best of {repeats}",
+            "wall_s": min(float(r[0]) for r in runs)}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
@@ -63,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
 
         help_s = min(timed(["--help"], env, tmp) for _ in range(max(5, args.repeats)))
         rows.append({"command": "niasa --help", "case": "best of 5", "wall_s": help_s, "target_s": 0.3})
+        rows.append(import_row("ml_dtypes"))  # JAX's dtype package: 0.7.0 took 1.2 CPU-s here, hence the < 0.7 pin
         cold = mc("cold")
         warm, nocache = [], []
         for i in range(args.repeats):  # interleaved: warm cache vs no cache, same minutes
