@@ -126,7 +126,7 @@ def prepare_log(log: StageLog, *, cutoff_hz: float | None = None, play_counts: f
 def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str, float] | None = None, pooled: bool = False,
              force_timing: str | None = None, cutoff_hz: float | None = None, interval: str = "jackknife",
              approximation: bool = True, method: str = "inverse_dynamics", starts: int = 3, max_iter: int = 200,
-             adam_steps: int = 150, drive: str = "smooth", play_counts: float = 1.0, decimate_by: int = 1,
+             optimizer: str = "lm", adam_steps: int = 150, drive: str = "smooth", play_counts: float = 1.0, decimate_by: int = 1,
              model_check: bool = True, models: Iterable[str] | str | None = None, verbose: bool = False,
              mapping: Mapping[str, Any] | None = None) -> Identification:
     """Fit σ [N/m], F_C [N], m [kg], b [N·s/m] and a force offset [N] to one or several stage logs.
@@ -150,7 +150,10 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
             the inverse-dynamics estimate, :mod:`identification.simfit`) or ``"both"`` (the
             simulation-error estimates are reported beside the default ones, with where they
             disagree).
-        starts, max_iter, adam_steps: optimiser settings (:class:`identification.fit.FitOptions`).
+        starts, max_iter: starts per log and iterations at most (:class:`identification.fit.FitOptions`).
+        optimizer: ``"lm"`` (default: Levenberg–Marquardt on the force residuals) or ``"adam_lbfgs"``
+            (optax Adam, then L-BFGS, on their mean square; ``adam_steps`` Adam steps first);
+            ``docs/identification.md`` compares them.
         drive, play_counts: what drives the friction state (:func:`identification.model.prepare`).
         decimate_by: keep every k-th sample after filtering.
         model_check: run the residual-structure check that can mark σ not identified.
@@ -178,12 +181,12 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
     with jax.enable_x64(True):
         return _identify(logs, fit=fit, fixed=fixed, pooled=pooled, force_timing=force_timing, cutoff_hz=cutoff_hz,
                          interval=interval, approximation=approximation, method=method, starts=starts, max_iter=max_iter,
-                         adam_steps=adam_steps, drive=drive, play_counts=play_counts, decimate_by=decimate_by,
+                         optimizer=optimizer, adam_steps=adam_steps, drive=drive, play_counts=play_counts, decimate_by=decimate_by,
                          model_check=model_check, models=models, verbose=verbose, mapping=mapping)
 
 
 def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, approximation, method, starts, max_iter,
-              adam_steps, drive, play_counts, decimate_by, model_check, models, verbose, mapping) -> Identification:
+              optimizer, adam_steps, drive, play_counts, decimate_by, model_check, models, verbose, mapping) -> Identification:
     from .fit import FitOptions, fit_logs, fit_pooled, validate_options
     from .intervals import INTERVAL_METHODS
     from .models import compare_models, heldout_masks, nominal_friction, parse_models
@@ -194,7 +197,8 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     if not items:
         raise NiasaError("identify: no logs given")
     fixed_t = tuple((ALIASES.get(k, k), float(v)) for k, v in (fixed or {}).items())
-    opts = FitOptions(fit=_names(fit), fixed=fixed_t, starts=int(starts), max_iter=int(max_iter), adam_steps=int(adam_steps),
+    opts = FitOptions(fit=_names(fit), fixed=fixed_t, starts=int(starts), max_iter=int(max_iter), optimizer=optimizer,
+                      adam_steps=int(adam_steps),
                       verbose=verbose)
     validate_options(opts)
     if cutoff_hz is not None and not cutoff_hz > 0:
@@ -290,7 +294,7 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     doc["compile_seconds"] = compile_s
     doc["run_seconds"] = run_s
     doc["options"] = {"fit": list(opts.fit), "fixed": dict(opts.fixed), "starts": opts.starts, "max_iter": opts.max_iter,
-                      "adam_steps": opts.adam_steps, "cutoff_hz": cutoff_hz, "force_timing": force_timing, "interval": interval,
+                      "optimizer": opts.optimizer, "adam_steps": opts.adam_steps, "cutoff_hz": cutoff_hz, "force_timing": force_timing, "interval": interval,
                       "approximation": approximation, "method": method, "models": list(model_names or []), "drive": drive, "play_counts": play_counts,
                       "decimate": decimate_by, "total_seconds": time.perf_counter() - t_start}
     return Identification(document=doc, prepared=tuple(preps), params=np.stack([r.params for r in main]))

@@ -45,9 +45,12 @@ import optax
 
 from niasa_jax.errors import NiasaError
 
-from .model import PARAM_NAMES, ModelParams, Prepared, Trajectory, loss, pad_stack
+from niasa_jax.friction import Dahl
+
+from .model import PARAM_NAMES, ModelParams, Prepared, Trajectory, friction_branches, loss, pad_stack, smooth_average
 
 LOG_PARAMS = ("sigma", "f_c", "mass")
+OPTIMIZERS = ("lm", "adam_lbfgs")
 
 
 class Scale(NamedTuple):
@@ -70,12 +73,14 @@ class FitOptions:
     fit: tuple[str, ...] = PARAM_NAMES
     fixed: tuple[tuple[str, float], ...] = ()
     starts: int = 3
+    optimizer: str = "lm"  # OPTIMIZERS: Levenberg–Marquardt (default) or optax Adam + L-BFGS
     adam_steps: int = 150
     adam_lr: float = 0.05
     adam_rtol: float = 1e-3
     max_iter: int = 200
     gtol: float = 1e-9
     ftol: float = 1e-13
+    lm_tol: float = 1e-12  # LM stops once the Gauss–Newton step would lower the objective by < lm_tol of it
     chunk: int = 25
     verbose: bool = False
 
@@ -98,8 +103,10 @@ def validate_options(opts: FitOptions) -> None:
             raise NiasaError(f"fixed parameter {n!r} unknown; expected one of {', '.join(PARAM_NAMES)}")
         if not math.isfinite(v) or (n in LOG_PARAMS and v <= 0) or (n == "viscous" and v < 0):
             raise NiasaError(f"fixed value of {n} must be finite and {'> 0' if n in LOG_PARAMS else '>= 0' if n == 'viscous' else 'a number'}, got {v}")
+    if opts.optimizer not in OPTIMIZERS:
+        raise NiasaError(f"--optimizer must be one of {', '.join(OPTIMIZERS)}, got {opts.optimizer!r}")
     if opts.starts < 1 or opts.max_iter < 0 or opts.adam_steps < 0:
-        raise NiasaError("--starts must be >= 1 and --max-iter >= 0")
+        raise NiasaError("--starts must be >= 1, --max-iter >= 0 and --adam-steps >= 0")
     if not opts.fit_mask().any():
         raise NiasaError("nothing to fit: every parameter is fixed")
 
@@ -142,6 +149,70 @@ def pooled_objective(theta: jax.Array, trajs: Trajectory, scale: Scale, fit_mask
 
     r = jax.vmap(lambda tr: residuals(p, tr))(trajs)
     return jnp.sum(r * r) / jnp.maximum(jnp.sum(trajs.weight), 1.0) / scale.loss_scale
+
+
+def semilinear_jacobian(theta: jax.Array, traj: Trajectory, natural: Callable, friction_avg: Callable, norm: jax.Array):
+    r"""Residuals and their Jacobian in θ for a prediction linear in (m, b, u_0), one pass.
+
+    ``natural(θ) -> (lin, fric)``: lin = (m, b, u_0) (3,), fric the friction model's parameters (K,),
+    both natural units; ``friction_avg(fric)`` the triangle-averaged friction force N[F_r] (n,) [N].
+    Returns ``r = norm·w·(Z[u] − m â − b v̂ − u_0 − N[F_r])`` (n,) and ``J = ∂r/∂θ`` (n, P), with
+    ``J = −norm·w·(X ∂lin/∂θ + ∂N[F_r]/∂fric · ∂fric/∂θ)``, X = [â, v̂, 1]: only the K friction
+    parameters are carried as tangents through the friction scan (``jax.jacfwd`` of all P would push
+    P tangents through it, three of them zero).
+    """
+    lin, fric = natural(theta)
+    dlin, dfric = jax.jacfwd(natural)(theta)
+    D, fr = jax.jacfwd(lambda f: (friction_avg(f),) * 2, has_aux=True)(fric)  # (n, K), (n,): primal once
+    X = jnp.stack([traj.acceleration, traj.velocity, jnp.ones_like(traj.velocity)], axis=1)
+    c = norm * traj.weight
+    r = c * (traj.force - X @ lin - fr)
+    J = -c[:, None] * (X @ dlin + D @ dfric)
+    return r, J
+
+
+def _dahl_parts(theta, traj, scale, fit_mask, fixed):
+    def natural(th):
+        p = to_params(th, scale, fit_mask, fixed)
+        return jnp.stack([p.mass, p.viscous, p.offset]), jnp.stack([p.sigma, p.f_c])
+
+    def friction_avg(f):
+        fr = friction_branches(Dahl(), Dahl.params(f[0], f[1]), traj.branch_dx, traj.branch, traj.disp)
+        return smooth_average(fr, traj.smooth_c)
+
+    return natural, friction_avg
+
+
+def residual_jacobian(theta: jax.Array, traj: Trajectory, scale: Scale, fit_mask: jax.Array, fixed: jax.Array):
+    """Scaled residuals (n,) and Jacobian (n, 5) of one log: Σ r² = :func:`objective`."""
+    natural, friction_avg = _dahl_parts(theta, traj, scale, fit_mask, fixed)
+    norm = jax.lax.rsqrt(jnp.maximum(jnp.sum(traj.weight), 1.0) * scale.loss_scale)
+    return semilinear_jacobian(theta, traj, natural, friction_avg, norm)
+
+
+def pooled_residual_jacobian(theta: jax.Array, trajs: Trajectory, scale: Scale, fit_mask: jax.Array, fixed: jax.Array):
+    """The same for one parameter set over a batch of logs: r (L·n,), J (L·n, 5); Σ r² =
+    :func:`pooled_objective`."""
+    norm = jax.lax.rsqrt(jnp.maximum(jnp.sum(trajs.weight), 1.0) * scale.loss_scale)
+
+    def one(tr):
+        natural, friction_avg = _dahl_parts(theta, tr, scale, fit_mask, fixed)
+        return semilinear_jacobian(theta, tr, natural, friction_avg, norm)
+
+    r, J = jax.vmap(one)(trajs)
+    return r.reshape(-1), J.reshape(-1, J.shape[-1])
+
+
+class Problem(NamedTuple):
+    """A least-squares problem for the optimisers, all functions of ``(θ, *data)``:
+    ``objective`` → Σ r² (Adam + L-BFGS), ``jacobian`` → (r, ∂r/∂θ) (Levenberg–Marquardt)."""
+
+    objective: Callable
+    jacobian: Callable
+
+
+DAHL = Problem(objective, residual_jacobian)
+DAHL_POOLED = Problem(pooled_objective, pooled_residual_jacobian)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -316,6 +387,78 @@ def _make_steps(obj: Callable, opts: FitOptions):
     return init, adam_chunk, lbfgs_chunk
 
 
+class LMState(NamedTuple):
+    """Levenberg–Marquardt carry of one start; leading axes (logs, starts) when batched.
+    Field names shared with :class:`OptState` where they mean the same."""
+
+    theta: jax.Array  # (P,) unconstrained parameters
+    value: jax.Array  # objective Σ r² at theta [-]
+    grad: jax.Array  # Jᵀr at theta (P,) (half the objective's gradient)
+    hess: jax.Array  # JᵀJ at theta (P, P)
+    lam: jax.Array  # Marquardt damping λ [-]
+    nu: jax.Array  # growth factor of λ after a rejected step (Nielsen)
+    gnorm: jax.Array  # ‖∇θ objective‖₂ = 2‖Jᵀr‖ [-]
+    it: jax.Array  # iterations done (one Jacobian pass each)
+    done: jax.Array  # bool: converged
+
+
+def _gauss_newton(grad: jax.Array, hess: jax.Array, lam: jax.Array | float = 0.0) -> jax.Array:
+    """Damped Gauss–Newton step −(H + λ diag H)⁻¹ g; directions the residuals do not see (a fixed
+    parameter: zero column) get H = 1 there and no step."""
+    d = jnp.diag(hess)
+    blind = d <= 0
+    h = hess + jnp.diag(blind.astype(hess.dtype))
+    return -jnp.linalg.solve(h + lam * jnp.diag(jnp.where(blind, 1.0, d)), grad)
+
+
+def _make_lm(jac: Callable, opts: FitOptions):
+    """Initial-state and chunk functions of Levenberg–Marquardt for one start of ``jac(θ, *data)``.
+
+    Each iteration proposes the damped Gauss–Newton step (Marquardt's scaling diag JᵀJ), evaluates
+    residuals and Jacobian at the trial point in one pass, and keeps it if the objective fell
+    (Nielsen's damping update).  Converged when the undamped Gauss–Newton step would lower the
+    objective by at most ``lm_tol`` of it (gᵀH⁻¹g ≤ lm_tol·Σr²: scale-free, a fraction of a
+    standard error), or ‖∇‖ < ``gtol``, or λ > 1e16 (no step lowers the objective in float64).
+    """
+
+    def init(theta, *data):
+        r, J = jac(theta, *data)
+        g = J.T @ r
+        v = r @ r
+        one = jnp.ones((), v.dtype)
+        return LMState(theta, v, g, J.T @ J, 1e-3 * one, 2.0 * one, 2.0 * jnp.sqrt(g @ g), jnp.zeros((), jnp.int32),
+                       jnp.zeros((), bool))
+
+    def lm_chunk(st: LMState, *data) -> LMState:
+        stop = st.it + opts.chunk
+
+        def cond(s):
+            return (~s.done) & (s.it < jnp.minimum(stop, opts.max_iter))
+
+        def body(s):
+            step = _gauss_newton(s.grad, s.hess, s.lam)
+            r, J = jac(s.theta + step, *data)
+            v = r @ r
+            predicted = -(2.0 * s.grad @ step + step @ s.hess @ step)
+            ok = jnp.isfinite(v) & (v < s.value)
+            rho = (s.value - v) / jnp.maximum(predicted, 1e-300)
+            lam = jnp.where(ok, s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), s.lam * s.nu)
+            nu = jnp.where(ok, 2.0, 2.0 * s.nu)
+            g_new = J.T @ r
+            theta = jnp.where(ok, s.theta + step, s.theta)
+            value = jnp.where(ok, v, s.value)
+            g = jnp.where(ok, g_new, s.grad)
+            hess = jnp.where(ok, J.T @ J, s.hess)
+            gn = -g @ _gauss_newton(g, hess)  # what an undamped Gauss–Newton step would still gain
+            gnorm = 2.0 * jnp.sqrt(g @ g)
+            done = (gn <= opts.lm_tol * value) | (gnorm < opts.gtol) | (lam > 1e16)
+            return LMState(theta, value, g, hess, jnp.maximum(lam, 1e-15), nu, gnorm, s.it + 1, done)
+
+        return jax.lax.while_loop(cond, body, st)
+
+    return init, lm_chunk
+
+
 class FitResult(NamedTuple):
     """Result of fitting one log (or the pooled set); host-side NumPy / Python values."""
 
@@ -339,15 +482,17 @@ _EXECUTABLES: dict = {}
 
 
 def _aot(init, adam_chunk, lbfgs_chunk, theta0, data):
-    """Compile the three jitted pieces ahead of time for these shapes (cached); returns them and
-    the compile time [s], so that the fit reports compilation and run time apart."""
+    """Compile the jitted pieces ahead of time for these shapes (cached; ``adam_chunk`` None for
+    Levenberg–Marquardt); returns them and the compile time [s], so that the fit reports
+    compilation and run time apart."""
     leaves, tree = jax.tree.flatten((theta0, data))
     key = (init, adam_chunk, lbfgs_chunk, tree, tuple((np.shape(x), str(getattr(x, 'dtype', type(x)))) for x in leaves))
     if key in _EXECUTABLES:
         return _EXECUTABLES[key], 0.0
     t0 = time.perf_counter()
     st = jax.eval_shape(init, theta0, *data)
-    fns = (init.lower(theta0, *data).compile(), adam_chunk.lower(st, *data).compile(), lbfgs_chunk.lower(st, *data).compile())
+    fns = (init.lower(theta0, *data).compile(), adam_chunk.lower(st, *data).compile() if adam_chunk is not None else None,
+           lbfgs_chunk.lower(st, *data).compile())
     if len(_EXECUTABLES) > 16:
         _EXECUTABLES.clear()
     _EXECUTABLES[key] = fns
@@ -359,7 +504,8 @@ def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: s
     and the compile time [s]."""
     (init, adam_chunk, lbfgs_chunk), compile_s = _aot(init, adam_chunk, lbfgs_chunk, theta0, data)
     st = init(theta0, *data)
-    n_adam = -(-opts.adam_steps // opts.chunk) if opts.adam_steps else 0
+    n_adam = -(-opts.adam_steps // opts.chunk) if opts.adam_steps and adam_chunk is not None else 0
+    name = "L-BFGS" if adam_chunk is not None else "LM"
     t0 = time.perf_counter()
     live = opts.verbose and sys.stderr.isatty()  # redraw a progress line only on a terminal
     prev = np.asarray(st.value)
@@ -380,7 +526,7 @@ def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: s
         it, done = np.asarray(st.it), np.asarray(st.done)
         finished = bool(np.all(done | (it >= opts.max_iter)))
         if live or (opts.verbose and finished):  # a live line on a terminal, one final line in a log
-            print(f"\r  {label}: L-BFGS {int(it.max())}/{opts.max_iter}, converged {int(done.sum())}/{done.size}, "
+            print(f"\r  {label}: {name} {int(it.max())}/{opts.max_iter}, converged {int(done.sum())}/{done.size}, "
                   f"best rel. error {math.sqrt(float(jnp.min(st.value))):.4%}  ({time.perf_counter() - t0:.1f} s)   ", end="", file=sys.stderr, flush=True)
         if finished:
             break
@@ -390,16 +536,23 @@ def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: s
 
 
 @functools.lru_cache(maxsize=16)  # the jitted closures are reused, so repeated fits do not recompile
-def _compiled(obj, opts: FitOptions, batch_axes: int):
-    init, adam_chunk, lbfgs_chunk = _make_steps(obj, opts)
+def _compiled(problem: Problem, opts: FitOptions, batch_axes: int):
+    """Jitted (init, adam_chunk, chunk) of ``opts.optimizer`` for ``problem``, vmapped over starts
+    (and logs when ``batch_axes``); ``adam_chunk`` is None for Levenberg–Marquardt."""
+    if opts.optimizer == "lm":
+        init, chunk = _make_lm(problem.jacobian, opts)
+        steps = [init, None, chunk]
+    else:
+        steps = list(_make_steps(problem.objective, opts))
+
     # (starts) over theta, data shared; then (logs) over everything
     def over_starts(f):
         return jax.vmap(f, in_axes=(0,) + (None,) * 4)
 
-    fns = [over_starts(init), over_starts(adam_chunk), over_starts(lbfgs_chunk)]
+    fns = [None if f is None else over_starts(f) for f in steps]
     if batch_axes:
-        fns = [jax.vmap(f, in_axes=(0, 0, 0, None, None)) for f in fns]
-    return [jax.jit(f) for f in fns]
+        fns = [None if f is None else jax.vmap(f, in_axes=(0, 0, 0, None, None)) for f in fns]
+    return [None if f is None else jax.jit(f) for f in fns]
 
 
 def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions()) -> list[FitResult]:
@@ -412,7 +565,7 @@ def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions()) -> list[Fit
     trajs = pad_stack([p.traj for p in preps])
     scales = Scale(*(np.stack([np.asarray(g[1][i]) for g in guesses]) for i in range(len(Scale._fields))))
     th0 = np.stack([start_points(opts.starts, mask) for _ in preps])
-    init, adam_chunk, lbfgs_chunk = _compiled(objective, opts, batch_axes=1)
+    init, adam_chunk, lbfgs_chunk = _compiled(DAHL, opts, batch_axes=1)
     data = (trajs, scales, jnp.asarray(mask), jnp.asarray(fixed))
     st, compile_s = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"{len(preps)} log(s) x {opts.starts} start(s)")
     values = np.asarray(st.value)
@@ -436,7 +589,7 @@ def fit_pooled(preps: list[Prepared], opts: FitOptions = FitOptions()) -> FitRes
                   float(np.mean([s.loss_scale for s in sc])))
     trajs = pad_stack([p.traj for p in preps])
     th0 = start_points(opts.starts, mask)
-    init, adam_chunk, lbfgs_chunk = _compiled(pooled_objective, opts, batch_axes=0)
+    init, adam_chunk, lbfgs_chunk = _compiled(DAHL_POOLED, opts, batch_axes=0)
     data = (trajs, scale, jnp.asarray(mask), jnp.asarray(fixed))
     st, compile_s = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"pooled fit of {len(preps)} logs")
     return _result(st, (), np.asarray(st.value), scale, mask, fixed, p0, {"pooled": f"{len(preps)} logs"}, time.perf_counter() - t0,

@@ -82,7 +82,7 @@ from niasa_jax.config import DEFAULTS
 from niasa_jax.errors import NiasaError
 from niasa_jax.friction import MODELS, friction_params
 
-from .fit import FitOptions, Scale, _compiled, _run, from_params, initial_guess, start_points, to_params
+from .fit import FitOptions, Problem, Scale, _compiled, _run, from_params, initial_guess, semilinear_jacobian, start_points, to_params
 from .intervals import Z975, autocorrelation_factor
 from .model import PARAM_NAMES, PARAM_UNITS, Prepared, friction_branches, pad_stack, smooth_average
 
@@ -209,10 +209,28 @@ def objective(cand: Candidate, theta, traj, sc, mask5, fixed5):
     return jnp.sum(r * r) / jnp.maximum(jnp.sum(traj.weight), 1.0) / sc.base.loss_scale
 
 
+def residual_jacobian(cand: Candidate, theta, traj, sc, mask5, fixed5):
+    """Scaled residuals (n,) and their Jacobian (n, 5 + E), Σ r² = :func:`objective`
+    (:func:`identification.fit.semilinear_jacobian`: the friction parameters σ, F_C and the extras
+    are the only tangents through the friction model)."""
+
+    def nat(th):
+        mp, ex = natural(cand, th, sc, mask5, fixed5)
+        return jnp.stack([mp.mass, mp.viscous, mp.offset]), jnp.stack([mp.sigma, mp.f_c, *ex])
+
+    def friction_avg(f):
+        return smooth_average(friction_force(cand, f[0], f[1], tuple(f[2 + i] for i in range(len(cand.extras))), traj, sc.dt),
+                              traj.smooth_c)
+
+    norm = jax.lax.rsqrt(jnp.maximum(jnp.sum(traj.weight), 1.0) * sc.base.loss_scale)
+    return semilinear_jacobian(theta, traj, nat, friction_avg, norm)
+
+
 # Maxwell-slip's layout check: the same model with twice the elements (maxwell_slip_like_dahl spaces
 # them evenly over 0..4 F_C/sigma, so the first break moves from 0.5 to 0.25 F_C/sigma)
 LAYOUT_CHECK = CANDIDATES["maxwell_slip"]._replace(elements=2 * MAXWELL_ELEMENTS)
-_OBJECTIVES = {cand: functools.partial(objective, cand) for cand in (*CANDIDATES.values(), LAYOUT_CHECK)}  # stable, for the jit cache
+_PROBLEMS = {cand: Problem(functools.partial(objective, cand), functools.partial(residual_jacobian, cand))
+             for cand in (*CANDIDATES.values(), LAYOUT_CHECK)}  # stable, for the jit cache
 
 
 # ----------------------------------------------------------------------------------------------
@@ -278,7 +296,7 @@ def _fit(cand: Candidate, trajs: list, scales: list[CandScale], opts: FitOptions
     th0 = np.broadcast_to(th0, (len(trajs),) + th0.shape).copy()
     sc = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *scales)
     data = (pad_stack(trajs), sc, jnp.asarray(mask5), jnp.asarray(opts.fixed_values()))
-    init, adam_chunk, lbfgs_chunk = _compiled(_OBJECTIVES[cand], opts, batch_axes=1)
+    init, adam_chunk, lbfgs_chunk = _compiled(_PROBLEMS[cand], opts, batch_axes=1)
     st, compile_s = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"model {cand.name}: {len(trajs)} fit(s)")
     vals = np.asarray(st.value)
     vals = np.where(np.isfinite(vals), vals, np.inf)

@@ -328,8 +328,12 @@ def fit_block(res: FitResult, opts: FitOptions) -> dict:
     """The ``fit`` block of one result."""
     return {
         "rmse_N": math.sqrt(res.mse), "relative_error": math.sqrt(res.objective), "iterations": res.iterations,
-        "adam_steps": opts.adam_steps, "converged": res.converged, "gradient_norm": res.gnorm,
-        "criterion": f"L-BFGS stops at ||grad|| < {opts.gtol:g} or relative loss change < {opts.ftol:g} (objective = MSE / mean force^2), max {opts.max_iter} iterations",
+        "optimizer": "LM" if opts.optimizer == "lm" else "L-BFGS",
+        "adam_steps": opts.adam_steps if opts.optimizer == "adam_lbfgs" else 0, "converged": res.converged, "gradient_norm": res.gnorm,
+        "criterion": (f"Levenberg-Marquardt stops once a Gauss-Newton step would lower the objective by < {opts.lm_tol:g} of it, "
+                      f"or ||grad|| < {opts.gtol:g} (objective = MSE / mean force^2), max {opts.max_iter} iterations"
+                      if opts.optimizer == "lm" else
+                      f"L-BFGS stops at ||grad|| < {opts.gtol:g} or relative loss change < {opts.ftol:g} (objective = MSE / mean force^2), max {opts.max_iter} iterations"),
         "seconds": res.seconds, "compile_seconds": res.compile_seconds, "run_seconds": res.seconds - res.compile_seconds,
         "starts": int(len(res.start_objectives)), "best_start": res.start,
         "start_relative_errors": [math.sqrt(v) if math.isfinite(v) else None for v in np.asarray(res.start_objectives, float).tolist()],

@@ -21,8 +21,8 @@ EMPS_MCAP = os.path.join(ROOT, "data", "emps.mcap")
 PUBLISHED = {"mass": 95.1089, "viscous": 203.5034, "f_c": 20.3935, "force_offset": -3.1648}
 
 
-def _sim_prep(seed, **kw):
-    d = simulate_log(20, seed, force_noise_std=0.01, **kw)
+def _sim_prep(seed, moves=20, **kw):
+    d = simulate_log(moves, seed, force_noise_std=0.01, **kw)
     return M.prepare(d["t"], d["position"], d["force"], quantum_m=61e-12, sample_rate_hz=8000.0), d
 
 
@@ -104,6 +104,78 @@ def test_gradient_matches_finite_differences():
         e[i] = 1e-5
         fd = (float(f(th + e)) - float(f(th - e))) / 2e-5
         assert abs(g[i] - fd) <= 1e-5 * max(abs(fd), 1e-3), (i, g[i], fd)
+
+
+def test_structured_jacobian_equals_jacfwd_of_the_residuals():
+    """The Levenberg–Marquardt Jacobian carries only the friction parameters through the friction
+    scan: it must equal jax.jacfwd of the plain residual vector, and Σ r² the objective."""
+    from identification.fit import residual_jacobian
+
+    prep, _ = _sim_prep(3, moves=6, sigma=8e6, f_c=0.62, mass=1.8)
+    traj = jax.tree.map(jnp.asarray, prep.traj)
+    structured = jax.jit(residual_jacobian)
+    plain = jax.jit(lambda t, sc, mask, fixed: M.residuals(to_params(t, sc, mask, fixed), traj))
+    plain_jac = jax.jit(jax.jacfwd(plain))
+    for opts in (FitOptions(), FitOptions(fit=("sigma", "f_c", "offset"), fixed=(("mass", 1.8),))):
+        _, scale, _ = initial_guess(prep, opts)
+        sc = jax.tree.map(jnp.asarray, scale)
+        mask, fixed = jnp.asarray(opts.fit_mask()), jnp.asarray(opts.fixed_values())
+        th = jnp.array([0.3, -0.2, 0.1, 0.5, -0.3])
+        r, J = structured(th, traj, sc, mask, fixed)
+        norm = 1.0 / math.sqrt(float(np.sum(prep.traj.weight)) * float(scale.loss_scale))
+        np.testing.assert_allclose(r, plain(th, sc, mask, fixed) * norm, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(r))))
+        J_ref = plain_jac(th, sc, mask, fixed) * norm
+        np.testing.assert_allclose(J, J_ref, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(J_ref))))
+        assert abs(float(r @ r) / float(objective(th, traj, sc, mask, fixed)) - 1) < 1e-12
+        assert not np.any(np.asarray(J)[:, ~np.asarray(mask)])  # a fixed parameter has no column
+
+
+def test_levenberg_marquardt_reaches_scipys_least_squares_optimum():
+    """Independent optimiser as the reference: scipy's trust-region least squares on the same
+    residual vector; the LM fit (default) and Adam + L-BFGS must both reach its optimum."""
+    from scipy.optimize import least_squares
+
+    prep, _ = _sim_prep(5, moves=8, sigma=6e6, f_c=0.55, mass=1.6, force_offset=0.02)
+    opts = FitOptions()
+    _, scale, _ = initial_guess(prep, opts)
+    traj, sc = jax.tree.map(jnp.asarray, prep.traj), jax.tree.map(jnp.asarray, scale)
+    mask, fixed = jnp.asarray(opts.fit_mask()), jnp.asarray(opts.fixed_values())
+    res = jax.jit(lambda t: M.residuals(to_params(t, sc, mask, fixed), traj))
+    jac = jax.jit(jax.jacfwd(lambda t: M.residuals(to_params(t, sc, mask, fixed), traj)))
+    ref = least_squares(lambda t: np.asarray(res(jnp.asarray(t))), np.zeros(5), jac=lambda t: np.asarray(jac(jnp.asarray(t))),
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15, method="trf")
+    p_ref = np.asarray(jnp.stack(to_params(jnp.asarray(ref.x), sc, mask, fixed)))
+    (lm,) = fit_logs([prep], FitOptions())
+    (ab,) = fit_logs([prep], FitOptions(optimizer="adam_lbfgs"))
+    assert lm.converged and lm.iterations < 30
+    for r in (lm, ab):
+        np.testing.assert_allclose(r.params[:3], p_ref[:3], rtol=1e-7)
+        np.testing.assert_allclose(r.params[3:], p_ref[3:], rtol=0, atol=1e-7 * float(scale.f_c))
+        assert abs(r.objective / (2 * ref.cost / float(np.sum(prep.traj.weight)) / float(scale.loss_scale)) - 1) < 1e-10
+
+
+def test_levenberg_marquardt_from_a_far_sigma():
+    """σ guessed 12× too small: one of the default starts (σ × 4^±1 around the guess) must reach the
+    optimum of a start at the guess that is right."""
+    import identification.fit as F
+
+    prep, _ = _sim_prep(3, sigma=8e6, f_c=0.62, mass=1.8)
+    (good,) = fit_logs([prep], FitOptions())
+    real_guess = F.initial_guess
+
+    def bad_guess(p, o):
+        p0, scale, notes = real_guess(p, o)
+        p0 = p0.copy()
+        p0[0] /= 12.0
+        return p0, scale._replace(sigma=np.float64(p0[0])), notes
+
+    F.initial_guess = bad_guess
+    try:
+        (far,) = fit_logs([prep], FitOptions())
+    finally:
+        F.initial_guess = real_guess
+    assert far.converged
+    np.testing.assert_allclose(far.params[:3], good.params[:3], rtol=1e-7)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -33,8 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             help=f"fix {name.replace('-', '_')} to this value [{unit}] instead of fitting it")
     parser.add_argument("--pooled", action="store_true", help="also fit one shared model to all logs (used as the nominal)")
     parser.add_argument("--starts", type=_positive_int, default=3, help="starts per log, sigma spread x4 around the guess (default %(default)s)")
-    parser.add_argument("--max-iter", type=int, default=200, help="L-BFGS iterations at most (default %(default)s)")
-    parser.add_argument("--adam-steps", type=int, default=150, help="Adam steps before L-BFGS (default %(default)s)")
+    parser.add_argument("--max-iter", type=int, default=200, help="optimiser iterations at most (default %(default)s)")
+    parser.add_argument("--optimizer", choices=("lm", "adam_lbfgs"), default="lm",
+                        help="Levenberg-Marquardt on the force residuals (default), or optax Adam then L-BFGS on their mean square")
+    parser.add_argument("--adam-steps", type=int, default=150, help="Adam steps before L-BFGS, --optimizer adam_lbfgs only (default %(default)s)")
     parser.add_argument("--cutoff-hz", type=float, default=None, help="low-pass cutoff for velocity/acceleration [Hz] (default 0.15 x sample rate)")
     parser.add_argument("--force-timing", choices=("zoh", "sampled"), default=None,
                         help="how the logged force relates to the plant's: zoh (held until the next sample, what a digital servo does) "
@@ -77,7 +79,7 @@ def print_table(label: str, entry: dict, file=None) -> None:
     fit = entry["fit"]
     print(f"\n{label}", file=file)
     timing = entry.get("log", {}).get("force_timing")
-    print(f"  rms force error {fit['rmse_N']:.4g} N ({fit['relative_error']:.3%}), {fit['iterations']} L-BFGS iterations, "
+    print(f"  rms force error {fit['rmse_N']:.4g} N ({fit['relative_error']:.3%}), {fit['iterations']} {fit.get('optimizer', 'L-BFGS')} iterations, "
           f"{'converged' if fit['converged'] else 'NOT converged'}, {fit['seconds']:.1f} s"
           + (f", force timing {timing}" if timing else ""), file=file)
     print(f"  {'parameter':<13}{'value':>12}  {'95% interval':<28}{'unit':<8}identified", file=file)
@@ -104,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
 
     result = identify(args.logs, fit=args.fit, fixed=_fixed(args), pooled=args.pooled, force_timing=args.force_timing,
                       cutoff_hz=args.cutoff_hz, interval=args.interval, approximation=not args.no_approximation, method=args.method,
-                      starts=args.starts, max_iter=args.max_iter, adam_steps=args.adam_steps, drive=args.drive,
+                      starts=args.starts, max_iter=args.max_iter, optimizer=args.optimizer, adam_steps=args.adam_steps, drive=args.drive,
                       play_counts=args.play_counts, decimate_by=args.decimate, model_check=not args.no_model_check,
                       models=args.models, verbose=not args.quiet, mapping=mapping_from_args(args))
     doc = result.document

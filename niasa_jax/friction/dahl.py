@@ -50,6 +50,7 @@ _TAYLOR = tuple(1.0 / math.factorial(i) for i in range(13, -1, -1))  # e^r, |r| 
 _A_MAX = 40.0  # beyond it 1 − e^{−a} rounds to 1 in float64 however e^{−a} is computed
 
 
+@jax.custom_jvp
 def exp_neg(a: Array) -> Array:
     r"""$e^{-a}$ for $a \ge 0$ in float64, within 1 ulp of glibc's ``exp`` (3e6 points on [0, 40]; XLA's: 2).
 
@@ -60,7 +61,7 @@ def exp_neg(a: Array) -> Array:
     multiply-adds only, ~20 % more float64 engine throughput (``benchmarks/roofline.py``).
     ``a`` is clamped to 40, where $1 - e^{-a}$ is already exactly 1, which keeps $2^n$ normal.
     Other precisions use ``jnp.exp`` (XLA's float32 ``exp`` has no division and is faster than this).
-    The gradient is $-e^{-a}$ as for ``exp`` (``n`` is piecewise constant).
+    Its derivative is defined as $-e^{-a}$ from the primal (``custom_jvp``), zero beyond the clamp.
     """
     a = jnp.asarray(a)
     if a.dtype != jnp.float64:
@@ -73,6 +74,16 @@ def exp_neg(a: Array) -> Array:
         p = p * r + c
     two_n = jax.lax.bitcast_convert_type(jax.lax.shift_left(n.astype(jnp.int64) + 1023, jnp.int64(52)), jnp.float64)
     return p * two_n
+
+
+@exp_neg.defjvp
+def _exp_neg_jvp(primals, tangents):
+    # d/da e^{-a} = -e^{-a}, from the primal itself: one multiply per tangent instead of the
+    # polynomial's derivative (measured: the per-sample tangents of the identifier's friction force
+    # were 6x the cost of the force itself); zero beyond the clamp, as the clamped primal is constant
+    (a,), (da,) = primals, tangents
+    y = exp_neg(a)
+    return y, jnp.where(jnp.asarray(a) < _A_MAX, -y * da, jnp.zeros_like(y))
 
 
 def dahl_step(force: Array, dx: Array, sigma: Array, f_c: Array) -> Array:
