@@ -7,7 +7,8 @@ F_C = 0.62 N, m = 1.8 kg), writes it as MCAP, then times in the same process
 
 * ``identification.identify`` with its defaults (load, prepare, the fit and its second-cutoff copy
   batched, intervals, checks; compile and run seconds apart) — the target is < 30 s on 2 cores;
-* ``identification.fit.fit_logs`` alone (Adam + L-BFGS, 3 starts vmapped, jitted);
+* ``identification.fit.fit_logs`` alone, 3 starts vmapped, jitted: Levenberg–Marquardt (the
+  default) and optax Adam + L-BFGS (``--optimizer adam_lbfgs``);
 * ``scipy.optimize.least_squares`` (TRF) on the same residual vector, once with the exact JAX
   Jacobian (``jax.jacfwd``, jitted) and once with scipy's 2-point finite differences,
 
@@ -75,11 +76,12 @@ def speed(args) -> dict:
     prep = result.prepared[0]
     n = prep.position.size
     opts = FitOptions(starts=args.starts)
-    t0 = time.perf_counter()
-    (res,) = fit_logs([prep], opts)
-    rows.append({"method": f"fit_logs alone (Adam+L-BFGS, {opts.starts} starts, incl. compile)", "seconds": time.perf_counter() - t0,
-                 "compile_seconds": res.compile_seconds, "params": res.params.tolist(), "relative_error": math.sqrt(res.objective),
-                 "iterations": res.iterations, "evaluations": None, "converged": res.converged})
+    for optimizer, label in (("lm", "Levenberg-Marquardt, the default"), ("adam_lbfgs", "optax Adam + L-BFGS")):
+        t0 = time.perf_counter()
+        (res,) = fit_logs([prep], FitOptions(starts=args.starts, optimizer=optimizer))
+        rows.append({"method": f"fit_logs alone ({label}, {opts.starts} starts, incl. compile)", "seconds": time.perf_counter() - t0,
+                     "compile_seconds": res.compile_seconds, "params": res.params.tolist(), "relative_error": math.sqrt(res.objective),
+                     "iterations": res.iterations, "evaluations": None, "converged": res.converged})
 
     # scipy on the same residuals, same parameter map, from the same initial guess (start 0)
     from scipy.optimize import least_squares
