@@ -146,7 +146,7 @@ def test_levenberg_marquardt_reaches_scipys_least_squares_optimum():
                         xtol=1e-15, ftol=1e-15, gtol=1e-15, method="trf")
     p_ref = np.asarray(jnp.stack(to_params(jnp.asarray(ref.x), sc, mask, fixed)))
     (lm,) = fit_logs([prep], FitOptions())
-    (ab,) = fit_logs([prep], FitOptions(optimizer="adam_lbfgs"))
+    (ab,) = fit_logs([prep], FitOptions(optimizer="adam_lbfgs", starts=1))
     assert lm.converged and lm.iterations < 30
     for r in (lm, ab):
         np.testing.assert_allclose(r.params[:3], p_ref[:3], rtol=1e-7)
