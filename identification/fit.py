@@ -432,8 +432,8 @@ def _make_lm(jac: Callable, opts: FitOptions):
     def lm_chunk(st: LMState, *data) -> LMState:
         stop = st.it + opts.chunk
 
-        def cond(s):
-            return (~s.done) & (s.it < jnp.minimum(stop, opts.max_iter))
+        def cond(s):  # a start whose objective is not finite cannot move (no step is accepted): it stops
+            return (~s.done) & jnp.isfinite(s.value) & (s.it < jnp.minimum(stop, opts.max_iter))
 
         def body(s):
             step = _gauss_newton(s.grad, s.hess, s.lam)
@@ -524,7 +524,8 @@ def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: s
     while True:
         st = lbfgs_chunk(st, *data)
         it, done = np.asarray(st.it), np.asarray(st.done)
-        finished = bool(np.all(done | (it >= opts.max_iter)))
+        stuck = ~np.isfinite(np.asarray(st.value)) if adam_chunk is None else False  # LM stops such a start
+        finished = bool(np.all(done | stuck | (it >= opts.max_iter)))
         if live or (opts.verbose and finished):  # a live line on a terminal, one final line in a log
             print(f"\r  {label}: {name} {int(it.max())}/{opts.max_iter}, converged {int(done.sum())}/{done.size}, "
                   f"best rel. error {math.sqrt(float(jnp.min(st.value))):.4%}  ({time.perf_counter() - t0:.1f} s)   ", end="", file=sys.stderr, flush=True)

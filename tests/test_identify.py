@@ -584,3 +584,26 @@ def test_identify_api_equals_cli(tmp_path):
     res.save(tmp_path / "again.json")
     same(json.loads((tmp_path / "again.json").read_text()), cli)
     assert set(identification.__all__) >= {"identify", "Identification", "load_log", "write_log", "StageLog"}
+
+
+def test_levenberg_marquardt_on_a_toy_problem_and_a_start_that_is_not_finite():
+    """_make_lm alone on y = a e^{-k t} (scipy's least_squares as the reference); a start whose
+    residuals are NaN stops at once and is not reported converged, the other converges."""
+    from scipy.optimize import least_squares
+
+    import identification.fit as F
+
+    t = np.linspace(0.0, 3.0, 60)
+    y = 2.5 * np.exp(-1.3 * t) + 0.01 * np.random.default_rng(0).normal(size=t.size)
+
+    def jac(theta, tt, yy):
+        f = lambda th: yy - th[0] * jnp.exp(-th[1] * tt)  # noqa: E731
+        return f(theta), jax.jacfwd(f)(theta)
+
+    init, chunk = F._make_lm(jac, FitOptions(max_iter=100))
+    run = jax.jit(jax.vmap(lambda th: chunk(init(th, t, y), t, y)))
+    st = run(jnp.array([[1.0, 0.5], [np.nan, 1.0]]))
+    ref = least_squares(lambda th: y - th[0] * np.exp(-th[1] * t), [1.0, 0.5], xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    assert bool(st.done[0]) and int(st.it[0]) < 30
+    np.testing.assert_allclose(np.asarray(st.theta[0]), ref.x, rtol=1e-7)  # lm_tol: ~1e-5 standard errors here
+    assert not bool(st.done[1]) and int(st.it[1]) == 0
