@@ -372,15 +372,26 @@ def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.nd
     return dx, branch, disp, branch_dx
 
 
+def bucket_length(n: int) -> int:
+    """``n`` rounded up to a coarse grid (m·2^e, 8 ≤ m < 16: at most 12.5 % more), so that logs of
+    similar lengths share one compiled fit program (the in-process and persistent caches are keyed
+    by shape)."""
+    if n <= 64:
+        return int(n)
+    step = 1 << (int(n).bit_length() - 4)
+    return int(-(-n // step) * step)
+
+
 def pad_stack(trajs: list[Trajectory]) -> Trajectory:
-    """Stack trajectories into one batch (leading axis), each field zero-padded to the longest
-    (weight 0, increments 0: padding samples continue the last branch without moving)."""
+    """Stack trajectories into one batch (leading axis), each field zero-padded to the longest,
+    rounded up by :func:`bucket_length` (weight 0, increments 0: padding samples continue the last
+    branch without moving, padding branches have no displacement, so the fit is unchanged)."""
 
     def stack(field):
         arrs = [np.asarray(getattr(tr, field)) for tr in trajs]
         if arrs[0].ndim == 0:  # per-log scalars
             return np.stack(arrs)
-        n = max(a.shape[0] for a in arrs)
+        n = bucket_length(max(a.shape[0] for a in arrs))
         if field == "branch":  # padding samples stay in the log's last branch
             return np.stack([np.pad(a, (0, n - a.shape[0]), mode="edge") for a in arrs])
         return np.stack([np.pad(a, (0, n - a.shape[0])) for a in arrs])

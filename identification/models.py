@@ -310,6 +310,18 @@ def _jnp(tree):
     return jax.tree.map(jnp.asarray, tree)
 
 
+# the log is an argument of these (a closure over it would bake it in as constants and compile
+# again for every log)
+_predict_force = jax.jit(predict_force, static_argnums=0)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _residuals_and_jacobian(cand: Candidate, theta, traj, sc, mask5, fixed5):
+    """Unscaled residuals (n,) and ∂r/∂θ (n, 5 + E) of ``cand`` at θ."""
+    f = lambda t: residuals(cand, t, traj, sc, mask5, fixed5)  # noqa: E731
+    return f(theta), jax.jacfwd(f)(theta)
+
+
 def _parameters(cand: Candidate, theta, prep: Prepared, sc: CandScale, opts: FitOptions, interval: str, theta_alt) -> tuple[dict, dict]:
     """Values and 95 % intervals (the chosen interval method in the fit coordinates θ), and the
     residual statistics of the fit to the whole log."""
@@ -328,9 +340,8 @@ def _parameters(cand: Candidate, theta, prep: Prepared, sc: CandScale, opts: Fit
     def r_of_delta(delta):
         return residuals(cand, th.at[idx].add(delta), traj, scj, m5, f5)
 
-    zero = jnp.zeros(idx.size)
-    r, J = jax.jit(lambda d: (r_of_delta(d), jax.jacfwd(r_of_delta)(d)))(zero)  # one compiled pass
-    r, J = np.asarray(r), np.asarray(J)
+    r, J = _residuals_and_jacobian(cand, th, traj, scj, m5, f5)  # one compiled pass
+    r, J = np.asarray(r), np.asarray(J)[:, idx]
     w = np.asarray(prep.traj.weight)
     blocks = prep.blocks if prep.blocks is not None else np.zeros(r.size, np.int64)
     lin = {"r": r, "J": J, "du": None, "idx": list(idx), "w": w, "r_of_delta": r_of_delta}
@@ -388,7 +399,7 @@ def _heldout_sse(cand: Candidate, thetas, prep: Prepared, sc: CandScale, opts: F
     """Per-move held-out SSE [N²] and force sum of squares [N²] (G,) over all folds."""
     traj, scj = _jnp(prep.traj), _jnp(sc)
     m5, f5 = jnp.asarray(opts.fit_mask()), jnp.asarray(opts.fixed_values())
-    pred = jax.jit(lambda th: predict_force(cand, th, traj, scj, m5, f5))
+    pred = lambda th: _predict_force(cand, th, traj, scj, m5, f5)  # noqa: E731
     blocks = prep.blocks if prep.blocks is not None else np.zeros(traj.force.size, np.int64)
     nb = int(blocks.max()) + 1
     sse, ssf = np.zeros(nb), np.zeros(nb)

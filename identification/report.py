@@ -23,6 +23,7 @@ A fitted parameter is **not identified** when any of these holds:
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -108,6 +109,32 @@ def _u_map(p_hat: np.ndarray, du: np.ndarray, idx: list[int]):
     return p_of
 
 
+def _p_at(delta, p_hat, du, idx: tuple[int, ...]):
+    """:func:`_u_map`'s map with the optimum and the steps as arguments (traced, not constants)."""
+    is_log = np.array([PARAM_NAMES[i] in LOG_PARAMS for i in idx])
+    ii = np.asarray(idx, dtype=np.int64)
+    step = jnp.where(is_log, p_hat[ii] * jnp.expm1(delta), du[ii] * delta)
+    return p_hat + step @ jnp.asarray(np.eye(5)[ii])
+
+
+@functools.partial(jax.jit, static_argnames=("idx", "residual_fn"))
+def _residuals_and_jacobian(delta, p_hat, du, traj, idx, residual_fn):
+    """r (n,) and ∂r/∂Δu (n, k) at Δu = ``delta``; the log is an argument, so one compiled program
+    serves every log of the same length (a closure over it would bake the log in as constants and
+    compile again for each one)."""
+
+    def r_of(d):
+        pv = _p_at(d, p_hat, du, idx)
+        return residual_fn(ModelParams(*(pv[i] for i in range(5))), traj)
+
+    return r_of(delta), jax.jacfwd(r_of)(delta)
+
+
+@functools.partial(jax.jit, static_argnames=("residual_fn",))
+def _sum_of_squares(pv, traj, residual_fn):
+    return jnp.sum(residual_fn(ModelParams(*(pv[i] for i in range(5))), traj) ** 2)
+
+
 def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=residuals) -> dict:
     """Residuals r (n,), their Jacobian J (n, k) in the fit coordinates u at ``p``, and the maps
     (``du``: dp/du per parameter; ``ref``: the linear parameters' references; ``r_of_delta``)."""
@@ -124,12 +151,12 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
         pv = p_of(delta)
         return residual_fn(ModelParams(*(pv[i] for i in range(5))), tr)
 
-    zero = jnp.zeros(len(idx))
     if idx:  # one compiled pass for residuals and Jacobian (eagerly, every scan would compile on its own)
-        r, J = jax.jit(lambda d: (r_of_delta(d), jax.jacfwd(r_of_delta)(d)))(zero)
+        r, J = _residuals_and_jacobian(jnp.zeros(len(idx)), jnp.asarray(p, jnp.float64), jnp.asarray(du, jnp.float64), traj,
+                                       tuple(idx), residual_fn)
         r, J = np.asarray(r), np.asarray(J)
     else:
-        r = np.asarray(jax.jit(r_of_delta)(zero))
+        r = np.asarray(residual_fn(ModelParams(*(jnp.asarray(p[i]) for i in range(5))), traj))
         J = np.zeros((r.size, 0))
     return {"r": r, "J": J, "du": du, "ref": ref, "idx": idx, "r_of_delta": r_of_delta, "p_of": p_of, "traj": traj, "N": N,
             "w": np.asarray(w)}
@@ -248,7 +275,8 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     noise = mse * math.sqrt(2.0 * kappa / max(N, 1.0))
     diag["loss_noise_N2"] = noise
     traj = lin["traj"]
-    lossf = jax.jit(lambda pv: jnp.sum(residual_fn(ModelParams(*(pv[i] for i in range(5))), traj) ** 2) / max(N, 1.0))
+    def lossf(pv):
+        return _sum_of_squares(jnp.asarray(pv, jnp.float64), traj, residual_fn) / max(N, 1.0)
 
     for i, name in enumerate(PARAM_NAMES):
         entry: dict[str, Any] = {"value": float(p[i]), "unit": PARAM_UNITS[name], "ci95": None, "identified": False}

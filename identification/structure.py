@@ -29,6 +29,7 @@ under a correct model they explain about (features)/(effective samples), a few p
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -39,17 +40,25 @@ MISFIT_FRACTION = 0.5
 SIGMA_SHIFT_REL = 0.01
 
 
-def features(prep, sigma: float, f_c: float) -> np.ndarray:
-    """Feature columns Z (n, 1 + len(KNOTS) − 1) of the Dahl pre-rolling state (module docstring)."""
+@jax.jit
+def _dahl_force_and_starts(sigma, f_c, branch_dx, branch, disp):
+    """Dahl force at every sample and at every branch start (one compiled program for any log of
+    these shapes; eager scans would compile anew on each call)."""
     from niasa_jax.friction import Dahl
 
     from .model import branch_starts, friction_branches
 
-    tr = prep.traj
     fp = Dahl.params(sigma, f_c)
-    bdx, br, disp = jnp.asarray(tr.branch_dx), jnp.asarray(tr.branch), jnp.asarray(tr.disp)
-    fr = np.asarray(friction_branches(Dahl(), fp, bdx, br, disp))
-    fb = np.asarray(Dahl().force(fp, branch_starts(Dahl(), fp, bdx)))[tr.branch]
+    return (friction_branches(Dahl(), fp, branch_dx, branch, disp),
+            Dahl().force(fp, branch_starts(Dahl(), fp, branch_dx)))
+
+
+def features(prep, sigma: float, f_c: float) -> np.ndarray:
+    """Feature columns Z (n, 1 + len(KNOTS) − 1) of the Dahl pre-rolling state (module docstring)."""
+    tr = prep.traj
+    fr, fb = (np.asarray(a) for a in _dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jnp.asarray(tr.branch_dx),
+                                                             jnp.asarray(tr.branch), jnp.asarray(tr.disp)))
+    fb = fb[tr.branch]
     s = np.sign(tr.disp)  # the branch's direction (samples with disp = 0 have all features 0)
     yb = np.clip(1.0 - s * fb / f_c, 1e-12, 2.0)
     xi = sigma * np.abs(tr.disp) / f_c
