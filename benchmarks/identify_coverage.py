@@ -11,8 +11,9 @@ functions ``identification.identify`` calls: one batch per setting, the second-c
 included) and counts, for each fitted parameter and interval method, how often the 95 % interval
 holds the truth.  Methods compared (``identification.intervals``): leave-one-move-out jackknife,
 cluster sandwich, block bootstrap (200 replicates, vmapped Gauss–Newton refits; ``--bootstrap-seeds``
-per setting), and the former Gauss–Newton × autocorrelation factor — each with and without the
-derivative filter's systematic part (the fit at 4/3 of the cutoff).  Prints a table and writes JSON.
+per setting), and the former Gauss–Newton × autocorrelation factor — each without the
+derivative filter's systematic part, with it from the fit at 4/3 of the cutoff ("+approx"), and
+with the larger of the shifts to 4/3 and to 3/4 of the cutoff ("+approx2", probes on both sides).  Prints a table and writes JSON.
 """
 
 from __future__ import annotations
@@ -78,15 +79,17 @@ def main(argv=None) -> int:
         logs = [load_log(s.path()) for s in specs]
         preps = [prepare_log(lg) for lg in logs]
         alts = [prepare_log(lg, cutoff_hz=p.cutoff_hz * APPROXIMATION_CUTOFF_RATIO) for lg, p in zip(logs, preps)]
-        res = fit_logs(preps + alts, opts)
-        main_r, alt_r = res[: len(preps)], res[len(preps):]
+        lows = [prepare_log(lg, cutoff_hz=p.cutoff_hz / APPROXIMATION_CUTOFF_RATIO) for lg, p in zip(logs, preps)]
+        res = fit_logs(preps + alts + lows, opts)
+        n_l = len(preps)
+        main_r, alt_r, low_r = res[:n_l], res[n_l:2 * n_l], res[2 * n_l:]
         truth = {k: st["truth"][k] for k in PARAMS}
-        counts = {f"{m}{suffix}": {k: 0 for k in PARAMS} for m in METHODS for suffix in ("", "+approx")}
+        counts = {f"{m}{suffix}": {k: 0 for k in PARAMS} for m in METHODS for suffix in ("", "+approx", "+approx2")}
         n_method = {key: 0 for key in counts}
         errors = {k: [] for k in PARAMS}
         half = {key: {k: [] for k in PARAMS} for key in counts}
         flagged = 0
-        for i, (prep, r, ra) in enumerate(zip(preps, main_r, alt_r)):
+        for i, (prep, r, ra, rl) in enumerate(zip(preps, main_r, alt_r, low_r)):
             # one linearisation per log serves every method (the costly part: a compiled Jacobian)
             lin = linearise(prep, np.asarray(r.params), opts.fit_mask())
             blocks = prep.blocks if prep.blocks is not None else np.zeros(lin["r"].size, np.int64)
@@ -94,7 +97,7 @@ def main(argv=None) -> int:
             for m in METHODS:
                 if m == "bootstrap" and i >= args.bootstrap_seeds:
                     continue
-                for suffix, p_alt in (("", None), ("+approx", ra.params)):
+                for suffix, p_alt in (("", None), ("+approx", ra.params), ("+approx2", [ra.params, rl.params])):
                     lo_u, hi_u, _ = interval_u(lin, blocks, np.asarray(r.params), m, p_alt=p_alt)
                     key = m + suffix
                     n_method[key] += 1

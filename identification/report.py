@@ -192,9 +192,9 @@ def interval_u(lin: dict, blocks: np.ndarray, p: np.ndarray, interval: str, *, p
     """95 % interval of the fitted coordinates u around the optimum, ``(lo_u, hi_u, diagnostics)``.
 
     ``lin`` is :func:`linearise`'s result at ``p``; ``interval`` one of
-    :data:`identification.intervals.INTERVAL_METHODS`; ``p_alt`` (natural units (5,)) the same
-    parameters from the fit at the second cutoff, whose difference is added (×1.96, in quadrature)
-    as the derivative filter's systematic part.  One linearisation serves every method
+    :data:`identification.intervals.INTERVAL_METHODS`; ``p_alt`` (natural units (5,), or a list of
+    them) the same parameters from fits at other cutoffs, whose largest difference is added (×1.96,
+    in quadrature) as the derivative filter's systematic part.  One linearisation serves every method
     (``benchmarks/identify_coverage.py`` compares them on the same fits)."""
     if interval not in INTERVAL_METHODS:
         raise ValueError(f"interval method must be one of {', '.join(INTERVAL_METHODS)}, got {interval!r}")
@@ -213,8 +213,11 @@ def interval_u(lin: dict, blocks: np.ndarray, p: np.ndarray, interval: str, *, p
         diag["bootstrap_replicates"] = int(reps.shape[0])
         lo_u, hi_u = np.percentile(reps, 2.5, axis=0), np.percentile(reps, 97.5, axis=0)
     if p_alt is not None:
-        pa = np.asarray(p_alt, np.float64)
-        sys_u = np.array([math.log(pa[i] / p[i]) if PARAM_NAMES[i] in LOG_PARAMS else (pa[i] - p[i]) / du[i] for i in idx])
+        probes = [np.asarray(a, np.float64) for a in (p_alt if isinstance(p_alt, (list, tuple)) else [p_alt])]
+        # each probe's shift in the fit coordinates; several probes (cutoffs on both sides): the largest
+        shifts = np.array([[math.log(pa[i] / p[i]) if PARAM_NAMES[i] in LOG_PARAMS else (pa[i] - p[i]) / du[i] for i in idx]
+                           for pa in probes])
+        sys_u = np.max(np.abs(shifts), axis=0)
         diag["approximation_u"] = sys_u.tolist()
         lo_u = -np.hypot(lo_u, Z975 * sys_u)
         hi_u = np.hypot(hi_u, Z975 * sys_u)
