@@ -143,9 +143,9 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
         interval: how the 95 % intervals are computed (``identification.intervals``):
             ``"jackknife"`` (default, leave-one-move-out), ``"sandwich"``, ``"bootstrap"`` or
             ``"gauss_newton"``.
-        approximation: also fit at 4/3 of the cutoff and add the difference to the intervals as the
-            derivative filter's systematic part (doubles the batch; measured to be needed for
-            coverage on noise-free logs, ``docs/identification.md``).
+        approximation: also fit at 4/3 and at 3/4 of the cutoff and add the larger difference to the
+            intervals as the derivative filter's systematic part (triples the batch; measured to be
+            needed for coverage on noise-free logs, ``docs/identification.md``).
         method: ``"inverse_dynamics"`` (default), ``"simulation_error"`` (multiple shooting from
             the inverse-dynamics estimate, :mod:`identification.simfit`) or ``"both"`` (the
             simulation-error estimates are reported beside the default ones, with where they
@@ -225,26 +225,30 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
         if verbose:
             print(f"loaded {log.path}: {log.t.size} samples, {log.sample_rate_hz:g} Hz, {len(log.segments)} segment(s), "
                   f"force timing {prep.force_timing} ({src})", file=sys.stderr)
-    alts = []
+    alts, lows = [], []  # the same logs filtered at 4/3 and at 3/4 of the cutoff: the filter's systematic part
     if approximation:
         for log, prep in zip(loaded, preps):
             fc_alt = min(prep.cutoff_hz * APPROXIMATION_CUTOFF_RATIO, 0.45 * log.sample_rate_hz)
             alts.append(prepare_log(log, cutoff_hz=fc_alt, play_counts=play_counts, decimate_by=decimate_by, drive=drive,
                                     force_timing=force_timing))
+            lows.append(prepare_log(log, cutoff_hz=prep.cutoff_hz / APPROXIMATION_CUTOFF_RATIO, play_counts=play_counts,
+                                    decimate_by=decimate_by, drive=drive, force_timing=force_timing))
 
     folds = []  # the Dahl fit on each held-out fold's fitting moves (identification.models)
     if model_names is not None and "dahl" in model_names and len(preps) == 1:
         folds = [preps[0]._replace(traj=preps[0].traj._replace(weight=preps[0].traj.weight * w)) for w in heldout_masks(preps[0])[0]]
     t_fit = time.perf_counter()
-    results = fit_logs(preps + alts, opts)  # one batch: the logs and their second-cutoff copies
-    main, alt = results[: len(preps)], results[len(preps):]
+    results = fit_logs(preps + alts + lows, opts)  # one batch: the logs and their copies at the other cutoffs
+    n_logs = len(preps)
+    main, alt, low = results[:n_logs], results[n_logs:n_logs + len(alts)], results[n_logs + len(alts):]
     # a batch of its own (the optimiser's stopping looks at the whole batch, and the main fit must not
-    # depend on it); with the second cutoff it has the main batch's shapes, so no new compilation
+    # depend on it)
     dahl_folds = fit_logs(folds, opts) if folds else None
     compile_s = results[0].compile_seconds + (dahl_folds[0].compile_seconds if dahl_folds else 0.0)
     entries = []
     for i, (prep, res, info) in enumerate(zip(preps, main, infos)):
-        a = analyse(prep, res, opts, interval=interval, p_alt=alt[i].params if alt else None, model_check=model_check)
+        a = analyse(prep, res, opts, interval=interval, p_alt=[alt[i].params, low[i].params] if alt else None,
+                    model_check=model_check)
         entries.append({"parameters": a["parameters"], "fit": fit_block(res, opts), "log": log_summary(info, prep),
                         "diagnostics": a["diagnostics"], "method": "inverse_dynamics"})
     if method != "inverse_dynamics":
@@ -265,7 +269,7 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     if pooled and len(preps) > 1:
         pres = fit_pooled(preps, opts)
         compile_s += pres.compile_seconds
-        p_alt = fit_pooled(alts, opts).params if alts else None
+        p_alt = [fit_pooled(alts, opts).params, fit_pooled(lows, opts).params] if alts else None
         cat = concatenate(preps)
         a = analyse(cat, pres, opts, interval=interval, p_alt=p_alt, model_check=model_check)
         pooled_entry = {"parameters": a["parameters"], "fit": fit_block(pres, opts),

@@ -240,9 +240,10 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
 
     Args:
         interval: one of :data:`identification.intervals.INTERVAL_METHODS`.
-        p_alt: the same parameters estimated with a second, equally valid approximation (the fit at
-            another low-pass cutoff, natural units (5,)); |difference| in the fit coordinates is
-            added (×1.96, in quadrature) to each half-width as the approximation's systematic part.
+        p_alt: the same parameters estimated with other, equally valid approximations (fits at other
+            low-pass cutoffs, natural units (5,), or a list of them); the largest |difference| in the
+            fit coordinates is added (×1.96, in quadrature) to each half-width as the approximation's
+            systematic part.
         model_check: run the residual-structure check (:mod:`identification.structure`).
         lin: :func:`linearise` at ``res.params`` if already computed (it is the costly part).
     """

@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--interval", choices=("jackknife", "sandwich", "bootstrap", "gauss_newton"), default="jackknife",
                         help="95%% interval method (default %(default)s: leave-one-move-out, chosen by measured coverage)")
     parser.add_argument("--no-approximation", action="store_true",
-                        help="leave the derivative filter's systematic part (a second fit at 4/3 of the cutoff) out of the intervals")
+                        help="leave the derivative filter's systematic part (fits at 4/3 and 3/4 of the cutoff) out of the intervals")
     parser.add_argument("--method", choices=("inverse_dynamics", "simulation_error", "both"), default="inverse_dynamics",
                         help="inverse dynamic model (default), fit by simulation error (multiple shooting) from it, or both side by side")
     parser.add_argument("--no-model-check", action="store_true", help="skip the residual-structure check (model error) on sigma")
