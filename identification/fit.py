@@ -20,11 +20,15 @@ Fixed parameters (``fixed``) replace the map's output, so their gradient is exac
 objective is the mean squared force residual (:func:`identification.model.loss`) divided by the
 mean squared force, so its value is the squared relative force error.
 
-Optimiser: ``optax.adam`` for ``adam_steps`` steps (robust far from the optimum, e.g. σ off by ×16),
-(stopped early once no start improves the objective by more than ``adam_rtol`` over a chunk),
-then ``optax.lbfgs`` (zoom line search, ``optax.value_and_grad_from_state``) until the gradient
-norm falls below ``gtol`` or the relative objective change below ``ftol`` or ``max_iter``.  Several
-starts (σ spread ×4 per start around the guess) run at once; the best one per log is kept.  Logs,
+Optimiser (``FitOptions.optimizer``): ``"lm"`` (default), Levenberg–Marquardt on the force
+residuals with the structured Jacobian of :func:`semilinear_jacobian` (:func:`_make_lm`), or
+``"adam_lbfgs"``: ``optax.adam`` for ``adam_steps`` steps (stopped early once no start improves the
+objective by more than ``adam_rtol`` over a chunk), then ``optax.lbfgs`` (zoom line search,
+``optax.value_and_grad_from_state``) until the gradient norm falls below ``gtol`` or the relative
+objective change below ``ftol`` or ``max_iter``.  Both reach the same optimum (tested against
+scipy's ``least_squares``); LM needs ~5 Jacobian passes where Adam + L-BFGS needs ~200 gradient
+evaluations (``docs/identification.md``, Speed).  Several starts (σ spread ×4 per start around the
+guess) run at once; the best one per log is kept.  Logs,
 padded to one length with zero weight, are fitted in one vmapped computation (vmap over logs and
 over starts); ``pooled`` fits one parameter set to all logs together.
 """
