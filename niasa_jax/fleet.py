@@ -203,21 +203,10 @@ def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: 
     if per_trial is not None:
         Path(per_trial).mkdir(parents=True, exist_ok=True)
     runners: dict[str, ChunkRunner] = {}
-    t0 = time.perf_counter()
-    prepare_s = 0.0  # wall time of loading the programs side by side (their compile_seconds overlap)
-    if ck is None and n and len(controllers) > 1:
-        # every controller computes its first chunk: load (or compile) their programs side by side;
-        # reading an executable from the compilation cache runs outside the GIL
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(len(controllers)) as pool:
-            made = pool.map(lambda c: ChunkRunner(*studies[c], tol_m, seed, chunk, devices).prepare(), controllers)
-            runners = dict(zip(controllers, made))
-        prepare_s = time.perf_counter() - t0
-    prepared = set(runners)
     kept: dict[str, list[dict[str, np.ndarray]]] = {c: [] for c in controllers}
     computed = reused = computed_trials = trials_run = 0
     reached = None
+    t0 = time.perf_counter()
     try:
         for lo in range(0, n, chunk):
             j, cidx = lo // chunk, idx[lo:lo + chunk]
@@ -267,7 +256,7 @@ def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: 
         if ck is not None:
             ck.close()
     seconds = time.perf_counter() - t0
-    compile_s = prepare_s + sum(r.compile_seconds for c, r in runners.items() if c not in prepared)
+    compile_s = sum(r.compile_seconds for r in runners.values())
     run_s = seconds - compile_s
     out: dict[str, Any] = {
         "stats": stats, "paired": pairs, "trials_run": trials_run, "n_steps": n_steps, "tolerances_nm": tol_nm,

@@ -359,13 +359,6 @@ class ChunkRunner:
             _EXECUTABLES.move_to_end(key)
         return exe
 
-    def prepare(self) -> "ChunkRunner":
-        """Compile (or load) the chunk program now, ahead of the first chunk; returns self."""
-        if self._exe is None:
-            idx_dev = jax.device_put(jnp.zeros(self.chunk, dtype=jnp.uint32), self._sharded)
-            self._exe = self._executable(idx_dev)
-        return self
-
     def __call__(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """Per-trial metrics and draws (NumPy, leading axis = trial) of the trials ``idx`` (at most ``chunk``)."""
         idx = np.asarray(idx, dtype=np.int64)
