@@ -317,9 +317,11 @@ _predict_force = jax.jit(predict_force, static_argnums=0)
 
 @functools.partial(jax.jit, static_argnums=0)
 def _residuals_and_jacobian(cand: Candidate, theta, traj, sc, mask5, fixed5):
-    """Unscaled residuals (n,) and ∂r/∂θ (n, 5 + E) of ``cand`` at θ."""
-    f = lambda t: residuals(cand, t, traj, sc, mask5, fixed5)  # noqa: E731
-    return f(theta), jax.jacfwd(f)(theta)
+    """Unscaled residuals (n,) and ∂r/∂θ (n, 5 + E) of ``cand`` at θ: :func:`residual_jacobian`
+    (the fit's structured Jacobian) without its normalisation."""
+    r, J = residual_jacobian(cand, theta, traj, sc, mask5, fixed5)
+    unscale = jnp.sqrt(jnp.maximum(jnp.sum(traj.weight), 1.0) * sc.base.loss_scale)
+    return r * unscale, J * unscale
 
 
 def _parameters(cand: Candidate, theta, prep: Prepared, sc: CandScale, opts: FitOptions, interval: str, theta_alt) -> tuple[dict, dict]:

@@ -96,25 +96,19 @@ class _Reasons:
         return bool(self.codes)
 
 
-def _u_map(p_hat: np.ndarray, du: np.ndarray, idx: list[int]):
-    """Natural parameters (5,) as a function of the fit-coordinate step Δu (k,) from the optimum:
-    log parameters p̂·e^Δu, linear ones p̂ + ref·Δu."""
-    is_log = np.array([PARAM_NAMES[i] in LOG_PARAMS for i in idx])
-    sel = np.eye(5)[idx]  # (k, 5)
-
-    def p_of(delta):
-        step = jnp.where(is_log, p_hat[idx] * jnp.expm1(delta), du[idx] * delta)
-        return jnp.asarray(p_hat) + step @ sel
-
-    return p_of
-
-
 def _p_at(delta, p_hat, du, idx: tuple[int, ...]):
-    """:func:`_u_map`'s map with the optimum and the steps as arguments (traced, not constants)."""
+    """Natural parameters (5,) at the fit-coordinate step Δu = ``delta`` (k,) from the optimum
+    ``p_hat``: log parameters p̂·e^Δu, linear ones p̂ + du·Δu (``idx``: the fitted parameters)."""
     is_log = np.array([PARAM_NAMES[i] in LOG_PARAMS for i in idx])
     ii = np.asarray(idx, dtype=np.int64)
+    p_hat, du = jnp.asarray(p_hat), jnp.asarray(du)
     step = jnp.where(is_log, p_hat[ii] * jnp.expm1(delta), du[ii] * delta)
     return p_hat + step @ jnp.asarray(np.eye(5)[ii])
+
+
+def _u_map(p_hat: np.ndarray, du: np.ndarray, idx: list[int]):
+    """:func:`_p_at` as a function of Δu alone, for this optimum and these steps."""
+    return lambda delta: _p_at(delta, p_hat, du, tuple(idx))
 
 
 @functools.partial(jax.jit, static_argnames=("idx", "residual_fn"))
