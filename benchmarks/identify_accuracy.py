@@ -91,7 +91,8 @@ def row(label: str, truth: dict, path: str, kw: dict) -> dict:
     res = identify(path, **kw)
     ps = res.parameters
     r = {"case": label, "log": os.path.relpath(path, os.path.join(HERE, "..")), "identify": kw, "seconds": time.perf_counter() - t0,
-         "relative_error": res.fit["relative_error"], "nominal_usable": res.nominal["usable"], "nominal_reason": res.nominal["reason"]}
+         "relative_error": res.fit["relative_error"], "nominal_usable": res.nominal["usable"], "nominal_reason": res.nominal["reason"],
+         "drive_cutoff_hz": (res.fit.get("drive") or {}).get("cutoff_hz")}
     for key, tkey in KEYS:
         e = ps[key]
         tv = truth.get(tkey)
@@ -118,16 +119,17 @@ def table_lines(r: dict) -> list[str]:
     s, f, m, b = r["sigma"], r["f_c"], r["mass"], r["viscous"]
     ci = b["ci95"] or [math.nan, math.nan]
     out = [f"| {r['case']} | {_fmt_rel(s)} [{'yes' if s['covers'] else 'no'}] | {'yes' if s['identified'] else 'NO: ' + (s['reason'] or '')[:60]} | "
-           f"{_fmt_rel(f)} | {_fmt_rel(m)} | {b['value']:.3f} ({b['truth']:g}) [{ci[0]:.3f}, {ci[1]:.3f}] | {r['relative_error']:.3%} |"]
+           f"{_fmt_rel(f)} | {_fmt_rel(m)} | {b['value']:.3f} ({b['truth']:g}) [{ci[0]:.3f}, {ci[1]:.3f}] | {r['relative_error']:.3%} | "
+           f"{r['drive_cutoff_hz'] or 0:.0f} |"]
     if "simulation_error" in r:
         se = r["simulation_error"]
         out.append(f"|   simulation error | {_fmt_rel(se['sigma'])} | | {_fmt_rel(se['f_c'])} | {_fmt_rel(se['mass'])} | "
-                   f"{se['viscous']['value']:.3f} | rms {se['fit']['rms_counts']:.2f} counts; disagree: {', '.join(se['disagree'] or []) or 'none'} |")
+                   f"{se['viscous']['value']:.3f} | rms {se['fit']['rms_counts']:.2f} counts; disagree: {', '.join(se['disagree'] or []) or 'none'} | |")
     return out
 
 
-HEADER = ["| log | σ error [CI covers] | σ identified | F_C error | m error | b [N·s/m] (truth) [CI] | rel. force error |",
-          "|---|---|---|---|---|---|---|"]
+HEADER = ["| log | σ error [CI covers] | σ identified | F_C error | m error | b [N·s/m] (truth) [CI] | rel. force error | drive cutoff [Hz] |",
+          "|---|---|---|---|---|---|---|---|"]
 
 
 def main(argv=None) -> int:

@@ -4,11 +4,12 @@
 
 For each truth setting (σ 4 / 8 / 16 N/µm with b = 2 N·s/m, each without and with 0.01 N force
 noise, and a stiff light stage σ 24 N/µm on 1.2 kg — pre-rolling resonance √(2σ/m) ≈ 1 kHz — with
-b = 0) it simulates ``--seeds`` settle-and-dwell logs with ``tests/independent_sim.py`` (24
+b = 0, and issue 10's third case — σ 16 N/µm on 1.2 kg with an unlogged random force of
+0.005 N, white per servo period) it simulates ``--seeds`` settle-and-dwell logs with ``tests/independent_sim.py`` (24
 cycloidal moves of 1–5 mm, 0.25 s dwell, PID, 8 kHz, 61 pm encoder, 32 RK4 substeps), writes them as
 MCAP (cached in ``benchmarks/.cache``), fits each with the identifier's defaults (the same
-functions ``identification.identify`` calls: one batch per setting, the second-cutoff copies
-included) and counts, for each fitted parameter and interval method, how often the 95 % interval
+function ``identification.identify`` calls, ``identification.api.fit_with_drive``: the drive cutoff
+chosen per log, then the probes at the other cutoffs, batched per setting) and counts, for each fitted parameter and interval method, how often the 95 % interval
 holds the truth.  Methods compared (``identification.intervals``): leave-one-move-out jackknife,
 cluster sandwich, block bootstrap (200 replicates, vmapped Gauss–Newton refits; ``--bootstrap-seeds``
 per setting), and the former Gauss–Newton × autocorrelation factor — each without the
@@ -36,8 +37,8 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import identify_logs as L  # noqa: E402
-from identification.api import APPROXIMATION_CUTOFF_RATIO, prepare_log  # noqa: E402
-from identification.fit import FitOptions, fit_logs  # noqa: E402
+from identification.api import fit_with_drive  # noqa: E402
+from identification.fit import FitOptions  # noqa: E402
 from identification.logs import load_log  # noqa: E402
 from identification.model import PARAM_NAMES as FIT_ORDER  # noqa: E402
 from identification.report import analyse, interval_u, linearise, natural_interval  # noqa: E402
@@ -51,6 +52,9 @@ SETTINGS = [
     {"name": f"stiff light stage sigma 24 N/um, 1.2 kg, b 0, {'noise 0.01 N' if n else 'no noise'}",
      "truth": dict(sigma=24e6, f_c=0.55, mass=1.2, viscous=0.0, force_noise_std=n)}
     for n in (0.0, 0.01)
+] + [
+    {"name": "sigma 16 N/um, 1.2 kg, b 0, random unlogged 0.005 N (issue case 3)",
+     "truth": dict(sigma=16e6, f_c=0.55, mass=1.2, viscous=0.0, disturbance_std=0.005)},
 ]
 METHODS = ("jackknife", "sandwich", "bootstrap", "gauss_newton")
 
@@ -77,12 +81,9 @@ def main(argv=None) -> int:
         ts = time.perf_counter()
         specs = specs_for(st, args.seeds)
         logs = [load_log(s.path()) for s in specs]
-        preps = [prepare_log(lg) for lg in logs]
-        alts = [prepare_log(lg, cutoff_hz=p.cutoff_hz * APPROXIMATION_CUTOFF_RATIO) for lg, p in zip(logs, preps)]
-        lows = [prepare_log(lg, cutoff_hz=p.cutoff_hz / APPROXIMATION_CUTOFF_RATIO) for lg, p in zip(logs, preps)]
-        res = fit_logs(preps + alts + lows, opts)
-        n_l = len(preps)
-        main_r, alt_r, low_r = res[:n_l], res[n_l:2 * n_l], res[2 * n_l:]
+        fd = fit_with_drive(logs, opts)  # what identify does: the drive cutoff chosen, then the probes
+        preps, main_r, alt_r, low_r = fd["preps"], fd["results"], fd["alt_results"], fd["low_results"]
+        drive_hz = [d["cutoff_hz"] for d in fd["drive"]]
         truth = {k: st["truth"][k] for k in PARAMS}
         counts = {f"{m}{suffix}": {k: 0 for k in PARAMS} for m in METHODS for suffix in ("", "+approx", "+approx2")}
         n_method = {key: 0 for key in counts}
@@ -111,7 +112,7 @@ def main(argv=None) -> int:
                 errors[k].append(r.params[FIT_ORDER.index(k)] - truth[k])
         row = {"setting": st["name"], "truth": st["truth"], "logs": len(preps), "seconds": time.perf_counter() - ts,
                "coverage": {key: {k: counts[key][k] / max(n_method[key], 1) for k in PARAMS} for key in counts},
-               "n": n_method, "sigma_not_identified": flagged,
+               "n": n_method, "sigma_not_identified": flagged, "drive_cutoff_hz": drive_hz,
                "mean_error": {k: float(np.mean(errors[k]) / (abs(truth[k]) or 1.0)) for k in PARAMS},
                "sd_error": {k: float(np.std(errors[k]) / (abs(truth[k]) or 1.0)) for k in PARAMS},
                "mean_half_width": {key: {k: float(np.mean(half[key][k])) for k in PARAMS} for key in counts}}
@@ -120,6 +121,7 @@ def main(argv=None) -> int:
         print(f"  {'':<24}" + "".join(f"{k:>14}" for k in PARAMS))
         print(f"  {'mean error':<24}" + "".join(f"{row['mean_error'][k]:>+14.4%}" for k in PARAMS))
         print(f"  {'sd error':<24}" + "".join(f"{row['sd_error'][k]:>14.4%}" for k in PARAMS))
+        print(f"  drive cutoffs chosen [Hz]: " + ", ".join(f"{c:.0f} x{drive_hz.count(c)}" for c in sorted(set(drive_hz))))
         for key in counts:
             print(f"  {'cover ' + key:<24}" + "".join(f"{row['coverage'][key][k]:>14.0%}" for k in PARAMS) + f"   (n={n_method[key]})")
         write_json_atomic(args.out, json.loads(json.dumps(out, default=float)))

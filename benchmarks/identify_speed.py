@@ -69,7 +69,7 @@ def speed(args) -> dict:
     result = identify(path)
     sec = time.perf_counter() - t0
     doc = result.document
-    rows.append({"method": "identification.identify (defaults: load + prepare + 3 batched fits (cutoff x1, x4/3, x3/4) + intervals + checks)", "seconds": sec,
+    rows.append({"method": "identification.identify (defaults: load + prepare + fits (drive cutoff chosen; probes at x4/3, x3/4) + intervals + checks)", "seconds": sec,
                  "compile_seconds": doc["compile_seconds"], "run_seconds": doc["run_seconds"], "params": result.params[0].tolist(),
                  "relative_error": result.fit["relative_error"], "iterations": result.fit["iterations"], "evaluations": None,
                  "converged": result.fit["converged"]})

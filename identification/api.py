@@ -30,9 +30,14 @@ from niasa_jax.errors import NiasaError
 from .logs import StageLog, encoder_quantum, force_timing_of, load_log
 from .model import DEFAULT_CUTOFF_FRACTION, PARAM_NAMES, Prepared, concatenate, decimate, prepare
 
-__all__ = ["Identification", "identify", "DEFAULT_CUTOFF_FRACTION", "APPROXIMATION_CUTOFF_RATIO", "METHODS"]
+__all__ = ["Identification", "identify", "DEFAULT_CUTOFF_FRACTION", "APPROXIMATION_CUTOFF_RATIO", "DRIVE_CUTOFF_RATIOS", "METHODS",
+           "drive_cutoffs", "fit_with_drive"]
 
 APPROXIMATION_CUTOFF_RATIO = 4.0 / 3.0  # the second fit's cutoff, for the intervals' approximation part
+#: the smooth drive's cutoff candidates, × the derivative cutoff (``identification.model``: drive
+#: bandwidth); the fit keeps the one with the least squared force residual
+DRIVE_CUTOFF_RATIOS = (1.0, 1.5, 2.0, 8.0 / 3.0)
+MAX_CUTOFF_FRACTION = 0.45  # no cutoff (derivative or drive) above this fraction of the sample rate
 METHODS = ("inverse_dynamics", "simulation_error", "both")
 ALIASES = {"fc": "f_c", "f-c": "f_c", "force_offset": "offset", "b": "viscous", "m": "mass"}
 JSON_NAMES = {"sigma": "sigma", "f_c": "f_c", "mass": "mass", "viscous": "viscous", "offset": "force_offset"}
@@ -111,23 +116,111 @@ def _names(fit: Iterable[str] | str) -> tuple[str, ...]:
 
 
 def prepare_log(log: StageLog, *, cutoff_hz: float | None = None, play_counts: float = 1.0, decimate_by: int = 1,
-                drive: str = "smooth", force_timing: str | None = None) -> Prepared:
+                drive: str = "smooth", force_timing: str | None = None, drive_cutoff_hz: float | None = None) -> Prepared:
     """A :class:`StageLog` prepared for the fit: force timing from ``force_timing`` or the log's
-    metadata, low-pass at ``cutoff_hz`` [Hz] (default ``DEFAULT_CUTOFF_FRACTION`` × rate), filtered at
-    the full rate, then decimated by ``decimate_by``."""
+    metadata, low-pass at ``cutoff_hz`` [Hz] (default ``DEFAULT_CUTOFF_FRACTION`` × rate) — the
+    smooth drive at ``drive_cutoff_hz`` (default the same) —, filtered at the full rate, then
+    decimated by ``decimate_by``."""
     q = encoder_quantum(log.position, log.metadata)
     fc = cutoff_hz if cutoff_hz else DEFAULT_CUTOFF_FRACTION * log.sample_rate_hz
     prep = prepare(log.t, log.position, log.force, segments=log.segments, sample_rate_hz=log.sample_rate_hz, cutoff_hz=fc,
                    quantum_m=q, play_counts=play_counts, drive=drive, force_timing=force_timing_of(log.metadata, force_timing),
-                   command=log.command)
+                   command=log.command, drive_cutoff_hz=drive_cutoff_hz)
     return decimate(prep, int(decimate_by))
+
+
+def drive_cutoffs(cutoff_hz: float, sample_rate_hz: float, drive: str = "smooth", drive_cutoff_hz: float | None = None) -> list[float | None]:
+    """The drive cutoffs [Hz] a fit tries: ``drive_cutoff_hz`` alone when given (or ``[None]`` for a
+    drive without a low-pass), else :data:`DRIVE_CUTOFF_RATIOS` × ``cutoff_hz``, at most
+    :data:`MAX_CUTOFF_FRACTION` × the rate (the derivative cutoff itself always first)."""
+    if drive not in ("smooth", "smooth_play"):
+        return [None]
+    if drive_cutoff_hz is not None:
+        return [float(drive_cutoff_hz)]
+    top = MAX_CUTOFF_FRACTION * sample_rate_hz
+    out = [float(cutoff_hz)]
+    for r in DRIVE_CUTOFF_RATIOS[1:]:
+        c = min(r * cutoff_hz, top)
+        if c > out[-1] * 1.01:
+            out.append(c)
+    return out
+
+
+def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None, drive_cutoff_hz: float | None = None,
+                   approximation: bool = True, play_counts: float = 1.0, decimate_by: int = 1, drive: str = "smooth",
+                   force_timing: str | None = None) -> dict:
+    """Fit each log with its drive cutoffs (:func:`drive_cutoffs`, from the narrowest) and keep the
+    one with the least squared force residual; with ``approximation`` also fit the derivative
+    filter's probes (4/3 and 3/4 of both cutoffs) of the kept one, for the intervals.
+
+    Batches: the first candidate (the drive at the derivative cutoff) with its probes, ``opts.starts``
+    starts each (the whole fit when nothing else is tried); then the next wider drive of each log
+    whose residual fell at the last step, warm-started from its best fit, until it rises or the
+    candidates end; last, the probes of a log whose kept candidate is not the first.
+
+    Returns a dict: ``preps`` and ``results`` (the kept candidate per log), ``alts``/``lows``
+    (prepared probes, empty without ``approximation``) with ``alt_results``/``low_results``, and
+    ``drive`` (per log: mode, kept cutoff, how it was chosen, each candidate's rms residual [N]).
+    """
+    from .fit import fit_logs
+
+    kw = dict(play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
+
+    def probes(log, prep):
+        top = MAX_CUTOFF_FRACTION * log.sample_rate_hz
+        dc = prep.drive_cutoff_hz
+        hi = prepare_log(log, cutoff_hz=min(prep.cutoff_hz * APPROXIMATION_CUTOFF_RATIO, top),
+                         drive_cutoff_hz=None if dc is None else min(dc * APPROXIMATION_CUTOFF_RATIO, top), **kw)
+        lo = prepare_log(log, cutoff_hz=prep.cutoff_hz / APPROXIMATION_CUTOFF_RATIO,
+                         drive_cutoff_hz=None if dc is None else dc / APPROXIMATION_CUTOFF_RATIO, **kw)
+        return hi, lo
+
+    cuts = [drive_cutoffs(cutoff_hz if cutoff_hz else DEFAULT_CUTOFF_FRACTION * lg.sample_rate_hz, lg.sample_rate_hz, drive,
+                          drive_cutoff_hz) for lg in logs]
+    fcs = [cutoff_hz if cutoff_hz else DEFAULT_CUTOFF_FRACTION * lg.sample_rate_hz for lg in logs]
+    preps = [prepare_log(lg, cutoff_hz=fc, drive_cutoff_hz=c[0], **kw) for lg, fc, c in zip(logs, fcs, cuts)]
+    pr = [probes(lg, p) for lg, p in zip(logs, preps)] if approximation else []
+    alts, lows = [a for a, _ in pr], [b for _, b in pr]
+    first = fit_logs(preps + alts + lows, opts)
+    n = len(logs)
+    results, alt_r, low_r = first[:n], first[n:2 * n] if pr else [], first[2 * n:] if pr else []
+    tried = [[(preps[i], results[i])] for i in range(n)]
+    best = [0] * n
+    # widen the drive while the residual falls (one batch per step, each warm-started from the log's
+    # best so far); the residual against the drive cutoff has one minimum on the logs measured
+    for step in range(1, max(len(c) for c in cuts)):
+        go = [i for i in range(n) if step < len(cuts[i]) and best[i] == step - 1]
+        if not go:
+            break
+        cand = [prepare_log(logs[i], cutoff_hz=fcs[i], drive_cutoff_hz=cuts[i][step], **kw) for i in go]
+        for i, p, r in zip(go, cand, fit_logs(cand, opts, start_from=[tried[i][best[i]][1].params for i in go])):
+            tried[i].append((p, r))
+            if np.isfinite(r.mse) and r.mse < tried[i][best[i]][1].mse:
+                best[i] = step
+    info, moved = [], []
+    for i in range(n):
+        info.append({"mode": drive, "cutoff_hz": tried[i][best[i]][0].drive_cutoff_hz,
+                     "chosen_by": ("least residual" if len(cuts[i]) > 1 else
+                                   ("--drive-cutoff-hz" if drive_cutoff_hz is not None else "fixed")),
+                     "candidates": [{"cutoff_hz": p.drive_cutoff_hz, "rms_residual_N": float(np.sqrt(r.mse))} for p, r in tried[i]]})
+        if best[i]:
+            preps[i], results[i] = tried[i][best[i]]
+            moved.append(i)
+    if approximation and moved:
+        pr = [probes(logs[i], preps[i]) for i in moved]
+        again = fit_logs([a for a, _ in pr] + [b for _, b in pr], opts, start_from=[results[i].params for i in moved] * 2)
+        for k, i in enumerate(moved):
+            alts[i], lows[i] = pr[k]
+            alt_r[i], low_r[i] = again[k], again[len(moved) + k]
+    return {"preps": preps, "results": results, "alts": alts, "lows": lows, "alt_results": alt_r, "low_results": low_r,
+            "drive": info}
 
 
 def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str, float] | None = None, pooled: bool = False,
              force_timing: str | None = None, cutoff_hz: float | None = None, interval: str = "jackknife",
              approximation: bool = True, method: str = "inverse_dynamics", starts: int = 3, max_iter: int = 200,
              optimizer: str = "lm", adam_steps: int = 150, drive: str = "smooth", play_counts: float = 1.0, decimate_by: int = 1,
-             model_check: bool = True, models: Iterable[str] | str | None = None, verbose: bool = False,
+             drive_cutoff_hz: float | None = None, model_check: bool = True, models: Iterable[str] | str | None = None, verbose: bool = False,
              mapping: Mapping[str, Any] | None = None) -> Identification:
     """Fit σ [N/m], F_C [N], m [kg], b [N·s/m] and a force offset [N] to one or several stage logs.
 
@@ -155,6 +248,9 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
             (optax Adam, then L-BFGS, on their mean square; ``adam_steps`` Adam steps first);
             ``docs/identification.md`` compares them.
         drive, play_counts: what drives the friction state (:func:`identification.model.prepare`).
+        drive_cutoff_hz: low-pass cutoff of the smooth drive [Hz]; default: chosen per log, the one
+            of :data:`DRIVE_CUTOFF_RATIOS` × the cutoff whose fit leaves the least squared force
+            residual (:func:`fit_with_drive`; ``fit.drive`` in the result says which and why).
         decimate_by: keep every k-th sample after filtering.
         model_check: run the residual-structure check that can mark σ not identified.
         models: friction-model candidates to compare on held-out moves (:mod:`identification.models`;
@@ -182,11 +278,13 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
         return _identify(logs, fit=fit, fixed=fixed, pooled=pooled, force_timing=force_timing, cutoff_hz=cutoff_hz,
                          interval=interval, approximation=approximation, method=method, starts=starts, max_iter=max_iter,
                          optimizer=optimizer, adam_steps=adam_steps, drive=drive, play_counts=play_counts, decimate_by=decimate_by,
+                         drive_cutoff_hz=drive_cutoff_hz,
                          model_check=model_check, models=models, verbose=verbose, mapping=mapping)
 
 
 def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, approximation, method, starts, max_iter,
-              optimizer, adam_steps, drive, play_counts, decimate_by, model_check, models, verbose, mapping) -> Identification:
+              optimizer, adam_steps, drive, play_counts, decimate_by, drive_cutoff_hz, model_check, models, verbose,
+              mapping) -> Identification:
     from .fit import FitOptions, fit_logs, fit_pooled, validate_options
     from .intervals import INTERVAL_METHODS
     from .models import compare_models, heldout_masks, nominal_friction, parse_models
@@ -203,6 +301,8 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     validate_options(opts)
     if cutoff_hz is not None and not cutoff_hz > 0:
         raise NiasaError(f"--cutoff-hz must be > 0, got {cutoff_hz}")
+    if drive_cutoff_hz is not None and not drive_cutoff_hz > 0:
+        raise NiasaError(f"--drive-cutoff-hz must be > 0, got {drive_cutoff_hz}")
     if not play_counts >= 0:
         raise NiasaError(f"--play-counts must be >= 0, got {play_counts}")
     if interval not in INTERVAL_METHODS:
@@ -213,44 +313,40 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
         force_timing_of(None, force_timing)  # validates
     model_names = parse_models(models) if models is not None else None
 
-    loaded, preps, infos = [], [], []
+    loaded, infos = [], []
     for item in items:
         log = _as_log(item, mapping or {})
-        prep = prepare_log(log, cutoff_hz=cutoff_hz, play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
         loaded.append(log)
-        preps.append(prep)
         src = "--force-timing" if force_timing else ("metadata stage.force_timing" if "force_timing" in log.metadata.get("stage", {}) else "default")
         infos.append({"path": log.path, "segments": len(log.segments), "gaps": len(log.gaps), "force_timing_source": src,
                       "warnings": list(log.warnings)})
         if verbose:
             print(f"loaded {log.path}: {log.t.size} samples, {log.sample_rate_hz:g} Hz, {len(log.segments)} segment(s), "
-                  f"force timing {prep.force_timing} ({src})", file=sys.stderr)
-    alts, lows = [], []  # the same logs filtered at 4/3 and at 3/4 of the cutoff: the filter's systematic part
-    if approximation:
-        for log, prep in zip(loaded, preps):
-            fc_alt = min(prep.cutoff_hz * APPROXIMATION_CUTOFF_RATIO, 0.45 * log.sample_rate_hz)
-            alts.append(prepare_log(log, cutoff_hz=fc_alt, play_counts=play_counts, decimate_by=decimate_by, drive=drive,
-                                    force_timing=force_timing))
-            lows.append(prepare_log(log, cutoff_hz=prep.cutoff_hz / APPROXIMATION_CUTOFF_RATIO, play_counts=play_counts,
-                                    decimate_by=decimate_by, drive=drive, force_timing=force_timing))
-
+                  f"force timing {force_timing_of(log.metadata, force_timing)} ({src})", file=sys.stderr)
+    t_fit = time.perf_counter()
+    # the logs at each drive cutoff (one batch), the best kept; then the same logs filtered at 4/3 and at
+    # 3/4 of the cutoffs: the filter's systematic part (a second batch)
+    fd = fit_with_drive(loaded, opts, cutoff_hz=cutoff_hz, drive_cutoff_hz=drive_cutoff_hz, approximation=approximation,
+                        play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
+    preps, main, alt, low, alts, lows = fd["preps"], fd["results"], fd["alt_results"], fd["low_results"], fd["alts"], fd["lows"]
+    if verbose:
+        for p, d in zip(infos, fd["drive"]):
+            if len(d["candidates"]) > 1:
+                print(f"{p['path']}: friction drive low-passed at {d['cutoff_hz']:.0f} Hz (least residual of "
+                      + ", ".join(f"{c['cutoff_hz']:.0f}" for c in d["candidates"]) + " Hz)", file=sys.stderr)
     folds = []  # the Dahl fit on each held-out fold's fitting moves (identification.models)
     if model_names is not None and "dahl" in model_names and len(preps) == 1:
         folds = [preps[0]._replace(traj=preps[0].traj._replace(weight=preps[0].traj.weight * w)) for w in heldout_masks(preps[0])[0]]
-    t_fit = time.perf_counter()
-    results = fit_logs(preps + alts + lows, opts)  # one batch: the logs and their copies at the other cutoffs
-    n_logs = len(preps)
-    main, alt, low = results[:n_logs], results[n_logs:n_logs + len(alts)], results[n_logs + len(alts):]
     # a batch of its own (the optimiser's stopping looks at the whole batch, and the main fit must not
     # depend on it)
     dahl_folds = fit_logs(folds, opts) if folds else None
-    compile_s = results[0].compile_seconds + (dahl_folds[0].compile_seconds if dahl_folds else 0.0)
+    compile_s = main[0].compile_seconds + (alt[0].compile_seconds if alt else 0.0) + (dahl_folds[0].compile_seconds if dahl_folds else 0.0)
     entries = []
     for i, (prep, res, info) in enumerate(zip(preps, main, infos)):
         a = analyse(prep, res, opts, interval=interval, p_alt=[alt[i].params, low[i].params] if alt else None,
                     model_check=model_check)
-        entries.append({"parameters": a["parameters"], "fit": fit_block(res, opts), "log": log_summary(info, prep),
-                        "diagnostics": a["diagnostics"], "method": "inverse_dynamics"})
+        entries.append({"parameters": a["parameters"], "fit": {**fit_block(res, opts), "drive": fd["drive"][i]},
+                        "log": log_summary(info, prep), "diagnostics": a["diagnostics"], "method": "inverse_dynamics"})
     if method != "inverse_dynamics":
         for entry, prep, res in zip(entries, preps, main):
             sim = _simulation_entry(prep, res, opts, verbose)
@@ -299,7 +395,7 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     doc["run_seconds"] = run_s
     doc["options"] = {"fit": list(opts.fit), "fixed": dict(opts.fixed), "starts": opts.starts, "max_iter": opts.max_iter,
                       "optimizer": opts.optimizer, "adam_steps": opts.adam_steps, "cutoff_hz": cutoff_hz, "force_timing": force_timing, "interval": interval,
-                      "approximation": approximation, "method": method, "models": list(model_names or []), "drive": drive, "play_counts": play_counts,
+                      "approximation": approximation, "method": method, "models": list(model_names or []), "drive": drive, "drive_cutoff_hz": drive_cutoff_hz, "play_counts": play_counts,
                       "decimate": decimate_by, "total_seconds": time.perf_counter() - t_start}
     return Identification(document=doc, prepared=tuple(preps), params=np.stack([r.params for r in main]))
 

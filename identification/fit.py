@@ -284,13 +284,11 @@ def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, 
     fr = f - mass * a - visc * v - off
     starts, dirs = _reversal_starts(prep.drive)
     ends = np.append(starts[1:], len(f))
+    # only reversals from a saturated branch (previous force at least half-way to -s F_C), in the weighted part
+    ok = (starts >= 1) & (tr.weight[np.maximum(starts - 1, 0)] != 0) & (dirs * fr[np.maximum(starts - 1, 0)] <= -0.5 * fc)
     sig = []
-    for k, s, e in zip(starts, dirs, ends):
-        if k < 1 or tr.weight[k - 1] == 0:
-            continue
+    for k, s, e in zip(starts[ok], dirs[ok], ends[ok]):
         f0 = fr[k - 1]
-        if s * f0 > -0.5 * fc:  # previous branch not saturated: skip
-            continue
         seg = s * (fr[k:e] - f0)
         target = 0.5 * (fc - s * f0)
         hit = np.nonzero(seg >= target)[0]
@@ -560,16 +558,25 @@ def _compiled(problem: Problem, opts: FitOptions, batch_axes: int):
     return [None if f is None else jax.jit(f) for f in fns]
 
 
-def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions()) -> list[FitResult]:
-    """Fit each prepared log separately, all in one batched (vmapped over logs and starts) run."""
+def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from: list[np.ndarray] | None = None) -> list[FitResult]:
+    """Fit each prepared log separately, all in one batched (vmapped over logs and starts) run.
+
+    ``start_from``: natural parameters (5,) per log to start from, one start each (a warm start
+    from a neighbouring fit, e.g. the same log with another drive cutoff); default
+    ``opts.starts`` starts around each log's initial guess."""
     validate_options(opts)
+    if start_from is not None:
+        opts = dataclasses.replace(opts, starts=1)
     mask = opts.fit_mask()
     fixed = opts.fixed_values()
     t0 = time.perf_counter()
     guesses = [initial_guess(p, opts) for p in preps]
     trajs = pad_stack([p.traj for p in preps])
     scales = Scale(*(np.stack([np.asarray(g[1][i]) for g in guesses]) for i in range(len(Scale._fields))))
-    th0 = np.stack([start_points(opts.starts, mask) for _ in preps])
+    if start_from is None:
+        th0 = np.stack([start_points(opts.starts, mask) for _ in preps])
+    else:
+        th0 = np.stack([(from_params(np.asarray(p, np.float64), g[1]) * mask)[None, :] for p, g in zip(start_from, guesses)])
     init, adam_chunk, lbfgs_chunk = _compiled(DAHL, opts, batch_axes=1)
     data = (trajs, scales, jnp.asarray(mask), jnp.asarray(fixed))
     st, compile_s = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"{len(preps)} log(s) x {opts.starts} start(s)")

@@ -34,6 +34,15 @@ Two host-side choices (measured in ``docs/identification.md``):
   position used for the derivatives (``"smooth"``, the default).  The low-pass removes the
   one-count flips (they are at the top of the spectrum) and, unlike the play operator, does not
   delay the drive; a play operator can still be put on top (``"smooth_play"``).
+* **Drive bandwidth.**  The smooth drive has its own low-pass cutoff, chosen per log by the fit
+  (``identification.api``: the candidates 1, 1.5, 2 and 8/3 × the derivative cutoff, the one with
+  the least squared force residual).  The Dahl state forgets a part of its force at every reversal,
+  however small, so motion that a low-pass removes from the drive is friction the model misses: an
+  unlogged random force that keeps the stage vibrating while it dwells (hundreds of pm at the
+  pre-rolling resonance) relaxes the plant's friction force cycle by cycle, and a drive low-passed
+  at the derivative cutoff, which drops most of that motion, biased σ by +6.7 % (issue 10, case 3).
+  A wider drive keeps it, but on a stage that dwells still it lets the encoder's one-count chatter
+  back in (σ −2 … −15 % at 0.3–0.49 fs); the residual tells the two apart.
 * **Velocity and acceleration.** Zero-phase Butterworth low-pass (4th order, the exact gain of
   ``filtfilt``, default cutoff 0.15 × sample rate) of the position within each contiguous segment,
   then central differences $\hat v_k = (x_{k+1} - x_{k-1})/2T$, $\hat a_k = (x_{k+1} - 2x_k +
@@ -112,6 +121,7 @@ class Prepared(NamedTuple):
     raw_force: np.ndarray | None = None  # the logged force itself [N]
     blocks: np.ndarray | None = None  # int, the move each sample belongs to (intervals.move_blocks)
     drive_mode: str = "smooth"  # what drives the friction state (prepare's ``drive``)
+    drive_cutoff_hz: float | None = None  # low-pass cutoff of a smooth drive [Hz] (None: no low-pass)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -257,7 +267,7 @@ def _lowpass(x: np.ndarray, fs: float, cutoff_hz: float) -> np.ndarray:
 def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=None, sample_rate_hz: float | None = None,
             cutoff_hz: float | None = None, quantum_m: float | None = None, play_counts: float = 1.0,
             edge: int | None = None, drive: str = "smooth", force_timing: str = "zoh",
-            command: np.ndarray | None = None) -> Prepared:
+            command: np.ndarray | None = None, drive_cutoff_hz: float | None = None) -> Prepared:
     """Turn a log's arrays into a :class:`Trajectory` (host side, NumPy/SciPy).
 
     Args:
@@ -275,6 +285,8 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
             ``"sampled"`` (an instantaneous sample of a smooth force); module docstring.
         command: commanded position [m] (optional): where the moves start, for the intervals
             (:func:`identification.intervals.move_blocks`); without it, from the velocity.
+        drive_cutoff_hz: low-pass cutoff of the ``"smooth"``/``"smooth_play"`` drive [Hz];
+            default ``cutoff_hz`` (module docstring: the drive bandwidth).
     """
     if force_timing not in FORCE_TIMINGS:
         raise NiasaError(f"force timing must be one of {', '.join(FORCE_TIMINGS)}, got {force_timing!r}")
@@ -288,6 +300,9 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     fc = float(cutoff_hz) if cutoff_hz else DEFAULT_CUTOFF_FRACTION * fs
     if not (fc > 0):
         raise NiasaError(f"--cutoff-hz must be > 0, got {cutoff_hz}")
+    dc = float(drive_cutoff_hz) if drive_cutoff_hz is not None else fc
+    if not (dc > 0):
+        raise NiasaError(f"--drive-cutoff-hz must be > 0, got {drive_cutoff_hz}")
     if quantum_m is None:
         steps = np.diff(np.unique(x))
         steps = steps[steps > 0]
@@ -321,10 +336,14 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
         xd = play_operator(x, play_counts * quantum_m)
     elif drive == "raw":
         xd = x.copy()
-    elif drive == "smooth":
+    elif drive in ("smooth", "smooth_play"):
         xd = xs
-    elif drive == "smooth_play":
-        xd = play_operator(xs, play_counts * quantum_m)
+        if dc != fc:  # the drive's own bandwidth
+            xd = np.empty(n)
+            for s0, s1 in segments:
+                xd[s0:s1] = _lowpass(x[s0:s1] - x[s0], fs, dc) + x[s0]
+        if drive == "smooth_play":
+            xd = play_operator(xd, play_counts * quantum_m)
     else:
         raise NiasaError(f"drive must be 'play', 'raw', 'smooth' or 'smooth_play', got {drive!r}")
     traj = Trajectory(*branches(xd, refine=drive == "smooth"), velocity=v, acceleration=a, force=z, weight=w,
@@ -332,7 +351,8 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     blocks = move_blocks(n, w, command=None if command is None else np.asarray(command, np.float64), velocity=v,
                          sample_rate_hz=fs)
     return Prepared(traj=traj, t=t, position=x, drive=xd, sample_rate_hz=fs, quantum_m=float(quantum_m), cutoff_hz=fc,
-                    force_timing=force_timing, raw_force=f, blocks=blocks, drive_mode=drive)
+                    force_timing=force_timing, raw_force=f, blocks=blocks, drive_mode=drive,
+                    drive_cutoff_hz=dc if drive in ("smooth", "smooth_play") else None)
 
 
 def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -392,9 +412,12 @@ def pad_stack(trajs: list[Trajectory]) -> Trajectory:
         if arrs[0].ndim == 0:  # per-log scalars
             return np.stack(arrs)
         n = bucket_length(max(a.shape[0] for a in arrs))
-        if field == "branch":  # padding samples stay in the log's last branch
-            return np.stack([np.pad(a, (0, n - a.shape[0]), mode="edge") for a in arrs])
-        return np.stack([np.pad(a, (0, n - a.shape[0])) for a in arrs])
+        out = np.zeros((len(arrs), n), arrs[0].dtype)
+        for i, a in enumerate(arrs):
+            out[i, :a.shape[0]] = a
+            if field == "branch" and a.shape[0]:  # padding samples stay in the log's last branch
+                out[i, a.shape[0]:] = a[-1]
+        return out
 
     return Trajectory(*(stack(f) for f in Trajectory._fields))
 
@@ -436,4 +459,4 @@ def concatenate(preps: list[Prepared]) -> Prepared:
                     drive=drive, sample_rate_hz=preps[0].sample_rate_hz, quantum_m=min(p.quantum_m for p in preps),
                     cutoff_hz=preps[0].cutoff_hz, force_timing=preps[0].force_timing,
                     raw_force=None if any(r is None for r in raw) else np.concatenate(raw), blocks=np.concatenate(blocks),
-                    drive_mode=preps[0].drive_mode)
+                    drive_mode=preps[0].drive_mode, drive_cutoff_hz=preps[0].drive_cutoff_hz)

@@ -340,6 +340,33 @@ def test_bad_options_give_one_line_errors(tmp_path, capsys):
     rc = main(["identify", *_emps_log_args(), "--fit", "sigma,stiction", "--out", str(tmp_path / "o.json")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "stiction" in err and "\n" not in err
+    rc = main(["identify", *_emps_log_args(), "--drive-cutoff-hz", "0", "--out", str(tmp_path / "o.json")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "--drive-cutoff-hz" in err and "\n" not in err
+    assert not (tmp_path / "o.json").exists()
+
+
+def test_drive_cutoff_candidates():
+    from identification.api import drive_cutoffs
+
+    assert drive_cutoffs(1200.0, 8000.0) == [1200.0, 1800.0, 2400.0, 3200.0]  # 1, 1.5, 2, 8/3 x the cutoff
+    assert drive_cutoffs(3000.0, 8000.0) == [3000.0, 3600.0]  # capped at 0.45 x the rate, no duplicates
+    assert drive_cutoffs(1200.0, 8000.0, drive_cutoff_hz=2000.0) == [2000.0]
+    assert drive_cutoffs(1200.0, 8000.0, drive="play") == [None]
+    prep = M.prepare(*_ramp_log(), sample_rate_hz=1000.0, quantum_m=1e-9, cutoff_hz=100.0, drive_cutoff_hz=300.0)
+    assert prep.drive_cutoff_hz == 300.0 and prep.cutoff_hz == 100.0
+    same = M.prepare(*_ramp_log(), sample_rate_hz=1000.0, quantum_m=1e-9, cutoff_hz=100.0)
+    np.testing.assert_array_equal(prep.traj.velocity, same.traj.velocity)  # derivatives keep their own cutoff
+    assert not np.array_equal(prep.drive, same.drive)
+    wide = M.prepare(*_ramp_log(), sample_rate_hz=1000.0, quantum_m=1e-9, cutoff_hz=100.0, drive_cutoff_hz=499.0)
+    x = _ramp_log()[1]  # a wider drive follows the position closer
+    assert np.abs(wide.drive - x)[50:-50].max() < np.abs(prep.drive - x)[50:-50].max() < np.abs(same.drive - x)[50:-50].max()
+
+
+def _ramp_log():
+    t = np.arange(1000) / 1000.0
+    x = 1e-6 * np.sin(2 * np.pi * 3 * t) + 2e-8 * np.sin(2 * np.pi * 240 * t)
+    return t, np.round(x / 1e-9) * 1e-9, np.zeros_like(t)
 
 
 @pytest.mark.slow

@@ -47,6 +47,31 @@ def test_zoh_log_meets_the_targets_and_the_wrong_timing_does_not(zoh_log):
     assert wrong.fit["relative_error"] > 1.5 * res.fit["relative_error"]
 
 
+def test_random_disturbance_needs_the_drive_bandwidth_the_residual_picks(tmp_path):
+    """Issue 10's third case on 8 moves: an unlogged random force (0.005 N, white per servo period)
+    keeps the stage vibrating at its pre-rolling resonance (820 Hz) while it dwells, and the Dahl
+    force relaxes cycle by cycle.  A drive low-passed at the derivative cutoff (1.2 kHz) drops that
+    motion and σ comes out 5–7 % high; the default picks the drive cutoff by least residual."""
+    truth = S.Truth(sigma=16e6, f_c=0.55, mass=1.2, disturbance_std=0.005, substeps=32)
+    path = _write(tmp_path / "dist.mcap", S.simulate(truth, S.settle_and_dwell(np.random.default_rng(3), n_moves=8), 3))
+    res = identification.identify(path, starts=1)
+    drive = res.fit["drive"]
+    cands = {c["cutoff_hz"]: c["rms_residual_N"] for c in drive["candidates"]}
+    assert sorted(cands) == [1200.0, 1800.0, 2400.0, 3200.0]
+    assert drive["chosen_by"] == "least residual" and cands[drive["cutoff_hz"]] == min(cands.values())
+    assert drive["cutoff_hz"] > 1200.0
+    err = _errors(res, truth)
+    assert abs(err["sigma"]) < 0.01 and abs(err["f_c"]) < 0.005 and abs(err["mass"]) < 0.005, err
+    assert res.parameters["sigma"]["ci95"][0] <= truth.sigma <= res.parameters["sigma"]["ci95"][1]
+    lo, hi = res.parameters["viscous"]["ci95"]
+    assert lo <= 0.0 <= hi, (lo, hi)
+    # the drive held at the derivative cutoff (the former default): the bias the choice removes
+    fixed = identification.identify(path, starts=1, drive_cutoff_hz=1200.0, approximation=False, model_check=False)
+    assert fixed.fit["drive"]["cutoff_hz"] == 1200.0 and fixed.fit["drive"]["chosen_by"] == "--drive-cutoff-hz"
+    assert _errors(fixed, truth)["sigma"] > 0.03, _errors(fixed, truth)
+    assert fixed.fit["rmse_N"] == pytest.approx(cands[1200.0], rel=1e-6)
+
+
 @pytest.mark.slow  # ~60 s on an idle 2-core machine (the 8-element Maxwell-slip plant at 32 RK4 substeps)
 def test_maxwell_slip_log_gets_sigma_not_identified(tmp_path):
     """A Maxwell-slip plant (not Dahl): the residual-structure check calls the misfit out and the

@@ -54,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "model's friction block")
     parser.add_argument("--drive", choices=("smooth", "play", "smooth_play", "raw"), default="smooth",
                         help="position that drives the Dahl state: low-passed (default), play operator on the encoder, both, or raw")
+    parser.add_argument("--drive-cutoff-hz", type=float, default=None,
+                        help="low-pass cutoff of the smooth drive [Hz] (default: chosen per log by least residual among 1, 1.5, 2 and "
+                             "8/3 x the cutoff)")
     parser.add_argument("--play-counts", type=float, default=1.0, help="play-operator half-width in encoder counts for --drive play/smooth_play (default %(default)s)")
     parser.add_argument("--decimate", type=_positive_int, default=1, help="keep every k-th sample after filtering (default 1: all)")
     parser.add_argument("--quiet", action="store_true", help="no progress line")
@@ -82,6 +85,11 @@ def print_table(label: str, entry: dict, file=None) -> None:
     print(f"  rms force error {fit['rmse_N']:.4g} N ({fit['relative_error']:.3%}), {fit['iterations']} {fit.get('optimizer', 'L-BFGS')} iterations, "
           f"{'converged' if fit['converged'] else 'NOT converged'}, {fit['seconds']:.1f} s"
           + (f", force timing {timing}" if timing else ""), file=file)
+    drv = fit.get("drive")
+    if drv and drv.get("cutoff_hz") is not None:
+        how = (f"least residual of {', '.join(f'{c:.0f}' for c in (d['cutoff_hz'] for d in drv['candidates']))} Hz"
+               if len(drv.get("candidates", ())) > 1 else drv.get("chosen_by", "fixed"))
+        print(f"  friction drive: position low-passed at {drv['cutoff_hz']:.0f} Hz ({how})", file=file)
     print(f"  {'parameter':<13}{'value':>12}  {'95% interval':<28}{'unit':<8}identified", file=file)
     for name, e in entry["parameters"].items():
         s = _fmt(e)
@@ -114,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     result = identify(args.logs, fit=args.fit, fixed=_fixed(args), pooled=args.pooled, force_timing=args.force_timing,
                       cutoff_hz=args.cutoff_hz, interval=args.interval, approximation=not args.no_approximation, method=args.method,
                       starts=args.starts, max_iter=args.max_iter, optimizer=args.optimizer, adam_steps=args.adam_steps, drive=args.drive,
-                      play_counts=args.play_counts, decimate_by=args.decimate, model_check=not args.no_model_check,
+                      drive_cutoff_hz=args.drive_cutoff_hz, play_counts=args.play_counts, decimate_by=args.decimate, model_check=not args.no_model_check,
                       models=args.models, verbose=not args.quiet, mapping=mapping_from_args(args))
     doc = result.document
     for e in doc.get("logs", [doc]):  # e.g. "unfinished log: ..." (printed even with --quiet)
