@@ -115,12 +115,14 @@ def main(argv=None) -> int:
                "n": n_method, "sigma_not_identified": flagged, "drive_cutoff_hz": drive_hz,
                "mean_error": {k: float(np.mean(errors[k]) / (abs(truth[k]) or 1.0)) for k in PARAMS},
                "sd_error": {k: float(np.std(errors[k]) / (abs(truth[k]) or 1.0)) for k in PARAMS},
+               "max_abs_error": {k: float(np.max(np.abs(errors[k])) / (abs(truth[k]) or 1.0)) for k in PARAMS},
                "mean_half_width": {key: {k: float(np.mean(half[key][k])) for k in PARAMS} for key in counts}}
         out["settings"].append(row)
         print(f"\n{st['name']}  ({len(preps)} logs, {row['seconds']:.0f} s); errors relative (b: absolute, N s/m)")
         print(f"  {'':<24}" + "".join(f"{k:>14}" for k in PARAMS))
         print(f"  {'mean error':<24}" + "".join(f"{row['mean_error'][k]:>+14.4%}" for k in PARAMS))
         print(f"  {'sd error':<24}" + "".join(f"{row['sd_error'][k]:>14.4%}" for k in PARAMS))
+        print(f"  {'max |error|':<24}" + "".join(f"{row['max_abs_error'][k]:>14.4%}" for k in PARAMS))
         print(f"  drive cutoffs chosen [Hz]: " + ", ".join(f"{c:.0f} x{drive_hz.count(c)}" for c in sorted(set(drive_hz))))
         for key in counts:
             print(f"  {'cover ' + key:<24}" + "".join(f"{row['coverage'][key][k]:>14.0%}" for k in PARAMS) + f"   (n={n_method[key]})")

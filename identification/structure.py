@@ -37,8 +37,8 @@ Two verdicts, either of which marks σ **not identified** (``model_error``):
   it needs no significance level; the check fires when it exceeds ``MISFIT_FORCE_REL`` (1 %) of
   $\hat F_C$.  Measured (``benchmarks/identify_model_check.py``): at most 0.54 % on Dahl logs of
   the independent simulator (µm moves and settle-and-dwell, with and without noise, an unlogged
-  disturbance), at least 2.65 % on its Dahl-shape i = 2, LuGre and Maxwell-slip logs, both move
-  schedules; on fresh seeds the threshold was not chosen on (``--first-seed 6``) 0.47 % and 2.79 %.  This is the verdict with power on µm-move logs, where the residual is mostly noise
+  disturbance), at least 2.56 % on its Dahl-shape i = 2, LuGre and Maxwell-slip logs, both move
+  schedules (before the drive-cutoff choice 2.65 %); on fresh seeds the threshold was not chosen on (``--first-seed 6``, before it) 0.47 % and 2.79 %.  This is the verdict with power on µm-move logs, where the residual is mostly noise
   and the in-sample fraction stays below a half.
 
 The in-sample cluster-robust Wald statistic (moves as clusters, $F(p, G-p)$) is reported too; with
