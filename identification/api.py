@@ -175,9 +175,8 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
                          drive_cutoff_hz=None if dc is None else dc / APPROXIMATION_CUTOFF_RATIO, **kw)
         return hi, lo
 
-    cuts = [drive_cutoffs(cutoff_hz if cutoff_hz else DEFAULT_CUTOFF_FRACTION * lg.sample_rate_hz, lg.sample_rate_hz, drive,
-                          drive_cutoff_hz) for lg in logs]
     fcs = [cutoff_hz if cutoff_hz else DEFAULT_CUTOFF_FRACTION * lg.sample_rate_hz for lg in logs]
+    cuts = [drive_cutoffs(fc, lg.sample_rate_hz, drive, drive_cutoff_hz) for fc, lg in zip(fcs, logs)]
     preps = [prepare_log(lg, cutoff_hz=fc, drive_cutoff_hz=c[0], **kw) for lg, fc, c in zip(logs, fcs, cuts)]
     pr = [probes(lg, p) for lg, p in zip(logs, preps)] if approximation else []
     alts, lows = [a for a, _ in pr], [b for _, b in pr]
@@ -324,8 +323,8 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
             print(f"loaded {log.path}: {log.t.size} samples, {log.sample_rate_hz:g} Hz, {len(log.segments)} segment(s), "
                   f"force timing {force_timing_of(log.metadata, force_timing)} ({src})", file=sys.stderr)
     t_fit = time.perf_counter()
-    # the logs at each drive cutoff (one batch), the best kept; then the same logs filtered at 4/3 and at
-    # 3/4 of the cutoffs: the filter's systematic part (a second batch)
+    # each log at its drive cutoffs, the one with the least residual kept, and its copies filtered at 4/3
+    # and at 3/4 of the cutoffs: the filter's systematic part for the intervals
     fd = fit_with_drive(loaded, opts, cutoff_hz=cutoff_hz, drive_cutoff_hz=drive_cutoff_hz, approximation=approximation,
                         play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
     preps, main, alt, low, alts, lows = fd["preps"], fd["results"], fd["alt_results"], fd["low_results"], fd["alts"], fd["lows"]

@@ -35,8 +35,8 @@ Two host-side choices (measured in ``docs/identification.md``):
   one-count flips (they are at the top of the spectrum) and, unlike the play operator, does not
   delay the drive; a play operator can still be put on top (``"smooth_play"``).
 * **Drive bandwidth.**  The smooth drive has its own low-pass cutoff, chosen per log by the fit
-  (``identification.api``: the candidates 1, 1.5, 2 and 8/3 × the derivative cutoff, the one with
-  the least squared force residual).  The Dahl state forgets a part of its force at every reversal,
+  (``identification.api.fit_with_drive``: 1, 1.5, 2 and 8/3 × the derivative cutoff, widened while
+  the squared force residual falls, the least kept).  The Dahl state forgets a part of its force at every reversal,
   however small, so motion that a low-pass removes from the drive is friction the model misses: an
   unlogged random force that keeps the stage vibrating while it dwells (hundreds of pm at the
   pre-rolling resonance) relaxes the plant's friction force cycle by cycle, and a drive low-passed
