@@ -160,7 +160,8 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
 
     Returns a dict: ``preps`` and ``results`` (the kept candidate per log), ``alts``/``lows``
     (prepared probes, empty without ``approximation``) with ``alt_results``/``low_results``, and
-    ``drive`` (per log: mode, kept cutoff, how it was chosen, each candidate's rms residual [N]).
+    ``drive`` (per log: mode, kept cutoff, how it was chosen, each candidate's rms residual [N]),
+    ``compile_seconds`` (all its batches).
     """
     from .fit import fit_logs
 
@@ -181,6 +182,7 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
     pr = [probes(lg, p) for lg, p in zip(logs, preps)] if approximation else []
     alts, lows = [a for a, _ in pr], [b for _, b in pr]
     first = fit_logs(preps + alts + lows, opts)
+    compile_s = first[0].compile_seconds  # every batch compiles (or loads) its own program
     n = len(logs)
     results, alt_r, low_r = first[:n], first[n:2 * n] if pr else [], first[2 * n:] if pr else []
     tried = [[(preps[i], results[i])] for i in range(n)]
@@ -192,7 +194,9 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
         if not go:
             break
         cand = [prepare_log(logs[i], cutoff_hz=fcs[i], drive_cutoff_hz=cuts[i][step], **kw) for i in go]
-        for i, p, r in zip(go, cand, fit_logs(cand, opts, start_from=[tried[i][best[i]][1].params for i in go])):
+        wider = fit_logs(cand, opts, start_from=[tried[i][best[i]][1].params for i in go])
+        compile_s += wider[0].compile_seconds
+        for i, p, r in zip(go, cand, wider):
             tried[i].append((p, r))
             if np.isfinite(r.mse) and r.mse < tried[i][best[i]][1].mse:
                 best[i] = step
@@ -208,11 +212,12 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
     if approximation and moved:
         pr = [probes(logs[i], preps[i]) for i in moved]
         again = fit_logs([a for a, _ in pr] + [b for _, b in pr], opts, start_from=[results[i].params for i in moved] * 2)
+        compile_s += again[0].compile_seconds
         for k, i in enumerate(moved):
             alts[i], lows[i] = pr[k]
             alt_r[i], low_r[i] = again[k], again[len(moved) + k]
     return {"preps": preps, "results": results, "alts": alts, "lows": lows, "alt_results": alt_r, "low_results": low_r,
-            "drive": info}
+            "drive": info, "compile_seconds": compile_s}
 
 
 def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str, float] | None = None, pooled: bool = False,
@@ -339,7 +344,7 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     # a batch of its own (the optimiser's stopping looks at the whole batch, and the main fit must not
     # depend on it)
     dahl_folds = fit_logs(folds, opts) if folds else None
-    compile_s = main[0].compile_seconds + (alt[0].compile_seconds if alt else 0.0) + (dahl_folds[0].compile_seconds if dahl_folds else 0.0)
+    compile_s = fd["compile_seconds"] + (dahl_folds[0].compile_seconds if dahl_folds else 0.0)
     entries = []
     for i, (prep, res, info) in enumerate(zip(preps, main, infos)):
         a = analyse(prep, res, opts, interval=interval, p_alt=[alt[i].params, low[i].params] if alt else None,
