@@ -333,11 +333,6 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     fd = fit_with_drive(loaded, opts, cutoff_hz=cutoff_hz, drive_cutoff_hz=drive_cutoff_hz, approximation=approximation,
                         play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
     preps, main, alt, low, alts, lows = fd["preps"], fd["results"], fd["alt_results"], fd["low_results"], fd["alts"], fd["lows"]
-    if verbose:
-        for p, d in zip(infos, fd["drive"]):
-            if len(d["candidates"]) > 1:
-                print(f"{p['path']}: friction drive low-passed at {d['cutoff_hz']:.0f} Hz (least residual of "
-                      + ", ".join(f"{c['cutoff_hz']:.0f}" for c in d["candidates"]) + " Hz)", file=sys.stderr)
     folds = []  # the Dahl fit on each held-out fold's fitting moves (identification.models)
     if model_names is not None and "dahl" in model_names and len(preps) == 1:
         folds = [preps[0]._replace(traj=preps[0].traj._replace(weight=preps[0].traj.weight * w)) for w in heldout_masks(preps[0])[0]]
