@@ -499,6 +499,22 @@ def _tune_surrogate(d):
     return table(hdr, rows)
 
 
+
+@block("identify_coverage_summary", "identify_coverage.json", command="python benchmarks/identify_coverage.py --seeds 20")
+def _identify_coverage_summary(d):
+    # "jackknife+approx2": the default intervals (jackknife over moves plus the derivative filter's
+    # approximation error from fits at 4/3 and 3/4 of the cutoff).
+    method = "jackknife+approx2"
+    order = d["param_order"]
+    rows = []
+    for st in d["settings"]:
+        cov = st["coverage"][method]
+        rows.append([st["setting"], str(st["logs"])] + [pct(cov[k], ".0f") for k in order]
+                    + [f"{s(100 * st['mean_error']['sigma'], '.2f')} % ± {100 * st['sd_error']['sigma']:.2f} %"])
+    return (f"Coverage of the identifier's default 95 % intervals ({method}) over seeded independent-simulator "
+            f"logs per setting (target ≥ 90 %), and σ's error (mean ± sd over the logs):\n\n"
+            + table(["setting", "logs", *order, "σ error"], rows))
+
 # ---------------------------------------------------------------------------------------------------
 
 
@@ -527,8 +543,8 @@ def process(check: bool) -> list[str]:
             return f"<!-- render:{name} -->\n{new}<!-- /render:{name} -->"
 
         new_text = BLOCK_RE.sub(sub, text)
-        opened = re.findall(r"<!-- render:([\w.-]+) -->", text)
-        closed = re.findall(r"<!-- /render:([\w.-]+) -->", text)
+        opened = re.findall(r"^<!-- render:([\w.-]+) -->$", text, re.M)
+        closed = re.findall(r"^<!-- /render:([\w.-]+) -->$", text, re.M)
         if sorted(opened) != sorted(closed):
             problems.append(f"{rel}: unbalanced render markers ({sorted(set(opened) ^ set(closed))})")
         if not check and new_text != text:
