@@ -5,7 +5,7 @@ Compiles the chunk program of the default study (both controllers, ``--precision
 per trip, 2 by default): the loop fusions, conditionals and copies; the elementwise operations on
 arrays of the vectorised block inside those fusions (by kind; broadcasts, slices and parameters not
 counted); the block-sized arrays the fusions read; and how many of the operations sit in the
-fusions that evaluate ``exp`` (the Dahl updates).  These are the numbers behind README "Fleet
+fusions that evaluate ``exp`` (the Dahl updates).  These are the numbers behind docs/fleet.md "Speed
 scale" (what the scan body does per trial-step and what limits it).
 
     python benchmarks/hlo_counts.py                     # float64

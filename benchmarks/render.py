@@ -515,6 +515,36 @@ def _identify_coverage_summary(d):
             f"logs per setting (target ≥ 90 %), and σ's error (mean ± sd over the logs):\n\n"
             + table(["setting", "logs", *order, "σ error"], rows))
 
+
+def _signed_plain(x: float, fmt: str) -> str:
+    return ("+" if x >= 0 else "-") + format(abs(x), fmt)
+
+
+@block("identify_coverage", "identify_coverage.json", command="python benchmarks/identify_coverage.py --seeds 20")
+def _identify_coverage(d):
+    method = "jackknife+approx2"  # the default intervals
+    rows = []
+    for st in d["settings"]:
+        cov = st["coverage"][method]
+        counts: dict[float, int] = {}
+        for hz in st["drive_cutoff_hz"]:
+            counts[hz] = counts.get(hz, 0) + 1
+        drives = ", ".join(f"{hz:.0f} Hz ×{n}" for hz, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+        rows.append([st["setting"]] + [f"{100 * cov[k]:.0f}%" for k in d["param_order"]]
+                    + [f"{_signed_plain(100 * st['mean_error']['sigma'], '.3f')}% ± {100 * st['sd_error']['sigma']:.3f}%",
+                       f"{_signed_plain(st['mean_error']['mass'], '.1e')}", str(st["sigma_not_identified"]), drives])
+    logs = {st["logs"] for st in d["settings"]}
+    return table([f"setting ({'/'.join(map(str, sorted(logs)))} logs each)", "σ", "F_C", "m", "b", "σ error mean ± sd",
+                  "m error mean", "σ not identified", "drive cutoff chosen"], rows)
+
+
+@block("identify_coverage_methods", "identify_coverage.json", command="python benchmarks/identify_coverage.py --seeds 20")
+def _identify_coverage_methods(d):
+    methods = list(d["settings"][0]["coverage"])
+    rows = [[m] + [f"{100 * min(st['coverage'][m][k] for st in d['settings']):.0f}%" for k in d["param_order"]]
+            for m in methods]
+    return table(["method, coverage over all settings (min over settings)", "σ", "F_C", "m", "b"], rows)
+
 # ---------------------------------------------------------------------------------------------------
 
 
