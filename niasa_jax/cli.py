@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "montecarlo": ("niasa_jax.commands.montecarlo", "fleet-wide Monte Carlo of move-and-settle trials, PID vs PID + NIASA"),
     "paper": ("niasa_jax.commands.paper", "reproduce the paper's simulations and experiment (figures, JSON, report)"),
     "log": ("identification.commands.log", "simulate moves and write them as an MCAP stage log"),
+    "convert": ("identification.commands.convert", "a CSV, NumPy (.npy/.npz) or MATLAB (.mat) table of samples -> an MCAP stage log"),
     "inspect": ("identification.commands.inspect", "summarise an MCAP stage log: topics, rate, gaps, ranges, reversals"),
     "identify": ("identification.commands.identify", "fit the friction model (sigma, F_C, ...) to MCAP stage logs"),
     "robustness": ("niasa_jax.commands.robustness", "settling when friction is not Dahl: mismatch x tau_d maps per truth"),

@@ -2,16 +2,18 @@
 
     .venv/bin/python tools/convert_emps.py [--csv ../shared/data/emps/EMPS_train.csv] [--out data/emps.mcap]
 
-Signals: position = ``qm`` [m], force = ``gtau * vir`` [N] with gtau = 35.15065 N/V, command = ``qg``
-[m], on the nominal 1 kHz grid (the CSV's time column deviates from ``i * 1 ms`` only by float noise;
-the largest deviation is recorded in the metadata). A metadata record ``"stage"`` carries the
+A use of the generic converter (``identification.convert``; the same as ``niasa convert
+EMPS_train.csv --position qm --force vir --force-scale 35.15065 --command qg --time-column t
+--rate-hz 1000 --encoder-resolution auto``), with EMPS's own ``stage`` record. Signals: position =
+``qm`` [m], force = ``gtau * vir`` [N] with gtau = 35.15065 N/V, command = ``qg`` [m], on the nominal
+1 kHz grid (the CSV's time column deviates from ``i * 1 ms`` only by float noise; the largest
+deviation is recorded in the metadata). A metadata record ``"stage"`` carries the
 provenance, units and the published identification values (``../shared/data/emps/README.md``).
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import sys
 
@@ -19,35 +21,37 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from identification.convert import encoder_step, read_table, stage_record, to_signals  # noqa: E402
 from identification.logs import load_log, write_log  # noqa: E402
 
 GTAU_N_PER_V = 35.15065
 RATE_HZ = 1000.0
+# the CSV's time column may deviate from the nominal grid by float noise only (it does by 32 ns)
+MAX_GRID_DEVIATION_S = 1e-6
 # the project's shared folder sits beside the repository
 DEFAULT_CSV = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared", "data", "emps", "EMPS_train.csv")
 
 
 def convert(csv_path: str, out_path: str) -> dict[str, str]:
-    """Write the MCAP log; return the ``"stage"`` metadata record written."""
-    with open(csv_path, "rb") as fh:
-        raw = fh.read()
-    sha = hashlib.sha256(raw).hexdigest()
-    d = np.loadtxt(csv_path, delimiter=",", skiprows=1)
-    if d.ndim != 2 or d.shape[1] != 4:
-        raise SystemExit(f"{csv_path}: expected columns t,qm,qg,vir")
-    t_csv, qm, qg, vir = d.T
-    n = len(t_csv)
-    t = np.arange(n) / RATE_HZ
-    dev = float(np.max(np.abs(t_csv - t)))
-    if dev > 1e-6:
+    """Write the MCAP log; return the ``"stage"`` metadata record written.
+
+    The generic converter (``identification.convert``, ``niasa convert``) reads the columns, scales
+    vir by gtau and snaps the time column to the 1 kHz grid; this script adds EMPS's provenance and
+    published values as the ``stage`` record.
+    """
+    table = read_table(csv_path)
+    if table.names != ["t", "qm", "qg", "vir"]:
+        raise SystemExit(f"{csv_path}: expected columns t,qm,qg,vir (found {','.join(table.names)})")
+    sig = to_signals(table, position="qm", force="vir", force_scale=GTAU_N_PER_V, command="qg", time_column="t", rate_hz=RATE_HZ)
+    dev = sig.grid_deviation_s
+    if dev > MAX_GRID_DEVIATION_S:
         raise SystemExit(f"{csv_path}: time column is not a 1 kHz grid (deviation {dev:g} s)")
-    steps = np.diff(np.unique(qm))
-    quantum = float(f"{steps[steps > 0].min():.3g}") if steps.size else 0.0  # smallest step: one count
-    stage = {
+    quantum = encoder_step(sig.position)  # smallest step: one count
+    stage = stage_record({
         "name": "EMPS",
         "description": "Electro-Mechanical Positioning System: prismatic axis, DC motor and screw, measured in closed loop",
         "source": "Janot, Gautier, Brunot, 'Data Set and Reference Models of EMPS', Nonlinear System Identification Benchmarks 2019 (nonlinearbenchmark.org); estimation set EMPS_train.csv",
-        "source_sha256": sha,
+        "source_sha256": table.sha256,
         "units": "position qm [m], force gtau*vir [N], command qg [m], time [s]",
         "position": "qm, motor-side encoder position in load units",
         "force": f"gtau * vir with gtau = {GTAU_N_PER_V} N/V (vir is the drive voltage)",
@@ -65,10 +69,10 @@ def convert(csv_path: str, out_path: str) -> dict[str, str]:
         "published_model": "gtau*vir = M*qdd + Fv*qd + Fc*sign(qd) + offset (inverse dynamic model, least squares)",
         "position_loop": "nu = kp*kv*(qg - qm) - kv*qd, kp = 160.18 1/s, kv = 243.45 V/(m/s)",
         "time_note": f"time is the nominal i*1 ms grid; the CSV time column deviates by at most {dev:.3g} s",
-    }
-    write_log(out_path, t, qm, GTAU_N_PER_V * vir, qg, metadata={"stage": stage})
+    }, servo_rate_hz=sig.rate_hz)
+    write_log(out_path, sig.t, sig.position, sig.force, sig.command, metadata={"stage": stage})
     log = load_log(out_path)
-    assert np.array_equal(log.position, qm) and np.array_equal(log.force, GTAU_N_PER_V * vir) and np.array_equal(log.command, qg)
+    assert np.array_equal(log.position, sig.position) and np.array_equal(log.force, sig.force) and np.array_equal(log.command, sig.command)
     return stage
 
 
