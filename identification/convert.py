@@ -65,6 +65,13 @@ class Table:
     sha256: str
     _get: Callable[[str], np.ndarray] = dataclasses.field(repr=False)
     _row: Callable[[int], str] = dataclasses.field(repr=False)
+    _load: Callable[[Sequence[str]], None] | None = dataclasses.field(default=None, repr=False)
+
+    def columns(self, names: Sequence[str]) -> dict[str, np.ndarray]:
+        """Several columns by name, read in one pass where the format allows (CSV); KeyError names a missing one."""
+        if self._load is not None:
+            self._load(names)
+        return {n: self._get(n) for n in names}
 
     def column(self, name: str) -> np.ndarray:
         """The column ``name`` as float64, shape (n,); ``NAME[k]`` selects column k of a 2-D variable."""
@@ -147,22 +154,31 @@ def _csv_table(path: str, columns: Sequence[str] | None, delimiter: str | None, 
     cache: dict[str, np.ndarray] = {}
 
     def get(name: str) -> np.ndarray:
-        if name in cache:
-            return cache[name]
-        if name not in names:
-            raise KeyError(name)
-        k = names.index(name)
-        text = [ln for _, ln in body]
+        if name not in cache:
+            load([name])
+        return cache[name]
+
+    def load(wanted: Sequence[str]) -> None:
+        """Parse the columns ``wanted`` in one pass (NumPy's C parser); cell by cell only to name a bad cell."""
+        todo = [n for n in dict.fromkeys(wanted) if n not in cache]
+        missing = [n for n in todo if n not in names]
+        if missing:
+            raise KeyError(missing[0])
+        if not todo:
+            return
+        ks = tuple(names.index(n) for n in todo)
         try:
-            a = np.loadtxt(text, delimiter=delimiter, usecols=(k,), ndmin=1, dtype=np.float64, comments=None, quotechar='"')
-            if a.shape != (len(body),):
+            a = np.loadtxt([ln for _, ln in body], delimiter=delimiter, usecols=ks, ndmin=2, dtype=np.float64, comments=None, quotechar='"')
+            if a.shape != (len(body), len(ks)):
                 raise ValueError("shape")
         except (ValueError, IndexError):
-            a = _slow_column(path, body, delimiter, k, name, ncol)
-        cache[name] = a
-        return a
+            for n, k in zip(todo, ks):
+                cache[n] = _slow_column(path, body, delimiter, k, n, ncol)
+            return
+        for j, n in enumerate(todo):
+            cache[n] = np.ascontiguousarray(a[:, j])
 
-    return Table(path, "csv", names, "column", _sha256(path), get, lambda i: f"line {body[i][0]}")
+    return Table(path, "csv", names, "column", _sha256(path), get, lambda i: f"line {body[i][0]}", load)
 
 
 def _slow_column(path: str, body: list[tuple[int, str]], delim: str | None, k: int, name: str, ncol: int) -> np.ndarray:
@@ -206,7 +222,7 @@ def _array_table(path: str, kind: str, arrays: dict[str, Any], why: dict[str, st
 
     def get(name: str) -> np.ndarray:
         if name in why:
-            raise NiasaError(f"{path}: variable {name!r} is a {why[name]}, not a real numeric array; expected numbers")
+            raise NiasaError(f"{path}: variable {name!r} holds {why[name]} data, not real numbers; expected a numeric array")
         if name in arrays:
             return _vector(path, "variable", name, arrays[name])
         m = _INDEXED.match(name)
@@ -379,12 +395,15 @@ def to_signals(table: Table, *, position: str = "position", force: str = "force"
         roles["command"] = command
     if time_column is not None:
         roles["time"] = time_column
-    cols: dict[str, np.ndarray] = {}
     for role, name in roles.items():
-        try:
-            cols[role] = table.column(name)
-        except KeyError:
-            raise table.missing(name, role) from None
+        if name not in table.names and not _INDEXED.match(name):
+            raise table.missing(name, role)
+    try:
+        by_name = table.columns(list(roles.values()))
+    except KeyError as exc:
+        name = exc.args[0]
+        raise table.missing(name, next(r for r, n in roles.items() if n == name)) from None
+    cols = {role: by_name[name] for role, name in roles.items()}
     n = len(cols["position"])
     for role, a in cols.items():
         if len(a) != n:

@@ -28,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("columns (CSV header names, .npz/.mat variable names; NAME[k] is column k of a 2-D variable)")
     g.add_argument("--position", default="position", metavar="NAME", help="encoder position column (default %(default)s)")
     g.add_argument("--force", default="force", metavar="NAME", help="motor force column, or current/voltage with --force-scale (default %(default)s)")
-    g.add_argument("--command", default=None, metavar="NAME",
+    # dest: the CLI's subcommand is args.command
+    g.add_argument("--command", dest="command_column", default=None, metavar="NAME",
                    help="commanded position column; 'none' for none (default: a column named 'command' if there is one)")
     g.add_argument("--time-column", default=None, metavar="NAME", help="time column (seconds, or see --time-scale)")
     g.add_argument("--rate-hz", type=_float, default=None, metavar="HZ",
@@ -72,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
             raise NiasaError(f"--encoder-resolution {enc!r}: expected a length [m] or 'auto'") from None
     if args.skip_rows < 0:
         raise NiasaError(f"--skip-rows must be >= 0 (got {args.skip_rows})")
-    command = args.command
+    command = args.command_column
     no_command = command is not None and command.strip().lower() == "none"
     columns = None if args.columns is None else [c.strip() for c in args.columns.split(",")]
     summary = convert(
