@@ -66,6 +66,14 @@ class Table:
     _get: Callable[[str], np.ndarray] = dataclasses.field(repr=False)
     _row: Callable[[int], str] = dataclasses.field(repr=False)
     _load: Callable[[Sequence[str]], None] | None = dataclasses.field(default=None, repr=False)
+    _relative: Callable[[str], np.ndarray | None] | None = dataclasses.field(default=None, repr=False)
+
+    def relative(self, name: str) -> np.ndarray:
+        """Column ``name`` minus its first value, float64; exact for integer stamps (ns since the epoch
+        lose 256 ns as float64 before the subtraction, not after it)."""
+        exact = self._relative(name) if self._relative is not None else None
+        a = self.column(name)
+        return a - a[0] if exact is None else exact
 
     def columns(self, names: Sequence[str]) -> dict[str, np.ndarray]:
         """Several columns by name, read in one pass where the format allows (CSV); KeyError names a missing one."""
@@ -178,7 +186,18 @@ def _csv_table(path: str, columns: Sequence[str] | None, delimiter: str | None, 
         for j, n in enumerate(todo):
             cache[n] = np.ascontiguousarray(a[:, j])
 
-    return Table(path, "csv", names, "column", _sha256(path), get, lambda i: f"line {body[i][0]}", load)
+    def relative(name: str) -> np.ndarray | None:
+        k = names.index(name)
+        first = _split(body[0][1], delimiter)
+        if len(first) <= k or not re.fullmatch(r"[+-]?\d{16,}", first[k]):  # small integers are exact as float64 anyway
+            return None
+        try:
+            a = np.loadtxt([ln for _, ln in body], delimiter=delimiter, usecols=(k,), ndmin=1, dtype=np.int64, comments=None, quotechar='"')
+        except (ValueError, OverflowError, IndexError):
+            return None
+        return (a - a[0]).astype(np.float64)
+
+    return Table(path, "csv", names, "column", _sha256(path), get, lambda i: f"line {body[i][0]}", load, relative)
 
 
 def _slow_column(path: str, body: list[tuple[int, str]], delim: str | None, k: int, name: str, ncol: int) -> np.ndarray:
@@ -236,7 +255,14 @@ def _array_table(path: str, kind: str, arrays: dict[str, Any], why: dict[str, st
             return _vector(path, "variable", name, a[:, k])
         raise KeyError(name)
 
-    return Table(path, kind, names, "variable", _sha256(path), get, lambda i: f"index {i}")
+    def relative(name: str) -> np.ndarray | None:
+        a = arrays.get(name)
+        if not isinstance(a, np.ndarray) or a.dtype.kind not in "iu" or a.size == 0:
+            return None
+        a = a.reshape(-1).astype(np.int64)
+        return (a - a[0]).astype(np.float64)
+
+    return Table(path, kind, names, "variable", _sha256(path), get, lambda i: f"index {i}", None, relative)
 
 
 def _npy_table(path: str, columns: Sequence[str] | None) -> Table:
@@ -332,6 +358,7 @@ class Signals:
             ``"grid"`` (the time column snapped to the nominal grid of ``rate_hz``).
         grid_deviation_s: for ``"grid"``: the time column's largest distance from its grid point [s].
         gaps: number of steps longer than 1.5 nominal periods (the loader's default gap rule).
+        period_s: the nominal period [s]: 1 / ``rate_hz``, else the median time step.
     """
 
     t: np.ndarray
@@ -342,6 +369,7 @@ class Signals:
     time: str
     grid_deviation_s: float | None
     gaps: int
+    period_s: float
 
 
 def _finite(table: Table, name: str, a: np.ndarray, role: str) -> None:
@@ -426,7 +454,7 @@ def to_signals(table: Table, *, position: str = "position", force: str = "force"
     else:
         ts = _scale("--time-scale", time_scale)
         raw = cols["time"] * ts
-        t = raw - raw[0]
+        t = table.relative(time_column) * ts  # origin first: an epoch-sized stamp keeps its resolution
         step = np.diff(np.rint(t * 1e9))
         bad = np.flatnonzero(step <= 0)
         if bad.size:
@@ -455,7 +483,7 @@ def to_signals(table: Table, *, position: str = "position", force: str = "force"
     period = float(np.median(dt)) if rate_hz is None else 1.0 / float(rate_hz)
     gaps = int(np.count_nonzero(dt > 1.5 * period))
     return Signals(t=t, position=pos, force=frc, command=cmd, rate_hz=None if rate_hz is None else float(rate_hz), time=how,
-                   grid_deviation_s=deviation, gaps=gaps)
+                   grid_deviation_s=deviation, gaps=gaps, period_s=period)
 
 
 def encoder_step(position: np.ndarray, digits: int = 3) -> float:
@@ -558,7 +586,7 @@ def convert(path: str | os.PathLike[str], out: str | os.PathLike[str], *, positi
     has them.
 
     Returns:
-        A summary: ``out``, ``samples``, ``duration_s``, ``time``, ``grid_deviation_s``, ``gaps``,
+        A summary: ``out``, ``samples``, ``duration_s``, ``rate_hz`` (nominal), ``time``, ``grid_deviation_s``, ``gaps``,
         ``stage`` (the record written).
     """
     table = read_table(path, kind=kind, columns=columns, delimiter=delimiter, skip_rows=skip_rows)
@@ -594,5 +622,5 @@ def convert(path: str | os.PathLike[str], out: str | os.PathLike[str], *, positi
     stage = stage_record(metadata, name=name, joint=joint, mass_kg=mass_kg, encoder_resolution_m=encoder_resolution_m,
                          force_timing=force_timing, servo_rate_hz=sig.rate_hz, provenance=prov)
     write_log(out, sig.t, sig.position, sig.force, sig.command, metadata={"stage": stage}, encoding=encoding)
-    return {"out": os.fspath(out), "samples": int(len(sig.t)), "duration_s": float(sig.t[-1]), "time": sig.time,
+    return {"out": os.fspath(out), "samples": int(len(sig.t)), "duration_s": float(sig.t[-1]), "rate_hz": 1.0 / sig.period_s, "time": sig.time,
             "grid_deviation_s": sig.grid_deviation_s, "gaps": sig.gaps, "command": sig.command is not None, "stage": stage}

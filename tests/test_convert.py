@@ -341,3 +341,48 @@ def test_mat_big_endian_written_by_hand(tmp_path):
     np.testing.assert_array_equal(got["x"].array, ref["x"])
     np.testing.assert_array_equal(got["f"].array, ref["f"])
     assert os.path.getsize(p) > 128
+
+
+def test_command_none_and_an_epoch_time_column(tmp_path, capsys):
+    """``--command none`` drops a ``command`` column; a time column in ns since the epoch keeps its 1 ns steps."""
+    n = 64
+    t_ns = 1_700_000_000_123_456_789 + np.arange(n, dtype=np.int64) * 125_000  # 8 kHz
+    t_ns[40:] += 125_000 * 3  # 3 samples missing: a gap
+    p = tmp_path / "e.npz"
+    np.savez(p, t=t_ns, position=np.arange(n) * 1e-9, force=np.ones(n), command=np.zeros(n))
+    out = tmp_path / "e.mcap"
+    code, stdout, err = _run(["convert", str(p), "--time-column", "t", "--time-scale", "1e-9", "--command", "none", "--out", str(out)], capsys)
+    assert code == 0, err
+    assert "command none" in stdout and "8000 Hz" in stdout and "1 gap(s)" in stdout
+    log = load_log(out)
+    assert log.command is None
+    ref = (t_ns - t_ns[0]).astype(np.float64) * 1e-9
+    np.testing.assert_allclose(log.t, ref, rtol=0, atol=1e-12)  # within 1 ns (the epoch would have cost 256 ns)
+    assert [(g["index"], g["missing_samples"]) for g in log.gaps] == [(40, 3)]
+    csv = tmp_path / "ros.csv"  # what a ROS bag's CSV export looks like: %time in ns
+    csv.write_text("%time,field.position0,field.effort0\n" + "".join(f"{int(v)},{i * 1e-9!r},1.0\n" for i, v in enumerate(t_ns)))
+    convert(csv, tmp_path / "r.mcap", position="field.position0", force="field.effort0", time_column="%time", time_scale=1e-9)
+    log = load_log(tmp_path / "r.mcap")
+    np.testing.assert_allclose(log.t, ref, rtol=0, atol=1e-12)
+    assert log.sample_rate_hz == pytest.approx(8000.0, rel=1e-12)
+
+
+@pytest.mark.slow
+@needs_emps
+def test_emps_convert_then_identify_matches_the_committed_log(tmp_path, capsys):
+    """End to end: the CSV through ``niasa convert`` and ``identify --force-timing sampled`` gives data/emps.mcap's fit."""
+    import json
+
+    out = tmp_path / "e.mcap"
+    code, _, err = _run(["convert", str(EMPS_DIR / "EMPS_train.csv"), "--position", "qm", "--force", "vir", "--force-scale", repr(GTAU),
+                         "--command", "qg", "--time-column", "t", "--rate-hz", "1000", "--encoder-resolution", "auto", "--out", str(out)], capsys)
+    assert code == 0, err
+    fits = []
+    for log, js in ((out, tmp_path / "e.json"), (EMPS_MCAP, tmp_path / "ref.json")):
+        code, _, err = _run(["identify", str(log), "--force-timing", "sampled", "--out", str(js), "--no-plot", "--quiet"], capsys)
+        assert code == 0, err
+        fits.append(json.loads(js.read_text()))
+    a, b = ({k: (e["value"], e.get("ci95"), e["identified"]) for k, e in f["parameters"].items()} for f in fits)
+    assert a == b and fits[0]["nominal"]["usable"] == fits[1]["nominal"]["usable"]
+    a = {k: v[0] for k, v in a.items()}
+    assert a["mass"] == pytest.approx(95.1089, rel=1e-2) and a["f_c"] == pytest.approx(20.3935, rel=1e-2)

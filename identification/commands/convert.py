@@ -85,8 +85,8 @@ def run(args: argparse.Namespace) -> int:
     )
     st = summary["stage"]
     keys = [k for k in ("force_timing", "encoder_resolution_m", "moving_mass_kg", "servo_rate_hz") if k in st]
+    meta = ("; stage " + ", ".join(f"{k}={st[k]}" for k in keys)) if keys else ""
     timing = "" if "force_timing" in st else "; no --force-timing: identify assumes zoh"
-    print(f"wrote {summary['out']}: {summary['samples']} samples, {summary['duration_s']:.6g} s, time from {summary['time']}, "
-          f"{summary['gaps']} gap(s), command {'yes' if summary['command'] else 'none'}; stage "
-          + ", ".join(f"{k}={st[k]}" for k in keys) + timing)
+    print(f"wrote {summary['out']}: {summary['samples']} samples, {summary['duration_s']:.6g} s at {summary['rate_hz']:.6g} Hz (time from "
+          f"{summary['time']}), {summary['gaps']} gap(s), command {'yes' if summary['command'] else 'none'}{meta}{timing}")
     return 0
