@@ -5,9 +5,10 @@ Written from MathWorks' "MAT-File Format" (document matfile_format.pdf, the Leve
 against files written by ``scipy.io.savemat`` and against the published EMPS file.
 
 What it reads: real numeric arrays (double, single, int8..uint64, logical) of any shape, also
-inside 1×1 structs (as ``struct.field``), compressed (``miCOMPRESSED``, zlib) or not, either byte
-order. What it lists but does not read: char, cell, sparse, complex, struct arrays and objects
-(MATLAB ``table``, ``timeseries``, strings: ``mxOPAQUE``). A v7.3 file is HDF5 and a v4 file has no
+inside structs (``s.field``; a struct array's elements as ``s(1).field``, ``s(2).field``, as
+MATLAB indexes them: Simulink's "structure with time" ``ScopeData.signals(1).values``), compressed
+(``miCOMPRESSED``, zlib) or not, either byte order. What it lists but does not read: char, cell,
+sparse, complex and objects (MATLAB ``table``, ``timeseries``, ``string``: ``mxOPAQUE``). A v7.3 file is HDF5 and a v4 file has no
 text header; both are refused by :func:`read_mat` with what to do.
 
 Host-side code only.
@@ -30,7 +31,7 @@ _MX_NAMES = {1: "cell", 2: "struct", 3: "object", 4: "char", 5: "sparse", 6: "do
              9: "uint8", 10: "int16", 11: "uint16", 12: "int32", 13: "uint32", 14: "int64", 15: "uint64",
              16: "function handle", 17: "object (opaque: table, timeseries, string, ...)"}
 _MX_NUMERIC = frozenset(range(6, 16))
-_MX_STRUCT = 2
+_MX_STRUCT, _MX_OPAQUE = 2, 17
 _COMPLEX, _LOGICAL = 0x08, 0x02
 
 
@@ -84,6 +85,18 @@ def _matrix(buf: bytes, start: int, end: int, order: str, name: str | None, out:
         raise _Bad(f"array flags at byte {start}: type {typ}, expected uint32")
     (flags,) = struct.unpack_from(order + "I", buf, s)
     cls, bits = flags & 0xFF, (flags >> 8) & 0xFF
+    if cls == _MX_OPAQUE:  # name, type system ('MCOS'), class name, then the object's data: no dimensions
+        typ, n, s, pos = _tag(buf, pos, end, order)
+        own = bytes(buf[s : s + n]).decode("latin-1")
+        try:
+            for _ in range(2):
+                typ, n, s, pos = _tag(buf, pos, end, order)
+            cname = bytes(buf[s : s + n]).decode("latin-1")
+        except _Bad:
+            cname = "?"
+        if own or name is not None:
+            out[prefix + (own if name is None else name)] = MatVariable(None, f"MATLAB object of class {cname!r}")
+        return
     typ, n, s, pos = _tag(buf, pos, end, order)
     if typ != 5:
         raise _Bad(f"dimensions at byte {s}: type {typ}, expected int32")
@@ -94,6 +107,8 @@ def _matrix(buf: bytes, start: int, end: int, order: str, name: str | None, out:
     own = bytes(buf[s : s + n]).decode("latin-1")
     key = prefix + (own if name is None else name)
     kind = _MX_NAMES.get(cls, f"class {cls}")
+    if not key:  # the subsystem's nameless data (function workspace, object properties)
+        return
     if cls in _MX_NUMERIC:
         if bits & _COMPLEX:
             out[key] = MatVariable(None, f"complex {kind}")
@@ -103,20 +118,25 @@ def _matrix(buf: bytes, start: int, end: int, order: str, name: str | None, out:
         a = _numeric(buf, typ, s, n, order, count, key)
         out[key] = MatVariable(a.reshape(dims, order="F"))  # MATLAB stores column-major
         return
-    if cls == _MX_STRUCT and int(np.prod(dims)) == 1:
+    if cls == _MX_STRUCT and int(np.prod(dims)) > 0:
         typ, n, s, pos = _tag(buf, pos, end, order)
         (flen,) = struct.unpack_from(order + "i", buf, s)
         typ, n, s, pos = _tag(buf, pos, end, order)
         raw = bytes(buf[s : s + n])
         fields = [raw[i : i + flen].split(b"\0", 1)[0].decode("latin-1") for i in range(0, n, flen)] if flen > 0 else []
-        for f in fields:
-            typ, n, s, pos = _tag(buf, pos, end, order)
-            if typ != _MI_MATRIX:
-                raise _Bad(f"{key}.{f}: field of type {typ}, expected a matrix")
-            _matrix(buf, s, s + n, order, f, out, key + ".")
+        numel = int(np.prod(dims))
+        # a struct array stores element by element (column-major), each element's fields in turn;
+        # its elements are named as MATLAB indexes them: key(1).field, key(2).field, ...
+        for j in range(numel):
+            sub = key + "." if numel == 1 else f"{key}({j + 1})."
+            for f in fields:
+                typ, n, s, pos = _tag(buf, pos, end, order)
+                if typ != _MI_MATRIX:
+                    raise _Bad(f"{sub}{f}: field of type {typ}, expected a matrix")
+                _matrix(buf, s, s + n, order, f, out, sub)
         return
     if cls == _MX_STRUCT:
-        kind = f"struct array ({'x'.join(map(str, dims))})"
+        kind = "empty struct"
     elif bits & _LOGICAL:
         kind = "logical " + kind
     out[key] = MatVariable(None, kind)

@@ -56,6 +56,7 @@ class Table:
         names: the column/variable names in file order (including ones that are not numeric).
         word: what a name is called in messages (``"column"`` or ``"variable"``).
         sha256: hex digest of the file's bytes (provenance in the metadata).
+        units: a CSV's units row by column name (``--units-row``), else empty.
     """
 
     path: str
@@ -67,6 +68,7 @@ class Table:
     _row: Callable[[int], str] = dataclasses.field(repr=False)
     _load: Callable[[Sequence[str]], None] | None = dataclasses.field(default=None, repr=False)
     _relative: Callable[[str], np.ndarray | None] | None = dataclasses.field(default=None, repr=False)
+    units: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def relative(self, name: str) -> np.ndarray:
         """Column ``name`` minus its first value, float64; exact for integer stamps (ns since the epoch
@@ -118,9 +120,10 @@ def _is_number(cell: str) -> bool:
         return False
 
 
-def _csv_table(path: str, columns: Sequence[str] | None, delimiter: str | None, skip_rows: int) -> Table:
+def _csv_table(path: str, columns: Sequence[str] | None, delimiter: str | None, skip_rows: int, units_row: bool = False) -> Table:
     """A delimited text file; the first line (after ``skip_rows`` and ``#`` comments) is the header
-    unless all of its cells are numbers; ``columns`` names (or renames) the columns."""
+    unless all of its cells are numbers; ``columns`` names (or renames) the columns; ``units_row``:
+    the line after the header gives units (kept for the metadata, not read as data)."""
     try:
         with open(path, encoding="utf-8-sig", errors="replace") as fh:
             lines = fh.read().splitlines()
@@ -151,10 +154,17 @@ def _csv_table(path: str, columns: Sequence[str] | None, delimiter: str | None, 
         names = cells
     else:
         raise NiasaError(f"{path}: line {first + 1} is numbers, not a header; name the {ncol} columns with --columns a,b,...")
-    if len(set(names)) != len(names):
-        dup = sorted({n for n in names if names.count(n) > 1})
-        raise NiasaError(f"{path}: column name(s) {_list(dup)} appear more than once; rename them with --columns")
     data_start = first + 1 if has_header else first
+    units: dict[str, str] = {}
+    if units_row:
+        if not has_header:
+            raise NiasaError(f"{path}: --units-row, but line {first + 1} is numbers, not a header")
+        while data_start < len(lines) and (not lines[data_start].strip() or lines[data_start].lstrip().startswith("#")):
+            data_start += 1
+        if data_start >= len(lines):
+            raise NiasaError(f"{path}: --units-row, but nothing follows the header")
+        units = {n: u for n, u in zip(names, _split(lines[data_start], delimiter)) if u}
+        data_start += 1
     # data lines and their line numbers (1-based), blank lines and comments left out
     body = [(i + 1, ln) for i, ln in enumerate(lines[data_start:], start=data_start) if ln.strip() and not ln.lstrip().startswith("#")]
     if not body:
@@ -172,6 +182,9 @@ def _csv_table(path: str, columns: Sequence[str] | None, delimiter: str | None, 
         missing = [n for n in todo if n not in names]
         if missing:
             raise KeyError(missing[0])
+        for n in todo:  # only a name that is used must be unique (exports repeat unused ones, e.g. empty)
+            if names.count(n) > 1:
+                raise NiasaError(f"{path}: column name {n!r} appears {names.count(n)} times in the header; name the columns with --columns")
         if not todo:
             return
         ks = tuple(names.index(n) for n in todo)
@@ -197,7 +210,9 @@ def _csv_table(path: str, columns: Sequence[str] | None, delimiter: str | None, 
             return None
         return (a - a[0]).astype(np.float64)
 
-    return Table(path, "csv", names, "column", _sha256(path), get, lambda i: f"line {body[i][0]}", load, relative)
+    table = Table(path, "csv", names, "column", _sha256(path), get, lambda i: f"line {body[i][0]}", load, relative)
+    table.units = units
+    return table
 
 
 def _slow_column(path: str, body: list[tuple[int, str]], delim: str | None, k: int, name: str, ncol: int) -> np.ndarray:
@@ -212,6 +227,10 @@ def _slow_column(path: str, body: list[tuple[int, str]], delim: str | None, k: i
             out[j] = float(cell)
         except ValueError:
             what = "is empty" if not cell else f"is {cell[:40]!r}, not a number"
+            if re.fullmatch(r"[+-]?\d*,\d+(?:[eE][+-]?\d+)?", cell):
+                what += " (a decimal comma: export with a decimal point)"
+            elif j == 0 and not any(_is_number(c) for c in cells):
+                what += " (a units row after the header? give --units-row)"
             raise NiasaError(f"{path}: column {name!r}, line {lineno} {what}") from None
     return out
 
@@ -309,7 +328,7 @@ def _mat_table(path: str) -> Table:
 
 
 def read_table(path: str | os.PathLike[str], *, kind: str | None = None, columns: Sequence[str] | None = None,
-               delimiter: str | None = None, skip_rows: int = 0) -> Table:
+               delimiter: str | None = None, skip_rows: int = 0, units_row: bool = False) -> Table:
     """Open a table of samples.
 
     Args:
@@ -320,6 +339,7 @@ def read_table(path: str | os.PathLike[str], *, kind: str | None = None, columns
         delimiter: CSV only; default: the most frequent of ``,`` ``;`` tab in the first line, else
             whitespace.
         skip_rows: CSV only: lines to skip before the header (a scope's preamble).
+        units_row: CSV only: the line after the header gives units (not data).
 
     Raises:
         NiasaError: the file is missing, unreadable or of an unknown kind.
@@ -334,7 +354,7 @@ def read_table(path: str | os.PathLike[str], *, kind: str | None = None, columns
     if columns is not None and kind in ("npz", "mat"):
         raise NiasaError(f"{path}: --columns names the columns of a CSV or a 2-D .npy; a .{kind} file names its variables itself")
     if kind == "csv":
-        return _csv_table(path, columns, delimiter, skip_rows)
+        return _csv_table(path, columns, delimiter, skip_rows, units_row)
     if kind == "npy":
         return _npy_table(path, columns)
     if kind == "npz":
@@ -551,7 +571,8 @@ def stage_record(base: Mapping[str, Any] | None = None, *, name: str | None = No
 
 
 def _describe(table: Table, name: str, scale: float, unit: str) -> str:
-    return f"{table.word} {name!r} of {os.path.basename(table.path)}" + ("" if scale == 1.0 else f" x {scale!r}") + f" [{unit}]"
+    own = f" (unit {table.units[name]!r})" if name in table.units else ""
+    return f"{table.word} {name!r} of {os.path.basename(table.path)}{own}" + ("" if scale == 1.0 else f" x {scale!r}") + f" [{unit}]"
 
 
 def parse_meta(items: Sequence[str]) -> dict[str, str]:
@@ -569,6 +590,7 @@ def convert(path: str | os.PathLike[str], out: str | os.PathLike[str], *, positi
             command: str | None = None, time_column: str | None = None, rate_hz: float | None = None,
             position_scale: float = 1.0, force_scale: float = 1.0, command_scale: float | None = None, time_scale: float = 1.0,
             kind: str | None = None, columns: Sequence[str] | None = None, delimiter: str | None = None, skip_rows: int = 0,
+            units_row: bool = False,
             name: str | None = None, joint: str | None = None, mass_kg: float | None = None,
             encoder_resolution_m: float | str | None = None, force_timing: str | None = None,
             metadata: Mapping[str, Any] | None = None, encoding: str = "ros2", use_command_column: bool = True) -> dict[str, Any]:
@@ -589,7 +611,7 @@ def convert(path: str | os.PathLike[str], out: str | os.PathLike[str], *, positi
         A summary: ``out``, ``samples``, ``duration_s``, ``rate_hz`` (nominal), ``time``, ``grid_deviation_s``, ``gaps``,
         ``stage`` (the record written).
     """
-    table = read_table(path, kind=kind, columns=columns, delimiter=delimiter, skip_rows=skip_rows)
+    table = read_table(path, kind=kind, columns=columns, delimiter=delimiter, skip_rows=skip_rows, units_row=units_row)
     if command is None and use_command_column and "command" in table.names and "command" not in (position, force, time_column):
         command = "command"
     sig = to_signals(table, position=position, force=force, command=command, time_column=time_column, rate_hz=rate_hz,

@@ -169,6 +169,39 @@ def test_mat_written_by_scipy(tmp_path, compress):
     np.testing.assert_array_equal(load_log(tmp_path / "m.mcap").force, f_kn)
 
 
+def test_csv_units_row_and_repeated_unused_names(tmp_path):
+    """A PicoScope-like export: a units row, a blank line, two unnamed (empty) columns never used."""
+    p = _csv(tmp_path, "Time,A,B,,\n(ms),(mm),(V),,\n\n0,1,2,x,y\n0.5,2,3,x,y\n1.0,4,5,x,y\n", "pico.csv")
+    s = convert(p, tmp_path / "p.mcap", position="A", force="B", time_column="Time", time_scale=1e-3, position_scale=1e-3,
+                force_scale=2.0, units_row=True)
+    log = load_log(tmp_path / "p.mcap")
+    np.testing.assert_array_equal(log.position, np.array([1.0, 2.0, 4.0]) * 1e-3)
+    np.testing.assert_array_equal(log.force, [4.0, 6.0, 10.0])
+    np.testing.assert_allclose(log.t, [0.0, 5e-4, 1e-3], atol=1e-12)
+    assert "(unit '(mm)')" in s["stage"]["position"] and "(unit '(ms)')" in s["stage"]["time_note"]
+
+
+def test_mat_simulink_structure_with_time(tmp_path):
+    """Simulink's Scope "structure with time": ScopeData.time and the struct array ScopeData.signals(k).values."""
+    sio = pytest.importorskip("scipy.io")
+    t_ms, x_mm, f_kn, _ = _stage(n=90, seed=5)
+    sig = np.zeros((1, 2), dtype=[("values", "O"), ("label", "O"), ("dimensions", "O")])
+    sig[0, 0] = (x_mm.reshape(-1, 1), "x", 1.0)
+    sig[0, 1] = (np.stack([f_kn, -f_kn], axis=1), "F", 2.0)
+    p = tmp_path / "scope.mat"
+    sio.savemat(p, {"ScopeData": {"time": (t_ms * 1e-3).reshape(-1, 1), "signals": sig, "blockName": "model/Scope"}})
+    got = read_mat(str(p))
+    ref = sio.loadmat(p)["ScopeData"][0, 0]
+    np.testing.assert_array_equal(got["ScopeData.signals(2).values"].array, ref["signals"][0, 1]["values"])
+    assert got["ScopeData.signals(1).label"].why == "char"
+    convert(p, tmp_path / "s.mcap", position="ScopeData.signals(1).values", force="ScopeData.signals(2).values[1]",
+            time_column="ScopeData.time", position_scale=1e-3, force_scale=1e3, rate_hz=2000.0)
+    log = load_log(tmp_path / "s.mcap")
+    np.testing.assert_array_equal(log.position, x_mm * 1e-3)
+    np.testing.assert_array_equal(log.force, -f_kn * 1e3)
+    np.testing.assert_array_equal(log.t, np.arange(90) / 2000.0)
+
+
 @needs_emps
 def test_mat_reader_on_the_published_emps_file(tmp_path):
     sio = pytest.importorskip("scipy.io")
@@ -290,6 +323,12 @@ CASES = {
     "damaged MAT": (_mat_truncated, ["--position", "x", "--force", "f", "--rate-hz", "1000"], ["cut.mat", "damaged MAT-file"]),
     "char variable": (lambda d: (pytest.importorskip("scipy.io").savemat(d / "c.mat", {"x": np.arange(3.0), "f": "abc"}), d / "c.mat")[1],
                       ["--position", "x", "--force", "f", "--rate-hz", "1000"], ["c.mat", "'f'", "char", "expected a numeric array"]),
+    "units row not declared": (lambda d: _csv(d, "t,x,f\n(s),(m),(N)\n0,0,1\n"), ["--position", "x", "--force", "f", "--rate-hz", "1000"],
+                               ["bad.csv", "'x'", "line 2", "--units-row"]),
+    "decimal comma": (lambda d: _csv(d, "x;f\n0,5;1\n1,5;2\n"), ["--position", "x", "--force", "f", "--rate-hz", "1000"],
+                      ["bad.csv", "'x'", "line 2", "decimal comma"]),
+    "a used name twice": (lambda d: _csv(d, "t,x,f,f\n0,0,1,2\n"), ["--position", "x", "--force", "f", "--rate-hz", "1000"],
+                          ["bad.csv", "'f'", "2 times", "--columns"]),
     "contradicting metadata": (lambda d: _csv(d, GOOD), ["--position", "x", "--force", "f", "--rate-hz", "1000", "--mass", "2",
                                                          "--meta", "moving_mass_kg=3"], ["--mass", "moving_mass_kg", "'3'"]),
     "unknown suffix": (lambda d: _csv(d, GOOD, "bad.xlsx"), ["--rate-hz", "1000"], ["bad.xlsx", "unknown file kind", "--format"]),
@@ -334,6 +373,7 @@ def test_mat_big_endian_written_by_hand(tmp_path):
     p = tmp_path / "be.mat"
     p.write_bytes(head + el(14, body) + struct.pack(">II", 15, len(comp)) + comp)
     got = read_mat(str(p))
+    assert sorted(got) == ["f", "x"]
     np.testing.assert_array_equal(got["x"].array, x.reshape(3, 1))
     np.testing.assert_array_equal(got["f"].array, [[7.0, -8.0, 9.0]])
     sio = pytest.importorskip("scipy.io")
@@ -386,3 +426,26 @@ def test_emps_convert_then_identify_matches_the_committed_log(tmp_path, capsys):
     assert a == b and fits[0]["nominal"]["usable"] == fits[1]["nominal"]["usable"]
     a = {k: v[0] for k, v in a.items()}
     assert a["mass"] == pytest.approx(95.1089, rel=1e-2) and a["f_c"] == pytest.approx(20.3935, rel=1e-2)
+
+
+def test_mat_object_is_listed_and_the_rest_read(tmp_path):
+    """An object (mxOPAQUE: a MATLAB table/string/timeseries; name, 'MCOS', class name, data) beside a
+    numeric variable, and the nameless subsystem block MATLAB appends: the variable is read, the object named."""
+    def el(typ, data: bytes) -> bytes:
+        return struct.pack("<II", typ, len(data)) + data + b"\0" * (-len(data) % 8)
+
+    x = np.linspace(0.0, 1.0, 7)
+    num = el(14, el(6, struct.pack("<II", 6, 0)) + el(5, struct.pack("<ii", 7, 1)) + el(1, b"x") + el(9, x.tobytes()))
+    meta = el(14, el(6, struct.pack("<II", 13, 0)) + el(5, struct.pack("<ii", 6, 1)) + el(1, b"")
+              + el(6, np.array([0xDD000000, 2, 1, 1, 1, 1], "<u4").tobytes()))
+    obj = el(14, el(6, struct.pack("<II", 17, 0)) + el(1, b"T") + el(1, b"MCOS") + el(1, b"table") + meta)
+    sub = el(14, el(6, struct.pack("<II", 9, 0)) + el(5, struct.pack("<ii", 1, 8)) + el(1, b"") + el(2, bytes(8)))
+    head = b"MATLAB 5.0 MAT-file, hand-made".ljust(116, b" ") + b"\0" * 8 + struct.pack("<H", 0x0100) + b"IM"
+    p = tmp_path / "obj.mat"
+    p.write_bytes(head + num + obj + sub)
+    got = read_mat(str(p))
+    assert sorted(got) == ["T", "x"]
+    np.testing.assert_array_equal(got["x"].array.ravel(), x)
+    assert got["T"].array is None and got["T"].why == "MATLAB object of class 'table'"
+    with pytest.raises(NiasaError, match=r"obj\.mat: variable 'T' holds MATLAB object of class 'table' data"):
+        convert(p, tmp_path / "o.mcap", position="x", force="T", rate_hz=100.0)

@@ -40,6 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--format", dest="kind", choices=("csv", "npy", "npz", "mat"), default=None, help="file kind (default: from the suffix)")
     g.add_argument("--delimiter", default=None, help="CSV cell delimiter, e.g. ',' ';' tab space (default: guessed from the first line)")
     g.add_argument("--skip-rows", type=int, default=0, metavar="N", help="CSV lines to skip before the header (default 0)")
+    g.add_argument("--units-row", action="store_true", help="CSV: the line after the header gives units (recorded in the metadata, not read as data)")
     s = parser.add_argument_group("unit scale factors (to SI: m, N, s)")
     s.add_argument("--position-scale", type=_float, default=1.0, metavar="M_PER_UNIT", help="metres per position unit, e.g. 1e-3 for mm (default 1)")
     s.add_argument("--force-scale", type=_float, default=1.0, metavar="N_PER_UNIT",
@@ -80,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         args.file, args.out, position=args.position, force=args.force, command=None if no_command else command,
         time_column=args.time_column, rate_hz=args.rate_hz, position_scale=args.position_scale, force_scale=args.force_scale,
         command_scale=args.command_scale, time_scale=args.time_scale, kind=args.kind, columns=columns, delimiter=args.delimiter,
-        skip_rows=args.skip_rows, name=args.name, joint=args.joint, mass_kg=args.mass, encoder_resolution_m=enc,
+        skip_rows=args.skip_rows, units_row=args.units_row, name=args.name, joint=args.joint, mass_kg=args.mass, encoder_resolution_m=enc,
         force_timing=args.force_timing, metadata=parse_meta(args.meta), encoding=args.encoding, use_command_column=not no_command,
     )
     st = summary["stage"]
