@@ -567,6 +567,17 @@ def stage_record(base: Mapping[str, Any] | None = None, *, name: str | None = No
         rec.setdefault(key, val)
     for key, val in (provenance or {}).items():
         rec.setdefault(str(key), str(val))
+    # keys the readers parse must parse (whether they came from an option or from --meta)
+    if "force_timing" in rec and rec["force_timing"].strip().lower() not in FORCE_TIMINGS:
+        raise NiasaError(f"stage.force_timing {rec['force_timing']!r}: expected one of {', '.join(FORCE_TIMINGS)}")
+    for key in ("moving_mass_kg", "encoder_resolution_m", "servo_rate_hz"):
+        if key in rec:
+            try:
+                ok = float(rec[key]) > 0 and np.isfinite(float(rec[key]))
+            except ValueError:
+                ok = False
+            if not ok:
+                raise NiasaError(f"stage.{key} {rec[key]!r}: expected a positive number")
     return rec
 
 

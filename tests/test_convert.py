@@ -354,6 +354,10 @@ def test_library_errors_are_niasa_errors(tmp_path):
     p = _csv(tmp_path, GOOD)
     with pytest.raises(NiasaError, match=r"--force-timing: unknown force timing 'hold'"):
         convert(p, tmp_path / "o.mcap", position="x", force="f", rate_hz=1000.0, force_timing="hold")
+    with pytest.raises(NiasaError, match=r"stage.force_timing 'held': expected one of zoh, sampled"):
+        convert(p, tmp_path / "o.mcap", position="x", force="f", rate_hz=1000.0, metadata={"force_timing": "held"})
+    with pytest.raises(NiasaError, match=r"stage.moving_mass_kg 'heavy': expected a positive number"):
+        convert(p, tmp_path / "o.mcap", position="x", force="f", rate_hz=1000.0, metadata={"moving_mass_kg": "heavy"})
     with pytest.raises(NiasaError, match=r"--position-scale must be a finite non-zero number"):
         convert(p, tmp_path / "o.mcap", position="x", force="f", rate_hz=1000.0, position_scale=0.0)
 

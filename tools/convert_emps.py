@@ -23,13 +23,25 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from identification.convert import encoder_step, read_table, stage_record, to_signals  # noqa: E402
 from identification.logs import load_log, write_log  # noqa: E402
+from niasa_jax.errors import NiasaError  # noqa: E402
 
 GTAU_N_PER_V = 35.15065
 RATE_HZ = 1000.0
 # the CSV's time column may deviate from the nominal grid by float noise only (it does by 32 ns)
 MAX_GRID_DEVIATION_S = 1e-6
-# the project's shared folder sits beside the repository
-DEFAULT_CSV = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared", "data", "emps", "EMPS_train.csv")
+
+def _default_csv() -> str:
+    """``shared/data/emps/EMPS_train.csv`` beside the repository (or beside a folder above it: a worktree)."""
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for _ in range(4):
+        here = os.path.dirname(here)
+        cand = os.path.join(here, "shared", "data", "emps", "EMPS_train.csv")
+        if os.path.isfile(cand):
+            return cand
+    return os.path.join("..", "shared", "data", "emps", "EMPS_train.csv")
+
+
+DEFAULT_CSV = _default_csv()
 
 
 def convert(csv_path: str, out_path: str) -> dict[str, str]:
@@ -81,7 +93,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--csv", default=DEFAULT_CSV)
     ap.add_argument("--out", default=os.path.join("data", "emps.mcap"))
     args = ap.parse_args(argv)
-    stage = convert(args.csv, args.out)
+    try:
+        stage = convert(args.csv, args.out)
+    except NiasaError as exc:
+        print(f"convert_emps: error: {exc}", file=sys.stderr)
+        return 2
     print(f"wrote {args.out} ({os.path.getsize(args.out)} bytes) from {args.csv} (sha256 {stage['source_sha256']})")
     return 0
 
