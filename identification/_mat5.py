@@ -64,6 +64,14 @@ def _tag(buf: bytes, pos: int, end: int, order: str) -> tuple[int, int, int, int
     return typ, n, start, min(nxt, end)
 
 
+def _text(raw, at: int, what: str) -> str:
+    """A name from the file: printable ASCII (MATLAB names are identifiers of at most 63 characters)."""
+    text = bytes(raw).rstrip(b"\0").decode("latin-1")
+    if len(text) > 4096 or not (text.isascii() and text.isprintable()):
+        raise _Bad(f"{what} at byte {at} is not a name ({bytes(raw)[:16]!r}...)")
+    return text
+
+
 def _numeric(buf: bytes, typ: int, start: int, n: int, order: str, count: int, where: str) -> np.ndarray:
     dt = _MI_DTYPES.get(typ)
     if dt is None:
@@ -87,11 +95,11 @@ def _matrix(buf: bytes, start: int, end: int, order: str, name: str | None, out:
     cls, bits = flags & 0xFF, (flags >> 8) & 0xFF
     if cls == _MX_OPAQUE:  # name, type system ('MCOS'), class name, then the object's data: no dimensions
         typ, n, s, pos = _tag(buf, pos, end, order)
-        own = bytes(buf[s : s + n]).decode("latin-1")
+        own = _text(buf[s : s + n], s, "object name")
         try:
             for _ in range(2):
                 typ, n, s, pos = _tag(buf, pos, end, order)
-            cname = bytes(buf[s : s + n]).decode("latin-1")
+            cname = _text(buf[s : s + n], s, "class name")
         except _Bad:
             cname = "?"
         if own or name is not None:
@@ -104,7 +112,7 @@ def _matrix(buf: bytes, start: int, end: int, order: str, name: str | None, out:
     typ, n, s, pos = _tag(buf, pos, end, order)
     if typ not in (1, 2):
         raise _Bad(f"array name at byte {s}: type {typ}, expected int8")
-    own = bytes(buf[s : s + n]).decode("latin-1")
+    own = _text(buf[s : s + n], s, "array name")
     key = prefix + (own if name is None else name)
     kind = _MX_NAMES.get(cls, f"class {cls}")
     if not key:  # the subsystem's nameless data (function workspace, object properties)
@@ -123,7 +131,7 @@ def _matrix(buf: bytes, start: int, end: int, order: str, name: str | None, out:
         (flen,) = struct.unpack_from(order + "i", buf, s)
         typ, n, s, pos = _tag(buf, pos, end, order)
         raw = bytes(buf[s : s + n])
-        fields = [raw[i : i + flen].split(b"\0", 1)[0].decode("latin-1") for i in range(0, n, flen)] if flen > 0 else []
+        fields = [_text(raw[i : i + flen].split(b"\0", 1)[0], s + i, "field name") for i in range(0, n, flen)] if flen > 0 else []
         numel = int(np.prod(dims))
         # a struct array stores element by element (column-major), each element's fields in turn;
         # its elements are named as MATLAB indexes them: key(1).field, key(2).field, ...

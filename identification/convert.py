@@ -41,6 +41,10 @@ KINDS = {".csv": "csv", ".txt": "csv", ".tsv": "csv", ".dat": "csv", ".npy": "np
 GRID_TOLERANCE_PERIODS = 0.25
 
 
+#: Longest log [s]: a ROS 2 ``builtin_interfaces/Time`` stamp has int32 seconds.
+MAX_SPAN_S = float(2**31 - 1)
+
+
 def _list(names: Sequence[str], limit: int = 20) -> str:
     shown = ", ".join(repr(n) for n in list(names)[:limit])
     return shown + (f", ... ({len(names)} in all)" if len(names) > limit else "") if names else "none"
@@ -284,11 +288,21 @@ def _array_table(path: str, kind: str, arrays: dict[str, Any], why: dict[str, st
     return Table(path, kind, names, "variable", _sha256(path), get, lambda i: f"index {i}", None, relative)
 
 
+def _why(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0][:200] if str(exc).strip() else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
 def _npy_table(path: str, columns: Sequence[str] | None) -> Table:
     try:
-        a = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise NiasaError(f"{path}: not a readable .npy file ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
+        with open(path, "rb") as fh:  # our handle: np.load leaves its own open when the parse fails
+            a = np.load(fh, allow_pickle=False)
+            if not isinstance(a, np.ndarray):
+                a.close()
+    except Exception as exc:  # noqa: BLE001 - any failure of NumPy's parser on this file means it is damaged
+        raise NiasaError(f"{path}: not a readable .npy file ({_why(exc)})") from None
+    if not isinstance(a, np.ndarray):
+        raise NiasaError(f"{path}: a .npz archive, not a .npy array; rename it to .npz or give --format npz")
     if a.dtype.names:  # structured array: the fields are the columns
         if a.ndim != 1:
             raise NiasaError(f"{path}: a structured array of shape {a.shape}; expected 1-D (one record per sample)")
@@ -312,10 +326,16 @@ def _npy_table(path: str, columns: Sequence[str] | None) -> Table:
 
 def _npz_table(path: str) -> Table:
     try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (ValueError, OSError, EOFError) as exc:
-        raise NiasaError(f"{path}: not a readable .npz file ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
+        with open(path, "rb") as fh:  # our handle: np.load leaves its own open when the parse fails
+            z = np.load(fh, allow_pickle=False)
+            if isinstance(z, np.ndarray):
+                raise NiasaError(f"{path}: a .npy array, not a .npz archive; rename it to .npy or give --format npy")
+            with z:
+                arrays = {k: z[k] for k in z.files}
+    except NiasaError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - as in _npy_table; also a damaged member (CRC, zlib, header)
+        raise NiasaError(f"{path}: not a readable .npz file ({_why(exc)})") from None
     return _array_table(path, "npz", arrays, {})
 
 
@@ -464,17 +484,31 @@ def to_signals(table: Table, *, position: str = "position", force: str = "force"
     ps = _scale("--position-scale", position_scale)
     cs = ps if command_scale is None else _scale("--command-scale", command_scale)
     fs = _scale("--force-scale", force_scale)
-    pos = cols["position"] * ps
-    frc = cols["force"] * fs
-    cmd = cols["command"] * cs if "command" in cols else None
+    with np.errstate(over="ignore"):
+        pos = cols["position"] * ps
+        frc = cols["force"] * fs
+        cmd = cols["command"] * cs if "command" in cols else None
+    for role, a, sc in (("position", pos, ps), ("force", frc, fs), ("command", cmd, cs)):
+        if a is not None and not np.all(np.isfinite(a)):
+            i = int(np.flatnonzero(~np.isfinite(a))[0])
+            raise NiasaError(f"{table.path}: {table.word} {roles[role]!r} ({role}) x {sc:g} overflows at {table.row(i)} "
+                             f"({cols[role][i]:g}); expected values a float64 holds after scaling")
     deviation = None
     if time_column is None:
         t = np.arange(n) / float(rate_hz)
+        if not t[-1] < MAX_SPAN_S:
+            raise NiasaError(f"{table.path}: {n} samples at --rate-hz {rate_hz:g} span {t[-1]:.4g} s; a log's stamps (ROS 2 int32 seconds) "
+                             f"hold at most {MAX_SPAN_S:.4g} s")
         how = "rate"
     else:
         ts = _scale("--time-scale", time_scale)
-        raw = cols["time"] * ts
-        t = table.relative(time_column) * ts  # origin first: an epoch-sized stamp keeps its resolution
+        with np.errstate(over="ignore", invalid="ignore"):
+            raw = cols["time"] * ts
+            t = table.relative(time_column) * ts  # origin first: an epoch-sized stamp keeps its resolution
+        if not (np.all(np.isfinite(t)) and np.max(np.abs(t)) < MAX_SPAN_S):
+            i = int(np.argmax(~np.isfinite(t) | (np.abs(t) >= MAX_SPAN_S)))
+            raise NiasaError(f"{table.path}: time {table.word} {time_column!r} at {table.row(i)} is {t[i]:.4g} s after {table.row(0)}; "
+                             f"a log's stamps (ROS 2 int32 seconds) span at most {MAX_SPAN_S:.4g} s (check --time-scale {ts:g} s per unit)")
         step = np.diff(np.rint(t * 1e9))
         bad = np.flatnonzero(step <= 0)
         if bad.size:

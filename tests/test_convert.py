@@ -453,3 +453,56 @@ def test_mat_object_is_listed_and_the_rest_read(tmp_path):
     assert got["T"].array is None and got["T"].why == "MATLAB object of class 'table'"
     with pytest.raises(NiasaError, match=r"obj\.mat: variable 'T' holds MATLAB object of class 'table' data"):
         convert(p, tmp_path / "o.mcap", position="x", force="T", rate_hz=100.0)
+
+
+def test_damaged_inputs_never_traceback(tmp_path, capsys):
+    """Seeded mutations of a good CSV, .mat, .npz and .npy (bytes flipped, cut, cells garbled): every
+    conversion ends in exit 0 or one error line with exit 2."""
+    sio = pytest.importorskip("scipy.io")
+    rng = np.random.default_rng(21)
+    t_ms, x_mm, f_kn, c_mm = _stage(n=40, seed=6)
+    good_csv = "t,x,f,command\n" + "".join(f"{float(a)!r},{float(b)!r},{float(c)!r},{float(d)!r}\n" for a, b, c, d in zip(t_ms, x_mm, f_kn, c_mm))
+    m = tmp_path / "good.mat"
+    sio.savemat(m, {"t": t_ms, "x": x_mm, "f": f_kn, "s": {"a": x_mm}}, do_compression=bool(rng.integers(2)))
+    good_mat = m.read_bytes()
+    sio.savemat(m, {"t": t_ms, "x": x_mm, "f": f_kn}, do_compression=False)
+    plain_mat = m.read_bytes()
+    np.savez(tmp_path / "good.npz", t=t_ms, x=x_mm, f=f_kn)
+    good_npz = (tmp_path / "good.npz").read_bytes()
+    rec = np.zeros(40, dtype=[("t", "f8"), ("x", "f8"), ("f", "f8")])
+    rec["t"], rec["x"], rec["f"] = t_ms, x_mm, f_kn
+    np.save(tmp_path / "good.npy", rec)
+    good_npy = (tmp_path / "good.npy").read_bytes()
+    junk = list(",;\t\n\"'#-.eE nanNaN1x\x00")
+    codes = []
+    binaries = {1: (good_mat, ".mat"), 2: (plain_mat, ".mat"), 3: (good_npz, ".npz"), 4: (good_npy, ".npy")}
+    for trial in range(100):
+        if trial % 5 == 0:
+            text = list(good_csv)
+            for _ in range(int(rng.integers(1, 6))):
+                i = int(rng.integers(len(text)))
+                op = rng.integers(3)
+                if op == 0:
+                    text[i] = junk[int(rng.integers(len(junk)))]
+                elif op == 1:
+                    del text[i]
+                else:
+                    text.insert(i, junk[int(rng.integers(len(junk)))])
+            src = tmp_path / f"m{trial}.csv"
+            src.write_text("".join(text))
+        else:
+            data, suffix = binaries[trial % 5]
+            raw = bytearray(data)
+            if rng.integers(2):
+                raw = raw[: int(rng.integers(100, len(raw)))]
+            for _ in range(int(rng.integers(1, 8))):
+                raw[int(rng.integers(len(raw)))] = int(rng.integers(256))
+            src = tmp_path / f"m{trial}{suffix}"
+            src.write_bytes(bytes(raw))
+        code, _, err = _run(["convert", str(src), "--position", "x", "--force", "f", "--time-column", "t", "--time-scale", "1e-3",
+                             "--out", str(tmp_path / "o.mcap")], capsys)
+        assert code in (0, 2), err
+        if code == 2:
+            assert len(err.strip().splitlines()) == 1 and err.startswith("niasa: error: "), err
+        codes.append(code)
+    assert 0 in codes and 2 in codes  # both outcomes exercised
