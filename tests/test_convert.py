@@ -506,3 +506,17 @@ def test_damaged_inputs_never_traceback(tmp_path, capsys):
             assert len(err.strip().splitlines()) == 1 and err.startswith("niasa: error: "), err
         codes.append(code)
     assert 0 in codes and 2 in codes  # both outcomes exercised
+
+
+@pytest.mark.parametrize("encoding", ["json", "protobuf"])
+def test_other_encodings(tmp_path, encoding):
+    if encoding == "protobuf":
+        pytest.importorskip("google.protobuf")
+    t_ms, x_mm, f_kn, c_mm = _stage(n=30, seed=7)
+    p = tmp_path / "d.npz"
+    np.savez(p, position=x_mm * 1e-3, force=f_kn, command=c_mm * 1e-3)
+    convert(p, tmp_path / "d.mcap", rate_hz=1000.0, encoding=encoding, joint="j1")
+    log = load_log(tmp_path / "d.mcap", joint="j1")
+    np.testing.assert_array_equal(log.position, x_mm * 1e-3)
+    np.testing.assert_array_equal(log.force, f_kn)
+    np.testing.assert_array_equal(log.command, c_mm * 1e-3)
