@@ -373,13 +373,16 @@ def read_table(path: str | os.PathLike[str], *, kind: str | None = None, columns
                          f"{', '.join(sorted(KINDS))} or --format csv|npy|npz|mat")
     if columns is not None and kind in ("npz", "mat"):
         raise NiasaError(f"{path}: --columns names the columns of a CSV or a 2-D .npy; a .{kind} file names its variables itself")
-    if kind == "csv":
-        return _csv_table(path, columns, delimiter, skip_rows, units_row)
-    if kind == "npy":
-        return _npy_table(path, columns)
-    if kind == "npz":
-        return _npz_table(path)
-    return _mat_table(path)
+    try:
+        if kind == "csv":
+            return _csv_table(path, columns, delimiter, skip_rows, units_row)
+        if kind == "npy":
+            return _npy_table(path, columns)
+        if kind == "npz":
+            return _npz_table(path)
+        return _mat_table(path)
+    except OSError as exc:  # unreadable (permissions, a device error)
+        raise NiasaError(f"{path}: cannot read it ({exc.strerror or exc})") from None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -688,6 +691,9 @@ def convert(path: str | os.PathLike[str], out: str | os.PathLike[str], *, positi
     prov["time_note"] = note
     stage = stage_record(metadata, name=name, joint=joint, mass_kg=mass_kg, encoder_resolution_m=encoder_resolution_m,
                          force_timing=force_timing, servo_rate_hz=sig.rate_hz, provenance=prov)
-    write_log(out, sig.t, sig.position, sig.force, sig.command, metadata={"stage": stage}, encoding=encoding)
+    try:
+        write_log(out, sig.t, sig.position, sig.force, sig.command, metadata={"stage": stage}, encoding=encoding)
+    except OSError as exc:  # a full disk, a directory that went away: the atomic write left nothing behind
+        raise NiasaError(f"{os.fspath(out)}: cannot write the log ({exc.strerror or exc})") from None
     return {"out": os.fspath(out), "samples": int(len(sig.t)), "duration_s": float(sig.t[-1]), "rate_hz": 1.0 / sig.period_s, "time": sig.time,
             "grid_deviation_s": sig.grid_deviation_s, "gaps": sig.gaps, "command": sig.command is not None, "stage": stage}

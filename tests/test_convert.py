@@ -520,3 +520,13 @@ def test_other_encodings(tmp_path, encoding):
     np.testing.assert_array_equal(log.position, x_mm * 1e-3)
     np.testing.assert_array_equal(log.force, f_kn)
     np.testing.assert_array_equal(log.command, c_mm * 1e-3)
+
+
+def test_output_problems_are_one_line(tmp_path, capsys):
+    src = _csv(tmp_path, GOOD)
+    (tmp_path / "file").write_text("")
+    for out, words in ((tmp_path / "file" / "o.mcap", ["--out", "not a directory"]), (src, ["--out", "is the input file"])):
+        code, _, err = _run(["convert", str(src), "--position", "x", "--force", "f", "--rate-hz", "1000", "--out", str(out)], capsys)
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+        assert all(w in err for w in words), err
+    assert src.read_text() == GOOD

@@ -63,8 +63,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Convert and print one line: samples, duration, time base, gaps and the metadata written."""
+    import os
+
     from identification.convert import convert, parse_meta
     from niasa_jax.errors import NiasaError
+    from niasa_jax.outputs import check_file
+
+    if os.path.exists(args.out) and os.path.exists(args.file) and os.path.samefile(args.out, args.file):
+        raise NiasaError(f"--out '{args.out}' is the input file; give another name")
+    check_file("--out", args.out)
 
     enc = args.encoder_resolution
     if enc is not None and enc.strip().lower() != "auto":
@@ -91,3 +98,4 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {summary['out']}: {summary['samples']} samples, {summary['duration_s']:.6g} s at {summary['rate_hz']:.6g} Hz (time from "
           f"{summary['time']}), {summary['gaps']} gap(s), command {'yes' if summary['command'] else 'none'}{meta}{timing}")
     return 0
+
