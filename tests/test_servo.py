@@ -1,5 +1,6 @@
 """Servo effects (niasa_jax.servo): each does what it should (against an independent NumPy loop
-written from the documented equations) and nothing when off (bit for bit)."""
+written from the documented equations, with the Dahl update and the cycloidal reference of
+tests/reference_servo.py, which imports nothing from the package) and nothing when off (bit for bit)."""
 
 import jax
 import jax.numpy as jnp
@@ -7,10 +8,10 @@ import numpy as np
 import pytest
 
 from helpers import trial_params
+from reference_servo import cycloid_target_coords, dahl_step
 from niasa_jax.control import PID
 from niasa_jax.config import DEFAULTS, load_config
 from niasa_jax.montecarlo import build_study, make_trial, run_trials
-from niasa_jax.reference_numpy import _cycloid_remaining, _dahl
 from niasa_jax.servo import ServoEffects, ServoParams, servo_params
 from niasa_jax.simulate import SimConfig, simulate
 
@@ -52,9 +53,7 @@ def _numpy_pid(p, sp: ServoParams, effects: ServoEffects, substeps=4):
     xs, us = [], []
     for k in range(N_STEPS):
         t = k * dt
-        tau = min(max(t / T, 0.0), 1.0)
-        r = -D * float(_cycloid_remaining(np.asarray(1.0 - tau)))
-        a_ref = 2 * np.pi * D / T**2 * np.sin(2 * np.pi * tau) if t < T else 0.0
+        r, a_ref = cycloid_target_coords(t, D, T)
         e = r - x
         integral += dt * ki * e
         u = kp * e + kd * (e - prev_e) / dt + integral
@@ -68,7 +67,7 @@ def _numpy_pid(p, sp: ServoParams, effects: ServoEffects, substeps=4):
             t0 = t + j * h
             vh = v + 0.5 * h * (u + ext(x, t0) - F - b * v) / m
             xn = x + h * vh
-            F = float(_dahl(np.asarray(F), np.asarray(xn - x), sig, fc))
+            F = dahl_step(F, xn - x, sig, fc)
             v = (vh + 0.5 * h * (u + ext(xn, t0 + h) - F) / m) / (1 + 0.5 * h * b / m)
             x = xn
     return np.array(xs), np.array(us)
