@@ -11,6 +11,7 @@ import pytest
 
 from identification import model as M
 from identification import models as MM
+import reference_maxwell as RM
 from identification.fit import FitOptions
 from niasa_jax.friction import friction_params
 
@@ -60,7 +61,8 @@ def _natural(name, prep):
 
 def _reference_friction(name, dx, sigma, f_c, ex, dt):
     """Slow reference: the friction law of each candidate sample by sample in plain Python,
-    written from the equations (module docstrings of niasa_jax.friction)."""
+    written from the equations (module docstrings of niasa_jax.friction; Maxwell-slip from
+    tests/reference_maxwell.py), nothing taken from the package."""
     out = []
     if name in ("dahl", "dahl_shape"):
         i = 1.0 if name == "dahl" else ex[0]
@@ -77,14 +79,9 @@ def _reference_friction(name, dx, sigma, f_c, ex, dt):
                     y = base ** (1.0 / (1.0 - i)) if base > 0 else 0.0
                 f = s * f_c * (1.0 - y)
             out.append(f)
-    elif name == "maxwell_slip":
-        p = friction_params("maxwell_slip", sigma, f_c, n_elements=MM.MAXWELL_ELEMENTS)
-        k, fb = np.asarray(p.stiffness).tolist(), np.asarray(p.break_force).tolist()
-        assert sum(k) == pytest.approx(sigma, rel=1e-12) and sum(fb) == pytest.approx(f_c, rel=1e-12)
-        z = [0.0] * len(k)
-        for d in dx:
-            z = [min(max(zj + kj * d, -fj), fj) for zj, kj, fj in zip(z, k, fb)]
-            out.append(sum(z))
+    elif name == "maxwell_slip":  # elements and layout from their definition (tests/reference_maxwell.py)
+        k, fb = RM.layout_like_dahl(sigma, f_c, MM.MAXWELL_ELEMENTS)
+        out = RM.force_sequence(dx, k, fb)
     else:  # LuGre, exact for a constant velocity over the sample
         s1, ratio, vs = ex
         fs = ratio * f_c
@@ -121,6 +118,27 @@ def test_candidate_force_prediction_equals_a_slow_loop(name):
         assert ex[0] == pytest.approx(2.3)
     if name == "lugre":
         assert ex == pytest.approx([1.7 * float(sc.extra_step[0]), 1.3, 2e-4])
+
+
+@pytest.mark.parametrize("n", [1, 3, 8, 16])
+def test_maxwell_slip_layout_is_the_documented_one(n):
+    """The package's element layout (friction_params, the one identify and the plant use) against
+    the layout written from its docstring (tests/reference_maxwell.py); then its virgin curve has the
+    headline numbers: slope σ at rest, sliding level F_C, and a Dahl-like curve in between."""
+    sigma, f_c = 7.3e6, 0.58
+    p = friction_params("maxwell_slip", sigma, f_c, n_elements=n)
+    k_ref, f_ref = RM.layout_like_dahl(sigma, f_c, n)
+    np.testing.assert_allclose(np.asarray(p.stiffness), k_ref, rtol=1e-13, atol=0)
+    np.testing.assert_allclose(np.asarray(p.break_force), f_ref, rtol=1e-13, atol=0)
+    assert sum(k_ref) == pytest.approx(sigma, rel=1e-14) and sum(f_ref) == pytest.approx(f_c, rel=1e-14)
+    step = 1e-3 * f_c / sigma / n  # well inside the first element's break displacement
+    assert RM.force_sequence([step], k_ref, f_ref)[0] == pytest.approx(sigma * step, rel=1e-12)
+    assert RM.force_sequence([10 * f_c / sigma], k_ref, f_ref)[0] == pytest.approx(f_c, rel=1e-14)
+    if n >= 8:  # the virgin curve approaches Dahl's as elements are added: measured max deviation
+        # 9.0 % of F_C at 8 elements, 2.8 % at 16; bounds with a 10 % / 25 % margin
+        x = np.linspace(0, 5 * f_c / sigma, 200)
+        virgin = np.array([sum(min(kj * xi, fj) for kj, fj in zip(k_ref, f_ref)) for xi in x])
+        assert np.max(np.abs(virgin - f_c * (1 - np.exp(-sigma * x / f_c)))) < {8: 0.10, 16: 0.035}[n] * f_c
 
 
 def test_heldout_split_never_scores_a_fitted_sample():
