@@ -1,6 +1,7 @@
 """Exact, mergeable settling statistics (niasa_jax.stats) against independent references:
-``np.quantile`` (bit for bit), exact rational arithmetic (``statistics``, ``fractions``), a direct
-NumPy evaluation of the delta-method variance, and the coverage of the 95 % interval over many
+``np.quantile`` (bit for bit), exact rational arithmetic (``statistics``, ``fractions``), the
+delta-method and jackknife standard errors written from their formulas (tests/reference_stats.py),
+and the coverage of the 95 % interval over many
 synthetic paired studies whose true reduction is known in closed form."""
 
 import math
@@ -10,6 +11,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
+import reference_stats as RS
 from niasa_jax.experiment import reduction_se_pct
 from niasa_jax.stats import Z95, PairedStats, SettleStats, exact_cross, exact_sums, reduction_pct
 
@@ -89,18 +91,6 @@ def test_statistics_survive_serialisation_and_do_not_grow_with_trials():
     assert len(s.to_bytes()) < 1.2 * size + 2000  # the exact sums grow by a few digits, nothing per trial
 
 
-def _influence_var(tp, tn):
-    """Var(mean_N/mean_P) by the delta method, evaluated per trial in float64 (the definition)."""
-    N = len(tp)
-    sp, sn = np.isfinite(tp), np.isfinite(tn)
-    mp, mn = tp[sp].mean(), tn[sn].mean()
-    up = np.where(sp, np.where(sp, tp, 0) - mp, 0.0)
-    un = np.where(sn, np.where(sn, tn, 0) - mn, 0.0)
-    r = mn / mp
-    w = (un / sn.sum() - r * up / sp.sum()) / mp
-    return N / (N - 1) * np.sum(w ** 2)
-
-
 def _paired(tp, tn):
     pid, nia = SettleStats.from_times(tp[:, None], [3]), SettleStats.from_times(tn[:, None], [3])
     pair = PairedStats("pid", "niasa", 1)
@@ -114,16 +104,24 @@ def test_reduction_interval_is_the_paired_delta_method():
     z = rng.normal(size=(2, 400))
     tp = np.exp(-1.6 + 0.8 * z[0])
     tn = 0.2 * tp * np.exp(0.3 * z[1])
-    # every trial settled: the textbook paired form sd(N - rP) / (sqrt(n) mean P) (experiment.reduction_se_pct)
+    # every trial settled: the textbook paired form sd(N - rP) / (sqrt(n) mean P) (tests/reference_stats.py)
     r, ci = _paired(tp, tn)
-    se = reduction_se_pct(tp, tn)
+    se = RS.delta_se_pct(tp, tn)
     assert (ci[1] - ci[0]) / 2 == pytest.approx(Z95 * se, rel=1e-12)
     assert (ci[0] + ci[1]) / 2 == pytest.approx(r, rel=1e-14)
+    assert r == pytest.approx(100 * (1 - tn.mean() / tp.mean()), rel=1e-14)
+    # the jackknife, another estimator of the same error, agrees to first order (measured 0.75 % apart, bound 3 %)
+    assert se == pytest.approx(RS.jackknife_se_pct(tp, tn), rel=0.03)
+    # experiment.reduction_se_pct (the Fig. 10 error bars) is the same formula; it drops the unsettled
+    assert reduction_se_pct(tp, tn) == pytest.approx(se, rel=1e-12)
+    cut = tp.copy()
+    cut[:40] = np.inf
+    assert reduction_se_pct(cut, tn) == pytest.approx(RS.delta_se_pct(tp[40:], tn[40:]), rel=1e-12)
     # some trials unsettled under one controller or both: the per-trial linearisation, evaluated directly
     tp[rng.random(400) < 0.15] = np.inf
     tn[rng.random(400) < 0.05] = np.inf
     r, ci = _paired(tp, tn)
-    assert (ci[1] - ci[0]) / 2 == pytest.approx(100 * Z95 * math.sqrt(_influence_var(tp, tn)), rel=1e-10)
+    assert (ci[1] - ci[0]) / 2 == pytest.approx(100 * Z95 * math.sqrt(RS.influence_var(tp, tn)), rel=1e-10)
     # pairing matters: the same numbers with the NIASA trials shuffled (unpaired) give another width
     r2, ci2 = _paired(tp, rng.permutation(tn))
     assert r2 == r and abs((ci2[1] - ci2[0]) - (ci[1] - ci[0])) > 0.05 * (ci[1] - ci[0])
