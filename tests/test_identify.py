@@ -1,4 +1,9 @@
-"""Tests of the identifier (identification.model / fit / report, ``niasa identify``)."""
+"""Tests of the identifier (identification.model / fit / report, ``niasa identify``).
+
+Parameter recovery (the ``sims`` fixture) is measured on logs of tests/independent_sim.py, which
+shares no code with the package; the project's own simulator (``niasa_jax.logsim``) writes only the
+logs of the optimiser tests (gradient, Jacobian, Levenberg–Marquardt against scipy), where the log
+is just input data, and of the two slow CLI tests."""
 
 from __future__ import annotations
 
@@ -11,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import independent_sim as S
 from identification import model as M
 from identification.fit import FitOptions, fit_logs, initial_guess, objective, to_params
 from identification.report import analyse, autocorrelation_factor, nominal_block
@@ -26,11 +32,20 @@ def _sim_prep(seed, moves=20, **kw):
     return M.prepare(d["t"], d["position"], d["force"], quantum_m=61e-12, sample_rate_hz=8000.0), d
 
 
+def _independent_prep(seed, moves=12, **kw):
+    """A log of the independent simulator: micro moves (1 um .. 5 mm) under PID with a 10 %-off
+    feedforward mass, 0.01 N force noise, 61 pm encoder, zoh force (as `niasa log` makes)."""
+    tr = S.Truth(substeps=32, force_noise_std=0.01, ff_mass=1.1 * kw.get("mass", 1.8), **kw)
+    res = S.simulate(tr, S.micro_moves(np.random.default_rng(seed), n_moves=moves), seed)
+    return M.prepare(res["t"], res["position"], res["force"], quantum_m=61e-12, sample_rate_hz=8000.0)
+
+
 @pytest.fixture(scope="module")
 def sims():
-    """Two Dahl logs, sigma = 4 and 16 N/um, fitted together (batched) once for several tests."""
+    """Two Dahl logs of the independent simulator, sigma = 4 and 16 N/um, fitted together (batched)
+    once for several tests."""
     truths = [dict(sigma=4e6, f_c=0.62, mass=1.8, force_offset=0.05), dict(sigma=16e6, f_c=0.8, mass=1.5, force_offset=-0.02)]
-    preps = [_sim_prep(11 + i, **t)[0] for i, t in enumerate(truths)]
+    preps = [_independent_prep(11 + i, **t) for i, t in enumerate(truths)]
     res = fit_logs(preps, FitOptions())
     return truths, preps, res
 
@@ -183,18 +198,22 @@ def test_levenberg_marquardt_from_a_far_sigma():
 
 
 def test_recovers_sigma_and_fc(sims):
+    """Measured errors (seeds 11, 12): sigma -0.16 % / -0.22 %, F_C +0.04 % / +0.06 %, m -0.002 % /
+    -0.011 %, offset +0.4 / -0.8 mN; held to issue 10's targets (1 %, 0.5 %, 0.5 %) and 3 mN, and
+    the 95 % intervals of sigma and F_C hold the truth."""
     truths, preps, res = sims
     for t, prep, r in zip(truths, preps, res):
         p = dict(zip(M.PARAM_NAMES, r.params))
         assert r.converged
-        assert abs(p["sigma"] / t["sigma"] - 1) < 0.05, (p["sigma"], t["sigma"])
-        assert abs(p["f_c"] / t["f_c"] - 1) < 0.02, (p["f_c"], t["f_c"])
-        assert abs(p["mass"] / t["mass"] - 1) < 0.02
-        assert abs(p["offset"] - t["force_offset"]) < 0.01
+        assert abs(p["sigma"] / t["sigma"] - 1) < 0.01, (p["sigma"], t["sigma"])
+        assert abs(p["f_c"] / t["f_c"] - 1) < 0.005, (p["f_c"], t["f_c"])
+        assert abs(p["mass"] / t["mass"] - 1) < 0.005
+        assert abs(p["offset"] - t["force_offset"]) < 0.003
         a = analyse(prep, r, FitOptions())["parameters"]
         assert a["sigma"]["identified"] and a["f_c"]["identified"], a["sigma"]
-        lo, hi = a["sigma"]["ci95"]
-        assert lo < p["sigma"] < hi
+        for k in ("sigma", "f_c"):
+            lo, hi = a[k]["ci95"]
+            assert lo <= t[k] <= hi, (k, lo, t[k], hi)
 
 
 def test_batched_fit_equals_single_fits(sims):
@@ -209,7 +228,7 @@ def test_fixed_parameters_stay_fixed(sims):
     (r,) = fit_logs([preps[0]], opts)
     p = dict(zip(M.PARAM_NAMES, r.params))
     assert p["mass"] == 1.8 and p["viscous"] == 0.0
-    assert abs(p["sigma"] / truths[0]["sigma"] - 1) < 0.05
+    assert abs(p["sigma"] / truths[0]["sigma"] - 1) < 0.01  # measured -0.17 % (mass fixed at its truth)
     a = analyse(preps[0], r, opts)["parameters"]
     assert a["mass"]["fixed"] and not a["mass"]["identified"]
 
