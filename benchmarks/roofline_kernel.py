@@ -5,8 +5,11 @@ exact Dahl update, zero-order-hold force saturated at the force limit, quantisin
 coordinates, cycloidal profile with acceleration feedforward of the trial's mass estimate, PID or
 PID + NIASA with the play-operator reversal detection, every settling band, peak overshoot, reversal
 count, final error), written from the equations like :mod:`niasa_jax.reference_numpy` and sharing no
-code with the JAX engine.  Benchmark-only: it needs the ``bench`` extra (``pip install -e '.[bench]'``,
-Numba).
+code with the JAX engine.  Compiled, it needs the ``bench`` extra (``pip install -e '.[bench]'``,
+Numba).  Without Numba (or with ``python=True``) the very same kernel and scalar functions run as
+plain Python on NumPy scalars, without FMA contraction: thousands of times slower, but it lets the
+agreement tests (tests/test_roofline_kernel.py) check the kernel's logic on a few trials where the
+``test`` extra alone is installed.
 
 How it is fast:
 
@@ -53,11 +56,17 @@ def _prefer_wide_vectors() -> None:
         os.environ["NUMBA_CPU_FEATURES"] = features + ",-prefer-256-bit"
 
 
-_prefer_wide_vectors()
+try:
+    _prefer_wide_vectors()
+    from numba import njit, types  # noqa: E402
+    from numba.extending import intrinsic  # noqa: E402
+    from llvmlite import ir  # noqa: E402
+    HAVE_NUMBA = True
+except ImportError:  # the ``bench`` extra is not installed: only the plain-Python kernel (python=True)
+    HAVE_NUMBA = False
 
-from numba import njit, types  # noqa: E402
-from numba.extending import intrinsic  # noqa: E402
-from llvmlite import ir  # noqa: E402
+    def intrinsic(fn):  # never called without Numba: the plain-Python path builds 2^n with ldexp
+        return fn
 
 MIN_STEP_COUNTS = 1e-2  # play-operator steps up to this many encoder counts are rounding noise (as the engine)
 
@@ -91,6 +100,20 @@ class _Const:
         n_terms = 13 if f is np.float64 else 7
         self.poly = tuple(f(1.0 / math.factorial(i)) for i in range(n_terms, -1, -1))  # Taylor of e^r, |r| <= ln2/2
         self.bias, self.shift = (1023, 52) if f is np.float64 else (127, 23)
+
+
+def _plain_lib(c: _Const) -> dict[str, Any]:
+    """The primitives of :func:`_make_scalar_functions` as plain Python on NumPy scalars of the
+    kernel's precision (the uncompiled kernel): the same values the Numba intrinsics give."""
+    f, one = c.f, c.one
+
+    def sel(cond, a, b):
+        return a if cond else b
+
+    def scale(n):  # 2^n, exact (n >= −58 after the a_max clamp: a normal number)
+        return f(np.ldexp(one, int(n)))
+
+    return dict(sel=sel, fmin=min, fmax=max, rint=np.rint, scale=scale, exp_call=lambda: None)
 
 
 def _make_scalar_functions(c: _Const, lib: dict[str, Any] | None = None):
@@ -237,9 +260,9 @@ SLOTS = ("x", "v", "fr", "integral", "prev_e", "x_f", "s_dir", "f_hat", "peak", 
          "kd_dt", "ki", "w", "w_min", "sh", "sh_fch", "fch", "inv_fch", "inv_tau", "rev_w", "rev_min", "k_end", "n_rev", "u")
 
 
-def _make_kernel(dtype: Any, controller: str, lanes: int, substeps: int, contract: bool = True):
+def _make_kernel(dtype: Any, controller: str, lanes: int, substeps: int, contract: bool = True, python: bool = False):
     c = _Const(dtype)
-    F = _make_scalar_functions(c)
+    F = _make_scalar_functions(c, _plain_lib(c) if python else None)
     measure, plant_substep, metrics_fn, band = F["measure"], F["plant_substep"], F["metrics"], F["band"]
     niasa_fn, pid_fn, saturate = F["niasa"], F["pid"], F["saturate"]
     is_niasa = controller == "niasa"
@@ -253,7 +276,10 @@ def _make_kernel(dtype: Any, controller: str, lanes: int, substeps: int, contrac
      o_rm, o_kend, o_rev, o_u) = (i * L for i in range(n_slots))
     o_last = n_slots * L  # then one slot per band: its last sample outside
 
-    @njit(nogil=True, fastmath={"contract"} if contract else False, error_model="numpy", boundscheck=False)
+    jit = (lambda fn: fn) if python else njit(nogil=True, fastmath={"contract"} if contract else False,
+                                               error_model="numpy", boundscheck=False)
+
+    @jit
     def kernel(P, tol, rem, acc_shape, dt, duration, n_steps, g0, g1, out_last, out_x, out_e, out_peak, out_rev):
         K = tol.shape[0]
         h = dt / f(substeps)
@@ -356,16 +382,20 @@ def _make_kernel(dtype: Any, controller: str, lanes: int, substeps: int, contrac
 _KERNELS: dict[tuple, Any] = {}
 
 
-def kernel_for(dtype: Any, controller: str, lanes: int | None = None, substeps: int = 4, contract: bool = True):
+def kernel_for(dtype: Any, controller: str, lanes: int | None = None, substeps: int = 4, contract: bool = True,
+               python: bool = False):
     """The compiled kernel for a precision and controller (compiled on first use, cached).
 
     ``contract=False``: without FMA contraction (every ``a·b + c`` a multiply and a rounded add, as
-    XLA:CPU emits it), to measure what contraction is worth (``benchmarks/roofline.py --no-fma``)."""
+    XLA:CPU emits it), to measure what contraction is worth (``benchmarks/roofline.py --no-fma``).
+    ``python=True``: the same kernel uncompiled (plain Python, no contraction; module docstring)."""
+    if not python and not HAVE_NUMBA:
+        raise ImportError("the compiled roofline kernel needs Numba (pip install -e '.[bench]'); python=True runs it uncompiled")
     dtype = np.dtype(dtype)
     lanes = lanes or 64  # 4 (float64) or 8 (float32) AVX-512 vectors: measured best of 16 ... 512
-    key = (dtype.str, controller, lanes, substeps, contract)
+    key = (dtype.str, controller, lanes, substeps, contract and not python, python)
     if key not in _KERNELS:
-        _KERNELS[key] = (_make_kernel(dtype, controller, lanes, substeps, contract), lanes)
+        _KERNELS[key] = (_make_kernel(dtype, controller, lanes, substeps, contract, python), lanes)
     return _KERNELS[key]
 
 
@@ -409,15 +439,16 @@ def kernel_params(p: Any, controller: str, dtype: Any) -> tuple[np.ndarray, floa
 
 def simulate_kernel(p: Any, tolerances: np.ndarray, n_steps: int, substeps: int, controller: str,
                     dtype: Any = np.float64, lanes: int | None = None, prepared: Any = None,
-                    threads: int | None = None, contract: bool = True) -> dict[str, np.ndarray]:
+                    threads: int | None = None, contract: bool = True, python: bool = False) -> dict[str, np.ndarray]:
     """Simulate a batch of trials (``p``: batched TrialParams of NumPy arrays, as for
     :func:`niasa_jax.reference_numpy.simulate_numpy`) with the hand kernel.
 
     Returns ``settle_index`` [B, K], ``final_position``, ``final_error``, ``peak_overshoot`` and
     ``reversals`` [B].  ``prepared`` (from :func:`prepare`) skips the parameter packing (for timing).
+    ``python=True`` runs the kernel uncompiled, on one thread (the GIL would serialise more).
     """
-    fn, L = kernel_for(dtype, controller, lanes, substeps, contract)
-    threads = threads or len(os.sched_getaffinity(0))
+    fn, L = kernel_for(dtype, controller, lanes, substeps, contract, python)
+    threads = 1 if python else threads or len(os.sched_getaffinity(0))
     if prepared is None:
         prepared = prepare(p, tolerances, n_steps, controller, dtype, L)
     P, tol, rem, acc, dt, T, B = prepared

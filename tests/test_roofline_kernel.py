@@ -5,17 +5,23 @@ ideal encoder final positions within 1e-15 m and identical settling samples; wit
 where one last-bit difference of exp or sin can flip a count, final positions within two counts on
 90 % of trials (the NumPy reference itself has some trials 2-3 counts away over a few hundred:
 the dynamics amplify a last-bit difference into a different count), settling samples equal in at
-least 75 % and a median difference below 1 ms; the test applies these bounds to both.
-Runs when the ``bench`` extra (Numba) is installed, skipped otherwise.
+least 97 % (measured 99.0-100 % for both, seeds 11-13, 256 trials, both controllers) and a mean
+difference below 0.05 ms (measured at most 0.005 ms); the test applies these bounds to both.
+
+The compiled kernel needs Numba (the ``bench`` extra); without it those tests are skipped (``-ra``
+lists the skip) and the same kernel code runs uncompiled on 4 trials
+(:func:`test_uncompiled_kernel_agrees_with_the_engine`, always run), so the kernel's logic is
+checked wherever the ``test`` extra alone is installed.
 """
 
+import functools
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
-pytest.importorskip("numba")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 import roofline_kernel as rk  # noqa: E402
@@ -23,19 +29,63 @@ from niasa_jax.config import load_config  # noqa: E402
 from niasa_jax.montecarlo import build_study, run_trials, sample_params  # noqa: E402
 from niasa_jax.reference_numpy import simulate_numpy  # noqa: E402
 
-N = 256
+needs_numba = pytest.mark.skipif(not rk.HAVE_NUMBA, reason="compiled roofline kernel: Numba is in the bench extra only "
+                                 "(the uncompiled kernel's agreement test ran)")
+N = 256 if rk.HAVE_NUMBA else 4  # engine trials: without Numba only the uncompiled kernel's 4 are compared
 Q = 61e-12
 
 
+def _statistical_bounds(got, eng, name):
+    within = np.mean(np.abs(got["final_position"] - eng["final_position"]) < 2 * Q)
+    same = np.mean(got["settle_index"] == eng["settle_index"])
+    mean_ms = np.mean(np.abs(got["settle_index"] - eng["settle_index"]) / 8.0)
+    assert within >= 0.9 and same >= 0.97 and mean_ms < 0.05, (name, within, same, mean_ms)
+
+
+@functools.lru_cache(maxsize=None)
+def _engine_run(controller, q):
+    """The engine on N trials of a 0.4 s record (seed 11), with the study and the sampled parameters
+    (the first trials do not depend on N: trial i draws from fold_in(key(seed), i)):
+    shared by the compiled and the uncompiled kernel's tests (one engine compilation)."""
+    cfg = load_config(overrides={"sim": {"record_s": 0.4}, "stage": {"encoder_resolution_m": q}})
+    tol = np.asarray(cfg["sim"]["tolerances_nm"], dtype=float) * 1e-9  # all six bands
+    study, dyn = build_study(cfg, controller)
+    idx = np.arange(N)
+    eng = run_trials(study, dyn, tol, 11, idx)
+    p, _ = sample_params(study, dyn, 11, idx)
+    return study, tol, eng, p
+
+
+@pytest.mark.parametrize("controller", ["pid", "niasa"])
+def test_uncompiled_kernel_agrees_with_the_engine(controller):
+    """The kernel's own code run as plain Python (no Numba, no FMA) on the first 4 of the engine's
+    trials: ideal encoder to rounding level, 61 pm encoder within two counts and the same settling
+    samples (measured: all equal, positions within 0.3 counts)."""
+    n = 4
+    for q in (0.0, Q):
+        study, tol, eng_all, p_all = _engine_run(controller, q)
+        eng = {k: v[:n] for k, v in eng_all.items()}
+        p = jax.tree.map(lambda a: a[:n] if np.ndim(a) and np.shape(a)[0] == N else a, p_all)
+        ker = rk.simulate_kernel(p, tol, study.n_steps, study.substeps, controller, lanes=n, python=True)
+        assert ker["settle_index"].shape == (n, len(tol))
+        assert np.mean(eng["settle_index"] < study.n_steps) > 0.6  # most bands reached: settling is compared
+        if q == 0.0:
+            np.testing.assert_allclose(ker["final_position"], eng["final_position"], rtol=0, atol=1e-15)
+            np.testing.assert_array_equal(ker["settle_index"], eng["settle_index"])
+            np.testing.assert_allclose(ker["final_error"], eng["final_error"], rtol=0, atol=1e-15)
+            np.testing.assert_allclose(ker["peak_overshoot"], eng["peak_overshoot"], rtol=0, atol=1e-15)
+            np.testing.assert_array_equal(ker["reversals"], eng["reversals"])
+        else:
+            assert np.max(np.abs(ker["final_position"] - eng["final_position"])) < 2 * Q
+            # 24 (trial, band) pairs: at most 2 may differ by a flipped count (see the module docstring)
+            assert np.mean(ker["settle_index"] == eng["settle_index"]) >= 0.9
+
+
+@needs_numba
 @pytest.mark.parametrize("controller", ["pid", "niasa"])
 def test_kernel_agrees_with_the_engine_like_the_numpy_reference(controller):
     for q in (0.0, Q):
-        cfg = load_config(overrides={"sim": {"record_s": 0.4}, "stage": {"encoder_resolution_m": q}})
-        tol = np.asarray(cfg["sim"]["tolerances_nm"], dtype=float) * 1e-9  # all six bands
-        study, dyn = build_study(cfg, controller)
-        idx = np.arange(N)
-        eng = run_trials(study, dyn, tol, 11, idx)
-        p, _ = sample_params(study, dyn, 11, idx)
+        study, tol, eng, p = _engine_run(controller, q)
         ker = rk.simulate_kernel(p, tol, study.n_steps, study.substeps, controller)
         if q == 0.0:
             np.testing.assert_allclose(ker["final_position"], eng["final_position"], rtol=0, atol=1e-15)
@@ -46,12 +96,10 @@ def test_kernel_agrees_with_the_engine_like_the_numpy_reference(controller):
         else:  # the same statistical bounds for the kernel and for the NumPy reference, on the same trials
             ref = simulate_numpy(p, tol, study.n_steps, study.substeps, controller)
             for name, got in (("kernel", ker), ("numpy", ref)):
-                within = np.mean(np.abs(got["final_position"] - eng["final_position"]) < 2 * Q)
-                same = np.mean(got["settle_index"] == eng["settle_index"])
-                median_ms = np.median(np.abs(got["settle_index"] - eng["settle_index"]) / 8.0)
-                assert within >= 0.9 and same >= 0.75 and median_ms < 1.0, (name, within, same, median_ms)
+                _statistical_bounds(got, eng, name)
 
 
+@needs_numba
 def test_kernel_float32_runs_and_settles_like_float64():
     """The float32 kernel (the roofline's float32 column) simulates the same trials: per band, the paired
     float32 − float64 difference of the mean settling time within 3 standard errors (the statistical
