@@ -145,7 +145,9 @@ def test_jax_engine_matches_independent_numpy_implementation(controller):
 @pytest.mark.parametrize("controller", ["pid", "niasa"])
 def test_jax_engine_matches_numpy_with_quantising_encoder(controller):
     """61 pm encoder: NumPy's and XLA's exp/sin differ in the last bit, which can flip one count, so the
-    comparison is statistical: final positions within two counts, settling samples mostly equal."""
+    comparison is statistical: final positions within two counts, settling samples equal in at least
+    95 % of the 48 (trial, band) pairs (measured 100 % for seeds 11-18 and both controllers; 99.0-100 %
+    over 256 trials, tests/test_roofline_kernel.py) and a mean difference below 0.05 ms (measured 0)."""
     cfg = small_cfg()
     study, dyn = build_study(cfg, controller)
     idx = np.arange(16)
@@ -154,9 +156,10 @@ def test_jax_engine_matches_numpy_with_quantising_encoder(controller):
     ref = simulate_numpy(p, TOL, study.n_steps, study.substeps, controller)
     assert np.max(np.abs(jx["final_position"] - ref["final_position"])) < 2 * 61e-12
     same = np.mean(jx["settle_index"] == ref["settle_index"])
-    assert same >= 0.75, same
+    assert same >= 0.95, same
     diff_ms = np.abs(jx["settle_index"] - ref["settle_index"]) / 8.0
-    assert np.median(diff_ms) < 1.0
+    assert np.mean(diff_ms) < 0.05, np.mean(diff_ms)
+    assert np.mean(jx["settle_index"] < study.n_steps) > 0.7  # most bands reached (measured 73-100 %)
 
 
 def test_same_seed_same_numbers_other_seed_other_numbers():
