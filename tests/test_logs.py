@@ -203,26 +203,60 @@ def test_empty_and_not_mcap(tmp_path):
         load_log(tmp_path / "missing.mcap")
 
 
+def _complete_samples_by_the_mcap_library(b: bytes) -> int:
+    """Reference for a cut file: the samples (a state and its command at the same time, in order)
+    whose records the mcap library's own stream reader reads whole before the cut."""
+    import io
+
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    topics, seen = {}, {"/stage/joint_states": set(), "/stage/joint_commands": set()}
+    try:
+        for rec in StreamReader(io.BytesIO(b)).records:
+            if isinstance(rec, Channel):
+                topics[rec.id] = rec.topic
+            elif isinstance(rec, Message):
+                seen[topics[rec.channel_id]].add(rec.log_time)
+    except Exception:  # noqa: BLE001 - the cut: the reader stops at the first incomplete record
+        pass
+    n = 0
+    for t_ns in sorted(seen["/stage/joint_states"]):
+        if t_ns not in seen["/stage/joint_commands"]:
+            break
+        n += 1
+    return n
+
+
 def test_truncated_recovers_complete_chunks_or_errors(ros2_log, tmp_path):
+    """Cuts of a 3000-sample log in 8 KiB chunks: exactly the samples of the chunks the mcap library
+    reads whole are recovered, and a cut before the first complete chunk is refused (measured: 2 of
+    the 7 cuts refused, 5 recovered with 281, 1136, 1516, 2514 and 3000 samples)."""
     p, (t, x, f, c) = ros2_log
     data = p.read_bytes()
+    recovered, refused = [], 0
     for frac in (0.0, 0.003, 0.1, 0.37, 0.5, 0.81, 0.97):
         cut = max(int(len(data) * frac), 3)
         q = tmp_path / f"cut{cut}.mcap"
         q.write_bytes(data[:cut])
+        want = _complete_samples_by_the_mcap_library(data[:cut])
         try:
             log = load_log(q, allow_truncated=True)
         except NiasaError as exc:
             assert "truncated" in str(exc) and "0 samples" in str(exc)
+            assert want == 0, (cut, want)
+            refused += 1
             continue
         n = len(log.t)
-        assert 0 < n <= len(t)
+        assert n == want, (cut, n, want)
+        recovered.append(n)
         # never garbage: a prefix of what was written
         assert np.array_equal(log.position, x[:n]) and np.array_equal(log.force, f[:n]) and np.array_equal(log.t, t[:n])
         if log.recovered is not None:
             assert log.recovered["samples"] == n and log.recovered["t_end_s"] == pytest.approx(t[n - 1])
             with pytest.raises(NiasaError, match=rf"{n} samples recovered.*--allow-truncated"):
                 load_log(q)
+    assert refused == 2 and len(recovered) == 5 and recovered[-1] == len(t), (refused, recovered)
 
 
 def test_unfinished_writer_loses_only_partial_chunk(tmp_path):
@@ -430,9 +464,26 @@ def test_cli_log_writes_a_readable_log(tmp_path, capsys):
     assert out.read_bytes() == before  # a refused run leaves the existing file alone
 
 
+# Outcomes of the seeded fuzz cases, measured: (kind, "error" | "prefix" | "full") -> count.  A cut
+# recovers exactly the complete samples the mcap library reads (checked case by case); a flip is
+# refused (CRC, record lengths, CDR checks), or, in a later chunk, the chunks before it are kept, or,
+# in bytes the samples do not depend on (e.g. the summary section), the whole data comes back.
+# Uncompressed, the file's bytes are the writer's alone: its counts are asserted exactly; zstd's and
+# lz4's bytes depend on the compressor's version, so there the counts are held to a margin.
+FUZZ_OUTCOMES = {
+    "zstd": {("cut", "error"): 2, ("cut", "full"): 11, ("cut", "prefix"): 47,
+             ("flip", "error"): 101, ("flip", "full"): 16, ("flip", "prefix"): 3},
+    "lz4": {("cut", "error"): 2, ("cut", "full"): 9, ("cut", "prefix"): 49,
+            ("flip", "error"): 104, ("flip", "full"): 12, ("flip", "prefix"): 4},
+    "none": {("cut", "error"): 2, ("cut", "full"): 7, ("cut", "prefix"): 51,
+             ("flip", "error"): 111, ("flip", "full"): 8, ("flip", "prefix"): 1},
+}
+
+
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
 def test_fuzz_flips_and_cuts_never_give_garbage(tmp_path, compression):
-    """Random single-byte flips and cuts anywhere: a NiasaError, or exactly (a prefix of) the data."""
+    """Random single-byte flips and cuts anywhere: a NiasaError, or exactly (a prefix of) the data;
+    a cut exactly the samples the mcap library reads whole; the counts of each outcome as measured."""
     t, x, f, c = _signals(200, seed=5)
     p = tmp_path / "ok.mcap"
     write_log(p, t, x, f, c, chunk_size=2048, compression=compression, metadata={"stage": {"name": "fuzz"}})
@@ -440,7 +491,7 @@ def test_fuzz_flips_and_cuts_never_give_garbage(tmp_path, compression):
     rng = np.random.default_rng(7)
     q = tmp_path / "bad.mcap"
     cases = [("flip", int(i)) for i in rng.integers(0, len(data), 120)] + [("cut", int(i)) for i in rng.integers(1, len(data), 60)]
-    outcomes = {"error": 0, "prefix": 0}
+    outcomes = {}
     for kind, i in cases:
         b = bytearray(data)
         if kind == "flip":
@@ -450,15 +501,23 @@ def test_fuzz_flips_and_cuts_never_give_garbage(tmp_path, compression):
         q.write_bytes(bytes(b))
         try:
             log = load_log(q, allow_truncated=True)
+            k = len(log.t)
         except NiasaError:
-            outcomes["error"] += 1
-            continue
-        k = len(log.t)
-        assert 0 < k <= len(t), (kind, i)
-        for got, want in ((log.t, t), (log.position, x), (log.force, f), (log.command, c)):
-            assert np.array_equal(got, want[:k]), (kind, i)
-        outcomes["prefix"] += 1
-    assert outcomes["error"] > 0 and outcomes["prefix"] > 0
+            k = 0
+        if kind == "cut":
+            assert k == _complete_samples_by_the_mcap_library(bytes(b)), (i, k)
+        outcome = "error" if k == 0 else "full" if k == len(t) else "prefix"
+        outcomes[(kind, outcome)] = outcomes.get((kind, outcome), 0) + 1
+        if k:
+            assert 0 < k <= len(t), (kind, i)
+            for got, want in ((log.t, t), (log.position, x), (log.force, f), (log.command, c)):
+                assert np.array_equal(got, want[:k]), (kind, i)
+    measured = FUZZ_OUTCOMES[compression]
+    if compression == "none":
+        assert outcomes == measured, outcomes
+    else:  # another compressor version: other bytes, other cases; flips refused 84-87 % measured
+        assert sum(v for (kind, _), v in outcomes.items() if kind == "cut") == 60
+        assert outcomes.get(("flip", "error"), 0) >= 0.75 * 120 and outcomes.get(("cut", "prefix"), 0) >= 40, outcomes
 
 
 def test_protobuf_optional(tmp_path, monkeypatch):
