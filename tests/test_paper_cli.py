@@ -1,7 +1,13 @@
-"""``niasa paper``: one fast end-to-end run (every file, JSON schemas, report numbers) and option errors."""
+"""``niasa paper``: one fast end-to-end run (every file, JSON schemas, report numbers) and option errors.
+
+References: the paper's own numbers (typed below from its Section VI and Fig. 5), the default run's
+experiment.json (benchmarks/results/paper_experiment.json: 250 moves, seed 0, of which the fast
+run's 24 moves are the first), and the fast run's own JSON for the numbers report.md prints."""
 
 import json
 import math
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,6 +15,12 @@ import pytest
 from niasa_jax import experiment
 from niasa_jax.cli import main
 from niasa_jax.commands import paper as paper_cmd
+
+ROOT = Path(__file__).resolve().parents[1]
+# The paper (Section VI): "settling time reduced by 80.5 % to 87.4 %" over ±3 … ±100 nm; Fig. 5: the
+# factory PID settles to ±3 nm 188 ms after the profile end (154 ms → 342 ms); 250 moves.
+PAPER_TEXT = {"reduction_pct_min": 80.5, "reduction_pct_max": 87.4, "fig5_pid_settle_3nm_ms": 188.0,
+              "fig5_profile_end_ms": 154.0, "fig5_settled_at_ms": 342.0, "moves": 250}
 
 FILES = ["error_dynamics.json", "robust_stability.json", "experiment.json", "report.md",
          *paper_cmd.FIGURES.values()]
@@ -54,18 +66,53 @@ def test_experiment_json(fast_run):
         for t in tols:
             s = ex["controllers"][c][t]
             assert {"mean_ms", "std_ms", "median_ms", "p95_ms", "settled_fraction"} <= set(s)
+    # The reductions are those of the means in the same file, and each lies within its Monte Carlo
+    # interval (3 paired standard errors of the 24 moves) of the 250-move benchmark run (same seed:
+    # the 24 are its first moves; measured |difference| up to 1.4 SE, means up to 0.9 SE).
+    bench = json.loads((ROOT / "benchmarks" / "results" / "paper_experiment.json").read_text())["experiment"]
+    assert bench["seed"] == ex["seed"] and bench["moves"] == 250 and bench["config"] == ex["config"]
     for t in tols:
-        assert ex["reduction_pct"][t] > 0  # NIASA settles faster than the factory PID
-        assert ex["reduction_pct_vs_pi_tau"][t] > 0
+        c = ex["controllers"]
+        assert ex["reduction_pct"][t] == pytest.approx(100 * (1 - c["niasa"][t]["mean_ms"] / c["pid"][t]["mean_ms"]), abs=1e-3)
+        assert ex["reduction_pct_vs_pi_tau"][t] == pytest.approx(
+            100 * (1 - c["niasa"][t]["mean_ms"] / c["pi_tau"][t]["mean_ms"]), abs=1e-3)
+        se = ex["reduction_se_pct"][t]
+        assert 0 < se < 5, (t, se)
+        assert abs(ex["reduction_pct"][t] - bench["reduction_pct"][t]) <= 3 * se, (t, ex["reduction_pct"][t], se)
+        assert abs(ex["reduction_pct_vs_pi_tau"][t] - bench["reduction_pct_vs_pi_tau"][t]) <= 3 * se, t
+        for ctrl in experiment.CONTROLLERS:  # the means too, within 3 standard errors of the 24 moves
+            m, b = ex["controllers"][ctrl][t], bench["controllers"][ctrl][t]
+            assert abs(m["mean_ms"] - b["mean_ms"]) <= 3 * m["sem_ms"], (ctrl, t, m["mean_ms"], b["mean_ms"], m["sem_ms"])
     assert ex["config"]["controller"]["tau_d_s"] == 0.01
     assert ex["config"]["sim"]["tolerances_nm"] == [float(t) for t in experiment.FIG10_TOLERANCES_NM]
 
 
-def test_report_mentions_paper_numbers_and_figures(fast_run):
+def test_report_numbers_are_the_json_and_the_papers(fast_run):
+    """report.md's Fig. 10 table and its comparison lines print the run's JSON numbers, the paper's
+    numbers as the paper gives them, and the inside/above verdict that those numbers imply."""
     _, out = fast_run
     text = (out / "report.md").read_text()
-    for s in ("80.5", "87.4", "188"):
-        assert s in text
+    ex = json.loads((out / "experiment.json").read_text())
+    assert ex["paper"] == PAPER_TEXT == experiment.PAPER
+    c, red = ex["controllers"], ex["reduction_pct"]
+    fig10 = text[text.index("## Section VI"):text.index("**Against the paper.**")]
+    rows = {m.group(1): m.group(0) for m in re.finditer(r"^\| (\d+) \| .*$", fig10, flags=re.M)}
+    assert list(rows) == list(red)
+    for t, row in rows.items():
+        cells = [x.strip() for x in row.strip("|").split("|")]
+        p, q, n = c["pid"][t], c["pi_tau"][t], c["niasa"][t]
+        assert cells[1] == f"{p['mean_ms']:.1f} (±{p['sem_ms']:.1f}) ± {p['std_ms']:.1f}"
+        assert cells[2] == f"{q['mean_ms']:.1f}"
+        assert cells[3] == f"{n['mean_ms']:.1f} (±{n['sem_ms']:.1f}) ± {n['std_ms']:.1f}"
+        assert cells[5] == f"**{red[t]:.1f} %** ± {ex['reduction_se_pct'][t]:.1f}"
+        assert cells[6] == f"{ex['reduction_pct_vs_pi_tau'][t]:.1f} %"
+    lo, hi = min(red.values()), max(red.values())
+    verdict = lambda v: "inside" if 80.5 <= v <= 87.4 else ("above" if v > 87.4 else "below")  # noqa: E731
+    assert (f"**{lo:.1f}–{hi:.1f} %** here, against **80.5–87.4 %** in the paper (lower end {verdict(lo)}, "
+            f"upper end {verdict(hi)} the paper's range)") in text
+    p3 = c["pid"]["3"]
+    assert (f"mean **{p3['mean_ms']:.1f} ms** (standard error {p3['sem_ms']:.1f} ms, std {p3['std_ms']:.1f} ms, "
+            f"median {p3['median_ms']:.1f} ms) against the **188 ms** of the paper's Fig. 5 example (154 ms → 342 ms)") in text
     for name in paper_cmd.FIGURES.values():
         assert f"](./{name})" in text
 
