@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+import figcheck
 from niasa_jax import paper as P
 from niasa_jax import plots_paper as PP
 from niasa_jax.errors import NiasaError
+from reference_servo import dahl_step
 
 TAB = P.TableI()
 TOL = jnp.array([1e-9, 3e-9, 10e-9])
@@ -212,7 +214,12 @@ def test_massless_robust_stability_grid():
     assert np.all(r["converged"]) and np.all(r["monotone"])
 
 
-def test_figures_written(tmp_path, batch):
+def test_figures_plot_their_data(tmp_path, batch, monkeypatch):
+    """What each Section V figure plots, against references: Fig. 3's loop against the Dahl branch
+    formula (eqs. 20/21, tests/reference_servo.py); Fig. 7's δ = 0 trace against the closed form
+    e0 e^{-t/τ_d} (eq. 14, exact when massless); the traces and map passed in; and the PNGs' pixel
+    sizes (figsize × dpi) with ink on them."""
+    figs = figcheck.capture(monkeypatch, PP)
     tr, mt = batch  # reuse the batched run (no extra compilation)
     PP.fig3_dahl(tmp_path / "f3.png", n=400)
     PP.fig7_massless(tmp_path / "f7.png", ("0", "1"), horizon_ms=10.0, dt=4e-5)
@@ -222,8 +229,38 @@ def test_figures_written(tmp_path, batch):
     rmap = P.ringing_summary(mt, DELTAS, TAUS, 0.03, 1.0, TAB.e0)
     assert rmap["status"].shape == (3, 2)
     PP.fig_robust_map(tmp_path / "map.png", rmap)
-    for name in ("f3.png", "f7.png", "f8.png", "map.png"):
-        assert (tmp_path / name).stat().st_size > 1000
+    assert sorted(figs) == ["f3.png", "f7.png", "f8.png", "map.png"]
+
+    (label, (x_nm, f)), *_ = figcheck.lines(figs["f3.png"]).items()
+    x = PP.back_and_forth(400)
+    ref = [0.0]
+    for dx in np.diff(x):
+        ref.append(dahl_step(ref[-1], float(dx), 8e6, 1.0))
+    np.testing.assert_allclose(x_nm, 1e9 * x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(f, ref, rtol=0, atol=1e-12)
+    assert "σ = 8 N/µm" in label and f.max() > 0.9 and f.min() < -0.6  # the loop reaches both branches
+
+    f7 = figcheck.lines(figs["f7.png"])
+    assert [k for k in f7 if not k.startswith("_")] == ["δ = 0", "δ = 1", r"ideal $e_0 e^{-t/\tau_d}$"]
+    t_ms, e0_nm = f7["δ = 0"]
+    assert t_ms[-1] == pytest.approx(10.0, abs=0.05)
+    ideal = 1e9 * TAB.e0 * np.exp(-t_ms / 4.0)
+    np.testing.assert_allclose(e0_nm, ideal, rtol=0, atol=2e-8)  # RK4 at 40 us: measured 1.9e-9 nm
+    np.testing.assert_allclose(f7[r"ideal $e_0 e^{-t/\tau_d}$"][1], ideal, rtol=1e-14)
+    slow = f7["δ = 1"][1]  # a stiffer truth than the model: a slower decay (eq. 35), same start
+    assert slow[0] == e0_nm[0] and np.all(slow[1:] > e0_nm[1:])
+
+    f8 = figcheck.lines(figs["f8.png"])
+    for i, d in enumerate(DELTAS):
+        np.testing.assert_array_equal(f8[f"δ = {d}"][1], 1e9 * e[i])
+    img = figs["map.png"].axes[0].get_images()[0].get_array()
+    np.testing.assert_array_equal(np.asarray(img), rmap["status"])
+    texts = [t.get_text() for t in figs["map.png"].axes[0].texts]
+    assert texts == ["—" if not np.isfinite(v) else f"{v:.0f}" for v in np.asarray(rmap["settling_ms"]).ravel()]
+
+    for name, (w_in, h_in) in (("f3.png", (5.5, 4)), ("f7.png", (6, 4)), ("f8.png", (6, 4)),
+                               ("map.png", tuple(figs["map.png"].get_size_inches()))):
+        assert figcheck.png_check(tmp_path / name) == (round(150 * h_in), round(150 * w_in)), name
 
 
 def test_dahl_loop_saturates_and_is_continuous():
