@@ -6,6 +6,8 @@ import jax
 import numpy as np
 import pytest
 
+import figcheck
+from niasa_jax import plots as mc_plots
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
 from niasa_jax.montecarlo import build_study, make_trial, reduction_pct, run_montecarlo, run_trials, sample_params, summarize, summarize_tolerance
@@ -253,8 +255,10 @@ def test_other_friction_models_run(model):
     assert np.all(np.isfinite(r["final_position"])) and np.all(np.abs(r["final_position"]) < 1e-6)
 
 
-def test_cli_json_schema_plots_and_clean_errors(tmp_path, capsys):
+def test_cli_json_schema_plots_and_clean_errors(tmp_path, capsys, monkeypatch):
     from niasa_jax.cli import main
+
+    figs = figcheck.capture(monkeypatch, mc_plots)
 
     cfg = tmp_path / "short.toml"
     cfg.write_text("[sim]\nrecord_s = 0.4\n")
@@ -269,7 +273,22 @@ def test_cli_json_schema_plots_and_clean_errors(tmp_path, capsys):
         assert {"mean_ms", "std_ms", "median_ms", "p95_ms", "settled_fraction"} <= set(r["controllers"][c]["10"])
     assert set(r["reduction_pct"]) == {"10", "100"}
     assert r["seconds"] > 0 and r["trial_steps_per_s"] > 0 and r["config"]["sim"]["record_s"] == 0.4
-    assert plot.stat().st_size > 1000 and tr.stat().st_size > 1000
+    # Fig. 10 plots the JSON's means (solid) and mean ± std (dashed) per controller and tolerance
+    fig10 = figcheck.lines(figs["fig10.png"])
+    for c in ("pid", "niasa"):
+        x, mean = fig10[mc_plots.LABELS[c]]
+        want = [r["controllers"][c][k]["mean_ms"] for k in ("10", "100")]
+        np.testing.assert_array_equal(x, [10.0, 100.0])
+        np.testing.assert_allclose(mean, want, rtol=1e-12)
+        std = np.array([r["controllers"][c][k]["std_ms"] for k in ("10", "100")])
+        dashed = [y for lab, (_, y) in fig10.items() if lab.startswith("_") and np.allclose(y, mean + std, rtol=1e-12)]
+        assert dashed, c
+    assert figcheck.png_check(plot) == (round(130 * 4.2), round(130 * 6.4))
+    # the trace plot: one panel per traced trial, one error line per controller, ±10 nm band shown
+    traces = figs["traces.png"]
+    assert len(traces.axes) == 2 and all(len(ax.get_lines()) == 2 for ax in traces.axes)
+    assert all(ax.get_ylim() == (-80.0, 80.0) for ax in traces.axes)
+    assert figcheck.png_check(tr) == (round(120 * (1.9 * 2 + 0.6)), round(120 * 7.0))
     capsys.readouterr()
 
     before = out.read_bytes()
