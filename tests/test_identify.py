@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import figcheck
 import independent_sim as S
 from identification import model as M
 from identification.fit import FitOptions, fit_logs, initial_guess, objective, to_params
@@ -282,14 +283,17 @@ def _published_pipeline(zoh: bool) -> np.ndarray:
     return np.linalg.lstsq(X, z[sl], rcond=None)[0]
 
 
-def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
+def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys, monkeypatch):
     """EMPS through the CLI.  The force is a drive command held over the 1 ms servo period (zoh,
     the default): M, Fv, Fc within 1 % of the published least-squares pipeline re-run with the
     hold modelled; with --force-timing sampled (the published pipeline's own assumption) within
     1 % of the published values.  The hold moves Fv by +2 % and Fc by -1.4 %, and fits better
     (relative force error 4.22 % against 4.36 % with the same filter and fit)."""
+    from identification.logs import load_log
+    from niasa_jax import io_utils
     from niasa_jax.cli import main
 
+    figs = figcheck.capture(monkeypatch, io_utils)
     out = tmp_path / "emps.json"
     rc = main(["identify", *_emps_log_args(), "--out", str(out), "--quiet"])
     assert rc == 0
@@ -313,7 +317,17 @@ def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
     assert doc["log"]["samples"] == 24841 and doc["log"]["reversals"] == 7 and abs(doc["log"]["duration_s"] - 24.84) < 0.01
     assert set(doc["nominal"]) >= {"sigma_hat_N_per_m", "f_c_hat_N", "usable", "reason"}
     rel_zoh = doc["fit"]["relative_error"]
-    assert (tmp_path / "emps.png").stat().st_size > 10000
+    # the figure: the measured force is the log's, averaged over the hold the acceleration sees
+    # ((u_k-1 + u_k)/2, zoh), the residual rms the fit's rmse_N; 15 x 3.6 in at 110 dpi
+    fig = figs["emps.png"]
+    log = load_log(_emps_log_args()[0])
+    t_plot, f_plot = figcheck.lines(fig, 0)["measured"]
+    held = log.force.copy()
+    held[1:] = 0.5 * (log.force[1:] + log.force[:-1])
+    step = max(1, log.t.size // 20000)
+    np.testing.assert_allclose(f_plot, held[::step], rtol=1e-15, atol=1e-12)
+    assert fig.axes[2].get_title() == f"residuals (rms {doc['fit']['rmse_N']:.3g} N)", (fig.axes[2].get_title(), doc["fit"])
+    assert figcheck.png_check(tmp_path / "emps.png") == (round(110 * 3.6), round(110 * 15))
     assert "identified" in capsys.readouterr().out
 
     assert main(["identify", *_emps_log_args(), "--out", str(out), "--quiet", "--no-plot", "--force-timing", "sampled"]) == 0

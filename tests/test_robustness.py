@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import figcheck
+
 from niasa_jax.config import load_config
 from niasa_jax.grid import split, with_grid
 from niasa_jax.montecarlo import build_study, make_trial, run_trials
@@ -127,9 +129,11 @@ def test_robustness_cli_writes_json_report_and_maps(tmp_path):
                 entry = res["truths"][truth]["niasa"][tol][name]
                 assert set(entry) >= {"mean_ms", "p95_ms", "unsettled_fraction", "reduction_pct"}
                 assert np.asarray(entry["mean_ms"], dtype=float).shape == (2, 2)
-            assert (out / "maps" / f"{truth}_{tol}nm.png").stat().st_size > 10000
+            # 2 x 4 panels, 15 x 6.4 in at 110 dpi, with ink (written by a subprocess: pixels only)
+            assert figcheck.png_check(out / "maps" / f"{truth}_{tol}nm.png", min_ink=0.1) == (704, 1650)
     assert "## Over the paper's mismatch range" in (out / "report.md").read_text()
-    assert (out / "robustness.png").exists()
+    h, w = figcheck.png_check(out / "robustness.png")
+    assert w == round(110 * 9.5) and h == round(110 * (2.3 * 2 + 0.8)), (h, w)  # one row per truth
     bad = subprocess.run([sys.executable, "-m", "niasa_jax.cli", "robustness", "--out", str(out), "--truths", "coulomb"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "--truths" in bad.stderr and bad.stderr.count("\n") == 1

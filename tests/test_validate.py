@@ -9,8 +9,10 @@ import json
 import numpy as np
 import pytest
 
+import figcheck
 import independent_sim as S
 import niasa_jax as nj
+from niasa_jax import io_utils
 from identification.logs import StageLog, load_log, write_log
 from identification.validate import ControllerSpec, Start, moves, published_plant, replay, settle_index, settling_times, validate
 from niasa_jax.cli import main as cli_main
@@ -151,8 +153,9 @@ def test_validate_cli_errors_are_one_line(tmp_path, capsys, independent_log):
                              "--out", str(tmp_path / "o")], "published_M_kg")
 
 
-def test_validate_cli_open_loop_writes_json_and_figure(tmp_path, capsys, independent_log):
-    path, _ = independent_log
+def test_validate_cli_open_loop_writes_json_and_figure(tmp_path, capsys, independent_log, monkeypatch):
+    path, res = independent_log
+    figs = figcheck.capture(monkeypatch, io_utils)
     nom = tmp_path / "truth.json"  # the identify --models layout (nominal.friction / nominal.stage)
     nom.write_text(json.dumps({"nominal": {"usable": True, "friction": {"model": "dahl", "params": {"sigma_N_per_m": 6.3e6, "f_c_N": 0.71}},
                                            "stage": {"mass_kg": 1.8, "viscous_Ns_per_m": 0.0}}}))
@@ -160,7 +163,17 @@ def test_validate_cli_open_loop_writes_json_and_figure(tmp_path, capsys, indepen
     doc = json.loads((tmp_path / "o" / "validate.json").read_text())
     assert doc["mode"] == "open_loop" and doc["errors"]["force_rel"] is None
     assert set(doc["errors"]) >= {"position_rel", "velocity_rel", "force_rel", "position_rms_counts"}
-    assert (tmp_path / "o" / "validate.png").stat().st_size > 1000
+    # the figure plots the logged position (the independent simulator's encoder samples) and the
+    # replay, labelled with the JSON's errors; 9 x 9.5 in at 72 dpi
+    pos = figcheck.lines(figs["validate.png"], 0)
+    t_log, x_mm = pos["logged"]
+    np.testing.assert_allclose(t_log, res["t"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(x_mm, 1e3 * res["position"], rtol=1e-15, atol=0)
+    e = doc["errors"]
+    (label,) = [k for k in pos if k != "logged" and not k.startswith("_")]
+    assert f"position {100 * e['position_rel']:.3g} %, RMS {e['position_rms_counts']:.3g} counts" in label, label
+    assert len(figs["validate.png"].axes) == 5
+    assert figcheck.png_check(tmp_path / "o" / "validate.png") == (round(72 * 9.5), round(72 * 9))
 
 
 @pytest.mark.slow
