@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import figcheck
 from niasa_jax import fleet, io_utils
 from niasa_jax.cli import main as cli_main
 from niasa_jax.config import load_config
@@ -99,7 +100,7 @@ def test_a_write_that_fails_at_the_end_leaves_the_result_in_a_fallback_file(tmp_
         assert saved[option].parent == tmp_path / "tmp"
     doc = json.loads(saved["--out"].read_text())
     assert doc["trials"] == 32 and doc["controllers"] == _reference(short, 32, 2)
-    assert saved["--plot"].stat().st_size > 1000
+    assert figcheck.png_check(saved["--plot"]) == (round(130 * 4.2), round(130 * 6.4))  # Fig. 10, whole
 
 
 def test_a_per_trial_write_that_fails_during_the_run_costs_only_that_output(tmp_path, short, capsys, monkeypatch):
