@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import figcheck
+import reference_maxwell as RM
 
 from niasa_jax.config import load_config
 from niasa_jax.grid import split, with_grid
@@ -51,12 +52,43 @@ def test_grid_points_are_the_trials_with_their_own_controller():
         np.testing.assert_array_equal(np.asarray(p.stage.mass), np.asarray(q.stage.mass))
 
 
-def test_every_truth_builds_a_valid_study():
+def test_every_truth_builds_the_plant_it_names():
+    """Each truth replaces the friction law only: a trial draws the same σ, F_C as the Dahl study,
+    and its friction parameters are the named model's from those draws and the config's numbers
+    (Maxwell-slip/GMS elements against the documented layout, tests/reference_maxwell.py)."""
     assert TRUTH_NAMES == tuple(TRUTHS) and set(DEFAULT_TRUTHS) <= set(TRUTHS)
+    seed, i = jnp.asarray(3, jnp.uint32), jnp.asarray(5, jnp.uint32)
+    base, bdyn = build_study(Study().to_dict(), "niasa")
+    _, binfo = make_trial(base, seed, i, bdyn)
+    sigma, f_c = float(binfo.sigma), float(binfo.f_c)
+    fr = Study().to_dict()["friction"]
     for truth in TRUTHS:
         tstudy = truth_study(Study(), truth)
-        study, _ = build_study(tstudy.to_dict(), "niasa")
+        study, dyn = build_study(tstudy.to_dict(), "niasa")
         assert study.friction == tstudy.friction.model
+        p, info = make_trial(study, seed, i, dyn)
+        assert (float(info.sigma), float(info.f_c)) == (sigma, f_c), truth
+        q = {k: np.asarray(v) for k, v in p.friction._asdict().items()}
+        if truth in ("dahl", "dahl_i2", "dahl_position"):
+            assert (float(q["sigma"]), float(q["f_c"])) == (sigma, f_c), truth
+        if truth == "dahl_i2":
+            assert float(q["shape"]) == 2.0
+        if truth == "dahl_position":
+            assert float(q["sigma_amplitude"]) == fr["position_sigma_amplitude"] and q["wavenumber"].shape == (3,)
+            lam = 2 * np.pi / q["wavenumber"]
+            assert np.all((lam >= fr["position_wavelength_min_m"] * (1 - 1e-12)) & (lam <= fr["position_wavelength_max_m"] * (1 + 1e-12)))
+        if truth == "lugre":
+            assert float(q["sigma0"]) == sigma and float(q["sigma1"]) == fr["lugre_sigma1_Ns_per_m"]
+            assert float(q["f_s"]) == pytest.approx(fr["lugre_stribeck_ratio"] * f_c, rel=1e-15)
+        if truth in ("maxwell_slip", "gms"):
+            k, f = RM.layout_like_dahl(sigma, f_c, fr["elements"])
+            np.testing.assert_allclose(q["stiffness"], k, rtol=1e-13)
+            if truth == "maxwell_slip":
+                np.testing.assert_allclose(q["break_force"], f, rtol=1e-13)
+            else:  # GMS: α_j = f_j / F_C (niasa_jax/friction/gms.py), sliding levels F_C and F_S
+                np.testing.assert_allclose(q["alpha"], np.array(f) / f_c, rtol=1e-13)
+                assert float(q["f_s"]) == pytest.approx(fr["gms_stribeck_ratio"] * f_c, rel=1e-15)
+                assert float(q["attraction"]) == fr["gms_attraction_N_per_s"]
 
 
 def test_maps_refuses_bad_arguments_before_running():
