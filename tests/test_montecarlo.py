@@ -249,10 +249,22 @@ def test_toml_config_file(tmp_path):
 
 @pytest.mark.parametrize("model", ["dahl_shape", "maxwell_slip", "lugre", "none"])
 def test_other_friction_models_run(model):
+    """Each friction law through the study path with NIASA (the plant itself is held to a plain loop
+    per law in tests/test_friction_loops.py).  With pre-rolling friction every trial settles into
+    every band after the profile end (sample 1232) and ends within 1 nm (measured: samples 1232-1648,
+    at most 0.33 nm).  Without friction NIASA's integral gain, sized for a pre-rolling stiffness that
+    is not there, makes the loop ring: no trial settles even to ±100 nm in the record (measured)."""
     cfg = small_cfg(friction={"model": model, "shape": 1.5})
     study, dyn = build_study(cfg, "niasa")
     r = run_trials(study, dyn, TOL, 0, np.arange(4))
-    assert np.all(np.isfinite(r["final_position"])) and np.all(np.abs(r["final_position"]) < 1e-6)
+    k_end = int(np.ceil(0.154 * 8000 - 1e-9))
+    if model == "none":
+        assert np.all(r["settle_index"] == study.n_steps), r["settle_index"]
+        assert np.all(np.isfinite(r["final_position"]))
+    else:
+        assert np.all((r["settle_index"] >= k_end) & (r["settle_index"] < study.n_steps)), r["settle_index"]
+        assert np.all(np.diff(r["settle_index"], axis=1) <= 0)  # a wider band is reached no later
+        assert np.all(np.abs(r["final_position"]) < 1e-9), r["final_position"]
 
 
 def test_cli_json_schema_plots_and_clean_errors(tmp_path, capsys, monkeypatch):
