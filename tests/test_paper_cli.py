@@ -162,6 +162,9 @@ def test_typical_move_and_force_decomposition():
 
 
 def test_reduction_se_matches_bootstrap():
+    """The delta-method SE against a paired bootstrap (400 resamples, whose own sampling error on a
+    standard deviation is 1/sqrt(2 * 400) = 3.5 %): measured 0.8 % apart (seed 1; up to 5.9 % over
+    seeds 1-8), bound 10 %, three bootstrap errors."""
     rng = np.random.default_rng(1)
     p = rng.lognormal(np.log(0.1), 0.8, 400)
     n = 0.2 * p * rng.lognormal(0, 0.3, 400)
@@ -170,4 +173,4 @@ def test_reduction_se_matches_bootstrap():
     for _ in range(400):
         i = rng.integers(0, 400, 400)
         boot.append(100 * (1 - n[i].mean() / p[i].mean()))
-    assert se == pytest.approx(np.std(boot), rel=0.2)
+    assert se == pytest.approx(np.std(boot), rel=0.1)
