@@ -2,8 +2,8 @@
 
 Parameter recovery (the ``sims`` fixture) is measured on logs of tests/independent_sim.py, which
 shares no code with the package; the project's own simulator (``niasa_jax.logsim``) writes only the
-logs of the optimiser tests (gradient, Jacobian, Levenberg–Marquardt against scipy), where the log
-is just input data, and of the two slow CLI tests."""
+logs of the optimiser tests (gradient, Jacobian, Levenberg–Marquardt against scipy) and of the
+force-timing metadata tests, where the log is just input data."""
 
 from __future__ import annotations
 
@@ -408,8 +408,9 @@ def test_two_logs_pooled_cli(tmp_path):
     from niasa_jax.cli import main
 
     paths = []
-    for i in range(2):
-        d = simulate_log(10, 40 + i, sigma=8e6, f_c=0.62, force_noise_std=0.01)
+    for i in range(2):  # two logs of the independent simulator, micro moves as `niasa log` makes
+        tr = S.Truth(sigma=8e6, f_c=0.62, mass=1.8, substeps=32, force_noise_std=0.01, ff_mass=1.98)
+        d = S.simulate(tr, S.micro_moves(np.random.default_rng(40 + i), n_moves=10), 40 + i)
         p = tmp_path / f"log{i}.mcap"
         write_log(p, d["t"], d["position"], d["force"], d["command"], metadata=d["metadata"])
         paths.append(str(p))
@@ -426,8 +427,10 @@ def test_two_logs_pooled_cli(tmp_path):
 
 @pytest.mark.slow
 def test_large_moves_only_sigma_not_identified():
-    """Four 5 mm moves: few reversals with a resolved pre-rolling transition -> sigma flagged."""
-    d = simulate_log(4, 31, sigma=8e6, f_c=0.62, min_distance=5e-3, distance=5e-3, mass_error=0.0, force_noise_std=0.01)
+    """Four 5 mm moves (independent simulator, exact acceleration feedforward: the stage ends each
+    move without ringing): few reversals with a resolved pre-rolling transition -> sigma flagged."""
+    tr = S.Truth(sigma=8e6, f_c=0.62, mass=1.8, substeps=32, force_noise_std=0.01, ff_mass=1.8)
+    d = S.simulate(tr, S.settle_and_dwell(np.random.default_rng(31), n_moves=4, dmin=5e-3, dmax=5e-3), 31)
     prep = M.prepare(d["t"], d["position"], d["force"], quantum_m=61e-12, sample_rate_hz=8000.0)
     opts = FitOptions(starts=1)
     (r,) = fit_logs([prep], opts)
