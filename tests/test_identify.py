@@ -1,4 +1,9 @@
-"""Tests of the identifier (identification.model / fit / report, ``niasa identify``)."""
+"""Tests of the identifier (identification.model / fit / report, ``niasa identify``).
+
+Parameter recovery (the ``sims`` fixture) is measured on logs of tests/independent_sim.py, which
+shares no code with the package; the project's own simulator (``niasa_jax.logsim``) writes only the
+logs of the optimiser tests (gradient, Jacobian, Levenberg–Marquardt against scipy) and of the
+force-timing metadata tests, where the log is just input data."""
 
 from __future__ import annotations
 
@@ -11,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import figcheck
+import independent_sim as S
 from identification import model as M
 from identification.fit import FitOptions, fit_logs, initial_guess, objective, to_params
 from identification.report import analyse, autocorrelation_factor, nominal_block
@@ -26,11 +33,20 @@ def _sim_prep(seed, moves=20, **kw):
     return M.prepare(d["t"], d["position"], d["force"], quantum_m=61e-12, sample_rate_hz=8000.0), d
 
 
+def _independent_prep(seed, moves=12, **kw):
+    """A log of the independent simulator: micro moves (1 um .. 5 mm) under PID with a 10 %-off
+    feedforward mass, 0.01 N force noise, 61 pm encoder, zoh force (as `niasa log` makes)."""
+    tr = S.Truth(substeps=32, force_noise_std=0.01, ff_mass=1.1 * kw.get("mass", 1.8), **kw)
+    res = S.simulate(tr, S.micro_moves(np.random.default_rng(seed), n_moves=moves), seed)
+    return M.prepare(res["t"], res["position"], res["force"], quantum_m=61e-12, sample_rate_hz=8000.0)
+
+
 @pytest.fixture(scope="module")
 def sims():
-    """Two Dahl logs, sigma = 4 and 16 N/um, fitted together (batched) once for several tests."""
+    """Two Dahl logs of the independent simulator, sigma = 4 and 16 N/um, fitted together (batched)
+    once for several tests."""
     truths = [dict(sigma=4e6, f_c=0.62, mass=1.8, force_offset=0.05), dict(sigma=16e6, f_c=0.8, mass=1.5, force_offset=-0.02)]
-    preps = [_sim_prep(11 + i, **t)[0] for i, t in enumerate(truths)]
+    preps = [_independent_prep(11 + i, **t) for i, t in enumerate(truths)]
     res = fit_logs(preps, FitOptions())
     return truths, preps, res
 
@@ -183,18 +199,22 @@ def test_levenberg_marquardt_from_a_far_sigma():
 
 
 def test_recovers_sigma_and_fc(sims):
+    """Measured errors (seeds 11, 12): sigma -0.16 % / -0.22 %, F_C +0.04 % / +0.06 %, m -0.002 % /
+    -0.011 %, offset +0.4 / -0.8 mN; held to issue 10's targets (1 %, 0.5 %, 0.5 %) and 3 mN, and
+    the 95 % intervals of sigma and F_C hold the truth."""
     truths, preps, res = sims
     for t, prep, r in zip(truths, preps, res):
         p = dict(zip(M.PARAM_NAMES, r.params))
         assert r.converged
-        assert abs(p["sigma"] / t["sigma"] - 1) < 0.05, (p["sigma"], t["sigma"])
-        assert abs(p["f_c"] / t["f_c"] - 1) < 0.02, (p["f_c"], t["f_c"])
-        assert abs(p["mass"] / t["mass"] - 1) < 0.02
-        assert abs(p["offset"] - t["force_offset"]) < 0.01
+        assert abs(p["sigma"] / t["sigma"] - 1) < 0.01, (p["sigma"], t["sigma"])
+        assert abs(p["f_c"] / t["f_c"] - 1) < 0.005, (p["f_c"], t["f_c"])
+        assert abs(p["mass"] / t["mass"] - 1) < 0.005
+        assert abs(p["offset"] - t["force_offset"]) < 0.003
         a = analyse(prep, r, FitOptions())["parameters"]
         assert a["sigma"]["identified"] and a["f_c"]["identified"], a["sigma"]
-        lo, hi = a["sigma"]["ci95"]
-        assert lo < p["sigma"] < hi
+        for k in ("sigma", "f_c"):
+            lo, hi = a[k]["ci95"]
+            assert lo <= t[k] <= hi, (k, lo, t[k], hi)
 
 
 def test_batched_fit_equals_single_fits(sims):
@@ -209,7 +229,7 @@ def test_fixed_parameters_stay_fixed(sims):
     (r,) = fit_logs([preps[0]], opts)
     p = dict(zip(M.PARAM_NAMES, r.params))
     assert p["mass"] == 1.8 and p["viscous"] == 0.0
-    assert abs(p["sigma"] / truths[0]["sigma"] - 1) < 0.05
+    assert abs(p["sigma"] / truths[0]["sigma"] - 1) < 0.01  # measured -0.17 % (mass fixed at its truth)
     a = analyse(preps[0], r, opts)["parameters"]
     assert a["mass"]["fixed"] and not a["mass"]["identified"]
 
@@ -263,14 +283,17 @@ def _published_pipeline(zoh: bool) -> np.ndarray:
     return np.linalg.lstsq(X, z[sl], rcond=None)[0]
 
 
-def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
+def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys, monkeypatch):
     """EMPS through the CLI.  The force is a drive command held over the 1 ms servo period (zoh,
     the default): M, Fv, Fc within 1 % of the published least-squares pipeline re-run with the
     hold modelled; with --force-timing sampled (the published pipeline's own assumption) within
     1 % of the published values.  The hold moves Fv by +2 % and Fc by -1.4 %, and fits better
     (relative force error 4.22 % against 4.36 % with the same filter and fit)."""
+    from identification.logs import load_log
+    from niasa_jax import io_utils
     from niasa_jax.cli import main
 
+    figs = figcheck.capture(monkeypatch, io_utils)
     out = tmp_path / "emps.json"
     rc = main(["identify", *_emps_log_args(), "--out", str(out), "--quiet"])
     assert rc == 0
@@ -294,7 +317,17 @@ def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
     assert doc["log"]["samples"] == 24841 and doc["log"]["reversals"] == 7 and abs(doc["log"]["duration_s"] - 24.84) < 0.01
     assert set(doc["nominal"]) >= {"sigma_hat_N_per_m", "f_c_hat_N", "usable", "reason"}
     rel_zoh = doc["fit"]["relative_error"]
-    assert (tmp_path / "emps.png").stat().st_size > 10000
+    # the figure: the measured force is the log's, averaged over the hold the acceleration sees
+    # ((u_k-1 + u_k)/2, zoh), the residual rms the fit's rmse_N; 15 x 3.6 in at 110 dpi
+    fig = figs["emps.png"]
+    log = load_log(_emps_log_args()[0])
+    t_plot, f_plot = figcheck.lines(fig, 0)["measured"]
+    held = log.force.copy()
+    held[1:] = 0.5 * (log.force[1:] + log.force[:-1])
+    step = max(1, log.t.size // 20000)
+    np.testing.assert_allclose(f_plot, held[::step], rtol=1e-15, atol=1e-12)
+    assert fig.axes[2].get_title() == f"residuals (rms {doc['fit']['rmse_N']:.3g} N)", (fig.axes[2].get_title(), doc["fit"])
+    assert figcheck.png_check(tmp_path / "emps.png") == (round(110 * 3.6), round(110 * 15))
     assert "identified" in capsys.readouterr().out
 
     assert main(["identify", *_emps_log_args(), "--out", str(out), "--quiet", "--no-plot", "--force-timing", "sampled"]) == 0
@@ -375,8 +408,9 @@ def test_two_logs_pooled_cli(tmp_path):
     from niasa_jax.cli import main
 
     paths = []
-    for i in range(2):
-        d = simulate_log(10, 40 + i, sigma=8e6, f_c=0.62, force_noise_std=0.01)
+    for i in range(2):  # two logs of the independent simulator, micro moves as `niasa log` makes
+        tr = S.Truth(sigma=8e6, f_c=0.62, mass=1.8, substeps=32, force_noise_std=0.01, ff_mass=1.98)
+        d = S.simulate(tr, S.micro_moves(np.random.default_rng(40 + i), n_moves=10), 40 + i)
         p = tmp_path / f"log{i}.mcap"
         write_log(p, d["t"], d["position"], d["force"], d["command"], metadata=d["metadata"])
         paths.append(str(p))
@@ -393,8 +427,10 @@ def test_two_logs_pooled_cli(tmp_path):
 
 @pytest.mark.slow
 def test_large_moves_only_sigma_not_identified():
-    """Four 5 mm moves: few reversals with a resolved pre-rolling transition -> sigma flagged."""
-    d = simulate_log(4, 31, sigma=8e6, f_c=0.62, min_distance=5e-3, distance=5e-3, mass_error=0.0, force_noise_std=0.01)
+    """Four 5 mm moves (independent simulator, exact acceleration feedforward: the stage ends each
+    move without ringing): few reversals with a resolved pre-rolling transition -> sigma flagged."""
+    tr = S.Truth(sigma=8e6, f_c=0.62, mass=1.8, substeps=32, force_noise_std=0.01, ff_mass=1.8)
+    d = S.simulate(tr, S.settle_and_dwell(np.random.default_rng(31), n_moves=4, dmin=5e-3, dmax=5e-3), 31)
     prep = M.prepare(d["t"], d["position"], d["force"], quantum_m=61e-12, sample_rate_hz=8000.0)
     opts = FitOptions(starts=1)
     (r,) = fit_logs([prep], opts)

@@ -6,6 +6,8 @@ import jax
 import numpy as np
 import pytest
 
+import figcheck
+from niasa_jax import plots as mc_plots
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
 from niasa_jax.montecarlo import build_study, make_trial, reduction_pct, run_montecarlo, run_trials, sample_params, summarize, summarize_tolerance
@@ -145,7 +147,9 @@ def test_jax_engine_matches_independent_numpy_implementation(controller):
 @pytest.mark.parametrize("controller", ["pid", "niasa"])
 def test_jax_engine_matches_numpy_with_quantising_encoder(controller):
     """61 pm encoder: NumPy's and XLA's exp/sin differ in the last bit, which can flip one count, so the
-    comparison is statistical: final positions within two counts, settling samples mostly equal."""
+    comparison is statistical: final positions within two counts, settling samples equal in at least
+    95 % of the 48 (trial, band) pairs (measured 100 % for seeds 11-18 and both controllers; 99.0-100 %
+    over 256 trials, tests/test_roofline_kernel.py) and a mean difference below 0.05 ms (measured 0)."""
     cfg = small_cfg()
     study, dyn = build_study(cfg, controller)
     idx = np.arange(16)
@@ -154,9 +158,10 @@ def test_jax_engine_matches_numpy_with_quantising_encoder(controller):
     ref = simulate_numpy(p, TOL, study.n_steps, study.substeps, controller)
     assert np.max(np.abs(jx["final_position"] - ref["final_position"])) < 2 * 61e-12
     same = np.mean(jx["settle_index"] == ref["settle_index"])
-    assert same >= 0.75, same
+    assert same >= 0.95, same
     diff_ms = np.abs(jx["settle_index"] - ref["settle_index"]) / 8.0
-    assert np.median(diff_ms) < 1.0
+    assert np.mean(diff_ms) < 0.05, np.mean(diff_ms)
+    assert np.mean(jx["settle_index"] < study.n_steps) > 0.7  # most bands reached (measured 73-100 %)
 
 
 def test_same_seed_same_numbers_other_seed_other_numbers():
@@ -244,14 +249,28 @@ def test_toml_config_file(tmp_path):
 
 @pytest.mark.parametrize("model", ["dahl_shape", "maxwell_slip", "lugre", "none"])
 def test_other_friction_models_run(model):
+    """Each friction law through the study path with NIASA (the plant itself is held to a plain loop
+    per law in tests/test_friction_loops.py).  With pre-rolling friction every trial settles into
+    every band after the profile end (sample 1232) and ends within 1 nm (measured: samples 1232-1648,
+    at most 0.33 nm).  Without friction NIASA's integral gain, sized for a pre-rolling stiffness that
+    is not there, makes the loop ring: no trial settles even to ±100 nm in the record (measured)."""
     cfg = small_cfg(friction={"model": model, "shape": 1.5})
     study, dyn = build_study(cfg, "niasa")
     r = run_trials(study, dyn, TOL, 0, np.arange(4))
-    assert np.all(np.isfinite(r["final_position"])) and np.all(np.abs(r["final_position"]) < 1e-6)
+    k_end = int(np.ceil(0.154 * 8000 - 1e-9))
+    if model == "none":
+        assert np.all(r["settle_index"] == study.n_steps), r["settle_index"]
+        assert np.all(np.isfinite(r["final_position"]))
+    else:
+        assert np.all((r["settle_index"] >= k_end) & (r["settle_index"] < study.n_steps)), r["settle_index"]
+        assert np.all(np.diff(r["settle_index"], axis=1) <= 0)  # a wider band is reached no later
+        assert np.all(np.abs(r["final_position"]) < 1e-9), r["final_position"]
 
 
-def test_cli_json_schema_plots_and_clean_errors(tmp_path, capsys):
+def test_cli_json_schema_plots_and_clean_errors(tmp_path, capsys, monkeypatch):
     from niasa_jax.cli import main
+
+    figs = figcheck.capture(monkeypatch, mc_plots)
 
     cfg = tmp_path / "short.toml"
     cfg.write_text("[sim]\nrecord_s = 0.4\n")
@@ -266,7 +285,22 @@ def test_cli_json_schema_plots_and_clean_errors(tmp_path, capsys):
         assert {"mean_ms", "std_ms", "median_ms", "p95_ms", "settled_fraction"} <= set(r["controllers"][c]["10"])
     assert set(r["reduction_pct"]) == {"10", "100"}
     assert r["seconds"] > 0 and r["trial_steps_per_s"] > 0 and r["config"]["sim"]["record_s"] == 0.4
-    assert plot.stat().st_size > 1000 and tr.stat().st_size > 1000
+    # Fig. 10 plots the JSON's means (solid) and mean ± std (dashed) per controller and tolerance
+    fig10 = figcheck.lines(figs["fig10.png"])
+    for c in ("pid", "niasa"):
+        x, mean = fig10[mc_plots.LABELS[c]]
+        want = [r["controllers"][c][k]["mean_ms"] for k in ("10", "100")]
+        np.testing.assert_array_equal(x, [10.0, 100.0])
+        np.testing.assert_allclose(mean, want, rtol=1e-12)
+        std = np.array([r["controllers"][c][k]["std_ms"] for k in ("10", "100")])
+        dashed = [y for lab, (_, y) in fig10.items() if lab.startswith("_") and np.allclose(y, mean + std, rtol=1e-12)]
+        assert dashed, c
+    assert figcheck.png_check(plot) == (round(130 * 4.2), round(130 * 6.4))
+    # the trace plot: one panel per traced trial, one error line per controller, ±10 nm band shown
+    traces = figs["traces.png"]
+    assert len(traces.axes) == 2 and all(len(ax.get_lines()) == 2 for ax in traces.axes)
+    assert all(ax.get_ylim() == (-80.0, 80.0) for ax in traces.axes)
+    assert figcheck.png_check(tr) == (round(120 * (1.9 * 2 + 0.6)), round(120 * 7.0))
     capsys.readouterr()
 
     before = out.read_bytes()
