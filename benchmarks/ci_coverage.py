@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 
 import niasa_jax as nj  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
-from niasa_jax.stats import PairedStats, SettleStats, reduction_pct  # noqa: E402
+from niasa_jax.engine.stats import PairedStats, SettleStats, reduction_pct  # noqa: E402
 
 
 def study_ci(tp: np.ndarray, tn: np.ndarray, tols: list[float]) -> tuple[dict, dict]:

@@ -40,9 +40,9 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from niasa_jax.config import load_config  # noqa: E402
-import niasa_jax.montecarlo as montecarlo  # noqa: E402
-from niasa_jax.fleet import compare_settling, run_compact, summarize_compact  # noqa: E402
-from niasa_jax.montecarlo import padded_chunk_size  # noqa: E402
+import niasa_jax.engine.batch as montecarlo  # noqa: E402
+from niasa_jax.engine.fleet import compare_settling, run_compact, summarize_compact  # noqa: E402
+from niasa_jax.engine.batch import padded_chunk_size  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 
 CONTROLLERS = ["pid", "niasa"]

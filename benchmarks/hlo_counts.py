@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 
 from niasa_jax.config import load_config  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
-from niasa_jax.montecarlo import _compiled_chunk, _local_mesh, block_size, build_study, max_block_for  # noqa: E402
+from niasa_jax.engine.batch import _compiled_chunk, _local_mesh, block_size, build_study, max_block_for  # noqa: E402
 
 NOT_COUNTED = {"parameter", "broadcast", "constant", "bitcast", "slice", "dynamic-slice", "reshape"}
 

@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 from identification.fit import FitOptions, fit_logs, initial_guess, start_points, to_params  # noqa: E402
 from identification.model import PARAM_NAMES, residuals  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
-from niasa_jax.logsim import simulate_log  # noqa: E402
+from niasa_jax.studies.logsim import simulate_log  # noqa: E402
 
 TRUTH = {"sigma": 8e6, "f_c": 0.62, "mass": 1.8, "viscous": 0.0, "offset": 0.0}
 

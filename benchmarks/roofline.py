@@ -48,7 +48,7 @@ import numpy as np  # noqa: E402
 
 from niasa_jax.config import load_config  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
-from niasa_jax.montecarlo import build_study, padded_chunk_size, run_trials, sample_params  # noqa: E402
+from niasa_jax.engine.batch import build_study, padded_chunk_size, run_trials, sample_params  # noqa: E402
 
 CONTROLLERS = ("pid", "niasa")
 PRECISIONS = ("float64", "float32")

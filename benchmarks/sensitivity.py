@@ -36,11 +36,11 @@ configure_jax_host()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-import niasa_jax.montecarlo as montecarlo  # noqa: E402
-import niasa_jax.simulate as simulate  # noqa: E402
+import niasa_jax.engine.batch as montecarlo  # noqa: E402
+import niasa_jax.engine.simulate as simulate  # noqa: E402
 from fleet import run_with_float32_parameters  # noqa: E402  (benchmarks/fleet.py)
 from niasa_jax.config import load_config  # noqa: E402
-from niasa_jax.fleet import compare_settling, run_compact  # noqa: E402
+from niasa_jax.engine.fleet import compare_settling, run_compact  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 
 CONTROLLERS = ["pid", "niasa"]

@@ -44,8 +44,8 @@ def main() -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from niasa_jax.config import load_config
     from niasa_jax.io_utils import write_json_atomic
-    from niasa_jax.montecarlo import build_study, padded_chunk_size, run_trials, sample_params
-    from niasa_jax.reference_numpy import simulate_numpy
+    from niasa_jax.engine.batch import build_study, padded_chunk_size, run_trials, sample_params
+    from niasa_jax.engine.reference_numpy import simulate_numpy
 
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else ([100, 1000, 10000] if args.quick else [100, 1000, 10000, 100000])
     record_s = 0.5

@@ -53,9 +53,9 @@ def surrogate_study(cfg, seed, trials, tol_m, n_taus=10):
     import jax.numpy as jnp
     import numpy as np
 
-    from niasa_jax import tune as T
-    from niasa_jax.montecarlo import _local_mesh, build_study, make_trial
-    from niasa_jax.simulate import simulate
+    from niasa_jax.studies import tune as T
+    from niasa_jax.engine.batch import _local_mesh, build_study, make_trial
+    from niasa_jax.engine.simulate import simulate
 
     base = T.controller_values(cfg)
     taus = np.geomspace(3e-3, 25e-3, n_taus)
@@ -147,7 +147,7 @@ def main() -> int:
         return 2
     import numpy as np
 
-    from niasa_jax import tune as T
+    from niasa_jax.studies import tune as T
     from niasa_jax.config import load_config
     from niasa_jax.io_utils import write_json_atomic
 

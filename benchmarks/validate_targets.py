@@ -37,7 +37,7 @@ TRUTHS = {
 
 
 def true_plant(tr):
-    from niasa_jax.plant import Plant
+    from niasa_jax.config.plant import Plant
 
     model = {"dahl": "dahl_shape" if tr.shape != 1.0 else "dahl", "lugre": "lugre", "maxwell_slip": "maxwell_slip"}[tr.friction]
     fr = {"sigma_N_per_m": tr.sigma, "f_c_N": tr.f_c}
@@ -64,7 +64,7 @@ def main() -> int:
     import identification
     from identification.logs import load_log, write_log
     from identification.validate import ControllerSpec, validate
-    from niasa_jax.plant import read_plant
+    from niasa_jax.config.plant import read_plant
 
     rows = {}
     tmp = Path(tempfile.mkdtemp(prefix="validate-targets-"))

@@ -49,7 +49,7 @@ import optax
 
 from niasa_jax.errors import NiasaError
 
-from niasa_jax.friction import Dahl
+from niasa_jax.models.friction import Dahl
 
 from .model import PARAM_NAMES, ModelParams, Prepared, Trajectory, friction_branches, loss, pad_stack, smooth_average
 

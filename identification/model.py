@@ -63,8 +63,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from niasa_jax.errors import NiasaError
-from niasa_jax.friction import Dahl
-from niasa_jax.friction.dahl import dahl_step
+from niasa_jax.models.friction import Dahl
+from niasa_jax.models.friction.dahl import dahl_step
 
 from .intervals import move_blocks
 

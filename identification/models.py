@@ -80,7 +80,7 @@ import numpy as np
 
 from niasa_jax.config import DEFAULTS
 from niasa_jax.errors import NiasaError
-from niasa_jax.friction import MODELS, friction_params
+from niasa_jax.models.friction import MODELS, friction_params
 
 from .fit import FitOptions, Problem, Scale, _compiled, _run, from_params, initial_guess, semilinear_jacobian, start_points, to_params
 from .intervals import Z975, autocorrelation_factor

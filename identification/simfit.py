@@ -39,9 +39,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from niasa_jax.friction import MODELS as FRICTION_MODELS
-from niasa_jax.friction import friction_params
-from niasa_jax.simulate import PlantState, StageParams, plant_substep
+from niasa_jax.models.friction import MODELS as FRICTION_MODELS
+from niasa_jax.models.friction import friction_params
+from niasa_jax.engine.simulate import PlantState, StageParams, plant_substep
 
 from .intervals import sandwich_cov, t_quantile_975
 from .model import PARAM_NAMES, Prepared, friction_branches

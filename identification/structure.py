@@ -67,7 +67,7 @@ MISFIT_FORCE_REL = 0.01
 def _dahl_force_and_starts(sigma, f_c, branch_dx, branch, disp):
     """Dahl force at every sample and at every branch start (one compiled program for any log of
     these shapes; eager scans would compile anew on each call)."""
-    from niasa_jax.friction import Dahl
+    from niasa_jax.models.friction import Dahl
 
     from .model import branch_starts, friction_branches
 

@@ -47,7 +47,7 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 
 from niasa_jax.errors import NiasaError
-from niasa_jax.plant import Plant
+from niasa_jax.config.plant import Plant
 
 CONTROLLER_KINDS = {
     "pid": ("kp_N_per_m", "kd_Ns_per_m", "ki_N_per_m_s"),
@@ -202,7 +202,7 @@ def default_substeps(plant: Plant, sample_rate_hz: float) -> int:
 
 def _friction_params(plant: Plant):
     from niasa_jax.config import DEFAULTS
-    from niasa_jax.friction import friction_params
+    from niasa_jax.models.friction import friction_params
 
     f = {**DEFAULTS["friction"], **plant.friction}
     return friction_params(plant.model, f["sigma_N_per_m"], f["f_c_N"], shape=f["shape"], n_elements=int(f["elements"]),
@@ -213,8 +213,8 @@ def _friction_params(plant: Plant):
 def _controller_params(spec: ControllerSpec, q: float):
     import jax.numpy as jnp
 
-    from niasa_jax.control import NIASAParams, PIDParams
-    from niasa_jax.control.play import MIN_STEP_COUNTS
+    from niasa_jax.models.control import NIASAParams, PIDParams
+    from niasa_jax.models.control.play import MIN_STEP_COUNTS
 
     g = {k: jnp.asarray(v) for k, v in spec.gains.items()}
     if spec.kind == "pid":
@@ -231,8 +231,8 @@ def _run(spec: _Spec, fparams, stage, cparams, ctrl0, plant0, ref, acc, force, o
     import jax
     import jax.numpy as jnp
 
-    from niasa_jax.friction import MODELS
-    from niasa_jax.simulate import measure, plant_substep
+    from niasa_jax.models.friction import MODELS
+    from niasa_jax.engine.simulate import measure, plant_substep
 
     model = MODELS[spec.friction]
     h = dt / spec.substeps
@@ -258,7 +258,7 @@ def _run(spec: _Spec, fparams, stage, cparams, ctrl0, plant0, ref, acc, force, o
 
 
 def _controller_object(kind: str):
-    from niasa_jax.control import NIASA, PID
+    from niasa_jax.models.control import NIASA, PID
 
     return {"pid": PID(), "niasa": NIASA(), "position_velocity": PositionVelocityLoop()}[kind]
 
@@ -299,8 +299,8 @@ def replay(log: Any, plant: Plant, controller: ControllerSpec | None = None, *, 
     import jax
     import jax.numpy as jnp
 
-    from niasa_jax.friction import MODELS
-    from niasa_jax.simulate import PlantState, StageParams
+    from niasa_jax.models.friction import MODELS
+    from niasa_jax.engine.simulate import PlantState, StageParams
 
     from .logs import encoder_quantum, force_timing_of
 

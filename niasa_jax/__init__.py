@@ -26,49 +26,68 @@ Names (``__all__``):
   :func:`massless_stability`, :func:`robust_stability_results`, :func:`settling_ms`;
 * :class:`NiasaError`: every user error (one line naming the key, file or option).
 
-Submodules stay importable (``niasa_jax.paper``, ``niasa_jax.friction``, ...).  Importing the package
-is cheap: the names load on first use, and JAX is imported only then.
+The package is laid out by concept (one line each; the public names above come from them):
+
+* ``config/``: the typed study (:mod:`.config.study`), its schema, defaults and validation
+  (:mod:`.config.schema`), TOML writing, identified plant files as study settings (:mod:`.config.plant`);
+* ``models/``: one trial's physics: ``friction/`` (one model per file), ``control/`` (PID, NIASA),
+  move profiles, servo-loop effects;
+* ``engine/``: the jitted time loop of one trial (:mod:`.engine.simulate`), settling metrics, the
+  batched chunks (:mod:`.engine.batch`), the study runner (:mod:`.engine.runner`), fleet chunking,
+  checkpoints, processes, statistics and the compiled-program cache;
+* ``studies/``: what is built on the engine: the paper's error dynamics (Section V) and experiment
+  (Section VI), robustness maps, tuning, simulated stage logs;
+* ``plots/``: the figures (host-side matplotlib);
+* ``cli/``: the ``niasa`` command (``cli/commands/``: one module per subcommand); no library module
+  imports it.
+
+Submodules are importable (``niasa_jax.studies.robustness``, ``niasa_jax.models.friction``, ...), and
+so are the flat paths of an earlier layout (``niasa_jax.robustness``: :mod:`niasa_jax._aliases`).
+Importing the package is cheap: the names load on first use, and JAX is imported only then.
 """
 
 from __future__ import annotations
 
 import importlib
-import sys
-import types
 from typing import TYPE_CHECKING, Any
+
+from . import _aliases
+
+_aliases.install()
 
 # public name -> (module, attribute)
 _EXPORTS: dict[str, tuple[str, str]] = {
-    "Study": ("niasa_jax.study", "Study"),
-    "SimSection": ("niasa_jax.study", "SimSection"),
-    "StageSection": ("niasa_jax.study", "StageSection"),
-    "FrictionSection": ("niasa_jax.study", "FrictionSection"),
-    "MoveSection": ("niasa_jax.study", "MoveSection"),
-    "FeedforwardSection": ("niasa_jax.study", "FeedforwardSection"),
-    "ControllerSection": ("niasa_jax.study", "ControllerSection"),
-    "ServoSection": ("niasa_jax.study", "ServoSection"),
-    "Distribution": ("niasa_jax.study", "Distribution"),
-    "Uniform": ("niasa_jax.study", "Uniform"),
-    "LogUniform": ("niasa_jax.study", "LogUniform"),
-    "Normal": ("niasa_jax.study", "Normal"),
-    "LogNormal": ("niasa_jax.study", "LogNormal"),
-    "MonteCarloResult": ("niasa_jax.api", "MonteCarloResult"),
-    "trace": ("niasa_jax.api", "trace"),
-    "Traces": ("niasa_jax.api", "Traces"),
+    "montecarlo": ("niasa_jax.engine.runner", "montecarlo"),
+    "Study": ("niasa_jax.config.study", "Study"),
+    "SimSection": ("niasa_jax.config.study", "SimSection"),
+    "StageSection": ("niasa_jax.config.study", "StageSection"),
+    "FrictionSection": ("niasa_jax.config.study", "FrictionSection"),
+    "MoveSection": ("niasa_jax.config.study", "MoveSection"),
+    "FeedforwardSection": ("niasa_jax.config.study", "FeedforwardSection"),
+    "ControllerSection": ("niasa_jax.config.study", "ControllerSection"),
+    "ServoSection": ("niasa_jax.config.study", "ServoSection"),
+    "Distribution": ("niasa_jax.config.study", "Distribution"),
+    "Uniform": ("niasa_jax.config.study", "Uniform"),
+    "LogUniform": ("niasa_jax.config.study", "LogUniform"),
+    "Normal": ("niasa_jax.config.study", "Normal"),
+    "LogNormal": ("niasa_jax.config.study", "LogNormal"),
+    "MonteCarloResult": ("niasa_jax.engine.runner", "MonteCarloResult"),
+    "trace": ("niasa_jax.engine.runner", "trace"),
+    "Traces": ("niasa_jax.engine.runner", "Traces"),
     "configure": ("niasa_jax.runtime", "configure"),
-    "robustness_maps": ("niasa_jax.robustness", "maps"),
+    "robustness_maps": ("niasa_jax.studies.robustness", "maps"),
     "NiasaError": ("niasa_jax.errors", "NiasaError"),
-    "TableI": ("niasa_jax.paper", "TableI"),
-    "error_dynamics": ("niasa_jax.paper", "simulate"),
-    "error_dynamics_batch": ("niasa_jax.paper", "simulate_batch"),
-    "error_dynamics_direct": ("niasa_jax.paper", "simulate_direct"),
-    "error_dynamics_results": ("niasa_jax.paper", "error_dynamics_results"),
-    "massless_stability": ("niasa_jax.paper", "massless_stability"),
-    "robust_stability_results": ("niasa_jax.paper", "robust_stability_results"),
-    "settling_ms": ("niasa_jax.paper", "settling_ms"),
+    "TableI": ("niasa_jax.studies.error_dynamics", "TableI"),
+    "error_dynamics": ("niasa_jax.studies.error_dynamics", "simulate"),
+    "error_dynamics_batch": ("niasa_jax.studies.error_dynamics", "simulate_batch"),
+    "error_dynamics_direct": ("niasa_jax.studies.error_dynamics", "simulate_direct"),
+    "error_dynamics_results": ("niasa_jax.studies.error_dynamics", "error_dynamics_results"),
+    "massless_stability": ("niasa_jax.studies.error_dynamics", "massless_stability"),
+    "robust_stability_results": ("niasa_jax.studies.error_dynamics", "robust_stability_results"),
+    "settling_ms": ("niasa_jax.studies.error_dynamics", "settling_ms"),
 }
 
-__all__ = ["montecarlo", *_EXPORTS]
+__all__ = list(_EXPORTS)
 
 
 def __getattr__(name: str) -> Any:
@@ -85,46 +104,21 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
 
 
-class _Package(types.ModuleType):
-    """The package's module type: ``niasa_jax.montecarlo`` is the API function, for good.
-
-    The engine module ``niasa_jax/montecarlo.py`` has the same name, and importing it binds it as
-    the package's attribute ``montecarlo``.  The attribute stays the function
-    (:func:`niasa_jax.api.montecarlo`), which also forwards attribute access to that module, so
-    ``import niasa_jax.montecarlo as mc; mc.build_study`` and ``from niasa_jax.montecarlo import X``
-    keep working.
-    """
-
-    @property
-    def montecarlo(self) -> Any:
-        from .api import MODULE_FUNCTION
-
-        return MODULE_FUNCTION
-
-    @montecarlo.setter
-    def montecarlo(self, value: Any) -> None:
-        if not (isinstance(value, types.ModuleType) and value.__name__ == __name__ + ".montecarlo"):
-            raise AttributeError("niasa_jax.montecarlo is the API function and cannot be replaced")
-
-
-sys.modules[__name__].__class__ = _Package
-
-
 if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerly
-    from .api import MonteCarloResult as MonteCarloResult
-    from .api import Traces as Traces
-    from .api import montecarlo as montecarlo
-    from .api import trace as trace
+    from .engine.runner import MonteCarloResult as MonteCarloResult
+    from .engine.runner import Traces as Traces
+    from .engine.runner import montecarlo as montecarlo
+    from .engine.runner import trace as trace
     from .errors import NiasaError as NiasaError
-    from .paper import TableI as TableI
-    from .paper import error_dynamics_results as error_dynamics_results
-    from .paper import massless_stability as massless_stability
-    from .paper import robust_stability_results as robust_stability_results
-    from .paper import settling_ms as settling_ms
-    from .paper import simulate as error_dynamics
-    from .paper import simulate_batch as error_dynamics_batch
-    from .paper import simulate_direct as error_dynamics_direct
-    from .robustness import maps as robustness_maps
+    from .studies.error_dynamics import TableI as TableI
+    from .studies.error_dynamics import error_dynamics_results as error_dynamics_results
+    from .studies.error_dynamics import massless_stability as massless_stability
+    from .studies.error_dynamics import robust_stability_results as robust_stability_results
+    from .studies.error_dynamics import settling_ms as settling_ms
+    from .studies.error_dynamics import simulate as error_dynamics
+    from .studies.error_dynamics import simulate_batch as error_dynamics_batch
+    from .studies.error_dynamics import simulate_direct as error_dynamics_direct
+    from .studies.robustness import maps as robustness_maps
     from .runtime import configure as configure
-    from .study import (ControllerSection, Distribution, FeedforwardSection, FrictionSection, LogNormal, LogUniform,
-                        MoveSection, Normal, ServoSection, SimSection, StageSection, Study, Uniform)
+    from .config.study import (ControllerSection, Distribution, FeedforwardSection, FrictionSection, LogNormal,
+                               LogUniform, MoveSection, Normal, ServoSection, SimSection, StageSection, Study, Uniform)

@@ -16,7 +16,7 @@ per-user directory, ``$XDG_CACHE_HOME/niasa-jax/jax-compile`` (``~/.cache/...`` 
 already given to JAX through ``JAX_COMPILATION_CACHE_DIR`` is used as it is.
 
 The traced programs themselves (what JAX looks the compiled program up by) are kept in the
-``niasa-programs`` sub-directory (:mod:`niasa_jax.program_cache`), so a repeated run does not
+``niasa-programs`` sub-directory (:mod:`niasa_jax.engine.program_cache`), so a repeated run does not
 trace and lower them again either.
 
 Several processes may share the directory: the cache is JAX's bounded LRU cache

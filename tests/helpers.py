@@ -3,9 +3,9 @@
 import jax.numpy as jnp
 import numpy as np
 
-from niasa_jax.control import NIASAParams, PIDParams
-from niasa_jax.friction import Dahl
-from niasa_jax.simulate import StageParams, TrialParams
+from niasa_jax.models.control import NIASAParams, PIDParams
+from niasa_jax.models.friction import Dahl
+from niasa_jax.engine.simulate import StageParams, TrialParams
 
 
 def trial_params(controller="pid", *, friction=None, mass=1.8, viscous=0.0, q=61e-12, phase=0.37, distance=5e-3,

@@ -10,9 +10,10 @@ import pytest
 
 import niasa_jax as nj
 from niasa_jax.cli import main as cli_main
-from niasa_jax.config import DEFAULTS, load_config
+from niasa_jax.config import DEFAULTS
+from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
-from niasa_jax.montecarlo import run_montecarlo
+from niasa_jax.engine.batch import run_montecarlo
 
 TIMING = {"seconds", "compile_seconds", "run_seconds", "trial_steps_per_s"}
 BAD = [  # the config errors of tests/test_montecarlo.py
@@ -157,7 +158,7 @@ def test_public_names_resolve_and_read_well_in_help():
         assert name in text
     mc = pydoc.render_doc(nj.montecarlo, renderer=pydoc.plaintext)
     assert "montecarlo(study" in mc and "until_ci" in mc and "Returns" in mc
-    import niasa_jax.montecarlo as engine  # the engine module of the same name stays reachable
+    import niasa_jax.engine.batch as engine  # the engine module, under a name of its own
 
     assert callable(nj.montecarlo) and engine.build_study is not None
     assert "tau_d_s" in pydoc.render_doc(nj.ControllerSection, renderer=pydoc.plaintext)

@@ -23,12 +23,12 @@ import jax
 import numpy as np
 import pytest
 
-from niasa_jax.checkpoint import LOCKFILE, DirectoryLock
+from niasa_jax.engine.checkpoint import LOCKFILE, DirectoryLock
 from niasa_jax.cli import main as cli_main
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
-from niasa_jax.fleet import run_compact
-from niasa_jax.montecarlo import padded_chunk_size, run_montecarlo, summarize
+from niasa_jax.engine.fleet import run_compact
+from niasa_jax.engine.batch import padded_chunk_size, run_montecarlo, summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from niasa_jax.cli import main as cli_main
-from niasa_jax.distributed import interface_address, route_address, split_host_port
+from niasa_jax.engine.distributed import interface_address, route_address, split_host_port
 from niasa_jax.errors import NiasaError
 
 ROOT = Path(__file__).resolve().parents[1]

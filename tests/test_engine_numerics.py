@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from niasa_jax.friction.dahl import dahl_step, exp_neg
+from niasa_jax.models.friction.dahl import dahl_step, exp_neg
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -45,7 +45,7 @@ _RUN = """
 import sys, numpy as np, jax
 jax.config.update("jax_enable_x64", True)
 from niasa_jax.config import load_config
-from niasa_jax.montecarlo import build_study, run_trials
+from niasa_jax.engine.batch import build_study, run_trials
 out = {}
 for prec in ("float64", "float32"):
     cfg = load_config(overrides={"sim": {"precision": prec, "record_s": 0.2}})

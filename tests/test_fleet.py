@@ -19,9 +19,9 @@ import pytest
 from niasa_jax.cli import main as cli_main
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
-from niasa_jax.fleet import (Checkpoint, load_per_trial, precision_agreement, run_compact, run_identity, split_indices,
+from niasa_jax.engine.fleet import (Checkpoint, load_per_trial, precision_agreement, run_compact, run_identity, split_indices,
                              summarize_compact)
-from niasa_jax.montecarlo import RESULT_FIELDS, INFO_FIELDS, reduction_pct, run_montecarlo, summarize
+from niasa_jax.engine.batch import RESULT_FIELDS, INFO_FIELDS, reduction_pct, run_montecarlo, summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = "[sim]\nrecord_s = 0.3\n"  # 2400 servo periods: 100 nm … 10 nm bands settle, 3 nm mostly not

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from niasa_jax.friction import Dahl, DahlShape, MaxwellSlip, dahl_shape_step, dahl_step, maxwell_slip_like_dahl
+from niasa_jax.models.friction import Dahl, DahlShape, MaxwellSlip, dahl_shape_step, dahl_step, maxwell_slip_like_dahl
 
 SIGMA, FC = 8e6, 0.62
 
@@ -112,7 +112,7 @@ def test_dahl_jit_and_grad():
 
 def test_lugre_matches_scipy_along_a_piecewise_linear_path():
     """Exact per constant-velocity segment: compare z and F with solve_ivp of the LuGre ODE."""
-    from niasa_jax.friction import LuGre
+    from niasa_jax.models.friction import LuGre
 
     m = LuGre()
     p = LuGre.params(SIGMA, FC, sigma1=300.0, stribeck_ratio=1.3, v_s=1e-3)

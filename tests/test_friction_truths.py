@@ -13,10 +13,10 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from helpers import trial_params
-from niasa_jax.control import NIASA
-from niasa_jax.friction import GMS, Dahl, DahlPosition, LuGre, MaxwellSlip, gms_params, maxwell_slip_like_dahl
-from niasa_jax.friction.dahl_position import random_profile_params
-from niasa_jax.simulate import SimConfig, simulate
+from niasa_jax.models.control import NIASA
+from niasa_jax.models.friction import GMS, Dahl, DahlPosition, LuGre, MaxwellSlip, gms_params, maxwell_slip_like_dahl
+from niasa_jax.models.friction.dahl_position import random_profile_params
+from niasa_jax.engine.simulate import SimConfig, simulate
 
 SIGMA, FC = 8e6, 0.62
 

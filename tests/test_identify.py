@@ -14,7 +14,7 @@ import pytest
 from identification import model as M
 from identification.fit import FitOptions, fit_logs, initial_guess, objective, to_params
 from identification.report import analyse, autocorrelation_factor, nominal_block
-from niasa_jax.logsim import simulate_log
+from niasa_jax.studies.logsim import simulate_log
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EMPS_MCAP = os.path.join(ROOT, "data", "emps.mcap")

@@ -12,7 +12,7 @@ import pytest
 from identification import model as M
 from identification import models as MM
 from identification.fit import FitOptions
-from niasa_jax.friction import friction_params
+from niasa_jax.models.friction import friction_params
 
 FS = 8000.0
 

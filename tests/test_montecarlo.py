@@ -8,9 +8,9 @@ import pytest
 
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
-from niasa_jax.montecarlo import build_study, make_trial, reduction_pct, run_montecarlo, run_trials, sample_params, summarize, summarize_tolerance
-from niasa_jax.reference_numpy import simulate_numpy
-from niasa_jax.simulate import simulate
+from niasa_jax.engine.batch import build_study, make_trial, reduction_pct, run_montecarlo, run_trials, sample_params, summarize, summarize_tolerance
+from niasa_jax.engine.reference_numpy import simulate_numpy
+from niasa_jax.engine.simulate import simulate
 
 FAST = {"sim": {"record_s": 0.4}}  # 3200 servo periods: enough for the 100 nm … 10 nm bands
 
@@ -81,7 +81,7 @@ def test_results_identical_for_any_block_width_and_unroll(precision):
     4096 trials of the 61 pm encoder study (where one flipped bit would show as a different count),
     0.2 s records; the float32 width 4096 needs 8192 trials on a device (compared on the first 4096:
     a trial depends only on its seed and index)."""
-    from niasa_jax.montecarlo import block_size, max_block_for, padded_chunk_size
+    from niasa_jax.engine.batch import block_size, max_block_for, padded_chunk_size
 
     runs = {}
     cases = ((1024, 2, 2), (4096, 2, 2), (4096, 4, 1)) + (((8192, 2, 1),) if precision == "float32" else ())

@@ -15,10 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from niasa_jax import fleet, io_utils
+from niasa_jax import io_utils
+from niasa_jax.engine import fleet
 from niasa_jax.cli import main as cli_main
 from niasa_jax.config import load_config
-from niasa_jax.montecarlo import run_montecarlo, summarize
+from niasa_jax.engine.batch import run_montecarlo, summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -84,7 +85,7 @@ def test_a_write_that_fails_at_the_end_leaves_the_result_in_a_fallback_file(tmp_
             raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(io_utils, "write_json_atomic", lambda p, obj: (full_disk(p), real_json(p, obj)))
-    import niasa_jax.plots as plots
+    import niasa_jax.plots.settling as plots
 
     monkeypatch.setattr(plots, "savefig_atomic", lambda fig, p, **kw: (full_disk(p), real_fig(fig, p, **kw)))
     rc = cli_main(["montecarlo", "--trials", "32", "--seed", "2", "--config", str(short), "--quiet",

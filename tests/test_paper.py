@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from niasa_jax import paper as P
-from niasa_jax import plots_paper as PP
+from niasa_jax.studies import error_dynamics as P
+from niasa_jax.plots import error_dynamics as PP
 from niasa_jax.errors import NiasaError
 
 TAB = P.TableI()

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from niasa_jax import experiment
+from niasa_jax.studies import experiment
 from niasa_jax.cli import main
-from niasa_jax.commands import paper as paper_cmd
+from niasa_jax.cli.commands import paper as paper_cmd
 
 FILES = ["error_dynamics.json", "robust_stability.json", "experiment.json", "report.md",
          *paper_cmd.FIGURES.values()]

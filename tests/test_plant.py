@@ -10,7 +10,7 @@ import pytest
 
 import niasa_jax as nj
 from niasa_jax.cli import main as cli_main
-from niasa_jax.plant import Z95, fleet_overrides, read_plant, read_plants
+from niasa_jax.config.plant import Z95, fleet_overrides, read_plant, read_plants
 
 
 def _fit_doc(sigma=8e6, f_c=0.62, mass=1.8, viscous=0.1, offset=0.0, hw=0.01):
@@ -52,7 +52,7 @@ def test_the_study_draws_put_95_percent_of_the_trials_inside_the_interval():
     """End to end through the engine's own sampler (montecarlo.make_trial)."""
     import jax
 
-    from niasa_jax.montecarlo import build_study, make_trial
+    from niasa_jax.engine.batch import build_study, make_trial
 
     study = nj.Study().with_plant(_fit_doc(hw=0.02))
     static, dyn = build_study(study.to_dict(), "pid")

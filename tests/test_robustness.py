@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from niasa_jax.config import load_config
-from niasa_jax.grid import split, with_grid
-from niasa_jax.montecarlo import build_study, make_trial, run_trials
-from niasa_jax.commands.robustness import DEFAULT_TRUTHS, TRUTH_NAMES
+from niasa_jax.engine.grid import split, with_grid
+from niasa_jax.engine.batch import build_study, make_trial, run_trials
+from niasa_jax.cli.commands.robustness import DEFAULT_TRUTHS, TRUTH_NAMES
 from niasa_jax.errors import NiasaError
-from niasa_jax.robustness import TRUTHS, grid_points, maps, report_markdown, truth_study
-from niasa_jax.study import Study
-from niasa_jax.toml_io import dumps
+from niasa_jax.studies.robustness import TRUTHS, grid_points, maps, report_markdown, truth_study
+from niasa_jax.config.study import Study
+from niasa_jax.config.toml_io import dumps
 
 SHORT = {"sim": {"record_s": 0.3, "tolerances_nm": [3, 10]}}
 TOL = np.array([3e-9, 10e-9])

@@ -20,8 +20,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 import roofline_kernel as rk  # noqa: E402
 from niasa_jax.config import load_config  # noqa: E402
-from niasa_jax.montecarlo import build_study, run_trials, sample_params  # noqa: E402
-from niasa_jax.reference_numpy import simulate_numpy  # noqa: E402
+from niasa_jax.engine.batch import build_study, run_trials, sample_params  # noqa: E402
+from niasa_jax.engine.reference_numpy import simulate_numpy  # noqa: E402
 
 N = 256
 Q = 61e-12

@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 
 from helpers import trial_params
-from niasa_jax.control import PID
-from niasa_jax.config import DEFAULTS, load_config
-from niasa_jax.montecarlo import build_study, make_trial, run_trials
-from niasa_jax.reference_numpy import _cycloid_remaining, _dahl
-from niasa_jax.servo import ServoEffects, ServoParams, servo_params
-from niasa_jax.simulate import SimConfig, simulate
+from niasa_jax.models.control import PID
+from niasa_jax.config import DEFAULTS
+from niasa_jax.config import load_config
+from niasa_jax.engine.batch import build_study, make_trial, run_trials
+from niasa_jax.engine.reference_numpy import _cycloid_remaining, _dahl
+from niasa_jax.models.servo import ServoEffects, ServoParams, servo_params
+from niasa_jax.engine.simulate import SimConfig, simulate
 
 N_STEPS = 2400
 TOL = jnp.asarray([3e-9, 10e-9])
@@ -129,7 +130,7 @@ def test_servo_off_changes_nothing():
 
 def test_servo_and_truth_keys_are_study_fields_validated_on_replace():
     from niasa_jax.errors import NiasaError
-    from niasa_jax.study import KEY_DOCS, ServoSection, Study
+    from niasa_jax.config.study import KEY_DOCS, ServoSection, Study
 
     study = Study(servo={"force_lsb_N": 6.1e-4})
     assert isinstance(study.servo, ServoSection) and study.servo.force_lsb_N == 6.1e-4

@@ -7,10 +7,10 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from helpers import trial_params
-from niasa_jax.control import NIASA, PID
-from niasa_jax.friction import Dahl, NoFriction
-from niasa_jax.profiles import Cycloidal, Poly7
-from niasa_jax.simulate import SimConfig, simulate
+from niasa_jax.models.control import NIASA, PID
+from niasa_jax.models.friction import Dahl, NoFriction
+from niasa_jax.models.profiles import Cycloidal, Poly7
+from niasa_jax.engine.simulate import SimConfig, simulate
 
 TOL = jnp.asarray([3e-9, 10e-9, 100e-9])
 
@@ -74,7 +74,7 @@ def test_dahl_plant_converges_to_continuous_solution():
         xs.append(state[0])
     ref = np.array(xs[:-1])
 
-    from niasa_jax.simulate import PlantState, StageParams, plant_substep
+    from niasa_jax.engine.simulate import PlantState, StageParams, plant_substep
 
     def sim(substeps):
         stage = StageParams(*map(jnp.asarray, (m, 0.0, 20.0, 0.0, 0.0, 0.0)))
@@ -183,7 +183,7 @@ def _integer_play_directions(counts, w_counts, s0):
 
 
 def _float_play_directions(counts, q, phase, w, min_step, dtype):
-    from niasa_jax.control.play import play
+    from niasa_jax.models.control.play import play
 
     x_m = jnp.asarray(q * (np.asarray(counts, dtype=np.float64) - phase), dtype)  # quantised readings [m]
 
@@ -201,7 +201,7 @@ def test_play_operator_decides_exact_ties_like_integer_arithmetic():
     resolves as "no motion"; floating point used to resolve it by rounding noise, flipping the NIASA
     branch direction.  With the 1e-2-count snap the operator equals the integer-count reference, in
     float64 and float32 alike, on a random walk of 4000 readings near the target (|n| < 5000 counts)."""
-    from niasa_jax.control.play import MIN_STEP_COUNTS
+    from niasa_jax.models.control.play import MIN_STEP_COUNTS
 
     q = 61e-12
     rng = np.random.default_rng(4)

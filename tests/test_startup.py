@@ -107,7 +107,7 @@ def test_an_unusable_cache_directory_is_a_warning_not_a_failure(bad):
 
 def _engine_run(cfg_overrides=None, seed=5, trials=64):
     from niasa_jax.config import load_config
-    from niasa_jax.montecarlo import _EXECUTABLES, _compiled_chunk, build_study, run_trials
+    from niasa_jax.engine.batch import _EXECUTABLES, _compiled_chunk, build_study, run_trials
 
     _EXECUTABLES.clear()  # every call below lowers (traces or loads) and compiles again
     _compiled_chunk.cache_clear()
@@ -118,7 +118,7 @@ def _engine_run(cfg_overrides=None, seed=5, trials=64):
 def test_stored_programs_give_the_traced_bits_and_survive_corruption(tmp_path, monkeypatch):
     """The exported program (niasa_jax.program_cache) against a fresh trace of the same study, bit for
     bit; a corrupt file is traced again and rewritten; another study gets another program."""
-    from niasa_jax import program_cache
+    from niasa_jax.engine import program_cache
 
     folder = tmp_path / "programs"
     monkeypatch.setattr(program_cache, "directory", lambda: None)
@@ -144,11 +144,11 @@ def test_a_function_patched_from_outside_is_traced_not_loaded(monkeypatch):
     be what runs, so the engine traces."""
     import importlib
 
-    from niasa_jax import program_cache
+    from niasa_jax.engine import program_cache
 
     # The engine module itself: ``from niasa_jax import montecarlo`` is the API function, and pytest's
     # undo through it (oldval read from its own __dict__: none) would delete make_trial from the module.
-    montecarlo = importlib.import_module("niasa_jax.montecarlo")
+    montecarlo = importlib.import_module("niasa_jax.engine.batch")
 
     assert not program_cache.patched_from_outside()
     orig = montecarlo.make_trial

@@ -10,8 +10,8 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from niasa_jax.experiment import reduction_se_pct
-from niasa_jax.stats import Z95, PairedStats, SettleStats, exact_cross, exact_sums, reduction_pct
+from niasa_jax.studies.experiment import reduction_se_pct
+from niasa_jax.engine.stats import Z95, PairedStats, SettleStats, exact_cross, exact_sums, reduction_pct
 
 DT = 1.0 / 8000  # servo period [s]
 K_END = 1232  # first sample at the profile end (0.154 s at 8 kHz)

@@ -10,12 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from niasa_jax import tune as T
+from niasa_jax.studies import tune as T
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
-from niasa_jax.montecarlo import _local_mesh, build_study
-from niasa_jax.study import Study
-from niasa_jax.toml_io import dumps
+from niasa_jax.engine.batch import _local_mesh, build_study
+from niasa_jax.config.study import Study
+from niasa_jax.config.toml_io import dumps
 
 SHORT = {"sim": {"record_s": 0.3, "tolerances_nm": [3, 10]}}
 
@@ -114,11 +114,11 @@ def test_tune_improves_training_surrogate_and_reports_a_holdout_of_another_seed(
     """By construction: spy on every simulation the tuner asks for and check which seeds they use."""
     import importlib
 
-    import niasa_jax.api as api
+    import niasa_jax.engine.runner as api
 
     # The module itself: niasa_jax.montecarlo is also the API function, and pytest's undo through
     # that wrapper would delete the attribute instead of restoring it.
-    mc = importlib.import_module("niasa_jax.montecarlo")
+    mc = importlib.import_module("niasa_jax.engine.batch")
 
     calls, state = [], {"holdout": False}
     real_run, real_mc, real_eval, real_descend = mc.run_trials, api.montecarlo, T.evaluate, T.descend

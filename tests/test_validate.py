@@ -14,7 +14,7 @@ import niasa_jax as nj
 from identification.logs import StageLog, load_log, write_log
 from identification.validate import ControllerSpec, Start, moves, published_plant, replay, settle_index, settling_times, validate
 from niasa_jax.cli import main as cli_main
-from niasa_jax.plant import Plant
+from niasa_jax.config.plant import Plant
 
 TRUTH = S.Truth(sigma=6.3e6, f_c=0.71, mass=1.8, substeps=32)
 PID_GAINS = {"kp_N_per_m": TRUTH.kp, "kd_Ns_per_m": TRUTH.kd, "ki_N_per_m_s": TRUTH.ki}

@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from niasa_jax.commands.argtypes import positive_int as _positive_int
+from niasa_jax.cli.argtypes import positive_int as _positive_int
 
 PARAMS = ("sigma", "f_c", "mass", "viscous", "offset")
 

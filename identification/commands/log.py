@@ -53,9 +53,9 @@ def run(args: argparse.Namespace) -> int:
     if args.moves < 1:
         raise NiasaError(f"--moves must be >= 1 (got {args.moves})")
     try:
-        from niasa_jax.logsim import simulate_log
+        from niasa_jax.studies.logsim import simulate_log
     except ModuleNotFoundError as exc:
-        if exc.name and exc.name.startswith("niasa_jax.logsim"):
+        if exc.name and exc.name.startswith("niasa_jax.studies.logsim"):
             raise NiasaError("the log simulator (niasa_jax.logsim.simulate_log) is not available in this build") from exc
         raise
     options = {k: getattr(args, k) for k in _SIM_OPTIONS if getattr(args, k) is not None}

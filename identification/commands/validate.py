@@ -13,8 +13,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from niasa_jax.commands.argtypes import positive_int as _positive_int
-from niasa_jax.commands.argtypes import tolerances_nm as _tolerances
+from niasa_jax.cli.argtypes import positive_int as _positive_int
+from niasa_jax.cli.argtypes import tolerances_nm as _tolerances
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -58,8 +58,8 @@ def run(args: argparse.Namespace) -> int:
                                          validate)
     from niasa_jax.errors import NiasaError
     from niasa_jax.io_utils import write_json_atomic
-    from niasa_jax.outputs import check_dir
-    from niasa_jax.plant import read_plant
+    from niasa_jax.cli.outputs import check_dir
+    from niasa_jax.config.plant import read_plant
 
     check_dir("--out", args.out)
     plant = read_plant(str(args.nominal))

@@ -1,0 +1,489 @@
+"""Fleet-wide Monte Carlo: per-trial parameter draws, the batch engine, summary statistics.
+
+The single-trial simulator (:func:`niasa_jax.engine.simulate.simulate`) knows nothing of batches.  This
+module
+
+1. turns a validated configuration (:mod:`niasa_jax.config`) into a *static* :class:`StaticStudy`
+   (model kinds, step counts, distribution kinds: hashable, part of the compiled program) and a
+   *dynamic* dict of arrays (every number: changing one does not recompile);
+2. draws each trial's parameters from its own key ``fold_in(key(seed), trial_index)``, so a trial's
+   numbers depend only on (seed, index) — not on the batch, the chunk, the device or the process
+   that computes it;
+3. runs chunks of trials through one jit-compiled ``vmap(simulate)``, the trial axis sharded over
+   every local device (on a CPU host one XLA device per core, see ``niasa_jax.cli``), and pulls only
+   the per-trial metrics back to the host, so memory stays flat however many trials are asked for.
+
+Every controller in a study sees exactly the same trials (same draws), so PID and PID + NIASA are
+compared trial by trial.
+"""
+
+from __future__ import annotations
+
+import collections
+import functools
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import program_cache
+from ..config.schema import FRICTION_MODELS as FRICTION_NAMES
+from ..config import RANDOM_KEYS, resolved_ki
+from ..models.control import NIASA, PID, NIASAParams, PIDParams
+from ..models.control.play import MIN_STEP_COUNTS
+from ..errors import NiasaError
+from ..models.friction import MODELS as FRICTION_MODELS
+from ..models.friction import friction_params
+from .metrics import SettleResult
+from ..models.profiles import PROFILES
+from ..models.servo import ServoEffects, servo_params
+from .simulate import SimConfig, StageParams, TrialParams, simulate
+from .stats import SettleStats, reduction_pct, tolerance_key  # noqa: F401  (re-exported)
+
+CONTROLLERS = {
+    "pid": "the factory-like PID (integral gain controller.ki_N_per_m_s)",
+    "pi_tau": "the same PID with the same-tau integral gain k_I = k_P/tau_d (NIASA with sigma_hat = 0)",
+    "niasa": "the same PID with the NIASA integral gain (eq. 13/17)",
+}
+
+# Stable stream ids for each per-trial draw: adding a quantity must never renumber the others.
+_STREAM = {"mass": 0, "viscous": 1, "sigma": 2, "f_c": 3, "shape": 4, "f0_frac": 5, "mass_error": 6,
+           "lower_end": 7, "direction": 8, "noise": 9, "friction_profile": 10, "vibration": 11}
+_RANDOM = {  # name -> config key
+    "mass": ("stage", "mass_kg"),
+    "viscous": ("stage", "viscous_Ns_per_m"),
+    "sigma": ("friction", "sigma_N_per_m"),
+    "f_c": ("friction", "f_c_N"),
+    "shape": ("friction", "shape"),
+    "f0_frac": ("friction", "initial_force_fraction"),
+    "mass_error": ("feedforward", "mass_error"),
+}
+assert set(_RANDOM.values()) == RANDOM_KEYS
+assert set(FRICTION_NAMES) == set(FRICTION_MODELS)
+
+
+def _dist_arrays(value: Any) -> tuple[str, list[float]]:
+    """(kind, [4 numbers]) for a number or a distribution spec (see niasa_jax.config)."""
+    if not isinstance(value, dict):
+        return "fixed", [float(value), 0.0, 0.0, 0.0]
+    k = value["dist"]
+    if k == "uniform":
+        return k, [value["low"], value["high"], 0.0, 0.0]
+    if k == "loguniform":
+        return k, [math.log(value["low"]), math.log(value["high"]), 0.0, 0.0]
+    if k == "normal":
+        return k, [value["mean"], value["std"], value.get("low", -math.inf), value.get("high", math.inf)]
+    if k == "lognormal":
+        return k, [math.log(value["median"]), value["sigma_log"], 0.0, 0.0]
+    raise AssertionError(k)
+
+
+def _draw(kind: str, prm: jax.Array, key: jax.Array) -> jax.Array:
+    if kind == "fixed":
+        return prm[0]
+    if kind in ("uniform", "loguniform"):
+        u = jax.random.uniform(key, dtype=prm.dtype)
+        v = prm[0] + (prm[1] - prm[0]) * u
+        return jnp.exp(v) if kind == "loguniform" else v
+    z = jax.random.normal(key, dtype=prm.dtype)
+    if kind == "normal":
+        return jnp.clip(prm[0] + prm[1] * z, prm[2], prm[3])
+    return jnp.exp(prm[0] + prm[1] * z)  # lognormal
+
+
+@dataclass(frozen=True)
+class StaticStudy:
+    """Static structure of a Monte Carlo study (hashable; part of the compiled program)."""
+
+    controller: str
+    friction: str
+    n_elements: int
+    profile: str
+    n_steps: int
+    substeps: int
+    noise: bool
+    unroll: int
+    precision: str
+    kinds: tuple[tuple[str, str], ...]  # (quantity, distribution kind)
+    position_components: int = 3  # dahl_position's profile components
+    servo: ServoEffects = ServoEffects()  # which servo effects are on (niasa_jax.models.servo)
+    # A grid of controller settings batched with the trials (niasa_jax.engine.grid): global trial index
+    # g = point * trials_per_point + trial; None = one setting, the config's.
+    grid: Any = None
+
+    def sim_config(self) -> SimConfig:
+        friction = FRICTION_MODELS[self.friction]
+        controller = NIASA() if self.controller == "niasa" else PID()
+        return SimConfig(friction=friction, controller=controller, profile=PROFILES[self.profile],
+                         n_steps=self.n_steps, substeps=self.substeps, noise=self.noise, unroll=self.unroll,
+                         servo=self.servo, materialise=True)
+
+    @property
+    def dtype(self) -> Any:
+        return jnp.float32 if self.precision == "float32" else jnp.float64
+
+
+def build_study(cfg: dict[str, Any], controller: str) -> tuple[StaticStudy, dict[str, jax.Array]]:
+    """Split a validated config into the static :class:`StaticStudy` and its dynamic numbers."""
+    if controller not in CONTROLLERS:
+        raise NiasaError(f"unknown controller '{controller}'; expected one of: {', '.join(CONTROLLERS)}")
+    sim, stage, fr, mv, ff, ctl = (cfg[k] for k in ("sim", "stage", "friction", "move", "feedforward", "controller"))
+    n_steps = int(round(sim["record_s"] * sim["servo_rate_hz"]))
+    kinds, dists = [], {}
+    for name, (section, key) in _RANDOM.items():
+        kind, prm = _dist_arrays(cfg[section][key])
+        kinds.append((name, kind))
+        dists[name] = prm
+    sv = cfg["servo"]
+    effects = ServoEffects(delay=bool(sv["computational_delay"]), quantise=sv["force_lsb_N"] > 0,
+                           ripple=sv["ripple_amplitude_N"] > 0, vibration=sv["vibration_rms_N"] > 0)
+    study = StaticStudy(controller=controller, friction=fr["model"], n_elements=int(fr["elements"]), profile=mv["profile"],
+                  n_steps=n_steps, substeps=int(sim["substeps"]), noise=float(stage["noise_std_m"]) > 0,
+                  unroll=int(sim["unroll"]), precision=sim["precision"], kinds=tuple(kinds),
+                  position_components=int(fr["position_components"]), servo=effects)
+    f64 = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    numbers = {
+        "kp": ctl["kp_N_per_m"], "kd": ctl["kd_Ns_per_m"], "ki": resolved_ki(cfg), "tau_d": ctl["tau_d_s"],
+        "sigma_hat": ctl["sigma_hat_N_per_m"], "f_c_hat": ctl["f_c_hat_N"], "play_w": ctl["play_half_width_m"],
+        "distance": mv["distance_m"], "duration": mv["duration_s"], "travel": stage["travel_m"],
+        "force_limit": stage["force_limit_N"], "q": stage["encoder_resolution_m"], "noise_std": stage["noise_std_m"],
+        "servo_period": 1.0 / sim["servo_rate_hz"], "ff_on": 1.0 if ff["enabled"] else 0.0,
+        "lugre_sigma1": fr["lugre_sigma1_Ns_per_m"], "lugre_ratio": fr["lugre_stribeck_ratio"],
+        "lugre_vs": fr["lugre_stribeck_velocity_m_s"],
+        "gms_ratio": fr["gms_stribeck_ratio"], "gms_vs": fr["gms_stribeck_velocity_m_s"],
+        "gms_attraction": fr["gms_attraction_N_per_s"], "pos_sigma_amp": fr["position_sigma_amplitude"],
+        "pos_f_c_amp": fr["position_f_c_amplitude"], "pos_lambda_min": fr["position_wavelength_min_m"],
+        "pos_lambda_max": fr["position_wavelength_max_m"], "force_lsb": sv["force_lsb_N"],
+        "ripple_amp": sv["ripple_amplitude_N"], "ripple_period": sv["ripple_period_m"],
+        "vib_rms": sv["vibration_rms_N"], "vib_lo": sv["vibration_band_hz"][0], "vib_hi": sv["vibration_band_hz"][1],
+    }
+    dyn = {k: jnp.asarray(v, dtype=f64) for k, v in numbers.items()}
+    dyn["dists"] = {k: jnp.asarray(v, dtype=f64) for k, v in dists.items()}
+    return study, dyn
+
+
+class TrialInfo(NamedTuple):
+    """Per-trial drawn quantities returned beside the metrics (host analysis, plots)."""
+
+    sigma: jax.Array  # [N/m]
+    f_c: jax.Array  # [N]
+    mass: jax.Array  # [kg]
+    mass_error: jax.Array  # feedforward mass error [-]
+    direction: jax.Array  # +1 up, -1 down
+    start: jax.Array  # absolute start position [m]
+
+
+def make_trial(study: StaticStudy, seed: jax.Array, index: jax.Array, dyn: dict[str, Any]) -> tuple[TrialParams, TrialInfo]:
+    """The parameters of trial ``index`` of the study with ``seed``: a pure function of both.
+
+    Draws happen in the host precision (float64 when x64 is on); the target's encoder phase is
+    computed from the absolute target position there, then every float is cast to the study's
+    precision.
+    """
+    tkey = jax.random.fold_in(jax.random.key(seed), index)
+    key = lambda name: jax.random.fold_in(tkey, _STREAM[name])  # noqa: E731
+    d = {name: _draw(kind, dyn["dists"][name], key(name)) for name, kind in study.kinds}
+    D = dyn["distance"]
+    direction = jnp.where(jax.random.bernoulli(key("direction")), 1.0, -1.0).astype(D.dtype)
+    lower = jax.random.uniform(key("lower_end"), dtype=D.dtype) * (dyn["travel"] - D)
+    start = jnp.where(direction > 0, lower, lower + D)
+    target = start + direction * D
+    q = dyn["q"]
+    phase = jnp.where(q > 0, jnp.mod(target / jnp.where(q > 0, q, 1.0), 1.0), 0.0)
+
+    sigma, f_c = d["sigma"], d["f_c"]
+    fparams = friction_params(study.friction, sigma, f_c, shape=d["shape"], n_elements=study.n_elements,
+                              lugre_sigma1=dyn["lugre_sigma1"], lugre_stribeck_ratio=dyn["lugre_ratio"],
+                              lugre_v_s=dyn["lugre_vs"], gms_stribeck_ratio=dyn["gms_ratio"], gms_v_s=dyn["gms_vs"],
+                              gms_attraction=dyn["gms_attraction"], position_sigma_amplitude=dyn["pos_sigma_amp"],
+                              position_f_c_amplitude=dyn["pos_f_c_amp"], position_wavelength_min=dyn["pos_lambda_min"],
+                              position_wavelength_max=dyn["pos_lambda_max"],
+                              position_components=study.position_components, key=key("friction_profile"),
+                              target=target, x0=-direction * D)
+    if study.controller == "niasa":
+        cparams: Any = NIASAParams(dyn["kp"], dyn["kd"], dyn["tau_d"], dyn["sigma_hat"], dyn["f_c_hat"], dyn["play_w"],
+                                         MIN_STEP_COUNTS * dyn["q"])
+    elif study.controller == "pi_tau":
+        cparams = PIDParams(dyn["kp"], dyn["kp"] / dyn["tau_d"], dyn["kd"])
+    else:
+        cparams = PIDParams(dyn["kp"], dyn["ki"], dyn["kd"])
+    f0 = d["f0_frac"] * f_c
+    stage = StageParams(d["mass"], d["viscous"], dyn["force_limit"], q, phase, dyn["noise_std"])
+    p = TrialParams(
+        stage=stage, friction=fparams, controller=cparams,
+        distance=direction * D, duration=dyn["duration"],
+        ff_mass=dyn["ff_on"] * d["mass"] * (1.0 + d["mass_error"]),
+        friction0=f0, integral0=f0, model_force0=d["f0_frac"] * dyn["f_c_hat"], direction0=-direction,
+        servo_period=dyn["servo_period"], noise_key=jax.random.key_data(key("noise")),
+        servo=servo_params(key("vibration"), force_lsb=dyn["force_lsb"], ripple_amplitude=dyn["ripple_amp"],
+                           ripple_period=dyn["ripple_period"], target=target, vibration_rms=dyn["vib_rms"],
+                           band_low_hz=dyn["vib_lo"], band_high_hz=dyn["vib_hi"]) if study.servo.any else None,
+    )
+    dt = study.dtype
+    p = jax.tree_util.tree_map(lambda a: a.astype(dt) if jnp.issubdtype(a.dtype, jnp.floating) else a, p)
+    return p, TrialInfo(sigma, f_c, d["mass"], d["mass_error"], direction, start)
+
+
+# Trials are simulated in vectorised blocks of MIN_BLOCK · j trials (at most MAX_BLOCK), at least
+# two blocks per device and chunk, so every block runs the same kind of looped vectorised code
+# whatever the chunk size or device count.  A vectorised and a scalar XLA program may round
+# differently in the last bit (and the encoder quantiser can turn such a bit into one count), but
+# vectorised widths that are multiples of MIN_BLOCK give bit-identical trials (tested:
+# tests/test_montecarlo.py); wider blocks amortise the per-operation cost of the scan body, which
+# is what a 256-wide block spends most of its time on (benchmarks/fleet.py: float32 gains ~1.6x,
+# float64 ~1.2x going from 256 to 2048).  float32 takes twice the trials for the same bytes per
+# array (16 kB): its per-operation cost is spread over twice the lanes (+2-7 % float32 over 2048,
+# same bits; float64 gains nothing beyond 2048, issue 13).
+MIN_BLOCK = 256
+MAX_BLOCK = 2048  # float64
+MAX_BLOCK_FLOAT32 = 4096
+# A GPU runs a block's trials in parallel threads, not in one core's vector registers: it wants as
+# many in flight as the chunk has (up to this), not a cache-sized block.
+MAX_BLOCK_ACCELERATOR = 131072
+
+
+def max_block_for(precision: str, platform: str = "cpu") -> int:
+    """The widest vectorised block a chunk of ``precision`` trials uses on ``platform``."""
+    if platform != "cpu":
+        return MAX_BLOCK_ACCELERATOR
+    return MAX_BLOCK_FLOAT32 if precision == "float32" else MAX_BLOCK
+
+
+def block_size(per_device: int, max_block: int = MAX_BLOCK) -> int:
+    """The vectorised block width for ``per_device`` trials (a multiple of ``2 * MIN_BLOCK``):
+    the widest multiple of :data:`MIN_BLOCK`, at most ``max_block``, that splits them into
+    at least two equal blocks."""
+    if per_device % (2 * MIN_BLOCK):
+        raise ValueError(f"per-device chunk {per_device} is not a multiple of {2 * MIN_BLOCK}")
+    return max(b for b in range(MIN_BLOCK, max_block + 1, MIN_BLOCK) if per_device % b == 0 and per_device // b >= 2)
+
+
+def _chunk_impl(study: StaticStudy, seed: jax.Array, indices: jax.Array, dyn: dict[str, Any], tolerances: jax.Array,
+                max_block: int = MAX_BLOCK):
+    """Per device: the local trial indices, in blocks of :func:`block_size`, one ``lax.map`` step each."""
+    config = study.sim_config()
+
+    def one(i):
+        p, info = make_trial(study, seed, i, dyn) if study.grid is None else study.grid.trial(study, seed, i, dyn)
+        return simulate(config, p, tolerances.astype(study.dtype))[0], info
+
+    out = jax.lax.map(jax.vmap(one), indices.reshape(-1, block_size(indices.shape[0], max_block)))
+    return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled_chunk(study: StaticStudy, mesh: jax.sharding.Mesh) -> Callable[..., Any]:
+    """The chunk program of ``study`` on ``mesh`` (to be jitted): per-trial fields as a flat tuple
+    in the order of :data:`RESULT_FIELDS` + :data:`INFO_FIELDS` (a flat tuple can be exported,
+    :mod:`niasa_jax.engine.program_cache`)."""
+    P = jax.sharding.PartitionSpec
+    max_block = max_block_for(study.precision, mesh.devices.flat[0].platform)
+    sharded = jax.shard_map(functools.partial(_chunk_impl, study, max_block=max_block), mesh=mesh,
+                            in_specs=(P(), P("trials"), P(), P()), out_specs=P("trials"))
+
+    def _chunk_impl_flat(seed, indices, dyn, tolerances):
+        res, info = sharded(seed, indices, dyn, tolerances)
+        return tuple(res) + tuple(info)
+
+    return _chunk_impl_flat
+
+
+def _local_mesh(devices: list[Any] | None) -> jax.sharding.Mesh:
+    devs = devices if devices is not None else jax.local_devices()
+    return jax.sharding.Mesh(np.array(devs), ("trials",))
+
+
+RESULT_FIELDS = SettleResult._fields
+INFO_FIELDS = TrialInfo._fields
+
+
+def padded_chunk_size(chunk_size: int, n_trials: int, n_devices: int) -> int:
+    """The chunk actually run: a multiple of 2 × :data:`MIN_BLOCK` × devices, at most what is needed.
+
+    At least two blocks per device: XLA simplifies a one-trip ``lax.map`` into straight-line code
+    whose fusion (and so last-bit rounding) differs from the looped body (measured), which would
+    break the bit-for-bit independence of the split.
+
+    Among those multiples (up to ``chunk_size``, rounded up to one unit) it takes the largest whose
+    padded total is within 2 % of the least padding possible (10,000 trials on 2 devices and
+    ``chunk_size`` 16384: one chunk of 10,240, run as 2 devices × 4 blocks of 1280, rather than one of
+    16,384, which pads 64 %).
+    """
+    unit = 2 * MIN_BLOCK * n_devices
+    n = max(n_trials, 1)
+    sizes = [unit * k for k in range(1, max(1, math.ceil(min(chunk_size, n) / unit)) + 1)]
+    best = min(c * math.ceil(n / c) for c in sizes)
+    return max(c for c in sizes if c * math.ceil(n / c) <= 1.02 * best)
+
+
+_EXECUTABLES: collections.OrderedDict[Any, Any] = collections.OrderedDict()  # (chunk fn, chunk, types) -> program
+_MAX_EXECUTABLES = 32
+
+
+class ChunkRunner:
+    """Runs chunks of exactly ``chunk`` trials of one study (a shorter last chunk is padded).
+
+    The chunk program is compiled once per (study, devices, chunk shape) and process, ahead of the
+    first chunk, and the time that takes (tracing, XLA compilation or loading it from the persistent
+    cache, see :mod:`niasa_jax.runtime`) is kept apart in :attr:`compile_seconds`, so that a rate
+    computed from the chunks' own time measures the simulation, not the compiler.
+
+    ``chunk`` must be a multiple of ``2 * MIN_BLOCK`` × devices (:func:`padded_chunk_size` gives one).
+    """
+
+    def __init__(self, study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, chunk: int,
+                 devices: list[Any] | None = None):
+        self.study = study
+        self.mesh = _local_mesh(devices)
+        unit = 2 * MIN_BLOCK * self.mesh.devices.size
+        if chunk % unit:
+            raise ValueError(f"chunk {chunk} is not a multiple of {unit} (2 x MIN_BLOCK x devices)")
+        self.chunk = int(chunk)
+        self._sharded = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec("trials"))
+        replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
+        self._args = (jax.device_put(jnp.asarray(seed, dtype=jnp.uint32), replicated),
+                      jax.device_put(dyn, replicated),
+                      jax.device_put(jnp.asarray(tolerances_m), replicated))
+        self.compile_seconds = 0.0
+        self._exe: Any = None
+
+    def _executable(self, idx_dev: jax.Array) -> Any:
+        seed_arr, dyn_r, tol_r = self._args
+        fn = _compiled_chunk(self.study, self.mesh)  # a new function after _compiled_chunk.cache_clear(): retraced
+        key = (fn, self.chunk, jax.tree_util.tree_structure(dyn_r),
+               tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves((seed_arr, dyn_r, tol_r))))
+        exe = _EXECUTABLES.get(key)
+        if exe is None:
+            t0 = time.perf_counter()
+            exe = program_cache.lower(fn, "_chunk_impl", (self.study, self.chunk), (seed_arr, idx_dev, dyn_r, tol_r),
+                                      self.mesh).compile()
+            self.compile_seconds += time.perf_counter() - t0
+            _EXECUTABLES[key] = exe
+            while len(_EXECUTABLES) > _MAX_EXECUTABLES:
+                _EXECUTABLES.popitem(last=False)
+        else:
+            _EXECUTABLES.move_to_end(key)
+        return exe
+
+    def __call__(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        """Per-trial metrics and draws (NumPy, leading axis = trial) of the trials ``idx`` (at most ``chunk``)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        n = len(idx)
+        if not 0 < n <= self.chunk:
+            raise ValueError(f"a chunk holds 1..{self.chunk} trials, got {n}")
+        padded = np.concatenate([idx, np.full(self.chunk - n, idx[-1], dtype=np.int64)])
+        idx_dev = jax.device_put(jnp.asarray(padded, dtype=jnp.uint32), self._sharded)
+        if self._exe is None:
+            self._exe = self._executable(idx_dev)
+        seed_arr, dyn_r, tol_r = self._args
+        out = self._exe(seed_arr, idx_dev, dyn_r, tol_r)
+        return {k: np.asarray(v)[:n] for k, v in zip(RESULT_FIELDS + INFO_FIELDS, out)}
+
+
+def iter_chunks(study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
+                chunk_size: int = 16384, devices: list[Any] | None = None):
+    """Yield ``(offset, results)`` per chunk of ``indices``: per-trial metrics and draws as NumPy.
+
+    ``offset`` is the position of the chunk's first trial in ``indices``.  The trial axis of each
+    chunk is sharded over ``devices`` (default: all local devices); every chunk is padded to the
+    same shape (:func:`padded_chunk_size` of ``chunk_size`` and ``len(indices)``), so there is one
+    compilation.  A trial's result depends only on (seed, index), bit for bit, not on
+    ``chunk_size`` or the device count (tested).
+    """
+    indices = np.asarray(indices, dtype=np.int64)
+    n_dev = len(devices) if devices is not None else jax.local_device_count()
+    chunk = padded_chunk_size(chunk_size, len(indices), n_dev)
+    runner = ChunkRunner(study, dyn, tolerances_m, seed, chunk, devices)
+    for start in range(0, len(indices), chunk):
+        yield start, runner(indices[start:start + chunk])
+
+
+def run_trials(study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
+               chunk_size: int = 16384, devices: list[Any] | None = None,
+               on_chunk: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+    """Simulate the trials ``indices`` of ``study``; return per-trial metrics and draws as NumPy
+    arrays (leading axis = trial).  See :func:`iter_chunks`."""
+    out: dict[str, list[np.ndarray]] = {k: [] for k in RESULT_FIELDS + INFO_FIELDS}
+    for _, res in iter_chunks(study, dyn, tolerances_m, seed, indices, chunk_size, devices):
+        for k, v in res.items():
+            out[k].append(v)
+        if on_chunk is not None:
+            on_chunk(len(res["settled"]))
+    return {k: np.concatenate(v) for k, v in out.items()} if out["settled"] else {k: np.zeros((0,)) for k in out}
+
+
+def trace_trials(cfg: dict[str, Any], controller: str, seed: int, indices: list[int] | np.ndarray) -> dict[str, np.ndarray]:
+    """Full per-sample traces of a few trials (for plots): arrays of shape [len(indices), n_steps].
+
+    Positions are relative to each move's target; ``start`` and ``direction`` give the absolute
+    frame.  Memory is n_steps × 7 floats per trial: ask for a few trials, not thousands.
+    """
+    study, dyn = build_study(cfg, controller)
+    config = study.sim_config()
+    tol = jnp.asarray(np.asarray(cfg["sim"]["tolerances_nm"], dtype=float) * 1e-9, dtype=study.dtype)
+
+    @jax.jit
+    def run(idx):
+        def one(i):
+            p, info = make_trial(study, jnp.asarray(seed, jnp.uint32), i, dyn)
+            res, tr = simulate(config, p, tol, trace=True)
+            return res, tr, info, p.duration
+        return jax.vmap(one)(idx)
+
+    res, tr, info, duration = run(jnp.asarray(np.asarray(indices), dtype=jnp.uint32))
+    out = {k: np.asarray(v) for k, v in tr._asdict().items()}
+    out.update({f"result_{k}": np.asarray(v) for k, v in res._asdict().items()})
+    out.update({k: np.asarray(v) for k, v in info._asdict().items()})
+    out["duration"] = np.asarray(duration)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Summaries (exact and mergeable: niasa_jax.engine.stats)
+
+
+def summarize_tolerance(settle_time_s: np.ndarray) -> dict[str, Any]:
+    """Statistics of one tolerance's settling times [s] (+inf = unsettled), reported in ms.
+
+    ``mean_ms``/``std_ms`` (ddof = 1) are over the settled trials only and are always read together
+    with ``settled_fraction``; ``mean_se_ms`` = std/√settled; ``median_ms``/``p95_ms`` count
+    unsettled trials as longer than the record and are ``None`` when the quantile falls on one.
+    Computed exactly (:class:`niasa_jax.engine.stats.SettleStats`), independent of the trials' order.
+    """
+    return SettleStats.from_times(np.asarray(settle_time_s, dtype=np.float64)[:, None]).band_summary(0)
+
+
+def summarize(results: dict[str, np.ndarray], tolerances_nm: list[float]) -> dict[str, Any]:
+    """``{tolerance key: summarize_tolerance}`` of per-trial results (``settle_time`` [N, K])."""
+    return SettleStats.from_times(results["settle_time"], tolerances_nm).summary()
+
+
+def run_montecarlo(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, *,
+                   progress: Callable[[int], None] | None = None, devices: list[Any] | None = None,
+                   indices: np.ndarray | None = None) -> dict[str, Any]:
+    """Run every controller on the same ``n_trials`` trials; return per-trial arrays and timing."""
+    tol_nm = [float(t) for t in cfg["sim"]["tolerances_nm"]]
+    tol_m = np.asarray(tol_nm) * 1e-9
+    idx = np.arange(n_trials) if indices is None else np.asarray(indices)
+    per: dict[str, dict[str, np.ndarray]] = {}
+    t0 = time.perf_counter()
+    n_steps = 0
+    for c in controllers:
+        study, dyn = build_study(cfg, c)
+        n_steps = study.n_steps
+        per[c] = run_trials(study, dyn, tol_m, seed, idx, chunk_size=cfg["sim"]["chunk_size"], devices=devices,
+                            on_chunk=progress)
+    seconds = time.perf_counter() - t0
+    return {"per_trial": per, "seconds": seconds, "n_steps": n_steps, "tolerances_nm": tol_nm,
+            "trial_steps_per_s": len(idx) * n_steps * len(controllers) / seconds if seconds > 0 else None}
+
+
+def sample_params(study: StaticStudy, dyn: dict[str, Any], seed: int, indices: np.ndarray) -> tuple[TrialParams, TrialInfo]:
+    """The batched parameters of trials ``indices`` (leading axis = trial), as NumPy arrays."""
+    fn = jax.jit(jax.vmap(lambda i: make_trial(study, jnp.asarray(seed, jnp.uint32), i, dyn)))
+    p, info = fn(jnp.asarray(np.asarray(indices), dtype=jnp.uint32))
+    return jax.tree_util.tree_map(np.asarray, p), jax.tree_util.tree_map(np.asarray, info)

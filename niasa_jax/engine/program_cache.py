@@ -1,0 +1,146 @@
+"""Traced chunk programs kept on disk, so that a repeated run skips tracing and lowering too.
+
+JAX's persistent compilation cache (:mod:`niasa_jax.runtime`) keeps the *compiled* chunk program,
+but every process still traces the Python simulator into a jaxpr and lowers it to StableHLO before
+it can look the program up: about 0.75 CPU-s per controller for the default study, a quarter of a
+warm ``niasa montecarlo --trials 2000`` (``benchmarks/startup.py``).  This module stores the lowered
+program itself, as a serialised :mod:`jax.export` artefact, under ``<cache>/niasa-programs/``
+(JAX's cache ignores the sub-directory), keyed by everything that determines it:
+
+* the static study (its full ``repr``), the chunk shape, the dynamic arguments' tree, shapes and
+  dtypes, the device count and platform;
+* the JAX and jaxlib versions and the JAX options that change what is traced (x64, the PRNG);
+* the source of every module of :mod:`niasa_jax` (a SHA-256 over the files), so an edited
+  simulator never runs an old program.
+
+Every run with the cache on executes the exported program, the first one included (it exports,
+stores, and runs what it stored), so a first and a repeated run compile the same module: results
+are bit-identical (tests/test_startup.py), and bit-identical to ``--no-compile-cache`` runs,
+which trace as before (tested).  A missing, unreadable or stale file is traced again and
+rewritten (atomically); a directory that cannot be written only costs the saving.
+Multi-process studies trace as before (their mesh spans processes), and so does a process in
+which a script has replaced one of the package's functions (``montecarlo.make_trial = wrapper``,
+as ``benchmarks/fleet.py`` does): the sources would not say what is traced.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import numpy as np
+
+SUBDIR = "niasa-programs"
+MAX_FILES = 256  # oldest (by modification time) removed beyond this; one program is ~40 kB
+
+
+@functools.lru_cache(maxsize=1)
+def source_digest() -> str:
+    """SHA-256 over the package's Python sources (relative path and bytes of every ``*.py``)."""
+    root = Path(__file__).resolve().parents[1]  # niasa_jax/
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(b"\0")
+        h.update(p.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def patched_from_outside() -> bool:
+    """Whether a module of the package holds a function written outside the package and outside
+    the installed libraries (e.g. a script's ``montecarlo.make_trial = wrapper``): what would be
+    traced is then not what the sources say."""
+    import sysconfig
+
+    own = str(Path(__file__).resolve().parents[1])  # niasa_jax/
+    libs = tuple({os.path.realpath(sysconfig.get_paths()[k]) for k in ("stdlib", "platstdlib", "purelib", "platlib")})
+    for name, mod in list(sys.modules.items()):
+        if mod is None or getattr(mod, "__name__", name) == __name__ or not (name == "niasa_jax" or name.startswith("niasa_jax.")):
+            continue  # (this module is not traced; under an old flat name, niasa_jax._aliases, it is still this one)
+        for value in list(vars(mod).values()):
+            file = getattr(getattr(value, "__code__", None), "co_filename", None)
+            if file is None or file.startswith("<"):
+                continue
+            file = os.path.realpath(file)
+            if not file.startswith(own) and not file.startswith(libs):
+                return True
+    return False
+
+
+def directory() -> Path | None:
+    """``<compilation cache>/niasa-programs``, or None when the compilation cache is off."""
+    if not jax.config.jax_enable_compilation_cache:
+        return None
+    base = jax.config.jax_compilation_cache_dir
+    return Path(base) / SUBDIR if base else None
+
+
+def program_key(name: str, static: Any, args: tuple[Any, ...], mesh: jax.sharding.Mesh) -> str:
+    """The file name (hex digest) of the program ``name`` of ``static`` on ``args`` and ``mesh``."""
+    import jaxlib
+
+    with np.printoptions(threshold=sys.maxsize):  # no '...' in the repr of an array inside ``static``
+        static_repr = repr(static)
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    parts = [
+        name, static_repr, str(tree), repr([(tuple(np.shape(a)), str(a.dtype)) for a in leaves]),
+        f"{mesh.devices.size}:{mesh.devices.flat[0].platform}:{mesh.axis_names}",
+        jax.__version__, jaxlib.__version__, str(jax.config.jax_enable_x64),
+        str(jax.config.jax_default_prng_impl), str(jax.config.jax_threefry_partitionable), source_digest(),
+    ]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
+def _load(path: Path):
+    from jax import export
+
+    try:
+        return export.deserialize(bytearray(path.read_bytes()))
+    except FileNotFoundError:
+        return None
+    except Exception:  # noqa: BLE001 - a truncated, corrupt or other-version file: trace again
+        return None
+
+
+def _store(path: Path, data: bytes) -> None:
+    from ..io_utils import atomic_path
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            Path(tmp).write_bytes(data)
+        files = sorted(path.parent.glob("*.exported"), key=lambda p: p.stat().st_mtime)
+        for old in files[:-MAX_FILES]:
+            old.unlink(missing_ok=True)
+    except OSError:  # read-only or full: the run goes on, only without the saving
+        pass
+
+
+def lower(fn: Callable[..., Any], name: str, static: Any, args: tuple[Any, ...], mesh: jax.sharding.Mesh):
+    """``jax.jit(fn).lower(*args)``, through the stored exported program when there is one.
+
+    ``fn`` must return a flat tuple of arrays.  With the cache off, or in a multi-process run, this
+    is ``jax.jit(fn).lower(*args)`` itself."""
+    folder = directory()
+    if folder is None or jax.process_count() > 1 or patched_from_outside():
+        return jax.jit(fn).lower(*args)
+    path = folder / (program_key(name, static, args, mesh) + ".exported")
+    exported = _load(path)
+    if exported is None:
+        from jax import export
+
+        data = export.export(jax.jit(fn))(*args).serialize()
+        _store(path, data)
+        exported = export.deserialize(bytearray(data))  # run exactly what a later run loads
+
+    def run_exported(*a):
+        return exported.call(*a)
+
+    run_exported.__name__ = name  # the compilation cache names its entry after the function
+    return jax.jit(run_exported).lower(*args)

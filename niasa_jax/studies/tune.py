@@ -1,0 +1,391 @@
+r"""The controller settings that minimise the fleet's mean settling time, by gradient (``niasa tune``).
+
+**Objective.**  The mean settling time to one tolerance ε over the fleet distribution, estimated on
+a fixed training sample of trials (seed ``seed``, indices ``0 … N−1``; the same sample at every
+iteration).  The exact settling time is the last exit from the band, a step function of the
+parameters (zero gradient almost everywhere), so the optimiser descends a smooth surrogate:
+
+**Surrogate: the soft last-exit time.**  With the soft "outside" indicator
+$o_k = S\big((|e_k| - (1 - w)\epsilon)/(w\epsilon)\big)$, $S$ the C² smootherstep clipped to [0, 1]
+(exactly 0 inside $(1 - w)\epsilon$, 1 outside ε), for every servo sample $k \ge k_{end}$ after the
+profile,
+
+$$\tilde t_s = T_s \sum_{k \ge k_{end}} \Big(1 - \prod_{j \ge k} (1 - o_j)\Big),$$
+
+the expected time before the last exit if sample $j$ were outside with probability $o_j$.  Without
+samples in the shoulder it *is* the exact settling time (minus the sub-sample lead of the profile
+end); it is piecewise smooth in the trajectory.  A logistic indicator, whose tails never vanish,
+fails here: the product over the thousands of samples *inside* the band after settling collapses
+and the surrogate reads the whole record.  The shoulder ``w`` = ``width`` (default 0.25) and the
+rejected time-weighted error (ITAE) were measured against the exact mean on a τ_d sweep
+(``benchmarks/tune_vs_blackbox.py --surrogate``; docs/tune.md).
+
+**What the gradient path sees.**  The encoder quantiser has derivative 0 almost everywhere (a true
+gradient would say the controller does not react to the stage at all), and the play operator that
+detects reversals is piecewise linear and sets a discrete branch direction.  The surrogate's
+simulation reads the stage with an ideal encoder (q = 0; the play operator keeps its half-width):
+every operation is then differentiable almost everywhere, ``jax`` gives the exact derivative of
+the surrogate (checked against central differences to 1e-4 relative in float64,
+tests/test_tune.py), and the tangents stay bounded.  The alternative, the quantised loop with the
+quantiser differentiated as the identity (``encoder="straight_through"``), was measured and
+rejected: after settling the stage sits on one count where the linearised loop is unstable, and
+the tangents blow up (1e20 … 1e41 m per unit log τ_d by the end of the record).  The ideal encoder
+changes the exact mean by at most 4.3 % over the τ_d sweep, with the same ranking; every decision
+(ring check, choice of iterate, hold-out) uses the exact metric on the real quantised loop.
+
+**Constraint.**  A setting that rings or goes unstable on any training stage is refused, checked
+with the exact, non-smooth metric on the real (quantised) loop: every trial must settle to the
+tolerance within the record and reverse at most ``max_reversals`` times after the profile (30;
+the paper's settings reverse at most 9 times on 4096 stages — more is a sustained oscillation, often a
+quantisation limit cycle inside the band).  The optimiser stays feasible: each step's candidate
+is checked, halved up to three times if it fails, and if no halving passes the iterate stays, the
+momentum is reset and the step size halves (stopping below 1/64 of the first).  The result is
+the checked iterate with the lowest exact training mean; a start that fails the check is refused
+with an error.
+
+**Parameters** are optimised in log space (positive, scale free) with Adam (``optax.scale_by_adam``
+times the step size above).  τ_d, σ̂, F̂_C always; with ``gains`` also NIASA's k_P and k_D, and
+then, in a second stage with those gains, the baseline PID's k_I on the PID's own settling time (so
+that the comparison stays fair).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..models.control import NIASAParams, PIDParams
+from ..errors import NiasaError
+
+# parameter name -> config key
+CONFIG_KEYS = {"tau_d": "tau_d_s", "sigma_hat": "sigma_hat_N_per_m", "f_c_hat": "f_c_hat_N", "kp": "kp_N_per_m",
+               "kd": "kd_Ns_per_m", "ki": "ki_N_per_m_s"}
+NIASA_PARAMS = ("tau_d", "sigma_hat", "f_c_hat")
+GAIN_PARAMS = ("kp", "kd")
+DEFAULT_WIDTH = 0.25
+DEFAULT_MAX_REVERSALS = 30
+
+
+def soft_outside(error: jax.Array, tol: jax.Array, width: jax.Array) -> jax.Array:
+    """o(|e|): 0 inside (1 − width)·tol, 1 outside tol, the C² smootherstep 6u⁵ − 15u⁴ + 10u³ between."""
+    u = jnp.clip((jnp.abs(error) - (1.0 - width) * tol) / (width * tol), 0.0, 1.0)
+    return u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+
+
+def soft_settle_time(error: jax.Array, k_end: jax.Array, tol: jax.Array, width: jax.Array, dt: jax.Array) -> jax.Array:
+    """The soft last-exit time [s] of one trial's error trace ``error`` [n_steps] (module docstring)."""
+    after = jnp.arange(error.shape[0]) >= k_end
+    inside = jnp.where(after, 1.0 - soft_outside(error, tol, width), 1.0)
+    tail = jnp.cumprod(inside[::-1])[::-1]  # Π_{j ≥ k} (1 − o_j)
+    return dt * jnp.sum(jnp.where(after, 1.0 - tail, 0.0))
+
+
+def controller_values(cfg: dict[str, Any]) -> dict[str, float]:
+    """The config's controller numbers by parameter name (k_I resolved)."""
+    from ..config.schema import resolved_ki
+
+    ctl = cfg["controller"]
+    out = {k: float(ctl[v]) for k, v in CONFIG_KEYS.items() if k != "ki"}
+    out["ki"] = resolved_ki(cfg)
+    return out
+
+
+def with_controller(cfg: dict[str, Any], values: dict[str, float]) -> dict[str, Any]:
+    """A copy of the config with these controller numbers (validated)."""
+    from ..config import deep_merge, validate
+
+    out = deep_merge(cfg, {"controller": {CONFIG_KEYS[k]: float(v) for k, v in values.items()}})
+    validate(out)
+    return out
+
+
+def _set_controller(study: Any, p: Any, values: dict[str, jax.Array]) -> Any:
+    c = p.controller
+    if study.controller == "niasa":
+        ctrl = NIASAParams(values.get("kp", c.kp), values.get("kd", c.kd), values.get("tau_d", c.tau_d),
+                           values.get("sigma_hat", c.sigma_hat), values.get("f_c_hat", c.f_c_hat), c.play_half_width,
+                           c.play_min_step)
+        # The model starts at the same fraction of its own F̂_C as before (make_trial: f0_frac · F̂_C).
+        p = p._replace(model_force0=p.model_force0 * (ctrl.f_c_hat / c.f_c_hat))
+    else:
+        ctrl = PIDParams(values.get("kp", c.kp), values.get("ki", c.ki), values.get("kd", c.kd))
+    return p._replace(controller=ctrl)
+
+
+@dataclass(frozen=True)
+class Objective:
+    """The surrogate objective and the exact check on one training sample (static structure).
+
+    ``encoder``: what the surrogate's simulation reads the stage with — ``"ideal"`` (q = 0, the
+    default: the surrogate is then a piecewise-smooth function of the parameters and ``jax``
+    differentiates it exactly) or ``"straight_through"`` (the quantised loop, its quantiser
+    differentiated as the identity; measured to blow up, see the module docstring)."""
+
+    study: Any  # montecarlo.StaticStudy
+    names: tuple[str, ...]  # tuned parameters
+    mode: str = "forward"  # forward (jax.jacfwd) or reverse (jax.grad, remat per step)
+    encoder: str = "ideal"
+
+    def per_trial(self, theta: jax.Array, i: jax.Array, seed: jax.Array, dyn: dict[str, Any], tol: jax.Array,
+                  width: jax.Array):
+        from ..engine.batch import make_trial
+        from ..engine.simulate import simulate
+
+        config = replace(self.study.sim_config(), straight_through=self.encoder == "straight_through",
+                         remat=self.mode == "reverse")
+        p, _ = make_trial(self.study, seed, i, dyn)
+        values = {n: jnp.exp(theta[j]).astype(self.study.dtype) for j, n in enumerate(self.names)}
+        p = _set_controller(self.study, p, values)
+        if self.encoder == "ideal":
+            p = _ideal_encoder(p)
+        res, tr = simulate(config, p, jnp.reshape(tol, (1,)).astype(self.study.dtype), trace=True)
+        k_end = jnp.ceil(p.duration / p.servo_period - 1e-9).astype(jnp.int32)
+        soft = soft_settle_time(tr.reference - tr.measurement, k_end, tol, width, p.servo_period)
+        return soft, (res.settle_time[0], res.reversals)
+
+    def batch(self, theta, idx, seed, dyn, tol, width):
+        """(mean soft time over ``idx``, (per-trial exact settle times, reversals))."""
+        soft, aux = jax.vmap(lambda i: self.per_trial(theta, i, seed, dyn, tol, width))(idx)
+        return jnp.mean(soft), aux
+
+
+def _ideal_encoder(p: Any) -> Any:
+    stage = p.stage._replace(encoder_resolution=jnp.zeros_like(p.stage.encoder_resolution),
+                             encoder_phase=jnp.zeros_like(p.stage.encoder_phase))
+    c = p.controller
+    if isinstance(c, NIASAParams):
+        c = c._replace(play_min_step=jnp.zeros_like(c.play_min_step))
+    return p._replace(stage=stage, controller=c)
+
+
+def value_and_grad_fn(obj: Objective, mesh: jax.sharding.Mesh) -> Callable[..., Any]:
+    """jit(θ, idx, seed, dyn, tol, width) -> (loss, dloss/dθ, (settle_time, reversals)), the trial
+    axis ``idx`` sharded over ``mesh``; AD is applied to the sharded loss, so the reduction over
+    devices is differentiated like any other sum."""
+    P = jax.sharding.PartitionSpec
+    n_dev = mesh.devices.size
+
+    def local(theta, idx, seed, dyn, tol, width):
+        loss, aux = obj.batch(theta, idx, seed, dyn, tol, width)
+        return jax.lax.psum(loss, "trials") / n_dev, aux
+
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=(P(), P("trials"), P(), P(), P(), P()),
+                            out_specs=(P(), P("trials")))
+
+    def f(theta, *args):
+        loss, aux = sharded(theta, *args)
+        return loss, (loss, aux)
+
+    # forward mode: the primal once plus one tangent per parameter, nothing stored per step;
+    # reverse mode: one backward sweep, each step recomputed (SimConfig.remat).
+    diff = jax.grad(f, has_aux=True) if obj.mode == "reverse" else jax.jacfwd(f, has_aux=True)
+
+    def fn(theta, *args):
+        g, (loss, aux) = diff(theta, *args)
+        return loss, g, aux
+
+    return jax.jit(fn)
+
+
+# ----------------------------------------------------------------------------------------------
+# The tuning loop (host side)
+
+
+def _grid_point(values: dict[str, float]) -> dict[str, float]:
+    """A fixed (deployed) controller setting as a niasa_jax.engine.grid point."""
+    out = {k: v for k, v in values.items() if k in ("kp", "kd", "ki", "tau_d")}
+    if "sigma_hat" in values:
+        out.update(sigma_scale=0.0, sigma_offset=values["sigma_hat"])
+    if "f_c_hat" in values:
+        out.update(f_c_scale=0.0, f_c_offset=values["f_c_hat"])
+    return out
+
+
+def exact_check(cfg: dict[str, Any], controller: str, settings: list[dict[str, float]], seed: int, trials: int,
+                tol_m: float, max_reversals: int) -> list[dict[str, Any]]:
+    """Each setting on trials ``0 … trials−1`` of ``seed`` with the exact metric and the real
+    (quantised) loop, all settings batched: mean settling time, and whether any trial rings
+    (more than ``max_reversals`` reversals after the profile) or does not settle.  ``penalised_ms``
+    counts an unsettled trial as settling at the end of the record (a black-box objective)."""
+    from ..engine.grid import split, with_grid
+    from ..engine.batch import build_study, run_trials
+
+    study, dyn = with_grid(*build_study(cfg, controller), [_grid_point(s) for s in settings], trials)
+    res = split(run_trials(study, dyn, np.array([tol_m]), seed, np.arange(len(settings) * trials),
+                           chunk_size=cfg["sim"]["chunk_size"]), len(settings), trials)
+    out = []
+    rest = cfg["sim"]["record_s"] - cfg["move"]["duration_s"]
+    for j in range(len(settings)):
+        st, rev = res["settle_time"][j, :, 0], res["reversals"][j]
+        unsettled, ringing = int(np.sum(~np.isfinite(st))), int(np.sum(rev > max_reversals))
+        out.append({"mean_ms": float(np.mean(st)) * 1e3 if not unsettled else None,
+                    "penalised_ms": float(np.mean(np.where(np.isfinite(st), st, rest))) * 1e3, "unsettled": unsettled,
+                    "ringing": ringing, "max_reversals": int(rev.max()), "ok": unsettled == 0 and ringing == 0})
+    return out
+
+
+def descend(cfg: dict[str, Any], controller: str, names: tuple[str, ...], *, tol_m: float, seed: int, trials: int,
+            iterations: int, lr: float, width: float, mode: str = "forward",
+            check: Callable[[dict[str, float]], dict[str, Any]] | None = None, backtracks: int = 3,
+            progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Adam on the log-parameters of the surrogate, kept feasible by ``check``.
+
+    ``check(values)`` is the exact test of a setting (:func:`exact_check`); each Adam step's
+    candidate must pass it, else the step is halved up to ``backtracks`` times; if no halving
+    passes, the iterate stays, Adam's moments are reset and the step size halves for the rest (a
+    shrinking trust region along the ringing boundary; below 1/64 of ``lr`` it stops: the descent has
+    converged onto the boundary).  Returns every iterate (values, surrogate,
+    gradient, exact check, elapsed seconds) and the trial-steps simulated (gradient passes and
+    checks)."""
+    import optax
+
+    from ..engine.batch import _local_mesh, build_study
+
+    study, dyn = build_study(cfg, controller)
+    mesh = _local_mesh(None)
+    fn = value_and_grad_fn(Objective(study, names, mode), mesh)
+    sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
+    idx = jax.device_put(jnp.arange(trials, dtype=jnp.uint32), sharded)
+    args = (jnp.asarray(seed, jnp.uint32), dyn, jnp.asarray(tol_m), jnp.asarray(width))
+    start = controller_values(cfg)
+    values = lambda th: dict(zip(names, np.exp(np.asarray(th)).tolist()))  # noqa: E731
+    theta = jnp.log(jnp.asarray([start[n] for n in names], dtype=jnp.float64))
+    adam = optax.scale_by_adam()
+    state = adam.init(theta)
+    step = lr
+    history: list[dict[str, Any]] = []
+    evals = checks = 0
+    t0 = time.perf_counter()
+    exact = check(values(theta)) if check is not None else None
+    checks += check is not None
+    for it in range(iterations + 1):
+        loss, g, _ = fn(theta, idx, *args)
+        evals += 1
+        if not (np.isfinite(float(loss)) and np.all(np.isfinite(np.asarray(g)))):
+            raise NiasaError(f"the surrogate or its gradient is not finite at iteration {it} ({values(theta)}); lower --lr")
+        history.append({"values": values(theta), "surrogate_ms": float(loss) * 1e3, "grad_log": np.asarray(g).tolist(),
+                        "exact": exact, "step": step, "elapsed_s": time.perf_counter() - t0,
+                        "trial_steps": (evals + checks) * trials * study.n_steps})  # spent so far
+        if progress is not None:
+            progress(1)
+        if it == iterations or (exact is not None and not exact["ok"]):
+            break  # (an infeasible start is the caller's to refuse)
+        direction, state = adam.update(g, state)
+        for k in range(backtracks + 1 if check is not None else 1):
+            cand = jnp.asarray(theta - step * direction / 2**k, dtype=jnp.float64)  # (no weak type: no recompile)
+            if check is None:
+                break
+            c = check(values(cand))
+            checks += 1
+            if c["ok"]:
+                break
+        else:
+            state, step = adam.init(theta), step / 2  # no feasible step: stay, forget the momentum
+            if step < lr / 64:
+                break  # the trust region has collapsed onto the ringing boundary: converged
+            continue
+        theta, exact = cand, (c if check is not None else None)
+    per = trials * study.n_steps
+    return {"history": history, "seconds": time.perf_counter() - t0, "trial_steps": (evals + checks) * per,
+            "gradient_evaluations": evals, "exact_checks": checks}
+
+
+def holdout_seed_for(seed: int, holdout_seed: int | None) -> int:
+    """The hold-out seed: ``holdout_seed`` or seed + 1, never the training seed (refused)."""
+    h = seed + 1 if holdout_seed is None else holdout_seed
+    if h == seed:
+        raise NiasaError(f"--holdout-seed {h} equals --seed: the hold-out must be a sample the tuner never saw")
+    return h
+
+
+def evaluate(study: Any, seed: int, trials: int, max_reversals: int = DEFAULT_MAX_REVERSALS,
+             progress: Callable[[int], None] | None = None) -> tuple[dict[str, Any], dict[str, dict[str, int]]]:
+    """The hold-out of a study: :func:`niasa_jax.montecarlo` of PID and PID + NIASA on trials
+    0 … trials−1 of ``seed`` (what ``niasa montecarlo --config`` computes: its ``controllers``
+    block), and per controller how many of those same trials ring (reverse more than
+    ``max_reversals`` times after the profile, the training check; reversals do not depend on the
+    tolerance), read from the run's per-trial files."""
+    import tempfile
+
+    from ..engine.runner import montecarlo
+    from ..engine.fleet import load_per_trial
+
+    controllers = ("pid", "niasa")
+    with tempfile.TemporaryDirectory(prefix="niasa-holdout-") as tmp:
+        res = montecarlo(study, trials=trials, seed=seed, controllers=controllers, keep_trials=False,
+                         per_trial=tmp, progress=progress if progress is not None else False)
+        rev = {c: load_per_trial(tmp, c)["reversals"] for c in controllers}
+    ringing = {c: {"trials": int(np.sum(r > max_reversals)), "max_reversals": int(r.max())} for c, r in rev.items()}
+    return res.summary, ringing
+
+
+def tune(study: Any, *, tolerance_nm: float, gains: bool = False, trials: int = 512, iterations: int = 40,
+         seed: int = 0, holdout_seed: int | None = None, holdout_trials: int = 2000, lr: float = 0.08,
+         width: float = DEFAULT_WIDTH, max_reversals: int = DEFAULT_MAX_REVERSALS, mode: str = "forward",
+         progress: Callable[[int], None] | None = None) -> tuple[dict[str, Any], Any]:
+    """Tune the controller of ``study`` (a :class:`niasa_jax.Study`); return (tune.json dict, the tuned Study).
+
+    Stage 1: NIASA's τ_d, σ̂, F̂_C (+ k_P, k_D with ``gains``) on NIASA's surrogate; stage 2 (with
+    ``gains``): the PID's k_I on the PID's surrogate with the tuned k_P, k_D.  Every iterate
+    passes the exact check on the training sample (:func:`descend`); the one with the lowest
+    exact training mean is kept, and before/after are evaluated by :func:`evaluate` on
+    ``holdout_trials`` trials of the hold-out seed, which is never the training seed.
+    """
+    t0 = time.perf_counter()
+    h_seed = holdout_seed_for(seed, holdout_seed)
+    n_dev = jax.local_device_count()
+    trials = n_dev * math.ceil(trials / n_dev)  # the training batch is split evenly over the devices
+    tol_m = tolerance_nm * 1e-9
+    cfg = study.to_dict()
+    before = controller_values(cfg)
+    stages = [("niasa", NIASA_PARAMS + (GAIN_PARAMS if gains else ()))] + ([("pid", ("ki",))] if gains else [])
+    after = dict(before)
+    report: dict[str, Any] = {"stages": []}
+    trial_steps = 0
+    for controller, names in stages:
+        cur = with_controller(cfg, after)
+        fixed = dict(after)
+
+        def check(values, cur=cur, controller=controller, fixed=fixed):
+            return exact_check(cur, controller, [{**fixed, **values}], seed, trials, tol_m, max_reversals)[0]
+
+        run = descend(cur, controller, names, tol_m=tol_m, seed=seed, trials=trials, iterations=iterations, lr=lr,
+                      width=width, mode=mode, check=check, progress=progress)
+        c0 = run["history"][0]["exact"]
+        if not c0["ok"]:
+            raise NiasaError(f"tune: the starting {controller} setting rings or leaves a training trial unsettled at "
+                             f"±{tolerance_nm:g} nm ({c0['unsettled']} unsettled, {c0['ringing']} with more than "
+                             f"{max_reversals} reversals, at most {c0['max_reversals']}); start from a setting that "
+                             "settles (--config) or raise sim.record_s / --max-reversals")
+        best = min(range(len(run["history"])), key=lambda j: run["history"][j]["exact"]["mean_ms"])
+        after = {**after, **run["history"][best]["values"]}
+        trial_steps += run["trial_steps"]
+        report["stages"].append({"controller": controller, "parameters": list(names), "best_iteration": best,
+                                 "gradient_evaluations": run["gradient_evaluations"], "exact_checks": run["exact_checks"],
+                                 "seconds": run["seconds"], "history": run["history"]})
+    tuned_names = [n for _, ns in stages for n in ns]
+    tuned = study.replace(controller={CONFIG_KEYS[n]: float(after[n]) for n in tuned_names})
+    ho_before, ring_before = evaluate(study, h_seed, holdout_trials, max_reversals)
+    ho_after, ring_after = evaluate(tuned, h_seed, holdout_trials, max_reversals)
+    key = f"{float(tolerance_nm):g}"
+    report.update({
+        "parameters": {"before": {n: before[n] for n in tuned_names}, "after": {n: after[n] for n in tuned_names}},
+        "holdout": {"seed": h_seed, "trials": holdout_trials, "tolerance_nm": tolerance_nm,
+                    "before": ho_before["niasa"][key], "after": ho_after["niasa"][key],
+                    "ringing": {"before": ring_before["niasa"], "after": ring_after["niasa"]},
+                    "ringing_by_controller": {"before": ring_before, "after": ring_after},
+                    "by_controller": {"before": ho_before, "after": ho_after}},
+        "training": {"seed": seed, "trials": trials, "tolerance_nm": tolerance_nm, "learning_rate": lr,
+                     "surrogate": {"kind": "soft last-exit time", "width": width, "encoder": "ideal", "ad": mode},
+                     "max_reversals": max_reversals},
+        "iterations": iterations,
+        "trial_steps": trial_steps,
+        "seconds": time.perf_counter() - t0,
+    })
+    return report, tuned
