@@ -6,13 +6,15 @@ that command runs (:func:`niasa_jax.runtime.configure` sets the XLA flags, float
 persistent compilation cache first), so ``niasa --help``, ``niasa COMMAND --help`` and usage errors
 never import JAX.
 
-User errors (:class:`niasa_jax.errors.NiasaError`) print one line and exit with status 2.
+User errors (:class:`niasa_jax.errors.NiasaError`) print one line and exit with status 2; output into
+a closed pipe (``| head``) ends quietly with status 141.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import io
 import os
 import sys
 
@@ -78,6 +80,29 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``niasa ARGV``; the exit status.
+
+    A closed standard output (``niasa inspect LOG | head``) ends the command quietly with status
+    141 (128 + SIGPIPE: what a shell reports for a program a closed pipe stopped): Python ignores
+    SIGPIPE, so the write raises BrokenPipeError instead, here or at the final flush.
+    """
+    try:
+        try:
+            return _main(argv)
+        finally:  # also after argparse's --help (SystemExit): a closed pipe fails here, not at the interpreter's exit
+            sys.stdout.flush()
+    except BrokenPipeError:
+        # Python's documented pattern (signal module docs, "Note on SIGPIPE"): point stdout at devnull,
+        # so that the interpreter's own flush at exit does not fail a second time.
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError, AttributeError, io.UnsupportedOperation):
+            pass  # stdout is not a file descriptor (an in-process caller's capture): nothing to flush
+        return 141
+
+
+def _main(argv: list[str] | None) -> int:
     from ..errors import NiasaError
 
     argv = list(sys.argv[1:] if argv is None else argv)
