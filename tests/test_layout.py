@@ -61,3 +61,18 @@ def test_old_paths_in_a_fresh_process_load_each_file_once():
             "assert len(mods) == len(set(files)) < len(files), (len(mods), len(set(files)), len(files))\n")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
+
+
+def test_the_typed_study_and_the_toml_defaults_agree():
+    """The sections' fields, written out in niasa_jax/config/study.py, are the TOML edge's keys and
+    defaults (niasa_jax.config.DEFAULTS: deep_merge and the unknown-key check), in the same order."""
+    import dataclasses
+
+    from niasa_jax.config import DEFAULTS
+    from niasa_jax.config.study import SECTIONS, Study
+
+    assert list(SECTIONS) == list(DEFAULTS) == [f.name for f in dataclasses.fields(Study)]
+    for name, cls in SECTIONS.items():
+        assert [f.name for f in dataclasses.fields(cls)] == list(DEFAULTS[name]), name
+    assert Study().to_dict() == DEFAULTS
+    assert repr(Study().to_dict()) == repr(DEFAULTS)  # also int vs float (3 vs 3.0) and key order

@@ -15,11 +15,12 @@ of :func:`niasa_jax.config.schema.validate`::
 Any per-trial quantity may be a distribution: :class:`Uniform`, :class:`LogUniform`,
 :class:`Normal`, :class:`LogNormal` (or the TOML form ``{"dist": "uniform", "low": ..., "high": ...}``).
 
-**Adding a configuration key** is one change: add it, with its default, to
-:data:`niasa_jax.config.schema.DEFAULTS` (and its check to :func:`niasa_jax.config.schema.validate`).  The section
-classes are generated from ``DEFAULTS``, so the key appears here with its type (that of the default;
-``float | Distribution`` for a key listed in ``config.RANDOM_KEYS``) and default; a line in
-:data:`KEY_DOCS` adds a description to ``help()``.
+The sections are frozen dataclasses with their fields written out (type, default, the unit in the
+name), so a type checker sees ``study.controller.tau_d_s``.  **Adding a configuration key**: add
+the field here with its default, the same key and default to :data:`niasa_jax.config.schema.DEFAULTS`
+(the TOML/JSON edge's table: ``deep_merge`` and the unknown-key check use it; a test keeps the two
+equal) and its check to :func:`niasa_jax.config.schema.validate`; a line in :data:`KEY_DOCS` adds a
+description to ``help()``.
 
 This module does not import JAX.
 """
@@ -29,7 +30,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 from pathlib import Path
-from typing import Any, ClassVar, Mapping
+from typing import Any, ClassVar, Mapping, TypeVar, Union
 
 from . import schema as _config
 from ..errors import NiasaError
@@ -99,7 +100,7 @@ _DIST_CLASSES = {c.kind: c for c in (Uniform, LogUniform, Normal, LogNormal)}
 assert set(_DIST_CLASSES) == set(_config.DISTRIBUTIONS)
 
 # ----------------------------------------------------------------------------------------------
-# Sections, generated from config.DEFAULTS
+# Sections
 
 KEY_DOCS: dict[str, str] = {
     "sim.servo_rate_hz": "servo (sampling) rate [Hz]",
@@ -179,7 +180,10 @@ def _plain_changes(changes: Mapping[str, Any]) -> dict[str, Any]:
 
 
 class _Section:
-    """Methods shared by the generated section classes."""
+    """Methods shared by the section classes: values in their frozen form (a ``{"dist": ...}`` dict
+    becomes a :class:`Distribution`, a list a tuple), ``to_dict`` and ``replace``.  A section is
+    checked when it is put into a :class:`Study` (:func:`niasa_jax.config.schema.validate`, which
+    names the key)."""
 
     section: ClassVar[str]
 
@@ -191,57 +195,156 @@ class _Section:
         """This section as the plain dict of the TOML file."""
         return {f.name: _to_plain(getattr(self, f.name)) for f in dataclasses.fields(self)}  # type: ignore[arg-type]
 
-    def replace(self, **changes: Any) -> "_Section":
+    def replace(self: _S, **changes: Any) -> _S:
         """A copy with ``changes`` (checked when the section is put into a :class:`Study`)."""
         return dataclasses.replace(self, **changes)  # type: ignore[type-var]
 
 
-def _annotation(section: str, key: str, default: Any) -> str:
-    if (section, key) in _config.RANDOM_KEYS:
-        return "float | Distribution"
-    if isinstance(default, bool):
-        return "bool"
-    if isinstance(default, int):
-        return "int"
-    if isinstance(default, float):
-        return "float"
-    if isinstance(default, list):
-        return "tuple[float, ...]"
-    if section == "controller" and key == "ki_N_per_m_s":
-        return "float | str"
-    return type(default).__name__
+_S = TypeVar("_S", bound=_Section)
+Number = Union[float, Distribution]  # a per-trial quantity: a number or a distribution (config.RANDOM_KEYS)
 
 
-def _make_section(section: str, defaults: Mapping[str, Any]) -> type:
-    name = section.capitalize() + "Section"
-    fields = [(key, _annotation(section, key, v), dataclasses.field(default=_to_field_value(copy.deepcopy(v))))
-              for key, v in defaults.items()]
-    lines = [f"The ``[{section}]`` section of a study (SI units; the unit is in each name).", "", "Fields:"]
-    for key, v in defaults.items():
-        doc = KEY_DOCS.get(f"{section}.{key}", "")
-        lines.append(f"    {key} = {_to_field_value(copy.deepcopy(v))!r}" + (f"  -- {doc}" if doc else ""))
-    cls = dataclasses.make_dataclass(name, fields, bases=(_Section,), frozen=True,
-                                     namespace={"__doc__": "\n".join(lines), "section": section,
-                                                "__module__": __name__})
+def _documented(cls: type) -> type:
+    """The section's ``__doc__``: its fields, defaults and :data:`KEY_DOCS` lines (for ``help()``)."""
+    lines = [f"The ``[{cls.section}]`` section of a study (SI units; the unit is in each name).", "", "Fields:"]  # type: ignore[attr-defined]
+    for f in dataclasses.fields(cls):
+        doc = KEY_DOCS.get(f"{cls.section}.{f.name}", "")  # type: ignore[attr-defined]
+        lines.append(f"    {f.name} = {f.default!r}" + (f"  -- {doc}" if doc else ""))
+    cls.__doc__ = "\n".join(lines)
     return cls
 
 
-SECTIONS: dict[str, type] = {s: _make_section(s, d) for s, d in _config.DEFAULTS.items()}
-SimSection = SECTIONS["sim"]
-StageSection = SECTIONS["stage"]
-FrictionSection = SECTIONS["friction"]
-MoveSection = SECTIONS["move"]
-FeedforwardSection = SECTIONS["feedforward"]
-ControllerSection = SECTIONS["controller"]
-ServoSection = SECTIONS["servo"]
+@_documented
+@dataclasses.dataclass(frozen=True)
+class SimSection(_Section):
+    section: ClassVar[str] = "sim"
+    servo_rate_hz: float = 8000.0
+    substeps: int = 4
+    record_s: float = 1.0  # PID needs ~0.85 s to settle to 3 nm in every trial
+    tolerances_nm: tuple[float, ...] = (3, 5, 10, 20, 50, 100)
+    chunk_size: int = 16384
+    unroll: int = 2
+    precision: str = "float64"  # float64 | float32
+
+
+@_documented
+@dataclasses.dataclass(frozen=True)
+class StageSection(_Section):
+    section: ClassVar[str] = "stage"
+    mass_kg: Number = 1.8
+    viscous_Ns_per_m: Number = 0.0
+    force_limit_N: float = 20.0
+    encoder_resolution_m: float = 61e-12
+    noise_std_m: float = 0.0
+    travel_m: float = 0.1
+
+
+@_documented
+@dataclasses.dataclass(frozen=True)
+class FrictionSection(_Section):
+    section: ClassVar[str] = "friction"
+    model: str = "dahl"  # dahl | dahl_shape | maxwell_slip | lugre | gms | dahl_position | none
+    sigma_N_per_m: Number = LogUniform(low=4e6, high=16e6)
+    f_c_N: Number = Normal(mean=0.62, std=0.03, low=0.5, high=0.75)
+    shape: Number = 1.0  # Dahl shape factor i (dahl_shape only)
+    elements: int = 8  # Maxwell-slip elements (maxwell_slip only)
+    # LuGre only (sigma_N_per_m is its bristle stiffness sigma0, f_c_N its Coulomb level)
+    lugre_sigma1_Ns_per_m: float = 300.0
+    lugre_stribeck_ratio: float = 1.2  # F_S / F_C
+    lugre_stribeck_velocity_m_s: float = 1e-3
+    # gms only (generalized Maxwell-slip: the maxwell_slip elements with a Stribeck sliding curve)
+    gms_stribeck_ratio: float = 1.3  # F_S / F_C
+    gms_stribeck_velocity_m_s: float = 1e-3
+    gms_attraction_N_per_s: float = 60.0  # C: slipping elements follow the curve with time constant F/C
+    # dahl_position only: sigma(x), F_C(x) = mean * (1 + amplitude * smooth random profile in [-1, 1])
+    position_sigma_amplitude: float = 0.3
+    position_f_c_amplitude: float = 0.1
+    position_wavelength_min_m: float = 5e-3
+    position_wavelength_max_m: float = 50e-3
+    position_components: int = 3
+    # initial friction force as a fraction of F_C: the state left by the previous move
+    initial_force_fraction: Number = Uniform(low=-1.0, high=1.0)
+
+
+@_documented
+@dataclasses.dataclass(frozen=True)
+class MoveSection(_Section):
+    section: ClassVar[str] = "move"
+    distance_m: float = 5e-3
+    duration_s: float = 0.154
+    profile: str = "cycloidal"  # cycloidal | poly7
+
+
+@_documented
+@dataclasses.dataclass(frozen=True)
+class FeedforwardSection(_Section):
+    section: ClassVar[str] = "feedforward"
+    enabled: bool = True
+    # relative error of the drive's mass estimate (mass feedforward is never exact)
+    mass_error: Number = Uniform(low=-0.2, high=0.2)
+
+
+@_documented
+@dataclasses.dataclass(frozen=True)
+class ControllerSection(_Section):
+    section: ClassVar[str] = "controller"
+    kp_N_per_m: float = 8e5
+    kd_Ns_per_m: float = 850.0
+    ki_N_per_m_s: Union[float, str] = "auto"  # factory PID integral gain; "auto": zero a decade below crossover
+    tau_d_s: float = 0.01
+    sigma_hat_N_per_m: float = 4e6
+    f_c_hat_N: float = 0.6
+    play_half_width_m: float = 122e-12
+
+
+@_documented
+@dataclasses.dataclass(frozen=True)
+class ServoSection(_Section):
+    # Effects a real servo loop has (niasa_jax.models.servo); each off by default, as in the paper.
+    section: ClassVar[str] = "servo"
+    computational_delay: bool = False  # the force computed at sample k is applied from sample k+1
+    force_lsb_N: float = 0.0  # DAC/force quantum; 0 = off (16 bits over +-20 N: 6.1e-4)
+    ripple_amplitude_N: float = 0.0  # force ripple A sin(2 pi x / period); 0 = off
+    ripple_period_m: float = 0.03
+    vibration_rms_N: float = 0.0  # floor vibration: band-limited disturbance force; 0 = off
+    vibration_band_hz: tuple[float, ...] = (1.0, 100.0)
+
+
+SECTIONS: dict[str, type[_Section]] = {c.section: c for c in (SimSection, StageSection, FrictionSection, MoveSection,
+                                                               FeedforwardSection, ControllerSection, ServoSection)}
 
 
 # ----------------------------------------------------------------------------------------------
 # The study
 
 
-class _StudyMethods:
-    """Methods of :class:`Study` (its fields, one per section, are generated from config.DEFAULTS)."""
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """A Monte Carlo study: the TOML configuration as frozen, validated sections (SI units).
+
+        Study()                                   # the paper's experiment (Section VI)
+        Study.from_toml('study.toml')             # a --config file
+        Study.from_dict({'friction': {'model': 'lugre'}})
+        Study(controller={'tau_d_s': 0.004})      # a section as a dict of changes, or a section object
+        study.replace(sim={'record_s': 0.5})      # a copy with some keys changed
+        study.to_dict()                           # the plain dict (the JSON's 'config')
+
+    Bad keys or values raise NiasaError naming the key (the messages of a --config file), when the
+    study is built: one validation (:func:`niasa_jax.config.schema.validate`) of every section together.
+
+    Sections: ``sim`` (SimSection), ``stage`` (StageSection), ``friction`` (FrictionSection), ``move``
+    (MoveSection), ``feedforward`` (FeedforwardSection), ``controller`` (ControllerSection), ``servo``
+    (ServoSection).
+    """
+
+    # A section may also be given as a dict of changes onto its defaults (converted in __post_init__).
+    sim: SimSection = dataclasses.field(default_factory=SimSection)
+    stage: StageSection = dataclasses.field(default_factory=StageSection)
+    friction: FrictionSection = dataclasses.field(default_factory=FrictionSection)
+    move: MoveSection = dataclasses.field(default_factory=MoveSection)
+    feedforward: FeedforwardSection = dataclasses.field(default_factory=FeedforwardSection)
+    controller: ControllerSection = dataclasses.field(default_factory=ControllerSection)
+    servo: ServoSection = dataclasses.field(default_factory=ServoSection)
 
     def __post_init__(self) -> None:
         merged: dict[str, Any] = {}
@@ -271,7 +374,7 @@ class _StudyMethods:
                 raise NiasaError(f"unknown config key '{key}'; expected one of: {', '.join(sorted(SECTIONS))}")
             if not isinstance(data[key], Mapping):
                 raise NiasaError(f"config key '{key}' must be a table of settings, got {data[key]!r}")
-        return cls(**{k: dict(v) for k, v in data.items()})  # type: ignore[call-arg]
+        return cls(**{k: dict(v) for k, v in data.items()})  # type: ignore[arg-type]
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "Study":
@@ -289,7 +392,7 @@ class _StudyMethods:
                 raise NiasaError(f"unknown config key '{s}'; expected one of: {', '.join(sorted(SECTIONS))}")
             out[s] = (_config.deep_merge(getattr(self, s).to_dict(), _plain_changes(v), s + ".") if isinstance(v, Mapping)
                       else v)
-        return dataclasses.replace(self, **out)  # type: ignore[type-var]
+        return dataclasses.replace(self, **out)
 
     def with_plant(self, plant: Any, spread: str = "ci", *, pooled: bool = False) -> "Study":
         """A copy whose simulated stage is an identified plant (``niasa montecarlo --plant``).
@@ -312,7 +415,7 @@ class _StudyMethods:
     @property
     def tolerances_nm(self) -> list[float]:
         """The settling bands [nm]."""
-        return [float(t) for t in self.sim.tolerances_nm]  # type: ignore[attr-defined]
+        return [float(t) for t in self.sim.tolerances_nm]
 
     @property
     def resolved_ki_N_per_m_s(self) -> float:
@@ -322,22 +425,4 @@ class _StudyMethods:
     @property
     def n_steps(self) -> int:
         """Servo periods simulated per trial."""
-        return int(round(self.sim.record_s * self.sim.servo_rate_hz))  # type: ignore[attr-defined]
-
-
-
-def _study_doc() -> str:
-    return ("A Monte Carlo study: the TOML configuration as frozen, validated sections (SI units).\n\n"
-            "    Study()                                   # the paper's experiment (Section VI)\n"
-            "    Study.from_toml('study.toml')             # a --config file\n"
-            "    Study.from_dict({'friction': {'model': 'lugre'}})\n"
-            "    Study(controller={'tau_d_s': 0.004})      # a section as a dict of changes, or a section object\n"
-            "    study.replace(sim={'record_s': 0.5})      # a copy with some keys changed\n"
-            "    study.to_dict()                           # the plain dict (the JSON's 'config')\n\n"
-            "Bad keys or values raise NiasaError naming the key (the messages of a --config file).\n\n"
-            "Sections: " + ", ".join(f"``{s}`` ({c.__name__})" for s, c in SECTIONS.items()) + ".")
-
-
-Study = dataclasses.make_dataclass(
-    "Study", [(s, c.__name__, dataclasses.field(default_factory=c)) for s, c in SECTIONS.items()],
-    bases=(_StudyMethods,), frozen=True, namespace={"__doc__": _study_doc(), "__module__": __name__})
+        return int(round(self.sim.record_s * self.sim.servo_rate_hz))
