@@ -14,9 +14,7 @@ Not aliased: ``niasa_jax.montecarlo`` is the API function only (the engine is
 from __future__ import annotations
 
 import importlib
-import importlib.abc
 import importlib.machinery
-import importlib.util
 import sys
 import types
 
@@ -58,13 +56,14 @@ def new_name(old: str) -> str | None:
     return None if best is None else MOVED[best] + old[len(best):]
 
 
-class _AliasFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    """Finds an old name first (before the path finder could load a second copy of the file)."""
+class _AliasFinder:
+    """Finds an old name first (before the path finder could load a second copy of the file); a
+    meta path finder and its loader by their methods (importlib.abc costs import time for nothing)."""
 
     def find_spec(self, fullname: str, path: object = None, target: object = None) -> importlib.machinery.ModuleSpec | None:
         if not fullname.startswith("niasa_jax.") or new_name(fullname) is None:
             return None
-        return importlib.util.spec_from_loader(fullname, self)
+        return importlib.machinery.ModuleSpec(fullname, self)  # type: ignore[arg-type]
 
     def create_module(self, spec: importlib.machinery.ModuleSpec) -> types.ModuleType:
         new = new_name(spec.name)

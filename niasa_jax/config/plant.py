@@ -199,7 +199,8 @@ def read_plants(source: str | os.PathLike[str] | Mapping[str, Any], *, pooled: b
     where = f"plant file '{name}'"
     if not isinstance(doc, Mapping):
         raise NiasaError(f"{where} must hold a JSON object (the output of `niasa identify`), got {type(doc).__name__}")
-    nom = doc.get("nominal") if isinstance(doc.get("nominal"), Mapping) else {}
+    nom_block = doc.get("nominal")
+    nom: Mapping[str, Any] = nom_block if isinstance(nom_block, Mapping) else {}
     usable, reason = bool(nom.get("usable", True)), str(nom.get("reason", ""))
     if "logs" in doc:
         if pooled:

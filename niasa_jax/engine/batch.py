@@ -145,7 +145,7 @@ def build_study(cfg: dict[str, Any], controller: str) -> tuple[StaticStudy, dict
                   n_steps=n_steps, substeps=int(sim["substeps"]), noise=float(stage["noise_std_m"]) > 0,
                   unroll=int(sim["unroll"]), precision=sim["precision"], kinds=tuple(kinds),
                   position_components=int(fr["position_components"]), servo=effects)
-    f64 = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    f64 = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32  # type: ignore[attr-defined]  # (a dynamic attribute of jax.config)
     numbers = {
         "kp": ctl["kp_N_per_m"], "kd": ctl["kd_Ns_per_m"], "ki": resolved_ki(cfg), "tau_d": ctl["tau_d_s"],
         "sigma_hat": ctl["sigma_hat_N_per_m"], "f_c_hat": ctl["f_c_hat_N"], "play_w": ctl["play_half_width_m"],
@@ -161,7 +161,7 @@ def build_study(cfg: dict[str, Any], controller: str) -> tuple[StaticStudy, dict
         "ripple_amp": sv["ripple_amplitude_N"], "ripple_period": sv["ripple_period_m"],
         "vib_rms": sv["vibration_rms_N"], "vib_lo": sv["vibration_band_hz"][0], "vib_hi": sv["vibration_band_hz"][1],
     }
-    dyn = {k: jnp.asarray(v, dtype=f64) for k, v in numbers.items()}
+    dyn: dict[str, Any] = {k: jnp.asarray(v, dtype=f64) for k, v in numbers.items()}
     dyn["dists"] = {k: jnp.asarray(v, dtype=f64) for k, v in dists.items()}
     return study, dyn
 

@@ -274,7 +274,7 @@ class Checkpoint:
         compact = {k: np.asarray(arrays[k]) for k in COMPACT_FIELDS}
         meta = {**self._meta(controller, chunk, indices), "sha256": _digest(compact)}
         buf = io.BytesIO()
-        np.savez(buf, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **compact)
+        np.savez(buf, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **compact)  # type: ignore[arg-type]  # (numpy's stub types **kwds as allow_pickle)
         with atomic_path(self.path(controller, chunk)) as tmp:
             with open(tmp, "wb") as f:
                 f.write(buf.getvalue())

@@ -118,7 +118,7 @@ def write_per_trial_chunk(directory: str | Path, controller: str, indices: np.nd
     path = per_trial_path(directory, controller, indices)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
-            np.savez(f, index=np.asarray(indices), **results)
+            np.savez(f, index=np.asarray(indices), **results)  # type: ignore[arg-type]  # (numpy's stub types **kwds as allow_pickle)
     return path
 
 

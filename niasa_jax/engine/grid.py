@@ -61,7 +61,7 @@ def grid_numbers(points: list[dict[str, float]], base: dict[str, Any]) -> dict[s
     (``base`` is build_study's dyn: fixed σ̂ and F̂_C, i.e. scale 0 and offset σ̂)."""
     default = {"kp": base["kp"], "kd": base["kd"], "ki": base["ki"], "tau_d": base["tau_d"], "sigma_scale": 0.0,
                "sigma_offset": base["sigma_hat"], "f_c_scale": 0.0, "f_c_offset": base["f_c_hat"]}
-    f64 = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    f64 = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32  # type: ignore[attr-defined]  # (a dynamic attribute of jax.config)
     out = {}
     for k in GRID_FIELDS:
         out[k] = jnp.asarray(np.array([float(pt.get(k, default[k])) for pt in points]), dtype=f64)

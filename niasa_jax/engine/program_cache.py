@@ -75,9 +75,9 @@ def patched_from_outside() -> bool:
 
 def directory() -> Path | None:
     """``<compilation cache>/niasa-programs``, or None when the compilation cache is off."""
-    if not jax.config.jax_enable_compilation_cache:
+    if not jax.config.jax_enable_compilation_cache:  # type: ignore[attr-defined]  # (a dynamic attribute of jax.config)
         return None
-    base = jax.config.jax_compilation_cache_dir
+    base = jax.config.jax_compilation_cache_dir  # type: ignore[attr-defined]  # (a dynamic attribute of jax.config)
     return Path(base) / SUBDIR if base else None
 
 
@@ -91,8 +91,8 @@ def program_key(name: str, static: Any, args: tuple[Any, ...], mesh: jax.shardin
     parts = [
         name, static_repr, str(tree), repr([(tuple(np.shape(a)), str(a.dtype)) for a in leaves]),
         f"{mesh.devices.size}:{mesh.devices.flat[0].platform}:{mesh.axis_names}",
-        jax.__version__, jaxlib.__version__, str(jax.config.jax_enable_x64),
-        str(jax.config.jax_default_prng_impl), str(jax.config.jax_threefry_partitionable), source_digest(),
+        jax.__version__, jaxlib.__version__, str(jax.config.jax_enable_x64),  # type: ignore[attr-defined]  # (a dynamic attribute of jax.config)
+        str(jax.config.jax_default_prng_impl), str(jax.config.jax_threefry_partitionable), source_digest(),  # type: ignore[attr-defined]  # (a dynamic attribute of jax.config)
     ]
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
@@ -108,7 +108,7 @@ def _load(path: Path):
         return None
 
 
-def _store(path: Path, data: bytes) -> None:
+def _store(path: Path, data: bytes | bytearray) -> None:
     from ..io_utils import atomic_path
 
     try:

@@ -74,7 +74,7 @@ def simulate_numpy(p: Any, tolerances: np.ndarray, n_steps: int, substeps: int, 
             dxf = np.where(moved, dxf, 0.0)
             xf_new = np.where(moved, xf_new, xf)
             s_dir = np.where(dxf > 0, 1.0, np.where(dxf < 0, -1.0, s_dir))
-            F_hat = _dahl(F_hat, dxf, cp.sigma_hat, cp.f_c_hat)
+            F_hat = _dahl(F_hat, dxf, cp.sigma_hat, cp.f_c_hat)  # type: ignore[arg-type]  # set for niasa
             xf = xf_new
             k_hat = cp.sigma_hat * np.maximum(1.0 - s_dir * F_hat / cp.f_c_hat, 0.0)
             ki = (k_hat + cp.kp) / cp.tau_d
@@ -88,7 +88,7 @@ def simulate_numpy(p: Any, tolerances: np.ndarray, n_steps: int, substeps: int, 
         outside = after[:, None] & (np.abs(e)[:, None] > tol)
         last_out = np.where(outside, k, last_out)
         if trace:
-            meas_trace[k] = y
+            meas_trace[k] = y  # type: ignore[index]  # allocated when trace
         for _ in range(substeps):
             vh = v + 0.5 * h * (u - F - b * v) / m
             x_new = x + h * vh

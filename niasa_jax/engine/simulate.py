@@ -204,7 +204,8 @@ def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool =
     def body(carry: Carry, k: Array):
         t = k.astype(dt.dtype) * dt
         ref = config.profile(t, p.distance, p.duration)
-        noise = p.stage.noise_std * jax.random.normal(jax.random.fold_in(key, k), dtype=dt.dtype) if config.noise else None
+        noise = (p.stage.noise_std * jax.random.normal(jax.random.fold_in(key, k), dtype=dt.dtype)  # type: ignore[arg-type]
+                 if config.noise else None)  # (key is set exactly when config.noise)
         meas = once(measure(carry.plant.position, p.stage, noise, config.straight_through))
         u_fb, ctrl = config.controller.step(p.controller, carry.controller, ref.position, meas, dt)
         u = jnp.clip(u_fb + p.ff_mass * ref.acceleration, -p.stage.force_limit, p.stage.force_limit)

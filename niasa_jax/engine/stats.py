@@ -284,7 +284,7 @@ class SettleStats:
         return {
             "mean_ms": float(mean * 1000) if mean is not None else None,
             "std_ms": std,
-            "mean_se_ms": std / math.sqrt(k) if k > 1 else None,
+            "mean_se_ms": std / math.sqrt(k) if k > 1 else None,  # type: ignore[operator]  # k > 1: std is a number
             "median_ms": med,
             "p95_ms": p95,
             "settled_fraction": k / n if n else None,
@@ -366,6 +366,7 @@ class PairedStats:
         mP, mN = base.mean_s(j), new.mean_s(j)
         if N < 2 or nP < 2 or nN < 2 or not mP:
             return None
+        assert mN is not None  # nN >= 2 settled trials
         R = mN / mP
         cross = self.sx[j] - mP * self.sn[j] - mN * self.sb[j] + self.nb[j] * mN * mP  # Σ_both (t_N − m_N)(t_P − m_P)
         w2 = (new.sum_sq_dev(j) / (nN * nN) + R * R * base.sum_sq_dev(j) / (nP * nP) - 2 * R * cross / (nN * nP)) / (mP * mP)

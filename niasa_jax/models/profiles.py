@@ -93,4 +93,4 @@ class Poly7:
         return ProfilePoint(pos, jnp.where(moving, vel, zero), jnp.where(moving, acc, zero))
 
 
-PROFILES = {"cycloidal": Cycloidal(), "poly7": Poly7()}
+PROFILES: dict[str, Cycloidal | Poly7] = {"cycloidal": Cycloidal(), "poly7": Poly7()}

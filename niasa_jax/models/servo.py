@@ -85,6 +85,7 @@ def init(effects: ServoEffects, params: ServoParams | None, force0: Array) -> Se
 def _dac(effects: ServoEffects, params: ServoParams | None, u: Array) -> Array:
     if not effects.quantise:
         return u
+    assert params is not None  # quantise on: servo_params made them
     return params.force_lsb * jnp.round(u * (1.0 / params.force_lsb))
 
 
@@ -94,6 +95,7 @@ def command(effects: ServoEffects, params: ServoParams | None, state: ServoState
     u = _dac(effects, params, u)
     if not effects.delay:
         return u, state
+    assert state is not None  # delay on: init made it
     return state.pending, ServoState(pending=u)
 
 
@@ -102,6 +104,7 @@ def external_force(effects: ServoEffects, params: ServoParams | None) -> Callabl
     ``t`` [s], or None when neither is on (the plant then sees the command alone)."""
     if not (effects.ripple or effects.vibration):
         return None
+    assert params is not None  # ripple or vibration on: servo_params made them
 
     def force(x: Array, t: Array) -> Array:
         out: Any = 0.0

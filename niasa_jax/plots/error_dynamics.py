@@ -30,7 +30,7 @@ PathLike = str | os.PathLike
 
 def dahl_loop(x: np.ndarray, sigma: float = 8e6, f_c: float = 1.0, f0: float = 0.0) -> np.ndarray:
     """Dahl force [N] along the displacement samples ``x`` [m], exact branch updates (dahl_step)."""
-    x = jnp.asarray(x, float)
+    x = jnp.asarray(x, float)  # type: ignore[assignment]  # from here a jax array
 
     def body(f, dx):
         f1 = dahl_step(f, dx, sigma, f_c)

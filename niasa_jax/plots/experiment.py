@@ -74,6 +74,7 @@ def fig11_settling_error(path: PathLike, traces: dict[str, dict[str, Any]], tau_
         ax.plot(1e3 * t[keep], 1e9 * e[keep], color=COLORS.get(c), lw=1.2, label=LABELS.get(c, c))
         if c == "niasa" or e_end is None:
             e_end, t_ideal = e[0], t[keep]
+    assert e_end is not None  # set by the first controller of the loop
     ax.plot(1e3 * t_ideal, 1e9 * experiment.ideal_response(t_ideal, e_end, tau_d), "k--", lw=1.1,
             label=f"ideal e(T)·exp(−(t−T)/τ_d), τ_d = {1e3 * tau_d:g} ms")
     ax.axhspan(-tol_nm, tol_nm, color="0.85", zorder=0, label=f"±{tol_nm:g} nm")

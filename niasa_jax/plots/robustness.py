@@ -39,8 +39,8 @@ def _heat(ax, values: np.ndarray, rows: list[float], taus: list[float], cmap: st
         for j in range(values.shape[1]):
             v = values[i, j]
             txt = "–" if not np.isfinite(v) else fmt.format(v)
-            if masked[i, j]:
-                txt = f"✗{100 * unsettled[i, j]:.0f}%"
+            if masked[i, j]:  # only where unsettled was given
+                txt = f"✗{100 * unsettled[i, j]:.0f}%"  # type: ignore[index]
             elif unsettled is not None and unsettled[i, j] > 0:
                 txt += "*"
             ax.text(j, i, txt, ha="center", va="center", fontsize=6, color="k")

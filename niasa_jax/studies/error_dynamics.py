@@ -65,7 +65,7 @@ from __future__ import annotations
 
 import math
 from functools import partial
-from typing import NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -73,7 +73,7 @@ import numpy as np
 
 from ..errors import NiasaError, require
 
-Array = jax.Array
+Array = Any  # a jax.Array, or NumPy arrays and Python numbers where a function takes them
 
 
 class TableI(NamedTuple):
@@ -584,25 +584,25 @@ def robust_stability_results(
     Defaults: δ on (−1, 10] (−0.95 … 10, 16 values), τ_d = 1 … 20 ms (8 values), horizon 400 ms.
     ``None`` entries mark "not settled".
     """
-    deltas = np.asarray(
+    delta_arr = np.asarray(
         deltas if deltas is not None else [-0.95, -0.9, -0.75, -0.5, -0.25, 0, 0.25, 0.5, 1, 1.5, 2, 3, 4, 6, 8, 10], float
     )
     taus_ms = np.asarray(tau_ms if tau_ms is not None else [1, 2, 3, 4, 6, 8, 12, 20], float)
-    require(bool(np.all(deltas > -1)), "robust_stability_results: every delta must be > -1")
+    require(bool(np.all(delta_arr > -1)), "robust_stability_results: every delta must be > -1")
     require(bool(np.all(taus_ms > 0)), "robust_stability_results: tau_ms must be > 0")
-    ml = massless_stability(deltas, massless_tau_ms * 1e-3, horizon=min(horizon_ms, 40 * massless_tau_ms) * 1e-3, p=p, dt=dt)
-    rm = ringing_map(deltas, taus_ms * 1e-3, horizon=horizon_ms * 1e-3, p=p, dt=dt)
+    ml = massless_stability(delta_arr, massless_tau_ms * 1e-3, horizon=min(horizon_ms, 40 * massless_tau_ms) * 1e-3, p=p, dt=dt)
+    rm = ringing_map(delta_arr, taus_ms * 1e-3, horizon=horizon_ms * 1e-3, p=p, dt=dt)
     lst = lambda a: [[_none(float(v)) for v in row] for row in a]  # noqa: E731
     return {
         "massless": {
             "tau_ms": massless_tau_ms,
-            "delta": deltas.tolist(),
+            "delta": delta_arr.tolist(),
             "final_rel_error": ml["final_rel"].tolist(),
             "monotone": ml["monotone"].tolist(),
             "converged": ml["converged"].tolist(),
         },
         "with_mass": {
-            "delta": deltas.tolist(),
+            "delta": delta_arr.tolist(),
             "tau_ms": taus_ms.tolist(),
             "horizon_ms": horizon_ms,
             "tol_nm": rm["tol_nm"],

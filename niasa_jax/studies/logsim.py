@@ -97,6 +97,8 @@ def simulate_log(n_moves: int = 20, seed: int = 0, *, sigma: float = 8e6, f_c: f
     fparams = friction_params(friction, sigma, f_c, shape=shape)
     ctl = DEFAULTS["controller"]  # the study defaults: Table I gains, the experiment's NIASA settings
     kp, kd, tau_d = ctl["kp_N_per_m"], ctl["kd_Ns_per_m"], ctl["tau_d_s"]
+    ctrl: Any  # NIASA or PID: the one controller interface (init, step)
+    cparams: Any
     if controller == "niasa":
         ctrl, cparams = NIASA(), NIASAParams(*map(jnp.asarray, (kp, kd, tau_d, ctl["sigma_hat_N_per_m"], ctl["f_c_hat_N"],
                                                                 2 * encoder_resolution,

@@ -107,6 +107,7 @@ def with_controller(cfg: dict[str, Any], values: dict[str, float]) -> dict[str, 
 
 def _set_controller(study: Any, p: Any, values: dict[str, jax.Array]) -> Any:
     c = p.controller
+    ctrl: NIASAParams | PIDParams
     if study.controller == "niasa":
         ctrl = NIASAParams(values.get("kp", c.kp), values.get("kd", c.kd), values.get("tau_d", c.tau_d),
                            values.get("sigma_hat", c.sigma_hat), values.get("f_c_hat", c.f_c_hat), c.play_half_width,

@@ -27,7 +27,7 @@ from ...errors import NiasaError
 DEFAULT_DELTAS = "-0.5,0,0.5,1"
 FAST_MOVES = 24
 FAST_HORIZON_MS = 80.0
-FAST_MAP = {"deltas": [-0.5, 0.0, 1.0], "tau_ms": [4.0, 10.0], "horizon_ms": 100.0}
+FAST_MAP: dict[str, Any] = {"deltas": [-0.5, 0.0, 1.0], "tau_ms": [4.0, 10.0], "horizon_ms": 100.0}
 FIGURES = {
     "fig3": "fig3_dahl.png",
     "fig7": "fig7_massless.png",
