@@ -29,7 +29,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ..config import load_config, resolved_ki
+from ..config import load_config
+from ..config.study import Study
 from ..engine.batch import reduction_pct, run_montecarlo, summarize, tolerance_key, trace_trials
 
 FIG10_TOLERANCES_NM = (3, 5, 10, 20, 50, 100)
@@ -46,12 +47,12 @@ PAPER = {
 }
 
 
-def experiment_config(tolerances_nm: Sequence[float] = FIG10_TOLERANCES_NM, overrides: dict | None = None) -> dict[str, Any]:
-    """The Section VI configuration (the package defaults) with the Fig. 10 tolerances [nm]."""
+def experiment_config(tolerances_nm: Sequence[float] = FIG10_TOLERANCES_NM, overrides: dict | None = None) -> Study:
+    """The Section VI study (the package defaults) with the Fig. 10 tolerances [nm]."""
     ov: dict[str, Any] = {"sim": {"tolerances_nm": [float(t) for t in tolerances_nm]}}
     for section, vals in (overrides or {}).items():
         ov.setdefault(section, {}).update(vals)
-    return load_config(None, ov)
+    return Study.from_dict(load_config(None, ov))
 
 
 def reduction_se_pct(base_s: np.ndarray, new_s: np.ndarray) -> float | None:
@@ -70,7 +71,7 @@ def reduction_se_pct(base_s: np.ndarray, new_s: np.ndarray) -> float | None:
     return float(100.0 * np.std(n - r * p, ddof=1) / (math.sqrt(p.size) * p.mean()))
 
 
-def run_experiment(cfg: dict[str, Any], moves: int, seed: int, *,
+def run_experiment(study: Study, moves: int, seed: int, *,
                    progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Simulate ``moves`` moves with PID, the same-τ PI baseline and PID + NIASA; Fig. 10 statistics.
 
@@ -79,7 +80,7 @@ def run_experiment(cfg: dict[str, Any], moves: int, seed: int, *,
     :func:`niasa_jax.engine.batch.summarize_tolerance` plus ``sem_ms`` (std/√settled, the sampling
     error of the mean) and ``inside_at_profile_end_fraction`` (moves already settled at T: time 0).
     """
-    res = run_montecarlo(cfg, list(CONTROLLERS), moves, seed, progress=progress)
+    res = run_montecarlo(study.to_dict(), list(CONTROLLERS), moves, seed, progress=progress)
     tols = res["tolerances_nm"]
     summary = {c: summarize(res["per_trial"][c], tols) for c in CONTROLLERS}
     for c in CONTROLLERS:
@@ -120,8 +121,9 @@ def typical_move(settle_time_s: np.ndarray, *others: np.ndarray) -> int:
     return int(np.argmin(score))
 
 
-def move_traces(cfg: dict[str, Any], seed: int, index: int, controllers: Sequence[str] = ("pid", "niasa")) -> dict[str, dict[str, Any]]:
+def move_traces(study: Study, seed: int, index: int, controllers: Sequence[str] = ("pid", "niasa")) -> dict[str, dict[str, Any]]:
     """Per-sample traces of move ``index`` under each controller: ``{ctrl: {name: 1-D array or scalar}}``."""
+    cfg = study.to_dict()
     out = {}
     for c in controllers:
         tr = trace_trials(cfg, c, seed, [index])
@@ -189,10 +191,10 @@ def describe_move(tr: dict[str, Any], tol_index: int = 0) -> dict[str, Any]:
     }
 
 
-def config_for_json(cfg: dict[str, Any]) -> dict[str, Any]:
-    """The configuration as plain JSON, with the factory PID's resolved integral gain added."""
+def config_for_json(study: Study) -> dict[str, Any]:
+    """The study as plain JSON, with the factory PID's resolved integral gain added."""
     import json
 
-    out = json.loads(json.dumps(cfg))
-    out["controller"]["ki_resolved_N_per_m_s"] = resolved_ki(cfg)
+    out = json.loads(json.dumps(study.to_dict()))
+    out["controller"]["ki_resolved_N_per_m_s"] = study.resolved_ki_N_per_m_s
     return out

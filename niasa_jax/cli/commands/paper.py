@@ -20,9 +20,12 @@ import re
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ...errors import NiasaError
+
+if TYPE_CHECKING:
+    from ...config.study import Study
 
 DEFAULT_DELTAS = "-0.5,0,0.5,1"
 FAST_MOVES = 24
@@ -197,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
     plots_paper.fig8_with_mass(out / FIGURES["fig8"], delta_keys, opt["tau_ms"], fig_h[1])
     steps.done()
 
-    cfg = experiment.experiment_config()
+    study = experiment.experiment_config()
     moves, seed = opt["moves"], opt["seed"]
     steps.start(f"Section VI experiment: {moves} moves x {len(experiment.CONTROLLERS)} controllers")
     total = moves * len(experiment.CONTROLLERS)
@@ -212,15 +215,15 @@ def run(args: argparse.Namespace) -> int:
 
         if bar.enabled:
             print("", flush=True)
-        ex = experiment.run_experiment(cfg, moves, seed, progress=tick)
+        ex = experiment.run_experiment(study, moves, seed, progress=tick)
     steps.done()
     tol_fig = [experiment.tolerance_key(t) for t in ex["tolerances_nm"]]
     k3 = 0  # the ±3 nm column (the smallest Fig. 10 tolerance)
 
     steps.start("typical move: traces for Figs. 5, 6, 11")
     idx = experiment.typical_move(ex["per_trial"]["pid"]["settle_time"][:, k3], ex["per_trial"]["niasa"]["settle_time"][:, k3])
-    traces = experiment.move_traces(cfg, seed, idx, ("pid", "niasa"))
-    tau_d = float(cfg["controller"]["tau_d_s"])
+    traces = experiment.move_traces(study, seed, idx, ("pid", "niasa"))
+    tau_d = float(study.controller.tau_d_s)
     tol3 = float(ex["tolerances_nm"][k3])
     plots_experiment.fig11_settling_error(out / FIGURES["fig11"], traces, tau_d, tol3, k3,
                                           title=f"Typical settling after a 5 mm move (move {idx} of {moves}, Fig. 11)")
@@ -244,14 +247,14 @@ def run(args: argparse.Namespace) -> int:
         "reduction_se_pct": ex["reduction_se_pct"],
         "typical_move": typical,
         "paper": experiment.PAPER,
-        "config": experiment.config_for_json(cfg),
+        "config": experiment.config_for_json(study),
         "seconds": ex["seconds"],
     }
     write_json_atomic(out / "experiment.json", exp_json)
     plots_experiment.fig10_settling(out / FIGURES["fig10"], exp_json["controllers"],
                                     title=f"{moves} simulated 5 mm moves (seed {seed}): mean (solid) ± 1 std (dashed) (Fig. 10)")
     wall = time.perf_counter() - t_start
-    text = render_report(opt, ed, rs, exp_json, cfg, wall, f"{jax.local_device_count()} {jax.default_backend()}")
+    text = render_report(opt, ed, rs, exp_json, study, wall, f"{jax.local_device_count()} {jax.default_backend()}")
     from ...io_utils import atomic_path
 
     with atomic_path(out / "report.md") as tmp:
@@ -307,7 +310,7 @@ def _in_range(v: float | None, lo: float, hi: float) -> str:
     return "inside" if lo <= v <= hi else ("above" if v > hi else "below")
 
 
-def render_report(opt: dict, ed: dict, rs: dict, ex: dict, cfg: dict, wall: float, devices: str) -> str:
+def render_report(opt: dict, ed: dict, rs: dict, ex: dict, study: Study, wall: float, devices: str) -> str:
     """report.md: the reproduced numbers beside the paper's, what differs and why, the figures."""
     P = ex["paper"]
     c = ex["controllers"]
@@ -318,8 +321,8 @@ def render_report(opt: dict, ed: dict, rs: dict, ex: dict, cfg: dict, wall: floa
     pid3, nia3 = c["pid"][t3], c["niasa"][t3]
     tm = ex["typical_move"]
     ki = ex["config"]["controller"]["ki_resolved_N_per_m_s"]
-    kp = float(cfg["controller"]["kp_N_per_m"])
-    tau_d = float(cfg["controller"]["tau_d_s"])
+    kp = float(study.controller.kp_N_per_m)
+    tau_d = float(study.controller.tau_d_s)
     cmd = f"niasa paper --out {opt['out']}" + (" --fast" if opt["fast"] else "") + \
         f" --moves {ex['moves']} --seed {ex['seed']} --deltas {','.join(s for s, _ in opt['deltas'])} --tau-ms {opt['tau_ms']:g}"
     L: list[str] = []
@@ -330,7 +333,7 @@ def render_report(opt: dict, ed: dict, rs: dict, ex: dict, cfg: dict, wall: floa
       + "\n")
     a("## Section VI: the experiment (Fig. 10)\n")
     a(f"{ex['moves']} simulated 5 mm moves up and down the 100 mm travel (m = 1.8 kg, 8 kHz, profile "
-      f"{1e3 * cfg['move']['duration_s']:.0f} ms), each with its own Dahl σ (log-uniform 4–16 N/µm), F_C (≈ 0.62 N), "
+      f"{1e3 * study.move.duration_s:.0f} ms), each with its own Dahl σ (log-uniform 4–16 N/µm), F_C (≈ 0.62 N), "
       "initial friction state, start, direction and acceleration-feedforward mass error (uniform ±20 %). "
       "Controllers: the factory-like PID; the same PID with NIASA (σ̂ = 4 N/µm, F̂_C = 0.6 N, τ_d = 10 ms); and, "
       "as a second baseline, the same PID with the same-τ integral gain k_I = k_P/τ_d (NIASA with σ̂ = 0). "
@@ -362,8 +365,8 @@ def render_report(opt: dict, ed: dict, rs: dict, ex: dict, cfg: dict, wall: floa
       f"the paper's Fig. 5 example ({P['fig5_profile_end_ms']:.0f} ms → {P['fig5_settled_at_ms']:.0f} ms). The paper's 188 ms is "
       "one move, not a mean; our moves spread widely (std comparable to the mean), and our typical move (the one "
       f"closest to both the PID and the NIASA median, move {tm['index']}) settles in {_f(tm['pid']['settle_ms'])} ms with PID and "
-      f"{_f(tm['niasa']['settle_ms'])} ms with PID + NIASA ({1e3 * cfg['move']['duration_s']:.0f} ms → "
-      f"{_f(None if tm['pid']['settle_ms'] is None else 1e3 * cfg['move']['duration_s'] + tm['pid']['settle_ms'], 0)} ms).")
+      f"{_f(tm['niasa']['settle_ms'])} ms with PID + NIASA ({1e3 * study.move.duration_s:.0f} ms → "
+      f"{_f(None if tm['pid']['settle_ms'] is None else 1e3 * study.move.duration_s + tm['pid']['settle_ms'], 0)} ms).")
     a(f"- PID + NIASA to ±{t3} nm: {_f(nia3['mean_ms'])} ± {_f(nia3['std_ms'])} ms; the ideal first-order response "
       f"(eq. 14, τ_d = {1e3 * tau_d:g} ms) needs τ_d·ln(|e(T)|/tol), e.g. {1e3 * tau_d * math.log(100 / 3):.0f} ms from 100 nm.")
     a("")
