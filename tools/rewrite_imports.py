@@ -181,9 +181,9 @@ def _in_quotes(m: re.Match[str], line: str) -> bool:
 
 
 def _keep_dotted(m: re.Match[str], line: str) -> bool:
-    # ``niasa_jax.montecarlo(`` / ``nj.montecarlo`` is the API function, not the engine module
-    end = m.end()
-    return m.group(0) == "niasa_jax.montecarlo" and end < len(line) and line[end] == "("
+    # A bare ``niasa_jax.montecarlo`` in prose or a call is the API function, not the engine module;
+    # with an attribute (``niasa_jax.montecarlo.run_trials``) or as a quoted module name it is the engine.
+    return m.group(0) == "niasa_jax.montecarlo" and not _in_quotes(m, line)
 
 
 def main(argv: list[str]) -> int:
