@@ -11,9 +11,11 @@ import pytest
 import reference_maxwell as RM
 import reference_servo as RS
 from helpers import trial_params
-from niasa_jax.control import PID
-from niasa_jax.friction import MODELS, friction_params
-from niasa_jax.simulate import SimConfig, simulate
+from niasa_jax.models.control import PID
+from niasa_jax.models.friction import MODELS
+from niasa_jax.models.friction import friction_params
+from niasa_jax.engine.simulate import SimConfig
+from niasa_jax.engine.simulate import simulate
 
 N_STEPS = 2400  # 0.3 s: the 154 ms move and 146 ms of settling
 SIGMA, FC = 8e6, 0.62

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from niasa_jax import experiment
+from niasa_jax.studies import experiment
 from niasa_jax.cli import main
-from niasa_jax.commands import paper as paper_cmd
+from niasa_jax.cli.commands import paper as paper_cmd
 
 ROOT = Path(__file__).resolve().parents[1]
 # The paper (Section VI): "settling time reduced by 80.5 % to 87.4 %" over ±3 … ±100 nm; Fig. 5: the

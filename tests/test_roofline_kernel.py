@@ -26,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 import roofline_kernel as rk  # noqa: E402
 from niasa_jax.config import load_config  # noqa: E402
-from niasa_jax.montecarlo import build_study, run_trials, sample_params  # noqa: E402
-from niasa_jax.reference_numpy import simulate_numpy  # noqa: E402
+from niasa_jax.engine.batch import build_study, run_trials, sample_params  # noqa: E402
+from niasa_jax.engine.reference_numpy import simulate_numpy  # noqa: E402
 
 needs_numba = pytest.mark.skipif(not rk.HAVE_NUMBA, reason="compiled roofline kernel: Numba is in the bench extra only "
                                  "(the uncompiled kernel's agreement test ran)")

@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
 
     from identification.convert import convert, parse_meta
     from niasa_jax.errors import NiasaError
-    from niasa_jax.outputs import check_file
+    from niasa_jax.cli.outputs import check_file
 
     if os.path.exists(args.out) and os.path.exists(args.file) and os.path.samefile(args.out, args.file):
         raise NiasaError(f"--out '{args.out}' is the input file; give another name")
