@@ -299,21 +299,54 @@ def fleet_overrides(plants: Sequence[Plant], spread: str = "ci") -> dict[str, di
     return out
 
 
-def with_plant(study: Any, plant: Any, spread: str = "ci", *, pooled: bool = False) -> Any:
-    """``study`` with the identified plant(s) as its simulated stage (see :meth:`niasa_jax.Study.with_plant`)."""
+def with_plant(study: Any, plant: Any, spread: str = "ci", *, pooled: bool = False, allow_unusable: bool = False) -> Any:
+    """``study`` with the identified plant(s) as its simulated stage (see :meth:`niasa_jax.Study.with_plant`).
+
+    A fit the identifier marked not usable is refused with its reason (one line) unless
+    ``allow_unusable`` (``niasa montecarlo --plant`` simulates it with a warning instead)."""
     plants = as_plants(plant, pooled=pooled)
+    if not allow_unusable:
+        for p in plants:
+            if not p.usable:
+                raise NiasaError(f"{p.source}: the identifier marked this fit not usable ({p.reason}); "
+                                 "pass allow_unusable=True to simulate it anyway")
     return study.replace(**fleet_overrides(plants, spread))
+
+
+def _identify_document(obj: Any) -> Mapping[str, Any] | None:
+    """The JSON document of an ``identification.Identification`` (duck-typed: this package does not
+    import ``identification``), else None."""
+    doc = getattr(obj, "document", None)
+    return doc if isinstance(doc, Mapping) and not isinstance(obj, Mapping) else None
+
+
+def nominal_of(source: Any) -> dict[str, float]:
+    """σ̂ and F̂_C for the controller from ``niasa identify``'s result: a ``nominal.json`` path, its
+    loaded dict or an ``identification.Identification``; an unusable fit is refused with its reason."""
+    if isinstance(source, (str, os.PathLike)):
+        return read_nominal(source)
+    doc = _identify_document(source)
+    if doc is None and isinstance(source, Mapping):
+        doc = source
+    if doc is None:
+        raise NiasaError("a nominal model must be a nominal.json path, its loaded dict or an identification.Identification, "
+                         f"got {type(source).__name__}")
+    return _nominal_block(doc, "the identify result")
 
 
 def as_plants(plant: Any, *, pooled: bool = False) -> list[Plant]:
     """A :class:`Plant`, a path, an identify document, or a list of these -> a flat list of plants."""
     if isinstance(plant, Plant):
         return [plant]
+    doc = _identify_document(plant)
+    if doc is not None:
+        return read_plants(doc, pooled=pooled)
     if isinstance(plant, (str, os.PathLike, Mapping)):
         return read_plants(plant, pooled=pooled)
     if isinstance(plant, Sequence):
         return [p for item in plant for p in as_plants(item, pooled=pooled)]
-    raise NiasaError(f"a plant must be a nominal.json path, an identify document or a niasa_jax.config.plant.Plant, got {type(plant).__name__}")
+    raise NiasaError("a plant must be a nominal.json path, an identify document, an identification.Identification "
+                     f"or a niasa_jax.config.plant.Plant, got {type(plant).__name__}")
 
 
 def read_nominal(path: str | os.PathLike[str]) -> dict[str, float]:
@@ -325,17 +358,22 @@ def read_nominal(path: str | os.PathLike[str]) -> dict[str, float]:
         raise NiasaError(f"nominal file '{path}' not found; create it with `niasa identify LOG.mcap --out {path}`") from None
     except json.JSONDecodeError as exc:
         raise NiasaError(f"nominal file '{path}' is not valid JSON: {exc}") from None
-    nom = data.get("nominal") if isinstance(data, dict) else None
-    if not isinstance(nom, dict):
-        raise NiasaError(f"nominal file '{path}' has no 'nominal' block; expected the output of `niasa identify`")
+    return _nominal_block(data, f"nominal file '{path}'")
+
+
+def _nominal_block(data: Any, what: str) -> dict[str, float]:
+    """The controller's σ̂, F̂_C from an identify document's ``nominal`` block (``what`` names it)."""
+    nom = data.get("nominal") if isinstance(data, Mapping) else None
+    if not isinstance(nom, Mapping):
+        raise NiasaError(f"{what} has no 'nominal' block; expected the output of `niasa identify`")
     if not nom.get("usable", False):
-        raise NiasaError(f"nominal file '{path}' is marked not usable ({nom.get('reason', 'no reason given')}); "
+        raise NiasaError(f"{what} is marked not usable ({nom.get('reason', 'no reason given')}); "
                          "fix the fit or set controller.sigma_hat_N_per_m / f_c_hat_N in a --config file")
     out = {}
     for key in ("sigma_hat_N_per_m", "f_c_hat_N"):
         v = nom.get(key)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and math.isfinite(v)):
-            raise NiasaError(f"nominal file '{path}': field 'nominal.{key}' must be a positive number, got {v!r}")
+            raise NiasaError(f"{what}: field 'nominal.{key}' must be a positive number, got {v!r}")
         out[key] = float(v)
     return out
 

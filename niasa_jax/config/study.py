@@ -394,19 +394,32 @@ class Study:
                       else v)
         return dataclasses.replace(self, **out)
 
-    def with_plant(self, plant: Any, spread: str = "ci", *, pooled: bool = False) -> "Study":
+    def with_plant(self, plant: Any, spread: str = "ci", *, pooled: bool = False, allow_unusable: bool = False) -> "Study":
         """A copy whose simulated stage is an identified plant (``niasa montecarlo --plant``).
 
-        ``plant``: a ``nominal.json`` path from ``niasa identify``, its loaded dict, a
-        :class:`niasa_jax.config.plant.Plant`, or a list of these (several logs: a fleet distribution over
+        ``plant``: an ``identification.Identification``, a ``nominal.json`` path from ``niasa
+        identify``, its loaded dict, a :class:`niasa_jax.config.plant.Plant`, or a list of these (several logs: a fleet distribution over
         their fits).  The friction model, its parameters, the mass and the viscous term replace the
         ``friction`` and ``stage`` keys they name; ``spread="ci"`` draws them per trial from normals
         matching the 95 % intervals, ``"none"`` takes the point values; ``pooled`` takes a multi-log
-        file's pooled fit.  See :mod:`niasa_jax.config.plant`.
+        file's pooled fit; a fit marked not usable is refused with its reason unless
+        ``allow_unusable``.  See :mod:`niasa_jax.config.plant`.
         """
         from .plant import with_plant
 
-        return with_plant(self, plant, spread, pooled=pooled)
+        return with_plant(self, plant, spread, pooled=pooled, allow_unusable=allow_unusable)
+
+    def with_nominal(self, nominal: Any) -> "Study":
+        """A copy whose controller uses the identified nominal model (``niasa montecarlo --nominal``).
+
+        ``nominal``: an ``identification.Identification`` (``identification.identify(...)``), a
+        ``nominal.json`` path from ``niasa identify`` or its loaded dict.  Sets
+        ``controller.sigma_hat_N_per_m`` and ``controller.f_c_hat_N``; a fit the identifier marked
+        not usable is refused with its reason (:class:`~niasa_jax.errors.NiasaError`).
+        """
+        from .plant import nominal_of
+
+        return self.replace(controller=nominal_of(nominal))
 
     def to_dict(self) -> dict[str, Any]:
         """The plain nested dict (what ``niasa montecarlo`` writes as the JSON's ``config``)."""

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -139,6 +140,17 @@ def load_per_trial(directory: str | Path, controller: str) -> dict[str, np.ndarr
 
 # ----------------------------------------------------------------------------------------------
 # The run
+
+
+def until_ci_block(target: float, reached: float | None) -> dict[str, Any]:
+    """The JSON's ``until_ci`` block; an undefined interval (a band where no trial of a controller
+    settled: its half-width is infinite) is ``null`` with the reason, never ``Infinity``."""
+    block: dict[str, Any] = {"target_half_width_pct": float(target),
+                             "reached": bool(reached is not None and reached < target),
+                             "max_half_width_pct": reached if reached is not None and math.isfinite(reached) else None}
+    if reached is not None and not math.isfinite(reached):
+        block["reason"] = "a reduction's interval is undefined: in some band no trial of a controller settled within the record"
+    return block
 
 
 def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, *,
@@ -265,9 +277,7 @@ def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: 
         "trial_steps_per_s": computed_trials * n_steps / run_s if run_s > 0 and computed_trials else None,
         "chunks": {"computed": computed, "reused": reused, "size": chunk},
         "output_errors": errors,
-        "until_ci": None if until_ci is None else {"target_half_width_pct": float(until_ci),
-                                                    "reached": bool(reached is not None and reached < until_ci),
-                                                    "max_half_width_pct": reached},
+        "until_ci": None if until_ci is None else until_ci_block(until_ci, reached),
     }
     if keep_trials:
         out["compact"] = {c: {k: (np.concatenate([a[k] for a in kept[c]]) if kept[c] else

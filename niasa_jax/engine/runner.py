@@ -185,6 +185,8 @@ def montecarlo(study: Study | None = None, trials: int = 2000, seed: int = 0,
     import jax
 
     from .fleet import gather_compact, gather_stats, run_study, split_indices, summaries
+    from .batch import padded_chunk_size
+    from .budget import MAX_TRIALS, check_budget
     from ..progress import Progress
 
     t0 = time.perf_counter()
@@ -200,7 +202,13 @@ def montecarlo(study: Study | None = None, trials: int = 2000, seed: int = 0,
     nproc, pid = jax.process_count(), jax.process_index()
     check_until_ci(ctrls, until_ci, nproc)
     keep = trials <= KEEP_TRIALS_UP_TO if keep_trials is None else bool(keep_trials)
+    if trials > MAX_TRIALS:  # before split_indices allocates them
+        check_budget(cfg, trials, len(ctrls), 1, keep_trials=keep)
     indices = split_indices(trials, nproc, pid)
+    chunk = padded_chunk_size(int(cfg["sim"]["chunk_size"]), len(indices), len(devices) if devices is not None else jax.local_device_count())
+    # refuse what cannot fit before anything is allocated or compiled; say what was clamped, what is long
+    for line in check_budget(cfg, trials, len(ctrls), chunk, keep_trials=keep).notes:
+        (note or (lambda m: None))(line)
     ck = None if checkpoint is None else (Path(checkpoint) / f"process-{pid}-of-{nproc}" if nproc > 1 else Path(checkpoint))
     bar = (contextlib.nullcontext() if callable(progress) else
            Progress(len(indices) * len(ctrls), "trials", enabled=None if progress and pid == 0 else False))

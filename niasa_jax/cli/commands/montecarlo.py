@@ -193,7 +193,8 @@ def run(args: argparse.Namespace) -> int:
         if u is not None:
             worst = u["max_half_width_pct"]
             print(f"--until-ci {args.until_ci:g}: " + (f"reached after {result.trials} trials" if u["reached"] else
-                  f"not reached within --trials {trials} (widest half-width {worst:.2f} points)"))
+                  f"not reached within --trials {trials} (widest half-width " +
+                  (f"{worst:.2f} points)" if worst is not None else "undefined: " + u.get("reason", "") + ")")))
     failures = list(info["output_errors"])
     if args.out is not None:
         doc["seconds"] = time.perf_counter() - t_cmd  # the whole command
