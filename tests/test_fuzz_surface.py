@@ -158,3 +158,9 @@ def test_montecarlo_arguments_end_in_a_result_or_one_line(trials, seed_, control
         assert str(exc) and "\n" not in str(exc), str(exc)
     else:
         assert r.trials == trials and all(math.isfinite(v) for v in r.reduction_pct.values()) if r.reduction_pct else True
+
+
+def test_full_traces_that_cannot_fit_are_refused_before_allocating():
+    study = nj.Study.from_dict({"sim": {"record_s": 1e6}})
+    with pytest.raises(NiasaError, match="full traces of 10 trial"):
+        nj.trace(study, indices=range(10))

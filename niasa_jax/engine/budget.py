@@ -117,3 +117,20 @@ def check_budget(cfg: dict[str, Any], trials: int, controllers: int, chunk: int,
                      f"{b.trial_steps // max(trials * controllers, 1)} servo steps): about {_duration(b.seconds)} on a "
                      f"2-core CPU at ~{STEPS_PER_S_ESTIMATE:.0e} steps/s; interrupt with Ctrl-C (--checkpoint DIR resumes)")
     return Budget(b.memory_bytes, b.trial_steps, b.seconds, b.chunk, tuple(notes))
+
+
+#: floats per servo step of one traced trial and controller (:func:`niasa_jax.trace`)
+TRACE_FLOATS_PER_STEP = 7
+
+
+def check_trace_budget(cfg: dict[str, Any], traces: int, controllers: int, *, memory_limit_bytes: int | None = None) -> int:
+    """Refuse full traces that would not fit in memory (one line); else their bytes."""
+    sim = cfg["sim"]
+    n_steps = int(round(float(sim["record_s"]) * float(sim["servo_rate_hz"])))
+    need = traces * controllers * (n_steps + 1) * TRACE_FLOATS_PER_STEP * 8
+    limit = physical_memory_bytes() if memory_limit_bytes is None else memory_limit_bytes
+    if limit is not None and need > limit:
+        raise NiasaError(f"full traces of {traces} trial(s) × {controllers} controller(s) need about {_human(need)}, more than "
+                         f"this machine's {_human(limit)}: {n_steps:.3g} servo steps each (sim.record_s × sim.servo_rate_hz); "
+                         "trace fewer trials (--traces) or a shorter record")
+    return need

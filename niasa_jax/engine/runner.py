@@ -282,12 +282,15 @@ def trace(study: Study | None = None, indices: Sequence[int] = (0,), seed: int =
     import jax
 
     from .batch import trace_trials
+    from .budget import check_trace_budget
 
     study = Study() if study is None else study
     idx = tuple(int(i) for i in indices)
     if not idx or min(idx) < 0:
         raise NiasaError(f"indices must be trial numbers >= 0, got {indices!r}")
     cfg = study.to_dict()
+    ctrls = _controllers(controllers)
+    check_trace_budget(cfg, len(idx), len(ctrls))
     with jax.enable_x64(True):
-        data = {c: trace_trials(cfg, c, int(seed), list(idx)) for c in _controllers(controllers)}
+        data = {c: trace_trials(cfg, c, int(seed), list(idx)) for c in ctrls}
     return Traces(study=study, seed=int(seed), indices=idx, data=data)
