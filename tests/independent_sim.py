@@ -38,6 +38,22 @@ The logged force is $u_k + u_0 + n_k$ (offset $u_0$, Gaussian noise $n_k$); the 
 $u_0$ or $n_k$.  The disturbance $d$ is a constant plus an optional random force held per servo
 period (AR(1) with correlation time ``disturbance_tau_s``), never logged.
 
+Effects of real machines (issue 21), each off by default:
+
+* **Asymmetric and velocity-dependent Coulomb level** (Dahl, $i = 1$): the level is
+  $F_{C,s}\,g(v)$ with $F_{C,+}$ = ``f_c``, $F_{C,-}$ = ``f_c_negative`` and the Stribeck factor
+  $g(v) = 1 + (F_S/F_C - 1)e^{-(v/v_s)^2}$; along a stage $F' = sL - (sL - F)e^{-\sigma|\Delta x|/L}$
+  with $L = F_{C,s}\,g(v)$ at the stage's velocity (the exact solution for a constant level).
+* **Compliant transmission with lost motion**: a motor mass $m_m$ (``motor_mass``, the actuator
+  and the disturbance act on it) and the load $m$ (``mass``, friction and $b$ act on it), joined by
+  $F_t = k\,\mathrm{dz}(x_m - x) + c\,(\dot x_m - \dot x)[\,|x_m - x| > \beta\,]$,
+  $\mathrm{dz}(\delta) = \operatorname{sgn}\delta\,\max(|\delta| - \beta, 0)$, $\beta$ = ``backlash``/2:
+  $m_m\ddot x_m = f + d - F_t$, $m\ddot x = F_t - F_r - b\dot x$; the encoder reads $x$ or $x_m$
+  (``encoder_side``).
+* **Load cell** (``load_cell``): the logged force is $F_t(t_k)$ (an instantaneous sample, so the
+  stage metadata says ``force_timing: sampled``) plus the offset, ``force_noise_std`` and the
+  cell's own noise ``load_cell_noise_std``.
+
 Move schedules: :func:`settle_and_dwell` (cycloidal 1–5 mm moves, alternating, 0.25 s dwell, no
 feedforward: issue 10's logs) and :func:`micro_moves` (log-uniform 1 µm … 5 mm with a 10 %-off
 feedforward mass, like ``niasa log`` makes).  Everything is vectorised over a batch of trials
@@ -88,6 +104,17 @@ class Truth:
     disturbance_std: float = 0.0  # random unlogged force, std [N]
     disturbance_tau_s: float = 0.0  # its correlation time [s] (0: white per servo period)
     x0: float = 0.05  # absolute start position [m]
+    # effects of real machines (issue 21); the defaults leave the plant above unchanged
+    f_c_negative: float = 0.0  # Dahl: Coulomb level for negative velocity [N] (0: = f_c, symmetric)
+    stribeck_ratio: float = 1.0  # Dahl: F_S / F_C of the velocity-dependent level g(v) [-] (1: none)
+    stribeck_v_s: float = 1e-3  # its Stribeck velocity [m/s]
+    transmission_stiffness: float = 0.0  # k of a spring between motor and load [N/m] (0: rigid, one mass)
+    transmission_damping: float = 0.0  # c in parallel with it, acting only in contact [N s/m]
+    motor_mass: float = 0.0  # the motor side of a compliant drive [kg] (``mass`` is then the load)
+    backlash: float = 0.0  # lost motion: the total gap of the transmission [m] (needs a stiffness)
+    encoder_side: str = "load"  # compliant drive: the encoder reads the "load" or the "motor"
+    load_cell: bool = False  # log the transmission force at t_k (a load cell) instead of the motor force
+    load_cell_noise_std: float = 0.0  # the load cell's own noise [N]
 
     def as_metadata(self) -> dict[str, str]:
         return {k: str(v) for k, v in dataclasses.asdict(self).items()}
@@ -171,10 +198,30 @@ ARRAY = types.SimpleNamespace(exp=np.exp, copysign=np.copysign, maximum=np.maxim
 
 
 class DahlLaw:
-    def __init__(self, sigma, f_c, shape, xp):
+    def __init__(self, sigma, f_c, shape, xp, f_c_negative=0.0, stribeck_ratio=1.0, stribeck_v_s=1e-3):
         self.r, self.f_c, self.shape, self.xp = sigma / f_c, f_c, shape, xp
         self.unit = bool(np.all(np.asarray(shape) == 1.0))
-        if self.unit:  # the common case as a closure over locals: the time loop's hot spot
+        fcn = np.where(np.asarray(f_c_negative) > 0, f_c_negative, f_c)
+        self.levels = bool(np.any(fcn != np.asarray(f_c)) or np.any(np.asarray(stribeck_ratio) != 1.0))
+        if self.levels:  # asymmetric and/or velocity-dependent level: the general exponential (i = 1 only)
+            if not self.unit:
+                raise ValueError("an asymmetric or Stribeck Dahl level needs shape 1")
+            if xp is SCALAR:
+                fcn = float(fcn)
+            mid, half = 0.5 * (f_c + fcn), 0.5 * (f_c - fcn)
+            sig, ratio, vs, exp, copysign, fabs = sigma, stribeck_ratio, stribeck_v_s, xp.exp, xp.copysign, xp.abs
+
+            def force(F, d, v=0.0, tau=None):
+                # the level at the stage's mean velocity d/τ (a midpoint rule along the stage: second
+                # order, where the end velocity would be first order); d = τ = 0: at v
+                if tau is not None and not (isinstance(tau, float) and tau == 0.0):
+                    v = d / xp.maximum(tau, 1e-300)
+                s = copysign(1.0, d)
+                level = (mid + half * s) * (1.0 + (ratio - 1.0) * exp(-(v / vs) ** 2))
+                return s * level - (s * level - F) * exp(-sig * fabs(d) / level)
+
+            self.force = force
+        elif self.unit:  # the common case as a closure over locals: the time loop's hot spot
             r, exp, copysign, fabs = self.r, xp.exp, xp.copysign, xp.abs
 
             def force(F, d, v=None, tau=None):
@@ -201,7 +248,7 @@ class DahlLaw:
         return sfc * (1.0 - y_new)
 
     def advance(self, F, d, v, h):
-        return self.force(F, d)
+        return self.force(F, d, v, h) if self.levels else self.force(F, d)
 
     def value(self, F):
         return F
@@ -278,7 +325,7 @@ class LuGreLaw:
 
 def _law(name: str, p: dict, xp, batch):
     if name == "dahl":
-        return DahlLaw(p["sigma"], p["f_c"], p["shape"], xp)
+        return DahlLaw(p["sigma"], p["f_c"], p["shape"], xp, p["f_c_negative"], p["stribeck_ratio"], p["stribeck_v_s"])
     if name == "maxwell_slip":
         return MaxwellLaw(p["sigma"], p["f_c"], int(np.max(p["n_elements"])), batch)
     if name == "lugre":
@@ -315,22 +362,68 @@ def rk4_period(law, xp, state, u, dist, p, T, n_sub, act_lag):
         a4 = (f1 + dist - law.force(fz, x4, v4, h) - b * v4) * minv
         dx = (h / 6.0) * (v + 2.0 * v2 + 2.0 * v3 + v4)
         v_new = v + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-        # a velocity reversal inside the substep: advance the friction to the extreme (velocity
-        # linear in time: at s = h v/(v − v'), displacement v s/2) and back, not along the net dx
-        if xp is SCALAR:
-            if v * v_new < 0.0:
-                s = h * v / (v - v_new)
-                fz = law.advance(law.advance(fz, 0.5 * v * s, 0.0, s), dx - 0.5 * v * s, v_new, h - s)
-            else:
-                fz = law.advance(fz, dx, v_new, h)
-        else:
-            rev = v * v_new < 0.0
-            s = np.where(rev, h * v / np.where(rev, v - v_new, 1.0), 0.0)
-            fz = law.advance(law.advance(fz, 0.5 * v * s, 0.0 * v, s), dx - 0.5 * v * s, v_new, h - s)
+        fz = _advance_friction(law, xp, fz, v, v_new, dx, h)
         v = v_new
         x = x + dx
         fa = f1
     return x, v, fz, fa
+
+
+def _advance_friction(law, xp, fz, v, v_new, dx, h):
+    """The friction state after a substep of displacement ``dx`` from velocity ``v`` to ``v_new``.
+
+    A velocity reversal inside the substep: advance the friction to the extreme (velocity linear in
+    time: at s = h v/(v − v'), displacement v s/2) and back, not along the net dx."""
+    if xp is SCALAR:
+        if v * v_new < 0.0:
+            s = h * v / (v - v_new)
+            return law.advance(law.advance(fz, 0.5 * v * s, 0.0, s), dx - 0.5 * v * s, v_new, h - s)
+        return law.advance(fz, dx, v_new, h)
+    rev = v * v_new < 0.0
+    s = np.where(rev, h * v / np.where(rev, v - v_new, 1.0), 0.0)
+    return law.advance(law.advance(fz, 0.5 * v * s, 0.0 * v, s), dx - 0.5 * v * s, v_new, h - s)
+
+
+def transmission_force(xp, delta, ddot, p):
+    r"""$F_t = k\,\mathrm{dz}(\delta) + c\,\dot\delta\,[|\delta| > \beta]$ [N] of the compliant drive at
+    motor-minus-load displacement ``delta`` [m] and its rate ``ddot`` [m/s] (module docstring)."""
+    e = xp.maximum(xp.abs(delta) - p["half_gap"], 0.0)
+    return p["transmission_stiffness"] * xp.copysign(e, delta) + p["transmission_damping"] * ddot * (e > 0)
+
+
+def rk4_two_mass_period(law, xp, state, u, dist, p, T, n_sub, act_lag):
+    """:func:`rk4_period` for the compliant drive: ``state`` = (x, v, friction state, actuator
+    force, x_m, v_m) with (x, v) the load and (x_m, v_m) the motor; the friction state follows the
+    load's displacement (module docstring)."""
+    x, v, fz, fa, xm, vm = state
+    h = T / n_sub
+    minv, mminv, b = p["minv"], p["mminv"], p["viscous"]
+    if act_lag:
+        e_half, e_full = math.exp(-0.5 * h / act_lag), math.exp(-h / act_lag)
+    for _ in range(n_sub):
+        if act_lag:
+            f0, fm, f1 = fa, u + (fa - u) * e_half, u + (fa - u) * e_full
+        else:
+            f0 = fm = f1 = u
+        d0 = xm - x
+        ft = transmission_force(xp, d0, vm - v, p)
+        am1, al1 = (f0 + dist - ft) * mminv, (ft - law.force(fz, 0.0 * x, v, 0.0) - b * v) * minv
+        x2, xm2, v2, vm2 = 0.5 * h * v, 0.5 * h * vm, v + 0.5 * h * al1, vm + 0.5 * h * am1
+        ft = transmission_force(xp, d0 + xm2 - x2, vm2 - v2, p)
+        am2, al2 = (fm + dist - ft) * mminv, (ft - law.force(fz, x2, v2, 0.5 * h) - b * v2) * minv
+        x3, xm3, v3, vm3 = 0.5 * h * v2, 0.5 * h * vm2, v + 0.5 * h * al2, vm + 0.5 * h * am2
+        ft = transmission_force(xp, d0 + xm3 - x3, vm3 - v3, p)
+        am3, al3 = (fm + dist - ft) * mminv, (ft - law.force(fz, x3, v3, 0.5 * h) - b * v3) * minv
+        x4, xm4, v4, vm4 = h * v3, h * vm3, v + h * al3, vm + h * am3
+        ft = transmission_force(xp, d0 + xm4 - x4, vm4 - v4, p)
+        am4, al4 = (f1 + dist - ft) * mminv, (ft - law.force(fz, x4, v4, h) - b * v4) * minv
+        dx = (h / 6.0) * (v + 2.0 * v2 + 2.0 * v3 + v4)
+        dxm = (h / 6.0) * (vm + 2.0 * vm2 + 2.0 * vm3 + vm4)
+        v_new = v + (h / 6.0) * (al1 + 2.0 * al2 + 2.0 * al3 + al4)
+        vm = vm + (h / 6.0) * (am1 + 2.0 * am2 + 2.0 * am3 + am4)
+        fz = _advance_friction(law, xp, fz, v, v_new, dx, h)
+        v, x, xm, fa = v_new, x + dx, xm + dxm, f1
+    return x, v, fz, fa, xm, vm
 
 
 # ------------------------------------------------------------------------------------------------
@@ -351,7 +444,9 @@ def simulate(truths: list[Truth] | Truth, schedules: list[Schedule] | Schedule, 
         absolute) [m], ``force`` (logged) [N], ``command`` (absolute) [m], ``true_position`` [m],
         ``velocity`` [m/s], ``friction_force`` [N], ``motor_force`` (what the plant got at t_k) [N],
         ``length`` (samples of each trial: the shorter schedules are padded by holding their last
-        move), and ``metadata`` (per trial: ``stage`` and ``truth`` records, strings).
+        move), and ``metadata`` (per trial: ``stage`` and ``truth`` records, strings); a compliant
+        drive adds ``motor_position`` (absolute) [m], ``motor_velocity`` [m/s] and
+        ``transmission_force`` $F_t$ [N].
     """
     single = isinstance(truths, Truth)
     truths = [truths] if single else list(truths)
@@ -360,7 +455,7 @@ def simulate(truths: list[Truth] | Truth, schedules: list[Schedule] | Schedule, 
     B = len(truths)
     if not (len(schedules) == len(seeds) == B):
         raise ValueError("one schedule and one seed per truth")
-    for key in ("friction", "force_timing", "servo_rate", "substeps", "actuator_tau_s", "n_elements"):
+    for key in ("friction", "force_timing", "servo_rate", "substeps", "actuator_tau_s", "n_elements", "encoder_side", "load_cell"):
         if len({getattr(t, key) for t in truths}) != 1:
             raise ValueError(f"every trial of a batch must share {key}")
     t0 = truths[0]
@@ -368,12 +463,26 @@ def simulate(truths: list[Truth] | Truth, schedules: list[Schedule] | Schedule, 
         raise ValueError("substeps must be >= 32")
     if t0.force_timing not in ("zoh", "sampled"):
         raise ValueError(f"force_timing must be 'zoh' or 'sampled', got {t0.force_timing!r}")
+    compliant = {t.transmission_stiffness > 0 for t in truths}
+    if len(compliant) != 1:
+        raise ValueError("every trial of a batch must be rigid, or every one compliant")
+    compliant = compliant.pop()
+    if any(t.backlash > 0 and t.transmission_stiffness <= 0 for t in truths):
+        raise ValueError("backlash needs a transmission_stiffness (the contact's)")
+    if compliant and any(t.motor_mass <= 0 for t in truths):
+        raise ValueError("a compliant drive needs motor_mass > 0")
+    if t0.load_cell and not compliant:
+        raise ValueError("load_cell measures the transmission force: it needs a compliant drive")
+    if t0.encoder_side not in ("load", "motor"):
+        raise ValueError(f"encoder_side must be 'load' or 'motor', got {t0.encoder_side!r}")
     scalar = single or B == 1
     xp = SCALAR if scalar else ARRAY
     batch = None if scalar else B
     p = {f.name: (getattr(t0, f.name) if scalar else np.array([getattr(t, f.name) for t in truths]))
-         for f in dataclasses.fields(Truth) if f.name not in ("friction", "force_timing")}
+         for f in dataclasses.fields(Truth) if f.name not in ("friction", "force_timing", "encoder_side", "load_cell")}
     p["minv"] = 1.0 / p["mass"]
+    p["mminv"] = 1.0 / p["motor_mass"] if compliant else 0.0
+    p["half_gap"] = 0.5 * p["backlash"]
     law = _law(t0.friction, p, xp, batch)
     T = 1.0 / t0.servo_rate
     n = int(math.ceil(max(s.t_end for s in schedules) / T))
@@ -406,16 +515,23 @@ def simulate(truths: list[Truth] | Truth, schedules: list[Schedule] | Schedule, 
             return q * round(xa / q) if q > 0 else xa
         return np.where(q > 0, np.where(q > 0, q, 1.0) * np.round(xa / np.where(q > 0, q, 1.0)), xa)
 
-    state = (0.0 * x0, 0.0 * x0, law.init(batch), 0.0 * x0)
+    state = (0.0 * x0, 0.0 * x0, law.init(batch), 0.0 * x0) + ((0.0 * x0, 0.0 * x0) if compliant else ())
     integral, prev_e = 0.0 * x0, 0.0 * x0
     kp, kd, ki, ffm = p["kp"], p["kd"], p["ki"], p["ff_mass"]
     lag = t0.actuator_tau_s if t0.force_timing == "sampled" else 0.0
-    step = plant_period or rk4_period
+    step = plant_period or (rk4_two_mass_period if compliant else rk4_period)
     shape = (n,) if scalar else (B, n)
-    out = {k: np.empty(shape) for k in ("position", "force", "true_position", "velocity", "friction_force", "motor_force")}
+    keys = ("position", "force", "true_position", "velocity", "friction_force", "motor_force")
+    keys += ("motor_position", "motor_velocity", "transmission_force") if compliant else ()
+    out = {k: np.empty(shape) for k in keys}
+    if t0.load_cell:  # the cell's own noise: a stream of its own
+        cell = np.stack([np.random.default_rng([sd, 3]).normal(0.0, 1.0, n) for sd in seeds])
+        cell *= np.array([tr.load_cell_noise_std for tr in truths])[:, None]
+        cell = cell[0].tolist() if scalar else cell
+    on_motor = t0.encoder_side == "motor"
     for k in range(n):
-        x, v, fz, fa = state
-        meas = encoder(x)
+        x, v, fz, fa = state[:4]
+        meas = encoder(state[4] if compliant and on_motor else x)
         r = (ref[k] if scalar else ref[:, k]) + x0
         e = r - meas
         integral = integral + T * ki * e
@@ -424,7 +540,15 @@ def simulate(truths: list[Truth] | Truth, schedules: list[Schedule] | Schedule, 
         d = dist[k] if scalar else dist[:, k]
         motor = (fa if lag else u)  # instantaneous motor force at t_k (ZOH: the new command)
         out["position"][..., k] = meas
-        out["force"][..., k] = motor + p["force_offset"] + (noise[k] if scalar else noise[:, k])
+        logged = motor
+        if compliant:
+            ft = transmission_force(xp, state[4] - x, state[5] - v, p)
+            out["motor_position"][..., k] = x0 + state[4]
+            out["motor_velocity"][..., k] = state[5]
+            out["transmission_force"][..., k] = ft
+            if t0.load_cell:
+                logged = ft + (cell[k] if scalar else cell[:, k])
+        out["force"][..., k] = logged + p["force_offset"] + (noise[k] if scalar else noise[:, k])
         out["true_position"][..., k] = x0 + x
         out["velocity"][..., k] = v
         out["friction_force"][..., k] = law.value(fz)
@@ -434,9 +558,10 @@ def simulate(truths: list[Truth] | Truth, schedules: list[Schedule] | Schedule, 
     meta = []
     for tr, s, sd, L in zip(truths, schedules, seeds, lengths):
         meta.append({
-            "stage": {"name": "independent simulator (tests/independent_sim.py)", "moving_mass_kg": str(tr.mass),
+            "stage": {"name": "independent simulator (tests/independent_sim.py)",
+                      "moving_mass_kg": str(tr.mass if tr.load_cell else tr.mass + (tr.motor_mass if compliant else 0.0)),
                       "encoder_resolution_m": str(tr.encoder), "servo_rate_hz": str(tr.servo_rate),
-                      "force_timing": tr.force_timing, "source": "tests/independent_sim.py"},
+                      "force_timing": "sampled" if tr.load_cell else tr.force_timing, "source": "tests/independent_sim.py"},
             "truth": {**tr.as_metadata(), "seed": str(sd), "moves": str(len(s.distance))},
         })
     res = {"t": t, "command": (np.asarray(ref) + (x0 if scalar else x0[:, None])), "length": lengths[0] if scalar else np.array(lengths),

@@ -161,3 +161,168 @@ def test_dahl_law_batch_mixing_unit_and_other_shapes_equals_each_alone():
         got = mixed.force(F, d)
     for j, (s, f, i) in enumerate(((8e6, 0.62, 1.0), (8e6, 0.62, 2.0), (5e6, 0.5, 0.5))):
         assert got[j] == pytest.approx(S.DahlLaw(s, f, i, np).force(F[j], d[j]), rel=1e-12)
+
+
+# ------------------------------------------------------------------------------------------------
+# effects of real machines (issue 21): the same solve_ivp reference, and closed forms
+
+
+def _level(p, v):
+    """The Dahl level L(v) of the module docstring: F_C+ or F_C- by the sign of v, times g(v)."""
+    fcn = p["f_c_negative"] if p["f_c_negative"] > 0 else p["f_c"]
+    base = p["f_c"] if v >= 0 else fcn
+    return base * (1.0 + (p["stribeck_ratio"] - 1.0) * math.exp(-((v / p["stribeck_v_s"]) ** 2)))
+
+
+def _dahl_levels_rhs(p, v, z):
+    (F,) = z
+    if v == 0:
+        return F, [0.0]
+    s = math.copysign(1.0, v)
+    return F, [p["sigma"] * v * (1.0 - s * F / _level(p, v))]  # dF/dx = σ(1 − F/(s L)), i = 1
+
+
+def _ivp_two_mass_period(law, xp, state, u, dist, p, T, n_sub, act_lag):
+    """The compliant drive's closed loop between samples by DOP853: y = [x, v, x_m, v_m, F, f_a]."""
+    x, v, fz, fa, xm, vm = state
+    k, c, beta = p["transmission_stiffness"], p["transmission_damping"], 0.5 * p["backlash"]
+
+    def f(t, y):
+        x_, v_, xm_, vm_, F, fa_ = y
+        d = xm_ - x_
+        gap = max(abs(d) - beta, 0.0)
+        ft = k * math.copysign(gap, d) + (c * (vm_ - v_) if gap > 0 else 0.0)
+        force = fa_ if act_lag else u
+        _, (dF,) = _dahl_levels_rhs(p, v_, (F,))
+        return [v_, (ft - F - p["viscous"] * v_) / p["mass"], vm_, (force + dist - ft) / p["motor_mass"], dF,
+                (u - fa_) / act_lag if act_lag else 0.0]
+
+    sol = solve_ivp(f, (0.0, T), [x, v, xm, vm, fz, fa], method="DOP853", rtol=1e-12, atol=[1e-16, 1e-13, 1e-16, 1e-13, 1e-13, 1e-13])
+    y = sol.y[:, -1]
+    return y[0], y[1], y[4], y[5], y[2], y[3]
+
+
+EFFECTS = {
+    "asymmetric": dict(f_c_negative=0.9),
+    "stribeck": dict(stribeck_ratio=1.5, stribeck_v_s=2e-3),
+    "compliant_motor_encoder": dict(transmission_stiffness=5e7, transmission_damping=300.0, motor_mass=0.6, mass=1.2,
+                                    encoder_side="motor"),
+    "load_cell": dict(transmission_stiffness=2e8, transmission_damping=300.0, motor_mass=0.6, mass=1.2, load_cell=True,
+                      force_timing="sampled"),
+}
+BACKLASH = dict(transmission_stiffness=2e8, transmission_damping=300.0, motor_mass=0.6, mass=1.2, backlash=100e-9,
+                encoder_side="motor", load_cell=True, force_timing="sampled")
+
+
+@pytest.mark.parametrize("kind", list(EFFECTS))
+def test_effects_agree_with_solve_ivp(kind):
+    tr = S.Truth(substeps=32, encoder=0.0, **EFFECTS[kind])
+    sch = _short_schedule()
+    ours = S.simulate(tr, sch, 1)
+    compliant = tr.transmission_stiffness > 0
+    ivp = S.simulate(tr, sch, 1, plant_period=_ivp_two_mass_period if compliant else _ivp_period(_dahl_levels_rhs, 1))
+    x, xr = ours["true_position"] - tr.x0, ivp["true_position"] - tr.x0
+    assert np.max(np.abs(x)) > 30e-6  # the moves happened
+    tol = 5e-12
+    assert np.max(np.abs(x - xr)) < tol, np.max(np.abs(x - xr))
+    if compliant:
+        xm, xmr = ours["motor_position"] - tr.x0, ivp["motor_position"] - tr.x0
+        assert np.max(np.abs(xm - xmr)) < tol, np.max(np.abs(xm - xmr))
+        assert np.max(np.abs(xm - x)) > 1e-8  # the spring did deflect
+    assert np.max(np.abs(ours["friction_force"] - ivp["friction_force"])) < 2e-5
+    assert np.max(np.abs(ours["force"] - ivp["force"])) < 2e-5
+
+
+def test_backlash_open_loop_agrees_with_solve_ivp():
+    """Lost motion, open loop (a closed loop hunting in the gap is too sensitive to compare
+    trajectories: 1e-15 m differences at a contact grow to tens of nm): a motor force of +3 N then
+    −3 N, from the middle of a 100 nm gap; RK4 of the compliant drive against DOP853, period by
+    period, through the contacts (the contact damping switches on there, which RK4 steps across)."""
+    tr = S.Truth(**{**BACKLASH, "load_cell": False})
+    p = {f: getattr(tr, f) for f in ("viscous", "transmission_stiffness", "transmission_damping", "motor_mass", "mass", "backlash",
+                                      "sigma", "f_c", "f_c_negative", "stribeck_ratio", "stribeck_v_s")}
+    p.update(minv=1 / tr.mass, mminv=1 / tr.motor_mass, half_gap=0.5 * tr.backlash)
+    law = S.DahlLaw(tr.sigma, tr.f_c, 1.0, S.SCALAR)
+    T = 1 / 8000
+
+    def run(n_sub):
+        a = b = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        gaps, worst = [], 0.0
+        for k in range(120):
+            u = 3.0 if k < 60 else -3.0
+            a = S.rk4_two_mass_period(law, S.SCALAR, a, u, 0.0, p, T, n_sub, 0.0)
+            b = _ivp_two_mass_period(law, S.SCALAR, b, u, 0.0, p, T, n_sub, 0.0)
+            worst = max(worst, abs(a[0] - b[0]), abs(a[4] - b[4]))
+            gaps.append(a[4] - a[0])
+        return a, gaps, worst
+
+    a, gaps, worst = run(64)
+    assert max(gaps) > 0.5 * tr.backlash and min(gaps) < -0.5 * tr.backlash  # both contacts were made
+    assert abs(a[0]) > 50e-6  # the load moved
+    # measured 0.47 nm on 58 um of travel at 64 substeps: the contacts make RK4 first order, so
+    # 4x the substeps cut it ~4x (0.13 nm), which the reference's own error could not do
+    assert worst < 1e-9, worst
+    assert run(256)[2] < 0.4 * worst
+
+
+def test_asymmetric_and_stribeck_levels_closed_forms():
+    """The Dahl law's levels: sliding ends at +F_C+ and −F_C−; the slope just after a reversal from
+    −F_C− is σ(1 + F_C−/F_C+); at a constant speed the level is F_C(1 + (F_S/F_C − 1)e^{−(v/v_s)²})."""
+    sigma, fp, fn = 8e6, 0.62, 0.9
+    law = S.DahlLaw(sigma, fp, 1.0, S.SCALAR, f_c_negative=fn)
+    assert law.force(0.0, 1e-3, 0.0) == pytest.approx(fp, rel=1e-12)
+    assert law.force(0.0, -1e-3, 0.0) == pytest.approx(-fn, rel=1e-12)
+    d = 1e-12
+    assert (law.force(-fn, d, 0.0) + fn) / d == pytest.approx(sigma * (1 + fn / fp), rel=1e-5)
+    assert (law.force(fp, -d, 0.0) - fp) / -d == pytest.approx(sigma * (1 + fp / fn), rel=1e-5)
+    st = S.DahlLaw(sigma, fp, 1.0, np, stribeck_ratio=1.5, stribeck_v_s=2e-3)
+    for v in (0.0, 1e-3, 2e-3, 1e-2):
+        assert st.force(np.float64(0.0), 1e-3, v) == pytest.approx(fp * (1 + 0.5 * math.exp(-((v / 2e-3) ** 2))), rel=1e-12)
+        assert st.force(np.float64(0.0), -1e-3, v) == pytest.approx(-fp * (1 + 0.5 * math.exp(-((v / 2e-3) ** 2))), rel=1e-12)
+    # the closed loop: at the end of a long move the friction sits at the level of its direction
+    rows = [(0.002, 0.0, 200e-6, 0.02), (0.05, 200e-6, -200e-6, 0.02)]
+    res = S.simulate(S.Truth(substeps=32, f_c_negative=fn), S._schedule(rows, 0.09), 1)
+    t = res["t"]
+    assert res["friction_force"][np.searchsorted(t, 0.02)] == pytest.approx(fp, rel=1e-6)
+    assert res["friction_force"][np.searchsorted(t, 0.068)] == pytest.approx(-fn, rel=1e-6)
+
+
+def test_load_cell_logs_the_transmission_force_and_its_own_noise():
+    """Without noise the logged force is F_t(t_k) (+ offset) exactly, F_t = k dz(x_m − x) + c(ẋ_m − ẋ) in
+    contact and 0 inside the gap; the cell's noise is its own stream with the stated std."""
+    kw = BACKLASH
+    sch = S.settle_and_dwell(np.random.default_rng(2), n_moves=2, dwell_s=0.02)
+    clean = S.simulate(S.Truth(substeps=32, force_offset=0.05, **kw), sch, 4)
+    d = clean["motor_position"] - clean["true_position"]
+    beta = 0.5 * kw["backlash"]
+    gap = np.maximum(np.abs(d) - beta, 0.0)
+    ft = kw["transmission_stiffness"] * np.copysign(gap, d) + kw["transmission_damping"] * (clean["motor_velocity"] - clean["velocity"]) * (gap > 0)
+    np.testing.assert_allclose(clean["force"], ft + 0.05, rtol=0, atol=1e-12)
+    assert np.any(gap == 0) and np.all(clean["force"][gap == 0] == 0.05)  # the gap: no force passes
+    assert np.max(np.abs(d)) > beta  # and contact was made
+    assert clean["metadata"]["stage"]["force_timing"] == "sampled"
+    assert clean["metadata"]["stage"]["moving_mass_kg"] == str(kw["mass"])  # the cell sees the load only
+    noisy = S.simulate(S.Truth(substeps=32, force_offset=0.05, load_cell_noise_std=0.02, **kw), sch, 4)
+    e = noisy["force"] - clean["force"]  # the same plant (the cell does not act on it): its noise alone
+    np.testing.assert_array_equal(noisy["true_position"], clean["true_position"])
+    assert np.std(e) == pytest.approx(0.02, rel=0.05) and abs(np.mean(e)) < 4 * 0.02 / math.sqrt(e.size)
+
+
+def test_two_mass_free_oscillation_closed_form():
+    """No friction, no force, a deflected spring: momentum is conserved and the relative motion
+    oscillates at ω = √(k(1/m_m + 1/m)) (RK4 of the compliant drive, one servo period at a time)."""
+    k, mm, ml = 5e7, 0.6, 1.2
+    p = {"minv": 1 / ml, "mminv": 1 / mm, "viscous": 0.0, "transmission_stiffness": k, "transmission_damping": 0.0, "half_gap": 0.0}
+    law = S.DahlLaw(1e-6, 1e-12, 1.0, S.SCALAR)  # friction of 1e-12 N: none
+    state = (0.0, 0.0, 0.0, 0.0, 1e-6, 0.0)
+    T, n = 1 / 8000, 400
+    rel, mom = [], []
+    for _ in range(n):
+        state = S.rk4_two_mass_period(law, S.SCALAR, state, 0.0, 0.0, p, T, 32, 0.0)
+        rel.append(state[4] - state[0])
+        mom.append(mm * state[5] + ml * state[1])
+    rel = np.array(rel)
+    assert np.max(np.abs(mom)) < 1e-12
+    w = math.sqrt(k * (1 / mm + 1 / ml))
+    tk = T * np.arange(1, n + 1)
+    np.testing.assert_allclose(rel, 1e-6 * np.cos(w * tk), rtol=0, atol=1e-11)
