@@ -297,7 +297,8 @@ def test_load_cell_logs_the_transmission_force_and_its_own_noise():
     beta = 0.5 * kw["backlash"]
     gap = np.maximum(np.abs(d) - beta, 0.0)
     ft = kw["transmission_stiffness"] * np.copysign(gap, d) + kw["transmission_damping"] * (clean["motor_velocity"] - clean["velocity"]) * (gap > 0)
-    np.testing.assert_allclose(clean["force"], ft + 0.05, rtol=0, atol=1e-12)
+    # F_t recomputed from the absolute positions (x0 = 5 cm: 7e-18 m resolution, x k = 2e8 N/m)
+    np.testing.assert_allclose(clean["force"], ft + 0.05, rtol=0, atol=1e-8)
     assert np.any(gap == 0) and np.all(clean["force"][gap == 0] == 0.05)  # the gap: no force passes
     assert np.max(np.abs(d)) > beta  # and contact was made
     assert clean["metadata"]["stage"]["force_timing"] == "sampled"
@@ -325,4 +326,5 @@ def test_two_mass_free_oscillation_closed_form():
     assert np.max(np.abs(mom)) < 1e-12
     w = math.sqrt(k * (1 / mm + 1 / ml))
     tk = T * np.arange(1, n + 1)
-    np.testing.assert_allclose(rel, 1e-6 * np.cos(w * tk), rtol=0, atol=1e-11)
+    # RK4's phase error, (ωh)^5/120 per substep at ωh = 0.044: 1.7e-5 rad over 12,800 substeps, 17 pm on 1 um
+    np.testing.assert_allclose(rel, 1e-6 * np.cos(w * tk), rtol=0, atol=3e-11)
