@@ -19,7 +19,11 @@ A fitted parameter is **not identified** when any of these holds:
   (displacement up to 3 F_C/σ from the reversal) is resolved by at least 5 moving samples;
 * σ only: the residual-structure check (:mod:`identification.structure`) finds model error: the
   misfit dominates the residual and would move σ by more than its interval and 1 %, or on moves it
-  was not fitted to it still predicts a force of more than 1 % of F_C.
+  was not fitted to it still predicts a force of more than 1 % of F_C;
+* σ and F_C: the fit check (:func:`identification.structure.fit_check`, ``diagnostics.fit_check``)
+  finds that the model does not explain the log: the force it leaves unexplained beyond a noise
+  floor estimated from the logged force alone exceeds 2 % of F_C (at 3 standard errors), whatever
+  the number of moves.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ from .intervals import (INTERVAL_METHODS, Z975, autocorrelation_factor, bootstra
                         jackknife_cov, sandwich_cov, t_quantile_975)
 from .logs import count_reversals
 from .model import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
-from .structure import features, structure_check, verdict
+from .structure import features, fit_check, fit_check_reason, residual_follows, structure_check, verdict
 from .structure import summary as model_error_summary
 
 __all__ = ["analyse", "autocorrelation_factor", "fit_block", "log_summary", "nominal_block", "plot_report"]
@@ -267,10 +271,17 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
         diag["moves"] = sandwich_cov(J, r, blocks)[1] + 1
         lo_u, hi_u, more = interval_u(lin, blocks, p, interval, p_alt=p_alt, n_boot=n_boot, seed=seed)
         diag.update(more)
-    check = None
+    check = Z = None
     if model_check and k and mask[0] and mask[1]:
-        check = structure_check(J, r, blocks, features(prep, float(p[0]), float(p[1])), N)
+        Z = features(prep, float(p[0]), float(p[1]))
+        check = structure_check(J, r, blocks, Z, N)
         diag["model_check"] = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in check.items()}
+    # the absolute verdict of fit (identification.structure.fit_check): against the log's own noise
+    fcheck = fit_check(r, w, prep.raw_force, prep.force_timing, float(p[1]), k)
+    if not fcheck["passed"] and p[0] > 0 and p[1] > 0:  # name what the residual follows (only then: it costs a regression)
+        fcheck = fit_check(r, w, prep.raw_force, prep.force_timing, float(p[1]), k,
+                           follows=residual_follows(J, r, prep, float(p[0]), float(p[1]), Z, idx.index(0) if 0 in idx else None))
+    diag["fit_check"] = fcheck
     mse = rss / max(N, 1.0)
     noise = mse * math.sqrt(2.0 * kappa / max(N, 1.0))
     diag["loss_noise_N2"] = noise
@@ -309,6 +320,8 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
             reasons.append("curvature", "curvature numerically zero")
         if min(rises) < noise:
             reasons.append("loss_insensitive", f"loss insensitive: x2 / x0.5 changes the MSE by {min(rises):.3g} N^2 < noise {noise:.3g} N^2")
+        if name in ("sigma", "f_c") and not fcheck["passed"]:
+            reasons.append("fit_check", fit_check_reason(fcheck))
         if name == "sigma" and check is not None:
             entry["model_error"] = model_error_summary(check, float(p[1]))  # σ is coordinate 0 (the check needs it fitted)
             why = verdict(check, float(p[1]), h)

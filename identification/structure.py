@@ -222,3 +222,142 @@ def verdict(check: dict, f_c: float, sigma_half_width: float,
     if not why:
         return None
     return "model error (residual-structure check): " + "; ".join(why) + "; " + hint
+
+
+# ------------------------------------------------------------------------------------------------
+# the fit check: does the model explain the force as far as the log's own noise allows?
+
+#: the threshold of the fit check: the force the model leaves unexplained beyond the noise floor,
+#: rms, as a fraction of F̂_C (chosen by measurement, ``benchmarks/identify_fit_check.py``)
+FIT_CHECK_REL_F_C = 0.02
+FIT_CHECK_Z = 3.0  # the unexplained variance must exceed the threshold by this many standard errors
+#: variance of the residual's noise part per unit variance of white noise on the logged force: the
+#: residual compares Z[u] with the model, and Z is (u_{k-1} + u_k)/2 (zoh) or the (1, 10, 1)/12
+#: average (sampled), :mod:`identification.model`; the model itself never sees the logged force
+NOISE_GAIN = {"zoh": 0.5, "sampled": (1.0 + 100.0 + 1.0) / 144.0}
+D3_GAIN = 20.0  # Var(Δ³n) / Var(n) for white n: 1 + 9 + 9 + 1
+#: what a residual that follows each group of feature columns points to (the reason's hint)
+FOLLOWS = {
+    "prerolling": "the displacement since the last reversal: lost motion, or a pre-rolling curve other than Dahl's",
+    "velocity": "the velocity: a Stribeck level or a damping Dahl lacks",
+    "direction": "the direction of motion: Coulomb levels that differ by direction",
+    "jerk": "the jerk (a force that leads or lags the motion): a compliant transmission, a wrong force timing or a force sensor's own dynamics",
+}
+
+
+def force_noise_floor(force: np.ndarray, weight: np.ndarray, force_timing: str = "zoh") -> dict:
+    r"""The logged force's white-noise level estimated **without the model**, from its third
+    differences: $\hat s^2 = \overline{(\Delta^3 u)^2}/20$ over runs of four used samples.  A smooth
+    force (moves, friction, the inertia a cycloid asks for) has a negligible third difference at a
+    servo rate; what remains is sensor noise and the drive's response to encoder quantisation, force
+    that no model of the low-passed motion can follow.  Returns the noise std [N], the floor of the
+    residual variance it implies ($\hat s^2$ × :data:`NOISE_GAIN`) [N²] and that floor's standard
+    error (from the third differences' own autocorrelation factor)."""
+    from .intervals import autocorrelation_factor
+
+    f = np.asarray(force, np.float64)
+    used = np.asarray(weight) > 0
+    if f.size < 8:
+        return {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": 0}
+    d3 = f[3:] - 3.0 * f[2:-1] + 3.0 * f[1:-2] - f[:-3]
+    ok = used[3:] & used[2:-1] & used[1:-2] & used[:-3]
+    d = d3[ok]
+    if d.size < 8:
+        return {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": int(d.size)}
+    s2 = float(np.mean(d * d)) / D3_GAIN
+    gain = NOISE_GAIN.get(force_timing, 1.0)
+    k = autocorrelation_factor(d)
+    return {"noise_std_N": math.sqrt(s2), "floor_N2": gain * s2, "floor_se_N2": gain * s2 * math.sqrt(2.0 * k / d.size),
+            "samples": int(d.size)}
+
+
+def _explained(Zt: np.ndarray, r: np.ndarray) -> float:
+    """Fraction of ‖r‖² explained by least squares on the columns ``Zt``."""
+    if Zt.shape[1] == 0:
+        return 0.0
+    beta, *_ = np.linalg.lstsq(Zt, r, rcond=1e-10)
+    fit = Zt @ beta
+    return float(fit @ fit) / max(float(r @ r), 1e-300)
+
+
+def residual_follows(J: np.ndarray, r: np.ndarray, prep, sigma: float, f_c: float, Z: np.ndarray | None = None,
+                     sigma_column: int | None = 0) -> dict:
+    """Which motion the residual follows beyond the fitted tangent space ``J``: the fraction of the
+    residual's sum of squares that each group of columns explains (least squares, J partialled
+    out): ``prerolling`` (the state columns of :func:`features`), ``velocity`` (its velocity and
+    Stribeck columns), ``direction`` (σ's tangent column ``sigma_column`` of J on the positive
+    branches only: a pre-rolling stiffness that differs by direction) and ``jerk`` (the derivative of
+    the low-passed acceleration: an inertial force that leads or lags, which m and the offset cannot
+    absorb)."""
+    tr = prep.traj
+    Z = features(prep, sigma, f_c) if Z is None else Z
+    w = np.asarray(tr.weight, np.float64)
+    s = np.sign(np.asarray(tr.disp))
+    jerk = np.gradient(np.asarray(tr.acceleration, np.float64)) * prep.sample_rate_hz
+    extra = [(s > 0) * J[:, sigma_column] if sigma_column is not None else np.zeros_like(w), jerk * w]
+    cols = np.concatenate([Z, np.stack(extra, axis=1)], axis=1)
+    Hinv = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True) if J.shape[1] else np.zeros((0, 0))
+    groups = {"prerolling": np.arange(STATE_FEATURES), "velocity": np.arange(STATE_FEATURES, Z.shape[1]),
+              "direction": np.array([Z.shape[1]]), "jerk": np.array([Z.shape[1] + 1])}
+    out = {}
+    for name, idx in groups.items():
+        sub = cols[:, idx]
+        Zt = sub - J @ (Hinv @ (J.T @ sub)) if J.shape[1] else sub
+        scale = np.sqrt(np.sum(Zt * Zt, axis=0))
+        keep = scale > 1e-9 * max(float(np.sqrt(np.sum(sub * sub, axis=0)).max(initial=0.0)), 1e-300)
+        out[name] = _explained(Zt[:, keep] / scale[keep], r) if keep.any() else 0.0
+    return out
+
+
+def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, force_timing: str, f_c: float, k: int,
+              follows: dict | None = None) -> dict:
+    r"""The absolute verdict of fit (``diagnostics.fit_check``): is the force residual ``r`` of a
+    fit with ``k`` parameters larger than the log's own noise allows?
+
+    $\hat v_r = \lVert r\rVert^2/(N - k)$, the noise floor $\hat v_0$ from
+    :func:`force_noise_floor` (model-free), the unexplained force $\hat e = \sqrt{\max(\hat v_r - \hat v_0, 0)}$
+    and its lower bound $\hat e_- = \sqrt{\max(\hat v_r - \hat v_0 - z\,\mathrm{se}, 0)}$ with
+    se the two estimates' standard errors in quadrature (each $v\sqrt{2\kappa/N}$, κ the
+    autocorrelation factor) and $z$ = :data:`FIT_CHECK_Z`.  The model does not explain the log
+    when $\hat e_-/|\hat F_C|$ exceeds :data:`FIT_CHECK_REL_F_C`: a friction model that misses
+    the force by more than that is not a nominal model, however many moves the log has.
+    ``follows`` (:func:`residual_follows`) names what the residual follows, for the reason."""
+    from .intervals import autocorrelation_factor
+
+    w = np.asarray(weight) > 0
+    ru = np.asarray(r, np.float64)[w]
+    n = max(ru.size, 1)
+    vr = float(ru @ ru) / max(n - k, 1)
+    kr = autocorrelation_factor(ru)
+    force = np.asarray(raw_force, np.float64) if raw_force is not None else None
+    nf = force_noise_floor(force, weight, force_timing) if force is not None else \
+        {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": 0}
+    excess = vr - nf["floor_N2"]
+    se = math.hypot(vr * math.sqrt(2.0 * kr / n), nf["floor_se_N2"])
+    fc = max(abs(float(f_c)), 1e-300)
+    stat = math.sqrt(max(excess, 0.0)) / fc
+    lower = math.sqrt(max(excess - FIT_CHECK_Z * se, 0.0)) / fc
+    refuse = bool(lower > FIT_CHECK_REL_F_C)
+    out = {"method": "residual variance against the force noise floor from the logged force's third differences (model-free)",
+           "statistic": "unexplained_rms_rel_f_c", "value": stat, "lower_bound": lower, "threshold": FIT_CHECK_REL_F_C,
+           "z": FIT_CHECK_Z, "verdict": "model does not explain the log" if refuse else "pass", "passed": not refuse,
+           "residual_rms_N": math.sqrt(vr), "noise_floor_rms_N": math.sqrt(max(nf["floor_N2"], 0.0)),
+           "force_noise_std_N": nf["noise_std_N"], "unexplained_rms_N": math.sqrt(max(excess, 0.0)),
+           "kappa_residual": kr, "samples": int(ru.size)}
+    if follows:
+        out["follows_explained_fraction"] = dict(follows)
+        top = max(follows, key=follows.get)
+        out["follows"] = top if follows[top] > 0.05 else None
+    return out
+
+
+def fit_check_reason(check: dict) -> str:
+    """The one-line reason σ and F_C are not identified when :func:`fit_check` refuses."""
+    hint = ""
+    if check.get("follows"):
+        frac = check["follows_explained_fraction"][check["follows"]]
+        hint = f"; {frac:.0%} of the residual follows {FOLLOWS[check['follows']]}?"
+    return (f"model does not explain the log (fit check: force residual rms {check['residual_rms_N']:.3g} N against a "
+            f"noise floor of {check['noise_floor_rms_N']:.3g} N from the logged force alone; unexplained "
+            f"{check['unexplained_rms_N']:.3g} N = {check['value']:.1%} of F_C, at least {check['lower_bound']:.1%} "
+            f"(> {check['threshold']:.0%}){hint})")

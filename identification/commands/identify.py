@@ -103,6 +103,12 @@ def print_table(label: str, entry: dict, file=None) -> None:
         print(f"  model check: structured force on held-out moves {me['misfit_rms_N']:.3g} N = {me['misfit_rel_f_c']:.2%} of F_C "
               f"(model error above {MISFIT_FORCE_REL:.0%}); in-sample the pre-rolling features explain {me['explained_fraction']:.0%} "
               f"of the residual", file=file)
+    fc = entry.get("diagnostics", {}).get("fit_check")
+    if fc:
+        follows = f"; the residual follows {fc['follows']}" if fc.get("follows") else ""
+        print(f"  fit check: force residual rms {fc['residual_rms_N']:.3g} N, noise floor {fc['noise_floor_rms_N']:.3g} N (from the logged "
+              f"force alone), unexplained {fc['unexplained_rms_N']:.3g} N = {fc['value']:.2%} of F_C (at least {fc['lower_bound']:.2%}; "
+              f"threshold {fc['threshold']:.0%}): {'pass' if fc['passed'] else 'the model does NOT explain the log'}{follows}", file=file)
     sim = entry.get("simulation_error")
     if sim:
         f = sim["fit"]
