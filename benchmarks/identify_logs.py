@@ -64,7 +64,8 @@ def make_logs(specs: list[LogSpec], cache: str = CACHE, verbose: bool = True) ->
     groups: dict[tuple, list[LogSpec]] = {}
     for s in missing:
         t = s.truth
-        groups.setdefault((t.friction, t.force_timing, t.servo_rate, t.substeps, t.actuator_tau_s, t.n_elements), []).append(s)
+        groups.setdefault((t.friction, t.force_timing, t.servo_rate, t.substeps, t.actuator_tau_s, t.n_elements, t.encoder_side,
+                           t.load_cell, t.transmission_stiffness > 0), []).append(s)  # what a batch must share
     for key, group in groups.items():
         t0 = time.perf_counter()
         if len(group) >= BATCH_MIN:

@@ -1,0 +1,194 @@
+"""The absolute fit check (``diagnostics.fit_check``): false refusals on correct-model logs, and
+what ``niasa identify`` says on logs with the effects real machines have.
+
+    .venv/bin/python benchmarks/identify_fit_check.py [--part all|dahl|effects] [--seeds 2] [--out benchmarks/results/identify_fit_check.json]
+
+Logs of the independent simulator (``tests/independent_sim.py``, cached in ``benchmarks/.cache``),
+each fitted with ``identification.identify``'s defaults:
+
+* **Correct model (Dahl)** — the check must pass: servo rates 8, 4, 2 and 1 kHz (PID gains scaled
+  with the rate: a 160, 80, 40, 20 Hz loop), force noise 0, 0.01 and 0.05 N (F_C 0.62 N), µm moves
+  (1 µm .. 5 mm, 10 %-off feedforward mass) and settle-and-dwell moves (1–5 mm), short (8 moves)
+  and long (20 moves) logs, ``--seeds`` seeds each (8 kHz), one seed at 4 and 2 kHz.
+* **Wrong model or real-machine effects** (issue 21 item 3; 0.01 N force noise, 8 moves, µm and
+  settle-and-dwell moves): Dahl shape i = 2, LuGre, Maxwell-slip; asymmetric Coulomb levels
+  (F_C− 10 % and 43 % above F_C+, like the real device's 14 / 20 kN); a Stribeck level (F_S/F_C
+  1.1 and 1.5, v_s 1 mm/s); lost motion (5 encoder counts and 1 µm of backlash in a stiff contact,
+  encoder on the motor); a compliant transmission (0.6 kg motor, 1.2 kg load, 50 N/µm: 1.9 kHz,
+  encoder on either side); a load cell on that compliant drive (its own 0.01 N noise).  Each is
+  either fitted within the accuracy targets (σ ±1 %, F_C ±0.5 %, against the truth's σ and mean
+  Coulomb level) or should be refused.
+
+Printed per group: logs, the fit check's statistic (unexplained rms force beyond the noise floor, %
+of F̂_C; its lower bound at 3 standard errors decides), refusals by the fit check, σ and F_C errors,
+nominal usable, and what the residual follows (the reason's hint) on refused logs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, ".."))
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import identify_logs as L  # noqa: E402
+
+from identification.api import identify  # noqa: E402
+from identification.structure import FIT_CHECK_REL_F_C  # noqa: E402
+from niasa_jax.io_utils import write_json_atomic  # noqa: E402
+
+T = L.S.Truth
+RATES = (8000.0, 4000.0, 2000.0, 1000.0)
+
+
+def gains(rate: float) -> dict:
+    """PID gains for a 1.8 kg stage at servo rate ``rate`` [Hz]: the 8 kHz defaults of the simulator,
+    else a loop at rate/50 (ζ 0.6, integral time 0.1 s)."""
+    if rate == 8000.0:
+        return {}
+    wn = 2 * math.pi * rate / 50
+    kp = 1.8 * wn**2
+    return dict(kp=kp, kd=2 * 0.6 * math.sqrt(kp * 1.8), ki=kp / 0.1)
+
+
+def dahl_groups(seeds: int) -> list[tuple[str, str, list[L.LogSpec]]]:
+    out = []
+    for rate in RATES:
+        sd = range(1, 1 + (seeds if rate in (8000.0, 1000.0) else 1))
+        for sched in ("settle", "micro"):
+            for moves in (8, 20):
+                specs = [L.LogSpec(T(substeps=32, sigma=8e6, f_c=0.62, mass=1.8, servo_rate=rate, force_noise_std=n,
+                                     ff_mass=1.98 if sched == "micro" else 0.0, **gains(rate)), sched, seed, moves)
+                         for seed in sd for n in (0.0, 0.01, 0.05)]
+                out.append((f"Dahl, {rate / 1000:g} kHz, {'um moves' if sched == 'micro' else 'settle-and-dwell'}, {moves} moves",
+                            "pass", specs))
+    return out
+
+
+COMPLIANT = dict(transmission_stiffness=5e7, transmission_damping=300.0, motor_mass=0.6, mass=1.2)
+STIFF_CONTACT = dict(transmission_stiffness=1e9, transmission_damping=300.0, motor_mass=0.6, mass=1.2, encoder_side="motor")
+EFFECTS = [
+    ("Dahl shape i = 2", dict(shape=2.0), "refuse"),
+    ("LuGre", dict(friction="lugre"), "refuse"),
+    ("Maxwell-slip, 8 elements", dict(friction="maxwell_slip"), "refuse"),
+    ("asymmetric Coulomb, F_C- = 1.1 F_C+", dict(f_c_negative=0.682), "either"),
+    ("asymmetric Coulomb, F_C- = 1.43 F_C+", dict(f_c_negative=0.886), "either"),
+    ("Stribeck F_S/F_C 1.1, v_s 1 mm/s", dict(stribeck_ratio=1.1), "either"),
+    ("Stribeck F_S/F_C 1.5, v_s 1 mm/s", dict(stribeck_ratio=1.5), "either"),
+    ("lost motion 5 counts (0.3 nm), encoder on motor", dict(STIFF_CONTACT, backlash=5 * 61e-12), "either"),
+    ("lost motion 1 um, encoder on motor", dict(STIFF_CONTACT, backlash=1e-6), "either"),
+    ("compliant drive 1.9 kHz, encoder on load", dict(COMPLIANT), "either"),
+    ("compliant drive 1.9 kHz, encoder on motor", dict(COMPLIANT, encoder_side="motor"), "either"),
+    ("load cell (0.01 N) on the compliant drive, encoder on motor", dict(COMPLIANT, encoder_side="motor", load_cell=True,
+                                                                         load_cell_noise_std=0.01), "either"),
+]
+
+
+def effect_groups(seeds: int) -> list[tuple[str, str, list[L.LogSpec]]]:
+    out = []
+    for name, kw, want in EFFECTS:
+        specs = [L.LogSpec(T(**{**dict(substeps=32, sigma=8e6, f_c=0.62, mass=1.8, force_noise_std=0.01), **kw}), "settle", seed, 8)
+                 for seed in range(1, 1 + seeds)]
+        specs += [L.LogSpec(T(**{**dict(substeps=32, sigma=8e6, f_c=0.62, mass=1.8, force_noise_std=0.01, ff_mass=1.98), **kw}), "micro", 1, 8)]
+        out.append((name, want, specs))
+    return out
+
+
+def truth_numbers(t) -> dict:
+    """σ, the mean Coulomb level, the mass the force sees, the offset of the mean level."""
+    fcn = t.f_c_negative if t.f_c_negative > 0 else t.f_c
+    mass = t.mass if (t.load_cell or t.transmission_stiffness <= 0) else t.mass + t.motor_mass
+    return {"sigma": t.sigma, "f_c": 0.5 * (t.f_c + fcn), "mass": mass, "offset": t.force_offset + 0.5 * (t.f_c - fcn)}
+
+
+def score(path: str, spec: L.LogSpec) -> dict:
+    doc = identify(path).document
+    ps, fc = doc["parameters"], doc["diagnostics"]["fit_check"]
+    tn = truth_numbers(spec.truth)
+    return {"log": os.path.relpath(path, os.path.join(HERE, "..")), "truth": tn, "schedule": spec.schedule, "moves": spec.moves,
+            "servo_rate_hz": spec.truth.servo_rate, "force_noise_std_N": spec.truth.force_noise_std,
+            "sigma_error": ps["sigma"]["value"] / tn["sigma"] - 1.0, "f_c_error": ps["f_c"]["value"] / tn["f_c"] - 1.0,
+            "mass_error": ps["mass"]["value"] / tn["mass"] - 1.0, "offset_N": ps["force_offset"]["value"],
+            "fit_check": {k: fc.get(k) for k in ("value", "lower_bound", "residual_rms_N", "noise_floor_rms_N", "unexplained_rms_N",
+                                                 "kappa_residual", "passed", "follows", "follows_explained_fraction")},
+            "refused_by_fit_check": not fc["passed"], "model_error": "model_error" in ps["sigma"].get("failed_checks", []),
+            "usable": doc["nominal"]["usable"], "reason": doc["nominal"]["reason"],
+            "relative_error": doc["fit"]["relative_error"]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--part", choices=("all", "dahl", "effects"), default="all")
+    ap.add_argument("--seeds", type=int, default=2, help="seeds per setting at 8 and 1 kHz and per effect (default 2)")
+    ap.add_argument("--simulate-only", action="store_true", help="write the logs to the cache and stop")
+    ap.add_argument("--out", default=None, help="JSON (default benchmarks/results/identify_fit_check[_PART].json)")
+    args = ap.parse_args(argv)
+    out = args.out or os.path.join(HERE, "results", "identify_fit_check" + ("" if args.part == "all" else f"_{args.part}") + ".json")
+    t0 = time.perf_counter()
+    gs = (dahl_groups(args.seeds) if args.part in ("all", "dahl") else []) + (effect_groups(args.seeds) if args.part in ("all", "effects") else [])
+    paths = L.make_logs([s for _, _, specs in gs for s in specs])
+    if args.simulate_only:
+        return 0
+    it = iter(paths)
+    rows = []
+    for name, want, specs in gs:
+        logs = []
+        for spec in specs:
+            logs.append(score(next(it), spec))
+            g = logs[-1]
+            print(f"  {name}: {os.path.basename(g['log'])} fit check {g['fit_check']['value']:.2%} (>= {g['fit_check']['lower_bound']:.2%}) "
+                  f"refused {g['refused_by_fit_check']}, sigma {g['sigma_error']:+.2%}, usable {g['usable']}", file=sys.stderr, flush=True)
+        rows.append({"group": name, "want": want, "logs": logs, "n": len(logs), "refused": sum(g["refused_by_fit_check"] for g in logs),
+                     "usable": sum(g["usable"] for g in logs),
+                     "within_targets": sum(abs(g["sigma_error"]) <= 0.01 and abs(g["f_c_error"]) <= 0.005 for g in logs)})
+    print(f"\nfit check: refused when the unexplained force's lower bound exceeds {FIT_CHECK_REL_F_C:.0%} of F_C; identify defaults\n")
+    print("| truth, log | logs | fit check, % of F_C (lower bound: min .. max) | refused by the fit check | sigma error (min .. max) | "
+          "F_C error (min .. max) | within targets | nominal usable | residual follows (refused logs) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        lg = r["logs"]
+        lo = [g["fit_check"]["lower_bound"] for g in lg]
+        se, fe = [g["sigma_error"] for g in lg], [g["f_c_error"] for g in lg]
+        fol = sorted({g["fit_check"]["follows"] or "-" for g in lg if g["refused_by_fit_check"]})
+        want = {"pass": "want 0", "refuse": "want all", "either": "or within targets"}[r["want"]]
+        print(f"| {r['group']} | {r['n']} | {100 * min(lo):.2f} .. {100 * max(lo):.2f} | {r['refused']} of {r['n']} ({want}) | "
+              f"{100 * min(se):+.2f} .. {100 * max(se):+.2f} % | {100 * min(fe):+.2f} .. {100 * max(fe):+.2f} % | {r['within_targets']} | "
+              f"{r['usable']} | {', '.join(fol) or '-'} |")
+    dahl = [g for r in rows if r["want"] == "pass" for g in r["logs"]]
+    wrong = [(r, g) for r in rows if r["want"] != "pass" for g in r["logs"]]
+    summary = {}
+    if dahl:
+        summary["false_refusals"] = sum(g["refused_by_fit_check"] for g in dahl)
+        summary["correct_model_logs"] = len(dahl)
+        for rate in RATES:
+            sub = [g for g in dahl if g["servo_rate_hz"] == rate]
+            if sub:
+                summary[f"false_refusals_{rate / 1000:g}kHz"] = f"{sum(g['refused_by_fit_check'] for g in sub)} of {len(sub)}"
+        print(f"\nfalse refusals on correct-model logs: {summary['false_refusals']} of {len(dahl)} "
+              f"({100 * summary['false_refusals'] / len(dahl):.1f} %)")
+    if wrong:
+        bad = [g for r, g in wrong if not g["refused_by_fit_check"] and not (abs(g["sigma_error"]) <= 0.01 and abs(g["f_c_error"]) <= 0.005)
+               and g["usable"]]
+        summary["wrong_model_logs"] = len(wrong)
+        summary["refused"] = sum(g["refused_by_fit_check"] for _, g in wrong)
+        summary["usable_outside_targets"] = len(bad)
+        print(f"wrong-model / effect logs: {summary['refused']} of {len(wrong)} refused by the fit check; "
+              f"usable outside the targets: {len(bad)}")
+    doc = {"seeds": args.seeds, "part": args.part, "threshold_rel_f_c": FIT_CHECK_REL_F_C, "summary": summary, "groups": rows,
+           "total_seconds": time.perf_counter() - t0, "cpu_count": os.cpu_count(), "load_average": os.getloadavg()}
+    write_json_atomic(out, doc)
+    print(f"\nwrote {out} ({doc['total_seconds']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
