@@ -230,6 +230,9 @@ def verdict(check: dict, f_c: float, sigma_half_width: float,
 #: the threshold of the fit check: the force the model leaves unexplained beyond the noise floor,
 #: rms, as a fraction of F̂_C (chosen by measurement, ``benchmarks/identify_fit_check.py``)
 FIT_CHECK_REL_F_C = 0.02
+#: and, whatever F̂_C, as a fraction of the logged force's standard deviation (MATLAB ``compare``'s
+#: normalisation): a fit that leaves 10 % of the force unexplained beyond the noise is no nominal model
+FIT_CHECK_REL_FORCE = 0.10
 FIT_CHECK_Z = 3.0  # the unexplained variance must exceed the threshold by this many standard errors
 #: variance of the residual's noise part per unit variance of white noise on the logged force: the
 #: residual compares Z[u] with the model, and Z is (u_{k-1} + u_k)/2 (zoh) or the (1, 10, 1)/12
@@ -310,7 +313,7 @@ def residual_follows(J: np.ndarray, r: np.ndarray, prep, sigma: float, f_c: floa
 
 
 def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, force_timing: str, f_c: float, k: int,
-              follows: dict | None = None) -> dict:
+              follows: dict | None = None, force: np.ndarray | None = None) -> dict:
     r"""The absolute verdict of fit (``diagnostics.fit_check``): is the force residual ``r`` of a
     fit with ``k`` parameters larger than the log's own noise allows?
 
@@ -319,8 +322,10 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     and its lower bound $\hat e_- = \sqrt{\max(\hat v_r - \hat v_0 - z\,\mathrm{se}, 0)}$ with
     se the two estimates' standard errors in quadrature (each $v\sqrt{2\kappa/N}$, κ the
     autocorrelation factor) and $z$ = :data:`FIT_CHECK_Z`.  The model does not explain the log
-    when $\hat e_-/|\hat F_C|$ exceeds :data:`FIT_CHECK_REL_F_C`: a friction model that misses
-    the force by more than that is not a nominal model, however many moves the log has.
+    when $\hat e_-/|\hat F_C|$ exceeds :data:`FIT_CHECK_REL_F_C`, or $\hat e_-$ exceeds
+    :data:`FIT_CHECK_REL_FORCE` of the standard deviation of ``force`` (the force the residual is
+    formed from, over the used samples): a friction model that misses the force by more than that
+    is not a nominal model, however many moves the log has.
     ``follows`` (:func:`residual_follows`) names what the residual follows, for the reason."""
     from .intervals import autocorrelation_factor
 
@@ -337,10 +342,14 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     fc = max(abs(float(f_c)), 1e-300)
     stat = math.sqrt(max(excess, 0.0)) / fc
     lower = math.sqrt(max(excess - FIT_CHECK_Z * se, 0.0)) / fc
-    refuse = bool(lower > FIT_CHECK_REL_F_C)
+    fu = np.asarray(force, np.float64)[w] if force is not None else np.zeros(0)
+    f_std = float(np.std(fu)) if fu.size else 0.0
+    lower_force = lower * fc / f_std if f_std > 0 else 0.0
+    refuse = bool(lower > FIT_CHECK_REL_F_C or lower_force > FIT_CHECK_REL_FORCE)
     out = {"method": "residual variance against the force noise floor from the logged force's third differences (model-free)",
            "statistic": "unexplained_rms_rel_f_c", "value": stat, "lower_bound": lower, "threshold": FIT_CHECK_REL_F_C,
            "z": FIT_CHECK_Z, "verdict": "model does not explain the log" if refuse else "pass", "passed": not refuse,
+           "lower_bound_rel_force_std": lower_force, "threshold_rel_force_std": FIT_CHECK_REL_FORCE, "force_std_N": f_std,
            "residual_rms_N": math.sqrt(vr), "noise_floor_rms_N": math.sqrt(max(nf["floor_N2"], 0.0)),
            "force_noise_std_N": nf["noise_std_N"], "unexplained_rms_N": math.sqrt(max(excess, 0.0)),
            "kappa_residual": kr, "samples": int(ru.size)}
@@ -360,4 +369,5 @@ def fit_check_reason(check: dict) -> str:
     return (f"model does not explain the log (fit check: force residual rms {check['residual_rms_N']:.3g} N against a "
             f"noise floor of {check['noise_floor_rms_N']:.3g} N from the logged force alone; unexplained "
             f"{check['unexplained_rms_N']:.3g} N = {check['value']:.1%} of F_C, at least {check['lower_bound']:.1%} "
-            f"(> {check['threshold']:.0%}){hint})")
+            f"(threshold {check['threshold']:.0%}) and {check['lower_bound_rel_force_std']:.1%} of the force's std "
+            f"(threshold {check['threshold_rel_force_std']:.0%}){hint})")
