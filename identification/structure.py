@@ -238,6 +238,9 @@ FIT_CHECK_Z = 3.0  # the unexplained variance must exceed the threshold by this 
 #: residual compares Z[u] with the model, and Z is (u_{k-1} + u_k)/2 (zoh) or the (1, 10, 1)/12
 #: average (sampled), :mod:`identification.model`; the model itself never sees the logged force
 NOISE_GAIN = {"zoh": 0.5, "sampled": (1.0 + 100.0 + 1.0) / 144.0}
+#: for that averaged white noise, the factors of the mean's variance (1 + 2Σρ) and of the mean
+#: square's (1 + 2Σρ²): zoh ρ₁ = 1/2; sampled ρ₁ = 20/102, ρ₂ = 1/102
+NOISE_KAPPA = {"zoh": (2.0, 1.5), "sampled": (1.0 + 2.0 * 21.0 / 102.0, 1.0 + 2.0 * (20.0**2 + 1.0) / 102.0**2)}
 D3_GAIN = 20.0  # Var(Δ³n) / Var(n) for white n: 1 + 9 + 9 + 1
 #: what a residual that follows each group of feature columns points to (the reason's hint)
 FOLLOWS = {
@@ -256,8 +259,6 @@ def force_noise_floor(force: np.ndarray, weight: np.ndarray, force_timing: str =
     that no model of the low-passed motion can follow.  Returns the noise std [N], the floor of the
     residual variance it implies ($\hat s^2$ × :data:`NOISE_GAIN`) [N²] and that floor's standard
     error (from the third differences' own autocorrelation factor)."""
-    from .intervals import autocorrelation_factor
-
     f = np.asarray(force, np.float64)
     used = np.asarray(weight) > 0
     if f.size < 8:
@@ -269,8 +270,11 @@ def force_noise_floor(force: np.ndarray, weight: np.ndarray, force_timing: str =
         return {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": int(d.size)}
     s2 = float(np.mean(d * d)) / D3_GAIN
     gain = NOISE_GAIN.get(force_timing, 1.0)
-    k = autocorrelation_factor(d)
-    return {"noise_std_N": math.sqrt(s2), "floor_N2": gain * s2, "floor_se_N2": gain * s2 * math.sqrt(2.0 * k / d.size),
+    # the mean square's variance: 2σ⁴(1 + 2Σρ²)/n (Gaussian); Δ³ of white noise is correlated to lag 3
+    dc = d - d.mean()
+    c0 = float(dc @ dc)
+    rho2 = sum((float(dc[l:] @ dc[:-l]) / c0) ** 2 for l in range(1, min(11, d.size))) if c0 > 0 else 0.0
+    return {"noise_std_N": math.sqrt(s2), "floor_N2": gain * s2, "floor_se_N2": gain * s2 * math.sqrt(2.0 * (1.0 + 2.0 * rho2) / d.size),
             "samples": int(d.size)}
 
 
@@ -320,8 +324,9 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     $\hat v_r = \lVert r\rVert^2/(N - k)$, the noise floor $\hat v_0$ from
     :func:`force_noise_floor` (model-free), the unexplained force $\hat e = \sqrt{\max(\hat v_r - \hat v_0, 0)}$
     and its lower bound $\hat e_- = \sqrt{\max(\hat v_r - \hat v_0 - z\,\mathrm{se}, 0)}$ with
-    se the two estimates' standard errors in quadrature (each $v\sqrt{2\kappa/N}$, κ the
-    autocorrelation factor) and $z$ = :data:`FIT_CHECK_Z`.  The model does not explain the log
+    se the two estimates' standard errors in quadrature (the residual's for white noise on the
+    logged force plus a deterministic misfit, :data:`NOISE_KAPPA`; the floor's from its third
+    differences' own correlation) and $z$ = :data:`FIT_CHECK_Z`.  The model does not explain the log
     when $\hat e_-/|\hat F_C|$ exceeds :data:`FIT_CHECK_REL_F_C`, or $\hat e_-$ exceeds
     :data:`FIT_CHECK_REL_FORCE` of the standard deviation of ``force`` (the force the residual is
     formed from, over the used samples): a friction model that misses the force by more than that
@@ -338,7 +343,12 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     nf = force_noise_floor(force, weight, force_timing) if force is not None else \
         {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": 0}
     excess = vr - nf["floor_N2"]
-    se = math.hypot(vr * math.sqrt(2.0 * kr / n), nf["floor_se_N2"])
+    # the standard error of the excess where the residual is noise plus a deterministic misfit s:
+    # Var(mean r²) = (2κ₂v₀² + 4κ₁v_s v₀)/n for the averaged white noise (NOISE_KAPPA), v_s the misfit's
+    # mean square; the residual's own κ would count a slow misfit as if it were noise
+    k1, k2 = NOISE_KAPPA.get(force_timing, (1.0, 1.0))
+    v0, vs = max(nf["floor_N2"], 0.0), max(excess, 0.0)
+    se = math.hypot(math.sqrt((2.0 * k2 * v0 * v0 + 4.0 * k1 * vs * v0) / n), nf["floor_se_N2"])
     fc = max(abs(float(f_c)), 1e-300)
     stat = math.sqrt(max(excess, 0.0)) / fc
     lower = math.sqrt(max(excess - FIT_CHECK_Z * se, 0.0)) / fc
