@@ -54,6 +54,12 @@ def test_fit_check_on_synthetic_residuals():
     assert bad["follows"] == "velocity"
     why = fit_check_reason(bad)
     assert why.startswith("model does not explain the log") and "\n" not in why and "Stribeck" in why
+    # a 27 % force error (issue 21's real log) is refused whatever F_C: here F_C is 50x the force
+    # scale, so only the force's std (10 %) can refuse it
+    miss = 0.27 * np.std(raw) * math.sqrt(2.0) * np.sin(np.linspace(0, 40, n))
+    c27 = fit_check(r + miss, w, raw, "zoh", 100.0, 5, force=raw)
+    assert c27["lower_bound"] < FIT_CHECK_REL_F_C and c27["lower_bound_rel_force_std"] == pytest.approx(0.27, rel=0.05)
+    assert not c27["passed"]
     # the noise alone, ten times larger: still no refusal (the floor moves with it)
     big = rng.normal(0.0, 10 * s, n + 1)
     assert fit_check(0.5 * (big[1:] + big[:-1]), w, 2.0 * np.sin(np.linspace(0, 20, n)) + big[1:], "zoh", fc, 5)["passed"]
