@@ -60,9 +60,9 @@ def gains(rate: float) -> dict:
     return dict(kp=kp, kd=2 * 0.6 * math.sqrt(kp * 1.8), ki=kp / 0.1)
 
 
-def dahl_groups(seeds: int) -> list[tuple[str, str, list[L.LogSpec]]]:
+def dahl_groups(seeds: int, rates=RATES) -> list[tuple[str, str, list[L.LogSpec]]]:
     out = []
-    for rate in RATES:
+    for rate in rates:
         sd = range(1, 1 + (seeds if rate in (8000.0, 1000.0) else 1))
         for sched in ("settle", "micro"):
             for moves in (8, 20):
@@ -129,12 +129,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--part", choices=("all", "dahl", "effects"), default="all")
     ap.add_argument("--seeds", type=int, default=2, help="seeds per setting at 8 and 1 kHz and per effect (default 2)")
+    ap.add_argument("--rates", default=",".join(f"{r:g}" for r in RATES), help="servo rates of the Dahl part [Hz] (default all)")
     ap.add_argument("--simulate-only", action="store_true", help="write the logs to the cache and stop")
     ap.add_argument("--out", default=None, help="JSON (default benchmarks/results/identify_fit_check[_PART].json)")
     args = ap.parse_args(argv)
     out = args.out or os.path.join(HERE, "results", "identify_fit_check" + ("" if args.part == "all" else f"_{args.part}") + ".json")
     t0 = time.perf_counter()
-    gs = (dahl_groups(args.seeds) if args.part in ("all", "dahl") else []) + (effect_groups(args.seeds) if args.part in ("all", "effects") else [])
+    rates = tuple(float(r) for r in args.rates.split(","))
+    gs = (dahl_groups(args.seeds, rates) if args.part in ("all", "dahl") else []) + (effect_groups(args.seeds) if args.part in ("all", "effects") else [])
     paths = L.make_logs([s for _, _, specs in gs for s in specs])
     if args.simulate_only:
         return 0

@@ -21,9 +21,9 @@ A fitted parameter is **not identified** when any of these holds:
   misfit dominates the residual and would move σ by more than its interval and 1 %, or on moves it
   was not fitted to it still predicts a force of more than 1 % of F_C;
 * σ and F_C: the fit check (:func:`identification.structure.fit_check`, ``diagnostics.fit_check``)
-  finds that the model does not explain the log: the force it leaves unexplained beyond a noise
-  floor estimated from the logged force alone exceeds 2 % of F_C or 10 % of the force's standard
-  deviation (at 3 standard errors), whatever the number of moves.
+  finds that the model does not explain the log: the force it leaves unexplained below the
+  derivative cutoff, beyond a noise floor estimated from the logged force alone, exceeds 2 % of F_C
+  or 10 % of the force's standard deviation (at 3 standard errors), whatever the number of moves.
 """
 
 from __future__ import annotations
@@ -277,9 +277,10 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
         check = structure_check(J, r, blocks, Z, N)
         diag["model_check"] = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in check.items()}
     # the absolute verdict of fit (identification.structure.fit_check): against the log's own noise
-    fcheck = fit_check(r, w, prep.raw_force, prep.force_timing, float(p[1]), k, force=prep.traj.force)
+    band = dict(force=prep.traj.force, sample_rate_hz=prep.sample_rate_hz, cutoff_hz=prep.cutoff_hz)
+    fcheck = fit_check(r, w, prep.raw_force, prep.force_timing, float(p[1]), k, **band)
     if not fcheck["passed"] and p[0] > 0 and p[1] > 0:  # name what the residual follows (only then: it costs a regression)
-        fcheck = fit_check(r, w, prep.raw_force, prep.force_timing, float(p[1]), k, force=prep.traj.force,
+        fcheck = fit_check(r, w, prep.raw_force, prep.force_timing, float(p[1]), k, **band,
                            follows=residual_follows(J, r, prep, float(p[0]), float(p[1]), Z, idx.index(0) if 0 in idx else None))
     diag["fit_check"] = fcheck
     mse = rss / max(N, 1.0)

@@ -316,53 +316,83 @@ def residual_follows(J: np.ndarray, r: np.ndarray, prep, sigma: float, f_c: floa
     return out
 
 
-def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, force_timing: str, f_c: float, k: int,
-              follows: dict | None = None, force: np.ndarray | None = None) -> dict:
-    r"""The absolute verdict of fit (``diagnostics.fit_check``): is the force residual ``r`` of a
-    fit with ``k`` parameters larger than the log's own noise allows?
+def noise_band(force_timing: str, sample_rate_hz: float, cutoff_hz: float | None, n_grid: int = 8192) -> tuple[float, float, float]:
+    r"""White noise on the logged force as the in-band residual sees it: the spectrum
+    $S(\omega) = |H_Z(\omega)|^2 G(\omega)^2$ of the force average Z (:data:`NOISE_GAIN`; zoh
+    $\cos^2(\omega/2)$, sampled $((10 + 2\cos\omega)/12)^2$) through the zero-phase low-pass G at
+    ``cutoff_hz`` (None: no low-pass).  Returns (gain, κ₁, κ₂): the variance per unit noise variance
+    $\bar S$, and the factors of the mean's and the mean square's variance, $S(0)/\bar S$ and
+    $\overline{S^2}/\bar S^2$ (Parseval: $\sum_\ell \rho_\ell = S(0)/\bar S$, $\sum_\ell \rho_\ell^2 = \overline{S^2}/\bar S^2$)."""
+    from .model import zero_phase_butterworth_gain
 
-    $\hat v_r = \lVert r\rVert^2/(N - k)$, the noise floor $\hat v_0$ from
-    :func:`force_noise_floor` (model-free), the unexplained force $\hat e = \sqrt{\max(\hat v_r - \hat v_0, 0)}$
-    and its lower bound $\hat e_- = \sqrt{\max(\hat v_r - \hat v_0 - z\,\mathrm{se}, 0)}$ with
-    se the two estimates' standard errors in quadrature (the residual's for white noise on the
-    logged force plus a deterministic misfit, :data:`NOISE_KAPPA`; the floor's from its third
-    differences' own correlation) and $z$ = :data:`FIT_CHECK_Z`.  The model does not explain the log
-    when $\hat e_-/|\hat F_C|$ exceeds :data:`FIT_CHECK_REL_F_C`, or $\hat e_-$ exceeds
-    :data:`FIT_CHECK_REL_FORCE` of the standard deviation of ``force`` (the force the residual is
-    formed from, over the used samples): a friction model that misses the force by more than that
-    is not a nominal model, however many moves the log has.
-    ``follows`` (:func:`residual_follows`) names what the residual follows, for the reason."""
-    from .intervals import autocorrelation_factor
+    w = 2.0 * np.pi * np.fft.rfftfreq(n_grid, d=1.0)
+    hz = np.cos(0.5 * w) ** 2 if force_timing == "zoh" else ((10.0 + 2.0 * np.cos(w)) / 12.0) ** 2
+    g = zero_phase_butterworth_gain(n_grid, sample_rate_hz, cutoff_hz) if cutoff_hz and cutoff_hz < 0.5 * sample_rate_hz else 1.0
+    S = hz * g * g
+    m = float(np.mean(S))
+    return m, float(S[0]) / m, float(np.mean(S * S)) / (m * m)
+
+
+def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, force_timing: str, f_c: float, k: int,
+              follows: dict | None = None, force: np.ndarray | None = None, sample_rate_hz: float | None = None,
+              cutoff_hz: float | None = None) -> dict:
+    r"""The absolute verdict of fit (``diagnostics.fit_check``): is the force residual ``r`` of a
+    fit with ``k`` parameters larger than the log's own noise allows, in the band the model is
+    built to explain?
+
+    The model predicts the force from the position low-passed at the derivative cutoff
+    ``cutoff_hz`` [Hz]; force above it (the inertia of moves too short for the filter, the drive's
+    answer to encoder counts) is left in the residual by construction, whatever the friction law.
+    So the residual is low-passed at the same cutoff (:func:`identification.model._lowpass`), and its
+    variance $\hat v_r = \lVert r_{lp}\rVert^2/(N - k)$ is compared with the in-band floor
+    $\hat v_0 = \hat s^2\,\bar S$ of white noise of the level :func:`force_noise_floor` finds
+    (model-free) through the same average and filter (:func:`noise_band`).  The unexplained force
+    $\hat e = \sqrt{\max(\hat v_r - \hat v_0, 0)}$ has the lower bound
+    $\hat e_- = \sqrt{\max(\hat v_r - \hat v_0 - z\,\mathrm{se}, 0)}$, se the two estimates' standard
+    errors in quadrature — the residual's $\sqrt{(2\kappa_2 v_0^2 + 4\kappa_1 v_s v_0)/N}$ for that noise
+    plus a deterministic misfit of mean square $v_s$, the floor's from its third differences' own
+    correlation — and $z$ = :data:`FIT_CHECK_Z`.  The model does not explain the log when
+    $\hat e_-/|\hat F_C|$ exceeds :data:`FIT_CHECK_REL_F_C`, or $\hat e_-$ exceeds
+    :data:`FIT_CHECK_REL_FORCE` of the standard deviation of ``force`` (the averaged force, over the
+    used samples): a friction model that misses the force by more than that is not a nominal
+    model, however many moves the log has.  ``follows`` (:func:`residual_follows`) names what the
+    residual follows, for the reason."""
+    from .model import _lowpass
 
     w = np.asarray(weight) > 0
-    ru = np.asarray(r, np.float64)[w]
+    rr = np.asarray(r, np.float64) * w
+    band = cutoff_hz if (cutoff_hz and sample_rate_hz and cutoff_hz < 0.5 * sample_rate_hz) else None
+    r_lp = _lowpass(rr, float(sample_rate_hz), float(band)) if band else rr
+    ru, rf = r_lp[w], rr[w]
     n = max(ru.size, 1)
     vr = float(ru @ ru) / max(n - k, 1)
-    kr = autocorrelation_factor(ru)
-    force = np.asarray(raw_force, np.float64) if raw_force is not None else None
-    nf = force_noise_floor(force, weight, force_timing) if force is not None else \
+    force_raw = np.asarray(raw_force, np.float64) if raw_force is not None else None
+    nf = force_noise_floor(force_raw, weight, force_timing) if force_raw is not None else \
         {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": 0}
-    excess = vr - nf["floor_N2"]
-    # the standard error of the excess where the residual is noise plus a deterministic misfit s:
-    # Var(mean r²) = (2κ₂v₀² + 4κ₁v_s v₀)/n for the averaged white noise (NOISE_KAPPA), v_s the misfit's
-    # mean square; the residual's own κ would count a slow misfit as if it were noise
-    k1, k2 = NOISE_KAPPA.get(force_timing, (1.0, 1.0))
-    v0, vs = max(nf["floor_N2"], 0.0), max(excess, 0.0)
-    se = math.hypot(math.sqrt((2.0 * k2 * v0 * v0 + 4.0 * k1 * vs * v0) / n), nf["floor_se_N2"])
+    gain, k1, k2 = noise_band(force_timing, float(sample_rate_hz or 1.0), band)
+    s2 = nf["noise_std_N"] ** 2
+    v0 = s2 * gain
+    excess = vr - v0
+    vs = max(excess, 0.0)
+    rel_floor_se = nf["floor_se_N2"] / nf["floor_N2"] if nf["floor_N2"] > 0 else 0.0
+    se = math.hypot(math.sqrt((2.0 * k2 * v0 * v0 + 4.0 * k1 * vs * v0) / n), v0 * rel_floor_se)
     fc = max(abs(float(f_c)), 1e-300)
-    stat = math.sqrt(max(excess, 0.0)) / fc
+    stat = math.sqrt(vs) / fc
     lower = math.sqrt(max(excess - FIT_CHECK_Z * se, 0.0)) / fc
     fu = np.asarray(force, np.float64)[w] if force is not None else np.zeros(0)
     f_std = float(np.std(fu)) if fu.size else 0.0
     lower_force = lower * fc / f_std if f_std > 0 else 0.0
     refuse = bool(lower > FIT_CHECK_REL_F_C or lower_force > FIT_CHECK_REL_FORCE)
-    out = {"method": "residual variance against the force noise floor from the logged force's third differences (model-free)",
+    full = float(rf @ rf) / max(n - k, 1)
+    out = {"method": ("force residual below the derivative cutoff against the in-band floor of the force noise estimated "
+                      "from the logged force's third differences (model-free)"),
            "statistic": "unexplained_rms_rel_f_c", "value": stat, "lower_bound": lower, "threshold": FIT_CHECK_REL_F_C,
            "z": FIT_CHECK_Z, "verdict": "model does not explain the log" if refuse else "pass", "passed": not refuse,
            "lower_bound_rel_force_std": lower_force, "threshold_rel_force_std": FIT_CHECK_REL_FORCE, "force_std_N": f_std,
-           "residual_rms_N": math.sqrt(vr), "noise_floor_rms_N": math.sqrt(max(nf["floor_N2"], 0.0)),
-           "force_noise_std_N": nf["noise_std_N"], "unexplained_rms_N": math.sqrt(max(excess, 0.0)),
-           "kappa_residual": kr, "samples": int(ru.size)}
+           "band_hz": band, "residual_rms_N": math.sqrt(vr), "noise_floor_rms_N": math.sqrt(max(v0, 0.0)),
+           "force_noise_std_N": nf["noise_std_N"], "unexplained_rms_N": math.sqrt(vs),
+           "full_band_residual_rms_N": math.sqrt(full), "full_band_noise_floor_rms_N": math.sqrt(max(nf["floor_N2"], 0.0)),
+           "samples": int(ru.size)}
     if follows:
         out["follows_explained_fraction"] = dict(follows)
         top = max(follows, key=follows.get)
@@ -376,7 +406,8 @@ def fit_check_reason(check: dict) -> str:
     if check.get("follows"):
         frac = check["follows_explained_fraction"][check["follows"]]
         hint = f"; {frac:.0%} of the residual follows {FOLLOWS[check['follows']]}?"
-    return (f"model does not explain the log (fit check: force residual rms {check['residual_rms_N']:.3g} N against a "
+    band = f" below {check['band_hz']:.0f} Hz" if check.get("band_hz") else ""
+    return (f"model does not explain the log (fit check: force residual{band} rms {check['residual_rms_N']:.3g} N against a "
             f"noise floor of {check['noise_floor_rms_N']:.3g} N from the logged force alone; unexplained "
             f"{check['unexplained_rms_N']:.3g} N = {check['value']:.1%} of F_C, at least {check['lower_bound']:.1%} "
             f"(threshold {check['threshold']:.0%}) and {check['lower_bound_rel_force_std']:.1%} of the force's std "
