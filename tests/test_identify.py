@@ -266,7 +266,7 @@ def _published_pipeline(zoh: bool) -> np.ndarray:
 def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
     """EMPS through the CLI.  The force is a drive command held over the 1 ms servo period (zoh,
     the default): M, Fv, Fc within 1 % of the published least-squares pipeline re-run with the
-    hold modelled; with --force-timing sampled (the published pipeline's own assumption) within
+    hold modelled (Fc's value; the fit check marks it not identified as a nominal value); with --force-timing sampled (the published pipeline's own assumption) within
     1 % of the published values.  The hold moves Fv by +2 % and Fc by -1.4 %, and fits better
     (relative force error 4.22 % against 4.36 % with the same filter and fit)."""
     from niasa_jax.cli import main
@@ -279,7 +279,12 @@ def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys):
     ref_zoh = dict(zip(("mass", "viscous", "f_c", "force_offset"), _published_pipeline(zoh=True)))
     for name, ref in ref_zoh.items():  # the offset is not a published target: 2 %
         assert abs(ps[name]["value"] / ref - 1) < (0.02 if name == "force_offset" else 0.01), (name, ps[name]["value"], ref)
-        assert ps[name]["identified"], ps[name]
+        assert ps[name]["identified"] or name == "f_c", ps[name]
+    # the model leaves 2.3 N (11 % of F_C) of the force unexplained below the cutoff, 20x the force
+    # noise: the fit check (issue 21) refuses F_C as a nominal value, although it is the published one
+    fc = doc["diagnostics"]["fit_check"]
+    assert not fc["passed"] and fc["lower_bound"] > 0.05, fc
+    assert not ps["f_c"]["identified"] and "fit_check" in ps["f_c"]["failed_checks"]
     assert doc["log"]["force_timing"] == "zoh" and doc["log"]["force_timing_source"] == "default"
     assert ps["sigma"]["identified"] is False and "reason" in ps["sigma"] and ps["sigma"]["failed_checks"]
     assert doc["nominal"]["usable"] is False and "sigma" in doc["nominal"]["reason"]
