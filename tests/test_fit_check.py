@@ -12,8 +12,9 @@ import pytest
 import identification
 import independent_sim as S
 from identification.logs import write_log
-from identification.structure import (D3_GAIN, FIT_CHECK_REL_F_C, NOISE_GAIN, fit_check, fit_check_reason,
-                                      force_noise_floor)
+from identification.model import _lowpass
+from identification.structure import (D3_GAIN, FIT_CHECK_REL_F_C, NOISE_GAIN, NOISE_KAPPA, fit_check, fit_check_reason,
+                                      force_noise_floor, noise_band)
 
 
 def test_noise_floor_of_white_noise_on_a_smooth_force():
@@ -35,6 +36,27 @@ def test_noise_floor_of_white_noise_on_a_smooth_force():
     f2[1000:1010] += 50.0
     w2[995:1015] = 0.0
     assert force_noise_floor(f2, w2, "zoh")["noise_std_N"] == pytest.approx(nf["noise_std_N"], rel=0.01)
+
+
+def test_noise_band_closed_forms_and_filtered_noise():
+    """Without a low-pass, the spectrum's moments give the closed forms (zoh: gain 1/2, Σρ = 2,
+    Σρ² = 3/2); with the derivative filter, the in-band gain is the variance of white noise averaged
+    and low-passed by identification.model (simulated, 400,000 samples)."""
+    for timing in ("zoh", "sampled"):
+        g, k1, k2 = noise_band(timing, 8000.0, None)
+        assert g == pytest.approx(NOISE_GAIN[timing], rel=1e-3)
+        assert (k1, k2) == pytest.approx(NOISE_KAPPA[timing], rel=1e-3)
+    rng = np.random.default_rng(2)
+    n = rng.normal(0.0, 1.0, 400_001)
+    z = 0.5 * (n[1:] + n[:-1])
+    for fs, fc in ((8000.0, 1200.0), (1000.0, 150.0)):
+        g, k1, k2 = noise_band("zoh", fs, fc)
+        y = _lowpass(z, fs, fc)[1000:-1000]
+        assert np.mean(y * y) == pytest.approx(g, rel=0.02), (fs, fc)
+        yc = y - y.mean()
+        rho = np.array([yc[l:] @ yc[:-l] for l in range(1, 400)]) / (yc @ yc)
+        assert 1.0 + 2.0 * np.sum(rho) == pytest.approx(k1, rel=0.05)  # Parseval, against the sample autocorrelation
+        assert 1.0 + 2.0 * np.sum(rho**2) == pytest.approx(k2, rel=0.05)
 
 
 def test_fit_check_on_synthetic_residuals():
@@ -90,5 +112,6 @@ def test_wrong_model_on_few_moves_is_refused_and_a_correct_one_passes(tmp_path):
     right = identification.identify(_log(tmp_path, "dahl", S.Truth(**base)), starts=1)
     fr = right.document["diagnostics"]["fit_check"]
     assert fr["passed"] and fr["value"] < 0.5 * FIT_CHECK_REL_F_C, fr
-    assert fr["noise_floor_rms_N"] == pytest.approx(0.01 * math.sqrt(0.5), rel=0.1)  # 0.01 N of noise, zoh-averaged
+    assert fr["force_noise_std_N"] == pytest.approx(0.01, rel=0.1)  # the truth's 0.01 N of noise
+    assert fr["full_band_noise_floor_rms_N"] == pytest.approx(0.01 * math.sqrt(0.5), rel=0.1)  # zoh-averaged
     assert right.nominal["usable"], right.nominal
