@@ -125,33 +125,24 @@ def score(path: str, spec: L.LogSpec) -> dict:
             "relative_error": doc["fit"]["relative_error"]}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--part", choices=("all", "dahl", "effects"), default="all")
-    ap.add_argument("--seeds", type=int, default=2, help="seeds per setting at 8 and 1 kHz and per effect (default 2)")
-    ap.add_argument("--rates", default=",".join(f"{r:g}" for r in RATES), help="servo rates of the Dahl part [Hz] (default all)")
-    ap.add_argument("--simulate-only", action="store_true", help="write the logs to the cache and stop")
-    ap.add_argument("--out", default=None, help="JSON (default benchmarks/results/identify_fit_check[_PART].json)")
-    args = ap.parse_args(argv)
-    out = args.out or os.path.join(HERE, "results", "identify_fit_check" + ("" if args.part == "all" else f"_{args.part}") + ".json")
-    t0 = time.perf_counter()
-    rates = tuple(float(r) for r in args.rates.split(","))
-    gs = (dahl_groups(args.seeds, rates) if args.part in ("all", "dahl") else []) + (effect_groups(args.seeds) if args.part in ("all", "effects") else [])
-    paths = L.make_logs([s for _, _, specs in gs for s in specs])
-    if args.simulate_only:
-        return 0
-    it = iter(paths)
-    rows = []
-    for name, want, specs in gs:
-        logs = []
-        for spec in specs:
-            logs.append(score(next(it), spec))
-            g = logs[-1]
-            print(f"  {name}: {os.path.basename(g['log'])} fit check {g['fit_check']['value']:.2%} (>= {g['fit_check']['lower_bound']:.2%}) "
-                  f"refused {g['refused_by_fit_check']}, sigma {g['sigma_error']:+.2%}, usable {g['usable']}", file=sys.stderr, flush=True)
-        rows.append({"group": name, "want": want, "logs": logs, "n": len(logs), "refused": sum(g["refused_by_fit_check"] for g in logs),
-                     "usable": sum(g["usable"] for g in logs),
-                     "within_targets": sum(abs(g["sigma_error"]) <= 0.01 and abs(g["f_c_error"]) <= 0.005 for g in logs)})
+def rescore(rows: list[dict]) -> list[dict]:
+    """The verdicts of stored rows at the current thresholds (the fits do not depend on them): a log
+    is refused when its lower bound exceeds either threshold; a lower threshold only adds refusals,
+    so ``usable`` stays the stored one and not refused (exact when the threshold went down)."""
+    from identification.structure import FIT_CHECK_REL_FORCE
+
+    for r in rows:
+        for g in r["logs"]:
+            fc = g["fit_check"]
+            g["refused_by_fit_check"] = bool(fc["lower_bound"] > FIT_CHECK_REL_F_C or (fc.get("lower_bound_rel_force_std") or 0.0) > FIT_CHECK_REL_FORCE)
+            g["usable"] = bool(g["usable"] and not g["refused_by_fit_check"])
+        r["refused"] = sum(g["refused_by_fit_check"] for g in r["logs"])
+        r["usable"] = sum(g["usable"] for g in r["logs"])
+    return rows
+
+
+def report(rows: list[dict]) -> dict:
+    """Print the table and the summary; return the summary."""
     print(f"\nfit check: refused when the unexplained force's lower bound exceeds {FIT_CHECK_REL_F_C:.0%} of F_C; identify defaults\n")
     print("| truth, log | logs | fit check, % of F_C (lower bound: min .. max) | refused by the fit check | sigma error (min .. max) | "
           "F_C error (min .. max) | within targets | nominal usable | residual follows (refused logs) |")
@@ -175,8 +166,13 @@ def main(argv=None) -> int:
             sub = [g for g in dahl if g["servo_rate_hz"] == rate]
             if sub:
                 summary[f"false_refusals_{rate / 1000:g}kHz"] = f"{sum(g['refused_by_fit_check'] for g in sub)} of {len(sub)}"
+        above = [g for g in dahl if g["servo_rate_hz"] > 1000.0]
+        summary["false_refusals_above_1kHz"] = f"{sum(g['refused_by_fit_check'] for g in above)} of {len(above)}"
+        summary["correct_model_usable_outside_targets"] = sum(g["usable"] and not (abs(g["sigma_error"]) <= 0.01 and abs(g["f_c_error"]) <= 0.005)
+                                                              for g in dahl)
         print(f"\nfalse refusals on correct-model logs: {summary['false_refusals']} of {len(dahl)} "
-              f"({100 * summary['false_refusals'] / len(dahl):.1f} %)")
+              f"({100 * summary['false_refusals'] / len(dahl):.1f} %); above 1 kHz {summary['false_refusals_above_1kHz']}; "
+              f"usable with sigma or F_C outside the targets: {summary['correct_model_usable_outside_targets']}")
     if wrong:
         bad = [g for r, g in wrong if not g["refused_by_fit_check"] and not (abs(g["sigma_error"]) <= 0.01 and abs(g["f_c_error"]) <= 0.005)
                and g["usable"]]
@@ -185,6 +181,48 @@ def main(argv=None) -> int:
         summary["usable_outside_targets"] = len(bad)
         print(f"wrong-model / effect logs: {summary['refused']} of {len(wrong)} refused by the fit check; "
               f"usable outside the targets: {len(bad)}")
+    return summary
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--part", choices=("all", "dahl", "effects"), default="all")
+    ap.add_argument("--seeds", type=int, default=2, help="seeds per setting at 8 and 1 kHz and per effect (default 2)")
+    ap.add_argument("--rates", default=",".join(f"{r:g}" for r in RATES), help="servo rates of the Dahl part [Hz] (default all)")
+    ap.add_argument("--simulate-only", action="store_true", help="write the logs to the cache and stop")
+    ap.add_argument("--rescore", nargs="+", metavar="JSON", help="recompute the verdicts of stored results at the current "
+                    "thresholds (no fits; rescore() says when that is exact), print the table and write --out")
+    ap.add_argument("--out", default=None, help="JSON (default benchmarks/results/identify_fit_check[_PART].json)")
+    args = ap.parse_args(argv)
+    out = args.out or os.path.join(HERE, "results", "identify_fit_check" + ("" if args.part == "all" else f"_{args.part}") + ".json")
+    t0 = time.perf_counter()
+    if args.rescore:
+        import json
+
+        rows = [r for path in args.rescore for r in json.load(open(path))["groups"]]
+        summary = report(rescore(rows))
+        doc = {"rescored_from": args.rescore, "threshold_rel_f_c": FIT_CHECK_REL_F_C, "summary": summary, "groups": rows}
+        write_json_atomic(out, doc)
+        print(f"\nwrote {out}")
+        return 0
+    rates = tuple(float(r) for r in args.rates.split(","))
+    gs = (dahl_groups(args.seeds, rates) if args.part in ("all", "dahl") else []) + (effect_groups(args.seeds) if args.part in ("all", "effects") else [])
+    paths = L.make_logs([s for _, _, specs in gs for s in specs])
+    if args.simulate_only:
+        return 0
+    it = iter(paths)
+    rows = []
+    for name, want, specs in gs:
+        logs = []
+        for spec in specs:
+            logs.append(score(next(it), spec))
+            g = logs[-1]
+            print(f"  {name}: {os.path.basename(g['log'])} fit check {g['fit_check']['value']:.2%} (>= {g['fit_check']['lower_bound']:.2%}) "
+                  f"refused {g['refused_by_fit_check']}, sigma {g['sigma_error']:+.2%}, usable {g['usable']}", file=sys.stderr, flush=True)
+        rows.append({"group": name, "want": want, "logs": logs, "n": len(logs), "refused": sum(g["refused_by_fit_check"] for g in logs),
+                     "usable": sum(g["usable"] for g in logs),
+                     "within_targets": sum(abs(g["sigma_error"]) <= 0.01 and abs(g["f_c_error"]) <= 0.005 for g in logs)})
+    summary = report(rows)
     doc = {"seeds": args.seeds, "part": args.part, "threshold_rel_f_c": FIT_CHECK_REL_F_C, "summary": summary, "groups": rows,
            "total_seconds": time.perf_counter() - t0, "cpu_count": os.cpu_count(), "load_average": os.getloadavg()}
     write_json_atomic(out, doc)

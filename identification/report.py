@@ -22,7 +22,7 @@ A fitted parameter is **not identified** when any of these holds:
   was not fitted to it still predicts a force of more than 1 % of F_C;
 * σ and F_C: the fit check (:func:`identification.structure.fit_check`, ``diagnostics.fit_check``)
   finds that the model does not explain the log: the force it leaves unexplained below the
-  derivative cutoff, beyond a noise floor estimated from the logged force alone, exceeds 2 % of F_C
+  derivative cutoff, beyond a noise floor estimated from the logged force alone, exceeds 1 % of F_C
   or 10 % of the force's standard deviation (at 3 standard errors), whatever the number of moves.
 """
 

@@ -229,7 +229,7 @@ def verdict(check: dict, f_c: float, sigma_half_width: float,
 
 #: the threshold of the fit check: the force the model leaves unexplained beyond the noise floor,
 #: rms, as a fraction of F̂_C (chosen by measurement, ``benchmarks/identify_fit_check.py``)
-FIT_CHECK_REL_F_C = 0.02
+FIT_CHECK_REL_F_C = 0.01
 #: and, whatever F̂_C, as a fraction of the logged force's standard deviation (MATLAB ``compare``'s
 #: normalisation): a fit that leaves 10 % of the force unexplained beyond the noise is no nominal model
 FIT_CHECK_REL_FORCE = 0.10
