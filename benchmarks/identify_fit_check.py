@@ -104,10 +104,29 @@ def effect_groups(seeds: int) -> list[tuple[str, str, list[L.LogSpec]]]:
 
 
 def truth_numbers(t) -> dict:
-    """σ, the mean Coulomb level, the mass the force sees, the offset of the mean level."""
+    """σ as the encoder sees it (through the transmission's spring, in series, when the encoder is
+    on the motor), the mean Coulomb level, the mass the force sees, the offset of the mean level."""
     fcn = t.f_c_negative if t.f_c_negative > 0 else t.f_c
     mass = t.mass if (t.load_cell or t.transmission_stiffness <= 0) else t.mass + t.motor_mass
-    return {"sigma": t.sigma, "f_c": 0.5 * (t.f_c + fcn), "mass": mass, "offset": t.force_offset + 0.5 * (t.f_c - fcn)}
+    sigma = t.sigma
+    if t.transmission_stiffness > 0 and t.encoder_side == "motor":
+        sigma = t.sigma * t.transmission_stiffness / (t.sigma + t.transmission_stiffness)
+    return {"sigma": sigma, "f_c": 0.5 * (t.f_c + fcn), "mass": mass, "offset": t.force_offset + 0.5 * (t.f_c - fcn)}
+
+
+def _truth_of_log(path: str):
+    """The simulator's Truth from a cached log's metadata (``truth`` record, strings)."""
+    import dataclasses
+
+    from identification.logs import load_log
+
+    md = load_log(path).metadata["truth"]
+    kw = {}
+    for f in dataclasses.fields(T):
+        if f.name in md:
+            v = md[f.name]
+            kw[f.name] = (v == "True") if f.type in ("bool", bool) else (v if f.type in ("str", str) else type(f.default)(float(v)))
+    return T(**kw)
 
 
 def score(path: str, spec: L.LogSpec) -> dict:
@@ -133,11 +152,16 @@ def rescore(rows: list[dict]) -> list[dict]:
 
     for r in rows:
         for g in r["logs"]:
+            tn = truth_numbers(_truth_of_log(os.path.join(HERE, "..", g["log"])))  # the truth as truth_numbers says now
+            for key, name in (("sigma", "sigma_error"), ("f_c", "f_c_error"), ("mass", "mass_error")):
+                g[name] = (1.0 + g[name]) * g["truth"][key] / tn[key] - 1.0
+            g["truth"] = tn
             fc = g["fit_check"]
             g["refused_by_fit_check"] = bool(fc["lower_bound"] > FIT_CHECK_REL_F_C or (fc.get("lower_bound_rel_force_std") or 0.0) > FIT_CHECK_REL_FORCE)
             g["usable"] = bool(g["usable"] and not g["refused_by_fit_check"])
         r["refused"] = sum(g["refused_by_fit_check"] for g in r["logs"])
         r["usable"] = sum(g["usable"] for g in r["logs"])
+        r["within_targets"] = sum(abs(g["sigma_error"]) <= 0.01 and abs(g["f_c_error"]) <= 0.005 for g in r["logs"])
     return rows
 
 
