@@ -138,7 +138,7 @@ def score(path: str, spec: L.LogSpec) -> dict:
             "sigma_error": ps["sigma"]["value"] / tn["sigma"] - 1.0, "f_c_error": ps["f_c"]["value"] / tn["f_c"] - 1.0,
             "mass_error": ps["mass"]["value"] / tn["mass"] - 1.0, "offset_N": ps["force_offset"]["value"],
             "fit_check": {k: fc.get(k) for k in ("value", "lower_bound", "lower_bound_rel_force_std", "residual_rms_N", "noise_floor_rms_N", "unexplained_rms_N",
-                                                 "kappa_residual", "passed", "follows", "follows_explained_fraction")},
+                                                 "band_hz", "passed", "follows", "follows_explained_fraction")},
             "refused_by_fit_check": not fc["passed"], "model_error": "model_error" in ps["sigma"].get("failed_checks", []),
             "usable": doc["nominal"]["usable"], "reason": doc["nominal"]["reason"],
             "relative_error": doc["fit"]["relative_error"]}
