@@ -55,6 +55,8 @@ from .model import PARAM_NAMES, ModelParams, Prepared, Trajectory, friction_bran
 
 LOG_PARAMS = ("sigma", "f_c", "mass")
 OPTIMIZERS = ("lm", "adam_lbfgs")
+#: a parameter neither fitted nor fixed stays at this value (σ and F_C must be one or the other)
+NOT_FITTED_DEFAULTS = {"mass": 1.0, "viscous": 0.0, "offset": 0.0}
 
 
 class Scale(NamedTuple):
@@ -93,8 +95,10 @@ class FitOptions:
         return np.array([(n in self.fit) and (n not in fixed) for n in PARAM_NAMES])
 
     def fixed_values(self) -> np.ndarray:
+        """Values of the parameters not fitted: ``fixed`` where given, else m 1 kg, b 0, offset 0
+        (σ and F_C have no default: :func:`validate_options` asks for them)."""
         fixed = dict(self.fixed)
-        return np.array([float(fixed.get(n, 0.0)) for n in PARAM_NAMES])
+        return np.array([float(fixed.get(n, NOT_FITTED_DEFAULTS.get(n, 0.0))) for n in PARAM_NAMES])
 
 
 def validate_options(opts: FitOptions) -> None:
@@ -113,6 +117,10 @@ def validate_options(opts: FitOptions) -> None:
         raise NiasaError("--starts must be >= 1, --max-iter >= 0 and --adam-steps >= 0")
     if not opts.fit_mask().any():
         raise NiasaError("nothing to fit: every parameter is fixed")
+    fixed = dict(opts.fixed)
+    for n, flag in (("sigma", "--sigma"), ("f_c", "--f-c")):
+        if n not in opts.fit and n not in fixed:  # the friction model has no neutral value to hold it at
+            raise NiasaError(f"--fit leaves {n} out without a value: fit it or fix it with {flag}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -132,13 +140,38 @@ def to_params(theta: jax.Array, scale: Scale, fit_mask: jax.Array, fixed: jax.Ar
     return ModelParams(*(p[i] for i in range(5)))
 
 
+def physical(p: np.ndarray) -> bool:
+    """Whether natural parameters (5,) lie inside the map's range: σ, F_C, m finite and > 0, b and
+    the offset finite (:func:`to_params` reaches nothing else; an exponent that under- or
+    overflowed leaves it)."""
+    p = np.asarray(p, np.float64)
+    return bool(np.all(np.isfinite(p)) and np.all(p[:3] > 0))
+
+
 def from_params(p: np.ndarray, scale: Scale) -> np.ndarray:
-    """Inverse of :func:`to_params` for the free map (NumPy, natural (5,) -> θ (5,))."""
+    """Inverse of :func:`to_params` for the free map (NumPy, natural (5,) -> θ (5,)); ``p`` must be
+    :func:`physical` (a NiasaError-free caller checks first)."""
+    if not physical(p):
+        raise ValueError(f"parameters outside the physical range (sigma, F_C, m must be > 0 and finite): {np.asarray(p).tolist()}")
     return np.array([
         math.log(p[0] / float(scale.sigma)), math.log(p[1] / float(scale.f_c)), math.log(p[2] / float(scale.mass)),
         (p[3] - float(scale.viscous_0)) / float(scale.viscous),
         (p[4] - float(scale.offset)) / float(scale.force_scale),
     ])
+
+
+def warm_start(p: np.ndarray | None, guess: tuple[np.ndarray, Scale, dict], mask: np.ndarray) -> np.ndarray:
+    """θ (5,) of a warm start from natural parameters ``p``; where ``p`` is not :func:`physical`
+    (a neighbouring fit drove m to 0, say) or its θ not finite, the log's own initial guess (θ = 0)
+    instead, said in the guess's notes (``fit.notes.warm_start``)."""
+    _, scale, notes = guess
+    if p is not None and physical(p):
+        th = from_params(np.asarray(p, np.float64), scale)
+        if np.all(np.isfinite(th)):
+            return th * mask
+    names = ", ".join(f"{n} = {v:.3g}" for n, v in zip(PARAM_NAMES, np.asarray(p, np.float64)) if not (np.isfinite(v) and (v > 0 or n not in LOG_PARAMS))) if p is not None else ""
+    notes["warm_start"] = f"the neighbouring fit to start from is outside the physical range ({names}); started from the initial guess"
+    return np.zeros(5)
 
 
 def objective(theta: jax.Array, traj: Trajectory, scale: Scale, fit_mask: jax.Array, fixed: jax.Array) -> jax.Array:
@@ -576,7 +609,7 @@ def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from:
     if start_from is None:
         th0 = np.stack([start_points(opts.starts, mask) for _ in preps])
     else:
-        th0 = np.stack([(from_params(np.asarray(p, np.float64), g[1]) * mask)[None, :] for p, g in zip(start_from, guesses)])
+        th0 = np.stack([warm_start(p, g, mask)[None, :] for p, g in zip(start_from, guesses)])
     init, adam_chunk, lbfgs_chunk = _compiled(DAHL, opts, batch_axes=1)
     data = (trajs, scales, jnp.asarray(mask), jnp.asarray(fixed))
     st, compile_s = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"{len(preps)} log(s) x {opts.starts} start(s)")

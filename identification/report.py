@@ -32,7 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .fit import FitOptions, FitResult, _reversal_starts
+from niasa_jax.errors import NiasaError
+
+from .fit import FitOptions, FitResult, _reversal_starts, physical
 from .intervals import (INTERVAL_METHODS, Z975, autocorrelation_factor, bootstrap_weights, gauss_newton_cov,
                         jackknife_cov, sandwich_cov, t_quantile_975)
 from .logs import count_reversals
@@ -46,6 +48,7 @@ MAX_REL_HALF_WIDTH = 0.5
 MIN_PREROLLING_REVERSALS = 10
 TRANSITION_WIDTHS = 3.0  # pre-rolling transition: displacement up to this many F_C/σ
 MIN_TRANSITION_SAMPLES = 5
+F_C_ABOVE_FORCE = 2.0  # F_C beyond this × the largest logged force: no sliding bounds it
 LOG_PARAMS = ("sigma", "f_c", "mass")
 JSON_NAMES = {"sigma": "sigma", "f_c": "f_c", "mass": "mass", "viscous": "viscous", "offset": "force_offset"}
 
@@ -210,14 +213,28 @@ def interval_u(lin: dict, blocks: np.ndarray, p: np.ndarray, interval: str, *, p
         lo_u, hi_u = np.percentile(reps, 2.5, axis=0), np.percentile(reps, 97.5, axis=0)
     if p_alt is not None:
         probes = [np.asarray(a, np.float64) for a in (p_alt if isinstance(p_alt, (list, tuple)) else [p_alt])]
-        # each probe's shift in the fit coordinates; several probes (cutoffs on both sides): the largest
-        shifts = np.array([[math.log(pa[i] / p[i]) if PARAM_NAMES[i] in LOG_PARAMS else (pa[i] - p[i]) / du[i] for i in idx]
-                           for pa in probes])
+        # each probe's shift in the fit coordinates; several probes (cutoffs on both sides): the largest.
+        # A probe (or the fit) outside the physical range (σ, F_C or m not > 0, anything not finite)
+        # gives no shift: infinite, so that no interval is claimed, and said in ``approximation_failed``
+        shifts = np.array([[_shift(pa[i], p[i], du[i], PARAM_NAMES[i] in LOG_PARAMS) for i in idx] for pa in probes])
         sys_u = np.max(np.abs(shifts), axis=0)
         diag["approximation_u"] = sys_u.tolist()
+        bad = {PARAM_NAMES[i]: [float(pa[i]) for pa in probes] for j, i in enumerate(idx) if not math.isfinite(sys_u[j])}
+        if bad:
+            diag["approximation_failed"] = bad
         lo_u = -np.hypot(lo_u, Z975 * sys_u)
         hi_u = np.hypot(hi_u, Z975 * sys_u)
     return np.asarray(lo_u, np.float64), np.asarray(hi_u, np.float64), diag
+
+
+def _shift(probe: float, value: float, du: float, log: bool) -> float:
+    """A probe's shift from the optimum in the fit coordinate: log(probe/value) for σ, F_C, m,
+    (probe − value)/du for b and the offset; ∞ where that is not a finite number."""
+    if log:
+        ok = math.isfinite(probe) and math.isfinite(value) and probe > 0 and value > 0
+        return math.log(probe / value) if ok else math.inf
+    d = (probe - value) / du if du and math.isfinite(du) else math.inf
+    return d if math.isfinite(d) else math.inf
 
 
 def natural_interval(name: str, value: float, a: float, b: float, ref: dict) -> tuple[float, float]:
@@ -249,7 +266,16 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     mask = opts.fit_mask()
     fixed_names = {n for n, _ in opts.fixed}
     lin = lin if lin is not None else linearise(prep, p, mask, residual_fn)
+    if not np.all(np.isfinite(lin["r"])):  # the LM keeps only finite objectives: this is a caller's fit gone wrong
+        raise NiasaError(f"the force model is not finite at the fitted parameters ({', '.join(f'{n} {v:.3g}' for n, v in zip(PARAM_NAMES, p))})")
+    # a parameter the fit ran to the edge of floating point (F_C → 1e200 on a log that never slides)
+    # has a Jacobian column that is not finite: no curvature there (its interval is then infinite)
+    with np.errstate(over="ignore", invalid="ignore"):
+        blind = ~np.isfinite(np.sum(lin["J"] ** 2, axis=0))
+    if blind.any():
+        lin = {**lin, "J": np.where(blind[None, :], 0.0, lin["J"])}
     r, J, ref, idx, N = lin["r"], lin["J"], lin["ref"], lin["idx"], lin["N"]
+    f_max = float(np.max(np.abs(prep.traj.force[prep.traj.weight > 0]), initial=0.0))
     w = prep.traj.weight
     blocks = prep.blocks if prep.blocks is not None else np.zeros(r.size, np.int64)
     rss = float(np.sum(r * r))
@@ -269,8 +295,12 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
         diag.update(more)
     check = None
     if model_check and k and mask[0] and mask[1]:
-        check = structure_check(J, r, blocks, features(prep, float(p[0]), float(p[1])), N)
-        diag["model_check"] = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in check.items()}
+        Z = features(prep, float(p[0]), float(p[1])) if physical(p) else None
+        if Z is not None and np.all(np.isfinite(Z)):
+            check = structure_check(J, r, blocks, Z, N)
+            diag["model_check"] = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in check.items()}
+        else:  # sigma or F_C at 0 or beyond floating point: no pre-rolling state to test against (they are not identified)
+            diag["model_check"] = {"skipped": "the fitted sigma and F_C give no finite friction state"}
     mse = rss / max(N, 1.0)
     noise = mse * math.sqrt(2.0 * kappa / max(N, 1.0))
     diag["loss_noise_N2"] = noise
@@ -303,7 +333,17 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
             rises.append(float(lossf(jnp.asarray(q))) - mse)
         entry["rel_half_width"] = float(rel)
         entry["loss_rise_N2"] = rises
-        if not math.isfinite(rel) or rel > MAX_REL_HALF_WIDTH:
+        if name in LOG_PARAMS and not (math.isfinite(p[i]) and p[i] > 0) or not math.isfinite(p[i]) or blind[j]:
+            reasons.append("physical_range", f"the fit drove {name} to {p[i]:.3g} {PARAM_UNITS[name]}, outside the physical range "
+                           f"(the force does not resolve it{'; fix it with --mass' if name == 'mass' else ''})")
+        elif name == "f_c" and p[i] > F_C_ABOVE_FORCE * f_max:
+            reasons.append("physical_range", f"F_C = {p[i]:.3g} N is above every logged force (max {f_max:.3g} N): the stage never "
+                           "slid, nothing bounds F_C")
+        failed_probe = (diag.get("approximation_failed") or {}).get(name)
+        if failed_probe is not None:
+            reasons.append("approximation_probe", f"no interval: the fits at other derivative cutoffs gave {name} = "
+                           f"{', '.join(f'{v:.3g}' for v in failed_probe)} (outside the physical range)")
+        elif not math.isfinite(rel) or rel > MAX_REL_HALF_WIDTH:
             reasons.append("interval_width", f"95% interval too wide (relative half-width {rel:.3g} > {MAX_REL_HALF_WIDTH})")
         if diag.get("curvature_singular") and h > 0.05:
             reasons.append("curvature", "curvature numerically zero")

@@ -140,8 +140,8 @@ def _block_moments(Zt: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> tuple[n
             continue  # a block without used samples
         A.append(Zg.T @ Zg)
         c.append(cg)
-    p = Zt.shape[1]
-    return (np.asarray(A).reshape(-1, p, p), np.asarray(c).reshape(-1, p))
+    p, G = Zt.shape[1], len(A)  # p may be 0 (no feature column left beyond the tangent space): no -1 in the shapes
+    return (np.asarray(A).reshape(G, p, p), np.asarray(c).reshape(G, p))
 
 
 def heldout_misfit(Zt: np.ndarray, r: np.ndarray, blocks: np.ndarray, moments=None) -> dict:
