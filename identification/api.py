@@ -28,17 +28,21 @@ import numpy as np
 from niasa_jax.errors import NiasaError
 
 from .logs import StageLog, encoder_quantum, force_timing_of, load_log
+from .fit import physical
 from .model import DEFAULT_CUTOFF_FRACTION, PARAM_NAMES, Prepared, concatenate, decimate, prepare
 
 __all__ = ["Identification", "identify", "DEFAULT_CUTOFF_FRACTION", "APPROXIMATION_CUTOFF_RATIO", "DRIVE_CUTOFF_RATIOS", "METHODS",
-           "drive_cutoffs", "fit_with_drive"]
+           "drive_cutoffs", "fit_with_drive", "prerolling_resonance"]
 
 APPROXIMATION_CUTOFF_RATIO = 4.0 / 3.0  # the second fit's cutoff, for the intervals' approximation part
 #: the smooth drive's cutoff candidates, × the derivative cutoff (``identification.model``: drive
 #: bandwidth); the fit keeps the one with the least squared force residual
 DRIVE_CUTOFF_RATIOS = (1.0, 1.5, 2.0, 8.0 / 3.0)
 MAX_CUTOFF_FRACTION = 0.45  # no cutoff (derivative or drive) above this fraction of the sample rate
-METHODS = ("inverse_dynamics", "simulation_error", "both")
+METHODS = ("auto", "inverse_dynamics", "simulation_error", "both")
+#: the inverse-dynamics fit a simulation-error fit of a rate-limited log starts from: derivatives
+#: low-passed at this fraction of the rate (the default 0.15 drops the pre-rolling resonance there)
+SIMFIT_START_CUTOFF_FRACTION = 0.4
 ALIASES = {"fc": "f_c", "f-c": "f_c", "force_offset": "offset", "b": "viscous", "m": "mass"}
 JSON_NAMES = {"sigma": "sigma", "f_c": "f_c", "mass": "mass", "viscous": "viscous", "offset": "force_offset"}
 
@@ -146,6 +150,28 @@ def drive_cutoffs(cutoff_hz: float, sample_rate_hz: float, drive: str = "smooth"
     return out
 
 
+def prerolling_resonance(prep: Prepared, p: np.ndarray) -> dict:
+    """The pre-rolling resonance of fitted parameters ``p`` (natural (5,)) against what the
+    derivative filter of ``prep`` resolves.
+
+    Resonance $f_{pr} = \sqrt{2\sigma/m}/2\pi$ [Hz]: just after a reversal from sliding the Dahl
+    stiffness dF/dx = σ(1 − sF/F_C) is 2σ (at F = −sF_C), its largest; mid-transition (F = 0) it is σ,
+    √(σ/m)/2π, 1/√2 of it.  Where f_pr lies above the derivative cutoff, the low-passed acceleration
+    and velocity lose the pre-rolling dynamics and the inverse-dynamics fit is biased whatever the
+    friction model: the log's rate limits it (``above_cutoff``)."""
+    sigma, m = float(p[0]), float(p[2])
+    f = math.sqrt(2.0 * sigma / m) / (2.0 * math.pi) if sigma > 0 and m > 0 and math.isfinite(sigma / m) else math.nan
+    return {"prerolling_resonance_hz": f, "definition": "sqrt(2 sigma / m) / (2 pi)", "derivative_cutoff_hz": float(prep.cutoff_hz),
+            "sample_rate_hz": float(prep.sample_rate_hz), "above_cutoff": bool(f > prep.cutoff_hz)}
+
+
+def rate_hint(res: dict) -> str:
+    """The model-error hint of a log whose pre-rolling resonance lies above the derivative cutoff."""
+    return (f"the pre-rolling resonance sqrt(2 sigma/m)/2pi = {res['prerolling_resonance_hz']:.0f} Hz lies above the derivative "
+            f"filter's cutoff {res['derivative_cutoff_hz']:.0f} Hz of this {res['sample_rate_hz']:.0f} Hz log: its rate, not the friction "
+            "model, limits the inverse-dynamics fit (--method simulation_error fits without derivatives)")
+
+
 def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None, drive_cutoff_hz: float | None = None,
                    approximation: bool = True, play_counts: float = 1.0, decimate_by: int = 1, drive: str = "smooth",
                    force_timing: str | None = None) -> dict:
@@ -222,7 +248,7 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
 
 def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str, float] | None = None, pooled: bool = False,
              force_timing: str | None = None, cutoff_hz: float | None = None, interval: str = "jackknife",
-             approximation: bool = True, method: str = "inverse_dynamics", starts: int = 3, max_iter: int = 200,
+             approximation: bool = True, method: str = "auto", starts: int = 3, max_iter: int = 200,
              optimizer: str = "lm", adam_steps: int = 150, drive: str = "smooth", play_counts: float = 1.0, decimate_by: int = 1,
              drive_cutoff_hz: float | None = None, model_check: bool = True, models: Iterable[str] | str | None = None, verbose: bool = False,
              mapping: Mapping[str, Any] | None = None) -> Identification:
@@ -243,10 +269,14 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
         approximation: also fit at 4/3 and at 3/4 of the cutoff and add the larger difference to the
             intervals as the derivative filter's systematic part (triples the batch; measured to be
             needed for coverage on noise-free logs, ``docs/identification.md``).
-        method: ``"inverse_dynamics"`` (default), ``"simulation_error"`` (multiple shooting from
-            the inverse-dynamics estimate, :mod:`identification.simfit`) or ``"both"`` (the
-            simulation-error estimates are reported beside the default ones, with where they
-            disagree).
+        method: ``"auto"`` (default): the inverse dynamic model, and where the log's pre-rolling
+            resonance lies above the derivative cutoff (:func:`prerolling_resonance`: a 1–2 kHz
+            log) the simulation-error fit instead, whose values, intervals and verdicts replace
+            the inverse-dynamics ones (``method`` and ``method_reason`` in the result say so);
+            ``"inverse_dynamics"``; ``"simulation_error"`` (multiple shooting from the
+            inverse-dynamics estimate, :mod:`identification.simfit`; values and intervals
+            replaced, the inverse-dynamics verdicts kept) or ``"both"`` (the simulation-error
+            estimates beside the default ones, with where they disagree).
         starts, max_iter: starts per log and iterations at most (:class:`identification.fit.FitOptions`).
         optimizer: ``"lm"`` (default: Levenberg–Marquardt on the force residuals) or ``"adam_lbfgs"``
             (optax Adam, then L-BFGS, on their mean square; ``adam_steps`` Adam steps first);
@@ -340,17 +370,35 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     # depend on it)
     dahl_folds = fit_logs(folds, opts) if folds else None
     compile_s = fd["compile_seconds"] + (dahl_folds[0].compile_seconds if dahl_folds else 0.0)
-    entries = []
+    entries, rates = [], []
     for i, (prep, res, info) in enumerate(zip(preps, main, infos)):
+        rate = prerolling_resonance(prep, res.params)
+        rates.append(rate)
         a = analyse(prep, res, opts, interval=interval, p_alt=[alt[i].params, low[i].params] if alt else None,
-                    model_check=model_check)
+                    model_check=model_check, model_hint=rate_hint(rate) if rate["above_cutoff"] else None)
         entries.append({"parameters": a["parameters"], "fit": {**fit_block(res, opts), "drive": fd["drive"][i]},
-                        "log": log_summary(info, prep), "diagnostics": a["diagnostics"], "method": "inverse_dynamics"})
+                        "log": log_summary(info, prep), "diagnostics": {**a["diagnostics"], "prerolling_resonance": rate},
+                        "method": "inverse_dynamics"})
     if method != "inverse_dynamics":
-        for entry, prep, res in zip(entries, preps, main):
-            sim = _simulation_entry(prep, res, opts, verbose)
+        for entry, log, prep, res, rate in zip(entries, loaded, preps, main, rates):
+            if method == "auto" and not rate["above_cutoff"]:
+                continue
+            start = res.params
+            if rate["above_cutoff"]:  # the start: derivatives that keep the resonance (the default cutoff drops it)
+                hi = prepare_log(log, cutoff_hz=SIMFIT_START_CUTOFF_FRACTION * log.sample_rate_hz, play_counts=play_counts,
+                                 decimate_by=decimate_by, drive=drive, force_timing=force_timing)
+                sres = fit_logs([hi], opts)[0]
+                compile_s += sres.compile_seconds
+                if physical(sres.params):
+                    start = sres.params
+            sim = _simulation_entry(prep, res, opts, verbose, start=start, required=method != "auto", label=log.path)
+            if sim is None:  # auto: no windows to fit; the inverse-dynamics verdict stands, with why
+                entry["method_reason"] = "the pre-rolling resonance lies above the derivative cutoff, but the log has too few windows for a simulation-error fit"
+                continue
             compile_s += sim["fit"]["compile_seconds"]
-            if method == "simulation_error":
+            if method == "auto":
+                _adopt_simulation(entry, sim, rate)
+            elif method == "simulation_error":
                 for name, e in sim["parameters"].items():  # keep the identifiability verdicts, replace value and interval
                     if name in entry["parameters"] and not entry["parameters"][name].get("fixed"):
                         entry["parameters"][name].update(value=e["value"], ci95=e["ci95"])
@@ -399,25 +447,70 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     return Identification(document=doc, prepared=tuple(preps), params=np.stack([r.params for r in main]))
 
 
-def _simulation_entry(prep: Prepared, res, opts, verbose: bool) -> dict:
-    """Simulation-error fit from the inverse-dynamics estimate; its values, intervals and where
-    the two methods disagree (intervals that do not overlap)."""
+def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarray | None = None, required: bool = True,
+                      label: str | None = None) -> dict | None:
+    """Simulation-error fit from ``start`` (default the inverse-dynamics estimate); its values,
+    intervals and where the two methods disagree (intervals that do not overlap).  A log without
+    enough windows: NiasaError when ``required``, else None."""
+    from .fit import physical
     from .report import PARAM_UNITS
     from .simfit import fit_simulation
     from .simfit import intervals as sim_intervals
 
     mask = opts.fit_mask()
-    sres = fit_simulation(prep, res.params, mask, verbose=verbose)
+    p0 = res.params if start is None else start
+    if not physical(p0):
+        if not required:
+            return None
+        raise NiasaError(f"{label or 'log'}: no simulation-error fit: the inverse-dynamics estimate to start from is outside the physical "
+                         f"range ({', '.join(f'{n} {v:.3g}' for n, v in zip(PARAM_NAMES, p0))})")
+    try:
+        sres = fit_simulation(prep, p0, mask, verbose=verbose)
+    except NiasaError as exc:
+        if required:
+            raise NiasaError(f"{label or 'log'}: {exc}") from None
+        return None
     ci = sim_intervals(sres)
     params = {}
     for i, name in enumerate(PARAM_NAMES):
         lohi = ci.get(name)
         params[JSON_NAMES[name]] = {"value": float(sres.params[i]), "unit": PARAM_UNITS[name],
                                     "ci95": [float(lohi[0]), float(lohi[1])] if lohi and all(map(math.isfinite, lohi)) else None}
-    return {"parameters": params,
+    for name, e in params.items():  # the simulation-error fit's own verdict: a finite interval at most +-50 %
+        i = list(JSON_NAMES.values()).index(name)
+        if not mask[i]:
+            continue
+        lo, hi = (e["ci95"] or (math.nan, math.nan))
+        v = e["value"]
+        rel = (0.5 * math.log(hi / lo) if PARAM_NAMES[i] in ("sigma", "f_c", "mass") and lo > 0 and hi > 0
+               else 0.5 * (hi - lo) / max(abs(v), sres.ref.get(PARAM_NAMES[i], 1.0))) if e["ci95"] else math.inf
+        e["rel_half_width"] = rel
+        e["identified"] = bool(math.isfinite(rel) and rel <= 0.5)
+        if not e["identified"]:
+            e["reason"] = f"simulation error: 95% interval too wide (relative half-width {rel:.3g} > 0.5)"
+    return {"parameters": params, "start": {JSON_NAMES[n]: float(v) for n, v in zip(PARAM_NAMES, p0)},
             "fit": {"rms_counts": sres.rms_counts, "iterations": sres.iterations, "converged": sres.converged, "windows": sres.windows,
                     "window_samples": sres.window, "substeps": sres.substeps, "seconds": sres.seconds, "compile_seconds": sres.compile_seconds,
                     "windows_misfit": int(np.sum(sres.window_rms > 1.0))}}
+
+
+def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
+    """``method="auto"`` on a rate-limited log: the simulation-error values, intervals and
+    verdicts replace the inverse-dynamics ones (those kept under ``inverse_dynamics``)."""
+    entry["inverse_dynamics"] = {"parameters": {n: dict(e) for n, e in entry["parameters"].items()}}
+    for name, e in sim["parameters"].items():
+        cur = entry["parameters"].get(name)
+        if cur is None or cur.get("fixed"):
+            continue
+        keep = {k: cur[k] for k in ("value", "unit") if k in cur}
+        cur.clear()
+        cur.update(keep, value=e["value"], ci95=e["ci95"], identified=e["identified"], rel_half_width=e.get("rel_half_width"))
+        if not e["identified"]:
+            cur["reason"] = e["reason"]
+            cur["failed_checks"] = ["simulation_error.interval_width"]
+    entry["method"] = "simulation_error"
+    entry["method_reason"] = (f"auto: {rate_hint(rate).split(':')[0]}; the inverse dynamic model cannot resolve it, so sigma, F_C, m, b "
+                              "and the offset are fitted by simulation error (no derivatives)")
 
 
 def _clean(obj):

@@ -247,7 +247,7 @@ def natural_interval(name: str, value: float, a: float, b: float, ref: dict) -> 
 
 def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str = "jackknife", n_boot: int = 200,
             seed: int = 0, residual_fn=residuals, p_alt: np.ndarray | None = None, model_check: bool = True,
-            lin: dict | None = None) -> dict:
+            lin: dict | None = None, model_hint: str | None = None) -> dict:
     """Intervals and identifiability for one fitted log; returns a JSON-ready ``parameters`` dict
     plus diagnostics.
 
@@ -259,6 +259,9 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
             systematic part.
         model_check: run the residual-structure check (:mod:`identification.structure`).
         lin: :func:`linearise` at ``res.params`` if already computed (it is the costly part).
+        model_hint: what a model-error verdict tells the user to do (default: another friction
+            model or force timing; a log whose pre-rolling resonance lies above the derivative
+            cutoff gets that instead, :func:`identification.api.prerolling_resonance`).
     """
     if interval not in INTERVAL_METHODS:
         raise ValueError(f"interval method must be one of {', '.join(INTERVAL_METHODS)}, got {interval!r}")
@@ -351,7 +354,7 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
             reasons.append("loss_insensitive", f"loss insensitive: x2 / x0.5 changes the MSE by {min(rises):.3g} N^2 < noise {noise:.3g} N^2")
         if name == "sigma" and check is not None:
             entry["model_error"] = model_error_summary(check, float(p[1]))  # σ is coordinate 0 (the check needs it fitted)
-            why = verdict(check, float(p[1]), h)
+            why = verdict(check, float(p[1]), h, **({"hint": model_hint} if model_hint else {}))
             if why:
                 reasons.append("model_error", why)
         if name == "sigma":

@@ -53,7 +53,11 @@ LOG_PARAMS = ("sigma", "f_c", "mass")
 class SimFitOptions:
     """Static choices of the simulation-error fit."""
 
-    window: int = 64  # servo periods per window
+    window: int | None = None  # servo periods per window; None: from window_s and the log's moves (window_length)
+    window_s: float = 0.008  # window duration [s] when ``window`` is None (64 periods at 8 kHz, 8 at 1 kHz)
+    min_window: int = 4  # periods per window at least ...
+    max_window: int = 64  # ... and at most
+    windows_per_move: int = 2  # shorter windows (down to min_window) until each move holds this many on average
     max_windows: int = 4000  # windows used at most (evenly spread over the log)
     max_iter: int = 30  # Gauss–Newton iterations of the global parameters
     local_iter: int = 20  # local-only iterations (θ fixed) before them ...
@@ -115,6 +119,35 @@ def choose_windows(prep: Prepared, window: int, max_windows: int, sliding: np.nd
     if starts.size > max_windows:
         starts = starts[np.round(np.linspace(0, starts.size - 1, max_windows)).astype(np.int64)]
     return starts
+
+
+def window_length(prep: Prepared, opts: SimFitOptions, sliding: np.ndarray | None = None) -> tuple[int, np.ndarray]:
+    """Periods per window and the windows' first samples.  ``opts.window`` when given; else
+    ``opts.window_s`` in periods (clipped to ``min_window`` … ``max_window``), halved while the log's
+    moves hold fewer than ``windows_per_move`` (pre-rolling) windows each on average — a window must
+    fit between a move's reversal and its sliding, whatever the rate.
+
+    Raises NiasaError when not even 2 windows of ``min_window`` periods fit (too short a log, or
+    no rest between slides)."""
+    from niasa_jax.errors import NiasaError
+
+    fs = prep.sample_rate_hz
+    moves = int(np.unique(prep.blocks[prep.traj.weight > 0]).size) if prep.blocks is not None else 1
+    need = max(2, opts.windows_per_move * moves)
+    if opts.window is not None:
+        W = int(opts.window)
+        starts = choose_windows(prep, W, opts.max_windows, sliding)
+    else:
+        W = int(min(opts.max_window, max(opts.min_window, round(opts.window_s * fs))))
+        starts = choose_windows(prep, W, opts.max_windows, sliding)
+        while starts.size < need and W // 2 >= opts.min_window:
+            W //= 2
+            starts = choose_windows(prep, W, opts.max_windows, sliding)
+    if starts.size < 2:
+        raise NiasaError(f"too few windows for a simulation-error fit: {starts.size} window(s) of {W} samples ({W / fs * 1e3:.3g} ms) "
+                         f"without sliding in {int(prep.traj.weight.sum())} usable samples; it needs >= 2 (a longer log, or dwells "
+                         "between moves)")
+    return W, starts
 
 
 def make_windows(prep: Prepared, starts: np.ndarray, window: int, p0: np.ndarray, friction: str) -> tuple[Windows, np.ndarray]:
@@ -307,9 +340,8 @@ def fit_simulation(prep: Prepared, p0: np.ndarray, mask: np.ndarray, opts: SimFi
         fr = np.asarray(friction_branches(model, friction_params(opts.friction, p0[0], p0[1]), jnp.asarray(prep.traj.branch_dx),
                                           jnp.asarray(prep.traj.branch), jnp.asarray(prep.traj.disp)))
         sliding = np.abs(fr) >= opts.saturation * p0[1]
-    starts = choose_windows(prep, opts.window, opts.max_windows, sliding)
-    if starts.size < 2:
-        raise ValueError("the log is too short for a simulation-error fit (fewer than 2 windows)")
+    W, starts = window_length(prep, opts, sliding)
+    opts = dataclasses.replace(opts, window=W)
     win_np, _ = make_windows(prep, starts, opts.window, p0, opts.friction)
     w = prep.traj.weight
     vrms = float(np.sqrt(np.sum(w * prep.traj.velocity**2) / max(w.sum(), 1.0))) or 1.0

@@ -45,8 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="95%% interval method (default %(default)s: leave-one-move-out, chosen by measured coverage)")
     parser.add_argument("--no-approximation", action="store_true",
                         help="leave the derivative filter's systematic part (fits at 4/3 and 3/4 of the cutoff) out of the intervals")
-    parser.add_argument("--method", choices=("inverse_dynamics", "simulation_error", "both"), default="inverse_dynamics",
-                        help="inverse dynamic model (default), fit by simulation error (multiple shooting) from it, or both side by side")
+    parser.add_argument("--method", choices=("auto", "inverse_dynamics", "simulation_error", "both"), default="auto",
+                        help="auto (default): the inverse dynamic model, or fit by simulation error where the log's pre-rolling resonance "
+                             "sqrt(2 sigma/m)/2pi lies above the derivative cutoff (a 1-2 kHz log); inverse_dynamics; simulation_error "
+                             "(multiple shooting, no derivatives) from it; or both side by side")
     parser.add_argument("--no-model-check", action="store_true", help="skip the residual-structure check (model error) on sigma")
     parser.add_argument("--models", default=None, metavar="M1,M2,...",
                         help="friction models to compare on held-out moves: a comma-separated subset of dahl,dahl_shape,lugre,maxwell_slip "
@@ -103,6 +105,8 @@ def print_table(label: str, entry: dict, file=None) -> None:
         print(f"  model check: structured force on held-out moves {me['misfit_rms_N']:.3g} N = {me['misfit_rel_f_c']:.2%} of F_C "
               f"(model error above {MISFIT_FORCE_REL:.0%}); in-sample the pre-rolling features explain {me['explained_fraction']:.0%} "
               f"of the residual", file=file)
+    if entry.get("method_reason"):
+        print(f"  method: {entry.get('method')} - {entry['method_reason']}", file=file)
     sim = entry.get("simulation_error")
     if sim:
         f = sim["fit"]
