@@ -43,6 +43,7 @@ METHODS = ("auto", "inverse_dynamics", "simulation_error", "both")
 #: the inverse-dynamics fit a simulation-error fit of a rate-limited log starts from: derivatives
 #: low-passed at this fraction of the rate (the default 0.15 drops the pre-rolling resonance there)
 SIMFIT_START_CUTOFF_FRACTION = 0.4
+AUTO_MAX_WINDOWS = 400  # windows of the automatic simulation-error fit (evenly spread; its cost grows with them)
 ALIASES = {"fc": "f_c", "f-c": "f_c", "force_offset": "offset", "b": "viscous", "m": "mass"}
 JSON_NAMES = {"sigma": "sigma", "f_c": "f_c", "mass": "mass", "viscous": "viscous", "offset": "force_offset"}
 
@@ -151,7 +152,7 @@ def drive_cutoffs(cutoff_hz: float, sample_rate_hz: float, drive: str = "smooth"
 
 
 def prerolling_resonance(prep: Prepared, p: np.ndarray) -> dict:
-    """The pre-rolling resonance of fitted parameters ``p`` (natural (5,)) against what the
+    r"""The pre-rolling resonance of fitted parameters ``p`` (natural (5,)) against what the
     derivative filter of ``prep`` resolves.
 
     Resonance $f_{pr} = \sqrt{2\sigma/m}/2\pi$ [Hz]: just after a reversal from sliding the Dahl
@@ -162,7 +163,11 @@ def prerolling_resonance(prep: Prepared, p: np.ndarray) -> dict:
     sigma, m = float(p[0]), float(p[2])
     f = math.sqrt(2.0 * sigma / m) / (2.0 * math.pi) if sigma > 0 and m > 0 and math.isfinite(sigma / m) else math.nan
     return {"prerolling_resonance_hz": f, "definition": "sqrt(2 sigma / m) / (2 pi)", "derivative_cutoff_hz": float(prep.cutoff_hz),
-            "sample_rate_hz": float(prep.sample_rate_hz), "above_cutoff": bool(f > prep.cutoff_hz)}
+            "sample_rate_hz": float(prep.sample_rate_hz), "above_cutoff": bool(f > prep.cutoff_hz),
+            # the simulation-error fit integrates at most 16 substeps per period: it resolves a
+            # resonance up to about the sample rate (omega h <= 0.4); above it (a displacement-driven
+            # rig whose mass the log does not see) it cannot help
+            "simulation_error_resolves": bool(f <= prep.sample_rate_hz)}
 
 
 def rate_hint(res: dict) -> str:
@@ -381,7 +386,7 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
                         "method": "inverse_dynamics"})
     if method != "inverse_dynamics":
         for entry, log, prep, res, rate in zip(entries, loaded, preps, main, rates):
-            if method == "auto" and not rate["above_cutoff"]:
+            if method == "auto" and not (rate["above_cutoff"] and rate["simulation_error_resolves"]):
                 continue
             start = res.params
             if rate["above_cutoff"]:  # the start: derivatives that keep the resonance (the default cutoff drops it)
@@ -391,7 +396,8 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
                 compile_s += sres.compile_seconds
                 if physical(sres.params):
                     start = sres.params
-            sim = _simulation_entry(prep, res, opts, verbose, start=start, required=method != "auto", label=log.path)
+            sim = _simulation_entry(prep, res, opts, verbose, start=start, required=method != "auto", label=log.path,
+                                    max_windows=AUTO_MAX_WINDOWS if method == "auto" else None)
             if sim is None:  # auto: no windows to fit; the inverse-dynamics verdict stands, with why
                 entry["method_reason"] = "the pre-rolling resonance lies above the derivative cutoff, but the log has too few windows for a simulation-error fit"
                 continue
@@ -448,13 +454,13 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
 
 
 def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarray | None = None, required: bool = True,
-                      label: str | None = None) -> dict | None:
+                      label: str | None = None, max_windows: int | None = None) -> dict | None:
     """Simulation-error fit from ``start`` (default the inverse-dynamics estimate); its values,
     intervals and where the two methods disagree (intervals that do not overlap).  A log without
     enough windows: NiasaError when ``required``, else None."""
     from .fit import physical
     from .report import PARAM_UNITS
-    from .simfit import fit_simulation
+    from .simfit import SimFitOptions, fit_simulation
     from .simfit import intervals as sim_intervals
 
     mask = opts.fit_mask()
@@ -465,7 +471,8 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
         raise NiasaError(f"{label or 'log'}: no simulation-error fit: the inverse-dynamics estimate to start from is outside the physical "
                          f"range ({', '.join(f'{n} {v:.3g}' for n, v in zip(PARAM_NAMES, p0))})")
     try:
-        sres = fit_simulation(prep, p0, mask, verbose=verbose)
+        sopts = SimFitOptions() if max_windows is None else SimFitOptions(max_windows=max_windows)
+        sres = fit_simulation(prep, p0, mask, sopts, verbose=verbose)
     except NiasaError as exc:
         if required:
             raise NiasaError(f"{label or 'log'}: {exc}") from None
@@ -509,8 +516,11 @@ def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
             cur["reason"] = e["reason"]
             cur["failed_checks"] = ["simulation_error.interval_width"]
     entry["method"] = "simulation_error"
-    entry["method_reason"] = (f"auto: {rate_hint(rate).split(':')[0]}; the inverse dynamic model cannot resolve it, so sigma, F_C, m, b "
-                              "and the offset are fitted by simulation error (no derivatives)")
+    p = [sim["parameters"][n]["value"] for n in ("sigma", "f_c", "mass")]
+    f_sim = math.sqrt(2.0 * p[0] / p[2]) / (2.0 * math.pi) if p[0] > 0 and p[2] > 0 else math.nan
+    entry["method_reason"] = (f"auto: {rate_hint(rate).split(':')[0]} ({f_sim:.0f} Hz at the simulation-error estimate); the inverse "
+                              "dynamic model cannot resolve it, so sigma, F_C, m, b and the offset are fitted by simulation error "
+                              "(no derivatives)")
 
 
 def _clean(obj):

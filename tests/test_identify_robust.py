@@ -1,0 +1,174 @@
+"""``niasa identify`` on logs the identifier does not expect (issue 21 items 2 and 5): every
+intermediate outside the physical range ends in a stated note, a parameter marked not identified
+with its reason, or one line on stderr (exit 2) — never a traceback; and a 1 kHz log whose
+pre-rolling resonance lies above the derivative cutoff is said to be rate-limited and fitted by
+simulation error.  Logs from the independent simulator (tests/independent_sim.py)."""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+
+import identification
+import independent_sim as S
+from identification.logs import write_log
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+import identify_fuzz as F  # noqa: E402
+
+
+def _write(path, res, command=True):
+    write_log(path, res["t"], res["position"], res["force"], res["command"] if command else None, metadata=res["metadata"])
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def small_log(tmp_path_factory):
+    """8 settle-and-dwell moves, σ 6.3 N/µm, F_C 0.71 N, m 1.8 kg (8 kHz)."""
+    truth = S.Truth(sigma=6.3e6, f_c=0.71, mass=1.8, substeps=32)
+    res = S.simulate(truth, S.settle_and_dwell(np.random.default_rng(3), n_moves=8), 3)
+    return _write(tmp_path_factory.mktemp("robust") / "small.mcap", res), truth
+
+
+@pytest.fixture(scope="module")
+def khz_log(tmp_path_factory):
+    """Issue 21 item 5: the same truth at a 1 kHz servo, 24 moves (pre-rolling resonance
+    √(2σ/m)/2π = 421 Hz, derivative cutoff 150 Hz)."""
+    truth = S.Truth(sigma=6.3e6, f_c=0.71, mass=1.8, servo_rate=1000.0, substeps=32)
+    res = S.simulate(truth, S.settle_and_dwell(np.random.default_rng([1, 7]), n_moves=24), 1)
+    return _write(tmp_path_factory.mktemp("khz") / "khz.mcap", res), truth
+
+
+def test_warm_start_from_a_fit_with_zero_mass_starts_from_the_guess_with_a_note(small_log):
+    """Issue 21 (a): the drive search warm-starts from a neighbouring fit; one whose mass is not
+    positive (a displacement-driven rig) raised 'math domain error' in from_params."""
+    from identification.api import prepare_log
+    from identification.fit import FitOptions, fit_logs
+    from identification.logs import load_log
+
+    path, truth = small_log
+    prep = prepare_log(load_log(path))
+    bad = np.array([6.3e6, 0.71, 0.0, 0.0, 0.0])  # m = 0: log(0) in the old map
+    (res,) = fit_logs([prep], FitOptions(starts=1), start_from=[bad])
+    assert "warm_start" in res.notes and "mass = 0" in res.notes["warm_start"], res.notes
+    # it started from the guess instead, and that fit is the log's: the truth within 1 %
+    assert abs(res.params[0] / truth.sigma - 1) < 0.01 and abs(res.params[2] / truth.mass - 1) < 0.01, res.params
+    (neg,) = fit_logs([prep], FitOptions(starts=1), start_from=[np.array([6.3e6, -0.71, 1.8, 0.0, 0.0])])
+    assert "f_c = -0.71" in neg.notes["warm_start"]
+
+
+def test_probe_outside_the_physical_range_marks_the_parameter_not_identified(small_log):
+    """Issue 21 (b): a derivative-filter probe whose σ underflowed to 0 raised 'math domain error'
+    in interval_u (math.log of the probe's ratio); now σ has no interval and says why."""
+    from identification.api import prepare_log
+    from identification.fit import FitOptions, fit_logs
+    from identification.logs import load_log
+    from identification.report import analyse
+
+    path, _ = small_log
+    prep = prepare_log(load_log(path))
+    opts = FitOptions(starts=1)
+    (res,) = fit_logs([prep], opts)
+    probe = res.params.copy()
+    probe[0] = 0.0
+    a = analyse(prep, res, opts, p_alt=[probe, res.params * 1.001])
+    s = a["parameters"]["sigma"]
+    assert s["identified"] is False and "approximation_probe" in s["failed_checks"], s
+    assert "outside the physical range" in s["reason"] and s["ci95"] is None
+    assert a["diagnostics"]["approximation_failed"] == {"sigma": [0.0, pytest.approx(res.params[0] * 1.001)]}
+    assert a["parameters"]["f_c"]["identified"] is True  # the others keep their intervals
+
+
+def test_fit_without_sigma_and_no_value_is_one_line(small_log, capsys):
+    from niasa_jax.cli import main
+
+    path, _ = small_log
+    assert main(["identify", path, "--fit", "f_c,mass", "--out", os.devnull, "--no-plot", "--quiet"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert err == ["niasa: error: --fit leaves sigma out without a value: fit it or fix it with --sigma"], err
+
+
+def test_simulation_error_windows_are_sized_in_time_and_moves(khz_log, small_log):
+    """Issue 21 (c): 64-sample windows on a 1 kHz log; now 8 ms (8 samples at 1 kHz, 64 at 8 kHz),
+    halved while the moves hold fewer than 2 each; too few windows is a NiasaError naming why."""
+    from identification.api import prepare_log
+    from identification.logs import load_log
+    from identification.simfit import SimFitOptions, window_length
+    from niasa_jax.errors import NiasaError
+
+    prep = prepare_log(load_log(khz_log[0]))
+    W, starts = window_length(prep, SimFitOptions())
+    assert W == 8 and starts.size >= 2 * 24, (W, starts.size)
+    prep8 = prepare_log(load_log(small_log[0]))
+    assert window_length(prep8, SimFitOptions())[0] == 64
+    short = prep._replace(traj=prep.traj._replace(weight=np.where(np.arange(prep.traj.weight.size) < 12, prep.traj.weight, 0.0)))
+    with pytest.raises(NiasaError, match="too few windows for a simulation-error fit"):
+        window_length(short, SimFitOptions())
+
+
+def test_1khz_log_is_said_to_be_rate_limited(khz_log):
+    """Issue 21 item 5: the inverse-dynamics fit of a 1 kHz log is biased (the pre-rolling
+    resonance lies above the 150 Hz derivative cutoff); the reason says the rate limits it, not a
+    friction other than Dahl's."""
+    path, truth = khz_log
+    res = identification.identify(path, method="inverse_dynamics", starts=1)
+    rate = res.document["diagnostics"]["prerolling_resonance"]
+    assert rate["above_cutoff"] and rate["derivative_cutoff_hz"] == pytest.approx(150.0)
+    f_fit = math.sqrt(2 * res.parameters["sigma"]["value"] / res.parameters["mass"]["value"]) / (2 * math.pi)
+    assert rate["prerolling_resonance_hz"] == pytest.approx(f_fit)
+    s = res.parameters["sigma"]
+    assert s["identified"] is False
+    if "model_error" in s["failed_checks"]:
+        assert "limits the inverse-dynamics fit" in s["reason"] and "a friction other than Dahl's" not in s["reason"], s["reason"]
+
+
+@pytest.mark.slow  # ~1-3 min: the simulation-error fit of 400 windows
+def test_1khz_log_fitted_by_simulation_error_meets_the_targets(khz_log):
+    """Issue 21 target: a closed-loop Dahl log at a 1 kHz servo with >= 20 moves: σ within 3 %,
+    F_C within 1 % (the default method, auto)."""
+    path, truth = khz_log
+    res = identification.identify(path)
+    assert res.entry["method"] == "simulation_error" and "auto" in res.entry["method_reason"]
+    ps = res.parameters
+    assert abs(ps["sigma"]["value"] / truth.sigma - 1) < 0.03, ps["sigma"]
+    assert abs(ps["f_c"]["value"] / truth.f_c - 1) < 0.01, ps["f_c"]
+    assert res.nominal["usable"], res.nominal
+
+
+# the fuzz benchmark's extremes (benchmarks/identify_fuzz.py): each must exit 0, or 2 with one line
+EXTREMES = [
+    # 20 kHz, 1 pm encoder, 1 mN friction, 2 moves, no command
+    dict(rate_hz=20000.0, encoder_m=1e-12, force_scale=1.6e-3, mass_factor=1.0, sigma_factor=1.0, schedule="few", moves=2,
+         force_timing="zoh", noise_rel=0.01, command=False, seed=11, samples=2048),
+    # 500 Hz, 10 um encoder, 60 kN friction on a light (displacement-driven) stage, back-to-back small moves, sampled force
+    dict(rate_hz=500.0, encoder_m=1e-5, force_scale=1e5, mass_factor=2e-3, sigma_factor=0.3, schedule="random", moves=20,
+         force_timing="sampled", noise_rel=0.05, command=False, seed=12, samples=2048),
+    # 8 kHz, long sliding moves in one direction only (no reversal)
+    dict(rate_hz=8000.0, encoder_m=61e-12, force_scale=1.0, mass_factor=1.0, sigma_factor=1.0, schedule="sliding_only", moves=8,
+         force_timing="zoh", noise_rel=0.0, command=True, seed=13, samples=2048),
+]
+
+
+@pytest.mark.parametrize("case", EXTREMES, ids=["20kHz-1pm-1mN-few", "500Hz-10um-1e5N-light", "sliding-only"])
+def test_extreme_logs_exit_0_or_one_line(case, tmp_path):
+    r = F.run_case({"index": 0, **case}, str(tmp_path))
+    assert r["traceback"] is None, r["traceback"]
+    assert r["rc"] in (0, 2), r
+    if r["rc"] == 2:
+        assert len(r["error_lines"]) == 1, r["error_lines"]
+
+
+@pytest.mark.slow
+def test_fuzz_handful_never_tracebacks(tmp_path):
+    """Eight seeded draws of the fuzz benchmark (the full run: benchmarks/identify_fuzz.py)."""
+    rng = np.random.default_rng(2021)
+    for i in range(8):
+        case = F.draw(rng, i)
+        case["samples"] = 2048
+        r = F.run_case(case, str(tmp_path))
+        assert r["traceback"] is None, (case, r["traceback"])
+        assert r["rc"] == 0 or (r["rc"] == 2 and len(r["error_lines"]) == 1), (case, r)
