@@ -200,7 +200,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--logs", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--first", type=int, default=0, help="skip the first cases (resume)")
+    ap.add_argument("--first", type=int, default=0, help="start at this case, keeping the rows before it from --out (resume)")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "identify_fuzz.json"))
     args = ap.parse_args(argv)
     from niasa_jax.io_utils import write_json_atomic
@@ -208,6 +208,9 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.seed)
     cases = [draw(rng, i) for i in range(args.logs)][args.first:]
     rows = []
+    if args.first and os.path.exists(args.out):  # resume: keep the rows already run
+        with open(args.out) as f:
+            rows = [r for r in json.load(f)["rows"] if r["index"] < args.first]
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         for case in cases:

@@ -82,7 +82,8 @@ from niasa_jax.config import DEFAULTS
 from niasa_jax.errors import NiasaError
 from niasa_jax.friction import MODELS, friction_params
 
-from .fit import FitOptions, Problem, Scale, _compiled, _run, from_params, initial_guess, semilinear_jacobian, start_points, to_params
+from .fit import (FitOptions, Problem, Scale, _compiled, _run, from_params, initial_guess, physical, semilinear_jacobian, start_points,
+                  to_params)
 from .intervals import Z975, autocorrelation_factor
 from .model import PARAM_NAMES, PARAM_UNITS, Prepared, friction_branches, pad_stack, smooth_average
 
@@ -458,6 +459,11 @@ def fit_candidate(name: str, prep: Prepared, alt: Prepared | None, opts: FitOpti
     if not reuse:
         trajs += [prep.traj] + ([alt.traj] if alt is not None else [])
     if reuse and dahl_folds is not None:
+        for j, r in enumerate(dahl_folds):
+            if not physical(r.params):  # the held-out scores need every fold's fit in the shared scale
+                raise NiasaError(f"--models: the Dahl fit to held-out fold {j + 1} left the physical range "
+                                 f"({', '.join(f'{n} {v:.3g}' for n, v in zip(PARAM_NAMES, r.params))}); fix the parameter the log "
+                                 "does not resolve (e.g. --mass) or compare models without it")
         thetas = np.stack([from_params(np.asarray(r.params, np.float64), sc.base) for r in dahl_folds])
         done, compile_s = np.array([True] * k), 0.0
     else:
