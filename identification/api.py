@@ -399,7 +399,8 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
             sim = _simulation_entry(prep, res, opts, verbose, start=start, required=method != "auto", label=log.path,
                                     max_windows=AUTO_MAX_WINDOWS if method == "auto" else None)
             if sim is None:  # auto: no windows to fit; the inverse-dynamics verdict stands, with why
-                entry["method_reason"] = "the pre-rolling resonance lies above the derivative cutoff, but the log has too few windows for a simulation-error fit"
+                entry["method_reason"] = ("auto: the pre-rolling resonance lies above the derivative cutoff, but no simulation-error fit "
+                                          "could run (too few windows without sliding, or no start inside the physical range)")
                 continue
             compile_s += sim["fit"]["compile_seconds"]
             if method == "auto":

@@ -121,9 +121,9 @@ def test_1khz_log_is_said_to_be_rate_limited(khz_log):
     f_fit = math.sqrt(2 * res.parameters["sigma"]["value"] / res.parameters["mass"]["value"]) / (2 * math.pi)
     assert rate["prerolling_resonance_hz"] == pytest.approx(f_fit)
     s = res.parameters["sigma"]
-    assert s["identified"] is False
-    if "model_error" in s["failed_checks"]:
-        assert "limits the inverse-dynamics fit" in s["reason"] and "a friction other than Dahl's" not in s["reason"], s["reason"]
+    assert s["identified"] is False and "model_error" in s["failed_checks"], s
+    assert "limits the inverse-dynamics fit" in s["reason"] and "a friction other than Dahl's" not in s["reason"], s["reason"]
+    assert s["value"] < 0.5 * truth.sigma  # what the rate does to it (-78 %: benchmarks/identify_1khz.py)
 
 
 @pytest.mark.slow  # ~1-3 min: the simulation-error fit of 400 windows
