@@ -115,7 +115,7 @@ def test_1khz_log_is_said_to_be_rate_limited(khz_log):
     resonance lies above the 150 Hz derivative cutoff); the reason says the rate limits it, not a
     friction other than Dahl's."""
     path, truth = khz_log
-    res = identification.identify(path, method="inverse_dynamics", starts=1)
+    res = identification.identify(path, method="inverse_dynamics", starts=1, approximation=False)
     rate = res.document["diagnostics"]["prerolling_resonance"]
     assert rate["above_cutoff"] and rate["derivative_cutoff_hz"] == pytest.approx(150.0)
     f_fit = math.sqrt(2 * res.parameters["sigma"]["value"] / res.parameters["mass"]["value"]) / (2 * math.pi)
@@ -153,7 +153,9 @@ EXTREMES = [
 ]
 
 
-@pytest.mark.parametrize("case", EXTREMES, ids=["20kHz-1pm-1mN-few", "500Hz-10um-1e5N-light", "sliding-only"])
+# the first in the default suite; the others (~30-60 s each on an idle 2-core machine) slow
+@pytest.mark.parametrize("case", [pytest.param(c, id=i, marks=() if k == 0 else pytest.mark.slow)
+                                  for k, (c, i) in enumerate(zip(EXTREMES, ["20kHz-1pm-1mN-few", "500Hz-10um-1e5N-light", "sliding-only"]))])
 def test_extreme_logs_exit_0_or_one_line(case, tmp_path):
     r = F.run_case({"index": 0, **case}, str(tmp_path))
     assert r["traceback"] is None, r["traceback"]
