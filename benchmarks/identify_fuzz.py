@@ -202,8 +202,23 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--first", type=int, default=0, help="start at this case, keeping the rows before it from --out (resume)")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "identify_fuzz.json"))
+    ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                    help="no runs: combine the rows of these results files (slices run in parallel with --first) into --out")
     args = ap.parse_args(argv)
     from niasa_jax.io_utils import write_json_atomic
+
+    if args.merge:
+        rows, secs = {}, 0.0
+        for path in args.merge:
+            with open(path) as f:
+                d = json.load(f)
+            rows.update({r["index"]: r for r in d["rows"]})
+            secs += d["seconds"]
+        rows = [rows[i] for i in sorted(rows)]
+        write_json_atomic(args.out, {"summary": summarise(rows), "rows": rows, "seconds": secs, "seed": args.seed, "merged": args.merge,
+                                     "cpu_count": os.cpu_count()})
+        print_table(summarise(rows), args.out)
+        return 0
 
     rng = np.random.default_rng(args.seed)
     cases = [draw(rng, i) for i in range(args.logs)][args.first:]
@@ -227,6 +242,11 @@ def main(argv=None) -> int:
                    "cpu_count": os.cpu_count()}
             write_json_atomic(args.out, json.loads(json.dumps(doc, default=float)))
     s = summarise(rows)
+    print_table(s, args.out)
+    return 0 if s["tracebacks"] == 0 and s["exit_2_not_one_line"] == 0 and s["other_exit"] == 0 else 1
+
+
+def print_table(s: dict, out: str) -> None:
     print("\n| outcome | logs |\n|---|---|")
     print(f"| exit 0 | {s['exit_0']} (nominal usable {s['exit_0_usable']}) |")
     for k, v in s["exit_2_by_reason"].items():
@@ -234,8 +254,7 @@ def main(argv=None) -> int:
     print(f"| exit 2 with other than one stderr line | {s['exit_2_not_one_line']} |")
     print(f"| traceback | {s['tracebacks']} |")
     print(f"| other exit | {s['other_exit']} |")
-    print(f"\nwrote {args.out}")
-    return 0 if s["tracebacks"] == 0 and s["exit_2_not_one_line"] == 0 and s["other_exit"] == 0 else 1
+    print(f"\nwrote {out}")
 
 
 if __name__ == "__main__":
