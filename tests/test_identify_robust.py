@@ -174,3 +174,24 @@ def test_fuzz_handful_never_tracebacks(tmp_path):
         r = F.run_case(case, str(tmp_path))
         assert r["traceback"] is None, (case, r["traceback"])
         assert r["rc"] == 0 or (r["rc"] == 2 and len(r["error_lines"]) == 1), (case, r)
+
+
+@pytest.mark.slow  # ~20-60 s: every start of the fit runs to its iteration limit on the flat directions
+def test_a_stage_that_never_moves_is_a_result_not_a_traceback(tmp_path, capsys):
+    """Zero-variance regressors: the encoder never changes (velocity and acceleration all zero),
+    the force is noise.  A result (exit 0) in which σ and F_C are not identified, with reasons."""
+    import json
+
+    from niasa_jax.cli import main
+
+    n = 4096
+    t = np.arange(n) / 8000.0
+    path = str(tmp_path / "still.mcap")
+    write_log(path, t, np.full(n, 0.05), np.random.default_rng(0).normal(0.0, 0.01, n), None,
+              metadata={"stage": {"encoder_resolution_m": "1e-9"}})
+    out = tmp_path / "still.json"
+    assert main(["identify", path, "--out", str(out), "--no-plot", "--quiet"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["nominal"]["usable"] is False
+    for name in ("sigma", "f_c"):
+        assert doc["parameters"][name]["identified"] is False and doc["parameters"][name]["reason"], doc["parameters"][name]
