@@ -396,11 +396,12 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
                 compile_s += sres.compile_seconds
                 if physical(sres.params):
                     start = sres.params
-            sim = _simulation_entry(prep, res, opts, verbose, start=start, required=method != "auto", label=log.path,
+            sim = _simulation_entry(prep, res, opts, verbose, start=start, required=method == "simulation_error", label=log.path,
                                     max_windows=AUTO_MAX_WINDOWS if method == "auto" else None)
-            if sim is None:  # auto: no windows to fit; the inverse-dynamics verdict stands, with why
-                entry["method_reason"] = ("auto: the pre-rolling resonance lies above the derivative cutoff, but no simulation-error fit "
-                                          "could run (too few windows without sliding, or no start inside the physical range)")
+            if sim is None:  # auto or both: no windows to fit; the inverse-dynamics result stands, with why
+                entry["method_reason"] = (f"{method}: {'the pre-rolling resonance lies above the derivative cutoff, but ' if method == 'auto' else ''}"
+                                          "no simulation-error fit could run (too few windows without sliding, or no start inside "
+                                          "the physical range)")
                 continue
             compile_s += sim["fit"]["compile_seconds"]
             if method == "auto":
