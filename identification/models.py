@@ -78,7 +78,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from niasa_jax.config import DEFAULTS
+from niasa_jax.config.schema import DEFAULTS
 from niasa_jax.errors import NiasaError
 from niasa_jax.models.friction import MODELS, friction_params
 

@@ -121,7 +121,7 @@ def _nonneg(where: str, v: Any) -> float:
 
 def read_controller(path: str | os.PathLike[str]) -> ControllerSpec:
     """A :class:`ControllerSpec` from a TOML file with a ``[controller]`` table (e.g. data/emps-controller.toml)."""
-    from niasa_jax.config import read_toml
+    from niasa_jax.config.schema import read_toml
 
     where = f"controller file '{path}'"
     data = read_toml(path, "controller file")
@@ -192,7 +192,7 @@ class _Spec(NamedTuple):
 
 def default_substeps(plant: Plant, sample_rate_hz: float) -> int:
     """Plant substeps per servo period for $\\omega_{max} h \\le 0.1$ (Verlet's phase error (ωh)²/24), 8 … 256."""
-    from niasa_jax.config import max_friction_stiffness
+    from niasa_jax.config.schema import max_friction_stiffness
 
     f = plant.friction
     k = max_friction_stiffness(plant.model, f.get("sigma_N_per_m", 0.0), f.get("shape", 1.0), f.get("lugre_stribeck_ratio", 1.0))
@@ -201,7 +201,7 @@ def default_substeps(plant: Plant, sample_rate_hz: float) -> int:
 
 
 def _friction_params(plant: Plant):
-    from niasa_jax.config import DEFAULTS
+    from niasa_jax.config.schema import DEFAULTS
     from niasa_jax.models.friction import friction_params
 
     f = {**DEFAULTS["friction"], **plant.friction}
