@@ -228,3 +228,80 @@ def describe(doc: dict[str, dict[str, Any]], argv: list[str]) -> str:
 
 if __name__ == "__main__":  # pragma: no cover - a quick manual look
     print(toml_dumps(study_toml(default_layout()).example()), file=sys.stdout)
+
+
+# ---------------------------------------------------------------------------------------------
+# Every command's options: drawn from its own parser, with values a user might type by mistake.
+
+#: values that no option of any command accepts as they are (numbers out of every range, not a
+#: number, empty, a path whose folder does not exist); at least one of them is in every drawn case
+ALWAYS_BAD = ["abc", "nan", "", "-inf", "1e999", "/nonexistent-niasa-dir/x.json", "3,,x"]
+#: values that may or may not be valid for an option
+MAYBE = ["0", "-1", "1", "2", "0.5", "1e300", "-0", "3,10", ",", "dahl", "both", "zoh", "sampled", "1e-300"]
+
+
+def command_options(command: str) -> list[tuple[str, bool]]:
+    """``command``'s options as (name, takes a value), from the CLI's own parser (no JAX import)."""
+    import argparse
+
+    from niasa_jax.cli import build_parser
+
+    parser = build_parser(command)
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    out = []
+    for a in sub.choices[command]._actions:
+        if not a.option_strings or "--help" in a.option_strings or a.dest in ("no_compile_cache",):
+            continue
+        if a.dest in ("coordinator", "num_processes", "process_id", "collectives_interface"):
+            continue  # multi-host: a valid address would wait for peers (tested in tests/test_distributed.py)
+        out.append((a.option_strings[-1], a.nargs != 0))
+    return out
+
+
+@st.composite
+def command_argv(draw: Any, command: str, options: list[tuple[str, bool]], files: dict[str, str]) -> list[str]:
+    """``niasa COMMAND ...`` with one to three options, at least one value from :data:`ALWAYS_BAD`."""
+    chosen = draw(st.lists(st.sampled_from(options), min_size=1, max_size=3, unique=True))
+    with_value = [i for i, (_, takes) in enumerate(chosen) if takes]
+    bad = draw(st.sampled_from(with_value)) if with_value else None
+    argv = [command]
+    if command in ("inspect", "identify", "validate", "convert"):
+        argv.append(draw(st.sampled_from([files["log"], files["missing"], files["text"], files["dir"]])))
+    if command in ("paper", "robustness", "tune") or (command == "log"):
+        argv += ["--out", files["out"]]
+    if command == "validate":
+        argv += ["--nominal", files["missing"]]
+    for i, (name, takes) in enumerate(chosen):
+        if name == "--out" and command in ("paper", "robustness", "tune", "log"):
+            continue
+        argv.append(name)
+        if takes:
+            argv.append(draw(st.sampled_from(ALWAYS_BAD if i == bad else ALWAYS_BAD + MAYBE)))
+    if bad is None:  # only flags drawn: make the case a mistake through the input file
+        argv.insert(2 if len(argv) > 1 else 1, "--nominal" if command == "montecarlo" else "--config")
+        argv.insert(3, files["missing"])
+    return argv
+
+
+def fixture_files(tmpdir: str, log: str) -> dict[str, str]:
+    """The files a drawn command line refers to."""
+    text = os.path.join(tmpdir, "not-a-log.mcap")
+    with open(text, "w") as fh:
+        fh.write("time,position\n0,1\n")
+    d = os.path.join(tmpdir, "a-folder")
+    os.makedirs(d, exist_ok=True)
+    return {"log": log, "missing": os.path.join(tmpdir, "missing.mcap"), "text": text, "dir": d,
+            "out": os.path.join(tmpdir, "out")}
+
+
+def run_cli_subprocess(argv: list[str], timeout_s: float) -> Outcome:
+    """``niasa ARGV`` in a fresh process (a hang is bounded): a traceback on stderr is the finding."""
+    import subprocess
+
+    try:
+        p = subprocess.run([sys.executable, "-m", "niasa_jax.cli", *argv], capture_output=True, text=True,
+                           timeout=timeout_s, stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired:
+        return Outcome(-9, "", "", f"no result within {timeout_s:g} s")
+    err = p.stderr
+    return Outcome(p.returncode, p.stdout, err, err if "Traceback (most recent call last)" in err else None)

@@ -164,3 +164,20 @@ def test_full_traces_that_cannot_fit_are_refused_before_allocating():
     study = nj.Study.from_dict({"sim": {"record_s": 1e6}})
     with pytest.raises(NiasaError, match="full traces of 10 trial"):
         nj.trace(study, indices=range(10))
+
+
+COMMANDS = ["montecarlo", "paper", "log", "convert", "inspect", "identify", "robustness", "tune", "validate", "demo"]
+OPTIONS = {c: fz.command_options(c) for c in COMMANDS}
+LOG = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "example.mcap")
+
+
+@seed(5)
+@settings(max_examples=10, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+@given(data=st.data())
+def test_every_commands_options_end_in_a_result_or_one_line(tmp_path_factory, data):
+    """A fresh process per case (a hang is bounded); at least one drawn value is one no option accepts."""
+    command = data.draw(st.sampled_from(COMMANDS))
+    files = fz.fixture_files(str(tmp_path_factory.mktemp("opts")), LOG)
+    argv = data.draw(fz.command_argv(command, OPTIONS[command], files))
+    o = fz.run_cli_subprocess(argv, timeout_s=120)
+    assert o.problem is None, f"niasa {' '.join(argv)}\n{o.problem}"

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import figcheck
-from niasa_jax import plots as mc_plots
+from niasa_jax.plots import settling as mc_plots
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
 from niasa_jax.engine.batch import build_study, make_trial, reduction_pct, run_montecarlo, run_trials, sample_params, summarize, summarize_tolerance
