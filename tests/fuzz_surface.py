@@ -261,6 +261,8 @@ def command_options(command: str) -> list[tuple[str, bool]]:
 @st.composite
 def command_argv(draw: Any, command: str, options: list[tuple[str, bool]], files: dict[str, str]) -> list[str]:
     """``niasa COMMAND ...`` with one to three options, at least one value from :data:`ALWAYS_BAD`."""
+    if command in ("paper", "robustness", "tune", "log"):  # their --out is always given (a fresh folder)
+        options = [o for o in options if o[0] != "--out"]
     chosen = draw(st.lists(st.sampled_from(options), min_size=1, max_size=3, unique=True))
     with_value = [i for i, (_, takes) in enumerate(chosen) if takes]
     bad = draw(st.sampled_from(with_value)) if with_value else None
@@ -272,8 +274,6 @@ def command_argv(draw: Any, command: str, options: list[tuple[str, bool]], files
     if command == "validate":
         argv += ["--nominal", files["missing"]]
     for i, (name, takes) in enumerate(chosen):
-        if name == "--out" and command in ("paper", "robustness", "tune", "log"):
-            continue
         argv.append(name)
         if takes:
             argv.append(draw(st.sampled_from(ALWAYS_BAD if i == bad else ALWAYS_BAD + MAYBE)))
