@@ -80,9 +80,10 @@ def main() -> int:
     @given(st.data())
     def option_case(data):
         command = data.draw(st.sampled_from(commands))
-        files = fz.fixture_files(tempfile.mkdtemp(dir=tmp), log)
+        cwd = tempfile.mkdtemp(dir=tmp)
+        files = fz.fixture_files(cwd, os.path.abspath(log))
         argv = data.draw(fz.command_argv(command, options[command], files))
-        o = fz.run_cli_subprocess(argv, args.timeout_s)
+        o = fz.run_cli_subprocess(argv, args.timeout_s, cwd=cwd)
         problem = o.problem
         if problem:
             per_command[command]["finding"] += 1

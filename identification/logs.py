@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import mmap
 import os
 import re
@@ -704,6 +705,8 @@ def _scan(path: str, wants: dict[str, _Want], validate_crcs: bool = True, max_ch
         size = os.path.getsize(path)
     except OSError as exc:
         raise NiasaError(f"{path}: cannot read the log ({exc.strerror or exc})") from exc
+    if os.path.isdir(path):
+        raise NiasaError(f"{path}: is a folder; expected an MCAP stage log file")
     if size == 0:
         raise NiasaError(f"{path}: file is empty (0 bytes); expected an MCAP stage log")
     with open(path, "rb") as f:
@@ -924,6 +927,21 @@ def add_mapping_arguments(parser: argparse.ArgumentParser) -> None:
 
     Shared by ``niasa inspect`` and ``niasa identify``; read them back with :func:`mapping_from_args`.
     """
+    def finite(text: str, positive: bool) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            v = math.nan
+        if not math.isfinite(v) or (v <= 0 if positive else v == 0):
+            raise argparse.ArgumentTypeError(f"expected a {'positive' if positive else 'finite non-zero'} number, got {text!r}")
+        return v
+
+    def positive(text: str) -> float:
+        return finite(text, True)
+
+    def nonzero(text: str) -> float:
+        return finite(text, False)
+
     g = parser.add_argument_group("log mapping (for logs that do not follow the stage convention)")
     g.add_argument("--position-topic", default=DEFAULT_POSITION_TOPIC, help="topic with the encoder position (default %(default)s)")
     g.add_argument("--position-field", default="position[0]", help="field path of the position [m] (default %(default)s)")
@@ -931,13 +949,13 @@ def add_mapping_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--force-field", default="effort[0]", help="field path of the force (default %(default)s)")
     g.add_argument("--command-topic", default=DEFAULT_COMMAND_TOPIC, help="topic with the commanded position; 'none' to ignore (default %(default)s)")
     g.add_argument("--command-field", default="position[0]", help="field path of the commanded position [m] (default %(default)s)")
-    g.add_argument("--force-per-unit", type=float, default=1.0, help="newtons per logged force unit, e.g. N/A for a log of motor current (default 1)")
+    g.add_argument("--force-per-unit", type=nonzero, default=1.0, help="newtons per logged force unit, e.g. N/A for a log of motor current (default 1)")
     g.add_argument("--joint", default=None, metavar="NAME",
                    help="read the joint named NAME (JointState name list) instead of element [0] of the position/effort arrays")
     g.add_argument("--allow-truncated", action="store_true", help="accept the complete chunks of a truncated (unfinished) log")
-    g.add_argument("--max-chunk-mb", type=float, default=None, metavar="MB",
+    g.add_argument("--max-chunk-mb", type=positive, default=None, metavar="MB",
                    help=f"largest uncompressed chunk to accept [MiB] (default: the larger of {CHUNK_FLOOR_BYTES >> 20} MiB and {CHUNK_MAX_RATIO}x the chunk's compressed size)")
-    g.add_argument("--max-gap-factor", type=float, default=1.5, help="a time step longer than this many sample periods is a gap (default %(default)s)")
+    g.add_argument("--max-gap-factor", type=positive, default=1.5, help="a time step longer than this many sample periods is a gap (default %(default)s)")
 
 
 def mapping_from_args(args: argparse.Namespace) -> dict:

@@ -294,13 +294,15 @@ def fixture_files(tmpdir: str, log: str) -> dict[str, str]:
             "out": os.path.join(tmpdir, "out")}
 
 
-def run_cli_subprocess(argv: list[str], timeout_s: float) -> Outcome:
+def run_cli_subprocess(argv: list[str], timeout_s: float, cwd: str | None = None) -> Outcome:
     """``niasa ARGV`` in a fresh process (a hang is bounded): a traceback on stderr is the finding."""
     import subprocess
 
     try:
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
         p = subprocess.run([sys.executable, "-m", "niasa_jax.cli", *argv], capture_output=True, text=True,
-                           timeout=timeout_s, stdin=subprocess.DEVNULL)
+                           timeout=timeout_s, stdin=subprocess.DEVNULL, cwd=cwd, env=env)
     except subprocess.TimeoutExpired:
         return Outcome(-9, "", "", f"no result within {timeout_s:g} s")
     err = p.stderr

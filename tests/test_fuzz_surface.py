@@ -177,7 +177,24 @@ LOG = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "
 def test_every_commands_options_end_in_a_result_or_one_line(tmp_path_factory, data):
     """A fresh process per case (a hang is bounded); at least one drawn value is one no option accepts."""
     command = data.draw(st.sampled_from(COMMANDS))
-    files = fz.fixture_files(str(tmp_path_factory.mktemp("opts")), LOG)
+    cwd = str(tmp_path_factory.mktemp("opts"))
+    files = fz.fixture_files(cwd, LOG)
     argv = data.draw(fz.command_argv(command, OPTIONS[command], files))
-    o = fz.run_cli_subprocess(argv, timeout_s=120)
+    o = fz.run_cli_subprocess(argv, timeout_s=120, cwd=cwd)  # relative outputs land in the case's folder
     assert o.problem is None, f"niasa {' '.join(argv)}\n{o.problem}"
+
+
+@pytest.mark.parametrize("argv", [
+    ["montecarlo", "--config", "{dir}"], ["montecarlo", "--nominal", "{dir}"], ["robustness", "--out", "{tmp}/o", "--config", "{dir}"],
+    ["identify", LOG, "--out", "{dir}"], ["inspect", "{dir}"], ["inspect", LOG, "--max-chunk-mb", "nan"],
+    ["inspect", LOG, "--force-per-unit", "0"], ["montecarlo", "--seed", "-1"], ["montecarlo", "--seed", "4294967296"],
+])
+def test_findings_of_the_long_fuzz_run_are_one_line(tmp_path, argv):
+    """Each was a traceback in benchmarks/fuzz_surface.py's long run: a folder given for a file, a
+    NaN chunk bound, a seed outside the engine's uint32."""
+    d = tmp_path / "a-folder"
+    d.mkdir()
+    argv = [a.format(dir=d, tmp=tmp_path) for a in argv]
+    o = fz.run_cli(argv)
+    assert o.code == 2 and o.error is None, o.error
+    assert len(o.stderr.strip().splitlines()) == 1 and "error" in o.stderr, o.stderr

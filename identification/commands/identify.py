@@ -128,6 +128,12 @@ def print_table(label: str, entry: dict, file=None) -> None:
 def run(args: argparse.Namespace) -> int:
     from identification.api import identify
     from identification.logs import mapping_from_args
+    from niasa_jax.cli.outputs import check_file
+
+    # unusable outputs fail before the fit (one line naming the option and the path)
+    check_file("--out", args.out)
+    if args.out is not None and not args.no_plot:
+        check_file("--plot", args.plot or str(Path(args.out).with_suffix(".png")), plot=True)
 
     result = identify(args.logs, fit=args.fit, fixed=_fixed(args), pooled=args.pooled, force_timing=args.force_timing,
                       cutoff_hz=args.cutoff_hz, interval=args.interval, approximation=not args.no_approximation, method=args.method,

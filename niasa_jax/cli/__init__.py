@@ -123,6 +123,12 @@ def _main(argv: list[str] | None) -> int:
     except NiasaError as exc:
         print(f"niasa: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        raise
+    except OSError as exc:  # a path the user gave that the OS refuses (a folder for a file, no permission, ...)
+        paths = " -> ".join(f"'{p}'" for p in (exc.filename, exc.filename2) if p is not None)
+        print(f"niasa: error: {paths + ': ' if paths else ''}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("niasa: interrupted", file=sys.stderr)
         return 130

@@ -358,6 +358,8 @@ def read_nominal(path: str | os.PathLike[str]) -> dict[str, float]:
         raise NiasaError(f"nominal file '{path}' not found; create it with `niasa identify LOG.mcap --out {path}`") from None
     except json.JSONDecodeError as exc:
         raise NiasaError(f"nominal file '{path}' is not valid JSON: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:  # a folder, no permission, not text
+        raise NiasaError(f"nominal file '{path}' cannot be read: {getattr(exc, 'strerror', None) or exc}") from None
     return _nominal_block(data, f"nominal file '{path}'")
 
 

@@ -152,6 +152,8 @@ def read_toml(path: str | Path, what: str = "config file") -> dict[str, Any]:
         raise NiasaError(f"{what} '{path}' not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise NiasaError(f"{what} '{path}' is not valid TOML: {exc}") from None
+    except OSError as exc:  # a folder, no permission
+        raise NiasaError(f"{what} '{path}' cannot be read: {exc.strerror or exc}") from None
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:

@@ -66,6 +66,13 @@ def _is_int(v: Any) -> bool:
     return isinstance(v, numbers.Integral) and not isinstance(v, bool)
 
 
+def _seed(v: Any) -> int:
+    """The run's seed: an integer in [0, 2**32) (the engine carries it as a uint32)."""
+    if not _is_int(v) or not 0 <= v < 2**32:
+        raise NiasaError(f"seed must be an integer from 0 to 2**32 - 1 (4294967295), got {v!r}")
+    return int(v)
+
+
 def _positive_int(name: str, v: Any) -> int:
     if not _is_int(v) or v < 1:
         raise NiasaError(f"{name} must be a positive integer, got {v!r}")
@@ -194,8 +201,7 @@ def montecarlo(study: Study | None = None, trials: int = 2000, seed: int = 0,
     if not isinstance(study, Study):
         raise NiasaError(f"study must be a niasa_jax.Study (Study.from_toml / Study.from_dict), got {type(study).__name__}")
     trials = _positive_int("trials", trials)
-    if not _is_int(seed):
-        raise NiasaError(f"seed must be an integer, got {seed!r}")
+    seed = _seed(seed)
     ctrls = _controllers(controllers)
     check_until_ci(ctrls, until_ci)
     cfg = study.to_dict()
@@ -285,6 +291,7 @@ def trace(study: Study | None = None, indices: Sequence[int] = (0,), seed: int =
     from .budget import check_trace_budget
 
     study = Study() if study is None else study
+    seed = _seed(seed)
     idx = tuple(int(i) for i in indices)
     if not idx or min(idx) < 0:
         raise NiasaError(f"indices must be trial numbers >= 0, got {indices!r}")
