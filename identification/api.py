@@ -503,6 +503,36 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
                     "windows_misfit": int(np.sum(sres.window_rms > 1.0))}}
 
 
+#: the simulation-error mass may differ from the inverse dynamics' by its combined 3-sigma plus this (log ratio)
+MASS_AGREEMENT = 0.02
+
+
+def _simulation_inconsistency(inv: dict, sim: dict) -> str | None:
+    """Why a simulation-error fit of a rate-limited log cannot be trusted, or None.
+
+    The inverse dynamics cannot resolve the pre-rolling resonance at such a rate, but it does
+    resolve the mass (the moves' accelerations lie far below the derivative cutoff): measured on
+    the 1 kHz benchmark logs within 0.3 % of the truth, as the good simulation-error fits are.  A
+    simulation-error fit whose mass disagrees with it beyond both intervals, or whose viscous
+    term is negative beyond its interval (a damper that feeds energy in), has not found the
+    plant: a false minimum of the windows' misfit (measured at 2 kHz: m 3.8 kg for 1.8, σ +140 %).
+    """
+    mi, ms = inv.get("mass", {}), sim.get("mass", {})
+    if mi.get("identified") and not mi.get("fixed") and mi.get("ci95") and ms.get("ci95"):
+        (a, b), (c, d) = mi["ci95"], ms["ci95"]
+        if min(a, b, c, d) > 0 and mi["value"] > 0 and ms["value"] > 0:
+            sd = math.hypot(0.5 * math.log(b / a), 0.5 * math.log(d / c)) / 1.96
+            gap = abs(math.log(ms["value"] / mi["value"]))
+            if gap > 3.0 * sd + MASS_AGREEMENT:
+                return (f"its mass {ms['value']:.4g} kg [{c:.4g}, {d:.4g}] contradicts the inverse dynamics' "
+                        f"{mi['value']:.4g} kg [{a:.4g}, {b:.4g}], which this rate resolves: a false minimum, not the plant")
+    vs = sim.get("viscous", {})
+    if vs.get("ci95") and vs["ci95"][1] < 0:
+        return (f"its viscous coefficient {vs['value']:.4g} N*s/m is negative beyond its interval [{vs['ci95'][0]:.4g}, "
+                f"{vs['ci95'][1]:.4g}] (a damper feeding energy in): a false minimum, not the plant")
+    return None
+
+
 def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
     """``method="auto"`` on a rate-limited log: the simulation-error values, intervals and
     verdicts replace the inverse-dynamics ones (those kept under ``inverse_dynamics``)."""
@@ -518,6 +548,17 @@ def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
             cur["reason"] = e["reason"]
             cur["failed_checks"] = ["simulation_error.interval_width"]
     entry["method"] = "simulation_error"
+    why = _simulation_inconsistency(entry["inverse_dynamics"]["parameters"], sim["parameters"])
+    if why:  # the friction values of a fit that contradicts what the log resolves are not a nominal model
+        for name in ("sigma", "f_c"):
+            cur = entry["parameters"].get(name)
+            if cur is not None and not cur.get("fixed"):
+                cur["identified"] = False
+                cur["reason"] = f"simulation error: {why}"
+                cur["failed_checks"] = list(cur.get("failed_checks", [])) + ["simulation_error.consistency"]
+        sim["consistency"] = {"passed": False, "reason": why}
+    else:
+        sim["consistency"] = {"passed": True}
     p = [sim["parameters"][n]["value"] for n in ("sigma", "f_c", "mass")]
     f_sim = math.sqrt(2.0 * p[0] / p[2]) / (2.0 * math.pi) if p[0] > 0 and p[2] > 0 else math.nan
     entry["method_reason"] = (f"auto: {rate_hint(rate).split(':')[0]} ({f_sim:.0f} Hz at the simulation-error estimate); the inverse "

@@ -195,3 +195,21 @@ def test_a_stage_that_never_moves_is_a_result_not_a_traceback(tmp_path, capsys):
     assert doc["nominal"]["usable"] is False
     for name in ("sigma", "f_c"):
         assert doc["parameters"][name]["identified"] is False and doc["parameters"][name]["reason"], doc["parameters"][name]
+
+
+def test_a_simulation_error_fit_that_contradicts_the_resolved_mass_is_not_a_nominal():
+    """The consistency gate of method auto (identification.api._simulation_inconsistency), on the
+    numbers of the 2 kHz false minimum (m 3.83 kg, b < 0, sigma +140 %) and of a good 1 kHz fit."""
+    from identification.api import _simulation_inconsistency
+
+    inv = {"mass": {"value": 1.8003, "ci95": [1.7983, 1.8022], "identified": True}}
+    false_min = {"mass": {"value": 3.8274, "ci95": [2.797, 5.238]}, "viscous": {"value": -1208.5, "ci95": [-2224.0, -193.6]}}
+    why = _simulation_inconsistency(inv, false_min)
+    assert why is not None and "3.827 kg" in why and "1.8 kg" in why
+    good = {"mass": {"value": 1.8058, "ci95": [1.790, 1.822]}, "viscous": {"value": 0.4, "ci95": [-3.0, 3.8]}}
+    assert _simulation_inconsistency(inv, good) is None
+    # a damper that feeds energy in, beyond its interval, is refused even with the right mass
+    pumping = {"mass": {"value": 1.801, "ci95": [1.79, 1.81]}, "viscous": {"value": -50.0, "ci95": [-80.0, -20.0]}}
+    assert "negative beyond its interval" in _simulation_inconsistency(inv, pumping)
+    # a fixed or unidentified inverse-dynamics mass is no reference
+    assert _simulation_inconsistency({"mass": dict(inv["mass"], identified=False)}, {"mass": false_min["mass"]}) is None
