@@ -97,32 +97,11 @@ def study_toml(draw: Any, layout: dict[str, dict[str, Any]]) -> dict[str, dict[s
 
 
 def toml_dumps(doc: dict[str, dict[str, Any]]) -> str:
-    """A minimal TOML writer for the generator's documents (tables of scalars, lists, inline tables)."""
+    """The drawn document as TOML text (the project's writer: tables of scalars, lists, inline
+    tables, NaN and inf; what a user's file holds, read back by ``tomllib`` to the same dict)."""
+    from niasa_jax.config.toml_io import dumps
 
-    def val(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, int):
-            return str(v)
-        if isinstance(v, float):
-            if math.isnan(v):
-                return "nan"
-            if math.isinf(v):
-                return "inf" if v > 0 else "-inf"
-            return repr(v)
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{" + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + "}"
-        raise TypeError(type(v))
-
-    lines = []
-    for section, table in doc.items():
-        lines.append(f"[{section}]")
-        lines.extend(f"{k} = {val(v)}" for k, v in table.items())
-    return "\n".join(lines) + "\n"
+    return dumps(doc)
 
 
 # Options of `niasa montecarlo` a user might combine (values as typed on the command line).
