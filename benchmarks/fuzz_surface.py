@@ -31,6 +31,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", type=int, default=300, help="drawn studies x montecarlo options (in-process)")
     ap.add_argument("--option-cases", type=int, default=200, help="drawn command lines of every command (a process each)")
+    ap.add_argument("--verbose", action="store_true", help="print each drawn case on stderr before it runs")
     ap.add_argument("--timeout-s", type=float, default=120.0, help="a command line without a result by then is a finding")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(HERE, "results", "fuzz_surface.json"))
@@ -52,6 +53,8 @@ def main() -> int:
               suppress_health_check=list(HealthCheck))
     @given(fz.study_toml(layout), fz.montecarlo_argv())
     def case(doc, argv):
+        if args.verbose:
+            print("case:", json.dumps(doc, default=str), argv, file=sys.stderr, flush=True)
         t0 = time.perf_counter()
         outcome, problem = fz.montecarlo_case(tmp, doc, argv)
         dt = time.perf_counter() - t0

@@ -198,3 +198,11 @@ def test_findings_of_the_long_fuzz_run_are_one_line(tmp_path, argv):
     o = fz.run_cli(argv)
     assert o.code == 2 and o.error is None, o.error
     assert len(o.stderr.strip().splitlines()) == 1 and "error" in o.stderr, o.stderr
+
+
+@pytest.mark.parametrize("toml, key", [("[sim]\nunroll = 2000\n", "sim.unroll"),
+                                       ("[sim]\nsubsteps = 300\nunroll = 2\n", "sim.substeps")])
+def test_a_program_too_large_to_compile_is_refused(tmp_path, toml, key):
+    """The long fuzz run's unroll = 2000 ran the compiler out of memory (killed); now one line."""
+    o = fz.run_cli(["montecarlo", "--config", _write(tmp_path, toml), "--trials", "2", "--quiet"])
+    assert o.code == 2 and o.error is None and key in o.stderr and len(o.stderr.strip().splitlines()) == 1, o.stderr

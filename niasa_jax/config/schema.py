@@ -122,6 +122,11 @@ RANDOM_KEYS = {
     ("feedforward", "mass_error"),
 }
 
+#: the scan body is unrolled ``unroll`` times and holds ``substeps`` plant steps each (Python-unrolled):
+#: bounds on the compiled program's size (an unroll of 2000 ran the compiler out of 24 GB)
+MAX_UNROLL = 32
+MAX_UNROLLED_SUBSTEPS = 512
+
 FRICTION_MODELS = ("dahl", "dahl_shape", "maxwell_slip", "lugre", "gms", "dahl_position", "none")
 PROFILES = ("cycloidal", "poly7")
 PRECISIONS = ("float64", "float32")
@@ -239,6 +244,13 @@ def validate(cfg: dict[str, Any]) -> None:
         v = sim[key]
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise NiasaError(f"config key 'sim.{key}' must be an integer >= 1, got {v!r}")
+    if sim["unroll"] > MAX_UNROLL:
+        raise NiasaError(f"config key 'sim.unroll' = {sim['unroll']} exceeds {MAX_UNROLL}: it changes speed only, and the "
+                         "compiled program holds that many copies of the servo period (2 is the measured default)")
+    if sim["substeps"] * sim["unroll"] > MAX_UNROLLED_SUBSTEPS:
+        raise NiasaError(f"config keys 'sim.substeps' × 'sim.unroll' = {sim['substeps']} × {sim['unroll']} exceed "
+                         f"{MAX_UNROLLED_SUBSTEPS}: the compiled program holds that many copies of the plant step "
+                         f"(512 took 43 s and 0.9 GB to compile); lower sim.unroll to 1 or raise sim.servo_rate_hz")
     _positive(cfg, "sim", "record_s")
     tols = sim["tolerances_nm"]
     if not isinstance(tols, list) or not tols:
