@@ -480,7 +480,7 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
             raise NiasaError(f"{label or 'log'}: {exc}") from None
         return None
     ci = sim_intervals(sres)
-    params = {}
+    params: dict[str, dict[str, Any]] = {}
     for i, name in enumerate(PARAM_NAMES):
         lohi = ci.get(name)
         params[JSON_NAMES[name]] = {"value": float(sres.params[i]), "unit": PARAM_UNITS[name],

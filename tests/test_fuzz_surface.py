@@ -55,8 +55,7 @@ def test_a_study_that_cannot_fit_in_memory_is_refused_before_allocating(tmp_path
 def test_the_memory_estimate_counts_the_statistics_bins():
     from niasa_jax.engine.budget import estimate
 
-    cfg = nj.Study().to_dict()
-    b = estimate(cfg, trials=10, controllers=2, chunk=1024, keep_trials=False)
+    b = estimate(nj.Study(), trials=10, controllers=2, chunk=1024, keep_trials=False)
     n_steps = 8000  # 1 s at 8 kHz
     stats = 2 * 6 * (n_steps + 1) * 16
     assert stats <= b.memory_bytes <= stats + 10 * 8 + 1024 * 2 * (6 * 24 + 256)

@@ -14,10 +14,10 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-from ..config.schema import DEFAULTS
+from ..config.study import Study
 from ..errors import NiasaError
 
-DEFAULT_CHUNK_SIZE = int(DEFAULTS["sim"]["chunk_size"])
+DEFAULT_CHUNK_SIZE = int(Study().sim.chunk_size)
 
 #: trial indices are folded into the run's key as 32-bit integers (``fold_in(key(seed), i)``)
 MAX_TRIALS = 2**32
@@ -72,12 +72,12 @@ def _duration(s: float) -> str:
     return f"{s / 86400:.3g} days"
 
 
-def estimate(cfg: dict[str, Any], trials: int, controllers: int, chunk: int, *, keep_trials: bool) -> Budget:
-    """The cost of ``trials`` trials of the validated config ``cfg`` for ``controllers`` controllers
+def estimate(study: Study, trials: int, controllers: int, chunk: int, *, keep_trials: bool) -> Budget:
+    """The cost of ``trials`` trials of ``study`` for ``controllers`` controllers
     in chunks of ``chunk`` trials (as run, after padding)."""
-    sim = cfg["sim"]
-    n_steps = int(round(float(sim["record_s"]) * float(sim["servo_rate_hz"])))
-    bands = len(sim["tolerances_nm"])
+    sim = study.sim
+    n_steps = study.n_steps
+    bands = len(sim.tolerances_nm)
     stats = controllers * bands * (n_steps + 1) * _STATS_BYTES
     per_trial = controllers * (bands * _TRIAL_BYTES_PER_BAND + _TRIAL_BYTES)
     memory = stats + 8 * trials + chunk * per_trial + (trials * per_trial if keep_trials else 0)
@@ -85,30 +85,30 @@ def estimate(cfg: dict[str, Any], trials: int, controllers: int, chunk: int, *, 
     return Budget(int(memory), int(steps), steps / STEPS_PER_S_ESTIMATE, int(chunk), ())
 
 
-def check_budget(cfg: dict[str, Any], trials: int, controllers: int, chunk: int, *, keep_trials: bool,
+def check_budget(study: Study, trials: int, controllers: int, chunk: int, *, keep_trials: bool,
                  memory_limit_bytes: int | None = None) -> Budget:
     """Refuse a study that cannot fit (one line naming the keys and the estimate); else the estimate
     with its notes.  ``memory_limit_bytes`` defaults to this machine's physical memory."""
     if trials > MAX_TRIALS:
         raise NiasaError(f"trials = {trials} exceeds {MAX_TRIALS} (2**32): trial indices are folded into the seed's key "
                          "as 32-bit integers; split the study over seeds")
-    b = estimate(cfg, trials, controllers, chunk, keep_trials=keep_trials)
+    b = estimate(study, trials, controllers, chunk, keep_trials=keep_trials)
     limit = physical_memory_bytes() if memory_limit_bytes is None else memory_limit_bytes
-    sim = cfg["sim"]
+    sim = study.sim
     if limit is not None and b.memory_bytes > limit:
-        n_steps = int(round(float(sim["record_s"]) * float(sim["servo_rate_hz"])))
-        stats = controllers * len(sim["tolerances_nm"]) * (n_steps + 1) * _STATS_BYTES
+        n_steps = study.n_steps
+        stats = controllers * len(sim.tolerances_nm) * (n_steps + 1) * _STATS_BYTES
         if stats >= b.memory_bytes / 2:
-            why = (f"the settling statistics keep one bin per servo step and band: sim.record_s = {sim['record_s']:g} s × "
-                   f"sim.servo_rate_hz = {sim['servo_rate_hz']:g} Hz = {n_steps:.3g} steps × "
-                   f"{len(sim['tolerances_nm'])} bands (sim.tolerances_nm) × {controllers} controllers")
+            why = (f"the settling statistics keep one bin per servo step and band: sim.record_s = {sim.record_s:g} s × "
+                   f"sim.servo_rate_hz = {sim.servo_rate_hz:g} Hz = {n_steps:.3g} steps × "
+                   f"{len(sim.tolerances_nm)} bands (sim.tolerances_nm) × {controllers} controllers")
         else:
             why = (f"{trials} trials (--trials) in chunks of {chunk} (sim.chunk_size / --chunk-size)"
                    + (", per-trial arrays kept" if keep_trials else ""))
         raise NiasaError(f"the study needs about {_human(b.memory_bytes)} of memory, more than this machine's "
                          f"{_human(limit)}: {why}; shorten the record, lower the rate or run fewer trials")
     notes = []
-    asked = int(sim["chunk_size"])
+    asked = int(sim.chunk_size)
     if asked > chunk and asked > trials and asked != DEFAULT_CHUNK_SIZE:  # the default is clamped quietly
         notes.append(f"sim.chunk_size = {asked} is more than the {trials} trials: chunks of {chunk} trials are run "
                      "(the trials rounded up to a multiple of the devices' blocks)")
@@ -123,10 +123,10 @@ def check_budget(cfg: dict[str, Any], trials: int, controllers: int, chunk: int,
 TRACE_FLOATS_PER_STEP = 7
 
 
-def check_trace_budget(cfg: dict[str, Any], traces: int, controllers: int, *, memory_limit_bytes: int | None = None) -> int:
+def check_trace_budget(study: Study, traces: int, controllers: int, *, memory_limit_bytes: int | None = None) -> int:
     """Refuse full traces that would not fit in memory (one line); else their bytes."""
-    sim = cfg["sim"]
-    n_steps = int(round(float(sim["record_s"]) * float(sim["servo_rate_hz"])))
+    sim = study.sim
+    n_steps = study.n_steps
     need = traces * controllers * (n_steps + 1) * TRACE_FLOATS_PER_STEP * 8
     limit = physical_memory_bytes() if memory_limit_bytes is None else memory_limit_bytes
     if limit is not None and need > limit:

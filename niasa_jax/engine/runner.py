@@ -209,11 +209,11 @@ def montecarlo(study: Study | None = None, trials: int = 2000, seed: int = 0,
     check_until_ci(ctrls, until_ci, nproc)
     keep = trials <= KEEP_TRIALS_UP_TO if keep_trials is None else bool(keep_trials)
     if trials > MAX_TRIALS:  # before split_indices allocates them
-        check_budget(cfg, trials, len(ctrls), 1, keep_trials=keep)
+        check_budget(study, trials, len(ctrls), 1, keep_trials=keep)
     indices = split_indices(trials, nproc, pid)
-    chunk = padded_chunk_size(int(cfg["sim"]["chunk_size"]), len(indices), len(devices) if devices is not None else jax.local_device_count())
+    chunk = padded_chunk_size(int(study.sim.chunk_size), len(indices), len(devices) if devices is not None else jax.local_device_count())
     # refuse what cannot fit before anything is allocated or compiled; say what was clamped, what is long
-    for line in check_budget(cfg, trials, len(ctrls), chunk, keep_trials=keep).notes:
+    for line in check_budget(study, trials, len(ctrls), chunk, keep_trials=keep).notes:
         (note or (lambda m: None))(line)
     ck = None if checkpoint is None else (Path(checkpoint) / f"process-{pid}-of-{nproc}" if nproc > 1 else Path(checkpoint))
     bar = (contextlib.nullcontext() if callable(progress) else
@@ -297,7 +297,7 @@ def trace(study: Study | None = None, indices: Sequence[int] = (0,), seed: int =
         raise NiasaError(f"indices must be trial numbers >= 0, got {indices!r}")
     cfg = study.to_dict()
     ctrls = _controllers(controllers)
-    check_trace_budget(cfg, len(idx), len(ctrls))
+    check_trace_budget(study, len(idx), len(ctrls))
     with jax.enable_x64(True):
         data = {c: trace_trials(cfg, c, int(seed), list(idx)) for c in ctrls}
     return Traces(study=study, seed=int(seed), indices=idx, data=data)
