@@ -549,6 +549,12 @@ def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
             cur["failed_checks"] = ["simulation_error.interval_width"]
     entry["method"] = "simulation_error"
     why = _simulation_inconsistency(entry["inverse_dynamics"]["parameters"], sim["parameters"])
+    fit = sim.get("fit", {})
+    if not why and not fit.get("converged", True):
+        # measured (benchmarks/identify_fit_check.py --rates 1000): unconverged fits were usable with sigma
+        # -7 ... +12 % on 13 of 24 correct-model 1 kHz logs; a value that may be that far off is no nominal model
+        why = (f"the fit stopped at its {fit.get('iterations')} iterations without converging (rms {fit.get('rms_counts', math.nan):.3g} "
+               "encoder counts over its windows): its values are reported, not certified")
     if why:  # the friction values of a fit that contradicts what the log resolves are not a nominal model
         for name in ("sigma", "f_c"):
             cur = entry["parameters"].get(name)

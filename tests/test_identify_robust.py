@@ -129,14 +129,19 @@ def test_1khz_log_is_said_to_be_rate_limited(khz_log):
 @pytest.mark.slow  # ~1-3 min: the simulation-error fit of 400 windows
 def test_1khz_log_fitted_by_simulation_error_meets_the_targets(khz_log):
     """Issue 21 target: a closed-loop Dahl log at a 1 kHz servo with >= 20 moves: σ within 3 %,
-    F_C within 1 % (the default method, auto)."""
+    F_C within 1 % (the default method, auto).  The fit stops at its iteration cap without
+    converging, so the nominal is withheld with that reason (an unconverged simulation-error fit
+    was usable at sigma -7 ... +12 % on other 1 kHz logs: benchmarks/identify_fit_check.py)."""
     path, truth = khz_log
     res = identification.identify(path)
     assert res.entry["method"] == "simulation_error" and "auto" in res.entry["method_reason"]
     ps = res.parameters
     assert abs(ps["sigma"]["value"] / truth.sigma - 1) < 0.03, ps["sigma"]
     assert abs(ps["f_c"]["value"] / truth.f_c - 1) < 0.01, ps["f_c"]
-    assert res.nominal["usable"], res.nominal
+    if res.entry["simulation_error"]["fit"]["converged"]:
+        assert res.nominal["usable"], res.nominal
+    else:
+        assert not res.nominal["usable"] and "without converging" in res.nominal["reason"], res.nominal
 
 
 # the fuzz benchmark's extremes (benchmarks/identify_fuzz.py): each must exit 0, or 2 with one line
