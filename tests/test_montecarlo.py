@@ -247,6 +247,7 @@ def test_toml_config_file(tmp_path):
     json.dumps(cfg)
 
 
+@pytest.mark.slow  # four engine compilations (cold: ~10 s each); tests/test_friction_loops.py checks the same plants against the laws
 @pytest.mark.parametrize("model", ["dahl_shape", "maxwell_slip", "lugre", "none"])
 def test_other_friction_models_run(model):
     """Each friction law through the study path with NIASA (the plant itself is held to a plain loop
