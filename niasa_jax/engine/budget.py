@@ -10,6 +10,7 @@ clamped chunk size, a run that will take hours) for the caller to say up front.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -35,11 +36,12 @@ _TRIAL_BYTES = 256
 
 @dataclass(frozen=True)
 class Budget:
-    """The estimate: ``memory_bytes`` (host, a lower bound), ``trial_steps`` (servo steps over all
+    """The estimate: ``memory_bytes`` (host, a lower bound; ``stats_bytes`` of it the settling statistics), ``trial_steps`` (servo steps over all
     trials and controllers), ``seconds`` (at :data:`STEPS_PER_S_ESTIMATE`), ``chunk`` (trials per chunk
     as run) and ``notes`` (one line each, for stderr)."""
 
     memory_bytes: int
+    stats_bytes: int
     trial_steps: int
     seconds: float
     chunk: int
@@ -82,23 +84,27 @@ def estimate(study: Study, trials: int, controllers: int, chunk: int, *, keep_tr
     per_trial = controllers * (bands * _TRIAL_BYTES_PER_BAND + _TRIAL_BYTES)
     memory = stats + 8 * trials + chunk * per_trial + (trials * per_trial if keep_trials else 0)
     steps = trials * n_steps * controllers
-    return Budget(int(memory), int(steps), steps / STEPS_PER_S_ESTIMATE, int(chunk), ())
+    return Budget(int(memory), int(stats), int(steps), steps / STEPS_PER_S_ESTIMATE, int(chunk), ())
+
+
+def check_trials(trials: int) -> None:
+    """Refuse more trials than the key's 32-bit trial counter holds (before their indices are allocated)."""
+    if trials > MAX_TRIALS:
+        raise NiasaError(f"trials = {trials} exceeds {MAX_TRIALS} (2**32): trial indices are folded into the seed's key "
+                         "as 32-bit integers; split the study over seeds")
 
 
 def check_budget(study: Study, trials: int, controllers: int, chunk: int, *, keep_trials: bool,
                  memory_limit_bytes: int | None = None) -> Budget:
     """Refuse a study that cannot fit (one line naming the keys and the estimate); else the estimate
     with its notes.  ``memory_limit_bytes`` defaults to this machine's physical memory."""
-    if trials > MAX_TRIALS:
-        raise NiasaError(f"trials = {trials} exceeds {MAX_TRIALS} (2**32): trial indices are folded into the seed's key "
-                         "as 32-bit integers; split the study over seeds")
+    check_trials(trials)
     b = estimate(study, trials, controllers, chunk, keep_trials=keep_trials)
     limit = physical_memory_bytes() if memory_limit_bytes is None else memory_limit_bytes
     sim = study.sim
     if limit is not None and b.memory_bytes > limit:
         n_steps = study.n_steps
-        stats = controllers * len(sim.tolerances_nm) * (n_steps + 1) * _STATS_BYTES
-        if stats >= b.memory_bytes / 2:
+        if b.stats_bytes >= b.memory_bytes / 2:
             why = (f"the settling statistics keep one bin per servo step and band: sim.record_s = {sim.record_s:g} s × "
                    f"sim.servo_rate_hz = {sim.servo_rate_hz:g} Hz = {n_steps:.3g} steps × "
                    f"{len(sim.tolerances_nm)} bands (sim.tolerances_nm) × {controllers} controllers")
@@ -116,7 +122,7 @@ def check_budget(study: Study, trials: int, controllers: int, chunk: int, *, kee
         notes.append(f"this study is {b.trial_steps:.3g} trial-steps ({trials} trials × {controllers} controllers × "
                      f"{b.trial_steps // max(trials * controllers, 1)} servo steps): about {_duration(b.seconds)} on a "
                      f"2-core CPU at ~{STEPS_PER_S_ESTIMATE:.0e} steps/s; interrupt with Ctrl-C (--checkpoint DIR resumes)")
-    return Budget(b.memory_bytes, b.trial_steps, b.seconds, b.chunk, tuple(notes))
+    return dataclasses.replace(b, notes=tuple(notes))
 
 
 #: floats per servo step of one traced trial and controller (:func:`niasa_jax.trace`)

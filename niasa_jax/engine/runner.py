@@ -193,7 +193,7 @@ def montecarlo(study: Study | None = None, trials: int = 2000, seed: int = 0,
 
     from .fleet import gather_compact, gather_stats, run_study, split_indices, summaries
     from .batch import padded_chunk_size
-    from .budget import MAX_TRIALS, check_budget
+    from .budget import check_budget, check_trials
     from ..progress import Progress
 
     t0 = time.perf_counter()
@@ -208,8 +208,7 @@ def montecarlo(study: Study | None = None, trials: int = 2000, seed: int = 0,
     nproc, pid = jax.process_count(), jax.process_index()
     check_until_ci(ctrls, until_ci, nproc)
     keep = trials <= KEEP_TRIALS_UP_TO if keep_trials is None else bool(keep_trials)
-    if trials > MAX_TRIALS:  # before split_indices allocates them
-        check_budget(study, trials, len(ctrls), 1, keep_trials=keep)
+    check_trials(trials)  # before split_indices allocates their indices
     indices = split_indices(trials, nproc, pid)
     chunk = padded_chunk_size(int(study.sim.chunk_size), len(indices), len(devices) if devices is not None else jax.local_device_count())
     # refuse what cannot fit before anything is allocated or compiled; say what was clamped, what is long
