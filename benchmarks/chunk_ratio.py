@@ -1,6 +1,6 @@
 """Compression ratios of real stage-log chunks: the evidence for the reader's hostile-chunk bound.
 
-``identification.logs`` refuses a chunk that declares more than max(64 MiB, CHUNK_MAX_RATIO x its
+``identification.load_log`` refuses a chunk that declares more than max(64 MiB, CHUNK_MAX_RATIO x its
 compressed size) uncompressed. This writes stage logs of three kinds (noisy random walk, quantised
 moves, a stage at rest: constant position and force, only the timestamps change) with zstd and lz4
 at 1 MiB and 16 MiB chunks, and prints each file's largest chunk ratio (uncompressed / compressed).
@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from identification.logs import CHUNK_MAX_RATIO, write_log  # noqa: E402
+from identification.mcap import CHUNK_MAX_RATIO, write_log  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 
 

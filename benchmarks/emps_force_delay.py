@@ -28,7 +28,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 from identification.fit import FitOptions, fit_logs  # noqa: E402
-from identification.logs import encoder_quantum, load_log  # noqa: E402
+from identification.mcap import encoder_quantum, load_log  # noqa: E402
 from identification.model import prepare  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 

@@ -72,7 +72,7 @@ def cases() -> list[dict]:
 
 def logsim_logs(cache: str) -> list[tuple[str, dict, str]]:
     """The project's own simulator's logs (the former accuracy table): 20 moves, 0.01 N noise, 0.05 N offset."""
-    from identification.logs import write_log
+    from identification.mcap import write_log
     from niasa_jax.studies.logsim import simulate_log
 
     out = []

@@ -118,7 +118,7 @@ def _truth_of_log(path: str):
     """The simulator's Truth from a cached log's metadata (``truth`` record, strings)."""
     import dataclasses
 
-    from identification.logs import load_log
+    from identification.mcap import load_log
 
     md = load_log(path).metadata["truth"]
     kw = {}

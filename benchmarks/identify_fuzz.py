@@ -118,7 +118,7 @@ LENGTHS = (2048, 4096, 8192)
 def make_log(case: dict, path: str) -> dict:
     """Simulate the case (its duration cut so that the simulator's work stays under MAX_WORK) and
     write it as MCAP; returns facts of the log."""
-    from identification.logs import write_log
+    from identification.mcap import write_log
 
     truth = truth_of(case)
     sched = schedule_of(case)

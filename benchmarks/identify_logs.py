@@ -3,7 +3,7 @@
 The identification benchmarks (``identify_accuracy.py``, ``identify_coverage.py``) fit logs that
 this project's own simulator did not write.  A log is described by a :class:`LogSpec` (its truth,
 move schedule and seed); :func:`make_logs` simulates the missing ones in batches (vectorised over
-trials) and writes each with ``identification.logs.write_log`` (the writer the tests validate
+trials) and writes each with ``identification.write_log`` (the writer the tests validate
 against the official MCAP decoders), the truth in its metadata, into a cache directory keyed by
 the spec, so that a rerun only fits.
 """
@@ -57,7 +57,7 @@ class LogSpec:
 
 def make_logs(specs: list[LogSpec], cache: str = CACHE, verbose: bool = True) -> list[str]:
     """Paths of the specs' MCAP logs, simulating (batched by friction law and timing) the missing."""
-    from identification.logs import write_log
+    from identification.mcap import write_log
 
     os.makedirs(cache, exist_ok=True)
     missing = list({s.path(cache): s for s in specs if not os.path.exists(s.path(cache))}.values())  # each log once

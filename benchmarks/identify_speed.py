@@ -45,7 +45,7 @@ TRUTH = {"sigma": 8e6, "f_c": 0.62, "mass": 1.8, "viscous": 0.0, "offset": 0.0}
 def sim_log(path: str, n_samples: int, **kw) -> None:
     """Simulate a log of at least ``n_samples`` samples (moves are added until it is long enough),
     cut it to ``n_samples`` and write it as MCAP."""
-    from identification.logs import write_log
+    from identification.mcap import write_log
 
     moves = max(20, int(n_samples / 8000 / 0.2) + 10)
     d = simulate_log(moves, 1, **kw)

@@ -1,15 +1,16 @@
 """Load speed of a 1,000,000-sample ROS 2 stage log: ``load_log`` vs ``mcap_ros2`` message by message.
 
 Writes the log (JointState states + commands, zstd) to a temporary directory, times
-``identification.logs.load_log`` (vectorised) and the reference path (``make_reader`` +
+``identification.load_log`` (vectorised) and the reference path (``make_reader`` +
 ``mcap_ros2.decoder.DecoderFactory`` + ``iter_decoded_messages``) in the same run, checks that both
 give identical arrays, prints a table and writes JSON.
 
     .venv/bin/python benchmarks/load_speed.py [--samples 1000000] [--out benchmarks/results/load_speed.json]
     .venv/bin/python benchmarks/load_speed.py --baseline main --skip-reference   # this reader vs main's
 
-``--baseline REF`` also times the reader and writer of git revision REF (``identification/logs.py``,
-``_cdr.py``, ``_validate.py`` extracted into a temporary package): its ``write_log`` once on the
+``--baseline REF`` also times the reader and writer of git revision REF (``identification/mcap/``, or
+before it ``identification/logs.py``, ``_cdr.py``, ``_validate.py``, extracted into a temporary
+package): its ``write_log`` once on the
 same signals, and its ``load_log`` interleaved with this one (best of ``--repeats`` each) on this
 writer's file and on its own writer's file (before = REF's reader on REF's file; after = this
 reader on this file), and reports the ratios.
@@ -28,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from identification.logs import load_log, write_log  # noqa: E402
+from identification.mcap import load_log, write_log  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 
 
@@ -52,20 +53,27 @@ def reference_load(path: str) -> dict[str, np.ndarray]:
 
 
 def baseline_loader(ref: str, where: str):
-    """The ``identification.logs`` module of git revision ``ref``, imported from a copy under ``where``."""
+    """The reader and writer of git revision ``ref`` (its ``identification.mcap`` package, or the
+    ``identification.logs`` module before it), imported from a copy under ``where``."""
     import importlib
     import subprocess
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     pkg = os.path.join(where, "baseline_reader")
     os.makedirs(pkg)
-    open(os.path.join(pkg, "__init__.py"), "w").close()
-    for name in ("logs.py", "_cdr.py", "_validate.py"):
-        src = subprocess.run(["git", "-C", root, "show", f"{ref}:identification/{name}"], check=True, capture_output=True).stdout
+    listed = subprocess.run(["git", "-C", root, "ls-tree", "--name-only", f"{ref}:identification/mcap"], capture_output=True, text=True)
+    if listed.returncode == 0:
+        names, module = [n for n in listed.stdout.split() if n.endswith(".py")], "baseline_reader"
+        folder = "identification/mcap"
+    else:
+        open(os.path.join(pkg, "__init__.py"), "w").close()
+        names, module, folder = ["logs.py", "_cdr.py", "_validate.py"], "baseline_reader.logs", "identification"
+    for name in names:
+        src = subprocess.run(["git", "-C", root, "show", f"{ref}:{folder}/{name}"], check=True, capture_output=True).stdout
         with open(os.path.join(pkg, name), "wb") as fh:
             fh.write(src)
     sys.path.insert(0, where)
-    return importlib.import_module("baseline_reader.logs")
+    return importlib.import_module(module)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -62,7 +62,7 @@ def main() -> int:
 
     jax.config.update("jax_enable_x64", True)
     import identification
-    from identification.logs import load_log, write_log
+    from identification.mcap import load_log, write_log
     from identification.validate import ControllerSpec, validate
     from niasa_jax.config.plant import read_plant
 

@@ -9,9 +9,9 @@ reads an MCAP stage log into a :class:`StageLog`, ``write_log`` writes one.
 writing logs (and ``niasa --help``) do not.
 """
 
-from .logs import StageLog as StageLog
-from .logs import load_log as load_log
-from .logs import write_log as write_log
+from .mcap import StageLog as StageLog
+from .mcap import load_log as load_log
+from .mcap import write_log as write_log
 
 __all__ = ["Identification", "StageLog", "identify", "load_log", "write_log"]
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
-from .logs import StageLog, encoder_quantum, force_timing_of, load_log
+from .mcap import StageLog, encoder_quantum, force_timing_of, load_log
 from .fit import physical
 from .model import DEFAULT_CUTOFF_FRACTION, PARAM_NAMES, Prepared, concatenate, decimate, prepare
 

@@ -3,7 +3,7 @@
 A user's drive-scope or data-logger export reaches ``niasa inspect``/``identify`` through this
 module (``niasa convert``): named columns or variables are picked as position, force and
 (optionally) command, scaled to SI units, put on a time base (a sample rate, a time column, or both:
-the time column snapped to the nominal grid), and written with :func:`identification.logs.write_log`
+the time column snapped to the nominal grid), and written with :func:`identification.write_log`
 together with a ``stage`` metadata record (``docs/mcap.md``: ``name``, ``joint``,
 ``moving_mass_kg``, ``encoder_resolution_m``, ``servo_rate_hz``, ``force_timing`` and any other
 key), so that the log follows the project's convention.
@@ -31,7 +31,7 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
-from .logs import FORCE_TIMINGS, write_log
+from .mcap import FORCE_TIMINGS, write_log
 
 #: File kinds by suffix.
 KINDS = {".csv": "csv", ".txt": "csv", ".tsv": "csv", ".dat": "csv", ".npy": "npy", ".npz": "npz", ".mat": "mat"}

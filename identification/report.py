@@ -41,7 +41,7 @@ from niasa_jax.errors import NiasaError
 from .fit import FitOptions, FitResult, _reversal_starts, physical
 from .intervals import (INTERVAL_METHODS, Z975, autocorrelation_factor, bootstrap_weights, gauss_newton_cov,
                         jackknife_cov, sandwich_cov, t_quantile_975)
-from .logs import count_reversals
+from .mcap import count_reversals
 from .model import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
 from .structure import features, fit_check, fit_check_reason, residual_follows, structure_check, verdict
 from .structure import summary as model_error_summary

@@ -302,7 +302,7 @@ def replay(log: Any, plant: Plant, controller: ControllerSpec | None = None, *, 
     from niasa_jax.models.friction import MODELS
     from niasa_jax.engine.simulate import PlantState, StageParams
 
-    from .logs import encoder_quantum, force_timing_of
+    from .mcap import encoder_quantum, force_timing_of
 
     if not open_loop and controller is None:
         raise NiasaError("closed-loop replay needs the log's controller (--controller CONFIG.toml), or use --open-loop")
@@ -423,7 +423,7 @@ def _rel(a: np.ndarray, b: np.ndarray, ref: np.ndarray) -> float | None:
 
 def errors(log: Any, rep: Replay) -> dict[str, float | None]:
     """Relative 2-norm errors (fractions) and the RMS position error in encoder counts (module docstring)."""
-    from .logs import encoder_quantum
+    from .mcap import encoder_quantum
 
     dt = 1.0 / log.sample_rate_hz
     q = float(encoder_quantum(log.position, log.metadata))

@@ -8,7 +8,9 @@ code imports the new paths (tools/rewrite_imports.py rewrites old ones).
 Not aliased: ``niasa_jax.montecarlo`` is the API function only (the engine is
 ``niasa_jax.engine.batch``), ``niasa_jax.config`` and ``niasa_jax.plots`` are packages now
 (``niasa_jax.config`` re-exports its schema's names), and ``niasa_jax.api`` is the runner
-(``niasa_jax.engine.runner``, whose public names are niasa_jax's).
+(``niasa_jax.engine.runner``, whose public names are niasa_jax's).  In ``identification``, the module
+``identification.logs`` is the package ``identification.mcap`` (its public names; the private ones
+moved into its modules).
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ MOVED: dict[str, str] = {
     "niasa_jax.outputs": "niasa_jax.cli.outputs",
     "niasa_jax.commands": "niasa_jax.cli.commands",
     "niasa_jax.commands.argtypes": "niasa_jax.cli.argtypes",
+    "identification.logs": "identification.mcap",
 }
 
 
@@ -61,7 +64,7 @@ class _AliasFinder:
     meta path finder and its loader by their methods (importlib.abc costs import time for nothing)."""
 
     def find_spec(self, fullname: str, path: object = None, target: object = None) -> importlib.machinery.ModuleSpec | None:
-        if not fullname.startswith("niasa_jax.") or new_name(fullname) is None:
+        if not fullname.startswith(("niasa_jax.", "identification.")) or new_name(fullname) is None:
             return None
         return importlib.machinery.ModuleSpec(fullname, self)  # type: ignore[arg-type]
 

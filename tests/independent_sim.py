@@ -3,7 +3,7 @@ r"""An independent closed-loop stage-log simulator, plain NumPy, written from th
 It imports nothing from ``niasa_jax`` or ``identification``: its friction laws, plant integrator,
 PID, zero-order hold, actuator and encoder are its own, so that the identifier is validated on
 logs its own code did not write (issue 10).  Logs are returned as NumPy arrays; callers write them
-as MCAP with ``identification.logs.write_log`` (see :func:`write_mcap` in the callers).
+as MCAP with ``identification.write_log`` (see :func:`write_mcap` in the callers).
 
 Plant, between servo samples (``substeps`` ≥ 32 classic Runge–Kutta steps per servo period):
 

@@ -11,7 +11,7 @@ import pytest
 
 import identification
 import independent_sim as S
-from identification.logs import write_log
+from identification.mcap import write_log
 from identification.model import _lowpass
 from identification.structure import (D3_GAIN, FIT_CHECK_REL_F_C, NOISE_GAIN, NOISE_KAPPA, fit_check, fit_check_reason,
                                       force_noise_floor, noise_band)

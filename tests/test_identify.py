@@ -267,7 +267,7 @@ def _published_pipeline(zoh: bool) -> np.ndarray:
     the acceleration, (u_k-1 + u_k)/2."""
     import scipy.signal as ss
 
-    from identification.logs import load_log
+    from identification.mcap import load_log
 
     log = load_log(_emps_log_args()[0])
     u = log.force.copy()
@@ -289,7 +289,7 @@ def test_emps_cli_matches_published_and_sigma_not_identified(tmp_path, capsys, m
     hold modelled (Fc's value; the fit check marks it not identified as a nominal value); with --force-timing sampled (the published pipeline's own assumption) within
     1 % of the published values.  The hold moves Fv by +2 % and Fc by -1.4 %, and fits better
     (relative force error 4.22 % against 4.36 % with the same filter and fit)."""
-    from identification.logs import load_log
+    from identification.mcap import load_log
     from niasa_jax import io_utils
     from niasa_jax.cli import main
 
@@ -409,7 +409,7 @@ def _ramp_log():
 
 @pytest.mark.slow
 def test_two_logs_pooled_cli(tmp_path):
-    from identification.logs import write_log
+    from identification.mcap import write_log
     from niasa_jax.cli import main
 
     paths = []
@@ -532,7 +532,7 @@ def test_zoh_kernel_is_exact_for_a_held_force():
 
 
 def test_force_timing_metadata_and_override():
-    from identification.logs import force_timing_of
+    from identification.mcap import force_timing_of
     from niasa_jax.errors import NiasaError
 
     assert force_timing_of(None) == "zoh"
@@ -545,7 +545,7 @@ def test_force_timing_metadata_and_override():
 
 
 def test_inspect_shows_force_timing(tmp_path, capsys):
-    from identification.logs import write_log
+    from identification.mcap import write_log
     from niasa_jax.cli import main
 
     d = simulate_log(1, 0, min_distance=1e-6, distance=2e-6, dwell_s=0.01)

@@ -1,5 +1,5 @@
 """Identification on logs that this project's code did not write: the independent simulator
-(tests/independent_sim.py), written as MCAP with identification.logs.write_log (issue 10)."""
+(tests/independent_sim.py), written as MCAP with identification.write_log (issue 10)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 
 import identification
 import independent_sim as S
-from identification.logs import write_log
+from identification.mcap import write_log
 
 
 def _write(path, res):

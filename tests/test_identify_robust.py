@@ -15,7 +15,7 @@ import pytest
 
 import identification
 import independent_sim as S
-from identification.logs import write_log
+from identification.mcap import write_log
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
 import identify_fuzz as F  # noqa: E402
@@ -48,7 +48,7 @@ def test_warm_start_from_a_fit_with_zero_mass_starts_from_the_guess_with_a_note(
     positive (a displacement-driven rig) raised 'math domain error' in from_params."""
     from identification.api import prepare_log
     from identification.fit import FitOptions, fit_logs
-    from identification.logs import load_log
+    from identification.mcap import load_log
 
     path, truth = small_log
     prep = prepare_log(load_log(path))
@@ -66,7 +66,7 @@ def test_probe_outside_the_physical_range_marks_the_parameter_not_identified(sma
     in interval_u (math.log of the probe's ratio); now σ has no interval and says why."""
     from identification.api import prepare_log
     from identification.fit import FitOptions, fit_logs
-    from identification.logs import load_log
+    from identification.mcap import load_log
     from identification.report import analyse
 
     path, _ = small_log
@@ -96,7 +96,7 @@ def test_simulation_error_windows_are_sized_in_time_and_moves(khz_log, small_log
     """Issue 21 (c): 64-sample windows on a 1 kHz log; now 8 ms (8 samples at 1 kHz, 64 at 8 kHz),
     halved while the moves hold fewer than 2 each; too few windows is a NiasaError naming why."""
     from identification.api import prepare_log
-    from identification.logs import load_log
+    from identification.mcap import load_log
     from identification.simfit import SimFitOptions, window_length
     from niasa_jax.errors import NiasaError
 

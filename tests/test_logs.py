@@ -10,7 +10,13 @@ import zlib
 import numpy as np
 import pytest
 
-from identification import StageLog, _cdr, load_log, logs, write_log
+from identification import StageLog, load_log, write_log
+from identification.mcap import CHUNK_FLOOR_BYTES, CHUNK_MAX_RATIO, chunk_bound, count_reversals, encoder_quantum
+from identification.mcap import cdr as _cdr
+from identification.mcap.fields import Joint
+from identification.mcap.records import Want
+from identification.mcap.scan import scan_file
+from niasa_jax.cli.log_options import add_mapping_arguments, mapping_from_args
 from niasa_jax.errors import NiasaError
 
 T0 = 1_700_000_000_123_456_789  # an epoch-like start [ns]
@@ -136,7 +142,7 @@ def test_fast_path_equals_mcap_ros2(ros2_log):
     log = load_log(p)
     s, cmd = ref["/stage/joint_states"], ref["/stage/joint_commands"]
     assert np.array_equal(log.position, s[:, 1]) and np.array_equal(log.force, s[:, 2]) and np.array_equal(log.command, cmd[:, 1])
-    scan = logs._scan(str(p), {"/stage/joint_states": logs._Want("/stage/joint_states", {"position": ("position", 0)})})
+    scan = scan_file(str(p), {"/stage/joint_states": Want("/stage/joint_states", {"position": ("position", 0)})})
     assert scan.fast_messages == 3000 and scan.exact_messages == 0
 
 
@@ -155,7 +161,7 @@ def test_mixed_layout_chunk_uses_exact_fallback(tmp_path):
     ref = _reference(p)["/stage/joint_states"]
     assert np.array_equal(log.position, x) and np.array_equal(log.force, e)
     assert np.array_equal(log.position, ref[:, 1]) and np.array_equal(log.force, ref[:, 2])
-    scan = logs._scan(str(p), {"/stage/joint_states": logs._Want("/stage/joint_states", {"position": ("position", 0)})})
+    scan = scan_file(str(p), {"/stage/joint_states": Want("/stage/joint_states", {"position": ("position", 0)})})
     assert scan.exact_messages > 0 and scan.fast_messages > 0 and scan.exact_messages + scan.fast_messages == n
 
 
@@ -178,8 +184,8 @@ def test_cli_mapping_helper_round_trip():
     import argparse
 
     ap = argparse.ArgumentParser()
-    logs.add_mapping_arguments(ap)
-    kw = logs.mapping_from_args(ap.parse_args(["--force-topic", "/f", "--command-topic", "none", "--force-per-unit", "3", "--allow-truncated"]))
+    add_mapping_arguments(ap)
+    kw = mapping_from_args(ap.parse_args(["--force-topic", "/f", "--command-topic", "none", "--force-per-unit", "3", "--allow-truncated"]))
     assert kw["force_topic"] == "/f" and kw["command_topic"] is None and kw["force_per_unit"] == 3.0 and kw["allow_truncated"]
     import inspect
 
@@ -441,9 +447,9 @@ def test_reversals_ignore_quantisation():
     t = np.linspace(0, 3, 3001)
     x = np.round(1e-3 * np.sin(2 * np.pi * t) / q) * q
     x[1000:1010] += np.array([1, 0, 1, 0, 1, 0, 1, 0, 1, 0]) * q  # one-count chatter
-    n, _ = logs.count_reversals(x, 3 * q)
+    n, _ = count_reversals(x, 3 * q)
     assert n == 6
-    assert logs.encoder_quantum(x) == pytest.approx(q)
+    assert encoder_quantum(x) == pytest.approx(q)
 
 
 def test_cli_log_writes_a_readable_log(tmp_path, capsys):
@@ -965,8 +971,8 @@ def test_chunk_bound_and_override(tmp_path):
     and refuses a chunk over ``max_chunk_bytes`` before decompressing it; the CLI says how to pass it."""
     from niasa_jax.cli import main
 
-    assert logs.chunk_bound(1000) == logs.CHUNK_FLOOR_BYTES == 64 << 20
-    assert logs.chunk_bound(10 << 20) == 1000 << 20
+    assert chunk_bound(1000) == CHUNK_FLOOR_BYTES == 64 << 20
+    assert chunk_bound(10 << 20) == 1000 << 20
     n = 20000
     t = np.arange(n) / 1000.0
     p = tmp_path / "still.mcap"
@@ -977,7 +983,7 @@ def test_chunk_bound_and_override(tmp_path):
     for off, length in [(o, n_) for o, op, n_ in lay["records"] if op == 6]:
         usize = struct.unpack_from("<Q", data, off + 9 + 16)[0]
         ratios.append(usize / length)
-    assert 5 < max(ratios) < logs.CHUNK_MAX_RATIO / 5
+    assert 5 < max(ratios) < CHUNK_MAX_RATIO / 5
     assert np.all(load_log(p).position == 0.0)
     with pytest.raises(NiasaError, match=r"refused the chunk at byte offset \d+ .* more than the bound of 100000 bytes \(max_chunk_bytes\)"):
         load_log(p, max_chunk_bytes=100_000)
@@ -996,7 +1002,7 @@ def test_many_small_inflating_chunks_bounded_in_total(tmp_path):
     p.write_bytes(_file(channel, *[chunk] * 300))
     size = p.stat().st_size
     with pytest.raises(NiasaError, match=rf"refused the chunk at byte offset \d+ .*the chunks up to it declare \d+ bytes uncompressed in a {size}-byte file"):
-        logs._scan(str(p), {})
+        scan_file(str(p), {})
 
 
 def test_chunk_with_invalid_record_opcode_fails_fast(tmp_path):
@@ -1130,7 +1136,7 @@ def test_joint_by_name_in_multi_joint_cdr(tmp_path):
     assert np.array_equal(log.position, px) and np.array_equal(log.force, fx)
     assert np.array_equal(load_log(p, command_topic=None).position, py)  # by index: element 0 is y
     assert np.array_equal(load_log(p, joint="x", position_field="position", force_field="effort", command_topic=None).force, fx)
-    scan = logs._scan(str(p), {"/stage/joint_states": logs._Want("/stage/joint_states", {"position": (logs._Joint("x"), "position")})})
+    scan = scan_file(str(p), {"/stage/joint_states": Want("/stage/joint_states", {"position": (Joint("x"), "position")})})
     assert scan.fast_messages == n
 
     q = tmp_path / "swapped.mcap"

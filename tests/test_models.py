@@ -289,7 +289,7 @@ def test_model_choice_on_one_small_log_per_truth(truth, tmp_path):
     nominal model is not a confident wrong sigma."""
     import identification
     import independent_sim as S
-    from identification.logs import write_log
+    from identification.mcap import write_log
 
     tr = S.Truth(sigma=8e6, f_c=0.62, mass=1.8, substeps=32, force_noise_std=0.01, **TRUTHS[truth])
     res = S.simulate(tr, S.settle_and_dwell(np.random.default_rng(9), n_moves=8), 9)

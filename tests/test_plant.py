@@ -103,7 +103,7 @@ def test_plant_round_trip_identify_then_montecarlo_matches_the_true_plant(tmp_pa
     import independent_sim as S
 
     import identification
-    from identification.logs import write_log
+    from identification.mcap import write_log
 
     tr = S.Truth(sigma=6.3e6, f_c=0.71, mass=1.8, substeps=32)
     res = S.simulate(tr, S.settle_and_dwell(np.random.default_rng(3), n_moves=8), 3)

@@ -13,7 +13,7 @@ import figcheck
 import independent_sim as S
 import niasa_jax as nj
 from niasa_jax import io_utils
-from identification.logs import StageLog, load_log, write_log
+from identification.mcap import StageLog, load_log, write_log
 from identification.validate import ControllerSpec, Start, moves, published_plant, replay, settle_index, settling_times, validate
 from niasa_jax.cli import main as cli_main
 from niasa_jax.config.plant import Plant

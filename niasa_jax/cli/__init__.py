@@ -22,13 +22,13 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "montecarlo": ("niasa_jax.cli.commands.montecarlo", "fleet-wide Monte Carlo of move-and-settle trials, PID vs PID + NIASA"),
     "paper": ("niasa_jax.cli.commands.paper", "reproduce the paper's simulations and experiment (figures, JSON, report)"),
-    "log": ("identification.commands.log", "simulate moves and write them as an MCAP stage log"),
-    "convert": ("identification.commands.convert", "a CSV, NumPy (.npy/.npz) or MATLAB (.mat) table of samples -> an MCAP stage log"),
-    "inspect": ("identification.commands.inspect", "summarise an MCAP stage log: topics, rate, gaps, ranges, reversals"),
-    "identify": ("identification.commands.identify", "fit the friction model (sigma, F_C, ...) to MCAP stage logs"),
+    "log": ("niasa_jax.cli.commands.log", "simulate moves and write them as an MCAP stage log"),
+    "convert": ("niasa_jax.cli.commands.convert", "a CSV, NumPy (.npy/.npz) or MATLAB (.mat) table of samples -> an MCAP stage log"),
+    "inspect": ("niasa_jax.cli.commands.inspect", "summarise an MCAP stage log: topics, rate, gaps, ranges, reversals"),
+    "identify": ("niasa_jax.cli.commands.identify", "fit the friction model (sigma, F_C, ...) to MCAP stage logs"),
     "robustness": ("niasa_jax.cli.commands.robustness", "settling when friction is not Dahl: mismatch x tau_d maps per truth"),
     "tune": ("niasa_jax.cli.commands.tune", "tau_d, sigma_hat, F_C_hat (and gains) for the fleet by gradient, checked on a hold-out"),
-    "validate": ("identification.commands.validate", "replay a log through the identified plant (closed or open loop) and compare"),
+    "validate": ("niasa_jax.cli.commands.validate", "replay a log through the identified plant (closed or open loop) and compare"),
     "demo": ("niasa_jax.cli.commands.demo", "the whole pipeline on the bundled example: identify, then Monte Carlo"),
 }
 

@@ -39,6 +39,17 @@ def positive_number(text: str) -> float:
     return v
 
 
+def nonzero_number(text: str) -> float:
+    """A finite number other than 0 (a scale factor of either sign)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a finite non-zero number, got {text!r}") from None
+    if not (math.isfinite(v) and v != 0):
+        raise argparse.ArgumentTypeError(f"expected a finite non-zero number, got {text!r}")
+    return v
+
+
 def number_list(text: str) -> list[float]:
     """Comma-separated finite numbers (grid axes), e.g. ``-0.5,0,1``."""
     try:

@@ -18,7 +18,7 @@ from niasa_jax.cli.argtypes import tolerances_nm as _tolerances
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from identification.logs import add_mapping_arguments
+    from niasa_jax.cli.log_options import add_mapping_arguments
 
     p.add_argument("log", metavar="LOG.mcap", help="the stage log to replay")
     p.add_argument("--nominal", type=Path, required=True, metavar="NOMINAL.json",
@@ -53,7 +53,8 @@ def _longest_segment(log):
 
 
 def run(args: argparse.Namespace) -> int:
-    from identification.logs import encoder_quantum, load_log, mapping_from_args
+    from identification.mcap import encoder_quantum, load_log
+    from niasa_jax.cli.log_options import mapping_from_args
     from identification.validate import (DEFAULT_TOLERANCES_NM, controller_from_log, plot, published_plant, read_controller,
                                          validate)
     from niasa_jax.errors import NiasaError

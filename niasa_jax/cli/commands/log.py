@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Simulate and write; print one line with what was written."""
-    from identification.logs import write_log
+    from identification.mcap import write_log
     from niasa_jax.errors import NiasaError
 
     if args.moves < 1:

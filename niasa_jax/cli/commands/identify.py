@@ -21,7 +21,7 @@ PARAMS = ("sigma", "f_c", "mass", "viscous", "offset")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from identification.logs import add_mapping_arguments
+    from niasa_jax.cli.log_options import add_mapping_arguments
 
     parser.add_argument("logs", nargs="+", metavar="LOG.mcap", help="stage log(s) to fit")
     parser.add_argument("--out", default="nominal.json", help="output JSON (default %(default)s)")
@@ -127,7 +127,7 @@ def print_table(label: str, entry: dict, file=None) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from identification.api import identify
-    from identification.logs import mapping_from_args
+    from niasa_jax.cli.log_options import mapping_from_args
     from niasa_jax.cli.outputs import check_file
 
     # unusable outputs fail before the fit (one line naming the option and the path)

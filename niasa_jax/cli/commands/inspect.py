@@ -8,7 +8,7 @@ import json
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``niasa inspect``."""
-    from identification.logs import add_mapping_arguments
+    from niasa_jax.cli.log_options import add_mapping_arguments
 
     parser.add_argument("file", metavar="FILE.mcap", help="the MCAP stage log")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -18,7 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Load, validate and summarise the log; errors are NiasaError (one line, exit 2)."""
-    from identification.logs import load_log, mapping_from_args, summarize, topic_counts
+    from identification.mcap import load_log, summarize, topic_counts
+    from niasa_jax.cli.log_options import mapping_from_args
 
     mapping = mapping_from_args(args)
     log = load_log(args.file, **mapping)

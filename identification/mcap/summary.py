@@ -1,0 +1,111 @@
+"""What a log says about itself (used by ``niasa inspect``, ``identify`` and ``validate``): the encoder
+quantum, the logged force's timing, reversals, and a JSON-ready summary."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from niasa_jax.errors import NiasaError
+
+from .stage_log import StageLog
+
+
+def encoder_quantum(position: np.ndarray, metadata: dict[str, dict[str, str]] | None = None) -> float:
+    """Encoder resolution [m]: metadata ``stage.encoder_resolution_m`` if given, else the smallest
+    step between distinct logged positions (0.0 if the position never changes)."""
+    meta = (metadata or {}).get("stage", {})
+    for key in ("encoder_resolution_m", "encoder_resolution"):
+        try:
+            q = float(meta[key])
+        except (KeyError, ValueError):
+            continue
+        if q > 0:
+            return q
+    steps = np.diff(np.unique(position))
+    steps = steps[steps > 0]
+    return float(steps.min()) if steps.size else 0.0
+
+
+FORCE_TIMINGS = ("zoh", "sampled")
+
+
+def force_timing_of(metadata: dict[str, dict[str, str]] | None, override: str | None = None) -> str:
+    """How the logged force relates to what the plant got: ``override`` if given, else metadata
+    ``stage.force_timing``, else ``"zoh"`` (held from its stamp to the next sample, what a digital
+    servo does; ``"sampled"``: an instantaneous measurement, e.g. a force sensor).
+
+    Raises:
+        NiasaError: an unknown value (naming where it came from).
+    """
+    if override is not None:
+        value, where = override, "--force-timing"
+    else:
+        value, where = (metadata or {}).get("stage", {}).get("force_timing", "zoh"), "metadata stage.force_timing"
+    value = str(value).strip().lower()
+    if value not in FORCE_TIMINGS:
+        raise NiasaError(f"{where}: unknown force timing {value!r}; expected one of {', '.join(FORCE_TIMINGS)}")
+    return value
+
+
+def count_reversals(position: np.ndarray, hysteresis: float) -> tuple[int, np.ndarray]:
+    """Direction changes of ``position`` [m] through a play operator of half-width ``hysteresis`` [m].
+
+    A reversal is counted when the position has moved more than ``hysteresis`` back from the last
+    extreme, so encoder quantisation (a count back and forth) does not chatter. Returns the count
+    and the indices where each reversal was confirmed.
+    """
+    x = np.asarray(position, np.float64)
+    if x.size < 2:
+        return 0, np.zeros(0, np.int64)
+    # only samples that moved more than the hysteresis from a running anchor can matter
+    out: list[int] = []
+    direction = 0
+    extreme = x[0]
+    h = float(hysteresis)
+    for i, v in enumerate(x.tolist()):
+        if direction >= 0 and v > extreme:
+            extreme = v
+            if direction == 0 and v - x[0] > h:
+                direction = 1
+        elif direction <= 0 and v < extreme:
+            extreme = v
+            if direction == 0 and x[0] - v > h:
+                direction = -1
+        if direction == 1 and extreme - v > h:
+            out.append(i)
+            direction, extreme = -1, v
+        elif direction == -1 and v - extreme > h:
+            out.append(i)
+            direction, extreme = 1, v
+    return len(out), np.asarray(out, np.int64)
+
+
+def summarize(log: StageLog, *, hysteresis_counts: float = 3.0) -> dict:
+    """A JSON-ready summary: samples, duration [s], rate [Hz], gaps, segments, ranges, reversals."""
+    q = encoder_quantum(log.position, log.metadata)
+    n_rev, _ = count_reversals(log.position, hysteresis_counts * q)
+
+    def rng(a: np.ndarray | None) -> dict | None:
+        return None if a is None else {"min": float(a.min()), "max": float(a.max()), "mean": float(a.mean())}
+
+    return {
+        "path": log.path,
+        "samples": int(log.t.size),
+        "duration_s": float(log.t[-1]),
+        "t0_ns": log.t0_ns,
+        "sample_rate_hz": log.sample_rate_hz,
+        "gaps": [dict(g) for g in log.gaps],
+        "missing_samples": int(sum(g["missing_samples"] for g in log.gaps)),
+        "segments": [list(s) for s in log.segments],
+        "position_m": rng(log.position),
+        "force_N": rng(log.force),
+        "command_m": rng(log.command),
+        "encoder_quantum_m": q,
+        "reversal_hysteresis_m": hysteresis_counts * q,
+        "reversals": n_rev,
+        "metadata": log.metadata,
+        "force_timing": (log.metadata or {}).get("stage", {}).get("force_timing"),
+        "recovered": log.recovered,
+        "unfinished": log.unfinished,
+        "warnings": list(log.warnings),
+    }
