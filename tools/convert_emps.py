@@ -22,7 +22,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from identification.convert import encoder_step, read_table, stage_record, to_signals  # noqa: E402
-from identification.logs import load_log, write_log  # noqa: E402
+from identification.mcap import load_log, write_log  # noqa: E402
 from niasa_jax.errors import NiasaError  # noqa: E402
 
 GTAU_N_PER_V = 35.15065
