@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     if compare is not None:
         doc["compare"]["label"] = compare_label
 
-    rows = [(Path(args.nominal).name, doc["errors"], doc.get("settling"))]
+    rows: list[tuple] = [(Path(args.nominal).name, doc["errors"], doc.get("settling"))]  # (label, errors, settling)
     if compare is not None:
         rows.append((compare_label, doc["compare"]["errors"], doc["compare"].get("settling")))
     print(f"{args.log}: {doc['mode'].replace('_', ' ')} replay, {doc['samples']} samples at {doc['sample_rate_hz']:g} Hz, "
