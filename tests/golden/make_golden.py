@@ -11,12 +11,20 @@ not a result: wall-clock fields (``seconds``, ``compile_seconds``, ...), the hos
 description, and the temporary directory in paths.  What is left is compared exactly (every float
 equal) by tests/test_golden.py.  The identify case has a file of its own so that a deliberate change
 to the identifier regenerates it alone.
+
+Bit for bit holds on one machine type: XLA compiles for the host CPU's vector instructions, and a
+program built for AVX-512 may round a sum differently (by an ulp) from one built for AVX2.  So
+``machine.json`` records, per case, the fingerprint of the CPU it was written on
+(:func:`machine_fingerprint`); tests/test_golden.py compares exactly on such a machine and, on
+another, to within a few ulp, saying so.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import platform
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -81,6 +89,32 @@ def golden_path(name: str) -> Path:
     return HERE / f"{name}.json"
 
 
+MACHINES = HERE / "machine.json"
+_ISA = re.compile(r"^(avx|fma|sse4|amx|f16c)")
+
+
+def machine_fingerprint() -> dict[str, Any]:
+    """What XLA's CPU code generation depends on: the architecture and its vector-instruction flags
+    (from /proc/cpuinfo where there is one)."""
+    flags: list[str] = []
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                flags = sorted({f for f in line.split(":", 1)[1].split() if _ISA.match(f)})
+                break
+    except OSError:
+        pass
+    return {"machine": platform.machine(), "isa": flags}
+
+
+def golden_machine(name: str) -> dict[str, Any] | None:
+    """The fingerprint of the machine case ``name``'s golden was written on (None: not recorded)."""
+    try:
+        return json.loads(MACHINES.read_text()).get(name)
+    except (OSError, ValueError):
+        return None
+
+
 def _setup_like_the_tests() -> None:
     """The test suite's process set-up (tests/conftest.py): CPU, two host devices, float64."""
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -99,6 +133,12 @@ def main(names: list[str]) -> int:
             doc = run_case(name, Path(d))
         golden_path(name).write_text(json.dumps(doc, indent=1, sort_keys=True, allow_nan=False) + "\n")
         print(f"wrote {golden_path(name).relative_to(ROOT)}")
+        try:
+            machines = json.loads(MACHINES.read_text())
+        except (OSError, ValueError):
+            machines = {}
+        machines[name] = machine_fingerprint()
+        MACHINES.write_text(json.dumps(machines, indent=1, sort_keys=True) + "\n")
     return 0
 
 
