@@ -545,6 +545,112 @@ def _identify_coverage_methods(d):
             for m in methods]
     return table(["method, coverage over all settings (min over settings)", "σ", "F_C", "m", "b"], rows)
 
+@block("paper_section5", "paper_section5.json", command="python benchmarks/paper_section5.py")
+def _paper_section5(d):
+    tols = d["tolerances_nm"]
+    rows = []
+    for c in d["cases"]:
+        for dl in c["deltas"]:
+            ml, wm = c["massless"][dl], c["with_mass"][dl]
+            cell = lambda v: "not settled" if v is None else f"{v:.2f}"  # noqa: E731
+            rows.append([f"{c['tau_ms']:g} ms", neg(float(dl), "g"), *[cell(ml[t]) for t in tols],
+                         *[cell(wm[t]) for t in tols]])
+    hdr = ["τ_d", "δ", *[f"massless {t} nm" if i == 0 else f"{t} nm" for i, t in enumerate(tols)],
+           *[f"with mass {t} nm" if i == 0 else f"{t} nm" for i, t in enumerate(tols)]]
+    ideal = "; ".join(" / ".join(f"{c['ideal_ms'][t]:.2f}" for t in tols) + f" ms at τ_d = {c['tau_ms']:g} ms"
+                      for c in d["cases"])
+    return (f"Settling times [ms] to {' / '.join('±' + t for t in tols)} nm from e0 = {d['e0_nm']:g} nm "
+            f"(RK4, h = {d['dt_s'] * 1e6:g} µs, the automatic horizon). The ideal response e0·exp(−t/τ_d) "
+            f"takes τ_d·ln(e0/tol): {ideal}.\n\n" + table(hdr, rows))
+
+
+@block("paper_experiment", "paper_experiment.json", command="niasa paper --out OUT (defaults: --moves 250 --seed 0)")
+def _paper_experiment(d):
+    e = d["experiment"]
+    c = e["controllers"]
+    rows = []
+    for k in e["reduction_pct"]:
+        p, pi, n = c["pid"][k], c["pi_tau"][k], c["niasa"][k]
+        rows.append([k, f"{p['mean_ms']:.1f} ± {p['std_ms']:.1f}", f"{pi['mean_ms']:.1f}",
+                     f"{n['mean_ms']:.1f} ± {n['std_ms']:.1f}",
+                     f"{e['reduction_pct'][k]:.1f} ± {e['reduction_se_pct'][k]:.1f} %",
+                     f"{e['reduction_pct_vs_pi_tau'][k]:.1f} %"])
+    red = list(e["reduction_pct"].values())
+    k0 = next(iter(e["reduction_pct"]))
+    p0 = c["pid"][k0]
+    tm = e["typical_move"]
+    return (f"Seed {e['seed']}, {e['moves']} moves; settling after the profile end, mean ± std [ms]:\n\n"
+            + table(["tol [nm]", "PID", "same-τ PI (k_I = k_P/τ_d)", "PID + NIASA", "reduction vs PID",
+                     "vs same-τ PI"], rows)
+            + f"\n\nReduction {min(red):.1f}–{max(red):.1f} % over the tolerances (the paper: "
+            f"{e['paper']['reduction_pct_min']:g}–{e['paper']['reduction_pct_max']:g} %). PID to ±{k0} nm: mean "
+            f"{p0['mean_ms']:.1f} ms (standard error {p0['sem_ms']:.1f} ms, median {p0['median_ms']:.1f} ms). The "
+            f"typical move (move {tm['index']}: σ = {tm['pid']['sigma_N_per_um']:.1f} N/µm, e(T) = "
+            f"{neg(tm['pid']['error_at_profile_end_nm'], '.0f')} nm) settles in {tm['pid']['settle_ms']:.1f} ms with PID "
+            f"and {tm['niasa']['settle_ms']:.1f} ms with NIASA. Whole `niasa paper` run: {d['wall_s']:.0f} s wall "
+            f"(the {e['moves'] * len(c)} simulated moves {e['seconds']:.1f} s).")
+
+
+@block("tune_holdout", "tune_holdout.json", command="python benchmarks/tune_holdout.py")
+def _tune_holdout(d):
+    runs = d["runs"]
+    r0 = runs[0]
+    before = r0["holdout"]["by_controller"]["before"]
+    pb = r0["parameters"]["before"]
+
+    def setting(p):
+        return f"{1e3 * p['tau_d']:.2f} ms, {p['sigma_hat'] / 1e6:.2f} N/µm, {p['f_c_hat']:.2f} N"
+
+    hdr = ["tolerance", "factory PID", f"paper's NIASA ({setting(pb)})"] + [
+        f"tuned for ±{r['tolerance_nm']:g} nm ({setting(r['parameters']['after'])})" for r in runs]
+    rows = []
+    for k in before["niasa"]:
+        nb = before["niasa"][k]["mean_ms"]
+        cells = [f"±{k} nm", f"{before['pid'][k]['mean_ms']:.1f}", f"{nb:.1f}"]
+        for r in runs:
+            a = r["holdout"]["by_controller"]["after"]["niasa"][k]["mean_ms"]
+            own = float(k) == r["tolerance_nm"]
+            cells.append(f"**{a:.1f}** ({s(100 * (a / nb - 1), '.0f')} %)" if own else f"{a:.1f}")
+        rows.append(cells)
+    settled = min(v["settled_fraction"] for r in runs for when in ("before", "after")
+                  for c in r["holdout"]["by_controller"][when].values() for v in c.values())
+    k3 = "3" if "3" in before["niasa"] else next(iter(before["niasa"]))
+    p95 = " / ".join(f"{r['holdout']['by_controller']['after']['niasa'][k3]['p95_ms']:.1f}" for r in runs)
+    ring = "; ".join(f"±{r['tolerance_nm']:g} nm setting {r['holdout']['ringing']['after']['trials']} "
+                     f"(up to {r['holdout']['ringing']['after']['max_reversals']} reversals after the profile)"
+                     for r in runs)
+    walls = " / ".join(f"{r['wall_s']:.0f} s" for r in runs)
+    return (f"Hold-out: seed {r0['holdout']['seed']}, {r0['holdout']['trials']:,} trials (training seed "
+            f"{r0['training']['seed']}, {r0['training']['trials']} trials); mean settling time [ms]; settled fraction "
+            f"≥ {settled:.3f} in every column:\n\n" + table(hdr, rows)
+            + f"\n\np95 at ±{k3} nm: paper's {before['niasa'][k3]['p95_ms']:.1f} ms → tuned {p95} ms. Hold-out "
+            f"stages that ring: paper's setting {r0['holdout']['ringing']['before']['trials']}; {ring}. Wall time "
+            f"of each `niasa tune`: {walls}.")
+
+
+@block("validate_emps", "validate_emps.json", command="python benchmarks/validate_emps.py")
+def _validate_emps(d):
+    v = d["validate"]
+    f = d["fit"]
+
+    def errs(e):
+        return [f"{e['position_rel']:.3e}", pct(e["velocity_rel"], ".3f"), pct(e["force_rel"], ".2f"),
+                f"{e['position_rms_counts']:.1f} counts"]
+
+    ident = lambda k: "" if f[k]["identified"] else ", not identified"  # noqa: E731
+    ours = (f"our fit (Dahl σ {f['sigma']['value'] / 1e6:.1f} N/µm{ident('sigma')}; F_C {f['f_c']['value']:.1f} N"
+            f"{ident('f_c')}, M {f['mass']['value']:.2f} kg, Fv {f['viscous']['value']:.1f} N·s/m, offset "
+            f"{neg(f['force_offset']['value'], '.2f')} N)")
+    cmp_ = v["compare"]
+    pv = cmp_["plant"]["values"]
+    pub = (f"{cmp_.get('label', 'published')} (M {pv['mass_kg']:.2f} kg, Fv {pv['viscous_Ns_per_m']:.1f} N·s/m, "
+           f"Fc {pv['f_c_N']:.2f} N, offset {neg(pv['offset_N'], '.2f')} N)")
+    rows = [[ours, *errs(v["errors"])], [pub, *errs(cmp_["errors"])]]
+    return table([f"parameters (closed-loop replay of the {v['samples'] / v['sample_rate_hz']:.1f} s EMPS "
+                  "estimation set)", "position rel. error",
+                  "velocity rel. error", "force rel. error", "position RMS"], rows)
+
+
 # ---------------------------------------------------------------------------------------------------
 
 
