@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import math
 import re
 import subprocess
 import sys
@@ -604,7 +605,7 @@ def _tune_holdout(d):
     hdr = ["tolerance", "factory PID", f"paper's NIASA ({setting(pb)})"] + [
         f"tuned for ±{r['tolerance_nm']:g} nm ({setting(r['parameters']['after'])})" for r in runs]
     rows = []
-    for k in before["niasa"]:
+    for k in sorted(before["niasa"], key=float):
         nb = before["niasa"][k]["mean_ms"]
         cells = [f"±{k} nm", f"{before['pid'][k]['mean_ms']:.1f}", f"{nb:.1f}"]
         for r in runs:
@@ -651,7 +652,151 @@ def _validate_emps(d):
                   "velocity rel. error", "force rel. error", "position RMS"], rows)
 
 
+def _percentile(xs: list[float], q: float) -> float:
+    """numpy.percentile's default (linear interpolation between order statistics)."""
+    ys = sorted(xs)
+    k = (len(ys) - 1) * q / 100.0
+    lo = int(k)
+    hi = min(lo + 1, len(ys) - 1)
+    return ys[lo] + (ys[hi] - ys[lo]) * (k - lo)
+
+
+def _span(xs: list[float], fmt: str = ".1f", unit: str = " %") -> str:
+    lo, hi = min(xs), max(xs)
+    return f"{neg(lo, fmt)}{unit}" if format(lo, fmt) == format(hi, fmt) else f"{neg(lo, fmt)} … {neg(hi, fmt)}{unit}"
+
+
+@block("robustness", "robustness.json", command="python benchmarks/robustness_default.py -- --trials 200")
+def _robustness(d):
+    r = d["robustness"]
+    ax = r["axes"]
+    deltas, eps, taus = ax["delta"], ax["f_c_error"], ax["tau_d_ms"]
+    tols = [f"{t:g}" for t in ax["tolerances_nm"]]
+    t0 = tols[0]
+    truths = r["truths"]
+    n_set = len(deltas) * len(taus) + len(eps) * len(taus) + 1
+
+    def cell(tr, tol, name, key, i, j):
+        return truths[tr]["niasa"][tol][name][key][i][j]
+
+    def di(x):
+        return deltas.index(x) if x in deltas else None
+
+    def ti(x):
+        return taus.index(x) if x in taus else None
+
+    out = [f"{len(truths)} truths × {n_set} settings × {r['trials']} trials + {len(truths)} × {r['pid_trials']} PID, "
+           f"seed {r['seed']}: {d['wall_s']:.0f} s wall, {d['cpu_s']:.0f} s CPU, peak RSS {d['peak_rss_mib']:.0f} MiB."]
+    # the paper's point, the deployed controller and the paper's δ range at τ_d = 10 ms
+    i0, j10 = di(0.0), ti(10.0)
+    rng = [i for i, x in enumerate(deltas) if -0.5 <= x <= 1.0]
+    rows = []
+    for tr, t in truths.items():
+        n0 = t["niasa"][t0]
+        row = [t["label"]]
+        row.append(f"{cell(tr, t0, 'delta_tau', 'reduction_pct', i0, j10):.1f} %" if None not in (i0, j10) else "–")
+        row.append(f"{n0['deployed']['reduction_pct']:.1f} %")
+        row.append(_span([t["niasa"][k]["deployed"]["reduction_pct"] for k in tols]))
+        if j10 is not None and rng:
+            red = [cell(tr, t0, "delta_tau", "reduction_pct", i, j10) for i in rng]
+            uns = [cell(tr, t0, "delta_tau", "unsettled_fraction", i, j10) for i in rng]
+            mean = [cell(tr, t0, "delta_tau", "mean_ms", i, j10) for i in rng]
+            worst_all = min(cell(tr, k, "delta_tau", "reduction_pct", i, j10) for k in tols for i in rng)
+            row += [_span(red), f"{max(uns) * r['trials']:.0f} of {r['trials']}", _span(mean, ".1f", " ms"),
+                    f"{worst_all:.1f} %"]
+        rows.append(row)
+    out.append(f"At ±{t0} nm unless said otherwise:\n\n" + table(
+        ["truth", "reduction at δ = 0, ε = 0, τ_d = 10 ms", "deployed controller", "deployed, over all bands",
+         "δ ∈ [−0.5, 1], τ_d = 10 ms: reduction", "most trials unsettled", "NIASA mean",
+         "lowest reduction, any band"], rows))
+    # where it breaks
+    brk = []
+
+    def unsettled_at(tau, pred, tol=t0):
+        j = ti(tau)
+        if j is None:
+            return []
+        v = [cell(tr, tol, "delta_tau", "unsettled_fraction", i, j) for tr in truths for i, x in enumerate(deltas) if pred(x)]
+        v += [cell(tr, tol, "f_c_error_tau", "unsettled_fraction", i, j) for tr in truths for i, x in enumerate(eps)
+              if pred is _every]
+        return v
+
+    if ti(2.0) is not None:
+        v = unsettled_at(2.0, _every)
+        brk.append(["τ_d = 2 ms, every truth, δ and ε", f"unsettled {_span([100 * x for x in v], '.0f')}"])
+    for x in (1.0, 2.0):
+        if ti(4.0) is not None and di(x) is not None:
+            per = ", ".join(f"{t['label']} {100 * cell(tr, t0, 'delta_tau', 'unsettled_fraction', di(x), ti(4.0)):.0f} %"
+                            for tr, t in truths.items())
+            brk.append([f"δ = {x:+g}, τ_d = 4 ms", f"unsettled: {per}"])
+    if ti(25.0) is not None and di(-0.75) is not None:
+        v = [cell(tr, t0, "delta_tau", "reduction_pct", di(-0.75), ti(25.0)) for tr in truths]
+        brk.append(["δ = −0.75, τ_d = 25 ms", f"reduction {_span(v, '.0f')}"])
+    if ti(25.0) is not None and "lugre" in truths and tols[-1] != t0:
+        v = [cell("lugre", tols[-1], "delta_tau", "reduction_pct", i, ti(25.0)) for i in range(len(deltas))]
+        brk.append([f"LuGre, ±{tols[-1]} nm, τ_d = 25 ms, every δ", f"reduction {_span(v, '.0f')}"])
+    if brk:
+        out.append(f"Where it breaks (±{t0} nm unless said otherwise):\n\n" + table(["cells", "result"], brk))
+    # precision, as report.md computes it
+    prec = []
+    for k in tols:
+        ci = []
+        for tr in truths:
+            for name, keep in (("delta_tau", [True] * len(deltas)), ("f_c_error_tau", [e != 0 for e in eps])):
+                for i, kp in enumerate(keep):
+                    if not kp:
+                        continue
+                    for j in range(len(taus)):
+                        c = cell(tr, k, name, "mean_ci95_rel", i, j)
+                        u = cell(tr, k, name, "unsettled_fraction", i, j)
+                        if u == 0 and c is not None and math.isfinite(c):
+                            ci.append(c)
+        if ci:
+            prec.append([f"±{k} nm", pct(_percentile(ci, 50)), pct(_percentile(ci, 90)),
+                         f"{sum(c > 0.05 for c in ci)} of {len(ci)}"])
+    out.append("Precision of the NIASA means (95 % half-width relative to the mean, cells where every trial "
+               "settled):\n\n" + table(["tolerance", "median cell", "90th percentile", "cells beyond ±5 %"], prec))
+    return "\n\n".join(out)
+
+
+def _every(x: float) -> bool:
+    return True
+
+
 # ---------------------------------------------------------------------------------------------------
+
+
+# ---------------------------------------------------------------------------------------------------
+# numbers outside rendered blocks
+
+# A measured-looking number: digits (a range like 1.2–3.4 or 2 … 5 counts as one) followed by a unit of
+# time, share, size, rate, stiffness or ratio.  Not after a letter, a digit or an exponent's sign.
+UNITS = r"(?:ms|µs|s|min|h|%|MB|MiB|GB|GiB|kB|KB|kHz|N/µm|N/um|×)"
+_NUM = r"\d[\d,]*(?:\.\d+)?(?:e[−-]?\d+)?"
+NUMBER_RE = re.compile(r"(?<![\w.,/])(?<!e−)(?<!e-)(?<!\^)[+±~≈<>≤≥−-]?\s?" + _NUM
+                       + r"(?:\s?(?:–|-|…|\.\.|to)\s?[+−-]?" + _NUM + r")?\s?" + UNITS + r"(?![\w/²])")
+
+
+def unrendered_numbers(text: str) -> list[tuple[int, str]]:
+    """(line, number-with-unit) for each measured-looking number of a document outside its rendered
+    blocks, fenced code, inline code, link targets and HTML comments."""
+    hits: list[tuple[int, str]] = []
+    in_block = in_fence = False
+    for i, line in enumerate(text.split("\n"), 1):
+        if re.match(r"^<!-- render:[\w.-]+ -->$", line):
+            in_block = True
+            continue
+        if re.match(r"^<!-- /render:[\w.-]+ -->$", line):
+            in_block = False
+            continue
+        if line.lstrip().startswith("```"):
+            in_fence = not in_fence
+            continue
+        if in_block or in_fence or line.startswith("    "):  # indented lines are code blocks too
+            continue
+        plain = re.sub(r"`[^`]*`|\]\([^)]*\)|<!--.*?-->", " ", line)
+        hits += [(i, m.group(0).strip()) for m in NUMBER_RE.finditer(plain)]
+    return hits
 
 
 def render_block(name: str, old_body: str | None = None) -> str:

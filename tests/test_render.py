@@ -63,3 +63,106 @@ def test_check_sees_a_changed_number_and_a_changed_result(tmp_path):
     res.write_text(json.dumps(data))
     stale = render.process(check=True)
     assert stale and all("'memory' differs from memory.json" in p for p in stale)
+
+
+# --- no measured number outside a rendered block -------------------------------------------------
+# A number with a unit (benchmarks/render.py: UNITS) in README.md or docs/*.md, outside a rendered block,
+# fenced/indented code, inline code and link targets, must be specification or configuration: listed
+# here with why.  Anything measured goes into a results file and a rendered block instead.
+SPEC_EVERYWHERE = {
+    "95 %": "the confidence level of every interval the project reports",
+    "8 kHz": "the paper's servo rate (sim.servo_rate_hz)",
+    "125 µs": "the servo period at 8 kHz",
+    "154 ms": "the paper's move duration (profile configuration)",
+    "±20 %": "the feedforward mass error's spread (configuration)",
+    "4 N/µm": "the deployed controller's σ̂ (configuration)",
+    "10 ms": "the deployed controller's τ_d (configuration); τ_d grid value",
+    "4 to 16 N/µm": "the fleet's σ range (configuration)",
+    "16 N/µm": "the top of the fleet's and Table I's σ range (configuration)",
+    "8 N/µm": "σ of a simulated log (configuration of the bundled/benchmark logs)",
+    "6.3 N/µm": "σ of validate_targets' simulated logs (configuration)",
+    "1 s": "the default record length (sim.record_s)",
+    "0.5 s": "validate_targets' dwell (configuration)",
+    "188 ms": "the paper's Fig. 5 example (the paper's number)",
+    "342 ms": "the paper's Fig. 5 example (the paper's number)",
+    "80.5–87.4 %": "the paper's reported reduction range (the paper's number)",
+    "80.5 %": "the paper's reported reduction range (the paper's number)",
+    "87.4 %": "the paper's reported reduction range (the paper's number)",
+    "1000×": "the substep factor of a test reference (configuration of the test)",
+}
+SPEC_IN = {
+    "docs/fleet.md": {
+        "99.9 %": "issue 6's float32 agreement criterion (specification)",
+        "128 kB": "(n_steps + 1) × 16 bytes at 8 kHz and 1 s: the formula evaluated",
+        "16 kB": "2048 float64 = 4096 float32 per array: block size arithmetic",
+        "512 … 4096 ×": "the block widths tried (configuration)",
+    },
+    "docs/mcap.md": {
+        "64 MiB": "the chunk bound's floor (CHUNK_FLOOR_BYTES)", "100 ×": "the chunk bound's ratio (CHUNK_MAX_RATIO)",
+        "1 MiB": "writers' default chunk size (configuration)", "4 MiB": "large-message writers' chunk size",
+        "16 MiB": "a chunk size benchmarked (configuration)", "16×": "64 MiB / 4 MiB: the floor's margin by arithmetic",
+        "131 KB": "the hostile test file's size (test construction)", "4 GiB": "what it declares (test construction)",
+        "1.5 KB": "the many-chunk test file's chunks (test construction)", "48 MiB": "its messages (test construction)",
+        "14 GiB": "its total (test construction)", "480 KB": "its size (test construction)",
+        "+1 GiB": "the address-space limit of the memory tests (test configuration)",
+    },
+    "docs/model-choice.md": {"1 %": "the model check's threshold (configuration)",
+                             "0.1 %": "the choice rule's threshold (configuration)"},
+    "docs/model.md": {"13 ms": "the integral time k_P/k_I of the configured gains (arithmetic on configuration)"},
+    "docs/paper.md": {
+        "4 ms": "Table I's τ_d; a τ_d grid value", "10 µs": "the RK4 step h (configuration)",
+        "0.29 ms": "π/√(2σ*(1+δ)/m) at δ = 10 from Table I (arithmetic on the paper's parameters)",
+        "30 ms": "the horizon of the solve_ivp comparison (test configuration)",
+        "40 ms": "the horizon rule's start (configuration)", "2 s": "the horizon rule's cap (configuration)",
+        "400 ms": "the δ × τ_d map's horizon (configuration)", "80 ms": "--fast's horizon (configuration)",
+        "3 ×": "--fast's map grid (configuration)",
+        "1 ms": "τ_d grid value of the map", "≤ 2 ms": "τ_d grid values of the map", "3 ms": "τ_d grid value",
+        "4–8 ms": "τ_d grid values", "≤ 6 ms": "τ_d grid values", "20 ms": "τ_d grid value",
+    },
+    "docs/robustness.md": {
+        "2 ms": "τ_d grid value", "4 ms": "τ_d grid value", "25 ms": "τ_d grid value",
+        "±30 %": "the ε range of the grid (configuration)", "25×": "the roughness factor of a test profile (test configuration)",
+        "5 %": "the overview's ✗ threshold (specification)", "≥ 50 %": "the criterion 'it holds' (specification)",
+        "±5 %": "the --trials default's precision target (specification)",
+    },
+    "docs/tune.md": {"3 … 25 ms": "the τ_d sweep's range (configuration)"},
+    "docs/validate.md": {
+        "10 %": "the settling target (specification)", "3 %": "the slow round-trip test's tolerance (specification)",
+        "4.08 %": "the EMPS benchmark's published inverse-model force error (the publication's number)",
+    },
+}
+# Not yet checked (issue 25 open): the measured numbers still outside rendered blocks, counted, so
+# the count can only fall — lower it when you render or remove some; never raise it.
+OUTSTANDING = {"docs/identification.md": 458}
+
+
+def _unlisted(render, doc):
+    rel = str(doc.relative_to(render.ROOT))
+    allowed = {**SPEC_EVERYWHERE, **SPEC_IN.get(rel, {})}
+    return [(i, t) for i, t in render.unrendered_numbers(doc.read_text()) if t not in allowed]
+
+
+def test_no_measured_number_outside_rendered_blocks():
+    render = load_render()
+    problems, counts = [], {}
+    for doc in render.documents():
+        rel = str(doc.relative_to(ROOT))
+        hits = _unlisted(render, doc)
+        if rel in OUTSTANDING:
+            counts[rel] = len(hits)
+            continue
+        problems += [f"{rel}:{i}: {t}" for i, t in hits]
+    assert problems == [], ("numbers with a unit outside rendered blocks (render them from a results file, or list "
+                            "specification/configuration in tests/test_render.py):\n" + "\n".join(problems))
+    assert counts == OUTSTANDING
+
+
+def test_number_scan_sees_a_measured_number_and_skips_blocks_and_code():
+    render = load_render()
+    text = ("The run took 12.5 s and used 3–4 GB; x = 1e−4 ms; `took 9 s`; [a](b_2%.md)\n"
+            "<!-- render:x -->\ninside 7.5 s\n<!-- /render:x -->\n```\nfenced 8 s\n```\n    indented 9 ms\n"
+            "ratio 2.3× and σ 8 N/µm at 1,000 kHz, +4.5 %, v2.0 and 0.6.0, 5 mm, a 64-lane group\n")
+    hits = render.unrendered_numbers(text)
+    assert hits == [(1, "12.5 s"), (1, "3–4 GB"), (1, "1e−4 ms"), (9, "2.3×"), (9, "8 N/µm"), (9, "1,000 kHz"),
+                    (9, "+4.5 %")]
+    assert all(t in render.unrendered_numbers(t)[0][1] for t in SPEC_EVERYWHERE), "an allow-list entry never matches"

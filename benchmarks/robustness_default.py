@@ -1,0 +1,53 @@
+"""The default `niasa robustness` run: what docs/robustness.md's "What the default run finds" reads.
+
+Runs ``niasa robustness --out DIR --quiet`` (5 truths × 67 settings × 600 trials + 5 × 2000 PID,
+seed 0; pass other ``niasa robustness`` options after ``--``) in a fresh process, measures its wall
+and CPU time and peak RSS, and stores its ``robustness.json`` with them in
+benchmarks/results/robustness.json (temp file, then rename).
+
+    .venv/bin/python benchmarks/robustness_default.py [-- --trials 300]
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv: list[str] | None = None) -> int:
+    extra = list(argv if argv is not None else sys.argv[1:])
+    if extra[:1] == ["--"]:
+        extra = extra[1:]
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    load = [os.getloadavg()[0]]
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "niasa_jax.cli", "robustness", "--out", str(Path(tmp) / "r"), "--quiet", *extra]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, cwd=ROOT, env=env)
+        wall = time.perf_counter() - t0
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        doc = json.loads((Path(tmp) / "r" / "robustness.json").read_text())
+    load.append(os.getloadavg()[0])
+    res = {"command": "niasa robustness --out DIR " + " ".join(extra), "date": dt.datetime.now(dt.timezone.utc).date().isoformat(),
+           "host": platform.node(), "cores": os.cpu_count(), "load_average": load, "wall_s": wall,
+           "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mib": ru.ru_maxrss / 1024.0, "robustness": doc}
+    out = ROOT / "benchmarks" / "results" / "robustness.json"
+    tmp_out = out.with_suffix(".json.tmp")
+    tmp_out.write_text(json.dumps(res, indent=1) + "\n")
+    tmp_out.replace(out)
+    print(f"{wall:.0f} s wall, {res['cpu_s']:.0f} s CPU, peak RSS {res['peak_rss_mib']:.0f} MiB; wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
