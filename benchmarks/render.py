@@ -766,6 +766,94 @@ def _every(x: float) -> bool:
 # ---------------------------------------------------------------------------------------------------
 
 
+def _model_check(d):
+    rows, dahl_max, other_min = [], 0.0, float("inf")
+    for g in d["groups"]:
+        logs = g["logs"]
+        mis = [100 * x["misfit_rel_f_c"] for x in logs]
+        ex = [x["explained_fraction"] for x in logs]
+        flagged = sum(1 for x in logs if x["model_error"])
+        want = "0" if g["dahl_truth"] else "all"
+        if g["dahl_truth"]:
+            dahl_max = max(dahl_max, max(mis))
+        else:
+            other_min = min(other_min, min(mis))
+        rows.append([g["group"], str(len(logs)), f"{min(mis):.2f} .. {max(mis):.2f}", f"{min(ex):.2f} .. {max(ex):.2f}",
+                     f"{flagged} of {len(logs)} (want {want})"])
+    last = d["first_seed"] + d["seeds"] - 1
+    seeds = f"seed {last}" if d["seeds"] == 1 else f"seeds {d['first_seed']}–{last}"
+    return (f"{seeds.capitalize()} per truth; threshold {100 * d['threshold_rel_f_c']:g} % of F_C; Dahl logs at most "
+            f"{dahl_max:.2f} %, non-Dahl at least {other_min:.2f} %; {d['total_seconds']:.0f} s in all:\n\n"
+            + table(["truth, moves", "logs", "held-out misfit, % of F_C (min .. max)",
+                     "in-sample explained fraction (min .. max)", "σ flagged model error"], rows))
+
+
+block("identify_model_check", "identify_model_check.json",
+      command="python benchmarks/identify_model_check.py")(_model_check)
+block("identify_model_check_fresh", "identify_model_check_fresh.json",
+      command="python benchmarks/identify_model_check.py --seeds 1 --first-seed 6 "
+              "--out benchmarks/results/identify_model_check_fresh.json")(_model_check)
+
+
+def _why_not(reason: str | None) -> str:
+    if not reason:
+        return "NO"
+    return "NO: " + reason.split(" (")[0].split(":")[0]
+
+
+def _pe(p: dict, fmt: str = ".2f") -> str:
+    return "–" if p.get("error") is None else f"{s(100 * p['error'], fmt)} %"
+
+
+@block("identify_accuracy", "identify_accuracy.json", command="python benchmarks/identify_accuracy.py")
+def _identify_accuracy(d):
+    rows = []
+    for r in d["rows"]:
+        if "simulation_error" in r:
+            continue
+        sg, b = r["sigma"], r["viscous"]
+        lo, hi = b["ci95"]
+        holds = "" if lo <= b["truth"] <= hi else " (**excludes the truth**)"
+        rows.append([r["case"], f"{_pe(sg)} [{'yes' if sg['covers'] else '**no**'}]",
+                     "yes" if sg["identified"] else f"**{_why_not(sg.get('reason'))}**", _pe(r["f_c"]), _pe(r["mass"]),
+                     f"{neg(b['value'], '.3f')} ({b['truth']:g}) [{neg(lo, '.3f')}, {neg(hi, '.3f')}]{holds}",
+                     pct(r["relative_error"], ".3f"), f"{r['drive_cutoff_hz'] / 1e3:.1f} kHz"])
+    return table(["log", "σ error [CI covers]", "σ identified", "F_C error", "m error", "b [N·s/m] (truth) [CI]",
+                  "rel. force error", "drive cutoff"], rows)
+
+
+@block("identify_method_both", "identify_accuracy.json", command="python benchmarks/identify_accuracy.py")
+def _identify_method_both(d):
+    rows = []
+    for r in d["rows"]:
+        se = r.get("simulation_error")
+        if not se:
+            continue
+        b = r["viscous"]
+        lo, hi = b["ci95"]
+        rows.append([r["case"], f"inverse dynamics (default; drive {r['drive_cutoff_hz'] / 1e3:.1f} kHz)", _pe(r["sigma"]),
+                     _pe(r["f_c"]), _pe(r["mass"]), f"{neg(b['value'], '.3f')} [{neg(lo, '.3f')}, {neg(hi, '.3f')}]",
+                     f"{pct(r['relative_error'], '.2f')} force error"])
+        f = se["fit"]
+        dis = ", ".join(se.get("disagree") or []) or "none"
+        rows.append(["", "simulation error", _pe(se["sigma"]), _pe(se["f_c"]), _pe(se["mass"]),
+                     f"{neg(se['viscous']['value'], '.3g')}",
+                     f"{f['rms_counts']:.2f} counts rms, {'converged' if f['converged'] else 'not converged'} in "
+                     f"{f['iterations']} iterations; disagree: {dis}"])
+    return table(["log", "method", "σ", "F_C", "m", "b [N·s/m] (truth 0)", "fit"], rows)
+
+
+@block("identify_coverage_case3", "identify_coverage_case3.json",
+       command="python benchmarks/identify_coverage.py --seeds 20 --settings 8 --out benchmarks/results/identify_coverage_case3.json")
+def _identify_coverage_case3(d):
+    st = d["settings"][0]
+    me, sd, mx = st["mean_error"], st["sd_error"], st["max_abs_error"]
+    cov = st["coverage"]["jackknife+approx2"]
+    return (f"{st['setting']}, {st['logs']} seeds: σ error {s(100 * me['sigma'], '.2f')} % ± {100 * sd['sigma']:.2f} %, "
+            f"largest |error| σ {100 * mx['sigma']:.2f} %, F_C {100 * mx['f_c']:.2f} %, m {100 * mx['mass']:.4f} %; "
+            f"coverage of the default intervals σ / F_C / m / b {' / '.join(pct(cov[k], '.0f') for k in d['param_order'])}.")
+
+
 # ---------------------------------------------------------------------------------------------------
 # numbers outside rendered blocks
 
