@@ -126,20 +126,46 @@ SPEC_IN = {
         "±5 %": "the --trials default's precision target (specification)",
     },
     "docs/tune.md": {"3 … 25 ms": "the τ_d sweep's range (configuration)"},
+    "docs/identification.md": {
+        "0.15 ×": "the derivative cutoff's default (configuration)", "1.2 kHz": "0.15 × 8 kHz: the default cutoff",
+        "> 1.2 kHz": "a test's assertion (specification)", "1 kHz": "a log rate (configuration)",
+        "≈ 1 kHz": "√(2σ/m)/2π of the stiff light stage's configured σ, m (arithmetic)",
+        "3.2 kHz": "8/3 × 1.2 kHz: the widest drive candidate (configuration)", "20 kHz": "a fuzz range's end (configuration)",
+        "24 N/µm": "σ of the stiff light stage (configuration)", "0.8 N/µm": "k_P of the logs' PID (configuration)",
+        "0.25 s": "the logs' dwell (configuration)", "125 s": "1,000,000 samples at 8 kHz (arithmetic)",
+        "0–5 %": "the fuzz's force-noise range (configuration)", "12.5 %": "the padding grid's bound (arithmetic: 1/8)",
+        "> 5 %": "a threshold of the initial guess (configuration)", "> 50 %": "a check's threshold (configuration)",
+        "10 %": "a start's jitter (configuration)", "1 %": "a threshold or a test's tolerance (specification)",
+        "5 %": "a test's injected misfit (test construction)", "27 %": "issue 21's real log's force error (the issue's number)",
+        "≥ 90 %": "the coverage target (specification)", "90 %": "the coverage target (specification)",
+        "±1 %": "issue 10's σ target", "±0.5 %": "issue 10's F_C and m targets", "3 %": "a test's tolerance",
+        "> 3 %": "a test's assertion (specification)", "12×": "a test's start offset (test construction)",
+        "0.6 %": "P(a correct 95 % interval misses in > 2 of 8): binomial arithmetic", "< 30 s": "the speed target",
+        "4 N/µm": "σ of a coverage setting (configuration)",
+    },
     "docs/validate.md": {
         "10 %": "the settling target (specification)", "3 %": "the slow round-trip test's tolerance (specification)",
         "4.08 %": "the EMPS benchmark's published inverse-model force error (the publication's number)",
     },
 }
-# Not yet checked (issue 25 open): the measured numbers still outside rendered blocks, counted, so
-# the count can only fall — lower it when you render or remove some; never raise it.
-OUTSTANDING = {"docs/identification.md": 458}
+# Not yet checked (issue 25 open): sections whose measured numbers are still outside rendered blocks
+# (being reworked under issue 21 at the time of writing), with the most numbers each may hold — lower
+# a ceiling when you render or remove some; never raise one.  Every other section is held to the rule.
+OUTSTANDING = {
+    "docs/identification.md": {
+        "### The fit check": 56, "### Real machines": 21, "### Slow logs": 44, "### EMPS": 20,
+        "## Logs the identifier does not expect": 1, "## Not done": 12,
+    },
+}
 
 
-def _unlisted(render, doc):
-    rel = str(doc.relative_to(render.ROOT))
-    allowed = {**SPEC_EVERYWHERE, **SPEC_IN.get(rel, {})}
-    return [(i, t) for i, t in render.unrendered_numbers(doc.read_text()) if t not in allowed]
+def _section_of(text: str) -> dict[int, str]:
+    heading, out = "", {}
+    for i, line in enumerate(text.split("\n"), 1):
+        if line.startswith("#"):
+            heading = line
+        out[i] = heading
+    return out
 
 
 def test_no_measured_number_outside_rendered_blocks():
@@ -147,14 +173,22 @@ def test_no_measured_number_outside_rendered_blocks():
     problems, counts = [], {}
     for doc in render.documents():
         rel = str(doc.relative_to(ROOT))
-        hits = _unlisted(render, doc)
-        if rel in OUTSTANDING:
-            counts[rel] = len(hits)
-            continue
-        problems += [f"{rel}:{i}: {t}" for i, t in hits]
+        allowed = {**SPEC_EVERYWHERE, **SPEC_IN.get(rel, {})}
+        text = doc.read_text()
+        section = _section_of(text)
+        for i, t in render.unrendered_numbers(text):
+            if t in allowed:
+                continue
+            open_ = [p for p in OUTSTANDING.get(rel, {}) if section[i].startswith(p)]
+            if open_:
+                counts[(rel, open_[0])] = counts.get((rel, open_[0]), 0) + 1
+            else:
+                problems.append(f"{rel}:{i}: {t}")
     assert problems == [], ("numbers with a unit outside rendered blocks (render them from a results file, or list "
                             "specification/configuration in tests/test_render.py):\n" + "\n".join(problems))
-    assert counts == OUTSTANDING
+    over = [f"{rel} {sec!r}: {n} > {OUTSTANDING[rel][sec]}" for (rel, sec), n in counts.items()
+            if n > OUTSTANDING[rel][sec]]
+    assert over == [], "more unrendered numbers than the open ceiling allows:\n" + "\n".join(over)
 
 
 def test_number_scan_sees_a_measured_number_and_skips_blocks_and_code():
