@@ -262,7 +262,7 @@ def _identify_speed(d):
                     rows))
 
 
-@block("throughput", "throughput.json", command="python benchmarks/throughput.py")
+@block("throughput", "throughput.json", command="python benchmarks/throughput.py --quick")
 def _throughput(d):
     rows = [[f"{r['trials']:,}", f"{r['jax_trial_steps_per_s'] / 1e6:.1f}", f"{r['numpy_trial_steps_per_s'] / 1e6:.2f}",
              f"**{r['ratio']:.1f}×**"] for r in d["rows"]]

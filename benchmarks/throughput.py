@@ -47,6 +47,7 @@ def main() -> int:
     from niasa_jax.engine.batch import build_study, padded_chunk_size, run_trials, sample_params
     from niasa_jax.engine.reference_numpy import simulate_numpy
 
+    load_start = os.getloadavg()[0]
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else ([100, 1000, 10000] if args.quick else [100, 1000, 10000, 100000])
     record_s = 0.5
     cfg = load_config(overrides={"sim": {"record_s": record_s, "precision": args.precision}})
@@ -102,7 +103,8 @@ def main() -> int:
         "host": platform.node(), "jax": jax.__version__, "numpy": np.__version__,
         "record_s": record_s, "substeps": study.substeps, "chunk_size": cfg["sim"]["chunk_size"],
         "agreement": {"max_abs_final_position_diff_m": max_dx, "settle_index_identical": same_idx},
-        "rows": rows,
+        "rows": rows, "command": "python benchmarks/throughput.py " + " ".join(sys.argv[1:]),
+        "load_average": [load_start, os.getloadavg()[0]],
     }
     write_json_atomic(args.out, out)
     print(f"wrote {args.out}")
