@@ -151,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     large = args.large or (20000 if args.quick else 200000)
     whole = 10000 if args.quick else 100000
 
+    load_start = os.getloadavg()[0]
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     print(f"{platform.node()}: {cores} cores, {len(CPU)} XLA CPU devices, {len(gpu_devices())} GPUs, jax {jax.__version__}")
     cfgs = {p: load_config(overrides={"sim": {"precision": p}}) for p in ("float64", "float32")}
@@ -221,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
 
     write_json_atomic(args.out, {
         "host": platform.node(), "cores": cores, "devices": len(CPU), "jax": jax.__version__,
+        "command": "python benchmarks/fleet.py " + " ".join(sys.argv[1:]),
+        "machine": {"loadavg_start": [load_start], "loadavg_end": [os.getloadavg()[0]]},
         "throughput": rows, "throughput_best_of": args.repeats, "ratio_float32_over_float64": ratio, "gpu": gpu,
         "agreement_trials": n_agree, "agreement_float32_vs_float64": agree, "agreement_floor_float64_mass_1ulp": floor,
         "agreement_float64_with_float32_parameters": p32_floor, "mean_shift_float32_in_standard_errors": shift,

@@ -332,7 +332,7 @@ def _agreement_rows(ag: dict, label: str, digits: int = 1) -> list[str]:
     return [label] + [f"{100 * ag[c][k]['fraction']:.{digits}f}" for c in ("pid", "niasa") for k in ag[c]]
 
 
-@block("fleet_float32", "fleet.json", command="python benchmarks/fleet.py")
+@block("fleet_float32", "fleet.json", command="python benchmarks/fleet.py --quick")
 def _fleet_float32(d):
     best: dict[tuple[int, str], float] = {}
     for r in d["throughput"]:

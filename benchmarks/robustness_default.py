@@ -39,7 +39,8 @@ def main(argv: list[str] | None = None) -> int:
         doc = json.loads((Path(tmp) / "r" / "robustness.json").read_text())
     load.append(os.getloadavg()[0])
     res = {"command": "niasa robustness --out DIR " + " ".join(extra), "date": dt.datetime.now(dt.timezone.utc).date().isoformat(),
-           "host": platform.node(), "cores": os.cpu_count(), "load_average": load, "wall_s": wall,
+           "host": platform.node(), "cores": os.cpu_count(),
+           "machine": {"loadavg_start": [load[0]], "loadavg_end": [load[-1]]}, "wall_s": wall,
            "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mib": ru.ru_maxrss / 1024.0, "robustness": doc}
     out = ROOT / "benchmarks" / "results" / "robustness.json"
     tmp_out = out.with_suffix(".json.tmp")

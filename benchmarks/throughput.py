@@ -104,7 +104,7 @@ def main() -> int:
         "record_s": record_s, "substeps": study.substeps, "chunk_size": cfg["sim"]["chunk_size"],
         "agreement": {"max_abs_final_position_diff_m": max_dx, "settle_index_identical": same_idx},
         "rows": rows, "command": "python benchmarks/throughput.py " + " ".join(sys.argv[1:]),
-        "load_average": [load_start, os.getloadavg()[0]],
+        "machine": {"loadavg_start": [load_start], "loadavg_end": [os.getloadavg()[0]]},
     }
     write_json_atomic(args.out, out)
     print(f"wrote {args.out}")

@@ -60,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
               + ", ".join(f"±{b} nm {v['mean_ms']:.1f} ms" for b, v in after.items()))
     res = {"command": "python benchmarks/tune_holdout.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "date": dt.datetime.now(dt.timezone.utc).date().isoformat(), "host": platform.node(),
-           "cores": os.cpu_count(), "load_average": load, "runs": runs}
+           "cores": os.cpu_count(), "machine": {"loadavg_start": [load[0]], "loadavg_end": [load[-1]]},
+           "load_after_each": load, "runs": runs}
     tmp = args.out.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(res, indent=2) + "\n")
     tmp.replace(args.out)

@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         fit = json.loads(nom.read_text())
         v = json.loads((val / "validate.json").read_text())
     res = {"command": "python benchmarks/validate_emps.py", "date": dt.datetime.now(dt.timezone.utc).date().isoformat(),
-           "host": platform.node(), "cores": os.cpu_count(), "load_average": list(os.getloadavg()),
+           "host": platform.node(), "cores": os.cpu_count(), "load_average": list(os.getloadavg()),  # 1/5/15 min
            "identify_wall_s": t_identify, "validate_wall_s": t_validate,
            "fit": {k: {"value": p["value"], "identified": p.get("identified")} for k, p in fit["parameters"].items()},
            "nominal_reason": fit["nominal"].get("reason"), "validate": v}
