@@ -674,7 +674,7 @@ def _robustness(d):
     tols = [f"{t:g}" for t in ax["tolerances_nm"]]
     t0 = tols[0]
     truths = r["truths"]
-    n_set = len(deltas) * len(taus) + len(eps) * len(taus) + 1
+    n_set = len(deltas) * len(taus) + sum(e != 0 for e in eps) * len(taus) + 1  # ε = 0 is the δ = 0 row
 
     def cell(tr, tol, name, key, i, j):
         return truths[tr]["niasa"][tol][name][key][i][j]
@@ -702,13 +702,14 @@ def _robustness(d):
             uns = [cell(tr, t0, "delta_tau", "unsettled_fraction", i, j10) for i in rng]
             mean = [cell(tr, t0, "delta_tau", "mean_ms", i, j10) for i in rng]
             worst_all = min(cell(tr, k, "delta_tau", "reduction_pct", i, j10) for k in tols for i in rng)
+            e_red = [cell(tr, t0, "f_c_error_tau", "reduction_pct", i, j10) for i in range(len(eps))]
             row += [_span(red), f"{max(uns) * r['trials']:.0f} of {r['trials']}", _span(mean, ".1f", " ms"),
-                    f"{worst_all:.1f} %"]
+                    f"{worst_all:.1f} %", _span(e_red)]
         rows.append(row)
     out.append(f"At ±{t0} nm unless said otherwise:\n\n" + table(
         ["truth", "reduction at δ = 0, ε = 0, τ_d = 10 ms", "deployed controller", "deployed, over all bands",
-         "δ ∈ [−0.5, 1], τ_d = 10 ms: reduction", "most trials unsettled", "NIASA mean",
-         "lowest reduction, any band"], rows))
+         "δ ∈ [−0.5, 1], τ_d = 10 ms: reduction", "there: most trials unsettled", "there: NIASA mean",
+         "there: lowest reduction, any band", f"ε ∈ [{neg(min(eps), 'g')}, {max(eps):g}], τ_d = 10 ms: reduction"], rows))
     # where it breaks
     brk = []
 
