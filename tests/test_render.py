@@ -170,7 +170,7 @@ def _section_of(text: str) -> dict[int, str]:
 
 def test_no_measured_number_outside_rendered_blocks():
     render = load_render()
-    problems, counts = [], {}
+    problems, counts, used = [], {}, set()
     for doc in render.documents():
         rel = str(doc.relative_to(ROOT))
         allowed = {**SPEC_EVERYWHERE, **SPEC_IN.get(rel, {})}
@@ -178,6 +178,7 @@ def test_no_measured_number_outside_rendered_blocks():
         section = _section_of(text)
         for i, t in render.unrendered_numbers(text):
             if t in allowed:
+                used.add((rel, t) if t in SPEC_IN.get(rel, {}) else ("*", t))
                 continue
             open_ = [p for p in OUTSTANDING.get(rel, {}) if section[i].startswith(p)]
             if open_:
@@ -189,6 +190,8 @@ def test_no_measured_number_outside_rendered_blocks():
     over = [f"{rel} {sec!r}: {n} > {OUTSTANDING[rel][sec]}" for (rel, sec), n in counts.items()
             if n > OUTSTANDING[rel][sec]]
     assert over == [], "more unrendered numbers than the open ceiling allows:\n" + "\n".join(over)
+    listed = {("*", t) for t in SPEC_EVERYWHERE} | {(rel, t) for rel, per in SPEC_IN.items() for t in per}
+    assert listed - used == set(), f"allow-list entries no document uses (remove them): {sorted(listed - used)}"
 
 
 def test_number_scan_sees_a_measured_number_and_skips_blocks_and_code():
@@ -199,4 +202,6 @@ def test_number_scan_sees_a_measured_number_and_skips_blocks_and_code():
     hits = render.unrendered_numbers(text)
     assert hits == [(1, "12.5 s"), (1, "3–4 GB"), (1, "1e−4 ms"), (9, "2.3×"), (9, "8 N/µm"), (9, "1,000 kHz"),
                     (9, "+4.5 %")]
-    assert all(t in render.unrendered_numbers(t)[0][1] for t in SPEC_EVERYWHERE), "an allow-list entry never matches"
+    entries = [*SPEC_EVERYWHERE, *(t for per in SPEC_IN.values() for t in per)]
+    dead = [t for t in entries if [h for _, h in render.unrendered_numbers(t)] != [t]]
+    assert dead == [], f"allow-list entries the scan never produces: {dead}"
