@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import math
 import re
 import subprocess
 import sys
@@ -261,7 +262,7 @@ def _identify_speed(d):
                     rows))
 
 
-@block("throughput", "throughput.json", command="python benchmarks/throughput.py")
+@block("throughput", "throughput.json", command="python benchmarks/throughput.py --quick")
 def _throughput(d):
     rows = [[f"{r['trials']:,}", f"{r['jax_trial_steps_per_s'] / 1e6:.1f}", f"{r['numpy_trial_steps_per_s'] / 1e6:.2f}",
              f"**{r['ratio']:.1f}×**"] for r in d["rows"]]
@@ -331,7 +332,7 @@ def _agreement_rows(ag: dict, label: str, digits: int = 1) -> list[str]:
     return [label] + [f"{100 * ag[c][k]['fraction']:.{digits}f}" for c in ("pid", "niasa") for k in ag[c]]
 
 
-@block("fleet_float32", "fleet.json", command="python benchmarks/fleet.py")
+@block("fleet_float32", "fleet.json", command="python benchmarks/fleet.py --quick")
 def _fleet_float32(d):
     best: dict[tuple[int, str], float] = {}
     for r in d["throughput"]:
@@ -545,7 +546,346 @@ def _identify_coverage_methods(d):
             for m in methods]
     return table(["method, coverage over all settings (min over settings)", "σ", "F_C", "m", "b"], rows)
 
+@block("paper_section5", "paper_section5.json", command="python benchmarks/paper_section5.py")
+def _paper_section5(d):
+    tols = d["tolerances_nm"]
+    rows = []
+    for c in d["cases"]:
+        for dl in c["deltas"]:
+            ml, wm = c["massless"][dl], c["with_mass"][dl]
+            cell = lambda v: "not settled" if v is None else f"{v:.2f}"  # noqa: E731
+            rows.append([f"{c['tau_ms']:g} ms", neg(float(dl), "g"), *[cell(ml[t]) for t in tols],
+                         *[cell(wm[t]) for t in tols]])
+    hdr = ["τ_d", "δ", *[f"massless {t} nm" if i == 0 else f"{t} nm" for i, t in enumerate(tols)],
+           *[f"with mass {t} nm" if i == 0 else f"{t} nm" for i, t in enumerate(tols)]]
+    ideal = "; ".join(" / ".join(f"{c['ideal_ms'][t]:.2f}" for t in tols) + f" ms at τ_d = {c['tau_ms']:g} ms"
+                      for c in d["cases"])
+    return (f"Settling times [ms] to {' / '.join('±' + t for t in tols)} nm from e0 = {d['e0_nm']:g} nm "
+            f"(RK4, h = {d['dt_s'] * 1e6:g} µs, the automatic horizon). The ideal response e0·exp(−t/τ_d) "
+            f"takes τ_d·ln(e0/tol): {ideal}.\n\n" + table(hdr, rows))
+
+
+@block("paper_experiment", "paper_experiment.json", command="niasa paper --out OUT (defaults: --moves 250 --seed 0)")
+def _paper_experiment(d):
+    e = d["experiment"]
+    c = e["controllers"]
+    rows = []
+    for k in e["reduction_pct"]:
+        p, pi, n = c["pid"][k], c["pi_tau"][k], c["niasa"][k]
+        rows.append([k, f"{p['mean_ms']:.1f} ± {p['std_ms']:.1f}", f"{pi['mean_ms']:.1f}",
+                     f"{n['mean_ms']:.1f} ± {n['std_ms']:.1f}",
+                     f"{e['reduction_pct'][k]:.1f} ± {e['reduction_se_pct'][k]:.1f} %",
+                     f"{e['reduction_pct_vs_pi_tau'][k]:.1f} %"])
+    red = list(e["reduction_pct"].values())
+    k0 = next(iter(e["reduction_pct"]))
+    p0 = c["pid"][k0]
+    tm = e["typical_move"]
+    return (f"Seed {e['seed']}, {e['moves']} moves; settling after the profile end, mean ± std [ms]:\n\n"
+            + table(["tol [nm]", "PID", "same-τ PI (k_I = k_P/τ_d)", "PID + NIASA", "reduction vs PID",
+                     "vs same-τ PI"], rows)
+            + f"\n\nReduction {min(red):.1f}–{max(red):.1f} % over the tolerances (the paper: "
+            f"{e['paper']['reduction_pct_min']:g}–{e['paper']['reduction_pct_max']:g} %). PID to ±{k0} nm: mean "
+            f"{p0['mean_ms']:.1f} ms (standard error {p0['sem_ms']:.1f} ms, median {p0['median_ms']:.1f} ms). The "
+            f"typical move (move {tm['index']}: σ = {tm['pid']['sigma_N_per_um']:.1f} N/µm, e(T) = "
+            f"{neg(tm['pid']['error_at_profile_end_nm'], '.0f')} nm) settles in {tm['pid']['settle_ms']:.1f} ms with PID "
+            f"and {tm['niasa']['settle_ms']:.1f} ms with NIASA. Whole `niasa paper` run: {d['wall_s']:.0f} s wall "
+            f"(the {e['moves'] * len(c)} simulated moves {e['seconds']:.1f} s).")
+
+
+@block("tune_holdout", "tune_holdout.json", command="python benchmarks/tune_holdout.py")
+def _tune_holdout(d):
+    runs = d["runs"]
+    r0 = runs[0]
+    before = r0["holdout"]["by_controller"]["before"]
+    pb = r0["parameters"]["before"]
+
+    def setting(p):
+        return f"{1e3 * p['tau_d']:.2f} ms, {p['sigma_hat'] / 1e6:.2f} N/µm, {p['f_c_hat']:.2f} N"
+
+    hdr = ["tolerance", "factory PID", f"paper's NIASA ({setting(pb)})"] + [
+        f"tuned for ±{r['tolerance_nm']:g} nm ({setting(r['parameters']['after'])})" for r in runs]
+    rows = []
+    for k in sorted(before["niasa"], key=float):
+        nb = before["niasa"][k]["mean_ms"]
+        cells = [f"±{k} nm", f"{before['pid'][k]['mean_ms']:.1f}", f"{nb:.1f}"]
+        for r in runs:
+            a = r["holdout"]["by_controller"]["after"]["niasa"][k]["mean_ms"]
+            own = float(k) == r["tolerance_nm"]
+            cells.append(f"**{a:.1f}** ({s(100 * (a / nb - 1), '.0f')} %)" if own else f"{a:.1f}")
+        rows.append(cells)
+    settled = min(v["settled_fraction"] for r in runs for when in ("before", "after")
+                  for c in r["holdout"]["by_controller"][when].values() for v in c.values())
+    k3 = "3" if "3" in before["niasa"] else next(iter(before["niasa"]))
+    p95 = " / ".join(f"{r['holdout']['by_controller']['after']['niasa'][k3]['p95_ms']:.1f}" for r in runs)
+    ring = "; ".join(f"±{r['tolerance_nm']:g} nm setting {r['holdout']['ringing']['after']['trials']} "
+                     f"(up to {r['holdout']['ringing']['after']['max_reversals']} reversals after the profile)"
+                     for r in runs)
+    walls = " / ".join(f"{r['wall_s']:.0f} s" for r in runs)
+    return (f"Hold-out: seed {r0['holdout']['seed']}, {r0['holdout']['trials']:,} trials (training seed "
+            f"{r0['training']['seed']}, {r0['training']['trials']} trials); mean settling time [ms]; settled fraction "
+            f"≥ {settled:.3f} in every column:\n\n" + table(hdr, rows)
+            + f"\n\np95 at ±{k3} nm: paper's {before['niasa'][k3]['p95_ms']:.1f} ms → tuned {p95} ms. Hold-out "
+            f"stages that ring: paper's setting {r0['holdout']['ringing']['before']['trials']}; {ring}. Wall time "
+            f"of each `niasa tune`: {walls}.")
+
+
+@block("validate_emps", "validate_emps.json", command="python benchmarks/validate_emps.py")
+def _validate_emps(d):
+    v = d["validate"]
+    f = d["fit"]
+
+    def errs(e):
+        return [f"{e['position_rel']:.3e}", pct(e["velocity_rel"], ".3f"), pct(e["force_rel"], ".2f"),
+                f"{e['position_rms_counts']:.1f} counts"]
+
+    ident = lambda k: "" if f[k]["identified"] else ", not identified"  # noqa: E731
+    ours = (f"our fit (Dahl σ {f['sigma']['value'] / 1e6:.1f} N/µm{ident('sigma')}; F_C {f['f_c']['value']:.1f} N"
+            f"{ident('f_c')}, M {f['mass']['value']:.2f} kg, Fv {f['viscous']['value']:.1f} N·s/m, offset "
+            f"{neg(f['force_offset']['value'], '.2f')} N)")
+    cmp_ = v["compare"]
+    pv = cmp_["plant"]["values"]
+    pub = (f"{cmp_.get('label', 'published')} (M {pv['mass_kg']:.2f} kg, Fv {pv['viscous_Ns_per_m']:.1f} N·s/m, "
+           f"Fc {pv['f_c_N']:.2f} N, offset {neg(pv['offset_N'], '.2f')} N)")
+    rows = [[ours, *errs(v["errors"])], [pub, *errs(cmp_["errors"])]]
+    return table([f"parameters (closed-loop replay of the {v['samples'] / v['sample_rate_hz']:.1f} s EMPS "
+                  "estimation set)", "position rel. error",
+                  "velocity rel. error", "force rel. error", "position RMS"], rows)
+
+
+def _percentile(xs: list[float], q: float) -> float:
+    """numpy.percentile's default (linear interpolation between order statistics)."""
+    ys = sorted(xs)
+    k = (len(ys) - 1) * q / 100.0
+    lo = int(k)
+    hi = min(lo + 1, len(ys) - 1)
+    return ys[lo] + (ys[hi] - ys[lo]) * (k - lo)
+
+
+def _span(xs: list[float], fmt: str = ".1f", unit: str = " %") -> str:
+    lo, hi = min(xs), max(xs)
+    return f"{neg(lo, fmt)}{unit}" if format(lo, fmt) == format(hi, fmt) else f"{neg(lo, fmt)} … {neg(hi, fmt)}{unit}"
+
+
+@block("robustness", "robustness.json", command="python benchmarks/robustness_default.py -- --trials 200")
+def _robustness(d):
+    r = d["robustness"]
+    ax = r["axes"]
+    deltas, eps, taus = ax["delta"], ax["f_c_error"], ax["tau_d_ms"]
+    tols = [f"{t:g}" for t in ax["tolerances_nm"]]
+    t0 = tols[0]
+    truths = r["truths"]
+    n_set = len(deltas) * len(taus) + sum(e != 0 for e in eps) * len(taus) + 1  # ε = 0 is the δ = 0 row
+
+    def cell(tr, tol, name, key, i, j):
+        return truths[tr]["niasa"][tol][name][key][i][j]
+
+    def di(x):
+        return deltas.index(x) if x in deltas else None
+
+    def ti(x):
+        return taus.index(x) if x in taus else None
+
+    out = [f"{len(truths)} truths × {n_set} settings × {r['trials']} trials + {len(truths)} × {r['pid_trials']} PID, "
+           f"seed {r['seed']}: {d['wall_s']:.0f} s wall, {d['cpu_s']:.0f} s CPU, peak RSS {d['peak_rss_mib']:.0f} MiB."]
+    # the paper's point, the deployed controller and the paper's δ range at τ_d = 10 ms
+    i0, j10 = di(0.0), ti(10.0)
+    rng = [i for i, x in enumerate(deltas) if -0.5 <= x <= 1.0]
+    rows = []
+    for tr, t in truths.items():
+        n0 = t["niasa"][t0]
+        row = [t["label"]]
+        row.append(f"{cell(tr, t0, 'delta_tau', 'reduction_pct', i0, j10):.1f} %" if None not in (i0, j10) else "–")
+        row.append(f"{n0['deployed']['reduction_pct']:.1f} %")
+        row.append(_span([t["niasa"][k]["deployed"]["reduction_pct"] for k in tols]))
+        if j10 is not None and rng:
+            red = [cell(tr, t0, "delta_tau", "reduction_pct", i, j10) for i in rng]
+            uns = [cell(tr, t0, "delta_tau", "unsettled_fraction", i, j10) for i in rng]
+            mean = [cell(tr, t0, "delta_tau", "mean_ms", i, j10) for i in rng]
+            worst_all = min(cell(tr, k, "delta_tau", "reduction_pct", i, j10) for k in tols for i in rng)
+            e_red = [cell(tr, t0, "f_c_error_tau", "reduction_pct", i, j10) for i in range(len(eps))]
+            row += [_span(red), f"{max(uns) * r['trials']:.0f} of {r['trials']}", _span(mean, ".1f", " ms"),
+                    f"{worst_all:.1f} %", _span(e_red)]
+        rows.append(row)
+    out.append(f"At ±{t0} nm unless said otherwise:\n\n" + table(
+        ["truth", "reduction at δ = 0, ε = 0, τ_d = 10 ms", "deployed controller", "deployed, over all bands",
+         "δ ∈ [−0.5, 1], τ_d = 10 ms: reduction", "there: most trials unsettled", "there: NIASA mean",
+         "there: lowest reduction, any band", f"ε ∈ [{neg(min(eps), 'g')}, {max(eps):g}], τ_d = 10 ms: reduction"], rows))
+    # where it breaks
+    brk = []
+
+    def unsettled_at(tau, pred, tol=t0):
+        j = ti(tau)
+        if j is None:
+            return []
+        v = [cell(tr, tol, "delta_tau", "unsettled_fraction", i, j) for tr in truths for i, x in enumerate(deltas) if pred(x)]
+        v += [cell(tr, tol, "f_c_error_tau", "unsettled_fraction", i, j) for tr in truths for i, x in enumerate(eps)
+              if pred is _every]
+        return v
+
+    if ti(2.0) is not None:
+        v = unsettled_at(2.0, _every)
+        brk.append(["τ_d = 2 ms, every truth, δ and ε", f"unsettled {_span([100 * x for x in v], '.0f')}"])
+    for x in (1.0, 2.0):
+        if ti(4.0) is not None and di(x) is not None:
+            per = ", ".join(f"{t['label']} {100 * cell(tr, t0, 'delta_tau', 'unsettled_fraction', di(x), ti(4.0)):.0f} %"
+                            for tr, t in truths.items())
+            brk.append([f"δ = {x:+g}, τ_d = 4 ms", f"unsettled: {per}"])
+    if ti(25.0) is not None and di(-0.75) is not None:
+        v = [cell(tr, t0, "delta_tau", "reduction_pct", di(-0.75), ti(25.0)) for tr in truths]
+        brk.append(["δ = −0.75, τ_d = 25 ms", f"reduction {_span(v, '.0f')}"])
+    if ti(25.0) is not None and "lugre" in truths and tols[-1] != t0:
+        v = [cell("lugre", tols[-1], "delta_tau", "reduction_pct", i, ti(25.0)) for i in range(len(deltas))]
+        brk.append([f"LuGre, ±{tols[-1]} nm, τ_d = 25 ms, every δ", f"reduction {_span(v, '.0f')}"])
+    if brk:
+        out.append(f"Where it breaks (±{t0} nm unless said otherwise):\n\n" + table(["cells", "result"], brk))
+    # precision, as report.md computes it
+    prec = []
+    for k in tols:
+        ci = []
+        for tr in truths:
+            for name, keep in (("delta_tau", [True] * len(deltas)), ("f_c_error_tau", [e != 0 for e in eps])):
+                for i, kp in enumerate(keep):
+                    if not kp:
+                        continue
+                    for j in range(len(taus)):
+                        c = cell(tr, k, name, "mean_ci95_rel", i, j)
+                        u = cell(tr, k, name, "unsettled_fraction", i, j)
+                        if u == 0 and c is not None and math.isfinite(c):
+                            ci.append(c)
+        if ci:
+            prec.append([f"±{k} nm", pct(_percentile(ci, 50)), pct(_percentile(ci, 90)),
+                         f"{sum(c > 0.05 for c in ci)} of {len(ci)}"])
+    out.append("Precision of the NIASA means (95 % half-width relative to the mean, cells where every trial "
+               "settled):\n\n" + table(["tolerance", "median cell", "90th percentile", "cells beyond ±5 %"], prec))
+    return "\n\n".join(out)
+
+
+def _every(x: float) -> bool:
+    return True
+
+
 # ---------------------------------------------------------------------------------------------------
+
+
+def _model_check(d):
+    rows, dahl_max, other_min = [], 0.0, float("inf")
+    for g in d["groups"]:
+        logs = g["logs"]
+        mis = [100 * x["misfit_rel_f_c"] for x in logs]
+        ex = [x["explained_fraction"] for x in logs]
+        flagged = sum(1 for x in logs if x["model_error"])
+        want = "0" if g["dahl_truth"] else "all"
+        if g["dahl_truth"]:
+            dahl_max = max(dahl_max, max(mis))
+        else:
+            other_min = min(other_min, min(mis))
+        rows.append([g["group"], str(len(logs)), f"{min(mis):.2f} .. {max(mis):.2f}", f"{min(ex):.2f} .. {max(ex):.2f}",
+                     f"{flagged} of {len(logs)} (want {want})"])
+    last = d["first_seed"] + d["seeds"] - 1
+    seeds = f"seed {last}" if d["seeds"] == 1 else f"seeds {d['first_seed']}–{last}"
+    return (f"{seeds.capitalize()} per truth; threshold {100 * d['threshold_rel_f_c']:g} % of F_C; Dahl logs at most "
+            f"{dahl_max:.2f} %, non-Dahl at least {other_min:.2f} %; {d['total_seconds']:.0f} s in all:\n\n"
+            + table(["truth, moves", "logs", "held-out misfit, % of F_C (min .. max)",
+                     "in-sample explained fraction (min .. max)", "σ flagged model error"], rows))
+
+
+block("identify_model_check", "identify_model_check.json",
+      command="python benchmarks/identify_model_check.py")(_model_check)
+block("identify_model_check_fresh", "identify_model_check_fresh.json",
+      command="python benchmarks/identify_model_check.py --seeds 1 --first-seed 6 "
+              "--out benchmarks/results/identify_model_check_fresh.json")(_model_check)
+
+
+def _why_not(reason: str | None) -> str:
+    if not reason:
+        return "NO"
+    return "NO: " + reason.split(" (")[0].split(":")[0]
+
+
+def _pe(p: dict, fmt: str = ".2f") -> str:
+    return "–" if p.get("error") is None else f"{s(100 * p['error'], fmt)} %"
+
+
+@block("identify_accuracy", "identify_accuracy.json", command="python benchmarks/identify_accuracy.py")
+def _identify_accuracy(d):
+    rows = []
+    for r in d["rows"]:
+        if "simulation_error" in r:
+            continue
+        sg, b = r["sigma"], r["viscous"]
+        lo, hi = b["ci95"]
+        holds = "" if lo <= b["truth"] <= hi else " (**excludes the truth**)"
+        rows.append([r["case"], f"{_pe(sg)} [{'yes' if sg['covers'] else '**no**'}]",
+                     "yes" if sg["identified"] else f"**{_why_not(sg.get('reason'))}**", _pe(r["f_c"]), _pe(r["mass"]),
+                     f"{neg(b['value'], '.3f')} ({b['truth']:g}) [{neg(lo, '.3f')}, {neg(hi, '.3f')}]{holds}",
+                     pct(r["relative_error"], ".3f"), f"{r['drive_cutoff_hz'] / 1e3:.1f} kHz"])
+    return table(["log", "σ error [CI covers]", "σ identified", "F_C error", "m error", "b [N·s/m] (truth) [CI]",
+                  "rel. force error", "drive cutoff"], rows)
+
+
+@block("identify_method_both", "identify_accuracy.json", command="python benchmarks/identify_accuracy.py")
+def _identify_method_both(d):
+    rows = []
+    for r in d["rows"]:
+        se = r.get("simulation_error")
+        if not se:
+            continue
+        b = r["viscous"]
+        lo, hi = b["ci95"]
+        rows.append([r["case"], f"inverse dynamics (default; drive {r['drive_cutoff_hz'] / 1e3:.1f} kHz)", _pe(r["sigma"]),
+                     _pe(r["f_c"]), _pe(r["mass"]), f"{neg(b['value'], '.3f')} [{neg(lo, '.3f')}, {neg(hi, '.3f')}]",
+                     f"{pct(r['relative_error'], '.2f')} force error"])
+        f = se["fit"]
+        dis = ", ".join(se.get("disagree") or []) or "none"
+        rows.append(["", "simulation error", _pe(se["sigma"]), _pe(se["f_c"]), _pe(se["mass"]),
+                     f"{neg(se['viscous']['value'], '.3g')}",
+                     f"{f['rms_counts']:.2f} counts rms, {'converged' if f['converged'] else 'not converged'} in "
+                     f"{f['iterations']} iterations; disagree: {dis}"])
+    return table(["log", "method", "σ", "F_C", "m", "b [N·s/m] (truth 0)", "fit"], rows)
+
+
+@block("identify_coverage_case3", "identify_coverage_case3.json",
+       command="python benchmarks/identify_coverage.py --seeds 20 --settings 8 --out benchmarks/results/identify_coverage_case3.json")
+def _identify_coverage_case3(d):
+    st = d["settings"][0]
+    me, sd, mx = st["mean_error"], st["sd_error"], st["max_abs_error"]
+    cov = st["coverage"]["jackknife+approx2"]
+    return (f"{st['setting']}, {st['logs']} seeds: σ error {s(100 * me['sigma'], '.2f')} % ± {100 * sd['sigma']:.2f} %, "
+            f"largest |error| σ {100 * mx['sigma']:.2f} %, F_C {100 * mx['f_c']:.2f} %, m {100 * mx['mass']:.4f} %; "
+            f"coverage of the default intervals σ / F_C / m / b {' / '.join(pct(cov[k], '.0f') for k in d['param_order'])}.")
+
+
+# ---------------------------------------------------------------------------------------------------
+# numbers outside rendered blocks
+
+# A measured-looking number: digits (a range like 1.2–3.4 or 2 … 5 counts as one) followed by a unit of
+# time, share, size, rate, stiffness or ratio.  Not after a letter, a digit or an exponent's sign.
+UNITS = r"(?:ms|µs|s|min|h|%|MB|MiB|GB|GiB|kB|KB|kHz|N/µm|N/um|×)"
+_NUM = r"\d[\d,]*(?:\.\d+)?(?:e[−-]?\d+)?"
+NUMBER_RE = re.compile(r"(?<![\w.,/])(?<!e−)(?<!e-)(?<!\^)[+±~≈<>≤≥−-]?\s?" + _NUM
+                       + r"(?:\s?(?:–|-|…|\.\.|to)\s?[+−-]?" + _NUM + r")?\s?" + UNITS + r"(?![\w/²])")
+
+
+def unrendered_numbers(text: str) -> list[tuple[int, str]]:
+    """(line, number-with-unit) for each measured-looking number of a document outside its rendered
+    blocks, fenced code, inline code, link targets and HTML comments."""
+    hits: list[tuple[int, str]] = []
+    in_block = in_fence = False
+    for i, line in enumerate(text.split("\n"), 1):
+        if re.match(r"^<!-- render:[\w.-]+ -->$", line):
+            in_block = True
+            continue
+        if re.match(r"^<!-- /render:[\w.-]+ -->$", line):
+            in_block = False
+            continue
+        if line.lstrip().startswith("```"):
+            in_fence = not in_fence
+            continue
+        if in_block or in_fence or line.startswith("    "):  # indented lines are code blocks too
+            continue
+        plain = re.sub(r"`[^`]*`|\]\([^)]*\)|<!--.*?-->", " ", line)
+        hits += [(i, m.group(0).strip()) for m in NUMBER_RE.finditer(plain)]
+    return hits
 
 
 def render_block(name: str, old_body: str | None = None) -> str:
