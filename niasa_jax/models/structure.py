@@ -108,11 +108,11 @@ def structure_params(mass: Array, viscous: Array = 0.0, *, mode_frequency: Seque
     """A :class:`StructureParams` with the unused fields at neutral values (floats in the default dtype)."""
     dt = jnp.result_type(float)
     a = lambda v: jnp.asarray(v, dt)  # noqa: E731
-    modes = [a(v).reshape(-1) for v in (mode_frequency, mode_damping, mode_encoder, mode_motor)]
-    if len({int(m.shape[0]) for m in modes}) != 1:
+    f, z, pe, pm = (a(v).reshape(-1) for v in (mode_frequency, mode_damping, mode_encoder, mode_motor))
+    if len({int(v.shape[0]) for v in (f, z, pe, pm)}) != 1:
         raise ValueError("structure_params: mode_frequency, mode_damping, mode_encoder, mode_motor must have one length")
-    return StructureParams(a(mass), a(viscous), *modes, a(load_mass), a(coupling_stiffness), a(coupling_damping),
-                           a(current_bandwidth), a(current_damping))
+    return StructureParams(a(mass), a(viscous), f, z, pe, pm, a(load_mass), a(coupling_stiffness),
+                           a(coupling_damping), a(current_bandwidth), a(current_damping))
 
 
 class ContinuousPlant(NamedTuple):

@@ -1,0 +1,151 @@
+"""niasa_jax.studies.margins against the loop built here from the equations.
+
+References: the rigid mass's ZOH response in closed form, P(e^{jθ}) = −T_s² cos(θ/2) e^{−jθ/2}/(4 m sin²(θ/2)),
+with the crossovers found by scipy's brentq; scipy.signal.freqz of the loop's polynomials (the plant
+from scipy's cont2discrete + ss2tf of matrices written from the equations in tests/test_structure.py,
+the PID from eqs. 7–12); closed-loop roots of the characteristic polynomial by numpy.roots.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+from scipy.signal import cont2discrete, freqz, tf2ss
+
+from niasa_jax.config.schema import auto_ki
+from niasa_jax.models import structure as S
+from niasa_jax.studies import margins as G
+from test_structure import reference_matrices
+
+TS = 1.0 / 8000.0
+M, KP, KD = 1.8, 8e5, 850.0
+KI = auto_ki(KP, KD, M)
+
+
+def pid_polys(kp, ki, kd, ts, delay=False, filt_hz=None):
+    """C(z) z^{-d} as (b, a) in powers of z^{-1}, from u_k = k_P e_k + D_k + I_k (eqs. 7–12)."""
+    a_f = 0.0 if filt_hz is None else math.exp(-2 * math.pi * filt_hz * ts)
+    # D(z) = kd/ts (1 − z^-1)(1 − a_f)/(1 − a_f z^-1), I(z) = ts ki /(1 − z^-1); common denominator
+    # (1 − z^-1)(1 − a_f z^-1).
+    den = np.polymul([1.0, -1.0], [1.0, -a_f])
+    num = kp * den + (kd / ts) * (1 - a_f) * np.polymul([1.0, -1.0], [1.0, -1.0]) + ts * ki * np.array([1.0, -a_f, 0.0])
+    if delay:
+        num = np.concatenate([[0.0], num])
+        den = np.concatenate([den, [0.0]])
+    return num, den
+
+
+def rigid_closed_form(theta):
+    return -TS ** 2 * np.cos(theta / 2) * np.exp(-0.5j * theta) / (4 * M * np.sin(theta / 2) ** 2)
+
+
+def loop_closed_form(f, kp=KP, ki=KI, kd=KD, delay=False):
+    theta = 2 * np.pi * f * TS
+    zi = np.exp(-1j * theta)
+    c = kp + kd / TS * (1 - zi) + TS * ki / (1 - zi)
+    return c * rigid_closed_form(theta) * (zi if delay else 1.0)
+
+
+def closed_loop_roots(plant_num, plant_den, kp, ki, kd, delay=False, filt_hz=None):
+    """Roots in z of den_P den_C + num_P num_C (all polynomials in z, descending)."""
+    b, a = pid_polys(kp, ki, kd, TS, delay, filt_hz)  # in z^-1: multiply by z^len-1 -> same coefficients in z
+    return np.roots(np.polyadd(np.polymul(plant_den, a), np.polymul(plant_num, b)))
+
+
+RIGID = (S.StructureConfig(), S.structure_params(M))
+
+
+@pytest.mark.parametrize("delay", [False, True])
+def test_rigid_pid_against_the_closed_form(delay):
+    loop = G.PIDLoop(KP, KI, KD, TS, delay)
+    m = G.loop_margins(*RIGID, loop)
+    ref = loop_closed_form(m.frequency_hz, delay=delay)
+    assert np.abs(m.response / ref - 1).max() <= 1e-9
+    # crossovers of the closed form by brentq on brackets of a grid of our own
+    f = np.geomspace(1.0, 3999.0, 997)
+    lf = loop_closed_form(f, delay=delay)
+    mag = lambda x: abs(loop_closed_form(x, delay=delay)) - 1  # noqa: E731
+    im = lambda x: loop_closed_form(x, delay=delay).imag  # noqa: E731
+    gc = [brentq(mag, f[i], f[i + 1], xtol=1e-13, rtol=1e-14) for i in np.nonzero(np.diff(np.sign(np.abs(lf) - 1)))[0]]
+    pc = [brentq(im, f[i], f[i + 1], xtol=1e-13, rtol=1e-14) for i in np.nonzero(np.diff(np.sign(lf.imag)))[0]
+          if lf.real[i] < 0 and lf.real[i + 1] < 0]
+    assert len(gc) == 1 and len(pc) == 2  # conditionally stable: one phase crossover below, one above the crossover
+    pm = 180 + np.degrees(np.angle(loop_closed_form(gc[0], delay=delay)))
+    gms = [-20 * np.log10(abs(loop_closed_form(x, delay=delay))) for x in pc]
+    assert m.phase_margin_hz == pytest.approx(gc[0], rel=1e-9)
+    assert m.phase_margin_deg == pytest.approx(pm, abs=1e-7)
+    assert m.gain_margin_hz == pytest.approx(pc[1], rel=1e-9)
+    assert m.gain_margin_db == pytest.approx(gms[1], abs=1e-7)
+    assert m.lower_gain_margin_hz == pytest.approx(pc[0], rel=1e-9)
+    assert m.lower_gain_margin_db == pytest.approx(gms[0], abs=1e-7)
+    # the rigid mass with the factory PID: PM 30.8° at 118.5 Hz (25.5° with the delay), GM 29.6 dB (21.4 dB)
+    assert m.stable and (m.phase_margin_deg > 30) == (not delay)
+
+
+STRUCT = (S.StructureConfig(modes=1, current_loop=1),
+          S.structure_params(M, 1.0, mode_frequency=[900.0], mode_damping=[0.02], mode_encoder=[-0.3],
+                             mode_motor=[0.6], current_bandwidth=3000.0))
+
+
+def structured_plant():
+    a, b, c = reference_matrices("modal", b=1.0, modes=[(900.0, 0.02, -0.3, 0.6)], loop=1, f_c=3000.0)
+    ad, bd, cd, _, _ = cont2discrete((a, b[:, :1], c[:1], np.zeros((1, 1))), TS, method="zoh")
+    return ad, bd, cd
+
+
+def feedback_eigenvalues(plant, gain=1.0, **pid):
+    """Eigenvalues of the plant in negative feedback with the PID as a state space (scipy tf2ss)."""
+    ad, bd, cd = plant
+    ac, bc, cc, dc = tf2ss(*pid_polys(KP, KI, KD, TS, **pid))
+    cc, dc = gain * cc, gain * dc
+    top = np.hstack([ad - bd @ dc @ cd, bd @ cc])
+    bottom = np.hstack([-bc @ cd, ac])
+    return np.linalg.eigvals(np.vstack([top, bottom]))
+
+
+@pytest.mark.filterwarnings("ignore::scipy.signal.BadCoefficients")  # tf2ss strips the delay's leading zero
+def test_structured_loop_against_scipy():
+    """Rigid mass + anti-phase 900 Hz mode + 3 kHz current loop, delay and a 2 kHz derivative filter."""
+    pid = dict(delay=True, filt_hz=2000.0)
+    loop = G.PIDLoop(KP, KI, KD, TS, True, 2000.0)
+    m = G.loop_margins(*STRUCT, loop, points=1500)
+    ad, bd, cd = structured_plant()
+    z = np.exp(2j * np.pi * m.frequency_hz * TS)
+    hp = np.array([(cd @ np.linalg.solve(zk * np.eye(len(ad)) - ad, bd))[0, 0] for zk in z])
+    _, hc = freqz(*pid_polys(KP, KI, KD, TS, **pid), worN=2 * np.pi * m.frequency_hz * TS)
+    assert np.abs(m.response / (hp * hc) - 1).max() <= 1e-9
+    eig = feedback_eigenvalues((ad, bd, cd), **pid)
+    assert m.stable and m.spectral_radius == pytest.approx(np.abs(eig).max(), abs=1e-9)
+    # scaling the loop gain by the gain margin puts a closed-loop pole on the unit circle at the
+    # phase-crossover frequency (upper and lower margin)
+    for db, hz in ((m.gain_margin_db, m.gain_margin_hz), (m.lower_gain_margin_db, m.lower_gain_margin_hz)):
+        r = feedback_eigenvalues((ad, bd, cd), 10 ** (db / 20), **pid)
+        theta = 2 * np.pi * hz * TS
+        j = np.argmin(np.abs(r - np.exp(1j * theta)))
+        assert abs(r[j] - np.exp(1j * theta)) <= 1e-6
+
+
+def test_niasa_gain_and_refusal():
+    """NIASA's integral gain near a reversal, (σ̂ + k_P)/τ_d = 4.8e8 N/(m s): the rigid mass without
+    a friction spring is closed-loop unstable (roots), the pre-sliding spring of 8 N/µm restores it."""
+    assert G.niasa_integral_gain(KP, 0.01, 4e6) == pytest.approx(4.8e8, rel=1e-15)
+    m = G.niasa_margins(*RIGID, kp=KP, kd=KD, tau_d=0.01, sigma_hat=4e6, servo_period=TS)
+    num = np.array([1.0, 1.0]) * TS ** 2 / (2 * M)
+    den = np.array([1.0, -2.0, 1.0])
+    r = closed_loop_roots(num, den, KP, 4.8e8, KD)
+    assert not m.stable and m.spectral_radius == pytest.approx(np.abs(r).max(), abs=1e-9)
+    assert G.refusal(m).startswith("closed loop unstable")
+    # a friction spring k_f to ground: P(s) = 1/(m s² + k_f), ZOH closed form
+    kf = 8e6
+    mk = G.niasa_margins(*RIGID, kp=KP, kd=KD, tau_d=0.01, sigma_hat=4e6, servo_period=TS, friction_stiffness=kf)
+    w0 = math.sqrt(kf / M)
+    c = math.cos(w0 * TS)
+    num_k = (1 - c) / kf * np.array([1.0, 1.0])  # ZOH of 1/(m s² + k): (1 − cos ω0T)/k (z + 1)/(z² − 2cz + 1)
+    r = closed_loop_roots(num_k, np.array([1.0, -2 * c, 1.0]), KP, 4.8e8, KD)
+    assert mk.stable and mk.spectral_radius == pytest.approx(np.abs(r).max(), abs=1e-9)
+    ok = G.loop_margins(*RIGID, G.PIDLoop(KP, KI, KD, TS))
+    assert G.refusal(ok) is None
+    assert "phase margin" in G.refusal(G.loop_margins(*RIGID, G.PIDLoop(KP, KI, KD, TS, True)))
