@@ -81,8 +81,12 @@ def test_rigid_pid_against_the_closed_form(delay):
     assert m.gain_margin_db == pytest.approx(gms[1], abs=1e-7)
     assert m.lower_gain_margin_hz == pytest.approx(pc[0], rel=1e-9)
     assert m.lower_gain_margin_db == pytest.approx(gms[0], abs=1e-7)
-    # the rigid mass with the factory PID: PM 30.8° at 118.5 Hz (25.5° with the delay), GM 29.6 dB (21.4 dB)
-    assert m.stable and (m.phase_margin_deg > 30) == (not delay)
+    # the rigid mass with the factory PID (docs/tune.md quotes these): PM 30.8° at 118.5 Hz, GM 29.6 dB
+    # at 1924 Hz, lower GM −15.5 dB at 43.7 Hz; with the delay PM 25.5°, GM 21.4 dB at 904 Hz, −14.3 dB
+    pm_ref, gm_ref, lgm_ref, gm_hz = (25.48, 21.40, -14.32, 904.3) if delay else (30.82, 29.57, -15.48, 1924.3)
+    assert (round(m.phase_margin_deg, 2), round(m.gain_margin_db, 2), round(m.lower_gain_margin_db, 2)) == (pm_ref, gm_ref, lgm_ref)
+    assert round(m.gain_margin_hz, 1) == gm_hz and round(m.phase_margin_hz, 1) == 118.5
+    assert m.stable and (G.refusal(m) is None) == (not delay)
 
 
 STRUCT = (S.StructureConfig(modes=1, current_loop=1),
