@@ -500,32 +500,32 @@ def _tune_surrogate(d):
 
 
 
-@block("tune_gradient_cost", "tune_gradient_cost.json", command="python benchmarks/tune_gradient_cost.py")
-def _tune_gradient_cost(d):
+@block("tune_gradient_cost", "tune_gradient_cost.json", "tune_gradient_cost_256.json",
+       command="python benchmarks/tune_gradient_cost.py [--trials 256 --repeats 3 --out benchmarks/results/tune_gradient_cost_256.json]")
+def _tune_gradient_cost(*ds):
     methods = [("reverse_step_checkpoint", "reverse, step checkpoint"),
-               ("reverse_segment_checkpoint", f"reverse, {d['segment']}-step segments"),
+               ("reverse_step_checkpoint_no_barrier", "reverse, step checkpoint, prevent_cse=False"),
+               ("reverse_segment_checkpoint", f"reverse, {ds[0]['segment']}-step segments"),
                ("reverse_no_checkpoint", "reverse, no checkpoint"), ("forward_mode", "forward mode (jacfwd)")]
-    rows = []
-    for r in d["rows"]:
-        q = r["ratio_to_forward"]
-        rows.append([str(r["parameters"]), f"{r['ns_per_trial_step']['forward']:.0f}"]
-                    + [f"{q[k]:.2f}×" for k, _ in methods])
-    hdr = ["parameters", "forward run [ns/trial-step]"] + [f"{label} [× forward]" for _, label in methods]
-    ckpt = [k for k, _ in methods[:2]]
-    verdict = []
-    for r in d["rows"]:
-        if r["parameters"] in (10, 30):
-            best = min(ckpt, key=lambda k: r["ratio_to_forward"][k])
-            ok = r["ratio_to_forward"][best] <= d["target_ratio"]
-            verdict.append(f"{r['parameters']} parameters: {r['ratio_to_forward'][best]:.2f}× "
-                           f"({dict(methods)[best]}), {'met' if ok else 'not met'}")
-    agree = max(v for r in d["rows"] for v in r["max_rel_grad_difference_vs_forward_mode"].values())
-    verdict_tail = f" Every reverse-mode gradient agrees with forward mode within {agree:.0e} of its largest component."
-    return (f"{d['trials']} trials × {d['steps']} servo periods ({d['substeps']} plant substeps each), float64, "
-            f"{d['backend'].upper()}, best of {d['repeats']} rounds; cost of a value and gradient over the cost of "
-            f"the value alone, per trial-step:\n\n" + table(hdr, rows)
-            + (f"\n\nTarget ≤ {d['target_ratio']:g}× for a checkpointed reverse-mode gradient: " + "; ".join(verdict) + "."
-               if verdict else "") + verdict_tail)
+    rows, verdict = [], []
+    ckpt = [k for k, _ in methods[:3]]
+    for d in ds:
+        for r in d["rows"]:
+            q = r["ratio_to_forward"]
+            rows.append([str(d["trials"]), str(r["parameters"]), f"{r['ns_per_trial_step']['forward']:.0f}"]
+                        + [f"{q[k]:.2f}×" for k, _ in methods])
+            if r["parameters"] in (10, 30):
+                best = min(ckpt, key=lambda k: q[k])
+                verdict.append(f"{d['trials']} trials, {r['parameters']} parameters: {q[best]:.2f}× "
+                               f"({dict(methods)[best]}), {'met' if q[best] <= d['target_ratio'] else 'not met'}")
+    hdr = ["trials", "parameters", "forward run [ns/trial-step]"] + [f"{label} [× forward]" for _, label in methods]
+    agree = max(v for d in ds for r in d["rows"] for v in r["max_rel_grad_difference_vs_forward_mode"].values())
+    d = ds[0]
+    return (f"{d['steps']} servo periods per trial ({d['substeps']} plant substeps each), float64, "
+            f"{d['backend'].upper()}, best of " + " / ".join(str(x["repeats"]) for x in ds) + " rounds; cost of a value "
+            "and gradient over the cost of the value alone, per trial-step:\n\n" + table(hdr, rows)
+            + f"\n\nTarget ≤ {d['target_ratio']:g}× for a checkpointed reverse-mode gradient: " + "; ".join(verdict)
+            + f". Every reverse-mode gradient agrees with forward mode within {agree:.0e} of its largest component.")
 
 
 @block("identify_coverage_summary", "identify_coverage.json", command="python benchmarks/identify_coverage.py --seeds 20")

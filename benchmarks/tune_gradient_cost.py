@@ -26,6 +26,9 @@ one device, float64):
 - **reverse, step checkpoint**: ``jax.value_and_grad`` with the scan body under ``jax.checkpoint``
   (what ``SimConfig.remat`` does in ``niasa tune --ad reverse``): one carry stored per step, the step
   recomputed in the backward sweep;
+- **reverse, step checkpoint, no barrier**: the same with ``jax.checkpoint(body, prevent_cse=False)``:
+  without the optimisation barrier that keeps XLA from merging the recomputed step with the one it
+  stands for (unneeded inside a scan, JAX's documentation says; it also stops XLA fusing across it);
 - **reverse, segment checkpoint**: the scan split into segments of ``--segment`` steps, each
   segment's inner scan under ``jax.checkpoint``: one carry stored per segment, the segment rerun
   (storing its residuals) in the backward sweep;
@@ -59,7 +62,8 @@ sys.path.insert(0, str(ROOT))
 NAMES = (["kp", "kd", "ki", "lp_f", "n1_f", "n1_zz", "n1_zp", "ff_mass", "ff_vel", "ff_jerk", "n2_f", "n2_zz", "n2_zp"]
          + [f"fir_{j}" for j in range(1, 18)])
 NOTCH_DEFAULTS = {"n1": (1500.0, 0.1, 0.7), "n2": (2500.0, 0.1, 0.7)}
-METHODS = ("forward", "reverse_step_checkpoint", "reverse_segment_checkpoint", "reverse_no_checkpoint", "forward_mode")
+METHODS = ("forward", "reverse_step_checkpoint", "reverse_step_checkpoint_no_barrier", "reverse_segment_checkpoint",
+           "reverse_no_checkpoint", "forward_mode")
 
 TS = 1.0 / 8000.0
 SUBSTEPS = 4
@@ -181,7 +185,8 @@ def build(lay: Layout, trials: int, n_steps: int, tol: float, segment: int):
             _, errs = jax.lax.scan(seg, carry0, steps.reshape(n_steps // segment, segment))
             errs = errs.reshape(n_steps)
         else:
-            _, errs = jax.lax.scan(jax.checkpoint(body) if remat == "step" else body, carry0, steps)
+            step = {"step": jax.checkpoint(body), "step_no_barrier": jax.checkpoint(body, prevent_cse=False)}.get(remat, body)
+            _, errs = jax.lax.scan(step, carry0, steps)
         return soft_settle_time(errs, k_end, tol, DEFAULT_WIDTH, TS)
 
     def objective(theta, remat):
@@ -198,6 +203,7 @@ def time_methods(n_params: int, trials: int, n_steps: int, tol: float, segment: 
     fns = {
         "forward": jax.jit(lambda th: objective(th, "none")),
         "reverse_step_checkpoint": jax.jit(jax.value_and_grad(lambda th: objective(th, "step"))),
+        "reverse_step_checkpoint_no_barrier": jax.jit(jax.value_and_grad(lambda th: objective(th, "step_no_barrier"))),
         "reverse_segment_checkpoint": jax.jit(jax.value_and_grad(lambda th: objective(th, "segment"))),
         "reverse_no_checkpoint": jax.jit(jax.value_and_grad(lambda th: objective(th, "none"))),
         "forward_mode": jax.jit(jax.jacfwd(lambda th: objective(th, "none"))),
