@@ -125,7 +125,9 @@ SPEC_IN = {
         "5 %": "the overview's ✗ threshold (specification)", "≥ 50 %": "the criterion 'it holds' (specification)",
         "±5 %": "the --trials default's precision target (specification)",
     },
-    "docs/tune.md": {"3 … 25 ms": "the τ_d sweep's range (configuration)"},
+    "docs/tune.md": {"3 … 25 ms": "the τ_d sweep's range (configuration)",
+                     "8×": "(σ̂ + k_P)/τ_d over the factory k_I at the paper's setting (arithmetic on configuration)",
+                     "≤ 4×": "issue 23's gradient-cost target (specification)"},
     "docs/identification.md": {
         "0.15 ×": "the derivative cutoff's default (configuration)", "1.2 kHz": "0.15 × 8 kHz: the default cutoff",
         "> 1.2 kHz": "a test's assertion (specification)", "1 kHz": "a log rate (configuration)",
