@@ -2,7 +2,7 @@
 
 Measured in one run, all on the host's CPU cores (one XLA device per core, as ``niasa`` sets up):
 
-1. trial-steps/s of the bounded-memory engine (:func:`niasa_jax.fleet.run_compact`, PID and PID +
+1. trial-steps/s of the bounded-memory engine (:func:`niasa_jax.engine.fleet.run_study`, PID and PID +
    NIASA) at 10,000 and 100,000 trials, float64 and float32 (compiled once beforehand), the best of
    ``--repeats`` (3) interleaved runs of each, and the float32/float64 ratios of the best;
 2. trial-by-trial agreement of float32 and float64 settling times on the 10,000 trials (the
@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 
 from niasa_jax.config import load_config  # noqa: E402
 import niasa_jax.engine.batch as montecarlo  # noqa: E402
-from niasa_jax.engine.fleet import compare_settling, run_compact, summarize_compact  # noqa: E402
+from niasa_jax.engine.fleet import compare_settling, run_study, summarize_compact  # noqa: E402
 from niasa_jax.engine.batch import padded_chunk_size  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 
@@ -63,7 +63,7 @@ def gpu_devices() -> list:
 
 
 def timed_run(cfg, n, seed=0, devices=CPU):
-    res = run_compact(cfg, CONTROLLERS, n, seed, devices=devices)
+    res = run_study(cfg, CONTROLLERS, n, seed, devices=devices, keep_trials=True)
     return res, {"trials": n, "controllers": len(CONTROLLERS), "n_steps": res["n_steps"], "seconds": res["seconds"],
                  "trial_steps_per_s": res["trial_steps_per_s"], "platform": devices[0].platform, "devices": len(devices)}
 
@@ -73,7 +73,7 @@ def throughput(cfgs, sizes, repeats, devices=CPU, label="cpu"):
     interleaved, every chunk shape compiled beforehand.  Returns (rows, best run per key)."""
     for c in cfgs.values():
         for n in sizes:
-            run_compact(c, CONTROLLERS, padded_chunk_size(c["sim"]["chunk_size"], n, len(devices)), 0, devices=devices)
+            run_study(c, CONTROLLERS, padded_chunk_size(c["sim"]["chunk_size"], n, len(devices)), 0, devices=devices, keep_trials=True)
     # Interleaved repeats, best of each: on a shared VM the speed of the same run jumps by up to 2x
     # from one minute to the next, and a single float64-then-float32 pair can land on either side.
     rows, runs = [], {}
@@ -112,7 +112,7 @@ def run_with_float32_parameters(cfg, n, seed=0, fields=None, controllers=CONTROL
     montecarlo.make_trial = rounded
     montecarlo._compiled_chunk.cache_clear()
     try:
-        return run_compact(cfg, controllers, n, seed, devices=CPU)
+        return run_study(cfg, controllers, n, seed, devices=CPU, keep_trials=True)
     finally:
         montecarlo.make_trial = orig
         montecarlo._compiled_chunk.cache_clear()
@@ -168,20 +168,20 @@ def main(argv: list[str] | None = None) -> int:
     n_agree = sizes[0]
     tol = runs[("float64", n_agree)]["tolerances_nm"]
     ts = 1.0 / cfgs["float64"]["sim"]["servo_rate_hz"]
-    agree = {c: compare_settling(runs[("float64", n_agree)]["compact"][c], runs[("float32", n_agree)]["compact"][c], tol, ts)
+    agree = {c: compare_settling(runs[("float64", n_agree)]["per_trial"][c], runs[("float32", n_agree)]["per_trial"][c], tol, ts)
              for c in CONTROLLERS}
     m = cfgs["float64"]["stage"]["mass_kg"]
     bumped = load_config(overrides={"stage": {"mass_kg": float(np.nextafter(m, 2 * m))}})
-    floor_run = run_compact(bumped, CONTROLLERS, n_agree, 0, devices=CPU)
-    floor = {c: compare_settling(runs[("float64", n_agree)]["compact"][c], floor_run["compact"][c], tol, ts)
+    floor_run = run_study(bumped, CONTROLLERS, n_agree, 0, devices=CPU, keep_trials=True)
+    floor = {c: compare_settling(runs[("float64", n_agree)]["per_trial"][c], floor_run["per_trial"][c], tol, ts)
              for c in CONTROLLERS}
     p32 = run_with_float32_parameters(cfgs["float64"], n_agree)
-    p32_floor = {c: compare_settling(runs[("float64", n_agree)]["compact"][c], p32["compact"][c], tol, ts)
+    p32_floor = {c: compare_settling(runs[("float64", n_agree)]["per_trial"][c], p32["per_trial"][c], tol, ts)
                  for c in CONTROLLERS}
-    shift = {c: mean_shift_sigmas(runs[("float64", n_agree)]["compact"][c], runs[("float32", n_agree)]["compact"][c], tol)
+    shift = {c: mean_shift_sigmas(runs[("float64", n_agree)]["per_trial"][c], runs[("float32", n_agree)]["per_trial"][c], tol)
              for c in CONTROLLERS}
-    p32_shift = {c: mean_shift_sigmas(runs[("float64", n_agree)]["compact"][c], p32["compact"][c], tol) for c in CONTROLLERS}
-    summaries = {prec: {c: summarize_compact(runs[(prec, n_agree)]["compact"][c], tol) for c in CONTROLLERS}
+    p32_shift = {c: mean_shift_sigmas(runs[("float64", n_agree)]["per_trial"][c], p32["per_trial"][c], tol) for c in CONTROLLERS}
+    summaries = {prec: {c: summarize_compact(runs[(prec, n_agree)]["per_trial"][c], tol) for c in CONTROLLERS}
                  for prec in cfgs}
     passes = all(a["fraction"] >= 0.999 for per in agree.values() for a in per.values())
 

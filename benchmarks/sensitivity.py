@@ -40,7 +40,7 @@ import niasa_jax.engine.batch as montecarlo  # noqa: E402
 import niasa_jax.engine.simulate as simulate  # noqa: E402
 from fleet import run_with_float32_parameters  # noqa: E402  (benchmarks/fleet.py)
 from niasa_jax.config import load_config  # noqa: E402
-from niasa_jax.engine.fleet import compare_settling, run_compact  # noqa: E402
+from niasa_jax.engine.fleet import compare_settling, run_study  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 
 CONTROLLERS = ["pid", "niasa"]
@@ -67,13 +67,13 @@ def mean_shifts(ref: np.ndarray, got: np.ndarray) -> list[dict[str, float]]:
 
 def group_table(n: int, seed: int) -> dict[str, list[dict[str, float]]]:
     cfg = load_config()
-    ref = run_compact(cfg, ["niasa"], n, seed)["compact"]["niasa"]["settle_time"]
-    runs = {"float32 run": run_compact(load_config(overrides={"sim": {"precision": "float32"}}), ["niasa"], n, seed),
+    ref = run_study(cfg, ["niasa"], n, seed, keep_trials=True)["per_trial"]["niasa"]["settle_time"]
+    runs = {"float32 run": run_study(load_config(overrides={"sim": {"precision": "float32"}}), ["niasa"], n, seed, keep_trials=True),
             "all parameters": run_with_float32_parameters(cfg, n, seed, controllers=["niasa"])}
     for name, fields in GROUPS.items():
         runs[name] = run_with_float32_parameters(cfg, n, seed, fields=fields, controllers=["niasa"])
         print(f"  group {name} done", flush=True)
-    return {name: mean_shifts(ref, r["compact"]["niasa"]["settle_time"]) for name, r in runs.items()}
+    return {name: mean_shifts(ref, r["per_trial"]["niasa"]["settle_time"]) for name, r in runs.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,13 +90,13 @@ def main(argv: list[str] | None = None) -> int:
     base_cfg = load_config()
     m = float(base_cfg["stage"]["mass_kg"])
     ts = 1.0 / float(base_cfg["sim"]["servo_rate_hz"])
-    ref = run_compact(base_cfg, CONTROLLERS, args.trials, args.seed)
+    ref = run_study(base_cfg, CONTROLLERS, args.trials, args.seed, keep_trials=True)
     tol = ref["tolerances_nm"]
     masses = [("%.0e" % e, m * (1.0 + e)) for e in EPSILONS] + [("1 ulp", float(np.nextafter(m, 2 * m)))]
     rows = []
     for label, mass in masses:
-        run = run_compact(load_config(overrides={"stage": {"mass_kg": mass}}), CONTROLLERS, args.trials, args.seed)
-        agree = {c: compare_settling(ref["compact"][c], run["compact"][c], tol, ts) for c in CONTROLLERS}
+        run = run_study(load_config(overrides={"stage": {"mass_kg": mass}}), CONTROLLERS, args.trials, args.seed, keep_trials=True)
+        agree = {c: compare_settling(ref["per_trial"][c], run["per_trial"][c], tol, ts) for c in CONTROLLERS}
         rows.append({"perturbation": label, "relative_mass_change": mass / m - 1.0, "agreement": agree})
         print(f"  mass x (1 + {mass / m - 1.0:.2e}) done", flush=True)
 

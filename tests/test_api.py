@@ -13,7 +13,7 @@ from niasa_jax.cli import main as cli_main
 from niasa_jax.config import DEFAULTS
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
-from niasa_jax.engine.batch import run_montecarlo
+from niasa_jax.engine.fleet import ALL_FIELDS, run_study
 
 TIMING = {"seconds", "compile_seconds", "run_seconds", "trial_steps_per_s"}
 BAD = [  # the config errors of tests/test_montecarlo.py
@@ -94,7 +94,7 @@ def test_cli_and_api_give_identical_json(tmp_path):
     assert all(set(b) == {"mean_ms", "std_ms", "mean_se_ms", "median_ms", "p95_ms", "settled_fraction", "unsettled"}
                for per in doc["controllers"].values() for b in per.values())
     # the per-trial arrays are those of the in-memory engine path
-    ref = run_montecarlo(load_config(cfg), ["pid", "pi_tau", "niasa"], 64, 3)["per_trial"]
+    ref = run_study(load_config(cfg), ["pid", "pi_tau", "niasa"], 64, 3, keep_trials=ALL_FIELDS)["per_trial"]
     for c in ("pid", "pi_tau", "niasa"):
         np.testing.assert_array_equal(api.settle_time_s[c], ref[c]["settle_time"])
         np.testing.assert_array_equal(api.settle_index[c], ref[c]["settle_index"])
@@ -140,7 +140,7 @@ def test_trace_gives_full_traces_of_the_montecarlo_trials():
         assert t_ms.shape == e_nm.shape == (2, n)
         np.testing.assert_allclose(e_nm[:, -1], d["result_final_error"] * 1e9, rtol=1e-12, atol=1e-9)  # the scan's own
         assert np.all(t_ms[:, 0] < 0) and np.all(t_ms[:, -1] > 0)  # from the move's start to after the profile end
-    draws = run_montecarlo(short().to_dict(), ["niasa"], 4, 1)["per_trial"]["niasa"]  # the same trials' draws
+    draws = run_study(short().to_dict(), ["niasa"], 4, 1, keep_trials=ALL_FIELDS)["per_trial"]["niasa"]  # the same trials' draws
     for k in ("sigma", "f_c", "mass_error", "start"):
         np.testing.assert_array_equal(tr.data["niasa"][k], draws[k][[0, 3]])
     fig = tr.plot()

@@ -27,8 +27,8 @@ from niasa_jax.engine.checkpoint import LOCKFILE, DirectoryLock
 from niasa_jax.cli import main as cli_main
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
-from niasa_jax.engine.fleet import run_compact
-from niasa_jax.engine.batch import padded_chunk_size, run_montecarlo, summarize
+from niasa_jax.engine.fleet import ALL_FIELDS, run_study
+from niasa_jax.engine.batch import padded_chunk_size, summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -46,17 +46,17 @@ def test_resume_whose_missing_trials_pad_differently_gives_the_fresh_numbers(tmp
     n, seed = 25610, 5
     assert padded_chunk_size(4096, n, 1) == 2048 and padded_chunk_size(2048, n - 2048, 1) == 512  # the trap
     ck = tmp_path / "ck"
-    first = run_compact(cfg, ["niasa"], n, seed, devices=dev, checkpoint=ck)
+    first = run_study(cfg, ["niasa"], n, seed, devices=dev, checkpoint=ck, keep_trials=True)
     assert first["chunks"] == {"computed": 13, "reused": 0, "size": 2048}
     for f in ck.glob("niasa-*.npz"):
         if f.name != "niasa-000000.npz":
             f.unlink()
-    again = run_compact(cfg, ["niasa"], n, seed, devices=dev, checkpoint=ck)
+    again = run_study(cfg, ["niasa"], n, seed, devices=dev, checkpoint=ck, keep_trials=True)
     assert again["chunks"] == {"computed": 12, "reused": 1, "size": 2048}
     for k in ("settle_time", "settle_index"):
-        np.testing.assert_array_equal(again["compact"]["niasa"][k], first["compact"]["niasa"][k])
-    ref = run_montecarlo(cfg, ["niasa"], n, seed, devices=dev)["per_trial"]["niasa"]
-    np.testing.assert_array_equal(again["compact"]["niasa"]["settle_index"], ref["settle_index"])
+        np.testing.assert_array_equal(again["per_trial"]["niasa"][k], first["per_trial"]["niasa"][k])
+    ref = run_study(cfg, ["niasa"], n, seed, devices=dev, keep_trials=ALL_FIELDS)["per_trial"]["niasa"]
+    np.testing.assert_array_equal(again["per_trial"]["niasa"]["settle_index"], ref["settle_index"])
     assert again["stats"]["niasa"].summary() == summarize(ref, again["tolerances_nm"])
 
 
@@ -111,8 +111,8 @@ def test_every_reused_chunk_is_verified(tmp_path):
     cfg = cfg_short(chunk_size=512)
     n = 3000  # 3 chunks of 1024 on the two test devices
     ck, other = tmp_path / "ck", tmp_path / "other"
-    ref = run_compact(cfg, ["pid", "niasa"], n, 7, checkpoint=ck)
-    run_compact(cfg, ["pid", "niasa"], n, 8, checkpoint=other)  # another seed: another run
+    ref = run_study(cfg, ["pid", "niasa"], n, 7, checkpoint=ck, keep_trials=True)
+    run_study(cfg, ["pid", "niasa"], n, 8, checkpoint=other, keep_trials=True)  # another seed: another run
     data = {f.name: f.read_bytes() for f in ck.glob("*.npz")}
     (ck / "pid-000000.npz").write_bytes((other / "pid-000000.npz").read_bytes())  # another run's
     (ck / "pid-000001.npz").write_bytes(data["pid-000002.npz"])  # another chunk's
@@ -125,7 +125,7 @@ def test_every_reused_chunk_is_verified(tmp_path):
     with open(ck / "niasa-000002.npz", "wb") as f:
         np.savez(f, **fields)
     notes = []
-    again = run_compact(cfg, ["pid", "niasa"], n, 7, checkpoint=ck, note=notes.append)
+    again = run_study(cfg, ["pid", "niasa"], n, 7, checkpoint=ck, note=notes.append, keep_trials=True)
     assert again["chunks"]["computed"] == 5 and again["chunks"]["reused"] == 1
     text = "\n".join(notes)
     for name, why in (("pid-000000", "another run identity"), ("pid-000001", "another chunk/first"),
@@ -133,7 +133,7 @@ def test_every_reused_chunk_is_verified(tmp_path):
                       ("niasa-000002", "corrupt")):
         assert any(name in m and why in m for m in notes), (name, why, text)
     for c in ("pid", "niasa"):
-        np.testing.assert_array_equal(again["compact"][c]["settle_time"], ref["compact"][c]["settle_time"])
+        np.testing.assert_array_equal(again["per_trial"][c]["settle_time"], ref["per_trial"][c]["settle_time"])
         assert again["stats"][c].summary() == ref["stats"][c].summary()
 
 
@@ -142,7 +142,7 @@ def test_checkpoint_of_the_old_unverifiable_format_is_refused(tmp_path):
     ck.mkdir()
     (ck / "manifest.json").write_text(json.dumps({"format": "niasa-checkpoint-1", "identity": {}, "layout": {}}))
     with pytest.raises(NiasaError, match="niasa-checkpoint-1"):
-        run_compact(cfg_short(), ["pid"], 10, 0, checkpoint=ck)
+        run_study(cfg_short(), ["pid"], 10, 0, checkpoint=ck, keep_trials=True)
 
 
 def test_two_cli_runs_on_one_checkpoint_directory(tmp_path):
@@ -172,6 +172,6 @@ def test_two_cli_runs_on_one_checkpoint_directory(tmp_path):
     assert not (tmp_path / "second.json").exists()
     assert first.returncode == 0, log
     got = json.loads(out.read_text())
-    res = run_montecarlo(load_config(f), ["pid", "niasa"], 3072, 4)
+    res = run_study(load_config(f), ["pid", "niasa"], 3072, 4, keep_trials=ALL_FIELDS)
     assert got["controllers"] == json.loads(json.dumps({c: summarize(res["per_trial"][c], res["tolerances_nm"])
                                                         for c in ("pid", "niasa")}))

@@ -1,7 +1,7 @@
 """Fleet runs: many processes, bounded memory, checkpoints, per-trial streaming, float32 vs float64.
 
 The reference for every exact comparison is the in-memory engine path
-(:func:`niasa_jax.montecarlo.run_montecarlo` + :func:`summarize`), which keeps every per-trial field.
+(:func:`niasa_jax.engine.fleet.run_study` keeping every field + :func:`summarize`), which keeps every per-trial field.
 """
 
 import json
@@ -19,9 +19,9 @@ import pytest
 from niasa_jax.cli import main as cli_main
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
-from niasa_jax.engine.fleet import (Checkpoint, load_per_trial, precision_agreement, run_compact, run_identity, split_indices,
-                             summarize_compact)
-from niasa_jax.engine.batch import RESULT_FIELDS, INFO_FIELDS, reduction_pct, run_montecarlo, summarize
+from niasa_jax.engine.fleet import (ALL_FIELDS, Checkpoint, load_per_trial, precision_agreement, run_identity, run_study,
+                                    split_indices, summarize_compact)
+from niasa_jax.engine.batch import RESULT_FIELDS, INFO_FIELDS, reduction_pct, summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = "[sim]\nrecord_s = 0.3\n"  # 2400 servo periods: 100 nm … 10 nm bands settle, 3 nm mostly not
@@ -33,7 +33,7 @@ def short_cfg(**sim):
 
 def reference_json(cfg, controllers, n, seed):
     """What the single-process in-memory path reports: controllers and reduction_pct."""
-    res = run_montecarlo(cfg, controllers, n, seed)
+    res = run_study(cfg, controllers, n, seed, keep_trials=ALL_FIELDS)
     s = {c: summarize(res["per_trial"][c], res["tolerances_nm"]) for c in controllers}
     return json.loads(json.dumps({"controllers": s, "reduction_pct": reduction_pct(s["pid"], s["niasa"])})), res
 
@@ -92,27 +92,27 @@ def test_two_processes_give_the_single_process_numbers(tmp_path):
 def test_compact_statistics_equal_summarize_on_full_arrays(tmp_path):
     cfg = short_cfg(chunk_size=512)
     ref, full = reference_json(cfg, ["pid", "niasa"], 1300, 2)
-    got = run_compact(cfg, ["pid", "niasa"], 1300, 2, checkpoint=tmp_path / "ck")
+    got = run_study(cfg, ["pid", "niasa"], 1300, 2, checkpoint=tmp_path / "ck", keep_trials=True)
     for c in ("pid", "niasa"):
         for k in ("settle_time", "settle_index"):
-            np.testing.assert_array_equal(got["compact"][c][k], full["per_trial"][c][k])
-        assert json.loads(json.dumps(summarize_compact(got["compact"][c], got["tolerances_nm"]))) == ref["controllers"][c]
+            np.testing.assert_array_equal(got["per_trial"][c][k], full["per_trial"][c][k])
+        assert json.loads(json.dumps(summarize_compact(got["per_trial"][c], got["tolerances_nm"]))) == ref["controllers"][c]
     # read back from the checkpoint with one chunk lost: the same arrays, only that chunk computed
     (tmp_path / "ck" / "niasa-000001.npz").unlink()
-    again = run_compact(cfg, ["pid", "niasa"], 1300, 2, checkpoint=tmp_path / "ck")
+    again = run_study(cfg, ["pid", "niasa"], 1300, 2, checkpoint=tmp_path / "ck", keep_trials=True)
     assert again["chunks"]["computed"] == 1 and again["chunks"]["reused"] == got["chunks"]["computed"] - 1
     # its rate counts the one computed chunk (1300 - 1024 trials), not the chunks read back, over the run time
     # without compilation
     assert again["trial_steps_per_s"] * again["run_seconds"] == pytest.approx(276 * again["n_steps"], rel=1e-12)
     for c in ("pid", "niasa"):
         for k in ("settle_time", "settle_index"):
-            np.testing.assert_array_equal(again["compact"][c][k], full["per_trial"][c][k])
+            np.testing.assert_array_equal(again["per_trial"][c][k], full["per_trial"][c][k])
 
 
 def test_streamed_per_trial_files_equal_the_in_memory_results(tmp_path):
     cfg = short_cfg(chunk_size=512)
-    res = run_montecarlo(cfg, ["niasa"], 1500, 9)
-    run_compact(cfg, ["niasa"], 1500, 9, per_trial=tmp_path / "pt")
+    res = run_study(cfg, ["niasa"], 1500, 9, keep_trials=ALL_FIELDS)
+    run_study(cfg, ["niasa"], 1500, 9, per_trial=tmp_path / "pt", keep_trials=True)
     files = sorted((tmp_path / "pt").glob("niasa-*.npz"))
     assert len(files) == 2 and not list((tmp_path / "pt").glob(".*"))  # 2 chunks of 1024, no temp files left
     got = load_per_trial(tmp_path / "pt", "niasa")
@@ -126,16 +126,16 @@ def test_resume_into_a_new_per_trial_directory_recomputes_what_it_lacks(tmp_path
     asked to stream per-trial results recomputes (identically) the chunks whose files it lacks."""
     cfg = short_cfg(chunk_size=512)
     ck = tmp_path / "ck"
-    first = run_compact(cfg, ["niasa"], 1500, 9, checkpoint=ck)
+    first = run_study(cfg, ["niasa"], 1500, 9, checkpoint=ck, keep_trials=True)
     assert first["chunks"] == {"computed": 2, "reused": 0, "size": 1024}
-    second = run_compact(cfg, ["niasa"], 1500, 9, checkpoint=ck, per_trial=tmp_path / "pt")
+    second = run_study(cfg, ["niasa"], 1500, 9, checkpoint=ck, per_trial=tmp_path / "pt", keep_trials=True)
     assert second["chunks"]["computed"] == 2 and second["chunks"]["reused"] == 0
     got = load_per_trial(tmp_path / "pt", "niasa")
     np.testing.assert_array_equal(got["index"], np.arange(1500))
-    np.testing.assert_array_equal(got["settle_index"], first["compact"]["niasa"]["settle_index"])
-    third = run_compact(cfg, ["niasa"], 1500, 9, checkpoint=ck, per_trial=tmp_path / "pt")
+    np.testing.assert_array_equal(got["settle_index"], first["per_trial"]["niasa"]["settle_index"])
+    third = run_study(cfg, ["niasa"], 1500, 9, checkpoint=ck, per_trial=tmp_path / "pt", keep_trials=True)
     assert third["chunks"]["computed"] == 0 and third["chunks"]["reused"] == 2 and third["trial_steps_per_s"] is None
-    np.testing.assert_array_equal(third["compact"]["niasa"]["settle_time"], first["compact"]["niasa"]["settle_time"])
+    np.testing.assert_array_equal(third["per_trial"]["niasa"]["settle_time"], first["per_trial"]["niasa"]["settle_time"])
 
 
 def test_checkpoint_of_another_run_is_refused(tmp_path, capsys):
@@ -155,10 +155,10 @@ def test_checkpoint_of_another_run_is_refused(tmp_path, capsys):
                   run_identity(load_config(cfgfile, {"controller": {"kp_N_per_m": 7e5}}), ["pid", "niasa"], 64, 0)):
         with pytest.raises(NiasaError, match="different run"):
             Checkpoint(ck, ident, json.loads((ck / "manifest.json").read_text())["layout"])
-    # chunk_size changes no number, but it changes the layout: refused with its own message
+    # chunk_size changes no number; another slice of the same run's trials is another layout: refused with its own message
     with pytest.raises(NiasaError, match="chunk layout"):
-        run_compact(load_config(cfgfile, {"sim": {"chunk_size": 4096}}), ["pid", "niasa"], 64, 0, checkpoint=ck,
-                    devices=None, layout_extra={"num_processes": 1, "process_id": 1})
+        run_study(load_config(cfgfile, {"sim": {"chunk_size": 4096}}), ["pid", "niasa"], 64, 0, checkpoint=ck,
+                  indices=np.arange(32, 64), keep_trials=True)
 
 
 def test_killed_run_resumes_from_its_checkpoint_with_the_same_numbers(tmp_path):
@@ -215,7 +215,7 @@ def test_float32_band_means_agree_with_float64_statistically():
     0, the code before control/play.py) the same run gives z = +4.6 / +5.7 / +6.4 at 3 / 5 / 10 nm."""
     cfg = load_config(overrides={"sim": {"record_s": 0.5}})  # NIASA settles every trial within it
     res = precision_agreement(cfg, ["niasa"], 10000, 0)
-    a, b = (res[p]["compact"]["niasa"]["settle_time"].astype(float) for p in ("float64", "float32"))
+    a, b = (res[p]["per_trial"]["niasa"]["settle_time"].astype(float) for p in ("float64", "float32"))
     np.testing.assert_array_equal(np.isfinite(a).mean(0), np.isfinite(b).mean(0))
     assert np.isfinite(a).mean() > 0.999
     z = {}

@@ -10,7 +10,8 @@ import figcheck
 from niasa_jax.plots import settling as mc_plots
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
-from niasa_jax.engine.batch import build_study, make_trial, reduction_pct, run_montecarlo, run_trials, sample_params, summarize, summarize_tolerance
+from niasa_jax.engine.batch import build_study, make_trial, reduction_pct, run_trials, sample_params, summarize, summarize_tolerance
+from niasa_jax.engine.fleet import ALL_FIELDS, run_study
 from niasa_jax.engine.reference_numpy import simulate_numpy
 from niasa_jax.engine.simulate import simulate
 
@@ -190,7 +191,7 @@ def test_default_distribution_matches_the_paper_experiment():
 
 def test_niasa_cuts_settling_time_against_pid_on_the_same_trials():
     cfg = load_config(overrides={"sim": {"record_s": 1.0}})
-    res = run_montecarlo(cfg, ["pid", "niasa"], 64, 1)
+    res = run_study(cfg, ["pid", "niasa"], 64, 1, keep_trials=ALL_FIELDS)
     s = {c: summarize(res["per_trial"][c], res["tolerances_nm"]) for c in ("pid", "niasa")}
     red = reduction_pct(s["pid"], s["niasa"])
     for k, v in red.items():

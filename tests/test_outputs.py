@@ -20,7 +20,8 @@ from niasa_jax import io_utils
 from niasa_jax.engine import fleet
 from niasa_jax.cli import main as cli_main
 from niasa_jax.config import load_config
-from niasa_jax.engine.batch import run_montecarlo, summarize
+from niasa_jax.engine.batch import summarize
+from niasa_jax.engine.fleet import ALL_FIELDS, run_study
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -69,7 +70,7 @@ def short(tmp_path):
 
 
 def _reference(cfg_file, n, seed):
-    res = run_montecarlo(load_config(cfg_file), ["pid", "niasa"], n, seed)
+    res = run_study(load_config(cfg_file), ["pid", "niasa"], n, seed, keep_trials=ALL_FIELDS)
     return json.loads(json.dumps({c: summarize(res["per_trial"][c], res["tolerances_nm"]) for c in ("pid", "niasa")}))
 
 

@@ -116,16 +116,15 @@ def test_tune_improves_training_surrogate_and_reports_a_holdout_of_another_seed(
 
     import niasa_jax.engine.runner as api
 
-    # The module itself: niasa_jax.montecarlo is also the API function, and pytest's undo through
-    # that wrapper would delete the attribute instead of restoring it.
-    mc = importlib.import_module("niasa_jax.engine.batch")
+    fleet = importlib.import_module("niasa_jax.engine.fleet")  # the one runner: the exact checks and montecarlo run through it
 
     calls, state = [], {"holdout": False}
-    real_run, real_mc, real_eval, real_descend = mc.run_trials, api.montecarlo, T.evaluate, T.descend
+    real_run, real_mc, real_eval, real_descend = fleet.run_study, api.montecarlo, T.evaluate, T.descend
+    real_trials = importlib.import_module("niasa_jax.engine.batch").run_trials
 
-    def spy_run(study, dyn, tol, seed, indices, **kw):
-        calls.append(("grid" if study.grid is not None else "plain", int(seed), state["holdout"]))
-        return real_run(study, dyn, tol, seed, indices, **kw)
+    def spy_run(study, controllers, n_trials, seed, **kw):
+        calls.append(("grid" if kw.get("grid") is not None else "plain", int(seed), state["holdout"]))
+        return real_run(study, controllers, n_trials, seed, **kw)
 
     def spy_mc(study, trials, seed, **kw):
         calls.append(("montecarlo", int(seed), state["holdout"]))
@@ -144,7 +143,7 @@ def test_tune_improves_training_surrogate_and_reports_a_holdout_of_another_seed(
         descents.append(kw["seed"])
         return real_descend(cfg, controller, names, **kw)
 
-    monkeypatch.setattr(mc, "run_trials", spy_run)
+    monkeypatch.setattr(fleet, "run_study", spy_run)
     monkeypatch.setattr(api, "montecarlo", spy_mc)
     monkeypatch.setattr(T, "evaluate", spy_eval)
     monkeypatch.setattr(T, "descend", spy_descend)
@@ -162,7 +161,7 @@ def test_tune_improves_training_surrogate_and_reports_a_holdout_of_another_seed(
     assert report["holdout"]["after"] == again
     assert report["parameters"]["after"]["tau_d"] == tuned.controller.tau_d_s
     # The hold-out ringing count is that of the same 64 trials of seed 8 (reversals > max after the profile).
-    rev = real_run(*build_study(tuned.to_dict(), "niasa"), np.array([10e-9]), 8, np.arange(64))["reversals"]
+    rev = real_trials(*build_study(tuned, "niasa"), np.array([10e-9]), 8, np.arange(64))["reversals"]
     assert report["holdout"]["ringing"]["after"] == {"trials": int(np.sum(rev > T.DEFAULT_MAX_REVERSALS)),
                                                     "max_reversals": int(rev.max())}
 

@@ -425,6 +425,25 @@ class Study:
         """The plain nested dict (what ``niasa montecarlo`` writes as the JSON's ``config``)."""
         return {s: getattr(self, s).to_dict() for s in SECTIONS}
 
+    def to_json_config(self) -> dict[str, Any]:
+        """The JSON's ``config`` block: :meth:`to_dict` with the factory PID's resolved integral gain
+        added (``controller.ki_resolved_N_per_m_s``)."""
+        import json
+
+        out = json.loads(json.dumps(self.to_dict()))
+        out["controller"]["ki_resolved_N_per_m_s"] = self.resolved_ki_N_per_m_s
+        return out
+
+    def sha256(self) -> str:
+        """SHA-256 of the study's resolved configuration without ``sim.chunk_size`` (which changes no
+        number): what a checkpoint's manifest records as the run's ``config_sha256``."""
+        import hashlib
+        import json
+
+        c = json.loads(json.dumps(self.to_dict()))
+        c["sim"].pop("chunk_size", None)
+        return hashlib.sha256(json.dumps(c, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
     @property
     def tolerances_nm(self) -> list[float]:
         """The settling bands [nm]."""
@@ -439,3 +458,13 @@ class Study:
     def n_steps(self) -> int:
         """Servo periods simulated per trial."""
         return int(round(self.sim.record_s * self.sim.servo_rate_hz))
+
+
+def as_study(study: "Study | Mapping[str, Any]") -> Study:
+    """``study`` itself, or a nested dict in the TOML layout read as :meth:`Study.from_dict` (the
+    engine's functions take a :class:`Study`; a dict is converted here, once, at their edge)."""
+    if isinstance(study, Study):
+        return study
+    if isinstance(study, Mapping):
+        return Study.from_dict(study)
+    raise NiasaError(f"study must be a niasa_jax.Study (Study.from_toml / Study.from_dict), got {type(study).__name__}")

@@ -5,7 +5,7 @@ module
 
 1. turns a validated configuration (:mod:`niasa_jax.config`) into a *static* :class:`StaticStudy`
    (model kinds, step counts, distribution kinds: hashable, part of the compiled program) and a
-   *dynamic* dict of arrays (every number: changing one does not recompile);
+   *dynamic* :class:`StudyNumbers` pytree of arrays (every number: changing one does not recompile);
 2. draws each trial's parameters from its own key ``fold_in(key(seed), trial_index)``, so a trial's
    numbers depend only on (seed, index) — not on the batch, the chunk, the device or the process
    that computes it;
@@ -24,7 +24,7 @@ import functools
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +32,8 @@ import numpy as np
 
 from . import program_cache
 from ..config.schema import FRICTION_MODELS as FRICTION_NAMES
-from ..config import RANDOM_KEYS, resolved_ki
+from ..config.schema import RANDOM_KEYS
+from ..config.study import Distribution, LogNormal, LogUniform, Normal, Study, Uniform, as_study
 from ..models.control import NIASA, PID, NIASAParams, PIDParams
 from ..models.control.play import MIN_STEP_COUNTS
 from ..errors import NiasaError
@@ -67,19 +68,19 @@ assert set(FRICTION_NAMES) == set(FRICTION_MODELS)
 
 
 def _dist_arrays(value: Any) -> tuple[str, list[float]]:
-    """(kind, [4 numbers]) for a number or a distribution spec (see niasa_jax.config)."""
-    if not isinstance(value, dict):
+    """(kind, [4 numbers]) for a number or a :class:`~niasa_jax.config.study.Distribution`."""
+    if not isinstance(value, Distribution):
         return "fixed", [float(value), 0.0, 0.0, 0.0]
-    k = value["dist"]
-    if k == "uniform":
-        return k, [value["low"], value["high"], 0.0, 0.0]
-    if k == "loguniform":
-        return k, [math.log(value["low"]), math.log(value["high"]), 0.0, 0.0]
-    if k == "normal":
-        return k, [value["mean"], value["std"], value.get("low", -math.inf), value.get("high", math.inf)]
-    if k == "lognormal":
-        return k, [math.log(value["median"]), value["sigma_log"], 0.0, 0.0]
-    raise AssertionError(k)
+    if isinstance(value, Uniform):
+        return value.kind, [value.low, value.high, 0.0, 0.0]
+    if isinstance(value, LogUniform):
+        return value.kind, [math.log(value.low), math.log(value.high), 0.0, 0.0]
+    if isinstance(value, Normal):
+        return value.kind, [value.mean, value.std, -math.inf if value.low is None else value.low,
+                            math.inf if value.high is None else value.high]
+    if isinstance(value, LogNormal):
+        return value.kind, [math.log(value.median), value.sigma_log, 0.0, 0.0]
+    raise AssertionError(value)
 
 
 def _draw(kind: str, prm: jax.Array, key: jax.Array) -> jax.Array:
@@ -112,7 +113,7 @@ class StaticStudy:
     position_components: int = 3  # dahl_position's profile components
     servo: ServoEffects = ServoEffects()  # which servo effects are on (niasa_jax.models.servo)
     # A grid of controller settings batched with the trials (niasa_jax.engine.grid): global trial index
-    # g = point * trials_per_point + trial; None = one setting, the config's.
+    # g = point * trials_per_point + trial; None = one setting, the study's.
     grid: Any = None
 
     def sim_config(self) -> SimConfig:
@@ -127,43 +128,105 @@ class StaticStudy:
         return jnp.float32 if self.precision == "float32" else jnp.float64
 
 
-def build_study(cfg: dict[str, Any], controller: str) -> tuple[StaticStudy, dict[str, jax.Array]]:
-    """Split a validated config into the static :class:`StaticStudy` and its dynamic numbers."""
+@program_cache.serializable
+class Draws(NamedTuple):
+    """The per-trial distributions of a study: per quantity ``[4]`` numbers in the form of its kind
+    (:attr:`StaticStudy.kinds`): fixed ``[value, 0, 0, 0]``, uniform ``[low, high, 0, 0]``,
+    log-uniform ``[ln low, ln high, 0, 0]``, normal ``[mean, std, low, high]`` (clip bounds, ±inf when
+    not given), log-normal ``[ln median, sigma_log, 0, 0]``; SI units."""
+    # Fields in alphabetical order: the leaves (the compiled programs' parameters) keep the order
+    # they had when these numbers were a dict (a pytree sorts a dict's keys).
+
+    f0_frac: jax.Array  # friction.initial_force_fraction [-]
+    f_c: jax.Array  # friction.f_c_N [N]
+    mass: jax.Array  # stage.mass_kg [kg]
+    mass_error: jax.Array  # feedforward.mass_error [-]
+    shape: jax.Array  # friction.shape [-]
+    sigma: jax.Array  # friction.sigma_N_per_m [N/m]
+    viscous: jax.Array  # stage.viscous_Ns_per_m [N s/m]
+
+
+@program_cache.serializable
+class StudyNumbers(NamedTuple):
+    """The dynamic numbers of a study (a pytree of 0-d arrays in the host precision, besides
+    :attr:`dists`): changing one does not recompile.  Built from a :class:`~niasa_jax.Study` by
+    :func:`build_study`; the static structure is its :class:`StaticStudy`."""
+    # Fields in alphabetical order: the leaves (the compiled programs' parameters) keep the order
+    # they had when these numbers were a dict (a pytree sorts a dict's keys).
+
+    distance: jax.Array  # move.distance_m [m]
+    dists: Draws
+    duration: jax.Array  # move.duration_s [s]
+    f_c_hat: jax.Array  # controller.f_c_hat_N [N]
+    ff_on: jax.Array  # feedforward.enabled as 1.0 / 0.0
+    force_limit: jax.Array  # stage.force_limit_N [N]
+    force_lsb: jax.Array  # servo.force_lsb_N [N]
+    gms_attraction: jax.Array  # friction.gms_attraction_N_per_s [N/s]
+    gms_ratio: jax.Array  # friction.gms_stribeck_ratio [-]
+    gms_vs: jax.Array  # friction.gms_stribeck_velocity_m_s [m/s]
+    grid: Any  # niasa_jax.engine.grid.GridNumbers with a StaticStudy.grid, else None
+    kd: jax.Array  # controller.kd_Ns_per_m [N s/m]
+    ki: jax.Array  # controller.ki_N_per_m_s, "auto" resolved [N/(m s)]
+    kp: jax.Array  # controller.kp_N_per_m [N/m]
+    lugre_ratio: jax.Array  # friction.lugre_stribeck_ratio [-]
+    lugre_sigma1: jax.Array  # friction.lugre_sigma1_Ns_per_m [N s/m]
+    lugre_vs: jax.Array  # friction.lugre_stribeck_velocity_m_s [m/s]
+    noise_std: jax.Array  # stage.noise_std_m [m]
+    play_w: jax.Array  # controller.play_half_width_m [m]
+    pos_f_c_amp: jax.Array  # friction.position_f_c_amplitude [-]
+    pos_lambda_max: jax.Array  # friction.position_wavelength_max_m [m]
+    pos_lambda_min: jax.Array  # friction.position_wavelength_min_m [m]
+    pos_sigma_amp: jax.Array  # friction.position_sigma_amplitude [-]
+    q: jax.Array  # stage.encoder_resolution_m [m]
+    ripple_amp: jax.Array  # servo.ripple_amplitude_N [N]
+    ripple_period: jax.Array  # servo.ripple_period_m [m]
+    servo_period: jax.Array  # 1 / sim.servo_rate_hz [s]
+    sigma_hat: jax.Array  # controller.sigma_hat_N_per_m [N/m]
+    tau_d: jax.Array  # controller.tau_d_s [s]
+    travel: jax.Array  # stage.travel_m [m]
+    vib_hi: jax.Array  # servo.vibration_band_hz[1] [Hz]
+    vib_lo: jax.Array  # servo.vibration_band_hz[0] [Hz]
+    vib_rms: jax.Array  # servo.vibration_rms_N [N]
+
+
+def build_study(study: Study | Mapping[str, Any], controller: str) -> tuple[StaticStudy, StudyNumbers]:
+    """Split a :class:`~niasa_jax.Study` into the static :class:`StaticStudy` and its dynamic
+    :class:`StudyNumbers` (a nested dict in the TOML layout is read as ``Study.from_dict``)."""
     if controller not in CONTROLLERS:
         raise NiasaError(f"unknown controller '{controller}'; expected one of: {', '.join(CONTROLLERS)}")
-    sim, stage, fr, mv, ff, ctl = (cfg[k] for k in ("sim", "stage", "friction", "move", "feedforward", "controller"))
-    n_steps = int(round(sim["record_s"] * sim["servo_rate_hz"]))
+    study = as_study(study)
+    sim, stage, fr, mv, ff, ctl, sv = (study.sim, study.stage, study.friction, study.move, study.feedforward,
+                                       study.controller, study.servo)
     kinds, dists = [], {}
     for name, (section, key) in _RANDOM.items():
-        kind, prm = _dist_arrays(cfg[section][key])
+        kind, prm = _dist_arrays(getattr(getattr(study, section), key))
         kinds.append((name, kind))
         dists[name] = prm
-    sv = cfg["servo"]
-    effects = ServoEffects(delay=bool(sv["computational_delay"]), quantise=sv["force_lsb_N"] > 0,
-                           ripple=sv["ripple_amplitude_N"] > 0, vibration=sv["vibration_rms_N"] > 0)
-    study = StaticStudy(controller=controller, friction=fr["model"], n_elements=int(fr["elements"]), profile=mv["profile"],
-                  n_steps=n_steps, substeps=int(sim["substeps"]), noise=float(stage["noise_std_m"]) > 0,
-                  unroll=int(sim["unroll"]), precision=sim["precision"], kinds=tuple(kinds),
-                  position_components=int(fr["position_components"]), servo=effects)
+    effects = ServoEffects(delay=bool(sv.computational_delay), quantise=sv.force_lsb_N > 0,
+                           ripple=sv.ripple_amplitude_N > 0, vibration=sv.vibration_rms_N > 0)
+    static = StaticStudy(controller=controller, friction=fr.model, n_elements=int(fr.elements), profile=mv.profile,
+                         n_steps=study.n_steps, substeps=int(sim.substeps), noise=float(stage.noise_std_m) > 0,
+                         unroll=int(sim.unroll), precision=sim.precision, kinds=tuple(kinds),
+                         position_components=int(fr.position_components), servo=effects)
     f64 = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32  # type: ignore[attr-defined]  # (a dynamic attribute of jax.config)
-    numbers = {
-        "kp": ctl["kp_N_per_m"], "kd": ctl["kd_Ns_per_m"], "ki": resolved_ki(cfg), "tau_d": ctl["tau_d_s"],
-        "sigma_hat": ctl["sigma_hat_N_per_m"], "f_c_hat": ctl["f_c_hat_N"], "play_w": ctl["play_half_width_m"],
-        "distance": mv["distance_m"], "duration": mv["duration_s"], "travel": stage["travel_m"],
-        "force_limit": stage["force_limit_N"], "q": stage["encoder_resolution_m"], "noise_std": stage["noise_std_m"],
-        "servo_period": 1.0 / sim["servo_rate_hz"], "ff_on": 1.0 if ff["enabled"] else 0.0,
-        "lugre_sigma1": fr["lugre_sigma1_Ns_per_m"], "lugre_ratio": fr["lugre_stribeck_ratio"],
-        "lugre_vs": fr["lugre_stribeck_velocity_m_s"],
-        "gms_ratio": fr["gms_stribeck_ratio"], "gms_vs": fr["gms_stribeck_velocity_m_s"],
-        "gms_attraction": fr["gms_attraction_N_per_s"], "pos_sigma_amp": fr["position_sigma_amplitude"],
-        "pos_f_c_amp": fr["position_f_c_amplitude"], "pos_lambda_min": fr["position_wavelength_min_m"],
-        "pos_lambda_max": fr["position_wavelength_max_m"], "force_lsb": sv["force_lsb_N"],
-        "ripple_amp": sv["ripple_amplitude_N"], "ripple_period": sv["ripple_period_m"],
-        "vib_rms": sv["vibration_rms_N"], "vib_lo": sv["vibration_band_hz"][0], "vib_hi": sv["vibration_band_hz"][1],
-    }
-    dyn: dict[str, Any] = {k: jnp.asarray(v, dtype=f64) for k, v in numbers.items()}
-    dyn["dists"] = {k: jnp.asarray(v, dtype=f64) for k, v in dists.items()}
-    return study, dyn
+    a = lambda v: jnp.asarray(v, dtype=f64)  # noqa: E731
+    numbers = StudyNumbers(
+        kp=a(ctl.kp_N_per_m), kd=a(ctl.kd_Ns_per_m), ki=a(study.resolved_ki_N_per_m_s), tau_d=a(ctl.tau_d_s),
+        sigma_hat=a(ctl.sigma_hat_N_per_m), f_c_hat=a(ctl.f_c_hat_N), play_w=a(ctl.play_half_width_m),
+        distance=a(mv.distance_m), duration=a(mv.duration_s), travel=a(stage.travel_m),
+        force_limit=a(stage.force_limit_N), q=a(stage.encoder_resolution_m), noise_std=a(stage.noise_std_m),
+        servo_period=a(1.0 / sim.servo_rate_hz), ff_on=a(1.0 if ff.enabled else 0.0),
+        lugre_sigma1=a(fr.lugre_sigma1_Ns_per_m), lugre_ratio=a(fr.lugre_stribeck_ratio),
+        lugre_vs=a(fr.lugre_stribeck_velocity_m_s),
+        gms_ratio=a(fr.gms_stribeck_ratio), gms_vs=a(fr.gms_stribeck_velocity_m_s),
+        gms_attraction=a(fr.gms_attraction_N_per_s), pos_sigma_amp=a(fr.position_sigma_amplitude),
+        pos_f_c_amp=a(fr.position_f_c_amplitude), pos_lambda_min=a(fr.position_wavelength_min_m),
+        pos_lambda_max=a(fr.position_wavelength_max_m), force_lsb=a(sv.force_lsb_N),
+        ripple_amp=a(sv.ripple_amplitude_N), ripple_period=a(sv.ripple_period_m),
+        vib_rms=a(sv.vibration_rms_N), vib_lo=a(sv.vibration_band_hz[0]), vib_hi=a(sv.vibration_band_hz[1]),
+        dists=Draws(**{k: a(v) for k, v in dists.items()}), grid=None,
+    )
+    return static, numbers
 
 
 class TrialInfo(NamedTuple):
@@ -177,7 +240,7 @@ class TrialInfo(NamedTuple):
     start: jax.Array  # absolute start position [m]
 
 
-def make_trial(study: StaticStudy, seed: jax.Array, index: jax.Array, dyn: dict[str, Any]) -> tuple[TrialParams, TrialInfo]:
+def make_trial(study: StaticStudy, seed: jax.Array, index: jax.Array, dyn: StudyNumbers) -> tuple[TrialParams, TrialInfo]:
     """The parameters of trial ``index`` of the study with ``seed``: a pure function of both.
 
     Draws happen in the host precision (float64 when x64 is on); the target's encoder phase is
@@ -186,46 +249,46 @@ def make_trial(study: StaticStudy, seed: jax.Array, index: jax.Array, dyn: dict[
     """
     tkey = jax.random.fold_in(jax.random.key(seed), index)
     key = lambda name: jax.random.fold_in(tkey, _STREAM[name])  # noqa: E731
-    d = {name: _draw(kind, dyn["dists"][name], key(name)) for name, kind in study.kinds}
-    D = dyn["distance"]
+    d = Draws(**{name: _draw(kind, getattr(dyn.dists, name), key(name)) for name, kind in study.kinds})  # drawn values
+    D = dyn.distance
     direction = jnp.where(jax.random.bernoulli(key("direction")), 1.0, -1.0).astype(D.dtype)
-    lower = jax.random.uniform(key("lower_end"), dtype=D.dtype) * (dyn["travel"] - D)
+    lower = jax.random.uniform(key("lower_end"), dtype=D.dtype) * (dyn.travel - D)
     start = jnp.where(direction > 0, lower, lower + D)
     target = start + direction * D
-    q = dyn["q"]
+    q = dyn.q
     phase = jnp.where(q > 0, jnp.mod(target / jnp.where(q > 0, q, 1.0), 1.0), 0.0)
 
-    sigma, f_c = d["sigma"], d["f_c"]
-    fparams = friction_params(study.friction, sigma, f_c, shape=d["shape"], n_elements=study.n_elements,
-                              lugre_sigma1=dyn["lugre_sigma1"], lugre_stribeck_ratio=dyn["lugre_ratio"],
-                              lugre_v_s=dyn["lugre_vs"], gms_stribeck_ratio=dyn["gms_ratio"], gms_v_s=dyn["gms_vs"],
-                              gms_attraction=dyn["gms_attraction"], position_sigma_amplitude=dyn["pos_sigma_amp"],
-                              position_f_c_amplitude=dyn["pos_f_c_amp"], position_wavelength_min=dyn["pos_lambda_min"],
-                              position_wavelength_max=dyn["pos_lambda_max"],
+    sigma, f_c = d.sigma, d.f_c
+    fparams = friction_params(study.friction, sigma, f_c, shape=d.shape, n_elements=study.n_elements,
+                              lugre_sigma1=dyn.lugre_sigma1, lugre_stribeck_ratio=dyn.lugre_ratio,
+                              lugre_v_s=dyn.lugre_vs, gms_stribeck_ratio=dyn.gms_ratio, gms_v_s=dyn.gms_vs,
+                              gms_attraction=dyn.gms_attraction, position_sigma_amplitude=dyn.pos_sigma_amp,
+                              position_f_c_amplitude=dyn.pos_f_c_amp, position_wavelength_min=dyn.pos_lambda_min,
+                              position_wavelength_max=dyn.pos_lambda_max,
                               position_components=study.position_components, key=key("friction_profile"),
                               target=target, x0=-direction * D)
     if study.controller == "niasa":
-        cparams: Any = NIASAParams(dyn["kp"], dyn["kd"], dyn["tau_d"], dyn["sigma_hat"], dyn["f_c_hat"], dyn["play_w"],
-                                         MIN_STEP_COUNTS * dyn["q"])
+        cparams: Any = NIASAParams(dyn.kp, dyn.kd, dyn.tau_d, dyn.sigma_hat, dyn.f_c_hat, dyn.play_w,
+                                         MIN_STEP_COUNTS * dyn.q)
     elif study.controller == "pi_tau":
-        cparams = PIDParams(dyn["kp"], dyn["kp"] / dyn["tau_d"], dyn["kd"])
+        cparams = PIDParams(dyn.kp, dyn.kp / dyn.tau_d, dyn.kd)
     else:
-        cparams = PIDParams(dyn["kp"], dyn["ki"], dyn["kd"])
-    f0 = d["f0_frac"] * f_c
-    stage = StageParams(d["mass"], d["viscous"], dyn["force_limit"], q, phase, dyn["noise_std"])
+        cparams = PIDParams(dyn.kp, dyn.ki, dyn.kd)
+    f0 = d.f0_frac * f_c
+    stage = StageParams(d.mass, d.viscous, dyn.force_limit, q, phase, dyn.noise_std)
     p = TrialParams(
         stage=stage, friction=fparams, controller=cparams,
-        distance=direction * D, duration=dyn["duration"],
-        ff_mass=dyn["ff_on"] * d["mass"] * (1.0 + d["mass_error"]),
-        friction0=f0, integral0=f0, model_force0=d["f0_frac"] * dyn["f_c_hat"], direction0=-direction,
-        servo_period=dyn["servo_period"], noise_key=jax.random.key_data(key("noise")),
-        servo=servo_params(key("vibration"), force_lsb=dyn["force_lsb"], ripple_amplitude=dyn["ripple_amp"],
-                           ripple_period=dyn["ripple_period"], target=target, vibration_rms=dyn["vib_rms"],
-                           band_low_hz=dyn["vib_lo"], band_high_hz=dyn["vib_hi"]) if study.servo.any else None,
+        distance=direction * D, duration=dyn.duration,
+        ff_mass=dyn.ff_on * d.mass * (1.0 + d.mass_error),
+        friction0=f0, integral0=f0, model_force0=d.f0_frac * dyn.f_c_hat, direction0=-direction,
+        servo_period=dyn.servo_period, noise_key=jax.random.key_data(key("noise")),
+        servo=servo_params(key("vibration"), force_lsb=dyn.force_lsb, ripple_amplitude=dyn.ripple_amp,
+                           ripple_period=dyn.ripple_period, target=target, vibration_rms=dyn.vib_rms,
+                           band_low_hz=dyn.vib_lo, band_high_hz=dyn.vib_hi) if study.servo.any else None,
     )
     dt = study.dtype
     p = jax.tree_util.tree_map(lambda a: a.astype(dt) if jnp.issubdtype(a.dtype, jnp.floating) else a, p)
-    return p, TrialInfo(sigma, f_c, d["mass"], d["mass_error"], direction, start)
+    return p, TrialInfo(sigma, f_c, d.mass, d.mass_error, direction, start)
 
 
 # Trials are simulated in vectorised blocks of MIN_BLOCK · j trials (at most MAX_BLOCK), at least
@@ -262,7 +325,7 @@ def block_size(per_device: int, max_block: int = MAX_BLOCK) -> int:
     return max(b for b in range(MIN_BLOCK, max_block + 1, MIN_BLOCK) if per_device % b == 0 and per_device // b >= 2)
 
 
-def _chunk_impl(study: StaticStudy, seed: jax.Array, indices: jax.Array, dyn: dict[str, Any], tolerances: jax.Array,
+def _chunk_impl(study: StaticStudy, seed: jax.Array, indices: jax.Array, dyn: StudyNumbers, tolerances: jax.Array,
                 max_block: int = MAX_BLOCK):
     """Per device: the local trial indices, in blocks of :func:`block_size`, one ``lax.map`` step each."""
     config = study.sim_config()
@@ -335,7 +398,7 @@ class ChunkRunner:
     ``chunk`` must be a multiple of ``2 * MIN_BLOCK`` × devices (:func:`padded_chunk_size` gives one).
     """
 
-    def __init__(self, study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, chunk: int,
+    def __init__(self, study: StaticStudy, dyn: StudyNumbers, tolerances_m: np.ndarray, seed: int, chunk: int,
                  devices: list[Any] | None = None):
         self.study = study
         self.mesh = _local_mesh(devices)
@@ -384,7 +447,7 @@ class ChunkRunner:
         return {k: np.asarray(v)[:n] for k, v in zip(RESULT_FIELDS + INFO_FIELDS, out)}
 
 
-def iter_chunks(study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
+def iter_chunks(study: StaticStudy, dyn: StudyNumbers, tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
                 chunk_size: int = 16384, devices: list[Any] | None = None):
     """Yield ``(offset, results)`` per chunk of ``indices``: per-trial metrics and draws as NumPy.
 
@@ -402,7 +465,7 @@ def iter_chunks(study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarra
         yield start, runner(indices[start:start + chunk])
 
 
-def run_trials(study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
+def run_trials(study: StaticStudy, dyn: StudyNumbers, tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
                chunk_size: int = 16384, devices: list[Any] | None = None,
                on_chunk: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
     """Simulate the trials ``indices`` of ``study``; return per-trial metrics and draws as NumPy
@@ -416,20 +479,22 @@ def run_trials(study: StaticStudy, dyn: dict[str, Any], tolerances_m: np.ndarray
     return {k: np.concatenate(v) for k, v in out.items()} if out["settled"] else {k: np.zeros((0,)) for k in out}
 
 
-def trace_trials(cfg: dict[str, Any], controller: str, seed: int, indices: list[int] | np.ndarray) -> dict[str, np.ndarray]:
+def trace_trials(study: Study | Mapping[str, Any], controller: str, seed: int,
+                 indices: list[int] | np.ndarray) -> dict[str, np.ndarray]:
     """Full per-sample traces of a few trials (for plots): arrays of shape [len(indices), n_steps].
 
     Positions are relative to each move's target; ``start`` and ``direction`` give the absolute
     frame.  Memory is n_steps × 7 floats per trial: ask for a few trials, not thousands.
     """
-    study, dyn = build_study(cfg, controller)
-    config = study.sim_config()
-    tol = jnp.asarray(np.asarray(cfg["sim"]["tolerances_nm"], dtype=float) * 1e-9, dtype=study.dtype)
+    typed = as_study(study)
+    static, dyn = build_study(typed, controller)
+    config = static.sim_config()
+    tol = jnp.asarray(np.asarray(typed.sim.tolerances_nm, dtype=float) * 1e-9, dtype=static.dtype)
 
     @jax.jit
     def run(idx):
         def one(i):
-            p, info = make_trial(study, jnp.asarray(seed, jnp.uint32), i, dyn)
+            p, info = make_trial(static, jnp.asarray(seed, jnp.uint32), i, dyn)
             res, tr = simulate(config, p, tol, trace=True)
             return res, tr, info, p.duration
         return jax.vmap(one)(idx)
@@ -462,27 +527,7 @@ def summarize(results: dict[str, np.ndarray], tolerances_nm: list[float]) -> dic
     return SettleStats.from_times(results["settle_time"], tolerances_nm).summary()
 
 
-def run_montecarlo(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, *,
-                   progress: Callable[[int], None] | None = None, devices: list[Any] | None = None,
-                   indices: np.ndarray | None = None) -> dict[str, Any]:
-    """Run every controller on the same ``n_trials`` trials; return per-trial arrays and timing."""
-    tol_nm = [float(t) for t in cfg["sim"]["tolerances_nm"]]
-    tol_m = np.asarray(tol_nm) * 1e-9
-    idx = np.arange(n_trials) if indices is None else np.asarray(indices)
-    per: dict[str, dict[str, np.ndarray]] = {}
-    t0 = time.perf_counter()
-    n_steps = 0
-    for c in controllers:
-        study, dyn = build_study(cfg, c)
-        n_steps = study.n_steps
-        per[c] = run_trials(study, dyn, tol_m, seed, idx, chunk_size=cfg["sim"]["chunk_size"], devices=devices,
-                            on_chunk=progress)
-    seconds = time.perf_counter() - t0
-    return {"per_trial": per, "seconds": seconds, "n_steps": n_steps, "tolerances_nm": tol_nm,
-            "trial_steps_per_s": len(idx) * n_steps * len(controllers) / seconds if seconds > 0 else None}
-
-
-def sample_params(study: StaticStudy, dyn: dict[str, Any], seed: int, indices: np.ndarray) -> tuple[TrialParams, TrialInfo]:
+def sample_params(study: StaticStudy, dyn: StudyNumbers, seed: int, indices: np.ndarray) -> tuple[TrialParams, TrialInfo]:
     """The batched parameters of trials ``indices`` (leading axis = trial), as NumPy arrays."""
     fn = jax.jit(jax.vmap(lambda i: make_trial(study, jnp.asarray(seed, jnp.uint32), i, dyn)))
     p, info = fn(jnp.asarray(np.asarray(indices), dtype=jnp.uint32))

@@ -1,6 +1,7 @@
 """Running a Monte Carlo study at fleet scale: memory flat in N, checkpoints, many processes.
 
-:func:`run_study` runs every controller of a study chunk by chunk — chunk ``j`` under each
+:func:`run_study` is the engine's one runner of a :class:`~niasa_jax.Study` (``nj.montecarlo``, the
+paper's experiment, robustness maps and tuning all call it).  It runs every controller chunk by chunk — chunk ``j`` under each
 controller in turn, so that both controllers of a comparison have the same trials at hand — and
 folds each chunk into exact, mergeable statistics (:mod:`niasa_jax.engine.stats`: a settle-index
 histogram and exact sums per band and controller, paired cross-sums per comparison).  Nothing per
@@ -17,7 +18,10 @@ On top of that:
   every chunk to one ``.npz`` per chunk, written atomically, so nothing per-trial has to fit in memory.
 * **many processes** (:func:`split_indices`, :func:`gather_stats`): process ``i`` of ``P`` simulates
   a contiguous slice of the trial indices on its own local devices; since a trial's numbers depend
-  only on (seed, index), the split changes no trial, and the processes' statistics merge by adding.
+  only on (seed, index), the split changes no trial, and the processes' statistics merge by adding
+  (every process gets the merged result).
+* **a grid of controller settings** (``grid=``, :mod:`niasa_jax.engine.grid`): every setting on the
+  same trials in one compiled program (robustness maps, the tuner's exact checks).
 * **until a precision** (``until_ci``): chunks are added until every reduction's 95 % interval is
   narrower than asked; chunks are deterministic and the statistics exact, so a study stopped at N
   trials is the N-trial study.
@@ -27,20 +31,22 @@ Host-side NumPy and file I/O only; the jitted engine is :mod:`niasa_jax.engine.b
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from .checkpoint import COMPACT_FIELDS, Checkpoint
+from ..config.study import Study, as_study
 from ..errors import NiasaError
 from ..io_utils import atomic_path
-from .batch import ChunkRunner, build_study, padded_chunk_size, summarize
+from .batch import INFO_FIELDS, RESULT_FIELDS, ChunkRunner, build_study, padded_chunk_size, summarize
+from .grid import split, with_grid
 from .stats import PairedStats, SettleStats, max_half_width, reduction_pct
+
+ALL_FIELDS = RESULT_FIELDS + INFO_FIELDS  # every per-trial metric and draw a chunk returns
 
 # name in the JSON -> (base controller, new controller): reduction of new's mean settling time against base's
 REDUCTIONS = {"reduction_pct": ("pid", "niasa"), "reduction_pct_vs_pi_tau": ("pi_tau", "niasa")}
@@ -92,17 +98,16 @@ def gather_compact(compact: dict[str, dict[str, np.ndarray]], n_trials: int, num
 # Run identity and checkpoints
 
 
-def config_hash(cfg: dict[str, Any]) -> str:
-    """SHA-256 of the resolved config, without ``sim.chunk_size`` (which changes no number)."""
-    c = json.loads(json.dumps(cfg))
-    c.get("sim", {}).pop("chunk_size", None)
-    return hashlib.sha256(json.dumps(c, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+def config_hash(study: Study | Mapping[str, Any]) -> str:
+    """SHA-256 of the resolved study, without ``sim.chunk_size`` (which changes no number): :meth:`Study.sha256`."""
+    return as_study(study).sha256()
 
 
-def run_identity(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int) -> dict[str, Any]:
+def run_identity(study: Study | Mapping[str, Any], controllers: list[str], n_trials: int, seed: int) -> dict[str, Any]:
     """What makes two runs the same run: their numbers are identical trial by trial."""
-    return {"config_sha256": config_hash(cfg), "seed": int(seed), "trials": int(n_trials),
-            "controllers": list(controllers), "precision": cfg["sim"]["precision"]}
+    typed = as_study(study)
+    return {"config_sha256": typed.sha256(), "seed": int(seed), "trials": int(n_trials),
+            "controllers": list(controllers), "precision": typed.sim.precision}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -153,47 +158,73 @@ def until_ci_block(target: float, reached: float | None) -> dict[str, Any]:
     return block
 
 
-def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, *,
-              indices: np.ndarray | None = None, progress: Callable[[int], None] | None = None,
-              devices: list[Any] | None = None, checkpoint: str | Path | None = None,
-              per_trial: str | Path | None = None, layout_extra: dict[str, Any] | None = None,
-              keep_trials: bool = False, until_ci: float | None = None,
-              note: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run every controller on the same trials, chunk by chunk, into exact statistics.
+def run_study(study: Study | Mapping[str, Any], controllers: Sequence[str], n_trials: int, seed: int, *,
+              indices: np.ndarray | None = None, grid: Sequence[Mapping[str, float]] | None = None,
+              tolerances_m: np.ndarray | None = None, keep_trials: bool | Sequence[str] = False,
+              checkpoint: str | Path | None = None, per_trial: str | Path | None = None,
+              until_ci: float | None = None, progress: Callable[[int], None] | None = None,
+              devices: list[Any] | None = None, note: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run a study: every controller on the same trials, chunk by chunk, into exact statistics.
+
+    The one runner of the engine: it splits the trials over the ``jax.distributed`` processes,
+    shards each chunk over the local devices, checkpoints and streams finished chunks, stops at a
+    precision, and merges every process's statistics (and kept arrays) onto every process.
+    :func:`niasa_jax.montecarlo` is this plus validation, a progress bar and the result object.
 
     Args:
-        cfg: validated config (``Study.to_dict()``).
+        study: the :class:`~niasa_jax.Study` (a nested dict in the TOML layout is read as ``Study.from_dict``).
         controllers: controller names; all see the same trials.
-        n_trials: trials in the whole run (the run's identity; ``indices`` may be a slice of it).
+        n_trials: trials in the whole run (the run's identity), per grid point with ``grid``.
         seed: the run's seed.
-        indices: the trials this process runs (default ``range(n_trials)``).
-        progress: called with the number of trials finished (computed or read back), per controller.
-        devices: local devices to shard over (default all local devices).
-        checkpoint: directory for finished chunks (:class:`~niasa_jax.engine.checkpoint.Checkpoint`), or None.
+        indices: the trials this process runs (default: its slice of ``range(n_trials)``,
+            :func:`split_indices`); the merge over processes needs the default.
+        grid: controller settings (:mod:`niasa_jax.engine.grid` points), each run on trials
+            ``0 … n_trials − 1``: flat index ``g = point · n_trials + trial``, kept arrays shaped
+            ``[point, trial, ...]``; the statistics then pool every point's trials.
+        tolerances_m: settling bands [m] instead of the study's ``sim.tolerances_nm``.
+        keep_trials: return per-trial arrays too: True for ``settle_time`` and ``settle_index``
+            (:data:`COMPACT_FIELDS`), or the names of the fields to keep (:data:`ALL_FIELDS`: every
+            metric and draw).
+        checkpoint: directory for finished chunks (:class:`~niasa_jax.engine.checkpoint.Checkpoint`;
+            one sub-directory per process when there are several), or None.
         per_trial: directory to stream every per-trial field of every computed chunk to, or None.
-        layout_extra: more layout fields for the checkpoint manifest (the process split).
-        keep_trials: also return the compact per-trial arrays (``settle_time``, ``settle_index``).
         until_ci: stop after the first chunk at which every reduction's 95 % interval has a
             half-width below this many percentage points (one process only).
+        progress: called with the number of trials finished (computed or read back), per controller.
+        devices: local devices to shard over (default all local devices).
         note: called with one-line notes (checkpoint chunks recomputed, an output that failed).
 
     Returns:
         ``{"stats": {controller: SettleStats}, "paired": {reduction name: PairedStats},
         "trials_run", "n_steps", "tolerances_nm", "seconds", "compile_seconds", "run_seconds",
         "trial_steps_per_s", "chunks": {"computed", "reused", "size"}, "output_errors": [...],
-        "until_ci": {...} or None}`` and, with ``keep_trials``, ``"compact": {controller: arrays}``.
-        ``trial_steps_per_s`` counts the chunks computed here over ``run_seconds`` (the wall time
-        without compilation); None when every chunk was read back.
+        "until_ci": {...} or None, "processes"}`` and, with ``keep_trials``, ``"per_trial":
+        {controller: {field: array}}``.  ``trial_steps_per_s`` counts the chunks computed here over
+        ``run_seconds`` (the wall time without compilation); None when every chunk was read back.
     """
     import jax
 
-    tol_nm = [float(t) for t in cfg["sim"]["tolerances_nm"]]
-    tol_m = np.asarray(tol_nm) * 1e-9  # the same expression as run_montecarlo: the same bits
-    idx = np.arange(n_trials, dtype=np.int64) if indices is None else np.asarray(indices, dtype=np.int64)
+    study = as_study(study)
+    nproc, pid = jax.process_count(), jax.process_index()
+    if until_ci is not None and (nproc > 1 or grid is not None):
+        raise NiasaError("until_ci runs in one process and without a grid (it decides after every chunk)")
+    tol_nm = study.tolerances_nm if tolerances_m is None else [float(t) * 1e9 for t in tolerances_m]
+    tol_m = np.asarray(tol_nm) * 1e-9 if tolerances_m is None else np.asarray(tolerances_m, dtype=np.float64)
+    points = None if grid is None else [dict(pt) for pt in grid]
+    total = n_trials * (1 if points is None else len(points))  # flat indices
+    gathered = indices is None and nproc > 1
+    idx = split_indices(total, nproc, pid) if indices is None else np.asarray(indices, dtype=np.int64)
+    fields: tuple[str, ...] = (() if keep_trials is False else COMPACT_FIELDS if keep_trials is True
+                               else tuple(keep_trials))
+    bad = [f for f in fields if f not in ALL_FIELDS]
+    if bad:
+        raise NiasaError(f"keep_trials: unknown per-trial field(s) {', '.join(bad)}; expected some of {', '.join(ALL_FIELDS)}")
     n = len(idx)
     n_dev = len(devices) if devices is not None else jax.local_device_count()
-    chunk = padded_chunk_size(cfg["sim"]["chunk_size"], n, n_dev)
-    studies = {c: build_study(cfg, c) for c in controllers}
+    chunk = padded_chunk_size(study.sim.chunk_size, n, n_dev)
+    studies = {c: build_study(study, c) for c in controllers}
+    if points is not None:
+        studies = {c: with_grid(*sd, points, n_trials) for c, sd in studies.items()}
     n_steps = next(iter(studies.values()))[0].n_steps
     stats = {c: SettleStats(tol_nm, n_steps) for c in controllers}
     pairs = {name: PairedStats(b, m, len(tol_nm)) for name, (b, m) in REDUCTIONS.items()
@@ -210,8 +241,12 @@ def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: 
 
     ck = None
     if checkpoint is not None:
-        layout = {"chunk": chunk, "first": int(idx[0]) if n else 0, "count": n, **(layout_extra or {})}
-        ck = Checkpoint(checkpoint, run_identity(cfg, controllers, n_trials, seed), layout, n_steps=n_steps, note=note)
+        layout = {"chunk": chunk, "first": int(idx[0]) if n else 0, "count": n, "num_processes": nproc, "process_id": pid}
+        identity = run_identity(study, list(controllers), n_trials, seed)
+        if points is not None:
+            identity["grid"] = points
+        ck = Checkpoint(Path(checkpoint) / f"process-{pid}-of-{nproc}" if nproc > 1 else Path(checkpoint), identity, layout,
+                        n_steps=n_steps, note=note)
     if per_trial is not None:
         Path(per_trial).mkdir(parents=True, exist_ok=True)
     runners: dict[str, ChunkRunner] = {}
@@ -227,6 +262,8 @@ def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: 
                 got = ck.load(c, j, cidx) if ck is not None else None
                 if got is not None and per_trial is not None and not per_trial_path(per_trial, c, cidx).exists():
                     got = None  # finished, but its per-trial file is not in this --per-trial directory: recompute it
+                if got is not None and not set(fields) <= set(got):
+                    got = None  # a checkpoint keeps the compact fields only: recompute the others
                 if got is None:
                     if c not in runners:
                         runners[c] = ChunkRunner(*studies[c], tol_m, seed, chunk, devices)
@@ -244,7 +281,7 @@ def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: 
                             output_failed("--checkpoint", ck.dir, exc)
                             ck.close()
                             ck = None
-                    got = {k: res[k] for k in COMPACT_FIELDS}
+                    got = {k: res[k] for k in dict.fromkeys(COMPACT_FIELDS + fields)}
                     computed += 1
                     computed_trials += len(cidx)
                     del res
@@ -252,8 +289,8 @@ def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: 
                     reused += 1
                 stats[c].add(got["settle_time"], got["settle_index"])
                 arrays[c] = got
-                if keep_trials:
-                    kept[c].append(got)
+                if fields:
+                    kept[c].append({k: got[k] for k in fields})
                 if progress is not None:
                     progress(len(cidx))
             for p in pairs.values():
@@ -270,6 +307,19 @@ def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: 
     seconds = time.perf_counter() - t0
     compile_s = sum(r.compile_seconds for r in runners.values())
     run_s = seconds - compile_s
+    kept_arrays: dict[str, dict[str, np.ndarray]] = {}
+    if fields:
+        kept_arrays = {c: {k: (np.concatenate([a[k] for a in kept[c]]) if kept[c] else _empty(k, len(tol_nm)))
+                           for k in fields} for c in controllers}
+    if gathered:
+        stats, pairs = gather_stats(stats, pairs)
+        if fields:
+            kept_arrays = gather_compact(kept_arrays, total, nproc)
+        trials_run = total
+    if points is not None:
+        if fields and indices is None:
+            kept_arrays = {c: split(a, len(points), n_trials) for c, a in kept_arrays.items()}
+        trials_run //= len(points)  # per point (all of them: until_ci is refused with a grid)
     out: dict[str, Any] = {
         "stats": stats, "paired": pairs, "trials_run": trials_run, "n_steps": n_steps, "tolerances_nm": tol_nm,
         "seconds": seconds, "compile_seconds": compile_s, "run_seconds": run_s,
@@ -278,18 +328,18 @@ def run_study(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: 
         "chunks": {"computed": computed, "reused": reused, "size": chunk},
         "output_errors": errors,
         "until_ci": None if until_ci is None else until_ci_block(until_ci, reached),
+        "processes": nproc,
     }
-    if keep_trials:
-        out["compact"] = {c: {k: (np.concatenate([a[k] for a in kept[c]]) if kept[c] else
-                                  np.zeros((0, len(tol_nm)), dtype=np.float64 if k == "settle_time" else np.int32))
-                              for k in COMPACT_FIELDS} for c in controllers}
+    if fields:
+        out["per_trial"] = kept_arrays
     return out
 
 
-def run_compact(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, **kwargs: Any) -> dict[str, Any]:
-    """:func:`run_study` that also keeps the compact per-trial arrays: ``result["compact"][controller]``
-    holds ``settle_time`` float[N, K] (+inf = not settled) and ``settle_index`` int32[N, K]."""
-    return run_study(cfg, controllers, n_trials, seed, keep_trials=True, **kwargs)
+def _empty(field: str, bands: int) -> np.ndarray:
+    """A kept field of no trials."""
+    if field in COMPACT_FIELDS:
+        return np.zeros((0, bands), dtype=np.float64 if field == "settle_time" else np.int32)
+    return np.zeros((0,))
 
 
 def summarize_compact(compact: dict[str, np.ndarray], tolerances_nm: list[float]) -> dict[str, Any]:
@@ -360,7 +410,7 @@ def compare_settling(a: dict[str, np.ndarray], b: dict[str, np.ndarray], toleran
     return out
 
 
-def precision_agreement(cfg: dict[str, Any], controllers: list[str], n_trials: int, seed: int, *,
+def precision_agreement(study: Study | Mapping[str, Any], controllers: list[str], n_trials: int, seed: int, *,
                         indices: np.ndarray | None = None, devices: list[Any] | None = None,
                         window_samples: int = 1) -> dict[str, Any]:
     """Trial-by-trial agreement of float32 and float64 settling times.
@@ -370,14 +420,12 @@ def precision_agreement(cfg: dict[str, Any], controllers: list[str], n_trials: i
 
     Returns:
         ``{"float64": run, "float32": run, "agreement": {controller: {tol: {"fraction",
-        "mismatches", "max_diff_ms"}}}}`` where ``run`` is :func:`run_compact`'s result.
+        "mismatches", "max_diff_ms"}}}}`` where ``run`` is :func:`run_study`'s result (``keep_trials=True``).
     """
-    runs = {}
-    for prec in ("float64", "float32"):
-        c = json.loads(json.dumps(cfg))
-        c["sim"]["precision"] = prec
-        runs[prec] = run_compact(c, controllers, n_trials, seed, indices=indices, devices=devices)
-    ts = 1.0 / float(cfg["sim"]["servo_rate_hz"])
-    out = {c: compare_settling(runs["float64"]["compact"][c], runs["float32"]["compact"][c], runs["float64"]["tolerances_nm"],
+    typed = as_study(study)
+    runs = {prec: run_study(typed.replace(sim=typed.sim.replace(precision=prec)), controllers, n_trials, seed,
+                            indices=indices, devices=devices, keep_trials=True) for prec in ("float64", "float32")}
+    ts = 1.0 / float(typed.sim.servo_rate_hz)
+    out = {c: compare_settling(runs["float64"]["per_trial"][c], runs["float32"]["per_trial"][c], typed.tolerances_nm,
                                ts, window_samples) for c in controllers}
     return {"float64": runs["float64"], "float32": runs["float32"], "agreement": out}

@@ -97,9 +97,32 @@ def program_key(name: str, static: Any, args: tuple[Any, ...], mesh: jax.shardin
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
 
+# NamedTuples that appear in an exported program's arguments (the study numbers): jax.export
+# serialises a pytree only of registered types.  Registered on the first export or load, so that
+# importing the engine does not import jax.export.
+_NAMEDTUPLES: list[type] = []
+_registered: set[type] = set()
+
+
+def serializable(cls: type) -> type:
+    """Class decorator: a NamedTuple that may be an argument of an exported program."""
+    _NAMEDTUPLES.append(cls)
+    return cls
+
+
+def _register() -> None:
+    from jax import export
+
+    for cls in _NAMEDTUPLES:
+        if cls not in _registered:
+            export.register_namedtuple_serialization(cls, serialized_name=f"{cls.__module__}.{cls.__qualname__}")
+            _registered.add(cls)
+
+
 def _load(path: Path):
     from jax import export
 
+    _register()
     try:
         return export.deserialize(bytearray(path.read_bytes()))
     except FileNotFoundError:
@@ -135,6 +158,7 @@ def lower(fn: Callable[..., Any], name: str, static: Any, args: tuple[Any, ...],
     if exported is None:
         from jax import export
 
+        _register()
         data = export.export(jax.jit(fn))(*args).serialize()
         _store(path, data)
         exported = export.deserialize(bytearray(data))  # run exactly what a later run loads

@@ -129,10 +129,9 @@ class MonteCarloResult:
         """The result as the JSON document ``niasa montecarlo --out`` writes (a plain dict)."""
         from .stats import CI_METHOD
 
-        cfg = self.study.to_dict()
-        cfg["controller"]["ki_resolved_N_per_m_s"] = self.study.resolved_ki_N_per_m_s
         i = self.info
-        doc: dict[str, Any] = {"trials": self.trials, "seed": self.seed, "config": cfg, "controllers": self.summary,
+        doc: dict[str, Any] = {"trials": self.trials, "seed": self.seed, "config": self.study.to_json_config(),
+                               "controllers": self.summary,
                                **self.reductions}
         if any(k.startswith("reduction_ci95") for k in self.reductions):
             doc["ci_method"] = CI_METHOD
@@ -191,7 +190,7 @@ def montecarlo(study: Study | None = None, trials: int = 2000, seed: int = 0,
     """
     import jax
 
-    from .fleet import gather_compact, gather_stats, run_study, split_indices, summaries
+    from .fleet import run_study, split_indices, summaries
     from .batch import padded_chunk_size
     from .budget import check_budget, check_trials
     from ..progress import Progress
@@ -204,7 +203,6 @@ def montecarlo(study: Study | None = None, trials: int = 2000, seed: int = 0,
     seed = _seed(seed)
     ctrls = _controllers(controllers)
     check_until_ci(ctrls, until_ci)
-    cfg = study.to_dict()
     nproc, pid = jax.process_count(), jax.process_index()
     check_until_ci(ctrls, until_ci, nproc)
     keep = trials <= KEEP_TRIALS_UP_TO if keep_trials is None else bool(keep_trials)
@@ -214,26 +212,20 @@ def montecarlo(study: Study | None = None, trials: int = 2000, seed: int = 0,
     # refuse what cannot fit before anything is allocated or compiled; say what was clamped, what is long
     for line in check_budget(study, trials, len(ctrls), chunk, keep_trials=keep).notes:
         (note or (lambda m: None))(line)
-    ck = None if checkpoint is None else (Path(checkpoint) / f"process-{pid}-of-{nproc}" if nproc > 1 else Path(checkpoint))
     bar = (contextlib.nullcontext() if callable(progress) else
            Progress(len(indices) * len(ctrls), "trials", enabled=None if progress and pid == 0 else False))
     with jax.enable_x64(True):
         with bar:
-            res = run_study(cfg, list(ctrls), trials, int(seed), indices=indices, devices=devices,
+            res = run_study(study, ctrls, trials, int(seed), devices=devices,
                             progress=progress if callable(progress) else bar.update,  # type: ignore[union-attr]
-                            checkpoint=ck, per_trial=per_trial, keep_trials=keep, until_ci=until_ci, note=note,
-                            layout_extra={"num_processes": nproc, "process_id": pid})
-        stats, pairs = res["stats"], res["paired"]
-        compact = res.get("compact")
-        if nproc > 1:
-            stats, pairs = gather_stats(stats, pairs)
-            if compact is not None:
-                compact = gather_compact(compact, trials, nproc)
+                            checkpoint=checkpoint, per_trial=per_trial, keep_trials=keep, until_ci=until_ci, note=note)
+        stats, pairs = res["stats"], res["paired"]  # every process's, merged
+        compact = res.get("per_trial")
         blocks = summaries(stats, pairs)
         devices_info = {"count": len(devices) if devices is not None else jax.local_device_count(),
                         "backend": jax.default_backend()}
         devices_total = jax.device_count()
-    trials_run = res["trials_run"] if nproc == 1 else trials
+    trials_run = res["trials_run"]
     info: dict[str, Any] = {
         "seconds": time.perf_counter() - t0, "compile_seconds": res["compile_seconds"], "run_seconds": res["run_seconds"],
         "trial_steps_per_s": res["trial_steps_per_s"], "n_steps": res["n_steps"], "devices": devices_info,
@@ -294,9 +286,8 @@ def trace(study: Study | None = None, indices: Sequence[int] = (0,), seed: int =
     idx = tuple(int(i) for i in indices)
     if not idx or min(idx) < 0:
         raise NiasaError(f"indices must be trial numbers >= 0, got {indices!r}")
-    cfg = study.to_dict()
     ctrls = _controllers(controllers)
     check_trace_budget(study, len(idx), len(ctrls))
     with jax.enable_x64(True):
-        data = {c: trace_trials(cfg, c, int(seed), list(idx)) for c in ctrls}
+        data = {c: trace_trials(study, c, int(seed), list(idx)) for c in ctrls}
     return Traces(study=study, seed=int(seed), indices=idx, data=data)

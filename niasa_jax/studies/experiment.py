@@ -7,7 +7,7 @@ profile end to ±3 … ±100 nm (Fig. 10: mean ± 1 std; 80.5–87.4 % shorter w
 configuration of :mod:`niasa_jax.config` is exactly that experiment, with every move drawing its own
 σ (log-uniform 4–16 N/µm), F_C (≈ 0.62 N), initial friction state, start position, direction and
 feedforward mass error (uniform ±20 %), so one Monte Carlo trial is one move.  Every controller sees
-the same moves (:func:`niasa_jax.engine.batch.run_montecarlo`).
+the same moves (:func:`niasa_jax.engine.fleet.run_study`).
 
 This module is host-side NumPy around that engine: the Fig. 10 statistics with their sampling
 errors, the choice of a "typical" move, and the per-move quantities of Figs. 5, 6 and 11 computed
@@ -31,7 +31,7 @@ import numpy as np
 
 from ..config import load_config
 from ..config.study import Study
-from ..engine.batch import reduction_pct, run_montecarlo, summarize, tolerance_key, trace_trials
+from ..engine.batch import reduction_pct, summarize, tolerance_key, trace_trials
 
 FIG10_TOLERANCES_NM = (3, 5, 10, 20, 50, 100)
 CONTROLLERS = ("pid", "pi_tau", "niasa")
@@ -80,8 +80,10 @@ def run_experiment(study: Study, moves: int, seed: int, *,
     :func:`niasa_jax.engine.batch.summarize_tolerance` plus ``sem_ms`` (std/√settled, the sampling
     error of the mean) and ``inside_at_profile_end_fraction`` (moves already settled at T: time 0).
     """
-    res = run_montecarlo(study.to_dict(), list(CONTROLLERS), moves, seed, progress=progress)
-    tols = res["tolerances_nm"]
+    from ..engine.fleet import ALL_FIELDS, run_study
+
+    res = run_study(study, CONTROLLERS, moves, seed, keep_trials=ALL_FIELDS, progress=progress)
+    tols = study.tolerances_nm
     summary = {c: summarize(res["per_trial"][c], tols) for c in CONTROLLERS}
     for c in CONTROLLERS:
         for j, t in enumerate(tols):
@@ -123,10 +125,9 @@ def typical_move(settle_time_s: np.ndarray, *others: np.ndarray) -> int:
 
 def move_traces(study: Study, seed: int, index: int, controllers: Sequence[str] = ("pid", "niasa")) -> dict[str, dict[str, Any]]:
     """Per-sample traces of move ``index`` under each controller: ``{ctrl: {name: 1-D array or scalar}}``."""
-    cfg = study.to_dict()
     out = {}
     for c in controllers:
-        tr = trace_trials(cfg, c, seed, [index])
+        tr = trace_trials(study, c, seed, [index])
         out[c] = {k: (v[0] if np.ndim(v) and np.shape(v)[0] == 1 else v) for k, v in tr.items()}
     return out
 
@@ -192,9 +193,5 @@ def describe_move(tr: dict[str, Any], tol_index: int = 0) -> dict[str, Any]:
 
 
 def config_for_json(study: Study) -> dict[str, Any]:
-    """The study as plain JSON, with the factory PID's resolved integral gain added."""
-    import json
-
-    out = json.loads(json.dumps(study.to_dict()))
-    out["controller"]["ki_resolved_N_per_m_s"] = study.resolved_ki_N_per_m_s
-    return out
+    """The study as plain JSON, with the factory PID's resolved integral gain added (:meth:`Study.to_json_config`)."""
+    return study.to_json_config()

@@ -23,7 +23,8 @@ import numpy as np
 
 from ..models.control import NIASA, PID, NIASAParams, PIDParams
 from ..models.control.play import MIN_STEP_COUNTS
-from ..config import DEFAULTS, auto_ki
+from ..config import auto_ki
+from ..config.study import ControllerSection
 from ..errors import NiasaError
 from ..models.friction import MODELS as FRICTION_MODELS
 from ..models.friction import friction_params
@@ -95,12 +96,12 @@ def simulate_log(n_moves: int = 20, seed: int = 0, *, sigma: float = 8e6, f_c: f
     acc = np.where(i >= 0, np.asarray(pt.acceleration), 0.0)
     fmodel = FRICTION_MODELS[friction]
     fparams = friction_params(friction, sigma, f_c, shape=shape)
-    ctl = DEFAULTS["controller"]  # the study defaults: Table I gains, the experiment's NIASA settings
-    kp, kd, tau_d = ctl["kp_N_per_m"], ctl["kd_Ns_per_m"], ctl["tau_d_s"]
+    ctl = ControllerSection()  # the study defaults: Table I gains, the experiment's NIASA settings
+    kp, kd, tau_d = ctl.kp_N_per_m, ctl.kd_Ns_per_m, ctl.tau_d_s
     ctrl: Any  # NIASA or PID: the one controller interface (init, step)
     cparams: Any
     if controller == "niasa":
-        ctrl, cparams = NIASA(), NIASAParams(*map(jnp.asarray, (kp, kd, tau_d, ctl["sigma_hat_N_per_m"], ctl["f_c_hat_N"],
+        ctrl, cparams = NIASA(), NIASAParams(*map(jnp.asarray, (kp, kd, tau_d, ctl.sigma_hat_N_per_m, ctl.f_c_hat_N,
                                                                 2 * encoder_resolution,
                                                                 MIN_STEP_COUNTS * encoder_resolution)))
     else:

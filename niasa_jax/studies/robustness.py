@@ -98,19 +98,16 @@ def run_truth(study: Any, truth: str, *, trials: int, pid_trials: int, seed: int
     The baseline is :func:`niasa_jax.montecarlo` of the truth's study (``controllers="pid"``); the
     grid runs through the same engine with :mod:`niasa_jax.engine.grid` (the public API has no grids)."""
     from ..engine.runner import montecarlo
-    from ..engine.grid import split, with_grid
-    from ..engine.batch import build_study, run_trials, tolerance_key
+    from ..engine.fleet import run_study
+    from ..engine.batch import tolerance_key
 
     tstudy = truth_study(study, truth)
-    tcfg = tstudy.to_dict()
     tol_nm = tstudy.tolerances_nm
     pid = montecarlo(tstudy, trials=pid_trials, seed=seed, controllers="pid", keep_trials=False,
                      progress=progress if progress is not None else False).summary["pid"]
     points, index = grid_points(deltas, f_c_errors, taus_ms)
-    study_g, dyn = with_grid(*build_study(tcfg, "niasa"), points, trials)
-    res = run_trials(study_g, dyn, np.asarray(tol_nm) * 1e-9, seed, np.arange(len(points) * trials),
-                     chunk_size=tcfg["sim"]["chunk_size"], on_chunk=progress)
-    st = split(res, len(points), trials)["settle_time"]  # [point, trial, tolerance]
+    st = run_study(tstudy, ["niasa"], trials, seed, grid=points, keep_trials=("settle_time",),
+                   progress=progress)["per_trial"]["niasa"]["settle_time"]  # [point, trial, tolerance]
     out: dict[str, Any] = {"label": TRUTH_LABELS.get(truth, truth), "overrides": TRUTHS[truth], "pid": {}, "niasa": {}}
     for j, t in enumerate(tol_nm):
         key = tolerance_key(t)

@@ -54,12 +54,13 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..config.study import Study, as_study
 from ..models.control import NIASAParams, PIDParams
 from ..errors import NiasaError
 
@@ -86,23 +87,17 @@ def soft_settle_time(error: jax.Array, k_end: jax.Array, tol: jax.Array, width: 
     return dt * jnp.sum(jnp.where(after, 1.0 - tail, 0.0))
 
 
-def controller_values(cfg: dict[str, Any]) -> dict[str, float]:
-    """The config's controller numbers by parameter name (k_I resolved)."""
-    from ..config.schema import resolved_ki
-
-    ctl = cfg["controller"]
-    out = {k: float(ctl[v]) for k, v in CONFIG_KEYS.items() if k != "ki"}
-    out["ki"] = resolved_ki(cfg)
+def controller_values(study: Study | Mapping[str, Any]) -> dict[str, float]:
+    """The study's controller numbers by parameter name (k_I resolved)."""
+    study = as_study(study)
+    out = {k: float(getattr(study.controller, v)) for k, v in CONFIG_KEYS.items() if k != "ki"}
+    out["ki"] = study.resolved_ki_N_per_m_s
     return out
 
 
-def with_controller(cfg: dict[str, Any], values: dict[str, float]) -> dict[str, Any]:
-    """A copy of the config with these controller numbers (validated)."""
-    from ..config import deep_merge, validate
-
-    out = deep_merge(cfg, {"controller": {CONFIG_KEYS[k]: float(v) for k, v in values.items()}})
-    validate(out)
-    return out
+def with_controller(study: Study | Mapping[str, Any], values: dict[str, float]) -> Study:
+    """A copy of the study with these controller numbers (validated)."""
+    return as_study(study).replace(controller={CONFIG_KEYS[k]: float(v) for k, v in values.items()})
 
 
 def _set_controller(study: Any, p: Any, values: dict[str, jax.Array]) -> Any:
@@ -133,7 +128,7 @@ class Objective:
     mode: str = "forward"  # forward (jax.jacfwd) or reverse (jax.grad, remat per step)
     encoder: str = "ideal"
 
-    def per_trial(self, theta: jax.Array, i: jax.Array, seed: jax.Array, dyn: dict[str, Any], tol: jax.Array,
+    def per_trial(self, theta: jax.Array, i: jax.Array, seed: jax.Array, dyn: Any, tol: jax.Array,
                   width: jax.Array):
         from ..engine.batch import make_trial
         from ..engine.simulate import simulate
@@ -208,20 +203,19 @@ def _grid_point(values: dict[str, float]) -> dict[str, float]:
     return out
 
 
-def exact_check(cfg: dict[str, Any], controller: str, settings: list[dict[str, float]], seed: int, trials: int,
+def exact_check(study: Study | Mapping[str, Any], controller: str, settings: list[dict[str, float]], seed: int, trials: int,
                 tol_m: float, max_reversals: int) -> list[dict[str, Any]]:
     """Each setting on trials ``0 … trials−1`` of ``seed`` with the exact metric and the real
     (quantised) loop, all settings batched: mean settling time, and whether any trial rings
     (more than ``max_reversals`` reversals after the profile) or does not settle.  ``penalised_ms``
     counts an unsettled trial as settling at the end of the record (a black-box objective)."""
-    from ..engine.grid import split, with_grid
-    from ..engine.batch import build_study, run_trials
+    from ..engine.fleet import run_study
 
-    study, dyn = with_grid(*build_study(cfg, controller), [_grid_point(s) for s in settings], trials)
-    res = split(run_trials(study, dyn, np.array([tol_m]), seed, np.arange(len(settings) * trials),
-                           chunk_size=cfg["sim"]["chunk_size"]), len(settings), trials)
+    study = as_study(study)
+    res = run_study(study, [controller], trials, seed, grid=[_grid_point(s) for s in settings],
+                    tolerances_m=np.array([tol_m]), keep_trials=("settle_time", "reversals"))["per_trial"][controller]
     out = []
-    rest = cfg["sim"]["record_s"] - cfg["move"]["duration_s"]
+    rest = study.sim.record_s - study.move.duration_s
     for j in range(len(settings)):
         st, rev = res["settle_time"][j, :, 0], res["reversals"][j]
         unsettled, ringing = int(np.sum(~np.isfinite(st))), int(np.sum(rev > max_reversals))
@@ -231,7 +225,7 @@ def exact_check(cfg: dict[str, Any], controller: str, settings: list[dict[str, f
     return out
 
 
-def descend(cfg: dict[str, Any], controller: str, names: tuple[str, ...], *, tol_m: float, seed: int, trials: int,
+def descend(study: Study | Mapping[str, Any], controller: str, names: tuple[str, ...], *, tol_m: float, seed: int, trials: int,
             iterations: int, lr: float, width: float, mode: str = "forward",
             check: Callable[[dict[str, float]], dict[str, Any]] | None = None, backtracks: int = 3,
             progress: Callable[[int], None] | None = None) -> dict[str, Any]:
@@ -248,13 +242,14 @@ def descend(cfg: dict[str, Any], controller: str, names: tuple[str, ...], *, tol
 
     from ..engine.batch import _local_mesh, build_study
 
-    study, dyn = build_study(cfg, controller)
+    study = as_study(study)
+    static, dyn = build_study(study, controller)
     mesh = _local_mesh(None)
-    fn = value_and_grad_fn(Objective(study, names, mode), mesh)
+    fn = value_and_grad_fn(Objective(static, names, mode), mesh)
     sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
     idx = jax.device_put(jnp.arange(trials, dtype=jnp.uint32), sharded)
     args = (jnp.asarray(seed, jnp.uint32), dyn, jnp.asarray(tol_m), jnp.asarray(width))
-    start = controller_values(cfg)
+    start = controller_values(study)
     values = lambda th: dict(zip(names, np.exp(np.asarray(th)).tolist()))  # noqa: E731
     theta = jnp.log(jnp.asarray([start[n] for n in names], dtype=jnp.float64))
     adam = optax.scale_by_adam()
@@ -272,7 +267,7 @@ def descend(cfg: dict[str, Any], controller: str, names: tuple[str, ...], *, tol
             raise NiasaError(f"the surrogate or its gradient is not finite at iteration {it} ({values(theta)}); lower --lr")
         history.append({"values": values(theta), "surrogate_ms": float(loss) * 1e3, "grad_log": np.asarray(g).tolist(),
                         "exact": exact, "step": step, "elapsed_s": time.perf_counter() - t0,
-                        "trial_steps": (evals + checks) * trials * study.n_steps})  # spent so far
+                        "trial_steps": (evals + checks) * trials * static.n_steps})  # spent so far
         if progress is not None:
             progress(1)
         if it == iterations or (exact is not None and not exact["ok"]):
@@ -292,7 +287,7 @@ def descend(cfg: dict[str, Any], controller: str, names: tuple[str, ...], *, tol
                 break  # the trust region has collapsed onto the ringing boundary: converged
             continue
         theta, exact = cand, (c if check is not None else None)
-    per = trials * study.n_steps
+    per = trials * static.n_steps
     return {"history": history, "seconds": time.perf_counter() - t0, "trial_steps": (evals + checks) * per,
             "gradient_evaluations": evals, "exact_checks": checks}
 
@@ -305,7 +300,7 @@ def holdout_seed_for(seed: int, holdout_seed: int | None) -> int:
     return h
 
 
-def evaluate(study: Any, seed: int, trials: int, max_reversals: int = DEFAULT_MAX_REVERSALS,
+def evaluate(study: Study, seed: int, trials: int, max_reversals: int = DEFAULT_MAX_REVERSALS,
              progress: Callable[[int], None] | None = None) -> tuple[dict[str, Any], dict[str, dict[str, int]]]:
     """The hold-out of a study: :func:`niasa_jax.montecarlo` of PID and PID + NIASA on trials
     0 … trials−1 of ``seed`` (what ``niasa montecarlo --config`` computes: its ``controllers``
@@ -326,7 +321,7 @@ def evaluate(study: Any, seed: int, trials: int, max_reversals: int = DEFAULT_MA
     return res.summary, ringing
 
 
-def tune(study: Any, *, tolerance_nm: float, gains: bool = False, trials: int = 512, iterations: int = 40,
+def tune(study: Study, *, tolerance_nm: float, gains: bool = False, trials: int = 512, iterations: int = 40,
          seed: int = 0, holdout_seed: int | None = None, holdout_trials: int = 2000, lr: float = 0.08,
          width: float = DEFAULT_WIDTH, max_reversals: int = DEFAULT_MAX_REVERSALS, mode: str = "forward",
          progress: Callable[[int], None] | None = None) -> tuple[dict[str, Any], Any]:
@@ -343,14 +338,13 @@ def tune(study: Any, *, tolerance_nm: float, gains: bool = False, trials: int = 
     n_dev = jax.local_device_count()
     trials = n_dev * math.ceil(trials / n_dev)  # the training batch is split evenly over the devices
     tol_m = tolerance_nm * 1e-9
-    cfg = study.to_dict()
-    before = controller_values(cfg)
+    before = controller_values(study)
     stages = [("niasa", NIASA_PARAMS + (GAIN_PARAMS if gains else ()))] + ([("pid", ("ki",))] if gains else [])
     after = dict(before)
     report: dict[str, Any] = {"stages": []}
     trial_steps = 0
     for controller, names in stages:
-        cur = with_controller(cfg, after)
+        cur = with_controller(study, after)
         fixed = dict(after)
 
         def check(values, cur=cur, controller=controller, fixed=fixed):
