@@ -468,8 +468,11 @@ def iter_chunks(study: StaticStudy, dyn: StudyNumbers, tolerances_m: np.ndarray,
 def run_trials(study: StaticStudy, dyn: StudyNumbers, tolerances_m: np.ndarray, seed: int, indices: np.ndarray,
                chunk_size: int = 16384, devices: list[Any] | None = None,
                on_chunk: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
-    """Simulate the trials ``indices`` of ``study``; return per-trial metrics and draws as NumPy
-    arrays (leading axis = trial).  See :func:`iter_chunks`."""
+    """Simulate the trials ``indices`` of a prepared static study; return per-trial metrics and draws
+    as NumPy arrays (leading axis = trial).  See :func:`iter_chunks`.
+
+    The chunk loop alone (no statistics, checkpoints or processes), for checking the engine itself
+    (tests, benchmarks); a study runs through :func:`niasa_jax.engine.fleet.run_study`."""
     out: dict[str, list[np.ndarray]] = {k: [] for k in RESULT_FIELDS + INFO_FIELDS}
     for _, res in iter_chunks(study, dyn, tolerances_m, seed, indices, chunk_size, devices):
         for k, v in res.items():
