@@ -18,6 +18,9 @@ def test_exp_neg_within_one_ulp_of_libm():
     """Against NumPy's (glibc's) exp, on a grid of [0, 40] and a log grid down to 1e-20; beyond 40
     1 − e^{−a} is exactly 1 either way; the gradient is −e^{−a}."""
     a = np.concatenate([np.linspace(0.0, 40.0, 400_001), np.logspace(-20, np.log10(40.0), 200_000)])
+    # the log grid's end is 10**log10(40), which rounds to 40.000000000000014 with some libm's pow:
+    # past the clamp, checked below with 1 - e^{-a}; this check's domain is [0, 40]
+    a = a[a <= 40.0]
     got = np.asarray(jax.jit(exp_neg)(a))
     ref = np.exp(-a)
     assert np.max(np.abs(got - ref) / np.spacing(ref)) <= 1.0
