@@ -47,6 +47,8 @@ from .intervals import sandwich_cov, t_quantile_975
 from .model import PARAM_NAMES, Prepared, friction_branches
 
 LOG_PARAMS = ("sigma", "f_c", "mass")
+#: ridge of a window's 3x3 normal matrix, relative to its largest diagonal entry (see _local_damping)
+LOCAL_RIDGE = 1e-12
 
 
 @dataclasses.dataclass(frozen=True)
@@ -286,12 +288,20 @@ def _compiled(spec: _Spec):
 
 def _local_damping(BtB: jax.Array, lam: jax.Array) -> jax.Array:
     """Marquardt damping λ·D of a window's 3×3 normal matrix, D = diag(BᵀB) floored at 1e-4 of
-    its largest entry, plus a ridge.  A local state the window barely sees (F0 while it slides,
-    saturated) has a tiny diagonal: unfloored, its step would be huge, ruin every trial step and
-    stall the window's other states."""
+    its largest entry, plus a ridge of :data:`LOCAL_RIDGE` of that entry.  A local state the window
+    barely sees (F0 while it slides, saturated) has a tiny diagonal: unfloored, its step would be
+    huge, ruin every trial step and stall the window's other states.
+
+    The ridge only keeps such a window's matrix invertible (it is also what the θ step's Schur
+    complement sees, undamped): the three states' diagonals differ by ~1e6 (x0 in counts: W + 1
+    counts² per count; F0 through tanh: the window's whole pre-rolling response, ~1e3 counts per
+    unit), so a ridge of 1e-6 of the largest, as before, was as large as x0's and v0's own
+    curvature, shrank their Gauss–Newton steps by d/(d + ridge) at every iteration and made the
+    fit converge linearly, ~3 % of the cost per iteration: on the 1 kHz benchmark logs it stopped at
+    its 30-iteration cap at 23 counts rms; with 1e-12 it converges in 7 (0.58 counts)."""
     d = jnp.diag(BtB)
     dmax = jnp.max(d)
-    return jnp.diag(lam * jnp.maximum(d, 1e-4 * dmax) + 1e-6 * dmax + 1e-300)
+    return jnp.diag(lam * jnp.maximum(d, 1e-4 * dmax) + LOCAL_RIDGE * dmax + 1e-300)
 
 
 def _schur_step(r, A, B, mask, lam_theta, lam_local):
