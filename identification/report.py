@@ -43,7 +43,7 @@ from .intervals import (INTERVAL_METHODS, Z975, autocorrelation_factor, bootstra
                         jackknife_cov, sandwich_cov, t_quantile_975)
 from .logs import count_reversals
 from .model import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
-from .structure import features, fit_check, fit_check_reason, residual_follows, structure_check, verdict
+from .structure import add_follows, features, fit_check, fit_check_reason, residual_follows, structure_check, verdict
 from .structure import summary as model_error_summary
 
 __all__ = ["analyse", "autocorrelation_factor", "fit_block", "log_summary", "nominal_block", "plot_report"]
@@ -313,8 +313,7 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     band = dict(force=prep.traj.force, sample_rate_hz=prep.sample_rate_hz, cutoff_hz=prep.cutoff_hz)
     fcheck = fit_check(r, w, prep.raw_force, prep.force_timing, float(p[1]), k, **band)
     if not fcheck["passed"] and physical(p):  # name what the residual follows (only then: it costs a regression)
-        fcheck = fit_check(r, w, prep.raw_force, prep.force_timing, float(p[1]), k, **band,
-                           follows=residual_follows(J, r, prep, float(p[0]), float(p[1]), Z, idx.index(0) if 0 in idx else None))
+        add_follows(fcheck, residual_follows(J, r, prep, float(p[0]), float(p[1]), Z, idx.index(0) if 0 in idx else None))
     diag["fit_check"] = fcheck
     mse = rss / max(N, 1.0)
     noise = mse * math.sqrt(2.0 * kappa / max(N, 1.0))

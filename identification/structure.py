@@ -394,10 +394,17 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
            "full_band_residual_rms_N": math.sqrt(full), "full_band_noise_floor_rms_N": math.sqrt(max(nf["floor_N2"], 0.0)),
            "samples": int(ru.size)}
     if follows:
-        out["follows_explained_fraction"] = dict(follows)
-        top = max(follows, key=follows.get)
-        out["follows"] = top if follows[top] > 0.05 else None
+        add_follows(out, follows)
     return out
+
+
+def add_follows(check: dict, follows: dict) -> dict:
+    """Name in a :func:`fit_check` result what its residual follows (:func:`residual_follows`'s
+    explained fractions; the largest, if above 5 %), in place; returns ``check``."""
+    check["follows_explained_fraction"] = dict(follows)
+    top = max(follows, key=follows.get)
+    check["follows"] = top if follows[top] > 0.05 else None
+    return check
 
 
 def fit_check_reason(check: dict) -> str:
