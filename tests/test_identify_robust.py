@@ -126,22 +126,25 @@ def test_1khz_log_is_said_to_be_rate_limited(khz_log):
     assert s["value"] < 0.5 * truth.sigma  # what the rate does to it (-78 %: benchmarks/identify_1khz.py)
 
 
-@pytest.mark.slow  # ~1-3 min: the simulation-error fit of 400 windows
+@pytest.mark.slow  # ~1-2 min: the simulation-error fit of 400 windows
 def test_1khz_log_fitted_by_simulation_error_meets_the_targets(khz_log):
     """Issue 21 target: a closed-loop Dahl log at a 1 kHz servo with >= 20 moves: σ within 3 %,
-    F_C within 1 % (the default method, auto).  The fit stops at its iteration cap without
-    converging, so the nominal is withheld with that reason (an unconverged simulation-error fit
-    was usable at sigma -7 ... +12 % on other 1 kHz logs: benchmarks/identify_fit_check.py)."""
+    F_C within 1 % (the default method, auto), certified: the simulation-error fit converges
+    (it stopped at its 30-iteration cap on every 1 kHz log while its windows' ridge was 1e-6 of
+    the largest diagonal: identification.simfit._local_damping), passes the consistency checks
+    against the inverse dynamics, and the nominal is usable."""
     path, truth = khz_log
     res = identification.identify(path)
     assert res.entry["method"] == "simulation_error" and "auto" in res.entry["method_reason"]
     ps = res.parameters
     assert abs(ps["sigma"]["value"] / truth.sigma - 1) < 0.03, ps["sigma"]
     assert abs(ps["f_c"]["value"] / truth.f_c - 1) < 0.01, ps["f_c"]
-    if res.entry["simulation_error"]["fit"]["converged"]:
-        assert res.nominal["usable"], res.nominal
-    else:
-        assert not res.nominal["usable"] and "without converging" in res.nominal["reason"], res.nominal
+    sim = res.entry["simulation_error"]
+    assert sim["fit"]["converged"] and sim["fit"]["iterations"] < 30, sim["fit"]
+    assert sim["fit"]["rms_counts"] < 1.0, sim["fit"]  # the encoder's own quantisation is 0.29 counts rms
+    assert sim["consistency"]["passed"], sim["consistency"]
+    assert ps["sigma"]["identified"] and ps["f_c"]["identified"], (ps["sigma"], ps["f_c"])
+    assert res.nominal["usable"], res.nominal
 
 
 # the fuzz benchmark's extremes (benchmarks/identify_fuzz.py): each must exit 0, or 2 with one line
