@@ -93,13 +93,20 @@ EFFECTS = [
 ]
 
 
-def effect_groups(seeds: int) -> list[tuple[str, str, list[L.LogSpec]]]:
+def effect_groups(seeds: int, rate: float = 8000.0, want_only: str | None = None, moves: int = 8) -> list[tuple[str, str, list[L.LogSpec]]]:
+    """The effects' logs at servo rate ``rate`` (PID gains as the Dahl part's); ``want_only``:
+    only the effects of that verdict ("refuse": the wrong friction laws)."""
     out = []
+    base = dict(substeps=32, sigma=8e6, f_c=0.62, mass=1.8, force_noise_std=0.01)
+    if rate != 8000.0:
+        base.update(servo_rate=rate, **gains(rate))
     for name, kw, want in EFFECTS:
-        specs = [L.LogSpec(T(**{**dict(substeps=32, sigma=8e6, f_c=0.62, mass=1.8, force_noise_std=0.01), **kw}), "settle", seed, 8)
-                 for seed in range(1, 1 + seeds)]
-        specs += [L.LogSpec(T(**{**dict(substeps=32, sigma=8e6, f_c=0.62, mass=1.8, force_noise_std=0.01, ff_mass=1.98), **kw}), "micro", 1, 8)]
-        out.append((name, want, specs))
+        if want_only and want != want_only:
+            continue
+        specs = [L.LogSpec(T(**{**base, **kw}), "settle", seed, moves) for seed in range(1, 1 + seeds)]
+        specs += [L.LogSpec(T(**{**base, "ff_mass": 1.98, **kw}), "micro", 1, moves)]
+        label = name if rate == 8000.0 else f"{name}, {rate / 1000:g} kHz, {moves} moves"
+        out.append((label, want, specs))
     return out
 
 
@@ -198,8 +205,9 @@ def report(rows: list[dict]) -> dict:
               f"({100 * summary['false_refusals'] / len(dahl):.1f} %); above 1 kHz {summary['false_refusals_above_1kHz']}; "
               f"usable with sigma or F_C outside the targets: {summary['correct_model_usable_outside_targets']}")
     if wrong:
-        bad = [g for r, g in wrong if not g["refused_by_fit_check"] and not (abs(g["sigma_error"]) <= 0.01 and abs(g["f_c_error"]) <= 0.005)
-               and g["usable"]]
+        # usable: the nominal's verdict (a refusal by the fit check makes it False; on a rate-limited log that the
+        # default fits by simulation error, the simulation-error fit's own verdicts decide instead)
+        bad = [g for r, g in wrong if g["usable"] and not (abs(g["sigma_error"]) <= 0.01 and abs(g["f_c_error"]) <= 0.005)]
         summary["wrong_model_logs"] = len(wrong)
         summary["refused"] = sum(g["refused_by_fit_check"] for _, g in wrong)
         summary["usable_outside_targets"] = len(bad)
@@ -213,6 +221,9 @@ def main(argv=None) -> int:
     ap.add_argument("--part", choices=("all", "dahl", "effects"), default="all")
     ap.add_argument("--seeds", type=int, default=2, help="seeds per setting at 8 and 1 kHz and per effect (default 2)")
     ap.add_argument("--rates", default=",".join(f"{r:g}" for r in RATES), help="servo rates of the Dahl part [Hz] (default all)")
+    ap.add_argument("--effects-rate", type=float, default=8000.0, help="servo rate of the effects part [Hz] (default 8000)")
+    ap.add_argument("--effects-want", choices=("refuse", "either"), default=None, help="only the effects of this verdict (default all)")
+    ap.add_argument("--effects-moves", type=int, default=8, help="moves per effects log (default 8)")
     ap.add_argument("--simulate-only", action="store_true", help="write the logs to the cache and stop")
     ap.add_argument("--rescore", nargs="+", metavar="JSON", help="recompute the verdicts of stored results at the current "
                     "thresholds (no fits; rescore() says when that is exact), print the table and write --out")
@@ -230,7 +241,7 @@ def main(argv=None) -> int:
         print(f"\nwrote {out}")
         return 0
     rates = tuple(float(r) for r in args.rates.split(","))
-    gs = (dahl_groups(args.seeds, rates) if args.part in ("all", "dahl") else []) + (effect_groups(args.seeds) if args.part in ("all", "effects") else [])
+    gs = (dahl_groups(args.seeds, rates) if args.part in ("all", "dahl") else []) + (effect_groups(args.seeds, args.effects_rate, args.effects_want, args.effects_moves) if args.part in ("all", "effects") else [])
     paths = L.make_logs([s for _, _, specs in gs for s in specs])
     if args.simulate_only:
         return 0

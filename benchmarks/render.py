@@ -545,6 +545,93 @@ def _identify_coverage_methods(d):
             for m in methods]
     return table(["method, coverage over all settings (min over settings)", "σ", "F_C", "m", "b"], rows)
 
+
+def _three(r: dict) -> str:
+    return " / ".join(f"{s(100 * r[k], '.2f')} %" for k in ("sigma_error", "f_c_error", "mass_error"))
+
+
+@block("identify_1khz", "identify_1khz.json", command="python benchmarks/identify_1khz.py")
+def _identify_1khz(d):
+    by_seed: dict[int, dict[str, dict]] = {}
+    for r in d["rows"]:
+        by_seed.setdefault(r["seed"], {})[r["method_requested"]] = r
+    rows = []
+    for seed, m in sorted(by_seed.items()):
+        a, i = m.get("auto"), m.get("inverse_dynamics")
+        row = [str(seed)]
+        if a:
+            f = a.get("simulation_error_fit") or {}
+            conv = (f"yes, {f['iterations']} iterations, {f['rms_counts']:.2g} counts rms" if f.get("converged")
+                    else f"no ({f.get('iterations')} iterations)") if f else "-"
+            cover = f"{'yes' if a['sigma_covers'] else 'no'} / {'yes' if a['f_c_covers'] else 'no'}"
+            row += [f"{a['method']}: {_three(a)}", conv, cover, "yes" if a["usable"] else "no"]
+        else:
+            row += ["-"] * 4
+        row += [_three(i), "yes" if i["usable"] else "no"] if i else ["-", "-"]
+        rows.append(row)
+    return table(["seed", "default (auto) σ / F_C / m", "converged", "95 % interval covers σ / F_C", "usable",
+                  "`--method inverse_dynamics` σ / F_C / m", "usable"], rows)
+
+
+@block("identify_fuzz", "identify_fuzz.json", command="python benchmarks/identify_fuzz.py --logs 200 (slices: --first N, --merge)")
+def _identify_fuzz(d):
+    sm, rows = d["summary"], d["rows"]
+    idx = sorted(r["index"] for r in rows)
+    spans, a = [], idx[0]
+    for i, j in zip(idx, idx[1:] + [None]):
+        if j != i + 1:
+            spans.append(f"{a}–{i}" if i > a else str(a))
+            a = j
+    rates = [r["rate_hz"] for r in rows]
+    scales = [r["force_scale"] for r in rows]
+    enc = [r["encoder_m"] for r in rows]
+    head = (f"{sm['logs']} of the seed-{d['seed']} draw's 200 logs (cases {', '.join(spans)}): rates {min(rates):.0f} Hz … "
+            f"{max(rates) / 1000:.1f} kHz, encoders {min(enc):.1e} … {max(enc):.1e} m, force scales {min(scales):.1e} … {max(scales):.1e}, "
+            f"{sum(r['mass_factor'] < 1 for r in rows)} light stages, {sum(not r['command'] for r in rows)} without a command topic, "
+            f"{sum(r['force_timing'] == 'sampled' for r in rows)} sampled; {d['seconds'] / 3600:.1f} h of runs in all.\n\n")
+    body = [["exit 0", f"{sm['exit_0']} (nominal usable in {sm['exit_0_usable']}; the rest say which check failed)"],
+            ["exit 2", str(sm["exit_2"])]] + [[f"exit 2: {k}", str(v)] for k, v in sm["exit_2_by_reason"].items()]
+    body += [["exit 2 with other than one stderr line", str(sm["exit_2_not_one_line"])], ["**traceback**", f"**{sm['tracebacks']}**"],
+             ["other exit", str(sm["other_exit"])]]
+    return head + table(["outcome", "logs"], body)
+
+
+def _slow_reason(reason: str) -> str:
+    """Why a correct-model slow log's nominal is not usable, in a few words."""
+    if "without converging" in reason:
+        return "not converged"
+    if "mass" in reason and "false minimum" in reason:
+        return "mass contradicts the inverse dynamics'"
+    if "viscous" in reason and "false minimum" in reason:
+        return "negative viscous"
+    if "interval too wide" in reason:
+        return "interval too wide"
+    return "other"
+
+
+@block("identify_slow_logs", "identify_fit_check_dahl_1khz_auto.json", "identify_fit_check_dahl_2khz.json",
+       command="python benchmarks/identify_fit_check.py --part dahl --rates 1000 (resp. 2000) --out ...")
+def _identify_slow_logs(*ds):
+    rows, tot, usable, good, bad = [], 0, 0, 0, 0
+    for d in ds:
+        for g in d["groups"]:
+            logs = g["logs"]
+            use = [x for x in logs if x["usable"]]
+            ok = [x for x in use if abs(x["sigma_error"]) <= 0.03 and abs(x["f_c_error"]) <= 0.01]
+            why: dict[str, int] = {}
+            for x in logs:
+                if not x["usable"]:
+                    k = _slow_reason(x["reason"])
+                    why[k] = why.get(k, 0) + 1
+            rng = (lambda key: f"{s(100 * min(x[key] for x in use), '.2f')} .. {s(100 * max(x[key] for x in use), '.2f')} %") if use else (lambda key: "-")
+            rows.append([g["group"], str(len(logs)), str(len(use)), rng("sigma_error"), rng("f_c_error"), str(len(ok)),
+                         ", ".join(f"{k} {n}" for k, n in sorted(why.items(), key=lambda kv: -kv[1])) or "-"])
+            tot, usable, good, bad = tot + len(logs), usable + len(use), good + len(ok), bad + len(use) - len(ok)
+    return (table(["correct-model log (noise 0, 0.01, 0.05 N)", "logs", "nominal usable", "σ error of the usable", "F_C error of the usable",
+                   "usable within σ 3 %, F_C 1 %", "not usable: why"], rows)
+            + f"\n\nUsable: **{usable} of {tot}** correct-model 1–2 kHz logs, {good} within the slow-log targets, "
+              f"**{bad} outside them**.")
+
 # ---------------------------------------------------------------------------------------------------
 
 
