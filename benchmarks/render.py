@@ -569,7 +569,7 @@ def _identify_1khz(d):
             row += ["-"] * 4
         row += [_three(i), "yes" if i["usable"] else "no"] if i else ["-", "-"]
         rows.append(row)
-    return table(["seed", "default (auto) σ / F_C / m", "converged", "95 % interval covers σ / F_C", "usable",
+    return table(["seed", "default (auto) σ / F_C / m", "converged", "95 % interval covers σ / F_C", "usable if certified",
                   "`--method inverse_dynamics` σ / F_C / m", "usable"], rows)
 
 
@@ -611,7 +611,7 @@ def _slow_reason(reason: str) -> str:
 
 @block("identify_slow_logs", "identify_fit_check_dahl_1khz_auto.json", "identify_fit_check_dahl_2khz.json",
        command="python benchmarks/identify_fit_check.py --part dahl --rates 1000 (resp. 2000) --out ...")
-def _identify_slow_logs(*ds):
+def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
     rows, tot, usable, good, bad = [], 0, 0, 0, 0
     for d in ds:
         for g in d["groups"]:
@@ -627,12 +627,18 @@ def _identify_slow_logs(*ds):
             rows.append([g["group"], str(len(logs)), str(len(use)), rng("sigma_error"), rng("f_c_error"), str(len(ok)),
                          ", ".join(f"{k} {n}" for k, n in sorted(why.items(), key=lambda kv: -kv[1])) or "-"])
             tot, usable, good, bad = tot + len(logs), usable + len(use), good + len(ok), bad + len(use) - len(ok)
-    return (table(["correct-model log (noise 0, 0.01, 0.05 N)", "logs", "nominal usable", "σ error of the usable", "F_C error of the usable",
+    return (table([head, "logs", "usable if certified", "σ error of the usable", "F_C error of the usable",
                    "usable within σ 3 %, F_C 1 %", "not usable: why"], rows)
-            + f"\n\nUsable: **{usable} of {tot}** correct-model 1–2 kHz logs, {good} within the slow-log targets, "
+            + f"\n\nUsable if certified: **{usable} of {tot}** logs, {good} within the slow-log targets, "
               f"**{bad} outside them**.")
 
 # ---------------------------------------------------------------------------------------------------
+
+
+@block("identify_slow_wrong_models", "identify_fit_check_effects_1khz.json",
+       command="python benchmarks/identify_fit_check.py --part effects --seeds 1 --effects-rate 1000 --effects-want refuse --effects-moves 20 --out ...")
+def _identify_slow_wrong_models(d):
+    return _identify_slow_logs(d, head="wrong-model log (0.01 N noise)")
 
 
 def render_block(name: str, old_body: str | None = None) -> str:
@@ -690,3 +696,4 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+

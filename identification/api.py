@@ -505,6 +505,12 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
 
 #: the simulation-error mass may differ from the inverse dynamics' by its combined 3-sigma plus this (log ratio)
 MASS_AGREEMENT = 0.02
+#: whether a converged, consistent simulation-error fit of a rate-limited log makes a usable nominal.  False:
+#: nothing tests its misfit against the log's noise (the fit check judges the inverse-dynamics residual,
+#: which such a rate defeats on every log), and on 20-move 1 kHz logs of wrong friction laws converged fits
+#: passed every other check at sigma -16 % (Dahl shape 2) and -50 % (Maxwell-slip):
+#: benchmarks/results/identify_fit_check_effects_1khz.json, measured with this True.
+CERTIFY_SIMULATION_ERROR = False
 
 
 def _simulation_inconsistency(inv: dict, sim: dict) -> str | None:
@@ -555,6 +561,10 @@ def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
         # -7 ... +12 % on 13 of 24 correct-model 1 kHz logs; a value that may be that far off is no nominal model
         why = (f"the fit stopped at its {fit.get('iterations')} iterations without converging (rms {fit.get('rms_counts', math.nan):.3g} "
                "encoder counts over its windows): its values are reported, not certified")
+    if not why and not CERTIFY_SIMULATION_ERROR:
+        why = ("no check of the simulation-error fit's misfit against the log's noise exists yet, and this fit check "
+               "cannot judge a rate-limited log (wrong friction laws at 1 kHz converged to sigma -16 ... -50 %): its values "
+               "are reported, not certified")
     if why:  # the friction values of a fit that contradicts what the log resolves are not a nominal model
         for name in ("sigma", "f_c"):
             cur = entry["parameters"].get(name)
