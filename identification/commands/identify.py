@@ -23,8 +23,8 @@ PARAMS = ("sigma", "f_c", "mass", "viscous", "offset")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from identification.logs import add_mapping_arguments
 
-    parser.add_argument("logs", nargs="+", metavar="LOG.mcap", help="stage log(s) to fit")
-    parser.add_argument("--out", default="nominal.json", help="output JSON (default %(default)s)")
+    parser.add_argument("logs", nargs="+", metavar="LOG.mcap", help="stage log(s) to fit (a folder: its *.mcap, fitted as a fleet)")
+    parser.add_argument("--out", default=None, help="output JSON (default nominal.json); with --fleet or --window a folder (default fleet/ or drift/)")
     parser.add_argument("--plot", default=None, metavar="FILE.png", help="report figure (default: beside --out, .png)")
     parser.add_argument("--no-plot", action="store_true", help="do not draw the report figure")
     parser.add_argument("--fit", default=",".join(PARAMS), help="comma-separated parameters to fit (default %(default)s)")
@@ -62,6 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--play-counts", type=float, default=1.0, help="play-operator half-width in encoder counts for --drive play/smooth_play (default %(default)s)")
     parser.add_argument("--decimate", type=_positive_int, default=1, help="keep every k-th sample after filtering (default 1: all)")
     parser.add_argument("--quiet", action="store_true", help="no progress line")
+    add_fleet_arguments(parser)
     add_mapping_arguments(parser)
 
 
@@ -130,6 +131,9 @@ def run(args: argparse.Namespace) -> int:
     from identification.logs import mapping_from_args
     from niasa_jax.cli.outputs import check_file
 
+    if fleet_mode(args):
+        return run_fleet(args)
+    args.out = args.out or "nominal.json"
     # unusable outputs fail before the fit (one line naming the option and the path)
     check_file("--out", args.out)
     if args.out is not None and not args.no_plot:
@@ -159,5 +163,70 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_plot:
         plot = args.plot or str(Path(args.out).with_suffix(".png"))
         result.plot(plot)
+        print(f"wrote {plot}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------
+# fleets and drift (identification.fleet): each log, or each window of a log, fitted on its own
+
+
+def add_fleet_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--fleet", action="store_true",
+                        help="fit each log separately (implied by a folder among the logs): --out FOLDER gets one nominal JSON per log, "
+                             "fleet.json (sigma, F_C per machine, the fleet's spread, the machines outside it) and fleet.png")
+    parser.add_argument("--window", type=float, default=None, metavar="SECONDS",
+                        help="friction over time: fit each window of this many seconds of each log (one machine's logs, in time order); "
+                             "--out FOLDER gets one nominal JSON per window, drift.json and drift.png")
+    parser.add_argument("--num-processes", type=_positive_int, default=1,
+                        help="with --fleet or --window: fit the logs in this many worker processes (default %(default)s: in this one)")
+
+
+def fleet_mode(args: argparse.Namespace) -> bool:
+    """True for a fleet or window run: --fleet, --window or a folder among the logs."""
+    return bool(args.fleet or args.window is not None or any(Path(p).is_dir() for p in args.logs))
+
+
+def fleet_options(args: argparse.Namespace) -> dict:
+    """The :func:`identification.identify` keywords of the command line, JSON-ready (the resume key)."""
+    from identification.logs import mapping_from_args
+
+    return dict(fit=args.fit, fixed=_fixed(args), force_timing=args.force_timing, cutoff_hz=args.cutoff_hz, interval=args.interval,
+                approximation=not args.no_approximation, method=args.method, starts=args.starts, max_iter=args.max_iter,
+                optimizer=args.optimizer, adam_steps=args.adam_steps, drive=args.drive, drive_cutoff_hz=args.drive_cutoff_hz,
+                play_counts=args.play_counts, decimate_by=args.decimate, model_check=not args.no_model_check, models=args.models,
+                mapping=mapping_from_args(args))
+
+
+def run_fleet(args: argparse.Namespace) -> int:
+    """``niasa identify --fleet`` / ``--window``: :func:`identification.fleet.identify_fleet` or
+    :func:`~identification.fleet.identify_drift`, the table on stdout, the figure beside."""
+    from identification import fleet
+    from niasa_jax.cli.outputs import check_file
+    from niasa_jax.errors import NiasaError
+
+    if args.pooled:
+        raise NiasaError("--pooled does not apply to --fleet or --window (each log is fitted on its own)")
+    drift = args.window is not None
+    out = Path(args.out or ("drift" if drift else "fleet"))
+    plot = None if args.no_plot else (args.plot or str(out / ("drift.png" if drift else "fleet.png")))
+    if out.exists() and not out.is_dir():
+        raise NiasaError(f"--out '{out}' is a file; --fleet and --window write a folder")
+    check_file("--plot", plot, plot=True)
+    kw = dict(options=fleet_options(args), num_processes=args.num_processes, verbose=not args.quiet)
+    if drift:
+        series = fleet.identify_drift(args.logs, out, window_s=args.window, **kw)
+        print(fleet.format_drift_table(series))
+        print(f"wrote {out / 'drift.json'} and {len(series['windows'])} window nominal(s) in {out}")
+        if plot is not None:
+            fleet.plot_drift(series, plot)
+    else:
+        summary = fleet.identify_fleet(args.logs, out, **kw)
+        print(fleet.format_fleet_table(summary))
+        print(f"wrote {out / 'fleet.json'} and {len(summary['machines'])} nominal(s) in {out} "
+              f"(`niasa montecarlo --plant {out / 'fleet.json'}` simulates the usable machines as a fleet)")
+        if plot is not None:
+            fleet.plot_fleet(summary, plot)
+    if plot is not None:
         print(f"wrote {plot}")
     return 0
