@@ -182,8 +182,8 @@ def _fit_task(task: Task, options: Mapping[str, Any]) -> dict:
             log = slice_log(log, *task.window)
         doc = identify(log, verbose=False, **opts).to_json()
     except NiasaError as exc:
-        return {"name": task.name, "path": task.path, "status": "failed", "error": str(exc), "window": task.window,
-                "t0_s": task.t0_s, "duration_s": task.duration_s}
+        return {"name": task.name, "path": task.path, "status": "failed", "error": str(exc), "usable": False,
+                "window": list(task.window) if task.window else None, "t0_s": task.t0_s, "duration_s": task.duration_s}
     doc["fleet"] = {"key": task.key, "log": task.path, "window": list(task.window) if task.window else None,
                     "t0_s": task.t0_s, "duration_s": task.duration_s}
     write_json_atomic(task.out, doc)
@@ -201,12 +201,27 @@ def _reuse(task: Task) -> dict | None:
     return machine_row(doc, task, status="reused", seconds=0.0)
 
 
+def _worker_setup(cache_dir: str | None) -> None:
+    """A worker's process set-up, as the parent's: float64, and the parent's persistent compilation
+    cache (or none), so that a worker loads the programs the parent (or an earlier run) compiled."""
+    from niasa_jax.runtime import configure
+
+    configure(cache_dir or False)
+
+
+def _parent_cache_dir() -> str | None:
+    jax = sys.modules.get("jax")
+    if jax is None or not getattr(jax.config, "jax_enable_compilation_cache", False):
+        return None
+    return getattr(jax.config, "jax_compilation_cache_dir", None) or None
+
+
 def run_tasks(tasks: Sequence[Task], options: Mapping[str, Any], *, num_processes: int = 1, verbose: bool = False) -> list[dict]:
     """Fit the tasks not already done (same key) and return every task's row, in task order.
 
     ``num_processes`` = 1 fits them here, one after the other; more runs a pool of that many
-    spawned processes (a fresh interpreter each, which imports JAX once and fits its tasks one at
-    a time).  Either way each fit is the same :func:`identification.identify` call on the same
+    spawned processes (a fresh interpreter each, set up as the parent — float64, its compilation
+    cache —, which imports JAX once and fits its tasks one at a time).  Either way each fit is the same :func:`identification.identify` call on the same
     arrays, so the per-log results do not depend on the process count."""
     rows: list[dict | None] = [_reuse(t) for t in tasks]
     todo = [i for i, r in enumerate(rows) if r is None]
@@ -230,7 +245,8 @@ def run_tasks(tasks: Sequence[Task], options: Mapping[str, Any], *, num_processe
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        with ProcessPoolExecutor(max_workers=min(num_processes, len(todo)), mp_context=mp.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=min(num_processes, len(todo)), mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_setup, initargs=(_parent_cache_dir(),)) as pool:
             futures = {pool.submit(_fit_task, tasks[i], dict(options)): i for i in todo}
             for fut in as_completed(futures):
                 report(futures[fut], fut.result())
@@ -383,6 +399,8 @@ def identify_drift(logs: Iterable[str | os.PathLike[str]], out_dir: str | os.Pat
 
     from .logs import load_log
 
+    if not (isinstance(window_s, (int, float)) and window_s > 0 and math.isfinite(window_s)):
+        raise NiasaError(f"--window must be a positive duration in seconds, got {window_s!r}")
     options = dict(options or {})
     mapping = options.get("mapping") or {}
     paths = find_logs(logs)
@@ -501,7 +519,7 @@ def plot_fleet(summary: Mapping[str, Any], path: str | os.PathLike[str]) -> None
             ax.legend(loc="best", fontsize=8)
     axes[-1].set_xticks(x)
     axes[-1].set_xticklabels([r["name"] for r in rows], rotation=45, ha="right", fontsize=8)
-    axes[0].set_title("fleet: 95 % intervals per machine (red: outside the fleet band; hollow: fit not usable)", fontsize=9)
+    axes[0].set_title("95 % intervals per machine\nred: interval outside the fleet band; hollow: fit not usable", fontsize=9)
     fig.tight_layout()
     savefig_atomic(fig, path, dpi=110)
     plt.close(fig)
@@ -524,7 +542,7 @@ def plot_drift(series: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time [s] (window centres)")
-    axes[0].set_title("friction over time: 95 % intervals per window (red: moved from the first window)", fontsize=9)
+    axes[0].set_title("friction over time: 95 % intervals per window\nred: interval apart from the first window's; hollow: fit not usable", fontsize=9)
     fig.tight_layout()
     savefig_atomic(fig, path, dpi=110)
     plt.close(fig)

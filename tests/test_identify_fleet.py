@@ -35,6 +35,7 @@ def machines(tmp_path_factory):
         write_log(folder / f"m{i}.mcap", res["t"], res["position"], res["force"], res["command"], metadata=res["metadata"],
                   t0_ns=i * 10**9)
         results.append(res)
+    (folder / "zz-broken.mcap").write_bytes(b"not an MCAP file")  # a fleet goes on past a log it cannot read
     return folder, results
 
 
@@ -48,7 +49,10 @@ def fleet_run(machines, tmp_path_factory):
 def test_fleet_flags_the_machine_whose_sigma_doubled(fleet_run):
     out, summary = fleet_run
     rows = {r["name"]: r for r in summary["machines"]}
-    assert sorted(rows) == ["m0", "m1", "m2", "m3"]
+    assert sorted(rows) == ["m0", "m1", "m2", "m3", "zz-broken"]
+    broken = rows["zz-broken"]
+    assert broken["status"] == "failed" and not broken["usable"] and "\n" not in broken["error"] and "zz-broken" in broken["error"]
+    assert not (out / "zz-broken.json").exists()
     for i, sigma in enumerate(SIGMAS):
         r = rows[f"m{i}"]
         assert r["usable"] and r["status"] == "fitted", r
@@ -78,8 +82,8 @@ def test_fleet_rerun_reuses_the_nominals_and_the_key_follows_bytes_and_options(f
     out, summary = fleet_run
     folder, _ = machines
     again = fleet.identify_fleet([folder], out, options=OPTIONS)
-    assert [r["status"] for r in again["machines"]] == ["reused"] * 4
-    assert [r["parameters"] for r in again["machines"]] == [r["parameters"] for r in summary["machines"]]
+    assert [r["status"] for r in again["machines"]] == ["reused"] * 4 + ["failed"]  # the broken log is tried again
+    assert [r.get("parameters") for r in again["machines"]] == [r.get("parameters") for r in summary["machines"]]
     sha = fleet.file_sha256(str(folder / "m0.mcap"))
     base = fleet.task_key(sha, OPTIONS, None)
     assert fleet.task_key(sha, dict(OPTIONS, starts=2), None) != base
@@ -117,6 +121,22 @@ def test_window_series_shows_the_step_in_sigma(machines, tmp_path, fleet_run):
     assert [w["name"] for w in doc["drift"]["windows"]] == ["step.w000", "step.w001"]
 
 
+def test_bad_fleet_options_are_one_line(machines, tmp_path, capsys):
+    from niasa_jax.cli import main
+
+    folder, _ = machines
+    for extra, words in ((["--pooled"], "--pooled does not apply"), (["--window", "-1"], "--window must be a positive"),
+                         (["--window", "nan"], "--window must be a positive")):
+        assert main(["identify", str(folder), "--out", str(tmp_path / "x"), *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0], err
+    (tmp_path / "file").write_text("")
+    assert main(["identify", str(folder), "--out", str(tmp_path / "file")]) == 2
+    assert "is a file" in capsys.readouterr().err
+    assert main(["identify", str(tmp_path / "nothing-here"), "--fleet", "--out", str(tmp_path / "y")]) == 2
+    assert "no such file or folder" in capsys.readouterr().err
+
+
 @pytest.mark.slow  # two spawned processes import JAX and compile the fit on their own (~30 s on 2 cores)
 def test_two_processes_give_the_same_per_log_results_as_one(machines, fleet_run, tmp_path, capsys):
     from niasa_jax.cli import main
@@ -128,6 +148,6 @@ def test_two_processes_give_the_same_per_log_results_as_one(machines, fleet_run,
                  "--no-model-check", "--drive-cutoff-hz", "1200", "--quiet"]) == 0
     assert "m3" in capsys.readouterr().out
     doc = json.loads((out / "fleet.json").read_text())
-    two = {r["name"]: r["parameters"] for r in doc["fleet"]["machines"]}
-    assert two == {r["name"]: r["parameters"] for r in one["machines"]}
+    two = {r["name"]: r.get("parameters") for r in doc["fleet"]["machines"]}
+    assert two == {r["name"]: r.get("parameters") for r in one["machines"]} and len(two) == 5
     assert (out / "fleet.png").stat().st_size > 0

@@ -4,6 +4,8 @@ Example::
 
     niasa identify data/emps.mcap --out emps-nominal.json
     niasa identify a.mcap b.mcap --pooled --out nominal.json --fit sigma,f_c,offset --mass 1.8
+    niasa identify logs/ --out fleet-out --num-processes 2     # each log on its own: fleet.json
+    niasa identify long.mcap --window 60 --out drift-out       # sigma(t), F_C(t): drift.json
 
 A thin layer over :func:`identification.identify` (the same code path as a script): parse the
 options, call it, print the tables, write the JSON (atomic) and the report figure.
@@ -179,12 +181,12 @@ def add_fleet_arguments(parser: argparse.ArgumentParser) -> None:
                         help="friction over time: fit each window of this many seconds of each log (one machine's logs, in time order); "
                              "--out FOLDER gets one nominal JSON per window, drift.json and drift.png")
     parser.add_argument("--num-processes", type=_positive_int, default=1,
-                        help="with --fleet or --window: fit the logs in this many worker processes (default %(default)s: in this one)")
+                        help="fit the logs (implies --fleet) or windows in this many worker processes (default %(default)s: in this one)")
 
 
 def fleet_mode(args: argparse.Namespace) -> bool:
-    """True for a fleet or window run: --fleet, --window or a folder among the logs."""
-    return bool(args.fleet or args.window is not None or any(Path(p).is_dir() for p in args.logs))
+    """True for a fleet or window run: --fleet, --window, --num-processes > 1 or a folder among the logs."""
+    return bool(args.fleet or args.window is not None or args.num_processes > 1 or any(Path(p).is_dir() for p in args.logs))
 
 
 def fleet_options(args: argparse.Namespace) -> dict:

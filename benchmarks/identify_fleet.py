@@ -1,0 +1,211 @@
+"""A fleet of logs through ``niasa identify --fleet``: wall time per log and peak RSS against the count.
+
+    nice -n 10 .venv/bin/python benchmarks/identify_fleet.py [--logs 20] [--samples 100000] [--counts 1,5,20]
+        [--processes 2] [--part scaling,example]
+
+``scaling`` (``benchmarks/results/identify_fleet.json``): simulates ``--logs`` logs of
+``--samples`` samples each (the independent simulator ``tests/independent_sim.py``, 8 kHz, 0.01 N force noise, σ and F_C of each machine
+drawn ±5 % around 8 N/µm and 0.62 N), then runs as whole processes, each measured with
+``os.wait4`` (wall seconds and the process's peak RSS; with worker processes the largest of them):
+
+* ``niasa identify ONE.mcap`` — a single identify, defaults (the reference), after one such run
+  that fills the persistent compilation cache (reported apart: every later run loads from it);
+* ``niasa identify FOLDER --fleet`` on the first c logs for every c of ``--counts``, one process:
+  the peak RSS must not grow with c (the logs are fitted one after the other, each freed);
+* the largest count again with ``--num-processes P``: its wall time, and whether every per-log
+  result (σ, F_C, intervals, verdicts) equals the one-process run's bit for bit.
+
+``example`` (``benchmarks/results/identify_fleet_example.json``, ``docs/figures/identify_fleet.png``,
+``docs/figures/identify_drift.png``): the fleet table of eight machines (σ, F_C spread ±3 % and
+±2 %, machine m5's σ 1.5× and F_C 1.15× the fleet's: a worn drive) and the drift series of one
+machine logged once a day for eight days while its σ rises from 8 to 10 N/µm and F_C from 0.62 to
+0.70 N (``--window``, one log per day in time order), both with the default identify options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+import numpy as np  # noqa: E402
+
+from niasa_jax.io_utils import write_json_atomic  # noqa: E402
+
+DAY_NS = 86_400 * 10**9
+
+
+def write_sim(path: Path, n_samples: int | None, seed: int, sigma: float, f_c: float, t0_ns: int = 0, moves: int = 12) -> None:
+    """A settle-and-dwell log of the independent simulator (``tests/independent_sim.py``: 1-5 mm
+    moves, 0.25 s dwell, 8 kHz, 32 RK4 substeps, 0.01 N force noise), cut to ``n_samples`` when
+    given (every log of a fleet then has the same length: the fit compiles once)."""
+    import independent_sim as S
+    from identification.logs import write_log
+
+    if n_samples is not None:
+        moves = max(moves, int(n_samples / 8000 / 0.35) + 2)
+    truth = S.Truth(sigma=sigma, f_c=f_c, mass=1.8, substeps=32, force_noise_std=0.01)
+    d = S.simulate(truth, S.settle_and_dwell(np.random.default_rng(seed), n_moves=moves), seed)
+    sl = slice(0, n_samples)
+    write_log(path, d["t"][sl], d["position"][sl], d["force"][sl], d["command"][sl], metadata=d["metadata"], t0_ns=t0_ns)
+
+
+def _write_sim(a: tuple) -> None:
+    write_sim(*a)
+
+
+def write_sims(jobs: list[tuple]) -> None:
+    """:func:`write_sim` over ``jobs`` in two processes (the simulator is a Python loop)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+        list(pool.map(_write_sim, jobs))
+
+
+def timed(cmd: list[str]) -> dict:
+    """Run ``cmd``; its wall seconds and peak RSS [MB] (``os.wait4``: the process or its largest
+    waited-for descendant)."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(p.pid, 0)
+    wall = time.perf_counter() - t0
+    err = p.stderr.read().decode() if p.stderr else ""
+    p.returncode = os.waitstatus_to_exitcode(status)
+    if p.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed ({p.returncode}): {err[-2000:]}")
+    return {"wall_s": wall, "peak_rss_mb": usage.ru_maxrss / 1024.0, "cpu_s": usage.ru_utime + usage.ru_stime}
+
+
+def niasa(*args: str) -> list[str]:
+    return [sys.executable, "-m", "niasa_jax.cli", "identify", *args, "--quiet"]
+
+
+def per_log(out: Path) -> dict:
+    doc = json.loads((out / "fleet.json").read_text())
+    return {r["name"]: {"parameters": r["parameters"], "usable": r["usable"], "flags": r["flags"]} for r in doc["fleet"]["machines"]}
+
+
+def scaling(args, tmp: Path) -> dict:
+    rng = np.random.default_rng(24)
+    logs = tmp / "logs"
+    logs.mkdir()
+    t0 = time.perf_counter()
+    write_sims([(logs / f"m{i:03d}.mcap", args.samples, 100 + i, 8e6 * rng.uniform(0.95, 1.05), 0.62 * rng.uniform(0.95, 1.05))
+                for i in range(args.logs)])
+    print(f"{args.logs} logs of {args.samples} samples simulated and written in {time.perf_counter() - t0:.0f} s", flush=True)
+    rows = []
+    # the first run compiles into the persistent cache (its time is reported apart); every run after it loads from there
+    cold = timed(niasa(str(logs / "m000.mcap"), "--out", str(tmp / "cold.json"), "--no-plot"))
+    print(f"single identify, cold compilation cache: {cold['wall_s']:.1f} s, {cold['peak_rss_mb']:.0f} MB", flush=True)
+    single = timed(niasa(str(logs / "m000.mcap"), "--out", str(tmp / "single.json"), "--no-plot"))
+    rows.append({"run": "niasa identify ONE.mcap (a single identify)", "logs": 1, "processes": 1, **single, "wall_per_log_s": single["wall_s"]})
+    print(f"single identify: {single['wall_s']:.1f} s, {single['peak_rss_mb']:.0f} MB", flush=True)
+    runs = {}
+    for c in args.counts:
+        sub = tmp / f"c{c}"
+        sub.mkdir()
+        for i in range(c):
+            os.symlink(logs / f"m{i:03d}.mcap", sub / f"m{i:03d}.mcap")
+        r = timed(niasa(str(sub), "--fleet", "--out", str(tmp / f"out{c}"), "--no-plot"))
+        runs[c] = tmp / f"out{c}"
+        rows.append({"run": f"niasa identify FOLDER --fleet ({c} logs)", "logs": c, "processes": 1, **r, "wall_per_log_s": r["wall_s"] / c})
+        print(f"fleet of {c}: {r['wall_s']:.1f} s ({r['wall_s'] / c:.1f} s per log), {r['peak_rss_mb']:.0f} MB", flush=True)
+    c = max(args.counts)
+    r = timed(niasa(str(tmp / f"c{c}"), "--fleet", "--out", str(tmp / "outp"), "--no-plot", "--num-processes", str(args.processes)))
+    one, many = per_log(runs[c]), per_log(tmp / "outp")
+    same = sum(one[k] == many.get(k) for k in one)
+    rows.append({"run": f"niasa identify FOLDER --fleet --num-processes {args.processes} ({c} logs)", "logs": c, "processes": args.processes,
+                 **r, "wall_per_log_s": r["wall_s"] / c, "same_as_one_process": same})
+    print(f"fleet of {c}, {args.processes} processes: {r['wall_s']:.1f} s, largest process {r['peak_rss_mb']:.0f} MB; "
+          f"{same}/{c} per-log results identical to one process", flush=True)
+    fleet_rows = [x for x in rows if x["processes"] == 1 and x["logs"] > 0 and "--fleet" in x["run"]]
+    return {"samples_per_log": args.samples, "rows": rows, "cold_cache_single": cold, "identical_per_log_results": f"{same}/{c}",
+            "rss_growth_mb": fleet_rows[-1]["peak_rss_mb"] - fleet_rows[0]["peak_rss_mb"]}
+
+
+def example(tmp: Path) -> dict:
+    from identification import fleet
+
+    rng = np.random.default_rng(7)
+    logs = tmp / "example"
+    logs.mkdir()
+    truths = []
+    for i in range(8):
+        s, f = 8e6 * float(np.exp(rng.normal(0, 0.03))), 0.62 * float(np.exp(rng.normal(0, 0.02)))
+        if i == 5:
+            s, f = 1.5 * s, 1.15 * f
+        truths.append({"name": f"m{i}", "sigma": s, "f_c": f})
+    write_sims([(logs / f"{t['name']}.mcap", None, 200 + i, t["sigma"], t["f_c"]) for i, t in enumerate(truths)])
+    t0 = time.perf_counter()
+    summary = fleet.identify_fleet([logs], tmp / "example-out", verbose=True)
+    t_fleet = time.perf_counter() - t0
+    fleet.plot_fleet(summary, ROOT / "docs" / "figures" / "identify_fleet.png")
+    days = tmp / "days"
+    days.mkdir()
+    drift_truth = [{"name": f"day{k}", "sigma": 8e6 + k * 2e6 / 7, "f_c": 0.62 + k * 0.08 / 7} for k in range(8)]
+    write_sims([(days / f"{t['name']}.mcap", None, 300 + k, t["sigma"], t["f_c"], k * DAY_NS) for k, t in enumerate(drift_truth)])
+    t0 = time.perf_counter()
+    series = fleet.identify_drift([days], tmp / "days-out", window_s=3600.0, verbose=True)
+    t_drift = time.perf_counter() - t0
+    fleet.plot_drift(series, ROOT / "docs" / "figures" / "identify_drift.png")
+    print(fleet.format_fleet_table(summary))
+    print(fleet.format_drift_table(series))
+    return {"fleet": summary, "fleet_truth": truths, "fleet_seconds": t_fleet, "drift": series, "drift_truth": drift_truth,
+            "drift_seconds": t_drift}
+
+
+def machine(load_start: list[float]) -> dict:
+    return {"host": platform.node(), "cpus": os.cpu_count(), "loadavg_start": load_start, "loadavg_end": list(os.getloadavg()),
+            "python": platform.python_version()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--logs", type=int, default=20)
+    ap.add_argument("--samples", type=int, default=100_000)
+    ap.add_argument("--counts", type=lambda s: [int(x) for x in s.split(",")], default=[1, 5, 20])
+    ap.add_argument("--processes", type=int, default=2)
+    ap.add_argument("--part", default="scaling,example")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "identify_fleet.json"))
+    ap.add_argument("--example-out", default=str(ROOT / "benchmarks" / "results" / "identify_fleet_example.json"))
+    args = ap.parse_args(argv)
+    if max(args.counts) > args.logs:
+        raise SystemExit("--counts must not exceed --logs")
+    parts = set(args.part.split(","))
+    tmp = Path(tempfile.mkdtemp(prefix="identify_fleet_"))
+    try:
+        if "scaling" in parts:
+            t0, load = time.perf_counter(), list(os.getloadavg())
+            res = scaling(args, tmp)
+            res.update(machine=machine(load), date=time.strftime("%Y-%m-%d"), seconds=time.perf_counter() - t0,
+                       command=f"benchmarks/identify_fleet.py --logs {args.logs} --samples {args.samples} "
+                               f"--counts {','.join(map(str, args.counts))} --processes {args.processes} --part scaling")
+            write_json_atomic(args.out, res)
+            print(f"wrote {args.out}")
+        if "example" in parts:
+            load = list(os.getloadavg())
+            res = example(tmp)
+            res.update(machine=machine(load), date=time.strftime("%Y-%m-%d"))
+            write_json_atomic(args.example_out, res)
+            print(f"wrote {args.example_out}")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
