@@ -1,7 +1,7 @@
 """A fleet of logs through ``niasa identify --fleet``: wall time per log and peak RSS against the count.
 
     nice -n 10 .venv/bin/python benchmarks/identify_fleet.py [--logs 20] [--samples 100000] [--counts 1,5,20]
-        [--processes 2] [--part scaling,example]
+        [--processes 2] [--part scaling,example]      (--part figures: redraw the example's figures from its JSON)
 
 ``scaling`` (``benchmarks/results/identify_fleet.json``): simulates ``--logs`` logs of
 ``--samples`` samples each (the independent simulator ``tests/independent_sim.py``, 8 kHz, 0.01 N force noise, σ and F_C of each machine
@@ -196,6 +196,12 @@ def main(argv=None) -> int:
                                f"--counts {','.join(map(str, args.counts))} --processes {args.processes} --part scaling")
             write_json_atomic(args.out, res)
             print(f"wrote {args.out}")
+        if "figures" in parts:  # redraw the two figures from the example's results file (no fits)
+            from identification import fleet
+
+            d = json.loads(Path(args.example_out).read_text())
+            fleet.plot_fleet(d["fleet"], ROOT / "docs" / "figures" / "identify_fleet.png")
+            fleet.plot_drift(d["drift"], ROOT / "docs" / "figures" / "identify_drift.png")
         if "example" in parts:
             load = list(os.getloadavg())
             res = example(tmp)

@@ -548,6 +548,81 @@ def _identify_coverage_methods(d):
 # ---------------------------------------------------------------------------------------------------
 
 
+def _ci_cell(e: dict, scale: float, fmt: str) -> str:
+    if e.get("value") is None:
+        return "–"
+    ci = e.get("ci95")
+    v = format(e["value"] * scale, fmt)
+    return f"{v} [{format(ci[0] * scale, fmt)}, {format(ci[1] * scale, fmt)}]" if ci else f"{v} (no interval)"
+
+
+def _fit_verdict(r: dict) -> str:
+    if r.get("status") == "failed":
+        return "failed"
+    return "usable" if r.get("usable") else "not usable: " + ", ".join(r.get("failed_checks") or ["?"])
+
+
+@block("identify_fleet_table", "identify_fleet_example.json",
+       command="python benchmarks/identify_fleet.py --part example")
+def _identify_fleet_table(d):
+    f = d["fleet"]
+    truth = {t["name"]: t for t in d["fleet_truth"]}
+    rows = []
+    for r in f["machines"]:
+        t = truth[r["name"]]
+        flags = ", ".join(f"{'σ' if p == 'sigma' else 'F_C'} {v}" for p, v in r.get("flags", {}).items()) or "–"
+        rows.append([r["name"], f"{t['sigma'] / 1e6:.3f}", _ci_cell(r["parameters"]["sigma"], 1e-6, ".3f"), f"{t['f_c']:.4f}",
+                     _ci_cell(r["parameters"]["f_c"], 1.0, ".4f"), _fit_verdict(r), f"**{flags}**" if r.get("flags") else flags])
+    out = table(["machine", "true σ [N/µm]", "σ [N/µm] (95 % interval)", "true F_C [N]", "F_C [N] (95 % interval)", "verdict",
+                 "outside the fleet band"], rows)
+    lines = []
+    for p, scale, unit, fmt in (("sigma", 1e-6, "N/µm", ".3f"), ("f_c", 1.0, "N", ".4f")):
+        sp = f["spread"][p]
+        name = "σ" if p == "sigma" else "F_C"
+        if sp.get("band"):
+            lines.append(f"{name}: median {format(sp['median'] * scale, fmt)} {unit} over {sp['n']} usable fits, robust spread "
+                         f"{100 * sp['robust_std_log']:.1f} % (1.4826 × MAD of ln {name}), band [{format(sp['band'][0] * scale, fmt)}, "
+                         f"{format(sp['band'][1] * scale, fmt)}] {unit}")
+        else:
+            lines.append(f"{name}: {sp['n']} usable fits, too few for a band")
+    return (out + "\n\nFleet: " + "; ".join(lines) + f". Flagged: {', '.join(f['flagged']) or 'none'}. "
+            f"{len(f['machines'])} logs identified in {d['fleet_seconds']:.0f} s (one process).")
+
+
+@block("identify_drift", "identify_fleet_example.json", command="python benchmarks/identify_fleet.py --part example")
+def _identify_drift(d):
+    s_ = d["drift"]
+    truth = {t["name"]: t for t in d["drift_truth"]}
+    rows = []
+    for w in s_["windows"]:
+        t = truth.get(w["name"].split(".")[0], {})
+        ps = w.get("parameters") or {}
+        rows.append([w["name"], f"{w['t_mid_s'] / 86400:.2f}", f"{t.get('sigma', float('nan')) / 1e6:.3f}",
+                     _ci_cell(ps.get("sigma", {}), 1e-6, ".3f"), f"{t.get('f_c', float('nan')):.4f}", _ci_cell(ps.get("f_c", {}), 1.0, ".4f"),
+                     _fit_verdict(w), ", ".join("σ" if p == "sigma" else "F_C" for p in w.get("changed", [])) or "–"])
+    return (table(["log", "t [days]", "true σ [N/µm]", "σ [N/µm] (95 % interval)", "true F_C [N]", "F_C [N] (95 % interval)", "verdict",
+                   "moved from the first"], rows)
+            + f"\n\n{len(s_['windows'])} fits in {d['drift_seconds']:.0f} s (one process).")
+
+
+def _fleet_scaling_table(d) -> str:
+    rows = [[r["run"], f"{r['processes']}", f"{r['wall_s']:.1f} s", f"**{r['wall_per_log_s']:.1f} s**", f"{r['cpu_s']:.1f} s",
+             f"**{r['peak_rss_mb']:.0f} MB**"] for r in d["rows"]]
+    c = d["cold_cache_single"]
+    return (f"Logs of {d['samples_per_log']:,} samples each (whole processes, `os.wait4`; the first single identify, with a cold "
+            f"compilation cache, took {c['wall_s']:.1f} s and {c['peak_rss_mb']:.0f} MB):\n\n"
+            + table(["run", "processes", "wall", "wall per log", "CPU", "peak RSS (largest process)"], rows)
+            + f"\n\nPer-log results of {d['rows'][-1]['processes']} processes identical to one process's: "
+              f"{d['identical_per_log_results']}; peak RSS from the smallest to the largest fleet: {d['rss_growth_mb']:+.0f} MB.")
+
+
+@block("identify_fleet_scaling", "identify_fleet.json", "identify_fleet_6x50k.json",
+       command="python benchmarks/identify_fleet.py --part scaling --logs 24 --samples 20000 --counts 1,4,12,24; "
+               "... --logs 6 --samples 50000 --counts 1,3,6 --out benchmarks/results/identify_fleet_6x50k.json")
+def _identify_fleet_scaling(d24, d6):
+    return _fleet_scaling_table(d24) + "\n\n" + _fleet_scaling_table(d6)
+
+
 def render_block(name: str, old_body: str | None = None) -> str:
     b = BLOCKS[name]
     datas = [json.loads((RESULTS / r).read_text()) for r in b.results]

@@ -13,8 +13,8 @@ Each log (or each window of a log) is fitted on its own by :func:`identification
 same code path as a single ``niasa identify`` — and its nominal JSON written to the output folder
 with a key (SHA-256 of the log's bytes, the options and the window): a rerun does not refit a log
 whose nominal is already there under the same key (resumable).  ``num_processes`` > 1 runs the fits
-in a pool of spawned worker processes, one log at a time each; the per-log results do not depend
-on it.
+in a pool of spawned worker processes, one log at a time each, and ``logs_per_process`` renews a
+worker after that many fits (bounded memory); the per-log results do not depend on either.
 
 The fleet's spread and its outliers (:func:`fleet_summary`), per parameter $p$ (σ, F_C) over the
 machines whose fit is usable and $p$ identified, in logarithms (σ and F_C are positive scale
@@ -216,13 +216,23 @@ def _parent_cache_dir() -> str | None:
     return getattr(jax.config, "jax_compilation_cache_dir", None) or None
 
 
-def run_tasks(tasks: Sequence[Task], options: Mapping[str, Any], *, num_processes: int = 1, verbose: bool = False) -> list[dict]:
+def _fit_indexed(item: tuple[int, Task, dict]) -> tuple[int, dict]:
+    i, task, options = item
+    return i, _fit_task(task, options)
+
+
+def run_tasks(tasks: Sequence[Task], options: Mapping[str, Any], *, num_processes: int = 1, logs_per_process: int | None = None,
+              verbose: bool = False) -> list[dict]:
     """Fit the tasks not already done (same key) and return every task's row, in task order.
 
-    ``num_processes`` = 1 fits them here, one after the other; more runs a pool of that many
-    spawned processes (a fresh interpreter each, set up as the parent — float64, its compilation
-    cache —, which imports JAX once and fits its tasks one at a time).  Either way each fit is the same :func:`identification.identify` call on the same
-    arrays, so the per-log results do not depend on the process count."""
+    With ``num_processes`` = 1 and no ``logs_per_process`` the fits run here, one after the other.
+    Otherwise a pool of ``num_processes`` spawned worker processes runs them (each a fresh
+    interpreter set up as the parent — float64, its compilation cache — fitting one task at a
+    time); ``logs_per_process`` replaces a worker by a fresh one after that many fits, which bounds
+    its memory: a process keeps every program it compiled (a log whose length, moves or branches
+    differ compiles more), so one long-lived process grows with the variety of the logs it fitted.
+    Either way each fit is the same :func:`identification.identify` call on the same arrays, so the
+    per-log results do not depend on the processes."""
     rows: list[dict | None] = [_reuse(t) for t in tasks]
     todo = [i for i, r in enumerate(rows) if r is None]
     if verbose and len(todo) < len(tasks):
@@ -238,18 +248,17 @@ def run_tasks(tasks: Sequence[Task], options: Mapping[str, Any], *, num_processe
             what = row.get("error") if row["status"] == "failed" else f"{row.get('seconds', 0.0):.1f} s"
             print(f"identify: [{done}/{len(todo)}] {tasks[i].name}: {row['status']} ({what})", file=sys.stderr)
 
-    if num_processes <= 1 or len(todo) <= 1:
+    if len(todo) <= 1 or (num_processes <= 1 and not logs_per_process):
         for i in todo:
             report(i, _fit_task(tasks[i], options))
     else:
         import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        with ProcessPoolExecutor(max_workers=min(num_processes, len(todo)), mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_setup, initargs=(_parent_cache_dir(),)) as pool:
-            futures = {pool.submit(_fit_task, tasks[i], dict(options)): i for i in todo}
-            for fut in as_completed(futures):
-                report(futures[fut], fut.result())
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(num_processes, len(todo)), initializer=_worker_setup, initargs=(_parent_cache_dir(),),
+                      maxtasksperchild=logs_per_process or None) as pool:
+            for i, row in pool.imap_unordered(_fit_indexed, [(i, tasks[i], dict(options)) for i in todo], chunksize=1):
+                report(i, row)
     return [r for r in rows if r is not None]
 
 
@@ -373,7 +382,7 @@ def _prepare(out_dir: str | os.PathLike[str]) -> Path:
 
 
 def identify_fleet(logs: Iterable[str | os.PathLike[str]], out_dir: str | os.PathLike[str], *, options: Mapping[str, Any] | None = None,
-                   num_processes: int = 1, verbose: bool = False) -> dict:
+                   num_processes: int = 1, logs_per_process: int | None = None, verbose: bool = False) -> dict:
     """Fit every log (files, or folders of ``*.mcap``) separately; write ``OUT/<log>.json`` per log
     and ``OUT/fleet.json`` (:func:`fleet_document`); return the :func:`fleet_summary`."""
     from niasa_jax.io_utils import write_json_atomic
@@ -383,7 +392,7 @@ def identify_fleet(logs: Iterable[str | os.PathLike[str]], out_dir: str | os.Pat
     out = _prepare(out_dir)
     tasks = [Task(path=p, name=name, out=str(out / f"{name}.json"), key=task_key(file_sha256(p), options, None))
              for p, name in zip(paths, _labels(paths))]
-    summary = fleet_summary(run_tasks(tasks, options, num_processes=num_processes, verbose=verbose))
+    summary = fleet_summary(run_tasks(tasks, options, num_processes=num_processes, logs_per_process=logs_per_process, verbose=verbose))
     doc = fleet_document(summary, options)
     _attach_logs(doc, out, summary)
     write_json_atomic(out / "fleet.json", doc)
@@ -391,7 +400,8 @@ def identify_fleet(logs: Iterable[str | os.PathLike[str]], out_dir: str | os.Pat
 
 
 def identify_drift(logs: Iterable[str | os.PathLike[str]], out_dir: str | os.PathLike[str], *, window_s: float,
-                   options: Mapping[str, Any] | None = None, num_processes: int = 1, verbose: bool = False) -> dict:
+                   options: Mapping[str, Any] | None = None, num_processes: int = 1, logs_per_process: int | None = None,
+                   verbose: bool = False) -> dict:
     """One machine's friction over time: each window of ``window_s`` [s] of each log (logs in time
     order of their first sample, :func:`window_bounds`), fitted separately; writes
     ``OUT/<log>.wNNN.json`` per window and ``OUT/drift.json`` (:func:`drift_series`)."""
@@ -420,7 +430,7 @@ def identify_drift(logs: Iterable[str | os.PathLike[str]], out_dir: str | os.Pat
             label = name if win is None else f"{name}.w{j:03d}"
             tasks.append(Task(path=p, name=label, out=str(out / f"{label}.json"), key=task_key(sha, options, win), window=win,
                               t0_s=(t0_ns - first_ns) * 1e-9 + float(t[i0] - t[0]), duration_s=float(t[i1 - 1] - t[i0])))
-    series = drift_series(run_tasks(tasks, options, num_processes=num_processes, verbose=verbose))
+    series = drift_series(run_tasks(tasks, options, num_processes=num_processes, logs_per_process=logs_per_process, verbose=verbose))
     series["window_s"] = float(window_s)
     write_json_atomic(out / "drift.json", {"drift": series, "options": options})
     return series
@@ -449,14 +459,14 @@ def _verdict(r: Mapping[str, Any]) -> str:
 def format_fleet_table(summary: Mapping[str, Any]) -> str:
     """The fleet table: per machine σ [N/µm] and F_C [N] with 95 % intervals, verdict and flags; the
     fleet's spread; the flagged machines."""
-    lines = [f"{'machine':<22}{'sigma [N/um] (95% interval)':<34}{'F_C [N] (95% interval)':<34}{'flag':<14}verdict"]
+    lines = [f"{'machine':<22}{'sigma [N/um] (95% interval)':<34}{'F_C [N] (95% interval)':<34}{'outside the fleet band':<24}verdict"]
     for r in summary["machines"]:
         if r.get("status") == "failed":
-            lines.append(f"{r['name']:<22}{'-':<34}{'-':<34}{'':<14}{_verdict(r)}")
+            lines.append(f"{r['name']:<22}{'-':<34}{'-':<34}{'':<24}{_verdict(r)}")
             continue
         ps = r["parameters"]
         flags = ", ".join(f"{p} {d}" for p, d in r.get("flags", {}).items()) or "-"
-        lines.append(f"{r['name']:<22}{_ci(ps['sigma'], 1e-6, '.4g'):<34}{_ci(ps['f_c'], 1.0, '.4g'):<34}{flags:<14}{_verdict(r)}")
+        lines.append(f"{r['name']:<22}{_ci(ps['sigma'], 1e-6, '.4g'):<34}{_ci(ps['f_c'], 1.0, '.4g'):<34}{flags:<24}{_verdict(r)}")
     for p, scale, unit in (("sigma", 1e-6, "N/um"), ("f_c", 1.0, "N")):
         sp = summary["spread"][p]
         if sp.get("band"):
@@ -535,13 +545,15 @@ def plot_drift(series: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
     from niasa_jax.io_utils import savefig_atomic
 
     rows = [w for w in series["windows"] if w.get("parameters")]
-    x = [w["t_mid_s"] for w in rows]
+    span = max((w["t_mid_s"] for w in rows), default=0.0)
+    scale, unit = (86400.0, "days") if span > 2 * 86400 else (3600.0, "h") if span > 2 * 3600 else (1.0, "s")
+    x = [w["t_mid_s"] / scale for w in rows]
     fig, axes = plt.subplots(2, 1, figsize=(7.0, 5.0), sharex=True)
     for ax, (p, scale, label) in zip(axes, (("sigma", 1e-6, "σ [N/µm]"), ("f_c", 1.0, "F_C [N]"))):
         _errorbars(ax, x, rows, p, scale, [p in w["changed"] for w in rows])
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("time [s] (window centres)")
+    axes[-1].set_xlabel(f"time [{unit}] (window centres)")
     axes[0].set_title("friction over time: 95 % intervals per window\nred: interval apart from the first window's; hollow: fit not usable", fontsize=9)
     fig.tight_layout()
     savefig_atomic(fig, path, dpi=110)

@@ -71,7 +71,7 @@ def test_fleet_flags_the_machine_whose_sigma_doubled(fleet_run):
     doc = json.loads((out / "fleet.json").read_text())
     assert {p.source for p in read_plants(out / "fleet.json")} == {f"{out / 'fleet.json'}[log {i}]" for i in range(4)}
     sig = sorted(p.friction["sigma_N_per_m"] for p in read_plants(out / "fleet.json"))
-    assert sig == sorted(r["parameters"]["sigma"]["value"] for r in summary["machines"])
+    assert sig == sorted(r["parameters"]["sigma"]["value"] for r in summary["machines"] if r["usable"])
     assert read_nominal(out / "fleet.json")["sigma_hat_N_per_m"] == pytest.approx(np.median(np.exp(ls)), rel=1e-12)
     assert doc["fleet"]["flagged"] == ["m3"]
     # each machine's own nominal is a single-log identify document --plant reads as before

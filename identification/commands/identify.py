@@ -181,7 +181,11 @@ def add_fleet_arguments(parser: argparse.ArgumentParser) -> None:
                         help="friction over time: fit each window of this many seconds of each log (one machine's logs, in time order); "
                              "--out FOLDER gets one nominal JSON per window, drift.json and drift.png")
     parser.add_argument("--num-processes", type=_positive_int, default=1,
-                        help="fit the logs (implies --fleet) or windows in this many worker processes (default %(default)s: in this one)")
+                        help="fit the logs (implies --fleet) or windows in this many worker processes (default %(default)s)")
+    parser.add_argument("--logs-per-process", type=int, default=4, metavar="K",
+                        help="with --fleet or --window: a fresh worker process after K fits, which bounds the memory (a process keeps the "
+                             "programs it compiled for every log it fitted); 0: fit in this process with --num-processes 1 "
+                             "(default %(default)s)")
 
 
 def fleet_mode(args: argparse.Namespace) -> bool:
@@ -215,7 +219,10 @@ def run_fleet(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise NiasaError(f"--out '{out}' is a file; --fleet and --window write a folder")
     check_file("--plot", plot, plot=True)
-    kw = dict(options=fleet_options(args), num_processes=args.num_processes, verbose=not args.quiet)
+    if args.logs_per_process < 0:
+        raise NiasaError(f"--logs-per-process must be >= 0, got {args.logs_per_process}")
+    kw = dict(options=fleet_options(args), num_processes=args.num_processes, logs_per_process=args.logs_per_process or None,
+              verbose=not args.quiet)
     if drift:
         series = fleet.identify_drift(args.logs, out, window_s=args.window, **kw)
         print(fleet.format_drift_table(series))
