@@ -10,8 +10,9 @@ drawn ±5 % around 8 N/µm and 0.62 N), then runs as whole processes, each measu
 
 * ``niasa identify ONE.mcap`` — a single identify, defaults (the reference), after one such run
   that fills the persistent compilation cache (reported apart: every later run loads from it);
-* ``niasa identify FOLDER --fleet`` on the first c logs for every c of ``--counts``, one process:
-  the peak RSS must not grow with c (the logs are fitted one after the other, each freed);
+* ``niasa identify FOLDER --fleet`` on the first c logs for every c of ``--counts``, one worker
+  process at a time, renewed every 4 logs (the default ``--logs-per-process``): the peak RSS must
+  not grow with c;
 * the largest count again with ``--num-processes P``: its wall time, and whether every per-log
   result (σ, F_C, intervals, verdicts) equals the one-process run's bit for bit.
 
@@ -110,7 +111,7 @@ def scaling(args, tmp: Path) -> dict:
     rows = []
     # the first run compiles into the persistent cache (its time is reported apart); every run after it loads from there
     cold = timed(niasa(str(logs / "m000.mcap"), "--out", str(tmp / "cold.json"), "--no-plot"))
-    print(f"single identify, cold compilation cache: {cold['wall_s']:.1f} s, {cold['peak_rss_mb']:.0f} MB", flush=True)
+    print(f"single identify, first run (fills the compilation cache): {cold['wall_s']:.1f} s, {cold['peak_rss_mb']:.0f} MB", flush=True)
     single = timed(niasa(str(logs / "m000.mcap"), "--out", str(tmp / "single.json"), "--no-plot"))
     rows.append({"run": "niasa identify ONE.mcap (a single identify)", "logs": 1, "processes": 1, **single, "wall_per_log_s": single["wall_s"]})
     print(f"single identify: {single['wall_s']:.1f} s, {single['peak_rss_mb']:.0f} MB", flush=True)

@@ -609,18 +609,17 @@ def _fleet_scaling_table(d) -> str:
     rows = [[r["run"], f"{r['processes']}", f"{r['wall_s']:.1f} s", f"**{r['wall_per_log_s']:.1f} s**", f"{r['cpu_s']:.1f} s",
              f"**{r['peak_rss_mb']:.0f} MB**"] for r in d["rows"]]
     c = d["cold_cache_single"]
-    return (f"Logs of {d['samples_per_log']:,} samples each (whole processes, `os.wait4`; the first single identify, with a cold "
-            f"compilation cache, took {c['wall_s']:.1f} s and {c['peak_rss_mb']:.0f} MB):\n\n"
+    return (f"Logs of {d['samples_per_log']:,} samples each (whole processes, `os.wait4`; a first single identify, which fills the "
+            f"persistent compilation cache where it lacks these programs, took {c['wall_s']:.1f} s and {c['peak_rss_mb']:.0f} MB, not counted):\n\n"
             + table(["run", "processes", "wall", "wall per log", "CPU", "peak RSS (largest process)"], rows)
             + f"\n\nPer-log results of {d['rows'][-1]['processes']} processes identical to one process's: "
-              f"{d['identical_per_log_results']}; peak RSS from the smallest to the largest fleet: {d['rss_growth_mb']:+.0f} MB.")
+              f"{d['identical_per_log_results']}.")
 
 
-@block("identify_fleet_scaling", "identify_fleet.json", "identify_fleet_6x50k.json",
-       command="python benchmarks/identify_fleet.py --part scaling --logs 24 --samples 20000 --counts 1,4,12,24; "
-               "... --logs 6 --samples 50000 --counts 1,3,6 --out benchmarks/results/identify_fleet_6x50k.json")
-def _identify_fleet_scaling(d24, d6):
-    return _fleet_scaling_table(d24) + "\n\n" + _fleet_scaling_table(d6)
+@block("identify_fleet_scaling", "identify_fleet.json",
+       command="python benchmarks/identify_fleet.py --part scaling --logs 24 --samples 20000 --counts 1,4,12,24")
+def _identify_fleet_scaling(d):
+    return _fleet_scaling_table(d)
 
 
 def render_block(name: str, old_body: str | None = None) -> str:
