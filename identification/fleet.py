@@ -53,6 +53,7 @@ __all__ = ["FLEET_PARAMS", "KEY_VERSION", "MAD_SCALE", "MIN_FLEET", "OUTLIER_K",
 OUTLIER_K = 3.0  # half-width of the fleet band in robust standard deviations (module docstring)
 MAD_SCALE = 1.0 / statistics.NormalDist().inv_cdf(0.75)  # 1.4826: median absolute deviation -> a normal's standard deviation
 MIN_FLEET = 3  # usable fits needed to draw the band
+MIN_WINDOW_SAMPLES = 1000  # a shorter --window is refused (a fit needs moves, not a few samples)
 FLEET_PARAMS = ("sigma", "f_c")
 UNITS = {"sigma": "N/m", "f_c": "N"}
 KEY_VERSION = 1  # bump when a nominal written under the same key would differ
@@ -132,7 +133,11 @@ def window_bounds(command: np.ndarray | None, t: np.ndarray, window_s: float) ->
     if not (window_s > 0 and math.isfinite(window_s)):
         raise NiasaError(f"--window must be a positive duration in seconds, got {window_s!r}")
     span = float(t[-1] - t[0]) if n else 0.0
-    count = max(1, int(math.floor(span / window_s + 0.5)))
+    ratio = span / window_s
+    if ratio > n / MIN_WINDOW_SAMPLES:
+        raise NiasaError(f"--window {window_s:g} s cuts this {span:.3g} s log of {n} samples into windows of fewer than "
+                         f"{MIN_WINDOW_SAMPLES} samples; give a longer window")
+    count = max(1, int(math.floor(ratio + 0.5)))
     if count == 1:
         return [(0, n)]
     still = None

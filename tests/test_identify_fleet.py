@@ -126,7 +126,7 @@ def test_bad_fleet_options_are_one_line(machines, tmp_path, capsys):
 
     folder, _ = machines
     for extra, words in ((["--pooled"], "--pooled does not apply"), (["--window", "-1"], "--window must be a positive"),
-                         (["--window", "nan"], "--window must be a positive")):
+                         (["--window", "nan"], "--window must be a positive"), (["--window", "1e-300"], "fewer than 1000 samples")):
         assert main(["identify", str(folder), "--out", str(tmp_path / "x"), *extra]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and words in err[0], err
