@@ -53,7 +53,7 @@ def write_sim(path: Path, n_samples: int | None, seed: int, sigma: float, f_c: f
     moves, 0.25 s dwell, 8 kHz, 32 RK4 substeps, 0.01 N force noise), cut to ``n_samples`` when
     given (every log of a fleet then has the same length: the fit compiles once)."""
     import independent_sim as S
-    from identification.logs import write_log
+    from identification.mcap import write_log
 
     if n_samples is not None:
         moves = max(moves, int(n_samples / 8000 / 0.35) + 2)

@@ -176,7 +176,7 @@ def _fit_task(task: Task, options: Mapping[str, Any]) -> dict:
     from niasa_jax.io_utils import write_json_atomic
 
     from .api import identify
-    from .logs import load_log
+    from .mcap import load_log
 
     opts = dict(options)
     mapping = opts.pop("mapping", None) or {}
@@ -412,7 +412,7 @@ def identify_drift(logs: Iterable[str | os.PathLike[str]], out_dir: str | os.Pat
     ``OUT/<log>.wNNN.json`` per window and ``OUT/drift.json`` (:func:`drift_series`)."""
     from niasa_jax.io_utils import write_json_atomic
 
-    from .logs import load_log
+    from .mcap import load_log
 
     if not (isinstance(window_s, (int, float)) and window_s > 0 and math.isfinite(window_s)):
         raise NiasaError(f"--window must be a positive duration in seconds, got {window_s!r}")

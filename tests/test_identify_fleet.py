@@ -12,7 +12,7 @@ from scipy import stats
 
 import independent_sim as S
 from identification import fleet
-from identification.logs import write_log
+from identification.mcap import write_log
 from niasa_jax.config.plant import read_nominal, read_plants
 
 SIGMAS = (6.3e6, 6.3e6, 6.3e6, 12.6e6)  # machine m3: its friction drifted (σ doubled)

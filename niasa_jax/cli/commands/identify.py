@@ -23,7 +23,7 @@ PARAMS = ("sigma", "f_c", "mass", "viscous", "offset")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from identification.logs import add_mapping_arguments
+    from niasa_jax.cli.log_options import add_mapping_arguments
 
     parser.add_argument("logs", nargs="+", metavar="LOG.mcap", help="stage log(s) to fit (a folder: its *.mcap, fitted as a fleet)")
     parser.add_argument("--out", default=None, help="output JSON (default nominal.json); with --fleet or --window a folder (default fleet/ or drift/)")
@@ -130,7 +130,7 @@ def print_table(label: str, entry: dict, file=None) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from identification.api import identify
-    from identification.logs import mapping_from_args
+    from niasa_jax.cli.log_options import mapping_from_args
     from niasa_jax.cli.outputs import check_file
 
     if fleet_mode(args):
@@ -195,7 +195,7 @@ def fleet_mode(args: argparse.Namespace) -> bool:
 
 def fleet_options(args: argparse.Namespace) -> dict:
     """The :func:`identification.identify` keywords of the command line, JSON-ready (the resume key)."""
-    from identification.logs import mapping_from_args
+    from niasa_jax.cli.log_options import mapping_from_args
 
     return dict(fit=args.fit, fixed=_fixed(args), force_timing=args.force_timing, cutoff_hz=args.cutoff_hz, interval=args.interval,
                 approximation=not args.no_approximation, method=args.method, starts=args.starts, max_iter=args.max_iter,
