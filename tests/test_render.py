@@ -144,6 +144,12 @@ SPEC_IN = {
         "> 3 %": "a test's assertion (specification)", "12×": "a test's start offset (test construction)",
         "0.6 %": "P(a correct 95 % interval misses in > 2 of 8): binomial arithmetic", "< 30 s": "the speed target",
         "4 N/µm": "σ of a coverage setting (configuration)",
+        "1.4826 ×": "1/Φ⁻¹(3/4), the MAD of a normal → its standard deviation (a constant)",
+        "− 3s": "the fleet band's half-width (specification)", "+ 3s": "the fleet band's half-width (specification)",
+        "±3 s": "the fleet band's half-width (specification)", "99.7 %": "a normal's mass within ±3 s (arithmetic)",
+        "±3 %": "the fleet example's σ spread (configuration)", "±2 %": "the fleet example's F_C spread (configuration)",
+        "1.5×": "the fleet example's worn machine, σ (configuration)", "1.15×": "the fleet example's worn machine, F_C (configuration)",
+        "8 to 10 N/µm": "the drift example's σ ramp (configuration)",
     },
     "docs/validate.md": {
         "10 %": "the settling target (specification)", "3 %": "the slow round-trip test's tolerance (specification)",
