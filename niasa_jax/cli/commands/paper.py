@@ -395,8 +395,10 @@ def render_report(opt: dict, ed: dict, rs: dict, ex: dict, study: Study, wall: f
       "when the profile ends (settling time 0), so the mean there is a ratio of small numbers set by the PID's slow "
       f"tail (PID median {_f(c['pid'][big]['median_ms'])} ms, 95th percentile {_f(c['pid'][big]['p95_ms'])} ms). "
       "The paper does not say at which tolerance its 80.5 % and 87.4 % fall, so only the range can be compared.")
-    a(f"- *Sampling:* {ex['moves']} moves, as in the paper, leave a standard error on each mean (column ± above). "
-      "Other seeds move the reductions by about that much (docs/paper.md lists seeds 0–3).")
+    paper_moves = P["moves"]
+    as_paper = "as in the paper" if ex["moves"] == paper_moves else f"the paper has {paper_moves}"
+    a(f"- *Sampling:* {ex['moves']} moves ({as_paper}) leave a standard error on each mean (column ± above); "
+      "another seed moves the reductions by about that much.")
     a("- *No encoder noise, no motor/amplifier dynamics*, and a cycloidal profile standing in for Fig. 4's.")
     a("")
     a(f"![Fig. 10](./{FIGURES['fig10']})\n")
