@@ -111,12 +111,15 @@ def main(argv=None) -> int:
             for k in PARAMS:
                 errors[k].append(r.params[FIT_ORDER.index(k)] - truth[k])
         row = {"setting": st["name"], "truth": st["truth"], "logs": len(preps), "seconds": time.perf_counter() - ts,
-               "coverage": {key: {k: counts[key][k] / max(n_method[key], 1) for k in PARAMS} for key in counts},
+               # a method run on no log of the setting (--bootstrap-seeds 0) has no coverage: null, not 0 or NaN
+               "coverage": {key: ({k: counts[key][k] / n_method[key] for k in PARAMS} if n_method[key] else None)
+                            for key in counts},
                "n": n_method, "sigma_not_identified": flagged, "drive_cutoff_hz": drive_hz,
                "mean_error": {k: float(np.mean(errors[k]) / (abs(truth[k]) or 1.0)) for k in PARAMS},
                "sd_error": {k: float(np.std(errors[k]) / (abs(truth[k]) or 1.0)) for k in PARAMS},
                "max_abs_error": {k: float(np.max(np.abs(errors[k])) / (abs(truth[k]) or 1.0)) for k in PARAMS},
-               "mean_half_width": {key: {k: float(np.mean(half[key][k])) for k in PARAMS} for key in counts}}
+               "mean_half_width": {key: ({k: float(np.mean(half[key][k])) for k in PARAMS} if n_method[key] else None)
+                                   for key in counts}}
         out["settings"].append(row)
         print(f"\n{st['name']}  ({len(preps)} logs, {row['seconds']:.0f} s); errors relative (b: absolute, N s/m)")
         print(f"  {'':<24}" + "".join(f"{k:>14}" for k in PARAMS))
@@ -124,7 +127,7 @@ def main(argv=None) -> int:
         print(f"  {'sd error':<24}" + "".join(f"{row['sd_error'][k]:>14.4%}" for k in PARAMS))
         print(f"  {'max |error|':<24}" + "".join(f"{row['max_abs_error'][k]:>14.4%}" for k in PARAMS))
         print(f"  drive cutoffs chosen [Hz]: " + ", ".join(f"{c:.0f} x{drive_hz.count(c)}" for c in sorted(set(drive_hz))))
-        for key in counts:
+        for key in (key for key in counts if n_method[key]):
             print(f"  {'cover ' + key:<24}" + "".join(f"{row['coverage'][key][k]:>14.0%}" for k in PARAMS) + f"   (n={n_method[key]})")
         write_json_atomic(args.out, json.loads(json.dumps(out, default=float)))
     out["total_seconds"] = time.perf_counter() - t0

@@ -569,9 +569,9 @@ def _identify_coverage(d):
 
 @block("identify_coverage_methods", "identify_coverage.json", command="python benchmarks/identify_coverage.py --seeds 20")
 def _identify_coverage_methods(d):
-    methods = list(d["settings"][0]["coverage"])
-    rows = [[m] + [f"{100 * min(st['coverage'][m][k] for st in d['settings']):.0f}%" for k in d["param_order"]]
-            for m in methods]
+    methods = [m for m in d["settings"][0]["coverage"] if any(st["coverage"][m] for st in d["settings"])]
+    rows = [[m] + [f"{100 * min(st['coverage'][m][k] for st in d['settings'] if st['coverage'][m]):.0f}%"
+                   for k in d["param_order"]] for m in methods]  # a method run on no log of a setting: null
     return table(["method, coverage over all settings (min over settings)", "σ", "F_C", "m", "b"], rows)
 
 @block("paper_section5", "paper_section5.json", command="python benchmarks/paper_section5.py")
