@@ -1010,8 +1010,15 @@ def _identify_1khz(d):
             row += ["-"] * 4
         row += [_three(i), "yes" if i["usable"] else "no"] if i else ["-", "-"]
         rows.append(row)
+    auto = [r for r in d["rows"] if r["method_requested"] == "auto"]
+    inv = [r for r in d["rows"] if r["method_requested"] == "inverse_dynamics"]
+    sim = [r["simulation_error_fit"]["seconds"] for r in auto if r.get("simulation_error_fit")]
+    cost = (f"\n\nSeconds per log (the whole identify, this machine under the load below): default "
+            f"{_rng([r['seconds'] for r in auto], '.0f', ' s')}"
+            + (f" (of it the simulation-error fit {_rng(sim, '.0f', ' s')})" if sim else "")
+            + (f", `--method inverse_dynamics` {_rng([r['seconds'] for r in inv], '.1f', ' s')}" if inv else "") + ".")
     return table(["seed", "default (auto) σ / F_C / m", "converged", "95 % interval covers σ / F_C", "usable if certified",
-                  "`--method inverse_dynamics` σ / F_C / m", "usable"], rows)
+                  "`--method inverse_dynamics` σ / F_C / m", "usable"], rows) + cost
 
 
 @block("identify_fuzz", "identify_fuzz.json", command="python benchmarks/identify_fuzz.py --logs 200 (slices: --first N, --merge)")
@@ -1026,10 +1033,12 @@ def _identify_fuzz(d):
     rates = [r["rate_hz"] for r in rows]
     scales = [r["force_scale"] for r in rows]
     enc = [r["encoder_m"] for r in rows]
+    ids = [r["identify_seconds"] for r in rows if r.get("identify_seconds")]
     head = (f"{sm['logs']} of the seed-{d['seed']} draw's 200 logs (cases {', '.join(spans)}): rates {min(rates):.0f} Hz … "
             f"{max(rates) / 1000:.1f} kHz, encoders {min(enc):.1e} … {max(enc):.1e} m, force scales {min(scales):.1e} … {max(scales):.1e}, "
             f"{sum(r['mass_factor'] < 1 for r in rows)} light stages, {sum(not r['command'] for r in rows)} without a command topic, "
-            f"{sum(r['force_timing'] == 'sampled' for r in rows)} sampled; {d['seconds'] / 3600:.1f} h of runs in all.\n\n")
+            f"{sum(r['force_timing'] == 'sampled' for r in rows)} sampled; {d['seconds'] / 3600:.1f} h of runs in all, "
+            f"identify {min(ids):.1f} s … {max(ids) / 60:.0f} min per log.\n\n")
     body = [["exit 0", f"{sm['exit_0']} (nominal usable in {sm['exit_0_usable']}; the rest say which check failed)"],
             ["exit 2", str(sm["exit_2"])]] + [[f"exit 2: {k}", str(v)] for k, v in sm["exit_2_by_reason"].items()]
     body += [["exit 2 with other than one stderr line", str(sm["exit_2_not_one_line"])], ["**traceback**", f"**{sm['tracebacks']}**"],
@@ -1080,6 +1089,136 @@ def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
        command="python benchmarks/identify_fit_check.py --part effects --seeds 1 --effects-rate 1000 --effects-want refuse --effects-moves 20 --out ...")
 def _identify_slow_wrong_models(d):
     return _identify_slow_logs(d, head="wrong-model log (0.01 N noise)")
+
+
+
+# --- the fit check (docs/identification.md) ---------------------------------------------------------
+
+
+def _fit_check_table(d) -> str:
+    """benchmarks/identify_fit_check.py's table (its `report`), from the stored groups."""
+    rows = []
+    for g in d["groups"]:
+        lg = g["logs"]
+        lo = [x["fit_check"]["lower_bound"] for x in lg]
+        se, fe = [x["sigma_error"] for x in lg], [x["f_c_error"] for x in lg]
+        fol = sorted({x["fit_check"]["follows"] or "-" for x in lg if x["refused_by_fit_check"]})
+        want = {"pass": "want 0", "refuse": "want all", "either": "or within targets"}[g["want"]]
+        rows.append([g["group"], str(g["n"]), f"{100 * min(lo):.2f} .. {100 * max(lo):.2f}",
+                     f"{g['refused']} of {g['n']} ({want})", f"{100 * min(se):+.2f} .. {100 * max(se):+.2f} %",
+                     f"{100 * min(fe):+.2f} .. {100 * max(fe):+.2f} %", str(g["within_targets"]), str(g["usable"]),
+                     ", ".join(fol) or "-"])
+    return table(["truth, log", "logs", "fit check, % of F_C (lower bound: min .. max)", "refused by the fit check",
+                  "sigma error (min .. max)", "F_C error (min .. max)", "within targets", "nominal usable",
+                  "residual follows (refused logs)"], rows)
+
+
+def _logs(d, pred=lambda g: True) -> list[dict]:
+    return [x for g in d["groups"] if pred(g) for x in g["logs"]]
+
+
+def _at_rate(d, lo: float, hi: float | None = None) -> list[dict]:
+    hi = lo if hi is None else hi
+    return [x for x in _logs(d) if lo <= x["servo_rate_hz"] <= hi]
+
+
+def _refused(xs: list[dict]) -> str:
+    return f"{sum(x['refused_by_fit_check'] for x in xs)} of {len(xs)}"
+
+
+def _rng(xs: list[float], fmt: str = ".0f", unit: str = " %", signed: bool = False) -> str:
+    """min … max (one value where they print alike); signed: with + / −."""
+    lo, hi = min(xs), max(xs)
+    f = (lambda x: s(x, fmt)) if signed else (lambda x: neg(x, fmt))
+    return f"{f(lo)}{unit}" if f(lo) == f(hi) else f"{f(lo)} … {f(hi)}{unit}"
+
+
+@block("identify_fit_check_dahl", "identify_fit_check_dahl_at_1pct.json", "identify_fit_check_dahl_8khz.json",
+       "identify_fit_check_dahl_1to4khz.json",
+       command="python benchmarks/identify_fit_check.py --part dahl --rates 8000 (resp. 4000,2000,1000), then --rescore")
+def _identify_fit_check_dahl(d, r8, r14):
+    hi, k2, k1 = _at_rate(d, 4000.0, 8000.0), _at_rate(d, 2000.0), _at_rate(d, 1000.0)
+    above, every = _at_rate(d, 1500.0, 1e9), _logs(d)
+    nref = lambda xs: sum(x["refused_by_fit_check"] for x in xs)  # noqa: E731
+    ref2 = [x for x in k2 if x["refused_by_fit_check"]]
+    pass2 = [x for x in k2 if not x["refused_by_fit_check"]]
+    out = (_fit_check_table(d)
+           + f"\n\nVerdicts at the threshold {100 * d['threshold_rel_f_c']:g} % of F_C (the runs' "
+             f"{100 * r8['threshold_rel_f_c']:g} %, rescored from the stored lower bounds: a lower threshold only adds "
+             f"refusals). Runs: 8 kHz {r8['total_seconds']:.0f} s, 1–4 kHz {r14['total_seconds']:.0f} s.\n\n"
+           + f"False refusals: **{_refused(hi)} at 4–8 kHz; {_refused(k2)} at 2 kHz**"
+           + (f" (σ of the refused {_rng([100 * x['sigma_error'] for x in ref2], '.1f')} off anyway)" if ref2 else "")
+           + f"; **{_refused(above)} ({100 * nref(above) / len(above):.1f} %) above 1 kHz in all; {_refused(every)} "
+             f"({100 * nref(every) / len(every):.0f} %) with 1 kHz**, where {_refused(k1)} 1 kHz logs are refused; their "
+             f"inverse-dynamics σ {_rng([100 * x['sigma_error'] for x in k1])}. At 2 kHz the logs the fit check passes "
+             f"have σ {_rng([100 * x['sigma_error'] for x in pass2])} and {sum(x['usable'] for x in pass2)} of them are "
+             f"called usable, with at most {100 * max(x['fit_check']['lower_bound'] for x in pass2):.2f} % of F_C "
+             f"unexplained (lower bound). Correct-model logs at 4–8 kHz: at most "
+             f"{100 * max(x['fit_check']['lower_bound'] for x in hi):.2f} % of F_C.")
+    return out
+
+
+@block("identify_fit_check_effects", "identify_fit_check_effects_at_1pct.json", "identify_fit_check_effects.json",
+       command="python benchmarks/identify_fit_check.py --part effects --seeds 1, then --rescore")
+def _identify_fit_check_effects(d, run):
+    grp = {g["group"]: g["logs"] for g in d["groups"]}
+
+    def pick(prefix: str) -> list[dict]:
+        return [x for k, v in grp.items() if k.startswith(prefix) for x in v]
+
+    lb = lambda xs: min(100 * x["fit_check"]["lower_bound"] for x in xs)  # noqa: E731
+    asym = pick("asymmetric Coulomb")
+    s11, s15 = pick("Stribeck F_S/F_C 1.1"), pick("Stribeck F_S/F_C 1.5")
+    motor = pick("compliant drive 1.9 kHz, encoder on motor") + pick("load cell")
+    wrong = _logs(d, lambda g: g["want"] != "pass")
+    bad = [x for x in wrong if x["usable"] and not (abs(x["sigma_error"]) <= 0.01 and abs(x["f_c_error"]) <= 0.005)]
+    return (_fit_check_table(d)
+            + f"\n\nVerdicts at {100 * d['threshold_rel_f_c']:g} % of F_C, rescored from the run at "
+              f"{100 * run['threshold_rel_f_c']:g} % ({run['total_seconds']:.0f} s incl. simulating). Lowest lower bound "
+              f"of a 10 % Coulomb asymmetry {lb(pick('asymmetric Coulomb, F_C- = 1.1')):.2f} %, of a 10 % Stribeck level "
+              f"{lb(s11):.2f} %. Asymmetric levels: F_C within {max(100 * abs(x['f_c_error']) for x in asym):.2f} %. "
+              f"Stribeck levels: F_C {_rng([100 * x['f_c_error'] for x in s11], signed=True)} (F_S/F_C 1.1) / "
+              f"{_rng([100 * x['f_c_error'] for x in s15], signed=True)} (1.5). Compliant drive and load cell with the encoder "
+              f"on the motor: σ {_rng([100 * x['sigma_error'] for x in motor], '.1f', signed=True)}, fit check "
+              f"{_rng([100 * x['fit_check']['lower_bound'] for x in motor], '.2f')} of F_C. Usable outside the targets: "
+              f"{len(bad)} of the {len(wrong)} effect logs.")
+
+
+
+@block("identify_emps", "emps_force_delay.json", "validate_emps.json",
+       command="python benchmarks/emps_force_delay.py; python benchmarks/validate_emps.py")
+def _identify_emps(d, v):
+    rows = {r["timing"]: r for r in d["rows"]}
+    z = next(r for k, r in rows.items() if k.startswith("zoh"))
+    sp = rows["sampled, delayed 0 samples"]
+    p = d["published"]
+    cell = lambda r, k, fmt, bold=False: (f"{r[k]:{fmt}} (" + ("**" if bold else "")  # noqa: E731
+                                          + f"{s(100 * r['error_vs_published'][k], '.2f')} %" + ("**" if bold else "") + ")")
+    far = lambda r, k: abs(r["error_vs_published"][k]) > 0.01  # noqa: E731
+    t = table(["parameter", "published (LS, sgn model)", "zoh (default)", "`--force-timing sampled`"],
+              [["M [kg]", f"{p['mass']}", cell(z, "mass", ".3f", far(z, "mass")), cell(sp, "mass", ".3f", far(sp, "mass"))],
+               ["Fv [N·s/m]", f"{p['viscous']}", cell(z, "viscous", ".2f", far(z, "viscous")),
+                cell(sp, "viscous", ".2f", far(sp, "viscous"))],
+               ["Fc [N]", f"{p['f_c']}", cell(z, "f_c", ".3f", far(z, "f_c")), cell(sp, "f_c", ".3f", far(sp, "f_c"))],
+               ["RMS force residual [N]", "", f"{z['rms_residual_N']:.3f}", f"{sp['rms_residual_N']:.3f}"]])
+    near = sorted(d["rows"], key=lambda r: abs(float(re.sub(r"[^\d.]", "", r["timing"].split("delayed")[-1]) or 99)
+                                              - d["best_delay_samples"]) if "delayed" in r["timing"] else 99)[:2]
+    near.sort(key=lambda r: r["timing"])
+    out = (t + f"\n\nWith the hold modelled (zoh) Fv is {s(100 * z['error_vs_published']['viscous'])} % and Fc "
+           f"{s(100 * z['error_vs_published']['f_c'])} % from the published values; the residual is least at a delay of {d['best_delay_samples']:.2f} "
+           "samples, between the rows " + " and ".join(f"{r['timing'].split('delayed ')[-1]} (Fv "
+                                                        f"{s(100 * r['error_vs_published']['viscous'], '.1f')} %)" for r in near)
+           + ".")
+    m = re.search(r"unexplained ([\d.]+) N = ([\d.]+)% of F_C.*?and ([\d.]+)% of the force's std", v["nominal_reason"])
+    f = re.search(r"noise floor of ([\d.]+) N", v["nominal_reason"])
+    g = re.search(r"(\d+)% of the residual follows the (\w+)", v["nominal_reason"])
+    if m and f and g:
+        fc = v["fit"]["f_c"]
+        out += (f" `niasa identify` (zoh): Fc {fc['value']:.2f} N, {'identified' if fc['identified'] else 'not identified'}: the fit "
+                f"check finds {m.group(1)} N unexplained below the cutoff ({float(m.group(2)):.0f} % of F_C, "
+                f"{float(m.group(3)):.1f} % of the force's standard deviation) against an in-band noise floor of "
+                f"{f.group(1)} N, {g.group(1)} % of the residual following the {g.group(2)}.")
+    return out
 
 
 def render_block(name: str, old_body: str | None = None) -> str:

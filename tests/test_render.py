@@ -150,23 +150,21 @@ SPEC_IN = {
         "±3 %": "the fleet example's σ spread (configuration)", "±2 %": "the fleet example's F_C spread (configuration)",
         "1.5×": "the fleet example's worn machine, σ (configuration)", "1.15×": "the fleet example's worn machine, F_C (configuration)",
         "8 to 10 N/µm": "the drift example's σ ramp (configuration)",
+        "2 kHz": "a log rate (configuration)", "4–8 kHz": "log rates (configuration)", "1–2 kHz": "log rates (configuration)",
+        "1.0 kHz": "√(2σ/m)/2π of the stiff light stage's configured σ, m (arithmetic)",
+        "< 1.2 kHz": "below the default derivative cutoff at 8 kHz (0.15 × 8 kHz, configuration)",
+        "2 %": "the fit-check runs' threshold and the mass-consistency margin (configuration)",
+        "50 %": "a Stribeck level of the fit check's effect truths, F_S/F_C 1.5 (configuration)",
+        "0.4 ×": "the simulation-error fit's start cutoff, × the rate (configuration)",
+        "8 ms": "the simulation-error windows' length (configuration)",
+        "±50 %": "the simulation-error fit's interval-width limit, relative half-width 0.5 (configuration)",
+        "4.08 %": "the EMPS benchmark's published inverse-model force error (the publication's number)",
     },
     "docs/validate.md": {
         "10 %": "the settling target (specification)", "3 %": "the slow round-trip test's tolerance (specification)",
         "4.08 %": "the EMPS benchmark's published inverse-model force error (the publication's number)",
     },
 }
-# Not yet checked (issue 25 open): sections whose measured numbers are still outside rendered blocks
-# (being reworked under issue 21 at the time of writing), with the most numbers each may hold — lower
-# a ceiling when you render or remove some; never raise one.  Every other section is held to the rule.
-OUTSTANDING = {
-    "docs/identification.md": {
-        "### The fit check": 59, "### Real machines": 33, "### Slow logs": 43, "### EMPS": 21,
-        "## Logs the identifier does not expect": 1, "## Not done": 10,
-    },
-}
-
-
 def _section_of(text: str) -> dict[int, str]:
     heading, out = "", {}
     for i, line in enumerate(text.split("\n"), 1):
@@ -178,7 +176,7 @@ def _section_of(text: str) -> dict[int, str]:
 
 def test_no_measured_number_outside_rendered_blocks():
     render = load_render()
-    problems, counts, used = [], {}, set()
+    problems, used = [], set()
     for doc in render.documents():
         rel = str(doc.relative_to(ROOT))
         allowed = {**SPEC_EVERYWHERE, **SPEC_IN.get(rel, {})}
@@ -188,16 +186,9 @@ def test_no_measured_number_outside_rendered_blocks():
             if t in allowed:
                 used.add((rel, t) if t in SPEC_IN.get(rel, {}) else ("*", t))
                 continue
-            open_ = [p for p in OUTSTANDING.get(rel, {}) if section[i].startswith(p)]
-            if open_:
-                counts[(rel, open_[0])] = counts.get((rel, open_[0]), 0) + 1
-            else:
-                problems.append(f"{rel}:{i}: {t}")
+            problems.append(f"{rel}:{i} ({section[i] or 'top'}): {t}")
     assert problems == [], ("numbers with a unit outside rendered blocks (render them from a results file, or list "
                             "specification/configuration in tests/test_render.py):\n" + "\n".join(problems))
-    over = [f"{rel} {sec!r}: {n} > {OUTSTANDING[rel][sec]}" for (rel, sec), n in counts.items()
-            if n > OUTSTANDING[rel][sec]]
-    assert over == [], "more unrendered numbers than the open ceiling allows:\n" + "\n".join(over)
     listed = {("*", t) for t in SPEC_EVERYWHERE} | {(rel, t) for rel, per in SPEC_IN.items() for t in per}
     assert listed - used == set(), f"allow-list entries no document uses (remove them): {sorted(listed - used)}"
 
