@@ -1201,9 +1201,9 @@ def _identify_emps(d, v):
                 cell(sp, "viscous", ".2f", far(sp, "viscous"))],
                ["Fc [N]", f"{p['f_c']}", cell(z, "f_c", ".3f", far(z, "f_c")), cell(sp, "f_c", ".3f", far(sp, "f_c"))],
                ["RMS force residual [N]", "", f"{z['rms_residual_N']:.3f}", f"{sp['rms_residual_N']:.3f}"]])
-    near = sorted(d["rows"], key=lambda r: abs(float(re.sub(r"[^\d.]", "", r["timing"].split("delayed")[-1]) or 99)
-                                              - d["best_delay_samples"]) if "delayed" in r["timing"] else 99)[:2]
-    near.sort(key=lambda r: r["timing"])
+    delay = {r["timing"]: float(m.group(1)) for r in d["rows"] if (m := re.search(r"delayed ([\d.]+) samples", r["timing"]))}
+    near = sorted(sorted(delay, key=lambda k: abs(delay[k] - d["best_delay_samples"]))[:2], key=delay.get)
+    near = [rows[k] for k in near]
     out = (t + f"\n\nWith the hold modelled (zoh) Fv is {s(100 * z['error_vs_published']['viscous'])} % and Fc "
            f"{s(100 * z['error_vs_published']['f_c'])} % from the published values; the residual is least at a delay of {d['best_delay_samples']:.2f} "
            "samples, between the rows " + " and ".join(f"{r['timing'].split('delayed ')[-1]} (Fv "
