@@ -78,7 +78,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from niasa_jax.config.schema import DEFAULTS
+from niasa_jax.config.study import FrictionSection
 from niasa_jax.errors import NiasaError
 from niasa_jax.models.friction import MODELS, friction_params
 
@@ -94,7 +94,7 @@ FOLDS = 2
 Z_MARGIN = 2.0
 SIGN_P = 0.025  # one-sided sign test over moves: the level of Z_MARGIN = 2 for a normal statistic
 MIN_EXCESS = 1e-3  # and by more than this fraction of the best's held-out squared error (0.05 % of its rms)
-MAXWELL_ELEMENTS = int(DEFAULTS["friction"]["elements"])
+MAXWELL_ELEMENTS = FrictionSection().elements  # the study default [friction] elements
 BASE_JSON = {"sigma": "sigma", "f_c": "f_c", "mass": "mass", "viscous": "viscous", "offset": "force_offset"}
 SHAPE_START = 1.05  # off i = 1, where the closed form's 1/(1 - i) loses the gradient's precision
 LOG_BASE = (True, True, True, False, False)  # σ, F_C, m fitted as log p; b, u_0 linear (identification.fit)
@@ -166,16 +166,17 @@ def natural(cand: Candidate, theta, sc: CandScale, mask5, fixed5):
 
 def friction_model(cand: Candidate, sigma, f_c, extras):
     """The registry's model object and parameter pytree for natural σ [N/m], F_C [N], extras."""
-    kw: dict[str, Any] = {}
     if cand.name == "dahl_shape":
         # the closed form divides by 1 - i: keep off i = 1 exactly (there it is Dahl; 1e-7 off it the
         # branch differs from Dahl's by ~1e-9 relative), so the fit may start on the nested model
-        kw["shape"] = jnp.where(jnp.abs(extras[0] - 1.0) < 1e-7, 1.0 + 1e-7, extras[0])
+        fp = friction_params(cand.name, sigma, f_c, shape=jnp.where(jnp.abs(extras[0] - 1.0) < 1e-7, 1.0 + 1e-7, extras[0]))
     elif cand.name == "lugre":
-        kw.update(lugre_sigma1=extras[0], lugre_stribeck_ratio=extras[1], lugre_v_s=extras[2])
+        fp = friction_params(cand.name, sigma, f_c, lugre_sigma1=extras[0], lugre_stribeck_ratio=extras[1], lugre_v_s=extras[2])
     elif cand.name == "maxwell_slip":
-        kw["n_elements"] = cand.elements
-    return MODELS[cand.name], friction_params(cand.name, sigma, f_c, **kw)
+        fp = friction_params(cand.name, sigma, f_c, n_elements=cand.elements)
+    else:
+        fp = friction_params(cand.name, sigma, f_c)
+    return MODELS[cand.name], fp
 
 
 def friction_force(cand: Candidate, sigma, f_c, extras, traj, dt):
@@ -592,15 +593,12 @@ FRICTION_KEYS = {"sigma": "sigma_N_per_m", "f_c": "f_c_N"}
 
 def friction_block(name: str, params: dict) -> dict:
     """``{"model", "params", "ci95"}`` with the keys of the [friction] section of the config."""
-    keys = dict(FRICTION_KEYS, **{e.name: e.key for e in CANDIDATES[name].extras})
-    out = {"model": name, "params": {}, "ci95": {}}
-    for pname, key in keys.items():
-        e = params[pname]
-        out["params"][key] = e["value"]
-        out["ci95"][key] = e.get("ci95")
-    if name == "maxwell_slip":
-        out["params"]["elements"] = MAXWELL_ELEMENTS
-    return out
+    cand = CANDIDATES[name]
+    keys = dict(FRICTION_KEYS, **{e.name: e.key for e in cand.extras})
+    values = {key: params[pname]["value"] for pname, key in keys.items()}
+    if name == "maxwell_slip":  # the assumed element layout (not fitted)
+        values.update(elements=cand.elements)
+    return {"model": name, "params": values, "ci95": {key: params[pname].get("ci95") for pname, key in keys.items()}}
 
 
 def stage_block(params: dict) -> dict:
@@ -630,9 +628,7 @@ def nominal_friction(nominal: dict, entry: dict | None, selection: dict | None =
         out["model_choice"] = (f"preferred model {pref}" if pref is not None else
                                f"undecided among {', '.join(tied)}; using {chosen}")
     if chosen == "dahl":
-        out["friction"] = friction_block("dahl", entry["parameters"])
-        out["stage"] = stage_block(entry["parameters"])
-        out["derived"] = DERIVED["dahl"]
+        out.update(friction=friction_block("dahl", entry["parameters"]), stage=stage_block(entry["parameters"]), derived=DERIVED["dahl"])
         return out
     m = selection["models"][chosen]
     ps = m["parameters"]

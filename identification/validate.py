@@ -46,8 +46,9 @@ from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
-from niasa_jax.errors import NiasaError
 from niasa_jax.config.plant import Plant
+from niasa_jax.config.study import Distribution, FrictionSection
+from niasa_jax.errors import NiasaError
 
 CONTROLLER_KINDS = {
     "pid": ("kp_N_per_m", "kd_Ns_per_m", "ki_N_per_m_s"),
@@ -99,18 +100,18 @@ class ControllerSpec:
                 raise NiasaError(f"{where}: key 'controller.{k}' is missing (a {kind} controller needs {', '.join(need)})")
             gains[k] = _nonneg(f"{where}: key 'controller.{k}'", data[k])
         opt = {k: (_nonneg(f"{where}: key 'controller.{k}'", data[k]) if k in data else v) for k, v in OPTIONAL.items()}
-        if not opt["force_limit_N"] > 0:
-            raise NiasaError(f"{where}: key 'controller.force_limit_N' must be > 0, got {opt['force_limit_N']!r}")
+        spec = ControllerSpec(kind=kind, gains=gains, source=where, **opt)
+        if not spec.force_limit_N > 0:
+            raise NiasaError(f"{where}: key 'controller.force_limit_N' must be > 0, got {spec.force_limit_N!r}")
         for k in ("tau_d_s", "f_c_hat_N"):
             if k in gains and not gains[k] > 0:
                 raise NiasaError(f"{where}: key 'controller.{k}' must be > 0, got {gains[k]!r}")
-        return ControllerSpec(kind=kind, gains=gains, source=where, **opt)
+        return spec
 
     def to_dict(self) -> dict[str, Any]:
-        d = {"kind": self.kind, **self.gains, "ff_mass_kg": self.ff_mass_kg, "source": self.source}
-        if math.isfinite(self.force_limit_N):
-            d["force_limit_N"] = self.force_limit_N
-        return d
+        """The controller as validate.json's ``controller`` block (the force limit only when finite)."""
+        limit = {"force_limit_N": self.force_limit_N} if math.isfinite(self.force_limit_N) else {}
+        return {"kind": self.kind, **self.gains, "ff_mass_kg": self.ff_mass_kg, "source": self.source, **limit}
 
 
 def _nonneg(where: str, v: Any) -> float:
@@ -190,24 +191,39 @@ class _Spec(NamedTuple):
     sampled: bool  # open loop: the logged force is an instantaneous sample (linear between samples)
 
 
+def plant_friction(plant: Plant) -> FrictionSection:
+    """The plant's friction as a typed ``[friction]`` section: the keys the plant gives, the study's
+    defaults for the others, except σ and F_C, which are 0 where the plant gives none (model ``none``)."""
+    return dataclasses.replace(FrictionSection(model=plant.model, sigma_N_per_m=0.0, f_c_N=0.0), **plant.friction)
+
+
 def default_substeps(plant: Plant, sample_rate_hz: float) -> int:
-    """Plant substeps per servo period for $\\omega_{max} h \\le 0.1$ (Verlet's phase error (ωh)²/24), 8 … 256."""
+    """Plant substeps per servo period for $\\omega_{max} h \\le 0.1$ (Verlet's phase error (ωh)²/24), 8 … 256.
+
+    The resonance is LuGre's $\\sigma_0(1 + F_S/F_C)$ with $F_S/F_C = 1$ when the plant gives no ratio."""
     from niasa_jax.config.schema import max_friction_stiffness
 
-    f = plant.friction
-    k = max_friction_stiffness(plant.model, f.get("sigma_N_per_m", 0.0), f.get("shape", 1.0), f.get("lugre_stribeck_ratio", 1.0))
+    f = plant_friction(plant)
+    ratio = f.lugre_stribeck_ratio if "lugre_stribeck_ratio" in plant.friction else 1.0  # (not the section's default 1.2)
+    k = max_friction_stiffness(plant.model, _point(f.sigma_N_per_m), _point(f.shape), ratio)
     omega = math.sqrt(max(k, 0.0) / plant.mass_kg)
     return int(min(256, max(8, math.ceil(omega / (0.1 * sample_rate_hz)))))
 
 
+def _point(v: Any) -> float:
+    """A plant's value (a plant gives point values, never a distribution)."""
+    if isinstance(v, Distribution):
+        raise NiasaError(f"a plant's friction value must be a number, got the distribution {v.to_dict()!r}")
+    return float(v)
+
+
 def _friction_params(plant: Plant):
-    from niasa_jax.config.schema import DEFAULTS
     from niasa_jax.models.friction import friction_params
 
-    f = {**DEFAULTS["friction"], **plant.friction}
-    return friction_params(plant.model, f["sigma_N_per_m"], f["f_c_N"], shape=f["shape"], n_elements=int(f["elements"]),
-                           lugre_sigma1=f["lugre_sigma1_Ns_per_m"], lugre_stribeck_ratio=f["lugre_stribeck_ratio"],
-                           lugre_v_s=f["lugre_stribeck_velocity_m_s"])
+    f = plant_friction(plant)
+    return friction_params(plant.model, f.sigma_N_per_m, f.f_c_N, shape=f.shape, n_elements=int(f.elements),
+                           lugre_sigma1=f.lugre_sigma1_Ns_per_m, lugre_stribeck_ratio=f.lugre_stribeck_ratio,
+                           lugre_v_s=f.lugre_stribeck_velocity_m_s)
 
 
 def _controller_params(spec: ControllerSpec, q: float):
@@ -216,14 +232,16 @@ def _controller_params(spec: ControllerSpec, q: float):
     from niasa_jax.models.control import NIASAParams, PIDParams
     from niasa_jax.models.control.play import MIN_STEP_COUNTS
 
-    g = {k: jnp.asarray(v) for k, v in spec.gains.items()}
+    g = [jnp.asarray(spec.gains[k]) for k in CONTROLLER_KINDS[spec.kind]]  # in the order CONTROLLER_KINDS names them
     if spec.kind == "pid":
-        return PIDParams(g["kp_N_per_m"], g["ki_N_per_m_s"], g["kd_Ns_per_m"])
+        kp, kd, ki = g
+        return PIDParams(kp, ki, kd)
     if spec.kind == "niasa":  # play half-width: 2 encoder counts unless given (the simulator's default)
+        kp, kd, tau_d, sigma_hat, f_c_hat = g
         w = 2.0 * q if spec.play_half_width_m is None else spec.play_half_width_m
-        return NIASAParams(g["kp_N_per_m"], g["kd_Ns_per_m"], g["tau_d_s"], g["sigma_hat_N_per_m"], g["f_c_hat_N"],
-                           jnp.asarray(w), jnp.asarray(MIN_STEP_COUNTS * q))
-    return PVParams(g["kp_N_per_m"], g["kv_Ns_per_m"])
+        return NIASAParams(kp, kd, tau_d, sigma_hat, f_c_hat, jnp.asarray(w), jnp.asarray(MIN_STEP_COUNTS * q))
+    kp, kv = g
+    return PVParams(kp, kv)
 
 
 def _run(spec: _Spec, fparams, stage, cparams, ctrl0, plant0, ref, acc, force, offset, ff_mass, dt):
@@ -319,8 +337,8 @@ def replay(log: Any, plant: Plant, controller: ControllerSpec | None = None, *, 
     acc = np.zeros_like(ref)
     acc[1:-1] = (ref[2:] - 2 * ref[1:-1] + ref[:-2]) / dt**2
     st = start or Start()
-    f0 = float(np.clip(log.force[0] - plant.offset_N if st.friction_N is None else st.friction_N,
-                       -plant.friction.get("f_c_N", 0.0), plant.friction.get("f_c_N", 0.0)))
+    f_c = _point(plant_friction(plant).f_c_N)
+    f0 = float(np.clip(log.force[0] - plant.offset_N if st.friction_N is None else st.friction_N, -f_c, f_c))
     ctrl_spec = controller or ControllerSpec("pid", {"kp_N_per_m": 0.0, "kd_Ns_per_m": 0.0, "ki_N_per_m_s": 0.0})
     spec = _Spec(plant.model, "open_loop" if open_loop else ctrl_spec.kind, n_sub, open_loop and timing == "sampled")
     with jax.enable_x64(True):
@@ -447,22 +465,20 @@ def published_plant(metadata: Mapping[str, Mapping[str, str]], path: str, quantu
     model whose pre-rolling length $F_C/\\sigma$ is one encoder count (``sigma = F_C / q``).
     """
     st = metadata.get("stage", {})
-    keys = {"published_M_kg": "mass_kg", "published_Fv_Ns_per_m": "viscous_Ns_per_m", "published_Fc_N": "f_c_N",
-            "published_offset_N": "offset_N"}
-    vals = {}
-    for k, name in keys.items():
+    vals = []
+    for k in ("published_M_kg", "published_Fv_Ns_per_m", "published_Fc_N", "published_offset_N"):
         if k not in st:
             raise NiasaError(f"{path}: --compare published needs the metadata key 'stage.{k}' (the log has "
                              f"{', '.join(sorted(x for x in st if x.startswith('published_'))) or 'no published_* keys'})")
         try:
-            vals[name] = float(st[k])
+            vals.append(float(st[k]))
         except ValueError:
             raise NiasaError(f"{path}: metadata 'stage.{k}' must be a number, got {st[k]!r}") from None
+    mass, viscous, f_c, offset = vals
     if not quantum_m > 0:
         raise NiasaError(f"{path}: --compare published needs the encoder resolution (metadata stage.encoder_resolution_m)")
-    return Plant(source=f"{path} (published least squares)", model="dahl",
-                 friction={"sigma_N_per_m": vals["f_c_N"] / quantum_m, "f_c_N": vals["f_c_N"]},
-                 mass_kg=vals["mass_kg"], viscous_Ns_per_m=vals["viscous_Ns_per_m"], offset_N=vals["offset_N"],
+    return Plant(source=f"{path} (published least squares)", model="dahl", friction={"sigma_N_per_m": f_c / quantum_m, "f_c_N": f_c},
+                 mass_kg=mass, viscous_Ns_per_m=viscous, offset_N=offset,
                  reason="Coulomb friction as Dahl with sigma = F_C / encoder count")
 
 

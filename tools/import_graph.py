@@ -15,7 +15,11 @@ Prints, for niasa_jax/ and identification/:
   from a module that is not one;
 - configuration-key string subscripts: ``x["key"]`` / ``x.get("key")`` with ``key`` a section or a
   key of the study configuration (``niasa_jax`` config defaults), outside the TOML/JSON edge (the
-  modules that read and write those files, :data:`EDGE`).
+  modules that read and write those files, :data:`EDGE_SUFFIXES`).  Not counted, because the dict
+  is not the study configuration though a key shares a name with one of its keys: a subscript of a
+  log's metadata (``metadata[...]``, ``log.metadata.get(...)``, ``(metadata or {}).get(...)``: the
+  MCAP metadata records ``stage`` and ``controller`` describe the logged machine, strings by name,
+  not the study's sections) and the lines of the functions in :data:`NOT_CONFIG` (each with its reason).
 """
 
 from __future__ import annotations
@@ -32,6 +36,14 @@ PACKAGES = ("niasa_jax", "identification")
 # Where configuration dicts are read from and written to TOML/JSON (string keys belong there).
 EDGE_SUFFIXES = ("config.schema", "config.toml_io", "config.study", "config.plant",  # after the restructure
                  "niasa_jax.config", "niasa_jax.toml_io", "niasa_jax.study", "niasa_jax.plant")  # before
+
+# Functions (module.function) whose string subscripts are not the study configuration, and why.
+NOT_CONFIG = {
+    "identification.validate.read_controller": "reads a controller TOML file: its [controller] table is the logged "
+                                               "machine's controller (pid | niasa | position_velocity gains), not the study's",
+    "identification.fleet.drift_series": "a fleet window row's duration_s is the window's length (fleet.json), not move.duration_s",
+}
+_METADATA = re.compile(r"metadata(\s+or\s+\{\}\))?$")  # the receiver of a subscript of a log's metadata
 
 
 def modules() -> dict[str, Path]:
@@ -170,13 +182,27 @@ def config_keys() -> set[str]:
     raise SystemExit("no DEFAULTS found")
 
 
+def _not_config_lines(mod: str, text: str) -> set[int]:
+    """Line numbers of the module's functions named in :data:`NOT_CONFIG`."""
+    names = {f.rpartition(".")[2] for f in NOT_CONFIG if f.rpartition(".")[0] == mod}
+    if not names:
+        return set()
+    return {i for node in ast.walk(ast.parse(text)) if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.name in names
+            for i in range(node.lineno, (node.end_lineno or node.lineno) + 1)}
+
+
 def key_subscripts(mods: dict[str, Path], keys: set[str]) -> dict[str, int]:
     pat = re.compile(r"""(\[\s*|\.get\(\s*|\.pop\(\s*|\.setdefault\(\s*)["']([A-Za-z_0-9]+)["']""")
     out = {}
     for mod, path in mods.items():
         if is_cli(mod) or any(mod.endswith(s) for s in EDGE_SUFFIXES):
             continue
-        n = sum(1 for m in pat.finditer(path.read_text()) if m.group(2) in keys)
+        text = path.read_text()
+        skip = _not_config_lines(mod, text)
+        n = 0
+        for i, line in enumerate(text.splitlines(), 1):
+            if i not in skip:
+                n += sum(1 for m in pat.finditer(line) if m.group(2) in keys and not _METADATA.search(line[:m.start()]))
         if n:
             out[mod] = n
     return out
