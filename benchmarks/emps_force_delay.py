@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 
 from identification.fit import FitOptions, fit_logs  # noqa: E402
 from identification.mcap import encoder_quantum, load_log  # noqa: E402
-from identification.model import prepare  # noqa: E402
+from identification.inverse_dynamics import prepare  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 
 PUBLISHED = {"mass": 95.1089, "viscous": 203.5034, "f_c": 20.3935}  # data/README.md (LS, sgn model)

@@ -40,7 +40,7 @@ import identify_logs as L  # noqa: E402
 from identification.api import fit_with_drive  # noqa: E402
 from identification.fit import FitOptions  # noqa: E402
 from identification.mcap import load_log  # noqa: E402
-from identification.model import PARAM_NAMES as FIT_ORDER  # noqa: E402
+from identification.inverse_dynamics import PARAM_NAMES as FIT_ORDER  # noqa: E402
 from identification.report import analyse, interval_u, linearise, natural_interval  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 

@@ -35,7 +35,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from identification.fit import FitOptions, fit_logs, initial_guess, start_points, to_params  # noqa: E402
-from identification.model import PARAM_NAMES, residuals  # noqa: E402
+from identification.inverse_dynamics import PARAM_NAMES, residuals  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
 from niasa_jax.studies.logsim import simulate_log  # noqa: E402
 

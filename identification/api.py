@@ -29,13 +29,13 @@ from niasa_jax.errors import NiasaError
 
 from .mcap import StageLog, encoder_quantum, force_timing_of, load_log
 from .fit import physical
-from .model import DEFAULT_CUTOFF_FRACTION, PARAM_NAMES, Prepared, concatenate, decimate, prepare
+from .inverse_dynamics import DEFAULT_CUTOFF_FRACTION, PARAM_NAMES, Prepared, concatenate, decimate, prepare
 
 __all__ = ["Identification", "identify", "DEFAULT_CUTOFF_FRACTION", "APPROXIMATION_CUTOFF_RATIO", "DRIVE_CUTOFF_RATIOS", "METHODS",
            "drive_cutoffs", "fit_with_drive", "prerolling_resonance"]
 
 APPROXIMATION_CUTOFF_RATIO = 4.0 / 3.0  # the second fit's cutoff, for the intervals' approximation part
-#: the smooth drive's cutoff candidates, × the derivative cutoff (``identification.model``: drive
+#: the smooth drive's cutoff candidates, × the derivative cutoff (``identification.inverse_dynamics``: drive
 #: bandwidth); the fit keeps the one with the least squared force residual
 DRIVE_CUTOFF_RATIOS = (1.0, 1.5, 2.0, 8.0 / 3.0)
 MAX_CUTOFF_FRACTION = 0.45  # no cutoff (derivative or drive) above this fraction of the sample rate
@@ -286,13 +286,13 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
         optimizer: ``"lm"`` (default: Levenberg–Marquardt on the force residuals) or ``"adam_lbfgs"``
             (optax Adam, then L-BFGS, on their mean square; ``adam_steps`` Adam steps first);
             ``docs/identification.md`` compares them.
-        drive, play_counts: what drives the friction state (:func:`identification.model.prepare`).
+        drive, play_counts: what drives the friction state (:func:`identification.inverse_dynamics.prepare`).
         drive_cutoff_hz: low-pass cutoff of the smooth drive [Hz]; default: chosen per log, the one
             of :data:`DRIVE_CUTOFF_RATIOS` × the cutoff whose fit leaves the least squared force
             residual (:func:`fit_with_drive`; ``fit.drive`` in the result says which and why).
         decimate_by: keep every k-th sample after filtering.
         model_check: run the residual-structure check that can mark σ not identified.
-        models: friction-model candidates to compare on held-out moves (:mod:`identification.models`;
+        models: friction-model candidates to compare on held-out moves (:mod:`identification.model_choice`;
             names ``dahl, dahl_shape, lugre, maxwell_slip``, a list or a comma-separated string):
             adds ``models``, ``preferred_model``, ``preferred_reason``, ``heldout_split`` and the
             nominal block's ``friction`` and ``stage``; ``"dahl"`` scores the Dahl fit alone on
@@ -326,7 +326,7 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
               mapping) -> Identification:
     from .fit import FitOptions, fit_logs, fit_pooled, validate_options
     from .intervals import INTERVAL_METHODS
-    from .models import compare_models, heldout_masks, nominal_friction, parse_models
+    from .model_choice import compare_models, heldout_masks, nominal_friction, parse_models
     from .report import analyse, fit_block, log_summary, nominal_block
 
     t_start = time.perf_counter()
@@ -368,7 +368,7 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     fd = fit_with_drive(loaded, opts, cutoff_hz=cutoff_hz, drive_cutoff_hz=drive_cutoff_hz, approximation=approximation,
                         play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
     preps, main, alt, low, alts, lows = fd["preps"], fd["results"], fd["alt_results"], fd["low_results"], fd["alts"], fd["lows"]
-    folds = []  # the Dahl fit on each held-out fold's fitting moves (identification.models)
+    folds = []  # the Dahl fit on each held-out fold's fitting moves (identification.model_choice)
     if model_names is not None and "dahl" in model_names and len(preps) == 1:
         folds = [preps[0]._replace(traj=preps[0].traj._replace(weight=preps[0].traj.weight * w)) for w in heldout_masks(preps[0])[0]]
     # a batch of its own (the optimiser's stopping looks at the whole batch, and the main fit must not
@@ -428,7 +428,7 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
                         "diagnostics": a["diagnostics"], "method": "inverse_dynamics"}
     selection = None
     nominal_entry = entries[0] if len(entries) == 1 else pooled_entry
-    if model_names is not None and nominal_entry is not None:  # held-out model comparison (identification.models)
+    if model_names is not None and nominal_entry is not None:  # held-out model comparison (identification.model_choice)
         one = len(preps) == 1
         selection = compare_models(preps[0] if one else concatenate(preps), (alts[0] if one else concatenate(alts)) if alts else None,
                                    model_names, opts, interval=interval, dahl_entry=nominal_entry, dahl_folds=dahl_folds, verbose=verbose)

@@ -17,7 +17,7 @@ meaningless.  b enters the force linearly, so it is fitted as a signed linear co
 negative b is reported as what it is, a model error.
 
 Fixed parameters (``fixed``) replace the map's output, so their gradient is exactly zero.  The
-objective is the mean squared force residual (:func:`identification.model.loss`) divided by the
+objective is the mean squared force residual (:func:`identification.inverse_dynamics.loss`) divided by the
 mean squared force, so its value is the squared relative force error.
 
 Optimiser (``FitOptions.optimizer``): ``"lm"`` (default), Levenberg–Marquardt on the force
@@ -51,7 +51,7 @@ from niasa_jax.errors import NiasaError
 
 from niasa_jax.models.friction import Dahl
 
-from .model import PARAM_NAMES, ModelParams, Prepared, Trajectory, friction_branches, loss, pad_stack, smooth_average
+from .inverse_dynamics import PARAM_NAMES, ModelParams, Prepared, Trajectory, friction_branches, loss, pad_stack, smooth_average
 
 LOG_PARAMS = ("sigma", "f_c", "mass")
 OPTIMIZERS = ("lm", "adam_lbfgs")
@@ -182,7 +182,7 @@ def objective(theta: jax.Array, traj: Trajectory, scale: Scale, fit_mask: jax.Ar
 def pooled_objective(theta: jax.Array, trajs: Trajectory, scale: Scale, fit_mask: jax.Array, fixed: jax.Array) -> jax.Array:
     """One parameter set over a batch of logs: Σ weighted squared residuals / Σ weights / scale."""
     p = to_params(theta, scale, fit_mask, fixed)
-    from .model import residuals
+    from .inverse_dynamics import residuals
 
     r = jax.vmap(lambda tr: residuals(p, tr))(trajs)
     return jnp.sum(r * r) / jnp.maximum(jnp.sum(trajs.weight), 1.0) / scale.loss_scale

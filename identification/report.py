@@ -42,7 +42,7 @@ from .fit import FitOptions, FitResult, _reversal_starts, physical
 from .intervals import (INTERVAL_METHODS, Z975, autocorrelation_factor, bootstrap_weights, gauss_newton_cov,
                         jackknife_cov, sandwich_cov, t_quantile_975)
 from .mcap import count_reversals
-from .model import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
+from .inverse_dynamics import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
 from .structure import add_follows, features, fit_check, fit_check_reason, residual_follows, structure_check, verdict
 from .structure import summary as model_error_summary
 
@@ -64,7 +64,7 @@ def _np_traj(prep: Prepared):
 def counting_position(prep: Prepared, counts: float = 3.0) -> np.ndarray:
     """The encoder position through a play operator of ``counts`` encoder counts: its reversals
     are real reversals, not quantisation chatter or filter ripple (as in ``niasa inspect``)."""
-    from .model import play_operator
+    from .inverse_dynamics import play_operator
 
     return play_operator(prep.position, counts * prep.quantum_m)
 

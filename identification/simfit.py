@@ -1,7 +1,7 @@
 r"""Fit by simulation error (multiple shooting): the plant driven by the logged force, compared with
 the logged position over short windows whose initial states are fitted too.
 
-The inverse dynamic model (:mod:`identification.model`) differentiates a quantised position; when
+The inverse dynamic model (:mod:`identification.inverse_dynamics`) differentiates a quantised position; when
 the pre-rolling resonance $\sqrt{2\sigma/m}$ approaches the band a low-pass of the encoder can keep
 (σ = 16 N/µm on 1.2 kg: 820 Hz), the acceleration estimate loses it and the fit is biased whatever
 the cutoff, and an unlogged disturbance that moves the stage correlates the regressors with the
@@ -44,7 +44,7 @@ from niasa_jax.models.friction import friction_params
 from niasa_jax.engine.simulate import PlantState, StageParams, plant_substep
 
 from .intervals import sandwich_cov, t_quantile_975
-from .model import PARAM_NAMES, Prepared, friction_branches
+from .inverse_dynamics import PARAM_NAMES, Prepared, friction_branches
 
 LOG_PARAMS = ("sigma", "f_c", "mass")
 #: ridge of a window's 3x3 normal matrix, relative to its largest diagonal entry (see _local_damping)

@@ -69,7 +69,7 @@ def _dahl_force_and_starts(sigma, f_c, branch_dx, branch, disp):
     these shapes; eager scans would compile anew on each call)."""
     from niasa_jax.models.friction import Dahl
 
-    from .model import branch_starts, friction_branches
+    from .inverse_dynamics import branch_starts, friction_branches
 
     fp = Dahl.params(sigma, f_c)
     return (friction_branches(Dahl(), fp, branch_dx, branch, disp),
@@ -236,7 +236,7 @@ FIT_CHECK_REL_FORCE = 0.10
 FIT_CHECK_Z = 3.0  # the unexplained variance must exceed the threshold by this many standard errors
 #: variance of the residual's noise part per unit variance of white noise on the logged force: the
 #: residual compares Z[u] with the model, and Z is (u_{k-1} + u_k)/2 (zoh) or the (1, 10, 1)/12
-#: average (sampled), :mod:`identification.model`; the model itself never sees the logged force
+#: average (sampled), :mod:`identification.inverse_dynamics`; the model itself never sees the logged force
 NOISE_GAIN = {"zoh": 0.5, "sampled": (1.0 + 100.0 + 1.0) / 144.0}
 #: for that averaged white noise, the factors of the mean's variance (1 + 2Σρ) and of the mean
 #: square's (1 + 2Σρ²): zoh ρ₁ = 1/2; sampled ρ₁ = 20/102, ρ₂ = 1/102
@@ -323,7 +323,7 @@ def noise_band(force_timing: str, sample_rate_hz: float, cutoff_hz: float | None
     ``cutoff_hz`` (None: no low-pass).  Returns (gain, κ₁, κ₂): the variance per unit noise variance
     $\bar S$, and the factors of the mean's and the mean square's variance, $S(0)/\bar S$ and
     $\overline{S^2}/\bar S^2$ (Parseval: $\sum_\ell \rho_\ell = S(0)/\bar S$, $\sum_\ell \rho_\ell^2 = \overline{S^2}/\bar S^2$)."""
-    from .model import zero_phase_butterworth_gain
+    from .inverse_dynamics import zero_phase_butterworth_gain
 
     w = 2.0 * np.pi * np.fft.rfftfreq(n_grid, d=1.0)
     hz = np.cos(0.5 * w) ** 2 if force_timing == "zoh" else ((10.0 + 2.0 * np.cos(w)) / 12.0) ** 2
@@ -343,7 +343,7 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     The model predicts the force from the position low-passed at the derivative cutoff
     ``cutoff_hz`` [Hz]; force above it (the inertia of moves too short for the filter, the drive's
     answer to encoder counts) is left in the residual by construction, whatever the friction law.
-    So the residual is low-passed at the same cutoff (:func:`identification.model._lowpass`), and its
+    So the residual is low-passed at the same cutoff (:func:`identification.inverse_dynamics._lowpass`), and its
     variance $\hat v_r = \lVert r_{lp}\rVert^2/(N - k)$ is compared with the in-band floor
     $\hat v_0 = \hat s^2\,\bar S$ of white noise of the level :func:`force_noise_floor` finds
     (model-free) through the same average and filter (:func:`noise_band`).  The unexplained force
@@ -357,7 +357,7 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     used samples): a friction model that misses the force by more than that is not a nominal
     model, however many moves the log has.  ``follows`` (:func:`residual_follows`) names what the
     residual follows, for the reason."""
-    from .model import _lowpass
+    from .inverse_dynamics import _lowpass
 
     w = np.asarray(weight) > 0
     rr = np.asarray(r, np.float64) * w

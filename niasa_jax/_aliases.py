@@ -10,7 +10,9 @@ Not aliased: ``niasa_jax.montecarlo`` is the API function only (the engine is
 (``niasa_jax.config`` re-exports its schema's names), and ``niasa_jax.api`` is the runner
 (``niasa_jax.engine.runner``, whose public names are niasa_jax's).  In ``identification``, the module
 ``identification.logs`` is the package ``identification.mcap`` (its public names; the private ones
-moved into its modules).
+moved into its modules), ``identification.model`` (the force prediction) is
+``identification.inverse_dynamics`` and ``identification.models`` (the candidate friction forms
+scored on held-out moves) ``identification.model_choice``.
 """
 
 from __future__ import annotations
@@ -50,6 +52,8 @@ MOVED: dict[str, str] = {
     "niasa_jax.commands": "niasa_jax.cli.commands",
     "niasa_jax.commands.argtypes": "niasa_jax.cli.argtypes",
     "identification.logs": "identification.mcap",
+    "identification.model": "identification.inverse_dynamics",
+    "identification.models": "identification.model_choice",
 }
 
 

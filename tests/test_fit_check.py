@@ -12,7 +12,7 @@ import pytest
 import identification
 import independent_sim as S
 from identification.mcap import write_log
-from identification.model import _lowpass
+from identification.inverse_dynamics import _lowpass
 from identification.structure import (D3_GAIN, FIT_CHECK_REL_F_C, NOISE_GAIN, NOISE_KAPPA, fit_check, fit_check_reason,
                                       force_noise_floor, noise_band)
 
@@ -41,7 +41,7 @@ def test_noise_floor_of_white_noise_on_a_smooth_force():
 def test_noise_band_closed_forms_and_filtered_noise():
     """Without a low-pass, the spectrum's moments give the closed forms (zoh: gain 1/2, Σρ = 2,
     Σρ² = 3/2); with the derivative filter, the in-band gain is the variance of white noise averaged
-    and low-passed by identification.model (simulated, 400,000 samples)."""
+    and low-passed by identification.inverse_dynamics (simulated, 400,000 samples)."""
     for timing in ("zoh", "sampled"):
         g, k1, k2 = noise_band(timing, 8000.0, None)
         assert g == pytest.approx(NOISE_GAIN[timing], rel=1e-3)

@@ -1,4 +1,4 @@
-"""Tests of the identifier (identification.model / fit / report, ``niasa identify``).
+"""Tests of the identifier (identification.inverse_dynamics / fit / report, ``niasa identify``).
 
 Parameter recovery (the ``sims`` fixture) is measured on logs of tests/independent_sim.py, which
 shares no code with the package; the project's own simulator (``niasa_jax.logsim``) writes only the
@@ -18,7 +18,7 @@ import pytest
 
 import figcheck
 import independent_sim as S
-from identification import model as M
+from identification import inverse_dynamics as M
 from identification.fit import FitOptions, fit_logs, initial_guess, objective, to_params
 from identification.report import analyse, autocorrelation_factor, nominal_block
 from niasa_jax.studies.logsim import simulate_log
@@ -449,7 +449,7 @@ def test_numpy_zero_phase_lowpass_equals_scipy_filtfilt():
     """The identifier's own zero-phase Butterworth (no scipy at run time) against scipy's filtfilt."""
     import scipy.signal as ss
 
-    from identification.model import _lowpass
+    from identification.inverse_dynamics import _lowpass
 
     rng = np.random.default_rng(0)
     fs, n = 8000.0, 40000

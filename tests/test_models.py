@@ -1,4 +1,4 @@
-"""Tests of the friction-model comparison (identification.models, ``niasa identify --models``)."""
+"""Tests of the friction-model comparison (identification.model_choice, ``niasa identify --models``)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from identification import model as M
-from identification import models as MM
+from identification import inverse_dynamics as M
+from identification import model_choice as MM
 import reference_maxwell as RM
 from identification.fit import FitOptions
 from niasa_jax.models.friction import friction_params

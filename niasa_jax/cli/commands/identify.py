@@ -155,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
     if "pooled" in doc:
         print_table(f"pooled ({len(doc['logs'])} logs)", doc["pooled"])
     if "models" in doc:
-        from identification.models import print_models
+        from identification.model_choice import print_models
 
         print_models(doc)
     nb = doc["nominal"]

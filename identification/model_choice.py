@@ -1,7 +1,7 @@
 r"""Which friction model does the log follow?  Candidate forms fitted alike, scored on held-out moves.
 
 ``identify(..., models="dahl,dahl_shape,lugre,maxwell_slip")`` (``niasa identify --models``) fits
-every candidate with the inverse-dynamics machinery of :mod:`identification.model` /
+every candidate with the inverse-dynamics machinery of :mod:`identification.inverse_dynamics` /
 :mod:`identification.fit` — the same triangle-averaged force prediction
 $Z[u]_k = m\hat a_k + b\hat v_k + N[F_r]_k + u_0$, the same optimiser, the same parameter map for
 σ, F_C, m, b, u_0 — with the friction force $F_r$ computed by the **simulator's own friction models**
@@ -85,7 +85,7 @@ from niasa_jax.models.friction import MODELS, friction_params
 from .fit import (FitOptions, Problem, Scale, _compiled, _run, from_params, initial_guess, physical, semilinear_jacobian, start_points,
                   to_params)
 from .intervals import Z975, autocorrelation_factor
-from .model import PARAM_NAMES, PARAM_UNITS, Prepared, friction_branches, pad_stack, smooth_average
+from .inverse_dynamics import PARAM_NAMES, PARAM_UNITS, Prepared, friction_branches, pad_stack, smooth_average
 
 __all__ = ["CANDIDATES", "FOLDS", "Z_MARGIN", "compare_models", "heldout_masks", "nominal_friction", "parse_models",
            "predict_force"]
