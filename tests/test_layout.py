@@ -30,6 +30,25 @@ def test_no_circles_and_no_library_module_imports_the_cli():
     assert g.is_cli("niasa_jax.cli.x") and g.is_cli("identification.commands.log") and not g.is_cli("niasa_jax.engine.batch")
 
 
+def test_config_key_count_skips_log_metadata_and_the_named_functions_only(tmp_path):
+    """A log's metadata record named ``stage`` and the functions of NOT_CONFIG are not the study
+    configuration; a study dict subscripted by the same key is counted (the count can fail)."""
+    import ast
+
+    g = _graph()
+    src = tmp_path / "m.py"
+    src.write_text("def f(cfg, log, metadata):\n"
+                   "    a = metadata.get('stage', {})\n"
+                   "    b = (log.metadata or {}).get('stage', {})\n"
+                   "    return cfg['stage'], cfg.get('friction'), a, b\n")
+    assert g.key_subscripts({"identification.m": src}, {"stage", "friction"}) == {"identification.m": 2}
+    mods = g.modules()
+    for name in g.NOT_CONFIG:  # each names a function that exists
+        mod, _, fn = name.rpartition(".")
+        tree = ast.parse(mods[mod].read_text())
+        assert any(isinstance(n, ast.FunctionDef) and n.name == fn for n in ast.walk(tree)), name
+
+
 def test_montecarlo_is_the_function_and_no_module():
     import niasa_jax as nj
     from niasa_jax.engine.runner import montecarlo
