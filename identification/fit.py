@@ -21,7 +21,8 @@ objective is the mean squared force residual (:func:`identification.inverse_dyna
 mean squared force, so its value is the squared relative force error.
 
 Optimiser (``FitOptions.optimizer``): ``"lm"`` (default), Levenberg–Marquardt on the force
-residuals with the structured Jacobian of :func:`semilinear_jacobian` (:func:`_make_lm`), or
+residuals with the structured Jacobian of :func:`semilinear_jacobian` (:func:`_make_lm`; its step
+:func:`identification.lsq.damped_step`, shared with :mod:`identification.simfit`), or
 ``"adam_lbfgs"``: ``optax.adam`` for ``adam_steps`` steps (stopped early once no start improves the
 objective by more than ``adam_rtol`` over a chunk), then ``optax.lbfgs`` (zoom line search,
 ``optax.value_and_grad_from_state``) until the gradient norm falls below ``gtol`` or the relative
@@ -52,6 +53,7 @@ from niasa_jax.errors import NiasaError
 from niasa_jax.models.friction import Dahl
 
 from .inverse_dynamics import PARAM_NAMES, ModelParams, Prepared, Trajectory, friction_branches, loss, pad_stack, smooth_average
+from .lsq import damped_step
 
 LOG_PARAMS = ("sigma", "f_c", "mass")
 OPTIMIZERS = ("lm", "adam_lbfgs")
@@ -437,15 +439,6 @@ class LMState(NamedTuple):
     done: jax.Array  # bool: converged
 
 
-def _gauss_newton(grad: jax.Array, hess: jax.Array, lam: jax.Array | float = 0.0) -> jax.Array:
-    """Damped Gauss–Newton step −(H + λ diag H)⁻¹ g; directions the residuals do not see (a fixed
-    parameter: zero column) get H = 1 there and no step."""
-    d = jnp.diag(hess)
-    blind = d <= 0
-    h = hess + jnp.diag(blind.astype(hess.dtype))
-    return -jnp.linalg.solve(h + lam * jnp.diag(jnp.where(blind, 1.0, d)), grad)
-
-
 def _make_lm(jac: Callable, opts: FitOptions):
     """Initial-state and chunk functions of Levenberg–Marquardt for one start of ``jac(θ, *data)``.
 
@@ -471,7 +464,7 @@ def _make_lm(jac: Callable, opts: FitOptions):
             return (~s.done) & jnp.isfinite(s.value) & (s.it < jnp.minimum(stop, opts.max_iter))
 
         def body(s):
-            step = _gauss_newton(s.grad, s.hess, s.lam)
+            step = damped_step(s.grad, s.hess, s.lam)
             r, J = jac(s.theta + step, *data)
             v = r @ r
             predicted = -(2.0 * s.grad @ step + step @ s.hess @ step)
@@ -484,7 +477,7 @@ def _make_lm(jac: Callable, opts: FitOptions):
             value = jnp.where(ok, v, s.value)
             g = jnp.where(ok, g_new, s.grad)
             hess = jnp.where(ok, J.T @ J, s.hess)
-            gn = -g @ _gauss_newton(g, hess)  # what an undamped Gauss–Newton step would still gain
+            gn = -g @ damped_step(g, hess)  # what an undamped Gauss–Newton step would still gain
             gnorm = 2.0 * jnp.sqrt(g @ g)
             done = (gn <= opts.lm_tol * value) | (gnorm < opts.gtol) | (lam > 1e16)
             return LMState(theta, value, g, hess, jnp.maximum(lam, 1e-15), nu, gnorm, s.it + 1, done)

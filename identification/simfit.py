@@ -19,7 +19,7 @@ The global parameters θ (σ, F_C, m, b, offset; σ, F_C, m in log space) and al
 jointly by Levenberg–Marquardt: one forward-mode pass (``jax.jacfwd``, 8 tangents through the
 ``lax.scan`` of each window, vmapped over windows) gives every window's Jacobian, and the 3×3
 blocks of the local states are eliminated by their Schur complement, so a step costs one solve of
-a 5×5 system.  The start is the inverse-dynamics estimate.
+a 5×5 system (the damped step of :func:`identification.lsq.damped_step`, as the inverse-dynamics fit's).  The start is the inverse-dynamics estimate.
 
 Intervals: the cluster-robust sandwich of :mod:`identification.intervals` on the reduced
 (local-states-profiled) Jacobian, with the log's moves as clusters.  Substeps: enough for
@@ -45,6 +45,7 @@ from niasa_jax.engine.simulate import PlantState, StageParams, plant_substep
 
 from .intervals import sandwich_cov, t_quantile_975
 from .inverse_dynamics import PARAM_NAMES, Prepared, friction_branches
+from .lsq import damped_step
 
 LOG_PARAMS = ("sigma", "f_c", "mass")
 #: ridge of a window's 3x3 normal matrix, relative to its largest diagonal entry (see _local_damping)
@@ -316,9 +317,8 @@ def _schur_step(r, A, B, mask, lam_theta, lam_local):
     red = At_A - jnp.einsum("jik,jkl,jml->im", At_B, Ci, At_B)
     g = At_r - jnp.einsum("jik,jkl,jl->i", At_B, Ci, Bt_r)
     m = mask.astype(red.dtype)
-    red = red * m[:, None] * m[None, :] + jnp.diag(1.0 - m)
-    red = red + lam_theta * jnp.diag(jnp.diag(red))
-    dtheta = -jnp.linalg.solve(red, g * m) * m
+    red = red * m[:, None] * m[None, :] + jnp.diag(1.0 - m)  # a fixed parameter: H = 1 there, no step
+    dtheta = damped_step(g * m, red, lam_theta) * m
     dS = -jnp.einsum("jkl,jl->jk", Ci, Bt_r + jnp.einsum("jik,i->jk", At_B, dtheta))
     return dtheta, dS
 
