@@ -42,6 +42,12 @@ NOT_CONFIG = {
     "identification.validate.read_controller": "reads a controller TOML file: its [controller] table is the logged "
                                                "machine's controller (pid | niasa | position_velocity gains), not the study's",
     "identification.fleet.drift_series": "a fleet window row's duration_s is the window's length (fleet.json), not move.duration_s",
+    "niasa_jax.engine.stats.from_bytes": "a statistics file's own meta record (tolerances_nm of the bins it holds), "
+                                         "read back from the checkpoint's .npz, not the study",
+    "niasa_jax.plots.settling.traces_figure": "a trace's per-trial draw mass_error (an array over trials), not the "
+                                               "configuration key of the same name",
+    "niasa_jax.studies.experiment.describe_move": "a trace's per-trial draw mass_error (one move's value), not the "
+                                                  "configuration key of the same name",
 }
 _METADATA = re.compile(r"metadata(\s+or\s+\{\}\))?$")  # the receiver of a subscript of a log's metadata
 
