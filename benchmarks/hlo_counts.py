@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 
 from niasa_jax.config import load_config  # noqa: E402
 from niasa_jax.io_utils import write_json_atomic  # noqa: E402
-from niasa_jax.engine.batch import _compiled_chunk, _local_mesh, block_size, build_study, max_block_for  # noqa: E402
+from niasa_jax.engine.batch import _compiled_chunk, local_mesh, block_size, build_study, max_block_for  # noqa: E402
 
 NOT_COUNTED = {"parameter", "broadcast", "constant", "bitcast", "slice", "dynamic-slice", "reshape"}
 
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     cfg = load_config(overrides={"sim": {"precision": args.precision}})
     tol = jnp.asarray(np.asarray(cfg["sim"]["tolerances_nm"], dtype=float) * 1e-9)
-    mesh = _local_mesh(None)
+    mesh = local_mesh(None)
     P = jax.sharding.PartitionSpec
     sharded = jax.sharding.NamedSharding(mesh, P("trials"))
     replicated = jax.sharding.NamedSharding(mesh, P())

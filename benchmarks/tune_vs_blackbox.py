@@ -54,7 +54,7 @@ def surrogate_study(cfg, seed, trials, tol_m, n_taus=10):
     import numpy as np
 
     from niasa_jax.studies import tune as T
-    from niasa_jax.engine.batch import _local_mesh, build_study, make_trial
+    from niasa_jax.engine.batch import local_mesh, build_study, make_trial
     from niasa_jax.engine.simulate import simulate
 
     base = T.controller_values(cfg)
@@ -65,7 +65,7 @@ def surrogate_study(cfg, seed, trials, tol_m, n_taus=10):
     ideal_cfg["stage"]["encoder_resolution_m"] = 0.0
     exact_0 = [c["penalised_ms"] for c in T.exact_check(ideal_cfg, "niasa", settings, seed, trials, tol_m, 10**9)]
     study, dyn = build_study(cfg, "niasa")
-    mesh = _local_mesh(None)
+    mesh = local_mesh(None)
     idx = jax.device_put(jnp.arange(trials, dtype=jnp.uint32),
                          jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials")))
     rows = {"exact_quantised_ms": exact_q, "exact_ideal_encoder_ms": exact_0}

@@ -258,7 +258,7 @@ DAHL_POOLED = Problem(pooled_objective, pooled_residual_jacobian)
 # initial guess (host side)
 
 
-def _reversal_starts(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def reversal_starts(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Indices where the play-filtered position starts a new branch, and the new direction."""
     dx = np.diff(drive)
     idx = np.nonzero(dx)[0]
@@ -317,7 +317,7 @@ def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, 
 
     # σ from the half-way displacement after reversals from saturation
     fr = f - mass * a - visc * v - off
-    starts, dirs = _reversal_starts(prep.drive)
+    starts, dirs = reversal_starts(prep.drive)
     ends = np.append(starts[1:], len(f))
     # only reversals from a saturated branch (previous force at least half-way to -s F_C), in the weighted part
     ok = (starts >= 1) & (tr.weight[np.maximum(starts - 1, 0)] != 0) & (dirs * fr[np.maximum(starts - 1, 0)] <= -0.5 * fc)
@@ -527,7 +527,7 @@ def _aot(init, adam_chunk, lbfgs_chunk, theta0, data):
     return fns, time.perf_counter() - t0
 
 
-def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: str):
+def run_optimizer(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: str):
     """Drive the compiled chunks from the host with a progress line; returns the final OptState
     and the compile time [s]."""
     (init, adam_chunk, lbfgs_chunk), compile_s = _aot(init, adam_chunk, lbfgs_chunk, theta0, data)
@@ -565,7 +565,7 @@ def _run(init, adam_chunk, lbfgs_chunk, theta0, data, opts: FitOptions, label: s
 
 
 @functools.lru_cache(maxsize=16)  # the jitted closures are reused, so repeated fits do not recompile
-def _compiled(problem: Problem, opts: FitOptions, batch_axes: int):
+def compiled_optimizer(problem: Problem, opts: FitOptions, batch_axes: int):
     """Jitted (init, adam_chunk, chunk) of ``opts.optimizer`` for ``problem``, vmapped over starts
     (and logs when ``batch_axes``); ``adam_chunk`` is None for Levenberg–Marquardt."""
     if opts.optimizer == "lm":
@@ -603,9 +603,9 @@ def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from:
         th0 = np.stack([start_points(opts.starts, mask) for _ in preps])
     else:
         th0 = np.stack([warm_start(p, g, mask)[None, :] for p, g in zip(start_from, guesses)])
-    init, adam_chunk, lbfgs_chunk = _compiled(DAHL, opts, batch_axes=1)
+    init, adam_chunk, lbfgs_chunk = compiled_optimizer(DAHL, opts, batch_axes=1)
     data = (trajs, scales, jnp.asarray(mask), jnp.asarray(fixed))
-    st, compile_s = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"{len(preps)} log(s) x {opts.starts} start(s)")
+    st, compile_s = run_optimizer(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"{len(preps)} log(s) x {opts.starts} start(s)")
     values = np.asarray(st.value)
     seconds = time.perf_counter() - t0
     out = []
@@ -627,9 +627,9 @@ def fit_pooled(preps: list[Prepared], opts: FitOptions = FitOptions()) -> FitRes
                   float(np.mean([s.loss_scale for s in sc])))
     trajs = pad_stack([p.traj for p in preps])
     th0 = start_points(opts.starts, mask)
-    init, adam_chunk, lbfgs_chunk = _compiled(DAHL_POOLED, opts, batch_axes=0)
+    init, adam_chunk, lbfgs_chunk = compiled_optimizer(DAHL_POOLED, opts, batch_axes=0)
     data = (trajs, scale, jnp.asarray(mask), jnp.asarray(fixed))
-    st, compile_s = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"pooled fit of {len(preps)} logs")
+    st, compile_s = run_optimizer(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"pooled fit of {len(preps)} logs")
     return _result(st, (), np.asarray(st.value), scale, mask, fixed, p0, {"pooled": f"{len(preps)} logs"}, time.perf_counter() - t0,
                    compile_s)
 

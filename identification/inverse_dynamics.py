@@ -241,7 +241,7 @@ def zero_phase_butterworth_gain(n: int, fs: float, cutoff_hz: float, order: int 
         return 1.0 / (1.0 + ratio ** (2 * order))
 
 
-def _lowpass(x: np.ndarray, fs: float, cutoff_hz: float) -> np.ndarray:
+def lowpass(x: np.ndarray, fs: float, cutoff_hz: float) -> np.ndarray:
     """Zero-phase 4th-order Butterworth low-pass, done in the frequency domain with NumPy.
 
     Same gain as ``scipy.signal.filtfilt(*butter(4, fc))`` (tested against it: interior samples
@@ -317,7 +317,7 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     dt = 1.0 / fs
     for s0, s1 in segments:
         seg = x[s0:s1]
-        xf = _lowpass(seg - seg[0], fs, fc)
+        xf = lowpass(seg - seg[0], fs, fc)
         xs[s0:s1] = xf + seg[0]
         if s1 - s0 >= 3:
             v[s0 + 1:s1 - 1] = (xf[2:] - xf[:-2]) / (2.0 * dt)
@@ -341,7 +341,7 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
         if dc != fc:  # the drive's own bandwidth
             xd = np.empty(n)
             for s0, s1 in segments:
-                xd[s0:s1] = _lowpass(x[s0:s1] - x[s0], fs, dc) + x[s0]
+                xd[s0:s1] = lowpass(x[s0:s1] - x[s0], fs, dc) + x[s0]
         if drive == "smooth_play":
             xd = play_operator(xd, play_counts * quantum_m)
     else:

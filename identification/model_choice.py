@@ -82,7 +82,7 @@ from niasa_jax.config.study import FrictionSection
 from niasa_jax.errors import NiasaError
 from niasa_jax.models.friction import MODELS, friction_params
 
-from .fit import (FitOptions, Problem, Scale, _compiled, _run, from_params, initial_guess, physical, semilinear_jacobian, start_points,
+from .fit import (FitOptions, Problem, Scale, compiled_optimizer, run_optimizer, from_params, initial_guess, physical, semilinear_jacobian, start_points,
                   to_params)
 from .intervals import Z975, autocorrelation_factor
 from .inverse_dynamics import PARAM_NAMES, PARAM_UNITS, Prepared, friction_branches, pad_stack, smooth_average
@@ -298,8 +298,8 @@ def _fit(cand: Candidate, trajs: list, scales: list[CandScale], opts: FitOptions
     th0 = np.broadcast_to(th0, (len(trajs),) + th0.shape).copy()
     sc = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *scales)
     data = (pad_stack(trajs), sc, jnp.asarray(mask5), jnp.asarray(opts.fixed_values()))
-    init, adam_chunk, lbfgs_chunk = _compiled(_PROBLEMS[cand], opts, batch_axes=1)
-    st, compile_s = _run(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"model {cand.name}: {len(trajs)} fit(s)")
+    init, adam_chunk, lbfgs_chunk = compiled_optimizer(_PROBLEMS[cand], opts, batch_axes=1)
+    st, compile_s = run_optimizer(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"model {cand.name}: {len(trajs)} fit(s)")
     vals = np.asarray(st.value)
     vals = np.where(np.isfinite(vals), vals, np.inf)
     best = np.argmin(vals, axis=1)

@@ -38,7 +38,7 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
-from .fit import FitOptions, FitResult, _reversal_starts, physical
+from .fit import FitOptions, FitResult, reversal_starts, physical
 from .intervals import (INTERVAL_METHODS, Z975, autocorrelation_factor, bootstrap_weights, gauss_newton_cov,
                         jackknife_cov, sandwich_cov, t_quantile_975)
 from .mcap import count_reversals
@@ -75,7 +75,7 @@ def sigma_excitation(prep: Prepared, sigma: float, f_c: float) -> dict:
     and how many are small (the whole excursion to the next reversal < 3 F_C/σ)."""
     width = TRANSITION_WIDTHS * f_c / sigma if sigma > 0 else math.inf
     xc = counting_position(prep)
-    starts, dirs = _reversal_starts(xc)
+    starts, dirs = reversal_starts(xc)
     ends = np.append(starts[1:], xc.size)
     moving = np.concatenate([[False], np.diff(xc) != 0])
     resolved = small = 0
@@ -478,7 +478,7 @@ def plot_report(path: str, items: list[tuple[str, Prepared, np.ndarray]], *, max
         fr_meas = prep.traj.force - p[2] * prep.traj.acceleration - p[3] * prep.traj.velocity - p[4]
         ax = row[1]
         xc = counting_position(prep)
-        starts, dirs = _reversal_starts(xc)
+        starts, dirs = reversal_starts(xc)
         ends = np.append(starts[1:], xc.size)
         width = 6.0 * p[1] / p[0]
         cands = []

@@ -343,7 +343,7 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     The model predicts the force from the position low-passed at the derivative cutoff
     ``cutoff_hz`` [Hz]; force above it (the inertia of moves too short for the filter, the drive's
     answer to encoder counts) is left in the residual by construction, whatever the friction law.
-    So the residual is low-passed at the same cutoff (:func:`identification.inverse_dynamics._lowpass`), and its
+    So the residual is low-passed at the same cutoff (:func:`identification.inverse_dynamics.lowpass`), and its
     variance $\hat v_r = \lVert r_{lp}\rVert^2/(N - k)$ is compared with the in-band floor
     $\hat v_0 = \hat s^2\,\bar S$ of white noise of the level :func:`force_noise_floor` finds
     (model-free) through the same average and filter (:func:`noise_band`).  The unexplained force
@@ -357,12 +357,12 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     used samples): a friction model that misses the force by more than that is not a nominal
     model, however many moves the log has.  ``follows`` (:func:`residual_follows`) names what the
     residual follows, for the reason."""
-    from .inverse_dynamics import _lowpass
+    from .inverse_dynamics import lowpass
 
     w = np.asarray(weight) > 0
     rr = np.asarray(r, np.float64) * w
     band = cutoff_hz if (cutoff_hz and sample_rate_hz and cutoff_hz < 0.5 * sample_rate_hz) else None
-    r_lp = _lowpass(rr, float(sample_rate_hz), float(band)) if band else rr
+    r_lp = lowpass(rr, float(sample_rate_hz), float(band)) if band else rr
     ru, rf = r_lp[w], rr[w]
     n = max(ru.size, 1)
     vr = float(ru @ ru) / max(n - k, 1)

@@ -12,7 +12,7 @@ import pytest
 import identification
 import independent_sim as S
 from identification.mcap import write_log
-from identification.inverse_dynamics import _lowpass
+from identification.inverse_dynamics import lowpass
 from identification.structure import (D3_GAIN, FIT_CHECK_REL_F_C, NOISE_GAIN, NOISE_KAPPA, fit_check, fit_check_reason,
                                       force_noise_floor, noise_band)
 
@@ -51,7 +51,7 @@ def test_noise_band_closed_forms_and_filtered_noise():
     z = 0.5 * (n[1:] + n[:-1])
     for fs, fc in ((8000.0, 1200.0), (1000.0, 150.0)):
         g, k1, k2 = noise_band("zoh", fs, fc)
-        y = _lowpass(z, fs, fc)[1000:-1000]
+        y = lowpass(z, fs, fc)[1000:-1000]
         assert np.mean(y * y) == pytest.approx(g, rel=0.02), (fs, fc)
         yc = y - y.mean()
         rho = np.array([yc[l:] @ yc[:-l] for l in range(1, 400)]) / (yc @ yc)

@@ -449,7 +449,7 @@ def test_numpy_zero_phase_lowpass_equals_scipy_filtfilt():
     """The identifier's own zero-phase Butterworth (no scipy at run time) against scipy's filtfilt."""
     import scipy.signal as ss
 
-    from identification.inverse_dynamics import _lowpass
+    from identification.inverse_dynamics import lowpass
 
     rng = np.random.default_rng(0)
     fs, n = 8000.0, 40000
@@ -457,7 +457,7 @@ def test_numpy_zero_phase_lowpass_equals_scipy_filtfilt():
     x = 0.05 + 2e-3 * np.sin(2 * np.pi * 3 * t) + 1e-6 * rng.normal(size=n) + np.cumsum(rng.normal(size=n)) * 1e-8
     b, a = ss.butter(4, 800 / (fs / 2))
     ref = ss.filtfilt(b, a, x, padlen=15)
-    y = _lowpass(x, fs, 800.0)
+    y = lowpass(x, fs, 800.0)
     assert np.max(np.abs(y - ref)[200:-200]) < 1e-13  # measured 5.6e-16 on a 4 mm signal
     assert np.max(np.abs(y - ref)) < 1e-6  # ends: another padding rule, same scale as the noise
 

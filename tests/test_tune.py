@@ -13,7 +13,7 @@ import pytest
 from niasa_jax.studies import tune as T
 from niasa_jax.config import load_config
 from niasa_jax.errors import NiasaError
-from niasa_jax.engine.batch import _local_mesh, build_study
+from niasa_jax.engine.batch import local_mesh, build_study
 from niasa_jax.config.study import Study
 from niasa_jax.config.toml_io import dumps
 
@@ -44,7 +44,7 @@ def test_soft_settle_time_is_the_exact_time_without_shoulder_samples():
 def _objective_fn(controller, names, mode, trials=8):
     cfg = load_config(overrides=SHORT)
     study, dyn = build_study(cfg, controller)
-    mesh = _local_mesh(None)
+    mesh = local_mesh(None)
     fn = T.value_and_grad_fn(T.Objective(study, names, mode), mesh)
     idx = jax.device_put(jnp.arange(trials, dtype=jnp.uint32),
                          jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials")))

@@ -355,7 +355,7 @@ def _compiled_chunk(study: StaticStudy, mesh: jax.sharding.Mesh) -> Callable[...
     return _chunk_impl_flat
 
 
-def _local_mesh(devices: list[Any] | None) -> jax.sharding.Mesh:
+def local_mesh(devices: list[Any] | None) -> jax.sharding.Mesh:
     devs = devices if devices is not None else jax.local_devices()
     return jax.sharding.Mesh(np.array(devs), ("trials",))
 
@@ -401,7 +401,7 @@ class ChunkRunner:
     def __init__(self, study: StaticStudy, dyn: StudyNumbers, tolerances_m: np.ndarray, seed: int, chunk: int,
                  devices: list[Any] | None = None):
         self.study = study
-        self.mesh = _local_mesh(devices)
+        self.mesh = local_mesh(devices)
         unit = 2 * MIN_BLOCK * self.mesh.devices.size
         if chunk % unit:
             raise ValueError(f"chunk {chunk} is not a multiple of {unit} (2 x MIN_BLOCK x devices)")

@@ -240,11 +240,11 @@ def descend(study: Study | Mapping[str, Any], controller: str, names: tuple[str,
     checks)."""
     import optax
 
-    from ..engine.batch import _local_mesh, build_study
+    from ..engine.batch import local_mesh, build_study
 
     study = as_study(study)
     static, dyn = build_study(study, controller)
-    mesh = _local_mesh(None)
+    mesh = local_mesh(None)
     fn = value_and_grad_fn(Objective(static, names, mode), mesh)
     sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
     idx = jax.device_put(jnp.arange(trials, dtype=jnp.uint32), sharded)
