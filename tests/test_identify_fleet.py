@@ -134,6 +134,12 @@ def test_bad_fleet_options_are_one_line(machines, tmp_path, capsys):
     assert main(["identify", str(folder), "--out", str(tmp_path / "file")]) == 2
     assert "is a file" in capsys.readouterr().err
     assert main(["identify", str(tmp_path / "nothing-here"), "--fleet", "--out", str(tmp_path / "y")]) == 2
+    # a log that cannot be read is a failed row, the fleet is written, and the exit status says it is incomplete
+    only_broken = tmp_path / "broken-fleet"
+    only_broken.mkdir()
+    (only_broken / "b.mcap").write_bytes(b"not an MCAP file")
+    assert main(["identify", str(only_broken), "--out", str(tmp_path / "z"), "--no-plot", "--quiet"]) == 2
+    assert [r["status"] for r in json.loads((tmp_path / "z" / "fleet.json").read_text())["fleet"]["machines"]] == ["failed"]
     assert "no such file or folder" in capsys.readouterr().err
 
 

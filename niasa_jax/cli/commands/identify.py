@@ -238,4 +238,11 @@ def run_fleet(args: argparse.Namespace) -> int:
             fleet.plot_fleet(summary, plot)
     if plot is not None:
         print(f"wrote {plot}")
+    if not drift:
+        failed = [r["name"] for r in summary["machines"] if r.get("status") == "failed"]
+        if failed:  # the rest is written; a script sees that the fleet is incomplete
+            rest = "the other machines' results are written" if len(failed) < len(summary["machines"]) else "no other log"
+            raise NiasaError(f"{len(failed)} of {len(summary['machines'])} log(s) could not be identified "
+                             f"({', '.join(failed[:5])}{', …' if len(failed) > 5 else ''}): their rows in "
+                             f"{out / 'fleet.json'} say why; {rest}")
     return 0
