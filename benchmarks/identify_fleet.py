@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import numpy as np  # noqa: E402
 
-from niasa_jax.io_utils import write_json_atomic  # noqa: E402
+from niasa_jax.io_utils import replace_in_strings, write_json_atomic  # noqa: E402
 
 DAY_NS = 86_400 * 10**9
 
@@ -195,7 +195,7 @@ def main(argv=None) -> int:
             res.update(machine=machine(load), date=time.strftime("%Y-%m-%d"), seconds=time.perf_counter() - t0,
                        command=f"benchmarks/identify_fleet.py --logs {args.logs} --samples {args.samples} "
                                f"--counts {','.join(map(str, args.counts))} --processes {args.processes} --part scaling")
-            write_json_atomic(args.out, res)
+            write_json_atomic(args.out, replace_in_strings(res, {str(tmp): "<tmp>", str(ROOT): "<repo>"}))
             print(f"wrote {args.out}")
         if "figures" in parts:  # redraw the two figures from the example's results file (no fits)
             from identification import fleet
@@ -207,7 +207,7 @@ def main(argv=None) -> int:
             load = list(os.getloadavg())
             res = example(tmp)
             res.update(machine=machine(load), date=time.strftime("%Y-%m-%d"))
-            write_json_atomic(args.example_out, res)
+            write_json_atomic(args.example_out, replace_in_strings(res, {str(tmp): "<tmp>", str(ROOT): "<repo>"}))
             print(f"wrote {args.example_out}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

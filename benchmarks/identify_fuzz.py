@@ -215,7 +215,7 @@ def main(argv=None) -> int:
             rows.update({r["index"]: r for r in d["rows"]})
             secs += d["seconds"]
         rows = [rows[i] for i in sorted(rows)]
-        write_json_atomic(args.out, {"summary": summarise(rows), "rows": rows, "seconds": secs, "seed": args.seed, "merged": args.merge,
+        write_json_atomic(args.out, {"summary": summarise(rows), "rows": rows, "seconds": secs, "seed": args.seed, "merged": [os.path.basename(m) for m in args.merge],  # file names: no machine's paths
                                      "cpu_count": os.cpu_count()})
         print_table(summarise(rows), args.out)
         return 0

@@ -49,3 +49,17 @@ def savefig_atomic(fig: Any, path: str | os.PathLike[str], **kwargs: Any) -> Non
     fmt = path.suffix.lstrip(".") or "png"
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format=fmt, **kwargs)
+
+
+def replace_in_strings(value: Any, replacements: dict[str, str]) -> Any:
+    """``value`` (JSON-like: dicts, lists, strings, numbers) with every string's occurrences of each key
+    of ``replacements`` replaced by its value, e.g. ``{str(checkout): "<repo>", str(tmp): "<tmp>"}``
+    so that a results file names no machine's paths."""
+    if isinstance(value, dict):
+        return {k: replace_in_strings(v, replacements) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [replace_in_strings(v, replacements) for v in value]
+    if isinstance(value, str):
+        for old, new in replacements.items():
+            value = value.replace(old, new)
+    return value
