@@ -11,7 +11,6 @@ seed).  Writes benchmarks/results/paper_section5.json (temp file, then rename).
 from __future__ import annotations
 
 import datetime as dt
-import json
 import math
 import os
 import platform
@@ -46,9 +45,9 @@ def main() -> int:
            "host": platform.node(), "cores": os.cpu_count(), "e0_nm": p.e0 * 1e9, "dt_s": 1e-5, "tolerances_nm": TOLS,
            "cases": cases, "wall_s": time.perf_counter() - t0}
     out = ROOT / "benchmarks" / "results" / "paper_section5.json"
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(res, indent=2) + "\n")
-    tmp.replace(out)
+    from niasa_jax.io_utils import write_json_atomic
+
+    write_json_atomic(out, res)
     print(f"wrote {out}")
     return 0
 

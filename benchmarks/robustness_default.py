@@ -43,9 +43,10 @@ def main(argv: list[str] | None = None) -> int:
            "machine": {"loadavg_start": [load[0]], "loadavg_end": [load[-1]]}, "wall_s": wall,
            "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mib": ru.ru_maxrss / 1024.0, "robustness": doc}
     out = ROOT / "benchmarks" / "results" / "robustness.json"
-    tmp_out = out.with_suffix(".json.tmp")
-    tmp_out.write_text(json.dumps(res, indent=1) + "\n")
-    tmp_out.replace(out)
+    sys.path.insert(0, str(ROOT))
+    from niasa_jax.io_utils import write_json_atomic
+
+    write_json_atomic(out, res)
     print(f"{wall:.0f} s wall, {res['cpu_s']:.0f} s CPU, peak RSS {res['peak_rss_mib']:.0f} MiB; wrote {out}")
     return 0
 

@@ -62,9 +62,9 @@ def main(argv: list[str] | None = None) -> int:
            "date": dt.datetime.now(dt.timezone.utc).date().isoformat(), "host": platform.node(),
            "cores": os.cpu_count(), "machine": {"loadavg_start": [load[0]], "loadavg_end": [load[-1]]},
            "load_after_each": load, "runs": runs}
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(res, indent=2) + "\n")
-    tmp.replace(args.out)
+    from niasa_jax.io_utils import write_json_atomic
+
+    write_json_atomic(args.out, res)
     print(f"wrote {args.out}")
     return 0
 

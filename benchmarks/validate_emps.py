@@ -53,12 +53,10 @@ def main(argv: list[str] | None = None) -> int:
            "identify_wall_s": t_identify, "validate_wall_s": t_validate,
            "fit": {k: {"value": p["value"], "identified": p.get("identified")} for k, p in fit["parameters"].items()},
            "nominal_reason": fit["nominal"].get("reason"), "validate": v}
-    from niasa_jax.io_utils import replace_in_strings
+    from niasa_jax.io_utils import replace_in_strings, write_json_atomic
 
     res = replace_in_strings(res, {str(ROOT): "<repo>", str(tmp): "<tmp>"})  # no machine's paths in the results
-    tmp_out = args.out.with_suffix(".json.tmp")
-    tmp_out.write_text(json.dumps(res, indent=2) + "\n")
-    tmp_out.replace(args.out)
+    write_json_atomic(args.out, res)
     print(json.dumps(v.get("errors"), indent=1))
     print(f"wrote {args.out}")
     return 0

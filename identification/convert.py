@@ -21,7 +21,6 @@ Host-side code only: nothing here is traced by JAX.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 import re
 from collections.abc import Callable, Mapping, Sequence
@@ -30,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from niasa_jax.errors import NiasaError
+from niasa_jax.io_utils import file_sha256
 
 from .mcap import FORCE_TIMINGS, write_log
 
@@ -99,12 +99,6 @@ class Table:
         return NiasaError(f"{self.path}: no {self.word} {name!r} for the {role}; the file has {_list(self.names)}")
 
 
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -214,7 +208,7 @@ def _csv_table(path: str, columns: Sequence[str] | None, delimiter: str | None, 
             return None
         return (a - a[0]).astype(np.float64)
 
-    table = Table(path, "csv", names, "column", _sha256(path), get, lambda i: f"line {body[i][0]}", load, relative)
+    table = Table(path, "csv", names, "column", file_sha256(path), get, lambda i: f"line {body[i][0]}", load, relative)
     table.units = units
     return table
 
@@ -285,7 +279,7 @@ def _array_table(path: str, kind: str, arrays: dict[str, Any], why: dict[str, st
         a = a.reshape(-1).astype(np.int64)
         return (a - a[0]).astype(np.float64)
 
-    return Table(path, kind, names, "variable", _sha256(path), get, lambda i: f"index {i}", None, relative)
+    return Table(path, kind, names, "variable", file_sha256(path), get, lambda i: f"index {i}", None, relative)
 
 
 def _why(exc: BaseException) -> str:

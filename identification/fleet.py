@@ -45,6 +45,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from niasa_jax.errors import NiasaError
+from niasa_jax.io_utils import file_sha256
 
 __all__ = ["FLEET_PARAMS", "KEY_VERSION", "MAD_SCALE", "MIN_FLEET", "OUTLIER_K", "Task", "drift_series", "find_logs",
            "fleet_document", "fleet_summary", "format_drift_table", "format_fleet_table", "identify_drift", "identify_fleet",
@@ -95,13 +96,6 @@ def find_logs(items: Iterable[str | os.PathLike[str]]) -> list[str]:
     return out
 
 
-def file_sha256(path: str) -> str:
-    """SHA-256 of the file's bytes (read in 1 MiB blocks)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def task_key(log_sha256: str, options: Mapping[str, Any], window: tuple[int, int] | None) -> str:

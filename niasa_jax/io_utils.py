@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
@@ -63,3 +64,12 @@ def replace_in_strings(value: Any, replacements: dict[str, str]) -> Any:
         for old, new in replacements.items():
             value = value.replace(old, new)
     return value
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """SHA-256 of the file's bytes (read in 1 MiB blocks), hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
