@@ -497,7 +497,13 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
         e["identified"] = bool(math.isfinite(rel) and rel <= 0.5)
         if not e["identified"]:
             e["reason"] = f"simulation error: 95% interval too wide (relative half-width {rel:.3g} > 0.5)"
-    return {"parameters": params, "start": {JSON_NAMES[n]: float(v) for n, v in zip(PARAM_NAMES, p0)},
+    from .simfit import fit_check as sim_fit_check
+    from .structure import force_noise_floor
+
+    raw = prep.raw_force if prep.raw_force is not None else prep.traj.force
+    check = sim_fit_check(sres.moments, force_noise_floor(raw, prep.traj.weight, prep.force_timing), float(sres.params[0]),
+                          float(sres.params[1]), prep.quantum_m if prep.quantum_m > 0 else 1e-9) if sres.moments else None
+    return {"parameters": params, "start": {JSON_NAMES[n]: float(v) for n, v in zip(PARAM_NAMES, p0)}, "fit_check": check,
             "fit": {"rms_counts": sres.rms_counts, "iterations": sres.iterations, "converged": sres.converged, "windows": sres.windows,
                     "window_samples": sres.window, "substeps": sres.substeps, "seconds": sres.seconds, "compile_seconds": sres.compile_seconds,
                     "windows_misfit": int(np.sum(sres.window_rms > 1.0))}}
@@ -553,25 +559,31 @@ def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
         if not e["identified"]:
             cur["reason"] = e["reason"]
             cur["failed_checks"] = ["simulation_error.interval_width"]
+    from .simfit import fit_check_reason
+
     entry["method"] = "simulation_error"
-    why = _simulation_inconsistency(entry["inverse_dynamics"]["parameters"], sim["parameters"])
     fit = sim.get("fit", {})
-    if not why and not fit.get("converged", True):
-        # measured (benchmarks/identify_fit_check.py --rates 1000): unconverged fits were usable with sigma
-        # -7 ... +12 % on 13 of 24 correct-model 1 kHz logs; a value that may be that far off is no nominal model
-        why = (f"the fit stopped at its {fit.get('iterations')} iterations without converging (rms {fit.get('rms_counts', math.nan):.3g} "
-               "encoder counts over its windows): its values are reported, not certified")
-    if not why and not CERTIFY_SIMULATION_ERROR:
-        why = ("no check of the simulation-error fit's misfit against the log's noise exists yet, and this fit check "
-               "cannot judge a rate-limited log (wrong friction laws at 1 kHz converged to sigma -16 ... -50 %): its values "
-               "are reported, not certified")
+    check = sim.get("fit_check")
+    # the gates in order; the first that fails gives the reason (all are recorded)
+    gates = {"consistency": _simulation_inconsistency(entry["inverse_dynamics"]["parameters"], sim["parameters"]),
+             # measured (benchmarks/identify_fit_check.py --rates 1000): unconverged fits were usable with sigma
+             # -7 ... +12 % on 13 of 24 correct-model 1 kHz logs; a value that may be that far off is no nominal model
+             "converged": None if fit.get("converged", True) else
+             (f"the fit stopped at its {fit.get('iterations')} iterations without converging (rms {fit.get('rms_counts', math.nan):.3g} "
+              "encoder counts over its windows): its values are reported, not certified"),
+             "fit_check": None if not check or check["passed"] else fit_check_reason(check),
+             "certified": None if CERTIFY_SIMULATION_ERROR else
+             ("simulation-error fits are not certified (identification.api.CERTIFY_SIMULATION_ERROR): its values are reported, "
+              "not certified")}
+    sim["gates"] = {k: v is None for k, v in gates.items()}
+    failed, why = next(((k, v) for k, v in gates.items() if v is not None), (None, None))
     if why:  # the friction values of a fit that contradicts what the log resolves are not a nominal model
         for name in ("sigma", "f_c"):
             cur = entry["parameters"].get(name)
             if cur is not None and not cur.get("fixed"):
                 cur["identified"] = False
                 cur["reason"] = f"simulation error: {why}"
-                cur["failed_checks"] = list(cur.get("failed_checks", [])) + ["simulation_error.consistency"]
+                cur["failed_checks"] = list(cur.get("failed_checks", [])) + [f"simulation_error.{failed}"]
         sim["consistency"] = {"passed": False, "reason": why}
     else:
         sim["consistency"] = {"passed": True}

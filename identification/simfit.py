@@ -101,6 +101,7 @@ class SimFitResult(NamedTuple):
     ref: dict  # linear-parameter references (viscous, offset) of the u coordinates
     starts: np.ndarray  # first sample of each window, (J,)
     window_rms: np.ndarray  # rms position error of each window [counts], (J,)
+    moments: dict | None = None  # the fit check's sums (misfit_moments), None if not computed
 
 
 def choose_windows(prep: Prepared, window: int, max_windows: int, sliding: np.ndarray | None = None,
@@ -279,12 +280,17 @@ def _compiled(spec: _Spec):
         S, c = jax.vmap(one)(dz)
         return S[jnp.argmin(c)]
 
+    def force_jac_j(theta, s, win_j, maps):
+        """d residual / d logged force of one window [counts/N], (W + 1, W + 1)."""
+        return jax.jacfwd(lambda f: res_j(theta, s, win_j._replace(force=f), maps))(win_j.force)
+
     over = functools.partial(jax.vmap, in_axes=(None, 0, 0, None))
+    force_jac = jax.jit(over(force_jac_j))
     grid = jax.jit(jax.vmap(grid_j, in_axes=(None, 0, None, None)))
     costs = jax.jit(lambda theta, S, win, maps: jnp.sum(over(res_j)(theta, S, win, maps) ** 2, axis=1))
     jac = jax.jit(over(jac_j))
     local = jax.jit(jax.vmap(local_j, in_axes=(None, 0, 0, 0, None, None)), static_argnums=5)
-    return costs, jac, local, grid
+    return costs, jac, local, grid, force_jac
 
 
 def _local_damping(BtB: jax.Array, lam: jax.Array) -> jax.Array:
@@ -360,7 +366,7 @@ def fit_simulation(prep: Prepared, p0: np.ndarray, mask: np.ndarray, opts: SimFi
     maps = _Maps(*(jnp.asarray(a) for a in (p0, du, np.array([n in LOG_PARAMS for n in PARAM_NAMES]), np.asarray(mask, bool),
                                               q, q * fs, 1.0 / fs)))
     spec = _Spec(opts.friction, int(S_sub), int(opts.window), prep.force_timing == "sampled")
-    costs_fn, jac_fn, local_fn, grid_fn = _compiled(spec)
+    costs_fn, jac_fn, local_fn, grid_fn, force_jac_fn = _compiled(spec)
     win = jax.tree.map(jnp.asarray, win_np)
     theta = jnp.zeros(5)
     J = starts.size
@@ -412,10 +418,109 @@ def fit_simulation(prep: Prepared, p0: np.ndarray, mask: np.ndarray, opts: SimFi
     rows_blocks = np.repeat(blocks, opts.window + 1)
     cov, dof = sandwich_cov(Jr.reshape(-1, len(idx)), r_np.reshape(-1), rows_blocks)
     n = r_np.size
+    moments = misfit_moments(r_np, B_np, _chunked(force_jac_fn, theta, S, win, maps), np.asarray(win_np.position) / q)
     return SimFitResult(params=p, cost=c / n, rms_counts=math.sqrt(c / n), iterations=it, converged=converged,
                         seconds=time.perf_counter() - t_start, compile_seconds=compile_s, windows=int(starts.size),
                         window=opts.window, substeps=int(S_sub), cov_u=cov, dof=dof,
-                        fitted=tuple(PARAM_NAMES[i] for i in idx), ref=ref, starts=starts, window_rms=window_rms)
+                        fitted=tuple(PARAM_NAMES[i] for i in idx), ref=ref, starts=starts, window_rms=window_rms,
+                        moments=moments)
+
+
+#: chunk of windows whose force Jacobians are computed at once (bounds the memory at 8 kHz: 65 x 65 each)
+FORCE_JAC_CHUNK = 256
+
+
+def _chunked(force_jac_fn, theta, S, win: Windows, maps: _Maps):
+    """The windows' force Jacobians d r / d u [counts/N], ``FORCE_JAC_CHUNK`` windows at a time
+    (the last chunk padded with its last window, so one program serves every chunk): yields
+    (first window, (c, W + 1, W + 1))."""
+    J = int(S.shape[0])
+    for a in range(0, J, FORCE_JAC_CHUNK):
+        idx = np.minimum(np.arange(a, a + FORCE_JAC_CHUNK), J - 1)
+        G = force_jac_fn(theta, S[idx], jax.tree.map(lambda v: v[idx], win), maps)
+        yield a, np.asarray(G)[: min(FORCE_JAC_CHUNK, J - a)]
+
+
+def misfit_moments(r: np.ndarray, B: np.ndarray, G_chunks, x: np.ndarray) -> dict:
+    r"""Sums the simulation-error fit check (:func:`fit_check`) needs, from the residual ``r``
+    (J, n) [counts], the local states' Jacobian ``B`` (J, n, 3), the force Jacobians ``G``
+    (:func:`_chunked`, (J, n, n) [counts/N]) and the windows' encoder positions ``x`` (J, n) [counts].
+
+    Under the model the residual of window j is $r_j = M_j(e_j + G_j \nu_j)$: encoder quantisation
+    $e$ (variance 1/12 count², white) and the logged force's white noise $\nu$ (variance $s^2$) driven
+    through the plant, less what the window's own initial state absorbs ($M_j = I - P_{B_j}$, the
+    residual maker of its 3 local states; the 5 global parameters, shared by all windows, are
+    neglected).  So $E\,r_j^\top r_j = \mathrm{tr} M_j/12 + s^2 \lVert M_jG_j\rVert_F^2$ and, Gaussian,
+    $\mathrm{Var} = 2\,\mathrm{tr}(C_j^2)$ with $C_j = M_j/12 + s^2 (M_jG_j)(M_jG_j)^\top$.  Returned: the
+    residual's sum of squares ``T``, samples ``N``, ``A0`` = Σ tr M, ``A1`` = Σ ‖MG‖², ``A2`` =
+    Σ ‖(MG)ᵀMG‖²_F (so E T = A0/12 + s² A1, Var T = 2 (A0/144 + s² A1/6 + s⁴ A2)), and the windows'
+    rms position about their means ``motion_rms_counts``."""
+    r = np.asarray(r, np.float64)
+    A0 = A1 = A2 = 0.0
+    for a, G in G_chunks:
+        Bc = np.asarray(B[a: a + G.shape[0]], np.float64)
+        U, sv, _ = np.linalg.svd(Bc, full_matrices=False)
+        keep = sv > 1e-10 * np.max(sv, axis=1, keepdims=True)
+        Q = U * keep[:, None, :]
+        MG = G - np.einsum("jnk,jmk,jml->jnl", Q, Q, G)
+        A0 += float(G.shape[0] * G.shape[1] - keep.sum())
+        A1 += float(np.sum(MG * MG))
+        H = np.einsum("jni,jnk->jik", MG, MG)
+        A2 += float(np.sum(H * H))
+    xc = np.asarray(x, np.float64) - np.mean(x, axis=1, keepdims=True)
+    return {"T": float(np.sum(r * r)), "N": int(r.size), "A0": A0, "A1": A1, "A2": A2,
+            "motion_rms_counts": float(np.sqrt(np.mean(xc * xc)))}
+
+
+#: the simulation-error fit check's threshold: the position misfit beyond what quantisation and the
+#: force noise explain, as the friction force σ̂·misfit, rms, relative to F̂_C (chosen by measurement,
+#: ``benchmarks/identify_fit_check.py --rates 1000,2000`` and its 1 kHz wrong-model effects)
+FIT_CHECK_REL_F_C = 0.01
+FIT_CHECK_Z = 3.0  # the misfit's sum of squares must exceed the floor by this many standard errors
+
+
+def fit_check(moments: dict, noise: dict, sigma: float, f_c: float, quantum_m: float) -> dict:
+    r"""The absolute verdict of a simulation-error fit (``simulation_error.fit_check``): does the
+    windows' position residual exceed what the log allows without the model?
+
+    The floor is :func:`misfit_moments`' expectation with the force noise $s$ estimated from the
+    logged force alone (``noise``: :func:`identification.structure.force_noise_floor`, its third
+    differences).  The unexplained misfit $\hat e = \sqrt{\max(T - ET, 0)/N}$ counts has the lower
+    bound $\hat e_- = \sqrt{\max(T - ET - z\,\mathrm{se}, 0)/N}$, se the residual's standard deviation
+    under the model and the floor's own (the noise estimate's standard error) in quadrature, $z$ =
+    :data:`FIT_CHECK_Z`.  As a force, $\hat\sigma q \hat e_-$ (the pre-rolling stiffness turns a
+    position error into a friction-force error), relative to $\hat F_C$, against
+    :data:`FIT_CHECK_REL_F_C`: the same unit and size as the inverse-dynamics fit check's."""
+    s = float(noise.get("noise_std_N", 0.0))
+    s2 = s * s
+    rel_se = noise["floor_se_N2"] / noise["floor_N2"] if noise.get("floor_N2", 0.0) > 0 else 0.0
+    T, N, A0, A1, A2 = (moments[k] for k in ("T", "N", "A0", "A1", "A2"))
+    E = A0 / 12.0 + s2 * A1
+    var = 2.0 * (A0 / 144.0 + s2 * A1 / 6.0 + s2 * s2 * A2)
+    se = math.hypot(math.sqrt(max(var, 0.0)), s2 * A1 * rel_se)
+    excess = T - E
+    scale = abs(float(sigma)) * float(quantum_m) / max(abs(float(f_c)), 1e-300)  # F_C per count of misfit
+    e = math.sqrt(max(excess, 0.0) / max(N, 1))
+    lo = math.sqrt(max(excess - FIT_CHECK_Z * se, 0.0) / max(N, 1))
+    refuse = bool(lo * scale > FIT_CHECK_REL_F_C)
+    return {"method": ("windows' position residual against the floor of encoder quantisation and the logged force's noise "
+                       "(estimated from its third differences, model-free) driven through the fitted plant"),
+            "statistic": "unexplained_force_rms_rel_f_c", "value": e * scale, "lower_bound": lo * scale, "threshold": FIT_CHECK_REL_F_C,
+            "z": FIT_CHECK_Z, "verdict": "model does not explain the log" if refuse else "pass", "passed": not refuse,
+            "residual_rms_counts": math.sqrt(T / max(N, 1)), "floor_rms_counts": math.sqrt(max(E, 0.0) / max(N, 1)),
+            "quantisation_floor_rms_counts": math.sqrt(A0 / 12.0 / max(N, 1)), "unexplained_rms_counts": e,
+            "misfit_ratio": T / E if E > 0 else math.inf, "excess_z": excess / se if se > 0 else math.inf,
+            "force_noise_std_N": s, "motion_rms_counts": moments.get("motion_rms_counts"), "samples": int(N),
+            "moments": {k: moments[k] for k in ("T", "N", "A0", "A1", "A2")}, "noise_floor_rel_se": rel_se,
+            "inputs": {"sigma": float(sigma), "f_c": float(f_c), "quantum_m": float(quantum_m)}}
+
+
+def fit_check_reason(check: dict) -> str:
+    """The one-line reason σ and F_C are not identified when :func:`fit_check` refuses."""
+    return (f"model does not explain the log (simulation-error fit check: position residual rms {check['residual_rms_counts']:.3g} "
+            f"counts against a floor of {check['floor_rms_counts']:.3g} counts from quantisation and the logged force's noise "
+            f"({check['force_noise_std_N']:.3g} N, from the force alone); unexplained {check['unexplained_rms_counts']:.3g} counts, "
+            f"as sigma x misfit {check['value']:.1%} of F_C, at least {check['lower_bound']:.1%} (threshold {check['threshold']:.0%}))")
 
 
 def intervals(res: SimFitResult) -> dict[str, tuple[float, float]]:

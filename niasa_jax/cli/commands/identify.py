@@ -124,6 +124,13 @@ def print_table(label: str, entry: dict, file=None) -> None:
         for name, e in sim["parameters"].items():
             if not entry["parameters"][name].get("fixed"):
                 print(f"  {name:<13}{_fmt(e)}", file=file)
+        sc = sim.get("fit_check")
+        if sc:
+            print(f"  simulation-error fit check: position residual rms {sc['residual_rms_counts']:.3g} counts, floor "
+                  f"{sc['floor_rms_counts']:.3g} counts (quantisation and the logged force's noise {sc['force_noise_std_N']:.3g} N), "
+                  f"unexplained {sc['unexplained_rms_counts']:.3g} counts = {sc['value']:.2%} of F_C as sigma x misfit (at least "
+                  f"{sc['lower_bound']:.2%}; threshold {sc['threshold']:.0%}): {'pass' if sc['passed'] else 'the model does NOT explain the log'}",
+                  file=file)
         if sim.get("disagree"):
             print(f"  the two methods disagree on: {', '.join(sim['disagree'])}", file=file)
 
