@@ -498,10 +498,10 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
         if not e["identified"]:
             e["reason"] = f"simulation error: 95% interval too wide (relative half-width {rel:.3g} > 0.5)"
     from .simfit import fit_check as sim_fit_check
-    from .structure import force_noise_floor
+    from .simfit import force_noise
 
     raw = prep.raw_force if prep.raw_force is not None else prep.traj.force
-    check = sim_fit_check(sres.moments, force_noise_floor(raw, prep.traj.weight, prep.force_timing), float(sres.params[0]),
+    check = sim_fit_check(sres.moments, force_noise(raw, prep.traj.weight), float(sres.params[0]),
                           float(sres.params[1]), prep.quantum_m if prep.quantum_m > 0 else 1e-9) if sres.moments else None
     return {"parameters": params, "start": {JSON_NAMES[n]: float(v) for n, v in zip(PARAM_NAMES, p0)}, "fit_check": check,
             "fit": {"rms_counts": sres.rms_counts, "iterations": sres.iterations, "converged": sres.converged, "windows": sres.windows,

@@ -472,6 +472,37 @@ def misfit_moments(r: np.ndarray, B: np.ndarray, G_chunks, x: np.ndarray) -> dic
             "motion_rms_counts": float(np.sqrt(np.mean(xc * xc)))}
 
 
+#: MAD of a standard normal: a Gaussian's std is 1.4826 x its median absolute deviation
+MAD_NORMAL = 1.4826
+D3_GAIN = 20.0  # Var(Δ³n) / Var(n) for white n: 1 + 9 + 9 + 1
+
+
+def force_noise(force: np.ndarray, weight: np.ndarray) -> dict:
+    r"""The logged force's white-noise level estimated **without the model**, robustly, from its
+    third differences: $\hat s = 1.4826\,\mathrm{median}|\Delta^3 u| / \sqrt{20}$ over runs of
+    four used samples.  The mean square of :func:`identification.structure.force_noise_floor`
+    counts the controller's own fast force (a move's start, a feedforward step at 1 kHz) as noise:
+    measured on the fit check's 1 kHz µm-move logs, 0.028 N on a noise-free log and 0.030 N on a
+    0.01 N one, a floor 3x too high; that force is large on a few samples only, and the median
+    ignores it (0.0001 N and 0.0103 N there; 0.0101 N on a 0.01 N settle-and-dwell log).
+    Returns ``noise_std_N`` and ``floor_N2``/``floor_se_N2`` (s² and its standard error: the MAD's
+    asymptotic variance 1.36 s²/n of the std, × the third differences' autocorrelation factor)."""
+    f = np.asarray(force, np.float64)
+    used = np.asarray(weight) > 0
+    if f.size < 8:
+        return {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": 0, "estimator": "mad_third_difference"}
+    d3 = f[3:] - 3.0 * f[2:-1] + 3.0 * f[1:-2] - f[:-3]
+    d = d3[used[3:] & used[2:-1] & used[1:-2] & used[:-3]]
+    if d.size < 8:
+        return {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": int(d.size), "estimator": "mad_third_difference"}
+    sd = MAD_NORMAL * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(D3_GAIN)
+    # Δ³ of white noise: correlations -15/20, 6/20, -1/20 at lags 1..3; Σρ² = (225 + 36 + 1)/400
+    rho2 = (225.0 + 36.0 + 1.0) / 400.0
+    rel_sd = math.sqrt(1.36 * (1.0 + 2.0 * rho2) / d.size)
+    return {"noise_std_N": sd, "floor_N2": sd * sd, "floor_se_N2": sd * sd * 2.0 * rel_sd, "samples": int(d.size),
+            "estimator": "mad_third_difference"}
+
+
 #: the simulation-error fit check's threshold: the position misfit beyond what quantisation and the
 #: force noise explain, as the friction force σ̂·misfit, rms, relative to F̂_C (chosen by measurement,
 #: ``benchmarks/identify_fit_check.py --rates 1000,2000`` and its 1 kHz wrong-model effects)
@@ -484,8 +515,7 @@ def fit_check(moments: dict, noise: dict, sigma: float, f_c: float, quantum_m: f
     windows' position residual exceed what the log allows without the model?
 
     The floor is :func:`misfit_moments`' expectation with the force noise $s$ estimated from the
-    logged force alone (``noise``: :func:`identification.structure.force_noise_floor`, its third
-    differences).  The unexplained misfit $\hat e = \sqrt{\max(T - ET, 0)/N}$ counts has the lower
+    logged force alone (``noise``: :func:`force_noise`, the robust scale of its third differences).  The unexplained misfit $\hat e = \sqrt{\max(T - ET, 0)/N}$ counts has the lower
     bound $\hat e_- = \sqrt{\max(T - ET - z\,\mathrm{se}, 0)/N}$, se the residual's standard deviation
     under the model and the floor's own (the noise estimate's standard error) in quadrature, $z$ =
     :data:`FIT_CHECK_Z`.  As a force, $\hat\sigma q \hat e_-$ (the pre-rolling stiffness turns a
@@ -504,7 +534,7 @@ def fit_check(moments: dict, noise: dict, sigma: float, f_c: float, quantum_m: f
     lo = math.sqrt(max(excess - FIT_CHECK_Z * se, 0.0) / max(N, 1))
     refuse = bool(lo * scale > FIT_CHECK_REL_F_C)
     return {"method": ("windows' position residual against the floor of encoder quantisation and the logged force's noise "
-                       "(estimated from its third differences, model-free) driven through the fitted plant"),
+                       "(the robust scale of its third differences, model-free) driven through the fitted plant"),
             "statistic": "unexplained_force_rms_rel_f_c", "value": e * scale, "lower_bound": lo * scale, "threshold": FIT_CHECK_REL_F_C,
             "z": FIT_CHECK_Z, "verdict": "model does not explain the log" if refuse else "pass", "passed": not refuse,
             "residual_rms_counts": math.sqrt(T / max(N, 1)), "floor_rms_counts": math.sqrt(max(E, 0.0) / max(N, 1)),

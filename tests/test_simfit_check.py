@@ -63,3 +63,34 @@ def test_verdict_passes_noise_and_measures_a_misfit():
     assert abs(bad["unexplained_rms_counts"] / 40.0 - 1.0) < 0.05, bad
     assert bad["value"] == pytest.approx(bad["unexplained_rms_counts"] * sigma * q / f_c, rel=1e-12)
     assert bad["lower_bound"] > FIT_CHECK_REL_F_C
+
+
+def test_force_noise_is_robust_to_the_controllers_fast_force():
+    """The model-free noise estimate (identification.simfit.force_noise): white noise of 0.01 N on a
+    smooth force plus steps (a move's start at 1 kHz) on a fraction p of the samples.  A step
+    touches 4 third differences; with a fraction e = 1 - (1 - p)^4 of them far out, the median
+    absolute deviation moves to the normal quantile of (1 + 1/(2(1 - e)))/2: the estimate is high
+    by that closed form (2.3 % at p = 0.5 %, 10 % at 2 %), never low; the mean square
+    (structure.force_noise_floor) counts the steps as noise (at 2 %: 1.8 times the truth)."""
+    from scipy.stats import norm
+
+    from identification.simfit import force_noise
+    from identification.structure import force_noise_floor
+
+    rng = np.random.default_rng(8)
+    n = 20000
+    t = np.arange(n) / 1000.0
+    smooth = 0.5 * np.sin(2 * np.pi * 3.0 * t)
+    w = np.ones(n)
+    for p in (0.005, 0.02):
+        steps = np.cumsum(np.where(rng.random(n) < p, rng.choice([-1.0, 1.0], n) * 0.2, 0.0))
+        f = smooth + steps + rng.normal(0.0, 0.01, n)
+        est = force_noise(f, w)
+        e = 1.0 - (1.0 - p) ** 4
+        bias = norm.ppf(0.5 * (1.0 + 0.5 / (1.0 - e))) / norm.ppf(0.75)
+        assert abs(est["noise_std_N"] / (0.01 * bias) - 1.0) < 0.02, (p, est, bias)
+        if p == 0.02:
+            assert force_noise_floor(f, w)["noise_std_N"] > 1.5 * 0.01
+    clean = force_noise(smooth + rng.normal(0.0, 0.01, n), w)
+    se = 0.5 * clean["floor_se_N2"] / clean["noise_std_N"]  # the se of s from that of s²
+    assert abs(clean["noise_std_N"] - 0.01) < 4 * se, (clean, se)
