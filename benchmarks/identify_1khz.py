@@ -48,7 +48,9 @@ def row(path: str, seed: int, method: str) -> dict:
             "f_c_covers": bool(ps["f_c"]["ci95"] and ps["f_c"]["ci95"][0] <= TRUTH.f_c <= ps["f_c"]["ci95"][1]),
             "usable": res.nominal["usable"], "nominal_reason": res.nominal["reason"],
             "prerolling_resonance": e["diagnostics"].get("prerolling_resonance"),
-            "simulation_error_fit": (e.get("simulation_error") or {}).get("fit")}
+            "simulation_error_fit": (e.get("simulation_error") or {}).get("fit"),
+            "simulation_error_fit_check": (e.get("simulation_error") or {}).get("fit_check"),
+            "simulation_error_gates": (e.get("simulation_error") or {}).get("gates")}
 
 
 def main(argv=None) -> int:

@@ -146,15 +146,62 @@ def score(path: str, spec: L.LogSpec) -> dict:
             "mass_error": ps["mass"]["value"] / tn["mass"] - 1.0, "offset_N": ps["force_offset"]["value"],
             "fit_check": {k: fc.get(k) for k in ("value", "lower_bound", "lower_bound_rel_force_std", "residual_rms_N", "noise_floor_rms_N", "unexplained_rms_N",
                                                  "band_hz", "passed", "follows", "follows_explained_fraction")},
-            "refused_by_fit_check": not fc["passed"], "model_error": "model_error" in ps["sigma"].get("failed_checks", []),
+            "method": doc.get("method"), "simulation_error": _sim_summary(doc.get("simulation_error")),
+            # the check that judges the adopted method: a rate-limited log fitted by simulation error is judged by its own
+            # (the inverse-dynamics fit check's residual is the rate's, on every such log)
+            "refused_by_fit_check": (not fc["passed"]) if doc.get("method") != "simulation_error" else
+            bool((doc["simulation_error"].get("fit_check") or {}).get("passed") is False),
+            "refused_by_inverse_dynamics_fit_check": not fc["passed"],
+            "usable_but_for_simulation_error_fit_check": _usable_but_for_sim_check(doc),
+            "model_error": "model_error" in ps["sigma"].get("failed_checks", []),
             "usable": doc["nominal"]["usable"], "reason": doc["nominal"]["reason"],
             "relative_error": doc["fit"]["relative_error"]}
+
+
+def _sim_summary(sim: dict | None) -> dict | None:
+    """What a row keeps of the simulation-error block: the fit's report, its gates and its fit check."""
+    if not sim:
+        return None
+    return {"fit": sim.get("fit"), "gates": sim.get("gates"), "consistency": sim.get("consistency"), "fit_check": sim.get("fit_check")}
+
+
+def _usable_but_for_sim_check(doc: dict) -> bool:
+    """Whether the nominal would be usable without the simulation-error fit check's verdict (and
+    with simulation-error fits certified): every other gate passed and σ, F_C identified by their
+    intervals (the fits do not depend on the check, so a rescore at another threshold is exact)."""
+    sim = doc.get("simulation_error")
+    if doc.get("method") != "simulation_error" or not sim or not sim.get("gates"):
+        return bool(doc["nominal"]["usable"])
+    others = all(v for k, v in sim["gates"].items() if k not in ("fit_check", "certified"))
+    return bool(others and doc["fit"]["converged"] and all(sim["parameters"][n]["identified"] for n in ("sigma", "f_c")))
+
+
+def _log_noise(path: str) -> dict:
+    """identification.simfit.force_noise of a log's force over its used samples (the default
+    preparation; the fit's own differs only in the drive cutoff, which moves no sample's weight
+    but the filter edges')."""
+    from identification.api import prepare_log
+    from identification.mcap import load_log
+    from identification.simfit import force_noise
+
+    prep = prepare_log(load_log(path))
+    return force_noise(prep.raw_force if prep.raw_force is not None else prep.traj.force, prep.traj.weight)
+
+
+def judge(g: dict) -> dict:
+    """The fit check that judges a row: the simulation-error fit's where the log was fitted so."""
+    if g.get("method") == "simulation_error" and (g.get("simulation_error") or {}).get("fit_check"):
+        return g["simulation_error"]["fit_check"]
+    return g["fit_check"]
 
 
 def rescore(rows: list[dict]) -> list[dict]:
     """The verdicts of stored rows at the current thresholds (the fits do not depend on them): a log
     is refused when its lower bound exceeds either threshold; a lower threshold only adds refusals,
-    so ``usable`` stays the stored one and not refused (exact when the threshold went down)."""
+    so ``usable`` stays the stored one and not refused (exact when the threshold went down).  A log
+    fitted by simulation error: its fit check recomputed from the stored sums (exact), usable when
+    it passes and every other verdict did (``usable_but_for_simulation_error_fit_check``)."""
+    from identification.simfit import fit_check as sim_fit_check
     from identification.structure import FIT_CHECK_REL_FORCE
 
     for r in rows:
@@ -164,6 +211,18 @@ def rescore(rows: list[dict]) -> list[dict]:
                 g[name] = (1.0 + g[name]) * g["truth"][key] / tn[key] - 1.0
             g["truth"] = tn
             fc = g["fit_check"]
+            if g.get("method") == "simulation_error" and (g["simulation_error"] or {}).get("fit_check"):
+                # the simulation-error fit check, recomputed exactly from its stored sums at the current thresholds
+                old = g["simulation_error"]["fit_check"]
+                noise = {"noise_std_N": old["force_noise_std_N"], "floor_N2": 1.0, "floor_se_N2": old["noise_floor_rel_se"],
+                         "estimator": old.get("noise_estimator")}
+                if noise["estimator"] != "mad_third_difference":  # a run before the robust noise estimate: from the log again
+                    noise = _log_noise(os.path.join(HERE, "..", g["log"]))
+                new = sim_fit_check(old["moments"], noise, **old["inputs"])
+                g["simulation_error"]["fit_check"] = new
+                g["refused_by_fit_check"] = not new["passed"]
+                g["usable"] = bool(g["usable_but_for_simulation_error_fit_check"] and new["passed"])
+                continue
             g["refused_by_fit_check"] = bool(fc["lower_bound"] > FIT_CHECK_REL_F_C or (fc.get("lower_bound_rel_force_std") or 0.0) > FIT_CHECK_REL_FORCE)
             g["usable"] = bool(g["usable"] and not g["refused_by_fit_check"])
         r["refused"] = sum(g["refused_by_fit_check"] for g in r["logs"])
@@ -180,9 +239,9 @@ def report(rows: list[dict]) -> dict:
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         lg = r["logs"]
-        lo = [g["fit_check"]["lower_bound"] for g in lg]
+        lo = [judge(g)["lower_bound"] for g in lg]
         se, fe = [g["sigma_error"] for g in lg], [g["f_c_error"] for g in lg]
-        fol = sorted({g["fit_check"]["follows"] or "-" for g in lg if g["refused_by_fit_check"]})
+        fol = sorted({judge(g).get("follows") or "-" for g in lg if g["refused_by_fit_check"]})
         want = {"pass": "want 0", "refuse": "want all", "either": "or within targets"}[r["want"]]
         print(f"| {r['group']} | {r['n']} | {100 * min(lo):.2f} .. {100 * max(lo):.2f} | {r['refused']} of {r['n']} ({want}) | "
               f"{100 * min(se):+.2f} .. {100 * max(se):+.2f} % | {100 * min(fe):+.2f} .. {100 * max(fe):+.2f} % | {r['within_targets']} | "
@@ -197,6 +256,12 @@ def report(rows: list[dict]) -> dict:
             sub = [g for g in dahl if g["servo_rate_hz"] == rate]
             if sub:
                 summary[f"false_refusals_{rate / 1000:g}kHz"] = f"{sum(g['refused_by_fit_check'] for g in sub)} of {len(sub)}"
+        sim = [g for g in dahl if g.get("method") == "simulation_error"]
+        if sim:  # the simulation-error fit check's refusals of fits that every other verdict passes (the rest are off anyway)
+            otherwise = [g for g in sim if g.get("usable_but_for_simulation_error_fit_check")]
+            summary["simulation_error_refused"] = f"{sum(g['refused_by_fit_check'] for g in sim)} of {len(sim)}"
+            summary["simulation_error_refused_otherwise_usable"] = f"{sum(g['refused_by_fit_check'] for g in otherwise)} of {len(otherwise)}"
+            summary["simulation_error_refused_sigma_error_min"] = min((abs(g["sigma_error"]) for g in sim if g["refused_by_fit_check"]), default=None)
         above = [g for g in dahl if g["servo_rate_hz"] > 1000.0]
         summary["false_refusals_above_1kHz"] = f"{sum(g['refused_by_fit_check'] for g in above)} of {len(above)}"
         summary["correct_model_usable_outside_targets"] = sum(g["usable"] and not (abs(g["sigma_error"]) <= 0.01 and abs(g["f_c_error"]) <= 0.005)
@@ -234,9 +299,11 @@ def main(argv=None) -> int:
     if args.rescore:
         import json
 
-        rows = [r for path in args.rescore for r in json.load(open(path))["groups"]]
+        srcs = [json.load(open(path)) for path in args.rescore]
+        rows = [r for src in srcs for r in src["groups"]]
         summary = report(rescore(rows))
-        doc = {"rescored_from": args.rescore, "threshold_rel_f_c": FIT_CHECK_REL_F_C, "summary": summary, "groups": rows}
+        run = {k: srcs[0][k] for k in ("seeds", "part", "total_seconds", "cpu_count", "load_average") if k in srcs[0]}  # the (first) run's
+        doc = {**run, "rescored_from": args.rescore, "threshold_rel_f_c": FIT_CHECK_REL_F_C, "summary": summary, "groups": rows}
         write_json_atomic(out, doc)
         print(f"\nwrote {out}")
         return 0

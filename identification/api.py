@@ -511,11 +511,12 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
 
 #: the simulation-error mass may differ from the inverse dynamics' by its combined 3-sigma plus this (log ratio)
 MASS_AGREEMENT = 0.02
-#: whether a converged, consistent simulation-error fit of a rate-limited log makes a usable nominal.  False:
-#: nothing tests its misfit against the log's noise (the fit check judges the inverse-dynamics residual,
-#: which such a rate defeats on every log), and on 20-move 1 kHz logs of wrong friction laws converged fits
-#: passed every other check at sigma -16 % (Dahl shape 2) and -50 % (Maxwell-slip):
-#: benchmarks/results/identify_fit_check_effects_1khz.json, measured with this True.
+#: whether a converged, consistent simulation-error fit of a rate-limited log that passes its fit check
+#: (identification.simfit.fit_check) makes a usable nominal.  False: the fit check separates the correct
+#: model's 1 kHz logs (1 refusal of 12, a false minimum the other gates refuse too) and refuses the wrong
+#: Dahl shape on settle-and-dwell moves, but on 20-move 1 kHz logs LuGre (F_C +18 %) and Maxwell-slip
+#: (sigma -50 %) settle-and-dwell fits stay within its floor and pass every check:
+#: benchmarks/results/identify_fit_check_effects_1khz.json (run with this True).
 CERTIFY_SIMULATION_ERROR = False
 
 

@@ -540,7 +540,7 @@ def fit_check(moments: dict, noise: dict, sigma: float, f_c: float, quantum_m: f
             "residual_rms_counts": math.sqrt(T / max(N, 1)), "floor_rms_counts": math.sqrt(max(E, 0.0) / max(N, 1)),
             "quantisation_floor_rms_counts": math.sqrt(A0 / 12.0 / max(N, 1)), "unexplained_rms_counts": e,
             "misfit_ratio": T / E if E > 0 else math.inf, "excess_z": excess / se if se > 0 else math.inf,
-            "force_noise_std_N": s, "motion_rms_counts": moments.get("motion_rms_counts"), "samples": int(N),
+            "force_noise_std_N": s, "noise_estimator": noise.get("estimator"), "motion_rms_counts": moments.get("motion_rms_counts"), "samples": int(N),
             "moments": {k: moments[k] for k in ("T", "N", "A0", "A1", "A2")}, "noise_floor_rel_se": rel_se,
             "inputs": {"sigma": float(sigma), "f_c": float(f_c), "quantum_m": float(quantum_m)}}
 

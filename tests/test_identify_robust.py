@@ -126,14 +126,15 @@ def test_1khz_log_is_said_to_be_rate_limited(khz_log):
     assert s["value"] < 0.5 * truth.sigma  # what the rate does to it (-78 %: benchmarks/identify_1khz.py)
 
 
-@pytest.mark.slow  # ~1-2 min: the simulation-error fit of 400 windows
+@pytest.mark.slow  # ~1-4 min: the simulation-error fit of 400 windows
 def test_1khz_log_fitted_by_simulation_error_meets_the_targets(khz_log):
     """Issue 21 target: a closed-loop Dahl log at a 1 kHz servo with >= 20 moves: σ within 3 %,
     F_C within 1 % (the default method, auto): the simulation-error fit converges (it stopped at
     its 30-iteration cap on every 1 kHz log while its windows' ridge was 1e-6 of the largest
-    diagonal: identification.simfit._local_damping) and passes the consistency checks against
-    the inverse dynamics.  The nominal is usable only where api.CERTIFY_SIMULATION_ERROR (False:
-    no check of its misfit against the noise yet; wrong friction laws converged at 1 kHz too)."""
+    diagonal: identification.simfit._local_damping), passes the consistency checks against the
+    inverse dynamics and its own fit check (its windows' misfit within the floor of quantisation
+    and force noise).  The nominal is usable only where api.CERTIFY_SIMULATION_ERROR (False: wrong
+    friction laws at 1 kHz — LuGre, Maxwell-slip on settle-and-dwell moves — pass the fit check too)."""
     from identification import api
 
     path, truth = khz_log
@@ -145,14 +146,37 @@ def test_1khz_log_fitted_by_simulation_error_meets_the_targets(khz_log):
     sim = res.entry["simulation_error"]
     assert sim["fit"]["converged"] and sim["fit"]["iterations"] < 30, sim["fit"]
     assert sim["fit"]["rms_counts"] < 1.0, sim["fit"]  # the encoder's own quantisation is 0.29 counts rms
-    assert "its mass" not in sim["consistency"].get("reason", "") and "viscous" not in sim["consistency"].get("reason", "")
-    assert "without converging" not in sim["consistency"].get("reason", "")
+    check = sim["fit_check"]
+    # a noise-free log: the force-noise estimate (third differences of the PID's output) is small,
+    # the floor mostly the encoder's quantisation (0.29 counts rms less the local states' share)
+    assert check["passed"] and check["lower_bound"] < 0.1 * check["threshold"], check
+    assert sim["gates"] == {"consistency": True, "converged": True, "fit_check": True, "certified": api.CERTIFY_SIMULATION_ERROR}, sim
     if api.CERTIFY_SIMULATION_ERROR:
-        assert sim["consistency"]["passed"], sim["consistency"]
         assert ps["sigma"]["identified"] and ps["f_c"]["identified"], (ps["sigma"], ps["f_c"])
         assert res.nominal["usable"], res.nominal
     else:
         assert not res.nominal["usable"] and "not certified" in res.nominal["reason"], res.nominal
+
+
+@pytest.mark.slow  # ~1-4 min
+def test_1khz_wrong_friction_law_is_refused_by_the_simulation_error_fit_check(tmp_path):
+    """Issue 21: a Dahl shape i = 2 truth (not the model's i = 1) at a 1 kHz servo, 20 moves, 0.01 N
+    force noise — its simulation-error fit converged and passed every other check at σ −16 % —
+    is refused by the fit check: the windows' misfit exceeds the floor that quantisation and the
+    force noise (estimated from the force alone) allow, σ and F_C not identified, nominal not usable."""
+    kp = 1.8 * (2 * math.pi * 20.0) ** 2  # the fit-check benchmark's 1 kHz loop (20 Hz, zeta 0.6, Ti 0.1 s)
+    truth = S.Truth(sigma=8e6, f_c=0.62, mass=1.8, servo_rate=1000.0, substeps=32, force_noise_std=0.01, shape=2.0,
+                    kp=kp, kd=2 * 0.6 * math.sqrt(kp * 1.8), ki=kp / 0.1)
+    res = S.simulate(truth, S.settle_and_dwell(np.random.default_rng([1, 7]), n_moves=20), 1)
+    doc = identification.identify(_write(tmp_path / "shape2.mcap", res)).document
+    check = doc["simulation_error"]["fit_check"]
+    assert abs(check["force_noise_std_N"] / 0.01 - 1) < 0.2, check  # the model-free noise estimate
+    assert not check["passed"] and check["lower_bound"] > check["threshold"], check
+    for name in ("sigma", "f_c"):
+        p = doc["parameters"][name]
+        assert not p["identified"] and "model does not explain the log" in p["reason"], p
+        assert "simulation_error.fit_check" in p["failed_checks"], p
+    assert not doc["nominal"]["usable"]
 
 
 # the fuzz benchmark's extremes (benchmarks/identify_fuzz.py): each must exit 0, or 2 with one line
