@@ -202,6 +202,7 @@ def rescore(rows: list[dict]) -> list[dict]:
     fitted by simulation error: its fit check recomputed from the stored sums (exact), usable when
     it passes and every other verdict did (``usable_but_for_simulation_error_fit_check``)."""
     from identification.simfit import fit_check as sim_fit_check
+    from identification.simfit import fit_check_reason as sim_fit_check_reason
     from identification.structure import FIT_CHECK_REL_FORCE
 
     for r in rows:
@@ -222,6 +223,8 @@ def rescore(rows: list[dict]) -> list[dict]:
                 g["simulation_error"]["fit_check"] = new
                 g["refused_by_fit_check"] = not new["passed"]
                 g["usable"] = bool(g["usable_but_for_simulation_error_fit_check"] and new["passed"])
+                if g["usable_but_for_simulation_error_fit_check"] and not new["passed"]:  # now the fit check's reason
+                    g["reason"] = f"sigma not identified (simulation error: {sim_fit_check_reason(new)})"
                 continue
             g["refused_by_fit_check"] = bool(fc["lower_bound"] > FIT_CHECK_REL_F_C or (fc.get("lower_bound_rel_force_std") or 0.0) > FIT_CHECK_REL_FORCE)
             g["usable"] = bool(g["usable"] and not g["refused_by_fit_check"])

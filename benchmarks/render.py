@@ -1005,9 +1005,12 @@ def _identify_1khz(d):
             conv = (f"yes, {f['iterations']} iterations, {f['rms_counts']:.2g} counts rms" if f.get("converged")
                     else f"no ({f.get('iterations')} iterations)") if f else "-"
             cover = f"{'yes' if a['sigma_covers'] else 'no'} / {'yes' if a['f_c_covers'] else 'no'}"
-            row += [f"{a['method']}: {_three(a)}", conv, cover, "yes" if a["usable"] else "no"]
+            c = a.get("simulation_error_fit_check")
+            chk = (f"{'pass' if c['passed'] else 'refused'}, {s(100 * c['value'], '.3f')} % (at least {s(100 * c['lower_bound'], '.3f')} %)"
+                   if c else "-")
+            row += [f"{a['method']}: {_three(a)}", conv, chk, cover, "yes" if a["usable"] else "no"]
         else:
-            row += ["-"] * 4
+            row += ["-"] * 5
         row += [_three(i), "yes" if i["usable"] else "no"] if i else ["-", "-"]
         rows.append(row)
     auto = [r for r in d["rows"] if r["method_requested"] == "auto"]
@@ -1017,7 +1020,7 @@ def _identify_1khz(d):
             f"{_rng([r['seconds'] for r in auto], '.0f', ' s')}"
             + (f" (of it the simulation-error fit {_rng(sim, '.0f', ' s')})" if sim else "")
             + (f", `--method inverse_dynamics` {_rng([r['seconds'] for r in inv], '.1f', ' s')}" if inv else "") + ".")
-    return table(["seed", "default (auto) σ / F_C / m", "converged", "95 % interval covers σ / F_C", "usable if certified",
+    return table(["seed", "default (auto) σ / F_C / m", "converged", "simulation-error fit check, % of F_C", "95 % interval covers σ / F_C", "usable",
                   "`--method inverse_dynamics` σ / F_C / m", "usable"], rows) + cost
 
 
@@ -1056,13 +1059,20 @@ def _slow_reason(reason: str) -> str:
         return "negative viscous"
     if "interval too wide" in reason:
         return "interval too wide"
+    if "simulation-error fit check" in reason:
+        return "refused by the fit check"
     return "other"
 
 
+def _sim_check(x: dict) -> dict | None:
+    """A slow-log row's simulation-error fit check (None for a row fitted otherwise)."""
+    return ((x.get("simulation_error") or {}).get("fit_check")) if x.get("method") == "simulation_error" else None
+
+
 @block("identify_slow_logs", "identify_fit_check_dahl_1khz_auto.json", "identify_fit_check_dahl_2khz.json",
-       command="python benchmarks/identify_fit_check.py --part dahl --rates 1000 (resp. 2000) --out ...")
+       command="python benchmarks/identify_fit_check.py --part dahl --rates 1000 (resp. 2000) --seeds 1 --out ..., then --rescore")
 def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
-    rows, tot, usable, good, bad = [], 0, 0, 0, 0
+    rows, tot, usable, good, bad, refused, judged = [], 0, 0, 0, 0, 0, 0
     for d in ds:
         for g in d["groups"]:
             logs = g["logs"]
@@ -1073,20 +1083,26 @@ def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
                 if not x["usable"]:
                     k = _slow_reason(x["reason"])
                     why[k] = why.get(k, 0) + 1
+            checks = [c for c in map(_sim_check, logs) if c]
+            nref = sum(not c["passed"] for c in checks)
+            lb = (f"{s(100 * min(c['lower_bound'] for c in checks), '.2f')} .. {s(100 * max(c['lower_bound'] for c in checks), '.2f')}"
+                  if checks else "-")
             rng = (lambda key: f"{s(100 * min(x[key] for x in use), '.2f')} .. {s(100 * max(x[key] for x in use), '.2f')} %") if use else (lambda key: "-")
-            rows.append([g["group"], str(len(logs)), str(len(use)), rng("sigma_error"), rng("f_c_error"), str(len(ok)),
-                         ", ".join(f"{k} {n}" for k, n in sorted(why.items(), key=lambda kv: -kv[1])) or "-"])
+            rows.append([g["group"], str(len(logs)), lb, f"{nref} of {len(checks)}", str(len(use)), rng("sigma_error"), rng("f_c_error"),
+                         str(len(ok)), ", ".join(f"{k} {n}" for k, n in sorted(why.items(), key=lambda kv: -kv[1])) or "-"])
             tot, usable, good, bad = tot + len(logs), usable + len(use), good + len(ok), bad + len(use) - len(ok)
-    return (table([head, "logs", "usable if certified", "σ error of the usable", "F_C error of the usable",
-                   "usable within σ 3 %, F_C 1 %", "not usable: why"], rows)
-            + f"\n\nUsable if certified: **{usable} of {tot}** logs, {good} within the slow-log targets, "
-              f"**{bad} outside them**.")
+            refused, judged = refused + nref, judged + len(checks)
+    return (table([head, "logs", "fit check, % of F_C (lower bound: min .. max)", "refused by the fit check", "usable if certified",
+                   "σ error of the usable", "F_C error of the usable", "usable within σ 3 %, F_C 1 %", "not usable: why"], rows)
+            + f"\n\nRefused by the simulation-error fit check: **{refused} of {judged}** fitted by simulation error "
+              f"(threshold {100 * max((c['threshold'] for d in ds for g in d['groups'] for c in map(_sim_check, g['logs']) if c), default=0.01):g} % of F_C). "
+              f"Usable if certified: **{usable} of {tot}** logs, {good} within the slow-log targets, **{bad} outside them**.")
 
 # ---------------------------------------------------------------------------------------------------
 
 
 @block("identify_slow_wrong_models", "identify_fit_check_effects_1khz.json",
-       command="python benchmarks/identify_fit_check.py --part effects --seeds 1 --effects-rate 1000 --effects-want refuse --effects-moves 20 --out ...")
+       command="python benchmarks/identify_fit_check.py --part effects --seeds 1 --effects-rate 1000 --effects-want refuse --effects-moves 20 --out ..., then --rescore")
 def _identify_slow_wrong_models(d):
     return _identify_slow_logs(d, head="wrong-model log (0.01 N noise)")
 

@@ -513,9 +513,9 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
 MASS_AGREEMENT = 0.02
 #: whether a converged, consistent simulation-error fit of a rate-limited log that passes its fit check
 #: (identification.simfit.fit_check) makes a usable nominal.  False: the fit check separates the correct
-#: model's 1 kHz logs (1 refusal of 12, a false minimum the other gates refuse too) and refuses the wrong
-#: Dahl shape on settle-and-dwell moves, but on 20-move 1 kHz logs LuGre (F_C +18 %) and Maxwell-slip
-#: (sigma -50 %) settle-and-dwell fits stay within its floor and pass every check:
+#: model's 1-2 kHz logs (it refuses 6 of 24, all false minima the other gates refuse too, none of the 9
+#: otherwise usable) and refuses 4 of 6 wrong-law 20-move 1 kHz logs, but LuGre (F_C +18 %) and Maxwell-slip
+#: (sigma -50 %) on settle-and-dwell moves stay within its floor and pass every check:
 #: benchmarks/results/identify_fit_check_effects_1khz.json (run with this True).
 CERTIFY_SIMULATION_ERROR = False
 
