@@ -147,8 +147,9 @@ def test_1khz_log_fitted_by_simulation_error_meets_the_targets(khz_log):
     assert sim["fit"]["converged"] and sim["fit"]["iterations"] < 30, sim["fit"]
     assert sim["fit"]["rms_counts"] < 1.0, sim["fit"]  # the encoder's own quantisation is 0.29 counts rms
     check = sim["fit_check"]
-    # a noise-free log: the force-noise estimate (third differences of the PID's output) is small,
-    # the floor mostly the encoder's quantisation (0.29 counts rms less the local states' share)
+    # a noise-free log, but the stiff 1 kHz loop's force (k_D 850 N s/m on the 421 Hz pre-rolling
+    # ringing) has fast content on most samples, which the model-free noise estimate takes for noise
+    # (0.065 N: benchmarks/results/identify_1khz.json): the floor is ~250 counts, a pass without power
     assert check["passed"] and check["lower_bound"] < 0.1 * check["threshold"], check
     assert sim["gates"] == {"consistency": True, "converged": True, "fit_check": True, "certified": api.CERTIFY_SIMULATION_ERROR}, sim
     if api.CERTIFY_SIMULATION_ERROR:
