@@ -21,7 +21,11 @@ each fitted with ``identification.identify``'s defaults:
 
 Printed per group: logs, the fit check's statistic (unexplained rms force beyond the noise floor, %
 of F̂_C; its lower bound at 3 standard errors decides), refusals by the fit check, σ and F_C errors,
-nominal usable, and what the residual follows (the reason's hint) on refused logs.
+nominal usable, and what the residual follows (the reason's hint) on refused logs.  A log the
+default fits by simulation error (1–2 kHz) is judged by that fit's own check
+(``simulation_error.fit_check``, :func:`identification.simfit.fit_check`); its row also keeps the
+gates of method auto and whether it would be usable but for that check, so that ``--rescore``
+recomputes the check exactly from the stored sums.
 """
 
 from __future__ import annotations
