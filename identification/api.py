@@ -411,6 +411,7 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
                     if name in entry["parameters"] and not entry["parameters"][name].get("fixed"):
                         entry["parameters"][name].update(value=e["value"], ci95=e["ci95"])
                 entry["method"] = "simulation_error"
+                _refuse_by_sim_fit_check(entry, sim)
             else:  # both: where the two methods' intervals do not overlap
                 sim["disagree"] = [n for n, e in sim["parameters"].items()
                                    if e["ci95"] and entry["parameters"][n].get("ci95") and not entry["parameters"][n].get("fixed")
@@ -544,6 +545,22 @@ def _simulation_inconsistency(inv: dict, sim: dict) -> str | None:
         return (f"its viscous coefficient {vs['value']:.4g} N*s/m is negative beyond its interval [{vs['ci95'][0]:.4g}, "
                 f"{vs['ci95'][1]:.4g}] (a damper feeding energy in): a false minimum, not the plant")
     return None
+
+
+def _refuse_by_sim_fit_check(entry: dict, sim: dict) -> None:
+    """``method="simulation_error"``: a refused simulation-error fit check marks σ and F_C not
+    identified ("model does not explain the log"), whatever the kept verdicts said."""
+    from .simfit import fit_check_reason
+
+    check = sim.get("fit_check")
+    if not check or check["passed"]:
+        return
+    for name in ("sigma", "f_c"):
+        cur = entry["parameters"].get(name)
+        if cur is not None and not cur.get("fixed"):
+            cur["identified"] = False
+            cur["reason"] = f"simulation error: {fit_check_reason(check)}"
+            cur["failed_checks"] = list(cur.get("failed_checks", [])) + ["simulation_error.fit_check"]
 
 
 def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
