@@ -21,6 +21,11 @@ jointly by Levenberg–Marquardt: one forward-mode pass (``jax.jacfwd``, 8 tange
 blocks of the local states are eliminated by their Schur complement, so a step costs one solve of
 a 5×5 system (the damped step of :func:`identification.lsq.damped_step`, as the inverse-dynamics fit's).  The start is the inverse-dynamics estimate.
 
+Fit check (:func:`fit_check`, :func:`misfit_moments`, :func:`force_noise`): the windows' residual
+against its expectation under the model — encoder quantisation plus the logged force's white noise
+(estimated from the force alone) driven through each window's force Jacobian, less what its local
+states absorb —, the unexplained misfit as the friction force σ̂·q per count relative to F̂_C.
+
 Intervals: the cluster-robust sandwich of :mod:`identification.intervals` on the reduced
 (local-states-profiled) Jacobian, with the log's moves as clusters.  Substeps: enough for
 $\omega_{max}h \le 0.1$ at the start estimate ($\omega_{max} = \sqrt{k_{max}/m}$; Verlet's
