@@ -102,6 +102,25 @@ DEFAULTS: dict[str, Any] = {
         "vibration_rms_N": 0.0,  # floor vibration: band-limited disturbance force; 0 = off
         "vibration_band_hz": [1.0, 100.0],
     },
+    # Plant structure (niasa_jax.models.structure), off by default: the rigid mass of the paper.
+    # Which parts exist is static (the number of modes, two_mass, the sides, the current loop's
+    # order); every number may be a per-trial distribution (mode lists: one entry per mode, each a
+    # number or a distribution).
+    "structure": {
+        "mode_frequency_hz": [],  # modes in modal form on the rigid mass: frequency f_i [Hz]
+        "mode_damping": [],  # damping ratio zeta_i [-]
+        "mode_motor_participation": [],  # phi_m,i at the motor (force and friction) [-]
+        "mode_encoder_participation": [],  # phi_e,i at the encoder [-] (phi_e phi_m < 0: non-collocated)
+        "two_mass": False,  # a motor/load pair instead of rigid mass + modes
+        "load_mass_kg": 0.9,  # m_L of stage.mass_kg (two_mass)
+        "coupling_stiffness_N_per_m": 2e7,  # spring k between motor and load (two_mass)
+        "coupling_damping_Ns_per_m": 50.0,  # damper c between motor and load (two_mass)
+        "encoder_on_load": False,  # two_mass: the encoder reads the load (else the motor)
+        "friction_on_load": False,  # two_mass: friction and the viscous term act on the load (else the motor)
+        "current_loop_order": 0,  # current loop between command and force: 0 (none), 1 or 2
+        "current_bandwidth_hz": 2000.0,  # its -3 dB bandwidth f_c [Hz]
+        "current_damping": 2 ** -0.5,  # zeta_c of a second-order current loop [-]
+    },
 }
 
 DISTRIBUTIONS = {
@@ -121,6 +140,11 @@ RANDOM_KEYS = {
     ("friction", "initial_force_fraction"),
     ("feedforward", "mass_error"),
 }
+# The [structure] section's per-trial quantities (drawn by niasa_jax.engine.batch's structure draws);
+# the mode lists' entries may be distributions too (STRUCTURE_MODE_KEYS).
+STRUCTURE_RANDOM_KEYS = ("load_mass_kg", "coupling_stiffness_N_per_m", "coupling_damping_Ns_per_m",
+                         "current_bandwidth_hz")
+STRUCTURE_MODE_KEYS = ("mode_frequency_hz", "mode_damping", "mode_motor_participation", "mode_encoder_participation")
 
 #: the scan body is unrolled ``unroll`` times and holds ``substeps`` plant steps each (Python-unrolled):
 #: bounds on the compiled program's size (an unroll of 2000 ran the compiler out of 24 GB)
@@ -303,7 +327,74 @@ def validate(cfg: dict[str, Any]) -> None:
     _positive(cfg, "controller", "f_c_hat_N")
     _positive(cfg, "controller", "play_half_width_m", allow_zero=True)
     _validate_truths_and_servo(cfg)
-    check_substeps(cfg, sigma_hi, shape_hi, m_lo, rate_lo)
+    friction_mass = _validate_structure(cfg, m_lo)
+    check_substeps(cfg, sigma_hi, shape_hi, friction_mass, rate_lo)
+
+
+def structure_configured(cfg: dict[str, Any]) -> bool:
+    """Whether the ``[structure]`` section adds anything to the rigid mass (a mode, the motor/load
+    pair or a current loop); a missing section (a dict from before it existed) adds nothing."""
+    st = cfg.get("structure")
+    return bool(st) and bool(st["mode_frequency_hz"] or st["two_mass"] or st["current_loop_order"])
+
+
+def _structure_number(name: str, value: Any, low: float | None, allow_zero: bool = False) -> tuple[float, float]:
+    """Check a number or distribution of the [structure] section; its (lowest, highest) value."""
+    _check_dist(name, value)
+    lo, hi = dist_bounds(value)
+    if low is not None and (lo < low or (lo == low and not allow_zero)):
+        rng = f">= {low:g}" if allow_zero else f"> {low:g}"
+        raise NiasaError(f"config key '{name}' must be {rng} for every trial, got values down to {lo:g}")
+    return lo, hi
+
+
+def _validate_structure(cfg: dict[str, Any], mass_lo: float) -> float:
+    """The [structure] section (issue 23); returns the smallest mass the friction contact carries
+    [kg] (what the substep check resolves the pre-rolling resonance on)."""
+    st = cfg.get("structure")
+    if st is None:
+        return mass_lo
+    for key in ("two_mass", "encoder_on_load", "friction_on_load"):
+        if not isinstance(st[key], bool):
+            raise NiasaError(f"config key 'structure.{key}' must be true or false, got {st[key]!r}")
+    n = None
+    for key in STRUCTURE_MODE_KEYS:
+        v = st[key]
+        if not isinstance(v, list):
+            raise NiasaError(f"config key 'structure.{key}' must be a list (one entry per mode), got {v!r}")
+        if n is None:
+            n = len(v)
+        elif len(v) != n:
+            raise NiasaError(f"config key 'structure.{key}' must have one entry per mode: "
+                             f"structure.mode_frequency_hz has {n}, got {len(v)}")
+    modes = n or 0
+    if modes and st["two_mass"]:
+        raise NiasaError("config key 'structure.two_mass' = true cannot take modes (structure.mode_frequency_hz): "
+                         "choose the motor/load pair or the rigid mass with modes")
+    inv_eff = 1.0  # 1/m_eff of the friction contact, in units of 1/m (modal: 1 + sum phi_m^2)
+    for i in range(modes):
+        _structure_number(f"structure.mode_frequency_hz[{i}]", st["mode_frequency_hz"][i], 0.0)
+        _structure_number(f"structure.mode_damping[{i}]", st["mode_damping"][i], 0.0, allow_zero=True)
+        _structure_number(f"structure.mode_encoder_participation[{i}]", st["mode_encoder_participation"][i], None)
+        p_lo, p_hi = _structure_number(f"structure.mode_motor_participation[{i}]", st["mode_motor_participation"][i], None)
+        inv_eff += max(p_lo * p_lo, p_hi * p_hi)
+    friction_mass = mass_lo / inv_eff
+    if st["two_mass"]:
+        l_lo, l_hi = _structure_number("structure.load_mass_kg", st["load_mass_kg"], 0.0)
+        if l_hi >= mass_lo:
+            raise NiasaError(f"config key 'structure.load_mass_kg' must stay below stage.mass_kg for every trial "
+                             f"(the motor keeps m - m_L > 0), got values up to {l_hi:g} with stage.mass_kg down to {mass_lo:g}")
+        _structure_number("structure.coupling_stiffness_N_per_m", st["coupling_stiffness_N_per_m"], 0.0)
+        _structure_number("structure.coupling_damping_Ns_per_m", st["coupling_damping_Ns_per_m"], 0.0, allow_zero=True)
+        # The motor's least mass: total low minus the load's high (the sums are drawn separately).
+        friction_mass = l_lo if st["friction_on_load"] else mass_lo - l_hi
+    order = st["current_loop_order"]
+    if isinstance(order, bool) or order not in (0, 1, 2):
+        raise NiasaError(f"config key 'structure.current_loop_order' must be 0 (none), 1 or 2, got {order!r}")
+    _structure_number("structure.current_bandwidth_hz", st["current_bandwidth_hz"], 0.0)
+    if _check_number("structure.current_damping", st["current_damping"]) <= 0:
+        raise NiasaError(f"config key 'structure.current_damping' must be > 0, got {st['current_damping']!r}")
+    return friction_mass
 
 
 def _validate_truths_and_servo(cfg: dict[str, Any]) -> None:

@@ -2,7 +2,7 @@
 
 A :class:`Study` is the TOML configuration of ``niasa montecarlo --config`` as frozen dataclasses,
 one per section (``study.sim``, ``study.stage``, ``study.friction``, ``study.move``,
-``study.feedforward``, ``study.controller``, ``study.servo``), validated once, where it is built, with the messages
+``study.feedforward``, ``study.controller``, ``study.servo``, ``study.structure``), validated once, where it is built, with the messages
 of :func:`niasa_jax.config.schema.validate`::
 
     Study()                                   # the paper's experiment (Section VI)
@@ -151,6 +151,19 @@ KEY_DOCS: dict[str, str] = {
     "controller.sigma_hat_N_per_m": "nominal sigma_hat of NIASA's Dahl model [N/m]",
     "controller.f_c_hat_N": "nominal F_C_hat of NIASA's Dahl model [N]",
     "controller.play_half_width_m": "play operator half-width for reversal detection [m]",
+    "structure.mode_frequency_hz": "structural modes on the rigid mass: frequency f_i [Hz], one entry per mode (each a number or a distribution)",
+    "structure.mode_damping": "damping ratio zeta_i of each mode [-]",
+    "structure.mode_motor_participation": "participation phi_m,i of each mode at the motor, where force and friction act [-]",
+    "structure.mode_encoder_participation": "participation phi_e,i of each mode at the encoder [-] (phi_e phi_m < 0: non-collocated)",
+    "structure.two_mass": "a motor/load pair joined by a spring and a damper instead of rigid mass + modes",
+    "structure.load_mass_kg": "load mass m_L of the total stage.mass_kg [kg] (two_mass)",
+    "structure.coupling_stiffness_N_per_m": "spring k between motor and load [N/m] (two_mass)",
+    "structure.coupling_damping_Ns_per_m": "damper c between motor and load [N s/m] (two_mass)",
+    "structure.encoder_on_load": "two_mass: the encoder reads the load (else the motor)",
+    "structure.friction_on_load": "two_mass: friction and the viscous term act on the load (else the motor)",
+    "structure.current_loop_order": "current loop between the command and the motor force: 0 (none), 1 or 2",
+    "structure.current_bandwidth_hz": "current-loop bandwidth f_c (-3 dB) [Hz]",
+    "structure.current_damping": "damping ratio zeta_c of a second-order current loop [-]",
 }
 
 
@@ -160,8 +173,8 @@ def _to_field_value(value: Any) -> Any:
         return value
     if isinstance(value, Mapping) and "dist" in value:
         return Distribution.from_dict(value)
-    if isinstance(value, list):
-        return tuple(value)
+    if isinstance(value, (list, tuple)):
+        return tuple(_to_field_value(v) for v in value)  # a mode list may hold distributions
     return value
 
 
@@ -170,7 +183,7 @@ def _to_plain(value: Any) -> Any:
     if isinstance(value, Distribution):
         return value.to_dict()
     if isinstance(value, tuple):
-        return list(value)
+        return [_to_plain(v) for v in value]
     return copy.deepcopy(value)
 
 
@@ -310,8 +323,39 @@ class ServoSection(_Section):
     vibration_band_hz: tuple[float, ...] = (1.0, 100.0)
 
 
+@_documented
+@dataclasses.dataclass(frozen=True)
+class StructureSection(_Section):
+    # Plant structure (niasa_jax.models.structure), off by default: the paper's rigid mass.
+    section: ClassVar[str] = "structure"
+    mode_frequency_hz: tuple[Number, ...] = ()  # one entry per mode
+    mode_damping: tuple[Number, ...] = ()
+    mode_motor_participation: tuple[Number, ...] = ()
+    mode_encoder_participation: tuple[Number, ...] = ()
+    two_mass: bool = False
+    load_mass_kg: Number = 0.9
+    coupling_stiffness_N_per_m: Number = 2e7
+    coupling_damping_Ns_per_m: Number = 50.0
+    encoder_on_load: bool = False
+    friction_on_load: bool = False
+    current_loop_order: int = 0  # 0 (none), 1 or 2
+    current_bandwidth_hz: Number = 2000.0
+    current_damping: float = 2 ** -0.5
+
+    @property
+    def configured(self) -> bool:
+        """Whether the plant has structure (a mode, the motor/load pair or a current loop): else the
+        engine runs the rigid mass exactly as without the section."""
+        return bool(self.mode_frequency_hz or self.two_mass or self.current_loop_order)
+
+    @property
+    def modes(self) -> int:
+        return len(self.mode_frequency_hz)
+
+
 SECTIONS: dict[str, type[_Section]] = {c.section: c for c in (SimSection, StageSection, FrictionSection, MoveSection,
-                                                               FeedforwardSection, ControllerSection, ServoSection)}
+                                                               FeedforwardSection, ControllerSection, ServoSection,
+                                                               StructureSection)}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -334,7 +378,9 @@ class Study:
 
     Sections: ``sim`` (SimSection), ``stage`` (StageSection), ``friction`` (FrictionSection), ``move``
     (MoveSection), ``feedforward`` (FeedforwardSection), ``controller`` (ControllerSection), ``servo``
-    (ServoSection).
+    (ServoSection), ``structure`` (StructureSection: off by default, and then left out of
+    :meth:`to_json_config` and :meth:`sha256`, so a study without it writes what it wrote before
+    the section existed).
     """
 
     # A section may also be given as a dict of changes onto its defaults (converted in __post_init__).
@@ -345,6 +391,7 @@ class Study:
     feedforward: FeedforwardSection = dataclasses.field(default_factory=FeedforwardSection)
     controller: ControllerSection = dataclasses.field(default_factory=ControllerSection)
     servo: ServoSection = dataclasses.field(default_factory=ServoSection)
+    structure: StructureSection = dataclasses.field(default_factory=StructureSection)
 
     def __post_init__(self) -> None:
         merged: dict[str, Any] = {}
@@ -425,12 +472,20 @@ class Study:
         """The plain nested dict (what ``niasa montecarlo`` writes as the JSON's ``config``)."""
         return {s: getattr(self, s).to_dict() for s in SECTIONS}
 
+    def _plain_for_json(self) -> dict[str, Any]:
+        """:meth:`to_dict` without the ``structure`` section when it is at its defaults (no structure):
+        the JSON and the checkpoint key of a rigid-mass study are those from before the section."""
+        d = self.to_dict()
+        if d["structure"] == _config.DEFAULTS["structure"]:
+            del d["structure"]
+        return d
+
     def to_json_config(self) -> dict[str, Any]:
         """The JSON's ``config`` block: :meth:`to_dict` with the factory PID's resolved integral gain
         added (``controller.ki_resolved_N_per_m_s``)."""
         import json
 
-        out = json.loads(json.dumps(self.to_dict()))
+        out = json.loads(json.dumps(self._plain_for_json()))
         out["controller"]["ki_resolved_N_per_m_s"] = self.resolved_ki_N_per_m_s
         return out
 
@@ -440,7 +495,7 @@ class Study:
         import hashlib
         import json
 
-        c = json.loads(json.dumps(self.to_dict()))
+        c = json.loads(json.dumps(self._plain_for_json()))
         c["sim"].pop("chunk_size", None)
         return hashlib.sha256(json.dumps(c, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
