@@ -20,6 +20,7 @@ compared trial by trial.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import functools
 import math
 import time
@@ -42,6 +43,7 @@ from ..models.friction import friction_params
 from .metrics import SettleResult
 from ..models.profiles import PROFILES
 from ..models.servo import ServoEffects, servo_params
+from ..models.structure import StructureConfig, StructureParams
 from .simulate import SimConfig, StageParams, TrialParams, simulate
 from .stats import SettleStats, reduction_pct, tolerance_key  # noqa: F401  (re-exported)
 
@@ -53,7 +55,7 @@ CONTROLLERS = {
 
 # Stable stream ids for each per-trial draw: adding a quantity must never renumber the others.
 _STREAM = {"mass": 0, "viscous": 1, "sigma": 2, "f_c": 3, "shape": 4, "f0_frac": 5, "mass_error": 6,
-           "lower_end": 7, "direction": 8, "noise": 9, "friction_profile": 10, "vibration": 11}
+           "lower_end": 7, "direction": 8, "noise": 9, "friction_profile": 10, "vibration": 11, "structure": 12}
 _RANDOM = {  # name -> config key
     "mass": ("stage", "mass_kg"),
     "viscous": ("stage", "viscous_Ns_per_m"),
@@ -115,13 +117,15 @@ class StaticStudy:
     # A grid of controller settings batched with the trials (niasa_jax.engine.grid): global trial index
     # g = point * trials_per_point + trial; None = one setting, the study's.
     grid: Any = None
+    structure: StructureConfig | None = None  # the plant's structure ([structure]); None = the rigid mass
+    structure_kinds: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (StructureDraws field, kind per entry)
 
     def sim_config(self) -> SimConfig:
         friction = FRICTION_MODELS[self.friction]
         controller = NIASA() if self.controller == "niasa" else PID()
         return SimConfig(friction=friction, controller=controller, profile=PROFILES[self.profile],
                          n_steps=self.n_steps, substeps=self.substeps, noise=self.noise, unroll=self.unroll,
-                         servo=self.servo, materialise=True)
+                         servo=self.servo, materialise=True, structure=self.structure)
 
     @property
     def dtype(self) -> Any:
@@ -144,6 +148,67 @@ class Draws(NamedTuple):
     shape: jax.Array  # friction.shape [-]
     sigma: jax.Array  # friction.sigma_N_per_m [N/m]
     viscous: jax.Array  # stage.viscous_Ns_per_m [N s/m]
+
+
+@program_cache.serializable
+class StructureDraws(NamedTuple):
+    """The ``[structure]`` section's per-trial distributions, each entry ``[4]`` numbers in the form
+    of :class:`Draws` (kinds in :attr:`StaticStudy.structure_kinds`); mode quantities ``[modes, 4]``."""
+
+    coupling_damping: jax.Array  # structure.coupling_damping_Ns_per_m [N s/m]
+    coupling_stiffness: jax.Array  # structure.coupling_stiffness_N_per_m [N/m]
+    current_bandwidth: jax.Array  # structure.current_bandwidth_hz [Hz]
+    current_damping: jax.Array  # structure.current_damping [-] (a number)
+    load_mass: jax.Array  # structure.load_mass_kg [kg]
+    mode_damping: jax.Array  # structure.mode_damping [-], [modes, 4]
+    mode_encoder: jax.Array  # structure.mode_encoder_participation [-], [modes, 4]
+    mode_frequency: jax.Array  # structure.mode_frequency_hz [Hz], [modes, 4]
+    mode_motor: jax.Array  # structure.mode_motor_participation [-], [modes, 4]
+
+
+# StructureDraws field -> (key of the [structure] section, is a per-mode list)
+_STRUCTURE_KEYS = {"coupling_damping": ("coupling_damping_Ns_per_m", False),
+                   "coupling_stiffness": ("coupling_stiffness_N_per_m", False),
+                   "current_bandwidth": ("current_bandwidth_hz", False), "load_mass": ("load_mass_kg", False),
+                   "mode_damping": ("mode_damping", True), "mode_encoder": ("mode_encoder_participation", True),
+                   "mode_frequency": ("mode_frequency_hz", True), "mode_motor": ("mode_motor_participation", True)}
+
+
+def _structure_draws(section: Any) -> tuple[StructureConfig, tuple[tuple[str, tuple[str, ...]], ...], dict[str, Any]]:
+    """The static :class:`StructureConfig`, the kinds and the ``[4]``-number rows of a configured
+    ``[structure]`` section (a :class:`niasa_jax.config.study.StructureSection`)."""
+    config = StructureConfig(modes=section.modes, two_mass=bool(section.two_mass),
+                             encoder_on_load=bool(section.encoder_on_load),
+                             friction_on_load=bool(section.friction_on_load),
+                             current_loop=int(section.current_loop_order))
+    kinds, rows = [], {}
+    for name, (key, per_mode) in _STRUCTURE_KEYS.items():
+        values = list(getattr(section, key)) if per_mode else [getattr(section, key)]
+        pairs = [_dist_arrays(v) for v in values]
+        kinds.append((name, tuple(k for k, _ in pairs)))
+        rows[name] = np.array([r for _, r in pairs], dtype=float).reshape(-1, 4) if per_mode else np.array(pairs[0][1])
+    rows["current_damping"] = float(section.current_damping)
+    return config, tuple(kinds), rows
+
+
+def _structure_params(study: "StaticStudy", sd: StructureDraws, key: jax.Array, mass: jax.Array,
+                      viscous: jax.Array) -> StructureParams:
+    """One trial's :class:`StructureParams`: every entry drawn from its own stream
+    ``fold_in(fold_in(key, quantity), entry)`` (``key`` the trial's ``structure`` stream)."""
+    out: dict[str, Any] = {}
+    for q, (name, kinds) in enumerate(study.structure_kinds):
+        prm = getattr(sd, name)
+        kq = jax.random.fold_in(key, q)
+        if _STRUCTURE_KEYS[name][1]:
+            vals = [_draw(kind, prm[i], jax.random.fold_in(kq, i)) for i, kind in enumerate(kinds)]
+            out[name] = jnp.stack(vals) if vals else jnp.zeros((0,), prm.dtype)
+        else:
+            out[name] = _draw(kinds[0], prm, kq)
+    return StructureParams(mass=mass, viscous=viscous, mode_frequency=out["mode_frequency"],
+                           mode_damping=out["mode_damping"], mode_encoder=out["mode_encoder"],
+                           mode_motor=out["mode_motor"], load_mass=out["load_mass"],
+                           coupling_stiffness=out["coupling_stiffness"], coupling_damping=out["coupling_damping"],
+                           current_bandwidth=out["current_bandwidth"], current_damping=sd.current_damping)
 
 
 @program_cache.serializable
@@ -187,6 +252,7 @@ class StudyNumbers(NamedTuple):
     vib_hi: jax.Array  # servo.vibration_band_hz[1] [Hz]
     vib_lo: jax.Array  # servo.vibration_band_hz[0] [Hz]
     vib_rms: jax.Array  # servo.vibration_rms_N [N]
+    structure: Any = None  # StructureDraws with a configured [structure], else None (no leaves: the rigid program)
 
 
 def build_study(study: Study | Mapping[str, Any], controller: str) -> tuple[StaticStudy, StudyNumbers]:
@@ -210,6 +276,11 @@ def build_study(study: Study | Mapping[str, Any], controller: str) -> tuple[Stat
                          position_components=int(fr.position_components), servo=effects)
     f64 = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32  # type: ignore[attr-defined]  # (a dynamic attribute of jax.config)
     a = lambda v: jnp.asarray(v, dtype=f64)  # noqa: E731
+    structure_draws = None
+    if study.structure.configured:
+        sconf, skinds, srows = _structure_draws(study.structure)
+        static = dataclasses.replace(static, structure=sconf, structure_kinds=skinds)
+        structure_draws = StructureDraws(**{k: a(v) for k, v in srows.items()})
     numbers = StudyNumbers(
         kp=a(ctl.kp_N_per_m), kd=a(ctl.kd_Ns_per_m), ki=a(study.resolved_ki_N_per_m_s), tau_d=a(ctl.tau_d_s),
         sigma_hat=a(ctl.sigma_hat_N_per_m), f_c_hat=a(ctl.f_c_hat_N), play_w=a(ctl.play_half_width_m),
@@ -224,7 +295,7 @@ def build_study(study: Study | Mapping[str, Any], controller: str) -> tuple[Stat
         pos_lambda_max=a(fr.position_wavelength_max_m), force_lsb=a(sv.force_lsb_N),
         ripple_amp=a(sv.ripple_amplitude_N), ripple_period=a(sv.ripple_period_m),
         vib_rms=a(sv.vibration_rms_N), vib_lo=a(sv.vibration_band_hz[0]), vib_hi=a(sv.vibration_band_hz[1]),
-        dists=Draws(**{k: a(v) for k, v in dists.items()}), grid=None,
+        dists=Draws(**{k: a(v) for k, v in dists.items()}), grid=None, structure=structure_draws,
     )
     return static, numbers
 
@@ -285,6 +356,8 @@ def make_trial(study: StaticStudy, seed: jax.Array, index: jax.Array, dyn: Study
         servo=servo_params(key("vibration"), force_lsb=dyn.force_lsb, ripple_amplitude=dyn.ripple_amp,
                            ripple_period=dyn.ripple_period, target=target, vibration_rms=dyn.vib_rms,
                            band_low_hz=dyn.vib_lo, band_high_hz=dyn.vib_hi) if study.servo.any else None,
+        structure=(None if study.structure is None else
+                   _structure_params(study, dyn.structure, key("structure"), d.mass, d.viscous)),
     )
     dt = study.dtype
     p = jax.tree_util.tree_map(lambda a: a.astype(dt) if jnp.issubdtype(a.dtype, jnp.floating) else a, p)

@@ -20,6 +20,14 @@ code run in float32 (NOTES.md, numerical traps).  The encoder quantises the *abs
 grid of pitch ``q``; in target coordinates that is $q(\mathrm{round}(\xi/q + \varphi) - \varphi)$ with
 the target's grid phase $\varphi = (x_{target}/q) \bmod 1$ computed on the host in float64.
 
+**Structure** (``SimConfig.structure``, issue 23): with a
+:class:`niasa_jax.models.structure.StructureConfig` the substep is instead the exact zero-order-hold
+step of the linear plant (modes, a motor/load pair, a current loop), discretised once per trial
+before the scan, with the friction force held over the substep at the friction contact and its
+state advanced by the model's exact update along the contact's increment
+(:func:`structure_substep`); the encoder reads the configured side.  With ``structure=None`` (the
+default) none of it is traced: the program is the rigid plant's, bit for bit.
+
 At servo sample $k$ ($t_k = k T_s$): measure, compute $u_k$ (feedback + acceleration feedforward
 ``ff_mass · a_ref``), update the settling metrics with $e_k = r_k - x_{meas,k}$, then integrate the
 plant to $t_{k+1}$.  Written for one trial; :mod:`niasa_jax.engine.batch` vmaps it.
@@ -27,6 +35,7 @@ plant to $t_{k+1}$.  Written for one trial; :mod:`niasa_jax.engine.batch` vmaps 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -34,6 +43,7 @@ import jax
 import jax.numpy as jnp
 
 from ..models import servo as servo_mod
+from ..models import structure as structure_mod
 from ..models.control import NIASA
 from ..models.control.play import MIN_STEP_COUNTS
 from ..models.friction import Dahl
@@ -68,6 +78,7 @@ class TrialParams(NamedTuple):
     servo_period: Array  # T_s [s]
     noise_key: Array  # uint32[2] PRNG key data for measurement noise
     servo: Any = None  # niasa_jax.models.servo.ServoParams when SimConfig.servo has an effect on
+    structure: Any = None  # niasa_jax.models.structure.StructureParams when SimConfig.structure is set
 
 
 @dataclass(frozen=True)
@@ -85,12 +96,14 @@ class SimConfig:
     straight_through: bool = False  # encoder quantiser differentiated as the identity (niasa_jax.studies.tune)
     remat: bool = False  # recompute each step in reverse-mode AD instead of storing it (memory only)
     materialise: bool = False  # encoder reading and force computed once per servo period (CPU speed only; same bits)
+    structure: Any = None  # niasa_jax.models.structure.StructureConfig; None = the rigid mass (Verlet substeps)
 
 
 class PlantState(NamedTuple):
-    position: Array  # x − x_target [m]
-    velocity: Array  # [m/s]
+    position: Array  # x − x_target [m] (with structure: where the encoder is, before quantisation)
+    velocity: Array  # [m/s] (with structure: the friction contact's)
     friction: Any  # friction-model state
+    structure: Any = None  # niasa_jax.models.structure.StructureState with SimConfig.structure, else None
 
 
 class Carry(NamedTuple):
@@ -168,10 +181,31 @@ def plant_substep(friction_model: Any, fparams: Any, stage: StageParams, state: 
     return PlantState(x_new, v_new, z_new)
 
 
+def structure_substep(friction_model: Any, fparams: Any, plant: structure_mod.StructurePlant, state: PlantState,
+                      u: Array, h: Array, external: Any = None, t: Array = 0.0) -> PlantState:
+    """One exact zero-order-hold substep of the structured plant (:mod:`niasa_jax.models.structure`).
+
+    The command ``u`` (plus ``external`` at the encoder position and the substep's start) and the
+    friction force at the substep's start are held over it; the friction state is then advanced by
+    the model's exact update along the friction contact's increment $c_f(s' - s)$."""
+    f0 = friction_model.force(fparams, state.friction)
+    u0 = u if external is None else u + external(state.position, t)
+    s = state.structure
+    s_new = structure_mod.step(plant, s, u0, f0)
+    dx = plant.c_friction @ (s_new.s - s.s)
+    z_new = friction_model.update(fparams, state.friction, dx, h)
+    return PlantState(structure_mod.encoder_position(plant, s_new), structure_mod.friction_velocity(plant, s_new),
+                      z_new, s_new)
+
+
 def initial_carry(config: SimConfig, p: TrialParams, tolerances: Array) -> Carry:
     x0 = -p.distance
     fz = config.friction.init(p.friction, p.friction0)
-    plant = PlantState(x0, jnp.zeros_like(x0), fz)
+    if config.structure is None:
+        plant = PlantState(x0, jnp.zeros_like(x0), fz)
+    else:  # at rest, the encoder at x0, the motor force holding the initial friction force
+        plant = PlantState(x0, jnp.zeros_like(x0), fz,
+                           structure_mod.init(config.structure, p.structure, x0, p.friction0))
     meas0 = measure(x0, p.stage)
     ref0 = config.profile(jnp.zeros_like(x0), p.distance, p.duration).position
     ctrl = config.controller.init(p.controller, ref0 - meas0, meas0, p.integral0, p.model_force0, p.direction0)
@@ -200,6 +234,11 @@ def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool =
     key = jax.random.wrap_key_data(p.noise_key) if config.noise else None
     external = servo_mod.external_force(config.servo, p.servo)  # None when ripple and vibration are off
     once = (lambda x: computed_once(x, dt)) if config.materialise else (lambda x: x)
+    if config.structure is None:
+        substep = functools.partial(plant_substep, config.friction, p.friction, p.stage)
+    else:  # A_d, B_d once per trial, outside the time loop
+        substep = functools.partial(structure_substep, config.friction, p.friction,
+                                    structure_mod.discretise(config.structure, p.structure, h))
 
     def body(carry: Carry, k: Array):
         t = k.astype(dt.dtype) * dt
@@ -215,7 +254,7 @@ def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool =
                                  meas, reversal_width, reversal_min_step, tolerances)
         plant = carry.plant
         for j in range(config.substeps):
-            plant = plant_substep(config.friction, p.friction, p.stage, plant, u, h, external, t + j * h)
+            plant = substep(plant, u, h, external, t + j * h)
         out = None
         if trace:
             out = TraceStep(t, ref.position, carry.plant.position, meas, u,

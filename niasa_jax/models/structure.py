@@ -207,7 +207,8 @@ def _balance(m: Array, sweeps: int = 8) -> Array:
         f = jnp.exp2(jnp.round(0.5 * jnp.log2(jnp.where(ok, r, 1.0) / jnp.where(ok, c, 1.0))))
         return d.at[i].multiply(f)
 
-    return jax.lax.fori_loop(0, sweeps * n, one, jnp.ones((n,), m.dtype))
+    # The carry is built from m itself so that under shard_map it varies over the trial axis as m does.
+    return jax.lax.fori_loop(0, sweeps * n, one, jnp.ones_like(jnp.diagonal(m)))
 
 
 def zoh(a: Array, b: Array, h: Array) -> tuple[Array, Array]:
