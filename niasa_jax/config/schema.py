@@ -331,13 +331,6 @@ def validate(cfg: dict[str, Any]) -> None:
     check_substeps(cfg, sigma_hi, shape_hi, friction_mass, rate_lo)
 
 
-def structure_configured(cfg: dict[str, Any]) -> bool:
-    """Whether the ``[structure]`` section adds anything to the rigid mass (a mode, the motor/load
-    pair or a current loop); a missing section (a dict from before it existed) adds nothing."""
-    st = cfg.get("structure")
-    return bool(st) and bool(st["mode_frequency_hz"] or st["two_mass"] or st["current_loop_order"])
-
-
 def _structure_number(name: str, value: Any, low: float | None, allow_zero: bool = False) -> tuple[float, float]:
     """Check a number or distribution of the [structure] section; its (lowest, highest) value."""
     _check_dist(name, value)

@@ -181,7 +181,8 @@ def _structure_draws(section: Any) -> tuple[StructureConfig, tuple[tuple[str, tu
                              encoder_on_load=bool(section.encoder_on_load),
                              friction_on_load=bool(section.friction_on_load),
                              current_loop=int(section.current_loop_order))
-    kinds, rows = [], {}
+    kinds: list[tuple[str, tuple[str, ...]]] = []
+    rows: dict[str, Any] = {}
     for name, (key, per_mode) in _STRUCTURE_KEYS.items():
         values = list(getattr(section, key)) if per_mode else [getattr(section, key)]
         pairs = [_dist_arrays(v) for v in values]

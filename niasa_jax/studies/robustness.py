@@ -285,4 +285,3 @@ def report_markdown(res: dict[str, Any]) -> str:
     a("Heat maps: `maps/<truth>_<tol>nm.png` (rows: the δ map and the ε map; columns: mean, p95, reduction, "
       "unsettled fraction); overview `robustness.png`.\n")
     return "\n".join(L) + "\n"
-
