@@ -788,6 +788,57 @@ def _robustness(d):
     return "\n\n".join(out)
 
 
+@block("robustness_structure", "robustness_structure.json", command="python benchmarks/robustness_structure.py")
+def _robustness_structure(d):
+    m = d["structure"]
+    ax = m["axes"]
+    freqs, damps = ax["mode_frequency_hz"], ax["mode_damping"]
+    tols = [f"{t:g}" for t in ax["tolerances_nm"]]
+    tight, wide = tols[0], tols[-1]
+    st, mg = m["structure"], m.get("margins")
+    out = [f"{len(freqs)} frequencies × {len(damps)} dampings × {m['trials']} trials × PID and PID + NIASA, seed "
+           f"{m['seed']}: {d['wall_s']:.0f} s wall, {d['cpu_s']:.0f} s CPU, peak RSS {d['peak_rss_mib']:.0f} MiB. "
+           f"First mode φ_m = {st['mode_motor_participation'][0]:g}, φ_e = {neg(st['mode_encoder_participation'][0], 'g')}; "
+           f"unstable = ends the record outside ±{wide} nm.", ""]
+
+    def at(c, stat, i, j, tol=tight):
+        return m[c][tol][stat][i][j]
+
+    cells = [(i, j) for i in range(len(freqs)) for j in range(len(damps))]
+    both = [(i, j) for i, j in cells if at("pid", "unstable_fraction", i, j) > 0 and at("niasa", "unstable_fraction", i, j) > 0]
+    worse = [(i, j) for i, j in cells if at("niasa", "unstable_fraction", i, j) > at("pid", "unstable_fraction", i, j) + 0.05]
+    better = [(i, j) for i, j in cells if at("pid", "unstable_fraction", i, j) > at("niasa", "unstable_fraction", i, j) + 0.05]
+    diff = max(at("niasa", "unstable_fraction", i, j) - at("pid", "unstable_fraction", i, j) for i, j in cells)
+
+    def names(xs):
+        return ", ".join(f"{freqs[i]:g} Hz / {100 * damps[j]:g} %" for i, j in xs) or "none"
+
+    out.append(f"- Unstable with both controllers: {names(both)}.")
+    out.append(f"- NIASA unstable in more than 5 points more of the trials than the PID: {names(worse)} "
+               f"(largest difference {s(100 * diff)} points).")
+    out.append(f"- PID unstable in more than 5 points more of the trials than NIASA: {names(better)}.")
+    out.append("")
+    out.append(f"At ±{tight} nm (mean over settled trials / p95, – where the quantile is an unsettled trial):")
+    out.append("")
+    head = ["f_1", "ζ_1", "PID mean / p95", "PID unsettled", "PID unstable", "NIASA mean / p95", "NIASA unsettled",
+            "NIASA unstable"] + (["GM / PM PID", "GM / PM NIASA"] if mg else [])
+    rows = []
+    for i, j in cells:
+        row = [f"{freqs[i]:g} Hz", f"{100 * damps[j]:g} %"]
+        for c in ("pid", "niasa"):
+            mean, p95 = at(c, "mean_ms", i, j), at(c, "p95_ms", i, j)
+            row += [f"{'–' if mean is None else f'{mean:.1f}'} / {'–' if p95 is None else f'{p95:.0f}'} ms",
+                    pct(at(c, "unsettled_fraction", i, j)), pct(at(c, "unstable_fraction", i, j))]
+        if mg:
+            for c in ("pid", "niasa"):
+                gm, pm = mg[c]["gain_margin_db"][i][j], mg[c]["phase_margin_deg"][i][j]
+                row.append(("unstable: " if not mg[c]["stable"][i][j] else "")
+                           + f"{'–' if gm is None else neg(gm)} dB / {'–' if pm is None else neg(pm, '.0f')}°")
+        rows.append(row)
+    out.append(table(head, rows))
+    return "\n".join(out)
+
+
 def _every(x: float) -> bool:
     return True
 

@@ -4,7 +4,7 @@ Runs ``niasa robustness --truths none --structure --out DIR --quiet`` (6 frequen
 200 trials per cell, PID and PID + NIASA, seed 0, the default study; pass other ``niasa robustness``
 options after ``--``) in a fresh process, measures its wall and CPU time and peak RSS, and stores the
 JSON's ``structure`` block with them in benchmarks/results/robustness_structure.json (temp file,
-then rename).  Sized to finish in a few minutes on 2 loaded cores (2 × 24 × 200 trials × 8000 servo
+then rename), and its figure at the tightest band in docs/figures/robustness_structure_3nm.png.  Sized to finish in a few minutes on 2 loaded cores (2 × 24 × 200 trials × 8000 servo
 periods = 77 M trial-steps).
 
     .venv/bin/python benchmarks/robustness_structure.py [-- --structure-trials 100]
@@ -50,6 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     from niasa_jax.io_utils import write_json_atomic
 
     write_json_atomic(out, res)
+    from niasa_jax.plots.structure import structure_map_figure
+
+    fig = ROOT / "docs" / "figures" / "robustness_structure_3nm.png"
+    structure_map_figure(res["structure"], min(res["structure"]["pid"], key=float), str(fig))
     print(f"{wall:.0f} s wall, {res['cpu_s']:.0f} s CPU, peak RSS {res['peak_rss_mib']:.0f} MiB; wrote {out}")
     return 0
 

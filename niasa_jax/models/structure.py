@@ -46,7 +46,8 @@ target.  State layout (:class:`StructureState` ``s``): modal ``[x_r, v_r, q_1, q
 With no mode and no current loop (the default config) the plant is the rigid mass and :func:`step`
 agrees with the engine's velocity-Verlet substep to rounding when the friction force is constant
 over the substep (both exact then; ``tests/test_structure.py`` measures the difference).  Written for
-one trial (the engine vmaps).  Available as a library module; not yet wired into studies.
+one trial (the engine vmaps).  In a study: the ``[structure]`` section
+(:class:`niasa_jax.config.study.StructureSection`), run by :func:`niasa_jax.engine.simulate.structure_substep`.
 """
 
 from __future__ import annotations
