@@ -792,13 +792,13 @@ def _robustness(d):
 def _robustness_structure(d):
     m = d["structure"]
     ax = m["axes"]
-    freqs, damps = ax["mode_frequency_hz"], ax["mode_damping"]
+    freqs, damps = ax["frequency_hz"], ax["damping"]
     tols = [f"{t:g}" for t in ax["tolerances_nm"]]
     tight, wide = tols[0], tols[-1]
-    st, mg = m["structure"], m.get("margins")
+    mode, mg = m["mode"], m.get("margins")
     out = [f"{len(freqs)} frequencies × {len(damps)} dampings × {m['trials']} trials × PID and PID + NIASA, seed "
            f"{m['seed']}: {d['wall_s']:.0f} s wall, {d['cpu_s']:.0f} s CPU, peak RSS {d['peak_rss_mib']:.0f} MiB. "
-           f"First mode φ_m = {st['mode_motor_participation'][0]:g}, φ_e = {neg(st['mode_encoder_participation'][0], 'g')}; "
+           f"First mode φ_m = {mode['motor_participation']:g}, φ_e = {neg(mode['encoder_participation'], 'g')}; "
            f"unstable = ends the record outside ±{wide} nm.", ""]
 
     def at(c, stat, i, j, tol=tight):

@@ -188,7 +188,7 @@ def _structure_draws(section: Any) -> tuple[StructureConfig, tuple[tuple[str, tu
         pairs = [_dist_arrays(v) for v in values]
         kinds.append((name, tuple(k for k, _ in pairs)))
         rows[name] = np.array([r for _, r in pairs], dtype=float).reshape(-1, 4) if per_mode else np.array(pairs[0][1])
-    rows["current_damping"] = float(section.current_damping)
+    rows.update(current_damping=float(section.current_damping))
     return config, tuple(kinds), rows
 
 
@@ -205,11 +205,7 @@ def _structure_params(study: "StaticStudy", sd: StructureDraws, key: jax.Array, 
             out[name] = jnp.stack(vals) if vals else jnp.zeros((0,), prm.dtype)
         else:
             out[name] = _draw(kinds[0], prm, kq)
-    return StructureParams(mass=mass, viscous=viscous, mode_frequency=out["mode_frequency"],
-                           mode_damping=out["mode_damping"], mode_encoder=out["mode_encoder"],
-                           mode_motor=out["mode_motor"], load_mass=out["load_mass"],
-                           coupling_stiffness=out["coupling_stiffness"], coupling_damping=out["coupling_damping"],
-                           current_bandwidth=out["current_bandwidth"], current_damping=sd.current_damping)
+    return StructureParams(mass=mass, viscous=viscous, current_damping=sd.current_damping, **out)  # the other fields
 
 
 @program_cache.serializable

@@ -180,11 +180,16 @@ def structure_map(study: Any = None, *, trials: int = STRUCTURE_TRIALS, seed: in
                                                  for i in range(len(freqs))] for s in STRUCTURE_STATS}
             out[c] = per_tol
     doc: dict[str, Any] = {
-        "axes": {"mode_frequency_hz": list(freqs), "mode_damping": list(damps), "tolerances_nm": tol_nm},
+        "axes": {"frequency_hz": list(freqs), "damping": list(damps), "tolerances_nm": tol_nm},
         "trials": trials, "seed": seed, "seconds": time.perf_counter() - t0,
         "trial_steps": len(STRUCTURE_CONTROLLERS) * len(cells) * trials * study.n_steps,
-        "structure": study.structure.to_dict(),
-        "controller": {k: study.controller.to_dict()[k] for k in ("kp_N_per_m", "kd_Ns_per_m", "tau_d_s", "sigma_hat_N_per_m", "f_c_hat_N")},
+        "mode": {"motor_participation": _first(study.structure.mode_motor_participation),
+                 "encoder_participation": _first(study.structure.mode_encoder_participation),
+                 "current_loop": int(study.structure.current_loop_order)},
+        "structure_section": study.structure.to_dict(),  # the study's [structure] (its first mode replaced per cell)
+        "gains": {"k_p_N_per_m": study.controller.kp_N_per_m, "k_d_Ns_per_m": study.controller.kd_Ns_per_m,
+                  "design_tau_s": study.controller.tau_d_s, "nominal_sigma_N_per_m": study.controller.sigma_hat_N_per_m,
+                  "nominal_f_c_N": study.controller.f_c_hat_N},
         "pid": out["pid"], "niasa": out["niasa"],
     }
     if with_margins:
@@ -192,6 +197,12 @@ def structure_map(study: Any = None, *, trials: int = STRUCTURE_TRIALS, seed: in
         doc["margins"] = {c: {k: [[m[i * len(damps) + jj][c][k] for jj in range(len(damps))] for i in range(len(freqs))]
                               for k in ("gain_margin_db", "phase_margin_deg", "stable")} for c in STRUCTURE_CONTROLLERS}
     return doc
+
+
+def _first(values: Any) -> Any:
+    """The first mode's entry of a [structure] list as JSON (a number or a distribution's dict)."""
+    v = values[0]
+    return v.to_dict() if hasattr(v, "to_dict") else float(v)
 
 
 def _cell(v: Any, fmt: str) -> str:
@@ -206,7 +217,7 @@ def findings(doc: dict[str, Any]) -> list[str]:
     """Where NIASA rings or destabilises and the PID does not (and the reverse), in sentences with
     the numbers: cells whose unstable fraction or unsettled fraction at the tightest band differs."""
     ax = doc["axes"]
-    freqs, damps = ax["mode_frequency_hz"], ax["mode_damping"]
+    freqs, damps = ax["frequency_hz"], ax["damping"]
     tols = list(doc["pid"])
     tight = tols[int(np.argmin([float(t) for t in tols]))]
     up, un = _cells_of(doc, "pid", tight, "unstable_fraction"), _cells_of(doc, "niasa", tight, "unstable_fraction")
@@ -254,7 +265,7 @@ def structure_table(doc: dict[str, Any], tol: str) -> str:
     """One row per cell (f_1, ζ_1): both controllers' mean/p95 [ms], unsettled and unstable
     fractions at ±``tol`` nm, and the linearised margins when the map has them."""
     ax = doc["axes"]
-    freqs, damps = ax["mode_frequency_hz"], ax["mode_damping"]
+    freqs, damps = ax["frequency_hz"], ax["damping"]
     mg = doc.get("margins")
     head = ["f_1 [Hz]", "ζ_1 [%]"]
     for c in STRUCTURE_CONTROLLERS:
@@ -285,19 +296,19 @@ def structure_table(doc: dict[str, Any], tol: str) -> str:
 def report_markdown(doc: dict[str, Any]) -> str:
     """The report's section on the first mode: the setting, what the map shows, the table at the
     tightest band (every band is in the JSON and the figure)."""
-    st = doc["structure"]
+    mode = doc["mode"]
     ax = doc["axes"]
     tols = list(doc["pid"])
     tight = tols[int(np.argmin([float(t) for t in tols]))]
-    ctl = doc["controller"]
+    g = doc["gains"]
     L = ["## Structure: the first mode's frequency × damping (PID vs PID + NIASA)\n",
          f"{doc['trials']} trials per cell and controller (the same fleet in every cell), seed {doc['seed']}; "
-         f"{doc['seconds']:.0f} s. The first mode: f_1 ∈ {ax['mode_frequency_hz']} Hz, ζ_1 ∈ "
-         f"{[100 * z for z in ax['mode_damping']]} %, participations φ_m = {st['mode_motor_participation'][0]} "
-         f"(motor) and φ_e = {st['mode_encoder_participation'][0]} (encoder); "
-         f"current loop of order {st['current_loop_order']}. The paper's controller: k_P = {ctl['kp_N_per_m']:g} N/m, "
-         f"k_D = {ctl['kd_Ns_per_m']:g} N s/m, σ̂ = {ctl['sigma_hat_N_per_m']:g} N/m, F̂_C = {ctl['f_c_hat_N']:g} N, "
-         f"τ_d = {1e3 * ctl['tau_d_s']:g} ms. *Unstable*: the trial ends the record outside the widest band "
+         f"{doc['seconds']:.0f} s. The first mode: f_1 ∈ {ax['frequency_hz']} Hz, ζ_1 ∈ "
+         f"{[100 * z for z in ax['damping']]} %, participations φ_m = {mode['motor_participation']} "
+         f"(motor) and φ_e = {mode['encoder_participation']} (encoder); "
+         f"current loop of order {mode['current_loop']}. The controller: k_P = {g['k_p_N_per_m']:g} N/m, "
+         f"k_D = {g['k_d_Ns_per_m']:g} N s/m, σ̂ = {g['nominal_sigma_N_per_m']:g} N/m, F̂_C = {g['nominal_f_c_N']:g} N, "
+         f"τ_d = {1e3 * g['design_tau_s']:g} ms. *Unstable*: the trial ends the record outside the widest band "
          f"(±{max(float(t) for t in tols):g} nm) — it rang up or diverged; *unsettled*: not inside ±{tight} nm for good "
          "by the end of the record. Means over settled trials; p95 counts unsettled trials as longer than the record "
          "(– when the quantile falls on one).\n"]
