@@ -48,6 +48,7 @@ STRUCTURE_TRIALS = 200  # per cell and controller
 DEFAULT_MODE = {"mode_motor_participation": [0.5], "mode_encoder_participation": [-0.5]}
 STRUCTURE_STATS = ("mean_ms", "p95_ms", "unsettled_fraction", "unstable_fraction", "reversals_median")
 STRUCTURE_CONTROLLERS = ("pid", "niasa")
+MAX_CHUNK_PER_DEVICE = 512  # see structure_map: a larger chunk of this grid hung on XLA:CPU host devices
 
 
 def mode_study(study: Any) -> Any:
@@ -85,8 +86,9 @@ class ModeGrid:
         p, info = make_trial(study, seed, i, dyn)
         sp = p.structure
         dt = sp.mode_frequency.dtype
-        sp = sp._replace(mode_frequency=sp.mode_frequency.at[0].set(dyn.grid.mode_frequency[cell].astype(dt)),
-                         mode_damping=sp.mode_damping.at[0].set(dyn.grid.mode_damping[cell].astype(dt)))
+        first = jnp.arange(sp.mode_frequency.shape[0]) == 0
+        sp = sp._replace(mode_frequency=jnp.where(first, dyn.grid.mode_frequency[cell].astype(dt), sp.mode_frequency),
+                         mode_damping=jnp.where(first, dyn.grid.mode_damping[cell].astype(dt), sp.mode_damping))
         return p._replace(structure=sp), info
 
 
@@ -169,7 +171,13 @@ def structure_map(study: Any = None, *, trials: int = STRUCTURE_TRIALS, seed: in
             static = dataclasses.replace(static, grid=ModeGrid(len(cells), trials))
             dyn = dyn._replace(grid=ModeGridNumbers(mode_damping=jnp.asarray([z for _, z in cells], jnp.float64),
                                                     mode_frequency=jnp.asarray([f for f, _ in cells], jnp.float64)))
-            res = run_trials(static, dyn, tol_m, seed, np.arange(len(cells) * trials), chunk_size=study.sim.chunk_size,
+            # Chunks of at most MAX_CHUNK_PER_DEVICE trials per device: with 2560 per device (blocks of
+            # 1280) this grid's chunk program waited forever on two XLA:CPU host devices, every thread
+            # idle (24 cells x 200 trials; 512 per device ran, so did one device, and a plain Monte
+            # Carlo of 5120 structured trials); the cap changes no result (a trial's numbers depend
+            # on (seed, index) only).
+            chunk = min(study.sim.chunk_size, MAX_CHUNK_PER_DEVICE * jax.local_device_count())
+            res = run_trials(static, dyn, tol_m, seed, np.arange(len(cells) * trials), chunk_size=chunk,
                              on_chunk=progress if callable(progress) else bar.update)
             r = split(res, len(cells), trials)
             per_tol: dict[str, Any] = {}
