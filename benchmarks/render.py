@@ -817,6 +817,12 @@ def _robustness_structure(d):
     out.append(f"- NIASA unstable in more than 5 points more of the trials than the PID: {names(worse)} "
                f"(largest difference {s(100 * diff)} points).")
     out.append(f"- PID unstable in more than 5 points more of the trials than NIASA: {names(better)}.")
+    if mg:
+        agree = {c: sum((not mg[c]["stable"][i][j]) == (at(c, "unstable_fraction", i, j) > 0.5) for i, j in cells)
+                 for c in ("pid", "niasa")}
+        out.append(f"- The linearised loop's verdict (unstable eigenvalues) matches the simulation's (more than half the "
+                   f"trials unstable) in {agree['pid']} of {len(cells)} cells for the PID (sliding plant) and "
+                   f"{agree['niasa']} of {len(cells)} for NIASA (pre-sliding plant).")
     out.append("")
     out.append(f"At ±{tight} nm (mean over settled trials / p95, – where the quantile is an unsettled trial):")
     out.append("")
