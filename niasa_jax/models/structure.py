@@ -46,7 +46,8 @@ target.  State layout (:class:`StructureState` ``s``): modal ``[x_r, v_r, q_1, q
 With no mode and no current loop (the default config) the plant is the rigid mass and :func:`step`
 agrees with the engine's velocity-Verlet substep to rounding when the friction force is constant
 over the substep (both exact then; ``tests/test_structure.py`` measures the difference).  Written for
-one trial (the engine vmaps).  Available as a library module; not yet wired into studies.
+one trial (the engine vmaps).  In a study: the ``[structure]`` section
+(:class:`niasa_jax.config.study.StructureSection`), run by :func:`niasa_jax.engine.simulate.structure_substep`.
 """
 
 from __future__ import annotations
@@ -207,7 +208,8 @@ def _balance(m: Array, sweeps: int = 8) -> Array:
         f = jnp.exp2(jnp.round(0.5 * jnp.log2(jnp.where(ok, r, 1.0) / jnp.where(ok, c, 1.0))))
         return d.at[i].multiply(f)
 
-    return jax.lax.fori_loop(0, sweeps * n, one, jnp.ones((n,), m.dtype))
+    # The carry is built from m itself so that under shard_map it varies over the trial axis as m does.
+    return jax.lax.fori_loop(0, sweeps * n, one, jnp.ones_like(jnp.diagonal(m)))
 
 
 def zoh(a: Array, b: Array, h: Array) -> tuple[Array, Array]:
