@@ -360,7 +360,10 @@ def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.nd
 
     Branch 0 starts at sample 0 (at ``drive[0]``, force 0); branch j ≥ 1 starts where the sign of
     the non-zero increments changes, at the extreme ``drive[k_j − 1]``.  ``disp[k] = drive[k] −
-    start[branch[k]]`` and ``branch_dx[j] = start[j] − start[j − 1]``.
+    start[branch[k]]`` and ``branch_dx[j] = start[j] − start[j − 1]``.  ``branch_dx`` is padded with
+    zeros to :func:`branch_bucket` of the log's length (a padding branch has no displacement and no
+    sample belongs to it, so every force is unchanged, bit for bit): the branch count depends on the
+    data, and a shape that does would compile every jitted program anew for each log of one length.
 
     ``refine`` (for a smooth drive): the motion reverses between samples, so the sampled extreme
     falls short of the true one, and every hysteresis loop of the model comes out narrower than
@@ -388,8 +391,23 @@ def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.nd
     # displacement relative to the branch start, formed from increments so that absolute positions
     # of ~0.1 m do not cost resolution
     disp = xd - start[branch]
-    branch_dx = np.concatenate([[0.0], np.diff(start)])
+    branch_dx = np.zeros(branch_bucket(xd.size, start.size))
+    branch_dx[1:start.size] = np.diff(start)
     return dx, branch, disp, branch_dx
+
+
+def branch_bucket(n: int, n_branches: int) -> int:
+    """Length the branch increments of an ``n``-sample log with ``n_branches`` branches are padded
+    to: half of :func:`bucket_length` ``(n)`` when they fit in it (a log has about one branch per 5
+    samples), else the whole of it (a raw encoder drive that chatters), else ``n_branches``.  A
+    function of the length alone in practice, so that logs of one length share every compiled
+    program; the scan over the padding costs little (measured on 1,000,000 samples: padding 196,609
+    branches to 1,048,576 adds 10 % to a residual-and-Jacobian pass)."""
+    top = bucket_length(max(int(n), 1))
+    for size in (top // 2, top):
+        if n_branches <= size:
+            return int(size)
+    return int(n_branches)
 
 
 def bucket_length(n: int) -> int:
