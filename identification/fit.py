@@ -269,6 +269,31 @@ def reversal_starts(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return idx[change] + 1, s[change]  # sample index of the first increment of the new branch
 
 
+def _halfway_sigmas(fr: np.ndarray, drive: np.ndarray, k: np.ndarray, s: np.ndarray, e: np.ndarray, fc: float) -> np.ndarray:
+    """σ = F_C ln 2 / Δx of each reversal ``k`` (direction ``s``, branch ending before ``e``; the
+    ranges ``[k, e)`` are disjoint and increasing) whose friction estimate ``fr`` reaches half of its
+    way to the new saturation, in reversal order (those with Δx ≤ 0 or no half-way sample dropped).
+
+    Vectorised over the reversals (a 1,000,000-sample log has ~80,000 of them: a Python loop took
+    1 s per guess), with the same floating-point operations per sample as that loop, so the same
+    bits."""
+    if k.size == 0:
+        return np.zeros(0)
+    f0 = fr[k - 1]
+    target = 0.5 * (fc - s * f0)
+    lengths = e - k
+    seg = np.repeat(np.arange(k.size), lengths)  # which reversal each sample of the ranges belongs to
+    idx = np.arange(seg.size) - np.repeat(np.cumsum(lengths) - lengths, lengths) + k[seg]  # the sample itself
+    hit = s[seg] * (fr[idx] - f0[seg]) >= target[seg]
+    first = np.full(k.size, -1)
+    at = np.flatnonzero(hit)
+    lead = np.concatenate([[True], seg[at][1:] != seg[at][:-1]]) if at.size else np.zeros(0, bool)  # seg is sorted
+    first[seg[at[lead]]] = idx[at[lead]]
+    got = first >= 0
+    dxh = s[got] * (drive[first[got]] - drive[k[got] - 1])
+    return fc * math.log(2.0) / dxh[dxh > 0]
+
+
 def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, dict]:
     """Natural-unit initial guess (5,), the parameter scales, and notes on how it was obtained.
 
@@ -321,20 +346,10 @@ def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, 
     ends = np.append(starts[1:], len(f))
     # only reversals from a saturated branch (previous force at least half-way to -s F_C), in the weighted part
     ok = (starts >= 1) & (tr.weight[np.maximum(starts - 1, 0)] != 0) & (dirs * fr[np.maximum(starts - 1, 0)] <= -0.5 * fc)
-    sig = []
-    for k, s, e in zip(starts[ok], dirs[ok], ends[ok]):
-        f0 = fr[k - 1]
-        seg = s * (fr[k:e] - f0)
-        target = 0.5 * (fc - s * f0)
-        hit = np.nonzero(seg >= target)[0]
-        if hit.size == 0:
-            continue
-        dxh = s * (prep.drive[k + hit[0]] - prep.drive[k - 1])
-        if dxh > 0:
-            sig.append(fc * math.log(2.0) / dxh)
+    sig = _halfway_sigmas(fr, prep.drive, starts[ok], dirs[ok], ends[ok], fc)
     if "sigma" in fixed:
         sigma = float(fixed["sigma"])
-    elif sig:
+    elif sig.size:
         sigma = float(np.median(sig))
         notes["sigma"] = f"half-way displacement after {len(sig)} reversal(s) from saturation"
     else:
