@@ -1,31 +1,46 @@
-"""Identification speed: a 1,000,000-sample log through ``identification.identify``, against scipy.
+"""Identification speed: a 1,000,000-sample log through ``identification.identify``, against scipy, stage by stage.
 
-    .venv/bin/python benchmarks/identify_speed.py [--samples 1000000] [--out benchmarks/results/identify_speed.json]
+    nice -n 10 .venv/bin/python benchmarks/identify_speed.py [--samples 1000000] [--adam] [--no-cli]
+        [--out benchmarks/results/identify_speed.json]
 
-simulates a log (``simulate_log``, 8 kHz, 61 pm encoder, 0.01 N force noise, σ = 8 N/µm,
-F_C = 0.62 N, m = 1.8 kg), writes it as MCAP, then times in the same process
+simulates two logs of equal length (``simulate_log``, 8 kHz, 61 pm encoder, 0.01 N force noise,
+F_C = 0.62 N, m = 1.8 kg; σ = 8 N/µm, and σ = 6 N/µm for the second: another machine of a fleet),
+writes them as MCAP, then times in one process
 
-* ``identification.identify`` with its defaults (load, prepare, the fit and its second-cutoff copy
-  batched, intervals, checks; compile and run seconds apart) — the target is < 30 s on 2 cores;
+* ``identification.identify`` with its defaults on the first log (the first identify of the
+  process: every program compiles), on the second log (equal length, other data: must compile
+  nothing) and on the first log again (the steady state), each split into stages — load, prepare,
+  initial guess, the fit batch (first drive + its two probes), the drive-cutoff search, probes of
+  a wider kept drive, the Jacobian at the optimum, intervals, checks, the rest — with compile
+  seconds (XLA lowering and compilation, from ``jax.monitoring``) and run seconds apart;
 * ``identification.fit.fit_logs`` alone, 3 starts vmapped, jitted: Levenberg–Marquardt (the
-  default) and optax Adam + L-BFGS (``--optimizer adam_lbfgs``);
+  default), and with ``--adam`` optax Adam + L-BFGS;
 * ``scipy.optimize.least_squares`` (TRF) on the same residual vector, once with the exact JAX
-  Jacobian (``jax.jacfwd``, jitted) and once with scipy's 2-point finite differences,
+  Jacobian (``jax.jacfwd``, jitted) and once with scipy's 2-point finite differences;
+* unless ``--no-cli``, ``niasa identify`` as whole processes on the first log, with an empty
+  persistent compilation cache (cold) and again with it filled (warm): wall seconds and peak RSS,
 
-and prints a table of time and result.  The accuracy study is ``benchmarks/identify_accuracy.py``.
+and prints the table of time and result, the stage table and the ratios to scipy's single fit
+(target: the whole default identify ≤ 3× the finite-difference TRF fit, same run).  The accuracy
+study is ``benchmarks/identify_accuracy.py``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import json
 import math
 import os
+import subprocess
 import sys
+import tempfile
 import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, ROOT)
 
 import jax  # noqa: E402
 
@@ -36,10 +51,17 @@ import numpy as np  # noqa: E402
 
 from identification.fit import FitOptions, fit_logs, initial_guess, start_points, to_params  # noqa: E402
 from identification.inverse_dynamics import PARAM_NAMES, residuals  # noqa: E402
-from niasa_jax.io_utils import write_json_atomic  # noqa: E402
+from niasa_jax.io_utils import replace_in_strings, write_json_atomic  # noqa: E402
 from niasa_jax.studies.logsim import simulate_log  # noqa: E402
 
 TRUTH = {"sigma": 8e6, "f_c": 0.62, "mass": 1.8, "viscous": 0.0, "offset": 0.0}
+SECOND_SIGMA = 6e6  # the second log's σ [N/m] (same length: another machine of a fleet)
+RATIO_TARGET = 3.0  # whole identify / scipy's finite-difference TRF fit, same run
+#: the stages of an identify, in order (the labels of the stage table)
+STAGES = ("load", "prepare", "initial guess", "fit: first drive + probes (one batch)", "drive choice: wider drives",
+          "probes of a wider kept drive", "other fits", "intervals: Jacobian at the optimum", "intervals", "checks",
+          "log summary", "other")
+COMPILE_EVENTS = ("/jax/core/compile/backend_compile_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration")
 
 
 def sim_log(path: str, n_samples: int, **kw) -> None:
@@ -53,35 +75,150 @@ def sim_log(path: str, n_samples: int, **kw) -> None:
     write_log(path, d["t"][sl], d["position"][sl], d["force"][sl], d["command"][sl], metadata=d["metadata"])
 
 
+class StageClock:
+    """Exclusive wall seconds and compile seconds per stage of an identify: the library functions
+    that make up each stage are wrapped (their results untouched), nested calls count for the
+    innermost stage, and XLA lowering/compilation (``jax.monitoring`` duration events) for the stage
+    running when it happens."""
+
+    def __init__(self):
+        self.stack: list[list] = []
+        self.wall: dict[str, float] = {}
+        self.compile: dict[str, float] = {}
+        self.main_cutoff: float | None = None
+        jax.monitoring.register_event_duration_secs_listener(self._event)
+
+    def _event(self, event: str, duration: float, **_) -> None:
+        if event in COMPILE_EVENTS:
+            name = self.stack[-1][0] if self.stack else "other"
+            self.compile[name] = self.compile.get(name, 0.0) + duration
+
+    def reset(self) -> None:
+        self.wall, self.compile, self.main_cutoff = {}, {}, None
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        frame = [name, time.perf_counter(), 0.0]
+        self.stack.append(frame)
+        try:
+            yield
+        finally:
+            self.stack.pop()
+            total = time.perf_counter() - frame[1]
+            self.wall[name] = self.wall.get(name, 0.0) + total - frame[2]
+            if self.stack:
+                self.stack[-1][2] += total
+
+    def wrap(self, module, attr: str, name) -> None:
+        fn = getattr(module, attr)
+
+        @functools.wraps(fn)
+        def wrapped(*a, **kw):
+            with self.stage(name(a, kw) if callable(name) else name):
+                return fn(*a, **kw)
+
+        setattr(module, attr, wrapped)
+
+    def fit_stage(self, a, kw) -> str:
+        """Which stage a ``fit_logs`` call is: inside ``fit_with_drive`` its first batch, then the
+        wider drives (at the main derivative cutoff) or the probes of a wider kept drive."""
+        if not any(f[0] == "other" and f[3:] == ["fit_with_drive"] for f in self.stack):
+            return "other fits"
+        preps = a[0]
+        if self.main_cutoff is None:
+            self.main_cutoff = preps[0].cutoff_hz
+            return STAGES[3]
+        return STAGES[4] if all(p.cutoff_hz == self.main_cutoff for p in preps) else STAGES[5]
+
+    def install(self) -> None:
+        import identification.api as api
+        import identification.fit as fit
+        import identification.report as report
+
+        self.wrap(api, "load_log", "load")
+        self.wrap(api, "prepare_log", "prepare")
+        self.wrap(fit, "initial_guess", "initial guess")
+        self.wrap(fit, "fit_logs", self.fit_stage)
+        self.wrap(report, "linearise", STAGES[7])
+        self.wrap(report, "interval_u", "intervals")
+        self.wrap(report, "analyse", "checks")  # what analyse does beyond its Jacobian and intervals
+        self.wrap(report, "log_summary", "log summary")
+        inner = api.fit_with_drive
+
+        @functools.wraps(inner)
+        def fit_with_drive(*a, **kw):
+            with self.stage("other"):
+                self.stack[-1].append("fit_with_drive")
+                self.main_cutoff = None
+                return inner(*a, **kw)
+
+        api.fit_with_drive = fit_with_drive
+
+    def identify(self, path: str) -> tuple[object, float, list[dict]]:
+        from identification import identify
+
+        self.reset()
+        t0 = time.perf_counter()
+        with self.stage("other"):
+            result = identify(path)
+        total = time.perf_counter() - t0
+        rows = [{"stage": n, "seconds": self.wall.get(n, 0.0), "compile_seconds": self.compile.get(n, 0.0),
+                 "run_seconds": self.wall.get(n, 0.0) - self.compile.get(n, 0.0)} for n in STAGES if n in self.wall]
+        return result, total, rows
+
+
+def timed(cmd: list[str], env: dict) -> dict:
+    """Run ``cmd``: wall seconds and peak RSS [MB] (``os.wait4``)."""
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(p.pid, 0)
+    wall = time.perf_counter() - t0
+    err = p.stderr.read().decode() if p.stderr else ""
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed: {err[-2000:]}")
+    return {"seconds": wall, "peak_rss_mb": usage.ru_maxrss / 1024.0}
+
+
 def speed(args) -> dict:
-    import tempfile
-
-    from identification import identify
-
-    t0 = time.perf_counter()
     tmp = tempfile.mkdtemp()
-    path = os.path.join(tmp, "speed.mcap")
-    sim_log(path, args.samples, sigma=TRUTH["sigma"], f_c=TRUTH["f_c"], mass=TRUTH["mass"], force_noise_std=0.01)
-    t_sim = time.perf_counter() - t0
-    print(f"log: {args.samples} samples ({args.samples / 8000:.1f} s at 8 kHz), simulated and written in {t_sim:.1f} s")
-    rows = []
     t0 = time.perf_counter()
-    result = identify(path)
-    sec = time.perf_counter() - t0
-    doc = result.document
-    rows.append({"method": "identification.identify (defaults: load + prepare + fits (drive cutoff chosen; probes at x4/3, x3/4) + intervals + checks)", "seconds": sec,
-                 "compile_seconds": doc["compile_seconds"], "run_seconds": doc["run_seconds"], "params": result.params[0].tolist(),
-                 "relative_error": result.fit["relative_error"], "iterations": result.fit["iterations"], "evaluations": None,
-                 "converged": result.fit["converged"]})
+    path = os.path.join(tmp, "speed.mcap")
+    path_b = os.path.join(tmp, "speed_b.mcap")
+    kw = dict(f_c=TRUTH["f_c"], mass=TRUTH["mass"], force_noise_std=0.01)
+    sim_log(path, args.samples, sigma=TRUTH["sigma"], **kw)
+    sim_log(path_b, args.samples, sigma=SECOND_SIGMA, **kw)
+    t_sim = time.perf_counter() - t0
+    print(f"logs: 2 x {args.samples} samples ({args.samples / 8000:.1f} s at 8 kHz), simulated and written in {t_sim:.1f} s")
+
+    clock = StageClock()
+    clock.install()
+    rows, stages = [], {}
+    label = "identification.identify (defaults: load + prepare + fits (drive cutoff chosen; probes at x4/3, x3/4) + intervals + checks)"
+    runs = (("cold", path, f"{label}, first in the process"),
+            ("second_log", path_b, f"identification.identify, a second log of equal length (sigma {SECOND_SIGMA / 1e6:g} N/um), same process"),
+            ("warm", path, f"{label}, again in the same process"))
+    results = {}
+    for key, p, text in runs:
+        result, sec, st = clock.identify(p)
+        results[key] = result
+        stages[key] = st
+        doc = result.document
+        rows.append({"method": text, "run": key, "seconds": sec, "compile_seconds": sum(r["compile_seconds"] for r in st),
+                     "identify_compile_seconds": doc["compile_seconds"], "params": result.params[0].tolist(),
+                     "relative_error": result.fit["relative_error"], "iterations": result.fit["iterations"], "evaluations": None,
+                     "converged": result.fit["converged"]})
+        print(f"  {text}: {sec:.1f} s")
+    same = bool(np.array_equal(results["cold"].params, results["warm"].params))
+    result = results["warm"]
     prep = result.prepared[0]
     n = prep.position.size
     opts = FitOptions(starts=args.starts)
-    for optimizer, label in (("lm", "Levenberg-Marquardt, the default"), ("adam_lbfgs", "optax Adam + L-BFGS")):
+    for optimizer, text in (("lm", "Levenberg-Marquardt, the default"), ("adam_lbfgs", "optax Adam + L-BFGS"))[: 2 if args.adam else 1]:
         t0 = time.perf_counter()
         (res,) = fit_logs([prep], FitOptions(starts=args.starts, optimizer=optimizer))
-        rows.append({"method": f"fit_logs alone ({label}, {opts.starts} starts, incl. compile)", "seconds": time.perf_counter() - t0,
-                     "compile_seconds": res.compile_seconds, "params": res.params.tolist(), "relative_error": math.sqrt(res.objective),
-                     "iterations": res.iterations, "evaluations": None, "converged": res.converged})
+        rows.append({"method": f"fit_logs alone ({text}, {opts.starts} starts, incl. compile)", "run": f"fit_{optimizer}",
+                     "seconds": time.perf_counter() - t0, "compile_seconds": res.compile_seconds, "params": res.params.tolist(),
+                     "relative_error": math.sqrt(res.objective), "iterations": res.iterations, "evaluations": None, "converged": res.converged})
 
     # scipy on the same residuals, same parameter map, from the same initial guess (start 0)
     from scipy.optimize import least_squares
@@ -98,29 +235,60 @@ def speed(args) -> dict:
     r_j = jax.jit(r_theta)
     jac_j = jax.jit(jax.jacfwd(r_theta))
     th0 = start_points(1, opts.fit_mask())[0]
-    for label, jac in (("scipy least_squares TRF, JAX jacfwd Jacobian", lambda th: np.asarray(jac_j(jnp.asarray(th)))),
-                       ("scipy least_squares TRF, 2-point finite differences", "2-point")):
+    for text, key, jac in (("scipy least_squares TRF, JAX jacfwd Jacobian", "scipy_jacfwd", lambda th: np.asarray(jac_j(jnp.asarray(th)))),
+                           ("scipy least_squares TRF, 2-point finite differences", "scipy_fd", "2-point")):
         t0 = time.perf_counter()
         sol = least_squares(lambda th: np.asarray(r_j(jnp.asarray(th))), th0, jac=jac, method="trf", x_scale=1.0,
                             ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=200)
         sec = time.perf_counter() - t0
         p = np.asarray(jnp.stack(to_params(jnp.asarray(sol.x), sc, mask, fixed)))
-        rows.append({"method": label, "seconds": sec, "params": p.tolist(), "relative_error": math.sqrt(2 * sol.cost),
+        rows.append({"method": text, "run": key, "seconds": sec, "params": p.tolist(), "relative_error": math.sqrt(2 * sol.cost),
                      "iterations": None, "evaluations": int(sol.nfev), "converged": bool(sol.success), "status": sol.message})
 
-    print(f"\n{'method':<62}{'time [s]':>9}{'sigma [N/um]':>13}{'F_C [N]':>10}{'m [kg]':>9}{'b [Ns/m]':>10}{'offset [N]':>12}{'rel.err':>9}")
-    print(f"{'truth':<62}{'':>9}{TRUTH['sigma'] / 1e6:13.4f}{TRUTH['f_c']:10.4f}{TRUTH['mass']:9.4f}{TRUTH['viscous']:10.4f}{TRUTH['offset']:12.5f}")
+    if not args.no_cli:  # whole processes: the persistent compilation cache empty, then filled
+        env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                   NIASA_COMPILE_CACHE=os.path.join(tmp, "jax-cache"))
+        cmd = [sys.executable, "-m", "niasa_jax.cli", "identify", path, "--out", os.path.join(tmp, "nominal.json"), "--no-plot", "--quiet"]
+        for key, text in (("cli_cold", "niasa identify, whole process, empty persistent compilation cache"),
+                          ("cli_warm", "niasa identify, whole process, persistent compilation cache filled by the run above")):
+            m = timed(cmd, env)
+            out = json.load(open(os.path.join(tmp, "nominal.json")))
+            prm = out["parameters"]
+            rows.append({"method": text, "run": key, "seconds": m["seconds"], "peak_rss_mb": m["peak_rss_mb"],
+                         "params": [prm[k]["value"] for k in ("sigma", "f_c", "mass", "viscous", "force_offset")],
+                         "relative_error": out["fit"]["relative_error"], "iterations": out["fit"]["iterations"], "evaluations": None,
+                         "converged": out["fit"]["converged"]})
+            print(f"  {text}: {m['seconds']:.1f} s, {m['peak_rss_mb']:.0f} MB")
+
+    by = {r["run"]: r for r in rows}
+    ref = by["scipy_fd"]["seconds"]
+    ratios = {k: by[k]["seconds"] / ref for k in ("cold", "second_log", "warm", "cli_cold", "cli_warm") if k in by}
+
+    print(f"\n{'method':<100}{'time [s]':>9}{'sigma [N/um]':>13}{'F_C [N]':>10}{'m [kg]':>9}{'rel.err':>9}")
     for r in rows:
         p = r["params"]
-        print(f"{r['method']:<62}{r['seconds']:9.1f}{p[0] / 1e6:13.4f}{p[1]:10.4f}{p[2]:9.4f}{p[3]:10.4f}{p[4]:12.5f}{r['relative_error']:9.4%}")
-    return {"samples": n, "simulate_seconds": t_sim, "truth": TRUTH, "param_order": list(PARAM_NAMES), "rows": rows,
-            "target_seconds": 30.0, "cpu_count": os.cpu_count(), "load_average": os.getloadavg(), "jax": jax.__version__}
+        print(f"{r['method'][:99]:<100}{r['seconds']:9.2f}{p[0] / 1e6:13.4f}{p[1]:10.4f}{p[2]:9.4f}{r['relative_error']:9.4%}")
+    print(f"\n{'stage':<42}" + "".join(f"{k + ' [s]':>22}" for k in stages))
+    for name in STAGES:
+        cells = []
+        for st in stages.values():
+            row = next((x for x in st if x["stage"] == name), None)
+            cells.append(f"{row['seconds']:8.2f} ({row['compile_seconds']:5.2f} comp.)" if row else f"{'-':>22}")
+        print(f"{name:<42}" + "".join(f"{c:>22}" for c in cells))
+    print("\nratio to scipy TRF (finite differences), same run: " + ", ".join(f"{k} {v:.1f}x" for k, v in ratios.items())
+          + f" (target <= {RATIO_TARGET:g}x); warm result equals the cold one bit for bit: {same}")
+    out = {"samples": n, "simulate_seconds": t_sim, "truth": TRUTH, "second_sigma": SECOND_SIGMA, "param_order": list(PARAM_NAMES),
+           "rows": rows, "stages": stages, "ratio_to_scipy_fd": ratios, "ratio_target": RATIO_TARGET,
+           "warm_equals_cold": same, "cpu_count": os.cpu_count(), "load_average": os.getloadavg(), "jax": jax.__version__}
+    return replace_in_strings(out, {tmp: "<tmp>", ROOT: "<repo>"})
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=1_000_000)
     ap.add_argument("--starts", type=int, default=3)
+    ap.add_argument("--adam", action="store_true", help="also time fit_logs with optax Adam + L-BFGS")
+    ap.add_argument("--no-cli", action="store_true", help="skip the whole-process niasa identify runs")
     ap.add_argument("--out", default=None, help="JSON (default benchmarks/results/identify_speed.json)")
     args = ap.parse_args(argv)
     here = os.path.dirname(os.path.abspath(__file__))
