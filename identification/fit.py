@@ -465,28 +465,31 @@ def _make_lm(jac: Callable, opts: FitOptions):
     """
 
     def init(theta, *data):
-        r, J = jac(theta, *data)
-        g = J.T @ r
-        v = r @ r
-        one = jnp.ones((), v.dtype)
-        return LMState(theta, v, g, J.T @ J, 1e-3 * one, 2.0 * one, 2.0 * jnp.sqrt(g @ g), jnp.zeros((), jnp.int32),
-                       jnp.zeros((), bool))
+        # no Jacobian here: the chunk's first pass (it = -1) evaluates θ itself, so that one
+        # compiled program (the chunk) holds the only copy of the Jacobian pass (a separate init
+        # program compiled it a second time: a third of the fit's compile time)
+        dt = jnp.result_type(theta, float)
+        P = jnp.shape(theta)[-1]
+        one = jnp.ones((), dt)
+        return LMState(theta, jnp.inf * one, jnp.zeros((P,), dt), jnp.zeros((P, P), dt), 1e-3 * one, 2.0 * one, jnp.inf * one,
+                       -jnp.ones((), jnp.int32), jnp.zeros((), bool))
 
     def lm_chunk(st: LMState, *data) -> LMState:
-        stop = st.it + opts.chunk
+        stop = jnp.maximum(st.it, 0) + opts.chunk
 
         def cond(s):  # a start whose objective is not finite cannot move (no step is accepted): it stops
-            return (~s.done) & jnp.isfinite(s.value) & (s.it < jnp.minimum(stop, opts.max_iter))
+            return (~s.done) & (jnp.isfinite(s.value) | (s.it < 0)) & (s.it < jnp.minimum(stop, opts.max_iter))
 
         def body(s):
-            step = damped_step(s.grad, s.hess, s.lam)
+            fresh = s.it < 0  # the first pass: residuals and Jacobian at θ itself, no step
+            step = jnp.where(fresh, 0.0, damped_step(s.grad, s.hess, s.lam))
             r, J = jac(s.theta + step, *data)
             v = r @ r
             predicted = -(2.0 * s.grad @ step + step @ s.hess @ step)
-            ok = jnp.isfinite(v) & (v < s.value)
+            ok = fresh | (jnp.isfinite(v) & (v < s.value))
             rho = (s.value - v) / jnp.maximum(predicted, 1e-300)
-            lam = jnp.where(ok, s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), s.lam * s.nu)
-            nu = jnp.where(ok, 2.0, 2.0 * s.nu)
+            lam = jnp.where(fresh, s.lam, jnp.where(ok, s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), s.lam * s.nu))
+            nu = jnp.where(fresh, s.nu, jnp.where(ok, 2.0, 2.0 * s.nu))
             g_new = J.T @ r
             theta = jnp.where(ok, s.theta + step, s.theta)
             value = jnp.where(ok, v, s.value)
@@ -494,7 +497,7 @@ def _make_lm(jac: Callable, opts: FitOptions):
             hess = jnp.where(ok, J.T @ J, s.hess)
             gn = -g @ damped_step(g, hess)  # what an undamped Gauss–Newton step would still gain
             gnorm = 2.0 * jnp.sqrt(g @ g)
-            done = (gn <= opts.lm_tol * value) | (gnorm < opts.gtol) | (lam > 1e16)
+            done = ~fresh & ((gn <= opts.lm_tol * value) | (gnorm < opts.gtol) | (lam > 1e16))
             return LMState(theta, value, g, hess, jnp.maximum(lam, 1e-15), nu, gnorm, s.it + 1, done)
 
         return jax.lax.while_loop(cond, body, st)
@@ -599,6 +602,60 @@ def compiled_optimizer(problem: Problem, opts: FitOptions, batch_axes: int):
     return [None if f is None else jax.jit(f) for f in fns]
 
 
+def compiled_lm(problem: Problem, opts: FitOptions):
+    """Jitted (init, chunk) of Levenberg–Marquardt for ONE start of one log of ``problem`` (no vmap):
+    :func:`run_lm` runs every (log, start) of a batch through this one program.  Keyed by the
+    options the iteration reads (chunk, max_iter, lm_tol, gtol) only: a warm-started fit
+    (``starts=1``) or other parameters to fit (data: the mask) reuse the compiled program."""
+    return _compiled_lm(problem, opts.chunk, opts.max_iter, opts.lm_tol, opts.gtol)
+
+
+@functools.lru_cache(maxsize=16)  # the jitted closures are reused, so repeated fits do not recompile
+def _compiled_lm(problem: Problem, chunk: int, max_iter: int, lm_tol: float, gtol: float):
+    init, step = _make_lm(problem.jacobian, FitOptions(chunk=chunk, max_iter=max_iter, lm_tol=lm_tol, gtol=gtol))
+    return jax.jit(init), jax.jit(step)
+
+
+def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, datas: list[tuple], label: str):
+    """Levenberg–Marquardt on every start of every log, one start at a time through one compiled
+    program (:func:`compiled_lm`), driven from the host a chunk per round; returns the final
+    :class:`LMState` stacked to leading axes (logs, starts) and the compile time [s].
+
+    ``theta0`` (L, S, P); ``datas[i]`` the data tuple of log i (its arrays of one padded length).
+    One start at a time instead of vmapped over the batch: a start that has converged costs nothing
+    more (a vmapped loop runs every start until the slowest stops: measured 54 start-iterations
+    where the starts needed 41, 1,000,000-sample log, 3 logs × 3 starts), the compiled program does
+    not depend on the batch's size (the first fit, the drive search, the probes and the held-out
+    folds share it: one compilation instead of one per batch shape), and one start's Jacobian
+    (n, P) is held at a time instead of the batch's (L·S, n, P)."""
+    init, chunk = compiled_lm(problem, opts)
+    L, S = theta0.shape[:2]
+    (init, _, chunk), compile_s = _aot(init, None, chunk, jnp.asarray(theta0[0, 0]), datas[0])
+    states = {(i, j): init(jnp.asarray(theta0[i, j]), *datas[i]) for i in range(L) for j in range(S)}
+    live = opts.verbose and sys.stderr.isatty()  # redraw a progress line only on a terminal
+    t0 = time.perf_counter()
+    active = list(states)
+    while active:
+        for e in active:  # dispatched without waiting: the next start's chunk queues behind this one
+            states[e] = chunk(states[e], *datas[e[0]])
+        still = []
+        for e in active:
+            st = states[e]
+            if not (bool(st.done) or not bool(jnp.isfinite(st.value)) or int(st.it) >= opts.max_iter):
+                still.append(e)
+        active = still
+        if live or (opts.verbose and not active):
+            its = [int(st.it) for st in states.values()]
+            done = sum(bool(st.done) for st in states.values())
+            best = min(float(st.value) for st in states.values())
+            print(f"\r  {label}: LM {max(its)}/{opts.max_iter}, converged {done}/{len(states)}, best rel. error "
+                  f"{math.sqrt(best):.4%}  ({time.perf_counter() - t0:.1f} s)   ", end="", file=sys.stderr, flush=True)
+    if opts.verbose:
+        print(file=sys.stderr)
+    st = jax.tree.map(lambda *xs: jnp.stack(xs).reshape((L, S) + jnp.shape(xs[0])), *(states[(i, j)] for i in range(L) for j in range(S)))
+    return st, compile_s
+
+
 def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from: list[np.ndarray] | None = None) -> list[FitResult]:
     """Fit each prepared log separately, all in one batched (vmapped over logs and starts) run.
 
@@ -618,9 +675,16 @@ def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from:
         th0 = np.stack([start_points(opts.starts, mask) for _ in preps])
     else:
         th0 = np.stack([warm_start(p, g, mask)[None, :] for p, g in zip(start_from, guesses)])
-    init, adam_chunk, lbfgs_chunk = compiled_optimizer(DAHL, opts, batch_axes=1)
-    data = (trajs, scales, jnp.asarray(mask), jnp.asarray(fixed))
-    st, compile_s = run_optimizer(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, f"{len(preps)} log(s) x {opts.starts} start(s)")
+    label = f"{len(preps)} log(s) x {opts.starts} start(s)"
+    if opts.optimizer == "lm":
+        m, fx = jnp.asarray(mask), jnp.asarray(fixed)
+        datas = [(jax.tree.map(lambda a: jnp.asarray(a[i]), trajs), jax.tree.map(lambda a: jnp.asarray(a[i]), scales), m, fx)
+                 for i in range(len(preps))]
+        st, compile_s = run_lm(DAHL, opts, th0, datas, label)
+    else:
+        init, adam_chunk, lbfgs_chunk = compiled_optimizer(DAHL, opts, batch_axes=1)
+        data = (trajs, scales, jnp.asarray(mask), jnp.asarray(fixed))
+        st, compile_s = run_optimizer(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, label)
     values = np.asarray(st.value)
     seconds = time.perf_counter() - t0
     out = []
