@@ -254,12 +254,39 @@ def _identify_speed(d):
     for r in d["rows"]:
         p = dict(zip(order, r["params"]))
         comp = f"{r['compile_seconds']:.1f} s" if r.get("compile_seconds") is not None else "–"
-        rows.append([r["method"], f"**{r['seconds']:.2f} s**", comp, f"{p['sigma'] / 1e6:.4f}", f"{p['f_c']:.5f}",
+        rss = f"{r['peak_rss_mb']:.0f} MB" if r.get("peak_rss_mb") is not None else "–"
+        rows.append([r["method"], f"**{r['seconds']:.2f} s**", comp, rss, f"{p['sigma'] / 1e6:.4f}", f"{p['f_c']:.5f}",
                      f"{p['mass']:.5f}", f"{100 * r['relative_error']:.4f} %"])
+    names = {"cold": "first in the process", "second_log": "second log of equal length", "warm": "again in the process",
+             "cli_cold": "`niasa identify`, empty cache", "cli_warm": "`niasa identify`, cache filled"}
+    ratios = ", ".join(f"{names.get(k, k)} **{v:.1f}×**" for k, v in d["ratio_to_scipy_fd"].items())
     return (f"{d['samples']:,}-sample log (truth σ {truth['sigma'] / 1e6:g} N/µm, F_C {truth['f_c']:g} N, "
-            f"m {truth['mass']:g} kg; target < {d['target_seconds']:g} s for the whole default identify):\n\n"
-            + table(["what", "seconds", "of it compiling", "σ [N/µm]", "F_C [N]", "m [kg]", "force residual (rel.)"],
-                    rows))
+            f"m {truth['mass']:g} kg); the second log has σ {d['second_sigma'] / 1e6:g} N/µm:\n\n"
+            + table(["what", "seconds", "of it compiling", "peak RSS", "σ [N/µm]", "F_C [N]", "m [kg]", "force residual (rel.)"], rows)
+            + f"\n\nWhole identify / scipy's finite-difference TRF fit, same run (target ≤ {d['ratio_target']:g}×): {ratios}; "
+            f"the warm result equals the first bit for bit: {'yes' if d['warm_equals_cold'] else 'NO'}.")
+
+
+@block("identify_speed_stages", "identify_speed.json", command="python benchmarks/identify_speed.py")
+def _identify_speed_stages(d):
+    runs = [k for k in ("cold", "second_log", "warm") if k in d["stages"]]
+    head = {"cold": "first identify", "second_log": "second log, equal length", "warm": "same log again"}
+    order = []
+    for k in runs:
+        for r in d["stages"][k]:
+            if r["stage"] not in order:
+                order.append(r["stage"])
+    rows = []
+    for name in order:
+        cells = [name]
+        for k in runs:
+            r = next((x for x in d["stages"][k] if x["stage"] == name), None)
+            cells.append(f"{r['seconds']:.2f} ({r['compile_seconds']:.2f})" if r else "–")
+        rows.append(cells)
+    tot = ["**total**"] + [f"**{sum(x['seconds'] for x in d['stages'][k]):.2f} ({sum(x['compile_seconds'] for x in d['stages'][k]):.2f})**"
+                           for k in runs]
+    return (f"Stages of `identification.identify` on the {d['samples']:,}-sample log, seconds (of them compiling: XLA "
+            "lowering and compilation), one process:\n\n" + table(["stage"] + [head[k] for k in runs], rows + [tot]))
 
 
 @block("throughput", "throughput.json", command="python benchmarks/throughput.py --quick")

@@ -1,0 +1,91 @@
+"""Identification memory: peak RSS of ``niasa identify`` against the log's length, this checkout and a reference one.
+
+    nice -n 10 .venv/bin/python benchmarks/identify_memory.py [--samples 1000000,4000000] [--ref /path/to/other/checkout]
+        [--out benchmarks/results/identify_memory.json]
+
+simulates one log per size (``simulate_log``, 8 kHz, as ``benchmarks/identify_speed.py``), then runs
+``niasa identify LOG --no-plot --quiet`` with the default options as a whole process per size and
+checkout, each measured with ``os.wait4`` (wall seconds and peak RSS).  ``--ref`` names another
+checkout (e.g. the main branch before a change) run on the same files in the same run, so the two
+columns compare like with like.  Each process has its own empty persistent compilation cache (the
+compile is part of what a first run pays; memory does not depend on it).
+
+Target (issue 24): peak RSS ≤ 600 MB for a 10,000,000-sample log; ``bytes_per_sample`` says how far
+each size is from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+TARGET_MB = 600.0
+TARGET_SAMPLES = 10_000_000
+
+
+def run(checkout: str, log: str, tmp: str) -> dict:
+    """``niasa identify`` of ``checkout`` on ``log`` as a whole process: wall seconds, peak RSS [MB], σ."""
+    out = os.path.join(tmp, "nominal.json")
+    cache = tempfile.mkdtemp(dir=tmp)
+    env = dict(os.environ, PYTHONPATH=checkout, NIASA_COMPILE_CACHE=cache, JAX_PLATFORMS="cpu")
+    cmd = [sys.executable, "-m", "niasa_jax.cli", "identify", log, "--out", out, "--no-plot", "--quiet"]
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, env=env, cwd=checkout, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(p.pid, 0)
+    wall = time.perf_counter() - t0
+    err = p.stderr.read().decode() if p.stderr else ""
+    if os.waitstatus_to_exitcode(status) != 0:
+        return {"seconds": wall, "peak_rss_mb": usage.ru_maxrss / 1024.0, "error": err.strip().splitlines()[-1:] or ["?"]}
+    doc = json.load(open(out))
+    return {"seconds": wall, "peak_rss_mb": usage.ru_maxrss / 1024.0, "sigma": doc["parameters"]["sigma"]["value"]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", default="1000000,4000000", help="comma-separated log lengths")
+    ap.add_argument("--ref", default=None, help="another checkout to run on the same logs (e.g. main before the change)")
+    ap.add_argument("--out", default=None, help="JSON (default benchmarks/results/identify_memory.json)")
+    args = ap.parse_args(argv)
+    from identify_speed import TRUTH, sim_log
+
+    from niasa_jax.io_utils import replace_in_strings, write_json_atomic
+
+    tmp = tempfile.mkdtemp()
+    sizes = [int(x) for x in args.samples.split(",") if x.strip()]
+    checkouts = {"this": ROOT} | ({"ref": os.path.abspath(args.ref)} if args.ref else {})
+    rows = []
+    load0 = os.getloadavg()
+    for n in sizes:
+        log = os.path.join(tmp, f"log_{n}.mcap")
+        t0 = time.perf_counter()
+        sim_log(log, n, sigma=TRUTH["sigma"], f_c=TRUTH["f_c"], mass=TRUTH["mass"], force_noise_std=0.01)
+        row: dict = {"samples": n, "simulate_seconds": time.perf_counter() - t0, "file_mb": os.path.getsize(log) / 2**20}
+        for name, path in checkouts.items():
+            m = run(path, log, tmp)
+            row[name] = m
+            m["bytes_per_sample"] = m["peak_rss_mb"] * 2**20 / n
+            print(f"{n:>10} samples, {name}: {m['seconds']:.1f} s, peak RSS {m['peak_rss_mb']:.0f} MB "
+                  f"({m['bytes_per_sample']:.0f} B/sample){'  ' + m['error'][0] if 'error' in m else ''}", flush=True)
+        os.remove(log)
+        rows.append(row)
+    res = {"rows": rows, "checkouts": checkouts, "target_mb": TARGET_MB, "target_samples": TARGET_SAMPLES,
+           "target_bytes_per_sample": TARGET_MB * 2**20 / TARGET_SAMPLES, "cpu_count": os.cpu_count(),
+           "load_average": [load0[0], os.getloadavg()[0]]}
+    res = replace_in_strings(res, {tmp: "<tmp>", ROOT: "<repo>"} | ({os.path.abspath(args.ref): "<ref>"} if args.ref else {}))
+    path = args.out or os.path.join(ROOT, "benchmarks", "results", "identify_memory.json")
+    write_json_atomic(path, res)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,129 @@
+"""What makes identify fast without changing its numbers: the branch increments padded to a bucket
+of the log's length (logs of one length share every compiled program), the vectorised σ guess and
+per-move sums (same floating-point operations as the loops they replace: equal bit for bit, against
+those loops written here), and one compiled LM program for every batch shape and warm start."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from identification import inverse_dynamics as M
+from identification.fit import DAHL, FitOptions, _halfway_sigmas, compiled_lm, reversal_starts
+from identification.intervals import _block_sums
+
+
+def _walk(seed: int, n: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    x = np.cumsum(rng.normal(0, 20e-9, n) * (rng.uniform(size=n) < 0.7))
+    return 61e-12 * np.round((x + 0.05) / 61e-12)
+
+
+def _numpy_dahl(x, sigma, f_c):
+    """Dahl i = 1 (eq. 20) sample by sample, written from the paper."""
+    f, out = 0.0, []
+    for d in np.diff(x, prepend=x[0]):
+        if d != 0:
+            s = math.copysign(1.0, d)
+            f = s * f_c - (s * f_c - f) * math.exp(-sigma * abs(d) / f_c)
+        out.append(f)
+    return np.array(out)
+
+
+def test_branch_increments_padded_to_the_length_bucket_forces_unchanged():
+    x1, x2 = _walk(0, 3000), _walk(1, 3000)
+    x2[1000:1400] = x2[1000]  # a dwell: fewer branches, the same length
+    b1, b2 = M.branches(x1), M.branches(x2)
+    n_br = [int(b[1].max()) + 1 for b in (b1, b2)]
+    assert n_br[0] != n_br[1]  # the data differ in branch count ...
+    assert b1[3].shape == b2[3].shape == (M.branch_bucket(3000, max(n_br)),)  # ... the shape does not
+    assert np.all(b1[3][n_br[0]:] == 0.0) and np.all(b2[3][n_br[1]:] == 0.0)
+    dx, branch, disp, bdx = b1
+    f = np.asarray(M.dahl_force_branches(jnp.asarray(bdx), jnp.asarray(branch), jnp.asarray(disp), 8e6, 0.62))
+    f_exact = np.asarray(M.dahl_force_branches(jnp.asarray(bdx[:n_br[0]]), jnp.asarray(branch), jnp.asarray(disp), 8e6, 0.62))
+    assert np.array_equal(f, f_exact)  # padding branches change no force, bit for bit
+    np.testing.assert_allclose(f, _numpy_dahl(x1, 8e6, 0.62), atol=1e-10)
+    assert M.branch_bucket(1_000_000, 196_609) == 524_288 and M.branch_bucket(1_000_000, 600_000) == 1_048_576
+
+
+def _halfway_loop(fr, drive, ks, ss, es, fc):
+    """The σ guess's half-way rule reversal by reversal (the loop the vectorised code replaced)."""
+    sig = []
+    for k, s, e in zip(ks, ss, es):
+        f0 = fr[k - 1]
+        hit = np.nonzero(s * (fr[k:e] - f0) >= 0.5 * (fc - s * f0))[0]
+        if hit.size:
+            dxh = s * (drive[k + hit[0]] - drive[k - 1])
+            if dxh > 0:
+                sig.append(fc * math.log(2.0) / dxh)
+    return np.array(sig)
+
+
+def test_halfway_sigmas_equal_the_loop_bit_for_bit():
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        n = int(rng.integers(10, 2000))
+        drive = np.cumsum(rng.normal(size=n) * (rng.random(n) < 0.7))
+        fr = rng.normal(size=n)
+        fc = float(rng.random() + 0.1)
+        st, d = reversal_starts(drive)
+        ends = np.append(st[1:], n)
+        ok = (st >= 1) & (rng.random(st.size) < 0.6)
+        a = _halfway_loop(fr, drive, st[ok], d[ok], ends[ok], fc)
+        b = _halfway_sigmas(fr, drive, st[ok], d[ok], ends[ok], fc)
+        assert a.shape == b.shape and np.array_equal(a, b)
+
+
+def test_block_sums_equal_add_at_bit_for_bit():
+    rng = np.random.default_rng(4)
+    for t in range(20):
+        n, k = int(rng.integers(1, 3000)), int(rng.integers(1, 6))
+        inv = rng.integers(0, int(rng.integers(1, 25)), n)
+        _, inv = np.unique(np.sort(inv) if t % 2 else inv, return_inverse=True)
+        J = rng.normal(size=(n, k))
+        for X in (J, J[:, :, None] * J[:, None, :]):
+            ref = np.zeros((inv.max() + 1,) + X.shape[1:])
+            np.add.at(ref, inv, X)
+            assert np.array_equal(_block_sums(inv, X), ref)
+
+
+def test_one_compiled_lm_for_warm_starts_and_other_masks():
+    opts = FitOptions()
+    a = compiled_lm(DAHL, opts)
+    assert compiled_lm(DAHL, dataclasses.replace(opts, starts=1)) is a  # fit_logs(start_from=...)
+    assert compiled_lm(DAHL, dataclasses.replace(opts, fit=("sigma", "f_c"), fixed=(("mass", 1.8),), verbose=True)) is a
+    assert compiled_lm(DAHL, dataclasses.replace(opts, max_iter=7)) is not a  # what the iteration reads
+
+
+def _prep(seed: int, n: int = 6000, sigma: float = 8e6):
+    from niasa_jax.studies.logsim import simulate_log
+
+    d = simulate_log(8, seed, sigma=sigma, force_noise_std=0.01)
+    sl = slice(0, n)
+    return M.prepare(d["t"][sl], d["position"][sl], d["force"][sl], quantum_m=61e-12, sample_rate_hz=8000.0)
+
+
+@pytest.mark.slow
+def test_equal_length_logs_and_warm_starts_compile_once():
+    """Two logs of one length (other σ, other branch count) and a warm-started refit run the program
+    the first fit compiled; the batch's results equal each log fitted alone (a start is fitted alone
+    either way)."""
+    from identification.fit import fit_logs
+
+    with jax.enable_x64(True):
+        p1, p2 = _prep(1), _prep(2, sigma=5e6)
+        assert p1.traj.branch_dx.shape == p2.traj.branch_dx.shape
+        opts = FitOptions(max_iter=123)  # a program no other test compiled
+        (r1,) = fit_logs([p1], opts)
+        assert r1.compile_seconds > 0
+        (r2,) = fit_logs([p2], opts)
+        both = fit_logs([p1, p2], opts)
+        again = fit_logs([p2], opts, start_from=[r2.params])
+        assert r2.compile_seconds == both[0].compile_seconds == again[0].compile_seconds == 0.0
+        for a, b in zip((r1, r2), both):
+            assert np.array_equal(a.params, b.params) and a.objective == b.objective
