@@ -216,8 +216,9 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
     compile_s = first[0].compile_seconds  # every batch compiles (or loads) its own program
     n = len(logs)
     results, alt_r, low_r = first[:n], first[n:2 * n] if pr else [], first[2 * n:] if pr else []
-    tried = [[(preps[i], results[i])] for i in range(n)]
+    tried = [[(preps[i].drive_cutoff_hz, results[i])] for i in range(n)]
     best = [0] * n
+    kept = list(preps)  # each log's best candidate so far; the others' arrays are dropped (memory)
     # widen the drive while the residual falls (one batch per step, each warm-started from the log's
     # best so far); the residual against the drive cutoff has one minimum on the logs measured
     for step in range(1, max(len(c) for c in cuts)):
@@ -228,17 +229,19 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
         wider = fit_logs(cand, opts, start_from=[tried[i][best[i]][1].params for i in go])
         compile_s += wider[0].compile_seconds
         for i, p, r in zip(go, cand, wider):
-            tried[i].append((p, r))
+            tried[i].append((p.drive_cutoff_hz, r))
             if np.isfinite(r.mse) and r.mse < tried[i][best[i]][1].mse:
                 best[i] = step
+                kept[i] = p
+        del cand, p
     info, moved = [], []
     for i in range(n):
-        info.append({"mode": drive, "cutoff_hz": tried[i][best[i]][0].drive_cutoff_hz,
+        info.append({"mode": drive, "cutoff_hz": tried[i][best[i]][0],
                      "chosen_by": ("least residual" if len(cuts[i]) > 1 else
                                    ("--drive-cutoff-hz" if drive_cutoff_hz is not None else "fixed")),
-                     "candidates": [{"cutoff_hz": p.drive_cutoff_hz, "rms_residual_N": float(np.sqrt(r.mse))} for p, r in tried[i]]})
+                     "candidates": [{"cutoff_hz": c, "rms_residual_N": float(np.sqrt(r.mse))} for c, r in tried[i]]})
         if best[i]:
-            preps[i], results[i] = tried[i][best[i]]
+            preps[i], results[i] = kept[i], tried[i][best[i]][1]
             moved.append(i)
     if approximation and moved:
         pr = [probes(logs[i], preps[i]) for i in moved]
@@ -368,6 +371,9 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     fd = fit_with_drive(loaded, opts, cutoff_hz=cutoff_hz, drive_cutoff_hz=drive_cutoff_hz, approximation=approximation,
                         play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
     preps, main, alt, low, alts, lows = fd["preps"], fd["results"], fd["alt_results"], fd["low_results"], fd["alts"], fd["lows"]
+    if not pooled and model_names is None:  # from here on only the probes' fitted values are read: their arrays go (memory)
+        alts, lows = [], []
+        fd["alts"] = fd["lows"] = []
     folds = []  # the Dahl fit on each held-out fold's fitting moves (identification.model_choice)
     if model_names is not None and "dahl" in model_names and len(preps) == 1:
         folds = [preps[0]._replace(traj=preps[0].traj._replace(weight=preps[0].traj.weight * w)) for w in heldout_masks(preps[0])[0]]

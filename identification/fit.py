@@ -52,7 +52,7 @@ from niasa_jax.errors import NiasaError
 
 from niasa_jax.models.friction import Dahl
 
-from .inverse_dynamics import PARAM_NAMES, ModelParams, Prepared, Trajectory, friction_branches, loss, pad_stack, smooth_average
+from .inverse_dynamics import PARAM_NAMES, ModelParams, Prepared, Trajectory, friction_branches, loss, pad_lengths, pad_one, pad_stack, smooth_average
 from .lsq import damped_step
 
 LOG_PARAMS = ("sigma", "f_c", "mass")
@@ -616,40 +616,45 @@ def _compiled_lm(problem: Problem, chunk: int, max_iter: int, lm_tol: float, gto
     return jax.jit(init), jax.jit(step)
 
 
-def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, datas: list[tuple], label: str):
+def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, data_of: Callable[[int], tuple], label: str):
     """Levenberg–Marquardt on every start of every log, one start at a time through one compiled
-    program (:func:`compiled_lm`), driven from the host a chunk per round; returns the final
-    :class:`LMState` stacked to leading axes (logs, starts) and the compile time [s].
+    program (:func:`compiled_lm`), driven from the host a chunk per round, log after log; returns
+    the final :class:`LMState` stacked to leading axes (logs, starts) and the compile time [s].
 
-    ``theta0`` (L, S, P); ``datas[i]`` the data tuple of log i (its arrays of one padded length).
+    ``theta0`` (L, S, P); ``data_of(i)`` the data tuple of log i (device arrays of one padded
+    length), made when its starts run and dropped after them, so one log's copy is held at a time.
     One start at a time instead of vmapped over the batch: a start that has converged costs nothing
     more (a vmapped loop runs every start until the slowest stops: measured 54 start-iterations
     where the starts needed 41, 1,000,000-sample log, 3 logs × 3 starts), the compiled program does
     not depend on the batch's size (the first fit, the drive search, the probes and the held-out
     folds share it: one compilation instead of one per batch shape), and one start's Jacobian
-    (n, P) is held at a time instead of the batch's (L·S, n, P)."""
+    (n, P) is held at a time instead of the batch's (L·S, n, P).  Each start's result is what it
+    would be alone (the order of the starts changes nothing)."""
     init, chunk = compiled_lm(problem, opts)
     L, S = theta0.shape[:2]
-    (init, _, chunk), compile_s = _aot(init, None, chunk, jnp.asarray(theta0[0, 0]), datas[0])
-    states = {(i, j): init(jnp.asarray(theta0[i, j]), *datas[i]) for i in range(L) for j in range(S)}
     live = opts.verbose and sys.stderr.isatty()  # redraw a progress line only on a terminal
     t0 = time.perf_counter()
-    active = list(states)
-    while active:
-        for e in active:  # dispatched without waiting: the next start's chunk queues behind this one
-            states[e] = chunk(states[e], *datas[e[0]])
-        still = []
+    states: dict = {}
+    compile_s = 0.0
+    for i in range(L):
+        data = data_of(i)
+        if i == 0:
+            (init, _, chunk), compile_s = _aot(init, None, chunk, jnp.asarray(theta0[0, 0]), data)
+        active = [(i, j) for j in range(S)]
         for e in active:
-            st = states[e]
-            if not (bool(st.done) or not bool(jnp.isfinite(st.value)) or int(st.it) >= opts.max_iter):
-                still.append(e)
-        active = still
-        if live or (opts.verbose and not active):
-            its = [int(st.it) for st in states.values()]
-            done = sum(bool(st.done) for st in states.values())
-            best = min(float(st.value) for st in states.values())
-            print(f"\r  {label}: LM {max(its)}/{opts.max_iter}, converged {done}/{len(states)}, best rel. error "
-                  f"{math.sqrt(best):.4%}  ({time.perf_counter() - t0:.1f} s)   ", end="", file=sys.stderr, flush=True)
+            states[e] = init(jnp.asarray(theta0[e]), *data)
+        while active:
+            for e in active:  # dispatched without waiting: the next start's chunk queues behind this one
+                states[e] = chunk(states[e], *data)
+            active = [e for e in active if not (bool(states[e].done) or not bool(jnp.isfinite(states[e].value))
+                                                or int(states[e].it) >= opts.max_iter)]
+            if live or (opts.verbose and i == L - 1 and not active):
+                its = [int(st.it) for st in states.values()]
+                done = sum(bool(st.done) for st in states.values())
+                best = min(float(st.value) for st in states.values())
+                print(f"\r  {label}: log {i + 1}/{L}, LM {max(its)}/{opts.max_iter}, converged {done}/{L * S}, best rel. error "
+                      f"{math.sqrt(best):.4%}  ({time.perf_counter() - t0:.1f} s)   ", end="", file=sys.stderr, flush=True)
+        del data
     if opts.verbose:
         print(file=sys.stderr)
     st = jax.tree.map(lambda *xs: jnp.stack(xs).reshape((L, S) + jnp.shape(xs[0])), *(states[(i, j)] for i in range(L) for j in range(S)))
@@ -669,8 +674,6 @@ def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from:
     fixed = opts.fixed_values()
     t0 = time.perf_counter()
     guesses = [initial_guess(p, opts) for p in preps]
-    trajs = pad_stack([p.traj for p in preps])
-    scales = Scale(*(np.stack([np.asarray(g[1][i]) for g in guesses]) for i in range(len(Scale._fields))))
     if start_from is None:
         th0 = np.stack([start_points(opts.starts, mask) for _ in preps])
     else:
@@ -678,10 +681,16 @@ def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from:
     label = f"{len(preps)} log(s) x {opts.starts} start(s)"
     if opts.optimizer == "lm":
         m, fx = jnp.asarray(mask), jnp.asarray(fixed)
-        datas = [(jax.tree.map(lambda a: jnp.asarray(a[i]), trajs), jax.tree.map(lambda a: jnp.asarray(a[i]), scales), m, fx)
-                 for i in range(len(preps))]
-        st, compile_s = run_lm(DAHL, opts, th0, datas, label)
+        lengths = pad_lengths([p.traj for p in preps])
+
+        def data_of(i):  # log i padded to the batch's shapes, on the device only while its starts run
+            return (jax.tree.map(jnp.asarray, pad_one(preps[i].traj, lengths)), Scale(*(jnp.asarray(np.asarray(x)) for x in guesses[i][1])),
+                    m, fx)
+
+        st, compile_s = run_lm(DAHL, opts, th0, data_of, label)
     else:
+        trajs = pad_stack([p.traj for p in preps])
+        scales = Scale(*(np.stack([np.asarray(g[1][i]) for g in guesses]) for i in range(len(Scale._fields))))
         init, adam_chunk, lbfgs_chunk = compiled_optimizer(DAHL, opts, batch_axes=1)
         data = (trajs, scales, jnp.asarray(mask), jnp.asarray(fixed))
         st, compile_s = run_optimizer(init, adam_chunk, lbfgs_chunk, jnp.asarray(th0), data, opts, label)

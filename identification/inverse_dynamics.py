@@ -420,24 +420,37 @@ def bucket_length(n: int) -> int:
     return int(-(-n // step) * step)
 
 
-def pad_stack(trajs: list[Trajectory]) -> Trajectory:
-    """Stack trajectories into one batch (leading axis), each field zero-padded to the longest,
-    rounded up by :func:`bucket_length` (weight 0, increments 0: padding samples continue the last
-    branch without moving, padding branches have no displacement, so the fit is unchanged)."""
+def pad_lengths(trajs: list[Trajectory]) -> tuple[int | None, ...]:
+    """The length each field of :class:`Trajectory` is padded to in a batch of ``trajs``: the
+    longest, rounded up by :func:`bucket_length` (None for the per-log scalars)."""
+    return tuple(None if np.ndim(getattr(trajs[0], f)) == 0 else bucket_length(max(np.shape(getattr(tr, f))[0] for tr in trajs))
+                 for f in Trajectory._fields)
 
-    def stack(field):
-        arrs = [np.asarray(getattr(tr, field)) for tr in trajs]
-        if arrs[0].ndim == 0:  # per-log scalars
-            return np.stack(arrs)
-        n = bucket_length(max(a.shape[0] for a in arrs))
-        out = np.zeros((len(arrs), n), arrs[0].dtype)
-        for i, a in enumerate(arrs):
-            out[i, :a.shape[0]] = a
-            if field == "branch" and a.shape[0]:  # padding samples stay in the log's last branch
-                out[i, a.shape[0]:] = a[-1]
+
+def pad_one(tr: Trajectory, lengths: tuple[int | None, ...]) -> Trajectory:
+    """One trajectory zero-padded to ``lengths`` (:func:`pad_lengths`): weight 0, increments 0,
+    padding samples continue the log's last branch without moving, padding branches have no
+    displacement, so the fit is unchanged."""
+
+    def pad(field, n):
+        a = np.asarray(getattr(tr, field))
+        if n is None:
+            return a
+        out = np.zeros(n, a.dtype)
+        out[:a.shape[0]] = a
+        if field == "branch" and a.shape[0]:  # padding samples stay in the log's last branch
+            out[a.shape[0]:] = a[-1]
         return out
 
-    return Trajectory(*(stack(f) for f in Trajectory._fields))
+    return Trajectory(*(pad(f, n) for f, n in zip(Trajectory._fields, lengths)))
+
+
+def pad_stack(trajs: list[Trajectory]) -> Trajectory:
+    """Stack trajectories into one batch (leading axis), each field padded by :func:`pad_one` to
+    :func:`pad_lengths`."""
+    lengths = pad_lengths(trajs)
+    padded = [pad_one(tr, lengths) for tr in trajs]
+    return Trajectory(*(np.stack([getattr(tr, f) for tr in padded]) for f in Trajectory._fields))
 
 
 def decimate(prep: Prepared, k: int) -> Prepared:
