@@ -162,7 +162,7 @@ def jackknife_cov(J: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> tuple[np.
     _, inv = np.unique(blocks, return_inverse=True)
     G0 = inv.max() + 1
     k = J.shape[1]
-    Hg = _block_sums(inv, J[:, :, None] * J[:, None, :])
+    Hg = _block_gram(inv, J)
     S = _block_sums(inv, J * r[:, None])
     keep = np.any(S != 0, axis=1)
     Hg, S = Hg[keep], S[keep]
@@ -171,6 +171,19 @@ def jackknife_cov(J: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> tuple[np.
     d = np.stack([np.linalg.lstsq(H - Hg[g], S[g], rcond=1e-12)[0] for g in range(G)]) if G else np.zeros((0, k))
     d = d - d.mean(axis=0)
     return (G - 1) / max(G, 1) * d.T @ d, max(G - 1, 1)
+
+
+def _block_gram(inv: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """Per-block $J_g^\\top J_g$ (G, k, k), the same sums as :func:`_block_sums` of ``J[:, :, None] *
+    J[:, None, :]`` (bit for bit: the products commute exactly) without that (n, k, k) array (200 MB
+    at 1,000,000 samples): one column pair at a time, the upper triangle mirrored."""
+    G = int(inv.max()) + 1 if inv.size else 0
+    k = J.shape[1]
+    out = np.empty((G, k, k))
+    for a in range(k):
+        for b in range(a, k):
+            out[:, a, b] = out[:, b, a] = np.bincount(inv, weights=J[:, a] * J[:, b], minlength=G)
+    return out
 
 
 def autocorrelation_factor(r: np.ndarray, threshold: float = 0.05) -> float:

@@ -15,7 +15,7 @@ import pytest
 
 from identification import inverse_dynamics as M
 from identification.fit import DAHL, FitOptions, _halfway_sigmas, compiled_lm, reversal_starts
-from identification.intervals import _block_sums
+from identification.intervals import _block_gram, _block_sums
 
 
 def _walk(seed: int, n: int) -> np.ndarray:
@@ -90,6 +90,7 @@ def test_block_sums_equal_add_at_bit_for_bit():
             ref = np.zeros((inv.max() + 1,) + X.shape[1:])
             np.add.at(ref, inv, X)
             assert np.array_equal(_block_sums(inv, X), ref)
+        assert np.array_equal(_block_gram(inv, J), ref)  # the last ref: the per-move J_g^T J_g
 
 
 def test_one_compiled_lm_for_warm_starts_and_other_masks():
