@@ -289,6 +289,24 @@ def _identify_speed_stages(d):
             "lowering and compilation), one process:\n\n" + table(["stage"] + [head[k] for k in runs], rows + [tot]))
 
 
+@block("identify_memory", "identify_memory.json", command="python benchmarks/identify_memory.py --ref <main checkout>")
+def _identify_memory(d):
+    cols = [k for k in ("ref", "this") if any(k in r for r in d["rows"])]
+    head = {"ref": "reference checkout (before)", "this": "this checkout"}
+    rows = []
+    for r in d["rows"]:
+        cells = [f"{r['samples']:,}"]
+        for k in cols:
+            m = r.get(k)
+            cells.append("–" if m is None else (f"failed: {m['error'][0]}" if "error" in m else
+                                                f"{m['peak_rss_mb']:.0f} MB ({m['bytes_per_sample']:.0f} B/sample)"))
+        rows.append(cells)
+    return (f"Peak RSS of `niasa identify LOG` (defaults, whole process) against the log's length; target ≤ {d['target_mb']:g} MB "
+            f"at {d['target_samples']:,} samples ({d['target_bytes_per_sample']:.0f} B/sample); both columns on the same logs, one run "
+            "(wall times are in the JSON: the machine's load changed between the processes, so they are not compared here):\n\n"
+            + table(["samples"] + [head[k] for k in cols], rows))
+
+
 @block("throughput", "throughput.json", command="python benchmarks/throughput.py --quick")
 def _throughput(d):
     rows = [[f"{r['trials']:,}", f"{r['jax_trial_steps_per_s'] / 1e6:.1f}", f"{r['numpy_trial_steps_per_s'] / 1e6:.2f}",
