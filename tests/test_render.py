@@ -142,7 +142,7 @@ SPEC_IN = {
         "≥ 90 %": "the coverage target (specification)", "90 %": "the coverage target (specification)",
         "±1 %": "issue 10's σ target", "±0.5 %": "issue 10's F_C and m targets", "3 %": "a test's tolerance",
         "> 3 %": "a test's assertion (specification)", "12×": "a test's start offset (test construction)",
-        "0.6 %": "P(a correct 95 % interval misses in > 2 of 8): binomial arithmetic", "< 30 s": "the speed target",
+        "0.6 %": "P(a correct 95 % interval misses in > 2 of 8): binomial arithmetic",
         "4 N/µm": "σ of a coverage setting (configuration)",
         "1.4826 ×": "1/Φ⁻¹(3/4), the MAD of a normal → its standard deviation (a constant)",
         "− 3s": "the fleet band's half-width (specification)", "+ 3s": "the fleet band's half-width (specification)",
