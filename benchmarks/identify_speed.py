@@ -18,7 +18,7 @@ writes them as MCAP, then times in one process
 * ``scipy.optimize.least_squares`` (TRF) on the same residual vector, once with the exact JAX
   Jacobian (``jax.jacfwd``, jitted) and once with scipy's 2-point finite differences;
 * unless ``--no-cli``, ``niasa identify`` as whole processes on the first log, with an empty
-  persistent compilation cache (cold) and again with it filled (warm): wall seconds and peak RSS,
+  persistent compilation cache (cold) and again with it filled (warm): wall seconds,
 
 and prints the table of time and result, the stage table and the ratios to scipy's single fit
 (target: the whole default identify ≤ 3× the finite-difference TRF fit, same run).  The accuracy
@@ -168,7 +168,7 @@ class StageClock:
 
 
 def timed(cmd: list[str], env: dict) -> dict:
-    """Run ``cmd``: wall seconds and peak RSS [MB] (``os.wait4``)."""
+    """Run ``cmd``: wall seconds (and its peak RSS [MB] by ``os.wait4``, not reported: see the caller)."""
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(p.pid, 0)
@@ -254,11 +254,13 @@ def speed(args) -> dict:
             m = timed(cmd, env)
             out = json.load(open(os.path.join(tmp, "nominal.json")))
             prm = out["parameters"]
-            rows.append({"method": text, "run": key, "seconds": m["seconds"], "peak_rss_mb": m["peak_rss_mb"],
+            # no peak RSS here: a child of this big process reports the parent's resident set at the fork
+            # as its own maximum (benchmarks/identify_memory.py measures memory from a small parent)
+            rows.append({"method": text, "run": key, "seconds": m["seconds"],
                          "params": [prm[k]["value"] for k in ("sigma", "f_c", "mass", "viscous", "force_offset")],
                          "relative_error": out["fit"]["relative_error"], "iterations": out["fit"]["iterations"], "evaluations": None,
                          "converged": out["fit"]["converged"]})
-            print(f"  {text}: {m['seconds']:.1f} s, {m['peak_rss_mb']:.0f} MB")
+            print(f"  {text}: {m['seconds']:.1f} s")
 
     by = {r["run"]: r for r in rows}
     ref = by["scipy_fd"]["seconds"]

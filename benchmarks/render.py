@@ -254,15 +254,14 @@ def _identify_speed(d):
     for r in d["rows"]:
         p = dict(zip(order, r["params"]))
         comp = f"{r['compile_seconds']:.1f} s" if r.get("compile_seconds") is not None else "–"
-        rss = f"{r['peak_rss_mb']:.0f} MB" if r.get("peak_rss_mb") is not None else "–"
-        rows.append([r["method"], f"**{r['seconds']:.2f} s**", comp, rss, f"{p['sigma'] / 1e6:.4f}", f"{p['f_c']:.5f}",
+        rows.append([r["method"], f"**{r['seconds']:.2f} s**", comp, f"{p['sigma'] / 1e6:.4f}", f"{p['f_c']:.5f}",
                      f"{p['mass']:.5f}", f"{100 * r['relative_error']:.4f} %"])
     names = {"cold": "first in the process", "second_log": "second log of equal length", "warm": "again in the process",
              "cli_cold": "`niasa identify`, empty cache", "cli_warm": "`niasa identify`, cache filled"}
     ratios = ", ".join(f"{names.get(k, k)} **{v:.1f}×**" for k, v in d["ratio_to_scipy_fd"].items())
     return (f"{d['samples']:,}-sample log (truth σ {truth['sigma'] / 1e6:g} N/µm, F_C {truth['f_c']:g} N, "
             f"m {truth['mass']:g} kg); the second log has σ {d['second_sigma'] / 1e6:g} N/µm:\n\n"
-            + table(["what", "seconds", "of it compiling", "peak RSS", "σ [N/µm]", "F_C [N]", "m [kg]", "force residual (rel.)"], rows)
+            + table(["what", "seconds", "of it compiling", "σ [N/µm]", "F_C [N]", "m [kg]", "force residual (rel.)"], rows)
             + f"\n\nWhole identify / scipy's finite-difference TRF fit, same run (target ≤ {d['ratio_target']:g}×): {ratios}; "
             f"the warm result equals the first bit for bit: {'yes' if d['warm_equals_cold'] else 'NO'}.")
 
