@@ -5,7 +5,7 @@
 
 simulates one log per size (``simulate_log``, 8 kHz, as ``benchmarks/identify_speed.py``), then runs
 ``niasa identify LOG --no-plot --quiet`` with the default options as a whole process per size and
-checkout, each measured with ``os.wait4`` (wall seconds and peak RSS).  ``--ref`` names another
+checkout, each measured by ``/usr/bin/time`` (peak RSS) and wall seconds.  ``--ref`` names another
 checkout (e.g. the main branch before a change) run on the same files in the same run, so the two
 columns compare like with like.  Each process has its own empty persistent compilation cache (the
 compile is part of what a first run pays; memory does not depend on it).
@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -38,15 +39,24 @@ def run(checkout: str, log: str, tmp: str) -> dict:
     cache = tempfile.mkdtemp(dir=tmp)
     env = dict(os.environ, PYTHONPATH=checkout, NIASA_COMPILE_CACHE=cache, JAX_PLATFORMS="cpu")
     cmd = [sys.executable, "-m", "niasa_jax.cli", "identify", log, "--out", out, "--no-plot", "--quiet"]
+    # the process runs under /usr/bin/time, a small parent: Linux counts the resident high-water mark
+    # of the process a child is forked (or vforked) from into the child's ru_maxrss, so a child of
+    # this process (which simulated the log) could report this process's peak as its own
+    rss_file = os.path.join(tmp, "rss.txt")
+    timer = ["/usr/bin/time", "-f", "%M", "-o", rss_file] if os.path.exists("/usr/bin/time") else []
     t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, env=env, cwd=checkout, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    p = subprocess.Popen(timer + cmd, env=env, cwd=checkout, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t0
     err = p.stderr.read().decode() if p.stderr else ""
+    rss = float(open(rss_file).read().split()[-1]) / 1024.0 if timer else usage.ru_maxrss / 1024.0
+    parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    m = {"seconds": wall, "peak_rss_mb": rss, "measured_by": "/usr/bin/time %M" if timer else "os.wait4 (may include this process's peak)",
+         "benchmark_process_peak_rss_mb": parent}
     if os.waitstatus_to_exitcode(status) != 0:
-        return {"seconds": wall, "peak_rss_mb": usage.ru_maxrss / 1024.0, "error": err.strip().splitlines()[-1:] or ["?"]}
+        return m | {"error": err.strip().splitlines()[-1:] or ["?"]}
     doc = json.load(open(out))
-    return {"seconds": wall, "peak_rss_mb": usage.ru_maxrss / 1024.0, "sigma": doc["parameters"]["sigma"]["value"]}
+    return m | {"sigma": doc["parameters"]["sigma"]["value"]}
 
 
 def main(argv=None) -> int:
