@@ -360,7 +360,10 @@ def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.nd
 
     Branch 0 starts at sample 0 (at ``drive[0]``, force 0); branch j ≥ 1 starts where the sign of
     the non-zero increments changes, at the extreme ``drive[k_j − 1]``.  ``disp[k] = drive[k] −
-    start[branch[k]]`` and ``branch_dx[j] = start[j] − start[j − 1]``.
+    start[branch[k]]`` and ``branch_dx[j] = start[j] − start[j − 1]``.  ``branch_dx`` is padded with
+    zeros to :func:`branch_bucket` of the log's length (a padding branch has no displacement and no
+    sample belongs to it, so every force is unchanged, bit for bit): the branch count depends on the
+    data, and a shape that does would compile every jitted program anew for each log of one length.
 
     ``refine`` (for a smooth drive): the motion reverses between samples, so the sampled extreme
     falls short of the true one, and every hysteresis loop of the model comes out narrower than
@@ -388,8 +391,23 @@ def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.nd
     # displacement relative to the branch start, formed from increments so that absolute positions
     # of ~0.1 m do not cost resolution
     disp = xd - start[branch]
-    branch_dx = np.concatenate([[0.0], np.diff(start)])
+    branch_dx = np.zeros(branch_bucket(xd.size, start.size))
+    branch_dx[1:start.size] = np.diff(start)
     return dx, branch, disp, branch_dx
+
+
+def branch_bucket(n: int, n_branches: int) -> int:
+    """Length the branch increments of an ``n``-sample log with ``n_branches`` branches are padded
+    to: half of :func:`bucket_length` ``(n)`` when they fit in it (a log has about one branch per 5
+    samples), else the whole of it (a raw encoder drive that chatters), else ``n_branches``.  A
+    function of the length alone in practice, so that logs of one length share every compiled
+    program; the scan over the padding costs little (measured on 1,000,000 samples: padding 196,609
+    branches to 1,048,576 adds 10 % to a residual-and-Jacobian pass)."""
+    top = bucket_length(max(int(n), 1))
+    for size in (top // 2, top):
+        if n_branches <= size:
+            return int(size)
+    return int(n_branches)
 
 
 def bucket_length(n: int) -> int:
@@ -402,24 +420,37 @@ def bucket_length(n: int) -> int:
     return int(-(-n // step) * step)
 
 
-def pad_stack(trajs: list[Trajectory]) -> Trajectory:
-    """Stack trajectories into one batch (leading axis), each field zero-padded to the longest,
-    rounded up by :func:`bucket_length` (weight 0, increments 0: padding samples continue the last
-    branch without moving, padding branches have no displacement, so the fit is unchanged)."""
+def pad_lengths(trajs: list[Trajectory]) -> tuple[int | None, ...]:
+    """The length each field of :class:`Trajectory` is padded to in a batch of ``trajs``: the
+    longest, rounded up by :func:`bucket_length` (None for the per-log scalars)."""
+    return tuple(None if np.ndim(getattr(trajs[0], f)) == 0 else bucket_length(max(np.shape(getattr(tr, f))[0] for tr in trajs))
+                 for f in Trajectory._fields)
 
-    def stack(field):
-        arrs = [np.asarray(getattr(tr, field)) for tr in trajs]
-        if arrs[0].ndim == 0:  # per-log scalars
-            return np.stack(arrs)
-        n = bucket_length(max(a.shape[0] for a in arrs))
-        out = np.zeros((len(arrs), n), arrs[0].dtype)
-        for i, a in enumerate(arrs):
-            out[i, :a.shape[0]] = a
-            if field == "branch" and a.shape[0]:  # padding samples stay in the log's last branch
-                out[i, a.shape[0]:] = a[-1]
+
+def pad_one(tr: Trajectory, lengths: tuple[int | None, ...]) -> Trajectory:
+    """One trajectory zero-padded to ``lengths`` (:func:`pad_lengths`): weight 0, increments 0,
+    padding samples continue the log's last branch without moving, padding branches have no
+    displacement, so the fit is unchanged."""
+
+    def pad(field, n):
+        a = np.asarray(getattr(tr, field))
+        if n is None:
+            return a
+        out = np.zeros(n, a.dtype)
+        out[:a.shape[0]] = a
+        if field == "branch" and a.shape[0]:  # padding samples stay in the log's last branch
+            out[a.shape[0]:] = a[-1]
         return out
 
-    return Trajectory(*(stack(f) for f in Trajectory._fields))
+    return Trajectory(*(pad(f, n) for f, n in zip(Trajectory._fields, lengths)))
+
+
+def pad_stack(trajs: list[Trajectory]) -> Trajectory:
+    """Stack trajectories into one batch (leading axis), each field padded by :func:`pad_one` to
+    :func:`pad_lengths`."""
+    lengths = pad_lengths(trajs)
+    padded = [pad_one(tr, lengths) for tr in trajs]
+    return Trajectory(*(np.stack([getattr(tr, f) for tr in padded]) for f in Trajectory._fields))
 
 
 def decimate(prep: Prepared, k: int) -> Prepared:
