@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from ..models import servo as servo_mod
+from . import remat as remat_mod
 from ..models.control import NIASA
 from ..models.control.play import MIN_STEP_COUNTS
 from ..models.friction import Dahl
@@ -83,7 +84,7 @@ class SimConfig:
     unroll: int = 1  # lax.scan unroll factor (speed only; results identical)
     servo: ServoEffects = field(default_factory=ServoEffects)  # delay, DAC quantum, ripple, vibration (all off)
     straight_through: bool = False  # encoder quantiser differentiated as the identity (niasa_jax.studies.tune)
-    remat: bool = False  # recompute each step in reverse-mode AD instead of storing it (memory only)
+    remat: int = 0  # reverse-mode AD: 0 store every step, 1 recompute each step, S > 1 checkpoint S-step segments (engine/remat.py)
     materialise: bool = False  # encoder reading and force computed once per servo period (CPU speed only; same bits)
 
 
@@ -222,11 +223,9 @@ def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool =
                             config.friction.force(p.friction, carry.plant.friction), carry.plant.velocity)
         return Carry(plant, ctrl, metrics, servo_state), out
 
-    if config.remat:
-        body = jax.checkpoint(body)
     carry0 = initial_carry(config, p, tolerances)
     steps = jnp.arange(config.n_steps, dtype=jnp.int32)
-    carry, traces = jax.lax.scan(body, carry0, steps, unroll=config.unroll)
+    carry, traces = remat_mod.scan(body, carry0, steps, int(config.remat), unroll=config.unroll)
     # The error at the last sample is the controller's prev_error (every controller keeps e_k).
     return finish_metrics(carry.metrics, carry.plant.position, carry.controller.prev_error, config.n_steps, dt,
                           p.duration, k_end), traces

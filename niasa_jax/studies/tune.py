@@ -61,6 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config.study import Study, as_study
+from ..engine.remat import segment_length
 from ..models.control import NIASAParams, PIDParams
 from ..errors import NiasaError
 
@@ -125,7 +126,7 @@ class Objective:
 
     study: Any  # montecarlo.StaticStudy
     names: tuple[str, ...]  # tuned parameters
-    mode: str = "forward"  # forward (jax.jacfwd) or reverse (jax.grad, remat per step)
+    mode: str = "forward"  # forward (jax.jacfwd) or reverse (jax.grad through √N-step checkpointed segments)
     encoder: str = "ideal"
 
     def per_trial(self, theta: jax.Array, i: jax.Array, seed: jax.Array, dyn: Any, tol: jax.Array,
@@ -133,8 +134,10 @@ class Objective:
         from ..engine.batch import make_trial
         from ..engine.simulate import simulate
 
-        config = replace(self.study.sim_config(), straight_through=self.encoder == "straight_through",
-                         remat=self.mode == "reverse")
+        config = self.study.sim_config()
+        # reverse mode: segment checkpointing of the scan (niasa_jax.engine.remat), √N steps a segment
+        config = replace(config, straight_through=self.encoder == "straight_through",
+                         remat=segment_length(config.n_steps) if self.mode == "reverse" else 0)
         p, _ = make_trial(self.study, seed, i, dyn)
         values = {n: jnp.exp(theta[j]).astype(self.study.dtype) for j, n in enumerate(self.names)}
         p = _set_controller(self.study, p, values)
@@ -179,7 +182,7 @@ def value_and_grad_fn(obj: Objective, mesh: jax.sharding.Mesh) -> Callable[..., 
         return loss, (loss, aux)
 
     # forward mode: the primal once plus one tangent per parameter, nothing stored per step;
-    # reverse mode: one backward sweep, each step recomputed (SimConfig.remat).
+    # reverse mode: one backward sweep, each √N-step segment rerun once (SimConfig.remat).
     diff = jax.grad(f, has_aux=True) if obj.mode == "reverse" else jax.jacfwd(f, has_aux=True)
 
     def fn(theta, *args):
