@@ -153,3 +153,71 @@ def test_niasa_gain_and_refusal():
     ok = G.loop_margins(*RIGID, G.PIDLoop(KP, KI, KD, TS))
     assert G.refusal(ok) is None
     assert "phase margin" in G.refusal(G.loop_margins(*RIGID, G.PIDLoop(KP, KI, KD, TS, True)))
+
+
+def notch_lowpass_polys(f_n=1500.0, zz=0.1, zp=0.7, f_lp=2000.0):
+    """A prewarped bilinear notch and a first-order low-pass as (b, a) in z^{-1}, from their equations."""
+    w = 2 * np.pi * f_n
+    k = w / np.tan(w * TS / 2)
+    a0 = k * k + 2 * zp * w * k + w * w
+    nb = np.array([k * k + 2 * zz * w * k + w * w, 2 * (w * w - k * k), k * k - 2 * zz * w * k + w * w]) / a0
+    na = np.array([a0, 2 * (w * w - k * k), k * k - 2 * zp * w * k + w * w]) / a0
+    al = 1 - math.exp(-2 * math.pi * f_lp * TS)  # y_k = y_{k-1} + α(u_k − y_{k-1})
+    return (nb, na), (np.array([al]), np.array([1.0, al - 1.0]))
+
+
+@pytest.mark.filterwarnings("ignore::scipy.signal.BadCoefficients")
+def test_output_filter_against_scipy():
+    """A notch and a low-pass on the controller output (the tuning benchmark's loop shaping), with the
+    delay, on the structured plant: response against freqz of the product of the polynomials,
+    stability against the eigenvalues of the scipy state-space loop, and the gain margin puts a
+    closed-loop pole on the unit circle."""
+    notch, lp = notch_lowpass_polys()
+    loop = G.PIDLoop(KP, KI, KD, TS, True, shaping=G.cascade(notch, lp))
+    m = G.loop_margins(*STRUCT, loop, points=1500)
+    ad, bd, cd = structured_plant()
+    z = np.exp(2j * np.pi * m.frequency_hz * TS)
+    hp = np.array([(cd @ np.linalg.solve(zk * np.eye(len(ad)) - ad, bd))[0, 0] for zk in z])
+    pb, pa = pid_polys(KP, KI, KD, TS, delay=True)
+    cb = np.convolve(np.convolve(pb, notch[0]), lp[0])  # (np.polymul would drop the delay's leading zero)
+    ca = np.convolve(np.convolve(pa, notch[1]), lp[1])
+    _, hc = freqz(cb, ca, worN=2 * np.pi * m.frequency_hz * TS)
+    assert np.abs(m.response / (hp * hc) - 1).max() <= 1e-9
+
+    def eig(gain):
+        # tf2ss reads descending powers of z, right-aligned: pad b (in z^-1) to a's length at the end
+        ac, bc, cc, dc = tf2ss(np.pad(cb, (0, len(ca) - len(cb))), ca)
+        cc, dc = gain * cc, gain * dc
+        return np.linalg.eigvals(np.vstack([np.hstack([ad - bd @ dc @ cd, bd @ cc]), np.hstack([-bc @ cd, ac])]))
+
+    assert m.spectral_radius == pytest.approx(np.abs(eig(1.0)).max(), abs=1e-9)
+    r = eig(10 ** (m.gain_margin_db / 20))
+    assert np.abs(r - np.exp(2j * np.pi * m.gain_margin_hz * TS)).min() <= 1e-6
+    # the low-pass's lag costs phase margin against the same loop without it
+    plain = G.loop_margins(*STRUCT, G.PIDLoop(KP, KI, KD, TS, True, shaping=notch), points=1500)
+    assert m.phase_margin_deg < plain.phase_margin_deg
+
+
+def test_phase_margin_is_the_distance_to_minus_180_at_every_crossover():
+    """NIASA's gain near a reversal on the rigid mass with a friction spring: several gain
+    crossovers, one with ∠L above 0 (the spring's resonance); the margin is the smallest |180° + ∠L|
+    (wrapped) over the crossovers of the closed form, found by brentq."""
+    kf, ki = 4e6, G.niasa_integral_gain(KP, 0.01, 4e6)
+    m = G.niasa_margins(*RIGID, kp=KP, kd=KD, tau_d=0.01, sigma_hat=4e6, servo_period=TS, friction_stiffness=kf)
+    w0 = math.sqrt(kf / M)
+
+    def lf(f):
+        theta = 2 * np.pi * f * TS
+        zi = np.exp(-1j * theta)
+        c = KP + KD / TS * (1 - zi) + TS * ki / (1 - zi)
+        cw = math.cos(w0 * TS) if np.isscalar(f) else np.cos(w0 * TS)
+        p = (1 - cw) / kf * (zi + zi * zi) / (1 - 2 * cw * zi + zi * zi)  # ZOH of 1/(m s² + k_f)
+        return c * p
+
+    f = np.geomspace(1.0, 3995.0, 4001)
+    g = np.abs(lf(f)) - 1
+    gc = [brentq(lambda x: abs(lf(x)) - 1, f[i], f[i + 1], xtol=1e-12) for i in np.nonzero(np.diff(np.sign(g)))[0]]
+    assert len(gc) >= 2
+    pms = [abs((180 + np.degrees(np.angle(lf(x))) + 180) % 360 - 180) for x in gc]
+    assert m.stable and m.phase_margin_deg == pytest.approx(min(pms), abs=1e-6)
+    assert m.phase_margin_deg > 30 and G.refusal(m) is None  # 147.6°: the loop passes

@@ -82,6 +82,41 @@ class PIDLoop:
     servo_period: float  # T_s [s]
     delay: bool = False  # one servo period of computational delay (servo.computational_delay)
     derivative_filter_hz: float | None = None  # first-order filter on the derivative term; None: as the PID (none)
+    # a filter H(z) on the controller output (low-pass, notches: loop shaping), (b, a) in powers of
+    # z⁻¹ with a[0] = 1, realised in direct form II transposed; None: none (the engine's controllers)
+    shaping: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+
+
+def shaping_response(shaping: tuple[tuple[float, ...], tuple[float, ...]], z: np.ndarray) -> np.ndarray:
+    """$H(z) = \\sum_i b_i z^{-i} / \\sum_i a_i z^{-i}$ at the points ``z``."""
+    b, a = shaping
+    zi = 1.0 / z
+    return np.polyval(np.asarray(b, float)[::-1], zi) / np.polyval(np.asarray(a, float)[::-1], zi)
+
+
+def cascade(*filters: tuple[tuple[float, ...], tuple[float, ...]]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The series connection of filters given as (b, a) in powers of z⁻¹ (polynomial products)."""
+    b, a = np.array([1.0]), np.array([1.0])
+    for fb, fa in filters:
+        b, a = np.convolve(b, fb), np.convolve(a, fa)
+    return tuple(b.tolist()), tuple(a.tolist())
+
+
+def _dfii_t(shaping: tuple[tuple[float, ...], tuple[float, ...]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(A_f, B_f, C_f, D_f) of the filter in direct form II transposed: y = b_0 u + s_1,
+    s_i' = b_i u − a_i y + s_{i+1}."""
+    b, a = (np.asarray(v, float) for v in shaping)
+    if a[0] != 1.0:
+        b, a = b / a[0], a / a[0]
+    q = max(len(a), len(b)) - 1
+    b, a = np.pad(b, (0, q + 1 - len(b))), np.pad(a, (0, q + 1 - len(a)))
+    af = np.zeros((q, q))
+    cf = np.zeros(q)
+    if q:
+        af[:, 0] = -a[1:]
+        af[:-1, 1:] += np.eye(q - 1)
+        cf[0] = 1.0
+    return af, b[1:] - a[1:] * b[0], cf, float(b[0])
 
 
 def pid_response(loop: PIDLoop, z: np.ndarray) -> np.ndarray:
@@ -92,6 +127,8 @@ def pid_response(loop: PIDLoop, z: np.ndarray) -> np.ndarray:
         a = math.exp(-2.0 * math.pi * loop.derivative_filter_hz * loop.servo_period)
         d = d * (1.0 - a) / (1.0 - a * zi)
     c = loop.kp + d + loop.servo_period * loop.ki / (1.0 - zi)
+    if loop.shaping is not None:
+        c = c * shaping_response(loop.shaping, z)
     return c * zi if loop.delay else c
 
 
@@ -104,13 +141,15 @@ def plant_response(plant: tuple[np.ndarray, np.ndarray, np.ndarray], z: np.ndarr
 
 
 def closed_loop_matrix(plant: tuple[np.ndarray, np.ndarray, np.ndarray], loop: PIDLoop) -> np.ndarray:
-    """The closed loop's state matrix (r = 0), state [plant s, I_{k-1}, e_{k-1}, (d_{k-1}), (u_{k-1})]."""
+    """The closed loop's state matrix (r = 0), state [plant s, I_{k-1}, e_{k-1}, (d_{k-1}), (u_{k-1}), (shaping filter)]."""
     phi, gamma, c = plant
     n = phi.shape[0]
     filt = loop.derivative_filter_hz is not None
     ni, ne, nd = n, n + 1, n + 2
     nu = n + 2 + int(filt)
-    size = nu + int(loop.delay)
+    shp = _dfii_t(loop.shaping) if loop.shaping is not None else None
+    nf = nu + int(loop.delay)
+    size = nf + (len(shp[2]) if shp is not None else 0)
     e_row = np.zeros(size)
     e_row[:n] = -c  # e_k = −x_k
     i_row = np.zeros(size)
@@ -125,6 +164,13 @@ def closed_loop_matrix(plant: tuple[np.ndarray, np.ndarray, np.ndarray], loop: P
         d_row[nd] += a
     u_row = loop.kp * e_row + d_row + i_row
     out = np.zeros((size, size))
+    if shp is not None:  # the filter between the PID and the plant: u_out = C_f s_f + D_f u, s_f' = A_f s_f + B_f u
+        af, bf, cf, df = shp
+        q = len(cf)
+        out[nf:, nf:] = af
+        out[nf:] += np.outer(bf, u_row)
+        u_row = df * u_row
+        u_row[nf:] += cf
     out[:n, :n] = phi
     if loop.delay:
         out[:n, nu] = gamma  # the force computed last period
@@ -144,7 +190,7 @@ class Margins:
     gain_margin_hz: float  # where (nan: none)
     lower_gain_margin_db: float  # negative −20 log10|L| closest to 0 at a phase crossover (−inf: none)
     lower_gain_margin_hz: float
-    phase_margin_deg: float  # smallest 180° + ∠L at a gain crossover (inf: none)
+    phase_margin_deg: float  # smallest |180° + ∠L| (wrapped) at a gain crossover (inf: none)
     phase_margin_hz: float
     stable: bool  # closed-loop eigenvalues inside the unit circle
     spectral_radius: float  # largest closed-loop eigenvalue modulus
@@ -193,7 +239,10 @@ def margins(plant: tuple[np.ndarray, np.ndarray, np.ndarray], loop: PIDLoop, *, 
     pm, pm_hz = math.inf, math.nan
     if len(idx):
         fc = _bisect(lambda x: np.log(np.abs(resp(x))), f[idx], f[idx + 1])
-        pms = (np.degrees(np.angle(resp(fc))) + 180.0 + 180.0) % 360.0 - 180.0  # 180° + ∠L in [−180°, 180°)
+        # 180° + ∠L wrapped into [−180°, 180°), then its magnitude: the phase (lag or lead) that would
+        # put L on −1 at this crossover — a crossover with ∠L = +30° (a phase-stabilised mode, or the
+        # friction spring's resonance) is 150° away, not −150°
+        pms = np.abs((np.degrees(np.angle(resp(fc))) + 180.0 + 180.0) % 360.0 - 180.0)
         j = int(np.argmin(pms))
         pm, pm_hz = float(pms[j]), float(fc[j])
     # phase crossovers: Im L changes sign where Re L < 0
