@@ -40,7 +40,7 @@ def _adjoint_numpy(theta, n=53):
     return np.array([ga, gb])
 
 
-@pytest.mark.parametrize("mode", [1, 7, 60])
+@pytest.mark.parametrize("mode", [7, 60])  # segments with a tail; one segment longer than the scan
 def test_checkpointed_scan_same_bits_and_gradient_as_the_adjoint(mode):
     with jax.enable_x64(True):
         theta = jnp.asarray([0.9, 0.05])

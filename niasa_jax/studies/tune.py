@@ -228,6 +228,86 @@ def exact_check(study: Study | Mapping[str, Any], controller: str, settings: lis
     return out
 
 
+def _mid(v: Any) -> float:
+    """A config number, or the middle of its distribution (the nominal plant)."""
+    from ..config.schema import dist_bounds
+
+    v = v.to_dict() if hasattr(v, "to_dict") else v
+    if isinstance(v, Mapping) and v.get("dist") == "normal":
+        return float(v["mean"])
+    if isinstance(v, Mapping) and v.get("dist") == "lognormal":
+        return float(v["median"])
+    lo, hi = dist_bounds(v)
+    return 0.5 * (lo + hi)
+
+
+def nominal_plant(study: Study | Mapping[str, Any]) -> tuple[Any, Any, str]:
+    """(StructureConfig, StructureParams, description) of the study's nominal plant: the nominal mass,
+    and with a configured ``[structure]`` section its modes / motor-load pair / current loop at their
+    distributions' middles (:mod:`niasa_jax.models.structure`); the rigid mass otherwise.  The
+    viscous term is left out (0: the less damped, more demanding plant)."""
+    from ..config.schema import nominal_mass
+    from ..models import structure as S
+
+    study = as_study(study)
+    mass = nominal_mass(study.to_dict())
+    st = getattr(study, "structure", None)
+    if st is None or not getattr(st, "configured", False):
+        return S.StructureConfig(), S.structure_params(mass), f"rigid mass {mass:g} kg"
+    config = S.StructureConfig(modes=0 if st.two_mass else st.modes, two_mass=bool(st.two_mass),
+                               encoder_on_load=bool(st.encoder_on_load), friction_on_load=bool(st.friction_on_load),
+                               current_loop=int(st.current_loop_order))
+    modes = [] if st.two_mass else list(range(st.modes))
+    params = S.structure_params(
+        mass, 0.0, mode_frequency=[_mid(st.mode_frequency_hz[i]) for i in modes],
+        mode_damping=[_mid(st.mode_damping[i]) for i in modes],
+        mode_encoder=[_mid(st.mode_encoder_participation[i]) for i in modes],
+        mode_motor=[_mid(st.mode_motor_participation[i]) for i in modes],
+        load_mass=_mid(st.load_mass_kg), coupling_stiffness=_mid(st.coupling_stiffness_N_per_m),
+        coupling_damping=_mid(st.coupling_damping_Ns_per_m), current_bandwidth=_mid(st.current_bandwidth_hz),
+        current_damping=float(st.current_damping))
+    parts = ([f"mode {float(params.mode_frequency[i]):g} Hz, zeta {float(params.mode_damping[i]):g}" for i in modes]
+             + (["motor/load pair"] if st.two_mass else [])
+             + ([f"current loop order {config.current_loop}, {float(params.current_bandwidth):g} Hz"] if config.current_loop else []))
+    return config, params, f"structured ({'; '.join(parts)}), {mass:g} kg"
+
+
+@dataclass(frozen=True)
+class MarginLimits:
+    """The margins a tuned setting must keep (``niasa tune --gains``): gain margin both ways, phase margin."""
+
+    gain_db: float = 6.0
+    phase_deg: float = 30.0
+
+
+def margin_check(study: Study | Mapping[str, Any], controller: str, values: Mapping[str, float],
+                 limits: MarginLimits = MarginLimits()) -> dict[str, Any]:
+    """The stability check of a setting on the loop linearised at the study's nominal plant
+    (:func:`nominal_plant`, :mod:`niasa_jax.studies.margins`), with the servo's computational delay
+    when the study has it: PID — the PID loop on the sliding plant (friction stiffness 0); NIASA —
+    the loop with eq. 13's integral gain near a reversal, (σ̂ + k_P)/τ_d, on the pre-sliding plant it
+    is designed for (friction a spring σ̂ to ground at the contact), the linearisation the robustness
+    map uses; its sliding loop (k̂ = 0: k_I = k_P/τ_d, no spring) is reported, not gated.
+    ``{"ok", "refusal" (one line or None), "margins": {...}, "sliding": {...} (NIASA)}``."""
+    from . import margins as MG
+
+    study = as_study(study)
+    config, params, _ = nominal_plant(study)
+    v = {**controller_values(study), **values}
+    ts = 1.0 / float(study.sim.servo_rate_hz)
+    delay = bool(study.servo.computational_delay)
+    out: dict[str, Any] = {}
+    if controller == "niasa":
+        m = MG.niasa_margins(config, params, kp=v["kp"], kd=v["kd"], tau_d=v["tau_d"], sigma_hat=v["sigma_hat"],
+                             servo_period=ts, delay=delay, friction_stiffness=v["sigma_hat"])
+        out["sliding"] = MG.niasa_margins(config, params, kp=v["kp"], kd=v["kd"], tau_d=v["tau_d"], sigma_hat=v["sigma_hat"],
+                                          servo_period=ts, delay=delay, model_stiffness=0.0).summary()
+    else:
+        m = MG.loop_margins(config, params, MG.PIDLoop(v["kp"], v["ki"], v["kd"], ts, delay))
+    why = MG.refusal(m, limits.gain_db, limits.phase_deg)
+    return {"ok": why is None, "refusal": why, "margins": m.summary(), **out}
+
+
 def descend(study: Study | Mapping[str, Any], controller: str, names: tuple[str, ...], *, tol_m: float, seed: int, trials: int,
             iterations: int, lr: float, width: float, mode: str = "forward",
             check: Callable[[dict[str, float]], dict[str, Any]] | None = None, backtracks: int = 3,
@@ -327,6 +407,7 @@ def evaluate(study: Study, seed: int, trials: int, max_reversals: int = DEFAULT_
 def tune(study: Study, *, tolerance_nm: float, gains: bool = False, trials: int = 512, iterations: int = 40,
          seed: int = 0, holdout_seed: int | None = None, holdout_trials: int = 2000, lr: float = 0.08,
          width: float = DEFAULT_WIDTH, max_reversals: int = DEFAULT_MAX_REVERSALS, mode: str = "forward",
+         margins: MarginLimits | None = None,
          progress: Callable[[int], None] | None = None) -> tuple[dict[str, Any], Any]:
     """Tune the controller of ``study`` (a :class:`niasa_jax.Study`); return (tune.json dict, the tuned Study).
 
@@ -335,7 +416,13 @@ def tune(study: Study, *, tolerance_nm: float, gains: bool = False, trials: int 
     passes the exact check on the training sample (:func:`descend`); the one with the lowest
     exact training mean is kept, and before/after are evaluated by :func:`evaluate` on
     ``holdout_trials`` trials of the hold-out seed, which is never the training seed.
+
+    With ``gains`` every setting must also keep ``margins`` (default :class:`MarginLimits`: 6 dB,
+    30°) on the loop linearised at the nominal plant (:func:`margin_check`): a step below them is
+    not taken, a start below them is refused; ``report["margins"]`` states the limits, the plant
+    and the margins before and after.
     """
+    limits = (margins or MarginLimits()) if gains else None
     t0 = time.perf_counter()
     h_seed = holdout_seed_for(seed, holdout_seed)
     n_dev = jax.local_device_count()
@@ -351,11 +438,21 @@ def tune(study: Study, *, tolerance_nm: float, gains: bool = False, trials: int 
         fixed = dict(after)
 
         def check(values, cur=cur, controller=controller, fixed=fixed):
-            return exact_check(cur, controller, [{**fixed, **values}], seed, trials, tol_m, max_reversals)[0]
+            if limits is not None:  # the margins first: a setting they refuse is not simulated
+                mc = margin_check(cur, controller, {**fixed, **values}, limits)
+                if not mc["ok"]:
+                    return {"mean_ms": None, "penalised_ms": None, "unsettled": None, "ringing": None,
+                            "max_reversals": None, "ok": False, "margins": mc}
+            c = exact_check(cur, controller, [{**fixed, **values}], seed, trials, tol_m, max_reversals)[0]
+            return c if limits is None else {**c, "margins": mc}
 
         run = descend(cur, controller, names, tol_m=tol_m, seed=seed, trials=trials, iterations=iterations, lr=lr,
                       width=width, mode=mode, check=check, progress=progress)
         c0 = run["history"][0]["exact"]
+        if not c0["ok"] and "margins" in c0 and not c0["margins"]["ok"]:
+            raise NiasaError(f"tune: the starting {controller} setting is refused by the margin check at the nominal plant: "
+                             f"{c0['margins']['refusal']} (limits {limits.gain_db:g} dB, {limits.phase_deg:g} deg; "  # type: ignore[union-attr]
+                             "--min-gain-margin-db / --min-phase-margin-deg)")
         if not c0["ok"]:
             raise NiasaError(f"tune: the starting {controller} setting rings or leaves a training trial unsettled at "
                              f"±{tolerance_nm:g} nm ({c0['unsettled']} unsettled, {c0['ringing']} with more than "
@@ -386,4 +483,13 @@ def tune(study: Study, *, tolerance_nm: float, gains: bool = False, trials: int 
         "trial_steps": trial_steps,
         "seconds": time.perf_counter() - t0,
     })
+    if limits is not None:
+        _, _, plant = nominal_plant(study)
+        report["margins"] = {
+            "min_gain_margin_db": limits.gain_db, "min_phase_margin_deg": limits.phase_deg, "plant": plant,
+            "linearisation": {"niasa": "eq. 13 gain near a reversal, (sigma_hat + k_P)/tau_d, friction a spring sigma_hat",
+                              "pid": "sliding (friction stiffness 0)"},
+            "delay": bool(study.servo.computational_delay),
+            "before": {c: margin_check(study, c, before, limits) for c in ("niasa", "pid")},
+            "after": {c: margin_check(tuned, c, after, limits) for c in ("niasa", "pid")}}
     return report, tuned

@@ -26,6 +26,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pooled", action="store_true", help="with --plant: a multi-log file's pooled fit instead of a fleet over its per-log fits")
     p.add_argument("--tolerance-nm", type=positive_number, default=10.0, help="settling band to tune for [nm] (default 10)")
     p.add_argument("--gains", action="store_true", help="also tune k_P, k_D (NIASA) and then the baseline PID's k_I")
+    p.add_argument("--min-gain-margin-db", type=positive_number, default=None,
+                   help="with --gains: a setting whose loop, linearised at the nominal plant, has less gain margin (either way) is refused (default 6)")
+    p.add_argument("--min-phase-margin-deg", type=positive_number, default=None,
+                   help="with --gains: ... less phase margin is refused (default 30)")
     p.add_argument("--trials", type=positive_int, default=512, help="training trials (default 512)")
     p.add_argument("--iterations", type=positive_int, default=40, help="optimiser steps per stage (default 40)")
     p.add_argument("--lr", type=positive_number, default=0.08, help="Adam step size in log-parameters (default 0.08)")
@@ -71,13 +75,20 @@ def run(args: argparse.Namespace) -> int:
         study, plant_info = with_plants(study, args.plant, args.plant_spread, args.pooled)
     elif args.pooled:
         raise NiasaError("--pooled needs --plant")
+    limits = None
+    if args.gains:
+        d = T.MarginLimits()
+        limits = T.MarginLimits(d.gain_db if args.min_gain_margin_db is None else args.min_gain_margin_db,
+                                d.phase_deg if args.min_phase_margin_deg is None else args.min_phase_margin_deg)
+    elif args.min_gain_margin_db is not None or args.min_phase_margin_deg is not None:
+        raise NiasaError("--min-gain-margin-db / --min-phase-margin-deg need --gains (the margin check gates the gains)")
     stages = 2 if args.gains else 1
     with Progress(stages * (args.iterations + 1), "iterations", enabled=False if args.quiet else None) as bar:
         report, tuned = T.tune(study, tolerance_nm=args.tolerance_nm, gains=args.gains, trials=args.trials,
                                iterations=args.iterations, seed=args.seed, holdout_seed=args.holdout_seed,
                                holdout_trials=args.holdout_trials, lr=args.lr, width=width,
                                max_reversals=args.max_reversals or T.DEFAULT_MAX_REVERSALS, mode=args.ad,
-                               progress=bar.update)
+                               margins=limits, progress=bar.update)
     report["config"] = str(args.config) if args.config else None
     report["nominal"] = str(args.nominal) if args.nominal else None
     report["plant"] = plant_info
@@ -106,6 +117,16 @@ def run(args: argparse.Namespace) -> int:
         r = ho["ringing"]
         print(f"hold-out stages reversing more than {report['training']['max_reversals']} times: "
               f"{r['before']['trials']} before, {r['after']['trials']} after (the check covers the training stages)")
+        if "margins" in report:
+            mg = report["margins"]
+
+            def fmt(m):
+                g, p = m["margins"]["gain_margin_db"], m["margins"]["phase_margin_deg"]
+                return f"GM {'inf' if g is None else format(g, '.1f')} dB, PM {'inf' if p is None else format(p, '.1f')} deg"
+
+            print(f"margins at the nominal plant ({mg['plant']}; refused below {mg['min_gain_margin_db']:g} dB / "
+                  f"{mg['min_phase_margin_deg']:g} deg): " + "; ".join(
+                      f"{c.upper()} {fmt(mg['before'][c])} -> {fmt(mg['after'][c])}" for c in ("niasa", "pid")))
         print(f"{report['trial_steps'] / 1e6:.0f} M trial-steps, {report['seconds']:.0f} s; wrote {args.out}/tuned.toml, tune.json",
               file=sys.stdout)
     return 0
