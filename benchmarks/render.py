@@ -501,32 +501,65 @@ def _tune_surrogate(d):
 
 
 
-@block("tune_gradient_cost", "tune_gradient_cost.json", "tune_gradient_cost_256.json",
-       command="python benchmarks/tune_gradient_cost.py [--trials 256 --repeats 3 --out benchmarks/results/tune_gradient_cost_256.json]")
-def _tune_gradient_cost(*ds):
-    methods = [("reverse_step_checkpoint", "reverse, step checkpoint"),
-               ("reverse_step_checkpoint_no_barrier", "reverse, step checkpoint, prevent_cse=False"),
-               ("reverse_segment_checkpoint", f"reverse, {ds[0]['segment']}-step segments"),
+@block("tune_gradient_cost", "tune_gradient_cost.json", command="python benchmarks/tune_gradient_cost.py")
+def _tune_gradient_cost(d):
+    methods = [("forward_trace", "forward, error trace (the tuner's form)"),
+               ("reverse_segment_checkpoint", f"reverse, {d['segment']}-step segments"),
+               ("reverse_segment_checkpoint_trace", f"reverse, {d['segment']}-step segments, error trace"),
+               ("reverse_step_checkpoint", "reverse, step checkpoint"),
                ("reverse_no_checkpoint", "reverse, no checkpoint"), ("forward_mode", "forward mode (jacfwd)")]
+    ckpt = ["reverse_segment_checkpoint", "reverse_segment_checkpoint_trace", "reverse_step_checkpoint"]
     rows, verdict = [], []
-    ckpt = [k for k, _ in methods[:3]]
-    for d in ds:
-        for r in d["rows"]:
-            q = r["ratio_to_forward"]
-            rows.append([str(d["trials"]), str(r["parameters"]), f"{r['ns_per_trial_step']['forward']:.0f}"]
-                        + [f"{q[k]:.2f}×" for k, _ in methods])
-            if r["parameters"] in (10, 30):
-                best = min(ckpt, key=lambda k: q[k])
-                verdict.append(f"{d['trials']} trials, {r['parameters']} parameters: {q[best]:.2f}× "
-                               f"({dict(methods)[best]}), {'met' if q[best] <= d['target_ratio'] else 'not met'}")
-    hdr = ["trials", "parameters", "forward run [ns/trial-step]"] + [f"{label} [× forward]" for _, label in methods]
-    agree = max(v for d in ds for r in d["rows"] for v in r["max_rel_grad_difference_vs_forward_mode"].values())
-    d = ds[0]
-    return (f"{d['steps']} servo periods per trial ({d['substeps']} plant substeps each), float64, "
-            f"{d['backend'].upper()}, best of " + " / ".join(str(x["repeats"]) for x in ds) + " rounds; cost of a value "
-            "and gradient over the cost of the value alone, per trial-step:\n\n" + table(hdr, rows)
+    for r in d["rows"]:
+        q, qt = r["ratio_to_forward"], r["ratio_to_forward_trace"]
+        rows.append([str(r["parameters"]), f"{r['ns_per_trial_step']['forward']:.0f}"] + [f"{q[k]:.2f}×" for k, _ in methods])
+        if r["parameters"] in (10, 30):
+            best = min(ckpt, key=lambda k: q[k])
+            verdict.append(f"{r['parameters']} parameters: {q[best]:.1f}× ({dict(methods)[best]}; "
+                           f"{qt[best]:.1f}× the error-trace forward run), "
+                           f"{'met' if q[best] <= d['target_ratio'] else 'not met'}")
+    hdr = ["parameters", "forward run [ns/trial-step]"] + [f"{label} [× forward]" for _, label in methods]
+    agree = max(v for r in d["rows"] for v in r["max_rel_grad_difference_vs_forward_mode"].values())
+    w = d.get("why")
+    why = ""
+    if w:
+        q = w["ratio_to_forward"]
+        why = (f"\n\nThe reverse sweep taken apart ({w['parameters']} parameters, no checkpoint, × forward): "
+               f"`jax.linearize` (primal + residuals) {q['linearize']:.1f}×, its linear map alone {q['linear_map']:.1f}×, "
+               f"its transpose alone {q['transpose']:.1f}×, value and gradient {q['value_and_grad']:.1f}×; "
+               f"{w['residuals_per_trial_step']:.0f} residuals stored per trial-step in {w['residual_arrays']} arrays.")
+    return (f"{d['trials']} trials × {d['steps']} servo periods ({d['substeps']} plant substeps each), float64, "
+            f"{d['backend'].upper()}, best of {d['repeats']} rounds; cost per trial-step over that of the forward run "
+            "(the value alone, soft metric in the carry):\n\n" + table(hdr, rows)
             + f"\n\nTarget ≤ {d['target_ratio']:g}× for a checkpointed reverse-mode gradient: " + "; ".join(verdict)
-            + f". Every reverse-mode gradient agrees with forward mode within {agree:.0e} of its largest component.")
+            + f". Every reverse-mode gradient agrees with forward mode within {agree:.0e} of its largest component." + why)
+
+
+@block("tune_structured_vs_blackbox", "tune_structured_vs_blackbox.json",
+       command="python benchmarks/tune_structured_vs_blackbox.py")
+def _tune_structured_vs_blackbox(d):
+    pl = d["plant"]
+    rows = []
+    cell = lambda c: "–" if c is None else f"{c['holdout']['penalised_ms']:.1f}"  # noqa: E731
+    for r in d["table"]:
+        rows.append([f"{r['trial_steps'] / 1e6:.1f}", cell(r["gradient"]), cell(r["cma_es"])])
+    g, c = d["gradient"], d["cma_es"]
+    lim = d["limits"]
+    return (f"{len(d['parameters'])} parameters ({', '.join(d['parameters'])}); rigid {pl['mass_kg']:g} kg + one mode "
+            f"{pl['mode_hz']:g} Hz, ζ = {pl['mode_damping']:g}; ±{d['tolerance_nm']:g} nm, {d['trials']} training trials "
+            f"(seed {d['seed']}) × {d['steps']} servo periods; hold-out mean settling time of the best accepted setting so far, "
+            f"{d['holdout_trials']} trials of seed {d['holdout_seed']} [ms]; the start: {d['start']['holdout']['penalised_ms']:.1f} ms:\n\n"
+            + table(["budget [M trial-steps]", "gradient (reverse, segments)", "CMA-ES"], rows)
+            + f"\n\nGradient: {g['accepted_iterates']} accepted iterates, {g['spent_trial_steps'] / 1e6:.0f} M trial-steps "
+            f"({d['grad_fraction']:g} of CMA-ES's), {g['seconds']:.0f} s; steps refused by the margins {g['refused_by_margins']}, "
+            f"by an unsettled trial {g['refused_unsettled']}. CMA-ES: {c['runs']} runs (population {c['popsize']}), "
+            f"{c['spent_trial_steps'] / 1e6:.0f} M trial-steps, {c['seconds']:.0f} s; {c['refused_by_margins']} candidates refused "
+            f"by the margins (not simulated). Every accepted setting keeps {lim['min_gain_margin_db']:g} dB / "
+            f"{lim['min_phase_margin_deg']:g}° at the nominal plant: {d['every_accepted_setting_keeps_the_margins']}. "
+            f"Target (the gradient at {d['grad_fraction']:g} of the budget reaches CMA-ES's final hold-out mean, "
+            f"{d['cma_final_holdout_ms']:.1f} ms): {'met' if d['target_met'] else 'not met'} "
+            + ("(the gradient did not reach that budget)." if d["gradient_at_fraction_holdout_ms"] is None
+               else f"(gradient {d['gradient_at_fraction_holdout_ms']:.1f} ms)."))
 
 
 @block("identify_coverage_summary", "identify_coverage.json", command="python benchmarks/identify_coverage.py --seeds 20")

@@ -34,12 +34,12 @@ import jax
 import jax.numpy as jnp
 
 from ..models import servo as servo_mod
-from . import remat as remat_mod
 from ..models.control import NIASA
 from ..models.control.play import MIN_STEP_COUNTS
 from ..models.friction import Dahl
 from ..models.friction.base import Array
 from .metrics import SettleMetrics, finish_metrics, init_metrics, update_metrics
+from . import remat as remat_mod
 from ..models.profiles import Cycloidal
 from ..models.servo import ServoEffects
 
