@@ -559,7 +559,23 @@ def _tune_structured_vs_blackbox(d):
             f"Target (the gradient at {d['grad_fraction']:g} of the budget reaches CMA-ES's final hold-out mean, "
             f"{d['cma_final_holdout_ms']:.1f} ms): {'met' if d['target_met'] else 'not met'} "
             + ("(the gradient did not reach that budget)." if d["gradient_at_fraction_holdout_ms"] is None
-               else f"(gradient {d['gradient_at_fraction_holdout_ms']:.1f} ms)."))
+               else f"(gradient {d['gradient_at_fraction_holdout_ms']:.1f} ms).") + _settings_line(d))
+
+
+def _settings_line(d):
+    """Where each optimiser ended (the settings of the verdict): margins, gains relative to the start, filters."""
+    start = dict(zip(d["parameters"], d["gradient"]["history"][0]["theta"]))
+    g = next(r["gradient"] for r in d["table"] if r["trial_steps"] == d["gradient"]["budget_trial_steps"])
+    c = d["table"][-1]["cma_es"]
+
+    def desc(r):
+        t, m, v = dict(zip(d["parameters"], r["theta"])), r["margins"], r["values"]
+        gains = ", ".join(f"{n} ×{math.exp(t[n] - start[n]):.2g}" for n in ("kp", "kd", "ki"))
+        n1 = v["n1"]
+        return (f"PM {m['phase_margin_deg']:.1f}°, GM {m['gain_margin_db']:.1f} dB; {gains} of the start; low-pass "
+                f"{v['lp_hz']:.0f} Hz; notch {n1[0]:.0f} Hz, ζ {n1[1]:.3f} / {n1[2]:.3f}")
+
+    return (f" The gradient's setting: {desc(g)}. CMA-ES's: {desc(c)}." if g is not None else "")
 
 
 @block("identify_coverage_summary", "identify_coverage.json", command="python benchmarks/identify_coverage.py --seeds 20")
