@@ -4,7 +4,7 @@ The loop is the one the simulator runs, at the servo rate $T_s$: the encoder is 
 the PID computes $u_k$ from $e_k = r_k - x_k$ and the force is held over $[t_k, t_{k+1})$ (or from
 $t_{k+1}$ on, with the servo's computational delay, :mod:`niasa_jax.models.servo`):
 
-$$L(z) = C(z)\,P(z)\,z^{-d}, \qquad P(z) = c\,(zI - \Phi)^{-1}\Gamma,$$
+$$L(z) = C(z)\,H(z)\,P(z)\,z^{-d}, \qquad P(z) = c\,(zI - \Phi)^{-1}\Gamma,$$
 
 with $(\Phi, \Gamma) = $ the plant (:mod:`niasa_jax.models.structure`: rigid mass, modes, two-mass,
 current loop) discretised by zero-order hold at $T_s$, and the PID of
@@ -15,7 +15,8 @@ $$C(z) = k_P + \frac{k_D}{T_s}(1 - z^{-1})\,D_f(z) + \frac{T_s k_I}{1 - z^{-1}},
 D_f(z) = \frac{1 - a}{1 - a z^{-1}},\ a = e^{-2\pi f_d T_s},$$
 
 where the derivative filter $D_f$ is optional (``derivative_filter_hz``; the project's PID has none:
-$D_f = 1$).  Friction, linearised, is a spring to ground of stiffness $k_f = dF_r/dx$ at the friction
+$D_f = 1$), and so is $H(z)$, a filter on the controller output (``PIDLoop.shaping``: low-pass,
+notches — the loop shaping of the tuning benchmarks; the engine's controllers have none: $H = 1$).  Friction, linearised, is a spring to ground of stiffness $k_f = dF_r/dx$ at the friction
 contact (``friction_stiffness``: 0 while sliding; in pre-sliding the Dahl tangent
 $\sigma(1 - sF/F_C) \in [0, 2\sigma]$ — the plant NIASA meets near a reversal).
 
@@ -25,8 +26,9 @@ $\hat k = \hat\sigma$ (at $\hat F = 0$; up to $2\hat\sigma$ right at a reversal 
 branch): the second linearisation, whose margins say whether the larger gain rings on this plant.
 
 **Margins**, from the frequency response on a logarithmic grid up to Nyquist, every crossing
-refined by bisection on $L$ itself: the phase margin $\mathrm{PM} = 180° + \angle L$ (wrapped into
-(−180°, 180°]) at each gain crossover $|L| = 1$, the smallest reported; the gain margin
+refined by bisection on $L$ itself: the phase margin $\mathrm{PM} = |180° + \angle L|$ ($180° + \angle L$
+wrapped into [−180°, 180°): the phase, lag or lead, that puts $L$ on −1) at each gain crossover
+$|L| = 1$, the smallest reported; the gain margin
 $\mathrm{GM} = -20\log_{10}|L|$ at each phase crossover ($\operatorname{Im}L = 0$, $\operatorname{Re}L < 0$),
 the smallest positive one (how much the gain may grow) and the negative one closest to 0 (how much
 it may shrink: a PID on a double integrator is conditionally stable).  They mean what a control
