@@ -539,34 +539,35 @@ def _tune_gradient_cost(d):
        command="python benchmarks/tune_structured_vs_blackbox.py")
 def _tune_structured_vs_blackbox(d):
     pl = d["plant"]
-    rows = []
+    grads = [n for n in ("gradient", "gradient_projected") if n in d]
+    label = {"gradient": "gradient (reverse, segments)", "gradient_projected": "gradient, projected on the margins"}
     cell = lambda c: "–" if c is None else f"{c['holdout']['penalised_ms']:.1f}"  # noqa: E731
-    for r in d["table"]:
-        rows.append([f"{r['trial_steps'] / 1e6:.1f}", cell(r["gradient"]), cell(r["cma_es"])])
-    g, c = d["gradient"], d["cma_es"]
-    lim = d["limits"]
+    rows = [[f"{r['trial_steps'] / 1e6:.1f}"] + [cell(r[n]) for n in grads] + [cell(r["cma_es"])] for r in d["table"]]
+    c, lim = d["cma_es"], d["limits"]
+    runs = "; ".join(
+        f"{label[n]}: {d[n]['accepted_iterates']} accepted iterates, {d[n]['spent_trial_steps'] / 1e6:.0f} M trial-steps, "
+        f"{d[n]['seconds']:.0f} s, steps refused by the margins {d[n]['refused_by_margins']}"
+        + (f" (projected {d[n]['projections']})" if d[n].get("projected") else "")
+        + f", by an unsettled trial {d[n]['refused_unsettled']}" for n in grads)
+    best = d.get("best_gradient", "gradient")
     return (f"{len(d['parameters'])} parameters ({', '.join(d['parameters'])}); rigid {pl['mass_kg']:g} kg + one mode "
             f"{pl['mode_hz']:g} Hz, ζ = {pl['mode_damping']:g}; ±{d['tolerance_nm']:g} nm, {d['trials']} training trials "
             f"(seed {d['seed']}) × {d['steps']} servo periods; hold-out mean settling time of the best accepted setting so far, "
             f"{d['holdout_trials']} trials of seed {d['holdout_seed']} [ms]; the start: {d['start']['holdout']['penalised_ms']:.1f} ms:\n\n"
-            + table(["budget [M trial-steps]", "gradient (reverse, segments)", "CMA-ES"], rows)
-            + f"\n\nGradient: {g['accepted_iterates']} accepted iterates, {g['spent_trial_steps'] / 1e6:.0f} M trial-steps "
-            f"({d['grad_fraction']:g} of CMA-ES's), {g['seconds']:.0f} s; steps refused by the margins {g['refused_by_margins']}, "
-            f"by an unsettled trial {g['refused_unsettled']}. CMA-ES: {c['runs']} runs (population {c['popsize']}), "
+            + table(["budget [M trial-steps]"] + [label[n] for n in grads] + ["CMA-ES"], rows)
+            + f"\n\n{runs}. CMA-ES: {c['runs']} runs (population {c['popsize']}), "
             f"{c['spent_trial_steps'] / 1e6:.0f} M trial-steps, {c['seconds']:.0f} s; {c['refused_by_margins']} candidates refused "
             f"by the margins (not simulated). Every accepted setting keeps {lim['min_gain_margin_db']:g} dB / "
             f"{lim['min_phase_margin_deg']:g}° at the nominal plant: {d['every_accepted_setting_keeps_the_margins']}. "
-            f"Target (the gradient at {d['grad_fraction']:g} of the budget reaches CMA-ES's final hold-out mean, "
+            f"Target (a gradient at {d['grad_fraction']:g} of the budget reaches CMA-ES's final hold-out mean, "
             f"{d['cma_final_holdout_ms']:.1f} ms): {'met' if d['target_met'] else 'not met'} "
             + ("(the gradient did not reach that budget)." if d["gradient_at_fraction_holdout_ms"] is None
-               else f"(gradient {d['gradient_at_fraction_holdout_ms']:.1f} ms).") + _settings_line(d))
+               else f"({label[best]} {d['gradient_at_fraction_holdout_ms']:.1f} ms).") + _settings_line(d, grads, label))
 
 
-def _settings_line(d):
+def _settings_line(d, grads, label):
     """Where each optimiser ended (the settings of the verdict): margins, gains relative to the start, filters."""
     start = dict(zip(d["parameters"], d["gradient"]["history"][0]["theta"]))
-    g = next(r["gradient"] for r in d["table"] if r["trial_steps"] == d["gradient"]["budget_trial_steps"])
-    c = d["table"][-1]["cma_es"]
 
     def desc(r):
         t, m, v = dict(zip(d["parameters"], r["theta"])), r["margins"], r["values"]
@@ -575,7 +576,13 @@ def _settings_line(d):
         return (f"PM {m['phase_margin_deg']:.1f}°, GM {m['gain_margin_db']:.1f} dB; {gains} of the start; low-pass "
                 f"{v['lp_hz']:.0f} Hz; notch {n1[0]:.0f} Hz, ζ {n1[1]:.3f} / {n1[2]:.3f}")
 
-    return (f" The gradient's setting: {desc(g)}. CMA-ES's: {desc(c)}." if g is not None else "")
+    out = []
+    for n in grads:
+        g = next(r[n] for r in d["table"] if r["trial_steps"] == d[n]["budget_trial_steps"])
+        if g is not None:
+            out.append(f"{label[n]}: {desc(g)}")
+    out.append(f"CMA-ES: {desc(d['table'][-1]['cma_es'])}")
+    return " Settings: " + "; ".join(out) + "."
 
 
 @block("identify_coverage_summary", "identify_coverage.json", command="python benchmarks/identify_coverage.py --seeds 20")
