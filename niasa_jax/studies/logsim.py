@@ -65,7 +65,25 @@ def simulate_log(n_moves: int = 20, seed: int = 0, *, sigma: float = 8e6, f_c: f
     "stage" and "truth").  ``force_offset`` models a force-sensor/amplifier offset: the logged
     force is ``u + offset``, the plant sees ``u``.  The plant integrates ``u_k`` held over the servo
     period and the log stamps it at the period's start: metadata ``stage.force_timing = "zoh"``.
+
+    Runs with float64 enabled (``jax.enable_x64``) whatever the global JAX setting, as the Monte
+    Carlo runner does: the positions are absolute (0.05 m) and float32's spacing there, 3.7 nm, is
+    61 counts of the 61 pm encoder and a fortieth of the pre-rolling length F_C/σ.  A float32 log
+    (a caller without x64) was identified at σ −3 %, F_C +8 % and refused by the fit check.
     """
+    with jax.enable_x64(True):
+        return _simulate_log(n_moves, seed, sigma=sigma, f_c=f_c, shape=shape, mass=mass, viscous=viscous, friction=friction,
+                             controller=controller, distance=distance, min_distance=min_distance, duration=duration,
+                             dwell_s=dwell_s, servo_rate=servo_rate, substeps=substeps, encoder_resolution=encoder_resolution,
+                             force_noise_std=force_noise_std, force_offset=force_offset, travel=travel, mass_error=mass_error,
+                             profile=profile)
+
+
+def _simulate_log(n_moves: int, seed: int, *, sigma: float, f_c: float, shape: float, mass: float, viscous: float, friction: str,
+                  controller: str, distance: float, min_distance: float, duration: float, dwell_s: float, servo_rate: float,
+                  substeps: int, encoder_resolution: float, force_noise_std: float, force_offset: float, travel: float,
+                  mass_error: float, profile: str) -> dict[str, Any]:
+    """:func:`simulate_log` in float64 (the caller holds ``jax.enable_x64``)."""
     if n_moves < 1:
         raise NiasaError(f"--moves must be >= 1, got {n_moves}")
     for name, v in (("sigma", sigma), ("f_c", f_c), ("mass", mass), ("servo_rate", servo_rate), ("shape", shape)):
