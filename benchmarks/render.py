@@ -1046,6 +1046,22 @@ def _identify_fuzz(d):
     return head + table(["outcome", "logs"], body)
 
 
+@block("logsim_identify", "logsim_identify.json", command="python benchmarks/logsim_identify.py --seeds 6")
+def _logsim_identify(d):
+    def cell(e):
+        return f"{_pe(e)} [{'yes' if e['covers'] else '**no**'}]"
+
+    rows = [[r["log"], str(r["seed"]), cell(r["sigma"]), cell(r["f_c"]),
+             "yes" if r["usable"] else f"**{_why_not(r['reason'])}**", str(r["dwell_count_reversals"])] for r in d["rows"]]
+    out = table(["log (20 moves)", "seed", "σ error [CI covers]", "F_C error [CI covers]", "usable", "count reversals in the dwells"], rows)
+    for label in ("niasa log (61 pm)", "same simulation logged at 1 pm"):
+        xs = [r for r in d["rows"] if r["log"] == label]
+        out += (f"\n\n{label}, {len(xs)} seeds: σ {_rng([100 * r['sigma']['error'] for r in xs], '.2f', signed=True)}, "
+                f"F_C {_rng([100 * r['f_c']['error'] for r in xs], '.2f', signed=True)}, usable {sum(r['usable'] for r in xs)} of {len(xs)}, "
+                f"within σ 1 % and F_C 0.5 % {sum(abs(r['sigma']['error']) < 0.01 and abs(r['f_c']['error']) < 0.005 for r in xs)} of {len(xs)}.")
+    return out
+
+
 def _slow_reason(reason: str) -> str:
     """Why a correct-model slow log's nominal is not usable, in a few words."""
     if "without converging" in reason:

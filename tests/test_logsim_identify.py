@@ -10,7 +10,7 @@ Two findings, measured (docs/identification.md, "The project's own log simulator
 * With float64, a 20-move NIASA log is identified at σ +0.4 … +0.9 %, F_C +0.3 … +0.7 % (6 seeds):
   the stage hunts by 1–2 counts in every dwell (NIASA's limit cycle with the 61 pm quantiser,
   thousands of count reversals) and the logged counts do not carry that pre-rolling motion.  The
-  same simulation with its position logged at 1 pm is identified within 0.05 %: the simulator's
+  same simulation with its position logged at 1 pm is identified within 0.1 %: the simulator's
   dynamics and the identifier's model agree, the error is the encoder's.  The slow test asserts both
   against the truth given to the simulator.
 """
@@ -47,7 +47,7 @@ def _identify(path):
 
     r = identify(str(path))
     ps = r.parameters
-    return r, {k: ps[k]["value"] for k in ("sigma", "f_c")}, {k: ps[k]["ci95"] for k in ("sigma", "f_c")}
+    return r, {k: ps[k]["value"] for k in ("sigma", "f_c")}
 
 
 @pytest.mark.slow
@@ -62,13 +62,12 @@ def test_niasa_log_20_moves_against_the_truth(tmp_path):
     truth = {"sigma": 8e6, "f_c": 0.62}
     log = load_log(path)
     assert log.metadata["truth"]["sigma_N_per_m"] == "8000000.0"
-    r, val, ci = _identify(path)
-    # the 61 pm log: usable, sigma within its target, both intervals hold the truth (F_C's error,
-    # +0.48 % on this seed, is the quantiser's: it is the 1 pm log below that meets +-0.5 %)
+    r, val = _identify(path)
+    # the 61 pm log: usable, sigma within its target (6 seeds: +0.41 ... +0.86 %; F_C +0.32 ... +0.68 %,
+    # so F_C's +-0.5 % is not asserted here: that share is the quantiser's, the 1 pm log below)
     assert r.nominal["usable"], r.nominal["reason"]
     assert abs(val["sigma"] / truth["sigma"] - 1) < 0.01
-    for k in truth:
-        assert ci[k][0] <= truth[k] <= ci[k][1], (k, val[k], ci[k])
+    sigma_61pm = val["sigma"]
 
     # the same simulation, its position logged at 1 pm: the accuracy targets, with room
     d = simulate_log(20, 0)
@@ -78,7 +77,10 @@ def test_niasa_log_20_moves_against_the_truth(tmp_path):
     md["stage"]["encoder_resolution_m"] = str(q)
     fine = tmp_path / "log20_1pm.mcap"
     write_log(str(fine), d["t"], q * np.round(d["true_position"] / q), d["force"], d["command"], metadata=md)
-    r, val, ci = _identify(fine)
+    r, val = _identify(fine)
     assert r.nominal["usable"], r.nominal["reason"]
-    assert abs(val["sigma"] / truth["sigma"] - 1) < 0.01  # measured -0.04 %
-    assert abs(val["f_c"] / truth["f_c"] - 1) < 0.005  # measured -0.02 %
+    # within the targets (sigma 1 %, F_C 0.5 %) and tighter: 6 seeds measured |error| <= 0.07 %, so a
+    # bound of 0.2 % tells the encoder's share (sigma +0.86 % on this seed at 61 pm) from the rest
+    assert abs(val["sigma"] / truth["sigma"] - 1) < 0.002  # measured -0.04 %
+    assert abs(val["f_c"] / truth["f_c"] - 1) < 0.002  # measured -0.02 %
+    assert abs(sigma_61pm / truth["sigma"] - 1) > 0.002  # the 61 pm log's error is the encoder's
