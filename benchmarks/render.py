@@ -1048,18 +1048,29 @@ def _identify_fuzz(d):
 
 @block("logsim_identify", "logsim_identify.json", command="python benchmarks/logsim_identify.py --seeds 6")
 def _logsim_identify(d):
-    def cell(e):
-        return f"{_pe(e)} [{'yes' if e['covers'] else '**no**'}]"
+    main = ("niasa log (61 pm)", "same simulation logged at 1 pm", "niasa log (61 pm), --drive smooth_play")
 
-    rows = [[r["log"], str(r["seed"]), cell(r["sigma"]), cell(r["f_c"]),
-             "yes" if r["usable"] else f"**{_why_not(r['reason'])}**", str(r["dwell_count_reversals"])] for r in d["rows"]]
-    out = table(["log (20 moves)", "seed", "σ error [CI covers]", "F_C error [CI covers]", "usable", "count reversals in the dwells"], rows)
-    for label in ("niasa log (61 pm)", "same simulation logged at 1 pm"):
+    def cell(r):
+        if r is None:
+            return "-"
+        c = "" if (r["sigma"]["covers"] and r["f_c"]["covers"]) else " [CI misses " + " and ".join(
+            k for k, key in (("σ", "sigma"), ("F_C", "f_c")) if not r[key]["covers"]) + "]"
+        return f"{_pe(r['sigma'])} / {_pe(r['f_c'])}{c}" + ("" if r["usable"] else f" **{_why_not(r['reason'])}**")
+
+    by = {(r["log"], r["seed"]): r for r in d["rows"]}
+    seeds = sorted({r["seed"] for r in d["rows"] if r["log"] == main[0]})
+    rows = [[str(k), *(cell(by.get((lab, k))) for lab in main), str(by[(main[0], k)]["dwell_count_reversals"])] for k in seeds]
+    out = table(["seed", "σ / F_C error: as logged (61 pm)", "the same simulation logged at 1 pm", "as logged, `--drive smooth_play`",
+                 "count reversals in the dwells"], rows)
+    for label in main:
         xs = [r for r in d["rows"] if r["log"] == label]
+        if not xs:
+            continue
         out += (f"\n\n{label}, {len(xs)} seeds: σ {_rng([100 * r['sigma']['error'] for r in xs], '.2f', signed=True)}, "
                 f"F_C {_rng([100 * r['f_c']['error'] for r in xs], '.2f', signed=True)}, usable {sum(r['usable'] for r in xs)} of {len(xs)}, "
                 f"within σ 1 % and F_C 0.5 % {sum(abs(r['sigma']['error']) < 0.01 and abs(r['f_c']['error']) < 0.005 for r in xs)} of {len(xs)}.")
-    return out
+    other = [[r["log"], str(r["seed"]), cell(r), str(r["dwell_count_reversals"])] for r in d["rows"] if r["log"] not in main]
+    return out + "\n\n" + table(["other logs (20 moves)", "seed", "σ / F_C error", "count reversals in the dwells"], other)
 
 
 def _slow_reason(reason: str) -> str:
