@@ -202,6 +202,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--first", type=int, default=0, help="start at this case, keeping the rows before it from --out (resume)")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "identify_fuzz.json"))
+    ap.add_argument("--cases-per-process", type=int, default=0, metavar="K",
+                    help="run the cases in child processes of K cases each, resuming --out (0: all in this process); "
+                         "one process's compiled programs add up, ~40 cases ran out of memory maps in XLA's compiler")
     ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
                     help="no runs: combine the rows of these results files (slices run in parallel with --first) into --out")
     args = ap.parse_args(argv)
@@ -220,12 +223,29 @@ def main(argv=None) -> int:
         print_table(summarise(rows), args.out)
         return 0
 
+    if args.cases_per_process > 0:  # each child a fresh process (its own compiled programs), resuming --out
+        import subprocess
+
+        for a in range(args.first, args.logs, args.cases_per_process):
+            b = min(a + args.cases_per_process, args.logs)  # the draw of case i does not depend on --logs
+            rc = subprocess.call([sys.executable, os.path.abspath(__file__), "--seed", str(args.seed), "--first", str(a),
+                                  "--logs", str(b), "--out", args.out])
+            if rc not in (0, 1):  # 1: a traceback or a bad exit among its cases, reported in --out
+                print(f"identify_fuzz: cases {a}-{b - 1}: the child process ended with {rc}", file=sys.stderr)
+                return rc
+        with open(args.out) as f:
+            s = summarise(json.load(f)["rows"])
+        print_table(s, args.out)
+        return 0 if s["tracebacks"] == 0 and s["exit_2_not_one_line"] == 0 and s["other_exit"] == 0 else 1
+
     rng = np.random.default_rng(args.seed)
     cases = [draw(rng, i) for i in range(args.logs)][args.first:]
-    rows = []
-    if args.first and os.path.exists(args.out):  # resume: keep the rows already run
+    rows, secs0 = [], 0.0
+    if args.first and os.path.exists(args.out):  # resume: keep the rows already run (and their time)
         with open(args.out) as f:
-            rows = [r for r in json.load(f)["rows"] if r["index"] < args.first]
+            old = json.load(f)
+        rows = [r for r in old["rows"] if r["index"] < args.first]
+        secs0 = float(old.get("seconds") or 0.0)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         for case in cases:
@@ -238,7 +258,7 @@ def main(argv=None) -> int:
                   f"({r['identify_seconds']:.0f} s)", file=sys.stderr, flush=True)
             if r["traceback"]:
                 print(r["traceback"], file=sys.stderr)
-            doc = {"summary": summarise(rows), "rows": rows, "seconds": time.perf_counter() - t0, "seed": args.seed,
+            doc = {"summary": summarise(rows), "rows": rows, "seconds": secs0 + time.perf_counter() - t0, "seed": args.seed,
                    "cpu_count": os.cpu_count()}
             write_json_atomic(args.out, json.loads(json.dumps(doc, default=float)))
     s = summarise(rows)
