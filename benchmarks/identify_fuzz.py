@@ -1,6 +1,6 @@
 """Fuzz ``niasa identify`` across the scales real logs have: exit 0 or 2, never a traceback.
 
-    .venv/bin/python benchmarks/identify_fuzz.py [--logs 200] [--seed 0] [--out benchmarks/results/identify_fuzz.json]
+    .venv/bin/python benchmarks/identify_fuzz.py [--logs 200] [--seed 0] [--cases-per-process 10] [--out benchmarks/results/identify_fuzz.json]
 
 Each case is a seeded random draw (:func:`draw`) of an independent-simulator log
 (``tests/independent_sim.py``, written from the equations, imports nothing from the package):

@@ -1021,7 +1021,7 @@ def _identify_1khz(d):
                   "`--method inverse_dynamics` σ / F_C / m", "usable"], rows) + cost
 
 
-@block("identify_fuzz", "identify_fuzz.json", command="python benchmarks/identify_fuzz.py --logs 200 (slices: --first N, --merge)")
+@block("identify_fuzz", "identify_fuzz.json", command="python benchmarks/identify_fuzz.py --logs 200 --cases-per-process 10 (slices: --first N, --merge)")
 def _identify_fuzz(d):
     sm, rows = d["summary"], d["rows"]
     idx = sorted(r["index"] for r in rows)
