@@ -1,6 +1,6 @@
 """`niasa log`'s logs (niasa_jax.studies.logsim.simulate_log) against the identifier (issue 21).
 
-Two findings, measured (docs/identification.md, "The project's own log simulator"):
+Two findings, measured (docs/identification.md, "`niasa log`'s own logs"; benchmarks/logsim_identify.py):
 
 * A caller without JAX's float64 got a float32 log: absolute positions near 0.05 m have a float32
   spacing of 3.7 nm, 61 counts of the 61 pm encoder, and identify refused that log (σ −3 %,
