@@ -24,30 +24,39 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def main(argv: list[str] | None = None) -> int:
-    extra = list(argv if argv is not None else sys.argv[1:])
-    if extra[:1] == ["--"]:
-        extra = extra[1:]
+def timed_robustness(args: list[str], shown: list[str]) -> tuple[dict, dict]:
+    """Run ``niasa robustness --out DIR *args`` in a fresh process: its ``robustness.json`` and the
+    record of the run (``shown`` as the command's options, date, host, load, wall and CPU seconds of
+    the child, its peak RSS)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     load = [os.getloadavg()[0]]
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "niasa_jax.cli", "robustness", "--out", str(Path(tmp) / "r"), "--quiet", *extra]
+        cmd = [sys.executable, "-m", "niasa_jax.cli", "robustness", "--out", str(Path(tmp) / "r"), *args]
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, cwd=ROOT, env=env)
         wall = time.perf_counter() - t0
         ru = resource.getrusage(resource.RUSAGE_CHILDREN)
         doc = json.loads((Path(tmp) / "r" / "robustness.json").read_text())
     load.append(os.getloadavg()[0])
-    res = {"command": "niasa robustness --out DIR " + " ".join(extra), "date": dt.datetime.now(dt.timezone.utc).date().isoformat(),
-           "host": platform.node(), "cores": os.cpu_count(),
-           "machine": {"loadavg_start": [load[0]], "loadavg_end": [load[-1]]}, "wall_s": wall,
-           "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mib": ru.ru_maxrss / 1024.0, "robustness": doc}
+    record = {"command": "niasa robustness --out DIR " + " ".join(shown), "date": dt.datetime.now(dt.timezone.utc).date().isoformat(),
+              "host": platform.node(), "cores": os.cpu_count(),
+              "machine": {"loadavg_start": [load[0]], "loadavg_end": [load[-1]]}, "wall_s": wall,
+              "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mib": ru.ru_maxrss / 1024.0}
+    return doc, record
+
+
+def main(argv: list[str] | None = None) -> int:
+    extra = list(argv if argv is not None else sys.argv[1:])
+    if extra[:1] == ["--"]:
+        extra = extra[1:]
+    doc, res = timed_robustness(["--quiet", *extra], extra)
+    res["robustness"] = doc
     out = ROOT / "benchmarks" / "results" / "robustness.json"
     sys.path.insert(0, str(ROOT))
     from niasa_jax.io_utils import write_json_atomic
 
     write_json_atomic(out, res)
-    print(f"{wall:.0f} s wall, {res['cpu_s']:.0f} s CPU, peak RSS {res['peak_rss_mib']:.0f} MiB; wrote {out}")
+    print(f"{res['wall_s']:.0f} s wall, {res['cpu_s']:.0f} s CPU, peak RSS {res['peak_rss_mib']:.0f} MiB; wrote {out}")
     return 0
 
 

@@ -12,49 +12,30 @@ periods = 77 M trial-steps).
 
 from __future__ import annotations
 
-import datetime as dt
-import json
-import os
-import platform
-import resource
-import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from robustness_default import timed_robustness  # noqa: E402
+from niasa_jax.io_utils import write_json_atomic  # noqa: E402
+from niasa_jax.plots.structure import structure_map_figure  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
     extra = list(argv if argv is not None else sys.argv[1:])
     if extra[:1] == ["--"]:
         extra = extra[1:]
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    load = [os.getloadavg()[0]]
     args = ["--truths", "none", "--structure", "--quiet", *extra]
-    with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "niasa_jax.cli", "robustness", "--out", str(Path(tmp) / "r"), *args]
-        t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, cwd=ROOT, env=env)
-        wall = time.perf_counter() - t0
-        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-        doc = json.loads((Path(tmp) / "r" / "robustness.json").read_text())
-    load.append(os.getloadavg()[0])
-    res = {"command": "niasa robustness --out DIR " + " ".join(args), "date": dt.datetime.now(dt.timezone.utc).date().isoformat(),
-           "host": platform.node(), "cores": os.cpu_count(),
-           "machine": {"loadavg_start": [load[0]], "loadavg_end": [load[-1]]}, "wall_s": wall,
-           "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mib": ru.ru_maxrss / 1024.0, "structure": doc["structure"]}
+    doc, res = timed_robustness(args, args)
+    res["structure"] = doc["structure"]
     out = ROOT / "benchmarks" / "results" / "robustness_structure.json"
-    sys.path.insert(0, str(ROOT))
-    from niasa_jax.io_utils import write_json_atomic
-
     write_json_atomic(out, res)
-    from niasa_jax.plots.structure import structure_map_figure
-
     fig = ROOT / "docs" / "figures" / "robustness_structure_3nm.png"
     structure_map_figure(res["structure"], min(res["structure"]["pid"], key=float), str(fig))
-    print(f"{wall:.0f} s wall, {res['cpu_s']:.0f} s CPU, peak RSS {res['peak_rss_mib']:.0f} MiB; wrote {out}")
+    print(f"{res['wall_s']:.0f} s wall, {res['cpu_s']:.0f} s CPU, peak RSS {res['peak_rss_mib']:.0f} MiB; wrote {out}")
     return 0
 
 
