@@ -254,6 +254,18 @@ class DahlLaw:
         return F
 
 
+def dahl_branch_forces(x: np.ndarray, sigma: float, f_c: float) -> np.ndarray:
+    """Dahl i = 1 friction force at each sample of the position record ``x`` [m], sample by sample
+    by the paper's branch formula (eq. 20), from zero force; σ [N/m], F_C [N]."""
+    f, out = 0.0, []
+    for d in np.diff(x, prepend=x[0]):
+        if d != 0:
+            s = math.copysign(1.0, d)
+            f = s * f_c - (s * f_c - f) * math.exp(-sigma * abs(d) / f_c)
+        out.append(f)
+    return np.array(out)
+
+
 def maxwell_elements(sigma: float, f_c: float, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Stiffnesses k_j [N/m] and break forces f_j [N] of n elements, Σk = σ, Σf = F_C: break
     displacements geometric from 0.1 to 5 F_C/σ, k_j the drop of σe^{−σx/F_C} between midpoints."""

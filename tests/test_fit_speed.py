@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import independent_sim as S
 from identification import inverse_dynamics as M
 from identification.fit import DAHL, FitOptions, _halfway_sigmas, compiled_lm, reversal_starts
 from identification.intervals import _block_gram, _block_sums
@@ -22,17 +23,6 @@ def _walk(seed: int, n: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     x = np.cumsum(rng.normal(0, 20e-9, n) * (rng.uniform(size=n) < 0.7))
     return 61e-12 * np.round((x + 0.05) / 61e-12)
-
-
-def _numpy_dahl(x, sigma, f_c):
-    """Dahl i = 1 (eq. 20) sample by sample, written from the paper."""
-    f, out = 0.0, []
-    for d in np.diff(x, prepend=x[0]):
-        if d != 0:
-            s = math.copysign(1.0, d)
-            f = s * f_c - (s * f_c - f) * math.exp(-sigma * abs(d) / f_c)
-        out.append(f)
-    return np.array(out)
 
 
 def test_branch_increments_padded_to_the_length_bucket_forces_unchanged():
@@ -47,7 +37,7 @@ def test_branch_increments_padded_to_the_length_bucket_forces_unchanged():
     f = np.asarray(M.dahl_force_branches(jnp.asarray(bdx), jnp.asarray(branch), jnp.asarray(disp), 8e6, 0.62))
     f_exact = np.asarray(M.dahl_force_branches(jnp.asarray(bdx[:n_br[0]]), jnp.asarray(branch), jnp.asarray(disp), 8e6, 0.62))
     assert np.array_equal(f, f_exact)  # padding branches change no force, bit for bit
-    np.testing.assert_allclose(f, _numpy_dahl(x1, 8e6, 0.62), atol=1e-10)
+    np.testing.assert_allclose(f, S.dahl_branch_forces(x1, 8e6, 0.62), atol=1e-10)
     assert M.branch_bucket(1_000_000, 196_609) == 524_288 and M.branch_bucket(1_000_000, 600_000) == 1_048_576
 
 

@@ -55,17 +55,6 @@ def sims():
 # model pieces against independent references
 
 
-def _numpy_dahl(x, sigma, f_c):
-    """Slow reference: Dahl i = 1 branch formula (eq. 20) sample by sample, written from the paper."""
-    f, out = 0.0, []
-    for d in np.diff(x, prepend=x[0]):
-        if d != 0:
-            s = math.copysign(1.0, d)
-            f = s * f_c - (s * f_c - f) * math.exp(-sigma * abs(d) / f_c)
-        out.append(f)
-    return np.array(out)
-
-
 def test_branch_scan_equals_sample_scan_and_numpy():
     rng = np.random.default_rng(0)
     # a random walk with reversals of every size, quantised to 61 pm
@@ -75,7 +64,7 @@ def test_branch_scan_equals_sample_scan_and_numpy():
     sigma, f_c = 8e6, 0.62
     a = np.asarray(M.dahl_force(jnp.asarray(dx), sigma, f_c))
     b = np.asarray(M.dahl_force_branches(jnp.asarray(bdx), jnp.asarray(branch), jnp.asarray(disp), sigma, f_c))
-    ref = _numpy_dahl(x, sigma, f_c)
+    ref = S.dahl_branch_forces(x, sigma, f_c)
     np.testing.assert_allclose(a, ref, atol=1e-12)
     np.testing.assert_allclose(b, ref, atol=1e-10)
     assert np.all(np.abs(b) <= f_c + 1e-12)
