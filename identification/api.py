@@ -553,20 +553,24 @@ def _simulation_inconsistency(inv: dict, sim: dict) -> str | None:
     return None
 
 
+def _refuse_friction(entry: dict, why: str, gate: str) -> None:
+    """σ and F_C (where fitted) not identified for the simulation-error gate ``gate``, with ``why``."""
+    for name in ("sigma", "f_c"):
+        cur = entry["parameters"].get(name)
+        if cur is not None and not cur.get("fixed"):
+            cur["identified"] = False
+            cur["reason"] = f"simulation error: {why}"
+            cur["failed_checks"] = list(cur.get("failed_checks", [])) + [f"simulation_error.{gate}"]
+
+
 def _refuse_by_sim_fit_check(entry: dict, sim: dict) -> None:
     """``method="simulation_error"``: a refused simulation-error fit check marks σ and F_C not
     identified ("model does not explain the log"), whatever the kept verdicts said."""
     from .simfit import fit_check_reason
 
     check = sim.get("fit_check")
-    if not check or check["passed"]:
-        return
-    for name in ("sigma", "f_c"):
-        cur = entry["parameters"].get(name)
-        if cur is not None and not cur.get("fixed"):
-            cur["identified"] = False
-            cur["reason"] = f"simulation error: {fit_check_reason(check)}"
-            cur["failed_checks"] = list(cur.get("failed_checks", [])) + ["simulation_error.fit_check"]
+    if check and not check["passed"]:
+        _refuse_friction(entry, fit_check_reason(check), "fit_check")
 
 
 def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
@@ -602,12 +606,7 @@ def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
     sim["gates"] = {k: v is None for k, v in gates.items()}
     failed, why = next(((k, v) for k, v in gates.items() if v is not None), (None, None))
     if why:  # the friction values of a fit that contradicts what the log resolves are not a nominal model
-        for name in ("sigma", "f_c"):
-            cur = entry["parameters"].get(name)
-            if cur is not None and not cur.get("fixed"):
-                cur["identified"] = False
-                cur["reason"] = f"simulation error: {why}"
-                cur["failed_checks"] = list(cur.get("failed_checks", [])) + [f"simulation_error.{failed}"]
+        _refuse_friction(entry, why, failed)
         sim["consistency"] = {"passed": False, "reason": why}
     else:
         sim["consistency"] = {"passed": True}
