@@ -14,8 +14,9 @@ servo periods.  After each move the stage dwells ``dwell_s`` under closed-loop c
 
 from __future__ import annotations
 
+import functools
 import math
-from typing import Any
+from typing import Any, Callable, TypeVar, cast
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +52,20 @@ def move_schedule(n_moves: int, rng: np.random.Generator, *, distance: float, mi
     return moves
 
 
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _in_float64(fn: F) -> F:
+    """``fn`` run with float64 enabled (``jax.enable_x64``) whatever the global JAX setting."""
+    @functools.wraps(fn)
+    def wrapped(*args: Any, **kwargs: Any) -> Any:
+        with jax.enable_x64(True):
+            return fn(*args, **kwargs)
+
+    return cast(F, wrapped)
+
+
+@_in_float64
 def simulate_log(n_moves: int = 20, seed: int = 0, *, sigma: float = 8e6, f_c: float = 0.62, shape: float = 1.0,
                  mass: float = 1.8, viscous: float = 0.0, friction: str = "dahl", controller: str = "niasa",
                  distance: float = 5e-3, min_distance: float = 1e-6, duration: float = 0.154, dwell_s: float = 0.2,
@@ -71,19 +86,6 @@ def simulate_log(n_moves: int = 20, seed: int = 0, *, sigma: float = 8e6, f_c: f
     61 counts of the 61 pm encoder and a fortieth of the pre-rolling length F_C/σ.  A float32 log
     (a caller without x64) was identified at σ −3 %, F_C +8 % and refused by the fit check.
     """
-    with jax.enable_x64(True):
-        return _simulate_log(n_moves, seed, sigma=sigma, f_c=f_c, shape=shape, mass=mass, viscous=viscous, friction=friction,
-                             controller=controller, distance=distance, min_distance=min_distance, duration=duration,
-                             dwell_s=dwell_s, servo_rate=servo_rate, substeps=substeps, encoder_resolution=encoder_resolution,
-                             force_noise_std=force_noise_std, force_offset=force_offset, travel=travel, mass_error=mass_error,
-                             profile=profile)
-
-
-def _simulate_log(n_moves: int, seed: int, *, sigma: float, f_c: float, shape: float, mass: float, viscous: float, friction: str,
-                  controller: str, distance: float, min_distance: float, duration: float, dwell_s: float, servo_rate: float,
-                  substeps: int, encoder_resolution: float, force_noise_std: float, force_offset: float, travel: float,
-                  mass_error: float, profile: str) -> dict[str, Any]:
-    """:func:`simulate_log` in float64 (the caller holds ``jax.enable_x64``)."""
     if n_moves < 1:
         raise NiasaError(f"--moves must be >= 1, got {n_moves}")
     for name, v in (("sigma", sigma), ("f_c", f_c), ("mass", mass), ("servo_rate", servo_rate), ("shape", shape)):
