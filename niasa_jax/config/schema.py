@@ -462,15 +462,20 @@ def auto_ki(kp: float, kd: float, mass: float) -> float:
     return kp * math.sqrt(w2) / 10.0
 
 
+def nominal_value(value: Any) -> float:
+    """A number, or the middle of its distribution spec: a normal's mean, a lognormal's median, the
+    midpoint of a (log)uniform's range."""
+    if isinstance(value, dict) and value["dist"] == "normal":
+        return float(value["mean"])
+    if isinstance(value, dict) and value["dist"] == "lognormal":
+        return float(value["median"])
+    lo, hi = dist_bounds(value)
+    return 0.5 * (lo + hi)
+
+
 def nominal_mass(cfg: dict[str, Any]) -> float:
     """The stage's nominal mass: the number, or the middle of its distribution."""
-    lo, hi = dist_bounds(cfg["stage"]["mass_kg"])
-    v = cfg["stage"]["mass_kg"]
-    if isinstance(v, dict) and v["dist"] == "normal":
-        return float(v["mean"])
-    if isinstance(v, dict) and v["dist"] == "lognormal":
-        return float(v["median"])
-    return 0.5 * (lo + hi)
+    return nominal_value(cfg["stage"]["mass_kg"])
 
 
 def resolved_ki(cfg: dict[str, Any]) -> float:

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..config.schema import dist_bounds, nominal_mass
+from ..config.schema import nominal_mass, nominal_value
 from ..config.study import Study
 from ..engine import program_cache
 from ..engine.batch import build_study, make_trial, run_trials, summarize_tolerance, tolerance_key
@@ -102,8 +102,7 @@ def _cell_margins(study: Any, frequency_hz: float, damping: float) -> dict[str, 
     config = S.StructureConfig(modes=st.modes, current_loop=int(st.current_loop_order))
 
     def mid(v: Any) -> float:
-        lo, hi = dist_bounds(v.to_dict() if hasattr(v, "to_dict") else v)
-        return 0.5 * (lo + hi)
+        return nominal_value(v.to_dict() if hasattr(v, "to_dict") else v)
 
     freq = [frequency_hz] + [mid(v) for v in st.mode_frequency_hz[1:]]
     damp = [damping] + [mid(v) for v in st.mode_damping[1:]]

@@ -230,15 +230,9 @@ def exact_check(study: Study | Mapping[str, Any], controller: str, settings: lis
 
 def _mid(v: Any) -> float:
     """A config number, or the middle of its distribution (the nominal plant)."""
-    from ..config.schema import dist_bounds
+    from ..config.schema import nominal_value
 
-    v = v.to_dict() if hasattr(v, "to_dict") else v
-    if isinstance(v, Mapping) and v.get("dist") == "normal":
-        return float(v["mean"])
-    if isinstance(v, Mapping) and v.get("dist") == "lognormal":
-        return float(v["median"])
-    lo, hi = dist_bounds(v)
-    return 0.5 * (lo + hi)
+    return nominal_value(v.to_dict() if hasattr(v, "to_dict") else v)
 
 
 def nominal_plant(study: Study | Mapping[str, Any]) -> tuple[Any, Any, str]:
