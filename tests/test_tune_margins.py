@@ -93,6 +93,20 @@ def test_structured_nominal_plant_when_the_study_has_structure():
     got = T.margin_check(study, "pid", {})
     assert got["margins"]["phase_margin_deg"] == pytest.approx(pm, abs=1e-6)
     assert got["margins"]["gain_margin_db"] == pytest.approx(gm, abs=1e-6)
+    # the structure map's cell (first mode at 1.7 kHz, 1 %) is this check with that mode (one code):
+    # both loops against scipy, NIASA's with eq. 13's gain on the pre-sliding spring sigma_hat
+    from niasa_jax.studies.structure_map import _cell_margins
+
+    cell = _cell_margins(study, 1700.0, 0.01)
+    a, b, c = reference_matrices("modal", m=1.8, modes=[(1700.0, 0.01, 1.0, 1.0)])
+    for ctl, ki, kf in (("pid", v["ki"], 0.0), ("niasa", (v["sigma_hat"] + v["kp"]) / v["tau_d"], v["sigma_hat"])):
+        pm, gm = scipy_margins(a, b, c, v["kp"], ki, v["kd"], kf=kf)
+        assert cell[ctl]["phase_margin_deg"] == pytest.approx(pm, abs=1e-6), ctl
+        assert cell[ctl]["gain_margin_db"] == pytest.approx(gm, abs=1e-6), ctl
+    with pytest.raises(NiasaError, match="first_mode"):
+        T.nominal_plant(study.replace(structure={"two_mass": True, "mode_frequency_hz": [], "mode_damping": [],
+                                                 "mode_motor_participation": [], "mode_encoder_participation": []}),
+                        first_mode=(1000.0, 0.02))
 
 
 @pytest.mark.slow

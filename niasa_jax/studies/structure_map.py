@@ -29,15 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..config.schema import nominal_mass, nominal_value
 from ..config.study import Study
 from ..engine import program_cache
 from ..engine.batch import build_study, make_trial, run_trials, summarize_tolerance, tolerance_key
 from ..engine.grid import split
 from ..errors import NiasaError
-from ..models import structure as S
 from ..progress import Progress
-from . import margins as MG
 
 MODE_FREQUENCIES_HZ = (200.0, 350.0, 600.0, 1000.0, 1700.0, 3000.0)
 MODE_DAMPINGS = (0.005, 0.01, 0.02, 0.05)
@@ -93,37 +90,20 @@ class ModeGrid:
 
 
 def _cell_margins(study: Any, frequency_hz: float, damping: float) -> dict[str, Any]:
-    """Gain and phase margins of the loops linearised at the nominal plant (the study's nominal mass,
-    the cell's mode, the other modes and the current loop at their distributions' midpoints;
-    :mod:`niasa_jax.studies.margins`): the PID on the sliding plant (friction stiffness 0), PID +
-    NIASA with eq. 13's gain near a reversal, (σ̂ + k_P)/τ_d, on the pre-sliding plant it is designed
-    for (friction a spring σ̂ to ground at the contact)."""
-    st = study.structure
-    config = S.StructureConfig(modes=st.modes, current_loop=int(st.current_loop_order))
+    """Gain and phase margins of both loops linearised at the nominal plant with the cell's first
+    mode — tune's check, one code (:func:`niasa_jax.studies.tune.nominal_plant` with ``first_mode``,
+    :func:`niasa_jax.studies.tune.margin_check`: the study's nominal mass, the other modes, the
+    current loop at their distributions' middles): the PID on the sliding plant (friction stiffness
+    0), PID + NIASA with eq. 13's gain near a reversal, (σ̂ + k_P)/τ_d, on the pre-sliding plant it
+    is designed for (friction a spring σ̂ to ground at the contact)."""
+    from .tune import margin_check, nominal_plant
 
-    def mid(v: Any) -> float:
-        return nominal_value(v.to_dict() if hasattr(v, "to_dict") else v)
-
-    freq = [frequency_hz] + [mid(v) for v in st.mode_frequency_hz[1:]]
-    damp = [damping] + [mid(v) for v in st.mode_damping[1:]]
-    params = S.structure_params(nominal_mass(study.to_dict()), 0.0, mode_frequency=freq, mode_damping=damp,
-                                mode_encoder=[mid(v) for v in st.mode_encoder_participation],
-                                mode_motor=[mid(v) for v in st.mode_motor_participation],
-                                current_bandwidth=mid(st.current_bandwidth_hz), current_damping=st.current_damping)
-    ctl, ts = study.controller, 1.0 / study.sim.servo_rate_hz
-    delay = bool(study.servo.computational_delay)
-    pid = MG.loop_margins(config, params, MG.PIDLoop(ctl.kp_N_per_m, study.resolved_ki_N_per_m_s, ctl.kd_Ns_per_m, ts, delay))
-    # NIASA's gain near a reversal is designed for the pre-sliding plant, the friction a spring of
-    # the nominal stiffness σ̂ to ground (eq. 13): linearised there; the PID on the sliding plant.
-    nia = MG.niasa_margins(config, params, kp=ctl.kp_N_per_m, kd=ctl.kd_Ns_per_m, tau_d=ctl.tau_d_s,
-                           sigma_hat=ctl.sigma_hat_N_per_m, servo_period=ts, delay=delay,
-                           friction_stiffness=ctl.sigma_hat_N_per_m)
-
-    def fin(v: float) -> float | None:
-        return float(v) if math.isfinite(v) else None
-
-    return {c: {"gain_margin_db": fin(m.gain_margin_db), "phase_margin_deg": fin(m.phase_margin_deg), "stable": bool(m.stable)}
-            for c, m in (("pid", pid), ("niasa", nia))}
+    plant = nominal_plant(study, first_mode=(frequency_hz, damping))[:2]
+    out = {}
+    for c in STRUCTURE_CONTROLLERS:
+        m = margin_check(study, c, {}, plant=plant, sliding=False)["margins"]
+        out[c] = {k: m[k] for k in ("gain_margin_db", "phase_margin_deg", "stable")}
+    return out
 
 
 def structure_cell_stats(settle_time_s: np.ndarray, widest_settled: np.ndarray, final_error: np.ndarray,

@@ -235,26 +235,36 @@ def _mid(v: Any) -> float:
     return nominal_value(v.to_dict() if hasattr(v, "to_dict") else v)
 
 
-def nominal_plant(study: Study | Mapping[str, Any]) -> tuple[Any, Any, str]:
+def nominal_plant(study: Study | Mapping[str, Any], first_mode: tuple[float, float] | None = None) -> tuple[Any, Any, str]:
     """(StructureConfig, StructureParams, description) of the study's nominal plant: the nominal mass,
     and with a configured ``[structure]`` section its modes / motor-load pair / current loop at their
     distributions' middles (:mod:`niasa_jax.models.structure`); the rigid mass otherwise.  The
-    viscous term is left out (0: the less damped, more demanding plant)."""
+    viscous term is left out (0: the less damped, more demanding plant).
+
+    ``first_mode`` = (frequency [Hz], damping ratio): the first structural mode at these numbers
+    instead (a cell of :func:`niasa_jax.studies.structure_map.structure_map`); the section must
+    have a mode in modal form."""
     from ..config.schema import nominal_mass
     from ..models import structure as S
 
     study = as_study(study)
     mass = nominal_mass(study.to_dict())
     st = getattr(study, "structure", None)
+    has_modes = st is not None and getattr(st, "configured", False) and not st.two_mass and st.modes > 0
+    if first_mode is not None and not has_modes:
+        raise NiasaError("nominal_plant: first_mode needs a [structure] section with a mode in modal form "
+                         "(mode_frequency_hz, structure.two_mass = false)")
     if st is None or not getattr(st, "configured", False):
         return S.StructureConfig(), S.structure_params(mass), f"rigid mass {mass:g} kg"
     config = S.StructureConfig(modes=0 if st.two_mass else st.modes, two_mass=bool(st.two_mass),
                                encoder_on_load=bool(st.encoder_on_load), friction_on_load=bool(st.friction_on_load),
                                current_loop=int(st.current_loop_order))
     modes = [] if st.two_mass else list(range(st.modes))
+    freq, damp = [_mid(st.mode_frequency_hz[i]) for i in modes], [_mid(st.mode_damping[i]) for i in modes]
+    if first_mode is not None:
+        freq[0], damp[0] = float(first_mode[0]), float(first_mode[1])
     params = S.structure_params(
-        mass, 0.0, mode_frequency=[_mid(st.mode_frequency_hz[i]) for i in modes],
-        mode_damping=[_mid(st.mode_damping[i]) for i in modes],
+        mass, 0.0, mode_frequency=freq, mode_damping=damp,
         mode_encoder=[_mid(st.mode_encoder_participation[i]) for i in modes],
         mode_motor=[_mid(st.mode_motor_participation[i]) for i in modes],
         load_mass=_mid(st.load_mass_kg), coupling_stiffness=_mid(st.coupling_stiffness_N_per_m),
@@ -275,18 +285,21 @@ class MarginLimits:
 
 
 def margin_check(study: Study | Mapping[str, Any], controller: str, values: Mapping[str, float],
-                 limits: MarginLimits = MarginLimits()) -> dict[str, Any]:
+                 limits: MarginLimits = MarginLimits(), *, plant: tuple[Any, Any] | None = None,
+                 sliding: bool = True) -> dict[str, Any]:
     """The stability check of a setting on the loop linearised at the study's nominal plant
     (:func:`nominal_plant`, :mod:`niasa_jax.studies.margins`), with the servo's computational delay
     when the study has it: PID — the PID loop on the sliding plant (friction stiffness 0); NIASA —
     the loop with eq. 13's integral gain near a reversal, (σ̂ + k_P)/τ_d, on the pre-sliding plant it
     is designed for (friction a spring σ̂ to ground at the contact), the linearisation the robustness
     map uses; its sliding loop (k̂ = 0: k_I = k_P/τ_d, no spring) is reported, not gated.
+    ``plant``: (StructureConfig, StructureParams) instead of :func:`nominal_plant`'s (the structure
+    map's cells); ``sliding``: whether to report NIASA's sliding loop.
     ``{"ok", "refusal" (one line or None), "margins": {...}, "sliding": {...} (NIASA)}``."""
     from . import margins as MG
 
     study = as_study(study)
-    config, params, _ = nominal_plant(study)
+    config, params = nominal_plant(study)[:2] if plant is None else plant
     v = {**controller_values(study), **values}
     ts = 1.0 / float(study.sim.servo_rate_hz)
     delay = bool(study.servo.computational_delay)
@@ -294,8 +307,9 @@ def margin_check(study: Study | Mapping[str, Any], controller: str, values: Mapp
     if controller == "niasa":
         m = MG.niasa_margins(config, params, kp=v["kp"], kd=v["kd"], tau_d=v["tau_d"], sigma_hat=v["sigma_hat"],
                              servo_period=ts, delay=delay, friction_stiffness=v["sigma_hat"])
-        out["sliding"] = MG.niasa_margins(config, params, kp=v["kp"], kd=v["kd"], tau_d=v["tau_d"], sigma_hat=v["sigma_hat"],
-                                          servo_period=ts, delay=delay, model_stiffness=0.0).summary()
+        if sliding:
+            out["sliding"] = MG.niasa_margins(config, params, kp=v["kp"], kd=v["kd"], tau_d=v["tau_d"], sigma_hat=v["sigma_hat"],
+                                              servo_period=ts, delay=delay, model_stiffness=0.0).summary()
     else:
         m = MG.loop_margins(config, params, MG.PIDLoop(v["kp"], v["ki"], v["kd"], ts, delay))
     why = MG.refusal(m, limits.gain_db, limits.phase_deg)
