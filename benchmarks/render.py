@@ -585,19 +585,37 @@ def _tune_structured_vs_blackbox(d):
     pl = d["plant"]
     grads = [n for n in ("gradient", "gradient_projected") if n in d]
     label = {"gradient": "gradient (reverse, segments)", "gradient_projected": "gradient, projected on the margins"}
-    cell = lambda c: "–" if c is None else f"{c['holdout']['penalised_ms']:.1f}"  # noqa: E731
+    def cell(c):
+        if c is None:
+            return "–"
+        ho = c["holdout"]
+        return f"{ho['penalised_ms']:.1f}" + (f" ({ho['unsettled']} unsettled)" if ho.get("unsettled") else "")
+
     rows = [[f"{r['trial_steps'] / 1e6:.1f}"] + [cell(r[n]) for n in grads] + [cell(r["cma_es"])] for r in d["table"]]
     c, lim = d["cma_es"], d["limits"]
     runs = "; ".join(
         f"{label[n]}: {d[n]['accepted_iterates']} accepted iterates, {d[n]['spent_trial_steps'] / 1e6:.0f} M trial-steps, "
         f"{d[n]['seconds']:.0f} s, steps refused by the margins {d[n]['refused_by_margins']}"
         + (f" (projected {d[n]['projections']})" if d[n].get("projected") else "")
-        + f", by an unsettled trial {d[n]['refused_unsettled']}" for n in grads)
+        + (f", by an unsettled trial {d[n]['refused_unsettled']}" if "refused_unsettled" in d[n] else "") for n in grads)
+    enc = ""
+    if pl.get("encoder_q_m") or pl.get("noise_std_m"):
+        enc = (f"; encoder {pl['encoder_q_m'] * 1e9:g} nm counts, measurement noise {pl['noise_std_m'] * 1e9:g} nm rms "
+               "(straight-through in the gradient)")
+    inside = {n: r[n]["holdout"].get("inside_at_profile_end") for r in d["table"][-1:] for n in (*grads, "cma_es")
+              if r[n] is not None}
+    at_fraction = {n: next((r[n] for r in d["table"] if r["trial_steps"] == d[n]["budget_trial_steps"]), None) for n in grads}
+    ins = [f"{label[n]} {100 * c['holdout']['inside_at_profile_end']:.0f} %" for n, c in at_fraction.items()
+           if c is not None and "inside_at_profile_end" in c["holdout"]]
+    if inside.get("cma_es") is not None:
+        ins.append(f"CMA-ES {100 * inside['cma_es']:.0f} %")
     best = d.get("best_gradient", "gradient")
     return (f"{len(d['parameters'])} parameters ({', '.join(d['parameters'])}); rigid {pl['mass_kg']:g} kg + one mode "
-            f"{pl['mode_hz']:g} Hz, ζ = {pl['mode_damping']:g}; ±{d['tolerance_nm']:g} nm, {d['trials']} training trials "
+            f"{pl['mode_hz']:g} Hz, ζ = {pl['mode_damping']:g}{enc}; ±{d['tolerance_nm']:g} nm, {d['trials']} training trials "
             f"(seed {d['seed']}) × {d['steps']} servo periods; hold-out mean settling time of the best accepted setting so far, "
-            f"{d['holdout_trials']} trials of seed {d['holdout_seed']} [ms]; the start: {d['start']['holdout']['penalised_ms']:.1f} ms:\n\n"
+            f"{d['holdout_trials']} trials of seed {d['holdout_seed']} [ms]"
+            + (", an unsettled trial counted at the end of the record" if enc else "")
+            + f"; the start: {d['start']['holdout']['penalised_ms']:.1f} ms:\n\n"
             + table(["budget [M trial-steps]"] + [label[n] for n in grads] + ["CMA-ES"], rows)
             + f"\n\n{runs}. CMA-ES: {c['runs']} runs (population {c['popsize']}), "
             f"{c['spent_trial_steps'] / 1e6:.0f} M trial-steps, {c['seconds']:.0f} s; {c['refused_by_margins']} candidates refused "
@@ -606,7 +624,9 @@ def _tune_structured_vs_blackbox(d):
             f"Target (a gradient at {d['grad_fraction']:g} of the budget reaches CMA-ES's final hold-out mean, "
             f"{d['cma_final_holdout_ms']:.1f} ms): {'met' if d['target_met'] else 'not met'} "
             + ("(the gradient did not reach that budget)." if d["gradient_at_fraction_holdout_ms"] is None
-               else f"({label[best]} {d['gradient_at_fraction_holdout_ms']:.1f} ms).") + _settings_line(d, grads, label))
+               else f"({label[best]} {d['gradient_at_fraction_holdout_ms']:.1f} ms).")
+            + (f" Hold-out trials inside the band when the profile ends: {', '.join(ins)}." if ins else "")
+            + _settings_line(d, grads, label))
 
 
 def _settings_line(d, grads, label):

@@ -114,18 +114,21 @@ def notch_coefficients(f: Any, zz: Any, zp: Any, ts: float = TS) -> tuple[Any, A
 
 
 def build(lay: Layout, trials: int, n_steps: int, tol: float, *, segment: int = 48, metric: str = "carry",
-          seed: int = 0, mode: Mode | None = None, width: float = 0.25) -> Callable[..., Any]:
+          seed: int = 0, mode: Mode | None = None, width: float = 0.25, encoder_q: float = 0.0,
+          noise_std: float = 0.0) -> Callable[..., Any]:
     """``objective(θ, remat) -> (mean soft time [s], (per-trial exact settle time [s], unsettled))``.
 
     ``remat``: ``"none"`` (plain scan), ``"step"`` (scan body under ``jax.checkpoint``: what
     ``SimConfig.remat`` does), ``"segment"`` (the scan split into segments of ``segment`` steps,
     each segment's inner scan under ``jax.checkpoint``: one carry stored per segment).
     ``mode``: a structural mode (the plant from :mod:`niasa_jax.models.structure`), None: rigid.
+    ``encoder_q`` [m], ``noise_std`` [m]: the encoder quantum and the measurement noise's standard
+    deviation (0, 0: the ideal encoder; the trials' other draws do not depend on them).
     """
     import jax
     import jax.numpy as jnp
 
-    from niasa_jax.engine.simulate import PlantState, StageParams, plant_substep
+    from niasa_jax.engine.simulate import PlantState, StageParams, measure, plant_substep
     from niasa_jax.models import structure as S
     from niasa_jax.models.friction import Dahl
     from niasa_jax.models.profiles import Cycloidal
@@ -150,6 +153,11 @@ def build(lay: Layout, trials: int, n_steps: int, tol: float, *, segment: int = 
 
     keys = jax.random.split(jax.random.key(seed), trials)
     fparams, m_hats, f0s = jax.vmap(draw)(keys)
+    real_encoder = encoder_q > 0 or noise_std > 0
+    # the encoder's phase (where the target sits between counts) and the noise's key, per trial,
+    # from a key of their own (the draws above are those of the ideal encoder's trials)
+    enc_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5E))(keys)
+    phases = jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, 1)))(enc_keys)
     stage = StageParams(jnp.asarray(MASS), jnp.asarray(0.0), jnp.asarray(FORCE_LIMIT), jnp.asarray(0.0),
                         jnp.asarray(0.0), jnp.asarray(0.0))
     if mode is not None:
@@ -166,7 +174,7 @@ def build(lay: Layout, trials: int, n_steps: int, tol: float, *, segment: int = 
     def th(theta, name, default=0.0):
         return theta[index[name]] if name in index else jnp.asarray(default)
 
-    def trial(theta, fp, m_hat, f0, remat):
+    def trial(theta, fp, m_hat, f0, enc_key, phase, remat):
         kp = KP * jnp.exp(th(theta, "kp"))
         kd = KD * jnp.exp(th(theta, "kd"))
         ki = k_i0 * jnp.exp(th(theta, "ki"))
@@ -185,13 +193,20 @@ def build(lay: Layout, trials: int, n_steps: int, tol: float, *, segment: int = 
                   f0, tuple((f0 * (1.0 - bb[0]), f0 * (bb[2] - aa[1])) for bb, aa in notches),  # LP, notch states (DF2T at rest)
                   jnp.zeros((lay.fir,)), jnp.zeros(()), jnp.asarray(-1, jnp.int32))  # past a_ref, soft accumulator, last exit
 
-        def position(plant):
-            return plant.position if mode is None else S.encoder_position(splant, plant[0])
+        enc = StageParams(jnp.asarray(MASS), jnp.asarray(0.0), jnp.asarray(FORCE_LIMIT), jnp.asarray(encoder_q),
+                          phase, jnp.asarray(noise_std))
+
+        def position(plant, k):
+            x = plant.position if mode is None else S.encoder_position(splant, plant[0])
+            if not real_encoder:
+                return x
+            noise = noise_std * jax.random.normal(jax.random.fold_in(enc_key, k), dtype=x.dtype) if noise_std > 0 else None
+            return measure(x, enc, noise, straight_through=True)
 
         def body(carry, x):
             plant, integ, e_prev, y_lp, nst, abuf, acc, last_out = carry
             k, r_pos, r_vel, r_acc, r_jerk = x
-            e = r_pos - position(plant)
+            e = r_pos - position(plant, k)
             after = k >= k_end
             if metric == "carry":
                 acc = jnp.where(after, (1.0 - soft_outside(e, tol, width)) * (acc + 1.0), acc)
@@ -238,7 +253,8 @@ def build(lay: Layout, trials: int, n_steps: int, tol: float, *, segment: int = 
         return soft, (exact, last == n_steps - 1)
 
     def objective(theta, remat="none"):
-        soft, aux = jax.vmap(lambda fp, m, f: trial(theta, fp, m, f, remat))(fparams, m_hats, f0s)
+        soft, aux = jax.vmap(lambda fp, m, f, ek, ph: trial(theta, fp, m, f, ek, ph, remat))(fparams, m_hats, f0s, enc_keys,
+                                                                                            phases)
         return jnp.mean(soft), aux
 
     return objective

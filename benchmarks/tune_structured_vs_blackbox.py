@@ -2,25 +2,38 @@
 
 The loop is ``benchmarks/tune_loop.py``'s with one structural mode from
 :mod:`niasa_jax.models.structure` (``--mode-hz`` 800, ``--mode-damping`` 0.02, collocated,
-participation 1 at motor and encoder), exact Dahl friction, ideal encoder, and 10 parameters:
+participation 1 at motor and encoder), exact Dahl friction, the engine's encoder — Gaussian
+measurement noise ``--noise-nm`` 1 nm rms, then quantisation to ``--encoder-nm`` 1 nm counts
+(per-trial phase), differentiated straight-through (``tune_loop.build``) — and 10 parameters:
 k_P, k_D, k_I, an output low-pass (2 kHz), one output notch (f 1.5 kHz, ζ_zero, ζ_pole) and
 mass/velocity/jerk feedforward.  The start (``START``) is the factory PID with k_D × e^0.4, the
 low-pass at 3.3 kHz and the notch on the mode (823 Hz): the factory PID with any output filter
 has less than 30° of phase margin on this plant (24° with the filters at 2 kHz / 1.5 kHz), so
 that the start is refused; this one keeps 34.5° and 23.7 dB.
 
+**Why the encoder and the noise.**  With an ideal encoder and no noise the search found settings
+(all gains several-fold up, feedforward tuned) whose every stage is inside ±10 nm when the profile
+ends — a mean of 0 ms that no real stage reaches.  With noise the loop dithers the Dahl contact:
+the friction force relaxes towards zero under the micro-motion and the integrator has to follow
+it (tens of nm of slow drift for the start), and high gains feed the noise into the stage; the
+record is 1.02 s (8160 servo periods) so that nearly every trial of the start settles within it.
+
+**Exact metric.**  Every decision uses the exact training mean with an unsettled trial counted
+at the end of the record (``penalised_ms``), for both optimisers; the hold-out reports it and the
+number of unsettled trials.
+
 **Accepted settings.**  A setting is accepted only if its loop, linearised at the nominal plant
 (the rigid mass and the mode, friction sliding), keeps the margins ``--min-gain-margin-db`` 6 and
 ``--min-phase-margin-deg`` 30 (:mod:`niasa_jax.studies.margins`, the PID with the low-pass and
 the notch as ``PIDLoop.shaping``) — checked on the host before any simulation; a refused setting
-is not simulated — and if every training trial settles to ±``--tolerance-nm`` within the record.
+is not simulated.
 
 - **gradient**: Adam (``--lr``) on the soft last-exit surrogate, reverse mode through 48-step
   checkpointed segments (``tune_loop.build(..., remat="segment")``); each step's candidate is
   refused by the margins (step halved, up to 3 times; then the momentum is reset and the step
   size halves, stopping below 1/64 of ``--lr``) or evaluated by the next value-and-gradient pass,
-  whose exact settle times are the candidate's exact check (an unsettled trial: the step is
-  halved and retried).  The kept setting is the accepted iterate with the lowest exact training mean.
+  whose exact settle times are the candidate's exact metric.  The kept setting is the accepted
+  iterate with the lowest exact training mean.
 - **gradient, projected**: the same, but a step the margins refuse is first projected onto the
   tangent of the active margin constraint (the smallest margin over its limit, its gradient in θ
   by central differences of the host-side margins: no simulation), then halved as before.
@@ -33,7 +46,7 @@ trials × steps once, like one forward run (the table also gives wall time: a pa
 forward runs, ``benchmarks/tune_gradient_cost.py``).  Hold-out: the best accepted setting so far,
 at each budget mark, on ``--holdout-trials`` trials of another seed (not counted).
 
-    python benchmarks/tune_structured_vs_blackbox.py                 # 64 training trials, CMA-ES 480 runs
+    python benchmarks/tune_structured_vs_blackbox.py                 # 64 training trials, CMA-ES 400 runs
     python benchmarks/tune_structured_vs_blackbox.py --trials 16 --cma-evals 60 --holdout-trials 64  # a quick look
 """
 
@@ -82,17 +95,19 @@ def margins_of(theta: np.ndarray, names: tuple[str, ...], plant: Any, limits: tu
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trials", type=int, default=64, help="training trials (seed --seed)")
-    ap.add_argument("--steps", type=int, default=5280, help="servo periods per trial (8 kHz; the move is 1232; the start settles within 0.66 s)")
+    ap.add_argument("--steps", type=int, default=8160, help="servo periods per trial (8 kHz; the move is 1232)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--holdout-seed", type=int, default=1)
     ap.add_argument("--holdout-trials", type=int, default=512)
-    ap.add_argument("--cma-evals", type=int, default=480, help="CMA-ES budget in training runs")
+    ap.add_argument("--cma-evals", type=int, default=400, help="CMA-ES budget in training runs")
     ap.add_argument("--grad-fraction", type=float, default=0.2, help="the gradient's budget as a fraction of CMA-ES's")
     ap.add_argument("--lr", type=float, default=0.05)
     ap.add_argument("--sigma0", type=float, default=0.3)
     ap.add_argument("--mode-hz", type=float, default=800.0)
     ap.add_argument("--mode-damping", type=float, default=0.02)
     ap.add_argument("--tolerance-nm", type=float, default=10.0)
+    ap.add_argument("--encoder-nm", type=float, default=1.0, help="encoder quantum [nm] (0: none)")
+    ap.add_argument("--noise-nm", type=float, default=1.0, help="measurement noise, standard deviation [nm] (0: none)")
     ap.add_argument("--min-gain-margin-db", type=float, default=6.0)
     ap.add_argument("--min-phase-margin-deg", type=float, default=30.0)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "tune_structured_vs_blackbox.json"))
@@ -123,8 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     rest = (args.steps - k_end) * L.TS
     per_run = args.trials * args.steps
 
-    train = L.build(lay, args.trials, args.steps, tol, mode=mode, seed=args.seed)
-    hold = L.build(lay, args.holdout_trials, args.steps, tol, mode=mode, seed=args.holdout_seed)
+    enc = {"encoder_q": args.encoder_nm * 1e-9, "noise_std": args.noise_nm * 1e-9}
+    train = L.build(lay, args.trials, args.steps, tol, mode=mode, seed=args.seed, **enc)
+    hold = L.build(lay, args.holdout_trials, args.steps, tol, mode=mode, seed=args.holdout_seed, **enc)
     grad_fn = jax.jit(jax.value_and_grad(lambda th: train(th, "segment"), has_aux=True))
     fwd_fn = jax.jit(lambda th: train(th, "none"))
     hold_fn = jax.jit(lambda th: hold(th, "none"))
@@ -132,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     def exact_stats(aux) -> dict[str, Any]:
         st, uns = (np.asarray(a) for a in aux)
         return {"mean_ms": float(np.mean(st)) * 1e3 if not uns.any() else None,
-                "penalised_ms": float(np.mean(np.where(uns, rest, st))) * 1e3, "unsettled": int(uns.sum())}
+                "penalised_ms": float(np.mean(np.where(uns, rest, st))) * 1e3, "unsettled": int(uns.sum()),
+                "inside_at_profile_end": float(np.mean(st == 0.0))}
 
     def holdout(theta) -> dict[str, Any]:
         _, aux = hold_fn(jnp.asarray(theta))
@@ -169,11 +186,11 @@ def main(argv: list[str] | None = None) -> int:
         (loss, aux), g = grad_fn(theta)
         spent = per_run
         ex = exact_stats(aux)
-        assert ex["unsettled"] == 0, "the start leaves a training trial unsettled"
         hist = [{"trial_steps": spent, "seconds": time.perf_counter() - t0, "surrogate_ms": float(loss) * 1e3,
-                 "exact_ms": ex["mean_ms"], "theta": np.asarray(theta).tolist(), "margins": m0}]
-        best = ex["mean_ms"]
-        step, refused_margin, refused_unsettled, projections = args.lr, 0, 0, 0
+                 "exact_ms": ex["penalised_ms"], "unsettled": ex["unsettled"], "theta": np.asarray(theta).tolist(),
+                 "margins": m0}]
+        best = ex["penalised_ms"]
+        step, refused_margin, projections = args.lr, 0, 0
         while spent + per_run <= grad_budget:
             direction, state = adam.update(g, state)
             d = -step * np.asarray(direction)
@@ -199,23 +216,17 @@ def main(argv: list[str] | None = None) -> int:
             (c_loss, c_aux), c_g = grad_fn(cand)
             spent += per_run
             c_ex = exact_stats(c_aux)
-            if c_ex["unsettled"]:
-                refused_unsettled += 1
-                step /= 2
-                state = adam.init(theta)
-                if step < args.lr / 64:
-                    break
-                continue
             theta, loss, g, ex = cand, c_loss, c_g, c_ex
             hist.append({"trial_steps": spent, "seconds": time.perf_counter() - t0, "surrogate_ms": float(loss) * 1e3,
-                         "exact_ms": ex["mean_ms"], "theta": np.asarray(theta).tolist(), "margins": mc})
-            best = min(best, ex["mean_ms"])
+                         "exact_ms": ex["penalised_ms"], "unsettled": ex["unsettled"], "theta": np.asarray(theta).tolist(),
+                         "margins": mc})
+            best = min(best, ex["penalised_ms"])
         seconds = time.perf_counter() - t0
         print(f"gradient{' (projected)' if project else ''}: {len(hist)} accepted iterates, {spent / 1e6:.0f} M trial-steps, "
               f"{seconds:.0f} s, training {hist[0]['exact_ms']:.2f} -> {best:.2f} ms", flush=True)
         return {"lr": args.lr, "projected": project, "budget_trial_steps": grad_budget, "spent_trial_steps": spent,
                 "seconds": seconds, "accepted_iterates": len(hist), "refused_by_margins": refused_margin,
-                "refused_unsettled": refused_unsettled, "projections": projections, "history": hist}
+                "projections": projections, "history": hist}
 
     grad_runs = {"gradient": descend(False), "gradient_projected": descend(True)}
 
@@ -243,8 +254,8 @@ def main(argv: list[str] | None = None) -> int:
             e = exact_stats(aux)
             worst = max(worst, e["penalised_ms"])
             vals.append(e["penalised_ms"])
-            if e["unsettled"] == 0 and e["mean_ms"] < best_c[0]:
-                best_c = (e["mean_ms"], np.asarray(x), mc)
+            if e["penalised_ms"] < best_c[0]:
+                best_c = (e["penalised_ms"], np.asarray(x), mc)
             c_hist.append({"trial_steps": c_spent, "seconds": time.perf_counter() - t0, "best_ms": best_c[0],
                            "theta": best_c[1].tolist(), "margins": best_c[2]})
         es.tell(xs, [v if v is not None else worst + 1e3 for v in vals])
@@ -289,7 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     target_met = g_final is not None and g_final["holdout"]["penalised_ms"] <= cma_final
     doc = {"date": _dt.date.today().isoformat(), "host": platform.node(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
            "load": os.getloadavg()[0], "parameters": list(names), "plant": {"mass_kg": L.MASS, "mode_hz": mode.frequency_hz,
-           "mode_damping": mode.damping, "participation_motor": mode.motor, "participation_encoder": mode.encoder},
+           "mode_damping": mode.damping, "participation_motor": mode.motor, "participation_encoder": mode.encoder,
+           "encoder_q_m": enc["encoder_q"], "noise_std_m": enc["noise_std"]},
            "trials": args.trials, "steps": args.steps, "seed": args.seed, "holdout_seed": args.holdout_seed,
            "holdout_trials": args.holdout_trials, "tolerance_nm": args.tolerance_nm,
            "limits": {"min_gain_margin_db": limits[0], "min_phase_margin_deg": limits[1]},
