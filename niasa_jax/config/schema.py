@@ -121,6 +121,17 @@ DEFAULTS: dict[str, Any] = {
         "current_bandwidth_hz": 2000.0,  # its -3 dB bandwidth f_c [Hz]
         "current_damping": 2 ** -0.5,  # zeta_c of a second-order current loop [-]
     },
+    # Loop shaping on the controller's command and feedforward beyond the mass term
+    # (niasa_jax.models.shaping), off by default; `niasa tune --shaping` tunes these numbers.
+    "shaping": {
+        "output_lowpass_hz": 0.0,  # first-order low-pass on the feedback command [Hz]; 0 = off
+        "output_notch_hz": 0.0,  # notch on the feedback command [Hz]; 0 = off
+        "output_notch_zeta_zero": 0.1,  # the notch's zero damping (its depth) [-]
+        "output_notch_zeta_pole": 0.7,  # the notch's pole damping (its width) [-]
+        "feedforward_mass_scale": 1.0,  # multiplies the acceleration feedforward's mass [-]
+        "feedforward_velocity_Ns_per_m": 0.0,  # velocity feedforward k_v v_ref; 0 = off
+        "feedforward_jerk_kg_s": 0.0,  # jerk feedforward k_j j_ref [N s^3/m]; 0 = off
+    },
 }
 
 DISTRIBUTIONS = {
@@ -328,7 +339,26 @@ def validate(cfg: dict[str, Any]) -> None:
     _positive(cfg, "controller", "play_half_width_m", allow_zero=True)
     _validate_truths_and_servo(cfg)
     friction_mass = _validate_structure(cfg, m_lo)
+    _validate_shaping(cfg, rate_lo)
     check_substeps(cfg, sigma_hi, shape_hi, friction_mass, rate_lo)
+
+
+def _validate_shaping(cfg: dict[str, Any], rate_lo: float) -> None:
+    """The [shaping] section: filter frequencies 0 (off) or inside (0, Nyquist), dampings > 0, finite gains."""
+    sh = cfg.get("shaping")
+    if sh is None:
+        return
+    for key in sh:
+        v = sh[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise NiasaError(f"config key 'shaping.{key}' must be a finite number, got {v!r}")
+    for key in ("output_lowpass_hz", "output_notch_hz"):
+        if not 0 <= sh[key] < rate_lo / 2:
+            raise NiasaError(f"config key 'shaping.{key}' must be 0 (off) or a frequency in (0, {rate_lo / 2:g}) Hz "
+                             f"(below Nyquist of sim.servo_rate_hz), got {sh[key]!r}")
+    for key in ("output_notch_zeta_zero", "output_notch_zeta_pole", "feedforward_mass_scale"):
+        if sh[key] <= 0:
+            raise NiasaError(f"config key 'shaping.{key}' must be > 0, got {sh[key]!r}")
 
 
 def _structure_number(name: str, value: Any, low: float | None, allow_zero: bool = False) -> tuple[float, float]:

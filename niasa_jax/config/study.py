@@ -164,6 +164,13 @@ KEY_DOCS: dict[str, str] = {
     "structure.current_loop_order": "current loop between the command and the motor force: 0 (none), 1 or 2",
     "structure.current_bandwidth_hz": "current-loop bandwidth f_c (-3 dB) [Hz]",
     "structure.current_damping": "damping ratio zeta_c of a second-order current loop [-]",
+    "shaping.output_lowpass_hz": "first-order low-pass on the controller's feedback command [Hz] (0: off)",
+    "shaping.output_notch_hz": "notch on the feedback command, prewarped bilinear [Hz] (0: off)",
+    "shaping.output_notch_zeta_zero": "the notch's zero damping zeta_z (its depth) [-]",
+    "shaping.output_notch_zeta_pole": "the notch's pole damping zeta_p (its width) [-]",
+    "shaping.feedforward_mass_scale": "scale s_m of the acceleration feedforward's mass [-] (1: as [feedforward])",
+    "shaping.feedforward_velocity_Ns_per_m": "velocity feedforward k_v v_ref [N s/m] (0: off)",
+    "shaping.feedforward_jerk_kg_s": "jerk feedforward k_j j_ref [N s^3/m] (0: off)",
 }
 
 
@@ -353,9 +360,29 @@ class StructureSection(_Section):
         return len(self.mode_frequency_hz)
 
 
+@_documented
+@dataclasses.dataclass(frozen=True)
+class ShapingSection(_Section):
+    # Loop shaping on the controller's command and feedforward beyond the mass term
+    # (niasa_jax.models.shaping), off by default.
+    section: ClassVar[str] = "shaping"
+    output_lowpass_hz: float = 0.0  # 0 = off
+    output_notch_hz: float = 0.0  # 0 = off
+    output_notch_zeta_zero: float = 0.1
+    output_notch_zeta_pole: float = 0.7
+    feedforward_mass_scale: float = 1.0
+    feedforward_velocity_Ns_per_m: float = 0.0
+    feedforward_jerk_kg_s: float = 0.0
+
+    @property
+    def configured(self) -> bool:
+        """Whether any key differs from its default: else the engine runs exactly as without the section."""
+        return self.to_dict() != _config.DEFAULTS["shaping"]
+
+
 SECTIONS: dict[str, type[_Section]] = {c.section: c for c in (SimSection, StageSection, FrictionSection, MoveSection,
                                                                FeedforwardSection, ControllerSection, ServoSection,
-                                                               StructureSection)}
+                                                               StructureSection, ShapingSection)}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -378,9 +405,9 @@ class Study:
 
     Sections: ``sim`` (SimSection), ``stage`` (StageSection), ``friction`` (FrictionSection), ``move``
     (MoveSection), ``feedforward`` (FeedforwardSection), ``controller`` (ControllerSection), ``servo``
-    (ServoSection), ``structure`` (StructureSection: off by default, and then left out of
-    :meth:`to_json_config` and :meth:`sha256`, so a study without it writes what it wrote before
-    the section existed).
+    (ServoSection), ``structure`` (StructureSection) and ``shaping`` (ShapingSection): both off by
+    default, and then left out of :meth:`to_json_config` and :meth:`sha256`, so a study without
+    them writes what it wrote before the sections existed.
     """
 
     # A section may also be given as a dict of changes onto its defaults (converted in __post_init__).
@@ -392,6 +419,7 @@ class Study:
     controller: ControllerSection = dataclasses.field(default_factory=ControllerSection)
     servo: ServoSection = dataclasses.field(default_factory=ServoSection)
     structure: StructureSection = dataclasses.field(default_factory=StructureSection)
+    shaping: ShapingSection = dataclasses.field(default_factory=ShapingSection)
 
     def __post_init__(self) -> None:
         merged: dict[str, Any] = {}
@@ -476,8 +504,9 @@ class Study:
         """:meth:`to_dict` without the ``structure`` section when it is at its defaults (no structure):
         the JSON and the checkpoint key of a rigid-mass study are those from before the section."""
         d = self.to_dict()
-        if d["structure"] == _config.DEFAULTS["structure"]:
-            del d["structure"]
+        for s in ("structure", "shaping"):  # sections that are off at their defaults
+            if d[s] == _config.DEFAULTS[s]:
+                del d[s]
         return d
 
     def to_json_config(self) -> dict[str, Any]:

@@ -43,6 +43,7 @@ from ..models.friction import friction_params
 from .metrics import SettleResult
 from ..models.profiles import PROFILES
 from ..models.servo import ServoEffects, servo_params
+from ..models.shaping import ShapingConfig, shaping_params
 from ..models.structure import StructureConfig, StructureParams
 from .simulate import SimConfig, StageParams, TrialParams, simulate
 from .stats import SettleStats, reduction_pct, tolerance_key  # noqa: F401  (re-exported)
@@ -119,13 +120,14 @@ class StaticStudy:
     grid: Any = None
     structure: StructureConfig | None = None  # the plant's structure ([structure]); None = the rigid mass
     structure_kinds: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (StructureDraws field, kind per entry)
+    shaping: ShapingConfig | None = None  # loop shaping and extra feedforward ([shaping]); None = none
 
     def sim_config(self) -> SimConfig:
         friction = FRICTION_MODELS[self.friction]
         controller = NIASA() if self.controller == "niasa" else PID()
         return SimConfig(friction=friction, controller=controller, profile=PROFILES[self.profile],
                          n_steps=self.n_steps, substeps=self.substeps, noise=self.noise, unroll=self.unroll,
-                         servo=self.servo, materialise=True, structure=self.structure)
+                         servo=self.servo, materialise=True, structure=self.structure, shaping=self.shaping)
 
     @property
     def dtype(self) -> Any:
@@ -209,6 +211,30 @@ def _structure_params(study: "StaticStudy", sd: StructureDraws, key: jax.Array, 
 
 
 @program_cache.serializable
+class ShapingNumbers(NamedTuple):
+    """The ``[shaping]`` section's numbers (:mod:`niasa_jax.models.shaping`), each a 0-d array."""
+
+    jerk: jax.Array  # shaping.feedforward_jerk_kg_s [N s³/m]
+    lowpass_hz: jax.Array  # shaping.output_lowpass_hz [Hz]
+    mass_scale: jax.Array  # shaping.feedforward_mass_scale [-]
+    notch_hz: jax.Array  # shaping.output_notch_hz [Hz]
+    notch_zeta_pole: jax.Array  # shaping.output_notch_zeta_pole [-]
+    notch_zeta_zero: jax.Array  # shaping.output_notch_zeta_zero [-]
+    velocity: jax.Array  # shaping.feedforward_velocity_Ns_per_m [N s/m]
+
+
+def shaping_of(section: Any) -> tuple[ShapingConfig, dict[str, float]]:
+    """(static structure, numbers by :class:`ShapingNumbers` field) of a ``[shaping]`` section."""
+    sh = section
+    config = ShapingConfig(lowpass=sh.output_lowpass_hz > 0, notch=sh.output_notch_hz > 0,
+                           velocity=sh.feedforward_velocity_Ns_per_m != 0, jerk=sh.feedforward_jerk_kg_s != 0)
+    return config, {"jerk": sh.feedforward_jerk_kg_s, "lowpass_hz": sh.output_lowpass_hz,
+                    "mass_scale": sh.feedforward_mass_scale, "notch_hz": sh.output_notch_hz,
+                    "notch_zeta_pole": sh.output_notch_zeta_pole, "notch_zeta_zero": sh.output_notch_zeta_zero,
+                    "velocity": sh.feedforward_velocity_Ns_per_m}
+
+
+@program_cache.serializable
 class StudyNumbers(NamedTuple):
     """The dynamic numbers of a study (a pytree of 0-d arrays in the host precision, besides
     :attr:`dists`): changing one does not recompile.  Built from a :class:`~niasa_jax.Study` by
@@ -250,6 +276,7 @@ class StudyNumbers(NamedTuple):
     vib_lo: jax.Array  # servo.vibration_band_hz[0] [Hz]
     vib_rms: jax.Array  # servo.vibration_rms_N [N]
     structure: Any = None  # StructureDraws with a configured [structure], else None (no leaves: the rigid program)
+    shaping: Any = None  # ShapingNumbers with a configured [shaping], else None (no leaves)
 
 
 def build_study(study: Study | Mapping[str, Any], controller: str) -> tuple[StaticStudy, StudyNumbers]:
@@ -278,6 +305,11 @@ def build_study(study: Study | Mapping[str, Any], controller: str) -> tuple[Stat
         sconf, skinds, srows = _structure_draws(study.structure)
         static = dataclasses.replace(static, structure=sconf, structure_kinds=skinds)
         structure_draws = StructureDraws(**{k: a(v) for k, v in srows.items()})
+    shaping_numbers = None
+    if study.shaping.configured:
+        shconf, shnums = shaping_of(study.shaping)
+        static = dataclasses.replace(static, shaping=shconf)
+        shaping_numbers = ShapingNumbers(**{k: a(v) for k, v in shnums.items()})
     numbers = StudyNumbers(
         kp=a(ctl.kp_N_per_m), kd=a(ctl.kd_Ns_per_m), ki=a(study.resolved_ki_N_per_m_s), tau_d=a(ctl.tau_d_s),
         sigma_hat=a(ctl.sigma_hat_N_per_m), f_c_hat=a(ctl.f_c_hat_N), play_w=a(ctl.play_half_width_m),
@@ -293,6 +325,7 @@ def build_study(study: Study | Mapping[str, Any], controller: str) -> tuple[Stat
         ripple_amp=a(sv.ripple_amplitude_N), ripple_period=a(sv.ripple_period_m),
         vib_rms=a(sv.vibration_rms_N), vib_lo=a(sv.vibration_band_hz[0]), vib_hi=a(sv.vibration_band_hz[1]),
         dists=Draws(**{k: a(v) for k, v in dists.items()}), grid=None, structure=structure_draws,
+        shaping=shaping_numbers,
     )
     return static, numbers
 
@@ -356,6 +389,11 @@ def make_trial(study: StaticStudy, seed: jax.Array, index: jax.Array, dyn: Study
         structure=(None if study.structure is None else
                    _structure_params(study, dyn.structure, key("structure"), d.mass, d.viscous)),
     )
+    if study.shaping is not None:
+        sh = dyn.shaping
+        p = p._replace(ff_mass=p.ff_mass * sh.mass_scale, shaping=shaping_params(
+            dyn.servo_period, lowpass_hz=sh.lowpass_hz, notch_hz=sh.notch_hz, notch_zeta_zero=sh.notch_zeta_zero,
+            notch_zeta_pole=sh.notch_zeta_pole, mass_scale=sh.mass_scale, velocity_gain=sh.velocity, jerk_gain=sh.jerk))
     dt = study.dtype
     p = jax.tree_util.tree_map(lambda a: a.astype(dt) if jnp.issubdtype(a.dtype, jnp.floating) else a, p)
     return p, TrialInfo(sigma, f_c, d.mass, d.mass_error, direction, start)

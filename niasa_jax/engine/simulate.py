@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 
 from ..models import servo as servo_mod
+from ..models import shaping as shaping_mod
 from ..models import structure as structure_mod
 from ..models.control import NIASA
 from ..models.control.play import MIN_STEP_COUNTS
@@ -80,6 +81,7 @@ class TrialParams(NamedTuple):
     noise_key: Array  # uint32[2] PRNG key data for measurement noise
     servo: Any = None  # niasa_jax.models.servo.ServoParams when SimConfig.servo has an effect on
     structure: Any = None  # niasa_jax.models.structure.StructureParams when SimConfig.structure is set
+    shaping: Any = None  # niasa_jax.models.shaping.ShapingParams when SimConfig.shaping is set
 
 
 @dataclass(frozen=True)
@@ -98,6 +100,7 @@ class SimConfig:
     remat: int = 0  # reverse-mode AD: 0 store every step, 1 recompute each step, S > 1 checkpoint S-step segments (engine/remat.py)
     materialise: bool = False  # encoder reading and force computed once per servo period (CPU speed only; same bits)
     structure: Any = None  # niasa_jax.models.structure.StructureConfig; None = the rigid mass (Verlet substeps)
+    shaping: Any = None  # niasa_jax.models.shaping.ShapingConfig; None = the controller's command as it is
 
 
 class PlantState(NamedTuple):
@@ -112,6 +115,7 @@ class Carry(NamedTuple):
     controller: Any
     metrics: SettleMetrics
     servo: Any = None  # niasa_jax.models.servo.ServoState (computational delay only)
+    shaping: Any = None  # niasa_jax.models.shaping.ShapingState (SimConfig.shaping only)
 
 
 class TraceStep(NamedTuple):
@@ -210,7 +214,8 @@ def initial_carry(config: SimConfig, p: TrialParams, tolerances: Array) -> Carry
     meas0 = measure(x0, p.stage)
     ref0 = config.profile(jnp.zeros_like(x0), p.distance, p.duration).position
     ctrl = config.controller.init(p.controller, ref0 - meas0, meas0, p.integral0, p.model_force0, p.direction0)
-    return Carry(plant, ctrl, init_metrics(tolerances, x0), servo_mod.init(config.servo, p.servo, p.integral0))
+    shp = None if config.shaping is None else shaping_mod.init(config.shaping, p.shaping, p.integral0)
+    return Carry(plant, ctrl, init_metrics(tolerances, x0), servo_mod.init(config.servo, p.servo, p.integral0), shp)
 
 
 def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool = False):
@@ -248,6 +253,12 @@ def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool =
                  if config.noise else None)  # (key is set exactly when config.noise)
         meas = once(measure(carry.plant.position, p.stage, noise, config.straight_through))
         u_fb, ctrl = config.controller.step(p.controller, carry.controller, ref.position, meas, dt)
+        shp = carry.shaping
+        if config.shaping is not None:  # loop shaping and the feedforward beyond the mass term
+            u_fb, shp = shaping_mod.shape(config.shaping, p.shaping, shp, u_fb)
+            jerk = ((config.profile(t + dt, p.distance, p.duration).acceleration - ref.acceleration) / dt
+                    if config.shaping.jerk else jnp.zeros_like(t))
+            u_fb = u_fb + shaping_mod.feedforward(config.shaping, p.shaping, ref.velocity, jerk)
         u = jnp.clip(u_fb + p.ff_mass * ref.acceleration, -p.stage.force_limit, p.stage.force_limit)
         u, servo_state = servo_mod.command(config.servo, p.servo, carry.servo, u)  # identity when off
         u = once(u)
@@ -260,7 +271,7 @@ def simulate(config: SimConfig, p: TrialParams, tolerances: Array, trace: bool =
         if trace:
             out = TraceStep(t, ref.position, carry.plant.position, meas, u,
                             config.friction.force(p.friction, carry.plant.friction), carry.plant.velocity)
-        return Carry(plant, ctrl, metrics, servo_state), out
+        return Carry(plant, ctrl, metrics, servo_state, shp), out
 
     carry0 = initial_carry(config, p, tolerances)
     steps = jnp.arange(config.n_steps, dtype=jnp.int32)

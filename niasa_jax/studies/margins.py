@@ -16,7 +16,8 @@ D_f(z) = \frac{1 - a}{1 - a z^{-1}},\ a = e^{-2\pi f_d T_s},$$
 
 where the derivative filter $D_f$ is optional (``derivative_filter_hz``; the project's PID has none:
 $D_f = 1$), and so is $H(z)$, a filter on the controller output (``PIDLoop.shaping``: low-pass,
-notches — the loop shaping of the tuning benchmarks; the engine's controllers have none: $H = 1$).  Friction, linearised, is a spring to ground of stiffness $k_f = dF_r/dx$ at the friction
+notches — the study's ``[shaping]`` filters, :mod:`niasa_jax.models.shaping`, and the loop shaping
+of the tuning benchmarks; without them $H = 1$).  Friction, linearised, is a spring to ground of stiffness $k_f = dF_r/dx$ at the friction
 contact (``friction_stiffness``: 0 while sliding; in pre-sliding the Dahl tangent
 $\sigma(1 - sF/F_C) \in [0, 2\sigma]$ — the plant NIASA meets near a reversal).
 
@@ -278,11 +279,13 @@ def niasa_integral_gain(kp: float, tau_d: float, model_stiffness: float) -> floa
 
 def niasa_margins(config: S.StructureConfig, params: S.StructureParams, *, kp: float, kd: float, tau_d: float,
                   sigma_hat: float, servo_period: float, model_stiffness: float | None = None, delay: bool = False,
-                  friction_stiffness: float = 0.0, derivative_filter_hz: float | None = None, **grid: Any) -> Margins:
+                  friction_stiffness: float = 0.0, derivative_filter_hz: float | None = None,
+                  shaping: tuple[tuple[float, ...], tuple[float, ...]] | None = None, **grid: Any) -> Margins:
     """The margins of the loop with NIASA's integral gain near a reversal (eq. 13, $\\hat k = \\hat\\sigma$
-    unless ``model_stiffness`` says otherwise), frozen: the second linearisation of the module docstring."""
+    unless ``model_stiffness`` says otherwise), frozen: the second linearisation of the module docstring;
+    ``shaping``: the output filter of :class:`PIDLoop`."""
     k_hat = sigma_hat if model_stiffness is None else model_stiffness
-    loop = PIDLoop(kp, niasa_integral_gain(kp, tau_d, k_hat), kd, servo_period, delay, derivative_filter_hz)
+    loop = PIDLoop(kp, niasa_integral_gain(kp, tau_d, k_hat), kd, servo_period, delay, derivative_filter_hz, shaping)
     return loop_margins(config, params, loop, friction_stiffness=friction_stiffness, **grid)
 
 

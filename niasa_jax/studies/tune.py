@@ -70,6 +70,17 @@ CONFIG_KEYS = {"tau_d": "tau_d_s", "sigma_hat": "sigma_hat_N_per_m", "f_c_hat": 
                "kd": "kd_Ns_per_m", "ki": "ki_N_per_m_s"}
 NIASA_PARAMS = ("tau_d", "sigma_hat", "f_c_hat")
 GAIN_PARAMS = ("kp", "kd")
+# loop shaping and feedforward ([shaping], niasa_jax.models.shaping): parameter name -> config key
+SHAPING_KEYS = {"lp_hz": "output_lowpass_hz", "notch_hz": "output_notch_hz", "notch_zeta_zero": "output_notch_zeta_zero",
+                "notch_zeta_pole": "output_notch_zeta_pole", "ff_mass_scale": "feedforward_mass_scale",
+                "ff_velocity": "feedforward_velocity_Ns_per_m", "ff_jerk": "feedforward_jerk_kg_s"}
+SHAPING_PARTS = {"lowpass": ("lp_hz",), "notch": ("notch_hz", "notch_zeta_zero", "notch_zeta_pole"),
+                 "feedforward": ("ff_mass_scale", "ff_velocity", "ff_jerk")}
+# parameters that may be 0 or negative are optimised as value / scale, the others in log space
+LINEAR_SCALE = {"ff_velocity": 10.0, "ff_jerk": 1e-4}
+UNITS = {"tau_d": "s", "sigma_hat": "N/m", "f_c_hat": "N", "kp": "N/m", "kd": "N s/m", "ki": "N/(m s)", "lp_hz": "Hz",
+         "notch_hz": "Hz", "notch_zeta_zero": "1", "notch_zeta_pole": "1", "ff_mass_scale": "1", "ff_velocity": "N s/m",
+         "ff_jerk": "N s^3/m"}
 DEFAULT_WIDTH = 0.25
 DEFAULT_MAX_REVERSALS = 30
 
@@ -89,19 +100,56 @@ def soft_settle_time(error: jax.Array, k_end: jax.Array, tol: jax.Array, width: 
 
 
 def controller_values(study: Study | Mapping[str, Any]) -> dict[str, float]:
-    """The study's controller numbers by parameter name (k_I resolved)."""
+    """The study's controller numbers by parameter name (k_I resolved), and its ``[shaping]`` numbers."""
     study = as_study(study)
     out = {k: float(getattr(study.controller, v)) for k, v in CONFIG_KEYS.items() if k != "ki"}
     out["ki"] = study.resolved_ki_N_per_m_s
+    out.update({k: float(getattr(study.shaping, v)) for k, v in SHAPING_KEYS.items()})
     return out
 
 
 def with_controller(study: Study | Mapping[str, Any], values: dict[str, float]) -> Study:
-    """A copy of the study with these controller numbers (validated)."""
-    return as_study(study).replace(controller={CONFIG_KEYS[k]: float(v) for k, v in values.items()})
+    """A copy of the study with these controller (and ``[shaping]``) numbers (validated)."""
+    study = as_study(study)
+    ctl = {CONFIG_KEYS[k]: float(v) for k, v in values.items() if k in CONFIG_KEYS}
+    sh = {SHAPING_KEYS[k]: float(v) for k, v in values.items() if k in SHAPING_KEYS}
+    return study.replace(controller=ctl, **({"shaping": sh} if sh else {}))
 
 
-def _set_controller(study: Any, p: Any, values: dict[str, jax.Array]) -> Any:
+def to_theta(names: tuple[str, ...], values: Mapping[str, float]) -> jax.Array:
+    """The optimiser's coordinates of these values (float64): log, or value / scale for :data:`LINEAR_SCALE`'s."""
+    theta = jnp.log(jnp.asarray([1.0 if n in LINEAR_SCALE else values[n] for n in names], dtype=jnp.float64))
+    for j, n in enumerate(names):
+        if n in LINEAR_SCALE:
+            theta = theta.at[j].set(values[n] / LINEAR_SCALE[n])
+    return theta
+
+
+def from_theta(names: tuple[str, ...], theta: Any) -> list[Any]:
+    """The values at the optimiser's coordinates ``theta`` (traced: JAX numbers)."""
+    return [theta[j] * LINEAR_SCALE[n] if n in LINEAR_SCALE else jnp.exp(theta[j]) for j, n in enumerate(names)]
+
+
+def host_values(names: tuple[str, ...], theta: Any) -> dict[str, float]:
+    """:func:`from_theta` on the host: parameter name -> float."""
+    th = np.asarray(theta)
+    e = np.exp(th).tolist()
+    return {n: float(th[j]) * LINEAR_SCALE[n] if n in LINEAR_SCALE else e[j] for j, n in enumerate(names)}
+
+
+def shaping_transfer(study: Study | Mapping[str, Any], values: Mapping[str, float]) -> Any:
+    """The study's output filters with these values as (b, a) in z⁻¹ (:func:`niasa_jax.models.shaping.transfer`), or None."""
+    from ..engine.batch import shaping_of
+    from ..models import shaping as SH
+
+    study = with_controller(study, {k: v for k, v in values.items() if k in SHAPING_KEYS})
+    sh = study.shaping
+    return SH.transfer(shaping_of(sh)[0], servo_period=1.0 / float(study.sim.servo_rate_hz), lowpass_hz=sh.output_lowpass_hz,
+                       notch_hz=sh.output_notch_hz, notch_zeta_zero=sh.output_notch_zeta_zero,
+                       notch_zeta_pole=sh.output_notch_zeta_pole)
+
+
+def _set_controller(study: Any, p: Any, values: dict[str, jax.Array], dyn: Any = None) -> Any:
     c = p.controller
     ctrl: NIASAParams | PIDParams
     if study.controller == "niasa":
@@ -112,7 +160,20 @@ def _set_controller(study: Any, p: Any, values: dict[str, jax.Array]) -> Any:
         p = p._replace(model_force0=p.model_force0 * (ctrl.f_c_hat / c.f_c_hat))
     else:
         ctrl = PIDParams(values.get("kp", c.kp), values.get("ki", c.ki), values.get("kd", c.kd))
-    return p._replace(controller=ctrl)
+    p = p._replace(controller=ctrl)
+    if any(k in SHAPING_KEYS for k in values):  # the [shaping] numbers, the tuned ones replaced
+        from ..models.shaping import shaping_params
+
+        d = dyn.shaping
+        get = lambda k, f: values[k] if k in values else getattr(d, f)  # noqa: E731
+        scale = get("ff_mass_scale", "mass_scale")
+        sh = shaping_params(p.servo_period, lowpass_hz=get("lp_hz", "lowpass_hz"), notch_hz=get("notch_hz", "notch_hz"),
+                            notch_zeta_zero=get("notch_zeta_zero", "notch_zeta_zero"),
+                            notch_zeta_pole=get("notch_zeta_pole", "notch_zeta_pole"), mass_scale=scale,
+                            velocity_gain=get("ff_velocity", "velocity"), jerk_gain=get("ff_jerk", "jerk"))
+        dt = p.ff_mass.dtype
+        p = p._replace(ff_mass=p.ff_mass * (scale / d.mass_scale).astype(dt), shaping=jax.tree.map(lambda v: v.astype(dt), sh))
+    return p
 
 
 @dataclass(frozen=True)
@@ -139,8 +200,8 @@ class Objective:
         config = replace(config, straight_through=self.encoder == "straight_through",
                          remat=segment_length(config.n_steps) if self.mode == "reverse" else 0)
         p, _ = make_trial(self.study, seed, i, dyn)
-        values = {n: jnp.exp(theta[j]).astype(self.study.dtype) for j, n in enumerate(self.names)}
-        p = _set_controller(self.study, p, values)
+        values = {n: v.astype(self.study.dtype) for n, v in zip(self.names, from_theta(self.names, theta))}
+        p = _set_controller(self.study, p, values, dyn)
         if self.encoder == "ideal":
             p = _ideal_encoder(p)
         res, tr = simulate(config, p, jnp.reshape(tol, (1,)).astype(self.study.dtype), trace=True)
@@ -215,6 +276,11 @@ def exact_check(study: Study | Mapping[str, Any], controller: str, settings: lis
     from ..engine.fleet import run_study
 
     study = as_study(study)
+    shaping = [{k: v for k, v in s.items() if k in SHAPING_KEYS} for s in settings]
+    if any(sh != shaping[0] for sh in shaping):
+        raise ValueError("exact_check: the settings of one batch must share their [shaping] numbers")
+    if shaping and shaping[0]:
+        study = with_controller(study, shaping[0])  # (the grid carries the controller's numbers only)
     res = run_study(study, [controller], trials, seed, grid=[_grid_point(s) for s in settings],
                     tolerances_m=np.array([tol_m]), keep_trials=("settle_time", "reversals"))["per_trial"][controller]
     out = []
@@ -303,15 +369,16 @@ def margin_check(study: Study | Mapping[str, Any], controller: str, values: Mapp
     v = {**controller_values(study), **values}
     ts = 1.0 / float(study.sim.servo_rate_hz)
     delay = bool(study.servo.computational_delay)
+    shaping = shaping_transfer(study, v)  # the [shaping] output filters (None: none)
     out: dict[str, Any] = {}
     if controller == "niasa":
         m = MG.niasa_margins(config, params, kp=v["kp"], kd=v["kd"], tau_d=v["tau_d"], sigma_hat=v["sigma_hat"],
-                             servo_period=ts, delay=delay, friction_stiffness=v["sigma_hat"])
+                             servo_period=ts, delay=delay, friction_stiffness=v["sigma_hat"], shaping=shaping)
         if sliding:
             out["sliding"] = MG.niasa_margins(config, params, kp=v["kp"], kd=v["kd"], tau_d=v["tau_d"], sigma_hat=v["sigma_hat"],
-                                              servo_period=ts, delay=delay, model_stiffness=0.0).summary()
+                                              servo_period=ts, delay=delay, model_stiffness=0.0, shaping=shaping).summary()
     else:
-        m = MG.loop_margins(config, params, MG.PIDLoop(v["kp"], v["ki"], v["kd"], ts, delay))
+        m = MG.loop_margins(config, params, MG.PIDLoop(v["kp"], v["ki"], v["kd"], ts, delay, shaping=shaping))
     why = MG.refusal(m, limits.gain_db, limits.phase_deg)
     return {"ok": why is None, "refusal": why, "margins": m.summary(), **out}
 
@@ -335,14 +402,23 @@ def descend(study: Study | Mapping[str, Any], controller: str, names: tuple[str,
 
     study = as_study(study)
     static, dyn = build_study(study, controller)
+    if any(n in SHAPING_KEYS for n in names):  # the tuned filters and terms in the loop, whatever their start
+        from ..engine.batch import ShapingNumbers, shaping_of
+        from ..models.shaping import ShapingConfig
+
+        sc, nums = shaping_of(study.shaping)
+        static = replace(static, shaping=ShapingConfig(
+            lowpass=sc.lowpass or "lp_hz" in names, notch=sc.notch or "notch_hz" in names,
+            velocity=sc.velocity or "ff_velocity" in names, jerk=sc.jerk or "ff_jerk" in names))
+        dyn = dyn._replace(shaping=ShapingNumbers(**{k: jnp.asarray(v, dyn.kp.dtype) for k, v in nums.items()}))
     mesh = local_mesh(None)
     fn = value_and_grad_fn(Objective(static, names, mode), mesh)
     sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
     idx = jax.device_put(jnp.arange(trials, dtype=jnp.uint32), sharded)
     args = (jnp.asarray(seed, jnp.uint32), dyn, jnp.asarray(tol_m), jnp.asarray(width))
     start = controller_values(study)
-    values = lambda th: dict(zip(names, np.exp(np.asarray(th)).tolist()))  # noqa: E731
-    theta = jnp.log(jnp.asarray([start[n] for n in names], dtype=jnp.float64))
+    values = lambda th: host_values(names, th)  # noqa: E731
+    theta = to_theta(names, start)
     adam = optax.scale_by_adam()
     state = adam.init(theta)
     step = lr
@@ -415,7 +491,7 @@ def evaluate(study: Study, seed: int, trials: int, max_reversals: int = DEFAULT_
 def tune(study: Study, *, tolerance_nm: float, gains: bool = False, trials: int = 512, iterations: int = 40,
          seed: int = 0, holdout_seed: int | None = None, holdout_trials: int = 2000, lr: float = 0.08,
          width: float = DEFAULT_WIDTH, max_reversals: int = DEFAULT_MAX_REVERSALS, mode: str = "forward",
-         margins: MarginLimits | None = None,
+         margins: MarginLimits | None = None, shaping: tuple[str, ...] = (),
          progress: Callable[[int], None] | None = None) -> tuple[dict[str, Any], Any]:
     """Tune the controller of ``study`` (a :class:`niasa_jax.Study`); return (tune.json dict, the tuned Study).
 
@@ -429,7 +505,23 @@ def tune(study: Study, *, tolerance_nm: float, gains: bool = False, trials: int 
     30°) on the loop linearised at the nominal plant (:func:`margin_check`): a step below them is
     not taken, a start below them is refused; ``report["margins"]`` states the limits, the plant
     and the margins before and after.
+
+    ``shaping``: parts of :data:`SHAPING_PARTS` (``"lowpass"``, ``"notch"``, ``"feedforward"``) whose
+    ``[shaping]`` numbers are tuned too, in stage 1 (needs ``gains``: the margin check is on the shaped
+    loop; a filter starts where the study's ``[shaping]`` puts it, so it must be on there); the PID
+    stage keeps the tuned shaping.  ``report["units"]`` names every tuned parameter's unit.
     """
+    shaping = tuple(shaping)
+    for part in shaping:
+        if part not in SHAPING_PARTS:
+            raise NiasaError(f"--shaping: unknown part '{part}'; expected a comma-separated list of {', '.join(SHAPING_PARTS)}")
+    if shaping and not gains:
+        raise NiasaError("--shaping needs --gains: the shaped loop is accepted only with its margins, which --gains checks")
+    for part, key in (("lowpass", "output_lowpass_hz"), ("notch", "output_notch_hz")):
+        if part in shaping and not getattr(study.shaping, key) > 0:
+            raise NiasaError(f"--shaping {part}: the study's shaping.{key} is 0 (off); set its starting value in --config "
+                             f"([shaping] {key} = ..., a setting whose loop keeps the margins)")
+    shaping_names = tuple(n for part in SHAPING_PARTS if part in shaping for n in SHAPING_PARTS[part])
     limits = (margins or MarginLimits()) if gains else None
     t0 = time.perf_counter()
     h_seed = holdout_seed_for(seed, holdout_seed)
@@ -437,7 +529,7 @@ def tune(study: Study, *, tolerance_nm: float, gains: bool = False, trials: int 
     trials = n_dev * math.ceil(trials / n_dev)  # the training batch is split evenly over the devices
     tol_m = tolerance_nm * 1e-9
     before = controller_values(study)
-    stages = [("niasa", NIASA_PARAMS + (GAIN_PARAMS if gains else ()))] + ([("pid", ("ki",))] if gains else [])
+    stages = [("niasa", NIASA_PARAMS + (GAIN_PARAMS if gains else ()) + shaping_names)] + ([("pid", ("ki",))] if gains else [])
     after = dict(before)
     report: dict[str, Any] = {"stages": []}
     trial_steps = 0
@@ -447,7 +539,10 @@ def tune(study: Study, *, tolerance_nm: float, gains: bool = False, trials: int 
 
         def check(values, cur=cur, controller=controller, fixed=fixed):
             if limits is not None:  # the margins first: a setting they refuse is not simulated
-                mc = margin_check(cur, controller, {**fixed, **values}, limits)
+                nyquist = 0.5 * float(cur.sim.servo_rate_hz)
+                far = [n for n in ("lp_hz", "notch_hz") if n in values and not values[n] < nyquist]
+                mc = ({"ok": False, "refusal": f"{far[0]} {values[far[0]]:g} Hz is not below Nyquist ({nyquist:g} Hz)",
+                       "margins": None} if far else margin_check(cur, controller, {**fixed, **values}, limits))
                 if not mc["ok"]:
                     return {"mean_ms": None, "penalised_ms": None, "unsettled": None, "ringing": None,
                             "max_reversals": None, "ok": False, "margins": mc}
@@ -473,7 +568,7 @@ def tune(study: Study, *, tolerance_nm: float, gains: bool = False, trials: int 
                                  "gradient_evaluations": run["gradient_evaluations"], "exact_checks": run["exact_checks"],
                                  "seconds": run["seconds"], "history": run["history"]})
     tuned_names = [n for _, ns in stages for n in ns]
-    tuned = study.replace(controller={CONFIG_KEYS[n]: float(after[n]) for n in tuned_names})
+    tuned = with_controller(study, {n: float(after[n]) for n in tuned_names})
     ho_before, ring_before = evaluate(study, h_seed, holdout_trials, max_reversals)
     ho_after, ring_after = evaluate(tuned, h_seed, holdout_trials, max_reversals)
     key = f"{float(tolerance_nm):g}"
@@ -491,6 +586,11 @@ def tune(study: Study, *, tolerance_nm: float, gains: bool = False, trials: int 
         "trial_steps": trial_steps,
         "seconds": time.perf_counter() - t0,
     })
+    if gains:
+        report["units"] = {n: UNITS[n] for n in tuned_names}
+    if shaping:
+        report["loop_shaping"] = {"parts": list(shaping), "config_keys": {n: "shaping." + SHAPING_KEYS[n] for n in shaping_names},
+                             "linear_scale": {n: LINEAR_SCALE[n] for n in shaping_names if n in LINEAR_SCALE}}
     if limits is not None:
         _, _, plant = nominal_plant(study)
         report["margins"] = {

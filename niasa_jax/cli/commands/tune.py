@@ -11,7 +11,21 @@ from ...errors import NiasaError
 from ..argtypes import positive_int, positive_number
 
 UNITS = {"tau_d": ("ms", 1e3), "sigma_hat": ("N/µm", 1e-6), "f_c_hat": ("N", 1.0), "kp": ("N/µm", 1e-6),
-         "kd": ("N·s/µm", 1e-6), "ki": ("N/(µm·s)", 1e-6)}
+         "kd": ("N·s/µm", 1e-6), "ki": ("N/(µm·s)", 1e-6), "lp_hz": ("Hz", 1.0), "notch_hz": ("Hz", 1.0),
+         "notch_zeta_zero": ("", 1.0), "notch_zeta_pole": ("", 1.0), "ff_mass_scale": ("", 1.0),
+         "ff_velocity": ("N·s/m", 1.0), "ff_jerk": ("N·s³/m", 1.0)}
+
+
+def shaping_parts(text: str) -> tuple[str, ...]:
+    """``--shaping lowpass,notch,feedforward``: the parts, each once (argparse type)."""
+    from ...studies.tune import SHAPING_PARTS
+
+    parts = tuple(p.strip() for p in text.split(",") if p.strip())
+    bad = [p for p in parts if p not in SHAPING_PARTS]
+    if bad or not parts or len(set(parts)) != len(parts):
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of distinct parts of {', '.join(SHAPING_PARTS)}, "
+                                         f"got {text!r}")
+    return parts
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,6 +44,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --gains: a setting whose loop, linearised at the nominal plant, has less gain margin (either way) is refused (default 6)")
     p.add_argument("--min-phase-margin-deg", type=positive_number, default=None,
                    help="with --gains: ... less phase margin is refused (default 30)")
+    p.add_argument("--shaping", type=shaping_parts, default=(), metavar="PARTS",
+                   help="with --gains: also tune the [shaping] numbers of these parts, comma-separated: lowpass "
+                        "(output_lowpass_hz), notch (output_notch_hz, zeta zero/pole), feedforward (mass scale, "
+                        "velocity, jerk); a filter starts at the --config's [shaping] value, which must be on")
     p.add_argument("--trials", type=positive_int, default=512, help="training trials (default 512)")
     p.add_argument("--iterations", type=positive_int, default=40, help="optimiser steps per stage (default 40)")
     p.add_argument("--lr", type=positive_number, default=0.08, help="Adam step size in log-parameters (default 0.08)")
@@ -82,17 +100,20 @@ def run(args: argparse.Namespace) -> int:
                                 d.phase_deg if args.min_phase_margin_deg is None else args.min_phase_margin_deg)
     elif args.min_gain_margin_db is not None or args.min_phase_margin_deg is not None:
         raise NiasaError("--min-gain-margin-db / --min-phase-margin-deg need --gains (the margin check gates the gains)")
+    elif args.shaping:
+        raise NiasaError("--shaping needs --gains (the shaped loop is accepted only with its margins, which --gains checks)")
     stages = 2 if args.gains else 1
     with Progress(stages * (args.iterations + 1), "iterations", enabled=False if args.quiet else None) as bar:
         report, tuned = T.tune(study, tolerance_nm=args.tolerance_nm, gains=args.gains, trials=args.trials,
                                iterations=args.iterations, seed=args.seed, holdout_seed=args.holdout_seed,
                                holdout_trials=args.holdout_trials, lr=args.lr, width=width,
                                max_reversals=args.max_reversals or T.DEFAULT_MAX_REVERSALS, mode=args.ad,
-                               margins=limits, progress=bar.update)
+                               margins=limits, shaping=args.shaping, progress=bar.update)
     report["config"] = str(args.config) if args.config else None
     report["nominal"] = str(args.nominal) if args.nominal else None
     report["plant"] = plant_info
-    header = (f"niasa tune --tolerance-nm {args.tolerance_nm:g}{' --gains' if args.gains else ''} --seed {args.seed}: "
+    header = (f"niasa tune --tolerance-nm {args.tolerance_nm:g}{' --gains' if args.gains else ''}"
+              f"{' --shaping ' + ','.join(args.shaping) if args.shaping else ''} --seed {args.seed}: "
               f"the study config with the tuned controller\n"
               f"hold-out (seed {report['holdout']['seed']}, {report['holdout']['trials']} trials) NIASA mean at "
               f"±{args.tolerance_nm:g} nm: {report['holdout']['before']['mean_ms']:.2f} -> "
