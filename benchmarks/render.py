@@ -615,7 +615,8 @@ def _tune_structured_vs_blackbox(d):
             f"(seed {d['seed']}) × {d['steps']} servo periods; hold-out mean settling time of the best accepted setting so far, "
             f"{d['holdout_trials']} trials of seed {d['holdout_seed']} [ms]"
             + (", an unsettled trial counted at the end of the record" if enc else "")
-            + f"; the start: {d['start']['holdout']['penalised_ms']:.1f} ms:\n\n"
+            + f"; the start: {d['start']['holdout']['penalised_ms']:.1f} ms"
+            + (f" ({d['start']['holdout']['unsettled']} unsettled)" if d['start']['holdout'].get('unsettled') else "") + ":\n\n"
             + table(["budget [M trial-steps]"] + [label[n] for n in grads] + ["CMA-ES"], rows)
             + f"\n\n{runs}. CMA-ES: {c['runs']} runs (population {c['popsize']}), "
             f"{c['spent_trial_steps'] / 1e6:.0f} M trial-steps, {c['seconds']:.0f} s; {c['refused_by_margins']} candidates refused "

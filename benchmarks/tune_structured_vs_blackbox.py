@@ -46,7 +46,7 @@ trials × steps once, like one forward run (the table also gives wall time: a pa
 forward runs, ``benchmarks/tune_gradient_cost.py``).  Hold-out: the best accepted setting so far,
 at each budget mark, on ``--holdout-trials`` trials of another seed (not counted).
 
-    python benchmarks/tune_structured_vs_blackbox.py                 # 64 training trials, CMA-ES 400 runs
+    python benchmarks/tune_structured_vs_blackbox.py                 # 32 training trials, CMA-ES 240 runs (17 min, 2 shared cores)
     python benchmarks/tune_structured_vs_blackbox.py --trials 16 --cma-evals 60 --holdout-trials 64  # a quick look
 """
 
@@ -94,12 +94,12 @@ def margins_of(theta: np.ndarray, names: tuple[str, ...], plant: Any, limits: tu
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--trials", type=int, default=64, help="training trials (seed --seed)")
+    ap.add_argument("--trials", type=int, default=32, help="training trials (seed --seed)")
     ap.add_argument("--steps", type=int, default=8160, help="servo periods per trial (8 kHz; the move is 1232)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--holdout-seed", type=int, default=1)
-    ap.add_argument("--holdout-trials", type=int, default=512)
-    ap.add_argument("--cma-evals", type=int, default=400, help="CMA-ES budget in training runs")
+    ap.add_argument("--holdout-trials", type=int, default=256)
+    ap.add_argument("--cma-evals", type=int, default=240, help="CMA-ES budget in training runs")
     ap.add_argument("--grad-fraction", type=float, default=0.2, help="the gradient's budget as a fraction of CMA-ES's")
     ap.add_argument("--lr", type=float, default=0.05)
     ap.add_argument("--sigma0", type=float, default=0.3)
