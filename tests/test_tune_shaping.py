@@ -152,3 +152,33 @@ def test_shaped_tune_keeps_the_margins_and_never_simulates_a_refused_setting(mon
         assert report["margins"]["after"][c]["ok"], c
     after = report["parameters"]["after"]
     assert tuned.shaping.output_lowpass_hz == after["lp_hz"] and tuned.shaping.feedforward_jerk_kg_s == after["ff_jerk"]
+
+
+@pytest.mark.slow
+def test_surrogate_gradient_through_the_shaping_parameters_matches_central_differences():
+    """d(surrogate)/dθ of NIASA with every [shaping] parameter (log space, velocity and jerk linear),
+    forward mode, against central differences (float64), at a point with the velocity and jerk
+    feedforward off in the study (tuned from 0: in the loop anyway)."""
+    from niasa_jax.engine.batch import local_mesh
+    from niasa_jax.studies import tune as T
+
+    study = Study().replace(sim={"record_s": 0.3, "tolerances_nm": [10]}, controller={"kd_Ns_per_m": 1300.0},
+                            shaping={"output_lowpass_hz": LP_HZ, "output_notch_hz": NOTCH[0]})
+    names = ("kp", "kd", "tau_d") + T.SHAPING_PARTS["lowpass"] + T.SHAPING_PARTS["notch"] + T.SHAPING_PARTS["feedforward"]
+    with jax.enable_x64(True):
+        static, dyn = T.objective_study(study, "niasa", names)
+        mesh = local_mesh(None)
+        fn = T.value_and_grad_fn(T.Objective(static, names, "forward"), mesh)
+        idx = jax.device_put(jnp.arange(4, dtype=jnp.uint32),
+                             jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials")))
+        args = (jnp.asarray(3, jnp.uint32), dyn, jnp.asarray(10e-9), jnp.asarray(T.DEFAULT_WIDTH))
+        v = {**T.controller_values(study), "ff_velocity": 2.0, "ff_jerk": -1e-4}
+        theta = T.to_theta(names, v)
+        loss, g, _ = fn(theta, idx, *args)
+        assert T.host_values(names, theta)["ff_velocity"] == pytest.approx(2.0, rel=1e-15)
+        assert float(loss) > 0 and np.all(np.asarray(g) != 0)
+        h = 1e-6
+        for j in range(len(names)):
+            e = jnp.zeros_like(theta).at[j].set(h)
+            fd = (float(fn(theta + e, idx, *args)[0]) - float(fn(theta - e, idx, *args)[0])) / (2 * h)
+            assert float(g[j]) == pytest.approx(fd, rel=1e-4), names[j]

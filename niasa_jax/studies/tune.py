@@ -383,6 +383,24 @@ def margin_check(study: Study | Mapping[str, Any], controller: str, values: Mapp
     return {"ok": why is None, "refusal": why, "margins": m.summary(), **out}
 
 
+def objective_study(study: Study | Mapping[str, Any], controller: str, names: tuple[str, ...]) -> tuple[Any, Any]:
+    """(StaticStudy, StudyNumbers) of the surrogate's simulation: :func:`niasa_jax.engine.batch.build_study`,
+    with every tuned ``[shaping]`` filter and term in the loop whatever its start (a velocity gain
+    starting at 0 is tuned too)."""
+    from ..engine.batch import ShapingNumbers, build_study, shaping_of
+    from ..models.shaping import ShapingConfig
+
+    study = as_study(study)
+    static, dyn = build_study(study, controller)
+    if any(n in SHAPING_KEYS for n in names):
+        sc, nums = shaping_of(study.shaping)
+        static = replace(static, shaping=ShapingConfig(
+            lowpass=sc.lowpass or "lp_hz" in names, notch=sc.notch or "notch_hz" in names,
+            velocity=sc.velocity or "ff_velocity" in names, jerk=sc.jerk or "ff_jerk" in names))
+        dyn = dyn._replace(shaping=ShapingNumbers(**{k: jnp.asarray(v, dyn.kp.dtype) for k, v in nums.items()}))
+    return static, dyn
+
+
 def descend(study: Study | Mapping[str, Any], controller: str, names: tuple[str, ...], *, tol_m: float, seed: int, trials: int,
             iterations: int, lr: float, width: float, mode: str = "forward",
             check: Callable[[dict[str, float]], dict[str, Any]] | None = None, backtracks: int = 3,
@@ -398,19 +416,10 @@ def descend(study: Study | Mapping[str, Any], controller: str, names: tuple[str,
     checks)."""
     import optax
 
-    from ..engine.batch import local_mesh, build_study
+    from ..engine.batch import local_mesh
 
     study = as_study(study)
-    static, dyn = build_study(study, controller)
-    if any(n in SHAPING_KEYS for n in names):  # the tuned filters and terms in the loop, whatever their start
-        from ..engine.batch import ShapingNumbers, shaping_of
-        from ..models.shaping import ShapingConfig
-
-        sc, nums = shaping_of(study.shaping)
-        static = replace(static, shaping=ShapingConfig(
-            lowpass=sc.lowpass or "lp_hz" in names, notch=sc.notch or "notch_hz" in names,
-            velocity=sc.velocity or "ff_velocity" in names, jerk=sc.jerk or "ff_jerk" in names))
-        dyn = dyn._replace(shaping=ShapingNumbers(**{k: jnp.asarray(v, dyn.kp.dtype) for k, v in nums.items()}))
+    static, dyn = objective_study(study, controller, names)
     mesh = local_mesh(None)
     fn = value_and_grad_fn(Objective(static, names, mode), mesh)
     sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trials"))
