@@ -44,9 +44,11 @@ the checked iterate with the lowest exact training mean; a start that fails the 
 with an error.
 
 **Parameters** are optimised in log space (positive, scale free) with Adam (``optax.scale_by_adam``
-times the step size above).  τ_d, σ̂, F̂_C always; with ``gains`` also NIASA's k_P and k_D, and
-then, in a second stage with those gains, the baseline PID's k_I on the PID's own settling time (so
-that the comparison stays fair).
+times the step size above).  τ_d, σ̂, F̂_C always; with ``gains`` also NIASA's k_P and k_D (and with
+``shaping`` the ``[shaping]`` numbers of those parts, :data:`SHAPING_PARTS`; velocity and jerk
+feedforward as value / :data:`LINEAR_SCALE`, they may be 0 or negative), and then, in a second
+stage with those gains, the baseline PID's k_I on the PID's own settling time (so that the
+comparison stays fair).
 """
 
 from __future__ import annotations
