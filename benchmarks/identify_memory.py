@@ -31,6 +31,123 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 TARGET_MB = 600.0
 TARGET_SAMPLES = 10_000_000
+#: stages of an identify whose peak RSS the breakdown reports: (module, function, label); a call
+#: counts for the innermost stage running
+STAGES = (("identification.api", "load_log", "load (MCAP read)"), ("identification.api", "prepare_log", "prepare"),
+          ("identification.fit", "initial_guess", "initial guess"), ("identification.fit", "run_lm", "LM fit"),
+          ("identification.fit", "fit_logs", "fit (rest)"), ("identification.report", "linearise", "linearise (r, J)"),
+          ("identification.report", "interval_u", "intervals"), ("identification.report", "features", "checks: features"),
+          ("identification.report", "structure_check", "checks: structure"), ("identification.report", "fit_check", "checks: fit check"),
+          ("identification.report", "residual_follows", "checks: residual follows"), ("identification.report", "analyse", "checks (rest)"),
+          ("identification.report", "log_summary", "log summary"))
+
+
+def _hwm_mb() -> float:
+    """Resident high-water mark of this process [MB] (``VmHWM``)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+class PeakByStage:
+    """Peak RSS per stage of one process: at every stage entry and exit the kernel's high-water mark
+    is read, credited to the innermost stage running (and to every stage open: ``inclusive``), and
+    reset (``/proc/self/clear_refs`` 5), so each stage's peak is exact and not a sampled one."""
+
+    def __init__(self):
+        self.stack: list[str] = ["other"]
+        self.peak: dict[str, float] = {}
+        self.inclusive: dict[str, float] = {}
+        self.enter_rss: dict[str, list[float]] = {}
+        self.calls: dict[str, int] = {}
+        self.xla: dict[str, dict] = {}
+        try:
+            self._reset()
+            self.ok = True
+        except OSError:
+            self.ok = False
+
+    def _reset(self) -> None:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+
+    def _mark(self) -> None:
+        h = _hwm_mb()
+        top = self.stack[-1]
+        self.peak[top] = max(self.peak.get(top, 0.0), h)
+        for s in set(self.stack):
+            self.inclusive[s] = max(self.inclusive.get(s, 0.0), h)
+        if self.ok:
+            self._reset()
+
+    def wrap(self, module, attr: str, label: str) -> None:
+        fn = getattr(module, attr, None)
+        if fn is None:
+            return
+
+        def wrapped(*a, **kw):
+            self._mark()
+            self.stack.append(label)
+            self.calls[label] = self.calls.get(label, 0) + 1
+            self.enter_rss.setdefault(label, []).append(round(_rss_mb(), 1))
+            try:
+                return fn(*a, **kw)
+            finally:
+                self._mark()
+                self.stack.pop()
+
+        setattr(module, attr, wrapped)
+
+    def install(self) -> None:
+        import importlib
+
+        for mod, attr, label in STAGES:
+            self.wrap(importlib.import_module(mod), attr, label)
+        import identification.fit as fit
+
+        aot = fit._aot
+
+        def recording_aot(*a, **kw):  # XLA's own accounting of the compiled LM programs' buffers
+            fns, s = aot(*a, **kw)
+            for name, f in zip(("init", "adam", "chunk"), fns):
+                if f is not None and hasattr(f, "memory_analysis"):
+                    m = f.memory_analysis()
+                    if m is not None:
+                        self.xla[f"lm {name}"] = {k: getattr(m, k) / 2**20 for k in ("argument_size_in_bytes", "output_size_in_bytes",
+                                                                                     "temp_size_in_bytes", "generated_code_size_in_bytes")}
+            return fns, s
+
+        fit._aot = recording_aot
+
+    def report(self) -> dict:
+        self._mark()
+        return {"process_peak_rss_mb": max(self.peak.values()), "peak_rss_mb": self.peak, "peak_rss_inclusive_mb": self.inclusive, "rss_at_entry_mb": self.enter_rss,
+                "calls": self.calls, "xla_mb": self.xla, "exact": self.ok}
+
+
+def child(argv: list[str]) -> int:
+    """``niasa identify ARGS`` in this process with :class:`PeakByStage` installed; the breakdown
+    goes to ``$NIASA_MEMORY_BREAKDOWN`` (JSON)."""
+    out = os.environ.get("NIASA_MEMORY_BREAKDOWN")
+    probe = PeakByStage()
+    probe.install()
+    from niasa_jax.cli import main as cli_main
+
+    rc = cli_main(["identify", *argv])
+    if out:
+        with open(out, "w") as f:
+            json.dump(probe.report(), f)
+    return int(rc or 0)
 
 
 def run(checkout: str, log: str, tmp: str) -> dict:
@@ -38,7 +155,13 @@ def run(checkout: str, log: str, tmp: str) -> dict:
     out = os.path.join(tmp, "nominal.json")
     cache = tempfile.mkdtemp(dir=tmp)
     env = dict(os.environ, PYTHONPATH=checkout, NIASA_COMPILE_CACHE=cache, JAX_PLATFORMS="cpu")
-    cmd = [sys.executable, "-m", "niasa_jax.cli", "identify", log, "--out", out, "--no-plot", "--quiet"]
+    breakdown = os.path.join(tmp, "breakdown.json")
+    env["NIASA_MEMORY_BREAKDOWN"] = breakdown
+    if os.path.exists(breakdown):
+        os.remove(breakdown)
+    # this file's child mode: ``niasa identify`` itself, with the per-stage peak RSS recorded (the
+    # wrappers only read and reset the kernel's high-water mark)
+    cmd = [sys.executable, os.path.abspath(__file__), "--child", log, "--out", out, "--no-plot", "--quiet"]
     # the process runs under /usr/bin/time, a small parent: Linux counts the resident high-water mark
     # of the process a child is forked (or vforked) from into the child's ru_maxrss, so a child of
     # this process (which simulated the log) could report this process's peak as its own
@@ -56,10 +179,20 @@ def run(checkout: str, log: str, tmp: str) -> dict:
     if os.waitstatus_to_exitcode(status) != 0:
         return m | {"error": err.strip().splitlines()[-1:] or ["?"]}
     doc = json.load(open(out))
+    if os.path.exists(breakdown):
+        m["stages"] = json.load(open(breakdown))
+        # resetting the high-water mark per stage resets what /usr/bin/time reads too: the
+        # process's peak is the largest stage peak (every moment of the process is in one stage)
+        if m["stages"].get("exact"):
+            m["peak_rss_mb"] = max(m["peak_rss_mb"], m["stages"]["process_peak_rss_mb"])
+            m["measured_by"] = "VmHWM per stage (identify_memory.PeakByStage)"
     return m | {"sigma": doc["parameters"]["sigma"]["value"]}
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--child"]:
+        return child(argv[1:])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", default="1000000,4000000", help="comma-separated log lengths")
     ap.add_argument("--ref", default=None, help="another checkout to run on the same logs (e.g. main before the change)")

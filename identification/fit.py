@@ -52,7 +52,8 @@ from niasa_jax.errors import NiasaError
 
 from niasa_jax.models.friction import Dahl
 
-from .inverse_dynamics import PARAM_NAMES, ModelParams, Prepared, Trajectory, friction_branches, loss, pad_lengths, pad_one, pad_stack, smooth_average
+from .inverse_dynamics import (PARAM_NAMES, ModelParams, Prepared, Trajectory, branch_starts, friction_branches, loss, pad_lengths, pad_one,
+                               pad_stack, smooth_average)
 from .lsq import damped_step
 
 LOG_PARAMS = ("sigma", "f_c", "mass")
@@ -210,13 +211,24 @@ def semilinear_jacobian(theta: jax.Array, traj: Trajectory, natural: Callable, f
     return r, J
 
 
+#: samples per window over which :func:`normal_equations` accumulates the LM's JᵀJ, Jᵀr, rᵀr: a
+#: log up to this long is one window (the whole-array pass, as before); a longer one holds one
+#: window's residuals and Jacobian at a time (~0.25 kB per sample of XLA temporaries: 16 MB)
+#: instead of the whole log's (244 MB at 1,000,000 samples)
+WINDOW = 65536
+
+
+def _dahl_friction(f):
+    return Dahl.params(f[0], f[1])
+
+
 def _dahl_parts(theta, traj, scale, fit_mask, fixed):
     def natural(th):
         p = to_params(th, scale, fit_mask, fixed)
         return jnp.stack([p.mass, p.viscous, p.offset]), jnp.stack([p.sigma, p.f_c])
 
     def friction_avg(f):
-        fr = friction_branches(Dahl(), Dahl.params(f[0], f[1]), traj.branch_dx, traj.branch, traj.disp)
+        fr = friction_branches(Dahl(), _dahl_friction(f), traj.branch_dx, traj.branch, traj.disp)
         return smooth_average(fr, traj.smooth_c)
 
     return natural, friction_avg
@@ -242,15 +254,87 @@ def pooled_residual_jacobian(theta: jax.Array, trajs: Trajectory, scale: Scale, 
     return r.reshape(-1), J.reshape(-1, J.shape[-1])
 
 
+def windowed_normal_equations(theta: jax.Array, traj: Trajectory, natural: Callable, model, params_of: Callable, norm: jax.Array,
+                              window: int):
+    r"""$r^\top r$, $J^\top r$ (P,) and $J^\top J$ (P, P) of :func:`semilinear_jacobian`'s r and J for the
+    rate-independent friction ``model`` (``params_of(fric)`` its parameters), summed over windows of
+    ``window`` samples, so that one window's residuals and Jacobian are held at a time.
+
+    The windows are independent given the friction state at every branch start: one ``lax.scan``
+    over the branches (:func:`identification.inverse_dynamics.branch_starts`) gives those states and
+    their derivatives in the K friction parameters (B, K), and each sample follows from its branch's
+    start in closed form (as :func:`friction_branches`).  A window reads one sample either side of
+    it (the triangle average N[F_r] of :func:`smooth_average`, whose two end samples of the log stay
+    unchanged); the last window's samples beyond the log have zero weight.  Equal to the whole-array
+    sums to rounding (the order of the sums differs; tested)."""
+    lin, fric = natural(theta)
+    dlin, dfric = jax.jacfwd(natural)(theta)  # (3, P), (K, P)
+    n = traj.weight.shape[0]
+
+    def starts_of(f):
+        return branch_starts(model, params_of(f), traj.branch_dx)
+
+    dz0, z0 = jax.jacfwd(lambda f: (starts_of(f),) * 2, has_aux=True)(fric)  # (B, ..., K), (B, ...): primal once
+    c_avg = traj.smooth_c
+    zero = jnp.zeros((), jnp.result_type(theta, float))
+    P = theta.shape[-1]
+    ar = jnp.arange(window)
+    halo = jnp.arange(window + 2) - 1
+
+    def body(acc, k0):
+        idx = k0 + ar
+        h = jnp.clip(k0 + halo, 0, n - 1)
+        b = traj.branch[h]
+        d = traj.disp[h]
+        zs = jax.tree.map(lambda a: a[b], z0)
+        dzs = jax.tree.map(lambda a: a[b], dz0)
+
+        def avg(f):
+            # the start states as a function of f, linear with their derivatives at fric (exactly zs there)
+            z = jax.tree.map(lambda a, da: a + da @ (f - fric), zs, dzs)
+            pf = params_of(f)
+            fh = model.force(pf, model.update(pf, z, d, 1.0))  # (window + 2,): the halo around the window
+            inner = fh[1:-1] + c_avg * (fh[2:] - 2.0 * fh[1:-1] + fh[:-2])
+            return jnp.where((idx == 0) | (idx == n - 1), fh[1:-1], inner)
+
+        D, fr = jax.jacfwd(lambda f: (avg(f),) * 2, has_aux=True)(fric)  # (window, K), (window,)
+        ic = jnp.minimum(idx, n - 1)
+        X = jnp.stack([traj.acceleration[ic], traj.velocity[ic], jnp.ones((window,), zero.dtype)], axis=1)
+        c = norm * jnp.where(idx < n, traj.weight[ic], 0.0)
+        r = c * (traj.force[ic] - X @ lin - fr)
+        J = -c[:, None] * (X @ dlin + D @ dfric)
+        v, g, H = acc
+        return (v + r @ r, g + J.T @ r, H + J.T @ J), None
+
+    init = (zero, jnp.zeros((P,), zero.dtype), jnp.zeros((P, P), zero.dtype))
+    (v, g, H), _ = jax.lax.scan(body, init, jnp.arange(-(-n // window)) * window)
+    return v, g, H
+
+
+def normal_equations(theta: jax.Array, traj: Trajectory, scale: Scale, fit_mask: jax.Array, fixed: jax.Array, window: int = WINDOW):
+    """(Σr², Jᵀr, JᵀJ) of :func:`residual_jacobian` for the Levenberg–Marquardt step: a log of at
+    most ``window`` samples in one whole-array pass (the same operations as ``r @ r``, ``J.T @ r``,
+    ``J.T @ J`` of that function), a longer one by :func:`windowed_normal_equations` (memory bounded
+    by the window, not by the log)."""
+    natural, friction_avg = _dahl_parts(theta, traj, scale, fit_mask, fixed)
+    norm = jax.lax.rsqrt(jnp.maximum(jnp.sum(traj.weight), 1.0) * scale.loss_scale)
+    if traj.weight.shape[0] <= window:  # static: the shape decides
+        r, J = semilinear_jacobian(theta, traj, natural, friction_avg, norm)
+        return r @ r, J.T @ r, J.T @ J
+    return windowed_normal_equations(theta, traj, natural, Dahl(), _dahl_friction, norm, window)
+
+
 class Problem(NamedTuple):
     """A least-squares problem for the optimisers, all functions of ``(θ, *data)``:
-    ``objective`` → Σ r² (Adam + L-BFGS), ``jacobian`` → (r, ∂r/∂θ) (Levenberg–Marquardt)."""
+    ``objective`` → Σ r² (Adam + L-BFGS), ``jacobian`` → (r, ∂r/∂θ); ``normal`` → (Σr², Jᵀr, JᵀJ)
+    (Levenberg–Marquardt; None: formed from ``jacobian``)."""
 
     objective: Callable
     jacobian: Callable
+    normal: Callable | None = None
 
 
-DAHL = Problem(objective, residual_jacobian)
+DAHL = Problem(objective, residual_jacobian, normal_equations)
 DAHL_POOLED = Problem(pooled_objective, pooled_residual_jacobian)
 
 
@@ -454,8 +538,10 @@ class LMState(NamedTuple):
     done: jax.Array  # bool: converged
 
 
-def _make_lm(jac: Callable, opts: FitOptions):
-    """Initial-state and chunk functions of Levenberg–Marquardt for one start of ``jac(θ, *data)``.
+def _make_lm(jac: Callable, opts: FitOptions, normal: Callable | None = None):
+    """Initial-state and chunk functions of Levenberg–Marquardt for one start of ``jac(θ, *data)``
+    (or of ``normal(θ, *data) -> (Σr², Jᵀr, JᵀJ)``, which the step needs alone: a windowed one holds
+    no whole-log Jacobian, :func:`normal_equations`).
 
     Each iteration proposes the damped Gauss–Newton step (Marquardt's scaling diag JᵀJ), evaluates
     residuals and Jacobian at the trial point in one pass, and keeps it if the objective fell
@@ -463,6 +549,11 @@ def _make_lm(jac: Callable, opts: FitOptions):
     objective by at most ``lm_tol`` of it (gᵀH⁻¹g ≤ lm_tol·Σr²: scale-free, a fraction of a
     standard error), or ‖∇‖ < ``gtol``, or λ > 1e16 (no step lowers the objective in float64).
     """
+
+    if normal is None:
+        def normal(theta, *data):
+            r, J = jac(theta, *data)
+            return r @ r, J.T @ r, J.T @ J
 
     def init(theta, *data):
         # no Jacobian here: the chunk's first pass (it = -1) evaluates θ itself, so that one
@@ -483,18 +574,16 @@ def _make_lm(jac: Callable, opts: FitOptions):
         def body(s):
             fresh = s.it < 0  # the first pass: residuals and Jacobian at θ itself, no step
             step = jnp.where(fresh, 0.0, damped_step(s.grad, s.hess, s.lam))
-            r, J = jac(s.theta + step, *data)
-            v = r @ r
+            v, g_new, h_new = normal(s.theta + step, *data)
             predicted = -(2.0 * s.grad @ step + step @ s.hess @ step)
             ok = fresh | (jnp.isfinite(v) & (v < s.value))
             rho = (s.value - v) / jnp.maximum(predicted, 1e-300)
             lam = jnp.where(fresh, s.lam, jnp.where(ok, s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), s.lam * s.nu))
             nu = jnp.where(fresh, s.nu, jnp.where(ok, 2.0, 2.0 * s.nu))
-            g_new = J.T @ r
             theta = jnp.where(ok, s.theta + step, s.theta)
             value = jnp.where(ok, v, s.value)
             g = jnp.where(ok, g_new, s.grad)
-            hess = jnp.where(ok, J.T @ J, s.hess)
+            hess = jnp.where(ok, h_new, s.hess)
             gn = -g @ damped_step(g, hess)  # what an undamped Gauss–Newton step would still gain
             gnorm = 2.0 * jnp.sqrt(g @ g)
             done = ~fresh & ((gn <= opts.lm_tol * value) | (gnorm < opts.gtol) | (lam > 1e16))
@@ -587,7 +676,7 @@ def compiled_optimizer(problem: Problem, opts: FitOptions, batch_axes: int):
     """Jitted (init, adam_chunk, chunk) of ``opts.optimizer`` for ``problem``, vmapped over starts
     (and logs when ``batch_axes``); ``adam_chunk`` is None for Levenberg–Marquardt."""
     if opts.optimizer == "lm":
-        init, chunk = _make_lm(problem.jacobian, opts)
+        init, chunk = _make_lm(problem.jacobian, opts, problem.normal)
         steps = [init, None, chunk]
     else:
         steps = list(_make_steps(problem.objective, opts))
@@ -612,7 +701,7 @@ def compiled_lm(problem: Problem, opts: FitOptions):
 
 @functools.lru_cache(maxsize=16)  # the jitted closures are reused, so repeated fits do not recompile
 def _compiled_lm(problem: Problem, chunk: int, max_iter: int, lm_tol: float, gtol: float):
-    init, step = _make_lm(problem.jacobian, FitOptions(chunk=chunk, max_iter=max_iter, lm_tol=lm_tol, gtol=gtol))
+    init, step = _make_lm(problem.jacobian, FitOptions(chunk=chunk, max_iter=max_iter, lm_tol=lm_tol, gtol=gtol), problem.normal)
     return jax.jit(init), jax.jit(step)
 
 
