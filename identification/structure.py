@@ -87,12 +87,16 @@ def features(prep, sigma: float, f_c: float) -> np.ndarray:
     yb = np.clip(1.0 - s * fb / f_c, 1e-12, 2.0)
     xi = sigma * np.abs(tr.disp) / f_c
     y = np.clip(1.0 - s * fr / f_c, 0.0, 2.0)
-    cols = [-s * f_c * y * xi * (0.5 * xi - np.log(yb))]
+    w = np.asarray(tr.weight)
+    # each column is written into Z as it is formed (a list of columns and its stack held the
+    # log's columns twice over)
+    Z = np.zeros((fr.size, STATE_FEATURES + 1 + VELOCITY_KNOTS))
+    Z[:, 0] = -s * f_c * y * xi * (0.5 * xi - np.log(yb)) * w
     k = np.asarray(KNOTS)
     for j in range(1, k.size):
-        cols.append(s * f_c * yb * _hat(xi, k, j))
+        Z[:, j] = s * f_c * yb * _hat(xi, k, j) * w
     v = np.asarray(tr.velocity, np.float64)
-    cols.append(v * y * f_c / max(float(np.max(np.abs(v))), 1e-300))  # bristle damping (scale: columns are normalised)
+    Z[:, k.size] = v * y * f_c / max(float(np.max(np.abs(v))), 1e-300) * w  # bristle damping (scale: columns are normalised)
     speed = np.abs(v[(tr.weight > 0) & (v != 0)])
     lo, hi = np.quantile(speed, [0.05, 0.95]) if speed.size else (0.0, 0.0)
     sliding = 1.0 - np.minimum(y, 1.0)
@@ -100,10 +104,9 @@ def features(prep, sigma: float, f_c: float) -> np.ndarray:
         lk = np.linspace(math.log(lo), math.log(hi), VELOCITY_KNOTS)
         lv = np.log(np.maximum(np.abs(v), 1e-300))
         for j in range(VELOCITY_KNOTS):
-            cols.append(np.sign(v) * f_c * sliding * _hat(lv, lk, j))
-    else:  # no spread of speeds: no Stribeck columns (zero columns are dropped by the check)
-        cols += [np.zeros_like(v)] * VELOCITY_KNOTS
-    return np.stack(cols, axis=1) * tr.weight[:, None]
+            Z[:, k.size + 1 + j] = np.sign(v) * f_c * sliding * _hat(lv, lk, j) * w
+    # else no spread of speeds: no Stribeck columns (zero columns are dropped by the check)
+    return Z
 
 
 def _hat(x: np.ndarray, knots: np.ndarray, j: int) -> np.ndarray:
@@ -114,26 +117,20 @@ def _hat(x: np.ndarray, knots: np.ndarray, j: int) -> np.ndarray:
     return np.minimum(up, down)
 
 
-def _partialled(J: np.ndarray, Hinv: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Z with the tangent space J partialled out, and Z itself, both restricted to the columns the
-    tangent space and the data leave (not all zero) and scaled to unit norm after partialling; and
-    the mask of the kept columns."""
-    Zt = Z - J @ (Hinv @ (J.T @ Z))
-    scale = np.sqrt(np.sum(Zt * Zt, axis=0))
-    keep = scale > 1e-9 * max(scale.max(initial=0.0), 1e-300)
-    return Zt[:, keep] / scale[keep], Z[:, keep] / scale[keep], keep
+def _block_parts(blocks: np.ndarray) -> list:
+    """The rows of each block, in block order: contiguous slices (no copies) when the moves are in
+    time order, else index arrays."""
+    if np.all(blocks[1:] >= blocks[:-1]):  # moves in time order: contiguous slices, no copies
+        cuts = np.flatnonzero(np.diff(blocks)) + 1
+        return [slice(a, b) for a, b in zip(np.r_[0, cuts], np.r_[cuts, blocks.size])]
+    order = np.argsort(blocks, kind="stable")
+    return np.split(order, np.flatnonzero(np.diff(blocks[order])) + 1)
 
 
 def _block_moments(Zt: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per block g holding used samples: Zt_gᵀZt_g (G, p, p) and Zt_gᵀr_g (G, p)."""
-    if np.all(blocks[1:] >= blocks[:-1]):  # moves in time order: contiguous slices, no copies
-        cuts = np.flatnonzero(np.diff(blocks)) + 1
-        parts = [slice(a, b) for a, b in zip(np.r_[0, cuts], np.r_[cuts, blocks.size])]
-    else:
-        order = np.argsort(blocks, kind="stable")
-        parts = np.split(order, np.flatnonzero(np.diff(blocks[order])) + 1)
     A, c = [], []
-    for rows in parts:
+    for rows in _block_parts(blocks):
         Zg, rg = Zt[rows], r[rows]
         cg = Zg.T @ rg
         if not np.any(rg) and not np.any(Zg):
@@ -142,6 +139,33 @@ def _block_moments(Zt: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> tuple[n
         c.append(cg)
     p, G = Zt.shape[1], len(A)  # p may be 0 (no feature column left beyond the tangent space): no -1 in the shapes
     return (np.asarray(A).reshape(G, p, p), np.asarray(c).reshape(G, p))
+
+
+def _partialled_moments(J: np.ndarray, Hinv: np.ndarray, Z: np.ndarray, r: np.ndarray, parts: list):
+    """Z with the tangent space J partialled out, Z̃ = Z − J M (M = H⁻¹JᵀZ), block by block (one
+    block's Z̃ held at a time, not the log's (n, q) copies of it):
+    the moments (Z̃_gᵀZ̃_g, Z̃_gᵀr_g) of the kept columns scaled to unit norm over the blocks holding
+    used samples, the column scales, the kept mask and M."""
+    M = Hinv @ (J.T @ Z)
+    q = Z.shape[1]
+    ss = np.zeros(q)
+    A, c, nz_r, nz_z = [], [], [], []
+    for rows in parts:
+        Zg = Z[rows] - J[rows] @ M
+        rg = r[rows]
+        ss += np.sum(Zg * Zg, axis=0)
+        A.append(Zg.T @ Zg)
+        c.append(Zg.T @ rg)
+        nz_r.append(bool(np.any(rg)))
+        nz_z.append(np.any(Zg != 0, axis=0))
+    scale = np.sqrt(ss)
+    keep = scale > 1e-9 * max(scale.max(initial=0.0), 1e-300)
+    sk = scale[keep]
+    used = [i for i in range(len(parts)) if nz_r[i] or np.any(nz_z[i][keep])]  # blocks without used samples drop out
+    p, G = int(keep.sum()), len(used)
+    Ag = np.asarray([A[i][np.ix_(keep, keep)] / np.outer(sk, sk) for i in used]).reshape(G, p, p)
+    cg = np.asarray([c[i][keep] / sk for i in used]).reshape(G, p)
+    return (Ag, cg), scale, keep, M
 
 
 def heldout_misfit(Zt: np.ndarray, r: np.ndarray, blocks: np.ndarray, moments=None) -> dict:
@@ -170,13 +194,12 @@ def structure_check(J: np.ndarray, r: np.ndarray, blocks: np.ndarray, Z: np.ndar
     ``moves_improved`` of ``moves``)."""
     H = J.T @ J
     Hinv = np.linalg.pinv(H, rcond=1e-12, hermitian=True)
-    Zt_all, Zk_all, keep = _partialled(J, Hinv, Z)
-    moments = _block_moments(Zt_all, r, blocks)
+    parts = _block_parts(blocks)
+    moments, scale, keep, M = _partialled_moments(J, Hinv, Z, r, parts)
     out = {"statistic": 0.0, "p_value": 1.0, "explained_fraction": 0.0, "shift_u": np.zeros(J.shape[1]), "features": 0}
     state = np.arange(Z.shape[1])[keep] < STATE_FEATURES  # the kept pre-rolling columns
     p = int(state.sum())
     if p:
-        Zt, Zk = Zt_all[:, state], Zk_all[:, state]
         A = moments[0].sum(axis=0)[np.ix_(state, state)]  # Z̃ᵀZ̃ and Z̃ᵀr are the blocks' sums
         Ainv = np.linalg.pinv(A, rcond=1e-10, hermitian=True)
         beta = Ainv @ moments[1].sum(axis=0)[state]
@@ -187,10 +210,12 @@ def structure_check(J: np.ndarray, r: np.ndarray, blocks: np.ndarray, Z: np.ndar
         W = float(beta @ np.linalg.pinv(V, rcond=1e-12, hermitian=True) @ beta)
         d2 = max(G - p, 1)
         Fstat = W * d2 / (p * max(G - 1, 1))
-        fitted = Zt @ beta
-        out.update(statistic=Fstat, p_value=f_sf(Fstat, p, d2), explained_fraction=float(fitted @ fitted) / max(float(r @ r), 1e-300),
-                   shift_u=-Hinv @ (J.T @ (Zk @ beta)), features=p)
-    ho = heldout_misfit(Zt_all, r, blocks, moments)
+        b = np.zeros(Z.shape[1])  # β on the scaled kept state columns, as coefficients of Z's own columns
+        b[np.flatnonzero(keep)[state]] = beta / scale[keep][state]
+        fitted2 = sum(float(np.sum((Z[rows] @ b - J[rows] @ (M @ b)) ** 2)) for rows in parts)  # ‖Z̃β‖², block by block
+        out.update(statistic=Fstat, p_value=f_sf(Fstat, p, d2), explained_fraction=fitted2 / max(float(r @ r), 1e-300),
+                   shift_u=-Hinv @ (J.T @ (Z @ b)), features=p)
+    ho = heldout_misfit(np.zeros((0, moments[1].shape[1])), r, blocks, moments)
     out.update(misfit_rms_N=math.sqrt(max(ho.pop("removed_N2"), 0.0) / max(samples, 1.0)), **ho)
     return out
 
