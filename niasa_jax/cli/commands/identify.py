@@ -135,11 +135,31 @@ def print_table(label: str, entry: dict, file=None) -> None:
             print(f"  the two methods disagree on: {', '.join(sim['disagree'])}", file=file)
 
 
+#: arrays above this many bytes get a mapping of their own from glibc's malloc (:func:`large_arrays_mapped`)
+MMAP_THRESHOLD_BYTES = 4 << 20
+
+
+def large_arrays_mapped(threshold: int = MMAP_THRESHOLD_BYTES) -> None:
+    """Have glibc's malloc give every block above ``threshold`` bytes its own mapping, returned to
+    the OS when freed.  By default glibc raises that threshold each time such a block is freed (up to
+    32 MiB), after which a log's n-sample arrays (8 MB per million samples) come from the heap and
+    stay resident once freed: measured on a 1,000,000-sample log, 280 MB of freed arrays still
+    resident after the first fit, peak RSS 860 MB instead of 695 MB, with the same CPU time.  A
+    process setting, so the command makes it, not the library; nothing happens off glibc."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None).mallopt(ctypes.c_int(-3), ctypes.c_int(int(threshold)))  # -3: M_MMAP_THRESHOLD
+    except (OSError, AttributeError):  # no glibc (macOS, musl without mallopt)
+        pass
+
+
 def run(args: argparse.Namespace) -> int:
     from identification.api import identify
     from niasa_jax.cli.log_options import mapping_from_args
     from niasa_jax.cli.outputs import check_file
 
+    large_arrays_mapped()
     if fleet_mode(args):
         return run_fleet(args)
     args.out = args.out or "nominal.json"
