@@ -52,7 +52,7 @@ from niasa_jax.errors import NiasaError
 
 from niasa_jax.models.friction import Dahl
 
-from .inverse_dynamics import (PARAM_NAMES, ModelParams, Prepared, Trajectory, branch_starts, friction_branches, loss, pad_lengths, pad_one,
+from .inverse_dynamics import (PARAM_NAMES, ModelParams, Prepared, Trajectory, branch_starts, device_padded, friction_branches, loss, pad_lengths,
                                pad_stack, smooth_average)
 from .lsq import damped_step
 
@@ -773,7 +773,7 @@ def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from:
         lengths = pad_lengths([p.traj for p in preps])
 
         def data_of(i):  # log i padded to the batch's shapes, on the device only while its starts run
-            return (jax.tree.map(jnp.asarray, pad_one(preps[i].traj, lengths)), Scale(*(jnp.asarray(np.asarray(x)) for x in guesses[i][1])),
+            return (device_padded(preps[i].traj, lengths), Scale(*(jnp.asarray(np.asarray(x)) for x in guesses[i][1])),
                     m, fx)
 
         st, compile_s = run_lm(DAHL, opts, th0, data_of, label)

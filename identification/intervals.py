@@ -114,15 +114,15 @@ def move_blocks(n: int, weight: np.ndarray, *, command: np.ndarray | None = None
         rest = max(1, int(round(min_rest_s * sample_rate_hz)))
         idx = np.nonzero(moving)[0]
         starts = idx[np.concatenate([[True], np.diff(idx) > rest])]
-        b = np.zeros(n, np.int64)
+        b = np.zeros(n, np.int32)  # int32: a prepared log holds one block index per sample
         b[starts[1:]] = 1
-        blocks = np.cumsum(b)
+        blocks = np.cumsum(b, dtype=np.int32)
         if np.unique(blocks[weight > 0]).size < MIN_BLOCKS:
             blocks = None
     if blocks is None:
         used = np.cumsum(weight > 0)
         total = max(int(used[-1]), 1) if n else 1
-        blocks = np.minimum((used * FALLBACK_BLOCKS) // (total + 1), FALLBACK_BLOCKS - 1).astype(np.int64)
+        blocks = np.minimum((used * FALLBACK_BLOCKS) // (total + 1), FALLBACK_BLOCKS - 1).astype(np.int32)
     return blocks
 
 

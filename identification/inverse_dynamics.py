@@ -259,8 +259,13 @@ def lowpass(x: np.ndarray, fs: float, cutoff_hz: float) -> np.ndarray:
     nfft = 1 << int(np.ceil(np.log2(n)))  # fast sizes; the tail of zeros is beyond the padding
     # remove the linear trend across the extension so the circular wrap adds no step
     ramp = ext[0] + (ext[-1] - ext[0]) * np.arange(n) / (n - 1)
-    spec = np.fft.rfft(ext - ramp, nfft)
-    y = np.fft.irfft(spec * zero_phase_butterworth_gain(nfft, fs, cutoff_hz), nfft)[:n] + ramp
+    ext -= ramp  # in place, here and below: the same operations without a second log-length copy each
+    spec = np.fft.rfft(ext, nfft)
+    del ext
+    spec *= zero_phase_butterworth_gain(nfft, fs, cutoff_hz)
+    y = np.fft.irfft(spec, nfft)[:n]
+    del spec
+    y += ramp
     return y[pad:pad + x.size]
 
 
@@ -387,7 +392,11 @@ def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.nd
         ok &= np.abs(delta) <= 0.5
         ext = np.where(ok, y1 - 0.25 * (y0 - y2) * np.where(ok, delta, 0.0), ext)
     start = np.concatenate([[xd[0]], ext])
-    branch = np.searchsorted(bs, np.arange(xd.size), side="right").astype(np.int32)
+    # branch[k] = how many branch starts are at or before k (as searchsorted(bs, arange(n), "right"),
+    # without its two int64 arrays of the log's length)
+    branch = np.zeros(xd.size, np.int32)
+    branch[bs] = 1
+    np.cumsum(branch, out=branch)
     # displacement relative to the branch start, formed from increments so that absolute positions
     # of ~0.1 m do not cost resolution
     disp = xd - start[branch]
@@ -431,18 +440,24 @@ def pad_one(tr: Trajectory, lengths: tuple[int | None, ...]) -> Trajectory:
     """One trajectory zero-padded to ``lengths`` (:func:`pad_lengths`): weight 0, increments 0,
     padding samples continue the log's last branch without moving, padding branches have no
     displacement, so the fit is unchanged."""
+    return Trajectory(*(_pad_field(tr, f, n) for f, n in zip(Trajectory._fields, lengths)))
 
-    def pad(field, n):
-        a = np.asarray(getattr(tr, field))
-        if n is None:
-            return a
-        out = np.zeros(n, a.dtype)
-        out[:a.shape[0]] = a
-        if field == "branch" and a.shape[0]:  # padding samples stay in the log's last branch
-            out[a.shape[0]:] = a[-1]
-        return out
 
-    return Trajectory(*(pad(f, n) for f, n in zip(Trajectory._fields, lengths)))
+def device_padded(tr: Trajectory, lengths: tuple[int | None, ...]) -> Trajectory:
+    """:func:`pad_one` on the device, a field at a time: one field's padded host copy alive at once
+    (not the whole padded log's beside its device copy), none for a field already at its length."""
+    return Trajectory(*(jnp.asarray(_pad_field(tr, f, n, copy=False)) for f, n in zip(Trajectory._fields, lengths)))
+
+
+def _pad_field(tr: Trajectory, field: str, n: int | None, copy: bool = True) -> np.ndarray:
+    a = np.asarray(getattr(tr, field))
+    if n is None or (not copy and a.shape[0] == n):
+        return a
+    out = np.zeros(n, a.dtype)
+    out[:a.shape[0]] = a
+    if field == "branch" and a.shape[0]:  # padding samples stay in the log's last branch
+        out[a.shape[0]:] = a[-1]
+    return out
 
 
 def pad_stack(trajs: list[Trajectory]) -> Trajectory:

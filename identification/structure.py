@@ -80,17 +80,17 @@ def features(prep, sigma: float, f_c: float) -> np.ndarray:
     """Feature columns Z (n, ``STATE_FEATURES`` + 1 + ``VELOCITY_KNOTS``) of the Dahl pre-rolling state
     and of the velocity (module docstring); zero where the sample has no weight."""
     tr = prep.traj
-    fr, fb = (np.asarray(a) for a in _dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jnp.asarray(tr.branch_dx),
-                                                             jnp.asarray(tr.branch), jnp.asarray(tr.disp)))
-    fb = fb[tr.branch]
+    fr, fb = _dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jnp.asarray(tr.branch_dx), jnp.asarray(tr.branch),
+                                    jnp.asarray(tr.disp))
     s = np.sign(tr.disp)  # the branch's direction (samples with disp = 0 have all state features 0)
-    yb = np.clip(1.0 - s * fb / f_c, 1e-12, 2.0)
+    yb = np.clip(1.0 - s * np.asarray(fb)[tr.branch] / f_c, 1e-12, 2.0)
     xi = sigma * np.abs(tr.disp) / f_c
-    y = np.clip(1.0 - s * fr / f_c, 0.0, 2.0)
+    y = np.clip(1.0 - s * np.asarray(fr) / f_c, 0.0, 2.0)
+    del fr, fb  # the intermediates go as soon as they are used: Z itself is 13 columns of the log
     w = np.asarray(tr.weight)
     # each column is written into Z as it is formed (a list of columns and its stack held the
     # log's columns twice over)
-    Z = np.zeros((fr.size, STATE_FEATURES + 1 + VELOCITY_KNOTS))
+    Z = np.zeros((y.size, STATE_FEATURES + 1 + VELOCITY_KNOTS))
     Z[:, 0] = -s * f_c * y * xi * (0.5 * xi - np.log(yb)) * w
     k = np.asarray(KNOTS)
     for j in range(1, k.size):
