@@ -444,9 +444,11 @@ def pad_one(tr: Trajectory, lengths: tuple[int | None, ...]) -> Trajectory:
 
 
 def device_padded(tr: Trajectory, lengths: tuple[int | None, ...]) -> Trajectory:
-    """:func:`pad_one` on the device, a field at a time: one field's padded host copy alive at once
-    (not the whole padded log's beside its device copy), none for a field already at its length."""
-    return Trajectory(*(jnp.asarray(_pad_field(tr, f, n, copy=False)) for f, n in zip(Trajectory._fields, lengths)))
+    """:func:`pad_one` on the device, a field at a time, none copied on the host where it already has
+    its length.  ``jax.device_put``, not ``jnp.asarray``: on the CPU the latter held a second,
+    staging copy of each array until a later computation (measured: 764 MB for a 381 MB array,
+    ``device_put`` 381 MB)."""
+    return Trajectory(*(jax.device_put(_pad_field(tr, f, n, copy=False)) for f, n in zip(Trajectory._fields, lengths)))
 
 
 def _pad_field(tr: Trajectory, field: str, n: int | None, copy: bool = True) -> np.ndarray:

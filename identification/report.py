@@ -58,7 +58,8 @@ JSON_NAMES = {"sigma": "sigma", "f_c": "f_c", "mass": "mass", "viscous": "viscou
 
 
 def _np_traj(prep: Prepared):
-    return jax.tree.map(jnp.asarray, prep.traj)
+    # device_put: jnp.asarray held a second, staging copy of each array (inverse_dynamics.device_padded)
+    return jax.tree.map(jax.device_put, prep.traj)
 
 
 def counting_position(prep: Prepared, counts: float = 3.0) -> np.ndarray:
