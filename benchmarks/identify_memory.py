@@ -26,8 +26,11 @@ import tempfile
 import time
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
-sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+if sys.argv[1:2] != ["--child"]:  # a child imports the checkout its PYTHONPATH names (this one or --ref's)
+    sys.path.insert(0, ROOT)
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+else:
+    sys.path.remove(os.path.dirname(os.path.abspath(__file__)))
 
 TARGET_MB = 600.0
 TARGET_SAMPLES = 10_000_000

@@ -300,10 +300,25 @@ def _identify_memory(d):
             cells.append("–" if m is None else (f"failed: {m['error'][0]}" if "error" in m else
                                                 f"{m['peak_rss_mb']:.0f} MB ({m['bytes_per_sample']:.0f} B/sample)"))
         rows.append(cells)
-    return (f"Peak RSS of `niasa identify LOG` (defaults, whole process) against the log's length; target ≤ {d['target_mb']:g} MB "
+    text = (f"Peak RSS of `niasa identify LOG` (defaults, whole process) against the log's length; target ≤ {d['target_mb']:g} MB "
             f"at {d['target_samples']:,} samples ({d['target_bytes_per_sample']:.0f} B/sample); both columns on the same logs, one run "
             "(wall times are in the JSON: the machine's load changed between the processes, so they are not compared here):\n\n"
             + table(["samples"] + [head[k] for k in cols], rows))
+    # where the peak is: each stage's own peak (the kernel's high-water mark, reset at every stage
+    # edge), at the largest log both checkouts ran
+    staged = [r for r in d["rows"] if all("stages" in r.get(k, {}) for k in cols)]
+    if staged:
+        r = staged[-1]
+        names = list(dict.fromkeys(n for k in cols for n in r[k]["stages"]["peak_rss_mb"]))
+        srows = [[n] + [(f"{r[k]['stages']['peak_rss_mb'][n]:.0f}" if n in r[k]["stages"]["peak_rss_mb"] else "–") for k in cols]
+                 for n in names]
+        chunk = [f"{k}: chunk temporaries {r[k]['stages']['xla_mb']['lm chunk']['temp_size_in_bytes']:.0f} MB"
+                 for k in cols if "lm chunk" in r[k]["stages"].get("xla_mb", {})]
+        text += (f"\n\nPeak RSS [MB] by stage of the same processes at {r['samples']:,} samples (a call counts for the innermost "
+                 "stage running; `other`: the command around them; XLA's own accounting of the LM program, "
+                 + "; ".join(chunk).replace("ref:", "reference:").replace("this:", "this checkout:") + "):\n\n"
+                 + table(["stage"] + [head[k] for k in cols], srows))
+    return text
 
 
 @block("throughput", "throughput.json", command="python benchmarks/throughput.py --quick")

@@ -22,7 +22,8 @@ mean squared force, so its value is the squared relative force error.
 
 Optimiser (``FitOptions.optimizer``): ``"lm"`` (default), Levenberg–Marquardt on the force
 residuals with the structured Jacobian of :func:`semilinear_jacobian` (:func:`_make_lm`; its step
-:func:`identification.lsq.damped_step`, shared with :mod:`identification.simfit`), or
+:func:`identification.lsq.damped_step`, shared with :mod:`identification.simfit`; JᵀJ, Jᵀr and rᵀr
+summed over windows of :data:`WINDOW` samples, :func:`normal_equations`), or
 ``"adam_lbfgs"``: ``optax.adam`` for ``adam_steps`` steps (stopped early once no start improves the
 objective by more than ``adam_rtol`` over a chunk), then ``optax.lbfgs`` (zoom line search,
 ``optax.value_and_grad_from_state``) until the gradient norm falls below ``gtol`` or the relative
@@ -213,8 +214,8 @@ def semilinear_jacobian(theta: jax.Array, traj: Trajectory, natural: Callable, f
 
 #: samples per window over which :func:`normal_equations` accumulates the LM's JᵀJ, Jᵀr, rᵀr: a
 #: log up to this long is one window (the whole-array pass, as before); a longer one holds one
-#: window's residuals and Jacobian at a time (~0.25 kB per sample of XLA temporaries: 16 MB)
-#: instead of the whole log's (244 MB at 1,000,000 samples)
+#: window's residuals and Jacobian at a time (measured, XLA's temporaries of the LM chunk program
+#: at 1,000,000 samples: 244 MB whole-array, 24 MB in windows, most of it the branch starts' states)
 WINDOW = 65536
 
 
@@ -716,8 +717,9 @@ def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, data_of: Call
     more (a vmapped loop runs every start until the slowest stops: measured 54 start-iterations
     where the starts needed 41, 1,000,000-sample log, 3 logs × 3 starts), the compiled program does
     not depend on the batch's size (the first fit, the drive search, the probes and the held-out
-    folds share it: one compilation instead of one per batch shape), and one start's Jacobian
-    (n, P) is held at a time instead of the batch's (L·S, n, P).  Each start's result is what it
+    folds share it: one compilation instead of one per batch shape), and one start's normal
+    equations are formed at a time (for a log longer than :data:`WINDOW`, one window's Jacobian
+    at a time) instead of the batch's (L·S, n, P) Jacobian.  Each start's result is what it
     would be alone (the order of the starts changes nothing)."""
     init, chunk = compiled_lm(problem, opts)
     L, S = theta0.shape[:2]
