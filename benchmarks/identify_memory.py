@@ -8,7 +8,14 @@ simulates one log per size (``simulate_log``, 8 kHz, as ``benchmarks/identify_sp
 checkout, each measured by ``/usr/bin/time`` (peak RSS) and wall seconds.  ``--ref`` names another
 checkout (e.g. the main branch before a change) run on the same files in the same run, so the two
 columns compare like with like.  Each process has its own empty persistent compilation cache (the
-compile is part of what a first run pays; memory does not depend on it).
+compile is part of what a first run pays).
+
+Each process is ``niasa identify`` itself run through this file's ``--child`` mode, which records
+every stage's own peak RSS (:class:`PeakByStage`: the kernel's high-water mark read and reset at each
+stage's entry and exit, so the peaks are exact, not sampled; a call counts for the innermost stage)
+and XLA's buffer sizes of the compiled LM programs (``memory_analysis``), in the row's ``stages``.
+Resetting the high-water mark resets what ``/usr/bin/time`` reads too, so the process's peak is the
+largest stage peak.
 
 Target (issue 24): peak RSS ≤ 600 MB for a 10,000,000-sample log; ``bytes_per_sample`` says how far
 each size is from it.
