@@ -304,9 +304,14 @@ def _identify_memory(d):
             f"at {d['target_samples']:,} samples ({d['target_bytes_per_sample']:.0f} B/sample); both columns on the same logs, one run "
             "(wall times are in the JSON: the machine's load changed between the processes, so they are not compared here):\n\n"
             + table(["samples"] + [head[k] for k in cols], rows))
+    apart = [r for r in d["rows"] if "separate_run" in r]
+    if apart:
+        text += "\n\n" + "; ".join(
+            f"{r['samples']:,} samples: a separate run, {' and '.join(head.get(k, k) for k in r['separate_run']['checkouts'])} only (load "
+            f"{r['separate_run']['load_average'][0]:.1f}), each stage's peak in the JSON" for r in apart) + "."
     # where the peak is: each stage's own peak (the kernel's high-water mark, reset at every stage
     # edge), at the largest log both checkouts ran
-    staged = [r for r in d["rows"] if all("stages" in r.get(k, {}) for k in cols)]
+    staged = [r for r in d["rows"] if "separate_run" not in r and all("stages" in r.get(k, {}) for k in cols)]
     if staged:
         r = staged[-1]
         names = list(dict.fromkeys(n for k in cols for n in r[k]["stages"]["peak_rss_mb"]))
