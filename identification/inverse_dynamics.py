@@ -446,8 +446,8 @@ def pad_one(tr: Trajectory, lengths: tuple[int | None, ...]) -> Trajectory:
 def device_padded(tr: Trajectory, lengths: tuple[int | None, ...]) -> Trajectory:
     """:func:`pad_one` on the device, a field at a time, none copied on the host where it already has
     its length.  ``jax.device_put``, not ``jnp.asarray``: on the CPU the latter held a second,
-    staging copy of each array until a later computation (measured: 764 MB for a 381 MB array,
-    ``device_put`` 381 MB)."""
+    staging copy of a 381 MB array until a later computation (764 MB resident, ``device_put`` 381 MB;
+    on 32 MB arrays the two measured alike)."""
     return Trajectory(*(jax.device_put(_pad_field(tr, f, n, copy=False)) for f, n in zip(Trajectory._fields, lengths)))
 
 
