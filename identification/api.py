@@ -32,7 +32,7 @@ from .fit import physical
 from .inverse_dynamics import DEFAULT_CUTOFF_FRACTION, PARAM_NAMES, Prepared, concatenate, decimate, prepare
 
 __all__ = ["Identification", "identify", "DEFAULT_CUTOFF_FRACTION", "APPROXIMATION_CUTOFF_RATIO", "DRIVE_CUTOFF_RATIOS", "METHODS",
-           "drive_cutoffs", "fit_with_drive", "prerolling_resonance"]
+           "drive_cutoffs", "fit_probes", "fit_with_drive", "probe_preps", "prerolling_resonance"]
 
 APPROXIMATION_CUTOFF_RATIO = 4.0 / 3.0  # the second fit's cutoff, for the intervals' approximation part
 #: the smooth drive's cutoff candidates, × the derivative cutoff (``identification.inverse_dynamics``: drive
@@ -184,38 +184,26 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
     one with the least squared force residual; with ``approximation`` also fit the derivative
     filter's probes (4/3 and 3/4 of both cutoffs) of the kept one, for the intervals.
 
-    Batches: the first candidate (the drive at the derivative cutoff) with its probes, ``opts.starts``
-    starts each (the whole fit when nothing else is tried); then the next wider drive of each log
-    whose residual fell at the last step, warm-started from its best fit, until it rises or the
-    candidates end; last, the probes of a log whose kept candidate is not the first.
+    Batches: the first candidate (the drive at the derivative cutoff), ``opts.starts`` starts each;
+    then the next wider drive of each log whose residual fell at the last step, warm-started from
+    its best fit, until it rises or the candidates end; last, the probes of each log's kept
+    candidate, one start each warm-started from its fit (:func:`fit_probes`).
 
     Returns a dict: ``preps`` and ``results`` (the kept candidate per log), ``alts``/``lows``
     (prepared probes, empty without ``approximation``) with ``alt_results``/``low_results``, and
     ``drive`` (per log: mode, kept cutoff, how it was chosen, each candidate's rms residual [N]),
-    ``compile_seconds`` (all its batches).
+    ``probe_starts`` (per log and probe: ``"warm"``, or ``"warm+multi"`` where the warm start did
+    not converge), ``compile_seconds`` (all its batches).
     """
     from .fit import fit_logs
 
     kw = dict(play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
-
-    def probes(log, prep):
-        top = MAX_CUTOFF_FRACTION * log.sample_rate_hz
-        dc = prep.drive_cutoff_hz
-        hi = prepare_log(log, cutoff_hz=min(prep.cutoff_hz * APPROXIMATION_CUTOFF_RATIO, top),
-                         drive_cutoff_hz=None if dc is None else min(dc * APPROXIMATION_CUTOFF_RATIO, top), **kw)
-        lo = prepare_log(log, cutoff_hz=prep.cutoff_hz / APPROXIMATION_CUTOFF_RATIO,
-                         drive_cutoff_hz=None if dc is None else dc / APPROXIMATION_CUTOFF_RATIO, **kw)
-        return hi, lo
-
     fcs = [cutoff_hz if cutoff_hz else DEFAULT_CUTOFF_FRACTION * lg.sample_rate_hz for lg in logs]
     cuts = [drive_cutoffs(fc, lg.sample_rate_hz, drive, drive_cutoff_hz) for fc, lg in zip(fcs, logs)]
     preps = [prepare_log(lg, cutoff_hz=fc, drive_cutoff_hz=c[0], **kw) for lg, fc, c in zip(logs, fcs, cuts)]
-    pr = [probes(lg, p) for lg, p in zip(logs, preps)] if approximation else []
-    alts, lows = [a for a, _ in pr], [b for _, b in pr]
-    first = fit_logs(preps + alts + lows, opts)
-    compile_s = first[0].compile_seconds  # the first batch compiles (or loads) the fit program; the later ones reuse it
+    results = fit_logs(preps, opts)
+    compile_s = results[0].compile_seconds  # the first batch compiles (or loads) the fit program; the later ones reuse it
     n = len(logs)
-    results, alt_r, low_r = first[:n], first[n:2 * n] if pr else [], first[2 * n:] if pr else []
     tried = [[(preps[i].drive_cutoff_hz, results[i])] for i in range(n)]
     best = [0] * n
     kept = list(preps)  # each log's best candidate so far; the others' arrays are dropped (memory)
@@ -234,24 +222,67 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
                 best[i] = step
                 kept[i] = p
         del cand, p
-    info, moved = [], []
+    info = []
     for i in range(n):
         info.append({"mode": drive, "cutoff_hz": tried[i][best[i]][0],
                      "chosen_by": ("least residual" if len(cuts[i]) > 1 else
                                    ("--drive-cutoff-hz" if drive_cutoff_hz is not None else "fixed")),
                      "candidates": [{"cutoff_hz": c, "rms_residual_N": float(np.sqrt(r.mse))} for c, r in tried[i]]})
-        if best[i]:
-            preps[i], results[i] = kept[i], tried[i][best[i]][1]
-            moved.append(i)
-    if approximation and moved:
-        pr = [probes(logs[i], preps[i]) for i in moved]
-        again = fit_logs([a for a, _ in pr] + [b for _, b in pr], opts, start_from=[results[i].params for i in moved] * 2)
-        compile_s += again[0].compile_seconds
-        for k, i in enumerate(moved):
-            alts[i], lows[i] = pr[k]
-            alt_r[i], low_r[i] = again[k], again[len(moved) + k]
+        preps[i], results[i] = kept[i], tried[i][best[i]][1]
+    alts: list = []
+    lows: list = []
+    alt_r: list = []
+    low_r: list = []
+    how: list = []
+    if approximation:
+        pr = [probe_preps(lg, p, **kw) for lg, p in zip(logs, preps)]
+        alts, lows = [a for a, _ in pr], [b for _, b in pr]
+        fitted, how, c_s = fit_probes(alts + lows, [r.params for r in results] * 2, opts)
+        compile_s += c_s
+        alt_r, low_r = fitted[:n], fitted[n:]
+        how = [[how[i], how[n + i]] for i in range(n)]
     return {"preps": preps, "results": results, "alts": alts, "lows": lows, "alt_results": alt_r, "low_results": low_r,
-            "drive": info, "compile_seconds": compile_s}
+            "drive": info, "probe_starts": how, "compile_seconds": compile_s}
+
+
+def probe_preps(log: StageLog, prep: Prepared, **kw) -> tuple[Prepared, Prepared]:
+    """The derivative filter's probes of a prepared log: the log prepared again at
+    :data:`APPROXIMATION_CUTOFF_RATIO` × and ÷ both its cutoffs (derivative and drive; at most
+    :data:`MAX_CUTOFF_FRACTION` × the rate)."""
+    top = MAX_CUTOFF_FRACTION * log.sample_rate_hz
+    dc = prep.drive_cutoff_hz
+    hi = prepare_log(log, cutoff_hz=min(prep.cutoff_hz * APPROXIMATION_CUTOFF_RATIO, top),
+                     drive_cutoff_hz=None if dc is None else min(dc * APPROXIMATION_CUTOFF_RATIO, top), **kw)
+    lo = prepare_log(log, cutoff_hz=prep.cutoff_hz / APPROXIMATION_CUTOFF_RATIO,
+                     drive_cutoff_hz=None if dc is None else dc / APPROXIMATION_CUTOFF_RATIO, **kw)
+    return hi, lo
+
+
+def fit_probes(probes: list[Prepared], start_from: list[np.ndarray], opts) -> tuple[list, list[str], float]:
+    """Fit the probes (the same logs at other derivative cutoffs), one start each warm-started from
+    ``start_from`` (their log's fitted parameters, natural (5,)): a probe is a local re-fit of the
+    same optimum under a slightly other filter, so the fit's own optimum is the start, and the
+    multi-start around the initial guess buys nothing once it converges (measured on the coverage
+    logs: ``benchmarks/identify_coverage.py --probe-starts``).  A probe whose warm start does not
+    converge, or ends outside the physical range, is fitted again with ``opts.starts`` starts and
+    keeps the better of the two.  Returns the results, how each was started (``"warm"`` or
+    ``"warm+multi"``) and the compile seconds."""
+    from .fit import fit_logs
+
+    if not probes:
+        return [], [], 0.0
+    warm = fit_logs(probes, opts, start_from=start_from)
+    compile_s = warm[0].compile_seconds
+    how = ["warm"] * len(probes)
+    again = [i for i, r in enumerate(warm) if not (r.converged and physical(r.params) and np.isfinite(r.objective))]
+    if again:
+        multi = fit_logs([probes[i] for i in again], opts)
+        compile_s += multi[0].compile_seconds
+        for i, r in zip(again, multi):
+            how[i] = "warm+multi"
+            if np.isfinite(r.objective) and not (r.objective >= warm[i].objective):
+                warm[i] = r
+    return warm, how, compile_s
 
 
 def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str, float] | None = None, pooled: bool = False,
@@ -275,8 +306,9 @@ def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str
             ``"jackknife"`` (default, leave-one-move-out), ``"sandwich"``, ``"bootstrap"`` or
             ``"gauss_newton"``.
         approximation: also fit at 4/3 and at 3/4 of the cutoff and add the larger difference to the
-            intervals as the derivative filter's systematic part (triples the batch; measured to be
-            needed for coverage on noise-free logs, ``docs/identification.md``).
+            intervals as the derivative filter's systematic part (two more fits, one start each,
+            warm-started from the log's fit: :func:`fit_probes`; measured to be needed for coverage
+            on noise-free logs, ``docs/identification.md``).
         method: ``"auto"`` (default): the inverse dynamic model, and where the log's pre-rolling
             resonance lies above the derivative cutoff (:func:`prerolling_resonance`: a 1–2 kHz
             log) the simulation-error fit instead, whose values, intervals and verdicts replace
@@ -387,7 +419,8 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
         rates.append(rate)
         a = analyse(prep, res, opts, interval=interval, p_alt=[alt[i].params, low[i].params] if alt else None,
                     model_check=model_check, model_hint=rate_hint(rate) if rate["above_cutoff"] else None)
-        entries.append({"parameters": a["parameters"], "fit": {**fit_block(res, opts), "drive": fd["drive"][i]},
+        entries.append({"parameters": a["parameters"], "fit": {**fit_block(res, opts), "drive": fd["drive"][i],
+                                                          **({"probe_starts": fd["probe_starts"][i]} if fd["probe_starts"] else {})},
                         "log": log_summary(info, prep), "diagnostics": {**a["diagnostics"], "prerolling_resonance": rate},
                         "method": "inverse_dynamics"})
     if method != "inverse_dynamics":
