@@ -114,13 +114,33 @@ def _hat(x: np.ndarray, knots: np.ndarray, j: int) -> np.ndarray:
     return np.minimum(up, down)
 
 
+#: rows per block of :func:`tall_matmul`
+MATMUL_ROWS = 4096
+
+
+def tall_matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A @ B`` for a tall ``A`` (n, k) and a small ``B`` (k, m), in blocks of
+    :data:`MATMUL_ROWS` rows: the same products and sums per row as one call (equal bit for bit),
+    but each block is small enough that OpenBLAS runs it on one thread — one (10⁶ × 5) @ (5 × 11)
+    call it spreads over threads took 0.5–0.7 s on a loaded 2-core host, 10× the blocks' time."""
+    A, B = np.asarray(A), np.asarray(B)
+    out = np.empty((A.shape[0], B.shape[1]), np.result_type(A, B))
+    for a in range(0, A.shape[0], MATMUL_ROWS):
+        np.matmul(A[a:a + MATMUL_ROWS], B, out=out[a:a + MATMUL_ROWS])
+    return out
+
+
 def _partialled(J: np.ndarray, Hinv: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Z with the tangent space J partialled out, and Z itself, both restricted to the columns the
     tangent space and the data leave (not all zero) and scaled to unit norm after partialling; and
     the mask of the kept columns."""
-    Zt = Z - J @ (Hinv @ (J.T @ Z))
+    Zt = tall_matmul(J, Hinv @ (J.T @ Z))
+    np.subtract(Z, Zt, out=Zt)  # Z − J(JᵀJ)⁻¹JᵀZ, in place of the product (no second n × p array)
     scale = np.sqrt(np.sum(Zt * Zt, axis=0))
     keep = scale > 1e-9 * max(scale.max(initial=0.0), 1e-300)
+    if keep.all():  # the usual case: no column selection, the same divisions into the same (column-major)
+        # layout that selecting the columns gives (the later products' sums depend on it, to the ulp)
+        return np.divide(Zt, scale, out=np.empty(Zt.shape, order="F")), np.divide(Z, scale, out=np.empty(Z.shape, order="F")), keep
     return Zt[:, keep] / scale[keep], Z[:, keep] / scale[keep], keep
 
 
@@ -309,7 +329,7 @@ def residual_follows(J: np.ndarray, r: np.ndarray, prep, sigma: float, f_c: floa
     out = {}
     for name, idx in groups.items():
         sub = cols[:, idx]
-        Zt = sub - J @ (Hinv @ (J.T @ sub)) if J.shape[1] else sub
+        Zt = sub - tall_matmul(J, Hinv @ (J.T @ sub)) if J.shape[1] else sub
         scale = np.sqrt(np.sum(Zt * Zt, axis=0))
         keep = scale > 1e-9 * max(float(np.sqrt(np.sum(sub * sub, axis=0)).max(initial=0.0)), 1e-300)
         out[name] = _explained(Zt[:, keep] / scale[keep], r) if keep.any() else 0.0

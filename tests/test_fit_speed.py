@@ -83,6 +83,50 @@ def test_block_sums_equal_add_at_bit_for_bit():
         assert np.array_equal(_block_gram(inv, J), ref)  # the last ref: the per-move J_g^T J_g
 
 
+def _reversals_loop(x: np.ndarray, h: float) -> list[int]:
+    """The sample-by-sample play operator of ``identification.mcap.count_reversals`` (its docstring)."""
+    out, direction, extreme = [], 0, x[0]
+    for i, v in enumerate(x.tolist()):
+        if direction >= 0 and v > extreme:
+            extreme = v
+            if direction == 0 and v - x[0] > h:
+                direction = 1
+        elif direction <= 0 and v < extreme:
+            extreme = v
+            if direction == 0 and x[0] - v > h:
+                direction = -1
+        if direction == 1 and extreme - v > h:
+            out.append(i)
+            direction, extreme = -1, v
+        elif direction == -1 and v - extreme > h:
+            out.append(i)
+            direction, extreme = 1, v
+    return out
+
+
+def test_count_reversals_and_partialled_features_equal_the_loops_bit_for_bit():
+    from identification.mcap import count_reversals
+    from identification.structure import _partialled, tall_matmul
+
+    rng = np.random.default_rng(5)
+    for t in range(30):  # quantised walks (one-count chatter, dwells, long branches) and hysteresis 0 ... 3 counts
+        x = _walk(t, int(rng.integers(1, 6000)))
+        h = float(rng.choice([0.0, 61e-12, 1.5 * 61e-12, 3 * 61e-12]))
+        n, idx = count_reversals(x, h)
+        assert n == idx.size and idx.tolist() == _reversals_loop(x, h)
+    J, Z = rng.normal(size=(9000, 5)), rng.normal(size=(9000, 11))
+    Z[:, 3] = J[:, 1]  # a column inside the tangent space: dropped
+    Hinv = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
+    assert np.array_equal(tall_matmul(J, Hinv), J @ Hinv)
+    for Zc in (Z, np.delete(Z, 3, axis=1)):  # one column dropped, none dropped
+        Zt = Zc - J @ (Hinv @ (J.T @ Zc))
+        s = np.sqrt(np.sum(Zt * Zt, axis=0))
+        keep = s > 1e-9 * s.max()
+        got = _partialled(J, Hinv, Zc)
+        for a, b in zip(got, (Zt[:, keep] / s[keep], Zc[:, keep] / s[keep], keep)):
+            assert np.array_equal(a, b) and a.strides == b.strides  # the layout too: later sums depend on it
+
+
 def test_one_compiled_lm_for_warm_starts_and_other_masks():
     opts = FitOptions()
     a = compiled_lm(DAHL, opts)
