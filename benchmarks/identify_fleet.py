@@ -1,12 +1,14 @@
 """A fleet of logs through ``niasa identify --fleet``: wall time per log and peak RSS against the count.
 
     nice -n 10 .venv/bin/python benchmarks/identify_fleet.py [--logs 20] [--samples 100000] [--counts 1,5,20]
-        [--processes 2] [--part scaling,example]      (--part figures: redraw the example's figures from its JSON)
+        [--processes 2] [--simulator independent|logsim] [--part scaling,example]
+        (--part figures: redraw the example's figures from its JSON)
 
 ``scaling`` (``benchmarks/results/identify_fleet.json``): simulates ``--logs`` logs of
 ``--samples`` samples each (the independent simulator ``tests/independent_sim.py``, 8 kHz, 0.01 N force noise, σ and F_C of each machine
 drawn ±5 % around 8 N/µm and 0.62 N), then runs as whole processes, each measured with
-``os.wait4`` (wall seconds and the process's peak RSS; with worker processes the largest of them):
+``/usr/bin/time`` (wall seconds and the process's peak RSS; with worker processes the largest of them;
+``--simulator logsim``: ``niasa log``'s simulator instead, fast enough for 1,000,000-sample logs):
 
 * ``niasa identify ONE.mcap`` — a single identify, defaults (the reference), after one such run
   that fills the persistent compilation cache (reported apart: every later run loads from it);
@@ -63,8 +65,28 @@ def write_sim(path: Path, n_samples: int | None, seed: int, sigma: float, f_c: f
     write_log(path, d["t"][sl], d["position"][sl], d["force"][sl], d["command"][sl], metadata=d["metadata"], t0_ns=t0_ns)
 
 
+def write_logsim(path: Path, n_samples: int | None, seed: int, sigma: float, f_c: float, t0_ns: int = 0, moves: int = 12) -> None:
+    """A log of this project's own simulator (``niasa log``, ``niasa_jax.studies.logsim``: 8 kHz,
+    0.01 N force noise, m 1.8 kg), cut to ``n_samples``: fast enough for 1,000,000-sample fleets
+    (the independent simulator's Python loop takes minutes per such log)."""
+    from identification.mcap import write_log
+    from niasa_jax.studies.logsim import simulate_log
+
+    if n_samples is not None:
+        moves = max(moves, int(n_samples / 8000 / 0.2) + 10)
+    d = simulate_log(moves, seed, sigma=sigma, f_c=f_c, mass=1.8, force_noise_std=0.01)
+    sl = slice(0, n_samples)
+    write_log(path, d["t"][sl], d["position"][sl], d["force"][sl], d["command"][sl], metadata=d["metadata"], t0_ns=t0_ns)
+
+
 def _write_sim(a: tuple) -> None:
-    write_sim(*a)
+    if a[0] == "logsim":
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        write_logsim(*a[1:])
+    else:
+        write_sim(*a)
 
 
 def write_sims(jobs: list[tuple]) -> None:
@@ -77,18 +99,27 @@ def write_sims(jobs: list[tuple]) -> None:
 
 
 def timed(cmd: list[str]) -> dict:
-    """Run ``cmd``; its wall seconds and peak RSS [MB] (``os.wait4``: the process or its largest
-    waited-for descendant)."""
+    """Run ``cmd`` under ``/usr/bin/time``: its wall seconds and peak RSS [MB] (the process or its
+    largest waited-for descendant: the worker processes).  ``/usr/bin/time`` is a small parent:
+    Linux counts the resident high-water mark of the process a child is forked from into the
+    child's ``ru_maxrss``, so ``os.wait4`` from this process (which simulated the logs) could
+    report this process's peak as the child's (as ``benchmarks/identify_memory.py`` measures)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    fd, rss_file = tempfile.mkstemp(suffix=".rss")
+    os.close(fd)
+    timer = ["/usr/bin/time", "-f", "%M", "-o", rss_file] if os.path.exists("/usr/bin/time") else []
     t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    p = subprocess.Popen(timer + cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t0
     err = p.stderr.read().decode() if p.stderr else ""
     p.returncode = os.waitstatus_to_exitcode(status)
     if p.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({p.returncode}): {err[-2000:]}")
-    return {"wall_s": wall, "peak_rss_mb": usage.ru_maxrss / 1024.0, "cpu_s": usage.ru_utime + usage.ru_stime}
+    rss = float(Path(rss_file).read_text().split()[-1]) / 1024.0 if timer else usage.ru_maxrss / 1024.0
+    os.unlink(rss_file)
+    return {"wall_s": wall, "peak_rss_mb": rss, "cpu_s": usage.ru_utime + usage.ru_stime,
+            "rss_measured_by": "/usr/bin/time %M" if timer else "os.wait4 (may include this process's peak)"}
 
 
 def niasa(*args: str) -> list[str]:
@@ -105,8 +136,9 @@ def scaling(args, tmp: Path) -> dict:
     logs = tmp / "logs"
     logs.mkdir()
     t0 = time.perf_counter()
-    write_sims([(logs / f"m{i:03d}.mcap", args.samples, 100 + i, 8e6 * rng.uniform(0.95, 1.05), 0.62 * rng.uniform(0.95, 1.05))
-                for i in range(args.logs)])
+    jobs = [(logs / f"m{i:03d}.mcap", args.samples, 100 + i, 8e6 * rng.uniform(0.95, 1.05), 0.62 * rng.uniform(0.95, 1.05))
+            for i in range(args.logs)]
+    write_sims([("logsim", *j) for j in jobs] if args.simulator == "logsim" else jobs)
     print(f"{args.logs} logs of {args.samples} samples simulated and written in {time.perf_counter() - t0:.0f} s", flush=True)
     rows = []
     # the first run compiles into the persistent cache (its time is reported apart); every run after it loads from there
@@ -180,6 +212,8 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=100_000)
     ap.add_argument("--counts", type=lambda s: [int(x) for x in s.split(",")], default=[1, 5, 20])
     ap.add_argument("--processes", type=int, default=2)
+    ap.add_argument("--simulator", choices=("independent", "logsim"), default="independent",
+                    help="scaling logs: tests/independent_sim.py (default) or niasa log's simulator (fast, for 1,000,000-sample logs)")
     ap.add_argument("--part", default="scaling,example")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "identify_fleet.json"))
     ap.add_argument("--example-out", default=str(ROOT / "benchmarks" / "results" / "identify_fleet_example.json"))
@@ -194,7 +228,8 @@ def main(argv=None) -> int:
             res = scaling(args, tmp)
             res.update(machine=machine(load), date=time.strftime("%Y-%m-%d"), seconds=time.perf_counter() - t0,
                        command=f"benchmarks/identify_fleet.py --logs {args.logs} --samples {args.samples} "
-                               f"--counts {','.join(map(str, args.counts))} --processes {args.processes} --part scaling")
+                               f"--counts {','.join(map(str, args.counts))} --processes {args.processes} --part scaling"
+                               + (f" --simulator {args.simulator}" if args.simulator != "independent" else ""))
             write_json_atomic(args.out, replace_in_strings(res, {str(tmp): "<tmp>", str(ROOT): "<repo>"}))
             print(f"wrote {args.out}")
         if "figures" in parts:  # redraw the two figures from the example's results file (no fits)

@@ -10,8 +10,8 @@ writes them as MCAP, then times in one process
 * ``identification.identify`` with its defaults on the first log (the first identify of the
   process: every program compiles), on the second log (equal length, other data: must compile
   nothing) and on the first log again (the steady state), each split into stages — load, prepare,
-  initial guess, the fit batch (first drive + its two probes), the drive-cutoff search, probes of
-  a wider kept drive, the Jacobian at the optimum, intervals, checks, the rest — with compile
+  initial guess, the fit at the first drive, the drive-cutoff search, the probes of the kept
+  drive, the Jacobian at the optimum, intervals, checks, the rest — with compile
   seconds (XLA lowering and compilation, from ``jax.monitoring``) and run seconds apart;
 * ``identification.fit.fit_logs`` alone, 3 starts vmapped, jitted: Levenberg–Marquardt (the
   default), and with ``--adam`` optax Adam + L-BFGS;
@@ -58,8 +58,8 @@ TRUTH = {"sigma": 8e6, "f_c": 0.62, "mass": 1.8, "viscous": 0.0, "offset": 0.0}
 SECOND_SIGMA = 6e6  # the second log's σ [N/m] (same length: another machine of a fleet)
 RATIO_TARGET = 3.0  # whole identify / scipy's finite-difference TRF fit, same run
 #: the stages of an identify, in order (the labels of the stage table)
-STAGES = ("load", "prepare", "initial guess", "fit: first drive + probes (one batch)", "drive choice: wider drives",
-          "probes of a wider kept drive", "other fits", "intervals: Jacobian at the optimum", "intervals", "checks",
+STAGES = ("load", "prepare", "initial guess", "fit: first drive (3 starts)", "drive choice: wider drives (warm)",
+          "probes at x4/3, x3/4 (warm, 1 start)", "other fits", "intervals: Jacobian at the optimum", "intervals", "checks",
           "log summary", "other")
 COMPILE_EVENTS = ("/jax/core/compile/backend_compile_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration")
 
@@ -121,7 +121,7 @@ class StageClock:
 
     def fit_stage(self, a, kw) -> str:
         """Which stage a ``fit_logs`` call is: inside ``fit_with_drive`` its first batch, then the
-        wider drives (at the main derivative cutoff) or the probes of a wider kept drive."""
+        wider drives (at the main derivative cutoff) or the probes (at other cutoffs)."""
         if not any(f[0] == "other" and f[3:] == ["fit_with_drive"] for f in self.stack):
             return "other fits"
         preps = a[0]
