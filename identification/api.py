@@ -265,8 +265,9 @@ def fit_probes(probes: list[Prepared], start_from: list[np.ndarray], opts) -> tu
     multi-start around the initial guess buys nothing once it converges (measured on the coverage
     logs: ``benchmarks/identify_coverage.py --probe-starts``).  A probe whose warm start does not
     converge, or ends outside the physical range, is fitted again with ``opts.starts`` starts and
-    keeps the better of the two.  Returns the results, how each was started (``"warm"`` or
-    ``"warm+multi"``) and the compile seconds."""
+    keeps the lower objective of the two (the multi-start's where the warm one left the range).
+    Returns the results, how each was started (``"warm"`` or ``"warm+multi"``) and the compile
+    seconds."""
     from .fit import fit_logs
 
     if not probes:
@@ -274,14 +275,15 @@ def fit_probes(probes: list[Prepared], start_from: list[np.ndarray], opts) -> tu
     warm = fit_logs(probes, opts, start_from=start_from)
     compile_s = warm[0].compile_seconds
     how = ["warm"] * len(probes)
-    again = [i for i, r in enumerate(warm) if not (r.converged and physical(r.params) and np.isfinite(r.objective))]
+    valid = [bool(physical(r.params) and np.isfinite(r.objective)) for r in warm]
+    again = [i for i, r in enumerate(warm) if not (r.converged and valid[i])]
     if again:
         multi = fit_logs([probes[i] for i in again], opts)
         compile_s += multi[0].compile_seconds
         for i, r in zip(again, multi):
             how[i] = "warm+multi"
-            if np.isfinite(r.objective) and not (r.objective >= warm[i].objective):
-                warm[i] = r
+            if not valid[i] or (np.isfinite(r.objective) and r.objective < warm[i].objective):
+                warm[i] = r  # the lower objective; a warm fit outside the physical range never stays
     return warm, how, compile_s
 
 

@@ -390,6 +390,36 @@ def test_drive_cutoff_candidates():
     assert np.abs(wide.drive - x)[50:-50].max() < np.abs(prep.drive - x)[50:-50].max() < np.abs(same.drive - x)[50:-50].max()
 
 
+def test_probes_fall_back_to_multi_start_only_where_the_warm_start_fails(monkeypatch):
+    """``api.fit_probes``: warm starts kept where they converge; a warm start that does not converge
+    (or leaves the physical range) is fitted again with ``opts.starts`` starts and keeps the lower
+    objective.  The fits are stand-ins, so only the rule is tested (the fits: test_fit_speed)."""
+    import types
+
+    import identification.fit as F
+    from identification.api import fit_probes
+
+    R = types.SimpleNamespace
+    ok, stalled, off = np.array([8e6, 0.6, 1.8, 0.0, 0.0]), np.array([8.1e6, 0.6, 1.8, 0.0, 0.0]), np.array([0.0, 0.6, 1.8, 0.0, 0.0])
+    warm = [R(params=ok, objective=1.0, converged=True, compile_seconds=0.5), R(params=stalled, objective=2.0, converged=False, compile_seconds=0.0),
+            R(params=off, objective=0.5, converged=True, compile_seconds=0.0), R(params=stalled, objective=1.0, converged=False, compile_seconds=0.0)]
+    multi = [R(params=ok, objective=1.5, converged=True, compile_seconds=0.25), R(params=ok, objective=0.9, converged=True, compile_seconds=0.0),
+             R(params=ok, objective=3.0, converged=True, compile_seconds=0.0)]
+    calls = []
+
+    def fake_fit_logs(preps, opts, start_from=None):
+        calls.append((list(preps), start_from))
+        return list(warm) if start_from is not None else multi[:len(preps)]
+
+    monkeypatch.setattr(F, "fit_logs", fake_fit_logs)
+    got, how, compile_s = fit_probes(["a", "b", "c", "d"], [ok] * 4, F.FitOptions())
+    assert [c[0] for c in calls] == [["a", "b", "c", "d"], ["b", "c", "d"]]  # the multi-start only for the failed ones
+    assert how == ["warm", "warm+multi", "warm+multi", "warm+multi"]
+    assert [g.objective for g in got] == [1.0, 1.5, 0.9, 1.0]  # the lower objective of the two (b: multi 1.5 < 2.0)
+    assert compile_s == 0.75
+    assert fit_probes([], [], F.FitOptions()) == ([], [], 0.0)
+
+
 def _ramp_log():
     t = np.arange(1000) / 1000.0
     x = 1e-6 * np.sin(2 * np.pi * 3 * t) + 2e-8 * np.sin(2 * np.pi * 240 * t)
