@@ -1013,7 +1013,8 @@ def _fleet_scaling_table(d) -> str:
     rows = [[r["run"], f"{r['processes']}", f"{r['wall_s']:.1f} s", f"**{r['wall_per_log_s']:.1f} s**", f"{r['cpu_s']:.1f} s",
              f"**{r['peak_rss_mb']:.0f} MB**"] for r in d["rows"]]
     c = d["cold_cache_single"]
-    return (f"Logs of {d['samples_per_log']:,} samples each (whole processes, `os.wait4`; a first single identify, which fills the "
+    how = d["rows"][0].get("rss_measured_by", "os.wait4").split(" (")[0]  # results before /usr/bin/time: os.wait4
+    return (f"Logs of {d['samples_per_log']:,} samples each (whole processes, `{how}`; a first single identify, which fills the "
             f"persistent compilation cache where it lacks these programs, took {c['wall_s']:.1f} s and {c['peak_rss_mb']:.0f} MB, not counted):\n\n"
             + table(["run", "processes", "wall", "wall per log", "CPU", "peak RSS (largest process)"], rows)
             + f"\n\nPer-log results of {d['rows'][-1]['processes']} processes identical to one process's: "
@@ -1024,6 +1025,22 @@ def _fleet_scaling_table(d) -> str:
        command="python benchmarks/identify_fleet.py --part scaling --logs 24 --samples 20000 --counts 1,4,12,24")
 def _identify_fleet_scaling(d):
     return _fleet_scaling_table(d)
+
+
+@block("identify_fleet_1m", "identify_fleet_1m.json",
+       command="python benchmarks/identify_fleet.py --part scaling --logs 4 --samples 1000000 --counts 1,4 --simulator logsim "
+               "--out benchmarks/results/identify_fleet_1m.json")
+def _identify_fleet_1m(d):
+    last = d["rows"][-1]
+    minutes = 100 * last["wall_per_log_s"] / 60.0
+    cpu = last["cpu_s"] / last["logs"]
+    load = d.get("machine", {}).get("loadavg_start", [None])[0]
+    return (_fleet_scaling_table(d) + f"\n\nExtrapolated, not measured: 100 such logs at this run's {last['wall_per_log_s']:.1f} s of wall "
+            f"per log ({last['processes']} processes) take {minutes:.0f} min (target < 20 min on 2 cores); at its {cpu:.1f} CPU seconds per "
+            f"log on 2 free cores, {100 * cpu / 2 / 60:.0f} min (this run shared its cores"
+            + (f": load {load:.1f} at the start" if load is not None else "") + f"). The largest process: {last['peak_rss_mb']:.0f} MB "
+            "(target ≤ 600 MB: the windowed fit of issue 24 item 1).")
+
 def _model_check(d):
     rows, dahl_max, other_min = [], 0.0, float("inf")
     for g in d["groups"]:
