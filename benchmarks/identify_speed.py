@@ -21,7 +21,8 @@ writes them as MCAP, then times in one process
   persistent compilation cache (cold) and again with it filled (warm): wall seconds,
 
 and prints the table of time and result, the stage table and the ratios to scipy's single fit
-(target: the whole default identify ≤ 3× the finite-difference TRF fit, same run).  The accuracy
+(target: the whole default identify ≤ 3× the finite-difference TRF fit, same run), in wall seconds
+and in CPU seconds (``time.process_time``, all threads; for the whole processes their own).  The accuracy
 study is ``benchmarks/identify_accuracy.py``.
 """
 
@@ -86,6 +87,7 @@ class StageClock:
         self.wall: dict[str, float] = {}
         self.compile: dict[str, float] = {}
         self.main_cutoff: float | None = None
+        self.cpu = 0.0  # CPU seconds of the last identify (all threads)
         jax.monitoring.register_event_duration_secs_listener(self._event)
 
     def _event(self, event: str, duration: float, **_) -> None:
@@ -158,10 +160,11 @@ class StageClock:
         from identification import identify
 
         self.reset()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         with self.stage("other"):
             result = identify(path)
         total = time.perf_counter() - t0
+        self.cpu = time.process_time() - c0
         rows = [{"stage": n, "seconds": self.wall.get(n, 0.0), "compile_seconds": self.compile.get(n, 0.0),
                  "run_seconds": self.wall.get(n, 0.0) - self.compile.get(n, 0.0)} for n in STAGES if n in self.wall]
         return result, total, rows
@@ -176,10 +179,11 @@ def timed(cmd: list[str], env: dict) -> dict:
     err = p.stderr.read().decode() if p.stderr else ""
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"{' '.join(cmd)} failed: {err[-2000:]}")
-    return {"seconds": wall, "peak_rss_mb": usage.ru_maxrss / 1024.0}
+    return {"seconds": wall, "cpu_seconds": usage.ru_utime + usage.ru_stime, "peak_rss_mb": usage.ru_maxrss / 1024.0}
 
 
 def speed(args) -> dict:
+    load_start = list(os.getloadavg())
     tmp = tempfile.mkdtemp()
     t0 = time.perf_counter()
     path = os.path.join(tmp, "speed.mcap")
@@ -203,7 +207,7 @@ def speed(args) -> dict:
         results[key] = result
         stages[key] = st
         doc = result.document
-        rows.append({"method": text, "run": key, "seconds": sec, "compile_seconds": sum(r["compile_seconds"] for r in st),
+        rows.append({"method": text, "run": key, "seconds": sec, "cpu_seconds": clock.cpu, "compile_seconds": sum(r["compile_seconds"] for r in st),
                      "identify_compile_seconds": doc["compile_seconds"], "params": result.params[0].tolist(),
                      "relative_error": result.fit["relative_error"], "iterations": result.fit["iterations"], "evaluations": None,
                      "converged": result.fit["converged"]})
@@ -237,12 +241,12 @@ def speed(args) -> dict:
     th0 = start_points(1, opts.fit_mask())[0]
     for text, key, jac in (("scipy least_squares TRF, JAX jacfwd Jacobian", "scipy_jacfwd", lambda th: np.asarray(jac_j(jnp.asarray(th)))),
                            ("scipy least_squares TRF, 2-point finite differences", "scipy_fd", "2-point")):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sol = least_squares(lambda th: np.asarray(r_j(jnp.asarray(th))), th0, jac=jac, method="trf", x_scale=1.0,
                             ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=200)
-        sec = time.perf_counter() - t0
+        sec, cpu = time.perf_counter() - t0, time.process_time() - c0
         p = np.asarray(jnp.stack(to_params(jnp.asarray(sol.x), sc, mask, fixed)))
-        rows.append({"method": text, "run": key, "seconds": sec, "params": p.tolist(), "relative_error": math.sqrt(2 * sol.cost),
+        rows.append({"method": text, "run": key, "seconds": sec, "cpu_seconds": cpu, "params": p.tolist(), "relative_error": math.sqrt(2 * sol.cost),
                      "iterations": None, "evaluations": int(sol.nfev), "converged": bool(sol.success), "status": sol.message})
 
     if not args.no_cli:  # whole processes: the persistent compilation cache empty, then filled
@@ -256,7 +260,7 @@ def speed(args) -> dict:
             prm = out["parameters"]
             # no peak RSS here: a child of this big process reports the parent's resident set at the fork
             # as its own maximum (benchmarks/identify_memory.py measures memory from a small parent)
-            rows.append({"method": text, "run": key, "seconds": m["seconds"],
+            rows.append({"method": text, "run": key, "seconds": m["seconds"], "cpu_seconds": m["cpu_seconds"],
                          "params": [prm[k]["value"] for k in ("sigma", "f_c", "mass", "viscous", "force_offset")],
                          "relative_error": out["fit"]["relative_error"], "iterations": out["fit"]["iterations"], "evaluations": None,
                          "converged": out["fit"]["converged"]})
@@ -265,6 +269,10 @@ def speed(args) -> dict:
     by = {r["run"]: r for r in rows}
     ref = by["scipy_fd"]["seconds"]
     ratios = {k: by[k]["seconds"] / ref for k in ("cold", "second_log", "warm", "cli_cold", "cli_warm") if k in by}
+    # CPU seconds (all threads of the process; for the whole processes, the child's): on a host shared with
+    # other work the wall ratio moves with the load, the CPU ratio much less
+    ref_cpu = by["scipy_fd"]["cpu_seconds"]
+    ratios_cpu = {k: by[k]["cpu_seconds"] / ref_cpu for k in ratios}
 
     print(f"\n{'method':<100}{'time [s]':>9}{'sigma [N/um]':>13}{'F_C [N]':>10}{'m [kg]':>9}{'rel.err':>9}")
     for r in rows:
@@ -278,10 +286,12 @@ def speed(args) -> dict:
             cells.append(f"{row['seconds']:8.2f} ({row['compile_seconds']:5.2f} comp.)" if row else f"{'-':>22}")
         print(f"{name:<42}" + "".join(f"{c:>22}" for c in cells))
     print("\nratio to scipy TRF (finite differences), same run: " + ", ".join(f"{k} {v:.1f}x" for k, v in ratios.items())
-          + f" (target <= {RATIO_TARGET:g}x); warm result equals the cold one bit for bit: {same}")
+          + f" (target <= {RATIO_TARGET:g}x); in CPU seconds: " + ", ".join(f"{k} {v:.1f}x" for k, v in ratios_cpu.items())
+          + f"; warm result equals the cold one bit for bit: {same}")
     out = {"samples": n, "simulate_seconds": t_sim, "truth": TRUTH, "second_sigma": SECOND_SIGMA, "param_order": list(PARAM_NAMES),
-           "rows": rows, "stages": stages, "ratio_to_scipy_fd": ratios, "ratio_target": RATIO_TARGET,
-           "warm_equals_cold": same, "cpu_count": os.cpu_count(), "load_average": os.getloadavg(), "jax": jax.__version__}
+           "rows": rows, "stages": stages, "ratio_to_scipy_fd": ratios, "ratio_to_scipy_fd_cpu": ratios_cpu, "ratio_target": RATIO_TARGET,
+           "warm_equals_cold": same, "cpu_count": os.cpu_count(), "load_average_start": load_start, "load_average": os.getloadavg(),
+           "jax": jax.__version__}
     return replace_in_strings(out, {tmp: "<tmp>", ROOT: "<repo>"})
 
 

@@ -263,7 +263,10 @@ def _identify_speed(d):
             f"m {truth['mass']:g} kg); the second log has σ {d['second_sigma'] / 1e6:g} N/µm:\n\n"
             + table(["what", "seconds", "of it compiling", "σ [N/µm]", "F_C [N]", "m [kg]", "force residual (rel.)"], rows)
             + f"\n\nWhole identify / scipy's finite-difference TRF fit, same run (target ≤ {d['ratio_target']:g}×): {ratios}; "
-            f"the warm result equals the first bit for bit: {'yes' if d['warm_equals_cold'] else 'NO'}.")
+            + (("in CPU seconds (all threads; a host shared with other work moves the wall ratio more): "
+                + ", ".join(f"{names.get(k, k)} **{v:.1f}×**" for k, v in d["ratio_to_scipy_fd_cpu"].items()) + "; ")
+               if d.get("ratio_to_scipy_fd_cpu") else "")
+            + f"the warm result equals the first bit for bit: {'yes' if d['warm_equals_cold'] else 'NO'}.")
 
 
 @block("identify_speed_stages", "identify_speed.json", command="python benchmarks/identify_speed.py")
