@@ -127,6 +127,22 @@ def _block_parts(blocks: np.ndarray) -> list:
     return np.split(order, np.flatnonzero(np.diff(blocks[order])) + 1)
 
 
+#: rows per block of :func:`tall_matmul`
+MATMUL_ROWS = 4096
+
+
+def tall_matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A @ B`` for a tall ``A`` (n, k) and a small ``B`` (k, m), in blocks of
+    :data:`MATMUL_ROWS` rows: the same products and sums per row as one call (equal bit for bit),
+    but each block is small enough that OpenBLAS runs it on one thread — one (10⁶ × 5) @ (5 × 11)
+    call it spreads over threads took 0.5–0.7 s on a loaded 2-core host, 10× the blocks' time."""
+    A, B = np.asarray(A), np.asarray(B)
+    out = np.empty((A.shape[0], B.shape[1]), np.result_type(A, B))
+    for a in range(0, A.shape[0], MATMUL_ROWS):
+        np.matmul(A[a:a + MATMUL_ROWS], B, out=out[a:a + MATMUL_ROWS])
+    return out
+
+
 def _block_moments(Zt: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per block g holding used samples: Zt_gᵀZt_g (G, p, p) and Zt_gᵀr_g (G, p)."""
     A, c = [], []
@@ -334,7 +350,7 @@ def residual_follows(J: np.ndarray, r: np.ndarray, prep, sigma: float, f_c: floa
     out = {}
     for name, idx in groups.items():
         sub = cols[:, idx]
-        Zt = sub - J @ (Hinv @ (J.T @ sub)) if J.shape[1] else sub
+        Zt = sub - tall_matmul(J, Hinv @ (J.T @ sub)) if J.shape[1] else sub
         scale = np.sqrt(np.sum(Zt * Zt, axis=0))
         keep = scale > 1e-9 * max(float(np.sqrt(np.sum(sub * sub, axis=0)).max(initial=0.0)), 1e-300)
         out[name] = _explained(Zt[:, keep] / scale[keep], r) if keep.any() else 0.0
