@@ -107,6 +107,7 @@ class SimFitResult(NamedTuple):
     starts: np.ndarray  # first sample of each window, (J,)
     window_rms: np.ndarray  # rms position error of each window [counts], (J,)
     moments: dict | None = None  # the fit check's sums (misfit_moments), None if not computed
+    shape: dict | None = None  # the omitted-shape score test (shape_test), None if not computed
 
 
 def choose_windows(prep: Prepared, window: int, max_windows: int, sliding: np.ndarray | None = None,
@@ -188,10 +189,72 @@ class _Spec(NamedTuple):
     sampled: bool
 
 
-def _simulate_window(spec: _Spec, p: jax.Array, s: jax.Array, force: jax.Array, dt: jax.Array) -> jax.Array:
-    """Position [m] at the W + 1 samples of one window from state s = (x0, v0, F0); p natural (5,)."""
-    model = FRICTION_MODELS[spec.friction]
-    fparams = friction_params(spec.friction, p[0], p[1])
+class _NestedState(NamedTuple):
+    force: jax.Array  # Dahl friction force F [N]
+    rate: jax.Array  # its rate over the last substep dF/dt [N/s]
+    y_rev: jax.Array  # 1 - s F_r / F_C at the last reversal (F_r its force, s the new direction) [-], 2 from saturation
+    direction: jax.Array  # sign of the last nonzero increment [-]
+
+
+class _NestedParams(NamedTuple):
+    sigma: jax.Array  # [N/m]
+    f_c: jax.Array  # [N]
+    kappa: jax.Array  # shape exponent minus one, i − 1 [-] (first order)
+    beta: jax.Array  # pre-sliding damping time σ₁/σ [s]
+    lam: jax.Array  # reversal-stiffness exponent λ [-] (0: Dahl, 1: Masing's rule)
+
+
+#: the nested directions of the omitted-shape score test (shape_test), in the order of its vectors
+NEST_DIRECTIONS = ("shape_exponent", "presliding_damping", "reversal_stiffness")
+
+
+@dataclasses.dataclass(frozen=True)
+class _DahlNested:
+    r"""Dahl's law (i = 1) with three extra parameters that nest it at (κ, β, λ) = 0, the
+    directions of :func:`shape_test`.  Only its tangent at 0 is used.
+
+    * κ = i − 1, Dahl's shape exponent, to first order: the exact branch of
+      $dy/da = -y^{i}$ ($y = 1 - sF/F_C$, $a = \sigma|\Delta x|/F_C$) is $y' = (y^{1-i} + (i-1)a)^{1/(1-i)}$,
+      whose derivative in i at i = 1 gives $y' = y e^{-a}\,(1 + \kappa(a^2/2 - a\ln y))$: a stiffness
+      that falls faster (i > 1) or slower between reversals.
+    * β: LuGre's bristle damping σ₁ż with ż ≈ Ḟ/σ (the friction rate over the last substep), a
+      damping of pre-sliding motion only; the stage's viscous b acts at every velocity.
+    * λ: the stiffness after a reversal.  Dahl's is $\sigma y_r$ ($y_r = 1 + |F_r|/F_C$ at the
+      reversal force $F_r$: σ from rest, 2σ from saturation); Masing's rule (a Maxwell-slip law,
+      whose reversal curves are its virgin curve doubled) has the same stiffness after every
+      reversal.  $a \to a\,(2/y_r)^\lambda$: at λ = 1 every reversal starts at 2σ."""
+
+    name: str = "dahl_nested"
+
+    def init(self, params: _NestedParams, force0: jax.Array) -> _NestedState:
+        z = jnp.zeros_like(force0)
+        return _NestedState(jnp.clip(force0, -params.f_c, params.f_c), z, z + 2.0, z)
+
+    def update(self, params: _NestedParams, state: _NestedState, dx: jax.Array, dt: jax.Array) -> _NestedState:
+        F = state.force
+        sgn = jnp.sign(dx)
+        reversal = (sgn != 0) & (sgn != state.direction)
+        y_rev = jnp.where(reversal, 1.0 - sgn * F / params.f_c, state.y_rev)
+        a = (params.sigma / params.f_c) * jnp.abs(dx) * jnp.exp(params.lam * jnp.log(2.0 / jnp.clip(y_rev, 1e-3, 2.0)))
+        e = jnp.exp(-a)
+        y = jnp.maximum(1.0 - sgn * F / params.f_c, 0.0)
+        ylogy = jnp.where(y > 0, y * jnp.log(jnp.where(y > 0, y, 1.0)), 0.0)
+        F1 = F + (sgn * params.f_c - F) * (1.0 - e) - sgn * params.f_c * e * params.kappa * (y * a * a / 2.0 - a * ylogy)
+        return _NestedState(F1, (F1 - F) / dt, y_rev, jnp.where(sgn != 0, sgn, state.direction))
+
+    def force(self, params: _NestedParams, state: _NestedState) -> jax.Array:
+        return state.force + params.beta * state.rate
+
+
+def _simulate_window(spec: _Spec, p: jax.Array, s: jax.Array, force: jax.Array, dt: jax.Array,
+                     nest: jax.Array | None = None) -> jax.Array:
+    """Position [m] at the W + 1 samples of one window from state s = (x0, v0, F0); p natural (5,).
+    ``nest`` (κ, β): Dahl's law nested in :class:`_DahlNested` (``spec.friction`` "dahl" only)."""
+    if nest is None:
+        model: Any = FRICTION_MODELS[spec.friction]
+        fparams: Any = friction_params(spec.friction, p[0], p[1])
+    else:
+        model, fparams = _DahlNested(), _NestedParams(p[0], p[1], nest[0], nest[1], nest[2])
     stage = StageParams(p[2], p[3], jnp.inf, 0.0, 0.0, 0.0)
     h = dt / spec.substeps
     u = force - p[4]  # what the plant got: the logged force minus the offset
@@ -236,9 +299,10 @@ def _state(maps: _Maps, win_j: Windows, s: jax.Array, f_c: jax.Array) -> jax.Arr
     return jnp.stack([win_j.x0 + maps.q * s[0], win_j.v0 + maps.v_unit * s[1], f_c * jnp.tanh(z0 + s[2])])
 
 
-def _residual(spec: _Spec, maps: _Maps, theta: jax.Array, s: jax.Array, win_j: Windows) -> jax.Array:
+def _residual(spec: _Spec, maps: _Maps, theta: jax.Array, s: jax.Array, win_j: Windows,
+              nest: jax.Array | None = None) -> jax.Array:
     p = _params(maps, theta)
-    x = _simulate_window(spec, p, _state(maps, win_j, s, p[1]), win_j.force, maps.dt)
+    x = _simulate_window(spec, p, _state(maps, win_j, s, p[1]), win_j.force, maps.dt, nest)
     return (win_j.position - x) / maps.q
 
 
@@ -289,13 +353,18 @@ def _compiled(spec: _Spec):
         """d residual / d logged force of one window [counts/N], (W + 1, W + 1)."""
         return jax.jacfwd(lambda f: res_j(theta, s, win_j._replace(force=f), maps))(win_j.force)
 
+    def nest_jac_j(theta, s, win_j, maps, unit):
+        """d residual / d (κ, β/NEST_BETA_UNIT, λ) at 0 [counts], (W + 1, 3)."""
+        return jax.jacfwd(lambda k: _residual(spec, maps, theta, s, win_j, k * unit))(jnp.zeros(3))
+
     over = functools.partial(jax.vmap, in_axes=(None, 0, 0, None))
     force_jac = jax.jit(over(force_jac_j))
+    nest_jac = jax.jit(jax.vmap(nest_jac_j, in_axes=(None, 0, 0, None, None)))
     grid = jax.jit(jax.vmap(grid_j, in_axes=(None, 0, None, None)))
     costs = jax.jit(lambda theta, S, win, maps: jnp.sum(over(res_j)(theta, S, win, maps) ** 2, axis=1))
     jac = jax.jit(over(jac_j))
     local = jax.jit(jax.vmap(local_j, in_axes=(None, 0, 0, 0, None, None)), static_argnums=5)
-    return costs, jac, local, grid, force_jac
+    return costs, jac, local, grid, force_jac, nest_jac
 
 
 def _local_damping(BtB: jax.Array, lam: jax.Array) -> jax.Array:
@@ -371,7 +440,7 @@ def fit_simulation(prep: Prepared, p0: np.ndarray, mask: np.ndarray, opts: SimFi
     maps = _Maps(*(jnp.asarray(a) for a in (p0, du, np.array([n in LOG_PARAMS for n in PARAM_NAMES]), np.asarray(mask, bool),
                                               q, q * fs, 1.0 / fs)))
     spec = _Spec(opts.friction, int(S_sub), int(opts.window), prep.force_timing == "sampled")
-    costs_fn, jac_fn, local_fn, grid_fn, force_jac_fn = _compiled(spec)
+    costs_fn, jac_fn, local_fn, grid_fn, force_jac_fn, nest_jac_fn = _compiled(spec)
     win = jax.tree.map(jnp.asarray, win_np)
     theta = jnp.zeros(5)
     J = starts.size
@@ -424,11 +493,15 @@ def fit_simulation(prep: Prepared, p0: np.ndarray, mask: np.ndarray, opts: SimFi
     cov, dof = sandwich_cov(Jr.reshape(-1, len(idx)), r_np.reshape(-1), rows_blocks)
     n = r_np.size
     moments = misfit_moments(r_np, B_np, _chunked(force_jac_fn, theta, S, win, maps), np.asarray(win_np.position) / q)
+    shape = None
+    if opts.friction == "dahl":
+        C = np.asarray(nest_jac_fn(theta, S, win, maps, jnp.array([1.0, NEST_BETA_UNIT, 1.0])))
+        shape = shape_test(r_np, B_np, Jr, C, blocks, sigma=float(p[0]))
     return SimFitResult(params=p, cost=c / n, rms_counts=math.sqrt(c / n), iterations=it, converged=converged,
                         seconds=time.perf_counter() - t_start, compile_seconds=compile_s, windows=int(starts.size),
                         window=opts.window, substeps=int(S_sub), cov_u=cov, dof=dof,
                         fitted=tuple(PARAM_NAMES[i] for i in idx), ref=ref, starts=starts, window_rms=window_rms,
-                        moments=moments)
+                        moments=moments, shape=shape)
 
 
 #: chunk of windows whose force Jacobians are computed at once (bounds the memory at 8 kHz: 65 x 65 each)
@@ -556,6 +629,101 @@ def fit_check_reason(check: dict) -> str:
             f"counts against a floor of {check['floor_rms_counts']:.3g} counts from quantisation and the logged force's noise "
             f"({check['force_noise_std_N']:.3g} N, from the force alone); unexplained {check['unexplained_rms_counts']:.3g} counts, "
             f"as sigma x misfit {check['value']:.1%} of F_C, at least {check['lower_bound']:.1%} (threshold {check['threshold']:.0%}))")
+
+
+#: the unit of the nested pre-sliding damping time β in the score's coordinates [s] (scale only)
+NEST_BETA_UNIT = 1e-5
+#: the omitted-shape score test refuses at this p-value (Hotelling's T² of the per-move scores)
+SHAPE_TEST_ALPHA = 0.001
+
+
+def shape_test_reason(test: dict) -> str:
+    """The one-line reason σ and F_C are not identified when :func:`shape_test` refuses: the
+    direction the log leans most (largest |t|) named as the effect it suggests."""
+    hint = {"shape_exponent": "Dahl's shape exponent i {:+.2g} from 1 (a stiffness that falls {} between reversals)",
+            "presliding_damping": "a pre-sliding damping sigma1 {:.3g} N*s/m (LuGre's bristle damping?)",
+            "reversal_stiffness": "the stiffness after a reversal, lambda {:+.2g} (Masing's rule of a Maxwell-slip law at 1)"}
+    k = int(np.argmax(np.abs(test["t"])))
+    d = test["directions"][k]
+    est = test["estimate"][k]
+    what = (hint[d].format(est, "faster" if est > 0 else "slower") if d == "shape_exponent" else
+            hint[d].format(test["sigma1_Ns_per_m"]) if d == "presliding_damping" else hint[d].format(est))
+    return (f"model does not explain the log (simulation-error shape test: the windows' residual leans towards {what}; "
+            f"Hotelling T^2 {test['T2']:.3g} over {test['moves']} moves, p = {test['p_value']:.2g} < {test['alpha']:g})")
+
+
+def f_tail(f: float, d1: int, d2: int) -> float:
+    """P(X > f) for X ~ F(d1, d2): the regularised incomplete beta $I_{d_2/(d_2 + d_1 f)}(d_2/2, d_1/2)$."""
+    if not f > 0:
+        return 1.0
+    return float(jax.scipy.special.betainc(d2 / 2.0, d1 / 2.0, d2 / (d2 + d1 * f)))
+
+
+def _hotelling(g: np.ndarray) -> dict:
+    """Hotelling's one-sample T² of the rows of ``g`` (G, m) against mean zero, and its p-value."""
+    G, m = g.shape
+    if G < m + 2:
+        return {"T2": None, "p_value": None, "clusters": G}
+    mean = g.mean(axis=0)
+    T2 = float(G * mean @ np.linalg.pinv(np.cov(g, rowvar=False), hermitian=True) @ mean)
+    return {"T2": T2, "p_value": f_tail((G - m) / (m * (G - 1.0)) * T2, m, G - m), "clusters": G}
+
+
+def shape_test(r: np.ndarray, B: np.ndarray, Jr: np.ndarray, C: np.ndarray, blocks: np.ndarray, sigma: float) -> dict:
+    r"""Score (Lagrange-multiplier) test of the pre-sliding shape the Dahl fit leaves out.
+
+    Dahl's law is nested in m = 3 directions (:class:`_DahlNested`, :data:`NEST_DIRECTIONS`): its
+    shape exponent (κ = i − 1), a pre-sliding damping β (LuGre's σ₁ż) and the stiffness after a
+    reversal (λ; Masing's rule of a Maxwell-slip law at λ = 1).  ``C`` (J, n, m) is the windows'
+    residual's derivative in them at 0 at the fitted parameters; with each window's local states
+    (``B`` (J, n, 3)) and the global parameters (reduced Jacobian ``Jr`` (J, n, k)) projected out,
+    $	ilde C$, the score of window j is $g_j = 	ilde C_j^	op r_j$ (m,), summed over each move
+    (``blocks``: a move's windows share its noise).  Under the model the moves' scores $g_c$ have
+    mean zero and are independent: Hotelling's one-sample $T^2 = G\,ar g^	op S^{-1}ar g$ ($S$
+    their sample covariance, G moves), $F = rac{G-m}{m(G-1)}T^2 \sim F(m, G-m)$.  The one-step
+    estimates $-(	ilde C^	op 	ilde C)^{-1}\sum g$ say which way the log leans."""
+    r = np.asarray(r, np.float64)
+    m = C.shape[2]
+    BtB = np.einsum("jwi,jwk->jik", B, B)
+    BtC = np.einsum("jwi,jwk->jik", B, C)
+    Cr = C - np.einsum("jwi,jik,jkl->jwl", B, np.linalg.pinv(BtB, hermitian=True), BtC)
+    k = Jr.shape[2]
+    H = np.einsum("jwi,jwk->ik", Jr, Jr).reshape(k, k)
+    Gam = np.einsum("jwi,jwk->ik", Jr, Cr)
+    Cp = Cr - np.einsum("jwi,ik->jwk", Jr, np.linalg.pinv(H, hermitian=True) @ Gam)
+    gj = np.einsum("jwi,jw->ji", Cp, r)
+    out_w = _hotelling(gj)  # each window its own cluster: the noise is white and each window has its own initial state
+    _, inv = np.unique(np.asarray(blocks), return_inverse=True)
+    G = int(inv.max()) + 1 if inv.size else 0
+    gc = np.zeros((G, m))
+    np.add.at(gc, inv, gj)
+    gc = gc[np.any(gc != 0, axis=1)]
+    G = gc.shape[0]
+    Hc = np.einsum("jwi,jwk->ik", Cp, Cp)
+    total = gc.sum(axis=0)
+    out: dict[str, Any] = {"method": ("score test of Dahl's law nested in its shape exponent, a pre-sliding damping and the "
+                                      "stiffness after a reversal (per-move scores, Hotelling's T^2)"),
+                           "directions": list(NEST_DIRECTIONS[:m]), "moves": G, "alpha": SHAPE_TEST_ALPHA}
+    if G < m + 2:
+        out.update(statistic=None, p_value=None, passed=True, verdict="too few moves to test")
+        return out
+    mean = gc.mean(axis=0)
+    Sc = np.cov(gc, rowvar=False)
+    T2 = float(G * mean @ np.linalg.pinv(Sc, hermitian=True) @ mean)
+    Fs = (G - m) / (m * (G - 1.0)) * T2
+    pval = f_tail(Fs, m, G - m)
+    t = mean / np.sqrt(np.maximum(np.diag(Sc), 1e-300) / G)
+    Hi = np.linalg.pinv(Hc, hermitian=True)
+    est = -Hi @ total
+    se = np.sqrt(np.maximum(np.diag(Hi @ (Sc * G) @ Hi), 0.0))
+    unit = np.array([1.0, NEST_BETA_UNIT, 1.0])[:m]
+    refuse = bool(pval < SHAPE_TEST_ALPHA)
+    out["windows_as_clusters"] = out_w
+    out.update(statistic="hotelling_T2", T2=T2, F=Fs, dof=[m, G - m], p_value=pval, t=[float(v) for v in t],
+               estimate=[float(v) for v in est * unit], se=[float(v) for v in se * unit],
+               sigma1_Ns_per_m=float(est[1] * NEST_BETA_UNIT * sigma) if m > 1 else None, passed=not refuse,
+               verdict="model does not explain the log" if refuse else "pass")
+    return out
 
 
 def intervals(res: SimFitResult) -> dict[str, tuple[float, float]]:

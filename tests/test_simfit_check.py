@@ -94,3 +94,52 @@ def test_force_noise_is_robust_to_the_controllers_fast_force():
     clean = force_noise(smooth + rng.normal(0.0, 0.01, n), w)
     se = 0.5 * clean["floor_se_N2"] / clean["noise_std_N"]  # the se of s from that of s²
     assert abs(clean["noise_std_N"] - 0.01) < 4 * se, (clean, se)
+
+
+def _exact_shape_branch(f0, dx, sigma, f_c, i):
+    """Dahl's branch for shape exponent i from the separable ODE dy/da = -y^i (y = 1 - sF/F_C,
+    a = sigma |dx| / F_C): y' = (y^(1-i) + (i - 1) a)^(1/(1-i)), written here from the equation."""
+    s = 1.0 if dx > 0 else -1.0
+    y = 1.0 - s * f0 / f_c
+    a = sigma * abs(dx) / f_c
+    return s * f_c * (1.0 - (y ** (1.0 - i) + (i - 1.0) * a) ** (1.0 / (1.0 - i)))
+
+
+def test_nested_shape_direction_is_the_shape_exponents_derivative():
+    """The score test's shape direction (simfit._DahlNested, kappa = i - 1) is Dahl's law at kappa = 0
+    and, to first order, the exact branch of shape exponent i: its derivative in kappa equals a
+    central difference of the closed form in i at i = 1 (reversal from saturation, mid-branch,
+    both directions)."""
+    import jax
+
+    from identification.simfit import _DahlNested, _NestedParams
+    from niasa_jax.models.friction.dahl import dahl_step
+
+    jax.config.update("jax_enable_x64", True)
+    model = _DahlNested()
+    sigma, f_c, h = 8e6, 0.62, 1e-4
+    for f0, dx in ((-0.62, 3e-8), (0.2, 5e-8), (0.5, -2e-8), (-0.3, -1e-7)):
+        def nested(k):
+            p = _NestedParams(sigma, f_c, k, 0.0, 0.0)
+            return model.update(p, model.init(p, jax.numpy.asarray(f0)), jax.numpy.asarray(dx), 1e-6).force
+
+        assert float(nested(0.0)) == pytest.approx(float(dahl_step(f0, dx, sigma, f_c)), abs=1e-15)
+        fd = (_exact_shape_branch(f0, dx, sigma, f_c, 1.0 + h) - _exact_shape_branch(f0, dx, sigma, f_c, 1.0 - h)) / (2 * h)
+        assert float(jax.grad(nested)(0.0)) == pytest.approx(fd, rel=1e-6, abs=1e-12), (f0, dx)
+
+
+def test_hotelling_tail_matches_scipy():
+    """simfit._hotelling's p-value: Hotelling's one-sample T^2 through F(m, G - m), against
+    scipy.stats.f.sf and T^2 computed here from its definition."""
+    from scipy import stats
+
+    from identification.simfit import _hotelling
+
+    rng = np.random.default_rng(21)
+    for G, m, shift in ((20, 3, 0.0), (20, 3, 0.6), (400, 3, 0.1), (12, 2, 0.3)):
+        g = rng.normal(size=(G, m)) + shift
+        mean = g.mean(axis=0)
+        T2 = G * mean @ np.linalg.solve(np.cov(g, rowvar=False), mean)
+        out = _hotelling(g)
+        assert out["T2"] == pytest.approx(T2, rel=1e-10)
+        assert out["p_value"] == pytest.approx(stats.f.sf((G - m) / (m * (G - 1)) * T2, m, G - m), rel=1e-8, abs=1e-300)
