@@ -157,6 +157,8 @@ def score(path: str, spec: L.LogSpec) -> dict:
             bool((doc["simulation_error"].get("fit_check") or {}).get("passed") is False),
             "refused_by_inverse_dynamics_fit_check": not fc["passed"],
             "usable_but_for_simulation_error_fit_check": _usable_but_for_sim_check(doc),
+            "refused_by_shape_test": bool(doc.get("method") == "simulation_error" and (doc["simulation_error"].get("shape_test") or {}).get("passed") is False),
+            "usable_if_certified": _usable_if_certified(doc),
             "model_error": "model_error" in ps["sigma"].get("failed_checks", []),
             "usable": doc["nominal"]["usable"], "reason": doc["nominal"]["reason"],
             "relative_error": doc["fit"]["relative_error"]}
@@ -166,7 +168,8 @@ def _sim_summary(sim: dict | None) -> dict | None:
     """What a row keeps of the simulation-error block: the fit's report, its gates and its fit check."""
     if not sim:
         return None
-    return {"fit": sim.get("fit"), "gates": sim.get("gates"), "consistency": sim.get("consistency"), "fit_check": sim.get("fit_check")}
+    return {"fit": sim.get("fit"), "gates": sim.get("gates"), "consistency": sim.get("consistency"), "fit_check": sim.get("fit_check"),
+            "shape_test": sim.get("shape_test")}
 
 
 def _usable_but_for_sim_check(doc: dict) -> bool:
@@ -177,6 +180,17 @@ def _usable_but_for_sim_check(doc: dict) -> bool:
     if doc.get("method") != "simulation_error" or not sim or not sim.get("gates"):
         return bool(doc["nominal"]["usable"])
     others = all(v for k, v in sim["gates"].items() if k not in ("fit_check", "certified"))
+    return bool(others and doc["fit"]["converged"] and all(sim["parameters"][n]["identified"] for n in ("sigma", "f_c")))
+
+
+def _usable_if_certified(doc: dict) -> bool:
+    """Whether the nominal would be usable with simulation-error fits certified
+    (``identification.api.CERTIFY_SIMULATION_ERROR``): every other gate of method auto passed, the
+    fit converged and σ, F_C identified by their intervals."""
+    sim = doc.get("simulation_error")
+    if doc.get("method") != "simulation_error" or not sim or not sim.get("gates"):
+        return bool(doc["nominal"]["usable"])
+    others = all(v for k, v in sim["gates"].items() if k != "certified")
     return bool(others and doc["fit"]["converged"] and all(sim["parameters"][n]["identified"] for n in ("sigma", "f_c")))
 
 

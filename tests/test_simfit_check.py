@@ -118,28 +118,64 @@ def test_nested_shape_direction_is_the_shape_exponents_derivative():
     jax.config.update("jax_enable_x64", True)
     model = _DahlNested()
     sigma, f_c, h = 8e6, 0.62, 1e-4
-    for f0, dx in ((-0.62, 3e-8), (0.2, 5e-8), (0.5, -2e-8), (-0.3, -1e-7)):
-        def nested(k):
-            p = _NestedParams(sigma, f_c, k, 0.0, 0.0)
-            return model.update(p, model.init(p, jax.numpy.asarray(f0)), jax.numpy.asarray(dx), 1e-6).force
+    cases = ((-0.62, 3e-8), (0.2, 5e-8), (0.5, -2e-8), (-0.3, -1e-7))
+    f0s, dxs = (jax.numpy.asarray(v) for v in zip(*cases))
 
-        assert float(nested(0.0)) == pytest.approx(float(dahl_step(f0, dx, sigma, f_c)), abs=1e-15)
+    def nested(k, f0, dx):
+        p = _NestedParams(sigma, f_c, k, 0.0, 0.0)
+        return model.update(p, model.init(p, f0), dx, 1e-6).force
+
+    value, slope = jax.jit(jax.vmap(jax.value_and_grad(nested), in_axes=(None, 0, 0)))(0.0, f0s, dxs)
+    for (f0, dx), v, d in zip(cases, np.asarray(value), np.asarray(slope)):
+        assert v == pytest.approx(float(dahl_step(f0, dx, sigma, f_c)), abs=1e-15)
         fd = (_exact_shape_branch(f0, dx, sigma, f_c, 1.0 + h) - _exact_shape_branch(f0, dx, sigma, f_c, 1.0 - h)) / (2 * h)
-        assert float(jax.grad(nested)(0.0)) == pytest.approx(fd, rel=1e-6, abs=1e-12), (f0, dx)
+        assert d == pytest.approx(fd, rel=1e-6, abs=1e-12), (f0, dx)
 
 
-def test_hotelling_tail_matches_scipy():
-    """simfit._hotelling's p-value: Hotelling's one-sample T^2 through F(m, G - m), against
-    scipy.stats.f.sf and T^2 computed here from its definition."""
+def test_chi2_tail_matches_scipy():
+    """simfit.chi2_tail (a closed-form recurrence) against scipy.stats.chi2.sf."""
     from scipy import stats
 
-    from identification.simfit import _hotelling
+    from identification.simfit import chi2_tail
 
-    rng = np.random.default_rng(21)
-    for G, m, shift in ((20, 3, 0.0), (20, 3, 0.6), (400, 3, 0.1), (12, 2, 0.3)):
-        g = rng.normal(size=(G, m)) + shift
-        mean = g.mean(axis=0)
-        T2 = G * mean @ np.linalg.solve(np.cov(g, rowvar=False), mean)
-        out = _hotelling(g)
-        assert out["T2"] == pytest.approx(T2, rel=1e-10)
-        assert out["p_value"] == pytest.approx(stats.f.sf((G - m) / (m * (G - 1)) * T2, m, G - m), rel=1e-8, abs=1e-300)
+    for m in (1, 2, 3, 4, 5):
+        for x in (0.01, 0.5, 3.0, 11.3, 40.0, 90.0):
+            assert chi2_tail(x, m) == pytest.approx(stats.chi2.sf(x, m), rel=1e-10, abs=1e-300), (x, m)
+
+
+def test_shape_test_has_its_size_under_the_model_and_sees_a_lean():
+    """simfit.shape_test's score statistic against its chi2(3) under the model: residuals drawn as
+    the fit check's floor says (quantisation plus force noise through each window's force Jacobian,
+    less the window's 3 local states), directions orthogonal to them; over 400 draws the p-values
+    are uniform (the fraction below 0.05 and 0.2 within 3 binomial standard errors); a residual that
+    leans along one direction by a material amount is refused, by an immaterial one not."""
+    from identification.simfit import shape_test
+
+    rng = np.random.default_rng(22)
+    B, G = _problem(rng, J=60, n=9)
+    J, n, _ = B.shape
+    s = 0.3
+    M = _residual_maker(B)
+    Cp = np.einsum("jab,jbk->jak", M, rng.normal(size=(J, n, 3)))
+    V1 = sum((Cp[j].T @ G[j]) @ (Cp[j].T @ G[j]).T for j in range(J))
+    K = 400
+    p = []
+    for _ in range(K):
+        r = np.einsum("jab,jb->ja", M, rng.uniform(-0.5, 0.5, (J, n)) + np.einsum("jab,jb->ja", G, rng.normal(scale=s, size=(J, n))))
+        p.append(shape_test(r, Cp, V1, s, sigma=8e6, mass=1.8)["p_value"])
+    p = np.asarray(p)
+    for level in (0.05, 0.2):
+        assert abs(np.mean(p < level) - level) < 3.0 * math.sqrt(level * (1 - level) / K), (level, np.mean(p < level))
+    # a lean of c along the first direction moves its one-step estimate by -c exactly: refused where it
+    # is material (0.2 beyond 3 standard errors), passed where significant but immaterial (Cp 100x:
+    # its standard error 100x smaller, the lean 0.1)
+    Hi = np.linalg.inv(np.einsum("jak,jal->kl", Cp, Cp))
+    V = np.einsum("jak,jal->kl", Cp, Cp) / 12.0 + s * s * V1
+    se0 = math.sqrt((Hi @ V @ Hi)[0, 0])
+    c = 0.2 + 8.0 * se0
+    out = shape_test(r + c * Cp[:, :, 0], Cp, V1, s, sigma=8e6, mass=1.8)
+    assert not out["passed"] and out["p_value"] < 1e-3 and int(np.argmax(np.abs(out["z"]))) == 0, out
+    assert out["estimate"][0] == pytest.approx(shape_test(r, Cp, V1, s, sigma=8e6, mass=1.8)["estimate"][0] - c, rel=1e-9)
+    big = 100.0 * Cp
+    out = shape_test(r + 0.1 * big[:, :, 0], big, V1 * 1e4, s, sigma=8e6, mass=1.8)
+    assert out["p_value"] < 1e-10 and out["passed"], out

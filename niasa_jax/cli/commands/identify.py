@@ -131,6 +131,12 @@ def print_table(label: str, entry: dict, file=None) -> None:
                   f"unexplained {sc['unexplained_rms_counts']:.3g} counts = {sc['value']:.2%} of F_C as sigma x misfit (at least "
                   f"{sc['lower_bound']:.2%}; threshold {sc['threshold']:.0%}): {'pass' if sc['passed'] else 'the model does NOT explain the log'}",
                   file=file)
+        st = sim.get("shape_test")
+        if st and st.get("p_value") is not None:
+            z = ", ".join(f"{d.replace('_', ' ')} z {v:+.2g}" for d, v in zip(st["directions"], st["z"]))
+            print(f"  simulation-error shape test: score {st['LM']:.3g} against chi2({st['dof']}) under the noise floor ({z}), "
+                  f"p = {st['p_value']:.2g} (refused below {st['alpha']:g}): {'pass' if st['passed'] else 'the model does NOT explain the log'}",
+                  file=file)
         if sim.get("disagree"):
             print(f"  the two methods disagree on: {', '.join(sim['disagree'])}", file=file)
 
