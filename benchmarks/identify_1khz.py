@@ -50,7 +50,8 @@ def row(path: str, seed: int, method: str) -> dict:
             "prerolling_resonance": e["diagnostics"].get("prerolling_resonance"),
             "simulation_error_fit": (e.get("simulation_error") or {}).get("fit"),
             "simulation_error_fit_check": (e.get("simulation_error") or {}).get("fit_check"),
-            "simulation_error_gates": (e.get("simulation_error") or {}).get("gates")}
+            "simulation_error_gates": (e.get("simulation_error") or {}).get("gates"),
+            "simulation_error_shape_test": (e.get("simulation_error") or {}).get("shape_test")}
 
 
 def main(argv=None) -> int:

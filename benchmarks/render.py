@@ -1165,6 +1165,9 @@ def _identify_1khz(d):
             c = a.get("simulation_error_fit_check")
             chk = (f"{'pass' if c['passed'] else 'refused'}, {s(100 * c['value'], '.3f')} % (at least {s(100 * c['lower_bound'], '.3f')} %)"
                    if c else "-")
+            st = a.get("simulation_error_shape_test")
+            chk += (f"; shape test {'pass' if st['passed'] else 'refused'}, p {st['p_value']:.2g}, lean/material "
+                    f"{max(st['lean_over_material']):.2g}" if st and st.get("p_value") is not None else "")
             row += [f"{a['method']}: {_three(a)}", conv, chk, cover, "yes" if a["usable"] else "no"]
         else:
             row += ["-"] * 5
@@ -1177,7 +1180,7 @@ def _identify_1khz(d):
             f"{_rng([r['seconds'] for r in auto], '.0f', ' s')}"
             + (f" (of it the simulation-error fit {_rng(sim, '.0f', ' s')})" if sim else "")
             + (f", `--method inverse_dynamics` {_rng([r['seconds'] for r in inv], '.1f', ' s')}" if inv else "") + ".")
-    return table(["seed", "default (auto) σ / F_C / m", "converged", "simulation-error fit check, % of F_C", "95 % interval covers σ / F_C", "usable",
+    return table(["seed", "default (auto) σ / F_C / m", "converged", "simulation-error fit check, % of F_C; shape test", "95 % interval covers σ / F_C", "usable",
                   "`--method inverse_dynamics` σ / F_C / m", "usable"], rows) + cost
 
 
@@ -1245,7 +1248,22 @@ def _slow_reason(reason: str) -> str:
         return "interval too wide"
     if "simulation-error fit check" in reason:
         return "refused by the fit check"
+    if "simulation-error shape test" in reason:
+        return "refused by the shape test"
+    if "not certified" in reason:
+        return "not certified"
     return "other"
+
+
+def _sim_shape(x: dict) -> dict | None:
+    """A slow-log row's simulation-error shape test (None for a row fitted otherwise or before it)."""
+    return ((x.get("simulation_error") or {}).get("shape_test")) if x.get("method") == "simulation_error" else None
+
+
+def _usable_if_certified(x: dict) -> bool:
+    """A slow-log row's nominal with simulation-error fits certified (rows from before the field: their
+    run had certification on)."""
+    return bool(x.get("usable_if_certified", x["usable"]))
 
 
 def _sim_check(x: dict) -> dict | None:
@@ -1256,30 +1274,36 @@ def _sim_check(x: dict) -> dict | None:
 @block("identify_slow_logs", "identify_fit_check_dahl_1khz_auto.json", "identify_fit_check_dahl_2khz.json",
        command="python benchmarks/identify_fit_check.py --part dahl --rates 1000 (resp. 2000) --seeds 1 --out ..., then --rescore")
 def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
-    rows, tot, usable, good, bad, refused, judged = [], 0, 0, 0, 0, 0, 0
+    rows, tot, usable, good, bad, refused, judged, shaped, shape_judged = [], 0, 0, 0, 0, 0, 0, 0, 0
     for d in ds:
         for g in d["groups"]:
             logs = g["logs"]
-            use = [x for x in logs if x["usable"]]
+            use = [x for x in logs if _usable_if_certified(x)]
             ok = [x for x in use if abs(x["sigma_error"]) <= 0.03 and abs(x["f_c_error"]) <= 0.01]
             why: dict[str, int] = {}
             for x in logs:
-                if not x["usable"]:
+                if not _usable_if_certified(x):
                     k = _slow_reason(x["reason"])
                     why[k] = why.get(k, 0) + 1
             checks = [c for c in map(_sim_check, logs) if c]
             nref = sum(not c["passed"] for c in checks)
+            shapes = [c for c in map(_sim_shape, logs) if c]
+            nshape = sum(not c["passed"] for c in shapes)
+            lean = (f"{nshape} of {len(shapes)} (lean/material max {max(max(c['lean_over_material']) for c in shapes):.2g})"
+                    if shapes else "-")
             lb = (f"{s(100 * min(c['lower_bound'] for c in checks), '.2f')} .. {s(100 * max(c['lower_bound'] for c in checks), '.2f')}"
                   if checks else "-")
             rng = (lambda key: f"{s(100 * min(x[key] for x in use), '.2f')} .. {s(100 * max(x[key] for x in use), '.2f')} %") if use else (lambda key: "-")
-            rows.append([g["group"], str(len(logs)), lb, f"{nref} of {len(checks)}", str(len(use)), rng("sigma_error"), rng("f_c_error"),
+            rows.append([g["group"], str(len(logs)), lb, f"{nref} of {len(checks)}", lean, str(len(use)), rng("sigma_error"), rng("f_c_error"),
                          str(len(ok)), ", ".join(f"{k} {n}" for k, n in sorted(why.items(), key=lambda kv: -kv[1])) or "-"])
             tot, usable, good, bad = tot + len(logs), usable + len(use), good + len(ok), bad + len(use) - len(ok)
             refused, judged = refused + nref, judged + len(checks)
-    return (table([head, "logs", "fit check, % of F_C (lower bound: min .. max)", "refused by the fit check", "usable if certified",
+            shaped, shape_judged = shaped + nshape, shape_judged + len(shapes)
+    return (table([head, "logs", "fit check, % of F_C (lower bound: min .. max)", "refused by the fit check", "refused by the shape test", "usable if certified",
                    "σ error of the usable", "F_C error of the usable", "usable within σ 3 %, F_C 1 %", "not usable: why"], rows)
             + f"\n\nRefused by the simulation-error fit check: **{refused} of {judged}** fitted by simulation error "
-              f"(threshold {100 * max((c['threshold'] for d in ds for g in d['groups'] for c in map(_sim_check, g['logs']) if c), default=0.01):g} % of F_C). "
+              f"(threshold {100 * max((c['threshold'] for d in ds for g in d['groups'] for c in map(_sim_check, g['logs']) if c), default=0.01):g} % of F_C); "
+              f"by the shape test: **{shaped} of {shape_judged}**. "
               f"Usable if certified: **{usable} of {tot}** logs, {good} within the slow-log targets, **{bad} outside them**.")
 
 # ---------------------------------------------------------------------------------------------------

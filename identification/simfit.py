@@ -655,11 +655,11 @@ SHAPE_TEST_MATERIAL = (0.2, 0.02, 0.2)
 
 def shape_test_reason(test: dict) -> str:
     """The one-line reason σ and F_C are not identified when :func:`shape_test` refuses: the
-    direction the log leans most (largest |t|) named as the effect it suggests."""
+    direction whose lean is the most material named as the effect it suggests."""
     hint = {"shape_exponent": "Dahl's shape exponent i {:+.2g} from 1 (a stiffness that falls {} between reversals)",
             "presliding_damping": "a pre-sliding damping sigma1 {:.3g} N*s/m (LuGre's bristle damping?)",
             "reversal_stiffness": "the stiffness after a reversal, lambda {:+.2g} (Masing's rule of a Maxwell-slip law at 1)"}
-    k = int(np.argmax(np.abs(test["z"])))
+    k = int(np.argmax(test["lean_over_material"]))
     d = test["directions"][k]
     est = test["estimate"][k]
     what = (hint[d].format(est, "faster" if est > 0 else "slower") if d == "shape_exponent" else

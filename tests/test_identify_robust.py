@@ -133,8 +133,8 @@ def test_1khz_log_fitted_by_simulation_error_meets_the_targets(khz_log):
     its 30-iteration cap on every 1 kHz log while its windows' ridge was 1e-6 of the largest
     diagonal: identification.simfit._local_damping), passes the consistency checks against the
     inverse dynamics and its own fit check (its windows' misfit within the floor of quantisation
-    and force noise).  The nominal is usable only where api.CERTIFY_SIMULATION_ERROR (False: wrong
-    friction laws at 1 kHz — LuGre, Maxwell-slip on settle-and-dwell moves — pass the fit check too)."""
+    and force noise) and its shape test.  The nominal is usable only where api.CERTIFY_SIMULATION_ERROR
+    (False: a LuGre law on settle-and-dwell moves at 1 kHz passes both, F_C +18 %)."""
     from identification import api
 
     path, truth = khz_log
@@ -151,7 +151,10 @@ def test_1khz_log_fitted_by_simulation_error_meets_the_targets(khz_log):
     # ringing) has fast content on most samples, which the model-free noise estimate takes for noise
     # (0.065 N: benchmarks/results/identify_1khz.json): the floor is ~250 counts, a pass without power
     assert check["passed"] and check["lower_bound"] < 0.1 * check["threshold"], check
-    assert sim["gates"] == {"consistency": True, "converged": True, "fit_check": True, "certified": api.CERTIFY_SIMULATION_ERROR}, sim
+    # the shape test: no material lean (the integrator's own lean is ~0.005 in i and lambda)
+    assert sim["shape_test"]["passed"] and max(sim["shape_test"]["lean_over_material"]) < 0.5, sim["shape_test"]
+    assert sim["gates"] == {"consistency": True, "converged": True, "fit_check": True, "shape_test": True,
+                            "certified": api.CERTIFY_SIMULATION_ERROR}, sim
     if api.CERTIFY_SIMULATION_ERROR:
         assert ps["sigma"]["identified"] and ps["f_c"]["identified"], (ps["sigma"], ps["f_c"])
         assert res.nominal["usable"], res.nominal
@@ -177,6 +180,28 @@ def test_1khz_wrong_friction_law_is_refused_by_the_simulation_error_fit_check(tm
         p = doc["parameters"][name]
         assert not p["identified"] and "model does not explain the log" in p["reason"], p
         assert "simulation_error.fit_check" in p["failed_checks"], p
+    assert not doc["nominal"]["usable"]
+
+
+@pytest.mark.slow  # ~1-4 min
+def test_1khz_maxwell_slip_is_refused_by_the_shape_test(tmp_path):
+    """Issue 21: a Maxwell-slip truth (8 elements, Masing's rule: every reversal starts at its full
+    stiffness) at a 1 kHz servo, 20 settle-and-dwell moves, 0.01 N force noise — on reversals from
+    sliding it is Dahl's law at half its sigma, which passes the simulation-error fit check — is
+    refused by the shape test, whose reversal-stiffness direction leans to Masing's rule (lambda
+    near 1; measured 1.08 +- 0.11 on the fit-check benchmark's log)."""
+    kp = 1.8 * (2 * math.pi * 20.0) ** 2
+    truth = S.Truth(sigma=8e6, f_c=0.62, mass=1.8, servo_rate=1000.0, substeps=32, force_noise_std=0.01, friction="maxwell_slip",
+                    kp=kp, kd=2 * 0.6 * math.sqrt(kp * 1.8), ki=kp / 0.1)
+    res = S.simulate(truth, S.settle_and_dwell(np.random.default_rng([1, 7]), n_moves=20), 1)
+    doc = identification.identify(_write(tmp_path / "maxwell.mcap", res)).document
+    st = doc["simulation_error"]["shape_test"]
+    assert not st["passed"] and st["p_value"] < st["alpha"], st
+    k = st["directions"].index("reversal_stiffness")
+    assert 0.5 < st["estimate"][k] < 1.5 and int(np.argmax(st["lean_over_material"])) == k, st
+    for name in ("sigma", "f_c"):
+        p = doc["parameters"][name]
+        assert not p["identified"] and "shape test" in p["reason"] and "Maxwell-slip" in p["reason"], p
     assert not doc["nominal"]["usable"]
 
 
