@@ -51,7 +51,8 @@ def row(path: str, seed: int, method: str) -> dict:
             "simulation_error_fit": (e.get("simulation_error") or {}).get("fit"),
             "simulation_error_fit_check": (e.get("simulation_error") or {}).get("fit_check"),
             "simulation_error_gates": (e.get("simulation_error") or {}).get("gates"),
-            "simulation_error_shape_test": (e.get("simulation_error") or {}).get("shape_test")}
+            "simulation_error_shape_test": (e.get("simulation_error") or {}).get("shape_test"),
+            "simulation_error_sliding_level": (e.get("simulation_error") or {}).get("sliding_level")}
 
 
 def main(argv=None) -> int:

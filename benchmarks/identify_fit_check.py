@@ -169,7 +169,7 @@ def _sim_summary(sim: dict | None) -> dict | None:
     if not sim:
         return None
     return {"fit": sim.get("fit"), "gates": sim.get("gates"), "consistency": sim.get("consistency"), "fit_check": sim.get("fit_check"),
-            "shape_test": sim.get("shape_test")}
+            "shape_test": sim.get("shape_test"), "sliding_level": sim.get("sliding_level")}
 
 
 def _usable_but_for_sim_check(doc: dict) -> bool:

@@ -1168,6 +1168,9 @@ def _identify_1khz(d):
             st = a.get("simulation_error_shape_test")
             chk += (f"; shape test {'pass' if st['passed'] else 'refused'}, p {st['p_value']:.2g}, lean/material "
                     f"{max(st['lean_over_material']):.2g}" if st and st.get("p_value") is not None else "")
+            sl = a.get("simulation_error_sliding_level")
+            chk += (f"; sliding level {'pass' if sl['passed'] else 'refused'}, {s(100 * sl['log_ratio'], '.2f')} %"
+                    if sl and sl.get("log_ratio") is not None else "")
             row += [f"{a['method']}: {_three(a)}", conv, chk, cover, "yes" if a["usable"] else "no"]
         else:
             row += ["-"] * 5
@@ -1180,7 +1183,7 @@ def _identify_1khz(d):
             f"{_rng([r['seconds'] for r in auto], '.0f', ' s')}"
             + (f" (of it the simulation-error fit {_rng(sim, '.0f', ' s')})" if sim else "")
             + (f", `--method inverse_dynamics` {_rng([r['seconds'] for r in inv], '.1f', ' s')}" if inv else "") + ".")
-    return table(["seed", "default (auto) σ / F_C / m", "converged", "simulation-error fit check, % of F_C; shape test", "95 % interval covers σ / F_C", "usable",
+    return table(["seed", "default (auto) σ / F_C / m", "converged", "simulation-error fit check, % of F_C; shape test; sliding level", "95 % interval covers σ / F_C", "usable",
                   "`--method inverse_dynamics` σ / F_C / m", "usable"], rows) + cost
 
 
@@ -1250,6 +1253,8 @@ def _slow_reason(reason: str) -> str:
         return "refused by the fit check"
     if "simulation-error shape test" in reason:
         return "refused by the shape test"
+    if "sliding level" in reason:
+        return "refused by the sliding level"
     if "not certified" in reason:
         return "not certified"
     return "other"
@@ -1274,7 +1279,7 @@ def _sim_check(x: dict) -> dict | None:
 @block("identify_slow_logs", "identify_fit_check_dahl_1khz_auto.json", "identify_fit_check_dahl_2khz.json",
        command="python benchmarks/identify_fit_check.py --part dahl --rates 1000 (resp. 2000) --seeds 1 --out ..., then --rescore")
 def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
-    rows, tot, usable, good, bad, refused, judged, shaped, shape_judged = [], 0, 0, 0, 0, 0, 0, 0, 0
+    rows, tot, usable, good, bad, refused, judged, shaped, shape_judged, slid, slide_judged = [], 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
     for d in ds:
         for g in d["groups"]:
             logs = g["logs"]
@@ -1291,19 +1296,26 @@ def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
             nshape = sum(not c["passed"] for c in shapes)
             lean = (f"{nshape} of {len(shapes)} (lean/material max {max(max(c['lean_over_material']) for c in shapes):.2g})"
                     if shapes else "-")
+            slides = [c for c in ((x.get("simulation_error") or {}).get("sliding_level") for x in logs if x.get("method") == "simulation_error")
+                      if c and c.get("log_ratio") is not None]
+            nslide = sum(not c["passed"] for c in slides)
+            level = (f"{nslide} of {len(slides)} ({s(100 * min(c['log_ratio'] for c in slides), '.1f')} .. "
+                     f"{s(100 * max(c['log_ratio'] for c in slides), '.1f')} %)" if slides else "-")
             lb = (f"{s(100 * min(c['lower_bound'] for c in checks), '.2f')} .. {s(100 * max(c['lower_bound'] for c in checks), '.2f')}"
                   if checks else "-")
             rng = (lambda key: f"{s(100 * min(x[key] for x in use), '.2f')} .. {s(100 * max(x[key] for x in use), '.2f')} %") if use else (lambda key: "-")
-            rows.append([g["group"], str(len(logs)), lb, f"{nref} of {len(checks)}", lean, str(len(use)), rng("sigma_error"), rng("f_c_error"),
+            rows.append([g["group"], str(len(logs)), lb, f"{nref} of {len(checks)}", lean, level, str(len(use)), rng("sigma_error"), rng("f_c_error"),
                          str(len(ok)), ", ".join(f"{k} {n}" for k, n in sorted(why.items(), key=lambda kv: -kv[1])) or "-"])
             tot, usable, good, bad = tot + len(logs), usable + len(use), good + len(ok), bad + len(use) - len(ok)
             refused, judged = refused + nref, judged + len(checks)
             shaped, shape_judged = shaped + nshape, shape_judged + len(shapes)
-    return (table([head, "logs", "fit check, % of F_C (lower bound: min .. max)", "refused by the fit check", "refused by the shape test", "usable if certified",
+            slid, slide_judged = slid + nslide, slide_judged + len(slides)
+    return (table([head, "logs", "fit check, % of F_C (lower bound: min .. max)", "refused by the fit check", "refused by the shape test",
+                   "refused by the sliding level (pre-rolling F_C over sliding level, log %: min .. max)", "usable if certified",
                    "σ error of the usable", "F_C error of the usable", "usable within σ 3 %, F_C 1 %", "not usable: why"], rows)
             + f"\n\nRefused by the simulation-error fit check: **{refused} of {judged}** fitted by simulation error "
               f"(threshold {100 * max((c['threshold'] for d in ds for g in d['groups'] for c in map(_sim_check, g['logs']) if c), default=0.01):g} % of F_C); "
-              f"by the shape test: **{shaped} of {shape_judged}**. "
+              f"by the shape test: **{shaped} of {shape_judged}**; by the sliding level: **{slid} of {slide_judged}**. "
               f"Usable if certified: **{usable} of {tot}** logs, {good} within the slow-log targets, **{bad} outside them**.")
 
 # ---------------------------------------------------------------------------------------------------

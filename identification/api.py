@@ -510,8 +510,12 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
     raw = prep.raw_force if prep.raw_force is not None else prep.traj.force
     check = sim_fit_check(sres.moments, force_noise(raw, prep.traj.weight), float(sres.params[0]),
                           float(sres.params[1]), prep.quantum_m if prep.quantum_m > 0 else 1e-9) if sres.moments else None
+    from .simfit import sliding_level
+
+    fc_ci = params["f_c"]["ci95"]
+    slide = sliding_level(prep, sres.params, (fc_ci[0], fc_ci[1]) if fc_ci else None) if mask[1] else None
     return {"parameters": params, "start": {JSON_NAMES[n]: float(v) for n, v in zip(PARAM_NAMES, p0)}, "fit_check": check,
-            "shape_test": sres.shape,
+            "shape_test": sres.shape, "sliding_level": slide,
             "fit": {"rms_counts": sres.rms_counts, "iterations": sres.iterations, "converged": sres.converged, "windows": sres.windows,
                     "window_samples": sres.window, "substeps": sres.substeps, "seconds": sres.seconds, "compile_seconds": sres.compile_seconds,
                     "windows_misfit": int(np.sum(sres.window_rms > 1.0))}}
@@ -526,7 +530,8 @@ MASS_AGREEMENT = 0.02
 #: (sigma -50 %) on settle-and-dwell moves stay within its floor and pass every check:
 #: benchmarks/results/identify_fit_check_effects_1khz.json (run with this True).
 CERTIFY_SIMULATION_ERROR = False
-#: whether a refused omitted-shape score test (identification.simfit.shape_test) refuses sigma and F_C
+#: whether a refused omitted-shape score test (identification.simfit.shape_test) or sliding-level check
+#: (identification.simfit.sliding_level) refuses sigma and F_C
 SHAPE_TEST = True
 
 
@@ -569,14 +574,17 @@ def _refuse_friction(entry: dict, why: str, gate: str) -> None:
 def _refuse_by_sim_fit_check(entry: dict, sim: dict) -> None:
     """``method="simulation_error"``: a refused simulation-error fit check marks σ and F_C not
     identified ("model does not explain the log"), whatever the kept verdicts said; so does a
-    refused shape test (:func:`identification.simfit.shape_test`) where :data:`SHAPE_TEST` is on."""
-    from .simfit import fit_check_reason, shape_test_reason
+    refused shape test or sliding level (:func:`identification.simfit.shape_test`, :func:`~identification.simfit.sliding_level`)
+    where :data:`SHAPE_TEST` is on."""
+    from .simfit import fit_check_reason, shape_test_reason, sliding_level_reason
 
     check = sim.get("fit_check")
     if check and not check["passed"]:
         _refuse_friction(entry, fit_check_reason(check), "fit_check")
     elif SHAPE_TEST and sim.get("shape_test") and not sim["shape_test"]["passed"]:
         _refuse_friction(entry, shape_test_reason(sim["shape_test"]), "shape_test")
+    elif SHAPE_TEST and sim.get("sliding_level") and not sim["sliding_level"]["passed"]:
+        _refuse_friction(entry, sliding_level_reason(sim["sliding_level"]), "sliding_level")
 
 
 def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
@@ -593,12 +601,12 @@ def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
         if not e["identified"]:
             cur["reason"] = e["reason"]
             cur["failed_checks"] = ["simulation_error.interval_width"]
-    from .simfit import fit_check_reason, shape_test_reason
+    from .simfit import fit_check_reason, shape_test_reason, sliding_level_reason
 
     entry["method"] = "simulation_error"
     fit = sim.get("fit", {})
     check = sim.get("fit_check")
-    shape = sim.get("shape_test")
+    shape, slide = sim.get("shape_test"), sim.get("sliding_level")
     # the gates in order; the first that fails gives the reason (all are recorded)
     gates = {"consistency": _simulation_inconsistency(entry["inverse_dynamics"]["parameters"], sim["parameters"]),
              # measured (benchmarks/identify_fit_check.py --rates 1000): unconverged fits were usable with sigma
@@ -608,6 +616,7 @@ def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
               "encoder counts over its windows): its values are reported, not certified"),
              "fit_check": None if not check or check["passed"] else fit_check_reason(check),
              "shape_test": None if not SHAPE_TEST or not shape or shape["passed"] else shape_test_reason(shape),
+             "sliding_level": None if not SHAPE_TEST or not slide or slide["passed"] else sliding_level_reason(slide),
              "certified": None if CERTIFY_SIMULATION_ERROR else
              ("simulation-error fits are not certified (identification.api.CERTIFY_SIMULATION_ERROR): its values are reported, "
               "not certified")}

@@ -153,7 +153,7 @@ def test_1khz_log_fitted_by_simulation_error_meets_the_targets(khz_log):
     assert check["passed"] and check["lower_bound"] < 0.1 * check["threshold"], check
     # the shape test: no material lean (the integrator's own lean is ~0.005 in i and lambda)
     assert sim["shape_test"]["passed"] and max(sim["shape_test"]["lean_over_material"]) < 0.5, sim["shape_test"]
-    assert sim["gates"] == {"consistency": True, "converged": True, "fit_check": True, "shape_test": True,
+    assert sim["gates"] == {"consistency": True, "converged": True, "fit_check": True, "shape_test": True, "sliding_level": True,
                             "certified": api.CERTIFY_SIMULATION_ERROR}, sim
     if api.CERTIFY_SIMULATION_ERROR:
         assert ps["sigma"]["identified"] and ps["f_c"]["identified"], (ps["sigma"], ps["f_c"])

@@ -179,3 +179,28 @@ def test_shape_test_has_its_size_under_the_model_and_sees_a_lean():
     big = 100.0 * Cp
     out = shape_test(r + 0.1 * big[:, :, 0], big, V1 * 1e4, s, sigma=8e6, mass=1.8)
     assert out["p_value"] < 1e-10 and out["passed"], out
+
+
+def test_sliding_level_measures_the_level_where_the_stage_slides():
+    """simfit.sliding_level on a synthetic prepared log: force = m a + b v + s F_slide + offset +
+    noise on sliding samples (branch 8 F_C/sigma past its reversal), pre-rolling samples left out;
+    the level is recovered within its standard error, a simulation-error F_C equal to it passes
+    and one 18 % above it (a LuGre law's static level) is refused."""
+    from types import SimpleNamespace
+
+    from identification.simfit import sliding_level
+
+    rng = np.random.default_rng(23)
+    n = 4000
+    sigma, f_c, m, b, off = 8e6, 0.62, 1.8, 2.0, 0.01
+    v = np.sin(np.linspace(0, 40 * math.pi, n)) * 0.05
+    a = np.gradient(v) * 1000.0
+    disp = np.abs(v) * 1e-4 * rng.uniform(0, 1, n)  # about half beyond 8 F_C/sigma = 0.62 um
+    slide = disp > 8 * f_c / sigma
+    u = m * a + b * v + np.where(slide, np.sign(v) * f_c, np.sign(v) * 0.3) + off + rng.normal(scale=0.01, size=n)
+    traj = SimpleNamespace(velocity=v, acceleration=a, force=u, weight=np.ones(n), disp=disp)
+    prep = SimpleNamespace(traj=traj, blocks=np.repeat(np.arange(20), n // 20))
+    ok = sliding_level(prep, np.array([sigma, f_c, m, b, off]), (0.99 * f_c, 1.01 * f_c))
+    assert ok["passed"] and abs(ok["f_c_sliding_N"] / f_c - 1) < 4 * ok["f_c_sliding_se_N"] / f_c + 1e-3, ok
+    high = sliding_level(prep, np.array([sigma, 1.18 * f_c, m, b, off]), (0.99 * 1.18 * f_c, 1.01 * 1.18 * f_c))
+    assert not high["passed"] and high["log_ratio"] == pytest.approx(math.log(1.18 * f_c / high["f_c_sliding_N"])), high
