@@ -523,13 +523,13 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
 
 #: the simulation-error mass may differ from the inverse dynamics' by its combined 3-sigma plus this (log ratio)
 MASS_AGREEMENT = 0.02
-#: whether a converged, consistent simulation-error fit of a rate-limited log that passes its fit check
-#: (identification.simfit.fit_check) makes a usable nominal.  False: the fit check separates the correct
-#: model's 1-2 kHz logs (it refuses 6 of 24, all false minima the other gates refuse too, none of the 9
-#: otherwise usable) and refuses 4 of 6 wrong-law 20-move 1 kHz logs, but LuGre (F_C +18 %) and Maxwell-slip
-#: (sigma -50 %) on settle-and-dwell moves stay within its floor and pass every check:
-#: benchmarks/results/identify_fit_check_effects_1khz.json (run with this True).
-CERTIFY_SIMULATION_ERROR = False
+#: whether a converged, consistent simulation-error fit of a rate-limited log that passes its fit check,
+#: shape test and sliding-level check (identification.simfit.fit_check, shape_test, sliding_level) makes
+#: a usable nominal.  True by measurement (benchmarks/identify_fit_check.py --rates 1000 / 2000 and its
+#: 1 kHz wrong-law effects): the 6 wrong-law 20-move 1 kHz logs are refused (Maxwell-slip on
+#: settle-and-dwell moves by the shape test, LuGre there by the sliding level), and the correct-model
+#: 1-2 kHz logs usable are all within sigma 3 %, F_C 1 % (results/identify_fit_check_*.json).
+CERTIFY_SIMULATION_ERROR = True
 #: whether a refused omitted-shape score test (identification.simfit.shape_test) or sliding-level check
 #: (identification.simfit.sliding_level) refuses sigma and F_C
 SHAPE_TEST = True

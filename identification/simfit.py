@@ -656,54 +656,69 @@ SHAPE_TEST_MATERIAL = (0.2, 0.02, 0.2)
 #: a sample slides for the sliding-level check where its branch has run this many F̂_C/σ̂ from its
 #: reversal (Dahl's force is then within 2e^{-8} ≈ 0.07 % of the Coulomb level)
 SLIDING_DISPLACEMENT = 8.0
-#: the sliding level may differ from the simulation-error F_C by 3 standard errors plus this (log ratio)
+#: the sliding level may differ from the simulation-error F_C by 3 standard errors plus this (log ratio) ...
 SLIDING_LEVEL_TOL = 0.05
+#: ... and the sliding force may fall with the velocity (a negative viscous slope) by 3 standard errors
+#: plus this fraction of F_C over the sliding samples' rms velocity
+SLIDING_FALL_TOL = 0.02
 
 
 def sliding_level(prep: Prepared, params: np.ndarray, f_c_ci95: tuple[float, float] | None) -> dict:
-    r"""The Coulomb level where the stage slides, against the simulation-error fit's F_C (JSON
+    r"""The friction where the stage slides, against the simulation-error fit's F_C (JSON
     ``simulation_error.sliding_level``).
 
     The simulation-error windows never slide (:func:`choose_windows`): their F_C is the level the
     pre-rolling branches saturate at.  Where the stage slides (its branch ``SLIDING_DISPLACEMENT``
-    F̂_C/σ̂ past a reversal) Dahl's force is ±F_C, and the inverse dynamic model needs no pre-rolling
-    resonance there: $Z[u] - \hat m\ddot x - \hat b\dot x = s F_C^{slide} + c$ ($s = \mathrm{sgn}\,\dot x$, c an
-    offset), least squares, its standard error cluster-robust by moves.  A law whose static level
-    exceeds its sliding one (Stribeck, LuGre) makes the two differ; Dahl's law has one level.
-    Refused where $|\ln(F_C/F_C^{slide})|$ exceeds 3 combined standard errors plus
-    :data:`SLIDING_LEVEL_TOL`."""
+    F̂_C/σ̂ past a reversal) Dahl's force is $sF_C + b\dot x$ and the inverse dynamic model needs no
+    pre-rolling resonance there: $Z[u] - \hat m\ddot x = s F_C^{slide} + b^{slide}\dot x + c$ ($s = \mathrm{sgn}\,\dot x$,
+    c an offset), least squares, standard errors cluster-robust by moves.  Dahl's law has one level
+    and a viscous term that does not feed energy in; a law whose force falls with the velocity
+    (Stribeck, LuGre: a static level above the sliding one) shows as a negative slope $b^{slide}$,
+    or as a level away from the pre-rolling one.  Refused where $|\ln(F_C/F_C^{slide})|$ exceeds 3
+    combined standard errors plus :data:`SLIDING_LEVEL_TOL`, or where $-b^{slide}$ exceeds 3 standard
+    errors plus :data:`SLIDING_FALL_TOL` F̂_C over the sliding samples' rms velocity."""
     from .intervals import sandwich_cov
 
     t = prep.traj
-    sigma, f_c, m, b = (float(v) for v in params[:4])
-    b = b if b == b else 0.0
+    sigma, f_c, m = (float(v) for v in params[:3])
     v, a, u, w = (np.asarray(x, np.float64) for x in (t.velocity, t.acceleration, t.force, t.weight))
     sl = (w > 0) & (np.abs(np.asarray(t.disp)) > SLIDING_DISPLACEMENT * abs(f_c) / max(abs(sigma), 1e-300)) & (v != 0)
-    out: dict[str, Any] = {"method": ("Coulomb level of the sliding samples (inverse dynamics at the simulation-error mass and "
-                                      "viscous term) against the pre-rolling windows' F_C"), "samples": int(sl.sum()),
-                           "tolerance": SLIDING_LEVEL_TOL}
+    out: dict[str, Any] = {"method": ("Coulomb level and viscous slope of the sliding samples (inverse dynamics at the "
+                                      "simulation-error mass) against the pre-rolling windows' F_C"), "samples": int(sl.sum()),
+                           "tolerance": SLIDING_LEVEL_TOL, "fall_tolerance": SLIDING_FALL_TOL}
     blocks = prep.blocks[sl] if prep.blocks is not None else np.zeros(int(sl.sum()), np.int64)
     if sl.sum() < 20 or np.unique(blocks).size < 3 or not f_c_ci95 or min(f_c_ci95) <= 0:
         out.update(passed=True, verdict="too few sliding samples to compare")
         return out
-    X = np.stack([np.sign(v[sl]), np.ones(int(sl.sum()))], axis=1)
-    y = u[sl] - m * a[sl] - b * v[sl]
+    X = np.stack([np.sign(v[sl]), v[sl], np.ones(int(sl.sum()))], axis=1)
+    y = u[sl] - m * a[sl]
     coef = np.linalg.lstsq(X, y, rcond=None)[0]
     cov, _ = sandwich_cov(X, y - X @ coef, blocks)
-    f_slide = float(coef[0])
+    f_slide, b_slide = float(coef[0]), float(coef[1])
+    se_f, se_b = (math.sqrt(max(cov[i, i], 0.0)) for i in (0, 1))
+    v_rms = float(np.sqrt(np.mean(v[sl] ** 2)))
+    out.update(f_c_sliding_N=f_slide, f_c_sliding_se_N=se_f, viscous_sliding_Ns_per_m=b_slide, viscous_sliding_se_Ns_per_m=se_b,
+               sliding_velocity_rms_m_per_s=v_rms, f_c_prerolling_N=f_c)
     if not f_slide > 0:
-        out.update(passed=True, verdict="no positive sliding level", f_c_sliding_N=f_slide)
+        out.update(passed=True, verdict="no positive sliding level")
         return out
-    sd = math.hypot(math.sqrt(max(cov[0, 0], 0.0)) / f_slide, 0.5 * math.log(f_c_ci95[1] / f_c_ci95[0]) / 1.96)
+    sd = math.hypot(se_f / f_slide, 0.5 * math.log(f_c_ci95[1] / f_c_ci95[0]) / 1.96)
     gap = math.log(f_c / f_slide)
-    refuse = bool(abs(gap) > 3.0 * sd + SLIDING_LEVEL_TOL)
-    out.update(f_c_sliding_N=f_slide, f_c_sliding_se_N=float(math.sqrt(max(cov[0, 0], 0.0))), f_c_prerolling_N=f_c,
-               log_ratio=gap, sd=sd, passed=not refuse, verdict="model does not explain the log" if refuse else "pass")
+    fall = -b_slide * v_rms / f_c  # the force's fall over the rms sliding velocity, relative to F_C
+    level_off = bool(abs(gap) > 3.0 * sd + SLIDING_LEVEL_TOL)
+    falling = bool(fall > 3.0 * se_b * v_rms / f_c + SLIDING_FALL_TOL)
+    out.update(log_ratio=gap, sd=sd, fall_rel_f_c=fall, fall_se_rel_f_c=se_b * v_rms / f_c, level_off=level_off, falling=falling,
+               passed=not (level_off or falling), verdict="model does not explain the log" if (level_off or falling) else "pass")
     return out
 
 
 def sliding_level_reason(check: dict) -> str:
     """The one-line reason σ and F_C are not identified when :func:`sliding_level` refuses."""
+    if check.get("falling"):
+        return (f"model does not explain the log (sliding level: the sliding force falls with the velocity, slope "
+                f"{check['viscous_sliding_Ns_per_m']:.3g} N*s/m, {check['fall_rel_f_c']:.1%} of F_C over the rms sliding velocity "
+                f"{check['sliding_velocity_rms_m_per_s']:.3g} m/s; Dahl's law has one level: a static level above the sliding one "
+                "(Stribeck, LuGre)?)")
     more = "above" if check["log_ratio"] > 0 else "below"
     return (f"model does not explain the log (sliding level: the pre-rolling branches saturate at F_C {check['f_c_prerolling_N']:.4g} N, "
             f"{abs(math.expm1(check['log_ratio'])):.1%} {more} the {check['f_c_sliding_N']:.4g} N where the stage slides; Dahl's law "

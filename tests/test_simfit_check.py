@@ -184,8 +184,9 @@ def test_shape_test_has_its_size_under_the_model_and_sees_a_lean():
 def test_sliding_level_measures_the_level_where_the_stage_slides():
     """simfit.sliding_level on a synthetic prepared log: force = m a + b v + s F_slide + offset +
     noise on sliding samples (branch 8 F_C/sigma past its reversal), pre-rolling samples left out;
-    the level is recovered within its standard error, a simulation-error F_C equal to it passes
-    and one 18 % above it (a LuGre law's static level) is refused."""
+    the level and viscous slope are recovered within their standard errors, a simulation-error F_C
+    equal to the level passes, one 18 % above it (a LuGre law's static level) is refused, and so is
+    a Stribeck sliding force that falls with the velocity."""
     from types import SimpleNamespace
 
     from identification.simfit import sliding_level
@@ -202,5 +203,12 @@ def test_sliding_level_measures_the_level_where_the_stage_slides():
     prep = SimpleNamespace(traj=traj, blocks=np.repeat(np.arange(20), n // 20))
     ok = sliding_level(prep, np.array([sigma, f_c, m, b, off]), (0.99 * f_c, 1.01 * f_c))
     assert ok["passed"] and abs(ok["f_c_sliding_N"] / f_c - 1) < 4 * ok["f_c_sliding_se_N"] / f_c + 1e-3, ok
+    assert ok["viscous_sliding_Ns_per_m"] == pytest.approx(b, abs=4 * ok["viscous_sliding_se_Ns_per_m"] + 1e-3), ok
     high = sliding_level(prep, np.array([sigma, 1.18 * f_c, m, b, off]), (0.99 * 1.18 * f_c, 1.01 * 1.18 * f_c))
-    assert not high["passed"] and high["log_ratio"] == pytest.approx(math.log(1.18 * f_c / high["f_c_sliding_N"])), high
+    assert not high["passed"] and high["level_off"] and high["log_ratio"] == pytest.approx(math.log(1.18 * f_c / high["f_c_sliding_N"])), high
+    # a Stribeck sliding force (F_S = 1.2 F_C, v_s 20 mm/s: falling over the sliding velocities) at the same mean level
+    g = f_c + 0.2 * f_c * np.exp(-(v / 0.02) ** 2)
+    u2 = m * a + np.where(slide, np.sign(v) * g, np.sign(v) * 0.3) + off + rng.normal(scale=0.01, size=n)
+    prep2 = SimpleNamespace(traj=SimpleNamespace(velocity=v, acceleration=a, force=u2, weight=np.ones(n), disp=disp), blocks=prep.blocks)
+    fall = sliding_level(prep2, np.array([sigma, f_c, m, 0.0, off]), (0.99 * f_c, 1.01 * f_c))
+    assert not fall["passed"] and fall["falling"] and fall["viscous_sliding_Ns_per_m"] < 0, fall
