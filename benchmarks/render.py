@@ -1169,7 +1169,8 @@ def _identify_1khz(d):
             chk += (f"; shape test {'pass' if st['passed'] else 'refused'}, p {st['p_value']:.2g}, lean/material "
                     f"{max(st['lean_over_material']):.2g}" if st and st.get("p_value") is not None else "")
             sl = a.get("simulation_error_sliding_level")
-            chk += (f"; sliding level {'pass' if sl['passed'] else 'refused'}, {s(100 * sl['log_ratio'], '.2f')} %"
+            chk += (f"; sliding level {'pass' if sl['passed'] else 'refused'}, {s(100 * sl['log_ratio'], '.2f')} %, fall "
+                    f"{s(100 * sl['fall_rel_f_c'], '.2f')} %"
                     if sl and sl.get("log_ratio") is not None else "")
             row += [f"{a['method']}: {_three(a)}", conv, chk, cover, "yes" if a["usable"] else "no"]
         else:
@@ -1299,8 +1300,9 @@ def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
             slides = [c for c in ((x.get("simulation_error") or {}).get("sliding_level") for x in logs if x.get("method") == "simulation_error")
                       if c and c.get("log_ratio") is not None]
             nslide = sum(not c["passed"] for c in slides)
-            level = (f"{nslide} of {len(slides)} ({s(100 * min(c['log_ratio'] for c in slides), '.1f')} .. "
-                     f"{s(100 * max(c['log_ratio'] for c in slides), '.1f')} %)" if slides else "-")
+            level = (f"{nslide} of {len(slides)} (level {s(100 * min(c['log_ratio'] for c in slides), '.1f')} .. "
+                     f"{s(100 * max(c['log_ratio'] for c in slides), '.1f')} %, fall {s(100 * min(c['fall_rel_f_c'] for c in slides), '.1f')} .. "
+                     f"{s(100 * max(c['fall_rel_f_c'] for c in slides), '.1f')} % of F_C)" if slides else "-")
             lb = (f"{s(100 * min(c['lower_bound'] for c in checks), '.2f')} .. {s(100 * max(c['lower_bound'] for c in checks), '.2f')}"
                   if checks else "-")
             rng = (lambda key: f"{s(100 * min(x[key] for x in use), '.2f')} .. {s(100 * max(x[key] for x in use), '.2f')} %") if use else (lambda key: "-")
@@ -1311,7 +1313,7 @@ def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
             shaped, shape_judged = shaped + nshape, shape_judged + len(shapes)
             slid, slide_judged = slid + nslide, slide_judged + len(slides)
     return (table([head, "logs", "fit check, % of F_C (lower bound: min .. max)", "refused by the fit check", "refused by the shape test",
-                   "refused by the sliding level (pre-rolling F_C over sliding level, log %: min .. max)", "usable if certified",
+                   "refused by the sliding level (pre-rolling F_C over the sliding level, log; fall of the sliding force: min .. max)", "usable if certified",
                    "σ error of the usable", "F_C error of the usable", "usable within σ 3 %, F_C 1 %", "not usable: why"], rows)
             + f"\n\nRefused by the simulation-error fit check: **{refused} of {judged}** fitted by simulation error "
               f"(threshold {100 * max((c['threshold'] for d in ds for g in d['groups'] for c in map(_sim_check, g['logs']) if c), default=0.01):g} % of F_C); "
