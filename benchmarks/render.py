@@ -1278,7 +1278,7 @@ def _sim_check(x: dict) -> dict | None:
 
 
 @block("identify_slow_logs", "identify_fit_check_dahl_1khz_auto.json", "identify_fit_check_dahl_2khz.json",
-       command="python benchmarks/identify_fit_check.py --part dahl --rates 1000 (resp. 2000) --seeds 1 --out ..., then --rescore")
+       command="nice -n 10 python benchmarks/identify_fit_check.py --part dahl --rates 1000 (resp. 2000) --seeds 1 --out ...")
 def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
     rows, tot, usable, good, bad, refused, judged, shaped, shape_judged, slid, slide_judged = [], 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
     for d in ds:
@@ -1324,7 +1324,7 @@ def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
 
 
 @block("identify_slow_wrong_models", "identify_fit_check_effects_1khz.json",
-       command="python benchmarks/identify_fit_check.py --part effects --seeds 1 --effects-rate 1000 --effects-want refuse --effects-moves 20 --out ..., then --rescore")
+       command="nice -n 10 python benchmarks/identify_fit_check.py --part effects --seeds 1 --effects-rate 1000 --effects-want refuse --effects-moves 20 --out ...")
 def _identify_slow_wrong_models(d):
     return _identify_slow_logs(d, head="wrong-model log (0.01 N noise)")
 
