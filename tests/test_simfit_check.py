@@ -105,6 +105,7 @@ def _exact_shape_branch(f0, dx, sigma, f_c, i):
     return s * f_c * (1.0 - (y ** (1.0 - i) + (i - 1.0) * a) ** (1.0 / (1.0 - i)))
 
 
+@pytest.mark.slow  # ~1 s of JIT compile; the default suite has no time to spare
 def test_nested_shape_direction_is_the_shape_exponents_derivative():
     """The score test's shape direction (simfit._DahlNested, kappa = i - 1) is Dahl's law at kappa = 0
     and, to first order, the exact branch of shape exponent i: its derivative in kappa equals a
