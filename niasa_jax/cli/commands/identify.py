@@ -137,6 +137,11 @@ def print_table(label: str, entry: dict, file=None) -> None:
             print(f"  simulation-error shape test: score {st['LM']:.3g} against chi2({st['dof']}) under the noise floor ({z}), "
                   f"p = {st['p_value']:.2g} (refused below {st['alpha']:g}): {'pass' if st['passed'] else 'the model does NOT explain the log'}",
                   file=file)
+        sl = sim.get("sliding_level")
+        if sl and sl.get("log_ratio") is not None:
+            print(f"  simulation-error sliding level: {sl['f_c_sliding_N']:.4g} N where the stage slides against the pre-rolling F_C "
+                  f"{sl['f_c_prerolling_N']:.4g} N (log ratio {sl['log_ratio']:+.2%}), the sliding force's fall with the velocity "
+                  f"{sl['fall_rel_f_c']:+.2%} of F_C: {'pass' if sl['passed'] else 'the model does NOT explain the log'}", file=file)
         if sim.get("disagree"):
             print(f"  the two methods disagree on: {', '.join(sim['disagree'])}", file=file)
 
