@@ -94,3 +94,122 @@ def test_force_noise_is_robust_to_the_controllers_fast_force():
     clean = force_noise(smooth + rng.normal(0.0, 0.01, n), w)
     se = 0.5 * clean["floor_se_N2"] / clean["noise_std_N"]  # the se of s from that of s²
     assert abs(clean["noise_std_N"] - 0.01) < 4 * se, (clean, se)
+
+
+def _exact_shape_branch(f0, dx, sigma, f_c, i):
+    """Dahl's branch for shape exponent i from the separable ODE dy/da = -y^i (y = 1 - sF/F_C,
+    a = sigma |dx| / F_C): y' = (y^(1-i) + (i - 1) a)^(1/(1-i)), written here from the equation."""
+    s = 1.0 if dx > 0 else -1.0
+    y = 1.0 - s * f0 / f_c
+    a = sigma * abs(dx) / f_c
+    return s * f_c * (1.0 - (y ** (1.0 - i) + (i - 1.0) * a) ** (1.0 / (1.0 - i)))
+
+
+@pytest.mark.slow  # ~1 s of JIT compile; the default suite has no time to spare
+def test_nested_shape_direction_is_the_shape_exponents_derivative():
+    """The score test's shape direction (simfit._DahlNested, kappa = i - 1) is Dahl's law at kappa = 0
+    and, to first order, the exact branch of shape exponent i: its derivative in kappa equals a
+    central difference of the closed form in i at i = 1 (reversal from saturation, mid-branch,
+    both directions)."""
+    import jax
+
+    from identification.simfit import _DahlNested, _NestedParams
+    from niasa_jax.models.friction.dahl import dahl_step
+
+    jax.config.update("jax_enable_x64", True)
+    model = _DahlNested()
+    sigma, f_c, h = 8e6, 0.62, 1e-4
+    cases = ((-0.62, 3e-8), (0.2, 5e-8), (0.5, -2e-8), (-0.3, -1e-7))
+    f0s, dxs = (jax.numpy.asarray(v) for v in zip(*cases))
+
+    def nested(k, f0, dx):
+        p = _NestedParams(sigma, f_c, k, 0.0, 0.0)
+        return model.update(p, model.init(p, f0), dx, 1e-6).force
+
+    value, slope = jax.jit(jax.vmap(jax.value_and_grad(nested), in_axes=(None, 0, 0)))(0.0, f0s, dxs)
+    for (f0, dx), v, d in zip(cases, np.asarray(value), np.asarray(slope)):
+        assert v == pytest.approx(float(dahl_step(f0, dx, sigma, f_c)), abs=1e-15)
+        fd = (_exact_shape_branch(f0, dx, sigma, f_c, 1.0 + h) - _exact_shape_branch(f0, dx, sigma, f_c, 1.0 - h)) / (2 * h)
+        assert d == pytest.approx(fd, rel=1e-6, abs=1e-12), (f0, dx)
+
+
+def test_chi2_tail_matches_scipy():
+    """simfit.chi2_tail (a closed-form recurrence) against scipy.stats.chi2.sf."""
+    from scipy import stats
+
+    from identification.simfit import chi2_tail
+
+    for m in (1, 2, 3, 4, 5):
+        for x in (0.01, 0.5, 3.0, 11.3, 40.0, 90.0):
+            assert chi2_tail(x, m) == pytest.approx(stats.chi2.sf(x, m), rel=1e-10, abs=1e-300), (x, m)
+
+
+def test_shape_test_has_its_size_under_the_model_and_sees_a_lean():
+    """simfit.shape_test's score statistic against its chi2(3) under the model: residuals drawn as
+    the fit check's floor says (quantisation plus force noise through each window's force Jacobian,
+    less the window's 3 local states), directions orthogonal to them; over 400 draws the p-values
+    are uniform (the fraction below 0.05 and 0.2 within 3 binomial standard errors); a residual that
+    leans along one direction by a material amount is refused, by an immaterial one not."""
+    from identification.simfit import shape_test
+
+    rng = np.random.default_rng(22)
+    B, G = _problem(rng, J=60, n=9)
+    J, n, _ = B.shape
+    s = 0.3
+    M = _residual_maker(B)
+    Cp = np.einsum("jab,jbk->jak", M, rng.normal(size=(J, n, 3)))
+    V1 = sum((Cp[j].T @ G[j]) @ (Cp[j].T @ G[j]).T for j in range(J))
+    K = 400
+    p = []
+    for _ in range(K):
+        r = np.einsum("jab,jb->ja", M, rng.uniform(-0.5, 0.5, (J, n)) + np.einsum("jab,jb->ja", G, rng.normal(scale=s, size=(J, n))))
+        p.append(shape_test(r, Cp, V1, s, sigma=8e6, mass=1.8)["p_value"])
+    p = np.asarray(p)
+    for level in (0.05, 0.2):
+        assert abs(np.mean(p < level) - level) < 3.0 * math.sqrt(level * (1 - level) / K), (level, np.mean(p < level))
+    # a lean of c along the first direction moves its one-step estimate by -c exactly: refused where it
+    # is material (0.2 beyond 3 standard errors), passed where significant but immaterial (Cp 100x:
+    # its standard error 100x smaller, the lean 0.1)
+    Hi = np.linalg.inv(np.einsum("jak,jal->kl", Cp, Cp))
+    V = np.einsum("jak,jal->kl", Cp, Cp) / 12.0 + s * s * V1
+    se0 = math.sqrt((Hi @ V @ Hi)[0, 0])
+    c = 0.2 + 8.0 * se0
+    out = shape_test(r + c * Cp[:, :, 0], Cp, V1, s, sigma=8e6, mass=1.8)
+    assert not out["passed"] and out["p_value"] < 1e-3 and int(np.argmax(np.abs(out["z"]))) == 0, out
+    assert out["estimate"][0] == pytest.approx(shape_test(r, Cp, V1, s, sigma=8e6, mass=1.8)["estimate"][0] - c, rel=1e-9)
+    big = 100.0 * Cp
+    out = shape_test(r + 0.1 * big[:, :, 0], big, V1 * 1e4, s, sigma=8e6, mass=1.8)
+    assert out["p_value"] < 1e-10 and out["passed"], out
+
+
+def test_sliding_level_measures_the_level_where_the_stage_slides():
+    """simfit.sliding_level on a synthetic prepared log: force = m a + b v + s F_slide + offset +
+    noise on sliding samples (branch 8 F_C/sigma past its reversal), pre-rolling samples left out;
+    the level and viscous slope are recovered within their standard errors, a simulation-error F_C
+    equal to the level passes, one 18 % above it (a LuGre law's static level) is refused, and so is
+    a Stribeck sliding force that falls with the velocity."""
+    from types import SimpleNamespace
+
+    from identification.simfit import sliding_level
+
+    rng = np.random.default_rng(23)
+    n = 4000
+    sigma, f_c, m, b, off = 8e6, 0.62, 1.8, 2.0, 0.01
+    v = np.sin(np.linspace(0, 40 * math.pi, n)) * 0.05
+    a = np.gradient(v) * 1000.0
+    disp = np.abs(v) * 1e-4 * rng.uniform(0, 1, n)  # about half beyond 8 F_C/sigma = 0.62 um
+    slide = disp > 8 * f_c / sigma
+    u = m * a + b * v + np.where(slide, np.sign(v) * f_c, np.sign(v) * 0.3) + off + rng.normal(scale=0.01, size=n)
+    traj = SimpleNamespace(velocity=v, acceleration=a, force=u, weight=np.ones(n), disp=disp)
+    prep = SimpleNamespace(traj=traj, blocks=np.repeat(np.arange(20), n // 20))
+    ok = sliding_level(prep, np.array([sigma, f_c, m, b, off]), (0.99 * f_c, 1.01 * f_c))
+    assert ok["passed"] and abs(ok["f_c_sliding_N"] / f_c - 1) < 4 * ok["f_c_sliding_se_N"] / f_c + 1e-3, ok
+    assert ok["viscous_sliding_Ns_per_m"] == pytest.approx(b, abs=4 * ok["viscous_sliding_se_Ns_per_m"] + 1e-3), ok
+    high = sliding_level(prep, np.array([sigma, 1.18 * f_c, m, b, off]), (0.99 * 1.18 * f_c, 1.01 * 1.18 * f_c))
+    assert not high["passed"] and high["level_off"] and high["log_ratio"] == pytest.approx(math.log(1.18 * f_c / high["f_c_sliding_N"])), high
+    # a Stribeck sliding force (F_S = 1.2 F_C, v_s 20 mm/s: falling over the sliding velocities) at the same mean level
+    g = f_c + 0.2 * f_c * np.exp(-(v / 0.02) ** 2)
+    u2 = m * a + np.where(slide, np.sign(v) * g, np.sign(v) * 0.3) + off + rng.normal(scale=0.01, size=n)
+    prep2 = SimpleNamespace(traj=SimpleNamespace(velocity=v, acceleration=a, force=u2, weight=np.ones(n), disp=disp), blocks=prep.blocks)
+    fall = sliding_level(prep2, np.array([sigma, f_c, m, 0.0, off]), (0.99 * f_c, 1.01 * f_c))
+    assert not fall["passed"] and fall["falling"] and fall["viscous_sliding_Ns_per_m"] < 0, fall
