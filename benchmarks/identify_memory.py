@@ -52,21 +52,22 @@ STAGES = (("identification.api", "load_log", "load (MCAP read)"), ("identificati
           ("identification.report", "log_summary", "log summary"))
 
 
-def _hwm_mb() -> float:
-    """Resident high-water mark of this process [MB] (``VmHWM``)."""
+def _status_mb(field: str) -> float:
+    """A memory field of this process's ``/proc/self/status`` [MB] (``VmHWM``: the resident
+    high-water mark; ``VmRSS``: resident now), NaN where the system has none."""
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmHWM"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
+
+
+def _hwm_mb() -> float:
+    return _status_mb("VmHWM")
 
 
 def _rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
+    return _status_mb("VmRSS")
 
 
 class PeakByStage:

@@ -95,22 +95,17 @@ def controller_values(names: tuple[str, ...], theta: Any) -> dict[str, float]:
 
 
 def lowpass_alpha(f_hz: Any, ts: float = TS) -> Any:
-    """y_k = y_{k−1} + α(u_k − y_{k−1}), α = 1 − e^{−2π f T_s} (works on NumPy and JAX numbers)."""
-    import jax.numpy as jnp
+    """y_k = y_{k−1} + α(u_k − y_{k−1}): the engine's α (:func:`niasa_jax.models.shaping.lowpass_alpha`) at this loop's T_s."""
+    from niasa_jax.models import shaping
 
-    return 1.0 - jnp.exp(-2.0 * jnp.pi * f_hz * ts)
+    return shaping.lowpass_alpha(f_hz, ts)
 
 
 def notch_coefficients(f: Any, zz: Any, zp: Any, ts: float = TS) -> tuple[Any, Any]:
-    """(b [3], a [a1, a2]) of the bilinear transform of (s² + 2ζ_z ω s + ω²)/(s² + 2ζ_p ω s + ω²), prewarped at ω."""
-    import jax.numpy as jnp
+    """(b [3], a [a1, a2]) of the engine's prewarped bilinear notch (:func:`niasa_jax.models.shaping.notch_coefficients`)."""
+    from niasa_jax.models import shaping
 
-    w = 2.0 * jnp.pi * f
-    k = w / jnp.tan(w * ts / 2.0)
-    a0 = k * k + 2.0 * zp * w * k + w * w
-    b = jnp.stack([k * k + 2.0 * zz * w * k + w * w, 2.0 * (w * w - k * k), k * k - 2.0 * zz * w * k + w * w]) / a0
-    a = jnp.stack([2.0 * (w * w - k * k), k * k - 2.0 * zp * w * k + w * w]) / a0
-    return b, a
+    return shaping.notch_coefficients(f, zz, zp, ts)
 
 
 def build(lay: Layout, trials: int, n_steps: int, tol: float, *, segment: int = 48, metric: str = "carry",
