@@ -60,14 +60,20 @@ def lowpass_alpha(frequency_hz: Any, servo_period: Any) -> Any:
     return 1.0 - jnp.exp(-2.0 * jnp.pi * frequency_hz * servo_period)
 
 
+def _notch_terms(w: Any, k: Any, zeta_zero: Any, zeta_pole: Any) -> tuple[tuple[Any, Any, Any], tuple[Any, Any], Any]:
+    """The bilinear notch's numerator terms (b0, b1, b2), denominator terms (a1, a2) and a0, before
+    the division by a0; ω [rad/s], k = ω / tan(ω T_s / 2) (prewarping).  Plain arithmetic, so the
+    traced filter and the host-float :func:`transfer` share it."""
+    return ((k * k + 2.0 * zeta_zero * w * k + w * w, 2.0 * (w * w - k * k), k * k - 2.0 * zeta_zero * w * k + w * w),
+            (2.0 * (w * w - k * k), k * k - 2.0 * zeta_pole * w * k + w * w), k * k + 2.0 * zeta_pole * w * k + w * w)
+
+
 def notch_coefficients(frequency_hz: Any, zeta_zero: Any, zeta_pole: Any, servo_period: Any) -> tuple[Any, Any]:
     """(b [3], a [a1, a2]) of the prewarped bilinear notch (module docstring)."""
     w = 2.0 * jnp.pi * frequency_hz
     k = w / jnp.tan(w * servo_period / 2.0)
-    a0 = k * k + 2.0 * zeta_pole * w * k + w * w
-    b = jnp.stack([k * k + 2.0 * zeta_zero * w * k + w * w, 2.0 * (w * w - k * k), k * k - 2.0 * zeta_zero * w * k + w * w]) / a0
-    a = jnp.stack([2.0 * (w * w - k * k), k * k - 2.0 * zeta_pole * w * k + w * w]) / a0
-    return b, a
+    nb, na, a0 = _notch_terms(w, k, zeta_zero, zeta_pole)
+    return jnp.stack(nb) / a0, jnp.stack(na) / a0
 
 
 def shaping_params(servo_period: Any, *, lowpass_hz: Any, notch_hz: Any, notch_zeta_zero: Any, notch_zeta_pole: Any,
@@ -127,11 +133,8 @@ def transfer(config: ShapingConfig, *, servo_period: float, lowpass_hz: float, n
     if config.notch:
         w = 2.0 * math.pi * notch_hz
         k = w / math.tan(w * servo_period / 2.0)
-        a0 = k * k + 2.0 * notch_zeta_pole * w * k + w * w
-        nb = [(k * k + 2.0 * notch_zeta_zero * w * k + w * w) / a0, 2.0 * (w * w - k * k) / a0,
-              (k * k - 2.0 * notch_zeta_zero * w * k + w * w) / a0]
-        na = [1.0, 2.0 * (w * w - k * k) / a0, (k * k - 2.0 * notch_zeta_pole * w * k + w * w) / a0]
-        b, a = np.convolve(b, nb), np.convolve(a, na)
+        num, den, a0 = _notch_terms(w, k, notch_zeta_zero, notch_zeta_pole)
+        b, a = np.convolve(b, [x / a0 for x in num]), np.convolve(a, [1.0] + [x / a0 for x in den])
     if not (config.lowpass or config.notch):
         return None
     return tuple(b.tolist()), tuple(a.tolist())
