@@ -565,9 +565,6 @@ MASS_AGREEMENT = 0.02
 #: settle-and-dwell moves by the shape test, LuGre there by the sliding level), and the correct-model
 #: 1-2 kHz logs usable are all within sigma 3 %, F_C 1 % (results/identify_fit_check_*.json).
 CERTIFY_SIMULATION_ERROR = True
-#: whether a refused omitted-shape score test (identification.simfit.shape_test) or sliding-level check
-#: (identification.simfit.sliding_level) refuses sigma and F_C
-SHAPE_TEST = True
 
 
 def _simulation_inconsistency(inv: dict, sim: dict) -> str | None:
@@ -606,20 +603,26 @@ def _refuse_friction(entry: dict, why: str, gate: str) -> None:
             cur["failed_checks"] = list(cur.get("failed_checks", [])) + [f"simulation_error.{gate}"]
 
 
-def _refuse_by_sim_fit_check(entry: dict, sim: dict) -> None:
-    """``method="simulation_error"``: a refused simulation-error fit check marks σ and F_C not
-    identified ("model does not explain the log"), whatever the kept verdicts said; so does a
-    refused shape test or sliding level (:func:`identification.simfit.shape_test`, :func:`~identification.simfit.sliding_level`)
-    where :data:`SHAPE_TEST` is on."""
+def _model_gates(sim: dict) -> dict[str, str | None]:
+    """The simulation-error fit's model checks in order — its fit check, the omitted-shape score
+    test and the sliding level (:mod:`identification.simfit`) — each's refusal reason, or None where
+    it passed or was not computed."""
     from .simfit import fit_check_reason, shape_test_reason, sliding_level_reason
 
-    check = sim.get("fit_check")
-    if check and not check["passed"]:
-        _refuse_friction(entry, fit_check_reason(check), "fit_check")
-    elif SHAPE_TEST and sim.get("shape_test") and not sim["shape_test"]["passed"]:
-        _refuse_friction(entry, shape_test_reason(sim["shape_test"]), "shape_test")
-    elif SHAPE_TEST and sim.get("sliding_level") and not sim["sliding_level"]["passed"]:
-        _refuse_friction(entry, sliding_level_reason(sim["sliding_level"]), "sliding_level")
+    out: dict[str, str | None] = {}
+    for gate, reason in (("fit_check", fit_check_reason), ("shape_test", shape_test_reason), ("sliding_level", sliding_level_reason)):
+        check = sim.get(gate)
+        out[gate] = None if not check or check["passed"] else reason(check)
+    return out
+
+
+def _refuse_by_sim_fit_check(entry: dict, sim: dict) -> None:
+    """``method="simulation_error"``: the first refused model check of the simulation-error fit
+    (:func:`_model_gates`) marks σ and F_C not identified ("model does not explain the log"),
+    whatever the kept verdicts said."""
+    failed, why = next(((k, v) for k, v in _model_gates(sim).items() if v is not None), (None, None))
+    if why:
+        _refuse_friction(entry, why, failed)
 
 
 def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
@@ -636,12 +639,8 @@ def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
         if not e["identified"]:
             cur["reason"] = e["reason"]
             cur["failed_checks"] = ["simulation_error.interval_width"]
-    from .simfit import fit_check_reason, shape_test_reason, sliding_level_reason
-
     entry["method"] = "simulation_error"
     fit = sim.get("fit", {})
-    check = sim.get("fit_check")
-    shape, slide = sim.get("shape_test"), sim.get("sliding_level")
     # the gates in order; the first that fails gives the reason (all are recorded)
     gates = {"consistency": _simulation_inconsistency(entry["inverse_dynamics"]["parameters"], sim["parameters"]),
              # measured (benchmarks/identify_fit_check.py --rates 1000): unconverged fits were usable with sigma
@@ -649,9 +648,7 @@ def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
              "converged": None if fit.get("converged", True) else
              (f"the fit stopped at its {fit.get('iterations')} iterations without converging (rms {fit.get('rms_counts', math.nan):.3g} "
               "encoder counts over its windows): its values are reported, not certified"),
-             "fit_check": None if not check or check["passed"] else fit_check_reason(check),
-             "shape_test": None if not SHAPE_TEST or not shape or shape["passed"] else shape_test_reason(shape),
-             "sliding_level": None if not SHAPE_TEST or not slide or slide["passed"] else sliding_level_reason(slide),
+             **_model_gates(sim),
              "certified": None if CERTIFY_SIMULATION_ERROR else
              ("simulation-error fits are not certified (identification.api.CERTIFY_SIMULATION_ERROR): its values are reported, "
               "not certified")}
