@@ -687,8 +687,8 @@ def sliding_level(prep: Prepared, params: np.ndarray, f_c_ci95: tuple[float, flo
                                       "simulation-error mass) against the pre-rolling windows' F_C"), "samples": int(sl.sum()),
                            "tolerance": SLIDING_LEVEL_TOL, "fall_tolerance": SLIDING_FALL_TOL}
     blocks = prep.blocks[sl] if prep.blocks is not None else np.zeros(int(sl.sum()), np.int64)
-    if sl.sum() < 20 or np.unique(blocks).size < 3 or not f_c_ci95 or min(f_c_ci95) <= 0:
-        out.update(passed=True, verdict="too few sliding samples to compare")
+    if sl.sum() < 20 or np.unique(blocks).size < 3 or not f_c_ci95 or min(f_c_ci95) <= 0 or not f_c > 0:
+        out.update(passed=True, verdict="too few sliding samples to compare" if f_c > 0 else "no positive F_C to compare")
         return out
     X = np.stack([np.sign(v[sl]), v[sl], np.ones(int(sl.sum()))], axis=1)
     y = u[sl] - m * a[sl]
