@@ -295,7 +295,7 @@ def windowed_normal_equations(theta: jax.Array, traj: Trajectory, natural: Calla
             z = jax.tree.map(lambda a, da: a + da @ (f - fric), zs, dzs)
             pf = params_of(f)
             fh = model.force(pf, model.update(pf, z, d, 1.0))  # (window + 2,): the halo around the window
-            inner = fh[1:-1] + c_avg * (fh[2:] - 2.0 * fh[1:-1] + fh[:-2])
+            inner = smooth_average(fh, c_avg)[1:-1]  # the window's samples, each averaged with its neighbours
             return jnp.where((idx == 0) | (idx == n - 1), fh[1:-1], inner)
 
         D, fr = jax.jacfwd(lambda f: (avg(f),) * 2, has_aux=True)(fric)  # (window, K), (window,)
