@@ -676,7 +676,9 @@ def sliding_level(prep: Prepared, params: np.ndarray, f_c_ci95: tuple[float, flo
     (Stribeck, LuGre: a static level above the sliding one) shows as a negative slope $b^{slide}$,
     or as a level away from the pre-rolling one.  Refused where $|\ln(F_C/F_C^{slide})|$ exceeds 3
     combined standard errors plus :data:`SLIDING_LEVEL_TOL`, or where $-b^{slide}$ exceeds 3 standard
-    errors plus :data:`SLIDING_FALL_TOL` F̂_C over the sliding samples' rms velocity."""
+    errors plus :data:`SLIDING_FALL_TOL` F̂_C over the sliding samples' rms velocity, and where the
+    sliding level is not positive by 3 standard errors (``no_level``): Dahl's sliding force is
+    $sF_C$ with $F_C > 0$, and without a level there is nothing to hold the pre-rolling F_C against."""
     from .intervals import sandwich_cov
 
     t = prep.traj
@@ -699,8 +701,8 @@ def sliding_level(prep: Prepared, params: np.ndarray, f_c_ci95: tuple[float, flo
     v_rms = float(np.sqrt(np.mean(v[sl] ** 2)))
     out.update(f_c_sliding_N=f_slide, f_c_sliding_se_N=se_f, viscous_sliding_Ns_per_m=b_slide, viscous_sliding_se_Ns_per_m=se_b,
                sliding_velocity_rms_m_per_s=v_rms, f_c_prerolling_N=f_c)
-    if not f_slide > 0:
-        out.update(passed=True, verdict="no positive sliding level")
+    if not f_slide - 3.0 * se_f > 0:  # no Coulomb level where the stage slides: nothing vouches for the pre-rolling F_C
+        out.update(no_level=True, passed=False, verdict="model does not explain the log")
         return out
     sd = math.hypot(se_f / f_slide, 0.5 * math.log(f_c_ci95[1] / f_c_ci95[0]) / 1.96)
     gap = math.log(f_c / f_slide)
@@ -714,6 +716,10 @@ def sliding_level(prep: Prepared, params: np.ndarray, f_c_ci95: tuple[float, flo
 
 def sliding_level_reason(check: dict) -> str:
     """The one-line reason σ and F_C are not identified when :func:`sliding_level` refuses."""
+    if check.get("no_level"):
+        return (f"model does not explain the log (sliding level: where the stage slides ({check['samples']} samples) its Coulomb level "
+                f"{check['f_c_sliding_N']:.3g} N, standard error {check['f_c_sliding_se_N']:.2g} N, is not positive by 3 standard "
+                f"errors: no sliding friction to hold the pre-rolling F_C {check['f_c_prerolling_N']:.4g} N against)")
     if check.get("falling"):
         return (f"model does not explain the log (sliding level: the sliding force falls with the velocity, slope "
                 f"{check['viscous_sliding_Ns_per_m']:.3g} N*s/m, {check['fall_rel_f_c']:.1%} of F_C over the rms sliding velocity "

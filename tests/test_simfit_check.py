@@ -213,3 +213,32 @@ def test_sliding_level_measures_the_level_where_the_stage_slides():
     prep2 = SimpleNamespace(traj=SimpleNamespace(velocity=v, acceleration=a, force=u2, weight=np.ones(n), disp=disp), blocks=prep.blocks)
     fall = sliding_level(prep2, np.array([sigma, f_c, m, 0.0, off]), (0.99 * f_c, 1.01 * f_c))
     assert not fall["passed"] and fall["falling"] and fall["viscous_sliding_Ns_per_m"] < 0, fall
+
+
+def test_sliding_level_refuses_where_the_stage_slides_without_a_level():
+    """simfit.sliding_level where the sliding samples carry no Coulomb level (their friction 0, or
+    -0.05 N, a force that pushes the stage along: no law of the four): the level's least-squares
+    estimate is near that value (within 4 of its standard errors), not positive by 3 of them, so
+    the check refuses with a one-line reason that names the missing level; the same samples at
+    +0.62 N pass (the companion test's case)."""
+    from types import SimpleNamespace
+
+    from identification.simfit import sliding_level, sliding_level_reason
+
+    rng = np.random.default_rng(24)
+    n = 4000
+    sigma, f_c, m, off = 8e6, 0.62, 1.8, 0.01
+    v = np.sin(np.linspace(0, 40 * math.pi, n)) * 0.05
+    a = np.gradient(v) * 1000.0
+    disp = np.abs(v) * 1e-4 * rng.uniform(0, 1, n)
+    slide = disp > 8 * f_c / sigma
+    blocks = np.repeat(np.arange(20), n // 20)
+    for level, passes in ((0.0, False), (-0.05, False), (f_c, True)):
+        u = m * a + np.where(slide, np.sign(v) * level, np.sign(v) * 0.3) + off + rng.normal(scale=0.01, size=n)
+        prep = SimpleNamespace(traj=SimpleNamespace(velocity=v, acceleration=a, force=u, weight=np.ones(n), disp=disp), blocks=blocks)
+        out = sliding_level(prep, np.array([sigma, f_c, m, 0.0, off]), (0.99 * f_c, 1.01 * f_c))
+        assert out["samples"] == int(slide.sum()) and abs(out["f_c_sliding_N"] - level) < 4 * out["f_c_sliding_se_N"] + 1e-4, (level, out)
+        assert out["passed"] is passes and bool(out.get("no_level")) is not passes, (level, out)
+        if not passes:
+            why = sliding_level_reason(out)
+            assert "\n" not in why and "is not positive" in why and f"{out['f_c_sliding_N']:.3g} N" in why, why
