@@ -11,7 +11,8 @@ each fitted with ``identification.identify``'s defaults:
   (1 µm .. 5 mm, 10 %-off feedforward mass) and settle-and-dwell moves (1–5 mm), short (8 moves)
   and long (20 moves) logs, ``--seeds`` seeds each (8 kHz), one seed at 4 and 2 kHz.
 * **Wrong model or real-machine effects** (issue 21 item 3; 0.01 N force noise, 8 moves, µm and
-  settle-and-dwell moves): Dahl shape i = 2, LuGre, Maxwell-slip; asymmetric Coulomb levels
+  settle-and-dwell moves): Dahl shape i = 2, LuGre (F_S/F_C 1.2, σ₁ 300 N·s/m; and with no
+  Stribeck fall, F_S = F_C: σ₁'s pre-sliding damping its only difference from Dahl's law), Maxwell-slip; asymmetric Coulomb levels
   (F_C− 10 % and 43 % above F_C+, like the real device's 14 / 20 kN); a Stribeck level (F_S/F_C
   1.1 and 1.5, v_s 1 mm/s); lost motion (5 encoder counts and 1 µm of backlash in a stiff contact,
   encoder on the motor); a compliant transmission (0.6 kg motor, 1.2 kg load, 50 N/µm: 1.9 kHz,
@@ -83,6 +84,7 @@ STIFF_CONTACT = dict(transmission_stiffness=1e9, transmission_damping=300.0, mot
 EFFECTS = [
     ("Dahl shape i = 2", dict(shape=2.0), "refuse"),
     ("LuGre", dict(friction="lugre"), "refuse"),
+    ("LuGre, no Stribeck fall (F_S = F_C)", dict(friction="lugre", lugre_stribeck_ratio=1.0), "refuse"),
     ("Maxwell-slip, 8 elements", dict(friction="maxwell_slip"), "refuse"),
     ("asymmetric Coulomb, F_C- = 1.1 F_C+", dict(f_c_negative=0.682), "either"),
     ("asymmetric Coulomb, F_C- = 1.43 F_C+", dict(f_c_negative=0.886), "either"),
@@ -97,15 +99,17 @@ EFFECTS = [
 ]
 
 
-def effect_groups(seeds: int, rate: float = 8000.0, want_only: str | None = None, moves: int = 8) -> list[tuple[str, str, list[L.LogSpec]]]:
+def effect_groups(seeds: int, rate: float = 8000.0, want_only: str | None = None, moves: int = 8,
+                  match: str | None = None) -> list[tuple[str, str, list[L.LogSpec]]]:
     """The effects' logs at servo rate ``rate`` (PID gains as the Dahl part's); ``want_only``:
-    only the effects of that verdict ("refuse": the wrong friction laws)."""
+    only the effects of that verdict ("refuse": the wrong friction laws); ``match``: only those
+    whose name contains it."""
     out = []
     base = dict(substeps=32, sigma=8e6, f_c=0.62, mass=1.8, force_noise_std=0.01)
     if rate != 8000.0:
         base.update(servo_rate=rate, **gains(rate))
     for name, kw, want in EFFECTS:
-        if want_only and want != want_only:
+        if (want_only and want != want_only) or (match and match not in name):
             continue
         specs = [L.LogSpec(T(**{**base, **kw}), "settle", seed, moves) for seed in range(1, 1 + seeds)]
         specs += [L.LogSpec(T(**{**base, "ff_mass": 1.98, **kw}), "micro", 1, moves)]
@@ -309,6 +313,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rates", default=",".join(f"{r:g}" for r in RATES), help="servo rates of the Dahl part [Hz] (default all)")
     ap.add_argument("--effects-rate", type=float, default=8000.0, help="servo rate of the effects part [Hz] (default 8000)")
     ap.add_argument("--effects-want", choices=("refuse", "either"), default=None, help="only the effects of this verdict (default all)")
+    ap.add_argument("--effects-match", default=None, help="only the effects whose name contains this text (default all)")
     ap.add_argument("--effects-moves", type=int, default=8, help="moves per effects log (default 8)")
     ap.add_argument("--simulate-only", action="store_true", help="write the logs to the cache and stop")
     ap.add_argument("--rescore", nargs="+", metavar="JSON", help="recompute the verdicts of stored results at the current "
@@ -329,7 +334,7 @@ def main(argv=None) -> int:
         print(f"\nwrote {out}")
         return 0
     rates = tuple(float(r) for r in args.rates.split(","))
-    gs = (dahl_groups(args.seeds, rates) if args.part in ("all", "dahl") else []) + (effect_groups(args.seeds, args.effects_rate, args.effects_want, args.effects_moves) if args.part in ("all", "effects") else [])
+    gs = (dahl_groups(args.seeds, rates) if args.part in ("all", "dahl") else []) + (effect_groups(args.seeds, args.effects_rate, args.effects_want, args.effects_moves, args.effects_match) if args.part in ("all", "effects") else [])
     paths = L.make_logs([s for _, _, specs in gs for s in specs])
     if args.simulate_only:
         return 0
