@@ -1384,10 +1384,12 @@ def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
 # ---------------------------------------------------------------------------------------------------
 
 
-@block("identify_slow_wrong_models", "identify_fit_check_effects_1khz.json",
-       command="nice -n 10 python benchmarks/identify_fit_check.py --part effects --seeds 1 --effects-rate 1000 --effects-want refuse --effects-moves 20 --out ...")
-def _identify_slow_wrong_models(d):
-    return _identify_slow_logs(d, head="wrong-model log (0.01 N noise)")
+@block("identify_slow_wrong_models", "identify_fit_check_effects_1khz.json", "identify_fit_check_effects_1khz_8moves.json",
+       "identify_fit_check_effects_2khz.json",
+       command="nice -n 10 python benchmarks/identify_fit_check.py --part effects --effects-want refuse --seeds 2 --effects-rate 1000 "
+               "--effects-moves 20 (resp. --effects-rate 1000 --effects-moves 8; --effects-rate 2000 --effects-moves 20) --out ...")
+def _identify_slow_wrong_models(*ds):
+    return _identify_slow_logs(*ds, head="wrong-model log (0.01 N noise)")
 
 
 
