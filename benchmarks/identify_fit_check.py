@@ -217,6 +217,31 @@ def judge(g: dict) -> dict:
     return g["fit_check"]
 
 
+def _rescore_shape_test(g: dict) -> None:
+    """A simulation-error row's shape test at the current rule (``simfit.shape_test_verdict``): its
+    statistics do not depend on the rule; a row from before the resolution rule gets it from its stored
+    standard errors (the damping direction's scale to its damping ratio is the stored ratio of the two).
+    The rule only adds refusals, so a row usable before stays usable only if the test still passes."""
+    from identification.simfit import FIT_CHECK_Z, shape_test_reason, shape_test_verdict
+
+    sim = g.get("simulation_error") or {}
+    st = sim.get("shape_test")
+    if g.get("method") != "simulation_error" or not st:
+        return
+    if "resolution_over_material" not in st:
+        to_ratio = st["damping_ratio"] / st["estimate"][1] if st["estimate"][1] else math.inf
+        scale = [1.0, abs(to_ratio), 1.0][: len(st["se"])]
+        st["resolution_over_material"] = [FIT_CHECK_Z * e * c / m for e, c, m in zip(st["se"], scale, st["material"])]
+    st.update(shape_test_verdict(st["p_value"], st["lean_over_material"], st["resolution_over_material"]))
+    if sim.get("gates") and "shape_test" in sim["gates"]:
+        sim["gates"]["shape_test"] = st["passed"]
+    g["refused_by_shape_test"] = not st["passed"]
+    if not st["passed"]:
+        if g.get("usable") or g.get("usable_if_certified"):  # newly refused: the shape test's reason
+            g["reason"] = f"sigma not identified (simulation error: {shape_test_reason(st)})"
+        g["usable"] = g["usable_if_certified"] = g["usable_but_for_simulation_error_fit_check"] = False
+
+
 def rescore(rows: list[dict]) -> list[dict]:
     """The verdicts of stored rows at the current thresholds (the fits do not depend on them): a log
     is refused when its lower bound exceeds either threshold; a lower threshold only adds refusals,
@@ -229,6 +254,7 @@ def rescore(rows: list[dict]) -> list[dict]:
 
     for r in rows:
         for g in r["logs"]:
+            _rescore_shape_test(g)
             tn = truth_numbers(_truth_of_log(os.path.join(HERE, "..", g["log"])))  # the truth as truth_numbers says now
             for key, name in (("sigma", "sigma_error"), ("f_c", "f_c_error"), ("mass", "mass_error")):
                 g[name] = (1.0 + g[name]) * g["truth"][key] / tn[key] - 1.0

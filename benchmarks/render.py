@@ -1356,8 +1356,9 @@ def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
             nref = sum(not c["passed"] for c in checks)
             shapes = [c for c in map(_sim_shape, logs) if c]
             nshape = sum(not c["passed"] for c in shapes)
-            lean = (f"{nshape} of {len(shapes)} (lean/material max {max(max(c['lean_over_material']) for c in shapes):.2g})"
-                    if shapes else "-")
+            res = [max(c["resolution_over_material"]) for c in shapes if "resolution_over_material" in c]
+            lean = (f"{nshape} of {len(shapes)} (lean/material max {max(max(c['lean_over_material']) for c in shapes):.2g}"
+                    + (f"; resolution/material {min(res):.2g} .. {max(res):.2g}" if res else "") + ")" if shapes else "-")
             slides = [c for c in ((x.get("simulation_error") or {}).get("sliding_level") for x in logs if x.get("method") == "simulation_error")
                       if c and c.get("log_ratio") is not None]
             nslide = sum(not c["passed"] for c in slides)

@@ -651,6 +651,12 @@ SHAPE_TEST_ALPHA = 0.001
 #: ratio β ω/2 of the pre-rolling resonance, |λ| (noise-free correct-model logs lean significantly by
 #: the fit's own integrator error, ~0.005 in i and λ at 1 kHz: benchmarks/identify_fit_check.py)
 SHAPE_TEST_MATERIAL = (0.2, 0.02, 0.2)
+#: The test vouches for Dahl's law only where it could have seen each omitted effect at its material
+#: size: FIT_CHECK_Z standard errors of every direction at most SHAPE_TEST_MATERIAL.  Measured
+#: (benchmarks/identify_fit_check.py, 1 kHz, 20 settle-and-dwell moves, 0.01 N force noise): a LuGre
+#: law without a Stribeck fall (damping ratio 0.056) passes the lean rule with sigma +11 ... +14 %,
+#: its damping 3 standard errors of 0.11-0.12 in the damping ratio — the windows cannot tell it from
+#: Dahl's, so neither can a nominal fitted to them.
 
 
 #: a sample slides for the sliding-level check where its branch has run this many F̂_C/σ̂ from its
@@ -737,6 +743,16 @@ def shape_test_reason(test: dict) -> str:
     hint = {"shape_exponent": "Dahl's shape exponent i {:+.2g} from 1 (a stiffness that falls {} between reversals)",
             "presliding_damping": "a pre-sliding damping sigma1 {:.3g} N*s/m (LuGre's bristle damping?)",
             "reversal_stiffness": "the stiffness after a reversal, lambda {:+.2g} (Masing's rule of a Maxwell-slip law at 1)"}
+    if test["verdict"] != "model does not explain the log" and not test.get("resolved", True):
+        k = int(np.argmax(test["resolution_over_material"]))
+        d = test["directions"][k]
+        size = test["resolution_over_material"][k] * test["material"][k]
+        what = {"shape_exponent": f"a shape exponent i as far as {size:.2g} from 1",
+                "presliding_damping": f"a pre-sliding damping (LuGre's bristle damping) up to a damping ratio {size:.2g}",
+                "reversal_stiffness": f"a stiffness after a reversal lambda up to {size:.2g} (Masing's rule at 1)"}[d]
+        return (f"not certified (simulation-error shape test: the log cannot exclude {what} ({FIT_CHECK_Z:g} standard errors; "
+                f"material {test['material'][k]:g}), so its windows cannot tell Dahl's law from it, "
+                "which would move sigma; more moves or reversals, less force noise or a faster log resolve it)")
     k = int(np.argmax(test["lean_over_material"]))
     d = test["directions"][k]
     est = test["estimate"][k]
@@ -785,7 +801,10 @@ def shape_test(r: np.ndarray, Cp: np.ndarray, V1: np.ndarray, noise_std: float, 
     Jacobian $G_j$), its covariance is $V = 	ilde C^	op	ilde C/12 + s^2\sum_j (	ilde C_j^	op G_j)
     (	ilde C_j^	op G_j)^	op$ (``V1`` the sum) and $LM = g^	op V^{-1} g \sim \chi^2(m)$.  Reported
     too: Hotelling's $T^2$ of the per-move scores (``blocks``), which needs no noise model but has
-    little power with 20 moves, and the one-step estimates $-(	ilde C^	op	ilde C)^{-1} g$."""
+    little power with 20 moves, and the one-step estimates $-(	ilde C^	op	ilde C)^{-1} g$.  Refused where
+    it leans materially (:data:`SHAPE_TEST_ALPHA`, :data:`SHAPE_TEST_MATERIAL`) and where it could not
+    have seen a material lean (``resolved`` False: :data:`FIT_CHECK_Z` standard errors of a direction
+    beyond its material size — the log cannot tell Dahl's law from that effect)."""
     r = np.asarray(r, np.float64)
     m = Cp.shape[2]
     gj = np.einsum("jwi,jw->ji", Cp, r)
@@ -803,16 +822,27 @@ def shape_test(r: np.ndarray, Cp: np.ndarray, V1: np.ndarray, noise_std: float, 
     omega = math.sqrt(2.0 * max(sigma, 0.0) / mass) if mass > 0 else 0.0
     scale = np.array([1.0, NEST_BETA_UNIT * omega / 2.0, 1.0])[:m]
     lean = (np.abs(est) - FIT_CHECK_Z * se) * scale / np.asarray(SHAPE_TEST_MATERIAL[:m])
-    refuse = bool(pval < SHAPE_TEST_ALPHA and np.max(lean) > 1.0)
+    resolution = FIT_CHECK_Z * se * scale / np.asarray(SHAPE_TEST_MATERIAL[:m])
+    verdict = shape_test_verdict(pval, lean, resolution)
     return {"method": ("score test of Dahl's law nested in its shape exponent, a pre-sliding damping and the stiffness after "
                        "a reversal, against the floor of quantisation and the logged force's noise"),
             "directions": list(NEST_DIRECTIONS[:m]), "statistic": "lagrange_multiplier_chi2", "LM": LM, "dof": m, "p_value": pval,
             "alpha": SHAPE_TEST_ALPHA, "z": [float(v) for v in est / np.maximum(se, 1e-300)],
-            "material": list(SHAPE_TEST_MATERIAL[:m]), "lean_over_material": [float(v) for v in lean], "damping_ratio": float(est[1] * scale[1]) if m > 1 else None,
+            "material": list(SHAPE_TEST_MATERIAL[:m]), "lean_over_material": [float(v) for v in lean],
+            "resolution_over_material": [float(v) for v in resolution], "resolved": verdict["resolved"], "damping_ratio": float(est[1] * scale[1]) if m > 1 else None,
             "estimate": [float(v) for v in est * unit], "se": [float(v) for v in se * unit],
             "sigma1_Ns_per_m": float(est[1] * NEST_BETA_UNIT * sigma) if m > 1 else None, "force_noise_std_N": float(noise_std),
-            "windows": int(gj.shape[0]), "passed": not refuse,
-            "verdict": "model does not explain the log" if refuse else "pass"}
+            "windows": int(gj.shape[0]), "passed": verdict["passed"], "verdict": verdict["verdict"]}
+
+
+def shape_test_verdict(p_value: float, lean_over_material, resolution_over_material) -> dict:
+    """:func:`shape_test`'s verdict from its statistics: refused where the residual leans materially
+    (p below :data:`SHAPE_TEST_ALPHA` and a lean beyond its material size) or where a direction is not
+    resolved (its :data:`FIT_CHECK_Z` standard errors beyond its material size)."""
+    leans = bool(p_value < SHAPE_TEST_ALPHA and np.max(lean_over_material) > 1.0)
+    resolved = bool(np.max(resolution_over_material) <= 1.0)
+    return {"passed": not leans and resolved, "resolved": resolved,
+            "verdict": "model does not explain the log" if leans else "pass" if resolved else "cannot tell Dahl's law from an omitted effect"}
 
 
 def intervals(res: SimFitResult) -> dict[str, tuple[float, float]]:

@@ -242,3 +242,33 @@ def test_sliding_level_refuses_where_the_stage_slides_without_a_level():
         if not passes:
             why = sliding_level_reason(out)
             assert "\n" not in why and "is not positive" in why and f"{out['f_c_sliding_N']:.3g} N" in why, why
+
+
+def test_shape_test_refuses_where_it_could_not_see_a_material_lean():
+    """simfit.shape_test vouches for Dahl's law only where 3 standard errors of each nested direction
+    lie within its material size: the same residual under a force noise 30x larger (the directions'
+    standard errors from V grow with it) is not certified, with a reason naming the direction it
+    cannot resolve; the estimates and the lean rule are the same computation either way."""
+    from identification.simfit import FIT_CHECK_Z, SHAPE_TEST_MATERIAL, shape_test, shape_test_reason
+
+    rng = np.random.default_rng(5)
+    B, G = _problem(rng, J=60, n=9)
+    J, n, _ = B.shape
+    M = _residual_maker(B)
+    Cp = 100.0 * np.einsum("jab,jbk->jak", M, rng.normal(size=(J, n, 3)))
+    V1 = sum((Cp[j].T @ G[j]) @ (Cp[j].T @ G[j]).T for j in range(J))
+    r = np.einsum("jab,jb->ja", M, rng.uniform(-0.5, 0.5, (J, n)))
+    quiet = shape_test(r, Cp, V1, 0.01, sigma=8e6, mass=1.8)
+    loud = shape_test(r, Cp, V1, 30.0, sigma=8e6, mass=1.8)
+    assert quiet["resolved"] and quiet["passed"], quiet
+    assert loud["estimate"] == pytest.approx(quiet["estimate"], rel=1e-12)
+    # the resolution is FIT_CHECK_Z standard errors over the material size, direction by direction
+    omega = math.sqrt(2.0 * 8e6 / 1.8)
+    se_in_material = np.array(loud["se"]) * np.array([1.0, omega / 2.0, 1.0]) / np.array(SHAPE_TEST_MATERIAL)
+    assert loud["resolution_over_material"] == pytest.approx(list(FIT_CHECK_Z * se_in_material), rel=1e-9)
+    assert max(loud["resolution_over_material"]) > 1.0 and not loud["resolved"] and not loud["passed"], loud
+    assert loud["verdict"].startswith("cannot tell"), loud
+    k = int(np.argmax(loud["resolution_over_material"]))
+    why = shape_test_reason(loud)
+    assert "not certified" in why and "cannot exclude" in why and "\n" not in why, why
+    assert {"shape_exponent": "shape exponent", "presliding_damping": "damping", "reversal_stiffness": "after a reversal"}[loud["directions"][k]] in why
