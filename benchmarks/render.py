@@ -1356,8 +1356,9 @@ def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
             nref = sum(not c["passed"] for c in checks)
             shapes = [c for c in map(_sim_shape, logs) if c]
             nshape = sum(not c["passed"] for c in shapes)
-            lean = (f"{nshape} of {len(shapes)} (lean/material max {max(max(c['lean_over_material']) for c in shapes):.2g})"
-                    if shapes else "-")
+            res = [max(c["resolution_over_material"]) for c in shapes if "resolution_over_material" in c]
+            lean = (f"{nshape} of {len(shapes)} (lean/material max {max(max(c['lean_over_material']) for c in shapes):.2g}"
+                    + (f"; resolution/material {min(res):.2g} .. {max(res):.2g}" if res else "") + ")" if shapes else "-")
             slides = [c for c in ((x.get("simulation_error") or {}).get("sliding_level") for x in logs if x.get("method") == "simulation_error")
                       if c and c.get("log_ratio") is not None]
             nslide = sum(not c["passed"] for c in slides)
@@ -1384,10 +1385,12 @@ def _identify_slow_logs(*ds, head: str = "log (noise 0, 0.01, 0.05 N)"):
 # ---------------------------------------------------------------------------------------------------
 
 
-@block("identify_slow_wrong_models", "identify_fit_check_effects_1khz.json",
-       command="nice -n 10 python benchmarks/identify_fit_check.py --part effects --seeds 1 --effects-rate 1000 --effects-want refuse --effects-moves 20 --out ...")
-def _identify_slow_wrong_models(d):
-    return _identify_slow_logs(d, head="wrong-model log (0.01 N noise)")
+@block("identify_slow_wrong_models", "identify_fit_check_effects_1khz.json", "identify_fit_check_effects_1khz_8moves.json",
+       "identify_fit_check_effects_2khz.json",
+       command="nice -n 10 python benchmarks/identify_fit_check.py --part effects --effects-want refuse --seeds 2 --effects-rate 1000 "
+               "--effects-moves 20 (resp. --effects-rate 1000 --effects-moves 8; --effects-rate 2000 --effects-moves 20) --out ...")
+def _identify_slow_wrong_models(*ds):
+    return _identify_slow_logs(*ds, head="wrong-model log (0.01 N noise)")
 
 
 

@@ -213,3 +213,62 @@ def test_sliding_level_measures_the_level_where_the_stage_slides():
     prep2 = SimpleNamespace(traj=SimpleNamespace(velocity=v, acceleration=a, force=u2, weight=np.ones(n), disp=disp), blocks=prep.blocks)
     fall = sliding_level(prep2, np.array([sigma, f_c, m, 0.0, off]), (0.99 * f_c, 1.01 * f_c))
     assert not fall["passed"] and fall["falling"] and fall["viscous_sliding_Ns_per_m"] < 0, fall
+
+
+def test_sliding_level_refuses_where_the_stage_slides_without_a_level():
+    """simfit.sliding_level where the sliding samples carry no Coulomb level (their friction 0, or
+    -0.05 N, a force that pushes the stage along: no law of the four): the level's least-squares
+    estimate is near that value (within 4 of its standard errors), not positive by 3 of them, so
+    the check refuses with a one-line reason that names the missing level; the same samples at
+    +0.62 N pass (the companion test's case)."""
+    from types import SimpleNamespace
+
+    from identification.simfit import sliding_level, sliding_level_reason
+
+    rng = np.random.default_rng(24)
+    n = 4000
+    sigma, f_c, m, off = 8e6, 0.62, 1.8, 0.01
+    v = np.sin(np.linspace(0, 40 * math.pi, n)) * 0.05
+    a = np.gradient(v) * 1000.0
+    disp = np.abs(v) * 1e-4 * rng.uniform(0, 1, n)
+    slide = disp > 8 * f_c / sigma
+    blocks = np.repeat(np.arange(20), n // 20)
+    for level, passes in ((0.0, False), (-0.05, False), (f_c, True)):
+        u = m * a + np.where(slide, np.sign(v) * level, np.sign(v) * 0.3) + off + rng.normal(scale=0.01, size=n)
+        prep = SimpleNamespace(traj=SimpleNamespace(velocity=v, acceleration=a, force=u, weight=np.ones(n), disp=disp), blocks=blocks)
+        out = sliding_level(prep, np.array([sigma, f_c, m, 0.0, off]), (0.99 * f_c, 1.01 * f_c))
+        assert out["samples"] == int(slide.sum()) and abs(out["f_c_sliding_N"] - level) < 4 * out["f_c_sliding_se_N"] + 1e-4, (level, out)
+        assert out["passed"] is passes and bool(out.get("no_level")) is not passes, (level, out)
+        if not passes:
+            why = sliding_level_reason(out)
+            assert "\n" not in why and "is not positive" in why and f"{out['f_c_sliding_N']:.3g} N" in why, why
+
+
+def test_shape_test_refuses_where_it_could_not_see_a_material_lean():
+    """simfit.shape_test vouches for Dahl's law only where 3 standard errors of each nested direction
+    lie within its material size: the same residual under a force noise 30x larger (the directions'
+    standard errors from V grow with it) is not certified, with a reason naming the direction it
+    cannot resolve; the estimates and the lean rule are the same computation either way."""
+    from identification.simfit import FIT_CHECK_Z, SHAPE_TEST_MATERIAL, shape_test, shape_test_reason
+
+    rng = np.random.default_rng(5)
+    B, G = _problem(rng, J=60, n=9)
+    J, n, _ = B.shape
+    M = _residual_maker(B)
+    Cp = 100.0 * np.einsum("jab,jbk->jak", M, rng.normal(size=(J, n, 3)))
+    V1 = sum((Cp[j].T @ G[j]) @ (Cp[j].T @ G[j]).T for j in range(J))
+    r = np.einsum("jab,jb->ja", M, rng.uniform(-0.5, 0.5, (J, n)))
+    quiet = shape_test(r, Cp, V1, 0.01, sigma=8e6, mass=1.8)
+    loud = shape_test(r, Cp, V1, 30.0, sigma=8e6, mass=1.8)
+    assert quiet["resolved"] and quiet["passed"], quiet
+    assert loud["estimate"] == pytest.approx(quiet["estimate"], rel=1e-12)
+    # the resolution is FIT_CHECK_Z standard errors over the material size, direction by direction
+    omega = math.sqrt(2.0 * 8e6 / 1.8)
+    se_in_material = np.array(loud["se"]) * np.array([1.0, omega / 2.0, 1.0]) / np.array(SHAPE_TEST_MATERIAL)
+    assert loud["resolution_over_material"] == pytest.approx(list(FIT_CHECK_Z * se_in_material), rel=1e-9)
+    assert max(loud["resolution_over_material"]) > 1.0 and not loud["resolved"] and not loud["passed"], loud
+    assert loud["verdict"].startswith("cannot tell"), loud
+    k = int(np.argmax(loud["resolution_over_material"]))
+    why = shape_test_reason(loud)
+    assert "not certified" in why and "cannot exclude" in why and "\n" not in why, why
+    assert {"shape_exponent": "shape exponent", "presliding_damping": "damping", "reversal_stiffness": "after a reversal"}[loud["directions"][k]] in why
