@@ -17,11 +17,12 @@ returns an :class:`Identification` holding the JSON document the CLI writes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import sys
 import time
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -32,7 +33,7 @@ from .fit import physical
 from .inverse_dynamics import DEFAULT_CUTOFF_FRACTION, PARAM_NAMES, Prepared, concatenate, decimate, prepare
 
 __all__ = ["Identification", "identify", "DEFAULT_CUTOFF_FRACTION", "APPROXIMATION_CUTOFF_RATIO", "DRIVE_CUTOFF_RATIOS", "METHODS",
-           "drive_cutoffs", "fit_probes", "fit_with_drive", "probe_preps", "prerolling_resonance"]
+           "drive_cutoffs", "fit_probes", "fit_with_drive", "probe_cutoffs", "probe_preps", "prerolling_resonance"]
 
 APPROXIMATION_CUTOFF_RATIO = 4.0 / 3.0  # the second fit's cutoff, for the intervals' approximation part
 #: the smooth drive's cutoff candidates, × the derivative cutoff (``identification.inverse_dynamics``: drive
@@ -179,7 +180,7 @@ def rate_hint(res: dict) -> str:
 
 def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None, drive_cutoff_hz: float | None = None,
                    approximation: bool = True, play_counts: float = 1.0, decimate_by: int = 1, drive: str = "smooth",
-                   force_timing: str | None = None) -> dict:
+                   force_timing: str | None = None, keep_probes: bool = True) -> dict:
     """Fit each log with its drive cutoffs (:func:`drive_cutoffs`, from the narrowest) and keep the
     one with the least squared force residual; with ``approximation`` also fit the derivative
     filter's probes (4/3 and 3/4 of both cutoffs) of the kept one, for the intervals.
@@ -189,8 +190,12 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
     its best fit, until it rises or the candidates end; last, the probes of each log's kept
     candidate, one start each warm-started from its fit (:func:`fit_probes`).
 
+    Memory: at most two prepared copies of a log are alive at a time (the kept candidate and the
+    one being tried; a candidate that loses is dropped at once); with ``keep_probes`` False and one
+    log the probes are prepared, fitted and dropped one at a time (only their fits are returned).
+
     Returns a dict: ``preps`` and ``results`` (the kept candidate per log), ``alts``/``lows``
-    (prepared probes, empty without ``approximation``) with ``alt_results``/``low_results``, and
+    (prepared probes, empty without ``approximation`` or ``keep_probes``) with ``alt_results``/``low_results``, and
     ``drive`` (per log: mode, kept cutoff, how it was chosen, each candidate's rms residual [N]),
     ``probe_starts`` (per log and probe: ``"warm"``, or ``"warm+multi"`` where the warm start did
     not converge), ``compile_seconds`` (all its batches).
@@ -206,7 +211,6 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
     n = len(logs)
     tried = [[(preps[i].drive_cutoff_hz, results[i])] for i in range(n)]
     best = [0] * n
-    kept = list(preps)  # each log's best candidate so far; the others' arrays are dropped (memory)
     # widen the drive while the residual falls (one batch per step, each warm-started from the log's
     # best so far); the residual against the drive cutoff has one minimum on the logs measured
     for step in range(1, max(len(c) for c in cuts)):
@@ -220,7 +224,7 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
             tried[i].append((p.drive_cutoff_hz, r))
             if np.isfinite(r.mse) and r.mse < tried[i][best[i]][1].mse:
                 best[i] = step
-                kept[i] = p
+                preps[i] = p  # each log's best candidate so far; the one it replaces is dropped (memory)
         del cand, p
     info = []
     for i in range(n):
@@ -228,13 +232,18 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
                      "chosen_by": ("least residual" if len(cuts[i]) > 1 else
                                    ("--drive-cutoff-hz" if drive_cutoff_hz is not None else "fixed")),
                      "candidates": [{"cutoff_hz": c, "rms_residual_N": float(np.sqrt(r.mse))} for c, r in tried[i]]})
-        preps[i], results[i] = kept[i], tried[i][best[i]][1]
+        results[i] = tried[i][best[i]][1]
     alts: list = []
     lows: list = []
     alt_r: list = []
     low_r: list = []
     how: list = []
-    if approximation:
+    if approximation and not keep_probes and n == 1:  # one probe alive at a time (memory), the same fits
+        fitted, how, c_s = fit_probes([functools.partial(prepare_log, logs[0], **c, **kw) for c in probe_cutoffs(logs[0], preps[0])],
+                                      [results[0].params] * 2, opts)
+        compile_s += c_s
+        alt_r, low_r, how = fitted[:1], fitted[1:], [how]
+    elif approximation:
         pr = [probe_preps(lg, p, **kw) for lg, p in zip(logs, preps)]
         alts, lows = [a for a, _ in pr], [b for _, b in pr]
         fitted, how, c_s = fit_probes(alts + lows, [r.params for r in results] * 2, opts)
@@ -249,16 +258,21 @@ def probe_preps(log: StageLog, prep: Prepared, **kw) -> tuple[Prepared, Prepared
     """The derivative filter's probes of a prepared log: the log prepared again at
     :data:`APPROXIMATION_CUTOFF_RATIO` × and ÷ both its cutoffs (derivative and drive; at most
     :data:`MAX_CUTOFF_FRACTION` × the rate)."""
-    top = MAX_CUTOFF_FRACTION * log.sample_rate_hz
-    dc = prep.drive_cutoff_hz
-    hi = prepare_log(log, cutoff_hz=min(prep.cutoff_hz * APPROXIMATION_CUTOFF_RATIO, top),
-                     drive_cutoff_hz=None if dc is None else min(dc * APPROXIMATION_CUTOFF_RATIO, top), **kw)
-    lo = prepare_log(log, cutoff_hz=prep.cutoff_hz / APPROXIMATION_CUTOFF_RATIO,
-                     drive_cutoff_hz=None if dc is None else dc / APPROXIMATION_CUTOFF_RATIO, **kw)
+    hi, lo = (prepare_log(log, **c, **kw) for c in probe_cutoffs(log, prep))
     return hi, lo
 
 
-def fit_probes(probes: list[Prepared], start_from: list[np.ndarray], opts) -> tuple[list, list[str], float]:
+def probe_cutoffs(log: StageLog, prep: Prepared) -> tuple[dict, dict]:
+    """The cutoffs [Hz] of :func:`probe_preps`' two probes, as keywords of :func:`prepare_log`."""
+    top = MAX_CUTOFF_FRACTION * log.sample_rate_hz
+    dc = prep.drive_cutoff_hz
+    return ({"cutoff_hz": min(prep.cutoff_hz * APPROXIMATION_CUTOFF_RATIO, top),
+             "drive_cutoff_hz": None if dc is None else min(dc * APPROXIMATION_CUTOFF_RATIO, top)},
+            {"cutoff_hz": prep.cutoff_hz / APPROXIMATION_CUTOFF_RATIO,
+             "drive_cutoff_hz": None if dc is None else dc / APPROXIMATION_CUTOFF_RATIO})
+
+
+def fit_probes(probes: Sequence[Prepared | Callable[[], Prepared]], start_from: list[np.ndarray], opts) -> tuple[list, list[str], float]:
     """Fit the probes (the same logs at other derivative cutoffs), one start each warm-started from
     ``start_from`` (their log's fitted parameters, natural (5,)): a probe is a local re-fit of the
     same optimum under a slightly other filter, so the fit's own optimum is the start, and the
@@ -267,24 +281,63 @@ def fit_probes(probes: list[Prepared], start_from: list[np.ndarray], opts) -> tu
     converge, or ends outside the physical range, is fitted again with ``opts.starts`` starts and
     keeps the lower objective of the two (the multi-start's where the warm one left the range).
     Returns the results, how each was started (``"warm"`` or ``"warm+multi"``) and the compile
-    seconds."""
+    seconds.
+
+    A probe may be given as a function that prepares it (no arguments): the probes are then
+    prepared, fitted and dropped one at a time (memory: one probe's arrays alive, not all), each
+    padded as the batch of all of them would pad it (:func:`_fit_one_at_a_time`), so the fits are
+    the same; a probe fitted again is prepared again."""
     from .fit import fit_logs
 
     if not probes:
         return [], [], 0.0
-    warm = fit_logs(probes, opts, start_from=start_from)
-    compile_s = warm[0].compile_seconds
+    if any(callable(p) for p in probes):
+        warm, compile_s = _fit_one_at_a_time(probes, start_from, opts)
+    else:
+        warm = fit_logs(probes, opts, start_from=start_from)
+        compile_s = warm[0].compile_seconds
     how = ["warm"] * len(probes)
     valid = [bool(physical(r.params) and np.isfinite(r.objective)) for r in warm]
     again = [i for i, r in enumerate(warm) if not (r.converged and valid[i])]
     if again:
-        multi = fit_logs([probes[i] for i in again], opts)
+        multi = fit_logs([_made(probes[i]) for i in again], opts)
         compile_s += multi[0].compile_seconds
         for i, r in zip(again, multi):
             how[i] = "warm+multi"
             if not valid[i] or (np.isfinite(r.objective) and r.objective < warm[i].objective):
                 warm[i] = r  # the lower objective; a warm fit outside the physical range never stays
     return warm, how, compile_s
+
+
+def _made(probe):
+    return probe() if callable(probe) else probe
+
+
+def _fit_one_at_a_time(probes: Sequence[Prepared | Callable[[], Prepared]], start_from: list[np.ndarray], opts) -> tuple[list, float]:
+    """The warm fits of :func:`fit_probes`, one probe prepared at a time.  A batch pads every log to
+    the largest of each field's length (:func:`~identification.inverse_dynamics.pad_lengths`), and
+    the padding is part of the compiled program: each probe is padded to the largest seen so far,
+    and where a later probe is longer (its branch increments: the count depends on the filter) the
+    ones before it are fitted again at its padding, so every fit is padded as in the one batch."""
+    from .fit import fit_logs
+    from .inverse_dynamics import pad_lengths
+
+    out: list = [None] * len(probes)
+    lengths: tuple | None = None
+    compile_s, k = 0.0, 0
+    while k < len(probes):
+        p = _made(probes[k])
+        mine = pad_lengths([p.traj])
+        if lengths is not None and any(a is not None and a > b for a, b in zip(mine, lengths)):
+            lengths = tuple(None if a is None else max(a, b) for a, b in zip(mine, lengths))
+            k = 0  # the earlier probes again, at the longer padding (rare)
+            continue
+        lengths = lengths or mine
+        (out[k],) = fit_logs([p], opts, start_from=[start_from[k]], lengths=lengths)
+        compile_s += out[k].compile_seconds
+        del p
+        k += 1
+    return out, compile_s
 
 
 def identify(logs, *, fit: Iterable[str] | str = PARAM_NAMES, fixed: Mapping[str, float] | None = None, pooled: bool = False,
@@ -402,10 +455,13 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
     t_fit = time.perf_counter()
     # each log at its drive cutoffs, the one with the least residual kept, and its copies filtered at 4/3
     # and at 3/4 of the cutoffs: the filter's systematic part for the intervals
+    # without a pooled fit or a model comparison only the probes' fitted values are read: their arrays
+    # are not kept (memory)
     fd = fit_with_drive(loaded, opts, cutoff_hz=cutoff_hz, drive_cutoff_hz=drive_cutoff_hz, approximation=approximation,
-                        play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
+                        play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing,
+                        keep_probes=pooled or model_names is not None)
     preps, main, alt, low, alts, lows = fd["preps"], fd["results"], fd["alt_results"], fd["low_results"], fd["alts"], fd["lows"]
-    if not pooled and model_names is None:  # from here on only the probes' fitted values are read: their arrays go (memory)
+    if not pooled and model_names is None:
         alts, lows = [], []
         fd["alts"] = fd["lows"] = []
     folds = []  # the Dahl fit on each held-out fold's fitting moves (identification.model_choice)

@@ -752,12 +752,15 @@ def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, data_of: Call
     return st, compile_s
 
 
-def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from: list[np.ndarray] | None = None) -> list[FitResult]:
+def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from: list[np.ndarray] | None = None,
+             lengths: tuple[int | None, ...] | None = None) -> list[FitResult]:
     """Fit each prepared log separately, all in one batched (vmapped over logs and starts) run.
 
     ``start_from``: natural parameters (5,) per log to start from, one start each (a warm start
     from a neighbouring fit, e.g. the same log with another drive cutoff); default
-    ``opts.starts`` starts around each log's initial guess."""
+    ``opts.starts`` starts around each log's initial guess.  ``lengths``: what each field is padded
+    to (Levenberg–Marquardt; at least :func:`~identification.inverse_dynamics.pad_lengths` of the
+    batch, the default): a log fitted alone padded as in a larger batch."""
     validate_options(opts)
     if start_from is not None:
         opts = dataclasses.replace(opts, starts=1)
@@ -772,7 +775,11 @@ def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from:
     label = f"{len(preps)} log(s) x {opts.starts} start(s)"
     if opts.optimizer == "lm":
         m, fx = jnp.asarray(mask), jnp.asarray(fixed)
-        lengths = pad_lengths([p.traj for p in preps])
+        own = pad_lengths([p.traj for p in preps])
+        if lengths is None:
+            lengths = own
+        elif any(a is not None and (b is None or a > b) for a, b in zip(own, lengths)):
+            raise ValueError(f"fit_logs: lengths {lengths} shorter than the batch's {own}")
 
         def data_of(i):  # log i padded to the batch's shapes, on the device only while its starts run
             return (device_padded(preps[i].traj, lengths), Scale(*(jnp.asarray(np.asarray(x)) for x in guesses[i][1])),
