@@ -78,6 +78,41 @@ def _reference(path):
     return {k: np.array(v) for k, v in out.items()}
 
 
+def test_streamed_read_fills_arrays_in_place_and_equals_the_reference(ros2_log, monkeypatch):
+    """The chunks are decoded straight into arrays sized by the summary's message counts (no
+    per-chunk lists joined afterwards) and the file's pages handed back as they are read: the
+    counts are those mcap's own reader finds in the summary; a count too small (the arrays grow),
+    too large (they shrink) or missing gives the same arrays, bit for bit, as mcap_ros2's
+    message-by-message decode, with the pages handed back every 4 KiB."""
+    import mmap
+
+    from mcap.reader import make_reader
+
+    from identification.mcap import scan as S
+
+    p, (t, x, f, c) = ros2_log
+    with open(p, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+        truth = {summary.channels[k].topic: v for k, v in summary.statistics.channel_message_counts.items()}
+    with open(p, "rb") as fh:
+        mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        assert S.expected_counts(memoryview(mm), os.path.getsize(p)) == truth == {"/stage/joint_states": 3000, "/stage/joint_commands": 3000}
+        mm.close()
+    ref = _reference(p)
+    s, cmd = ref["/stage/joint_states"], ref["/stage/joint_commands"]
+    monkeypatch.setattr(S, "RELEASE_BYTES", 4096)  # the chunks are 8 KiB: pages handed back after each
+    logs = []
+    for counts in (truth, {k: 7 for k in truth}, {k: 10 * v for k, v in truth.items()}, {}):
+        monkeypatch.setattr(S, "expected_counts", lambda view, size, counts=counts: dict(counts))
+        log = load_log(p)
+        assert np.array_equal(log.position, s[:, 1]) and np.array_equal(log.force, s[:, 2]) and np.array_equal(log.command, cmd[:, 1])
+        assert np.array_equal(log.t, t) and log.position.size == log.force.size == 3000  # as written
+        logs.append(log)
+    for log in logs[1:]:
+        for name in ("t", "position", "force", "command"):
+            assert getattr(log, name).tobytes() == getattr(logs[0], name).tobytes()
+
+
 # ---------------------------------------------------------------------------------------------
 # round trips and encodings
 

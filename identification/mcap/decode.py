@@ -270,10 +270,7 @@ def process_chunk(scan: Scan, chunk_off: int, body: memoryview, index: dict[int,
     for ch, count, dec in results:
         scan.counts[ch.topic] = scan.counts.get(ch.topic, 0) + count
         if dec is not None:
-            want = scan.wants[ch.topic]
-            want.times.append(dec.times)
-            for name, vals in dec.values.items():
-                want.values.setdefault(name, []).append(vals)
+            scan.wants[ch.topic].put(dec.times, dec.values)
             if dec.fast:
                 scan.fast_messages += count
             else:
@@ -341,6 +338,4 @@ def decode_top_level(scan: Scan, cid: int, msgs: list[tuple[int, bytes]]) -> Non
         pos += len(rec)
     buf = b"".join(parts)
     dec = decode_channel(scan, ch, want, buf, np.frombuffer(buf, np.uint8), np.asarray(offs, np.int64), "the unchunked messages")
-    want.times.append(dec.times)
-    for name, vals in dec.values.items():
-        want.values.setdefault(name, []).append(vals)
+    want.put(dec.times, dec.values)

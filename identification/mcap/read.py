@@ -100,12 +100,12 @@ def load_log(
     arrays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for name, topic, field in spec:
         want = wants[topic]
-        if topic not in scan.counts or not want.times:
+        if topic not in scan.counts or want.times is None or not len(want.times):
             if name == "command" and command_topic == DEFAULT_COMMAND_TOPIC and topic not in scan.counts:
                 continue
             raise missing(topic)
-        t_ns = np.concatenate(want.times)
-        arrays[name] = (t_ns, np.concatenate(want.values[name]))
+        # the arrays the chunks were decoded into (no copy; fields of one topic share its times)
+        arrays[name] = (want.times.array(), want.values[name].array())
 
     t_ns, position = arrays["position"]
     if not scan.complete and len(t_ns) > 1:
@@ -146,7 +146,8 @@ def load_log(
         if "command" in arrays and command_topic == position_topic:
             arrays["command"] = (arrays["command"][0][keep], arrays["command"][1][keep])
         t0_ns = int(t_ns[0])
-    force = force * float(force_per_unit)
+    if float(force_per_unit) != 1.0:  # (x 1.0 is the same bits: no copy)
+        force = force * float(force_per_unit)
 
     command = None
     if "command" in arrays:
@@ -160,13 +161,14 @@ def load_log(
                     f"{path}: topic {command_topic} starts at t = {first:.6f} s, after the first state sample; "
                     "the command before it is unknown: trim the log or pass --command-topic none"
                 )
-            # zero-order hold: each state sample takes the latest command at or before it
-            hold = np.zeros(len(t_ns), np.int64)
-            hold[ri] = ci
-            np.maximum.accumulate(hold, out=hold)
-            command = cvals[hold]
+            if ri is ci and ri.size == len(t_ns):  # the same timestamps (match_times' usual case): the command as read
+                command = cvals
+            else:  # zero-order hold: each state sample takes the latest command at or before it
+                command = cvals[_hold(ri, ci, len(t_ns))]
+            del ri, ci
         else:
             command = cvals
+        del arrays, ct_ns, cvals  # the command topic's own arrays (memory)
 
     for name, vals in (("position", position), ("force", force), ("command", command)):
         if vals is not None:
@@ -195,3 +197,12 @@ def load_log(
         metadata=scan.metadata, segments=segments, gaps=gaps, sample_rate_hz=1e9 / period, recovered=recovered,
         unfinished=unfinished, warnings=tuple(notes),
     )
+
+
+def _hold(ri: np.ndarray, ci: np.ndarray, n: int) -> np.ndarray:
+    """Zero-order hold: for each of ``n`` state samples, the index of the latest command at or
+    before it (commands ``ci`` matched to samples ``ri``; ``ri[0] == 0``)."""
+    hold = np.zeros(n, np.int64)
+    hold[ri] = ci
+    np.maximum.accumulate(hold, out=hold)
+    return hold

@@ -54,15 +54,58 @@ class Channel:
     schema_data: bytes = b""
 
 
+class Column:
+    """One array filled chunk by chunk in place: allocated once for the count a file's summary
+    states (:attr:`Want.expected`), grown by doubling only where the file holds more (no summary:
+    an unfinished file, or a wrong count), so a log is read without per-chunk lists and the copy
+    that joining them makes."""
+
+    def __init__(self, dtype, capacity: int = 0):
+        self.a = np.empty(max(int(capacity), 0), dtype)
+        self.n = 0
+
+    def put(self, x: np.ndarray) -> None:
+        m = self.n + len(x)
+        if m > self.a.size:
+            grown = np.empty(max(m, 2 * self.a.size, 1 << 12), self.a.dtype)
+            grown[: self.n] = self.a[: self.n]
+            self.a = grown
+        self.a[self.n : m] = x
+        self.n = m
+
+    def __len__(self) -> int:
+        return self.n
+
+    def array(self) -> np.ndarray:
+        """The values put so far (the buffer itself, shrunk to them in place where it can be)."""
+        if self.a.size != self.n:
+            try:
+                self.a.resize(self.n, refcheck=False)
+            except ValueError:  # pragma: no cover - a view of it exists: keep the buffer, hand out a view
+                return self.a[: self.n]
+        return self.a
+
+
 @dataclasses.dataclass
 class Want:
-    """What to extract from one topic: field name -> parsed path."""
+    """What to extract from one topic: field name -> parsed path; the extracted log times [ns]
+    (``times``) and values (``values``, by field name), each a :class:`Column` allocated for
+    ``expected`` messages (the summary's count, 0 when unknown) at the first message."""
 
     topic: str
     fields: dict[str, tuple[str | int, ...]]
     texts: dict[str, str] = dataclasses.field(default_factory=dict)
-    times: list[np.ndarray] = dataclasses.field(default_factory=list)
-    values: dict[str, list[np.ndarray]] = dataclasses.field(default_factory=dict)
+    expected: int = 0
+    times: Column | None = None
+    values: dict[str, Column] = dataclasses.field(default_factory=dict)
+
+    def put(self, times: np.ndarray, values: dict[str, np.ndarray]) -> None:
+        """Append one chunk's decoded messages."""
+        if self.times is None:
+            self.times = Column(np.int64, self.expected)
+        self.times.put(times)
+        for name, vals in values.items():
+            self.values.setdefault(name, Column(np.float64, self.expected)).put(vals)
 
 
 @dataclasses.dataclass

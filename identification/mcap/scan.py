@@ -18,6 +18,68 @@ from .decode import decode_top_level, process_chunk
 from .records import (CHANNEL, CHUNK, DATA_END, FOOTER, FOOTER_LEN, MAGIC, MESSAGE, METADATA, MSG_INDEX, SCHEMA, SUMMARY_OPS,
                       Corrupt, Scan, Want, footer_offset, parse_channel, parse_schema, read_map, read_str)
 
+STATISTICS = 0x0B
+#: bytes of the file read before their pages are handed back (:class:`_Release`)
+RELEASE_BYTES = 8 << 20
+
+
+class _Release:
+    """Hands the file's pages back once read (``madvise(MADV_DONTNEED)`` on the read-only map, up to
+    a byte offset): a mapped file's pages count in the process's resident memory while mapped (a
+    10,000,000-sample log is ~560 MB), and the chunks are read once, in order.  The pages stay in
+    the kernel's page cache: a later read of them (the CRC thread, the summary) faults them back in."""
+
+    def __init__(self, mm: mmap.mmap):
+        self.mm, self.done = mm, 0
+        self.ok = hasattr(mm, "madvise") and hasattr(mmap, "MADV_DONTNEED")
+
+    def upto(self, offset: int) -> None:
+        end = offset - offset % mmap.PAGESIZE
+        if self.ok and end - self.done >= RELEASE_BYTES:
+            try:
+                self.mm.madvise(mmap.MADV_DONTNEED, self.done, end - self.done)
+            except (OSError, ValueError):  # pragma: no cover - memory only: the read is the same without it
+                self.ok = False
+                return
+            self.done = end
+
+
+def expected_counts(view: memoryview, size: int) -> dict[str, int]:
+    """Messages per topic that a finished file's summary states (its Statistics record, the topics
+    from its Channel records); empty where there is none or it cannot be read.  Only a size hint
+    for the arrays a log is read into: the counts are not trusted (the chunks are what is read)."""
+    foot = footer_offset(view, size)
+    if foot is None:
+        return {}
+    try:
+        (start,) = struct.unpack_from("<Q", view, foot + 9)
+        if not 8 <= start <= foot:
+            return {}
+        topics: dict[int, str] = {}
+        by_channel: dict[int, int] = {}
+        pos = start
+        while pos + 9 <= foot:
+            op, length = struct.unpack_from("<BQ", view, pos)
+            body = view[pos + 9 : pos + 9 + length]
+            if pos + 9 + length > foot:
+                return {}
+            if op == CHANNEL:
+                (cid,) = struct.unpack_from("<H", body, 0)
+                topics[cid] = read_str(body, 4)[0]
+            elif op == STATISTICS:
+                (m,) = struct.unpack_from("<I", body, 42)
+                for k in range(m // 10):
+                    cid, count = struct.unpack_from("<HQ", body, 46 + 10 * k)
+                    by_channel[cid] = count
+            pos += 9 + length
+    except (struct.error, Corrupt):
+        return {}
+    out: dict[str, int] = {}
+    for cid, count in by_channel.items():
+        if cid in topics:
+            out[topics[cid]] = out.get(topics[cid], 0) + int(count)
+    return out
+
 
 class _DataCrc:
     """The data section's CRC (DataEnd's ``data_section_crc``: bytes 0 up to the DataEnd record).
@@ -28,8 +90,8 @@ class _DataCrc:
     DataEnd is reached.
     """
 
-    def __init__(self, view: memoryview, size: int):
-        self.view, self.at, self.value, self.thread = view, None, None, None
+    def __init__(self, view: memoryview, size: int, mm: mmap.mmap | None = None):
+        self.view, self.at, self.value, self.thread, self.mm = view, None, None, None, mm
         foot = footer_offset(view, size)
         if foot is None:
             return
@@ -44,7 +106,19 @@ class _DataCrc:
                 self.thread.start()
 
     def _run(self) -> None:
-        self.value = zlib.crc32(self.view[: self.at])
+        # block by block, each block's pages handed back after it (memory: the whole file would be
+        # resident at once otherwise); the same CRC
+        crc, mm = 0, self.mm
+        release = mm is not None and hasattr(mmap, "MADV_DONTNEED")
+        for a in range(0, self.at, RELEASE_BYTES):
+            b = min(a + RELEASE_BYTES, self.at)
+            crc = zlib.crc32(self.view[a:b], crc)
+            if release and b - b % mmap.PAGESIZE > a:
+                try:
+                    mm.madvise(mmap.MADV_DONTNEED, a, b - b % mmap.PAGESIZE - a)
+                except (OSError, ValueError):  # pragma: no cover
+                    release = False
+        self.value = crc
 
     def join(self) -> None:
         if self.thread is not None:
@@ -83,7 +157,11 @@ def scan_file(path: str, wants: dict[str, Want], validate_crcs: bool = True, max
     pending: tuple[int, memoryview] | None = None
     pending_index: dict[int, np.ndarray] = {}
     view = memoryview(mm)
-    data_crc = _DataCrc(view, size) if validate_crcs else None
+    expected = expected_counts(view, size)
+    for topic, want in wants.items():
+        want.expected = expected.get(topic, 0)
+    data_crc = _DataCrc(view, size, mm) if validate_crcs else None
+    release = _Release(mm)
 
     def flush() -> None:
         nonlocal pending, pending_index
@@ -97,6 +175,7 @@ def scan_file(path: str, wants: dict[str, Want], validate_crcs: bool = True, max
                 if isinstance(exc, NiasaError):
                     raise
                 raise NiasaError(f"{path}: corrupted log: the chunk at byte offset {off} is malformed ({exc})") from exc
+            release.upto(pos)  # the chunk and its message indexes are behind the record now read
         pending, pending_index = None, {}
 
     try:
