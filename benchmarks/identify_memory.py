@@ -208,6 +208,8 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", default="1000000,4000000", help="comma-separated log lengths")
     ap.add_argument("--ref", default=None, help="another checkout to run on the same logs (e.g. main before the change)")
     ap.add_argument("--out", default=None, help="JSON (default benchmarks/results/identify_memory.json)")
+    ap.add_argument("--log-dir", default=None, help="keep the simulated logs here and reuse them (log_N.mcap; they take "
+                    "minutes to simulate at millions of samples)")
     args = ap.parse_args(argv)
     from identify_speed import TRUTH, sim_log
 
@@ -219,17 +221,20 @@ def main(argv=None) -> int:
     rows = []
     load0 = os.getloadavg()
     for n in sizes:
-        log = os.path.join(tmp, f"log_{n}.mcap")
+        log = os.path.join(args.log_dir or tmp, f"log_{n}.mcap")
         t0 = time.perf_counter()
-        sim_log(log, n, sigma=TRUTH["sigma"], f_c=TRUTH["f_c"], mass=TRUTH["mass"], force_noise_std=0.01)
-        row: dict = {"samples": n, "simulate_seconds": time.perf_counter() - t0, "file_mb": os.path.getsize(log) / 2**20}
+        cached = args.log_dir is not None and os.path.exists(log)
+        if not cached:  # the same simulation whatever the cache: a cached log is the one this would write
+            sim_log(log, n, sigma=TRUTH["sigma"], f_c=TRUTH["f_c"], mass=TRUTH["mass"], force_noise_std=0.01)
+        row: dict = {"samples": n, "simulate_seconds": None if cached else time.perf_counter() - t0, "file_mb": os.path.getsize(log) / 2**20}
         for name, path in checkouts.items():
             m = run(path, log, tmp)
             row[name] = m
             m["bytes_per_sample"] = m["peak_rss_mb"] * 2**20 / n
             print(f"{n:>10} samples, {name}: {m['seconds']:.1f} s, peak RSS {m['peak_rss_mb']:.0f} MB "
                   f"({m['bytes_per_sample']:.0f} B/sample){'  ' + m['error'][0] if 'error' in m else ''}", flush=True)
-        os.remove(log)
+        if args.log_dir is None:
+            os.remove(log)
         rows.append(row)
     res = {"rows": rows, "checkouts": checkouts, "target_mb": TARGET_MB, "target_samples": TARGET_SAMPLES,
            "target_bytes_per_sample": TARGET_MB * 2**20 / TARGET_SAMPLES, "cpu_count": os.cpu_count(),
