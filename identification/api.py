@@ -190,9 +190,11 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
     its best fit, until it rises or the candidates end; last, the probes of each log's kept
     candidate, one start each warm-started from its fit (:func:`fit_probes`).
 
-    Memory: at most two prepared copies of a log are alive at a time (the kept candidate and the
-    one being tried; a candidate that loses is dropped at once); with ``keep_probes`` False and one
-    log the probes are prepared, fitted and dropped one at a time (only their fits are returned).
+    Memory: one prepared copy of a log is alive at a time: the best candidate so far is dropped
+    while a wider one is tried (its fit is what the wider one is compared with) and prepared again
+    at the end (prepare is deterministic: the same arrays); with ``keep_probes`` False and one log
+    the probes too are prepared, fitted and dropped one at a time, the kept candidate dropped
+    meanwhile (only the probes' fits are returned).
 
     Returns a dict: ``preps`` and ``results`` (the kept candidate per log), ``alts``/``lows``
     (prepared probes, empty without ``approximation`` or ``keep_probes``) with ``alt_results``/``low_results``, and
@@ -211,12 +213,17 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
     n = len(logs)
     tried = [[(preps[i].drive_cutoff_hz, results[i])] for i in range(n)]
     best = [0] * n
+    held: list[Prepared | None] = list(preps)  # each log's best candidate, None while a wider one is tried
+    best_cuts = [(p.cutoff_hz, p.drive_cutoff_hz) for p in preps]  # the best candidate's cutoffs (for the probes)
+    del preps
     # widen the drive while the residual falls (one batch per step, each warm-started from the log's
     # best so far); the residual against the drive cutoff has one minimum on the logs measured
     for step in range(1, max(len(c) for c in cuts)):
         go = [i for i in range(n) if step < len(cuts[i]) and best[i] == step - 1]
         if not go:
             break
+        for i in go:  # only its fit is needed to compare: prepared again below if it stays the best (memory)
+            held[i] = None
         cand = [prepare_log(logs[i], cutoff_hz=fcs[i], drive_cutoff_hz=cuts[i][step], **kw) for i in go]
         wider = fit_logs(cand, opts, start_from=[tried[i][best[i]][1].params for i in go])
         compile_s += wider[0].compile_seconds
@@ -224,7 +231,8 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
             tried[i].append((p.drive_cutoff_hz, r))
             if np.isfinite(r.mse) and r.mse < tried[i][best[i]][1].mse:
                 best[i] = step
-                preps[i] = p  # each log's best candidate so far; the one it replaces is dropped (memory)
+                held[i] = p  # each log's best candidate so far
+                best_cuts[i] = (p.cutoff_hz, p.drive_cutoff_hz)
         del cand, p
     info = []
     for i in range(n):
@@ -238,12 +246,18 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
     alt_r: list = []
     low_r: list = []
     how: list = []
-    if approximation and not keep_probes and n == 1:  # one probe alive at a time (memory), the same fits
-        fitted, how, c_s = fit_probes([functools.partial(prepare_log, logs[0], **c, **kw) for c in probe_cutoffs(logs[0], preps[0])],
-                                      [results[0].params] * 2, opts)
+    lazy = approximation and not keep_probes and n == 1
+    if lazy:  # one probe alive at a time, and not the kept candidate beside it (memory): the same fits
+        held[0] = None
+        makers = [functools.partial(prepare_log, logs[0], **c, **kw) for c in probe_cutoffs(logs[0].sample_rate_hz, *best_cuts[0])]
+        fitted, how, c_s = fit_probes(makers, [results[0].params] * 2, opts)
         compile_s += c_s
         alt_r, low_r, how = fitted[:1], fitted[1:], [how]
-    elif approximation:
+    # a candidate dropped while a wider one or the probes were fitted is prepared again (the same arrays)
+    preps = [p if p is not None else prepare_log(logs[i], cutoff_hz=fcs[i], drive_cutoff_hz=cuts[i][best[i]], **kw)
+             for i, p in enumerate(held)]
+    del held
+    if approximation and not lazy:
         pr = [probe_preps(lg, p, **kw) for lg, p in zip(logs, preps)]
         alts, lows = [a for a, _ in pr], [b for _, b in pr]
         fitted, how, c_s = fit_probes(alts + lows, [r.params for r in results] * 2, opts)
@@ -258,17 +272,18 @@ def probe_preps(log: StageLog, prep: Prepared, **kw) -> tuple[Prepared, Prepared
     """The derivative filter's probes of a prepared log: the log prepared again at
     :data:`APPROXIMATION_CUTOFF_RATIO` × and ÷ both its cutoffs (derivative and drive; at most
     :data:`MAX_CUTOFF_FRACTION` × the rate)."""
-    hi, lo = (prepare_log(log, **c, **kw) for c in probe_cutoffs(log, prep))
+    hi, lo = (prepare_log(log, **c, **kw) for c in probe_cutoffs(log.sample_rate_hz, prep.cutoff_hz, prep.drive_cutoff_hz))
     return hi, lo
 
 
-def probe_cutoffs(log: StageLog, prep: Prepared) -> tuple[dict, dict]:
-    """The cutoffs [Hz] of :func:`probe_preps`' two probes, as keywords of :func:`prepare_log`."""
-    top = MAX_CUTOFF_FRACTION * log.sample_rate_hz
-    dc = prep.drive_cutoff_hz
-    return ({"cutoff_hz": min(prep.cutoff_hz * APPROXIMATION_CUTOFF_RATIO, top),
+def probe_cutoffs(sample_rate_hz: float, cutoff_hz: float, drive_cutoff_hz: float | None) -> tuple[dict, dict]:
+    """The cutoffs [Hz] of :func:`probe_preps`' two probes of a log prepared at ``cutoff_hz`` and
+    ``drive_cutoff_hz`` (its ``Prepared`` fields), as keywords of :func:`prepare_log`."""
+    top = MAX_CUTOFF_FRACTION * sample_rate_hz
+    dc = drive_cutoff_hz
+    return ({"cutoff_hz": min(cutoff_hz * APPROXIMATION_CUTOFF_RATIO, top),
              "drive_cutoff_hz": None if dc is None else min(dc * APPROXIMATION_CUTOFF_RATIO, top)},
-            {"cutoff_hz": prep.cutoff_hz / APPROXIMATION_CUTOFF_RATIO,
+            {"cutoff_hz": cutoff_hz / APPROXIMATION_CUTOFF_RATIO,
              "drive_cutoff_hz": None if dc is None else dc / APPROXIMATION_CUTOFF_RATIO})
 
 
