@@ -129,8 +129,19 @@ def move_blocks(n: int, weight: np.ndarray, *, command: np.ndarray | None = None
 def block_scores(J: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> np.ndarray:
     """Per-block scores $s_g = J_g^\\top r_g$, shape (G, k), over the blocks that hold residuals."""
     _, inv = np.unique(blocks, return_inverse=True)
-    S = _block_sums(inv, J * r[:, None])
+    S = _block_scores(inv, J, r)
     return S[np.any(S != 0, axis=1)]
+
+
+def _block_scores(inv: np.ndarray, J: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """:func:`_block_sums` of ``J * r[:, None]`` (G, k), a column at a time (the same products and
+    sums, so the same bits, without that (n, k) array)."""
+    G = int(inv.max()) + 1 if inv.size else 0
+    k = J.shape[1]
+    out = np.empty((G, k))
+    for j in range(k):
+        out[:, j] = np.bincount(inv, weights=J[:, j] * r, minlength=G)
+    return out
 
 
 def _block_sums(inv: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -163,7 +174,7 @@ def jackknife_cov(J: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> tuple[np.
     G0 = inv.max() + 1
     k = J.shape[1]
     Hg = _block_gram(inv, J)
-    S = _block_sums(inv, J * r[:, None])
+    S = _block_scores(inv, J, r)
     keep = np.any(S != 0, axis=1)
     Hg, S = Hg[keep], S[keep]
     H = Hg.sum(axis=0)

@@ -62,6 +62,11 @@ def _np_traj(prep: Prepared):
     return jax.tree.map(jax.device_put, prep.traj)
 
 
+def _all_finite(a: np.ndarray, rows: int = 65536) -> bool:
+    """``np.all(np.isfinite(a))`` a block of rows at a time (no mask of the whole array)."""
+    return all(bool(np.isfinite(a[i:i + rows]).all()) for i in range(0, a.shape[0], rows))
+
+
 def counting_position(prep: Prepared, counts: float = 3.0) -> np.ndarray:
     """The encoder position through a play operator of ``counts`` encoder counts: its reversals
     are real reversals, not quantisation chatter or filter ripple (as in ``niasa inspect``)."""
@@ -141,8 +146,14 @@ def _sum_of_squares(pv, traj, residual_fn):
 
 def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=residuals) -> dict:
     """Residuals r (n,), their Jacobian J (n, k) in the fit coordinates u at ``p``, and the maps
-    (``du``: dp/du per parameter; ``ref``: the linear parameters' references; ``r_of_delta``)."""
-    traj = _np_traj(prep)
+    (``du``: dp/du per parameter; ``ref``: the linear parameters' references; ``r_of_delta``).
+
+    ``traj`` is the host-side trajectory: the compiled passes take it as an argument (copied to the
+    device for the call and dropped after it), so no device copy of the log (~7 arrays of n) is
+    held through the checks; ``r_of_delta`` (traced inside the bootstrap's program, where the log
+    must be a device array, not a constant) makes its device copy at its first call."""
+    traj = prep.traj
+    device: list = []
     w = prep.traj.weight
     N = float(w.sum())
     vrms = float(np.sqrt(np.sum(w * prep.traj.velocity**2) / max(N, 1.0))) or 1.0
@@ -151,7 +162,11 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
     idx = [i for i in range(5) if mask[i]]
     p_of = _u_map(p, du, idx)
 
-    def r_of_delta(delta, tr=traj):
+    def r_of_delta(delta, tr=None):
+        if tr is None:
+            if not device:
+                device.append(_np_traj(prep))
+            tr = device[0]
         pv = p_of(delta)
         return residual_fn(ModelParams(*(pv[i] for i in range(5))), tr)
 
@@ -304,9 +319,10 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     check = Z = None
     if model_check and k and mask[0] and mask[1]:
         Z = features(prep, float(p[0]), float(p[1])) if physical(p) else None
-        if Z is not None and np.all(np.isfinite(Z)):
+        if Z is not None and _all_finite(Z):
             check = structure_check(J, r, blocks, Z, N)
             diag["model_check"] = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in check.items()}
+            Z = None  # (memory: 13 columns of the log) residual_follows forms it again if the fit check fails
         else:  # sigma or F_C at 0 or beyond floating point: no pre-rolling state to test against (they are not identified)
             Z = None
             diag["model_check"] = {"skipped": "the fitted sigma and F_C give no finite friction state"}

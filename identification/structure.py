@@ -76,36 +76,50 @@ def _dahl_force_and_starts(sigma, f_c, branch_dx, branch, disp):
             Dahl().force(fp, branch_starts(Dahl(), fp, branch_dx)))
 
 
+#: rows of :func:`features` formed at a time
+FEATURE_ROWS = 65536
+
+
 def features(prep, sigma: float, f_c: float) -> np.ndarray:
     """Feature columns Z (n, ``STATE_FEATURES`` + 1 + ``VELOCITY_KNOTS``) of the Dahl pre-rolling state
-    and of the velocity (module docstring); zero where the sample has no weight."""
+    and of the velocity (module docstring); zero where the sample has no weight.
+
+    Formed :data:`FEATURE_ROWS` rows at a time into Z (each element by the same operations as the
+    whole-array expressions, so the same bits): the intermediates (state, displacement, hats) are
+    one block's, not the log's columns again."""
     tr = prep.traj
-    fr, fb = _dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jnp.asarray(tr.branch_dx), jnp.asarray(tr.branch),
-                                    jnp.asarray(tr.disp))
-    s = np.sign(tr.disp)  # the branch's direction (samples with disp = 0 have all state features 0)
-    yb = np.clip(1.0 - s * np.asarray(fb)[tr.branch] / f_c, 1e-12, 2.0)
-    xi = sigma * np.abs(tr.disp) / f_c
-    y = np.clip(1.0 - s * np.asarray(fr) / f_c, 0.0, 2.0)
-    del fr, fb  # the intermediates go as soon as they are used: Z itself is 13 columns of the log
-    w = np.asarray(tr.weight)
-    # each column is written into Z as it is formed (a list of columns and its stack held the
-    # log's columns twice over)
-    Z = np.zeros((y.size, STATE_FEATURES + 1 + VELOCITY_KNOTS))
-    Z[:, 0] = -s * f_c * y * xi * (0.5 * xi - np.log(yb)) * w
-    k = np.asarray(KNOTS)
-    for j in range(1, k.size):
-        Z[:, j] = s * f_c * yb * _hat(xi, k, j) * w
-    v = np.asarray(tr.velocity, np.float64)
-    Z[:, k.size] = v * y * f_c / max(float(np.max(np.abs(v))), 1e-300) * w  # bristle damping (scale: columns are normalised)
-    speed = np.abs(v[(tr.weight > 0) & (v != 0)])
+    fr, fb = _dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jax.device_put(np.asarray(tr.branch_dx)),
+                                    jax.device_put(np.asarray(tr.branch)), jax.device_put(np.asarray(tr.disp)))
+    fr, fb = np.asarray(fr), np.asarray(fb)
+    v_all = np.asarray(tr.velocity, np.float64)
+    vmax = max(float(np.max(np.abs(v_all))), 1e-300)
+    speed = np.abs(v_all[(tr.weight > 0) & (v_all != 0)])
     lo, hi = np.quantile(speed, [0.05, 0.95]) if speed.size else (0.0, 0.0)
-    sliding = 1.0 - np.minimum(y, 1.0)
-    if lo > 0 and hi > 1.01 * lo:
-        lk = np.linspace(math.log(lo), math.log(hi), VELOCITY_KNOTS)
-        lv = np.log(np.maximum(np.abs(v), 1e-300))
-        for j in range(VELOCITY_KNOTS):
-            Z[:, k.size + 1 + j] = np.sign(v) * f_c * sliding * _hat(lv, lk, j) * w
+    del speed
+    lk = np.linspace(math.log(lo), math.log(hi), VELOCITY_KNOTS) if lo > 0 and hi > 1.01 * lo else None
     # else no spread of speeds: no Stribeck columns (zero columns are dropped by the check)
+    k = np.asarray(KNOTS)
+    n = fr.size
+    Z = np.zeros((n, STATE_FEATURES + 1 + VELOCITY_KNOTS))
+    for a in range(0, n, FEATURE_ROWS):
+        b = min(a + FEATURE_ROWS, n)
+        disp = np.asarray(tr.disp[a:b])
+        s = np.sign(disp)  # the branch's direction (samples with disp = 0 have all state features 0)
+        yb = np.clip(1.0 - s * fb[tr.branch[a:b]] / f_c, 1e-12, 2.0)
+        xi = sigma * np.abs(disp) / f_c
+        y = np.clip(1.0 - s * fr[a:b] / f_c, 0.0, 2.0)
+        w = np.asarray(tr.weight[a:b])
+        Zb = Z[a:b]
+        Zb[:, 0] = -s * f_c * y * xi * (0.5 * xi - np.log(yb)) * w
+        for j in range(1, k.size):
+            Zb[:, j] = s * f_c * yb * _hat(xi, k, j) * w
+        v = v_all[a:b]
+        Zb[:, k.size] = v * y * f_c / vmax * w  # bristle damping (scale: columns are normalised)
+        if lk is not None:
+            sliding = 1.0 - np.minimum(y, 1.0)
+            lv = np.log(np.maximum(np.abs(v), 1e-300))
+            for j in range(VELOCITY_KNOTS):
+                Zb[:, k.size + 1 + j] = np.sign(v) * f_c * sliding * _hat(lv, lk, j) * w
     return Z
 
 
