@@ -46,7 +46,8 @@ TARGET_SAMPLES = 10_000_000
 STAGES = (("identification.api", "load_log", "load (MCAP read)"), ("identification.api", "prepare_log", "prepare"),
           ("identification.fit", "initial_guess", "initial guess"), ("identification.fit", "run_lm", "LM fit"),
           ("identification.fit", "fit_logs", "fit (rest)"), ("identification.report", "linearise", "linearise (r, J)"),
-          ("identification.report", "interval_u", "intervals"), ("identification.report", "features", "checks: features"),
+          ("identification.report", "interval_u", "intervals"), ("identification.report", "autocorrelation_factor", "checks: autocorrelation"),
+          ("identification.report", "sandwich_cov", "checks: move scores"), ("identification.report", "features", "checks: features"),
           ("identification.report", "structure_check", "checks: structure"), ("identification.report", "fit_check", "checks: fit check"),
           ("identification.report", "residual_follows", "checks: residual follows"), ("identification.report", "analyse", "checks (rest)"),
           ("identification.report", "log_summary", "log summary"))
