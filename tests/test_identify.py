@@ -420,6 +420,45 @@ def test_probes_fall_back_to_multi_start_only_where_the_warm_start_fails(monkeyp
     assert fit_probes([], [], F.FitOptions()) == ([], [], 0.0)
 
 
+def test_probes_prepared_one_at_a_time_are_padded_as_their_batch(monkeypatch):
+    """``api.fit_probes`` given functions that prepare the probes: each is prepared and fitted alone,
+    padded to what the batch of all of them pads to (``pad_lengths``: the padding is part of the
+    compiled program); where a later probe is longer, the earlier ones are prepared and fitted again
+    at its padding.  Stand-in fits: only the order and the padding are tested."""
+    import types
+
+    import identification.fit as F
+    from identification.api import fit_probes
+    from identification.inverse_dynamics import Trajectory, pad_lengths
+
+    def traj(n, nb):
+        z = np.zeros(n)
+        return Trajectory(dx=z, branch=np.zeros(n, np.int32), disp=z, branch_dx=np.zeros(nb), velocity=z, acceleration=z,
+                          force=z, weight=z, smooth_c=np.float64(1.0 / 12.0))
+
+    probes = [types.SimpleNamespace(traj=traj(1000, 300), name="hi"), types.SimpleNamespace(traj=traj(1000, 700), name="lo")]
+    made, calls = [], []
+
+    def maker(p):
+        def make():
+            made.append(p.name)
+            return p
+        return make
+
+    def fake_fit_logs(preps, opts, start_from=None, lengths=None):
+        calls.append(([p.name for p in preps], lengths))
+        return [types.SimpleNamespace(params=np.array([8e6, 0.6, 1.8, 0.0, 0.0]), objective=1.0, converged=True, compile_seconds=0.0)
+                for _ in preps]
+
+    monkeypatch.setattr(F, "fit_logs", fake_fit_logs)
+    got, how, _ = fit_probes([maker(p) for p in probes], [np.ones(5)] * 2, F.FitOptions())
+    joint = pad_lengths([p.traj for p in probes])
+    assert joint == (1024, 1024, 1024, 704, 1024, 1024, 1024, 1024, None)  # bucket_length: 1000 -> 1024, 700 -> 704
+    assert made == ["hi", "lo", "hi", "lo"]  # hi again once lo turned out longer
+    assert calls == [(["hi"], pad_lengths([probes[0].traj])), (["hi"], joint), (["lo"], joint)]
+    assert how == ["warm", "warm"] and len(got) == 2
+
+
 def _ramp_log():
     t = np.arange(1000) / 1000.0
     x = 1e-6 * np.sin(2 * np.pi * 3 * t) + 2e-8 * np.sin(2 * np.pi * 240 * t)
