@@ -205,8 +205,14 @@ def autocorrelation_factor(r: np.ndarray, threshold: float = 0.05) -> float:
     if n < 4 or not np.any(r):
         return 1.0
     m = 1 << int(math.ceil(math.log2(2 * n)))
+    # each log-length buffer dropped once used (memory: the transforms are ~3.4x the residuals each,
+    # and three of them were alive at once); the same operations
     f = np.fft.rfft(r, m)
-    ac = np.fft.irfft(f * np.conj(f), m)[: n // 2]
+    del r
+    power = f * np.conj(f)
+    del f
+    ac = np.fft.irfft(power, m)[: n // 2]
+    del power
     rho = ac / ac[0]
     below = np.nonzero(rho[1:] <= threshold)[0]
     k = int(below[0]) if below.size else rho.size - 1
