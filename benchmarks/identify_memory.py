@@ -1,13 +1,14 @@
 """Identification memory: peak RSS of ``niasa identify`` against the log's length, this checkout and a reference one.
 
-    nice -n 10 .venv/bin/python benchmarks/identify_memory.py [--samples 1000000,4000000] [--ref /path/to/other/checkout]
-        [--out benchmarks/results/identify_memory.json]
+    nice -n 10 .venv/bin/python benchmarks/identify_memory.py [--samples 20000,1000000,4000000] [--ref /path/to/other/checkout]
+        [--log-dir DIR] [--out benchmarks/results/identify_memory.json]
 
 simulates one log per size (``simulate_log``, 8 kHz, as ``benchmarks/identify_speed.py``), then runs
 ``niasa identify LOG --no-plot --quiet`` with the default options as a whole process per size and
 checkout, each measured by ``/usr/bin/time`` (peak RSS) and wall seconds.  ``--ref`` names another
 checkout (e.g. the main branch before a change) run on the same files in the same run, so the two
-columns compare like with like.  Each process has its own empty persistent compilation cache (the
+columns compare like with like (a 20,000-sample log gives the process's own floor: Python, JAX,
+the compiled programs).  ``--log-dir`` keeps the simulated logs and reuses them.  Each process has its own empty persistent compilation cache (the
 compile is part of what a first run pays).
 
 Each process is ``niasa identify`` itself run through this file's ``--child`` mode, which records

@@ -307,10 +307,18 @@ def _identify_memory(d):
             f"at {d['target_samples']:,} samples ({d['target_bytes_per_sample']:.0f} B/sample); both columns on the same logs, one run "
             "(wall times are in the JSON: the machine's load changed between the processes, so they are not compared here):\n\n"
             + table(["samples"] + [head[k] for k in cols], rows))
+    floor = min(d["rows"], key=lambda r: r["samples"])
+    if floor["samples"] <= 100_000 and "this" in floor and "error" not in floor["this"]:  # the process's own floor
+        f = floor["this"]["peak_rss_mb"]
+        above = [f"{(r['this']['peak_rss_mb'] - f) * 2**20 / r['samples']:.0f} B/sample at {r['samples']:,} samples" for r in d["rows"]
+                 if r is not floor and "this" in r and "error" not in r["this"]]
+        text += (f"\n\nThe {floor['samples']:,}-sample row is the process's own floor (Python, JAX, the programs it compiles: "
+                 f"{f:.0f} MB in this checkout); above it: " + ", ".join(above) + ".")
     apart = [r for r in d["rows"] if "separate_run" in r]
     if apart:
         text += "\n\n" + "; ".join(
-            f"{r['samples']:,} samples: a separate run, {' and '.join(head.get(k, k) for k in r['separate_run']['checkouts'])} only (load "
+            f"{r['samples']:,} samples: a separate run, "
+            f"{'both checkouts' if len(r['separate_run']['checkouts']) > 1 else head.get(r['separate_run']['checkouts'][0], '?') + ' only'} (load "
             f"{r['separate_run']['load_average'][0]:.1f}), each stage's peak in the JSON" for r in apart) + "."
     # where the peak is: each stage's own peak (the kernel's high-water mark, reset at every stage
     # edge), at the largest log both checkouts ran
