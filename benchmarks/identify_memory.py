@@ -1,13 +1,14 @@
 """Identification memory: peak RSS of ``niasa identify`` against the log's length, this checkout and a reference one.
 
-    nice -n 10 .venv/bin/python benchmarks/identify_memory.py [--samples 1000000,4000000] [--ref /path/to/other/checkout]
-        [--out benchmarks/results/identify_memory.json]
+    nice -n 10 .venv/bin/python benchmarks/identify_memory.py [--samples 20000,1000000,4000000] [--ref /path/to/other/checkout]
+        [--log-dir DIR] [--out benchmarks/results/identify_memory.json]
 
 simulates one log per size (``simulate_log``, 8 kHz, as ``benchmarks/identify_speed.py``), then runs
 ``niasa identify LOG --no-plot --quiet`` with the default options as a whole process per size and
 checkout, each measured by ``/usr/bin/time`` (peak RSS) and wall seconds.  ``--ref`` names another
 checkout (e.g. the main branch before a change) run on the same files in the same run, so the two
-columns compare like with like.  Each process has its own empty persistent compilation cache (the
+columns compare like with like (a 20,000-sample log gives the process's own floor: Python, JAX,
+the compiled programs).  ``--log-dir`` keeps the simulated logs and reuses them.  Each process has its own empty persistent compilation cache (the
 compile is part of what a first run pays).
 
 Each process is ``niasa identify`` itself run through this file's ``--child`` mode, which records
@@ -46,7 +47,8 @@ TARGET_SAMPLES = 10_000_000
 STAGES = (("identification.api", "load_log", "load (MCAP read)"), ("identification.api", "prepare_log", "prepare"),
           ("identification.fit", "initial_guess", "initial guess"), ("identification.fit", "run_lm", "LM fit"),
           ("identification.fit", "fit_logs", "fit (rest)"), ("identification.report", "linearise", "linearise (r, J)"),
-          ("identification.report", "interval_u", "intervals"), ("identification.report", "features", "checks: features"),
+          ("identification.report", "interval_u", "intervals"), ("identification.report", "autocorrelation_factor", "checks: autocorrelation"),
+          ("identification.report", "sandwich_cov", "checks: move scores"), ("identification.report", "features", "checks: features"),
           ("identification.report", "structure_check", "checks: structure"), ("identification.report", "fit_check", "checks: fit check"),
           ("identification.report", "residual_follows", "checks: residual follows"), ("identification.report", "analyse", "checks (rest)"),
           ("identification.report", "log_summary", "log summary"))
@@ -208,6 +210,8 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", default="1000000,4000000", help="comma-separated log lengths")
     ap.add_argument("--ref", default=None, help="another checkout to run on the same logs (e.g. main before the change)")
     ap.add_argument("--out", default=None, help="JSON (default benchmarks/results/identify_memory.json)")
+    ap.add_argument("--log-dir", default=None, help="keep the simulated logs here and reuse them (log_N.mcap; they take "
+                    "minutes to simulate at millions of samples)")
     args = ap.parse_args(argv)
     from identify_speed import TRUTH, sim_log
 
@@ -219,17 +223,20 @@ def main(argv=None) -> int:
     rows = []
     load0 = os.getloadavg()
     for n in sizes:
-        log = os.path.join(tmp, f"log_{n}.mcap")
+        log = os.path.join(args.log_dir or tmp, f"log_{n}.mcap")
         t0 = time.perf_counter()
-        sim_log(log, n, sigma=TRUTH["sigma"], f_c=TRUTH["f_c"], mass=TRUTH["mass"], force_noise_std=0.01)
-        row: dict = {"samples": n, "simulate_seconds": time.perf_counter() - t0, "file_mb": os.path.getsize(log) / 2**20}
+        cached = args.log_dir is not None and os.path.exists(log)
+        if not cached:  # the same simulation whatever the cache: a cached log is the one this would write
+            sim_log(log, n, sigma=TRUTH["sigma"], f_c=TRUTH["f_c"], mass=TRUTH["mass"], force_noise_std=0.01)
+        row: dict = {"samples": n, "simulate_seconds": None if cached else time.perf_counter() - t0, "file_mb": os.path.getsize(log) / 2**20}
         for name, path in checkouts.items():
             m = run(path, log, tmp)
             row[name] = m
             m["bytes_per_sample"] = m["peak_rss_mb"] * 2**20 / n
             print(f"{n:>10} samples, {name}: {m['seconds']:.1f} s, peak RSS {m['peak_rss_mb']:.0f} MB "
                   f"({m['bytes_per_sample']:.0f} B/sample){'  ' + m['error'][0] if 'error' in m else ''}", flush=True)
-        os.remove(log)
+        if args.log_dir is None:
+            os.remove(log)
         rows.append(row)
     res = {"rows": rows, "checkouts": checkouts, "target_mb": TARGET_MB, "target_samples": TARGET_SAMPLES,
            "target_bytes_per_sample": TARGET_MB * 2**20 / TARGET_SAMPLES, "cpu_count": os.cpu_count(),
