@@ -1,6 +1,9 @@
 """Fuzz ``niasa identify`` across the scales real logs have: exit 0 or 2, never a traceback.
 
     .venv/bin/python benchmarks/identify_fuzz.py [--logs 200] [--seed 0] [--cases-per-process 10] [--out benchmarks/results/identify_fuzz.json]
+    # some cases again, on this code (each row marked with the commit), then into the results:
+    .venv/bin/python benchmarks/identify_fuzz.py --only simulation-error --out rerun.json --cases-per-process 8
+    .venv/bin/python benchmarks/identify_fuzz.py --merge benchmarks/results/identify_fuzz.json rerun.json --out benchmarks/results/identify_fuzz.json
 
 Each case is a seeded random draw (:func:`draw`) of an independent-simulator log
 (``tests/independent_sim.py``, written from the equations, imports nothing from the package):
@@ -19,7 +22,9 @@ k_I = k_P ω / 33, with ω = min(2π·106 Hz, 2π·rate/75) (the 8 kHz logs' own
 controller is tuned for (the true one: tuned for a heavier stage, the loop on a light one diverges).  Each log is fitted by the CLI's
 own entry point in this process (``niasa_jax.cli.main(["identify", ...])``); an exception that
 leaves it is a traceback.  Counts: exit 0, exit 2 by reason (the message up to its first digit or
-colon), tracebacks (target 0), and whether every exit 2 printed exactly one stderr line.
+colon), tracebacks (target 0), and whether every exit 2 printed exactly one stderr line.  A row
+records the fit's method and its σ, F_C and m relative to the truth (a usable nominal far from
+it is a wrong verdict); a rerun row (``--only``) also its commit and the row it replaces (``before``).
 """
 
 from __future__ import annotations
@@ -179,6 +184,16 @@ def run_case(case: dict, workdir: str, extra: list[str] = ()) -> dict:
         out["usable"] = doc["nominal"]["usable"]
         out["nominal_reason"] = doc["nominal"]["reason"][:200]
         out["notes"] = (doc.get("fit") or {}).get("notes")
+        out["method"] = doc.get("method")
+        sim = doc.get("simulation_error") or {}
+        if sim.get("gates"):
+            out["simulation_error_gates"] = sim["gates"]
+        # the fit against the truth: a usable nominal far from it is a wrong verdict
+        truth = truth_of(case)
+        ps = doc.get("parameters") or {}
+        for name, true in (("sigma", truth.sigma), ("f_c", truth.f_c), ("mass", truth.mass)):
+            v = (ps.get(name) or {}).get("value")
+            out[f"{name}_rel_error"] = (v / true - 1.0) if isinstance(v, (int, float)) and math.isfinite(v) else None
     os.remove(path)
     return out
 
@@ -196,6 +211,67 @@ def summarise(rows: list[dict]) -> dict:
             "other_exit": sum(r["rc"] not in (0, 2) and r["traceback"] is None for r in rows)}
 
 
+#: what a case's outcome depends on: the packages and the simulator that writes the logs
+CODE_PATHS = ("identification", "niasa_jax", "tests/independent_sim.py")
+
+
+def code_commit() -> str:
+    """The last commit that changed the code a case runs (:data:`CODE_PATHS`; a commit of the
+    benchmark or the docs does not move it), ``+dirty`` where that code has uncommitted edits."""
+    import subprocess
+
+    root = os.path.join(HERE, "..")
+    try:
+        head = subprocess.run(["git", "log", "-1", "--format=%h", "--abbrev=12", "--", *CODE_PATHS], cwd=root, capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", *CODE_PATHS], cwd=root, capture_output=True,
+                               text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def went_by_simulation_error(row: dict) -> bool:
+    """Whether a results row's identify fitted by simulation error (rows before ``method`` was
+    recorded: their σ or F_C reason says so)."""
+    if row.get("method"):
+        return row["method"] == "simulation_error"
+    return "simulation error:" in (row.get("nominal_reason") or "")
+
+
+def select(spec: str, rows: list[dict]) -> list[int]:
+    """``--only``: indices and ranges ``"3,7,10-12"``, or ``simulation-error`` (the rows of the base
+    results that went by the simulation-error fit, :func:`went_by_simulation_error`)."""
+    if spec == "simulation-error":
+        return [r["index"] for r in sorted(rows, key=lambda r: r["index"]) if went_by_simulation_error(r)]
+    out: list[int] = []
+    for part in spec.split(","):
+        a, _, b = part.strip().partition("-")
+        if not a.isdigit() or (b and not b.isdigit()):
+            raise SystemExit(f"identify_fuzz: --only {spec!r}: expected indices and ranges such as 3,7,10-12, or simulation-error")
+        out += list(range(int(a), int(b or a) + 1))
+    return out
+
+
+def merge_docs(docs: list[tuple[str, dict]]) -> dict:
+    """Rows combined by case index, a later-run row (``run_at``, rows of the first run have none)
+    replacing an earlier one; ``seconds`` summed (a rerun file's is 0: its time is its ``reruns``
+    entry's); ``reruns`` entries kept one per (commit, file)."""
+    rows: dict[int, dict] = {}
+    reruns: dict[tuple[str, str], dict] = {}
+    secs = 0.0
+    for name, d in docs:
+        for r in d["rows"]:
+            old = rows.get(r["index"])
+            if old is None or (r.get("run_at") or "") >= (old.get("run_at") or ""):
+                rows[r["index"]] = r
+        for e in d.get("reruns", []):
+            reruns[(e["commit"], e["file"])] = e
+        secs += float(d.get("seconds") or 0.0)
+    out = [rows[i] for i in sorted(rows)]
+    return {"summary": summarise(out), "rows": out, "seconds": secs, "reruns": list(reruns.values())}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--logs", type=int, default=200)
@@ -206,22 +282,32 @@ def main(argv=None) -> int:
                     help="run the cases in child processes of K cases each, resuming --out (0: all in this process); "
                          "one process's compiled programs add up, ~40 cases ran out of memory maps in XLA's compiler")
     ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
-                    help="no runs: combine the rows of these results files (slices run in parallel with --first) into --out")
+                    help="no runs: combine the rows of these results files (slices run in parallel with --first, reruns of "
+                         "--only) into --out; of two rows of one case the later-run one is kept")
+    ap.add_argument("--only", default=None, metavar="SPEC",
+                    help="rerun only these cases of --base into --out (its rows marked with the code's commit, code_commit(); cases --out "
+                         "already has on this commit are skipped: resume): indices and ranges '3,7,10-12', or "
+                         "'simulation-error' (the cases --base records as fitted by simulation error); then "
+                         "--merge BASE OUT --out BASE puts them in")
+    ap.add_argument("--base", default=os.path.join(HERE, "results", "identify_fuzz.json"),
+                    help="with --only: the results the cases are selected from; each rerun row keeps its row there as 'before'")
     args = ap.parse_args(argv)
     from niasa_jax.io_utils import write_json_atomic
 
     if args.merge:
-        rows, secs = {}, 0.0
+        docs = []
         for path in args.merge:
             with open(path) as f:
-                d = json.load(f)
-            rows.update({r["index"]: r for r in d["rows"]})
-            secs += d["seconds"]
-        rows = [rows[i] for i in sorted(rows)]
-        write_json_atomic(args.out, {"summary": summarise(rows), "rows": rows, "seconds": secs, "seed": args.seed, "merged": [os.path.basename(m) for m in args.merge],  # file names: no machine's paths
-                                     "cpu_count": os.cpu_count()})
-        print_table(summarise(rows), args.out)
+                docs.append((path, json.load(f)))
+        doc = merge_docs(docs)
+        merged = [m for _, d in docs for m in d.get("merged", [])]  # file names: no machine's paths
+        merged += [b for b in map(os.path.basename, args.merge) if b not in merged]
+        write_json_atomic(args.out, {**doc, "seed": args.seed, "merged": merged, "cpu_count": os.cpu_count()})
+        print_table(doc["summary"], args.out)
         return 0
+
+    if args.only is not None:
+        return rerun(args)
 
     if args.cases_per_process > 0:  # each child a fresh process (its own compiled programs), resuming --out
         import subprocess
@@ -264,6 +350,63 @@ def main(argv=None) -> int:
     s = summarise(rows)
     print_table(s, args.out)
     return 0 if s["tracebacks"] == 0 and s["exit_2_not_one_line"] == 0 and s["other_exit"] == 0 else 1
+
+
+def rerun(args) -> int:
+    """``--only``: the selected cases of ``--base`` run again on this code, into ``--out``."""
+    from niasa_jax.io_utils import write_json_atomic
+
+    with open(args.base) as f:
+        base = {r["index"]: r for r in json.load(f)["rows"]}
+    indices = select(args.only, list(base.values()))
+    commit = code_commit()
+    doc = {"rows": [], "seconds": 0.0, "reruns": []}
+    if os.path.exists(args.out):
+        with open(args.out) as f:
+            doc = json.load(f)
+    done = {r["index"] for r in doc["rows"] if r.get("code_commit") == commit}
+    todo = [i for i in indices if i not in done]
+    if args.cases_per_process > 0:  # children of K cases each, all resuming --out
+        import subprocess
+
+        for a in range(0, len(todo), args.cases_per_process):
+            part = ",".join(str(i) for i in todo[a:a + args.cases_per_process])
+            rc = subprocess.call([sys.executable, os.path.abspath(__file__), "--seed", str(args.seed), "--only", part,
+                                  "--base", args.base, "--out", args.out])
+            if rc not in (0, 1):
+                print(f"identify_fuzz: cases {part}: the child process ended with {rc}", file=sys.stderr)
+                return rc
+        with open(args.out) as f:
+            s = summarise(json.load(f)["rows"])
+        print_table(s, args.out)
+        return 0 if s["tracebacks"] == 0 and s["exit_2_not_one_line"] == 0 and s["other_exit"] == 0 else 1
+    rng = np.random.default_rng(args.seed)
+    cases = [draw(rng, i) for i in range(max(todo, default=-1) + 1)]
+    name = os.path.basename(args.out)
+    entry = next((e for e in doc["reruns"] if e["commit"] == commit and e["file"] == name), None)
+    if entry is None:
+        entry = {"commit": commit, "file": name, "only": args.only, "indices": [], "seconds": 0.0}
+        doc["reruns"].append(entry)
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in todo:
+            t0 = time.perf_counter()
+            r = run_case(cases[i], tmp)
+            b = base.get(i, {})
+            r.update(code_commit=commit, run_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                     before={k: b.get(k) for k in ("rc", "usable", "nominal_reason", "traceback")})
+            doc["rows"] = sorted([x for x in doc["rows"] if x["index"] != i] + [r], key=lambda x: x["index"])
+            entry["indices"] = sorted(set(entry["indices"]) | {i})
+            entry["seconds"] += time.perf_counter() - t0
+            entry["date"] = time.strftime("%Y-%m-%d", time.gmtime())
+            tag = "TRACEBACK" if r["traceback"] else f"exit {r['rc']}"
+            print(f"{i:4d} {cases[i]['rate_hz']:7.0f} Hz {cases[i]['schedule']:12s} {r['samples']:6d} samples: {tag} "
+                  f"{(r['error'] or r.get('nominal_reason') or '')[:100]}  ({r['identify_seconds']:.0f} s)", file=sys.stderr, flush=True)
+            if r["traceback"]:
+                print(r["traceback"], file=sys.stderr)
+            doc["summary"] = summarise(doc["rows"])
+            write_json_atomic(args.out, json.loads(json.dumps(doc, default=float)))
+    s = summarise(doc["rows"]) if doc["rows"] else None
+    return 0 if s is None or (s["tracebacks"] == 0 and s["exit_2_not_one_line"] == 0 and s["other_exit"] == 0) else 1
 
 
 def print_table(s: dict, out: str) -> None:

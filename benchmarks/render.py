@@ -1249,7 +1249,7 @@ def _identify_1khz(d):
                   "`--method inverse_dynamics` σ / F_C / m", "usable"], rows) + cost
 
 
-@block("identify_fuzz", "identify_fuzz.json", command="python benchmarks/identify_fuzz.py --logs 200 --cases-per-process 10 (slices: --first N, --merge)")
+@block("identify_fuzz", "identify_fuzz.json", command="python benchmarks/identify_fuzz.py --logs 200 --cases-per-process 10 (slices: --first N, --merge; reruns: --only simulation-error, --merge)")
 def _identify_fuzz(d):
     sm, rows = d["summary"], d["rows"]
     idx = sorted(r["index"] for r in rows)
@@ -1271,7 +1271,48 @@ def _identify_fuzz(d):
             ["exit 2", str(sm["exit_2"])]] + [[f"exit 2: {k}", str(v)] for k, v in sm["exit_2_by_reason"].items()]
     body += [["exit 2 with other than one stderr line", str(sm["exit_2_not_one_line"])], ["**traceback**", f"**{sm['tracebacks']}**"],
              ["other exit", str(sm["other_exit"])]]
-    return head + table(["outcome", "logs"], body)
+    return head + table(["outcome", "logs"], body) + _identify_fuzz_reruns(d)
+
+
+#: a usable nominal this far from the independent simulator's truth is a wrong verdict (issue 21's targets)
+FUZZ_SIGMA_TOL, FUZZ_F_C_TOL = 0.03, 0.01
+
+
+def _identify_fuzz_reruns(d) -> str:
+    """The cases rerun with ``--only`` (rows with ``code_commit``): what they gave before and now."""
+    rr = [r for r in d["rows"] if r.get("code_commit")]
+    if not rr:
+        return ""
+    commits: dict[str, int] = {}
+    for r in rr:
+        commits[r["code_commit"]] = commits.get(r["code_commit"], 0) + 1
+    # the selection (identify_fuzz.went_by_simulation_error): rows whose fit went by simulation error
+    pending = [r["index"] for r in d["rows"] if not r.get("code_commit")
+               and (r.get("method") == "simulation_error" or "simulation error:" in (r.get("nominal_reason") or ""))]
+    secs = sum(e["seconds"] for e in d.get("reruns", []))
+    b = [r["before"] for r in rr]
+
+    def wrong(r):
+        se, fe = r.get("sigma_rel_error"), r.get("f_c_rel_error")
+        return bool(r.get("usable")) and (se is None or fe is None or abs(se) > FUZZ_SIGMA_TOL or abs(fe) > FUZZ_F_C_TOL)
+
+    def errs(r):
+        return f"{r['index']} (σ {_signed_plain(100 * r['sigma_rel_error'], '.1f')} %, F_C {_signed_plain(100 * r['f_c_rel_error'], '.1f')} %)"
+
+    bad = [r for r in rr if wrong(r)]
+    ok = [r for r in rr if r.get("usable") and not wrong(r)]
+    head = (f"\n\nRerun (`--only`) on " + ", ".join(f"commit {c} ({n})" for c, n in commits.items())
+            + f", of the cases whose identify went by the simulation-error fit: {len(rr)} of {len(rr) + len(pending)} "
+            f"({', '.join(str(r['index']) for r in rr)}), {secs / 3600:.1f} h; the table above counts them as rerun, "
+            f"the other {len(d['rows']) - len(rr)} logs as run on the code before.\n\n")
+    body = [["exit 0", str(sum(x["rc"] == 0 for x in b)), str(sum(r["rc"] == 0 for r in rr))],
+            ["nominal usable", str(sum(bool(x["usable"]) for x in b)), str(sum(bool(r.get("usable")) for r in rr))],
+            ["exit 2", str(sum(x["rc"] == 2 for x in b)), str(sum(r["rc"] == 2 for r in rr))],
+            ["**traceback**", f"**{sum(x['traceback'] is not None for x in b)}**", f"**{sum(r['traceback'] is not None for r in rr)}**"],
+            ["usable within σ ±3 %, F_C ±1 % of the truth", "-", ", ".join(errs(r) for r in ok) or "none"],
+            ["**usable beyond them (a wrong verdict)**", "-", "**" + (", ".join(errs(r) for r in bad) or "none") + "**"]]
+    tail = f"\n\nNot rerun: {', '.join(map(str, pending))}." if pending else ""
+    return head + table(["the rerun cases", "before", "now"], body) + tail
 
 
 @block("logsim_identify", "logsim_identify.json", command="python benchmarks/logsim_identify.py --seeds 6")

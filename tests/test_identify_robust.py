@@ -230,6 +230,29 @@ def test_extreme_logs_exit_0_or_one_line(case, tmp_path):
         assert len(r["error_lines"]) == 1, r["error_lines"]
 
 
+def test_fuzz_rerun_selection_and_merge():
+    """``--only``: the selection's two forms, and ``--merge`` keeping a case's later-run row (the
+    first run's rows have no ``run_at``) with the seconds and rerun entries of both files."""
+    rows = [{"index": 0, "nominal_reason": "sigma not identified (simulation error: the fit stopped …)"},
+            {"index": 1, "nominal_reason": "converged, sigma and f_c identified"},
+            {"index": 2, "method": "simulation_error", "nominal_reason": "converged, sigma and f_c identified"},
+            {"index": 3, "method": "inverse_dynamics", "nominal_reason": "sigma not identified (simulation error: x)"}]
+    assert F.select("simulation-error", rows) == [0, 2]
+    assert F.select("5,1-3", rows) == [5, 1, 2, 3]
+    with pytest.raises(SystemExit, match="--only 'a-b'"):
+        F.select("a-b", rows)
+    base = {"rows": [{"index": i, "rc": 0, "traceback": None, "error_lines": [], "error": None, "tag": "old"} for i in range(3)],
+            "seconds": 100.0}
+    new = {"rows": [{"index": 1, "rc": 2, "traceback": None, "error_lines": ["niasa: error: x"], "error": "niasa: error: x",
+                     "tag": "new", "run_at": "2026-12-23T23:00:00Z", "code_commit": "abc"}],
+           "seconds": 0.0, "reruns": [{"commit": "abc", "file": "r.json", "indices": [1], "seconds": 7.0}]}
+    for order in ([("b", base), ("n", new)], [("n", new), ("b", base)]):
+        m = F.merge_docs(order)
+        assert [r["tag"] for r in m["rows"]] == ["old", "new", "old"]
+        assert m["seconds"] == 100.0 and m["reruns"] == new["reruns"]
+        assert (m["summary"]["exit_0"], m["summary"]["exit_2"], m["summary"]["exit_2_not_one_line"]) == (2, 1, 0)
+
+
 @pytest.mark.slow
 def test_fuzz_handful_never_tracebacks(tmp_path):
     """Eight seeded draws of the fuzz benchmark (the full run: benchmarks/identify_fuzz.py)."""
