@@ -539,6 +539,8 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
         e["identified"] = bool(math.isfinite(rel) and rel <= 0.5)
         if not e["identified"]:
             e["reason"] = f"simulation error: 95% interval too wide (relative half-width {rel:.3g} > 0.5)"
+        if PARAM_NAMES[i] in ("sigma", "f_c", "mass") and not (math.isfinite(v) and v > 0):  # ran past floating point or to 0
+            e["identified"], e["reason"] = False, f"simulation error: the fit drove {name} to {v:.3g}, outside the physical range"
     from .simfit import fit_check as sim_fit_check
     from .simfit import force_noise
 

@@ -498,8 +498,12 @@ def fit_simulation(prep: Prepared, p0: np.ndarray, mask: np.ndarray, opts: SimFi
     moments = misfit_moments(r_np, B_np, _chunked(force_jac_fn, theta, S, win, maps), np.asarray(win_np.position) / q, Cp)
     shape = None
     if Cp is not None:
-        noise = force_noise(prep.raw_force if prep.raw_force is not None else prep.traj.force, prep.traj.weight)
-        shape = shape_test(r_np, Cp, moments.pop("V1"), noise["noise_std_N"], sigma=float(p[0]), mass=float(p[2]))
+        V1 = moments.pop("V1")
+        # a fit that ran sigma, F_C or m past floating point (or to 0) has no finite directions to test (its
+        # intervals refuse it); the fuzz benchmark's case 85 (13.6 kHz, 0.4 g stage): sigma -> inf, Cp NaN
+        if np.all(np.isfinite(p)) and np.all(p[:3] > 0) and np.all(np.isfinite(Cp)) and np.all(np.isfinite(V1)):
+            noise = force_noise(prep.raw_force if prep.raw_force is not None else prep.traj.force, prep.traj.weight)
+            shape = shape_test(r_np, Cp, V1, noise["noise_std_N"], sigma=float(p[0]), mass=float(p[2]))
     return SimFitResult(params=p, cost=c / n, rms_counts=math.sqrt(c / n), iterations=it, converged=converged,
                         seconds=time.perf_counter() - t_start, compile_seconds=compile_s, windows=int(starts.size),
                         window=opts.window, substeps=int(S_sub), cov_u=cov, dof=dof,

@@ -253,6 +253,19 @@ def test_fuzz_rerun_selection_and_merge():
         assert (m["summary"]["exit_0"], m["summary"]["exit_2"], m["summary"]["exit_2_not_one_line"]) == (2, 1, 0)
 
 
+@pytest.mark.slow  # ~70-200 s: the simulation-error fit runs its 30 iterations
+def test_fuzz_case_85_sigma_past_floating_point(tmp_path):
+    """Seed-0 case 85 of the fuzz benchmark (13.6 kHz, a 0.4 g stage, 3 moves, sampled force): the
+    simulation-error fit runs σ to inf; its shape test's directions were NaN, a traceback
+    (``LinAlgError: Eigenvalues did not converge`` in ``simfit.shape_test``).  Now a result whose
+    nominal is not usable (its mass is −97 % off the truth)."""
+    rng = np.random.default_rng(0)
+    case = [F.draw(rng, i) for i in range(86)][85]
+    r = F.run_case(case, str(tmp_path))
+    assert r["traceback"] is None, r["traceback"]
+    assert r["rc"] == 0 and r["usable"] is False, r
+
+
 @pytest.mark.slow
 def test_fuzz_handful_never_tracebacks(tmp_path):
     """Eight seeded draws of the fuzz benchmark (the full run: benchmarks/identify_fuzz.py)."""
