@@ -1311,7 +1311,10 @@ def _identify_fuzz_reruns(d) -> str:
             ["**traceback**", f"**{sum(x['traceback'] is not None for x in b)}**", f"**{sum(r['traceback'] is not None for r in rr)}**"],
             ["usable within σ ±3 %, F_C ±1 % of the truth", "-", ", ".join(errs(r) for r in ok) or "none"],
             ["**usable beyond them (a wrong verdict)**", "-", "**" + (", ".join(errs(r) for r in bad) or "none") + "**"]]
-    tail = f"\n\nNot rerun: {', '.join(map(str, pending))}." if pending else ""
+    by = {r["index"]: r for r in d["rows"]}
+    tail = "".join(f"\n\nCase {e['index']} ended in a traceback on commit {e['code_commit']} (`{e['traceback']}`), fixed: on "
+                   f"{by[e['index']]['code_commit']} exit {by[e['index']]['rc']}." for e in d.get("tracebacks_replaced", []))
+    tail += f"\n\nNot rerun: {', '.join(map(str, pending))}." if pending else ""
     return head + table(["the rerun cases", "before", "now"], body) + tail
 
 

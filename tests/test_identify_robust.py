@@ -251,6 +251,14 @@ def test_fuzz_rerun_selection_and_merge():
         assert [r["tag"] for r in m["rows"]] == ["old", "new", "old"]
         assert m["seconds"] == 100.0 and m["reruns"] == new["reruns"]
         assert (m["summary"]["exit_0"], m["summary"]["exit_2"], m["summary"]["exit_2_not_one_line"]) == (2, 1, 0)
+    # a rerun's traceback that a run on a later commit replaced stays on record
+    tb = {"rows": [{**new["rows"][0], "rc": None, "traceback": "Traceback ...\nValueError: x\n", "run_at": "2026-12-23T22:00:00Z",
+                    "code_commit": "old"}], "seconds": 0.0}
+    for order in ([("t", tb), ("n", new)], [("n", new), ("t", tb)]):
+        m = F.merge_docs(order)
+        assert m["rows"][0]["code_commit"] == "abc"
+        assert m["tracebacks_replaced"] == [{"index": 1, "code_commit": "old", "traceback": "ValueError: x"}]
+    assert F.merge_docs([("m", m)])["tracebacks_replaced"] == m["tracebacks_replaced"]
 
 
 @pytest.mark.slow  # ~70-200 s: the simulation-error fit runs its 30 iterations
