@@ -259,7 +259,7 @@ def merge_docs(docs: list[tuple[str, dict]]) -> dict:
     entry's); ``reruns`` entries kept one per (commit, file)."""
     rows: dict[int, dict] = {}
     reruns: dict[tuple[str, str], dict] = {}
-    fixed: dict[tuple[int, str], dict] = {}  # rerun rows with a traceback that a later run replaced (the fix's record)
+    fixed: dict[tuple[int, str], dict] = {}  # rerun rows a run on a later commit replaced (the record of what it fixed)
     secs = 0.0
     for name, d in docs:
         for r in d["rows"]:
@@ -268,17 +268,19 @@ def merge_docs(docs: list[tuple[str, dict]]) -> dict:
             if old is None or (r.get("run_at") or "") >= (old.get("run_at") or ""):
                 rows[r["index"]], loser = r, old
             win = rows[r["index"]]
-            if loser and loser.get("traceback") and loser.get("code_commit") and loser["code_commit"] != win.get("code_commit"):
-                fixed[(loser["index"], loser["code_commit"])] = {"index": loser["index"], "code_commit": loser["code_commit"],
-                                                                 "traceback": loser["traceback"].strip().splitlines()[-1]}
+            if loser and loser.get("code_commit") and loser["code_commit"] != win.get("code_commit"):
+                fixed[(loser["index"], loser["code_commit"])] = {
+                    "index": loser["index"], "code_commit": loser["code_commit"], "rc": loser["rc"], "usable": loser.get("usable"),
+                    **{k: loser.get(k) for k in ("sigma_rel_error", "f_c_rel_error", "mass_rel_error")},
+                    "traceback": loser["traceback"].strip().splitlines()[-1] if loser.get("traceback") else None}
         for e in d.get("reruns", []):
             reruns[(e["commit"], e["file"])] = e
-        for e in d.get("tracebacks_replaced", []):
+        for e in d.get("replaced", []):
             fixed[(e["index"], e["code_commit"])] = e
         secs += float(d.get("seconds") or 0.0)
     out = [rows[i] for i in sorted(rows)]
     return {"summary": summarise(out), "rows": out, "seconds": secs, "reruns": list(reruns.values()),
-            "tracebacks_replaced": [fixed[k] for k in sorted(fixed)]}
+            "replaced": [fixed[k] for k in sorted(fixed)]}
 
 
 def main(argv=None) -> int:

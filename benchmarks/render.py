@@ -1297,7 +1297,9 @@ def _identify_fuzz_reruns(d) -> str:
         return bool(r.get("usable")) and (se is None or fe is None or abs(se) > FUZZ_SIGMA_TOL or abs(fe) > FUZZ_F_C_TOL)
 
     def errs(r):
-        return f"{r['index']} (σ {_signed_plain(100 * r['sigma_rel_error'], '.1f')} %, F_C {_signed_plain(100 * r['f_c_rel_error'], '.1f')} %)"
+        def pe(x):
+            return "no finite value" if x is None else f"{_signed_plain(100 * x, '.1f')} %"
+        return f"{r['index']} (σ {pe(r['sigma_rel_error'])}, F_C {pe(r['f_c_rel_error'])})"
 
     bad = [r for r in rr if wrong(r)]
     ok = [r for r in rr if r.get("usable") and not wrong(r)]
@@ -1312,8 +1314,14 @@ def _identify_fuzz_reruns(d) -> str:
             ["usable within σ ±3 %, F_C ±1 % of the truth", "-", ", ".join(errs(r) for r in ok) or "none"],
             ["**usable beyond them (a wrong verdict)**", "-", "**" + (", ".join(errs(r) for r in bad) or "none") + "**"]]
     by = {r["index"]: r for r in d["rows"]}
-    tail = "".join(f"\n\nCase {e['index']} ended in a traceback on commit {e['code_commit']} (`{e['traceback']}`), fixed: on "
-                   f"{by[e['index']]['code_commit']} exit {by[e['index']]['rc']}." for e in d.get("tracebacks_replaced", []))
+
+    def now(r):
+        return f"on {r['code_commit']} exit {r['rc']}" + (", usable" if r.get("usable") else ", not usable" if r["rc"] == 0 else "")
+
+    tail = "".join(f"\n\nCase {e['index']} ended in a traceback on commit {e['code_commit']} (`{e['traceback']}`); {now(by[e['index']])}."
+                   for e in d.get("replaced", []) if e["traceback"])
+    tail += "".join(f"\n\nCase {e['index']} was **usable** on commit {e['code_commit']} with {errs(e).split(' ', 1)[1].strip('()')}, a wrong verdict; "
+                    f"{now(by[e['index']])}." for e in d.get("replaced", []) if wrong(e))
     tail += f"\n\nNot rerun: {', '.join(map(str, pending))}." if pending else ""
     return head + table(["the rerun cases", "before", "now"], body) + tail
 

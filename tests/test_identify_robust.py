@@ -251,27 +251,33 @@ def test_fuzz_rerun_selection_and_merge():
         assert [r["tag"] for r in m["rows"]] == ["old", "new", "old"]
         assert m["seconds"] == 100.0 and m["reruns"] == new["reruns"]
         assert (m["summary"]["exit_0"], m["summary"]["exit_2"], m["summary"]["exit_2_not_one_line"]) == (2, 1, 0)
-    # a rerun's traceback that a run on a later commit replaced stays on record
+    # a rerun row (here a traceback) that a run on a later commit replaced stays on record
     tb = {"rows": [{**new["rows"][0], "rc": None, "traceback": "Traceback ...\nValueError: x\n", "run_at": "2026-12-23T22:00:00Z",
                     "code_commit": "old"}], "seconds": 0.0}
     for order in ([("t", tb), ("n", new)], [("n", new), ("t", tb)]):
         m = F.merge_docs(order)
         assert m["rows"][0]["code_commit"] == "abc"
-        assert m["tracebacks_replaced"] == [{"index": 1, "code_commit": "old", "traceback": "ValueError: x"}]
-    assert F.merge_docs([("m", m)])["tracebacks_replaced"] == m["tracebacks_replaced"]
+        assert m["replaced"] == [{"index": 1, "code_commit": "old", "rc": None, "usable": None, "sigma_rel_error": None,
+                                  "f_c_rel_error": None, "mass_rel_error": None, "traceback": "ValueError: x"}]
+    assert F.merge_docs([("m", m)])["replaced"] == m["replaced"]
 
 
-@pytest.mark.slow  # ~70-200 s: the simulation-error fit runs its 30 iterations
-def test_fuzz_case_85_sigma_past_floating_point(tmp_path):
-    """Seed-0 case 85 of the fuzz benchmark (13.6 kHz, a 0.4 g stage, 3 moves, sampled force): the
-    simulation-error fit runs σ to inf; its shape test's directions were NaN, a traceback
-    (``LinAlgError: Eigenvalues did not converge`` in ``simfit.shape_test``).  Now a result whose
-    nominal is not usable (its mass is −97 % off the truth)."""
+# seed-0 cases of the fuzz benchmark that its rerun on the certifying simulation-error code found wrong
+# (benchmarks/identify_fuzz.py --only simulation-error): 85, 13.6 kHz, a 0.4 g stage, 3 moves, sampled
+# force: the simulation-error fit ran sigma to inf, the shape test's directions NaN, a traceback
+# (LinAlgError: Eigenvalues did not converge in simfit.shape_test); 197, 1.2 kHz, sliding moves only:
+# the fit drove sigma to 0, its interval [0, 0] passed as narrow and the nominal was usable with
+# sigma -100 %, F_C -35 % of the truth
+@pytest.mark.slow  # ~30-200 s each: the simulation-error fit
+@pytest.mark.parametrize("index", [85, 197])
+def test_fuzz_cases_the_simulation_error_rerun_found(index, tmp_path):
+    """No traceback, and a usable nominal only within σ ±3 %, F_C ±1 % of the simulator's truth."""
     rng = np.random.default_rng(0)
-    case = [F.draw(rng, i) for i in range(86)][85]
+    case = [F.draw(rng, i) for i in range(index + 1)][index]
     r = F.run_case(case, str(tmp_path))
     assert r["traceback"] is None, r["traceback"]
-    assert r["rc"] == 0 and r["usable"] is False, r
+    assert r["rc"] == 0, r
+    assert not r["usable"] or (abs(r["sigma_rel_error"]) <= 0.03 and abs(r["f_c_rel_error"]) <= 0.01), r
 
 
 @pytest.mark.slow
