@@ -1303,11 +1303,20 @@ def _identify_fuzz_reruns(d) -> str:
 
     bad = [r for r in rr if wrong(r)]
     ok = [r for r in rr if r.get("usable") and not wrong(r)]
+    def by_sim(r):
+        return r.get("method") == "simulation_error" or "simulation error:" in (r.get("nominal_reason") or "")
+
+    sel = [r for r in rr if by_sim(r["before"])]
+    other = [r for r in rr if not by_sim(r["before"])]
     head = (f"\n\nRerun (`--only`) on " + ", ".join(f"commit {c} ({n})" for c, n in commits.items())
-            + f", of the cases whose identify went by the simulation-error fit: {len(rr)} of {len(rr) + len(pending)} "
-            f"({', '.join(str(r['index']) for r in rr)}), {secs / 3600:.1f} h; the table above counts them as rerun, "
-            f"the other {len(d['rows']) - len(rr)} logs as run on the code before.\n\n")
-    body = [["exit 0", str(sum(x["rc"] == 0 for x in b)), str(sum(r["rc"] == 0 for r in rr))],
+            + f", of the cases whose identify went by the simulation-error fit: {len(sel)} of {len(sel) + len(pending)} "
+            f"({', '.join(str(r['index']) for r in sel)})"
+            + (f"; and {len(other)} that went by inverse dynamics on the code before, whose truth's pre-rolling resonance "
+               f"lies above the default derivative cutoff ({', '.join(str(r['index']) for r in other)})" if other else "")
+            + f"; {secs / 3600:.1f} h. The table above counts them as rerun, the other {len(d['rows']) - len(rr)} logs as run "
+            "on the code before.\n\n")
+    body = [["went by the simulation-error fit", str(sum(by_sim(x) for x in b)), str(sum(by_sim(r) for r in rr))],
+            ["exit 0", str(sum(x["rc"] == 0 for x in b)), str(sum(r["rc"] == 0 for r in rr))],
             ["nominal usable", str(sum(bool(x["usable"]) for x in b)), str(sum(bool(r.get("usable")) for r in rr))],
             ["exit 2", str(sum(x["rc"] == 2 for x in b)), str(sum(r["rc"] == 2 for r in rr))],
             ["**traceback**", f"**{sum(x['traceback'] is not None for x in b)}**", f"**{sum(r['traceback'] is not None for r in rr)}**"],
