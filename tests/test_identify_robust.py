@@ -230,6 +230,56 @@ def test_extreme_logs_exit_0_or_one_line(case, tmp_path):
         assert len(r["error_lines"]) == 1, r["error_lines"]
 
 
+def test_fuzz_rerun_selection_and_merge():
+    """``--only``: the selection's two forms, and ``--merge`` keeping a case's later-run row (the
+    first run's rows have no ``run_at``) with the seconds and rerun entries of both files."""
+    rows = [{"index": 0, "nominal_reason": "sigma not identified (simulation error: the fit stopped …)"},
+            {"index": 1, "nominal_reason": "converged, sigma and f_c identified"},
+            {"index": 2, "method": "simulation_error", "nominal_reason": "converged, sigma and f_c identified"},
+            {"index": 3, "method": "inverse_dynamics", "nominal_reason": "sigma not identified (simulation error: x)"}]
+    assert F.select("simulation-error", rows) == [0, 2]
+    assert F.select("5,1-3", rows) == [5, 1, 2, 3]
+    with pytest.raises(SystemExit, match="--only 'a-b'"):
+        F.select("a-b", rows)
+    base = {"rows": [{"index": i, "rc": 0, "traceback": None, "error_lines": [], "error": None, "tag": "old"} for i in range(3)],
+            "seconds": 100.0}
+    new = {"rows": [{"index": 1, "rc": 2, "traceback": None, "error_lines": ["niasa: error: x"], "error": "niasa: error: x",
+                     "tag": "new", "run_at": "2026-12-23T23:00:00Z", "code_commit": "abc"}],
+           "seconds": 0.0, "reruns": [{"commit": "abc", "file": "r.json", "indices": [1], "seconds": 7.0}]}
+    for order in ([("b", base), ("n", new)], [("n", new), ("b", base)]):
+        m = F.merge_docs(order)
+        assert [r["tag"] for r in m["rows"]] == ["old", "new", "old"]
+        assert m["seconds"] == 100.0 and m["reruns"] == new["reruns"]
+        assert (m["summary"]["exit_0"], m["summary"]["exit_2"], m["summary"]["exit_2_not_one_line"]) == (2, 1, 0)
+    # a rerun row (here a traceback) that a run on a later commit replaced stays on record
+    tb = {"rows": [{**new["rows"][0], "rc": None, "traceback": "Traceback ...\nValueError: x\n", "run_at": "2026-12-23T22:00:00Z",
+                    "code_commit": "old"}], "seconds": 0.0}
+    for order in ([("t", tb), ("n", new)], [("n", new), ("t", tb)]):
+        m = F.merge_docs(order)
+        assert m["rows"][0]["code_commit"] == "abc"
+        assert m["replaced"] == [{"index": 1, "code_commit": "old", "rc": None, "usable": None, "sigma_rel_error": None,
+                                  "f_c_rel_error": None, "mass_rel_error": None, "traceback": "ValueError: x"}]
+    assert F.merge_docs([("m", m)])["replaced"] == m["replaced"]
+
+
+# seed-0 cases of the fuzz benchmark that its rerun on the certifying simulation-error code found wrong
+# (benchmarks/identify_fuzz.py --only simulation-error): 85, 13.6 kHz, a 0.4 g stage, 3 moves, sampled
+# force: the simulation-error fit ran sigma to inf, the shape test's directions NaN, a traceback
+# (LinAlgError: Eigenvalues did not converge in simfit.shape_test); 197, 1.2 kHz, sliding moves only:
+# the fit drove sigma to 0, its interval [0, 0] passed as narrow and the nominal was usable with
+# sigma -100 %, F_C -35 % of the truth
+@pytest.mark.slow  # ~30-200 s each: the simulation-error fit
+@pytest.mark.parametrize("index", [85, 197])
+def test_fuzz_cases_the_simulation_error_rerun_found(index, tmp_path):
+    """No traceback, and a usable nominal only within σ ±3 %, F_C ±1 % of the simulator's truth."""
+    rng = np.random.default_rng(0)
+    case = [F.draw(rng, i) for i in range(index + 1)][index]
+    r = F.run_case(case, str(tmp_path))
+    assert r["traceback"] is None, r["traceback"]
+    assert r["rc"] == 0, r
+    assert not r["usable"] or (abs(r["sigma_rel_error"]) <= 0.03 and abs(r["f_c_rel_error"]) <= 0.01), r
+
+
 @pytest.mark.slow
 def test_fuzz_handful_never_tracebacks(tmp_path):
     """Eight seeded draws of the fuzz benchmark (the full run: benchmarks/identify_fuzz.py)."""
