@@ -438,7 +438,7 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
                 if physical(sres.params):
                     start = sres.params
             sim = _simulation_entry(prep, res, opts, verbose, start=start, required=method == "simulation_error", label=log.path,
-                                    max_windows=AUTO_MAX_WINDOWS if method == "auto" else None)
+                                    max_windows=AUTO_MAX_WINDOWS if method == "auto" else None, hold=method == "auto")
             if sim is None:  # auto or both: no windows to fit; the inverse-dynamics result stands, with why
                 entry["method_reason"] = (f"{method}: {'the pre-rolling resonance lies above the derivative cutoff, but ' if method == 'auto' else ''}"
                                           "no simulation-error fit could run (too few windows without sliding, or no start inside "
@@ -498,10 +498,21 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
 
 
 def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarray | None = None, required: bool = True,
-                      label: str | None = None, max_windows: int | None = None) -> dict | None:
+                      label: str | None = None, max_windows: int | None = None, hold: bool = False) -> dict | None:
     """Simulation-error fit from ``start`` (default the inverse-dynamics estimate); its values,
     intervals and where the two methods disagree (intervals that do not overlap).  A log without
-    enough windows: NiasaError when ``required``, else None."""
+    enough windows: NiasaError when ``required``, else None.
+
+    ``hold`` (method auto on a rate-limited log): first the mass and the viscous coefficient held at
+    the inverse dynamics' ``res.params``, which such a log resolves (its moves' accelerations lie
+    far below the derivative cutoff; :func:`_simulation_inconsistency`), and σ, F_C and the offset
+    fitted from the start's σ × :data:`HOLD_SIGMA_STARTS` on the same windows, the least misfit
+    kept (``fit.held_start``); then all five freed from there, on those windows — the fit that
+    method auto's gates judge.  Freed, m and b trade against σ along the direction that shrinks
+    the plant's response to the logged force's noise, which the plant never felt (an output-error
+    fit with a noisy input is biased so: measured on a 1 kHz fit-check log from the truth, m +5 %,
+    σ +3.5 % at 0.01 N; m +56 %, σ +37 % at 0.05 N; held, σ +0.3 % and +2.5 %); the held fit alone
+    has no gate against a false minimum (the mass check), so it is only the start."""
     from .fit import physical
     from .report import PARAM_UNITS
     from .simfit import SimFitOptions, fit_simulation
@@ -516,7 +527,28 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
                          f"range ({', '.join(f'{n} {v:.3g}' for n, v in zip(PARAM_NAMES, p0))})")
     try:
         sopts = SimFitOptions() if max_windows is None else SimFitOptions(max_windows=max_windows)
-        sres = fit_simulation(prep, p0, mask, sopts, verbose=verbose)
+        held_fit = None
+        if hold and mask[0]:
+            ph = np.asarray(p0, np.float64).copy()
+            held = [i for i in (2, 3) if mask[i] and math.isfinite(res.params[i]) and (i == 3 or res.params[i] > 0)]
+            ph[held] = np.asarray(res.params)[held]
+            mh = np.asarray(mask, bool).copy()
+            mh[held] = False
+            hres = fit_simulation(prep, ph, mh, sopts, verbose=verbose)
+            for f in HOLD_SIGMA_STARTS[1:]:
+                alt = fit_simulation(prep, ph * np.array([f, 1.0, 1.0, 1.0, 1.0]), mh, sopts, verbose=verbose,
+                                     windows=(hres.window, hres.starts))
+                if alt.cost < hres.cost:
+                    hres = alt._replace(dropped=hres.dropped)
+            held_fit = {JSON_NAMES[n]: float(v) for n, v in zip(PARAM_NAMES, hres.params)}
+            held_fit.update(rms_counts=hres.rms_counts, iterations=hres.iterations, converged=hres.converged)
+            # then everything free from there, on the same windows (outliers at its own optimum dropped too,
+            # the local states being solved afresh): the gates judge this fit
+            sres = fit_simulation(prep, hres.params, mask, sopts, verbose=verbose, windows=(hres.window, hres.starts), prune=True)
+            sres = sres._replace(dropped=hres.dropped + sres.dropped, seconds=hres.seconds + sres.seconds,
+                                 compile_seconds=hres.compile_seconds + sres.compile_seconds)
+        else:
+            sres = fit_simulation(prep, p0, mask, sopts, verbose=verbose)
     except NiasaError as exc:
         if required:
             raise NiasaError(f"{label or 'log'}: {exc}") from None
@@ -553,9 +585,12 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
             "shape_test": sres.shape, "sliding_level": slide,
             "fit": {"rms_counts": sres.rms_counts, "iterations": sres.iterations, "converged": sres.converged, "windows": sres.windows,
                     "window_samples": sres.window, "substeps": sres.substeps, "seconds": sres.seconds, "compile_seconds": sres.compile_seconds,
-                    "windows_misfit": int(np.sum(sres.window_rms > 1.0))}}
+                    "windows_misfit": int(np.sum(sres.window_rms > 1.0)), "windows_dropped": sres.dropped,
+                    "held_start": held_fit}}
 
 
+#: σ starts of the held simulation-error fit (method auto), × the start's σ (_simulation_entry)
+HOLD_SIGMA_STARTS = (1.0, 0.8, 1.25)
 #: the simulation-error mass may differ from the inverse dynamics' by its combined 3-sigma plus this (log ratio)
 MASS_AGREEMENT = 0.02
 #: whether a converged, consistent simulation-error fit of a rate-limited log that passes its fit check,

@@ -67,7 +67,7 @@ class SimFitOptions:
     max_window: int = 64  # ... and at most
     windows_per_move: int = 2  # shorter windows (down to min_window) until each move holds this many on average
     max_windows: int = 4000  # windows used at most (evenly spread over the log)
-    max_iter: int = 30  # Gauss–Newton iterations of the global parameters
+    max_iter: int = 100  # Gauss–Newton iterations of the global parameters (a slow log's flat misfit needs more than 30)
     local_iter: int = 20  # local-only iterations (θ fixed) before them ...
     polish_iter: int = 5  # ... and after each global step
     grid: int = 17  # initial-friction offsets tried per window before the local iterations
@@ -76,6 +76,7 @@ class SimFitOptions:
     substeps: int | None = None  # None: from omega_max h <= 0.1
     friction: str = "dahl"
     prerolling_only: bool = True  # only windows that (nearly) never slide: see choose_windows
+    outlier_ratio: float = 10.0  # windows whose rms misfit at the fit exceeds this x the median's are dropped, the fit resumed (0: none)
     saturation: float = 0.97  # a sample slides when |F_r| >= saturation * F_C at the start estimate
 
 
@@ -108,6 +109,7 @@ class SimFitResult(NamedTuple):
     window_rms: np.ndarray  # rms position error of each window [counts], (J,)
     moments: dict | None = None  # the fit check's sums (misfit_moments), None if not computed
     shape: dict | None = None  # the omitted-shape score test (shape_test), None if not computed
+    dropped: int = 0  # windows dropped as outliers (SimFitOptions.outlier_ratio)
 
 
 def choose_windows(prep: Prepared, window: int, max_windows: int, sliding: np.ndarray | None = None,
@@ -414,9 +416,12 @@ def reduced_jacobian(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 
 def fit_simulation(prep: Prepared, p0: np.ndarray, mask: np.ndarray, opts: SimFitOptions = SimFitOptions(),
-                   verbose: bool = False) -> SimFitResult:
+                   verbose: bool = False, windows: tuple[int, np.ndarray] | None = None, prune: bool | None = None) -> SimFitResult:
     """Fit by simulation error from the start ``p0`` (natural units (5,), PARAM_NAMES order);
-    ``mask`` (5,) says which are fitted (the others stay at ``p0``)."""
+    ``mask`` (5,) says which are fitted (the others stay at ``p0``).  ``windows`` (periods per
+    window, first samples): those windows instead of :func:`window_length`'s at ``p0``.  ``prune``:
+    whether outlier windows are dropped and the fit resumed without them (default: only where
+    ``windows`` is not given, so that fits from several starts compare on the same samples)."""
     t_start = time.perf_counter()
     fs = prep.sample_rate_hz
     q = prep.quantum_m if prep.quantum_m > 0 else 1e-9
@@ -430,7 +435,7 @@ def fit_simulation(prep: Prepared, p0: np.ndarray, mask: np.ndarray, opts: SimFi
         fr = np.asarray(friction_branches(model, friction_params(opts.friction, p0[0], p0[1]), jnp.asarray(prep.traj.branch_dx),
                                           jnp.asarray(prep.traj.branch), jnp.asarray(prep.traj.disp)))
         sliding = np.abs(fr) >= opts.saturation * p0[1]
-    W, starts = window_length(prep, opts, sliding)
+    W, starts = window_length(prep, opts, sliding) if windows is None else (int(windows[0]), np.asarray(windows[1], np.int64))
     opts = dataclasses.replace(opts, window=W)
     win_np, _ = make_windows(prep, starts, opts.window, p0, opts.friction)
     w = prep.traj.weight
@@ -483,6 +488,18 @@ def fit_simulation(prep: Prepared, p0: np.ndarray, mask: np.ndarray, opts: SimFi
     r, A, B = jac_fn(theta, S, win, maps)
     p = np.asarray(_params(maps, theta))
     window_rms = np.sqrt(np.mean(np.asarray(r) ** 2, axis=1))
+    moving = np.ptp(np.asarray(win_np.position), axis=1) >= q  # windows at rest say nothing of σ, and fit exactly
+    if (windows is None if prune is None else prune) and opts.outlier_ratio > 0 and moving.sum() >= 3:
+        # a moving window whose misfit at the fit lies far beyond the typical moving window's (their
+        # median, at least the encoder's quantisation 1/sqrt(12) count) is one the model cannot follow
+        # from any local state near its estimate (an unmodelled event, a local state in a false
+        # minimum); its sum of squares outweighs the others' and pulls θ: the fit is resumed without it
+        typical = max(float(np.median(window_rms[moving])), 1.0 / math.sqrt(12.0))
+        keep = ~moving | (window_rms <= opts.outlier_ratio * typical)
+        if 2 <= keep.sum() < J:
+            again = fit_simulation(prep, p, mask, opts, verbose=verbose, windows=(opts.window, starts[keep]), prune=False)
+            return again._replace(iterations=it + again.iterations, seconds=time.perf_counter() - t_start,
+                                  compile_seconds=compile_s + again.compile_seconds, dropped=int(J - keep.sum()))
     # sandwich covariance of the fitted coordinates, local states profiled out, moves as clusters
     idx = [i for i in range(5) if mask[i]]
     A_np, B_np, r_np = np.asarray(A)[:, :, idx], np.asarray(B), np.asarray(r)
