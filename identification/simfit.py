@@ -520,7 +520,9 @@ def fit_simulation(prep: Prepared, p0: np.ndarray, mask: np.ndarray, opts: SimFi
         # intervals refuse it); the fuzz benchmark's case 85 (13.6 kHz, 0.4 g stage): sigma -> inf, Cp NaN
         if np.all(np.isfinite(p)) and np.all(p[:3] > 0) and np.all(np.isfinite(Cp)) and np.all(np.isfinite(V1)):
             noise = force_noise(prep.raw_force if prep.raw_force is not None else prep.traj.force, prep.traj.weight)
-            shape = shape_test(r_np, Cp, V1, noise["noise_std_N"], sigma=float(p[0]), mass=float(p[2]))
+            s_used = shape_test_noise(moments, noise["noise_std_N"])
+            shape = shape_test(r_np, Cp, V1, s_used, sigma=float(p[0]), mass=float(p[2]))
+            shape.update(force_noise_from_force_N=float(noise["noise_std_N"]), force_noise_from_residual_N=residual_noise(moments))
     return SimFitResult(params=p, cost=c / n, rms_counts=math.sqrt(c / n), iterations=it, converged=converged,
                         seconds=time.perf_counter() - t_start, compile_seconds=compile_s, windows=int(starts.size),
                         window=opts.window, substeps=int(S_sub), cov_u=cov, dof=dof,
@@ -619,6 +621,26 @@ def force_noise(force: np.ndarray, weight: np.ndarray) -> dict:
 #: ``benchmarks/identify_fit_check.py --rates 1000,2000`` and its 1 kHz wrong-model effects)
 FIT_CHECK_REL_F_C = 0.01
 FIT_CHECK_Z = 3.0  # the misfit's sum of squares must exceed the floor by this many standard errors
+
+
+def residual_noise(moments: dict) -> float:
+    r"""The logged force's noise [N] that the windows' residual itself implies under the model:
+    $\hat s^2 = \max(T - A_0/12, 0)/A_1$ (:func:`misfit_moments`' expectation $E\,T = A_0/12 + s^2A_1$
+    solved for s; inf where the noise drives no residual)."""
+    T, A0, A1 = moments["T"], moments["A0"], moments["A1"]
+    return math.sqrt(max(T - A0 / 12.0, 0.0) / A1) if A1 > 0 else math.inf
+
+
+def shape_test_noise(moments: dict, force_noise_std_N: float) -> float:
+    """The force noise [N] in the shape test's covariance: the logged force's robust estimate
+    (:func:`force_noise`) or, where the windows' residual is smaller than that noise would make it,
+    the residual's own (:func:`residual_noise`).  The force's third differences hold the controller's
+    fast force too: on a noise-free 1 kHz log they say 0.065 N where the residual, 0.49 counts against
+    a 0.24-count quantisation floor, allows a few µN — and a covariance that large leaves the test no
+    power (p ≈ 1) and every direction unresolved.  The score test's usual variance is the restricted
+    fit's residual; the smaller of the two keeps the force's estimate where a misfit inflates the
+    residual (a wrong law)."""
+    return float(min(force_noise_std_N, residual_noise(moments)))
 
 
 def fit_check(moments: dict, noise: dict, sigma: float, f_c: float, quantum_m: float) -> dict:

@@ -41,6 +41,15 @@ def test_floor_is_the_residual_expectation_and_variance_under_the_model():
     var = 2.0 * (mom["A0"] / 144.0 + s * s * mom["A1"] / 6.0 + s**4 * mom["A2"])
     assert abs(T.mean() - E) < 4.0 * math.sqrt(var / K), (T.mean(), E)
     assert abs(T.var() / var - 1.0) < 0.15, (T.var(), var)
+    # the noise the residual implies (simfit.residual_noise): s^2 estimated without bias, draw by draw
+    # (its scatter is T's through A1), and the shape test's noise the smaller of it and the force's
+    from identification.simfit import residual_noise, shape_test_noise
+
+    s2 = np.array([residual_noise({**mom, "T": t}) ** 2 for t in T])
+    assert abs(s2.mean() / (s * s) - 1.0) < 4.0 * math.sqrt(var / K) / (s * s * mom["A1"]), s2.mean()
+    assert residual_noise({**mom, "T": mom["A0"] / 12.0 * 0.5}) == 0.0  # below the quantisation floor: no force noise
+    assert shape_test_noise({**mom, "T": float(T[0])}, 10.0) == pytest.approx(math.sqrt(s2[0]), rel=1e-12)
+    assert shape_test_noise({**mom, "T": float(T[0])}, 0.01) == 0.01
 
 
 def test_verdict_passes_noise_and_measures_a_misfit():
