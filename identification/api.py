@@ -669,9 +669,10 @@ MASS_AGREEMENT = 0.02
 #: whether a converged, consistent simulation-error fit of a rate-limited log that passes its fit check,
 #: shape test and sliding-level check (identification.simfit.fit_check, shape_test, sliding_level) makes
 #: a usable nominal.  True by measurement (benchmarks/identify_fit_check.py --rates 1000 / 2000 and its
-#: 1 kHz wrong-law effects): the 6 wrong-law 20-move 1 kHz logs are refused (Maxwell-slip on
-#: settle-and-dwell moves by the shape test, LuGre there by the sliding level), and the correct-model
-#: 1-2 kHz logs usable are all within sigma 3 %, F_C 1 % (results/identify_fit_check_*.json).
+#: wrong-law effects at 1 kHz with 20 and 8 moves and at 2 kHz): every wrong-law log is refused (the
+#: LuGre law without a Stribeck fall, which the lean rule passes, by the shape test's resolution rule),
+#: and the correct-model 1-2 kHz logs usable are all within sigma 3 %, F_C 1 %
+#: (results/identify_fit_check_*.json).
 CERTIFY_SIMULATION_ERROR = True
 
 
