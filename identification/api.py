@@ -615,7 +615,9 @@ def _simulation_entry(prep: Prepared, res, opts, verbose: bool, start: np.ndarra
             held_fit.update(rms_counts=hres.rms_counts, iterations=hres.iterations, converged=hres.converged)
             # then everything free from there, on the same windows (outliers at its own optimum dropped too,
             # the local states being solved afresh): the gates judge this fit
-            sres = fit_simulation(prep, hres.params, mask, sopts, verbose=verbose, windows=(hres.window, hres.starts), prune=True)
+            # (from the start instead where the held fit ran a parameter out of the physical range: fuzz case 197, sigma -> inf)
+            sres = fit_simulation(prep, hres.params if physical(hres.params) else p0, mask, sopts, verbose=verbose,
+                                  windows=(hres.window, hres.starts), prune=True)
             sres = sres._replace(dropped=hres.dropped + sres.dropped, seconds=hres.seconds + sres.seconds,
                                  compile_seconds=hres.compile_seconds + sres.compile_seconds)
         else:
