@@ -82,7 +82,7 @@ def test_streamed_read_fills_arrays_in_place_and_equals_the_reference(ros2_log, 
     """The chunks are decoded straight into arrays sized by the summary's message counts (no
     per-chunk lists joined afterwards) and the file's pages handed back as they are read: the
     counts are those mcap's own reader finds in the summary; a count too small (the arrays grow),
-    too large (they shrink) or missing gives the same arrays, bit for bit, as mcap_ros2's
+    too large (they shrink; an absurd one is clamped to what the chunks could hold) or missing gives the same arrays, bit for bit, as mcap_ros2's
     message-by-message decode, with the pages handed back every 4 KiB."""
     import mmap
 
@@ -102,7 +102,8 @@ def test_streamed_read_fills_arrays_in_place_and_equals_the_reference(ros2_log, 
     s, cmd = ref["/stage/joint_states"], ref["/stage/joint_commands"]
     monkeypatch.setattr(S, "RELEASE_BYTES", 4096)  # the chunks are 8 KiB: pages handed back after each
     logs = []
-    for counts in (truth, {k: 7 for k in truth}, {k: 10 * v for k, v in truth.items()}, {}):
+    # ... and a corrupted count far beyond what the file's chunks could hold is clamped, not allocated
+    for counts in (truth, {k: 7 for k in truth}, {k: 10 * v for k, v in truth.items()}, {}, {k: 1 << 62 for k in truth}):
         monkeypatch.setattr(S, "expected_counts", lambda view, size, counts=counts: dict(counts))
         log = load_log(p)
         assert np.array_equal(log.position, s[:, 1]) and np.array_equal(log.force, s[:, 2]) and np.array_equal(log.command, cmd[:, 1])

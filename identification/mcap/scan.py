@@ -14,11 +14,13 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
-from .decode import decode_top_level, process_chunk
+from .decode import CHUNK_FLOOR_BYTES, CHUNK_MAX_RATIO, decode_top_level, process_chunk
 from .records import (CHANNEL, CHUNK, DATA_END, FOOTER, FOOTER_LEN, MAGIC, MESSAGE, METADATA, MSG_INDEX, SCHEMA, SUMMARY_OPS,
                       Corrupt, Scan, Want, footer_offset, parse_channel, parse_schema, read_map, read_str)
 
 STATISTICS = 0x0B
+#: the smallest Message record [bytes]: opcode, length, channel id, sequence, log and publish times
+MESSAGE_MIN_BYTES = 1 + 8 + 2 + 4 + 8 + 8
 #: bytes of the file read before their pages are handed back (:class:`_Release`)
 RELEASE_BYTES = 8 << 20
 
@@ -158,8 +160,12 @@ def scan_file(path: str, wants: dict[str, Want], validate_crcs: bool = True, max
     pending_index: dict[int, np.ndarray] = {}
     view = memoryview(mm)
     expected = expected_counts(view, size)
+    # a size hint only, and the summary is not trusted: at most the messages the decompressed bytes the
+    # reader allows at all could hold (a Message record is at least MESSAGE_MIN_BYTES), so a corrupted
+    # count cannot ask for an allocation beyond what the chunks could fill
+    most = max(CHUNK_FLOOR_BYTES, CHUNK_MAX_RATIO * size) // MESSAGE_MIN_BYTES
     for topic, want in wants.items():
-        want.expected = expected.get(topic, 0)
+        want.expected = min(expected.get(topic, 0), most)
     data_crc = _DataCrc(view, size, mm) if validate_crcs else None
     release = _Release(mm)
 
