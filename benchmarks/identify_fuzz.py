@@ -321,19 +321,9 @@ def main(argv=None) -> int:
         return rerun(args)
 
     if args.cases_per_process > 0:  # each child a fresh process (its own compiled programs), resuming --out
-        import subprocess
-
-        for a in range(args.first, args.logs, args.cases_per_process):
-            b = min(a + args.cases_per_process, args.logs)  # the draw of case i does not depend on --logs
-            rc = subprocess.call([sys.executable, os.path.abspath(__file__), "--seed", str(args.seed), "--first", str(a),
-                                  "--logs", str(b), "--out", args.out])
-            if rc not in (0, 1):  # 1: a traceback or a bad exit among its cases, reported in --out
-                print(f"identify_fuzz: cases {a}-{b - 1}: the child process ended with {rc}", file=sys.stderr)
-                return rc
-        with open(args.out) as f:
-            s = summarise(json.load(f)["rows"])
-        print_table(s, args.out)
-        return 0 if s["tracebacks"] == 0 and s["exit_2_not_one_line"] == 0 and s["other_exit"] == 0 else 1
+        spans = [(a, min(a + args.cases_per_process, args.logs)) for a in range(args.first, args.logs, args.cases_per_process)]
+        # the draw of case i does not depend on --logs
+        return in_children([(f"{a}-{b - 1}", ["--first", str(a), "--logs", str(b)]) for a, b in spans], args)
 
     rng = np.random.default_rng(args.seed)
     cases = [draw(rng, i) for i in range(args.logs)][args.first:]
@@ -360,7 +350,7 @@ def main(argv=None) -> int:
             write_json_atomic(args.out, json.loads(json.dumps(doc, default=float)))
     s = summarise(rows)
     print_table(s, args.out)
-    return 0 if s["tracebacks"] == 0 and s["exit_2_not_one_line"] == 0 and s["other_exit"] == 0 else 1
+    return 0 if clean(s) else 1
 
 
 def rerun(args) -> int:
@@ -378,19 +368,8 @@ def rerun(args) -> int:
     done = {r["index"] for r in doc["rows"] if r.get("code_commit") == commit}
     todo = [i for i in indices if i not in done]
     if args.cases_per_process > 0:  # children of K cases each, all resuming --out
-        import subprocess
-
-        for a in range(0, len(todo), args.cases_per_process):
-            part = ",".join(str(i) for i in todo[a:a + args.cases_per_process])
-            rc = subprocess.call([sys.executable, os.path.abspath(__file__), "--seed", str(args.seed), "--only", part,
-                                  "--base", args.base, "--out", args.out])
-            if rc not in (0, 1):
-                print(f"identify_fuzz: cases {part}: the child process ended with {rc}", file=sys.stderr)
-                return rc
-        with open(args.out) as f:
-            s = summarise(json.load(f)["rows"])
-        print_table(s, args.out)
-        return 0 if s["tracebacks"] == 0 and s["exit_2_not_one_line"] == 0 and s["other_exit"] == 0 else 1
+        parts = [",".join(str(i) for i in todo[a:a + args.cases_per_process]) for a in range(0, len(todo), args.cases_per_process)]
+        return in_children([(part, ["--only", part, "--base", args.base]) for part in parts], args)
     rng = np.random.default_rng(args.seed)
     cases = [draw(rng, i) for i in range(max(todo, default=-1) + 1)]
     name = os.path.basename(args.out)
@@ -416,8 +395,29 @@ def rerun(args) -> int:
                 print(r["traceback"], file=sys.stderr)
             doc["summary"] = summarise(doc["rows"])
             write_json_atomic(args.out, json.loads(json.dumps(doc, default=float)))
-    s = summarise(doc["rows"]) if doc["rows"] else None
-    return 0 if s is None or (s["tracebacks"] == 0 and s["exit_2_not_one_line"] == 0 and s["other_exit"] == 0) else 1
+    return 0 if not doc["rows"] or clean(summarise(doc["rows"])) else 1
+
+
+def clean(s: dict) -> bool:
+    """Whether a summary has no traceback, no exit 2 of other than one line and no other exit."""
+    return s["tracebacks"] == 0 and s["exit_2_not_one_line"] == 0 and s["other_exit"] == 0
+
+
+def in_children(parts: list[tuple[str, list[str]]], args) -> int:
+    """Run each part (its label, its arguments) in a fresh process of this script (its own compiled
+    programs), all resuming ``args.out``; then the table of the whole file.  A child's exit 1 is a
+    traceback or a bad exit among its cases, reported in ``--out``; any other stops the run."""
+    import subprocess
+
+    for label, extra in parts:
+        rc = subprocess.call([sys.executable, os.path.abspath(__file__), "--seed", str(args.seed), *extra, "--out", args.out])
+        if rc not in (0, 1):
+            print(f"identify_fuzz: cases {label}: the child process ended with {rc}", file=sys.stderr)
+            return rc
+    with open(args.out) as f:
+        s = summarise(json.load(f)["rows"])
+    print_table(s, args.out)
+    return 0 if clean(s) else 1
 
 
 def print_table(s: dict, out: str) -> None:
