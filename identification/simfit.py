@@ -428,6 +428,13 @@ def fit_simulation(prep: Prepared, p0: np.ndarray, mask: np.ndarray, opts: SimFi
     p0 = np.asarray(p0, np.float64).copy()
     if not p0[3] == p0[3]:
         p0[3] = 0.0
+    from niasa_jax.errors import NiasaError
+
+    from .fit import physical
+
+    if not physical(p0):  # (no substep count, windows or friction state from a start past floating point or at 0)
+        raise NiasaError("no simulation-error fit: its start is outside the physical range ("
+                         + ", ".join(f"{n} {v:.3g}" for n, v in zip(PARAM_NAMES, p0)) + ")")
     S_sub = opts.substeps or _substeps(p0, opts.friction, fs)
     sliding = None
     if opts.prerolling_only:
