@@ -108,10 +108,24 @@ def timed(cmd: list[str]) -> dict:
     fd, rss_file = tempfile.mkstemp(suffix=".rss")
     os.close(fd)
     timer = ["/usr/bin/time", "-f", "%M", "-o", rss_file] if os.path.exists("/usr/bin/time") else []
+    import threading
+
+    loads: list[float] = [os.getloadavg()[0]]
+    done = threading.Event()
+
+    def sample() -> None:  # the 1-minute load average every 15 s while the command runs (the host is shared)
+        while not done.wait(15.0):
+            loads.append(os.getloadavg()[0])
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
     t0 = time.perf_counter()
     p = subprocess.Popen(timer + cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t0
+    done.set()
+    sampler.join()
+    loads.append(os.getloadavg()[0])
     err = p.stderr.read().decode() if p.stderr else ""
     p.returncode = os.waitstatus_to_exitcode(status)
     if p.returncode != 0:
@@ -119,7 +133,8 @@ def timed(cmd: list[str]) -> dict:
     rss = float(Path(rss_file).read_text().split()[-1]) / 1024.0 if timer else usage.ru_maxrss / 1024.0
     os.unlink(rss_file)
     return {"wall_s": wall, "peak_rss_mb": rss, "cpu_s": usage.ru_utime + usage.ru_stime,
-            "rss_measured_by": "/usr/bin/time %M" if timer else "os.wait4 (may include this process's peak)"}
+            "rss_measured_by": "/usr/bin/time %M" if timer else "os.wait4 (may include this process's peak)",
+            "load_1min": {"mean": sum(loads) / len(loads), "min": min(loads), "max": max(loads)}}
 
 
 def niasa(*args: str) -> list[str]:
@@ -127,47 +142,86 @@ def niasa(*args: str) -> list[str]:
 
 
 def per_log(out: Path) -> dict:
+    """Each log's own result (σ, F_C with intervals and verdicts, usability, failed checks); the
+    fleet's flags are left out, as they depend on which logs make the fleet."""
     doc = json.loads((out / "fleet.json").read_text())
-    return {r["name"]: {"parameters": r["parameters"], "usable": r["usable"], "flags": r["flags"]} for r in doc["fleet"]["machines"]}
+    return {r["name"]: {"parameters": r["parameters"], "usable": r["usable"], "failed_checks": r["failed_checks"]}
+            for r in doc["fleet"]["machines"]}
 
 
-def scaling(args, tmp: Path) -> dict:
-    rng = np.random.default_rng(24)
-    logs = tmp / "logs"
-    logs.mkdir()
-    t0 = time.perf_counter()
-    jobs = [(logs / f"m{i:03d}.mcap", args.samples, 100 + i, 8e6 * rng.uniform(0.95, 1.05), 0.62 * rng.uniform(0.95, 1.05))
-            for i in range(args.logs)]
-    write_sims([("logsim", *j) for j in jobs] if args.simulator == "logsim" else jobs)
-    print(f"{args.logs} logs of {args.samples} samples simulated and written in {time.perf_counter() - t0:.0f} s", flush=True)
-    rows = []
+def worker_memory(out: Path) -> list[dict]:
+    """Per worker process, in the order it fitted them: the logs and its resident set and high-water
+    mark [MB] after each (the rows' ``process``, :func:`identification.fleet.process_memory`)."""
+    doc = json.loads((out / "fleet.json").read_text())
+    workers: dict[int, dict] = {}
+    for r in doc["fleet"]["machines"]:  # a worker takes its logs in task order
+        pm = r.get("process")
+        if not pm:
+            continue
+        w = workers.setdefault(pm["pid"], {"logs": [], "rss_mb": [], "peak_rss_mb": []})
+        w["logs"].append(r["name"])
+        w["rss_mb"].append(pm["rss_mb"])
+        w["peak_rss_mb"].append(pm["peak_rss_mb"])
+    return list(workers.values())
+
+
+def _growth(workers: list[dict]) -> str:
+    return "; ".join(f"worker {k}: {len(w['logs'])} logs, RSS after each {min(w['rss_mb']):.0f}-{max(w['rss_mb']):.0f} MB, "
+                     f"high-water mark {w['peak_rss_mb'][0]:.0f} -> {w['peak_rss_mb'][-1]:.0f} MB" for k, w in enumerate(workers))
+
+
+def _folder(tmp: Path, logs: Path, c: int) -> Path:
+    sub = tmp / f"c{c}"
+    if not sub.exists():
+        sub.mkdir()
+        for i in range(c):
+            os.symlink(logs / f"m{i:03d}.mcap", sub / f"m{i:03d}.mcap")
+    return sub
+
+
+def scaling(args, tmp: Path, save=lambda res: None) -> dict:
+    """The runs, in order: a single identify twice (cache fill, then the reference), the
+    ``--processes`` run over ``--parallel-logs`` logs, the one-process runs over each of ``--counts``;
+    ``save`` gets the results so far after each run (a stopped run keeps what it measured)."""
+    logs = Path(args.log_dir) if args.log_dir else tmp / "logs"
+    fleet_logs(args, logs)
+    rows: list[dict] = []
+    kfl = [] if args.logs_per_process is None else ["--logs-per-process", str(args.logs_per_process)]
+    res: dict = {"samples_per_log": args.samples, "logs_per_process": args.logs_per_process, "rows": rows, "complete": False}
     # the first run compiles into the persistent cache (its time is reported apart); every run after it loads from there
     cold = timed(niasa(str(logs / "m000.mcap"), "--out", str(tmp / "cold.json"), "--no-plot"))
+    res["cold_cache_single"] = cold
     print(f"single identify, first run (fills the compilation cache): {cold['wall_s']:.1f} s, {cold['peak_rss_mb']:.0f} MB", flush=True)
     single = timed(niasa(str(logs / "m000.mcap"), "--out", str(tmp / "single.json"), "--no-plot"))
     rows.append({"run": "niasa identify ONE.mcap (a single identify)", "logs": 1, "processes": 1, **single, "wall_per_log_s": single["wall_s"]})
     print(f"single identify: {single['wall_s']:.1f} s, {single['peak_rss_mb']:.0f} MB", flush=True)
-    runs = {}
+    save(res)
+    cp = args.parallel_logs or max(args.counts)
+    r = timed(niasa(str(_folder(tmp, logs, cp)), "--fleet", "--out", str(tmp / "outp"), "--no-plot", "--num-processes", str(args.processes), *kfl))
+    par = {"run": f"niasa identify FOLDER --fleet --num-processes {args.processes} ({cp} logs)", "logs": cp, "processes": args.processes,
+           **r, "wall_per_log_s": r["wall_s"] / cp, "cpu_per_log_s": r["cpu_s"] / cp, "workers": worker_memory(tmp / "outp")}
+    rows.append(par)
+    print(f"fleet of {cp}, {args.processes} processes: {r['wall_s']:.1f} s, largest process {r['peak_rss_mb']:.0f} MB; "
+          f"{_growth(par['workers'])}", flush=True)
+    save(res)
+    many = per_log(tmp / "outp")
+    same = 0
     for c in args.counts:
-        sub = tmp / f"c{c}"
-        sub.mkdir()
-        for i in range(c):
-            os.symlink(logs / f"m{i:03d}.mcap", sub / f"m{i:03d}.mcap")
-        r = timed(niasa(str(sub), "--fleet", "--out", str(tmp / f"out{c}"), "--no-plot"))
-        runs[c] = tmp / f"out{c}"
-        rows.append({"run": f"niasa identify FOLDER --fleet ({c} logs)", "logs": c, "processes": 1, **r, "wall_per_log_s": r["wall_s"] / c})
-        print(f"fleet of {c}: {r['wall_s']:.1f} s ({r['wall_s'] / c:.1f} s per log), {r['peak_rss_mb']:.0f} MB", flush=True)
-    c = max(args.counts)
-    r = timed(niasa(str(tmp / f"c{c}"), "--fleet", "--out", str(tmp / "outp"), "--no-plot", "--num-processes", str(args.processes)))
-    one, many = per_log(runs[c]), per_log(tmp / "outp")
-    same = sum(one[k] == many.get(k) for k in one)
-    rows.append({"run": f"niasa identify FOLDER --fleet --num-processes {args.processes} ({c} logs)", "logs": c, "processes": args.processes,
-                 **r, "wall_per_log_s": r["wall_s"] / c, "same_as_one_process": same})
-    print(f"fleet of {c}, {args.processes} processes: {r['wall_s']:.1f} s, largest process {r['peak_rss_mb']:.0f} MB; "
-          f"{same}/{c} per-log results identical to one process", flush=True)
-    fleet_rows = [x for x in rows if x["processes"] == 1 and x["logs"] > 0 and "--fleet" in x["run"]]
-    return {"samples_per_log": args.samples, "rows": rows, "cold_cache_single": cold, "identical_per_log_results": f"{same}/{c}",
-            "rss_growth_mb": fleet_rows[-1]["peak_rss_mb"] - fleet_rows[0]["peak_rss_mb"]}
+        out = tmp / f"out{c}"
+        r = timed(niasa(str(_folder(tmp, logs, c)), "--fleet", "--out", str(out), "--no-plot", *kfl))
+        one = per_log(out)
+        same = sum(one[k] == many.get(k) for k in one)
+        rows.append({"run": f"niasa identify FOLDER --fleet ({c} logs)", "logs": c, "processes": 1, **r, "wall_per_log_s": r["wall_s"] / c,
+                     "cpu_per_log_s": r["cpu_s"] / c, "workers": worker_memory(out),
+                     "same_as_parallel": f"{same}/{min(c, cp)}" if c <= cp else None})
+        print(f"fleet of {c}: {r['wall_s']:.1f} s ({r['wall_s'] / c:.1f} s per log), {r['peak_rss_mb']:.0f} MB; {_growth(rows[-1]['workers'])}; "
+              f"per-log results identical to the {args.processes}-process run's: {same}/{min(c, cp)}", flush=True)
+        save(res)
+    c = min(max(args.counts), cp)
+    fleet_rows = [x for x in rows if x["processes"] == 1 and "--fleet" in x["run"]]
+    res.update(identical_per_log_results=f"{same}/{c}", complete=True,
+               rss_growth_mb=fleet_rows[-1]["peak_rss_mb"] - fleet_rows[0]["peak_rss_mb"] if len(fleet_rows) > 1 else 0.0)
+    return res
 
 
 def example(tmp: Path) -> dict:
@@ -214,23 +268,40 @@ def main(argv=None) -> int:
     ap.add_argument("--processes", type=int, default=2)
     ap.add_argument("--simulator", choices=("independent", "logsim"), default="independent",
                     help="scaling logs: tests/independent_sim.py (default) or niasa log's simulator (fast, for 1,000,000-sample logs)")
-    ap.add_argument("--part", default="scaling,example")
+    ap.add_argument("--parallel-logs", type=int, default=None, metavar="N",
+                    help="the --processes run over the first N logs (default: the largest of --counts)")
+    ap.add_argument("--logs-per-process", type=int, default=None, metavar="K",
+                    help="niasa identify --logs-per-process for every fleet run (default: the command's)")
+    ap.add_argument("--log-dir", default=None, metavar="DIR",
+                    help="keep the scaling logs in DIR (written where missing, reused by a later run) instead of a temporary folder")
+    ap.add_argument("--part", default="scaling,example",
+                    help="scaling, example, figures; logs: only write the scaling logs into --log-dir")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "identify_fleet.json"))
     ap.add_argument("--example-out", default=str(ROOT / "benchmarks" / "results" / "identify_fleet_example.json"))
     args = ap.parse_args(argv)
-    if max(args.counts) > args.logs:
-        raise SystemExit("--counts must not exceed --logs")
+    if max(args.counts) > args.logs or (args.parallel_logs or 0) > args.logs:
+        raise SystemExit("--counts and --parallel-logs must not exceed --logs")
     parts = set(args.part.split(","))
     tmp = Path(tempfile.mkdtemp(prefix="identify_fleet_"))
     try:
+        if "logs" in parts and "scaling" not in parts:
+            if not args.log_dir:
+                raise SystemExit("--part logs needs --log-dir")
+            fleet_logs(args, Path(args.log_dir))
         if "scaling" in parts:
             t0, load = time.perf_counter(), list(os.getloadavg())
-            res = scaling(args, tmp)
-            res.update(machine=machine(load), date=time.strftime("%Y-%m-%d"), seconds=time.perf_counter() - t0,
-                       command=f"benchmarks/identify_fleet.py --logs {args.logs} --samples {args.samples} "
-                               f"--counts {','.join(map(str, args.counts))} --processes {args.processes} --part scaling"
-                               + (f" --simulator {args.simulator}" if args.simulator != "independent" else ""))
-            write_json_atomic(args.out, replace_in_strings(res, {str(tmp): "<tmp>", str(ROOT): "<repo>"}))
+            command = (f"benchmarks/identify_fleet.py --logs {args.logs} --samples {args.samples} "
+                       f"--counts {','.join(map(str, args.counts))} --processes {args.processes} --part scaling"
+                       + (f" --simulator {args.simulator}" if args.simulator != "independent" else "")
+                       + (f" --parallel-logs {args.parallel_logs}" if args.parallel_logs else "")
+                       + (f" --logs-per-process {args.logs_per_process}" if args.logs_per_process is not None else ""))
+
+            def save(res: dict) -> None:
+                res.update(machine=machine(load), date=time.strftime("%Y-%m-%d"), seconds=time.perf_counter() - t0, command=command)
+                write_json_atomic(args.out, replace_in_strings(res, {str(tmp): "<tmp>", str(ROOT): "<repo>",
+                                                                     **({args.log_dir: "<log-dir>"} if args.log_dir else {})}))
+
+            save(scaling(args, tmp, save))
             print(f"wrote {args.out}")
         if "figures" in parts:  # redraw the two figures from the example's results file (no fits)
             from identification import fleet

@@ -49,7 +49,7 @@ from niasa_jax.io_utils import file_sha256
 
 __all__ = ["FLEET_PARAMS", "KEY_VERSION", "MAD_SCALE", "MIN_FLEET", "OUTLIER_K", "Task", "drift_series", "find_logs",
            "fleet_document", "fleet_summary", "format_drift_table", "format_fleet_table", "identify_drift", "identify_fleet",
-           "plot_drift", "plot_fleet", "run_tasks", "slice_log", "window_bounds"]
+           "plot_drift", "plot_fleet", "process_memory", "run_tasks", "slice_log", "window_bounds"]
 
 OUTLIER_K = 3.0  # half-width of the fleet band in robust standard deviations (module docstring)
 MAD_SCALE = 1.0 / statistics.NormalDist().inv_cdf(0.75)  # 1.4826: median absolute deviation -> a normal's standard deviation
@@ -186,7 +186,21 @@ def _fit_task(task: Task, options: Mapping[str, Any]) -> dict:
     doc["fleet"] = {"key": task.key, "log": task.path, "window": list(task.window) if task.window else None,
                     "t0_s": task.t0_s, "duration_s": task.duration_s}
     write_json_atomic(task.out, doc)
-    return machine_row(doc, task, status="fitted", seconds=time.perf_counter() - started)
+    row = machine_row(doc, task, status="fitted", seconds=time.perf_counter() - started)
+    del doc, log  # the process's memory after the fit, without the fit's own arrays
+    return dict(row, process=process_memory())
+
+
+def process_memory() -> dict | None:
+    """This process's id, resident set and its high-water mark [MB] (``/proc/self/status``; None
+    where there is none): a fleet row's ``process``, which shows whether a worker grows from log to log."""
+    try:
+        with open("/proc/self/status") as f:
+            fields = dict(line.split(":", 1) for line in f if ":" in line)
+        return {"pid": os.getpid(), "rss_mb": int(fields["VmRSS"].split()[0]) / 1024.0,
+                "peak_rss_mb": int(fields["VmHWM"].split()[0]) / 1024.0}
+    except (OSError, KeyError, ValueError):
+        return None
 
 
 def _reuse(task: Task) -> dict | None:

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -60,6 +63,9 @@ def test_fleet_flags_the_machine_whose_sigma_doubled(fleet_run):
         assert abs(r["parameters"]["f_c"]["value"] / F_C - 1) < 0.005, r["parameters"]["f_c"]
     assert summary["flagged"] == ["m3"]
     assert rows["m3"]["flags"] == {"sigma": "above"}
+    if sys.platform.startswith("linux"):  # each fit's process and its memory after the fit (what shows a worker's growth)
+        pm = rows["m0"]["process"]
+        assert pm["pid"] == os.getpid() and 0 < pm["rss_mb"] <= pm["peak_rss_mb"]
     # the band against scipy's median absolute deviation (scale "normal" = 1.4826) of ln sigma
     ls = np.log([rows[f"m{i}"]["parameters"]["sigma"]["value"] for i in range(4)])
     s = stats.median_abs_deviation(ls, scale="normal")
@@ -157,3 +163,42 @@ def test_two_processes_give_the_same_per_log_results_as_one(machines, fleet_run,
     two = {r["name"]: r.get("parameters") for r in doc["fleet"]["machines"]}
     assert two == {r["name"]: r.get("parameters") for r in one["machines"]} and len(two) == 5
     assert (out / "fleet.png").stat().st_size > 0
+
+
+# A child process: two 6 MB blocks freed below a live small one (not at the heap's top, so not
+# trimmed) after an 8 MB block freed first, which raises glibc's dynamic mmap threshold above
+# 6 MB; prints how much of the 12 MB stays resident.
+_HEAP_CHILD = """
+import ctypes
+libc = ctypes.CDLL(None)
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+libc.free.argtypes, libc.memset.argtypes = [ctypes.c_void_p], [ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t]
+rss = lambda: int(next(l for l in open('/proc/self/status') if l.startswith('VmRSS')).split()[1]) / 1024
+MB = 1 << 20
+p = libc.malloc(8 * MB); libc.memset(p, 1, 8 * MB); libc.free(p)
+r0 = rss()
+a, b, pin = libc.malloc(6 * MB), libc.malloc(6 * MB), libc.malloc(64)
+libc.memset(a, 1, 6 * MB); libc.memset(b, 1, 6 * MB); libc.free(a); libc.free(b)
+print(rss() - r0)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc and /proc/self/status")
+def test_worker_processes_return_freed_log_arrays_as_the_command_does(monkeypatch):
+    """The fleet's workers are spawned interpreters: the command's mallopt (large blocks mapped, so
+    a freed log array leaves the resident set) reaches them through the environment; without it a
+    1,000,000-sample fit left ~230 MB resident in each worker (benchmarks/identify_fleet.py)."""
+    from niasa_jax.cli.commands.identify import MMAP_THRESHOLD_BYTES, large_arrays_mapped
+
+    monkeypatch.delenv("MALLOC_MMAP_THRESHOLD_", raising=False)
+
+    def child() -> float:
+        return float(subprocess.run([sys.executable, "-c", _HEAP_CHILD], env=dict(os.environ), capture_output=True, text=True,
+                                    check=True).stdout)
+
+    before = child()
+    large_arrays_mapped()
+    assert os.environ["MALLOC_MMAP_THRESHOLD_"] == str(MMAP_THRESHOLD_BYTES)
+    after = child()
+    assert before > 10.0, before  # the reference: glibc's default keeps the freed blocks resident
+    assert after < 1.0, after

@@ -156,13 +156,19 @@ def large_arrays_mapped(threshold: int = MMAP_THRESHOLD_BYTES) -> None:
     32 MiB), after which a log's n-sample arrays (8 MB per million samples) come from the heap and
     stay resident once freed: measured on a 1,000,000-sample log, 280 MB of freed arrays still
     resident after the first fit, peak RSS 860 MB instead of 695 MB, with the same CPU time.  A
-    process setting, so the command makes it, not the library; nothing happens off glibc."""
+    process setting, so the command makes it, not the library; nothing happens off glibc.
+
+    The same setting goes into the environment (``MALLOC_MMAP_THRESHOLD_``, which glibc reads when
+    a process starts), so that the fleet's spawned worker processes (fresh interpreters) run with
+    it too: without it a worker held ~230 MB of freed log arrays after each 1,000,000-sample fit."""
     import ctypes
+    import os
 
     try:
         ctypes.CDLL(None).mallopt(ctypes.c_int(-3), ctypes.c_int(int(threshold)))  # -3: M_MMAP_THRESHOLD
     except (OSError, AttributeError):  # no glibc (macOS, musl without mallopt)
-        pass
+        return
+    os.environ["MALLOC_MMAP_THRESHOLD_"] = str(int(threshold))
 
 
 def run(args: argparse.Namespace) -> int:
