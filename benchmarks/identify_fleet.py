@@ -1,22 +1,31 @@
 """A fleet of logs through ``niasa identify --fleet``: wall time per log and peak RSS against the count.
 
     nice -n 10 .venv/bin/python benchmarks/identify_fleet.py [--logs 20] [--samples 100000] [--counts 1,5,20]
-        [--processes 2] [--simulator independent|logsim] [--part scaling,example]
-        (--part figures: redraw the example's figures from its JSON)
+        [--processes 2] [--parallel-logs N] [--logs-per-process K] [--simulator independent|logsim]
+        [--log-dir DIR] [--part scaling,example]
+        (--part figures: redraw the example's figures from its JSON; --part logs: only write the logs into --log-dir)
 
 ``scaling`` (``benchmarks/results/identify_fleet.json``): simulates ``--logs`` logs of
 ``--samples`` samples each (the independent simulator ``tests/independent_sim.py``, 8 kHz, 0.01 N force noise, σ and F_C of each machine
-drawn ±5 % around 8 N/µm and 0.62 N), then runs as whole processes, each measured with
-``/usr/bin/time`` (wall seconds and the process's peak RSS; with worker processes the largest of them;
-``--simulator logsim``: ``niasa log``'s simulator instead, fast enough for 1,000,000-sample logs):
+drawn ±5 % around 8 N/µm and 0.62 N; ``--simulator logsim``: ``niasa log``'s simulator instead, fast
+enough for 1,000,000-sample logs; ``--log-dir``: kept there and reused by a later run, about 59 MB
+per 1,000,000-sample log), then runs as whole processes, each measured with ``/usr/bin/time`` (wall
+seconds, CPU seconds with the workers', and the peak RSS of the largest process) and the host's
+1-minute load average sampled every 15 s:
 
 * ``niasa identify ONE.mcap`` — a single identify, defaults (the reference), after one such run
   that fills the persistent compilation cache (reported apart: every later run loads from it);
+* ``niasa identify FOLDER --fleet --num-processes P`` on the first ``--parallel-logs`` logs (default:
+  the largest count), workers renewed as the command's default ``--logs-per-process``;
 * ``niasa identify FOLDER --fleet`` on the first c logs for every c of ``--counts``, one worker
-  process at a time, renewed every 4 logs (the default ``--logs-per-process``): the peak RSS must
-  not grow with c;
-* the largest count again with ``--num-processes P``: its wall time, and whether every per-log
-  result (σ, F_C, intervals, verdicts) equals the one-process run's bit for bit.
+  process at a time (``--logs-per-process K``, or the command's default 4), and whether every per-log
+  result (σ, F_C, intervals, verdicts, failed checks) equals the P-process run's bit for bit.
+
+Every fleet run also reports each worker's resident set and high-water mark after each log (the
+rows' ``process`` in ``fleet.json``): flat when nothing is kept from log to log.  The results file
+is rewritten after each run (``"complete": false`` until the last).  ``--logs 100 --samples 1000000
+--simulator logsim --log-dir DIR --out benchmarks/results/identify_fleet_100x1m.json`` is the issue's
+fleet target (``docs/identification.md``, "Fleets and drift").
 
 ``example`` (``benchmarks/results/identify_fleet_example.json``, ``docs/figures/identify_fleet.png``,
 ``docs/figures/identify_drift.png``): the fleet table of eight machines (σ, F_C spread ±3 % and
@@ -141,6 +150,34 @@ def niasa(*args: str) -> list[str]:
     return [sys.executable, "-m", "niasa_jax.cli", "identify", *args, "--quiet"]
 
 
+def fleet_logs(args, logs: Path) -> float:
+    """The ``--logs`` logs in the folder ``logs``: simulated and written where missing, reused where a
+    manifest (``fleet-logs.json``: simulator, samples, seeds, σ and F_C per log) says they are the
+    same; returns the seconds spent simulating."""
+    rng = np.random.default_rng(24)
+    logs.mkdir(parents=True, exist_ok=True)
+    jobs = [(logs / f"m{i:03d}.mcap", args.samples, 100 + i, 8e6 * rng.uniform(0.95, 1.05), 0.62 * rng.uniform(0.95, 1.05))
+            for i in range(args.logs)]
+    manifest = logs / "fleet-logs.json"
+    want = {"simulator": args.simulator, "samples": args.samples,
+            "logs": {j[0].name: {"seed": j[2], "sigma": j[3], "f_c": j[4]} for j in jobs}}
+    have = json.loads(manifest.read_text()) if manifest.exists() else {"simulator": args.simulator, "samples": args.samples, "logs": {}}
+    if (have.get("simulator"), have.get("samples")) != (args.simulator, args.samples):
+        raise SystemExit(f"--log-dir {logs}: its logs are {have.get('simulator')} logs of {have.get('samples')} samples; "
+                         f"give another folder for {args.simulator} logs of {args.samples}")
+    todo = [j for j in jobs if have["logs"].get(j[0].name) != want["logs"][j[0].name] or not j[0].exists()]
+    t0 = time.perf_counter()
+    for k in range(0, len(todo), 8):  # in batches, each recorded in the manifest once written (an interrupted run resumes)
+        batch = todo[k:k + 8]
+        write_sims([("logsim", *j) for j in batch] if args.simulator == "logsim" else batch)
+        have["logs"].update({j[0].name: want["logs"][j[0].name] for j in batch})
+        write_json_atomic(manifest, have)
+        print(f"  {k + len(batch)}/{len(todo)} logs written ({time.perf_counter() - t0:.0f} s)", flush=True)
+    print(f"{args.logs} logs of {args.samples} samples in {logs}: {len(todo)} simulated and written in {time.perf_counter() - t0:.0f} s, "
+          f"{args.logs - len(todo)} reused", flush=True)
+    return time.perf_counter() - t0
+
+
 def per_log(out: Path) -> dict:
     """Each log's own result (σ, F_C with intervals and verdicts, usability, failed checks); the
     fleet's flags are left out, as they depend on which logs make the fleet."""
@@ -181,8 +218,9 @@ def _folder(tmp: Path, logs: Path, c: int) -> Path:
 
 def scaling(args, tmp: Path, save=lambda res: None) -> dict:
     """The runs, in order: a single identify twice (cache fill, then the reference), the
-    ``--processes`` run over ``--parallel-logs`` logs, the one-process runs over each of ``--counts``;
-    ``save`` gets the results so far after each run (a stopped run keeps what it measured)."""
+    ``--processes`` run over ``--parallel-logs`` logs (the command's default ``--logs-per-process``),
+    the one-process runs over each of ``--counts`` (``--logs-per-process`` when given); ``save`` gets
+    the results so far after each run (a stopped run keeps what it measured)."""
     logs = Path(args.log_dir) if args.log_dir else tmp / "logs"
     fleet_logs(args, logs)
     rows: list[dict] = []
@@ -197,7 +235,7 @@ def scaling(args, tmp: Path, save=lambda res: None) -> dict:
     print(f"single identify: {single['wall_s']:.1f} s, {single['peak_rss_mb']:.0f} MB", flush=True)
     save(res)
     cp = args.parallel_logs or max(args.counts)
-    r = timed(niasa(str(_folder(tmp, logs, cp)), "--fleet", "--out", str(tmp / "outp"), "--no-plot", "--num-processes", str(args.processes), *kfl))
+    r = timed(niasa(str(_folder(tmp, logs, cp)), "--fleet", "--out", str(tmp / "outp"), "--no-plot", "--num-processes", str(args.processes)))
     par = {"run": f"niasa identify FOLDER --fleet --num-processes {args.processes} ({cp} logs)", "logs": cp, "processes": args.processes,
            **r, "wall_per_log_s": r["wall_s"] / cp, "cpu_per_log_s": r["cpu_s"] / cp, "workers": worker_memory(tmp / "outp")}
     rows.append(par)
@@ -271,7 +309,8 @@ def main(argv=None) -> int:
     ap.add_argument("--parallel-logs", type=int, default=None, metavar="N",
                     help="the --processes run over the first N logs (default: the largest of --counts)")
     ap.add_argument("--logs-per-process", type=int, default=None, metavar="K",
-                    help="niasa identify --logs-per-process for every fleet run (default: the command's)")
+                    help="niasa identify --logs-per-process for the one-process runs of --counts (default: the command's; the "
+                         "--processes run always has the command's default)")
     ap.add_argument("--log-dir", default=None, metavar="DIR",
                     help="keep the scaling logs in DIR (written where missing, reused by a later run) instead of a temporary folder")
     ap.add_argument("--part", default="scaling,example",

@@ -1069,7 +1069,7 @@ def _fleet_scaling_table(d) -> str:
     return (f"Logs of {d['samples_per_log']:,} samples each (whole processes, `{how}`; a first single identify, which fills the "
             f"persistent compilation cache where it lacks these programs, took {c['wall_s']:.1f} s and {c['peak_rss_mb']:.0f} MB, not counted):\n\n"
             + table(["run", "processes", "wall", "wall per log", "CPU", "peak RSS (largest process)"], rows)
-            + f"\n\nPer-log results of {d['rows'][-1]['processes']} processes identical to one process's: "
+            + f"\n\nPer-log results of {max(r['processes'] for r in d['rows'])} processes identical to one process's: "
               f"{d['identical_per_log_results']}.")
 
 
@@ -1079,19 +1079,42 @@ def _identify_fleet_scaling(d):
     return _fleet_scaling_table(d)
 
 
-@block("identify_fleet_1m", "identify_fleet_1m.json",
-       command="python benchmarks/identify_fleet.py --part scaling --logs 4 --samples 1000000 --counts 1,4 --simulator logsim "
-               "--out benchmarks/results/identify_fleet_1m.json")
-def _identify_fleet_1m(d):
-    last = d["rows"][-1]
-    minutes = 100 * last["wall_per_log_s"] / 60.0
-    cpu = last["cpu_s"] / last["logs"]
-    load = d.get("machine", {}).get("loadavg_start", [None])[0]
-    return (_fleet_scaling_table(d) + f"\n\nExtrapolated, not measured: 100 such logs at this run's {last['wall_per_log_s']:.1f} s of wall "
-            f"per log ({last['processes']} processes) take {minutes:.0f} min (target < 20 min on 2 cores); at its {cpu:.1f} CPU seconds per "
-            f"log on 2 free cores, {100 * cpu / 2 / 60:.0f} min (this run shared its cores"
-            + (f": load {load:.1f} at the start" if load is not None else "") + f"). The largest process: {last['peak_rss_mb']:.0f} MB "
-            "(target ≤ 600 MB: the windowed fit of issue 24 item 1).")
+@block("identify_fleet_100x1m", "identify_fleet_100x1m.json",
+       command="python benchmarks/identify_fleet.py --part scaling --logs 100 --samples 1000000 --counts 20 --parallel-logs 100 "
+               "--processes 2 --logs-per-process 20 --simulator logsim --log-dir /tmp/fleet24_logs "
+               "--out benchmarks/results/identify_fleet_100x1m.json")
+def _identify_fleet_100x1m(d):
+    rows = []
+    for r in d["rows"]:
+        ld = r.get("load_1min") or {}
+        rows.append([r["run"], f"{r['processes']}", f"{r['wall_s'] / 60:.1f} min" if r["wall_s"] >= 120 else f"{r['wall_s']:.1f} s",
+                     f"{r['wall_per_log_s']:.1f} s", f"{r['cpu_s'] / r['logs']:.1f} s", f"**{r['peak_rss_mb']:.0f} MB**",
+                     f"{ld['mean']:.1f} ({ld['min']:.1f}–{ld['max']:.1f})" if ld else "–"])
+    out = (f"Logs of {d['samples_per_log']:,} samples each (`niasa log`'s simulator), whole processes, peak RSS by `/usr/bin/time %M` "
+           "(the largest process: with workers, the largest worker); a 2-core host shared with three other jobs, its 1-minute "
+           "load average sampled every 15 s:\n\n"
+           + table(["run", "processes", "wall", "wall per log", "CPU per log", "peak RSS (largest process)", "load (mean, range)"], rows))
+    for r in d["rows"]:
+        for k, w in enumerate(r.get("workers") or []):
+            if len(w["logs"]) >= 8:
+                out += (f"\n\n{r['run']}, worker {k + 1}: {len(w['logs'])} logs in one process, its resident set after each log "
+                        f"{min(w['rss_mb']):.0f}–{max(w['rss_mb']):.0f} MB, its high-water mark {w['peak_rss_mb'][0]:.0f} MB after the "
+                        f"first log and {w['peak_rss_mb'][-1]:.0f} MB after the last.")
+                break
+    par = next((r for r in d["rows"] if r["processes"] > 1), None)
+    same = next((r.get("same_as_parallel") for r in d["rows"] if r.get("same_as_parallel")), None)
+    if same:
+        out += f"\n\nPer-log results (σ, F_C, intervals, verdicts) of the one-process run identical to the {par['processes']}-process run's: {same}."
+    if par is not None:
+        cpu = par["cpu_s"] / par["logs"]
+        out += (f"\n\nTargets (issue 24): the largest process {par['peak_rss_mb']:.0f} MB (≤ 600 MB); {par['logs']} logs in "
+                f"{par['wall_s'] / 60:.1f} min on this shared host (< 20 min on 2 cores; mean load {par['load_1min']['mean']:.1f} on 2 cores). "
+                f"Estimated, not measured: at its {cpu:.1f} CPU seconds per log, {par['logs']} logs on 2 free cores take "
+                f"{par['logs'] * cpu / 2 / 60:.0f} min.")
+    if not d.get("complete", True):
+        out += "\n\n(The run was stopped before its last step: the rows above are what it measured.)"
+    return out
+
 
 def _model_check(d):
     rows, dahl_max, other_min = [], 0.0, float("inf")

@@ -223,10 +223,18 @@ def _worker_setup(cache_dir: str | None) -> None:
 
 
 def _parent_cache_dir() -> str | None:
+    """This process's persistent compilation cache directory, or None when it has none: from
+    ``jax.config`` once JAX is imported, else from the environment variables
+    :func:`niasa_jax.runtime.configure` sets before that (a worker told None runs without the cache,
+    and would compile every program again)."""
     jax = sys.modules.get("jax")
-    if jax is None or not getattr(jax.config, "jax_enable_compilation_cache", False):
+    if jax is not None:
+        if not getattr(jax.config, "jax_enable_compilation_cache", False):
+            return None
+        return getattr(jax.config, "jax_compilation_cache_dir", None) or None
+    if os.environ.get("JAX_ENABLE_COMPILATION_CACHE", "").strip().lower() not in ("1", "true", "yes", "on"):
         return None
-    return getattr(jax.config, "jax_compilation_cache_dir", None) or None
+    return os.environ.get("JAX_COMPILATION_CACHE_DIR") or None
 
 
 def _fit_indexed(item: tuple[int, Task, dict]) -> tuple[int, dict]:
