@@ -1080,7 +1080,7 @@ def _identify_fleet_scaling(d):
 
 
 @block("identify_fleet_100x1m", "identify_fleet_100x1m.json",
-       command="python benchmarks/identify_fleet.py --part scaling --logs 100 --samples 1000000 --counts 20 --parallel-logs 100 "
+       command="python benchmarks/identify_fleet.py --part scaling --logs 56 --samples 1000000 --counts 20 --parallel-logs 56 "
                "--processes 2 --logs-per-process 20 --simulator logsim --log-dir /tmp/fleet24_logs "
                "--out benchmarks/results/identify_fleet_100x1m.json")
 def _identify_fleet_100x1m(d):
@@ -1097,7 +1097,9 @@ def _identify_fleet_100x1m(d):
     for r in d["rows"]:
         for k, w in enumerate(r.get("workers") or []):
             if len(w["logs"]) >= 8:
-                out += (f"\n\n{r['run']}, worker {k + 1}: {len(w['logs'])} logs in one process, its resident set after each log "
+                out += (f"\n\n{r['run']}, worker {k + 1}: {len(w['logs'])} logs in one process"
+                        + (f" (`--logs-per-process {d['logs_per_process']}`)" if r["processes"] == 1 and d.get("logs_per_process") else "")
+                        + ", its resident set after each log "
                         f"{min(w['rss_mb']):.0f}–{max(w['rss_mb']):.0f} MB, its high-water mark {w['peak_rss_mb'][0]:.0f} MB after the "
                         f"first log and {w['peak_rss_mb'][-1]:.0f} MB after the last.")
                 break
@@ -1107,10 +1109,12 @@ def _identify_fleet_100x1m(d):
         out += f"\n\nPer-log results (σ, F_C, intervals, verdicts) of the one-process run identical to the {par['processes']}-process run's: {same}."
     if par is not None:
         cpu = par["cpu_s"] / par["logs"]
-        out += (f"\n\nTargets (issue 24): the largest process {par['peak_rss_mb']:.0f} MB (≤ 600 MB); {par['logs']} logs in "
-                f"{par['wall_s'] / 60:.1f} min on this shared host (< 20 min on 2 cores; mean load {par['load_1min']['mean']:.1f} on 2 cores). "
-                f"Estimated, not measured: at its {cpu:.1f} CPU seconds per log, {par['logs']} logs on 2 free cores take "
-                f"{par['logs'] * cpu / 2 / 60:.0f} min.")
+        top = max(r["peak_rss_mb"] for r in d["rows"] if "--fleet" in r["run"])
+        out += (f"\n\nTargets (issue 24: 100 logs on 2 cores in under 20 min, peak RSS ≤ 600 MB): the largest process of the fleet "
+                f"runs {top:.0f} MB; {par['logs']} logs in {par['wall_s'] / 60:.1f} min on this shared host, which gave the run "
+                f"{par['cpu_s'] / par['wall_s']:.2f} of its 2 cores on average (mean load {par['load_1min']['mean']:.1f}). "
+                f"Estimated, not measured: at its {cpu:.1f} CPU seconds per log (worker start-ups included), 100 logs on 2 free "
+                f"cores take {100 * cpu / 2 / 60:.0f} min.")
     if not d.get("complete", True):
         out += "\n\n(The run was stopped before its last step: the rows above are what it measured.)"
     return out
