@@ -156,9 +156,11 @@ def test_two_processes_give_the_same_per_log_results_as_one(machines, fleet_run,
     folder, _ = machines
     _, one = fleet_run
     out = tmp_path / "two"
+    # exit status 2: the fixture's unreadable log is a failed row (the fleet is incomplete), named on one line
     assert main(["identify", str(folder), "--out", str(out), "--num-processes", "2", "--starts", "1", "--no-approximation",
-                 "--no-model-check", "--drive-cutoff-hz", "1200", "--quiet"]) == 0
-    assert "m3" in capsys.readouterr().out
+                 "--no-model-check", "--drive-cutoff-hz", "1200", "--quiet"]) == 2
+    cap = capsys.readouterr()
+    assert "m3" in cap.out and "(zz-broken)" in cap.err
     doc = json.loads((out / "fleet.json").read_text())
     two = {r["name"]: r.get("parameters") for r in doc["fleet"]["machines"]}
     assert two == {r["name"]: r.get("parameters") for r in one["machines"]} and len(two) == 5
