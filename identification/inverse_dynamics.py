@@ -56,6 +56,7 @@ padded to a common length (weight 0, increment 0) and vmapped by :mod:`identific
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -241,16 +242,29 @@ def zero_phase_butterworth_gain(n: int, fs: float, cutoff_hz: float, order: int 
         return 1.0 / (1.0 + ratio ** (2 * order))
 
 
-def lowpass(x: np.ndarray, fs: float, cutoff_hz: float) -> np.ndarray:
-    """Zero-phase 4th-order Butterworth low-pass, done in the frequency domain with NumPy.
+#: samples of a low-passed signal formed per transform beyond which :func:`lowpass` works in blocks
+LOWPASS_BLOCK = 1 << 16
+
+
+def lowpass(x: np.ndarray, fs: float, cutoff_hz: float, *, offset: float = 0.0, block: int | None = None) -> np.ndarray:
+    """Zero-phase 4th-order Butterworth low-pass of ``x − offset``, done in the frequency domain with NumPy.
 
     Same gain as ``scipy.signal.filtfilt(*butter(4, fc))`` (tested against it: interior samples
     agree to ~1e-9 of the signal's range); the ends are handled by odd (point-symmetric) extension
     over a few filter time constants, like filtfilt's padding.  No scipy at run time.
+
+    A signal longer than ``block`` (default :data:`LOWPASS_BLOCK`) is filtered ``block`` output
+    samples at a time (:func:`_lowpass_blocked`: memory of a block, not of the signal's
+    transforms); a shorter one in one transform, as always (bit for bit).
     """
     x = np.asarray(x, np.float64)
     if cutoff_hz >= 0.5 * fs or x.size < 16:
-        return x.copy()
+        return x - offset if offset else x.copy()
+    block = LOWPASS_BLOCK if block is None else int(block)
+    if x.size > block:
+        return _lowpass_blocked(x, fs, cutoff_hz, offset, block)
+    if offset:
+        x = x - offset
     pad = int(min(x.size - 1, max(15, 8 * fs / cutoff_hz)))
     left = 2.0 * x[0] - x[pad:0:-1]
     right = 2.0 * x[-1] - x[-2:-pad - 2:-1]
@@ -267,6 +281,63 @@ def lowpass(x: np.ndarray, fs: float, cutoff_hz: float) -> np.ndarray:
     del spec
     y += ramp
     return y[pad:pad + x.size]
+
+
+def lowpass_overlap(fs: float, cutoff_hz: float) -> int:
+    r"""Samples either side of a block that :func:`_lowpass_blocked` transforms with it: beyond it
+    the filter's impulse response (|H|² of the digital 4th-order Butterworth) has fallen below
+    $e^{-40}$ (4e-18) of its peak; its slowest pole $z_k = (1 + s_k/2)/(1 - s_k/2)$ (bilinear
+    transform of the analog poles $s_k = \omega_c e^{i(\pi/2 + (2k+1)\pi/8)}$, $\omega_c = 2\tan(\pi f_c/f_s)$)
+    decays as $|z_k|^k$."""
+    wc = 2.0 * math.tan(math.pi * min(cutoff_hz / fs, 0.4999))
+    s = wc * np.exp(1j * (0.5 * np.pi + (2 * np.arange(4) + 1) * np.pi / 8.0))
+    decay = -math.log(float(np.max(np.abs((1.0 + s / 2.0) / (1.0 - s / 2.0)))))
+    return int(math.ceil(40.0 / max(decay, 1e-6))) + 16
+
+
+def _lowpass_blocked(x: np.ndarray, fs: float, cutoff_hz: float, offset: float, block: int) -> np.ndarray:
+    """:func:`lowpass` of a long signal, ``block`` output samples at a time: each block is
+    transformed with :func:`lowpass_overlap` samples of the (oddly extended) signal either side,
+    the extended signal's linear trend removed as the one transform removes it, and only its own
+    samples kept (the wrap-around of its transform falls in the overlap).  Equal to the
+    one-transform result to rounding (the overlap's truncation is below 4e-18 of the signal;
+    tested)."""
+    n = x.size
+    pad = int(min(n - 1, max(15, 8 * fs / cutoff_hz)))
+    ov = lowpass_overlap(fs, cutoff_hz)
+    y = np.empty(n)
+    nfft = 1 << int(np.ceil(np.log2(block + 2 * ov)))
+    gain = zero_phase_butterworth_gain(nfft, fs, cutoff_hz)
+    x0, x1 = float(x[0]) - offset, float(x[-1]) - offset
+
+    def ext(a: int, b: int) -> np.ndarray:  # samples a..b-1 of the extended signal, in the signal's index (−pad … n + pad)
+        parts = []
+        if a < 0:  # left extension: 2 x[0] − x[−k]
+            k = np.arange(a, min(b, 0))
+            parts.append(2.0 * x0 - (x[-k] - offset))
+        lo, hi = max(a, 0), min(b, n)
+        if hi > lo:
+            parts.append(x[lo:hi] - offset)
+        if b > n:  # right extension: 2 x[n−1] − x[2(n−1) − k]
+            k = np.arange(max(a, n), b)
+            parts.append(2.0 * x1 - (x[2 * (n - 1) - k] - offset))
+        return np.concatenate(parts)
+
+    total = n + 2 * pad  # the extended signal's length; its linear trend end to end, as the one transform removes it
+    e0, e1 = float(ext(-pad, 1 - pad)[0]), float(ext(n + pad - 1, n + pad)[0])
+    for s in range(0, n, block):
+        e = min(s + block, n)
+        a, b = max(s - ov, -pad), min(e + ov, n + pad)
+        seg = ext(a, b)
+        m = seg.size
+        ramp = e0 + (e1 - e0) * np.arange(a + pad, b + pad) / (total - 1)
+        seg -= ramp
+        spec = np.fft.rfft(seg, nfft)
+        spec *= gain
+        out = np.fft.irfft(spec, nfft)[:m]
+        out += ramp
+        y[s:e] = out[s - a:e - a]
+    return y
 
 
 def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=None, sample_rate_hz: float | None = None,
@@ -322,14 +393,23 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     dt = 1.0 / fs
     for s0, s1 in segments:
         seg = x[s0:s1]
-        xf = lowpass(seg - seg[0], fs, fc)
-        xs[s0:s1] = xf + seg[0]
+        xf = lowpass(seg, fs, fc, offset=seg[0])
+        np.add(xf, seg[0], out=xs[s0:s1])
         if s1 - s0 >= 3:
-            v[s0 + 1:s1 - 1] = (xf[2:] - xf[:-2]) / (2.0 * dt)
-            a[s0 + 1:s1 - 1] = (xf[2:] - 2.0 * xf[1:-1] + xf[:-2]) / (dt * dt)
+            # in place (no log-length temporaries), the same operations in the same order as
+            # (xf[2:] - xf[:-2]) / (2 dt) and (xf[2:] - 2 xf[1:-1] + xf[:-2]) / dt²
+            vs, as_ = v[s0 + 1:s1 - 1], a[s0 + 1:s1 - 1]
+            np.subtract(xf[2:], xf[:-2], out=vs)
+            vs /= 2.0 * dt
+            np.multiply(xf[1:-1], 2.0, out=as_)
+            np.subtract(xf[2:], as_, out=as_)
+            as_ += xf[:-2]
+            as_ /= dt * dt
             fseg = f[s0:s1]
             if force_timing == "zoh":  # u_k held over [t_k, t_k+1): the triangle sees (u_k-1 + u_k)/2
-                z[s0 + 1:s1] = 0.5 * (fseg[1:] + fseg[:-1])
+                zs_ = z[s0 + 1:s1]
+                np.add(fseg[1:], fseg[:-1], out=zs_)
+                zs_ *= 0.5
             else:
                 z[s0 + 1:s1 - 1] = fseg[1:-1] + SMOOTH_C * (fseg[2:] - 2.0 * fseg[1:-1] + fseg[:-2])
         lo, hi = s0 + edge, s1 - edge
@@ -346,7 +426,7 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
         if dc != fc:  # the drive's own bandwidth
             xd = np.empty(n)
             for s0, s1 in segments:
-                xd[s0:s1] = lowpass(x[s0:s1] - x[s0], fs, dc) + x[s0]
+                np.add(lowpass(x[s0:s1], fs, dc, offset=x[s0]), x[s0], out=xd[s0:s1])
         if drive == "smooth_play":
             xd = play_operator(xd, play_counts * quantum_m)
     else:
