@@ -184,6 +184,28 @@ def jackknife_cov(J: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> tuple[np.
     return (G - 1) / max(G, 1) * d.T @ d, max(G - 1, 1)
 
 
+def sandwich_cov_moments(H: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, int]:
+    """:func:`sandwich_cov` from the moments of J: JᵀJ ``H`` (k, k) and the per-block scores ``S``
+    (G, k; blocks without residuals have zero scores and drop out)."""
+    H_inv = np.linalg.pinv(H, rcond=1e-12, hermitian=True)
+    S = S[np.any(S != 0, axis=1)]
+    G = S.shape[0]
+    meat = S.T @ S * (G / max(G - 1, 1))
+    return H_inv @ meat @ H_inv, max(G - 1, 1)
+
+
+def jackknife_cov_moments(Hg: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, int]:
+    """:func:`jackknife_cov` from the per-block moments of J: J_gᵀJ_g ``Hg`` (G, k, k) and the scores ``S`` (G, k)."""
+    k = S.shape[1]
+    keep = np.any(S != 0, axis=1)
+    Hg, S = Hg[keep], S[keep]
+    H = Hg.sum(axis=0)
+    G = S.shape[0]
+    d = np.stack([np.linalg.lstsq(H - Hg[g], S[g], rcond=1e-12)[0] for g in range(G)]) if G else np.zeros((0, k))
+    d = d - d.mean(axis=0)
+    return (G - 1) / max(G, 1) * d.T @ d, max(G - 1, 1)
+
+
 def _block_gram(inv: np.ndarray, J: np.ndarray) -> np.ndarray:
     """Per-block $J_g^\\top J_g$ (G, k, k), the same sums as :func:`_block_sums` of ``J[:, :, None] *
     J[:, None, :]`` (bit for bit: the products commute exactly) without that (n, k, k) array (200 MB
@@ -217,6 +239,52 @@ def autocorrelation_factor(r: np.ndarray, threshold: float = 0.05) -> float:
     below = np.nonzero(rho[1:] <= threshold)[0]
     k = int(below[0]) if below.size else rho.size - 1
     return float(max(1.0, 1.0 + 2.0 * rho[1 : 1 + k].sum()))
+
+
+#: samples per block of :func:`autocorrelation_factor_blocked`
+ACF_BLOCK = 65536
+
+
+def autocorrelation_factor_blocked(r: np.ndarray, threshold: float = 0.05, block: int = ACF_BLOCK, max_lag: int = 256) -> float:
+    """:func:`autocorrelation_factor` of a long series without its transform: the autocovariance at
+    lags 0 … L summed over blocks of ``block`` samples (each block's products with the L samples
+    after it, one transform of ``block`` + L each), L doubled from ``max_lag`` until ρ falls to
+    ``threshold`` within it (at most n/2, as the one transform); the mean removed block by block.
+    The same κ to rounding (the sums are in another order)."""
+    r = np.asarray(r, np.float64)
+    n = r.size
+    if n <= block:
+        return autocorrelation_factor(r, threshold)
+    mean = float(np.sum(r)) / n
+    if not np.any(r):
+        return 1.0
+    L = min(max_lag, n // 2)
+    while True:
+        m = 1 << int(math.ceil(math.log2(block + L + 1)))
+        ac = np.zeros(L + 1)
+        for a in range(0, n, block):
+            x = r[a:a + block] - mean
+            y = r[a:a + block + L] - mean
+            # Σ_i x_i y_{i+ℓ}, ℓ = 0 … L: the cross-correlation of the block with it and the L samples after it
+            fx, fy = np.fft.rfft(x, m), np.fft.rfft(y, m)
+            ac += np.fft.irfft(np.conj(fx) * fy, m)[:L + 1]
+        if ac[0] <= 0:
+            return 1.0
+        rho = ac / ac[0]
+        below = np.nonzero(rho[1:] <= threshold)[0]
+        if below.size or L >= n // 2 - 1:
+            k = int(below[0]) if below.size else rho.size - 1
+            return float(max(1.0, 1.0 + 2.0 * rho[1:1 + k].sum()))
+        L = min(2 * L, n // 2 - 1)
+
+
+def gauss_newton_cov_moments(H: np.ndarray, r: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, float]:
+    """:func:`gauss_newton_cov` from JᵀJ ``H``."""
+    N = float(weight.sum())
+    k = H.shape[0]
+    s2 = float(r @ r) / max(N - k, 1.0)
+    kappa = autocorrelation_factor_blocked(r[weight > 0])
+    return kappa * s2 * np.linalg.pinv(H, rcond=1e-12, hermitian=True), kappa
 
 
 def gauss_newton_cov(J: np.ndarray, r: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, float]:

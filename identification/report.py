@@ -39,11 +39,14 @@ import numpy as np
 from niasa_jax.errors import NiasaError
 
 from .fit import FitOptions, FitResult, reversal_starts, physical
-from .intervals import (INTERVAL_METHODS, Z975, autocorrelation_factor, bootstrap_weights, gauss_newton_cov,
-                        jackknife_cov, sandwich_cov, t_quantile_975)
+from .intervals import (INTERVAL_METHODS, Z975, autocorrelation_factor, autocorrelation_factor_blocked, bootstrap_weights,
+                        gauss_newton_cov, gauss_newton_cov_moments, jackknife_cov, jackknife_cov_moments, sandwich_cov,
+                        sandwich_cov_moments, t_quantile_975)
 from .mcap import count_reversals
+from .moments import windowed_sum_of_squares
 from .inverse_dynamics import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
-from .structure import add_follows, features, fit_check, fit_check_reason, residual_follows, structure_check, verdict
+from .structure import (add_follows, features, fit_check, fit_check_reason, residual_follows, residual_follows_moments, structure_check,
+                        structure_check_moments, verdict, windowed_cross, windowed_tilde)
 from .structure import summary as model_error_summary
 
 __all__ = ["analyse", "autocorrelation_factor", "fit_block", "log_summary", "nominal_block", "plot_report"]
@@ -144,14 +147,21 @@ def _sum_of_squares(pv, traj, residual_fn):
     return jnp.sum(residual_fn(ModelParams(*(pv[i] for i in range(5))), traj) ** 2)
 
 
-def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=residuals) -> dict:
+def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=residuals, window: int | None = None) -> dict:
     """Residuals r (n,), their Jacobian J (n, k) in the fit coordinates u at ``p``, and the maps
     (``du``: dp/du per parameter; ``ref``: the linear parameters' references; ``r_of_delta``).
+
+    A log longer than ``window`` (default :data:`identification.moments.WINDOW`) samples, with the
+    default (Dahl) residuals, is linearised window by window (:func:`windowed_linearisation`): J
+    is not formed whole; ``moments`` and ``pass`` stand for it (``J`` None).
 
     ``traj`` is the host-side trajectory: the compiled passes take it as an argument (copied to the
     device for the call and dropped after it), so no device copy of the log (~7 arrays of n) is
     held through the checks; ``r_of_delta`` (traced inside the bootstrap's program, where the log
     must be a device array, not a constant) makes its device copy at its first call."""
+    from .moments import WINDOW
+
+    window = WINDOW if window is None else int(window)
     traj = prep.traj
     device: list = []
     w = prep.traj.weight
@@ -170,6 +180,9 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
         pv = p_of(delta)
         return residual_fn(ModelParams(*(pv[i] for i in range(5))), tr)
 
+    common = {"du": du, "ref": ref, "idx": idx, "r_of_delta": r_of_delta, "p_of": p_of, "traj": traj, "N": N, "w": np.asarray(w)}
+    if idx and residual_fn is residuals and traj.weight.shape[0] > window:
+        return common | windowed_linearisation(prep, p, du, idx, window)
     if idx:  # one compiled pass for residuals and Jacobian (eagerly, every scan would compile on its own)
         r, J = _residuals_and_jacobian(jnp.zeros(len(idx)), jnp.asarray(p, jnp.float64), jnp.asarray(du, jnp.float64), traj,
                                        tuple(idx), residual_fn)
@@ -177,8 +190,30 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
     else:
         r = np.asarray(residual_fn(ModelParams(*(jnp.asarray(p[i]) for i in range(5))), traj))
         J = np.zeros((r.size, 0))
-    return {"r": r, "J": J, "du": du, "ref": ref, "idx": idx, "r_of_delta": r_of_delta, "p_of": p_of, "traj": traj, "N": N,
-            "w": np.asarray(w)}
+    return {"r": r, "J": J} | common
+
+
+def windowed_linearisation(prep: Prepared, p: np.ndarray, du: np.ndarray, idx: list[int], window: int) -> dict:
+    """:func:`linearise`'s r and, instead of J, its per-move moments (:class:`identification.moments.Moments`)
+    and the :class:`~identification.moments.WindowPass` that forms J again window by window (for the
+    structure checks), one window at a time (``J`` is None)."""
+    from .moments import Moments, WindowPass, block_index, col_sums, pair_sums
+
+    wp = WindowPass(prep, p, du, idx, window)
+    n, k = wp.n, len(idx)
+    blocks = prep.blocks if prep.blocks is not None else np.zeros(n, np.int64)
+    uniq = np.unique(blocks)
+    G = uniq.size
+    r = np.empty(n)
+    Hg, S, col_sq = np.zeros((G, k, k)), np.zeros((G, k)), np.zeros(k)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for win in wp:
+            r[win.a:win.b] = win.r
+            inv = block_index(blocks, win.a, win.b, uniq)
+            Hg += pair_sums(inv, win.J, win.J, G)
+            S += col_sums(inv, win.J, win.r, G)
+            col_sq += np.sum(win.J ** 2, axis=0)
+    return {"r": r, "J": None, "moments": Moments(uniq, Hg, S, col_sq), "pass": wp}
 
 
 def bootstrap_deltas(lin: dict, blocks: np.ndarray, n_rep: int = 200, seed: int = 0, iterations: int = 3) -> np.ndarray:
@@ -218,13 +253,17 @@ def interval_u(lin: dict, blocks: np.ndarray, p: np.ndarray, interval: str, *, p
     if interval not in INTERVAL_METHODS:
         raise ValueError(f"interval method must be one of {', '.join(INTERVAL_METHODS)}, got {interval!r}")
     r, J, du, idx = lin["r"], lin["J"], lin["du"], lin["idx"]
+    mom = lin.get("moments")  # a long log: the moments of J stand for it (windowed_linearisation)
     diag: dict[str, Any] = {}
     if interval in ("sandwich", "jackknife"):
-        cov, dof = (jackknife_cov if interval == "jackknife" else sandwich_cov)(J, r, blocks)
+        if mom is not None:
+            cov, dof = jackknife_cov_moments(mom.Hg, mom.S) if interval == "jackknife" else sandwich_cov_moments(mom.H, mom.S)
+        else:
+            cov, dof = (jackknife_cov if interval == "jackknife" else sandwich_cov)(J, r, blocks)
         h = t_quantile_975(dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
         lo_u, hi_u = -h, h
     elif interval == "gauss_newton":
-        cov, _ = gauss_newton_cov(J, r, lin["w"])
+        cov, _ = gauss_newton_cov(J, r, lin["w"]) if mom is None else gauss_newton_cov_moments(mom.H, r, lin["w"])
         h = Z975 * np.sqrt(np.maximum(np.diag(cov), 0.0))
         lo_u, hi_u = -h, h
     else:
@@ -293,31 +332,55 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
         raise NiasaError(f"the force model is not finite at the fitted parameters ({', '.join(f'{n} {v:.3g}' for n, v in zip(PARAM_NAMES, p))})")
     # a parameter the fit ran to the edge of floating point (F_C → 1e200 on a log that never slides)
     # has a Jacobian column that is not finite: no curvature there (its interval is then infinite)
+    mom = lin.get("moments")  # a long log: J's moments stand for it (windowed_linearisation)
     with np.errstate(over="ignore", invalid="ignore"):
-        blind = ~np.isfinite(np.sum(lin["J"] ** 2, axis=0))
+        blind = ~np.isfinite(np.sum(lin["J"] ** 2, axis=0) if mom is None else mom.col_sq)
     if blind.any():
-        lin = {**lin, "J": np.where(blind[None, :], 0.0, lin["J"])}
+        lin = {**lin, "J": np.where(blind[None, :], 0.0, lin["J"])} if mom is None else {**lin, "moments": mom.zero_columns(blind)}
+        mom = lin.get("moments")
     r, J, ref, idx, N = lin["r"], lin["J"], lin["ref"], lin["idx"], lin["N"]
     f_max = float(np.max(np.abs(prep.traj.force[prep.traj.weight > 0]), initial=0.0))
     w = prep.traj.weight
     blocks = prep.blocks if prep.blocks is not None else np.zeros(r.size, np.int64)
     rss = float(np.sum(r * r))
     k = len(idx)
-    kappa = autocorrelation_factor(r[w > 0])
+    kappa = autocorrelation_factor_blocked(r[w > 0])
     out: dict[str, Any] = {}
     diag: dict[str, Any] = {"kappa_autocorrelation": kappa, "effective_samples": N / kappa,
                             "residual_variance_N2": rss / max(N - k, 1.0), "interval_method": interval}
     lo_u = hi_u = None
     if k:
-        JtJ = J.T @ J
+        JtJ = J.T @ J if mom is None else mom.H
         ev = np.linalg.eigvalsh(JtJ)
         diag["curvature_eigenvalues"] = ev.tolist()
         diag["curvature_singular"] = bool(ev.min() <= 1e-12 * max(ev.max(), 1e-300))
-        diag["moves"] = sandwich_cov(J, r, blocks)[1] + 1
+        diag["moves"] = (sandwich_cov(J, r, blocks) if mom is None else sandwich_cov_moments(mom.H, mom.S))[1] + 1
         lo_u, hi_u, more = interval_u(lin, blocks, p, interval, p_alt=p_alt, n_boot=n_boot, seed=seed)
         diag.update(more)
+    # the absolute verdict of fit (identification.structure.fit_check): against the log's own noise
+    band = dict(force=prep.traj.force, sample_rate_hz=prep.sample_rate_hz, cutoff_hz=prep.cutoff_hz)
+    fcheck = fit_check(r, w, prep.raw_force, prep.force_timing, float(p[1]), k, **band)
+    sigma_column = idx.index(0) if 0 in idx else None
     check = Z = None
-    if model_check and k and mask[0] and mask[1]:
+    if mom is not None:  # a long log: both checks from the moments of the feature columns, window by window
+        want_structure = bool(model_check and k and mask[0] and mask[1])
+        want_follows = not fcheck["passed"] and physical(p)
+        tilde = None
+        if (want_structure or want_follows) and physical(p):
+            JtC, finite = windowed_cross(lin["pass"], blind, float(p[0]), float(p[1]), sigma_column)
+            if finite:
+                M = np.linalg.pinv(mom.H, rcond=1e-12, hermitian=True) @ JtC
+                tilde = windowed_tilde(lin["pass"], blind, M, float(p[0]), float(p[1]), sigma_column, mom.uniq)
+        if want_structure:
+            if tilde is not None:
+                check = structure_check_moments(mom.H, JtC, tilde, N)
+                diag["model_check"] = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in check.items()}
+            else:
+                diag["model_check"] = {"skipped": "the fitted sigma and F_C give no finite friction state"}
+        if want_follows:
+            add_follows(fcheck, residual_follows_moments(tilde) if tilde is not None else
+                        {"prerolling": 0.0, "velocity": 0.0, "direction": 0.0, "jerk": 0.0})
+    elif model_check and k and mask[0] and mask[1]:
         Z = features(prep, float(p[0]), float(p[1])) if physical(p) else None
         if Z is not None and _all_finite(Z):
             check = structure_check(J, r, blocks, Z, N)
@@ -326,17 +389,17 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
         else:  # sigma or F_C at 0 or beyond floating point: no pre-rolling state to test against (they are not identified)
             Z = None
             diag["model_check"] = {"skipped": "the fitted sigma and F_C give no finite friction state"}
-    # the absolute verdict of fit (identification.structure.fit_check): against the log's own noise
-    band = dict(force=prep.traj.force, sample_rate_hz=prep.sample_rate_hz, cutoff_hz=prep.cutoff_hz)
-    fcheck = fit_check(r, w, prep.raw_force, prep.force_timing, float(p[1]), k, **band)
-    if not fcheck["passed"] and physical(p):  # name what the residual follows (only then: it costs a regression)
-        add_follows(fcheck, residual_follows(J, r, prep, float(p[0]), float(p[1]), Z, idx.index(0) if 0 in idx else None))
+    if mom is None and not fcheck["passed"] and physical(p):  # name what the residual follows (only then: it costs a regression)
+        add_follows(fcheck, residual_follows(J, r, prep, float(p[0]), float(p[1]), Z, sigma_column))
     diag["fit_check"] = fcheck
     mse = rss / max(N, 1.0)
     noise = mse * math.sqrt(2.0 * kappa / max(N, 1.0))
     diag["loss_noise_N2"] = noise
     traj = lin["traj"]
+
     def lossf(pv):
+        if mom is not None:  # a long log: window by window (identification.moments)
+            return windowed_sum_of_squares(prep, np.asarray(pv, np.float64), lin["pass"].window) / max(N, 1.0)
         return _sum_of_squares(jnp.asarray(pv, jnp.float64), traj, residual_fn) / max(N, 1.0)
 
     for i, name in enumerate(PARAM_NAMES):

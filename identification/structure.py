@@ -91,6 +91,24 @@ def features(prep, sigma: float, f_c: float) -> np.ndarray:
     fr, fb = _dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jax.device_put(np.asarray(tr.branch_dx)),
                                     jax.device_put(np.asarray(tr.branch)), jax.device_put(np.asarray(tr.disp)))
     fr, fb = np.asarray(fr), np.asarray(fb)
+    setup = feature_setup(prep)
+    n = fr.size
+    Z = np.zeros((n, feature_count()))
+    for a in range(0, n, FEATURE_ROWS):
+        b = min(a + FEATURE_ROWS, n)
+        feature_rows(prep, a, b, fr[a:b], fb, sigma, f_c, setup, Z[a:b])
+    return Z
+
+
+def feature_count() -> int:
+    """Columns of :func:`features`."""
+    return STATE_FEATURES + 1 + VELOCITY_KNOTS
+
+
+def feature_setup(prep) -> tuple[float, np.ndarray | None]:
+    """What :func:`features` reads from the whole log: the largest |velocity| and the log-speed knots
+    of the Stribeck columns (None: no spread of speeds)."""
+    tr = prep.traj
     v_all = np.asarray(tr.velocity, np.float64)
     vmax = max(float(np.max(np.abs(v_all))), 1e-300)
     speed = np.abs(v_all[(tr.weight > 0) & (v_all != 0)])
@@ -98,29 +116,31 @@ def features(prep, sigma: float, f_c: float) -> np.ndarray:
     del speed
     lk = np.linspace(math.log(lo), math.log(hi), VELOCITY_KNOTS) if lo > 0 and hi > 1.01 * lo else None
     # else no spread of speeds: no Stribeck columns (zero columns are dropped by the check)
+    return vmax, lk
+
+
+def feature_rows(prep, a: int, b: int, fr: np.ndarray, fb: np.ndarray, sigma: float, f_c: float, setup, Zb: np.ndarray) -> None:
+    """Rows ``a:b`` of :func:`features` into ``Zb`` (zeros, (b − a, columns)), from the Dahl force at
+    those samples ``fr`` and at every branch start ``fb``."""
+    tr = prep.traj
+    vmax, lk = setup
     k = np.asarray(KNOTS)
-    n = fr.size
-    Z = np.zeros((n, STATE_FEATURES + 1 + VELOCITY_KNOTS))
-    for a in range(0, n, FEATURE_ROWS):
-        b = min(a + FEATURE_ROWS, n)
-        disp = np.asarray(tr.disp[a:b])
-        s = np.sign(disp)  # the branch's direction (samples with disp = 0 have all state features 0)
-        yb = np.clip(1.0 - s * fb[tr.branch[a:b]] / f_c, 1e-12, 2.0)
-        xi = sigma * np.abs(disp) / f_c
-        y = np.clip(1.0 - s * fr[a:b] / f_c, 0.0, 2.0)
-        w = np.asarray(tr.weight[a:b])
-        Zb = Z[a:b]
-        Zb[:, 0] = -s * f_c * y * xi * (0.5 * xi - np.log(yb)) * w
-        for j in range(1, k.size):
-            Zb[:, j] = s * f_c * yb * _hat(xi, k, j) * w
-        v = v_all[a:b]
-        Zb[:, k.size] = v * y * f_c / vmax * w  # bristle damping (scale: columns are normalised)
-        if lk is not None:
-            sliding = 1.0 - np.minimum(y, 1.0)
-            lv = np.log(np.maximum(np.abs(v), 1e-300))
-            for j in range(VELOCITY_KNOTS):
-                Zb[:, k.size + 1 + j] = np.sign(v) * f_c * sliding * _hat(lv, lk, j) * w
-    return Z
+    disp = np.asarray(tr.disp[a:b])
+    s = np.sign(disp)  # the branch's direction (samples with disp = 0 have all state features 0)
+    yb = np.clip(1.0 - s * fb[tr.branch[a:b]] / f_c, 1e-12, 2.0)
+    xi = sigma * np.abs(disp) / f_c
+    y = np.clip(1.0 - s * fr / f_c, 0.0, 2.0)
+    w = np.asarray(tr.weight[a:b])
+    Zb[:, 0] = -s * f_c * y * xi * (0.5 * xi - np.log(yb)) * w
+    for j in range(1, k.size):
+        Zb[:, j] = s * f_c * yb * _hat(xi, k, j) * w
+    v = np.asarray(tr.velocity[a:b], np.float64)
+    Zb[:, k.size] = v * y * f_c / vmax * w  # bristle damping (scale: columns are normalised)
+    if lk is not None:
+        sliding = 1.0 - np.minimum(y, 1.0)
+        lv = np.log(np.maximum(np.abs(v), 1e-300))
+        for j in range(VELOCITY_KNOTS):
+            Zb[:, k.size + 1 + j] = np.sign(v) * f_c * sliding * _hat(lv, lk, j) * w
 
 
 def _hat(x: np.ndarray, knots: np.ndarray, j: int) -> np.ndarray:
@@ -474,3 +494,140 @@ def fit_check_reason(check: dict) -> str:
             f"{check['unexplained_rms_N']:.3g} N = {check['value']:.1%} of F_C, at least {check['lower_bound']:.1%} "
             f"(threshold {check['threshold']:.0%}) and {check['lower_bound_rel_force_std']:.1%} of the force's std "
             f"(threshold {check['threshold_rel_force_std']:.0%}){hint})")
+
+
+# ------------------------------------------------------------------------------------------------
+# the same checks of a long log from its moments, window by window (identification.moments)
+
+
+def check_columns(prep, win, fb: np.ndarray, sigma: float, f_c: float, setup, sigma_column: int | None, J: np.ndarray) -> np.ndarray:
+    """Rows ``win.a:win.b`` of the columns C = [Z, direction, jerk] that :func:`structure_check`
+    (Z, :func:`features`) and :func:`residual_follows` (all of them) test the residual against;
+    ``J`` the window's Jacobian (its σ column gives the direction column)."""
+    tr = prep.traj
+    a, b, n = win.a, win.b, tr.weight.shape[0]
+    q = feature_count()
+    C = np.zeros((b - a, q + 2))
+    feature_rows(prep, a, b, win.fr, fb, sigma, f_c, setup, C[:, :q])
+    w = np.asarray(tr.weight[a:b], np.float64)
+    if sigma_column is not None:
+        C[:, q] = (np.sign(np.asarray(tr.disp[a:b])) > 0) * J[:, sigma_column]
+    # np.gradient of the acceleration (central inside, one-sided at the log's two ends), × rate
+    acc = tr.acceleration
+    k = np.arange(a, b)
+    up, dn = np.minimum(k + 1, n - 1), np.maximum(k - 1, 0)
+    g = acc[up] - acc[dn]
+    inner = (k > 0) & (k < n - 1)
+    g[inner] /= 2.0
+    C[:, q + 1] = g * prep.sample_rate_hz * w
+    return C
+
+
+def windowed_cross(wp, blind: np.ndarray, sigma: float, f_c: float, sigma_column: int | None) -> tuple[np.ndarray, bool]:
+    """JᵀC (k, columns of :func:`check_columns`) over the log, one window of ``wp``
+    (:class:`identification.moments.WindowPass`) at a time, J's ``blind`` columns zero; and
+    whether every feature is finite."""
+    prep, fb = wp.prep, wp.fb
+    setup = feature_setup(prep)
+    JtC = None
+    finite = True
+    for win in wp:
+        J = np.where(blind[None, :], 0.0, win.J)
+        C = check_columns(prep, win, fb, sigma, f_c, setup, sigma_column, J)
+        finite = finite and bool(np.isfinite(C[:, :feature_count()]).all())
+        JtC = J.T @ C if JtC is None else JtC + J.T @ C
+    return JtC, finite
+
+
+def windowed_tilde(wp, blind: np.ndarray, M: np.ndarray, sigma: float, f_c: float, sigma_column: int | None, uniq: np.ndarray) -> dict:
+    """The moments of C̃ = C − JM (:func:`check_columns`, M = H⁻¹JᵀC), formed row by row one window
+    at a time: per block of ``uniq`` the Z part's C̃_gᵀC̃_g ``A`` (G, q, q) and C̃_gᵀr_g ``c`` (G, q),
+    whether the block has a non-zero residual ``nz_r`` (G,) and non-zero C̃ columns ``nz_z`` (G, q);
+    over the log C̃ᵀC̃ ``gram``, C̃ᵀr ``cr``, the column sums of squares of C̃ ``ss`` and of C ``raw_sq``,
+    and rᵀr ``rr``."""
+    from .moments import block_index, col_sums, pair_sums
+
+    prep, fb = wp.prep, wp.fb
+    setup = feature_setup(prep)
+    q, G = feature_count(), uniq.size
+    blocks = prep.blocks if prep.blocks is not None else np.zeros(wp.n, np.int64)
+    out = {"A": np.zeros((G, q, q)), "c": np.zeros((G, q)), "nz_r": np.zeros(G, bool), "nz_z": np.zeros((G, q), bool),
+           "gram": np.zeros((q + 2, q + 2)), "cr": np.zeros(q + 2), "ss": np.zeros(q + 2), "raw_sq": np.zeros(q + 2), "rr": 0.0}
+    for win in wp:
+        J = np.where(blind[None, :], 0.0, win.J)
+        C = check_columns(prep, win, fb, sigma, f_c, setup, sigma_column, J)
+        out["raw_sq"] += np.sum(C * C, axis=0)
+        Ct = C - J @ M
+        r = win.r
+        inv = block_index(blocks, win.a, win.b, uniq)
+        Zt = Ct[:, :q]
+        out["A"] += pair_sums(inv, Zt, Zt, G)
+        out["c"] += col_sums(inv, Zt, r, G)
+        out["nz_r"] |= np.bincount(inv, weights=(r != 0).astype(np.float64), minlength=G) > 0
+        for j in range(q):
+            out["nz_z"][:, j] |= np.bincount(inv, weights=(Zt[:, j] != 0).astype(np.float64), minlength=G) > 0
+        out["gram"] += Ct.T @ Ct
+        out["cr"] += Ct.T @ r
+        out["ss"] += np.sum(Ct * Ct, axis=0)
+        out["rr"] += float(r @ r)
+    return out
+
+
+def structure_check_moments(H: np.ndarray, JtC: np.ndarray, tilde: dict, samples: float) -> dict:
+    """:func:`structure_check` from the moments of a long log (:func:`windowed_cross`,
+    :func:`windowed_tilde`): the same statistics, the sums in another order."""
+    q = feature_count()
+    Hinv = np.linalg.pinv(H, rcond=1e-12, hermitian=True)
+    scale = np.sqrt(tilde["ss"][:q])
+    keep = scale > 1e-9 * max(scale.max(initial=0.0), 1e-300)
+    sk = scale[keep]
+    used = tilde["nz_r"] | np.any(tilde["nz_z"][:, keep], axis=1)  # blocks without used samples drop out
+    p_, G = int(keep.sum()), int(used.sum())
+    Ag = (tilde["A"][used][:, keep][:, :, keep] / np.outer(sk, sk)).reshape(G, p_, p_)
+    cg = (tilde["c"][used][:, keep] / sk).reshape(G, p_)
+    moments = (Ag, cg)
+    rr = tilde["rr"]
+    out = {"statistic": 0.0, "p_value": 1.0, "explained_fraction": 0.0, "shift_u": np.zeros(H.shape[0]), "features": 0}
+    state = np.arange(q)[keep] < STATE_FEATURES
+    p = int(state.sum())
+    if p:
+        A = Ag.sum(axis=0)[np.ix_(state, state)]
+        Ainv = np.linalg.pinv(A, rcond=1e-10, hermitian=True)
+        beta = Ainv @ cg.sum(axis=0)[state]
+        S = cg[:, state]
+        S = S[np.any(S != 0, axis=1)]
+        Gs = S.shape[0]
+        V = Ainv @ (S.T @ S) @ Ainv * (Gs / max(Gs - 1, 1))
+        W = float(beta @ np.linalg.pinv(V, rcond=1e-12, hermitian=True) @ beta)
+        d2 = max(Gs - p, 1)
+        Fstat = W * d2 / (p * max(Gs - 1, 1))
+        b = np.zeros(q)
+        b[np.flatnonzero(keep)[state]] = beta / scale[keep][state]
+        fitted2 = float(b @ tilde["gram"][:q, :q] @ b)  # ‖Z̃β‖²
+        out.update(statistic=Fstat, p_value=f_sf(Fstat, p, d2), explained_fraction=fitted2 / max(rr, 1e-300),
+                   shift_u=-Hinv @ (JtC[:, :q] @ b), features=p)
+    ho = heldout_misfit(np.zeros((0, cg.shape[1])), np.zeros(0), np.zeros(0, np.int64), moments)
+    ho["heldout_explained_fraction"] = ho["removed_N2"] / max(rr, 1e-300)
+    out.update(misfit_rms_N=math.sqrt(max(ho.pop("removed_N2"), 0.0) / max(samples, 1.0)), **ho)
+    return out
+
+
+def residual_follows_moments(tilde: dict) -> dict:
+    """:func:`residual_follows` from the moments of a long log (:func:`windowed_tilde`)."""
+    q = feature_count()
+    groups = {"prerolling": np.arange(STATE_FEATURES), "velocity": np.arange(STATE_FEATURES, q),
+              "direction": np.array([q]), "jerk": np.array([q + 1])}
+    out = {}
+    rr = max(tilde["rr"], 1e-300)
+    for name, idx in groups.items():
+        scale = np.sqrt(tilde["ss"][idx])
+        keep = scale > 1e-9 * max(float(np.sqrt(tilde["raw_sq"][idx]).max(initial=0.0)), 1e-300)
+        if not keep.any():
+            out[name] = 0.0
+            continue
+        ik, sk = idx[keep], scale[keep]
+        A = tilde["gram"][np.ix_(ik, ik)] / np.outer(sk, sk)
+        c = tilde["cr"][ik] / sk
+        beta = np.linalg.pinv(A, rcond=1e-12, hermitian=True) @ c
+        out[name] = float(beta @ A @ beta) / rr
+    return out

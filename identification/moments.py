@@ -1,0 +1,191 @@
+r"""The checks' linearisation of a long log, window by window: the residuals' Jacobian reduced to
+the per-move moments the intervals and the structure checks use, never held whole.
+
+:func:`identification.report.linearise` forms the residuals $r$ (n,) and their Jacobian
+$J = \partial r/\partial \Delta u$ (n, k) in the fit coordinates at the optimum; the checks read
+$J$ only through sums: per move g, $H_g = J_g^\top J_g$ and the score $s_g = J_g^\top r_g$
+(:mod:`identification.intervals`), the column sums of $J^2$ (a Jacobian column that is not finite), and for
+the structure checks (:mod:`identification.structure`) the cross moments with the feature
+columns $C$ (:func:`identification.structure.features` and the fit check's direction and jerk
+columns): $J^\top C$, then, with $M = H^{-1}J^\top C$, the moments of $\tilde C = C - JM$ per move
+and in all.  A log longer than :data:`WINDOW` samples is linearised here, one window at a time
+(:class:`WindowPass`): the Dahl state at every branch start and its derivative in (σ, F_C) come
+from one scan over the branches, and each window's samples follow from their branch's start in
+closed form (as :func:`identification.fit.windowed_normal_equations` does for the fit), one
+sample either side for the triangle average N[F_r].  Two passes: the first accumulates the
+moments of $J$ and $J^\top C$, the second forms $\tilde C$ row by row (not from the moments of
+$[J\ C]$, whose difference would cancel where a column lies nearly in $J$'s span).  The sums are
+taken in another order than the whole-array ones: equal to rounding (``tests/test_streamed.py``);
+a log of at most one window is linearised whole, as before, bit for bit.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Iterator, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from niasa_jax.models.friction import Dahl
+from niasa_jax.models.friction.dahl import DahlState
+
+from .inverse_dynamics import Prepared, smooth_average
+
+#: samples per window of the checks' linearisation (a log up to this long is linearised whole)
+WINDOW = 65536
+
+
+@jax.jit
+def _dahl_starts(fric: jax.Array, branch_dx: jax.Array):
+    """The Dahl force at every branch start (B,) and its derivative in (σ, F_C) (B, 2)."""
+    from .inverse_dynamics import branch_starts
+
+    def starts(f):
+        return branch_starts(Dahl(), Dahl.params(f[0], f[1]), branch_dx).force
+
+    dz, z = jax.jacfwd(lambda f: (starts(f),) * 2, has_aux=True)(fric)
+    return z, dz
+
+
+@functools.partial(jax.jit, static_argnames=("idx",))
+def _window(delta, p_hat, du, zs, dzs, disp, acc, vel, force, weight, ends, c_avg, idx):
+    """One window's residuals r (W,), Jacobian ∂r/∂Δu (W, k) and Dahl force F_r (W,) at Δu =
+    ``delta`` (the operations of :func:`identification.inverse_dynamics.residuals`): ``zs``, ``dzs``
+    the start force of each halo sample's branch (W + 2,) and its derivative in (σ, F_C);
+    ``disp`` (W + 2,) the displacements from those starts; ``ends`` marks the log's two end
+    samples (no triangle average there)."""
+    from .report import _p_at
+
+    fric0 = p_hat[:2]
+
+    def r_of(dl):
+        pv = _p_at(dl, p_hat, du, idx)
+        f = pv[:2]
+        fp = Dahl.params(f[0], f[1])
+        z = zs + dzs @ (f - fric0)  # the start forces as functions of (σ, F_C), exact at the optimum with their derivatives
+        fh = Dahl().update(fp, DahlState(force=z), disp, 1.0).force
+        fr = jnp.where(ends, fh[1:-1], smooth_average(fh, c_avg)[1:-1])
+        pred = pv[2] * acc + pv[3] * vel + fr + pv[4]
+        return weight * (force - pred), fh[1:-1]
+
+    J, (r, fr) = jax.jacfwd(lambda dl: (r_of(dl)[0], r_of(dl)), has_aux=True)(delta)
+    return r, J, fr
+
+
+class Window(NamedTuple):
+    """One window of :class:`WindowPass`: rows ``a:b`` of the log."""
+
+    a: int
+    b: int
+    r: np.ndarray  # residuals (b − a,) [N]
+    J: np.ndarray  # ∂r/∂Δu (b − a, k)
+    fr: np.ndarray  # Dahl friction force at the optimum (b − a,) [N]
+
+
+class WindowPass:
+    """The residuals, their Jacobian in Δu and the Dahl force at ``p`` of a prepared log, one window
+    of ``window`` samples at a time (module docstring); iterate for :class:`Window` s.  ``fb``: the
+    Dahl force at each branch start (B,) [N]."""
+
+    def __init__(self, prep: Prepared, p: np.ndarray, du: np.ndarray, idx: list[int], window: int = WINDOW):
+        tr = prep.traj
+        self.prep, self.window, self.idx = prep, int(window), tuple(idx)
+        self.n = int(tr.weight.shape[0])
+        used = int(np.max(tr.branch, initial=0)) + 1  # the branches samples belong to (the rest is padding)
+        z, dz = _dahl_starts(jnp.asarray(np.asarray(p[:2], np.float64)), jax.device_put(np.asarray(tr.branch_dx)))
+        self.fb, self.dfb = np.asarray(z)[:used], np.asarray(dz)[:used]
+        self.args = (jnp.zeros(len(idx)), jnp.asarray(p, jnp.float64), jnp.asarray(du, jnp.float64))
+
+    def __iter__(self) -> Iterator[Window]:
+        tr, n, W = self.prep.traj, self.n, self.window
+        for a, h, ic, w, ends in _windows(n, W, tr.weight):
+            b = min(a + W, n)
+            br = tr.branch[h]
+            r, J, fr = _window(*self.args, self.fb[br], self.dfb[br], tr.disp[h], tr.acceleration[ic], tr.velocity[ic],
+                               tr.force[ic], w, ends, tr.smooth_c, self.idx)
+            m = b - a
+            yield Window(a, b, np.asarray(r)[:m], np.asarray(J)[:m], np.asarray(fr)[:m])
+
+
+class Moments(NamedTuple):
+    """Sums over a log of its residuals' Jacobian J (n, k), per move (the moves of ``uniq``, in order)."""
+
+    uniq: np.ndarray  # the block (move) indices of the log, sorted (G,)
+    Hg: np.ndarray  # J_gᵀJ_g (G, k, k)
+    S: np.ndarray  # J_gᵀr_g (G, k)
+    col_sq: np.ndarray  # Σ J² per column (k,) (not finite: a column the fit ran to the edge of floating point)
+
+    @property
+    def H(self) -> np.ndarray:
+        return self.Hg.sum(axis=0)
+
+    def zero_columns(self, blind: np.ndarray) -> Moments:
+        """The moments of J with the columns ``blind`` set to 0."""
+        keep = (~blind).astype(np.float64)
+        Hg = np.where(np.outer(keep, keep)[None] > 0, self.Hg, 0.0)
+        S = np.where(keep[None] > 0, self.S, 0.0)
+        return self._replace(Hg=Hg, S=S, col_sq=np.where(keep > 0, self.col_sq, 0.0))
+
+
+def block_index(blocks: np.ndarray, a: int, b: int, uniq: np.ndarray) -> np.ndarray:
+    """Rows ``a:b``' position in ``uniq`` (the sorted block indices)."""
+    return np.searchsorted(uniq, blocks[a:b])
+
+
+def pair_sums(inv: np.ndarray, X: np.ndarray, Y: np.ndarray, G: int) -> np.ndarray:
+    """Per block (``inv``, G of them) Σ X_i Y_jᵀ over its rows: (G, p, q)."""
+    out = np.empty((G, X.shape[1], Y.shape[1]))
+    for i in range(X.shape[1]):
+        for j in range(Y.shape[1]):
+            out[:, i, j] = np.bincount(inv, weights=X[:, i] * Y[:, j], minlength=G)
+    return out
+
+
+def col_sums(inv: np.ndarray, X: np.ndarray, y: np.ndarray, G: int) -> np.ndarray:
+    """Per block Σ X_i y over its rows: (G, p)."""
+    return np.stack([np.bincount(inv, weights=X[:, i] * y, minlength=G) for i in range(X.shape[1])], axis=1) \
+        if X.shape[1] else np.zeros((G, 0))
+
+
+@jax.jit
+def _starts_only(fric: jax.Array, branch_dx: jax.Array) -> jax.Array:
+    from .inverse_dynamics import branch_starts
+
+    return branch_starts(Dahl(), Dahl.params(fric[0], fric[1]), branch_dx).force
+
+
+@jax.jit
+def _window_ss(pv, zs, disp, acc, vel, force, weight, ends, c_avg):
+    """Σ r² of one window (:func:`_window`'s residuals at the natural parameters ``pv`` (5,))."""
+    fp = Dahl.params(pv[0], pv[1])
+    fh = Dahl().update(fp, DahlState(force=zs), disp, 1.0).force
+    fr = jnp.where(ends, fh[1:-1], smooth_average(fh, c_avg)[1:-1])
+    r = weight * (force - (pv[2] * acc + pv[3] * vel + fr + pv[4]))
+    return jnp.sum(r * r)
+
+
+def windowed_sum_of_squares(prep: Prepared, pv: np.ndarray, window: int = WINDOW) -> float:
+    """Σ r² of :func:`identification.inverse_dynamics.residuals` at the natural parameters ``pv`` (5,),
+    one window at a time (the friction state at each branch start from one scan over the branches)."""
+    tr = prep.traj
+    n = int(tr.weight.shape[0])
+    used = int(np.max(tr.branch, initial=0)) + 1
+    z0 = np.asarray(_starts_only(jnp.asarray(pv[:2], jnp.float64), jax.device_put(np.asarray(tr.branch_dx))))[:used]
+    pj = jnp.asarray(pv, jnp.float64)
+    total = 0.0
+    for a, h, ic, w, ends in _windows(n, window, tr.weight):
+        total += float(_window_ss(pj, z0[tr.branch[h]], tr.disp[h], tr.acceleration[ic], tr.velocity[ic], tr.force[ic], w, ends,
+                                  tr.smooth_c))
+    return total
+
+
+def _windows(n: int, window: int, weight: np.ndarray):
+    """Per window: its first row, the halo's rows (clipped at the log's ends), the window's rows
+    (clipped), their weights (0 beyond the log) and the log's two end samples."""
+    for a in range(0, n, window):
+        h = np.clip(np.arange(a - 1, a + window + 1), 0, n - 1)
+        rows = np.arange(a, a + window)
+        ic = np.minimum(rows, n - 1)
+        yield a, h, ic, np.where(rows < n, weight[ic], 0.0), (rows == 0) | (rows == n - 1)
