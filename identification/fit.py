@@ -285,31 +285,40 @@ def windowed_normal_equations(theta: jax.Array, traj: Trajectory, natural: Calla
     def body(acc, k0):
         idx = k0 + ar
         h = jnp.clip(k0 + halo, 0, n - 1)
-        b = traj.branch[h]
-        d = traj.disp[h]
-        zs = jax.tree.map(lambda a: a[b], z0)
-        dzs = jax.tree.map(lambda a: a[b], dz0)
-
-        def avg(f):
-            # the start states as a function of f, linear with their derivatives at fric (exactly zs there)
-            z = jax.tree.map(lambda a, da: a + da @ (f - fric), zs, dzs)
-            pf = params_of(f)
-            fh = model.force(pf, model.update(pf, z, d, 1.0))  # (window + 2,): the halo around the window
-            inner = smooth_average(fh, c_avg)[1:-1]  # the window's samples, each averaged with its neighbours
-            return jnp.where((idx == 0) | (idx == n - 1), fh[1:-1], inner)
-
-        D, fr = jax.jacfwd(lambda f: (avg(f),) * 2, has_aux=True)(fric)  # (window, K), (window,)
         ic = jnp.minimum(idx, n - 1)
-        X = jnp.stack([traj.acceleration[ic], traj.velocity[ic], jnp.ones((window,), zero.dtype)], axis=1)
-        c = norm * jnp.where(idx < n, traj.weight[ic], 0.0)
-        r = c * (traj.force[ic] - X @ lin - fr)
-        J = -c[:, None] * (X @ dlin + D @ dfric)
-        v, g, H = acc
-        return (v + r @ r, g + J.T @ r, H + J.T @ J), None
+        ends = (idx == 0) | (idx == n - 1)
+        w = jnp.where(idx < n, traj.weight[ic], 0.0)
+        return window_sums(acc, model, params_of, lin, dlin, fric, dfric, z0, dz0, norm, c_avg, traj.branch[h], traj.disp[h],
+                           traj.acceleration[ic], traj.velocity[ic], traj.force[ic], w, ends), None
 
     init = (zero, jnp.zeros((P,), zero.dtype), jnp.zeros((P, P), zero.dtype))
     (v, g, H), _ = jax.lax.scan(body, init, jnp.arange(-(-n // window)) * window)
     return v, g, H
+
+
+def window_sums(acc, model, params_of: Callable, lin, dlin, fric, dfric, z0, dz0, norm, c_avg, b, d, a, v, f, w, ends):
+    """One window's contribution to (Σr², Jᵀr, JᵀJ) of :func:`windowed_normal_equations`, added to
+    ``acc``: ``b``, ``d`` the branch and displacement of the window's samples and one either side
+    (W + 2,), ``a``, ``v``, ``f``, ``w`` its acceleration, velocity, averaged force and weight (W,)
+    (weight 0 beyond the log), ``ends`` its samples that are the log's first or last."""
+    zs = jax.tree.map(lambda x: x[b], z0)
+    dzs = jax.tree.map(lambda x: x[b], dz0)
+
+    def avg(fv):
+        # the start states as a function of f, linear with their derivatives at fric (exactly zs there)
+        z = jax.tree.map(lambda x, dx: x + dx @ (fv - fric), zs, dzs)
+        pf = params_of(fv)
+        fh = model.force(pf, model.update(pf, z, d, 1.0))  # (window + 2,): the halo around the window
+        inner = smooth_average(fh, c_avg)[1:-1]  # the window's samples, each averaged with its neighbours
+        return jnp.where(ends, fh[1:-1], inner)
+
+    D, fr = jax.jacfwd(lambda fv: (avg(fv),) * 2, has_aux=True)(fric)  # (window, K), (window,)
+    X = jnp.stack([a, v, jnp.ones_like(a)], axis=1)
+    c = norm * w
+    r = c * (f - X @ lin - fr)
+    J = -c[:, None] * (X @ dlin + D @ dfric)
+    vv, g, H = acc
+    return vv + r @ r, g + J.T @ r, H + J.T @ J
 
 
 def normal_equations(theta: jax.Array, traj: Trajectory, scale: Scale, fit_mask: jax.Array, fixed: jax.Array, window: int = WINDOW):
@@ -354,6 +363,11 @@ def reversal_starts(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return idx[change] + 1, s[change]  # sample index of the first increment of the new branch
 
 
+#: samples of the reversals' ranges that :func:`_halfway_sigmas` indexes at a time (memory: its index
+#: arrays are as long as the ranges, several times the log's length at once in one go)
+HALFWAY_SAMPLES = 1 << 20
+
+
 def _halfway_sigmas(fr: np.ndarray, drive: np.ndarray, k: np.ndarray, s: np.ndarray, e: np.ndarray, fc: float) -> np.ndarray:
     """σ = F_C ln 2 / Δx of each reversal ``k`` (direction ``s``, branch ending before ``e``; the
     ranges ``[k, e)`` are disjoint and increasing) whose friction estimate ``fr`` reaches half of its
@@ -364,6 +378,15 @@ def _halfway_sigmas(fr: np.ndarray, drive: np.ndarray, k: np.ndarray, s: np.ndar
     bits."""
     if k.size == 0:
         return np.zeros(0)
+    lengths = e - k
+    cuts = np.unique(np.searchsorted(np.cumsum(lengths), np.arange(1, -(-int(lengths.sum()) // HALFWAY_SAMPLES)) * HALFWAY_SAMPLES))
+    # a long log: groups of reversals of about HALFWAY_SAMPLES samples each (the same operations per reversal)
+    parts = [g for g in np.split(np.arange(k.size), cuts) if g.size]
+    return np.concatenate([_halfway_group(fr, drive, k[g], s[g], e[g], fc) for g in parts])
+
+
+def _halfway_group(fr: np.ndarray, drive: np.ndarray, k: np.ndarray, s: np.ndarray, e: np.ndarray, fc: float) -> np.ndarray:
+    """:func:`_halfway_sigmas` of one group of reversals."""
     f0 = fr[k - 1]
     target = 0.5 * (fc - s * f0)
     lengths = e - k
@@ -573,26 +596,37 @@ def _make_lm(jac: Callable, opts: FitOptions, normal: Callable | None = None):
             return (~s.done) & (jnp.isfinite(s.value) | (s.it < 0)) & (s.it < jnp.minimum(stop, opts.max_iter))
 
         def body(s):
-            fresh = s.it < 0  # the first pass: residuals and Jacobian at θ itself, no step
-            step = jnp.where(fresh, 0.0, damped_step(s.grad, s.hess, s.lam))
-            v, g_new, h_new = normal(s.theta + step, *data)
-            predicted = -(2.0 * s.grad @ step + step @ s.hess @ step)
-            ok = fresh | (jnp.isfinite(v) & (v < s.value))
-            rho = (s.value - v) / jnp.maximum(predicted, 1e-300)
-            lam = jnp.where(fresh, s.lam, jnp.where(ok, s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), s.lam * s.nu))
-            nu = jnp.where(fresh, s.nu, jnp.where(ok, 2.0, 2.0 * s.nu))
-            theta = jnp.where(ok, s.theta + step, s.theta)
-            value = jnp.where(ok, v, s.value)
-            g = jnp.where(ok, g_new, s.grad)
-            hess = jnp.where(ok, h_new, s.hess)
-            gn = -g @ damped_step(g, hess)  # what an undamped Gauss–Newton step would still gain
-            gnorm = 2.0 * jnp.sqrt(g @ g)
-            done = ~fresh & ((gn <= opts.lm_tol * value) | (gnorm < opts.gtol) | (lam > 1e16))
-            return LMState(theta, value, g, hess, jnp.maximum(lam, 1e-15), nu, gnorm, s.it + 1, done)
+            step = lm_propose(s)
+            return lm_accept(s, step, *normal(s.theta + step, *data), lm_tol=opts.lm_tol, gtol=opts.gtol)
 
         return jax.lax.while_loop(cond, body, st)
 
     return init, lm_chunk
+
+
+def lm_propose(s: LMState) -> jax.Array:
+    """The step a Levenberg–Marquardt iteration tries from ``s`` (none on the first pass, it = -1)."""
+    fresh = s.it < 0  # the first pass: residuals and Jacobian at θ itself, no step
+    return jnp.where(fresh, 0.0, damped_step(s.grad, s.hess, s.lam))
+
+
+def lm_accept(s: LMState, step, v, g_new, h_new, *, lm_tol: float, gtol: float) -> LMState:
+    """The iteration's new state from the normal equations (Σr², Jᵀr, JᵀJ) at θ + ``step``
+    (:func:`_make_lm`: Nielsen's damping, the convergence tests)."""
+    fresh = s.it < 0
+    predicted = -(2.0 * s.grad @ step + step @ s.hess @ step)
+    ok = fresh | (jnp.isfinite(v) & (v < s.value))
+    rho = (s.value - v) / jnp.maximum(predicted, 1e-300)
+    lam = jnp.where(fresh, s.lam, jnp.where(ok, s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), s.lam * s.nu))
+    nu = jnp.where(fresh, s.nu, jnp.where(ok, 2.0, 2.0 * s.nu))
+    theta = jnp.where(ok, s.theta + step, s.theta)
+    value = jnp.where(ok, v, s.value)
+    g = jnp.where(ok, g_new, s.grad)
+    hess = jnp.where(ok, h_new, s.hess)
+    gn = -g @ damped_step(g, hess)  # what an undamped Gauss–Newton step would still gain
+    gnorm = 2.0 * jnp.sqrt(g @ g)
+    done = ~fresh & ((gn <= lm_tol * value) | (gnorm < gtol) | (lam > 1e16))
+    return LMState(theta, value, g, hess, jnp.maximum(lam, 1e-15), nu, gnorm, s.it + 1, done)
 
 
 class FitResult(NamedTuple):
@@ -752,6 +786,93 @@ def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, data_of: Call
     return st, compile_s
 
 
+#: a log longer than this is fitted with its arrays on the host, one window at a time on the
+#: device (:func:`run_lm_streamed`); a shorter one as one device copy (:func:`run_lm`; faster: no
+#: host round trip per window)
+STREAM_SAMPLES = 1 << 21
+
+
+@functools.lru_cache(maxsize=4)
+def _streamed_programs(lm_tol: float, gtol: float):
+    """The jitted pieces of :func:`run_lm_streamed`: the prologue of an LM pass (the parameter map's
+    values and derivatives, the friction state at every branch start and its derivative), one
+    window's normal-equation sums (:func:`window_sums`), the step and the state update."""
+    model, params_of = Dahl(), _dahl_friction
+
+    def prologue(theta, branch_dx, scale, fit_mask, fixed):
+        natural, _ = _dahl_parts(theta, None, scale, fit_mask, fixed)
+        lin, fric = natural(theta)
+        dlin, dfric = jax.jacfwd(natural)(theta)
+        dz0, z0 = jax.jacfwd(lambda f: (branch_starts(model, params_of(f), branch_dx),) * 2, has_aux=True)(fric)
+        return lin, dlin, fric, dfric, z0, dz0
+
+    def window(acc, pro, norm, c_avg, b, d, a, v, f, w, ends):
+        lin, dlin, fric, dfric, z0, dz0 = pro
+        return window_sums(acc, model, params_of, lin, dlin, fric, dfric, z0, dz0, norm, c_avg, b, d, a, v, f, w, ends)
+
+    def init(theta):
+        dt = jnp.result_type(theta, float)
+        P = jnp.shape(theta)[-1]
+        one = jnp.ones((), dt)
+        return LMState(theta, jnp.inf * one, jnp.zeros((P,), dt), jnp.zeros((P, P), dt), 1e-3 * one, 2.0 * one, jnp.inf * one,
+                       -jnp.ones((), jnp.int32), jnp.zeros((), bool))
+
+    return (jax.jit(prologue), jax.jit(window), jax.jit(init), jax.jit(lm_propose),
+            jax.jit(functools.partial(lm_accept, lm_tol=lm_tol, gtol=gtol)))
+
+
+def run_lm_streamed(opts: FitOptions, theta0: np.ndarray, preps: list[Prepared], scales: list[Scale], mask: np.ndarray,
+                    fixed: np.ndarray, label: str, window: int | None = None):
+    """:func:`run_lm` with each log's arrays on the host: every pass of an iteration is one scan over
+    the branches (the friction state at each branch start) and then :func:`window_sums` of one
+    window of ``window`` samples at a time, its slice of the log copied to the device for the call
+    (memory: a window's arrays and the branch starts, not the log's device copy).  The same
+    iteration (:func:`lm_propose`, :func:`lm_accept`) and the same windows as the compiled
+    :func:`windowed_normal_equations`, summed in the same order; returns the stacked
+    :class:`LMState` (logs, starts) and the compile time [s]."""
+    from .inverse_dynamics import windows
+
+    window = WINDOW if window is None else int(window)
+    prologue, win, init, propose, accept = _streamed_programs(float(opts.lm_tol), float(opts.gtol))
+    L, S = theta0.shape[:2]
+    m, fx = jnp.asarray(mask), jnp.asarray(fixed)
+    states: dict = {}
+    t0 = time.perf_counter()
+    compile_s = 0.0
+    for i, prep in enumerate(preps):
+        tr = prep.traj
+        n = int(tr.weight.shape[0])
+        bdx = jax.device_put(np.asarray(tr.branch_dx))
+        sc = Scale(*(jnp.asarray(np.asarray(x)) for x in scales[i]))
+        norm = jax.lax.rsqrt(jnp.maximum(jnp.asarray(float(np.sum(tr.weight))), 1.0) * sc.loss_scale)
+        c_avg = jnp.asarray(tr.smooth_c)
+
+        def normal(theta):
+            pro = prologue(theta, bdx, sc, m, fx)
+            zero = jnp.zeros((), theta.dtype)
+            acc = (zero, jnp.zeros(theta.shape, theta.dtype), jnp.zeros(theta.shape * 2, theta.dtype))
+            for _, h, ic, w, ends in windows(n, window, tr.weight):
+                acc = win(acc, pro, norm, c_avg, tr.branch[h], tr.disp[h], tr.acceleration[ic], tr.velocity[ic], tr.force[ic], w, ends)
+            return acc
+
+        for j in range(S):
+            if i == 0 and j == 0:  # the first pass compiles the programs (timed apart, as run_lm does)
+                tc = time.perf_counter()
+                jax.block_until_ready(normal(init(jnp.asarray(theta0[0, 0])).theta))
+                compile_s = time.perf_counter() - tc
+            st = init(jnp.asarray(theta0[i, j]))
+            while not bool(st.done) and (int(st.it) < 0 or bool(jnp.isfinite(st.value))) and int(st.it) < opts.max_iter:
+                step = propose(st)
+                st = accept(st, step, *normal(st.theta + step))
+            states[(i, j)] = st
+        if opts.verbose:
+            best = min(float(states[(i, j)].value) for j in range(S))
+            print(f"  {label}: log {i + 1}/{L}, LM (streamed) {max(int(states[(i, j)].it) for j in range(S))}/{opts.max_iter}, "
+                  f"best rel. error {math.sqrt(best):.4%}  ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    st = jax.tree.map(lambda *xs: jnp.stack(xs).reshape((L, S) + jnp.shape(xs[0])), *(states[(i, j)] for i in range(L) for j in range(S)))
+    return st, compile_s
+
+
 def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from: list[np.ndarray] | None = None,
              lengths: tuple[int | None, ...] | None = None) -> list[FitResult]:
     """Fit each prepared log separately, all in one batched (vmapped over logs and starts) run.
@@ -773,7 +894,9 @@ def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from:
     else:
         th0 = np.stack([warm_start(p, g, mask)[None, :] for p, g in zip(start_from, guesses)])
     label = f"{len(preps)} log(s) x {opts.starts} start(s)"
-    if opts.optimizer == "lm":
+    if opts.optimizer == "lm" and max(p.traj.weight.shape[0] for p in preps) > STREAM_SAMPLES:
+        st, compile_s = run_lm_streamed(opts, th0, preps, [g[1] for g in guesses], mask, fixed, label)
+    elif opts.optimizer == "lm":
         m, fx = jnp.asarray(mask), jnp.asarray(fixed)
         own = pad_lengths([p.traj for p in preps])
         if lengths is None:

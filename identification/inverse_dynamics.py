@@ -499,6 +499,18 @@ def branch_bucket(n: int, n_branches: int) -> int:
     return int(n_branches)
 
 
+def windows(n: int, window: int, weight: np.ndarray):
+    """The windows of ``window`` samples of an ``n``-sample log, for passes that hold one at a time:
+    per window its first row, the rows of it and one sample either side (clipped at the log's
+    ends), its rows (the last window's clipped), their weights (0 beyond the log) and which of
+    them are the log's first or last sample."""
+    for a in range(0, n, window):
+        h = np.clip(np.arange(a - 1, a + window + 1), 0, n - 1)
+        rows = np.arange(a, a + window)
+        ic = np.minimum(rows, n - 1)
+        yield a, h, ic, np.where(rows < n, weight[ic], 0.0), (rows == 0) | (rows == n - 1)
+
+
 def bucket_length(n: int) -> int:
     """``n`` rounded up to a coarse grid (m·2^e, 8 ≤ m < 16: at most 12.5 % more), so that logs of
     similar lengths share one compiled fit program (the in-process and persistent caches are keyed

@@ -31,7 +31,7 @@ import numpy as np
 from niasa_jax.models.friction import Dahl
 from niasa_jax.models.friction.dahl import DahlState
 
-from .inverse_dynamics import Prepared, smooth_average
+from .inverse_dynamics import Prepared, smooth_average, windows
 
 #: samples per window of the checks' linearisation (a log up to this long is linearised whole)
 WINDOW = 65536
@@ -100,7 +100,7 @@ class WindowPass:
 
     def __iter__(self) -> Iterator[Window]:
         tr, n, W = self.prep.traj, self.n, self.window
-        for a, h, ic, w, ends in _windows(n, W, tr.weight):
+        for a, h, ic, w, ends in windows(n, W, tr.weight):
             b = min(a + W, n)
             br = tr.branch[h]
             r, J, fr = _window(*self.args, self.fb[br], self.dfb[br], tr.disp[h], tr.acceleration[ic], tr.velocity[ic],
@@ -175,17 +175,7 @@ def windowed_sum_of_squares(prep: Prepared, pv: np.ndarray, window: int = WINDOW
     z0 = np.asarray(_starts_only(jnp.asarray(pv[:2], jnp.float64), jax.device_put(np.asarray(tr.branch_dx))))[:used]
     pj = jnp.asarray(pv, jnp.float64)
     total = 0.0
-    for a, h, ic, w, ends in _windows(n, window, tr.weight):
+    for a, h, ic, w, ends in windows(n, window, tr.weight):
         total += float(_window_ss(pj, z0[tr.branch[h]], tr.disp[h], tr.acceleration[ic], tr.velocity[ic], tr.force[ic], w, ends,
                                   tr.smooth_c))
     return total
-
-
-def _windows(n: int, window: int, weight: np.ndarray):
-    """Per window: its first row, the halo's rows (clipped at the log's ends), the window's rows
-    (clipped), their weights (0 beyond the log) and the log's two end samples."""
-    for a in range(0, n, window):
-        h = np.clip(np.arange(a - 1, a + window + 1), 0, n - 1)
-        rows = np.arange(a, a + window)
-        ic = np.minimum(rows, n - 1)
-        yield a, h, ic, np.where(rows < n, weight[ic], 0.0), (rows == 0) | (rows == n - 1)

@@ -97,3 +97,22 @@ def test_windowed_checks_equal_the_whole_array_checks_on_the_example_log():
     assert finite and set(got) == set(follows)
     for key in follows:
         assert got[key] == pytest.approx(follows[key], rel=1e-8, abs=1e-12), key
+
+
+@pytest.mark.slow  # ~15 s: two fits of the example log
+def test_streamed_lm_fit_equals_the_device_copy_fit(monkeypatch):
+    """identification.fit.run_lm_streamed (the log on the host, a window at a time on the device)
+    against the one-device-copy fit of the same log (whole-array normal equations)."""
+    from identification import fit as F
+    from identification.api import prepare_log
+    from identification.mcap.read import load_log
+
+    prep = prepare_log(load_log(ROOT / "data" / "example.mcap"))
+    opts = F.FitOptions(starts=3)
+    whole = F.fit_logs([prep], opts)[0]
+    monkeypatch.setattr(F, "STREAM_SAMPLES", 1000)
+    monkeypatch.setattr(F, "WINDOW", 4096)  # 10 windows, the last partial
+    streamed = F.fit_logs([prep], opts)[0]
+    np.testing.assert_allclose(streamed.params, whole.params, rtol=1e-12, atol=1e-12 * abs(whole.params[1]))
+    assert streamed.objective == pytest.approx(whole.objective, rel=1e-12)
+    assert (streamed.start, streamed.iterations, streamed.converged) == (whole.start, whole.iterations, whole.converged)
