@@ -335,6 +335,8 @@ def force_noise_floor(force: np.ndarray, weight: np.ndarray, force_timing: str =
     residual variance it implies ($\hat s^2$ × :data:`NOISE_GAIN`) [N²] and that floor's standard
     error (from the third differences' own autocorrelation factor)."""
     f = np.asarray(force, np.float64)
+    if f.size > CHECK_BLOCK:
+        return _force_noise_floor_blocked(f, np.asarray(weight), force_timing, CHECK_BLOCK)
     used = np.asarray(weight) > 0
     if f.size < 8:
         return {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": 0}
@@ -351,6 +353,51 @@ def force_noise_floor(force: np.ndarray, weight: np.ndarray, force_timing: str =
     rho2 = sum((float(dc[l:] @ dc[:-l]) / c0) ** 2 for l in range(1, min(11, d.size))) if c0 > 0 else 0.0
     return {"noise_std_N": math.sqrt(s2), "floor_N2": gain * s2, "floor_se_N2": gain * s2 * math.sqrt(2.0 * (1.0 + 2.0 * rho2) / d.size),
             "samples": int(d.size)}
+
+
+#: samples beyond which the fit check's sums run a block of this many samples at a time (a
+#: shorter log: whole-array expressions, as before, bit for bit)
+CHECK_BLOCK = 1 << 16
+
+
+def _third_differences(f: np.ndarray, used: np.ndarray, block: int):
+    """Blocks of :func:`force_noise_floor`'s third differences over runs of four used samples, in order."""
+    for a in range(0, f.size - 3, block):
+        b = min(a + block, f.size - 3)
+        seg, u = f[a:b + 3], used[a:b + 3] > 0
+        d3 = seg[3:] - 3.0 * seg[2:-1] + 3.0 * seg[1:-2] - seg[:-3]
+        yield d3[u[3:] & u[2:-1] & u[1:-2] & u[:-3]]
+
+
+def _force_noise_floor_blocked(f: np.ndarray, used: np.ndarray, force_timing: str, block: int = CHECK_BLOCK) -> dict:
+    """:func:`force_noise_floor` a block at a time (its sums in another order): the mean square and
+    mean of the third differences, then their lag-1…10 products with the last ten of the block
+    before carried over."""
+    count, s1, s2_ = 0, 0.0, 0.0
+    for d in _third_differences(f, used, block):
+        count += d.size
+        s1 += float(np.sum(d))
+        s2_ += float(d @ d)
+    if count < 8:
+        return {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": int(count)}
+    s2 = s2_ / count / D3_GAIN
+    gain = NOISE_GAIN.get(force_timing, 1.0)
+    mean = s1 / count
+    c0 = 0.0
+    lags = np.zeros(11)
+    carry = np.zeros(0)
+    for d in _third_differences(f, used, block):
+        dc = d - mean
+        c0 += float(dc @ dc)
+        ext = np.concatenate([carry, dc])
+        for lag in range(1, 11):
+            m = max(carry.size, lag)
+            if ext.size > m:
+                lags[lag] += float(ext[m:] @ ext[m - lag:ext.size - lag])
+        carry = ext[-10:]
+    rho2 = sum((lags[lag] / c0) ** 2 for lag in range(1, min(11, count))) if c0 > 0 else 0.0
+    return {"noise_std_N": math.sqrt(s2), "floor_N2": gain * s2, "floor_se_N2": gain * s2 * math.sqrt(2.0 * (1.0 + 2.0 * rho2) / count),
+            "samples": int(count)}
 
 
 def _explained(Zt: np.ndarray, r: np.ndarray) -> float:
@@ -438,9 +485,17 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     rr = np.asarray(r, np.float64) * w
     band = cutoff_hz if (cutoff_hz and sample_rate_hz and cutoff_hz < 0.5 * sample_rate_hz) else None
     r_lp = lowpass(rr, float(sample_rate_hz), float(band)) if band else rr
-    ru, rf = r_lp[w], rr[w]
-    n = max(ru.size, 1)
-    vr = float(ru @ ru) / max(n - k, 1)
+    if rr.size > CHECK_BLOCK:  # a long log: the sums a block at a time (no compressed copies of the log's length)
+        blocks = range(0, rr.size, CHECK_BLOCK)
+        used = sum(int(np.count_nonzero(w[a:a + CHECK_BLOCK])) for a in blocks)
+        lp2 = sum(float(x @ x) for x in (r_lp[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
+        full2 = sum(float(x @ x) for x in (rr[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
+    else:
+        ru, rf = r_lp[w], rr[w]
+        used, lp2, full2 = ru.size, float(ru @ ru), float(rf @ rf)
+    del rr, r_lp
+    n = max(used, 1)
+    vr = lp2 / max(n - k, 1)
     force_raw = np.asarray(raw_force, np.float64) if raw_force is not None else None
     nf = force_noise_floor(force_raw, weight, force_timing) if force_raw is not None else \
         {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": 0}
@@ -454,11 +509,10 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     fc = max(abs(float(f_c)), 1e-300)
     stat = math.sqrt(vs) / fc
     lower = math.sqrt(max(excess - FIT_CHECK_Z * se, 0.0)) / fc
-    fu = np.asarray(force, np.float64)[w] if force is not None else np.zeros(0)
-    f_std = float(np.std(fu)) if fu.size else 0.0
+    f_std = _masked_std(np.asarray(force, np.float64), w) if force is not None else 0.0
     lower_force = lower * fc / f_std if f_std > 0 else 0.0
     refuse = bool(lower > FIT_CHECK_REL_F_C or lower_force > FIT_CHECK_REL_FORCE)
-    full = float(rf @ rf) / max(n - k, 1)
+    full = full2 / max(n - k, 1)
     out = {"method": ("force residual below the derivative cutoff against the in-band floor of the force noise estimated "
                       "from the logged force's third differences (model-free)"),
            "statistic": "unexplained_rms_rel_f_c", "value": stat, "lower_bound": lower, "threshold": FIT_CHECK_REL_F_C,
@@ -467,10 +521,25 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
            "band_hz": band, "residual_rms_N": math.sqrt(vr), "noise_floor_rms_N": math.sqrt(max(v0, 0.0)),
            "force_noise_std_N": nf["noise_std_N"], "unexplained_rms_N": math.sqrt(vs),
            "full_band_residual_rms_N": math.sqrt(full), "full_band_noise_floor_rms_N": math.sqrt(max(nf["floor_N2"], 0.0)),
-           "samples": int(ru.size)}
+           "samples": int(used)}
     if follows:
         add_follows(out, follows)
     return out
+
+
+def _masked_std(x: np.ndarray, mask: np.ndarray) -> float:
+    """``np.std(x[mask])`` (0 where nothing is masked in); a long series a block at a time (two
+    passes: the mean, then the mean square deviation; the sums in another order)."""
+    if x.size <= CHECK_BLOCK:
+        xu = x[mask]
+        return float(np.std(xu)) if xu.size else 0.0
+    blocks = range(0, x.size, CHECK_BLOCK)
+    count = sum(int(np.count_nonzero(mask[a:a + CHECK_BLOCK])) for a in blocks)
+    if not count:
+        return 0.0
+    mean = sum(float(np.sum(x[a:a + CHECK_BLOCK][mask[a:a + CHECK_BLOCK]])) for a in blocks) / count
+    dev = sum(float(np.sum((x[a:a + CHECK_BLOCK][mask[a:a + CHECK_BLOCK]] - mean) ** 2)) for a in blocks)
+    return math.sqrt(dev / count)
 
 
 def add_follows(check: dict, follows: dict) -> dict:

@@ -116,3 +116,31 @@ def test_streamed_lm_fit_equals_the_device_copy_fit(monkeypatch):
     np.testing.assert_allclose(streamed.params, whole.params, rtol=1e-12, atol=1e-12 * abs(whole.params[1]))
     assert streamed.objective == pytest.approx(whole.objective, rel=1e-12)
     assert (streamed.start, streamed.iterations, streamed.converged) == (whole.start, whole.iterations, whole.converged)
+
+
+def test_blocked_fit_check_equals_the_whole_array_one(monkeypatch):
+    """identification.structure.fit_check (its noise floor, band-limited residual and force spread)
+    a block at a time against the whole-array expressions on the same 20,000 samples."""
+    from identification import inverse_dynamics as M
+    from identification import structure as S
+
+    rng = np.random.default_rng(5)
+    n = 20_000
+    t = np.arange(n) / 8000.0
+    force = 0.6 * np.sin(2 * np.pi * 3.0 * t) + rng.normal(0, 0.01, n)
+    r = 0.002 * np.sin(2 * np.pi * 40.0 * t) + rng.normal(0, 0.004, n)
+    w = np.ones(n)
+    w[:20] = w[-20:] = 0.0
+    w[7000:7400] = 0.0  # a gap
+    kw = dict(force=force, sample_rate_hz=8000.0, cutoff_hz=1200.0)
+    whole = S.fit_check(r, w, force, "zoh", 0.6, 5, **kw)
+    monkeypatch.setattr(S, "CHECK_BLOCK", 1000)
+    monkeypatch.setattr(M, "LOWPASS_BLOCK", 1000)
+    blocked = S.fit_check(r, w, force, "zoh", 0.6, 5, **kw)
+    assert set(blocked) == set(whole)
+    for key, value in whole.items():
+        if isinstance(value, float):
+            assert blocked[key] == pytest.approx(value, rel=1e-12, abs=1e-300), key
+        else:
+            assert blocked[key] == value, key
+    assert whole["force_noise_std_N"] == pytest.approx(0.01, rel=0.05)  # the white noise put on the force

@@ -66,10 +66,14 @@ def count_reversals(position: np.ndarray, hysteresis: float) -> tuple[int, np.nd
     if x.size < 2:
         return 0, np.zeros(0, np.int64)
     h = float(hysteresis)
-    away = np.flatnonzero(np.abs(x - x[0]) > h)  # until here the direction is open
-    if away.size == 0:
+    j = -1  # the first sample more than h from the first: until there the direction is open (searched a block at a time)
+    for a in range(0, x.size, 1 << 16):
+        away = np.flatnonzero(np.abs(x[a:a + (1 << 16)] - x[0]) > h)
+        if away.size:
+            j = a + int(away[0])
+            break
+    if j < 0:
         return 0, np.zeros(0, np.int64)
-    j = int(away[0])
     direction, extreme = (1 if x[j] > x[0] else -1), x[j]
     out: list[int] = []
     start, block = j + 1, 4096
@@ -85,10 +89,10 @@ def count_reversals(position: np.ndarray, hysteresis: float) -> tuple[int, np.nd
         if hit[k]:  # a reversal at start + k: the other direction, its extreme that sample
             out.append(start + k)
             direction, extreme = -direction, x[start + k]
-            start, block = start + k + 1, max(256, 2 * k)
+            start, block = start + k + 1, min(max(256, 2 * k), 1 << 16)
         else:  # the branch goes on past the block
             extreme = ext[-1]
-            start, block = start + seg.size, 2 * block
+            start, block = start + seg.size, min(2 * block, 1 << 16)  # (memory: blocks of at most 65,536 samples)
     return len(out), np.asarray(out, np.int64)
 
 
