@@ -354,6 +354,9 @@ DAHL_POOLED = Problem(pooled_objective, pooled_residual_jacobian)
 
 def reversal_starts(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Indices where the play-filtered position starts a new branch, and the new direction."""
+    drive = np.asarray(drive)
+    if drive.size > REVERSAL_BLOCK + 1:  # a long log: the same comparisons a block of increments at a time
+        return _reversal_starts_blocked(drive)
     dx = np.diff(drive)
     idx = np.nonzero(dx)[0]
     if idx.size < 2:
@@ -361,6 +364,31 @@ def reversal_starts(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     s = np.sign(dx[idx])
     change = np.nonzero(s[1:] != s[:-1])[0] + 1
     return idx[change] + 1, s[change]  # sample index of the first increment of the new branch
+
+
+#: increments per block of :func:`reversal_starts` on a long log
+REVERSAL_BLOCK = 1 << 16
+
+
+def _reversal_starts_blocked(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`reversal_starts` a block of increments at a time, the last non-zero increment's
+    sign carried across block edges (the same indices and directions)."""
+    starts, dirs = [], []
+    prev = 0.0  # sign of the last non-zero increment so far (0: none yet)
+    for a in range(0, drive.size - 1, REVERSAL_BLOCK):
+        dx = np.diff(drive[a:a + REVERSAL_BLOCK + 1])
+        idx = np.nonzero(dx)[0]
+        if not idx.size:
+            continue
+        s = np.sign(dx[idx])
+        lead = np.concatenate([[prev], s[:-1]])  # each non-zero increment's predecessor's sign
+        change = np.nonzero((s != lead) & (lead != 0))[0]
+        starts.append(a + idx[change] + 1)
+        dirs.append(s[change])
+        prev = float(s[-1])
+    if not starts:
+        return np.zeros(0, np.int64), np.zeros(0)
+    return np.concatenate(starts).astype(np.int64), np.concatenate(dirs)
 
 
 #: samples of the reversals' ranges that :func:`_halfway_sigmas` indexes at a time (memory: its index
@@ -419,18 +447,20 @@ def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, 
     moving = w & (np.abs(v) > 0.05 * vmax) if vmax > 0 else w
     if moving.sum() < 8:
         moving = w
-    cols = {"mass": a, "viscous": v, "f_c": np.sign(v), "offset": np.ones_like(v)}
+    # the regression's columns on the moving samples only (memory: no sign and ones columns of the log's length)
+    cols = {"mass": lambda: a[moving], "viscous": lambda: v[moving], "f_c": lambda: np.sign(v[moving]),
+            "offset": lambda: np.ones(int(np.count_nonzero(moving)))}
     y = f[moving].copy()
     use = []
     for name, col in cols.items():
         if name in fixed or name not in opts.fit:
             val = fixed.get(name, {"mass": 1.0, "viscous": 0.0, "f_c": 1.0, "offset": 0.0}[name])
-            y -= val * col[moving]
+            y -= val * col()
         else:
             use.append(name)
     est = {n: fixed.get(n) for n in cols}
     if use:
-        X = np.stack([cols[n][moving] for n in use], axis=1)
+        X = np.stack([cols[n]() for n in use], axis=1)
         coef, *_ = np.linalg.lstsq(X, y, rcond=None)
         est.update(dict(zip(use, coef)))
     notes = {}
@@ -449,7 +479,13 @@ def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, 
     off = float(est["offset"] if est["offset"] is not None else 0.0)
 
     # σ from the half-way displacement after reversals from saturation
-    fr = f - mass * a - visc * v - off
+    # f − m a − b v − u_0, in place (the same operations in the same order, one temporary)
+    fr = mass * a
+    np.subtract(f, fr, out=fr)
+    bv = visc * v
+    fr -= bv
+    del bv
+    fr -= off
     starts, dirs = reversal_starts(prep.drive)
     ends = np.append(starts[1:], len(f))
     # only reversals from a saturated branch (previous force at least half-way to -s F_C), in the weighted part

@@ -21,7 +21,12 @@ def encoder_quantum(position: np.ndarray, metadata: dict[str, dict[str, str]] | 
             continue
         if q > 0:
             return q
-    steps = np.diff(np.unique(position))
+    x = np.asarray(position)
+    # the distinct positions block by block, then of those (the same set: the same steps; memory: no
+    # sorted copy of a long log)
+    step = 1 << 16
+    distinct = np.unique(x) if x.size <= step else np.unique(np.concatenate([np.unique(x[a:a + step]) for a in range(0, x.size, step)]))
+    steps = np.diff(distinct)
     steps = steps[steps > 0]
     return float(steps.min()) if steps.size else 0.0
 
