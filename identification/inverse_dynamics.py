@@ -225,8 +225,43 @@ def play_operator(position: np.ndarray, half_width: float) -> np.ndarray:
     x = np.asarray(position, np.float64)
     if half_width <= 0 or x.size == 0:
         return x.copy()
+    if x.size > PLAY_BLOCK:
+        return _play_blocked(x, float(half_width))
     # work relative to the first sample: absolute positions of 0.1 m keep only ~1e-17 m resolution
     return x[0] + np.asarray(_play(jax.numpy.asarray(x - x[0]), jax.numpy.asarray(float(half_width))))
+
+
+#: samples per block of :func:`play_operator` on a long position
+PLAY_BLOCK = 1 << 16
+
+
+@jax.jit
+def _play_from(y0: Array, x: Array, h: Array) -> Array:
+    def body(y, xi):
+        y = jnp.clip(y, xi - h, xi + h)
+        return y, y
+
+    _, out = jax.lax.scan(body, y0, x)
+    return out
+
+
+def _play_blocked(x: np.ndarray, h: float) -> np.ndarray:
+    """:func:`play_operator` a block of :data:`PLAY_BLOCK` samples at a time, the output carried
+    across block edges (the same clips of the same numbers, so the same bits); the last block is
+    padded with its last sample (its outputs beyond the log dropped)."""
+    n, B = x.size, PLAY_BLOCK
+    out = np.empty(n)
+    y = jnp.asarray(0.0)  # relative to x[0], as the one scan starts (y_0 = x_0 − x_0)
+    hj = jnp.asarray(h)
+    for a in range(0, n, B):
+        seg = x[a:a + B] - x[0]
+        m = seg.size
+        if m < B:
+            seg = np.concatenate([seg, np.full(B - m, seg[-1])])
+        yb = _play_from(y, jax.device_put(seg), hj)
+        y = yb[m - 1]
+        np.add(x[0], np.asarray(yb)[:m], out=out[a:a + m])
+    return out
 
 
 def zero_phase_butterworth_gain(n: int, fs: float, cutoff_hz: float, order: int = 4) -> np.ndarray:

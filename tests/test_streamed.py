@@ -144,3 +144,19 @@ def test_blocked_fit_check_equals_the_whole_array_one(monkeypatch):
         else:
             assert blocked[key] == value, key
     assert whole["force_noise_std_N"] == pytest.approx(0.01, rel=0.05)  # the white noise put on the force
+
+
+def test_blocked_play_operator_equals_the_one_scan(monkeypatch):
+    from identification import inverse_dynamics as M
+
+    rng = np.random.default_rng(6)
+    x = 0.1 + np.cumsum(rng.normal(size=30_001)) * 1e-9
+    whole = M.play_operator(x, 3e-9)
+    monkeypatch.setattr(M, "PLAY_BLOCK", 4096)  # 8 blocks, the last one padded
+    assert np.array_equal(M.play_operator(x, 3e-9), whole)
+    # against the recursion itself, y_k = clip(y_{k-1}, x_k − h, x_k + h)
+    y, ref = x[0], np.empty_like(x)
+    for k, xk in enumerate(x):
+        y = min(max(y, xk - 3e-9), xk + 3e-9)
+        ref[k] = y
+    np.testing.assert_allclose(whole, ref, rtol=0, atol=1e-15)
