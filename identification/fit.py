@@ -53,6 +53,7 @@ from niasa_jax.errors import NiasaError
 
 from niasa_jax.models.friction import Dahl
 
+from .inverse_dynamics import reversal_starts as reversal_starts  # (re-exported: its home until the blocked branches)
 from .inverse_dynamics import (PARAM_NAMES, ModelParams, Prepared, Trajectory, branch_starts, device_padded, friction_branches, loss, pad_lengths,
                                pad_stack, smooth_average)
 from .lsq import damped_step
@@ -350,45 +351,6 @@ DAHL_POOLED = Problem(pooled_objective, pooled_residual_jacobian)
 
 # ----------------------------------------------------------------------------------------------
 # initial guess (host side)
-
-
-def reversal_starts(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Indices where the play-filtered position starts a new branch, and the new direction."""
-    drive = np.asarray(drive)
-    if drive.size > REVERSAL_BLOCK + 1:  # a long log: the same comparisons a block of increments at a time
-        return _reversal_starts_blocked(drive)
-    dx = np.diff(drive)
-    idx = np.nonzero(dx)[0]
-    if idx.size < 2:
-        return np.zeros(0, np.int64), np.zeros(0)
-    s = np.sign(dx[idx])
-    change = np.nonzero(s[1:] != s[:-1])[0] + 1
-    return idx[change] + 1, s[change]  # sample index of the first increment of the new branch
-
-
-#: increments per block of :func:`reversal_starts` on a long log
-REVERSAL_BLOCK = 1 << 16
-
-
-def _reversal_starts_blocked(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`reversal_starts` a block of increments at a time, the last non-zero increment's
-    sign carried across block edges (the same indices and directions)."""
-    starts, dirs = [], []
-    prev = 0.0  # sign of the last non-zero increment so far (0: none yet)
-    for a in range(0, drive.size - 1, REVERSAL_BLOCK):
-        dx = np.diff(drive[a:a + REVERSAL_BLOCK + 1])
-        idx = np.nonzero(dx)[0]
-        if not idx.size:
-            continue
-        s = np.sign(dx[idx])
-        lead = np.concatenate([[prev], s[:-1]])  # each non-zero increment's predecessor's sign
-        change = np.nonzero((s != lead) & (lead != 0))[0]
-        starts.append(a + idx[change] + 1)
-        dirs.append(s[change])
-        prev = float(s[-1])
-    if not starts:
-        return np.zeros(0, np.int64), np.zeros(0)
-    return np.concatenate(starts).astype(np.int64), np.concatenate(dirs)
 
 
 #: samples of the reversals' ranges that :func:`_halfway_sigmas` indexes at a time (memory: its index

@@ -492,10 +492,12 @@ def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.nd
     on logs whose stage dwells in pre-rolling; ``docs/identification.md``).
     """
     xd = np.asarray(drive, np.float64)
-    dx = np.concatenate([[0.0], np.diff(xd)])
-    nz = np.nonzero(dx)[0]
-    s = np.sign(dx[nz])
-    bs = nz[1:][s[1:] != s[:-1]] if nz.size > 1 else np.zeros(0, np.int64)
+    dx = np.empty(xd.size)
+    dx[:1] = 0.0
+    np.subtract(xd[1:], xd[:-1], out=dx[1:])  # np.diff, in place
+    # where the sign of the non-zero increments changes (a block of increments at a time on a long
+    # log: the same indices as the sign comparison of all non-zero increments at once)
+    bs = reversal_starts(xd)[0]
     ext = xd[bs - 1]
     if refine and bs.size:
         ok = bs >= 2
@@ -514,10 +516,51 @@ def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.nd
     np.cumsum(branch, out=branch)
     # displacement relative to the branch start, formed from increments so that absolute positions
     # of ~0.1 m do not cost resolution
-    disp = xd - start[branch]
+    disp = np.empty(xd.size)
+    for a in range(0, xd.size, 1 << 16):  # xd − start[branch], a block at a time (no gathered copy of the log's length)
+        np.subtract(xd[a:a + (1 << 16)], start[branch[a:a + (1 << 16)]], out=disp[a:a + (1 << 16)])
     branch_dx = np.zeros(branch_bucket(xd.size, start.size))
     branch_dx[1:start.size] = np.diff(start)
     return dx, branch, disp, branch_dx
+
+
+def reversal_starts(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Indices where the play-filtered position starts a new branch, and the new direction."""
+    drive = np.asarray(drive)
+    if drive.size > REVERSAL_BLOCK + 1:  # a long log: the same comparisons a block of increments at a time
+        return _reversal_starts_blocked(drive)
+    dx = np.diff(drive)
+    idx = np.nonzero(dx)[0]
+    if idx.size < 2:
+        return np.zeros(0, np.int64), np.zeros(0)
+    s = np.sign(dx[idx])
+    change = np.nonzero(s[1:] != s[:-1])[0] + 1
+    return idx[change] + 1, s[change]  # sample index of the first increment of the new branch
+
+
+#: increments per block of :func:`reversal_starts` on a long log
+REVERSAL_BLOCK = 1 << 16
+
+
+def _reversal_starts_blocked(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`reversal_starts` a block of increments at a time, the last non-zero increment's
+    sign carried across block edges (the same indices and directions)."""
+    starts, dirs = [], []
+    prev = 0.0  # sign of the last non-zero increment so far (0: none yet)
+    for a in range(0, drive.size - 1, REVERSAL_BLOCK):
+        dx = np.diff(drive[a:a + REVERSAL_BLOCK + 1])
+        idx = np.nonzero(dx)[0]
+        if not idx.size:
+            continue
+        s = np.sign(dx[idx])
+        lead = np.concatenate([[prev], s[:-1]])  # each non-zero increment's predecessor's sign
+        change = np.nonzero((s != lead) & (lead != 0))[0]
+        starts.append(a + idx[change] + 1)
+        dirs.append(s[change])
+        prev = float(s[-1])
+    if not starts:
+        return np.zeros(0, np.int64), np.zeros(0)
+    return np.concatenate(starts).astype(np.int64), np.concatenate(dirs)
 
 
 def branch_bucket(n: int, n_branches: int) -> int:

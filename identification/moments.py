@@ -31,7 +31,20 @@ import numpy as np
 from niasa_jax.models.friction import Dahl
 from niasa_jax.models.friction.dahl import DahlState
 
-from .inverse_dynamics import Prepared, smooth_average, windows
+from .inverse_dynamics import PARAM_NAMES, Prepared, smooth_average, windows
+
+LOG_PARAMS = ("sigma", "f_c", "mass")  # fitted in log p (identification.report)
+
+
+def p_at(delta, p_hat, du, idx: tuple[int, ...]):
+    """Natural parameters (5,) at the fit-coordinate step Δu = ``delta`` (k,) from the optimum
+    ``p_hat``: log parameters p̂·e^Δu, linear ones p̂ + du·Δu (``idx``: the fitted parameters)."""
+    is_log = np.array([PARAM_NAMES[i] in LOG_PARAMS for i in idx])
+    ii = np.asarray(idx, dtype=np.int64)
+    p_hat, du = jnp.asarray(p_hat), jnp.asarray(du)
+    step = jnp.where(is_log, p_hat[ii] * jnp.expm1(delta), du[ii] * delta)
+    return p_hat + step @ jnp.asarray(np.eye(5)[ii])
+
 
 #: samples per window of the checks' linearisation (a log up to this long is linearised whole)
 WINDOW = 65536
@@ -56,12 +69,10 @@ def _window(delta, p_hat, du, zs, dzs, disp, acc, vel, force, weight, ends, c_av
     the start force of each halo sample's branch (W + 2,) and its derivative in (σ, F_C);
     ``disp`` (W + 2,) the displacements from those starts; ``ends`` marks the log's two end
     samples (no triangle average there)."""
-    from .report import _p_at
-
     fric0 = p_hat[:2]
 
     def r_of(dl):
-        pv = _p_at(dl, p_hat, du, idx)
+        pv = p_at(dl, p_hat, du, idx)
         f = pv[:2]
         fp = Dahl.params(f[0], f[1])
         z = zs + dzs @ (f - fric0)  # the start forces as functions of (σ, F_C), exact at the optimum with their derivatives

@@ -43,6 +43,7 @@ from .intervals import (INTERVAL_METHODS, Z975, autocorrelation_factor, autocorr
                         gauss_newton_cov, gauss_newton_cov_moments, jackknife_cov, jackknife_cov_moments, sandwich_cov,
                         sandwich_cov_moments, t_quantile_975)
 from .mcap import count_reversals
+from .moments import p_at as _p_at
 from .moments import windowed_sum_of_squares
 from .inverse_dynamics import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
 from .structure import (add_follows, features, fit_check, fit_check_reason, residual_follows, residual_follows_moments, structure_check,
@@ -112,16 +113,6 @@ class _Reasons:
 
     def __bool__(self) -> bool:
         return bool(self.codes)
-
-
-def _p_at(delta, p_hat, du, idx: tuple[int, ...]):
-    """Natural parameters (5,) at the fit-coordinate step Δu = ``delta`` (k,) from the optimum
-    ``p_hat``: log parameters p̂·e^Δu, linear ones p̂ + du·Δu (``idx``: the fitted parameters)."""
-    is_log = np.array([PARAM_NAMES[i] in LOG_PARAMS for i in idx])
-    ii = np.asarray(idx, dtype=np.int64)
-    p_hat, du = jnp.asarray(p_hat), jnp.asarray(du)
-    step = jnp.where(is_log, p_hat[ii] * jnp.expm1(delta), du[ii] * delta)
-    return p_hat + step @ jnp.asarray(np.eye(5)[ii])
 
 
 def _u_map(p_hat: np.ndarray, du: np.ndarray, idx: list[int]):
