@@ -106,7 +106,9 @@ def move_blocks(n: int, weight: np.ndarray, *, command: np.ndarray | None = None
     """
     moving = None
     if command is not None and np.ptp(command) > 0:
-        moving = np.concatenate([[False], np.diff(command) != 0])
+        moving = np.zeros(n, bool)  # [False, diff(command) != 0], a block at a time (no increments of the log's length)
+        for a in range(0, n - 1, 1 << 16):
+            moving[a + 1:a + (1 << 16) + 1] = np.diff(command[a:a + (1 << 16) + 1]) != 0
     elif velocity is not None and np.any(velocity):
         moving = np.abs(velocity) > 0.05 * np.max(np.abs(velocity))
     blocks = None
@@ -117,13 +119,22 @@ def move_blocks(n: int, weight: np.ndarray, *, command: np.ndarray | None = None
         b = np.zeros(n, np.int32)  # int32: a prepared log holds one block index per sample
         b[starts[1:]] = 1
         blocks = np.cumsum(b, dtype=np.int32)
-        if np.unique(blocks[weight > 0]).size < MIN_BLOCKS:
+        if distinct_used(blocks, weight) < MIN_BLOCKS:
             blocks = None
     if blocks is None:
         used = np.cumsum(weight > 0)
         total = max(int(used[-1]), 1) if n else 1
         blocks = np.minimum((used * FALLBACK_BLOCKS) // (total + 1), FALLBACK_BLOCKS - 1).astype(np.int32)
     return blocks
+
+
+def distinct_used(blocks: np.ndarray, weight: np.ndarray, step: int = 1 << 16) -> int:
+    """``np.unique(blocks[weight > 0]).size``, a block of samples at a time (the distinct values of
+    each block, then of those: the same count without a compressed, sorted copy of the log)."""
+    if blocks.size <= step:
+        return int(np.unique(blocks[weight > 0]).size)
+    parts = [np.unique(blocks[a:a + step][weight[a:a + step] > 0]) for a in range(0, blocks.size, step)]
+    return int(np.unique(np.concatenate(parts)).size)
 
 
 def block_scores(J: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> np.ndarray:

@@ -420,7 +420,8 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
         quantum_m = float(steps.min()) if steps.size else 0.0
     edge = int(np.ceil(2.0 * fs / fc)) if edge is None else int(edge)
     segments = tuple(segments) if segments else ((0, n),)
-    xs = np.empty(n)
+    # the low-passed position itself is kept only where it drives the friction state (memory)
+    xs = np.empty(n) if drive in ("smooth", "smooth_play") and dc == fc else None
     v = np.zeros(n)
     a = np.zeros(n)
     w = np.zeros(n)
@@ -429,7 +430,8 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     for s0, s1 in segments:
         seg = x[s0:s1]
         xf = lowpass(seg, fs, fc, offset=seg[0])
-        np.add(xf, seg[0], out=xs[s0:s1])
+        if xs is not None:
+            np.add(xf, seg[0], out=xs[s0:s1])
         if s1 - s0 >= 3:
             # in place (no log-length temporaries), the same operations in the same order as
             # (xf[2:] - xf[:-2]) / (2 dt) and (xf[2:] - 2 xf[1:-1] + xf[:-2]) / dt²
@@ -447,6 +449,7 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
                 zs_ *= 0.5
             else:
                 z[s0 + 1:s1 - 1] = fseg[1:-1] + SMOOTH_C * (fseg[2:] - 2.0 * fseg[1:-1] + fseg[:-2])
+        del xf
         lo, hi = s0 + edge, s1 - edge
         if hi > lo:
             w[lo:hi] = 1.0
@@ -459,9 +462,15 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     elif drive in ("smooth", "smooth_play"):
         xd = xs
         if dc != fc:  # the drive's own bandwidth
-            xd = np.empty(n)
+            xd = np.empty(n) if len(segments) > 1 else None
             for s0, s1 in segments:
-                np.add(lowpass(x[s0:s1], fs, dc, offset=x[s0]), x[s0], out=xd[s0:s1])
+                y = lowpass(x[s0:s1], fs, dc, offset=x[s0])
+                y += x[s0]
+                if xd is None:  # one segment: the low-passed array is the drive (no second copy)
+                    xd = y if (s0, s1) == (0, n) else np.empty(n)
+                if xd is not y:
+                    xd[s0:s1] = y
+                del y
         if drive == "smooth_play":
             xd = play_operator(xd, play_counts * quantum_m)
     else:

@@ -39,7 +39,7 @@ import numpy as np
 from niasa_jax.errors import NiasaError
 
 from .fit import FitOptions, FitResult, reversal_starts, physical
-from .intervals import (INTERVAL_METHODS, Z975, autocorrelation_factor, autocorrelation_factor_blocked, bootstrap_weights,
+from .intervals import (INTERVAL_METHODS, Z975, distinct_used, autocorrelation_factor, autocorrelation_factor_blocked, bootstrap_weights,
                         gauss_newton_cov, gauss_newton_cov_moments, jackknife_cov, jackknife_cov_moments, sandwich_cov,
                         sandwich_cov_moments, t_quantile_975)
 from .mcap import count_reversals
@@ -87,7 +87,9 @@ def sigma_excitation(prep: Prepared, sigma: float, f_c: float) -> dict:
     xc = counting_position(prep)
     starts, dirs = reversal_starts(xc)
     ends = np.append(starts[1:], xc.size)
-    moving = np.concatenate([[False], np.diff(xc) != 0])
+    moving = np.zeros(xc.size, bool)  # [False, diff(xc) != 0], a block at a time
+    for a in range(0, xc.size - 1, 1 << 16):
+        moving[a + 1:a + (1 << 16) + 1] = np.diff(xc[a:a + (1 << 16) + 1]) != 0
     resolved = small = 0
     for k, s, e in zip(starts, dirs, ends):
         disp = s * (xc[k:e] - xc[k - 1])
@@ -330,10 +332,13 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
         lin = {**lin, "J": np.where(blind[None, :], 0.0, lin["J"])} if mom is None else {**lin, "moments": mom.zero_columns(blind)}
         mom = lin.get("moments")
     r, J, ref, idx, N = lin["r"], lin["J"], lin["ref"], lin["idx"], lin["N"]
-    f_max = float(np.max(np.abs(prep.traj.force[prep.traj.weight > 0]), initial=0.0))
+    # max |force| over the used samples, a block at a time (the max is the same in any order)
+    f_max = max((float(np.max(np.abs(prep.traj.force[a:a + 65536][prep.traj.weight[a:a + 65536] > 0]), initial=0.0))
+                 for a in range(0, prep.traj.force.shape[0], 65536)), default=0.0)
     w = prep.traj.weight
     blocks = prep.blocks if prep.blocks is not None else np.zeros(r.size, np.int64)
-    rss = float(np.sum(r * r))
+    # Σ r²: a long log a block at a time (its sums in another order; no r² of the log's length)
+    rss = float(np.sum(r * r)) if mom is None else sum(float(r[a:a + 65536] @ r[a:a + 65536]) for a in range(0, r.size, 65536))
     k = len(idx)
     kappa = autocorrelation_factor_blocked(r[w > 0])
     out: dict[str, Any] = {}
@@ -470,7 +475,7 @@ def log_summary(log_info: dict, prep: Prepared) -> dict:
         "encoder_quantum_m": q, "cutoff_hz": prep.cutoff_hz, "segments": log_info.get("segments"),
         "gaps": log_info.get("gaps", 0), "used_samples": int(prep.traj.weight.sum()), "force_timing": prep.force_timing,
         "force_timing_source": log_info.get("force_timing_source"),
-        "moves": int(np.unique(prep.blocks[prep.traj.weight > 0]).size) if prep.blocks is not None else None,
+        "moves": distinct_used(prep.blocks, prep.traj.weight) if prep.blocks is not None else None,
         "warnings": list(log_info.get("warnings", ())),  # e.g. "unfinished log: ..." (StageLog.warnings)
     }
 
