@@ -46,6 +46,7 @@ TARGET_SAMPLES = 10_000_000
 #: counts for the innermost stage running
 STAGES = (("identification.api", "load_log", "load (MCAP read)"), ("identification.api", "prepare_log", "prepare"),
           ("identification.fit", "initial_guess", "initial guess"), ("identification.fit", "run_lm", "LM fit"),
+          ("identification.fit", "run_lm_streamed", "LM fit"),
           ("identification.fit", "fit_logs", "fit (rest)"), ("identification.report", "linearise", "linearise (r, J)"),
           ("identification.report", "interval_u", "intervals"), ("identification.report", "autocorrelation_factor", "checks: autocorrelation"),
           ("identification.report", "autocorrelation_factor_blocked", "checks: autocorrelation"),
@@ -203,7 +204,13 @@ def run(checkout: str, log: str, tmp: str) -> dict:
         if m["stages"].get("exact"):
             m["peak_rss_mb"] = max(m["peak_rss_mb"], m["stages"]["process_peak_rss_mb"])
             m["measured_by"] = "VmHWM per stage (identify_memory.PeakByStage)"
-    return m | {"sigma": doc["parameters"]["sigma"]["value"]}
+    # the result, to compare the checkouts (a long log's checks sum in another order in this one)
+    params = {k: {f: doc["parameters"][k].get(f) for f in ("value", "ci95", "identified", "failed_checks")}
+              for k in ("sigma", "f_c", "mass") if k in doc.get("parameters", {})}
+    diag = doc.get("diagnostics", {})
+    checks = {"fit_check_passed": diag.get("fit_check", {}).get("passed"), "model_check_p_value": diag.get("model_check", {}).get("p_value"),
+              "kappa_autocorrelation": diag.get("kappa_autocorrelation")}
+    return m | {"sigma": doc["parameters"]["sigma"]["value"], "result": params, "checks": checks}
 
 
 def main(argv=None) -> int:
