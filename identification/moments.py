@@ -140,24 +140,25 @@ class Moments(NamedTuple):
         return self._replace(Hg=Hg, S=S, col_sq=np.where(keep > 0, self.col_sq, 0.0))
 
 
+def runs(inv: np.ndarray):
+    """``(g, start, stop)`` for each run of equal block positions in a window's ``inv`` (moves in
+    time order: one run per move the window overlaps; any order stays correct, in more runs)."""
+    if inv.size == 0:
+        return []
+    cuts = np.flatnonzero(inv[1:] != inv[:-1]) + 1
+    starts, stops = np.r_[0, cuts], np.r_[cuts, inv.size]
+    return zip(inv[starts].tolist(), starts.tolist(), stops.tolist())
+
+
+def dot(a: np.ndarray, b: np.ndarray) -> float:
+    """Σ a·b without BLAS (``np.sum`` of the products): a long log's block sums are many short dot
+    products, and OpenBLAS spreads each over threads that wait on each other on a loaded host."""
+    return float(np.sum(a * b))
+
+
 def block_index(blocks: np.ndarray, a: int, b: int, uniq: np.ndarray) -> np.ndarray:
     """Rows ``a:b``' position in ``uniq`` (the sorted block indices)."""
     return np.searchsorted(uniq, blocks[a:b])
-
-
-def pair_sums(inv: np.ndarray, X: np.ndarray, Y: np.ndarray, G: int) -> np.ndarray:
-    """Per block (``inv``, G of them) Σ X_i Y_jᵀ over its rows: (G, p, q)."""
-    out = np.empty((G, X.shape[1], Y.shape[1]))
-    for i in range(X.shape[1]):
-        for j in range(Y.shape[1]):
-            out[:, i, j] = np.bincount(inv, weights=X[:, i] * Y[:, j], minlength=G)
-    return out
-
-
-def col_sums(inv: np.ndarray, X: np.ndarray, y: np.ndarray, G: int) -> np.ndarray:
-    """Per block Σ X_i y over its rows: (G, p)."""
-    return np.stack([np.bincount(inv, weights=X[:, i] * y, minlength=G) for i in range(X.shape[1])], axis=1) \
-        if X.shape[1] else np.zeros((G, 0))
 
 
 @jax.jit

@@ -190,7 +190,7 @@ def windowed_linearisation(prep: Prepared, p: np.ndarray, du: np.ndarray, idx: l
     """:func:`linearise`'s r and, instead of J, its per-move moments (:class:`identification.moments.Moments`)
     and the :class:`~identification.moments.WindowPass` that forms J again window by window (for the
     structure checks), one window at a time (``J`` is None)."""
-    from .moments import Moments, WindowPass, block_index, col_sums, pair_sums
+    from .moments import Moments, WindowPass, block_index, runs
 
     wp = WindowPass(prep, p, du, idx, window)
     n, k = wp.n, len(idx)
@@ -202,9 +202,10 @@ def windowed_linearisation(prep: Prepared, p: np.ndarray, du: np.ndarray, idx: l
     with np.errstate(over="ignore", invalid="ignore"):
         for win in wp:
             r[win.a:win.b] = win.r
-            inv = block_index(blocks, win.a, win.b, uniq)
-            Hg += pair_sums(inv, win.J, win.J, G)
-            S += col_sums(inv, win.J, win.r, G)
+            for g, a, b in runs(block_index(blocks, win.a, win.b, uniq)):  # each move's rows of the window
+                Jg = win.J[a:b]
+                Hg[g] += Jg.T @ Jg
+                S[g] += Jg.T @ win.r[a:b]
             col_sq += np.sum(win.J ** 2, axis=0)
     return {"r": r, "J": None, "moments": Moments(uniq, Hg, S, col_sq), "pass": wp}
 
@@ -338,7 +339,7 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     w = prep.traj.weight
     blocks = prep.blocks if prep.blocks is not None else np.zeros(r.size, np.int64)
     # Σ r²: a long log a block at a time (its sums in another order; no r² of the log's length)
-    rss = float(np.sum(r * r)) if mom is None else sum(float(r[a:a + 65536] @ r[a:a + 65536]) for a in range(0, r.size, 65536))
+    rss = float(np.sum(r * r)) if mom is None else sum(float(np.sum(r[a:a + 65536] ** 2)) for a in range(0, r.size, 65536))
     k = len(idx)
     kappa = autocorrelation_factor_blocked(r[w > 0])
     out: dict[str, Any] = {}

@@ -377,7 +377,7 @@ def _force_noise_floor_blocked(f: np.ndarray, used: np.ndarray, force_timing: st
     for d in _third_differences(f, used, block):
         count += d.size
         s1 += float(np.sum(d))
-        s2_ += float(d @ d)
+        s2_ += float(np.sum(d * d))
     if count < 8:
         return {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": int(count)}
     s2 = s2_ / count / D3_GAIN
@@ -388,12 +388,12 @@ def _force_noise_floor_blocked(f: np.ndarray, used: np.ndarray, force_timing: st
     carry = np.zeros(0)
     for d in _third_differences(f, used, block):
         dc = d - mean
-        c0 += float(dc @ dc)
+        c0 += float(np.sum(dc * dc))
         ext = np.concatenate([carry, dc])
         for lag in range(1, 11):
             m = max(carry.size, lag)
             if ext.size > m:
-                lags[lag] += float(ext[m:] @ ext[m - lag:ext.size - lag])
+                lags[lag] += float(np.sum(ext[m:] * ext[m - lag:ext.size - lag]))
         carry = ext[-10:]
     rho2 = sum((lags[lag] / c0) ** 2 for lag in range(1, min(11, count))) if c0 > 0 else 0.0
     return {"noise_std_N": math.sqrt(s2), "floor_N2": gain * s2, "floor_se_N2": gain * s2 * math.sqrt(2.0 * (1.0 + 2.0 * rho2) / count),
@@ -488,8 +488,8 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     if rr.size > CHECK_BLOCK:  # a long log: the sums a block at a time (no compressed copies of the log's length)
         blocks = range(0, rr.size, CHECK_BLOCK)
         used = sum(int(np.count_nonzero(w[a:a + CHECK_BLOCK])) for a in blocks)
-        lp2 = sum(float(x @ x) for x in (r_lp[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
-        full2 = sum(float(x @ x) for x in (rr[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
+        lp2 = sum(float(np.sum(x * x)) for x in (r_lp[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
+        full2 = sum(float(np.sum(x * x)) for x in (rr[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
     else:
         ru, rf = r_lp[w], rr[w]
         used, lp2, full2 = ru.size, float(ru @ ru), float(rf @ rf)
@@ -604,7 +604,8 @@ def windowed_cross(wp, blind: np.ndarray, sigma: float, f_c: float, sigma_column
         J = np.where(blind[None, :], 0.0, win.J)
         C = check_columns(prep, win, fb, sigma, f_c, setup, sigma_column, J)
         finite = finite and bool(np.isfinite(C[:, :feature_count()]).all())
-        JtC = J.T @ C if JtC is None else JtC + J.T @ C
+        part = sum(J[a:a + MATMUL_ROWS].T @ C[a:a + MATMUL_ROWS] for a in range(0, J.shape[0], MATMUL_ROWS))  # one thread per product
+        JtC = part if JtC is None else JtC + part
     return JtC, finite
 
 
@@ -614,7 +615,7 @@ def windowed_tilde(wp, blind: np.ndarray, M: np.ndarray, sigma: float, f_c: floa
     whether the block has a non-zero residual ``nz_r`` (G,) and non-zero C̃ columns ``nz_z`` (G, q);
     over the log C̃ᵀC̃ ``gram``, C̃ᵀr ``cr``, the column sums of squares of C̃ ``ss`` and of C ``raw_sq``,
     and rᵀr ``rr``."""
-    from .moments import block_index, col_sums, pair_sums
+    from .moments import block_index, dot, runs
 
     prep, fb = wp.prep, wp.fb
     setup = feature_setup(prep)
@@ -626,19 +627,19 @@ def windowed_tilde(wp, blind: np.ndarray, M: np.ndarray, sigma: float, f_c: floa
         J = np.where(blind[None, :], 0.0, win.J)
         C = check_columns(prep, win, fb, sigma, f_c, setup, sigma_column, J)
         out["raw_sq"] += np.sum(C * C, axis=0)
-        Ct = C - J @ M
+        Ct = C - tall_matmul(J, M)
         r = win.r
-        inv = block_index(blocks, win.a, win.b, uniq)
-        Zt = Ct[:, :q]
-        out["A"] += pair_sums(inv, Zt, Zt, G)
-        out["c"] += col_sums(inv, Zt, r, G)
-        out["nz_r"] |= np.bincount(inv, weights=(r != 0).astype(np.float64), minlength=G) > 0
-        for j in range(q):
-            out["nz_z"][:, j] |= np.bincount(inv, weights=(Zt[:, j] != 0).astype(np.float64), minlength=G) > 0
-        out["gram"] += Ct.T @ Ct
-        out["cr"] += Ct.T @ r
-        out["ss"] += np.sum(Ct * Ct, axis=0)
-        out["rr"] += float(r @ r)
+        for g, a, b in runs(block_index(blocks, win.a, win.b, uniq)):  # each move's rows of the window
+            X, rg = Ct[a:b], r[a:b]
+            P, cp = X.T @ X, X.T @ rg
+            out["A"][g] += P[:q, :q]
+            out["c"][g] += cp[:q]
+            out["gram"] += P
+            out["cr"] += cp
+            out["nz_r"][g] |= bool(np.any(rg != 0))
+            out["nz_z"][g] |= np.any(X[:, :q] != 0, axis=0)
+        out["rr"] += dot(r, r)
+    out["ss"] = np.diag(out["gram"]).copy()
     return out
 
 
