@@ -591,7 +591,11 @@ def windows(n: int, window: int, weight: np.ndarray):
     per window its first row, the rows of it and one sample either side (clipped at the log's
     ends), its rows (the last window's clipped), their weights (0 beyond the log) and which of
     them are the log's first or last sample."""
+    inner_ends = np.zeros(window, bool)
     for a in range(0, n, window):
+        if a >= 1 and a + window + 1 <= n:  # inside the log: slices (views, no gathered copies)
+            yield a, slice(a - 1, a + window + 1), slice(a, a + window), weight[a:a + window], inner_ends
+            continue
         h = np.clip(np.arange(a - 1, a + window + 1), 0, n - 1)
         rows = np.arange(a, a + window)
         ic = np.minimum(rows, n - 1)
