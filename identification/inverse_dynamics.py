@@ -331,16 +331,24 @@ def lowpass_overlap(fs: float, cutoff_hz: float) -> int:
 
 
 def _lowpass_blocked(x: np.ndarray, fs: float, cutoff_hz: float, offset: float, block: int) -> np.ndarray:
+    """:func:`lowpass_blocks` gathered into one array."""
+    y = np.empty(x.size)
+    for s, e, out in lowpass_blocks(x, fs, cutoff_hz, offset=offset, block=block):
+        y[s:e] = out
+    return y
+
+
+def lowpass_blocks(x: np.ndarray, fs: float, cutoff_hz: float, *, offset: float = 0.0, block: int | None = None):
     """:func:`lowpass` of a long signal, ``block`` output samples at a time: each block is
     transformed with :func:`lowpass_overlap` samples of the (oddly extended) signal either side,
     the extended signal's linear trend removed as the one transform removes it, and only its own
     samples kept (the wrap-around of its transform falls in the overlap).  Equal to the
     one-transform result to rounding (the overlap's truncation is below 4e-18 of the signal;
     tested)."""
+    block = LOWPASS_BLOCK if block is None else int(block)
     n = x.size
     pad = int(min(n - 1, max(15, 8 * fs / cutoff_hz)))
     ov = lowpass_overlap(fs, cutoff_hz)
-    y = np.empty(n)
     nfft = 1 << int(np.ceil(np.log2(block + 2 * ov)))
     gain = zero_phase_butterworth_gain(nfft, fs, cutoff_hz)
     x0, x1 = float(x[0]) - offset, float(x[-1]) - offset
@@ -371,8 +379,7 @@ def _lowpass_blocked(x: np.ndarray, fs: float, cutoff_hz: float, offset: float, 
         spec *= gain
         out = np.fft.irfft(spec, nfft)[:m]
         out += ramp
-        y[s:e] = out[s - a:e - a]
-    return y
+        yield s, e, out[s - a:e - a]
 
 
 def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=None, sample_rate_hz: float | None = None,

@@ -106,7 +106,9 @@ class WindowPass:
         self.n = int(tr.weight.shape[0])
         used = int(np.max(tr.branch, initial=0)) + 1  # the branches samples belong to (the rest is padding)
         z, dz = _dahl_starts(jnp.asarray(np.asarray(p[:2], np.float64)), jax.device_put(np.asarray(tr.branch_dx)))
-        self.fb, self.dfb = np.asarray(z)[:used], np.asarray(dz)[:used]
+        # copies of the branches samples belong to (a view would keep the padded device buffers alive)
+        self.fb, self.dfb = np.array(np.asarray(z)[:used]), np.array(np.asarray(dz)[:used])
+        del z, dz
         self.args = (jnp.zeros(len(idx)), jnp.asarray(p, jnp.float64), jnp.asarray(du, jnp.float64))
 
     def __iter__(self) -> Iterator[Window]:
@@ -184,7 +186,7 @@ def windowed_sum_of_squares(prep: Prepared, pv: np.ndarray, window: int = WINDOW
     tr = prep.traj
     n = int(tr.weight.shape[0])
     used = int(np.max(tr.branch, initial=0)) + 1
-    z0 = np.asarray(_starts_only(jnp.asarray(pv[:2], jnp.float64), jax.device_put(np.asarray(tr.branch_dx))))[:used]
+    z0 = np.array(np.asarray(_starts_only(jnp.asarray(pv[:2], jnp.float64), jax.device_put(np.asarray(tr.branch_dx))))[:used])
     pj = jnp.asarray(pv, jnp.float64)
     total = 0.0
     for a, h, ic, w, ends in windows(n, window, tr.weight):

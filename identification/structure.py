@@ -484,16 +484,23 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     w = np.asarray(weight) > 0
     rr = np.asarray(r, np.float64) * w
     band = cutoff_hz if (cutoff_hz and sample_rate_hz and cutoff_hz < 0.5 * sample_rate_hz) else None
-    r_lp = lowpass(rr, float(sample_rate_hz), float(band)) if band else rr
-    if rr.size > CHECK_BLOCK:  # a long log: the sums a block at a time (no compressed copies of the log's length)
+    if rr.size > CHECK_BLOCK:  # a long log: the sums a block at a time (no low-passed or compressed copies of the log's length)
+        from .inverse_dynamics import LOWPASS_BLOCK, lowpass_blocks
+
         blocks = range(0, rr.size, CHECK_BLOCK)
         used = sum(int(np.count_nonzero(w[a:a + CHECK_BLOCK])) for a in blocks)
-        lp2 = sum(float(np.sum(x * x)) for x in (r_lp[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
         full2 = sum(float(np.sum(x * x)) for x in (rr[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
+        if band and rr.size > LOWPASS_BLOCK:
+            lp2 = sum(float(np.sum(y[w[s:e]] ** 2)) for s, e, y in lowpass_blocks(rr, float(sample_rate_hz), float(band)))
+        else:
+            r_lp = lowpass(rr, float(sample_rate_hz), float(band)) if band else rr
+            lp2 = sum(float(np.sum(x * x)) for x in (r_lp[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
     else:
+        r_lp = lowpass(rr, float(sample_rate_hz), float(band)) if band else rr
         ru, rf = r_lp[w], rr[w]
         used, lp2, full2 = ru.size, float(ru @ ru), float(rf @ rf)
-    del rr, r_lp
+        del r_lp
+    del rr
     n = max(used, 1)
     vr = lp2 / max(n - k, 1)
     force_raw = np.asarray(raw_force, np.float64) if raw_force is not None else None
