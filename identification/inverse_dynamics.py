@@ -57,7 +57,7 @@ padded to a common length (weight 0, increment 0) and vmapped by :mod:`identific
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Iterator, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -338,7 +338,8 @@ def _lowpass_blocked(x: np.ndarray, fs: float, cutoff_hz: float, offset: float, 
     return y
 
 
-def lowpass_blocks(x: np.ndarray, fs: float, cutoff_hz: float, *, offset: float = 0.0, block: int | None = None):
+def lowpass_blocks(x: np.ndarray, fs: float, cutoff_hz: float, *, offset: float = 0.0,
+                   block: int | None = None) -> Iterator[tuple[int, int, np.ndarray]]:
     """:func:`lowpass` of a long signal, ``block`` output samples at a time: each block is
     transformed with :func:`lowpass_overlap` samples of the (oddly extended) signal either side,
     the extended signal's linear trend removed as the one transform removes it, and only its own

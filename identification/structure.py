@@ -484,6 +484,9 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     w = np.asarray(weight) > 0
     rr = np.asarray(r, np.float64) * w
     band = cutoff_hz if (cutoff_hz and sample_rate_hz and cutoff_hz < 0.5 * sample_rate_hz) else None
+    used: int
+    lp2: float
+    full2: float
     if rr.size > CHECK_BLOCK:  # a long log: the sums a block at a time (no low-passed or compressed copies of the log's length)
         from .inverse_dynamics import LOWPASS_BLOCK, lowpass_blocks
 
@@ -491,7 +494,9 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
         used = sum(int(np.count_nonzero(w[a:a + CHECK_BLOCK])) for a in blocks)
         full2 = sum(float(np.sum(x * x)) for x in (rr[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
         if band and rr.size > LOWPASS_BLOCK:
-            lp2 = sum(float(np.sum(y[w[s:e]] ** 2)) for s, e, y in lowpass_blocks(rr, float(sample_rate_hz), float(band)))
+            lp2 = 0.0
+            for s0, s1, y in lowpass_blocks(rr, float(sample_rate_hz), float(band)):
+                lp2 += float(np.sum(y[w[s0:s1]] ** 2))
         else:
             r_lp = lowpass(rr, float(sample_rate_hz), float(band)) if band else rr
             lp2 = sum(float(np.sum(x * x)) for x in (r_lp[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
