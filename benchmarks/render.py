@@ -319,7 +319,8 @@ def _identify_memory(d):
         text += "\n\n" + "; ".join(
             f"{r['samples']:,} samples: a separate run, "
             f"{'both checkouts' if len(r['separate_run']['checkouts']) > 1 else head.get(r['separate_run']['checkouts'][0], '?') + ' only'} (load "
-            f"{r['separate_run']['load_average'][0]:.1f}), each stage's peak in the JSON" for r in apart) + "."
+            f"{r['separate_run']['load_average'][0]:.1f}){' ' + r['separate_run']['note'] if r['separate_run'].get('note') else ''}, "
+            "each stage's peak in the JSON" for r in apart) + "."
     # where the peak is: each stage's own peak (the kernel's high-water mark, reset at every stage
     # edge), at the largest log both checkouts ran
     staged = [r for r in d["rows"] if "separate_run" not in r and all("stages" in r.get(k, {}) for k in cols)]
