@@ -56,7 +56,8 @@ padded to a common length (weight 0, increment 0) and vmapped by :mod:`identific
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import math
+from typing import Iterator, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -224,8 +225,43 @@ def play_operator(position: np.ndarray, half_width: float) -> np.ndarray:
     x = np.asarray(position, np.float64)
     if half_width <= 0 or x.size == 0:
         return x.copy()
+    if x.size > PLAY_BLOCK:
+        return _play_blocked(x, float(half_width))
     # work relative to the first sample: absolute positions of 0.1 m keep only ~1e-17 m resolution
     return x[0] + np.asarray(_play(jax.numpy.asarray(x - x[0]), jax.numpy.asarray(float(half_width))))
+
+
+#: samples per block of :func:`play_operator` on a long position
+PLAY_BLOCK = 1 << 16
+
+
+@jax.jit
+def _play_from(y0: Array, x: Array, h: Array) -> Array:
+    def body(y, xi):
+        y = jnp.clip(y, xi - h, xi + h)
+        return y, y
+
+    _, out = jax.lax.scan(body, y0, x)
+    return out
+
+
+def _play_blocked(x: np.ndarray, h: float) -> np.ndarray:
+    """:func:`play_operator` a block of :data:`PLAY_BLOCK` samples at a time, the output carried
+    across block edges (the same clips of the same numbers, so the same bits); the last block is
+    padded with its last sample (its outputs beyond the log dropped)."""
+    n, B = x.size, PLAY_BLOCK
+    out = np.empty(n)
+    y = jnp.asarray(0.0)  # relative to x[0], as the one scan starts (y_0 = x_0 − x_0)
+    hj = jnp.asarray(h)
+    for a in range(0, n, B):
+        seg = x[a:a + B] - x[0]
+        m = seg.size
+        if m < B:
+            seg = np.concatenate([seg, np.full(B - m, seg[-1])])
+        yb = _play_from(y, jax.device_put(seg), hj)
+        y = yb[m - 1]
+        np.add(x[0], np.asarray(yb)[:m], out=out[a:a + m])
+    return out
 
 
 def zero_phase_butterworth_gain(n: int, fs: float, cutoff_hz: float, order: int = 4) -> np.ndarray:
@@ -241,16 +277,29 @@ def zero_phase_butterworth_gain(n: int, fs: float, cutoff_hz: float, order: int 
         return 1.0 / (1.0 + ratio ** (2 * order))
 
 
-def lowpass(x: np.ndarray, fs: float, cutoff_hz: float) -> np.ndarray:
-    """Zero-phase 4th-order Butterworth low-pass, done in the frequency domain with NumPy.
+#: samples of a low-passed signal formed per transform beyond which :func:`lowpass` works in blocks
+LOWPASS_BLOCK = 1 << 16
+
+
+def lowpass(x: np.ndarray, fs: float, cutoff_hz: float, *, offset: float = 0.0, block: int | None = None) -> np.ndarray:
+    """Zero-phase 4th-order Butterworth low-pass of ``x − offset``, done in the frequency domain with NumPy.
 
     Same gain as ``scipy.signal.filtfilt(*butter(4, fc))`` (tested against it: interior samples
     agree to ~1e-9 of the signal's range); the ends are handled by odd (point-symmetric) extension
     over a few filter time constants, like filtfilt's padding.  No scipy at run time.
+
+    A signal longer than ``block`` (default :data:`LOWPASS_BLOCK`) is filtered ``block`` output
+    samples at a time (:func:`_lowpass_blocked`: memory of a block, not of the signal's
+    transforms); a shorter one in one transform, as always (bit for bit).
     """
     x = np.asarray(x, np.float64)
     if cutoff_hz >= 0.5 * fs or x.size < 16:
-        return x.copy()
+        return x - offset if offset else x.copy()
+    block = LOWPASS_BLOCK if block is None else int(block)
+    if x.size > block:
+        return _lowpass_blocked(x, fs, cutoff_hz, offset, block)
+    if offset:
+        x = x - offset
     pad = int(min(x.size - 1, max(15, 8 * fs / cutoff_hz)))
     left = 2.0 * x[0] - x[pad:0:-1]
     right = 2.0 * x[-1] - x[-2:-pad - 2:-1]
@@ -267,6 +316,71 @@ def lowpass(x: np.ndarray, fs: float, cutoff_hz: float) -> np.ndarray:
     del spec
     y += ramp
     return y[pad:pad + x.size]
+
+
+def lowpass_overlap(fs: float, cutoff_hz: float) -> int:
+    r"""Samples either side of a block that :func:`_lowpass_blocked` transforms with it: beyond it
+    the filter's impulse response (|H|² of the digital 4th-order Butterworth) has fallen below
+    $e^{-40}$ (4e-18) of its peak; its slowest pole $z_k = (1 + s_k/2)/(1 - s_k/2)$ (bilinear
+    transform of the analog poles $s_k = \omega_c e^{i(\pi/2 + (2k+1)\pi/8)}$, $\omega_c = 2\tan(\pi f_c/f_s)$)
+    decays as $|z_k|^k$."""
+    wc = 2.0 * math.tan(math.pi * min(cutoff_hz / fs, 0.4999))
+    s = wc * np.exp(1j * (0.5 * np.pi + (2 * np.arange(4) + 1) * np.pi / 8.0))
+    decay = -math.log(float(np.max(np.abs((1.0 + s / 2.0) / (1.0 - s / 2.0)))))
+    return int(math.ceil(40.0 / max(decay, 1e-6))) + 16
+
+
+def _lowpass_blocked(x: np.ndarray, fs: float, cutoff_hz: float, offset: float, block: int) -> np.ndarray:
+    """:func:`lowpass_blocks` gathered into one array."""
+    y = np.empty(x.size)
+    for s, e, out in lowpass_blocks(x, fs, cutoff_hz, offset=offset, block=block):
+        y[s:e] = out
+    return y
+
+
+def lowpass_blocks(x: np.ndarray, fs: float, cutoff_hz: float, *, offset: float = 0.0,
+                   block: int | None = None) -> Iterator[tuple[int, int, np.ndarray]]:
+    """:func:`lowpass` of a long signal, ``block`` output samples at a time: each block is
+    transformed with :func:`lowpass_overlap` samples of the (oddly extended) signal either side,
+    the extended signal's linear trend removed as the one transform removes it, and only its own
+    samples kept (the wrap-around of its transform falls in the overlap).  Equal to the
+    one-transform result to rounding (the overlap's truncation is below 4e-18 of the signal;
+    tested)."""
+    block = LOWPASS_BLOCK if block is None else int(block)
+    n = x.size
+    pad = int(min(n - 1, max(15, 8 * fs / cutoff_hz)))
+    ov = lowpass_overlap(fs, cutoff_hz)
+    nfft = 1 << int(np.ceil(np.log2(block + 2 * ov)))
+    gain = zero_phase_butterworth_gain(nfft, fs, cutoff_hz)
+    x0, x1 = float(x[0]) - offset, float(x[-1]) - offset
+
+    def ext(a: int, b: int) -> np.ndarray:  # samples a..b-1 of the extended signal, in the signal's index (−pad … n + pad)
+        parts = []
+        if a < 0:  # left extension: 2 x[0] − x[−k]
+            k = np.arange(a, min(b, 0))
+            parts.append(2.0 * x0 - (x[-k] - offset))
+        lo, hi = max(a, 0), min(b, n)
+        if hi > lo:
+            parts.append(x[lo:hi] - offset)
+        if b > n:  # right extension: 2 x[n−1] − x[2(n−1) − k]
+            k = np.arange(max(a, n), b)
+            parts.append(2.0 * x1 - (x[2 * (n - 1) - k] - offset))
+        return np.concatenate(parts)
+
+    total = n + 2 * pad  # the extended signal's length; its linear trend end to end, as the one transform removes it
+    e0, e1 = float(ext(-pad, 1 - pad)[0]), float(ext(n + pad - 1, n + pad)[0])
+    for s in range(0, n, block):
+        e = min(s + block, n)
+        a, b = max(s - ov, -pad), min(e + ov, n + pad)
+        seg = ext(a, b)
+        m = seg.size
+        ramp = e0 + (e1 - e0) * np.arange(a + pad, b + pad) / (total - 1)
+        seg -= ramp
+        spec = np.fft.rfft(seg, nfft)
+        spec *= gain
+        out = np.fft.irfft(spec, nfft)[:m]
+        out += ramp
+        yield s, e, out[s - a:e - a]
 
 
 def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=None, sample_rate_hz: float | None = None,
@@ -314,7 +428,8 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
         quantum_m = float(steps.min()) if steps.size else 0.0
     edge = int(np.ceil(2.0 * fs / fc)) if edge is None else int(edge)
     segments = tuple(segments) if segments else ((0, n),)
-    xs = np.empty(n)
+    # the low-passed position itself is kept only where it drives the friction state (memory)
+    xs = np.empty(n) if drive in ("smooth", "smooth_play") and dc == fc else None
     v = np.zeros(n)
     a = np.zeros(n)
     w = np.zeros(n)
@@ -322,16 +437,27 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     dt = 1.0 / fs
     for s0, s1 in segments:
         seg = x[s0:s1]
-        xf = lowpass(seg - seg[0], fs, fc)
-        xs[s0:s1] = xf + seg[0]
+        xf = lowpass(seg, fs, fc, offset=seg[0])
+        if xs is not None:
+            np.add(xf, seg[0], out=xs[s0:s1])
         if s1 - s0 >= 3:
-            v[s0 + 1:s1 - 1] = (xf[2:] - xf[:-2]) / (2.0 * dt)
-            a[s0 + 1:s1 - 1] = (xf[2:] - 2.0 * xf[1:-1] + xf[:-2]) / (dt * dt)
+            # in place (no log-length temporaries), the same operations in the same order as
+            # (xf[2:] - xf[:-2]) / (2 dt) and (xf[2:] - 2 xf[1:-1] + xf[:-2]) / dt²
+            vs, as_ = v[s0 + 1:s1 - 1], a[s0 + 1:s1 - 1]
+            np.subtract(xf[2:], xf[:-2], out=vs)
+            vs /= 2.0 * dt
+            np.multiply(xf[1:-1], 2.0, out=as_)
+            np.subtract(xf[2:], as_, out=as_)
+            as_ += xf[:-2]
+            as_ /= dt * dt
             fseg = f[s0:s1]
             if force_timing == "zoh":  # u_k held over [t_k, t_k+1): the triangle sees (u_k-1 + u_k)/2
-                z[s0 + 1:s1] = 0.5 * (fseg[1:] + fseg[:-1])
+                zs_ = z[s0 + 1:s1]
+                np.add(fseg[1:], fseg[:-1], out=zs_)
+                zs_ *= 0.5
             else:
                 z[s0 + 1:s1 - 1] = fseg[1:-1] + SMOOTH_C * (fseg[2:] - 2.0 * fseg[1:-1] + fseg[:-2])
+        del xf
         lo, hi = s0 + edge, s1 - edge
         if hi > lo:
             w[lo:hi] = 1.0
@@ -344,9 +470,15 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     elif drive in ("smooth", "smooth_play"):
         xd = xs
         if dc != fc:  # the drive's own bandwidth
-            xd = np.empty(n)
+            xd = np.empty(n) if len(segments) > 1 else None
             for s0, s1 in segments:
-                xd[s0:s1] = lowpass(x[s0:s1] - x[s0], fs, dc) + x[s0]
+                y = lowpass(x[s0:s1], fs, dc, offset=x[s0])
+                y += x[s0]
+                if xd is None:  # one segment: the low-passed array is the drive (no second copy)
+                    xd = y if (s0, s1) == (0, n) else np.empty(n)
+                if xd is not y:
+                    xd[s0:s1] = y
+                del y
         if drive == "smooth_play":
             xd = play_operator(xd, play_counts * quantum_m)
     else:
@@ -377,10 +509,12 @@ def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.nd
     on logs whose stage dwells in pre-rolling; ``docs/identification.md``).
     """
     xd = np.asarray(drive, np.float64)
-    dx = np.concatenate([[0.0], np.diff(xd)])
-    nz = np.nonzero(dx)[0]
-    s = np.sign(dx[nz])
-    bs = nz[1:][s[1:] != s[:-1]] if nz.size > 1 else np.zeros(0, np.int64)
+    dx = np.empty(xd.size)
+    dx[:1] = 0.0
+    np.subtract(xd[1:], xd[:-1], out=dx[1:])  # np.diff, in place
+    # where the sign of the non-zero increments changes (a block of increments at a time on a long
+    # log: the same indices as the sign comparison of all non-zero increments at once)
+    bs = reversal_starts(xd)[0]
     ext = xd[bs - 1]
     if refine and bs.size:
         ok = bs >= 2
@@ -399,10 +533,51 @@ def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.nd
     np.cumsum(branch, out=branch)
     # displacement relative to the branch start, formed from increments so that absolute positions
     # of ~0.1 m do not cost resolution
-    disp = xd - start[branch]
+    disp = np.empty(xd.size)
+    for a in range(0, xd.size, 1 << 16):  # xd − start[branch], a block at a time (no gathered copy of the log's length)
+        np.subtract(xd[a:a + (1 << 16)], start[branch[a:a + (1 << 16)]], out=disp[a:a + (1 << 16)])
     branch_dx = np.zeros(branch_bucket(xd.size, start.size))
     branch_dx[1:start.size] = np.diff(start)
     return dx, branch, disp, branch_dx
+
+
+def reversal_starts(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Indices where the play-filtered position starts a new branch, and the new direction."""
+    drive = np.asarray(drive)
+    if drive.size > REVERSAL_BLOCK + 1:  # a long log: the same comparisons a block of increments at a time
+        return _reversal_starts_blocked(drive)
+    dx = np.diff(drive)
+    idx = np.nonzero(dx)[0]
+    if idx.size < 2:
+        return np.zeros(0, np.int64), np.zeros(0)
+    s = np.sign(dx[idx])
+    change = np.nonzero(s[1:] != s[:-1])[0] + 1
+    return idx[change] + 1, s[change]  # sample index of the first increment of the new branch
+
+
+#: increments per block of :func:`reversal_starts` on a long log
+REVERSAL_BLOCK = 1 << 16
+
+
+def _reversal_starts_blocked(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`reversal_starts` a block of increments at a time, the last non-zero increment's
+    sign carried across block edges (the same indices and directions)."""
+    starts, dirs = [], []
+    prev = 0.0  # sign of the last non-zero increment so far (0: none yet)
+    for a in range(0, drive.size - 1, REVERSAL_BLOCK):
+        dx = np.diff(drive[a:a + REVERSAL_BLOCK + 1])
+        idx = np.nonzero(dx)[0]
+        if not idx.size:
+            continue
+        s = np.sign(dx[idx])
+        lead = np.concatenate([[prev], s[:-1]])  # each non-zero increment's predecessor's sign
+        change = np.nonzero((s != lead) & (lead != 0))[0]
+        starts.append(a + idx[change] + 1)
+        dirs.append(s[change])
+        prev = float(s[-1])
+    if not starts:
+        return np.zeros(0, np.int64), np.zeros(0)
+    return np.concatenate(starts).astype(np.int64), np.concatenate(dirs)
 
 
 def branch_bucket(n: int, n_branches: int) -> int:
@@ -417,6 +592,22 @@ def branch_bucket(n: int, n_branches: int) -> int:
         if n_branches <= size:
             return int(size)
     return int(n_branches)
+
+
+def windows(n: int, window: int, weight: np.ndarray):
+    """The windows of ``window`` samples of an ``n``-sample log, for passes that hold one at a time:
+    per window its first row, the rows of it and one sample either side (clipped at the log's
+    ends), its rows (the last window's clipped), their weights (0 beyond the log) and which of
+    them are the log's first or last sample."""
+    inner_ends = np.zeros(window, bool)
+    for a in range(0, n, window):
+        if a >= 1 and a + window + 1 <= n:  # inside the log: slices (views, no gathered copies)
+            yield a, slice(a - 1, a + window + 1), slice(a, a + window), weight[a:a + window], inner_ends
+            continue
+        h = np.clip(np.arange(a - 1, a + window + 1), 0, n - 1)
+        rows = np.arange(a, a + window)
+        ic = np.minimum(rows, n - 1)
+        yield a, h, ic, np.where(rows < n, weight[ic], 0.0), (rows == 0) | (rows == n - 1)
 
 
 def bucket_length(n: int) -> int:

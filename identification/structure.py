@@ -91,6 +91,24 @@ def features(prep, sigma: float, f_c: float) -> np.ndarray:
     fr, fb = _dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jax.device_put(np.asarray(tr.branch_dx)),
                                     jax.device_put(np.asarray(tr.branch)), jax.device_put(np.asarray(tr.disp)))
     fr, fb = np.asarray(fr), np.asarray(fb)
+    setup = feature_setup(prep)
+    n = fr.size
+    Z = np.zeros((n, feature_count()))
+    for a in range(0, n, FEATURE_ROWS):
+        b = min(a + FEATURE_ROWS, n)
+        feature_rows(prep, a, b, fr[a:b], fb, sigma, f_c, setup, Z[a:b])
+    return Z
+
+
+def feature_count() -> int:
+    """Columns of :func:`features`."""
+    return STATE_FEATURES + 1 + VELOCITY_KNOTS
+
+
+def feature_setup(prep) -> tuple[float, np.ndarray | None]:
+    """What :func:`features` reads from the whole log: the largest |velocity| and the log-speed knots
+    of the Stribeck columns (None: no spread of speeds)."""
+    tr = prep.traj
     v_all = np.asarray(tr.velocity, np.float64)
     vmax = max(float(np.max(np.abs(v_all))), 1e-300)
     speed = np.abs(v_all[(tr.weight > 0) & (v_all != 0)])
@@ -98,29 +116,31 @@ def features(prep, sigma: float, f_c: float) -> np.ndarray:
     del speed
     lk = np.linspace(math.log(lo), math.log(hi), VELOCITY_KNOTS) if lo > 0 and hi > 1.01 * lo else None
     # else no spread of speeds: no Stribeck columns (zero columns are dropped by the check)
+    return vmax, lk
+
+
+def feature_rows(prep, a: int, b: int, fr: np.ndarray, fb: np.ndarray, sigma: float, f_c: float, setup, Zb: np.ndarray) -> None:
+    """Rows ``a:b`` of :func:`features` into ``Zb`` (zeros, (b − a, columns)), from the Dahl force at
+    those samples ``fr`` and at every branch start ``fb``."""
+    tr = prep.traj
+    vmax, lk = setup
     k = np.asarray(KNOTS)
-    n = fr.size
-    Z = np.zeros((n, STATE_FEATURES + 1 + VELOCITY_KNOTS))
-    for a in range(0, n, FEATURE_ROWS):
-        b = min(a + FEATURE_ROWS, n)
-        disp = np.asarray(tr.disp[a:b])
-        s = np.sign(disp)  # the branch's direction (samples with disp = 0 have all state features 0)
-        yb = np.clip(1.0 - s * fb[tr.branch[a:b]] / f_c, 1e-12, 2.0)
-        xi = sigma * np.abs(disp) / f_c
-        y = np.clip(1.0 - s * fr[a:b] / f_c, 0.0, 2.0)
-        w = np.asarray(tr.weight[a:b])
-        Zb = Z[a:b]
-        Zb[:, 0] = -s * f_c * y * xi * (0.5 * xi - np.log(yb)) * w
-        for j in range(1, k.size):
-            Zb[:, j] = s * f_c * yb * _hat(xi, k, j) * w
-        v = v_all[a:b]
-        Zb[:, k.size] = v * y * f_c / vmax * w  # bristle damping (scale: columns are normalised)
-        if lk is not None:
-            sliding = 1.0 - np.minimum(y, 1.0)
-            lv = np.log(np.maximum(np.abs(v), 1e-300))
-            for j in range(VELOCITY_KNOTS):
-                Zb[:, k.size + 1 + j] = np.sign(v) * f_c * sliding * _hat(lv, lk, j) * w
-    return Z
+    disp = np.asarray(tr.disp[a:b])
+    s = np.sign(disp)  # the branch's direction (samples with disp = 0 have all state features 0)
+    yb = np.clip(1.0 - s * fb[tr.branch[a:b]] / f_c, 1e-12, 2.0)
+    xi = sigma * np.abs(disp) / f_c
+    y = np.clip(1.0 - s * fr / f_c, 0.0, 2.0)
+    w = np.asarray(tr.weight[a:b])
+    Zb[:, 0] = -s * f_c * y * xi * (0.5 * xi - np.log(yb)) * w
+    for j in range(1, k.size):
+        Zb[:, j] = s * f_c * yb * _hat(xi, k, j) * w
+    v = np.asarray(tr.velocity[a:b], np.float64)
+    Zb[:, k.size] = v * y * f_c / vmax * w  # bristle damping (scale: columns are normalised)
+    if lk is not None:
+        sliding = 1.0 - np.minimum(y, 1.0)
+        lv = np.log(np.maximum(np.abs(v), 1e-300))
+        for j in range(VELOCITY_KNOTS):
+            Zb[:, k.size + 1 + j] = np.sign(v) * f_c * sliding * _hat(lv, lk, j) * w
 
 
 def _hat(x: np.ndarray, knots: np.ndarray, j: int) -> np.ndarray:
@@ -315,6 +335,8 @@ def force_noise_floor(force: np.ndarray, weight: np.ndarray, force_timing: str =
     residual variance it implies ($\hat s^2$ × :data:`NOISE_GAIN`) [N²] and that floor's standard
     error (from the third differences' own autocorrelation factor)."""
     f = np.asarray(force, np.float64)
+    if f.size > CHECK_BLOCK:
+        return _force_noise_floor_blocked(f, np.asarray(weight), force_timing, CHECK_BLOCK)
     used = np.asarray(weight) > 0
     if f.size < 8:
         return {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": 0}
@@ -331,6 +353,51 @@ def force_noise_floor(force: np.ndarray, weight: np.ndarray, force_timing: str =
     rho2 = sum((float(dc[l:] @ dc[:-l]) / c0) ** 2 for l in range(1, min(11, d.size))) if c0 > 0 else 0.0
     return {"noise_std_N": math.sqrt(s2), "floor_N2": gain * s2, "floor_se_N2": gain * s2 * math.sqrt(2.0 * (1.0 + 2.0 * rho2) / d.size),
             "samples": int(d.size)}
+
+
+#: samples beyond which the fit check's sums run a block of this many samples at a time (a
+#: shorter log: whole-array expressions, as before, bit for bit)
+CHECK_BLOCK = 1 << 16
+
+
+def _third_differences(f: np.ndarray, used: np.ndarray, block: int):
+    """Blocks of :func:`force_noise_floor`'s third differences over runs of four used samples, in order."""
+    for a in range(0, f.size - 3, block):
+        b = min(a + block, f.size - 3)
+        seg, u = f[a:b + 3], used[a:b + 3] > 0
+        d3 = seg[3:] - 3.0 * seg[2:-1] + 3.0 * seg[1:-2] - seg[:-3]
+        yield d3[u[3:] & u[2:-1] & u[1:-2] & u[:-3]]
+
+
+def _force_noise_floor_blocked(f: np.ndarray, used: np.ndarray, force_timing: str, block: int = CHECK_BLOCK) -> dict:
+    """:func:`force_noise_floor` a block at a time (its sums in another order): the mean square and
+    mean of the third differences, then their lag-1…10 products with the last ten of the block
+    before carried over."""
+    count, s1, s2_ = 0, 0.0, 0.0
+    for d in _third_differences(f, used, block):
+        count += d.size
+        s1 += float(np.sum(d))
+        s2_ += float(np.sum(d * d))
+    if count < 8:
+        return {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": int(count)}
+    s2 = s2_ / count / D3_GAIN
+    gain = NOISE_GAIN.get(force_timing, 1.0)
+    mean = s1 / count
+    c0 = 0.0
+    lags = np.zeros(11)
+    carry = np.zeros(0)
+    for d in _third_differences(f, used, block):
+        dc = d - mean
+        c0 += float(np.sum(dc * dc))
+        ext = np.concatenate([carry, dc])
+        for lag in range(1, 11):
+            m = max(carry.size, lag)
+            if ext.size > m:
+                lags[lag] += float(np.sum(ext[m:] * ext[m - lag:ext.size - lag]))
+        carry = ext[-10:]
+    rho2 = sum((lags[lag] / c0) ** 2 for lag in range(1, min(11, count))) if c0 > 0 else 0.0
+    return {"noise_std_N": math.sqrt(s2), "floor_N2": gain * s2, "floor_se_N2": gain * s2 * math.sqrt(2.0 * (1.0 + 2.0 * rho2) / count),
+            "samples": int(count)}
 
 
 def _explained(Zt: np.ndarray, r: np.ndarray) -> float:
@@ -417,10 +484,30 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     w = np.asarray(weight) > 0
     rr = np.asarray(r, np.float64) * w
     band = cutoff_hz if (cutoff_hz and sample_rate_hz and cutoff_hz < 0.5 * sample_rate_hz) else None
-    r_lp = lowpass(rr, float(sample_rate_hz), float(band)) if band else rr
-    ru, rf = r_lp[w], rr[w]
-    n = max(ru.size, 1)
-    vr = float(ru @ ru) / max(n - k, 1)
+    used: int
+    lp2: float
+    full2: float
+    if rr.size > CHECK_BLOCK:  # a long log: the sums a block at a time (no low-passed or compressed copies of the log's length)
+        from .inverse_dynamics import LOWPASS_BLOCK, lowpass_blocks
+
+        blocks = range(0, rr.size, CHECK_BLOCK)
+        used = sum(int(np.count_nonzero(w[a:a + CHECK_BLOCK])) for a in blocks)
+        full2 = sum(float(np.sum(x * x)) for x in (rr[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
+        if band and rr.size > LOWPASS_BLOCK:
+            lp2 = 0.0
+            for s0, s1, y in lowpass_blocks(rr, float(sample_rate_hz), float(band)):
+                lp2 += float(np.sum(y[w[s0:s1]] ** 2))
+        else:
+            r_lp = lowpass(rr, float(sample_rate_hz), float(band)) if band else rr
+            lp2 = sum(float(np.sum(x * x)) for x in (r_lp[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
+    else:
+        r_lp = lowpass(rr, float(sample_rate_hz), float(band)) if band else rr
+        ru, rf = r_lp[w], rr[w]
+        used, lp2, full2 = ru.size, float(ru @ ru), float(rf @ rf)
+        del r_lp
+    del rr
+    n = max(used, 1)
+    vr = lp2 / max(n - k, 1)
     force_raw = np.asarray(raw_force, np.float64) if raw_force is not None else None
     nf = force_noise_floor(force_raw, weight, force_timing) if force_raw is not None else \
         {"noise_std_N": 0.0, "floor_N2": 0.0, "floor_se_N2": 0.0, "samples": 0}
@@ -434,11 +521,10 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     fc = max(abs(float(f_c)), 1e-300)
     stat = math.sqrt(vs) / fc
     lower = math.sqrt(max(excess - FIT_CHECK_Z * se, 0.0)) / fc
-    fu = np.asarray(force, np.float64)[w] if force is not None else np.zeros(0)
-    f_std = float(np.std(fu)) if fu.size else 0.0
+    f_std = _masked_std(np.asarray(force, np.float64), w) if force is not None else 0.0
     lower_force = lower * fc / f_std if f_std > 0 else 0.0
     refuse = bool(lower > FIT_CHECK_REL_F_C or lower_force > FIT_CHECK_REL_FORCE)
-    full = float(rf @ rf) / max(n - k, 1)
+    full = full2 / max(n - k, 1)
     out = {"method": ("force residual below the derivative cutoff against the in-band floor of the force noise estimated "
                       "from the logged force's third differences (model-free)"),
            "statistic": "unexplained_rms_rel_f_c", "value": stat, "lower_bound": lower, "threshold": FIT_CHECK_REL_F_C,
@@ -447,10 +533,25 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
            "band_hz": band, "residual_rms_N": math.sqrt(vr), "noise_floor_rms_N": math.sqrt(max(v0, 0.0)),
            "force_noise_std_N": nf["noise_std_N"], "unexplained_rms_N": math.sqrt(vs),
            "full_band_residual_rms_N": math.sqrt(full), "full_band_noise_floor_rms_N": math.sqrt(max(nf["floor_N2"], 0.0)),
-           "samples": int(ru.size)}
+           "samples": int(used)}
     if follows:
         add_follows(out, follows)
     return out
+
+
+def _masked_std(x: np.ndarray, mask: np.ndarray) -> float:
+    """``np.std(x[mask])`` (0 where nothing is masked in); a long series a block at a time (two
+    passes: the mean, then the mean square deviation; the sums in another order)."""
+    if x.size <= CHECK_BLOCK:
+        xu = x[mask]
+        return float(np.std(xu)) if xu.size else 0.0
+    blocks = range(0, x.size, CHECK_BLOCK)
+    count = sum(int(np.count_nonzero(mask[a:a + CHECK_BLOCK])) for a in blocks)
+    if not count:
+        return 0.0
+    mean = sum(float(np.sum(x[a:a + CHECK_BLOCK][mask[a:a + CHECK_BLOCK]])) for a in blocks) / count
+    dev = sum(float(np.sum((x[a:a + CHECK_BLOCK][mask[a:a + CHECK_BLOCK]] - mean) ** 2)) for a in blocks)
+    return math.sqrt(dev / count)
 
 
 def add_follows(check: dict, follows: dict) -> dict:
@@ -474,3 +575,141 @@ def fit_check_reason(check: dict) -> str:
             f"{check['unexplained_rms_N']:.3g} N = {check['value']:.1%} of F_C, at least {check['lower_bound']:.1%} "
             f"(threshold {check['threshold']:.0%}) and {check['lower_bound_rel_force_std']:.1%} of the force's std "
             f"(threshold {check['threshold_rel_force_std']:.0%}){hint})")
+
+
+# ------------------------------------------------------------------------------------------------
+# the same checks of a long log from its moments, window by window (identification.moments)
+
+
+def check_columns(prep, win, fb: np.ndarray, sigma: float, f_c: float, setup, sigma_column: int | None, J: np.ndarray) -> np.ndarray:
+    """Rows ``win.a:win.b`` of the columns C = [Z, direction, jerk] that :func:`structure_check`
+    (Z, :func:`features`) and :func:`residual_follows` (all of them) test the residual against;
+    ``J`` the window's Jacobian (its σ column gives the direction column)."""
+    tr = prep.traj
+    a, b, n = win.a, win.b, tr.weight.shape[0]
+    q = feature_count()
+    C = np.zeros((b - a, q + 2))
+    feature_rows(prep, a, b, win.fr, fb, sigma, f_c, setup, C[:, :q])
+    w = np.asarray(tr.weight[a:b], np.float64)
+    if sigma_column is not None:
+        C[:, q] = (np.sign(np.asarray(tr.disp[a:b])) > 0) * J[:, sigma_column]
+    # np.gradient of the acceleration (central inside, one-sided at the log's two ends), × rate
+    acc = tr.acceleration
+    k = np.arange(a, b)
+    up, dn = np.minimum(k + 1, n - 1), np.maximum(k - 1, 0)
+    g = acc[up] - acc[dn]
+    inner = (k > 0) & (k < n - 1)
+    g[inner] /= 2.0
+    C[:, q + 1] = g * prep.sample_rate_hz * w
+    return C
+
+
+def windowed_cross(wp, blind: np.ndarray, sigma: float, f_c: float, sigma_column: int | None) -> tuple[np.ndarray, bool]:
+    """JᵀC (k, columns of :func:`check_columns`) over the log, one window of ``wp``
+    (:class:`identification.moments.WindowPass`) at a time, J's ``blind`` columns zero; and
+    whether every feature is finite."""
+    prep, fb = wp.prep, wp.fb
+    setup = feature_setup(prep)
+    JtC = None
+    finite = True
+    for win in wp:
+        J = np.where(blind[None, :], 0.0, win.J)
+        C = check_columns(prep, win, fb, sigma, f_c, setup, sigma_column, J)
+        finite = finite and bool(np.isfinite(C[:, :feature_count()]).all())
+        part = sum(J[a:a + MATMUL_ROWS].T @ C[a:a + MATMUL_ROWS] for a in range(0, J.shape[0], MATMUL_ROWS))  # one thread per product
+        JtC = part if JtC is None else JtC + part
+    return JtC, finite
+
+
+def windowed_tilde(wp, blind: np.ndarray, M: np.ndarray, sigma: float, f_c: float, sigma_column: int | None, uniq: np.ndarray) -> dict:
+    """The moments of C̃ = C − JM (:func:`check_columns`, M = H⁻¹JᵀC), formed row by row one window
+    at a time: per block of ``uniq`` the Z part's C̃_gᵀC̃_g ``A`` (G, q, q) and C̃_gᵀr_g ``c`` (G, q),
+    whether the block has a non-zero residual ``nz_r`` (G,) and non-zero C̃ columns ``nz_z`` (G, q);
+    over the log C̃ᵀC̃ ``gram``, C̃ᵀr ``cr``, the column sums of squares of C̃ ``ss`` and of C ``raw_sq``,
+    and rᵀr ``rr``."""
+    from .moments import block_index, dot, runs
+
+    prep, fb = wp.prep, wp.fb
+    setup = feature_setup(prep)
+    q, G = feature_count(), uniq.size
+    blocks = prep.blocks if prep.blocks is not None else np.zeros(wp.n, np.int64)
+    out = {"A": np.zeros((G, q, q)), "c": np.zeros((G, q)), "nz_r": np.zeros(G, bool), "nz_z": np.zeros((G, q), bool),
+           "gram": np.zeros((q + 2, q + 2)), "cr": np.zeros(q + 2), "ss": np.zeros(q + 2), "raw_sq": np.zeros(q + 2), "rr": 0.0}
+    for win in wp:
+        J = np.where(blind[None, :], 0.0, win.J)
+        C = check_columns(prep, win, fb, sigma, f_c, setup, sigma_column, J)
+        out["raw_sq"] += np.sum(C * C, axis=0)
+        Ct = C - tall_matmul(J, M)
+        r = win.r
+        for g, a, b in runs(block_index(blocks, win.a, win.b, uniq)):  # each move's rows of the window
+            X, rg = Ct[a:b], r[a:b]
+            P, cp = X.T @ X, X.T @ rg
+            out["A"][g] += P[:q, :q]
+            out["c"][g] += cp[:q]
+            out["gram"] += P
+            out["cr"] += cp
+            out["nz_r"][g] |= bool(np.any(rg != 0))
+            out["nz_z"][g] |= np.any(X[:, :q] != 0, axis=0)
+        out["rr"] += dot(r, r)
+    out["ss"] = np.diag(out["gram"]).copy()
+    return out
+
+
+def structure_check_moments(H: np.ndarray, JtC: np.ndarray, tilde: dict, samples: float) -> dict:
+    """:func:`structure_check` from the moments of a long log (:func:`windowed_cross`,
+    :func:`windowed_tilde`): the same statistics, the sums in another order."""
+    q = feature_count()
+    Hinv = np.linalg.pinv(H, rcond=1e-12, hermitian=True)
+    scale = np.sqrt(tilde["ss"][:q])
+    keep = scale > 1e-9 * max(scale.max(initial=0.0), 1e-300)
+    sk = scale[keep]
+    used = tilde["nz_r"] | np.any(tilde["nz_z"][:, keep], axis=1)  # blocks without used samples drop out
+    p_, G = int(keep.sum()), int(used.sum())
+    Ag = (tilde["A"][used][:, keep][:, :, keep] / np.outer(sk, sk)).reshape(G, p_, p_)
+    cg = (tilde["c"][used][:, keep] / sk).reshape(G, p_)
+    moments = (Ag, cg)
+    rr = tilde["rr"]
+    out = {"statistic": 0.0, "p_value": 1.0, "explained_fraction": 0.0, "shift_u": np.zeros(H.shape[0]), "features": 0}
+    state = np.arange(q)[keep] < STATE_FEATURES
+    p = int(state.sum())
+    if p:
+        A = Ag.sum(axis=0)[np.ix_(state, state)]
+        Ainv = np.linalg.pinv(A, rcond=1e-10, hermitian=True)
+        beta = Ainv @ cg.sum(axis=0)[state]
+        S = cg[:, state]
+        S = S[np.any(S != 0, axis=1)]
+        Gs = S.shape[0]
+        V = Ainv @ (S.T @ S) @ Ainv * (Gs / max(Gs - 1, 1))
+        W = float(beta @ np.linalg.pinv(V, rcond=1e-12, hermitian=True) @ beta)
+        d2 = max(Gs - p, 1)
+        Fstat = W * d2 / (p * max(Gs - 1, 1))
+        b = np.zeros(q)
+        b[np.flatnonzero(keep)[state]] = beta / scale[keep][state]
+        fitted2 = float(b @ tilde["gram"][:q, :q] @ b)  # ‖Z̃β‖²
+        out.update(statistic=Fstat, p_value=f_sf(Fstat, p, d2), explained_fraction=fitted2 / max(rr, 1e-300),
+                   shift_u=-Hinv @ (JtC[:, :q] @ b), features=p)
+    ho = heldout_misfit(np.zeros((0, cg.shape[1])), np.zeros(0), np.zeros(0, np.int64), moments)
+    ho["heldout_explained_fraction"] = ho["removed_N2"] / max(rr, 1e-300)
+    out.update(misfit_rms_N=math.sqrt(max(ho.pop("removed_N2"), 0.0) / max(samples, 1.0)), **ho)
+    return out
+
+
+def residual_follows_moments(tilde: dict) -> dict:
+    """:func:`residual_follows` from the moments of a long log (:func:`windowed_tilde`)."""
+    q = feature_count()
+    groups = {"prerolling": np.arange(STATE_FEATURES), "velocity": np.arange(STATE_FEATURES, q),
+              "direction": np.array([q]), "jerk": np.array([q + 1])}
+    out = {}
+    rr = max(tilde["rr"], 1e-300)
+    for name, idx in groups.items():
+        scale = np.sqrt(tilde["ss"][idx])
+        keep = scale > 1e-9 * max(float(np.sqrt(tilde["raw_sq"][idx]).max(initial=0.0)), 1e-300)
+        if not keep.any():
+            out[name] = 0.0
+            continue
+        ik, sk = idx[keep], scale[keep]
+        A = tilde["gram"][np.ix_(ik, ik)] / np.outer(sk, sk)
+        c = tilde["cr"][ik] / sk
+        beta = np.linalg.pinv(A, rcond=1e-12, hermitian=True) @ c
+        out[name] = float(beta @ A @ beta) / rr
+    return out
