@@ -787,6 +787,10 @@ def sliding_level_reason(check: dict) -> str:
             f"has one level: a static level above the sliding one (Stribeck, LuGre)?)")
 
 
+#: the reversal-stiffness leans that name a reversal law (Dahl's λ = 0 … Masing's rule λ = 1, with a margin)
+LAMBDA_PHYSICAL = (-1.0, 2.0)
+
+
 def shape_test_reason(test: dict) -> str:
     """The one-line reason σ and F_C are not identified when :func:`shape_test` refuses: the
     direction whose lean is the most material named as the effect it suggests."""
@@ -808,6 +812,11 @@ def shape_test_reason(test: dict) -> str:
     est = test["estimate"][k]
     what = (hint[d].format(est, "faster" if est > 0 else "slower") if d == "shape_exponent" else
             hint[d].format(test["sigma1_Ns_per_m"]) if d == "presliding_damping" else hint[d].format(est))
+    if d == "reversal_stiffness" and not LAMBDA_PHYSICAL[0] <= est <= LAMBDA_PHYSICAL[1]:
+        # a lean far outside any reversal law (an EMPS log: lambda -17) is a misfit of another kind that this
+        # direction happens to pick up, not Masing's rule
+        what = (f"the stiffness-after-a-reversal direction, lambda {est:+.2g}, far outside any reversal law (Dahl's 0, "
+                "Masing's rule 1): a misfit of another kind that this direction picks up")
     return (f"model does not explain the log (simulation-error shape test: the windows' residual leans towards {what}; "
             f"score statistic {test['LM']:.3g} against chi2({test['dof']}) under the noise floor, p = {test['p_value']:.2g} < {test['alpha']:g})")
 

@@ -281,3 +281,17 @@ def test_shape_test_refuses_where_it_could_not_see_a_material_lean():
     why = shape_test_reason(loud)
     assert "not certified" in why and "cannot exclude" in why and "\n" not in why, why
     assert {"shape_exponent": "shape exponent", "presliding_damping": "damping", "reversal_stiffness": "after a reversal"}[loud["directions"][k]] in why
+
+
+def test_shape_test_reason_names_masings_rule_only_for_a_physical_reversal_lean():
+    """A lean along the reversal-stiffness direction names Masing's rule where its estimate lies
+    near a reversal law (λ 0 … 1) and says what it is where it lies far outside (an EMPS log: λ −17)."""
+    from identification.simfit import shape_test_reason
+
+    base = {"verdict": "model does not explain the log", "resolved": True, "directions": ["shape_exponent", "presliding_damping",
+            "reversal_stiffness"], "lean_over_material": [0.1, 0.2, 3.0], "sigma1_Ns_per_m": 1.0, "LM": 50.0, "dof": 3,
+            "p_value": 1e-9, "alpha": 0.001}
+    near = shape_test_reason({**base, "estimate": [0.0, 0.0, 0.9]})
+    far = shape_test_reason({**base, "estimate": [0.0, 0.0, -17.0]})
+    assert "Masing's rule of a Maxwell-slip law at 1" in near and "+0.9" in near, near
+    assert "far outside any reversal law" in far and "-17" in far and "Masing's rule of a" not in far, far
