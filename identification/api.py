@@ -763,7 +763,10 @@ def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
              "certified": None if CERTIFY_SIMULATION_ERROR else
              ("simulation-error fits are not certified (identification.api.CERTIFY_SIMULATION_ERROR): its values are reported, "
               "not certified")}
-    sim["gates"] = {k: v is None for k, v in gates.items()}
+    # a model check that did not run (the shape test on a fit outside the physical range, a sliding level with no
+    # F_C fitted) is recorded as skipped, not as passed
+    sim["gates"] = {k: "skipped" if k in ("fit_check", "shape_test", "sliding_level") and not sim.get(k) else v is None
+                    for k, v in gates.items()}
     failed, why = next(((k, v) for k, v in gates.items() if v is not None), (None, None))
     if why:  # the friction values of a fit that contradicts what the log resolves are not a nominal model
         _refuse_friction(entry, why, failed)

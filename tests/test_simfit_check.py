@@ -295,3 +295,19 @@ def test_shape_test_reason_names_masings_rule_only_for_a_physical_reversal_lean(
     far = shape_test_reason({**base, "estimate": [0.0, 0.0, -17.0]})
     assert "Masing's rule of a Maxwell-slip law at 1" in near and "+0.9" in near, near
     assert "far outside any reversal law" in far and "-17" in far and "Masing's rule of a" not in far, far
+
+
+def test_a_model_check_that_did_not_run_is_a_skipped_gate_not_a_passed_one():
+    """identification.api._adopt_simulation: the shape test is not computed on a fit outside the
+    physical range (simfit.fit_simulation); its gate reads "skipped", the ones that ran True/False."""
+    from identification.api import _adopt_simulation
+
+    par = {n: {"value": v, "unit": "-", "identified": True, "ci95": [0.9 * v, 1.1 * v]}
+           for n, v in (("sigma", 8e6), ("f_c", 0.62), ("mass", 1.8), ("viscous", 1.0), ("force_offset", 0.01))}
+    entry = {"parameters": {n: dict(e) for n, e in par.items()}}
+    sim = {"parameters": {n: dict(e) for n, e in par.items()}, "fit": {"converged": True}, "fit_check": {"passed": True},
+           "shape_test": None, "sliding_level": {"passed": True}}
+    rate = {"prerolling_resonance_hz": 474.0, "derivative_cutoff_hz": 150.0, "sample_rate_hz": 1000.0}
+    _adopt_simulation(entry, sim, rate)
+    assert sim["gates"]["shape_test"] == "skipped", sim["gates"]
+    assert sim["gates"]["fit_check"] is True and sim["gates"]["sliding_level"] is True and sim["gates"]["converged"] is True, sim["gates"]
