@@ -726,6 +726,30 @@ def _identify_coverage_methods(d):
                    for k in d["param_order"]] for m in methods]  # a method run on no log of a setting: null
     return table(["method, coverage over all settings (min over settings)", "σ", "F_C", "m", "b"], rows)
 
+
+@block("identify_coverage_rerun", "identify_coverage_rerun.json", "identify_coverage.json",
+       command="python benchmarks/identify_coverage.py --seeds 20 --settings 0,1,2,3,4 (resp. 5,6,7,8) --out ..., "
+               "two processes stopped at a deadline, the settings they finished merged")
+def _identify_coverage_rerun(d, ref):
+    """The coverage rerun on a later commit, setting by setting against the table's run."""
+    old = {st["setting"]: st for st in ref["settings"]}
+    same_cov = same_drive = 0
+    err = width = 0.0
+    for st in d["settings"]:
+        o = old[st["setting"]]
+        same_cov += st["coverage"] == o["coverage"] and st["sigma_not_identified"] == o["sigma_not_identified"]
+        same_drive += st["drive_cutoff_hz"] == o["drive_cutoff_hz"]
+        err = max([err] + [abs(st[k][p] - o[k][p]) / (abs(o[k][p]) or 1.0) for k in ("mean_error", "sd_error") for p in o[k]])
+        width = max([width] + [abs(st["mean_half_width"][m][p] / o["mean_half_width"][m][p] - 1)
+                               for m in o["mean_half_width"] if o["mean_half_width"][m] for p in o["mean_half_width"][m]])
+    n = len(d["settings"])
+    return (f"Rerun on the code of commit {d['code_commit']} (rows {', '.join(str(i + 1) for i in d['settings_rerun'])} of the table above, "
+            f"{sum(st['logs'] for st in d['settings'])} logs): every method's coverage of σ, F_C, m and b and "
+            f"\"σ not identified\" equal to the table's in {same_cov} of {n} settings, the drive cutoffs chosen in {same_drive} of {n}; "
+            f"the errors' mean and sd differ from the table's by at most {err:.0e} of themselves, the intervals' mean half-widths "
+            f"by at most {width:.0e}. "
+            + (f"Not rerun (out of time on the shared machine): rows {', '.join(str(i + 1) for i in d['settings_not_rerun'])}." if d["settings_not_rerun"] else ""))
+
 @block("paper_section5", "paper_section5.json", command="python benchmarks/paper_section5.py")
 def _paper_section5(d):
     tols = d["tolerances_nm"]
