@@ -37,7 +37,7 @@ from typing import Any, Callable
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 BLOCK_RE = re.compile(r"^<!-- render:(?P<name>[\w.-]+) -->\n(?P<body>.*?)^<!-- /render:(?P=name) -->$", re.S | re.M)
-FOOTER_DATE_RE = re.compile(r"\((\d{4}-\d{2}-\d{2}|date unknown),")
+FOOTER_DATE_RE = re.compile(r"\((\d{4}-\d{2}-\d{2}(?: / \d{4}-\d{2}-\d{2})*|date unknown),")
 MINUS = "\u2212"
 
 
