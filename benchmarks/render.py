@@ -1554,8 +1554,12 @@ def _identify_fit_check_dahl(d, r8, r14):
 
 
 @block("identify_fit_check_effects", "identify_fit_check_effects_at_1pct.json", "identify_fit_check_effects.json",
-       command="python benchmarks/identify_fit_check.py --part effects --seeds 1, then --rescore")
-def _identify_fit_check_effects(d, run):
+       "identify_fit_check_effects_lugre_flat.json",
+       command="python benchmarks/identify_fit_check.py --part effects --seeds 1, then --rescore; the LuGre row without a "
+               "Stribeck fall: --part effects --seeds 1 --effects-match 'no Stribeck' --out ...")
+def _identify_fit_check_effects(d, run, flat):
+    at = next(i for i, g in enumerate(d["groups"]) if g["group"] == "LuGre") + 1  # the later truth next to LuGre's
+    d = {**d, "groups": d["groups"][:at] + flat["groups"] + d["groups"][at:]}
     grp = {g["group"]: g["logs"] for g in d["groups"]}
 
     def pick(prefix: str) -> list[dict]:
@@ -1569,7 +1573,8 @@ def _identify_fit_check_effects(d, run):
     bad = [x for x in wrong if x["usable"] and not (abs(x["sigma_error"]) <= 0.01 and abs(x["f_c_error"]) <= 0.005)]
     return (_fit_check_table(d)
             + f"\n\nVerdicts at {100 * d['threshold_rel_f_c']:g} % of F_C, rescored from the run at "
-              f"{100 * run['threshold_rel_f_c']:g} % ({run['total_seconds']:.0f} s incl. simulating). Lowest lower bound "
+              f"{100 * run['threshold_rel_f_c']:g} % ({run['total_seconds']:.0f} s incl. simulating; the LuGre row without a "
+              f"Stribeck fall run later at {100 * flat['threshold_rel_f_c']:g} %, {flat['total_seconds']:.0f} s). Lowest lower bound "
               f"of a 10 % Coulomb asymmetry {lb(pick('asymmetric Coulomb, F_C- = 1.1')):.2f} %, of a 10 % Stribeck level "
               f"{lb(s11):.2f} %. Asymmetric levels: F_C within {max(100 * abs(x['f_c_error']) for x in asym):.2f} %. "
               f"Stribeck levels: F_C {_rng([100 * x['f_c_error'] for x in s11], signed=True)} (F_S/F_C 1.1) / "
