@@ -37,7 +37,7 @@ from typing import Any, Callable
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 BLOCK_RE = re.compile(r"^<!-- render:(?P<name>[\w.-]+) -->\n(?P<body>.*?)^<!-- /render:(?P=name) -->$", re.S | re.M)
-FOOTER_DATE_RE = re.compile(r"\((\d{4}-\d{2}-\d{2}|date unknown),")
+FOOTER_DATE_RE = re.compile(r"\((\d{4}-\d{2}-\d{2}(?: / \d{4}-\d{2}-\d{2})*|date unknown),")
 MINUS = "\u2212"
 
 
@@ -726,6 +726,30 @@ def _identify_coverage_methods(d):
     rows = [[m] + [f"{100 * min(st['coverage'][m][k] for st in d['settings'] if st['coverage'][m]):.0f}%"
                    for k in d["param_order"]] for m in methods]  # a method run on no log of a setting: null
     return table(["method, coverage over all settings (min over settings)", "σ", "F_C", "m", "b"], rows)
+
+
+@block("identify_coverage_rerun", "identify_coverage_rerun.json", "identify_coverage.json",
+       command="python benchmarks/identify_coverage.py --seeds 20 --settings 0,1,2,3,4 (resp. 5,6,7,8) --out ..., "
+               "two processes stopped at a deadline, the settings they finished merged")
+def _identify_coverage_rerun(d, ref):
+    """The coverage rerun on a later commit, setting by setting against the table's run."""
+    old = {st["setting"]: st for st in ref["settings"]}
+    same_cov = same_drive = 0
+    err = width = 0.0
+    for st in d["settings"]:
+        o = old[st["setting"]]
+        same_cov += st["coverage"] == o["coverage"] and st["sigma_not_identified"] == o["sigma_not_identified"]
+        same_drive += st["drive_cutoff_hz"] == o["drive_cutoff_hz"]
+        err = max([err] + [abs(st[k][p] - o[k][p]) / (abs(o[k][p]) or 1.0) for k in ("mean_error", "sd_error") for p in o[k]])
+        width = max([width] + [abs(st["mean_half_width"][m][p] / o["mean_half_width"][m][p] - 1)
+                               for m in o["mean_half_width"] if o["mean_half_width"][m] for p in o["mean_half_width"][m]])
+    n = len(d["settings"])
+    return (f"Rerun on the code of commit {d['code_commit']} (rows {', '.join(str(i + 1) for i in d['settings_rerun'])} of the table above, "
+            f"{sum(st['logs'] for st in d['settings'])} logs): every method's coverage of σ, F_C, m and b and "
+            f"\"σ not identified\" equal to the table's in {same_cov} of {n} settings, the drive cutoffs chosen in {same_drive} of {n}; "
+            f"the errors' mean and sd differ from the table's by at most {err:.0e} of themselves, the intervals' mean half-widths "
+            f"by at most {width:.0e}. "
+            + (f"Not rerun (out of time on the shared machine): rows {', '.join(str(i + 1) for i in d['settings_not_rerun'])}." if d["settings_not_rerun"] else ""))
 
 @block("paper_section5", "paper_section5.json", command="python benchmarks/paper_section5.py")
 def _paper_section5(d):
@@ -1558,8 +1582,12 @@ def _identify_fit_check_dahl(d, r8, r14):
 
 
 @block("identify_fit_check_effects", "identify_fit_check_effects_at_1pct.json", "identify_fit_check_effects.json",
-       command="python benchmarks/identify_fit_check.py --part effects --seeds 1, then --rescore")
-def _identify_fit_check_effects(d, run):
+       "identify_fit_check_effects_lugre_flat.json",
+       command="python benchmarks/identify_fit_check.py --part effects --seeds 1, then --rescore; the LuGre row without a "
+               "Stribeck fall: --part effects --seeds 1 --effects-match 'no Stribeck' --out ...")
+def _identify_fit_check_effects(d, run, flat):
+    at = next(i for i, g in enumerate(d["groups"]) if g["group"] == "LuGre") + 1  # the later truth next to LuGre's
+    d = {**d, "groups": d["groups"][:at] + flat["groups"] + d["groups"][at:]}
     grp = {g["group"]: g["logs"] for g in d["groups"]}
 
     def pick(prefix: str) -> list[dict]:
@@ -1573,7 +1601,8 @@ def _identify_fit_check_effects(d, run):
     bad = [x for x in wrong if x["usable"] and not (abs(x["sigma_error"]) <= 0.01 and abs(x["f_c_error"]) <= 0.005)]
     return (_fit_check_table(d)
             + f"\n\nVerdicts at {100 * d['threshold_rel_f_c']:g} % of F_C, rescored from the run at "
-              f"{100 * run['threshold_rel_f_c']:g} % ({run['total_seconds']:.0f} s incl. simulating). Lowest lower bound "
+              f"{100 * run['threshold_rel_f_c']:g} % ({run['total_seconds']:.0f} s incl. simulating; the LuGre row without a "
+              f"Stribeck fall run later at {100 * flat['threshold_rel_f_c']:g} %, {flat['total_seconds']:.0f} s). Lowest lower bound "
               f"of a 10 % Coulomb asymmetry {lb(pick('asymmetric Coulomb, F_C- = 1.1')):.2f} %, of a 10 % Stribeck level "
               f"{lb(s11):.2f} %. Asymmetric levels: F_C within {max(100 * abs(x['f_c_error']) for x in asym):.2f} %. "
               f"Stribeck levels: F_C {_rng([100 * x['f_c_error'] for x in s11], signed=True)} (F_S/F_C 1.1) / "
