@@ -107,10 +107,6 @@ def main(argv=None) -> int:
         for i, (prep, r, ra, rl) in enumerate(zip(preps, main_r, alt_r, low_r)):
             # one linearisation per log serves every method (the costly part: a compiled Jacobian)
             lin = linearise(prep, np.asarray(r.params), opts.fit_mask())
-            # r_of_delta makes its device copy of the log at its first call (since ba22d9e): made here,
-            # eagerly, or the bootstrap's jit caches a tracer there, which the next bootstrap on this lin
-            # (the "+approx" suffixes) finds leaked (UnexpectedTracerError)
-            lin["r_of_delta"](np.zeros(len(lin["idx"])))
             blocks = prep.blocks if prep.blocks is not None else np.zeros(lin["r"].size, np.int64)
             flagged += not analyse(prep, r, opts, interval="jackknife", p_alt=ra.params, lin=lin)["parameters"]["sigma"]["identified"]
             for m in METHODS:

@@ -151,7 +151,7 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
     ``traj`` is the host-side trajectory: the compiled passes take it as an argument (copied to the
     device for the call and dropped after it), so no device copy of the log (~7 arrays of n) is
     held through the checks; ``r_of_delta`` (traced inside the bootstrap's program, where the log
-    must be a device array, not a constant) makes its device copy at its first call."""
+    must be a device array, not a constant) makes its device copy at its first call, outside any trace."""
     from .moments import WINDOW
 
     window = WINDOW if window is None else int(window)
@@ -167,8 +167,9 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
 
     def r_of_delta(delta, tr=None):
         if tr is None:
-            if not device:
-                device.append(_np_traj(prep))
+            if not device:  # concrete even where the first call is traced (bootstrap_deltas' jit): a traced copy cached here
+                with jax.ensure_compile_time_eval():  # would leak into every later program (UnexpectedTracerError)
+                    device.append(_np_traj(prep))
             tr = device[0]
         pv = p_of(delta)
         return residual_fn(ModelParams(*(pv[i] for i in range(5))), tr)

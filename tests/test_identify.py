@@ -766,3 +766,20 @@ def test_levenberg_marquardt_on_a_toy_problem_and_a_start_that_is_not_finite():
     assert bool(st.done[0]) and int(st.it[0]) < 30
     np.testing.assert_allclose(np.asarray(st.theta[0]), ref.x, rtol=1e-7)  # lm_tol: ~1e-5 standard errors here
     assert not bool(st.done[1]) and int(st.it[1]) == 0
+
+
+def test_bootstrap_twice_on_one_linearisation():
+    """``linearise``'s r_of_delta makes its device copy of the log at its first call, which the
+    bootstrap makes inside its jit: a second bootstrap on the same linearisation (the coverage
+    benchmark's +approx variants) raised UnexpectedTracerError when a traced copy was cached.  The
+    two runs are the same replicates (same seed), and finite."""
+    from identification.report import bootstrap_deltas, linearise
+
+    prep = _tiny_prep()
+    p = np.array([2e5, 0.5, 2.0, 0.0, 0.0])
+    lin = linearise(prep, p, np.array([True, True, True, False, False]))
+    blocks = np.arange(prep.traj.weight.size) // 200
+    a = bootstrap_deltas(lin, blocks, n_rep=4, seed=1, iterations=1)
+    b = bootstrap_deltas(lin, blocks, n_rep=4, seed=1, iterations=1)
+    assert a.shape == (4, 3) and np.all(np.isfinite(a))
+    np.testing.assert_array_equal(a, b)
