@@ -1105,8 +1105,8 @@ def _identify_fleet_scaling(d):
 
 
 @block("identify_fleet_100x1m", "identify_fleet_100x1m.json",
-       command="python benchmarks/identify_fleet.py --part scaling --logs 56 --samples 1000000 --counts 20 --parallel-logs 56 "
-               "--processes 2 --logs-per-process 20 --simulator logsim --log-dir /tmp/fleet24_logs "
+       command="python benchmarks/identify_fleet.py --part scaling --logs 100 --samples 1000000 --counts 20 --parallel-logs 100 "
+               "--processes 2 --logs-per-process 20 --simulator logsim --log-dir LOGS "
                "--out benchmarks/results/identify_fleet_100x1m.json")
 def _identify_fleet_100x1m(d):
     rows = []
@@ -1116,7 +1116,7 @@ def _identify_fleet_100x1m(d):
                      f"{r['wall_per_log_s']:.1f} s", f"{r['cpu_s'] / r['logs']:.1f} s", f"**{r['peak_rss_mb']:.0f} MB**",
                      f"{ld['mean']:.1f} ({ld['min']:.1f}–{ld['max']:.1f})" if ld else "–"])
     out = (f"Logs of {d['samples_per_log']:,} samples each (`niasa log`'s simulator), whole processes, peak RSS by `/usr/bin/time %M` "
-           "(the largest process: with workers, the largest worker); a 2-core host shared with three other jobs, its 1-minute "
+           "(the largest process: with workers, the largest worker); a 2-core host shared with other jobs, its 1-minute "
            "load average sampled every 15 s:\n\n"
            + table(["run", "processes", "wall", "wall per log", "CPU per log", "peak RSS (largest process)", "load (mean, range)"], rows))
     for r in d["rows"]:
@@ -1137,9 +1137,12 @@ def _identify_fleet_100x1m(d):
         top = max(r["peak_rss_mb"] for r in d["rows"] if "--fleet" in r["run"])
         out += (f"\n\nTargets (issue 24: 100 logs on 2 cores in under 20 min, peak RSS ≤ 600 MB): the largest process of the fleet "
                 f"runs {top:.0f} MB; {par['logs']} logs in {par['wall_s'] / 60:.1f} min on this shared host, which gave the run "
-                f"{par['cpu_s'] / par['wall_s']:.2f} of its 2 cores on average (mean load {par['load_1min']['mean']:.1f}). "
-                f"Estimated, not measured: at its {cpu:.1f} CPU seconds per log (worker start-ups included), 100 logs on 2 free "
-                f"cores take {100 * cpu / 2 / 60:.0f} min.")
+                f"{par['cpu_s'] / par['wall_s']:.2f} of its 2 cores on average (mean load {par['load_1min']['mean']:.1f}). ")
+        if par["logs"] >= 100:
+            out += f"Both measured on the 100 logs: {'met' if par['wall_s'] < 1200 and top <= 600 else 'not met'} on this host."
+        else:
+            out += (f"Estimated, not measured: at its {cpu:.1f} CPU seconds per log (worker start-ups included), 100 logs on 2 free "
+                    f"cores take {100 * cpu / 2 / 60:.0f} min.")
     if not d.get("complete", True):
         out += "\n\n(The run was stopped before its last step: the rows above are what it measured.)"
     return out
