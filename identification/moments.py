@@ -31,9 +31,9 @@ import numpy as np
 from niasa_jax.models.friction import Dahl
 from niasa_jax.models.friction.dahl import DahlState
 
+from .fit import LOG_PARAMS  # fitted in log p
 from .inverse_dynamics import PARAM_NAMES, Prepared, smooth_average, windows
 
-LOG_PARAMS = ("sigma", "f_c", "mass")  # fitted in log p (identification.report)
 
 
 def p_at(delta, p_hat, du, idx: tuple[int, ...]):

@@ -38,7 +38,7 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
-from .fit import FitOptions, FitResult, reversal_starts, physical
+from .fit import LOG_PARAMS, FitOptions, FitResult, reversal_starts, physical
 from .intervals import (INTERVAL_METHODS, Z975, distinct_used, autocorrelation_factor, autocorrelation_factor_blocked, bootstrap_weights,
                         gauss_newton_cov, gauss_newton_cov_moments, jackknife_cov, jackknife_cov_moments, sandwich_cov,
                         sandwich_cov_moments, t_quantile_975)
@@ -57,7 +57,6 @@ MIN_PREROLLING_REVERSALS = 10
 TRANSITION_WIDTHS = 3.0  # pre-rolling transition: displacement up to this many F_C/σ
 MIN_TRANSITION_SAMPLES = 5
 F_C_ABOVE_FORCE = 2.0  # F_C beyond this × the largest logged force: no sliding bounds it
-LOG_PARAMS = ("sigma", "f_c", "mass")
 JSON_NAMES = {"sigma": "sigma", "f_c": "f_c", "mass": "mass", "viscous": "viscous", "offset": "force_offset"}
 
 
