@@ -730,7 +730,7 @@ def _identify_coverage_methods(d):
 
 @block("identify_coverage_rerun", "identify_coverage_rerun.json", "identify_coverage.json",
        command="python benchmarks/identify_coverage.py --seeds 20 --settings 0,1,2,3,4 (resp. 5,6,7,8) --out ..., "
-               "two processes stopped at a deadline, the settings they finished merged")
+               "two processes stopped at a deadline; the rest, --settings 3,4 (resp. 7,8), in two more; the settings merged")
 def _identify_coverage_rerun(d, ref):
     """The coverage rerun on a later commit, setting by setting against the table's run."""
     old = {st["setting"]: st for st in ref["settings"]}
