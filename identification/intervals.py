@@ -182,17 +182,7 @@ def jackknife_cov(J: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> tuple[np.
     widens the interval more than in the plain sandwich, which is anti-conservative with few
     clusters."""
     _, inv = np.unique(blocks, return_inverse=True)
-    G0 = inv.max() + 1
-    k = J.shape[1]
-    Hg = _block_gram(inv, J)
-    S = _block_scores(inv, J, r)
-    keep = np.any(S != 0, axis=1)
-    Hg, S = Hg[keep], S[keep]
-    H = Hg.sum(axis=0)
-    G = S.shape[0]
-    d = np.stack([np.linalg.lstsq(H - Hg[g], S[g], rcond=1e-12)[0] for g in range(G)]) if G else np.zeros((0, k))
-    d = d - d.mean(axis=0)
-    return (G - 1) / max(G, 1) * d.T @ d, max(G - 1, 1)
+    return jackknife_cov_moments(_block_gram(inv, J), _block_scores(inv, J, r))
 
 
 def sandwich_cov_moments(H: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, int]:
