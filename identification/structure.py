@@ -234,6 +234,23 @@ def heldout_misfit(Zt: np.ndarray, r: np.ndarray, blocks: np.ndarray, moments=No
             "moves_improved": int(np.sum(d > 0)), "moves": int(d.size)}
 
 
+def _state_wald(Ag: np.ndarray, cg: np.ndarray, state: np.ndarray) -> tuple[np.ndarray, float, int]:
+    """The in-sample test on the pre-rolling columns ``state`` from the blocks' moments of the
+    partialled features (Z̃_gᵀZ̃_g ``Ag`` (G, q, q), Z̃_gᵀr_g ``cg`` (G, q)): their coefficients β, the
+    cluster-robust Wald statistic as an F (moves as clusters) and its second degrees of freedom."""
+    p = int(state.sum())
+    A = Ag.sum(axis=0)[np.ix_(state, state)]  # Z̃ᵀZ̃ and Z̃ᵀr are the blocks' sums
+    Ainv = np.linalg.pinv(A, rcond=1e-10, hermitian=True)
+    beta = Ainv @ cg.sum(axis=0)[state]
+    S = cg[:, state]
+    S = S[np.any(S != 0, axis=1)]
+    G = S.shape[0]
+    V = Ainv @ (S.T @ S) @ Ainv * (G / max(G - 1, 1))
+    W = float(beta @ np.linalg.pinv(V, rcond=1e-12, hermitian=True) @ beta)
+    d2 = max(G - p, 1)
+    return beta, W * d2 / (p * max(G - 1, 1)), d2
+
+
 def structure_check(J: np.ndarray, r: np.ndarray, blocks: np.ndarray, Z: np.ndarray, samples: float) -> dict:
     """The residual-structure check (module docstring) of residuals ``r`` (used samples: ``samples``)
     against the features ``Z`` (:func:`features`) beyond the fitted tangent space ``J``.
@@ -250,16 +267,7 @@ def structure_check(J: np.ndarray, r: np.ndarray, blocks: np.ndarray, Z: np.ndar
     state = np.arange(Z.shape[1])[keep] < STATE_FEATURES  # the kept pre-rolling columns
     p = int(state.sum())
     if p:
-        A = moments[0].sum(axis=0)[np.ix_(state, state)]  # Z̃ᵀZ̃ and Z̃ᵀr are the blocks' sums
-        Ainv = np.linalg.pinv(A, rcond=1e-10, hermitian=True)
-        beta = Ainv @ moments[1].sum(axis=0)[state]
-        S = moments[1][:, state]
-        S = S[np.any(S != 0, axis=1)]
-        G = S.shape[0]
-        V = Ainv @ (S.T @ S) @ Ainv * (G / max(G - 1, 1))
-        W = float(beta @ np.linalg.pinv(V, rcond=1e-12, hermitian=True) @ beta)
-        d2 = max(G - p, 1)
-        Fstat = W * d2 / (p * max(G - 1, 1))
+        beta, Fstat, d2 = _state_wald(moments[0], moments[1], state)
         b = np.zeros(Z.shape[1])  # β on the scaled kept state columns, as coefficients of Z's own columns
         b[np.flatnonzero(keep)[state]] = beta / scale[keep][state]
         fitted2 = sum(float(np.sum((Z[rows] @ b - J[rows] @ (M @ b)) ** 2)) for rows in parts)  # ‖Z̃β‖², block by block
@@ -673,16 +681,7 @@ def structure_check_moments(H: np.ndarray, JtC: np.ndarray, tilde: dict, samples
     state = np.arange(q)[keep] < STATE_FEATURES
     p = int(state.sum())
     if p:
-        A = Ag.sum(axis=0)[np.ix_(state, state)]
-        Ainv = np.linalg.pinv(A, rcond=1e-10, hermitian=True)
-        beta = Ainv @ cg.sum(axis=0)[state]
-        S = cg[:, state]
-        S = S[np.any(S != 0, axis=1)]
-        Gs = S.shape[0]
-        V = Ainv @ (S.T @ S) @ Ainv * (Gs / max(Gs - 1, 1))
-        W = float(beta @ np.linalg.pinv(V, rcond=1e-12, hermitian=True) @ beta)
-        d2 = max(Gs - p, 1)
-        Fstat = W * d2 / (p * max(Gs - 1, 1))
+        beta, Fstat, d2 = _state_wald(Ag, cg, state)
         b = np.zeros(q)
         b[np.flatnonzero(keep)[state]] = beta / scale[keep][state]
         fitted2 = float(b @ tilde["gram"][:q, :q] @ b)  # ‖Z̃β‖²
