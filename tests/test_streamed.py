@@ -160,3 +160,25 @@ def test_blocked_play_operator_equals_the_one_scan(monkeypatch):
         y = min(max(y, xk - 3e-9), xk + 3e-9)
         ref[k] = y
     np.testing.assert_allclose(whole, ref, rtol=0, atol=1e-15)
+
+
+@pytest.mark.slow  # ~10 s: EMPS's fit and both linearisations
+def test_windowed_checks_equal_the_whole_array_checks_on_the_real_emps_log():
+    """The same comparison on a log no code of the project made: EMPS (data/emps.mcap, a real 1 kHz
+    stage, 24,841 samples) linearised in windows of 4096 (7 windows) against the whole array."""
+    from identification.api import prepare_log
+    from identification.fit import FitOptions, fit_logs
+    from identification.mcap.read import load_log
+    from identification.report import analyse, linearise
+
+    prep = prepare_log(load_log(ROOT / "data" / "emps.mcap"))
+    opts = FitOptions(starts=1)
+    res = fit_logs([prep], opts)[0]
+    p = np.asarray(res.params)
+    whole = linearise(prep, p, opts.fit_mask())
+    windowed = linearise(prep, p, opts.fit_mask(), window=4096)
+    assert windowed["J"] is None
+    np.testing.assert_allclose(windowed["r"], whole["r"], rtol=0, atol=1e-12 * np.max(np.abs(whole["r"])))
+    probes = [p * 1.001, p * 0.999]
+    diffs = _compare(analyse(prep, res, opts, p_alt=probes, lin=whole), analyse(prep, res, opts, p_alt=probes, lin=windowed))
+    assert not diffs, diffs[:8]
