@@ -164,6 +164,7 @@ def score(path: str, spec: L.LogSpec) -> dict:
             "refused_by_shape_test": bool(doc.get("method") == "simulation_error" and (doc["simulation_error"].get("shape_test") or {}).get("passed") is False),
             "usable_if_certified": _usable_if_certified(doc),
             "model_error": "model_error" in ps["sigma"].get("failed_checks", []),
+            "shift_tests": (ps["sigma"].get("model_error") or {}).get("shift_tests"),  # identification.structure.shift_tests
             "usable": doc["nominal"]["usable"], "reason": doc["nominal"]["reason"],
             "relative_error": doc["fit"]["relative_error"]}
 

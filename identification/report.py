@@ -46,7 +46,7 @@ from .mcap import count_reversals
 from .moments import p_at as _p_at
 from .moments import windowed_sum_of_squares
 from .inverse_dynamics import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
-from .structure import (add_follows, features, fit_check, fit_check_reason, residual_follows, residual_follows_moments, structure_check,
+from .structure import (add_follows, features, fit_check, fit_check_reason, inertia_feature, residual_follows, residual_follows_moments, structure_check,
                         structure_check_moments, verdict, windowed_cross, windowed_tilde)
 from .structure import summary as model_error_summary
 
@@ -379,8 +379,9 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
                         {"prerolling": 0.0, "velocity": 0.0, "direction": 0.0, "jerk": 0.0})
     elif model_check and k and mask[0] and mask[1]:
         Z = features(prep, float(p[0]), float(p[1])) if physical(p) else None
-        if Z is not None and _all_finite(Z):
-            check = structure_check(J, r, blocks, Z, N)
+        inertia = inertia_feature(prep, float(p[0]), float(p[1])) if Z is not None else None
+        if Z is not None and _all_finite(Z) and _all_finite(inertia):
+            check = structure_check(J, r, blocks, Z, N, inertia=inertia)
             diag["model_check"] = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in check.items()}
             Z = None  # (memory: 13 columns of the log) residual_follows forms it again if the fit check fails
         else:  # sigma or F_C at 0 or beyond floating point: no pre-rolling state to test against (they are not identified)

@@ -61,6 +61,19 @@ VELOCITY_KNOTS = 4
 MISFIT_FRACTION = 0.5
 SIGMA_SHIFT_REL = 0.01
 MISFIT_FORCE_REL = 0.01
+#: the shift verdict (module docstring): each of its two column groups refuses when the jackknife
+#: t-test of σ's implied shift has a two-sided p-value below this (0.5 %: 1 % for the pair,
+#: Bonferroni) and the shift exceeds ``SIGMA_SHIFT_REL`` (the accuracy target); chosen by
+#: measurement (``benchmarks/identify_fit_check.py``)
+SHIFT_ALPHA = 0.005
+#: the shift verdict's column groups, as indices of :func:`shift_columns` (the features and the
+#: pre-rolling inertia column after them), with what a shift along each points to
+SHIFT_GROUPS = {
+    "damping": ((STATE_FEATURES,), "the bristle damping x'*y: a pre-sliding damping (LuGre sigma_1) or a compliant transmission?"),
+    "prerolling_inertia": (tuple(range(STATE_FEATURES)) + (STATE_FEATURES + 1 + VELOCITY_KNOTS,),
+                           "the pre-rolling curve and a pre-rolling inertia x''*y: a compliant transmission "
+                           "(the encoder on the motor)?"),
+}
 
 
 @jax.jit
@@ -141,6 +154,37 @@ def feature_rows(prep, a: int, b: int, fr: np.ndarray, fb: np.ndarray, sigma: fl
         lv = np.log(np.maximum(np.abs(v), 1e-300))
         for j in range(VELOCITY_KNOTS):
             Zb[:, k.size + 1 + j] = np.sign(v) * f_c * sliding * _hat(lv, lk, j) * w
+
+
+def inertia_scale(prep) -> float:
+    """The largest |acceleration| of the log (the scale of :func:`inertia_rows`' column)."""
+    return max(float(np.max(np.abs(np.asarray(prep.traj.acceleration, np.float64)), initial=0.0)), 1e-300)
+
+
+def inertia_rows(prep, a: int, b: int, fr: np.ndarray, f_c: float, amax: float) -> np.ndarray:
+    r"""Rows ``a:b`` of the pre-rolling inertia column $\ddot x\,y$ (scaled by $F_C/\max|\ddot x|$; zero
+    where the sample has no weight), from the Dahl force at those samples ``fr``: a mass that
+    the force sees in pre-rolling but not in sliding.  A compliant transmission with the encoder
+    on the motor puts one there: the spring's extension $\delta = (F + m_L\ddot x_L)/k$ makes the
+    load's inertia $-m_L\ddot\delta \approx -(m_L/k)\,\partial F/\partial x\,\ddot x$, and $\partial F/\partial x
+    = \sigma y$ on a Dahl branch."""
+    tr = prep.traj
+    s = np.sign(np.asarray(tr.disp[a:b]))
+    y = np.clip(1.0 - s * fr / f_c, 0.0, 2.0)
+    return np.asarray(tr.acceleration[a:b], np.float64) * y * f_c / amax * np.asarray(tr.weight[a:b])
+
+
+def inertia_feature(prep, sigma: float, f_c: float) -> np.ndarray:
+    """:func:`inertia_rows` over the whole log (n,)."""
+    tr = prep.traj
+    fr, _ = _dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jax.device_put(np.asarray(tr.branch_dx)),
+                                   jax.device_put(np.asarray(tr.branch)), jax.device_put(np.asarray(tr.disp)))
+    return inertia_rows(prep, 0, int(tr.weight.shape[0]), np.asarray(fr), f_c, inertia_scale(prep))
+
+
+def shift_columns() -> int:
+    """Columns of the shift verdict: :func:`features` and the pre-rolling inertia column after them."""
+    return feature_count() + 1
 
 
 def _hat(x: np.ndarray, knots: np.ndarray, j: int) -> np.ndarray:
@@ -251,14 +295,60 @@ def _state_wald(Ag: np.ndarray, cg: np.ndarray, state: np.ndarray) -> tuple[np.n
     return beta, W * d2 / (p * max(G - 1, 1)), d2
 
 
-def structure_check(J: np.ndarray, r: np.ndarray, blocks: np.ndarray, Z: np.ndarray, samples: float) -> dict:
+def shift_tests(Ag: np.ndarray, cg: np.ndarray, keep: np.ndarray, ms: np.ndarray) -> dict:
+    r"""The shift verdict's statistics (module docstring) of each group of :data:`SHIFT_GROUPS`, from
+    the blocks' moments of the partialled, unit-norm kept columns (Z̃_gᵀZ̃_g ``Ag`` (G, p, p), Z̃_gᵀr_g
+    ``cg`` (G, p)) of :func:`shift_columns`, ``keep`` (which of them are kept) and
+    $m = (J^\top J)^{-1}J^\top Z$ of the kept columns over their norms ``ms`` (k, p).
+
+    Per group: the coefficients $\hat\beta = A^{-1}c$ on its columns, the linearised shift of the
+    fitted coordinates if the model had them, $\Delta u = m\hat\beta$ (the joint least-squares fit's
+    coordinates minus the model's: by Frisch–Waugh–Lovell, for residuals at the model's optimum),
+    its leave-one-move-out jackknife $\Delta u_{-g} = m (A - A_g)^{-1}(c - c_g)$ with standard error
+    $\sqrt{(G-1)/G\,\sum_g(\Delta u_{-g} - \bar{\Delta u})^2}$ and the two-sided p-value of
+    $t = \Delta u_\sigma/\mathrm{se}$ on Student's t with G − 1 degrees of freedom.  Returns
+    ``{group: {sigma_shift_rel, sigma_shift_se, f_c_shift_rel, f_c_shift_se, t, p_value, moves}}``
+    (shifts of log σ and log F_C as relative changes, e^Δu − 1; the se in log units)."""
+    from .intervals import betainc
+
+    kept = np.flatnonzero(keep)
+    G = Ag.shape[0]
+    A, c = Ag.sum(axis=0), cg.sum(axis=0)
+    out = {}
+    for name, (cols, _) in SHIFT_GROUPS.items():
+        sub = np.flatnonzero(np.isin(kept, cols))
+        if not sub.size or G < 3 or ms.shape[0] < 2:
+            continue
+        Ai = np.ix_(sub, sub)
+        m = ms[:, sub]
+        du = m @ (np.linalg.pinv(A[Ai], rcond=1e-10, hermitian=True) @ c[sub])
+        dj = np.array([m @ (np.linalg.pinv(A[Ai] - Ag[g][Ai], rcond=1e-10, hermitian=True) @ (c[sub] - cg[g, sub])) for g in range(G)])
+        se = np.sqrt((G - 1) / G * np.sum((dj - dj.mean(axis=0)) ** 2, axis=0))
+        t = abs(float(du[0])) / float(se[0]) if se[0] > 0 else (math.inf if du[0] != 0 else 0.0)
+        v = G - 1.0
+        pv = betainc(v / 2.0, 0.5, v / (v + t * t)) if math.isfinite(t) else 0.0
+        out[name] = {"sigma_shift_rel": math.expm1(float(du[0])), "sigma_shift_se": float(se[0]),
+                     "f_c_shift_rel": math.expm1(float(du[1])), "f_c_shift_se": float(se[1]), "t": t, "p_value": pv, "moves": int(G)}
+    return out
+
+
+def _whole_array_shift_tests(J: np.ndarray, Hinv: np.ndarray, Z: np.ndarray, inertia: np.ndarray, r: np.ndarray, parts: list) -> dict:
+    """:func:`shift_tests` of a whole-array log: the features ``Z`` and the inertia column."""
+    X = np.concatenate([Z, np.asarray(inertia, np.float64)[:, None]], axis=1)
+    (Ag, cg), scale, keep, M = _partialled_moments(J, Hinv, X, r, parts)
+    return shift_tests(Ag, cg, keep, M[:, keep] / scale[keep])
+
+
+def structure_check(J: np.ndarray, r: np.ndarray, blocks: np.ndarray, Z: np.ndarray, samples: float,
+                    inertia: np.ndarray | None = None) -> dict:
     """The residual-structure check (module docstring) of residuals ``r`` (used samples: ``samples``)
     against the features ``Z`` (:func:`features`) beyond the fitted tangent space ``J``.
 
     Returns the in-sample test on the pre-rolling columns (``statistic``, ``p_value``,
     ``explained_fraction``, ``shift_u``: the linearised shift of every fitted coordinate) and the
     held-out misfit of all columns (``misfit_rms_N``, ``heldout_explained_fraction``,
-    ``moves_improved`` of ``moves``)."""
+    ``moves_improved`` of ``moves``); given the pre-rolling ``inertia`` column
+    (:func:`inertia_feature`), the shift verdict's ``shift_tests`` (:func:`shift_tests`)."""
     H = J.T @ J
     Hinv = np.linalg.pinv(H, rcond=1e-12, hermitian=True)
     parts = _block_parts(blocks)
@@ -272,9 +362,11 @@ def structure_check(J: np.ndarray, r: np.ndarray, blocks: np.ndarray, Z: np.ndar
         b[np.flatnonzero(keep)[state]] = beta / scale[keep][state]
         fitted2 = sum(float(np.sum((Z[rows] @ b - J[rows] @ (M @ b)) ** 2)) for rows in parts)  # ‖Z̃β‖², block by block
         out.update(statistic=Fstat, p_value=f_sf(Fstat, p, d2), explained_fraction=fitted2 / max(float(r @ r), 1e-300),
-                   shift_u=-Hinv @ (J.T @ (Z @ b)), features=p)
+                   shift_u=Hinv @ (J.T @ (Z @ b)), features=p)
     ho = heldout_misfit(np.zeros((0, moments[1].shape[1])), r, blocks, moments)
     out.update(misfit_rms_N=math.sqrt(max(ho.pop("removed_N2"), 0.0) / max(samples, 1.0)), **ho)
+    if inertia is not None:
+        out["shift_tests"] = _whole_array_shift_tests(J, Hinv, Z, inertia, r, parts)
     return out
 
 
@@ -284,7 +376,20 @@ def summary(check: dict, f_c: float) -> dict:
             "sigma_shift_rel": float(check["shift_u"][0]), "misfit_rms_N": check["misfit_rms_N"],
             "misfit_rel_f_c": check["misfit_rms_N"] / max(abs(f_c), 1e-300),
             "heldout_explained_fraction": check["heldout_explained_fraction"],
-            "moves_improved": check["moves_improved"], "moves": check["moves"]}
+            "moves_improved": check["moves_improved"], "moves": check["moves"],
+            **({"shift_tests": check["shift_tests"]} if "shift_tests" in check else {})}
+
+
+def shift_verdict(check: dict) -> str | None:
+    """The shift verdict's reason (module docstring), or None: the most significant of the groups
+    of :data:`SHIFT_GROUPS` whose σ shift exceeds ``SIGMA_SHIFT_REL`` with p < ``SHIFT_ALPHA``."""
+    hits = [(st["p_value"], name, st) for name, st in (check.get("shift_tests") or {}).items()
+            if st["p_value"] < SHIFT_ALPHA and abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL]
+    if not hits:
+        return None
+    _, name, st = min(hits)
+    return (f"sigma would shift by {st['sigma_shift_rel']:+.1%} (more than {SIGMA_SHIFT_REL:.0%}; jackknife over {st['moves']} moves "
+            f"t = {st['t']:.1f}, p = {st['p_value']:.1g} < {SHIFT_ALPHA:g}) along {SHIFT_GROUPS[name][1]}")
 
 
 def verdict(check: dict, f_c: float, sigma_half_width: float,
@@ -302,6 +407,9 @@ def verdict(check: dict, f_c: float, sigma_half_width: float,
         why.append(f"on held-out moves the force residual follows the friction state and the velocity with rms "
                    f"{check['misfit_rms_N']:.3g} N = {rel:.1%} of F_C (> {MISFIT_FORCE_REL:.0%}; "
                    f"{check['moves_improved']} of {check['moves']} moves)")
+    moved = shift_verdict(check)
+    if moved:
+        why.append(moved)
     if not why:
         return None
     return "model error (residual-structure check): " + "; ".join(why) + "; " + hint
@@ -589,14 +697,16 @@ def fit_check_reason(check: dict) -> str:
 # the same checks of a long log from its moments, window by window (identification.moments)
 
 
-def check_columns(prep, win, fb: np.ndarray, sigma: float, f_c: float, setup, sigma_column: int | None, J: np.ndarray) -> np.ndarray:
-    """Rows ``win.a:win.b`` of the columns C = [Z, direction, jerk] that :func:`structure_check`
-    (Z, :func:`features`) and :func:`residual_follows` (all of them) test the residual against;
-    ``J`` the window's Jacobian (its σ column gives the direction column)."""
+def check_columns(prep, win, fb: np.ndarray, sigma: float, f_c: float, setup, sigma_column: int | None, J: np.ndarray,
+                  amax: float | None = None) -> np.ndarray:
+    """Rows ``win.a:win.b`` of the columns C = [Z, direction, jerk, inertia] that :func:`structure_check`
+    (Z, :func:`features`; Z and inertia, :func:`inertia_rows`, its shift verdict) and :func:`residual_follows`
+    (Z, direction, jerk) test the residual against; ``J`` the window's Jacobian (its σ column gives
+    the direction column), ``amax`` :func:`inertia_scale` (None: computed)."""
     tr = prep.traj
     a, b, n = win.a, win.b, tr.weight.shape[0]
     q = feature_count()
-    C = np.zeros((b - a, q + 2))
+    C = np.zeros((b - a, q + 3))
     feature_rows(prep, a, b, win.fr, fb, sigma, f_c, setup, C[:, :q])
     w = np.asarray(tr.weight[a:b], np.float64)
     if sigma_column is not None:
@@ -609,7 +719,14 @@ def check_columns(prep, win, fb: np.ndarray, sigma: float, f_c: float, setup, si
     inner = (k > 0) & (k < n - 1)
     g[inner] /= 2.0
     C[:, q + 1] = g * prep.sample_rate_hz * w
+    C[:, q + 2] = inertia_rows(prep, a, b, win.fr, f_c, inertia_scale(prep) if amax is None else amax)
     return C
+
+
+def _shift_sel(q: int) -> np.ndarray:
+    """The columns of :func:`check_columns` that the shift verdict regresses on: Z and inertia
+    (in :func:`shift_columns`' order)."""
+    return np.r_[np.arange(q), q + 2]
 
 
 def windowed_cross(wp, blind: np.ndarray, sigma: float, f_c: float, sigma_column: int | None) -> tuple[np.ndarray, bool]:
@@ -617,13 +734,14 @@ def windowed_cross(wp, blind: np.ndarray, sigma: float, f_c: float, sigma_column
     (:class:`identification.moments.WindowPass`) at a time, J's ``blind`` columns zero; and
     whether every feature is finite."""
     prep, fb = wp.prep, wp.fb
-    setup = feature_setup(prep)
+    setup, amax = feature_setup(prep), inertia_scale(prep)
     JtC = None
     finite = True
+    sel = _shift_sel(feature_count())
     for win in wp:
         J = np.where(blind[None, :], 0.0, win.J)
-        C = check_columns(prep, win, fb, sigma, f_c, setup, sigma_column, J)
-        finite = finite and bool(np.isfinite(C[:, :feature_count()]).all())
+        C = check_columns(prep, win, fb, sigma, f_c, setup, sigma_column, J, amax)
+        finite = finite and bool(np.isfinite(C[:, sel]).all())
         part = sum(J[a:a + MATMUL_ROWS].T @ C[a:a + MATMUL_ROWS] for a in range(0, J.shape[0], MATMUL_ROWS))  # one thread per product
         JtC = part if JtC is None else JtC + part
     return JtC, finite
@@ -631,33 +749,36 @@ def windowed_cross(wp, blind: np.ndarray, sigma: float, f_c: float, sigma_column
 
 def windowed_tilde(wp, blind: np.ndarray, M: np.ndarray, sigma: float, f_c: float, sigma_column: int | None, uniq: np.ndarray) -> dict:
     """The moments of C̃ = C − JM (:func:`check_columns`, M = H⁻¹JᵀC), formed row by row one window
-    at a time: per block of ``uniq`` the Z part's C̃_gᵀC̃_g ``A`` (G, q, q) and C̃_gᵀr_g ``c`` (G, q),
-    whether the block has a non-zero residual ``nz_r`` (G,) and non-zero C̃ columns ``nz_z`` (G, q);
+    at a time: per block of ``uniq`` the Z and inertia part's (:func:`_shift_sel`, q + 1 columns)
+    C̃_gᵀC̃_g ``A`` (G, q + 1, q + 1) and C̃_gᵀr_g ``c`` (G, q + 1), whether the block has a non-zero
+    residual ``nz_r`` (G,) and non-zero C̃ columns ``nz_z`` (G, q + 1);
     over the log C̃ᵀC̃ ``gram``, C̃ᵀr ``cr``, the column sums of squares of C̃ ``ss`` and of C ``raw_sq``,
     and rᵀr ``rr``."""
     from .moments import block_index, dot, runs
 
     prep, fb = wp.prep, wp.fb
-    setup = feature_setup(prep)
+    setup, amax = feature_setup(prep), inertia_scale(prep)
     q, G = feature_count(), uniq.size
+    sel = _shift_sel(q)
+    qs, qc = sel.size, q + 3
     blocks = prep.blocks if prep.blocks is not None else np.zeros(wp.n, np.int64)
-    out = {"A": np.zeros((G, q, q)), "c": np.zeros((G, q)), "nz_r": np.zeros(G, bool), "nz_z": np.zeros((G, q), bool),
-           "gram": np.zeros((q + 2, q + 2)), "cr": np.zeros(q + 2), "ss": np.zeros(q + 2), "raw_sq": np.zeros(q + 2), "rr": 0.0}
+    out = {"A": np.zeros((G, qs, qs)), "c": np.zeros((G, qs)), "nz_r": np.zeros(G, bool), "nz_z": np.zeros((G, qs), bool),
+           "gram": np.zeros((qc, qc)), "cr": np.zeros(qc), "ss": np.zeros(qc), "raw_sq": np.zeros(qc), "rr": 0.0}
     for win in wp:
         J = np.where(blind[None, :], 0.0, win.J)
-        C = check_columns(prep, win, fb, sigma, f_c, setup, sigma_column, J)
+        C = check_columns(prep, win, fb, sigma, f_c, setup, sigma_column, J, amax)
         out["raw_sq"] += np.sum(C * C, axis=0)
         Ct = C - tall_matmul(J, M)
         r = win.r
         for g, a, b in runs(block_index(blocks, win.a, win.b, uniq)):  # each move's rows of the window
             X, rg = Ct[a:b], r[a:b]
             P, cp = X.T @ X, X.T @ rg
-            out["A"][g] += P[:q, :q]
-            out["c"][g] += cp[:q]
+            out["A"][g] += P[np.ix_(sel, sel)]
+            out["c"][g] += cp[sel]
             out["gram"] += P
             out["cr"] += cp
             out["nz_r"][g] |= bool(np.any(rg != 0))
-            out["nz_z"][g] |= np.any(X[:, :q] != 0, axis=0)
+            out["nz_z"][g] |= np.any(X[:, sel] != 0, axis=0)
         out["rr"] += dot(r, r)
     out["ss"] = np.diag(out["gram"]).copy()
     return out
@@ -671,10 +792,10 @@ def structure_check_moments(H: np.ndarray, JtC: np.ndarray, tilde: dict, samples
     scale = np.sqrt(tilde["ss"][:q])
     keep = scale > 1e-9 * max(scale.max(initial=0.0), 1e-300)
     sk = scale[keep]
-    used = tilde["nz_r"] | np.any(tilde["nz_z"][:, keep], axis=1)  # blocks without used samples drop out
+    used = tilde["nz_r"] | np.any(tilde["nz_z"][:, :q][:, keep], axis=1)  # blocks without used samples drop out
     p_, G = int(keep.sum()), int(used.sum())
-    Ag = (tilde["A"][used][:, keep][:, :, keep] / np.outer(sk, sk)).reshape(G, p_, p_)
-    cg = (tilde["c"][used][:, keep] / sk).reshape(G, p_)
+    Ag = (tilde["A"][used][:, :q, :q][:, keep][:, :, keep] / np.outer(sk, sk)).reshape(G, p_, p_)
+    cg = (tilde["c"][used][:, :q][:, keep] / sk).reshape(G, p_)
     moments = (Ag, cg)
     rr = tilde["rr"]
     out = {"statistic": 0.0, "p_value": 1.0, "explained_fraction": 0.0, "shift_u": np.zeros(H.shape[0]), "features": 0}
@@ -686,10 +807,19 @@ def structure_check_moments(H: np.ndarray, JtC: np.ndarray, tilde: dict, samples
         b[np.flatnonzero(keep)[state]] = beta / scale[keep][state]
         fitted2 = float(b @ tilde["gram"][:q, :q] @ b)  # ‖Z̃β‖²
         out.update(statistic=Fstat, p_value=f_sf(Fstat, p, d2), explained_fraction=fitted2 / max(rr, 1e-300),
-                   shift_u=-Hinv @ (JtC[:, :q] @ b), features=p)
+                   shift_u=Hinv @ (JtC[:, :q] @ b), features=p)
     ho = heldout_misfit(np.zeros((0, cg.shape[1])), np.zeros(0), np.zeros(0, np.int64), moments)
     ho["heldout_explained_fraction"] = ho["removed_N2"] / max(rr, 1e-300)
     out.update(misfit_rms_N=math.sqrt(max(ho.pop("removed_N2"), 0.0) / max(samples, 1.0)), **ho)
+    # the shift verdict's columns (Z and inertia), as _partialled_moments forms them for a whole-array log
+    sel = _shift_sel(q)
+    xs = np.sqrt(tilde["ss"][sel])
+    xkeep = xs > 1e-9 * max(xs.max(initial=0.0), 1e-300)
+    xused = tilde["nz_r"] | np.any(tilde["nz_z"][:, xkeep], axis=1)
+    px, Gx = int(xkeep.sum()), int(xused.sum())
+    Ax = (tilde["A"][xused][:, xkeep][:, :, xkeep] / np.outer(xs[xkeep], xs[xkeep])).reshape(Gx, px, px)
+    cx = (tilde["c"][xused][:, xkeep] / xs[xkeep]).reshape(Gx, px)
+    out["shift_tests"] = shift_tests(Ax, cx, xkeep, (Hinv @ JtC[:, sel])[:, xkeep] / xs[xkeep])
     return out
 
 

@@ -1,0 +1,144 @@
+"""The structure check's shift verdict (identification.structure.shift_tests, issue 21): the shift
+of σ that a missing effect's columns imply, its leave-one-move-out jackknife standard error and
+t-test, against references written here from the equations (least squares with numpy, Student's
+t from scipy); and on logs of tests/independent_sim.py, a LuGre law without a Stribeck fall
+(σ₁'s pre-sliding damping its only difference from Dahl's) refused at 8 kHz, a Dahl log not."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+import identification
+import independent_sim as S
+from identification.mcap import write_log
+from identification.structure import (SHIFT_ALPHA, SHIFT_GROUPS, SIGMA_SHIFT_REL, feature_count, shift_columns,
+                                      shift_verdict, structure_check, verdict)
+
+DAMPING = SHIFT_GROUPS["damping"][0][0]  # the column of the bristle damping x'*y in shift_columns()
+
+
+def _reference(X, y, z, blocks):
+    """The joint least-squares fit's coordinates minus the model's (columns X) when the nuisance
+    columns z are added; its jackknife over the blocks with the model's own fit and the
+    partialling kept at all blocks' (the linearisation the check makes: z̃ = z − X(XᵀX)⁻¹Xᵀz on all
+    rows, the coefficient on z̃ refitted without each block); se and the two-sided t p-value."""
+    theta = np.linalg.lstsq(X, y, rcond=None)[0]
+    joint = np.linalg.lstsq(np.column_stack([X, z]), y, rcond=None)[0][: X.shape[1]]
+    r = y - X @ theta
+    P = np.linalg.lstsq(X, z, rcond=None)[0]  # z = X P + z̃
+    zt = z - X @ P
+    beta = np.linalg.lstsq(zt, r, rcond=None)[0]
+    shift = -P @ beta  # θ_joint − θ̂ = −P β (Frisch–Waugh–Lovell)
+    G = int(blocks.max()) + 1
+    dj = []
+    for g in range(G):
+        keep = blocks != g
+        dj.append(-P @ np.linalg.lstsq(zt[keep], r[keep], rcond=None)[0])
+    dj = np.array(dj)
+    se = np.sqrt((G - 1) / G * np.sum((dj - dj.mean(axis=0)) ** 2, axis=0))
+    t = abs(shift[0]) / se[0]
+    return joint - theta, shift, se, t, 2.0 * stats.t.sf(t, G - 1)
+
+
+def _problem(rng, G=10, per=200, gamma=0.0, cols=(DAMPING,)):
+    """A linear model y = Xθ + Σ γ z_j + e (θ = log σ, log F_C, a third coordinate), moves of
+    ``per`` rows, the nuisance columns z placed in the check's column layout."""
+    n = G * per
+    blocks = np.repeat(np.arange(G), per)
+    X = np.column_stack([1.0 + 0.3 * rng.normal(size=n), rng.normal(size=n), np.ones(n)])
+    zs = np.column_stack([0.6 * X[:, 0] + rng.normal(size=n) for _ in cols])
+    y = X @ np.array([1.0, 2.0, 0.5]) + zs @ np.full(len(cols), gamma) + 0.05 * rng.normal(size=n)
+    return X, y, zs, blocks
+
+
+def _layout(zs, cols, n):
+    """Z (features) and the inertia column, zero but for ``cols`` (indices of shift_columns())."""
+    Xc = np.zeros((n, shift_columns()))
+    for j, c in enumerate(cols):
+        Xc[:, c] = zs[:, j]
+    return Xc[:, :feature_count()], Xc[:, feature_count()]
+
+
+@pytest.mark.parametrize("group", ["damping", "prerolling_inertia"])
+def test_shift_and_its_jackknife_against_least_squares(group):
+    rng = np.random.default_rng(11)
+    cols = (DAMPING,) if group == "damping" else (0, shift_columns() - 1)  # a state column and the inertia column
+    X, y, zs, blocks = _problem(rng, gamma=0.02, cols=cols)
+    exact, shift, se, t, p = _reference(X, y, zs, blocks)
+    np.testing.assert_allclose(shift, exact, rtol=1e-9, atol=1e-12)  # the linearisation is exact for a linear model
+    theta = np.linalg.lstsq(X, y, rcond=None)[0]
+    r = y - X @ theta  # data − model: J = ∂r/∂θ = −X
+    Z, inertia = _layout(zs, cols, y.size)
+    got = structure_check(-X, r, blocks, Z, float(y.size), inertia=inertia)["shift_tests"]
+    st = got[group]
+    assert st["moves"] == 10
+    assert st["sigma_shift_rel"] == pytest.approx(math.expm1(shift[0]), rel=1e-8)
+    assert st["f_c_shift_rel"] == pytest.approx(math.expm1(shift[1]), rel=1e-8)
+    assert st["sigma_shift_se"] == pytest.approx(se[0], rel=1e-8)
+    assert st["f_c_shift_se"] == pytest.approx(se[1], rel=1e-8)
+    assert st["t"] == pytest.approx(t, rel=1e-8)
+    assert st["p_value"] == pytest.approx(p, rel=1e-6)
+    # the group without columns in this layout is not tested
+    other = "prerolling_inertia" if group == "damping" else "damping"
+    assert other not in got
+
+
+def test_the_verdict_needs_both_a_clear_and_a_large_shift():
+    rng = np.random.default_rng(12)
+    X, y, zs, blocks = _problem(rng, gamma=0.05)
+    theta = np.linalg.lstsq(X, y, rcond=None)[0]
+    Z, inertia = _layout(zs, (DAMPING,), y.size)
+    check = structure_check(-X, y - X @ theta, blocks, Z, float(y.size), inertia=inertia)
+    st = check["shift_tests"]["damping"]
+    assert abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL and st["p_value"] < SHIFT_ALPHA, st
+    why = verdict(check, 1.0, 0.001)
+    assert why and "along the bristle damping" in why and f"{st['sigma_shift_rel']:+.1%}" in why
+    # the same shift, not clear: no verdict
+    assert shift_verdict({"shift_tests": {"damping": {**st, "p_value": 2 * SHIFT_ALPHA}}}) is None
+    # clear, but within the accuracy target: no verdict
+    assert shift_verdict({"shift_tests": {"damping": {**st, "sigma_shift_rel": 0.9 * SIGMA_SHIFT_REL}}}) is None
+
+
+def test_the_t_test_has_its_size_on_noise():
+    """No nuisance effect: over 400 seeded problems of 8 moves the p-value is uniform enough that
+    P(p < 0.05) is 5 % within its binomial scatter (the jackknife's t on G − 1 degrees of freedom)."""
+    rng = np.random.default_rng(13)
+    ps = []
+    for _ in range(400):
+        X, y, zs, blocks = _problem(rng, G=8, per=25)
+        theta = np.linalg.lstsq(X, y, rcond=None)[0]
+        Z, inertia = _layout(zs, (DAMPING,), y.size)
+        ps.append(structure_check(-X, y - X @ theta, blocks, Z, float(y.size), inertia=inertia)["shift_tests"]["damping"]["p_value"])
+    rate = np.mean(np.asarray(ps) < 0.05)
+    assert abs(rate - 0.05) < 3 * math.sqrt(0.05 * 0.95 / 400), rate
+
+
+def _log(tmp_path, name, truth, seed=1, moves=8):
+    res = S.simulate(truth, S.settle_and_dwell(np.random.default_rng([seed, 7]), n_moves=moves), seed)  # the benchmark's schedule
+    path = tmp_path / f"{name}.mcap"
+    write_log(str(path), res["t"], res["position"], res["force"], res["command"], metadata=res["metadata"])
+    return str(path)
+
+
+@pytest.mark.slow  # ~30 s: two 8-move logs simulated at 8 kHz and identified
+def test_lugre_without_a_stribeck_fall_is_refused_and_dahl_is_not(tmp_path):
+    """The benchmark's LuGre truth without a Stribeck fall (F_S = F_C, σ₁ 300 N·s/m): the fit check
+    passes it (its damping force is below 1 % of F_C) and σ comes out ~2 % high; the shift verdict
+    refuses it, naming the bristle damping.  The same moves with a Dahl truth stay usable."""
+    base = dict(substeps=32, sigma=8e6, f_c=0.62, mass=1.8, force_noise_std=0.01)
+    wrong = identification.identify(_log(tmp_path, "lugre", S.Truth(friction="lugre", lugre_stribeck_ratio=1.0, **base)))
+    assert wrong.document["diagnostics"]["fit_check"]["passed"]
+    sig = wrong.parameters["sigma"]
+    assert not sig["identified"] and "model_error" in sig["failed_checks"], sig
+    assert "along the bristle damping" in sig["reason"] and "\n" not in sig["reason"]
+    assert not wrong.nominal["usable"]
+    st = sig["model_error"]["shift_tests"]["damping"]
+    assert st["p_value"] < SHIFT_ALPHA and abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL
+    right = identification.identify(_log(tmp_path, "dahl", S.Truth(**base)))
+    assert right.nominal["usable"], right.nominal["reason"]
+    for st in right.parameters["sigma"]["model_error"]["shift_tests"].values():
+        assert abs(st["sigma_shift_rel"]) < SIGMA_SHIFT_REL or st["p_value"] >= SHIFT_ALPHA, st
