@@ -1584,13 +1584,23 @@ def _identify_fit_check_dahl(d, r8, r14):
     return out
 
 
-@block("identify_fit_check_effects", "identify_fit_check_effects_at_1pct.json", "identify_fit_check_effects.json",
-       "identify_fit_check_effects_lugre_flat.json",
-       command="python benchmarks/identify_fit_check.py --part effects --seeds 1, then --rescore; the LuGre row without a "
-               "Stribeck fall: --part effects --seeds 1 --effects-match 'no Stribeck' --out ...")
-def _identify_fit_check_effects(d, run, flat):
-    at = next(i for i, g in enumerate(d["groups"]) if g["group"] == "LuGre") + 1  # the later truth next to LuGre's
-    d = {**d, "groups": d["groups"][:at] + flat["groups"] + d["groups"][at:]}
+#: identification.structure's SIGMA_SHIFT_REL and SHIFT_ALPHA, the shift verdict's rule (tests/test_shift_verdict.py
+#: checks that they agree; the renderers import no JAX)
+SHIFT_RULE = (0.01, 0.005)
+
+
+def _shift_refused(x: dict) -> bool:
+    """Whether the shift verdict (identification.structure.shift_verdict) refused a row's σ: its reason in the nominal's."""
+    return "sigma would shift by" in (x.get("reason") or "")
+
+
+def _within(x: dict) -> bool:
+    return abs(x["sigma_error"]) <= 0.01 and abs(x["f_c_error"]) <= 0.005
+
+
+@block("identify_fit_check_effects", "identify_fit_check_effects_shift.json",
+       command="nice -n 10 python benchmarks/identify_fit_check.py --part effects --seeds 1 --out ...")
+def _identify_fit_check_effects(d):
     grp = {g["group"]: g["logs"] for g in d["groups"]}
 
     def pick(prefix: str) -> list[dict]:
@@ -1601,19 +1611,65 @@ def _identify_fit_check_effects(d, run, flat):
     s11, s15 = pick("Stribeck F_S/F_C 1.1"), pick("Stribeck F_S/F_C 1.5")
     motor = pick("compliant drive 1.9 kHz, encoder on motor") + pick("load cell")
     wrong = _logs(d, lambda g: g["want"] != "pass")
-    bad = [x for x in wrong if x["usable"] and not (abs(x["sigma_error"]) <= 0.01 and abs(x["f_c_error"]) <= 0.005)]
+    bad = [x for x in wrong if x["usable"] and not _within(x)]
+    only_shift = [x for x in wrong if _shift_refused(x) and not x["refused_by_fit_check"]]
     return (_fit_check_table(d)
-            + f"\n\nVerdicts at {100 * d['threshold_rel_f_c']:g} % of F_C, rescored from the run at "
-              f"{100 * run['threshold_rel_f_c']:g} % ({run['total_seconds']:.0f} s incl. simulating; the LuGre row without a "
-              f"Stribeck fall run later at {100 * flat['threshold_rel_f_c']:g} %, {flat['total_seconds']:.0f} s). Lowest lower bound "
-              f"of a 10 % Coulomb asymmetry {lb(pick('asymmetric Coulomb, F_C- = 1.1')):.2f} %, of a 10 % Stribeck level "
+            + f"\n\nVerdicts at {100 * d['threshold_rel_f_c']:g} % of F_C ({d['total_seconds']:.0f} s, logs cached). Lowest lower "
+              f"bound of a 10 % Coulomb asymmetry {lb(pick('asymmetric Coulomb, F_C- = 1.1')):.2f} %, of a 10 % Stribeck level "
               f"{lb(s11):.2f} %. Asymmetric levels: F_C within {max(100 * abs(x['f_c_error']) for x in asym):.2f} %. "
               f"Stribeck levels: F_C {_rng([100 * x['f_c_error'] for x in s11], signed=True)} (F_S/F_C 1.1) / "
               f"{_rng([100 * x['f_c_error'] for x in s15], signed=True)} (1.5). Compliant drive and load cell with the encoder "
               f"on the motor: σ {_rng([100 * x['sigma_error'] for x in motor], '.1f', signed=True)}, fit check "
-              f"{_rng([100 * x['fit_check']['lower_bound'] for x in motor], '.2f')} of F_C. Usable outside the targets: "
-              f"{len(bad)} of the {len(wrong)} effect logs.")
+              f"{_rng([100 * x['fit_check']['lower_bound'] for x in motor], '.2f')} of F_C, {sum(_shift_refused(x) for x in motor)} "
+              f"of {len(motor)} refused by the shift verdict (next section). Refused by the shift verdict and by no fit check: "
+              f"{len(only_shift)} logs ({', '.join(sorted({g['group'] for g in d['groups'] for x in g['logs'] if x in only_shift}))}). "
+              f"**Usable outside the targets: {len(bad)} of the {len(wrong)} effect logs.**")
 
+
+@block("identify_shift_verdict", "identify_fit_check_dahl_8khz_shift.json", "identify_fit_check_dahl_4khz_shift.json",
+       "identify_fit_check_effects_shift.json",
+       command="nice -n 10 python benchmarks/identify_fit_check.py --part dahl --rates 8000 --seeds 2 (resp. --rates 4000; "
+               "--part effects --seeds 1) --out ...")
+def _identify_shift_verdict(d8, d4, eff):
+    SIGMA_SHIFT_REL, SHIFT_ALPHA = SHIFT_RULE
+
+    def tests(x: dict, name: str) -> dict:
+        return (x.get("shift_tests") or {}).get(name) or {"sigma_shift_rel": 0.0, "p_value": 1.0}
+
+    def row(label: str, xs: list[dict]) -> list[str]:
+        cells = [label, str(len(xs))]
+        for name in ("damping", "prerolling_inertia"):
+            sh = [100 * tests(x, name)["sigma_shift_rel"] for x in xs]
+            big = [tests(x, name)["p_value"] for x in xs if abs(tests(x, name)["sigma_shift_rel"]) > SIGMA_SHIFT_REL]
+            cells += [f"{min(sh):+.2f} .. {max(sh):+.2f}", f"{min(big):.1g}" if big else "-"]
+        cells += [f"{sum(_shift_refused(x) for x in xs)} of {len(xs)}", f"{100 * min(x['sigma_error'] for x in xs):+.2f} .. "
+                  f"{100 * max(x['sigma_error'] for x in xs):+.2f} %", str(sum(x["usable"] for x in xs))]
+        return cells
+
+    rows = [row(g["group"], g["logs"]) for d in (d8, d4) for g in d["groups"]]
+    targets = [g for g in eff["groups"] if g["group"].startswith(("LuGre, no Stribeck", "compliant drive", "load cell"))]
+    rows += [row(g["group"], g["logs"]) for g in targets]
+    correct = _logs(d8) + _logs(d4)
+    cref = [x for x in correct if _shift_refused(x)]
+    # the margins: the smallest p of a correct-model log whose shift exceeds the target, the largest of a refused effect log
+    cp = [(tests(x, n)["p_value"], x, n) for x in correct for n in ("damping", "prerolling_inertia")
+          if abs(tests(x, n)["sigma_shift_rel"]) > SIGMA_SHIFT_REL]
+    p0, x0, n0 = min(cp, key=lambda c: c[0])
+    caught = [float(m.group(1)) for x in _logs(eff) if (m := re.search(r"sigma would shift by [^;]*; jackknife [^)]*p = ([0-9.e+-]+) <",
+                                                                          x["reason"] or ""))]  # the p the reason gives
+    within_cref = [x for x in cref if _within(x)]
+    return (table(["truth, log", "logs", "σ shift along the damping x'·y, % (min .. max)", "its smallest p where > 1 %",
+                   "σ shift along the pre-rolling curve + inertia x''·y, % (min .. max)", "its smallest p where > 1 %",
+                   "refused by the shift verdict", "σ error (min .. max)", "nominal usable"], rows)
+            + f"\n\nRefused when a group's σ shift exceeds {100 * SIGMA_SHIFT_REL:g} % and σ's half-width with p < "
+              f"{SHIFT_ALPHA:g}. Correct-model "
+              f"(Dahl) logs at 4 and 8 kHz: **{len(cref)} of {len(correct)} refused by the shift verdict** ({len(within_cref)} "
+              f"of them within the targets); the smallest p of a correct-model log whose shift exceeds "
+              f"{100 * SIGMA_SHIFT_REL:g} %: {p0:.1g} ({x0['servo_rate_hz'] / 1000:g} kHz, "
+              f"{'µm moves' if x0['schedule'] == 'micro' else 'settle-and-dwell'}, {n0.replace('_', ' ')} group, σ error "
+              f"{100 * x0['sigma_error']:+.2f} %). The largest p among the "
+              f"effect logs it refuses: {max(caught):.1g}. Runs: 8 kHz {d8['total_seconds']:.0f} s, 4 kHz "
+              f"{d4['total_seconds']:.0f} s, effects {eff['total_seconds']:.0f} s (logs cached).")
 
 
 @block("identify_emps", "emps_force_delay.json", "validate_emps.json",

@@ -21,11 +21,12 @@ $y = y_b e^{-\xi}$ the distance to saturation now:
   ``VELOCITY_KNOTS`` knots spanning the 5–95 % quantiles of the log's speeds (a sliding friction
   level that depends on the speed: Stribeck).
 
-Two verdicts, either of which marks σ **not identified** (``model_error``):
+Three verdicts, any of which marks σ **not identified** (``model_error``):
 
 * **The misfit dominates** (in-sample, pre-rolling features): they explain more than
   ``MISFIT_FRACTION`` (half) of the residual sum of squares and the linearised shift of log σ they
-  would cause, $\Delta u = -(J^\top J)^{-1}J^\top Z\hat\beta$, exceeds both σ's interval half-width
+  would cause, $\Delta u = (J^\top J)^{-1}J^\top Z\hat\beta$ (the joint fit's coordinates minus the
+  model's, for residuals $r$ at the model's optimum), exceeds both σ's interval half-width
   and ``SIGMA_SHIFT_REL``.  Under a correct model the features explain about
   (features)/(effective samples); on noise-free logs the derivative filter's error follows the
   state too (up to ~45 % measured), which is why the shift must also matter.
@@ -40,6 +41,16 @@ Two verdicts, either of which marks σ **not identified** (``model_error``):
   disturbance), at least 2.56 % on its Dahl-shape i = 2, LuGre and Maxwell-slip logs, both move
   schedules (before the drive-cutoff choice 2.65 %); on fresh seeds the threshold was not chosen on (``--first-seed 6``, before it) 0.47 % and 2.79 %.  This is the verdict with power on µm-move logs, where the residual is mostly noise
   and the in-sample fraction stays below a half.
+* **A missing effect would move σ** (the shift verdict, :func:`shift_tests`, :func:`shift_verdict`):
+  an effect whose force is below the 1 % thresholds can still bias σ beyond its target.  For each
+  group of :data:`SHIFT_GROUPS` (the bristle damping $\dot x\,y$; the pre-rolling state columns
+  with a pre-rolling inertia $\ddot x\,y$, :func:`inertia_rows`) the shift of log σ it implies,
+  $\Delta u_\sigma$, is tested against its own leave-one-move-out jackknife standard error (Student
+  t, G − 1 degrees of freedom: one linear combination, so 8 moves suffice); σ is not identified
+  when p < ``SHIFT_ALPHA`` and $|\Delta u_\sigma|$ exceeds both ``SIGMA_SHIFT_REL`` and σ's interval
+  half-width.  Measured (``benchmarks/identify_fit_check.py``): no refusal on its 36 Dahl logs at
+  4 and 8 kHz; every 8 kHz effect log the other checks called usable outside the targets refused
+  (LuGre without a Stribeck fall, a compliant drive seen from the motor, with and without a load cell).
 
 The in-sample cluster-robust Wald statistic (moves as clusters, $F(p, G-p)$) is reported too; with
 ~20 moves and 6 features it has little power and decides nothing.
@@ -63,8 +74,8 @@ SIGMA_SHIFT_REL = 0.01
 MISFIT_FORCE_REL = 0.01
 #: the shift verdict (module docstring): each of its two column groups refuses when the jackknife
 #: t-test of σ's implied shift has a two-sided p-value below this (0.5 %: 1 % for the pair,
-#: Bonferroni) and the shift exceeds ``SIGMA_SHIFT_REL`` (the accuracy target); chosen by
-#: measurement (``benchmarks/identify_fit_check.py``)
+#: Bonferroni) and the shift exceeds ``SIGMA_SHIFT_REL`` (the accuracy target) and σ's interval
+#: half-width; chosen by measurement (``benchmarks/identify_fit_check.py``)
 SHIFT_ALPHA = 0.005
 #: the shift verdict's column groups, as indices of :func:`shift_columns` (the features and the
 #: pre-rolling inertia column after them), with what a shift along each points to
@@ -380,16 +391,20 @@ def summary(check: dict, f_c: float) -> dict:
             **({"shift_tests": check["shift_tests"]} if "shift_tests" in check else {})}
 
 
-def shift_verdict(check: dict) -> str | None:
+def shift_verdict(check: dict, sigma_half_width: float = 0.0) -> str | None:
     """The shift verdict's reason (module docstring), or None: the most significant of the groups
-    of :data:`SHIFT_GROUPS` whose σ shift exceeds ``SIGMA_SHIFT_REL`` with p < ``SHIFT_ALPHA``."""
+    of :data:`SHIFT_GROUPS` whose σ shift (log σ) exceeds both ``SIGMA_SHIFT_REL`` and σ's interval
+    half-width ``sigma_half_width`` (log σ) with p < ``SHIFT_ALPHA``: a bias the target and the
+    stated interval both miss."""
     hits = [(st["p_value"], name, st) for name, st in (check.get("shift_tests") or {}).items()
-            if st["p_value"] < SHIFT_ALPHA and abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL]
+            if st["p_value"] < SHIFT_ALPHA and abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL
+            and abs(math.log1p(st["sigma_shift_rel"])) > sigma_half_width]
     if not hits:
         return None
     _, name, st = min(hits)
-    return (f"sigma would shift by {st['sigma_shift_rel']:+.1%} (more than {SIGMA_SHIFT_REL:.0%}; jackknife over {st['moves']} moves "
-            f"t = {st['t']:.1f}, p = {st['p_value']:.1g} < {SHIFT_ALPHA:g}) along {SHIFT_GROUPS[name][1]}")
+    return (f"sigma would shift by {st['sigma_shift_rel']:+.1%} (more than {SIGMA_SHIFT_REL:.0%} and its interval, "
+            f"+-{math.expm1(sigma_half_width):.2%}; jackknife over {st['moves']} moves t = {st['t']:.1f}, "
+            f"p = {st['p_value']:.1g} < {SHIFT_ALPHA:g}) along {SHIFT_GROUPS[name][1]}")
 
 
 def verdict(check: dict, f_c: float, sigma_half_width: float,
@@ -407,7 +422,7 @@ def verdict(check: dict, f_c: float, sigma_half_width: float,
         why.append(f"on held-out moves the force residual follows the friction state and the velocity with rms "
                    f"{check['misfit_rms_N']:.3g} N = {rel:.1%} of F_C (> {MISFIT_FORCE_REL:.0%}; "
                    f"{check['moves_improved']} of {check['moves']} moves)")
-    moved = shift_verdict(check)
+    moved = shift_verdict(check, sigma_half_width)
     if moved:
         why.append(moved)
     if not why:

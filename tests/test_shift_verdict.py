@@ -95,12 +95,16 @@ def test_the_verdict_needs_both_a_clear_and_a_large_shift():
     check = structure_check(-X, y - X @ theta, blocks, Z, float(y.size), inertia=inertia)
     st = check["shift_tests"]["damping"]
     assert abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL and st["p_value"] < SHIFT_ALPHA, st
-    why = verdict(check, 1.0, 0.001)
+    why = verdict(check, 1e3, 0.001)  # F_C large: only the shift verdict can speak
     assert why and "along the bristle damping" in why and f"{st['sigma_shift_rel']:+.1%}" in why
     # the same shift, not clear: no verdict
     assert shift_verdict({"shift_tests": {"damping": {**st, "p_value": 2 * SHIFT_ALPHA}}}) is None
     # clear, but within the accuracy target: no verdict
     assert shift_verdict({"shift_tests": {"damping": {**st, "sigma_shift_rel": 0.9 * SIGMA_SHIFT_REL}}}) is None
+    # clear and beyond the target, but within σ's stated interval (log σ): no verdict; just outside it: the verdict
+    u = abs(math.log1p(st["sigma_shift_rel"]))
+    assert shift_verdict(check, 1.001 * u) is None and verdict(check, 1e3, 1.001 * u) is None
+    assert shift_verdict(check, 0.999 * u) is not None
 
 
 def test_the_t_test_has_its_size_on_noise():
@@ -142,3 +146,19 @@ def test_lugre_without_a_stribeck_fall_is_refused_and_dahl_is_not(tmp_path):
     assert right.nominal["usable"], right.nominal["reason"]
     for st in right.parameters["sigma"]["model_error"]["shift_tests"].values():
         assert abs(st["sigma_shift_rel"]) < SIGMA_SHIFT_REL or st["p_value"] >= SHIFT_ALPHA, st
+
+
+def test_the_renderers_state_the_rule_the_code_applies():
+    """benchmarks/render.py states the verdict's rule without importing the package: the same numbers."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("render_rule", Path(__file__).resolve().parents[1] / "benchmarks" / "render.py")
+    render = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = render  # (its dataclasses look their module up)
+    try:
+        spec.loader.exec_module(render)
+    finally:
+        del sys.modules[spec.name]
+    assert render.SHIFT_RULE == (SIGMA_SHIFT_REL, SHIFT_ALPHA)
