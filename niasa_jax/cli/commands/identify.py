@@ -14,6 +14,7 @@ options, call it, print the tables, write the JSON (atomic) and the report figur
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -148,6 +149,9 @@ def print_table(label: str, entry: dict, file=None) -> None:
 
 #: arrays above this many bytes get a mapping of their own from glibc's malloc (:func:`large_arrays_mapped`)
 MMAP_THRESHOLD_BYTES = 4 << 20
+#: logs (their files together) above this size are identified with large blocks mapped
+#: (:func:`maps_large_arrays`): about 2,000,000 samples, where the fit streams its windows
+LARGE_LOGS_BYTES = 120 << 20
 
 
 def large_arrays_mapped(threshold: int = MMAP_THRESHOLD_BYTES) -> None:
@@ -171,12 +175,31 @@ def large_arrays_mapped(threshold: int = MMAP_THRESHOLD_BYTES) -> None:
     os.environ["MALLOC_MMAP_THRESHOLD_"] = str(int(threshold))
 
 
+def maps_large_arrays(args: argparse.Namespace) -> bool:
+    """Whether this run gets :func:`large_arrays_mapped`: a fleet or window run (several logs' arrays
+    one after the other in a process), or logs larger than :data:`LARGE_LOGS_BYTES` together.  Not
+    for one log of ordinary length: every freed block returned to the OS is a fresh, zero-filled
+    mapping the next time, and numpy allocates and frees the log's arrays all the time — measured on
+    a 1,000,000-sample log (``niasa identify``, cache filled): 12.2 CPU-s mapped, 9.5 CPU-s not, for a
+    peak RSS of 486 MB against 512 MB."""
+    if fleet_mode(args):
+        return True
+    total = 0
+    for p in args.logs:
+        try:
+            total += os.path.getsize(p)
+        except OSError:  # missing: identify says so
+            pass
+    return total > LARGE_LOGS_BYTES
+
+
 def run(args: argparse.Namespace) -> int:
     from identification.api import identify
     from niasa_jax.cli.log_options import mapping_from_args
     from niasa_jax.cli.outputs import check_file
 
-    large_arrays_mapped()
+    if maps_large_arrays(args):
+        large_arrays_mapped()
     if fleet_mode(args):
         return run_fleet(args)
     args.out = args.out or "nominal.json"
