@@ -39,16 +39,24 @@ SUBDIR = "niasa-programs"
 MAX_FILES = 256  # oldest (by modification time) removed beyond this; one program is ~40 kB
 
 
+def _roots() -> tuple[Path, ...]:
+    """The source trees whose programs are stored: ``niasa_jax/`` and, beside it, ``identification/``."""
+    own = Path(__file__).resolve().parents[1]  # niasa_jax/
+    ident = own.parent / "identification"
+    return (own, ident) if (ident / "__init__.py").is_file() else (own,)
+
+
 @functools.lru_cache(maxsize=1)
 def source_digest() -> str:
-    """SHA-256 over the package's Python sources (relative path and bytes of every ``*.py``)."""
-    root = Path(__file__).resolve().parents[1]  # niasa_jax/
+    """SHA-256 over the packages' Python sources (relative path and bytes of every ``*.py`` of
+    :func:`_roots`)."""
     h = hashlib.sha256()
-    for p in sorted(root.rglob("*.py")):
-        h.update(str(p.relative_to(root)).encode())
-        h.update(b"\0")
-        h.update(p.read_bytes())
-        h.update(b"\0")
+    for root in _roots():
+        for p in sorted(root.rglob("*.py")):
+            h.update(str(p.relative_to(root.parent)).encode())
+            h.update(b"\0")
+            h.update(p.read_bytes())
+            h.update(b"\0")
     return h.hexdigest()
 
 
@@ -58,10 +66,12 @@ def patched_from_outside() -> bool:
     traced is then not what the sources say."""
     import sysconfig
 
-    own = str(Path(__file__).resolve().parents[1])  # niasa_jax/
+    roots = _roots()
+    own = tuple(str(r) for r in roots)
+    names = tuple(r.name for r in roots)  # niasa_jax, identification
     libs = tuple({os.path.realpath(sysconfig.get_paths()[k]) for k in ("stdlib", "platstdlib", "purelib", "platlib")})
     for name, mod in list(sys.modules.items()):
-        if mod is None or getattr(mod, "__name__", name) == __name__ or not (name == "niasa_jax" or name.startswith("niasa_jax.")):
+        if mod is None or getattr(mod, "__name__", name) == __name__ or name.split(".", 1)[0] not in names:
             continue  # (this module is not traced; under an old flat name, niasa_jax._aliases, it is still this one)
         for value in list(vars(mod).values()):
             file = getattr(getattr(value, "__code__", None), "co_filename", None)
@@ -81,16 +91,20 @@ def directory() -> Path | None:
     return Path(base) / SUBDIR if base else None
 
 
-def program_key(name: str, static: Any, args: tuple[Any, ...], mesh: jax.sharding.Mesh) -> str:
-    """The file name (hex digest) of the program ``name`` of ``static`` on ``args`` and ``mesh``."""
+def program_key(name: str, static: Any, args: tuple[Any, ...], mesh: jax.sharding.Mesh | None) -> str:
+    """The file name (hex digest) of the program ``name`` of ``static`` on ``args`` and ``mesh``
+    (None: a program of one device, the default one)."""
     import jaxlib
 
     with np.printoptions(threshold=sys.maxsize):  # no '...' in the repr of an array inside ``static``
         static_repr = repr(static)
     leaves, tree = jax.tree_util.tree_flatten(args)
+    # (a weak type changes how the program is traced: a weakly typed scalar promotes to its partner's dtype)
+    where = (f"{mesh.devices.size}:{mesh.devices.flat[0].platform}:{mesh.axis_names}" if mesh is not None
+             else f"1:{jax.devices()[0].platform}:local")
     parts = [
-        name, static_repr, str(tree), repr([(tuple(np.shape(a)), str(a.dtype)) for a in leaves]),
-        f"{mesh.devices.size}:{mesh.devices.flat[0].platform}:{mesh.axis_names}",
+        name, static_repr, str(tree), repr([(tuple(np.shape(a)), str(a.dtype), bool(getattr(a, "weak_type", False))) for a in leaves]),
+        where,
         jax.__version__, jaxlib.__version__, str(jax.config.jax_enable_x64),  # type: ignore[attr-defined]  # (a dynamic attribute of jax.config)
         str(jax.config.jax_default_prng_impl), str(jax.config.jax_threefry_partitionable), source_digest(),  # type: ignore[attr-defined]  # (a dynamic attribute of jax.config)
     ]
@@ -145,23 +159,48 @@ def _store(path: Path, data: bytes | bytearray) -> None:
         pass
 
 
-def lower(fn: Callable[..., Any], name: str, static: Any, args: tuple[Any, ...], mesh: jax.sharding.Mesh):
+def register(*classes: type) -> None:
+    """NamedTuples that may be arguments or results of an exported program (as :func:`serializable`),
+    for a caller that cannot decorate them (identification's pytrees)."""
+    for cls in classes:
+        if cls not in _NAMEDTUPLES:
+            _NAMEDTUPLES.append(cls)
+
+
+def _cpu_kernels() -> None:
+    """Initialise jaxlib's CPU LAPACK kernels (their BLAS/LAPACK pointers, from SciPy): JAX does it while
+    it lowers a ``jnp.linalg`` call, which a stored program skips (it is lowered already), and an
+    executable calling them uninitialised would fail."""
+    try:
+        from jax._src.lib import lapack
+
+        lapack._lapack.initialize()
+    except Exception:  # noqa: BLE001 - another jaxlib layout: its lowering rules do it (the program is traced then)
+        pass
+
+
+def lower(fn: Callable[..., Any], name: str, static: Any, args: tuple[Any, ...], mesh: jax.sharding.Mesh | None = None):
     """``jax.jit(fn).lower(*args)``, through the stored exported program when there is one.
 
-    ``fn`` must return a flat tuple of arrays.  With the cache off, or in a multi-process run, this
-    is ``jax.jit(fn).lower(*args)`` itself."""
+    ``fn`` must return a pytree of arrays (NamedTuples in it :func:`serializable` or
+    :func:`register`-ed); an already jitted ``fn`` is lowered as it is.  ``mesh`` None: a
+    single-device program.  With the cache off, or in a multi-process run, this is
+    ``jax.jit(fn).lower(*args)`` itself."""
+    jitted = fn if hasattr(fn, "lower") else jax.jit(fn)
     folder = directory()
     if folder is None or jax.process_count() > 1 or patched_from_outside():
-        return jax.jit(fn).lower(*args)
+        return jitted.lower(*args)
     path = folder / (program_key(name, static, args, mesh) + ".exported")
     exported = _load(path)
     if exported is None:
         from jax import export
 
         _register()
-        data = export.export(jax.jit(fn))(*args).serialize()
+        data = export.export(jitted)(*args).serialize()
         _store(path, data)
         exported = export.deserialize(bytearray(data))  # run exactly what a later run loads
+    if jax.devices()[0].platform == "cpu":
+        _cpu_kernels()
 
     def run_exported(*a):
         return exported.call(*a)
