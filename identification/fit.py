@@ -649,18 +649,27 @@ class FitResult(NamedTuple):
 _EXECUTABLES: dict = {}
 
 
-def _aot(init, adam_chunk, lbfgs_chunk, theta0, data):
+def _aot(init, adam_chunk, lbfgs_chunk, theta0, data, stored: tuple | None = None):
     """Compile the jitted pieces ahead of time for these shapes (cached; ``adam_chunk`` None for
     Levenberg–Marquardt); returns them and the compile time [s], so that the fit reports
-    compilation and run time apart."""
+    compilation and run time apart.  ``stored``: what names the pieces (Levenberg–Marquardt's),
+    to lower them through the programs stored on disk (:mod:`niasa_jax.engine.program_cache`: a
+    later process loads them instead of tracing and lowering them again)."""
     leaves, tree = jax.tree.flatten((theta0, data))
     key = (init, adam_chunk, lbfgs_chunk, tree, tuple((np.shape(x), str(getattr(x, 'dtype', type(x)))) for x in leaves))
     if key in _EXECUTABLES:
         return _EXECUTABLES[key], 0.0
     t0 = time.perf_counter()
     st = jax.eval_shape(init, theta0, *data)
-    fns = (init.lower(theta0, *data).compile(), adam_chunk.lower(st, *data).compile() if adam_chunk is not None else None,
-           lbfgs_chunk.lower(st, *data).compile())
+    if stored is not None and adam_chunk is None:
+        from niasa_jax.engine import program_cache
+
+        program_cache.register(Trajectory, Scale, LMState)
+        fns = (program_cache.lower(init, "lm_init", stored, (theta0, *data)).compile(), None,
+               program_cache.lower(lbfgs_chunk, "lm_chunk", stored, (st, *data)).compile())
+    else:
+        fns = (init.lower(theta0, *data).compile(), adam_chunk.lower(st, *data).compile() if adam_chunk is not None else None,
+               lbfgs_chunk.lower(st, *data).compile())
     if len(_EXECUTABLES) > 16:
         _EXECUTABLES.clear()
     _EXECUTABLES[key] = fns
@@ -754,6 +763,9 @@ def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, data_of: Call
     at a time) instead of the batch's (L·S, n, P) Jacobian.  Each start's result is what it
     would be alone (the order of the starts changes nothing)."""
     init, chunk = compiled_lm(problem, opts)
+    # what determines the two programs besides the sources and the shapes (no function's repr: it holds an address)
+    stored = ("lm", tuple(None if f is None else f"{f.__module__}.{f.__qualname__}" for f in problem), opts.chunk, opts.max_iter,
+              opts.lm_tol, opts.gtol)
     L, S = theta0.shape[:2]
     live = opts.verbose and sys.stderr.isatty()  # redraw a progress line only on a terminal
     t0 = time.perf_counter()
@@ -762,7 +774,7 @@ def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, data_of: Call
     for i in range(L):
         data = data_of(i)
         if i == 0:
-            (init, _, chunk), compile_s = _aot(init, None, chunk, jnp.asarray(theta0[0, 0]), data)
+            (init, _, chunk), compile_s = _aot(init, None, chunk, jnp.asarray(theta0[0, 0]), data, stored)
         active = [(i, j) for j in range(S)]
         for e in active:
             states[e] = init(jnp.asarray(theta0[e]), *data)
@@ -780,7 +792,10 @@ def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, data_of: Call
         del data
     if opts.verbose:
         print(file=sys.stderr)
-    st = jax.tree.map(lambda *xs: jnp.stack(xs).reshape((L, S) + jnp.shape(xs[0])), *(states[(i, j)] for i in range(L) for j in range(S)))
+    # stacked on the host (the caller reads them there): each jnp.stack/reshape of a new shape is a program of
+    # its own to trace, lower and load, 20 of them in a process (0.2 s)
+    st = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]).reshape((L, S) + np.shape(xs[0])),
+                      *(states[(i, j)] for i in range(L) for j in range(S)))
     return st, compile_s
 
 
@@ -867,7 +882,10 @@ def run_lm_streamed(opts: FitOptions, theta0: np.ndarray, preps: list[Prepared],
             best = min(float(states[(i, j)].value) for j in range(S))
             print(f"  {label}: log {i + 1}/{L}, LM (streamed) {max(int(states[(i, j)].it) for j in range(S))}/{opts.max_iter}, "
                   f"best rel. error {math.sqrt(best):.4%}  ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
-    st = jax.tree.map(lambda *xs: jnp.stack(xs).reshape((L, S) + jnp.shape(xs[0])), *(states[(i, j)] for i in range(L) for j in range(S)))
+    # stacked on the host (the caller reads them there): each jnp.stack/reshape of a new shape is a program of
+    # its own to trace, lower and load, 20 of them in a process (0.2 s)
+    st = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]).reshape((L, S) + np.shape(xs[0])),
+                      *(states[(i, j)] for i in range(L) for j in range(S)))
     return st, compile_s
 
 
