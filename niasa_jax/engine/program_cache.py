@@ -10,8 +10,11 @@ program itself, as a serialised :mod:`jax.export` artefact, under ``<cache>/nias
 * the static study (its full ``repr``), the chunk shape, the dynamic arguments' tree, shapes and
   dtypes, the device count and platform;
 * the JAX and jaxlib versions and the JAX options that change what is traced (x64, the PRNG);
-* the source of every module of :mod:`niasa_jax` (a SHA-256 over the files), so an edited
-  simulator never runs an old program.
+* the source of every module of :mod:`niasa_jax` and of ``identification`` beside it (a SHA-256
+  over the files), so an edited simulator or fit never runs an old program.
+
+``identification.fit`` stores its Levenberg–Marquardt programs the same way (single-device:
+``mesh`` None), which took 0.9 s of tracing and lowering in every ``niasa identify`` process.
 
 Every run with the cache on executes the exported program, the first one included (it exports,
 stores, and runs what it stored), so a first and a repeated run compile the same module: results
@@ -186,7 +189,7 @@ def lower(fn: Callable[..., Any], name: str, static: Any, args: tuple[Any, ...],
     :func:`register`-ed); an already jitted ``fn`` is lowered as it is.  ``mesh`` None: a
     single-device program.  With the cache off, or in a multi-process run, this is
     ``jax.jit(fn).lower(*args)`` itself."""
-    jitted = fn if hasattr(fn, "lower") else jax.jit(fn)
+    jitted: Any = fn if hasattr(fn, "lower") else jax.jit(fn)  # (a jax.jit object: what jax.export takes)
     folder = directory()
     if folder is None or jax.process_count() > 1 or patched_from_outside():
         return jitted.lower(*args)
