@@ -42,12 +42,14 @@ import functools
 import math
 import sys
 import time
-from typing import Callable, NamedTuple
+from typing import TYPE_CHECKING, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
+
+if TYPE_CHECKING:  # imported where Adam + L-BFGS run: the default fit (LM) does not need it (0.13 s of a process's start)
+    import optax
 
 from niasa_jax.errors import NiasaError
 
@@ -501,6 +503,8 @@ class OptState(NamedTuple):
 
 def _make_steps(obj: Callable, opts: FitOptions):
     """Adam-chunk and L-BFGS-chunk functions for one start of objective ``obj(theta, *data)``."""
+    import optax
+
     adam = optax.adam(opts.adam_lr)
     lbfgs = optax.lbfgs()
 
@@ -747,6 +751,14 @@ def _compiled_lm(problem: Problem, chunk: int, max_iter: int, lm_tol: float, gto
     return jax.jit(init), jax.jit(step)
 
 
+def lm_program_static(problem: Problem, opts: FitOptions) -> tuple:
+    """What determines :func:`compiled_lm`'s two programs besides the sources and the argument shapes:
+    the key under which :mod:`niasa_jax.engine.program_cache` stores them (the functions by name, not
+    by ``repr``, which holds an address that changes from process to process)."""
+    return ("lm", tuple(None if f is None else f"{f.__module__}.{f.__qualname__}" for f in problem), opts.chunk, opts.max_iter,
+            opts.lm_tol, opts.gtol)
+
+
 def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, data_of: Callable[[int], tuple], label: str):
     """Levenberg–Marquardt on every start of every log, one start at a time through one compiled
     program (:func:`compiled_lm`), driven from the host a chunk per round, log after log; returns
@@ -763,9 +775,7 @@ def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, data_of: Call
     at a time) instead of the batch's (L·S, n, P) Jacobian.  Each start's result is what it
     would be alone (the order of the starts changes nothing)."""
     init, chunk = compiled_lm(problem, opts)
-    # what determines the two programs besides the sources and the shapes (no function's repr: it holds an address)
-    stored = ("lm", tuple(None if f is None else f"{f.__module__}.{f.__qualname__}" for f in problem), opts.chunk, opts.max_iter,
-              opts.lm_tol, opts.gtol)
+    stored = lm_program_static(problem, opts)
     L, S = theta0.shape[:2]
     live = opts.verbose and sys.stderr.isatty()  # redraw a progress line only on a terminal
     t0 = time.perf_counter()
