@@ -923,7 +923,9 @@ def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from:
     if opts.optimizer == "lm" and max(p.traj.weight.shape[0] for p in preps) > STREAM_SAMPLES:
         st, compile_s = run_lm_streamed(opts, th0, preps, [g[1] for g in guesses], mask, fixed, label)
     elif opts.optimizer == "lm":
-        m, fx = jnp.asarray(mask), jnp.asarray(fixed)
+        # device_put, not jnp.asarray: the same arrays without a copying program of their own (jit(stage),
+        # one per shape to trace, lower and load in every process)
+        m, fx = jax.device_put(np.asarray(mask)), jax.device_put(np.asarray(fixed))
         own = pad_lengths([p.traj for p in preps])
         if lengths is None:
             lengths = own
@@ -931,7 +933,7 @@ def fit_logs(preps: list[Prepared], opts: FitOptions = FitOptions(), start_from:
             raise ValueError(f"fit_logs: lengths {lengths} shorter than the batch's {own}")
 
         def data_of(i):  # log i padded to the batch's shapes, on the device only while its starts run
-            return (device_padded(preps[i].traj, lengths), Scale(*(jnp.asarray(np.asarray(x)) for x in guesses[i][1])),
+            return (device_padded(preps[i].traj, lengths), Scale(*(jax.device_put(np.asarray(x)) for x in guesses[i][1])),
                     m, fx)
 
         st, compile_s = run_lm(DAHL, opts, th0, data_of, label)
