@@ -1,7 +1,7 @@
 """Identification speed: a 1,000,000-sample log through ``identification.identify``, against scipy, stage by stage.
 
     nice -n 10 .venv/bin/python benchmarks/identify_speed.py [--samples 1000000] [--adam] [--no-cli]
-        [--out benchmarks/results/identify_speed.json]
+        [--ref /path/to/main/checkout] [--out benchmarks/results/identify_speed.json]
 
 simulates two logs of equal length (``simulate_log``, 8 kHz, 61 pm encoder, 0.01 N force noise,
 F_C = 0.62 N, m = 1.8 kg; σ = 8 N/µm, and σ = 6 N/µm for the second: another machine of a fleet),
@@ -18,7 +18,13 @@ writes them as MCAP, then times in one process
 * ``scipy.optimize.least_squares`` (TRF) on the same residual vector, once with the exact JAX
   Jacobian (``jax.jacfwd``, jitted) and once with scipy's 2-point finite differences;
 * unless ``--no-cli``, ``niasa identify`` as whole processes on the first log, with an empty
-  persistent compilation cache (cold) and again with it filled (warm): wall seconds,
+  persistent compilation cache (cold) and again with it filled (warm): wall and CPU seconds, and
+  whether the warm process writes the cold one's JSON bit for bit (and the in-process identify's);
+  with ``--ref CHECKOUT`` the same two runs of another checkout (e.g. the main branch), each run
+  alternated with this checkout's, on the same log;
+* one more warm ``niasa identify`` process with ``jax.monitoring`` listeners: where its seconds
+  go — start and imports, JAX tracing, lowering, compiling or loading from the cache, the rest of
+  the identify, the output —,
 
 and prints the table of time and result, the stage table and the ratios to scipy's single fit
 (target: the whole default identify ≤ 3× the finite-difference TRF fit, same run), in wall seconds
@@ -170,16 +176,68 @@ class StageClock:
         return result, total, rows
 
 
-def timed(cmd: list[str], env: dict) -> dict:
+def timed(cmd: list[str], env: dict, cwd: str | None = None) -> dict:
     """Run ``cmd``: wall seconds (and its peak RSS [MB] by ``os.wait4``, not reported: see the caller)."""
     t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    p = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t0
     err = p.stderr.read().decode() if p.stderr else ""
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"{' '.join(cmd)} failed: {err[-2000:]}")
     return {"seconds": wall, "cpu_seconds": usage.ru_utime + usage.ru_stime, "peak_rss_mb": usage.ru_maxrss / 1024.0}
+
+
+#: a warm ``niasa identify`` in a child process with ``jax.monitoring`` listeners (:func:`cli_breakdown`)
+BREAKDOWN_CHILD = r"""
+import collections, json, sys, time
+t0 = time.perf_counter()
+from niasa_jax import runtime
+runtime.configure(True)
+import jax, jax.monitoring
+import identification.api, niasa_jax.cli.commands.identify  # noqa: F401  (what the command imports)
+t_imports = time.perf_counter() - t0
+dur, n = collections.defaultdict(float), collections.Counter()
+def on_duration(event, seconds, **_):
+    dur[event.rsplit("/", 1)[-1]] += seconds
+    n[event.rsplit("/", 1)[-1]] += 1
+jax.monitoring.register_event_duration_secs_listener(on_duration)
+from niasa_jax.cli import main
+t1 = time.perf_counter()
+rc = main(sys.argv[2:])
+t_cmd = time.perf_counter() - t1
+json.dump({"imports_seconds": t_imports, "command_seconds": t_cmd, "process_seconds_in_python": time.perf_counter() - t0,
+           "events": dur, "counts": n, "rc": rc}, open(sys.argv[1], "w"))
+"""
+
+
+def cli_breakdown(cmd_args: list[str], env: dict, out_json: str, tmp: str) -> dict:
+    """Where a warm ``niasa identify`` process's seconds go: interpreter start (the whole process's
+    wall minus what Python measured inside it), imports and JAX set-up, tracing, lowering,
+    compiling or loading from the persistent cache (``jax.monitoring`` events), the identify's
+    other work (its ``total_seconds`` less those), and the rest of the command (tables, output)."""
+    rec = os.path.join(tmp, "breakdown.json")
+    m = timed([sys.executable, "-c", BREAKDOWN_CHILD, rec] + cmd_args, env)
+    b = json.load(open(rec))
+    ev = b["events"]
+    ident = json.load(open(out_json))["options"]["total_seconds"]
+    trace, lower, comp = (ev.get(k, 0.0) for k in ("jaxpr_trace_duration", "jaxpr_to_mlir_module_duration", "backend_compile_duration"))
+    parts = {"interpreter start": m["seconds"] - b["process_seconds_in_python"], "imports and JAX set-up": b["imports_seconds"],
+             "JAX tracing": trace, "JAX lowering": lower, "compiling / loading from the cache": comp,
+             "identify: running (load, prepare, fits, intervals, checks)": ident - trace - lower - comp,
+             "command: tables, JSON": b["command_seconds"] - ident}
+    return {"seconds": m["seconds"], "cpu_seconds": m["cpu_seconds"], "parts": parts,
+            "programs": {"traced": b["counts"].get("jaxpr_trace_duration", 0), "lowered": b["counts"].get("jaxpr_to_mlir_module_duration", 0),
+                         "cache_hits": b["counts"].get("cache_retrieval_time_sec", 0)}}
+
+
+def _stripped(doc):
+    """A result JSON without its wall-clock fields (what a rerun cannot repeat)."""
+    if isinstance(doc, dict):
+        return {k: _stripped(v) for k, v in doc.items() if k not in ("seconds", "compile_seconds", "run_seconds", "total_seconds")}
+    if isinstance(doc, list):
+        return [_stripped(v) for v in doc]
+    return doc
 
 
 def speed(args) -> dict:
@@ -218,10 +276,10 @@ def speed(args) -> dict:
     n = prep.position.size
     opts = FitOptions(starts=args.starts)
     for optimizer, text in (("lm", "Levenberg-Marquardt, the default"), ("adam_lbfgs", "optax Adam + L-BFGS"))[: 2 if args.adam else 1]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         (res,) = fit_logs([prep], FitOptions(starts=args.starts, optimizer=optimizer))
         rows.append({"method": f"fit_logs alone ({text}, {opts.starts} starts, incl. compile)", "run": f"fit_{optimizer}",
-                     "seconds": time.perf_counter() - t0, "compile_seconds": res.compile_seconds, "params": res.params.tolist(),
+                     "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0, "compile_seconds": res.compile_seconds, "params": res.params.tolist(),
                      "relative_error": math.sqrt(res.objective), "iterations": res.iterations, "evaluations": None, "converged": res.converged})
 
     # scipy on the same residuals, same parameter map, from the same initial guess (start 0)
@@ -249,26 +307,57 @@ def speed(args) -> dict:
         rows.append({"method": text, "run": key, "seconds": sec, "cpu_seconds": cpu, "params": p.tolist(), "relative_error": math.sqrt(2 * sol.cost),
                      "iterations": None, "evaluations": int(sol.nfev), "converged": bool(sol.success), "status": sol.message})
 
+    breakdown, cli_equal = None, {}
     if not args.no_cli:  # whole processes: the persistent compilation cache empty, then filled
+        checkouts = [("", ROOT)] + ([("ref_", os.path.abspath(args.ref))] if args.ref else [])
+        docs = {}
+        for key, text in (("cold", "niasa identify, whole process, empty persistent compilation cache"),
+                          ("warm", "niasa identify, whole process, persistent compilation cache filled by the run above")):
+            for tag, root in checkouts:  # this checkout and the reference alternated, each with a cache of its own
+                env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                           NIASA_COMPILE_CACHE=os.path.join(tmp, f"jax-cache-{tag or 'this'}"))
+                out_json = os.path.join(tmp, f"nominal-{tag or 'this'}-{key}.json")
+                cmd = [sys.executable, "-m", "niasa_jax.cli", "identify", path, "--out", out_json, "--no-plot", "--quiet"]
+                m = timed(cmd, env, cwd=root)
+                out = json.load(open(out_json))
+                docs[tag + key] = _stripped(out)
+                prm = out["parameters"]
+                label = text if not tag else text.replace("niasa identify", f"reference checkout's niasa identify ({args.ref_name})")
+                # no peak RSS here: a child of this big process reports the parent's resident set at the fork
+                # as its own maximum (benchmarks/identify_memory.py measures memory from a small parent)
+                rows.append({"method": label, "run": f"cli_{tag}{key}", "seconds": m["seconds"], "cpu_seconds": m["cpu_seconds"],
+                             "params": [prm[k]["value"] for k in ("sigma", "f_c", "mass", "viscous", "force_offset")],
+                             "relative_error": out["fit"]["relative_error"], "iterations": out["fit"]["iterations"], "evaluations": None,
+                             "converged": out["fit"]["converged"], "identify_seconds": out["options"]["total_seconds"]})
+                print(f"  {label}: {m['seconds']:.1f} s ({m['cpu_seconds']:.1f} CPU-s)")
+        # what the command's fixed mmap threshold (fleet runs, large logs) would cost this log: glibc reads it from the environment
         env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
-                   NIASA_COMPILE_CACHE=os.path.join(tmp, "jax-cache"))
-        cmd = [sys.executable, "-m", "niasa_jax.cli", "identify", path, "--out", os.path.join(tmp, "nominal.json"), "--no-plot", "--quiet"]
-        for key, text in (("cli_cold", "niasa identify, whole process, empty persistent compilation cache"),
-                          ("cli_warm", "niasa identify, whole process, persistent compilation cache filled by the run above")):
-            m = timed(cmd, env)
-            out = json.load(open(os.path.join(tmp, "nominal.json")))
-            prm = out["parameters"]
-            # no peak RSS here: a child of this big process reports the parent's resident set at the fork
-            # as its own maximum (benchmarks/identify_memory.py measures memory from a small parent)
-            rows.append({"method": text, "run": key, "seconds": m["seconds"], "cpu_seconds": m["cpu_seconds"],
-                         "params": [prm[k]["value"] for k in ("sigma", "f_c", "mass", "viscous", "force_offset")],
-                         "relative_error": out["fit"]["relative_error"], "iterations": out["fit"]["iterations"], "evaluations": None,
-                         "converged": out["fit"]["converged"]})
-            print(f"  {text}: {m['seconds']:.1f} s")
+                   NIASA_COMPILE_CACHE=os.path.join(tmp, "jax-cache-this"), MALLOC_MMAP_THRESHOLD_=str(4 << 20))
+        out_json = os.path.join(tmp, "nominal-mapped.json")
+        m = timed([sys.executable, "-m", "niasa_jax.cli", "identify", path, "--out", out_json, "--no-plot", "--quiet"], env, cwd=ROOT)
+        out = json.load(open(out_json))
+        docs["mapped"] = _stripped(out)
+        text = "niasa identify, whole process, cache filled, large blocks mapped (MALLOC_MMAP_THRESHOLD_ 4 MiB, as a fleet run)"
+        rows.append({"method": text, "run": "cli_warm_mapped", "seconds": m["seconds"], "cpu_seconds": m["cpu_seconds"],
+                     "params": [out["parameters"][k]["value"] for k in ("sigma", "f_c", "mass", "viscous", "force_offset")],
+                     "relative_error": out["fit"]["relative_error"], "iterations": out["fit"]["iterations"], "evaluations": None,
+                     "converged": out["fit"]["converged"], "identify_seconds": out["options"]["total_seconds"]})
+        print(f"  {text}: {m['seconds']:.1f} s ({m['cpu_seconds']:.1f} CPU-s)")
+        cli_equal = {"warm_equals_cold": docs["warm"] == docs["cold"] == docs["mapped"],
+                     "equals_in_process": docs["warm"] == _stripped(json.loads(json.dumps(results["cold"].to_json())))}
+        if args.ref:
+            cli_equal["equals_reference"] = docs["warm"] == docs["ref_warm"]
+        env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                   NIASA_COMPILE_CACHE=os.path.join(tmp, "jax-cache-this"))
+        out_json = os.path.join(tmp, "nominal-breakdown.json")
+        breakdown = cli_breakdown(["identify", path, "--out", out_json, "--no-plot", "--quiet"], env, out_json, tmp)
+        cli_equal["breakdown_run_equals_cold"] = _stripped(json.load(open(out_json))) == docs["cold"]
+        print("  warm niasa identify, where the seconds go: " + ", ".join(f"{k} {v:.2f}" for k, v in breakdown["parts"].items()))
 
     by = {r["run"]: r for r in rows}
     ref = by["scipy_fd"]["seconds"]
-    ratios = {k: by[k]["seconds"] / ref for k in ("cold", "second_log", "warm", "cli_cold", "cli_warm") if k in by}
+    ratios = {k: by[k]["seconds"] / ref for k in ("cold", "second_log", "warm", "cli_cold", "cli_warm", "cli_warm_mapped", "cli_ref_cold", "cli_ref_warm")
+              if k in by}
     # CPU seconds (all threads of the process; for the whole processes, the child's): on a host shared with
     # other work the wall ratio moves with the load, the CPU ratio much less
     ref_cpu = by["scipy_fd"]["cpu_seconds"]
@@ -287,10 +376,11 @@ def speed(args) -> dict:
         print(f"{name:<42}" + "".join(f"{c:>22}" for c in cells))
     print("\nratio to scipy TRF (finite differences), same run: " + ", ".join(f"{k} {v:.1f}x" for k, v in ratios.items())
           + f" (target <= {RATIO_TARGET:g}x); in CPU seconds: " + ", ".join(f"{k} {v:.1f}x" for k, v in ratios_cpu.items())
-          + f"; warm result equals the cold one bit for bit: {same}")
+          + f"; warm result equals the cold one bit for bit: {same}; whole processes: {cli_equal}")
     out = {"samples": n, "simulate_seconds": t_sim, "truth": TRUTH, "second_sigma": SECOND_SIGMA, "param_order": list(PARAM_NAMES),
            "rows": rows, "stages": stages, "ratio_to_scipy_fd": ratios, "ratio_to_scipy_fd_cpu": ratios_cpu, "ratio_target": RATIO_TARGET,
-           "warm_equals_cold": same, "cpu_count": os.cpu_count(), "load_average_start": load_start, "load_average": os.getloadavg(),
+           "warm_equals_cold": same, "cli_equal": cli_equal, "cli_breakdown": breakdown, "ref": args.ref_name if args.ref else None,
+           "cpu_count": os.cpu_count(), "load_average_start": load_start, "load_average": os.getloadavg(),
            "jax": jax.__version__}
     return replace_in_strings(out, {tmp: "<tmp>", ROOT: "<repo>"})
 
@@ -301,8 +391,13 @@ def main(argv=None) -> int:
     ap.add_argument("--starts", type=int, default=3)
     ap.add_argument("--adam", action="store_true", help="also time fit_logs with optax Adam + L-BFGS")
     ap.add_argument("--no-cli", action="store_true", help="skip the whole-process niasa identify runs")
+    ap.add_argument("--ref", default=None, metavar="CHECKOUT", help="also time this other checkout's niasa identify (alternated with ours)")
+    ap.add_argument("--ref-name", default=None, help="what to call --ref in the table (default: its git commit)")
     ap.add_argument("--out", default=None, help="JSON (default benchmarks/results/identify_speed.json)")
     args = ap.parse_args(argv)
+    if args.ref and not args.ref_name:
+        rev = subprocess.run(["git", "-C", args.ref, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+        args.ref_name = rev.stdout.strip() or os.path.basename(os.path.abspath(args.ref))
     here = os.path.dirname(os.path.abspath(__file__))
     res = speed(args)
     path = args.out or os.path.join(here, "results", "identify_speed.json")

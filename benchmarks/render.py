@@ -254,19 +254,40 @@ def _identify_speed(d):
     for r in d["rows"]:
         p = dict(zip(order, r["params"]))
         comp = f"{r['compile_seconds']:.1f} s" if r.get("compile_seconds") is not None else "–"
-        rows.append([r["method"], f"**{r['seconds']:.2f} s**", comp, f"{p['sigma'] / 1e6:.4f}", f"{p['f_c']:.5f}",
+        cpu = f"{r['cpu_seconds']:.2f} s" if r.get("cpu_seconds") is not None else "–"
+        rows.append([r["method"], f"**{r['seconds']:.2f} s**", cpu, comp, f"{p['sigma'] / 1e6:.4f}", f"{p['f_c']:.5f}",
                      f"{p['mass']:.5f}", f"{100 * r['relative_error']:.4f} %"])
+    ref = d.get("ref") or "reference"
     names = {"cold": "first in the process", "second_log": "second log of equal length", "warm": "again in the process",
-             "cli_cold": "`niasa identify`, empty cache", "cli_warm": "`niasa identify`, cache filled"}
+             "cli_cold": "`niasa identify`, empty cache", "cli_warm": "`niasa identify`, cache filled",
+             "cli_warm_mapped": "`niasa identify`, cache filled, large blocks mapped",
+             "cli_ref_cold": f"{ref}'s `niasa identify`, empty cache", "cli_ref_warm": f"{ref}'s `niasa identify`, cache filled"}
+    eq = d.get("cli_equal") or {}
+    same = {"warm_equals_cold": "the cold process's", "equals_in_process": "the in-process identify's",
+            "equals_reference": f"{ref}'s", "breakdown_run_equals_cold": None}
+    cli_same = ("" if not eq else " The warm `niasa identify` writes " + ", ".join(
+        f"{v} JSON bit for bit: {'yes' if eq[k] else 'NO'}" for k, v in same.items() if k in eq and v) + " (wall-clock fields aside).")
     ratios = ", ".join(f"{names.get(k, k)} **{v:.1f}×**" for k, v in d["ratio_to_scipy_fd"].items())
     return (f"{d['samples']:,}-sample log (truth σ {truth['sigma'] / 1e6:g} N/µm, F_C {truth['f_c']:g} N, "
             f"m {truth['mass']:g} kg); the second log has σ {d['second_sigma'] / 1e6:g} N/µm:\n\n"
-            + table(["what", "seconds", "of it compiling", "σ [N/µm]", "F_C [N]", "m [kg]", "force residual (rel.)"], rows)
+            + table(["what", "seconds", "CPU seconds", "of it compiling", "σ [N/µm]", "F_C [N]", "m [kg]", "force residual (rel.)"], rows)
             + f"\n\nWhole identify / scipy's finite-difference TRF fit, same run (target ≤ {d['ratio_target']:g}×): {ratios}; "
             + (("in CPU seconds (all threads; a host shared with other work moves the wall ratio more): "
                 + ", ".join(f"{names.get(k, k)} **{v:.1f}×**" for k, v in d["ratio_to_scipy_fd_cpu"].items()) + "; ")
                if d.get("ratio_to_scipy_fd_cpu") else "")
-            + f"the warm result equals the first bit for bit: {'yes' if d['warm_equals_cold'] else 'NO'}.")
+            + f"the warm result equals the first bit for bit: {'yes' if d['warm_equals_cold'] else 'NO'}." + cli_same)
+
+
+@block("identify_speed_process", "identify_speed.json", command="python benchmarks/identify_speed.py")
+def _identify_speed_process(d):
+    b = d["cli_breakdown"]
+    rows = [[k, f"{v:.2f}"] for k, v in b["parts"].items()]
+    rows.append(["**whole process (wall)**", f"**{b['seconds']:.2f}**"])
+    pr = b["programs"]
+    return (f"Where a `niasa identify` process's seconds go on the {d['samples']:,}-sample log with the persistent cache filled "
+            f"(one more warm process, `jax.monitoring` listeners; {pr['traced']} functions traced, {pr['lowered']} programs lowered, "
+            f"{pr['cache_hits']} compiled programs loaded from the cache; {b['cpu_seconds']:.1f} CPU-s):\n\n"
+            + table(["part", "seconds"], rows))
 
 
 @block("identify_speed_stages", "identify_speed.json", command="python benchmarks/identify_speed.py")
