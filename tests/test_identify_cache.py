@@ -128,8 +128,10 @@ def test_a_second_process_loads_the_programs_and_writes_the_same_json(tmp_path):
 
     def run(name, *extra):
         out = tmp_path / f"{name}.json"
-        subprocess.run([sys.executable, "-m", "niasa_jax.cli", "identify", EXAMPLE, "--out", str(out), "--no-plot", "--quiet", *extra],
-                       env=env, check=True, capture_output=True)
+        p = subprocess.run([sys.executable, "-m", "niasa_jax.cli", "identify", EXAMPLE, "--out", str(out), "--no-plot", "--quiet", *extra],
+                           env=env, check=True, capture_output=True, text=True)
+        # the process ends without Python's finalization (niasa_jax.cli.entry): everything printed is there
+        assert "nominal: usable" in p.stdout and p.stdout.rstrip().endswith(f"wrote {out}"), p.stdout
         return json.loads(out.read_text())
 
     first = run("first")
@@ -142,3 +144,14 @@ def test_a_second_process_loads_the_programs_and_writes_the_same_json(tmp_path):
     uncached = run("uncached", "--no-compile-cache")
     assert _stripped(second) == _stripped(first)
     assert _stripped(uncached) == _stripped(first)
+
+
+def test_the_command_process_exits_with_the_commands_status_and_its_message(tmp_path):
+    """``python -m niasa_jax.cli identify`` ends through os._exit (niasa_jax.cli.entry): a bad log is
+    still status 2 with its one-line message, flushed."""
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), NIASA_COMPILE_CACHE="0")
+    missing = tmp_path / "missing.mcap"
+    p = subprocess.run([sys.executable, "-m", "niasa_jax.cli", "identify", str(missing), "--out", str(tmp_path / "n.json"), "--no-plot"],
+                       env=env, capture_output=True, text=True)
+    assert p.returncode == 2, (p.returncode, p.stderr)
+    assert p.stderr.strip() == f"niasa: error: {missing}: no such file", p.stderr

@@ -80,6 +80,32 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+#: commands whose process ends without Python's finalization once they have returned (:func:`entry`)
+FAST_EXIT = frozenset({"identify"})
+
+
+def entry() -> int:
+    """The ``niasa`` process (``python -m niasa_jax.cli``): :func:`main` on ``sys.argv``, the status.
+
+    After a command of :data:`FAST_EXIT` the process ends at once (``os._exit``) once the standard
+    streams are flushed and the ``atexit`` handlers have run: the interpreter's own finalization
+    (every module's objects, JAX's and XLA's, a log's arrays) took 0.4 s of a ``niasa identify``
+    process and leaves nothing the command wrote.  Its outputs are written and closed by then
+    (atomic renames); its threads are daemons.  In-process callers use :func:`main`, which returns."""
+    rc = main()
+    if _command_in(sys.argv[1:]) in FAST_EXIT:
+        import atexit
+
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        except (OSError, ValueError):  # a closed stream: the ordinary exit reports it
+            return rc
+        atexit._run_exitfuncs()
+        os._exit(rc)
+    return rc
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``niasa ARGV``; the exit status.
 
