@@ -202,18 +202,24 @@ def on_duration(event, seconds, **_):
     dur[event.rsplit("/", 1)[-1]] += seconds
     n[event.rsplit("/", 1)[-1]] += 1
 jax.monitoring.register_event_duration_secs_listener(on_duration)
-from niasa_jax.cli import main
-t1 = time.perf_counter()
-rc = main(sys.argv[2:])
-t_cmd = time.perf_counter() - t1
-json.dump({"imports_seconds": t_imports, "command_seconds": t_cmd, "process_seconds_in_python": time.perf_counter() - t0,
-           "events": dur, "counts": n, "rc": rc}, open(sys.argv[1], "w"))
+import niasa_jax.cli as cli
+main = cli.main
+def recorded(argv=None):  # the command, then the record; the process then ends as the command's does (cli.entry)
+    t1 = time.perf_counter()
+    rc = main(argv)
+    t_cmd = time.perf_counter() - t1
+    json.dump({"imports_seconds": t_imports, "command_seconds": t_cmd, "process_seconds_in_python": time.perf_counter() - t0,
+               "events": dur, "counts": n, "rc": rc}, open(record, "w"))
+    return rc
+cli.main = recorded
+record = sys.argv.pop(1)
+sys.exit(cli.entry())
 """
 
 
 def cli_breakdown(cmd_args: list[str], env: dict, out_json: str, tmp: str) -> dict:
-    """Where a warm ``niasa identify`` process's seconds go: interpreter start (the whole process's
-    wall minus what Python measured inside it), imports and JAX set-up, tracing, lowering,
+    """Where a warm ``niasa identify`` process's seconds go: interpreter start and exit (the whole
+    process's wall minus what Python measured inside it), imports and JAX set-up, tracing, lowering,
     compiling or loading from the persistent cache (``jax.monitoring`` events), the identify's
     other work (its ``total_seconds`` less those), and the rest of the command (tables, output)."""
     rec = os.path.join(tmp, "breakdown.json")
@@ -222,7 +228,7 @@ def cli_breakdown(cmd_args: list[str], env: dict, out_json: str, tmp: str) -> di
     ev = b["events"]
     ident = json.load(open(out_json))["options"]["total_seconds"]
     trace, lower, comp = (ev.get(k, 0.0) for k in ("jaxpr_trace_duration", "jaxpr_to_mlir_module_duration", "backend_compile_duration"))
-    parts = {"interpreter start": m["seconds"] - b["process_seconds_in_python"], "imports and JAX set-up": b["imports_seconds"],
+    parts = {"interpreter start and exit": m["seconds"] - b["process_seconds_in_python"], "imports and JAX set-up": b["imports_seconds"],
              "JAX tracing": trace, "JAX lowering": lower, "compiling / loading from the cache": comp,
              "identify: running (load, prepare, fits, intervals, checks)": ident - trace - lower - comp,
              "command: tables, JSON": b["command_seconds"] - ident}
