@@ -971,19 +971,12 @@ def fit_pooled(preps: list[Prepared], opts: FitOptions = FitOptions()) -> FitRes
                    compile_s)
 
 
-@jax.jit
-def _params_of(theta, scale, fit_mask, fixed):
-    """:func:`to_params` stacked (5,), one program (op by op it was fourteen small ones to trace,
-    lower and load in every process)."""
-    return jnp.stack(to_params(theta, scale, fit_mask, fixed))
-
-
 def _result(st, idx, values, scale, mask, fixed, p0, notes, seconds, compile_seconds) -> FitResult:
     vals = np.where(np.isfinite(values), values, np.inf)
     best = int(np.argmin(vals))
     theta = np.asarray(st.theta[idx + (best,)])
-    sc = Scale(*(jax.device_put(np.asarray(x)) for x in scale))
-    params = np.asarray(_params_of(jax.device_put(theta), sc, jax.device_put(np.asarray(mask)), jax.device_put(np.asarray(fixed))))
+    sc = Scale(*(jnp.asarray(x) for x in scale))
+    params = np.asarray(jnp.stack(to_params(jnp.asarray(theta), sc, jnp.asarray(mask), jnp.asarray(fixed))))
     obj = float(vals[best])
     return FitResult(params=params, theta=theta, scale=scale, objective=obj, mse=obj * float(scale.loss_scale),
                      iterations=int(np.asarray(st.it[idx + (best,)])), gnorm=float(np.asarray(st.gnorm[idx + (best,)])),
