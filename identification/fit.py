@@ -56,6 +56,7 @@ from niasa_jax.models.friction import Dahl
 from .inverse_dynamics import reversal_starts as reversal_starts  # (re-exported: its home until the blocked branches)
 from .inverse_dynamics import (PARAM_NAMES, ModelParams, Prepared, Trajectory, branch_starts, device_padded, friction_branches, loss, pad_lengths,
                                pad_stack, smooth_average)
+from . import store
 from .lsq import damped_step
 
 LOG_PARAMS = ("sigma", "f_c", "mass")
@@ -372,7 +373,11 @@ def _halfway_sigmas(fr: np.ndarray, drive: np.ndarray, k: np.ndarray, s: np.ndar
     cuts = np.unique(np.searchsorted(np.cumsum(lengths), np.arange(1, -(-int(lengths.sum()) // HALFWAY_SAMPLES)) * HALFWAY_SAMPLES))
     # a long log: groups of reversals of about HALFWAY_SAMPLES samples each (the same operations per reversal)
     parts = [g for g in np.split(np.arange(k.size), cuts) if g.size]
-    return np.concatenate([_halfway_group(fr, drive, k[g], s[g], e[g], fc) for g in parts])
+    out = []
+    for g in parts:
+        out.append(_halfway_group(fr, drive, k[g], s[g], e[g], fc))
+        store.release()  # a disk-backed log's pages of the group (identification.store)
+    return np.concatenate(out)
 
 
 def _halfway_group(fr: np.ndarray, drive: np.ndarray, k: np.ndarray, s: np.ndarray, e: np.ndarray, fc: float) -> np.ndarray:
@@ -392,6 +397,33 @@ def _halfway_group(fr: np.ndarray, drive: np.ndarray, k: np.ndarray, s: np.ndarr
     return fc * math.log(2.0) / dxh[dxh > 0]
 
 
+def _regression_blocked(a: np.ndarray, v: np.ndarray, f: np.ndarray, moving: np.ndarray, use: list[str], values: dict) -> np.ndarray:
+    """:func:`initial_guess`'s least squares of the force on the columns ``use`` of [ẍ, ẋ, sgn ẋ, 1]
+    over the ``moving`` samples (the others' ``values`` subtracted), a window at a time: the
+    triangular factor R of the columns and Qᵀy updated by a QR of [R; the window's rows] (a
+    backward-stable least squares as ``lstsq``'s, to rounding; no column of the log's length)."""
+    k = len(use)
+    R, z = np.zeros((0, k)), np.zeros(0)
+    for s, e in store.spans(0, moving.size):
+        m = moving[s:e]
+        if not m.any():
+            continue
+        cols = {"mass": a[s:e][m], "viscous": v[s:e][m]}
+        cols["f_c"], cols["offset"] = np.sign(cols["viscous"]), np.ones(cols["mass"].size)
+        y = f[s:e][m].copy()
+        for name, col in cols.items():
+            if name not in use:
+                y -= values[name] * col
+        if not k:
+            continue
+        Q, R = np.linalg.qr(np.vstack([R, np.stack([cols[n] for n in use], axis=1)]))
+        z = Q.T @ np.concatenate([z, y])
+    if not k:
+        return np.zeros(0)
+    coef, *_ = np.linalg.lstsq(R, z, rcond=None)
+    return coef
+
+
 def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, dict]:
     """Natural-unit initial guess (5,), the parameter scales, and notes on how it was obtained.
 
@@ -403,27 +435,37 @@ def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, 
     """
     tr = prep.traj
     fixed = dict(opts.fixed)
-    w = tr.weight > 0
+    n = tr.weight.shape[0]
+    long = n > STREAM_SAMPLES  # a long log: every sum a window at a time (their order differs; no array of the log's length)
+    w = store.positive(tr.weight)
     v, a, f = tr.velocity, tr.acceleration, tr.force
-    vmax = np.max(np.abs(v[w])) if w.any() else 0.0
-    moving = w & (np.abs(v) > 0.05 * vmax) if vmax > 0 else w
+    if long:
+        vmax = max((float(np.max(np.abs(v[s:e][w[s:e]]), initial=0.0)) for s, e in store.spans(0, n)), default=0.0)
+        moving = np.empty(n, bool)
+        for s, e in store.spans(0, n):
+            moving[s:e] = w[s:e] & (np.abs(v[s:e]) > 0.05 * vmax) if vmax > 0 else w[s:e]
+    else:
+        vmax = np.max(np.abs(v[w])) if w.any() else 0.0
+        moving = w & (np.abs(v) > 0.05 * vmax) if vmax > 0 else w
     if moving.sum() < 8:
         moving = w
-    # the regression's columns on the moving samples only (memory: no sign and ones columns of the log's length)
-    cols = {"mass": lambda: a[moving], "viscous": lambda: v[moving], "f_c": lambda: np.sign(v[moving]),
-            "offset": lambda: np.ones(int(np.count_nonzero(moving)))}
-    y = f[moving].copy()
-    use = []
-    for name, col in cols.items():
-        if name in fixed or name not in opts.fit:
-            val = fixed.get(name, {"mass": 1.0, "viscous": 0.0, "f_c": 1.0, "offset": 0.0}[name])
-            y -= val * col()
-        else:
-            use.append(name)
-    est = {n: fixed.get(n) for n in cols}
+    defaults = {"mass": 1.0, "viscous": 0.0, "f_c": 1.0, "offset": 0.0}
+    use = [name for name in defaults if not (name in fixed or name not in opts.fit)]
+    est = {n: fixed.get(n) for n in defaults}
+    if long:
+        coef = _regression_blocked(a, v, f, moving, use, {k: fixed.get(k, x) for k, x in defaults.items()})
+    else:
+        # the regression's columns on the moving samples only (memory: no sign and ones columns of the log's length)
+        cols = {"mass": lambda: a[moving], "viscous": lambda: v[moving], "f_c": lambda: np.sign(v[moving]),
+                "offset": lambda: np.ones(int(np.count_nonzero(moving)))}
+        y = f[moving].copy()
+        for name, col in cols.items():
+            if name not in use:
+                y -= fixed.get(name, defaults[name]) * col()
+        if use:
+            X = np.stack([cols[n]() for n in use], axis=1)
+            coef, *_ = np.linalg.lstsq(X, y, rcond=None)
     if use:
-        X = np.stack([cols[n]() for n in use], axis=1)
-        coef, *_ = np.linalg.lstsq(X, y, rcond=None)
         est.update(dict(zip(use, coef)))
     notes = {}
     fc = est["f_c"] if est["f_c"] is not None else 1.0
@@ -435,23 +477,27 @@ def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, 
     if not (mass > 0):
         notes["mass"] = f"regression gave m = {mass:.3g} kg; started from 1 kg"
         mass = 1.0
-    vrms = float(np.sqrt(np.mean(v[w] ** 2))) or 1.0
+    if long:
+        vrms = float(np.sqrt(sum(float(np.sum(v[s:e][w[s:e]] ** 2)) for s, e in store.spans(0, n)) / max(int(np.count_nonzero(w)), 1))) or 1.0
+    else:
+        vrms = float(np.sqrt(np.mean(v[w] ** 2))) or 1.0
     sb = fc / vrms
     visc = float(est["viscous"] if est["viscous"] is not None else 0.0)
     off = float(est["offset"] if est["offset"] is not None else 0.0)
 
     # σ from the half-way displacement after reversals from saturation
     # f − m a − b v − u_0, in place (the same operations in the same order, one temporary)
-    fr = mass * a
-    np.subtract(f, fr, out=fr)
-    bv = visc * v
-    fr -= bv
-    del bv
-    fr -= off
+    fr = store.empty(n)
+    for s, e in store.spans(0, n):  # a window at a time (disk-backed for a long log): the same operations per sample
+        np.multiply(mass, a[s:e], out=fr[s:e])
+        np.subtract(f[s:e], fr[s:e], out=fr[s:e])
+        fr[s:e] -= visc * v[s:e]
+        fr[s:e] -= off
     starts, dirs = reversal_starts(prep.drive)
     ends = np.append(starts[1:], len(f))
     # only reversals from a saturated branch (previous force at least half-way to -s F_C), in the weighted part
-    ok = (starts >= 1) & (tr.weight[np.maximum(starts - 1, 0)] != 0) & (dirs * fr[np.maximum(starts - 1, 0)] <= -0.5 * fc)
+    before = np.maximum(starts - 1, 0)
+    ok = (starts >= 1) & (store.take(tr.weight, before) != 0) & (dirs * store.take(fr, before) <= -0.5 * fc)
     sig = _halfway_sigmas(fr, prep.drive, starts[ok], dirs[ok], ends[ok], fc)
     if "sigma" in fixed:
         sigma = float(fixed["sigma"])
@@ -465,7 +511,10 @@ def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, 
     for i, n in enumerate(PARAM_NAMES):
         if n in fixed:
             p0[i] = fixed[n]
-    msf = float(np.sum(tr.weight * f * f) / max(tr.weight.sum(), 1.0)) or 1.0
+    if long:
+        msf = float(sum(float(np.sum(tr.weight[s:e] * f[s:e] * f[s:e])) for s, e in store.spans(0, n)) / max(store.total(tr.weight), 1.0)) or 1.0
+    else:
+        msf = float(np.sum(tr.weight * f * f) / max(tr.weight.sum(), 1.0)) or 1.0
     scale = Scale(*(np.float64(x) for x in (p0[0], p0[1], p0[2], sb, p0[3], p0[4], fc, msf)))
     return p0, scale, notes
 
@@ -842,7 +891,7 @@ def run_lm_streamed(opts: FitOptions, theta0: np.ndarray, preps: list[Prepared],
         n = int(tr.weight.shape[0])
         bdx = jax.device_put(np.asarray(tr.branch_dx))
         sc = Scale(*(jnp.asarray(np.asarray(x)) for x in scales[i]))
-        norm = jax.lax.rsqrt(jnp.maximum(jnp.asarray(float(np.sum(tr.weight))), 1.0) * sc.loss_scale)
+        norm = jax.lax.rsqrt(jnp.maximum(jnp.asarray(store.total(tr.weight)), 1.0) * sc.loss_scale)
         c_avg = jnp.asarray(tr.smooth_c)
 
         def normal(theta):

@@ -34,6 +34,8 @@ import math
 
 import numpy as np
 
+from . import store
+
 INTERVAL_METHODS = ("sandwich", "jackknife", "bootstrap", "gauss_newton")
 MIN_BLOCKS = 8
 FALLBACK_BLOCKS = 20
@@ -104,21 +106,21 @@ def move_blocks(n: int, weight: np.ndarray, *, command: np.ndarray | None = None
     fewer than ``MIN_BLOCKS`` moves holding used samples, ``FALLBACK_BLOCKS`` equal blocks of used
     samples instead.
     """
-    moving = None
-    if command is not None and np.ptp(command) > 0:
-        moving = np.zeros(n, bool)  # [False, diff(command) != 0], a block at a time (no increments of the log's length)
-        for a in range(0, n - 1, 1 << 16):
-            moving[a + 1:a + (1 << 16) + 1] = np.diff(command[a:a + (1 << 16) + 1]) != 0
-    elif velocity is not None and np.any(velocity):
-        moving = np.abs(velocity) > 0.05 * np.max(np.abs(velocity))
+    rest = max(1, int(round(min_rest_s * sample_rate_hz)))
+    starts = _move_starts(n, command, velocity, rest)
     blocks = None
-    if moving is not None and moving.any():
-        rest = max(1, int(round(min_rest_s * sample_rate_hz)))
-        idx = np.nonzero(moving)[0]
-        starts = idx[np.concatenate([[True], np.diff(idx) > rest])]
-        b = np.zeros(n, np.int32)  # int32: a prepared log holds one block index per sample
+    if starts is not None:
+        b = store.zeros(n, np.int32)  # int32: a prepared log holds one block index per sample
         b[starts[1:]] = 1
-        blocks = np.cumsum(b, dtype=np.int32)
+        if store.on_disk(n):  # np.cumsum in place, a window at a time (integers: the same indices)
+            carry = 0
+            for a, e in store.spans(0, n):
+                np.cumsum(b[a:e], out=b[a:e])
+                b[a:e] += carry
+                carry = int(b[e - 1])
+            blocks = b
+        else:
+            blocks = np.cumsum(b, dtype=np.int32)
         if distinct_used(blocks, weight) < MIN_BLOCKS:
             blocks = None
     if blocks is None:
@@ -128,12 +130,55 @@ def move_blocks(n: int, weight: np.ndarray, *, command: np.ndarray | None = None
     return blocks
 
 
+def _move_starts(n: int, command: np.ndarray | None, velocity: np.ndarray | None, rest: int) -> np.ndarray | None:
+    """The samples where :func:`move_blocks`' moves start (None: nothing moves): the moving samples
+    (the command changed since the sample before, or |velocity| above 5 % of its maximum) more
+    than ``rest`` samples after the moving sample before them, and the first moving sample; a
+    window at a time (no mask or index array of the log's length)."""
+    step = store.WINDOW
+    if command is not None and _extent(command) > 0:
+        def moving(a: int, e: int) -> np.ndarray:  # [False, diff(command) != 0] of samples a … e−1
+            m = np.zeros(e - a, bool)
+            lo = max(a, 1)
+            m[lo - a:] = command[lo:e] != command[lo - 1:e - 1]
+            return m
+    elif velocity is not None and _any(velocity):
+        vmax = max(float(np.max(np.abs(velocity[a:e]))) for a, e in store.spans(0, n, step))
+        def moving(a: int, e: int) -> np.ndarray:
+            return np.abs(velocity[a:e]) > 0.05 * vmax
+    else:
+        return None
+    starts, last = [], None
+    for a, e in store.spans(0, n, step):
+        idx = a + np.nonzero(moving(a, e))[0]
+        if not idx.size:
+            continue
+        prev = np.concatenate([[idx[0] if last is None else last], idx[:-1]])
+        keep = idx - prev > rest
+        if last is None:
+            keep[0] = True
+        starts.append(idx[keep])
+        last = int(idx[-1])
+    return np.concatenate(starts) if starts else None
+
+
+def _extent(a: np.ndarray) -> float:
+    """``np.ptp(a)``, a window at a time (max and min: the same value)."""
+    hi = max(float(np.max(a[s:e])) for s, e in store.spans(0, a.shape[0]))
+    lo = min(float(np.min(a[s:e])) for s, e in store.spans(0, a.shape[0]))
+    return hi - lo
+
+
+def _any(a: np.ndarray) -> bool:
+    return any(bool(np.any(a[s:e])) for s, e in store.spans(0, a.shape[0]))
+
+
 def distinct_used(blocks: np.ndarray, weight: np.ndarray, step: int = 1 << 16) -> int:
     """``np.unique(blocks[weight > 0]).size``, a block of samples at a time (the distinct values of
     each block, then of those: the same count without a compressed, sorted copy of the log)."""
     if blocks.size <= step:
         return int(np.unique(blocks[weight > 0]).size)
-    parts = [np.unique(blocks[a:a + step][weight[a:a + step] > 0]) for a in range(0, blocks.size, step)]
+    parts = [np.unique(blocks[a:e][weight[a:e] > 0]) for a, e in store.spans(0, blocks.size, step)]
     return int(np.unique(np.concatenate(parts)).size)
 
 

@@ -67,6 +67,7 @@ from niasa_jax.errors import NiasaError
 from niasa_jax.models.friction import Dahl
 from niasa_jax.models.friction.dahl import dahl_step
 
+from . import store
 from .intervals import move_blocks
 
 Array = jax.Array
@@ -224,7 +225,7 @@ def play_operator(position: np.ndarray, half_width: float) -> np.ndarray:
     ``half_width`` [m] away, ``y_k = clip(y_{k-1}, x_k − h, x_k + h)``, ``y_0 = x_0``."""
     x = np.asarray(position, np.float64)
     if half_width <= 0 or x.size == 0:
-        return x.copy()
+        return store.copy(x)
     if x.size > PLAY_BLOCK:
         return _play_blocked(x, float(half_width))
     # work relative to the first sample: absolute positions of 0.1 m keep only ~1e-17 m resolution
@@ -250,7 +251,7 @@ def _play_blocked(x: np.ndarray, h: float) -> np.ndarray:
     across block edges (the same clips of the same numbers, so the same bits); the last block is
     padded with its last sample (its outputs beyond the log dropped)."""
     n, B = x.size, PLAY_BLOCK
-    out = np.empty(n)
+    out = store.empty(n)
     y = jnp.asarray(0.0)  # relative to x[0], as the one scan starts (y_0 = x_0 − x_0)
     hj = jnp.asarray(h)
     for a in range(0, n, B):
@@ -261,6 +262,7 @@ def _play_blocked(x: np.ndarray, h: float) -> np.ndarray:
         yb = _play_from(y, jax.device_put(seg), hj)
         y = yb[m - 1]
         np.add(x[0], np.asarray(yb)[:m], out=out[a:a + m])
+        store.release()
     return out
 
 
@@ -331,10 +333,11 @@ def lowpass_overlap(fs: float, cutoff_hz: float) -> int:
 
 
 def _lowpass_blocked(x: np.ndarray, fs: float, cutoff_hz: float, offset: float, block: int) -> np.ndarray:
-    """:func:`lowpass_blocks` gathered into one array."""
-    y = np.empty(x.size)
+    """:func:`lowpass_blocks` gathered into one array (disk-backed for a long log)."""
+    y = store.empty(x.size)
     for s, e, out in lowpass_blocks(x, fs, cutoff_hz, offset=offset, block=block):
         y[s:e] = out
+        store.release()
     return y
 
 
@@ -381,6 +384,7 @@ def lowpass_blocks(x: np.ndarray, fs: float, cutoff_hz: float, *, offset: float 
         out = np.fft.irfft(spec, nfft)[:m]
         out += ramp
         yield s, e, out[s - a:e - a]
+        store.release()  # a disk-backed signal's pages of this block (identification.store)
 
 
 def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=None, sample_rate_hz: float | None = None,
@@ -423,61 +427,69 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     if not (dc > 0):
         raise NiasaError(f"--drive-cutoff-hz must be > 0, got {drive_cutoff_hz}")
     if quantum_m is None:
-        steps = np.diff(np.unique(x))
-        steps = steps[steps > 0]
-        quantum_m = float(steps.min()) if steps.size else 0.0
+        quantum_m = encoder_quantum(x)
     edge = int(np.ceil(2.0 * fs / fc)) if edge is None else int(edge)
     segments = tuple(segments) if segments else ((0, n),)
-    # the low-passed position itself is kept only where it drives the friction state (memory)
-    xs = np.empty(n) if drive in ("smooth", "smooth_play") and dc == fc else None
-    v = np.zeros(n)
-    a = np.zeros(n)
-    w = np.zeros(n)
-    z = f.copy()
+    # the low-passed position itself is kept only where it drives the friction state (memory); a
+    # long log's arrays are disk-backed (identification.store) and formed a window at a time
+    xs = store.empty(n) if drive in ("smooth", "smooth_play") and dc == fc else None
+    v = store.zeros(n)
+    a = store.zeros(n)
+    w = store.zeros(n)
+    z = store.copy(f)
     dt = 1.0 / fs
     for s0, s1 in segments:
         seg = x[s0:s1]
         xf = lowpass(seg, fs, fc, offset=seg[0])
-        if xs is not None:
-            np.add(xf, seg[0], out=xs[s0:s1])
-        if s1 - s0 >= 3:
-            # in place (no log-length temporaries), the same operations in the same order as
-            # (xf[2:] - xf[:-2]) / (2 dt) and (xf[2:] - 2 xf[1:-1] + xf[:-2]) / dt²
-            vs, as_ = v[s0 + 1:s1 - 1], a[s0 + 1:s1 - 1]
-            np.subtract(xf[2:], xf[:-2], out=vs)
-            vs /= 2.0 * dt
-            np.multiply(xf[1:-1], 2.0, out=as_)
-            np.subtract(xf[2:], as_, out=as_)
-            as_ += xf[:-2]
-            as_ /= dt * dt
-            fseg = f[s0:s1]
+        m = s1 - s0
+        fseg = f[s0:s1]
+        # a window at a time, in place (no log-length temporaries): the same operations per sample in
+        # the same order as (xf[2:] - xf[:-2]) / (2 dt) and (xf[2:] - 2 xf[1:-1] + xf[:-2]) / dt²
+        for p, q in store.spans(0, m):
+            if xs is not None:
+                np.add(xf[p:q], seg[0], out=xs[s0 + p:s0 + q])
+            if m < 3:
+                continue
+            i0, i1 = max(p, 1), min(q, m - 1)  # interior samples of the window
+            if i1 > i0:
+                vs, as_ = v[s0 + i0:s0 + i1], a[s0 + i0:s0 + i1]
+                np.subtract(xf[i0 + 1:i1 + 1], xf[i0 - 1:i1 - 1], out=vs)
+                vs /= 2.0 * dt
+                np.multiply(xf[i0:i1], 2.0, out=as_)
+                np.subtract(xf[i0 + 1:i1 + 1], as_, out=as_)
+                as_ += xf[i0 - 1:i1 - 1]
+                as_ /= dt * dt
             if force_timing == "zoh":  # u_k held over [t_k, t_k+1): the triangle sees (u_k-1 + u_k)/2
-                zs_ = z[s0 + 1:s1]
-                np.add(fseg[1:], fseg[:-1], out=zs_)
-                zs_ *= 0.5
-            else:
-                z[s0 + 1:s1 - 1] = fseg[1:-1] + SMOOTH_C * (fseg[2:] - 2.0 * fseg[1:-1] + fseg[:-2])
+                j0 = max(p, 1)
+                if q > j0:
+                    zs_ = z[s0 + j0:s0 + q]
+                    np.add(fseg[j0:q], fseg[j0 - 1:q - 1], out=zs_)
+                    zs_ *= 0.5
+            elif i1 > i0:
+                z[s0 + i0:s0 + i1] = fseg[i0:i1] + SMOOTH_C * (fseg[i0 + 1:i1 + 1] - 2.0 * fseg[i0:i1] + fseg[i0 - 1:i1 - 1])
         del xf
         lo, hi = s0 + edge, s1 - edge
-        if hi > lo:
-            w[lo:hi] = 1.0
-    if w.sum() < 8:
+        for p, q in store.spans(lo, hi):
+            w[p:q] = 1.0
+    if store.total(w) < 8:
         raise NiasaError(f"the log's contiguous segments are too short for a {fc:g} Hz filter (fewer than 8 usable samples)")
     if drive == "play":
         xd = play_operator(x, play_counts * quantum_m)
     elif drive == "raw":
-        xd = x.copy()
+        xd = store.copy(x)
     elif drive in ("smooth", "smooth_play"):
         xd = xs
         if dc != fc:  # the drive's own bandwidth
-            xd = np.empty(n) if len(segments) > 1 else None
+            xd = store.empty(n) if len(segments) > 1 else None
             for s0, s1 in segments:
                 y = lowpass(x[s0:s1], fs, dc, offset=x[s0])
-                y += x[s0]
+                for p, q in store.spans(0, y.size):
+                    y[p:q] += x[s0]
                 if xd is None:  # one segment: the low-passed array is the drive (no second copy)
-                    xd = y if (s0, s1) == (0, n) else np.empty(n)
+                    xd = y if (s0, s1) == (0, n) else store.empty(n)
                 if xd is not y:
-                    xd[s0:s1] = y
+                    for p, q in store.spans(0, y.size):
+                        xd[s0 + p:s0 + q] = y[p:q]
                 del y
         if drive == "smooth_play":
             xd = play_operator(xd, play_counts * quantum_m)
@@ -490,6 +502,26 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     return Prepared(traj=traj, t=t, position=x, drive=xd, sample_rate_hz=fs, quantum_m=float(quantum_m), cutoff_hz=fc,
                     force_timing=force_timing, raw_force=f, blocks=blocks, drive_mode=drive,
                     drive_cutoff_hz=dc if drive in ("smooth", "smooth_play") else None)
+
+
+def encoder_quantum(x: np.ndarray) -> float:
+    """The encoder resolution [m]: the smallest step between distinct positions (0 if none).  A long
+    log's distinct positions are gathered a window at a time (the same set, so the same step)."""
+    if not store.on_disk(x.size):
+        steps = np.diff(np.unique(x))
+    else:
+        parts: list[np.ndarray] = []
+        held, limit = 0, 4 * store.WINDOW
+        for a, b in store.spans(0, x.size):
+            parts.append(np.unique(x[a:b]))
+            held += parts[-1].size
+            if held > limit:  # merged as they come (memory: the distinct values, not the log)
+                parts = [np.unique(np.concatenate(parts))]
+                held = parts[0].size
+                limit = max(limit, 2 * held)
+        steps = np.diff(np.unique(np.concatenate(parts)))
+    steps = steps[steps > 0]
+    return float(steps.min()) if steps.size else 0.0
 
 
 def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -509,17 +541,19 @@ def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.nd
     on logs whose stage dwells in pre-rolling; ``docs/identification.md``).
     """
     xd = np.asarray(drive, np.float64)
-    dx = np.empty(xd.size)
+    n = xd.size
+    dx = store.empty(n)
     dx[:1] = 0.0
-    np.subtract(xd[1:], xd[:-1], out=dx[1:])  # np.diff, in place
+    for a, b in store.spans(1, n):  # np.diff, in place, a window at a time
+        np.subtract(xd[a:b], xd[a - 1:b - 1], out=dx[a:b])
     # where the sign of the non-zero increments changes (a block of increments at a time on a long
     # log: the same indices as the sign comparison of all non-zero increments at once)
     bs = reversal_starts(xd)[0]
-    ext = xd[bs - 1]
+    ext = store.take(xd, bs - 1)
     if refine and bs.size:
         ok = bs >= 2
         k = np.where(ok, bs, 2)
-        y0, y1, y2 = xd[k - 2], xd[k - 1], xd[k]
+        y0, y1, y2 = store.take(xd, k - 2), store.take(xd, k - 1), store.take(xd, k)
         curv = y0 - 2.0 * y1 + y2
         with np.errstate(divide="ignore", invalid="ignore"):
             delta = np.where(curv != 0, 0.5 * (y0 - y2) / curv, 0.0)  # vertex offset [samples]
@@ -528,15 +562,20 @@ def branches(drive: np.ndarray, refine: bool = False) -> tuple[np.ndarray, np.nd
     start = np.concatenate([[xd[0]], ext])
     # branch[k] = how many branch starts are at or before k (as searchsorted(bs, arange(n), "right"),
     # without its two int64 arrays of the log's length)
-    branch = np.zeros(xd.size, np.int32)
-    branch[bs] = 1
-    np.cumsum(branch, out=branch)
+    branch = store.zeros(n, np.int32)
+    for a, b in store.spans(0, bs.size):
+        branch[bs[a:b]] = 1
+    carry = 0
+    for a, b in store.spans(0, n):  # np.cumsum in place, a window at a time (integers: the same counts)
+        np.cumsum(branch[a:b], out=branch[a:b])
+        branch[a:b] += carry
+        carry = int(branch[b - 1])
     # displacement relative to the branch start, formed from increments so that absolute positions
     # of ~0.1 m do not cost resolution
-    disp = np.empty(xd.size)
-    for a in range(0, xd.size, 1 << 16):  # xd − start[branch], a block at a time (no gathered copy of the log's length)
-        np.subtract(xd[a:a + (1 << 16)], start[branch[a:a + (1 << 16)]], out=disp[a:a + (1 << 16)])
-    branch_dx = np.zeros(branch_bucket(xd.size, start.size))
+    disp = store.empty(n)
+    for a, b in store.spans(0, n):  # xd − start[branch], a block at a time (no gathered copy of the log's length)
+        np.subtract(xd[a:b], start[branch[a:b]], out=disp[a:b])
+    branch_dx = np.zeros(branch_bucket(n, start.size))
     branch_dx[1:start.size] = np.diff(start)
     return dx, branch, disp, branch_dx
 
@@ -575,6 +614,7 @@ def _reversal_starts_blocked(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]
         starts.append(a + idx[change] + 1)
         dirs.append(s[change])
         prev = float(s[-1])
+        store.release()
     if not starts:
         return np.zeros(0, np.int64), np.zeros(0)
     return np.concatenate(starts).astype(np.int64), np.concatenate(dirs)
@@ -588,7 +628,9 @@ def branch_bucket(n: int, n_branches: int) -> int:
     program; the scan over the padding costs little (measured on 1,000,000 samples: padding 196,609
     branches to 1,048,576 adds 10 % to a residual-and-Jacobian pass)."""
     top = bucket_length(max(int(n), 1))
-    for size in (top // 2, top):
+    # a long log (disk-backed, identification.store): a finer grid, the branch arrays are what its
+    # fit holds at their length
+    for size in ((top // 8, top // 4, top // 2, top) if store.on_disk(n) else (top // 2, top)):
         if n_branches <= size:
             return int(size)
     return int(n_branches)
@@ -601,6 +643,7 @@ def windows(n: int, window: int, weight: np.ndarray):
     them are the log's first or last sample."""
     inner_ends = np.zeros(window, bool)
     for a in range(0, n, window):
+        store.release()  # a disk-backed log's pages of the window before (identification.store)
         if a >= 1 and a + window + 1 <= n:  # inside the log: slices (views, no gathered copies)
             yield a, slice(a - 1, a + window + 1), slice(a, a + window), weight[a:a + window], inner_ends
             continue
@@ -608,6 +651,7 @@ def windows(n: int, window: int, weight: np.ndarray):
         rows = np.arange(a, a + window)
         ic = np.minimum(rows, n - 1)
         yield a, h, ic, np.where(rows < n, weight[ic], 0.0), (rows == 0) | (rows == n - 1)
+    store.release()
 
 
 def bucket_length(n: int) -> int:

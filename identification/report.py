@@ -38,6 +38,7 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
+from . import store
 from .fit import LOG_PARAMS, FitOptions, FitResult, reversal_starts, physical
 from .intervals import (INTERVAL_METHODS, Z975, distinct_used, autocorrelation_factor, autocorrelation_factor_blocked, bootstrap_weights,
                         gauss_newton_cov, gauss_newton_cov_moments, jackknife_cov, jackknife_cov_moments, sandwich_cov,
@@ -157,8 +158,12 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
     traj = prep.traj
     device: list = []
     w = prep.traj.weight
-    N = float(w.sum())
-    vrms = float(np.sqrt(np.sum(w * prep.traj.velocity**2) / max(N, 1.0))) or 1.0
+    N = store.total(w)
+    if w.shape[0] > window:  # a long log: Σ w v² a window at a time (its sum in another order)
+        wv2 = sum(float(np.sum(w[a:b] * prep.traj.velocity[a:b] ** 2)) for a, b in store.spans(0, w.shape[0]))
+    else:
+        wv2 = np.sum(w * prep.traj.velocity**2)
+    vrms = float(np.sqrt(wv2 / max(N, 1.0))) or 1.0
     ref = {"offset": abs(p[1]) or 1.0, "viscous": (abs(p[1]) or 1.0) / vrms}
     du = np.array([p[i] if PARAM_NAMES[i] in LOG_PARAMS else ref[PARAM_NAMES[i]] for i in range(5)])
     idx = [i for i in range(5) if mask[i]]
@@ -195,9 +200,9 @@ def windowed_linearisation(prep: Prepared, p: np.ndarray, du: np.ndarray, idx: l
     wp = WindowPass(prep, p, du, idx, window)
     n, k = wp.n, len(idx)
     blocks = prep.blocks if prep.blocks is not None else np.zeros(n, np.int64)
-    uniq = np.unique(blocks)
+    uniq = _distinct(blocks)
     G = uniq.size
-    r = np.empty(n)
+    r = store.empty(n)  # disk-backed for a long log (identification.store)
     Hg, S, col_sq = np.zeros((G, k, k)), np.zeros((G, k)), np.zeros(k)
     with np.errstate(over="ignore", invalid="ignore"):
         for win in wp:
@@ -335,13 +340,13 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     r, J, ref, idx, N = lin["r"], lin["J"], lin["ref"], lin["idx"], lin["N"]
     # max |force| over the used samples, a block at a time (the max is the same in any order)
     f_max = max((float(np.max(np.abs(prep.traj.force[a:a + 65536][prep.traj.weight[a:a + 65536] > 0]), initial=0.0))
-                 for a in range(0, prep.traj.force.shape[0], 65536)), default=0.0)
+                 for a in store.starts(0, prep.traj.force.shape[0], 65536)), default=0.0)
     w = prep.traj.weight
     blocks = prep.blocks if prep.blocks is not None else np.zeros(r.size, np.int64)
     # Σ r²: a long log a block at a time (its sums in another order; no r² of the log's length)
-    rss = float(np.sum(r * r)) if mom is None else sum(float(np.sum(r[a:a + 65536] ** 2)) for a in range(0, r.size, 65536))
+    rss = float(np.sum(r * r)) if mom is None else sum(float(np.sum(r[a:a + 65536] ** 2)) for a in store.starts(0, r.size, 65536))
     k = len(idx)
-    kappa = autocorrelation_factor_blocked(r[w > 0])
+    kappa = autocorrelation_factor_blocked(used_residuals(r, w))
     out: dict[str, Any] = {}
     diag: dict[str, Any] = {"kappa_autocorrelation": kappa, "effective_samples": N / kappa,
                             "residual_variance_N2": rss / max(N - k, 1.0), "interval_method": interval}
@@ -466,6 +471,27 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     return {"parameters": out, "diagnostics": diag}
 
 
+def used_residuals(r: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``r[w > 0]``: of a long log a window at a time into a disk-backed column (identification.store;
+    the same values)."""
+    if not store.on_disk(r.shape[0]):
+        return r[w > 0]
+    count = sum(int(np.count_nonzero(w[a:b] > 0)) for a, b in store.spans(0, r.shape[0]))
+    out, k = store.empty(count), 0
+    for a, b in store.spans(0, r.shape[0]):
+        part = r[a:b][w[a:b] > 0]
+        out[k:k + part.size] = part
+        k += part.size
+    return out
+
+
+def _distinct(blocks: np.ndarray) -> np.ndarray:
+    """``np.unique(blocks)``: of a long log the distinct values of each window, then of those (the same values)."""
+    if not store.on_disk(blocks.shape[0]):
+        return np.unique(blocks)
+    return np.unique(np.concatenate([np.unique(blocks[a:b]) for a, b in store.spans(0, blocks.shape[0])]))
+
+
 def log_summary(log_info: dict, prep: Prepared) -> dict:
     """The ``log`` block: path, samples, duration, reversals (3-count hysteresis), rate, segments."""
     q = prep.quantum_m
@@ -474,7 +500,7 @@ def log_summary(log_info: dict, prep: Prepared) -> dict:
         "path": log_info.get("path"), "samples": int(prep.position.size), "duration_s": float(prep.t[-1] - prep.t[0]),
         "reversals": int(n_rev), "reversal_hysteresis_m": 3.0 * q, "sample_rate_hz": prep.sample_rate_hz,
         "encoder_quantum_m": q, "cutoff_hz": prep.cutoff_hz, "segments": log_info.get("segments"),
-        "gaps": log_info.get("gaps", 0), "used_samples": int(prep.traj.weight.sum()), "force_timing": prep.force_timing,
+        "gaps": log_info.get("gaps", 0), "used_samples": int(store.total(prep.traj.weight)), "force_timing": prep.force_timing,
         "force_timing_source": log_info.get("force_timing_source"),
         "moves": distinct_used(prep.blocks, prep.traj.weight) if prep.blocks is not None else None,
         "warnings": list(log_info.get("warnings", ())),  # e.g. "unfinished log: ..." (StageLog.warnings)

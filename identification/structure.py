@@ -53,6 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import store
 from .intervals import f_sf
 
 KNOTS = (0.0, 0.5, 1.0, 2.0, 3.5, 6.0)
@@ -370,7 +371,7 @@ CHECK_BLOCK = 1 << 16
 
 def _third_differences(f: np.ndarray, used: np.ndarray, block: int):
     """Blocks of :func:`force_noise_floor`'s third differences over runs of four used samples, in order."""
-    for a in range(0, f.size - 3, block):
+    for a in store.starts(0, f.size - 3, block):
         b = min(a + block, f.size - 3)
         seg, u = f[a:b + 3], used[a:b + 3] > 0
         d3 = seg[3:] - 3.0 * seg[2:-1] + 3.0 * seg[1:-2] - seg[:-3]
@@ -489,8 +490,8 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     residual follows, for the reason."""
     from .inverse_dynamics import lowpass
 
-    w = np.asarray(weight) > 0
-    rr = np.asarray(r, np.float64) * w
+    w = store.positive(weight)  # a long log's disk-backed columns a window at a time (identification.store)
+    rr = store.product(np.asarray(r, np.float64), w)
     band = cutoff_hz if (cutoff_hz and sample_rate_hz and cutoff_hz < 0.5 * sample_rate_hz) else None
     used: int
     lp2: float
@@ -498,7 +499,7 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     if rr.size > CHECK_BLOCK:  # a long log: the sums a block at a time (no low-passed or compressed copies of the log's length)
         from .inverse_dynamics import LOWPASS_BLOCK, lowpass_blocks
 
-        blocks = range(0, rr.size, CHECK_BLOCK)
+        blocks = store.starts(0, rr.size, CHECK_BLOCK)
         used = sum(int(np.count_nonzero(w[a:a + CHECK_BLOCK])) for a in blocks)
         full2 = sum(float(np.sum(x * x)) for x in (rr[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
         if band and rr.size > LOWPASS_BLOCK:
@@ -553,7 +554,7 @@ def _masked_std(x: np.ndarray, mask: np.ndarray) -> float:
     if x.size <= CHECK_BLOCK:
         xu = x[mask]
         return float(np.std(xu)) if xu.size else 0.0
-    blocks = range(0, x.size, CHECK_BLOCK)
+    blocks = store.starts(0, x.size, CHECK_BLOCK)
     count = sum(int(np.count_nonzero(mask[a:a + CHECK_BLOCK])) for a in blocks)
     if not count:
         return 0.0

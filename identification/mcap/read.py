@@ -9,6 +9,7 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
+from .. import store
 from . import checks
 from .fields import joint_path, parse_field_path
 from .records import Want
@@ -176,7 +177,13 @@ def load_log(
             checks.check_finite(path, topic, field, vals, t_ns, t0_ns)
 
     gaps, segments = checks.find_gaps(t_ns, period, max_gap_factor, t0_ns)
-    t = (t_ns - t0_ns) / 1e9
+    if store.on_disk(len(t_ns)):  # a window at a time into the disk-backed store (the same operations per sample)
+        t = store.empty(len(t_ns))
+        for a in range(0, t.size, store.WINDOW):
+            np.divide(t_ns[a:a + store.WINDOW] - t0_ns, 1e9, out=t[a:a + store.WINDOW])
+            store.release()
+    else:
+        t = (t_ns - t0_ns) / 1e9
     recovered, unfinished, notes = None, scan.unfinished, list(scan.warnings)
     if not scan.complete:
         recovered = {

@@ -9,6 +9,8 @@ import struct
 
 import numpy as np
 
+from .. import store
+
 MAGIC = b"\x89MCAP0\r\n"
 
 # opcodes (MCAP spec)
@@ -61,7 +63,8 @@ class Column:
     that joining them makes."""
 
     def __init__(self, dtype, capacity: int = 0):
-        self.a = np.empty(max(int(capacity), 0), dtype)
+        # a long log's columns in a disk-backed store (identification.store), not on the heap
+        self.a = store.empty(max(int(capacity), 0), dtype)
         self.n = 0
 
     def put(self, x: np.ndarray) -> None:
@@ -72,6 +75,7 @@ class Column:
             self.a = grown
         self.a[self.n : m] = x
         self.n = m
+        store.release()
 
     def __len__(self) -> int:
         return self.n

@@ -7,6 +7,7 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
+from .. import store
 from .stage_log import StageLog
 
 
@@ -82,7 +83,11 @@ def count_reversals(position: np.ndarray, hysteresis: float) -> tuple[int, np.nd
     direction, extreme = (1 if x[j] > x[0] else -1), x[j]
     out: list[int] = []
     start, block = j + 1, 4096
+    released = start
     while start < x.size:
+        if start - released > 1 << 16:  # a disk-backed log's pages read so far (identification.store)
+            store.release()
+            released = start
         seg = x[start:start + block]
         if direction == 1:
             ext = np.maximum.accumulate(np.maximum(seg, extreme))  # the extreme after each sample

@@ -1,0 +1,103 @@
+"""A long log on disk (identification.store): the log and its prepared copy in disk-backed columns
+give the same arrays and the same identify result, bit for bit, as the in-memory arrays (the
+threshold lowered so that the example log is "long"); what a pass leaves resident is a window.
+
+References: the in-memory path itself, which the golden identify case pins bit for bit
+(tests/test_golden.py); the kernel's own resident-set count (/proc/self/status) for the pages."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from identification import store
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "data" / "example.mcap"
+
+
+def _rss_file_kb() -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("RssFile:"):
+                return int(line.split()[1])
+    pytest.skip("no RssFile in /proc/self/status")
+
+
+def test_a_disk_backed_column_holds_its_values_and_hands_its_pages_back(monkeypatch):
+    monkeypatch.setattr(store, "STORE_SAMPLES", 1000)
+    n = 4_000_000  # 32 MB
+    x = store.empty(n)
+    assert store.is_mapped(x) and not store.is_mapped(np.empty(10))
+    ref = np.arange(n, dtype=np.float64) * 0.5
+    before = _rss_file_kb()
+    x[:] = ref
+    assert _rss_file_kb() - before > 20_000  # written pages are resident ...
+    store.release()
+    assert _rss_file_kb() - before < 2_000  # ... until handed back; the values stay in the file
+    assert np.array_equal(x, ref)
+    assert np.array_equal(store.copy(ref), ref) and store.is_mapped(store.copy(ref))
+    assert np.array_equal(store.take(x, np.arange(0, n, 7)), ref[::7])
+    assert store.total(np.ones(n)) == n and np.array_equal(store.zeros(n), np.zeros(n))
+    monkeypatch.setattr(store, "STORE_SAMPLES", 1 << 30)  # a short log: ordinary arrays
+    assert not store.is_mapped(store.empty(10)) and not store.is_mapped(store.copy(ref))
+
+
+def test_the_prepared_log_on_disk_equals_the_in_memory_one(monkeypatch):
+    """Every array of prepare (all drives, both force timings) and of the log itself: the same bits
+    from disk-backed columns (windows of 4,096 samples) as from ordinary arrays."""
+    from identification.api import prepare_log
+    from identification.mcap.read import load_log
+
+    monkeypatch.setattr(store, "WINDOW", 4096)
+    cases = [dict(), dict(drive_cutoff_hz=1800.0), dict(drive="play"), dict(drive="smooth_play"), dict(drive="raw"),
+             dict(force_timing="sampled")]
+    mem_log = load_log(EXAMPLE)
+    mem = [prepare_log(mem_log, **c) for c in cases]
+    monkeypatch.setattr(store, "STORE_SAMPLES", 1000)
+    disk_log = load_log(EXAMPLE)
+    assert store.is_mapped(disk_log.position) and store.is_mapped(disk_log.t)
+    for f in ("t", "position", "force", "command"):
+        assert np.array_equal(getattr(mem_log, f), getattr(disk_log, f)), f
+    for c, a in zip(cases, mem):
+        b = prepare_log(disk_log, **c)
+        assert store.is_mapped(b.traj.velocity) and store.is_mapped(b.traj.disp) and store.is_mapped(b.blocks)
+        for f in ("dx", "branch", "disp", "velocity", "acceleration", "force", "weight"):
+            assert np.array_equal(getattr(a.traj, f), getattr(b.traj, f)), (c, f)
+        # the branch increments: the same, padded on a finer grid (zeros: no sample belongs to a padding branch)
+        used = int(a.traj.branch[-1]) + 1
+        assert np.array_equal(a.traj.branch_dx[:used], b.traj.branch_dx[:used]) and not np.any(b.traj.branch_dx[used:])
+        assert np.array_equal(a.drive, b.drive) and np.array_equal(a.blocks, b.blocks), c
+        assert a.quantum_m == b.quantum_m
+
+
+def _strip(doc):
+    """The identify document without its timings."""
+    if isinstance(doc, dict):
+        return {k: _strip(v) for k, v in doc.items() if "seconds" not in k}
+    if isinstance(doc, list):
+        return [_strip(v) for v in doc]
+    return doc
+
+
+@pytest.mark.slow  # ~2 min: two whole identifies of the example log, streamed and windowed
+def test_identify_on_disk_equals_identify_in_memory_bit_for_bit(monkeypatch):
+    """The whole identify JSON of the example log run on the long-log path (streamed LM fit,
+    windowed checks, blocked sums: windows of 4,096 samples), its columns disk-backed or not: every
+    number equal (the same operations in the same order)."""
+    from identification import fit as F
+    from identification import moments
+    from identification import structure as S
+    from identification import inverse_dynamics as M
+    from identification.api import identify
+
+    for mod, name in ((F, "WINDOW"), (moments, "WINDOW"), (S, "CHECK_BLOCK"), (M, "LOWPASS_BLOCK"), (store, "WINDOW")):
+        monkeypatch.setattr(mod, name, 4096)
+    monkeypatch.setattr(F, "STREAM_SAMPLES", 1000)
+    mem = _strip(identify(str(EXAMPLE)).document)
+    monkeypatch.setattr(store, "STORE_SAMPLES", 1000)
+    disk = _strip(identify(str(EXAMPLE)).document)
+    assert json.dumps(disk, sort_keys=True) == json.dumps(mem, sort_keys=True)
