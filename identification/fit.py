@@ -435,14 +435,14 @@ def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, 
     """
     tr = prep.traj
     fixed = dict(opts.fixed)
-    n = tr.weight.shape[0]
-    long = n > STREAM_SAMPLES  # a long log: every sum a window at a time (their order differs; no array of the log's length)
+    size = tr.weight.shape[0]
+    long = size > STREAM_SAMPLES  # a long log: every sum a window at a time (their order differs; no array of the log's length)
     w = store.positive(tr.weight)
     v, a, f = tr.velocity, tr.acceleration, tr.force
     if long:
-        vmax = max((float(np.max(np.abs(v[s:e][w[s:e]]), initial=0.0)) for s, e in store.spans(0, n)), default=0.0)
-        moving = np.empty(n, bool)
-        for s, e in store.spans(0, n):
+        vmax = max((float(np.max(np.abs(v[s:e][w[s:e]]), initial=0.0)) for s, e in store.spans(0, size)), default=0.0)
+        moving = np.empty(size, bool)
+        for s, e in store.spans(0, size):
             moving[s:e] = w[s:e] & (np.abs(v[s:e]) > 0.05 * vmax) if vmax > 0 else w[s:e]
     else:
         vmax = np.max(np.abs(v[w])) if w.any() else 0.0
@@ -478,7 +478,7 @@ def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, 
         notes["mass"] = f"regression gave m = {mass:.3g} kg; started from 1 kg"
         mass = 1.0
     if long:
-        vrms = float(np.sqrt(sum(float(np.sum(v[s:e][w[s:e]] ** 2)) for s, e in store.spans(0, n)) / max(int(np.count_nonzero(w)), 1))) or 1.0
+        vrms = float(np.sqrt(sum(float(np.sum(v[s:e][w[s:e]] ** 2)) for s, e in store.spans(0, size)) / max(int(np.count_nonzero(w)), 1))) or 1.0
     else:
         vrms = float(np.sqrt(np.mean(v[w] ** 2))) or 1.0
     sb = fc / vrms
@@ -487,8 +487,8 @@ def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, 
 
     # σ from the half-way displacement after reversals from saturation
     # f − m a − b v − u_0, in place (the same operations in the same order, one temporary)
-    fr = store.empty(n)
-    for s, e in store.spans(0, n):  # a window at a time (disk-backed for a long log): the same operations per sample
+    fr = store.empty(size)
+    for s, e in store.spans(0, size):  # a window at a time (disk-backed for a long log): the same operations per sample
         np.multiply(mass, a[s:e], out=fr[s:e])
         np.subtract(f[s:e], fr[s:e], out=fr[s:e])
         fr[s:e] -= visc * v[s:e]
@@ -512,7 +512,7 @@ def initial_guess(prep: Prepared, opts: FitOptions) -> tuple[np.ndarray, Scale, 
         if n in fixed:
             p0[i] = fixed[n]
     if long:
-        msf = float(sum(float(np.sum(tr.weight[s:e] * f[s:e] * f[s:e])) for s, e in store.spans(0, n)) / max(store.total(tr.weight), 1.0)) or 1.0
+        msf = float(sum(float(np.sum(tr.weight[s:e] * f[s:e] * f[s:e])) for s, e in store.spans(0, size)) / max(store.total(tr.weight), 1.0)) or 1.0
     else:
         msf = float(np.sum(tr.weight * f * f) / max(tr.weight.sum(), 1.0)) or 1.0
     scale = Scale(*(np.float64(x) for x in (p0[0], p0[1], p0[2], sb, p0[3], p0[4], fc, msf)))

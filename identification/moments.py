@@ -32,6 +32,7 @@ from niasa_jax.models.friction import Dahl
 from niasa_jax.models.friction.dahl import DahlState
 
 from .fit import LOG_PARAMS  # fitted in log p
+from . import store
 from .inverse_dynamics import PARAM_NAMES, Prepared, smooth_average, windows
 
 
@@ -85,6 +86,12 @@ def _window(delta, p_hat, du, zs, dzs, disp, acc, vel, force, weight, ends, c_av
     return r, J, fr
 
 
+def branches_used(branch: np.ndarray) -> int:
+    """``np.max(branch, initial=0) + 1``, a window at a time (a disk-backed log's pages handed back:
+    identification.store)."""
+    return max((int(np.max(branch[a:b])) for a, b in store.spans(0, branch.shape[0])), default=0) + 1
+
+
 class Window(NamedTuple):
     """One window of :class:`WindowPass`: rows ``a:b`` of the log."""
 
@@ -104,7 +111,7 @@ class WindowPass:
         tr = prep.traj
         self.prep, self.window, self.idx = prep, int(window), tuple(idx)
         self.n = int(tr.weight.shape[0])
-        used = int(np.max(tr.branch, initial=0)) + 1  # the branches samples belong to (the rest is padding)
+        used = branches_used(tr.branch)  # the branches samples belong to (the rest is padding)
         z, dz = _dahl_starts(jnp.asarray(np.asarray(p[:2], np.float64)), jax.device_put(np.asarray(tr.branch_dx)))
         # copies of the branches samples belong to (a view would keep the padded device buffers alive)
         self.fb, self.dfb = np.array(np.asarray(z)[:used]), np.array(np.asarray(dz)[:used])
@@ -185,7 +192,7 @@ def windowed_sum_of_squares(prep: Prepared, pv: np.ndarray, window: int = WINDOW
     one window at a time (the friction state at each branch start from one scan over the branches)."""
     tr = prep.traj
     n = int(tr.weight.shape[0])
-    used = int(np.max(tr.branch, initial=0)) + 1
+    used = branches_used(tr.branch)
     z0 = np.array(np.asarray(_starts_only(jnp.asarray(pv[:2], jnp.float64), jax.device_put(np.asarray(tr.branch_dx))))[:used])
     pj = jnp.asarray(pv, jnp.float64)
     total = 0.0

@@ -83,7 +83,7 @@ def _strip(doc):
     return doc
 
 
-@pytest.mark.slow  # ~2 min: two whole identifies of the example log, streamed and windowed
+@pytest.mark.slow  # ~30 s: two whole identifies of the example log, streamed and windowed
 def test_identify_on_disk_equals_identify_in_memory_bit_for_bit(monkeypatch):
     """The whole identify JSON of the example log run on the long-log path (streamed LM fit,
     windowed checks, blocked sums: windows of 4,096 samples), its columns disk-backed or not: every
@@ -97,7 +97,42 @@ def test_identify_on_disk_equals_identify_in_memory_bit_for_bit(monkeypatch):
     for mod, name in ((F, "WINDOW"), (moments, "WINDOW"), (S, "CHECK_BLOCK"), (M, "LOWPASS_BLOCK"), (store, "WINDOW")):
         monkeypatch.setattr(mod, name, 4096)
     monkeypatch.setattr(F, "STREAM_SAMPLES", 1000)
-    mem = _strip(identify(str(EXAMPLE)).document)
+    mem = identify(str(EXAMPLE))
     monkeypatch.setattr(store, "STORE_SAMPLES", 1000)
-    disk = _strip(identify(str(EXAMPLE)).document)
-    assert json.dumps(disk, sort_keys=True) == json.dumps(mem, sort_keys=True)
+    disk = identify(str(EXAMPLE))
+    assert not store.is_mapped(mem.prepared[0].traj.force) and store.is_mapped(disk.prepared[0].traj.force)
+    assert mem.document["fit"]["drive"]["candidates"] and "model_check" in mem.document["diagnostics"]
+    assert json.dumps(_strip(disk.document), sort_keys=True) == json.dumps(_strip(mem.document), sort_keys=True)
+
+
+def test_the_log_checks_on_disk_equal_the_in_memory_ones(monkeypatch):
+    """Time order, period, gaps and finiteness of a long log a window at a time: the same results
+    and the same messages (a log with gaps, jittered steps, repeats and steps back, NaNs)."""
+    from niasa_jax.errors import NiasaError
+    from identification.mcap import checks
+
+    rng = np.random.default_rng(5)
+    n = 30_000
+    steps = 125_000 + rng.integers(-3, 4, n - 1)
+    steps[[100, 9_000, 25_000]] = [400_000, 1_000_000, 300_000]  # three gaps
+    good = np.concatenate([[10**9], 10**9 + np.cumsum(steps)]).astype(np.int64)
+    bad = good.copy()
+    bad[[5_000, 20_000]] = bad[[4_999, 19_000]]  # a repeat and a step back
+    vals = rng.normal(size=n)
+    vals[[7_000, 29_999]] = [np.nan, np.inf]
+
+    def run():
+        out = [checks.sample_period_ns(good), checks.sample_period_ns(good[:-1])]  # odd and even step counts
+        out.append(checks.find_gaps(good, out[0], 1.5, int(good[0])))
+        for f in (lambda: checks.check_increasing("x.mcap", "/t", bad), lambda: checks.check_finite("x.mcap", "/t", "p", vals, good, int(good[0]))):
+            with pytest.raises(NiasaError) as e:
+                f()
+            out.append(str(e.value))
+        checks.check_increasing("x.mcap", "/t", good)
+        return out
+
+    mem = run()
+    monkeypatch.setattr(store, "STORE_SAMPLES", 1000)
+    monkeypatch.setattr(store, "WINDOW", 4096)
+    assert run() == mem
+    assert len(mem[2][0]) == 3 and "1 repeated and 1 going backwards" in mem[3] and "2 non-finite" in mem[4]

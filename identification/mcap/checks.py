@@ -11,6 +11,15 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
+from .. import store
+
+
+def _steps(t_ns: np.ndarray):
+    """``(a, np.diff(t_ns)[a:b])`` a window at a time (a disk-backed log's pages handed back:
+    identification.store)."""
+    for a, b in store.spans(0, max(len(t_ns) - 1, 0)):
+        yield a, np.diff(t_ns[a:b + 1])
+
 
 def _t(t_ns: np.ndarray, i: int, t0_ns: int) -> str:
     return f"t = {(int(t_ns[i]) - t0_ns) / 1e9:.6f} s"
@@ -20,12 +29,22 @@ def check_increasing(path: str, topic: str, t_ns: np.ndarray) -> None:
     """Require strictly increasing log times [ns] on one topic (no repeats, no steps backwards)."""
     if len(t_ns) < 2:
         return
-    d = np.diff(t_ns)
-    bad = np.flatnonzero(d <= 0)
+    if store.on_disk(len(t_ns)):  # a window of steps at a time: the same count, first index and kinds
+        first, n_bad, repeats = -1, 0, 0
+        for a, d in _steps(t_ns):
+            bad = np.flatnonzero(d <= 0)
+            if bad.size:
+                first = a + int(bad[0]) if first < 0 else first
+                n_bad += bad.size
+                repeats += int(np.count_nonzero(d[bad] == 0))
+        bad = np.arange(n_bad) if first < 0 else np.array([first] + [0] * (n_bad - 1))  # (only its size and first entry are read)
+    else:
+        d = np.diff(t_ns)
+        bad = np.flatnonzero(d <= 0)
+        repeats = int(np.count_nonzero(d[bad] == 0)) if bad.size else 0
     if bad.size:
         i = int(bad[0]) + 1
         t0 = int(t_ns[0])
-        repeats = int(np.count_nonzero(d[bad] == 0))
         back = bad.size - repeats
         what = []
         if repeats:
@@ -41,7 +60,11 @@ def check_increasing(path: str, topic: str, t_ns: np.ndarray) -> None:
 
 def check_finite(path: str, topic: str, field: str, values: np.ndarray, t_ns: np.ndarray, t0_ns: int) -> None:
     """Require every value of ``field`` to be finite (no NaN, no +-inf)."""
-    bad = np.flatnonzero(~np.isfinite(values))
+    if store.on_disk(len(values)):  # a window at a time: the same count and first index
+        parts = [a + np.flatnonzero(~np.isfinite(values[a:b])) for a, b in store.spans(0, len(values))]
+        bad = np.concatenate(parts)
+    else:
+        bad = np.flatnonzero(~np.isfinite(values))
     if bad.size:
         i = int(bad[0])
         raise NiasaError(
@@ -97,8 +120,20 @@ def match_times(
 
 
 def sample_period_ns(t_ns: np.ndarray) -> float:
-    """Nominal sample period [ns]: the median time step (robust to a few gaps)."""
-    return float(np.median(np.diff(t_ns)))
+    """Nominal sample period [ns]: the median time step (robust to a few gaps).  A long log's from
+    the distinct steps and their counts, a window of steps at a time (the same middle steps, averaged
+    as ``np.median`` averages them: the same value)."""
+    if not store.on_disk(len(t_ns)) or len(t_ns) < 3:
+        return float(np.median(np.diff(t_ns)))
+    values, counts = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    for _, d in _steps(t_ns):
+        u, c = np.unique(d, return_counts=True)
+        values, inv = np.unique(np.concatenate([values, u]), return_inverse=True)
+        counts = np.bincount(inv, weights=np.concatenate([counts, c]), minlength=values.size).astype(np.int64)
+    m = int(counts.sum())
+    at = np.cumsum(counts)
+    middle = [int(values[np.searchsorted(at, k, side="right")]) for k in ((m - 1) // 2, m // 2)]
+    return float(np.median(np.array(middle, np.int64)))
 
 
 def find_gaps(
@@ -111,15 +146,25 @@ def find_gaps(
     contiguous ``[start, stop)`` index ranges. Nothing is interpolated.
     """
     n = len(t_ns)
-    d = np.diff(t_ns).astype(np.float64)
-    idx = np.flatnonzero(d > max_gap_factor * period_ns) + 1
+    if store.on_disk(n):  # a window of steps at a time (only the gaps' steps kept)
+        parts, kept = [np.zeros(0, np.int64)], [np.zeros(0)]
+        for a, d in _steps(t_ns):
+            df = d.astype(np.float64)
+            k = np.flatnonzero(df > max_gap_factor * period_ns)
+            parts.append(a + k)
+            kept.append(df[k])
+        idx, steps = np.concatenate(parts) + 1, np.concatenate(kept)
+    else:
+        d = np.diff(t_ns).astype(np.float64)
+        idx = np.flatnonzero(d > max_gap_factor * period_ns) + 1
+        steps = d[idx - 1]
     gaps = tuple(
         {
             "index": int(i),
             "time_s": (int(t_ns[i]) - t0_ns) / 1e9,
-            "missing_samples": max(int(round(d[i - 1] / period_ns)) - 1, 1),
+            "missing_samples": max(int(round(step / period_ns)) - 1, 1),
         }
-        for i in idx
+        for i, step in zip(idx, steps)
     )
     bounds = [0, *[int(i) for i in idx], n]
     segments = tuple((a, b) for a, b in zip(bounds[:-1], bounds[1:]))

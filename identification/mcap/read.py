@@ -155,14 +155,19 @@ def load_log(
         ct_ns, cvals = arrays["command"]
         if command_topic != position_topic:
             checks.check_increasing(path, command_topic, ct_ns)
-            ri, ci = checks.match_times(path, position_topic, t_ns, command_topic, ct_ns, tol, max_gap_factor * period)
-            if ri.size == 0 or ri[0] != 0:
+            if store.on_disk(len(t_ns)) and _same_times(ct_ns, t_ns):  # match_times' usual case, without its index arrays
+                ri = ci = None
+            else:
+                ri, ci = checks.match_times(path, position_topic, t_ns, command_topic, ct_ns, tol, max_gap_factor * period)
+            if ri is None:
+                command = cvals
+            elif ri.size == 0 or ri[0] != 0:
                 first = (int(ct_ns[0]) - t0_ns) / 1e9 if ct_ns.size else float("nan")
                 raise NiasaError(
                     f"{path}: topic {command_topic} starts at t = {first:.6f} s, after the first state sample; "
                     "the command before it is unknown: trim the log or pass --command-topic none"
                 )
-            if ri is ci and ri.size == len(t_ns):  # the same timestamps (match_times' usual case): the command as read
+            elif ri is ci and ri.size == len(t_ns):  # the same timestamps (match_times' usual case): the command as read
                 command = cvals
             else:  # zero-order hold: each state sample takes the latest command at or before it
                 command = cvals[_hold(ri, ci, len(t_ns))]
@@ -204,6 +209,11 @@ def load_log(
         metadata=scan.metadata, segments=segments, gaps=gaps, sample_rate_hz=1e9 / period, recovered=recovered,
         unfinished=unfinished, warnings=tuple(notes),
     )
+
+
+def _same_times(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.array_equal(a, b)``, a window at a time (a disk-backed log's pages handed back)."""
+    return a.shape == b.shape and all(np.array_equal(a[s:e], b[s:e]) for s, e in store.spans(0, len(a)))
 
 
 def _hold(ri: np.ndarray, ci: np.ndarray, n: int) -> np.ndarray:
