@@ -356,7 +356,7 @@ DAHL_POOLED = Problem(pooled_objective, pooled_residual_jacobian)
 
 #: samples of the reversals' ranges that :func:`_halfway_sigmas` indexes at a time (memory: its index
 #: arrays are as long as the ranges, several times the log's length at once in one go)
-HALFWAY_SAMPLES = 1 << 20
+HALFWAY_SAMPLES = 1 << 18
 
 
 def _halfway_sigmas(fr: np.ndarray, drive: np.ndarray, k: np.ndarray, s: np.ndarray, e: np.ndarray, fc: float) -> np.ndarray:

@@ -623,14 +623,16 @@ def _reversal_starts_blocked(drive: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 def branch_bucket(n: int, n_branches: int) -> int:
     """Length the branch increments of an ``n``-sample log with ``n_branches`` branches are padded
     to: half of :func:`bucket_length` ``(n)`` when they fit in it (a log has about one branch per 5
-    samples), else the whole of it (a raw encoder drive that chatters), else ``n_branches``.  A
+    samples), else the whole of it (a raw encoder drive that chatters), else ``n_branches``; a
+    disk-backed log's (:func:`identification.store.on_disk`) to a multiple of 1/16 of it.  A
     function of the length alone in practice, so that logs of one length share every compiled
     program; the scan over the padding costs little (measured on 1,000,000 samples: padding 196,609
     branches to 1,048,576 adds 10 % to a residual-and-Jacobian pass)."""
     top = bucket_length(max(int(n), 1))
-    # a long log (disk-backed, identification.store): a finer grid, the branch arrays are what its
-    # fit holds at their length
-    for size in ((top // 8, top // 4, top // 2, top) if store.on_disk(n) else (top // 2, top)):
+    if store.on_disk(n):  # a long log (disk-backed, identification.store): a multiple of top/16, the
+        step = max(top // 16, 1)  # branch arrays are what its fit and checks hold at their length
+        return int(-(-max(int(n_branches), 1) // step) * step)
+    for size in (top // 2, top):
         if n_branches <= size:
             return int(size)
     return int(n_branches)

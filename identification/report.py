@@ -476,13 +476,7 @@ def used_residuals(r: np.ndarray, w: np.ndarray) -> np.ndarray:
     the same values)."""
     if not store.on_disk(r.shape[0]):
         return r[w > 0]
-    count = sum(int(np.count_nonzero(w[a:b] > 0)) for a, b in store.spans(0, r.shape[0]))
-    out, k = store.empty(count), 0
-    for a, b in store.spans(0, r.shape[0]):
-        part = r[a:b][w[a:b] > 0]
-        out[k:k + part.size] = part
-        k += part.size
-    return out
+    return store.compress(lambda a, b: r[a:b][w[a:b] > 0], r.shape[0])
 
 
 def _distinct(blocks: np.ndarray) -> np.ndarray:

@@ -170,3 +170,16 @@ def product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     for s, e in spans(0, a.shape[0]):
         np.multiply(a[s:e], b[s:e], out=out[s:e])
     return out
+
+
+def compress(part, n: int) -> np.ndarray:
+    """The concatenation of ``part(a, b)`` over the windows of ``[0, n)`` (each a 1-d float64 array,
+    e.g. ``x[a:b][mask[a:b]]``), into a disk-backed column for a long log (two passes: the count,
+    then the values)."""
+    count = sum(part(a, b).size for a, b in spans(0, n))
+    out, k = empty(count) if on_disk(n) else np.empty(count), 0
+    for a, b in spans(0, n):
+        p = part(a, b)
+        out[k:k + p.size] = p
+        k += p.size
+    return out

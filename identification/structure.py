@@ -111,6 +111,14 @@ def feature_setup(prep) -> tuple[float, np.ndarray | None]:
     of the Stribeck columns (None: no spread of speeds)."""
     tr = prep.traj
     v_all = np.asarray(tr.velocity, np.float64)
+    if store.on_disk(v_all.shape[0]):  # a disk-backed log (identification.store): a window at a time, the same values
+        vmax = max(max(float(np.max(np.abs(v_all[a:b]))) for a, b in store.spans(0, v_all.shape[0])), 1e-300)
+        speed = store.compress(lambda a, b: np.abs(v_all[a:b][(tr.weight[a:b] > 0) & (v_all[a:b] != 0)]), v_all.shape[0])
+        lo, hi = np.quantile(speed, [0.05, 0.95], overwrite_input=True) if speed.size else (0.0, 0.0)
+        store.release()
+        del speed
+        lk = np.linspace(math.log(lo), math.log(hi), VELOCITY_KNOTS) if lo > 0 and hi > 1.01 * lo else None
+        return vmax, lk
     vmax = max(float(np.max(np.abs(v_all))), 1e-300)
     speed = np.abs(v_all[(tr.weight > 0) & (v_all != 0)])
     lo, hi = np.quantile(speed, [0.05, 0.95]) if speed.size else (0.0, 0.0)
