@@ -325,11 +325,11 @@ def autocorrelation_factor_blocked(r: np.ndarray, threshold: float = 0.05, block
 
 
 def gauss_newton_cov_moments(H: np.ndarray, r: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, float]:
-    """:func:`gauss_newton_cov` from JᵀJ ``H``."""
-    N = float(weight.sum())
+    """:func:`gauss_newton_cov` from JᵀJ ``H`` (a long log's columns a window at a time)."""
+    N = store.total(weight)
     k = H.shape[0]
     s2 = float(r @ r) / max(N - k, 1.0)
-    kappa = autocorrelation_factor_blocked(r[weight > 0])
+    kappa = autocorrelation_factor_blocked(store.used(r, weight))
     return kappa * s2 * np.linalg.pinv(H, rcond=1e-12, hermitian=True), kappa
 
 

@@ -346,7 +346,7 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     # Σ r²: a long log a block at a time (its sums in another order; no r² of the log's length)
     rss = float(np.sum(r * r)) if mom is None else sum(float(np.sum(r[a:a + 65536] ** 2)) for a in store.starts(0, r.size, 65536))
     k = len(idx)
-    kappa = autocorrelation_factor_blocked(used_residuals(r, w))
+    kappa = autocorrelation_factor_blocked(store.used(r, w))
     out: dict[str, Any] = {}
     diag: dict[str, Any] = {"kappa_autocorrelation": kappa, "effective_samples": N / kappa,
                             "residual_variance_N2": rss / max(N - k, 1.0), "interval_method": interval}
@@ -469,14 +469,6 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
             entry["failed_checks"] = list(reasons.codes)
         out[JSON_NAMES[name]] = entry
     return {"parameters": out, "diagnostics": diag}
-
-
-def used_residuals(r: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """``r[w > 0]``: of a long log a window at a time into a disk-backed column (identification.store;
-    the same values)."""
-    if not store.on_disk(r.shape[0]):
-        return r[w > 0]
-    return store.compress(lambda a, b: r[a:b][w[a:b] > 0], r.shape[0])
 
 
 def _distinct(blocks: np.ndarray) -> np.ndarray:

@@ -183,3 +183,11 @@ def compress(part, n: int) -> np.ndarray:
         out[k:k + p.size] = p
         k += p.size
     return out
+
+
+def used(r: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``r[w > 0]`` (e.g. the residuals of the used samples): of a long log a window at a time into
+    a disk-backed column (the same values)."""
+    if not on_disk(r.shape[0]):
+        return r[w > 0]
+    return compress(lambda a, b: r[a:b][w[a:b] > 0], r.shape[0])

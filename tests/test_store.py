@@ -136,3 +136,20 @@ def test_the_log_checks_on_disk_equal_the_in_memory_ones(monkeypatch):
     monkeypatch.setattr(store, "WINDOW", 4096)
     assert run() == mem
     assert len(mem[2][0]) == 3 and "1 repeated and 1 going backwards" in mem[3] and "2 non-finite" in mem[4]
+
+
+def test_gauss_newton_interval_from_disk_backed_residuals_equals_in_memory(monkeypatch):
+    from identification.intervals import gauss_newton_cov_moments
+
+    rng = np.random.default_rng(6)
+    n = 200_000
+    r = np.convolve(rng.normal(size=n), np.ones(5) / 5, mode="same")  # correlated: κ > 1
+    w = (rng.random(n) > 0.1).astype(np.float64)
+    A = rng.normal(size=(5, 5))
+    H = A @ A.T + np.eye(5)
+    mem = gauss_newton_cov_moments(H, r * w, w)
+    monkeypatch.setattr(store, "STORE_SAMPLES", 1000)
+    rd, wd = store.copy(r * w), store.copy(w)
+    assert store.is_mapped(rd) and store.is_mapped(store.used(rd, wd))
+    disk = gauss_newton_cov_moments(H, rd, wd)
+    assert np.array_equal(disk[0], mem[0]) and disk[1] == mem[1] and mem[1] > 2.0
