@@ -331,9 +331,10 @@ def _identify_memory(d):
                  for n in names]
         chunk = [f"{k}: chunk temporaries {r[k]['stages']['xla_mb']['lm chunk']['temp_size_in_bytes']:.0f} MB"
                  for k in cols if "lm chunk" in r[k]["stages"].get("xla_mb", {})]
+        xla = ("; XLA's own accounting of the LM program, " + "; ".join(chunk).replace("ref:", "reference:").replace("this:", "this checkout:")
+               if chunk else "")
         text += (f"\n\nPeak RSS [MB] by stage of the same processes at {r['samples']:,} samples (a call counts for the innermost "
-                 "stage running; `other`: the command around them; XLA's own accounting of the LM program, "
-                 + "; ".join(chunk).replace("ref:", "reference:").replace("this:", "this checkout:") + "):\n\n"
+                 "stage running; `other`: the command around them" + xla + "):\n\n"
                  + table(["stage"] + [head[k] for k in cols], srows))
     return text
 

@@ -152,6 +152,7 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
     device for the call and dropped after it), so no device copy of the log (~7 arrays of n) is
     held through the checks; ``r_of_delta`` (traced inside the bootstrap's program, where the log
     must be a device array, not a constant) makes its device copy at its first call, outside any trace."""
+    from .fit import STREAM_SAMPLES
     from .moments import WINDOW
 
     window = WINDOW if window is None else int(window)
@@ -159,7 +160,7 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
     device: list = []
     w = prep.traj.weight
     N = store.total(w)
-    if w.shape[0] > window:  # a long log: Σ w v² a window at a time (its sum in another order)
+    if w.shape[0] > STREAM_SAMPLES:  # a long log: Σ w v² a window at a time (its sum in another order)
         wv2 = sum(float(np.sum(w[a:b] * prep.traj.velocity[a:b] ** 2)) for a, b in store.spans(0, w.shape[0]))
     else:
         wv2 = np.sum(w * prep.traj.velocity**2)
