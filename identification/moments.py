@@ -200,3 +200,32 @@ def windowed_sum_of_squares(prep: Prepared, pv: np.ndarray, window: int = WINDOW
         total += float(_window_ss(pj, z0[tr.branch[h]], tr.disp[h], tr.acceleration[ic], tr.velocity[ic], tr.force[ic], w, ends,
                                   tr.smooth_c))
     return total
+
+
+@jax.jit
+def _window_prediction(pv, zs, disp, acc, vel, ends, c_avg):
+    """One window's predicted force (:func:`identification.inverse_dynamics.predict_force`) and Dahl
+    friction force at the natural parameters ``pv`` (5,)."""
+    fp = Dahl.params(pv[0], pv[1])
+    fh = Dahl().update(fp, DahlState(force=zs), disp, 1.0).force
+    fr = jnp.where(ends, fh[1:-1], smooth_average(fh, c_avg)[1:-1])
+    return pv[2] * acc + pv[3] * vel + fr + pv[4], fh[1:-1]
+
+
+def windowed_prediction(prep: Prepared, pv: np.ndarray, window: int = WINDOW) -> tuple[np.ndarray, np.ndarray]:
+    """The predicted force [N] and the Dahl friction force [N] at every sample at the natural
+    parameters ``pv`` (5,), one window at a time into disk-backed columns for a long log
+    (identification.store): the operations of ``predict_force`` and of the branch-wise Dahl force
+    (``dahl_force_branches``: the fitted model's, from the refined branch starts), equal to them to
+    rounding."""
+    tr = prep.traj
+    n = int(tr.weight.shape[0])
+    used = branches_used(tr.branch)
+    z0 = np.array(np.asarray(_starts_only(jnp.asarray(pv[:2], jnp.float64), jax.device_put(np.asarray(tr.branch_dx))))[:used])
+    pj = jnp.asarray(pv, jnp.float64)
+    pred, fric = store.empty(n), store.empty(n)
+    for a, h, ic, w, ends in windows(n, window, tr.weight):
+        b = min(a + window, n)
+        pw, fw = _window_prediction(pj, z0[tr.branch[h]], tr.disp[h], tr.acceleration[ic], tr.velocity[ic], ends, tr.smooth_c)
+        pred[a:b], fric[a:b] = np.asarray(pw)[:b - a], np.asarray(fw)[:b - a]
+    return pred, fric

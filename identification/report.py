@@ -540,6 +540,14 @@ def nominal_block(entry: dict | None, *, several: bool = False) -> dict:
 # figure
 
 
+def _every(x: np.ndarray, step: int) -> np.ndarray:
+    """``x[::step]`` (a copy), a disk-backed column a window at a time (identification.store)."""
+    if not store.on_disk(x.shape[0]):
+        return x[::step]
+    width = step * max(store.WINDOW // step, 1)
+    return np.concatenate([np.array(x[a:b:step]) for a, b in store.spans(0, x.shape[0], width)])
+
+
 def plot_report(path: str, items: list[tuple[str, Prepared, np.ndarray]], *, max_loops: int = 6) -> None:
     """Report figure: measured vs predicted force, force–displacement loops after reversals with the
     fitted Dahl model over them (paper Fig. 6), residuals.  One row per log."""
@@ -550,22 +558,33 @@ def plot_report(path: str, items: list[tuple[str, Prepared, np.ndarray]], *, max
 
     from niasa_jax.io_utils import savefig_atomic
 
+    from .fit import STREAM_SAMPLES
+    from .moments import windowed_prediction
+
     fig, axes = plt.subplots(len(items), 3, figsize=(15, 3.6 * len(items)), squeeze=False)
     for row, (label, prep, p) in zip(axes, items):
-        traj = _np_traj(prep)
-        mp = ModelParams(*(jnp.asarray(v) for v in p))
-        pred = np.asarray(predict_force(mp, traj))
-        fr_model = np.asarray(dahl_force(traj.dx, mp.sigma, mp.f_c))
-        w = prep.traj.weight > 0
+        tr = prep.traj
+        long = tr.weight.shape[0] > STREAM_SAMPLES  # a long log: window by window, its columns disk-backed (identification.store)
+        if long:
+            pred, fr_model = windowed_prediction(prep, np.asarray(p, np.float64))
+        else:
+            traj = _np_traj(prep)
+            mp = ModelParams(*(jnp.asarray(v) for v in p))
+            pred = np.asarray(predict_force(mp, traj))
+            fr_model = np.asarray(dahl_force(traj.dx, mp.sigma, mp.f_c))
+        w = store.positive(tr.weight)
         t = prep.t
         step = max(1, t.size // 20000)
+        ts, fs, ps, ws = (_every(x, step) for x in (t, tr.force, pred, w))
         ax = row[0]
-        ax.plot(t[::step], prep.traj.force[::step], lw=0.6, label="measured")
-        ax.plot(t[::step], pred[::step], lw=0.6, label="predicted")
+        ax.plot(ts, fs, lw=0.6, label="measured")
+        ax.plot(ts, ps, lw=0.6, label="predicted")
         ax.set(xlabel="t [s]", ylabel="force [N]", title=f"{label}: force")
         ax.legend(loc="upper right", fontsize=8)
-        # friction estimate from the data: force - m a - b v - offset
-        fr_meas = prep.traj.force - p[2] * prep.traj.acceleration - p[3] * prep.traj.velocity - p[4]
+
+        def fr_meas(a: int, b: int) -> np.ndarray:  # friction estimate from the data: force - m a - b v - offset
+            return tr.force[a:b] - p[2] * tr.acceleration[a:b] - p[3] * tr.velocity[a:b] - p[4]
+
         ax = row[1]
         xc = counting_position(prep)
         starts, dirs = reversal_starts(xc)
@@ -582,14 +601,18 @@ def plot_report(path: str, items: list[tuple[str, Prepared, np.ndarray]], *, max
         for k, m in cands[-max_loops:]:
             x0 = prep.drive[k - 1]
             xs = (prep.drive[k - 1 : k + m] - x0) * 1e9
-            ax.plot(xs, fr_meas[k - 1 : k + m], ".", ms=2, alpha=0.5)
+            ax.plot(xs, fr_meas(k - 1, k + m), ".", ms=2, alpha=0.5)
             ax.plot(xs, fr_model[k - 1 : k + m], "k-", lw=0.8)
         ax.set(xlabel="displacement from reversal [nm]", ylabel="friction force [N]",
                title=f"pre-rolling after reversals (dots: data, lines: Dahl sigma={p[0]:.3g} N/m)")
         ax = row[2]
-        r = np.where(w, prep.traj.force - pred, np.nan)
-        ax.plot(t[::step], r[::step], lw=0.5)
-        ax.set(xlabel="t [s]", ylabel="residual [N]", title=f"residuals (rms {np.sqrt(np.nanmean(r**2)):.3g} N)")
+        if long:  # the rms over the used samples a window at a time
+            sq = [(float(np.sum((tr.force[a:b] - pred[a:b])[w[a:b]] ** 2)), int(np.count_nonzero(w[a:b]))) for a, b in store.spans(0, w.size)]
+            rms = math.sqrt(sum(x for x, _ in sq) / sum(c for _, c in sq)) if any(c for _, c in sq) else math.nan
+        else:
+            rms = float(np.sqrt(np.nanmean(np.where(w, tr.force - pred, np.nan) ** 2)))
+        ax.plot(ts, np.where(ws, fs - ps, np.nan), lw=0.5)
+        ax.set(xlabel="t [s]", ylabel="residual [N]", title=f"residuals (rms {rms:.3g} N)")
     fig.tight_layout()
     savefig_atomic(fig, path, dpi=110)
     plt.close(fig)

@@ -153,3 +153,32 @@ def test_gauss_newton_interval_from_disk_backed_residuals_equals_in_memory(monke
     assert store.is_mapped(rd) and store.is_mapped(store.used(rd, wd))
     disk = gauss_newton_cov_moments(H, rd, wd)
     assert np.array_equal(disk[0], mem[0]) and disk[1] == mem[1] and mem[1] > 2.0
+
+
+def test_a_long_logs_report_figure_from_its_windowed_prediction(monkeypatch, tmp_path):
+    """The figure's predicted force and Dahl force of a long log, window by window into disk-backed
+    columns: equal to the whole-array predict_force and branch-wise Dahl force (the fitted model's,
+    from the refined branch starts) to rounding; the figure is written."""
+    import jax.numpy as jnp
+
+    from identification import fit as F
+    from identification.api import prepare_log
+    from identification.inverse_dynamics import ModelParams, dahl_force_branches, predict_force
+    from identification.mcap.read import load_log
+    from identification.moments import windowed_prediction
+    from identification.report import plot_report
+
+    p = np.array([8.0e6, 0.62, 1.8, 0.01, 1e-4])
+    monkeypatch.setattr(store, "STORE_SAMPLES", 1000)
+    prep = prepare_log(load_log(EXAMPLE))
+    pred, fric = windowed_prediction(prep, p, window=4096)
+    assert store.is_mapped(pred)
+    tr = {f: np.asarray(getattr(prep.traj, f)) for f in prep.traj._fields}
+    mp = ModelParams(*(jnp.asarray(v) for v in p))
+    whole = np.asarray(predict_force(mp, type(prep.traj)(**tr)))
+    branchwise = np.asarray(dahl_force_branches(tr["branch_dx"], tr["branch"], tr["disp"], mp.sigma, mp.f_c))
+    np.testing.assert_allclose(pred, whole, rtol=0, atol=1e-12 * np.max(np.abs(whole)))
+    np.testing.assert_allclose(fric, branchwise, rtol=0, atol=1e-12 * p[1])
+    monkeypatch.setattr(F, "STREAM_SAMPLES", 1000)
+    plot_report(str(tmp_path / "r.png"), [("example", prep, p)])
+    assert (tmp_path / "r.png").stat().st_size > 10_000
