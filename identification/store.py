@@ -17,12 +17,15 @@ The files go to ``$NIASA_STORE_DIR``, else the system's temporary directory.
 
 from __future__ import annotations
 
+import errno
 import mmap
 import os
 import tempfile
 import weakref
 
 import numpy as np
+
+from niasa_jax.errors import NiasaError
 
 #: samples beyond which a log's columns are disk-backed (the streamed LM fit's threshold as well)
 STORE_SAMPLES = 1 << 21
@@ -39,10 +42,22 @@ def _mapped(shape: tuple[int, ...], dtype) -> np.ndarray:
     dt = np.dtype(dtype)
     count = int(np.prod(shape))
     nbytes = max(count * dt.itemsize, 1)
-    fd, path = tempfile.mkstemp(prefix="niasa-column-", dir=os.environ.get("NIASA_STORE_DIR") or None)
+    where = os.environ.get("NIASA_STORE_DIR") or None
+    try:
+        fd, path = tempfile.mkstemp(prefix="niasa-column-", dir=where)
+    except OSError as e:
+        raise NiasaError(f"NIASA_STORE_DIR / the temporary directory {where or tempfile.gettempdir()}: cannot create a "
+                         f"disk-backed column of a long log there ({e.strerror}); expected a writable directory") from e
     try:
         os.unlink(path)  # the file lives while it is mapped, and not after
-        os.ftruncate(fd, nbytes)  # reads as zeros
+        try:  # the blocks reserved now: a full disk is this error, not a SIGBUS at a later write to the mapping
+            os.posix_fallocate(fd, 0, nbytes)
+        except OSError as e:
+            if e.errno == errno.ENOSPC:
+                raise NiasaError(f"{where or tempfile.gettempdir()}: no space for a disk-backed column of a long log "
+                                 f"({nbytes / 2**20:.0f} MB); expected free space there, or NIASA_STORE_DIR naming a "
+                                 "directory with it") from e
+            os.ftruncate(fd, nbytes)  # no fallocate on this file system: a sparse file (reads as zeros)
         mm = mmap.mmap(fd, nbytes)  # shared, read-write
     finally:
         os.close(fd)

@@ -44,6 +44,12 @@ def test_a_disk_backed_column_holds_its_values_and_hands_its_pages_back(monkeypa
     assert store.total(np.ones(n)) == n and np.array_equal(store.zeros(n), np.zeros(n))
     monkeypatch.setattr(store, "STORE_SAMPLES", 1 << 30)  # a short log: ordinary arrays
     assert not store.is_mapped(store.empty(10)) and not store.is_mapped(store.copy(ref))
+    monkeypatch.setattr(store, "STORE_SAMPLES", 1000)
+    monkeypatch.setenv("NIASA_STORE_DIR", "/nonexistent/dir")  # where the columns cannot go: one line naming it
+    from niasa_jax.errors import NiasaError
+
+    with pytest.raises(NiasaError, match="NIASA_STORE_DIR.*/nonexistent/dir.*expected a writable directory"):
+        store.empty(n)
 
 
 def test_the_prepared_log_on_disk_equals_the_in_memory_one(monkeypatch):
