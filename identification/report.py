@@ -38,6 +38,7 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
+from . import store
 from .fit import LOG_PARAMS, FitOptions, FitResult, reversal_starts, physical
 from .intervals import (INTERVAL_METHODS, Z975, distinct_used, autocorrelation_factor, autocorrelation_factor_blocked, bootstrap_weights,
                         gauss_newton_cov, gauss_newton_cov_moments, jackknife_cov, jackknife_cov_moments, sandwich_cov,
@@ -151,14 +152,19 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
     device for the call and dropped after it), so no device copy of the log (~7 arrays of n) is
     held through the checks; ``r_of_delta`` (traced inside the bootstrap's program, where the log
     must be a device array, not a constant) makes its device copy at its first call, outside any trace."""
+    from .fit import STREAM_SAMPLES
     from .moments import WINDOW
 
     window = WINDOW if window is None else int(window)
     traj = prep.traj
     device: list = []
     w = prep.traj.weight
-    N = float(w.sum())
-    vrms = float(np.sqrt(np.sum(w * prep.traj.velocity**2) / max(N, 1.0))) or 1.0
+    N = store.total(w)
+    if w.shape[0] > STREAM_SAMPLES:  # a long log: Σ w v² a window at a time (its sum in another order)
+        wv2 = sum(float(np.sum(w[a:b] * prep.traj.velocity[a:b] ** 2)) for a, b in store.spans(0, w.shape[0]))
+    else:
+        wv2 = np.sum(w * prep.traj.velocity**2)
+    vrms = float(np.sqrt(wv2 / max(N, 1.0))) or 1.0
     ref = {"offset": abs(p[1]) or 1.0, "viscous": (abs(p[1]) or 1.0) / vrms}
     du = np.array([p[i] if PARAM_NAMES[i] in LOG_PARAMS else ref[PARAM_NAMES[i]] for i in range(5)])
     idx = [i for i in range(5) if mask[i]]
@@ -195,9 +201,9 @@ def windowed_linearisation(prep: Prepared, p: np.ndarray, du: np.ndarray, idx: l
     wp = WindowPass(prep, p, du, idx, window)
     n, k = wp.n, len(idx)
     blocks = prep.blocks if prep.blocks is not None else np.zeros(n, np.int64)
-    uniq = np.unique(blocks)
+    uniq = _distinct(blocks)
     G = uniq.size
-    r = np.empty(n)
+    r = store.empty(n)  # disk-backed for a long log (identification.store)
     Hg, S, col_sq = np.zeros((G, k, k)), np.zeros((G, k)), np.zeros(k)
     with np.errstate(over="ignore", invalid="ignore"):
         for win in wp:
@@ -335,13 +341,13 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     r, J, ref, idx, N = lin["r"], lin["J"], lin["ref"], lin["idx"], lin["N"]
     # max |force| over the used samples, a block at a time (the max is the same in any order)
     f_max = max((float(np.max(np.abs(prep.traj.force[a:a + 65536][prep.traj.weight[a:a + 65536] > 0]), initial=0.0))
-                 for a in range(0, prep.traj.force.shape[0], 65536)), default=0.0)
+                 for a in store.starts(0, prep.traj.force.shape[0], 65536)), default=0.0)
     w = prep.traj.weight
     blocks = prep.blocks if prep.blocks is not None else np.zeros(r.size, np.int64)
     # Σ r²: a long log a block at a time (its sums in another order; no r² of the log's length)
-    rss = float(np.sum(r * r)) if mom is None else sum(float(np.sum(r[a:a + 65536] ** 2)) for a in range(0, r.size, 65536))
+    rss = float(np.sum(r * r)) if mom is None else sum(float(np.sum(r[a:a + 65536] ** 2)) for a in store.starts(0, r.size, 65536))
     k = len(idx)
-    kappa = autocorrelation_factor_blocked(r[w > 0])
+    kappa = autocorrelation_factor_blocked(store.used(r, w))
     out: dict[str, Any] = {}
     diag: dict[str, Any] = {"kappa_autocorrelation": kappa, "effective_samples": N / kappa,
                             "residual_variance_N2": rss / max(N - k, 1.0), "interval_method": interval}
@@ -467,6 +473,13 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     return {"parameters": out, "diagnostics": diag}
 
 
+def _distinct(blocks: np.ndarray) -> np.ndarray:
+    """``np.unique(blocks)``: of a long log the distinct values of each window, then of those (the same values)."""
+    if not store.on_disk(blocks.shape[0]):
+        return np.unique(blocks)
+    return np.unique(np.concatenate([np.unique(blocks[a:b]) for a, b in store.spans(0, blocks.shape[0])]))
+
+
 def log_summary(log_info: dict, prep: Prepared) -> dict:
     """The ``log`` block: path, samples, duration, reversals (3-count hysteresis), rate, segments."""
     q = prep.quantum_m
@@ -475,7 +488,7 @@ def log_summary(log_info: dict, prep: Prepared) -> dict:
         "path": log_info.get("path"), "samples": int(prep.position.size), "duration_s": float(prep.t[-1] - prep.t[0]),
         "reversals": int(n_rev), "reversal_hysteresis_m": 3.0 * q, "sample_rate_hz": prep.sample_rate_hz,
         "encoder_quantum_m": q, "cutoff_hz": prep.cutoff_hz, "segments": log_info.get("segments"),
-        "gaps": log_info.get("gaps", 0), "used_samples": int(prep.traj.weight.sum()), "force_timing": prep.force_timing,
+        "gaps": log_info.get("gaps", 0), "used_samples": int(store.total(prep.traj.weight)), "force_timing": prep.force_timing,
         "force_timing_source": log_info.get("force_timing_source"),
         "moves": distinct_used(prep.blocks, prep.traj.weight) if prep.blocks is not None else None,
         "warnings": list(log_info.get("warnings", ())),  # e.g. "unfinished log: ..." (StageLog.warnings)
@@ -528,6 +541,14 @@ def nominal_block(entry: dict | None, *, several: bool = False) -> dict:
 # figure
 
 
+def _every(x: np.ndarray, step: int) -> np.ndarray:
+    """``x[::step]`` (a copy), a disk-backed column a window at a time (identification.store)."""
+    if not store.on_disk(x.shape[0]):
+        return x[::step]
+    width = step * max(store.WINDOW // step, 1)
+    return np.concatenate([np.array(x[a:b:step]) for a, b in store.spans(0, x.shape[0], width)])
+
+
 def plot_report(path: str, items: list[tuple[str, Prepared, np.ndarray]], *, max_loops: int = 6) -> None:
     """Report figure: measured vs predicted force, force–displacement loops after reversals with the
     fitted Dahl model over them (paper Fig. 6), residuals.  One row per log."""
@@ -538,22 +559,33 @@ def plot_report(path: str, items: list[tuple[str, Prepared, np.ndarray]], *, max
 
     from niasa_jax.io_utils import savefig_atomic
 
+    from .fit import STREAM_SAMPLES
+    from .moments import windowed_prediction
+
     fig, axes = plt.subplots(len(items), 3, figsize=(15, 3.6 * len(items)), squeeze=False)
     for row, (label, prep, p) in zip(axes, items):
-        traj = _np_traj(prep)
-        mp = ModelParams(*(jnp.asarray(v) for v in p))
-        pred = np.asarray(predict_force(mp, traj))
-        fr_model = np.asarray(dahl_force(traj.dx, mp.sigma, mp.f_c))
-        w = prep.traj.weight > 0
+        tr = prep.traj
+        long = tr.weight.shape[0] > STREAM_SAMPLES  # a long log: window by window, its columns disk-backed (identification.store)
+        if long:
+            pred, fr_model = windowed_prediction(prep, np.asarray(p, np.float64))
+        else:
+            traj = _np_traj(prep)
+            mp = ModelParams(*(jnp.asarray(v) for v in p))
+            pred = np.asarray(predict_force(mp, traj))
+            fr_model = np.asarray(dahl_force(traj.dx, mp.sigma, mp.f_c))
+        w = store.positive(tr.weight)
         t = prep.t
         step = max(1, t.size // 20000)
+        ts, fs, ps, ws = (_every(x, step) for x in (t, tr.force, pred, w))
         ax = row[0]
-        ax.plot(t[::step], prep.traj.force[::step], lw=0.6, label="measured")
-        ax.plot(t[::step], pred[::step], lw=0.6, label="predicted")
+        ax.plot(ts, fs, lw=0.6, label="measured")
+        ax.plot(ts, ps, lw=0.6, label="predicted")
         ax.set(xlabel="t [s]", ylabel="force [N]", title=f"{label}: force")
         ax.legend(loc="upper right", fontsize=8)
-        # friction estimate from the data: force - m a - b v - offset
-        fr_meas = prep.traj.force - p[2] * prep.traj.acceleration - p[3] * prep.traj.velocity - p[4]
+
+        def fr_meas(a: int, b: int) -> np.ndarray:  # friction estimate from the data: force - m a - b v - offset
+            return tr.force[a:b] - p[2] * tr.acceleration[a:b] - p[3] * tr.velocity[a:b] - p[4]
+
         ax = row[1]
         xc = counting_position(prep)
         starts, dirs = reversal_starts(xc)
@@ -570,14 +602,18 @@ def plot_report(path: str, items: list[tuple[str, Prepared, np.ndarray]], *, max
         for k, m in cands[-max_loops:]:
             x0 = prep.drive[k - 1]
             xs = (prep.drive[k - 1 : k + m] - x0) * 1e9
-            ax.plot(xs, fr_meas[k - 1 : k + m], ".", ms=2, alpha=0.5)
+            ax.plot(xs, fr_meas(k - 1, k + m), ".", ms=2, alpha=0.5)
             ax.plot(xs, fr_model[k - 1 : k + m], "k-", lw=0.8)
         ax.set(xlabel="displacement from reversal [nm]", ylabel="friction force [N]",
                title=f"pre-rolling after reversals (dots: data, lines: Dahl sigma={p[0]:.3g} N/m)")
         ax = row[2]
-        r = np.where(w, prep.traj.force - pred, np.nan)
-        ax.plot(t[::step], r[::step], lw=0.5)
-        ax.set(xlabel="t [s]", ylabel="residual [N]", title=f"residuals (rms {np.sqrt(np.nanmean(r**2)):.3g} N)")
+        if long:  # the rms over the used samples a window at a time
+            sq = [(float(np.sum((tr.force[a:b] - pred[a:b])[w[a:b]] ** 2)), int(np.count_nonzero(w[a:b]))) for a, b in store.spans(0, w.size)]
+            rms = math.sqrt(sum(x for x, _ in sq) / sum(c for _, c in sq)) if any(c for _, c in sq) else math.nan
+        else:
+            rms = float(np.sqrt(np.nanmean(np.where(w, tr.force - pred, np.nan) ** 2)))
+        ax.plot(ts, np.where(ws, fs - ps, np.nan), lw=0.5)
+        ax.set(xlabel="t [s]", ylabel="residual [N]", title=f"residuals (rms {rms:.3g} N)")
     fig.tight_layout()
     savefig_atomic(fig, path, dpi=110)
     plt.close(fig)

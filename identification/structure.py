@@ -64,6 +64,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import store
 from .intervals import f_sf
 
 KNOTS = (0.0, 0.5, 1.0, 2.0, 3.5, 6.0)
@@ -134,6 +135,14 @@ def feature_setup(prep) -> tuple[float, np.ndarray | None]:
     of the Stribeck columns (None: no spread of speeds)."""
     tr = prep.traj
     v_all = np.asarray(tr.velocity, np.float64)
+    if store.on_disk(v_all.shape[0]):  # a disk-backed log (identification.store): a window at a time, the same values
+        vmax = max(max(float(np.max(np.abs(v_all[a:b]))) for a, b in store.spans(0, v_all.shape[0])), 1e-300)
+        speed = store.compress(lambda a, b: np.abs(v_all[a:b][(tr.weight[a:b] > 0) & (v_all[a:b] != 0)]), v_all.shape[0])
+        lo, hi = np.quantile(speed, [0.05, 0.95], overwrite_input=True) if speed.size else (0.0, 0.0)
+        store.release()
+        del speed
+        lk = np.linspace(math.log(lo), math.log(hi), VELOCITY_KNOTS) if lo > 0 and hi > 1.01 * lo else None
+        return vmax, lk
     vmax = max(float(np.max(np.abs(v_all))), 1e-300)
     speed = np.abs(v_all[(tr.weight > 0) & (v_all != 0)])
     lo, hi = np.quantile(speed, [0.05, 0.95]) if speed.size else (0.0, 0.0)
@@ -493,7 +502,7 @@ CHECK_BLOCK = 1 << 16
 
 def _third_differences(f: np.ndarray, used: np.ndarray, block: int):
     """Blocks of :func:`force_noise_floor`'s third differences over runs of four used samples, in order."""
-    for a in range(0, f.size - 3, block):
+    for a in store.starts(0, f.size - 3, block):
         b = min(a + block, f.size - 3)
         seg, u = f[a:b + 3], used[a:b + 3] > 0
         d3 = seg[3:] - 3.0 * seg[2:-1] + 3.0 * seg[1:-2] - seg[:-3]
@@ -612,8 +621,8 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     residual follows, for the reason."""
     from .inverse_dynamics import lowpass
 
-    w = np.asarray(weight) > 0
-    rr = np.asarray(r, np.float64) * w
+    w = store.positive(weight)  # a long log's disk-backed columns a window at a time (identification.store)
+    rr = store.product(np.asarray(r, np.float64), w)
     band = cutoff_hz if (cutoff_hz and sample_rate_hz and cutoff_hz < 0.5 * sample_rate_hz) else None
     used: int
     lp2: float
@@ -621,7 +630,7 @@ def fit_check(r: np.ndarray, weight: np.ndarray, raw_force: np.ndarray | None, f
     if rr.size > CHECK_BLOCK:  # a long log: the sums a block at a time (no low-passed or compressed copies of the log's length)
         from .inverse_dynamics import LOWPASS_BLOCK, lowpass_blocks
 
-        blocks = range(0, rr.size, CHECK_BLOCK)
+        blocks = store.starts(0, rr.size, CHECK_BLOCK)
         used = sum(int(np.count_nonzero(w[a:a + CHECK_BLOCK])) for a in blocks)
         full2 = sum(float(np.sum(x * x)) for x in (rr[a:a + CHECK_BLOCK][w[a:a + CHECK_BLOCK]] for a in blocks))
         if band and rr.size > LOWPASS_BLOCK:
@@ -676,7 +685,7 @@ def _masked_std(x: np.ndarray, mask: np.ndarray) -> float:
     if x.size <= CHECK_BLOCK:
         xu = x[mask]
         return float(np.std(xu)) if xu.size else 0.0
-    blocks = range(0, x.size, CHECK_BLOCK)
+    blocks = store.starts(0, x.size, CHECK_BLOCK)
     count = sum(int(np.count_nonzero(mask[a:a + CHECK_BLOCK])) for a in blocks)
     if not count:
         return 0.0
