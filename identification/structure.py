@@ -378,7 +378,27 @@ def structure_check(J: np.ndarray, r: np.ndarray, blocks: np.ndarray, Z: np.ndar
     out.update(misfit_rms_N=math.sqrt(max(ho.pop("removed_N2"), 0.0) / max(samples, 1.0)), **ho)
     if inertia is not None:
         out["shift_tests"] = _whole_array_shift_tests(J, Hinv, Z, inertia, r, parts)
+        out["sigma_statistical_half_width"] = _statistical_half_width(*_block_j_moments(J, r, parts))
     return out
+
+
+def _block_j_moments(J: np.ndarray, r: np.ndarray, parts: list) -> tuple[np.ndarray, np.ndarray]:
+    """Per block of ``parts`` J_gᵀJ_g (G, k, k) and J_gᵀr_g (G, k)."""
+    return (np.stack([J[rows].T @ J[rows] for rows in parts]) if parts else np.zeros((0, J.shape[1], J.shape[1])),
+            np.stack([J[rows].T @ r[rows] for rows in parts]) if parts else np.zeros((0, J.shape[1])))
+
+
+def _statistical_half_width(Hg: np.ndarray, S: np.ndarray) -> float:
+    """The statistical part of σ's 95 % half-width (log σ, coordinate 0): the moves' jackknife
+    (:func:`identification.intervals.jackknife_cov_moments`, identify's default interval) times
+    Student's 97.5 % quantile on its degrees of freedom; σ's stated half-width adds the derivative
+    filter's approximation part to it in quadrature (``identification.report.interval_u``)."""
+    from .intervals import jackknife_cov_moments, t_quantile_975
+
+    if S.shape[0] < 2:
+        return math.inf
+    cov, dof = jackknife_cov_moments(Hg, S)
+    return t_quantile_975(dof) * math.sqrt(max(float(cov[0, 0]), 0.0))
 
 
 def summary(check: dict, f_c: float) -> dict:
@@ -391,20 +411,39 @@ def summary(check: dict, f_c: float) -> dict:
             **({"shift_tests": check["shift_tests"]} if "shift_tests" in check else {})}
 
 
+def approximation_half_width(check: dict, sigma_half_width: float) -> float:
+    """The derivative filter's part of σ's stated 95 % half-width ``sigma_half_width`` (log σ): the
+    stated one less, in quadrature, the check's own statistical part (the moves' jackknife,
+    ``sigma_statistical_half_width``; identify's default interval, whose half-width is the two in
+    quadrature, ``identification.report.interval_u``).  Without that part (a check built by hand)
+    the whole stated half-width."""
+    stat = check.get("sigma_statistical_half_width")
+    if stat is None or not math.isfinite(stat) or not math.isfinite(sigma_half_width):
+        return sigma_half_width
+    return math.sqrt(max(sigma_half_width * sigma_half_width - stat * stat, 0.0))
+
+
 def shift_verdict(check: dict, sigma_half_width: float = 0.0) -> str | None:
     """The shift verdict's reason (module docstring), or None: the most significant of the groups
-    of :data:`SHIFT_GROUPS` whose σ shift (log σ) exceeds both ``SIGMA_SHIFT_REL`` and σ's interval
-    half-width ``sigma_half_width`` (log σ) with p < ``SHIFT_ALPHA``: a bias the target and the
-    stated interval both miss."""
-    hits = [(st["p_value"], name, st) for name, st in (check.get("shift_tests") or {}).items()
-            if st["p_value"] < SHIFT_ALPHA and abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL
-            and abs(math.log1p(st["sigma_shift_rel"])) > sigma_half_width]
+    of :data:`SHIFT_GROUPS` whose σ shift (log σ) exceeds both ``SIGMA_SHIFT_REL`` and the derivative
+    filter's part of σ's interval half-width (:func:`approximation_half_width` of ``sigma_half_width``,
+    log σ) with p < ``SHIFT_ALPHA``: a bias the target misses and the filter's error does not account
+    for.  Records in each group's entry of ``check["shift_tests"]`` (the JSON's ``shift_tests``) the
+    half-widths it was compared with and whether it refuses."""
+    h_a = approximation_half_width(check, sigma_half_width)
+    hits = []
+    for name, st in (check.get("shift_tests") or {}).items():
+        refuses = bool(st["p_value"] < SHIFT_ALPHA and abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL
+                       and abs(math.log1p(st["sigma_shift_rel"])) > h_a)
+        st.update(sigma_half_width=float(sigma_half_width), approximation_half_width=float(h_a), refuses=refuses)
+        if refuses:
+            hits.append((st["p_value"], name, st))
     if not hits:
         return None
     _, name, st = min(hits)
-    return (f"sigma would shift by {st['sigma_shift_rel']:+.1%} (more than {SIGMA_SHIFT_REL:.0%} and its interval, "
-            f"+-{math.expm1(sigma_half_width):.2%}; jackknife over {st['moves']} moves t = {st['t']:.1f}, "
-            f"p = {st['p_value']:.1g} < {SHIFT_ALPHA:g}) along {SHIFT_GROUPS[name][1]}")
+    return (f"sigma would shift by {st['sigma_shift_rel']:+.1%} (more than {SIGMA_SHIFT_REL:.0%} and the derivative filter's part "
+            f"of its interval, +-{math.expm1(h_a):.2%} of +-{math.expm1(sigma_half_width):.2%}; jackknife over {st['moves']} moves "
+            f"t = {st['t']:.1f}, p = {st['p_value']:.1g} < {SHIFT_ALPHA:g}) along {SHIFT_GROUPS[name][1]}")
 
 
 def verdict(check: dict, f_c: float, sigma_half_width: float,
@@ -781,6 +820,8 @@ def windowed_tilde(wp, blind: np.ndarray, M: np.ndarray, sigma: float, f_c: floa
            "gram": np.zeros((qc, qc)), "cr": np.zeros(qc), "ss": np.zeros(qc), "raw_sq": np.zeros(qc), "rr": 0.0}
     for win in wp:
         J = np.where(blind[None, :], 0.0, win.J)
+        if "Hg" not in out:
+            out["Hg"], out["S"] = np.zeros((G, J.shape[1], J.shape[1])), np.zeros((G, J.shape[1]))
         C = check_columns(prep, win, fb, sigma, f_c, setup, sigma_column, J, amax)
         out["raw_sq"] += np.sum(C * C, axis=0)
         Ct = C - tall_matmul(J, M)
@@ -788,6 +829,8 @@ def windowed_tilde(wp, blind: np.ndarray, M: np.ndarray, sigma: float, f_c: floa
         for g, a, b in runs(block_index(blocks, win.a, win.b, uniq)):  # each move's rows of the window
             X, rg = Ct[a:b], r[a:b]
             P, cp = X.T @ X, X.T @ rg
+            out["Hg"][g] += J[a:b].T @ J[a:b]  # (the σ jackknife's moments: _statistical_half_width)
+            out["S"][g] += J[a:b].T @ rg
             out["A"][g] += P[np.ix_(sel, sel)]
             out["c"][g] += cp[sel]
             out["gram"] += P
@@ -835,6 +878,7 @@ def structure_check_moments(H: np.ndarray, JtC: np.ndarray, tilde: dict, samples
     Ax = (tilde["A"][xused][:, xkeep][:, :, xkeep] / np.outer(xs[xkeep], xs[xkeep])).reshape(Gx, px, px)
     cx = (tilde["c"][xused][:, xkeep] / xs[xkeep]).reshape(Gx, px)
     out["shift_tests"] = shift_tests(Ax, cx, xkeep, (Hinv @ JtC[:, sel])[:, xkeep] / xs[xkeep])
+    out["sigma_statistical_half_width"] = _statistical_half_width(tilde.get("Hg", np.zeros((0, 1, 1))), tilde.get("S", np.zeros((0, 1))))
     return out
 
 

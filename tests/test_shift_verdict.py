@@ -15,8 +15,8 @@ from scipy import stats
 import identification
 import independent_sim as S
 from identification.mcap import write_log
-from identification.structure import (SHIFT_ALPHA, SHIFT_GROUPS, SIGMA_SHIFT_REL, feature_count, shift_columns,
-                                      shift_verdict, structure_check, verdict)
+from identification.structure import (SHIFT_ALPHA, SHIFT_GROUPS, SIGMA_SHIFT_REL, approximation_half_width, feature_count,
+                                      shift_columns, shift_verdict, structure_check, verdict)
 
 DAMPING = SHIFT_GROUPS["damping"][0][0]  # the column of the bristle damping x'*y in shift_columns()
 
@@ -87,24 +87,45 @@ def test_shift_and_its_jackknife_against_least_squares(group):
     assert other not in got
 
 
-def test_the_verdict_needs_both_a_clear_and_a_large_shift():
+def _statistical_half_width(X, y, blocks):
+    """σ's statistical 95 % half-width (coordinate 0): the leave-one-block-out least-squares refits'
+    jackknife, (G − 1)/G Σ (θ₋g − mean)², times Student's 97.5 % quantile on G − 1 dof (scipy)."""
+    G = int(blocks.max()) + 1
+    th = np.array([np.linalg.lstsq(X[blocks != g], y[blocks != g], rcond=None)[0][0] for g in range(G)])
+    return stats.t.ppf(0.975, G - 1) * math.sqrt((G - 1) / G * np.sum((th - th.mean()) ** 2))
+
+
+def test_the_verdict_needs_a_clear_shift_beyond_the_target_and_the_filter_part():
     rng = np.random.default_rng(12)
     X, y, zs, blocks = _problem(rng, gamma=0.05)
     theta = np.linalg.lstsq(X, y, rcond=None)[0]
     Z, inertia = _layout(zs, (DAMPING,), y.size)
     check = structure_check(-X, y - X @ theta, blocks, Z, float(y.size), inertia=inertia)
+    h_s = check["sigma_statistical_half_width"]
+    assert h_s == pytest.approx(_statistical_half_width(X, y, blocks), rel=1e-8)  # exact for a linear model
     st = check["shift_tests"]["damping"]
     assert abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL and st["p_value"] < SHIFT_ALPHA, st
-    why = verdict(check, 1e3, 0.001)  # F_C large: only the shift verdict can speak
+    u = abs(math.log1p(st["sigma_shift_rel"]))
+    why = verdict(check, 1e3, h_s)  # F_C large: only the shift verdict can speak; the stated half-width all statistical
     assert why and "along the bristle damping" in why and f"{st['sigma_shift_rel']:+.1%}" in why
+    assert st["refuses"] and st["approximation_half_width"] == 0.0 and st["sigma_half_width"] == h_s
     # the same shift, not clear: no verdict
     assert shift_verdict({"shift_tests": {"damping": {**st, "p_value": 2 * SHIFT_ALPHA}}}) is None
     # clear, but within the accuracy target: no verdict
     assert shift_verdict({"shift_tests": {"damping": {**st, "sigma_shift_rel": 0.9 * SIGMA_SHIFT_REL}}}) is None
-    # clear and beyond the target, but within σ's stated interval (log σ): no verdict; just outside it: the verdict
-    u = abs(math.log1p(st["sigma_shift_rel"]))
-    assert shift_verdict(check, 1.001 * u) is None and verdict(check, 1e3, 1.001 * u) is None
-    assert shift_verdict(check, 0.999 * u) is not None
+    # clear and beyond the target: decided by the derivative filter's part of σ's stated half-width (log σ),
+    # h_a = sqrt(h² − h_s²): just above the shift, no verdict; just below it, the verdict
+    assert approximation_half_width(check, math.hypot(h_s, 1.001 * u)) == pytest.approx(1.001 * u, rel=1e-12)
+    assert shift_verdict(check, math.hypot(h_s, 1.001 * u)) is None and verdict(check, 1e3, math.hypot(h_s, 1.001 * u)) is None
+    assert not st["refuses"] and st["approximation_half_width"] == pytest.approx(1.001 * u, rel=1e-12)
+    assert shift_verdict(check, math.hypot(h_s, 0.999 * u)) is not None
+    # a stated half-width wider than the shift only by its statistical part does not hold the verdict back
+    # (the t-test has counted the noise): the compliant drive seen from the motor of docs/identification.md
+    wide = {**check, "sigma_statistical_half_width": 3.0 * u}
+    assert math.hypot(3.0 * u, 0.5 * u) > u and shift_verdict(wide, math.hypot(3.0 * u, 0.5 * u)) is not None
+    # a check without its statistical part (built by hand): the whole stated half-width is compared
+    bare = {"shift_tests": {"damping": dict(st)}}
+    assert shift_verdict(bare, 1.001 * u) is None and shift_verdict(bare, 0.999 * u) is not None
 
 
 def test_the_t_test_has_its_size_on_noise():
