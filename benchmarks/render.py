@@ -1599,7 +1599,7 @@ def _within(x: dict) -> bool:
 
 
 @block("identify_fit_check_effects", "identify_fit_check_effects_shift.json",
-       command="nice -n 10 python benchmarks/identify_fit_check.py --part effects --seeds 1 --out ...")
+       command="nice -n 10 python benchmarks/identify_fit_check.py --part effects --seeds 2 --out ...")
 def _identify_fit_check_effects(d):
     grp = {g["group"]: g["logs"] for g in d["groups"]}
 
@@ -1626,15 +1626,21 @@ def _identify_fit_check_effects(d):
               f"**Usable outside the targets: {len(bad)} of the {len(wrong)} effect logs.**")
 
 
-@block("identify_shift_verdict", "identify_fit_check_dahl_8khz_shift.json", "identify_fit_check_dahl_4khz_shift.json",
-       "identify_fit_check_effects_shift.json",
-       command="nice -n 10 python benchmarks/identify_fit_check.py --part dahl --rates 8000 --seeds 2 (resp. --rates 4000; "
-               "--part effects --seeds 1) --out ...")
-def _identify_shift_verdict(d8, d4, eff):
+@block("identify_shift_verdict", "identify_fit_check_dahl_shift.json", "identify_fit_check_effects_shift.json",
+       command="nice -n 10 python benchmarks/identify_fit_check.py --part dahl --rates 8000,4000 --seeds 3 (resp. --part effects "
+               "--seeds 2) --out ...")
+def _identify_shift_verdict(dahl, eff):
     SIGMA_SHIFT_REL, SHIFT_ALPHA = SHIFT_RULE
 
     def tests(x: dict, name: str) -> dict:
         return (x.get("shift_tests") or {}).get(name) or {"sigma_shift_rel": 0.0, "p_value": 1.0}
+
+    def clear(x: dict, name: str) -> bool:  # significant and beyond the target: only the filter's part can hold it back
+        st = tests(x, name)
+        return st["p_value"] < SHIFT_ALPHA and abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL
+
+    def half(x: dict, key: str) -> float:
+        return 100 * math.expm1(next(iter((x.get("shift_tests") or {}).values()), {}).get(key, math.nan))
 
     def row(label: str, xs: list[dict]) -> list[str]:
         cells = [label, str(len(xs))]
@@ -1642,34 +1648,52 @@ def _identify_shift_verdict(d8, d4, eff):
             sh = [100 * tests(x, name)["sigma_shift_rel"] for x in xs]
             big = [tests(x, name)["p_value"] for x in xs if abs(tests(x, name)["sigma_shift_rel"]) > SIGMA_SHIFT_REL]
             cells += [f"{min(sh):+.2f} .. {max(sh):+.2f}", f"{min(big):.1g}" if big else "-"]
-        cells += [f"{sum(_shift_refused(x) for x in xs)} of {len(xs)}", f"{100 * min(x['sigma_error'] for x in xs):+.2f} .. "
+        hw, ha = [half(x, "sigma_half_width") for x in xs], [half(x, "approximation_half_width") for x in xs]
+        cells += [f"{min(hw):.2f} .. {max(hw):.2f}", f"{min(ha):.2f} .. {max(ha):.2f}",
+                  f"{sum(_shift_refused(x) for x in xs)} of {len(xs)}", f"{100 * min(x['sigma_error'] for x in xs):+.2f} .. "
                   f"{100 * max(x['sigma_error'] for x in xs):+.2f} %", str(sum(x["usable"] for x in xs))]
         return cells
 
-    rows = [row(g["group"], g["logs"]) for d in (d8, d4) for g in d["groups"]]
+    rows = [row(g["group"], g["logs"]) for g in dahl["groups"]]
     targets = [g for g in eff["groups"] if g["group"].startswith(("LuGre, no Stribeck", "compliant drive", "load cell"))]
     rows += [row(g["group"], g["logs"]) for g in targets]
-    correct = _logs(d8) + _logs(d4)
+    correct = _logs(dahl)
     cref = [x for x in correct if _shift_refused(x)]
-    # the margins: the smallest p of a correct-model log whose shift exceeds the target, the largest of a refused effect log
+    # the margins: the smallest p of a correct-model log whose shift exceeds the target, the largest of a refused effect log,
+    # and where a clear shift meets the filter's part of the half-width (log σ): the ratio |shift| / filter part
     cp = [(tests(x, n)["p_value"], x, n) for x in correct for n in ("damping", "prerolling_inertia")
           if abs(tests(x, n)["sigma_shift_rel"]) > SIGMA_SHIFT_REL]
     p0, x0, n0 = min(cp, key=lambda c: c[0])
+    ratio = lambda x, n: abs(math.log1p(tests(x, n)["sigma_shift_rel"])) / max(tests(x, n)["approximation_half_width"], 1e-300)  # noqa: E731
+    c_clear = [ratio(x, n) for x in correct for n in ("damping", "prerolling_inertia") if clear(x, n)]
+    # correct-model shifts beyond the target and the filter part that only p holds back (the t-test is not at its size there)
+    c_beyond = [(tests(x, n)["p_value"], ratio(x, n), x) for x in correct for n in ("damping", "prerolling_inertia")
+                if abs(tests(x, n)["sigma_shift_rel"]) > SIGMA_SHIFT_REL and ratio(x, n) > 1.0]
+    beyond_rates = " and ".join(f"{r / 1000:g}" for r in sorted({c[2]["servo_rate_hz"] for c in c_beyond}, reverse=True))
+    e_ref = [max(ratio(x, n) for n in ("damping", "prerolling_inertia") if clear(x, n)) for x in _logs(eff) if _shift_refused(x)]
     caught = [float(m.group(1)) for x in _logs(eff) if (m := re.search(r"sigma would shift by [^;]*; jackknife [^)]*p = ([0-9.e+-]+) <",
                                                                           x["reason"] or ""))]  # the p the reason gives
     within_cref = [x for x in cref if _within(x)]
+    rates = sorted({x["servo_rate_hz"] for x in correct}, reverse=True)
     return (table(["truth, log", "logs", "σ shift along the damping x'·y, % (min .. max)", "its smallest p where > 1 %",
                    "σ shift along the pre-rolling curve + inertia x''·y, % (min .. max)", "its smallest p where > 1 %",
-                   "refused by the shift verdict", "σ error (min .. max)", "nominal usable"], rows)
-            + f"\n\nRefused when a group's σ shift exceeds {100 * SIGMA_SHIFT_REL:g} % and σ's half-width with p < "
-              f"{SHIFT_ALPHA:g}. Correct-model "
-              f"(Dahl) logs at 4 and 8 kHz: **{len(cref)} of {len(correct)} refused by the shift verdict** ({len(within_cref)} "
-              f"of them within the targets); the smallest p of a correct-model log whose shift exceeds "
-              f"{100 * SIGMA_SHIFT_REL:g} %: {p0:.1g} ({x0['servo_rate_hz'] / 1000:g} kHz, "
+                   "σ's half-width, %", "its derivative-filter part, %", "refused by the shift verdict", "σ error (min .. max)",
+                   "nominal usable"], rows)
+            + f"\n\nRefused when a group's σ shift exceeds {100 * SIGMA_SHIFT_REL:g} % and the derivative-filter part of σ's "
+              f"half-width with p < {SHIFT_ALPHA:g}. Correct-model "
+              f"(Dahl) logs at {' and '.join(f'{r / 1000:g}' for r in rates)} kHz: **{len(cref)} of {len(correct)} refused by the "
+              f"shift verdict** ({len(within_cref)} of them within the targets); the smallest p of a correct-model log whose shift "
+              f"exceeds {100 * SIGMA_SHIFT_REL:g} %: {p0:.1g} ({x0['servo_rate_hz'] / 1000:g} kHz, "
               f"{'µm moves' if x0['schedule'] == 'micro' else 'settle-and-dwell'}, {n0.replace('_', ' ')} group, σ error "
-              f"{100 * x0['sigma_error']:+.2f} %). The largest p among the "
-              f"effect logs it refuses: {max(caught):.1g}. Runs: 8 kHz {d8['total_seconds']:.0f} s, 4 kHz "
-              f"{d4['total_seconds']:.0f} s, effects {eff['total_seconds']:.0f} s (logs cached).")
+              f"{100 * x0['sigma_error']:+.2f} %). Correct-model shifts that are clear (p < {SHIFT_ALPHA:g}) and beyond "
+              f"{100 * SIGMA_SHIFT_REL:g} %: {len(c_clear)}"
+              + (f", at most {max(c_clear):.2f} of the filter part" if c_clear else "")
+              + (f"; beyond {100 * SIGMA_SHIFT_REL:g} % and the filter part, held back by p alone: {len(c_beyond)} (smallest p "
+                 f"{min(c[0] for c in c_beyond):.2g}, up to {max(c[1] for c in c_beyond):.1f} times the filter part, at "
+                 f"{beyond_rates} kHz, µm moves)" if c_beyond else "")
+              + f"; the refused effect logs' clear shifts: {_rng(e_ref, '.1f', unit='') if e_ref else '-'} times it. The largest p among the "
+              f"effect logs it refuses: {max(caught):.1g}. Runs: Dahl {dahl['total_seconds']:.0f} s, effects "
+              f"{eff['total_seconds']:.0f} s (logs cached).")
 
 
 @block("identify_emps", "emps_force_delay.json", "validate_emps.json",

@@ -47,10 +47,17 @@ Three verdicts, any of which marks σ **not identified** (``model_error``):
   with a pre-rolling inertia $\ddot x\,y$, :func:`inertia_rows`) the shift of log σ it implies,
   $\Delta u_\sigma$, is tested against its own leave-one-move-out jackknife standard error (Student
   t, G − 1 degrees of freedom: one linear combination, so 8 moves suffice); σ is not identified
-  when p < ``SHIFT_ALPHA`` and $|\Delta u_\sigma|$ exceeds both ``SIGMA_SHIFT_REL`` and σ's interval
-  half-width.  Measured (``benchmarks/identify_fit_check.py``): no refusal on its 36 Dahl logs at
-  4 and 8 kHz; every 8 kHz effect log the other checks called usable outside the targets refused
-  (LuGre without a Stribeck fall, a compliant drive seen from the motor, with and without a load cell).
+  when p < ``SHIFT_ALPHA`` and $|\Delta u_\sigma|$ exceeds both ``SIGMA_SHIFT_REL`` and the derivative
+  filter's part of σ's interval half-width, $h_a = \sqrt{h^2 - h_s^2}$ (:func:`approximation_half_width`;
+  $h_s$ the moves' jackknife half-width of log σ, ``sigma_statistical_half_width``).  Not the whole
+  half-width: the noise is what the t-test counts (the shift's own jackknife), the filter's error is
+  not (deterministic, it follows the state: noise-free correct-model logs give t up to 7 at shifts
+  of 0.1 %) and $h_a$, the fits at other cutoffs, is its measure.  Measured
+  (``benchmarks/identify_fit_check.py``, docs/identification.md "The shift verdict"): seed 2's
+  compliant drive seen from the motor had a shift of +3.2 % against a half-width of 4.0 % that is
+  all statistical, σ +4.2 % off (the whole half-width let it through); the stiff coverage logs of
+  ``benchmarks/identify_model_check.py --first-seed 6`` have shifts of 2.0–2.1 % against an $h_a$
+  of 3.0 %, σ within 0.4 %.
 
 The in-sample cluster-robust Wald statistic (moves as clusters, $F(p, G-p)$) is reported too; with
 ~20 moves and 6 features it has little power and decides nothing.
@@ -74,8 +81,8 @@ SIGMA_SHIFT_REL = 0.01
 MISFIT_FORCE_REL = 0.01
 #: the shift verdict (module docstring): each of its two column groups refuses when the jackknife
 #: t-test of σ's implied shift has a two-sided p-value below this (0.5 %: 1 % for the pair,
-#: Bonferroni) and the shift exceeds ``SIGMA_SHIFT_REL`` (the accuracy target) and σ's interval
-#: half-width; chosen by measurement (``benchmarks/identify_fit_check.py``)
+#: Bonferroni) and the shift exceeds ``SIGMA_SHIFT_REL`` (the accuracy target) and the derivative
+#: filter's part of σ's interval half-width; chosen by measurement (``benchmarks/identify_fit_check.py``)
 SHIFT_ALPHA = 0.005
 #: the shift verdict's column groups, as indices of :func:`shift_columns` (the features and the
 #: pre-rolling inertia column after them), with what a shift along each points to
