@@ -81,7 +81,8 @@ def main(argv=None) -> int:
                          "sigma_error": sig["value"] / spec.truth.sigma - 1.0, "f_c_error": doc["parameters"]["f_c"]["value"] / spec.truth.f_c - 1.0,
                          "misfit_rel_f_c": me.get("misfit_rel_f_c"), "explained_fraction": me.get("explained_fraction"),
                          "heldout_explained_fraction": me.get("heldout_explained_fraction"),
-                         "model_error": "model_error" in sig.get("failed_checks", []), "sigma_identified": sig["identified"]})
+                         "model_error": "model_error" in sig.get("failed_checks", []), "sigma_identified": sig["identified"],
+                         "shift_tests": me.get("shift_tests")})  # the shift verdict's (identification.structure.shift_tests)
             print(f"  {name}: {os.path.basename(path)} misfit {logs[-1]['misfit_rel_f_c']:.2%} of F_C, "
                   f"model error {logs[-1]['model_error']}", file=sys.stderr, flush=True)
         mis = [g["misfit_rel_f_c"] for g in logs]

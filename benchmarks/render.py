@@ -1696,6 +1696,65 @@ def _identify_shift_verdict(dahl, eff):
               f"{eff['total_seconds']:.0f} s (logs cached).")
 
 
+@block("identify_shift_rule", "identify_fit_check_effects_shift.json", "identify_model_check_fresh.json",
+       "identify_fit_check_dahl_shift.json",
+       command="nice -n 10 python benchmarks/identify_fit_check.py --part effects --seeds 2 --out ...; "
+               "python benchmarks/identify_model_check.py --seeds 1 --first-seed 6 --out ...; identify_fit_check.py --part dahl "
+               "--rates 8000,4000 --seeds 3 --out ...")
+def _identify_shift_rule(eff, mc, dahl):
+    """The logs the shift verdict's comparison with the filter's part of σ's half-width comes from (numbers of the prose of
+    docs/identification.md "The shift verdict")."""
+    SIGMA_SHIFT_REL, SHIFT_ALPHA = SHIFT_RULE
+    pc = lambda u: 100 * math.expm1(u)  # noqa: E731  (a half-width of log σ as a relative change, %)
+
+    def clear(x: dict) -> list[tuple[str, dict]]:
+        return [(n, st) for n, st in (x.get("shift_tests") or {}).items()
+                if st["p_value"] < SHIFT_ALPHA and abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL]
+
+    # effect logs that the fit check passes, σ outside the target, whose every clear shift lies within the whole half-width
+    # (a comparison with it would let them through): their most significant clear shift
+    let = [(x, *min(clear(x), key=lambda c: c[1]["p_value"])) for x in _logs(eff, lambda g: g["want"] != "pass")
+           if clear(x) and not x["refused_by_fit_check"] and not _within(x)
+           and all(abs(math.log1p(st["sigma_shift_rel"])) <= st["sigma_half_width"] for _, st in clear(x))]
+    parts = []
+    for x, n, st in let:
+        h, ha = st["sigma_half_width"], st["approximation_half_width"]
+        miss = abs(math.log1p(x["sigma_error"])) > h
+        grp = next(g["group"] for g in eff["groups"] if x in g["logs"])
+        seed = re.search(r"-(\d+)-[0-9a-f]+\.mcap$", x["log"])
+        parts.append(f"{grp}{f', seed {seed.group(1)}' if seed else ''}: σ {s(100 * x['sigma_error'], '.2f')} %, half-width ±{pc(h):.2f} % "
+                     f"of which the filter's {pc(ha):.2f} % ({'the interval misses the truth' if miss else 'the interval holds the truth'}), "
+                     f"{n.replace('_', ' ')} shift {s(100 * st['sigma_shift_rel'], '.2f')} % (se {100 * st['sigma_shift_se']:.2f} %, "
+                     f"p {st['p_value']:.1g})")
+    stiff = [(x, n, st) for g in mc["groups"] if g["dahl_truth"] for x in g["logs"] for n, st in clear(x)]
+    within_h = [(x, n, st) for x, n, st in stiff if abs(math.log1p(st["sigma_shift_rel"])) <= st["sigma_half_width"]]
+    rel_h = [abs(math.log1p(st["sigma_shift_rel"])) / st["sigma_half_width"] for _, _, st in within_h]
+    rel_ha = [abs(math.log1p(st["sigma_shift_rel"])) / max(st["approximation_half_width"], 1e-300) for _, _, st in stiff]
+    hs = [100 * math.sqrt(max(st["sigma_half_width"] ** 2 - st["approximation_half_width"] ** 2, 0.0)) for _, _, st in within_h]
+    let_h = [abs(math.log1p(st["sigma_shift_rel"])) / st["sigma_half_width"] for _, _, st in let]
+    noisefree = [st for x in _logs(dahl) if x["force_noise_std_N"] == 0.0 for st in (x.get("shift_tests") or {}).values()
+                 if abs(st["sigma_shift_rel"]) < SIGMA_SHIFT_REL]
+    tmax = max(noisefree, key=lambda st: st["t"])
+    slow = min(x["servo_rate_hz"] for x in _logs(dahl))
+    low = [(x, st) for x in _logs(dahl) if x["servo_rate_hz"] == slow and x["schedule"] == "micro"
+           for st in [(x.get("shift_tests") or {}).get("prerolling_inertia")] if st]
+    r_low = [abs(math.log1p(st["sigma_shift_rel"])) / max(st["approximation_half_width"], 1e-300) for _, st in low]
+    return ("Effect logs that pass the fit check, σ outside the target, whose clear shifts (p < " + f"{SHIFT_ALPHA:g}, beyond "
+            f"{100 * SIGMA_SHIFT_REL:g} %) all lie within σ's whole half-width: " + ("; ".join(parts) if parts else "none") + ". "
+            f"Correct-model logs of `identify_model_check.py --first-seed 6` with a clear shift: {len(stiff)} "
+            f"(σ {_rng([100 * x['sigma_error'] for x, _, _ in stiff], '.2f', signed=True)}; shifts "
+            f"{_rng([100 * st['sigma_shift_rel'] for _, _, st in stiff], '.2f', signed=True)}, p down to "
+            f"{min(st['p_value'] for _, _, st in stiff):.1g}), {len(within_h)} of them within the whole half-width "
+            f"(±{_rng([pc(st['sigma_half_width']) for _, _, st in within_h], '.2f')}, its statistical part "
+            f"{_rng(hs, '.2f')}): the shift is {_rng(rel_h, '.2f', unit='')} of the half-width "
+            f"(the effect logs above: {_rng(let_h, '.2f', unit='') if let_h else '-'}), "
+            f"{_rng(rel_ha, '.2f', unit='')} of the filter's part. Noise-free correct-model logs: t up to {tmax['t']:.1f} at a "
+            f"shift of {s(100 * tmax['sigma_shift_rel'], '.2f')} %. At {slow / 1000:g} kHz on µm moves the pre-rolling group: "
+            f"{_rng([100 * st['sigma_shift_rel'] for _, st in low], '.1f', signed=True)}, σ "
+            f"{_rng([100 * x['sigma_error'] for x, _ in low], '.2f', signed=True)}, {_rng(r_low, '.1f', unit='')} times the filter's "
+            f"part, p {_rng([st['p_value'] for _, st in low], '.2g', unit='')}.")
+
+
 @block("identify_emps", "emps_force_delay.json", "validate_emps.json",
        command="python benchmarks/emps_force_delay.py; python benchmarks/validate_emps.py")
 def _identify_emps(d, v):
