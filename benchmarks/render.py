@@ -1755,6 +1755,32 @@ def _identify_shift_rule(eff, mc, dahl):
             f"part, p {_rng([st['p_value'] for _, st in low], '.2g', unit='')}.")
 
 
+@block("identify_shift_heldout", "identify_fit_check_effects_shift_heldout.json",
+       command="nice -n 10 python benchmarks/identify_fit_check.py --part effects --seeds 3 --out ...")
+def _identify_shift_heldout(d):
+    """The effects' seed 3, run once after the shift verdict's rule was chosen (docs/identification.md "The shift verdict")."""
+    def seed(x: dict) -> int:
+        m = re.search(r"-(\d+)-[0-9a-f]+\.mcap$", x["log"])
+        return int(m.group(1)) if m else 0
+
+    top = max(seed(x) for x in _logs(d))
+    wrong = [(g["group"], x) for g in d["groups"] if g["want"] != "pass" for x in g["logs"] if seed(x) == top and x["schedule"] == "settle"]
+    bad = [(n, x) for n, x in wrong if x["usable"] and not _within(x)]
+    sh = [(n, x) for n, x in wrong if _shift_refused(x)]
+    only = [(n, x) for n, x in sh if not x["refused_by_fit_check"]]
+    correct = [(g["group"], x) for g in d["groups"] if g["want"] == "pass" for x in g["logs"] if seed(x) == top]
+    named = "; ".join(f"{n}: σ {s(100 * x['sigma_error'], '.2f')} %, F_C {s(100 * x['f_c_error'], '.2f')} %" for n, x in bad)
+    out = (f"Seed {top} ({len(wrong)} effect logs, settle-and-dwell, 8 moves): **usable outside the targets: {len(bad)} of "
+           f"{len(wrong)}**" + (f" ({named})" if bad else "")
+           + f"; refused by the shift verdict {len(sh)}, {len(only)} of them by no fit check"
+           + (f" ({', '.join(sorted({n for n, _ in only}))})" if only else "") + ".")
+    if correct:
+        out += f" Logs that must pass: {sum(x['usable'] for _, x in correct)} of {len(correct)} usable."
+    every = _logs(d, lambda g: g["want"] != "pass")
+    return out + (f" All {len(every)} effect logs of the run (seeds 1–{top} and the µm-move log): usable outside the targets "
+                  f"{sum(x['usable'] and not _within(x) for x in every)}. Run: {d['total_seconds']:.0f} s.")
+
+
 @block("identify_emps", "emps_force_delay.json", "validate_emps.json",
        command="python benchmarks/emps_force_delay.py; python benchmarks/validate_emps.py")
 def _identify_emps(d, v):
