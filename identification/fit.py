@@ -233,7 +233,7 @@ def _dahl_parts(theta, traj, scale, fit_mask, fixed):
         return jnp.stack([p.mass, p.viscous, p.offset]), jnp.stack([p.sigma, p.f_c])
 
     def friction_avg(f):
-        fr = friction_branches(Dahl(), _dahl_friction(f), traj.branch_dx, traj.branch, traj.disp)
+        fr = friction_branches(Dahl(), _dahl_friction(f), traj.branch_dx, traj.branch, traj.disp, reset=traj.branch_reset)
         return smooth_average(fr, traj.smooth_c)
 
     return natural, friction_avg
@@ -277,7 +277,7 @@ def windowed_normal_equations(theta: jax.Array, traj: Trajectory, natural: Calla
     n = traj.weight.shape[0]
 
     def starts_of(f):
-        return branch_starts(model, params_of(f), traj.branch_dx)
+        return branch_starts(model, params_of(f), traj.branch_dx, reset=traj.branch_reset)
 
     dz0, z0 = jax.jacfwd(lambda f: (starts_of(f),) * 2, has_aux=True)(fric)  # (B, ..., K), (B, ...): primal once
     c_avg = traj.smooth_c
@@ -871,11 +871,11 @@ def _streamed_programs(lm_tol: float, gtol: float):
     window's normal-equation sums (:func:`window_sums`), the step and the state update."""
     model, params_of = Dahl(), _dahl_friction
 
-    def prologue(theta, branch_dx, scale, fit_mask, fixed):
+    def prologue(theta, branch_dx, scale, fit_mask, fixed, reset=None):
         natural, _ = _dahl_parts(theta, None, scale, fit_mask, fixed)
         lin, fric = natural(theta)
         dlin, dfric = jax.jacfwd(natural)(theta)
-        dz0, z0 = jax.jacfwd(lambda f: (branch_starts(model, params_of(f), branch_dx),) * 2, has_aux=True)(fric)
+        dz0, z0 = jax.jacfwd(lambda f: (branch_starts(model, params_of(f), branch_dx, reset=reset),) * 2, has_aux=True)(fric)
         return lin, dlin, fric, dfric, z0, dz0
 
     def window(acc, pro, norm, c_avg, b, d, a, v, f, w, ends):
@@ -915,12 +915,13 @@ def run_lm_streamed(opts: FitOptions, theta0: np.ndarray, preps: list[Prepared],
         tr = prep.traj
         n = int(tr.weight.shape[0])
         bdx = jax.device_put(np.asarray(tr.branch_dx))
+        brs = None if tr.branch_reset is None else jax.device_put(np.asarray(tr.branch_reset))
         sc = Scale(*(jnp.asarray(np.asarray(x)) for x in scales[i]))
         norm = jax.lax.rsqrt(jnp.maximum(jnp.asarray(store.total(tr.weight)), 1.0) * sc.loss_scale)
         c_avg = jnp.asarray(tr.smooth_c)
 
         def normal(theta):
-            pro = prologue(theta, bdx, sc, m, fx)
+            pro = prologue(theta, bdx, sc, m, fx, brs)
             zero = jnp.zeros((), theta.dtype)
             acc = (zero, jnp.zeros(theta.shape, theta.dtype), jnp.zeros(theta.shape * 2, theta.dtype))
             for _, h, ic, w, ends in windows(n, window, tr.weight):

@@ -107,6 +107,9 @@ class Trajectory(NamedTuple):
     force: Array  # triangle average of the logged motor force, Z[u] [N]
     weight: Array  # residual weight, 0 or 1 [-]
     smooth_c: Array  # shape (): c of N[F] = F + c ΔΔF, 1/12 (1/(12 k²) after decimation by k) [-]
+    #: bool (B,): the friction state restarts at ``init(force0)`` at these branch starts (each log's
+    #: first branch in :func:`concatenate`); None: never (one log: every program as without it)
+    branch_reset: Array | None = None
 
 
 class Prepared(NamedTuple):
@@ -146,7 +149,8 @@ def dahl_force(dx: Array, sigma: Array, f_c: Array, force0: Array | float = 0.0)
     return out
 
 
-def friction_branches(model, fparams, branch_dx: Array, branch: Array, disp: Array, force0: Array | float = 0.0) -> Array:
+def friction_branches(model, fparams, branch_dx: Array, branch: Array, disp: Array, force0: Array | float = 0.0,
+                      reset: Array | None = None) -> Array:
     """Friction force [N] at every sample of a rate-independent ``niasa_jax.friction`` model,
     computed branch by branch (eqs. 20–23 for Dahl).
 
@@ -156,23 +160,38 @@ def friction_branches(model, fparams, branch_dx: Array, branch: Array, disp: Arr
     start states, and every sample follows elementwise from its branch's start.  On the CPU this
     is ~20× faster than the per-sample scan (a 1,000,000-sample log has a few thousand branches),
     and equal to it to rounding (tested).  ``model.update`` must be exact for a whole monotone
-    displacement and ignore ``dt`` (Dahl, Dahl with shape factor, Maxwell-slip).
+    displacement and ignore ``dt`` (Dahl, Dahl with shape factor, Maxwell-slip).  ``reset``: as
+    :func:`branch_starts`.
     """
 
-    starts = branch_starts(model, fparams, branch_dx, force0)
+    starts = branch_starts(model, fparams, branch_dx, force0, reset)
     z = model.update(fparams, jax.tree.map(lambda a: a[branch], starts), disp, 1.0)
     return model.force(fparams, z)
 
 
-def branch_starts(model, fparams, branch_dx: Array, force0: Array | float = 0.0):
-    """The friction state at each branch start (one ``lax.scan`` over the branches), shape (B, ...)."""
+def branch_starts(model, fparams, branch_dx: Array, force0: Array | float = 0.0, reset: Array | None = None):
+    """The friction state at each branch start (one ``lax.scan`` over the branches), shape (B, ...).
 
-    def body(z, d):
+    ``reset`` (bool (B,), :attr:`Trajectory.branch_reset`): where set, the state carried into the
+    branch is replaced by ``init(force0)`` before its increment (a pooled log's junction: each log
+    from force 0, as the pooled fit runs it); None: the one scan as always."""
+    f0 = jnp.asarray(force0, dtype=jnp.result_type(branch_dx, *jax.tree.leaves(fparams)))
+    z0 = model.init(fparams, f0)
+    if reset is None:
+        def body(z, d):
+            z = model.update(fparams, z, d, 1.0)
+            return z, z
+
+        _, starts = jax.lax.scan(body, z0, branch_dx)
+        return starts
+
+    def body_reset(z, dr):
+        d, r = dr
+        z = jax.tree.map(lambda a, b: jnp.where(r, a, b), z0, z)
         z = model.update(fparams, z, d, 1.0)
         return z, z
 
-    f0 = jnp.asarray(force0, dtype=jnp.result_type(branch_dx, *jax.tree.leaves(fparams)))
-    _, starts = jax.lax.scan(body, model.init(fparams, f0), branch_dx)
+    _, starts = jax.lax.scan(body_reset, z0, (branch_dx, reset))
     return starts
 
 
@@ -191,7 +210,8 @@ def smooth_average(f: Array, c: Array) -> Array:
 
 def predict_force(params: ModelParams, traj: Trajectory, friction=Dahl()) -> Array:
     """Predicted triangle-averaged motor force $m\\hat a + b\\hat v + N[F_r] + u_0$ [N], shape (n,)."""
-    fr = friction_branches(friction, friction.params(params.sigma, params.f_c), traj.branch_dx, traj.branch, traj.disp)
+    fr = friction_branches(friction, friction.params(params.sigma, params.f_c), traj.branch_dx, traj.branch, traj.disp,
+                           reset=traj.branch_reset)
     return params.mass * traj.acceleration + params.viscous * traj.velocity + smooth_average(fr, traj.smooth_c) + params.offset
 
 
@@ -669,8 +689,12 @@ def bucket_length(n: int) -> int:
 def pad_lengths(trajs: list[Trajectory]) -> tuple[int | None, ...]:
     """The length each field of :class:`Trajectory` is padded to in a batch of ``trajs``: the
     longest, rounded up by :func:`bucket_length` (None for the per-log scalars)."""
-    return tuple(None if np.ndim(getattr(trajs[0], f)) == 0 else bucket_length(max(np.shape(getattr(tr, f))[0] for tr in trajs))
-                 for f in Trajectory._fields)
+    def length(f: str) -> int | None:
+        if f == "branch_reset":  # as the branch increments, where any log has resets
+            return None if all(tr.branch_reset is None for tr in trajs) else length("branch_dx")
+        return None if np.ndim(getattr(trajs[0], f)) == 0 else bucket_length(max(np.shape(getattr(tr, f))[0] for tr in trajs))
+
+    return tuple(length(f) for f in Trajectory._fields)
 
 
 def pad_one(tr: Trajectory, lengths: tuple[int | None, ...]) -> Trajectory:
@@ -685,10 +709,13 @@ def device_padded(tr: Trajectory, lengths: tuple[int | None, ...]) -> Trajectory
     its length.  ``jax.device_put``, not ``jnp.asarray``: on the CPU the latter held a second,
     staging copy of a 381 MB array until a later computation (764 MB resident, ``device_put`` 381 MB;
     on 32 MB arrays the two measured alike)."""
-    return Trajectory(*(jax.device_put(_pad_field(tr, f, n, copy=False)) for f, n in zip(Trajectory._fields, lengths)))
+    return Trajectory(*(jax.device_put(a) if (a := _pad_field(tr, f, n, copy=False)) is not None else None
+                        for f, n in zip(Trajectory._fields, lengths)))
 
 
-def _pad_field(tr: Trajectory, field: str, n: int | None, copy: bool = True) -> np.ndarray:
+def _pad_field(tr: Trajectory, field: str, n: int | None, copy: bool = True) -> np.ndarray | None:
+    if field == "branch_reset" and (n is None or tr.branch_reset is None):  # no resets: none, or none set
+        return None if n is None else np.zeros(n, bool)
     a = np.asarray(getattr(tr, field))
     if n is None or (not copy and a.shape[0] == n):
         return a
@@ -704,7 +731,8 @@ def pad_stack(trajs: list[Trajectory]) -> Trajectory:
     :func:`pad_lengths`."""
     lengths = pad_lengths(trajs)
     padded = [pad_one(tr, lengths) for tr in trajs]
-    return Trajectory(*(np.stack([getattr(tr, f) for tr in padded]) for f in Trajectory._fields))
+    return Trajectory(*(None if getattr(padded[0], f) is None else np.stack([getattr(tr, f) for tr in padded])
+                        for f in Trajectory._fields))
 
 
 def decimate(prep: Prepared, k: int) -> Prepared:
@@ -728,12 +756,21 @@ def decimate(prep: Prepared, k: int) -> Prepared:
 
 
 def concatenate(preps: list[Prepared]) -> Prepared:
-    """Several prepared logs as one (for the pooled fit's curvature): the filter edges at each
-    junction have zero weight, and the jump between logs saturates the friction state, which a fit
-    of each log from F = 0 forgets at its first gross move."""
+    """Several prepared logs as one (for the pooled fit's curvature and checks): the filter edges at
+    each junction have zero weight, and each log keeps its own branches, the friction state
+    restarting at F = 0 at its first sample (:attr:`Trajectory.branch_reset`), so the residual is
+    the stacked residuals of the logs that the pooled fit (``fit.fit_pooled``) minimises."""
     drive = np.concatenate([p.drive for p in preps])
-    fields = {f: np.concatenate([getattr(p.traj, f) for p in preps]) for f in ("velocity", "acceleration", "force", "weight")}
-    traj = Trajectory(*branches(drive, refine=preps[0].drive_mode == "smooth"), **fields, smooth_c=np.float64(preps[0].traj.smooth_c))
+    fields = {f: np.concatenate([getattr(p.traj, f) for p in preps]) for f in ("dx", "disp", "velocity", "acceleration", "force", "weight")}
+    used = [int(np.max(p.traj.branch, initial=0)) + 1 for p in preps]  # each log's branches (the rest is padding)
+    first = np.cumsum([0] + used[:-1])
+    fields["branch"] = np.concatenate([p.traj.branch + np.int32(o) for p, o in zip(preps, first)]).astype(np.int32)
+    branch_dx = np.zeros(branch_bucket(drive.size, sum(used)))
+    reset = np.zeros(branch_dx.size, bool)
+    for p, o, u in zip(preps, first, used):
+        branch_dx[o:o + u] = np.asarray(p.traj.branch_dx)[:u]  # [o] = 0: a log's first branch starts where it does
+        reset[o] = True
+    traj = Trajectory(**fields, branch_dx=branch_dx, smooth_c=np.float64(preps[0].traj.smooth_c), branch_reset=reset)
     raw = [p.raw_force for p in preps]
     blocks, off = [], 0
     for p in preps:  # the logs' moves stay separate blocks

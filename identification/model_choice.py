@@ -183,14 +183,27 @@ def friction_force(cand: Candidate, sigma, f_c, extras, traj, dt):
     """Friction force [N] at every sample of ``traj``, from force 0 at sample 0."""
     model, fp = friction_model(cand, sigma, f_c, extras)
     if not cand.rate_dependent:
-        return friction_branches(model, fp, traj.branch_dx, traj.branch, traj.disp)
+        return friction_branches(model, fp, traj.branch_dx, traj.branch, traj.disp, reset=traj.branch_reset)
 
     def body(z, d):
         z = model.update(fp, z, d, dt)
         return z, model.force(fp, z)
 
     z0 = model.init(fp, jnp.zeros((), jnp.result_type(traj.dx, sigma)))
-    _, f = jax.lax.scan(body, z0, traj.dx)
+    if traj.branch_reset is None:
+        _, f = jax.lax.scan(body, z0, traj.dx)
+        return f
+
+    # a pooled log (inverse_dynamics.concatenate): from force 0 again at each log's first sample,
+    # the first sample of a branch whose start resets
+    first = jnp.concatenate([jnp.ones((1,), bool), traj.branch[1:] != traj.branch[:-1]])
+    restart = first & traj.branch_reset[traj.branch]
+
+    def body_reset(z, dr):
+        d, r = dr
+        return body(jax.tree.map(lambda a, b: jnp.where(r, a, b), z0, z), d)
+
+    _, f = jax.lax.scan(body_reset, z0, (traj.dx, restart))
     return f
 
 

@@ -52,12 +52,12 @@ WINDOW = 65536
 
 
 @jax.jit
-def _dahl_starts(fric: jax.Array, branch_dx: jax.Array):
+def _dahl_starts(fric: jax.Array, branch_dx: jax.Array, reset: jax.Array | None = None):
     """The Dahl force at every branch start (B,) and its derivative in (σ, F_C) (B, 2)."""
     from .inverse_dynamics import branch_starts
 
     def starts(f):
-        return branch_starts(Dahl(), Dahl.params(f[0], f[1]), branch_dx).force
+        return branch_starts(Dahl(), Dahl.params(f[0], f[1]), branch_dx, reset=reset).force
 
     dz, z = jax.jacfwd(lambda f: (starts(f),) * 2, has_aux=True)(fric)
     return z, dz
@@ -112,7 +112,7 @@ class WindowPass:
         self.prep, self.window, self.idx = prep, int(window), tuple(idx)
         self.n = int(tr.weight.shape[0])
         used = branches_used(tr.branch)  # the branches samples belong to (the rest is padding)
-        z, dz = _dahl_starts(jnp.asarray(np.asarray(p[:2], np.float64)), jax.device_put(np.asarray(tr.branch_dx)))
+        z, dz = _dahl_starts(jnp.asarray(np.asarray(p[:2], np.float64)), jax.device_put(np.asarray(tr.branch_dx)), _reset(tr))
         # copies of the branches samples belong to (a view would keep the padded device buffers alive)
         self.fb, self.dfb = np.array(np.asarray(z)[:used]), np.array(np.asarray(dz)[:used])
         del z, dz
@@ -171,10 +171,15 @@ def block_index(blocks: np.ndarray, a: int, b: int, uniq: np.ndarray) -> np.ndar
 
 
 @jax.jit
-def _starts_only(fric: jax.Array, branch_dx: jax.Array) -> jax.Array:
+def _starts_only(fric: jax.Array, branch_dx: jax.Array, reset: jax.Array | None = None) -> jax.Array:
     from .inverse_dynamics import branch_starts
 
-    return branch_starts(Dahl(), Dahl.params(fric[0], fric[1]), branch_dx).force
+    return branch_starts(Dahl(), Dahl.params(fric[0], fric[1]), branch_dx, reset=reset).force
+
+
+def _reset(tr) -> jax.Array | None:
+    """A trajectory's branch resets on the device (None: none, the programs as without them)."""
+    return None if tr.branch_reset is None else jax.device_put(np.asarray(tr.branch_reset))
 
 
 @jax.jit
@@ -193,7 +198,7 @@ def windowed_sum_of_squares(prep: Prepared, pv: np.ndarray, window: int = WINDOW
     tr = prep.traj
     n = int(tr.weight.shape[0])
     used = branches_used(tr.branch)
-    z0 = np.array(np.asarray(_starts_only(jnp.asarray(pv[:2], jnp.float64), jax.device_put(np.asarray(tr.branch_dx))))[:used])
+    z0 = np.array(np.asarray(_starts_only(jnp.asarray(pv[:2], jnp.float64), jax.device_put(np.asarray(tr.branch_dx)), _reset(tr)))[:used])
     pj = jnp.asarray(pv, jnp.float64)
     total = 0.0
     for a, h, ic, w, ends in windows(n, window, tr.weight):
@@ -221,7 +226,7 @@ def windowed_prediction(prep: Prepared, pv: np.ndarray, window: int = WINDOW) ->
     tr = prep.traj
     n = int(tr.weight.shape[0])
     used = branches_used(tr.branch)
-    z0 = np.array(np.asarray(_starts_only(jnp.asarray(pv[:2], jnp.float64), jax.device_put(np.asarray(tr.branch_dx))))[:used])
+    z0 = np.array(np.asarray(_starts_only(jnp.asarray(pv[:2], jnp.float64), jax.device_put(np.asarray(tr.branch_dx)), _reset(tr)))[:used])
     pj = jnp.asarray(pv, jnp.float64)
     pred, fric = store.empty(n), store.empty(n)
     for a, h, ic, w, ends in windows(n, window, tr.weight):

@@ -96,7 +96,7 @@ SHIFT_GROUPS = {
 
 
 @jax.jit
-def _dahl_force_and_starts(sigma, f_c, branch_dx, branch, disp):
+def _dahl_force_and_starts(sigma, f_c, branch_dx, branch, disp, reset=None):
     """Dahl force at every sample and at every branch start (one compiled program for any log of
     these shapes; eager scans would compile anew on each call)."""
     from niasa_jax.models.friction import Dahl
@@ -104,8 +104,8 @@ def _dahl_force_and_starts(sigma, f_c, branch_dx, branch, disp):
     from .inverse_dynamics import branch_starts, friction_branches
 
     fp = Dahl.params(sigma, f_c)
-    return (friction_branches(Dahl(), fp, branch_dx, branch, disp),
-            Dahl().force(fp, branch_starts(Dahl(), fp, branch_dx)))
+    return (friction_branches(Dahl(), fp, branch_dx, branch, disp, reset=reset),
+            Dahl().force(fp, branch_starts(Dahl(), fp, branch_dx, reset=reset)))
 
 
 #: rows of :func:`features` formed at a time
@@ -121,7 +121,8 @@ def features(prep, sigma: float, f_c: float) -> np.ndarray:
     one block's, not the log's columns again."""
     tr = prep.traj
     fr, fb = _dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jax.device_put(np.asarray(tr.branch_dx)),
-                                    jax.device_put(np.asarray(tr.branch)), jax.device_put(np.asarray(tr.disp)))
+                                    jax.device_put(np.asarray(tr.branch)), jax.device_put(np.asarray(tr.disp)),
+                                    None if tr.branch_reset is None else jax.device_put(np.asarray(tr.branch_reset)))
     fr, fb = np.asarray(fr), np.asarray(fb)
     setup = feature_setup(prep)
     n = fr.size
@@ -205,7 +206,8 @@ def inertia_feature(prep, sigma: float, f_c: float) -> np.ndarray:
     """:func:`inertia_rows` over the whole log (n,)."""
     tr = prep.traj
     fr, _ = _dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jax.device_put(np.asarray(tr.branch_dx)),
-                                   jax.device_put(np.asarray(tr.branch)), jax.device_put(np.asarray(tr.disp)))
+                                   jax.device_put(np.asarray(tr.branch)), jax.device_put(np.asarray(tr.disp)),
+                                   None if tr.branch_reset is None else jax.device_put(np.asarray(tr.branch_reset)))
     return inertia_rows(prep, 0, int(tr.weight.shape[0]), np.asarray(fr), f_c, inertia_scale(prep))
 
 

@@ -465,6 +465,56 @@ def _ramp_log():
     return t, np.round(x / 1e-9) * 1e-9, np.zeros_like(t)
 
 
+def _small_micro_log(seed: int, n: int) -> M.Prepared:
+    """A short log of µm motion only (no gross move that would saturate the friction state),
+    quantised to 61 pm, with a force of 0.3 N tanh(v) plus noise: input data for the pooled checks."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / 8000.0
+    x = 1e-6 * np.sin(2 * np.pi * (3 + seed) * t + seed) + 2e-8 * np.sin(2 * np.pi * 240 * t)
+    x = np.round(x / 61e-12) * 61e-12
+    f = 0.3 * np.tanh(1e3 * np.gradient(x, t)) + rng.normal(0, 0.01, n)
+    return M.prepare(t, x, f, quantum_m=61e-12, sample_rate_hz=8000.0)
+
+
+def test_concatenated_logs_restart_the_friction_state_at_each_log():
+    """The pooled log's residual (the one every check on the pooled entry reads) is the stacked
+    per-log residuals that the pooled fit minimises: each log's friction state from F = 0 at its
+    first sample, not carried across the junction (µm logs have no gross move to forget it at).
+    References: each log's own residuals, friction forces and branch-start forces, computed alone."""
+    from identification.model_choice import CANDIDATES, friction_force
+    from identification.moments import windowed_sum_of_squares
+    from identification.structure import _dahl_force_and_starts
+
+    preps = [_small_micro_log(1, 3000), _small_micro_log(2, 3000), _small_micro_log(3, 2500)]
+    assert all(p.traj.branch_reset is None for p in preps)  # one log: no resets, every program as before
+    cat = M.concatenate(preps)
+    pv = np.array([8e6, 0.62, 1.8, 0.5, 0.01])
+    mp = M.ModelParams(*(jnp.asarray(v) for v in pv))
+    r = np.asarray(M.residuals(mp, jax.tree.map(jnp.asarray, cat.traj)))
+    ref = np.concatenate([np.asarray(M.residuals(mp, jax.tree.map(jnp.asarray, p.traj))) for p in preps])
+    scale = np.sqrt(np.mean(ref[cat.traj.weight > 0] ** 2))  # ~0.5 N
+    assert np.max(np.abs(r - ref)) <= 1e-12 * scale  # carried across the junctions: 0.42 N off
+    # the windowed pass of the checks (moments), windows that straddle the junctions
+    ss = windowed_sum_of_squares(cat, pv, window=512)
+    assert abs(ss / np.sum(ref**2) - 1) < 1e-12
+    # the friction force and the branch-start forces of the checks (structure), per log from F = 0
+    fr, fb = _dahl_force_and_starts(8e6, 0.62, *(jnp.asarray(a) for a in (cat.traj.branch_dx, cat.traj.branch, cat.traj.disp,
+                                                                            cat.traj.branch_reset)))
+    per = [_dahl_force_and_starts(8e6, 0.62, *(jnp.asarray(a) for a in (p.traj.branch_dx, p.traj.branch, p.traj.disp)))
+           for p in preps]
+    assert np.max(np.abs(np.asarray(fr) - np.concatenate([np.asarray(f) for f, _ in per]))) <= 1e-12 * 0.62
+    used = [int(p.traj.branch.max()) + 1 for p in preps]
+    fb_ref = np.concatenate([np.asarray(b)[:u] for (_, b), u in zip(per, used)])
+    assert np.max(np.abs(np.asarray(fb)[:sum(used)] - fb_ref)) <= 1e-12 * 0.62 and np.max(np.abs(fb_ref)) > 0.3
+    # a rate-dependent model of the comparison (per-sample scan) restarts too
+    cand = CANDIDATES["lugre"]
+    ex = jnp.asarray([1e3, 1.2, 1e-3])
+    fl = np.asarray(friction_force(cand, 8e6, 0.62, ex, jax.tree.map(jnp.asarray, cat.traj), 1 / 8000.0))
+    fl_ref = np.concatenate([np.asarray(friction_force(cand, 8e6, 0.62, ex, jax.tree.map(jnp.asarray, p.traj), 1 / 8000.0))
+                             for p in preps])
+    assert np.max(np.abs(fl - fl_ref)) <= 1e-12 * 0.62 and np.max(np.abs(fl_ref)) > 0.1
+
+
 @pytest.mark.slow
 def test_two_logs_pooled_cli(tmp_path):
     from identification.mcap import write_log
