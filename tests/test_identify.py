@@ -453,7 +453,7 @@ def test_probes_prepared_one_at_a_time_are_padded_as_their_batch(monkeypatch):
     monkeypatch.setattr(F, "fit_logs", fake_fit_logs)
     got, how, _ = fit_probes([maker(p) for p in probes], [np.ones(5)] * 2, F.FitOptions())
     joint = pad_lengths([p.traj for p in probes])
-    assert joint == (1024, 1024, 1024, 704, 1024, 1024, 1024, 1024, None)  # bucket_length: 1000 -> 1024, 700 -> 704
+    assert joint == (1024, 1024, 1024, 704, 1024, 1024, 1024, 1024, None, None)  # bucket_length: 1000 -> 1024, 700 -> 704; no resets
     assert made == ["hi", "lo", "hi", "lo"]  # hi again once lo turned out longer
     assert calls == [(["hi"], pad_lengths([probes[0].traj])), (["hi"], joint), (["lo"], joint)]
     assert how == ["warm", "warm"] and len(got) == 2
