@@ -485,15 +485,16 @@ def test_concatenated_logs_restart_the_friction_state_at_each_log():
     from identification.moments import windowed_sum_of_squares
     from identification.structure import _dahl_force_and_starts
 
-    preps = [_small_micro_log(1, 3000), _small_micro_log(2, 3000), _small_micro_log(3, 2500)]
+    preps = [_small_micro_log(seed, 1500) for seed in (1, 2, 3)]  # one length: one compiled program per pass
     assert all(p.traj.branch_reset is None for p in preps)  # one log: no resets, every program as before
     cat = M.concatenate(preps)
     pv = np.array([8e6, 0.62, 1.8, 0.5, 0.01])
     mp = M.ModelParams(*(jnp.asarray(v) for v in pv))
-    r = np.asarray(M.residuals(mp, jax.tree.map(jnp.asarray, cat.traj)))
-    ref = np.concatenate([np.asarray(M.residuals(mp, jax.tree.map(jnp.asarray, p.traj))) for p in preps])
+    residuals = jax.jit(M.residuals)
+    r = np.asarray(residuals(mp, jax.tree.map(jnp.asarray, cat.traj)))
+    ref = np.concatenate([np.asarray(residuals(mp, jax.tree.map(jnp.asarray, p.traj))) for p in preps])
     scale = np.sqrt(np.mean(ref[cat.traj.weight > 0] ** 2))  # ~0.5 N
-    assert np.max(np.abs(r - ref)) <= 1e-12 * scale  # carried across the junctions: 0.42 N off
+    assert np.max(np.abs(r - ref)) <= 1e-12 * scale  # state carried across the junctions (before): 0.42 N off
     # the windowed pass of the checks (moments), windows that straddle the junctions
     ss = windowed_sum_of_squares(cat, pv, window=512)
     assert abs(ss / np.sum(ref**2) - 1) < 1e-12
@@ -509,8 +510,9 @@ def test_concatenated_logs_restart_the_friction_state_at_each_log():
     # a rate-dependent model of the comparison (per-sample scan) restarts too
     cand = CANDIDATES["lugre"]
     ex = jnp.asarray([1e3, 1.2, 1e-3])
-    fl = np.asarray(friction_force(cand, 8e6, 0.62, ex, jax.tree.map(jnp.asarray, cat.traj), 1 / 8000.0))
-    fl_ref = np.concatenate([np.asarray(friction_force(cand, 8e6, 0.62, ex, jax.tree.map(jnp.asarray, p.traj), 1 / 8000.0))
+    force = jax.jit(friction_force, static_argnums=0)
+    fl = np.asarray(force(cand, 8e6, 0.62, ex, jax.tree.map(jnp.asarray, cat.traj), 1 / 8000.0))
+    fl_ref = np.concatenate([np.asarray(force(cand, 8e6, 0.62, ex, jax.tree.map(jnp.asarray, p.traj), 1 / 8000.0))
                              for p in preps])
     assert np.max(np.abs(fl - fl_ref)) <= 1e-12 * 0.62 and np.max(np.abs(fl_ref)) > 0.1
 
