@@ -48,11 +48,11 @@ from niasa_jax.models.friction import MODELS as FRICTION_MODELS
 from niasa_jax.models.friction import friction_params
 from niasa_jax.engine.simulate import PlantState, StageParams, plant_substep
 
+from .fit import LOG_PARAMS
 from .intervals import sandwich_cov, t_quantile_975
 from .inverse_dynamics import PARAM_NAMES, Prepared, friction_branches
 from .lsq import damped_step
 
-LOG_PARAMS = ("sigma", "f_c", "mass")
 #: ridge of a window's 3x3 normal matrix, relative to its largest diagonal entry (see _local_damping)
 LOCAL_RIDGE = 1e-12
 
@@ -669,13 +669,17 @@ def fit_check(moments: dict, noise: dict, sigma: float, f_c: float, quantum_m: f
     var = 2.0 * (A0 / 144.0 + s2 * A1 / 6.0 + s2 * s2 * A2)
     se = math.hypot(math.sqrt(max(var, 0.0)), s2 * A1 * rel_se)
     excess = T - E
-    scale = abs(float(sigma)) * float(quantum_m) / max(abs(float(f_c)), 1e-300)  # F_C per count of misfit
+    # F_C per count of misfit; a fit whose sigma or F_C is not finite and positive has no stiffness to turn its misfit into a
+    # force (sigma -> 0 would report 0 N, a pass): refused, the statistic infinite where there is any misfit
+    physical = bool(math.isfinite(sigma) and math.isfinite(f_c) and sigma > 0 and f_c > 0)
+    scale = abs(float(sigma)) * float(quantum_m) / max(abs(float(f_c)), 1e-300) if physical else math.inf
     e = math.sqrt(max(excess, 0.0) / max(N, 1))
     lo = math.sqrt(max(excess - FIT_CHECK_Z * se, 0.0) / max(N, 1))
-    refuse = bool(lo * scale > FIT_CHECK_REL_F_C)
+    refuse = bool(not physical or lo * scale > FIT_CHECK_REL_F_C)
     return {"method": ("windows' position residual against the floor of encoder quantisation and the logged force's noise "
                        "(the robust scale of its third differences, model-free) driven through the fitted plant"),
-            "statistic": "unexplained_force_rms_rel_f_c", "value": e * scale, "lower_bound": lo * scale, "threshold": FIT_CHECK_REL_F_C,
+            "statistic": "unexplained_force_rms_rel_f_c", "value": e * scale if e > 0 else 0.0, "lower_bound": lo * scale if lo > 0 else 0.0,
+            "threshold": FIT_CHECK_REL_F_C, "physical": physical,
             "z": FIT_CHECK_Z, "verdict": "model does not explain the log" if refuse else "pass", "passed": not refuse,
             "residual_rms_counts": math.sqrt(T / max(N, 1)), "floor_rms_counts": math.sqrt(max(E, 0.0) / max(N, 1)),
             "quantisation_floor_rms_counts": math.sqrt(A0 / 12.0 / max(N, 1)), "unexplained_rms_counts": e,
@@ -687,6 +691,10 @@ def fit_check(moments: dict, noise: dict, sigma: float, f_c: float, quantum_m: f
 
 def fit_check_reason(check: dict) -> str:
     """The one-line reason σ and F_C are not identified when :func:`fit_check` refuses."""
+    if check.get("physical") is False:
+        return (f"model does not explain the log (simulation-error fit check: the fit's sigma {check['inputs']['sigma']:.3g} N/m and F_C "
+                f"{check['inputs']['f_c']:.3g} N are not both finite and positive, so its position misfit "
+                f"({check['residual_rms_counts']:.3g} counts rms) has no stiffness to be judged as a force)")
     return (f"model does not explain the log (simulation-error fit check: position residual rms {check['residual_rms_counts']:.3g} "
             f"counts against a floor of {check['floor_rms_counts']:.3g} counts from quantisation and the logged force's noise "
             f"({check['force_noise_std_N']:.3g} N, from the force alone); unexplained {check['unexplained_rms_counts']:.3g} counts, "

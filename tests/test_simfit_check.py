@@ -72,6 +72,14 @@ def test_verdict_passes_noise_and_measures_a_misfit():
     assert abs(bad["unexplained_rms_counts"] / 40.0 - 1.0) < 0.05, bad
     assert bad["value"] == pytest.approx(bad["unexplained_rms_counts"] * sigma * q / f_c, rel=1e-12)
     assert bad["lower_bound"] > FIT_CHECK_REL_F_C
+    # the same 40-count misfit at a fit whose sigma ran to 0 (or F_C to 0): no stiffness turns it into a force, and the
+    # check refuses it (it used to report 0 % of F_C, a pass), saying why
+    from identification.simfit import fit_check_reason
+
+    for sg, fc_ in ((0.0, f_c), (sigma, 0.0), (math.nan, f_c)):
+        deg = fit_check(misfit_moments(r0 + d, B, [(0, G)], x), noise, sg, fc_, q)
+        assert not deg["passed"] and deg["physical"] is False, deg
+        assert "not both finite and positive" in fit_check_reason(deg)
 
 
 def test_force_noise_is_robust_to_the_controllers_fast_force():
