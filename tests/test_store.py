@@ -179,7 +179,7 @@ def test_a_long_logs_report_figure_from_its_windowed_prediction(monkeypatch, tmp
     prep = prepare_log(load_log(EXAMPLE))
     pred, fric = windowed_prediction(prep, p, window=4096)
     assert store.is_mapped(pred)
-    tr = {f: np.asarray(getattr(prep.traj, f)) for f in prep.traj._fields}
+    tr = {f: (None if getattr(prep.traj, f) is None else np.asarray(getattr(prep.traj, f))) for f in prep.traj._fields}  # branch_reset: None on one log
     mp = ModelParams(*(jnp.asarray(v) for v in p))
     whole = np.asarray(predict_force(mp, type(prep.traj)(**tr)))
     branchwise = np.asarray(dahl_force_branches(tr["branch_dx"], tr["branch"], tr["disp"], mp.sigma, mp.f_c))
