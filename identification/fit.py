@@ -804,8 +804,17 @@ def lm_program_static(problem: Problem, opts: FitOptions) -> tuple:
     """What determines :func:`compiled_lm`'s two programs besides the sources and the argument shapes:
     the key under which :mod:`niasa_jax.engine.program_cache` stores them (the functions by name, not
     by ``repr``, which holds an address that changes from process to process)."""
-    return ("lm", tuple(None if f is None else f"{f.__module__}.{f.__qualname__}" for f in problem), opts.chunk, opts.max_iter,
+    return ("lm", tuple(None if f is None else _function_name(f) for f in problem), opts.chunk, opts.max_iter,
             opts.lm_tol, opts.gtol)
+
+
+def _function_name(f) -> str:
+    """A process-independent name of a :class:`Problem`'s function: ``module.qualname``, and for a
+    ``functools.partial`` (e.g. ``normal_equations`` with another ``window``) its function's name with
+    its bound arguments."""
+    if isinstance(f, functools.partial):
+        return f"{_function_name(f.func)}{f.args!r}{sorted(f.keywords.items())!r}"
+    return f"{f.__module__}.{f.__qualname__}"
 
 
 def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, data_of: Callable[[int], tuple], label: str):

@@ -44,6 +44,15 @@ def test_the_lm_programs_key_is_the_same_in_every_process_and_changes_with_what_
     assert "0x" not in repr(static) and "identification.fit.normal_equations" in repr(static)
     assert lm_program_static(DAHL, FitOptions(starts=1, fit=("sigma", "f_c"))) == static  # data, not program
     assert lm_program_static(DAHL, FitOptions(max_iter=50)) != static
+    # a Problem whose normal equations are a functools.partial (another window): named by its function and arguments
+    import functools
+
+    from identification.fit import Problem, normal_equations, objective, residual_jacobian
+
+    def windowed(w):
+        return lm_program_static(Problem(objective, residual_jacobian, functools.partial(normal_equations, window=w)), FitOptions())
+    assert windowed(4096) == windowed(4096) and windowed(4096) != windowed(8192) and windowed(4096) != static
+    assert "0x" not in repr(windowed(4096)) and "window" in repr(windowed(4096))
 
     def key(*args, st=static):
         return program_key("lm_chunk", st, args, None)
