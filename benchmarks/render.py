@@ -1540,6 +1540,48 @@ def _identify_slow_wrong_models(*ds):
 
 
 
+# --- real data: the BRFD friction damper (docs/identification.md) ------------------------------------
+
+#: what a refusal's reason names, by the words of its effect (identification.structure / report)
+BRFD_EFFECTS = (("lost motion", "lost motion"), ("pre-sliding damping", "a pre-sliding damping"),
+                ("compliant", "a compliant transmission"), ("never slid", "no sliding (F_C unbounded)"),
+                ("outside the physical range", "a parameter outside the physical range"))
+
+
+def _brfd_group(test: str) -> str:
+    ds, rest = test.split("/", 1)
+    kind = "earthquake displacements" if "earthquake" in rest else ("harmonic and step, with the electric actuator"
+                                                                  if ds == "dataset-4" else "sinusoidal characterization")
+    return f"{ds}, {kind}"
+
+
+@block("identify_real_brfd", "identify_real_brfd.json",
+       command="python benchmarks/identify_real_brfd.py --data <Dataset-Friction-Damper-with-Backlash>/data")
+def _identify_real_brfd(d):
+    groups: dict[str, list[dict]] = {}
+    for r in d["rows"]:
+        groups.setdefault(_brfd_group(r["test"]), []).append(r)
+    rows = []
+    for g, rs in groups.items():
+        fit = [r for r in rs if r.get("rc") == 0]
+        named = {label: sum(word in (r.get("reason") or "") for r in fit) for word, label in BRFD_EFFECTS}
+        rows.append([g, str(len(rs)), _rng([r["samples"] for r in rs if r.get("samples")], ".0f", ""),
+                     _rng([100 * r["relative_force_error"] for r in fit], ".1f"),
+                     _rng([100 * r["fit_check_unexplained_rel_f_c"] for r in fit], ".1f"),
+                     f"{sum(r.get('fit_check_passed') is False for r in fit)} of {len(fit)}",
+                     ", ".join(f"{label} {n}" for label, n in named.items() if n) or "-",
+                     str(sum(bool(r.get("usable")) for r in fit)),
+                     f"{sum(r.get('rc') == 2 for r in rs)} / {sum(r.get('traceback') is not None for r in rs)}"])
+    sm = d["summary"]
+    head = ["tests (1024 Hz, load cell)", "tests", "samples", "rms force error of the fit", "fit check: unexplained force, % of F̂_C",
+            "refused by the fit check", "reasons naming an effect", "nominal usable", "exit 2 / tracebacks"]
+    dup = sm["tests"] - sm.get("distinct_tests", sm["tests"])
+    same = f" ({dup} of them byte for byte copies of others in the dataset)" if dup else ""
+    return (table(head, rows) + f"\n\nAll {sm['tests']} tests{same}: **usable {sm['usable']}**, refused by the fit check "
+            f"{sm['refused_by_fit_check']}, exit 2 {sm['exit_2']}, **tracebacks {sm['tracebacks']}**; the identify of a test took "
+            f"{_rng([r['seconds'] for r in d['rows'] if r.get('seconds') is not None], '.1f', ' s')} (the first of a log length compiles).\n")
+
+
 # --- the fit check (docs/identification.md) ---------------------------------------------------------
 
 
