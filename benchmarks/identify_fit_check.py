@@ -65,10 +65,12 @@ def gains(rate: float) -> dict:
     return dict(kp=kp, kd=2 * 0.6 * math.sqrt(kp * 1.8), ki=kp / 0.1)
 
 
-def dahl_groups(seeds: int, rates=RATES) -> list[tuple[str, str, list[L.LogSpec]]]:
+def dahl_groups(seeds: int, rates=RATES, first_seed: int = 1, every_rate: bool = False) -> list[tuple[str, str, list[L.LogSpec]]]:
+    """The correct-model groups: ``seeds`` seeds from ``first_seed`` at 8 and 1 kHz (at every rate
+    with ``every_rate``), one at the others."""
     out = []
     for rate in rates:
-        sd = range(1, 1 + (seeds if rate in (8000.0, 1000.0) else 1))
+        sd = range(first_seed, first_seed + (seeds if every_rate or rate in (8000.0, 1000.0) else 1))
         for sched in ("settle", "micro"):
             for moves in (8, 20):
                 specs = [L.LogSpec(T(substeps=32, sigma=8e6, f_c=0.62, mass=1.8, servo_rate=rate, force_noise_std=n,
@@ -337,6 +339,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--part", choices=("all", "dahl", "effects"), default="all")
     ap.add_argument("--seeds", type=int, default=2, help="seeds per setting at 8 and 1 kHz and per effect (default 2)")
+    ap.add_argument("--first-seed", type=int, default=1, help="the Dahl part's first seed (default 1; held-out runs: a seed not used before)")
+    ap.add_argument("--seeds-every-rate", action="store_true", help="--seeds seeds at every rate of the Dahl part (default: at 8 and 1 kHz, one at the others)")
     ap.add_argument("--rates", default=",".join(f"{r:g}" for r in RATES), help="servo rates of the Dahl part [Hz] (default all)")
     ap.add_argument("--effects-rate", type=float, default=8000.0, help="servo rate of the effects part [Hz] (default 8000)")
     ap.add_argument("--effects-want", choices=("refuse", "either"), default=None, help="only the effects of this verdict (default all)")
@@ -361,7 +365,7 @@ def main(argv=None) -> int:
         print(f"\nwrote {out}")
         return 0
     rates = tuple(float(r) for r in args.rates.split(","))
-    gs = (dahl_groups(args.seeds, rates) if args.part in ("all", "dahl") else []) + (effect_groups(args.seeds, args.effects_rate, args.effects_want, args.effects_moves, args.effects_match) if args.part in ("all", "effects") else [])
+    gs = (dahl_groups(args.seeds, rates, args.first_seed, args.seeds_every_rate) if args.part in ("all", "dahl") else []) + (effect_groups(args.seeds, args.effects_rate, args.effects_want, args.effects_moves, args.effects_match) if args.part in ("all", "effects") else [])
     paths = L.make_logs([s for _, _, specs in gs for s in specs])
     if args.simulate_only:
         return 0
@@ -378,7 +382,7 @@ def main(argv=None) -> int:
                      "usable": sum(g["usable"] for g in logs),
                      "within_targets": sum(abs(g["sigma_error"]) <= 0.01 and abs(g["f_c_error"]) <= 0.005 for g in logs)})
     summary = report(rows)
-    doc = {"seeds": args.seeds, "part": args.part, "threshold_rel_f_c": FIT_CHECK_REL_F_C, "summary": summary, "groups": rows,
+    doc = {"seeds": args.seeds, "first_seed": args.first_seed, "seeds_every_rate": args.seeds_every_rate, "part": args.part, "threshold_rel_f_c": FIT_CHECK_REL_F_C, "summary": summary, "groups": rows,
            "total_seconds": time.perf_counter() - t0, "cpu_count": os.cpu_count(), "load_average": os.getloadavg()}
     write_json_atomic(out, doc)
     print(f"\nwrote {out} ({doc['total_seconds']:.0f} s)")

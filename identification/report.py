@@ -47,8 +47,8 @@ from .mcap import count_reversals
 from .moments import p_at as _p_at
 from .moments import windowed_sum_of_squares
 from .inverse_dynamics import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
-from .structure import (add_follows, features, fit_check, fit_check_reason, inertia_feature, residual_follows, residual_follows_moments, structure_check,
-                        structure_check_moments, verdict, windowed_cross, windowed_tilde)
+from .structure import (add_follows, features, fit_check, fit_check_reason, inertia_feature, null_residual, residual_follows, residual_follows_moments,
+                        structure_check, structure_check_moments, verdict, windowed_cross, windowed_tilde)
 from .structure import summary as model_error_summary
 
 __all__ = ["analyse", "autocorrelation_factor", "fit_block", "log_summary", "nominal_block", "plot_report"]
@@ -365,6 +365,8 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     fcheck = fit_check(r, w, prep.raw_force, prep.force_timing, float(p[1]), k, **band)
     sigma_column = idx.index(0) if 0 in idx else None
     check = Z = None
+    # the shift verdict's null: the derivative filter's own shift, on a correct-model copy of the log (structure.null_residual)
+    null, null_info = null_residual(prep, p) if (model_check and k and mask[0] and mask[1]) else (None, {})
     if mom is not None:  # a long log: both checks from the moments of the feature columns, window by window
         want_structure = bool(model_check and k and mask[0] and mask[1])
         want_follows = not fcheck["passed"] and physical(p)
@@ -373,10 +375,11 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
             JtC, finite = windowed_cross(lin["pass"], blind, float(p[0]), float(p[1]), sigma_column)
             if finite:
                 M = np.linalg.pinv(mom.H, rcond=1e-12, hermitian=True) @ JtC
-                tilde = windowed_tilde(lin["pass"], blind, M, float(p[0]), float(p[1]), sigma_column, mom.uniq)
+                tilde = windowed_tilde(lin["pass"], blind, M, float(p[0]), float(p[1]), sigma_column, mom.uniq,
+                                       null if want_structure else None)
         if want_structure:
             if tilde is not None:
-                check = structure_check_moments(mom.H, JtC, tilde, N)
+                check = structure_check_moments(mom.H, JtC, tilde, N) | {"filter_null": null_info}
                 diag["model_check"] = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in check.items()}
             else:
                 diag["model_check"] = {"skipped": "the fitted sigma and F_C give no finite friction state"}
@@ -387,7 +390,7 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
         Z = features(prep, float(p[0]), float(p[1])) if physical(p) else None
         inertia = inertia_feature(prep, float(p[0]), float(p[1])) if Z is not None else None
         if Z is not None and _all_finite(Z) and _all_finite(inertia):
-            check = structure_check(J, r, blocks, Z, N, inertia=inertia)
+            check = structure_check(J, r, blocks, Z, N, inertia=inertia, null=null) | {"filter_null": null_info}
             diag["model_check"] = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in check.items()}
             Z = None  # (memory: 13 columns of the log) residual_follows forms it again if the fit check fails
         else:  # sigma or F_C at 0 or beyond floating point: no pre-rolling state to test against (they are not identified)
@@ -451,7 +454,8 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
             reasons.append("fit_check", fit_check_reason(fcheck))
         if name == "sigma" and check is not None:
             entry["model_error"] = model_error_summary(check, float(p[1]))  # σ is coordinate 0 (the check needs it fitted)
-            why = verdict(check, float(p[1]), h, **({"hint": model_hint} if model_hint else {}))
+            why = verdict(check, float(p[1]), h, **({"hint": model_hint} if model_hint else {}),  # the filter's part: as the interval adds it
+                          approximation=Z975 * float(diag["approximation_u"][j]) if "approximation_u" in diag else 0.0)
             if why:
                 reasons.append("model_error", why)
         if name == "sigma":

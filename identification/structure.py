@@ -264,21 +264,24 @@ def _block_moments(Zt: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> tuple[n
     return (np.asarray(A).reshape(G, p, p), np.asarray(c).reshape(G, p))
 
 
-def _partialled_moments(J: np.ndarray, Hinv: np.ndarray, Z: np.ndarray, r: np.ndarray, parts: list):
+def _partialled_moments(J: np.ndarray, Hinv: np.ndarray, Z: np.ndarray, r: np.ndarray, parts: list, e: np.ndarray | None = None):
     """Z with the tangent space J partialled out, Z̃ = Z − J M (M = H⁻¹JᵀZ), block by block (one
     block's Z̃ held at a time, not the log's (n, q) copies of it):
     the moments (Z̃_gᵀZ̃_g, Z̃_gᵀr_g) of the kept columns scaled to unit norm over the blocks holding
-    used samples, the column scales, the kept mask and M."""
+    used samples, the column scales, the kept mask and M; given a second residual ``e`` (n,), the
+    moments (Z̃_gᵀe_g) of it too, as a third member of the moments (else None)."""
     M = Hinv @ (J.T @ Z)
     q = Z.shape[1]
     ss = np.zeros(q)
-    A, c, nz_r, nz_z = [], [], [], []
+    A, c, ce, nz_r, nz_z = [], [], [], [], []
     for rows in parts:
         Zg = Z[rows] - J[rows] @ M
         rg = r[rows]
         ss += np.sum(Zg * Zg, axis=0)
         A.append(Zg.T @ Zg)
         c.append(Zg.T @ rg)
+        if e is not None:
+            ce.append(Zg.T @ e[rows])
         nz_r.append(bool(np.any(rg)))
         nz_z.append(np.any(Zg != 0, axis=0))
     scale = np.sqrt(ss)
@@ -288,7 +291,8 @@ def _partialled_moments(J: np.ndarray, Hinv: np.ndarray, Z: np.ndarray, r: np.nd
     p, G = int(keep.sum()), len(used)
     Ag = np.asarray([A[i][np.ix_(keep, keep)] / np.outer(sk, sk) for i in used]).reshape(G, p, p)
     cg = np.asarray([c[i][keep] / sk for i in used]).reshape(G, p)
-    return (Ag, cg), scale, keep, M
+    eg = np.asarray([ce[i][keep] / sk for i in used]).reshape(G, p) if e is not None else None
+    return (Ag, cg, eg), scale, keep, M
 
 
 def heldout_misfit(Zt: np.ndarray, r: np.ndarray, blocks: np.ndarray, moments=None) -> dict:
@@ -296,7 +300,7 @@ def heldout_misfit(Zt: np.ndarray, r: np.ndarray, blocks: np.ndarray, moments=No
     the residual sum of squares removed from it by the coefficients fitted to the other moves,
     d_g = ‖r_g‖² − ‖r_g − Zt_g β₋g‖²; returns Σ d_g, the held-out explained fraction Σ d_g / ‖r‖²,
     and how many moves the features improved.  ``moments``: :func:`_block_moments` if computed."""
-    Ag, cg = moments if moments is not None else _block_moments(Zt, r, blocks)
+    Ag, cg = moments[:2] if moments is not None else _block_moments(Zt, r, blocks)
     A, c = Ag.sum(axis=0), cg.sum(axis=0)
     d = np.empty(Ag.shape[0])
     for g in range(d.size):
@@ -324,7 +328,7 @@ def _state_wald(Ag: np.ndarray, cg: np.ndarray, state: np.ndarray) -> tuple[np.n
     return beta, W * d2 / (p * max(G - 1, 1)), d2
 
 
-def shift_tests(Ag: np.ndarray, cg: np.ndarray, keep: np.ndarray, ms: np.ndarray) -> dict:
+def shift_tests(Ag: np.ndarray, cg: np.ndarray, keep: np.ndarray, ms: np.ndarray, eg: np.ndarray | None = None) -> dict:
     r"""The shift verdict's statistics (module docstring) of each group of :data:`SHIFT_GROUPS`, from
     the blocks' moments of the partialled, unit-norm kept columns (Z̃_gᵀZ̃_g ``Ag`` (G, p, p), Z̃_gᵀr_g
     ``cg`` (G, p)) of :func:`shift_columns`, ``keep`` (which of them are kept) and
@@ -337,12 +341,24 @@ def shift_tests(Ag: np.ndarray, cg: np.ndarray, keep: np.ndarray, ms: np.ndarray
     $\sqrt{(G-1)/G\,\sum_g(\Delta u_{-g} - \bar{\Delta u})^2}$ and the two-sided p-value of
     $t = \Delta u_\sigma/\mathrm{se}$ on Student's t with G − 1 degrees of freedom.  Returns
     ``{group: {sigma_shift_rel, sigma_shift_se, f_c_shift_rel, f_c_shift_se, t, p_value, moves}}``
-    (shifts of log σ and log F_C as relative changes, e^Δu − 1; the se in log units)."""
+    (shifts of log σ and log F_C as relative changes, e^Δu − 1; the se in log units).
+
+    Given ``eg`` (G, p), the moments Z̃_gᵀe_g of the filter null's residual e (:func:`null_residual`:
+    the log's force less the fitted model along the unfiltered path), the shift that e implies,
+    $\Delta u^e = m A^{-1}c^e$: the log's shift less the one the derivative filter produces on a
+    correct-model copy of the log, $\Delta u^0 = \Delta u - \Delta u^e$ (shift is linear in the
+    residual).  Its t is $\Delta u^e_\sigma$ over the log's own se (the null is a function of the log's
+    encoder, a bias term: its own jackknife would add the spread that the unfiltered path's second
+    difference gives the encoder's counts, noise the log's residual does not hold) on the same
+    degrees of freedom: ``null_sigma_shift_rel`` ($e^{\Delta u^0_\sigma} - 1$), ``net_sigma_shift_rel``,
+    ``net_t``, ``net_p_value``."""
     from .intervals import betainc
 
     kept = np.flatnonzero(keep)
     G = Ag.shape[0]
     A, c = Ag.sum(axis=0), cg.sum(axis=0)
+    v = G - 1.0
+
     out = {}
     for name, (cols, _) in SHIFT_GROUPS.items():
         sub = np.flatnonzero(np.isin(kept, cols))
@@ -350,26 +366,34 @@ def shift_tests(Ag: np.ndarray, cg: np.ndarray, keep: np.ndarray, ms: np.ndarray
             continue
         Ai = np.ix_(sub, sub)
         m = ms[:, sub]
-        du = m @ (np.linalg.pinv(A[Ai], rcond=1e-10, hermitian=True) @ c[sub])
-        dj = np.array([m @ (np.linalg.pinv(A[Ai] - Ag[g][Ai], rcond=1e-10, hermitian=True) @ (c[sub] - cg[g, sub])) for g in range(G)])
+        full = np.linalg.pinv(A[Ai], rcond=1e-10, hermitian=True)
+        loo = [np.linalg.pinv(A[Ai] - Ag[g][Ai], rcond=1e-10, hermitian=True) for g in range(G)]
+        du = m @ (full @ c[sub])
+        dj = np.array([m @ (loo[g] @ (c[sub] - cg[g, sub])) for g in range(G)])
         se = np.sqrt((G - 1) / G * np.sum((dj - dj.mean(axis=0)) ** 2, axis=0))
         t = abs(float(du[0])) / float(se[0]) if se[0] > 0 else (math.inf if du[0] != 0 else 0.0)
-        v = G - 1.0
         pv = betainc(v / 2.0, 0.5, v / (v + t * t)) if math.isfinite(t) else 0.0
         out[name] = {"sigma_shift_rel": math.expm1(float(du[0])), "sigma_shift_se": float(se[0]),
                      "f_c_shift_rel": math.expm1(float(du[1])), "f_c_shift_se": float(se[1]), "t": t, "p_value": pv, "moves": int(G)}
+        if eg is not None:  # the net shift, tested against the log's own jackknife se (the null is deterministic given the log)
+            de = float(m[0] @ (full @ eg.sum(axis=0)[sub]))
+            te = abs(de) / float(se[0]) if se[0] > 0 else (math.inf if de != 0 else 0.0)
+            out[name].update(null_sigma_shift_rel=math.expm1(float(du[0]) - de), net_sigma_shift_rel=math.expm1(de), net_t=te,
+                             net_p_value=betainc(v / 2.0, 0.5, v / (v + te * te)) if math.isfinite(te) else 0.0)
     return out
 
 
-def _whole_array_shift_tests(J: np.ndarray, Hinv: np.ndarray, Z: np.ndarray, inertia: np.ndarray, r: np.ndarray, parts: list) -> dict:
-    """:func:`shift_tests` of a whole-array log: the features ``Z`` and the inertia column."""
+def _whole_array_shift_tests(J: np.ndarray, Hinv: np.ndarray, Z: np.ndarray, inertia: np.ndarray, r: np.ndarray, parts: list,
+                             e: np.ndarray | None = None) -> dict:
+    """:func:`shift_tests` of a whole-array log: the features ``Z`` and the inertia column (and the
+    filter null's residual ``e``, if given)."""
     X = np.concatenate([Z, np.asarray(inertia, np.float64)[:, None]], axis=1)
-    (Ag, cg), scale, keep, M = _partialled_moments(J, Hinv, X, r, parts)
-    return shift_tests(Ag, cg, keep, M[:, keep] / scale[keep])
+    (Ag, cg, eg), scale, keep, M = _partialled_moments(J, Hinv, X, r, parts, e)
+    return shift_tests(Ag, cg, keep, M[:, keep] / scale[keep], eg)
 
 
 def structure_check(J: np.ndarray, r: np.ndarray, blocks: np.ndarray, Z: np.ndarray, samples: float,
-                    inertia: np.ndarray | None = None) -> dict:
+                    inertia: np.ndarray | None = None, null: np.ndarray | None = None) -> dict:
     """The residual-structure check (module docstring) of residuals ``r`` (used samples: ``samples``)
     against the features ``Z`` (:func:`features`) beyond the fitted tangent space ``J``.
 
@@ -377,7 +401,8 @@ def structure_check(J: np.ndarray, r: np.ndarray, blocks: np.ndarray, Z: np.ndar
     ``explained_fraction``, ``shift_u``: the linearised shift of every fitted coordinate) and the
     held-out misfit of all columns (``misfit_rms_N``, ``heldout_explained_fraction``,
     ``moves_improved`` of ``moves``); given the pre-rolling ``inertia`` column
-    (:func:`inertia_feature`), the shift verdict's ``shift_tests`` (:func:`shift_tests`)."""
+    (:func:`inertia_feature`), the shift verdict's ``shift_tests`` (:func:`shift_tests`; with the
+    filter null's residual ``null``, :func:`null_residual`, its net shifts too)."""
     H = J.T @ J
     Hinv = np.linalg.pinv(H, rcond=1e-12, hermitian=True)
     parts = _block_parts(blocks)
@@ -395,9 +420,70 @@ def structure_check(J: np.ndarray, r: np.ndarray, blocks: np.ndarray, Z: np.ndar
     ho = heldout_misfit(np.zeros((0, moments[1].shape[1])), r, blocks, moments)
     out.update(misfit_rms_N=math.sqrt(max(ho.pop("removed_N2"), 0.0) / max(samples, 1.0)), **ho)
     if inertia is not None:
-        out["shift_tests"] = _whole_array_shift_tests(J, Hinv, Z, inertia, r, parts)
+        out["shift_tests"] = _whole_array_shift_tests(J, Hinv, Z, inertia, r, parts, null)
         out["sigma_statistical_half_width"] = _statistical_half_width(*_block_j_moments(J, r, parts))
     return out
+
+
+#: the filter null's path (:func:`null_residual`): the encoder low-passed per segment at this
+#: fraction of the sample rate, the widest the project filters at (``identification.api.MAX_CUTOFF_FRACTION``)
+NULL_PATH_CUTOFF_FRACTION = 0.45
+
+
+def null_residual(prep, p: np.ndarray) -> tuple[np.ndarray | None, dict]:
+    r"""The filter null's residual e (n,) of a prepared log at fitted parameters ``p`` (natural (5,)),
+    and what it is (``{"path_cutoff_hz"}``, or ``{"skipped": why}`` with e None).
+
+    A copy of the log whose truth is the fitted model: its path $x^\ast$ is the encoder low-passed
+    at :data:`NULL_PATH_CUTOFF_FRACTION` of the rate within each segment (a step over 1.5 periods
+    in ``t`` splits it, as the log reader does), its force the model's with exact derivatives,
+    $u^\ast_k = m\,\Delta^2x^\ast_k/T^2 + b\,(x^\ast_{k+1} - x^\ast_{k-1})/2T + N[F_r]_k + u_0$ (the
+    second difference is the triangle average of the acceleration exactly; the Dahl force $F_r$ along
+    the fit's own drive, as the model has it), and its encoder the log's own.  Prepared the same way
+    its tangent space and columns are the log's (they depend on the position alone), and its
+    residual at ``p`` is $r^\ast = w(u^\ast - \hat u)$; the shift it implies is the derivative filter's
+    own, the shift of a correct model.  Shift is linear in the residual, so the log's shift less it
+    is the shift of $r - r^\ast = w(Z[u] - u^\ast) = e$, returned: the log's force against the
+    fitted model along the unfiltered path.  Not formed (None) for a disk-backed log
+    (``identification.store``: another column of its length), a decimated or pooled one, or
+    parameters outside the physical range."""
+    from .fit import physical
+    from .inverse_dynamics import SMOOTH_C, lowpass
+
+    tr = prep.traj
+    n = int(tr.weight.shape[0])
+    if store.on_disk(n):
+        return None, {"skipped": f"a disk-backed log ({n} samples): no null formed, the shifts are the log's own"}
+    if tr.branch_reset is not None:
+        return None, {"skipped": "a pooled fit: no null formed, the shifts are the log's own"}
+    if float(tr.smooth_c) != SMOOTH_C:
+        return None, {"skipped": "a decimated log: no null formed, the shifts are the log's own"}
+    pv = np.asarray(p, np.float64)
+    if not physical(pv):
+        return None, {"skipped": "parameters outside the physical range"}
+    sigma, f_c, mass, visc, off = (float(v) for v in pv)
+    fs = float(prep.sample_rate_hz)
+    fc = NULL_PATH_CUTOFF_FRACTION * fs
+    x = np.asarray(prep.position, np.float64)
+    cuts = np.flatnonzero(np.diff(np.asarray(prep.t, np.float64)) > 1.5 / fs) + 1
+    xs = np.empty(n)
+    for s0, s1 in zip(np.r_[0, cuts], np.r_[cuts, n]):
+        xs[s0:s1] = lowpass(x[s0:s1], fs, fc, offset=x[s0]) + x[s0]
+    dt = 1.0 / fs
+    acc, vel = np.zeros(n), np.zeros(n)
+    acc[1:-1] = (xs[2:] - 2.0 * xs[1:-1] + xs[:-2]) / (dt * dt)
+    vel[1:-1] = (xs[2:] - xs[:-2]) / (2.0 * dt)
+    # the Dahl force along the fit's own drive, as the model has it: along the unfiltered path the encoder's
+    # one-count chatter would be reversals that relax it (measured: docs/identification.md, "The shift verdict")
+    fr = np.asarray(_dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jax.device_put(np.asarray(tr.branch_dx)),
+                                           jax.device_put(np.asarray(tr.branch)), jax.device_put(np.asarray(tr.disp)))[0])
+    nf = fr.copy()
+    nf[1:-1] += float(tr.smooth_c) * (fr[2:] - 2.0 * fr[1:-1] + fr[:-2])
+    target = mass * acc + visc * vel + nf + off
+    e = np.asarray(tr.weight, np.float64) * (np.asarray(tr.force, np.float64) - target)
+    if not np.all(np.isfinite(e)):
+        return None, {"skipped": "the null's force is not finite"}
+    return e, {"path_cutoff_hz": fc}
 
 
 def _block_j_moments(J: np.ndarray, r: np.ndarray, parts: list) -> tuple[np.ndarray, np.ndarray]:
@@ -426,7 +512,8 @@ def summary(check: dict, f_c: float) -> dict:
             "misfit_rel_f_c": check["misfit_rms_N"] / max(abs(f_c), 1e-300),
             "heldout_explained_fraction": check["heldout_explained_fraction"],
             "moves_improved": check["moves_improved"], "moves": check["moves"],
-            **({"shift_tests": check["shift_tests"]} if "shift_tests" in check else {})}
+            **({"shift_tests": check["shift_tests"]} if "shift_tests" in check else {}),
+            **({"filter_null": check["filter_null"]} if "filter_null" in check else {})}
 
 
 def approximation_half_width(check: dict, sigma_half_width: float) -> float:
@@ -441,33 +528,44 @@ def approximation_half_width(check: dict, sigma_half_width: float) -> float:
     return math.sqrt(max(sigma_half_width * sigma_half_width - stat * stat, 0.0))
 
 
-def shift_verdict(check: dict, sigma_half_width: float = 0.0) -> str | None:
+def shift_verdict(check: dict, sigma_half_width: float = 0.0, approximation: float | None = None) -> str | None:
     """The shift verdict's reason (module docstring), or None: the most significant of the groups
-    of :data:`SHIFT_GROUPS` whose σ shift (log σ) exceeds both ``SIGMA_SHIFT_REL`` and the derivative
-    filter's part of σ's interval half-width (:func:`approximation_half_width` of ``sigma_half_width``,
-    log σ) with p < ``SHIFT_ALPHA``: a bias the target misses and the filter's error does not account
-    for.  Records in each group's entry of ``check["shift_tests"]`` (the JSON's ``shift_tests``) the
+    of :data:`SHIFT_GROUPS` whose σ shift (log σ) exceeds ``SIGMA_SHIFT_REL`` and the derivative
+    filter's part of σ's interval half-width with p < ``SHIFT_ALPHA``: a bias the target misses and
+    the filter's error does not account for.  Where the check formed the filter null
+    (:func:`null_residual`), the shift and its test are the net ones (the log's shift less the
+    filter's own on a correct-model copy of the log, ``net_sigma_shift_rel``, ``net_p_value``).
+    The filter's part is ``approximation`` (log σ: 1.96 × ``diagnostics.approximation_u`` of σ, as
+    identify's interval adds it), else :func:`approximation_half_width` of ``sigma_half_width``.
+    Records in each group's entry of ``check["shift_tests"]`` (the JSON's ``shift_tests``) the
     half-widths it was compared with and whether it refuses."""
-    h_a = approximation_half_width(check, sigma_half_width)
+    h_a = float(approximation) if approximation is not None else approximation_half_width(check, sigma_half_width)
     hits = []
     for name, st in (check.get("shift_tests") or {}).items():
-        refuses = bool(st["p_value"] < SHIFT_ALPHA and abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL
-                       and abs(math.log1p(st["sigma_shift_rel"])) > h_a)
+        net = "net_sigma_shift_rel" in st
+        shift, pv = (st["net_sigma_shift_rel"], st["net_p_value"]) if net else (st["sigma_shift_rel"], st["p_value"])
+        refuses = bool(pv < SHIFT_ALPHA and abs(shift) > SIGMA_SHIFT_REL
+                       and abs(math.log1p(shift)) > h_a)
         st.update(sigma_half_width=float(sigma_half_width), approximation_half_width=float(h_a), refuses=refuses)
         if refuses:
-            hits.append((st["p_value"], name, st))
+            hits.append((pv, name, st, shift, net))
     if not hits:
         return None
-    _, name, st = min(hits)
-    return (f"sigma would shift by {st['sigma_shift_rel']:+.1%} (more than {SIGMA_SHIFT_REL:.0%} and the derivative filter's part "
+    pv, name, st, shift, net = min(hits, key=lambda h: (h[0], h[1]))
+    t = st["net_t"] if net else st["t"]
+    what = (f"sigma would shift by {shift:+.1%} beyond the derivative filter's own shift on a correct-model copy of the log "
+            f"({st['null_sigma_shift_rel']:+.1%}; the log's {st['sigma_shift_rel']:+.1%})") if net else f"sigma would shift by {shift:+.1%}"
+    return (f"{what} (more than {SIGMA_SHIFT_REL:.0%} and the derivative filter's part "
             f"of its interval, +-{math.expm1(h_a):.2%} of +-{math.expm1(sigma_half_width):.2%}; jackknife over {st['moves']} moves "
-            f"t = {st['t']:.1f}, p = {st['p_value']:.1g} < {SHIFT_ALPHA:g}) along {SHIFT_GROUPS[name][1]}")
+            f"t = {t:.1f}, p = {pv:.1g} < {SHIFT_ALPHA:g}) along {SHIFT_GROUPS[name][1]}")
 
 
 def verdict(check: dict, f_c: float, sigma_half_width: float,
-            hint: str = "a friction other than Dahl's (compare models with --models) or a wrong --force-timing") -> str | None:
-    """The reason σ is not identified for model error, or None (module docstring: two verdicts);
-    ``hint`` ends the reason (what the user can do)."""
+            hint: str = "a friction other than Dahl's (compare models with --models) or a wrong --force-timing",
+            approximation: float | None = None) -> str | None:
+    """The reason σ is not identified for model error, or None (module docstring: three verdicts);
+    ``hint`` ends the reason (what the user can do); ``approximation``: the derivative filter's part
+    of σ's half-width (log σ) for :func:`shift_verdict`."""
     why = []
     shift = float(check["shift_u"][0])
     if check["explained_fraction"] > MISFIT_FRACTION and abs(shift) > max(sigma_half_width, SIGMA_SHIFT_REL):
@@ -479,7 +577,7 @@ def verdict(check: dict, f_c: float, sigma_half_width: float,
         why.append(f"on held-out moves the force residual follows the friction state and the velocity with rms "
                    f"{check['misfit_rms_N']:.3g} N = {rel:.1%} of F_C (> {MISFIT_FORCE_REL:.0%}; "
                    f"{check['moves_improved']} of {check['moves']} moves)")
-    moved = shift_verdict(check, sigma_half_width)
+    moved = shift_verdict(check, sigma_half_width, approximation)
     if moved:
         why.append(moved)
     if not why:
@@ -819,13 +917,15 @@ def windowed_cross(wp, blind: np.ndarray, sigma: float, f_c: float, sigma_column
     return JtC, finite
 
 
-def windowed_tilde(wp, blind: np.ndarray, M: np.ndarray, sigma: float, f_c: float, sigma_column: int | None, uniq: np.ndarray) -> dict:
+def windowed_tilde(wp, blind: np.ndarray, M: np.ndarray, sigma: float, f_c: float, sigma_column: int | None, uniq: np.ndarray,
+                   null: np.ndarray | None = None) -> dict:
     """The moments of C̃ = C − JM (:func:`check_columns`, M = H⁻¹JᵀC), formed row by row one window
     at a time: per block of ``uniq`` the Z and inertia part's (:func:`_shift_sel`, q + 1 columns)
     C̃_gᵀC̃_g ``A`` (G, q + 1, q + 1) and C̃_gᵀr_g ``c`` (G, q + 1), whether the block has a non-zero
     residual ``nz_r`` (G,) and non-zero C̃ columns ``nz_z`` (G, q + 1);
     over the log C̃ᵀC̃ ``gram``, C̃ᵀr ``cr``, the column sums of squares of C̃ ``ss`` and of C ``raw_sq``,
-    and rᵀr ``rr``."""
+    and rᵀr ``rr``; given the filter null's residual ``null`` (n,), :func:`null_residual`, per block
+    C̃_gᵀe_g of that part ``ce`` (G, q + 1)."""
     from .moments import block_index, dot, runs
 
     prep, fb = wp.prep, wp.fb
@@ -836,6 +936,8 @@ def windowed_tilde(wp, blind: np.ndarray, M: np.ndarray, sigma: float, f_c: floa
     blocks = prep.blocks if prep.blocks is not None else np.zeros(wp.n, np.int64)
     out = {"A": np.zeros((G, qs, qs)), "c": np.zeros((G, qs)), "nz_r": np.zeros(G, bool), "nz_z": np.zeros((G, qs), bool),
            "gram": np.zeros((qc, qc)), "cr": np.zeros(qc), "ss": np.zeros(qc), "raw_sq": np.zeros(qc), "rr": 0.0}
+    if null is not None:
+        out["ce"] = np.zeros((G, qs))
     for win in wp:
         J = np.where(blind[None, :], 0.0, win.J)
         if "Hg" not in out:
@@ -851,6 +953,8 @@ def windowed_tilde(wp, blind: np.ndarray, M: np.ndarray, sigma: float, f_c: floa
             out["S"][g] += J[a:b].T @ rg
             out["A"][g] += P[np.ix_(sel, sel)]
             out["c"][g] += cp[sel]
+            if null is not None:
+                out["ce"][g] += X[:, sel].T @ null[win.a + a:win.a + b]
             out["gram"] += P
             out["cr"] += cp
             out["nz_r"][g] |= bool(np.any(rg != 0))
@@ -895,7 +999,8 @@ def structure_check_moments(H: np.ndarray, JtC: np.ndarray, tilde: dict, samples
     px, Gx = int(xkeep.sum()), int(xused.sum())
     Ax = (tilde["A"][xused][:, xkeep][:, :, xkeep] / np.outer(xs[xkeep], xs[xkeep])).reshape(Gx, px, px)
     cx = (tilde["c"][xused][:, xkeep] / xs[xkeep]).reshape(Gx, px)
-    out["shift_tests"] = shift_tests(Ax, cx, xkeep, (Hinv @ JtC[:, sel])[:, xkeep] / xs[xkeep])
+    ex = (tilde["ce"][xused][:, xkeep] / xs[xkeep]).reshape(Gx, px) if "ce" in tilde else None
+    out["shift_tests"] = shift_tests(Ax, cx, xkeep, (Hinv @ JtC[:, sel])[:, xkeep] / xs[xkeep], ex)
     out["sigma_statistical_half_width"] = _statistical_half_width(tilde.get("Hg", np.zeros((0, 1, 1))), tilde.get("S", np.zeros((0, 1))))
     return out
 
