@@ -183,3 +183,96 @@ def test_the_renderers_state_the_rule_the_code_applies():
     finally:
         del sys.modules[spec.name]
     assert render.SHIFT_RULE == (SIGMA_SHIFT_REL, SHIFT_ALPHA)
+
+
+def test_the_net_shift_is_the_shift_less_the_null_against_least_squares():
+    """The filter null (identification.structure.null_residual) enters shift_tests as a second residual e = r − r⁰
+    (r⁰ the null's residual: the derivative filter's own error on a correct-model copy): the net shift is the
+    least-squares shift that e implies, the null the one r⁰ implies, and the net t is the net shift over the log's
+    own jackknife se (numpy and scipy references, _reference)."""
+    rng = np.random.default_rng(14)
+    X, y, zs, blocks = _problem(rng, gamma=0.04)
+    theta = np.linalg.lstsq(X, y, rcond=None)[0]
+    r = y - X @ theta
+    r0 = 0.03 * zs[:, 0] + 0.01 * X[:, 0] ** 2  # a deterministic "filter error" that follows the column
+    e = r - r0
+    Z, inertia = _layout(zs, (DAMPING,), y.size)
+    st = structure_check(-X, r, blocks, Z, float(y.size), inertia=inertia, null=e)["shift_tests"]["damping"]
+    _, shift, se, _, _ = _reference(X, y, zs, blocks)
+    _, net, _, _, _ = _reference(X, e, zs, blocks)  # (the shift is that of e's part beyond X: any e serves)
+    _, null, _, _, _ = _reference(X, r0, zs, blocks)
+    assert null[0] == pytest.approx(shift[0] - net[0], rel=1e-9)  # linear in the residual
+    assert st["sigma_shift_rel"] == pytest.approx(math.expm1(shift[0]), rel=1e-8)
+    assert st["net_sigma_shift_rel"] == pytest.approx(math.expm1(net[0]), rel=1e-8)
+    assert st["null_sigma_shift_rel"] == pytest.approx(math.expm1(null[0]), rel=1e-8)
+    t = abs(net[0]) / se[0]
+    assert st["net_t"] == pytest.approx(t, rel=1e-8)
+    assert st["net_p_value"] == pytest.approx(2.0 * stats.t.sf(t, 9), rel=1e-6)
+    # the rule reads the net shift: the raw one is clear and beyond the target, most of it is the null's
+    assert abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL and st["p_value"] < SHIFT_ALPHA
+    assert abs(st["null_sigma_shift_rel"]) > abs(st["net_sigma_shift_rel"])
+    assert shift_verdict({"shift_tests": {"damping": {k: v for k, v in st.items() if not k.startswith(("net_", "null_"))}}}, 0.0, 0.0)
+    held = st["net_p_value"] >= SHIFT_ALPHA or abs(st["net_sigma_shift_rel"]) <= SIGMA_SHIFT_REL
+    assert (shift_verdict({"shift_tests": {"damping": dict(st)}}, 0.0, 0.0) is None) == held
+
+
+def _dahl_loop(x, sigma, f_c):
+    """Dahl's force along the samples x (eq. 20, exact for each monotone increment), from 0 N: a NumPy loop."""
+    f = np.zeros(x.size)
+    for k in range(1, x.size):
+        d = x[k] - x[k - 1]
+        if d:
+            s = math.copysign(1.0, d)
+            f[k] = s * f_c - (s * f_c - f[k - 1]) * math.exp(-sigma * abs(d) / f_c)
+        else:
+            f[k] = f[k - 1]
+    return f
+
+
+def test_the_null_of_a_correct_model_log_is_its_derivative_filter_shift():
+    """A correct-model log built here: a known band-limited path (moves of ±2 µm, the stage's friction reversing in
+    pre-rolling, and a 900 Hz burst of 30 nm at each move's start, near the 1.2 kHz derivative cutoff), its force the model's with exact
+    derivatives (second and central differences) and Dahl's force from the NumPy loop above, unquantised, the raw
+    encoder driving the friction.  Its residual at the true parameters is the derivative filter's error alone; the
+    shift it implies is clear and beyond the target, the null (identification.structure.null_residual) is that
+    shift, the net shift nothing, and the verdict stays silent on the net where it refuses on the raw shift."""
+    from identification.inverse_dynamics import prepare
+    from identification.report import linearise
+    from identification.structure import features, inertia_feature, null_residual
+
+    fs, sigma, f_c, m, b, off = 8000.0, 8e6, 0.62, 1.8, 5.0, 0.02
+    n = 12000
+    t = np.arange(n) / fs
+    moves = 8
+    k = np.arange(n)
+    phase = np.minimum(k * moves / n, moves - 1e-9)
+    j, u = phase.astype(int), phase % 1.0
+    levels = 2e-6 * np.where(np.arange(moves + 1) % 2 == 0, -1.0, 1.0) * (1.0 + 0.2 * np.arange(moves + 1) / moves)
+    x = levels[j] + (levels[j + 1] - levels[j]) * (u - np.sin(2 * np.pi * u) / (2 * np.pi))  # cycloids: smooth, at rest between
+    tm = (k % (n // moves)) / fs  # time since the move's start: a 900 Hz ring-down there, in pre-rolling
+    x += 30e-9 * np.sin(2 * np.pi * 900.0 * (tm - 0.006)) * np.exp(-(((tm - 0.006) / 0.002) ** 2))  # band-limited (< 1.5 kHz)
+    dt = 1.0 / fs
+    acc, vel = np.zeros(n), np.zeros(n)
+    acc[1:-1] = (x[2:] - 2 * x[1:-1] + x[:-2]) / dt**2
+    vel[1:-1] = (x[2:] - x[:-2]) / (2 * dt)
+    fr = _dahl_loop(x, sigma, f_c)
+    nf = fr.copy()
+    nf[1:-1] += (fr[2:] - 2 * fr[1:-1] + fr[:-2]) / 12.0
+    force = m * acc + b * vel + nf + off  # the triangle average of the force the plant got: prepare's Z[u] of this log
+    command = levels[j + (u > 0.0)]
+    prep = prepare(t, x, force, sample_rate_hz=fs, quantum_m=1e-12, drive="raw", command=command)
+    prep = prep._replace(traj=prep.traj._replace(force=force))
+    p = np.array([sigma, f_c, m, b, off])
+    lin = linearise(prep, p, np.ones(5, bool))
+    r, J = lin["r"], lin["J"]
+    e, info = null_residual(prep, p)
+    assert info == {"path_cutoff_hz": 0.45 * fs}
+    assert np.max(np.abs(e)) < 2e-3 * np.max(np.abs(r))  # the log is the null's copy: its force the fitted model's
+    check = structure_check(J, r, prep.blocks, features(prep, sigma, f_c), float(prep.traj.weight.sum()),
+                            inertia=inertia_feature(prep, sigma, f_c), null=e)
+    st = check["shift_tests"]["prerolling_inertia"]
+    assert st["moves"] >= 8 and st["p_value"] < SHIFT_ALPHA and abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL, st
+    assert st["null_sigma_shift_rel"] == pytest.approx(st["sigma_shift_rel"], rel=2e-3)
+    assert abs(st["net_sigma_shift_rel"]) < 2e-3 * abs(st["sigma_shift_rel"])
+    raw = {"shift_tests": {g: {k: v for k, v in s.items() if not k.startswith(("net_", "null_"))} for g, s in check["shift_tests"].items()}}
+    assert shift_verdict(raw, 0.0, 0.0) is not None and shift_verdict(check, 0.0, 0.0) is None
