@@ -1648,28 +1648,43 @@ def _identify_fit_check_effects(d):
               f"**Usable outside the targets: {len(bad)} of the {len(wrong)} effect logs.**")
 
 
+def _net(st: dict) -> tuple[float, float]:
+    """A shift test's σ shift and p as the verdict reads them: net of the derivative filter's own shift where the
+    check formed the filter null (identification.structure.null_residual), else the log's own."""
+    return (st["net_sigma_shift_rel"], st["net_p_value"]) if "net_sigma_shift_rel" in st else (st["sigma_shift_rel"], st["p_value"])
+
+
 @block("identify_shift_verdict", "identify_fit_check_dahl_shift.json", "identify_fit_check_effects_shift.json",
        command="nice -n 10 python benchmarks/identify_fit_check.py --part dahl --rates 8000,4000 --seeds 3 (resp. --part effects "
                "--seeds 2) --out ...")
 def _identify_shift_verdict(dahl, eff):
     SIGMA_SHIFT_REL, SHIFT_ALPHA = SHIFT_RULE
+    GROUPS = ("damping", "prerolling_inertia")
 
     def tests(x: dict, name: str) -> dict:
         return (x.get("shift_tests") or {}).get(name) or {"sigma_shift_rel": 0.0, "p_value": 1.0}
 
-    def clear(x: dict, name: str) -> bool:  # significant and beyond the target: only the filter's part can hold it back
-        st = tests(x, name)
-        return st["p_value"] < SHIFT_ALPHA and abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL
-
     def half(x: dict, key: str) -> float:
         return 100 * math.expm1(next(iter((x.get("shift_tests") or {}).values()), {}).get(key, math.nan))
 
+    def ratio(x: dict, n: str, raw: bool = False) -> float:  # |shift| / the filter's part of the half-width (log σ)
+        st = tests(x, n)
+        sh = st["sigma_shift_rel"] if raw else _net(st)[0]
+        return abs(math.log1p(sh)) / max(st.get("approximation_half_width", 0.0), 1e-300)
+
+    def beyond(x: dict, n: str, raw: bool = False) -> bool:  # beyond the target and the filter's part: only p can hold it back
+        st = tests(x, n)
+        sh = st["sigma_shift_rel"] if raw else _net(st)[0]
+        return abs(sh) > SIGMA_SHIFT_REL and ratio(x, n, raw) > 1.0
+
     def row(label: str, xs: list[dict]) -> list[str]:
         cells = [label, str(len(xs))]
-        for name in ("damping", "prerolling_inertia"):
-            sh = [100 * tests(x, name)["sigma_shift_rel"] for x in xs]
-            big = [tests(x, name)["p_value"] for x in xs if abs(tests(x, name)["sigma_shift_rel"]) > SIGMA_SHIFT_REL]
-            cells += [f"{min(sh):+.2f} .. {max(sh):+.2f}", f"{min(big):.1g}" if big else "-"]
+        for name in GROUPS:
+            sts = [tests(x, name) for x in xs]
+            raw, null, net = ([100 * st.get(k, 0.0) for st in sts] for k in ("sigma_shift_rel", "null_sigma_shift_rel", "net_sigma_shift_rel"))
+            big = [_net(st)[1] for st in sts if abs(_net(st)[0]) > SIGMA_SHIFT_REL]
+            cells += [f"{min(raw):+.2f} .. {max(raw):+.2f}", f"{min(null):+.2f} .. {max(null):+.2f}", f"{min(net):+.2f} .. {max(net):+.2f}",
+                      f"{min(big):.1g}" if big else "-"]
         hw, ha = [half(x, "sigma_half_width") for x in xs], [half(x, "approximation_half_width") for x in xs]
         cells += [f"{min(hw):.2f} .. {max(hw):.2f}", f"{min(ha):.2f} .. {max(ha):.2f}",
                   f"{sum(_shift_refused(x) for x in xs)} of {len(xs)}", f"{100 * min(x['sigma_error'] for x in xs):+.2f} .. "
@@ -1681,39 +1696,44 @@ def _identify_shift_verdict(dahl, eff):
     rows += [row(g["group"], g["logs"]) for g in targets]
     correct = _logs(dahl)
     cref = [x for x in correct if _shift_refused(x)]
-    # the margins: the smallest p of a correct-model log whose shift exceeds the target, the largest of a refused effect log,
-    # and where a clear shift meets the filter's part of the half-width (log σ): the ratio |shift| / filter part
-    cp = [(tests(x, n)["p_value"], x, n) for x in correct for n in ("damping", "prerolling_inertia")
-          if abs(tests(x, n)["sigma_shift_rel"]) > SIGMA_SHIFT_REL]
-    p0, x0, n0 = min(cp, key=lambda c: c[0])
-    ratio = lambda x, n: abs(math.log1p(tests(x, n)["sigma_shift_rel"])) / max(tests(x, n)["approximation_half_width"], 1e-300)  # noqa: E731
-    c_clear = [ratio(x, n) for x in correct for n in ("damping", "prerolling_inertia") if clear(x, n)]
-    # correct-model shifts beyond the target and the filter part that only p holds back (the t-test is not at its size there)
-    c_beyond = [(tests(x, n)["p_value"], ratio(x, n), x) for x in correct for n in ("damping", "prerolling_inertia")
-                if abs(tests(x, n)["sigma_shift_rel"]) > SIGMA_SHIFT_REL and ratio(x, n) > 1.0]
-    beyond_rates = " and ".join(f"{r / 1000:g}" for r in sorted({c[2]["servo_rate_hz"] for c in c_beyond}, reverse=True))
-    e_ref = [max(ratio(x, n) for n in ("damping", "prerolling_inertia") if clear(x, n)) for x in _logs(eff) if _shift_refused(x)]
-    caught = [float(m.group(1)) for x in _logs(eff) if (m := re.search(r"sigma would shift by [^;]*; jackknife [^)]*p = ([0-9.e+-]+) <",
-                                                                          x["reason"] or ""))]  # the p the reason gives
     within_cref = [x for x in cref if _within(x)]
     rates = sorted({x["servo_rate_hz"] for x in correct}, reverse=True)
-    return (table(["truth, log", "logs", "σ shift along the damping x'·y, % (min .. max)", "its smallest p where > 1 %",
-                   "σ shift along the pre-rolling curve + inertia x''·y, % (min .. max)", "its smallest p where > 1 %",
-                   "σ's half-width, %", "its derivative-filter part, %", "refused by the shift verdict", "σ error (min .. max)",
-                   "nominal usable"], rows)
-            + f"\n\nRefused when a group's σ shift exceeds {100 * SIGMA_SHIFT_REL:g} % and the derivative-filter part of σ's "
-              f"half-width with p < {SHIFT_ALPHA:g}. Correct-model "
-              f"(Dahl) logs at {' and '.join(f'{r / 1000:g}' for r in rates)} kHz: **{len(cref)} of {len(correct)} refused by the "
-              f"shift verdict** ({len(within_cref)} of them within the targets); the smallest p of a correct-model log whose shift "
-              f"exceeds {100 * SIGMA_SHIFT_REL:g} %: {p0:.1g} ({x0['servo_rate_hz'] / 1000:g} kHz, "
-              f"{'µm moves' if x0['schedule'] == 'micro' else 'settle-and-dwell'}, {n0.replace('_', ' ')} group, σ error "
-              f"{100 * x0['sigma_error']:+.2f} %). Correct-model shifts that are clear (p < {SHIFT_ALPHA:g}) and beyond "
-              f"{100 * SIGMA_SHIFT_REL:g} %: {len(c_clear)}"
-              + (f", at most {max(c_clear):.2f} of the filter part" if c_clear else "")
-              + (f"; beyond {100 * SIGMA_SHIFT_REL:g} % and the filter part, held back by p alone: {len(c_beyond)} (smallest p "
-                 f"{min(c[0] for c in c_beyond):.2g}, up to {max(c[1] for c in c_beyond):.1f} times the filter part, at "
-                 f"{beyond_rates} kHz, µm moves)" if c_beyond else "")
-              + f"; the refused effect logs' clear shifts: {_rng(e_ref, '.1f', unit='') if e_ref else '-'} times it. The largest p among the "
+    # correct-model shifts beyond the target and the filter part that only p holds back: before the null (the log's own
+    # shift) and after it (net)
+    c_raw = [(tests(x, n)["p_value"], ratio(x, n, True), x) for x in correct for n in GROUPS if beyond(x, n, True)]
+    c_net = [(_net(tests(x, n))[1], ratio(x, n), x) for x in correct for n in GROUPS if beyond(x, n)]
+    n_sts = [tests(x, n) for x in correct for n in GROUPS if beyond(x, n)]
+    where = lambda cs: " and ".join(sorted({f"{c[2]['servo_rate_hz'] / 1000:g} kHz {'µm moves' if c[2]['schedule'] == 'micro' else 'settle-and-dwell'}"  # noqa: E731
+                                            for c in cs}))
+    slow = min(rates)
+    low = [tests(x, "prerolling_inertia") for x in correct if x["servo_rate_hz"] == slow and x["schedule"] == "micro"]
+    e_ref = [max(ratio(x, n) for n in GROUPS if tests(x, n).get("refuses")) for x in _logs(eff) if _shift_refused(x)]
+    caught = [float(m.group(1)) for x in _logs(eff) if (m := re.search(r"sigma would shift by .*?jackknife over \d+ moves t = [^,]*, p = ([0-9.e+-]+) <",
+                                                                          x["reason"] or ""))]  # the p the reason gives
+    nulls = [x for x in correct + _logs(eff) if (x.get("shift_tests") or {})]
+    formed = sum(all("net_sigma_shift_rel" in st for st in x["shift_tests"].values()) for x in nulls)
+    hdr = ["truth, log", "logs"]
+    for g in ("damping x'·y", "pre-rolling curve + inertia x''·y"):
+        hdr += [f"σ shift along the {g}, %", "the filter null's, %", "net, %", "its smallest p where > 1 %"]
+    hdr += ["σ's half-width, %", "its derivative-filter part, %", "refused by the shift verdict", "σ error (min .. max)", "nominal usable"]
+    return (table(hdr, rows)
+            + f"\n\nRefused when a group's net σ shift (the log's less the filter null's) exceeds {100 * SIGMA_SHIFT_REL:g} % and the "
+              f"derivative-filter part of σ's half-width with p < {SHIFT_ALPHA:g} (the net shift over the log's own jackknife se). "
+              f"The null was formed on {formed} of the {len(nulls)} logs with shift tests. Correct-model (Dahl) logs at "
+              f"{' and '.join(f'{r / 1000:g}' for r in rates)} kHz: **{len(cref)} of {len(correct)} refused by the shift verdict** "
+              f"({len(within_cref)} of them within the targets). At {slow / 1000:g} kHz on µm moves the pre-rolling group's shift "
+              f"{_rng([100 * st['sigma_shift_rel'] for st in low], '.1f', signed=True)} is mostly the filter's (null "
+              f"{_rng([100 * st.get('null_sigma_shift_rel', 0.0) for st in low], '.1f', signed=True)}; net "
+              f"{_rng([100 * _net(st)[0] for st in low], '.1f', signed=True)}, p {_rng([_net(st)[1] for st in low], '.2g', unit='')}). "
+              f"Correct-model shifts beyond {100 * SIGMA_SHIFT_REL:g} % and the filter part, held back by p alone: before the null "
+              + (f"{len(c_raw)} (smallest p {min(c[0] for c in c_raw):.2g}, up to {max(c[1] for c in c_raw):.1f} times the filter part; "
+                 f"{where(c_raw)})" if c_raw else "none")
+              + ", net of it "
+              + (f"**{len(c_net)}** (smallest p {min(c[0] for c in c_net):.2g}, up to {max(c[1] for c in c_net):.1f} times the filter "
+                 f"part; {where(c_net)}: net shifts {_rng([100 * _net(st)[0] for st in n_sts], '.1f', signed=True)}, se "
+                 f"{_rng([100 * st['sigma_shift_se'] for st in n_sts], '.1f')}, their null "
+                 f"{_rng([100 * st.get('null_sigma_shift_rel', 0.0) for st in n_sts], '.2f', signed=True)})" if c_net else "**none**")
+              + f"; the refused effect logs' net shifts: {_rng(e_ref, '.1f', unit='') if e_ref else '-'} times it. The largest p among the "
               f"effect logs it refuses: {max(caught):.1g}. Runs: Dahl {dahl['total_seconds']:.0f} s, effects "
               f"{eff['total_seconds']:.0f} s (logs cached).")
 
@@ -1731,13 +1751,13 @@ def _identify_shift_rule(eff, mc, dahl):
 
     def clear(x: dict) -> list[tuple[str, dict]]:
         return [(n, st) for n, st in (x.get("shift_tests") or {}).items()
-                if st["p_value"] < SHIFT_ALPHA and abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL]
+                if _net(st)[1] < SHIFT_ALPHA and abs(_net(st)[0]) > SIGMA_SHIFT_REL]
 
     # effect logs that the fit check passes, σ outside the target, whose every clear shift lies within the whole half-width
     # (a comparison with it would let them through): their most significant clear shift
     let = [(x, *min(clear(x), key=lambda c: c[1]["p_value"])) for x in _logs(eff, lambda g: g["want"] != "pass")
            if clear(x) and not x["refused_by_fit_check"] and not _within(x)
-           and all(abs(math.log1p(st["sigma_shift_rel"])) <= st["sigma_half_width"] for _, st in clear(x))]
+           and all(abs(math.log1p(_net(st)[0])) <= st["sigma_half_width"] for _, st in clear(x))]
     parts = []
     for x, n, st in let:
         h, ha = st["sigma_half_width"], st["approximation_half_width"]
@@ -1746,14 +1766,14 @@ def _identify_shift_rule(eff, mc, dahl):
         seed = re.search(r"-(\d+)-[0-9a-f]+\.mcap$", x["log"])
         parts.append(f"{grp}{f', seed {seed.group(1)}' if seed else ''}: σ {s(100 * x['sigma_error'], '.2f')} %, half-width ±{pc(h):.2f} % "
                      f"of which the filter's {pc(ha):.2f} % ({'the interval misses the truth' if miss else 'the interval holds the truth'}), "
-                     f"{n.replace('_', ' ')} shift {s(100 * st['sigma_shift_rel'], '.2f')} % (se {100 * st['sigma_shift_se']:.2f} %, "
-                     f"p {st['p_value']:.1g})")
+                     f"{n.replace('_', ' ')} net shift {s(100 * _net(st)[0], '.2f')} % (se {100 * st['sigma_shift_se']:.2f} %, "
+                     f"p {_net(st)[1]:.1g})")
     stiff = [(x, n, st) for g in mc["groups"] if g["dahl_truth"] for x in g["logs"] for n, st in clear(x)]
-    within_h = [(x, n, st) for x, n, st in stiff if abs(math.log1p(st["sigma_shift_rel"])) <= st["sigma_half_width"]]
-    rel_h = [abs(math.log1p(st["sigma_shift_rel"])) / st["sigma_half_width"] for _, _, st in within_h]
-    rel_ha = [abs(math.log1p(st["sigma_shift_rel"])) / max(st["approximation_half_width"], 1e-300) for _, _, st in stiff]
+    within_h = [(x, n, st) for x, n, st in stiff if abs(math.log1p(_net(st)[0])) <= st["sigma_half_width"]]
+    rel_h = [abs(math.log1p(_net(st)[0])) / st["sigma_half_width"] for _, _, st in within_h]
+    rel_ha = [abs(math.log1p(_net(st)[0])) / max(st["approximation_half_width"], 1e-300) for _, _, st in stiff]
     hs = [100 * math.sqrt(max(st["sigma_half_width"] ** 2 - st["approximation_half_width"] ** 2, 0.0)) for _, _, st in within_h]
-    let_h = [abs(math.log1p(st["sigma_shift_rel"])) / st["sigma_half_width"] for _, _, st in let]
+    let_h = [abs(math.log1p(_net(st)[0])) / st["sigma_half_width"] for _, _, st in let]
     noisefree = [st for x in _logs(dahl) if x["force_noise_std_N"] == 0.0 for st in (x.get("shift_tests") or {}).values()
                  if abs(st["sigma_shift_rel"]) < SIGMA_SHIFT_REL]
     tmax = max(noisefree, key=lambda st: st["t"])
@@ -1761,26 +1781,34 @@ def _identify_shift_rule(eff, mc, dahl):
     low = [(x, st) for x in _logs(dahl) if x["servo_rate_hz"] == slow and x["schedule"] == "micro"
            for st in [(x.get("shift_tests") or {}).get("prerolling_inertia")] if st]
     r_low = [abs(math.log1p(st["sigma_shift_rel"])) / max(st["approximation_half_width"], 1e-300) for _, st in low]
-    return ("Effect logs that pass the fit check, σ outside the target, whose clear shifts (p < " + f"{SHIFT_ALPHA:g}, beyond "
+    n_low = [abs(math.log1p(_net(st)[0])) / max(st["approximation_half_width"], 1e-300) for _, st in low]
+    return ("Effect logs that pass the fit check, σ outside the target, whose clear net shifts (p < " + f"{SHIFT_ALPHA:g}, beyond "
             f"{100 * SIGMA_SHIFT_REL:g} %) all lie within σ's whole half-width: " + ("; ".join(parts) if parts else "none") + ". "
-            f"Correct-model logs of `identify_model_check.py --first-seed 6` with a clear shift: {len(stiff)} "
-            f"(σ {_rng([100 * x['sigma_error'] for x, _, _ in stiff], '.2f', signed=True)}; shifts "
-            f"{_rng([100 * st['sigma_shift_rel'] for _, _, st in stiff], '.2f', signed=True)}, p down to "
-            f"{min(st['p_value'] for _, _, st in stiff):.1g}), {len(within_h)} of them within the whole half-width "
-            f"(±{_rng([pc(st['sigma_half_width']) for _, _, st in within_h], '.2f')}, its statistical part "
-            f"{_rng(hs, '.2f')}): the shift is {_rng(rel_h, '.2f', unit='')} of the half-width "
-            f"(the effect logs above: {_rng(let_h, '.2f', unit='') if let_h else '-'}), "
-            f"{_rng(rel_ha, '.2f', unit='')} of the filter's part. Noise-free correct-model logs: t up to {tmax['t']:.1f} at a "
+            + (f"Correct-model logs of `identify_model_check.py --first-seed 6` with a clear net shift: {len(stiff)} "
+               f"(σ {_rng([100 * x['sigma_error'] for x, _, _ in stiff], '.2f', signed=True)}; net shifts "
+               f"{_rng([100 * _net(st)[0] for _, _, st in stiff], '.2f', signed=True)}, p down to "
+               f"{min(_net(st)[1] for _, _, st in stiff):.1g}), {len(within_h)} of them within the whole half-width"
+               + (f" (±{_rng([pc(st['sigma_half_width']) for _, _, st in within_h], '.2f')}, its statistical part "
+                  f"{_rng(hs, '.2f')}): the shift is {_rng(rel_h, '.2f', unit='')} of the half-width "
+                  f"(the effect logs above: {_rng(let_h, '.2f', unit='') if let_h else '-'})" if within_h else "")
+               + f", {_rng(rel_ha, '.2f', unit='')} of the filter's part. " if stiff else
+               "Correct-model logs of `identify_model_check.py --first-seed 6` with a clear net shift: none. ")
+            + f"Noise-free correct-model logs: t up to {tmax['t']:.1f} at a "
             f"shift of {s(100 * tmax['sigma_shift_rel'], '.2f')} %. At {slow / 1000:g} kHz on µm moves the pre-rolling group: "
             f"{_rng([100 * st['sigma_shift_rel'] for _, st in low], '.1f', signed=True)}, σ "
             f"{_rng([100 * x['sigma_error'] for x, _ in low], '.2f', signed=True)}, {_rng(r_low, '.1f', unit='')} times the filter's "
-            f"part, p {_rng([st['p_value'] for _, st in low], '.2g', unit='')}.")
+            f"part, p {_rng([st['p_value'] for _, st in low], '.2g', unit='')}; net of the filter null "
+            f"{_rng([100 * _net(st)[0] for _, st in low], '.1f', signed=True)}, {_rng(n_low, '.2f', unit='')} times the filter's part, "
+            f"p {_rng([_net(st)[1] for _, st in low], '.2g', unit='')}.")
 
 
-@block("identify_shift_heldout", "identify_fit_check_effects_shift_heldout.json",
-       command="nice -n 10 python benchmarks/identify_fit_check.py --part effects --seeds 3 --out ...")
-def _identify_shift_heldout(d):
-    """The effects' seed 3, run once after the shift verdict's rule was chosen (docs/identification.md "The shift verdict")."""
+@block("identify_shift_heldout", "identify_fit_check_effects_shift_heldout.json", "identify_fit_check_dahl_shift_heldout.json",
+       command="nice -n 10 python benchmarks/identify_fit_check.py --part effects --seeds 3 --out ...; identify_fit_check.py --part dahl "
+               "--rates 4000 --seeds 2 --first-seed 4 --seeds-every-rate --out ...")
+def _identify_shift_heldout(d, dh):
+    """The effects' seed 3 and the Dahl part's 4 kHz seeds 4–5, run once after the shift verdict's rule (with the filter
+    null) was chosen (docs/identification.md "The shift verdict")."""
+    SIGMA_SHIFT_REL, SHIFT_ALPHA = SHIFT_RULE
     def seed(x: dict) -> int:
         m = re.search(r"-(\d+)-[0-9a-f]+\.mcap$", x["log"])
         return int(m.group(1)) if m else 0
@@ -1799,8 +1827,33 @@ def _identify_shift_heldout(d):
     if correct:
         out += f" Logs that must pass: {sum(x['usable'] for _, x in correct)} of {len(correct)} usable."
     every = _logs(d, lambda g: g["want"] != "pass")
-    return out + (f" All {len(every)} effect logs of the run (seeds 1–{top} and the µm-move log): usable outside the targets "
-                  f"{sum(x['usable'] and not _within(x) for x in every)}. Run: {d['total_seconds']:.0f} s.")
+    out += (f" All {len(every)} effect logs of the run (seeds 1–{top} and the µm-move log): usable outside the targets "
+            f"{sum(x['usable'] and not _within(x) for x in every)}. Run: {d['total_seconds']:.0f} s.")
+    cm = _logs(dh)
+    seeds = sorted({seed(x) for x in cm})
+    sts = [(x, st) for x in cm for st in (x.get("shift_tests") or {}).values()]
+    beyond = [(x, st) for x, st in sts if abs(_net(st)[0]) > SIGMA_SHIFT_REL
+              and abs(math.log1p(_net(st)[0])) > st.get("approximation_half_width", 0.0)]
+    raw_beyond = [(x, st) for x, st in sts if abs(st["sigma_shift_rel"]) > SIGMA_SHIFT_REL
+                  and abs(math.log1p(st["sigma_shift_rel"])) > st.get("approximation_half_width", 0.0)]
+    old = [(x, st) for x, st in raw_beyond if st["p_value"] < SHIFT_ALPHA]
+    pre = [st for x, st in sts if x["schedule"] == "micro" and st is (x["shift_tests"].get("prerolling_inertia"))]
+    rates = sorted({x["servo_rate_hz"] for x in cm})
+    out += (f" Correct-model (Dahl) logs at {' and '.join(f'{r / 1000:g}' for r in rates)} kHz, seeds {seeds[0]}–{seeds[-1]} "
+            f"({len(cm)} logs, all settings of the table above): **refused by the shift verdict {sum(_shift_refused(x) for x in cm)} of "
+            f"{len(cm)}**, usable {sum(x['usable'] for x in cm)}, usable outside the targets {sum(x['usable'] and not _within(x) for x in cm)}; "
+            f"shifts beyond {100 * SIGMA_SHIFT_REL:g} % and the filter part: {len(raw_beyond)} before the null"
+            + (f" ({len(old)} of them with p < {SHIFT_ALPHA:g}, which the rule without the null would have refused: shifts "
+               f"{_rng([100 * st['sigma_shift_rel'] for _, st in old], '.1f', signed=True)}, p "
+               f"{_rng([st['p_value'] for _, st in old], '.2g', unit='')}; net of the null "
+               f"{_rng([100 * _net(st)[0] for _, st in old], '.1f', signed=True)}, p {_rng([_net(st)[1] for _, st in old], '.2g', unit='')})"
+               if old else "")
+            + f", {len(beyond)} net of it" + (f" (held back by p alone, smallest p {min(_net(st)[1] for _, st in beyond):.2g})" if beyond else "")
+            + (f"; on µm moves the pre-rolling group's shift {_rng([100 * st['sigma_shift_rel'] for st in pre], '.1f', signed=True)}, "
+               f"null {_rng([100 * st.get('null_sigma_shift_rel', 0.0) for st in pre], '.1f', signed=True)}, net "
+               f"{_rng([100 * _net(st)[0] for st in pre], '.1f', signed=True)}" if pre else "")
+            + f". Run: {dh['total_seconds']:.0f} s.")
+    return out
 
 
 @block("identify_emps", "emps_force_delay.json", "validate_emps.json",

@@ -45,11 +45,14 @@ Three verdicts, any of which marks σ **not identified** (``model_error``):
   an effect whose force is below the 1 % thresholds can still bias σ beyond its target.  For each
   group of :data:`SHIFT_GROUPS` (the bristle damping $\dot x\,y$; the pre-rolling state columns
   with a pre-rolling inertia $\ddot x\,y$, :func:`inertia_rows`) the shift of log σ it implies,
-  $\Delta u_\sigma$, is tested against its own leave-one-move-out jackknife standard error (Student
-  t, G − 1 degrees of freedom: one linear combination, so 8 moves suffice); σ is not identified
-  when p < ``SHIFT_ALPHA`` and $|\Delta u_\sigma|$ exceeds both ``SIGMA_SHIFT_REL`` and the derivative
-  filter's part of σ's interval half-width, $h_a = \sqrt{h^2 - h_s^2}$ (:func:`approximation_half_width`;
-  $h_s$ the moves' jackknife half-width of log σ, ``sigma_statistical_half_width``).  Not the whole
+  $\Delta u_\sigma$, net of the derivative filter's own shift on a correct-model copy of the log
+  (the filter null, :func:`null_residual`), is tested against the log's leave-one-move-out jackknife
+  standard error (Student t, G − 1 degrees of freedom: one linear combination, so 8 moves suffice);
+  σ is not identified when p < ``SHIFT_ALPHA`` and $|\Delta u_\sigma|$ exceeds both ``SIGMA_SHIFT_REL``
+  and the derivative filter's part of σ's interval half-width $h_a$ (1.96 × σ's
+  ``diagnostics.approximation_u``, as identify's interval adds it; for a check built by hand
+  $\sqrt{h^2 - h_s^2}$, :func:`approximation_half_width`, $h_s$ the moves' jackknife half-width of
+  log σ, ``sigma_statistical_half_width``).  Not the whole
   half-width: the noise is what the t-test counts (the shift's own jackknife), the filter's error is
   not (deterministic, it follows the state: noise-free correct-model logs give t up to 7 at shifts
   of 0.1 %) and $h_a$, the fits at other cutoffs, is its measure.  Measured
