@@ -473,17 +473,21 @@ def null_residual(prep, p: np.ndarray) -> tuple[np.ndarray | None, dict]:
     for s0, s1 in zip(np.r_[0, cuts], np.r_[cuts, n]):
         xs[s0:s1] = lowpass(x[s0:s1], fs, fc, offset=x[s0]) + x[s0]
     dt = 1.0 / fs
-    acc, vel = np.zeros(n), np.zeros(n)
-    acc[1:-1] = (xs[2:] - 2.0 * xs[1:-1] + xs[:-2]) / (dt * dt)
-    vel[1:-1] = (xs[2:] - xs[:-2]) / (2.0 * dt)
     # the Dahl force along the fit's own drive, as the model has it: along the unfiltered path the encoder's
     # one-count chatter would be reversals that relax it (measured: docs/identification.md, "The shift verdict")
-    fr = np.asarray(_dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jax.device_put(np.asarray(tr.branch_dx)),
-                                           jax.device_put(np.asarray(tr.branch)), jax.device_put(np.asarray(tr.disp)))[0])
-    nf = fr.copy()
-    nf[1:-1] += float(tr.smooth_c) * (fr[2:] - 2.0 * fr[1:-1] + fr[:-2])
-    target = mass * acc + visc * vel + nf + off
-    e = np.asarray(tr.weight, np.float64) * (np.asarray(tr.force, np.float64) - target)
+    fr = np.array(_dahl_force_and_starts(jnp.asarray(sigma), jnp.asarray(f_c), jax.device_put(np.asarray(tr.branch_dx)),
+                                         jax.device_put(np.asarray(tr.branch)), jax.device_put(np.asarray(tr.disp)))[0])  # (writable)
+    # u* = m Δ²x*/T² + b (x*_{k+1} − x*_{k−1})/2T + N[F_r] + u_0, summed in that order in place (few columns of the log's length)
+    e = np.zeros(n)
+    e[1:-1] = mass * ((xs[2:] - 2.0 * xs[1:-1] + xs[:-2]) / (dt * dt))
+    e[1:-1] += visc * ((xs[2:] - xs[:-2]) / (2.0 * dt))
+    del xs
+    fr[1:-1] += float(tr.smooth_c) * (fr[2:] - 2.0 * fr[1:-1] + fr[:-2])
+    e += fr
+    del fr
+    e += off
+    np.subtract(np.asarray(tr.force, np.float64), e, out=e)  # e = w (Z[u] − u*)
+    e *= np.asarray(tr.weight, np.float64)
     if not np.all(np.isfinite(e)):
         return None, {"skipped": "the null's force is not finite"}
     return e, {"path_cutoff_hz": fc}
