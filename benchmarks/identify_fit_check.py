@@ -2,6 +2,7 @@
 what ``niasa identify`` says on logs with the effects real machines have.
 
     .venv/bin/python benchmarks/identify_fit_check.py [--part all|dahl|effects] [--seeds 2] [--out benchmarks/results/identify_fit_check.json]
+    (held-out correct-model seeds: --part dahl --rates 4000 --seeds 2 --first-seed 4 --seeds-every-rate)
 
 Logs of the independent simulator (``tests/independent_sim.py``, cached in ``benchmarks/.cache``),
 each fitted with ``identification.identify``'s defaults:
