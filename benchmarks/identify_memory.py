@@ -20,6 +20,16 @@ largest stage peak.
 
 Target (issue 24): peak RSS ≤ 600 MB for a 10,000,000-sample log; ``bytes_per_sample`` says how far
 each size is from it.
+
+``--options bootstrap,models,pooled`` runs, per size, ``niasa identify`` with each of these options
+instead of the defaults (``--interval bootstrap``; ``--models dahl,dahl_shape,lugre,maxwell_slip``;
+``--pooled LOG LOG``, the log twice) and writes ``benchmarks/results/identify_memory_options.json``.
+``--bootstrap-replicates R`` refits R replicates instead of 200 (the child patches
+``identification.report.interval_u``'s ``n_boot``; said in the JSON): a bootstrap's time grows with
+them, and in this checkout its memory does not.  A process whose resident set passes ``--cap-mb``
+(sampled every 0.2 s over the process and its children), or that runs past ``--timeout``, is
+stopped (its process group killed) and the row says so, with the largest resident set seen: the
+reference checkout's whole-array paths would otherwise take the host's memory.
 """
 
 from __future__ import annotations
@@ -153,10 +163,26 @@ class PeakByStage:
                 "calls": self.calls, "xla_mb": self.xla, "exact": self.ok}
 
 
+#: ``--options``: the ``niasa identify`` arguments of each (LOG stands for the log's path)
+OPTIONS = {"default": ["LOG"], "bootstrap": ["LOG", "--interval", "bootstrap"],
+           "models": ["LOG", "--models", "dahl,dahl_shape,lugre,maxwell_slip"], "pooled": ["LOG", "LOG", "--pooled"]}
+
+
 def child(argv: list[str]) -> int:
     """``niasa identify ARGS`` in this process with :class:`PeakByStage` installed; the breakdown
-    goes to ``$NIASA_MEMORY_BREAKDOWN`` (JSON)."""
+    goes to ``$NIASA_MEMORY_BREAKDOWN`` (JSON).  ``$NIASA_BENCH_BOOTSTRAP_REPLICATES``: the
+    bootstrap's replicates (``interval_u``'s ``n_boot``)."""
     out = os.environ.get("NIASA_MEMORY_BREAKDOWN")
+    reps = os.environ.get("NIASA_BENCH_BOOTSTRAP_REPLICATES")
+    if reps:
+        import identification.report as report
+
+        interval_u = report.interval_u
+
+        def fewer(*a, **kw):
+            return interval_u(*a, **{**kw, "n_boot": int(reps)})
+
+        report.interval_u = fewer
     probe = PeakByStage()
     probe.install()
     from niasa_jax.cli import main as cli_main
@@ -168,35 +194,104 @@ def child(argv: list[str]) -> int:
     return int(rc or 0)
 
 
-def run(checkout: str, log: str, tmp: str) -> dict:
-    """``niasa identify`` of ``checkout`` on ``log`` as a whole process: wall seconds, peak RSS [MB], σ."""
+def _tree_rss_mb(pid: int) -> float:
+    """The resident set [MB] of ``pid`` and its descendants (``/proc``; 0 for a process gone)."""
+    total, todo = 0.0, [pid]
+    while todo:
+        q = todo.pop()
+        try:
+            with open(f"/proc/{q}/status") as f:
+                total += next((int(line.split()[1]) for line in f if line.startswith("VmRSS:")), 0) / 1024.0
+            for task in os.listdir(f"/proc/{q}/task"):
+                with open(f"/proc/{q}/task/{task}/children") as f:
+                    todo += [int(c) for c in f.read().split()]
+        except (OSError, ValueError):
+            pass
+    return total
+
+
+def _watch(pid: int, cap_mb: float, timeout_s: float, seen: dict, done) -> None:
+    """Stop the process group of ``pid`` once its resident set passes ``cap_mb`` or it runs past
+    ``timeout_s``, until ``done`` (an Event: the process was reaped); ``seen`` gets the largest
+    resident set sampled and why it was stopped."""
+    import signal
+
+    t0 = time.perf_counter()
+    while not done.wait(0.2):
+        rss = _tree_rss_mb(pid)
+        seen["max_sampled_rss_mb"] = max(seen.get("max_sampled_rss_mb", 0.0), rss)
+        why = (f"resident set {rss:.0f} MB > cap {cap_mb:.0f} MB" if rss > cap_mb else
+               f"still running after {timeout_s:.0f} s" if time.perf_counter() - t0 > timeout_s else None)
+        if why:
+            seen.update(stopped=why, stopped_at_s=time.perf_counter() - t0)
+            try:
+                os.killpg(pid, signal.SIGKILL)  # the group this benchmark started (start_new_session)
+            except ProcessLookupError:
+                pass
+            return
+
+
+def run(checkout: str, log: str, tmp: str, args: list[str] | None = None, cap_mb: float = float("inf"),
+        timeout_s: float = float("inf"), replicates: int | None = None) -> dict:
+    """``niasa identify`` of ``checkout`` on ``log`` as a whole process: wall seconds, peak RSS [MB], σ.
+    ``args``: its arguments (``LOG`` for the log; default the log alone, the default options);
+    stopped past ``cap_mb`` or ``timeout_s`` (:func:`_watch`)."""
+    import threading
+
     out = os.path.join(tmp, "nominal.json")
+    if os.path.exists(out):
+        os.remove(out)
     cache = tempfile.mkdtemp(dir=tmp)
     env = dict(os.environ, PYTHONPATH=checkout, NIASA_COMPILE_CACHE=cache, JAX_PLATFORMS="cpu")
+    if replicates:
+        env["NIASA_BENCH_BOOTSTRAP_REPLICATES"] = str(int(replicates))
     breakdown = os.path.join(tmp, "breakdown.json")
     env["NIASA_MEMORY_BREAKDOWN"] = breakdown
     if os.path.exists(breakdown):
         os.remove(breakdown)
     # this file's child mode: ``niasa identify`` itself, with the per-stage peak RSS recorded (the
     # wrappers only read and reset the kernel's high-water mark)
-    cmd = [sys.executable, os.path.abspath(__file__), "--child", log, "--out", out, "--no-plot", "--quiet"]
+    argv = [log if a == "LOG" else a for a in (args or ["LOG"])]
+    cmd = [sys.executable, os.path.abspath(__file__), "--child", *argv, "--out", out, "--no-plot", "--quiet"]
     # the process runs under /usr/bin/time, a small parent: Linux counts the resident high-water mark
     # of the process a child is forked (or vforked) from into the child's ru_maxrss, so a child of
     # this process (which simulated the log) could report this process's peak as its own
     rss_file = os.path.join(tmp, "rss.txt")
     timer = ["/usr/bin/time", "-f", "%M", "-o", rss_file] if os.path.exists("/usr/bin/time") else []
     t0 = time.perf_counter()
-    p = subprocess.Popen(timer + cmd, env=env, cwd=checkout, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    errf = open(os.path.join(tmp, "stderr.txt"), "w+")  # a file, not a pipe: the watcher may kill the process
+    p = subprocess.Popen(timer + cmd, env=env, cwd=checkout, stdout=subprocess.DEVNULL, stderr=errf, start_new_session=True)
+    seen: dict = {}
+    done = threading.Event()
+    watcher = threading.Thread(target=_watch, args=(p.pid, cap_mb, timeout_s, seen, done), daemon=True)
+    watcher.start()
     _, status, usage = os.wait4(p.pid, 0)
+    p.returncode = os.waitstatus_to_exitcode(status)
+    done.set()
+    watcher.join()
     wall = time.perf_counter() - t0
-    err = p.stderr.read().decode() if p.stderr else ""
-    rss = float(open(rss_file).read().split()[-1]) / 1024.0 if timer else usage.ru_maxrss / 1024.0
+    errf.seek(0)
+    err = errf.read()
+    errf.close()
     parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    m = {"seconds": wall, "peak_rss_mb": rss, "measured_by": "/usr/bin/time %M" if timer else "os.wait4 (may include this process's peak)",
-         "benchmark_process_peak_rss_mb": parent}
-    if os.waitstatus_to_exitcode(status) != 0:
-        return m | {"error": err.strip().splitlines()[-1:] or ["?"]}
+    if "stopped" in seen:  # killed by the watcher: what it saw is all there is
+        return {"seconds": wall, "peak_rss_mb": seen["max_sampled_rss_mb"], "measured_by": "VmRSS sampled every 0.2 s (stopped)",
+                "stopped": seen["stopped"], "stopped_at_s": seen["stopped_at_s"], "benchmark_process_peak_rss_mb": parent,
+                "argv": [a if a != log else "LOG" for a in argv]}
+    rss = float(open(rss_file).read().split()[-1]) / 1024.0 if timer else usage.ru_maxrss / 1024.0
+    m: dict = {"seconds": wall, "peak_rss_mb": rss, "measured_by": "/usr/bin/time %M" if timer else "os.wait4 (may include this process's peak)",
+         "benchmark_process_peak_rss_mb": parent, "max_sampled_rss_mb": seen.get("max_sampled_rss_mb"),
+         "argv": [a if a != log else "LOG" for a in argv]}
+    if p.returncode != 0:
+        lines = [x for x in err.strip().splitlines() if x.strip() and not x.startswith("Command exited")]
+        if os.path.exists(breakdown):  # a refusal returns from the command: its stages are written
+            m["stages"] = json.load(open(breakdown))
+            if m["stages"].get("exact"):
+                m["peak_rss_mb"] = max(m["peak_rss_mb"], m["stages"]["process_peak_rss_mb"])
+                m["measured_by"] = "VmHWM per stage (identify_memory.PeakByStage)"
+        return m | {"error": lines[-1:] or ["?"]}
     doc = json.load(open(out))
+    doc = doc.get("pooled") or doc  # --pooled: the pooled fit's block
     if os.path.exists(breakdown):
         m["stages"] = json.load(open(breakdown))
         # resetting the high-water mark per stage resets what /usr/bin/time reads too: the
@@ -223,7 +318,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="JSON (default benchmarks/results/identify_memory.json)")
     ap.add_argument("--log-dir", default=None, help="keep the simulated logs here and reuse them (log_N.mcap; they take "
                     "minutes to simulate at millions of samples)")
+    ap.add_argument("--options", default=None, help=f"comma-separated, of {', '.join(OPTIONS)}: niasa identify with these "
+                    "options per size (default: the defaults alone); JSON default benchmarks/results/identify_memory_options.json")
+    ap.add_argument("--bootstrap-replicates", type=int, default=None, help="the bootstrap's replicates (default 200, the command's)")
+    ap.add_argument("--cap-mb", type=float, default=4000.0, help="stop a process whose resident set passes this (default %(default)s)")
+    ap.add_argument("--timeout", type=float, default=1800.0, help="stop a process running longer, seconds (default %(default)s)")
     args = ap.parse_args(argv)
+    options = [o.strip() for o in args.options.split(",") if o.strip()] if args.options else None
+    for o in options or []:
+        if o not in OPTIONS:
+            ap.error(f"--options: {o!r} is not one of {', '.join(OPTIONS)}")
     from identify_speed import TRUTH, sim_log
 
     from niasa_jax.io_utils import replace_in_strings, write_json_atomic
@@ -239,21 +343,32 @@ def main(argv=None) -> int:
         cached = args.log_dir is not None and os.path.exists(log)
         if not cached:  # the same simulation whatever the cache: a cached log is the one this would write
             sim_log(log, n, sigma=TRUTH["sigma"], f_c=TRUTH["f_c"], mass=TRUTH["mass"], force_noise_std=0.01)
-        row: dict = {"samples": n, "simulate_seconds": None if cached else time.perf_counter() - t0, "file_mb": os.path.getsize(log) / 2**20}
-        for name, path in checkouts.items():
-            m = run(path, log, tmp)
-            row[name] = m
-            m["bytes_per_sample"] = m["peak_rss_mb"] * 2**20 / n
-            print(f"{n:>10} samples, {name}: {m['seconds']:.1f} s, peak RSS {m['peak_rss_mb']:.0f} MB "
-                  f"({m['bytes_per_sample']:.0f} B/sample){'  ' + m['error'][0] if 'error' in m else ''}", flush=True)
+        sim_s = None if cached else time.perf_counter() - t0
+        for option in options or [None]:
+            row: dict = {"samples": n, "simulate_seconds": sim_s, "file_mb": os.path.getsize(log) / 2**20}
+            if option is not None:
+                row["option"] = option
+            for name, path in checkouts.items():
+                m = run(path, log, tmp, OPTIONS[option or "default"], cap_mb=args.cap_mb, timeout_s=args.timeout,
+                        replicates=args.bootstrap_replicates if option == "bootstrap" else None)
+                row[name] = m
+                m["bytes_per_sample"] = m["peak_rss_mb"] * 2**20 / n
+                m["load_average"] = os.getloadavg()[0]
+                what = m.get("stopped") or (m["error"][0] if "error" in m else "")
+                print(f"{n:>10} samples{', ' + option if option else ''}, {name}: {m['seconds']:.1f} s, peak RSS {m['peak_rss_mb']:.0f} MB "
+                      f"({m['bytes_per_sample']:.0f} B/sample){'  ' + what if what else ''}", flush=True)
+            rows.append(row)
         if args.log_dir is None:
             os.remove(log)
-        rows.append(row)
     res = {"rows": rows, "checkouts": checkouts, "target_mb": TARGET_MB, "target_samples": TARGET_SAMPLES,
            "target_bytes_per_sample": TARGET_MB * 2**20 / TARGET_SAMPLES, "cpu_count": os.cpu_count(),
            "load_average": [load0[0], os.getloadavg()[0]]}
+    if options:
+        res |= {"options": {o: OPTIONS[o] for o in options}, "bootstrap_replicates": args.bootstrap_replicates or 200,
+                "cap_mb": args.cap_mb, "timeout_s": args.timeout}
     res = replace_in_strings(res, {tmp: "<tmp>", ROOT: "<repo>"} | ({os.path.abspath(args.ref): "<ref>"} if args.ref else {}))
-    path = args.out or os.path.join(ROOT, "benchmarks", "results", "identify_memory.json")
+    default = "identify_memory_options.json" if options else "identify_memory.json"
+    path = args.out or os.path.join(ROOT, "benchmarks", "results", default)
     write_json_atomic(path, res)
     print(f"wrote {path}")
     return 0

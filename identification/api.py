@@ -467,6 +467,16 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
         if verbose:
             print(f"loaded {log.path}: {log.t.size} samples, {log.sample_rate_hz:g} Hz, {len(log.segments)} segment(s), "
                   f"force timing {force_timing_of(log.metadata, force_timing)} ({src})", file=sys.stderr)
+    from . import store  # the pooled fit and the model comparison hold the logs whole: a long log gets one line, not an OOM kill
+
+    n_all, rate = sum(int(log.t.size) for log in loaded), loaded[0].sample_rate_hz
+    if pooled and len(loaded) > 1:
+        store.refuse_whole("--pooled", n_all, "the logs have", "identify each log on its own (without --pooled; --fleet tabulates "
+                           "the machines' spread), or pool shorter logs")
+    if model_names is not None and (pooled or len(loaded) == 1):
+        store.refuse_whole("--models", n_all, "the log has" if len(loaded) == 1 else "the logs have",
+                           f"compare the models on windows of the log (--window {int(store.STORE_SAMPLES / rate)} or less at "
+                           f"{rate:g} Hz: each window identified on its own)")
     t_fit = time.perf_counter()
     # each log at its drive cutoffs, the one with the least residual kept, and its copies filtered at 4/3
     # and at 3/4 of the cutoffs: the filter's systematic part for the intervals

@@ -342,10 +342,15 @@ def gauss_newton_cov(J: np.ndarray, r: np.ndarray, weight: np.ndarray) -> tuple[
     return kappa * s2 * np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True), kappa
 
 
+def bootstrap_counts(G: int, n_rep: int, seed: int = 0) -> np.ndarray:
+    """(n_rep, G) draws of a block bootstrap over G blocks: how often each replicate drew each block
+    (G draws with replacement per replicate, in the order of the sorted block indices)."""
+    rng = np.random.default_rng(seed)
+    return np.stack([np.bincount(rng.integers(0, G, G), minlength=G) for _ in range(n_rep)])
+
+
 def bootstrap_weights(blocks: np.ndarray, n_rep: int, seed: int = 0) -> np.ndarray:
     """(n_rep, n) sample weights of a block bootstrap: each replicate draws the G blocks with
-    replacement; a sample's weight is how often its block was drawn."""
+    replacement; a sample's weight is how often its block was drawn (:func:`bootstrap_counts`)."""
     uniq, inv = np.unique(blocks, return_inverse=True)
-    rng = np.random.default_rng(seed)
-    counts = np.stack([np.bincount(rng.integers(0, uniq.size, uniq.size), minlength=uniq.size) for _ in range(n_rep)])
-    return counts[:, inv].astype(np.float64)
+    return bootstrap_counts(uniq.size, n_rep, seed)[:, inv].astype(np.float64)

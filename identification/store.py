@@ -27,8 +27,14 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
-#: samples beyond which a log's columns are disk-backed (the streamed LM fit's threshold as well)
+#: samples beyond which a log is long: its columns disk-backed, its LM fit streamed, the options
+#: that would hold it whole refused (:func:`refuse_whole`); the one definition of a long log
 STORE_SAMPLES = 1 << 21
+#: bytes of an MCAP stage log per sample (a JointState and a command message each; 59.2 B measured on
+#: the benchmarks' logs): what the command line reads a long log by, before it is opened
+FILE_BYTES_PER_SAMPLE = 59
+#: files (together) beyond this size hold a long log (the command's malloc setting, niasa identify)
+LONG_LOG_FILE_BYTES = STORE_SAMPLES * FILE_BYTES_PER_SAMPLE
 
 _MAPS: "weakref.WeakSet[mmap.mmap]" = weakref.WeakSet()
 
@@ -36,6 +42,14 @@ _MAPS: "weakref.WeakSet[mmap.mmap]" = weakref.WeakSet()
 def on_disk(n: int) -> bool:
     """Whether columns of ``n`` samples are disk-backed."""
     return int(n) > STORE_SAMPLES
+
+
+def refuse_whole(option: str, n: int, what: str, instead: str) -> None:
+    """One line (NiasaError) for an option whose path holds the log's whole arrays, asked of a long
+    log (:func:`on_disk`: ``n`` samples), instead of a process that outgrows the memory."""
+    if on_disk(n):
+        raise NiasaError(f"{option}: {what} {n:,} samples, more than the {STORE_SAMPLES:,} that {option} holds in memory "
+                         f"(it runs on the whole arrays, not a window at a time); {instead}")
 
 
 def _mapped(shape: tuple[int, ...], dtype) -> np.ndarray:

@@ -151,7 +151,7 @@ def print_table(label: str, entry: dict, file=None) -> None:
 MMAP_THRESHOLD_BYTES = 4 << 20
 #: logs (their files together) above this size are identified with large blocks mapped
 #: (:func:`maps_large_arrays`): about 2,000,000 samples, where the fit streams its windows
-LARGE_LOGS_BYTES = 120 << 20
+from identification.store import LONG_LOG_FILE_BYTES as LARGE_LOGS_BYTES  # noqa: E402  (one long-log threshold)
 
 
 def large_arrays_mapped(threshold: int = MMAP_THRESHOLD_BYTES) -> None:
