@@ -323,6 +323,8 @@ def main(argv=None) -> int:
     ap.add_argument("--bootstrap-replicates", type=int, default=None, help="the bootstrap's replicates (default 200, the command's)")
     ap.add_argument("--cap-mb", type=float, default=4000.0, help="stop a process whose resident set passes this (default %(default)s)")
     ap.add_argument("--timeout", type=float, default=1800.0, help="stop a process running longer, seconds (default %(default)s)")
+    ap.add_argument("--merge", action="store_true", help="add this run's rows to --out's (replacing those of the same samples and "
+                    "option), each marked with this run's checkouts, load and bootstrap replicates (separate_run)")
     args = ap.parse_args(argv)
     options = [o.strip() for o in args.options.split(",") if o.strip()] if args.options else None
     for o in options or []:
@@ -369,6 +371,15 @@ def main(argv=None) -> int:
     res = replace_in_strings(res, {tmp: "<tmp>", ROOT: "<repo>"} | ({os.path.abspath(args.ref): "<ref>"} if args.ref else {}))
     default = "identify_memory_options.json" if options else "identify_memory.json"
     path = args.out or os.path.join(ROOT, "benchmarks", "results", default)
+    if args.merge and os.path.exists(path):
+        old = json.load(open(path))
+        here = {"checkouts": list(checkouts), "load_average": res["load_average"],
+                "command": " ".join(["python benchmarks/identify_memory.py", *(a if a != args.ref else "<ref>" for a in argv)])}
+        if options:
+            here["bootstrap_replicates"] = res["bootstrap_replicates"]
+        mine = {(r["samples"], r.get("option")) for r in rows}
+        rows = [r for r in old["rows"] if (r["samples"], r.get("option")) not in mine] + [r | {"separate_run": here} for r in rows]
+        res = old | {"rows": sorted(rows, key=lambda r: (r["samples"], r.get("option") or ""))}
     write_json_atomic(path, res)
     print(f"wrote {path}")
     return 0

@@ -360,6 +360,46 @@ def _identify_memory(d):
     return text
 
 
+@block("identify_memory_options", "identify_memory_options.json",
+       command="python benchmarks/identify_memory.py --options bootstrap,models,pooled --ref <main checkout> --samples 4000000 "
+               "--bootstrap-replicates 16")
+def _identify_memory_options(d):
+    cols = [k for k in ("ref", "this") if any(k in r for r in d["rows"])]
+    head = {"ref": "reference checkout (before)", "this": "this checkout"}
+    what = {"bootstrap": "`--interval bootstrap`", "models": "`--models dahl,dahl_shape,lugre,maxwell_slip`",
+            "pooled": "`--pooled LOG LOG` (the log twice)", "default": "(defaults)"}
+    refusals: dict[str, str] = {}
+
+    def cell(m: dict | None, option: str) -> str:
+        if m is None:
+            return "–"
+        if "stopped" in m:
+            over = m["stopped"].startswith("resident")
+            return (f"stopped above the {d['cap_mb']:.0f} MB cap after {m['stopped_at_s']:.0f} s" if over else
+                    f"still running after {m['stopped_at_s']:.0f} s ({m['peak_rss_mb']:.0f} MB sampled), stopped")
+        if "error" in m:
+            refusals.setdefault(option, m["error"][0])
+            return f"refused in one line: {m['peak_rss_mb']:.0f} MB"
+        return f"{m['peak_rss_mb']:.0f} MB ({m['seconds']:.0f} s)"
+
+    rows = []
+    for r in sorted(d["rows"], key=lambda r: (list(what).index(r.get("option", "default")), r["samples"])):
+        o = r.get("option", "default")
+        reps = (r.get("separate_run") or {}).get("bootstrap_replicates", d.get("bootstrap_replicates"))
+        rows.append([what.get(o, o), f"{r['samples']:,}", f"{reps}" if o == "bootstrap" else "–"] + [cell(r.get(k), o) for k in cols])
+    text = (f"Peak RSS of `niasa identify` with each option that held the log's whole arrays, whole processes, both checkouts on "
+            f"the same logs; a process whose resident set passes {d['cap_mb']:.0f} MB (sampled every 0.2 s) or that runs past "
+            f"{d['timeout_s']:.0f} s is stopped (wall seconds in brackets, under the load in the footer):\n\n"
+            + table(["option", "samples", "bootstrap replicates"] + [head[k] for k in cols], rows))
+    if refusals:
+        text += "\n\n" + "\n".join(f"This checkout's line for {what.get(o, o)}: `{msg}`" for o, msg in refusals.items())
+    apart = [r for r in d["rows"] if "separate_run" in r]
+    if apart:
+        text += "\n\n" + "; ".join(f"{what.get(r.get('option', 'default'))} at {r['samples']:,} samples: a separate run (load "
+                                    f"{r['separate_run']['load_average'][0]:.1f})" for r in apart) + "."
+    return text
+
+
 @block("throughput", "throughput.json", command="python benchmarks/throughput.py --quick")
 def _throughput(d):
     rows = [[f"{r['trials']:,}", f"{r['jax_trial_steps_per_s'] / 1e6:.1f}", f"{r['numpy_trial_steps_per_s'] / 1e6:.2f}",

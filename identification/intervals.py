@@ -18,7 +18,9 @@ move.  Four methods, compared by their measured coverage on the independent simu
   independent (each move ends in a dwell), so no correlation length has to be guessed.
 * ``"bootstrap"``: a block bootstrap over the same moves: each replicate draws G moves with
   replacement and refits by Gauss–Newton from the optimum (vmapped over replicates); percentile
-  interval.  Slower; it also sees the model's curvature.
+  interval.  Slower; it also sees the model's curvature.  A log linearised window by window forms
+  each replicate's normal equations from per-move sums instead of an (n_rep, n) weight matrix
+  (:func:`identification.report.bootstrap_deltas_windowed`; the same draws, :func:`bootstrap_counts`).
 * ``"gauss_newton"`` (the former method): $\kappa s^2 H^{-1}$ with $\kappa = 1 + 2\sum\rho_\ell$ the
   residual autocorrelation factor.  It assumes one stationary correlation, which closed-loop logs
   do not have; its coverage is measured, not chosen.

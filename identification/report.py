@@ -46,7 +46,7 @@ from .intervals import (INTERVAL_METHODS, Z975, distinct_used, autocorrelation_f
 from .mcap import count_reversals
 from .moments import p_at as _p_at
 from .moments import windowed_sum_of_squares
-from .inverse_dynamics import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals, windows
+from .inverse_dynamics import PARAM_NAMES, PARAM_UNITS, ModelParams, Prepared, dahl_force, predict_force, residuals
 from .structure import (add_follows, features, fit_check, fit_check_reason, inertia_feature, residual_follows, residual_follows_moments, structure_check,
                         structure_check_moments, verdict, windowed_cross, windowed_tilde)
 from .structure import summary as model_error_summary
@@ -241,11 +241,6 @@ def bootstrap_deltas(lin: dict, blocks: np.ndarray, n_rep: int = 200, seed: int 
     return np.asarray(jax.jit(lambda W: jax.lax.map(refit, W, batch_size=chunk))(W))
 
 
-#: device and host bytes the windowed bootstrap's replicates may hold at a time (their branch-start
-#: forces and derivatives, 24 B per branch each, and one window's Jacobian each)
-BOOTSTRAP_CHUNK_BYTES = 48 << 20
-
-
 def bootstrap_deltas_windowed(lin: dict, n_rep: int = 200, seed: int = 0, iterations: int = 3) -> np.ndarray:
     r""":func:`bootstrap_deltas` of a log linearised window by window (:func:`windowed_linearisation`),
     in memory independent of the log's length: a replicate reweights the moves, so its weighted
@@ -253,79 +248,39 @@ def bootstrap_deltas_windowed(lin: dict, n_rep: int = 200, seed: int = 0, iterat
     $g_b = \sum_g c_{bg} J_g^\top r_g$ ($c_{bg}$ how often replicate b drew move g,
     :func:`identification.intervals.bootstrap_counts`: the same draws for the same seed).  The first
     Gauss–Newton step (every replicate at the optimum) is formed from the linearisation's per-move
-    moments; each later one re-evaluates r and J at each replicate's Δu window by window (the Dahl
-    force at every branch start from one scan over the branches at the replicate's σ, F_C), a few
-    replicates at a time, summing $J^\top\mathrm{diag}(c_b)J$ and $J^\top\mathrm{diag}(c_b)r$ on
-    the device.  Equal to :func:`bootstrap_deltas` to rounding (``tests/test_store.py``)."""
+    moments; each later one re-evaluates r and J at each replicate's Δu window by window
+    (:class:`identification.moments.WindowPass` about the replicate's parameters: the Dahl force at
+    every branch start from one scan over the branches at its σ, F_C), one replicate at a time,
+    summing $J^\top\mathrm{diag}(c_b)J$ and $J^\top\mathrm{diag}(c_b)r$ window by window.  Equal
+    to :func:`bootstrap_deltas` to rounding (``tests/test_store.py``)."""
     from .intervals import bootstrap_counts
-    from .moments import _reset, block_index, branches_used
+    from .moments import WindowPass, block_index
 
     mom, wp = lin["moments"], lin["pass"]
-    idx, du, p_of = tuple(lin["idx"]), np.asarray(lin["du"], np.float64), lin["p_of"]
+    idx, du, p_of = list(lin["idx"]), np.asarray(lin["du"], np.float64), lin["p_of"]
     k = len(idx)
     counts = bootstrap_counts(mom.uniq.size, n_rep, seed).astype(np.float64)
-    delta = np.zeros((n_rep, k))
+    prep = wp.prep
+    blocks = prep.blocks if prep.blocks is not None else np.zeros(wp.n, np.int64)
 
-    def step(delta, A, g):  # delta − (A + ridge)⁻¹ g for each replicate, as bootstrap_deltas' step
-        ridge = 1e-12 * np.trace(A, axis1=1, axis2=2)[:, None, None] / k * np.eye(k)
+    def step(delta, A, g):  # delta − (A + ridge)⁻¹ g, bootstrap_deltas' step (each replicate: A (…, k, k), g (…, k))
+        ridge = 1e-12 * np.trace(A, axis1=-2, axis2=-1)[..., None, None] / k * np.eye(k)
         return delta - np.linalg.solve(A + ridge, g[..., None])[..., 0]
 
+    delta = np.zeros((n_rep, k))
     if iterations >= 1:
         delta = step(delta, np.einsum("bg,gij->bij", counts, mom.Hg), counts @ mom.S)
-    prep, W = wp.prep, wp.window
-    tr = prep.traj
-    n = int(tr.weight.shape[0])
-    blocks = prep.blocks if prep.blocks is not None else np.zeros(n, np.int64)
-    used = branches_used(tr.branch)
-    chunk = int(max(1, min(n_rep, BOOTSTRAP_CHUNK_BYTES // (24 * used + 8 * W * (k + 2) * 4))))
-    branch_dx, reset = jax.device_put(np.asarray(tr.branch_dx)), _reset(tr)
-    duj = jnp.asarray(du)
     for _ in range(max(iterations - 1, 0)):
-        for c0 in range(0, n_rep, chunk):
-            c1 = min(c0 + chunk, n_rep)
-            # natural (C, 5); the last chunk padded with its last replicate (one compiled shape)
-            pb = np.stack([np.asarray(p_of(jnp.asarray(delta[min(c, c1 - 1)])), np.float64) for c in range(c0, c0 + chunk)])
-            rows = np.minimum(np.arange(c0, c0 + chunk), c1 - 1)
-            z, dz = _replicate_starts(jnp.asarray(pb[:, :2]), branch_dx, reset)
-            zb, dzb = np.array(np.asarray(z)[:, :used]), np.array(np.asarray(dz)[:, :used])
-            del z, dz
-            A, g = np.zeros((chunk, k, k)), np.zeros((chunk, k))
-            for a, h, ic, w, ends in windows(n, W, tr.weight):
-                b = min(a + W, n)
-                br = tr.branch[h]
-                cw = np.zeros((chunk, W))
-                cw[:, :b - a] = counts[rows][:, block_index(blocks, a, b, mom.uniq)]
-                Aw, gw = _replicate_normals(jnp.asarray(pb), duj, zb[:, br], dzb[:, br], tr.disp[h], tr.acceleration[ic],
-                                            tr.velocity[ic], tr.force[ic], w, ends, tr.smooth_c, cw, idx)
-                A += np.asarray(Aw)
-                g += np.asarray(gw)
-            delta[c0:c1] = step(delta[c0:c1], A[:c1 - c0], g[:c1 - c0])
+        for i in range(n_rep):
+            # Δu = 0 about the replicate's natural parameters: the Jacobian in the same fit coordinates
+            # (log p: ∂/∂u = p ∂/∂p at p; linear: du), r at the replicate's parameters
+            A, g = np.zeros((k, k)), np.zeros(k)
+            for win in WindowPass(prep, np.asarray(p_of(jnp.asarray(delta[i])), np.float64), du, idx, wp.window):
+                Jc = win.J * counts[i, block_index(blocks, win.a, win.b, mom.uniq)][:, None]
+                A += Jc.T @ win.J
+                g += Jc.T @ win.r
+            delta[i] = step(delta[i], A, g)
     return delta
-
-
-@jax.jit
-def _replicate_starts(fric: jax.Array, branch_dx: jax.Array, reset: jax.Array | None):
-    """The Dahl force at every branch start (C, B) and its derivative in (σ, F_C) (C, B, 2) at each
-    replicate's σ, F_C (``fric`` (C, 2))."""
-    from .moments import _dahl_starts
-
-    return jax.vmap(_dahl_starts, in_axes=(0, None, None))(fric, branch_dx, reset)
-
-
-@functools.partial(jax.jit, static_argnames=("idx",))
-def _replicate_normals(pb, du, zs, dzs, disp, acc, vel, force, weight, ends, c_avg, cw, idx):
-    r"""One window's $J^\top\mathrm{diag}(c)J$ (C, k, k) and $J^\top\mathrm{diag}(c)r$ (C, k) of each
-    replicate at its natural parameters ``pb`` (C, 5) (Δu = 0 there, the Jacobian in the fit
-    coordinates: :func:`identification.moments._window` about each replicate's parameters), ``cw``
-    (C, W) each row's draw count."""
-    from .moments import _window
-
-    def one(p, z, dz, c):
-        r, J, _ = _window(jnp.zeros(len(idx)), p, du, z, dz, disp, acc, vel, force, weight, ends, c_avg, idx)
-        Jc = J * c[:, None]
-        return Jc.T @ J, Jc.T @ r
-
-    return jax.vmap(one)(pb, zs, dzs, cw)
 
 
 def interval_u(lin: dict, blocks: np.ndarray, p: np.ndarray, interval: str, *, p_alt: np.ndarray | None = None,

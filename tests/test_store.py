@@ -188,3 +188,122 @@ def test_a_long_logs_report_figure_from_its_windowed_prediction(monkeypatch, tmp
     monkeypatch.setattr(F, "STREAM_SAMPLES", 1000)
     plot_report(str(tmp_path / "r.png"), [("example", prep, p)])
     assert (tmp_path / "r.png").stat().st_size > 10_000
+
+
+# ----------------------------------------------------------------------------------------------
+# the bootstrap of a long log (per-move sums, a window at a time) and the whole-array options
+
+#: relative tolerance of the windowed bootstrap's replicates against the whole-array ones (the same
+#: draws; its sums taken in another order; measured on the example log: 2.8e-13 at most)
+BOOT_REL = 1e-9
+
+
+def _bootstrap_pair(prep, p, mask, window, n_rep, iterations):
+    """The whole-array and the windowed bootstrap (seed 0), and the windowed linearisation."""
+    from identification.report import bootstrap_deltas, bootstrap_deltas_windowed, linearise
+
+    whole = linearise(prep, p, mask)
+    windowed = linearise(prep, p, mask, window=window)
+    assert whole["J"] is not None and windowed["J"] is None  # the two paths
+    a = bootstrap_deltas(whole, prep.blocks, n_rep=n_rep, seed=0, iterations=iterations)
+    b = bootstrap_deltas_windowed(windowed, n_rep=n_rep, seed=0, iterations=iterations)
+    return a, b, windowed
+
+
+def _gauss_newton_replicates(prep, lin, n_rep, seed, iterations):
+    """The bootstrap written out (a slow NumPy loop, one replicate at a time): each replicate's
+    sample weights from ``bootstrap_weights`` (the draws of the whole-array bootstrap), r and J at
+    its Δu from the whole-array linearisation's compiled pass, the ridge of bootstrap_deltas."""
+    import jax.numpy as jnp
+
+    from identification.intervals import bootstrap_weights
+    from identification.inverse_dynamics import residuals
+    from identification.report import _residuals_and_jacobian
+
+    p_hat, du, idx = jnp.asarray(lin["p_of"](jnp.zeros(len(lin["idx"])))), jnp.asarray(lin["du"]), tuple(lin["idx"])
+    k = len(idx)
+    out = []
+    for wb in bootstrap_weights(prep.blocks, n_rep, seed):
+        d = np.zeros(k)
+        for _ in range(iterations):
+            r, J = (np.asarray(v) for v in _residuals_and_jacobian(jnp.asarray(d), p_hat, du, prep.traj, idx, residuals))
+            A, g = J.T @ (wb[:, None] * J), J.T @ (wb * r)
+            d = d - np.linalg.solve(A + 1e-12 * np.trace(A) / k * np.eye(k), g)
+        out.append(d)
+    return np.array(out)
+
+
+def test_windowed_bootstrap_equals_gauss_newton_refits_on_a_short_log():
+    """A synthetic log of 2,000 samples (20 moves from the velocity) in windows of 256: the
+    replicates of the per-move sums (two steps: the first from the per-move moments, the second
+    re-evaluated window by window) equal each replicate's weighted Gauss–Newton refit written out
+    in NumPy with the whole-array bootstrap's draws (the same seed); another seed draws others."""
+    from identification import inverse_dynamics as M
+    from identification.report import bootstrap_deltas_windowed, linearise
+
+    t = np.arange(2000) / 1000.0
+    x = 1e-3 * np.sin(2 * np.pi * 3 * t)
+    rng = np.random.default_rng(2)
+    f = 2.0 * np.gradient(np.gradient(x, t), t) + 0.5 * np.tanh(np.cos(2 * np.pi * 3 * t) * 50) + 0.01 * rng.normal(size=t.size)
+    prep = M.prepare(t, x, f, quantum_m=1e-9)
+    p = np.array([2e5, 0.5, 2.0, 0.0, 0.0])
+    mask = np.array([True, True, True, False, False])
+    whole = linearise(prep, p, mask)
+    lin = linearise(prep, p, mask, window=256)
+    assert lin["J"] is None  # the windowed path
+    ref = _gauss_newton_replicates(prep, whole, 4, 0, 2)
+    b = bootstrap_deltas_windowed(lin, n_rep=4, seed=0, iterations=2)
+    assert b.shape == (4, 3) and np.all(np.isfinite(ref)) and np.ptp(ref, axis=0).min() > 0
+    np.testing.assert_allclose(b, ref, rtol=BOOT_REL, atol=BOOT_REL * np.max(np.abs(ref)))
+    one = bootstrap_deltas_windowed(lin, n_rep=4, seed=0, iterations=1)
+    assert not np.allclose(one, b)  # the second step moved them
+    assert not np.allclose(bootstrap_deltas_windowed(lin, n_rep=4, seed=1, iterations=1), one)
+
+
+@pytest.mark.slow  # ~15 s: the example log's fit, both linearisations, 8 replicates each way
+def test_windowed_bootstrap_equals_the_whole_array_one_on_the_example_log():
+    """The example log (40,913 samples, windows of 4,096: 10, the last partial) at its fitted
+    optimum: the 8 replicates of three Gauss–Newton steps each, whole-array against per-move sums
+    a window at a time, within BOOT_REL."""
+    from identification.api import prepare_log
+    from identification.fit import FitOptions, fit_logs
+    from identification.mcap.read import load_log
+
+    prep = prepare_log(load_log(EXAMPLE))
+    opts = FitOptions(starts=1)
+    p = np.asarray(fit_logs([prep], opts)[0].params)
+    a, b, _ = _bootstrap_pair(prep, p, opts.fit_mask(), 4096, n_rep=8, iterations=3)
+    assert np.all(np.isfinite(a)) and np.ptp(a, axis=0).min() > 0
+    np.testing.assert_allclose(b, a, rtol=BOOT_REL, atol=BOOT_REL * np.max(np.abs(a)))
+
+
+def test_pooled_and_models_refuse_a_long_log_in_one_line(monkeypatch):
+    """--pooled and --models hold the logs whole: over the long-log threshold they refuse before any
+    fit, one line naming the option, the samples and what to do instead."""
+    from niasa_jax.errors import NiasaError
+    from identification.api import identify
+
+    monkeypatch.setattr(store, "STORE_SAMPLES", 30_000)  # the example log (40,913 samples) is long
+    with pytest.raises(NiasaError) as e:
+        identify([str(EXAMPLE), str(EXAMPLE)], pooled=True)
+    msg = str(e.value)
+    assert msg.startswith("--pooled: the logs have 81,826 samples, more than the 30,000") and "without --pooled" in msg
+    assert "\n" not in msg
+    with pytest.raises(NiasaError) as e:
+        identify(str(EXAMPLE), models="dahl,lugre")
+    msg = str(e.value)
+    assert msg.startswith("--models: the log has 40,913 samples, more than the 30,000") and "--window" in msg and "\n" not in msg
+
+
+def test_one_long_log_threshold_for_the_store_and_the_command():
+    """The command's malloc setting reads a long log by its file size: the store's sample threshold
+    times the bytes a sample takes in the example log's file (within 10 %)."""
+    import os
+
+    from niasa_jax.cli.commands import identify as cmd
+
+    assert cmd.LARGE_LOGS_BYTES == store.STORE_SAMPLES * store.FILE_BYTES_PER_SAMPLE
+    from identification.mcap.read import load_log
+
+    per_sample = os.path.getsize(EXAMPLE) / load_log(EXAMPLE).t.size
+    assert abs(per_sample / store.FILE_BYTES_PER_SAMPLE - 1) < 0.1, per_sample
