@@ -387,12 +387,19 @@ def _identify_memory_options(d):
         o = r.get("option", "default")
         reps = (r.get("separate_run") or {}).get("bootstrap_replicates", d.get("bootstrap_replicates"))
         rows.append([what.get(o, o), f"{r['samples']:,}", f"{reps}" if o == "bootstrap" else "–"] + [cell(r.get(k), o) for k in cols])
+    timed_out = any("stopped" in r.get(k, {}) and not r[k]["stopped"].startswith("resident") for r in d["rows"] for k in cols)
     text = (f"Peak RSS of `niasa identify` with each option that held the log's whole arrays, whole processes, both checkouts on "
-            f"the same logs; a process whose resident set passes {d['cap_mb']:.0f} MB (sampled every 0.2 s) or that runs past "
-            f"{d['timeout_s']:.0f} s is stopped (wall seconds in brackets, under the load in the footer):\n\n"
+            f"the same logs; a process whose resident set passes {d['cap_mb']:.0f} MB (sampled every 0.2 s)"
+            f"{' or that runs past its run' + chr(39) + 's timeout (in the JSON)' if timed_out else ''} is stopped (wall seconds in "
+            "brackets, under the loads below):\n\n"
             + table(["option", "samples", "bootstrap replicates"] + [head[k] for k in cols], rows))
+    stage = [(r["samples"], r["this"]["stages"]["peak_rss_mb"]) for r in d["rows"] if r.get("option") == "bootstrap"
+             and "stages" in r.get("this", {}) and "intervals" in r["this"]["stages"]["peak_rss_mb"]]
+    if stage:  # where the bootstrap's own peak is: the intervals stage, against the process's
+        text += ("\n\nThis checkout's bootstrap runs in the intervals stage; its peak there against the process's: "
+                 + ", ".join(f"{pk['intervals']:.0f} of {max(pk.values()):.0f} MB at {n:,} samples" for n, pk in stage) + ".")
     if refusals:
-        text += "\n\n" + "\n".join(f"This checkout's line for {what.get(o, o)}: `{msg}`" for o, msg in refusals.items())
+        text += "\n\nThis checkout's line for\n\n" + "\n".join(f"* {what.get(o, o)}: `{msg}`" for o, msg in refusals.items())
     apart = [r for r in d["rows"] if "separate_run" in r]
     if apart:
         text += "\n\n" + "; ".join(f"{what.get(r.get('option', 'default'))} at {r['samples']:,} samples: a separate run (load "
