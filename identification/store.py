@@ -27,8 +27,9 @@ import numpy as np
 
 from niasa_jax.errors import NiasaError
 
-#: samples beyond which a log is long: its columns disk-backed, its LM fit streamed, the options
-#: that would hold it whole refused (:func:`refuse_whole`); the one definition of a long log
+#: samples beyond which a log is long: its columns disk-backed, the options that would hold it
+#: whole refused (:func:`refuse_whole`), the command's malloc setting (:data:`LONG_LOG_FILE_BYTES`);
+#: the streamed LM fit's ``identification.fit.STREAM_SAMPLES`` is the same number
 STORE_SAMPLES = 1 << 21
 #: bytes of an MCAP stage log per sample (a JointState and a command message each; 59.2 B measured on
 #: the benchmarks' logs): what the command line reads a long log by, before it is opened
