@@ -18,7 +18,9 @@ move.  Four methods, compared by their measured coverage on the independent simu
   independent (each move ends in a dwell), so no correlation length has to be guessed.
 * ``"bootstrap"``: a block bootstrap over the same moves: each replicate draws G moves with
   replacement and refits by Gauss–Newton from the optimum (vmapped over replicates); percentile
-  interval.  Slower; it also sees the model's curvature.
+  interval.  Slower; it also sees the model's curvature.  A log linearised window by window forms
+  each replicate's normal equations from per-move sums instead of an (n_rep, n) weight matrix
+  (:func:`identification.report.bootstrap_deltas_windowed`; the same draws, :func:`bootstrap_counts`).
 * ``"gauss_newton"`` (the former method): $\kappa s^2 H^{-1}$ with $\kappa = 1 + 2\sum\rho_\ell$ the
   residual autocorrelation factor.  It assumes one stationary correlation, which closed-loop logs
   do not have; its coverage is measured, not chosen.
@@ -342,10 +344,15 @@ def gauss_newton_cov(J: np.ndarray, r: np.ndarray, weight: np.ndarray) -> tuple[
     return kappa * s2 * np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True), kappa
 
 
+def bootstrap_counts(G: int, n_rep: int, seed: int = 0) -> np.ndarray:
+    """(n_rep, G) draws of a block bootstrap over G blocks: how often each replicate drew each block
+    (G draws with replacement per replicate, in the order of the sorted block indices)."""
+    rng = np.random.default_rng(seed)
+    return np.stack([np.bincount(rng.integers(0, G, G), minlength=G) for _ in range(n_rep)])
+
+
 def bootstrap_weights(blocks: np.ndarray, n_rep: int, seed: int = 0) -> np.ndarray:
     """(n_rep, n) sample weights of a block bootstrap: each replicate draws the G blocks with
-    replacement; a sample's weight is how often its block was drawn."""
+    replacement; a sample's weight is how often its block was drawn (:func:`bootstrap_counts`)."""
     uniq, inv = np.unique(blocks, return_inverse=True)
-    rng = np.random.default_rng(seed)
-    counts = np.stack([np.bincount(rng.integers(0, uniq.size, uniq.size), minlength=uniq.size) for _ in range(n_rep)])
-    return counts[:, inv].astype(np.float64)
+    return bootstrap_counts(uniq.size, n_rep, seed)[:, inv].astype(np.float64)

@@ -241,6 +241,48 @@ def bootstrap_deltas(lin: dict, blocks: np.ndarray, n_rep: int = 200, seed: int 
     return np.asarray(jax.jit(lambda W: jax.lax.map(refit, W, batch_size=chunk))(W))
 
 
+def bootstrap_deltas_windowed(lin: dict, n_rep: int = 200, seed: int = 0, iterations: int = 3) -> np.ndarray:
+    r""":func:`bootstrap_deltas` of a log linearised window by window (:func:`windowed_linearisation`),
+    in memory independent of the log's length: a replicate reweights the moves, so its weighted
+    normal equations are sums over moves, $A_b = \sum_g c_{bg} J_g^\top J_g$ and
+    $g_b = \sum_g c_{bg} J_g^\top r_g$ ($c_{bg}$ how often replicate b drew move g,
+    :func:`identification.intervals.bootstrap_counts`: the same draws for the same seed).  The first
+    Gauss–Newton step (every replicate at the optimum) is formed from the linearisation's per-move
+    moments; each later one re-evaluates r and J at each replicate's Δu window by window
+    (:class:`identification.moments.WindowPass` about the replicate's parameters: the Dahl force at
+    every branch start from one scan over the branches at its σ, F_C), one replicate at a time,
+    summing $J^\top\mathrm{diag}(c_b)J$ and $J^\top\mathrm{diag}(c_b)r$ window by window.  Equal
+    to :func:`bootstrap_deltas` to rounding (``tests/test_store.py``)."""
+    from .intervals import bootstrap_counts
+    from .moments import WindowPass, block_index
+
+    mom, wp = lin["moments"], lin["pass"]
+    idx, du, p_of = list(lin["idx"]), np.asarray(lin["du"], np.float64), lin["p_of"]
+    k = len(idx)
+    counts = bootstrap_counts(mom.uniq.size, n_rep, seed).astype(np.float64)
+    prep = wp.prep
+    blocks = prep.blocks if prep.blocks is not None else np.zeros(wp.n, np.int64)
+
+    def step(delta, A, g):  # delta − (A + ridge)⁻¹ g, bootstrap_deltas' step (each replicate: A (…, k, k), g (…, k))
+        ridge = 1e-12 * np.trace(A, axis1=-2, axis2=-1)[..., None, None] / k * np.eye(k)
+        return delta - np.linalg.solve(A + ridge, g[..., None])[..., 0]
+
+    delta = np.zeros((n_rep, k))
+    if iterations >= 1:
+        delta = step(delta, np.einsum("bg,gij->bij", counts, mom.Hg), counts @ mom.S)
+    for _ in range(max(iterations - 1, 0)):
+        for i in range(n_rep):
+            # Δu = 0 about the replicate's natural parameters: the Jacobian in the same fit coordinates
+            # (log p: ∂/∂u = p ∂/∂p at p; linear: du), r at the replicate's parameters
+            A, g = np.zeros((k, k)), np.zeros(k)
+            for win in WindowPass(prep, np.asarray(p_of(jnp.asarray(delta[i])), np.float64), du, idx, wp.window):
+                Jc = win.J * counts[i, block_index(blocks, win.a, win.b, mom.uniq)][:, None]
+                A += Jc.T @ win.J
+                g += Jc.T @ win.r
+            delta[i] = step(delta[i], A, g)
+    return delta
+
+
 def interval_u(lin: dict, blocks: np.ndarray, p: np.ndarray, interval: str, *, p_alt: np.ndarray | None = None,
                n_boot: int = 200, seed: int = 0) -> tuple[np.ndarray, np.ndarray, dict]:
     """95 % interval of the fitted coordinates u around the optimum, ``(lo_u, hi_u, diagnostics)``.
@@ -267,7 +309,8 @@ def interval_u(lin: dict, blocks: np.ndarray, p: np.ndarray, interval: str, *, p
         h = Z975 * np.sqrt(np.maximum(np.diag(cov), 0.0))
         lo_u, hi_u = -h, h
     else:
-        reps = bootstrap_deltas(lin, blocks, n_boot, seed)
+        # a log linearised window by window (its J not formed): the replicates from per-move sums
+        reps = bootstrap_deltas(lin, blocks, n_boot, seed) if mom is None else bootstrap_deltas_windowed(lin, n_boot, seed)
         diag["bootstrap_replicates"] = int(reps.shape[0])
         lo_u, hi_u = np.percentile(reps, 2.5, axis=0), np.percentile(reps, 97.5, axis=0)
     if p_alt is not None:
