@@ -148,6 +148,28 @@ def to_params(theta: jax.Array, scale: Scale, fit_mask: jax.Array, fixed: jax.Ar
     return ModelParams(*(p[i] for i in range(5)))
 
 
+@jax.jit
+def _exp(theta: jax.Array) -> jax.Array:
+    return jnp.exp(theta)
+
+
+def natural_params(theta: np.ndarray, scale: Scale, fit_mask: np.ndarray, fixed: np.ndarray) -> np.ndarray:
+    """:func:`to_params` of one θ (5,) on the host, natural (5,), the same bits as its op-by-op JAX
+    evaluation: the exponentials by XLA (NumPy's ``exp`` differs from XLA's in the last bit for about
+    one value in eight; XLA's is the same for a scalar and a vector), in one compiled program stored
+    on disk (:func:`niasa_jax.engine.program_cache.call`), each product and sum rounded as JAX's
+    separate ops round them (one jitted ``to_params`` contracts ``offset + force_scale·θ`` into an FMA,
+    1 ulp off); op by op it was nine small programs to lower and load in every process."""
+    from niasa_jax.engine import program_cache
+
+    th = np.asarray(theta, np.float64)
+    e = np.asarray(program_cache.call(_exp, "fit_exp", None, jax.device_put(th)))
+    sc = Scale(*(np.float64(x) for x in scale))
+    free = np.array([sc.sigma * e[0], sc.f_c * e[1], sc.mass * e[2], sc.viscous_0 + sc.viscous * th[3],
+                     sc.offset + sc.force_scale * th[4]], np.float64)
+    return np.where(np.asarray(fit_mask, bool), free, np.asarray(fixed, np.float64))
+
+
 def physical(p: np.ndarray) -> bool:
     """Whether natural parameters (5,) lie inside the map's range: σ, F_C, m finite and > 0, b and
     the offset finite (:func:`to_params` reaches nothing else; an exponent that under- or
@@ -842,10 +864,10 @@ def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, data_of: Call
     for i in range(L):
         data = data_of(i)
         if i == 0:
-            (init, _, chunk), compile_s = _aot(init, None, chunk, jnp.asarray(theta0[0, 0]), data, stored)
+            (init, _, chunk), compile_s = _aot(init, None, chunk, jax.device_put(np.asarray(theta0[0, 0], np.float64)), data, stored)
         active = [(i, j) for j in range(S)]
         for e in active:
-            states[e] = init(jnp.asarray(theta0[e]), *data)
+            states[e] = init(jax.device_put(np.asarray(theta0[e], np.float64)), *data)
         while active:
             for e in active:  # dispatched without waiting: the next start's chunk queues behind this one
                 states[e] = chunk(states[e], *data)
@@ -1034,8 +1056,7 @@ def _result(st, idx, values, scale, mask, fixed, p0, notes, seconds, compile_sec
     vals = np.where(np.isfinite(values), values, np.inf)
     best = int(np.argmin(vals))
     theta = np.asarray(st.theta[idx + (best,)])
-    sc = Scale(*(jnp.asarray(x) for x in scale))
-    params = np.asarray(jnp.stack(to_params(jnp.asarray(theta), sc, jnp.asarray(mask), jnp.asarray(fixed))))
+    params = natural_params(theta, scale, mask, fixed)
     obj = float(vals[best])
     return FitResult(params=params, theta=theta, scale=scale, objective=obj, mse=obj * float(scale.loss_scale),
                      iterations=int(np.asarray(st.it[idx + (best,)])), gnorm=float(np.asarray(st.gnorm[idx + (best,)])),

@@ -270,18 +270,22 @@ def _play_blocked(x: np.ndarray, h: float) -> np.ndarray:
     """:func:`play_operator` a block of :data:`PLAY_BLOCK` samples at a time, the output carried
     across block edges (the same clips of the same numbers, so the same bits); the last block is
     padded with its last sample (its outputs beyond the log dropped)."""
+    from niasa_jax.engine import program_cache
+
     n, B = x.size, PLAY_BLOCK
     out = store.empty(n)
-    y = jnp.asarray(0.0)  # relative to x[0], as the one scan starts (y_0 = x_0 − x_0)
-    hj = jnp.asarray(h)
+    # the carry and the half-width as float64 device scalars (device_put: no copying or slicing
+    # program of their own; one compiled block program, stored: program_cache.call)
+    y = jax.device_put(np.float64(0.0))  # relative to x[0], as the one scan starts (y_0 = x_0 − x_0)
+    hj = jax.device_put(np.float64(h))
     for a in range(0, n, B):
         seg = x[a:a + B] - x[0]
         m = seg.size
         if m < B:
             seg = np.concatenate([seg, np.full(B - m, seg[-1])])
-        yb = _play_from(y, jax.device_put(seg), hj)
-        y = yb[m - 1]
-        np.add(x[0], np.asarray(yb)[:m], out=out[a:a + m])
+        yb = np.asarray(program_cache.call(_play_from, "play_from", None, y, jax.device_put(seg), hj))
+        y = jax.device_put(yb[m - 1])
+        np.add(x[0], yb[:m], out=out[a:a + m])
         store.release()
     return out
 

@@ -50,6 +50,14 @@ def p_at(delta, p_hat, du, idx: tuple[int, ...]):
 #: samples per window of the checks' linearisation (a log up to this long is linearised whole)
 WINDOW = 65536
 
+def _run(fn, name: str, static, *args):
+    """``fn(*args)`` through its compiled program, lowered through the programs stored on disk
+    (:func:`niasa_jax.engine.program_cache.call`): a process with a filled cache loads the checks'
+    windowed programs instead of tracing and lowering them."""
+    from niasa_jax.engine import program_cache
+
+    return program_cache.call(fn, name, static, *args)
+
 
 @jax.jit
 def _dahl_starts(fric: jax.Array, branch_dx: jax.Array, reset: jax.Array | None = None):
@@ -86,6 +94,12 @@ def _window(delta, p_hat, du, zs, dzs, disp, acc, vel, force, weight, ends, c_av
     return r, J, fr
 
 
+@functools.lru_cache(maxsize=8)
+def _window_program(idx: tuple[int, ...]):
+    """:func:`_window` with the fitted parameters ``idx`` bound (a jitted function of the arrays alone)."""
+    return jax.jit(functools.partial(_window, idx=idx))
+
+
 def branches_used(branch: np.ndarray) -> int:
     """``np.max(branch, initial=0) + 1``, a window at a time (a disk-backed log's pages handed back:
     identification.store)."""
@@ -112,19 +126,22 @@ class WindowPass:
         self.prep, self.window, self.idx = prep, int(window), tuple(idx)
         self.n = int(tr.weight.shape[0])
         used = branches_used(tr.branch)  # the branches samples belong to (the rest is padding)
-        z, dz = _dahl_starts(jnp.asarray(np.asarray(p[:2], np.float64)), jax.device_put(np.asarray(tr.branch_dx)), _reset(tr))
+        # (device_put, not jnp.asarray: no copying program of its own to lower and load in every process)
+        z, dz = _run(_dahl_starts, "moments_dahl_starts", None, jax.device_put(np.asarray(p[:2], np.float64)),
+                     jax.device_put(np.asarray(tr.branch_dx)), _reset(tr))
         # copies of the branches samples belong to (a view would keep the padded device buffers alive)
         self.fb, self.dfb = np.array(np.asarray(z)[:used]), np.array(np.asarray(dz)[:used])
         del z, dz
-        self.args = (jnp.zeros(len(idx)), jnp.asarray(p, jnp.float64), jnp.asarray(du, jnp.float64))
+        self.args = tuple(jax.device_put(x) for x in (np.zeros(len(idx)), np.asarray(p, np.float64), np.asarray(du, np.float64)))
+        self.program = _window_program(self.idx)
 
     def __iter__(self) -> Iterator[Window]:
         tr, n, W = self.prep.traj, self.n, self.window
         for a, h, ic, w, ends in windows(n, W, tr.weight):
             b = min(a + W, n)
             br = tr.branch[h]
-            r, J, fr = _window(*self.args, self.fb[br], self.dfb[br], tr.disp[h], tr.acceleration[ic], tr.velocity[ic],
-                               tr.force[ic], w, ends, tr.smooth_c, self.idx)
+            r, J, fr = _run(self.program, "moments_window", self.idx, *self.args, self.fb[br], self.dfb[br], tr.disp[h],
+                            tr.acceleration[ic], tr.velocity[ic], tr.force[ic], w, ends, tr.smooth_c)
             m = b - a
             yield Window(a, b, np.asarray(r)[:m], np.asarray(J)[:m], np.asarray(fr)[:m])
 
@@ -198,12 +215,13 @@ def windowed_sum_of_squares(prep: Prepared, pv: np.ndarray, window: int = WINDOW
     tr = prep.traj
     n = int(tr.weight.shape[0])
     used = branches_used(tr.branch)
-    z0 = np.array(np.asarray(_starts_only(jnp.asarray(pv[:2], jnp.float64), jax.device_put(np.asarray(tr.branch_dx)), _reset(tr)))[:used])
-    pj = jnp.asarray(pv, jnp.float64)
+    z0 = np.array(np.asarray(_run(_starts_only, "moments_starts_only", None, jax.device_put(np.asarray(pv[:2], np.float64)),
+                                  jax.device_put(np.asarray(tr.branch_dx)), _reset(tr)))[:used])
+    pj = jax.device_put(np.asarray(pv, np.float64))
     total = 0.0
     for a, h, ic, w, ends in windows(n, window, tr.weight):
-        total += float(_window_ss(pj, z0[tr.branch[h]], tr.disp[h], tr.acceleration[ic], tr.velocity[ic], tr.force[ic], w, ends,
-                                  tr.smooth_c))
+        total += float(_run(_window_ss, "moments_window_ss", None, pj, z0[tr.branch[h]], tr.disp[h], tr.acceleration[ic],
+                            tr.velocity[ic], tr.force[ic], w, ends, tr.smooth_c))
     return total
 
 
@@ -226,11 +244,13 @@ def windowed_prediction(prep: Prepared, pv: np.ndarray, window: int = WINDOW) ->
     tr = prep.traj
     n = int(tr.weight.shape[0])
     used = branches_used(tr.branch)
-    z0 = np.array(np.asarray(_starts_only(jnp.asarray(pv[:2], jnp.float64), jax.device_put(np.asarray(tr.branch_dx)), _reset(tr)))[:used])
-    pj = jnp.asarray(pv, jnp.float64)
+    z0 = np.array(np.asarray(_run(_starts_only, "moments_starts_only", None, jax.device_put(np.asarray(pv[:2], np.float64)),
+                                  jax.device_put(np.asarray(tr.branch_dx)), _reset(tr)))[:used])
+    pj = jax.device_put(np.asarray(pv, np.float64))
     pred, fric = store.empty(n), store.empty(n)
     for a, h, ic, w, ends in windows(n, window, tr.weight):
         b = min(a + window, n)
-        pw, fw = _window_prediction(pj, z0[tr.branch[h]], tr.disp[h], tr.acceleration[ic], tr.velocity[ic], ends, tr.smooth_c)
+        pw, fw = _run(_window_prediction, "moments_window_prediction", None, pj, z0[tr.branch[h]], tr.disp[h], tr.acceleration[ic],
+                      tr.velocity[ic], ends, tr.smooth_c)
         pred[a:b], fric[a:b] = np.asarray(pw)[:b - a], np.asarray(fw)[:b - a]
     return pred, fric

@@ -210,3 +210,24 @@ def lower(fn: Callable[..., Any], name: str, static: Any, args: tuple[Any, ...],
 
     run_exported.__name__ = name  # the compilation cache names its entry after the function
     return jax.jit(run_exported).lower(*args)
+
+
+_COMPILED: dict = {}
+
+
+def call(fn: Callable[..., Any], name: str, static: Any, *args: Any) -> Any:
+    """``fn(*args)`` through one compiled program per argument structure (tree, shapes, dtypes, weak
+    types), lowered by :func:`lower` (a stored program when there is one) the first time and kept in
+    the process: for small programs a host loop calls many times (identification's windowed checks,
+    the play operator's blocks), which a process with a filled cache would otherwise trace and lower
+    again.  ``static``: what determines the program besides the sources and the arguments' shapes."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    key = (name, static, tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x))), bool(getattr(x, "weak_type", False)))
+                                     for x in leaves))
+    exe = _COMPILED.get(key)
+    if exe is None:
+        exe = lower(fn, name, static, args).compile()
+        if len(_COMPILED) > 64:
+            _COMPILED.clear()
+        _COMPILED[key] = exe
+    return exe(*args)
