@@ -805,18 +805,29 @@ def windowed_cross(wp, blind: np.ndarray, sigma: float, f_c: float, sigma_column
     """JᵀC (k, columns of :func:`check_columns`) over the log, one window of ``wp``
     (:class:`identification.moments.WindowPass`) at a time, J's ``blind`` columns zero; and
     whether every feature is finite."""
-    prep, fb = wp.prep, wp.fb
-    setup, amax = feature_setup(prep), inertia_scale(prep)
-    JtC = None
-    finite = True
-    sel = _shift_sel(feature_count())
+    acc = CrossSums(wp.prep, wp.fb, sigma, f_c, sigma_column)
     for win in wp:
-        J = np.where(blind[None, :], 0.0, win.J)
-        C = check_columns(prep, win, fb, sigma, f_c, setup, sigma_column, J, amax)
-        finite = finite and bool(np.isfinite(C[:, sel]).all())
+        acc.add(win, np.where(blind[None, :], 0.0, win.J))
+    return acc.JtC, acc.finite
+
+
+class CrossSums:
+    """:func:`windowed_cross`'s sums a window at a time (``add``): a pass that forms the windows
+    anyway (the checks' linearisation, :func:`identification.report.windowed_linearisation`) adds
+    them there instead of a pass of its own.  ``JtC`` None until a window is added."""
+
+    def __init__(self, prep, fb: np.ndarray, sigma: float, f_c: float, sigma_column: int | None):
+        self.prep, self.fb, self.sigma, self.f_c, self.sigma_column = prep, fb, sigma, f_c, sigma_column
+        self.setup, self.amax = feature_setup(prep), inertia_scale(prep)
+        self.sel = _shift_sel(feature_count())
+        self.JtC: np.ndarray | None = None
+        self.finite = True
+
+    def add(self, win, J: np.ndarray) -> None:
+        C = check_columns(self.prep, win, self.fb, self.sigma, self.f_c, self.setup, self.sigma_column, J, self.amax)
+        self.finite = self.finite and bool(np.isfinite(C[:, self.sel]).all())
         part = sum(J[a:a + MATMUL_ROWS].T @ C[a:a + MATMUL_ROWS] for a in range(0, J.shape[0], MATMUL_ROWS))  # one thread per product
-        JtC = part if JtC is None else JtC + part
-    return JtC, finite
+        self.JtC = part if self.JtC is None else self.JtC + part
 
 
 def windowed_tilde(wp, blind: np.ndarray, M: np.ndarray, sigma: float, f_c: float, sigma_column: int | None, uniq: np.ndarray) -> dict:
