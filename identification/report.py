@@ -140,13 +140,16 @@ def _sum_of_squares(pv, traj, residual_fn):
     return jnp.sum(residual_fn(ModelParams(*(pv[i] for i in range(5))), traj) ** 2)
 
 
-def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=residuals, window: int | None = None) -> dict:
+def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=residuals, window: int | None = None,
+              cross: tuple | None = None) -> dict:
     """Residuals r (n,), their Jacobian J (n, k) in the fit coordinates u at ``p``, and the maps
     (``du``: dp/du per parameter; ``ref``: the linear parameters' references; ``r_of_delta``).
 
     A log longer than ``window`` (default :data:`identification.moments.WINDOW`) samples, with the
     default (Dahl) residuals, is linearised window by window (:func:`windowed_linearisation`): J
-    is not formed whole; ``moments`` and ``pass`` stand for it (``J`` None).
+    is not formed whole; ``moments`` and ``pass`` stand for it (``J`` None); with ``cross`` (σ, F_C,
+    σ's column: :func:`identification.structure.windowed_cross`' arguments) the same pass also sums
+    JᵀC (``cross``: a :class:`~identification.structure.CrossSums`, J's columns as formed).
 
     ``traj`` is the host-side trajectory: the compiled passes take it as an argument (copied to the
     device for the call and dropped after it), so no device copy of the log (~7 arrays of n) is
@@ -181,7 +184,7 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
 
     common = {"du": du, "ref": ref, "idx": idx, "r_of_delta": r_of_delta, "p_of": p_of, "traj": traj, "N": N, "w": np.asarray(w)}
     if idx and residual_fn is residuals and traj.weight.shape[0] > window:
-        return common | windowed_linearisation(prep, p, du, idx, window)
+        return common | windowed_linearisation(prep, p, du, idx, window, cross)
     if idx:  # one compiled pass for residuals and Jacobian (eagerly, every scan would compile on its own)
         r, J = _residuals_and_jacobian(jnp.zeros(len(idx)), jnp.asarray(p, jnp.float64), jnp.asarray(du, jnp.float64), traj,
                                        tuple(idx), residual_fn)
@@ -192,13 +195,16 @@ def linearise(prep: Prepared, p: np.ndarray, mask: np.ndarray, residual_fn=resid
     return {"r": r, "J": J} | common
 
 
-def windowed_linearisation(prep: Prepared, p: np.ndarray, du: np.ndarray, idx: list[int], window: int) -> dict:
+def windowed_linearisation(prep: Prepared, p: np.ndarray, du: np.ndarray, idx: list[int], window: int, cross: tuple | None = None) -> dict:
     """:func:`linearise`'s r and, instead of J, its per-move moments (:class:`identification.moments.Moments`)
     and the :class:`~identification.moments.WindowPass` that forms J again window by window (for the
-    structure checks), one window at a time (``J`` is None)."""
+    structure checks), one window at a time (``J`` is None); with ``cross`` also JᵀC in the same
+    pass (:class:`~identification.structure.CrossSums`: one pass over the log's windows fewer)."""
     from .moments import Moments, WindowPass, block_index, runs
+    from .structure import CrossSums
 
     wp = WindowPass(prep, p, du, idx, window)
+    acc = None if cross is None else CrossSums(prep, wp.fb, *cross)
     n, k = wp.n, len(idx)
     blocks = prep.blocks if prep.blocks is not None else np.zeros(n, np.int64)
     uniq = _distinct(blocks)
@@ -213,7 +219,9 @@ def windowed_linearisation(prep: Prepared, p: np.ndarray, du: np.ndarray, idx: l
                 Hg[g] += Jg.T @ Jg
                 S[g] += Jg.T @ win.r[a:b]
             col_sq += np.sum(win.J ** 2, axis=0)
-    return {"r": r, "J": None, "moments": Moments(uniq, Hg, S, col_sq), "pass": wp}
+            if acc is not None:
+                acc.add(win, win.J)
+    return {"r": r, "J": None, "moments": Moments(uniq, Hg, S, col_sq), "pass": wp, "cross": acc}
 
 
 def bootstrap_deltas(lin: dict, blocks: np.ndarray, n_rep: int = 200, seed: int = 0, iterations: int = 3) -> np.ndarray:
@@ -327,7 +335,10 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     p = np.asarray(res.params, np.float64)
     mask = opts.fit_mask()
     fixed_names = {n for n, _ in opts.fixed}
-    lin = lin if lin is not None else linearise(prep, p, mask, residual_fn)
+    fitted = [i for i in range(5) if mask[i]]
+    # a long log's JᵀC for the structure checks, summed in the linearisation's pass (a pass fewer)
+    cross = (float(p[0]), float(p[1]), fitted.index(0)) if model_check and mask[0] and mask[1] and physical(p) else None
+    lin = lin if lin is not None else linearise(prep, p, mask, residual_fn, cross=cross)
     if not np.all(np.isfinite(lin["r"])):  # the LM keeps only finite objectives: this is a caller's fit gone wrong
         raise NiasaError(f"the force model is not finite at the fitted parameters ({', '.join(f'{n} {v:.3g}' for n, v in zip(PARAM_NAMES, p))})")
     # a parameter the fit ran to the edge of floating point (F_C → 1e200 on a log that never slides)
@@ -370,7 +381,12 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
         want_follows = not fcheck["passed"] and physical(p)
         tilde = None
         if (want_structure or want_follows) and physical(p):
-            JtC, finite = windowed_cross(lin["pass"], blind, float(p[0]), float(p[1]), sigma_column)
+            pre = lin.get("cross")
+            if pre is not None and pre.JtC is not None and not blind.any() and (pre.sigma, pre.f_c, pre.sigma_column) == (
+                    float(p[0]), float(p[1]), sigma_column):  # (J's columns as formed: the same sums)
+                JtC, finite = pre.JtC, pre.finite
+            else:
+                JtC, finite = windowed_cross(lin["pass"], blind, float(p[0]), float(p[1]), sigma_column)
             if finite:
                 M = np.linalg.pinv(mom.H, rcond=1e-12, hermitian=True) @ JtC
                 tilde = windowed_tilde(lin["pass"], blind, M, float(p[0]), float(p[1]), sigma_column, mom.uniq)
