@@ -299,8 +299,10 @@ def heldout_misfit(Zt: np.ndarray, r: np.ndarray, blocks: np.ndarray, moments=No
     Ag, cg = moments if moments is not None else _block_moments(Zt, r, blocks)
     A, c = Ag.sum(axis=0), cg.sum(axis=0)
     d = np.empty(Ag.shape[0])
+    # the G pseudo-inverses in one stacked call (the same per-matrix eigh and products: equal bit for bit)
+    Binv = np.linalg.pinv(A[None] - Ag, rcond=1e-10, hermitian=True) if d.size else Ag
     for g in range(d.size):
-        b = np.linalg.pinv(A - Ag[g], rcond=1e-10, hermitian=True) @ (c - cg[g])
+        b = Binv[g] @ (c - cg[g])
         d[g] = 2.0 * float(cg[g] @ b) - float(b @ Ag[g] @ b)
     total = float(d.sum())
     return {"removed_N2": total, "heldout_explained_fraction": total / max(float(r @ r), 1e-300),
