@@ -122,16 +122,18 @@ def _names(fit: Iterable[str] | str) -> tuple[str, ...]:
 
 
 def prepare_log(log: StageLog, *, cutoff_hz: float | None = None, play_counts: float = 1.0, decimate_by: int = 1,
-                drive: str = "smooth", force_timing: str | None = None, drive_cutoff_hz: float | None = None) -> Prepared:
+                drive: str = "smooth", force_timing: str | None = None, drive_cutoff_hz: float | None = None,
+                memo: dict | None = None) -> Prepared:
     """A :class:`StageLog` prepared for the fit: force timing from ``force_timing`` or the log's
     metadata, low-pass at ``cutoff_hz`` [Hz] (default ``DEFAULT_CUTOFF_FRACTION`` × rate) — the
     smooth drive at ``drive_cutoff_hz`` (default the same) —, filtered at the full rate, then
-    decimated by ``decimate_by``."""
+    decimated by ``decimate_by``.  ``memo``: a dict kept across the prepares of this log
+    (:func:`~identification.inverse_dynamics.prepare`: its low-passed position formed once)."""
     q = encoder_quantum(log.position, log.metadata)
     fc = cutoff_hz if cutoff_hz else DEFAULT_CUTOFF_FRACTION * log.sample_rate_hz
     prep = prepare(log.t, log.position, log.force, segments=log.segments, sample_rate_hz=log.sample_rate_hz, cutoff_hz=fc,
                    quantum_m=q, play_counts=play_counts, drive=drive, force_timing=force_timing_of(log.metadata, force_timing),
-                   command=log.command, drive_cutoff_hz=drive_cutoff_hz)
+                   command=log.command, drive_cutoff_hz=drive_cutoff_hz, memo=memo)
     return decimate(prep, int(decimate_by))
 
 
@@ -204,10 +206,13 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
     """
     from .fit import fit_logs
 
-    kw = dict(play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
+    kw: dict[str, Any] = dict(play_counts=play_counts, decimate_by=decimate_by, drive=drive, force_timing=force_timing)
     fcs = [cutoff_hz if cutoff_hz else DEFAULT_CUTOFF_FRACTION * lg.sample_rate_hz for lg in logs]
     cuts = [drive_cutoffs(fc, lg.sample_rate_hz, drive, drive_cutoff_hz) for fc, lg in zip(fcs, logs)]
-    preps = [prepare_log(lg, cutoff_hz=fc, drive_cutoff_hz=c[0], **kw) for lg, fc, c in zip(logs, fcs, cuts)]
+    # each log's low-passed position at its derivative cutoff formed once for its prepares there (the
+    # first drive, the wider ones, the kept one again: prepare's memo); one log at a time holds it
+    memos: list[dict | None] = [{} for _ in logs] if len(logs) == 1 else [None] * len(logs)
+    preps = [prepare_log(lg, cutoff_hz=fc, drive_cutoff_hz=c[0], memo=memos[i], **kw) for i, (lg, fc, c) in enumerate(zip(logs, fcs, cuts))]
     results = fit_logs(preps, opts)
     compile_s = results[0].compile_seconds  # the first batch compiles (or loads) the fit program; the later ones reuse it
     n = len(logs)
@@ -224,7 +229,7 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
             break
         for i in go:  # only its fit is needed to compare: prepared again below if it stays the best (memory)
             held[i] = None
-        cand = [prepare_log(logs[i], cutoff_hz=fcs[i], drive_cutoff_hz=cuts[i][step], **kw) for i in go]
+        cand = [prepare_log(logs[i], cutoff_hz=fcs[i], drive_cutoff_hz=cuts[i][step], memo=memos[i], **kw) for i in go]
         wider = fit_logs(cand, opts, start_from=[tried[i][best[i]][1].params for i in go])
         compile_s += wider[0].compile_seconds
         for i, p, r in zip(go, cand, wider):
@@ -254,9 +259,9 @@ def fit_with_drive(logs: list[StageLog], opts, *, cutoff_hz: float | None = None
         compile_s += c_s
         alt_r, low_r, how = fitted[:1], fitted[1:], [how]
     # a candidate dropped while a wider one or the probes were fitted is prepared again (the same arrays)
-    preps = [p if p is not None else prepare_log(logs[i], cutoff_hz=fcs[i], drive_cutoff_hz=cuts[i][best[i]], **kw)
+    preps = [p if p is not None else prepare_log(logs[i], cutoff_hz=fcs[i], drive_cutoff_hz=cuts[i][best[i]], memo=memos[i], **kw)
              for i, p in enumerate(held)]
-    del held
+    del held, memos
     if approximation and not lazy:
         pr = [probe_preps(lg, p, **kw) for lg, p in zip(logs, preps)]
         alts, lows = [a for a, _ in pr], [b for _, b in pr]

@@ -414,7 +414,7 @@ def lowpass_blocks(x: np.ndarray, fs: float, cutoff_hz: float, *, offset: float 
 def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=None, sample_rate_hz: float | None = None,
             cutoff_hz: float | None = None, quantum_m: float | None = None, play_counts: float = 1.0,
             edge: int | None = None, drive: str = "smooth", force_timing: str = "zoh",
-            command: np.ndarray | None = None, drive_cutoff_hz: float | None = None) -> Prepared:
+            command: np.ndarray | None = None, drive_cutoff_hz: float | None = None, memo: dict | None = None) -> Prepared:
     """Turn a log's arrays into a :class:`Trajectory` (host side, NumPy/SciPy).
 
     Args:
@@ -434,6 +434,10 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
             (:func:`identification.intervals.move_blocks`); without it, from the velocity.
         drive_cutoff_hz: low-pass cutoff of the ``"smooth"``/``"smooth_play"`` drive [Hz];
             default ``cutoff_hz`` (module docstring: the drive bandwidth).
+        memo: a dict the caller keeps across the prepares of one log (the same ``t``, ``position``
+            and rate) at several cutoffs: the low-passed position at the first derivative cutoff it
+            sees is kept there and read again by a later prepare at that cutoff (the same array: the
+            same bits); a log held on disk (identification.store) keeps nothing (memory).
     """
     if force_timing not in FORCE_TIMINGS:
         raise NiasaError(f"force timing must be one of {', '.join(FORCE_TIMINGS)}, got {force_timing!r}")
@@ -464,7 +468,12 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     dt = 1.0 / fs
     for s0, s1 in segments:
         seg = x[s0:s1]
-        xf = lowpass(seg, fs, fc, offset=seg[0])
+        key = (s0, s1, fs, fc)
+        xf = memo.get(key) if memo is not None else None
+        if xf is None:
+            xf = lowpass(seg, fs, fc, offset=seg[0])  # (read below, never written: a memo may hold it)
+            if memo is not None and not store.on_disk(n) and all(k[2:] == (fs, fc) for k in memo):
+                memo[key] = xf  # the first derivative cutoff only (the log's own; the probes' are prepared once)
         m = s1 - s0
         fseg = f[s0:s1]
         # a window at a time, in place (no log-length temporaries): the same operations per sample in
