@@ -153,3 +153,40 @@ def test_equal_length_logs_and_warm_starts_compile_once():
         assert r2.compile_seconds == both[0].compile_seconds == again[0].compile_seconds == 0.0
         for a, b in zip((r1, r2), both):
             assert np.array_equal(a.params, b.params) and a.objective == b.objective
+
+
+def test_natural_params_equal_the_op_by_op_parameter_map_bit_for_bit():
+    """fit.natural_params (the host map with XLA's exp in one program) against to_params evaluated op
+    by op in JAX, as the fit's result was formed: equal bit for bit, fixed entries included."""
+    from identification.fit import Scale, natural_params, to_params
+
+    rng = np.random.default_rng(4)
+    for trial in range(40):
+        theta = rng.normal(0.0, 3.0, 5) * (10.0 ** rng.integers(-3, 2))
+        scale = Scale(*(np.float64(v) for v in rng.uniform(1e-3, 1e7, 8)))
+        mask = rng.uniform(size=5) < 0.8
+        fixed = rng.normal(size=5)
+        ref = np.asarray(jnp.stack(to_params(jnp.asarray(theta), Scale(*(jnp.asarray(x) for x in scale)), jnp.asarray(mask),
+                                             jnp.asarray(fixed))))
+        np.testing.assert_array_equal(natural_params(theta, scale, mask, fixed), ref, err_msg=str(trial))
+
+
+def test_prepare_with_a_memo_equals_prepare_without_it_bit_for_bit():
+    """prepare's memo (the low-passed position at the derivative cutoff kept across one log's
+    prepares): the first drive, a wider drive and the first again, and a probe's other cutoff, each
+    equal to a prepare without the memo in every array."""
+    import os
+
+    from identification.api import prepare_log
+    from identification.mcap.read import load_log
+
+    log = load_log(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "data", "example.mcap"))
+    fc = 0.15 * log.sample_rate_hz
+    memo: dict = {}
+    for c, d in ((fc, fc), (fc, 1.5 * fc), (fc * 4 / 3, fc * 2), (fc, fc)):
+        got, ref = prepare_log(log, cutoff_hz=c, drive_cutoff_hz=d, memo=memo), prepare_log(log, cutoff_hz=c, drive_cutoff_hz=d)
+        for name in got.traj._fields:
+            a, b = getattr(got.traj, name), getattr(ref.traj, name)
+            assert (a is None and b is None) or np.array_equal(np.asarray(a), np.asarray(b)), (c, d, name)
+        assert np.array_equal(got.drive, ref.drive) and np.array_equal(got.blocks, ref.blocks)
+    assert len(memo) == 1  # the first derivative cutoff's only

@@ -164,3 +164,58 @@ def test_the_command_process_exits_with_the_commands_status_and_its_message(tmp_
                        env=env, capture_output=True, text=True)
     assert p.returncode == 2, (p.returncode, p.stderr)
     assert p.stderr.strip() == f"niasa: error: {missing}: no such file", p.stderr
+
+
+def test_stored_windowed_check_programs_give_the_traced_bits(tmp_path, monkeypatch):
+    """The checks' windowed programs (identification.moments) and the play operator's block program
+    through program_cache.call: exported and stored, then loaded from the files, each equal to a fresh
+    trace (nothing stored) bit for bit; and JᵀC summed in the linearisation's pass (CrossSums) equals
+    the pass of its own (windowed_cross) bit for bit."""
+    from identification import inverse_dynamics
+    from identification.api import prepare_log
+    from identification.fit import initial_guess
+    from identification.mcap.read import load_log
+    from identification.moments import windowed_sum_of_squares
+    from identification.report import linearise
+    from identification.structure import windowed_cross
+    from niasa_jax.engine import program_cache
+
+    prep = prepare_log(load_log(EXAMPLE))
+    opts = FitOptions()
+    p = np.asarray(initial_guess(prep, opts)[0], np.float64)  # a physical point (no fit needed: the same bits either way)
+    mask = opts.fit_mask()
+    rng = np.random.default_rng(3)
+    x = 0.1 + np.cumsum(rng.normal(size=9000)) * 1e-9
+    monkeypatch.setattr(inverse_dynamics, "PLAY_BLOCK", 4096)  # 3 blocks, the last one padded
+    folder = tmp_path / "programs"
+
+    def run(where):
+        monkeypatch.setattr(program_cache, "directory", lambda: where)
+        program_cache._COMPILED.clear()  # every program lowered (traced or loaded) and compiled again
+        lin = linearise(prep, p, mask, window=4096, cross=(float(p[0]), float(p[1]), 0))  # 10 windows, the last partial
+        return lin, windowed_sum_of_squares(prep, p, 4096), inverse_dynamics.play_operator(x, 3e-9)
+
+    traced = run(None)
+    stored = run(folder)
+    files = sorted(folder.glob("*.exported"))
+    assert len(files) == 5  # the branch starts and their derivative, the window, the start forces, Σ r² of a window, the play block
+    stamps = [f.stat().st_mtime_ns for f in files]
+    loaded = run(folder)
+    assert [f.stat().st_mtime_ns for f in files] == stamps  # read, not written again
+    for lin, ss, play in (stored, loaded):
+        np.testing.assert_array_equal(lin["r"][:], traced[0]["r"][:])
+        for field in ("Hg", "S", "col_sq"):
+            np.testing.assert_array_equal(getattr(lin["moments"], field), getattr(traced[0]["moments"], field), err_msg=field)
+        np.testing.assert_array_equal(lin["cross"].JtC, traced[0]["cross"].JtC)
+        assert ss == traced[1]
+        np.testing.assert_array_equal(play, traced[2])
+    lin = traced[0]
+    JtC, finite = windowed_cross(lin["pass"], np.zeros(len(lin["idx"]), bool), float(p[0]), float(p[1]), 0)
+    np.testing.assert_array_equal(lin["cross"].JtC, JtC)
+    assert finite == lin["cross"].finite and np.all(np.isfinite(JtC)) and np.any(JtC != 0)
+    # the play operator against the recursion itself, y_k = clip(y_{k-1}, x_k − h, x_k + h)
+    y, ref = x[0], np.empty_like(x)
+    for k, xk in enumerate(x):
+        y = min(max(y, xk - 3e-9), xk + 3e-9)
+        ref[k] = y
+    np.testing.assert_allclose(traced[2], ref, rtol=0, atol=1e-15)
