@@ -1,7 +1,7 @@
 """Identification speed: a 1,000,000-sample log through ``identification.identify``, against scipy, stage by stage.
 
     nice -n 10 .venv/bin/python benchmarks/identify_speed.py [--samples 1000000] [--adam] [--no-cli]
-        [--ref /path/to/main/checkout] [--out benchmarks/results/identify_speed.json]
+        [--ref /path/to/main/checkout] [--repeat 3] [--out benchmarks/results/identify_speed.json]
 
 simulates two logs of equal length (``simulate_log``, 8 kHz, 61 pm encoder, 0.01 N force noise,
 F_C = 0.62 N, m = 1.8 kg; σ = 8 N/µm, and σ = 6 N/µm for the second: another machine of a fleet),
@@ -22,6 +22,10 @@ writes them as MCAP, then times in one process
   whether the warm process writes the cold one's JSON bit for bit (and the in-process identify's);
   with ``--ref CHECKOUT`` the same two runs of another checkout (e.g. the main branch), each run
   alternated with this checkout's, on the same log;
+* with ``--repeat N`` the warm processes N times each (alternated with the reference's) and
+  scipy's finite-difference fit N times, each row the median by CPU seconds (every run in the JSON);
+* one warm ``niasa identify --starts 1`` (not the default: what the default's two more starts of
+  the log's first fit cost) and where its JSON differs from the default's;
 * one more warm ``niasa identify`` process with ``jax.monitoring`` listeners: where its seconds
   go — start and imports, JAX tracing, lowering, compiling or loading from the cache, the rest of
   the identify, the output —,
@@ -246,6 +250,16 @@ def _stripped(doc):
     return doc
 
 
+def _differences(a, b, path: str = "") -> list[str]:
+    """The JSON paths where two documents differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [x for k in sorted(set(a) | set(b)) for x in
+                ([f"{path}/{k}"] if k not in a or k not in b else _differences(a[k], b[k], f"{path}/{k}"))]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [x for i, (u, v) in enumerate(zip(a, b)) for x in _differences(u, v, f"{path}[{i}]")]
+    return [] if a == b else [path]
+
+
 def speed(args) -> dict:
     load_start = list(os.getloadavg())
     tmp = tempfile.mkdtemp()
@@ -305,13 +319,17 @@ def speed(args) -> dict:
     th0 = start_points(1, opts.fit_mask())[0]
     for text, key, jac in (("scipy least_squares TRF, JAX jacfwd Jacobian", "scipy_jacfwd", lambda th: np.asarray(jac_j(jnp.asarray(th)))),
                            ("scipy least_squares TRF, 2-point finite differences", "scipy_fd", "2-point")):
-        t0, c0 = time.perf_counter(), time.process_time()
-        sol = least_squares(lambda th: np.asarray(r_j(jnp.asarray(th))), th0, jac=jac, method="trf", x_scale=1.0,
-                            ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=200)
-        sec, cpu = time.perf_counter() - t0, time.process_time() - c0
+        times = []
+        for _ in range(args.repeat if key == "scipy_fd" else 1):  # the reference fit --repeat times (the median by CPU seconds)
+            t0, c0 = time.perf_counter(), time.process_time()
+            sol = least_squares(lambda th: np.asarray(r_j(jnp.asarray(th))), th0, jac=jac, method="trf", x_scale=1.0,
+                                ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=200)
+            times.append((time.process_time() - c0, time.perf_counter() - t0))
+        cpu, sec = sorted(times)[len(times) // 2]
         p = np.asarray(jnp.stack(to_params(jnp.asarray(sol.x), sc, mask, fixed)))
         rows.append({"method": text, "run": key, "seconds": sec, "cpu_seconds": cpu, "params": p.tolist(), "relative_error": math.sqrt(2 * sol.cost),
-                     "iterations": None, "evaluations": int(sol.nfev), "converged": bool(sol.success), "status": sol.message})
+                     "iterations": None, "evaluations": int(sol.nfev), "converged": bool(sol.success), "status": sol.message,
+                     "repeats": [{"seconds": w, "cpu_seconds": c} for c, w in times]})
 
     breakdown, cli_equal = None, {}
     if not args.no_cli:  # whole processes: the persistent compilation cache empty, then filled
@@ -319,12 +337,20 @@ def speed(args) -> dict:
         docs = {}
         for key, text in (("cold", "niasa identify, whole process, empty persistent compilation cache"),
                           ("warm", "niasa identify, whole process, persistent compilation cache filled by the run above")):
-            for tag, root in checkouts:  # this checkout and the reference alternated, each with a cache of its own
-                env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""),
-                           NIASA_COMPILE_CACHE=os.path.join(tmp, f"jax-cache-{tag or 'this'}"))
+            runs_of: dict[str, list[dict]] = {}
+            for _ in range(1 if key == "cold" else args.repeat):  # the warm processes --repeat times, alternated
+                for tag, root in checkouts:  # this checkout and the reference alternated, each with a cache of its own
+                    env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                               NIASA_COMPILE_CACHE=os.path.join(tmp, f"jax-cache-{tag or 'this'}"))
+                    out_json = os.path.join(tmp, f"nominal-{tag or 'this'}-{key}.json")
+                    cmd = [sys.executable, "-m", "niasa_jax.cli", "identify", path, "--out", out_json, "--no-plot", "--quiet"]
+                    runs_of.setdefault(tag, []).append(timed(cmd, env, cwd=root))
+            for tag, root in checkouts:
+                ms = runs_of[tag]
+                # the median process by CPU seconds (its wall seconds with it); every one in the row
+                m = dict(sorted(ms, key=lambda x: x["cpu_seconds"])[len(ms) // 2])
+                m["repeats"] = [{"seconds": x["seconds"], "cpu_seconds": x["cpu_seconds"]} for x in ms]
                 out_json = os.path.join(tmp, f"nominal-{tag or 'this'}-{key}.json")
-                cmd = [sys.executable, "-m", "niasa_jax.cli", "identify", path, "--out", out_json, "--no-plot", "--quiet"]
-                m = timed(cmd, env, cwd=root)
                 out = json.load(open(out_json))
                 docs[tag + key] = _stripped(out)
                 prm = out["parameters"]
@@ -334,8 +360,9 @@ def speed(args) -> dict:
                 rows.append({"method": label, "run": f"cli_{tag}{key}", "seconds": m["seconds"], "cpu_seconds": m["cpu_seconds"],
                              "params": [prm[k]["value"] for k in ("sigma", "f_c", "mass", "viscous", "force_offset")],
                              "relative_error": out["fit"]["relative_error"], "iterations": out["fit"]["iterations"], "evaluations": None,
-                             "converged": out["fit"]["converged"], "identify_seconds": out["options"]["total_seconds"]})
-                print(f"  {label}: {m['seconds']:.1f} s ({m['cpu_seconds']:.1f} CPU-s)")
+                             "converged": out["fit"]["converged"], "identify_seconds": out["options"]["total_seconds"],
+                             "repeats": m["repeats"]})
+                print(f"  {label}: {m['seconds']:.1f} s ({m['cpu_seconds']:.1f} CPU-s; median of {len(m['repeats'])})")
         # what the command's fixed mmap threshold (fleet runs, large logs) would cost this log: glibc reads it from the environment
         env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
                    NIASA_COMPILE_CACHE=os.path.join(tmp, "jax-cache-this"), MALLOC_MMAP_THRESHOLD_=str(4 << 20))
@@ -348,6 +375,20 @@ def speed(args) -> dict:
                      "params": [out["parameters"][k]["value"] for k in ("sigma", "f_c", "mass", "viscous", "force_offset")],
                      "relative_error": out["fit"]["relative_error"], "iterations": out["fit"]["iterations"], "evaluations": None,
                      "converged": out["fit"]["converged"], "identify_seconds": out["options"]["total_seconds"]})
+        print(f"  {text}: {m['seconds']:.1f} s ({m['cpu_seconds']:.1f} CPU-s)")
+        # what the two extra starts of the default cost: one start (--starts 1), the same warm cache
+        out_json = os.path.join(tmp, "nominal-starts1.json")
+        env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                   NIASA_COMPILE_CACHE=os.path.join(tmp, "jax-cache-this"))
+        m = timed([sys.executable, "-m", "niasa_jax.cli", "identify", path, "--out", out_json, "--no-plot", "--quiet", "--starts", "1"],
+                  env, cwd=ROOT)
+        out = json.load(open(out_json))
+        text = "niasa identify --starts 1, whole process, cache filled (one start where the default runs three; not the default)"
+        rows.append({"method": text, "run": "cli_warm_starts1", "seconds": m["seconds"], "cpu_seconds": m["cpu_seconds"],
+                     "params": [out["parameters"][k]["value"] for k in ("sigma", "f_c", "mass", "viscous", "force_offset")],
+                     "relative_error": out["fit"]["relative_error"], "iterations": out["fit"]["iterations"], "evaluations": None,
+                     "converged": out["fit"]["converged"], "identify_seconds": out["options"]["total_seconds"],
+                     "differs_from_default_in": _differences(_stripped(out), docs["warm"])})
         print(f"  {text}: {m['seconds']:.1f} s ({m['cpu_seconds']:.1f} CPU-s)")
         cli_equal = {"warm_equals_cold": docs["warm"] == docs["cold"] == docs["mapped"],
                      "equals_in_process": docs["warm"] == _stripped(json.loads(json.dumps(results["cold"].to_json())))}
@@ -362,7 +403,8 @@ def speed(args) -> dict:
 
     by = {r["run"]: r for r in rows}
     ref = by["scipy_fd"]["seconds"]
-    ratios = {k: by[k]["seconds"] / ref for k in ("cold", "second_log", "warm", "cli_cold", "cli_warm", "cli_warm_mapped", "cli_ref_cold", "cli_ref_warm")
+    ratios = {k: by[k]["seconds"] / ref for k in ("cold", "second_log", "warm", "cli_cold", "cli_warm", "cli_warm_mapped", "cli_ref_cold", "cli_ref_warm",
+                                                   "cli_warm_starts1")
               if k in by}
     # CPU seconds (all threads of the process; for the whole processes, the child's): on a host shared with
     # other work the wall ratio moves with the load, the CPU ratio much less
@@ -398,6 +440,7 @@ def main(argv=None) -> int:
     ap.add_argument("--adam", action="store_true", help="also time fit_logs with optax Adam + L-BFGS")
     ap.add_argument("--no-cli", action="store_true", help="skip the whole-process niasa identify runs")
     ap.add_argument("--ref", default=None, metavar="CHECKOUT", help="also time this other checkout's niasa identify (alternated with ours)")
+    ap.add_argument("--repeat", type=int, default=1, help="warm whole processes per checkout, alternated (the median is reported)")
     ap.add_argument("--ref-name", default=None, help="what to call --ref in the table (default: its git commit)")
     ap.add_argument("--out", default=None, help="JSON (default benchmarks/results/identify_speed.json)")
     args = ap.parse_args(argv)

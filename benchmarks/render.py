@@ -261,7 +261,8 @@ def _identify_speed(d):
     names = {"cold": "first in the process", "second_log": "second log of equal length", "warm": "again in the process",
              "cli_cold": "`niasa identify`, empty cache", "cli_warm": "`niasa identify`, cache filled",
              "cli_warm_mapped": "`niasa identify`, cache filled, large blocks mapped",
-             "cli_ref_cold": f"{ref}'s `niasa identify`, empty cache", "cli_ref_warm": f"{ref}'s `niasa identify`, cache filled"}
+             "cli_ref_cold": f"{ref}'s `niasa identify`, empty cache", "cli_ref_warm": f"{ref}'s `niasa identify`, cache filled",
+             "cli_warm_starts1": "`niasa identify --starts 1` (not the default), cache filled"}
     eq = d.get("cli_equal") or {}
     same = {"warm_equals_cold": "the cold process's", "equals_in_process": "the in-process identify's",
             "equals_reference": f"{ref}'s", "breakdown_run_equals_cold": None}
@@ -275,7 +276,26 @@ def _identify_speed(d):
             + (("in CPU seconds (all threads; a host shared with other work moves the wall ratio more): "
                 + ", ".join(f"{names.get(k, k)} **{v:.1f}×**" for k, v in d["ratio_to_scipy_fd_cpu"].items()) + "; ")
                if d.get("ratio_to_scipy_fd_cpu") else "")
-            + f"the warm result equals the first bit for bit: {'yes' if d['warm_equals_cold'] else 'NO'}." + cli_same)
+            + f"the warm result equals the first bit for bit: {'yes' if d['warm_equals_cold'] else 'NO'}." + cli_same
+            + _starts1_note(d) + _repeat_note(d))
+
+
+def _starts1_note(d) -> str:
+    r = next((x for x in d["rows"] if x["run"] == "cli_warm_starts1"), None)
+    if r is None:
+        return ""
+    diff = r.get("differs_from_default_in", [])
+    return (" `--starts 1`'s JSON differs from the default's only in " + ", ".join(f"`{p}`" for p in diff) + "." if diff and len(diff) <= 6
+            else f" `--starts 1`'s JSON differs from the default's in {len(diff)} fields.")
+
+
+def _repeat_note(d) -> str:
+    reps = [r for r in d["rows"] if len(r.get("repeats", [])) > 1]
+    if not reps:
+        return ""
+    return (f" The warm processes ran {len(reps[0]['repeats'])} times each, alternated, and scipy's finite-difference fit as often: "
+            "each row is the median by CPU seconds (CPU seconds of every run: "
+            + "; ".join(f"{r['method'].split(',')[0]} " + ", ".join(f"{x['cpu_seconds']:.2f}" for x in r["repeats"]) for r in reps) + ").")
 
 
 @block("identify_speed_process", "identify_speed.json", command="python benchmarks/identify_speed.py")
@@ -310,6 +330,19 @@ def _identify_speed_stages(d):
                            for k in runs]
     return (f"Stages of `identification.identify` on the {d['samples']:,}-sample log, seconds (of them compiling: XLA "
             "lowering and compilation), one process:\n\n" + table(["stage"] + [head[k] for k in runs], rows + [tot]))
+
+
+@block("identify_profile", "identify_profile.json", command="python benchmarks/identify_profile.py")
+def _identify_profile(d):
+    cats = d["categories"]
+    rows = [[r["stage"], f"{r['seconds']:.2f}", f"{r['cpu_seconds']:.2f}"] + [f"{r['shares'].get(c, 0.0):.0%}" for c in cats]
+            for r in d["stages"]]
+    rows.append(["**total**", f"**{d['seconds']:.2f}**", f"**{d['cpu_seconds']:.2f}**"] + [""] * len(cats))
+    return (f"A warm `identification.identify` of the {d['samples']:,}-sample log (the third in its process), stage by stage: "
+            "seconds and CPU seconds, and of each stage's profiled own time (`cProfile`, one more identify) the share in "
+            "Python (this package's code and the standard library; cProfile's overhead lands here), NumPy, JAX/XLA "
+            "(dispatch, transfers and waiting for an XLA program) and decompression (zstd, CRC):\n\n"
+            + table(["stage", "seconds", "CPU seconds"] + cats, rows))
 
 
 @block("identify_memory", "identify_memory.json", command="python benchmarks/identify_memory.py --ref <main checkout>")
