@@ -721,9 +721,18 @@ def device_padded(tr: Trajectory, lengths: tuple[int | None, ...]) -> Trajectory
     """:func:`pad_one` on the device, a field at a time, none copied on the host where it already has
     its length.  ``jax.device_put``, not ``jnp.asarray``: on the CPU the latter held a second,
     staging copy of a 381 MB array until a later computation (764 MB resident, ``device_put`` 381 MB;
-    on 32 MB arrays the two measured alike)."""
-    return Trajectory(*(jax.device_put(a) if (a := _pad_field(tr, f, n, copy=False)) is not None else None
-                        for f, n in zip(Trajectory._fields, lengths)))
+    on 32 MB arrays the two measured alike).  A field padded here is a fresh host array that nothing
+    else holds or writes: the device array takes its memory (``may_alias``: no second copy); one
+    already of its length (the log's own array) is copied."""
+    def put(tr_field: str, n: int | None):
+        a = _pad_field(tr, tr_field, n, copy=False)
+        if a is None:
+            return None
+        own = getattr(tr, tr_field)
+        fresh = own is None or not np.may_share_memory(a, np.asarray(own))
+        return jax.device_put(a, may_alias=True) if fresh else jax.device_put(a)
+
+    return Trajectory(*(put(f, n) for f, n in zip(Trajectory._fields, lengths)))
 
 
 def _pad_field(tr: Trajectory, field: str, n: int | None, copy: bool = True) -> np.ndarray | None:
