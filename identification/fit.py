@@ -677,6 +677,16 @@ def _make_lm(jac: Callable, opts: FitOptions, normal: Callable | None = None):
     return init, lm_chunk
 
 
+def lm_state0(theta: np.ndarray) -> LMState:
+    """The state ``init`` of :func:`_make_lm` forms, made on the host and put on the device (the same
+    values, dtypes and weak types: no program of its own to lower and load in every process)."""
+    f = np.float64
+    th = np.asarray(theta, f)
+    P = th.shape[-1]
+    return LMState(*(jax.device_put(x) for x in (th, f(np.inf), np.zeros(P, f), np.zeros((P, P), f), f(1e-3), f(2.0), f(np.inf),
+                                                  np.int32(-1), np.bool_(False))))
+
+
 def lm_propose(s: LMState) -> jax.Array:
     """The step a Levenberg–Marquardt iteration tries from ``s`` (none on the first pass, it = -1)."""
     fresh = s.it < 0  # the first pass: residuals and Jacobian at θ itself, no step
@@ -736,12 +746,11 @@ def _aot(init, adam_chunk, lbfgs_chunk, theta0, data, stored: tuple | None = Non
         return _EXECUTABLES[key], 0.0
     t0 = time.perf_counter()
     st = jax.eval_shape(init, theta0, *data)
-    if stored is not None and adam_chunk is None:
+    if stored is not None and adam_chunk is None:  # Levenberg–Marquardt: its first state is made on the host (lm_state0)
         from niasa_jax.engine import program_cache
 
         program_cache.register(Trajectory, Scale, LMState)
-        fns = (program_cache.lower(init, "lm_init", stored, (theta0, *data)).compile(), None,
-               program_cache.lower(lbfgs_chunk, "lm_chunk", stored, (st, *data)).compile())
+        fns = (None, None, program_cache.lower(lbfgs_chunk, "lm_chunk", stored, (st, *data)).compile())
     else:
         fns = (init.lower(theta0, *data).compile(), adam_chunk.lower(st, *data).compile() if adam_chunk is not None else None,
                lbfgs_chunk.lower(st, *data).compile())
@@ -864,10 +873,10 @@ def run_lm(problem: Problem, opts: FitOptions, theta0: np.ndarray, data_of: Call
     for i in range(L):
         data = data_of(i)
         if i == 0:
-            (init, _, chunk), compile_s = _aot(init, None, chunk, jax.device_put(np.asarray(theta0[0, 0], np.float64)), data, stored)
+            (_, _, chunk), compile_s = _aot(init, None, chunk, jax.device_put(np.asarray(theta0[0, 0], np.float64)), data, stored)
         active = [(i, j) for j in range(S)]
         for e in active:
-            states[e] = init(jax.device_put(np.asarray(theta0[e], np.float64)), *data)
+            states[e] = lm_state0(theta0[e])
         while active:
             for e in active:  # dispatched without waiting: the next start's chunk queues behind this one
                 states[e] = chunk(states[e], *data)

@@ -25,9 +25,11 @@ TIMINGS = ("seconds", "compile_seconds", "run_seconds", "total_seconds")
 def _fresh_fit(prep):
     """fit_logs with every in-process program cache emptied: it lowers (traces or loads) and compiles again."""
     from identification import fit
+    from niasa_jax.engine import program_cache
 
     fit._EXECUTABLES.clear()
     fit._compiled_lm.cache_clear()
+    program_cache._COMPILED.clear()  # (the result's parameter map, fit.natural_params)
     return fit_logs([prep], FitOptions(starts=2))[0]
 
 
@@ -81,7 +83,7 @@ def test_stored_lm_programs_give_the_traced_bits_and_survive_corruption(tmp_path
     monkeypatch.setattr(program_cache, "directory", lambda: folder)
     stored = _fresh_fit(prep)  # exported, stored, run from what was stored
     files = sorted(folder.glob("*.exported"))
-    assert len(files) == 2  # the start pass and the chunk
+    assert len(files) == 2  # the chunk and the result's parameter map (fit.natural_params); the first state is made on the host
     stamps = [p.stat().st_mtime_ns for p in files]
     loaded = _fresh_fit(prep)  # loaded from the files
     assert [p.stat().st_mtime_ns for p in files] == stamps  # read, not written again
