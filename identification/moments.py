@@ -209,11 +209,34 @@ def _window_ss(pv, zs, disp, acc, vel, force, weight, ends, c_avg):
     return jnp.sum(r * r)
 
 
-def windowed_sum_of_squares(prep: Prepared, pv: np.ndarray, window: int = WINDOW) -> float:
+@jax.jit
+def _window_friction(pv, zs, disp, ends, c_avg):
+    """One window's triangle-averaged Dahl force N[F_r] (W,) at the natural parameters ``pv`` (5,): the
+    friction part of :func:`_window_ss`."""
+    fp = Dahl.params(pv[0], pv[1])
+    fh = Dahl().update(fp, DahlState(force=zs), disp, 1.0).force
+    return jnp.where(ends, fh[1:-1], smooth_average(fh, c_avg)[1:-1])
+
+
+@jax.jit
+def _window_ss_given(pv, fr, acc, vel, force, weight):
+    """:func:`_window_ss` from the window's N[F_r] (:func:`_window_friction`): the same operations on
+    the same numbers (equal bit for bit, tests/test_identify_cache.py)."""
+    r = weight * (force - (pv[2] * acc + pv[3] * vel + fr + pv[4]))
+    return jnp.sum(r * r)
+
+
+def windowed_sum_of_squares(prep: Prepared, pv: np.ndarray, window: int = WINDOW, friction: dict | None = None) -> float:
     """Σ r² of :func:`identification.inverse_dynamics.residuals` at the natural parameters ``pv`` (5,),
-    one window at a time (the friction state at each branch start from one scan over the branches)."""
+    one window at a time (the friction state at each branch start from one scan over the branches).
+
+    ``friction``: a dict a caller keeps across calls on one log whose σ and F_C repeat (the loss
+    rises of m, b and the offset at the fitted σ, F_C): the windows' friction force at those (σ, F_C)
+    is formed once and kept there (on the device, 8 B/sample; a log held on disk keeps none)."""
     tr = prep.traj
     n = int(tr.weight.shape[0])
+    if friction is not None and not store.on_disk(n):
+        return _sum_of_squares_given_friction(prep, np.asarray(pv, np.float64), window, friction)
     used = branches_used(tr.branch)
     z0 = np.array(np.asarray(_run(_starts_only, "moments_starts_only", None, jax.device_put(np.asarray(pv[:2], np.float64)),
                                   jax.device_put(np.asarray(tr.branch_dx)), _reset(tr)))[:used])
@@ -222,6 +245,27 @@ def windowed_sum_of_squares(prep: Prepared, pv: np.ndarray, window: int = WINDOW
     for a, h, ic, w, ends in windows(n, window, tr.weight):
         total += float(_run(_window_ss, "moments_window_ss", None, pj, z0[tr.branch[h]], tr.disp[h], tr.acceleration[ic],
                             tr.velocity[ic], tr.force[ic], w, ends, tr.smooth_c))
+    return total
+
+
+def _sum_of_squares_given_friction(prep: Prepared, pv: np.ndarray, window: int, friction: dict) -> float:
+    """:func:`windowed_sum_of_squares` with each window's friction force kept in ``friction`` under
+    (σ, F_C, window) and read again by a later call at the same σ and F_C."""
+    tr = prep.traj
+    n = int(tr.weight.shape[0])
+    key = (float(pv[0]), float(pv[1]), int(window))
+    frs = friction.get(key)
+    pj = jax.device_put(pv)
+    if frs is None:
+        used = branches_used(tr.branch)
+        z0 = np.array(np.asarray(_run(_starts_only, "moments_starts_only", None, jax.device_put(np.asarray(pv[:2], np.float64)),
+                                      jax.device_put(np.asarray(tr.branch_dx)), _reset(tr)))[:used])
+        frs = [_run(_window_friction, "moments_window_friction", None, pj, z0[tr.branch[h]], tr.disp[h], ends, tr.smooth_c)
+               for _, h, _, _, ends in windows(n, window, tr.weight)]
+        friction[key] = frs
+    total = 0.0
+    for fr, (_, _, ic, w, _) in zip(frs, windows(n, window, tr.weight)):
+        total += float(_run(_window_ss_given, "moments_window_ss_given", None, pj, fr, tr.acceleration[ic], tr.velocity[ic], tr.force[ic], w))
     return total
 
 

@@ -417,9 +417,12 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
     diag["loss_noise_N2"] = noise
     traj = lin["traj"]
 
-    def lossf(pv):
+    friction: dict = {}  # a long log's windows' friction force at the fitted σ, F_C (the rises of m, b, offset share it)
+
+    def lossf(pv, same_friction: bool = False):
         if mom is not None:  # a long log: window by window (identification.moments)
-            return windowed_sum_of_squares(prep, np.asarray(pv, np.float64), lin["pass"].window) / max(N, 1.0)
+            return windowed_sum_of_squares(prep, np.asarray(pv, np.float64), lin["pass"].window,
+                                           friction if same_friction else None) / max(N, 1.0)
         return _sum_of_squares(jnp.asarray(pv, jnp.float64), traj, residual_fn) / max(N, 1.0)
 
     for i, name in enumerate(PARAM_NAMES):
@@ -444,7 +447,7 @@ def analyse(prep: Prepared, res: FitResult, opts: FitOptions, *, interval: str =
         for tv in trials:
             q = p.copy()
             q[i] = tv
-            rises.append(float(lossf(jnp.asarray(q))) - mse)
+            rises.append(float(lossf(jnp.asarray(q), name not in ("sigma", "f_c"))) - mse)
         entry["rel_half_width"] = float(rel)
         entry["loss_rise_N2"] = rises
         if name in LOG_PARAMS and not (math.isfinite(p[i]) and p[i] > 0) or not math.isfinite(p[i]) or blind[j]:

@@ -168,6 +168,7 @@ def test_the_command_process_exits_with_the_commands_status_and_its_message(tmp_
     assert p.stderr.strip() == f"niasa: error: {missing}: no such file", p.stderr
 
 
+@pytest.mark.slow  # ~7 s: seven programs at 4096-sample windows, each compiled three times (traced, stored, loaded)
 def test_stored_windowed_check_programs_give_the_traced_bits(tmp_path, monkeypatch):
     """The checks' windowed programs (identification.moments) and the play operator's block program
     through program_cache.call: exported and stored, then loaded from the files, each equal to a fresh
@@ -211,6 +212,13 @@ def test_stored_windowed_check_programs_give_the_traced_bits(tmp_path, monkeypat
         np.testing.assert_array_equal(lin["cross"].JtC, traced[0]["cross"].JtC)
         assert ss == traced[1]
         np.testing.assert_array_equal(play, traced[2])
+    # the loss rises of m, b and the offset share the windows' friction force at the fitted σ, F_C: the same sums
+    memo: dict = {}
+    for i, f in ((2, 2.0), (2, 0.5), (3, 1.7), (4, -0.3)):
+        q = p.copy()
+        q[i] = q[i] * f
+        assert windowed_sum_of_squares(prep, q, 4096, friction=memo) == windowed_sum_of_squares(prep, q, 4096), (i, f)
+    assert len(memo) == 1
     lin = traced[0]
     JtC, finite = windowed_cross(lin["pass"], np.zeros(len(lin["idx"]), bool), float(p[0]), float(p[1]), 0)
     np.testing.assert_array_equal(lin["cross"].JtC, JtC)
