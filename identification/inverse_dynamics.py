@@ -270,18 +270,22 @@ def _play_blocked(x: np.ndarray, h: float) -> np.ndarray:
     """:func:`play_operator` a block of :data:`PLAY_BLOCK` samples at a time, the output carried
     across block edges (the same clips of the same numbers, so the same bits); the last block is
     padded with its last sample (its outputs beyond the log dropped)."""
+    from niasa_jax.engine import program_cache
+
     n, B = x.size, PLAY_BLOCK
     out = store.empty(n)
-    y = jnp.asarray(0.0)  # relative to x[0], as the one scan starts (y_0 = x_0 − x_0)
-    hj = jnp.asarray(h)
+    # the carry and the half-width as float64 device scalars (device_put: no copying or slicing
+    # program of their own; one compiled block program, stored: program_cache.call)
+    y = jax.device_put(np.float64(0.0))  # relative to x[0], as the one scan starts (y_0 = x_0 − x_0)
+    hj = jax.device_put(np.float64(h))
     for a in range(0, n, B):
         seg = x[a:a + B] - x[0]
         m = seg.size
         if m < B:
             seg = np.concatenate([seg, np.full(B - m, seg[-1])])
-        yb = _play_from(y, jax.device_put(seg), hj)
-        y = yb[m - 1]
-        np.add(x[0], np.asarray(yb)[:m], out=out[a:a + m])
+        yb = np.asarray(program_cache.call(_play_from, "play_from", None, y, jax.device_put(seg), hj))
+        y = jax.device_put(yb[m - 1])
+        np.add(x[0], yb[:m], out=out[a:a + m])
         store.release()
     return out
 
@@ -410,7 +414,7 @@ def lowpass_blocks(x: np.ndarray, fs: float, cutoff_hz: float, *, offset: float 
 def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=None, sample_rate_hz: float | None = None,
             cutoff_hz: float | None = None, quantum_m: float | None = None, play_counts: float = 1.0,
             edge: int | None = None, drive: str = "smooth", force_timing: str = "zoh",
-            command: np.ndarray | None = None, drive_cutoff_hz: float | None = None) -> Prepared:
+            command: np.ndarray | None = None, drive_cutoff_hz: float | None = None, memo: dict | None = None) -> Prepared:
     """Turn a log's arrays into a :class:`Trajectory` (host side, NumPy/SciPy).
 
     Args:
@@ -430,6 +434,10 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
             (:func:`identification.intervals.move_blocks`); without it, from the velocity.
         drive_cutoff_hz: low-pass cutoff of the ``"smooth"``/``"smooth_play"`` drive [Hz];
             default ``cutoff_hz`` (module docstring: the drive bandwidth).
+        memo: a dict the caller keeps across the prepares of one log (the same ``t``, ``position``
+            and rate) at several cutoffs: the low-passed position at the first derivative cutoff it
+            sees is kept there and read again by a later prepare at that cutoff (the same array: the
+            same bits); a log held on disk (identification.store) keeps nothing (memory).
     """
     if force_timing not in FORCE_TIMINGS:
         raise NiasaError(f"force timing must be one of {', '.join(FORCE_TIMINGS)}, got {force_timing!r}")
@@ -460,7 +468,12 @@ def prepare(t: np.ndarray, position: np.ndarray, force: np.ndarray, *, segments=
     dt = 1.0 / fs
     for s0, s1 in segments:
         seg = x[s0:s1]
-        xf = lowpass(seg, fs, fc, offset=seg[0])
+        key = (s0, s1, fs, fc)
+        xf = memo.get(key) if memo is not None else None
+        if xf is None:
+            xf = lowpass(seg, fs, fc, offset=seg[0])  # (read below, never written: a memo may hold it)
+            if memo is not None and not store.on_disk(n) and all(k[2:] == (fs, fc) for k in memo):
+                memo[key] = xf  # the first derivative cutoff only (the log's own; the probes' are prepared once)
         m = s1 - s0
         fseg = f[s0:s1]
         # a window at a time, in place (no log-length temporaries): the same operations per sample in
@@ -708,9 +721,18 @@ def device_padded(tr: Trajectory, lengths: tuple[int | None, ...]) -> Trajectory
     """:func:`pad_one` on the device, a field at a time, none copied on the host where it already has
     its length.  ``jax.device_put``, not ``jnp.asarray``: on the CPU the latter held a second,
     staging copy of a 381 MB array until a later computation (764 MB resident, ``device_put`` 381 MB;
-    on 32 MB arrays the two measured alike)."""
-    return Trajectory(*(jax.device_put(a) if (a := _pad_field(tr, f, n, copy=False)) is not None else None
-                        for f, n in zip(Trajectory._fields, lengths)))
+    on 32 MB arrays the two measured alike).  A field padded here is a fresh host array that nothing
+    else holds or writes: the device array takes its memory (``may_alias``: no second copy); one
+    already of its length (the log's own array) is copied."""
+    def put(tr_field: str, n: int | None):
+        a = _pad_field(tr, tr_field, n, copy=False)
+        if a is None:
+            return None
+        own = getattr(tr, tr_field)
+        fresh = own is None or not np.may_share_memory(a, np.asarray(own))
+        return jax.device_put(a, may_alias=True) if fresh else jax.device_put(a)
+
+    return Trajectory(*(put(f, n) for f, n in zip(Trajectory._fields, lengths)))
 
 
 def _pad_field(tr: Trajectory, field: str, n: int | None, copy: bool = True) -> np.ndarray | None:
