@@ -102,12 +102,26 @@ def test_identify_on_disk_equals_identify_in_memory_bit_for_bit(monkeypatch):
 
     for mod, name in ((F, "WINDOW"), (moments, "WINDOW"), (S, "CHECK_BLOCK"), (M, "LOWPASS_BLOCK"), (store, "WINDOW")):
         monkeypatch.setattr(mod, name, 4096)
+    from identification import report as R
+
     monkeypatch.setattr(F, "STREAM_SAMPLES", 1000)
-    mem = identify(str(EXAMPLE))
+
+    # the shift verdict's filter null is not formed on a disk-backed log (structure.null_residual: it would be
+    # another column of the log's length; documented in docs/identification.md): the in-memory run here takes
+    # the same decision, so that what is compared is the columns' storage, every other number the same
+    def null_as_on_disk(prep, p):
+        with monkeypatch.context() as m:
+            m.setattr(store, "STORE_SAMPLES", 1000)
+            return S.null_residual(prep, p)
+
+    with monkeypatch.context() as m:
+        m.setattr(R, "null_residual", null_as_on_disk)
+        mem = identify(str(EXAMPLE))
     monkeypatch.setattr(store, "STORE_SAMPLES", 1000)
     disk = identify(str(EXAMPLE))
     assert not store.is_mapped(mem.prepared[0].traj.force) and store.is_mapped(disk.prepared[0].traj.force)
     assert mem.document["fit"]["drive"]["candidates"] and "model_check" in mem.document["diagnostics"]
+    assert "disk-backed" in disk.document["diagnostics"]["model_check"]["filter_null"]["skipped"]
     assert json.dumps(_strip(disk.document), sort_keys=True) == json.dumps(_strip(mem.document), sort_keys=True)
 
 
