@@ -299,7 +299,7 @@ def make_problem(position: np.ndarray, force: np.ndarray, sample_rate_hz: float,
 
 
 def fit_pem(spec: PemSpec, maps: PemMaps, data: PemData, blocks: np.ndarray | None = None, max_iter: int = 50,
-            tol: float = 1e-7, verbose: bool = False, checks: bool = True) -> PemResult:
+            tol: float = 1e-5, verbose: bool = False, checks: bool = True) -> PemResult:
     """Maximum-likelihood fit of θ from the start in ``maps`` by damped Fisher scoring; stops when the
     NLL falls by less than ``tol`` (absolute: a log-likelihood change far below any test's
     resolution) or no damped step lowers it.  ``blocks`` (int per sample, the move; < 0 none):
@@ -307,7 +307,7 @@ def fit_pem(spec: PemSpec, maps: PemMaps, data: PemData, blocks: np.ndarray | No
     t0 = time.perf_counter()
     nll_fn, scoring_fn, innov_fn = _compiled(spec)
     theta = jnp.zeros(6)
-    value, grad, info, _ = scoring_fn(theta, maps, data)
+    value, grad, info, psi = scoring_fn(theta, maps, data)
     value = float(value)
     compile_s = time.perf_counter() - t0
     lam, it, converged = 1e-3, 0, False
@@ -329,7 +329,7 @@ def fit_pem(spec: PemSpec, maps: PemMaps, data: PemData, blocks: np.ndarray | No
         fall = value - new
         theta = theta + jnp.asarray(step)
         lam = max(lam / 10.0, 1e-9)
-        value, grad, info, _ = scoring_fn(theta, maps, data)
+        value, grad, info, psi = scoring_fn(theta, maps, data)
         value = float(value)
         if verbose:
             p, s2 = natural(maps, theta)
@@ -338,9 +338,8 @@ def fit_pem(spec: PemSpec, maps: PemMaps, data: PemData, blocks: np.ndarray | No
         if fall < tol:
             converged = True
             break
-    H = observed_information(scoring_fn, theta, maps, data)
+    H = observed_information(scoring_fn, theta, maps, data, np.asarray(grad))
     cov = _inv(H)
-    _, _, _, psi = scoring_fn(theta, maps, data)
     psi = np.asarray(psi)
     cov_sw = None
     if blocks is not None:
@@ -366,16 +365,14 @@ def fit_pem(spec: PemSpec, maps: PemMaps, data: PemData, blocks: np.ndarray | No
 HESSIAN_STEP = 1e-4
 
 
-def observed_information(scoring_fn, theta: jax.Array, maps: PemMaps, data: PemData) -> np.ndarray:
-    """The Hessian of V at θ by central differences of its exact (forward-mode) gradient, symmetrised
-    (12 gradient passes: cheaper than compiling reverse mode through the scan, and the same for any
-    log length)."""
+def observed_information(scoring_fn, theta: jax.Array, maps: PemMaps, data: PemData, grad: np.ndarray) -> np.ndarray:
+    """The Hessian of V at θ by forward differences of its exact (forward-mode) gradient ``grad`` at
+    θ, symmetrised (6 gradient passes: cheaper than compiling reverse mode through the scan; a step
+    of 1e-4 in θ leaves a relative error of that order)."""
     H = np.zeros((6, 6))
     for j in range(6):
         e = jnp.zeros(6).at[j].set(HESSIAN_STEP)
-        gp = np.asarray(scoring_fn(theta + e, maps, data)[1])
-        gm = np.asarray(scoring_fn(theta - e, maps, data)[1])
-        H[:, j] = (gp - gm) / (2.0 * HESSIAN_STEP)
+        H[:, j] = (np.asarray(scoring_fn(theta + e, maps, data)[1]) - grad) / HESSIAN_STEP
     return 0.5 * (H + H.T)
 
 
