@@ -1540,6 +1540,48 @@ def _identify_slow_wrong_models(*ds):
 
 
 
+@block("identify_pem", "identify_pem.json", "identify_pem_2khz.json",
+       command="nice -n 10 python benchmarks/identify_pem.py --match \"1 kHz\" (resp. --match \"2 kHz\" --out benchmarks/results/identify_pem_2khz.json)")
+def _identify_pem(*ds):
+    """The prediction-error (Kalman) fit on the slow logs, next to the stored simulation-error fit."""
+    rows, dahl, wrong = [], [], []
+    for d in ds:
+        for g in d["groups"]:
+            lg = g["logs"]
+            (dahl if g["want"] == "pass" else wrong).extend(lg)
+            pct_rng = lambda key, xs=lg: _rng([100 * x[key] for x in xs], ".2f", " %", signed=True)  # noqa: E731
+            pmin = lambda key, xs=lg: f"{min(x['checks'][key]['p_value'] for x in xs):.2g}"  # noqa: E731
+            hw = [x["sigma_half_width"] for x in lg if x["sigma_half_width"] is not None]
+            hf = [x["f_c_half_width"] for x in lg if x["f_c_half_width"] is not None]
+            sim = [x["simfit"] for x in lg if x.get("simfit")]
+            rows.append([g["group"], str(len(lg)), pct_rng("sigma_error"), pct_rng("f_c_error"), pct_rng("mass_error"),
+                         f"{sum(x['sigma_covers'] for x in lg)} / {sum(x['f_c_covers'] for x in lg)}; "
+                         f"{sum(x['sigma_covers_sandwich'] for x in lg)} / {sum(x['f_c_covers_sandwich'] for x in lg)}",
+                         (f"{100 * max(hw):.2f} / {100 * max(hf):.2f} %" if hw and hf else "-"),
+                         pmin("whiteness"), f"{pmin('cross_velocity')} / {pmin('cross_displacement_since_reversal')}",
+                         f"{sum(bool(x['checks']['passed']) for x in lg)} of {len(lg)}", str(sum(x["usable"] for x in lg)),
+                         (_rng([100 * x["sigma_error"] for x in sim], ".2f", " %", signed=True) + f"; {sum(bool(x['usable']) for x in sim)}") if sim else "-",
+                         _rng([x["seconds"] for x in lg], ".0f", " s")])
+    noisy = [x for x in dahl if x["force_noise_std_N"] > 0]
+    alpha = next((x["checks"]["alpha"] for x in dahl + wrong), 0.01)
+
+    def count(xs, pred):
+        return f"{sum(bool(pred(x)) for x in xs)} of {len(xs)}"
+
+    within = lambda x: abs(x["sigma_error"]) <= 0.03 and abs(x["f_c_error"]) <= 0.01  # noqa: E731
+    text = (f"\n\nNoisy correct-model logs: σ within 3 % and F_C within 1 % **{count(noisy, within)}** (every correct-model log: "
+            f"{count(dahl, within)}); intervals cover σ {count(noisy, lambda x: x['sigma_covers'])}, F_C {count(noisy, lambda x: x['f_c_covers'])}; "
+            f"all three innovation tests pass (each at {100 * alpha:g} %) on {count(noisy, lambda x: x['checks']['passed'])} "
+            f"(every correct-model log: {count(dahl, lambda x: x['checks']['passed'])}); usable {count(noisy, lambda x: x['usable'])} "
+            f"(simulation error, stored: {count(noisy, lambda x: (x.get('simfit') or {}).get('usable'))}).")
+    if wrong:
+        text += (f" Wrong-law logs refused by the innovation tests: **{count(wrong, lambda x: not x['checks']['passed'])}**; "
+                 f"usable {count(wrong, lambda x: x['usable'])}.")
+    return table(["log", "logs", "σ error", "F_C error", "m error", "95 % intervals cover σ / F_C (observed information; move sandwich)",
+                  "half-width σ / F_C (max)", "whiteness p (min)", "cross-correlation p: velocity / displacement since reversal (min)",
+                  "innovation tests passed", "usable", "simulation error (stored): σ error; usable", "seconds per log"], rows) + text
+
+
 # --- the fit check (docs/identification.md) ---------------------------------------------------------
 
 

@@ -40,7 +40,7 @@ APPROXIMATION_CUTOFF_RATIO = 4.0 / 3.0  # the second fit's cutoff, for the inter
 #: bandwidth); the fit keeps the one with the least squared force residual
 DRIVE_CUTOFF_RATIOS = (1.0, 1.5, 2.0, 8.0 / 3.0)
 MAX_CUTOFF_FRACTION = 0.45  # no cutoff (derivative or drive) above this fraction of the sample rate
-METHODS = ("auto", "inverse_dynamics", "simulation_error", "both")
+METHODS = ("auto", "inverse_dynamics", "simulation_error", "both", "prediction_error")
 #: the inverse-dynamics fit a simulation-error fit of a rate-limited log starts from: derivatives
 #: low-passed at this fraction of the rate (the default 0.15 drops the pre-rolling resonance there)
 SIMFIT_START_CUTOFF_FRACTION = 0.4
@@ -501,13 +501,16 @@ def _identify(logs, *, fit, fixed, pooled, force_timing, cutoff_hz, interval, ap
             if method == "auto" and not (rate["above_cutoff"] and rate["simulation_error_resolves"]):
                 continue
             start = res.params
-            if rate["above_cutoff"]:  # the start: derivatives that keep the resonance (the default cutoff drops it)
+            if rate["above_cutoff"] or method == "prediction_error":  # the start: derivatives that keep the resonance (the default cutoff drops it)
                 hi = prepare_log(log, cutoff_hz=SIMFIT_START_CUTOFF_FRACTION * log.sample_rate_hz, play_counts=play_counts,
                                  decimate_by=decimate_by, drive=drive, force_timing=force_timing)
                 sres = fit_logs([hi], opts)[0]
                 compile_s += sres.compile_seconds
                 if physical(sres.params):
                     start = sres.params
+            if method == "prediction_error":
+                compile_s += _adopt_prediction_error(entry, log, prep, start, opts, verbose)
+                continue
             sim = _simulation_entry(prep, res, opts, verbose, start=start, required=method == "simulation_error", label=log.path,
                                     max_windows=AUTO_MAX_WINDOWS if method == "auto" else None, hold=method == "auto")
             if sim is None:  # auto or both: no windows to fit; the inverse-dynamics result stands, with why
@@ -778,6 +781,40 @@ def _adopt_simulation(entry: dict, sim: dict, rate: dict) -> None:
     entry["method_reason"] = (f"auto: {rate_hint(rate).split(':')[0]} ({f_sim:.0f} Hz at the simulation-error estimate); the inverse "
                               "dynamic model cannot resolve it, so sigma, F_C, m, b and the offset are fitted by simulation error "
                               "(no derivatives)")
+
+
+def _adopt_prediction_error(entry: dict, log, prep: Prepared, start: np.ndarray, opts, verbose: bool) -> float:
+    """``method="prediction_error"``: the Kalman (prediction-error) fit of :mod:`identification.pem`
+    replaces the inverse-dynamics values, intervals and verdicts (those kept under
+    ``inverse_dynamics``), with its own verdict (:func:`identification.pem.fit_prepared`); the
+    block under ``prediction_error``.  Returns its compile seconds."""
+    from .fit import physical
+    from .pem import fit_prepared
+
+    if not all(opts.fit_mask()):
+        raise NiasaError(f"{log.path}: --method prediction_error fits sigma, F_C, m, b and the offset together; --fit/--fix are not supported with it")
+    if len(log.segments) > 1:
+        raise NiasaError(f"{log.path}: --method prediction_error filters one continuous record; the log has {len(log.segments)} segments (gaps)")
+    if not physical(start):
+        raise NiasaError(f"{log.path}: no prediction-error fit: its start is outside the physical range "
+                         f"({', '.join(f'{n} {v:.3g}' for n, v in zip(PARAM_NAMES, start))})")
+    block = fit_prepared(prep, start, verbose=verbose)
+    entry["inverse_dynamics"] = {"parameters": {n: dict(e) for n, e in entry["parameters"].items()}}
+    for name, e in block["parameters"].items():
+        cur = entry["parameters"].get(name)
+        if cur is None:
+            continue
+        keep = {k: cur[k] for k in ("unit",) if k in cur}
+        cur.clear()
+        cur.update(keep, value=e["value"], ci95=e["ci95"], identified=e["identified"], rel_half_width=e.get("rel_half_width"))
+        if not e["identified"]:
+            cur["reason"] = e.get("reason", "prediction error: no finite interval")
+            cur["failed_checks"] = e.get("failed_checks", ["prediction_error.interval_width"])
+    entry["method"] = "prediction_error"
+    entry["method_reason"] = ("prediction_error (requested): sigma, F_C, m, b and the offset by maximum likelihood with a Kalman predictor, "
+                              "the logged force's noise an input disturbance")
+    entry["prediction_error"] = block
+    return float(block["fit"]["compile_seconds"])
 
 
 def _clean(obj):

@@ -449,3 +449,58 @@ def innovation_checks(eps: np.ndarray, S: np.ndarray, update: np.ndarray, y: np.
         out[f"cross_{name}"] = {"statistic": zeta, "lags": CROSS_LAGS, "p_value": pz, "passed": bool(pz >= CHECK_ALPHA)}
     out["passed"] = bool(all(out[k]["passed"] for k in ("whiteness", "cross_velocity", "cross_displacement_since_reversal")))
     return out
+
+
+#: the prediction-error fit's interval limits for σ and F_C (relative 95 % half-widths): issue 21's slow-log targets
+TARGET_HALF_WIDTH = {"sigma": 0.03, "f_c": 0.01}
+_JSON = {"sigma": "sigma", "f_c": "f_c", "mass": "mass", "viscous": "viscous", "offset": "force_offset"}
+_UNITS = {"sigma": "N/m", "f_c": "N", "mass": "kg", "viscous": "N s/m", "offset": "N"}
+
+
+def checks_reason(checks: dict) -> str:
+    """One line: which innovation tests refused (module docstring)."""
+    bad = [f"{k.replace('cross_', 'cross-correlation with the ').replace('_', ' ')} p {checks[k]['p_value']:.2g}"
+           for k in ("whiteness", "cross_velocity", "cross_displacement_since_reversal") if not checks[k]["passed"]]
+    return (f"model does not explain the log (prediction-error innovation tests at {100 * checks['alpha']:g} %: "
+            + ", ".join(bad) + ")")
+
+
+def fit_prepared(prep, start: np.ndarray, verbose: bool = False) -> dict:
+    """The prediction-error fit of a prepared log (:class:`identification.inverse_dynamics.Prepared`)
+    from ``start`` (σ, F_C, m, b, u_0), as a JSON block with its own verdict: σ and F_C identified
+    only where the fit converged, every innovation test passed and their 95 % intervals lie within
+    :data:`TARGET_HALF_WIDTH` (m: within ±50 %, as the simulation-error fit's)."""
+    from .simfit import force_noise
+
+    raw = prep.raw_force if prep.raw_force is not None else prep.traj.force
+    noise = force_noise(raw, prep.traj.weight)["noise_std_N"]
+    r = fit_pem(*make_problem(prep.position, raw, prep.sample_rate_hz, prep.quantum_m, start, noise, prep.force_timing),
+                blocks=prep.blocks, verbose=verbose)
+    why = None
+    if not r.converged:
+        why = ("not converged", f"the fit stopped at its {r.iterations} iterations without converging")
+    elif not r.checks.get("passed"):
+        why = ("innovations", checks_reason(r.checks))
+    params: dict[str, dict] = {}
+    for i, name in enumerate(THETA_NAMES[:5]):
+        lo, hi = r.ci95[name]
+        ok = math.isfinite(lo) and math.isfinite(hi)
+        e: dict[str, Any] = {"value": float(r.params[i]), "unit": _UNITS[name], "ci95": [lo, hi] if ok else None,
+                             "ci95_sandwich": list(r.ci95_sandwich[name]) if r.ci95_sandwich else None}
+        if name in ("sigma", "f_c", "mass"):
+            rel = 0.5 * math.log(hi / lo) if ok and lo > 0 and hi > 0 else math.inf
+            limit = TARGET_HALF_WIDTH.get(name, 0.5)
+            e["rel_half_width"] = rel
+            e["identified"] = bool(rel <= limit)
+            if not e["identified"]:
+                e["reason"] = f"prediction error: 95% interval too wide (relative half-width {rel:.3g} > {limit:g})"
+        else:
+            e["identified"] = ok
+        if name in ("sigma", "f_c") and why and e["identified"]:
+            e["identified"], e["reason"] = False, f"prediction error: {why[1]}"
+            e["failed_checks"] = [f"prediction_error.{why[0]}"]
+        params[_JSON[name]] = e
+    return {"parameters": params, "noise_std_N": r.noise_std_N, "noise_start_N": float(noise), "checks": r.checks,
+            "start": {_JSON[n]: float(v) for n, v in zip(THETA_NAMES, start)},
+            "fit": {"converged": r.converged, "iterations": r.iterations, "nll": r.nll, "seconds": r.seconds,
+                    "compile_seconds": r.compile_seconds, "substeps": r.substeps, "samples": r.samples}}

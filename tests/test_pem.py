@@ -163,17 +163,28 @@ def test_displacement_since_reversal_against_a_hand_trace():
     assert np.allclose(got[[0, 1, 2, 3, 6, 7, 10]], want[[0, 1, 2, 3, 6, 7, 10]])
 
 
-@pytest.mark.slow
-def test_independent_simulator_1khz_noisy_log_recovers_sigma_and_f_c():
+@pytest.fixture(scope="module")
+def noisy_1khz_log(tmp_path_factory):
+    """An independent-simulator log at a 1 kHz servo (PID at rate/50), 8 settle-and-dwell moves,
+    0.05 N of logged-force noise, written as MCAP."""
     sys.path.insert(0, os.path.dirname(__file__))
     import independent_sim as S
+
+    from identification import write_log
 
     wn = 2 * math.pi * 1000.0 / 50
     kp = 1.8 * wn**2
     truth = S.Truth(substeps=32, sigma=8e6, f_c=0.62, mass=1.8, servo_rate=1000.0, force_noise_std=0.05,
                     kp=kp, kd=2 * 0.6 * math.sqrt(kp * 1.8), ki=kp / 0.1)
-    sched = S.settle_and_dwell(np.random.default_rng([3, 7]), n_moves=8)
-    res = S.simulate(truth, sched, 3)
+    res = S.simulate(truth, S.settle_and_dwell(np.random.default_rng([3, 7]), n_moves=8), 3)
+    path = str(tmp_path_factory.mktemp("pem") / "noisy_1khz.mcap")
+    write_log(path, res["t"], res["position"], res["force"], res["command"], metadata=res["metadata"])
+    return truth, res, path
+
+
+@pytest.mark.slow
+def test_independent_simulator_1khz_noisy_log_recovers_sigma_and_f_c(noisy_1khz_log):
+    truth, res, _ = noisy_1khz_log
     start = np.array([8e6 * 0.85, 0.62 * 1.05, 1.8 * 1.03, 0.0, 0.0])
     spec, maps, data = pem.make_problem(res["position"], res["force"], 1000.0, truth.encoder, start, 0.04)
     r = pem.fit_pem(spec, maps, data)
@@ -183,3 +194,21 @@ def test_independent_simulator_1khz_noisy_log_recovers_sigma_and_f_c():
     lo, hi = r.ci95["f_c"]
     assert lo <= 0.62 <= hi and abs(r.params[1] / 0.62 - 1) <= 0.01, (r.params, r.ci95["f_c"])
     assert abs(r.noise_std_N / 0.05 - 1) <= 0.05
+    # the force noise dithers the stage over many counts: the innovations are white as the model says (a 1 % test)
+    assert r.checks["whiteness"]["passed"], r.checks
+
+
+@pytest.mark.slow
+def test_identify_method_prediction_error(noisy_1khz_log):
+    """``identify(method="prediction_error")``: the Kalman fit's values and verdict replace the
+    inverse-dynamics ones; σ and F_C identified exactly where its innovation tests pass and the
+    intervals are within the slow-log targets."""
+    from identification import identify
+
+    _, _, path = noisy_1khz_log
+    doc = identify(path, method="prediction_error").document
+    assert doc["method"] == "prediction_error" and "inverse_dynamics" in doc
+    ps, blk = doc["parameters"], doc["prediction_error"]
+    assert abs(ps["sigma"]["value"] / 8e6 - 1) <= 0.03 and abs(ps["f_c"]["value"] / 0.62 - 1) <= 0.01
+    widths_ok = ps["sigma"]["rel_half_width"] <= 0.03 and ps["f_c"]["rel_half_width"] <= 0.01
+    assert doc["nominal"]["usable"] == bool(blk["checks"]["passed"] and blk["fit"]["converged"] and widths_ok)

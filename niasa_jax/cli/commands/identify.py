@@ -48,10 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="95%% interval method (default %(default)s: leave-one-move-out, chosen by measured coverage)")
     parser.add_argument("--no-approximation", action="store_true",
                         help="leave the derivative filter's systematic part (fits at 4/3 and 3/4 of the cutoff) out of the intervals")
-    parser.add_argument("--method", choices=("auto", "inverse_dynamics", "simulation_error", "both"), default="auto",
+    parser.add_argument("--method", choices=("auto", "inverse_dynamics", "simulation_error", "both", "prediction_error"), default="auto",
                         help="auto (default): the inverse dynamic model, or fit by simulation error where the log's pre-rolling resonance "
                              "sqrt(2 sigma/m)/2pi lies above the derivative cutoff (a 1-2 kHz log); inverse_dynamics; simulation_error "
-                             "(multiple shooting, no derivatives) from it; or both side by side")
+                             "(multiple shooting, no derivatives) from it; both side by side; or prediction_error (a Kalman maximum-likelihood fit)")
     parser.add_argument("--no-model-check", action="store_true", help="skip the residual-structure check (model error) on sigma")
     parser.add_argument("--models", default=None, metavar="M1,M2,...",
                         help="friction models to compare on held-out moves: a comma-separated subset of dahl,dahl_shape,lugre,maxwell_slip "
