@@ -66,7 +66,7 @@ def _substep_np(z, ui, sigma, m, b, h):
     x1 = x + h * v_half
     F1 = F + sigma * (x1 - x)
     v1 = (v_half + k * (ui - F1)) / (1.0 + k * b)
-    return np.array([x1, v1, F1])
+    return np.stack([x1, v1, F1])
 
 
 def _dense_nll(y, u, p, s2, q, fs, substeps, sampled, m0, P0):
@@ -102,10 +102,8 @@ def _dense_nll(y, u, p, s2, q, fs, substeps, sampled, m0, P0):
             ui_mean = ua_mean + frac * (ub_mean - ua_mean)
             ui_coef = ua_coef + frac * (ub_coef - ua_coef)
             new_mean = _substep_np(mean, ui_mean, sigma, m, b, h)
-            # linear part: the substep minus its value at zero state and zero input, applied per column
-            zero = _substep_np(np.zeros(3), 0.0, sigma, m, b, h)
-            cols = np.stack([_substep_np(coef[:, j], ui_coef[j], sigma, m, b, h) - zero for j in range(dim)], axis=1)
-            mean, coef = new_mean, cols
+            # the substep is linear and homogeneous in (state, input): applied to every column of ξ's coefficients at once
+            mean, coef = new_mean, _substep_np(coef, ui_coef, sigma, m, b, h)
     Sigma = L @ cov_xi @ L.T + np.eye(N) / 12.0
     r = y - mu
     sign, logdet = np.linalg.slogdet(Sigma)
@@ -143,9 +141,7 @@ def test_innovation_checks_have_their_size_and_power():
     y = np.cumsum(np.where(rng.random(n) < 0.01, rng.normal(0, 50, n), 0.0))  # a stepping encoder
     passed = 0
     for _ in range(reps):
-        e = rng.standard_normal(n)
-        chk = pem.innovation_checks(e, np.ones(n), np.ones(n), y)
-        passed += chk["whiteness"]["passed"]
+        passed += pem.ljung_box(rng.standard_normal(n), pem.WHITENESS_LAGS)[1] >= pem.CHECK_ALPHA
     # the whiteness test's size is 1 %: 200 white draws pass 198 on average; below 190 is a 1e-4 event
     assert passed >= 190
     # a residual that follows the displacement since the last reversal (lost motion) is refused
