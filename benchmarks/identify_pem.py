@@ -86,7 +86,7 @@ def fit_one(path: str, spec) -> dict:
                  "noise_start_N": noise, "noise_fitted_N": r.noise_std_N, "converged": r.converged, "iterations": r.iterations,
                  "nll": r.nll, "seconds": time.perf_counter() - t0, "start_seconds": t_start, "pem_seconds": r.seconds,
                  "compile_seconds": r.compile_seconds, "substeps": r.substeps, "checks": r.checks,
-                 "viscous": float(r.params[3]), "offset_N": float(r.params[4])}
+                 "viscous": float(r.params[3]), "offset_N": float(r.params[4]), "information": r.information}
     for i, key in enumerate(("sigma", "f_c", "mass")):
         row[f"{key}_error"] = float(r.params[i] / tn[key] - 1.0)
         for label, ci in (("", r.ci95), ("_sandwich", r.ci95_sandwich)):

@@ -28,7 +28,8 @@ exact for a linear plant (``tests/test_pem.py`` checks it against the dense Gaus
 Fisher scoring with a Levenberg damping: one forward-mode pass (6 tangents) through the scan gives
 $\partial\varepsilon_k/\partial\theta$ and $\partial S_k/\partial\theta$, hence the gradient and the
 information $\sum_k \psi_k\psi_k^\top/S_k + \tfrac12\,\partial S_k\partial S_k^\top/S_k^2$.  Intervals:
-the observed information (the Hessian of V by central differences of its exact gradient, inverse) and a sandwich $H^{-1}BH^{-1}$ with the
+the observed information (the Hessian of V by central differences of its exact gradient, inverse;
+the Fisher information where that is not positive definite) and a sandwich $H^{-1}BH^{-1}$ with the
 per-move sums of the per-sample scores (moves as clusters).
 
 Model check (MATLAB ``resid``'s two tests, with a known size): under the model the normalised
@@ -238,11 +239,14 @@ class PemResult(NamedTuple):
     substeps: int
     samples: int
     checks: dict  # whiteness and cross-correlation tests (innovation_checks)
+    information: str = "observed"  # what cov_theta inverts: "observed" (the Hessian) or "fisher" (where that was not positive definite)
 
 
 def _ci(p: np.ndarray, s2: float, theta_cov: np.ndarray, du: np.ndarray) -> dict:
     z = 1.959963984540054
-    se = np.sqrt(np.maximum(np.diag(theta_cov), 0.0)) if np.all(np.isfinite(theta_cov)) else np.full(6, np.nan)
+    # a variance that is not positive (an indefinite information) gives no interval, not a zero-width one
+    var = np.diag(theta_cov) if np.all(np.isfinite(theta_cov)) else np.full(6, np.nan)
+    se = np.sqrt(np.where(var > 0, var, np.nan))
     out = {}
     for i, name in enumerate(THETA_NAMES):
         if name in ("sigma", "f_c", "mass"):
@@ -338,7 +342,7 @@ def fit_pem(spec: PemSpec, maps: PemMaps, data: PemData, blocks: np.ndarray | No
         if fall < tol:
             converged = True
             break
-    H = observed_information(scoring_fn, theta, maps, data, np.asarray(grad))
+    H, information = observed_information(scoring_fn, theta, maps, data, np.asarray(info))
     cov = _inv(H)
     psi = np.asarray(psi)
     cov_sw = None
@@ -358,22 +362,30 @@ def fit_pem(spec: PemSpec, maps: PemMaps, data: PemData, blocks: np.ndarray | No
                      converged=converged, seconds=time.perf_counter() - t0, compile_seconds=compile_s, cov_theta=cov,
                      cov_theta_sandwich=cov_sw, ci95=_ci(p, float(s2), cov, du),
                      ci95_sandwich=_ci(p, float(s2), cov_sw, du) if cov_sw is not None else {},
-                     substeps=int(spec.substeps), samples=int(np.sum(np.asarray(data.update) > 0)), checks=chk)
+                     substeps=int(spec.substeps), samples=int(np.sum(np.asarray(data.update) > 0)), checks=chk,
+                     information=information)
 
 
 #: step of the observed information's central differences of the exact gradient, in θ
 HESSIAN_STEP = 1e-4
 
 
-def observed_information(scoring_fn, theta: jax.Array, maps: PemMaps, data: PemData, grad: np.ndarray) -> np.ndarray:
-    """The Hessian of V at θ by forward differences of its exact (forward-mode) gradient ``grad`` at
-    θ, symmetrised (6 gradient passes: cheaper than compiling reverse mode through the scan; a step
-    of 1e-4 in θ leaves a relative error of that order)."""
+def observed_information(scoring_fn, theta: jax.Array, maps: PemMaps, data: PemData, fisher: np.ndarray) -> tuple[np.ndarray, str]:
+    """The Hessian of V at θ by central differences of its exact (forward-mode) gradient, symmetrised
+    (12 gradient passes: cheaper than compiling reverse mode through the scan), and which it is.  Its
+    diagonal spans ten decades (σ's coordinate against the noise variance's), so differencing errors
+    can leave the scaled matrix indefinite (measured with forward differences: a zero-width σ
+    interval); then the Fisher information ``fisher`` (positive semi-definite by construction) is
+    used instead: returns (matrix, "observed" or "fisher")."""
     H = np.zeros((6, 6))
     for j in range(6):
         e = jnp.zeros(6).at[j].set(HESSIAN_STEP)
-        H[:, j] = (np.asarray(scoring_fn(theta + e, maps, data)[1]) - grad) / HESSIAN_STEP
-    return 0.5 * (H + H.T)
+        H[:, j] = (np.asarray(scoring_fn(theta + e, maps, data)[1]) - np.asarray(scoring_fn(theta - e, maps, data)[1])) / (2.0 * HESSIAN_STEP)
+    H = 0.5 * (H + H.T)
+    d = np.sqrt(np.abs(np.diag(H)))
+    if np.all(np.isfinite(H)) and np.all(d > 0) and np.linalg.eigvalsh(H / np.outer(d, d))[0] > 1e-10:
+        return H, "observed"
+    return fisher, "fisher"
 
 
 def ljung_box(e: np.ndarray, lags: int) -> tuple[float, float]:
@@ -503,4 +515,5 @@ def fit_prepared(prep, start: np.ndarray, verbose: bool = False) -> dict:
     return {"parameters": params, "noise_std_N": r.noise_std_N, "noise_start_N": float(noise), "checks": r.checks,
             "start": {_JSON[n]: float(v) for n, v in zip(THETA_NAMES, start)},
             "fit": {"converged": r.converged, "iterations": r.iterations, "nll": r.nll, "seconds": r.seconds,
-                    "compile_seconds": r.compile_seconds, "substeps": r.substeps, "samples": r.samples}}
+                    "compile_seconds": r.compile_seconds, "substeps": r.substeps, "samples": r.samples,
+                    "information": r.information}}
