@@ -1,4 +1,4 @@
-r"""Prediction-error fit with an extended Kalman predictor (Ljung, *System Identification*, ch. 7):
+r"""Prediction-error fit with an iterated extended Kalman predictor (Ljung, *System Identification*, ch. 7):
 the maximum-likelihood fit of a slow (1–2 kHz) log whose logged force carries noise the plant never felt.
 
 State at sample k, scaled so that float64 covariances stay well conditioned (NOTES.md's nanometre
@@ -16,8 +16,9 @@ y_k = x_k/q + e_k,\ e_k \sim N(0, 1/12).$$
 The logged force's white noise enters as an input disturbance (an errors-in-variables model: an
 output-error fit driven by $u + n$ is biased, a heavier and stiffer plant, since
 $E\lVert y - y_{sim}(u + n)\rVert^2$ contains $s_n^2\lVert G\rVert^2$, which depends on θ).  Linearised
-per step (``jax.jacfwd``): $A_k = \partial\Phi/\partial s$, $g_k = \partial\Phi/\partial n$, process
-noise $Q_k = s_n^2 g_k g_k^\top$; the measurement update in Joseph form.  One ``lax.scan`` over the
+per step (``jax.jacfwd``, at the iterated posterior: :func:`innovations`): $A_k = \partial\Phi/\partial s$,
+$g_k = \partial\Phi/\partial n$, process noise $Q_k = s_n^2 g_k g_k^\top$; the measurement update in
+Joseph form.  One ``lax.scan`` over the
 whole log gives the innovations $\varepsilon_k$ and their variances $S_k$, and the negative
 log-likelihood (prediction-error decomposition, the constant dropped)
 
@@ -27,7 +28,7 @@ exact for a linear plant (``tests/test_pem.py`` checks it against the dense Gaus
 θ = (log σ, log F_C, log m, b, u_0, log s_n²), each relative to its start.  Minimised by
 Fisher scoring with a Levenberg damping: one forward-mode pass (6 tangents) through the scan gives
 $\partial\varepsilon_k/\partial\theta$ and $\partial S_k/\partial\theta$, hence the gradient and the
-information $\sum_k \psi_k\psi_k^\top/S_k + \tfrac12\,\partial S_k\partial S_k^\top/S_k^2$.  Intervals:
+information $\sum_k \partial\varepsilon_k\partial\varepsilon_k^\top/S_k + \tfrac12\,\partial S_k\partial S_k^\top/S_k^2$.  Intervals:
 the observed information (the Hessian of V by central differences of its exact gradient, inverse;
 the Fisher information where that is not positive definite) and a sandwich $H^{-1}BH^{-1}$ with the
 per-move sums of the per-sample scores (moves as clusters).
