@@ -103,10 +103,11 @@ EFFECTS = [
 
 
 def effect_groups(seeds: int, rate: float = 8000.0, want_only: str | None = None, moves: int = 8,
-                  match: str | None = None) -> list[tuple[str, str, list[L.LogSpec]]]:
+                  match: str | None = None, first_seed: int = 1) -> list[tuple[str, str, list[L.LogSpec]]]:
     """The effects' logs at servo rate ``rate`` (PID gains as the Dahl part's); ``want_only``:
     only the effects of that verdict ("refuse": the wrong friction laws); ``match``: only those
-    whose name contains it."""
+    whose name contains it; ``seeds`` settle-and-dwell seeds from ``first_seed`` and one µm-move log
+    (seed ``first_seed``)."""
     out = []
     base = dict(substeps=32, sigma=8e6, f_c=0.62, mass=1.8, force_noise_std=0.01)
     if rate != 8000.0:
@@ -114,8 +115,8 @@ def effect_groups(seeds: int, rate: float = 8000.0, want_only: str | None = None
     for name, kw, want in EFFECTS:
         if (want_only and want != want_only) or (match and match not in name):
             continue
-        specs = [L.LogSpec(T(**{**base, **kw}), "settle", seed, moves) for seed in range(1, 1 + seeds)]
-        specs += [L.LogSpec(T(**{**base, "ff_mass": 1.98, **kw}), "micro", 1, moves)]
+        specs = [L.LogSpec(T(**{**base, **kw}), "settle", seed, moves) for seed in range(first_seed, first_seed + seeds)]
+        specs += [L.LogSpec(T(**{**base, "ff_mass": 1.98, **kw}), "micro", first_seed, moves)]
         label = name if rate == 8000.0 else f"{name}, {rate / 1000:g} kHz, {moves} moves"
         out.append((label, want, specs))
     return out

@@ -45,8 +45,13 @@ STORED = ("identify_fit_check_dahl_1khz_auto.json", "identify_fit_check_dahl_2kh
 TARGET = {"sigma": 0.03, "f_c": 0.01}
 
 
-def groups() -> list[tuple[str, str, list]]:
-    return FC.dahl_groups(1, rates=(1000.0, 2000.0)) + FC.effect_groups(2, rate=1000.0, want_only="refuse", moves=20)
+def groups(first_seed: int = 1) -> list[tuple[str, str, list]]:
+    """The logs of the table (seed 1; the wrong laws seeds 1-2), or from ``first_seed`` (held out: one seed of every
+    correct-model setting, one settle-and-dwell and one µm-move log per wrong law)."""
+    if first_seed == 1:
+        return FC.dahl_groups(1, rates=(1000.0, 2000.0)) + FC.effect_groups(2, rate=1000.0, want_only="refuse", moves=20)
+    return (FC.dahl_groups(1, rates=(1000.0, 2000.0), first_seed=first_seed, every_rate=True)
+            + FC.effect_groups(1, rate=1000.0, want_only="refuse", moves=20, first_seed=first_seed + 1))
 
 
 def stored_rows() -> dict[str, dict]:
@@ -152,9 +157,10 @@ def main(argv=None) -> int:
     ap.add_argument("--limit", type=int, default=None, help="fit at most this many logs (in order)")
     ap.add_argument("--match", default=None, help="only the groups whose name contains this text")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "identify_pem.json"))
+    ap.add_argument("--first-seed", type=int, default=1, help="held out: the logs from this seed (default 1, the table's)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    gs = [g for g in groups() if not args.match or args.match in g[0]]
+    gs = [g for g in groups(args.first_seed) if not args.match or args.match in g[0]]
     paths = iter(L.make_logs([s for _, _, specs in gs for s in specs]))
     stored = stored_rows()
     rows, done = [], 0
