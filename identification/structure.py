@@ -449,16 +449,15 @@ def null_residual(prep, p: np.ndarray) -> tuple[np.ndarray | None, dict]:
     residual at ``p`` is $r^\ast = w(u^\ast - \hat u)$; the shift it implies is the derivative filter's
     own, the shift of a correct model.  Shift is linear in the residual, so the log's shift less it
     is the shift of $r - r^\ast = w(Z[u] - u^\ast) = e$, returned: the log's force against the
-    fitted model along the unfiltered path.  Not formed (None) for a disk-backed log
-    (``identification.store``: another column of its length), a decimated or pooled one, or
-    parameters outside the physical range."""
+    fitted model along the unfiltered path.  A disk-backed log's (``identification.store``) is formed
+    a window at a time into a disk-backed column (:func:`_null_residual_windowed`: the same bits,
+    tests/test_store.py).  Not formed (None) for a decimated or pooled log, or parameters outside
+    the physical range."""
     from .fit import physical
     from .inverse_dynamics import SMOOTH_C, lowpass
 
     tr = prep.traj
     n = int(tr.weight.shape[0])
-    if store.on_disk(n):
-        return None, {"skipped": f"a disk-backed log ({n} samples): no null formed, the shifts are the log's own"}
     if tr.branch_reset is not None:
         return None, {"skipped": "a pooled fit: no null formed, the shifts are the log's own"}
     if float(tr.smooth_c) != SMOOTH_C:
@@ -469,6 +468,8 @@ def null_residual(prep, p: np.ndarray) -> tuple[np.ndarray | None, dict]:
     sigma, f_c, mass, visc, off = (float(v) for v in pv)
     fs = float(prep.sample_rate_hz)
     fc = NULL_PATH_CUTOFF_FRACTION * fs
+    if store.on_disk(n):
+        return _null_residual_windowed(prep, pv, fc)
     x = np.asarray(prep.position, np.float64)
     cuts = np.flatnonzero(np.diff(np.asarray(prep.t, np.float64)) > 1.5 / fs) + 1
     xs = np.empty(n)
@@ -494,6 +495,90 @@ def null_residual(prep, p: np.ndarray) -> tuple[np.ndarray | None, dict]:
         return None, {"skipped": "the null's force is not finite"}
     return e, {"path_cutoff_hz": fc}
 
+
+
+@jax.jit
+def _dahl_force_window(sigma, f_c, zs, disp):
+    """The Dahl force F_r of one window's samples (W,) from their branches' start forces ``zs`` and
+    their displacements since ``disp``: the elementwise part of ``friction_branches`` (the same
+    operations on the same numbers)."""
+    from niasa_jax.models.friction import Dahl
+    from niasa_jax.models.friction.dahl import DahlState
+
+    return Dahl().update(Dahl.params(sigma, f_c), DahlState(force=zs), disp, 1.0).force
+
+
+#: samples of :func:`_null_residual_windowed`'s windows (one compiled Dahl program of this length)
+NULL_WINDOW = 1 << 16
+
+
+def _null_residual_windowed(prep, pv: np.ndarray, fc: float) -> tuple[np.ndarray | None, dict]:
+    """:func:`null_residual` of a disk-backed log (``identification.store``), a window at a time:
+    the segments' cuts, the low-passed path (``inverse_dynamics.lowpass_blocks`` for a long segment,
+    as ``lowpass`` itself does it) and e are disk-backed columns; the Dahl force along the drive
+    from the branch start forces (one scan over the branches), per window with one sample either
+    side for the triangle average and the differences.  The same operations on the same numbers
+    as the in-memory form."""
+    from . import inverse_dynamics as idyn
+    from .moments import _starts_only, branches_used
+
+    tr = prep.traj
+    n = int(tr.weight.shape[0])
+    sigma, f_c, mass, visc, off = (float(v) for v in pv)
+    fs = float(prep.sample_rate_hz)
+    x, t = prep.position, prep.t
+    W = int(NULL_WINDOW)
+    # the segments' cuts (a step over 1.5 periods), a window of steps at a time
+    cut_parts = [np.flatnonzero(np.diff(np.asarray(t[a:b + 1], np.float64)) > 1.5 / fs) + (a + 1)
+                 for a, b in store.spans(0, n - 1, W)]
+    cuts = np.concatenate(cut_parts) if cut_parts else np.zeros(0, np.int64)
+    xs = store.empty(n)
+    for s0, s1 in zip(np.r_[0, cuts].tolist(), np.r_[cuts, n].tolist()):
+        seg = x[s0:s1]
+        x0 = float(seg[0])
+        if s1 - s0 > idyn.LOWPASS_BLOCK and not (fc >= 0.5 * fs):  # lowpass's own blocked path, written block by block
+            for a, b, out in idyn.lowpass_blocks(seg, fs, fc, offset=x0):
+                out += x0
+                xs[s0 + a:s0 + b] = out
+        else:
+            xs[s0:s1] = idyn.lowpass(np.asarray(seg, np.float64), fs, fc, offset=x0) + x0
+        store.release()
+    used = branches_used(tr.branch)
+    z0 = np.array(np.asarray(_starts_only(jax.device_put(np.asarray([sigma, f_c], np.float64)),
+                                          jax.device_put(np.asarray(tr.branch_dx)), None)))[:used]
+    sj, fj = jnp.asarray(sigma), jnp.asarray(f_c)
+    dt = 1.0 / fs
+    c = float(tr.smooth_c)
+    e = store.empty(n)
+    finite = True
+    for a, b in store.spans(0, n, W):
+        h0, h1 = max(a - 1, 0), min(b + 1, n)  # the window and one sample either side
+        m = h1 - h0
+        zs, disp = np.zeros(W + 2), np.zeros(W + 2)  # (padded: one program for every window)
+        zs[:m], disp[:m] = z0[np.asarray(tr.branch[h0:h1])], tr.disp[h0:h1]
+        fh = np.array(_dahl_force_window(sj, fj, jax.device_put(zs), jax.device_put(disp)))[:m]
+        xw = np.asarray(xs[h0:h1], np.float64)
+        lo, hi = max(a, 1), min(b, n - 1)  # the samples of the window with a sample either side
+        i0, i1 = lo - h0, hi - h0
+        ew = np.zeros(b - a)
+        j0, j1 = lo - a, hi - a
+        if hi > lo:
+            ew[j0:j1] = mass * ((xw[i0 + 1:i1 + 1] - 2.0 * xw[i0:i1] + xw[i0 - 1:i1 - 1]) / (dt * dt))
+            ew[j0:j1] += visc * ((xw[i0 + 1:i1 + 1] - xw[i0 - 1:i1 - 1]) / (2.0 * dt))
+            fh_in = fh[i0:i1] + c * (fh[i0 + 1:i1 + 1] - 2.0 * fh[i0:i1] + fh[i0 - 1:i1 - 1])
+        fr = fh[a - h0:b - h0].copy()
+        if hi > lo:
+            fr[j0:j1] = fh_in
+        ew += fr
+        ew += off
+        np.subtract(np.asarray(tr.force[a:b], np.float64), ew, out=ew)  # e = w (Z[u] − u*)
+        ew *= np.asarray(tr.weight[a:b], np.float64)
+        finite = finite and bool(np.all(np.isfinite(ew)))
+        e[a:b] = ew
+    del xs
+    if not finite:
+        return None, {"skipped": "the null's force is not finite"}
+    return e, {"path_cutoff_hz": fc}
 
 def _block_j_moments(J: np.ndarray, r: np.ndarray, parts: list) -> tuple[np.ndarray, np.ndarray]:
     """Per block of ``parts`` J_gᵀJ_g (G, k, k) and J_gᵀr_g (G, k)."""

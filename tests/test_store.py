@@ -80,6 +80,38 @@ def test_the_prepared_log_on_disk_equals_the_in_memory_one(monkeypatch):
         assert a.quantum_m == b.quantum_m
 
 
+
+def test_the_filter_null_on_disk_equals_the_in_memory_one(monkeypatch):
+    """structure.null_residual of a disk-backed log (a window at a time: the segments' cuts, the low-passed
+    path, the Dahl force from the branch starts, the differences across window edges) against its whole-array
+    form on the same log in memory: bit for bit, on a log with two gaps (three segments: one longer than a
+    low-pass block, one shorter, one spanning several windows; windows of 1,000 samples straddling the cuts)."""
+    from identification import inverse_dynamics as M
+    from identification import structure as S
+
+    monkeypatch.setattr(M, "LOWPASS_BLOCK", 2048)
+    monkeypatch.setattr(S, "NULL_WINDOW", 1000)
+    rng = np.random.default_rng(3)
+    fs, n = 8000.0, 12_000
+    t = np.arange(n) / fs
+    t[5_000:] += 0.01  # gaps: segments 0:5000, 5000:5300, 5300:12000
+    t[5_300:] += 0.02
+    k = np.arange(n)
+    x = 2e-6 * np.sin(2 * np.pi * k / 1500.0) + 1e-7 * np.sin(2 * np.pi * k / 97.0)
+    x = np.round(x / 5e-9) * 5e-9  # an encoder of 5 nm counts
+    force = 0.5 * np.tanh(np.gradient(x) * 1e6) + 0.01 * rng.normal(size=n)
+    segs = ((0, 5_000), (5_000, 5_300), (5_300, n))
+    p = np.array([8e6, 0.6, 1.8, 5.0, 0.02])
+    mem_prep = M.prepare(t, x, force, segments=segs, sample_rate_hz=fs, cutoff_hz=1200.0)
+    e_mem, info_mem = S.null_residual(mem_prep, p)
+    monkeypatch.setattr(store, "STORE_SAMPLES", 1000)
+    disk_prep = M.prepare(store.copy(t), store.copy(x), store.copy(force), segments=segs, sample_rate_hz=fs, cutoff_hz=1200.0)
+    assert store.is_mapped(disk_prep.traj.disp) and np.array_equal(disk_prep.traj.disp, mem_prep.traj.disp)
+    e_disk, info_disk = S.null_residual(disk_prep, p)
+    assert store.is_mapped(e_disk) and not store.is_mapped(e_mem)
+    assert info_disk == info_mem == {"path_cutoff_hz": 0.45 * fs}
+    assert np.max(np.abs(e_mem)) > 0.1 and np.array_equal(e_disk, e_mem)
+
 def _strip(doc):
     """The identify document without its timings."""
     if isinstance(doc, dict):
@@ -100,28 +132,20 @@ def test_identify_on_disk_equals_identify_in_memory_bit_for_bit(monkeypatch):
     from identification import inverse_dynamics as M
     from identification.api import identify
 
-    for mod, name in ((F, "WINDOW"), (moments, "WINDOW"), (S, "CHECK_BLOCK"), (M, "LOWPASS_BLOCK"), (store, "WINDOW")):
+    for mod, name in ((F, "WINDOW"), (moments, "WINDOW"), (S, "CHECK_BLOCK"), (M, "LOWPASS_BLOCK"), (store, "WINDOW"),
+                      (S, "NULL_WINDOW")):
         monkeypatch.setattr(mod, name, 4096)
-    from identification import report as R
 
     monkeypatch.setattr(F, "STREAM_SAMPLES", 1000)
 
-    # the shift verdict's filter null is not formed on a disk-backed log (structure.null_residual: it would be
-    # another column of the log's length; documented in docs/identification.md): the in-memory run here takes
-    # the same decision, so that what is compared is the columns' storage, every other number the same
-    def null_as_on_disk(prep, p):
-        with monkeypatch.context() as m:
-            m.setattr(store, "STORE_SAMPLES", 1000)
-            return S.null_residual(prep, p)
-
-    with monkeypatch.context() as m:
-        m.setattr(R, "null_residual", null_as_on_disk)
-        mem = identify(str(EXAMPLE))
+    mem = identify(str(EXAMPLE))
     monkeypatch.setattr(store, "STORE_SAMPLES", 1000)
     disk = identify(str(EXAMPLE))
     assert not store.is_mapped(mem.prepared[0].traj.force) and store.is_mapped(disk.prepared[0].traj.force)
     assert mem.document["fit"]["drive"]["candidates"] and "model_check" in mem.document["diagnostics"]
-    assert "disk-backed" in disk.document["diagnostics"]["model_check"]["filter_null"]["skipped"]
+    # the shift verdict's filter null formed in both (structure.null_residual: whole arrays in memory, a window at a
+    # time on disk), at the same cutoff
+    assert mem.document["diagnostics"]["model_check"]["filter_null"] == {"path_cutoff_hz": 0.45 * mem.prepared[0].sample_rate_hz}
     assert json.dumps(_strip(disk.document), sort_keys=True) == json.dumps(_strip(mem.document), sort_keys=True)
 
 
