@@ -520,7 +520,7 @@ def _null_residual_windowed(prep, pv: np.ndarray, fc: float) -> tuple[np.ndarray
     side for the triangle average and the differences.  The same operations on the same numbers
     as the in-memory form."""
     from . import inverse_dynamics as idyn
-    from .moments import _starts_only, branches_used
+    from .moments import _run, _starts_only, branches_used
 
     tr = prep.traj
     n = int(tr.weight.shape[0])
@@ -544,8 +544,8 @@ def _null_residual_windowed(prep, pv: np.ndarray, fc: float) -> tuple[np.ndarray
             xs[s0:s1] = idyn.lowpass(np.asarray(seg, np.float64), fs, fc, offset=x0) + x0
         store.release()
     used = branches_used(tr.branch)
-    z0 = np.array(np.asarray(_starts_only(jax.device_put(np.asarray([sigma, f_c], np.float64)),
-                                          jax.device_put(np.asarray(tr.branch_dx)), None)))[:used]
+    z0 = np.array(np.asarray(_run(_starts_only, "moments_starts_only", None, jax.device_put(np.asarray([sigma, f_c], np.float64)),
+                                  jax.device_put(np.asarray(tr.branch_dx)), None)))[:used]  # (the checks' program)
     sj, fj = jnp.asarray(sigma), jnp.asarray(f_c)
     dt = 1.0 / fs
     c = float(tr.smooth_c)
