@@ -1695,13 +1695,21 @@ def _identify_pem(*ds):
             f"{count(dahl, within)}); intervals cover σ {count(noisy, lambda x: x['sigma_covers'])}, F_C {count(noisy, lambda x: x['f_c_covers'])}; "
             f"all three innovation tests pass (each at {100 * alpha:g} %) on {count(noisy, lambda x: x['checks']['passed'])} "
             f"(every correct-model log: {count(dahl, lambda x: x['checks']['passed'])}); usable {count(noisy, lambda x: x['usable'])} "
-            f"(simulation error, stored: {count(noisy, lambda x: (x.get('simfit') or {}).get('usable'))}).")
+            + (f"(simulation error, stored: {count(noisy, lambda x: (x.get('simfit') or {}).get('usable'))})."
+               if any(x.get("simfit") for x in noisy) else "(no stored simulation-error fit of these logs)."))
     if wrong:
         text += (f" Wrong-law logs refused by the innovation tests: **{count(wrong, lambda x: not x['checks']['passed'])}**; "
                  f"usable {count(wrong, lambda x: x['usable'])}.")
     return table(["log", "logs", "σ error", "F_C error", "m error", "95 % intervals cover σ / F_C (observed information; move sandwich)",
                   "half-width σ / F_C (max)", "whiteness p (min)", "cross-correlation p: velocity / displacement since reversal (min)",
                   "innovation tests passed", "usable", "simulation error (stored): σ error; usable", "seconds per log"], rows) + text
+
+
+@block("identify_pem_heldout", "identify_pem_heldout.json",
+       command="nice -n 5 python benchmarks/identify_pem.py --first-seed 2 --match \"1 kHz\" --out ...")
+def _identify_pem_heldout(d):
+    """The same table on seeds the method was not measured on (run once, after it was fixed)."""
+    return _identify_pem(d)
 
 
 # --- the fit check (docs/identification.md) ---------------------------------------------------------
