@@ -478,6 +478,17 @@ def checks_reason(checks: dict) -> str:
             + ", ".join(bad) + ")")
 
 
+def verdict_of(failed: list[tuple[str, str]]) -> dict[str, Any]:
+    """A parameter's verdict from the checks that refuse it, ``(check, reason)`` each: identified where
+    none does; else every reason (``"prediction error: a; b"``) and every check
+    (``prediction_error.CHECK``), so that a too-wide interval does not hide that the model does not
+    explain the log."""
+    if not failed:
+        return {"identified": True}
+    return {"identified": False, "reason": "prediction error: " + "; ".join(r for _, r in failed),
+            "failed_checks": [f"prediction_error.{c}" for c, _ in failed]}
+
+
 def fit_prepared(prep, start: np.ndarray, verbose: bool = False) -> dict:
     """The prediction-error fit of a prepared log (:class:`identification.inverse_dynamics.Prepared`)
     from ``start`` (σ, F_C, m, b, u_0), as a JSON block with its own verdict: σ and F_C identified
@@ -500,19 +511,18 @@ def fit_prepared(prep, start: np.ndarray, verbose: bool = False) -> dict:
         ok = math.isfinite(lo) and math.isfinite(hi)
         e: dict[str, Any] = {"value": float(r.params[i]), "unit": _UNITS[name], "ci95": [lo, hi] if ok else None,
                              "ci95_sandwich": list(r.ci95_sandwich[name]) if r.ci95_sandwich else None}
+        failed: list[tuple[str, str]] = []  # (check, reason), every one that refuses the parameter
         if name in ("sigma", "f_c", "mass"):
             rel = 0.5 * math.log(hi / lo) if ok and lo > 0 and hi > 0 else math.inf
             limit = TARGET_HALF_WIDTH.get(name, 0.5)
             e["rel_half_width"] = rel
-            e["identified"] = bool(rel <= limit)
-            if not e["identified"]:
-                e["reason"] = f"prediction error: 95% interval too wide (relative half-width {rel:.3g} > {limit:g})"
-        else:
-            e["identified"] = ok
-        if name in ("sigma", "f_c") and why and e["identified"]:
-            e["identified"], e["reason"] = False, f"prediction error: {why[1]}"
-            e["failed_checks"] = [f"prediction_error.{why[0]}"]
-        params[_JSON[name]] = e
+            if not rel <= limit:
+                failed.append(("interval_width", f"95% interval too wide (relative half-width {rel:.3g} > {limit:g})"))
+        elif not ok:
+            failed.append(("interval_width", "no finite interval"))
+        if name in ("sigma", "f_c") and why:
+            failed.append(why)
+        params[_JSON[name]] = e | verdict_of(failed)
     return {"parameters": params, "noise_std_N": r.noise_std_N, "noise_start_N": float(noise), "checks": r.checks,
             "start": {_JSON[n]: float(v) for n, v in zip(THETA_NAMES, start)},
             "fit": {"converged": r.converged, "iterations": r.iterations, "nll": r.nll, "seconds": r.seconds,

@@ -208,3 +208,17 @@ def test_identify_method_prediction_error(noisy_1khz_log):
     assert abs(ps["sigma"]["value"] / 8e6 - 1) <= 0.03 and abs(ps["f_c"]["value"] / 0.62 - 1) <= 0.01
     widths_ok = ps["sigma"]["rel_half_width"] <= 0.03 and ps["f_c"]["rel_half_width"] <= 0.01
     assert doc["nominal"]["usable"] == bool(blk["checks"]["passed"] and blk["fit"]["converged"] and widths_ok)
+
+
+def test_a_wide_interval_does_not_hide_failed_innovation_tests():
+    """A parameter refused by two checks says both (EMPS at 1 kHz: sigma's interval too wide AND the
+    innovations not white; the reason named only the first)."""
+    from identification.pem import verdict_of
+
+    assert verdict_of([]) == {"identified": True}
+    v = verdict_of([("interval_width", "95% interval too wide (relative half-width 0.0409 > 0.03)"),
+                    ("innovations", "model does not explain the log (whiteness p 0)")])
+    assert v["identified"] is False
+    assert v["failed_checks"] == ["prediction_error.interval_width", "prediction_error.innovations"]
+    assert v["reason"] == ("prediction error: 95% interval too wide (relative half-width 0.0409 > 0.03); "
+                           "model does not explain the log (whiteness p 0)")
