@@ -812,7 +812,9 @@ def _adopt_prediction_error(entry: dict, log, prep: Prepared, start: np.ndarray,
         raise NiasaError(f"{log.path}: --method prediction_error filters one continuous record; the log has {len(log.segments)} segments (gaps)")
     if not physical(start):
         raise NiasaError(f"{log.path}: no prediction-error fit: its start is outside the physical range "
-                         f"({', '.join(f'{n} {v:.3g}' for n, v in zip(PARAM_NAMES, start))})")
+                         f"({', '.join(f'{n} {v:.3g}' for n, v in zip(PARAM_NAMES, start))}); the fit needs every one of "
+                         "them physical and cannot hold one fixed: use --method inverse_dynamics (with --mass if the log "
+                         "does not resolve the mass)")
     block = fit_prepared(prep, start, verbose=verbose)
     entry["inverse_dynamics"] = {"parameters": {n: dict(e) for n, e in entry["parameters"].items()}}
     for name, e in block["parameters"].items():

@@ -22,17 +22,22 @@ BRFD_2HZ = os.path.join(ROOT, "data", "brfd-2hz.mcap")
 BRFD_KOCAELI = os.path.join(ROOT, "data", "brfd-kocaeli.mcap")
 
 
-def _identify(log: str, tmp_path) -> tuple[int, dict | None, str]:
+def _identify_with(log: str, where, *options: str) -> tuple[int, dict | None, str]:
     import contextlib
     import io
 
     from niasa_jax.cli import main
 
-    out = tmp_path / "nominal.json"
+    where.mkdir(parents=True, exist_ok=True)
+    out = where / "nominal.json"
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
-        rc = main(["identify", log, "--out", str(out), "--no-plot", "--quiet"])
+        rc = main(["identify", log, "--out", str(out), "--no-plot", "--quiet", *options])
     return rc, (json.loads(out.read_text()) if out.exists() else None), err.getvalue()
+
+
+def _identify(log: str, tmp_path) -> tuple[int, dict | None, str]:
+    return _identify_with(log, tmp_path)
 
 
 def _coulomb_lstsq_rel_error(log: str) -> float:
@@ -68,6 +73,10 @@ def test_real_friction_damper_harmonic_log_is_refused_by_the_fit_check(tmp_path)
     # the fit is no worse than a least-squares fit of a model that Dahl's law contains
     ref = _coulomb_lstsq_rel_error(BRFD_2HZ)
     assert 0.2 < doc["fit"]["relative_error"] <= ref, (doc["fit"]["relative_error"], ref)
+    # the Kalman fit cannot start from a fit whose mass went to 0: one line that names what to do instead
+    rc, _, err = _identify_with(BRFD_2HZ, tmp_path / "pem", "--method", "prediction_error")
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and "--method inverse_dynamics" in lines[0] and "Traceback" not in err, err
 
 
 @pytest.mark.slow
