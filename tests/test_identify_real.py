@@ -36,10 +36,6 @@ def _identify_with(log: str, where, *options: str) -> tuple[int, dict | None, st
     return rc, (json.loads(out.read_text()) if out.exists() else None), err.getvalue()
 
 
-def _identify(log: str, tmp_path) -> tuple[int, dict | None, str]:
-    return _identify_with(log, tmp_path)
-
-
 def _coulomb_lstsq_rel_error(log: str) -> float:
     """rms(F - A c) / rms(F) of F ~ F_C sgn(v) + b v + offset + m a (NumPy, 5-sample moving average, central differences)."""
     from identification.mcap import load_log
@@ -60,7 +56,7 @@ def _coulomb_lstsq_rel_error(log: str) -> float:
 def test_real_friction_damper_harmonic_log_is_refused_by_the_fit_check(tmp_path):
     """3.5 s at 2 Hz, 21 reversals: the Dahl fit leaves ~40 % of the force (a third of F_C) unexplained
     against a noise floor of tens of newtons — never a usable nominal, whatever the number of moves."""
-    rc, doc, err = _identify(BRFD_2HZ, tmp_path)
+    rc, doc, err = _identify_with(BRFD_2HZ, tmp_path)
     assert rc == 0, err
     assert doc["log"]["force_timing"] == "sampled" and doc["log"]["samples"] == 3585
     fc = doc["diagnostics"]["fit_check"]
@@ -83,7 +79,7 @@ def test_real_friction_damper_harmonic_log_is_refused_by_the_fit_check(tmp_path)
 def test_real_friction_damper_earthquake_log_ends_in_a_verdict(tmp_path):
     """26.7 s of the Kocaeli record (1,411 reversals, many small): once a traceback (a negative mass from
     the first regression); now exit 0 and NOT usable by the fit check."""
-    rc, doc, err = _identify(BRFD_KOCAELI, tmp_path)
+    rc, doc, err = _identify_with(BRFD_KOCAELI, tmp_path)
     assert rc == 0, err
     assert "Traceback" not in err
     assert doc["nominal"]["usable"] is False
